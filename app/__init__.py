@@ -1,0 +1,1 @@
+"""vlmpose viewer: a viser web app that watches and steers the loop."""

@@ -1,0 +1,161 @@
+"""The contract between the loop and whatever answers its questions.
+
+The loop builds an :class:`AgentRequest` for one role (filled prompt, numbered images,
+context memory, and a read-only :class:`WorldState` for built-in agents that reason on
+geometry instead of pixels) and gets back an :class:`AgentReply` (the parsed answer, the
+raw text, and one :class:`Attempt` per model call, re-asks included).
+
+Model names (DESIGN.md): litellm names (``gpt-5.2``, ``openai/<name>`` with an api base,
+``ollama/<name>`` ...) and the built-ins ``heuristic``, ``human``, ``replay:<session dir>``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Literal, Mapping, Protocol
+
+import numpy as np
+
+from ..answers import AnswerLimits, AnyAnswer
+from ..frame import WorldFrame
+
+RequestKind = Literal["view_choice", "target_selection", "evaluator", "proposer", "proposer_euler"]
+
+
+@dataclass(frozen=True)
+class ImageInput:
+    """One numbered image shown to the model. ``pixels`` (H, W, 3) uint8 RGB; ``number`` 1-based."""
+
+    pixels: np.ndarray
+    number: int
+    caption: str = ""
+
+
+@dataclass(frozen=True)
+class MemoryTurn:
+    """One earlier turn given back as context: ``role`` of the turn and its text summary."""
+
+    role: str
+    text: str
+
+
+@dataclass(frozen=True)
+class WorldState:
+    """What the built-in agents may read instead of images (never sent to a VLM).
+
+    scene : vlmpose_core.scene.Scene
+    poses : name -> (4, 4) current object->world poses (all objects)
+    target, related : names (None before target selection)
+    axis_length : L in metres (None before target selection)
+    cameras : the cameras of the images in the request (1-based image n = cameras[n-1])
+    labels : for target selection, 1-based label n -> object name
+    """
+
+    scene: Any
+    frame: WorldFrame
+    instruction: str
+    poses: Mapping[str, np.ndarray]
+    target: str | None = None
+    related: tuple[str, ...] = ()
+    axis_length: float | None = None
+    cameras: tuple[Any, ...] = ()
+    labels: Mapping[int, str] = field(default_factory=dict)
+    iteration: int = 0
+
+
+@dataclass(frozen=True)
+class AgentRequest:
+    """One question to an agent.
+
+    kind : which answer schema is expected (``vlmpose_core.answers.ANSWER_TYPES`` key).
+    system, user : filled prompt texts (the system prompt and the turn's user message).
+    images : numbered images, shown after the user text.
+    memory : earlier turns (empty when memory is off).
+    limits : request-dependent bounds for the parser.
+    state : geometry for built-in agents.
+    """
+
+    kind: RequestKind
+    system: str
+    user: str
+    images: tuple[ImageInput, ...]
+    memory: tuple[MemoryTurn, ...]
+    limits: AnswerLimits
+    state: WorldState
+
+    @property
+    def role(self) -> str:
+        return "proposer" if self.kind == "proposer_euler" else self.kind
+
+
+@dataclass
+class Attempt:
+    """One call to the model (or one built-in answer): what came back and what it cost."""
+
+    raw: str
+    error: str | None = None
+    seconds: float = 0.0
+    prompt_tokens: int | None = None
+    completion_tokens: int | None = None
+    cost_usd: float | None = None
+    retries: int = 0
+    cached: bool = False
+
+
+@dataclass
+class AgentReply:
+    answer: AnyAnswer
+    raw: str
+    attempts: list[Attempt]
+    model: str
+
+    @property
+    def seconds(self) -> float:
+        return sum(a.seconds for a in self.attempts)
+
+
+class Agent(Protocol):
+    """Anything that answers requests. ``name`` is the model name recorded in sessions."""
+
+    name: str
+
+    def answer(self, request: AgentRequest) -> AgentReply: ...
+
+
+AgentFactory = Callable[..., Agent]
+_REGISTRY: dict[str, AgentFactory] = {}
+
+
+def register_agent(prefix: str) -> Callable[[AgentFactory], AgentFactory]:
+    """Register a built-in agent factory for names equal to ``prefix`` or ``prefix:<arg>``."""
+
+    def deco(factory: AgentFactory) -> AgentFactory:
+        _REGISTRY[prefix] = factory
+        return factory
+
+    return deco
+
+
+def make_agent(name: str, **options: Any) -> Agent:
+    """Agent for a model name: a built-in (``heuristic``, ``human``, ``replay:DIR``) or litellm.
+
+    ``options`` are passed to the factory (e.g. ``api_base``, ``api_key_env``, ``timeout``).
+    """
+    _load_builtins()
+    prefix, _, arg = name.partition(":")
+    if prefix in _REGISTRY and (arg or prefix == name):
+        return _REGISTRY[prefix](name=name, arg=arg or None, **options)
+    from .vlm import LiteLLMAgent  # imported lazily: litellm costs seconds at import
+
+    return LiteLLMAgent(name=name, **options)
+
+
+def _load_builtins() -> None:
+    import importlib
+
+    for module in ("heuristic", "human", "replay"):
+        try:
+            importlib.import_module(f"{__package__}.{module}")
+        except ModuleNotFoundError as exc:
+            if exc.name != f"{__package__}.{module}":
+                raise

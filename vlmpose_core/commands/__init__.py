@@ -1,0 +1,1 @@
+"""One module per ``vlmpose`` subcommand: ``HELP``, ``add_arguments(parser)``, ``run(args)``."""

@@ -1,0 +1,111 @@
+"""The pose-update equations (paper Eq. 4 and Eq. 5); the only place they live.
+
+Poses are (4, 4) float64 object->world matrices in metres. Angles are degrees only in
+the action types that come from a model; everything here converts immediately.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+
+AxisName = Literal["x", "y", "z"]
+
+
+def axis_length(extents: np.ndarray) -> float:
+    """Unit length L of the overlay axes (Eq. 4).
+
+    extents : (3,) float
+        Edge lengths B of the target's world AABB at the start of the session, metres.
+
+    ``L = min(B)`` if ``2 min(B) <= max(B)``, else ``min(B) / 2``.
+    """
+    b = np.asarray(extents, dtype=float).reshape(3)
+    lo, hi = float(b.min()), float(b.max())
+    if not np.isfinite(b).all() or lo <= 0:
+        raise ValueError(f"AABB extents must be positive and finite, got {b.tolist()}")
+    return lo if 2.0 * lo <= hi else lo / 2.0
+
+
+def rotation_about_axis(axis: AxisName, degrees: float) -> np.ndarray:
+    """(3, 3) rotation about a world axis by ``degrees``, right-hand rule."""
+    theta = np.deg2rad(float(degrees))
+    c, s = np.cos(theta), np.sin(theta)
+    if axis == "x":
+        return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    if axis == "y":
+        return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    if axis == "z":
+        return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    raise ValueError(f"rotation axis must be 'x', 'y' or 'z', got {axis!r}")
+
+
+def euler_xyz(rx: float, ry: float, rz: float) -> np.ndarray:
+    """(3, 3) rotation for the Euler ablation: x, then y, then z: ``Rz(rz) @ Ry(ry) @ Rx(rx)``."""
+    return rotation_about_axis("z", rz) @ rotation_about_axis("y", ry) @ rotation_about_axis("x", rx)
+
+
+def world_delta(rotation: np.ndarray, translation: np.ndarray, center: np.ndarray) -> np.ndarray:
+    """(4, 4) world-frame update of Eq. 5: ``v' = R (v - b) + b + t``.
+
+    rotation : (3, 3) float, R_i
+    translation : (3,) float, t_i in metres (already scaled by L)
+    center : (3,) float, b_i, centre of the target's current world AABB
+    """
+    R = np.asarray(rotation, dtype=float).reshape(3, 3)
+    t = np.asarray(translation, dtype=float).reshape(3)
+    b = np.asarray(center, dtype=float).reshape(3)
+    delta = np.eye(4)
+    delta[:3, :3] = R
+    delta[:3, 3] = b - R @ b + t
+    return delta
+
+
+def apply_update(pose: np.ndarray, rotation: np.ndarray, translation: np.ndarray, center: np.ndarray) -> np.ndarray:
+    """New object->world pose after Eq. 5: ``R' = R R_tgt``, ``t' = R (t_tgt - b) + b + t``.
+
+    pose : (4, 4) float, current object->world pose of the target.
+    Returns (4, 4) float64.
+    """
+    return world_delta(rotation, translation, center) @ np.asarray(pose, dtype=float).reshape(4, 4)
+
+
+def action_delta(
+    translation_units: np.ndarray,
+    axis_length_m: float,
+    center: np.ndarray,
+    *,
+    axis: AxisName | None = None,
+    angle_deg: float = 0.0,
+    euler_deg: tuple[float, float, float] | None = None,
+) -> np.ndarray:
+    """(4, 4) world delta of one proposer action.
+
+    translation_units : (3,) float, t-hat in axis units (world x, y, z).
+    axis_length_m : L in metres.
+    center : (3,) float, current AABB centre of the target, world metres.
+    Either ``axis`` + ``angle_deg`` (single-axis mode) or ``euler_deg`` (Euler ablation).
+    """
+    if euler_deg is not None:
+        R = euler_xyz(*euler_deg)
+    elif axis is not None:
+        R = rotation_about_axis(axis, angle_deg)
+    else:
+        R = np.eye(3)
+    t = float(axis_length_m) * np.asarray(translation_units, dtype=float).reshape(3)
+    return world_delta(R, t, center)
+
+
+def transform_points(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a (4, 4) transform to (N, 3) points -> (N, 3) float64."""
+    m = np.asarray(matrix, dtype=float).reshape(4, 4)
+    p = np.asarray(points, dtype=float).reshape(-1, 3)
+    return p @ m[:3, :3].T + m[:3, 3]
+
+
+def rotation_angle_deg(rotation: np.ndarray) -> float:
+    """Angle in degrees of a (3, 3) rotation matrix."""
+    R = np.asarray(rotation, dtype=float)[:3, :3]
+    c = (np.trace(R) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
