@@ -79,6 +79,8 @@ class Scene:
     frame: WorldFrame = field(default_factory=WorldFrame.y_up)
     source: Path | None = None
     warnings: list[str] = field(default_factory=list)
+    metadata: dict = field(default_factory=dict)
+    """Loader facts other parts need, e.g. ``{"open6dor_task": "/path/to/task"}`` or ``{"rgbd": {...}}``."""
 
     @property
     def names(self) -> list[str]:
