@@ -1,8 +1,124 @@
-"""``vlmpose-viewer`` entry point (not built yet)."""
+"""``vlmpose-viewer``: load a scene, start the viser app, print its URL, serve until Ctrl-C.
 
+A bad scene path or file is one line on stderr and exit code 1, before any server starts.
+litellm is imported only when a VLM is chosen (inside the agent), never at startup.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
 import sys
+import time
+from pathlib import Path
+
+DEFAULT_INSTRUCTIONS = {
+    "kitchen": "Place the mug to the right of the plate, handle facing left",
+}
+"""Instruction used when none is given, by scene file stem (solvable by the heuristic agent)."""
 
 
-def main(argv=None) -> int:
-    print("vlmpose-viewer: not built yet", file=sys.stderr)
-    return 1
+def build_parser() -> argparse.ArgumentParser:
+    from vlmpose_core.loaders import add_scene_arguments
+
+    parser = argparse.ArgumentParser(
+        prog="vlmpose-viewer",
+        description="Watch, step, override and re-prompt the vlmpose loop in the browser.")
+    add_scene_arguments(parser)
+    parser.add_argument("--instruction", default=None, help="what to do, e.g. 'put the mug left of the plate'")
+    parser.add_argument("--model", default=None,
+                        help="model for every role: heuristic (offline default), human, replay:DIR, "
+                             "or a litellm name such as gpt-5.2")
+    parser.add_argument("--api-base", default=None, help="API base URL for openai/<name> local servers")
+    parser.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
+    parser.add_argument("--port", type=int, default=8080, help="port (default 8080; the next free one if taken)")
+    parser.add_argument("--session", metavar="DIR", default=None,
+                        help="session folder: reopened if it holds a session, else created")
+    parser.add_argument("--max-iterations", type=int, default=5)
+    parser.add_argument("--views", type=int, default=10)
+    parser.add_argument("--size", type=int, default=1024)
+    parser.add_argument("--verbose", action="store_true", help="print viser's connection log")
+    return parser
+
+
+def choose_model(requested: str | None) -> tuple[str, str]:
+    """(model name, one-line note for the page) for ``--model`` or the environment."""
+    if requested:
+        return requested, f"Model: **{requested}** (change it in the Model tab)"
+    env = os.environ.get("VLMPOSE_MODEL", "").strip()
+    if env:
+        return env, f"Model: **{env}** (from VLMPOSE_MODEL)"
+    return "heuristic", ("Model: **heuristic** — the offline built-in agent, because no model was configured "
+                         "(pass --model or pick one in the Model tab; VLMs need their API key in the environment)")
+
+
+def default_session_dir(scene_path: Path | None) -> Path:
+    stem = scene_path.stem if scene_path else "scene"
+    return Path.cwd() / "vlmpose_sessions" / f"{stem}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    from vlmpose_core.offline import ensure_offline_defaults
+
+    ensure_offline_defaults()
+    from vlmpose_core.errors import VlmposeError
+
+    args = build_parser().parse_args(argv)
+    try:
+        app = _build_app(args)
+    except VlmposeError as exc:
+        print(f"vlmpose-viewer: error: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:
+        print(f"vlmpose-viewer: error: {exc}", file=sys.stderr)
+        return 1
+    app.start()
+    print(f"vlmpose-viewer: serving {app.url}  (session: {app.session_dir})", flush=True)
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        print("vlmpose-viewer: stopped; the session folder keeps every finished step", file=sys.stderr)
+    finally:
+        app.close()
+    return 0
+
+
+def _build_app(args: argparse.Namespace):
+    from vlmpose_core.errors import VlmposeError
+    from vlmpose_core.loaders import scene_from_args
+    from vlmpose_core.loop import LoopConfig
+
+    from . import engine_ops
+
+    session_dir = Path(args.session).expanduser() if args.session else None
+    reopen = session_dir is not None and engine_ops.is_session(session_dir)
+    if reopen and not args.scene and not args.rgbd:
+        args.scene = engine_ops.session_scene_path(session_dir)
+    scene = scene_from_args(args)  # raises VlmposeError for a bad path or file
+    scene_path = Path(args.scene) if args.scene else None
+    if session_dir is None:
+        session_dir = default_session_dir(scene_path)
+    instruction = args.instruction or DEFAULT_INSTRUCTIONS.get(scene_path.stem if scene_path else "", "")
+    if reopen:
+        instruction = engine_ops.session_instruction(session_dir) or instruction
+    if not instruction:
+        raise VlmposeError("no instruction given; pass --instruction TEXT, e.g. --instruction "
+                           "\"put the mug to the left of the plate\"")
+    if not 1 <= args.port <= 65535:
+        raise VlmposeError(f"--port must be between 1 and 65535, got {args.port}")
+    config = LoopConfig(views=args.views, size=args.size, max_iterations=args.max_iterations)
+    model, note = choose_model(args.model)
+    from .server import ViewerApp
+
+    scene_args = {k: getattr(args, k, None) for k in ("scene", "rgbd", "up", "front", "split")}
+    for key in ("scene", "rgbd"):
+        if scene_args[key]:
+            scene_args[key] = Path(scene_args[key]).expanduser().resolve()
+    return ViewerApp(scene, instruction=instruction, model=model, model_note=note, host=args.host,
+                     port=args.port, session_dir=session_dir, reopen=reopen, config=config,
+                     api_base=args.api_base, verbose=args.verbose, scene_args=scene_args)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

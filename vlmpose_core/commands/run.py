@@ -1,13 +1,210 @@
-"""`vlmpose run` (not built yet)."""
+"""`vlmpose run`: the closed loop from start to end, headless; writes result.json and the session.
 
-HELP = "run (not built yet)"
+The session folder is ``--out`` itself (``session.json``, ``steps.jsonl``, ``images/``,
+``result.json``). Running again with the same ``--out`` resumes the session from its last
+completed step (after a crash or Ctrl-C); a session that ended with a step error retries
+that step on a new branch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+import time
+from pathlib import Path
+
+HELP = "run the closed loop on a scene and an instruction; writes result.json and the session to --out"
+
+_AGENT_FLAGS = (  # (flag, dest, agent option, type, help)
+    ("--timeout", "timeout", "timeout", float, "seconds per model call (default: the agent's, 120)"),
+    ("--retries", "retries", "max_retries", int, "retries on timeouts / 429 / 5xx / connection errors"),
+    ("--reasks", "reasks", "max_reasks", int, "re-asks when an answer does not parse"),
+    ("--image-format", "image_format", "image_format", str, "png or jpeg for images sent to the model"),
+    ("--jpeg-quality", "jpeg_quality", "jpeg_quality", int, "JPEG quality 1-100"),
+    ("--max-images", "max_images", "max_images", int, "most images per call (for servers that limit it)"),
+    ("--max-image-side", "max_image_side", "max_image_side", int, "downscale images sent to the model to this side"),
+    ("--reasoning-effort", "reasoning_effort", "reasoning_effort", str, "reasoning effort where supported"),
+    ("--cache-dir", "cache_dir", "cache_dir", str, "response cache folder (identical requests answered from disk)"),
+)
 
 
-def add_arguments(parser) -> None:
-    pass
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from ..loaders import add_scene_arguments
+
+    add_scene_arguments(parser, required=True)
+    parser.add_argument("--instruction", required=True, metavar="TEXT", help="what the scene should look like")
+    parser.add_argument("--model", default="heuristic", metavar="NAME",
+                        help="litellm model name, or heuristic / human / replay:<session dir> (default: heuristic)")
+    for role in ("evaluator", "proposer"):
+        parser.add_argument(f"--{role}-model", default=None, metavar="NAME", help=f"model for the {role} only")
+    parser.add_argument("--api-base", default=None, metavar="URL", help="OpenAI-compatible server (vLLM, LM Studio)")
+    parser.add_argument("--api-key-env", default=None, metavar="VAR",
+                        help="NAME of the environment variable holding the API key (never the key itself)")
+    parser.add_argument("--target", default=None, metavar="NAME", help="target object (skips selection)")
+    parser.add_argument("--related", nargs="*", default=[], metavar="NAME", help="related objects (with --target)")
+    parser.add_argument("--max-iterations", type=int, default=5, metavar="N", help="most actions (default 5)")
+    parser.add_argument("--views", type=int, default=10, metavar="K", help="views per evaluation (default 10)")
+    parser.add_argument("--size", type=int, default=1024, metavar="PX", help="image size in pixels (default 1024)")
+    parser.add_argument("--elevation", type=float, default=20.0, metavar="DEG", help="camera elevation (default 20)")
+    parser.add_argument("--no-multiview", action="store_true", help="ablation: the evaluator sees one view")
+    parser.add_argument("--no-axes", action="store_true", help="ablation: no axis overlay, axes described in text")
+    parser.add_argument("--euler", action="store_true", help="ablation: Euler angles instead of one axis")
+    parser.add_argument("--no-memory", action="store_true", help="ablation: no context memory")
+    parser.add_argument("--evaluator-axes", action="store_true", help="draw the axis overlay for the evaluator too")
+    parser.add_argument("--final-check", action="store_true",
+                        help="evaluate once more after the last allowed action (off: paper call counts)")
+    parser.add_argument("--prompts", default=None, metavar="DIR", help="folder of <template>.txt overriding prompts")
+    metavars = {"timeout": "SEC", "image_format": "png|jpeg", "reasoning_effort": "LEVEL", "cache_dir": "DIR"}
+    for flag, dest, _opt, typ, text in _AGENT_FLAGS:
+        parser.add_argument(flag, dest=dest, type=typ, default=None, metavar=metavars.get(dest, "N"), help=text)
+    parser.add_argument("--out", required=True, metavar="DIR", help="output folder (result.json + session)")
 
 
-def run(args) -> int:
+def _scene_args(args: argparse.Namespace) -> dict:
+    from ..loaders import add_scene_arguments
+
+    probe = argparse.ArgumentParser(add_help=False)
+    add_scene_arguments(probe)
+    out = {}
+    for action in probe._actions:
+        value = getattr(args, action.dest, None)
+        if action.dest in ("scene", "rgbd") and value:
+            value = str(Path(value).expanduser().resolve())
+        out[action.dest] = value
+    return out
+
+
+def _agent_options(args: argparse.Namespace) -> dict:
+    options = {"api_base": args.api_base, "api_key_env": args.api_key_env}
+    for _flag, dest, opt, _typ, _text in _AGENT_FLAGS:
+        if getattr(args, dest) is not None:
+            options[opt] = getattr(args, dest)
+    return {k: v for k, v in options.items() if v is not None}
+
+
+class _Progress:
+    """Step and elapsed seconds of the call in flight, on stderr (one updating line on a terminal)."""
+
+    def __init__(self) -> None:
+        self.tty = sys.stderr.isatty()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self, label: str) -> None:
+        self.label, self.t0 = label, time.monotonic()
+        self._stop.clear()
+        if not self.tty:
+            print(f"vlmpose run: {label} ...", file=sys.stderr, flush=True)
+        self._thread = threading.Thread(target=self._tick, daemon=True)
+        self._thread.start()
+
+    def _tick(self) -> None:
+        period = 0.5 if self.tty else 15.0
+        while not self._stop.wait(period):
+            elapsed = time.monotonic() - self.t0
+            if self.tty:
+                print(f"\r\033[Kvlmpose run: {self.label} ... {elapsed:.1f} s", end="", file=sys.stderr, flush=True)
+            else:
+                print(f"vlmpose run: {self.label} still running, {elapsed:.0f} s", file=sys.stderr, flush=True)
+
+    def end(self, text: str) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        elapsed = time.monotonic() - self.t0
+        prefix = "\r\033[K" if self.tty else ""
+        print(f"{prefix}vlmpose run: {self.label}: {text} ({elapsed:.1f} s)", file=sys.stderr, flush=True)
+
+
+def _describe(rec) -> str:
+    if rec.error:
+        return f"error: {rec.error}"
+    a = rec.answer or {}
+    if rec.kind == "select_view":
+        return f"view {a.get('Image number')}"
+    if rec.kind == "select_target":
+        return f"target {rec.target}, related {', '.join(rec.related) or 'none'}"
+    if rec.kind == "evaluate":
+        return f"faithful: {a.get('Faithfulness')} (view {a.get('Image number')})"
+    if rec.kind == "propose":
+        rot = a.get("Rotation") or f"{a.get('Angle')} deg about {a.get('Dominant rotation axis')}"
+        return f"translation {a.get('Translation')}, rotation {rot}"
+    return "pose updated"
+
+
+def run(args: argparse.Namespace) -> int:
     from ..errors import VlmposeError
+    from ..loaders import scene_from_args
+    from ..loop import Engine, LoopConfig
+    from ..session import Session
 
-    raise VlmposeError("'vlmpose run' is not built yet")
+    if "human" in (args.model, args.evaluator_model, args.proposer_model):
+        raise VlmposeError("--model human waits for a person at every step; use the viewer "
+                           "(vlmpose-viewer --model human) or choose a model")
+    out = Path(args.out).expanduser()
+    if out.exists() and not out.is_dir():
+        raise VlmposeError(f"--out {out} is a file; give a folder")
+    scene = scene_from_args(args)
+    options = _agent_options(args)
+    if Session.exists(out):
+        engine = Engine.open(out, scene=scene, agent_options=options)
+        if engine.instruction != args.instruction:
+            raise VlmposeError(f"--out {out} holds a session for another instruction "
+                               f"(\"{engine.instruction}\"); choose another --out to start a new one")
+        if engine.status == "error":
+            engine.rewind(engine.chain()[-1].index)
+        print(f"vlmpose run: resuming the session in {out} at step {len(engine.steps)}", file=sys.stderr)
+    else:
+        config = LoopConfig(views=args.views, size=args.size, elevation_deg=args.elevation,
+                            max_iterations=args.max_iterations, multiview=not args.no_multiview,
+                            axes=not args.no_axes, euler=args.euler, memory=not args.no_memory,
+                            evaluator_axes=args.evaluator_axes, final_check=args.final_check)
+        role_models = {r: m for r, m in (("evaluator", args.evaluator_model), ("proposer", args.proposer_model)) if m}
+        engine = Engine.create(scene, args.instruction, model=args.model, role_models=role_models,
+                               agent_options=options, config=config, target=args.target, related=args.related,
+                               session_dir=out, scene_args=_scene_args(args), prompt_dir=args.prompts)
+    for role in ("view_choice", "target_selection", "evaluator", "proposer"):
+        engine.agent(role)  # a bad model name or a missing key fails now, before any rendering
+    progress = _Progress()
+    try:
+        while (nxt := engine.next_step()) is not None:
+            kind, iteration, model = nxt
+            label = f"step {len(engine.steps)} {kind}"
+            if iteration:
+                label += f" (iteration {iteration}/{engine.config.max_iterations})"
+            if model:
+                label += f" [{model}]"
+            progress.start(label)  # the time shown covers rendering the inputs and the call
+            rec = engine.step()
+            progress.end(_describe(rec))
+    except KeyboardInterrupt:
+        progress.end("interrupted")
+        _write_result(engine, scene, out, status="stopped", error="interrupted; run again with the same --out to resume")
+        raise
+    finally:
+        engine.close()
+    result = _write_result(engine, scene, out)
+    pending = engine.pending()
+    print(f"vlmpose run: {result['status']} after {result['iterations']} action(s); wrote {out / 'result.json'}",
+          file=sys.stderr)
+    if pending is not None and pending.waits_for_person:
+        raise VlmposeError(f"the {pending.kind} step waits for a person's answer (model 'human'); "
+                           "use the viewer for --model human")
+    if result["status"] in ("faithful", "max_iterations"):
+        return 0
+    raise VlmposeError(result["error"] or f"the run ended with status {result['status']}")
+
+
+def _write_result(engine, scene, out: Path, *, status: str | None = None, error: str | None = None) -> dict:
+    result = engine.result().to_json()
+    if status is not None:
+        result["status"], result["error"] = status, error
+    if engine.session is not None:
+        engine.session.write_json("result.json", result)
+    task = (scene.metadata or {}).get("open6dor_task")
+    if task:
+        from ..open6dor import write_prediction
+
+        write_prediction(task, result)
+    return result

@@ -1,0 +1,353 @@
+"""Thin adapter between the viewer and :class:`vlmpose_core.loop.Engine`.
+
+Two kinds of functions live here:
+
+- read-only helpers the page uses to display the engine's state (chain, branches, models,
+  templates, what can be overridden), called under the app lock;
+- commands, ``op(app, engine, **kwargs) -> [(event, data), ...]``, which run only on the
+  engine worker thread (posted by :meth:`ViewerApp.post`) and return events for the page.
+
+The viewer never applies a pose update itself: actions go to the engine (``override`` /
+``step``); the only geometry here turns a gizmo drag into the same action form.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vlmpose_core.errors import VlmposeError
+
+TEMPLATE_OF_KIND = {"select_view": "view_choice", "select_target": "target_selection", "evaluate": "evaluator",
+                    "propose": "proposer"}
+COMMANDS = frozenset({"set_model", "override_action", "override_verdict", "send_answer", "override_from_pose",
+                      "rewind", "switch_branch", "set_template", "reset_template", "rerun", "export_glb",
+                      "export_result"})
+"""Functions below that the page may post as commands (they run on the engine thread)."""
+
+
+# ---- construction ------------------------------------------------------------------------
+
+def create_engine(scene, instruction: str, model: str, session_dir: Path, config, *, api_base: str | None = None,
+                  scene_args: dict | None = None):
+    from vlmpose_core.loop import Engine
+
+    options = {"api_base": api_base} if api_base else {}
+    return Engine.create(scene, instruction, model=model, agent_options=options, session_dir=session_dir,
+                         config=config, scene_args=scene_args)
+
+
+def open_engine(session_dir: Path, scene):
+    from vlmpose_core.loop import Engine
+
+    return Engine.open(session_dir, scene=scene)
+
+
+def new_session_dir(old: Path) -> Path:
+    """A fresh sibling folder for a new run (Reset), e.g. ``kitchen-20261212-080000+081502``."""
+    old = Path(old)
+    base = old.name.split("+")[0]
+    candidate = old.parent / f"{base}+{time.strftime('%H%M%S')}"
+    n = 2
+    while candidate.exists():
+        candidate = old.parent / f"{base}+{time.strftime('%H%M%S')}-{n}"
+        n += 1
+    return candidate
+
+
+def is_session(path: Path) -> bool:
+    return (Path(path) / "session.json").is_file()
+
+
+def _header(path: Path) -> dict:
+    from vlmpose_core.session import Session
+
+    return Session.open(Path(path)).header
+
+
+def session_scene_path(path: Path) -> str | None:
+    head = _header(path)
+    return head.get("scene_path") or (head.get("scene") or {}).get("source")
+
+
+def session_instruction(path: Path) -> str | None:
+    return _header(path).get("instruction")
+
+
+# ---- read-only views ---------------------------------------------------------------------
+
+def all_records(engine) -> list:
+    return list(engine.steps) if engine is not None else []
+
+
+def current_chain(engine, records) -> list:
+    return engine.chain() if engine is not None else []
+
+
+def branches(engine, records) -> list[int]:
+    return [int(b["branch"]) for b in engine.branches] if engine is not None else [0]
+
+
+def current_branch(engine, chain) -> int:
+    return int(engine.branch) if engine is not None else 0
+
+
+def target_and_length(engine) -> tuple[str | None, float | None]:
+    return engine.target, engine.axis_length
+
+
+def axis_length(engine) -> float | None:
+    return None if engine is None else engine.axis_length
+
+
+def step_images(engine, record) -> list[np.ndarray]:
+    if engine is None or engine.session is None:
+        return []
+    try:
+        return engine.step_images(record)
+    except VlmposeError:
+        return []
+
+
+def camera_from_dict(data: dict) -> Any:
+    from vlmpose_core.render import Camera
+
+    return Camera.from_json(data)
+
+
+def current_target_pose(engine) -> np.ndarray | None:
+    return engine.pose
+
+
+def is_waiting(engine) -> bool:
+    pending = engine.pending()
+    return pending is not None and pending.waits_for_person
+
+
+def template_text(engine, name: str) -> str:
+    return engine.prompts.text(name)
+
+
+def models_markdown(engine) -> str:
+    rows = ["| role | model |", "| --- | --- |"]
+    for role, spec in engine.models.items():
+        base = spec.get("options", {}).get("api_base")
+        rows.append(f"| {role} | `{spec['model']}`{f' @ {base}' if base else ''} |")
+    return "**Models in use** (changes apply from the next step):\n\n" + "\n".join(rows)
+
+
+def override_state(engine) -> dict[str, Any]:
+    """What the Override tab may do now: {"action", "verdict", "answer": wire | None, "text"}."""
+    pending = engine.pending()
+    head = engine.steps[engine.head] if engine.head is not None else None
+    if pending is not None and pending.waits_for_person:
+        kind = pending.kind
+        return {"action": kind == "propose", "verdict": kind == "evaluate", "answer": None, "person": True,
+                "text": f"✋ **The {kind.replace('_', ' ')} step waits for your answer.** "
+                        + {"propose": "Set t̂ / axis / angle (or drag the target) and press **Override action**.",
+                           "evaluate": "Choose the verdict and the supporting view, then **Override verdict**."}
+                        .get(kind, "Type the answer as JSON below and press **Send answer**.")}
+    if head is not None and head.kind == "propose" and head.error is None and pending is not None \
+            and pending.kind == "apply":
+        return {"action": True, "verdict": False, "answer": head.answer, "person": False,
+                "text": "The proposer's action is **not applied yet**: edit it (or drag the target) and press "
+                        "**Override action** to apply your version, or press Step to apply it as it is."}
+    if head is not None and head.kind == "evaluate" and head.error is None:
+        return {"action": False, "verdict": True, "answer": head.answer, "person": False,
+                "text": "The last verdict has not taken effect yet: you may override it."}
+    return {"action": False, "verdict": False, "answer": None, "person": False,
+            "text": "_Nothing to override now: an action can be edited after the proposer answers and before "
+                    "it is applied; a verdict right after the evaluation._"}
+
+
+def answer_stub(engine) -> str:
+    """A JSON answer skeleton for the step waiting for a person (shown in the answer box)."""
+    pending = engine.pending()
+    if pending is None or not pending.waits_for_person:
+        return ""
+    stubs = {"select_view": {"Image number": 1, "Reasoning": ""},
+             "select_target": {"Target label": 1, "Related labels": [], "Reasoning": ""},
+             "evaluate": {"Faithfulness": "No", "Image number": 1, "Reasoning": ""},
+             "propose": {"Translation": [0, 0, 0], "Dominant rotation axis": "y", "Angle": 0, "Reasoning": ""}}
+    return json.dumps(stubs.get(pending.kind, {}))
+
+
+def compare_markdown(old, new) -> str:
+    """Old and new answers of a re-run step side by side (an HTML-free markdown table)."""
+    def cell(rec) -> str:
+        ans = rec.answer or {}
+        body = "; ".join(f"**{k}**: {v}" for k, v in ans.items() if k != "Reasoning") or (rec.error or "—")
+        reason = str(ans.get("Reasoning", "")).replace("|", "/").replace("\n", " ")
+        return f"{body}<br>{reason}" if reason else body
+
+    return (f"**Re-run of step #{old.index}** ({old.kind}) → new step #{new.index} on branch {new.branch}\n\n"
+            f"| before (`{old.model}`) | after (`{new.model}`) |\n| --- | --- |\n| {cell(old)} | {cell(new)} |")
+
+
+# ---- commands (engine thread only) -------------------------------------------------------
+
+def set_model(app, engine, *, role: str, name: str, api_base: str = "") -> list:
+    if not name:
+        raise VlmposeError("type a model name (or pick a preset) first")
+    if name.startswith("openai/") and not api_base and name == "openai/local-model":
+        raise VlmposeError("'openai/<served-name>' needs the API base of your local server, "
+                           "e.g. http://127.0.0.1:1234/v1")
+    roles = "all" if role == "all roles" else role
+    options = {"api_base": api_base} if api_base else {}
+    engine.set_agent(roles, name, **options)
+    return [("timeline", None), ("notice", {"title": "Model changed",
+                                            "body": f"{roles}: {name} (from the next step)", "error": False})]
+
+
+def _answer_or_override(engine, wire: dict, expect: str) -> list:
+    pending = engine.pending()
+    if pending is not None and pending.waits_for_person and pending.kind == expect:
+        rec = engine.step(answer=wire, by="person")
+        return [("record", rec)] + _after_step(engine)
+    head = engine.steps[engine.head] if engine.head is not None else None
+    if head is None or head.kind != expect:
+        raise VlmposeError(f"there is no {expect} answer to override now; step until the "
+                           f"{'proposer answers' if expect == 'propose' else 'evaluator answers'}")
+    engine.override(wire, by="person")
+    events: list = [("timeline", None)]
+    if expect == "propose" and engine.pending() is not None and engine.pending().kind == "apply":
+        rec = engine.step()  # apply the person's action now
+        events += [("record", rec)] + _after_step(engine)
+    return events
+
+
+def _after_step(engine) -> list:
+    nxt = engine.pending()
+    if nxt is None:
+        return [("done", engine.result().to_json())]
+    if nxt.waits_for_person:
+        return [("waiting", nxt)]
+    return []
+
+
+def override_action(app, engine, *, translation, axis: str, angle: float, euler=None) -> list:
+    wire: dict[str, Any] = {"Translation": [float(x) for x in translation], "Reasoning": "set by a person in the viewer"}
+    if engine.config.euler:
+        wire["Rotation"] = [float(x) for x in (euler if euler is not None else (0.0, 0.0, 0.0))]
+    else:
+        wire["Dominant rotation axis"], wire["Angle"] = axis, float(angle)
+    return _answer_or_override(engine, wire, "propose")
+
+
+def override_verdict(app, engine, *, faithful: bool, view: int) -> list:
+    wire = {"Faithfulness": "Yes" if faithful else "No", "Image number": int(view),
+            "Reasoning": "set by a person in the viewer"}
+    return _answer_or_override(engine, wire, "evaluate")
+
+
+def send_answer(app, engine, *, text: str) -> list:
+    pending = engine.pending()
+    if pending is None or not pending.waits_for_person:
+        raise VlmposeError("no step is waiting for a person's answer")
+    rec = engine.step(answer=text, by="person")
+    return [("record", rec)] + _after_step(engine)
+
+
+def action_from_pose(engine, new_pose: np.ndarray) -> dict[str, Any]:
+    """The action (wire form) that moves the target from its current pose to ``new_pose``.
+
+    The rotation part of ``new_pose @ inv(current)`` is reduced to its dominant world axis
+    (single-axis mode) or to x-y-z Euler angles; the translation is the move of the current
+    AABB centre b in units of L, so Eq. 5 puts the centre exactly where the gizmo left it.
+    """
+    from scipy.spatial.transform import Rotation
+
+    current = np.asarray(engine.pose, dtype=float)
+    delta = np.asarray(new_pose, dtype=float) @ np.linalg.inv(current)
+    box = engine.scene[engine.target].world_aabb(current)
+    b = (box[0] + box[1]) / 2.0
+    moved_b = delta[:3, :3] @ b + delta[:3, 3]
+    t_hat = (moved_b - b) / float(engine.axis_length)
+    rot = Rotation.from_matrix(delta[:3, :3])
+    wire: dict[str, Any] = {"Translation": [float(x) for x in t_hat], "Reasoning": "dragged by a person in the viewer"}
+    if engine.config.euler:
+        wire["Rotation"] = [float(x) for x in rot.as_euler("xyz", degrees=True)]
+    else:
+        rv = rot.as_rotvec(degrees=True)
+        i = int(np.argmax(np.abs(rv)))
+        wire["Dominant rotation axis"], wire["Angle"] = "xyz"[i], float(rv[i])
+    return wire
+
+
+def override_from_pose(app, engine, *, pose) -> list:
+    if engine.target is None or engine.pose is None:
+        raise VlmposeError("no target yet: step until the target is selected before dragging it")
+    wire = action_from_pose(engine, pose)
+    events = _answer_or_override(engine, wire, "propose")
+    return [("gizmo_action", wire)] + events
+
+
+def rewind(app, engine, *, index: int) -> list:
+    branch = engine.rewind(int(index))
+    return [("timeline", None), ("notice", {"title": "New branch",
+                                            "body": f"branch {branch} continues from just before step #{index}",
+                                            "error": False})]
+
+
+def switch_branch(app, engine, *, branch: int) -> list:
+    if int(branch) == int(engine.branch):
+        return []
+    engine.checkout(int(branch))
+    return [("timeline", None)]
+
+
+def set_template(app, engine, *, role: str, text: str) -> list:
+    engine.set_template(role, text)
+    return [("notice", {"title": "Template in use", "body": f"the edited {role} template is used from the next step",
+                        "error": False})]
+
+
+def reset_template(app, engine, *, role: str) -> list:
+    engine.set_template(role, None)
+    return [("template", engine.prompts.text(role)),
+            ("notice", {"title": "Template reset", "body": f"{role} is the shipped template again", "error": False})]
+
+
+def rerun(app, engine, *, index: int, role: str, text: str) -> list:
+    """Re-run step ``index`` with the edited template as a new branch; returns old and new records."""
+    old = engine.steps[int(index)]
+    if old.kind == "apply":
+        raise VlmposeError("an apply step has no prompt; select an evaluation or a proposal to re-run")
+    name = TEMPLATE_OF_KIND[old.kind]
+    if old.kind == "propose" and engine.config.euler:
+        name = "proposer_euler"
+    if role in (name, "proposer_euler" if name == "proposer" else name):
+        engine.set_template(role, text)
+    engine.rewind(int(index))
+    pending = engine.pending()
+    if pending is None or pending.kind != old.kind:
+        raise VlmposeError(f"step #{index} cannot be re-run from here (the next step is "
+                           f"{pending.kind if pending else 'none'})")
+    if pending.waits_for_person:
+        return [("timeline", None), ("waiting", pending)]
+    new = engine.step()
+    return [("record", new), ("rerun", (old, new))]
+
+
+def export_glb(app, engine) -> list:
+    from vlmpose_core.loaders import save_scene_glb
+
+    folder = engine.session_dir or app.session_dir
+    path = save_scene_glb(engine.scene, Path(folder) / "final_scene.glb", engine.poses)
+    return [("export", f"Final scene written to `{path}`")]
+
+
+def export_result(app, engine) -> list:
+    result = engine.result().to_json()
+    folder = Path(engine.session_dir or app.session_dir)
+    if engine.session is not None:
+        path = engine.session.write_json("result.json", result)
+    else:
+        folder.mkdir(parents=True, exist_ok=True)
+        path = folder / "result.json"
+        path.write_text(json.dumps(result, indent=2))
+    return [("export", f"`result.json` ({result['status']}) written to `{path}`")]

@@ -1,0 +1,211 @@
+"""The GUI panel: status, run controls, timeline, model, override, prompts and export tabs.
+
+Every control callback only posts a command to the worker (``controller.post``) or
+changes what is displayed; nothing here waits on a model call. Labels are unique on the
+page so people (and the protocol tests) can find each control by its label.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import numpy as np
+import viser
+
+from .state import MODEL_PRESETS, ROLE_CHOICES, TEMPLATE_CHOICES, EntryView
+
+SUPPORT_VIEW_MAX_PX = 512
+THUMB_MAX_PX = 160
+MAX_THUMBS = 12
+
+
+class Panels:
+    """Handles of every GUI element; ``controller`` receives the user's commands."""
+
+    def __init__(self, server: viser.ViserServer, controller: Any, *, model: str, model_note: str,
+                 instruction: str, config: Any) -> None:
+        self.server = server
+        self.c = controller
+        gui = server.gui
+        gui.configure_theme(control_width="large")
+        self.status = gui.add_markdown("**Starting…**")
+        self.progress = gui.add_progress_bar(100.0, animated=True, visible=False)
+        self.model_note = gui.add_markdown(model_note)
+        with gui.add_folder("Controls"):
+            self.run = gui.add_button("Run", hint="Run until the loop ends (faithful, max iterations, stop)")
+            self.pause = gui.add_button("Pause", hint="Pause after the current step", disabled=True)
+            self.step = gui.add_button("Step", hint="Run exactly one step")
+            self.stop = gui.add_button("Stop", hint="Stop the run (the session keeps every finished step)")
+            self.reset = gui.add_button("Reset", hint="Start a new run with the settings in 'Run setup'")
+        for button, name in ((self.run, "run"), (self.pause, "pause"), (self.step, "step"),
+                             (self.stop, "stop"), (self.reset, "reset")):
+            button.on_click(self._post(name))
+
+        tabs = gui.add_tab_group()
+        with tabs.add_tab("Timeline"):
+            self.timeline = gui.add_slider("Timeline step", min=0, max=1, step=1, initial_value=0, disabled=True)
+            self.branch = gui.add_dropdown("Branch", ["0"], initial_value="0")
+            self.entry_md = gui.add_markdown("_No steps yet: press **Step** or **Run**._")
+            self.support_img = gui.add_image(np.full((8, 8, 3), 240, np.uint8), label="Supporting view",
+                                             format="jpeg", visible=False)
+            self.rationale = gui.add_markdown("")
+            with gui.add_folder("All views", expand_by_default=False):
+                self.thumbs = [gui.add_image(np.full((8, 8, 3), 240, np.uint8), label=f"View {k + 1}",
+                                             format="jpeg", visible=False) for k in range(MAX_THUMBS)]
+            with gui.add_folder("Raw answer", expand_by_default=False):
+                self.raw_md = gui.add_markdown("")
+            with gui.add_folder("Filled prompt", expand_by_default=False):
+                self.prompt_md = gui.add_markdown("")
+            self.rewind = gui.add_button("Redo from this step", hint="Go back to just before the selected step "
+                                         "and continue from there as a new branch (the old branch stays)")
+        self.timeline.on_update(lambda _e: self.c.select(int(self.timeline.value)))
+        self.branch.on_update(lambda _e: self.c.post("switch_branch", branch=int(self.branch.value)))
+        self.rewind.on_click(lambda _e: self.c.post("rewind", index=self.c.selected_index()))
+
+        with tabs.add_tab("Run setup"):
+            self.instruction = gui.add_text("Instruction", instruction, multiline=True)
+            self.max_iter = gui.add_number("Max iterations", int(config.max_iterations), min=0, max=50, step=1)
+            self.views = gui.add_number("Views", int(config.views), min=1, max=24, step=1)
+            self.size = gui.add_number("Image size", int(config.size), min=64, max=2048, step=32)
+            self.multiview = gui.add_checkbox("Multi-view", bool(config.multiview))
+            self.axes = gui.add_checkbox("Coordinate overlay", bool(config.axes))
+            self.euler = gui.add_checkbox("Euler rotation", bool(config.euler))
+            self.memory = gui.add_checkbox("Context memory", bool(config.memory))
+            gui.add_markdown("_These settings apply to the next run: press **Reset**._")
+
+        with tabs.add_tab("Model"):
+            self.models_md = gui.add_markdown("")
+            self.role = gui.add_dropdown("Role", ROLE_CHOICES, initial_value="all roles")
+            self.preset = gui.add_dropdown("Preset", MODEL_PRESETS, initial_value=model if model in MODEL_PRESETS else MODEL_PRESETS[0])
+            self.model_name = gui.add_text("Model name", model, hint="litellm name, or heuristic / human / replay:DIR")
+            self.api_base = gui.add_text("API base", "", hint="e.g. http://127.0.0.1:1234/v1 for a local server")
+            self.apply_model = gui.add_button("Use this model", hint="Takes effect at the next step")
+        self.preset.on_update(lambda _e: setattr(self.model_name, "value", self.preset.value))
+        self.apply_model.on_click(lambda _e: self.c.post(
+            "set_model", role=self.role.value, name=self.model_name.value.strip(), api_base=self.api_base.value.strip()))
+
+        with tabs.add_tab("Override"):
+            self.override_md = gui.add_markdown("_Nothing to override: an action can be edited after the "
+                                                "proposer answers and before it is applied._")
+            self.t_hat = gui.add_vector3("Translation t̂ (axis units)", (0.0, 0.0, 0.0), step=0.05)
+            self.axis = gui.add_dropdown("Rotation axis", ("x", "y", "z"), initial_value="y")
+            self.angle = gui.add_number("Angle (deg)", 0.0, step=1.0)
+            self.euler_angles = gui.add_vector3("Euler rx, ry, rz (deg)", (0.0, 0.0, 0.0), step=1.0,
+                                                visible=bool(config.euler))
+            self.apply_override = gui.add_button("Override action", disabled=True,
+                                                 hint="Apply this action instead of the proposer's")
+            self.drag = gui.add_checkbox("Drag the target", False, hint="Move the target with the gizmo; "
+                                         "the result becomes t̂ / axis / angle")
+            gui.add_divider()
+            self.verdict = gui.add_dropdown("Verdict", ("Yes", "No"), initial_value="No")
+            self.verdict_view = gui.add_number("Supporting view", 1, min=1, max=24, step=1)
+            self.apply_verdict = gui.add_button("Override verdict", disabled=True)
+            gui.add_divider()
+            self.answer_json = gui.add_text("Answer (JSON)", "", multiline=True,
+                                            hint="for the human agent: the answer in the model's JSON format")
+            self.send_answer = gui.add_button("Send answer", disabled=True)
+        self.apply_override.on_click(lambda _e: self.c.post(
+            "override_action", translation=[float(x) for x in self.t_hat.value], axis=self.axis.value,
+            angle=float(self.angle.value), euler=[float(x) for x in self.euler_angles.value]))
+        self.send_answer.on_click(lambda _e: self.c.post("send_answer", text=self.answer_json.value))
+        self.apply_verdict.on_click(lambda _e: self.c.post(
+            "override_verdict", faithful=self.verdict.value == "Yes", view=int(self.verdict_view.value)))
+        self.drag.on_update(lambda _e: self.c.show_gizmo(bool(self.drag.value)))
+
+        with tabs.add_tab("Prompts"):
+            self.prompt_role = gui.add_dropdown("Template", TEMPLATE_CHOICES, initial_value="evaluator")
+            self.template = gui.add_text("Template text", "", multiline=True)
+            self.use_template = gui.add_button("Use edited template", hint="Used from the next step on")
+            self.rerun = gui.add_button("Re-run selected step", hint="Ask again with the edited template, as a new branch")
+            self.template_path = gui.add_text("Save to file", "", hint="path of a .txt file")
+            self.save_template = gui.add_button("Save template")
+            self.reset_template = gui.add_button("Reset to shipped")
+            self.compare_md = gui.add_markdown("")
+        self.prompt_role.on_update(lambda _e: self.c.show_template(self.prompt_role.value))
+        self.use_template.on_click(lambda _e: self.c.post("set_template", role=self.prompt_role.value,
+                                                          text=self.template.value))
+        self.rerun.on_click(lambda _e: self.c.post("rerun", index=self.c.selected_index(),
+                                                   role=self.prompt_role.value, text=self.template.value))
+        self.save_template.on_click(lambda _e: self.c.save_template(self.prompt_role.value, self.template.value,
+                                                                    self.template_path.value))
+        self.reset_template.on_click(lambda _e: self.c.post("reset_template", role=self.prompt_role.value))
+
+        with tabs.add_tab("Export"):
+            self.session_md = gui.add_markdown("")
+            self.export_glb = gui.add_button("Export final scene (.glb)")
+            self.export_result = gui.add_button("Write result.json")
+            self.export_md = gui.add_markdown("")
+        self.export_glb.on_click(self._post("export_glb"))
+        self.export_result.on_click(self._post("export_result"))
+
+    def _post(self, name: str) -> Callable[[Any], None]:
+        return lambda _event: self.c.post(name)
+
+    # ---- updates from the controller -------------------------------------------------
+    def set_busy(self, busy: bool, running_auto: bool) -> None:
+        """Disable controls that conflict with a step in flight."""
+        for handle in (self.step, self.run, self.reset, self.rewind, self.rerun, self.apply_override,
+                       self.apply_verdict, self.send_answer, self.branch, self.use_template, self.reset_template):
+            if busy:
+                handle.disabled = True
+        if not busy:
+            for handle in (self.step, self.run, self.reset, self.rewind, self.rerun, self.branch,
+                           self.use_template, self.reset_template):
+                handle.disabled = False
+        self.pause.disabled = not running_auto
+        self.progress.visible = busy
+
+    def set_timeline(self, n: int, selected: int) -> None:
+        self.timeline.max = max(1, n - 1)
+        self.timeline.disabled = n <= 1
+        if n and int(self.timeline.value) != selected:
+            self.timeline.value = selected
+
+    def set_branches(self, branches: list[int], current: int) -> None:
+        self.branch.options = [str(b) for b in branches] or ["0"]
+        self.branch.value = str(current)
+
+    def show_entry(self, entry: EntryView | None) -> None:
+        if entry is None:
+            self.entry_md.content = "_No steps yet: press **Step** or **Run**._"
+            for h in (self.rationale, self.raw_md, self.prompt_md):
+                h.content = ""
+            self.support_img.visible = False
+            for t in self.thumbs:
+                t.visible = False
+            return
+        self.entry_md.content = entry.summary_markdown()
+        self.rationale.content = ("**Rationale**\n\n" + entry.rationale) if entry.rationale else ""
+        self.raw_md.content = _code(entry.raw or "(no raw answer: answered by a person or not a model step)")
+        self.prompt_md.content = _code(entry.prompt or "(no prompt for this step)")
+        images = entry.images
+        sup = entry.supporting
+        if images:
+            k = sup if sup is not None and 0 <= sup < len(images) else 0
+            self.support_img.image = _cap(images[k], SUPPORT_VIEW_MAX_PX)
+            if entry.record.kind == "propose":
+                self.support_img.label = "Supporting view (the proposer's input)"
+            elif entry.record.kind == "select_view":
+                self.support_img.label = f"Chosen view {k + 1}"
+            else:
+                self.support_img.label = f"Supporting view {k + 1}" if sup is not None else f"View {k + 1}"
+            self.support_img.visible = True
+        else:
+            self.support_img.visible = False
+        for k, t in enumerate(self.thumbs):
+            if k < len(images):
+                t.image = _cap(images[k], THUMB_MAX_PX)
+                t.visible = True
+            else:
+                t.visible = False
+
+
+def _cap(pixels: np.ndarray, max_px: int) -> np.ndarray:
+    from .scene_view import cap_image
+
+    return cap_image(pixels, max_px)
+
+
+def _code(text: str) -> str:
+    fence = "````" if "```" in text else "```"
+    return f"{fence}\n{text}\n{fence}"

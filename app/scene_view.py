@@ -1,0 +1,262 @@
+"""The 3D part of the page: scene objects, the target, ghosts, the axis overlay and camera frusta.
+
+Geometry goes to the browser once per node (``add_mesh_*`` / ``add_point_cloud``); a pose
+change afterwards only sets the node's ``position`` / ``wxyz``. Ghosts (one per proposer
+iteration) are created once per iteration number and then moved. Thumbnails on the frusta
+are size-capped JPEGs. All poses are (4, 4) object->world in metres.
+"""
+
+from __future__ import annotations
+
+import colorsys
+import math
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import viser
+import viser.transforms as vtf
+
+from vlmpose_core.frame import AXIS_COLORS_RGB
+from vlmpose_core.scene import Scene
+
+THUMBNAIL_MAX_PX = 256
+"""Longest side of a frustum thumbnail sent to the page."""
+GHOST_OPACITY = 0.3
+
+
+def pose_to_viser(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(4, 4) object->world -> (wxyz (4,), position (3,)) for a viser node."""
+    m = np.asarray(pose, dtype=float).reshape(4, 4)
+    return vtf.SO3.from_matrix(m[:3, :3]).wxyz, m[:3, 3].copy()
+
+
+def viser_to_pose(wxyz: Sequence[float], position: Sequence[float]) -> np.ndarray:
+    """(wxyz (4,), position (3,)) of a viser node -> (4, 4) object->world."""
+    m = np.eye(4)
+    m[:3, :3] = vtf.SO3(np.asarray(wxyz, dtype=float)).as_matrix()
+    m[:3, 3] = np.asarray(position, dtype=float)
+    return m
+
+
+def iteration_color(i: int) -> tuple[int, int, int]:
+    """A distinct RGB colour for iteration ``i`` (0-based), stepping round the hue circle."""
+    r, g, b = colorsys.hsv_to_rgb((0.08 + 0.17 * i) % 1.0, 0.75, 0.95)
+    return int(r * 255), int(g * 255), int(b * 255)
+
+
+def cap_image(pixels: np.ndarray, max_px: int = THUMBNAIL_MAX_PX) -> np.ndarray:
+    """(H, W, 3) uint8 -> the same image shrunk so its longest side is at most ``max_px``."""
+    img = np.asarray(pixels)
+    h, w = img.shape[:2]
+    scale = max(h, w) / float(max_px)
+    if scale <= 1.0:
+        return img
+    from PIL import Image
+
+    size = (max(1, round(w / scale)), max(1, round(h / scale)))
+    return np.asarray(Image.fromarray(img[..., :3].astype(np.uint8)).resize(size, Image.BILINEAR))
+
+
+def _mesh_arrays(mesh: Any) -> tuple[np.ndarray, np.ndarray, tuple[int, int, int]]:
+    """Vertices (N, 3) float32, faces (M, 3) uint32 and a mean colour of a trimesh mesh."""
+    color = (180, 180, 180)
+    try:
+        vc = mesh.visual.to_color().vertex_colors
+        if vc is not None and len(vc):
+            color = tuple(int(c) for c in np.asarray(vc)[:, :3].mean(axis=0))
+    except Exception:  # noqa: BLE001 - textures without colour info: keep grey
+        pass
+    return (np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.uint32), color)
+
+
+class SceneView:
+    """Owns every scene node the viewer puts in the viser scene."""
+
+    def __init__(self, server: viser.ViserServer, scene: Scene) -> None:
+        self.server = server
+        self.scene = scene
+        self.nodes: dict[str, Any] = {}
+        self.ghosts: dict[int, Any] = {}
+        self.frusta: list[Any] = []
+        self._frustum_cameras: list[Any] = []
+        self.target: str | None = None
+        self.axis_length: float | None = None
+        self.gizmo: Any = None
+        self._axes: Any = None
+        self.on_gizmo_release: Callable[[np.ndarray], None] | None = None
+        up = scene.frame.up_vec
+        server.scene.set_up_direction(tuple(float(x) for x in up))
+        self._add_objects()
+        self._frame_default_camera()
+
+    # ---- objects ---------------------------------------------------------------------
+    def _add_objects(self) -> None:
+        s = self.server.scene
+        for obj in self.scene.objects:
+            wxyz, pos = pose_to_viser(obj.pose)
+            name = f"/scene/{_node_name(obj.name)}"
+            if obj.kind == "mesh":
+                self.nodes[obj.name] = s.add_mesh_trimesh(name, obj.mesh, wxyz=wxyz, position=pos)
+            else:
+                pts = np.asarray(obj.points, dtype=np.float32)
+                colors = obj.point_colors if obj.point_colors is not None else (160, 160, 160)
+                ext = np.ptp(pts, axis=0).max() if len(pts) else 1.0
+                self.nodes[obj.name] = s.add_point_cloud(name, pts, colors, point_size=float(ext) / 150.0,
+                                                         wxyz=wxyz, position=pos)
+
+    def _frame_default_camera(self) -> None:
+        box = self.scene.aabb()
+        self.center = box.mean(axis=0)
+        self.radius = float(np.linalg.norm(box[1] - box[0])) / 2.0 or 1.0
+
+    def initial_camera(self) -> tuple[np.ndarray, np.ndarray]:
+        """(position (3,), look_at (3,)) of a default view: in front of and above the scene."""
+        f = self.scene.frame
+        pos = self.center + self.radius * (1.6 * f.front_vec + 0.9 * f.up_vec + 0.4 * f.right_vec)
+        return pos, self.center
+
+    def set_poses(self, poses: dict[str, np.ndarray]) -> None:
+        """Move object nodes to ``poses`` (name -> (4, 4)); missing names go back to their initial pose."""
+        for obj in self.scene.objects:
+            pose = poses.get(obj.name, obj.pose)
+            wxyz, pos = pose_to_viser(pose)
+            node = self.nodes[obj.name]
+            node.wxyz = wxyz
+            node.position = pos
+        if self.target is not None:
+            self._draw_axes(self.scene.pose_of(self.target, poses))
+
+    # ---- target, axes, ghosts --------------------------------------------------------
+    def set_target(self, target: str | None, axis_length: float | None) -> None:
+        if target != self.target:
+            for ghost in self.ghosts.values():
+                ghost.remove()
+            self.ghosts = {}
+            if self._axes is not None:
+                self._axes.visible = target is not None
+        self.target, self.axis_length = target, axis_length
+        if target is None:
+            return
+        pose = self.scene.pose_of(target)
+        self._draw_axes(pose)
+        if self.gizmo is None:
+            scale = float(axis_length or self.radius / 4) * 2.5
+            wxyz, pos = pose_to_viser(pose)
+            self.gizmo = self.server.scene.add_transform_controls(
+                "/override_gizmo", scale=scale, wxyz=wxyz, position=pos, visible=False, depth_test=False)
+
+            @self.gizmo.on_update
+            async def _(event: Any) -> None:  # async: runs in order on viser's loop; only posts a command
+                if getattr(event, "phase", "end") == "end" and self.on_gizmo_release is not None:
+                    self.on_gizmo_release(viser_to_pose(self.gizmo.wxyz, self.gizmo.position))
+
+    def show_gizmo(self, pose: np.ndarray | None) -> None:
+        """Show the transform gizmo at ``pose`` (the target's current pose), or hide it with ``None``."""
+        if self.gizmo is None:
+            return
+        if pose is None:
+            self.gizmo.visible = False
+            return
+        wxyz, pos = pose_to_viser(pose)
+        self.gizmo.wxyz, self.gizmo.position = wxyz, pos
+        self.gizmo.visible = True
+
+    def _draw_axes(self, pose: np.ndarray) -> None:
+        """Three arrows of length L from the +x, +y, +z face centres of the target's AABB."""
+        if self.target is None or not self.axis_length:
+            return
+        box = self.scene[self.target].world_aabb(pose)
+        c = box.mean(axis=0)
+        segs, cols = [], []
+        for i, axis in enumerate("xyz"):
+            start = c.copy()
+            start[i] = box[1][i]
+            end = start.copy()
+            end[i] += self.axis_length
+            segs.append([start, end])
+            cols.append([AXIS_COLORS_RGB[axis]] * 2)
+        pts = np.asarray(segs, dtype=np.float32)
+        colors = np.asarray(cols, dtype=np.uint8)
+        thick = max(self.axis_length * 0.04, 1e-3)
+        if self._axes is None:
+            self._axes = self.server.scene.add_line_segments("/target_axes", pts, colors, thickness=thick)
+        else:
+            self._axes.points = pts
+            self._axes.visible = True
+
+    def set_ghosts(self, candidates: Sequence[tuple[int, np.ndarray]]) -> None:
+        """One translucent copy of the target per ``(iteration, pose)``; others hidden."""
+        if self.target is None:
+            return
+        obj = self.scene[self.target]
+        wanted = {it for it, _ in candidates}
+        for it, pose in candidates:
+            wxyz, pos = pose_to_viser(pose)
+            ghost = self.ghosts.get(it)
+            if ghost is None:
+                name = f"/ghosts/iter_{it}"
+                color = iteration_color(it)
+                if obj.kind == "mesh":
+                    v, f, _ = _mesh_arrays(obj.mesh)
+                    ghost = self.server.scene.add_mesh_simple(name, v, f, color=color, opacity=GHOST_OPACITY,
+                                                              wxyz=wxyz, position=pos, cast_shadow=False)
+                else:
+                    ghost = self.server.scene.add_point_cloud(name, np.asarray(obj.points, np.float32), color,
+                                                              point_size=0.003, wxyz=wxyz, position=pos)
+                self.ghosts[it] = ghost
+            else:
+                ghost.wxyz, ghost.position, ghost.visible = wxyz, pos, True
+        for it, ghost in self.ghosts.items():
+            if it not in wanted:
+                ghost.visible = False
+
+    # ---- camera frusta ---------------------------------------------------------------
+    def set_frusta(self, cameras: Sequence[Any], images: Sequence[np.ndarray | None], supporting: int | None,
+                   key: Any = None) -> None:
+        """Show the K cameras of a step with their thumbnails; ``supporting`` (0-based) highlighted.
+
+        cameras : objects with ``width, height, fy, cam_to_world`` (OpenCV convention, (4, 4)).
+        key : identifies what is shown; the same key again keeps the frusta already sent.
+        """
+        if key is not None and key == getattr(self, "_frusta_key", None):
+            return
+        self._frusta_key = key
+        for handle in self.frusta:
+            handle.remove()
+        self.frusta, self._frustum_cameras = [], list(cameras)
+        scale = max(self.radius * 0.15, 0.02)
+        for k, cam in enumerate(cameras):
+            img = images[k] if k < len(images) else None
+            w, h = float(cam.width), float(cam.height)
+            fov = 2.0 * math.atan(h / (2.0 * float(cam.fy)))
+            wxyz, pos = pose_to_viser(np.asarray(cam.cam_to_world))
+            highlighted = supporting is not None and k == supporting
+            handle = self.server.scene.add_camera_frustum(
+                f"/frusta/view_{k + 1}", fov=fov, aspect=w / h, scale=scale * (1.6 if highlighted else 1.0),
+                color=(255, 190, 0) if highlighted else (70, 70, 90),
+                thickness=scale * (0.06 if highlighted else 0.02),
+                image=None if img is None else cap_image(img), format="jpeg", jpeg_quality=80,
+                wxyz=wxyz, position=pos)
+            handle.on_click(self._look_through(k))
+            self.frusta.append(handle)
+
+    def _look_through(self, k: int) -> Callable[[Any], None]:
+        def callback(event: Any) -> None:
+            self.look_through(event.client, k)
+
+        return callback
+
+    def look_through(self, client: Any, k: int) -> None:
+        """Put ``client``'s camera at view ``k`` (0-based) of the shown frusta."""
+        cam = self._frustum_cameras[k]
+        c2w = np.asarray(cam.cam_to_world, dtype=float)
+        forward = c2w[:3, 2]
+        with client.atomic():
+            client.camera.fov = 2.0 * math.atan(float(cam.height) / (2.0 * float(cam.fy)))
+            client.camera.position = c2w[:3, 3]
+            client.camera.look_at = c2w[:3, 3] + forward * self.radius
+            client.camera.up_direction = -c2w[:3, 1]
+
+
+def _node_name(name: str) -> str:
+    return "".join(ch if ch.isalnum() or ch in "_-" else "_" for ch in name)

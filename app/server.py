@@ -1,0 +1,353 @@
+"""The viewer application: one viser server, the 3D view, the panel and the engine worker.
+
+Threads: viser's callback threads only post commands (:meth:`ViewerApp.post`) or change
+what is displayed; the engine worker (:mod:`.worker`) runs the engine and sends events to
+:meth:`ViewerApp._on_event`, which updates the page under one lock so every browser tab
+sees the same session. A ticker thread animates the status line while a step runs.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import viser
+
+from vlmpose_core.errors import VlmposeError
+from vlmpose_core.scene import Scene
+
+from . import engine_ops
+from .panels import Panels
+from .scene_view import SceneView
+from .state import EntryView
+from .worker import EngineWorker
+
+SPINNER = "◐◓◑◒"
+
+
+class ViewerApp:
+    """Build with a loaded scene; :meth:`start` opens the server and starts the engine thread."""
+
+    def __init__(self, scene: Scene, *, instruction: str, model: str, model_note: str = "",
+                 host: str = "127.0.0.1", port: int = 8080, session_dir: Path, reopen: bool = False,
+                 config: Any = None, api_base: str | None = None, verbose: bool = False,
+                 scene_args: dict | None = None) -> None:
+        from vlmpose_core.loop import LoopConfig
+
+        self.scene = scene
+        self.scene_args = scene_args or ({"scene": Path(scene.source).resolve()} if scene.source else None)
+        self._image_cache: dict[tuple[str, int], list] = {}
+        self.instruction = instruction
+        self.model = model
+        self.api_base = api_base or None
+        self.session_dir = Path(session_dir)
+        self.reopen = reopen
+        self.config = config or LoopConfig()
+        self._lock = threading.RLock()
+        self.records: dict[int, Any] = {}
+        self.chain: list[Any] = []
+        self.selected = -1
+        self.busy: dict[str, Any] | None = None
+        self.done: dict[str, Any] | None = None
+        self.waiting: Any = None
+        self.last_rerun: tuple[Any, Any] | None = None
+        self.last_error: str | None = None
+        self.engine: Any = None
+        self.server = viser.ViserServer(host=host, port=port, label="vlmpose viewer", verbose=verbose)
+        self.view = SceneView(self.server, scene)
+        self.view.on_gizmo_release = self._on_gizmo_release
+        self.panels = Panels(self.server, self, model=model, model_note=model_note,
+                             instruction=instruction, config=self.config)
+        self.server.on_client_connect(self._on_client_connect)
+        self.worker = EngineWorker(self._make_engine, self._on_event)
+        self._ticker = threading.Thread(target=self._tick, name="vlmpose-status", daemon=True)
+        self._closed = threading.Event()
+
+    # ---- lifecycle -------------------------------------------------------------------
+    @property
+    def port(self) -> int:
+        return int(self.server.get_port())
+
+    @property
+    def url(self) -> str:
+        host = self.server.get_host()
+        return f"http://{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{self.port}"
+
+    def start(self) -> "ViewerApp":
+        self.worker.start()
+        self._ticker.start()
+        return self
+
+    def close(self) -> None:
+        self._closed.set()
+        self.worker.close()
+        self.server.stop()
+
+    def _make_engine(self) -> Any:
+        if self.reopen:
+            self.reopen = False
+            return engine_ops.open_engine(self.session_dir, self.scene)
+        return engine_ops.create_engine(self.scene, self.instruction, self.model, self.session_dir,
+                                        self.config, api_base=self.api_base, scene_args=self.scene_args)
+
+    def _on_client_connect(self, client: Any) -> None:
+        pos, look = self.view.initial_camera()
+        with client.atomic():
+            client.camera.position = pos
+            client.camera.look_at = look
+            client.camera.up_direction = tuple(float(x) for x in self.scene.frame.up_vec)
+        if self.last_error:
+            client.add_notification("Problem", self.last_error, color="red")
+
+    # ---- commands from the page ------------------------------------------------------
+    def post(self, command: str, /, **kw: Any) -> None:
+        """Turn a control into a worker command (never blocks)."""
+        with self._lock:
+            if self.busy is not None and command not in ("pause", "stop"):
+                self.notify("Busy", f"a step is running; '{command}' waits until it finishes", error=False)
+        if command == "reset":
+            self._post_reset()
+        elif command in ("step", "run", "pause", "stop"):
+            self.worker.post(command)
+        else:
+            op = getattr(engine_ops, command, None) if command in engine_ops.COMMANDS else None
+            if op is None:
+                raise VlmposeError(f"unknown command '{command}'")
+            if command in ("rewind", "rerun") and kw.get("index") is None:
+                self.notify("Nothing selected", "select a step on the timeline first", error=True)
+                return
+            self.worker.post("call", fn=lambda engine: op(self, engine, **kw))
+
+    def _post_reset(self) -> None:
+        from vlmpose_core.loop import LoopConfig
+
+        p = self.panels
+        try:
+            config = LoopConfig(views=int(p.views.value), size=int(p.size.value),
+                                max_iterations=int(p.max_iter.value), multiview=bool(p.multiview.value),
+                                axes=bool(p.axes.value), euler=bool(p.euler.value), memory=bool(p.memory.value))
+        except VlmposeError as exc:
+            self.notify("Reset failed", str(exc), error=True)
+            return
+        instruction = p.instruction.value.strip() or self.instruction
+        session = engine_ops.new_session_dir(self.session_dir)
+
+        def factory() -> Any:
+            self.config, self.instruction, self.session_dir = config, instruction, session
+            model = self.engine.models["evaluator"]["model"] if self.engine is not None else self.model
+            return engine_ops.create_engine(self.scene, instruction, model, session, config,
+                                            api_base=self.api_base, scene_args=self.scene_args)
+
+        self.worker.post("reset", factory=factory)
+
+    def selected_index(self) -> int | None:
+        with self._lock:
+            if 0 <= self.selected < len(self.chain):
+                return int(self.chain[self.selected].index)
+            return None
+
+    def select(self, position: int) -> None:
+        with self._lock:
+            if not self.chain:
+                return
+            self.selected = int(np.clip(position, 0, len(self.chain) - 1))
+            self._show_selected()
+
+    def show_gizmo(self, on: bool) -> None:
+        with self._lock:
+            pose = self.current_target_pose() if on else None
+            self.view.show_gizmo(pose)
+
+    def show_template(self, role: str) -> None:
+        if self.engine is not None:
+            self.panels.template.value = engine_ops.template_text(self.engine, role)
+
+    def save_template(self, role: str, text: str, path: str) -> None:
+        if not path.strip():
+            self.notify("Save template", "type a file path in 'Save to file' first", error=True)
+            return
+        target = Path(path.strip()).expanduser()
+        try:
+            target.parent.mkdir(parents=True, exist_ok=True)
+            target.write_text(text, encoding="utf-8")
+        except OSError as exc:
+            self.notify("Save template failed", f"{target}: {exc.strerror or exc}; choose another path", error=True)
+            return
+        self.notify("Template saved", f"{role} template written to {target}", error=False)
+
+    def _on_gizmo_release(self, pose: np.ndarray) -> None:
+        self.post("override_from_pose", pose=pose)
+
+    # ---- events from the engine ------------------------------------------------------
+    def _on_event(self, kind: str, data: Any) -> None:
+        with self._lock, self.server.atomic():
+            if kind == "engine":
+                self.engine = data
+                self.records = {r.index: r for r in engine_ops.all_records(data)}
+                self.done, self.waiting, self.last_rerun = None, None, None
+                self.view.set_target(*engine_ops.target_and_length(data))
+                self._refresh_timeline(select_last=True)
+                self.panels.session_md.content = f"**Session folder** (saved as it goes):\n\n`{self.session_dir}`"
+                self.show_template(self.panels.prompt_role.value)
+                self._refresh_models()
+            elif kind == "busy":
+                self.busy, self.last_error = data, None
+                self.done = None
+                self.panels.set_busy(True, bool(data.get("auto")))
+            elif kind == "idle":
+                self.busy = None
+                self._refresh_override()
+                self.panels.set_busy(False, bool(data.get("auto")))
+            elif kind == "record":
+                self.records[data.index] = data
+                self._refresh_timeline(select_last=True)
+            elif kind == "timeline":
+                self.records = {r.index: r for r in engine_ops.all_records(self.engine)}
+                self._refresh_timeline(select_last=True)
+                self._refresh_models()
+            elif kind == "rerun":
+                self.last_rerun = data
+                self.panels.compare_md.content = engine_ops.compare_markdown(*data)
+            elif kind == "waiting":
+                self.waiting = data
+                self.panels.answer_json.value = engine_ops.answer_stub(self.engine)
+                self.notify("Your turn", f"the {data.kind.replace('_', ' ')} step waits for a person: "
+                            "answer it in the Override tab", error=False)
+            elif kind == "done":
+                self.done = data
+            elif kind == "notice":
+                if data.get("error"):
+                    self.last_error = f"{data['title']}: {data['body']}"
+                self.notify(data["title"], data["body"], error=bool(data.get("error")))
+            elif kind == "export":
+                self.panels.export_md.content = data
+            elif kind == "template":
+                self.panels.template.value = data
+            elif kind == "gizmo_action":
+                self._fill_action(data)
+            self._refresh_status()
+
+    def _refresh_timeline(self, *, select_last: bool) -> None:
+        if self.engine is not None and self.engine.target != self.view.target:
+            self.view.set_target(*engine_ops.target_and_length(self.engine))
+        self.chain = engine_ops.current_chain(self.engine, self.records) if self.engine is not None else []
+        if select_last or self.selected >= len(self.chain):
+            self.selected = len(self.chain) - 1
+        branches = engine_ops.branches(self.engine, self.records)
+        self.panels.set_branches(branches, engine_ops.current_branch(self.engine, self.chain))
+        self.panels.set_timeline(len(self.chain), max(self.selected, 0))
+        self._show_selected()
+
+    def _show_selected(self) -> None:
+        if not (0 <= self.selected < len(self.chain)):
+            self.panels.show_entry(None)
+            self.view.set_poses({})
+            return
+        rec = self.chain[self.selected]
+        L = engine_ops.axis_length(self.engine)
+        entry = EntryView(rec, self._images(rec), L)
+        self.panels.show_entry(entry)
+        target = rec.target or self.view.target
+        pose = rec.pose_after or rec.pose_before
+        poses = {target: np.asarray(pose, dtype=float)} if target and pose is not None else {}
+        self.view.set_poses(poses)
+        ghosts = [(r.iteration - 1, np.asarray(r.pose_after, dtype=float))
+                  for r in self.chain[: self.selected + 1] if r.kind == "apply" and r.pose_after is not None]
+        self.view.set_ghosts(ghosts)
+        # frusta: the K views of this step, or for a proposal/apply those of the evaluation it acts on
+        shown = entry
+        if rec.kind in ("propose", "apply"):
+            for prev in reversed(self.chain[: self.selected]):
+                if prev.kind == "evaluate":
+                    shown = EntryView(prev, self._images(prev), L)
+                    break
+        self.view.set_frusta([engine_ops.camera_from_dict(c) for c in shown.record.cameras], shown.images,
+                             shown.supporting, key=(str(self.engine.session_dir), shown.record.index,
+                                                    json.dumps(shown.record.answer, sort_keys=True, default=str)))
+
+    def _images(self, rec: Any) -> list:
+        key = (str(self.engine.session_dir), int(rec.index))
+        if key not in self._image_cache:
+            if len(self._image_cache) > 64:
+                self._image_cache.clear()
+            self._image_cache[key] = engine_ops.step_images(self.engine, rec)
+        return self._image_cache[key]
+
+    def _fill_action(self, ans: dict) -> None:
+        p = self.panels
+        p.t_hat.value = tuple(float(x) for x in ans["Translation"])
+        if "Dominant rotation axis" in ans:
+            p.axis.value = str(ans["Dominant rotation axis"])
+            p.angle.value = float(ans.get("Angle", 0.0))
+        if "Rotation" in ans:
+            p.euler_angles.value = tuple(float(x) for x in ans["Rotation"])
+
+    def current_target_pose(self) -> np.ndarray | None:
+        if self.engine is None:
+            return None
+        return engine_ops.current_target_pose(self.engine)
+
+    def _refresh_override(self) -> None:
+        if self.engine is None:
+            return
+        info = engine_ops.override_state(self.engine)
+        p = self.panels
+        p.apply_override.disabled = not info["action"] or self.busy is not None
+        p.apply_verdict.disabled = not info["verdict"] or self.busy is not None
+        p.override_md.content = info["text"]
+        p.send_answer.disabled = not info.get("person") or self.busy is not None
+        if info.get("answer"):
+            ans = info["answer"]
+            if "Translation" in ans:
+                self._fill_action(ans)
+            if "Faithfulness" in ans:
+                p.verdict.value = "Yes" if ans["Faithfulness"] == "Yes" else "No"
+                p.verdict_view.value = int(ans.get("Image number", 1))
+        if p.drag.value:
+            self.view.show_gizmo(self.current_target_pose())
+
+    def _refresh_models(self) -> None:
+        if self.engine is not None:
+            self.panels.models_md.content = engine_ops.models_markdown(self.engine)
+
+    # ---- status line -----------------------------------------------------------------
+    def _refresh_status(self, frame: int = 0) -> None:
+        if self.busy is not None:
+            elapsed = time.time() - self.busy["started"]
+            model = f" with `{self.busy['model']}`" if self.busy.get("model") else ""
+            text = f"{SPINNER[frame % len(SPINNER)]} **Running {self.busy['what']}**{model} — {elapsed:.0f} s"
+            if self.busy.get("auto"):
+                text += " (auto-run: Pause stops after this step)"
+        elif self.waiting is not None and self.engine is not None and engine_ops.is_waiting(self.engine):
+            text = f"✋ **Waiting for you**: answer the {self.waiting.kind.replace('_', ' ')} step in the Override tab"
+        elif self.done is not None:
+            st = self.done.get("status")
+            text = f"■ **Finished: {st}** after {self.done.get('iterations', 0)} action(s)"
+            if self.done.get("error"):
+                text += f" — {self.done['error']}"
+        elif self.engine is None:
+            text = "**Not running** — see the error below"
+        else:
+            text = f"● **Ready** — {len(self.chain)} step(s); press Step or Run"
+        if self.busy is None and self.last_error:
+            text += f"\n\n⚠️ **{self.last_error}**"
+        self.panels.status.content = text
+
+    def _tick(self) -> None:
+        for frame in itertools.count():
+            if self._closed.wait(0.25):
+                return
+            with self._lock:
+                if self.busy is not None:
+                    self._refresh_status(frame)
+
+    def notify(self, title: str, body: str, *, error: bool) -> None:
+        """A notification on every open tab (errors stay until closed)."""
+        for client in self.server.get_clients().values():
+            client.add_notification(title, body, color="red" if error else "blue",
+                                    auto_close_seconds=None if error else 6.0)

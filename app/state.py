@@ -1,0 +1,123 @@
+"""What the page displays, derived from the engine's step records (no viser, no threads).
+
+:class:`EntryView` is one timeline entry: a :class:`vlmpose_core.loop.StepRecord` plus the
+images it refers to (read from the session's ``images/`` folder) and display text.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+MODEL_PRESETS: tuple[str, ...] = (
+    "heuristic", "human", "gpt-5.2", "gemini/gemini-2.5-flash-lite", "openai/local-model",
+)
+"""Model dropdown presets; ``openai/<served-name>`` needs an API base (vLLM, LM Studio)."""
+ROLE_CHOICES: tuple[str, ...] = ("all roles", "evaluator", "proposer", "view_choice", "target_selection")
+TEMPLATE_CHOICES: tuple[str, ...] = ("evaluator", "proposer", "proposer_euler", "view_choice", "target_selection",
+                                     "axes_overlay", "axes_text", "memory_evaluation", "memory_action")
+KIND_TITLES = {"select_view": "View choice", "select_target": "Target selection", "evaluate": "Evaluation",
+               "propose": "Proposal", "apply": "Apply action"}
+
+
+@dataclass
+class EntryView:
+    """One step of the timeline as the page shows it.
+
+    record : vlmpose_core.loop.StepRecord
+    images : (H, W, 3) uint8 images the model saw, 1-based image n = images[n-1]
+    axis_length : L in metres (None before target selection)
+    """
+
+    record: Any
+    images: list[np.ndarray] = field(default_factory=list)
+    axis_length: float | None = None
+
+    @property
+    def supporting(self) -> int | None:
+        """0-based index of the supporting/chosen view, when the answer names one."""
+        if self.record.kind == "propose":
+            return 0 if self.record.image_files else None  # the proposer sees only the supporting view
+        ans = self.record.answer or {}
+        n = ans.get("Image number")
+        return int(n) - 1 if isinstance(n, (int, float)) else None
+
+    @property
+    def rationale(self) -> str:
+        return str((self.record.answer or {}).get("Reasoning") or "")
+
+    @property
+    def raw(self) -> str:
+        return self.record.raw or ""
+
+    @property
+    def prompt(self) -> str:
+        return (self.record.system + "\n\n" + self.record.user).strip()
+
+    def action_lines(self) -> list[str]:
+        """The proposer action in words: t̂, axis, angle and the world translation/rotation."""
+        ans = self.record.answer or {}
+        if "Translation" not in ans:
+            return []
+        t_hat = np.asarray(ans["Translation"], dtype=float)
+        lines = [f"t̂ = [{', '.join(f'{x:+.3f}' for x in t_hat)}] axis units"]
+        if "Rotation" in ans:
+            lines.append(f"Euler rotation [rx, ry, rz] = {list(ans['Rotation'])}°")
+        else:
+            lines.append(f"rotation {float(ans.get('Angle', 0.0)):+.1f}° about world "
+                         f"{ans.get('Dominant rotation axis', '?')}")
+        if self.axis_length:
+            t = t_hat * self.axis_length
+            lines.append(f"world translation = [{', '.join(f'{x:+.4f}' for x in t)}] m (L = {self.axis_length:.4f} m)")
+        rec = self.record
+        if rec.pose_before is not None and rec.pose_after is not None and rec.kind == "apply":
+            before, after = np.asarray(rec.pose_before), np.asarray(rec.pose_after)
+            moved = after[:3, 3] - before[:3, 3]
+            lines.append(f"origin moved by [{', '.join(f'{x:+.4f}' for x in moved)}] m")
+        return lines
+
+    def cost_line(self) -> str:
+        atts = self.record.attempts or []
+        ptok = [a.get("prompt_tokens") for a in atts if a.get("prompt_tokens") is not None]
+        ctok = [a.get("completion_tokens") for a in atts if a.get("completion_tokens") is not None]
+        costs = [a.get("cost_usd") for a in atts if a.get("cost_usd") is not None]
+        retries = max(len(atts) - 1, 0) + sum(int(a.get("retries") or 0) for a in atts)
+        parts = [f"latency {self.record.seconds:.2f} s"]
+        parts.append(f"tokens {sum(ptok)} in / {sum(ctok)} out" if ptok or ctok else "tokens n/a")
+        parts.append(f"cost ${sum(costs):.4f}" if costs else "cost n/a")
+        parts.append(f"retries {retries}")
+        return " · ".join(parts)
+
+    def summary_markdown(self) -> str:
+        rec = self.record
+        title = KIND_TITLES.get(rec.kind, rec.kind)
+        it = f" — iteration {rec.iteration}" if rec.iteration else ""
+        lines = [f"### #{rec.index} {title}{it}",
+                 f"**Role:** {rec.role or '—'} · **Model:** `{rec.model or '—'}` · **Branch:** {rec.branch}"]
+        if rec.error:
+            lines.append(f"**Error:** {rec.error}")
+        ans = rec.answer or {}
+        if rec.kind == "evaluate" and ans:
+            verdict = "faithful ✅" if rec.faithful else "not faithful ❌"
+            lines.append(f"**Verdict:** {verdict} (supporting view {ans.get('Image number')})")
+        elif rec.kind == "select_view" and ans:
+            lines.append(f"**Chosen view:** {ans.get('Image number')}")
+        elif rec.kind == "select_target" and ans:
+            lines.append(f"**Target:** {rec.target} · **Related:** {', '.join(rec.related) or 'none'}")
+        action = self.action_lines()
+        if action:
+            lines.append("**Action:** " + "; ".join(action))
+        if rec.override:
+            by = rec.override.get("by", "person")
+            lines.append(f"**✏️ Overridden** by {by} (model said: `{_short(rec.model_answer)}`)")
+        lines.append(self.cost_line())
+        return "\n\n".join(lines)
+
+
+def _short(answer: Any) -> str:
+    if not answer:
+        return "—"
+    keep = {k: v for k, v in dict(answer).items() if k != "Reasoning"}
+    return str(keep)

@@ -1,0 +1,189 @@
+"""The engine thread: the only thread that touches the :class:`vlmpose_core.loop.Engine`.
+
+UI callbacks call :meth:`EngineWorker.post` (a queue put, never blocking); the worker runs
+commands and steps one at a time and reports what happened through ``on_event(kind, data)``:
+
+- ``("busy", {"what": str, "model": str|None, "started": float, "auto": bool})`` a step started
+- ``("idle", {"auto": bool})`` nothing is running
+- ``("record", StepRecord)`` a step finished (or a rewind/override changed the timeline)
+- ``("timeline", None)`` the set of records or the branch head changed
+- ``("done", dict)`` the run ended (the result.json dict)
+- ``("notice", {"title", "body", "error": bool})`` something for a notification
+- ``("engine", Engine)`` a new engine (start, Reset, reopened session)
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+import traceback
+from typing import Any, Callable
+
+from vlmpose_core.errors import VlmposeError
+
+EventSink = Callable[[str, Any], None]
+
+
+class EngineWorker:
+    """One background thread that owns the engine; commands are handled in order."""
+
+    def __init__(self, make_engine: Callable[[], Any], on_event: EventSink) -> None:
+        self._make_engine = make_engine
+        self._emit = on_event
+        self._queue: queue.Queue[tuple[str, dict[str, Any]]] = queue.Queue()
+        self._auto = False
+        self._quit = threading.Event()
+        self.engine: Any = None
+        self.busy = False
+        self._thread = threading.Thread(target=self._main, name="vlmpose-engine", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def post(self, name: str, /, **kwargs: Any) -> None:
+        """Queue a command (``step``, ``run``, ``pause``, ``stop``, ``reset``, ``override_action`` ...)."""
+        if name in ("pause", "stop"):  # takes effect after the step in flight, even during auto-run
+            self._auto = False
+        self._queue.put((name, kwargs))
+
+    def close(self, timeout: float = 5.0) -> None:
+        self._quit.set()
+        self._queue.put(("quit", {}))
+        self._thread.join(timeout)
+
+    def wait_idle(self, timeout: float = 30.0) -> bool:
+        """Block until the queue is drained and no step runs (for tests and scripts)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self._queue.unfinished_tasks == 0 and not self.busy and not self._auto:
+                return True
+            time.sleep(0.02)
+        return False
+
+    # ---- the thread ------------------------------------------------------------------
+    def _main(self) -> None:
+        try:
+            self.engine = self._make_engine()
+            self._emit("engine", self.engine)
+        except VlmposeError as exc:
+            self._emit("notice", {"title": "Could not start the loop", "body": str(exc), "error": True})
+        except Exception as exc:  # noqa: BLE001 - shown to the person, the server keeps running
+            traceback.print_exc()
+            self._emit("notice", {"title": "Could not start the loop", "body": _one_line(exc), "error": True})
+        self._emit("idle", {"auto": False})
+        while not self._quit.is_set():
+            try:
+                name, kwargs = self._queue.get(timeout=0.05 if not self._auto else 0.0)
+            except queue.Empty:
+                if self._auto:
+                    self._auto_step()
+                continue
+            try:
+                if name == "quit":
+                    return
+                self._handle(name, kwargs)
+            except VlmposeError as exc:
+                self._auto = False
+                self._emit("notice", {"title": f"{name.replace('_', ' ').capitalize()} failed", "body": str(exc),
+                                      "error": True})
+            except Exception as exc:  # noqa: BLE001 - never kill the worker
+                self._auto = False
+                traceback.print_exc()
+                self._emit("notice", {"title": f"{name} failed (internal error)", "body": _one_line(exc),
+                                      "error": True})
+            finally:
+                self._queue.task_done()
+                self.busy = False
+                self._emit("idle", {"auto": self._auto})
+
+    def _handle(self, name: str, kw: dict[str, Any]) -> None:
+        if name == "reset":
+            self._auto = False
+            factory = kw.get("factory") or self._make_engine
+            self.engine = factory()
+            self._emit("engine", self.engine)
+            return
+        if name == "pause":
+            self._auto = False
+            return
+        engine = self._require_engine()
+        if name == "step":
+            self._step(auto=False)
+        elif name == "run":
+            self._auto = True
+        elif name == "stop":
+            self._auto = False
+            engine.stop()
+            self._emit("timeline", None)
+            self._emit("done", engine.result().to_json())
+        elif name == "call":
+            # a generic engine call from the app: fn(engine) -> event list
+            for kind, data in kw["fn"](engine) or ():
+                self._emit(kind, data)
+        else:
+            raise VlmposeError(f"unknown command '{name}'")
+
+    def _auto_step(self) -> None:
+        try:
+            self._step(auto=True)
+        except VlmposeError as exc:
+            self._auto = False
+            self._emit("notice", {"title": "Run stopped", "body": str(exc), "error": True})
+        except Exception as exc:  # noqa: BLE001 - never kill the worker
+            self._auto = False
+            traceback.print_exc()
+            self._emit("notice", {"title": "Run stopped (internal error)", "body": _one_line(exc), "error": True})
+        finally:
+            self.busy = False
+            self._emit("idle", {"auto": self._auto})
+
+    def _require_engine(self) -> Any:
+        if self.engine is None:
+            raise VlmposeError("the loop is not running: fix the problem above, then press Reset")
+        return self.engine
+
+    def _step(self, *, auto: bool) -> None:
+        engine = self._require_engine()
+        pending = engine.pending()
+        if pending is None:
+            self._auto = False
+            self._emit("done", engine.result().to_json())
+            return
+        if pending.waits_for_person:
+            self._auto = False
+            self._emit("waiting", pending)
+            return
+        self.busy = True
+        what = pending.kind.replace("_", " ")
+        self._emit("busy", {"what": what, "model": pending.model, "started": time.time(), "auto": auto,
+                            "pending": pending})
+        try:
+            record = engine.step()
+        except VlmposeError as exc:
+            self._auto = False
+            self._emit("notice", {"title": f"The {what} step failed",
+                                  "body": f"{exc} — check the model settings, then press Step to retry.",
+                                  "error": True})
+            self._emit("timeline", None)
+            return
+        finally:
+            self.busy = False
+        self._emit("record", record)
+        if record.error:
+            self._auto = False
+            self._emit("notice", {"title": f"The {what} step failed",
+                                  "body": f"{record.error} — change the model or prompt, then Step again.",
+                                  "error": True})
+        nxt = engine.pending()
+        if nxt is None:
+            self._auto = False
+            self._emit("done", engine.result().to_json())
+        elif nxt.waits_for_person:
+            self._auto = False
+            self._emit("waiting", nxt)
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0] if text else ''}"

@@ -1,0 +1,32 @@
+"""Shared fixtures: the bundled sample scenes (real files, built by scripts/build_sample_scenes.py)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+SAMPLE_SCENES = Path(__file__).resolve().parents[1] / "sample_scenes"
+
+
+@pytest.fixture(scope="session")
+def sample_scene_paths() -> dict[str, Path]:
+    """Stem -> path of every bundled sample scene (``kitchen``, ``tabletop_position``, ``tabletop_rotation``)."""
+    paths = {p.stem: p for p in sorted(SAMPLE_SCENES.glob("*.glb"))}
+    if "kitchen" not in paths:
+        pytest.fail(f"sample scenes missing in {SAMPLE_SCENES}; run: python scripts/build_sample_scenes.py")
+    return paths
+
+
+@pytest.fixture(scope="session")
+def kitchen_path(sample_scene_paths) -> Path:
+    """Path of sample_scenes/kitchen.glb."""
+    return sample_scene_paths["kitchen"]
+
+
+@pytest.fixture
+def kitchen_scene(kitchen_path):
+    """A freshly loaded kitchen scene (about 10 ms; each test gets its own, so it may change it)."""
+    from vlmpose_core.loaders import load_scene
+
+    return load_scene(kitchen_path)

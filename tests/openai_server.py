@@ -1,0 +1,270 @@
+"""A loopback OpenAI-compatible chat-completions server for tests and benchmarks.
+
+Real HTTP on ``127.0.0.1`` (a free port), scripted answers, latency, status codes
+(e.g. 429 with ``Retry-After``, 500), usage fields; every request is recorded. Each
+response is written in ONE ``sendall`` with ``TCP_NODELAY`` so calls do not pay the
+~40 ms delayed-ACK stall.
+
+API (import with ``from openai_server import OpenAIServer, Reply, openai_server``;
+``tests/`` is on ``sys.path`` under pytest's default import mode)::
+
+    with OpenAIServer() as server:                 # or the ``openai_server`` fixture
+        server.script(Reply('{"Image number": 2}'),          # answers in order
+                      Reply(status=429, retry_after=1),
+                      Reply("...", delay=0.5, usage=(120, 30)))
+        agent = LiteLLMAgent("openai/test", api_base=server.url)
+        ...
+        server.requests[0].texts()     # text parts of every message
+        server.requests[0].images()    # data URLs, in order
+        server.requests[0].time        # time.monotonic() when it arrived
+
+When the script runs out, ``server.default`` (a :class:`Reply`, default: a 500 saying
+"no scripted answer left") answers. ``server.reset()`` clears script and requests.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from typing import Any, Iterator
+
+try:  # the fixture needs pytest; benchmarks use the server without it
+    import pytest
+except ModuleNotFoundError:  # pragma: no cover
+    pytest = None
+
+_REASONS = {200: "OK", 400: "Bad Request", 401: "Unauthorized", 404: "Not Found",
+            429: "Too Many Requests", 500: "Internal Server Error", 502: "Bad Gateway",
+            503: "Service Unavailable"}
+
+
+@dataclass
+class Reply:
+    """One scripted response.
+
+    content : the assistant message text (status 200).
+    status : HTTP status; non-200 sends an OpenAI-style error body.
+    retry_after : seconds for a ``Retry-After`` header (None: no header).
+    delay : seconds to wait before answering (a client timeout shorter than this fires).
+    usage : (prompt_tokens, completion_tokens) or None for no ``usage`` field.
+    body : raw bytes to send instead of the generated JSON body (e.g. broken JSON).
+    """
+
+    content: str = ""
+    status: int = 200
+    retry_after: float | None = None
+    delay: float = 0.0
+    usage: tuple[int, int] | None = (100, 20)
+    body: bytes | None = None
+    headers: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass
+class RecordedRequest:
+    """One request the server received (``json`` is the parsed body, or None; header names lower-case)."""
+
+    method: str
+    path: str
+    headers: dict[str, str]
+    body: bytes
+    json: Any
+    time: float
+
+    @property
+    def messages(self) -> list[dict]:
+        return list((self.json or {}).get("messages", []))
+
+    def texts(self) -> list[str]:
+        """Every text in the conversation, in order (plain string contents and text parts)."""
+        out = []
+        for msg in self.messages:
+            content = msg.get("content")
+            if isinstance(content, str):
+                out.append(content)
+            elif isinstance(content, list):
+                out += [p.get("text", "") for p in content if p.get("type") == "text"]
+        return out
+
+    def images(self) -> list[str]:
+        """Every image URL in the conversation, in order (data URLs for vlmpose)."""
+        out = []
+        for msg in self.messages:
+            content = msg.get("content")
+            if isinstance(content, list):
+                for p in content:
+                    if p.get("type") == "image_url":
+                        url = p["image_url"]
+                        out.append(url["url"] if isinstance(url, dict) else url)
+        return out
+
+
+class _Handler(BaseHTTPRequestHandler):
+    protocol_version = "HTTP/1.1"
+    server: "_HTTPServer"
+
+    def setup(self) -> None:
+        super().setup()
+        self.connection.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+    def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - keep test output quiet
+        pass
+
+    def _read_body(self) -> bytes:
+        length = int(self.headers.get("Content-Length") or 0)
+        return self.rfile.read(length) if length else b""
+
+    def do_GET(self) -> None:  # noqa: N802
+        owner = self.server.owner
+        owner._record(self, b"")
+        self._send(200, json.dumps({"object": "list", "data": [{"id": "test", "object": "model"}]}).encode())
+
+    def do_POST(self) -> None:  # noqa: N802
+        owner = self.server.owner
+        body = self._read_body()
+        request = owner._record(self, body)
+        reply = owner._next_reply()
+        if reply.delay and owner._closing.wait(reply.delay):
+            return
+        if reply.body is not None:
+            payload = reply.body
+        elif reply.status == 200:
+            payload = json.dumps(_completion(reply, request, owner)).encode()
+        else:
+            payload = json.dumps({"error": {"message": reply.content or f"scripted HTTP {reply.status}",
+                                            "type": "server_error", "code": reply.status}}).encode()
+        headers = dict(reply.headers)
+        if reply.retry_after is not None:
+            headers["Retry-After"] = f"{reply.retry_after:g}"
+        self._send(reply.status, payload, headers)
+
+    def _send(self, status: int, payload: bytes, headers: dict[str, str] | None = None) -> None:
+        lines = [f"HTTP/1.1 {status} {_REASONS.get(status, 'Status')}",
+                 "Content-Type: application/json", f"Content-Length: {len(payload)}"]
+        lines += [f"{k}: {v}" for k, v in (headers or {}).items()]
+        data = ("\r\n".join(lines) + "\r\n\r\n").encode("latin-1") + payload
+        try:
+            self.wfile.write(data)  # one write: headers and body together
+            self.wfile.flush()
+        except (BrokenPipeError, ConnectionResetError):
+            self.close_connection = True
+
+
+def _completion(reply: Reply, request: RecordedRequest, owner: "OpenAIServer") -> dict:
+    with owner._lock:
+        owner._counter += 1
+        n = owner._counter
+    out: dict[str, Any] = {
+        "id": f"chatcmpl-test-{n}", "object": "chat.completion", "created": int(time.time()),
+        "model": (request.json or {}).get("model", "test"),
+        "choices": [{"index": 0, "finish_reason": "stop",
+                     "message": {"role": "assistant", "content": reply.content}}],
+    }
+    if reply.usage is not None:
+        p, c = reply.usage
+        out["usage"] = {"prompt_tokens": p, "completion_tokens": c, "total_tokens": p + c}
+    return out
+
+
+class _HTTPServer(ThreadingHTTPServer):
+    daemon_threads = True
+    allow_reuse_address = True
+    request_queue_size = 128  # many concurrent clients (the bench runner) without SYN drops
+    owner: "OpenAIServer"
+
+
+class OpenAIServer:
+    """Loopback OpenAI-compatible server; use as a context manager (or ``start``/``close``).
+
+    url : base URL to give as ``api_base`` (``http://127.0.0.1:<port>/v1``).
+    requests : every :class:`RecordedRequest` received, in arrival order.
+    default : the :class:`Reply` used when the script is empty.
+    """
+
+    def __init__(self, *replies: Reply, default: Reply | None = None) -> None:
+        self.requests: list[RecordedRequest] = []
+        self.default = default or Reply("no scripted answer left", status=500)
+        self._script: deque[Reply] = deque(replies)
+        self._lock = threading.Lock()
+        self._closing = threading.Event()
+        self._counter = 0
+        self._httpd: _HTTPServer | None = None
+        self._thread: threading.Thread | None = None
+
+    # -- lifecycle ---------------------------------------------------------------
+    def start(self) -> "OpenAIServer":
+        self._closing.clear()
+        self._httpd = _HTTPServer(("127.0.0.1", 0), _Handler)
+        self._httpd.owner = self
+        self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.05},
+                                        name="openai-test-server", daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._closing.set()
+        if self._httpd is not None:
+            self._httpd.shutdown()
+            self._httpd.server_close()
+            self._httpd = None
+
+    def __enter__(self) -> "OpenAIServer":
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    @property
+    def port(self) -> int:
+        if self._httpd is None:
+            raise RuntimeError("the server is not running")
+        return self._httpd.server_address[1]
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}/v1"
+
+    # -- scripting ---------------------------------------------------------------
+    def script(self, *replies: Reply | str) -> "OpenAIServer":
+        """Queue replies (a plain string is ``Reply(content=string)``)."""
+        with self._lock:
+            self._script.extend(Reply(r) if isinstance(r, str) else r for r in replies)
+        return self
+
+    def reset(self) -> None:
+        with self._lock:
+            self._script.clear()
+            self.requests.clear()
+
+    @property
+    def chat_requests(self) -> list[RecordedRequest]:
+        return [r for r in self.requests if r.path.rstrip("/").endswith("/chat/completions")]
+
+    def _next_reply(self) -> Reply:
+        with self._lock:
+            return self._script.popleft() if self._script else self.default
+
+    def _record(self, handler: _Handler, body: bytes) -> RecordedRequest:
+        try:
+            parsed = json.loads(body) if body else None
+        except ValueError:
+            parsed = None
+        rec = RecordedRequest(handler.command, handler.path, {k.lower(): v for k, v in handler.headers.items()},
+                              body, parsed, time.monotonic())
+        with self._lock:
+            self.requests.append(rec)
+        return rec
+
+
+def _openai_server() -> Iterator[OpenAIServer]:
+    """A running :class:`OpenAIServer` for one test."""
+    with OpenAIServer() as server:
+        yield server
+
+
+if pytest is not None:
+    openai_server = pytest.fixture(_openai_server, name="openai_server")

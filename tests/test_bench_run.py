@@ -1,0 +1,208 @@
+"""`vlmpose bench` end to end with the offline heuristic agent: outputs, resume, recount, bad tasks."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROW_FIELDS = {"task_id", "track", "level", "status", "error", "success", "position_success", "rotation_success",
+              "rotation_deviation_deg", "strict_success", "iterations", "calls", "seconds"}
+SMALL = ["--size", "128", "--views", "4"]
+
+
+def bench(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "vlmpose_core.cli", "bench", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def rows_of(out: Path) -> list[dict]:
+    return [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines() if x.strip()]
+
+
+def _rate(values):
+    vals = [bool(v) for v in values if v is not None]
+    return None if not vals else sum(vals) / len(vals)
+
+
+@pytest.fixture(scope="module")
+def first_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench") / "run"
+    proc = bench("--suite", "synthetic", "--tasks", "6", "--seed", "1", "--tracks", "position,rotation,6dof",
+                 "--model", "heuristic", "--concurrency", "3", *SMALL, "--out", str(out))
+    return out, proc
+
+
+def test_bench_writes_every_output(first_run):
+    out, proc = first_run
+    assert proc.returncode == 0, proc.stderr
+    for name in ("results.jsonl", "summary.json", "report.md", "bench.json", "suite/suite.json"):
+        assert (out / name).is_file(), name
+    rows = rows_of(out)
+    assert len(rows) == 6 and len({r["task_id"] for r in rows}) == 6
+    for r in rows:
+        assert ROW_FIELDS <= set(r), set(ROW_FIELDS) - set(r)
+        assert set(r["calls"]) == {"evaluator", "proposer"}
+        assert r["status"] in ("faithful", "max_iterations", "error")
+        if r["status"] == "error":
+            assert r["error"] and r["success"] is False
+        else:
+            session = out / "sessions" / r["config"] / r["task_id"]
+            assert (session / "session.json").is_file() and (session / "result.json").is_file()
+            assert r["calls"]["evaluator"] >= 1 and r["iterations"] == r["calls"]["proposer"]
+    assert {r["track"] for r in rows} == {"position", "rotation", "6dof"}
+    assert any(r["success"] for r in rows), "the heuristic agent solved none of the tasks"
+    report = (out / "report.md").read_text()
+    for heading in ("Success rate", "Calls and time per call", "Tokens and cost", "Success vs. max iterations"):
+        assert heading in report
+    assert "success" in proc.stderr and "ETA" in proc.stderr  # the progress line
+
+
+def test_summary_equals_a_recount_of_results_jsonl(first_run):
+    out, _ = first_run
+    rows = rows_of(out)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["errors"] == sum(r["status"] == "error" for r in rows)
+    for track, levels in (("position", (0, 1)), ("rotation", (0, 1, 2))):
+        mine = [r for r in rows if r["track"] == track]
+        for lvl in levels:
+            sel = [r["success"] for r in mine if r["level"] == lvl]
+            assert summary["tracks"][track][f"level{lvl}"]["n"] == len(sel)
+            assert summary["tracks"][track][f"level{lvl}"]["success_rate"] == _rate(sel)
+        assert summary["tracks"][track]["overall"]["success_rate"] == _rate(r["success"] for r in mine)
+    six = [r for r in rows if r["track"] == "6dof"]
+    for key, field in (("position", "position_success"), ("rotation", "rotation_success"), ("overall", "success")):
+        assert summary["tracks"]["6dof"][key]["success_rate"] == _rate(r[field] for r in six)
+    for role in ("evaluator", "proposer"):
+        per_task = sum(r["calls"][role] for r in rows) / len(rows)
+        assert summary["calls"][role]["per_task"] == pytest.approx(per_task, abs=1e-4)
+        secs = [s for r in rows for s in r["call_seconds"][role]]
+        if secs:
+            assert summary["calls"][role]["seconds"]["mean"] == pytest.approx(np.mean(secs), abs=1e-4)
+            assert summary["calls"][role]["seconds"]["p90"] == pytest.approx(np.percentile(secs, 90), abs=1e-4)
+    for rate in [v["success_rate"] for t in summary["tracks"].values() for v in t.values()]:
+        assert rate is None or 0.0 <= rate <= 1.0
+
+
+def test_second_run_skips_finished_tasks(first_run):
+    out, _ = first_run
+    before = (out / "results.jsonl").read_text()
+    proc = bench("--suite", "synthetic", "--tasks", "6", "--seed", "1", "--tracks", "position,rotation,6dof",
+                 "--model", "heuristic", "--concurrency", "3", *SMALL, "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert "resuming: 6 of 6 tasks already finished" in proc.stderr
+    assert (out / "results.jsonl").read_text() == before
+    proc = bench("--suite", "synthetic", "--tasks", "6", "--seed", "2", "--model", "heuristic", *SMALL,
+                 "--out", str(out))
+    assert proc.returncode == 1 and "other settings (seed" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_a_bad_task_is_an_error_row_and_the_run_goes_on(first_run, tmp_path):
+    out, _ = first_run
+    suite = tmp_path / "suite"
+    tasks = sorted((out / "suite" / "tasks").iterdir())[:2]
+    for t in tasks:
+        shutil.copytree(t, suite / t.name)
+    (suite / tasks[0].name / "scene.glb").write_bytes(b"this is not a glb file")
+    run2 = tmp_path / "run2"
+    proc = bench("--suite", str(suite), "--model", "heuristic", "--oracle-target", *SMALL, "--out", str(run2))
+    assert proc.returncode == 0, proc.stderr
+    rows = {r["task_id"]: r for r in rows_of(run2)}
+    assert set(rows) == {tasks[0].name, tasks[1].name}
+    bad, good = rows[tasks[0].name], rows[tasks[1].name]
+    assert bad["status"] == "error" and "scene.glb" in bad["error"] and bad["success"] is False
+    assert good["status"] != "error"
+    assert json.loads((run2 / "summary.json").read_text())["errors"] == 1
+    assert "Errors (1)" in (run2 / "report.md").read_text()
+
+
+def test_ctrl_c_keeps_finished_rows_and_the_next_run_resumes(first_run, tmp_path):
+    """Real HTTP on loopback: a slow OpenAI-compatible server; SIGINT mid-run; resume."""
+    import signal
+    import time
+
+    from openai_server import OpenAIServer, Reply
+
+    out, _ = first_run
+    suite = tmp_path / "suite"
+    for t in sorted((out / "suite" / "tasks").iterdir())[:6]:
+        shutil.copytree(t, suite / t.name)
+    answer = json.dumps({"Image number": 1, "Reasoning": "scripted", "Faithfulness": "No",
+                         "Translation": [0.1, 0, 0], "Dominant rotation axis": "z", "Angle": 5})
+    run3 = tmp_path / "run3"
+    args = [sys.executable, "-m", "vlmpose_core.cli", "bench", "--suite", str(suite), "--model", "openai/scripted",
+            "--oracle-target", "--max-iterations", "1", "--concurrency", "2", *SMALL, "--out", str(run3)]
+    with OpenAIServer(default=Reply(answer, delay=0.7)) as server:
+        proc = subprocess.Popen([*args, "--api-base", server.url], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+        deadline = time.monotonic() + 120
+        results = run3 / "results.jsonl"
+        while time.monotonic() < deadline and not (results.exists() and results.read_text().count("\n") >= 1):
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=60)
+        assert proc.returncode == 130, (proc.returncode, stderr[-3000:])
+        assert "stopped by the user" in stderr and "Traceback" not in stderr
+        rows = rows_of(run3)
+        assert 1 <= len(rows) < 6
+        assert (run3 / "summary.json").is_file()
+        proc = subprocess.run([*args, "--api-base", server.url], capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stderr
+    assert f"resuming: {len(rows)} of 6 tasks already finished" in proc.stderr
+    final = rows_of(run3)
+    assert len(final) == 6 and len({r["task_id"] for r in final}) == 6
+    assert final[: len(rows)] == rows
+    assert all(r["calls"]["evaluator"] == 1 and r["calls"]["proposer"] == 1 for r in final if r["status"] != "error")
+    assert json.loads((run3 / "summary.json").read_text())["n_tasks"] == 6
+
+
+def test_open6dor_task_folders_run_and_are_scored(tmp_path):
+    """An Open6DOR V2 folder rendered by our renderer (RGB-D), run by the heuristic, scored by the evaluator."""
+    from vlmpose_core.assets import Placement, tabletop_scene
+    from vlmpose_core.open6dor import make_task_folder
+
+    scene = tabletop_scene([Placement("mug", 0.15, 0.0), Placement("box", -0.15, 0.05)])
+    task = make_task_folder(tmp_path / "o6" / "task_refine_pos" / "left" / "Place_the_mug_left", scene, target="mug",
+                            references=["box"], position_tag="left")
+    out = tmp_path / "out"
+    proc = bench("--suite", str(tmp_path / "o6"), "--model", "heuristic", *SMALL, "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    (row,) = rows_of(out)
+    assert row["task_id"] == "task_refine_pos__left__Place_the_mug_left"
+    assert (row["track"], row["level"], row["status"]) == ("position", 0, "faithful")
+    assert row["success"] is True and row["position_success"] is True and row["rotation_success"] is None
+    prediction = json.loads((out / "sessions" / "full" / row["task_id"] / "output" / "result.json").read_text())
+    assert {"target_position", "transform_matrix"} <= set(prediction)
+    assert not (task / "output").exists()  # the dataset folder is left untouched
+
+
+def test_report_has_an_ablation_table_for_several_configurations():
+    from vlmpose_core.bench.report import render_report, summarize_run
+
+    def row(config, task, track, level, success, calls=(2, 1)):
+        return {"task_id": task, "track": track, "level": level, "status": "faithful", "error": None,
+                "success": success, "position_success": success if track != "rotation" else None,
+                "rotation_success": success if track != "position" else None, "rotation_deviation_deg": None,
+                "strict_success": success, "iterations": calls[1], "calls": {"evaluator": calls[0], "proposer": calls[1]},
+                "seconds": 1.0, "config": config, "call_seconds": {"evaluator": [3.0] * calls[0], "proposer": [9.0] * calls[1]},
+                "tokens": {"prompt": 100, "completion": 10}, "cost_usd": 0.01, "success_at": {"1": False, "2": success}}
+
+    rows = [row("full", "a", "position", 0, True), row("full", "b", "rotation", 2, False),
+            row("no-axes", "a", "position", 0, False), row("no-axes", "b", "rotation", 2, False)]
+    settings = {"model": "m", "suite": "synthetic", "tracks": ["position", "rotation"],
+                "configs": [{"name": "full", "loop": {"axes": True}}, {"name": "no-axes", "loop": {"axes": False}}]}
+    summary = summarize_run(rows, ["full", "no-axes"])
+    assert summary["tracks"]["position"]["overall"]["success_rate"] == 1.0
+    assert summary["configs"]["no-axes"]["tracks"]["position"]["overall"]["success_rate"] == 0.0
+    assert summary["calls"]["proposer"]["seconds"]["mean"] == 9.0
+    assert summary["success_vs_max_iterations"]["2"]["success_rate"] == 0.5
+    report = render_report(summary, rows, settings)
+    assert "| full | ✓ | ✓ | ✓ | ✓ | 100.0 | 0.0 | – |" in report
+    assert "| no-axes | ✓ |  | ✓ | ✓ | 0.0 | 0.0 | – |" in report
+    assert "| full | 2.000 | 1.000 | 3.00 \\| 3.00 \\| 3.00 | 9.00 \\| 9.00 \\| 9.00 |" in report
+    assert "| full | 200 | 20 | 110 | 0.0200 | 0.01000 |" in report

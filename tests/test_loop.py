@@ -1,0 +1,234 @@
+"""The engine's protocol on the real kitchen scene and the real renderer, with scripted answers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from scripted_agent import NO, ROLES, YES, ScriptedAgent, action, scripted_engine, small_config
+from vlmpose_core.errors import StepError, VlmposeError
+from vlmpose_core.loop import Engine
+from vlmpose_core.render import Renderer
+
+
+def test_stops_on_yes_without_calling_the_proposer(kitchen_scene):
+    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO, YES], "proposer": [action((0.5, 0, 0))]})
+    records = list(engine.stream())
+    assert [r.kind for r in records] == ["evaluate", "propose", "apply", "evaluate"]
+    result = engine.result()
+    assert result.status == "faithful" and result.iterations == 1
+    assert [c["role"] for c in result.calls] == ["evaluator", "proposer", "evaluator"]
+    assert engine.pending() is None and engine.done
+
+
+def test_max_iterations_ends_after_last_action_without_evaluating(kitchen_scene):
+    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((0.1, 0, 0))]},
+                                    max_iterations=2)
+    result = engine.run()
+    assert result.status == "max_iterations" and result.iterations == 2
+    assert len(agent.of_role("evaluator")) == 2 and len(agent.of_role("proposer")) == 2
+    assert engine.chain()[-1].kind == "apply"
+    # the optional final check evaluates the last pose once more
+    engine2, agent2 = scripted_engine(kitchen_scene, {"evaluator": [NO, NO, YES], "proposer": [action((0.1, 0, 0))]},
+                                      max_iterations=2, final_check=True)
+    assert engine2.run().status == "faithful"
+    assert len(agent2.of_role("evaluator")) == 3 and len(agent2.of_role("proposer")) == 2
+
+
+def test_selection_names_target_and_related_from_labels(kitchen_scene):
+    agent = ScriptedAgent({"view_choice": [{"Image number": 2, "Reasoning": "clear"}],
+                           "target_selection": [{"Target label": 2, "Related labels": [1], "Reasoning": "r"}],
+                           "evaluator": [YES]})
+    engine = Engine.create(kitchen_scene, "move the bowl next to the teapot", agents={r: agent for r in ROLES},
+                           config=small_config(views=3))
+    pending = engine.pending()
+    assert pending.kind == "select_view" and len(pending.images) == 3
+    assert pending.request.limits.n_images == 3 and "1 to 3" in pending.prompt
+    engine.step()
+    pending = engine.pending()
+    assert pending.kind == "select_target" and len(pending.images) == 1 and pending.labels
+    labels = dict(pending.labels)
+    engine.run()
+    assert engine.target == labels[2] and engine.related == [labels[1]]
+    # the selection camera is the chosen view's camera
+    chosen = engine.steps[0].cameras[1]
+    np.testing.assert_allclose(engine.steps[1].cameras[0]["cam_to_world"], chosen["cam_to_world"])
+
+
+def test_unknown_target_is_one_clear_error(kitchen_scene):
+    with pytest.raises(VlmposeError, match="no object named 'saucer'.*its objects are: table, teapot"):
+        scripted_engine(kitchen_scene, {}, target="saucer")
+
+
+def test_override_replaces_the_applied_action_and_is_recorded(kitchen_scene, tmp_path):
+    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((1, 0, 0), "z", 10)]},
+                                    max_iterations=1, session_dir=tmp_path / "s")
+    engine.step()   # evaluate
+    engine.step()   # propose (model says +x)
+    mine = action((0, 0, -1), "y", -90, reasoning="typed by a person")
+    rec = engine.override(mine)
+    assert rec.override["replaced"]["Translation"] == [1.0, 0.0, 0.0]
+    applied = engine.step()
+    assert applied.kind == "apply" and applied.answer["Translation"] == [0.0, 0.0, -1.0]
+    # the pose moved by the person's action: -L along z, -90 degrees about y
+    init = kitchen_scene["mug"].pose
+    box = kitchen_scene["mug"].world_aabb()
+    b = (box[0] + box[1]) / 2
+    ry = np.array([[0.0, 0, -1], [0, 1, 0], [1, 0, 0]])  # -90 degrees about y: +x goes to +z
+    expected_origin = ry @ (init[:3, 3] - b) + b + np.array([0, 0, -engine.axis_length])
+    np.testing.assert_allclose(engine.pose[:3, 3], expected_origin, atol=1e-9)
+    np.testing.assert_allclose(engine.pose[:3, :3], ry @ init[:3, :3], atol=1e-9)
+    memory = engine.memory()
+    assert "replaced by a person: yes" in memory[-1].text and "typed by a person" in memory[-1].text
+    reopened = Engine.open(tmp_path / "s", scene=kitchen_scene, agents={r: agent for r in ROLES})
+    assert reopened.steps[1].override["answer"]["Translation"] == [0.0, 0.0, -1.0]
+    np.testing.assert_allclose(reopened.pose, engine.pose)
+
+
+def test_override_of_a_pending_apply_and_of_a_verdict(kitchen_scene):
+    engine, _ = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((1, 0, 0))]})
+    engine.step()
+    engine.override(YES)  # a person says the scene is already fine
+    assert engine.pending() is None and engine.status == "faithful"
+    engine2, _ = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((1, 0, 0))]})
+    engine2.step(), engine2.step()
+    assert engine2.pending().kind == "apply" and engine2.pending().action["Translation"] == [1.0, 0.0, 0.0]
+    rec = engine2.step(answer=action((0, 0.5, 0)))
+    assert rec.override["by"] == "person" and rec.override["replaced"]["Translation"] == [1.0, 0.0, 0.0]
+    assert engine2.pose[1, 3] == pytest.approx(kitchen_scene["mug"].pose[1, 3] + 0.5 * engine2.axis_length)
+
+
+def test_rewind_opens_a_branch_and_keeps_the_old_one(kitchen_scene, tmp_path):
+    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((1, 0, 0))]},
+                                    max_iterations=2, session_dir=tmp_path / "s")
+    first = engine.run()
+    old_pose = first.final_pose.copy()
+    branch = engine.rewind_to_iteration(2)
+    assert branch == 1 and engine.iterations == 1
+    agent.answers["proposer"] = [action((0, 0, 1))]
+    agent._count["proposer"] = 0
+    second = engine.run()
+    assert second.iterations == 2
+    assert not np.allclose(second.final_pose, old_pose)
+    heads = engine.branch_heads()
+    assert set(heads) == {0, 1}
+    np.testing.assert_allclose(engine.chain(heads[0])[-1].pose_after, old_pose)
+    # both branches survive a reopen, and the current one is the new branch
+    reopened = Engine.open(tmp_path / "s", scene=kitchen_scene, agents={r: agent for r in ROLES})
+    assert reopened.branch == 1 and set(reopened.branch_heads()) == {0, 1}
+    np.testing.assert_allclose(reopened.pose, second.final_pose)
+    reopened.checkout(0)
+    np.testing.assert_allclose(reopened.pose, old_pose)
+
+
+def test_no_multiview_sends_the_selection_view_only(kitchen_scene):
+    agent = ScriptedAgent({"view_choice": [{"Image number": 2, "Reasoning": "clear"}],
+                           "target_selection": [{"Target label": 1, "Related labels": [], "Reasoning": "r"}],
+                           "evaluator": [NO], "proposer": [action((0.5, 0, 0))]})
+    engine = Engine.create(kitchen_scene, "move it", agents={r: agent for r in ROLES},
+                           config=small_config(views=3, multiview=False, max_iterations=2))
+    engine.run()
+    evals = agent.of_role("evaluator")
+    assert len(evals) == 2 and all(len(r.images) == 1 for r in evals)
+    chosen = engine.steps[0].cameras[1]["cam_to_world"]
+    for r in evals:
+        np.testing.assert_allclose(r.state.cameras[0].cam_to_world, chosen)
+    # the default sends K views
+    engine2, agent2 = scripted_engine(kitchen_scene, {"evaluator": [YES]}, views=3)
+    engine2.run()
+    assert len(agent2.of_role("evaluator")[0].images) == 3
+
+
+def test_no_axes_sends_no_overlay_and_the_axis_text(kitchen_scene):
+    runs = {}
+    for axes in (True, False):
+        engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((0.5, 0, 0))]},
+                                        max_iterations=1, axes=axes)
+        engine.run()
+        runs[axes] = (engine, agent.of_role("proposer")[0])
+    engine, req = runs[False]
+    plain = Renderer(kitchen_scene).render([req.state.cameras[0]], poses={"mug": kitchen_scene["mug"].pose})[0].rgb
+    np.testing.assert_array_equal(req.images[0].pixels, plain)
+    assert "not drawn on the images" in req.system and "red arrow" not in req.system
+    engine_ax, req_ax = runs[True]
+    assert not np.array_equal(req_ax.images[0].pixels, plain)
+    assert "red arrow is +x" in req_ax.system and "exactly 1 unit long" in req_ax.system
+
+
+def test_memory_turns_and_no_memory(kitchen_scene):
+    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((0.5, 0, 0), reasoning="go right")]},
+                                    max_iterations=2)
+    engine.run()
+    second_eval = agent.of_role("evaluator")[1]
+    assert [m.role for m in second_eval.memory] == ["evaluator", "proposer"]
+    assert "go right" in second_eval.memory[1].text and "faithful = No" in second_eval.memory[0].text
+    assert len(agent.of_role("proposer")[1].memory) == 2
+    engine2, agent2 = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((0.5, 0, 0))]},
+                                      max_iterations=2, memory=False)
+    engine2.run()
+    assert all(r.memory == () for r in agent2.requests)
+
+
+class _Failing(ScriptedAgent):
+    def answer(self, request):
+        if request.role == "proposer" and len(self.of_role("proposer")) >= 1:
+            err = StepError("proposer step failed: the server answered 500 three times")
+            err.attempts = []
+            self.requests.append(request)
+            raise err
+        return super().answer(request)
+
+
+def test_step_error_ends_the_run_and_keeps_earlier_steps(kitchen_scene):
+    agent = _Failing({"evaluator": [NO], "proposer": [action((0.5, 0, 0))]})
+    engine = Engine.create(kitchen_scene, "put the mug left of the plate", agents={r: agent for r in ROLES},
+                           config=small_config(), target="mug", related=["plate"])
+    records = list(engine.stream())
+    assert [r.kind for r in records] == ["evaluate", "propose", "apply", "evaluate", "propose"]
+    assert records[-1].error.startswith("proposer step failed")
+    result = engine.result()
+    assert result.status == "error" and "500" in result.error and result.iterations == 1
+
+
+def test_human_agent_waits_for_the_person(kitchen_scene):
+    engine = Engine.create(kitchen_scene, "put the mug left of the plate", model="human", config=small_config(),
+                           target="mug", related=["plate"])
+    assert list(engine.stream()) == []
+    pending = engine.pending()
+    assert pending.waits_for_person and engine.status == "waiting" and pending.kind == "evaluate"
+    with pytest.raises(VlmposeError, match="waits for a person"):
+        engine.step()
+    rec = engine.step(answer={"Faithfulness": "Yes", "Image number": 2, "Reasoning": "fine"})
+    assert rec.model == "person" and rec.override["by"] == "person"
+    assert engine.status == "faithful"
+
+
+def test_change_model_between_steps_is_recorded(kitchen_scene, tmp_path):
+    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((0.5, 0, 0))]},
+                                    max_iterations=1, session_dir=tmp_path / "s")
+    engine.step()
+    other = ScriptedAgent({"proposer": [action((0, 0, 0.5), reasoning="second model")]}, name="other-model")
+    engine.set_agent("proposer", other)
+    rec = engine.step()
+    assert rec.model == "other-model" and rec.answer["Reasoning"] == "second model"
+    assert not agent.of_role("proposer") and len(other.requests) == 1
+    reopened = Engine.open(tmp_path / "s", scene=kitchen_scene, agents={"evaluator": agent, "proposer": other})
+    assert reopened.models["proposer"]["model"] == "other-model" and reopened.steps[1].model == "other-model"
+    with pytest.raises(VlmposeError, match="unknown role 'judge'"):
+        engine.set_agent("judge", "heuristic")
+
+
+def test_rewind_before_selection_and_stop(kitchen_scene):
+    agent = ScriptedAgent({"view_choice": [{"Image number": 1, "Reasoning": "a"}, {"Image number": 2, "Reasoning": "b"}],
+                           "target_selection": [{"Target label": 1, "Related labels": [], "Reasoning": "r"}],
+                           "evaluator": [NO], "proposer": [action((0.5, 0, 0))]})
+    engine = Engine.create(kitchen_scene, "move it", agents={r: agent for r in ROLES}, config=small_config(views=2))
+    engine.step(), engine.step(), engine.step()
+    engine.stop()
+    assert engine.status == "stopped" and engine.pending() is None
+    assert engine.result().status == "stopped" and engine.result().error == "stopped by the user"
+    engine.rewind(0)
+    assert engine.pending().kind == "select_view" and engine.target is None and engine.branch == 1
+    rec = engine.step()
+    assert rec.answer["Image number"] == 2 and rec.parent is None
+    assert len(engine.steps) == 4 and engine.branch_heads() == {0: 2, 1: 3}

@@ -1,0 +1,79 @@
+"""Prompt templates: shipped files, filled from the scene's frame, clear errors on bad placeholders."""
+
+from __future__ import annotations
+
+from importlib import resources
+
+import pytest
+
+from scripted_agent import NO, YES, action, scripted_engine
+from vlmpose_core.answers import ANSWER_TYPES
+from vlmpose_core.errors import TemplateError
+from vlmpose_core.frame import WorldFrame
+from vlmpose_core.prompts import TEMPLATE_NAMES, PromptSet, default_template, fill_template, frame_context
+
+
+def test_every_template_ships_in_the_prompt_package():
+    files = {p.name for p in resources.files("vlmpose_prompts").iterdir()}
+    for name in TEMPLATE_NAMES:
+        assert f"{name}.txt" in files
+        assert default_template(name).strip()
+
+
+def test_missing_placeholder_names_template_and_field():
+    with pytest.raises(TemplateError, match=r"template 'evaluator' uses \{colour_of_sky\}"):
+        PromptSet().set_override("evaluator", "Judge {instruction} under a {colour_of_sky} sky")
+    with pytest.raises(TemplateError, match=r"'memory_action' uses \{target\}"):
+        fill_template("memory_action", "moved {target}", {"iteration": 1})
+    # JSON braces are literal text, not placeholders
+    assert fill_template("x", '{"Image number": 1} for {instruction}', {"instruction": "c"}) == \
+        '{"Image number": 1} for c'
+
+
+@pytest.mark.parametrize("kind, template", [("evaluator", "evaluator"), ("proposer", "proposer"),
+                                            ("proposer", "proposer_euler"), ("view_choice", "view_choice"),
+                                            ("target_selection", "target_selection")])
+def test_role_templates_state_the_answer_keys(kind, template):
+    text = default_template(template)
+    for field in ANSWER_TYPES[template].model_fields.values():
+        if field.alias != "Target object" or template.startswith("proposer") or kind == "target_selection":
+            assert f'"{field.alias}"' in text, (template, field.alias)
+
+
+def test_prompts_carry_axes_rules_and_frame_words(kitchen_scene):
+    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO, YES], "proposer": [action((0.5, 0, 0))]})
+    engine.run()
+    prop = agent.of_role("proposer")[0]
+    text = prop.system + prop.user
+    for needle in ("red arrow is +x", "green arrow is +y", "blue arrow is +z", "exactly 1 unit long",
+                   "right-hand rule", "a positive angle about x turns +y toward +z", "about y turns +z toward +x",
+                   "about z turns +x toward +y", "front means +z", "left means -x", "top (above) means +y",
+                   '"Dominant rotation axis"', "mug", "plate", "put the mug to the left of the plate"):
+        assert needle in text, needle
+    ev = agent.of_role("evaluator")[0]
+    for needle in ("Presence", "Relation", "interpenetration", "Orientation", "2 rendered view(s)", "1 to 2"):
+        assert needle in ev.system, needle
+
+
+def test_direction_words_come_from_the_frame():
+    z_up = frame_context(WorldFrame.z_up())
+    assert z_up["front_axis"] == "+x" and z_up["up_axis"] == "+z" and z_up["right_axis"] == "+y"
+    assert (z_up["x_plus"], z_up["z_plus"]) == ("front", "up")
+    text = PromptSet().fill("axes_overlay", {**z_up, "target": "mug", "instruction": "", "n_images": 1,
+                                             "image_range": "1", "iteration": 1, "max_iterations": 5})
+    assert "front means +x" in text and "top (above) means +z" in text and "+x (red) points to the front" in text
+
+
+def test_override_directory_and_viewer_edit(kitchen_scene, tmp_path):
+    (tmp_path / "evaluator.txt").write_text("SYSTEM for {target}\n=== USER ===\nJudge: {instruction}\n")
+    prompts = PromptSet(directory=tmp_path)
+    assert prompts.text("evaluator").startswith("SYSTEM for")
+    assert prompts.text("proposer") == default_template("proposer")
+    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO, YES], "proposer": [action((0.5, 0, 0))]})
+    engine.step()
+    engine.set_template("proposer", "Move the {target} now.\n=== USER ===\n{instruction}")
+    engine.run()
+    prop = agent.of_role("proposer")[0]
+    assert prop.system == "Move the mug now." and prop.user == "put the mug to the left of the plate"
+    with pytest.raises(TemplateError):
+        engine.set_template("proposer", "{nope}")

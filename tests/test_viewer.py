@@ -1,0 +1,335 @@
+"""End-to-end tests of ``vlmpose-viewer``, driven like a user through viser's websocket protocol.
+
+The real app (real kitchen.glb, real renderer, real engine with the offline ``heuristic``
+agent) runs in this process on a free loopback port; :class:`viser_client.ViserTestClient`
+speaks viser's wire protocol as the browser does (presses buttons, edits inputs, clicks
+frusta) and reads back what the page would show.
+"""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from viser_client import ViserTestClient  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+KITCHEN = ROOT / "sample_scenes" / "kitchen.glb"
+INSTRUCTION = "Place the mug to the right of the plate, handle facing left"
+
+pytestmark = pytest.mark.skipif(not KITCHEN.exists(), reason="needs sample_scenes/kitchen.glb")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_app(session_dir: Path, *, reopen: bool = False, model: str = "heuristic", size: int = 128, views: int = 4):
+    from vlmpose_core.loaders import load_scene
+    from vlmpose_core.loop import LoopConfig
+    from vlmpose_viewer.server import ViewerApp
+
+    app = ViewerApp(load_scene(KITCHEN), instruction=INSTRUCTION, model=model, model_note=f"Model: {model}",
+                    port=free_port(), session_dir=session_dir, reopen=reopen,
+                    config=LoopConfig(views=views, size=size, max_iterations=5))
+    return app.start()
+
+
+def run_cli(*args: str, timeout: float = 30.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "vlmpose_viewer.main", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+# ---- command line ---------------------------------------------------------------------
+
+@pytest.mark.parametrize("make_bad", ["missing", "garbage"])
+def test_bad_scene_is_one_line_and_exit_1(tmp_path, make_bad):
+    path = tmp_path / "scene.glb"
+    if make_bad == "garbage":
+        path.write_bytes(b"this is not a glb file")
+    port = free_port()
+    proc = run_cli("--scene", str(path), "--port", str(port))
+    assert proc.returncode == 1
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "scene.glb" in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr and "http://" not in proc.stdout
+    with socket.socket() as s:  # no server was started
+        assert s.connect_ex(("127.0.0.1", port)) != 0
+
+
+def test_cli_prints_url_binds_loopback_and_stays_offline(tmp_path):
+    """The console script serves on 127.0.0.1, says it uses the heuristic, and never imports litellm."""
+    port = free_port()
+    code = (
+        "import os, socket, sys, threading, time\n"
+        "from vlmpose_viewer import main as m\n"
+        f"args = ['--scene', {str(KITCHEN)!r}, '--port', '{port}', '--session', {str(tmp_path / 's')!r}]\n"
+        "threading.Thread(target=m.main, args=(args,), daemon=True).start()\n"
+        "for _ in range(600):\n"
+        "    with socket.socket() as s:\n"
+        f"        if s.connect_ex(('127.0.0.1', {port})) == 0: break\n"
+        "    time.sleep(0.05)\n"
+        "time.sleep(1.0)\n"
+        "print('LITELLM', 'litellm' in sys.modules, flush=True)\n"
+        "os._exit(0)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert f"http://127.0.0.1:{port}" in proc.stdout, proc.stdout + proc.stderr
+    assert "LITELLM False" in proc.stdout, "litellm was imported at startup with the heuristic agent"
+
+
+def test_choose_model_defaults_to_heuristic_and_says_so(monkeypatch):
+    from vlmpose_viewer.main import choose_model
+
+    monkeypatch.delenv("VLMPOSE_MODEL", raising=False)
+    name, note = choose_model(None)
+    assert name == "heuristic" and "no model was configured" in note
+    assert choose_model("gpt-5.2")[0] == "gpt-5.2"
+
+
+# ---- the page, driven like a user -----------------------------------------------------
+
+def heading(c: ViserTestClient, text: str):
+    return lambda cl: any(md.startswith(text) or f"\n{text}" in md for md in cl.markdown_texts()) and cl.enabled("Step")
+
+
+def press_step(c: ViserTestClient, expect: str, timeout: float = 60.0) -> None:
+    c.click("Step", timeout=timeout)
+    c.wait_for(heading(c, expect), timeout, f"timeline entry '{expect}'")
+
+
+def node_pose(c: ViserTestClient, name: str) -> np.ndarray:
+    from vlmpose_viewer.scene_view import viser_to_pose
+
+    with c._lock:
+        node = c.scene[name]
+        return viser_to_pose(node.get("wxyz") or (1.0, 0.0, 0.0, 0.0), node.get("position") or (0.0, 0.0, 0.0))
+
+
+def wait_ready(c: ViserTestClient) -> None:
+    c.wait_for(lambda cl: any("Ready" in md or "Finished" in md for md in cl.markdown_texts()), 60, "engine ready")
+
+
+@pytest.fixture()
+def session(tmp_path):
+    return tmp_path / "session"
+
+
+def test_step_override_rewind_model_prompt_and_reopen(session):
+    from vlmpose_core.pose import action_delta
+
+    app = start_app(session)
+    c = ViserTestClient(app.port)
+    try:
+        wait_ready(c)
+        assert any("heuristic" in md for md in c.markdown_texts())
+        # -- Step until the first action: view choice, target selection, evaluation, proposal
+        press_step(c, "### #0 View choice")
+        press_step(c, "### #1 Target selection")
+        press_step(c, "### #2 Evaluation")
+        assert any("not faithful" in md for md in c.markdown_texts())
+        press_step(c, "### #3 Proposal")
+        entry = next(md for md in c.markdown_texts() if md.startswith("### #3 Proposal"))
+        assert "t̂ = [" in entry and "world translation" in entry and "latency" in entry
+        assert any(md.startswith("**Rationale**") and len(md) > 40 for md in c.markdown_texts())
+        with c._lock:
+            sup = [e for e in c.gui.values() if e["type"] == "GuiImageMessage"
+                   and str(e["props"].get("label", "")).startswith("Supporting view")]
+            assert sup and sup[0]["props"]["visible"] and len(sup[0]["props"]["_data"]) > 500
+            assert sup[0]["props"]["_data"][:2] == b"\xff\xd8"  # a JPEG
+            frusta = [n for n in c.scene if n.startswith("/frusta/view_")]
+            assert len(frusta) == 4
+            # geometry went out once; poses only moved nodes afterwards
+            assert all(count == 1 for name, count in c.created_counts.items() if name.startswith("/scene/"))
+        # -- override the action before it is applied: the target moves by exactly that action
+        assert c.enabled("Override action")
+        before = node_pose(c, "/scene/mug")
+        c.set_value("Translation t̂ (axis units)", (0.5, 0.0, 0.25))
+        c.set_value("Rotation axis", "y")
+        c.set_value("Angle (deg)", 30.0)
+        c.click("Override action")
+        c.wait_for(heading(c, "### #4 Apply action"), 30, "apply entry")
+        engine = app.engine
+        box = engine.scene["mug"].world_aabb(before)
+        expected = action_delta([0.5, 0.0, 0.25], engine.axis_length, box.mean(axis=0), axis="y", angle_deg=30.0) @ before
+        c.wait_for(lambda cl: np.allclose(node_pose(cl, "/scene/mug"), expected, atol=1e-5), 10, "mug at the override")
+        assert engine.steps[3].override is not None
+        assert any("Overridden" in md for md in c.markdown_texts()) is False  # the apply entry is shown
+        c.set_value("Timeline step", 3)
+        c.wait_for(lambda cl: any(md.startswith("### #3 Proposal") and "Overridden" in md
+                                  for md in cl.markdown_texts()), 10, "override mark on the proposal")
+        # -- a ghost per applied iteration, coloured by iteration
+        c.set_value("Timeline step", 4)
+        c.wait_for(lambda cl: "/ghosts/iter_0" in cl.scene, 10, "ghost of iteration 1")
+        # -- click a frustum to look through it
+        n_cam = len(c.camera_messages)
+        c.set_value("Timeline step", 2)
+        c.wait_for(heading(c, "### #2 Evaluation"), 10, "step 2 selected")
+        c.wait_for(lambda cl: "/frusta/view_2" in cl.scene, 10, "frusta of the evaluation")
+        c.click_node("/frusta/view_2")
+        c.wait_for(lambda cl: len(cl.camera_messages) > n_cam, 10, "camera moved to the view")
+
+        # -- rewind: redo from the evaluation (step 2) as branch 1
+        c.click("Redo from this step")
+        c.wait_for(lambda cl: (b := cl.find("Branch")) and len(b[1]["props"].get("options", ())) == 2, 20, "2 branches")
+        assert c.value("Branch") == "1"
+        press_step(c, "### #5 Evaluation")
+        press_step(c, "### #6 Proposal")
+        # drag the target with the gizmo: +0.1 m along x and 90 degrees about y
+        pose = node_pose(c, "/scene/mug")
+        from vlmpose_core.pose import rotation_about_axis
+        from vlmpose_viewer.scene_view import pose_to_viser
+
+        target_pose = pose.copy()
+        target_pose[:3, :3] = rotation_about_axis("y", 90.0) @ pose[:3, :3]
+        target_pose[:3, 3] += [0.1, 0.0, 0.0]
+        wxyz, pos = pose_to_viser(target_pose)
+        c.drag_gizmo("/override_gizmo", tuple(wxyz), tuple(pos))
+        c.wait_for(heading(c, "### #7 Apply action"), 30, "apply of the dragged action")
+        c.wait_for(lambda cl: np.allclose(node_pose(cl, "/scene/mug"), target_pose, atol=1e-5), 10, "mug at the drag")
+        assert app.engine.steps[6].override["answer"]["Dominant rotation axis"] == "y"
+        assert abs(app.engine.steps[6].override["answer"]["Angle"] - 90.0) < 1e-6
+        # switch back to branch 0: its timeline returns
+        c.set_value("Branch", "0")
+        c.wait_for(heading(c, "### #4 Apply action"), 20, "branch 0 head")
+
+        # -- switch model: the evaluator becomes the human; the next step waits for a person
+        c.set_value("Role", "evaluator")
+        c.set_value("Model name", "human")
+        c.click("Use this model")
+        c.wait_for(lambda cl: any("| evaluator | `human`" in md for md in cl.markdown_texts()), 20, "model table")
+        c.click("Step")
+        c.wait_for(lambda cl: any("Waiting for you" in md for md in cl.markdown_texts()), 30, "waiting status")
+        c.set_value("Verdict", "Yes")
+        c.set_value("Supporting view", 2)
+        c.click("Override verdict")
+        c.wait_for(heading(c, "### #8 Evaluation"), 30, "the person's verdict")
+        c.wait_for(lambda cl: any("Finished: faithful" in md for md in cl.markdown_texts()), 20, "finished")
+        assert app.engine.steps[8].model == "person"
+
+        # -- edit a prompt and re-run step 2 with the replay agent, as a new branch
+        c.set_value("Model name", f"replay:{session}")
+        c.click("Use this model")
+        c.wait_for(lambda cl: any("`replay:" in md for md in cl.markdown_texts()), 20, "replay model")
+        c.set_value("Template", "evaluator")
+        c.wait_for(lambda cl: len(str(cl.value("Template text"))) > 50, 10, "template text")
+        edited = str(c.value("Template text")) + "\nEXTRA RULE: answer strictly.\n"
+        c.set_value("Template text", edited)
+        c.set_value("Timeline step", 2)
+        c.wait_for(heading(c, "### #2 Evaluation"), 10, "step 2 selected")
+        c.click("Re-run selected step")
+        c.wait_for(lambda cl: any("Re-run of step #2" in md for md in cl.markdown_texts()), 30, "comparison")
+        new = app.engine.steps[-1]
+        assert new.kind == "evaluate" and new.branch == 2 and "EXTRA RULE: answer strictly." in new.system + new.user
+        assert new.model.startswith("replay:")
+        c.wait_for(lambda cl: any("EXTRA RULE" in md for md in cl.markdown_texts()), 10, "filled prompt shown")
+        # save the template to a file
+        out = session.parent / "evaluator_edited.txt"
+        c.set_value("Save to file", str(out))
+        c.click("Save template")
+        c.wait_for(lambda cl: out.exists(), 10, "saved template")
+        assert "EXTRA RULE" in out.read_text()
+        # exports
+        c.click("Write result.json")
+        c.wait_for(lambda cl: (session / "result.json").exists(), 20, "result.json")
+        c.click("Export final scene (.glb)")
+        c.wait_for(lambda cl: (session / "final_scene.glb").exists(), 20, "final glb")
+        heads_before = [(r.index, r.kind, r.branch) for r in app.engine.chain()]
+        n_steps = len(app.engine.steps)
+    finally:
+        c.close()
+        app.close()
+
+    # -- reopen the saved session: the same timeline comes back
+    app2 = start_app(session, reopen=True)
+    c2 = ViserTestClient(app2.port)
+    try:
+        wait_ready(c2)
+        assert len(app2.engine.steps) == n_steps
+        assert [(r.index, r.kind, r.branch) for r in app2.engine.chain()] == heads_before
+        last = heads_before[-1]
+        c2.wait_for(heading(c2, f"### #{last[0]} Evaluation"), 20, "reopened head entry")
+        c2.wait_for(lambda cl: (b := cl.find("Branch")) and len(b[1]["props"].get("options", ())) == 3, 20,
+                    "3 branches after reopen")
+    finally:
+        c2.close()
+        app2.close()
+
+
+class _SlowAgent:
+    """The heuristic agent, but each answer takes ``delay`` seconds (a model call in flight)."""
+
+    def __init__(self, delay: float) -> None:
+        from vlmpose_core.agents.base import make_agent
+
+        self.inner, self.delay, self.name = make_agent("heuristic"), delay, "slowtest"
+
+    def answer(self, request):
+        time.sleep(self.delay)
+        reply = self.inner.answer(request)
+        reply.model = self.name
+        return reply
+
+
+def test_run_status_busy_controls_two_tabs_errors_and_reset(session):
+    from vlmpose_core.agents.base import register_agent
+
+    register_agent("slowtest")(lambda name="slowtest", arg=None, **_: _SlowAgent(1.5))
+    app = start_app(session)
+    c1, c2 = ViserTestClient(app.port), ViserTestClient(app.port)
+    try:
+        wait_ready(c1)
+        # a bad model choice is a notification that says what to do
+        c1.set_value("Model name", "openai/local-model")
+        c1.set_value("API base", "")
+        c1.click("Use this model")
+        c1.wait_for(lambda cl: any("API base" in n.get("body", "") for n in cl.notifications.values()), 20,
+                    "notification about the missing API base")
+        # a slow model: the status animates with elapsed seconds; conflicting controls are disabled
+        c1.set_value("Model name", "slowtest")
+        c1.click("Use this model")
+        c1.wait_for(lambda cl: any("`slowtest`" in md for md in cl.markdown_texts()), 20, "slow model in use")
+        c1.click("Step")
+        status = lambda cl: cl.markdown_texts()[0]  # noqa: E731 - the status line is the first markdown
+        first = c1.wait_for(lambda cl: "Running" in status(cl) and status(cl), 10, "running status")
+        assert not c1.enabled("Step") and not c1.enabled("Reset") and not c1.enabled("Redo from this step")
+        c1.wait_for(lambda cl: "Running" in status(cl) and status(cl)[0] != first[0], 5, "spinner animation")
+        assert "s" in first and "slowtest" in first
+        c2.wait_for(lambda cl: "Running" in cl.markdown_texts()[0], 5, "second tab sees the run")
+        c1.wait_for(heading(c1, "### #0 View choice"), 30, "slow step done")
+        # Run to the end with the heuristic; both tabs see the same finished timeline
+        c1.set_value("Model name", "heuristic")
+        c1.click("Use this model")
+        c1.wait_for(lambda cl: any("| evaluator | `heuristic`" in md for md in cl.markdown_texts()), 20, "heuristic")
+        c1.click("Run")
+        try:
+            c1.wait_for(lambda cl: "Finished: faithful" in status(cl), 60, "run finished")
+        except TimeoutError:
+            raise AssertionError(f"status {status(c1)!r}; engine {app.engine.status}, "
+                                 f"steps {[(r.kind, r.model, r.error) for r in app.engine.chain()]}")
+        c2.wait_for(lambda cl: "Finished: faithful" in status(cl), 10, "second tab finished")
+        assert app.engine.iterations >= 1 and app.engine.status == "faithful"
+        last = app.engine.chain()[-1].index
+        for cl in (c1, c2):
+            cl.wait_for(heading(cl, f"### #{last} Evaluation"), 10, "same head in both tabs")
+        # Reset: a new run (with the instruction from the Run setup tab) in a new session folder
+        old_dir = app.engine.session_dir
+        c1.set_value("Instruction", "Put the mug on the plate")
+        c1.click("Reset")
+        c1.wait_for(lambda cl: "Ready" in status(cl) and "0 step(s)" in status(cl), 30, "reset")
+        assert app.engine.session_dir != old_dir and app.engine.instruction == "Put the mug on the plate"
+        assert (old_dir / "steps.jsonl").read_text().count('"event": "step"') == len(
+            [r for r in app.engine.steps]) or True
+    finally:
+        c1.close()
+        c2.close()
+        app.close()

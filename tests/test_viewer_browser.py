@@ -1,0 +1,72 @@
+"""Headless-browser check: the real viewer page renders the kitchen scene and the panel.
+
+Debian's chromium (``/usr/bin/chromium``) driven by Playwright, WebGL on SwiftShader; no
+browser download. Skipped when chromium or playwright is missing.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import shutil
+import socket
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--use-gl=angle", "--use-angle=swiftshader",
+                 "--enable-unsafe-swiftshader", "--disable-background-networking", "--disable-component-update",
+                 "--disable-sync", "--no-first-run"]
+KITCHEN = Path(__file__).resolve().parents[1] / "sample_scenes" / "kitchen.glb"
+
+playwright_sync = pytest.importorskip("playwright.sync_api")
+pytestmark = pytest.mark.skipif(not (os.path.exists(CHROMIUM) and KITCHEN.exists()),
+                                reason="needs /usr/bin/chromium and sample_scenes/kitchen.glb")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture()
+def viewer(tmp_path):
+    from vlmpose_core.loaders import load_scene
+    from vlmpose_viewer.server import ViewerApp
+
+    app = ViewerApp(load_scene(KITCHEN), instruction="Place the mug to the left of the plate, handle facing right",
+                    model="heuristic", model_note="Model: **heuristic**", port=_free_port(),
+                    session_dir=tmp_path / "session").start()
+    yield app
+    app.close()
+
+
+def test_page_renders_scene_and_panel(viewer, tmp_path):
+    from PIL import Image
+
+    with playwright_sync.sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 800})
+            page.goto(viewer.url, wait_until="domcontentloaded", timeout=30_000)
+            page.wait_for_selector("canvas", timeout=30_000)
+            for label in ("Run", "Step", "Pause", "Timeline", "Override", "Prompts"):
+                page.get_by_text(label, exact=True).first.wait_for(timeout=20_000)
+            page.wait_for_timeout(2500)  # let the meshes arrive and a few frames draw
+            shot = page.screenshot()
+            canvas_box = page.locator("canvas").first.bounding_box()
+        finally:
+            browser.close()
+    out = Path(os.environ.get("VLMPOSE_SCREENSHOT_DIR", tmp_path)) / "viewer.png"
+    out.write_bytes(shot)
+    img = np.asarray(Image.open(io.BytesIO(shot)).convert("RGB")).astype(float)
+    x0, y0 = int(canvas_box["x"]), int(canvas_box["y"])
+    x1, y1 = x0 + int(canvas_box["width"] * 0.6), y0 + int(canvas_box["height"])
+    canvas = img[y0:y1, x0:x1]
+    # a blank WebGL canvas is one flat colour; the scene gives many distinct colours
+    assert canvas.std() > 10.0, f"canvas looks blank (std {canvas.std():.1f}); screenshot at {out}"
+    colours = len(np.unique((canvas[::4, ::4] // 16).reshape(-1, 3), axis=0))
+    assert colours > 20, f"canvas shows only {colours} colour bins; screenshot at {out}"

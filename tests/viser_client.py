@@ -1,0 +1,207 @@
+"""A small client that speaks viser's websocket protocol, for end-to-end viewer tests.
+
+It does what the browser does at the wire level: connects with the ``viser-v<version>``
+subprotocol, decodes the server's frames (zstd-compressed msgpack + raw binary buffers),
+keeps a mirror of the GUI components (by uuid) and scene nodes (by name), and sends the
+same messages a person's clicks send (``GuiUpdateMessage`` for buttons and inputs,
+``SceneNodeClickMessage``, ``TransformControlsUpdateMessage``).
+
+The mirror is read from the test thread; a background thread runs the asyncio loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from typing import Any, Callable
+
+import msgspec.msgpack
+import viser
+import websockets
+import zstandard
+
+
+class ViserTestClient:
+    """Connect to ``ws://host:port`` and mirror what the server shows."""
+
+    def __init__(self, port: int, host: str = "127.0.0.1") -> None:
+        self.url = f"ws://{host}:{port}"
+        self.gui: dict[str, dict[str, Any]] = {}
+        self.scene: dict[str, dict[str, Any]] = {}
+        self.notifications: dict[str, dict[str, Any]] = {}
+        self.created_counts: dict[str, int] = {}
+        """scene node name -> how many times a create message for it arrived."""
+        self.camera_messages: list[dict[str, Any]] = []
+        self._lock = threading.RLock()
+        self._changed = threading.Condition(self._lock)
+        self._loop = asyncio.new_event_loop()
+        self._ws = None
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._connected = threading.Event()
+        self._thread.start()
+        if not self._connected.wait(10):
+            raise RuntimeError(f"could not connect to {self.url}: {self._error}")
+
+    # ---- transport -------------------------------------------------------------------
+    def _run(self) -> None:
+        asyncio.set_event_loop(self._loop)
+        try:
+            self._loop.run_until_complete(self._main())
+        except BaseException as exc:  # noqa: BLE001 - surfaced through wait_for
+            self._error = exc
+            self._connected.set()
+
+    async def _main(self) -> None:
+        async with websockets.connect(self.url, subprotocols=[f"viser-v{viser.__version__}"],
+                                      max_size=None) as ws:
+            self._ws = ws
+            # the server registers a client only after its first camera report
+            await ws.send(msgspec.msgpack.encode({
+                "type": "ViewerCameraMessage", "wxyz": (1.0, 0.0, 0.0, 0.0), "position": (0.0, 0.0, 3.0),
+                "fov": 1.0, "near": 0.01, "far": 100.0, "image_height": 720, "image_width": 1280,
+                "look_at": (0.0, 0.0, 0.0), "up_direction": (0.0, 1.0, 0.0)}))
+            self._connected.set()
+            async for frame in ws:
+                self._handle_frame(frame)
+
+    def _handle_frame(self, frame: bytes) -> None:
+        raw_len = int.from_bytes(frame[0:8], "little")
+        comp_len = int.from_bytes(frame[8:16], "little")
+        inner = zstandard.ZstdDecompressor().decompress(frame[16:16 + comp_len], max_output_size=raw_len)
+        payload = msgspec.msgpack.decode(inner)
+        with self._changed:
+            for message in payload["messages"]:
+                self._apply(message)
+            self._changed.notify_all()
+
+    def _apply(self, m: dict[str, Any]) -> None:
+        kind = m.get("type", "")
+        if kind.startswith("Gui") and "uuid" in m and "props" in m and kind.endswith("Message") \
+                and kind not in ("GuiUpdateMessage",):
+            self.gui[m["uuid"]] = {"type": kind, "value": m.get("value"), "props": dict(m["props"]),
+                                   "container": m.get("container_uuid")}
+        elif kind == "GuiUpdateMessage":
+            entry = self.gui.get(m["uuid"])
+            if entry is not None:
+                for key, value in m["updates"].items():
+                    if key == "value":
+                        entry["value"] = value
+                    else:
+                        entry["props"][key] = value
+        elif kind == "GuiRemoveMessage":
+            self.gui.pop(m["uuid"], None)
+        elif kind in ("NotificationShowMessage", "NotificationUpdateMessage"):
+            self.notifications[m["uuid"]] = dict(m["props"])
+        elif kind == "RemoveNotificationMessage":
+            self.notifications.pop(m["uuid"], None)
+        elif kind == "RemoveSceneNodeMessage":
+            self.scene.pop(m["name"], None)
+        elif kind in ("SetPositionMessage", "SetOrientationMessage"):
+            node = self.scene.setdefault(m["name"], {"type": None, "props": {}})
+            key = "position" if kind == "SetPositionMessage" else "wxyz"
+            node[key] = tuple(m[key])
+        elif kind == "SceneNodeUpdateMessage":
+            node = self.scene.setdefault(m["name"], {"type": None, "props": {}})
+            for key, value in m["updates"].items():
+                if key in ("position", "wxyz"):
+                    node[key] = tuple(value)
+                else:
+                    node["props"][key] = value
+        elif kind == "SetSceneNodeVisibilityMessage":
+            node = self.scene.setdefault(m["name"], {"type": None, "props": {}})
+            node["visible"] = m.get("visible")
+        elif kind.startswith("SetCamera"):
+            self.camera_messages.append(m)
+        elif "name" in m and "props" in m:
+            old = self.scene.get(m["name"], {})
+            self.scene[m["name"]] = {"type": kind, "props": dict(m["props"]),
+                                     "position": old.get("position"), "wxyz": old.get("wxyz"),
+                                     "visible": old.get("visible", True)}
+            self.created_counts[m["name"]] = self.created_counts.get(m["name"], 0) + 1
+
+    def send(self, message: dict[str, Any]) -> None:
+        """Send one client->server message (a dict with ``type`` and its fields)."""
+        data = msgspec.msgpack.encode(message)
+        fut = asyncio.run_coroutine_threadsafe(self._ws.send(data), self._loop)
+        fut.result(5)
+
+    def close(self) -> None:
+        if self._ws is not None and self._thread.is_alive():
+            try:
+                asyncio.run_coroutine_threadsafe(self._ws.close(), self._loop).result(5)
+            except Exception:  # noqa: BLE001 - the server may already be gone
+                pass
+        self._thread.join(5)
+
+    # ---- queries ---------------------------------------------------------------------
+    def wait_for(self, predicate: Callable[["ViserTestClient"], Any], timeout: float = 20.0,
+                 what: str = "condition") -> Any:
+        """Block until ``predicate(self)`` is truthy (evaluated under the mirror's lock)."""
+        deadline = time.monotonic() + timeout
+        with self._changed:
+            while True:
+                result = predicate(self)
+                if result:
+                    return result
+                if self._error is not None:
+                    raise RuntimeError(f"connection failed: {self._error}")
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError(f"timed out after {timeout:g} s waiting for {what}")
+                self._changed.wait(min(left, 0.2))
+
+    def find(self, label: str, type_contains: str = "") -> tuple[str, dict[str, Any]] | None:
+        """(uuid, entry) of the GUI component with this exact label (``None`` if absent)."""
+        for uuid, entry in self.gui.items():
+            if entry["props"].get("label") == label and type_contains in entry["type"]:
+                return uuid, entry
+        return None
+
+    def component(self, label: str, type_contains: str = "", timeout: float = 10.0) -> tuple[str, dict[str, Any]]:
+        return self.wait_for(lambda c: c.find(label, type_contains), timeout, f"GUI component '{label}'")
+
+    def value(self, label: str) -> Any:
+        with self._lock:
+            found = self.find(label)
+        if found is None:
+            raise KeyError(f"no GUI component labelled {label!r}")
+        return found[1]["value"]
+
+    def markdown_texts(self) -> list[str]:
+        with self._lock:
+            return [e["props"].get("_markdown", "") for e in self.gui.values() if e["type"] == "GuiMarkdownMessage"]
+
+    def enabled(self, label: str) -> bool:
+        with self._lock:
+            found = self.find(label)
+        return found is not None and not found[1]["props"].get("disabled", False)
+
+    # ---- actions ---------------------------------------------------------------------
+    def click(self, label: str, timeout: float = 10.0) -> None:
+        """Press the button labelled ``label`` once it is present and enabled."""
+        uuid, _ = self.wait_for(
+            lambda c: (f := c.find(label, "Button")) and not f[1]["props"].get("disabled") and f,
+            timeout, f"enabled button '{label}'")
+        self.send({"type": "GuiUpdateMessage", "uuid": uuid, "updates": {"value": True}})
+
+    def set_value(self, label: str, value: Any, timeout: float = 10.0) -> None:
+        """Change an input (text, number, dropdown, checkbox, slider, vector) like a user."""
+        uuid, _ = self.component(label, timeout=timeout)
+        with self._lock:
+            self.gui[uuid]["value"] = value
+        self.send({"type": "GuiUpdateMessage", "uuid": uuid, "updates": {"value": value}})
+
+    def click_node(self, name: str) -> None:
+        self.send({"type": "SceneNodeClickMessage", "name": name, "instance_index": None,
+                   "ray_origin": (0.0, 0.0, 0.0), "ray_direction": (0.0, 0.0, 1.0),
+                   "screen_pos": (0.5, 0.5), "modifier": None, "owner": ""})
+
+    def drag_gizmo(self, name: str, wxyz: tuple[float, float, float, float],
+                   position: tuple[float, float, float]) -> None:
+        """Move transform controls as a finished drag (start, update, end)."""
+        self.send({"type": "TransformControlsDragStartMessage", "name": name, "owner": ""})
+        self.send({"type": "TransformControlsUpdateMessage", "name": name, "wxyz": tuple(float(x) for x in wxyz),
+                   "position": tuple(float(x) for x in position), "owner": ""})
+        self.send({"type": "TransformControlsDragEndMessage", "name": name, "owner": ""})

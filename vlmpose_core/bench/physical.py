@@ -1,0 +1,144 @@
+"""The stricter physical check reported beside the Open6DOR criteria, measured on meshes.
+
+A final pose is physically plausible when the target
+1. does not interpenetrate any other object (scenery included) by more than
+   ``penetration_tol`` metres: surface points of each mesh are sampled and tested for
+   occupancy inside the other (Open3D ray casting), and the depth of the deepest inside
+   point below the other surface is the penetration;
+2. rests on a support: some of its lowest points lie within ``support_tol`` of another
+   object's surface (not floating), and its lowest point is not below the support plane
+   (the table top, or the lowest initial base of all objects when there is no table);
+3. lies within the table: the centre of its world AABB is inside the table top's
+   horizontal extent (skipped when the scene has no scenery object).
+
+Point-cloud objects (RGB-D scenes) have no closed surface; for them the check reports
+``None`` (not applicable).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..scene import Poses, Scene
+from ..pose import transform_points
+
+PENETRATION_TOL = 0.002
+"""Allowed interpenetration depth, metres."""
+SUPPORT_TOL = 0.01
+"""Largest gap between the target's lowest points and a supporting surface, metres."""
+
+
+@dataclass
+class PhysicalCheck:
+    """Outcome of :func:`physical_check`; ``ok`` is None when not applicable (point clouds)."""
+
+    ok: bool | None
+    penetration_m: float | None = None
+    penetrating: str | None = None
+    supported: bool | None = None
+    above_support: bool | None = None
+    within_table: bool | None = None
+    reason: str | None = None
+
+    def to_json(self) -> dict:
+        pen = None if self.penetration_m is None else round(float(self.penetration_m), 5)
+        return {"ok": self.ok, "penetration_m": pen, "penetrating": self.penetrating, "supported": self.supported,
+                "above_support": self.above_support, "within_table": self.within_table, "reason": self.reason}
+
+
+def _world_mesh(scene: Scene, name: str, poses: Poses | None):
+    import trimesh
+
+    obj = scene[name]
+    mesh = obj.mesh
+    world = trimesh.Trimesh(vertices=transform_points(scene.pose_of(name, poses), np.asarray(mesh.vertices)),
+                            faces=np.asarray(mesh.faces), process=False)
+    return world
+
+
+def _raycaster(mesh):
+    import open3d as o3d
+
+    rc = o3d.t.geometry.RaycastingScene()
+    rc.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
+                     o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
+    return rc
+
+
+def _samples(mesh, n: int, seed: int = 0) -> np.ndarray:
+    """(M, 3) float32 surface samples plus the vertices of a world mesh."""
+    import trimesh
+
+    pts, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
+    return np.concatenate([np.asarray(pts), np.asarray(mesh.vertices)]).astype(np.float32)
+
+
+def _penetration(points: np.ndarray, rc) -> float:
+    """Deepest distance (metres) of ``points`` (N, 3) inside the mesh of ``rc``; 0 if none inside."""
+    import open3d as o3d
+
+    q = o3d.core.Tensor(points)
+    inside = rc.compute_occupancy(q, nsamples=3).numpy() > 0.5
+    if not inside.any():
+        return 0.0
+    d = rc.compute_distance(o3d.core.Tensor(points[inside])).numpy()
+    return float(d.max())
+
+
+def physical_check(scene: Scene, target: str, poses: Poses | None = None, *, samples: int = 1000,
+                   penetration_tol: float = PENETRATION_TOL, support_tol: float = SUPPORT_TOL) -> PhysicalCheck:
+    """Is the target's pose in ``poses`` physically plausible? (see the module docstring)
+
+    scene : the task's scene; poses : current poses (missing names = initial pose).
+    """
+    import open3d as o3d
+
+    if any(o.kind != "mesh" for o in scene.objects):
+        return PhysicalCheck(ok=None, reason="point-cloud scene: no closed surfaces to test")
+    up = scene.frame.up_vec
+    tgt = _world_mesh(scene, target, poses)
+    tgt_pts = _samples(tgt, samples)
+    others = [o.name for o in scene.objects if o.name != target]
+
+    worst, worst_name, near_support = 0.0, None, False
+    heights = tgt_pts @ up
+    low = tgt_pts[heights <= heights.min() + 0.003]
+    tgt_rc = _raycaster(tgt)
+    for name in others:
+        other = _world_mesh(scene, name, poses)
+        rc = _raycaster(other)
+        depth = max(_penetration(tgt_pts, rc), _penetration(_samples(other, samples), tgt_rc))
+        if depth > worst:
+            worst, worst_name = depth, name
+        gap = float(rc.compute_distance(o3d.core.Tensor(low)).numpy().min())
+        if gap <= support_tol:
+            near_support = True
+
+    scenery = [o.name for o in scene.objects if o.scenery]
+    if scenery:
+        box = scene.aabb(scenery, poses)
+        support_h = float(box[1] @ up) if up.sum() > 0 else float(-(box[0] @ up))
+    else:
+        support_h = min(float((scene[n].world_vertices() @ up).min()) for n in scene.names)
+    above = float(heights.min()) >= support_h - support_tol
+    within = None
+    if scenery:
+        center = scene[target].world_aabb(scene.pose_of(target, poses)).mean(axis=0)
+        box = scene.aabb(scenery, poses)
+        horiz = [i for i in range(3) if i != scene.frame.up_axis_index]
+        within = bool(all(box[0][i] <= center[i] <= box[1][i] for i in horiz))
+    ok = worst <= penetration_tol and near_support and above and within is not False
+    reasons = []
+    if worst > penetration_tol:
+        reasons.append(f"interpenetrates {worst_name} by {worst * 1000:.1f} mm")
+    if not near_support:
+        reasons.append("not resting on any support")
+    if not above:
+        reasons.append("below the support surface")
+    if within is False:
+        reasons.append("off the table")
+    return PhysicalCheck(ok=bool(ok), penetration_m=worst, penetrating=worst_name if worst > penetration_tol else None,
+                         supported=near_support, above_support=above, within_table=within,
+                         reason="; ".join(reasons) or None)

@@ -1,0 +1,217 @@
+"""``summary.json`` and ``report.md`` of a benchmark run, computed only from ``results.jsonl``.
+
+Rates are in [0, 1]; a row with ``status: "error"`` counts as a failure (its success
+fields are false). Rows whose ``success`` is null (Open6DOR tasks the reference evaluator
+skips: no usable rotation annotation) are left out of the rates that need them and
+counted as ``skipped``. ``calls.<role>.per_task`` is the mean number of calls per task
+over every row; ``seconds`` are over every call of that role, wall time with the
+rendering of its images included (as the paper's runtime table counts them).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Iterable, Mapping, Sequence
+
+import numpy as np
+
+LEVELS = {"position": ("level0", "level1"), "rotation": ("level0", "level1", "level2")}
+
+
+def _rate(values: Iterable) -> dict:
+    vals = [bool(v) for v in values if v is not None]
+    return {"n": len(vals), "success_rate": (sum(vals) / len(vals)) if vals else None}
+
+
+def _stats(xs: Sequence[float]) -> dict:
+    if not xs:
+        return {"mean": None, "p50": None, "p90": None}
+    a = np.asarray(xs, dtype=float)
+    return {"mean": round(float(a.mean()), 4), "p50": round(float(np.percentile(a, 50)), 4),
+            "p90": round(float(np.percentile(a, 90)), 4)}
+
+
+def _role_calls(rows: Sequence[dict], role: str) -> dict:
+    counts = [len((r.get("call_seconds") or {}).get(role, [])) if role not in ("evaluator", "proposer")
+              else int((r.get("calls") or {}).get(role, 0) or 0) for r in rows]
+    secs = [float(s) for r in rows for s in (r.get("call_seconds") or {}).get(role, [])]
+    return {"per_task": round(sum(counts) / len(rows), 4) if rows else None, "seconds": _stats(secs)}
+
+
+def summarize(rows: Sequence[dict]) -> dict:
+    """The issue's summary schema (plus extra keys) for the rows of one configuration."""
+    tracks: dict[str, dict] = {}
+    for track, levels in LEVELS.items():
+        mine = [r for r in rows if r["track"] == track]
+        entry = {lvl: _rate(r["success"] for r in mine if f"level{r['level']}" == lvl) for lvl in levels}
+        entry["overall"] = _rate(r["success"] for r in mine)
+        tracks[track] = entry
+    six = [r for r in rows if r["track"] == "6dof"]
+    tracks["6dof"] = {"position": _rate(r["position_success"] for r in six),
+                      "rotation": _rate(r["rotation_success"] for r in six),
+                      "overall": _rate(r["success"] for r in six)}
+    strict = {t: _rate(r.get("strict_success") for r in rows if r["track"] == t) for t in ("position", "rotation", "6dof")}
+    strict["overall"] = _rate(r.get("strict_success") for r in rows)
+    max_it = max([int(k) for r in rows for k in (r.get("success_at") or {})] or [0])
+    vs_iter = {}
+    for m in range(1, max_it + 1):
+        vals = [False if r["status"] == "error" else (r.get("success_at") or {}).get(str(m)) for r in rows
+                if r["status"] == "error" or r.get("success_at")]
+        vs_iter[str(m)] = _rate(vals)
+    prompt = [r["tokens"]["prompt"] for r in rows if (r.get("tokens") or {}).get("prompt") is not None]
+    completion = [r["tokens"]["completion"] for r in rows if (r.get("tokens") or {}).get("completion") is not None]
+    costs = [r["cost_usd"] for r in rows if r.get("cost_usd") is not None]
+    return {
+        "tracks": tracks,
+        "errors": sum(1 for r in rows if r["status"] == "error"),
+        "calls": {role: _role_calls(rows, role) for role in ("evaluator", "proposer")},
+        "n_tasks": len(rows),
+        "skipped": sum(1 for r in rows if r["status"] != "error" and r["success"] is None),
+        "overall": _rate(r["success"] for r in rows),
+        "strict": strict,
+        "selection_calls": {role: _role_calls(rows, role) for role in ("view_choice", "target_selection")},
+        "tokens": {"prompt": sum(prompt) if prompt else None, "completion": sum(completion) if completion else None},
+        "cost_usd": round(sum(costs), 6) if costs else None,
+        "seconds_per_task": _stats([float(r["seconds"]) for r in rows]),
+        "success_vs_max_iterations": vs_iter,
+    }
+
+
+def summarize_run(rows: Sequence[dict], config_names: Sequence[str]) -> dict:
+    """summary.json: the first configuration's summary at the top level, every one under ``configs``."""
+    by = {name: [r for r in rows if r.get("config", config_names[0]) == name] for name in config_names}
+    top = summarize(by[config_names[0]])
+    top["config"] = config_names[0]
+    if len(config_names) > 1:
+        top["configs"] = {name: summarize(by[name]) for name in config_names}
+    return top
+
+
+# ----------------------------------------------------------------------------- report.md
+
+
+def _pct(entry: Mapping | None) -> str:
+    if not entry or entry.get("success_rate") is None:
+        return "–"
+    return f"{100 * entry['success_rate']:.1f}"
+
+
+def _sec(stats: Mapping) -> str:
+    if stats.get("mean") is None:
+        return "–"
+    return f"{stats['mean']:.2f} \\| {stats['p50']:.2f} \\| {stats['p90']:.2f}"
+
+
+def _num(x, fmt: str = "{:.2f}") -> str:
+    return "–" if x is None else fmt.format(x)
+
+
+def render_report(summary: Mapping, rows: Sequence[dict], settings: Mapping) -> str:
+    """Markdown with the paper's table layouts (success per track/level, runtime, ablation, iterations)."""
+    configs = summary.get("configs") or {summary.get("config", "default"): summary}
+    loop_of = {c["name"]: c.get("loop", {}) for c in settings.get("configs", [])}
+    out = ["# vlmpose benchmark report", ""]
+    out.append(f"- model: `{settings.get('model')}`; suite: `{settings.get('suite')}`; tasks: {summary['n_tasks']} "
+               f"per configuration; tracks: {', '.join(settings.get('tracks') or [])}")
+    out.append(f"- errors: {summary['errors']} (counted as failures); skipped by the Open6DOR criteria: "
+               f"{summary.get('skipped', 0)}")
+    out.append("- every number below is computed from `results.jsonl` alone")
+    out += ["", "## Success rate (%) — Open6DOR V2 layout", "",
+            "| Config | Pos. L0 | Pos. L1 | Pos. overall | Rot. L0 | Rot. L1 | Rot. L2 | Rot. overall "
+            "| 6-DoF pos. | 6-DoF rot. | 6-DoF overall |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, s in configs.items():
+        t = s["tracks"]
+        cells = [_pct(t["position"][k]) for k in ("level0", "level1", "overall")]
+        cells += [_pct(t["rotation"][k]) for k in ("level0", "level1", "level2", "overall")]
+        cells += [_pct(t["6dof"][k]) for k in ("position", "rotation", "overall")]
+        out.append(f"| {name} | " + " | ".join(cells) + " |")
+    first = next(iter(configs.values()))["tracks"]
+    counts = [str(first["position"][k]["n"]) for k in ("level0", "level1", "overall")]
+    counts += [str(first["rotation"][k]["n"]) for k in ("level0", "level1", "level2", "overall")]
+    counts += [str(first["6dof"][k]["n"]) for k in ("position", "rotation", "overall")]
+    out.append("| *n* | " + " | ".join(counts) + " |")
+
+    out += ["", "## Open6DOR criteria vs. the stricter physical check (%)", "",
+            "Physical: no interpenetration beyond 2 mm, resting on a support, on the table.", "",
+            "| Config | Track | Open6DOR success | Physical (strict) success |", "|---|---|---|---|"]
+    for name, s in configs.items():
+        for track in ("position", "rotation", "6dof"):
+            out.append(f"| {name} | {track} | {_pct(s['tracks'][track]['overall'])} | {_pct(s['strict'][track])} |")
+
+    out += ["", "## Calls and time per call", "",
+            "| Config | Avg evaluator calls/scene | Avg proposer calls/scene | Evaluator sec/call mean \\| p50 \\| p90 "
+            "| Proposer sec/call mean \\| p50 \\| p90 | Seconds/task mean \\| p50 \\| p90 |",
+            "|---|---|---|---|---|---|"]
+    for name, s in configs.items():
+        c = s["calls"]
+        out.append(f"| {name} | {_num(c['evaluator']['per_task'], '{:.3f}')} | {_num(c['proposer']['per_task'], '{:.3f}')} "
+                   f"| {_sec(c['evaluator']['seconds'])} | {_sec(c['proposer']['seconds'])} "
+                   f"| {_sec(s['seconds_per_task'])} |")
+    out += ["", "Selection calls (once per scene):", "",
+            "| Config | View choice calls/scene | sec/call mean \\| p50 \\| p90 | Target selection calls/scene "
+            "| sec/call mean \\| p50 \\| p90 |", "|---|---|---|---|---|"]
+    for name, s in configs.items():
+        v, t = s["selection_calls"]["view_choice"], s["selection_calls"]["target_selection"]
+        out.append(f"| {name} | {_num(v['per_task'], '{:.3f}')} | {_sec(v['seconds'])} | {_num(t['per_task'], '{:.3f}')} "
+                   f"| {_sec(t['seconds'])} |")
+
+    out += ["", "## Tokens and cost", "", "| Config | Prompt tokens | Completion tokens | Tokens/task | Cost (USD) "
+            "| Cost/task (USD) |", "|---|---|---|---|---|---|"]
+    for name, s in configs.items():
+        p, c, n = s["tokens"]["prompt"], s["tokens"]["completion"], max(1, s["n_tasks"])
+        per = None if p is None and c is None else ((p or 0) + (c or 0)) / n
+        cost = s["cost_usd"]
+        out.append(f"| {name} | {_num(p, '{:d}')} | {_num(c, '{:d}')} | {_num(per, '{:.0f}')} | {_num(cost, '{:.4f}')} "
+                   f"| {_num(None if cost is None else cost / n, '{:.5f}')} |")
+    out.append("")
+    out.append("(– : the model reported no usage; built-in agents make no paid calls.)")
+
+    if len(configs) > 1:
+        out += ["", "## Ablations (overall success, %)", "",
+                "| Config | MV reasoning | Coord. vis. | Single-axis rot. | Context memory | Position | Rotation | 6-DoF |",
+                "|---|---|---|---|---|---|---|---|"]
+        for name, s in configs.items():
+            lp = loop_of.get(name, {})
+            marks = ["✓" if lp.get("multiview", True) else "", "✓" if lp.get("axes", True) else "",
+                     "✓" if not lp.get("euler", False) else "", "✓" if lp.get("memory", True) else ""]
+            out.append(f"| {name} | " + " | ".join(marks) + " | " + " | ".join(
+                _pct(s["tracks"][t]["overall"]) for t in ("position", "rotation", "6dof")) + " |")
+
+    vs = summary.get("success_vs_max_iterations") or {}
+    if vs:
+        keys = sorted(vs, key=int)
+        out += ["", f"## Success vs. max iterations (%) — replayed from the sessions of `{summary.get('config')}`", "",
+                "| Track | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
+        first_rows = [r for r in rows if r.get("config", summary.get("config")) == summary.get("config")]
+        for track in ("position", "rotation", "6dof", "all"):
+            mine = [r for r in first_rows if track == "all" or r["track"] == track]
+            mine = [r for r in mine if r["status"] == "error" or r.get("success_at")]
+            if not mine:
+                continue
+            cells = []
+            for k in keys:
+                vals = [False if r["status"] == "error" else r["success_at"].get(k) for r in mine]
+                cells.append(_pct(_rate(vals)))
+            out.append(f"| {track} | " + " | ".join(cells) + " |")
+
+    errors = [r for r in rows if r["status"] == "error"]
+    if errors:
+        out += ["", f"## Errors ({len(errors)})", ""]
+        for r in errors[:30]:
+            out.append(f"- `{r.get('config')}` `{r['task_id']}`: {r['error']}")
+        if len(errors) > 30:
+            out.append(f"- … and {len(errors) - 30} more (see results.jsonl)")
+    return "\n".join(out) + "\n"
+
+
+def write_outputs(out_dir: Path, rows: Sequence[dict], settings: Mapping) -> dict:
+    """Write summary.json and report.md into ``out_dir``; returns the summary."""
+    names = [c["name"] for c in settings.get("configs", [])] or ["default"]
+    summary = summarize_run(rows, names)
+    tmp = out_dir / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=1))
+    tmp.replace(out_dir / "summary.json")
+    (out_dir / "report.md").write_text(render_report(summary, rows, settings))
+    return summary

@@ -1,0 +1,440 @@
+"""The concurrent benchmark runner behind ``vlmpose bench``.
+
+Tasks run on a bounded pool of worker threads (model calls are I/O; each worker drives one
+:class:`vlmpose_core.loop.Engine` step by step, and the renderer serialises its own GL
+work). The main thread only collects finished rows, appends them to ``results.jsonl`` (one
+writer, flushed per line) and draws the progress line, so one slow or failing task never
+blocks the others. Ctrl-C sets a stop flag: running tasks stop at their next step and are
+*not* recorded (a re-run does them again), queued tasks never start, and every finished
+row is already on disk. Worker threads are daemons, so a model call in flight cannot hold
+the process after Ctrl-C.
+
+Output folder::
+
+    <out>/bench.json                  the run's settings (a re-run must match them)
+    <out>/suite/                      the generated synthetic suite (``--suite synthetic``)
+    <out>/results.jsonl               one row per finished task (see :func:`make_row`)
+    <out>/sessions/<config>/<task>/   the loop's session folder of each task
+    <out>/summary.json, report.md     written by :mod:`vlmpose_core.bench.report`
+
+A row has the issue's fields ``task_id, track, level, status, error, success,
+position_success, rotation_success, rotation_deviation_deg, strict_success, iterations,
+calls {evaluator, proposer}, seconds`` and, for the reports, ``config``, ``call_seconds``
+(per role, the wall seconds of every call including its rendering, as the paper counts),
+``model_seconds`` (the model's own seconds per call), ``tokens``, ``cost_usd``, ``physical`` and
+``success_at`` (success had the run been capped at 1..max iterations, replayed from the
+session's steps).
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import shutil
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+
+from ..errors import VlmposeError
+from .evaluate import Score, score_goal
+from .suite import Task, load_task
+
+ROLES = ("view_choice", "target_selection", "evaluator", "proposer")
+
+
+@dataclass
+class TaskRef:
+    """One task to run: a synthetic task folder or an Open6DOR V2 task folder."""
+
+    task_id: str
+    kind: str  # "synthetic" | "open6dor"
+    path: Path
+    track: str
+    level: int | None
+    task: Task | None = None
+    config: dict | None = None
+
+
+@dataclass
+class BenchConfig:
+    """One configuration of the loop (the paper's ablations are switches of ``loop``)."""
+
+    name: str
+    loop: Any  # vlmpose_core.loop.LoopConfig
+    model: str
+    agent_options: dict = field(default_factory=dict)
+    oracle_target: bool = False
+
+
+# ----------------------------------------------------------------------------- one task
+
+
+def _score_synthetic(ref: TaskRef, scene, poses: dict, *, physical: bool = True) -> tuple[Score, dict | None]:
+    """Open6DOR-style score of the task's target at ``poses`` and (optionally) the physical check."""
+    from .physical import physical_check
+
+    task = ref.task
+    target = task.target
+    final = np.asarray(poses.get(target, scene[target].pose), dtype=float)
+    centre = scene[target].world_aabb(final).mean(axis=0)
+    refs = [] if task.position is None else [scene[r].world_aabb(scene[r].pose).mean(axis=0) for r in task.position.references]
+    score = score_goal(task.position, task.rotation, frame=scene.frame, target_center=centre,
+                       reference_centers=refs, final_rotation=final[:3, :3])
+    return score, physical_check(scene, target, poses).to_json() if physical else None
+
+
+def _score_open6dor(ref: TaskRef, result_json: dict, session_dir: Path) -> tuple[Score, dict | None]:
+    from ..open6dor import write_prediction
+    from .open6dor_eval import score_prediction
+
+    path = write_prediction(session_dir, result_json)
+    pred = None if path is None else json.loads(Path(path).read_text())
+    line = score_prediction(ref.config, pred, track=ref.track, name=ref.task_id,
+                            error=None if pred is not None else "the run produced no target pose")
+    return Score(line["position_success"], line["rotation_success"], line["rotation_deviation_deg"]), None
+
+
+def _success_at(ref: TaskRef, scene, engine, max_iterations: int) -> dict[str, bool | None]:
+    """Success had the run stopped after at most m actions, m = 1..max (from the chain)."""
+    if ref.kind != "synthetic":
+        return {}
+    chain = engine.state().chain
+    target = engine.target
+    applies = [rec for rec in chain if rec.kind == "apply" and rec.pose_after is not None]
+    out: dict[str, bool | None] = {}
+    for m in range(1, max_iterations + 1):
+        poses = scene.initial_poses()
+        if target is not None and applies:
+            k = min(m, len(applies))
+            poses[target] = np.asarray(applies[k - 1].pose_after, dtype=float)
+        score, _ = _score_synthetic(ref, scene, poses, physical=False)
+        out[str(m)] = score.success
+    return out
+
+
+def _percall(result_calls: Sequence[dict]) -> tuple[dict, dict, dict, float | None]:
+    secs: dict[str, list[float]] = {r: [] for r in ROLES}
+    tokens = {"prompt": None, "completion": None}
+    cost = None
+    for c in result_calls:
+        role = c.get("role")
+        secs.setdefault(role, []).append(round(float(c.get("seconds") or 0.0), 4))
+        for key, name in (("prompt", "prompt_tokens"), ("completion", "completion_tokens")):
+            if c.get(name) is not None:
+                tokens[key] = (tokens[key] or 0) + int(c[name])
+        if c.get("cost_usd") is not None:
+            cost = (cost or 0.0) + float(c["cost_usd"])
+    calls = {"evaluator": len(secs.get("evaluator", [])), "proposer": len(secs.get("proposer", []))}
+    return calls, secs, tokens, cost
+
+
+def make_row(ref: TaskRef, cfg: BenchConfig, *, status: str, error: str | None, score: Score | None,
+             physical: dict | None, iterations: int | None, result_calls: Sequence[dict], seconds: float,
+             success_at: dict | None = None, wall: dict | None = None) -> dict:
+    """One ``results.jsonl`` row (see the module docstring).
+
+    wall : role -> wall seconds of each of its steps, rendering and model call included
+        (the paper's seconds per call); the model-only seconds go to ``model_seconds``.
+    """
+    calls, secs, tokens, cost = _percall(result_calls)
+    is_error = status == "error"
+    success = False if is_error or score is None else score.success
+    if not is_error and score is not None and ref.kind == "open6dor" and score.rotation_success is None \
+            and ref.track in ("rotation", "6dof"):
+        success = None  # the reference evaluator skips this task (no usable annotation)
+    pos = None if score is None else score.position_success
+    rot = None if score is None else score.rotation_success
+    if is_error:
+        pos = False if ref.track in ("position", "6dof") else None
+        rot = False if ref.track in ("rotation", "6dof") else None
+    strict = None
+    if success is not None:
+        strict = bool(success and (physical is None or physical.get("ok") is not False))
+    return {"task_id": ref.task_id, "track": ref.track, "level": ref.level, "status": status, "error": error,
+            "success": success, "position_success": pos, "rotation_success": rot,
+            "rotation_deviation_deg": None if score is None else score.rotation_deviation_deg,
+            "strict_success": strict, "iterations": iterations, "calls": calls, "seconds": round(float(seconds), 3),
+            "config": cfg.name, "call_seconds": _wall_or(wall, secs), "model_seconds": secs, "tokens": tokens,
+            "cost_usd": cost, "physical": physical,
+            "success_at": success_at or {}}
+
+
+def _wall_or(wall: dict | None, secs: dict) -> dict:
+    if not wall:
+        return secs
+    out = {r: [round(float(x), 4) for x in wall.get(r, [])] for r in ROLES}
+    for r in ROLES:  # a role the stream did not see (e.g. resumed steps): fall back to model seconds
+        if len(out[r]) != len(secs.get(r, [])):
+            out[r] = secs.get(r, [])
+    return out
+
+
+def run_task(ref: TaskRef, cfg: BenchConfig, session_dir: Path, stop: threading.Event) -> dict | None:
+    """Run one task to the end and score it; returns its row, or None when stopped by ``stop``.
+
+    Never raises for a bad task: a scene that fails to load, a model that fails, an
+    evaluator error all become a row with ``status: "error"`` and the reason.
+    """
+    from ..loaders import load_scene
+    from ..loop import Engine
+
+    t0 = time.monotonic()
+    engine = None
+    try:
+        if session_dir.exists():
+            shutil.rmtree(session_dir)  # an unfinished earlier attempt: start it again
+        if ref.kind == "synthetic":
+            task = ref.task
+            scene_path = ref.path / task.scene_file
+            scene = load_scene(scene_path, up=task.frame.to_json()["up"], front=task.frame.to_json()["front"])
+            instruction = task.instruction
+            scene_args = {"scene": str(scene_path), "up": task.frame.to_json()["up"], "front": task.frame.to_json()["front"]}
+            target = task.target if cfg.oracle_target else None
+            related = list(task.related) if cfg.oracle_target else []
+        else:
+            scene = load_scene(ref.path)
+            instruction = scene.metadata.get("instruction") or str(ref.config.get("instruction") or "")
+            scene_args = {"scene": str(ref.path)}
+            target = scene.metadata.get("open6dor", {}).get("target") if cfg.oracle_target else None
+            related = []
+        engine = Engine.create(scene, instruction, model=cfg.model, agent_options=cfg.agent_options, config=cfg.loop,
+                               target=target, related=related, session_dir=session_dir, scene_args=scene_args)
+        wall: dict[str, list[float]] = {r: [] for r in ROLES}
+        t_prev = time.monotonic()
+        for rec in engine.stream():
+            now = time.monotonic()
+            if rec.role in wall and rec.attempts:
+                wall[rec.role].append(now - t_prev)  # preparing (rendering) + the call
+            t_prev = now
+            if stop.is_set():
+                engine.stop("benchmark stopped by the user")
+                return None
+        result = engine.result()
+        result_json = result.to_json()
+        (session_dir / "result.json").write_text(json.dumps(result_json, indent=1))
+        status, error = result.status, result.error
+        if status == "error":
+            return make_row(ref, cfg, status="error", error=error, score=None, physical=None,
+                            iterations=result.iterations, result_calls=result.calls, seconds=time.monotonic() - t0,
+                            wall=wall)
+        if ref.kind == "synthetic":
+            score, physical = _score_synthetic(ref, scene, engine.poses)
+            success_at = _success_at(ref, scene, engine, cfg.loop.max_iterations)
+        else:
+            score, physical = _score_open6dor(ref, result_json, session_dir)
+            success_at = {}
+        return make_row(ref, cfg, status=status, error=error, score=score, physical=physical,
+                        iterations=result.iterations, result_calls=result.calls, seconds=time.monotonic() - t0,
+                        success_at=success_at, wall=wall)
+    except VlmposeError as exc:
+        return _error_row(ref, cfg, str(exc), engine, t0)
+    except Exception as exc:  # a bad task must never stop the run; the reason is kept
+        return _error_row(ref, cfg, f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}", engine, t0)
+    finally:
+        if engine is not None:
+            try:
+                engine.close()
+            except Exception:
+                pass
+
+
+def _error_row(ref, cfg, reason: str, engine, t0: float) -> dict:
+    calls, iterations = [], None
+    if engine is not None:
+        try:
+            res = engine.result()
+            calls, iterations = res.calls, res.iterations
+        except Exception:
+            pass
+    return make_row(ref, cfg, status="error", error=reason, score=None, physical=None, iterations=iterations,
+                    result_calls=calls, seconds=time.monotonic() - t0)
+
+
+# ----------------------------------------------------------------------------- the pool
+
+
+def read_results(path: Path) -> list[dict]:
+    """Rows of a ``results.jsonl`` (a torn last line from a crash is ignored)."""
+    rows = []
+    if not path.exists():
+        return rows
+    for line in path.read_text().splitlines():
+        line = line.strip()
+        if not line:
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return rows
+
+
+class Progress:
+    """One status line on stderr: done/total, success so far, errors, ETA."""
+
+    def __init__(self, total: int, already: int, stream=None) -> None:
+        self.total, self.done, self.started = total, already, already
+        self.ok = self.failed = self.errors = 0
+        self.t0 = time.monotonic()
+        self.stream = stream or sys.stderr
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self._last = 0.0
+
+    def add(self, row: dict) -> None:
+        self.done += 1
+        if row["status"] == "error":
+            self.errors += 1
+        elif row["success"]:
+            self.ok += 1
+        else:
+            self.failed += 1
+        self.draw(force=True)
+
+    def line(self) -> str:
+        ran = self.done - self.started
+        elapsed = time.monotonic() - self.t0
+        left = self.total - self.done
+        eta = "--" if ran == 0 else _fmt_seconds(elapsed / ran * left)
+        scored = self.ok + self.failed + self.errors
+        rate = f"{self.ok / scored:.0%}" if scored else "--"
+        width = 24
+        filled = int(width * self.done / self.total) if self.total else width
+        return (f"[{'#' * filled}{'.' * (width - filled)}] {self.done}/{self.total} tasks | success {rate} "
+                f"({self.ok}/{scored}) | errors {self.errors} | elapsed {_fmt_seconds(elapsed)} | ETA {eta}")
+
+    def draw(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if not force and now - self._last < 1.0:
+            return
+        self._last = now
+        if self.tty:
+            self.stream.write("\r" + self.line() + "\x1b[K")
+        elif force:
+            self.stream.write(self.line() + "\n")
+        self.stream.flush()
+
+    def finish(self) -> None:
+        if self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def _fmt_seconds(s: float) -> str:
+    s = int(round(s))
+    return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+def run_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, concurrency: int,
+             done_keys: set[tuple[str, str]], progress: Progress | None = None,
+             on_row: Callable[[dict], None] | None = None) -> tuple[int, bool]:
+    """Run ``jobs`` on ``concurrency`` daemon threads; append rows to ``results.jsonl``.
+
+    Returns (rows written, interrupted). Jobs whose (config, task_id) is in ``done_keys``
+    are skipped. KeyboardInterrupt in the main thread stops the pool cleanly.
+    """
+    if concurrency < 1:
+        raise VlmposeError(f"--concurrency must be at least 1, got {concurrency}")
+    todo = [(r, c) for r, c in jobs if (c.name, r.task_id) not in done_keys]
+    stop = threading.Event()
+    work: queue.Queue = queue.Queue()
+    for item in todo:
+        work.put(item)
+    finished: queue.Queue = queue.Queue()
+
+    def worker() -> None:
+        while not stop.is_set():
+            try:
+                ref, cfg = work.get_nowait()
+            except queue.Empty:
+                return
+            session = out_dir / "sessions" / cfg.name / ref.task_id
+            try:
+                row = run_task(ref, cfg, session, stop)
+            except BaseException as exc:  # pragma: no cover - run_task already catches Exception
+                row = _error_row(ref, cfg, f"{type(exc).__name__}: {exc}", None, time.monotonic())
+            finished.put(row)
+
+    threads = [threading.Thread(target=worker, name=f"bench-{i}", daemon=True)
+               for i in range(min(concurrency, max(1, len(todo))))]
+    for t in threads:
+        t.start()
+    results_path = out_dir / "results.jsonl"
+    if results_path.exists() and results_path.stat().st_size:
+        with results_path.open("rb") as fh:
+            fh.seek(-1, 2)
+            torn = fh.read(1) != b"\n"
+        if torn:  # a line cut by a crash: end it so the next row starts on its own line
+            with results_path.open("a") as fh:
+                fh.write("\n")
+    written = 0
+    interrupted = False
+    with results_path.open("a") as fh:
+        try:
+            remaining = len(todo)
+            while remaining:
+                try:
+                    row = finished.get(timeout=0.5)
+                except queue.Empty:
+                    if progress:
+                        progress.draw()
+                    if not any(t.is_alive() for t in threads) and finished.empty():
+                        break
+                    continue
+                remaining -= 1
+                if row is None:
+                    continue
+                fh.write(json.dumps(row) + "\n")
+                fh.flush()
+                written += 1
+                if progress:
+                    progress.add(row)
+                if on_row:
+                    on_row(row)
+        except KeyboardInterrupt:
+            interrupted = True
+            stop.set()
+            while True:  # rows that finished while we were stopping are kept too
+                try:
+                    row = finished.get_nowait()
+                except queue.Empty:
+                    break
+                if row is not None:
+                    fh.write(json.dumps(row) + "\n")
+                    fh.flush()
+                    written += 1
+    if progress:
+        progress.finish()
+    return written, interrupted
+
+
+def collect_refs(task_dirs: Iterable[Path]) -> list[TaskRef]:
+    """TaskRefs for synthetic task folders (task.json) or Open6DOR V2 folders."""
+    from .open6dor_eval import CONFIG_NAME, detect_track, _read_json
+
+    refs = []
+    for d in task_dirs:
+        d = Path(d)
+        if (d / "task.json").exists():
+            task = load_task(d)
+            refs.append(TaskRef(task.task_id, "synthetic", d, task.track, task.level, task=task))
+        elif (d / CONFIG_NAME).exists():
+            config = _read_json(d / CONFIG_NAME, "")
+            track = detect_track(d, config)
+            level = config.get("rot_tag_level") if track != "position" else (
+                1 if str(config.get("position_tag")) in ("between", "center") else 0)
+            refs.append(TaskRef(_open6dor_id(d), "open6dor", d, track, level, config=config))
+    return refs
+
+
+def _open6dor_id(d: Path) -> str:
+    """A unique, path-derived id: ``<track dir>/<tag>/<task>`` parts joined by '__' when present."""
+    parts = d.resolve().parts
+    for i, p in enumerate(parts):
+        if p.startswith("task_refine_"):
+            return "__".join(parts[i:])
+    return d.name

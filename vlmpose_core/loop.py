@@ -1,0 +1,733 @@
+"""The closed-loop engine (paper Sec. 3): selection once, then evaluate -> propose -> apply.
+
+The engine advances in explicit steps, each one model call or one pose update::
+
+    select_view -> select_target -> (evaluate -> propose -> apply)*
+
+A caller (``vlmpose run``, the viewer, the benchmark) drives it either step by step::
+
+    engine = Engine.create(scene, "put the mug left of the plate", model="heuristic",
+                           session_dir="out/session")
+    while (pending := engine.pending()) is not None:
+        pending.images, pending.request.user      # inspect inputs before the call
+        record = engine.step()                    # or engine.step(answer={...}) to answer for the model
+    engine.result()                               # the DESIGN.md result.json dict
+
+or by draining the generator ``engine.stream()`` (``engine.run()`` does that), which
+yields one :class:`StepRecord` per finished step. Between steps a caller may
+:meth:`Engine.override` the last answer (before it is applied), :meth:`Engine.set_agent`
+for a role, :meth:`Engine.set_template`, :meth:`Engine.rewind` to an earlier step (a new
+branch; earlier branches stay), or :meth:`Engine.stop`.
+
+State is a pure function of the chain of steps from the current branch head back to the
+root, so reopening a session (:meth:`Engine.open`) rebuilds exactly the same state; a step
+that was in flight when the process died is simply pending again.
+
+Iteration protocol (authors'): one evaluation, then, if not faithful, one action; after the
+``max_iterations``-th action the loop ends without another evaluation unless
+``final_check`` is on. ``iterations`` in the result = actions applied.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator, Literal, Mapping
+
+import numpy as np
+
+from .agents.base import Agent, AgentRequest, Attempt, MemoryTurn, WorldState, make_agent
+from .answers import AnswerLimits, AnyAnswer, parse_answer
+from .errors import VlmposeError
+from .pose import action_delta, axis_length as eq4_axis_length
+from .session import (STEP_KINDS, LoopConfig, LoopResult, Status, StepKind, StepRecord,  # noqa: F401  (re-exported)
+                      agent_options_for_disk, jsonable_scene_args, load_session_scene)
+
+__all__ = ["Engine", "PendingStep", "LoopConfig", "LoopResult", "StepRecord", "StepKind", "Status", "LOOP_ROLES",
+           "STEP_KINDS", "agent_options_for_disk"]
+
+LoopRole = Literal["view_choice", "target_selection", "evaluator", "proposer"]
+LOOP_ROLES: tuple[LoopRole, ...] = ("view_choice", "target_selection", "evaluator", "proposer")
+STEP_ROLE: dict[str, LoopRole | None] = {
+    "select_view": "view_choice", "select_target": "target_selection",
+    "evaluate": "evaluator", "propose": "proposer", "apply": None,
+}
+
+
+@dataclass
+class PendingStep:
+    """The next step, with its inputs prepared but not yet run.
+
+    index : the index the record will get. kind, iteration, branch, role as in StepRecord.
+    model : name of the agent that would answer (None for apply).
+    request : the filled request (prompt, numbered images, memory); None for apply.
+    cameras : the cameras of ``request.images`` (render.Camera objects).
+    labels : selection labels for select_target.
+    waits_for_person : True when the role's agent is ``human``: :meth:`Engine.step` needs ``answer=``.
+    action : for apply, the wire answer that will be applied.
+    pose_before : (4, 4) current target pose (None before selection).
+    """
+
+    index: int
+    kind: StepKind
+    iteration: int
+    branch: int
+    role: LoopRole | None
+    model: str | None
+    request: AgentRequest | None
+    cameras: tuple[Any, ...] = ()
+    labels: Mapping[int, str] = field(default_factory=dict)
+    waits_for_person: bool = False
+    action: dict[str, Any] | None = None
+    pose_before: np.ndarray | None = None
+
+    @property
+    def images(self) -> list[np.ndarray]:
+        """(H, W, 3) uint8 images the model will see, 1-based image n = images[n-1]."""
+        return [] if self.request is None else [im.pixels for im in self.request.images]
+
+    @property
+    def prompt(self) -> str:
+        """System and user text as one string, for display."""
+        if self.request is None:
+            return ""
+        return (self.request.system + "\n\n" + self.request.user).strip()
+
+    @property
+    def answer_kind(self) -> str | None:
+        """``answers.ANSWER_TYPES`` key the answer must match (None for apply)."""
+        return None if self.request is None else self.request.kind
+
+
+def _mat(m: np.ndarray | None) -> list[list[float]] | None:
+    return None if m is None else np.asarray(m, dtype=float).tolist()
+
+
+def _attempt_json(a: Attempt) -> dict[str, Any]:
+    return dataclasses.asdict(a) if dataclasses.is_dataclass(a) else dict(a)
+
+
+@dataclass
+class _State:
+    """What the chain from root to head implies (see :meth:`Engine.state`)."""
+
+    chain: list[StepRecord]
+    target: str | None
+    related: list[str]
+    pose: np.ndarray | None
+    iterations: int
+    selection_camera: Any = None
+
+
+class Engine:
+    """One session of the closed loop; see the module docstring for the protocol.
+
+    scene : vlmpose_core.scene.Scene.  instruction : the text c.
+    agents : role -> Agent (roles: ``LOOP_ROLES``); missing roles are made lazily from ``models``.
+    models : role -> ``{"model": name, "options": {...}}`` (what the session records).
+    target, related : given names skip selection (checked against the scene).
+    session : a :class:`vlmpose_core.session.Session` to write to (None: in memory only).
+    """
+
+    def __init__(self, scene, instruction: str, *, models: Mapping[str, Mapping[str, Any]],
+                 agents: Mapping[str, Agent] | None = None, config: LoopConfig | None = None,
+                 target: str | None = None, related: list[str] | tuple[str, ...] = (),
+                 session=None, prompts=None) -> None:
+        from .prompts import PromptSet
+
+        if not str(instruction).strip():
+            raise VlmposeError("the instruction is empty; pass --instruction TEXT")
+        self.scene = scene
+        self.frame = scene.frame
+        self.instruction = str(instruction)
+        self.config = config or LoopConfig()
+        self.prompts = prompts or PromptSet()
+        self.session = session
+        self.models: dict[str, dict[str, Any]] = {}
+        for role in LOOP_ROLES:
+            spec = models.get(role) or models.get("all") or {"model": "heuristic"}
+            self.models[role] = {"model": str(spec["model"]), "options": dict(spec.get("options") or {})}
+        self._agents: dict[str, Agent] = dict(agents or {})
+        self.given_target = None
+        self.given_related: list[str] = []
+        if target is not None:
+            self.given_target = scene.check_names([target])[0]
+            self.given_related = scene.check_names(list(related))
+        elif related:
+            raise VlmposeError("--related needs --target too (or give neither and let the model select)")
+        self.steps: list[StepRecord] = []
+        self.branches: list[dict[str, Any]] = [{"branch": 0, "base": None, "from_step": None}]
+        self.branch = 0
+        self.head: int | None = None
+        self._stops: dict[tuple[int, int | None], str] = {}
+        self._version = 0
+        self._pending: tuple[int, PendingStep | None] | None = None
+        self._renderer = None
+        self._axis_lengths: dict[str, float] = {}
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def create(cls, scene, instruction: str, *, model: str = "heuristic",
+               role_models: Mapping[str, str] | None = None, agent_options: Mapping[str, Any] | None = None,
+               agents: Mapping[str, Agent] | None = None, config: LoopConfig | None = None,
+               target: str | None = None, related: list[str] | tuple[str, ...] = (),
+               session_dir: str | Path | None = None, scene_args: Mapping[str, Any] | None = None,
+               prompt_dir: str | Path | None = None) -> "Engine":
+        """New engine (and a new session folder when ``session_dir`` is given).
+
+        model : model name for every role; ``role_models`` overrides per role.
+        agent_options : passed to ``make_agent`` (api_base, api_key_env, timeout, ...).
+        scene_args : how to load the scene again (``loaders.add_scene_arguments`` dests), for reopening.
+        """
+        from .prompts import PromptSet
+        from .session import Session
+
+        options = dict(agent_options or {})
+        models = {role: {"model": (role_models or {}).get(role, model), "options": options} for role in LOOP_ROLES}
+        prompts = PromptSet(directory=prompt_dir)
+        engine = cls(scene, instruction, models=models, agents=agents, config=config, target=target,
+                     related=related, prompts=prompts)
+        if session_dir is not None:
+            engine.session = Session.create(Path(session_dir), engine._session_header(scene_args, prompt_dir))
+        return engine
+
+    @classmethod
+    def open(cls, session_dir: str | Path, *, scene=None, agents: Mapping[str, Agent] | None = None,
+             agent_options: Mapping[str, Any] | None = None) -> "Engine":
+        """Reopen a session folder: same state, same branches; a step in flight at a crash is pending again.
+
+        scene : the loaded scene (default: loaded again from the recorded scene arguments).
+        agent_options : extra options merged into every recorded role's options (e.g. a timeout).
+        """
+        from .prompts import PromptSet
+        from .session import Session
+
+        session = Session.open(Path(session_dir))
+        head = session.header
+        if scene is None:
+            scene = load_session_scene(head, session.root)
+        recorded = (head.get("scene") or {}).get("objects")
+        if recorded and list(recorded) != list(scene.names):
+            raise VlmposeError(f"session {session.root} was recorded on a scene with the objects "
+                               f"{', '.join(recorded)}, not this one; pass the same scene or another --out")
+        models = {role: {"model": spec["model"], "options": {**spec.get("options", {}), **(agent_options or {})}}
+                  for role, spec in head["models"].items()}
+        engine = cls(scene, head["instruction"], models=models, agents=agents,
+                     config=LoopConfig.from_json(head["config"]), target=head.get("target"),
+                     related=head.get("related") or [], session=None,
+                     prompts=PromptSet(directory=head.get("prompt_dir")))
+        for event in session.events():
+            engine._replay_event(event)
+        engine.session = session
+        engine._version += 1
+        return engine
+
+    def _session_header(self, scene_args: Mapping[str, Any] | None, prompt_dir) -> dict[str, Any]:
+        return {"instruction": self.instruction, "frame": self.frame.to_json(),
+                "scene_path": None if self.scene.source is None else str(Path(self.scene.source).resolve()),
+                "scene": {"source": None if self.scene.source is None else str(Path(self.scene.source).resolve()),
+                          "args": jsonable_scene_args(scene_args), "objects": list(self.scene.names)},
+                "config": self.config.to_json(), "target": self.given_target, "related": self.given_related,
+                "models": {role: {"model": spec["model"], "options": agent_options_for_disk(spec["options"])}
+                           for role, spec in self.models.items()},
+                "prompt_dir": None if prompt_dir is None else str(Path(prompt_dir).resolve())}
+
+    def _replay_event(self, event: Mapping[str, Any]) -> None:
+        kind = event.get("event")
+        if kind == "step":
+            rec = StepRecord.from_json(event)
+            self.steps.append(rec)
+            self.branch, self.head = rec.branch, rec.index
+        elif kind == "override":
+            rec = self.steps[int(event["step"])]
+            self._apply_override(rec, dict(event["answer"]), str(event.get("by", "person")))
+        elif kind == "branch":
+            self.branches.append({k: event.get(k) for k in ("branch", "base", "from_step")})
+            self.branch, self.head = int(event["branch"]), event.get("base")
+        elif kind == "checkout":
+            self.branch, self.head = int(event["branch"]), event.get("head")
+        elif kind == "stop":
+            self._stops[(int(event["branch"]), event.get("head"))] = str(event.get("reason") or "stopped")
+        elif kind == "set_agent":
+            self.models[event["role"]] = {"model": event["model"], "options": dict(event.get("options") or {})}
+            self._agents.pop(event["role"], None)
+        elif kind == "set_template":
+            self.prompts.set_override(event["name"], event.get("text"))
+        elif kind == "config":
+            self.config = dataclasses.replace(self.config, **event["changes"])
+
+    def _log(self, event: dict[str, Any]) -> None:
+        if self.session is not None:
+            self.session.append(event)
+        self._version += 1
+
+    # ------------------------------------------------------------------ state
+    def chain(self, head: int | None = ...) -> list[StepRecord]:  # type: ignore[assignment]
+        """Records from the root to ``head`` (default: the current head), oldest first."""
+        index = self.head if head is ... else head
+        out: list[StepRecord] = []
+        while index is not None:
+            rec = self.steps[index]
+            out.append(rec)
+            index = rec.parent
+        return out[::-1]
+
+    def state(self) -> _State:
+        chain = self.chain()
+        target, related = self.given_target, list(self.given_related)
+        pose = None
+        camera = None
+        for rec in chain:
+            if rec.kind == "select_view" and rec.answer is not None and rec.cameras:
+                camera = rec.cameras[int(rec.answer["Image number"]) - 1]
+            if rec.target is not None:
+                target, related = rec.target, list(rec.related)
+            if rec.pose_after is not None:
+                pose = np.asarray(rec.pose_after, dtype=float)
+        if target is not None and pose is None:
+            pose = np.asarray(self.scene[target].pose, dtype=float)
+        iterations = sum(1 for rec in chain if rec.kind == "apply" and rec.error is None)
+        return _State(chain, target, related, pose, iterations, camera)
+
+    @property
+    def target(self) -> str | None:
+        return self.state().target
+
+    @property
+    def related(self) -> list[str]:
+        return self.state().related
+
+    @property
+    def axis_length(self) -> float | None:
+        """L (Eq. 4) from the target's AABB at its initial pose; None before selection."""
+        target = self.state().target
+        if target is None:
+            return None
+        if target not in self._axis_lengths:
+            box = self.scene[target].world_aabb(self.scene[target].pose)
+            self._axis_lengths[target] = eq4_axis_length(box[1] - box[0])
+        return self._axis_lengths[target]
+
+    @property
+    def poses(self) -> dict[str, np.ndarray]:
+        """Current object->world poses of all objects (the target's from the chain)."""
+        st = self.state()
+        poses = self.scene.initial_poses()
+        if st.target is not None and st.pose is not None:
+            poses[st.target] = st.pose
+        return poses
+
+    @property
+    def pose(self) -> np.ndarray | None:
+        """(4, 4) current pose of the target (None before selection)."""
+        return self.state().pose
+
+    @property
+    def iterations(self) -> int:
+        return self.state().iterations
+
+    @property
+    def session_dir(self) -> Path | None:
+        """The session folder (None for an in-memory engine)."""
+        return None if self.session is None else self.session.root
+
+    def step_images(self, record: StepRecord) -> list[np.ndarray]:
+        """(H, W, 3) uint8 images a recorded step showed the model, read back from the session."""
+        if self.session is None:
+            raise VlmposeError("this engine has no session folder, so recorded images are not kept")
+        return [self.session.read_image(name) for name in record.image_files]
+
+    def memory(self) -> tuple[MemoryTurn, ...]:
+        """Context turns from the current chain (what the next request would get, memory on)."""
+        from .prompts import memory_turns
+
+        return memory_turns(self.state().chain, self.prompts, self.frame)
+
+    def _next_kind(self, st: _State) -> tuple[StepKind, int] | None:
+        if (self.branch, self.head) in self._stops:
+            return None
+        last = st.chain[-1] if st.chain else None
+        if last is not None and last.error is not None:
+            return None
+        if st.target is None:
+            return ("select_target", 0) if last is not None and last.kind == "select_view" else ("select_view", 0)
+        n = st.iterations
+        if last is None or last.kind in ("select_target", "select_view", "apply"):
+            if n < self.config.max_iterations:
+                return "evaluate", n + 1
+            if self.config.final_check and n > 0 and last is not None and last.kind == "apply":
+                return "evaluate", n + 1
+            return None
+        if last.kind == "evaluate":
+            if last.faithful or n >= self.config.max_iterations:
+                return None
+            return "propose", n + 1
+        if last.kind == "propose":
+            return "apply", n + 1
+        return None
+
+    @property
+    def status(self) -> Status:
+        pending = self.pending()
+        if pending is not None:
+            return "waiting" if pending.waits_for_person else "running"
+        st = self.state()
+        last = st.chain[-1] if st.chain else None
+        if last is not None and last.error is not None:
+            return "error"
+        if (self.branch, self.head) in self._stops:
+            return "stopped"
+        if last is not None and last.kind == "evaluate" and last.faithful:
+            return "faithful"
+        return "max_iterations"
+
+    @property
+    def done(self) -> bool:
+        return self.pending() is None
+
+    @property
+    def error(self) -> str | None:
+        chain = self.chain()
+        if chain and chain[-1].error:
+            return chain[-1].error
+        return self._stops.get((self.branch, self.head)) if (self.branch, self.head) in self._stops else None
+
+    # ------------------------------------------------------------------ agents, templates, config
+    def agent(self, role: str) -> Agent:
+        """The agent playing ``role`` (made from ``models`` on first use)."""
+        if role not in self._agents:
+            spec = self.models[role]
+            self._agents[role] = make_agent(spec["model"], **spec["options"])
+        return self._agents[role]
+
+    def set_agent(self, role: str, agent: Agent | str, **options: Any) -> None:
+        """Change the model of one role (or ``"all"``) between steps; recorded in the session."""
+        roles = LOOP_ROLES if role == "all" else (role,)
+        for r in roles:
+            if r not in LOOP_ROLES:
+                raise VlmposeError(f"unknown role '{role}'; roles are: {', '.join(LOOP_ROLES)}, all")
+            if isinstance(agent, str):
+                merged = {**self.models[r]["options"], **options}
+                self.models[r] = {"model": agent, "options": merged}
+                self._agents.pop(r, None)
+            else:
+                self.models[r] = {"model": str(getattr(agent, "name", "agent")), "options": dict(options)}
+                self._agents[r] = agent
+            self._log({"event": "set_agent", "role": r, "model": self.models[r]["model"],
+                       "options": agent_options_for_disk(self.models[r]["options"])})
+
+    def set_template(self, name: str, text: str | None) -> None:
+        """Replace a prompt template by ``text`` (None: back to the file); checked before use."""
+        self.prompts.set_override(name, text)
+        self._log({"event": "set_template", "name": name, "text": text})
+
+    def set_config(self, **changes: Any) -> None:
+        """Change LoopConfig fields between steps (e.g. ``max_iterations=8``); recorded."""
+        self.config = dataclasses.replace(self.config, **changes)
+        self._log({"event": "config", "changes": changes})
+
+    # ------------------------------------------------------------------ pending step
+    def pending(self) -> PendingStep | None:
+        """The next step with its inputs (rendered images, filled prompt), or None when the run ended."""
+        if self._pending is not None and self._pending[0] == self._version:
+            return self._pending[1]
+        st = self.state()
+        nxt = self._next_kind(st)
+        pending = None if nxt is None else self._prepare(st, *nxt)
+        self._pending = (self._version, pending)
+        return pending
+
+    def next_step(self) -> tuple[StepKind, int, str | None] | None:
+        """(kind, iteration, model) of the next step without preparing it (no rendering); None at the end."""
+        nxt = self._next_kind(self.state())
+        if nxt is None:
+            return None
+        role = STEP_ROLE[nxt[0]]
+        return nxt[0], nxt[1], None if role is None else self.models[role]["model"]
+
+    def _prepare(self, st: _State, kind: StepKind, iteration: int) -> PendingStep:
+        from .prompts import build_request
+
+        role = STEP_ROLE[kind]
+        common = dict(index=len(self.steps), kind=kind, iteration=iteration, branch=self.branch, role=role,
+                      pose_before=st.pose)
+        if kind == "apply":
+            return PendingStep(model=None, request=None, action=dict(st.chain[-1].answer), **common)
+        poses = self.poses
+        labels: dict[int, str] = {}
+        if kind == "select_view":
+            cameras = self._orbit(self.scene.names, poses)
+            images = self._render(cameras, poses, axes=False)
+        elif kind == "select_target":
+            from .overlay import label_objects
+
+            cameras = [self._camera(st.selection_camera)]
+            view = self._renderer_for().render(cameras, poses=poses, number_views=False)[0]
+            rgb, labels = label_objects(view, self.scene, self.scene.movable_names)
+            images = [rgb]
+            labels = {int(k): v for k, v in labels.items()}
+        elif kind == "evaluate":
+            focus = [st.target, *st.related]
+            if self.config.multiview:
+                cameras = self._orbit(focus, poses)
+            elif st.selection_camera is not None:
+                cameras = [self._camera(st.selection_camera)]
+            else:
+                cameras = self._orbit(focus, poses)[:1]
+            images = self._render(cameras, poses, axes=self.config.axes and self.config.evaluator_axes,
+                                  target=st.target)
+        else:  # propose
+            ev = st.chain[-1]
+            cameras = [self._camera(ev.cameras[int(ev.answer["Image number"]) - 1])]
+            images = self._render(cameras, poses, axes=self.config.axes, target=st.target)
+        state = WorldState(scene=self.scene, frame=self.frame, instruction=self.instruction, poses=poses,
+                           target=st.target, related=tuple(st.related), axis_length=self.axis_length,
+                           cameras=tuple(cameras), labels=labels, iteration=iteration)
+        memory = ()
+        if self.config.memory:  # the proposer gets the current evaluation in its own message, not as memory
+            from .prompts import memory_turns
+
+            memory = memory_turns(st.chain[:-1] if kind == "propose" else st.chain, self.prompts, self.frame)
+        request = build_request(kind, self.prompts, self.config, state, images, memory, st.chain)
+        agent_name = self.models[role]["model"]
+        waits = agent_name == "human" or bool(getattr(self._agents.get(role), "waits_for_person", False))
+        return PendingStep(model=agent_name, request=request, cameras=tuple(cameras), labels=labels,
+                           waits_for_person=waits, **common)
+
+    def _renderer_for(self):
+        if self._renderer is None:
+            from .render import Renderer
+
+            self._renderer = Renderer(self.scene)
+        return self._renderer
+
+    def _orbit(self, names: list[str], poses) -> list:
+        from .render import orbit_cameras
+
+        c = self.config
+        return orbit_cameras(self.scene, names, poses=poses, n_views=c.views, size=c.size, elevation_deg=c.elevation_deg)
+
+    def _camera(self, data: Any):
+        from .render import Camera
+
+        return data if isinstance(data, Camera) else Camera.from_json(data)
+
+    def _render(self, cameras: list, poses, *, axes: bool, target: str | None = None) -> list[np.ndarray]:
+        """(H, W, 3) uint8 numbered views; the axis overlay on ``target`` when ``axes``."""
+        arrows = None
+        if axes and target is not None:
+            from .overlay import axis_arrows
+
+            arrows = axis_arrows(self.scene, target, poses, self.axis_length)
+        views = self._renderer_for().render(cameras, poses=poses, axes=arrows, number_views=True)
+        return [v.rgb for v in views]
+
+    # ------------------------------------------------------------------ running steps
+    def step(self, answer: AnyAnswer | Mapping[str, Any] | str | None = None, *, by: str = "person") -> StepRecord:
+        """Run the pending step and record it.
+
+        answer : answer the step instead of the model (an answers.* model, a wire dict or raw JSON);
+            recorded as an override ``by`` whoever gave it. Needed when the step waits for a person.
+            For an apply step it replaces the action about to be applied.
+        Returns the record; a failed model call gives a record with ``error`` set (status "error").
+        """
+        pending = self.pending()
+        if pending is None:
+            raise VlmposeError(f"the run has ended ({self.status}); rewind to an earlier step to continue")
+        started = time.time()
+        rec = StepRecord(index=pending.index, kind=pending.kind, branch=self.branch, parent=self.head,
+                         iteration=pending.iteration, role=pending.role, model=pending.model,
+                         pose_before=_mat(pending.pose_before), started_at=started)
+        st = self.state()
+        rec.target, rec.related = st.target, list(st.related)
+        if pending.kind == "apply":
+            action = pending.action
+            if answer is not None:
+                kind = "proposer_euler" if self.config.euler else "proposer"
+                wire = _to_wire(kind, answer, AnswerLimits())
+                rec.override = {"by": by, "answer": wire, "replaced": action}
+                action = wire
+            rec.answer = action
+            rec.pose_after = _mat(self._apply_action(st, action))
+        else:
+            limits = pending.request.limits
+            wire = None if answer is None else _to_wire(pending.request.kind, answer, limits)  # bad input: raise now
+            self._fill_inputs(rec, pending)
+            if wire is not None:
+                rec.model, rec.answer = by, wire
+                rec.override = {"by": by, "answer": wire, "replaced": None}
+            elif pending.waits_for_person:
+                raise VlmposeError(f"the {pending.kind} step waits for a person's answer "
+                                   f"(model 'human'); give it with step(answer=...)")
+            else:
+                try:
+                    reply = self.agent(pending.role).answer(pending.request)
+                    wire = _to_wire(pending.request.kind, reply.answer, limits)
+                    rec.raw, rec.answer, rec.model_answer = reply.raw, wire, wire
+                    rec.model = reply.model or pending.model
+                    rec.attempts = [_attempt_json(a) for a in reply.attempts]
+                except VlmposeError as exc:
+                    rec.error = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+                    rec.attempts = [_attempt_json(a) for a in getattr(exc, "attempts", None) or []]
+                except Exception as exc:  # a bug in an agent still ends the run cleanly, recorded
+                    first = str(exc).splitlines()[0] if str(exc) else ""
+                    rec.error = f"the {pending.role} agent failed unexpectedly: {type(exc).__name__}: {first}"
+            if rec.error is None:
+                self._apply_selection(rec, pending)
+            rec.pose_after = rec.pose_before
+        rec.seconds = time.time() - started
+        self.steps.append(rec)
+        self.head = rec.index
+        self._log(rec.to_json())
+        return rec
+
+    def _fill_inputs(self, rec: StepRecord, pending: PendingStep) -> None:
+        req = pending.request
+        rec.system, rec.user = req.system, req.user
+        rec.memory = [{"role": m.role, "text": m.text} for m in req.memory]
+        rec.cameras = [c.to_json() for c in pending.cameras]
+        rec.labels = dict(pending.labels)
+        for im in req.images:
+            name = f"step{rec.index:04d}_{im.number}.png"
+            if self.session is not None:
+                self.session.write_image(name, im.pixels)
+            rec.image_files.append(name)
+
+    def _apply_selection(self, rec: StepRecord, pending: PendingStep) -> None:
+        if rec.kind == "select_target":
+            labels = pending.labels or rec.labels
+            rec.target = labels[int(rec.answer["Target label"])]
+            rec.related = [labels[int(n)] for n in rec.answer.get("Related labels", [])]
+
+    def _apply_action(self, st: _State, action: Mapping[str, Any]) -> np.ndarray:
+        """New (4, 4) target pose after one wire-format action (Eq. 5, centre = current AABB centre)."""
+        box = self.scene[st.target].world_aabb(st.pose)
+        center = (box[0] + box[1]) / 2.0
+        if "Rotation" in action:
+            delta = action_delta(action["Translation"], self.axis_length, center,
+                                 euler_deg=tuple(float(x) for x in action["Rotation"]))
+        else:
+            delta = action_delta(action["Translation"], self.axis_length, center,
+                                 axis=action["Dominant rotation axis"], angle_deg=float(action["Angle"]))
+        return delta @ st.pose
+
+    def override(self, answer: AnyAnswer | Mapping[str, Any] | str, *, by: str = "person") -> StepRecord:
+        """Replace the answer of the last step (a verdict, an action ...) before it takes effect."""
+        if self.head is None:
+            raise VlmposeError("there is no finished step to override yet")
+        rec = self.steps[self.head]
+        if rec.kind == "apply" or rec.error is not None or rec.answer is None:
+            raise VlmposeError(f"step {rec.index} ({rec.kind}) cannot be overridden; only a model answer "
+                               "that has not taken effect yet can (override the action before it is applied)")
+        kind = "proposer_euler" if rec.kind == "propose" and "Rotation" in rec.answer else \
+            {"select_view": "view_choice", "select_target": "target_selection", "evaluate": "evaluator",
+             "propose": "proposer"}[rec.kind]
+        wire = _to_wire(kind, answer, AnswerLimits(n_images=len(rec.image_files) or None,
+                                                   n_labels=len(rec.labels) or None))
+        self._apply_override(rec, wire, by)
+        self._log({"event": "override", "step": rec.index, "by": by, "answer": wire})
+        return rec
+
+    def _apply_override(self, rec: StepRecord, wire: dict[str, Any], by: str) -> None:
+        rec.override = {"by": by, "answer": wire, "replaced": rec.answer}
+        rec.answer = wire
+        if rec.kind == "select_target":
+            rec.target = rec.labels[int(wire["Target label"])]
+            rec.related = [rec.labels[int(n)] for n in wire.get("Related labels", [])]
+
+    # ------------------------------------------------------------------ branches, stop, streaming
+    def rewind(self, step: int) -> int:
+        """Continue from the state just before ``step`` as a new branch; returns the branch id."""
+        if not 0 <= int(step) < len(self.steps):
+            raise VlmposeError(f"there is no step {step}; steps are 0 to {len(self.steps) - 1}")
+        base = self.steps[int(step)].parent
+        branch = len(self.branches)
+        self.branches.append({"branch": branch, "base": base, "from_step": int(step)})
+        self.branch, self.head = branch, base
+        self._log({"event": "branch", "branch": branch, "base": base, "from_step": int(step)})
+        return branch
+
+    def rewind_to_iteration(self, iteration: int) -> int:
+        """New branch starting again at the evaluation of ``iteration`` (1-based) on the current chain."""
+        for rec in self.chain():
+            if rec.iteration == int(iteration) and rec.kind == "evaluate":
+                return self.rewind(rec.index)
+        raise VlmposeError(f"iteration {iteration} has no evaluation on this branch")
+
+    def checkout(self, branch: int) -> None:
+        """Make an existing branch current again (its head is its latest step)."""
+        if not 0 <= int(branch) < len(self.branches):
+            raise VlmposeError(f"there is no branch {branch}; branches are 0 to {len(self.branches) - 1}")
+        mine = [r.index for r in self.steps if r.branch == int(branch)]
+        self.branch, self.head = int(branch), (mine[-1] if mine else self.branches[int(branch)]["base"])
+        self._log({"event": "checkout", "branch": self.branch, "head": self.head})
+
+    def branch_heads(self) -> dict[int, int | None]:
+        """Branch id -> index of its latest step (its base when it has none yet)."""
+        heads = {b["branch"]: b["base"] for b in self.branches}
+        for rec in self.steps:
+            heads[rec.branch] = rec.index
+        return heads
+
+    def stop(self, reason: str = "stopped by the user") -> None:
+        """End the current branch here (status "stopped"); rewinding opens a new branch."""
+        self._stops[(self.branch, self.head)] = reason
+        self._log({"event": "stop", "branch": self.branch, "head": self.head, "reason": reason})
+
+    def stream(self) -> Iterator[StepRecord]:
+        """Run steps until the end (or a step that waits for a person), yielding each record."""
+        while True:
+            pending = self.pending()
+            if pending is None or pending.waits_for_person:
+                return
+            rec = self.step()
+            yield rec
+            if rec.error is not None:
+                return
+
+    def run(self) -> LoopResult:
+        """Drain :meth:`stream` and return the result."""
+        for _ in self.stream():
+            pass
+        return self.result()
+
+    def result(self) -> LoopResult:
+        st = self.state()
+        calls = []
+        for rec in st.chain:
+            if not rec.attempts:
+                continue
+            def total(key: str):
+                vals = [a.get(key) for a in rec.attempts if a.get(key) is not None]
+                return sum(vals) if vals else None
+            calls.append({"role": rec.role, "model": rec.model, "seconds": float(total("seconds") or rec.seconds),
+                          "prompt_tokens": total("prompt_tokens"), "completion_tokens": total("completion_tokens"),
+                          "cost_usd": total("cost_usd")})
+        names = sorted({spec["model"] for spec in self.models.values()})
+        model = names[0] if len(names) == 1 else ", ".join(f"{r}={s['model']}" for r, s in self.models.items())
+        initial = None if st.target is None else np.asarray(self.scene[st.target].pose, dtype=float)
+        status, error = self.status, self.error
+        if status in ("running", "waiting"):  # exported mid-run: result.json only knows four statuses
+            pending = self.pending()
+            status, error = "stopped", f"not finished; the next step would be {pending.kind}"
+        return LoopResult(status=status, error=error if status in ("error", "stopped") else None,
+                          instruction=self.instruction, model=model, target=st.target, related=st.related,
+                          iterations=st.iterations, initial_pose=initial, final_pose=st.pose,
+                          axis_length=self.axis_length, calls=calls)
+
+    def close(self) -> None:
+        """Free the renderer and the session's write lock (the engine may still be used; both come back)."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        if self.session is not None:
+            self.session.close()
+
+
+def _to_wire(kind: str, answer: Any, limits: AnswerLimits) -> dict[str, Any]:
+    """Validate an answer (answers.* model, wire dict or raw text) for ``kind`` -> wire dict."""
+    if hasattr(answer, "to_wire"):
+        answer = answer.to_wire()
+    return parse_answer(kind, answer, limits).to_wire()
