@@ -1,1 +1,13 @@
-"""vlmpose viewer: a viser web app that watches and steers the loop."""
+"""vlmpose viewer: a viser web app that watches and steers the loop.
+
+``vlmpose-viewer --scene sample_scenes/kitchen.glb`` prints a URL (127.0.0.1 by default).
+
+Modules:
+- ``main``: command line, scene loading (bad input -> one line, exit 1), model choice.
+- ``server``: :class:`ViewerApp`, the viser server wiring, status line, notifications.
+- ``scene_view``: the 3D scene (meshes sent once, nodes moved), ghosts, axes, frusta, gizmo.
+- ``panels``: the GUI controls; callbacks only post commands.
+- ``worker``: the single engine thread; emits events the app turns into page updates.
+- ``engine_ops``: the thin adapter to :class:`vlmpose_core.loop.Engine` (commands + read-only views).
+- ``state``: display text of one timeline entry.
+"""

@@ -22,8 +22,6 @@ import numpy as np
 
 from vlmpose_core.errors import VlmposeError
 
-TEMPLATE_OF_KIND = {"select_view": "view_choice", "select_target": "target_selection", "evaluate": "evaluator",
-                    "propose": "proposer"}
 COMMANDS = frozenset({"set_model", "override_action", "override_verdict", "send_answer", "override_from_pose",
                       "rewind", "switch_branch", "set_template", "reset_template", "rerun", "export_glb",
                       "export_result"})
@@ -121,6 +119,29 @@ def camera_from_dict(data: dict) -> Any:
 
 def current_target_pose(engine) -> np.ndarray | None:
     return engine.pose
+
+
+def candidate_pose(engine, record) -> np.ndarray | None:
+    """(4, 4) pose a proposal's (applied or overriding) answer gives the target, from its ``pose_before``.
+
+    Uses the same Eq. 5 function as the engine (:func:`vlmpose_core.pose.action_delta`), for
+    the ghost of a proposal that is not applied yet.
+    """
+    from vlmpose_core.pose import action_delta
+
+    ans = record.answer or {}
+    if record.kind != "propose" or record.pose_before is None or "Translation" not in ans or not record.target:
+        return None
+    before = np.asarray(record.pose_before, dtype=float)
+    box = engine.scene[record.target].world_aabb(before)
+    center = (box[0] + box[1]) / 2.0
+    if "Rotation" in ans:
+        delta = action_delta(ans["Translation"], engine.axis_length, center,
+                             euler_deg=tuple(float(x) for x in ans["Rotation"]))
+    else:
+        delta = action_delta(ans["Translation"], engine.axis_length, center,
+                             axis=ans["Dominant rotation axis"], angle_deg=float(ans["Angle"]))
+    return delta @ before
 
 
 def is_waiting(engine) -> bool:
@@ -223,6 +244,7 @@ def _answer_or_override(engine, wire: dict, expect: str) -> list:
 def _after_step(engine) -> list:
     nxt = engine.pending()
     if nxt is None:
+        write_result(engine)
         return [("done", engine.result().to_json())]
     if nxt.waits_for_person:
         return [("waiting", nxt)]
@@ -317,11 +339,8 @@ def rerun(app, engine, *, index: int, role: str, text: str) -> list:
     old = engine.steps[int(index)]
     if old.kind == "apply":
         raise VlmposeError("an apply step has no prompt; select an evaluation or a proposal to re-run")
-    name = TEMPLATE_OF_KIND[old.kind]
-    if old.kind == "propose" and engine.config.euler:
-        name = "proposer_euler"
-    if role in (name, "proposer_euler" if name == "proposer" else name):
-        engine.set_template(role, text)
+    if text.strip() and text != engine.prompts.text(role):
+        engine.set_template(role, text)  # stays in use from here on, like "Use edited template"
     engine.rewind(int(index))
     pending = engine.pending()
     if pending is None or pending.kind != old.kind:
@@ -339,6 +358,13 @@ def export_glb(app, engine) -> list:
     folder = engine.session_dir or app.session_dir
     path = save_scene_glb(engine.scene, Path(folder) / "final_scene.glb", engine.poses)
     return [("export", f"Final scene written to `{path}`")]
+
+
+def write_result(engine) -> Path | None:
+    """Keep ``<session>/result.json`` current (called when a run ends); None without a session."""
+    if engine.session is None:
+        return None
+    return engine.session.write_json("result.json", engine.result().to_json())
 
 
 def export_result(app, engine) -> list:

@@ -74,6 +74,9 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     app.start()
     print(f"vlmpose-viewer: serving {app.url}  (session: {app.session_dir})", flush=True)
+    if args.host not in ("127.0.0.1", "localhost", "::1"):
+        print(f"vlmpose-viewer: note: bound to {args.host}, so other machines on the network can open it",
+              file=sys.stderr, flush=True)
     try:
         while True:
             time.sleep(3600)

@@ -224,7 +224,7 @@ class SceneView:
         for handle in self.frusta:
             handle.remove()
         self.frusta, self._frustum_cameras = [], list(cameras)
-        scale = max(self.radius * 0.15, 0.02)
+        scale = max(self.radius * 0.07, 0.02)
         for k, cam in enumerate(cameras):
             img = images[k] if k < len(images) else None
             w, h = float(cam.width), float(cam.height)
@@ -232,7 +232,7 @@ class SceneView:
             wxyz, pos = pose_to_viser(np.asarray(cam.cam_to_world))
             highlighted = supporting is not None and k == supporting
             handle = self.server.scene.add_camera_frustum(
-                f"/frusta/view_{k + 1}", fov=fov, aspect=w / h, scale=scale * (1.6 if highlighted else 1.0),
+                f"/frusta/view_{k + 1}", fov=fov, aspect=w / h, scale=scale * (1.5 if highlighted else 1.0),
                 color=(255, 190, 0) if highlighted else (70, 70, 90),
                 thickness=scale * (0.06 if highlighted else 0.02),
                 image=None if img is None else cap_image(img), format="jpeg", jpeg_quality=80,

@@ -107,9 +107,8 @@ class ViewerApp:
     # ---- commands from the page ------------------------------------------------------
     def post(self, command: str, /, **kw: Any) -> None:
         """Turn a control into a worker command (never blocks)."""
-        with self._lock:
-            if self.busy is not None and command not in ("pause", "stop"):
-                self.notify("Busy", f"a step is running; '{command}' waits until it finishes", error=False)
+        if self.busy is not None and command not in ("pause", "stop"):
+            self.notify("Busy", f"a step is running; '{command}' waits until it finishes", error=False)
         if command == "reset":
             self._post_reset()
         elif command in ("step", "run", "pause", "stop"):
@@ -121,7 +120,7 @@ class ViewerApp:
             if command in ("rewind", "rerun") and kw.get("index") is None:
                 self.notify("Nothing selected", "select a step on the timeline first", error=True)
                 return
-            self.worker.post("call", fn=lambda engine: op(self, engine, **kw))
+            self.worker.post("call", fn=lambda engine: op(self, engine, **kw), label=command)
 
     def _post_reset(self) -> None:
         from vlmpose_core.loop import LoopConfig
@@ -185,16 +184,22 @@ class ViewerApp:
 
     # ---- events from the engine ------------------------------------------------------
     def _on_event(self, kind: str, data: Any) -> None:
+        engine = data if kind == "engine" else self.engine
+        if kind in ("engine", "record", "timeline") and engine is not None:
+            engine.pending()  # prepare (render) the next step outside the lock; the engine caches it
         with self._lock, self.server.atomic():
             if kind == "engine":
                 self.engine = data
                 self.records = {r.index: r for r in engine_ops.all_records(data)}
-                self.done, self.waiting, self.last_rerun = None, None, None
+                self.last_rerun = None
                 self.view.set_target(*engine_ops.target_and_length(data))
                 self._refresh_timeline(select_last=True)
                 self.panels.session_md.content = f"**Session folder** (saved as it goes):\n\n`{self.session_dir}`"
                 self.show_template(self.panels.prompt_role.value)
                 self._refresh_models()
+                euler = bool(data.config.euler)
+                self.panels.euler_angles.visible = euler
+                self.panels.axis.visible = self.panels.angle.visible = not euler
             elif kind == "busy":
                 self.busy, self.last_error = data, None
                 self.done = None
@@ -232,7 +237,15 @@ class ViewerApp:
                 self._fill_action(data)
             self._refresh_status()
 
+    def _sync_run_state(self) -> None:
+        """Finished / waiting-for-a-person, from the engine (after any change of the timeline)."""
+        pending = self.engine.pending()
+        self.done = self.engine.result().to_json() if pending is None else None
+        self.waiting = pending if pending is not None and pending.waits_for_person else None
+
     def _refresh_timeline(self, *, select_last: bool) -> None:
+        if self.engine is not None:
+            self._sync_run_state()
         if self.engine is not None and self.engine.target != self.view.target:
             self.view.set_target(*engine_ops.target_and_length(self.engine))
         self.chain = engine_ops.current_chain(self.engine, self.records) if self.engine is not None else []
@@ -256,8 +269,12 @@ class ViewerApp:
         pose = rec.pose_after or rec.pose_before
         poses = {target: np.asarray(pose, dtype=float)} if target and pose is not None else {}
         self.view.set_poses(poses)
-        ghosts = [(r.iteration - 1, np.asarray(r.pose_after, dtype=float))
-                  for r in self.chain[: self.selected + 1] if r.kind == "apply" and r.pose_after is not None]
+        ghosts = []
+        for r in self.chain[: self.selected + 1]:
+            if r.kind == "propose":
+                cand = engine_ops.candidate_pose(self.engine, r)
+                if cand is not None:
+                    ghosts.append((r.iteration - 1, cand))
         self.view.set_ghosts(ghosts)
         # frusta: the K views of this step, or for a proposal/apply those of the evaluation it acts on
         shown = entry
@@ -314,6 +331,10 @@ class ViewerApp:
     def _refresh_models(self) -> None:
         if self.engine is not None:
             self.panels.models_md.content = engine_ops.models_markdown(self.engine)
+            names = sorted({spec["model"] for spec in self.engine.models.values()})
+            if names != [self.model]:
+                self.panels.model_note.content = ("Model: **" + names[0] + "**" if len(names) == 1 else
+                                                  "Models: " + ", ".join(f"**{n}**" for n in names) + " (per role)")
 
     # ---- status line -----------------------------------------------------------------
     def _refresh_status(self, frame: int = 0) -> None:

@@ -85,12 +85,13 @@ class EngineWorker:
                 self._handle(name, kwargs)
             except VlmposeError as exc:
                 self._auto = False
-                self._emit("notice", {"title": f"{name.replace('_', ' ').capitalize()} failed", "body": str(exc),
-                                      "error": True})
+                label = str(kwargs.get("label") or name).replace("_", " ").capitalize()
+                self._emit("notice", {"title": f"{label} failed", "body": str(exc), "error": True})
             except Exception as exc:  # noqa: BLE001 - never kill the worker
                 self._auto = False
                 traceback.print_exc()
-                self._emit("notice", {"title": f"{name} failed (internal error)", "body": _one_line(exc),
+                label = str(kwargs.get("label") or name).replace("_", " ").capitalize()
+                self._emit("notice", {"title": f"{label} failed (internal error)", "body": _one_line(exc),
                                       "error": True})
             finally:
                 self._queue.task_done()
@@ -114,9 +115,12 @@ class EngineWorker:
             self._auto = True
         elif name == "stop":
             self._auto = False
+            if engine.pending() is None:
+                self._emit("notice", {"title": "Nothing to stop", "body": "the run has already ended", "error": False})
+                return
             engine.stop()
             self._emit("timeline", None)
-            self._emit("done", engine.result().to_json())
+            self._finished(engine)
         elif name == "call":
             # a generic engine call from the app: fn(engine) -> event list
             for kind, data in kw["fn"](engine) or ():
@@ -138,6 +142,13 @@ class EngineWorker:
             self.busy = False
             self._emit("idle", {"auto": self._auto})
 
+    def _finished(self, engine: Any) -> None:
+        from .engine_ops import write_result
+
+        self._auto = False
+        write_result(engine)
+        self._emit("done", engine.result().to_json())
+
     def _require_engine(self) -> Any:
         if self.engine is None:
             raise VlmposeError("the loop is not running: fix the problem above, then press Reset")
@@ -146,9 +157,17 @@ class EngineWorker:
     def _step(self, *, auto: bool) -> None:
         engine = self._require_engine()
         pending = engine.pending()
+        chain = engine.chain() if pending is None else []
+        if pending is None and chain and chain[-1].error is not None:
+            # the last step failed (e.g. a model without its key): Step retries it as a new branch
+            failed = chain[-1]
+            engine.rewind(failed.index)
+            self._emit("timeline", None)
+            self._emit("notice", {"title": "Retrying", "body": f"step #{failed.index} failed before; it runs again "
+                                  f"on a new branch with the current model settings", "error": False})
+            pending = engine.pending()
         if pending is None:
-            self._auto = False
-            self._emit("done", engine.result().to_json())
+            self._finished(engine)
             return
         if pending.waits_for_person:
             self._auto = False
@@ -173,12 +192,12 @@ class EngineWorker:
         if record.error:
             self._auto = False
             self._emit("notice", {"title": f"The {what} step failed",
-                                  "body": f"{record.error} — change the model or prompt, then Step again.",
+                                  "body": f"{record.error} — change the model (Model tab) or the prompt, then "
+                                          "press Step to retry it on a new branch.",
                                   "error": True})
         nxt = engine.pending()
         if nxt is None:
-            self._auto = False
-            self._emit("done", engine.result().to_json())
+            self._finished(engine)
         elif nxt.waits_for_person:
             self._auto = False
             self._emit("waiting", nxt)

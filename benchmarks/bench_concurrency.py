@@ -8,8 +8,9 @@ task makes 1 view-choice + 1 target-selection + N evaluator + N proposer calls
 (``--max-iterations N``). Renders are small (``--size 128 --views 4``) so the two cores of
 this machine are not the bottleneck; the figure measures the harness, not the renderer.
 
-Prints: total calls, wall seconds of the `vlmpose bench` command (suite pre-generated),
-seconds from the first request to the last, the ideal, and both ratios to it.
+Prints: total calls, wall seconds of the `vlmpose bench` command (suite pre-generated;
+this includes a fixed start-up, mostly importing litellm, ~5 s here), seconds from the
+first request to the last answer (the harness's throughput), the ideal, and both ratios.
 
     python benchmarks/bench_concurrency.py [--tasks 64] [--concurrency 16] [--delay 2] [--max-iterations 2]
 """
@@ -72,13 +73,14 @@ def main() -> int:
     print(f"tasks: {len(rows)} (errors: {len(errors)}), model calls: {calls}, concurrency: {args.concurrency}, "
           f"server delay: {args.delay:g} s, renders: {args.views} views at {args.size} px")
     print(f"ideal (calls x delay / concurrency): {ideal:.1f} s")
-    print(f"first request -> last answer: {span:.1f} s   ratio to ideal: {span / ideal:.3f}")
+    print(f"first request -> last answer: {span:.1f} s   ratio to ideal: {span / ideal:.3f}   "
+          f"({'meets' if span / ideal <= 1.3 else 'misses'} the 1.3 target)")
     if requests:
         first = min(r.time for r in requests) - t0
         print(f"start-up before the first request: {first:.1f} s; after the last answer: "
               f"{wall - first - span:.1f} s")
     print(f"whole `vlmpose bench` command (incl. start-up, scene loading, reports): {wall:.1f} s   "
-          f"ratio to ideal: {wall / ideal:.3f}   (target <= 1.3)")
+          f"ratio to ideal: {wall / ideal:.3f}   ({'meets' if wall / ideal <= 1.3 else 'misses'} the 1.3 target)")
     if errors:
         print(f"first error: {errors[0]['error']}")
     return 0

@@ -201,3 +201,31 @@ def test_physical_check_flags_floating_sunken_and_interpenetrating_targets():
     off = poses["mug"].copy()
     off[0, 3] += 2.0
     assert physical_check(scene, "mug", {"mug": off}).within_table is False
+
+
+def test_open6dor_single_object_rotation_full_axis_and_unannotated_tasks(tmp_path):
+    d = tmp_path / "task_refine_rot" / "upright" / "solo"
+    (d / "output").mkdir(parents=True)
+    config = {"rot_tag_level": 2, "rotation_instruction": "the cap of the bottle points right.",
+              "init_obj_pos": [[0.5, 0.0, 0.1, 0, 0, 0, 1]],
+              "anno_target": {"annotation": {"cap": {"quat": _quat_about("z", 30), "axis": "n", "stage": 1}}}}
+    (d / "task_config_new5.json").write_text(json.dumps(config))
+    (d / "output" / "result.json").write_text(json.dumps({"target_position": [0, 0, 0],
+                                                          "transform_matrix": rotation_about_axis("z", 70).tolist()}))
+    line = score_task_folder(d)
+    assert (line["track"], line["level"]) == ("rotation", 2)
+    assert line["rotation_deviation_deg"] == pytest.approx(40.0, abs=1e-3)  # full orientation, not one axis
+    assert line["success"] is True
+    config["rotation_instruction"] = "lying flat."  # no annotation phrase occurs in it: skipped, as the reference does
+    (d / "task_config_new5.json").write_text(json.dumps(config))
+    line = score_task_folder(d)
+    assert line["success"] is None and line["rotation_success"] is None and "skips" in line["note"]
+
+
+def test_toward_goal_is_aimed_from_the_final_position():
+    goal = RotationGoal("spout toward the cup", (RotationConstraint("spout", (1, 0, 0), (1, 0, 0), toward="cup"),))
+    # the teapot moved: the cup is now to its +y side, so the spout must point +y, not the stored +x
+    aimed = goal.aimed(Z, [0.5, -0.3, 0.1], {"cup": [0.5, 0.2, 0.15]})
+    assert aimed.deviation_deg(rotation_about_axis("z", 90)) == pytest.approx(0.0, abs=1e-6)
+    assert goal.deviation_deg(rotation_about_axis("z", 90)) == pytest.approx(90.0)
+    assert RotationGoal.from_json(goal.to_json()) == goal

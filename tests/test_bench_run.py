@@ -176,6 +176,7 @@ def test_open6dor_task_folders_run_and_are_scored(tmp_path):
     assert row["task_id"] == "task_refine_pos__left__Place_the_mug_left"
     assert (row["track"], row["level"], row["status"]) == ("position", 0, "faithful")
     assert row["success"] is True and row["position_success"] is True and row["rotation_success"] is None
+    assert row["success_at"]["5"] is True  # replayed from the session, scored as an Open6DOR prediction
     prediction = json.loads((out / "sessions" / "full" / row["task_id"] / "output" / "result.json").read_text())
     assert {"target_position", "transform_matrix"} <= set(prediction)
     assert not (task / "output").exists()  # the dataset folder is left untouched

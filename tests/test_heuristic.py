@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SAMPLES = ROOT / "sample_scenes"
 FRAMES = {"y-up": WorldFrame.y_up(), "z-up": WorldFrame.z_up()}
 TABLE_TOP = 0.7
-SIZE = 256  # selection labels need >= 30 visible pixels per object; at 128 px the small ones get none
+SIZE = 256  # selection labels need >= 30 visible pixels per object (overlay.label_objects); at 128 px the small ones get none
 
 
 # ---- scenes built from boxes and cylinders, in the frame's own (right, front, up) words ----
@@ -239,6 +239,8 @@ ORIENTATIONS = [
      lambda j: j.axis_angle("mug", "handle", "front") <= 20 and j.axis_angle("mug", "up", "up") <= 20),
     ("the handle of the mug facing back, and the mug upright", {"mug_turn": ("front", 90)},
      lambda j: j.axis_angle("mug", "handle", "back") <= 20 and j.axis_angle("mug", "up", "up") <= 20),
+    ("Put the bottle on the table, lying flat with the cap pointing right", {},
+     lambda j: j.axis_angle("bottle", "cap", "right") <= 20),
     ("Turn the mug so its handle points toward the cube", {},
      lambda j: j.axis_angle("mug", "handle", _toward(j, "mug", "cube")) <= 20),
 ]
@@ -323,19 +325,35 @@ def test_target_selection_answers_with_the_drawn_labels():
         agent.answer(_request(scene, "target_selection", text, scene.initial_poses(), labels={1: "plate", 2: "mug"}))
 
 
-def test_view_choice_and_evaluator_pick_the_front_view():
+def test_evaluator_points_at_the_front_view():
     from vlmpose_core.render import orbit_cameras
 
     scene = build_scene(WorldFrame.z_up())
     # view 1 starts 180 degrees round, so the front view is image 3 of 4
     cams = orbit_cameras(scene, n_views=4, size=64, elevation_deg=30, azimuth0_deg=180)
-    agent = make_agent("heuristic")
-    text = "Place the mug to the left of the block"
-    reply = agent.answer(_request(scene, "view_choice", text, scene.initial_poses(), cameras=cams, n_images=4))
-    assert reply.answer.image_number == 3 and "not a VLM" in reply.answer.reasoning
-    ev = agent.answer(_request(scene, "evaluator", text, scene.initial_poses(), target="mug", cameras=cams,
-                               n_images=4, L=0.04))
+    ev = make_agent("heuristic").answer(_request(scene, "evaluator", "Place the cube to the left of the plate",
+                                                 scene.initial_poses(), target="cube", cameras=cams, n_images=4, L=0.02))
     assert ev.answer.image_number == 3 and not ev.answer.faithful
+
+
+@pytest.mark.parametrize("frame", FRAMES)
+def test_view_choice_picks_a_view_where_the_target_shows(frame):
+    """A wall hides the cube from the front: the chosen view (rendered for real) shows the cube well."""
+    from vlmpose_core.render import Renderer, orbit_cameras
+
+    base = build_scene(FRAMES[frame])
+    c = Judge(base, {}).centre("cube")
+    wall = _object("wall", [_box((0.3, 0.02, 0.3), (0, 0, 0.15))], base.frame, (c[0], c[1] + 0.08),
+                   axes={"up": (0, 0, 1)})
+    scene = Scene(objects=[*base.objects, wall], frame=base.frame)
+    cams = orbit_cameras(scene, scene.names, n_views=4, size=128, elevation_deg=20)
+    views = Renderer(scene).render(cams, number_views=False)
+    shown = [int((v.ids == scene.index("cube")).sum()) for v in views]
+    assert shown[0] < 0.5 * max(shown)  # the front view (image 1) really is blocked
+    reply = make_agent("heuristic").answer(_request(scene, "view_choice", "Place the cube behind the plate",
+                                                    scene.initial_poses(), cameras=cams, n_images=4))
+    assert reply.answer.image_number != 1 and shown[reply.answer.image_number - 1] >= 0.6 * max(shown)
+    assert "not a VLM" in reply.answer.reasoning
 
 
 def test_evaluator_rejects_interpenetration_floating_and_wrong_side():
@@ -373,12 +391,12 @@ def test_evaluator_rejects_interpenetration_floating_and_wrong_side():
 def test_uninterpretable_instruction_is_a_step_error(text, words):
     scene = build_scene(WorldFrame.y_up())
     agent = make_agent("heuristic")
-    for kind in ("target_selection", "evaluator", "proposer"):
-        with pytest.raises(StepError) as info:
-            agent.answer(_request(scene, kind, text, scene.initial_poses(), target=None if kind ==
-                                  "target_selection" else "mug", L=0.04, labels={1: "mug"}))
-        msg = str(info.value)
-        assert msg.startswith("heuristic agent cannot interpret the instruction") and (words in msg or kind != "target_selection")
+    with pytest.raises(StepError) as info:
+        agent.answer(_request(scene, "target_selection", text, scene.initial_poses(), labels={1: "mug"}))
+    assert str(info.value).startswith("heuristic agent cannot interpret the instruction") and words in str(info.value)
+    for kind in ("evaluator", "proposer"):  # a given target (--target) does not make the goal readable
+        with pytest.raises(StepError, match="^heuristic agent cannot interpret the instruction: found no relation"):
+            agent.answer(_request(scene, kind, text, scene.initial_poses(), target="mug", L=0.04))
 
 
 # ---- end to end: the real `vlmpose run` on the sample scenes ----

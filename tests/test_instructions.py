@@ -73,6 +73,12 @@ def test_open6dor_phrasing_parses_position_and_rotation():
     assert upright.relations == (Relation("back", ("bowl",)),) and upright.orientations == (Orientation("upright"),)
 
 
+def test_upright_and_a_facing_part_are_both_kept():
+    goal = parse("Place the mug upright with its handle facing right")
+    assert set(goal.orientations) == {Orientation("upright"),
+                                      Orientation("facing", part="handle", direction="right")}
+
+
 def test_on_the_table_alone_is_a_relation_to_the_table():
     assert parse("put the mug on the table").relations == (Relation("on", ("table",)),)
 

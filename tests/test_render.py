@@ -14,7 +14,6 @@ from PIL import Image
 
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.loaders import load_scene, sample_scene_path
-from vlmpose_core.overlay import axis_arrows, default_axis_length
 from vlmpose_core.render import Camera, Renderer, intrinsics_from_lens, orbit_cameras
 from vlmpose_core.scene import Scene, SceneObject
 
@@ -158,15 +157,19 @@ def test_camera_json_round_trip_and_lens():
         Camera.from_json({"width": 10})
 
 
-def test_textures_are_sampled_the_right_way_up():
+@pytest.mark.parametrize("material", ["pbr", "simple"])  # glTF and OBJ materials
+def test_textures_are_sampled_the_right_way_up(material):
     # a quad facing +z, texture top half red, bottom half blue
     quad = trimesh.Trimesh(vertices=[[-0.5, -0.5, 0], [0.5, -0.5, 0], [0.5, 0.5, 0], [-0.5, 0.5, 0]],
                            faces=[[0, 1, 2], [0, 2, 3]], process=False)
     image = np.zeros((8, 8, 3), np.uint8)
     image[:4] = (220, 20, 20)
     image[4:] = (20, 20, 220)
-    material = trimesh.visual.material.PBRMaterial(baseColorTexture=Image.fromarray(image))
-    quad.visual = trimesh.visual.TextureVisuals(uv=[[0, 0], [1, 0], [1, 1], [0, 1]], material=material)
+    if material == "pbr":
+        mat = trimesh.visual.material.PBRMaterial(baseColorTexture=Image.fromarray(image))
+    else:
+        mat = trimesh.visual.material.SimpleMaterial(image=Image.fromarray(image), diffuse=[204, 204, 204, 255])
+    quad.visual = trimesh.visual.TextureVisuals(uv=[[0, 0], [1, 0], [1, 1], [0, 1]], material=mat)
     scene = Scene([SceneObject("poster", "mesh", np.eye(4), mesh=quad)])
     cam = Camera.look_at([0, 0, 2.5], [0, 0, 0], [0, 1, 0], width=SIZE, height=SIZE)
     with Renderer(scene) as r:

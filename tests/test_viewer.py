@@ -8,6 +8,7 @@ frusta) and reads back what the page would show.
 
 from __future__ import annotations
 
+import json
 import socket
 import subprocess
 import sys
@@ -116,7 +117,14 @@ def node_pose(c: ViserTestClient, name: str) -> np.ndarray:
 
 
 def wait_ready(c: ViserTestClient) -> None:
-    c.wait_for(lambda cl: any("Ready" in md or "Finished" in md for md in cl.markdown_texts()), 60, "engine ready")
+    c.wait_for(lambda cl: any(w in status_line(cl) for w in ("Ready", "Finished", "Waiting for you")), 60,
+               "engine ready")
+
+
+def status_line(c: ViserTestClient) -> str:
+    """The status markdown at the top of the panel (the first markdown the page creates)."""
+    texts = c.markdown_texts()
+    return texts[0] if texts else ""
 
 
 @pytest.fixture()
@@ -249,8 +257,10 @@ def test_step_override_rewind_model_prompt_and_reopen(session):
         c.close()
         app.close()
 
-    # -- reopen the saved session: the same timeline comes back
-    app2 = start_app(session, reopen=True)
+    # -- reopen the saved session with --session (no --scene: it comes from the session): same timeline
+    from vlmpose_viewer.main import _build_app, build_parser
+
+    app2 = _build_app(build_parser().parse_args(["--session", str(session), "--port", str(free_port())])).start()
     c2 = ViserTestClient(app2.port)
     try:
         wait_ready(c2)
@@ -283,7 +293,7 @@ class _SlowAgent:
 def test_run_status_busy_controls_two_tabs_errors_and_reset(session):
     from vlmpose_core.agents.base import register_agent
 
-    register_agent("slowtest")(lambda name="slowtest", arg=None, **_: _SlowAgent(1.5))
+    register_agent("slowtest")(lambda name="slowtest", arg=None, **_: _SlowAgent(1.2))
     app = start_app(session)
     c1, c2 = ViserTestClient(app.port), ViserTestClient(app.port)
     try:
@@ -299,37 +309,158 @@ def test_run_status_busy_controls_two_tabs_errors_and_reset(session):
         c1.click("Use this model")
         c1.wait_for(lambda cl: any("`slowtest`" in md for md in cl.markdown_texts()), 20, "slow model in use")
         c1.click("Step")
-        status = lambda cl: cl.markdown_texts()[0]  # noqa: E731 - the status line is the first markdown
+        status = status_line
         first = c1.wait_for(lambda cl: "Running" in status(cl) and status(cl), 10, "running status")
         assert not c1.enabled("Step") and not c1.enabled("Reset") and not c1.enabled("Redo from this step")
         c1.wait_for(lambda cl: "Running" in status(cl) and status(cl)[0] != first[0], 5, "spinner animation")
         assert "s" in first and "slowtest" in first
-        c2.wait_for(lambda cl: "Running" in cl.markdown_texts()[0], 5, "second tab sees the run")
+        c2.wait_for(lambda cl: "Running" in status_line(cl), 5, "second tab sees the run")
         c1.wait_for(heading(c1, "### #0 View choice"), 30, "slow step done")
+        # Run, then Pause while the model call is in flight: the run stops after that step
+        c1.click("Run")
+        c1.wait_for(lambda cl: "Running" in status(cl) and cl.enabled("Pause"), 10, "auto-run with Pause enabled")
+        c1.click("Pause")
+        c1.wait_for(lambda cl: "Ready" in status(cl), 30, "paused after the step in flight")
+        time.sleep(1.5)  # a further slow step would have started by now
+        assert [r.kind for r in app.engine.chain()] == ["select_view", "select_target"]
         # Run to the end with the heuristic; both tabs see the same finished timeline
         c1.set_value("Model name", "heuristic")
         c1.click("Use this model")
         c1.wait_for(lambda cl: any("| evaluator | `heuristic`" in md for md in cl.markdown_texts()), 20, "heuristic")
         c1.click("Run")
-        try:
-            c1.wait_for(lambda cl: "Finished: faithful" in status(cl), 60, "run finished")
-        except TimeoutError:
-            raise AssertionError(f"status {status(c1)!r}; engine {app.engine.status}, "
-                                 f"steps {[(r.kind, r.model, r.error) for r in app.engine.chain()]}")
+        c1.wait_for(lambda cl: "Finished: faithful" in status(cl), 60, "run finished")
+        saved = json.loads((session / "result.json").read_text())  # kept current as the run ends
+        assert saved["status"] == "faithful" and saved["target"] == "mug" and saved["iterations"] >= 1
         c2.wait_for(lambda cl: "Finished: faithful" in status(cl), 10, "second tab finished")
         assert app.engine.iterations >= 1 and app.engine.status == "faithful"
         last = app.engine.chain()[-1].index
         for cl in (c1, c2):
             cl.wait_for(heading(cl, f"### #{last} Evaluation"), 10, "same head in both tabs")
         # Reset: a new run (with the instruction from the Run setup tab) in a new session folder
-        old_dir = app.engine.session_dir
+        old_dir, old_steps = app.engine.session_dir, len(app.engine.steps)
         c1.set_value("Instruction", "Put the mug on the plate")
         c1.click("Reset")
         c1.wait_for(lambda cl: "Ready" in status(cl) and "0 step(s)" in status(cl), 30, "reset")
         assert app.engine.session_dir != old_dir and app.engine.instruction == "Put the mug on the plate"
-        assert (old_dir / "steps.jsonl").read_text().count('"event": "step"') == len(
-            [r for r in app.engine.steps]) or True
+        assert (old_dir / "steps.jsonl").read_text().count('"event": "step"') == old_steps  # old run kept
     finally:
         c1.close()
         c2.close()
+        app.close()
+
+
+class _FakeOpenAI:
+    """A local OpenAI-compatible chat endpoint (the network edge) answering one fixed JSON text."""
+
+    def __init__(self, content: str) -> None:
+        import http.server
+        import json
+        import threading
+
+        self.requests: list[dict] = []
+        outer = self
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            def do_POST(self):  # noqa: N802 - http.server API
+                body = self.rfile.read(int(self.headers.get("Content-Length", 0)))
+                outer.requests.append(json.loads(body or b"{}"))
+                reply = json.dumps({
+                    "id": "chatcmpl-test", "object": "chat.completion", "created": int(time.time()),
+                    "model": "fake-vlm",
+                    "choices": [{"index": 0, "message": {"role": "assistant", "content": content},
+                                 "finish_reason": "stop"}],
+                    "usage": {"prompt_tokens": 123, "completion_tokens": 17, "total_tokens": 140}}).encode()
+                self.send_response(200)
+                self.send_header("Content-Type", "application/json")
+                self.send_header("Content-Length", str(len(reply)))
+                self.end_headers()
+                self.wfile.write(reply)
+
+            def log_message(self, *args):
+                pass
+
+        self.httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}/v1"
+        threading.Thread(target=self.httpd.serve_forever, daemon=True).start()
+
+    def close(self) -> None:
+        self.httpd.shutdown()
+
+
+def test_vlm_chosen_in_the_page_answers_through_its_api_base(session):
+    fake = _FakeOpenAI('{"Image number": 2, "Reasoning": "view 2 shows every object clearly"}')
+    app = start_app(session)
+    c = ViserTestClient(app.port)
+    try:
+        wait_ready(c)
+        c.set_value("Role", "view_choice")
+        c.set_value("Model name", "openai/fake-vlm")
+        c.set_value("API base", fake.url)
+        c.click("Use this model")
+        c.wait_for(lambda cl: any("| view_choice | `openai/fake-vlm` @ " in md for md in cl.markdown_texts()), 20,
+                   "the VLM in the model table")
+        press_step(c, "### #0 View choice", timeout=90)
+        entry = next(md for md in c.markdown_texts() if md.startswith("### #0 View choice"))
+        assert "openai/fake-vlm" in entry and "**Chosen view:** 2" in entry and "tokens 123 in / 17 out" in entry
+        assert fake.requests and fake.requests[0]["model"] == "fake-vlm"
+        assert any("view 2 shows every object clearly" in md for md in c.markdown_texts())
+        with c._lock:
+            chosen = [e for e in c.gui.values() if e["type"] == "GuiImageMessage"
+                      and e["props"].get("label") == "Chosen view 2"]
+        assert chosen and chosen[0]["props"]["visible"]
+    finally:
+        c.close()
+        app.close()
+        fake.close()
+
+
+def test_human_agent_answers_through_the_page(session):
+    app = start_app(session, model="human")
+    c = ViserTestClient(app.port)
+    try:
+        wait_ready(c)
+        c.click("Step")
+        c.wait_for(lambda cl: "Waiting for you" in status_line(cl), 30, "waiting for a person")
+        c.wait_for(lambda cl: "Image number" in str(cl.value("Answer (JSON)")) and cl.enabled("Send answer"), 10,
+                   "answer skeleton")
+        c.set_value("Answer (JSON)", '{"Image number": 3, "Reasoning": "I like view 3"}')
+        c.click("Send answer")
+        c.wait_for(heading(c, "### #0 View choice"), 30, "the person's view choice")
+        entry = next(md for md in c.markdown_texts() if md.startswith("### #0 View choice"))
+        assert "`person`" in entry and "**Chosen view:** 3" in entry
+        c.wait_for(lambda cl: "Waiting for you" in status_line(cl), 30, "next step waits too")
+        # a malformed answer is a notification, not a crash
+        c.set_value("Answer (JSON)", '{"Target label": 99}')
+        c.click("Send answer")
+        c.wait_for(lambda cl: any("Send answer failed" in n.get("title", "") for n in cl.notifications.values()),
+                   20, "notification for a bad answer")
+    finally:
+        c.close()
+        app.close()
+
+
+def test_point_cloud_scene_is_shown_as_points(tmp_path):
+    """RGB-D scenes are point clouds: each object goes to the page once as a point cloud."""
+    from vlmpose_core.loaders import load_scene
+    from vlmpose_core.scene import Scene, SceneObject
+    from vlmpose_viewer.server import ViewerApp
+
+    mesh_scene = load_scene(KITCHEN)
+    objects = []
+    for obj in mesh_scene.objects:
+        pts = np.asarray(obj.mesh.sample(800), dtype=np.float32)
+        objects.append(SceneObject(name=obj.name, kind="points", pose=obj.pose, points=pts,
+                                   point_colors=np.full((len(pts), 3), 128, np.uint8), scenery=obj.scenery,
+                                   semantic_axes=obj.semantic_axes))
+    scene = Scene(objects=objects, frame=mesh_scene.frame, source=None)
+    app = ViewerApp(scene, instruction=INSTRUCTION, model="heuristic", port=free_port(),
+                    session_dir=tmp_path / "s").start()
+    c = ViserTestClient(app.port)
+    try:
+        c.wait_for(lambda cl: "/scene/mug" in cl.scene and "/scene/table" in cl.scene, 20, "scene nodes")
+        with c._lock:
+            kinds = {name: node["type"] for name, node in c.scene.items() if name.startswith("/scene/")}
+        assert kinds.get("/scene/mug") == "PointCloudMessage" and kinds.get("/scene/table") == "PointCloudMessage"
+    finally:
+        c.close()
         app.close()

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import io
 import os
-import shutil
 import socket
 from pathlib import Path
 
@@ -35,11 +34,15 @@ def _free_port() -> int:
 @pytest.fixture()
 def viewer(tmp_path):
     from vlmpose_core.loaders import load_scene
+    from vlmpose_core.loop import LoopConfig
     from vlmpose_viewer.server import ViewerApp
 
-    app = ViewerApp(load_scene(KITCHEN), instruction="Place the mug to the left of the plate, handle facing right",
-                    model="heuristic", model_note="Model: **heuristic**", port=_free_port(),
-                    session_dir=tmp_path / "session").start()
+    app = ViewerApp(load_scene(KITCHEN), instruction="Place the mug to the right of the plate, handle facing left",
+                    model="heuristic", model_note="Model: **heuristic** (offline)", port=_free_port(),
+                    session_dir=tmp_path / "session", config=LoopConfig(views=6, size=256)).start()
+    for _ in range(5):  # view choice, target, evaluation, proposal, apply: frusta, axes and a ghost to show
+        app.post("step")
+    assert app.worker.wait_idle(60)
     yield app
     app.close()
 
@@ -55,6 +58,7 @@ def test_page_renders_scene_and_panel(viewer, tmp_path):
             page.wait_for_selector("canvas", timeout=30_000)
             for label in ("Run", "Step", "Pause", "Timeline", "Override", "Prompts"):
                 page.get_by_text(label, exact=True).first.wait_for(timeout=20_000)
+            page.get_by_text("#4 Apply action", exact=False).first.wait_for(timeout=20_000)
             page.wait_for_timeout(2500)  # let the meshes arrive and a few frames draw
             shot = page.screenshot()
             canvas_box = page.locator("canvas").first.bounding_box()

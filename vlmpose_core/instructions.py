@@ -227,8 +227,7 @@ def parse_instruction(
         orientations.append(Orientation("lying"))
     facing = _facing(take, obj, [p for ps in (parts or {}).values() for p in ps])
     if take(r"\bupright\b|\bstanding(?: up)?\b|\bstand(?:s)? up\b|\bright side up\b|\bvertical(?:ly)?\b|\berect\b"):
-        if not any(o.kind == "facing" for o in facing):
-            orientations.append(Orientation("upright"))
+        orientations.append(Orientation("upright"))
     orientations += facing
 
     pour = bool(re.search(r"\bpour", low))

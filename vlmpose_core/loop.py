@@ -458,7 +458,8 @@ class Engine:
         poses = self.poses
         labels: dict[int, str] = {}
         if kind == "select_view":
-            cameras = self._orbit(self.scene.names, poses)
+            # frame the objects that can be named (not the table), so small objects stay legible
+            cameras = self._orbit(self.scene.movable_names or self.scene.names, poses)
             images = self._render(cameras, poses, axes=False)
         elif kind == "select_target":
             from .overlay import label_objects

@@ -180,19 +180,22 @@ def draw_axis_letters(view, axes: AxisArrows) -> None:
 
 
 def label_objects(view, scene: Scene, names: Iterable[str] | None = None, *, alpha: float = 0.4,
-                  min_pixels: int = 30) -> tuple[np.ndarray, dict[int, str]]:
+                  min_pixels: int | None = None) -> tuple[np.ndarray, dict[int, str]]:
     """Selection image: each visible object tinted, boxed and numbered.
 
     view : a ``render.RenderedView`` (its ``ids`` decide what is visible).
     names : objects to label (default: the non-scenery ones), in label order.
     Returns ``rgb`` (H, W, 3) uint8 and ``labels`` 1-based label number -> object name,
-    only for objects with at least ``min_pixels`` visible pixels.
+    only for objects with at least ``min_pixels`` visible pixels (default: 30 at 512 x 512,
+    scaled with the image area, at least 3, so small renders still label small objects).
     """
     import cv2
 
     chosen = scene.check_names(list(names) if names is not None else scene.movable_names)
     out = np.ascontiguousarray(view.rgb).copy()
     H, W = view.ids.shape
+    if min_pixels is None:
+        min_pixels = max(3, round(30 * H * W / 512**2))
     s = _text_scale(H)
     labels: dict[int, str] = {}
     boxes = []

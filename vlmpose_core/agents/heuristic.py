@@ -8,10 +8,21 @@ same wire format as a VLM, with a rationale that says it is a rule-based heurist
 Geometry works in the frame's own words: every box is expressed in (right, front, up)
 coordinates from :class:`WorldFrame`, so +y-up and +z-up scenes behave the same.
 
+Evaluator: every parsed relation (with a small margin), every orientation constraint within
+``angle_tolerance_deg`` (20 degrees, stricter than the benchmark's 45), no AABB
+interpenetration beyond a few millimetres, the AABB bottom resting on its support (not
+floating, not sunk) and not hanging over the table edge.
+
 Proposer actions are bounded: the horizontal move is capped (``max_step_units`` axis
-units, at least ``min_step_m`` metres) and one world-axis rotation of at most
-``max_angle_deg`` is chosen greedily per action; the up component always lands the
-target's AABB bottom on its support (the table, the reference's top, a container's floor).
+units, at least ``min_step_m`` metres; a move up to 1.5x the cap is made in one go) and one
+world-axis rotation of at most ``max_angle_deg`` per action, chosen as the one that brings
+the pose closest (geodesic angle) to the nearest orientation meeting every constraint, so
+each action strictly improves and the loop never oscillates. The goal spot is the nearest
+point of a grid around the relation's ideal spot that stays on the table, keeps clear of
+the other objects and meets every relation; the up component always lands the target's
+AABB bottom on its support (the table, the reference's top, a container's floor).
+An instruction it cannot parse raises ``StepError("heuristic agent cannot interpret the
+instruction: ...")`` from :meth:`HeuristicAgent.answer`, which the loop records as the stop reason.
 The pose update the loop applies is DESIGN.md Eq. 5 (rotation about the centre of the
 target's current world AABB, then translation L * t-hat in world axes), which this agent
 simulates with :func:`vlmpose_core.pose.action_delta` before answering.
@@ -30,8 +41,11 @@ from ..errors import StepError
 from ..instructions import Goal, InstructionError, Orientation, Relation, parse_instruction
 from ..pose import action_delta, axis_length, rotation_about_axis
 from .base import AgentReply, AgentRequest, Attempt, register_agent
+from .heuristic_views import best_view
 
 TAG = "Rule-based heuristic agent (not a VLM)"
+_SIDES = {"left": (0, -1), "right": (0, 1), "front": (1, 1), "back": (1, -1)}
+"""Side relation -> (index of the (right, front) coordinate, sign)."""
 AXES = ("x", "y", "z")
 
 
@@ -90,7 +104,7 @@ class HeuristicAgent:
             relations = goal.relations
         except InstructionError:
             names, relations = list(st.scene.movable_names), ()
-        number, why = _best_view(request, names, relations)
+        number, why = best_view(request, names, relations, front_weight=0.15)
         return ViewChoice(image_number=number, reasoning=f"{TAG}: {why}")
 
     def _target_selection(self, request: AgentRequest) -> TargetSelection:
@@ -113,7 +127,7 @@ class HeuristicAgent:
         geo = _Geometry(request, self._goal(request), self)
         checks = geo.checks()
         failing = [c for c in checks if not c.ok]
-        number, _ = _best_view(request, [geo.target, *geo.goal.related], geo.goal.relations)
+        number, _ = best_view(request, [geo.target, *geo.goal.related], geo.goal.relations)
         detail = "; ".join(c.text for c in checks)
         verdict = "all checks pass, so the instruction is satisfied." if not failing else \
             f"not satisfied yet: {failing[0].text}."
@@ -132,70 +146,6 @@ class HeuristicAgent:
             return EulerProposal(target_object=geo.target, reasoning=why, translation=t, rotation=tuple(rot))
         return Proposal(target_object=geo.target, reasoning=why, translation=t,
                         dominant_rotation_axis=axis, angle=float(round(angle, 3)))
-
-
-# ---- views ------------------------------------------------------------------------------
-
-def _best_view(request: AgentRequest, names, relations) -> tuple[int, str]:
-    """1-based image where ``names`` (the first one counts double) are least hidden and largest,
-    ties going to the camera nearest the frame's front at about 30 degrees elevation."""
-    st = request.state
-    cams = list(st.cameras)
-    n = request.limits.n_images or len(request.images) or len(cams) or 1
-    if not cams:
-        return 1, "no camera geometry came with the images, so image 1 is used."
-    scene, frame = st.scene, st.frame
-    names = [x for x in names if x in scene] or scene.movable_names or scene.names
-    focus = scene.aabb(names, st.poses).mean(axis=0)
-    depth_only = bool(relations) and all(r.kind in ("front", "back") for r in relations)
-    pref = frame.front_vec + (frame.right_vec if depth_only else 0.0)
-    pref = pref / np.linalg.norm(pref)
-    cams = cams[:n]
-    vis = np.array([[_visible_pixels(scene, st.poses, name, cam) for name in names] for cam in cams])
-    norm = vis / np.maximum(vis.max(axis=0, keepdims=True), 1e-9)
-    weights = np.array([2.0] + [1.0] * (len(names) - 1))
-    scores, elevs = [], []
-    for i, cam in enumerate(cams):
-        u = np.asarray(cam.cam_to_world, dtype=float)[:3, 3] - focus
-        u = u / max(np.linalg.norm(u), 1e-9)
-        elev = float(np.degrees(np.arcsin(np.clip(u @ frame.up_vec, -1, 1))))
-        elevs.append(elev)
-        scores.append(float(norm[i] @ weights / weights.sum()) + 0.5 * (float(u @ pref) - abs(elev - 30.0) / 60.0))
-    k = int(np.argmax(scores))
-    side = "front-right diagonal (depth relations read best there)" if depth_only else "front"
-    return k + 1, (f"image {k + 1} shows {', '.join(names)} least hidden (estimated from the object boxes) and "
-                   f"is closest to the {side} at {elevs[k]:.0f} degrees elevation, so left/right/front/back read as "
-                   f"in the instruction.")
-
-
-def _visible_pixels(scene, poses, name: str, cam) -> float:
-    """Rough visible size of ``name`` in ``cam``: pixel area of its projected box times the share
-    of its sample points whose line of sight misses every other object's AABB."""
-    obj = scene[name]
-    v = obj.world_vertices(scene.pose_of(name, poses))
-    v = v[:: max(1, len(v) // 300)]
-    uv, z = cam.project(v)
-    front = z > 1e-6
-    if not front.any():
-        return 0.0
-    lo = np.clip(uv[front].min(axis=0), 0, [cam.width, cam.height])
-    hi = np.clip(uv[front].max(axis=0), 0, [cam.width, cam.height])
-    area = float(np.prod(hi - lo))
-    eye = np.asarray(cam.cam_to_world, dtype=float)[:3, 3]
-    hidden = np.zeros(len(v), dtype=bool)
-    d = eye - v
-    for other in scene.objects:
-        if other.name == name or other.scenery:
-            continue
-        box = other.world_aabb(scene.pose_of(other.name, poses))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t1, t2 = (box[0] - v) / d, (box[1] - v) / d
-        t1 = np.where(np.isfinite(t1), t1, -np.inf)
-        t2 = np.where(np.isfinite(t2), t2, np.inf)
-        tmin = np.minimum(t1, t2).max(axis=1)
-        tmax = np.maximum(t1, t2).min(axis=1)
-        hidden |= (tmax >= np.maximum(tmin, 1e-4)) & (tmin <= 1.0)
-    return area * float(1.0 - hidden.mean())
 
 
 # ---- geometry ---------------------------------------------------------------------------
@@ -231,7 +181,7 @@ class _Geometry:
         self.tol_rest = max(0.004, 0.15 * self.L)
         self.tol_pen = max(0.003, 0.1 * self.L)
         self.gap = max(0.01, 0.5 * self.L)
-        self.clear = max(0.004, 0.2 * self.L)
+        self.clear = max(0.004, 0.1 * self.L)
         self.others = [o.name for o in self.scene.objects if not o.scenery and o.name != self.target]
         self.boxes = {n: self.box(n) for n in self.scene.names}
         self.support = self._support()
@@ -396,7 +346,8 @@ class _Geometry:
             U, _, Vt = np.linalg.svd(H)
             D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
             return Vt.T @ D @ U.T
-        return _minimal_rotation(src[0], dst[0], up)
+        first = next((i for i, c in enumerate(cons) if c.mode == "align"), 0)  # an exact direction beats 'horizontal'
+        return _minimal_rotation(src[first], dst[first], up)
 
     def choose_rotation(self) -> tuple[str, float, str]:
         """Single world-axis rotation (capped) that brings the pose closest to the goal orientation
@@ -433,59 +384,44 @@ class _Geometry:
         """Is ``rel`` satisfied by target box ``T`` (at ``pose``)?
 
         ``k`` in [0, 1] tightens the thresholds from the evaluator's (0) to the full margin the
-        placement aims for (1), so a placed target passes the evaluator with room to spare."""
-
-        def lim(loose: float, tight: float) -> float:
-            return loose + k * (tight - loose)
-
+        placement aims for (1), so a placed target passes the evaluator with room to spare.
+        The horizontal tests are :meth:`_relation_mask`'s; this adds heights and the words."""
         c = T.mean(axis=1)
         half = (T[:, 1] - T[:, 0]) / 2
+        ok = bool(self._relation_mask(rel, c[None, :2], half, k)[0])
+        R = self.boxes[rel.refs[0]] if rel.refs else None
         if rel.kind in ("left", "right", "front", "back"):
-            R = self.boxes[rel.refs[0]]
-            i, sign = {"left": (0, -1), "right": (0, 1), "front": (1, 1), "back": (1, -1)}[rel.kind]
-            j = 1 - i
+            i, sign = _SIDES[rel.kind]
             sep = T[i, 0] - R[i, 1] if sign > 0 else R[i, 0] - T[i, 1]
-            lateral = abs(c[j] - R[j].mean())
-            lat_max = ((R[j, 1] - R[j, 0]) / 2 + half[j]) * lim(1.0, 0.5)
-            ok = sep >= lim(-self.tol_pen, 0.5 * self.gap) and lateral <= lat_max
+            lateral = abs(c[1 - i] - R[1 - i].mean())
             word = {"left": "left of", "right": "right of", "front": "in front of", "back": "behind"}[rel.kind]
             return _Check(ok, f"{word} the {rel.refs[0]}: {'yes' if ok else 'no'} (clearance {sep * 100:.1f} cm, "
                               f"sideways offset {lateral * 100:.1f} cm)")
         if rel.kind in ("on", "inside"):
-            R = self.boxes[rel.refs[0]]
             off = np.abs(c[:2] - R[:2].mean(axis=1)) / np.maximum((R[:2, 1] - R[:2, 0]) / 2, 1e-9)
             if rel.kind == "on":
-                shrink = lim(0.9, 0.5)
-                rest = abs(T[2, 0] - R[2, 1])
-                ok = bool(off.max() <= shrink and rest <= self.tol_rest)
+                ok = ok and abs(T[2, 0] - R[2, 1]) <= self.tol_rest
                 return _Check(ok, f"on top of the {rel.refs[0]}: {'yes' if ok else 'no'} (bottom "
                                   f"{(T[2, 0] - R[2, 1]) * 100:+.1f} cm from its top, centre offset {off.max():.0%} of its half-size)")
-            shrink = lim(0.75, 0.4)
-            inner = T[2, 0] >= R[2, 0] - self.tol_pen and T[2, 0] <= R[2, 1] - 0.1 * (R[2, 1] - R[2, 0])
-            ok = bool(off.max() <= shrink and inner)
+            ok = ok and R[2, 0] - self.tol_pen <= T[2, 0] <= R[2, 1] - 0.1 * (R[2, 1] - R[2, 0])
             return _Check(ok, f"inside the {rel.refs[0]}: {'yes' if ok else 'no'} (bottom "
                               f"{(T[2, 0] - R[2, 0]) * 100:.1f} cm above its base, centre offset {off.max():.0%} of its half-size)")
         if rel.kind == "between":
             a, b = (self.boxes[r].mean(axis=1)[:2] for r in rel.refs)
             d = b - a
-            dd = max(float(d @ d), 1e-12)
-            s = float((c[:2] - a) @ d) / dd
+            s = float((c[:2] - a) @ d) / max(float(d @ d), 1e-12)
             lateral = float(np.linalg.norm(c[:2] - a - s * d))
-            lo, hi, lat = lim(0.25, 0.4), lim(0.75, 0.6), lim(0.25, 0.1)
-            ok = lo <= s <= hi and lateral <= lat * np.sqrt(dd)
             return _Check(ok, f"between the {rel.refs[0]} and the {rel.refs[1]}: {'yes' if ok else 'no'} "
                               f"({s:.0%} of the way, {lateral * 100:.1f} cm off the line)")
         if rel.kind == "center":
             centre, tol, what = self.center_goal(rel)
             dist = float(np.linalg.norm(c[:2] - centre))
-            ok = dist <= lim(1.0, 0.5) * tol
             return _Check(ok, f"in the center of {what}: {'yes' if ok else 'no'} ({dist * 100:.1f} cm from it, "
                               f"allowed {tol * 100:.1f} cm)")
         # pour: the spout tip is over the cup and not below its rim
-        R = self.boxes[rel.refs[0]]
         tip = self.tip(pose)
         off = np.abs(tip[:2] - R[:2].mean(axis=1)) / np.maximum((R[:2, 1] - R[:2, 0]) / 2, 1e-9)
-        ok = bool(off.max() <= lim(1.0, 0.7) and tip[2] >= R[2, 1] - self.tol_rest)
+        ok = bool(off.max() <= 1.0 - 0.3 * k and tip[2] >= R[2, 1] - self.tol_rest)
         return _Check(ok, f"spout over the {rel.refs[0]}: {'yes' if ok else 'no'} (tip {off.max():.0%} of its "
                           f"half-size from its centre, {(tip[2] - R[2, 1]) * 100:+.1f} cm above its rim)")
 
@@ -569,12 +505,12 @@ class _Geometry:
         ok = abs(d) <= self.tol_rest
         state = "resting" if ok else ("floating" if d > 0 else "sunk")
         out.append(_Check(ok, f"{state} on {what} ({d * 100:+.1f} cm)"))
-        if self.support is not None:
+        if self.support is not None and not any(r.kind in ("on", "inside") and not self.scene[r.refs[0]].scenery
+                                                    for r in self.goal.relations):
             S = self.boxes[self.support]
-            c = T.mean(axis=1)
-            on = S[0, 0] <= c[0] <= S[0, 1] and S[1, 0] <= c[1] <= S[1, 1]
-            if not on:
-                out.append(_Check(False, f"off the {self.support}"))
+            over = float(max(np.max(S[:2, 0] - T[:2, 0]), np.max(T[:2, 1] - S[:2, 1]), 0.0))
+            if over > self.tol_pen:
+                out.append(_Check(False, f"hangs {over * 100:.1f} cm over the edge of the {self.support}"))
         return out
 
     # ---- translation ------------------------------------------------------------------
@@ -588,7 +524,7 @@ class _Geometry:
         rel = self.goal.relations[0]
         if rel.kind in ("left", "right", "front", "back"):
             R = self.boxes[rel.refs[0]]
-            i, sign = {"left": (0, -1), "right": (0, 1), "front": (1, 1), "back": (1, -1)}[rel.kind]
+            i, sign = _SIDES[rel.kind]
             out = R[:2].mean(axis=1).copy()
             out[i] = (R[i, 1] + self.gap + half[i]) if sign > 0 else (R[i, 0] - self.gap - half[i])
             return out
@@ -619,7 +555,7 @@ class _Geometry:
         half = (T[:, 1] - T[:, 0]) / 2
         pour = [r for r in self.goal.relations if r.kind == "pour"]
         ideal = self.pour_center(T, pose, pour[0].refs[0]) if pour else self.ideal_center(T)
-        step = max(0.25 * self.L, 0.008)
+        step = max(0.1 * self.L, 0.005)
         rings = int(np.ceil(0.45 / step))
         g = np.arange(-rings, rings + 1)
         offs = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2) * step
@@ -629,8 +565,8 @@ class _Geometry:
         lo, hi = cands - half[:2], cands + half[:2]
         h0, _ = self.rest_height(self._moved(T, ideal), self._shifted(pose, np.r_[ideal - here, 0.0]))
         ok = np.ones(len(cands), dtype=bool)
-        if self.support is not None:
-            S = self.boxes[self.support]
+        S = self.boxes[self.support] if self.support is not None else None
+        if S is not None:
             ok &= (lo[:, 0] >= S[0, 0]) & (hi[:, 0] <= S[0, 1]) & (lo[:, 1] >= S[1, 0]) & (hi[:, 1] <= S[1, 1])
         inside = any(r.kind == "inside" for r in self.goal.relations)
         for n in self.others:
@@ -642,9 +578,11 @@ class _Geometry:
             over_u = min(h0 + 2 * half[2], O[2, 1]) - max(h0, O[2, 0])
             depth = np.minimum(over_rf.min(axis=1), over_u)
             ok &= depth <= (self.tol_pen if mode == "touch" else -self.clear) if not inside else True
-        tries = np.flatnonzero(ok)[:1500]  # nearest collision-free spots; bounds the time per answer
         for k in (1.0, 0.25):
-            for i in tries:
+            likely = ok.copy()
+            for rel in self.goal.relations:
+                likely &= self._relation_mask(rel, cands, half, k)
+            for i in np.flatnonzero(likely)[:1500]:  # nearest first; bounds the time per answer
                 c = cands[i]
                 cand = self._moved(T, c)
                 cand_pose = self._shifted(pose, np.r_[c - here, 0.0])
@@ -655,7 +593,48 @@ class _Geometry:
                     continue
                 if all(self.relation_check(r, cand, cand_pose, k).ok for r in self.goal.relations):
                     return cand.mean(axis=1), True
-        return np.r_[ideal, h0 + half[2]], False
+        free = np.flatnonzero(ok)
+        free = free[free > 0]
+        if len(free):  # nothing meets the relation: the free spot nearest the ideal one
+            c = cands[free[0]]
+        elif S is not None:  # nothing is free: the ideal spot, pulled back onto the support
+            c = np.clip(ideal, S[:2, 0] + half[:2], np.maximum(S[:2, 1] - half[:2], S[:2, 0] + half[:2]))
+        else:
+            c = ideal
+        return np.r_[c, h0 + half[2]], False
+
+    def _relation_mask(self, rel: Relation, cands: np.ndarray, half: np.ndarray, k: float) -> np.ndarray:
+        """(N,) bool: candidate centres (N, 2) that pass the horizontal part of :meth:`relation_check`
+        at margin ``k`` (a vectorised prefilter; the full check still runs on the chosen spot)."""
+        def lim(loose: float, tight: float) -> float:
+            return loose + k * (tight - loose)
+
+        if rel.kind in ("left", "right", "front", "back"):
+            R = self.boxes[rel.refs[0]]
+            i, sign = _SIDES[rel.kind]
+            j = 1 - i
+            sep = (cands[:, i] - half[i] - R[i, 1]) if sign > 0 else (R[i, 0] - cands[:, i] - half[i])
+            lat_max = ((R[j, 1] - R[j, 0]) / 2 + half[j]) * lim(1.0, 0.5)
+            return (sep >= lim(-self.tol_pen, 0.5 * self.gap)) & (np.abs(cands[:, j] - R[j].mean()) <= lat_max)
+        if rel.kind in ("on", "inside"):
+            R = self.boxes[rel.refs[0]]
+            if rel.kind == "inside":
+                shrink = lim(0.75, 0.4)
+            else:  # anywhere on the table will do
+                shrink = 0.9 if self.scene[rel.refs[0]].scenery else lim(0.9, 0.5)
+            off = np.abs(cands - R[:2].mean(axis=1)) / np.maximum((R[:2, 1] - R[:2, 0]) / 2, 1e-9)
+            return off.max(axis=1) <= shrink
+        if rel.kind == "between":
+            a, b = (self.boxes[r].mean(axis=1)[:2] for r in rel.refs)
+            d = b - a
+            dd = max(float(d @ d), 1e-12)
+            t = (cands - a) @ d / dd
+            lateral = np.linalg.norm(cands - a - t[:, None] * d, axis=1)
+            return (t >= lim(0.25, 0.4)) & (t <= lim(0.75, 0.6)) & (lateral <= lim(0.25, 0.1) * np.sqrt(dd))
+        if rel.kind == "center":
+            centre, tol, _ = self.center_goal(rel)
+            return np.linalg.norm(cands - centre, axis=1) <= lim(1.0, 0.5) * tol
+        return np.ones(len(cands), dtype=bool)
 
     @staticmethod
     def _moved(T: np.ndarray, centre_rf: np.ndarray) -> np.ndarray:
@@ -675,7 +654,8 @@ class _Geometry:
         b = self.scene[self.target].world_aabb(pose).mean(axis=0)
         rotated = action_delta(np.zeros(3), self.L, b, axis=axis, angle_deg=angle) @ pose
         T = self.box(self.target, rotated)
-        if not self.goal.relations and all(c.ok for c in self._support_checks(T, rotated)):
+        rest = abs(T[2, 0] - self.rest_height(T, rotated)[0]) <= self.tol_rest
+        if not self.goal.relations and rest and not self.collisions(T, strict=False):
             return np.zeros(3), "It stays where it is."
         goal, found = self.placement(T, rotated)
         move = goal - T.mean(axis=1)
@@ -694,10 +674,6 @@ class _Geometry:
                     f"instruction{note}, resting on {what}." if horiz > 1e-6 or abs(move[2]) > 1e-6 else "")
         t_world = self.A.T @ move / self.L
         return np.clip(t_world, -45.0, 45.0), text
-
-    def _support_checks(self, T: np.ndarray, pose: np.ndarray) -> list[_Check]:
-        h, _ = self.rest_height(T, pose)
-        return [_Check(abs(T[2, 0] - h) <= self.tol_rest and not self.collisions(T, strict=False), "")]
 
 
 def _fmt_errors(cons: list[_Constraint], err: np.ndarray) -> str:

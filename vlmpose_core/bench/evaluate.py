@@ -15,7 +15,8 @@ Rotation: a goal is one or more constraints, each an object-frame axis (a semant
 such as ``up`` or ``handle``) and a goal world axis; the axis carried by the final
 rotation must be within 45 degrees of the goal axis (free spin about it). A
 ``perpendicular`` constraint ("lying on its side") wants the carried axis at 90 degrees
-from the goal axis instead. The deviation of a goal is the largest deviation of its
+from the goal axis instead; a ``toward`` constraint ("spout toward the cup") aims its goal
+axis from the target's *final* centre at the other object. The deviation of a goal is the largest deviation of its
 constraints; success is ``deviation <= 45``.
 
 A 6-DoF goal succeeds when both its position and its rotation goal succeed.
@@ -108,6 +109,9 @@ class RotationConstraint:
     object_axis: tuple[float, float, float]
     world_axis: tuple[float, float, float]
     mode: Literal["align", "perpendicular"] = "align"
+    toward: str | None = None
+    """Object name for "toward" goals: ``world_axis`` is then re-aimed, at scoring, along the
+    horizontal direction from the target's final centre to that object (see ``RotationGoal.aimed``)."""
 
     def deviation_deg(self, rotation: np.ndarray) -> float:
         """Deviation in degrees for a (3, 3) object->world rotation."""
@@ -116,16 +120,20 @@ class RotationConstraint:
         return abs(90.0 - angle) if self.mode == "perpendicular" else angle
 
     def to_json(self) -> dict:
-        return {"part": self.part, "object_axis": list(self.object_axis), "world_axis": list(self.world_axis),
+        data = {"part": self.part, "object_axis": list(self.object_axis), "world_axis": list(self.world_axis),
                 "mode": self.mode}
+        if self.toward is not None:
+            data["toward"] = self.toward
+        return data
 
     @classmethod
     def from_json(cls, data: dict) -> "RotationConstraint":
         mode = data.get("mode", "align")
         if mode not in ("align", "perpendicular"):
             raise VlmposeError(f"rotation constraint mode must be 'align' or 'perpendicular', got {mode!r}")
+        toward = data.get("toward")
         return cls(str(data["part"]), tuple(_vec3(data["object_axis"], "object_axis")),
-                   tuple(_vec3(data["world_axis"], "world_axis")), mode)
+                   tuple(_vec3(data["world_axis"], "world_axis")), mode, None if toward is None else str(toward))
 
 
 @dataclass(frozen=True)
@@ -158,6 +166,20 @@ class RotationGoal:
         if not self.constraints:
             raise VlmposeError(f"rotation goal '{self.label}' has no constraints")
         return max(c.deviation_deg(rotation) for c in self.constraints)
+
+    def aimed(self, frame: WorldFrame, target_center, centers: dict) -> "RotationGoal":
+        """Copy with every ``toward`` constraint aimed from ``target_center`` (3,) at
+        ``centers[toward]`` (3,), along the horizontal plane of ``frame``."""
+        out = []
+        for c in self.constraints:
+            if c.toward is not None and c.toward in centers:
+                d = _vec3(centers[c.toward], "centre") - _vec3(target_center, "target centre")
+                d = d - (d @ frame.up_vec) * frame.up_vec
+                if np.linalg.norm(d) > 1e-9:
+                    c = RotationConstraint(c.part, c.object_axis, tuple((d / np.linalg.norm(d)).tolist()), c.mode,
+                                           c.toward)
+            out.append(c)
+        return RotationGoal(self.label, tuple(out))
 
     def to_json(self) -> dict:
         return {"label": self.label, "constraints": [c.to_json() for c in self.constraints]}

@@ -44,6 +44,12 @@ and Open6DOR's ``evaluator.py``) is ambiguous or self-contradictory, we chose:
    as given (the RGB-D pipeline writes the centre of the target's points there).
 8. Track: from the folder path (``task_refine_pos|rot|6dof``), else from the fields (a
    position tag and a matching rotation annotation: 6-DoF); ``track=`` overrides both.
+9. Kept as the reference does, though one might expect otherwise: ``top`` only asks that
+   the target is not below the reference (z only; nothing about being over it in x/y);
+   references are compared at their *initial* positions; ``center`` uses every row but
+   the last (distractors included); ``between`` uses rows 0 and 1. The reference calls
+   the position levels 1 and 2 and the rotation levels 1, 2, 3; we call them 0/1 and
+   0/1/2 (``rot_tag_level`` as stored).
 """
 
 from __future__ import annotations
@@ -138,8 +144,8 @@ def _init_objects(config: dict) -> np.ndarray:
         arr = [np.asarray(r[:7], dtype=float) for r in rows]
     except (TypeError, ValueError):
         raise VlmposeError("init_obj_pos must be a list of [x, y, z, qx, qy, qz, qw, ...] rows") from None
-    if len(arr) < 2 or any(a.shape != (7,) for a in arr):
-        raise VlmposeError("init_obj_pos needs at least two rows of [x, y, z, qx, qy, qz, qw, ...]")
+    if not arr or any(a.shape != (7,) for a in arr):
+        raise VlmposeError("init_obj_pos needs one row of [x, y, z, qx, qy, qz, qw, ...] per object")
     return np.stack(arr)
 
 
@@ -148,6 +154,8 @@ def score_position(config: dict, target_position) -> tuple[bool, int]:
     tag = str(config.get("position_tag", "")).lower()
     tag = "behind" if tag == "back" else tag
     objs = _init_objects(config)
+    if len(objs) < 2:
+        raise VlmposeError("init_obj_pos has one row, but a position goal needs the reference object(s) and the target")
     frame = WorldFrame.z_up()
     if tag in SIDE_RELATIONS:
         return position_success(tag, target_position, [objs[0, :3]], frame), 0

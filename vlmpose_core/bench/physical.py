@@ -3,8 +3,8 @@
 A final pose is physically plausible when the target
 1. does not interpenetrate any other object (scenery included) by more than
    ``penetration_tol`` metres: surface points of each mesh are sampled and tested for
-   occupancy inside the other (Open3D ray casting), and the depth of the deepest inside
-   point below the other surface is the penetration;
+   being inside the other (Open3D ray casting: the first hit along a ray is a back face),
+   and the depth of the deepest inside point below the other surface is the penetration;
 2. rests on a support: some of its lowest points lie within ``support_tol`` of another
    object's surface (not floating), and its lowest point is not below the support plane
    (the table top, or the lowest initial base of all objects when there is no table);
@@ -75,12 +75,34 @@ def _samples(mesh, n: int, seed: int = 0) -> np.ndarray:
     return np.concatenate([np.asarray(pts), np.asarray(mesh.vertices)]).astype(np.float32)
 
 
+_RAY_DIRS = np.array([[0.577, 0.602, 0.552], [-0.682, 0.301, -0.667], [0.254, -0.939, 0.232]], dtype=np.float32)
+_RAY_DIRS /= np.linalg.norm(_RAY_DIRS, axis=1, keepdims=True)
+
+
+def _inside(points: np.ndarray, rc) -> np.ndarray:
+    """(N,) bool: is each (N, 3) point inside the (outward-facing) mesh of ``rc``?
+
+    Along each of three fixed directions the first surface hit must be a back face (the
+    ray leaves a solid); two votes of three decide. Unlike ray-parity counting this stays
+    right for meshes made of overlapping closed parts (a mug body and its handle).
+    """
+    import open3d as o3d
+
+    n = len(points)
+    rays = np.concatenate([np.repeat(points, len(_RAY_DIRS), axis=0),
+                           np.tile(_RAY_DIRS, (n, 1))], axis=1).astype(np.float32)
+    hit = rc.cast_rays(o3d.core.Tensor(rays))
+    t = hit["t_hit"].numpy()
+    normals = hit["primitive_normals"].numpy()
+    leaving = np.isfinite(t) & (np.einsum("ij,ij->i", normals, rays[:, 3:]) > 0)
+    return leaving.reshape(n, len(_RAY_DIRS)).sum(axis=1) >= 2
+
+
 def _penetration(points: np.ndarray, rc) -> float:
     """Deepest distance (metres) of ``points`` (N, 3) inside the mesh of ``rc``; 0 if none inside."""
     import open3d as o3d
 
-    q = o3d.core.Tensor(points)
-    inside = rc.compute_occupancy(q, nsamples=3).numpy() > 0.5
+    inside = _inside(points, rc)
     if not inside.any():
         return 0.0
     d = rc.compute_distance(o3d.core.Tensor(points[inside])).numpy()

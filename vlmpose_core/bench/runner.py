@@ -45,6 +45,8 @@ from .evaluate import Score, score_goal
 from .suite import Task, load_task
 
 ROLES = ("view_choice", "target_selection", "evaluator", "proposer")
+STOP_GRACE_S = 3.0
+"""After Ctrl-C, how long running tasks get to reach their next step before the process exits."""
 
 
 @dataclass
@@ -83,7 +85,9 @@ def _score_synthetic(ref: TaskRef, scene, poses: dict, *, physical: bool = True)
     final = np.asarray(poses.get(target, scene[target].pose), dtype=float)
     centre = scene[target].world_aabb(final).mean(axis=0)
     refs = [] if task.position is None else [scene[r].world_aabb(scene[r].pose).mean(axis=0) for r in task.position.references]
-    score = score_goal(task.position, task.rotation, frame=scene.frame, target_center=centre,
+    rotation = None if task.rotation is None else task.rotation.aimed(
+        scene.frame, centre, {o.name: o.world_aabb(o.pose).mean(axis=0) for o in scene.objects if o.name != target})
+    score = score_goal(task.position, rotation, frame=scene.frame, target_center=centre,
                        reference_centers=refs, final_rotation=final[:3, :3])
     return score, physical_check(scene, target, poses).to_json() if physical else None
 
@@ -101,8 +105,8 @@ def _score_open6dor(ref: TaskRef, result_json: dict, session_dir: Path) -> tuple
 
 def _success_at(ref: TaskRef, scene, engine, max_iterations: int) -> dict[str, bool | None]:
     """Success had the run stopped after at most m actions, m = 1..max (from the chain)."""
-    if ref.kind != "synthetic":
-        return {}
+    from .open6dor_eval import score_prediction
+
     chain = engine.state().chain
     target = engine.target
     applies = [rec for rec in chain if rec.kind == "apply" and rec.pose_after is not None]
@@ -112,8 +116,15 @@ def _success_at(ref: TaskRef, scene, engine, max_iterations: int) -> dict[str, b
         if target is not None and applies:
             k = min(m, len(applies))
             poses[target] = np.asarray(applies[k - 1].pose_after, dtype=float)
-        score, _ = _score_synthetic(ref, scene, poses, physical=False)
-        out[str(m)] = score.success
+        if ref.kind == "synthetic":
+            score, _ = _score_synthetic(ref, scene, poses, physical=False)
+            out[str(m)] = score.success
+        elif target is not None:
+            final, initial = poses[target], np.asarray(scene[target].pose, dtype=float)
+            # as open6dor.write_prediction: the final origin (the points' centroid) and the delta rotation
+            delta = final @ np.linalg.inv(initial)
+            pred = {"target_position": final[:3, 3].tolist(), "transform_matrix": delta[:3, :3]}
+            out[str(m)] = score_prediction(ref.config, pred, track=ref.track, name=ref.task_id)["success"]
     return out
 
 
@@ -191,9 +202,10 @@ def run_task(ref: TaskRef, cfg: BenchConfig, session_dir: Path, stop: threading.
         if ref.kind == "synthetic":
             task = ref.task
             scene_path = ref.path / task.scene_file
-            scene = load_scene(scene_path, up=task.frame.to_json()["up"], front=task.frame.to_json()["front"])
+            frame = task.frame.to_json()
+            scene = load_scene(scene_path, up=frame["up"], front=frame["front"])
             instruction = task.instruction
-            scene_args = {"scene": str(scene_path), "up": task.frame.to_json()["up"], "front": task.frame.to_json()["front"]}
+            scene_args = {"scene": str(scene_path), "up": frame["up"], "front": frame["front"]}
             target = task.target if cfg.oracle_target else None
             related = list(task.related) if cfg.oracle_target else []
         else:
@@ -202,6 +214,8 @@ def run_task(ref: TaskRef, cfg: BenchConfig, session_dir: Path, stop: threading.
             scene_args = {"scene": str(ref.path)}
             target = scene.metadata.get("open6dor", {}).get("target") if cfg.oracle_target else None
             related = []
+        if stop.is_set():
+            return None
         engine = Engine.create(scene, instruction, model=cfg.model, agent_options=cfg.agent_options, config=cfg.loop,
                                target=target, related=related, session_dir=session_dir, scene_args=scene_args)
         wall: dict[str, list[float]] = {r: [] for r in ROLES}
@@ -227,7 +241,7 @@ def run_task(ref: TaskRef, cfg: BenchConfig, session_dir: Path, stop: threading.
             success_at = _success_at(ref, scene, engine, cfg.loop.max_iterations)
         else:
             score, physical = _score_open6dor(ref, result_json, session_dir)
-            success_at = {}
+            success_at = _success_at(ref, scene, engine, cfg.loop.max_iterations)
         return make_row(ref, cfg, status=status, error=error, score=score, physical=physical,
                         iterations=result.iterations, result_calls=result.calls, seconds=time.monotonic() - t0,
                         success_at=success_at, wall=wall)
@@ -259,7 +273,7 @@ def _error_row(ref, cfg, reason: str, engine, t0: float) -> dict:
 
 
 def read_results(path: Path) -> list[dict]:
-    """Rows of a ``results.jsonl`` (a torn last line from a crash is ignored)."""
+    """Rows of a ``results.jsonl`` (a torn line from a crash, or a line that is not a row, is ignored)."""
     rows = []
     if not path.exists():
         return rows
@@ -268,9 +282,11 @@ def read_results(path: Path) -> list[dict]:
         if not line:
             continue
         try:
-            rows.append(json.loads(line))
+            row = json.loads(line)
         except json.JSONDecodeError:
             continue
+        if isinstance(row, dict) and {"task_id", "track", "level", "status", "success"} <= set(row):
+            rows.append(row)
     return rows
 
 
@@ -398,6 +414,9 @@ def run_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, conc
         except KeyboardInterrupt:
             interrupted = True
             stop.set()
+            deadline = time.monotonic() + STOP_GRACE_S  # let workers leave native code between steps
+            for t in threads:
+                t.join(timeout=max(0.0, deadline - time.monotonic()))
             while True:  # rows that finished while we were stopping are kept too
                 try:
                     row = finished.get_nowait()
@@ -412,8 +431,12 @@ def run_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, conc
     return written, interrupted
 
 
-def collect_refs(task_dirs: Iterable[Path]) -> list[TaskRef]:
-    """TaskRefs for synthetic task folders (task.json) or Open6DOR V2 folders."""
+def collect_refs(task_dirs: Iterable[Path], root: Path | None = None) -> list[TaskRef]:
+    """TaskRefs for synthetic task folders (task.json) or Open6DOR V2 folders.
+
+    Open6DOR task ids are the folder's path below ``root`` (or from its ``task_refine_*``
+    part) with ``/`` written as ``__``, so equal folder names in different tags stay apart.
+    """
     from .open6dor_eval import CONFIG_NAME, detect_track, _read_json
 
     refs = []
@@ -427,14 +450,20 @@ def collect_refs(task_dirs: Iterable[Path]) -> list[TaskRef]:
             track = detect_track(d, config)
             level = config.get("rot_tag_level") if track != "position" else (
                 1 if str(config.get("position_tag")) in ("between", "center") else 0)
-            refs.append(TaskRef(_open6dor_id(d), "open6dor", d, track, level, config=config))
+            refs.append(TaskRef(_open6dor_id(d, root), "open6dor", d, track, level, config=config))
     return refs
 
 
-def _open6dor_id(d: Path) -> str:
-    """A unique, path-derived id: ``<track dir>/<tag>/<task>`` parts joined by '__' when present."""
+def _open6dor_id(d: Path, root: Path | None) -> str:
     parts = d.resolve().parts
     for i, p in enumerate(parts):
         if p.startswith("task_refine_"):
             return "__".join(parts[i:])
+    if root is not None:
+        try:
+            rel = d.resolve().relative_to(Path(root).resolve()).parts
+            if rel:
+                return "__".join(rel)
+        except ValueError:
+            pass
     return d.name

@@ -273,9 +273,9 @@ def _rotation_goal(tag: str, scene: Scene, target: str, names: list[str], frame:
     def axis(part: str) -> tuple[float, float, float]:
         return tuple(float(v) for v in obj.semantic_axes[part])
 
-    def c(part: str, word_or_vec, mode="align") -> RotationConstraint:
+    def c(part: str, word_or_vec, mode="align", toward=None) -> RotationConstraint:
         w = frame.direction(word_or_vec) if isinstance(word_or_vec, str) else np.asarray(word_or_vec, float)
-        return RotationConstraint(part, axis(part), tuple(float(v) for v in w), mode)
+        return RotationConstraint(part, axis(part), tuple(float(v) for v in w), mode, toward)
 
     if tag == "upright":
         return RotationGoal("upright", (c("up", "up"),))
@@ -290,7 +290,7 @@ def _rotation_goal(tag: str, scene: Scene, target: str, names: list[str], frame:
         cup = next(n for n in names if n.startswith(("teacup", "mug")))
         d = scene[cup].world_aabb().mean(axis=0) - obj.world_aabb().mean(axis=0)
         d = d - (d @ frame.up_vec) * frame.up_vec
-        return RotationGoal(f"spout toward the {cup}", (c("spout", d / np.linalg.norm(d)),))
+        return RotationGoal(f"spout toward the {cup}", (c("spout", d / np.linalg.norm(d), toward=cup),))
     if tag == "cap_front":
         return RotationGoal("cap front", (c("cap", "front"),))
     if tag.startswith("upright_handle"):

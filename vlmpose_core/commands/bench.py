@@ -3,7 +3,8 @@
 ``--suite synthetic`` generates an Open6DOR-style suite (``--tasks``, ``--seed``,
 ``--tracks``, ``--up``) into ``<out>/suite``; ``--suite DIR`` runs a folder of task folders
 (a suite written earlier, or Open6DOR V2 task folders with ``task_config_new5.json``).
-Re-running with the same ``--out`` skips finished tasks. ``--ablations`` adds loop
+Re-running with the same ``--out`` skips finished tasks (``--tasks`` may change: task i
+of a seed is the same whatever the count). ``--ablations`` adds loop
 configurations (``full``, ``no-multiview``, ``no-axes``, ``euler``, ``no-memory``, joined
 with ``+`` for combinations, or ``paper`` for the paper's Table 4 set), run on the same tasks.
 Outputs: ``results.jsonl``, ``summary.json``, ``report.md``, ``sessions/<config>/<task>/``.
@@ -33,7 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--api-base", default=None, metavar="URL", help="OpenAI-compatible server (vLLM, LM Studio)")
     parser.add_argument("--api-key-env", default=None, metavar="VAR",
                         help="NAME of the environment variable holding the API key (never the key itself)")
-    parser.add_argument("--timeout", type=float, default=None, metavar="S", help="seconds per model call")
+    for flag, dest, _opt, typ, text in _agent_flags():
+        parser.add_argument(flag, dest=dest, type=typ, default=None, help=text)
     parser.add_argument("--concurrency", type=int, default=8, metavar="C", help="tasks run at once (default 8)")
     parser.add_argument("--max-iterations", type=int, default=5, metavar="N", help="most actions per task (default 5)")
     parser.add_argument("--views", type=int, default=10, metavar="K", help="views per evaluation (default 10)")
@@ -47,6 +49,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--oracle-target", action="store_true",
                         help="give the loop the task's target and related objects (skips selection)")
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder (resumable)")
+
+
+def _agent_flags() -> tuple:
+    """The agent flags of `vlmpose run` (timeout, retries, re-asks, image format, cache ...), shared."""
+    from .run import _AGENT_FLAGS
+
+    return _AGENT_FLAGS
 
 
 def _config_name(flags: dict) -> str:
@@ -128,8 +137,13 @@ def run(args: argparse.Namespace) -> int:
     for t in tracks:
         if t not in TRACKS:
             raise VlmposeError(f"unknown track '{t}' in --tracks; use any of {', '.join(TRACKS)}")
+    if args.model.split(":", 1)[0] == "human":
+        raise VlmposeError("the 'human' agent waits for a person and cannot run a benchmark; "
+                           "use a model name, heuristic or replay:<session dir>")
     if args.concurrency < 1:
         raise VlmposeError(f"--concurrency must be at least 1, got {args.concurrency}")
+    if args.suite != "synthetic" and not Path(args.suite).expanduser().is_dir():
+        raise VlmposeError(f"--suite {args.suite} is not a folder; give 'synthetic' or a folder of task folders")
     if args.tasks is not None and args.tasks < 1:
         raise VlmposeError(f"--tasks must be at least 1, got {args.tasks}")
 
@@ -141,14 +155,17 @@ def run(args: argparse.Namespace) -> int:
             n = _config_name({**base_flags, **_parse_config(e)}) if e.strip().lower() not in ("full", "default") else "full"
             if n not in names:
                 names.append(n)
-    options = {k: v for k, v in (("api_base", args.api_base), ("api_key_env", args.api_key_env),
-                                 ("timeout", args.timeout)) if v is not None}
+    options = {k: v for k, v in (("api_base", args.api_base), ("api_key_env", args.api_key_env)) if v is not None}
+    for _flag, dest, opt, _typ, _text in _agent_flags():
+        if getattr(args, dest, None) is not None:
+            options[opt] = getattr(args, dest)
     configs = [BenchConfig(name=n, loop=_loop_config(args, _parse_config(n)), model=args.model,
                            agent_options=options, oracle_target=args.oracle_target) for n in names]
 
     suite = args.suite
-    settings = {"version": 1, "suite": suite if suite == "synthetic" else str(Path(suite).resolve()),
-                "tasks": args.tasks, "seed": args.seed if suite == "synthetic" else None,
+    synthetic = suite == "synthetic"
+    settings = {"version": 1, "suite": suite if synthetic else str(Path(suite).resolve()),
+                "tasks": (args.tasks or 60) if synthetic else args.tasks, "seed": args.seed if synthetic else None,
                 "tracks": tracks if suite == "synthetic" else None, "up": args.up if suite == "synthetic" else None,
                 "model": args.model, "api_base": args.api_base, "oracle_target": args.oracle_target,
                 "configs": [{"name": c.name, "loop": c.loop.to_json()} for c in configs]}
@@ -156,7 +173,7 @@ def run(args: argparse.Namespace) -> int:
     settings_path = out / "bench.json"
     if settings_path.exists():
         old = json.loads(settings_path.read_text())
-        for key in ("suite", "tasks", "seed", "tracks", "up", "model", "oracle_target"):
+        for key in ("suite", "seed", "tracks", "up", "model", "oracle_target"):  # --tasks may grow or shrink
             if old.get(key) != settings.get(key):
                 raise VlmposeError(f"--out {out} holds a run with other settings ({key}: {old.get(key)!r} there, "
                                    f"{settings.get(key)!r} now); use the same arguments to resume, or a new --out")
@@ -183,7 +200,13 @@ def run(args: argparse.Namespace) -> int:
             dirs = dirs[: args.tasks]
         if not dirs:
             raise VlmposeError(f"no task folders (task.json or task_config_new5.json) under {root}")
-    refs = collect_refs(dirs)
+    refs = collect_refs(dirs, root=None if synthetic else Path(suite).expanduser())
+    seen: dict[str, Path] = {}
+    for r in refs:
+        if r.task_id in seen:
+            raise VlmposeError(f"two task folders have the id '{r.task_id}' ({seen[r.task_id]} and {r.path}); "
+                               "give --suite a folder where task ids are unique")
+        seen[r.task_id] = r.path
     jobs = [(r, c) for c in configs for r in refs]
     wanted = {(c.name, r.task_id) for r, c in jobs}
     results_path = out / "results.jsonl"
