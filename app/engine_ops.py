@@ -168,7 +168,7 @@ def override_state(engine) -> dict[str, Any]:
     if pending is not None and pending.waits_for_person:
         kind = pending.kind
         return {"action": kind == "propose", "verdict": kind == "evaluate", "answer": None, "person": True,
-                "text": f"✋ **The {kind.replace('_', ' ')} step waits for your answer.** "
+                "text": f"**The {kind.replace('_', ' ')} step waits for your answer.** "
                         + {"propose": "Set t̂ / axis / angle (or drag the target) and press **Override action**.",
                            "evaluate": "Choose the verdict and the supporting view, then **Override verdict**."}
                         .get(kind, "Type the answer as JSON below and press **Send answer**.")}

@@ -46,6 +46,7 @@ class Panels:
             self.timeline = gui.add_slider("Timeline step", min=0, max=1, step=1, initial_value=0, disabled=True)
             self.branch = gui.add_dropdown("Branch", ["0"], initial_value="0")
             self.entry_md = gui.add_markdown("_No steps yet: press **Step** or **Run**._")
+            self.legend = gui.add_html("")
             self.support_img = gui.add_image(np.full((8, 8, 3), 240, np.uint8), label="Supporting view",
                                              format="jpeg", visible=False)
             self.rationale = gui.add_markdown("")
@@ -164,6 +165,17 @@ class Panels:
     def set_branches(self, branches: list[int], current: int) -> None:
         self.branch.options = [str(b) for b in branches] or ["0"]
         self.branch.value = str(current)
+
+    def set_legend(self, iterations: list[int]) -> None:
+        """Colour key of the ghosts (0-based iteration numbers shown in the 3D view)."""
+        from .scene_view import iteration_color
+
+        if not iterations:
+            self.legend.content = ""
+            return
+        items = "".join(f'<span style="color: rgb{iteration_color(i)}; font-size: 1.2em">■</span>&nbsp;{i + 1}&nbsp;&nbsp;'
+                        for i in iterations)
+        self.legend.content = f'<div style="font-size: 0.85em">Ghost candidate poses by iteration: {items}</div>'
 
     def show_entry(self, entry: EntryView | None) -> None:
         if entry is None:

@@ -260,6 +260,9 @@ class ViewerApp:
         if not (0 <= self.selected < len(self.chain)):
             self.panels.show_entry(None)
             self.view.set_poses({})
+            self.view.set_ghosts([])
+            self.view.set_frusta([], [], None, key="none")
+            self.panels.set_legend([])
             return
         rec = self.chain[self.selected]
         L = engine_ops.axis_length(self.engine)
@@ -276,6 +279,7 @@ class ViewerApp:
                 if cand is not None:
                     ghosts.append((r.iteration - 1, cand))
         self.view.set_ghosts(ghosts)
+        self.panels.set_legend([it for it, _ in ghosts])
         # frusta: the K views of this step, or for a proposal/apply those of the evaluation it acts on
         shown = entry
         if rec.kind in ("propose", "apply"):
@@ -345,7 +349,7 @@ class ViewerApp:
             if self.busy.get("auto"):
                 text += " (auto-run: Pause stops after this step)"
         elif self.waiting is not None and self.engine is not None and engine_ops.is_waiting(self.engine):
-            text = f"✋ **Waiting for you**: answer the {self.waiting.kind.replace('_', ' ')} step in the Override tab"
+            text = f"**Waiting for you**: answer the {self.waiting.kind.replace('_', ' ')} step in the Override tab"
         elif self.done is not None:
             st = self.done.get("status")
             text = f"■ **Finished: {st}** after {self.done.get('iterations', 0)} action(s)"
@@ -356,7 +360,9 @@ class ViewerApp:
         else:
             text = f"● **Ready** — {len(self.chain)} step(s); press Step or Run"
         if self.busy is None and self.last_error:
-            text += f"\n\n⚠️ **{self.last_error}**"
+            text += f"\n\n**Error: {self.last_error}**"
+        if self.engine is not None:
+            text += f"\n\nInstruction: *{self.engine.instruction}*"
         self.panels.status.content = text
 
     def _tick(self) -> None:

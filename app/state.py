@@ -100,7 +100,7 @@ class EntryView:
             lines.append(f"**Error:** {rec.error}")
         ans = rec.answer or {}
         if rec.kind == "evaluate" and ans:
-            verdict = "faithful ✅" if rec.faithful else "not faithful ❌"
+            verdict = "**faithful**" if rec.faithful else "**not faithful**"
             lines.append(f"**Verdict:** {verdict} (supporting view {ans.get('Image number')})")
         elif rec.kind == "select_view" and ans:
             lines.append(f"**Chosen view:** {ans.get('Image number')}")
@@ -111,7 +111,7 @@ class EntryView:
             lines.append("**Action:** " + "; ".join(action))
         if rec.override:
             by = rec.override.get("by", "person")
-            lines.append(f"**✏️ Overridden** by {by} (model said: `{_short(rec.model_answer)}`)")
+            lines.append(f"**Overridden** by {by} (model said: `{_short(rec.model_answer)}`)")
         lines.append(self.cost_line())
         return "\n\n".join(lines)
 

@@ -343,6 +343,10 @@ def test_run_status_busy_controls_two_tabs_errors_and_reset(session):
         c1.wait_for(lambda cl: "Ready" in status(cl) and "0 step(s)" in status(cl), 30, "reset")
         assert app.engine.session_dir != old_dir and app.engine.instruction == "Put the mug on the plate"
         assert (old_dir / "steps.jsonl").read_text().count('"event": "step"') == old_steps  # old run kept
+        # Stop ends the new run where it is; the session records it
+        c1.click("Stop")
+        c1.wait_for(lambda cl: "Finished: stopped" in status(cl), 20, "stopped")
+        assert app.engine.status == "stopped"
     finally:
         c1.close()
         c2.close()
