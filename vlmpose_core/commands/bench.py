@@ -21,6 +21,8 @@ PAPER_ABLATIONS = ("full", "no-memory", "euler", "no-axes", "no-multiview")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from .loop_options import add_loop_arguments, add_model_arguments
+
     parser.add_argument("--suite", default="synthetic", metavar="synthetic|DIR",
                         help="'synthetic' (generated) or a folder of task folders (default synthetic)")
     parser.add_argument("--tasks", type=int, default=None, metavar="N",
@@ -29,33 +31,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tracks", default="position,rotation,6dof", metavar="LIST",
                         help="comma-separated tracks of the synthetic suite (default position,rotation,6dof)")
     parser.add_argument("--up", default="+z", choices=("+z", "+y"), help="up axis of the synthetic scenes (default +z)")
-    parser.add_argument("--model", default="heuristic", metavar="NAME",
-                        help="litellm model name or a built-in agent (default heuristic)")
-    parser.add_argument("--api-base", default=None, metavar="URL", help="OpenAI-compatible server (vLLM, LM Studio)")
-    parser.add_argument("--api-key-env", default=None, metavar="VAR",
-                        help="NAME of the environment variable holding the API key (never the key itself)")
-    for flag, dest, _opt, typ, text in _agent_flags():
-        parser.add_argument(flag, dest=dest, type=typ, default=None, help=text)
+    add_model_arguments(parser)
     parser.add_argument("--concurrency", type=int, default=8, metavar="C", help="tasks run at once (default 8)")
-    parser.add_argument("--max-iterations", type=int, default=5, metavar="N", help="most actions per task (default 5)")
-    parser.add_argument("--views", type=int, default=10, metavar="K", help="views per evaluation (default 10)")
-    parser.add_argument("--size", type=int, default=1024, metavar="PX", help="image size in pixels (default 1024)")
-    parser.add_argument("--no-multiview", action="store_true", help="ablation: the evaluator sees one view")
-    parser.add_argument("--no-axes", action="store_true", help="ablation: no axis overlay")
-    parser.add_argument("--euler", action="store_true", help="ablation: Euler angles instead of one axis")
-    parser.add_argument("--no-memory", action="store_true", help="ablation: no context memory")
+    add_loop_arguments(parser)
     parser.add_argument("--ablations", default=None, metavar="LIST",
                         help="extra configurations run on the same tasks, e.g. 'full,no-axes,euler' or 'paper'")
     parser.add_argument("--oracle-target", action="store_true",
                         help="give the loop the task's target and related objects (skips selection)")
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder (resumable)")
-
-
-def _agent_flags() -> tuple:
-    """The agent flags of `vlmpose run` (timeout, retries, re-asks, image format, cache ...), shared."""
-    from .run import _AGENT_FLAGS
-
-    return _AGENT_FLAGS
 
 
 def _config_name(flags: dict) -> str:
@@ -155,10 +138,9 @@ def run(args: argparse.Namespace) -> int:
             n = _config_name({**base_flags, **_parse_config(e)}) if e.strip().lower() not in ("full", "default") else "full"
             if n not in names:
                 names.append(n)
-    options = {k: v for k, v in (("api_base", args.api_base), ("api_key_env", args.api_key_env)) if v is not None}
-    for _flag, dest, opt, _typ, _text in _agent_flags():
-        if getattr(args, dest, None) is not None:
-            options[opt] = getattr(args, dest)
+    from .loop_options import agent_options
+
+    options = agent_options(args)
     configs = [BenchConfig(name=n, loop=_loop_config(args, _parse_config(n)), model=args.model,
                            agent_options=options, oracle_target=args.oracle_target) for n in names]
 

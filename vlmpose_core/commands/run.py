@@ -16,48 +16,23 @@ from pathlib import Path
 
 HELP = "run the closed loop on a scene and an instruction; writes result.json and the session to --out"
 
-_AGENT_FLAGS = (  # (flag, dest, agent option, type, help)
-    ("--timeout", "timeout", "timeout", float, "seconds per model call (default: the agent's, 120)"),
-    ("--retries", "retries", "max_retries", int, "retries on timeouts / 429 / 5xx / connection errors"),
-    ("--reasks", "reasks", "max_reasks", int, "re-asks when an answer does not parse"),
-    ("--image-format", "image_format", "image_format", str, "png or jpeg for images sent to the model"),
-    ("--jpeg-quality", "jpeg_quality", "jpeg_quality", int, "JPEG quality 1-100"),
-    ("--max-images", "max_images", "max_images", int, "most images per call (for servers that limit it)"),
-    ("--max-image-side", "max_image_side", "max_image_side", int, "downscale images sent to the model to this side"),
-    ("--reasoning-effort", "reasoning_effort", "reasoning_effort", str, "reasoning effort where supported"),
-    ("--cache-dir", "cache_dir", "cache_dir", str, "response cache folder (identical requests answered from disk)"),
-)
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from ..loaders import add_scene_arguments
+    from .loop_options import add_loop_arguments, add_model_arguments
 
     add_scene_arguments(parser, required=True)
     parser.add_argument("--instruction", required=True, metavar="TEXT", help="what the scene should look like")
-    parser.add_argument("--model", default="heuristic", metavar="NAME",
-                        help="litellm model name, or heuristic / human / replay:<session dir> (default: heuristic)")
+    add_model_arguments(parser)
     for role in ("evaluator", "proposer"):
         parser.add_argument(f"--{role}-model", default=None, metavar="NAME", help=f"model for the {role} only")
-    parser.add_argument("--api-base", default=None, metavar="URL", help="OpenAI-compatible server (vLLM, LM Studio)")
-    parser.add_argument("--api-key-env", default=None, metavar="VAR",
-                        help="NAME of the environment variable holding the API key (never the key itself)")
     parser.add_argument("--target", default=None, metavar="NAME", help="target object (skips selection)")
     parser.add_argument("--related", nargs="*", default=[], metavar="NAME", help="related objects (with --target)")
-    parser.add_argument("--max-iterations", type=int, default=5, metavar="N", help="most actions (default 5)")
-    parser.add_argument("--views", type=int, default=10, metavar="K", help="views per evaluation (default 10)")
-    parser.add_argument("--size", type=int, default=1024, metavar="PX", help="image size in pixels (default 1024)")
+    add_loop_arguments(parser)
     parser.add_argument("--elevation", type=float, default=20.0, metavar="DEG", help="camera elevation (default 20)")
-    parser.add_argument("--no-multiview", action="store_true", help="ablation: the evaluator sees one view")
-    parser.add_argument("--no-axes", action="store_true", help="ablation: no axis overlay, axes described in text")
-    parser.add_argument("--euler", action="store_true", help="ablation: Euler angles instead of one axis")
-    parser.add_argument("--no-memory", action="store_true", help="ablation: no context memory")
     parser.add_argument("--evaluator-axes", action="store_true", help="draw the axis overlay for the evaluator too")
     parser.add_argument("--final-check", action="store_true",
                         help="evaluate once more after the last allowed action (off: paper call counts)")
     parser.add_argument("--prompts", default=None, metavar="DIR", help="folder of <template>.txt overriding prompts")
-    metavars = {"timeout": "SEC", "image_format": "png|jpeg", "reasoning_effort": "LEVEL", "cache_dir": "DIR"}
-    for flag, dest, _opt, typ, text in _AGENT_FLAGS:
-        parser.add_argument(flag, dest=dest, type=typ, default=None, metavar=metavars.get(dest, "N"), help=text)
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder (result.json + session)")
 
 
@@ -73,14 +48,6 @@ def _scene_args(args: argparse.Namespace) -> dict:
             value = str(Path(value).expanduser().resolve())
         out[action.dest] = value
     return out
-
-
-def _agent_options(args: argparse.Namespace) -> dict:
-    options = {"api_base": args.api_base, "api_key_env": args.api_key_env}
-    for _flag, dest, opt, _typ, _text in _AGENT_FLAGS:
-        if getattr(args, dest) is not None:
-            options[opt] = getattr(args, dest)
-    return {k: v for k, v in options.items() if v is not None}
 
 
 class _Progress:
@@ -138,6 +105,7 @@ def run(args: argparse.Namespace) -> int:
     from ..loaders import scene_from_args
     from ..loop import Engine, LoopConfig
     from ..session import Session
+    from .loop_options import agent_options
 
     if "human" in (args.model, args.evaluator_model, args.proposer_model):
         raise VlmposeError("--model human waits for a person at every step; use the viewer "
@@ -146,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise VlmposeError(f"--out {out} is a file; give a folder")
     scene = scene_from_args(args)
-    options = _agent_options(args)
+    options = agent_options(args)
     if Session.exists(out):
         engine = Engine.open(out, scene=scene, agent_options=options)
         if engine.instruction != args.instruction:

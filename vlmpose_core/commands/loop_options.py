@@ -1,0 +1,48 @@
+"""Command-line options shared by `vlmpose run` and `vlmpose bench`: the model and its
+connection, the agent's call settings, and the loop settings with the paper's ablations."""
+
+from __future__ import annotations
+
+import argparse
+
+AGENT_FLAGS = (  # (flag, dest, agent option, type, metavar, help)
+    ("--timeout", "timeout", "timeout", float, "SEC", "seconds per model call (default: the agent's, 120)"),
+    ("--retries", "retries", "max_retries", int, "N", "retries on timeouts / 429 / 5xx / connection errors"),
+    ("--reasks", "reasks", "max_reasks", int, "N", "re-asks when an answer does not parse"),
+    ("--image-format", "image_format", "image_format", str, "png|jpeg", "png or jpeg for images sent to the model"),
+    ("--jpeg-quality", "jpeg_quality", "jpeg_quality", int, "N", "JPEG quality 1-100"),
+    ("--max-images", "max_images", "max_images", int, "N", "most images per call (for servers that limit it)"),
+    ("--max-image-side", "max_image_side", "max_image_side", int, "N", "downscale images sent to the model to this side"),
+    ("--reasoning-effort", "reasoning_effort", "reasoning_effort", str, "LEVEL", "reasoning effort where supported"),
+    ("--cache-dir", "cache_dir", "cache_dir", str, "DIR", "response cache folder (identical requests answered from disk)"),
+)
+
+
+def add_model_arguments(parser: argparse.ArgumentParser) -> None:
+    """--model, --api-base, --api-key-env and the agent's call settings."""
+    parser.add_argument("--model", default="heuristic", metavar="NAME",
+                        help="litellm model name, or heuristic / human / replay:<session dir> (default: heuristic)")
+    parser.add_argument("--api-base", default=None, metavar="URL", help="OpenAI-compatible server (vLLM, LM Studio)")
+    parser.add_argument("--api-key-env", default=None, metavar="VAR",
+                        help="NAME of the environment variable holding the API key (never the key itself)")
+    for flag, dest, _opt, typ, metavar, text in AGENT_FLAGS:
+        parser.add_argument(flag, dest=dest, type=typ, default=None, metavar=metavar, help=text)
+
+
+def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
+    """--max-iterations, --views, --size and the four ablation switches."""
+    parser.add_argument("--max-iterations", type=int, default=5, metavar="N", help="most actions (default 5)")
+    parser.add_argument("--views", type=int, default=10, metavar="K", help="views per evaluation (default 10)")
+    parser.add_argument("--size", type=int, default=1024, metavar="PX", help="image size in pixels (default 1024)")
+    parser.add_argument("--no-multiview", action="store_true", help="ablation: the evaluator sees one view")
+    parser.add_argument("--no-axes", action="store_true", help="ablation: no axis overlay, axes described in text")
+    parser.add_argument("--euler", action="store_true", help="ablation: Euler angles instead of one axis")
+    parser.add_argument("--no-memory", action="store_true", help="ablation: no context memory")
+
+
+def agent_options(args: argparse.Namespace) -> dict:
+    """Options for ``agents.make_agent`` from the parsed flags (only the ones given)."""
+    options = {"api_base": args.api_base, "api_key_env": args.api_key_env}
+    for _flag, dest, opt, _typ, _metavar, _text in AGENT_FLAGS:
+        options[opt] = getattr(args, dest, None)
+    return {k: v for k, v in options.items() if v is not None}
