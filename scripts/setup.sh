@@ -51,6 +51,7 @@ stamp=".venv/.vlmpose-installed-$(sha256sum pyproject.toml | cut -c1-16)-$want_t
 if [ ! -f "$stamp" ]; then
   log "installing vlmpose and its dependencies into .venv (first run takes a minute)"
   .venv/bin/python -m pip install -q --disable-pip-version-check --upgrade pip >/dev/null 2>&1 || true
+  .venv/bin/python -m pip install -q --disable-pip-version-check "setuptools>=77" wheel
   .venv/bin/python -m pip install -q --disable-pip-version-check -e "$extras"
   rm -f .venv/.vlmpose-installed-*
   touch "$stamp"

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -232,3 +234,109 @@ def test_rewind_before_selection_and_stop(kitchen_scene):
     rec = engine.step()
     assert rec.answer["Image number"] == 2 and rec.parent is None
     assert len(engine.steps) == 4 and engine.branch_heads() == {0: 2, 1: 3}
+
+
+def test_step_templates_apply_to_one_step_and_are_recorded(kitchen_scene, tmp_path):
+    from vlmpose_core.prompts import default_template
+
+    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((0.5, 0, 0))]},
+                                    session_dir=tmp_path / "s")
+    first = engine.step()
+    edited = default_template("evaluator") + "\nEXTRA RULE: be strict.\n"
+    engine.rewind(first.index)
+    rec = engine.step(templates={"evaluator": edited})
+    assert "EXTRA RULE" in rec.system + rec.user and rec.templates == {"evaluator": edited}
+    assert "EXTRA RULE" in agent.requests[-1].system + agent.requests[-1].user
+    assert engine.prompts.text("evaluator") == default_template("evaluator")  # the template in use is unchanged
+    engine.step(), engine.step()  # propose, apply
+    later = engine.step()  # the next evaluation uses the template in use again
+    assert later.kind == "evaluate" and "EXTRA RULE" not in later.system + later.user and later.templates == {}
+    with pytest.raises(VlmposeError, match="no_such_field"):
+        engine.set_step_templates({"evaluator": "{no_such_field}"})
+    reopened = Engine.open(tmp_path / "s", scene=kitchen_scene, agents={r: agent for r in ROLES})
+    assert reopened.steps[rec.index].templates == {"evaluator": edited}
+    assert reopened.prompts.text("evaluator") == default_template("evaluator")
+
+
+class _BlockingAgent:
+    """Answers like ``inner`` but each call waits until ``release`` is set (a model call in flight)."""
+
+    def __init__(self, inner) -> None:
+        import threading
+
+        self.inner, self.name = inner, "blocking"
+        self.release, self.started = threading.Event(), threading.Event()
+        self.returned = 0
+
+    def answer(self, request):
+        self.started.set()
+        self.release.wait(30)
+        self.returned += 1
+        return self.inner.answer(request)
+
+
+def test_stop_abandons_the_call_in_flight_and_the_session_resumes(kitchen_scene, tmp_path):
+    import threading
+    import time
+
+    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((0.5, 0, 0))]},
+                                    session_dir=tmp_path / "s")
+    engine.step()  # evaluate
+    slow = _BlockingAgent(agent)
+    engine.set_agent("proposer", slow)
+    out: dict = {}
+
+    def worker():
+        try:
+            out["rec"] = engine.step()
+        except Exception as exc:  # noqa: BLE001
+            out["exc"] = exc
+
+    t = threading.Thread(target=worker)
+    t.start()
+    assert slow.started.wait(10) and engine.running
+    assert engine.state().chain[-1].kind == "evaluate"  # reads while the call is in flight do not block
+    began = time.monotonic()
+    assert engine.request_stop("stopped by the user")
+    t.join(5)
+    assert time.monotonic() - began < 1.0 and not t.is_alive()
+    from vlmpose_core.loop import StepAbandoned
+
+    assert isinstance(out.get("exc"), StepAbandoned) and not engine.running
+    assert engine.status == "stopped" and len(engine.steps) == 1 and engine.pending() is None
+    slow.release.set()  # the late answer arrives and is dropped
+    time.sleep(0.3)
+    assert slow.returned == 1 and len(engine.steps) == 1
+    events = [json.loads(ln) for ln in (tmp_path / "s" / "steps.jsonl").read_text().splitlines()]
+    abandoned = [e for e in events if e["event"] == "abandoned"]
+    assert len(abandoned) == 1 and abandoned[0]["step"]["kind"] == "propose"
+    assert abandoned[0]["step"]["error"].startswith("abandoned")
+    assert not engine.request_stop()  # nothing in flight now
+    # reopened: the same stopped state; resume runs the abandoned step again
+    reopened = Engine.open(tmp_path / "s", scene=kitchen_scene, agents={r: agent for r in ROLES})
+    assert reopened.status == "stopped" and len(reopened.steps) == 1
+    assert reopened.resume() and reopened.pending().kind == "propose"
+    reopened.set_agent("proposer", agent)  # the recorded "blocking" model is this test's object
+    rec = reopened.step()
+    assert rec.kind == "propose" and rec.index == 1 and rec.parent == 0 and rec.answer["Translation"] == [0.5, 0, 0]
+    assert Engine.open(tmp_path / "s", scene=kitchen_scene, agents={r: agent for r in ROLES}).status == "running"
+
+
+def test_rename_object_before_the_first_step(kitchen_scene, tmp_path):
+    from vlmpose_core.loaders import load_scene
+
+    agent = ScriptedAgent({"view_choice": [{"Image number": 1, "Reasoning": "a"}],
+                           "target_selection": [{"Target label": 1, "Related labels": [2], "Reasoning": "r"}]})
+    engine = Engine.create(kitchen_scene, "move it", agents={r: agent for r in ROLES}, config=small_config(),
+                           session_dir=tmp_path / "s")
+    with pytest.raises(VlmposeError, match="already an object named 'plate'"):
+        engine.rename_object("mug", "plate")
+    engine.rename_object("mug", "cup")
+    assert "cup" in kitchen_scene.names and "mug" not in kitchen_scene.names
+    engine.step()
+    rec = engine.step()
+    assert "cup" in rec.labels.values() and "mug" not in rec.labels.values()
+    with pytest.raises(VlmposeError, match="before the first step"):
+        engine.rename_object("cup", "mug")
+    reopened = Engine.open(tmp_path / "s", scene=load_scene(kitchen_scene.source), agents={r: agent for r in ROLES})
+    assert "cup" in reopened.scene.names and reopened.steps[1].labels == rec.labels

@@ -120,11 +120,13 @@ def test_vlmpose_run_heuristic_writes_a_scored_prediction(tmp_path_factory):
     d = root / "task_refine_pos" / "left" / "Place_the_mug_to_the_left_of_the_box" / "run"
     open6dor.make_task_folder(d, _scene(), target="mug", references=["box"], position_tag="left", size=SIZE)
     instruction = json.loads((d / "task_config_new5.json").read_text())["instruction"]
-    proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli", "run", "--scene", str(d), "--instruction",
-                           instruction, "--model", "heuristic", "--size", "192", "--views", "3", "--max-iterations", "3",
+    # no --instruction: a task folder carries its own
+    proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli", "run", "--scene", str(d),
+                           "--model", "heuristic", "--size", "192", "--views", "3", "--max-iterations", "3",
                            "--out", str(root / "session")], capture_output=True, text=True, timeout=240,
                           env={**os.environ, "PYTHONUNBUFFERED": "1"})
     assert proc.returncode == 0, proc.stderr[-2000:]
+    assert json.loads((root / "session" / "result.json").read_text())["instruction"] == instruction
     result = json.loads((d / "output" / "result.json").read_text())
     assert len(result["target_position"]) == 3 and np.array(result["transform_matrix"]).shape == (3, 3)
     assert result["vlmpose"]["target"] == "mug"

@@ -286,3 +286,17 @@ def test_every_object_of_the_kitchen_sample_is_found_within_1cm(kitchen_path, tm
         truth = _visible_centroid_world(view, mesh_scene.index(name))
         err = min(np.linalg.norm(p - truth) for p in lifted.values())
         assert err < 0.01, f"{name}: nearest lifted object {err * 100:.1f} cm away"
+
+
+def test_rgbd_options_reach_segmentation_from_the_command_line(good, tmp_path, capsys):
+    from vlmpose_core.cli import main
+
+    out = tmp_path / "views"
+    assert main(["render", "--rgbd", str(good), "--rgbd-option", "outlier=radius", "--depth-scale", "1000",
+                 "--views", "2", "--size", "64", "--out", str(out)]) == 0
+    assert (out / "view_01.png").is_file()
+    assert main(["render", "--rgbd", str(good), "--rgbd-option", "no_such_knob=1", "--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no_such_knob" in err[0]
+    assert main(["render", "--rgbd", str(good), "--rgbd-option", "outlier", "--out", str(out)]) == 1
+    assert "KEY=VALUE" in capsys.readouterr().err

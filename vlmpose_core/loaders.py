@@ -655,6 +655,33 @@ def add_scene_arguments(parser, *, required: bool = False) -> None:
     group.add_argument("--up", metavar="AXIS", default=None, help="world up axis, e.g. +y (glTF/OBJ default) or +z")
     group.add_argument("--front", metavar="AXIS", default=None, help="world front axis (toward the default viewer)")
     group.add_argument("--split", action="store_true", help="one object per connected component of each mesh (e.g. a single scanned scene)")
+    group.add_argument("--depth-scale", type=float, default=None, metavar="N",
+                       help="RGB-D: depth.png units per metre (default 1000 = millimetres)")
+    group.add_argument("--rgbd-option", action="append", default=[], metavar="KEY=VALUE",
+                       help="RGB-D segmentation setting, e.g. dbscan_eps=0.02 or outlier=radius (repeatable; "
+                            "see vlmpose_core.rgbd.SegmentOptions)")
+
+
+def _rgbd_options(args) -> dict:
+    """``--depth-scale`` and ``--rgbd-option KEY=VALUE`` as keyword options of ``rgbd.load_rgbd``."""
+    options: dict = {}
+    if getattr(args, "depth_scale", None) is not None:
+        options["depth_scale"] = float(args.depth_scale)
+    for item in getattr(args, "rgbd_option", None) or []:
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            raise VlmposeError(f"--rgbd-option '{item}' is not KEY=VALUE, e.g. --rgbd-option dbscan_eps=0.02")
+        value: object = text.strip()
+        for convert in (int, float):
+            try:
+                value = convert(text)
+                break
+            except ValueError:
+                pass
+        if text.strip().lower() == "none":
+            value = None
+        options[key.strip()] = value
+    return options
 
 
 def scene_from_args(args) -> Scene:
@@ -667,7 +694,7 @@ def scene_from_args(args) -> Scene:
         path = Path(rgbd_path).expanduser()
         if not path.exists():
             raise SceneError(f"{path}: no such RGB-D folder")
-        return _load_rgbd(path, up=up, front=front)
+        return _load_rgbd(path, up=up, front=front, **_rgbd_options(args))
     if not scene_path:
         raise VlmposeError(f"no scene given; pass --scene PATH (e.g. --scene {SAMPLE_SCENES_DIR / 'kitchen.glb'}) "
                            "or --rgbd DIR")

@@ -31,22 +31,27 @@ Iteration protocol (authors'): one evaluation, then, if not faithful, one action
 from __future__ import annotations
 
 import dataclasses
+import functools
+import re
+import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator, Literal, Mapping
 
 import numpy as np
 
-from .agents.base import Agent, AgentRequest, Attempt, MemoryTurn, WorldState, make_agent
-from .answers import AnswerLimits, AnyAnswer, parse_answer
+from .agents.base import Agent, MemoryTurn, WorldState, make_agent
+from .answers import AnswerLimits, AnyAnswer
 from .errors import VlmposeError
 from .pose import action_delta, axis_length as eq4_axis_length
-from .session import (STEP_KINDS, LoopConfig, LoopResult, Status, StepKind, StepRecord,  # noqa: F401  (re-exported)
+from .session import (STEP_KINDS, LoopConfig, LoopResult, Status, StepKind,  # noqa: F401  (re-exported)
                       agent_options_for_disk, jsonable_scene_args, load_session_scene)
+from .steps import InFlight, PendingStep, StepAbandoned, StepRecord  # noqa: F401  (re-exported)
+from .steps import attempt_json as _attempt_json, mat as _mat, to_wire as _to_wire
 
-__all__ = ["Engine", "PendingStep", "LoopConfig", "LoopResult", "StepRecord", "StepKind", "Status", "LOOP_ROLES",
-           "STEP_KINDS", "agent_options_for_disk"]
+__all__ = ["Engine", "PendingStep", "LoopConfig", "LoopResult", "StepRecord", "StepAbandoned", "StepKind", "Status",
+           "LOOP_ROLES", "STEP_KINDS", "agent_options_for_disk"]
 
 LoopRole = Literal["view_choice", "target_selection", "evaluator", "proposer"]
 LOOP_ROLES: tuple[LoopRole, ...] = ("view_choice", "target_selection", "evaluator", "proposer")
@@ -56,57 +61,13 @@ STEP_ROLE: dict[str, LoopRole | None] = {
 }
 
 
-@dataclass
-class PendingStep:
-    """The next step, with its inputs prepared but not yet run.
-
-    index : the index the record will get. kind, iteration, branch, role as in StepRecord.
-    model : name of the agent that would answer (None for apply).
-    request : the filled request (prompt, numbered images, memory); None for apply.
-    cameras : the cameras of ``request.images`` (render.Camera objects).
-    labels : selection labels for select_target.
-    waits_for_person : True when the role's agent is ``human``: :meth:`Engine.step` needs ``answer=``.
-    action : for apply, the wire answer that will be applied.
-    pose_before : (4, 4) current target pose (None before selection).
-    """
-
-    index: int
-    kind: StepKind
-    iteration: int
-    branch: int
-    role: LoopRole | None
-    model: str | None
-    request: AgentRequest | None
-    cameras: tuple[Any, ...] = ()
-    labels: Mapping[int, str] = field(default_factory=dict)
-    waits_for_person: bool = False
-    action: dict[str, Any] | None = None
-    pose_before: np.ndarray | None = None
-
-    @property
-    def images(self) -> list[np.ndarray]:
-        """(H, W, 3) uint8 images the model will see, 1-based image n = images[n-1]."""
-        return [] if self.request is None else [im.pixels for im in self.request.images]
-
-    @property
-    def prompt(self) -> str:
-        """System and user text as one string, for display."""
-        if self.request is None:
-            return ""
-        return (self.request.system + "\n\n" + self.request.user).strip()
-
-    @property
-    def answer_kind(self) -> str | None:
-        """``answers.ANSWER_TYPES`` key the answer must match (None for apply)."""
-        return None if self.request is None else self.request.kind
-
-
-def _mat(m: np.ndarray | None) -> list[list[float]] | None:
-    return None if m is None else np.asarray(m, dtype=float).tolist()
-
-
-def _attempt_json(a: Attempt) -> dict[str, Any]:
-    return dataclasses.asdict(a) if dataclasses.is_dataclass(a) else dict(a)
+def _locked(fn):
+    """Run an Engine method under the engine's lock (reads from other threads see whole changes)."""
+    @functools.wraps(fn)
+    def wrapper(self, *args, **kwargs):
+        with self._lock:
+            return fn(self, *args, **kwargs)
+    return wrapper
 
 
 @dataclass
@@ -166,6 +127,10 @@ class Engine:
         self._pending: tuple[int, PendingStep | None] | None = None
         self._renderer = None
         self._axis_lengths: dict[str, float] = {}
+        self._step_templates: dict[tuple[int, int | None], dict[str, str]] = {}
+        self._lock = threading.RLock()  # state changes and the read accessors (the viewer reads from other threads)
+        self._flight_lock = threading.Lock()
+        self._inflight: InFlight | None = None
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -208,6 +173,9 @@ class Engine:
         head = session.header
         if scene is None:
             scene = load_session_scene(head, session.root)
+        for old, new in (head.get("renames") or {}).items():  # objects renamed before the first step
+            if old in scene and new not in scene:
+                scene[old].name = new
         recorded = (head.get("scene") or {}).get("objects")
         if recorded and list(recorded) != list(scene.names):
             raise VlmposeError(f"session {session.root} was recorded on a scene with the objects "
@@ -250,6 +218,13 @@ class Engine:
             self.branch, self.head = int(event["branch"]), event.get("head")
         elif kind == "stop":
             self._stops[(int(event["branch"]), event.get("head"))] = str(event.get("reason") or "stopped")
+        elif kind == "resume":
+            self._stops.pop((int(event["branch"]), event.get("head")), None)
+        elif kind == "step_templates":
+            key = (int(event["branch"]), event.get("head"))
+            self._step_templates[key] = dict(event.get("templates") or {})
+            if not self._step_templates[key]:
+                del self._step_templates[key]
         elif kind == "set_agent":
             self.models[event["role"]] = {"model": event["model"], "options": dict(event.get("options") or {})}
             self._agents.pop(event["role"], None)
@@ -264,6 +239,7 @@ class Engine:
         self._version += 1
 
     # ------------------------------------------------------------------ state
+    @_locked
     def chain(self, head: int | None = ...) -> list[StepRecord]:  # type: ignore[assignment]
         """Records from the root to ``head`` (default: the current head), oldest first."""
         index = self.head if head is ... else head
@@ -274,6 +250,7 @@ class Engine:
             index = rec.parent
         return out[::-1]
 
+    @_locked
     def state(self) -> _State:
         chain = self.chain()
         target, related = self.given_target, list(self.given_related)
@@ -292,14 +269,17 @@ class Engine:
         return _State(chain, target, related, pose, iterations, camera)
 
     @property
+    @_locked
     def target(self) -> str | None:
         return self.state().target
 
     @property
+    @_locked
     def related(self) -> list[str]:
         return self.state().related
 
     @property
+    @_locked
     def axis_length(self) -> float | None:
         """L (Eq. 4) from the target's AABB at its initial pose; None before selection."""
         target = self.state().target
@@ -311,6 +291,7 @@ class Engine:
         return self._axis_lengths[target]
 
     @property
+    @_locked
     def poses(self) -> dict[str, np.ndarray]:
         """Current object->world poses of all objects (the target's from the chain)."""
         st = self.state()
@@ -320,11 +301,13 @@ class Engine:
         return poses
 
     @property
+    @_locked
     def pose(self) -> np.ndarray | None:
         """(4, 4) current pose of the target (None before selection)."""
         return self.state().pose
 
     @property
+    @_locked
     def iterations(self) -> int:
         return self.state().iterations
 
@@ -339,6 +322,7 @@ class Engine:
             raise VlmposeError("this engine has no session folder, so recorded images are not kept")
         return [self.session.read_image(name) for name in record.image_files]
 
+    @_locked
     def memory(self) -> tuple[MemoryTurn, ...]:
         """Context turns from the current chain (what the next request would get, memory on)."""
         from .prompts import memory_turns
@@ -369,6 +353,7 @@ class Engine:
         return None
 
     @property
+    @_locked
     def status(self) -> Status:
         pending = self.pending()
         if pending is not None:
@@ -384,10 +369,12 @@ class Engine:
         return "max_iterations"
 
     @property
+    @_locked
     def done(self) -> bool:
         return self.pending() is None
 
     @property
+    @_locked
     def error(self) -> str | None:
         chain = self.chain()
         if chain and chain[-1].error:
@@ -395,6 +382,7 @@ class Engine:
         return self._stops.get((self.branch, self.head)) if (self.branch, self.head) in self._stops else None
 
     # ------------------------------------------------------------------ agents, templates, config
+    @_locked
     def agent(self, role: str) -> Agent:
         """The agent playing ``role`` (made from ``models`` on first use)."""
         if role not in self._agents:
@@ -402,6 +390,7 @@ class Engine:
             self._agents[role] = make_agent(spec["model"], **spec["options"])
         return self._agents[role]
 
+    @_locked
     def set_agent(self, role: str, agent: Agent | str, **options: Any) -> None:
         """Change the model of one role (or ``"all"``) between steps; recorded in the session."""
         roles = LOOP_ROLES if role == "all" else (role,)
@@ -418,17 +407,20 @@ class Engine:
             self._log({"event": "set_agent", "role": r, "model": self.models[r]["model"],
                        "options": agent_options_for_disk(self.models[r]["options"])})
 
+    @_locked
     def set_template(self, name: str, text: str | None) -> None:
         """Replace a prompt template by ``text`` (None: back to the file); checked before use."""
         self.prompts.set_override(name, text)
         self._log({"event": "set_template", "name": name, "text": text})
 
+    @_locked
     def set_config(self, **changes: Any) -> None:
         """Change LoopConfig fields between steps (e.g. ``max_iterations=8``); recorded."""
         self.config = dataclasses.replace(self.config, **changes)
         self._log({"event": "config", "changes": changes})
 
     # ------------------------------------------------------------------ pending step
+    @_locked
     def pending(self) -> PendingStep | None:
         """The next step with its inputs (rendered images, filled prompt), or None when the run ended."""
         if self._pending is not None and self._pending[0] == self._version:
@@ -439,6 +431,7 @@ class Engine:
         self._pending = (self._version, pending)
         return pending
 
+    @_locked
     def next_step(self) -> tuple[StepKind, int, str | None] | None:
         """(kind, iteration, model) of the next step without preparing it (no rendering); None at the end."""
         nxt = self._next_kind(self.state())
@@ -451,8 +444,10 @@ class Engine:
         from .prompts import build_request
 
         role = STEP_ROLE[kind]
+        templates = dict(self._step_templates.get((self.branch, self.head)) or {})
+        prompts = self._prompts_with(templates)
         common = dict(index=len(self.steps), kind=kind, iteration=iteration, branch=self.branch, role=role,
-                      pose_before=st.pose)
+                      pose_before=st.pose, templates=templates)
         if kind == "apply":
             return PendingStep(model=None, request=None, action=dict(st.chain[-1].answer), **common)
         poses = self.poses
@@ -490,12 +485,39 @@ class Engine:
         if self.config.memory:  # the proposer gets the current evaluation in its own message, not as memory
             from .prompts import memory_turns
 
-            memory = memory_turns(st.chain[:-1] if kind == "propose" else st.chain, self.prompts, self.frame)
-        request = build_request(kind, self.prompts, self.config, state, images, memory, st.chain)
+            memory = memory_turns(st.chain[:-1] if kind == "propose" else st.chain, prompts, self.frame)
+        request = build_request(kind, prompts, self.config, state, images, memory, st.chain)
         agent_name = self.models[role]["model"]
         waits = agent_name == "human" or bool(getattr(self._agents.get(role), "waits_for_person", False))
         return PendingStep(model=agent_name, request=request, cameras=tuple(cameras), labels=labels,
                            waits_for_person=waits, **common)
+
+    def _prompts_with(self, templates: Mapping[str, str]):
+        """The templates in use, with ``templates`` (name -> text) on top (checked)."""
+        if not templates:
+            return self.prompts
+        from .prompts import PromptSet
+
+        return PromptSet(directory=self.prompts.directory, overrides={**self.prompts.overrides, **templates})
+
+    @_locked
+    def set_step_templates(self, templates: Mapping[str, str | None] | None) -> dict[str, str]:
+        """Use ``templates`` (name -> text) for the next step only, at the current position; recorded.
+
+        The templates in use (:meth:`set_template`) do not change; the step's record keeps the
+        texts in ``templates``. Texts equal to the one in use are dropped; None or {} clears.
+        Returns the templates that will apply.
+        """
+        clean = {str(k): str(v) for k, v in (templates or {}).items()
+                 if v is not None and str(v) != self.prompts.text(str(k))}
+        self._prompts_with(clean)  # unknown template or field: TemplateError now
+        key = (self.branch, self.head)
+        if clean:
+            self._step_templates[key] = clean
+        else:
+            self._step_templates.pop(key, None)
+        self._log({"event": "step_templates", "branch": self.branch, "head": self.head, "templates": clean})
+        return clean
 
     def _renderer_for(self):
         if self._renderer is None:
@@ -526,63 +548,164 @@ class Engine:
         return [v.rgb for v in views]
 
     # ------------------------------------------------------------------ running steps
-    def step(self, answer: AnyAnswer | Mapping[str, Any] | str | None = None, *, by: str = "person") -> StepRecord:
+    def step(self, answer: AnyAnswer | Mapping[str, Any] | str | None = None, *, by: str = "person",
+             templates: Mapping[str, str] | None = None) -> StepRecord:
         """Run the pending step and record it.
 
         answer : answer the step instead of the model (an answers.* model, a wire dict or raw JSON);
             recorded as an override ``by`` whoever gave it. Needed when the step waits for a person.
             For an apply step it replaces the action about to be applied.
+        templates : template texts for this step only (:meth:`set_step_templates`).
         Returns the record; a failed model call gives a record with ``error`` set (status "error").
+        Raises :class:`StepAbandoned` when :meth:`request_stop` came while the model call was in
+        flight: nothing is recorded as a step, the branch is stopped just before it.
+        The model call runs without the engine's lock, so other threads can read the state meanwhile.
         """
-        pending = self.pending()
-        if pending is None:
-            raise VlmposeError(f"the run has ended ({self.status}); rewind to an earlier step to continue")
-        started = time.time()
-        rec = StepRecord(index=pending.index, kind=pending.kind, branch=self.branch, parent=self.head,
-                         iteration=pending.iteration, role=pending.role, model=pending.model,
-                         pose_before=_mat(pending.pose_before), started_at=started)
-        st = self.state()
-        rec.target, rec.related = st.target, list(st.related)
-        if pending.kind == "apply":
-            action = pending.action
-            if answer is not None:
-                kind = "proposer_euler" if self.config.euler else "proposer"
-                wire = _to_wire(kind, answer, AnswerLimits())
-                rec.override = {"by": by, "answer": wire, "replaced": action}
-                action = wire
-            rec.answer = action
-            rec.pose_after = _mat(self._apply_action(st, action))
-        else:
-            limits = pending.request.limits
-            wire = None if answer is None else _to_wire(pending.request.kind, answer, limits)  # bad input: raise now
-            self._fill_inputs(rec, pending)
-            if wire is not None:
-                rec.model, rec.answer = by, wire
-                rec.override = {"by": by, "answer": wire, "replaced": None}
-            elif pending.waits_for_person:
-                raise VlmposeError(f"the {pending.kind} step waits for a person's answer "
-                                   f"(model 'human'); give it with step(answer=...)")
+        flight = InFlight()
+        with self._flight_lock:
+            if self._inflight is not None:
+                raise VlmposeError("a step is already running; wait for it or stop it")
+            self._inflight = flight
+        try:
+            return self._step(flight, answer, by, templates)
+        finally:
+            with self._flight_lock:
+                self._inflight = None
+
+    def _step(self, flight: InFlight, answer, by: str, templates) -> StepRecord:
+        with self._lock:
+            if templates is not None:
+                self.set_step_templates(templates)
+            pending = self.pending()
+            if pending is None:
+                raise VlmposeError(f"the run has ended ({self.status}); rewind to an earlier step to continue")
+            started = time.time()
+            rec = StepRecord(index=pending.index, kind=pending.kind, branch=self.branch, parent=self.head,
+                             iteration=pending.iteration, role=pending.role, model=pending.model,
+                             pose_before=_mat(pending.pose_before), started_at=started,
+                             templates=dict(pending.templates))
+            st = self.state()
+            rec.target, rec.related = st.target, list(st.related)
+            agent = None
+            if pending.kind == "apply":
+                action = pending.action
+                if answer is not None:
+                    kind = "proposer_euler" if self.config.euler else "proposer"
+                    wire = _to_wire(kind, answer, AnswerLimits())
+                    rec.override = {"by": by, "answer": wire, "replaced": action}
+                    action = wire
+                rec.answer = action
+                rec.pose_after = _mat(self._apply_action(st, action))
             else:
-                try:
-                    reply = self.agent(pending.role).answer(pending.request)
-                    wire = _to_wire(pending.request.kind, reply.answer, limits)
-                    rec.raw, rec.answer, rec.model_answer = reply.raw, wire, wire
-                    rec.model = reply.model or pending.model
-                    rec.attempts = [_attempt_json(a) for a in reply.attempts]
-                except VlmposeError as exc:
-                    rec.error = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-                    rec.attempts = [_attempt_json(a) for a in getattr(exc, "attempts", None) or []]
-                except Exception as exc:  # a bug in an agent still ends the run cleanly, recorded
-                    first = str(exc).splitlines()[0] if str(exc) else ""
-                    rec.error = f"the {pending.role} agent failed unexpectedly: {type(exc).__name__}: {first}"
-            if rec.error is None:
-                self._apply_selection(rec, pending)
-            rec.pose_after = rec.pose_before
-        rec.seconds = time.time() - started
-        self.steps.append(rec)
-        self.head = rec.index
-        self._log(rec.to_json())
+                limits = pending.request.limits
+                wire = None if answer is None else _to_wire(pending.request.kind, answer, limits)  # bad input: raise now
+                if wire is None and pending.waits_for_person:
+                    raise VlmposeError(f"the {pending.kind} step waits for a person's answer "
+                                       f"(model 'human'); give it with step(answer=...)")
+                self._fill_inputs(rec, pending)
+                if wire is not None:
+                    rec.model, rec.answer = by, wire
+                    rec.override = {"by": by, "answer": wire, "replaced": None}
+                else:
+                    agent = self.agent(pending.role)
+        if agent is not None:  # the model call, outside the lock; a stop request abandons it
+            try:
+                reply = flight.call(lambda: agent.answer(pending.request))
+                wire = _to_wire(pending.request.kind, reply.answer, limits)
+                rec.raw, rec.answer, rec.model_answer = reply.raw, wire, wire
+                rec.model = reply.model or pending.model
+                rec.attempts = [_attempt_json(a) for a in reply.attempts]
+            except StepAbandoned:
+                self._abandoned(rec, flight)
+                raise
+            except VlmposeError as exc:
+                rec.error = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+                rec.attempts = [_attempt_json(a) for a in getattr(exc, "attempts", None) or []]
+            except Exception as exc:  # a bug in an agent still ends the run cleanly, recorded
+                first = str(exc).splitlines()[0] if str(exc) else ""
+                rec.error = f"the {pending.role} agent failed unexpectedly: {type(exc).__name__}: {first}"
+        with self._lock:
+            if pending.kind != "apply":
+                if rec.error is None:
+                    self._apply_selection(rec, pending)
+                rec.pose_after = rec.pose_before
+            rec.seconds = time.time() - started
+            self.steps.append(rec)
+            self.head = rec.index
+            self._log(rec.to_json())
+            if flight.abandoned:  # the stop came after the answer: the step counts, the branch stops after it
+                self.stop(flight.reason)
         return rec
+
+    def _abandoned(self, rec: StepRecord, flight: InFlight) -> None:
+        """Record an abandoned step (an "abandoned" event, not a step) and stop the branch before it."""
+        with self._lock:
+            rec.error = f"abandoned: {flight.reason} while the model call was in flight"
+            rec.seconds = time.time() - rec.started_at
+            self._log({"event": "abandoned", "step": rec.to_json()})
+            self.stop(flight.reason)
+
+    def request_stop(self, reason: str = "stopped by the user") -> bool:
+        """Abandon the step in flight now (any thread; its late answer is dropped). False if none runs."""
+        with self._flight_lock:
+            if self._inflight is None:
+                return False
+            self._inflight.abandon(reason)
+            return True
+
+    @property
+    def running(self) -> bool:
+        """True while :meth:`step` runs (on any thread)."""
+        return self._inflight is not None
+
+    @_locked
+    def resume(self) -> bool:
+        """Continue a branch that was stopped at its head (e.g. after an abandoned step); False if not stopped."""
+        key = (self.branch, self.head)
+        if key not in self._stops:
+            return False
+        del self._stops[key]
+        self._log({"event": "resume", "branch": self.branch, "head": self.head})
+        return True
+
+    @_locked
+    def records(self) -> list[StepRecord]:
+        """A copy of every recorded step (all branches), by index."""
+        return list(self.steps)
+
+    @_locked
+    def rename_object(self, old: str, new: str) -> None:
+        """Rename a scene object (e.g. rgbd's ``object_1``) before the first step; kept in the session.
+
+        The name is what prompts, labels, the timeline and ``result.json`` use. The scene object is
+        renamed in place (callers sharing the scene see it).
+        """
+        new = str(new).strip()
+        if self.steps:
+            raise VlmposeError("objects can be renamed only before the first step; start a new run (Reset) first")
+        obj = self.scene[old]
+        if not re.fullmatch(r"[A-Za-z0-9][\w\- ]*", new):
+            raise VlmposeError(f"'{new}' is not a usable object name; use letters, digits, '_', '-' or spaces")
+        if new != old and new in self.scene:
+            raise VlmposeError(f"there is already an object named '{new}'; choose another name")
+        obj.name = new
+        if self.given_target == old:
+            self.given_target = new
+        self.given_related = [new if n == old else n for n in self.given_related]
+        self._axis_lengths.pop(old, None)
+        if self._renderer is not None:  # it keeps object names
+            self._renderer.close()
+            self._renderer = None
+        if self.session is not None:
+            header = dict(self.session.header)
+            renames = dict(header.get("renames") or {})
+            original = next((k for k, v in renames.items() if v == old), old)
+            renames[original] = new
+            header["renames"] = {k: v for k, v in renames.items() if k != v}
+            header["scene"] = {**(header.get("scene") or {}), "objects": list(self.scene.names)}
+            header["target"], header["related"] = self.given_target, self.given_related
+            self.session.write_header(header)
+        self._version += 1
 
     def _fill_inputs(self, rec: StepRecord, pending: PendingStep) -> None:
         req = pending.request
@@ -614,6 +737,7 @@ class Engine:
                                  axis=action["Dominant rotation axis"], angle_deg=float(action["Angle"]))
         return delta @ st.pose
 
+    @_locked
     def override(self, answer: AnyAnswer | Mapping[str, Any] | str, *, by: str = "person") -> StepRecord:
         """Replace the answer of the last step (a verdict, an action ...) before it takes effect."""
         if self.head is None:
@@ -639,6 +763,7 @@ class Engine:
             rec.related = [rec.labels[int(n)] for n in wire.get("Related labels", [])]
 
     # ------------------------------------------------------------------ branches, stop, streaming
+    @_locked
     def rewind(self, step: int) -> int:
         """Continue from the state just before ``step`` as a new branch; returns the branch id."""
         if not 0 <= int(step) < len(self.steps):
@@ -650,6 +775,7 @@ class Engine:
         self._log({"event": "branch", "branch": branch, "base": base, "from_step": int(step)})
         return branch
 
+    @_locked
     def rewind_to_iteration(self, iteration: int) -> int:
         """New branch starting again at the evaluation of ``iteration`` (1-based) on the current chain."""
         for rec in self.chain():
@@ -657,6 +783,7 @@ class Engine:
                 return self.rewind(rec.index)
         raise VlmposeError(f"iteration {iteration} has no evaluation on this branch")
 
+    @_locked
     def checkout(self, branch: int) -> None:
         """Make an existing branch current again (its head is its latest step)."""
         if not 0 <= int(branch) < len(self.branches):
@@ -665,6 +792,7 @@ class Engine:
         self.branch, self.head = int(branch), (mine[-1] if mine else self.branches[int(branch)]["base"])
         self._log({"event": "checkout", "branch": self.branch, "head": self.head})
 
+    @_locked
     def branch_heads(self) -> dict[int, int | None]:
         """Branch id -> index of its latest step (its base when it has none yet)."""
         heads = {b["branch"]: b["base"] for b in self.branches}
@@ -672,6 +800,7 @@ class Engine:
             heads[rec.branch] = rec.index
         return heads
 
+    @_locked
     def stop(self, reason: str = "stopped by the user") -> None:
         """End the current branch here (status "stopped"); rewinding opens a new branch."""
         self._stops[(self.branch, self.head)] = reason
@@ -683,7 +812,10 @@ class Engine:
             pending = self.pending()
             if pending is None or pending.waits_for_person:
                 return
-            rec = self.step()
+            try:
+                rec = self.step()
+            except StepAbandoned:
+                return
             yield rec
             if rec.error is not None:
                 return
@@ -694,6 +826,7 @@ class Engine:
             pass
         return self.result()
 
+    @_locked
     def result(self) -> LoopResult:
         st = self.state()
         calls = []
@@ -718,6 +851,7 @@ class Engine:
                           iterations=st.iterations, initial_pose=initial, final_pose=st.pose,
                           axis_length=self.axis_length, calls=calls)
 
+    @_locked
     def close(self) -> None:
         """Free the renderer and the session's write lock (the engine may still be used; both come back)."""
         if self._renderer is not None:
@@ -726,9 +860,3 @@ class Engine:
         if self.session is not None:
             self.session.close()
 
-
-def _to_wire(kind: str, answer: Any, limits: AnswerLimits) -> dict[str, Any]:
-    """Validate an answer (answers.* model, wire dict or raw text) for ``kind`` -> wire dict."""
-    if hasattr(answer, "to_wire"):
-        answer = answer.to_wire()
-    return parse_answer(kind, answer, limits).to_wire()

@@ -21,7 +21,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from .loop_options import add_loop_arguments, add_model_arguments
 
     add_scene_arguments(parser, required=True)
-    parser.add_argument("--instruction", required=True, metavar="TEXT", help="what the scene should look like")
+    parser.add_argument("--instruction", default=None, metavar="TEXT",
+                        help="what the scene should look like (required, except for Open6DOR task folders, "
+                             "which carry their own)")
     add_model_arguments(parser)
     for role in ("evaluator", "proposer"):
         parser.add_argument(f"--{role}-model", default=None, metavar="NAME", help=f"model for the {role} only")
@@ -114,10 +116,14 @@ def run(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise VlmposeError(f"--out {out} is a file; give a folder")
     scene = scene_from_args(args)
+    instruction = args.instruction or scene.metadata.get("instruction")
+    if not instruction:
+        raise VlmposeError("--instruction TEXT is required: say what the scene should look like, "
+                           "e.g. --instruction \"Place the mug to the left of the plate\"")
     options = agent_options(args)
     if Session.exists(out):
         engine = Engine.open(out, scene=scene, agent_options=options)
-        if engine.instruction != args.instruction:
+        if engine.instruction != instruction:
             raise VlmposeError(f"--out {out} holds a session for another instruction "
                                f"(\"{engine.instruction}\"); choose another --out to start a new one")
         if engine.status == "error":
@@ -129,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
                             axes=not args.no_axes, euler=args.euler, memory=not args.no_memory,
                             evaluator_axes=args.evaluator_axes, final_check=args.final_check)
         role_models = {r: m for r, m in (("evaluator", args.evaluator_model), ("proposer", args.proposer_model)) if m}
-        engine = Engine.create(scene, args.instruction, model=args.model, role_models=role_models,
+        engine = Engine.create(scene, instruction, model=args.model, role_models=role_models,
                                agent_options=options, config=config, target=args.target, related=args.related,
                                session_dir=out, scene_args=_scene_args(args), prompt_dir=args.prompts)
     for role in ("view_choice", "target_selection", "evaluator", "proposer"):

@@ -1,0 +1,42 @@
+"""An installed wheel carries the prompt templates and the console scripts (not only a source checkout)."""
+
+import subprocess
+import sys
+import zipfile
+
+import pytest
+
+ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory):
+    out = tmp_path_factory.mktemp("wheel")
+    proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
+                           str(ROOT), "-w", str(out)], capture_output=True, text=True, timeout=300)
+    if proc.returncode != 0 and "setuptools" in proc.stderr and "No module named" in proc.stderr:
+        pytest.skip("setuptools is not installed in this environment")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    [path] = list(out.glob("vlmpose-*.whl"))
+    return path
+
+
+def test_wheel_ships_templates_and_entry_points(wheel):
+    names = zipfile.ZipFile(wheel).namelist()
+    templates = {n.split("/")[-1] for n in names if n.startswith("vlmpose_prompts/") and n.endswith(".txt")}
+    shipped = {p.name for p in (ROOT / "static_prompts").glob("*.txt")}
+    assert shipped and templates == shipped
+    entry_points = next(n for n in names if n.endswith("entry_points.txt"))
+    text = zipfile.ZipFile(wheel).read(entry_points).decode()
+    assert "vlmpose = vlmpose_core.cli:main" in text and "vlmpose-viewer = vlmpose_viewer.main:main" in text
+
+
+def test_templates_load_from_the_unpacked_wheel(wheel, tmp_path):
+    zipfile.ZipFile(wheel).extractall(tmp_path)
+    code = ("import vlmpose_prompts, vlmpose_core.prompts as p; "
+            "print(vlmpose_prompts.__file__); print(len(p.PromptSet().text('evaluator')))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=tmp_path,
+                          env={"PYTHONPATH": str(tmp_path), "PATH": "/usr/bin:/bin"})
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    where, length = proc.stdout.split()
+    assert where.startswith(str(tmp_path)) and int(length) > 200
