@@ -3,7 +3,8 @@
 Two kinds of functions live here:
 
 - read-only helpers the page uses to display the engine's state (chain, branches, models,
-  templates, what can be overridden), called under the app lock;
+  templates, what can be overridden), called under the app lock; the Engine's accessors take
+  its own lock, so these are safe from viser's callback threads too;
 - commands, ``op(app, engine, **kwargs) -> [(event, data), ...]``, which run only on the
   engine worker thread (posted by :meth:`ViewerApp.post`) and return events for the page.
 
@@ -24,7 +25,7 @@ from vlmpose_core.errors import VlmposeError
 
 COMMANDS = frozenset({"set_model", "override_action", "override_verdict", "send_answer", "override_from_pose",
                       "rewind", "switch_branch", "set_template", "reset_template", "rerun", "export_glb",
-                      "export_result"})
+                      "export_result", "rename_object"})
 """Functions below that the page may post as commands (they run on the engine thread)."""
 
 
@@ -72,6 +73,12 @@ def session_scene_path(path: Path) -> str | None:
     return head.get("scene_path") or (head.get("scene") or {}).get("source")
 
 
+def session_scene_args(path: Path) -> dict:
+    """The scene arguments a session recorded (``scene``, ``rgbd``, ``up``, ``front``, ``split``)."""
+    args = (_header(path).get("scene") or {}).get("args") or {}
+    return {k: args.get(k) for k in ("scene", "rgbd", "up", "front", "split") if k in args}
+
+
 def session_instruction(path: Path) -> str | None:
     return _header(path).get("instruction")
 
@@ -79,7 +86,7 @@ def session_instruction(path: Path) -> str | None:
 # ---- read-only views ---------------------------------------------------------------------
 
 def all_records(engine) -> list:
-    return list(engine.steps) if engine is not None else []
+    return engine.records() if engine is not None else []
 
 
 def current_chain(engine, records) -> list:
@@ -199,6 +206,15 @@ def answer_stub(engine) -> str:
 
 def compare_markdown(old, new) -> str:
     """Old and new answers of a re-run step side by side (an HTML-free markdown table)."""
+    table = _compare_table(old, new)
+    if getattr(new, "templates", None):
+        names = ", ".join(f"`{n}`" for n in new.templates)
+        table += (f"\n\nThe edited {names} template was used **for this step only**; the template in use is "
+                  "unchanged (press **Use edited template** to keep the edit).")
+    return table
+
+
+def _compare_table(old, new) -> str:
     def cell(rec) -> str:
         ans = rec.answer or {}
         body = "; ".join(f"**{k}**: {v}" for k, v in ans.items() if k != "Reasoning") or (rec.error or "—")
@@ -336,12 +352,15 @@ def reset_template(app, engine, *, role: str) -> list:
 
 def rerun(app, engine, *, index: int, role: str, text: str) -> list:
     """Re-run step ``index`` with the edited template as a new branch; returns old and new records."""
-    old = engine.steps[int(index)]
+    old = engine.records()[int(index)]
     if old.kind == "apply":
         raise VlmposeError("an apply step has no prompt; select an evaluation or a proposal to re-run")
-    if text.strip() and text != engine.prompts.text(role):
-        engine.set_template(role, text)  # stays in use from here on, like "Use edited template"
+    from vlmpose_core.prompts import PromptSet
+
+    if text.strip():  # check the edit before opening a branch
+        PromptSet(overrides={role: text})
     engine.rewind(int(index))
+    engine.set_step_templates({role: text} if text.strip() else None)  # this step only
     pending = engine.pending()
     if pending is None or pending.kind != old.kind:
         raise VlmposeError(f"step #{index} cannot be re-run from here (the next step is "
@@ -350,6 +369,17 @@ def rerun(app, engine, *, index: int, role: str, text: str) -> list:
         return [("timeline", None), ("waiting", pending)]
     new = engine.step()
     return [("record", new), ("rerun", (old, new))]
+
+
+def rename_object(app, engine, *, old: str, new: str) -> list:
+    """Rename a scene object (before the first step); the page re-labels it everywhere."""
+    new = str(new).strip()
+    if not old or not new:
+        raise VlmposeError("choose an object and type its new name first")
+    engine.rename_object(old, new)
+    return [("renamed", (old, new)), ("timeline", None),
+            ("notice", {"title": "Object renamed", "body": f"'{old}' is now '{new}' in the prompts and the timeline",
+                        "error": False})]
 
 
 def export_glb(app, engine) -> list:

@@ -97,7 +97,12 @@ def _build_app(args: argparse.Namespace):
     session_dir = Path(args.session).expanduser() if args.session else None
     reopen = session_dir is not None and engine_ops.is_session(session_dir)
     if reopen and not args.scene and not args.rgbd:
-        args.scene = engine_ops.session_scene_path(session_dir)
+        recorded = engine_ops.session_scene_args(session_dir)  # e.g. an --rgbd folder and its --up
+        for key, value in recorded.items():
+            if getattr(args, key, None) in (None, False) and value not in (None, False):
+                setattr(args, key, value)
+        if not args.scene and not args.rgbd:
+            args.scene = engine_ops.session_scene_path(session_dir)
     scene = scene_from_args(args)  # raises VlmposeError for a bad path or file
     scene_path = Path(args.scene) if args.scene else None
     if session_dir is None:

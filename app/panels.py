@@ -33,9 +33,11 @@ class Panels:
         self.model_note = gui.add_markdown(model_note)
         with gui.add_folder("Controls"):
             self.run = gui.add_button("Run", hint="Run until the loop ends (faithful, max iterations, stop)")
-            self.pause = gui.add_button("Pause", hint="Pause after the current step", disabled=True)
+            self.pause = gui.add_button("Pause", hint="Pause after the current step (a model call in flight "
+                                        "finishes first; Stop abandons it)", disabled=True)
             self.step = gui.add_button("Step", hint="Run exactly one step")
-            self.stop = gui.add_button("Stop", hint="Stop the run (the session keeps every finished step)")
+            self.stop = gui.add_button("Stop", hint="Stop now: a model call in flight is abandoned (the session "
+                                       "keeps every finished step; Step or Run continues)")
             self.reset = gui.add_button("Reset", hint="Start a new run with the settings in 'Run setup'")
         for button, name in ((self.run, "run"), (self.pause, "pause"), (self.step, "step"),
                              (self.stop, "stop"), (self.reset, "reset")):
@@ -131,6 +133,20 @@ class Panels:
                                                                     self.template_path.value))
         self.reset_template.on_click(lambda _e: self.c.post("reset_template", role=self.prompt_role.value))
 
+        with tabs.add_tab("Objects"):
+            names = list(controller.scene.names)
+            has_points = any(o.kind == "points" for o in controller.scene.objects)
+            self.segmentation = gui.add_checkbox("Segmentation colours", False, visible=has_points,
+                                                 hint="Colour each point-cloud object by its segment")
+            self.object_name = gui.add_dropdown("Object", names, initial_value=names[0])
+            self.new_name = gui.add_text("New name", "", hint="e.g. mug; the prompts and the timeline use it")
+            self.rename = gui.add_button("Rename object", hint="Before the first step of a run (Reset starts one)")
+            self.objects_md = gui.add_markdown("_Names are what the model reads and the timeline shows; rename "
+                                               "segmented objects (object_1 …) before the run starts._")
+        self.segmentation.on_update(lambda _e: self.c.show_segmentation(bool(self.segmentation.value)))
+        self.rename.on_click(lambda _e: self.c.post("rename_object", old=self.object_name.value,
+                                                    new=self.new_name.value))
+
         with tabs.add_tab("Export"):
             self.session_md = gui.add_markdown("")
             self.export_glb = gui.add_button("Export final scene (.glb)")
@@ -146,15 +162,21 @@ class Panels:
     def set_busy(self, busy: bool, running_auto: bool) -> None:
         """Disable controls that conflict with a step in flight."""
         for handle in (self.step, self.run, self.reset, self.rewind, self.rerun, self.apply_override,
-                       self.apply_verdict, self.send_answer, self.branch, self.use_template, self.reset_template):
+                       self.apply_verdict, self.send_answer, self.branch, self.use_template, self.reset_template,
+                       self.rename):
             if busy:
                 handle.disabled = True
         if not busy:
             for handle in (self.step, self.run, self.reset, self.rewind, self.rerun, self.branch,
-                           self.use_template, self.reset_template):
+                           self.use_template, self.reset_template, self.rename):
                 handle.disabled = False
         self.pause.disabled = not running_auto
         self.progress.visible = busy
+
+    def set_objects(self, names: list[str], selected: str | None = None) -> None:
+        self.object_name.options = list(names)
+        if selected in names:
+            self.object_name.value = selected
 
     def set_timeline(self, n: int, selected: int) -> None:
         self.timeline.max = max(1, n - 1)

@@ -22,6 +22,11 @@ from vlmpose_core.scene import Scene
 THUMBNAIL_MAX_PX = 256
 """Longest side of a frustum thumbnail sent to the page."""
 GHOST_OPACITY = 0.3
+FRUSTUM_SCALE = 0.045
+"""Frustum depth as a fraction of the scene's radius: small enough not to cover the scene from the
+default camera, large enough that the thumbnail on it can be read when zoomed in. The supporting
+view's frustum has the same size; it stands out by colour and line weight."""
+SCENERY_SEGMENT_COLOR = (200, 200, 200)
 
 
 def pose_to_viser(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -76,6 +81,8 @@ class SceneView:
         self.server = server
         self.scene = scene
         self.nodes: dict[str, Any] = {}
+        self._point_colors: dict[str, Any] = {}  # point-cloud object -> its own colours (segmentation off)
+        self.segmentation = False
         self.ghosts: dict[int, Any] = {}
         self.frusta: list[Any] = []
         self._frustum_cameras: list[Any] = []
@@ -87,6 +94,7 @@ class SceneView:
         up = scene.frame.up_vec
         server.scene.set_up_direction(tuple(float(x) for x in up))
         self._add_objects()
+        self._names = list(scene.names)  # the names the nodes are keyed by (see sync_names)
         self._frame_default_camera()
 
     # ---- objects ---------------------------------------------------------------------
@@ -100,9 +108,39 @@ class SceneView:
             else:
                 pts = np.asarray(obj.points, dtype=np.float32)
                 colors = obj.point_colors if obj.point_colors is not None else (160, 160, 160)
+                self._point_colors[obj.name] = colors
                 ext = np.ptp(pts, axis=0).max() if len(pts) else 1.0
                 self.nodes[obj.name] = s.add_point_cloud(name, pts, colors, point_size=float(ext) / 150.0,
                                                          wxyz=wxyz, position=pos)
+
+    def set_segmentation(self, on: bool) -> None:
+        """Colour each point-cloud object by its segment (one colour per object) or back to its own colours."""
+        self.segmentation = bool(on)
+        movable = [o.name for o in self.scene.objects if not o.scenery]
+        for obj in self.scene.objects:
+            if obj.name not in self._point_colors:
+                continue
+            if on:
+                rgb = SCENERY_SEGMENT_COLOR if obj.scenery else iteration_color(movable.index(obj.name))
+                colors = np.tile(np.asarray(rgb, np.uint8), (len(obj.points), 1))
+            else:
+                colors = self._point_colors[obj.name]
+                if not isinstance(colors, np.ndarray):
+                    colors = np.tile(np.asarray(colors, np.uint8), (len(obj.points), 1))
+            self.nodes[obj.name].colors = np.asarray(colors, np.uint8)
+
+    def rename(self, old: str, new: str) -> None:
+        """The scene object ``old`` is now called ``new`` (its node and geometry stay)."""
+        self.sync_names()
+        if self.target == old:
+            self.target = new
+
+    def sync_names(self) -> None:
+        """Re-key the nodes after objects were renamed in the scene (nodes follow the objects, in order)."""
+        by_object = dict(zip(self._names, self.scene.objects))
+        self.nodes = {by_object[n].name: node for n, node in self.nodes.items()}
+        self._point_colors = {by_object[n].name: c for n, c in self._point_colors.items()}
+        self._names = list(self.scene.names)
 
     def _frame_default_camera(self) -> None:
         box = self.scene.aabb()
@@ -224,7 +262,7 @@ class SceneView:
         for handle in self.frusta:
             handle.remove()
         self.frusta, self._frustum_cameras = [], list(cameras)
-        scale = max(self.radius * 0.07, 0.02)
+        scale = max(self.radius * FRUSTUM_SCALE, 0.01)
         for k, cam in enumerate(cameras):
             img = images[k] if k < len(images) else None
             w, h = float(cam.width), float(cam.height)
@@ -232,9 +270,9 @@ class SceneView:
             wxyz, pos = pose_to_viser(np.asarray(cam.cam_to_world))
             highlighted = supporting is not None and k == supporting
             handle = self.server.scene.add_camera_frustum(
-                f"/frusta/view_{k + 1}", fov=fov, aspect=w / h, scale=scale * (1.5 if highlighted else 1.0),
-                color=(255, 190, 0) if highlighted else (70, 70, 90),
-                thickness=scale * (0.06 if highlighted else 0.02),
+                f"/frusta/view_{k + 1}", fov=fov, aspect=w / h, scale=scale,
+                color=(255, 170, 0) if highlighted else (110, 110, 130),
+                thickness=scale * (0.07 if highlighted else 0.02),
                 image=None if img is None else cap_image(img), format="jpeg", jpeg_quality=80,
                 wxyz=wxyz, position=pos)
             handle.on_click(self._look_through(k))

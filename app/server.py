@@ -57,6 +57,7 @@ class ViewerApp:
         self.waiting: Any = None
         self.last_rerun: tuple[Any, Any] | None = None
         self.last_error: str | None = None
+        self.pausing = False  # Pause pressed while a step runs: it waits for that step
         self.engine: Any = None
         self.server = viser.ViserServer(host=host, port=port, label="vlmpose viewer", verbose=verbose)
         self.view = SceneView(self.server, scene)
@@ -109,6 +110,10 @@ class ViewerApp:
         """Turn a control into a worker command (never blocks)."""
         if self.busy is not None and command not in ("pause", "stop"):
             self.notify("Busy", f"a step is running; '{command}' waits until it finishes", error=False)
+        if command == "pause" and self.busy is not None:
+            with self._lock:
+                self.pausing = True
+                self._refresh_status()
         if command == "reset":
             self._post_reset()
         elif command in ("step", "run", "pause", "stop"):
@@ -120,7 +125,8 @@ class ViewerApp:
             if command in ("rewind", "rerun") and kw.get("index") is None:
                 self.notify("Nothing selected", "select a step on the timeline first", error=True)
                 return
-            self.worker.post("call", fn=lambda engine: op(self, engine, **kw), label=command)
+            busy = f"re-run of step #{kw['index']}" if command == "rerun" else None
+            self.worker.post("call", fn=lambda engine: op(self, engine, **kw), label=command, busy=busy)
 
     def _post_reset(self) -> None:
         from vlmpose_core.loop import LoopConfig
@@ -162,6 +168,10 @@ class ViewerApp:
             pose = self.current_target_pose() if on else None
             self.view.show_gizmo(pose)
 
+    def show_segmentation(self, on: bool) -> None:
+        with self._lock:
+            self.view.set_segmentation(on)
+
     def show_template(self, role: str) -> None:
         if self.engine is not None:
             self.panels.template.value = engine_ops.template_text(self.engine, role)
@@ -190,6 +200,8 @@ class ViewerApp:
         with self._lock, self.server.atomic():
             if kind == "engine":
                 self.engine = data
+                self.view.sync_names()  # a reopened session may have renamed objects
+                self.panels.set_objects(list(self.scene.names))
                 self.records = {r.index: r for r in engine_ops.all_records(data)}
                 self.last_rerun = None
                 self.view.set_target(*engine_ops.target_and_length(data))
@@ -205,7 +217,7 @@ class ViewerApp:
                 self.done = None
                 self.panels.set_busy(True, bool(data.get("auto")))
             elif kind == "idle":
-                self.busy = None
+                self.busy, self.pausing = None, False
                 self._refresh_override()
                 self.panels.set_busy(False, bool(data.get("auto")))
             elif kind == "record":
@@ -229,6 +241,9 @@ class ViewerApp:
                 if data.get("error"):
                     self.last_error = f"{data['title']}: {data['body']}"
                 self.notify(data["title"], data["body"], error=bool(data.get("error")))
+            elif kind == "renamed":
+                self.view.rename(*data)
+                self.panels.set_objects(list(self.scene.names), data[1])
             elif kind == "export":
                 self.panels.export_md.content = data
             elif kind == "template":
@@ -346,8 +361,13 @@ class ViewerApp:
             elapsed = time.time() - self.busy["started"]
             model = f" with `{self.busy['model']}`" if self.busy.get("model") else ""
             text = f"{SPINNER[frame % len(SPINNER)]} **Running {self.busy['what']}**{model} — {elapsed:.0f} s"
-            if self.busy.get("auto"):
-                text += " (auto-run: Pause stops after this step)"
+            if self.pausing:
+                text += ("\n\n⏸ **Pausing**: the run pauses when this step finishes (a large model may take a "
+                         "minute); press **Stop** to abandon the call now")
+            elif self.busy.get("auto"):
+                text += " (auto-run: Pause waits for this step; Stop abandons it)"
+            else:
+                text += " (Stop abandons it)"
         elif self.waiting is not None and self.engine is not None and engine_ops.is_waiting(self.engine):
             text = f"**Waiting for you**: answer the {self.waiting.kind.replace('_', ' ')} step in the Override tab"
         elif self.done is not None:

@@ -109,6 +109,9 @@ class EntryView:
         action = self.action_lines()
         if action:
             lines.append("**Action:** " + "; ".join(action))
+        if getattr(rec, "templates", None):
+            names = ", ".join(f"`{n}`" for n in rec.templates)
+            lines.append(f"**Prompt:** edited {names} template, for this step only")
         if rec.override:
             by = rec.override.get("by", "person")
             lines.append(f"**Overridden** by {by} (model said: `{_short(rec.model_answer)}`)")

@@ -1,7 +1,10 @@
 """The engine thread: the only thread that touches the :class:`vlmpose_core.loop.Engine`.
 
 UI callbacks call :meth:`EngineWorker.post` (a queue put, never blocking); the worker runs
-commands and steps one at a time and reports what happened through ``on_event(kind, data)``:
+commands and steps one at a time and reports what happened through ``on_event(kind, data)``.
+Stop is the exception: it abandons a model call in flight at once (``Engine.request_stop``,
+thread-safe), the step is not recorded and the branch stops before it; Step or Run resumes it.
+Pause still lets the step in flight finish. Events:
 
 - ``("busy", {"what": str, "model": str|None, "started": float, "auto": bool})`` a step started
 - ``("idle", {"auto": bool})`` nothing is running
@@ -21,6 +24,7 @@ import traceback
 from typing import Any, Callable
 
 from vlmpose_core.errors import VlmposeError
+from vlmpose_core.steps import StepAbandoned
 
 EventSink = Callable[[str, Any], None]
 
@@ -43,12 +47,16 @@ class EngineWorker:
 
     def post(self, name: str, /, **kwargs: Any) -> None:
         """Queue a command (``step``, ``run``, ``pause``, ``stop``, ``reset``, ``override_action`` ...)."""
-        if name in ("pause", "stop"):  # takes effect after the step in flight, even during auto-run
+        if name in ("pause", "stop"):  # Pause: after the step in flight, even during auto-run
             self._auto = False
+        if name == "stop" and self.engine is not None and self.engine.request_stop():
+            return  # the step in flight is abandoned now; _step reports it
         self._queue.put((name, kwargs))
 
     def close(self, timeout: float = 5.0) -> None:
         self._quit.set()
+        if self.engine is not None:
+            self.engine.request_stop("the viewer was closed")  # do not wait for a model call in flight
         self._queue.put(("quit", {}))
         self._thread.join(timeout)
 
@@ -83,6 +91,8 @@ class EngineWorker:
                 if name == "quit":
                     return
                 self._handle(name, kwargs)
+            except StepAbandoned as exc:  # a re-run stopped while its model call was in flight
+                self._abandoned(str(kwargs.get("label") or name).replace("_", " "), exc)
             except VlmposeError as exc:
                 self._auto = False
                 label = str(kwargs.get("label") or name).replace("_", " ").capitalize()
@@ -123,6 +133,9 @@ class EngineWorker:
             self._finished(engine)
         elif name == "call":
             # a generic engine call from the app: fn(engine) -> event list
+            if kw.get("busy"):  # a model call (re-run): the status shows it, Stop can abandon it
+                self.busy = True
+                self._emit("busy", {"what": kw["busy"], "model": None, "started": time.time(), "auto": False})
             for kind, data in kw["fn"](engine) or ():
                 self._emit(kind, data)
         else:
@@ -141,6 +154,14 @@ class EngineWorker:
         finally:
             self.busy = False
             self._emit("idle", {"auto": self._auto})
+
+    def _abandoned(self, what: str, exc: BaseException) -> None:
+        self._auto = False
+        self._emit("timeline", None)
+        self._emit("notice", {"title": "Stopped", "body": f"the {what} step was abandoned while its model call was "
+                              f"in flight ({exc}); a late answer is dropped. Press Step or Run to run it again.",
+                              "error": False})
+        self._finished(self.engine)
 
     def _finished(self, engine: Any) -> None:
         from .engine_ops import write_result
@@ -166,6 +187,11 @@ class EngineWorker:
             self._emit("notice", {"title": "Retrying", "body": f"step #{failed.index} failed before; it runs again "
                                   f"on a new branch with the current model settings", "error": False})
             pending = engine.pending()
+        if pending is None and engine.resume():  # stopped (e.g. a call abandoned by Stop): continue it
+            self._emit("timeline", None)
+            self._emit("notice", {"title": "Resuming", "body": "the stopped run continues from its last step",
+                                  "error": False})
+            pending = engine.pending()
         if pending is None:
             self._finished(engine)
             return
@@ -179,6 +205,10 @@ class EngineWorker:
                             "pending": pending})
         try:
             record = engine.step()
+        except StepAbandoned as exc:
+            self.busy = False
+            self._abandoned(what, exc)
+            return
         except VlmposeError as exc:
             self._auto = False
             self._emit("notice", {"title": f"The {what} step failed",

@@ -20,3 +20,18 @@ def test_user_mistakes_are_one_clear_line(argv, needle, kitchen_path, tmp_path, 
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1, err
     assert needle in err[0] and "Traceback" not in err[0]
+
+
+def test_resuming_with_other_settings_is_refused_and_the_same_command_resumes(kitchen_path, tmp_path, capsys):
+    base = ["run", "--scene", str(kitchen_path), "--instruction", "Put the teacup behind the bowl",
+            "--size", "64", "--views", "2", "--max-iterations", "1", "--out", str(tmp_path / "s")]
+    assert main(base) == 0
+    steps = (tmp_path / "s" / "steps.jsonl").read_text()
+    capsys.readouterr()
+    for extra, needle in ((["--euler"], "euler False (now True)"), (["--up", "+z"], "frame up +y"),
+                          (["--model", "gpt-5.2"], "proposer model heuristic (now gpt-5.2)")):
+        assert main(base + extra) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and needle in err[0] and "another --out" in err[0]
+    assert (tmp_path / "s" / "steps.jsonl").read_text() == steps  # nothing was lost or added
+    assert main(base) == 0

@@ -268,6 +268,17 @@ def test_truncated_and_corrupt_glb(kitchen_path, tmp_path):
     _assert_one_line(exc, bad_json, "corrupt glTF JSON")
 
 
+def test_glb_with_random_bytes_in_its_binary_chunk(kitchen_path, tmp_path):
+    data = bytearray(kitchen_path.read_bytes())
+    bin_start = 20 + struct.unpack("<I", data[12:16])[0] + 8  # header, JSON chunk, BIN chunk header
+    data[bin_start:] = np.random.default_rng(0).integers(0, 256, len(data) - bin_start, dtype=np.uint8).tobytes()
+    junk = tmp_path / "binjunk.glb"
+    junk.write_bytes(bytes(data))
+    with pytest.raises(SceneError) as exc:
+        load_scene(junk)
+    _assert_one_line(exc, junk, "corrupt", "re-export")
+
+
 def test_corrupt_ply_and_empty_obj(tmp_path):
     ply = tmp_path / "broken.ply"
     ply.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 100\nproperty float x\nend_header\n" + b"\0" * 8)

@@ -77,3 +77,22 @@ def test_override_directory_and_viewer_edit(kitchen_scene, tmp_path):
     assert prop.system == "Move the mug now." and prop.user == "put the mug to the left of the plate"
     with pytest.raises(TemplateError):
         engine.set_template("proposer", "{nope}")
+
+
+def test_a_bad_prompt_folder_is_refused_before_any_model_call(kitchen_path, tmp_path, capsys):
+    from vlmpose_core.cli import main
+
+    folder = tmp_path / "prompts"
+    folder.mkdir()
+    (folder / "evaluator.txt").write_text("Judge {instruction} in {bogus_field}")
+    with pytest.raises(TemplateError, match=r"'evaluator' uses \{bogus_field\}"):
+        PromptSet(directory=folder)
+    out = tmp_path / "run"
+    assert main(["run", "--scene", str(kitchen_path), "--instruction", "put the mug left of the plate",
+                 "--prompts", str(folder), "--size", "64", "--views", "2", "--out", str(out)]) == 1
+    assert "bogus_field" in capsys.readouterr().err
+    assert not (out / "steps.jsonl").exists()  # nothing was asked of any model
+    (folder / "evaluator.txt").unlink()
+    (folder / "evalutor.txt").write_text("typo in the file name")
+    with pytest.raises(TemplateError, match="'evalutor.txt', which is not a template name"):
+        PromptSet(directory=folder)

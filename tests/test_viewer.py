@@ -127,6 +127,32 @@ def status_line(c: ViserTestClient) -> str:
     return texts[0] if texts else ""
 
 
+def screen_fraction(frustum: dict, cam_pos, look_at, up, vfov_deg: float = 50.0, aspect: float = 16 / 9) -> float:
+    """Fraction of a (vfov, aspect) view from ``cam_pos`` covered by a frustum's image rectangle."""
+    import math
+
+    from vlmpose_viewer.scene_view import viser_to_pose
+
+    props = frustum["props"]
+    c2w = viser_to_pose(frustum.get("wxyz") or (1, 0, 0, 0), frustum.get("position") or (0, 0, 0))
+    scale = float(props["scale"])
+    y = math.tan(float(props["fov"]) / 2) * scale
+    x = y * float(props["aspect"])
+    fwd = np.asarray(look_at, float) - cam_pos
+    fwd /= np.linalg.norm(fwd)
+    right = np.cross(fwd, up)
+    right /= np.linalg.norm(right)
+    upv = np.cross(right, fwd)
+    t = math.tan(math.radians(vfov_deg) / 2)
+    pts = []
+    for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
+        d = c2w[:3, :3] @ np.array([sx * x, sy * y, scale]) + c2w[:3, 3] - cam_pos
+        z = d @ fwd
+        pts.append((d @ right / (z * t * aspect), d @ upv / (z * t)))
+    xs, ys = np.asarray(pts).T
+    return 0.5 * abs(np.dot(xs, np.roll(ys, 1)) - np.dot(ys, np.roll(xs, 1))) / 4.0
+
+
 @pytest.fixture()
 def session(tmp_path):
     return tmp_path / "session"
@@ -183,6 +209,16 @@ def test_step_override_rewind_model_prompt_and_reopen(session):
         c.set_value("Timeline step", 2)
         c.wait_for(heading(c, "### #2 Evaluation"), 10, "step 2 selected")
         c.wait_for(lambda cl: "/frusta/view_2" in cl.scene, 10, "frusta of the evaluation")
+        # frusta are small from the default camera; the supporting one stands out by colour, not by size
+        with c._lock:
+            frusta = {n: dict(c.scene[n]) for n in c.scene if n.startswith("/frusta/view_")}
+        sizes = {n: f["props"]["scale"] for n, f in frusta.items()}
+        colours = {tuple(f["props"]["color"]) for f in frusta.values()}
+        assert len(set(sizes.values())) == 1 and len(colours) == 2, (sizes, colours)
+        pos, look = app.view.initial_camera()
+        cover = [screen_fraction(f, pos, look, app.scene.frame.up_vec) for f in frusta.values()]
+        assert max(cover) < 0.002, f"a frustum covers {max(cover):.2%} of a 16:9, 50° view"
+        assert all(len(f["props"].get("_image_data") or b"") > 1000 for f in frusta.values())  # thumbnails sent
         c.click_node("/frusta/view_2")
         c.wait_for(lambda cl: len(cl.camera_messages) > n_cam, 10, "camera moved to the view")
 
@@ -240,8 +276,22 @@ def test_step_override_rewind_model_prompt_and_reopen(session):
         assert new.kind == "evaluate" and new.branch == 2 and "EXTRA RULE: answer strictly." in new.system + new.user
         assert new.model.startswith("replay:")
         c.wait_for(lambda cl: any("EXTRA RULE" in md for md in cl.markdown_texts()), 10, "filled prompt shown")
+        # the edit applied to that step only: the record says so, the template in use is still the shipped one
+        assert new.templates == {"evaluator": edited}
+        assert any("for this step only" in md and "Re-run of step #2" in md for md in c.markdown_texts())
+        assert any(md.startswith(f"### #{new.index} Evaluation") and "edited `evaluator` template" in md
+                   for md in c.markdown_texts())
+        from vlmpose_core.prompts import default_template
+
+        assert app.engine.prompts.text("evaluator") == default_template("evaluator")
+        c.set_value("Template", "proposer")
+        c.wait_for(lambda cl: "EXTRA RULE" not in str(cl.value("Template text")), 10, "proposer template")
+        c.set_value("Template", "evaluator")
+        c.wait_for(lambda cl: str(cl.value("Template text")) == default_template("evaluator"), 10,
+                   "the evaluator template in use is the shipped one")
         # save the template to a file
         out = session.parent / "evaluator_edited.txt"
+        c.set_value("Template text", edited)
         c.set_value("Save to file", str(out))
         c.click("Save template")
         c.wait_for(lambda cl: out.exists(), 10, "saved template")
@@ -468,3 +518,143 @@ def test_point_cloud_scene_is_shown_as_points(tmp_path):
     finally:
         c.close()
         app.close()
+
+
+_RELEASE = None  # threading.Event the blocking test agent waits on (a model call in flight)
+
+
+class _BlockingAgent:
+    """The heuristic agent, but each answer waits for ``_RELEASE`` (up to 60 s): a long model call."""
+
+    def __init__(self) -> None:
+        from vlmpose_core.agents.base import make_agent
+
+        self.inner, self.name, self.returned = make_agent("heuristic"), "blocktest", 0
+
+    def answer(self, request):
+        _RELEASE.wait(60)
+        self.returned += 1
+        reply = self.inner.answer(request)
+        reply.model = self.name
+        return reply
+
+
+def test_stop_abandons_the_call_in_flight_pause_says_it_waits_and_step_resumes(session):
+    import threading
+
+    from vlmpose_core.agents.base import register_agent
+
+    global _RELEASE
+    _RELEASE = threading.Event()
+    made: list = []
+    register_agent("blocktest")(lambda name="blocktest", arg=None, **_: made.append(_BlockingAgent()) or made[-1])
+    app = start_app(session)
+    c = ViserTestClient(app.port)
+    try:
+        wait_ready(c)
+        press_step(c, "### #0 View choice")
+        press_step(c, "### #1 Target selection")
+        c.set_value("Model name", "blocktest")
+        c.click("Use this model")
+        c.wait_for(lambda cl: any("| evaluator | `blocktest`" in md for md in cl.markdown_texts()), 20, "blocktest")
+        c.click("Run")
+        c.wait_for(lambda cl: "Running evaluate" in status_line(cl) and cl.enabled("Pause"), 20, "call in flight")
+        assert "Stop abandons it" in status_line(c)
+        # the page still reads the session while the call is in flight
+        c.set_value("Timeline step", 0)
+        c.wait_for(lambda cl: any(md.startswith("### #0 View choice") for md in cl.markdown_texts()), 10,
+                   "earlier entry shown during the call")
+        c.click("Pause")
+        c.wait_for(lambda cl: "Pausing" in status_line(cl) and "Stop" in status_line(cl), 10, "pause says it waits")
+        began = time.monotonic()
+        c.click("Stop")
+        c.wait_for(lambda cl: "Finished: stopped" in status_line(cl), 10, "stopped at once")
+        assert time.monotonic() - began < 3.0
+        c.wait_for(lambda cl: any(n.get("title") == "Stopped" and "abandoned" in n.get("body", "")
+                                  for n in cl.notifications.values()), 10, "notification")
+        assert len(app.engine.records()) == 2 and app.engine.status == "stopped"
+        _RELEASE.set()  # the late answer arrives: dropped
+        c.wait_for(lambda cl: made and made[0].returned == 1, 10, "late answer returned")
+        time.sleep(0.3)
+        assert len(app.engine.records()) == 2
+        events = (session / "steps.jsonl").read_text()
+        assert events.count('"event": "abandoned"') == 1
+        # Step resumes the stopped run: the abandoned evaluation runs again
+        c.set_value("Model name", "heuristic")
+        c.click("Use this model")
+        c.wait_for(lambda cl: any("| evaluator | `heuristic`" in md for md in cl.markdown_texts()), 20, "heuristic")
+        press_step(c, "### #2 Evaluation")
+        assert [r.kind for r in app.engine.chain()] == ["select_view", "select_target", "evaluate"]
+    finally:
+        _RELEASE.set()
+        c.close()
+        app.close()
+
+
+def test_rgbd_scene_segmentation_toggle_and_rename(tmp_path):
+    """``--rgbd DIR``: per-object colours on/off, and object_1 … renamed before the run starts."""
+    from vlmpose_core import assets
+    from vlmpose_core.loop import LoopConfig
+    from vlmpose_core.render import Camera, Renderer
+    from vlmpose_core.rgbd import load_rgbd, write_frame
+    from vlmpose_viewer.server import ViewerApp
+
+    mesh = assets.tabletop_scene([assets.Placement("mug", -0.15, 0.0), assets.Placement("box", 0.12, -0.02)])
+    cam = Camera.look_at([0.0, assets.TABLE_TOP + 0.55, 0.7], [0.0, assets.TABLE_TOP, 0.0], width=320, height=240,
+                         hfov_deg=60)
+    with Renderer(mesh) as r:
+        view = r.render([cam], number_views=False)[0]
+    folder = write_frame(tmp_path / "frame", view.rgb, view.depth, view.camera)
+    scene = load_rgbd(folder)
+    movable = [o.name for o in scene.objects if not o.scenery]
+    assert movable == ["object_1", "object_2"]  # left to right: the mug, then the box
+    app = ViewerApp(scene, instruction="Place the mug to the right of the box", model="heuristic", port=free_port(),
+                    session_dir=tmp_path / "s", config=LoopConfig(views=2, size=128),
+                    scene_args={"rgbd": folder}).start()
+    c = ViserTestClient(app.port)
+    try:
+        wait_ready(c)
+        node = "/scene/object_1"
+        with c._lock:
+            own = c.scene[node]["props"]["colors"]
+        c.set_value("Segmentation colours", True)
+        c.wait_for(lambda cl: cl.scene[node]["props"]["colors"] != own, 10, "segment colours")
+        with c._lock:
+            seg = {n: bytes(c.scene[f"/scene/{n}"]["props"]["colors"]) for n in movable}
+        assert len(set(seg[movable[0]][i:i + 3] for i in range(0, 300, 3))) == 1  # one colour per object
+        assert seg[movable[0]][:3] != seg[movable[1]][:3]
+        c.set_value("Segmentation colours", False)
+        c.wait_for(lambda cl: cl.scene[node]["props"]["colors"] == own, 10, "own colours back")
+        # rename both clusters; the selection step then finds the objects the instruction names
+        for old, new in (("object_1", "mug"), ("object_2", "box")):
+            c.set_value("Object", old)
+            c.set_value("New name", new)
+            c.click("Rename object")
+            c.wait_for(lambda cl: new in cl.find("Object")[1]["props"]["options"], 10, f"{new} listed")
+        assert [o.name for o in app.scene.objects if not o.scenery] == ["mug", "box"]
+        press_step(c, "### #0 View choice")
+        press_step(c, "### #1 Target selection")
+        entry = next(md for md in c.markdown_texts() if md.startswith("### #1 Target selection"))
+        assert "**Target:** mug" in entry and "**Related:** box" in entry
+        # after the run started, renaming says what to do
+        c.set_value("Object", "box")
+        c.set_value("New name", "crate")
+        c.click("Rename object")
+        c.wait_for(lambda cl: any("before the first step" in n.get("body", "") for n in cl.notifications.values()),
+                   10, "rename refused during a run")
+    finally:
+        c.close()
+        app.close()
+    # reopened with --session alone: the recorded --rgbd folder is lifted again and the names come back
+    from vlmpose_viewer.main import _build_app, build_parser
+
+    app2 = _build_app(build_parser().parse_args(["--session", str(tmp_path / "s"), "--port", str(free_port())]))
+    app2.start()
+    c2 = ViserTestClient(app2.port)
+    try:
+        c2.wait_for(lambda cl: any(md.startswith("### #1 Target selection") and "**Target:** mug" in md
+                                   for md in cl.markdown_texts()), 30, "reopened timeline with the new names")
+        assert {"mug", "box"} <= set(c2.find("Object")[1]["props"]["options"])
+    finally:
+        c2.close()
+        app2.close()

@@ -1,7 +1,8 @@
 """A small client that speaks viser's websocket protocol, for end-to-end viewer tests.
 
 It does what the browser does at the wire level: connects with the ``viser-v<version>``
-subprotocol, decodes the server's frames (zstd-compressed msgpack + raw binary buffers),
+subprotocol, decodes the server's frames (zstd-compressed msgpack + raw binary buffers, numpy
+arrays resolved to their raw bytes),
 keeps a mirror of the GUI components (by uuid) and scene nodes (by name), and sends the
 same messages a person's clicks send (``GuiUpdateMessage`` for buttons and inputs,
 ``SceneNodeClickMessage``, ``TransformControlsUpdateMessage``).
@@ -71,6 +72,14 @@ class ViserTestClient:
         comp_len = int.from_bytes(frame[8:16], "little")
         inner = zstandard.ZstdDecompressor().decompress(frame[16:16 + comp_len], max_output_size=raw_len)
         payload = msgspec.msgpack.decode(inner)
+        lengths = payload.get("binaryBufferLengths") or ()
+        if lengths:  # numpy arrays travel as raw buffers after the compressed part, each 8-byte aligned
+            buffers, offset = [], 16 + comp_len
+            for n in lengths:
+                offset += (8 - offset % 8) % 8
+                buffers.append(bytes(frame[offset:offset + n]))
+                offset += n
+            payload["messages"] = _resolve_buffers(payload["messages"], buffers)
         with self._changed:
             for message in payload["messages"]:
                 self._apply(message)
@@ -205,3 +214,14 @@ class ViserTestClient:
         self.send({"type": "TransformControlsUpdateMessage", "name": name, "wxyz": tuple(float(x) for x in wxyz),
                    "position": tuple(float(x) for x in position), "owner": ""})
         self.send({"type": "TransformControlsDragEndMessage", "name": name, "owner": ""})
+
+
+def _resolve_buffers(obj: Any, buffers: list[bytes]) -> Any:
+    """Replace viser's ``{"__binary_index": i, "dtype": ...}`` placeholders by the raw bytes of buffer i."""
+    if isinstance(obj, list):
+        return [_resolve_buffers(v, buffers) for v in obj]
+    if isinstance(obj, dict):
+        if "__binary_index" in obj and "dtype" in obj:
+            return buffers[int(obj["__binary_index"])]
+        return {k: _resolve_buffers(v, buffers) for k, v in obj.items()}
+    return obj

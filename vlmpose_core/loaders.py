@@ -177,7 +177,8 @@ def _load_gltf(path: Path, warnings: list[str]) -> tuple[list[SceneObject], Worl
     meshes_json = header.get("meshes") or []
     _check_gltf_images(path, header, warnings)
     try:
-        loaded = trimesh.load(str(path), force="scene", process=False)
+        with np.errstate(all="ignore"):  # corrupt buffers are reported below, not as numpy warnings
+            loaded = trimesh.load(str(path), force="scene", process=False)
     except SceneError:
         raise
     except Exception as exc:  # trimesh raises many types on bad input
@@ -276,6 +277,10 @@ def _object_from_parts(path: Path, name: str, parts: list, extras: dict, warning
         if isinstance(geom, trimesh.Trimesh):
             if len(geom.faces) == 0:
                 continue
+            faces = np.asarray(geom.faces)
+            if faces.min() < 0 or faces.max() >= len(geom.vertices):
+                raise SceneError(f"{path}: object '{name}' is corrupt (its triangles refer to vertex {int(faces.max())} "
+                                 f"but it has {len(geom.vertices)} vertices); re-export the file")
             m = geom.copy()
             if not np.allclose(local, np.eye(4)):
                 m.apply_transform(local)
@@ -388,7 +393,8 @@ def _load_mesh(path: Path):
     if path.stat().st_size == 0:
         raise SceneError(f"{path}: file is empty")
     try:
-        geom = trimesh.load(str(path), process=False, maintain_order=True)
+        with np.errstate(all="ignore"):
+            geom = trimesh.load(str(path), process=False, maintain_order=True)
     except Exception as exc:
         raise SceneError(f"{path}: cannot read {path.suffix.lstrip('.').upper()} ({exc.__class__.__name__}: "
                          f"{_first_line(exc)})") from None

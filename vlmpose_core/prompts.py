@@ -98,9 +98,19 @@ class PromptSet:
         self.directory = None if directory is None else Path(directory)
         if self.directory is not None and not self.directory.is_dir():
             raise VlmposeError(f"prompt folder {self.directory} does not exist; pass a folder of <role>.txt files")
+        if self.directory is not None:
+            self._check_directory()
         self.overrides: dict[str, str] = {}
         for name, text in (overrides or {}).items():
             self.set_override(name, text)
+
+    def _check_directory(self) -> None:
+        """Every ``.txt`` in the folder must be a known template that fills (checked before any model call)."""
+        for path in sorted(self.directory.glob("*.txt")):
+            if path.stem not in TEMPLATE_NAMES:
+                raise TemplateError(f"prompt folder {self.directory} has '{path.name}', which is not a template "
+                                    f"name; templates are: {', '.join(TEMPLATE_NAMES)}")
+            check_template(path.stem, path.read_text(encoding="utf-8"))
 
     def text(self, name: str) -> str:
         """The template text in use for ``name``."""

@@ -50,6 +50,10 @@ def recorded_answers(session_dir: str | Path) -> dict[str, list[tuple[str, str |
         head = steps[head].get("parent")
     answers: dict[str, list[tuple[str, str | None]]] = {r: [] for r in _ROLE_OF_KIND.values()}
     for rec in reversed(chain):
+        if rec.get("kind") == "apply" and rec.get("override") and rec.get("answer") and answers["proposer"]:
+            # a person replaced the action at the apply step: that action is what shaped the run
+            answers["proposer"][-1] = (json.dumps(rec["answer"]), "person")
+            continue
         role = _ROLE_OF_KIND.get(rec.get("kind"))
         if role is None or rec.get("error") or rec.get("answer") is None:
             continue

@@ -59,6 +59,7 @@ class _Progress:
         self.tty = sys.stderr.isatty()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self.label, self.t0 = "start", time.monotonic()
 
     def start(self, label: str) -> None:
         self.label, self.t0 = label, time.monotonic()
@@ -121,20 +122,22 @@ def run(args: argparse.Namespace) -> int:
         raise VlmposeError("--instruction TEXT is required: say what the scene should look like, "
                            "e.g. --instruction \"Place the mug to the left of the plate\"")
     options = agent_options(args)
+    config = LoopConfig(views=args.views, size=args.size, elevation_deg=args.elevation,
+                        max_iterations=args.max_iterations, multiview=not args.no_multiview,
+                        axes=not args.no_axes, euler=args.euler, memory=not args.no_memory,
+                        evaluator_axes=args.evaluator_axes, final_check=args.final_check)
+    role_models = {r: m for r, m in (("evaluator", args.evaluator_model), ("proposer", args.proposer_model)) if m}
     if Session.exists(out):
         engine = Engine.open(out, scene=scene, agent_options=options)
         if engine.instruction != instruction:
+            engine.close()
             raise VlmposeError(f"--out {out} holds a session for another instruction "
                                f"(\"{engine.instruction}\"); choose another --out to start a new one")
+        _check_resume_settings(engine, out, scene, config, {**{r: args.model for r in engine.models}, **role_models})
         if engine.status == "error":
             engine.rewind(engine.chain()[-1].index)
         print(f"vlmpose run: resuming the session in {out} at step {len(engine.steps)}", file=sys.stderr)
     else:
-        config = LoopConfig(views=args.views, size=args.size, elevation_deg=args.elevation,
-                            max_iterations=args.max_iterations, multiview=not args.no_multiview,
-                            axes=not args.no_axes, euler=args.euler, memory=not args.no_memory,
-                            evaluator_axes=args.evaluator_axes, final_check=args.final_check)
-        role_models = {r: m for r, m in (("evaluator", args.evaluator_model), ("proposer", args.proposer_model)) if m}
         engine = Engine.create(scene, instruction, model=args.model, role_models=role_models,
                                agent_options=options, config=config, target=args.target, related=args.related,
                                session_dir=out, scene_args=_scene_args(args), prompt_dir=args.prompts)
@@ -156,6 +159,10 @@ def run(args: argparse.Namespace) -> int:
         progress.end("interrupted")
         _write_result(engine, scene, out, status="stopped", error="interrupted; run again with the same --out to resume")
         raise
+    except VlmposeError as exc:
+        progress.end(f"error: {exc}")
+        _write_result(engine, scene, out, status="error", error=str(exc))
+        raise
     finally:
         engine.close()
     result = _write_result(engine, scene, out)
@@ -168,6 +175,25 @@ def run(args: argparse.Namespace) -> int:
     if result["status"] in ("faithful", "max_iterations"):
         return 0
     raise VlmposeError(result["error"] or f"the run ended with status {result['status']}")
+
+
+def _check_resume_settings(engine, out: Path, scene, config, models: dict) -> None:
+    """Resuming continues the recorded run: refuse a different frame, loop settings or models."""
+    from ..errors import VlmposeError
+
+    recorded = (engine.session.header if engine.session is not None else {}).get("frame")
+    problems = []
+    if recorded and recorded != scene.frame.to_json():
+        problems.append(f"frame up {recorded['up']} front {recorded['front']} (now up {scene.frame.to_json()['up']} "
+                        f"front {scene.frame.to_json()['front']})")
+    old, new = engine.config.to_json(), config.to_json()
+    problems += [f"{key} {old[key]} (now {new[key]})" for key in old if key in new and old[key] != new[key]]
+    problems += [f"{role} model {spec['model']} (now {models[role]})" for role, spec in engine.models.items()
+                 if role in models and spec["model"] != models[role]]
+    if problems:
+        engine.close()
+        raise VlmposeError(f"--out {out} holds a session recorded with {'; '.join(problems)}; run again with the "
+                           "same settings to resume it, or choose another --out to start a new run")
 
 
 def _write_result(engine, scene, out: Path, *, status: str | None = None, error: str | None = None) -> dict:
