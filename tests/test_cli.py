@@ -20,6 +20,8 @@ def test_user_mistakes_are_one_clear_line(argv, needle, kitchen_path, tmp_path, 
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1, err
     assert needle in err[0] and "Traceback" not in err[0]
+    out = argv[argv.index("--out") + 1]
+    assert not __import__("pathlib").Path(out).exists()  # a mistake leaves nothing behind
 
 
 def test_resuming_with_other_settings_is_refused_and_the_same_command_resumes(kitchen_path, tmp_path, capsys):

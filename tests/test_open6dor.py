@@ -106,14 +106,7 @@ def test_write_prediction_is_scored_by_the_open6dor_evaluator(task):
     assert open6dor.write_prediction(task, {"status": "error", "final_pose": None, "initial_pose": None}) is None
 
 
-def _run_available() -> bool:
-    proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli", "run", "--help"], capture_output=True, text=True)
-    return proc.returncode == 0 and "--scene" in proc.stdout
-
-
 def test_vlmpose_run_heuristic_writes_a_scored_prediction(tmp_path_factory):
-    if not _run_available():
-        pytest.skip("'vlmpose run' is not usable in this tree yet")
     from vlmpose_core.bench.open6dor_eval import score_task_folder
 
     root = tmp_path_factory.mktemp("o6run")

@@ -1,5 +1,6 @@
 """An installed wheel carries the prompt templates and the console scripts (not only a source checkout)."""
 
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -12,8 +13,15 @@ ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory):
     out = tmp_path_factory.mktemp("wheel")
+    # build from a copy of the tracked files, so the checkout gets no build/ or egg-info of its own
+    src = tmp_path_factory.mktemp("src")
+    files = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True).stdout.split(b"\0")
+    for name in filter(None, (f.decode() for f in files)):
+        if (ROOT / name).is_file():
+            (src / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ROOT / name, src / name)
     proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
-                           str(ROOT), "-w", str(out)], capture_output=True, text=True, timeout=300)
+                           str(src), "-w", str(out)], capture_output=True, text=True, timeout=300)
     if proc.returncode != 0 and "setuptools" in proc.stderr and "No module named" in proc.stderr:
         pytest.skip("setuptools is not installed in this environment")
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -24,7 +32,7 @@ def wheel(tmp_path_factory):
 def test_wheel_ships_templates_and_entry_points(wheel):
     names = zipfile.ZipFile(wheel).namelist()
     templates = {n.split("/")[-1] for n in names if n.startswith("vlmpose_prompts/") and n.endswith(".txt")}
-    shipped = {p.name for p in (ROOT / "static_prompts").glob("*.txt")}
+    shipped = {p.name for p in (ROOT / "static_prompts").glob("*.txt")}  # tracked: the test copies git's files
     assert shipped and templates == shipped
     entry_points = next(n for n in names if n.endswith("entry_points.txt"))
     text = zipfile.ZipFile(wheel).read(entry_points).decode()

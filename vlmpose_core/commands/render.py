@@ -32,6 +32,7 @@ def add_arguments(parser) -> None:
 
 def run(args) -> int:
     import json
+    import sys
     import time
     from pathlib import Path
 
@@ -48,16 +49,16 @@ def run(args) -> int:
     if args.size < 16 or args.size > 8192:
         raise VlmposeError(f"--size must be between 16 and 8192 pixels, got {args.size}")
     out = Path(args.out).expanduser()
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise VlmposeError(f"cannot create output folder {out}: {exc.strerror}") from None
     scene = scene_from_args(args)
     for warning in scene.warnings:
-        print(f"warning: {warning}")
+        print(f"vlmpose render: warning: {warning}", file=sys.stderr)
     focus = scene.check_names(args.focus) if args.focus else None
     if args.axes:
         scene.check_names([args.axes])
+    try:  # only once the input is known to be good, so a mistake leaves no empty folder behind
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise VlmposeError(f"cannot create output folder {out}: {exc.strerror}") from None
     renderer = Renderer(scene)
     try:
         t0 = time.perf_counter()
