@@ -85,6 +85,24 @@ def test_initial_state_never_satisfies_the_goal_and_objects_rest_on_the_table(su
                 assert not overlap, (t.task_id, a, b)
 
 
+def test_side_relations_leave_room_for_the_target_before_the_table_edge():
+    words = {"left": "left", "right": "right", "front": "front", "behind": "back"}
+    checked = 0
+    for t in generate_suite(60, seed=3):
+        if t.position is None or t.position.relation not in words:
+            continue
+        frame, scene = t.scene.frame, t.scene
+        d = frame.direction(words[t.position.relation])
+        table = scene.aabb([o.name for o in scene.objects if o.scenery])
+        ref = scene[t.position.references[0]].world_aabb()
+        room = (table[1] @ d - ref[1] @ d) if d.sum() > 0 else (table[0] @ d - ref[0] @ d)
+        widest = max(np.ptp(scene[t.target].world_aabb(), axis=0) @ np.abs(frame.right_vec),
+                     np.ptp(scene[t.target].world_aabb(), axis=0) @ np.abs(frame.front_vec))
+        assert room >= widest, (t.task_id, room, widest)
+        checked += 1
+    assert checked >= 5
+
+
 def test_written_task_loads_back_with_frame_axes_and_goal(tmp_path):
     tasks = generate_suite(3, seed=11, up="+y")
     dirs = write_suite(tasks, tmp_path, seed=11, tracks=TRACKS, up="+y")

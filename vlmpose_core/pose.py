@@ -49,6 +49,8 @@ def euler_xyz(rx: float, ry: float, rz: float) -> np.ndarray:
 def world_delta(rotation: np.ndarray, translation: np.ndarray, center: np.ndarray) -> np.ndarray:
     """(4, 4) world-frame update of Eq. 5: ``v' = R (v - b) + b + t``.
 
+    A pose P becomes ``world_delta(...) @ P``: ``R' = R R_tgt``, ``t' = R (t_tgt - b) + b + t``.
+
     rotation : (3, 3) float, R_i
     translation : (3,) float, t_i in metres (already scaled by L)
     center : (3,) float, b_i, centre of the target's current world AABB
@@ -60,15 +62,6 @@ def world_delta(rotation: np.ndarray, translation: np.ndarray, center: np.ndarra
     delta[:3, :3] = R
     delta[:3, 3] = b - R @ b + t
     return delta
-
-
-def apply_update(pose: np.ndarray, rotation: np.ndarray, translation: np.ndarray, center: np.ndarray) -> np.ndarray:
-    """New object->world pose after Eq. 5: ``R' = R R_tgt``, ``t' = R (t_tgt - b) + b + t``.
-
-    pose : (4, 4) float, current object->world pose of the target.
-    Returns (4, 4) float64.
-    """
-    return world_delta(rotation, translation, center) @ np.asarray(pose, dtype=float).reshape(4, 4)
 
 
 def action_delta(
@@ -102,10 +95,3 @@ def transform_points(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
     m = np.asarray(matrix, dtype=float).reshape(4, 4)
     p = np.asarray(points, dtype=float).reshape(-1, 3)
     return p @ m[:3, :3].T + m[:3, 3]
-
-
-def rotation_angle_deg(rotation: np.ndarray) -> float:
-    """Angle in degrees of a (3, 3) rotation matrix."""
-    R = np.asarray(rotation, dtype=float)[:3, :3]
-    c = (np.trace(R) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))

@@ -214,6 +214,8 @@ def _try_task(track, level, tag, index, seed, rng, up) -> Task | None:
     target, refs = names[0], names[1:1 + n_refs]
     if pos_tag == "center":
         refs = names[1:]
+    if pos_tag in _SIDE_AXES and not _room_beside(scene, target, refs[0], pos_tag):
+        return None  # the target cannot fit between the reference and the table edge: draw again
     frame = y_frame
     if up == "+z":
         scene = _to_z_up(scene)
@@ -232,6 +234,24 @@ def _try_task(track, level, tag, index, seed, rng, up) -> Task | None:
     return Task(task_id=f"{track}-l{level}-{index:04d}", track=track, level=level, seed=seed, instruction=instruction,
                 target=target, related=related, position=position, rotation=rotation, tags=tags, frame=frame,
                 scene=scene, initial_centers={k: [round(c, 6) for c in v] for k, v in centers.items()})
+
+
+_SIDE_AXES = {"left": (0, -1), "right": (0, 1), "front": (2, 1), "behind": (2, -1)}
+"""Side relation -> (y-up world axis index, sign) of the direction the target must go."""
+
+
+def _room_beside(scene, target: str, ref: str, tag: str, margin: float = 0.01) -> bool:
+    """True if the target's widest footprint fits between the reference and the table edge on side ``tag``.
+
+    Works on the y-up layout (x right, z front), before any conversion to z-up.
+    """
+    axis, sign = _SIDE_AXES[tag]
+    table = scene.aabb([o.name for o in scene.objects if o.scenery])
+    box = scene[ref].world_aabb()
+    ext = np.ptp(scene[target].world_aabb(), axis=0)
+    need = max(ext[0], ext[2]) + margin
+    room = table[1, axis] - box[1, axis] if sign > 0 else box[0, axis] - table[0, axis]
+    return bool(room >= need)
 
 
 def _names(kinds: Sequence[str]) -> list[str]:
