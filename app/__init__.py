@@ -5,9 +5,11 @@
 Modules:
 - ``main``: command line, scene loading (bad input -> one line, exit 1), model choice.
 - ``server``: :class:`ViewerApp`, the viser server wiring, status line, notifications.
-- ``scene_view``: the 3D scene (meshes sent once, nodes moved), ghosts, axes, frusta, gizmo.
+- ``scene_view``: the 3D scene (meshes sent once, nodes moved), ghosts, axes, frusta, gizmo,
+  segmentation colours of point-cloud objects.
 - ``panels``: the GUI controls; callbacks only post commands.
-- ``worker``: the single engine thread; emits events the app turns into page updates.
+- ``worker``: the single engine thread; emits events the app turns into page updates. Stop
+  abandons a model call in flight at once (``Engine.request_stop``); Pause waits for it.
 - ``engine_ops``: the thin adapter to :class:`vlmpose_core.loop.Engine` (commands + read-only views).
 - ``state``: display text of one timeline entry.
 """

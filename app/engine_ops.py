@@ -157,7 +157,7 @@ def is_waiting(engine) -> bool:
 
 
 def template_text(engine, name: str) -> str:
-    return engine.prompts.text(name)
+    return engine.template(name)
 
 
 def models_markdown(engine) -> str:
@@ -346,7 +346,7 @@ def set_template(app, engine, *, role: str, text: str) -> list:
 
 def reset_template(app, engine, *, role: str) -> list:
     engine.set_template(role, None)
-    return [("template", engine.prompts.text(role)),
+    return [("template", engine.template(role)),
             ("notice", {"title": "Template reset", "body": f"{role} is the shipped template again", "error": False})]
 
 

@@ -1,4 +1,4 @@
-"""The GUI panel: status, run controls, timeline, model, override, prompts and export tabs.
+"""The GUI panel: status, run controls, timeline, run setup, model, override, prompts, objects and export tabs.
 
 Every control callback only posts a command to the worker (``controller.post``) or
 changes what is displayed; nothing here waits on a model call. Labels are unique on the
@@ -119,7 +119,8 @@ class Panels:
             self.prompt_role = gui.add_dropdown("Template", TEMPLATE_CHOICES, initial_value="evaluator")
             self.template = gui.add_text("Template text", "", multiline=True)
             self.use_template = gui.add_button("Use edited template", hint="Used from the next step on")
-            self.rerun = gui.add_button("Re-run selected step", hint="Ask again with the edited template, as a new branch")
+            self.rerun = gui.add_button("Re-run selected step", hint="Ask again with the edited template, as a new "
+                                        "branch; the edit applies to that step only (Use edited template keeps it)")
             self.template_path = gui.add_text("Save to file", "", hint="path of a .txt file")
             self.save_template = gui.add_button("Save template")
             self.reset_template = gui.add_button("Reset to shipped")

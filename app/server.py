@@ -375,6 +375,8 @@ class ViewerApp:
             text = f"■ **Finished: {st}** after {self.done.get('iterations', 0)} action(s)"
             if self.done.get("error"):
                 text += f" — {self.done['error']}"
+            if st == "stopped":
+                text += " (press Step or Run to continue it)"
         elif self.engine is None:
             text = "**Not running** — see the error below"
         else:

@@ -340,3 +340,42 @@ def test_rename_object_before_the_first_step(kitchen_scene, tmp_path):
         engine.rename_object("cup", "mug")
     reopened = Engine.open(tmp_path / "s", scene=load_scene(kitchen_scene.source), agents={r: agent for r in ROLES})
     assert "cup" in reopened.scene.names and reopened.steps[1].labels == rec.labels
+
+
+def test_reads_from_another_thread_see_whole_changes(kitchen_scene):
+    """The viewer reads the engine from viser's threads while the worker steps, rewinds and overrides."""
+    import threading
+
+    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((0.2, 0, 0), "y", 15)]},
+                                    max_iterations=4)
+    stop, errors, reads = threading.Event(), [], [0]
+
+    def reader():
+        while not stop.is_set():
+            try:
+                st = engine.state()
+                chain = engine.chain()
+                records = engine.records()
+                assert all(r.index < len(records) for r in chain) and engine.template("evaluator")
+                if st.chain and st.chain[-1].pose_after is not None:
+                    np.testing.assert_allclose(st.pose, st.chain[-1].pose_after)
+                engine.pose, engine.axis_length, engine.iterations
+                reads[0] += 1
+            except Exception as exc:  # noqa: BLE001 - reported below
+                errors.append(exc)
+                return
+
+    t = threading.Thread(target=reader)
+    t.start()
+    try:
+        for _ in range(3):
+            for _ in range(3):
+                engine.step()
+            engine.rewind(engine.chain()[-2].index)
+        engine.checkout(0)
+        engine.run()
+    finally:
+        stop.set()
+        t.join(5)
+    assert not errors, errors[0]
+    assert reads[0] > 0 and engine.status == "max_iterations"

@@ -600,7 +600,7 @@ def test_rgbd_scene_segmentation_toggle_and_rename(tmp_path):
     from vlmpose_viewer.server import ViewerApp
 
     mesh = assets.tabletop_scene([assets.Placement("mug", -0.15, 0.0), assets.Placement("box", 0.12, -0.02)])
-    cam = Camera.look_at([0.0, assets.TABLE_TOP + 0.55, 0.7], [0.0, assets.TABLE_TOP, 0.0], width=320, height=240,
+    cam = Camera.look_at([0.0, assets.TABLE_TOP + 0.55, 0.7], [0.0, assets.TABLE_TOP, 0.0], width=200, height=150,
                          hfov_deg=60)
     with Renderer(mesh) as r:
         view = r.render([cam], number_views=False)[0]

@@ -56,7 +56,7 @@ class ViserTestClient:
 
     async def _main(self) -> None:
         async with websockets.connect(self.url, subprotocols=[f"viser-v{viser.__version__}"],
-                                      max_size=None) as ws:
+                                      max_size=None, close_timeout=0.2) as ws:
             self._ws = ws
             # the server registers a client only after its first camera report
             await ws.send(msgspec.msgpack.encode({
@@ -138,9 +138,9 @@ class ViserTestClient:
 
     def close(self) -> None:
         if self._ws is not None and self._thread.is_alive():
-            try:
-                asyncio.run_coroutine_threadsafe(self._ws.close(), self._loop).result(5)
-            except Exception:  # noqa: BLE001 - the server may already be gone
+            try:  # drop the TCP connection: viser's reply to a close handshake can take seconds
+                self._loop.call_soon_threadsafe(self._ws.transport.abort)
+            except Exception:  # noqa: BLE001 - the server or the loop may already be gone
                 pass
         self._thread.join(5)
 

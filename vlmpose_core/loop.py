@@ -16,8 +16,18 @@ A caller (``vlmpose run``, the viewer, the benchmark) drives it either step by s
 or by draining the generator ``engine.stream()`` (``engine.run()`` does that), which
 yields one :class:`StepRecord` per finished step. Between steps a caller may
 :meth:`Engine.override` the last answer (before it is applied), :meth:`Engine.set_agent`
-for a role, :meth:`Engine.set_template`, :meth:`Engine.rewind` to an earlier step (a new
-branch; earlier branches stay), or :meth:`Engine.stop`.
+for a role, :meth:`Engine.set_template` (the template in use) or
+:meth:`Engine.set_step_templates` (texts for the next step only, kept in its record),
+:meth:`Engine.rewind` to an earlier step (a new branch; earlier branches stay),
+:meth:`Engine.stop` / :meth:`Engine.resume`, or (before the first step)
+:meth:`Engine.rename_object`.
+
+Threads: one thread drives the engine; any thread may read it (``state``, ``chain``,
+``records``, ``pose`` ... take the engine's lock) and call :meth:`Engine.request_stop`, which
+abandons a model call in flight at once: :meth:`Engine.step` raises :class:`StepAbandoned`,
+nothing is recorded as a step (the session gets an ``"abandoned"`` event), the branch is
+stopped just before it, and :meth:`Engine.resume` runs it again. The model call itself runs
+on its own thread without the lock, so reads never wait for a model.
 
 State is a pure function of the chain of steps from the current branch head back to the
 root, so reopening a session (:meth:`Engine.open`) rebuilds exactly the same state; a step
@@ -37,28 +47,24 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Literal, Mapping
+from typing import Any, Iterator, Mapping
 
 import numpy as np
 
-from .agents.base import Agent, MemoryTurn, WorldState, make_agent
+from .agents.base import Agent, MemoryTurn, make_agent
 from .answers import AnswerLimits, AnyAnswer
 from .errors import VlmposeError
 from .pose import action_delta, axis_length as eq4_axis_length
 from .session import (STEP_KINDS, LoopConfig, LoopResult, Status, StepKind,  # noqa: F401  (re-exported)
                       agent_options_for_disk, jsonable_scene_args, load_session_scene)
-from .steps import InFlight, PendingStep, StepAbandoned, StepRecord  # noqa: F401  (re-exported)
+from .step_inputs import STEP_ROLE, StepInputs
+from .steps import InFlight, LoopRole, PendingStep, StepAbandoned, StepRecord  # noqa: F401  (re-exported)
 from .steps import attempt_json as _attempt_json, mat as _mat, to_wire as _to_wire
 
 __all__ = ["Engine", "PendingStep", "LoopConfig", "LoopResult", "StepRecord", "StepAbandoned", "StepKind", "Status",
            "LOOP_ROLES", "STEP_KINDS", "agent_options_for_disk"]
 
-LoopRole = Literal["view_choice", "target_selection", "evaluator", "proposer"]
 LOOP_ROLES: tuple[LoopRole, ...] = ("view_choice", "target_selection", "evaluator", "proposer")
-STEP_ROLE: dict[str, LoopRole | None] = {
-    "select_view": "view_choice", "select_target": "target_selection",
-    "evaluate": "evaluator", "propose": "proposer", "apply": None,
-}
 
 
 def _locked(fn):
@@ -82,7 +88,7 @@ class _State:
     selection_camera: Any = None
 
 
-class Engine:
+class Engine(StepInputs):
     """One session of the closed loop; see the module docstring for the protocol.
 
     scene : vlmpose_core.scene.Scene.  instruction : the text c.
@@ -163,7 +169,8 @@ class Engine:
              agent_options: Mapping[str, Any] | None = None) -> "Engine":
         """Reopen a session folder: same state, same branches; a step in flight at a crash is pending again.
 
-        scene : the loaded scene (default: loaded again from the recorded scene arguments).
+        scene : the loaded scene (default: loaded again from the recorded scene arguments); objects
+            renamed in the session (:meth:`rename_object`) are renamed in it.
         agent_options : extra options merged into every recorded role's options (e.g. a timeout).
         """
         from .prompts import PromptSet
@@ -408,6 +415,11 @@ class Engine:
                        "options": agent_options_for_disk(self.models[r]["options"])})
 
     @_locked
+    def template(self, name: str) -> str:
+        """The text of template ``name`` in use (an edit set with :meth:`set_template`, else the file)."""
+        return self.prompts.text(name)
+
+    @_locked
     def set_template(self, name: str, text: str | None) -> None:
         """Replace a prompt template by ``text`` (None: back to the file); checked before use."""
         self.prompts.set_override(name, text)
@@ -440,58 +452,6 @@ class Engine:
         role = STEP_ROLE[nxt[0]]
         return nxt[0], nxt[1], None if role is None else self.models[role]["model"]
 
-    def _prepare(self, st: _State, kind: StepKind, iteration: int) -> PendingStep:
-        from .prompts import build_request
-
-        role = STEP_ROLE[kind]
-        templates = dict(self._step_templates.get((self.branch, self.head)) or {})
-        prompts = self._prompts_with(templates)
-        common = dict(index=len(self.steps), kind=kind, iteration=iteration, branch=self.branch, role=role,
-                      pose_before=st.pose, templates=templates)
-        if kind == "apply":
-            return PendingStep(model=None, request=None, action=dict(st.chain[-1].answer), **common)
-        poses = self.poses
-        labels: dict[int, str] = {}
-        if kind == "select_view":
-            # frame the objects that can be named (not the table), so small objects stay legible
-            cameras = self._orbit(self.scene.movable_names or self.scene.names, poses)
-            images = self._render(cameras, poses, axes=False)
-        elif kind == "select_target":
-            from .overlay import label_objects
-
-            cameras = [self._camera(st.selection_camera)]
-            view = self._renderer_for().render(cameras, poses=poses, number_views=False)[0]
-            rgb, labels = label_objects(view, self.scene, self.scene.movable_names)
-            images = [rgb]
-            labels = {int(k): v for k, v in labels.items()}
-        elif kind == "evaluate":
-            focus = [st.target, *st.related]
-            if self.config.multiview:
-                cameras = self._orbit(focus, poses)
-            elif st.selection_camera is not None:
-                cameras = [self._camera(st.selection_camera)]
-            else:
-                cameras = self._orbit(focus, poses)[:1]
-            images = self._render(cameras, poses, axes=self.config.axes and self.config.evaluator_axes,
-                                  target=st.target)
-        else:  # propose
-            ev = st.chain[-1]
-            cameras = [self._camera(ev.cameras[int(ev.answer["Image number"]) - 1])]
-            images = self._render(cameras, poses, axes=self.config.axes, target=st.target)
-        state = WorldState(scene=self.scene, frame=self.frame, instruction=self.instruction, poses=poses,
-                           target=st.target, related=tuple(st.related), axis_length=self.axis_length,
-                           cameras=tuple(cameras), labels=labels, iteration=iteration)
-        memory = ()
-        if self.config.memory:  # the proposer gets the current evaluation in its own message, not as memory
-            from .prompts import memory_turns
-
-            memory = memory_turns(st.chain[:-1] if kind == "propose" else st.chain, prompts, self.frame)
-        request = build_request(kind, prompts, self.config, state, images, memory, st.chain)
-        agent_name = self.models[role]["model"]
-        waits = agent_name == "human" or bool(getattr(self._agents.get(role), "waits_for_person", False))
-        return PendingStep(model=agent_name, request=request, cameras=tuple(cameras), labels=labels,
-                           waits_for_person=waits, **common)
-
     def _prompts_with(self, templates: Mapping[str, str]):
         """The templates in use, with ``templates`` (name -> text) on top (checked)."""
         if not templates:
@@ -518,34 +478,6 @@ class Engine:
             self._step_templates.pop(key, None)
         self._log({"event": "step_templates", "branch": self.branch, "head": self.head, "templates": clean})
         return clean
-
-    def _renderer_for(self):
-        if self._renderer is None:
-            from .render import Renderer
-
-            self._renderer = Renderer(self.scene)
-        return self._renderer
-
-    def _orbit(self, names: list[str], poses) -> list:
-        from .render import orbit_cameras
-
-        c = self.config
-        return orbit_cameras(self.scene, names, poses=poses, n_views=c.views, size=c.size, elevation_deg=c.elevation_deg)
-
-    def _camera(self, data: Any):
-        from .render import Camera
-
-        return data if isinstance(data, Camera) else Camera.from_json(data)
-
-    def _render(self, cameras: list, poses, *, axes: bool, target: str | None = None) -> list[np.ndarray]:
-        """(H, W, 3) uint8 numbered views; the axis overlay on ``target`` when ``axes``."""
-        arrows = None
-        if axes and target is not None:
-            from .overlay import axis_arrows
-
-            arrows = axis_arrows(self.scene, target, poses, self.axis_length)
-        views = self._renderer_for().render(cameras, poses=poses, axes=arrows, number_views=True)
-        return [v.rgb for v in views]
 
     # ------------------------------------------------------------------ running steps
     def step(self, answer: AnyAnswer | Mapping[str, Any] | str | None = None, *, by: str = "person",
