@@ -131,24 +131,13 @@ def current_target_pose(engine) -> np.ndarray | None:
 def candidate_pose(engine, record) -> np.ndarray | None:
     """(4, 4) pose a proposal's (applied or overriding) answer gives the target, from its ``pose_before``.
 
-    Uses the same Eq. 5 function as the engine (:func:`vlmpose_core.pose.action_delta`), for
-    the ghost of a proposal that is not applied yet.
+    Computed by the engine (:meth:`Engine.pose_after`, Eq. 5), for the ghost of a proposal that
+    is not applied yet.
     """
-    from vlmpose_core.pose import action_delta
-
     ans = record.answer or {}
     if record.kind != "propose" or record.pose_before is None or "Translation" not in ans or not record.target:
         return None
-    before = np.asarray(record.pose_before, dtype=float)
-    box = engine.scene[record.target].world_aabb(before)
-    center = (box[0] + box[1]) / 2.0
-    if "Rotation" in ans:
-        delta = action_delta(ans["Translation"], engine.axis_length, center,
-                             euler_deg=tuple(float(x) for x in ans["Rotation"]))
-    else:
-        delta = action_delta(ans["Translation"], engine.axis_length, center,
-                             axis=ans["Dominant rotation axis"], angle_deg=float(ans["Angle"]))
-    return delta @ before
+    return engine.pose_after(record.target, np.asarray(record.pose_before, dtype=float), ans)
 
 
 def is_waiting(engine) -> bool:

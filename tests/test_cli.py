@@ -10,6 +10,8 @@ from vlmpose_core.cli import main
     (["run", "--scene", "{kitchen}", "--instruction", "put the mug left of the plate", "--target", "cup",
       "--out", "{tmp}/b"], "no object named 'cup'"),
     (["run", "--instruction", "x", "--out", "{tmp}/c"], "no scene given"),
+    (["run", "--scene", "{kitchen}", "--instruction", "move the table", "--target", "table", "--out", "{tmp}/g"],
+     "'table' is scenery"),
     (["render", "--scene", "{tmp}/missing.glb", "--out", "{tmp}/d"], "missing.glb"),
     (["render", "--scene", "{kitchen}", "--up", "+w", "--out", "{tmp}/e"], "+w"),
     (["render", "--scene", "{kitchen}", "--focus", "spaceship", "--out", "{tmp}/f"], "spaceship"),

@@ -379,3 +379,50 @@ def test_reads_from_another_thread_see_whole_changes(kitchen_scene):
         t.join(5)
     assert not errors, errors[0]
     assert reads[0] > 0 and engine.status == "max_iterations"
+
+
+def test_the_proposer_image_carries_the_supporting_view_number(kitchen_scene):
+    from scripted_agent import NO, YES, action, scripted_engine
+
+    no_on_view_2 = {**NO, "Image number": 2}
+    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [no_on_view_2, YES], "proposer": [action((0.5, 0, 0))]},
+                                    views=3, size=128)
+    engine.run()
+    evaluation, proposal = agent.of_role("evaluator")[0], agent.of_role("proposer")[0]
+    assert "its view 2" in proposal.user
+    [shown] = proposal.images
+    corner = (slice(0, 24), slice(0, 24))  # the number box in the top-left corner
+    same_as_2 = np.array_equal(shown.pixels[corner], evaluation.images[1].pixels[corner])
+    same_as_1 = np.array_equal(shown.pixels[corner], evaluation.images[0].pixels[corner])
+    assert same_as_2 and not same_as_1
+
+
+def test_rewind_checkout_and_override_wait_for_a_running_step(kitchen_scene):
+    import threading
+    import time
+
+    import pytest
+    from scripted_agent import NO, ROLES, ScriptedAgent, action, small_config
+    from vlmpose_core.errors import VlmposeError
+    from vlmpose_core.loop import Engine
+
+    class SlowProposer(ScriptedAgent):
+        def answer(self, request):
+            if request.role == "proposer":
+                time.sleep(0.8)
+            return super().answer(request)
+
+    agent = SlowProposer({"evaluator": [NO], "proposer": [action((1, 0, 0))]})
+    engine = Engine.create(kitchen_scene, "put the mug left of the plate", agents={r: agent for r in ROLES},
+                           config=small_config(max_iterations=2), target="mug", related=["plate"])
+    engine.step()  # evaluate
+    worker = threading.Thread(target=engine.step)  # propose, in flight for 0.8 s
+    worker.start()
+    time.sleep(0.3)
+    assert engine.running
+    for change in (lambda: engine.rewind(0), lambda: engine.checkout(0), lambda: engine.override(NO)):
+        with pytest.raises(VlmposeError, match="a step is running"):
+            change()
+    worker.join()
+    assert [r.kind for r in engine.chain()] == ["evaluate", "propose"] and engine.branch == 0
+    assert engine.rewind(0) == 1  # once it has landed, rewinding works

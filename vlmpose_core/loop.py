@@ -121,6 +121,9 @@ class Engine(StepInputs):
         self.given_related: list[str] = []
         if target is not None:
             self.given_target = scene.check_names([target])[0]
+            if scene[target].scenery:
+                raise VlmposeError(f"'{target}' is scenery (a support), not an object to move; choose one of: "
+                                   f"{', '.join(scene.movable_names)}")
             self.given_related = scene.check_names(list(related))
         elif related:
             raise VlmposeError("--related needs --target too (or give neither and let the model select)")
@@ -577,6 +580,10 @@ class Engine(StepInputs):
             self._log({"event": "abandoned", "step": rec.to_json()})
             self.stop(flight.reason)
 
+    def _refuse_while_running(self) -> None:
+        if self._inflight is not None:
+            raise VlmposeError("a step is running; wait for it to finish or stop it first")
+
     def request_stop(self, reason: str = "stopped by the user") -> bool:
         """Abandon the step in flight now (any thread; its late answer is dropped). False if none runs."""
         with self._flight_lock:
@@ -658,8 +665,12 @@ class Engine(StepInputs):
             rec.related = [labels[int(n)] for n in rec.answer.get("Related labels", [])]
 
     def _apply_action(self, st: _State, action: Mapping[str, Any]) -> np.ndarray:
-        """New (4, 4) target pose after one wire-format action (Eq. 5, centre = current AABB centre)."""
-        box = self.scene[st.target].world_aabb(st.pose)
+        return self.pose_after(st.target, st.pose, action)
+
+    def pose_after(self, target: str, pose: np.ndarray, action: Mapping[str, Any]) -> np.ndarray:
+        """(4, 4) pose of ``target`` after one wire-format action from ``pose`` (Eq. 5 about the centre
+        of its AABB at ``pose``, translation L * t-hat); the viewer's ghosts use this too."""
+        box = self.scene[target].world_aabb(pose)
         center = (box[0] + box[1]) / 2.0
         if "Rotation" in action:
             delta = action_delta(action["Translation"], self.axis_length, center,
@@ -667,11 +678,12 @@ class Engine(StepInputs):
         else:
             delta = action_delta(action["Translation"], self.axis_length, center,
                                  axis=action["Dominant rotation axis"], angle_deg=float(action["Angle"]))
-        return delta @ st.pose
+        return delta @ np.asarray(pose, dtype=float)
 
     @_locked
     def override(self, answer: AnyAnswer | Mapping[str, Any] | str, *, by: str = "person") -> StepRecord:
         """Replace the answer of the last step (a verdict, an action ...) before it takes effect."""
+        self._refuse_while_running()
         if self.head is None:
             raise VlmposeError("there is no finished step to override yet")
         rec = self.steps[self.head]
@@ -698,6 +710,7 @@ class Engine(StepInputs):
     @_locked
     def rewind(self, step: int) -> int:
         """Continue from the state just before ``step`` as a new branch; returns the branch id."""
+        self._refuse_while_running()
         if not 0 <= int(step) < len(self.steps):
             raise VlmposeError(f"there is no step {step}; steps are 0 to {len(self.steps) - 1}")
         base = self.steps[int(step)].parent
@@ -718,6 +731,7 @@ class Engine(StepInputs):
     @_locked
     def checkout(self, branch: int) -> None:
         """Make an existing branch current again (its head is its latest step)."""
+        self._refuse_while_running()
         if not 0 <= int(branch) < len(self.branches):
             raise VlmposeError(f"there is no branch {branch}; branches are 0 to {len(self.branches) - 1}")
         mine = [r.index for r in self.steps if r.branch == int(branch)]

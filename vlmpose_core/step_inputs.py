@@ -59,8 +59,10 @@ class StepInputs:
                                   target=st.target)
         else:  # propose
             ev = st.chain[-1]
-            cameras = [self._camera(ev.cameras[int(ev.answer["Image number"]) - 1])]
-            images = self._render(cameras, poses, axes=self.config.axes, target=st.target)
+            number = int(ev.answer["Image number"])
+            cameras = [self._camera(ev.cameras[number - 1])]
+            # drawn with the evaluator's number, so the image and the prompt's "its view N" agree
+            images = self._render(cameras, poses, axes=self.config.axes, target=st.target, first_number=number)
         state = WorldState(scene=self.scene, frame=self.frame, instruction=self.instruction, poses=poses,
                            target=st.target, related=tuple(st.related), axis_length=self.axis_length,
                            cameras=tuple(cameras), labels=labels, iteration=iteration)
@@ -93,12 +95,14 @@ class StepInputs:
 
         return data if isinstance(data, Camera) else Camera.from_json(data)
 
-    def _render(self, cameras: list, poses, *, axes: bool, target: str | None = None) -> list[np.ndarray]:
-        """(H, W, 3) uint8 numbered views; the axis overlay on ``target`` when ``axes``."""
+    def _render(self, cameras: list, poses, *, axes: bool, target: str | None = None,
+                first_number: int = 1) -> list[np.ndarray]:
+        """(H, W, 3) uint8 views numbered from ``first_number``; the axis overlay on ``target`` when ``axes``."""
         arrows = None
         if axes and target is not None:
             from .overlay import axis_arrows
 
             arrows = axis_arrows(self.scene, target, poses, self.axis_length)
-        views = self._renderer_for().render(cameras, poses=poses, axes=arrows, number_views=True)
+        views = self._renderer_for().render(cameras, poses=poses, axes=arrows, number_views=True,
+                                            first_number=first_number)
         return [v.rgb for v in views]
