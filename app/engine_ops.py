@@ -74,9 +74,8 @@ def session_scene_path(path: Path) -> str | None:
 
 
 def session_scene_args(path: Path) -> dict:
-    """The scene arguments a session recorded (``scene``, ``rgbd``, ``up``, ``front``, ``split``)."""
-    args = (_header(path).get("scene") or {}).get("args") or {}
-    return {k: args.get(k) for k in ("scene", "rgbd", "up", "front", "split") if k in args}
+    """The scene arguments a session recorded (every ``loaders.add_scene_arguments`` value)."""
+    return dict((_header(path).get("scene") or {}).get("args") or {})
 
 
 def session_instruction(path: Path) -> str | None:

@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _build_app(args: argparse.Namespace):
     from vlmpose_core.errors import VlmposeError
-    from vlmpose_core.loaders import scene_from_args
+    from vlmpose_core.loaders import scene_args_of, scene_from_args
     from vlmpose_core.loop import LoopConfig
 
     from . import engine_ops
@@ -99,7 +99,7 @@ def _build_app(args: argparse.Namespace):
     if reopen and not args.scene and not args.rgbd:
         recorded = engine_ops.session_scene_args(session_dir)  # e.g. an --rgbd folder and its --up
         for key, value in recorded.items():
-            if getattr(args, key, None) in (None, False) and value not in (None, False):
+            if not getattr(args, key, None) and value:  # unset here (None, False, []) but recorded
                 setattr(args, key, value)
         if not args.scene and not args.rgbd:
             args.scene = engine_ops.session_scene_path(session_dir)
@@ -119,10 +119,7 @@ def _build_app(args: argparse.Namespace):
     model, note = choose_model(args.model)
     from .server import ViewerApp
 
-    scene_args = {k: getattr(args, k, None) for k in ("scene", "rgbd", "up", "front", "split")}
-    for key in ("scene", "rgbd"):
-        if scene_args[key]:
-            scene_args[key] = Path(scene_args[key]).expanduser().resolve()
+    scene_args = scene_args_of(args)
     return ViewerApp(scene, instruction=instruction, model=model, model_note=note, host=args.host,
                      port=args.port, session_dir=session_dir, reopen=reopen, config=config,
                      api_base=args.api_base, verbose=args.verbose, scene_args=scene_args)

@@ -38,6 +38,7 @@ class EngineWorker:
         self._queue: queue.Queue[tuple[str, dict[str, Any]]] = queue.Queue()
         self._auto = False
         self._quit = threading.Event()
+        self._stop_pending = threading.Event()  # Stop pressed while no model call was in flight yet
         self.engine: Any = None
         self.busy = False
         self._thread = threading.Thread(target=self._main, name="vlmpose-engine", daemon=True)
@@ -51,6 +52,8 @@ class EngineWorker:
             self._auto = False
         if name == "stop" and self.engine is not None and self.engine.request_stop():
             return  # the step in flight is abandoned now; _step reports it
+        if name == "stop":  # e.g. the next step's views are still rendering: its model call must not start
+            self._stop_pending.set()
         self._queue.put((name, kwargs))
 
     def close(self, timeout: float = 5.0) -> None:
@@ -125,6 +128,7 @@ class EngineWorker:
             self._auto = True
         elif name == "stop":
             self._auto = False
+            self._stop_pending.clear()
             if engine.pending() is None:
                 self._emit("notice", {"title": "Nothing to stop", "body": "the run has already ended", "error": False})
                 return
@@ -198,6 +202,8 @@ class EngineWorker:
         if pending.waits_for_person:
             self._auto = False
             self._emit("waiting", pending)
+            return
+        if self._stop_pending.is_set():  # Stop came while this step was being prepared: the queued stop ends it
             return
         self.busy = True
         what = pending.kind.replace("_", " ")

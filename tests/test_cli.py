@@ -33,9 +33,32 @@ def test_resuming_with_other_settings_is_refused_and_the_same_command_resumes(ki
     steps = (tmp_path / "s" / "steps.jsonl").read_text()
     capsys.readouterr()
     for extra, needle in ((["--euler"], "euler False (now True)"), (["--up", "+z"], "frame up +y"),
-                          (["--model", "gpt-5.2"], "proposer model heuristic (now gpt-5.2)")):
+                          (["--model", "gpt-5.2"], "proposer model heuristic (now gpt-5.2)"),
+                          (["--target", "teacup", "--related", "bowl"], "--target None"),
+                          (["--prompts", str(tmp_path)], "--prompts None")):
         assert main(base + extra) == 1
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and needle in err[0] and "another --out" in err[0]
     assert (tmp_path / "s" / "steps.jsonl").read_text() == steps  # nothing was lost or added
     assert main(base) == 0
+
+
+def test_run_resumes_a_session_the_viewer_stopped(kitchen_path, tmp_path):
+    import json
+    from types import SimpleNamespace
+
+    from vlmpose_core.loaders import load_scene, scene_args_of
+    from vlmpose_core.loop import Engine, LoopConfig
+
+    out = tmp_path / "s"
+    args = SimpleNamespace(scene=str(kitchen_path))
+    engine = Engine.create(load_scene(kitchen_path), "Put the teacup behind the bowl", model="heuristic",
+                           config=LoopConfig(views=2, size=64, max_iterations=2), session_dir=out,
+                           scene_args=scene_args_of(args))
+    engine.step()
+    engine.stop("stopped by the user")  # what the viewer's Stop (or closing it) leaves behind
+    engine.close()
+    assert main(["run", "--scene", str(kitchen_path), "--instruction", "Put the teacup behind the bowl",
+                 "--size", "64", "--views", "2", "--max-iterations", "2", "--out", str(out)]) == 0
+    result = json.loads((out / "result.json").read_text())
+    assert result["status"] in ("faithful", "max_iterations") and result["target"] == "teacup"

@@ -426,3 +426,39 @@ def test_rewind_checkout_and_override_wait_for_a_running_step(kitchen_scene):
     worker.join()
     assert [r.kind for r in engine.chain()] == ["evaluate", "propose"] and engine.branch == 0
     assert engine.rewind(0) == 1  # once it has landed, rewinding works
+
+
+def test_a_stop_that_comes_too_late_says_so(kitchen_scene):
+    from scripted_agent import NO, ROLES, ScriptedAgent, action, small_config
+    from vlmpose_core.loop import Engine
+
+    class LateStop(Engine):
+        def _step(self, flight, *args):
+            rec = super()._step(flight, *args)
+            self.late = self.request_stop("late stop")  # the answer has landed already
+            return rec
+
+    agent = ScriptedAgent({"evaluator": [NO], "proposer": [action((0.5, 0, 0))]})
+    engine = LateStop.create(kitchen_scene, "put the mug left of the plate", agents={r: agent for r in ROLES},
+                             config=small_config(), target="mug", related=["plate"])
+    engine.step()
+    assert engine.late is False and not engine.running  # the caller learns it must stop the run itself
+    assert engine.status == "running" and [r.kind for r in engine.chain()] == ["evaluate"]
+
+
+def test_swapped_names_survive_a_reopen(kitchen_path, tmp_path):
+    from vlmpose_core.loaders import load_scene
+    from vlmpose_core.loop import Engine
+
+    engine = Engine.create(load_scene(kitchen_path), "put the mug left of the plate", session_dir=tmp_path / "s",
+                           scene_args={"scene": str(kitchen_path)})
+    mug_pose = engine.scene["mug"].pose.copy()
+    engine.rename_object("mug", "tmp")
+    engine.rename_object("plate", "mug")
+    engine.rename_object("tmp", "plate")
+    engine.close()
+    again = Engine.open(tmp_path / "s")
+    try:
+        np.testing.assert_allclose(again.scene["plate"].pose, mug_pose)  # the old mug is now called plate
+    finally:
+        again.close()

@@ -96,3 +96,11 @@ def test_a_bad_prompt_folder_is_refused_before_any_model_call(kitchen_path, tmp_
     (folder / "evalutor.txt").write_text("typo in the file name")
     with pytest.raises(TemplateError, match="'evalutor.txt', which is not a template name"):
         PromptSet(directory=folder)
+
+
+def test_a_copy_of_the_shipped_prompt_folder_is_a_valid_prompt_folder(tmp_path):
+    for item in resources.files("vlmpose_prompts").iterdir():
+        if item.name.endswith(".txt"):
+            (tmp_path / item.name).write_text(item.read_text(encoding="utf-8"))
+    prompts = PromptSet(directory=tmp_path)
+    assert prompts.text("evaluator") == default_template("evaluator")

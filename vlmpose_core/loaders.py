@@ -668,6 +668,22 @@ def add_scene_arguments(parser, *, required: bool = False) -> None:
                             "see vlmpose_core.rgbd.SegmentOptions)")
 
 
+def scene_args_of(args) -> dict:
+    """Every :func:`add_scene_arguments` value of parsed ``args`` (paths absolute), to record in a
+    session so the scene can be loaded again exactly (``scene_from_args(Namespace(**d))``)."""
+    import argparse
+
+    probe = argparse.ArgumentParser(add_help=False)
+    add_scene_arguments(probe)
+    out = {}
+    for action in probe._actions:
+        value = getattr(args, action.dest, action.default)
+        if action.dest in ("scene", "rgbd") and value:
+            value = str(Path(value).expanduser().resolve())
+        out[action.dest] = value
+    return out
+
+
 def _rgbd_options(args) -> dict:
     """``--depth-scale`` and ``--rgbd-option KEY=VALUE`` as keyword options of ``rgbd.load_rgbd``."""
     options: dict = {}

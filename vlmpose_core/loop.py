@@ -183,9 +183,10 @@ class Engine(StepInputs):
         head = session.header
         if scene is None:
             scene = load_session_scene(head, session.root)
-        for old, new in (head.get("renames") or {}).items():  # objects renamed before the first step
-            if old in scene and new not in scene:
-                scene[old].name = new
+        renames = head.get("renames") or {}  # objects renamed before the first step (all at once: swaps too)
+        renamed = [(obj, renames[obj.name]) for obj in scene.objects if obj.name in renames]
+        for obj, new in renamed:
+            obj.name = new
         recorded = (head.get("scene") or {}).get("objects")
         if recorded and list(recorded) != list(scene.names):
             raise VlmposeError(f"session {session.root} was recorded on a scene with the objects "
@@ -505,7 +506,8 @@ class Engine(StepInputs):
             return self._step(flight, answer, by, templates)
         finally:
             with self._flight_lock:
-                self._inflight = None
+                if self._inflight is flight:
+                    self._inflight = None
 
     def _step(self, flight: InFlight, answer, by: str, templates) -> StepRecord:
         with self._lock:
@@ -568,7 +570,10 @@ class Engine(StepInputs):
             self.steps.append(rec)
             self.head = rec.index
             self._log(rec.to_json())
-            if flight.abandoned:  # the stop came after the answer: the step counts, the branch stops after it
+            with self._flight_lock:  # from here on a stop request finds no step in flight (it returns False)
+                self._inflight = None
+                stop_after = flight.abandoned
+            if stop_after:  # the stop came after the answer: the step counts, the branch stops after it
                 self.stop(flight.reason)
         return rec
 

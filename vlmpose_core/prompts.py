@@ -106,7 +106,10 @@ class PromptSet:
 
     def _check_directory(self) -> None:
         """Every ``.txt`` in the folder must be a known template that fills (checked before any model call)."""
+        shipped = {p.name for p in resources.files(PROMPT_PACKAGE).iterdir() if p.name.endswith(".txt")}
         for path in sorted(self.directory.glob("*.txt")):
+            if path.stem not in TEMPLATE_NAMES and path.name in shipped:
+                continue  # a copy of the shipped folder: the VLM agent's own texts (vlm_*.txt) are not overridden here
             if path.stem not in TEMPLATE_NAMES:
                 raise TemplateError(f"prompt folder {self.directory} has '{path.name}', which is not a template "
                                     f"name; templates are: {', '.join(TEMPLATE_NAMES)}")

@@ -38,20 +38,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder (result.json + session)")
 
 
-def _scene_args(args: argparse.Namespace) -> dict:
-    from ..loaders import add_scene_arguments
-
-    probe = argparse.ArgumentParser(add_help=False)
-    add_scene_arguments(probe)
-    out = {}
-    for action in probe._actions:
-        value = getattr(args, action.dest, None)
-        if action.dest in ("scene", "rgbd") and value:
-            value = str(Path(value).expanduser().resolve())
-        out[action.dest] = value
-    return out
-
-
 class _Progress:
     """Step and elapsed seconds of the call in flight, on stderr (one updating line on a terminal)."""
 
@@ -105,7 +91,7 @@ def _describe(rec) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from ..errors import VlmposeError
-    from ..loaders import scene_from_args
+    from ..loaders import scene_args_of, scene_from_args
     from ..loop import Engine, LoopConfig
     from ..session import Session
     from .loop_options import agent_options
@@ -133,14 +119,17 @@ def run(args: argparse.Namespace) -> int:
             engine.close()
             raise VlmposeError(f"--out {out} holds a session for another instruction "
                                f"(\"{engine.instruction}\"); choose another --out to start a new one")
-        _check_resume_settings(engine, out, scene, config, {**{r: args.model for r in engine.models}, **role_models})
+        _check_resume_settings(engine, out, scene, config, {**{r: args.model for r in engine.models}, **role_models},
+                               args)
         if engine.status == "error":
             engine.rewind(engine.chain()[-1].index)
+        elif engine.status == "stopped":  # Ctrl-C, the viewer's Stop or its closing: go on from there
+            engine.resume()
         print(f"vlmpose run: resuming the session in {out} at step {len(engine.steps)}", file=sys.stderr)
     else:
         engine = Engine.create(scene, instruction, model=args.model, role_models=role_models,
                                agent_options=options, config=config, target=args.target, related=args.related,
-                               session_dir=out, scene_args=_scene_args(args), prompt_dir=args.prompts)
+                               session_dir=out, scene_args=scene_args_of(args), prompt_dir=args.prompts)
     for role in ("view_choice", "target_selection", "evaluator", "proposer"):
         engine.agent(role)  # a bad model name or a missing key fails now, before any rendering
     progress = _Progress()
@@ -177,12 +166,26 @@ def run(args: argparse.Namespace) -> int:
     raise VlmposeError(result["error"] or f"the run ended with status {result['status']}")
 
 
-def _check_resume_settings(engine, out: Path, scene, config, models: dict) -> None:
-    """Resuming continues the recorded run: refuse a different frame, loop settings or models."""
+def _check_resume_settings(engine, out: Path, scene, config, models: dict, args: argparse.Namespace) -> None:
+    """Resuming continues the recorded run: refuse a different frame, scene arguments, loop settings,
+    models, prompt folder or given target/related objects."""
     from ..errors import VlmposeError
+    from ..loaders import scene_args_of
+    from ..session import jsonable_scene_args
 
-    recorded = (engine.session.header if engine.session is not None else {}).get("frame")
+    header = engine.session.header if engine.session is not None else {}
+    recorded = header.get("frame")
     problems = []
+    old_args = (header.get("scene") or {}).get("args") or {}
+    new_args = jsonable_scene_args(scene_args_of(args))
+    problems += [f"--{key.replace('_', '-')} {old_args[key]} (now {new_args.get(key)})" for key in old_args
+                 if key in new_args and old_args[key] != new_args[key] and key not in ("up", "front")]
+    prompts = None if args.prompts is None else str(Path(args.prompts).expanduser().resolve())
+    if header.get("prompt_dir") != prompts:
+        problems.append(f"--prompts {header.get('prompt_dir')} (now {prompts})")
+    if (header.get("target"), list(header.get("related") or [])) != (args.target, list(args.related or [])):
+        problems.append(f"--target {header.get('target')} --related {' '.join(header.get('related') or []) or '-'} "
+                        f"(now {args.target} {' '.join(args.related or []) or '-'})")
     if recorded and recorded != scene.frame.to_json():
         problems.append(f"frame up {recorded['up']} front {recorded['front']} (now up {scene.frame.to_json()['up']} "
                         f"front {scene.frame.to_json()['front']})")
