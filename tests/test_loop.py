@@ -319,6 +319,9 @@ def test_stop_abandons_the_call_in_flight_and_the_session_resumes(kitchen_scene,
     reopened.set_agent("proposer", agent)  # the recorded "blocking" model is this test's object
     rec = reopened.step()
     assert rec.kind == "propose" and rec.index == 1 and rec.parent == 0 and rec.answer["Translation"] == [0.5, 0, 0]
+    kept = abandoned[0]["step"]["image_files"]  # the abandoned attempt's images are not overwritten
+    assert kept and not set(kept) & set(rec.image_files)
+    assert all((tmp_path / "s" / "images" / name).is_file() for name in kept + rec.image_files)
     assert Engine.open(tmp_path / "s", scene=kitchen_scene, agents={r: agent for r in ROLES}).status == "running"
 
 

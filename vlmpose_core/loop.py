@@ -657,8 +657,13 @@ class Engine(StepInputs):
         rec.memory = [{"role": m.role, "text": m.text} for m in req.memory]
         rec.cameras = [c.to_json() for c in pending.cameras]
         rec.labels = dict(pending.labels)
+        stem = f"step{rec.index:04d}"
+        if self.session is not None:  # a step abandoned at this index keeps its images: take a fresh stem
+            tries = 1
+            while (self.session.root / "images" / f"{stem}_1.png").exists():
+                stem, tries = f"step{rec.index:04d}-{tries}", tries + 1
         for im in req.images:
-            name = f"step{rec.index:04d}_{im.number}.png"
+            name = f"{stem}_{im.number}.png"
             if self.session is not None:
                 self.session.write_image(name, im.pixels)
             rec.image_files.append(name)
