@@ -12,4 +12,9 @@ Modules:
   abandons a model call in flight at once (``Engine.request_stop``); Pause waits for it.
 - ``engine_ops``: the thin adapter to :class:`vlmpose_core.loop.Engine` (commands + read-only views).
 - ``state``: display text of one timeline entry.
+
+The timeline selection stays on the step the user chose (it follows the end only when the
+last step was selected); a step waiting for a person shows its inputs in the Override tab;
+errors leave the status line once a later step succeeds or on Reset; exports are also sent
+to the browser as downloads.
 """

@@ -15,6 +15,7 @@ The viewer never applies a pose update itself: actions go to the engine (``overr
 from __future__ import annotations
 
 import json
+import re
 import time
 from pathlib import Path
 from typing import Any
@@ -32,12 +33,24 @@ COMMANDS = frozenset({"set_model", "override_action", "override_verdict", "send_
 # ---- construction ------------------------------------------------------------------------
 
 def create_engine(scene, instruction: str, model: str, session_dir: Path, config, *, api_base: str | None = None,
-                  scene_args: dict | None = None):
+                  scene_args: dict | None = None, models: dict | None = None):
+    """A new engine; ``models`` (role -> {"model", "options"}, e.g. the old engine's on Reset) keeps every
+    role's model and options."""
     from vlmpose_core.loop import Engine
 
     options = {"api_base": api_base} if api_base else {}
-    return Engine.create(scene, instruction, model=model, agent_options=options, session_dir=session_dir,
-                         config=config, scene_args=scene_args)
+    if not models:
+        return Engine.create(scene, instruction, model=model, agent_options=options, session_dir=session_dir,
+                             config=config, scene_args=scene_args)
+    first = next(iter(models.values()))
+    engine = Engine.create(scene, instruction, model=first["model"],
+                           role_models={r: spec["model"] for r, spec in models.items()},
+                           agent_options=dict(first.get("options") or {}), session_dir=session_dir,
+                           config=config, scene_args=scene_args)
+    for role, spec in models.items():
+        if dict(spec.get("options") or {}) != dict(first.get("options") or {}) and role in engine.models:
+            engine.set_agent(role, spec["model"], **dict(spec.get("options") or {}))
+    return engine
 
 
 def open_engine(session_dir: Path, scene):
@@ -213,6 +226,37 @@ def _compare_table(old, new) -> str:
             f"| before (`{old.model}`) | after (`{new.model}`) |\n| --- | --- |\n| {cell(old)} | {cell(new)} |")
 
 
+# ---- text for people ----------------------------------------------------------------------
+
+_MODEL_FACING = re.compile(r"\s*\.?\s*Reply with one JSON object[^.]*\.?")
+_PROVIDER = re.compile(r"LLM Provider NOT provided\..*?(?=\s—\s|$)", re.S)
+MAX_LINE = 320
+
+
+def people_text(text: str) -> str:
+    """An error text for the page: without the sentence meant for the model, litellm's advice shortened
+    to one line, a repeated "<role> step failed:" prefix dropped."""
+    out = _MODEL_FACING.sub(".", str(text)).replace("..", ".")
+    out = _PROVIDER.sub("litellm knows no provider for this model name (check the spelling, or use "
+                        "'provider/name', e.g. 'openai/<served-name>' with an API base)", out)
+    out = re.sub(r"^(evaluator|proposer|view_choice|target_selection) step failed: ", "", out)
+    out = " ".join(out.split())
+    if len(out) > MAX_LINE:
+        advice = out.rfind(" — ")
+        tail = out[advice:] if advice > 0 and len(out) - advice < 160 else ""
+        out = out[: MAX_LINE - len(tail)].rstrip() + "…" + tail
+    return out
+
+
+
+
+def check_model_name(name: str) -> None:
+    """Refuse a model name litellm cannot route (no network call; see ``agents.base.check_model_name``)."""
+    from vlmpose_core.agents.base import check_model_name as check
+
+    check(name)
+
+
 # ---- commands (engine thread only) -------------------------------------------------------
 
 def set_model(app, engine, *, role: str, name: str, api_base: str = "") -> list:
@@ -221,6 +265,7 @@ def set_model(app, engine, *, role: str, name: str, api_base: str = "") -> list:
     if name.startswith("openai/") and not api_base and name == "openai/local-model":
         raise VlmposeError("'openai/<served-name>' needs the API base of your local server, "
                            "e.g. http://127.0.0.1:1234/v1")
+    check_model_name(name)
     roles = "all" if role == "all roles" else role
     options = {"api_base": api_base} if api_base else {}
     engine.set_agent(roles, name, **options)
@@ -370,12 +415,14 @@ def rename_object(app, engine, *, old: str, new: str) -> list:
                         "error": False})]
 
 
-def export_glb(app, engine) -> list:
+def export_glb(app, engine, *, client_id: Any = None) -> list:
+    """Write ``final_scene.glb`` in the session folder and send it to the tab as a download."""
     from vlmpose_core.loaders import save_scene_glb
 
     folder = engine.session_dir or app.session_dir
-    path = save_scene_glb(engine.scene, Path(folder) / "final_scene.glb", engine.poses)
-    return [("export", f"Final scene written to `{path}`")]
+    path = Path(save_scene_glb(engine.scene, Path(folder) / "final_scene.glb", engine.poses))
+    return [("download", (client_id, path.name, path.read_bytes())),
+            ("export", f"Final scene written to `{path}` and sent to your browser as a download")]
 
 
 def write_result(engine) -> Path | None:
@@ -385,7 +432,7 @@ def write_result(engine) -> Path | None:
     return engine.session.write_json("result.json", engine.result().to_json())
 
 
-def export_result(app, engine) -> list:
+def export_result(app, engine, *, client_id: Any = None) -> list:
     result = engine.result().to_json()
     folder = Path(engine.session_dir or app.session_dir)
     if engine.session is not None:
@@ -394,4 +441,7 @@ def export_result(app, engine) -> list:
         folder.mkdir(parents=True, exist_ok=True)
         path = folder / "result.json"
         path.write_text(json.dumps(result, indent=2))
-    return [("export", f"`result.json` ({result['status']}) written to `{path}`")]
+    path = Path(path)
+    return [("download", (client_id, "result.json", path.read_bytes())),
+            ("export", f"`result.json` ({result['status']}) written to `{path}` and sent to your browser "
+                       "as a download")]

@@ -31,6 +31,9 @@ class Panels:
         self.status = gui.add_markdown("**Starting…**")
         self.progress = gui.add_progress_bar(100.0, animated=True, visible=False)
         self.model_note = gui.add_markdown(model_note)
+        self.overview = gui.add_button("Back to overview", visible=False,
+                                       hint="Leave the camera view: the default view and the frusta come back")
+        self.overview.on_click(lambda e: self.c.back_to_overview(e.client))
         with gui.add_folder("Controls"):
             self.run = gui.add_button("Run", hint="Run until the loop ends (faithful, max iterations, stop)")
             self.pause = gui.add_button("Pause", hint="Pause after the current step (a model call in flight "
@@ -88,6 +91,14 @@ class Panels:
             "set_model", role=self.role.value, name=self.model_name.value.strip(), api_base=self.api_base.value.strip()))
 
         with tabs.add_tab("Override"):
+            with gui.add_folder("Step waiting for you"):
+                self.pending_md = gui.add_markdown(NO_PENDING)
+                self.pending_img = gui.add_image(np.full((8, 8, 3), 240, np.uint8), label="Pending image",
+                                                 format="jpeg", visible=False)
+                self.pending_thumbs = [gui.add_image(np.full((8, 8, 3), 240, np.uint8), label=f"Pending view {k + 1}",
+                                                     format="jpeg", visible=False) for k in range(MAX_THUMBS)]
+                with gui.add_folder("Pending prompt", expand_by_default=False):
+                    self.pending_prompt = gui.add_markdown("")
             self.override_md = gui.add_markdown("_Nothing to override: an action can be edited after the "
                                                 "proposer answers and before it is applied._")
             self.t_hat = gui.add_vector3("Translation t̂ (axis units)", (0.0, 0.0, 0.0), step=0.05)
@@ -107,9 +118,7 @@ class Panels:
             self.answer_json = gui.add_text("Answer (JSON)", "", multiline=True,
                                             hint="for the human agent: the answer in the model's JSON format")
             self.send_answer = gui.add_button("Send answer", disabled=True)
-        self.apply_override.on_click(lambda _e: self.c.post(
-            "override_action", translation=[float(x) for x in self.t_hat.value], axis=self.axis.value,
-            angle=float(self.angle.value), euler=[float(x) for x in self.euler_angles.value]))
+        self.apply_override.on_click(lambda _e: self._override_action())
         self.send_answer.on_click(lambda _e: self.c.post("send_answer", text=self.answer_json.value))
         self.apply_verdict.on_click(lambda _e: self.c.post(
             "override_verdict", faithful=self.verdict.value == "Yes", view=int(self.verdict_view.value)))
@@ -153,11 +162,63 @@ class Panels:
             self.export_glb = gui.add_button("Export final scene (.glb)")
             self.export_result = gui.add_button("Write result.json")
             self.export_md = gui.add_markdown("")
-        self.export_glb.on_click(self._post("export_glb"))
-        self.export_result.on_click(self._post("export_result"))
+        self.export_glb.on_click(lambda e: self.c.post("export_glb", client_id=e.client_id))
+        self.export_result.on_click(lambda e: self.c.post("export_result", client_id=e.client_id))
 
     def _post(self, name: str) -> Callable[[Any], None]:
         return lambda _event: self.c.post(name)
+
+    def _override_action(self) -> None:
+        """Post the action in the fields; every field is sent back first, so what the page shows is what
+        is applied (a field left blank or with text that is not a number shows its value again)."""
+        t_hat = [float(x) for x in self.t_hat.value]
+        angle = float(self.angle.value)
+        euler = [float(x) for x in self.euler_angles.value]
+        for handle, value in ((self.t_hat, tuple(t_hat)), (self.angle, angle), (self.euler_angles, tuple(euler))):
+            resend(handle, value)
+        if self.euler_angles.visible:
+            what = f"t̂ = {t_hat}, Euler rx, ry, rz = {euler}°"
+        else:
+            what = f"t̂ = {t_hat}, {angle:g}° about {self.axis.value}"
+        self.c.notify("Override action", f"applying {what}", error=False)
+        self.c.post("override_action", translation=t_hat, axis=self.axis.value, angle=angle, euler=euler)
+
+    def show_pending(self, pending: Any) -> None:
+        """What a person answering a step sees: its images, the labels (target selection) and the prompt."""
+        if pending is None:
+            self.pending_md.content = NO_PENDING
+            self.pending_prompt.content = ""
+            self.pending_img.visible = False
+            for t in self.pending_thumbs:
+                t.visible = False
+            return
+        images = list(pending.images)
+        kind = pending.kind
+        lines = [f"**Step #{pending.index} waits for you: {kind.replace('_', ' ')}**"
+                 + (f" (iteration {pending.iteration})" if pending.iteration else "")]
+        if kind == "select_target" and pending.labels:
+            lines.append("**Labels in the image:**\n\n" + "\n".join(
+                f"- {n}: {name}" for n, name in sorted(dict(pending.labels).items())))
+        if images:
+            lines.append(f"{len(images)} image(s) below: the model would see exactly these; the prompt is "
+                         "under **Pending prompt**.")
+        self.pending_md.content = "\n\n".join(lines)
+        self.pending_prompt.content = _code(pending.prompt or "(no prompt)")
+        big = {"select_target": "Labelled image (target selection)",
+               "propose": "Supporting view (the proposer's input)"}.get(kind)
+        if big and images:
+            self.pending_img.image = _cap(images[0], SUPPORT_VIEW_MAX_PX)
+            self.pending_img.label = big
+            self.pending_img.visible = True
+        else:
+            self.pending_img.visible = False
+        thumbs = images if len(images) > 1 or not big else []
+        for k, t in enumerate(self.pending_thumbs):
+            if k < len(thumbs):
+                t.image = _cap(thumbs[k], THUMB_MAX_PX)
+                t.visible = True
+            else:
+                t.visible = False
 
     # ---- updates from the controller -------------------------------------------------
     def set_busy(self, busy: bool, running_auto: bool) -> None:
@@ -233,6 +294,19 @@ class Panels:
                 t.visible = True
             else:
                 t.visible = False
+
+
+NO_PENDING = "_No step is waiting for a person now._"
+
+
+def resend(handle: Any, value: Any) -> None:
+    """Send ``value`` to every tab's copy of an input even when the server already holds it (viser skips
+    unchanged values, but the tab may show a blank or a stale text)."""
+    from viser._messages import GuiUpdateMessage
+
+    handle.value = value
+    impl = handle._impl
+    impl.gui_api._websock_interface.queue_message(GuiUpdateMessage(impl.uuid, {"value": impl.value}))
 
 
 def _cap(pixels: np.ndarray, max_px: int) -> np.ndarray:

@@ -86,6 +86,8 @@ class SceneView:
         self.ghosts: dict[int, Any] = {}
         self.frusta: list[Any] = []
         self._frustum_cameras: list[Any] = []
+        self.looking: dict[int, float] = {}  # client id -> its fov before it looked through a camera
+        self.on_look_change: Callable[[bool], None] | None = None
         self.target: str | None = None
         self.axis_length: float | None = None
         self.gizmo: Any = None
@@ -274,7 +276,7 @@ class SceneView:
                 color=(255, 170, 0) if highlighted else (110, 110, 130),
                 thickness=scale * (0.07 if highlighted else 0.02),
                 image=None if img is None else cap_image(img), format="jpeg", jpeg_quality=80,
-                wxyz=wxyz, position=pos)
+                wxyz=wxyz, position=pos, visible=not self.looking)
             handle.on_click(self._look_through(k))
             self.frusta.append(handle)
 
@@ -285,15 +287,43 @@ class SceneView:
         return callback
 
     def look_through(self, client: Any, k: int) -> None:
-        """Put ``client``'s camera at view ``k`` (0-based) of the shown frusta."""
+        """Put ``client``'s camera at view ``k`` (0-based) of the shown frusta; the frusta are hidden
+        meanwhile (the camera would sit inside one), :meth:`back_to_overview` brings them back."""
         cam = self._frustum_cameras[k]
         c2w = np.asarray(cam.cam_to_world, dtype=float)
         forward = c2w[:3, 2]
+        self.looking.setdefault(int(client.client_id), float(client.camera.fov))
+        for handle in self.frusta:
+            handle.visible = False
+        if self.on_look_change is not None:
+            self.on_look_change(True)
         with client.atomic():
             client.camera.fov = 2.0 * math.atan(float(cam.height) / (2.0 * float(cam.fy)))
             client.camera.position = c2w[:3, 3]
             client.camera.look_at = c2w[:3, 3] + forward * self.radius
             client.camera.up_direction = -c2w[:3, 1]
+
+
+    def back_to_overview(self, client: Any) -> None:
+        """``client``'s camera back to the default view (and its fov); the frusta are shown again."""
+        if client is None and not self.looking:
+            return  # a tab closed and nobody looks through a camera: nothing to restore
+        fov = self.looking.pop(int(client.client_id), None) if client is not None else None
+        if client is not None:
+            pos, look = self.initial_camera()
+            with client.atomic():
+                if fov is not None:
+                    client.camera.fov = fov
+                client.camera.position = pos
+                client.camera.look_at = look
+                client.camera.up_direction = tuple(float(x) for x in self.scene.frame.up_vec)
+        alive = {int(c) for c in self.server.get_clients()}
+        self.looking = {cid: f for cid, f in self.looking.items() if cid in alive}
+        if not self.looking:
+            for handle in self.frusta:
+                handle.visible = True
+            if self.on_look_change is not None:
+                self.on_look_change(False)
 
 
 def _node_name(name: str) -> str:

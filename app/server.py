@@ -58,13 +58,21 @@ class ViewerApp:
         self.last_rerun: tuple[Any, Any] | None = None
         self.last_error: str | None = None
         self.pausing = False  # Pause pressed while a step runs: it waits for that step
+        self._shown_branch: int | None = None  # branch of the chain the timeline shows
+        self._error_toasts: list[Any] = []  # red notifications still open (removed once the error is over)
+        self._pending_key: Any = None  # the waiting step whose inputs the Override tab shows
+        self._reset_note: str | None = None  # "new session folder" line after a Reset
+        self._engines = 0
+        self.model_note = model_note
         self.engine: Any = None
         self.server = viser.ViserServer(host=host, port=port, label="vlmpose viewer", verbose=verbose)
         self.view = SceneView(self.server, scene)
         self.view.on_gizmo_release = self._on_gizmo_release
         self.panels = Panels(self.server, self, model=model, model_note=model_note,
                              instruction=instruction, config=self.config)
+        self.view.on_look_change = lambda on: setattr(self.panels.overview, "visible", on)
         self.server.on_client_connect(self._on_client_connect)
+        self.server.on_client_disconnect(self._on_client_disconnect)
         self.worker = EngineWorker(self._make_engine, self._on_event)
         self._ticker = threading.Thread(target=self._tick, name="vlmpose-status", daemon=True)
         self._closed = threading.Event()
@@ -102,7 +110,7 @@ class ViewerApp:
             client.camera.position = pos
             client.camera.look_at = look
             client.camera.up_direction = tuple(float(x) for x in self.scene.frame.up_vec)
-        if self.last_error:
+        if self.last_error and self.engine is None:  # the loop could not start: that is still the case
             client.add_notification("Problem", self.last_error, color="red")
 
     # ---- commands from the page ------------------------------------------------------
@@ -144,9 +152,9 @@ class ViewerApp:
 
         def factory() -> Any:
             self.config, self.instruction, self.session_dir = config, instruction, session
-            model = self.engine.models["evaluator"]["model"] if self.engine is not None else self.model
-            return engine_ops.create_engine(self.scene, instruction, model, session, config,
-                                            api_base=self.api_base, scene_args=self.scene_args)
+            models = dict(self.engine.models) if self.engine is not None else None
+            return engine_ops.create_engine(self.scene, instruction, self.model, session, config,
+                                            api_base=self.api_base, scene_args=self.scene_args, models=models)
 
         self.worker.post("reset", factory=factory)
 
@@ -167,6 +175,14 @@ class ViewerApp:
         with self._lock:
             pose = self.current_target_pose() if on else None
             self.view.show_gizmo(pose)
+
+    def _on_client_disconnect(self, client: Any) -> None:
+        if not self._closed.is_set():  # a tab that looked through a camera closed: frusta back for the rest
+            self.back_to_overview(None)
+
+    def back_to_overview(self, client: Any) -> None:
+        with self._lock:
+            self.view.back_to_overview(client)
 
     def show_segmentation(self, on: bool) -> None:
         with self._lock:
@@ -199,14 +215,24 @@ class ViewerApp:
             engine.pending()  # prepare (render) the next step outside the lock; the engine caches it
         with self._lock, self.server.atomic():
             if kind == "engine":
+                first = self._engines == 0
+                self._engines += 1
                 self.engine = data
+                self._clear_error()
+                self._pending_key = None
+                self.panels.export_md.content = ""
+                if not first:
+                    self._reset_note = f"New run: session folder `{self.session_dir}`"
+                    self.notify("New session folder", f"Reset started a new run; it is saved in {self.session_dir} "
+                                "(the previous run stays in its own folder)", error=False)
                 self.view.sync_names()  # a reopened session may have renamed objects
                 self.panels.set_objects(list(self.scene.names))
                 self.records = {r.index: r for r in engine_ops.all_records(data)}
                 self.last_rerun = None
                 self.view.set_target(*engine_ops.target_and_length(data))
                 self._refresh_timeline(select_last=True)
-                self.panels.session_md.content = f"**Session folder** (saved as it goes):\n\n`{self.session_dir}`"
+                note = "" if first else "\n\n_Reset started this new folder; the previous run stays in its own folder._"
+                self.panels.session_md.content = f"**Session folder** (saved as it goes):\n\n`{self.session_dir}`{note}"
                 self.show_template(self.panels.prompt_role.value)
                 self._refresh_models()
                 euler = bool(data.config.euler)
@@ -222,10 +248,12 @@ class ViewerApp:
                 self.panels.set_busy(False, bool(data.get("auto")))
             elif kind == "record":
                 self.records[data.index] = data
-                self._refresh_timeline(select_last=True)
+                if data.error is None:
+                    self._clear_error()  # a later step succeeded: the old error is over
+                self._refresh_timeline()
             elif kind == "timeline":
                 self.records = {r.index: r for r in engine_ops.all_records(self.engine)}
-                self._refresh_timeline(select_last=True)
+                self._refresh_timeline()
                 self._refresh_models()
             elif kind == "rerun":
                 self.last_rerun = data
@@ -238,19 +266,52 @@ class ViewerApp:
             elif kind == "done":
                 self.done = data
             elif kind == "notice":
+                body = engine_ops.people_text(data["body"]) if data.get("error") else data["body"]
                 if data.get("error"):
-                    self.last_error = f"{data['title']}: {data['body']}"
-                self.notify(data["title"], data["body"], error=bool(data.get("error")))
+                    self.last_error = f"{data['title']}: {body}"
+                self.notify(data["title"], body, error=bool(data.get("error")))
             elif kind == "renamed":
                 self.view.rename(*data)
                 self.panels.set_objects(list(self.scene.names), data[1])
             elif kind == "export":
                 self.panels.export_md.content = data
+            elif kind == "download":
+                self._send_download(*data)
             elif kind == "template":
                 self.panels.template.value = data
             elif kind == "gizmo_action":
                 self._fill_action(data)
+            self._refresh_pending()
             self._refresh_status()
+
+    def _clear_error(self) -> None:
+        self.last_error = None
+        for toast in self._error_toasts:
+            try:
+                toast.remove()
+            except Exception:  # noqa: BLE001 - the tab may be gone
+                pass
+        self._error_toasts = []
+
+    def _send_download(self, client_id: Any, filename: str, content: bytes) -> None:
+        """Send an exported file to the tab that asked for it (every tab when unknown)."""
+        clients = self.server.get_clients()
+        targets = [clients[client_id]] if client_id in clients else list(clients.values())
+        for client in targets:
+            client.send_file_download(filename, content, save_immediately=True)
+
+    def _refresh_pending(self) -> None:
+        """Show the inputs of the step waiting for a person (images, labels, prompt) in the Override tab."""
+        pending = None
+        if self.engine is not None and self.busy is None and self.waiting is not None \
+                and engine_ops.is_waiting(self.engine):
+            pending = self.engine.pending()
+        key = None if pending is None else (str(self.engine.session_dir), pending.index, pending.kind,
+                                            pending.branch, pending.prompt)
+        if key == self._pending_key:
+            return
+        self._pending_key = key
+        self.panels.show_pending(pending)
 
     def _sync_run_state(self) -> None:
         """Finished / waiting-for-a-person, from the engine (after any change of the timeline)."""
@@ -258,16 +319,29 @@ class ViewerApp:
         self.done = self.engine.result().to_json() if pending is None else None
         self.waiting = pending if pending is not None and pending.waits_for_person else None
 
-    def _refresh_timeline(self, *, select_last: bool) -> None:
+    def _refresh_timeline(self, *, select_last: bool = False) -> None:
+        """Rebuild the timeline; the selection stays on the step the user chose.
+
+        It follows the end only when a step is appended while the last step was selected (or
+        on a new engine / another branch); otherwise the same step stays selected.
+        """
         if self.engine is not None:
             self._sync_run_state()
         if self.engine is not None and self.engine.target != self.view.target:
             self.view.set_target(*engine_ops.target_and_length(self.engine))
+        old_chain, old_sel = self.chain, self.selected
         self.chain = engine_ops.current_chain(self.engine, self.records) if self.engine is not None else []
-        if select_last or self.selected >= len(self.chain):
+        branch = engine_ops.current_branch(self.engine, self.chain)
+        at_end = old_sel < 0 or old_sel >= len(old_chain) - 1
+        if select_last or at_end or branch != self._shown_branch:
             self.selected = len(self.chain) - 1
+        else:
+            keep = old_chain[old_sel].index
+            pos = next((i for i, r in enumerate(self.chain) if r.index == keep), None)
+            self.selected = pos if pos is not None else len(self.chain) - 1
+        self._shown_branch = branch
         branches = engine_ops.branches(self.engine, self.records)
-        self.panels.set_branches(branches, engine_ops.current_branch(self.engine, self.chain))
+        self.panels.set_branches(branches, branch)
         self.panels.set_timeline(len(self.chain), max(self.selected, 0))
         self._show_selected()
 
@@ -348,12 +422,17 @@ class ViewerApp:
             self.view.show_gizmo(self.current_target_pose())
 
     def _refresh_models(self) -> None:
+        """The Model table and the "Model:" header, both from the engine's models in use now."""
         if self.engine is not None:
             self.panels.models_md.content = engine_ops.models_markdown(self.engine)
             names = sorted({spec["model"] for spec in self.engine.models.values()})
-            if names != [self.model]:
-                self.panels.model_note.content = ("Model: **" + names[0] + "**" if len(names) == 1 else
-                                                  "Models: " + ", ".join(f"**{n}**" for n in names) + " (per role)")
+            if names == [self.model] and f"**{self.model}**" in (self.model_note or ""):
+                text = self.model_note  # the start-up note (it says why this model) is still true
+            elif len(names) == 1:
+                text = f"Model: **{names[0]}** (change it in the Model tab)"
+            else:
+                text = "Models: " + ", ".join(f"**{n}**" for n in names) + " (per role; see the Model tab)"
+            self.panels.model_note.content = text
 
     # ---- status line -----------------------------------------------------------------
     def _refresh_status(self, frame: int = 0) -> None:
@@ -373,8 +452,8 @@ class ViewerApp:
         elif self.done is not None:
             st = self.done.get("status")
             text = f"■ **Finished: {st}** after {self.done.get('iterations', 0)} action(s)"
-            if self.done.get("error"):
-                text += f" — {self.done['error']}"
+            if self.done.get("error") and not (self.busy is None and self.last_error):
+                text += f" — {engine_ops.people_text(self.done['error'])}"  # else the Error line says it once
             if st == "stopped":
                 text += " (press Step or Run to continue it)"
         elif self.engine is None:
@@ -385,6 +464,8 @@ class ViewerApp:
             text += f"\n\n**Error: {self.last_error}**"
         if self.engine is not None:
             text += f"\n\nInstruction: *{self.engine.instruction}*"
+        if self._reset_note:
+            text += f"\n\n{self._reset_note}"
         self.panels.status.content = text
 
     def _tick(self) -> None:
@@ -396,7 +477,9 @@ class ViewerApp:
                     self._refresh_status(frame)
 
     def notify(self, title: str, body: str, *, error: bool) -> None:
-        """A notification on every open tab (errors stay until closed)."""
+        """A notification on every open tab (errors stay until closed, or until the error is over)."""
         for client in self.server.get_clients().values():
-            client.add_notification(title, body, color="red" if error else "blue",
-                                    auto_close_seconds=None if error else 6.0)
+            handle = client.add_notification(title, body, color="red" if error else "blue",
+                                             auto_close_seconds=None if error else 6.0)
+            if error:
+                self._error_toasts.append(handle)

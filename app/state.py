@@ -97,7 +97,9 @@ class EntryView:
         lines = [f"### #{rec.index} {title}{it}",
                  f"**Role:** {rec.role or '—'} · **Model:** `{rec.model or '—'}` · **Branch:** {rec.branch}"]
         if rec.error:
-            lines.append(f"**Error:** {rec.error}")
+            from .engine_ops import people_text
+
+            lines.append(f"**Error:** {people_text(rec.error)}")
         ans = rec.answer or {}
         if rec.kind == "evaluate" and ans:
             verdict = "**faithful**" if rec.faithful else "**not faithful**"

@@ -228,15 +228,20 @@ class EngineWorker:
         if record.error:
             self._auto = False
             self._emit("notice", {"title": f"The {what} step failed",
-                                  "body": f"{record.error} — change the model (Model tab) or the prompt, then "
-                                          "press Step to retry it on a new branch.",
-                                  "error": True})
+                                  "body": f"{record.error} — {_advice(record.error)}", "error": True})
         nxt = engine.pending()
         if nxt is None:
             self._finished(engine)
         elif nxt.waits_for_person:
             self._auto = False
             self._emit("waiting", nxt)
+
+
+def _advice(error: str) -> str:
+    """What the person can do about a failed step, by its cause."""
+    if "cannot interpret the instruction" in error or "the instruction moves" in error:
+        return "change the instruction in Run setup, then press Reset."
+    return "change the model (Model tab) or the prompt, then press Step to retry it on a new branch."
 
 
 def _one_line(exc: BaseException) -> str:

@@ -320,6 +320,11 @@ def test_step_override_rewind_model_prompt_and_reopen(session):
         c2.wait_for(heading(c2, f"### #{last[0]} Evaluation"), 20, "reopened head entry")
         c2.wait_for(lambda cl: (b := cl.find("Branch")) and len(b[1]["props"].get("options", ())) == 3, 20,
                     "3 branches after reopen")
+        # the header names the session's models (the person left the evaluator on replay)
+        names = sorted({spec["model"] for spec in app2.engine.models.values()})
+        assert any(n.startswith("replay:") for n in names)
+        header = c2.markdown_texts()[1]
+        assert header.startswith("Models: ") and all(f"**{n}**" in header for n in names), header
     finally:
         c2.close()
         app2.close()
@@ -447,6 +452,12 @@ def test_vlm_chosen_in_the_page_answers_through_its_api_base(session):
     c = ViserTestClient(app.port)
     try:
         wait_ready(c)
+        # a model name litellm cannot route is refused when it is set (no network call), in one line
+        c.set_value("Model name", "totally-bogus-model-xyz")
+        c.click("Use this model")
+        c.wait_for(lambda cl: any("not a model name litellm can route" in n.get("body", "")
+                                  for n in cl.notifications.values()), 30, "unknown model refused")
+        assert all(spec["model"] == "heuristic" for spec in app.engine.models.values())
         c.set_value("Role", "view_choice")
         c.set_value("Model name", "openai/fake-vlm")
         c.set_value("API base", fake.url)
@@ -462,6 +473,16 @@ def test_vlm_chosen_in_the_page_answers_through_its_api_base(session):
             chosen = [e for e in c.gui.values() if e["type"] == "GuiImageMessage"
                       and e["props"].get("label") == "Chosen view 2"]
         assert chosen and chosen[0]["props"]["visible"]
+        # a session started with a name litellm cannot route (--model): the failed call is one short line, once
+        app.engine.set_agent("target_selection", "totally-bogus-model-xyz")
+        c.click("Step")
+        c.wait_for(lambda cl: any("select target step failed" in n.get("title", "") for n in red_toasts(cl)), 30,
+                   "the failed call")
+        body = next(n["body"] for n in red_toasts(c) if "select target step failed" in n.get("title", ""))
+        assert "knows no provider" in body and "Pass in the LLM provider" not in body and "\n" not in body, body
+        assert "step failed: " not in body and len(body) < 400, body
+        c.wait_for(lambda cl: "Error:" in status_line(cl), 10, "the error in the status line")
+        assert status_line(c).count("knows no provider") == 1, status_line(c)
     finally:
         c.close()
         app.close()
@@ -477,17 +498,48 @@ def test_human_agent_answers_through_the_page(session):
         c.wait_for(lambda cl: "Waiting for you" in status_line(cl), 30, "waiting for a person")
         c.wait_for(lambda cl: "Image number" in str(cl.value("Answer (JSON)")) and cl.enabled("Send answer"), 10,
                    "answer skeleton")
+        # before answering, the person sees what the model would see: every view and the filled prompt
+        pending = app.engine.pending()
+
+        def shown_images(cl, prefix):
+            return [e for e in cl.gui.values() if e["type"] == "GuiImageMessage"
+                    and str(e["props"].get("label", "")).startswith(prefix) and e["props"].get("visible")
+                    and len(e["props"].get("_data") or b"") > 500]
+
+        c.wait_for(lambda cl: len(shown_images(cl, "Pending view")) == len(pending.images) == 4, 10, "all views")
+        c.wait_for(lambda cl: any("waits for you: select view" in md for md in cl.markdown_texts())
+                   and any(INSTRUCTION in md and md.startswith("```") for md in cl.markdown_texts()), 10,
+                   "the filled prompt")
         c.set_value("Answer (JSON)", '{"Image number": 3, "Reasoning": "I like view 3"}')
         c.click("Send answer")
         c.wait_for(heading(c, "### #0 View choice"), 30, "the person's view choice")
         entry = next(md for md in c.markdown_texts() if md.startswith("### #0 View choice"))
         assert "`person`" in entry and "**Chosen view:** 3" in entry
         c.wait_for(lambda cl: "Waiting for you" in status_line(cl), 30, "next step waits too")
+        # target selection: the labelled image and its label -> name list
+        labels = dict(app.engine.pending().labels)
+        c.wait_for(lambda cl: shown_images(cl, "Labelled image") and not shown_images(cl, "Pending view"), 10,
+                   "the labelled image")
+        listing = next(md for md in c.markdown_texts() if "waits for you: select target" in md)
+        assert labels and all(f"- {n}: {name}" in listing for n, name in labels.items()), listing
         # a malformed answer is a notification, not a crash
         c.set_value("Answer (JSON)", '{"Target label": 99}')
         c.click("Send answer")
         c.wait_for(lambda cl: any("Send answer failed" in n.get("title", "") for n in cl.notifications.values()),
                    20, "notification for a bad answer")
+        # a valid target: the evaluation waits with its views; then the proposal shows its supporting view
+        c.set_value("Answer (JSON)", json.dumps({"Target label": next(n for n, v in labels.items() if v == "mug"),
+                                                 "Related labels": [next(n for n, v in labels.items()
+                                                                         if v == "plate")], "Reasoning": ""}))
+        c.click("Send answer")
+        c.wait_for(lambda cl: any("waits for you: evaluate" in md for md in cl.markdown_texts())
+                   and len(shown_images(cl, "Pending view")) == 4, 30, "evaluation views")
+        c.set_value("Verdict", "No")
+        c.set_value("Supporting view", 2)
+        c.click("Override verdict")
+        c.wait_for(lambda cl: any("waits for you: propose" in md for md in cl.markdown_texts())
+                   and shown_images(cl, "Supporting view (the proposer's input)")
+                   and not shown_images(cl, "Pending view"), 30, "the proposer's supporting view")
     finally:
         c.close()
         app.close()
@@ -583,6 +635,10 @@ def test_stop_abandons_the_call_in_flight_pause_says_it_waits_and_step_resumes(s
         c.set_value("Model name", "heuristic")
         c.click("Use this model")
         c.wait_for(lambda cl: any("| evaluator | `heuristic`" in md for md in cl.markdown_texts()), 20, "heuristic")
+        # the selection stayed on step 0, where the user put it; at the end again, the timeline follows new steps
+        assert c.value("Timeline step") == 0
+        assert any(md.startswith("### #0 View choice") for md in c.markdown_texts())
+        c.set_value("Timeline step", 1)
         press_step(c, "### #2 Evaluation")
         assert [r.kind for r in app.engine.chain()] == ["select_view", "select_target", "evaluate"]
     finally:
@@ -658,3 +714,120 @@ def test_rgbd_scene_segmentation_toggle_and_rename(tmp_path):
     finally:
         c2.close()
         app2.close()
+
+
+def red_toasts(c: ViserTestClient) -> list[dict]:
+    with c._lock:
+        return [n for n in c.notifications.values() if n.get("color") == "red"]
+
+
+def test_selection_errors_model_header_look_through_reset_and_downloads(session):
+    """QA findings: the selection stays where the user put it; stale errors go; the Model header follows
+    the engine; looking through a frustum hides the frusta; Reset says where the new run is saved;
+    exports arrive as downloads; the Angle field shows what is applied."""
+    app = start_app(session)
+    c = ViserTestClient(app.port)
+    c2 = None
+    try:
+        wait_ready(c)
+        for expect in ("### #0 View choice", "### #1 Target selection", "### #2 Evaluation", "### #3 Proposal"):
+            press_step(c, expect)
+        # -- a numeric override the engine refuses: advice for a person, no model-facing sentence
+        c.set_value("Angle (deg)", 5000.0)
+        c.click("Override action")
+        c.wait_for(lambda cl: any("Override action failed" in n.get("title", "") for n in red_toasts(cl)), 20,
+                   "override refused")
+        body = next(n["body"] for n in red_toasts(c) if "Override action failed" in n.get("title", ""))
+        assert "Angle" in body and "Reply with one JSON object" not in body, body
+        c.wait_for(lambda cl: "Error:" in status_line(cl), 5, "error in the status line")
+        # -- the Angle field: text that is not a number leaves the old value, and the page shows it again
+        c.set_value("Angle (deg)", 30.0)
+        c.set_local_value("Angle (deg)", None)  # the field shows a blank; the server still holds 30
+        c.click("Override action")
+        c.wait_for(lambda cl: cl.value("Angle (deg)") == 30.0, 10, "the applied angle shown again")
+        c.wait_for(lambda cl: any("applying" in n.get("body", "") and "30° about y" in n.get("body", "")
+                                  for n in cl.notifications.values()), 10, "what is applied")
+        c.wait_for(heading(c, "### #4 Apply action"), 30, "override applied")
+        # a later step succeeded: the old error is gone from the status line and its toast is closed
+        c.wait_for(lambda cl: "Error:" not in status_line(cl) and not red_toasts(cl), 10, "stale error cleared")
+
+        # -- the selection stays on step 2 through a model change from another tab; Redo branches from it
+        c2 = ViserTestClient(app.port)
+        c2.component("Use this model")
+        c.set_value("Timeline step", 2)
+        c.wait_for(lambda cl: any(md.startswith("### #2 Evaluation") for md in cl.markdown_texts()), 10, "step 2")
+        c2.set_value("Model name", "human")
+        c2.click("Use this model")
+        c.wait_for(lambda cl: any("| evaluator | `human`" in md for md in cl.markdown_texts()), 20, "human in use")
+        assert c.value("Timeline step") == 2 and app.selected_index() == 2
+        # the header follows the engine's models, also back to the start-up model
+        c.wait_for(lambda cl: "Model: **human**" in cl.markdown_texts()[1], 10, "header says human")
+        c2.set_value("Model name", "heuristic")
+        c2.click("Use this model")
+        c.wait_for(lambda cl: "heuristic" in cl.markdown_texts()[1] and "human" not in cl.markdown_texts()[1], 10,
+                   "header says heuristic again")
+        assert app.selected_index() == 2
+        c.click("Redo from this step")
+        c.wait_for(lambda cl: any("just before step #2" in n.get("body", "") for n in cl.notifications.values()),
+                   20, "redo from step 2")
+        assert [r.index for r in app.engine.chain()] == [0, 1]
+        press_step(c, "### #5 Evaluation")  # at the end: the timeline follows the new step
+
+        # -- look through a frustum: the frusta hide, Back to overview restores view and frusta
+        c.wait_for(lambda cl: "/frusta/view_2" in cl.scene, 10, "frusta")
+        n_cam = len(c.camera_messages)
+        c.click_node("/frusta/view_2")
+        c.wait_for(lambda cl: cl.visible("Back to overview") and len(cl.camera_messages) > n_cam, 10, "looking")
+        c.wait_for(lambda cl: all(cl.scene[n].get("visible") is False for n in cl.scene
+                                  if n.startswith("/frusta/view_")), 10, "frusta hidden")
+        n_cam = len(c.camera_messages)
+        c.click("Back to overview")
+        c.wait_for(lambda cl: not cl.visible("Back to overview") and len(cl.camera_messages) > n_cam, 10, "overview")
+        c.wait_for(lambda cl: all(cl.scene[n].get("visible") is not False for n in cl.scene
+                                  if n.startswith("/frusta/view_")), 10, "frusta back")
+
+        # -- exports are written in the session folder and sent to the browser
+        c.click("Write result.json")
+        c.wait_for(lambda cl: "result.json" in cl.downloads, 20, "result.json download")
+        assert json.loads(c.downloads["result.json"]) == json.loads((session / "result.json").read_text())
+        c.click("Export final scene (.glb)")
+        c.wait_for(lambda cl: "final_scene.glb" in cl.downloads, 20, "glb download")
+        assert c.downloads["final_scene.glb"][:4] == b"glTF" and (session / "final_scene.glb").exists()
+
+        # -- an instruction the heuristic cannot interpret: advice to change it, then Reset
+        c.set_value("Instruction", "Do a backflip")
+        c.click("Reset")
+        c.wait_for(lambda cl: any(n.get("title") == "New session folder" for n in cl.notifications.values()), 30,
+                   "reset notification")
+        new_dir = app.session_dir
+        assert new_dir != session and new_dir.name.startswith(session.name + "+")
+        assert any(str(new_dir) in n.get("body", "") for n in c.notifications.values())
+        c.wait_for(lambda cl: str(new_dir) in status_line(cl) and any(
+            str(new_dir) in md and "Session folder" in md for md in cl.markdown_texts()), 10, "new folder shown")
+        assert not any("written to" in md for md in c.markdown_texts())  # old export text gone
+        for n in range(3):  # view choice passes; target selection reads the instruction
+            c.click("Step", timeout=30)
+            c.wait_for(lambda cl: len(app.engine.records()) > n and cl.enabled("Step"), 30, "a step")
+            if app.engine.records()[-1].error:
+                break
+        c.wait_for(lambda cl: red_toasts(cl), 10, "the heuristic refuses the instruction")
+        body = red_toasts(c)[0]["body"]
+        assert "change the instruction in Run setup, then press Reset" in body and "Model tab" not in body, body
+        c.wait_for(lambda cl: "Error:" in status_line(cl), 5, "error shown")
+        # a newly opened tab sees the status, but no old toast
+        c3 = ViserTestClient(app.port)
+        try:
+            c3.wait_for(lambda cl: "Error:" in status_line(cl), 10, "status in the new tab")
+            time.sleep(0.3)
+            assert not c3.notifications
+        finally:
+            c3.close()
+        c.set_value("Instruction", INSTRUCTION)
+        c.click("Reset")
+        c.wait_for(lambda cl: "0 step(s)" in status_line(cl) and "Error:" not in status_line(cl)
+                   and not red_toasts(cl), 30, "reset clears the error")
+    finally:
+        if c2 is not None:
+            c2.close()
+        c.close()
+        app.close()

@@ -34,6 +34,9 @@ class ViserTestClient:
         self.created_counts: dict[str, int] = {}
         """scene node name -> how many times a create message for it arrived."""
         self.camera_messages: list[dict[str, Any]] = []
+        self.downloads: dict[str, bytes] = {}
+        """file name -> content of each complete file download the server sent (``send_file_download``)."""
+        self._transfers: dict[str, dict[str, Any]] = {}
         self._lock = threading.RLock()
         self._changed = threading.Condition(self._lock)
         self._loop = asyncio.new_event_loop()
@@ -123,6 +126,14 @@ class ViserTestClient:
             node["visible"] = m.get("visible")
         elif kind.startswith("SetCamera"):
             self.camera_messages.append(m)
+        elif kind == "FileTransferStartDownload":
+            self._transfers[m["transfer_uuid"]] = {"filename": m["filename"], "count": m["part_count"], "parts": {}}
+        elif kind == "FileTransferPart" and m.get("transfer_uuid") in self._transfers:
+            t = self._transfers[m["transfer_uuid"]]
+            t["parts"][m["part_index"]] = bytes(m["content"])
+            if len(t["parts"]) == t["count"]:
+                self.downloads[t["filename"]] = b"".join(t["parts"][i] for i in range(t["count"]))
+                del self._transfers[m["transfer_uuid"]]
         elif "name" in m and "props" in m:
             old = self.scene.get(m["name"], {})
             self.scene[m["name"]] = {"type": kind, "props": dict(m["props"]),
@@ -194,6 +205,17 @@ class ViserTestClient:
             lambda c: (f := c.find(label, "Button")) and not f[1]["props"].get("disabled") and f,
             timeout, f"enabled button '{label}'")
         self.send({"type": "GuiUpdateMessage", "uuid": uuid, "updates": {"value": True}})
+
+    def set_local_value(self, label: str, value: Any) -> None:
+        """What the browser's field shows changes, but nothing is sent (e.g. text typed in a number input)."""
+        uuid, _ = self.component(label)
+        with self._lock:
+            self.gui[uuid]["value"] = value
+
+    def visible(self, label: str) -> bool:
+        with self._lock:
+            found = self.find(label)
+        return found is not None and found[1]["props"].get("visible", True) is not False
 
     def set_value(self, label: str, value: Any, timeout: float = 10.0) -> None:
         """Change an input (text, number, dropdown, checkbox, slider, vector) like a user."""

@@ -17,6 +17,7 @@ from typing import Any, Callable, Literal, Mapping, Protocol
 import numpy as np
 
 from ..answers import AnswerLimits, AnyAnswer
+from ..errors import VlmposeError
 from ..frame import WorldFrame
 
 RequestKind = Literal["view_choice", "target_selection", "evaluator", "proposer", "proposer_euler"]
@@ -136,14 +137,36 @@ def register_agent(prefix: str) -> Callable[[AgentFactory], AgentFactory]:
     return deco
 
 
+def is_builtin(name: str) -> bool:
+    """True for the names of built-in (registered) agents: ``heuristic``, ``human``, ``replay:DIR`` ..."""
+    _load_builtins()
+    prefix, _, arg = name.partition(":")
+    return prefix in _REGISTRY and (bool(arg) or prefix == name)
+
+
+def check_model_name(name: str) -> None:
+    """Raise VlmposeError for a name that is neither built in nor routable by litellm (no network call)."""
+    if is_builtin(name):
+        return
+    from .. import offline  # noqa: F401  (litellm must use its bundled cost map)
+    import litellm
+
+    litellm.suppress_debug_info = True
+    try:
+        litellm.get_llm_provider(name)
+    except Exception:  # noqa: BLE001 - litellm raises BadRequestError for an unknown provider
+        raise VlmposeError(f"'{name}' is not a model name litellm can route; use a built-in (heuristic, human, "
+                           "replay:DIR), a known name such as gpt-5.2, or 'provider/name', e.g. "
+                           "openai/<served-name> with an API base") from None
+
+
 def make_agent(name: str, **options: Any) -> Agent:
     """Agent for a model name: a built-in (``heuristic``, ``human``, ``replay:DIR``) or litellm.
 
     ``options`` are passed to the factory (e.g. ``api_base``, ``api_key_env``, ``timeout``).
     """
-    _load_builtins()
-    prefix, _, arg = name.partition(":")
-    if prefix in _REGISTRY and (arg or prefix == name):
+    if is_builtin(name):
+        prefix, _, arg = name.partition(":")
         return _REGISTRY[prefix](name=name, arg=arg or None, **options)
     from .vlm import LiteLLMAgent  # imported lazily: litellm costs seconds at import
 
