@@ -212,13 +212,7 @@ class Panels:
             self.pending_img.visible = True
         else:
             self.pending_img.visible = False
-        thumbs = images if len(images) > 1 or not big else []
-        for k, t in enumerate(self.pending_thumbs):
-            if k < len(thumbs):
-                t.image = _cap(thumbs[k], THUMB_MAX_PX)
-                t.visible = True
-            else:
-                t.visible = False
+        _show_thumbnails(self.pending_thumbs, images if len(images) > 1 or not big else [])
 
     # ---- updates from the controller -------------------------------------------------
     def set_busy(self, busy: bool, running_auto: bool) -> None:
@@ -288,12 +282,17 @@ class Panels:
             self.support_img.visible = True
         else:
             self.support_img.visible = False
-        for k, t in enumerate(self.thumbs):
-            if k < len(images):
-                t.image = _cap(images[k], THUMB_MAX_PX)
-                t.visible = True
-            else:
-                t.visible = False
+        _show_thumbnails(self.thumbs, images)
+
+
+def _show_thumbnails(handles, images) -> None:
+    """Fill the first ``len(images)`` thumbnail handles (size-capped) and hide the rest."""
+    for k, t in enumerate(handles):
+        if k < len(images):
+            t.image = _cap(images[k], THUMB_MAX_PX)
+            t.visible = True
+        else:
+            t.visible = False
 
 
 NO_PENDING = "_No step is waiting for a person now._"
