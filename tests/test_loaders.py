@@ -242,30 +242,29 @@ def _assert_one_line(exc: pytest.ExceptionInfo, path: Path, *words: str) -> None
         assert word in text, text
 
 
-def test_missing_file(tmp_path):
-    path = tmp_path / "nothere.glb"
+def _assert_load_error(path: Path, *words: str) -> None:
+    """Loading ``path`` fails with one line naming the file and every word in ``words``."""
     with pytest.raises(SceneError) as exc:
         load_scene(path)
-    _assert_one_line(exc, path, "no such file")
+    _assert_one_line(exc, path, *words)
+
+
+def test_missing_file(tmp_path):
+    path = tmp_path / "nothere.glb"
+    _assert_load_error(path, "no such file")
 
 
 def test_truncated_and_corrupt_glb(kitchen_path, tmp_path):
     data = kitchen_path.read_bytes()
     cut = tmp_path / "cut.glb"
     cut.write_bytes(data[: len(data) // 3])
-    with pytest.raises(SceneError) as exc:
-        load_scene(cut)
-    _assert_one_line(exc, cut, "truncated", f"of {len(data)} bytes")
+    _assert_load_error(cut, "truncated", f"of {len(data)} bytes")
     junk = tmp_path / "junk.glb"
     junk.write_bytes(b"this is not a glb file at all, just text" * 4)
-    with pytest.raises(SceneError) as exc:
-        load_scene(junk)
-    _assert_one_line(exc, junk, "not a binary glTF")
+    _assert_load_error(junk, "not a binary glTF")
     bad_json = tmp_path / "bad.gltf"
     bad_json.write_text('{"asset": {"version": "2.0"}, "nodes": [')
-    with pytest.raises(SceneError) as exc:
-        load_scene(bad_json)
-    _assert_one_line(exc, bad_json, "corrupt glTF JSON")
+    _assert_load_error(bad_json, "corrupt glTF JSON")
 
 
 def test_glb_with_random_bytes_in_its_binary_chunk(kitchen_path, tmp_path):
@@ -274,55 +273,39 @@ def test_glb_with_random_bytes_in_its_binary_chunk(kitchen_path, tmp_path):
     data[bin_start:] = np.random.default_rng(0).integers(0, 256, len(data) - bin_start, dtype=np.uint8).tobytes()
     junk = tmp_path / "binjunk.glb"
     junk.write_bytes(bytes(data))
-    with pytest.raises(SceneError) as exc:
-        load_scene(junk)
-    _assert_one_line(exc, junk, "corrupt", "re-export")
+    _assert_load_error(junk, "corrupt", "re-export")
 
 
 def test_corrupt_ply_and_empty_obj(tmp_path):
     ply = tmp_path / "broken.ply"
     ply.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 100\nproperty float x\nend_header\n" + b"\0" * 8)
-    with pytest.raises(SceneError) as exc:
-        load_scene(ply)
-    _assert_one_line(exc, ply, "cannot read PLY")
+    _assert_load_error(ply, "cannot read PLY")
     empty = tmp_path / "empty.obj"
     empty.write_text("")
-    with pytest.raises(SceneError) as exc:
-        load_scene(empty)
-    _assert_one_line(exc, empty, "empty")
+    _assert_load_error(empty, "empty")
 
 
 def test_no_geometry(tmp_path):
     path = tmp_path / "nodes_only.gltf"
     path.write_text(json.dumps({"asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": [0]}],
                                 "nodes": [{"name": "lonely"}]}))
-    with pytest.raises(SceneError) as exc:
-        load_scene(path)
-    _assert_one_line(exc, path, "no geometry")
+    _assert_load_error(path, "no geometry")
     comments = tmp_path / "comments.obj"
     comments.write_text("# nothing here\n")
-    with pytest.raises(SceneError) as exc:
-        load_scene(comments)
-    _assert_one_line(exc, comments, "no geometry")
+    _assert_load_error(comments, "no geometry")
     folder = tmp_path / "empty_dir"
     folder.mkdir()
-    with pytest.raises(SceneError) as exc:
-        load_scene(folder)
-    _assert_one_line(exc, folder, "no .obj files")
+    _assert_load_error(folder, "no .obj files")
 
 
 def test_nan_vertices(tmp_path):
     path = tmp_path / "nan.obj"
     path.write_text("v 0 0 0\nv 1 0 0\nv nan 1 0\nf 1 2 3\n")
-    with pytest.raises(SceneError) as exc:
-        load_scene(path)
-    _assert_one_line(exc, path, "'nan'", "NaN or infinite")
+    _assert_load_error(path, "'nan'", "NaN or infinite")
     scene = assets.tabletop_scene([assets.Placement("cube", 0, 0)], table=False)
     scene["cube"].mesh.vertices[0] = [np.inf, 0, 0]
     glb = save_scene_glb(scene, tmp_path / "inf.glb")
-    with pytest.raises(SceneError) as exc:
-        load_scene(glb)
-    _assert_one_line(exc, glb, "'cube'", "NaN or infinite")
+    _assert_load_error(glb, "'cube'", "NaN or infinite")
     files = trimesh.Scene(trimesh.creation.box((0.1, 0.1, 0.1))).export(file_type="gltf")
     header = json.loads(files["model.gltf"])
     header["nodes"][0]["matrix"] = [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, float("nan"), 0, 0, 1]
@@ -359,9 +342,7 @@ def test_absurd_scale_warns_with_the_box_size(tmp_path, obj_folder):
 def test_unsupported_format(tmp_path):
     path = tmp_path / "scene.fbx"
     path.write_bytes(b"\0" * 10)
-    with pytest.raises(SceneError) as exc:
-        load_scene(path)
-    _assert_one_line(exc, path, "unsupported scene format '.fbx'")
+    _assert_load_error(path, "unsupported scene format '.fbx'")
 
 
 # ----------------------------------------------------------------------------- command line
