@@ -97,16 +97,8 @@ def session_instruction(path: Path) -> str | None:
 
 # ---- read-only views ---------------------------------------------------------------------
 
-def all_records(engine) -> list:
-    return engine.records() if engine is not None else []
-
-
-def current_chain(engine, records) -> list:
-    return engine.chain() if engine is not None else []
-
-
-def branches(engine, records) -> list[int]:
-    return [int(b["branch"]) for b in engine.branches] if engine is not None else [0]
+def branches(engine) -> list[int]:
+    return [b.branch for b in engine.branches] if engine is not None else [0]
 
 
 def current_branch(engine, chain) -> int:
@@ -150,11 +142,6 @@ def candidate_pose(engine, record) -> np.ndarray | None:
     if record.kind != "propose" or record.pose_before is None or "Translation" not in ans or not record.target:
         return None
     return engine.pose_after(record.target, np.asarray(record.pose_before, dtype=float), ans)
-
-
-def is_waiting(engine) -> bool:
-    pending = engine.pending()
-    return pending is not None and pending.waits_for_person
 
 
 def template_text(engine, name: str) -> str:
@@ -293,7 +280,7 @@ def _answer_or_override(engine, wire: dict, expect: str) -> list:
 def _after_step(engine) -> list:
     nxt = engine.pending()
     if nxt is None:
-        write_result(engine)
+        engine.write_result()
         return [("done", engine.result().to_json())]
     if nxt.waits_for_person:
         return [("waiting", nxt)]
@@ -425,22 +412,11 @@ def export_glb(app, engine, *, client_id: Any = None) -> list:
             ("export", f"Final scene written to `{path}` and sent to your browser as a download")]
 
 
-def write_result(engine) -> Path | None:
-    """Keep ``<session>/result.json`` current (called when a run ends); None without a session."""
-    if engine.session is None:
-        return None
-    return engine.session.write_json("result.json", engine.result().to_json())
-
-
 def export_result(app, engine, *, client_id: Any = None) -> list:
     result = engine.result().to_json()
-    folder = Path(engine.session_dir or app.session_dir)
-    if engine.session is not None:
-        path = engine.session.write_json("result.json", result)
-    else:
-        folder.mkdir(parents=True, exist_ok=True)
-        path = folder / "result.json"
-        path.write_text(json.dumps(result, indent=2))
+    path = engine.write_result()
+    if path is None:
+        raise VlmposeError("this run has no session folder to write result.json to")
     path = Path(path)
     return [("download", (client_id, "result.json", path.read_bytes())),
             ("export", f"`result.json` ({result['status']}) written to `{path}` and sent to your browser "

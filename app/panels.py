@@ -229,6 +229,20 @@ class Panels:
         self.pause.disabled = not running_auto
         self.progress.visible = busy
 
+    def show_config(self, config: Any) -> None:
+        """Show the run settings of the engine in use (a reopened session's, not the defaults)."""
+        self.max_iter.value = int(config.max_iterations)
+        self.views.value = int(config.views)
+        self.size.value = int(config.size)
+        self.multiview.value, self.axes.value = bool(config.multiview), bool(config.axes)
+        self.euler.value, self.memory.value = bool(config.euler), bool(config.memory)
+
+    def config_changes(self) -> dict[str, Any]:
+        """The LoopConfig fields the Run setup tab sets (the others stay as the engine in use has them)."""
+        return {"views": int(self.views.value), "size": int(self.size.value), "max_iterations": int(self.max_iter.value),
+                "multiview": bool(self.multiview.value), "axes": bool(self.axes.value),
+                "euler": bool(self.euler.value), "memory": bool(self.memory.value)}
+
     def set_objects(self, names: list[str], selected: str | None = None) -> None:
         self.object_name.options = list(names)
         if selected in names:

@@ -8,6 +8,7 @@ sees the same session. A ticker thread animates the status line while a step run
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import threading
@@ -47,14 +48,10 @@ class ViewerApp:
         self.api_base = api_base or None
         self.session_dir = Path(session_dir)
         self.reopen = reopen
-        self.config = config or LoopConfig()
+        self.start_config = config or LoopConfig()  # for the first engine only; then the engine's config counts
         self._lock = threading.RLock()
-        self.records: dict[int, Any] = {}
-        self.chain: list[Any] = []
+        self.chain: list[Any] = []  # the engine's chain as the timeline shows it (refreshed from the engine)
         self.selected = -1
-        self.busy: dict[str, Any] | None = None
-        self.done: dict[str, Any] | None = None
-        self.waiting: Any = None
         self.last_rerun: tuple[Any, Any] | None = None
         self.last_error: str | None = None
         self.pausing = False  # Pause pressed while a step runs: it waits for that step
@@ -69,7 +66,7 @@ class ViewerApp:
         self.view = SceneView(self.server, scene)
         self.view.on_gizmo_release = self._on_gizmo_release
         self.panels = Panels(self.server, self, model=model, model_note=model_note,
-                             instruction=instruction, config=self.config)
+                             instruction=instruction, config=self.start_config)
         self.view.on_look_change = lambda on: setattr(self.panels.overview, "visible", on)
         self.server.on_client_connect(self._on_client_connect)
         self.server.on_client_disconnect(self._on_client_disconnect)
@@ -102,7 +99,7 @@ class ViewerApp:
             self.reopen = False
             return engine_ops.open_engine(self.session_dir, self.scene)
         return engine_ops.create_engine(self.scene, self.instruction, self.model, self.session_dir,
-                                        self.config, api_base=self.api_base, scene_args=self.scene_args)
+                                        self.start_config, api_base=self.api_base, scene_args=self.scene_args)
 
     def _on_client_connect(self, client: Any) -> None:
         pos, look = self.view.initial_camera()
@@ -112,6 +109,31 @@ class ViewerApp:
             client.camera.up_direction = tuple(float(x) for x in self.scene.frame.up_vec)
         if self.last_error and self.engine is None:  # the loop could not start: that is still the case
             client.add_notification("Problem", self.last_error, color="red")
+
+    # ---- what the engine and the worker say (derived, never stored) -------------------
+    @property
+    def busy(self) -> dict[str, Any] | None:
+        """What the worker is running now (``what``, ``model``, ``started``, ``auto``), or None."""
+        return self.worker.activity
+
+    @property
+    def waiting(self) -> Any:
+        """The pending step when it waits for a person's answer, else None."""
+        if self.engine is None or self.busy is not None or not self.engine.waiting_for_person:
+            return None
+        return self.engine.pending()
+
+    @property
+    def done(self) -> dict[str, Any] | None:
+        """The result.json dict once the run has ended, else None."""
+        if self.engine is None or self.engine.next_step() is not None:
+            return None
+        return self.engine.result().to_json()
+
+    @property
+    def config(self) -> Any:
+        """The loop settings of the engine in use."""
+        return self.engine.config if self.engine is not None else self.start_config
 
     # ---- commands from the page ------------------------------------------------------
     def post(self, command: str, /, **kw: Any) -> None:
@@ -137,13 +159,9 @@ class ViewerApp:
             self.worker.post("call", fn=lambda engine: op(self, engine, **kw), label=command, busy=busy)
 
     def _post_reset(self) -> None:
-        from vlmpose_core.loop import LoopConfig
-
         p = self.panels
         try:
-            config = LoopConfig(views=int(p.views.value), size=int(p.size.value),
-                                max_iterations=int(p.max_iter.value), multiview=bool(p.multiview.value),
-                                axes=bool(p.axes.value), euler=bool(p.euler.value), memory=bool(p.memory.value))
+            config = dataclasses.replace(self.config, **p.config_changes())  # elevation, evaluator axes ... kept
         except VlmposeError as exc:
             self.notify("Reset failed", str(exc), error=True)
             return
@@ -151,7 +169,7 @@ class ViewerApp:
         session = engine_ops.new_session_dir(self.session_dir)
 
         def factory() -> Any:
-            self.config, self.instruction, self.session_dir = config, instruction, session
+            self.instruction, self.session_dir = instruction, session
             models = dict(self.engine.models) if self.engine is not None else None
             return engine_ops.create_engine(self.scene, instruction, self.model, session, config,
                                             api_base=self.api_base, scene_args=self.scene_args, models=models)
@@ -227,8 +245,8 @@ class ViewerApp:
                                 "(the previous run stays in its own folder)", error=False)
                 self.view.sync_names()  # a reopened session may have renamed objects
                 self.panels.set_objects(list(self.scene.names))
-                self.records = {r.index: r for r in engine_ops.all_records(data)}
                 self.last_rerun = None
+                self.panels.show_config(data.config)
                 self.view.set_target(*engine_ops.target_and_length(data))
                 self._refresh_timeline(select_last=True)
                 note = "" if first else "\n\n_Reset started this new folder; the previous run stays in its own folder._"
@@ -239,32 +257,28 @@ class ViewerApp:
                 self.panels.euler_angles.visible = euler
                 self.panels.axis.visible = self.panels.angle.visible = not euler
             elif kind == "busy":
-                self.busy, self.last_error = data, None
-                self.done = None
+                self.last_error = None
                 self.panels.set_busy(True, bool(data.get("auto")))
             elif kind == "idle":
-                self.busy, self.pausing = None, False
+                self.pausing = False
                 self._refresh_override()
                 self.panels.set_busy(False, bool(data.get("auto")))
             elif kind == "record":
-                self.records[data.index] = data
                 if data.error is None:
                     self._clear_error()  # a later step succeeded: the old error is over
                 self._refresh_timeline()
             elif kind == "timeline":
-                self.records = {r.index: r for r in engine_ops.all_records(self.engine)}
                 self._refresh_timeline()
                 self._refresh_models()
             elif kind == "rerun":
                 self.last_rerun = data
                 self.panels.compare_md.content = engine_ops.compare_markdown(*data)
             elif kind == "waiting":
-                self.waiting = data
                 self.panels.answer_json.value = engine_ops.answer_stub(self.engine)
                 self.notify("Your turn", f"the {data.kind.replace('_', ' ')} step waits for a person: "
                             "answer it in the Override tab", error=False)
             elif kind == "done":
-                self.done = data
+                pass  # the status line reads the result from the engine
             elif kind == "notice":
                 body = engine_ops.people_text(data["body"]) if data.get("error") else data["body"]
                 if data.get("error"):
@@ -302,10 +316,7 @@ class ViewerApp:
 
     def _refresh_pending(self) -> None:
         """Show the inputs of the step waiting for a person (images, labels, prompt) in the Override tab."""
-        pending = None
-        if self.engine is not None and self.busy is None and self.waiting is not None \
-                and engine_ops.is_waiting(self.engine):
-            pending = self.engine.pending()
+        pending = self.waiting
         key = None if pending is None else (str(self.engine.session_dir), pending.index, pending.kind,
                                             pending.branch, pending.prompt)
         if key == self._pending_key:
@@ -313,24 +324,16 @@ class ViewerApp:
         self._pending_key = key
         self.panels.show_pending(pending)
 
-    def _sync_run_state(self) -> None:
-        """Finished / waiting-for-a-person, from the engine (after any change of the timeline)."""
-        pending = self.engine.pending()
-        self.done = self.engine.result().to_json() if pending is None else None
-        self.waiting = pending if pending is not None and pending.waits_for_person else None
-
     def _refresh_timeline(self, *, select_last: bool = False) -> None:
         """Rebuild the timeline; the selection stays on the step the user chose.
 
         It follows the end only when a step is appended while the last step was selected (or
         on a new engine / another branch); otherwise the same step stays selected.
         """
-        if self.engine is not None:
-            self._sync_run_state()
         if self.engine is not None and self.engine.target != self.view.target:
             self.view.set_target(*engine_ops.target_and_length(self.engine))
         old_chain, old_sel = self.chain, self.selected
-        self.chain = engine_ops.current_chain(self.engine, self.records) if self.engine is not None else []
+        self.chain = self.engine.chain() if self.engine is not None else []
         branch = engine_ops.current_branch(self.engine, self.chain)
         at_end = old_sel < 0 or old_sel >= len(old_chain) - 1
         if select_last or at_end or branch != self._shown_branch:
@@ -340,7 +343,7 @@ class ViewerApp:
             pos = next((i for i, r in enumerate(self.chain) if r.index == keep), None)
             self.selected = pos if pos is not None else len(self.chain) - 1
         self._shown_branch = branch
-        branches = engine_ops.branches(self.engine, self.records)
+        branches = engine_ops.branches(self.engine)
         self.panels.set_branches(branches, branch)
         self.panels.set_timeline(len(self.chain), max(self.selected, 0))
         self._show_selected()
@@ -447,13 +450,13 @@ class ViewerApp:
                 text += " (auto-run: Pause waits for this step; Stop abandons it)"
             else:
                 text += " (Stop abandons it)"
-        elif self.waiting is not None and self.engine is not None and engine_ops.is_waiting(self.engine):
-            text = f"**Waiting for you**: answer the {self.waiting.kind.replace('_', ' ')} step in the Override tab"
-        elif self.done is not None:
-            st = self.done.get("status")
-            text = f"■ **Finished: {st}** after {self.done.get('iterations', 0)} action(s)"
-            if self.done.get("error") and not (self.busy is None and self.last_error):
-                text += f" — {engine_ops.people_text(self.done['error'])}"  # else the Error line says it once
+        elif (waiting := self.waiting) is not None:
+            text = f"**Waiting for you**: answer the {waiting.kind.replace('_', ' ')} step in the Override tab"
+        elif (done := self.done) is not None:
+            st = done.get("status")
+            text = f"■ **Finished: {st}** after {done.get('iterations', 0)} action(s)"
+            if done.get("error") and not (self.busy is None and self.last_error):
+                text += f" — {engine_ops.people_text(done['error'])}"  # else the Error line says it once
             if st == "stopped":
                 text += " (press Step or Run to continue it)"
         elif self.engine is None:

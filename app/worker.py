@@ -40,8 +40,12 @@ class EngineWorker:
         self._quit = threading.Event()
         self._stop_pending = threading.Event()  # Stop pressed while no model call was in flight yet
         self.engine: Any = None
-        self.busy = False
+        self.activity: dict[str, Any] | None = None  # what runs now (the "busy" event's data), None when idle
         self._thread = threading.Thread(target=self._main, name="vlmpose-engine", daemon=True)
+
+    @property
+    def busy(self) -> bool:
+        return self.activity is not None
 
     def start(self) -> None:
         self._thread.start()
@@ -108,7 +112,7 @@ class EngineWorker:
                                       "error": True})
             finally:
                 self._queue.task_done()
-                self.busy = False
+                self.activity = None
                 self._emit("idle", {"auto": self._auto})
 
     def _handle(self, name: str, kw: dict[str, Any]) -> None:
@@ -138,8 +142,8 @@ class EngineWorker:
         elif name == "call":
             # a generic engine call from the app: fn(engine) -> event list
             if kw.get("busy"):  # a model call (re-run): the status shows it, Stop can abandon it
-                self.busy = True
-                self._emit("busy", {"what": kw["busy"], "model": None, "started": time.time(), "auto": False})
+                self.activity = {"what": kw["busy"], "model": None, "started": time.time(), "auto": False}
+                self._emit("busy", self.activity)
             for kind, data in kw["fn"](engine) or ():
                 self._emit(kind, data)
         else:
@@ -156,7 +160,7 @@ class EngineWorker:
             traceback.print_exc()
             self._emit("notice", {"title": "Run stopped (internal error)", "body": _one_line(exc), "error": True})
         finally:
-            self.busy = False
+            self.activity = None
             self._emit("idle", {"auto": self._auto})
 
     def _abandoned(self, what: str, exc: BaseException) -> None:
@@ -168,10 +172,8 @@ class EngineWorker:
         self._finished(self.engine)
 
     def _finished(self, engine: Any) -> None:
-        from .engine_ops import write_result
-
         self._auto = False
-        write_result(engine)
+        engine.write_result()
         self._emit("done", engine.result().to_json())
 
     def _require_engine(self) -> Any:
@@ -181,21 +183,12 @@ class EngineWorker:
 
     def _step(self, *, auto: bool) -> None:
         engine = self._require_engine()
-        pending = engine.pending()
-        chain = engine.chain() if pending is None else []
-        if pending is None and chain and chain[-1].error is not None:
-            # the last step failed (e.g. a model without its key): Step retries it as a new branch
-            failed = chain[-1]
-            engine.rewind(failed.index)
+        note = engine.continue_run()  # after an error: retry on a new branch; after a stop: resume
+        if note is not None:
             self._emit("timeline", None)
-            self._emit("notice", {"title": "Retrying", "body": f"step #{failed.index} failed before; it runs again "
-                                  f"on a new branch with the current model settings", "error": False})
-            pending = engine.pending()
-        if pending is None and engine.resume():  # stopped (e.g. a call abandoned by Stop): continue it
-            self._emit("timeline", None)
-            self._emit("notice", {"title": "Resuming", "body": "the stopped run continues from its last step",
+            self._emit("notice", {"title": "Retrying" if "failed" in note else "Resuming", "body": note,
                                   "error": False})
-            pending = engine.pending()
+        pending = engine.pending()
         if pending is None:
             self._finished(engine)
             return
@@ -205,14 +198,14 @@ class EngineWorker:
             return
         if self._stop_pending.is_set():  # Stop came while this step was being prepared: the queued stop ends it
             return
-        self.busy = True
         what = pending.kind.replace("_", " ")
-        self._emit("busy", {"what": what, "model": pending.model, "started": time.time(), "auto": auto,
-                            "pending": pending})
+        self.activity = {"what": what, "model": pending.model, "started": time.time(), "auto": auto,
+                         "pending": pending}
+        self._emit("busy", self.activity)
         try:
             record = engine.step()
         except StepAbandoned as exc:
-            self.busy = False
+            self.activity = None
             self._abandoned(what, exc)
             return
         except VlmposeError as exc:
@@ -223,7 +216,7 @@ class EngineWorker:
             self._emit("timeline", None)
             return
         finally:
-            self.busy = False
+            self.activity = None
         self._emit("record", record)
         if record.error:
             self._auto = False

@@ -27,7 +27,7 @@ def test_round_trip_reopens_the_same_state(kitchen_scene, tmp_path):
                                     session_dir=tmp_path / "s")
     result = engine.run()
     header = json.loads((tmp_path / "s" / "session.json").read_text())
-    assert header["version"] == SESSION_VERSION == 1
+    assert header["version"] == SESSION_VERSION == 2
     reopened = Engine.open(tmp_path / "s", scene=kitchen_scene, agents={r: agent for r in ROLES})
     assert [r.to_json() for r in reopened.steps] == [r.to_json() for r in engine.steps]
     np.testing.assert_allclose(reopened.pose, result.final_pose)
@@ -99,7 +99,7 @@ def test_result_json_schema_and_no_key_written(kitchen_path, tmp_path, monkeypat
     assert openai_server.chat_requests  # the real litellm path was used
     result = json.loads((out / "result.json").read_text())
     assert set(result) == {"status", "error", "instruction", "model", "target", "related", "iterations",
-                           "initial_pose", "final_pose", "delta", "axis_length", "calls"}
+                           "initial_pose", "final_pose", "delta", "axis_length", "models", "calls"}
     assert result["status"] == "faithful" and result["error"] is None and result["iterations"] == 1
     assert result["model"] == "openai/test-vlm" and result["target"] == "mug" and result["related"] == ["plate"]
     init, final, delta = (np.array(result[k]) for k in ("initial_pose", "final_pose", "delta"))

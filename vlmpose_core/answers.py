@@ -20,13 +20,12 @@ from typing import Any, Literal, Union
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from .errors import AnswerError
+from .vocab import ROLES, Role  # noqa: F401  (re-exported)
 
 MAX_TRANSLATION_UNITS = 50.0
 """|t-hat| components above this (axis units) are treated as absurd and re-asked."""
 MAX_ANGLE_DEG = 360.0
 
-Role = Literal["view_choice", "target_selection", "evaluator", "proposer"]
-ROLES: tuple[Role, ...] = ("view_choice", "target_selection", "evaluator", "proposer")
 
 
 class _Answer(BaseModel):

@@ -51,20 +51,23 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 
-from .agents.base import Agent, MemoryTurn, make_agent
+from .agents.base import Agent, MemoryTurn, agent_name, make_agent
 from .answers import AnswerLimits, AnyAnswer
 from .errors import VlmposeError
+from . import events as ev
+from .events import LogState, ModelSpec, apply_event
 from .pose import action_delta, axis_length as eq4_axis_length
-from .session import (STEP_KINDS, LoopConfig, LoopResult, Status, StepKind,  # noqa: F401  (re-exported)
-                      agent_options_for_disk, jsonable_scene_args, load_session_scene)
-from .step_inputs import STEP_ROLE, StepInputs
-from .steps import InFlight, LoopRole, PendingStep, StepAbandoned, StepRecord  # noqa: F401  (re-exported)
+from .records import STEP_KINDS, LoopConfig, LoopResult, Status, StepKind, StepRecord  # noqa: F401  (re-exported)
+from .session import agent_options_for_disk, jsonable_scene_args, load_session_scene
+from .step_inputs import StepInputs
+from .steps import InFlight, PendingStep, StepAbandoned  # noqa: F401  (re-exported)
 from .steps import attempt_json as _attempt_json, mat as _mat, to_wire as _to_wire
+from .vocab import ROLES, STEP_ROLE, Role, answer_kind, step_answer_kind
 
 __all__ = ["Engine", "PendingStep", "LoopConfig", "LoopResult", "StepRecord", "StepAbandoned", "StepKind", "Status",
            "LOOP_ROLES", "STEP_KINDS", "agent_options_for_disk"]
 
-LOOP_ROLES: tuple[LoopRole, ...] = ("view_choice", "target_selection", "evaluator", "proposer")
+LOOP_ROLES: tuple[Role, ...] = ROLES
 
 
 def _locked(fn):
@@ -109,37 +112,91 @@ class Engine(StepInputs):
         self.scene = scene
         self.frame = scene.frame
         self.instruction = str(instruction)
-        self.config = config or LoopConfig()
-        self.prompts = prompts or PromptSet()
         self.session = session
-        self.models: dict[str, dict[str, Any]] = {}
+        self._agents: dict[str, Agent] = dict(agents or {})
+        specs: dict[str, ModelSpec] = {}
         for role in LOOP_ROLES:
             spec = models.get(role) or models.get("all") or {"model": "heuristic"}
-            self.models[role] = {"model": str(spec["model"]), "options": dict(spec.get("options") or {})}
-        self._agents: dict[str, Agent] = dict(agents or {})
-        self.given_target = None
-        self.given_related: list[str] = []
+            name = agent_name(self._agents[role]) if role in self._agents else str(spec["model"])
+            specs[role] = ModelSpec(model=name, options=dict(spec.get("options") or {}))
+        given_target, given_related = None, []
         if target is not None:
-            self.given_target = scene.check_names([target])[0]
+            given_target = scene.check_names([target])[0]
             if scene[target].scenery:
                 raise VlmposeError(f"'{target}' is scenery (a support), not an object to move; choose one of: "
                                    f"{', '.join(scene.movable_names)}")
-            self.given_related = scene.check_names(list(related))
+            given_related = scene.check_names(list(related))
         elif related:
             raise VlmposeError("--related needs --target too (or give neither and let the model select)")
-        self.steps: list[StepRecord] = []
-        self.branches: list[dict[str, Any]] = [{"branch": 0, "base": None, "from_step": None}]
-        self.branch = 0
-        self.head: int | None = None
-        self._stops: dict[tuple[int, int | None], str] = {}
+        self._log_state = LogState(models=specs, prompts=prompts or PromptSet(), config=config or LoopConfig(),
+                                   given_target=given_target, given_related=given_related)
         self._version = 0
         self._pending: tuple[int, PendingStep | None] | None = None
         self._renderer = None
         self._axis_lengths: dict[str, float] = {}
-        self._step_templates: dict[tuple[int, int | None], dict[str, str]] = {}
         self._lock = threading.RLock()  # state changes and the read accessors (the viewer reads from other threads)
         self._flight_lock = threading.Lock()
         self._inflight: InFlight | None = None
+
+    # ------------------------------------------------------------------ the recorded state (read-only views)
+    @property
+    def steps(self) -> list[StepRecord]:
+        """Every recorded step (all branches), by index (the engine's own list: do not change it)."""
+        return self._log_state.steps
+
+    @property
+    def branches(self) -> list[ev.Branch]:
+        return self._log_state.branches
+
+    @property
+    def branch(self) -> int:
+        return self._log_state.branch
+
+    @property
+    def head(self) -> int | None:
+        return self._log_state.head
+
+    @property
+    def config(self) -> LoopConfig:
+        return self._log_state.config
+
+    @property
+    def prompts(self):
+        return self._log_state.prompts
+
+    @property
+    def models(self) -> dict[str, dict[str, Any]]:
+        """Role -> ``{"model": name, "options": {...}}`` in use now (a copy)."""
+        return {role: {"model": spec.model, "options": dict(spec.options)}
+                for role, spec in self._log_state.models.items()}
+
+    @property
+    def given_target(self) -> str | None:
+        return self._log_state.given_target
+
+    @property
+    def given_related(self) -> list[str]:
+        return list(self._log_state.given_related)
+
+    @property
+    def abandoned(self) -> list[StepRecord]:
+        """Steps a stop abandoned while their model call was in flight (part of no chain)."""
+        return list(self._log_state.abandoned)
+
+    def _record(self, event) -> None:
+        """Write ``event`` to the session, then apply it: every change of the recorded state goes here."""
+        if self.session is not None:
+            self.session.append(event.to_json())
+        self._apply(event)
+
+    def _apply(self, event) -> None:
+        """Apply one event (live or replayed) and follow it where the world outside the log must change."""
+        apply_event(self._log_state, event)
+        if isinstance(event, ev.SetAgentEvent):
+            self._agents.pop(event.role, None)
+        elif isinstance(event, ev.RenameEvent):
+            self._rename_in_scene(event.old, event.new)
+        self._version += 1
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -183,71 +240,44 @@ class Engine(StepInputs):
         head = session.header
         if scene is None:
             scene = load_session_scene(head, session.root)
-        renames = head.get("renames") or {}  # objects renamed before the first step (all at once: swaps too)
-        renamed = [(obj, renames[obj.name]) for obj in scene.objects if obj.name in renames]
-        for obj, new in renamed:
-            obj.name = new
-        recorded = (head.get("scene") or {}).get("objects")
-        if recorded and list(recorded) != list(scene.names):
+        legacy = ev.legacy_rename_events(head.get("renames") or {}) if head.get("version") == 1 else []
+        originals = {new: old for old, new in (head.get("renames") or {}).items()}  # version 1 headers: renamed names
+        recorded = [originals.get(n, n) for n in (head.get("scene") or {}).get("objects") or []]
+        renamed = [originals.get(n, n) for n in scene.names]  # a scene renamed in place by an earlier engine
+        if recorded and recorded not in (list(scene.names), renamed):
             raise VlmposeError(f"session {session.root} was recorded on a scene with the objects "
                                f"{', '.join(recorded)}, not this one; pass the same scene or another --out")
+        if renamed != list(scene.names):  # bring the scene back to the recorded names; the events rename it again
+            for obj in scene.objects:
+                obj.name = originals.get(obj.name, obj.name)
         models = {role: {"model": spec["model"], "options": {**spec.get("options", {}), **(agent_options or {})}}
                   for role, spec in head["models"].items()}
+        target = head.get("target")
         engine = cls(scene, head["instruction"], models=models, agents=agents,
-                     config=LoopConfig.from_json(head["config"]), target=head.get("target"),
-                     related=head.get("related") or [], session=None,
+                     config=LoopConfig.from_json(head["config"]), target=originals.get(target, target),
+                     related=[originals.get(n, n) for n in head.get("related") or []], session=None,
                      prompts=PromptSet(directory=head.get("prompt_dir")))
-        for event in session.events():
-            engine._replay_event(event)
+        for event in legacy:
+            engine._apply(event)
+        for line, data in session.numbered_events():
+            try:
+                event = ev.parse_event(data)
+                if event is not None:  # an event type this version does not know: skipped
+                    engine._apply(event)
+            except VlmposeError as exc:
+                raise VlmposeError(f"{session.root / 'steps.jsonl'} line {line}: {exc}; the session is damaged "
+                                   "(restore the file, or remove that line and the ones after it)") from None
         engine.session = session
-        engine._version += 1
         return engine
 
     def _session_header(self, scene_args: Mapping[str, Any] | None, prompt_dir) -> dict[str, Any]:
-        return {"instruction": self.instruction, "frame": self.frame.to_json(),
-                "scene_path": None if self.scene.source is None else str(Path(self.scene.source).resolve()),
-                "scene": {"source": None if self.scene.source is None else str(Path(self.scene.source).resolve()),
-                          "args": jsonable_scene_args(scene_args), "objects": list(self.scene.names)},
+        source = None if self.scene.source is None else str(Path(self.scene.source).resolve())
+        return {"instruction": self.instruction, "frame": self.frame.to_json(), "scene_path": source,
+                "scene": {"source": source, "args": jsonable_scene_args(scene_args), "objects": list(self.scene.names)},
                 "config": self.config.to_json(), "target": self.given_target, "related": self.given_related,
                 "models": {role: {"model": spec["model"], "options": agent_options_for_disk(spec["options"])}
                            for role, spec in self.models.items()},
                 "prompt_dir": None if prompt_dir is None else str(Path(prompt_dir).resolve())}
-
-    def _replay_event(self, event: Mapping[str, Any]) -> None:
-        kind = event.get("event")
-        if kind == "step":
-            rec = StepRecord.from_json(event)
-            self.steps.append(rec)
-            self.branch, self.head = rec.branch, rec.index
-        elif kind == "override":
-            rec = self.steps[int(event["step"])]
-            self._apply_override(rec, dict(event["answer"]), str(event.get("by", "person")))
-        elif kind == "branch":
-            self.branches.append({k: event.get(k) for k in ("branch", "base", "from_step")})
-            self.branch, self.head = int(event["branch"]), event.get("base")
-        elif kind == "checkout":
-            self.branch, self.head = int(event["branch"]), event.get("head")
-        elif kind == "stop":
-            self._stops[(int(event["branch"]), event.get("head"))] = str(event.get("reason") or "stopped")
-        elif kind == "resume":
-            self._stops.pop((int(event["branch"]), event.get("head")), None)
-        elif kind == "step_templates":
-            key = (int(event["branch"]), event.get("head"))
-            self._step_templates[key] = dict(event.get("templates") or {})
-            if not self._step_templates[key]:
-                del self._step_templates[key]
-        elif kind == "set_agent":
-            self.models[event["role"]] = {"model": event["model"], "options": dict(event.get("options") or {})}
-            self._agents.pop(event["role"], None)
-        elif kind == "set_template":
-            self.prompts.set_override(event["name"], event.get("text"))
-        elif kind == "config":
-            self.config = dataclasses.replace(self.config, **event["changes"])
-
-    def _log(self, event: dict[str, Any]) -> None:
-        if self.session is not None:
-            self.session.append(event)
-        self._version += 1
 
     # ------------------------------------------------------------------ state
     @_locked
@@ -341,7 +371,7 @@ class Engine(StepInputs):
         return memory_turns(self.state().chain, self.prompts, self.frame)
 
     def _next_kind(self, st: _State) -> tuple[StepKind, int] | None:
-        if (self.branch, self.head) in self._stops:
+        if self._log_state.position in self._log_state.stops:
             return None
         last = st.chain[-1] if st.chain else None
         if last is not None and last.error is not None:
@@ -373,11 +403,21 @@ class Engine(StepInputs):
         last = st.chain[-1] if st.chain else None
         if last is not None and last.error is not None:
             return "error"
-        if (self.branch, self.head) in self._stops:
+        if self._log_state.position in self._log_state.stops:
             return "stopped"
         if last is not None and last.kind == "evaluate" and last.faithful:
             return "faithful"
         return "max_iterations"
+
+    @property
+    @_locked
+    def waiting_for_person(self) -> bool:
+        """True when the next step waits for a person's answer (found without preparing the step)."""
+        nxt = self._next_kind(self.state())
+        role = None if nxt is None else STEP_ROLE[nxt[0]]
+        if role is None:
+            return False
+        return self.models[role]["model"] == "human" or bool(getattr(self._agents.get(role), "waits_for_person", False))
 
     @property
     @_locked
@@ -390,7 +430,7 @@ class Engine(StepInputs):
         chain = self.chain()
         if chain and chain[-1].error:
             return chain[-1].error
-        return self._stops.get((self.branch, self.head)) if (self.branch, self.head) in self._stops else None
+        return self._log_state.stops.get(self._log_state.position)
 
     # ------------------------------------------------------------------ agents, templates, config
     @_locked
@@ -408,15 +448,15 @@ class Engine(StepInputs):
         for r in roles:
             if r not in LOOP_ROLES:
                 raise VlmposeError(f"unknown role '{role}'; roles are: {', '.join(LOOP_ROLES)}, all")
+        for r in roles:
             if isinstance(agent, str):
-                merged = {**self.models[r]["options"], **options}
-                self.models[r] = {"model": agent, "options": merged}
-                self._agents.pop(r, None)
+                name, merged = agent, {**self._log_state.models[r].options, **options}
             else:
-                self.models[r] = {"model": str(getattr(agent, "name", "agent")), "options": dict(options)}
+                name, merged = agent_name(agent), dict(options)
+            self._record(ev.SetAgentEvent(role=r, model=name, options=agent_options_for_disk(merged)))
+            self._log_state.models[r] = ModelSpec(model=name, options=merged)  # in memory, options may hold more
+            if not isinstance(agent, str):
                 self._agents[r] = agent
-            self._log({"event": "set_agent", "role": r, "model": self.models[r]["model"],
-                       "options": agent_options_for_disk(self.models[r]["options"])})
 
     @_locked
     def template(self, name: str) -> str:
@@ -426,14 +466,14 @@ class Engine(StepInputs):
     @_locked
     def set_template(self, name: str, text: str | None) -> None:
         """Replace a prompt template by ``text`` (None: back to the file); checked before use."""
-        self.prompts.set_override(name, text)
-        self._log({"event": "set_template", "name": name, "text": text})
+        self.prompts.check_override(name, text)
+        self._record(ev.SetTemplateEvent(name=name, text=text))
 
     @_locked
     def set_config(self, **changes: Any) -> None:
         """Change LoopConfig fields between steps (e.g. ``max_iterations=8``); recorded."""
-        self.config = dataclasses.replace(self.config, **changes)
-        self._log({"event": "config", "changes": changes})
+        dataclasses.replace(self.config, **changes)  # a bad value: VlmposeError before anything is recorded
+        self._record(ev.ConfigEvent(changes=changes))
 
     # ------------------------------------------------------------------ pending step
     @_locked
@@ -475,12 +515,7 @@ class Engine(StepInputs):
         clean = {str(k): str(v) for k, v in (templates or {}).items()
                  if v is not None and str(v) != self.prompts.text(str(k))}
         self._prompts_with(clean)  # unknown template or field: TemplateError now
-        key = (self.branch, self.head)
-        if clean:
-            self._step_templates[key] = clean
-        else:
-            self._step_templates.pop(key, None)
-        self._log({"event": "step_templates", "branch": self.branch, "head": self.head, "templates": clean})
+        self._record(ev.StepTemplatesEvent(branch=self.branch, head=self.head, templates=clean))
         return clean
 
     # ------------------------------------------------------------------ running steps
@@ -527,7 +562,7 @@ class Engine(StepInputs):
             if pending.kind == "apply":
                 action = pending.action
                 if answer is not None:
-                    kind = "proposer_euler" if self.config.euler else "proposer"
+                    kind = answer_kind("proposer", euler=self.config.euler)
                     wire = _to_wire(kind, answer, AnswerLimits())
                     rec.override = {"by": by, "answer": wire, "replaced": action}
                     action = wire
@@ -564,12 +599,10 @@ class Engine(StepInputs):
         with self._lock:
             if pending.kind != "apply":
                 if rec.error is None:
-                    self._apply_selection(rec, pending)
+                    rec.take_selection()
                 rec.pose_after = rec.pose_before
             rec.seconds = time.time() - started
-            self.steps.append(rec)
-            self.head = rec.index
-            self._log(rec.to_json())
+            self._record(ev.StepEvent(record=rec))
             with self._flight_lock:  # from here on a stop request finds no step in flight (it returns False)
                 self._inflight = None
                 stop_after = flight.abandoned
@@ -582,7 +615,7 @@ class Engine(StepInputs):
         with self._lock:
             rec.error = f"abandoned: {flight.reason} while the model call was in flight"
             rec.seconds = time.time() - rec.started_at
-            self._log({"event": "abandoned", "step": rec.to_json()})
+            self._record(ev.AbandonedEvent(step=rec.to_json()))
             self.stop(flight.reason)
 
     def _refuse_while_running(self) -> None:
@@ -605,11 +638,9 @@ class Engine(StepInputs):
     @_locked
     def resume(self) -> bool:
         """Continue a branch that was stopped at its head (e.g. after an abandoned step); False if not stopped."""
-        key = (self.branch, self.head)
-        if key not in self._stops:
+        if self._log_state.position not in self._log_state.stops:
             return False
-        del self._stops[key]
-        self._log({"event": "resume", "branch": self.branch, "head": self.head})
+        self._record(ev.ResumeEvent(branch=self.branch, head=self.head))
         return True
 
     @_locked
@@ -627,29 +658,21 @@ class Engine(StepInputs):
         new = str(new).strip()
         if self.steps:
             raise VlmposeError("objects can be renamed only before the first step; start a new run (Reset) first")
-        obj = self.scene[old]
+        self.scene[old]  # an unknown name: VlmposeError naming the objects
         if not re.fullmatch(r"[A-Za-z0-9][\w\- ]*", new):
             raise VlmposeError(f"'{new}' is not a usable object name; use letters, digits, '_', '-' or spaces")
         if new != old and new in self.scene:
             raise VlmposeError(f"there is already an object named '{new}'; choose another name")
-        obj.name = new
-        if self.given_target == old:
-            self.given_target = new
-        self.given_related = [new if n == old else n for n in self.given_related]
+        self._record(ev.RenameEvent(old=old, new=new))
+
+    def _rename_in_scene(self, old: str, new: str) -> None:
+        """Follow a rename event: the scene object (shared with callers) and what caches its name."""
+        if old in self.scene and new not in self.scene:
+            self.scene[old].name = new
         self._axis_lengths.pop(old, None)
         if self._renderer is not None:  # it keeps object names
             self._renderer.close()
             self._renderer = None
-        if self.session is not None:
-            header = dict(self.session.header)
-            renames = dict(header.get("renames") or {})
-            original = next((k for k, v in renames.items() if v == old), old)
-            renames[original] = new
-            header["renames"] = {k: v for k, v in renames.items() if k != v}
-            header["scene"] = {**(header.get("scene") or {}), "objects": list(self.scene.names)}
-            header["target"], header["related"] = self.given_target, self.given_related
-            self.session.write_header(header)
-        self._version += 1
 
     def _fill_inputs(self, rec: StepRecord, pending: PendingStep) -> None:
         req = pending.request
@@ -667,12 +690,6 @@ class Engine(StepInputs):
             if self.session is not None:
                 self.session.write_image(name, im.pixels)
             rec.image_files.append(name)
-
-    def _apply_selection(self, rec: StepRecord, pending: PendingStep) -> None:
-        if rec.kind == "select_target":
-            labels = pending.labels or rec.labels
-            rec.target = labels[int(rec.answer["Target label"])]
-            rec.related = [labels[int(n)] for n in rec.answer.get("Related labels", [])]
 
     def _apply_action(self, st: _State, action: Mapping[str, Any]) -> np.ndarray:
         return self.pose_after(st.target, st.pose, action)
@@ -700,21 +717,11 @@ class Engine(StepInputs):
         if rec.kind == "apply" or rec.error is not None or rec.answer is None:
             raise VlmposeError(f"step {rec.index} ({rec.kind}) cannot be overridden; only a model answer "
                                "that has not taken effect yet can (override the action before it is applied)")
-        kind = "proposer_euler" if rec.kind == "propose" and "Rotation" in rec.answer else \
-            {"select_view": "view_choice", "select_target": "target_selection", "evaluate": "evaluator",
-             "propose": "proposer"}[rec.kind]
+        kind = step_answer_kind(rec.kind, euler=rec.kind == "propose" and "Rotation" in rec.answer)
         wire = _to_wire(kind, answer, AnswerLimits(n_images=len(rec.image_files) or None,
                                                    n_labels=len(rec.labels) or None))
-        self._apply_override(rec, wire, by)
-        self._log({"event": "override", "step": rec.index, "by": by, "answer": wire})
+        self._record(ev.OverrideEvent(step=rec.index, by=by, answer=wire))
         return rec
-
-    def _apply_override(self, rec: StepRecord, wire: dict[str, Any], by: str) -> None:
-        rec.override = {"by": by, "answer": wire, "replaced": rec.answer}
-        rec.answer = wire
-        if rec.kind == "select_target":
-            rec.target = rec.labels[int(wire["Target label"])]
-            rec.related = [rec.labels[int(n)] for n in wire.get("Related labels", [])]
 
     # ------------------------------------------------------------------ branches, stop, streaming
     @_locked
@@ -725,9 +732,7 @@ class Engine(StepInputs):
             raise VlmposeError(f"there is no step {step}; steps are 0 to {len(self.steps) - 1}")
         base = self.steps[int(step)].parent
         branch = len(self.branches)
-        self.branches.append({"branch": branch, "base": base, "from_step": int(step)})
-        self.branch, self.head = branch, base
-        self._log({"event": "branch", "branch": branch, "base": base, "from_step": int(step)})
+        self._record(ev.BranchEvent(branch=branch, base=base, from_step=int(step)))
         return branch
 
     @_locked
@@ -744,14 +749,12 @@ class Engine(StepInputs):
         self._refuse_while_running()
         if not 0 <= int(branch) < len(self.branches):
             raise VlmposeError(f"there is no branch {branch}; branches are 0 to {len(self.branches) - 1}")
-        mine = [r.index for r in self.steps if r.branch == int(branch)]
-        self.branch, self.head = int(branch), (mine[-1] if mine else self.branches[int(branch)]["base"])
-        self._log({"event": "checkout", "branch": self.branch, "head": self.head})
+        self._record(ev.CheckoutEvent(branch=int(branch), head=self._log_state.latest_on(int(branch))))
 
     @_locked
     def branch_heads(self) -> dict[int, int | None]:
         """Branch id -> index of its latest step (its base when it has none yet)."""
-        heads = {b["branch"]: b["base"] for b in self.branches}
+        heads = {b.branch: b.base for b in self.branches}
         for rec in self.steps:
             heads[rec.branch] = rec.index
         return heads
@@ -759,8 +762,7 @@ class Engine(StepInputs):
     @_locked
     def stop(self, reason: str = "stopped by the user") -> None:
         """End the current branch here (status "stopped"); rewinding opens a new branch."""
-        self._stops[(self.branch, self.head)] = reason
-        self._log({"event": "stop", "branch": self.branch, "head": self.head, "reason": reason})
+        self._record(ev.StopEvent(branch=self.branch, head=self.head, reason=reason))
 
     def stream(self) -> Iterator[StepRecord]:
         """Run steps until the end (or a step that waits for a person), yielding each record."""
@@ -795,8 +797,11 @@ class Engine(StepInputs):
             calls.append({"role": rec.role, "model": rec.model, "seconds": float(total("seconds") or rec.seconds),
                           "prompt_tokens": total("prompt_tokens"), "completion_tokens": total("completion_tokens"),
                           "cost_usd": total("cost_usd")})
-        names = sorted({spec["model"] for spec in self.models.values()})
-        model = names[0] if len(names) == 1 else ", ".join(f"{r}={s['model']}" for r, s in self.models.items())
+        called = self.models_called(st.chain)
+        names = sorted({name for role_names in called.values() for name in role_names}) or \
+            sorted({spec["model"] for spec in self.models.values()})
+        model = names[0] if len(names) == 1 else ", ".join(
+            f"{role}={'+'.join(called.get(role) or [self.models[role]['model']])}" for role in LOOP_ROLES)
         initial = None if st.target is None else np.asarray(self.scene[st.target].pose, dtype=float)
         status, error = self.status, self.error
         if status in ("running", "waiting"):  # exported mid-run: result.json only knows four statuses
@@ -805,7 +810,52 @@ class Engine(StepInputs):
         return LoopResult(status=status, error=error if status in ("error", "stopped") else None,
                           instruction=self.instruction, model=model, target=st.target, related=st.related,
                           iterations=st.iterations, initial_pose=initial, final_pose=st.pose,
-                          axis_length=self.axis_length, calls=calls)
+                          axis_length=self.axis_length, calls=calls, models=called)
+
+    @staticmethod
+    def models_called(chain: list[StepRecord]) -> dict[str, list[str]]:
+        """Role -> the models (or ``person``) that answered its steps on ``chain``, in order of first use."""
+        called: dict[str, list[str]] = {}
+        for rec in chain:
+            if rec.role is not None and rec.model and (rec.attempts or rec.override or rec.answer is not None):
+                names = called.setdefault(rec.role, [])
+                if rec.model not in names:
+                    names.append(rec.model)
+        return called
+
+    @_locked
+    def write_result(self, *, status: Status | None = None, error: str | None = None) -> Path | None:
+        """Write ``<session>/result.json`` (atomically) from :meth:`result`: the one writer of that file.
+
+        status, error : how the caller ended the run when the log cannot say (an interrupt, a crash
+        outside any step). Returns the path, or None for an engine without a session folder.
+        """
+        if self.session is None:
+            return None
+        data = self.result().to_json()
+        if status is not None:
+            data["status"], data["error"] = status, error
+        return self.session.write_json("result.json", data)
+
+    @_locked
+    def continue_run(self) -> str | None:
+        """Make an ended run go on, as Step does: the loop's one policy for it. Returns what it did, or None.
+
+        After a failed step, that step runs again on a new branch (with the models in use now);
+        after a stop (Stop, Ctrl-C, a closed viewer), the branch resumes. A run that ended by
+        itself (faithful, or out of iterations) stays ended: :meth:`step` then says so.
+        """
+        if self._inflight is not None or self.pending() is not None:
+            return None
+        chain = self.chain()
+        if chain and chain[-1].error is not None:
+            failed = chain[-1]
+            self.rewind(failed.index)
+            return (f"step #{failed.index} failed before; it runs again on a new branch with the current "
+                    "model settings")
+        if self.resume():
+            return "the stopped run continues from its last step"
+        return None
 
     @_locked
     def close(self) -> None:

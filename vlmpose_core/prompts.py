@@ -21,7 +21,7 @@ from __future__ import annotations
 import re
 from importlib import resources
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Mapping, Sequence, get_args
 
 import numpy as np
 
@@ -29,11 +29,12 @@ from .agents.base import AgentRequest, ImageInput, MemoryTurn, WorldState
 from .answers import AnswerLimits
 from .errors import TemplateError, VlmposeError
 from .frame import AXIS_COLOR_NAMES, WorldFrame, signed_axis_name
+from .vocab import PROMPT_TEMPLATES, AnswerKind, step_answer_kind
 
 PROMPT_PACKAGE = "vlmpose_prompts"
 USER_SPLIT = "=== USER ==="
-REQUEST_KINDS = ("view_choice", "target_selection", "evaluator", "proposer", "proposer_euler")
-TEMPLATE_NAMES = REQUEST_KINDS + ("axes_overlay", "axes_text", "memory_evaluation", "memory_action")
+REQUEST_KINDS: tuple[str, ...] = get_args(AnswerKind)
+TEMPLATE_NAMES = PROMPT_TEMPLATES
 _PLACEHOLDER = re.compile(r"\{([A-Za-z_][A-Za-z0-9_]*)\}")
 
 FRAME_FIELDS = ("x_plus", "x_minus", "y_plus", "y_minus", "z_plus", "z_minus", "x_color", "y_color", "z_color",
@@ -123,15 +124,21 @@ class PromptSet:
             return (self.directory / f"{name}.txt").read_text(encoding="utf-8")
         return default_template(name)
 
-    def set_override(self, name: str, text: str | None) -> None:
-        """Use ``text`` for template ``name`` (None: drop the override); checked for unknown fields now."""
+    @staticmethod
+    def check_override(name: str, text: str | None) -> None:
+        """Raise TemplateError unless ``text`` (None: the file again) can replace template ``name``."""
         if name not in TEMPLATE_NAMES:
             raise TemplateError(f"there is no prompt template '{name}'; templates are: {', '.join(TEMPLATE_NAMES)}")
+        if text is not None:
+            check_template(name, text)
+
+    def set_override(self, name: str, text: str | None) -> None:
+        """Use ``text`` for template ``name`` (None: drop the override); checked for unknown fields now."""
+        self.check_override(name, text)
         if text is None:
             self.overrides.pop(name, None)
-            return
-        check_template(name, text)
-        self.overrides[name] = str(text)
+        else:
+            self.overrides[name] = str(text)
 
     def fill(self, name: str, context: Mapping[str, Any]) -> str:
         return fill_template(name, self.text(name), context)
@@ -166,8 +173,7 @@ def build_request(kind: str, prompts: PromptSet, config, state: WorldState, imag
     kind : a step kind (``select_view``, ``select_target``, ``evaluate``, ``propose``).
     images : (H, W, 3) uint8, numbered 1.. in order. chain : the step records so far (oldest first).
     """
-    request_kind = {"select_view": "view_choice", "select_target": "target_selection", "evaluate": "evaluator",
-                    "propose": "proposer_euler" if config.euler else "proposer"}[kind]
+    request_kind = step_answer_kind(kind, euler=config.euler)
     n = len(images)
     ctx: dict[str, Any] = {"instruction": state.instruction, "n_images": n, "image_range": _image_range(n),
                            "iteration": state.iteration, "max_iterations": config.max_iterations,

@@ -21,30 +21,25 @@ header keeps only the *name* of the environment variable (``api_key_env``).
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import tempfile
 import time
 from pathlib import Path
-from dataclasses import dataclass, field
-from typing import Any, Iterator, Literal, Mapping
+from typing import Any, Iterator, Mapping
 
 import numpy as np
 
 from .errors import VlmposeError
 
-SESSION_VERSION = 1
+SESSION_VERSION = 2
+READABLE_VERSIONS = (1, 2)
+"""Version 2 adds the ``rename`` event (version 1 kept renames in the header); both are read."""
 HEADER_FILE = "session.json"
 EVENTS_FILE = "steps.jsonl"
 IMAGES_DIR = "images"
 LOCK_FILE = ".lock"
 _HELD_LOCKS: dict[str, list] = {}  # resolved root -> [locked file, number of Session objects sharing it]
-StepKind = Literal["select_view", "select_target", "evaluate", "propose", "apply"]
-STEP_KINDS: tuple[StepKind, ...] = ("select_view", "select_target", "evaluate", "propose", "apply")
-Status = Literal["running", "waiting", "faithful", "max_iterations", "stopped", "error"]
-"""``running``: a step is pending; ``waiting``: the pending step waits for a person's answer;
-the other four are terminal and match ``result.json``'s ``status``."""
 SECRET_OPTION_WORDS = ("api_key", "authorization", "header", "token", "secret", "password")
 """Agent options whose name contains one of these are never written (api_key_env is allowed)."""
 
@@ -158,9 +153,9 @@ class Session:
         except (OSError, json.JSONDecodeError) as exc:
             raise VlmposeError(f"{path} cannot be read ({exc}); the session is damaged") from None
         version = header.get("version")
-        if version != SESSION_VERSION:
-            raise VlmposeError(f"{path} has session format version {version!r}; this vlmpose reads version "
-                               f"{SESSION_VERSION}")
+        if version not in READABLE_VERSIONS:
+            raise VlmposeError(f"{path} has session format version {version!r}; this vlmpose reads versions "
+                               f"{', '.join(map(str, READABLE_VERSIONS))} (a newer vlmpose wrote it? upgrade)")
         session = cls(root, header)
         events = root / EVENTS_FILE
         if events.is_file():
@@ -169,9 +164,14 @@ class Session:
 
     def events(self) -> Iterator[dict[str, Any]]:
         """The events in the order written (a damaged trailing line is skipped)."""
-        for line in self._lines:
+        for _, event in self.numbered_events():
+            yield event
+
+    def numbered_events(self) -> Iterator[tuple[int, dict[str, Any]]]:
+        """(1-based line number, event) in the order written (a damaged trailing line is skipped)."""
+        for number, line in enumerate(self._lines, start=1):
             try:
-                yield json.loads(line)
+                yield number, json.loads(line)
             except json.JSONDecodeError:
                 continue
 
@@ -217,155 +217,6 @@ class Session:
         path = self.root / name
         atomic_write_json(path, data)
         return path
-
-
-@dataclass
-class LoopConfig:
-    """Everything that shapes a run besides scene, instruction and models.
-
-    views : K, number of views per evaluation (and for view choice).
-    size : square image size in pixels.
-    elevation_deg : camera elevation above the horizontal plane of the world frame.
-    max_iterations : maximum proposer actions (paper: 5).
-    multiview, axes, euler, memory : the four ablation switches (True = paper default).
-    evaluator_axes : also draw the axis overlay on the evaluator's views (paper: optional).
-    final_check : evaluate once more after the last allowed action (off: paper call counts).
-    """
-
-    views: int = 10
-    size: int = 1024
-    elevation_deg: float = 20.0
-    max_iterations: int = 5
-    multiview: bool = True
-    axes: bool = True
-    euler: bool = False
-    memory: bool = True
-    evaluator_axes: bool = False
-    final_check: bool = False
-
-    def __post_init__(self) -> None:
-        if int(self.views) < 1:
-            raise VlmposeError(f"--views must be at least 1, got {self.views}")
-        if int(self.size) < 32:
-            raise VlmposeError(f"--size must be at least 32 pixels, got {self.size}")
-        if int(self.max_iterations) < 0:
-            raise VlmposeError(f"--max-iterations must be 0 or more, got {self.max_iterations}")
-
-    def to_json(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_json(cls, data: Mapping[str, Any]) -> "LoopConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in data.items() if k in names})
-
-
-@dataclass
-class StepRecord:
-    """One finished step, exactly as written to the session (``steps.jsonl``, ``event: "step"``).
-
-    index : position in the session (0-based, over all branches).
-    parent : index of the previous step on this step's chain (None for the first step).
-    branch : branch id (0 = the first run; :meth:`Engine.rewind` opens new ones).
-    iteration : 1-based iteration for evaluate/propose/apply (0 for selection steps).
-    role, model : role played and the model name that answered (``"person"`` if a person did).
-    system, user : the filled prompt texts; ``memory`` the context turns as dicts.
-    image_files : PNG names inside the session's ``images/`` folder, 1-based image n = [n-1].
-    cameras : camera dicts (ARCHITECTURE.md cameras.json entries) of those images.
-    labels : selection labels (label number -> object name) for ``select_target``.
-    raw : the model's raw text (None if a person answered).
-    answer : the applied answer in DESIGN.md wire format (after any override).
-    model_answer : what the model answered (wire), kept when overridden.
-    override : None or ``{"by": str, "answer": wire, "replaced": wire | None}``.
-    attempts : one dict per model call (``Attempt`` fields).
-    pose_before, pose_after : (4, 4) nested lists, target object->world (None before selection).
-    target, related : the target and related objects after this step.
-    error : one line when the step failed for good (the run then ends with status "error").
-    """
-
-    index: int
-    kind: StepKind
-    branch: int
-    parent: int | None
-    iteration: int = 0
-    role: str | None = None
-    model: str | None = None
-    system: str = ""
-    user: str = ""
-    memory: list[dict[str, str]] = field(default_factory=list)
-    image_files: list[str] = field(default_factory=list)
-    cameras: list[dict[str, Any]] = field(default_factory=list)
-    labels: dict[int, str] = field(default_factory=dict)
-    raw: str | None = None
-    answer: dict[str, Any] | None = None
-    model_answer: dict[str, Any] | None = None
-    override: dict[str, Any] | None = None
-    attempts: list[dict[str, Any]] = field(default_factory=list)
-    pose_before: list[list[float]] | None = None
-    pose_after: list[list[float]] | None = None
-    target: str | None = None
-    related: list[str] = field(default_factory=list)
-    error: str | None = None
-    started_at: float = 0.0
-    seconds: float = 0.0
-    event: Literal["step"] = "step"
-
-    @property
-    def overridden(self) -> bool:
-        return self.override is not None
-
-    @property
-    def faithful(self) -> bool | None:
-        """For evaluate steps: the applied verdict; None for other kinds."""
-        if self.kind != "evaluate" or self.answer is None:
-            return None
-        return str(self.answer.get("Faithfulness")) == "Yes"
-
-    def to_json(self) -> dict[str, Any]:
-        data = dataclasses.asdict(self)
-        data["labels"] = {str(k): v for k, v in self.labels.items()}
-        return data
-
-    @classmethod
-    def from_json(cls, data: Mapping[str, Any]) -> "StepRecord":
-        names = {f.name for f in dataclasses.fields(cls)}
-        kwargs = {k: v for k, v in data.items() if k in names}
-        kwargs["labels"] = {int(k): v for k, v in (data.get("labels") or {}).items()}
-        return cls(**kwargs)
-
-
-@dataclass
-class LoopResult:
-    """How a run ended; ``to_json()`` is DESIGN.md's result.json."""
-
-    status: Status
-    error: str | None
-    instruction: str
-    model: str
-    target: str | None
-    related: list[str]
-    iterations: int
-    initial_pose: np.ndarray | None
-    final_pose: np.ndarray | None
-    axis_length: float | None
-    calls: list[dict[str, Any]]
-
-    @property
-    def delta(self) -> np.ndarray | None:
-        """(4, 4) world-frame delta: final_world_points = delta @ initial_world_points."""
-        if self.initial_pose is None or self.final_pose is None:
-            return None
-        return self.final_pose @ np.linalg.inv(self.initial_pose)
-
-    def to_json(self) -> dict[str, Any]:
-        def mat(m: np.ndarray | None) -> list[list[float]] | None:
-            return None if m is None else np.asarray(m, dtype=float).tolist()
-
-        return {"status": self.status, "error": self.error, "instruction": self.instruction,
-                "model": self.model, "target": self.target, "related": list(self.related),
-                "iterations": int(self.iterations), "initial_pose": mat(self.initial_pose),
-                "final_pose": mat(self.final_pose), "delta": mat(self.delta),
-                "axis_length": self.axis_length, "calls": list(self.calls)}
 
 
 def agent_options_for_disk(options: Mapping[str, Any]) -> dict[str, Any]:

@@ -12,12 +12,8 @@ from typing import Any
 import numpy as np
 
 from .agents.base import WorldState
-from .steps import LoopRole, PendingStep
-
-STEP_ROLE: dict[str, LoopRole | None] = {
-    "select_view": "view_choice", "select_target": "target_selection",
-    "evaluate": "evaluator", "propose": "proposer", "apply": None,
-}
+from .steps import PendingStep
+from .vocab import STEP_ROLE
 
 
 class StepInputs:
@@ -27,7 +23,7 @@ class StepInputs:
         from .prompts import build_request
 
         role = STEP_ROLE[kind]
-        templates = dict(self._step_templates.get((self.branch, self.head)) or {})
+        templates = dict(self._log_state.step_templates.get(self._log_state.position) or {})
         prompts = self._prompts_with(templates)
         common = dict(index=len(self.steps), kind=kind, iteration=iteration, branch=self.branch, role=role,
                       pose_before=st.pose, templates=templates)
@@ -72,10 +68,8 @@ class StepInputs:
 
             memory = memory_turns(st.chain[:-1] if kind == "propose" else st.chain, prompts, self.frame)
         request = build_request(kind, prompts, self.config, state, images, memory, st.chain)
-        agent_name = self.models[role]["model"]
-        waits = agent_name == "human" or bool(getattr(self._agents.get(role), "waits_for_person", False))
-        return PendingStep(model=agent_name, request=request, cameras=tuple(cameras), labels=labels,
-                           waits_for_person=waits, **common)
+        return PendingStep(model=self.models[role]["model"], request=request, cameras=tuple(cameras), labels=labels,
+                           waits_for_person=self.waiting_for_person, **common)
 
     def _renderer_for(self):
         if self._renderer is None:

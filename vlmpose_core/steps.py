@@ -1,7 +1,5 @@
-"""Step types of the engine (:mod:`vlmpose_core.loop`): the record of a finished step, the pending step,
-and the in-flight model call that a stop request may abandon.
-
-``loop`` re-exports :class:`StepRecord`, :class:`PendingStep` and :class:`StepAbandoned`.
+"""Step types of the engine (:mod:`vlmpose_core.loop`): the pending step and the in-flight model call
+that a stop request may abandon (the record of a finished step is :class:`vlmpose_core.records.StepRecord`).
 """
 
 from __future__ import annotations
@@ -17,22 +15,8 @@ import numpy as np
 from .agents.base import AgentRequest, Attempt
 from .answers import AnswerLimits, parse_answer
 from .errors import VlmposeError
-from .session import StepKind
-from .session import StepRecord as _SessionStepRecord
-
-LoopRole = Literal["view_choice", "target_selection", "evaluator", "proposer"]
-
-
-@dataclass
-class StepRecord(_SessionStepRecord):
-    """:class:`vlmpose_core.session.StepRecord` plus the templates edited for this step only.
-
-    templates : template name -> text used for this step instead of the one in use (the viewer's
-        "re-run with edited template"); empty when the step used the templates in use. The filled
-        prompt itself is in ``system`` / ``user`` as for every step.
-    """
-
-    templates: dict[str, str] = field(default_factory=dict)
+from .records import StepRecord  # noqa: F401  (re-exported)
+from .vocab import Role, StepKind
 
 
 class StepAbandoned(VlmposeError):
@@ -62,7 +46,7 @@ class PendingStep:
     kind: StepKind
     iteration: int
     branch: int
-    role: LoopRole | None
+    role: Role | None
     model: str | None
     request: AgentRequest | None
     cameras: tuple[Any, ...] = ()

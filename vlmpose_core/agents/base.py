@@ -12,15 +12,16 @@ Model names (DESIGN.md): litellm names (``gpt-5.2``, ``openai/<name>`` with an a
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Callable, Literal, Mapping, Protocol
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
 from ..answers import AnswerLimits, AnyAnswer
 from ..errors import VlmposeError
 from ..frame import WorldFrame
+from ..vocab import AnswerKind, role_of_answer_kind
 
-RequestKind = Literal["view_choice", "target_selection", "evaluator", "proposer", "proposer_euler"]
+RequestKind = AnswerKind
 
 
 @dataclass(frozen=True)
@@ -86,7 +87,7 @@ class AgentRequest:
 
     @property
     def role(self) -> str:
-        return "proposer" if self.kind == "proposer_euler" else self.kind
+        return role_of_answer_kind(self.kind)
 
 
 @dataclass
@@ -115,12 +116,45 @@ class AgentReply:
         return sum(a.seconds for a in self.attempts)
 
 
-class Agent(Protocol):
-    """Anything that answers requests. ``name`` is the model name recorded in sessions."""
+class Agent:
+    """Base class of anything that answers the loop's requests.
 
-    name: str
+    A custom agent only implements :meth:`respond`, returning its answer as an ``answers``
+    model, a wire dict (DESIGN.md keys) or raw JSON text; it is parsed against the request's
+    schema and limits. ``name`` (default: the class name) is what records and ``result.json``
+    name as the model. Agents that call a service override :meth:`answer` to report their
+    own attempts (tokens, cost, retries). Duck-typed objects with ``name`` and ``answer`` work too.
 
-    def answer(self, request: AgentRequest) -> AgentReply: ...
+        class AlwaysFaithful(Agent):
+            def respond(self, request):
+                return {"Faithfulness": "Yes", "Image number": 1, "Reasoning": "looks right"}
+    """
+
+    name: str = ""
+    waits_for_person: bool = False
+
+    def respond(self, request: AgentRequest) -> Any:
+        raise NotImplementedError(f"{type(self).__name__} must implement respond(request) or answer(request)")
+
+    def answer(self, request: AgentRequest) -> AgentReply:
+        import json
+        import time
+
+        from ..answers import parse_answer
+
+        started = time.perf_counter()
+        value = self.respond(request)
+        if hasattr(value, "to_wire"):
+            value = value.to_wire()
+        raw = value if isinstance(value, str) else json.dumps(value)
+        answer = parse_answer(request.kind, value, request.limits)
+        return AgentReply(answer=answer, raw=raw, model=agent_name(self),
+                          attempts=[Attempt(raw=raw, seconds=time.perf_counter() - started)])
+
+
+def agent_name(agent: Any) -> str:
+    """The model name an agent object is recorded under (its ``name``, else its class name)."""
+    return str(getattr(agent, "name", "") or type(agent).__name__)
 
 
 AgentFactory = Callable[..., Agent]

@@ -230,7 +230,7 @@ def run_task(ref: TaskRef, cfg: BenchConfig, session_dir: Path, stop: threading.
                 return None
         result = engine.result()
         result_json = result.to_json()
-        (session_dir / "result.json").write_text(json.dumps(result_json, indent=1))
+        engine.write_result()
         status, error = result.status, result.error
         if status == "error":
             return make_row(ref, cfg, status="error", error=error, score=None, physical=None,

@@ -92,7 +92,7 @@ def _describe(rec) -> str:
 def run(args: argparse.Namespace) -> int:
     from ..errors import VlmposeError
     from ..loaders import scene_args_of, scene_from_args
-    from ..loop import Engine, LoopConfig
+    from ..loop import LOOP_ROLES, Engine, LoopConfig
     from ..session import Session
     from .loop_options import agent_options
 
@@ -121,16 +121,14 @@ def run(args: argparse.Namespace) -> int:
                                f"(\"{engine.instruction}\"); choose another --out to start a new one")
         _check_resume_settings(engine, out, scene, config, {**{r: args.model for r in engine.models}, **role_models},
                                args)
-        if engine.status == "error":
-            engine.rewind(engine.chain()[-1].index)
-        elif engine.status == "stopped":  # Ctrl-C, the viewer's Stop or its closing: go on from there
-            engine.resume()
-        print(f"vlmpose run: resuming the session in {out} at step {len(engine.steps)}", file=sys.stderr)
+        note = engine.continue_run()  # a failed step runs again; a stopped run (Ctrl-C, Stop) resumes
+        print(f"vlmpose run: resuming the session in {out} at step {len(engine.steps)}"
+              + (f" ({note})" if note else ""), file=sys.stderr)
     else:
         engine = Engine.create(scene, instruction, model=args.model, role_models=role_models,
                                agent_options=options, config=config, target=args.target, related=args.related,
                                session_dir=out, scene_args=scene_args_of(args), prompt_dir=args.prompts)
-    for role in ("view_choice", "target_selection", "evaluator", "proposer"):
+    for role in LOOP_ROLES:
         engine.agent(role)  # a bad model name or a missing key fails now, before any rendering
     progress = _Progress()
     try:
@@ -146,15 +144,17 @@ def run(args: argparse.Namespace) -> int:
             progress.end(_describe(rec))
     except KeyboardInterrupt:
         progress.end("interrupted")
-        _write_result(engine, scene, out, status="stopped", error="interrupted; run again with the same --out to resume")
+        if not engine.running:
+            engine.stop("interrupted; run again with the same --out to resume")
+        _write_result(engine, scene, status="stopped", error="interrupted; run again with the same --out to resume")
         raise
     except VlmposeError as exc:
         progress.end(f"error: {exc}")
-        _write_result(engine, scene, out, status="error", error=str(exc))
+        _write_result(engine, scene, status="error", error=str(exc))
         raise
     finally:
         engine.close()
-    result = _write_result(engine, scene, out)
+    result = _write_result(engine, scene)
     pending = engine.pending()
     print(f"vlmpose run: {result['status']} after {result['iterations']} action(s); wrote {out / 'result.json'}",
           file=sys.stderr)
@@ -199,12 +199,11 @@ def _check_resume_settings(engine, out: Path, scene, config, models: dict, args:
                            "same settings to resume it, or choose another --out to start a new run")
 
 
-def _write_result(engine, scene, out: Path, *, status: str | None = None, error: str | None = None) -> dict:
-    result = engine.result().to_json()
-    if status is not None:
-        result["status"], result["error"] = status, error
-    if engine.session is not None:
-        engine.session.write_json("result.json", result)
+def _write_result(engine, scene, *, status: str | None = None, error: str | None = None) -> dict:
+    """``<out>/result.json`` (the engine writes it) and, for an Open6DOR task folder, its prediction."""
+    import json
+
+    result = json.loads(engine.write_result(status=status, error=error).read_text())
     task = (scene.metadata or {}).get("open6dor_task")
     if task:
         from ..open6dor import write_prediction
