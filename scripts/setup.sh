@@ -12,10 +12,22 @@ log() { printf 'setup: %s\n' "$*" >&2; }
 
 # --- system packages -------------------------------------------------------------------
 missing=()
-have_lib() { ldconfig -p 2>/dev/null | grep -q "$1"; }
+ldconfig_bin="$(command -v ldconfig || echo /sbin/ldconfig)"  # /sbin is not on every user's PATH
+have_lib() { "$ldconfig_bin" -p 2>/dev/null | grep -q "$1"; }
+# Mesa's software rasteriser (what EGL falls back to without a GPU). Debian bookworm ships it
+# as dri/swrast_dri.so (llvmpipe inside; there is no llvmpipe_dri.so); Mesa >= 24.2 (trixie)
+# moves the driver code into libgallium-<version>.so next to the dri/ stubs.
+have_soft_driver() {
+  local f
+  for f in /usr/lib/*/dri/swrast_dri.so /usr/lib/*/dri/llvmpipe_dri.so /usr/lib/*/dri/kms_swrast_dri.so \
+           /usr/lib/*/libgallium*.so /usr/lib64/dri/swrast_dri.so /usr/lib/dri/swrast_dri.so; do
+    [ -e "$f" ] && return 0
+  done
+  return 1
+}
 have_lib 'libEGL.so.1' || missing+=(libegl1)
 have_lib 'libEGL_mesa.so.0' || missing+=(libegl-mesa0)
-ls /usr/lib/*/dri/swrast_dri.so /usr/lib/*/dri/llvmpipe_dri.so >/dev/null 2>&1 || missing+=(libgl1-mesa-dri)
+have_soft_driver || missing+=(libgl1-mesa-dri)
 have_lib 'libusb-1.0.so.0' || missing+=(libusb-1.0-0)
 if [ "$want_test" = 1 ] && ! command -v chromium >/dev/null 2>&1; then missing+=(chromium); fi
 if [ "${#missing[@]}" -gt 0 ]; then
