@@ -333,3 +333,120 @@ def test_make_agent_routes_litellm_names_with_options(openai_server):
     assert isinstance(agent, LiteLLMAgent) and agent.name == "openai/test-vlm"
     assert agent.answer(make_request(kind="view_choice", n_images=3)).answer.image_number == 1
     assert len(openai_server.chat_requests[0].images()) == 1
+
+
+# -- answers that are not clean text (issue 11 items 3 and 7) -------------------------------
+HALF_EMOJI = "\ud83d"  # a lone UTF-16 surrogate: not encodable as UTF-8
+
+
+def _run_with_server(server: OpenAIServer, kitchen_path: Path, out: Path, *extra: str) -> int:
+    from vlmpose_core.cli import main
+
+    return main(["run", "--scene", str(kitchen_path), "--instruction", "put the mug to the left of the plate",
+                 "--model", "openai/test-vlm", "--api-base", server.url, "--target", "mug", "--related", "plate",
+                 "--views", "2", "--size", "64", "--out", str(out), *extra])
+
+
+def _strings(value):
+    """Every string (key or value) in decoded JSON."""
+    if isinstance(value, str):
+        yield value
+    elif isinstance(value, list):
+        for v in value:
+            yield from _strings(v)
+    elif isinstance(value, dict):
+        for k, v in value.items():
+            yield k
+            yield from _strings(v)
+
+
+def _steps_are_clean_utf8(session: Path) -> list[dict]:
+    """steps.jsonl decodes as UTF-8 and every string in it encodes as UTF-8 again (no lone surrogate)."""
+    records = [json.loads(line) for line in (session / "steps.jsonl").read_bytes().decode("utf-8").splitlines()]
+    for rec in records:
+        for text in _strings(rec):
+            text.encode("utf-8")  # raises on a lone surrogate
+    return records
+
+
+@pytest.mark.parametrize("reasoning", [
+    f"half an emoji {HALF_EMOJI} here",      # the surrogate itself in the message content
+    "half an emoji \\ud83d here",            # a JSON escape of it inside the model's JSON text
+], ids=["raw", "escaped"])
+def test_lone_surrogate_in_an_answer_does_not_break_the_run(openai_server, kitchen_path, tmp_path, reasoning):
+    from scripted_agent import YES, action
+
+    evaluation = '{"Faithfulness": "No", "Image number": 1, "Reasoning": "' + reasoning + '"}'
+    openai_server.script(Reply(evaluation), Reply(json.dumps(action((0.5, 0, 0), "z", 30))), Reply(json.dumps(YES)))
+    assert _run_with_server(openai_server, kitchen_path, tmp_path / "s") == 0
+    assert len(openai_server.chat_requests) == 3  # no retries, no re-asks
+    proposer_text = " ".join(openai_server.chat_requests[1].texts())
+    assert "half an emoji \ufffd here" in proposer_text  # re-sent as U+FFFD
+    records = _steps_are_clean_utf8(tmp_path / "s")
+    first = next(r for r in records if r.get("kind") == "evaluate")
+    assert first["answer"]["Reasoning"] == "half an emoji \ufffd here"
+
+
+def test_resume_of_a_session_holding_a_lone_surrogate(openai_server, kitchen_path, tmp_path):
+    """A session written before answers were sanitised holds a surrogate escape; resuming it works."""
+    from scripted_agent import NO, YES, action
+
+    out = tmp_path / "s"
+    marked = dict(NO, Reasoning="MARKER-TEXT")
+    openai_server.script(Reply(json.dumps(marked)), Reply(json.dumps(action((0.5, 0, 0), "z", 30))),
+                         Reply(status=401))
+    assert _run_with_server(openai_server, kitchen_path, out) == 1  # stopped by an auth error at step 3
+    steps = out / "steps.jsonl"
+    text = steps.read_text(encoding="utf-8")
+    assert "MARKER-TEXT" in text
+    steps.write_text(text.replace("MARKER-TEXT", r"half an emoji \ud83d"), encoding="utf-8")  # JSON escape
+
+    openai_server.reset()
+    openai_server.script(Reply(json.dumps(YES)))
+    assert _run_with_server(openai_server, kitchen_path, out) == 0
+    (resumed,) = openai_server.chat_requests
+    assert "half an emoji \ufffd" in " ".join(resumed.texts())  # the memory turn went out as valid text
+    assert json.loads((out / "result.json").read_text())["status"] == "faithful"
+
+
+def test_request_that_cannot_be_encoded_is_not_retried_as_a_server_error(openai_server):
+    openai_server.script(Reply(GOOD_EVAL))
+    with pytest.raises(StepError) as info:
+        agent_for(openai_server).answer(make_request(user=f"Instruction: put the {HALF_EMOJI} mug right."))
+    msg = str(info.value)
+    assert "could not encode the request" in msg and "HTTP 500" not in msg and "attempts" not in msg
+    assert openai_server.chat_requests == [] and info.value.attempts[0].retries == 0
+
+
+def test_two_different_json_objects_are_reasked_as_ambiguous(openai_server):
+    two = GOOD_EVAL + "\nor maybe\n" + GOOD_EVAL.replace('"No"', '"Yes"')
+    openai_server.script(Reply(two), Reply(GOOD_EVAL))
+    reply = agent_for(openai_server).answer(make_request())
+    assert reply.answer.faithfulness == "No" and len(reply.attempts) == 2
+    assert "ambiguous" in reply.attempts[0].error
+    second = openai_server.chat_requests[1]
+    assert second.messages[2] == {"role": "assistant", "content": two}
+    assert "ambiguous" in second.messages[3]["content"]
+
+
+def test_boolean_image_number_is_reasked(openai_server):
+    openai_server.script(Reply('{"Faithfulness": "No", "Image number": true, "Reasoning": "x"}'), Reply(GOOD_EVAL))
+    reply = agent_for(openai_server).answer(make_request())
+    assert reply.answer.image_number == 2 and len(reply.attempts) == 2
+    assert "whole number, not true" in reply.attempts[0].error
+
+
+def test_huge_answer_is_cut_where_it_is_stored_and_quoted_back(openai_server):
+    from vlmpose_core.answers import MAX_ANSWER_CHARS
+
+    huge = '{"Faithfulness": "No", "Reasoning": "' + "blah " * (5 * 1024 * 1024 // 5)  # 5 MiB, never closed
+    openai_server.script(Reply(huge), Reply(GOOD_EVAL))
+    reply = agent_for(openai_server).answer(make_request())
+    assert reply.answer.image_number == 2 and len(reply.attempts) == 2
+    note = f"… [cut: {len(huge):,} characters, kept the first {MAX_ANSWER_CHARS:,}]"
+    assert note == "… [cut: 5,242,917 characters, kept the first 65,536]"
+    stored = reply.attempts[0].raw
+    assert stored == huge[:MAX_ANSWER_CHARS] + note
+    assert len(reply.attempts[0].error) < 1000
+    reask = openai_server.chat_requests[1]
+    assert reask.messages[2]["content"] == stored and len(reask.body) < len(huge) / 20

@@ -7,6 +7,11 @@ were drawn) take a :class:`AnswerLimits`. Image numbers and labels are 1-based.
 
 A failed parse raises :class:`~vlmpose_core.errors.AnswerError` whose message is meant to
 be shown back to the model when it is re-asked.
+
+Model text enters through :func:`answer_text` (valid Unicode, at most
+:data:`MAX_ANSWER_CHARS` characters with the cut noted); every string in a parsed answer
+is valid Unicode too (a JSON escape such as ``"\\ud83d"`` is half an emoji, replaced by
+U+FFFD), so what is stored or sent again always encodes as UTF-8.
 """
 
 from __future__ import annotations
@@ -24,13 +29,57 @@ from .errors import AnswerError
 MAX_TRANSLATION_UNITS = 50.0
 """|t-hat| components above this (axis units) are treated as absurd and re-asked."""
 MAX_ANGLE_DEG = 360.0
+MAX_ANSWER_CHARS = 65_536
+"""Longer answers are cut to this many characters before they are parsed, stored or quoted back."""
+MAX_PROBLEM_CHARS = 300
+"""A validation message quoting the model's value is cut to this length (it goes back to the model)."""
+_SURROGATE = re.compile("[\ud800-\udfff]")
 
 Role = Literal["view_choice", "target_selection", "evaluator", "proposer"]
 ROLES: tuple[Role, ...] = ("view_choice", "target_selection", "evaluator", "proposer")
 
 
+def valid_unicode(text: str) -> str:
+    """``text`` with each lone UTF-16 surrogate (half of an emoji) replaced by U+FFFD; pairs are joined."""
+    if not _SURROGATE.search(text):
+        return text
+    return text.encode("utf-16-le", "surrogatepass").decode("utf-16-le", "replace")
+
+
+def answer_text(raw: Any) -> str:
+    """A raw model answer as it is parsed, stored and quoted back: valid Unicode, cut to MAX_ANSWER_CHARS."""
+    text = valid_unicode(raw if isinstance(raw, str) else str(raw or ""))
+    if len(text) <= MAX_ANSWER_CHARS:
+        return text
+    return text[:MAX_ANSWER_CHARS] + f"… [cut: {len(text):,} characters, kept the first {MAX_ANSWER_CHARS:,}]"
+
+
+def _valid_strings(value: Any) -> Any:
+    """``value`` (decoded JSON) with every string, key or value, made valid Unicode."""
+    if isinstance(value, str):
+        return valid_unicode(value)
+    if isinstance(value, list):
+        return [_valid_strings(v) for v in value]
+    if isinstance(value, dict):
+        return {_valid_strings(k): _valid_strings(v) for k, v in value.items()}
+    return value
+
+
+def _no_boolean(value: Any, what: str) -> None:
+    """JSON true/false is not a number here (pydantic and float() would read true as 1)."""
+    if isinstance(value, bool):
+        raise ValueError(f"{what}, not {str(value).lower()}")
+
+
 class _Answer(BaseModel):
     model_config = ConfigDict(populate_by_name=True, extra="ignore", frozen=True)
+
+    @field_validator("image_number", "target_label", "related_labels", mode="before", check_fields=False)
+    @classmethod
+    def _whole_numbers(cls, v: Any) -> Any:
+        for item in v if isinstance(v, list) else [v]:
+            _no_boolean(item, "must be a whole number")
+        return v
 
     def to_wire(self) -> dict[str, Any]:
         """The answer as the model would write it (DESIGN.md keys)."""
@@ -77,6 +126,8 @@ def _finite_vector(v: Any, name: str) -> list[float]:
         v = [float(x) for x in re.findall(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?|nan|inf", v, re.I)]
     if not isinstance(v, (list, tuple)) or len(v) != 3:
         raise ValueError(f"{name} must be a list of three numbers [x, y, z]")
+    for x in v:
+        _no_boolean(x, f"each {name} component must be a number")
     out = [float(x) for x in v]
     if not all(math.isfinite(x) for x in out):
         raise ValueError(f"{name} must be finite numbers, got {out}")
@@ -110,6 +161,7 @@ class Proposal(_Answer):
     @field_validator("angle", mode="before")
     @classmethod
     def _angle(cls, v: Any) -> float:
+        _no_boolean(v, "Angle must be a number of degrees")
         a = float(v)
         if not math.isfinite(a) or abs(a) > MAX_ANGLE_DEG:
             raise ValueError(f"Angle must be a finite number of degrees within ±{MAX_ANGLE_DEG:g}, got {v!r}")
@@ -156,25 +208,54 @@ def _norm_key(key: str) -> str:
 
 
 def extract_json_object(text: str) -> dict[str, Any]:
-    """First JSON object in ``text`` (code fences and surrounding prose allowed)."""
+    """The one JSON object in ``text`` (code fences and surrounding prose allowed).
+
+    An object inside a code fence wins over ones in the prose around it. Two different
+    objects (in the fences, or in the text when no fence holds one) are ambiguous: AnswerError.
+    """
     if not isinstance(text, str) or not text.strip():
         raise AnswerError("the answer was empty; reply with one JSON object")
     fenced = re.findall(r"```(?:json|JSON)?\s*(.*?)```", text, re.S)
-    candidates = fenced + [text]
     last_error = "no JSON object found"
-    for cand in candidates:
-        start = cand.find("{")
-        while start != -1:
-            try:
-                obj, _ = json.JSONDecoder().raw_decode(cand[start:])
-            except json.JSONDecodeError as exc:
-                last_error = f"invalid JSON ({exc.msg} at character {exc.pos})"
-                start = cand.find("{", start + 1)
-                continue
-            if isinstance(obj, dict):
-                return obj
-            start = cand.find("{", start + 1)
+    for candidates in (fenced, [text]):
+        found: list[dict[str, Any]] = []
+        for cand in candidates:
+            objects, error = _json_objects(cand)
+            for obj in objects:
+                if obj not in found:  # the same object written twice is not ambiguous
+                    found.append(obj)
+            last_error = error or last_error
+        if len(found) > 1:
+            raise AnswerError(f"the answer holds {len(found)} different JSON objects, so it is ambiguous; "
+                              "reply with exactly one JSON object")
+        if found:
+            return found[0]
     raise AnswerError(f"the answer is not a JSON object: {last_error}; reply with exactly one JSON object")
+
+
+def _json_objects(text: str) -> tuple[list[dict[str, Any]], str | None]:
+    """Top-level JSON objects in ``text``, left to right (scanning resumes after each), and the last decode error."""
+    objects: list[dict[str, Any]] = []
+    error = None
+    decoder = json.JSONDecoder()
+    start = text.find("{")
+    while start != -1:
+        try:
+            obj, end = decoder.raw_decode(text, start)
+        except json.JSONDecodeError as exc:
+            error = f"invalid JSON ({exc.msg} at character {exc.pos - start})"
+            start = text.find("{", start + 1)
+            continue
+        except RecursionError:
+            error = "the JSON is nested too deeply"
+            start = text.find("{", start + 1)
+            continue
+        if isinstance(obj, dict):
+            objects.append(obj)
+            start = text.find("{", end)
+        else:
+            start = text.find("{", start + 1)
+    return objects, error
 
 
 def parse_answer(kind: str, text: str | dict, limits: AnswerLimits | None = None) -> AnyAnswer:
@@ -183,7 +264,7 @@ def parse_answer(kind: str, text: str | dict, limits: AnswerLimits | None = None
     Raises AnswerError naming every problem, in words the model can act on.
     """
     model = ANSWER_TYPES[kind]
-    data = text if isinstance(text, dict) else extract_json_object(text)
+    data = _valid_strings(text if isinstance(text, dict) else extract_json_object(text))
     by_norm = {}
     for name, field in model.model_fields.items():
         by_norm[_norm_key(field.alias or name)] = field.alias or name
@@ -200,6 +281,7 @@ def parse_answer(kind: str, text: str | dict, limits: AnswerLimits | None = None
         for err in exc.errors():
             field = ".".join(str(p) for p in err["loc"]) or "answer"
             msg = err["msg"].removeprefix("Value error, ")
+            msg = msg if len(msg) <= MAX_PROBLEM_CHARS else msg[:MAX_PROBLEM_CHARS] + "…"  # may quote a huge value
             problems.append(f"\"{field}\": {msg}")
         expected = ", ".join(f'"{f.alias}"' for f in model.model_fields.values())
         raise AnswerError("the answer did not match the required format: " + "; ".join(problems)

@@ -26,7 +26,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from .agents.base import AgentRequest, ImageInput, MemoryTurn, WorldState
-from .answers import AnswerLimits
+from .answers import AnswerLimits, valid_unicode
 from .errors import TemplateError, VlmposeError
 from .frame import AXIS_COLOR_NAMES, WorldFrame, signed_axis_name
 
@@ -184,7 +184,7 @@ def build_request(kind: str, prompts: PromptSet, config, state: WorldState, imag
     if kind == "propose":
         ev = chain[-1]
         ctx["supporting_image"] = ev.answer.get("Image number")
-        ctx["evaluation_reasoning"] = ev.answer.get("Reasoning") or "(no reasoning given)"
+        ctx["evaluation_reasoning"] = valid_unicode(str(ev.answer.get("Reasoning") or "(no reasoning given)"))
     system, user = split_system_user(prompts.fill(request_kind, ctx))
     return AgentRequest(kind=request_kind, system=system, user=user,
                         images=tuple(ImageInput(pixels=np.asarray(im), number=i + 1) for i, im in enumerate(images)),
@@ -196,7 +196,10 @@ def _num(x: float) -> str:
 
 
 def memory_turns(chain: Sequence, prompts: PromptSet, frame: WorldFrame) -> tuple[MemoryTurn, ...]:
-    """Context memory from step records (oldest first): one turn per evaluation and per applied action."""
+    """Context memory from step records (oldest first): one turn per evaluation and per applied action.
+
+    Record texts are made valid Unicode: a session written before answers were sanitised may hold half an emoji.
+    """
     turns: list[MemoryTurn] = []
     by_index = {rec.index: rec for rec in chain}
     for rec in chain:
@@ -204,9 +207,9 @@ def memory_turns(chain: Sequence, prompts: PromptSet, frame: WorldFrame) -> tupl
             continue
         if rec.kind == "evaluate":
             a = rec.answer
-            turns.append(MemoryTurn("evaluator", prompts.fill("memory_evaluation", {
+            turns.append(MemoryTurn("evaluator", valid_unicode(prompts.fill("memory_evaluation", {
                 "iteration": rec.iteration, "verdict": a.get("Faithfulness"), "image": a.get("Image number"),
-                "reasoning": a.get("Reasoning") or "", "overridden": "yes" if rec.overridden else "no"}).strip()))
+                "reasoning": a.get("Reasoning") or "", "overridden": "yes" if rec.overridden else "no"}).strip())))
         elif rec.kind == "apply":
             a = rec.answer
             proposal = by_index.get(rec.parent)
@@ -215,8 +218,8 @@ def memory_turns(chain: Sequence, prompts: PromptSet, frame: WorldFrame) -> tupl
             else:
                 rotation = f"{_num(a['Angle'])} degrees about {a['Dominant rotation axis']}"
             overridden = rec.overridden or (proposal is not None and proposal.overridden)
-            turns.append(MemoryTurn("proposer", prompts.fill("memory_action", {
+            turns.append(MemoryTurn("proposer", valid_unicode(prompts.fill("memory_action", {
                 "iteration": rec.iteration, "translation": "[" + ", ".join(_num(v) for v in a["Translation"]) + "]",
                 "rotation": rotation, "reasoning": a.get("Reasoning") or "",
-                "overridden": "yes" if overridden else "no"}).strip()))
+                "overridden": "yes" if overridden else "no"}).strip())))
     return tuple(turns)

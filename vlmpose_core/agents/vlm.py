@@ -11,8 +11,14 @@ Reliability:
   ``max_retries`` times with exponential backoff (``retry_base_seconds`` * 2**n, a little
   jitter), waiting what ``Retry-After`` says when the server sends it (capped at
   ``max_retry_after``); other HTTP errors (401, 403, 404, 400) fail at once;
-- an answer that does not parse is re-asked up to ``max_reasks`` times: the bad answer
-  goes back as an assistant message and the validation error as a user message;
+- every answer enters through :func:`vlmpose_core.answers.answer_text`: valid Unicode (a
+  lone surrogate becomes U+FFFD), cut to 64 k characters with the cut noted; that text is
+  what is parsed, cached, returned as ``raw`` and quoted back in a re-ask;
+- an answer that does not parse (or holds two different JSON objects) is re-asked up to
+  ``max_reasks`` times: the bad answer goes back as an assistant message and the
+  validation error as a user message;
+- a request that cannot be encoded (text that is not valid Unicode) fails at once, never
+  sent and not retried;
 - when either gives up, a :class:`~vlmpose_core.errors.StepError` with one line says what
   failed; its ``attempts`` attribute holds every :class:`Attempt` made for the step.
 
@@ -59,7 +65,7 @@ from typing import Any, Literal
 import numpy as np
 
 from .. import offline
-from ..answers import AnswerError, parse_answer, response_schema
+from ..answers import AnswerError, answer_text, parse_answer, response_schema
 from ..errors import StepError, VlmposeError
 from .base import AgentReply, AgentRequest, Attempt, ImageInput
 from .cache import CachedAnswer, ResponseCache
@@ -291,7 +297,7 @@ class LiteLLMAgent:
                                  reasoning_effort=self.reasoning_effort)
             hit = self.cache.get(key)
             if hit is not None:
-                return _CallResult(hit.raw, hit.prompt_tokens, hit.completion_tokens, 0.0, 0,
+                return _CallResult(answer_text(hit.raw), hit.prompt_tokens, hit.completion_tokens, 0.0, 0,
                                    time.perf_counter() - start, cached=True)
         litellm = _litellm()
         kwargs: dict[str, Any] = {"model": self.name, "messages": messages, "timeout": self.timeout,
@@ -327,7 +333,7 @@ class LiteLLMAgent:
                 retries += 1
                 log.info("%s: %s%s; retry %d/%d in %.1f s", self.name, what, detail, retries, self.max_retries, delay)
                 time.sleep(delay)
-        text = _content(response)
+        text = answer_text(_content(response))  # valid Unicode, size-capped: what is parsed, stored and re-sent
         prompt_tokens, completion_tokens = _usage(response)
         result = _CallResult(text, prompt_tokens, completion_tokens, _cost(litellm, response), retries,
                              time.perf_counter() - start)
@@ -355,6 +361,9 @@ class LiteLLMAgent:
         status = getattr(exc, "status_code", None)
         status = status if isinstance(status, int) else None
         detail = _scrub(_detail(exc), secret)
+        if _caused_by(exc, UnicodeError):  # litellm tags a request it could not encode as HTTP 500
+            return "could not encode the request (it was never sent)", detail, \
+                "; check the instruction and prompt texts for broken characters", False, None
         if isinstance(exc, litellm.Timeout) or "timed out" in str(exc).lower() and status in (None, 408):
             return f"no answer within the {self.timeout:g} s timeout", "", "; raise --timeout or check the server", \
                 True, None
@@ -462,6 +471,17 @@ def _detail(exc: Exception) -> str:
     if not text:
         return ""
     return ": " + (text[:200] + "..." if len(text) > 200 else text)
+
+
+def _caused_by(exc: BaseException | None, kind: type[BaseException]) -> bool:
+    """True when ``exc`` or an exception it was raised from (or during) is a ``kind``."""
+    for _ in range(8):
+        if exc is None:
+            return False
+        if isinstance(exc, kind):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
 
 
 def _is_connection_error(exc: BaseException) -> bool:
