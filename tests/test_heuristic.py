@@ -395,7 +395,8 @@ def test_uninterpretable_instruction_is_a_step_error(text, words):
         agent.answer(_request(scene, "target_selection", text, scene.initial_poses(), labels={1: "mug"}))
     assert str(info.value).startswith("heuristic agent cannot interpret the instruction") and words in str(info.value)
     for kind in ("evaluator", "proposer"):  # a given target (--target) does not make the goal readable
-        with pytest.raises(StepError, match="^heuristic agent cannot interpret the instruction: found no relation"):
+        with pytest.raises(StepError, match="^heuristic agent cannot interpret the instruction: (found no relation|"
+                                             "it names 'zebra', which is not in the scene)"):
             agent.answer(_request(scene, kind, text, scene.initial_poses(), target="mug", L=0.04))
 
 
@@ -480,3 +481,44 @@ def test_vlmpose_run_stops_with_the_reason_on_an_uninterpretable_instruction(tmp
     assert "Traceback" not in proc.stderr
     result = json.loads((out / "result.json").read_text())
     assert result["status"] == "error" and "cannot interpret the instruction" in result["error"]
+
+
+def _obj_folder(folder: Path, **extra_obj_text: str) -> Path:
+    """A folder scene: a procedural mug (exported with trimesh) plus hand-written OBJ files."""
+    from vlmpose_core import assets
+
+    folder.mkdir()
+    mug = assets.build("mug").mesh.copy()
+    mug.apply_translation([-0.15, 0.0, 0.0])
+    mug.export(folder / "mug.obj")
+    for name, text in extra_obj_text.items():
+        (folder / f"{name}.obj").write_text(text)
+    return folder
+
+
+def test_a_flat_target_is_moved(tmp_path, capsys):
+    """A sheet (zero thickness) as the target: the Eq. 4 axis length comes from its other edges."""
+    from vlmpose_core.cli import main
+
+    sheet = "v 0.05 0 -0.05\nv 0.15 0 -0.05\nv 0.15 0 0.05\nv 0.05 0 0.05\nf 1 3 2\nf 1 4 3\n"
+    scene = _obj_folder(tmp_path / "flat", sheet=sheet)
+    out = tmp_path / "run"
+    code = main(["run", "--scene", str(scene), "--instruction", "put the sheet to the left of the mug",
+                 "--model", "heuristic", "--size", "96", "--views", "2", "--out", str(out)])
+    result = json.loads((out / "result.json").read_text())
+    assert code == 0 and result["status"] == "faithful", result["error"]
+    assert result["axis_length"] == pytest.approx(0.05)  # min of the 0.1 m edges, halved (Eq. 4)
+    final = np.asarray(result["final_pose"])
+    assert final[0, 3] < -0.15  # now left of the mug
+
+
+def test_missing_reference_object_is_named_with_the_scene_objects(tmp_path, capsys):
+    from vlmpose_core.cli import main
+
+    scene = _obj_folder(tmp_path / "one")
+    code = main(["run", "--scene", str(scene), "--instruction", "put the mug to the left of the plate",
+                 "--model", "heuristic", "--size", "64", "--views", "2", "--out", str(tmp_path / "run")])
+    assert code == 1
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "'plate', which is not in the scene" in last and "objects are: mug" in last
+    assert "found no relation" not in last

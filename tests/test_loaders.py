@@ -449,3 +449,28 @@ def test_open6dor_task_folder_goes_to_the_rgbd_loader(tmp_path):
         load_scene(task)
     text = str(exc.value)
     assert "\n" not in text and "task" in text and "no .obj files" not in text
+
+
+def test_zero_size_object_is_refused_at_load_naming_it(tmp_path):
+    folder = tmp_path / "crumbs"
+    folder.mkdir()
+    assets.build("mug").mesh.export(folder / "mug.obj")
+    (folder / "crumb.obj").write_text("v 0.1 0.2 0.3\nv 0.1 0.2 0.3\nv 0.1 0.2 0.3\nf 1 2 3\n")
+    _assert_load_error(folder, "object 'crumb' has no size", "one point")
+
+
+@pytest.mark.parametrize("factor, word", [(1e-12, "too small"), (1e5, "too large")])
+def test_scene_at_an_unusable_scale_is_refused_at_load(kitchen_scene, tmp_path, factor, word):
+    for obj in kitchen_scene.objects:
+        obj.mesh.apply_scale(factor)
+        obj.pose[:3, 3] *= factor
+    path = save_scene_glb(kitchen_scene, tmp_path / f"scaled_{factor:g}.glb")
+    _assert_load_error(path, word, "re-export it in metres")
+
+
+def test_small_but_usable_scene_still_loads_with_a_warning(kitchen_scene, tmp_path):
+    for obj in kitchen_scene.objects:
+        obj.mesh.apply_scale(1e-3)
+        obj.pose[:3, 3] *= 1e-3
+    scene = load_scene(save_scene_glb(kitchen_scene, tmp_path / "mm.glb"))
+    assert scene.names == KITCHEN and any("smaller than 1 cm" in w for w in scene.warnings)

@@ -79,3 +79,10 @@ def test_pose_in_euler_mode_matches_xyz_order(kitchen_scene):
     wrong = Rotation.from_euler("zyx", [50.0, -35.0, 20.0], degrees=True).as_matrix()
     right = Rotation.from_euler("xyz", [20.0, -35.0, 50.0], degrees=True).as_matrix()
     assert not np.allclose(wrong, right)
+
+
+def test_axis_length_of_a_flat_object_uses_its_other_edges():
+    assert axis_length(np.array([0.1, 0.0, 0.1])) == pytest.approx(0.05)  # a square sheet: like a cube
+    assert axis_length(np.array([0.3, 0.0, 0.02])) == pytest.approx(0.02)  # a strip: the short edge
+    with pytest.raises(ValueError):
+        axis_length(np.zeros(3))

@@ -263,6 +263,10 @@ def parse_instruction(
     orientations = [o for o in orientations if o.toward != chosen]
     orientations = [_resolve_part(o, chosen, parts) for o in orientations]
     if not relations and not orientations:
+        missing = _unknown_reference(work[0])
+        if missing is not None:
+            raise InstructionError(f"cannot interpret the instruction: it names '{missing}', which is not in the "
+                                   f"scene; the scene's objects are: {', '.join(movable + scenery) or 'none'}")
         raise InstructionError(
             "cannot interpret the instruction: found no relation (left of, right of, in front of, behind, on top of, "
             "inside, between, in the center of, pour into) or orientation (upright, upside down, lying flat, "
@@ -278,6 +282,24 @@ _DIR_WORDS = {"left": "left", "right": "right", "front": "front", "forward": "fr
               "down": "down", "downward": "down", "downwards": "down", "viewer": "front", "camera": "front",
               "top": "up", "bottom": "down"}
 _COMMON_PARTS = ("handle", "spout", "cap", "tip", "opening", "mouth", "lid", "nozzle", "head", "blade", "front", "up")
+
+
+_RELATION_WORDS = (r"(?:(?:to|on|at)\s+the\s+)?(?:left|right)(?:\s+hand)?(?:\s+side)?\s+of|in\s+front\s+of|"
+                   r"in\s+back\s+of|at\s+the\s+back\s+of|behind|on\s+top\s+of|onto|atop|above|inside(?:\s+of)?|"
+                   r"into|between|next\s+to|beside|near|on|in")
+_ARTICLE = r"(?:(?:the|a|an|this|that)\s+)?"
+
+
+def _unknown_reference(masked: str) -> str | None:
+    """The phrase after a relation word that is not a scene object ("left of the plate" with no plate), or None."""
+    for m in re.finditer(rf"\b(?:{_RELATION_WORDS})\s+{_ARTICLE}(?P<words>[a-z]+(?:\s+[a-z]+)?)\b", masked):
+        words = m.group("words").split()
+        if words[0] in _STOP:
+            continue
+        if len(words) > 1 and words[1] in _STOP | {"on", "in", "at", "of", "so", "please"}:
+            words = words[:1]
+        return " ".join(words)
+    return None
 
 
 def _facing(take, obj, part_words: Iterable[str]) -> list[Orientation]:

@@ -10,6 +10,8 @@
 - a directory of ``.obj`` files (+ ``.mtl`` + textures): one object per file, named by the
   file stem, or by ``manifest.json`` (``{"assets": [{"name", "obj", "mtl", "textures"}]}``)
   which also fixes the order. OBJ materials come back as simple materials (``image``).
+  A folder with neither is read from its ``mesh/`` or ``meshes/`` subfolder
+  (``<scene>/mesh/*.obj``); files a manifest names may also sit in that subfolder.
 - a single ``.obj`` / ``.ply`` / ``.stl`` / ``.off``: one object. A PLY without faces is a
   coloured point cloud.
 
@@ -22,7 +24,8 @@ For OBJ/PLY objects the object frame is placed at the bottom centre of the objec
 Frame: from the format (+y up, +z front) unless ``up``/``front`` are given
 (:meth:`WorldFrame.from_spec`). Problems with the input raise :class:`SceneError` with one
 line naming the file; recoverable ones (missing texture, duplicate names, odd scale) go
-to ``scene.warnings``.
+to ``scene.warnings``. A scene under 1e-6 m or over 1e4 m across (a wrong unit, far beyond
+a warning) and an object with no size (every vertex at one point) are refused at load.
 
 ``save_scene_glb(scene, path, poses=None)`` writes a scene (at ``poses``) as a .glb that
 ``load_scene`` reads back with the same names, poses and semantic axes.
@@ -50,6 +53,10 @@ MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off")
 ABSURD_EXTENT_M = 20.0
 """A scene larger than this (metres, AABB edge) is probably in millimetres/centimetres."""
 TINY_EXTENT_M = 0.01
+UNUSABLE_TINY_M = 1e-6
+"""A scene whose largest AABB edge is below this (metres) cannot be rendered usefully: refused at load."""
+UNUSABLE_HUGE_M = 1e4
+"""A scene whose largest AABB edge is above this (metres) is refused at load (far outside a tabletop)."""
 
 
 def sample_scene_path(name: str = "kitchen") -> Path:
@@ -95,6 +102,7 @@ def load_scene(path: str | Path, *, up: str | None = None, front: str | None = N
             raise SceneError(f"{path}: object '{obj.name}' has a NaN or infinite transform")
     scene = Scene(objects=objects, frame=frame, source=path, warnings=warnings)
     _check_scale(scene, path)
+    _check_sizes(scene, path)
     return scene
 
 
@@ -103,7 +111,7 @@ def _load_objects(path: Path, frame: WorldFrame, up, front, warnings: list[str])
     if path.name == "task_config_new5.json" or (path.is_dir() and (path / "task_config_new5.json").exists()):
         return None, frame  # an Open6DOR V2 task folder
     if path.is_dir():
-        objects = _load_obj_dir(path, frame, warnings)
+        objects = _load_obj_dir(_obj_folder(path), frame, warnings)
     else:
         suffix = path.suffix.lower()
         if suffix in (".glb", ".gltf"):
@@ -523,6 +531,35 @@ def _warn_missing_textures(obj_path: Path, warnings: list[str]) -> None:
             warnings.append(f"{obj_path}: texture '{ref.name}' not found; using the material's flat colour")
 
 
+OBJ_SUBFOLDERS = ("mesh", "meshes")
+"""Subfolders that may hold a scene's .obj files (``<scene>/mesh/*.obj``, the paper authors' demo data)."""
+
+
+def _holds_obj_scene(folder: Path) -> bool:
+    return (folder / "manifest.json").exists() or any(folder.glob("*.obj")) or any(folder.glob("*.OBJ"))
+
+
+def _obj_folder(folder: Path) -> Path:
+    """The folder whose .obj files (or manifest.json) make the scene: ``folder``, else its mesh/ or meshes/."""
+    if _holds_obj_scene(folder):
+        return folder
+    for name in OBJ_SUBFOLDERS:
+        if (folder / name).is_dir() and _holds_obj_scene(folder / name):
+            return folder / name
+    return folder
+
+
+def _manifest_file(folder: Path, name: str) -> Path:
+    """A file a manifest names: relative to its folder, else to a mesh/ or meshes/ subfolder of it."""
+    path = folder / name
+    if path.exists():
+        return path
+    for sub in OBJ_SUBFOLDERS:
+        if (folder / sub / name).exists():
+            return folder / sub / name
+    return path
+
+
 def _load_obj_dir(folder: Path, frame: WorldFrame, warnings: list[str]) -> list[SceneObject]:
     manifest = folder / "manifest.json"
     entries: list[tuple[str, Path]] = []
@@ -537,24 +574,25 @@ def _load_obj_dir(folder: Path, frame: WorldFrame, warnings: list[str]) -> list[
         for i, item in enumerate(assets):
             if not isinstance(item, dict) or not item.get("obj"):
                 raise SceneError(f"{manifest}: asset {i + 1} has no \"obj\" file")
-            obj_path = folder / str(item["obj"])
+            obj_path = _manifest_file(folder, str(item["obj"]))
             if not obj_path.exists():
                 raise SceneError(f"{manifest}: asset {i + 1} names '{item['obj']}', which does not exist in {folder}")
             for key in ("mtl",):
-                if item.get(key) and not (folder / str(item[key])).exists():
+                if item.get(key) and not _manifest_file(folder, str(item[key])).exists():
                     warnings.append(f"{manifest}: asset '{item.get('name') or obj_path.stem}': {key} "
                                     f"'{item[key]}' not found; using flat colour")
             _warn_missing_textures(obj_path, warnings)
             named_by_mtl = {ref.name for ref in _obj_texture_refs(obj_path)}
             for tex in item.get("textures") or []:
-                if not (folder / str(tex)).exists() and Path(str(tex)).name not in named_by_mtl:
+                if not _manifest_file(folder, str(tex)).exists() and Path(str(tex)).name not in named_by_mtl:
                     warnings.append(f"{manifest}: asset '{item.get('name') or obj_path.stem}': texture "
                                     f"'{tex}' not found; using the material's flat colour")
             entries.append((str(item.get("name") or obj_path.stem), obj_path))
     else:
         entries = [(p.stem, p) for p in sorted(folder.glob("*.obj")) + sorted(folder.glob("*.OBJ"))]
         if not entries:
-            raise SceneError(f"{folder}: no .obj files (and no manifest.json) in this folder")
+            raise SceneError(f"{folder}: no .obj files (and no manifest.json) in this folder or in a "
+                             f"{' or '.join(d + '/' for d in OBJ_SUBFOLDERS)} subfolder of it")
         for _, p in entries:
             _warn_missing_textures(p, warnings)
     objects = []
@@ -584,15 +622,33 @@ def _dedupe_names(objects: list[SceneObject], path: Path, warnings: list[str]) -
 
 
 def _check_scale(scene: Scene, path: Path) -> None:
+    """Refuse a scene too small or too large to render; warn about one in an unlikely unit."""
     size = scene.aabb()[1] - scene.aabb()[0]
     biggest = float(size.max())
     dims = " x ".join(f"{s:.3g}" for s in size)
+    if not UNUSABLE_TINY_M <= biggest <= UNUSABLE_HUGE_M:
+        raise SceneError(f"{path}: the scene's bounding box is {dims} m, too {'small' if biggest < 1 else 'large'} "
+                         f"to render (vlmpose works in metres, a scene between {UNUSABLE_TINY_M:g} and "
+                         f"{UNUSABLE_HUGE_M:g} m across); re-export it in metres")
     if biggest > ABSURD_EXTENT_M:
         scene.warnings.append(f"{path}: scene bounding box is {dims} m, far larger than a tabletop; "
                               "is it in millimetres or centimetres? (vlmpose expects metres)")
     elif biggest < TINY_EXTENT_M:
         scene.warnings.append(f"{path}: scene bounding box is {dims} m, smaller than 1 cm; "
                               "is it in the wrong unit? (vlmpose expects metres)")
+
+
+def _check_sizes(scene: Scene, path: Path) -> None:
+    """Refuse an object with no size at all (every vertex at one point): it cannot be seen, framed or moved.
+
+    A flat object (one zero edge, e.g. a sheet) is fine; see :func:`vlmpose_core.pose.axis_length`.
+    """
+    scene_size = float(np.ptp(scene.aabb(), axis=0).max())
+    for obj in scene.objects:
+        v = obj.local_vertices()
+        if float(np.ptp(v, axis=0).max()) <= 1e-9 * scene_size:
+            raise SceneError(f"{path}: object '{obj.name}' has no size (all its {len(v)} vertices are at one "
+                             "point); remove it from the scene or fix its geometry")
 
 
 def _first_line(exc: BaseException) -> str:

@@ -20,12 +20,21 @@ def axis_length(extents: np.ndarray) -> float:
         Edge lengths B of the target's world AABB at the start of the session, metres.
 
     ``L = min(B)`` if ``2 min(B) <= max(B)``, else ``min(B) / 2``.
+
+    A flat object (an edge below ``FLAT_RATIO`` x the longest, e.g. a sheet of paper) has
+    that edge left out of ``min(B)``, so L stays a usable step. ValueError when no edge
+    is positive or one is not finite.
     """
     b = np.asarray(extents, dtype=float).reshape(3)
-    lo, hi = float(b.min()), float(b.max())
-    if not np.isfinite(b).all() or lo <= 0:
-        raise ValueError(f"AABB extents must be positive and finite, got {b.tolist()}")
+    hi = float(b.max())
+    if not np.isfinite(b).all() or hi <= 0:
+        raise ValueError(f"AABB extents must be finite with one positive, got {b.tolist()}")
+    lo = float(b[b > FLAT_RATIO * hi].min())
     return lo if 2.0 * lo <= hi else lo / 2.0
+
+
+FLAT_RATIO = 1e-6
+"""An AABB edge shorter than this fraction of the longest one counts as flat (zero) in :func:`axis_length`."""
 
 
 def rotation_about_axis(axis: AxisName, degrees: float) -> np.ndarray:
