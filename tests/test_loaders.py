@@ -474,3 +474,62 @@ def test_small_but_usable_scene_still_loads_with_a_warning(kitchen_scene, tmp_pa
         obj.pose[:3, 3] *= 1e-3
     scene = load_scene(save_scene_glb(kitchen_scene, tmp_path / "mm.glb"))
     assert scene.names == KITCHEN and any("smaller than 1 cm" in w for w in scene.warnings)
+
+
+# ----------------------------------------------------------------------------- <scene>/mesh/*.obj
+
+def _textured(asset_mesh: trimesh.Trimesh, shade: int) -> trimesh.Trimesh:
+    """The mesh with planar uv and a small texture image (what textured demo meshes carry)."""
+    v = np.asarray(asset_mesh.vertices)
+    uv = (v[:, [0, 2]] - v[:, [0, 2]].min(0)) / np.ptp(v[:, [0, 2]], axis=0).clip(1e-9)
+    image = Image.fromarray(np.full((8, 8, 3), shade, np.uint8))
+    return trimesh.Trimesh(v, asset_mesh.faces, visual=trimesh.visual.TextureVisuals(uv=uv, image=image),
+                           process=False)
+
+
+def _demo_layout(root: Path, sub: str = "mesh", manifest: str | None = "inner") -> Path:
+    """A scene laid out like the paper authors' demo data, written with trimesh's OBJ export:
+    ``<root>/<sub>/*.obj`` (+ .mtl + .png), one board OBJ with two textured materials, and a
+    manifest.json inside ``<sub>/`` ("inner"), in ``<root>`` with bare file names ("outer"), or none."""
+    folder = root / sub
+    folder.mkdir(parents=True)
+    top = _textured(assets.build("box", size=(0.4, 0.02, 0.4)).mesh, 200)
+    rim = _textured(assets.build("box", size=(0.44, 0.01, 0.44)).mesh, 60)
+    trimesh.Scene([top, rim]).export(folder / "board.obj")  # one OBJ, two usemtl materials
+    for name, x in (("mug", -0.1), ("bowl", 0.1)):
+        mesh = assets.build(name).mesh.copy()
+        mesh.apply_translation([x, 0.02, 0.0])
+        mesh.export(folder / f"{name}.obj")
+    if manifest:
+        entries = {"assets": [{"name": n, "kind": "piece", "obj": f"{n}.obj"} for n in ("board", "mug", "bowl")]}
+        (folder if manifest == "inner" else root).joinpath("manifest.json").write_text(json.dumps(entries))
+    return root
+
+
+@pytest.mark.parametrize("sub, manifest", [("mesh", "inner"), ("mesh", None), ("meshes", None), ("mesh", "outer")])
+def test_scene_folder_with_a_mesh_subfolder_loads(tmp_path, sub, manifest):
+    root = _demo_layout(tmp_path / "demo", sub, manifest)
+    scene = load_scene(root)
+    expected = ["board", "mug", "bowl"] if manifest else ["board", "bowl", "mug"]
+    assert scene.names == expected and scene.source == root
+    mug = scene["mug"].world_aabb()
+    assert mug[0][0] == pytest.approx(-0.14, abs=2e-3) and mug[0][1] == pytest.approx(0.02, abs=1e-6)
+    assert texture_of(scene["board"].mesh) is not None
+
+
+def test_folder_without_obj_files_names_the_subfolders_it_tried(tmp_path):
+    (tmp_path / "scene" / "mesh").mkdir(parents=True)
+    _assert_load_error(tmp_path / "scene", "no .obj files", "mesh/ or meshes/")
+
+
+def test_render_of_a_demo_layout_scene_prints_no_numpy_warning(tmp_path):
+    """A multi-material OBJ used to make trimesh take a median of no values (All-NaN slice) at load."""
+    import subprocess
+    import sys
+
+    root = _demo_layout(tmp_path / "demo")
+    proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli", "render", "--scene", str(root), "--views", "2",
+                           "--size", "64", "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "Warning" not in proc.stderr, proc.stderr
+    assert proc.stdout.strip().splitlines()[-1].startswith("render: 2 views 64x64")

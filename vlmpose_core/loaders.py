@@ -402,7 +402,11 @@ def _load_mesh(path: Path):
         raise SceneError(f"{path}: file is empty")
     try:
         with np.errstate(all="ignore"):
-            geom = trimesh.load(str(path), process=False, maintain_order=True)
+            # trimesh's default vertex handling: split where uv seams are, and each part of a
+            # multi-material OBJ keeps only its own vertices (maintain_order=True kept all of
+            # them, so trimesh took a median of no uv indices: "All-NaN slice" warnings and a
+            # guessed uv at every seam)
+            geom = trimesh.load(str(path), process=False)
     except Exception as exc:
         raise SceneError(f"{path}: cannot read {path.suffix.lstrip('.').upper()} ({exc.__class__.__name__}: "
                          f"{_first_line(exc)})") from None
