@@ -22,7 +22,9 @@ from typing import Any
 
 import numpy as np
 
+from vlmpose_core.answers import build, is_action, skeleton, summary
 from vlmpose_core.errors import VlmposeError
+from vlmpose_core.vocab import step_answer_kind
 
 COMMANDS = frozenset({"set_model", "override_action", "override_verdict", "send_answer", "override_from_pose",
                       "rewind", "switch_branch", "set_template", "reset_template", "rerun", "export_glb",
@@ -138,10 +140,9 @@ def candidate_pose(engine, record) -> np.ndarray | None:
     Computed by the engine (:meth:`Engine.pose_after`, Eq. 5), for the ghost of a proposal that
     is not applied yet.
     """
-    ans = record.answer or {}
-    if record.kind != "propose" or record.pose_before is None or "Translation" not in ans or not record.target:
+    if record.kind != "propose" or record.pose_before is None or not is_action(record.answer) or not record.target:
         return None
-    return engine.pose_after(record.target, np.asarray(record.pose_before, dtype=float), ans)
+    return engine.pose_after(record.target, np.asarray(record.pose_before, dtype=float), record.answer)
 
 
 def template_text(engine, name: str) -> str:
@@ -185,11 +186,7 @@ def answer_stub(engine) -> str:
     pending = engine.pending()
     if pending is None or not pending.waits_for_person:
         return ""
-    stubs = {"select_view": {"Image number": 1, "Reasoning": ""},
-             "select_target": {"Target label": 1, "Related labels": [], "Reasoning": ""},
-             "evaluate": {"Faithfulness": "No", "Image number": 1, "Reasoning": ""},
-             "propose": {"Translation": [0, 0, 0], "Dominant rotation axis": "y", "Angle": 0, "Reasoning": ""}}
-    return json.dumps(stubs.get(pending.kind, {}))
+    return json.dumps(skeleton(step_answer_kind(pending.kind, euler=engine.config.euler)))
 
 
 def compare_markdown(old, new) -> str:
@@ -204,9 +201,8 @@ def compare_markdown(old, new) -> str:
 
 def _compare_table(old, new) -> str:
     def cell(rec) -> str:
-        ans = rec.answer or {}
-        body = "; ".join(f"**{k}**: {v}" for k, v in ans.items() if k != "Reasoning") or (rec.error or "—")
-        reason = str(ans.get("Reasoning", "")).replace("|", "/").replace("\n", " ")
+        body = (rec.error or "—") if rec.answer is None else summary(rec.answer).replace("|", "/")
+        reason = ("" if rec.answer is None else rec.answer.reasoning).replace("|", "/").replace("\n", " ")
         return f"{body}<br>{reason}" if reason else body
 
     return (f"**Re-run of step #{old.index}** ({old.kind}) → new step #{new.index} on branch {new.branch}\n\n"
@@ -260,16 +256,16 @@ def set_model(app, engine, *, role: str, name: str, api_base: str = "") -> list:
                                             "body": f"{roles}: {name} (from the next step)", "error": False})]
 
 
-def _answer_or_override(engine, wire: dict, expect: str) -> list:
+def _answer_or_override(engine, answer: Any, expect: str) -> list:
     pending = engine.pending()
     if pending is not None and pending.waits_for_person and pending.kind == expect:
-        rec = engine.step(answer=wire, by="person")
+        rec = engine.step(answer=answer, by="person")
         return [("record", rec)] + _after_step(engine)
     head = engine.steps[engine.head] if engine.head is not None else None
     if head is None or head.kind != expect:
         raise VlmposeError(f"there is no {expect} answer to override now; step until the "
                            f"{'proposer answers' if expect == 'propose' else 'evaluator answers'}")
-    engine.override(wire, by="person")
+    engine.override(answer, by="person")
     events: list = [("timeline", None)]
     if expect == "propose" and engine.pending() is not None and engine.pending().kind == "apply":
         rec = engine.step()  # apply the person's action now
@@ -288,18 +284,19 @@ def _after_step(engine) -> list:
 
 
 def override_action(app, engine, *, translation, axis: str, angle: float, euler=None) -> list:
-    wire: dict[str, Any] = {"Translation": [float(x) for x in translation], "Reasoning": "set by a person in the viewer"}
+    t_hat, why = tuple(float(x) for x in translation), "set by a person in the viewer"
     if engine.config.euler:
-        wire["Rotation"] = [float(x) for x in (euler if euler is not None else (0.0, 0.0, 0.0))]
+        rotation = tuple(float(x) for x in (euler if euler is not None else (0.0, 0.0, 0.0)))
+        action = build("proposer_euler", translation=t_hat, rotation=rotation, reasoning=why)
     else:
-        wire["Dominant rotation axis"], wire["Angle"] = axis, float(angle)
-    return _answer_or_override(engine, wire, "propose")
+        action = build("proposer", translation=t_hat, dominant_rotation_axis=axis, angle=float(angle), reasoning=why)
+    return _answer_or_override(engine, action, "propose")
 
 
 def override_verdict(app, engine, *, faithful: bool, view: int) -> list:
-    wire = {"Faithfulness": "Yes" if faithful else "No", "Image number": int(view),
-            "Reasoning": "set by a person in the viewer"}
-    return _answer_or_override(engine, wire, "evaluate")
+    verdict = build("evaluator", faithfulness="Yes" if faithful else "No", image_number=int(view),
+                    reasoning="set by a person in the viewer")
+    return _answer_or_override(engine, verdict, "evaluate")
 
 
 def send_answer(app, engine, *, text: str) -> list:
@@ -310,38 +307,12 @@ def send_answer(app, engine, *, text: str) -> list:
     return [("record", rec)] + _after_step(engine)
 
 
-def action_from_pose(engine, new_pose: np.ndarray) -> dict[str, Any]:
-    """The action (wire form) that moves the target from its current pose to ``new_pose``.
-
-    The rotation part of ``new_pose @ inv(current)`` is reduced to its dominant world axis
-    (single-axis mode) or to x-y-z Euler angles; the translation is the move of the current
-    AABB centre b in units of L, so Eq. 5 puts the centre exactly where the gizmo left it.
-    """
-    from scipy.spatial.transform import Rotation
-
-    current = np.asarray(engine.pose, dtype=float)
-    delta = np.asarray(new_pose, dtype=float) @ np.linalg.inv(current)
-    box = engine.scene[engine.target].world_aabb(current)
-    b = (box[0] + box[1]) / 2.0
-    moved_b = delta[:3, :3] @ b + delta[:3, 3]
-    t_hat = (moved_b - b) / float(engine.axis_length)
-    rot = Rotation.from_matrix(delta[:3, :3])
-    wire: dict[str, Any] = {"Translation": [float(x) for x in t_hat], "Reasoning": "dragged by a person in the viewer"}
-    if engine.config.euler:
-        wire["Rotation"] = [float(x) for x in rot.as_euler("xyz", degrees=True)]
-    else:
-        rv = rot.as_rotvec(degrees=True)
-        i = int(np.argmax(np.abs(rv)))
-        wire["Dominant rotation axis"], wire["Angle"] = "xyz"[i], float(rv[i])
-    return wire
-
-
 def override_from_pose(app, engine, *, pose) -> list:
     if engine.target is None or engine.pose is None:
         raise VlmposeError("no target yet: step until the target is selected before dragging it")
-    wire = action_from_pose(engine, pose)
-    events = _answer_or_override(engine, wire, "propose")
-    return [("gizmo_action", wire)] + events
+    action = engine.action_to(pose, reasoning="dragged by a person in the viewer")
+    events = _answer_or_override(engine, action, "propose")
+    return [("gizmo_action", action)] + events
 
 
 def rewind(app, engine, *, index: int) -> list:

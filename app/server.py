@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import viser
 
+from vlmpose_core.answers import EulerProposal, Evaluation, is_action, to_wire
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.scene import Scene
 
@@ -381,7 +382,7 @@ class ViewerApp:
                     break
         self.view.set_frusta([engine_ops.camera_from_dict(c) for c in shown.record.cameras], shown.images,
                              shown.supporting, key=(str(self.engine.session_dir), shown.record.index,
-                                                    json.dumps(shown.record.answer, sort_keys=True, default=str)))
+                                                    json.dumps(to_wire(shown.record.answer), sort_keys=True)))
 
     def _images(self, rec: Any) -> list:
         key = (str(self.engine.session_dir), int(rec.index))
@@ -391,14 +392,14 @@ class ViewerApp:
             self._image_cache[key] = engine_ops.step_images(self.engine, rec)
         return self._image_cache[key]
 
-    def _fill_action(self, ans: dict) -> None:
+    def _fill_action(self, action: Any) -> None:
+        """Show a (typed) proposer action in the Override tab's fields."""
         p = self.panels
-        p.t_hat.value = tuple(float(x) for x in ans["Translation"])
-        if "Dominant rotation axis" in ans:
-            p.axis.value = str(ans["Dominant rotation axis"])
-            p.angle.value = float(ans.get("Angle", 0.0))
-        if "Rotation" in ans:
-            p.euler_angles.value = tuple(float(x) for x in ans["Rotation"])
+        p.t_hat.value = tuple(float(x) for x in action.translation)
+        if isinstance(action, EulerProposal):
+            p.euler_angles.value = tuple(float(x) for x in action.rotation)
+        else:
+            p.axis.value, p.angle.value = action.dominant_rotation_axis, float(action.angle)
 
     def current_target_pose(self) -> np.ndarray | None:
         if self.engine is None:
@@ -414,13 +415,11 @@ class ViewerApp:
         p.apply_verdict.disabled = not info["verdict"] or self.busy is not None
         p.override_md.content = info["text"]
         p.send_answer.disabled = not info.get("person") or self.busy is not None
-        if info.get("answer"):
-            ans = info["answer"]
-            if "Translation" in ans:
-                self._fill_action(ans)
-            if "Faithfulness" in ans:
-                p.verdict.value = "Yes" if ans["Faithfulness"] == "Yes" else "No"
-                p.verdict_view.value = int(ans.get("Image number", 1))
+        ans = info.get("answer")
+        if is_action(ans):
+            self._fill_action(ans)
+        elif isinstance(ans, Evaluation):
+            p.verdict.value, p.verdict_view.value = ans.faithfulness, ans.image_number
         if p.drag.value:
             self.view.show_gizmo(self.current_target_pose())
 

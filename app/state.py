@@ -11,13 +11,16 @@ from typing import Any
 
 import numpy as np
 
+from vlmpose_core.answers import EulerProposal, is_action, summary
+from vlmpose_core.vocab import PROMPT_TEMPLATES, ROLES
+
 MODEL_PRESETS: tuple[str, ...] = (
     "heuristic", "human", "gpt-5.2", "gemini/gemini-2.5-flash-lite", "openai/local-model",
 )
 """Model dropdown presets; ``openai/<served-name>`` needs an API base (vLLM, LM Studio)."""
-ROLE_CHOICES: tuple[str, ...] = ("all roles", "evaluator", "proposer", "view_choice", "target_selection")
-TEMPLATE_CHOICES: tuple[str, ...] = ("evaluator", "proposer", "proposer_euler", "view_choice", "target_selection",
-                                     "axes_overlay", "axes_text", "memory_evaluation", "memory_action")
+ROLE_CHOICES: tuple[str, ...] = ("all roles", *sorted(ROLES, key=lambda r: r not in ("evaluator", "proposer")))
+"""The Model tab's role dropdown: every role (``vocab.ROLES``), the two of every iteration first."""
+TEMPLATE_CHOICES: tuple[str, ...] = PROMPT_TEMPLATES
 KIND_TITLES = {"select_view": "View choice", "select_target": "Target selection", "evaluate": "Evaluation",
                "propose": "Proposal", "apply": "Apply action"}
 
@@ -40,13 +43,12 @@ class EntryView:
         """0-based index of the supporting/chosen view, when the answer names one."""
         if self.record.kind == "propose":
             return 0 if self.record.image_files else None  # the proposer sees only the supporting view
-        ans = self.record.answer or {}
-        n = ans.get("Image number")
-        return int(n) - 1 if isinstance(n, (int, float)) else None
+        n = getattr(self.record.answer, "image_number", None)
+        return None if n is None else int(n) - 1
 
     @property
     def rationale(self) -> str:
-        return str((self.record.answer or {}).get("Reasoning") or "")
+        return getattr(self.record.answer, "reasoning", "") or ""
 
     @property
     def raw(self) -> str:
@@ -58,16 +60,15 @@ class EntryView:
 
     def action_lines(self) -> list[str]:
         """The proposer action in words: t̂, axis, angle and the world translation/rotation."""
-        ans = self.record.answer or {}
-        if "Translation" not in ans:
+        ans = self.record.answer
+        if not is_action(ans):
             return []
-        t_hat = np.asarray(ans["Translation"], dtype=float)
+        t_hat = np.asarray(ans.translation, dtype=float)
         lines = [f"t̂ = [{', '.join(f'{x:+.3f}' for x in t_hat)}] axis units"]
-        if "Rotation" in ans:
-            lines.append(f"Euler rotation [rx, ry, rz] = {list(ans['Rotation'])}°")
+        if isinstance(ans, EulerProposal):
+            lines.append(f"Euler rotation [rx, ry, rz] = {list(ans.rotation)}°")
         else:
-            lines.append(f"rotation {float(ans.get('Angle', 0.0)):+.1f}° about world "
-                         f"{ans.get('Dominant rotation axis', '?')}")
+            lines.append(f"rotation {ans.angle:+.1f}° about world {ans.dominant_rotation_axis}")
         if self.axis_length:
             t = t_hat * self.axis_length
             lines.append(f"world translation = [{', '.join(f'{x:+.4f}' for x in t)}] m (L = {self.axis_length:.4f} m)")
@@ -100,13 +101,13 @@ class EntryView:
             from .engine_ops import people_text
 
             lines.append(f"**Error:** {people_text(rec.error)}")
-        ans = rec.answer or {}
-        if rec.kind == "evaluate" and ans:
+        ans = rec.answer
+        if rec.kind == "evaluate" and ans is not None:
             verdict = "**faithful**" if rec.faithful else "**not faithful**"
-            lines.append(f"**Verdict:** {verdict} (supporting view {ans.get('Image number')})")
-        elif rec.kind == "select_view" and ans:
-            lines.append(f"**Chosen view:** {ans.get('Image number')}")
-        elif rec.kind == "select_target" and ans:
+            lines.append(f"**Verdict:** {verdict} (supporting view {ans.image_number})")
+        elif rec.kind == "select_view" and ans is not None:
+            lines.append(f"**Chosen view:** {ans.image_number}")
+        elif rec.kind == "select_target" and ans is not None:
             lines.append(f"**Target:** {rec.target} · **Related:** {', '.join(rec.related) or 'none'}")
         action = self.action_lines()
         if action:
@@ -115,14 +116,6 @@ class EntryView:
             names = ", ".join(f"`{n}`" for n in rec.templates)
             lines.append(f"**Prompt:** edited {names} template, for this step only")
         if rec.override:
-            by = rec.override.get("by", "person")
-            lines.append(f"**Overridden** by {by} (model said: `{_short(rec.model_answer)}`)")
+            lines.append(f"**Overridden** by {rec.override.by} (model said: `{summary(rec.model_answer)}`)")
         lines.append(self.cost_line())
         return "\n\n".join(lines)
-
-
-def _short(answer: Any) -> str:
-    if not answer:
-        return "—"
-    keep = {k: v for k, v in dict(answer).items() if k != "Reasoning"}
-    return str(keep)

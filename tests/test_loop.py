@@ -69,9 +69,9 @@ def test_override_replaces_the_applied_action_and_is_recorded(kitchen_scene, tmp
     engine.step()   # propose (model says +x)
     mine = action((0, 0, -1), "y", -90, reasoning="typed by a person")
     rec = engine.override(mine)
-    assert rec.override["replaced"]["Translation"] == [1.0, 0.0, 0.0]
+    assert list(rec.override.replaced.translation) == [1.0, 0.0, 0.0]
     applied = engine.step()
-    assert applied.kind == "apply" and applied.answer["Translation"] == [0.0, 0.0, -1.0]
+    assert applied.kind == "apply" and list(applied.answer.translation) == [0.0, 0.0, -1.0]
     # the pose moved by the person's action: -L along z, -90 degrees about y
     init = kitchen_scene["mug"].pose
     box = kitchen_scene["mug"].world_aabb()
@@ -83,7 +83,7 @@ def test_override_replaces_the_applied_action_and_is_recorded(kitchen_scene, tmp
     memory = engine.memory()
     assert "replaced by a person: yes" in memory[-1].text and "typed by a person" in memory[-1].text
     reopened = Engine.open(tmp_path / "s", scene=kitchen_scene, agents={r: agent for r in ROLES})
-    assert reopened.steps[1].override["answer"]["Translation"] == [0.0, 0.0, -1.0]
+    assert list(reopened.steps[1].override.answer.translation) == [0.0, 0.0, -1.0]
     np.testing.assert_allclose(reopened.pose, engine.pose)
 
 
@@ -94,9 +94,9 @@ def test_override_of_a_pending_apply_and_of_a_verdict(kitchen_scene):
     assert engine.pending() is None and engine.status == "faithful"
     engine2, _ = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((1, 0, 0))]})
     engine2.step(), engine2.step()
-    assert engine2.pending().kind == "apply" and engine2.pending().action["Translation"] == [1.0, 0.0, 0.0]
+    assert engine2.pending().kind == "apply" and list(engine2.pending().action.translation) == [1.0, 0.0, 0.0]
     rec = engine2.step(answer=action((0, 0.5, 0)))
-    assert rec.override["by"] == "person" and rec.override["replaced"]["Translation"] == [1.0, 0.0, 0.0]
+    assert rec.override.by == "person" and list(rec.override.replaced.translation) == [1.0, 0.0, 0.0]
     assert engine2.pose[1, 3] == pytest.approx(kitchen_scene["mug"].pose[1, 3] + 0.5 * engine2.axis_length)
 
 
@@ -201,7 +201,7 @@ def test_human_agent_waits_for_the_person(kitchen_scene):
     with pytest.raises(VlmposeError, match="waits for a person"):
         engine.step()
     rec = engine.step(answer={"Faithfulness": "Yes", "Image number": 2, "Reasoning": "fine"})
-    assert rec.model == "person" and rec.override["by"] == "person"
+    assert rec.model == "person" and rec.override.by == "person"
     assert engine.status == "faithful"
 
 
@@ -212,7 +212,7 @@ def test_change_model_between_steps_is_recorded(kitchen_scene, tmp_path):
     other = ScriptedAgent({"proposer": [action((0, 0, 0.5), reasoning="second model")]}, name="other-model")
     engine.set_agent("proposer", other)
     rec = engine.step()
-    assert rec.model == "other-model" and rec.answer["Reasoning"] == "second model"
+    assert rec.model == "other-model" and rec.answer.reasoning == "second model"
     assert not agent.of_role("proposer") and len(other.requests) == 1
     reopened = Engine.open(tmp_path / "s", scene=kitchen_scene, agents={"evaluator": agent, "proposer": other})
     assert reopened.models["proposer"]["model"] == "other-model" and reopened.steps[1].model == "other-model"
@@ -232,7 +232,7 @@ def test_rewind_before_selection_and_stop(kitchen_scene):
     engine.rewind(0)
     assert engine.pending().kind == "select_view" and engine.target is None and engine.branch == 1
     rec = engine.step()
-    assert rec.answer["Image number"] == 2 and rec.parent is None
+    assert rec.answer.image_number == 2 and rec.parent is None
     assert len(engine.steps) == 4 and engine.branch_heads() == {0: 2, 1: 3}
 
 
@@ -318,7 +318,7 @@ def test_stop_abandons_the_call_in_flight_and_the_session_resumes(kitchen_scene,
     assert reopened.resume() and reopened.pending().kind == "propose"
     reopened.set_agent("proposer", agent)  # the recorded "blocking" model is this test's object
     rec = reopened.step()
-    assert rec.kind == "propose" and rec.index == 1 and rec.parent == 0 and rec.answer["Translation"] == [0.5, 0, 0]
+    assert rec.kind == "propose" and rec.index == 1 and rec.parent == 0 and list(rec.answer.translation) == [0.5, 0, 0]
     kept = abandoned[0]["step"]["image_files"]  # the abandoned attempt's images are not overwritten
     assert kept and not set(kept) & set(rec.image_files)
     assert all((tmp_path / "s" / "images" / name).is_file() for name in kept + rec.image_files)

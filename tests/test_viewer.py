@@ -240,8 +240,8 @@ def test_step_override_rewind_model_prompt_and_reopen(session):
         c.drag_gizmo("/override_gizmo", tuple(wxyz), tuple(pos))
         c.wait_for(heading(c, "### #7 Apply action"), 30, "apply of the dragged action")
         c.wait_for(lambda cl: np.allclose(node_pose(cl, "/scene/mug"), target_pose, atol=1e-5), 10, "mug at the drag")
-        assert app.engine.steps[6].override["answer"]["Dominant rotation axis"] == "y"
-        assert abs(app.engine.steps[6].override["answer"]["Angle"] - 90.0) < 1e-6
+        assert app.engine.steps[6].override.answer.dominant_rotation_axis == "y"
+        assert abs(app.engine.steps[6].override.answer.angle - 90.0) < 1e-6
         # switch back to branch 0: its timeline returns
         c.set_value("Branch", "0")
         c.wait_for(heading(c, "### #4 Apply action"), 20, "branch 0 head")

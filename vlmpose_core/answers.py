@@ -305,3 +305,64 @@ def _check_limits(answer: _Answer, limits: AnswerLimits) -> None:
 def response_schema(kind: str) -> dict[str, Any]:
     """JSON schema (with DESIGN.md keys) for structured-output requests."""
     return ANSWER_TYPES[kind].model_json_schema(by_alias=True)
+
+
+# ---- answers as the engine records them ------------------------------------------------------
+
+def kind_of(answer: AnyAnswer) -> str:
+    """The ``ANSWER_TYPES`` key of a parsed answer (``proposer_euler`` for an EulerProposal)."""
+    for kind, model in ANSWER_TYPES.items():
+        if type(answer) is model:
+            return kind
+    raise TypeError(f"{type(answer).__name__} is not an answer type")
+
+
+def recorded_kind(step_kind: str, wire: Any) -> str:
+    """The answer schema of a recorded step's wire answer (apply steps hold the proposer's action)."""
+    from .vocab import STEP_ROLE, answer_kind
+
+    role = STEP_ROLE.get(step_kind, "proposer") or "proposer"  # type: ignore[arg-type]
+    return answer_kind(role, euler=isinstance(wire, dict) and "Rotation" in wire)
+
+
+def from_wire(kind: str, wire: Any, limits: AnswerLimits | None = None) -> AnyAnswer:
+    """A typed answer from a wire dict, raw JSON text, or an answer model (checked against ``kind``)."""
+    if isinstance(wire, _Answer):
+        wire = wire.to_wire()
+    return parse_answer(kind, wire, limits)
+
+
+def to_wire(answer: AnyAnswer | None) -> dict[str, Any] | None:
+    """The wire dict (DESIGN.md keys) of a typed answer; None stays None."""
+    return None if answer is None else answer.to_wire()
+
+
+def is_action(answer: Any) -> bool:
+    """True for a proposer's action (single-axis or Euler)."""
+    return isinstance(answer, (Proposal, EulerProposal))
+
+
+def skeleton(kind: str) -> dict[str, Any]:
+    """An answer with every key and neutral values, for a person to fill in (wire form)."""
+    values = {"view_choice": {"image_number": 1}, "target_selection": {"target_label": 1},
+              "evaluator": {"faithfulness": "No", "image_number": 1},
+              "proposer": {"translation": (0.0, 0.0, 0.0), "dominant_rotation_axis": "y", "angle": 0.0},
+              "proposer_euler": {"translation": (0.0, 0.0, 0.0), "rotation": (0.0, 0.0, 0.0)}}[kind]
+    return ANSWER_TYPES[kind](**values).to_wire()
+
+
+def summary(answer: AnyAnswer | None) -> str:
+    """The answer's keys and values without its reasoning, on one line (for tables and logs)."""
+    if answer is None:
+        return "—"
+    return "; ".join(f"{k}: {v}" for k, v in answer.to_wire().items() if k != "Reasoning")
+
+
+def build(kind: str, **fields: Any) -> AnyAnswer:
+    """An answer from field names (``translation=``, ``angle=`` ...), checked like a model's answer.
+
+    Raises AnswerError (one line a person can act on) for a bad value, e.g. an angle of 5000.
+    """
+    model = ANSWER_TYPES[kind]
+    wire = {(model.model_fields[name].alias or name): value for name, value in fields.items()}
+    return parse_answer(kind, wire)

@@ -261,7 +261,10 @@ def _step(state: LogState, ev: StepEvent) -> None:
 def _override(state: LogState, ev: OverrideEvent) -> None:
     if not 0 <= ev.step < len(state.steps):
         raise EventError(f"an override names step {ev.step}, which does not exist")
-    state.steps[ev.step].take_override(dict(ev.answer), ev.by)
+    from .records import recorded_answer
+
+    rec = state.steps[ev.step]
+    rec.take_override(recorded_answer(rec.kind, dict(ev.answer)), ev.by)
 
 
 def _branch(state: LogState, ev: BranchEvent) -> None:

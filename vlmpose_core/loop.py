@@ -52,17 +52,18 @@ from typing import Any, Iterator, Mapping
 import numpy as np
 
 from .agents.base import Agent, MemoryTurn, agent_name, make_agent
-from .answers import AnswerLimits, AnyAnswer
+from .answers import AnswerLimits, AnyAnswer, EulerProposal, Proposal, build
 from .errors import VlmposeError
 from . import events as ev
 from .events import LogState, ModelSpec, apply_event
-from .pose import action_delta, axis_length as eq4_axis_length
+from .pose import action_delta, action_for_delta, axis_length as eq4_axis_length
 from .records import STEP_KINDS, LoopConfig, LoopResult, Status, StepKind, StepRecord  # noqa: F401  (re-exported)
 from .session import agent_options_for_disk, jsonable_scene_args, load_session_scene
 from .step_inputs import StepInputs
 from .steps import InFlight, PendingStep, StepAbandoned  # noqa: F401  (re-exported)
-from .steps import attempt_json as _attempt_json, mat as _mat, to_wire as _to_wire
-from .vocab import ROLES, STEP_ROLE, Role, answer_kind, step_answer_kind
+from .records import Override
+from .steps import attempt_json as _attempt_json, mat as _mat, to_answer as _to_answer
+from .vocab import ROLES, STEP_ROLE, Role, answer_kind
 
 __all__ = ["Engine", "PendingStep", "LoopConfig", "LoopResult", "StepRecord", "StepAbandoned", "StepKind", "Status",
            "LOOP_ROLES", "STEP_KINDS", "agent_options_for_disk"]
@@ -299,7 +300,7 @@ class Engine(StepInputs):
         camera = None
         for rec in chain:
             if rec.kind == "select_view" and rec.answer is not None and rec.cameras:
-                camera = rec.cameras[int(rec.answer["Image number"]) - 1]
+                camera = rec.cameras[rec.answer.image_number - 1]
             if rec.target is not None:
                 target, related = rec.target, list(rec.related)
             if rec.pose_after is not None:
@@ -563,28 +564,28 @@ class Engine(StepInputs):
                 action = pending.action
                 if answer is not None:
                     kind = answer_kind("proposer", euler=self.config.euler)
-                    wire = _to_wire(kind, answer, AnswerLimits())
-                    rec.override = {"by": by, "answer": wire, "replaced": action}
-                    action = wire
+                    given = _to_answer(kind, answer, AnswerLimits())
+                    rec.override = Override(by=by, answer=given, replaced=action)
+                    action = given
                 rec.answer = action
                 rec.pose_after = _mat(self._apply_action(st, action))
             else:
                 limits = pending.request.limits
-                wire = None if answer is None else _to_wire(pending.request.kind, answer, limits)  # bad input: raise now
-                if wire is None and pending.waits_for_person:
+                given = None if answer is None else _to_answer(pending.request.kind, answer, limits)  # bad: raise now
+                if given is None and pending.waits_for_person:
                     raise VlmposeError(f"the {pending.kind} step waits for a person's answer "
                                        f"(model 'human'); give it with step(answer=...)")
                 self._fill_inputs(rec, pending)
-                if wire is not None:
-                    rec.model, rec.answer = by, wire
-                    rec.override = {"by": by, "answer": wire, "replaced": None}
+                if given is not None:
+                    rec.model, rec.answer = by, given
+                    rec.override = Override(by=by, answer=given)
                 else:
                     agent = self.agent(pending.role)
         if agent is not None:  # the model call, outside the lock; a stop request abandons it
             try:
                 reply = flight.call(lambda: agent.answer(pending.request))
-                wire = _to_wire(pending.request.kind, reply.answer, limits)
-                rec.raw, rec.answer, rec.model_answer = reply.raw, wire, wire
+                answered = _to_answer(pending.request.kind, reply.answer, limits)
+                rec.raw, rec.answer, rec.model_answer = reply.raw, answered, answered
                 rec.model = reply.model or pending.model
                 rec.attempts = [_attempt_json(a) for a in reply.attempts]
             except StepAbandoned:
@@ -694,18 +695,36 @@ class Engine(StepInputs):
     def _apply_action(self, st: _State, action: Mapping[str, Any]) -> np.ndarray:
         return self.pose_after(st.target, st.pose, action)
 
-    def pose_after(self, target: str, pose: np.ndarray, action: Mapping[str, Any]) -> np.ndarray:
-        """(4, 4) pose of ``target`` after one wire-format action from ``pose`` (Eq. 5 about the centre
-        of its AABB at ``pose``, translation L * t-hat); the viewer's ghosts use this too."""
+    def pose_after(self, target: str, pose: np.ndarray, action: Proposal | EulerProposal) -> np.ndarray:
+        """(4, 4) pose of ``target`` after one action from ``pose`` (Eq. 5 about the centre of its AABB at
+        ``pose``, translation L * t-hat); the viewer's ghosts use this too."""
         box = self.scene[target].world_aabb(pose)
         center = (box[0] + box[1]) / 2.0
-        if "Rotation" in action:
-            delta = action_delta(action["Translation"], self.axis_length, center,
-                                 euler_deg=tuple(float(x) for x in action["Rotation"]))
+        if isinstance(action, EulerProposal):
+            delta = action_delta(action.translation, self.axis_length, center, euler_deg=action.rotation)
         else:
-            delta = action_delta(action["Translation"], self.axis_length, center,
-                                 axis=action["Dominant rotation axis"], angle_deg=float(action["Angle"]))
+            delta = action_delta(action.translation, self.axis_length, center,
+                                 axis=action.dominant_rotation_axis, angle_deg=action.angle)
         return delta @ np.asarray(pose, dtype=float)
+
+    @_locked
+    def action_to(self, new_pose: np.ndarray, *, reasoning: str = "") -> Proposal | EulerProposal:
+        """The action that moves the target from its current pose to ``new_pose`` (the inverse of Eq. 5).
+
+        In single-axis mode the rotation is reduced to its dominant world axis, so the result is
+        the closest action a proposer could have given; the viewer turns a gizmo drag into one.
+        """
+        st = self.state()
+        if st.target is None or st.pose is None:
+            raise VlmposeError("no target yet: step until the target is selected before moving it")
+        box = self.scene[st.target].world_aabb(st.pose)
+        delta = np.asarray(new_pose, dtype=float) @ np.linalg.inv(st.pose)
+        t_hat, axis, angle, euler = action_for_delta(delta, self.axis_length, (box[0] + box[1]) / 2.0,
+                                                     euler=self.config.euler)
+        translation = tuple(float(x) for x in t_hat)
+        if euler is not None:
+            return build("proposer_euler", translation=translation, rotation=euler, reasoning=reasoning)
+        return build("proposer", translation=translation, dominant_rotation_axis=axis, angle=angle, reasoning=reasoning)
 
     @_locked
     def override(self, answer: AnyAnswer | Mapping[str, Any] | str, *, by: str = "person") -> StepRecord:
@@ -717,10 +736,9 @@ class Engine(StepInputs):
         if rec.kind == "apply" or rec.error is not None or rec.answer is None:
             raise VlmposeError(f"step {rec.index} ({rec.kind}) cannot be overridden; only a model answer "
                                "that has not taken effect yet can (override the action before it is applied)")
-        kind = step_answer_kind(rec.kind, euler=rec.kind == "propose" and "Rotation" in rec.answer)
-        wire = _to_wire(kind, answer, AnswerLimits(n_images=len(rec.image_files) or None,
-                                                   n_labels=len(rec.labels) or None))
-        self._record(ev.OverrideEvent(step=rec.index, by=by, answer=wire))
+        given = _to_answer(rec.answer_kind, answer, AnswerLimits(n_images=len(rec.image_files) or None,
+                                                                 n_labels=len(rec.labels) or None))
+        self._record(ev.OverrideEvent(step=rec.index, by=by, answer=given.to_wire()))
         return rec
 
     # ------------------------------------------------------------------ branches, stop, streaming

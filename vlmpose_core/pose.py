@@ -104,3 +104,29 @@ def transform_points(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
     m = np.asarray(matrix, dtype=float).reshape(4, 4)
     p = np.asarray(points, dtype=float).reshape(-1, 3)
     return p @ m[:3, :3].T + m[:3, 3]
+
+
+def action_for_delta(delta: np.ndarray, axis_length_m: float, center: np.ndarray, *,
+                     euler: bool) -> tuple[np.ndarray, AxisName | None, float, tuple[float, float, float] | None]:
+    """The inverse of Eq. 5: the action that best gives the world delta ``delta`` (e.g. a gizmo drag).
+
+    delta : (4, 4) float, world-frame change of the target pose (new = delta @ old).
+    axis_length_m : L in metres.  center : (3,) float, b, the current AABB centre (world metres).
+    euler : True for the Euler ablation (rotation as x-y-z Euler angles, degrees).
+
+    Returns ``(t_hat (3,) axis units, axis, angle_deg, euler_deg)``: ``axis``/``angle_deg`` in
+    single-axis mode (the rotation reduced to its dominant world axis), ``euler_deg`` otherwise.
+    t-hat is the move of the centre b in units of L, so Eq. 5 puts b exactly where ``delta`` does.
+    """
+    from scipy.spatial.transform import Rotation
+
+    d = np.asarray(delta, dtype=float).reshape(4, 4)
+    b = np.asarray(center, dtype=float).reshape(3)
+    t_hat = (d[:3, :3] @ b + d[:3, 3] - b) / float(axis_length_m)
+    rot = Rotation.from_matrix(d[:3, :3])
+    if euler:
+        rx, ry, rz = (float(a) for a in rot.as_euler("xyz", degrees=True))
+        return t_hat, None, 0.0, (rx, ry, rz)
+    rv = rot.as_rotvec(degrees=True)
+    i = int(np.argmax(np.abs(rv)))
+    return t_hat, ("x", "y", "z")[i], float(rv[i]), None

@@ -26,7 +26,7 @@ from typing import Any, Mapping, Sequence, get_args
 import numpy as np
 
 from .agents.base import AgentRequest, ImageInput, MemoryTurn, WorldState
-from .answers import AnswerLimits, valid_unicode
+from .answers import AnswerLimits, EulerProposal, valid_unicode
 from .errors import TemplateError, VlmposeError
 from .frame import AXIS_COLOR_NAMES, WorldFrame, signed_axis_name
 from .vocab import PROMPT_TEMPLATES, AnswerKind, step_answer_kind
@@ -189,8 +189,8 @@ def build_request(kind: str, prompts: PromptSet, config, state: WorldState, imag
         ctx["axes_section"] = prompts.fill("axes_overlay" if with_arrows else "axes_text", ctx).strip()
     if kind == "propose":
         ev = chain[-1]
-        ctx["supporting_image"] = ev.answer.get("Image number")
-        ctx["evaluation_reasoning"] = valid_unicode(str(ev.answer.get("Reasoning") or "(no reasoning given)"))
+        ctx["supporting_image"] = ev.answer.image_number
+        ctx["evaluation_reasoning"] = valid_unicode(ev.answer.reasoning or "(no reasoning given)")
     system, user = split_system_user(prompts.fill(request_kind, ctx))
     return AgentRequest(kind=request_kind, system=system, user=user,
                         images=tuple(ImageInput(pixels=np.asarray(im), number=i + 1) for i, im in enumerate(images)),
@@ -214,18 +214,18 @@ def memory_turns(chain: Sequence, prompts: PromptSet, frame: WorldFrame) -> tupl
         if rec.kind == "evaluate":
             a = rec.answer
             turns.append(MemoryTurn("evaluator", valid_unicode(prompts.fill("memory_evaluation", {
-                "iteration": rec.iteration, "verdict": a.get("Faithfulness"), "image": a.get("Image number"),
-                "reasoning": a.get("Reasoning") or "", "overridden": "yes" if rec.overridden else "no"}).strip())))
+                "iteration": rec.iteration, "verdict": a.faithfulness, "image": a.image_number,
+                "reasoning": a.reasoning, "overridden": "yes" if rec.overridden else "no"}).strip())))
         elif rec.kind == "apply":
             a = rec.answer
             proposal = by_index.get(rec.parent)
-            if "Rotation" in a:
-                rotation = "[" + ", ".join(_num(v) for v in a["Rotation"]) + "] degrees (x, y, z)"
+            if isinstance(a, EulerProposal):
+                rotation = "[" + ", ".join(_num(v) for v in a.rotation) + "] degrees (x, y, z)"
             else:
-                rotation = f"{_num(a['Angle'])} degrees about {a['Dominant rotation axis']}"
+                rotation = f"{_num(a.angle)} degrees about {a.dominant_rotation_axis}"
             overridden = rec.overridden or (proposal is not None and proposal.overridden)
             turns.append(MemoryTurn("proposer", valid_unicode(prompts.fill("memory_action", {
-                "iteration": rec.iteration, "translation": "[" + ", ".join(_num(v) for v in a["Translation"]) + "]",
-                "rotation": rotation, "reasoning": a.get("Reasoning") or "",
+                "iteration": rec.iteration, "translation": "[" + ", ".join(_num(v) for v in a.translation) + "]",
+                "rotation": rotation, "reasoning": a.reasoning,
                 "overridden": "yes" if overridden else "no"}).strip())))
     return tuple(turns)

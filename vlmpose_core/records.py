@@ -14,6 +14,7 @@ from typing import Any, Literal, Mapping
 import numpy as np
 from pydantic import TypeAdapter, ValidationError
 
+from .answers import AnyAnswer, Evaluation, TargetSelection, from_wire, kind_of, recorded_kind, to_wire
 from .errors import VlmposeError
 from .vocab import STEP_KINDS, StepKind  # noqa: F401  (re-exported)
 
@@ -93,9 +94,10 @@ class StepRecord:
     cameras : camera dicts (ARCHITECTURE.md cameras.json entries) of those images.
     labels : selection labels (label number -> object name) for ``select_target``.
     raw : the model's raw text (None if a person answered).
-    answer : the applied answer in DESIGN.md wire format (after any override).
-    model_answer : what the model answered (wire), kept when overridden.
-    override : None or ``{"by": str, "answer": wire, "replaced": wire | None}``.
+    answer : the applied answer, a typed ``answers`` model (after any override); apply steps hold
+        the action they applied. On disk it is the DESIGN.md wire dict.
+    model_answer : what the model answered (typed), kept when overridden.
+    override : None or an :class:`Override` (who answered instead, and what it replaced).
     attempts : one dict per model call (``Attempt`` fields).
     pose_before, pose_after : (4, 4) nested lists, target object->world (None before selection).
     target, related : the target and related objects after this step.
@@ -118,9 +120,9 @@ class StepRecord:
     cameras: list[dict[str, Any]] = field(default_factory=list)
     labels: dict[int, str] = field(default_factory=dict)
     raw: str | None = None
-    answer: dict[str, Any] | None = None
-    model_answer: dict[str, Any] | None = None
-    override: dict[str, Any] | None = None
+    answer: AnyAnswer | None = None
+    model_answer: AnyAnswer | None = None
+    override: Override | None = None
     attempts: list[dict[str, Any]] = field(default_factory=list)
     pose_before: list[list[float]] | None = None
     pose_after: list[list[float]] | None = None
@@ -139,13 +141,21 @@ class StepRecord:
     @property
     def faithful(self) -> bool | None:
         """For evaluate steps: the applied verdict; None for other kinds."""
-        if self.kind != "evaluate" or self.answer is None:
+        if not isinstance(self.answer, Evaluation):
             return None
-        return str(self.answer.get("Faithfulness")) == "Yes"
+        return self.answer.faithful
+
+    @property
+    def answer_kind(self) -> str | None:
+        """The ``answers.ANSWER_TYPES`` key of this step's answer (None when it has none)."""
+        return None if self.answer is None else kind_of(self.answer)
 
     def to_json(self) -> dict[str, Any]:
-        data = dataclasses.asdict(self)
+        """The record as JSON data, answers in wire form (what ``steps.jsonl`` holds)."""
+        data = dataclasses.asdict(dataclasses.replace(self, answer=None, model_answer=None, override=None))
         data["labels"] = {str(k): v for k, v in self.labels.items()}
+        data["answer"], data["model_answer"] = to_wire(self.answer), to_wire(self.model_answer)
+        data["override"] = None if self.override is None else self.override.to_json()
         return data
 
     @classmethod
@@ -154,19 +164,58 @@ class StepRecord:
         names = {f.name for f in dataclasses.fields(cls)}
         kwargs = {k: v for k, v in data.items() if k in names}
         kwargs["labels"] = kwargs.get("labels") or {}
+        kind = str(data.get("kind"))
+        if kind not in STEP_KINDS:
+            raise VlmposeError(f"the step record is malformed: kind must be one of {', '.join(STEP_KINDS)} "
+                               f"(got {kind[:40]!r})")
+        try:
+            for key in ("answer", "model_answer"):
+                if kwargs.get(key) is not None:
+                    kwargs[key] = recorded_answer(kind, kwargs[key])
+            if kwargs.get("override") is not None:
+                kwargs["override"] = Override.from_json(kind, kwargs["override"])
+        except (VlmposeError, KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise VlmposeError(f"the step record's answer is malformed ({str(exc).splitlines()[0][:160]})") from None
         return _validated(cls, kwargs, "step record")
 
     def take_selection(self) -> None:
         """Set ``target`` / ``related`` from a target-selection answer and the labels drawn."""
-        if self.kind == "select_target" and self.answer is not None:
-            self.target = self.labels[int(self.answer["Target label"])]
-            self.related = [self.labels[int(n)] for n in self.answer.get("Related labels", [])]
+        if isinstance(self.answer, TargetSelection):
+            self.target = self.labels[self.answer.target_label]
+            self.related = [self.labels[n] for n in self.answer.related_labels]
 
-    def take_override(self, wire: dict[str, Any], by: str) -> None:
-        """Replace the answer by ``wire`` (kept with what it replaced), before it takes effect."""
-        self.override = {"by": by, "answer": wire, "replaced": self.answer}
-        self.answer = wire
+    def take_override(self, answer: AnyAnswer, by: str) -> None:
+        """Replace the answer by ``answer`` (kept with what it replaced), before it takes effect."""
+        self.override = Override(by=by, answer=answer, replaced=self.answer)
+        self.answer = answer
         self.take_selection()
+
+
+@dataclass
+class Override:
+    """An answer given instead of the model's (or of the proposer's action, on an apply step).
+
+    by : who gave it (``person`` in the viewer).  answer : the typed answer that took effect.
+    replaced : the answer it replaced (None when nobody had answered yet, e.g. a person's turn).
+    """
+
+    by: str
+    answer: AnyAnswer
+    replaced: AnyAnswer | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return {"by": self.by, "answer": to_wire(self.answer), "replaced": to_wire(self.replaced)}
+
+    @classmethod
+    def from_json(cls, step_kind: str, data: Mapping[str, Any]) -> "Override":
+        replaced = data.get("replaced")
+        return cls(by=str(data.get("by") or "person"), answer=recorded_answer(step_kind, data["answer"]),
+                   replaced=None if replaced is None else recorded_answer(step_kind, replaced))
+
+
+def recorded_answer(step_kind: str, wire: Any) -> AnyAnswer:
+    """The typed answer of a step of kind ``step_kind`` from its recorded wire dict."""
+    return from_wire(recorded_kind(step_kind, wire), wire)
 
 
 @dataclass

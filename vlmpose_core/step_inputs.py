@@ -28,7 +28,7 @@ class StepInputs:
         common = dict(index=len(self.steps), kind=kind, iteration=iteration, branch=self.branch, role=role,
                       pose_before=st.pose, templates=templates)
         if kind == "apply":
-            return PendingStep(model=None, request=None, action=dict(st.chain[-1].answer), **common)
+            return PendingStep(model=None, request=None, action=st.chain[-1].answer, **common)
         poses = self.poses
         labels: dict[int, str] = {}
         if kind == "select_view":
@@ -55,7 +55,7 @@ class StepInputs:
                                   target=st.target)
         else:  # propose
             ev = st.chain[-1]
-            number = int(ev.answer["Image number"])
+            number = ev.answer.image_number
             cameras = [self._camera(ev.cameras[number - 1])]
             # drawn with the evaluator's number, so the image and the prompt's "its view N" agree
             images = self._render(cameras, poses, axes=self.config.axes, target=st.target, first_number=number)

@@ -13,7 +13,7 @@ from typing import Any, Callable, Literal, Mapping
 import numpy as np
 
 from .agents.base import AgentRequest, Attempt
-from .answers import AnswerLimits, parse_answer
+from .answers import AnswerLimits, AnyAnswer, from_wire
 from .errors import VlmposeError
 from .records import StepRecord  # noqa: F401  (re-exported)
 from .vocab import Role, StepKind
@@ -37,7 +37,7 @@ class PendingStep:
     cameras : the cameras of ``request.images`` (render.Camera objects).
     labels : selection labels for select_target.
     waits_for_person : True when the role's agent is ``human``: :meth:`Engine.step` needs ``answer=``.
-    action : for apply, the wire answer that will be applied.
+    action : for apply, the proposer's (typed) answer that will be applied.
     pose_before : (4, 4) current target pose (None before selection).
     templates : templates edited for this step only (see :attr:`StepRecord.templates`).
     """
@@ -52,7 +52,7 @@ class PendingStep:
     cameras: tuple[Any, ...] = ()
     labels: Mapping[int, str] = field(default_factory=dict)
     waits_for_person: bool = False
-    action: dict[str, Any] | None = None
+    action: AnyAnswer | None = None
     pose_before: np.ndarray | None = None
     templates: Mapping[str, str] = field(default_factory=dict)
 
@@ -128,8 +128,6 @@ def attempt_json(a: Attempt) -> dict[str, Any]:
     return dataclasses.asdict(a) if dataclasses.is_dataclass(a) else dict(a)
 
 
-def to_wire(kind: str, answer: Any, limits: AnswerLimits) -> dict[str, Any]:
-    """Validate an answer (answers.* model, wire dict or raw text) for ``kind`` -> wire dict."""
-    if hasattr(answer, "to_wire"):
-        answer = answer.to_wire()
-    return parse_answer(kind, answer, limits).to_wire()
+def to_answer(kind: str, answer: Any, limits: AnswerLimits) -> AnyAnswer:
+    """Validate an answer (an answers.* model, a wire dict or raw text) for ``kind`` -> typed answer."""
+    return from_wire(kind, answer, limits)

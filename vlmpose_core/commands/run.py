@@ -74,18 +74,23 @@ class _Progress:
 
 
 def _describe(rec) -> str:
+    """One line on what a finished step did (typed answers; the same words as the answer's fields)."""
+    from ..answers import EulerProposal
+
+    a = rec.answer
     if rec.error:
         return f"error: {rec.error}"
-    a = rec.answer or {}
+    if a is None:
+        return "no answer"
     if rec.kind == "select_view":
-        return f"view {a.get('Image number')}"
+        return f"view {a.image_number}"
     if rec.kind == "select_target":
         return f"target {rec.target}, related {', '.join(rec.related) or 'none'}"
     if rec.kind == "evaluate":
-        return f"faithful: {a.get('Faithfulness')} (view {a.get('Image number')})"
+        return f"faithful: {a.faithfulness} (view {a.image_number})"
     if rec.kind == "propose":
-        rot = a.get("Rotation") or f"{a.get('Angle')} deg about {a.get('Dominant rotation axis')}"
-        return f"translation {a.get('Translation')}, rotation {rot}"
+        rot = list(a.rotation) if isinstance(a, EulerProposal) else f"{a.angle} deg about {a.dominant_rotation_axis}"
+        return f"translation {list(a.translation)}, rotation {rot}"
     return "pose updated"
 
 
