@@ -108,7 +108,7 @@ def test_answer_text_is_valid_unicode_and_capped():
 
 def test_deeply_nested_answer_is_an_answer_error():
     with pytest.raises(AnswerError, match="not a JSON object"):
-        parse_answer("view_choice", '{"a": [' * 30000)
+        parse_answer("view_choice", '{"a": [' * 3000)  # deeper than Python's recursion limit
 
 
 def test_a_huge_value_is_not_quoted_back_whole():
