@@ -97,12 +97,11 @@ def _build_app(args: argparse.Namespace):
     session_dir = Path(args.session).expanduser() if args.session else None
     reopen = session_dir is not None and engine_ops.is_session(session_dir)
     if reopen and not args.scene and not args.rgbd:
-        recorded = engine_ops.session_scene_args(session_dir)  # e.g. an --rgbd folder and its --up
-        for key, value in recorded.items():
-            if not getattr(args, key, None) and value:  # unset here (None, False, []) but recorded
-                setattr(args, key, value)
-        if not args.scene and not args.rgbd:
-            args.scene = engine_ops.session_scene_path(session_dir)
+        _recorded_scene_arguments(args, session_dir)
+    if session_dir is not None and not reopen:
+        from vlmpose_core.session import Session
+
+        Session.check_new(session_dir)  # e.g. steps.jsonl without its session.json: refused, not overwritten
     scene = scene_from_args(args)  # raises VlmposeError for a bad path or file
     scene_path = Path(args.scene) if args.scene else None
     if session_dir is None:
@@ -123,6 +122,20 @@ def _build_app(args: argparse.Namespace):
     return ViewerApp(scene, instruction=instruction, model=model, model_note=note, host=args.host,
                      port=args.port, session_dir=session_dir, reopen=reopen, config=config,
                      api_base=args.api_base, verbose=args.verbose, scene_args=scene_args)
+
+
+def _recorded_scene_arguments(args: argparse.Namespace, session_dir: Path) -> None:
+    """Fill unset scene arguments from a session (e.g. an --rgbd folder and its --up), the scene
+    found as the session says: its embedded copy, its relative path, its absolute path."""
+    from vlmpose_core.session import Session, resolve_session_scene, session_scene_args
+
+    session = Session.open(session_dir)
+    path = resolve_session_scene(session.header, session.root)
+    for key, value in session_scene_args(session.header, session.root, path).items():
+        if not getattr(args, key, None) and value:  # unset here (None, False, []) but recorded
+            setattr(args, key, value)
+    if not args.scene and not args.rgbd and path is not None:
+        args.scene = str(path)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -58,7 +58,8 @@ from . import events as ev
 from .events import LogState, ModelSpec, apply_event
 from .pose import action_delta, axis_length as eq4_axis_length
 from .records import STEP_KINDS, LoopConfig, LoopResult, Status, StepKind, StepRecord  # noqa: F401  (re-exported)
-from .session import agent_options_for_disk, jsonable_scene_args, load_session_scene
+from .session import (agent_options_for_disk, check_session_scene, jsonable_scene_args, load_session_scene,
+                      scene_reference)
 from .step_inputs import StepInputs
 from .steps import InFlight, PendingStep, StepAbandoned  # noqa: F401  (re-exported)
 from .steps import attempt_json as _attempt_json, mat as _mat, to_wire as _to_wire
@@ -221,7 +222,8 @@ class Engine(StepInputs):
         engine = cls(scene, instruction, models=models, agents=agents, config=config, target=target,
                      related=related, prompts=prompts)
         if session_dir is not None:
-            engine.session = Session.create(Path(session_dir), engine._session_header(scene_args, prompt_dir))
+            engine.session = Session.create(Path(session_dir), engine._session_header(scene_args, prompt_dir,
+                                                                                      Path(session_dir)))
         return engine
 
     @classmethod
@@ -240,6 +242,8 @@ class Engine(StepInputs):
         head = session.header
         if scene is None:
             scene = load_session_scene(head, session.root)
+        else:
+            check_session_scene(head, session.root, scene.source)
         legacy = ev.legacy_rename_events(head.get("renames") or {}) if head.get("version") == 1 else []
         originals = {new: old for old, new in (head.get("renames") or {}).items()}  # version 1 headers: renamed names
         recorded = [originals.get(n, n) for n in (head.get("scene") or {}).get("objects") or []]
@@ -270,10 +274,11 @@ class Engine(StepInputs):
         engine.session = session
         return engine
 
-    def _session_header(self, scene_args: Mapping[str, Any] | None, prompt_dir) -> dict[str, Any]:
+    def _session_header(self, scene_args: Mapping[str, Any] | None, prompt_dir, root: Path) -> dict[str, Any]:
         source = None if self.scene.source is None else str(Path(self.scene.source).resolve())
         return {"instruction": self.instruction, "frame": self.frame.to_json(), "scene_path": source,
-                "scene": {"source": source, "args": jsonable_scene_args(scene_args), "objects": list(self.scene.names)},
+                "scene": {"source": source, "args": jsonable_scene_args(scene_args), "objects": list(self.scene.names),
+                          "ref": scene_reference(self.scene.source, scene_args, root)},
                 "config": self.config.to_json(), "target": self.given_target, "related": self.given_related,
                 "models": {role: {"model": spec["model"], "options": agent_options_for_disk(spec["options"])}
                            for role, spec in self.models.items()},

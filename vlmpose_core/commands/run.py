@@ -36,6 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="evaluate once more after the last allowed action (off: paper call counts)")
     parser.add_argument("--prompts", default=None, metavar="DIR", help="folder of <template>.txt overriding prompts")
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder (result.json + session)")
+    parser.add_argument("--embed-scene", action="store_true",
+                        help="copy the scene into the session (<out>/scene/), so the folder reopens on any machine")
 
 
 class _Progress:
@@ -93,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
     from ..errors import VlmposeError
     from ..loaders import scene_args_of, scene_from_args
     from ..loop import LOOP_ROLES, Engine, LoopConfig
-    from ..session import Session
+    from ..session import Session, embed_scene
     from .loop_options import agent_options
 
     if "human" in (args.model, args.evaluator_model, args.proposer_model):
@@ -121,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
                                f"(\"{engine.instruction}\"); choose another --out to start a new one")
         _check_resume_settings(engine, out, scene, config, {**{r: args.model for r in engine.models}, **role_models},
                                args)
+        engine.session.repair()  # a torn steps.jsonl tail is cut (and said so) before the first step
         note = engine.continue_run()  # a failed step runs again; a stopped run (Ctrl-C, Stop) resumes
         print(f"vlmpose run: resuming the session in {out} at step {len(engine.steps)}"
               + (f" ({note})" if note else ""), file=sys.stderr)
@@ -128,6 +131,8 @@ def run(args: argparse.Namespace) -> int:
         engine = Engine.create(scene, instruction, model=args.model, role_models=role_models,
                                agent_options=options, config=config, target=args.target, related=args.related,
                                session_dir=out, scene_args=scene_args_of(args), prompt_dir=args.prompts)
+    if args.embed_scene and scene.source is not None:
+        embed_scene(engine.session, scene.source)
     for role in LOOP_ROLES:
         engine.agent(role)  # a bad model name or a missing key fails now, before any rendering
     progress = _Progress()
