@@ -58,7 +58,9 @@ def create_engine(scene, instruction: str, model: str, session_dir: Path, config
 def open_engine(session_dir: Path, scene):
     from vlmpose_core.loop import Engine
 
-    return Engine.open(session_dir, scene=scene)
+    engine = Engine.open(session_dir, scene=scene)
+    engine.session.repair()  # a torn last line is cut now, so the page can say so before the first step
+    return engine
 
 
 def new_session_dir(old: Path) -> Path:
@@ -81,16 +83,6 @@ def _header(path: Path) -> dict:
     from vlmpose_core.session import Session
 
     return Session.open(Path(path)).header
-
-
-def session_scene_path(path: Path) -> str | None:
-    head = _header(path)
-    return head.get("scene_path") or (head.get("scene") or {}).get("source")
-
-
-def session_scene_args(path: Path) -> dict:
-    """The scene arguments a session recorded (every ``loaders.add_scene_arguments`` value)."""
-    return dict((_header(path).get("scene") or {}).get("args") or {})
 
 
 def session_instruction(path: Path) -> str | None:
@@ -384,11 +376,18 @@ def export_glb(app, engine, *, client_id: Any = None) -> list:
 
 
 def export_result(app, engine, *, client_id: Any = None) -> list:
+    """Write ``result.json``, copy the scene into the session (so the folder reopens anywhere), send the file."""
+    from vlmpose_core.session import embed_scene
+
     result = engine.result().to_json()
     path = engine.write_result()
     if path is None:
         raise VlmposeError("this run has no session folder to write result.json to")
+    note = ""
+    if engine.scene.source is not None:
+        embed_scene(engine.session, engine.scene.source)
+        note = "; the scene is copied into the session folder, so the folder alone reopens on another machine"
     path = Path(path)
     return [("download", (client_id, "result.json", path.read_bytes())),
             ("export", f"`result.json` ({result['status']}) written to `{path}` and sent to your browser "
-                       "as a download")]
+                       f"as a download{note}")]

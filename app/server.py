@@ -244,6 +244,8 @@ class ViewerApp:
                     self._reset_note = f"New run: session folder `{self.session_dir}`"
                     self.notify("New session folder", f"Reset started a new run; it is saved in {self.session_dir} "
                                 "(the previous run stays in its own folder)", error=False)
+                if getattr(data.session, "repaired", None):
+                    self.notify("Session repaired", data.session.repaired, error=False)
                 self.view.sync_names()  # a reopened session may have renamed objects
                 self.panels.set_objects(list(self.scene.names))
                 self.last_rerun = None

@@ -229,6 +229,9 @@ def test_a_session_moved_with_its_scene_finds_it_by_relative_path(kitchen_path, 
         assert engine.status == "max_iterations" and engine.target == "mug"
     finally:
         engine.close()
+    # resuming with the scene at its new path is the same run (same content hash), not "other settings"
+    moved = tmp_path / "zipped_and_unzipped"
+    assert _run(moved / "scenes" / "kitchen.glb", moved / "runs" / "s") == 0
 
 
 def test_a_changed_scene_is_refused_with_both_hashes(kitchen_path, sample_scene_paths, tmp_path, capsys):

@@ -152,6 +152,8 @@ def run(args: argparse.Namespace) -> int:
             progress.start(label)  # the time shown covers rendering the inputs and the call
             rec = engine.step()
             progress.end(_describe(rec))
+        result = _write_result(engine, scene)
+        waiting = engine.waiting_for_person
     except KeyboardInterrupt:
         progress.end("interrupted")
         if not engine.running:
@@ -163,13 +165,11 @@ def run(args: argparse.Namespace) -> int:
         _write_result(engine, scene, status="error", error=str(exc))
         raise
     finally:
-        engine.close()
-    result = _write_result(engine, scene)
-    pending = engine.pending()
+        engine.close()  # after the last write: the session's lock goes with it
     print(f"vlmpose run: {result['status']} after {result['iterations']} action(s); wrote {out / 'result.json'}",
           file=sys.stderr)
-    if pending is not None and pending.waits_for_person:
-        raise VlmposeError(f"the {pending.kind} step waits for a person's answer (model 'human'); "
+    if waiting:
+        raise VlmposeError("the next step waits for a person's answer (model 'human'); "
                            "use the viewer for --model human")
     if result["status"] in ("faithful", "max_iterations"):
         return 0
@@ -188,8 +188,10 @@ def _check_resume_settings(engine, out: Path, scene, config, models: dict, args:
     problems = []
     old_args = (header.get("scene") or {}).get("args") or {}
     new_args = jsonable_scene_args(scene_args_of(args))
+    # a scene recorded by content hash was checked by Engine.open: at another path it is the same scene
+    moved_ok = ("scene", "rgbd") if ((header.get("scene") or {}).get("ref") or {}).get("sha256") else ()
     problems += [f"--{key.replace('_', '-')} {old_args[key]} (now {new_args.get(key)})" for key in old_args
-                 if key in new_args and old_args[key] != new_args[key] and key not in ("up", "front")]
+                 if key in new_args and old_args[key] != new_args[key] and key not in ("up", "front", *moved_ok)]
     prompts = None if args.prompts is None else str(Path(args.prompts).expanduser().resolve())
     if header.get("prompt_dir") != prompts:
         problems.append(f"--prompts {header.get('prompt_dir')} (now {prompts})")
