@@ -379,14 +379,14 @@ def export_result(app, engine, *, client_id: Any = None) -> list:
     """Write ``result.json``, copy the scene into the session (so the folder reopens anywhere), send the file."""
     from vlmpose_core.session import embed_scene
 
-    result = engine.result().to_json()
-    path = engine.write_result()
-    if path is None:
+    if engine.session is None:
         raise VlmposeError("this run has no session folder to write result.json to")
     note = ""
     if engine.scene.source is not None:
         embed_scene(engine.session, engine.scene.source)
         note = "; the scene is copied into the session folder, so the folder alone reopens on another machine"
+    result = engine.result().to_json()
+    path = engine.write_result()
     path = Path(path)
     return [("download", (client_id, "result.json", path.read_bytes())),
             ("export", f"`result.json` ({result['status']}) written to `{path}` and sent to your browser "

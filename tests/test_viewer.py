@@ -299,8 +299,9 @@ def test_step_override_rewind_model_prompt_and_reopen(session):
         # exports
         c.click("Write result.json")
         c.wait_for(lambda cl: (session / "result.json").exists(), 20, "result.json")
-        embedded = json.loads((session / "session.json").read_text())["scene"]["ref"]["embedded"]
-        assert (session / embedded).read_bytes() == KITCHEN.read_bytes()  # the export carries its scene
+        embedded = lambda: json.loads((session / "session.json").read_text())["scene"]["ref"].get("embedded")  # noqa: E731
+        c.wait_for(lambda cl: embedded(), 20, "the scene copied into the session")
+        assert (session / embedded()).read_bytes() == KITCHEN.read_bytes()  # the export carries its scene
         c.click("Export final scene (.glb)")
         c.wait_for(lambda cl: (session / "final_scene.glb").exists(), 20, "final glb")
         heads_before = [(r.index, r.kind, r.branch) for r in app.engine.chain()]
