@@ -52,6 +52,13 @@ def choose_model(requested: str | None) -> tuple[str, str]:
                          "(pass --model or pick one in the Model tab; VLMs need their API key in the environment)")
 
 
+def exposure_note(host: str) -> str:
+    """The one-line warning for a --host other than this machine."""
+    return (f"vlmpose-viewer: warning: bound to {host}, so other machines on the network can open it; the viewer "
+            "has no authentication: anyone who can reach this port can drive the loop (and spend your model "
+            "credits) and read the session")
+
+
 def default_session_dir(scene_path: Path | None) -> Path:
     stem = scene_path.stem if scene_path else "scene"
     return Path.cwd() / "vlmpose_sessions" / f"{stem}-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -75,8 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     app.start()
     print(f"vlmpose-viewer: serving {app.url}  (session: {app.session_dir})", flush=True)
     if args.host not in ("127.0.0.1", "localhost", "::1"):
-        print(f"vlmpose-viewer: note: bound to {args.host}, so other machines on the network can open it",
-              file=sys.stderr, flush=True)
+        print(exposure_note(args.host), file=sys.stderr, flush=True)
     try:
         while True:
             time.sleep(3600)

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import socket
+import struct
 import threading
 import time
 from collections import deque
@@ -53,6 +54,8 @@ class Reply:
     delay : seconds to wait before answering (a client timeout shorter than this fires).
     usage : (prompt_tokens, completion_tokens) or None for no ``usage`` field.
     body : raw bytes to send instead of the generated JSON body (e.g. broken JSON).
+    reset : send the headers and half of the body, then reset the connection (a server that
+        dies mid-answer; the client sees its connection closed before the promised length).
     """
 
     content: str = ""
@@ -62,6 +65,7 @@ class Reply:
     usage: tuple[int, int] | None = (100, 20)
     body: bytes | None = None
     headers: dict[str, str] = field(default_factory=dict)
+    reset: bool = False
 
 
 @dataclass
@@ -140,17 +144,23 @@ class _Handler(BaseHTTPRequestHandler):
         headers = dict(reply.headers)
         if reply.retry_after is not None:
             headers["Retry-After"] = f"{reply.retry_after:g}"
-        self._send(reply.status, payload, headers)
+        self._send(reply.status, payload, headers, reset=reply.reset)
 
-    def _send(self, status: int, payload: bytes, headers: dict[str, str] | None = None) -> None:
+    def _send(self, status: int, payload: bytes, headers: dict[str, str] | None = None, *,
+              reset: bool = False) -> None:
         lines = [f"HTTP/1.1 {status} {_REASONS.get(status, 'Status')}",
                  "Content-Type: application/json", f"Content-Length: {len(payload)}"]
         lines += [f"{k}: {v}" for k, v in (headers or {}).items()]
-        data = ("\r\n".join(lines) + "\r\n\r\n").encode("latin-1") + payload
+        head = ("\r\n".join(lines) + "\r\n\r\n").encode("latin-1")
+        data = head + (payload[: len(payload) // 2] if reset else payload)
         try:
             self.wfile.write(data)  # one write: headers and body together
             self.wfile.flush()
         except (BrokenPipeError, ConnectionResetError):
+            self.close_connection = True
+        if reset:  # SO_LINGER 0: close() sends RST, as a crashed server or a dropped link does
+            time.sleep(0.05)
+            self.connection.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
             self.close_connection = True
 
 

@@ -221,7 +221,7 @@ def test_missing_key_variable_is_a_clear_error(monkeypatch):
     monkeypatch.delenv("VLMPOSE_UNSET_KEY", raising=False)
     with pytest.raises(VlmposeError, match="environment variable VLMPOSE_UNSET_KEY is not set"):
         LiteLLMAgent("gpt-5.2", api_key_env="VLMPOSE_UNSET_KEY")
-    with pytest.raises(VlmposeError, match="NAME of an environment variable"):
+    with pytest.raises(VlmposeError, match="looks like a key itself; pass the NAME"):
         LiteLLMAgent("gpt-5.2", api_key_env="sk-proj-abcdefghijklmnopqrstuvwxyz0123")
     with pytest.raises(VlmposeError, match="image format"):
         LiteLLMAgent("gpt-5.2", image_format="gif")

@@ -32,6 +32,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     from .errors import VlmposeError
     from .offline import ensure_offline_defaults
+    from .secrets import redact
 
     ensure_offline_defaults()
     parser = build_parser()
@@ -42,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args._run(args) or 0)
     except VlmposeError as exc:
-        print(f"vlmpose {args.command}: error: {exc}", file=sys.stderr)
+        print(f"vlmpose {args.command}: error: {redact(str(exc))}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print(f"vlmpose {args.command}: stopped by the user; everything finished so far is kept", file=sys.stderr)

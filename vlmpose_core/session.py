@@ -13,6 +13,7 @@ Layout of a session folder::
     result.json      written by ``vlmpose run`` (DESIGN.md schema)
     .lock            flock'ed by the one process writing the session (readers never lock)
 
+Every string written passes through :func:`vlmpose_core.secrets.redact` first.
 Every write is atomic (temporary file + ``os.replace``), so a crash leaves either the old
 or the new file, never half of one; a step in flight at a crash is simply not recorded
 and is pending again on reopen. No API key or Authorization header is ever written: the
@@ -31,6 +32,7 @@ from typing import Any, Iterator, Mapping
 import numpy as np
 
 from .errors import VlmposeError
+from .secrets import looks_like_key, redact_deep
 
 SESSION_VERSION = 2
 READABLE_VERSIONS = (1, 2)
@@ -109,6 +111,9 @@ class Session:
             held = _HELD_LOCKS[key] = [fh, 0]
         held[1] += 1
         self._lock = key
+        if getattr(self, "_scrub_header", False):
+            self._scrub_header = False
+            self.write_header(self.header)
 
     def close(self) -> None:
         """Release this object's share of the write lock."""
@@ -128,7 +133,7 @@ class Session:
         root = Path(root)
         if (root / HEADER_FILE).exists():
             raise VlmposeError(f"{root} already holds a session; open it to resume, or choose another --out")
-        head = {"version": SESSION_VERSION, "created": time.time(), **dict(header)}
+        head = clean_header({"version": SESSION_VERSION, "created": time.time(), **dict(header)})
         (root / IMAGES_DIR).mkdir(parents=True, exist_ok=True)
         session = cls(root, head)
         session._writable()
@@ -157,6 +162,7 @@ class Session:
             raise VlmposeError(f"{path} has session format version {version!r}; this vlmpose reads versions "
                                f"{', '.join(map(str, READABLE_VERSIONS))} (a newer vlmpose wrote it? upgrade)")
         session = cls(root, header)
+        session._scrub_header = clean_header(header) != header  # written by an older vlmpose with a key in it
         events = root / EVENTS_FILE
         if events.is_file():
             session._lines = [ln for ln in events.read_bytes().splitlines(keepends=True) if ln.strip()]
@@ -178,13 +184,13 @@ class Session:
     def append(self, event: Mapping[str, Any]) -> None:
         """Append one event; the whole events file is replaced atomically."""
         self._writable()
-        line = (json.dumps(dict(event), default=_json_default) + "\n").encode()
+        line = (json.dumps(redact_deep(dict(event)), default=_json_default) + "\n").encode()
         self._lines.append(line)
         atomic_write_bytes(self.root / EVENTS_FILE, b"".join(self._lines))
 
     def write_header(self, header: Mapping[str, Any]) -> None:
         self._writable()
-        self.header = {**dict(header), "version": SESSION_VERSION}
+        self.header = clean_header({**dict(header), "version": SESSION_VERSION})
         atomic_write_json(self.root / HEADER_FILE, self.header)
 
     def image_path(self, name: str) -> Path:
@@ -215,22 +221,37 @@ class Session:
     def write_json(self, name: str, data: Any) -> Path:
         self._writable()
         path = self.root / name
-        atomic_write_json(path, data)
+        atomic_write_json(path, redact_deep(data))
         return path
 
 
 def agent_options_for_disk(options: Mapping[str, Any]) -> dict[str, Any]:
-    """Agent options safe to write: drops anything key/secret-like (keeps ``api_key_env``, a NAME)."""
+    """Agent options safe to write: drops secret-named options (keeps ``api_key_env``, a NAME) and any
+    value that looks like a key (:func:`vlmpose_core.secrets.looks_like_key`), whatever its option."""
     safe: dict[str, Any] = {}
     for key, value in options.items():
         low = key.lower()
         if low != "api_key_env" and any(word in low for word in SECRET_OPTION_WORDS):
+            continue
+        if looks_like_key(value if isinstance(value, str) else None):
             continue
         if isinstance(value, (str, int, float, bool, type(None))):
             safe[key] = value
         elif isinstance(value, Path):
             safe[key] = str(value)
     return safe
+
+
+def clean_header(header: Mapping[str, Any]) -> dict[str, Any]:
+    """``header`` as it may be written: models' options through :func:`agent_options_for_disk`,
+    every other string through :func:`vlmpose_core.secrets.redact`."""
+    out = dict(header)
+    models = out.get("models")
+    if isinstance(models, dict):
+        out["models"] = {role: ({**spec, "options": agent_options_for_disk(spec.get("options") or {})}
+                                if isinstance(spec, dict) and isinstance(spec.get("options"), dict) else spec)
+                         for role, spec in models.items()}
+    return redact_deep(out)
 
 
 def jsonable_scene_args(args: Mapping[str, Any] | None) -> dict[str, Any]:

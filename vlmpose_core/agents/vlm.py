@@ -7,7 +7,8 @@ text, the filled prompt, then the numbered images as data URLs), sends it throug
 
 Reliability:
 
-- transport failures (timeouts, HTTP 429, 5xx, connection errors) are retried up to
+- transport failures (timeouts, HTTP 429, 5xx, connection errors: nothing listening, or a
+  connection the server closed in the middle of its answer) are retried up to
   ``max_retries`` times with exponential backoff (``retry_base_seconds`` * 2**n, a little
   jitter), waiting what ``Retry-After`` says when the server sends it (capped at
   ``max_retry_after``); other HTTP errors (401, 403, 404, 400) fail at once;
@@ -67,6 +68,7 @@ import numpy as np
 from .. import offline
 from ..answers import AnswerError, answer_text, parse_answer, response_schema
 from ..errors import StepError, VlmposeError
+from ..secrets import check_api_key_env, redact
 from .base import AgentReply, AgentRequest, Attempt, ImageInput
 from .cache import CachedAnswer, ResponseCache
 
@@ -149,9 +151,7 @@ class LiteLLMAgent:
                                "or 'openai/<served-name>' with --api-base")
         self.name = name.strip()
         self.api_base = api_base or None
-        if api_key_env is not None and not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", api_key_env):
-            raise VlmposeError(f"--api-key-env must be the NAME of an environment variable (letters, digits, _), "
-                               f"not {'a key' if len(api_key_env) > 24 else repr(api_key_env)}")
+        check_api_key_env(api_key_env)  # never repeats the value: it may be a key pasted by mistake
         if api_key_env is not None and not os.environ.get(api_key_env):
             raise VlmposeError(f"environment variable {api_key_env} is not set; export it with the API key "
                                f"for {self.name} (keys are read only from the environment)")
@@ -333,7 +333,8 @@ class LiteLLMAgent:
                 retries += 1
                 log.info("%s: %s%s; retry %d/%d in %.1f s", self.name, what, detail, retries, self.max_retries, delay)
                 time.sleep(delay)
-        text = answer_text(_content(response))  # valid Unicode, size-capped: what is parsed, stored and re-sent
+        # valid Unicode, size-capped, keys redacted: what is parsed, stored, cached and re-sent
+        text = redact(answer_text(_content(response)), _real_key(secret))
         prompt_tokens, completion_tokens = _usage(response)
         result = _CallResult(text, prompt_tokens, completion_tokens, _cost(litellm, response), retries,
                              time.perf_counter() - start)
@@ -360,7 +361,7 @@ class LiteLLMAgent:
         litellm = _litellm()
         status = getattr(exc, "status_code", None)
         status = status if isinstance(status, int) else None
-        detail = _scrub(_detail(exc), secret)
+        detail = redact(_detail(exc), _real_key(secret))
         if _caused_by(exc, UnicodeError):  # litellm tags a request it could not encode as HTTP 500
             return "could not encode the request (it was never sent)", detail, \
                 "; check the instruction and prompt texts for broken characters", False, None
@@ -370,6 +371,9 @@ class LiteLLMAgent:
         if isinstance(exc, litellm.RateLimitError) or status == 429:
             return "rate limited (HTTP 429)", detail, "; wait and retry, or lower the request rate", True, \
                 self._retry_after(exc)
+        if _dropped_mid_answer(exc):  # litellm tags these "Connection error" / HTTP 500 too
+            return (f"{self.api_base or 'the provider'} closed the connection in the middle of its answer", "",
+                    "; the server may have crashed or restarted, or a proxy cut the link", True, None)
         if isinstance(exc, litellm.APIConnectionError) or _is_connection_error(exc):  # litellm tags these HTTP 500
             return f"cannot connect to {self.api_base or 'the provider'}", "", "; is the server running?", True, None
         if status is not None and status >= 500:
@@ -449,16 +453,9 @@ def _one_line(text: str) -> str:
     return " ".join(str(text).split())
 
 
-def _scrub(text: str, secret: str | None) -> str:
-    """``text`` without the key in use, any key-like environment value, or a credential after a label."""
-    secrets = {v for k, v in os.environ.items() if re.search(r"KEY|TOKEN|SECRET", k.upper()) and len(v) >= 8}
-    if secret and secret != PLACEHOLDER_KEY:
-        secrets.add(secret)
-    for value in sorted(secrets, key=len, reverse=True):
-        text = text.replace(value, "***")
-    text = re.sub(r"\b(sk|AIza)[-_A-Za-z0-9]{8,}", r"\1***", text)
-    return re.sub(r"(?i)(authorization|api[-_]?key|\bkey=)([\"':= ]*)(bearer\s+)?[^\s\"',;&]+|(bearer\s+)[^\s\"',;&]+",
-                  lambda m: (m.group(1) or "") + (m.group(2) or "") + (m.group(3) or m.group(4) or "") + "***", text)
+def _real_key(secret: str | None) -> str | None:
+    """The key in use, unless it is the placeholder sent to local servers."""
+    return None if secret == PLACEHOLDER_KEY else secret
 
 
 def _detail(exc: Exception) -> str:
@@ -489,6 +486,25 @@ def _is_connection_error(exc: BaseException) -> bool:
     seen = 0
     while exc is not None and seen < 8:
         if isinstance(exc, ConnectionError) or type(exc).__name__ in ("APIConnectionError", "ConnectError"):
+            return True
+        exc = exc.__cause__ or exc.__context__
+        seen += 1
+    return False
+
+
+_DROPPED = ("RemoteProtocolError", "ReadError", "IncompleteRead", "ConnectionResetError", "ChunkedEncodingError",
+            "ProtocolError")
+"""Exception names (httpx, httpcore, h11, http.client, requests) of a connection that was made and then lost."""
+
+
+def _dropped_mid_answer(exc: BaseException) -> bool:
+    """True when the server was reached but the connection ended before the answer did."""
+    seen = 0
+    while exc is not None and seen < 8:
+        name = type(exc).__name__
+        if name in ("ConnectError", "ConnectionRefusedError", "ConnectTimeout"):
+            return False
+        if name in _DROPPED:
             return True
         exc = exc.__cause__ or exc.__context__
         seen += 1

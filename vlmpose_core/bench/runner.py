@@ -41,6 +41,7 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 
 from ..errors import VlmposeError
+from ..secrets import redact
 from .evaluate import Score, score_goal
 from .suite import Task, load_task
 
@@ -166,7 +167,7 @@ def make_row(ref: TaskRef, cfg: BenchConfig, *, status: str, error: str | None, 
     strict = None
     if success is not None:
         strict = bool(success and (physical is None or physical.get("ok") is not False))
-    return {"task_id": ref.task_id, "track": ref.track, "level": ref.level, "status": status, "error": error,
+    return {"task_id": ref.task_id, "track": ref.track, "level": ref.level, "status": status, "error": redact(error),
             "success": success, "position_success": pos, "rotation_success": rot,
             "rotation_deviation_deg": None if score is None else score.rotation_deviation_deg,
             "strict_success": strict, "iterations": iterations, "calls": calls, "seconds": round(float(seconds), 3),

@@ -86,6 +86,17 @@ def _prewarm(model: str):
     return thread
 
 
+def _check_model(model: str, options: dict) -> None:
+    """Make the agent once, as `vlmpose run` does, so a bad model name, --api-key-env or option
+    is one line before any task starts (not one error row per task)."""
+    from ..agents.base import make_agent
+
+    agent = make_agent(model, **options)
+    close = getattr(agent, "close", None)
+    if callable(close):
+        close()
+
+
 def _written_suite(suite_dir, n: int, *, seed: int, tracks, up: str):
     """Task folders of a suite already written with these arguments (generation is deterministic), else None."""
     import json
@@ -141,6 +152,7 @@ def run(args: argparse.Namespace) -> int:
     from .loop_options import agent_options
 
     options = agent_options(args)
+    _check_model(args.model, options)
     configs = [BenchConfig(name=n, loop=_loop_config(args, _parse_config(n)), model=args.model,
                            agent_options=options, oracle_target=args.oracle_target) for n in names]
 
@@ -216,4 +228,7 @@ def run(args: argparse.Namespace) -> int:
         print("vlmpose bench: stopped by the user; finished tasks are kept, run the same command again to resume",
               file=sys.stderr)
         return 130
+    if rows and all(r["status"] == "error" for r in rows):
+        first = next((r["error"] for r in rows if r.get("error")), "see report.md")
+        raise VlmposeError(f"every task ended in an error (first: {first}); see {out / 'report.md'}")
     return 0

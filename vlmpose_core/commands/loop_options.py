@@ -41,7 +41,19 @@ def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def agent_options(args: argparse.Namespace) -> dict:
-    """Options for ``agents.make_agent`` from the parsed flags (only the ones given)."""
+    """Options for ``agents.make_agent`` from the parsed flags (only the ones given).
+
+    Refuses, before anything is written, an ``--api-key-env`` that is not a variable NAME
+    and a model name that looks like an API key (the message never repeats the value).
+    """
+    from ..errors import VlmposeError
+    from ..secrets import check_api_key_env, looks_like_key
+
+    for flag in ("model", "evaluator_model", "proposer_model"):
+        if looks_like_key(getattr(args, flag, None)):
+            raise VlmposeError(f"the value of --{flag.replace('_', '-')} looks like an API key; give a model name "
+                               "and put the key in an environment variable named by --api-key-env")
+    check_api_key_env(args.api_key_env)
     options = {"api_base": args.api_base, "api_key_env": args.api_key_env}
     for _flag, dest, opt, _typ, _metavar, _text in AGENT_FLAGS:
         options[opt] = getattr(args, dest, None)
