@@ -87,6 +87,7 @@ class Session:
         self.header = header
         self._lines: list[bytes] = []
         self._lock = None
+        self._scrub_header = False
 
     def _writable(self) -> None:
         """Take the folder's write lock on the first write, so two processes never write one session.
@@ -111,9 +112,9 @@ class Session:
             held = _HELD_LOCKS[key] = [fh, 0]
         held[1] += 1
         self._lock = key
-        if getattr(self, "_scrub_header", False):
+        if self._scrub_header:  # the cleaned header, its version kept
             self._scrub_header = False
-            self.write_header(self.header)
+            atomic_write_json(self.root / HEADER_FILE, self.header)
 
     def close(self) -> None:
         """Release this object's share of the write lock."""
@@ -161,8 +162,9 @@ class Session:
         if version not in READABLE_VERSIONS:
             raise VlmposeError(f"{path} has session format version {version!r}; this vlmpose reads versions "
                                f"{', '.join(map(str, READABLE_VERSIONS))} (a newer vlmpose wrote it? upgrade)")
-        session = cls(root, header)
-        session._scrub_header = clean_header(header) != header  # written by an older vlmpose with a key in it
+        cleaned = clean_header(header)
+        session = cls(root, cleaned)
+        session._scrub_header = cleaned != header  # written with a key in it: rewritten clean on the first write
         events = root / EVENTS_FILE
         if events.is_file():
             session._lines = [ln for ln in events.read_bytes().splitlines(keepends=True) if ln.strip()]

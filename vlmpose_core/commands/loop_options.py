@@ -9,6 +9,8 @@ AGENT_FLAGS = (  # (flag, dest, agent option, type, metavar, help)
     ("--timeout", "timeout", "timeout", float, "SEC", "seconds per model call (default: the agent's, 120)"),
     ("--retries", "retries", "max_retries", int, "N", "retries on timeouts / 429 / 5xx / connection errors"),
     ("--reasks", "reasks", "max_reasks", int, "N", "re-asks when an answer does not parse"),
+    ("--retry-backoff", "retry_backoff", "retry_base_seconds", float, "SEC",
+     "first wait before a retry, doubled each time (default 1; a server's Retry-After wins)"),
     ("--image-format", "image_format", "image_format", str, "png|jpeg", "png or jpeg for images sent to the model"),
     ("--jpeg-quality", "jpeg_quality", "jpeg_quality", int, "N", "JPEG quality 1-100"),
     ("--max-images", "max_images", "max_images", int, "N", "most images per call (for servers that limit it)"),
