@@ -30,3 +30,10 @@ def kitchen_scene(kitchen_path):
     from vlmpose_core.loaders import load_scene
 
     return load_scene(kitchen_path)
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    """The fault-injection table (tests/fault_table.py) after a run that included tests/test_faults.py."""
+    from fault_table import print_table
+
+    print_table(terminalreporter, config)
