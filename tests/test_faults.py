@@ -285,12 +285,12 @@ class KillPoint:
 
 
 def kill_points() -> list[KillPoint]:
-    """Three heuristic and two mid-call VLM kill points, seeded."""
+    """One mid-call VLM kill point and three heuristic ones, seeded (a VLM process pays ~5 s of
+    litellm import, twice per point, so there is one of those)."""
     rng = random.Random(KILL_SEED)
-    points = [KillPoint(f"heuristic-{i}", "heuristic", lines=rng.randint(0, 6), delay=rng.uniform(0, 0.06))
-              for i in range(3)]
-    points += [KillPoint(f"vlm-{i}", "vlm", requests=rng.randint(1, 4), delay=rng.uniform(0.0, 0.15))
-               for i in range(2)]
+    points = [KillPoint("vlm-0", "vlm", requests=rng.randint(1, 4), delay=rng.uniform(0.0, 0.15))]
+    points += [KillPoint(f"heuristic-{i}", "heuristic", lines=n, delay=rng.uniform(0, 0.06))
+               for i, n in enumerate(sorted(rng.sample(range(7), 3)))]  # three different step counts
     return points
 
 
@@ -358,7 +358,7 @@ def _one_kill(point: KillPoint, kitchen_path: Path, root: Path) -> dict:
 def kill_runs(kitchen_path, tmp_path_factory):
     """Every kill point run at once (subprocesses, so litellm's import is paid in parallel)."""
     root = tmp_path_factory.mktemp("kill")
-    with ThreadPoolExecutor(max_workers=3) as pool:
+    with ThreadPoolExecutor(max_workers=2) as pool:  # the VLM point on one worker, the others on the second
         futures = {p.name: pool.submit(_one_kill, p, kitchen_path, root) for p in KILL_POINTS}
         return {name: f.result() for name, f in futures.items()}
 
