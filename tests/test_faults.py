@@ -147,7 +147,7 @@ RECOVERS = [  # (case, replies before the good answers, retries the first call n
     ("HTTP 500 once, then an answer", [Reply(status=500)], 1),
     ("HTTP 503 twice, then an answer", [Reply(status=503), Reply(status=503)], 2),
     ("HTTP 429 with Retry-After, then an answer", [Reply(status=429, retry_after=0.3)], 1),
-    ("timeout once (server sleeps past --timeout)", [Reply(text(YES), delay=1.5)], 1),
+    ("timeout once (server sleeps past --timeout)", [Reply(text(YES), delay=2.5)], 1),
     ("connection reset mid-body once", [Reply(text(YES), reset=True)], 1),
 ]
 
@@ -159,7 +159,7 @@ def test_provider_fault_is_retried_and_the_run_recovers(case, faults, retries, k
     with OpenAIServer(*faults, default=Reply(text(YES))) as server:
         argv = run_args(kitchen_path, tmp_path / "s", *vlm_args(server.url))
         if "timeout" in case:
-            argv += ["--timeout", "0.5"]
+            argv += ["--timeout", "1"]
         o = cli(capfd, argv, tmp_path / "s")
         times = [r.time for r in server.chat_requests]
     check_recovered(o)
@@ -346,7 +346,7 @@ def _one_kill(point: KillPoint, kitchen_path: Path, root: Path) -> dict:
         killed_rc, killed_err, killed = _subprocess_run(argv, _lines_trigger(out, point.lines, point.delay))
         rc, err, _ = _subprocess_run(argv, None)
     else:
-        with OpenAIServer(default=Reply(text(MOVE), delay=0.25)) as server:
+        with OpenAIServer(default=Reply(text(MOVE), delay=0.4)) as server:  # kill points fall inside the 0.4 s
             argv = run_args(kitchen_path, out, *vlm_args(server.url))
             killed_rc, killed_err, killed = _subprocess_run(argv, _requests_trigger(server, point.requests,
                                                                                     point.delay))
