@@ -42,7 +42,6 @@ MOVE = {"Faithfulness": "No", "Image number": 1, "Reasoning": "the teacup must g
         "Translation": [0.0, 0.0, -1.0], "Dominant rotation axis": "y", "Angle": 10}
 SMALL = ["--views", "2", "--size", "64", "--max-iterations", "2"]
 FAST_RETRIES = ["--retries", "2", "--retry-backoff", "0.05", "--reasks", "1", "--timeout", "5"]
-ANSWERS_BRANCH = pytest.mark.xfail(reason="fixed on branch answers", strict=False)
 SESSIONFILES_BRANCH = pytest.mark.xfail(reason="fixed on branch sessionfiles", strict=False)
 KILL_SEED = 11
 
@@ -207,8 +206,8 @@ REASKED = [  # (case, the first answer); the model is re-asked once and then ans
     ("wrong types", {"Faithfulness": ["Yes"], "Image number": {"n": 1}, "Reasoning": 3}),
     ("image number out of range", {**YES, "Image number": 7}),
     ("empty answer", ""),
-    pytest.param("two JSON objects (ambiguous)", text(YES) + "\n" + text(MOVE), marks=ANSWERS_BRANCH),
-    pytest.param("true given as the image number", {**YES, "Image number": True}, marks=ANSWERS_BRANCH),
+    ("two JSON objects (ambiguous)", text(YES) + "\n" + text(MOVE)),
+    ("true given as the image number", {**YES, "Image number": True}),
 ]
 
 
@@ -241,18 +240,19 @@ def test_answers_that_never_parse_end_in_one_clear_line(kitchen_path, tmp_path, 
     check_failed_cleanly(o, "gave no usable answer in 2 tries")
 
 
-@ANSWERS_BRANCH
 def test_a_lone_surrogate_in_an_answer_does_not_break_the_next_request(kitchen_path, tmp_path, capfd,
                                                                        record_property):
     fault_case(record_property, "malformed answers", "lone UTF-16 surrogate in the reasoning")
     half_emoji = json.dumps({**MOVE, "Reasoning": "\ud83d"})  # the text holds the escape \ud83d
-    with OpenAIServer(Reply(half_emoji), default=Reply(text(YES))) as server:
+    with OpenAIServer(Reply(half_emoji), Reply(text(MOVE)), default=Reply(text(YES))) as server:
         o = cli(capfd, run_args(kitchen_path, tmp_path / "s", *vlm_args(server.url)), tmp_path / "s")
+        memory = server.chat_requests[1].texts()  # the next request, which carries the evaluator's reasoning
     check_recovered(o)
+    assert o.steps()[1]["kind"] == "propose" and o.steps()[1]["error"] is None
+    assert any("\ufffd" in t for t in memory)  # sent as a replacement character
     (tmp_path / "s" / "steps.jsonl").read_bytes().decode("utf-8")  # valid UTF-8 on disk
 
 
-@ANSWERS_BRANCH
 def test_a_5_mb_answer_is_neither_stored_nor_quoted_back_whole(kitchen_path, tmp_path, capfd, record_property):
     fault_case(record_property, "malformed answers", "5 MB answer")
     huge = "The teacup. " * (5 * 1024 * 1024 // 12)
@@ -429,26 +429,28 @@ def _step_index(lines: list[str], i: int, value) -> list[str]:
 
 
 DAMAGED = [  # (case, damage, file the line must name)
-    ("session.json is random bytes", lambda out: (out / "session.json").write_bytes(os.urandom(300)),
-     "session.json"),
-    ("session.json is {\"version\": 1}", lambda out: (out / "session.json").write_text('{"version": 1}'),
-     "session.json"),
-    ("session.json 'models' is a string", _edit_header(lambda h: {**h, "models": "gpt-5.2"}), "session.json"),
-    ("session.json views: \"four\"", _edit_header(lambda h: {**h, "config": {**h["config"], "views": "four"}}),
-     "session.json"),
-    ("steps.jsonl holds a line of random bytes", _edit_steps(lambda ls: ls[:3] + ["\x07\x1b~~" * 20] + ls[3:]),
-     "steps.jsonl"),
+    pytest.param("session.json is random bytes", lambda out: (out / "session.json").write_bytes(os.urandom(300)),
+                 "session.json", marks=SESSIONFILES_BRANCH),
+    pytest.param("session.json is {\"version\": 1}", lambda out: (out / "session.json").write_text('{"version": 1}'),
+                 "session.json", marks=SESSIONFILES_BRANCH),
+    pytest.param("session.json 'models' is a string", _edit_header(lambda h: {**h, "models": "gpt-5.2"}),
+                 "session.json", marks=SESSIONFILES_BRANCH),
+    pytest.param("session.json views: \"four\"",
+                 _edit_header(lambda h: {**h, "config": {**h["config"], "views": "four"}}), "session.json",
+                 marks=SESSIONFILES_BRANCH),
+    pytest.param("steps.jsonl holds a line of random bytes",
+                 _edit_steps(lambda ls: ls[:3] + ["\x07\x1b~~" * 20] + ls[3:]), "steps.jsonl", marks=SESSIONFILES_BRANCH),
     ("steps.jsonl holds a [1,2,3] line", _edit_steps(lambda ls: ls[:3] + ["[1, 2, 3]"] + ls[3:]), "steps.jsonl"),
     ("steps.jsonl step index \"abc\"", _edit_steps(lambda ls: _step_index(ls, 2, "abc")), "steps.jsonl"),
     ("steps.jsonl overrides a missing step",
      _edit_steps(lambda ls: ls + [json.dumps({"event": "override", "step": 99, "answer": YES, "by": "person"})]),
      "steps.jsonl"),
-    ("session.json missing beside steps.jsonl", lambda out: (out / "session.json").unlink(), "session.json"),
+    pytest.param("session.json missing beside steps.jsonl", lambda out: (out / "session.json").unlink(),
+                 "session.json", marks=SESSIONFILES_BRANCH),
 ]
 
 
-@pytest.mark.parametrize("case, damage, name", DAMAGED, ids=[c[0] for c in DAMAGED])
-@SESSIONFILES_BRANCH
+@pytest.mark.parametrize("case, damage, name", DAMAGED, ids=lambda v: v if isinstance(v, str) and " " in v else "")
 def test_a_damaged_session_file_is_one_line_and_nothing_is_overwritten(case, damage, name, finished_session,
                                                                        kitchen_path, tmp_path, capfd,
                                                                        record_property):

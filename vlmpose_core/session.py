@@ -246,7 +246,10 @@ def agent_options_for_disk(options: Mapping[str, Any]) -> dict[str, Any]:
 
 def clean_header(header: Mapping[str, Any]) -> dict[str, Any]:
     """``header`` as it may be written: models' options through :func:`agent_options_for_disk`,
-    every other string through :func:`vlmpose_core.secrets.redact`."""
+    every other string through :func:`vlmpose_core.secrets.redact` (a header that is no object is returned
+    as it is, for the reader to refuse)."""
+    if not isinstance(header, Mapping):
+        return header
     out = dict(header)
     models = out.get("models")
     if isinstance(models, dict):
