@@ -61,6 +61,14 @@ def test_an_api_key_env_that_is_no_name_is_refused_without_echo(kitchen_path, tm
     assert not out.exists()
 
 
+def test_a_key_given_as_the_model_name_is_refused_without_echo(kitchen_path, tmp_path, capfd):
+    out = tmp_path / "out"
+    assert main(run_args(kitchen_path, out, "--model", LONG_KEY)) == 1
+    err = capfd.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "the value of --model looks like an API key" in err[0] and LONG_KEY not in err[0]
+    assert not out.exists()
+
+
 def test_a_session_holding_a_key_is_cleaned_by_the_next_run(kitchen_path, tmp_path, capfd):
     """A session.json written by an older vlmpose with the key in its options loses it on the next run."""
     out = tmp_path / "s"
