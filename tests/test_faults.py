@@ -211,7 +211,7 @@ REASKED = [  # (case, the first answer); the model is re-asked once and then ans
 ]
 
 
-@pytest.mark.parametrize("case, answer", REASKED, ids=lambda v: v if isinstance(v, str) and len(v) < 40 else "")
+@pytest.mark.parametrize("case, answer", REASKED, ids=[c[0] for c in REASKED])
 def test_malformed_answer_is_reasked_and_the_run_recovers(case, answer, kitchen_path, tmp_path, capfd,
                                                          record_property):
     fault_case(record_property, "malformed answers", case)
@@ -450,7 +450,7 @@ DAMAGED = [  # (case, damage, file the line must name)
 ]
 
 
-@pytest.mark.parametrize("case, damage, name", DAMAGED, ids=lambda v: v if isinstance(v, str) and " " in v else "")
+@pytest.mark.parametrize("case, damage, name", DAMAGED, ids=[getattr(c, "values", c)[0] for c in DAMAGED])
 def test_a_damaged_session_file_is_one_line_and_nothing_is_overwritten(case, damage, name, finished_session,
                                                                        kitchen_path, tmp_path, capfd,
                                                                        record_property):
