@@ -9,8 +9,6 @@ traceback, and the session folder can still be opened (or, when damaged, is left
 
 The table of cases survived is printed at the end of the run (tests/fault_table.py) and
 written to ``fault_table.md`` in pytest's temporary folder.
-
-Cases whose fix is on another branch are marked xfail (strict=False) with that branch.
 """
 
 from __future__ import annotations
@@ -42,7 +40,6 @@ MOVE = {"Faithfulness": "No", "Image number": 1, "Reasoning": "the teacup must g
         "Translation": [0.0, 0.0, -1.0], "Dominant rotation axis": "y", "Angle": 10}
 SMALL = ["--views", "2", "--size", "64", "--max-iterations", "2"]
 FAST_RETRIES = ["--retries", "2", "--retry-backoff", "0.05", "--reasks", "1", "--timeout", "5"]
-SESSIONFILES_BRANCH = pytest.mark.xfail(reason="fixed on branch sessionfiles", strict=False)
 KILL_SEED = 11
 
 
@@ -429,28 +426,25 @@ def _step_index(lines: list[str], i: int, value) -> list[str]:
 
 
 DAMAGED = [  # (case, damage, file the line must name)
-    pytest.param("session.json is random bytes", lambda out: (out / "session.json").write_bytes(os.urandom(300)),
-                 "session.json", marks=SESSIONFILES_BRANCH),
-    pytest.param("session.json is {\"version\": 1}", lambda out: (out / "session.json").write_text('{"version": 1}'),
-                 "session.json", marks=SESSIONFILES_BRANCH),
-    pytest.param("session.json 'models' is a string", _edit_header(lambda h: {**h, "models": "gpt-5.2"}),
-                 "session.json", marks=SESSIONFILES_BRANCH),
-    pytest.param("session.json views: \"four\"",
-                 _edit_header(lambda h: {**h, "config": {**h["config"], "views": "four"}}), "session.json",
-                 marks=SESSIONFILES_BRANCH),
-    pytest.param("steps.jsonl holds a line of random bytes",
-                 _edit_steps(lambda ls: ls[:3] + ["\x07\x1b~~" * 20] + ls[3:]), "steps.jsonl", marks=SESSIONFILES_BRANCH),
+    ("session.json is random bytes", lambda out: (out / "session.json").write_bytes(os.urandom(300)),
+     "session.json"),
+    ("session.json is {\"version\": 1}", lambda out: (out / "session.json").write_text('{"version": 1}'),
+     "session.json"),
+    ("session.json 'models' is a string", _edit_header(lambda h: {**h, "models": "gpt-5.2"}), "session.json"),
+    ("session.json views: \"four\"", _edit_header(lambda h: {**h, "config": {**h["config"], "views": "four"}}),
+     "session.json"),
+    ("steps.jsonl holds a line of random bytes", _edit_steps(lambda ls: ls[:3] + ["\x07\x1b~~" * 20] + ls[3:]),
+     "steps.jsonl"),
     ("steps.jsonl holds a [1,2,3] line", _edit_steps(lambda ls: ls[:3] + ["[1, 2, 3]"] + ls[3:]), "steps.jsonl"),
     ("steps.jsonl step index \"abc\"", _edit_steps(lambda ls: _step_index(ls, 2, "abc")), "steps.jsonl"),
     ("steps.jsonl overrides a missing step",
      _edit_steps(lambda ls: ls + [json.dumps({"event": "override", "step": 99, "answer": YES, "by": "person"})]),
      "steps.jsonl"),
-    pytest.param("session.json missing beside steps.jsonl", lambda out: (out / "session.json").unlink(),
-                 "session.json", marks=SESSIONFILES_BRANCH),
+    ("session.json missing beside steps.jsonl", lambda out: (out / "session.json").unlink(), "session.json"),
 ]
 
 
-@pytest.mark.parametrize("case, damage, name", DAMAGED, ids=[getattr(c, "values", c)[0] for c in DAMAGED])
+@pytest.mark.parametrize("case, damage, name", DAMAGED, ids=[c[0] for c in DAMAGED])
 def test_a_damaged_session_file_is_one_line_and_nothing_is_overwritten(case, damage, name, finished_session,
                                                                        kitchen_path, tmp_path, capfd,
                                                                        record_property):
@@ -468,7 +462,6 @@ def test_a_damaged_session_file_is_one_line_and_nothing_is_overwritten(case, dam
     assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before  # nothing overwritten
 
 
-@SESSIONFILES_BRANCH
 def test_a_torn_last_line_is_cut_back_and_the_run_resumes(finished_session, kitchen_path, tmp_path, capfd,
                                                           record_property):
     fault_case(record_property, "damaged session files", "torn last line of steps.jsonl (crash, full disk)")
