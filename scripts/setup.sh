@@ -13,7 +13,7 @@ log() { printf 'setup: %s\n' "$*" >&2; }
 # --- system packages -------------------------------------------------------------------
 missing=()
 ldconfig_bin="$(command -v ldconfig || echo /sbin/ldconfig)"  # /sbin is not on every user's PATH
-have_lib() { "$ldconfig_bin" -p 2>/dev/null | grep -q "$1"; }
+have_lib() { "$ldconfig_bin" -p 2>/dev/null | grep -F "$1" >/dev/null; }  # not grep -q: with pipefail, ldconfig may die of SIGPIPE
 # Mesa's software rasteriser (what EGL falls back to without a GPU). Debian bookworm ships it
 # as dri/swrast_dri.so (llvmpipe inside; there is no llvmpipe_dri.so); Mesa >= 24.2 (trixie)
 # moves the driver code into libgallium-<version>.so next to the dri/ stubs.
