@@ -24,7 +24,8 @@ readers skip such a torn tail, and the next writer cuts it off (keeping the byte
 that is not a JSON object, a header that does not fit :class:`SessionHeader`) is refused with one
 line naming the file and line. A step in flight at a crash is simply not recorded and is pending
 again on reopen. No API key or Authorization header is ever written: the header keeps only
-the *name* of the environment variable (``api_key_env``).
+the *name* of the environment variable (``api_key_env``), and every string written passes
+through :func:`vlmpose_core.secrets.redact` first.
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, ValidationError
 
 from .errors import VlmposeError
+from .secrets import looks_like_key, redact_deep
 from .records import LoopConfig
 
 SESSION_VERSION = 2
@@ -105,6 +107,7 @@ class Session:
         self._records: list[tuple[int, dict[str, Any]]] = []  # (1-based line number, event)
         self._lines_read = 0  # lines of steps.jsonl seen (complete ones and a kept unterminated one)
         self._lock = None
+        self._scrub_header = False  # the header on disk holds a key: rewrite it clean on the first write
 
     def _writable(self) -> None:
         """Take the folder's write lock on the first write, so two processes never write one session.
@@ -131,6 +134,9 @@ class Session:
         held[1] += 1
         self._lock = key
         self._settle_tail()
+        if self._scrub_header:  # the cleaned header, its version kept
+            self._scrub_header = False
+            atomic_write_json(self.root / HEADER_FILE, self.header)
 
     def _settle_tail(self) -> None:
         """Make ``steps.jsonl`` end with a newline after its last complete record (the writer does this).
@@ -187,7 +193,7 @@ class Session:
         """Start a new session in ``root`` (which must not hold one yet); never overwrites ``steps.jsonl``."""
         root = Path(root)
         cls.check_new(root)
-        head = {"version": SESSION_VERSION, "created": time.time(), **dict(header)}
+        head = clean_header({"version": SESSION_VERSION, "created": time.time(), **dict(header)})
         (root / IMAGES_DIR).mkdir(parents=True, exist_ok=True)
         session = cls(root, head)
         session._writable()
@@ -224,7 +230,9 @@ class Session:
         if not path.is_file():
             raise VlmposeError(f"{root} is not a vlmpose session (no {HEADER_FILE}); pass a folder written by "
                                "'vlmpose run --out' or the viewer")
-        session = cls(root, read_header(path))
+        header = read_header(path)
+        session = cls(root, clean_header(header))
+        session._scrub_header = session.header != header
         events = root / EVENTS_FILE
         if events.is_file():
             session._records, session._lines_read = parse_events(events.read_bytes(), events)
@@ -245,7 +253,7 @@ class Session:
         A write that fails half-way (e.g. a full disk) is cut back off, so the file stays whole.
         """
         self._writable()
-        line = (json.dumps(dict(event), default=_json_default) + "\n").encode()
+        line = (json.dumps(redact_deep(dict(event)), default=_json_default) + "\n").encode()
         path = self.root / EVENTS_FILE
         try:
             _append_synced(path, line)
@@ -257,7 +265,7 @@ class Session:
 
     def write_header(self, header: Mapping[str, Any]) -> None:
         self._writable()
-        self.header = {**dict(header), "version": SESSION_VERSION}
+        self.header = clean_header({**dict(header), "version": SESSION_VERSION})
         atomic_write_json(self.root / HEADER_FILE, self.header)
 
     def image_path(self, name: str) -> Path:
@@ -288,7 +296,7 @@ class Session:
     def write_json(self, name: str, data: Any) -> Path:
         self._writable()
         path = self.root / name
-        atomic_write_json(path, data)
+        atomic_write_json(path, redact_deep(data))
         return path
 
 
@@ -345,17 +353,32 @@ def parse_events(data: bytes, path: Path) -> tuple[list[tuple[int, dict[str, Any
 
 
 def agent_options_for_disk(options: Mapping[str, Any]) -> dict[str, Any]:
-    """Agent options safe to write: drops anything key/secret-like (keeps ``api_key_env``, a NAME)."""
+    """Agent options safe to write: drops secret-named options (keeps ``api_key_env``, a NAME) and any
+    value that looks like a key (:func:`vlmpose_core.secrets.looks_like_key`), whatever its option."""
     safe: dict[str, Any] = {}
     for key, value in options.items():
         low = key.lower()
         if low != "api_key_env" and any(word in low for word in SECRET_OPTION_WORDS):
+            continue
+        if looks_like_key(value if isinstance(value, str) else None):
             continue
         if isinstance(value, (str, int, float, bool, type(None))):
             safe[key] = value
         elif isinstance(value, Path):
             safe[key] = str(value)
     return safe
+
+
+def clean_header(header: Mapping[str, Any]) -> dict[str, Any]:
+    """``header`` as it may be written: models' options through :func:`agent_options_for_disk`,
+    every other string through :func:`vlmpose_core.secrets.redact`."""
+    out = dict(header)
+    models = out.get("models")
+    if isinstance(models, dict):
+        out["models"] = {role: ({**spec, "options": agent_options_for_disk(spec.get("options") or {})}
+                                if isinstance(spec, dict) and isinstance(spec.get("options"), dict) else spec)
+                         for role, spec in models.items()}
+    return redact_deep(out)
 
 
 def jsonable_scene_args(args: Mapping[str, Any] | None) -> dict[str, Any]:

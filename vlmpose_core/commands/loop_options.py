@@ -9,6 +9,8 @@ AGENT_FLAGS = (  # (flag, dest, agent option, type, metavar, help)
     ("--timeout", "timeout", "timeout", float, "SEC", "seconds per model call (default: the agent's, 120)"),
     ("--retries", "retries", "max_retries", int, "N", "retries on timeouts / 429 / 5xx / connection errors"),
     ("--reasks", "reasks", "max_reasks", int, "N", "re-asks when an answer does not parse"),
+    ("--retry-backoff", "retry_backoff", "retry_base_seconds", float, "SEC",
+     "first wait before a retry, doubled each time (default 1; a server's Retry-After wins)"),
     ("--image-format", "image_format", "image_format", str, "png|jpeg", "png or jpeg for images sent to the model"),
     ("--jpeg-quality", "jpeg_quality", "jpeg_quality", int, "N", "JPEG quality 1-100"),
     ("--max-images", "max_images", "max_images", int, "N", "most images per call (for servers that limit it)"),
@@ -41,7 +43,19 @@ def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def agent_options(args: argparse.Namespace) -> dict:
-    """Options for ``agents.make_agent`` from the parsed flags (only the ones given)."""
+    """Options for ``agents.make_agent`` from the parsed flags (only the ones given).
+
+    Refuses, before anything is written, an ``--api-key-env`` that is not a variable NAME
+    and a model name that looks like an API key (the message never repeats the value).
+    """
+    from ..errors import VlmposeError
+    from ..secrets import check_api_key_env, looks_like_key
+
+    for flag in ("model", "evaluator_model", "proposer_model"):
+        if looks_like_key(getattr(args, flag, None)):
+            raise VlmposeError(f"the value of --{flag.replace('_', '-')} looks like an API key; give a model name "
+                               "and put the key in an environment variable named by --api-key-env")
+    check_api_key_env(args.api_key_env)
     options = {"api_base": args.api_base, "api_key_env": args.api_key_env}
     for _flag, dest, opt, _typ, _metavar, _text in AGENT_FLAGS:
         options[opt] = getattr(args, dest, None)
