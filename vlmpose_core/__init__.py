@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-from . import offline as _offline  # noqa: F401  (sets offline defaults before anything imports litellm)
+from vlmpose_core import offline as _offline  # noqa: F401  (sets offline defaults before anything imports litellm)
 
 __version__ = "0.2.0"
 
@@ -35,16 +35,16 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 if TYPE_CHECKING:  # for type checkers and IDEs; at run time names load lazily below
-    from .agents.base import Agent, AgentReply, AgentRequest, make_agent, register_agent
-    from .answers import EulerProposal, Evaluation, Proposal, TargetSelection, ViewChoice, parse_answer
-    from .errors import VlmposeError
-    from .loaders import load_scene
-    from .loop import Engine
-    from .records import LoopConfig, LoopResult, StepRecord
-    from .render import Renderer
-    from .scene import Scene, SceneObject
-    from .steps import PendingStep, StepAbandoned
-    from .vocab import ROLES, STEP_KINDS
+    from vlmpose_core.agents.base import Agent, AgentReply, AgentRequest, make_agent, register_agent
+    from vlmpose_core.answers import EulerProposal, Evaluation, Proposal, TargetSelection, ViewChoice, parse_answer
+    from vlmpose_core.errors import VlmposeError
+    from vlmpose_core.loaders import load_scene
+    from vlmpose_core.loop import Engine
+    from vlmpose_core.records import LoopConfig, LoopResult, StepRecord
+    from vlmpose_core.render import Renderer
+    from vlmpose_core.scene import Scene, SceneObject
+    from vlmpose_core.steps import PendingStep, StepAbandoned
+    from vlmpose_core.vocab import ROLES, STEP_KINDS
 
 
 def __getattr__(name: str) -> Any:

@@ -24,8 +24,8 @@ from typing import Any, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from .errors import AnswerError
-from .vocab import ROLES, Role  # noqa: F401  (re-exported)
+from vlmpose_core.errors import AnswerError
+from vlmpose_core.vocab import ROLES, Role  # noqa: F401  (re-exported)
 
 MAX_TRANSLATION_UNITS = 50.0
 """|t-hat| components above this (axis units) are treated as absurd and re-asked."""
@@ -319,7 +319,7 @@ def kind_of(answer: AnyAnswer) -> str:
 
 def recorded_kind(step_kind: str, wire: Any) -> str:
     """The answer schema of a recorded step's wire answer (apply steps hold the proposer's action)."""
-    from .vocab import STEP_ROLE, answer_kind
+    from vlmpose_core.vocab import STEP_ROLE, answer_kind
 
     role = STEP_ROLE.get(step_kind, "proposer") or "proposer"  # type: ignore[arg-type]
     return answer_kind(role, euler=isinstance(wire, dict) and "Rotation" in wire)

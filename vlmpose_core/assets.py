@@ -36,10 +36,10 @@ from typing import Callable, Sequence
 import numpy as np
 import trimesh
 
-from .errors import VlmposeError
-from .frame import WorldFrame
-from .pose import rotation_about_axis
-from .scene import Scene, SceneObject
+from vlmpose_core.errors import VlmposeError
+from vlmpose_core.frame import WorldFrame
+from vlmpose_core.pose import rotation_about_axis
+from vlmpose_core.scene import Scene, SceneObject
 
 TABLE_TOP = 0.75
 """Height of the default table's top surface above the floor, metres."""
@@ -447,7 +447,7 @@ def tabletop_scene(placements: Sequence[Placement], *, table: bool = True, table
 
 def write_tabletop_glb(placements: Sequence[Placement], path, **options):
     """:func:`tabletop_scene` written to ``path`` as .glb (deterministic); returns the path."""
-    from .loaders import save_scene_glb
+    from vlmpose_core.loaders import save_scene_glb
 
     return save_scene_glb(tabletop_scene(placements, **options), path)
 

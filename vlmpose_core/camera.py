@@ -13,8 +13,8 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
-from .errors import VlmposeError
-from .scene import Poses, Scene
+from vlmpose_core.errors import VlmposeError
+from vlmpose_core.scene import Poses, Scene
 
 
 def intrinsics_from_lens(lens_mm: float = 70.0, sensor_mm: float = 36.0, width: int = 1024,

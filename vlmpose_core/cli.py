@@ -30,9 +30,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .errors import VlmposeError
-    from .offline import ensure_offline_defaults
-    from .secrets import redact
+    from vlmpose_core.errors import VlmposeError
+    from vlmpose_core.offline import ensure_offline_defaults
+    from vlmpose_core.secrets import redact
 
     ensure_offline_defaults()
     parser = build_parser()

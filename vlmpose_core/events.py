@@ -22,8 +22,8 @@ from typing import Annotated, Any, Literal, Mapping, Union
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_serializer, model_validator
 
-from .errors import VlmposeError
-from .vocab import Role
+from vlmpose_core.errors import VlmposeError
+from vlmpose_core.vocab import Role
 
 
 class EventError(VlmposeError):
@@ -56,7 +56,7 @@ class StepEvent(_Event):
     @classmethod
     def _nest(cls, data: Any) -> Any:
         if isinstance(data, Mapping) and "record" not in data:
-            from .steps import StepRecord
+            from vlmpose_core.steps import StepRecord
 
             return {"event": "step", "v": data.get("v", 1), "record": StepRecord.from_json(data)}
         return data
@@ -261,7 +261,7 @@ def _step(state: LogState, ev: StepEvent) -> None:
 def _override(state: LogState, ev: OverrideEvent) -> None:
     if not 0 <= ev.step < len(state.steps):
         raise EventError(f"an override names step {ev.step}, which does not exist")
-    from .records import recorded_answer
+    from vlmpose_core.records import recorded_answer
 
     rec = state.steps[ev.step]
     rec.take_override(recorded_answer(rec.kind, dict(ev.answer)), ev.by)
@@ -291,7 +291,7 @@ def _resume(state: LogState, ev: ResumeEvent) -> None:
 
 
 def _abandoned(state: LogState, ev: AbandonedEvent) -> None:
-    from .steps import StepRecord
+    from vlmpose_core.steps import StepRecord
 
     state.abandoned.append(StepRecord.from_json(ev.step))
 

@@ -16,7 +16,7 @@ from typing import Literal
 
 import numpy as np
 
-from .errors import VlmposeError
+from vlmpose_core.errors import VlmposeError
 
 AxisName = Literal["x", "y", "z"]
 AXIS_NAMES: tuple[AxisName, ...] = ("x", "y", "z")

@@ -40,7 +40,7 @@ import re
 from dataclasses import dataclass
 from typing import Iterable, Literal, Mapping, Sequence
 
-from .errors import VlmposeError
+from vlmpose_core.errors import VlmposeError
 
 RelationKind = Literal["left", "right", "front", "back", "on", "inside", "between", "center", "pour"]
 OrientationKind = Literal["upright", "upside_down", "lying", "facing"]

@@ -42,9 +42,9 @@ from typing import Any
 
 import numpy as np
 
-from .errors import SceneError, VlmposeError
-from .frame import WorldFrame
-from .scene import Poses, Scene, SceneObject
+from vlmpose_core.errors import SceneError, VlmposeError
+from vlmpose_core.frame import WorldFrame
+from vlmpose_core.scene import Poses, Scene, SceneObject
 
 SAMPLE_SCENES_DIR = Path(__file__).resolve().parents[1] / "sample_scenes"
 """The bundled sample scenes (``kitchen.glb``, ...) of a source checkout."""
@@ -140,7 +140,7 @@ def _quiet_trimesh():
 
 def _load_rgbd(path: Path, **options) -> Scene:
     try:
-        from . import rgbd
+        from vlmpose_core import rgbd
     except ImportError as exc:
         raise VlmposeError(f"{path}: RGB-D input needs vlmpose_core.rgbd, which is not available ({exc})") from None
     if not hasattr(rgbd, "load_rgbd"):

@@ -51,20 +51,20 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 
-from .agents.base import Agent, MemoryTurn, agent_name, make_agent
-from .answers import AnswerLimits, AnyAnswer, EulerProposal, Proposal, build
-from .errors import VlmposeError
-from . import events as ev
-from .events import LogState, ModelSpec, apply_event
-from .pose import action_delta, action_for_delta, axis_length as eq4_axis_length
-from .records import STEP_KINDS, LoopConfig, LoopResult, Status, StepKind, StepRecord  # noqa: F401  (re-exported)
-from .session import (agent_options_for_disk, check_session_scene, jsonable_scene_args, load_session_scene,
+from vlmpose_core.agents.base import Agent, MemoryTurn, agent_name, make_agent
+from vlmpose_core.answers import AnswerLimits, AnyAnswer, EulerProposal, Proposal, build
+from vlmpose_core.errors import VlmposeError
+from vlmpose_core import events as ev
+from vlmpose_core.events import LogState, ModelSpec, apply_event
+from vlmpose_core.pose import action_delta, action_for_delta, axis_length as eq4_axis_length
+from vlmpose_core.records import STEP_KINDS, LoopConfig, LoopResult, Status, StepKind, StepRecord  # noqa: F401  (re-exported)
+from vlmpose_core.session import (agent_options_for_disk, check_session_scene, jsonable_scene_args, load_session_scene,
                       scene_reference)
-from .step_inputs import StepInputs
-from .steps import InFlight, PendingStep, StepAbandoned  # noqa: F401  (re-exported)
-from .records import Override
-from .steps import attempt_json as _attempt_json, mat as _mat, to_answer as _to_answer
-from .vocab import ROLES, STEP_ROLE, Role, answer_kind
+from vlmpose_core.step_inputs import StepInputs
+from vlmpose_core.steps import InFlight, PendingStep, StepAbandoned  # noqa: F401  (re-exported)
+from vlmpose_core.records import Override
+from vlmpose_core.steps import attempt_json as _attempt_json, mat as _mat, to_answer as _to_answer
+from vlmpose_core.vocab import ROLES, STEP_ROLE, Role, answer_kind
 
 __all__ = ["Engine", "PendingStep", "LoopConfig", "LoopResult", "StepRecord", "StepAbandoned", "StepKind", "Status",
            "LOOP_ROLES", "STEP_KINDS", "agent_options_for_disk"]
@@ -107,7 +107,7 @@ class Engine(StepInputs):
                  agents: Mapping[str, Agent] | None = None, config: LoopConfig | None = None,
                  target: str | None = None, related: list[str] | tuple[str, ...] = (),
                  session=None, prompts=None) -> None:
-        from .prompts import PromptSet
+        from vlmpose_core.prompts import PromptSet
 
         if not str(instruction).strip():
             raise VlmposeError("the instruction is empty; pass --instruction TEXT")
@@ -214,8 +214,8 @@ class Engine(StepInputs):
         agent_options : passed to ``make_agent`` (api_base, api_key_env, timeout, ...).
         scene_args : how to load the scene again (``loaders.add_scene_arguments`` dests), for reopening.
         """
-        from .prompts import PromptSet
-        from .session import Session
+        from vlmpose_core.prompts import PromptSet
+        from vlmpose_core.session import Session
 
         options = dict(agent_options or {})
         models = {role: {"model": (role_models or {}).get(role, model), "options": options} for role in LOOP_ROLES}
@@ -236,8 +236,8 @@ class Engine(StepInputs):
             renamed in the session (:meth:`rename_object`) are renamed in it.
         agent_options : extra options merged into every recorded role's options (e.g. a timeout).
         """
-        from .prompts import PromptSet
-        from .session import Session
+        from vlmpose_core.prompts import PromptSet
+        from vlmpose_core.session import Session
 
         session = Session.open(Path(session_dir))
         head = session.header
@@ -372,7 +372,7 @@ class Engine(StepInputs):
     @_locked
     def memory(self) -> tuple[MemoryTurn, ...]:
         """Context turns from the current chain (what the next request would get, memory on)."""
-        from .prompts import memory_turns
+        from vlmpose_core.prompts import memory_turns
 
         return memory_turns(self.state().chain, self.prompts, self.frame)
 
@@ -506,7 +506,7 @@ class Engine(StepInputs):
         """The templates in use, with ``templates`` (name -> text) on top (checked)."""
         if not templates:
             return self.prompts
-        from .prompts import PromptSet
+        from vlmpose_core.prompts import PromptSet
 
         return PromptSet(directory=self.prompts.directory, overrides={**self.prompts.overrides, **templates})
 

@@ -33,10 +33,10 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from .errors import SceneError, VlmposeError
-from .frame import WorldFrame
-from .rgbd import Intrinsics, RGBDFrame, SegmentOptions, read_color, scene_from_frame
-from .scene import Scene, SceneObject
+from vlmpose_core.errors import SceneError, VlmposeError
+from vlmpose_core.frame import WorldFrame
+from vlmpose_core.rgbd import Intrinsics, RGBDFrame, SegmentOptions, read_color, scene_from_frame
+from vlmpose_core.scene import Scene, SceneObject
 
 CONFIG_NAME = "task_config_new5.json"
 HFOV_DEG = 60.0
@@ -74,7 +74,7 @@ def intrinsics(width: int = IMAGE_SIZE[0], height: int = IMAGE_SIZE[1]) -> Intri
 
 def render_camera(width: int = IMAGE_SIZE[0], height: int = IMAGE_SIZE[1]):
     """The fixed view as a :class:`vlmpose_core.render.Camera`."""
-    from .render import Camera
+    from vlmpose_core.render import Camera
 
     k = intrinsics(width, height)
     return Camera(k.width, k.height, k.fx, k.fy, k.cx, k.cy, camera_to_world())
@@ -326,7 +326,7 @@ def make_task_folder(task_dir: str | Path, scene: Scene, *, target: str, referen
     """
     from PIL import Image
 
-    from .render import Renderer
+    from vlmpose_core.render import Renderer
 
     if position_tag is not None and position_tag not in POSITION_PHRASES:
         raise VlmposeError(f"position_tag '{position_tag}' is not one of {', '.join(POSITION_PHRASES)} (or None)")
@@ -385,7 +385,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     import argparse
     import sys
 
-    from .loaders import load_scene
+    from vlmpose_core.loaders import load_scene
 
     parser = argparse.ArgumentParser(prog="python -m vlmpose_core.open6dor",
                                      description="Render a scene as an Open6DOR V2 task folder (for demos and tests).")

@@ -17,10 +17,10 @@ from typing import Iterable
 
 import numpy as np
 
-from .errors import VlmposeError
-from .frame import AXIS_COLORS_RGB, AXIS_NAMES
-from .pose import axis_length
-from .scene import Poses, Scene
+from vlmpose_core.errors import VlmposeError
+from vlmpose_core.frame import AXIS_COLORS_RGB, AXIS_NAMES
+from vlmpose_core.pose import axis_length
+from vlmpose_core.scene import Poses, Scene
 
 # Distinct tints for selection labels (RGB), cycled when there are more objects.
 LABEL_PALETTE: tuple[tuple[int, int, int], ...] = (

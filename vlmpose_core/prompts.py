@@ -25,11 +25,11 @@ from typing import Any, Mapping, Sequence, get_args
 
 import numpy as np
 
-from .agents.base import AgentRequest, ImageInput, MemoryTurn, WorldState
-from .answers import AnswerLimits, EulerProposal, valid_unicode
-from .errors import TemplateError, VlmposeError
-from .frame import AXIS_COLOR_NAMES, WorldFrame, signed_axis_name
-from .vocab import PROMPT_TEMPLATES, AnswerKind, step_answer_kind
+from vlmpose_core.agents.base import AgentRequest, ImageInput, MemoryTurn, WorldState
+from vlmpose_core.answers import AnswerLimits, EulerProposal, valid_unicode
+from vlmpose_core.errors import TemplateError, VlmposeError
+from vlmpose_core.frame import AXIS_COLOR_NAMES, WorldFrame, signed_axis_name
+from vlmpose_core.vocab import PROMPT_TEMPLATES, AnswerKind, step_answer_kind
 
 PROMPT_PACKAGE = "vlmpose_prompts"
 USER_SPLIT = "=== USER ==="

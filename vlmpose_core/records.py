@@ -14,9 +14,9 @@ from typing import Any, Literal, Mapping
 import numpy as np
 from pydantic import TypeAdapter, ValidationError
 
-from .answers import AnyAnswer, Evaluation, TargetSelection, from_wire, kind_of, recorded_kind, to_wire
-from .errors import VlmposeError
-from .vocab import STEP_KINDS, StepKind  # noqa: F401  (re-exported)
+from vlmpose_core.answers import AnyAnswer, Evaluation, TargetSelection, from_wire, kind_of, recorded_kind, to_wire
+from vlmpose_core.errors import VlmposeError
+from vlmpose_core.vocab import STEP_KINDS, StepKind  # noqa: F401  (re-exported)
 
 Status = Literal["running", "waiting", "faithful", "max_iterations", "stopped", "error"]
 """``running``: a step is pending; ``waiting``: the pending step waits for a person's answer;

@@ -19,15 +19,15 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from .errors import VlmposeError
-from .scene import Poses, Scene
+from vlmpose_core.errors import VlmposeError
+from vlmpose_core.scene import Poses, Scene
 
 BACKGROUND_RGB = (0.96, 0.96, 0.95)
 _EGL_HELP = ("no headless OpenGL (EGL) context could be created ({why}); install Mesa's EGL, e.g. "
              "'apt-get install -y libegl1 libegl-mesa0 libgl1-mesa-dri', then retry")
 
 
-from .camera import Camera, _aabb_corners, intrinsics_from_lens, orbit_cameras  # noqa: F401 (re-exported)
+from vlmpose_core.camera import Camera, _aabb_corners, intrinsics_from_lens, orbit_cameras  # noqa: F401 (re-exported)
 
 
 # ----------------------------------------------------------------------------- GL context
@@ -116,7 +116,7 @@ def mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray | None]:
     corner_n = vn[f]
     sharp = (corner_n * fn[:, None, :]).sum(-1) < 0.8
     corner_n = np.where(sharp[..., None], fn[:, None, :], corner_n)
-    from .loaders import flat_color_of, texture_of
+    from vlmpose_core.loaders import flat_color_of, texture_of
 
     uv = np.zeros((len(f), 3, 2))
     image = None
@@ -313,7 +313,7 @@ class Renderer:
 
     def _warm_up(self) -> None:
         """Draw one tiny view with every program so llvmpipe compiles its shaders now, not in the first render."""
-        from .overlay import axis_arrows
+        from vlmpose_core.overlay import axis_arrows
 
         first = self.scene.objects[0].name
         box = self.scene.aabb()
@@ -379,7 +379,7 @@ class Renderer:
         """
         import moderngl
 
-        from .overlay import AxisArrows, axis_arrows, default_axis_length, draw_view_number
+        from vlmpose_core.overlay import AxisArrows, axis_arrows, default_axis_length, draw_view_number
 
         if self._closed:
             raise VlmposeError("this renderer was closed; create a new Renderer")
@@ -426,7 +426,7 @@ class Renderer:
                     overlay_vao.release()
                     obuf.release()
         if axes is not None and axes.letters:
-            from .overlay import draw_axis_letters
+            from vlmpose_core.overlay import draw_axis_letters
 
             for v in views:
                 draw_axis_letters(v, axes)

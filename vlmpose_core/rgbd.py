@@ -37,9 +37,9 @@ from typing import Literal, Mapping
 
 import numpy as np
 
-from .errors import SceneError, VlmposeError
-from .frame import WorldFrame
-from .scene import Scene, SceneObject
+from vlmpose_core.errors import SceneError, VlmposeError
+from vlmpose_core.frame import WorldFrame
+from vlmpose_core.scene import Scene, SceneObject
 
 PLAUSIBLE_DEPTH_M = (0.1, 10.0)
 """Median valid depth outside this range (metres) triggers a wrong-unit warning."""
@@ -164,7 +164,7 @@ def load_rgbd(path: str | Path, *, up: str | None = None, front: str | None = No
     if not folder.is_dir():
         raise SceneError(f"RGB-D input {folder} is not a folder; give a folder with color.png, depth.png|npy and camera.json")
     if (folder / "task_config_new5.json").is_file():
-        from .open6dor import load_task
+        from vlmpose_core.open6dor import load_task
 
         return load_task(folder, up=up, front=front, **options)
     opts = SegmentOptions.from_options(options)
@@ -703,7 +703,7 @@ def _place_in_world(frame: RGBDFrame, cam_valid: np.ndarray, masks, valid: np.nd
 
 def camera_of(scene: Scene):
     """The :class:`vlmpose_core.render.Camera` of an RGB-D scene's input frame (its original view)."""
-    from .render import Camera
+    from vlmpose_core.render import Camera
 
     if "rgbd" not in scene.metadata:
         raise VlmposeError("this scene did not come from an RGB-D frame; it has no input camera")

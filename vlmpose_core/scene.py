@@ -15,9 +15,9 @@ from typing import Iterable, Literal, Mapping
 
 import numpy as np
 
-from .errors import VlmposeError
-from .frame import WorldFrame
-from .pose import transform_points
+from vlmpose_core.errors import VlmposeError
+from vlmpose_core.frame import WorldFrame
+from vlmpose_core.pose import transform_points
 
 Poses = Mapping[str, np.ndarray]
 """Current poses by object name; objects not in the mapping keep their initial pose."""

@@ -135,7 +135,7 @@ def check_api_key_env(value: str | None) -> str | None:
 
     The message never repeats the value: a key pasted here must not reach a terminal or log.
     """
-    from .errors import VlmposeError
+    from vlmpose_core.errors import VlmposeError
 
     if value is None:
         return None

@@ -44,9 +44,9 @@ import numpy as np
 
 from pydantic import BaseModel, ConfigDict, ValidationError
 
-from .errors import VlmposeError
-from .secrets import looks_like_key, redact_deep
-from .records import LoopConfig
+from vlmpose_core.errors import VlmposeError
+from vlmpose_core.secrets import looks_like_key, redact_deep
+from vlmpose_core.records import LoopConfig
 
 SESSION_VERSION = 2
 READABLE_VERSIONS = (1, 2)
@@ -528,7 +528,7 @@ def load_session_scene(header: Mapping[str, Any], root: Path):
     path = resolve_session_scene(header, root)
     args = session_scene_args(header, root, path)
     try:
-        from .loaders import load_scene, scene_from_args
+        from vlmpose_core.loaders import load_scene, scene_from_args
     except ImportError as exc:
         raise VlmposeError(f"cannot load the session's scene: {exc}") from None
     if args:

@@ -11,16 +11,16 @@ from typing import Any
 
 import numpy as np
 
-from .agents.base import WorldState
-from .steps import PendingStep
-from .vocab import STEP_ROLE
+from vlmpose_core.agents.base import WorldState
+from vlmpose_core.steps import PendingStep
+from vlmpose_core.vocab import STEP_ROLE
 
 
 class StepInputs:
     """Preparation of a :class:`PendingStep` (uses the Engine's scene, config, prompts, models)."""
 
     def _prepare(self, st, kind: str, iteration: int) -> PendingStep:
-        from .prompts import build_request
+        from vlmpose_core.prompts import build_request
 
         role = STEP_ROLE[kind]
         templates = dict(self._log_state.step_templates.get(self._log_state.position) or {})
@@ -36,7 +36,7 @@ class StepInputs:
             cameras = self._orbit(self.scene.movable_names or self.scene.names, poses)
             images = self._render(cameras, poses, axes=False)
         elif kind == "select_target":
-            from .overlay import label_objects
+            from vlmpose_core.overlay import label_objects
 
             cameras = [self._camera(st.selection_camera)]
             view = self._renderer_for().render(cameras, poses=poses, number_views=False)[0]
@@ -64,7 +64,7 @@ class StepInputs:
                            cameras=tuple(cameras), labels=labels, iteration=iteration)
         memory = ()
         if self.config.memory:  # the proposer gets the current evaluation in its own message, not as memory
-            from .prompts import memory_turns
+            from vlmpose_core.prompts import memory_turns
 
             memory = memory_turns(st.chain[:-1] if kind == "propose" else st.chain, prompts, self.frame)
         request = build_request(kind, prompts, self.config, state, images, memory, st.chain)
@@ -73,19 +73,19 @@ class StepInputs:
 
     def _renderer_for(self):
         if self._renderer is None:
-            from .render import Renderer
+            from vlmpose_core.render import Renderer
 
             self._renderer = Renderer(self.scene)
         return self._renderer
 
     def _orbit(self, names: list[str], poses) -> list:
-        from .render import orbit_cameras
+        from vlmpose_core.render import orbit_cameras
 
         c = self.config
         return orbit_cameras(self.scene, names, poses=poses, n_views=c.views, size=c.size, elevation_deg=c.elevation_deg)
 
     def _camera(self, data: Any):
-        from .render import Camera
+        from vlmpose_core.render import Camera
 
         return data if isinstance(data, Camera) else Camera.from_json(data)
 
@@ -94,7 +94,7 @@ class StepInputs:
         """(H, W, 3) uint8 views numbered from ``first_number``; the axis overlay on ``target`` when ``axes``."""
         arrows = None
         if axes and target is not None:
-            from .overlay import axis_arrows
+            from vlmpose_core.overlay import axis_arrows
 
             arrows = axis_arrows(self.scene, target, poses, self.axis_length)
         views = self._renderer_for().render(cameras, poses=poses, axes=arrows, number_views=True,

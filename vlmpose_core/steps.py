@@ -12,11 +12,11 @@ from typing import Any, Callable, Literal, Mapping
 
 import numpy as np
 
-from .agents.base import AgentRequest, Attempt
-from .answers import AnswerLimits, AnyAnswer, from_wire
-from .errors import VlmposeError
-from .records import StepRecord  # noqa: F401  (re-exported)
-from .vocab import Role, StepKind
+from vlmpose_core.agents.base import AgentRequest, Attempt
+from vlmpose_core.answers import AnswerLimits, AnyAnswer, from_wire
+from vlmpose_core.errors import VlmposeError
+from vlmpose_core.records import StepRecord  # noqa: F401  (re-exported)
+from vlmpose_core.vocab import Role, StepKind
 
 
 class StepAbandoned(VlmposeError):

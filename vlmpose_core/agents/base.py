@@ -16,10 +16,10 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from ..answers import AnswerLimits, AnyAnswer
-from ..errors import VlmposeError
-from ..frame import WorldFrame
-from ..vocab import AnswerKind, role_of_answer_kind
+from vlmpose_core.answers import AnswerLimits, AnyAnswer
+from vlmpose_core.errors import VlmposeError
+from vlmpose_core.frame import WorldFrame
+from vlmpose_core.vocab import AnswerKind, role_of_answer_kind
 
 RequestKind = AnswerKind
 
@@ -140,7 +140,7 @@ class Agent:
         import json
         import time
 
-        from ..answers import parse_answer
+        from vlmpose_core.answers import parse_answer
 
         started = time.perf_counter()
         value = self.respond(request)
@@ -182,7 +182,7 @@ def check_model_name(name: str) -> None:
     """Raise VlmposeError for a name that is neither built in nor routable by litellm (no network call)."""
     if is_builtin(name):
         return
-    from .. import offline  # noqa: F401  (litellm must use its bundled cost map)
+    from vlmpose_core import offline  # noqa: F401  (litellm must use its bundled cost map)
     import litellm
 
     litellm.suppress_debug_info = True
@@ -202,7 +202,7 @@ def make_agent(name: str, **options: Any) -> Agent:
     if is_builtin(name):
         prefix, _, arg = name.partition(":")
         return _REGISTRY[prefix](name=name, arg=arg or None, **options)
-    from .vlm import LiteLLMAgent  # imported lazily: litellm costs seconds at import
+    from vlmpose_core.agents.vlm import LiteLLMAgent  # imported lazily: litellm costs seconds at import
 
     return LiteLLMAgent(name=name, **options)
 

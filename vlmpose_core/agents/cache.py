@@ -22,7 +22,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from ..errors import VlmposeError
+from vlmpose_core.errors import VlmposeError
 
 CACHE_VERSION = 1
 

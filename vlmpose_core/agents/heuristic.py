@@ -36,12 +36,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..answers import EulerProposal, Evaluation, Proposal, TargetSelection, ViewChoice
-from ..errors import StepError
-from ..instructions import Goal, InstructionError, Orientation, Relation, parse_instruction
-from ..pose import action_delta, axis_length, rotation_about_axis
-from .base import AgentReply, AgentRequest, Attempt, register_agent
-from .heuristic_views import best_view
+from vlmpose_core.answers import EulerProposal, Evaluation, Proposal, TargetSelection, ViewChoice
+from vlmpose_core.errors import StepError
+from vlmpose_core.instructions import Goal, InstructionError, Orientation, Relation, parse_instruction
+from vlmpose_core.pose import action_delta, axis_length, rotation_about_axis
+from vlmpose_core.agents.base import AgentReply, AgentRequest, Attempt, register_agent
+from vlmpose_core.agents.heuristic_views import best_view
 
 TAG = "Rule-based heuristic agent (not a VLM)"
 _SIDES = {"left": (0, -1), "right": (0, 1), "front": (1, 1), "back": (1, -1)}

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import AgentRequest
+from vlmpose_core.agents.base import AgentRequest
 
 
 def best_view(request: AgentRequest, names, relations, *, front_weight: float = 0.5) -> tuple[int, str]:

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from ..errors import StepError
-from .base import AgentReply, AgentRequest, register_agent
+from vlmpose_core.errors import StepError
+from vlmpose_core.agents.base import AgentReply, AgentRequest, register_agent
 
 
 class HumanAgent:

@@ -65,12 +65,12 @@ from typing import Any, Literal
 
 import numpy as np
 
-from .. import offline
-from ..answers import AnswerError, answer_text, parse_answer, response_schema
-from ..errors import StepError, VlmposeError
-from ..secrets import check_api_key_env, redact
-from .base import AgentReply, AgentRequest, Attempt, ImageInput
-from .cache import CachedAnswer, ResponseCache
+from vlmpose_core import offline
+from vlmpose_core.answers import AnswerError, answer_text, parse_answer, response_schema
+from vlmpose_core.errors import StepError, VlmposeError
+from vlmpose_core.secrets import check_api_key_env, redact
+from vlmpose_core.agents.base import AgentReply, AgentRequest, Attempt, ImageInput
+from vlmpose_core.agents.cache import CachedAnswer, ResponseCache
 
 log = logging.getLogger("vlmpose.vlm")
 

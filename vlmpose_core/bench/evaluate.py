@@ -30,8 +30,8 @@ from typing import Literal, Sequence
 
 import numpy as np
 
-from ..errors import VlmposeError
-from ..frame import WorldFrame
+from vlmpose_core.errors import VlmposeError
+from vlmpose_core.frame import WorldFrame
 
 ROTATION_THRESHOLD_DEG = 45.0
 """A rotation goal succeeds when its deviation is at most this many degrees."""

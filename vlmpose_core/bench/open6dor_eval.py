@@ -59,9 +59,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import VlmposeError
-from ..frame import WorldFrame
-from .evaluate import RELATIONS, SIDE_RELATIONS, angle_between_deg, position_success, rotation_success
+from vlmpose_core.errors import VlmposeError
+from vlmpose_core.frame import WorldFrame
+from vlmpose_core.bench.evaluate import RELATIONS, SIDE_RELATIONS, angle_between_deg, position_success, rotation_success
 
 CONFIG_NAME = "task_config_new5.json"
 RESULT_PATH = ("output", "result.json")

@@ -21,8 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..scene import Poses, Scene
-from ..pose import transform_points
+from vlmpose_core.scene import Poses, Scene
+from vlmpose_core.pose import transform_points
 
 PENETRATION_TOL = 0.002
 """Allowed interpenetration depth, metres."""

@@ -40,10 +40,10 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-from ..errors import VlmposeError
-from ..secrets import redact
-from .evaluate import Score, score_goal
-from .suite import Task, load_task
+from vlmpose_core.errors import VlmposeError
+from vlmpose_core.secrets import redact
+from vlmpose_core.bench.evaluate import Score, score_goal
+from vlmpose_core.bench.suite import Task, load_task
 
 ROLES = ("view_choice", "target_selection", "evaluator", "proposer")
 STOP_GRACE_S = 3.0
@@ -79,7 +79,7 @@ class BenchConfig:
 
 def _score_synthetic(ref: TaskRef, scene, poses: dict, *, physical: bool = True) -> tuple[Score, dict | None]:
     """Open6DOR-style score of the task's target at ``poses`` and (optionally) the physical check."""
-    from .physical import physical_check
+    from vlmpose_core.bench.physical import physical_check
 
     task = ref.task
     target = task.target
@@ -94,8 +94,8 @@ def _score_synthetic(ref: TaskRef, scene, poses: dict, *, physical: bool = True)
 
 
 def _score_open6dor(ref: TaskRef, result_json: dict, session_dir: Path) -> tuple[Score, dict | None]:
-    from ..open6dor import write_prediction
-    from .open6dor_eval import score_prediction
+    from vlmpose_core.open6dor import write_prediction
+    from vlmpose_core.bench.open6dor_eval import score_prediction
 
     path = write_prediction(session_dir, result_json)
     pred = None if path is None else json.loads(Path(path).read_text())
@@ -106,7 +106,7 @@ def _score_open6dor(ref: TaskRef, result_json: dict, session_dir: Path) -> tuple
 
 def _success_at(ref: TaskRef, scene, engine, max_iterations: int) -> dict[str, bool | None]:
     """Success had the run stopped after at most m actions, m = 1..max (from the chain)."""
-    from .open6dor_eval import score_prediction
+    from vlmpose_core.bench.open6dor_eval import score_prediction
 
     chain = engine.state().chain
     target = engine.target
@@ -192,8 +192,8 @@ def run_task(ref: TaskRef, cfg: BenchConfig, session_dir: Path, stop: threading.
     Never raises for a bad task: a scene that fails to load, a model that fails, an
     evaluator error all become a row with ``status: "error"`` and the reason.
     """
-    from ..loaders import load_scene
-    from ..loop import Engine
+    from vlmpose_core.loaders import load_scene
+    from vlmpose_core.loop import Engine
 
     t0 = time.monotonic()
     engine = None
@@ -438,7 +438,7 @@ def collect_refs(task_dirs: Iterable[Path], root: Path | None = None) -> list[Ta
     Open6DOR task ids are the folder's path below ``root`` (or from its ``task_refine_*``
     part) with ``/`` written as ``__``, so equal folder names in different tags stay apart.
     """
-    from .open6dor_eval import CONFIG_NAME, detect_track, _read_json
+    from vlmpose_core.bench.open6dor_eval import CONFIG_NAME, detect_track, _read_json
 
     refs = []
     for d in task_dirs:

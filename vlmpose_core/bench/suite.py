@@ -31,11 +31,11 @@ from typing import Sequence
 
 import numpy as np
 
-from .. import assets
-from ..errors import VlmposeError
-from ..frame import WorldFrame
-from ..scene import Scene
-from .evaluate import PositionGoal, RotationConstraint, RotationGoal, position_success, rotation_success
+from vlmpose_core import assets
+from vlmpose_core.errors import VlmposeError
+from vlmpose_core.frame import WorldFrame
+from vlmpose_core.scene import Scene
+from vlmpose_core.bench.evaluate import PositionGoal, RotationConstraint, RotationGoal, position_success, rotation_success
 
 SUITE_VERSION = 1
 TRACKS = ("position", "rotation", "6dof")
@@ -404,7 +404,7 @@ def _to_z_up(scene: Scene) -> Scene:
 
 def write_suite(tasks: Sequence[Task], out_dir: str | Path, *, seed: int, tracks: Sequence[str], up: str) -> list[Path]:
     """Write ``suite.json`` and one folder per task (skips folders already complete)."""
-    from ..loaders import save_scene_glb
+    from vlmpose_core.loaders import save_scene_glb
 
     out = Path(out_dir)
     (out / "tasks").mkdir(parents=True, exist_ok=True)

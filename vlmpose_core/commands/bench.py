@@ -21,7 +21,7 @@ PAPER_ABLATIONS = ("full", "no-memory", "euler", "no-axes", "no-multiview")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from .loop_options import add_loop_arguments, add_model_arguments
+    from vlmpose_core.commands.loop_options import add_loop_arguments, add_model_arguments
 
     parser.add_argument("--suite", default="synthetic", metavar="synthetic|DIR",
                         help="'synthetic' (generated) or a folder of task folders (default synthetic)")
@@ -47,7 +47,7 @@ def _config_name(flags: dict) -> str:
 
 
 def _parse_config(name: str) -> dict:
-    from ..errors import VlmposeError
+    from vlmpose_core.errors import VlmposeError
 
     name = name.strip().lower()
     if name in ("full", "default"):
@@ -61,7 +61,7 @@ def _parse_config(name: str) -> dict:
 
 
 def _loop_config(args, flags: dict):
-    from ..loop import LoopConfig
+    from vlmpose_core.loop import LoopConfig
 
     return LoopConfig(views=args.views, size=args.size, max_iterations=args.max_iterations,
                       multiview=not flags.get("no-multiview"), axes=not flags.get("no-axes"),
@@ -89,7 +89,7 @@ def _prewarm(model: str):
 def _check_model(model: str, options: dict) -> None:
     """Make the agent once, as `vlmpose run` does, so a bad model name, --api-key-env or option
     is one line before any task starts (not one error row per task)."""
-    from ..agents.base import make_agent
+    from vlmpose_core.agents.base import make_agent
 
     agent = make_agent(model, **options)
     close = getattr(agent, "close", None)
@@ -118,10 +118,10 @@ def run(args: argparse.Namespace) -> int:
     import sys
     from pathlib import Path
 
-    from ..bench.report import write_outputs
-    from ..bench.runner import BenchConfig, Progress, collect_refs, read_results, run_pool
-    from ..bench.suite import TRACKS, generate_suite, write_suite
-    from ..errors import VlmposeError
+    from vlmpose_core.bench.report import write_outputs
+    from vlmpose_core.bench.runner import BenchConfig, Progress, collect_refs, read_results, run_pool
+    from vlmpose_core.bench.suite import TRACKS, generate_suite, write_suite
+    from vlmpose_core.errors import VlmposeError
 
     out = Path(args.out).expanduser()
     if out.exists() and not out.is_dir():
@@ -149,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
             n = _config_name({**base_flags, **_parse_config(e)}) if e.strip().lower() not in ("full", "default") else "full"
             if n not in names:
                 names.append(n)
-    from .loop_options import agent_options
+    from vlmpose_core.commands.loop_options import agent_options
 
     options = agent_options(args)
     _check_model(args.model, options)

@@ -24,8 +24,8 @@ def run(args) -> int:
     import sys
     from pathlib import Path
 
-    from ..bench.open6dor_eval import find_task_folders, score_task_folder
-    from ..errors import VlmposeError
+    from vlmpose_core.bench.open6dor_eval import find_task_folders, score_task_folder
+    from vlmpose_core.errors import VlmposeError
 
     folders = []
     for raw in args.task_dirs:

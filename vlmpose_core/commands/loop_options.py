@@ -48,8 +48,8 @@ def agent_options(args: argparse.Namespace) -> dict:
     Refuses, before anything is written, an ``--api-key-env`` that is not a variable NAME
     and a model name that looks like an API key (the message never repeats the value).
     """
-    from ..errors import VlmposeError
-    from ..secrets import check_api_key_env, looks_like_key
+    from vlmpose_core.errors import VlmposeError
+    from vlmpose_core.secrets import check_api_key_env, looks_like_key
 
     for flag in ("model", "evaluator_model", "proposer_model"):
         if looks_like_key(getattr(args, flag, None)):

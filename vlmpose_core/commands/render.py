@@ -12,7 +12,7 @@ HELP = "render multi-view images, object masks and cameras of a scene (headless)
 
 
 def add_arguments(parser) -> None:
-    from ..loaders import add_scene_arguments
+    from vlmpose_core.loaders import add_scene_arguments
 
     add_scene_arguments(parser)
     parser.add_argument("--views", type=int, default=10, metavar="K", help="number of orbit views (default 10)")
@@ -39,10 +39,10 @@ def run(args) -> int:
     import cv2
     import numpy as np
 
-    from ..errors import VlmposeError
-    from ..loaders import scene_from_args
-    from ..overlay import axis_arrows, default_axis_length, label_objects
-    from ..render import Renderer, orbit_cameras
+    from vlmpose_core.errors import VlmposeError
+    from vlmpose_core.loaders import scene_from_args
+    from vlmpose_core.overlay import axis_arrows, default_axis_length, label_objects
+    from vlmpose_core.render import Renderer, orbit_cameras
 
     if args.views < 1 or args.views > 360:
         raise VlmposeError(f"--views must be between 1 and 360, got {args.views}")
@@ -91,7 +91,7 @@ def run(args) -> int:
 def _write_png(path, image) -> None:
     import cv2
 
-    from ..errors import VlmposeError
+    from vlmpose_core.errors import VlmposeError
 
     if not cv2.imwrite(str(path), image):
         raise VlmposeError(f"could not write {path}; check the folder is writable")

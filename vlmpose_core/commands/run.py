@@ -17,8 +17,8 @@ from pathlib import Path
 HELP = "run the closed loop on a scene and an instruction; writes result.json and the session to --out"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from ..loaders import add_scene_arguments
-    from .loop_options import add_loop_arguments, add_model_arguments
+    from vlmpose_core.loaders import add_scene_arguments
+    from vlmpose_core.commands.loop_options import add_loop_arguments, add_model_arguments
 
     add_scene_arguments(parser, required=True)
     parser.add_argument("--instruction", default=None, metavar="TEXT",
@@ -77,7 +77,7 @@ class _Progress:
 
 def _describe(rec) -> str:
     """One line on what a finished step did (typed answers; the same words as the answer's fields)."""
-    from ..answers import EulerProposal
+    from vlmpose_core.answers import EulerProposal
 
     a = rec.answer
     if rec.error:
@@ -97,11 +97,11 @@ def _describe(rec) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..errors import VlmposeError
-    from ..loaders import scene_args_of, scene_from_args
-    from ..loop import LOOP_ROLES, Engine, LoopConfig
-    from ..session import Session, embed_scene
-    from .loop_options import agent_options
+    from vlmpose_core.errors import VlmposeError
+    from vlmpose_core.loaders import scene_args_of, scene_from_args
+    from vlmpose_core.loop import LOOP_ROLES, Engine, LoopConfig
+    from vlmpose_core.session import Session, embed_scene
+    from vlmpose_core.commands.loop_options import agent_options
 
     if "human" in (args.model, args.evaluator_model, args.proposer_model):
         raise VlmposeError("--model human waits for a person at every step; use the viewer "
@@ -179,9 +179,9 @@ def run(args: argparse.Namespace) -> int:
 def _check_resume_settings(engine, out: Path, scene, config, models: dict, args: argparse.Namespace) -> None:
     """Resuming continues the recorded run: refuse a different frame, scene arguments, loop settings,
     models, prompt folder or given target/related objects."""
-    from ..errors import VlmposeError
-    from ..loaders import scene_args_of
-    from ..session import jsonable_scene_args
+    from vlmpose_core.errors import VlmposeError
+    from vlmpose_core.loaders import scene_args_of
+    from vlmpose_core.session import jsonable_scene_args
 
     header = engine.session.header if engine.session is not None else {}
     recorded = header.get("frame")
@@ -218,7 +218,7 @@ def _write_result(engine, scene, *, status: str | None = None, error: str | None
     result = json.loads(engine.write_result(status=status, error=error).read_text())
     task = (scene.metadata or {}).get("open6dor_task")
     if task:
-        from ..open6dor import write_prediction
+        from vlmpose_core.open6dor import write_prediction
 
         write_prediction(task, result)
     return result
