@@ -10,7 +10,7 @@ Modules:
 - ``panels``: the GUI controls; callbacks only post commands.
 - ``worker``: the single engine thread; emits events the app turns into page updates. Stop
   abandons a model call in flight at once (``Engine.request_stop``); Pause waits for it.
-- ``engine_ops``: the thin adapter to :class:`vlmpose_core.loop.Engine` (commands + read-only views).
+- ``engine_ops``: the thin adapter to :class:`vlmpose_core.engine.engine.Engine` (commands + read-only views).
 - ``state``: display text of one timeline entry.
 
 The timeline selection stays on the step the user chose (it follows the end only when the

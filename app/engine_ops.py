@@ -1,4 +1,4 @@
-"""Thin adapter between the viewer and :class:`vlmpose_core.loop.Engine`.
+"""Thin adapter between the viewer and :class:`vlmpose_core.engine.engine.Engine`.
 
 Two kinds of functions live here:
 
@@ -22,9 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from vlmpose_core.answers import build, is_action, skeleton, summary
+from vlmpose_core.engine.answers import build, is_action, skeleton, summary
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.vocab import step_answer_kind
+from vlmpose_core.engine.vocab import step_answer_kind
 
 COMMANDS = frozenset({"set_model", "override_action", "override_verdict", "send_answer", "override_from_pose",
                       "rewind", "switch_branch", "set_template", "reset_template", "rerun", "export_glb",
@@ -38,7 +38,7 @@ def create_engine(scene, instruction: str, model: str, session_dir: Path, config
                   scene_args: dict | None = None, models: dict | None = None):
     """A new engine; ``models`` (role -> {"model", "options"}, e.g. the old engine's on Reset) keeps every
     role's model and options."""
-    from vlmpose_core.loop import Engine
+    from vlmpose_core.engine.engine import Engine
 
     options = {"api_base": api_base} if api_base else {}
     if not models:
@@ -56,7 +56,7 @@ def create_engine(scene, instruction: str, model: str, session_dir: Path, config
 
 
 def open_engine(session_dir: Path, scene):
-    from vlmpose_core.loop import Engine
+    from vlmpose_core.engine.engine import Engine
 
     engine = Engine.open(session_dir, scene=scene)
     engine.session.repair()  # a torn last line is cut now, so the page can say so before the first step
@@ -80,7 +80,7 @@ def is_session(path: Path) -> bool:
 
 
 def _header(path: Path) -> dict:
-    from vlmpose_core.session import Session
+    from vlmpose_core.engine.session import Session
 
     return Session.open(Path(path)).header
 
@@ -117,7 +117,7 @@ def step_images(engine, record) -> list[np.ndarray]:
 
 
 def camera_from_dict(data: dict) -> Any:
-    from vlmpose_core.render import Camera
+    from vlmpose_core.render.renderer import Camera
 
     return Camera.from_json(data)
 
@@ -226,8 +226,8 @@ def people_text(text: str) -> str:
 
 
 def check_model_name(name: str) -> None:
-    """Refuse a model name litellm cannot route (no network call; see ``agents.base.check_model_name``)."""
-    from vlmpose_core.agents.base import check_model_name as check
+    """Refuse a model name litellm cannot route (no network call; see ``engine.agent.check_model_name``)."""
+    from vlmpose_core.engine.agent import check_model_name as check
 
     check(name)
 
@@ -338,7 +338,7 @@ def rerun(app, engine, *, index: int, role: str, text: str) -> list:
     old = engine.records()[int(index)]
     if old.kind == "apply":
         raise VlmposeError("an apply step has no prompt; select an evaluation or a proposal to re-run")
-    from vlmpose_core.prompts import PromptSet
+    from vlmpose_core.engine.prompts import PromptSet
 
     if text.strip():  # check the edit before opening a branch
         PromptSet(overrides={role: text})
@@ -367,7 +367,7 @@ def rename_object(app, engine, *, old: str, new: str) -> list:
 
 def export_glb(app, engine, *, client_id: Any = None) -> list:
     """Write ``final_scene.glb`` in the session folder and send it to the tab as a download."""
-    from vlmpose_core.loaders import save_scene_glb
+    from vlmpose_core.scene.io import save_scene_glb
 
     folder = engine.session_dir or app.session_dir
     path = Path(save_scene_glb(engine.scene, Path(folder) / "final_scene.glb", engine.poses))
@@ -377,7 +377,7 @@ def export_glb(app, engine, *, client_id: Any = None) -> list:
 
 def export_result(app, engine, *, client_id: Any = None) -> list:
     """Write ``result.json``, copy the scene into the session (so the folder reopens anywhere), send the file."""
-    from vlmpose_core.session import embed_scene
+    from vlmpose_core.engine.session import embed_scene
 
     if engine.session is None:
         raise VlmposeError("this run has no session folder to write result.json to")

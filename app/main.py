@@ -19,7 +19,7 @@ DEFAULT_INSTRUCTIONS = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from vlmpose_core.loaders import add_scene_arguments
+    from vlmpose_core.scene.io import add_scene_arguments
 
     parser = argparse.ArgumentParser(
         prog="vlmpose-viewer",
@@ -95,8 +95,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _build_app(args: argparse.Namespace):
     from vlmpose_core.errors import VlmposeError
-    from vlmpose_core.loaders import scene_args_of, scene_from_args
-    from vlmpose_core.loop import LoopConfig
+    from vlmpose_core.scene.io import scene_args_of, scene_from_args
+    from vlmpose_core.engine.engine import LoopConfig
 
     from . import engine_ops
 
@@ -105,7 +105,7 @@ def _build_app(args: argparse.Namespace):
     if reopen and not args.scene and not args.rgbd:
         _recorded_scene_arguments(args, session_dir)
     if session_dir is not None and not reopen:
-        from vlmpose_core.session import Session
+        from vlmpose_core.engine.session import Session
 
         Session.check_new(session_dir)  # e.g. steps.jsonl without its session.json: refused, not overwritten
     scene = scene_from_args(args)  # raises VlmposeError for a bad path or file
@@ -133,7 +133,7 @@ def _build_app(args: argparse.Namespace):
 def _recorded_scene_arguments(args: argparse.Namespace, session_dir: Path) -> None:
     """Fill unset scene arguments from a session (e.g. an --rgbd folder and its --up), the scene
     found as the session says: its embedded copy, its relative path, its absolute path."""
-    from vlmpose_core.session import Session, resolve_session_scene, session_scene_args
+    from vlmpose_core.engine.session import Session, resolve_session_scene, session_scene_args
 
     session = Session.open(session_dir)
     path = resolve_session_scene(session.header, session.root)

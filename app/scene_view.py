@@ -16,8 +16,8 @@ import numpy as np
 import viser
 import viser.transforms as vtf
 
-from vlmpose_core.frame import AXIS_COLORS_RGB
-from vlmpose_core.scene import Scene
+from vlmpose_core.geometry.frame import AXIS_COLORS_RGB
+from vlmpose_core.scene.model import Scene
 
 THUMBNAIL_MAX_PX = 256
 """Longest side of a frustum thumbnail sent to the page."""

@@ -19,9 +19,9 @@ from typing import Any
 import numpy as np
 import viser
 
-from vlmpose_core.answers import EulerProposal, Evaluation, is_action, to_wire
+from vlmpose_core.engine.answers import EulerProposal, Evaluation, is_action, to_wire
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.scene import Scene
+from vlmpose_core.scene.model import Scene
 
 from . import engine_ops
 from .panels import Panels
@@ -39,7 +39,7 @@ class ViewerApp:
                  host: str = "127.0.0.1", port: int = 8080, session_dir: Path, reopen: bool = False,
                  config: Any = None, api_base: str | None = None, verbose: bool = False,
                  scene_args: dict | None = None) -> None:
-        from vlmpose_core.loop import LoopConfig
+        from vlmpose_core.engine.engine import LoopConfig
 
         self.scene = scene
         self.scene_args = scene_args or ({"scene": Path(scene.source).resolve()} if scene.source else None)

@@ -1,6 +1,6 @@
 """What the page displays, derived from the engine's step records (no viser, no threads).
 
-:class:`EntryView` is one timeline entry: a :class:`vlmpose_core.loop.StepRecord` plus the
+:class:`EntryView` is one timeline entry: a :class:`vlmpose_core.engine.engine.StepRecord` plus the
 images it refers to (read from the session's ``images/`` folder) and display text.
 """
 
@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from vlmpose_core.answers import EulerProposal, is_action, summary
-from vlmpose_core.vocab import PROMPT_TEMPLATES, ROLES
+from vlmpose_core.engine.answers import EulerProposal, is_action, summary
+from vlmpose_core.engine.vocab import PROMPT_TEMPLATES, ROLES
 
 MODEL_PRESETS: tuple[str, ...] = (
     "heuristic", "human", "gpt-5.2", "gemini/gemini-2.5-flash-lite", "openai/local-model",
@@ -29,7 +29,7 @@ KIND_TITLES = {"select_view": "View choice", "select_target": "Target selection"
 class EntryView:
     """One step of the timeline as the page shows it.
 
-    record : vlmpose_core.loop.StepRecord
+    record : vlmpose_core.engine.engine.StepRecord
     images : (H, W, 3) uint8 images the model saw, 1-based image n = images[n-1]
     axis_length : L in metres (None before target selection)
     """

@@ -1,4 +1,4 @@
-"""The engine thread: the only thread that touches the :class:`vlmpose_core.loop.Engine`.
+"""The engine thread: the only thread that touches the :class:`vlmpose_core.engine.engine.Engine`.
 
 UI callbacks call :meth:`EngineWorker.post` (a queue put, never blocking); the worker runs
 commands and steps one at a time and reports what happened through ``on_event(kind, data)``.
@@ -24,7 +24,7 @@ import traceback
 from typing import Any, Callable
 
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.steps import StepAbandoned
+from vlmpose_core.engine.steps import StepAbandoned
 
 EventSink = Callable[[str, Any], None]
 

@@ -19,7 +19,7 @@ import time
 
 TARGET_S = 1.0
 HEAVY = ("litellm", "openai", "open3d", "trimesh", "moderngl", "viser", "scipy", "cv2", "torch", "PIL", "numpy")
-PROBE = ("import sys\nsys.argv = ['vlmpose', '--help']\ntry:\n    from vlmpose_core.cli import main; main()\n"
+PROBE = ("import sys\nsys.argv = ['vlmpose', '--help']\ntry:\n    from vlmpose_core.cli.main import main; main()\n"
          "except SystemExit:\n    pass\nprint('HEAVY=' + ','.join(sorted({m.split('.')[0] for m in sys.modules} & set(%r))),"
          " file=sys.stderr)\n" % (HEAVY,))
 

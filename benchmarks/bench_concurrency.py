@@ -54,7 +54,7 @@ def main() -> int:
         tasks = generate_suite(args.tasks, seed=0)
         write_suite(tasks, suite_dir, seed=0, tracks=("position", "rotation", "6dof"), up="+z")
         with OpenAIServer(default=Reply(UNIVERSAL_ANSWER, delay=args.delay, usage=(500, 40))) as server:
-            cmd = [sys.executable, "-m", "vlmpose_core.cli", "bench", "--suite", str(suite_dir), "--model",
+            cmd = [sys.executable, "-m", "vlmpose_core.cli.main", "bench", "--suite", str(suite_dir), "--model",
                    "openai/scripted", "--api-base", server.url, "--concurrency", str(args.concurrency),
                    "--max-iterations", str(args.max_iterations), "--size", str(args.size), "--views", str(args.views),
                    "--out", str(Path(tmp) / "out")]

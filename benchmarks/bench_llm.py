@@ -54,8 +54,8 @@ def synthetic_render(size: int, seed: int) -> np.ndarray:
 
 def real_renders(scene_name: str, n: int, size: int) -> list[np.ndarray]:
     """``n`` orbit views of a sample scene from the project's renderer, (size, size, 3) uint8 each."""
-    from vlmpose_core.loaders import load_scene, sample_scene_path
-    from vlmpose_core.render import Renderer, orbit_cameras
+    from vlmpose_core.scene.io import load_scene, sample_scene_path
+    from vlmpose_core.render.renderer import Renderer, orbit_cameras
 
     scene = load_scene(sample_scene_path(scene_name))
     return [v.rgb for v in Renderer(scene).render(orbit_cameras(scene, n_views=n, size=size))]
@@ -72,10 +72,10 @@ def main() -> None:
                     help="add deterministic per-pixel grain of this many grey levels (bigger PNGs, like textured renders)")
     args = ap.parse_args()
 
-    from vlmpose_core.agents.base import AgentRequest, ImageInput, WorldState
+    from vlmpose_core.engine.agent import AgentRequest, ImageInput, WorldState
     from vlmpose_core.agents.vlm import LiteLLMAgent, _litellm
-    from vlmpose_core.answers import AnswerLimits
-    from vlmpose_core.frame import WorldFrame
+    from vlmpose_core.engine.answers import AnswerLimits
+    from vlmpose_core.geometry.frame import WorldFrame
 
     rng = np.random.default_rng(0)
     source = "synthetic"

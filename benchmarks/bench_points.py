@@ -3,7 +3,7 @@
 Usage: python benchmarks/bench_points.py [--scene PATH] [--repeats 5] [--views 10] [--size 512]
 
 Renders ``--scene`` (default sample_scenes/tabletop_position.glb) once as a 640x480 RGB-D
-frame with our mesh renderer, lifts it with :func:`vlmpose_core.rgbd.load_rgbd` (plane +
+frame with our mesh renderer, lifts it with :func:`vlmpose_core.scene.rgbd.load_rgbd` (plane +
 DBSCAN segmentation, statistical outlier removal) and then times ``Renderer.render`` of
 ``--views`` orbit cameras around all objects, ``--repeats`` times. Prints the medians and
 their ratio to the target; also the lifting/segmentation time (warm median and first call)
@@ -30,8 +30,8 @@ def _frame(scene_path: Path, folder: Path) -> int:
     """Write a 640x480 RGB-D frame of the scene into ``folder``; returns the number of pixels with depth."""
     from PIL import Image
 
-    from vlmpose_core.loaders import load_scene
-    from vlmpose_core.render import Camera, Renderer
+    from vlmpose_core.scene.io import load_scene
+    from vlmpose_core.render.renderer import Camera, Renderer
 
     scene = load_scene(scene_path)
     lo, hi = scene.aabb(scene.movable_names or None)
@@ -56,8 +56,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--size", type=int, default=512)
     args = parser.parse_args(argv)
 
-    from vlmpose_core.render import Renderer, orbit_cameras
-    from vlmpose_core.rgbd import load_rgbd
+    from vlmpose_core.render.renderer import Renderer, orbit_cameras
+    from vlmpose_core.scene.rgbd import load_rgbd
 
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)

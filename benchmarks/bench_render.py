@@ -48,14 +48,14 @@ def _line(label: str, seconds: float, target: float) -> None:
 
 def _cold_load(path) -> float:
     """Seconds to import the loader and load ``path`` in a fresh interpreter (interpreter start excluded)."""
-    code = ("import time; t = time.perf_counter(); from vlmpose_core.loaders import load_scene; "
+    code = ("import time; t = time.perf_counter(); from vlmpose_core.scene.io import load_scene; "
             f"load_scene({str(path)!r}); print(time.perf_counter() - t)")
     return float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
 
 
 def bench_ours(scene, sizes, repeats: int) -> dict[int, float]:
-    from vlmpose_core.overlay import axis_arrows, default_axis_length
-    from vlmpose_core.render import Renderer, orbit_cameras
+    from vlmpose_core.render.overlay import axis_arrows, default_axis_length
+    from vlmpose_core.render.renderer import Renderer, orbit_cameras
 
     renderer = Renderer(scene)
     L = default_axis_length(scene, TARGET_OBJECT)
@@ -72,9 +72,9 @@ def bench_ours(scene, sizes, repeats: int) -> dict[int, float]:
 
 def bench_points(scene, repeats: int) -> tuple[float, int]:
     """Render the kitchen as one 640x480 RGB-D frame, lift it per object, time 10 views of the clouds."""
-    from vlmpose_core.overlay import axis_arrows, default_axis_length
-    from vlmpose_core.render import Camera, Renderer, orbit_cameras
-    from vlmpose_core.scene import Scene, SceneObject
+    from vlmpose_core.render.overlay import axis_arrows, default_axis_length
+    from vlmpose_core.render.renderer import Camera, Renderer, orbit_cameras
+    from vlmpose_core.scene.model import Scene, SceneObject
 
     box = scene.aabb(scene.movable_names)
     centre = (box[0] + box[1]) / 2
@@ -128,9 +128,9 @@ def pyrender_worker(spec_path: str) -> int:
     import pyrender
     import trimesh
 
-    from vlmpose_core.loaders import load_scene
-    from vlmpose_core.overlay import axis_arrows, default_axis_length
-    from vlmpose_core.render import orbit_cameras
+    from vlmpose_core.scene.io import load_scene
+    from vlmpose_core.render.overlay import axis_arrows, default_axis_length
+    from vlmpose_core.render.renderer import orbit_cameras
 
     spec = json.loads(Path(spec_path).read_text())
     scene = load_scene(spec["scene"])
@@ -186,7 +186,7 @@ def main(argv=None) -> int:
     if args.pyrender_worker:
         return pyrender_worker(args.pyrender_worker)
 
-    from vlmpose_core.loaders import load_scene, sample_scene_path
+    from vlmpose_core.scene.io import load_scene, sample_scene_path
 
     path = sample_scene_path("kitchen")
     load_scene(path)  # imports and caches warmed once

@@ -3,7 +3,7 @@
 Usage: python benchmarks/bench_scene_load.py [--scene PATH] [--repeats 5]
 
 Prints two medians of ``--repeats`` runs and their ratio to the target:
-- first load: in a fresh Python process, from before ``import vlmpose_core.loaders`` (which
+- first load: in a fresh Python process, from before ``import vlmpose_core.scene.io`` (which
   imports trimesh) to the loaded Scene; interpreter start-up excluded. This is what a
   command pays.
 - warm load: repeated ``load_scene`` in one process (what the viewer pays on reload).
@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 _FIRST_LOAD = """
 import time, sys
 t0 = time.perf_counter()
-from vlmpose_core.loaders import load_scene
+from vlmpose_core.scene.io import load_scene
 scene = load_scene(sys.argv[1])
 print(time.perf_counter() - t0, len(scene.objects))
 """
@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
         seconds, count = out.stdout.split()
         first.append(float(seconds))
 
-    from vlmpose_core.loaders import load_scene
+    from vlmpose_core.scene.io import load_scene
 
     load_scene(args.scene)
     warm = []

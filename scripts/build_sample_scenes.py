@@ -12,7 +12,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from vlmpose_core.assets import Placement, write_tabletop_glb
+from vlmpose_core.scene.assets import Placement, write_tabletop_glb
 
 SCENES: dict[str, list[Placement]] = {
     # a laid kitchen table: every object of the library's kitchen set, spread out

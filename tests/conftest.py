@@ -27,7 +27,7 @@ def kitchen_path(sample_scene_paths) -> Path:
 @pytest.fixture
 def kitchen_scene(kitchen_path):
     """A freshly loaded kitchen scene (about 10 ms; each test gets its own, so it may change it)."""
-    from vlmpose_core.loaders import load_scene
+    from vlmpose_core.scene.io import load_scene
 
     return load_scene(kitchen_path)
 

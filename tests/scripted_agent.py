@@ -15,8 +15,8 @@ import time
 from pathlib import Path
 from typing import Any, Mapping
 
-from vlmpose_core.agents.base import AgentReply, AgentRequest, Attempt, register_agent
-from vlmpose_core.answers import parse_answer
+from vlmpose_core.engine.agent import AgentReply, AgentRequest, Attempt, register_agent
+from vlmpose_core.engine.answers import parse_answer
 
 
 class ScriptedAgent:
@@ -71,7 +71,7 @@ def action(t=(0.0, 0.0, 0.0), axis="z", angle=0.0, reasoning="scripted move") ->
 
 def small_config(**changes):
     """LoopConfig with tiny renders (fast tests)."""
-    from vlmpose_core.loop import LoopConfig
+    from vlmpose_core.engine.engine import LoopConfig
 
     base = dict(views=2, size=128, max_iterations=3)
     base.update(changes)
@@ -80,7 +80,7 @@ def small_config(**changes):
 
 def scripted_engine(scene, answers, *, target="mug", related=("plate",), session_dir=None, **config):
     """(Engine, ScriptedAgent) on ``scene`` with every role played by one scripted agent."""
-    from vlmpose_core.loop import Engine
+    from vlmpose_core.engine.engine import Engine
 
     agent = ScriptedAgent(answers)
     engine = Engine.create(scene, "put the mug to the left of the plate", model="scripted",
@@ -97,6 +97,6 @@ def _make_scripted(name: str, arg: str | None = None, **_options: Any) -> Script
 
 
 if __name__ == "__main__":
-    from vlmpose_core.cli import main
+    from vlmpose_core.cli.main import main
 
     sys.exit(main(sys.argv[1:]))

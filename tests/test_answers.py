@@ -2,7 +2,7 @@
 
 import pytest
 
-from vlmpose_core.answers import AnswerLimits, parse_answer, response_schema
+from vlmpose_core.engine.answers import AnswerLimits, parse_answer, response_schema
 from vlmpose_core.errors import AnswerError
 
 
@@ -96,7 +96,7 @@ def test_lone_surrogate_escape_becomes_a_replacement_character():
 
 
 def test_answer_text_is_valid_unicode_and_capped():
-    from vlmpose_core.answers import MAX_ANSWER_CHARS, answer_text
+    from vlmpose_core.engine.answers import MAX_ANSWER_CHARS, answer_text
 
     assert MAX_ANSWER_CHARS == 65_536
     assert answer_text("ok \ud83d \U0001F600") == "ok \ufffd \U0001F600"

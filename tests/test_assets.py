@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from vlmpose_core import assets
+from vlmpose_core.scene import assets
 from vlmpose_core.errors import VlmposeError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -152,7 +152,7 @@ def test_a_placement_can_carry_a_full_pose(tmp_path):
     assert scene["ball"].pose == pytest.approx(pose)
     with pytest.raises(VlmposeError, match="pose must be a finite 4x4"):
         assets.tabletop_scene([assets.Placement("ball", 0, 0, pose=np.eye(3))])
-    from vlmpose_core.loaders import load_scene
+    from vlmpose_core.scene.io import load_scene
 
     path = assets.write_tabletop_glb([assets.Placement("ball", 0, 0, pose=pose)], tmp_path / "ball.glb")
     assert load_scene(path)["ball"].pose == pytest.approx(pose)

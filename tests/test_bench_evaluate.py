@@ -9,15 +9,15 @@ import sys
 import numpy as np
 import pytest
 
-from vlmpose_core.assets import Placement, tabletop_scene
+from vlmpose_core.scene.assets import Placement, tabletop_scene
 from vlmpose_core.bench.evaluate import (
     PositionGoal, RotationConstraint, RotationGoal, position_success, rotation_success, score_goal,
 )
-from vlmpose_core.bench.open6dor_eval import score_task_folder
+from vlmpose_core.open6dor.evaluate import score_task_folder
 from vlmpose_core.bench.physical import physical_check
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.frame import WorldFrame
-from vlmpose_core.pose import rotation_about_axis
+from vlmpose_core.geometry.frame import WorldFrame
+from vlmpose_core.geometry.pose import rotation_about_axis
 
 Z = WorldFrame.z_up()  # +x front, +y right, +z up (Open6DOR)
 Y = WorldFrame.y_up()  # +x right, +y up, +z front
@@ -161,7 +161,7 @@ def test_vlmpose_evaluate_prints_one_json_line_per_task(tmp_path):
                 track_dir="task_refine_pos")
     _write_task(tmp_path, "c_rot", tag="top", target_position=[0, 0, 0], transform=rotation_about_axis("y", 120),
                 track_dir="task_refine_rot")
-    proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli", "evaluate", str(tmp_path)],
+    proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "evaluate", str(tmp_path)],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     lines = [json.loads(x) for x in proc.stdout.splitlines()]
@@ -175,7 +175,7 @@ def test_vlmpose_evaluate_prints_one_json_line_per_task(tmp_path):
     assert by_task["c_rot"]["rotation_deviation_deg"] == pytest.approx(120.0, abs=1e-3)
     assert "position: 1/2" in proc.stderr
 
-    proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli", "evaluate", str(tmp_path / "nothing")],
+    proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "evaluate", str(tmp_path / "nothing")],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1 and "is not a folder" in proc.stderr and "Traceback" not in proc.stderr
 

@@ -17,7 +17,7 @@ SMALL = ["--size", "128", "--views", "4"]
 
 
 def bench(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "vlmpose_core.cli", "bench", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "bench", *args], capture_output=True, text=True,
                           timeout=timeout)
 
 
@@ -135,7 +135,7 @@ def test_ctrl_c_keeps_finished_rows_and_the_next_run_resumes(first_run, tmp_path
     answer = json.dumps({"Image number": 1, "Reasoning": "scripted", "Faithfulness": "No",
                          "Translation": [0.1, 0, 0], "Dominant rotation axis": "z", "Angle": 5})
     run3 = tmp_path / "run3"
-    args = [sys.executable, "-m", "vlmpose_core.cli", "bench", "--suite", str(suite), "--model", "openai/scripted",
+    args = [sys.executable, "-m", "vlmpose_core.cli.main", "bench", "--suite", str(suite), "--model", "openai/scripted",
             "--oracle-target", "--max-iterations", "1", "--concurrency", "2", *SMALL, "--out", str(run3)]
     with OpenAIServer(default=Reply(answer, delay=0.7)) as server:
         proc = subprocess.Popen([*args, "--api-base", server.url], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -163,8 +163,8 @@ def test_ctrl_c_keeps_finished_rows_and_the_next_run_resumes(first_run, tmp_path
 
 def test_open6dor_task_folders_run_and_are_scored(tmp_path):
     """An Open6DOR V2 folder rendered by our renderer (RGB-D), run by the heuristic, scored by the evaluator."""
-    from vlmpose_core.assets import Placement, tabletop_scene
-    from vlmpose_core.open6dor import make_task_folder
+    from vlmpose_core.scene.assets import Placement, tabletop_scene
+    from vlmpose_core.open6dor.task import make_task_folder
 
     scene = tabletop_scene([Placement("mug", 0.15, 0.0), Placement("box", -0.15, 0.05)])
     task = make_task_folder(tmp_path / "o6" / "task_refine_pos" / "left" / "Place_the_mug_left", scene, target="mug",

@@ -7,12 +7,12 @@ import json
 import numpy as np
 import pytest
 
-from vlmpose_core.assets import TABLE_TOP
+from vlmpose_core.scene.assets import TABLE_TOP
 from vlmpose_core.bench.evaluate import position_success, rotation_success
 from vlmpose_core.bench.suite import generate_suite, load_task, write_suite
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.instructions import parse_instruction
-from vlmpose_core.loaders import load_scene
+from vlmpose_core.agents.heuristic.instructions import parse_instruction
+from vlmpose_core.scene.io import load_scene
 
 TRACKS = ("position", "rotation", "6dof")
 

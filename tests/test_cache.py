@@ -7,11 +7,11 @@ import json
 import numpy as np
 
 from openai_server import Reply, openai_server  # noqa: F401 - fixture
-from vlmpose_core.agents.base import AgentRequest, ImageInput, WorldState
+from vlmpose_core.engine.agent import AgentRequest, ImageInput, WorldState
 from vlmpose_core.agents.cache import CachedAnswer, ResponseCache
 from vlmpose_core.agents.vlm import LiteLLMAgent
-from vlmpose_core.answers import AnswerLimits
-from vlmpose_core.frame import WorldFrame
+from vlmpose_core.engine.answers import AnswerLimits
+from vlmpose_core.geometry.frame import WorldFrame
 
 GOOD_EVAL = '{"Faithfulness": "Yes", "Image number": 1, "Reasoning": "the mug is right of the plate"}'
 

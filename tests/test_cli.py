@@ -2,7 +2,7 @@
 
 import pytest
 
-from vlmpose_core.cli import main
+from vlmpose_core.cli.main import main
 
 
 @pytest.mark.parametrize("argv, needle", [
@@ -47,8 +47,8 @@ def test_run_resumes_a_session_the_viewer_stopped(kitchen_path, tmp_path):
     import json
     from types import SimpleNamespace
 
-    from vlmpose_core.loaders import load_scene, scene_args_of
-    from vlmpose_core.loop import Engine, LoopConfig
+    from vlmpose_core.scene.io import load_scene, scene_args_of
+    from vlmpose_core.engine.engine import Engine, LoopConfig
 
     out = tmp_path / "s"
     args = SimpleNamespace(scene=str(kitchen_path))

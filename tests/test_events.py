@@ -16,12 +16,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vlmpose_core import events
-from vlmpose_core.agents.base import Agent
+from vlmpose_core.engine import events
+from vlmpose_core.engine.agent import Agent
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.loop import Engine, LoopConfig
-from vlmpose_core.loaders import load_scene, sample_scene_path
-from vlmpose_core.vocab import ROLES
+from vlmpose_core.engine.engine import Engine, LoopConfig
+from vlmpose_core.scene.io import load_scene, sample_scene_path
+from vlmpose_core.engine.vocab import ROLES
 
 FIXTURE = Path(__file__).parent / "fixtures" / "session_v1"
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "ARCHITECTURE.md"

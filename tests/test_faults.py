@@ -32,7 +32,7 @@ import pytest
 
 from fault_table import fault_case
 from openai_server import OpenAIServer, Reply
-from vlmpose_core.cli import main
+from vlmpose_core.cli.main import main
 
 INSTRUCTION = "Put the teacup behind the bowl"
 YES = {"Faithfulness": "Yes", "Image number": 1, "Reasoning": "the teacup is behind the bowl"}
@@ -99,7 +99,7 @@ def check_chain(out: Path, *, one_branch: bool = False) -> list[dict]:
 
 
 def check_readable(out: Path) -> None:
-    from vlmpose_core.loop import Engine
+    from vlmpose_core.engine.engine import Engine
 
     engine = Engine.open(out)
     try:
@@ -296,7 +296,7 @@ KILL_POINTS = kill_points()
 
 def _subprocess_run(argv: list[str], trigger, timeout: float = 120) -> tuple[int, str, bool]:
     """Run `vlmpose <argv>`; when ``trigger()`` turns true, SIGKILL it. (returncode, stderr, killed)."""
-    proc = subprocess.Popen([sys.executable, "-m", "vlmpose_core.cli", *argv], stdout=subprocess.DEVNULL,
+    proc = subprocess.Popen([sys.executable, "-m", "vlmpose_core.cli.main", *argv], stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
     killed = False
     if trigger is not None:

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.frame import WorldFrame
+from vlmpose_core.geometry.frame import WorldFrame
 
 
 def test_y_up_words_match_gltf_convention():

@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 import trimesh
 
-from vlmpose_core.agents.base import AgentRequest, WorldState, make_agent
-from vlmpose_core.answers import AnswerLimits, parse_answer
+from vlmpose_core.engine.agent import AgentRequest, WorldState, make_agent
+from vlmpose_core.engine.answers import AnswerLimits, parse_answer
 from vlmpose_core.errors import StepError
-from vlmpose_core.frame import WorldFrame
-from vlmpose_core.pose import action_delta, axis_length, rotation_about_axis
-from vlmpose_core.scene import Scene, SceneObject
+from vlmpose_core.geometry.frame import WorldFrame
+from vlmpose_core.geometry.pose import action_delta, axis_length, rotation_about_axis
+from vlmpose_core.scene.model import Scene, SceneObject
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLES = ROOT / "sample_scenes"
@@ -326,7 +326,7 @@ def test_target_selection_answers_with_the_drawn_labels():
 
 
 def test_evaluator_points_at_the_front_view():
-    from vlmpose_core.render import orbit_cameras
+    from vlmpose_core.render.renderer import orbit_cameras
 
     scene = build_scene(WorldFrame.z_up())
     # view 1 starts 180 degrees round, so the front view is image 3 of 4
@@ -339,7 +339,7 @@ def test_evaluator_points_at_the_front_view():
 @pytest.mark.parametrize("frame", FRAMES)
 def test_view_choice_picks_a_view_where_the_target_shows(frame):
     """A wall hides the cube from the front: the chosen view (rendered for real) shows the cube well."""
-    from vlmpose_core.render import Renderer, orbit_cameras
+    from vlmpose_core.render.renderer import Renderer, orbit_cameras
 
     base = build_scene(FRAMES[frame])
     c = Judge(base, {}).centre("cube")
@@ -403,7 +403,7 @@ def test_uninterpretable_instruction_is_a_step_error(text, words):
 # ---- end to end: the real `vlmpose run` on the sample scenes ----
 
 def _sample(name):
-    from vlmpose_core.loaders import load_scene
+    from vlmpose_core.scene.io import load_scene
 
     return load_scene(SAMPLES / f"{name}.glb")
 
@@ -454,7 +454,7 @@ E2E_EULER = [("tabletop_rotation", "Lay the marker flat behind the teapot",
                          ids=[f"{s}: {t[:50]}" for s, t, _ in E2E + E2E_EULER])
 def test_vlmpose_run_heuristic_ends_faithful_on_sample_scenes(tmp_path, capsys, scene_name, text, ok, flags):
     """The real command, in this process (one interpreter start for all of them)."""
-    from vlmpose_core.cli import main
+    from vlmpose_core.cli.main import main
 
     out = tmp_path / "run"
     code = main(["run", "--scene", str(SAMPLES / f"{scene_name}.glb"), "--instruction", text, "--model", "heuristic",
@@ -472,7 +472,7 @@ def test_vlmpose_run_heuristic_ends_faithful_on_sample_scenes(tmp_path, capsys, 
 
 def test_vlmpose_run_stops_with_the_reason_on_an_uninterpretable_instruction(tmp_path):
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli", "run", "--scene", str(SAMPLES / "kitchen.glb"),
+    proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "run", "--scene", str(SAMPLES / "kitchen.glb"),
                            "--instruction", "Make the kitchen look nice", "--model", "heuristic", "--size", "64",
                            "--views", "2", "--out", str(out)], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1
@@ -485,7 +485,7 @@ def test_vlmpose_run_stops_with_the_reason_on_an_uninterpretable_instruction(tmp
 
 def _obj_folder(folder: Path, **extra_obj_text: str) -> Path:
     """A folder scene: a procedural mug (exported with trimesh) plus hand-written OBJ files."""
-    from vlmpose_core import assets
+    from vlmpose_core.scene import assets
 
     folder.mkdir()
     mug = assets.build("mug").mesh.copy()
@@ -498,7 +498,7 @@ def _obj_folder(folder: Path, **extra_obj_text: str) -> Path:
 
 def test_a_flat_target_is_moved(tmp_path, capsys):
     """A sheet (zero thickness) as the target: the Eq. 4 axis length comes from its other edges."""
-    from vlmpose_core.cli import main
+    from vlmpose_core.cli.main import main
 
     sheet = "v 0.05 0 -0.05\nv 0.15 0 -0.05\nv 0.15 0 0.05\nv 0.05 0 0.05\nf 1 3 2\nf 1 4 3\n"
     scene = _obj_folder(tmp_path / "flat", sheet=sheet)
@@ -513,7 +513,7 @@ def test_a_flat_target_is_moved(tmp_path, capsys):
 
 
 def test_missing_reference_object_is_named_with_the_scene_objects(tmp_path, capsys):
-    from vlmpose_core.cli import main
+    from vlmpose_core.cli.main import main
 
     scene = _obj_folder(tmp_path / "one")
     code = main(["run", "--scene", str(scene), "--instruction", "put the mug to the left of the plate",

@@ -12,12 +12,12 @@ import pytest
 import trimesh
 from PIL import Image
 
-from vlmpose_core import assets
+from vlmpose_core.scene import assets
 from vlmpose_core.errors import SceneError, VlmposeError
-from vlmpose_core.frame import WorldFrame
-from vlmpose_core.pose import rotation_about_axis
-from vlmpose_core.scene import Scene, SceneObject
-from vlmpose_core.loaders import (add_scene_arguments, load_scene, sample_scene_path, save_scene_glb,
+from vlmpose_core.geometry.frame import WorldFrame
+from vlmpose_core.geometry.pose import rotation_about_axis
+from vlmpose_core.scene.model import Scene, SceneObject
+from vlmpose_core.scene.io import (add_scene_arguments, load_scene, sample_scene_path, save_scene_glb,
                                   scene_from_args, texture_of)
 
 KITCHEN = ["table", "teapot", "bowl", "bottle", "box", "plate", "mug", "teacup", "marker", "spoon", "knife"]
@@ -528,7 +528,7 @@ def test_render_of_a_demo_layout_scene_prints_no_numpy_warning(tmp_path):
     import sys
 
     root = _demo_layout(tmp_path / "demo")
-    proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli", "render", "--scene", str(root), "--views", "2",
+    proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "render", "--scene", str(root), "--views", "2",
                            "--size", "64", "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert "Warning" not in proc.stderr, proc.stderr

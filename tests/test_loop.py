@@ -9,8 +9,8 @@ import pytest
 
 from scripted_agent import NO, ROLES, YES, ScriptedAgent, action, scripted_engine, small_config
 from vlmpose_core.errors import StepError, VlmposeError
-from vlmpose_core.loop import Engine
-from vlmpose_core.render import Renderer
+from vlmpose_core.engine.engine import Engine
+from vlmpose_core.render.renderer import Renderer
 
 
 def test_stops_on_yes_without_calling_the_proposer(kitchen_scene):
@@ -237,7 +237,7 @@ def test_rewind_before_selection_and_stop(kitchen_scene):
 
 
 def test_step_templates_apply_to_one_step_and_are_recorded(kitchen_scene, tmp_path):
-    from vlmpose_core.prompts import default_template
+    from vlmpose_core.engine.prompts import default_template
 
     engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((0.5, 0, 0))]},
                                     session_dir=tmp_path / "s")
@@ -300,7 +300,7 @@ def test_stop_abandons_the_call_in_flight_and_the_session_resumes(kitchen_scene,
     assert engine.request_stop("stopped by the user")
     t.join(5)
     assert time.monotonic() - began < 1.0 and not t.is_alive()
-    from vlmpose_core.loop import StepAbandoned
+    from vlmpose_core.engine.engine import StepAbandoned
 
     assert isinstance(out.get("exc"), StepAbandoned) and not engine.running
     assert engine.status == "stopped" and len(engine.steps) == 1 and engine.pending() is None
@@ -326,7 +326,7 @@ def test_stop_abandons_the_call_in_flight_and_the_session_resumes(kitchen_scene,
 
 
 def test_rename_object_before_the_first_step(kitchen_scene, tmp_path):
-    from vlmpose_core.loaders import load_scene
+    from vlmpose_core.scene.io import load_scene
 
     agent = ScriptedAgent({"view_choice": [{"Image number": 1, "Reasoning": "a"}],
                            "target_selection": [{"Target label": 1, "Related labels": [2], "Reasoning": "r"}]})
@@ -407,7 +407,7 @@ def test_rewind_checkout_and_override_wait_for_a_running_step(kitchen_scene):
     import pytest
     from scripted_agent import NO, ROLES, ScriptedAgent, action, small_config
     from vlmpose_core.errors import VlmposeError
-    from vlmpose_core.loop import Engine
+    from vlmpose_core.engine.engine import Engine
 
     class SlowProposer(ScriptedAgent):
         def answer(self, request):
@@ -433,7 +433,7 @@ def test_rewind_checkout_and_override_wait_for_a_running_step(kitchen_scene):
 
 def test_a_stop_that_comes_too_late_says_so(kitchen_scene):
     from scripted_agent import NO, ROLES, ScriptedAgent, action, small_config
-    from vlmpose_core.loop import Engine
+    from vlmpose_core.engine.engine import Engine
 
     class LateStop(Engine):
         def _step(self, flight, *args):
@@ -450,8 +450,8 @@ def test_a_stop_that_comes_too_late_says_so(kitchen_scene):
 
 
 def test_swapped_names_survive_a_reopen(kitchen_path, tmp_path):
-    from vlmpose_core.loaders import load_scene
-    from vlmpose_core.loop import Engine
+    from vlmpose_core.scene.io import load_scene
+    from vlmpose_core.engine.engine import Engine
 
     engine = Engine.create(load_scene(kitchen_path), "put the mug left of the plate", session_dir=tmp_path / "s",
                            scene_args={"scene": str(kitchen_path)})

@@ -10,10 +10,11 @@ import sys
 import numpy as np
 import pytest
 
-from vlmpose_core import assets, open6dor
+from vlmpose_core.scene import assets
+from vlmpose_core.open6dor import task as open6dor
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.render import Renderer
-from vlmpose_core.rgbd import load_rgbd
+from vlmpose_core.render.renderer import Renderer
+from vlmpose_core.scene.rgbd import load_rgbd
 
 SIZE = (480, 320)  # the simulator's 3:2 aspect, small
 
@@ -87,7 +88,7 @@ def _result(scene, dy, angle_deg=0.0):
 
 
 def test_write_prediction_is_scored_by_the_open6dor_evaluator(task):
-    from vlmpose_core.bench.open6dor_eval import score_task_folder
+    from vlmpose_core.open6dor.evaluate import score_task_folder
 
     scene = open6dor.load_task(task)
     path = open6dor.write_prediction(task, _result(scene, -0.2))
@@ -107,14 +108,14 @@ def test_write_prediction_is_scored_by_the_open6dor_evaluator(task):
 
 
 def test_vlmpose_run_heuristic_writes_a_scored_prediction(tmp_path_factory):
-    from vlmpose_core.bench.open6dor_eval import score_task_folder
+    from vlmpose_core.open6dor.evaluate import score_task_folder
 
     root = tmp_path_factory.mktemp("o6run")
     d = root / "task_refine_pos" / "left" / "Place_the_mug_to_the_left_of_the_box" / "run"
     open6dor.make_task_folder(d, _scene(), target="mug", references=["box"], position_tag="left", size=SIZE)
     instruction = json.loads((d / "task_config_new5.json").read_text())["instruction"]
     # no --instruction: a task folder carries its own
-    proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli", "run", "--scene", str(d),
+    proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "run", "--scene", str(d),
                            "--model", "heuristic", "--size", "192", "--views", "3", "--max-iterations", "3",
                            "--out", str(root / "session")], capture_output=True, text=True, timeout=240,
                           env={**os.environ, "PYTHONUNBUFFERED": "1"})
@@ -154,7 +155,7 @@ def test_bad_task_folders(tmp_path, task):
 def test_a_small_table_above_a_large_floor_is_the_support(tmp_path):
     import trimesh
 
-    from vlmpose_core.scene import SceneObject
+    from vlmpose_core.scene.model import SceneObject
 
     scene = assets.tabletop_scene([assets.Placement("mug", -0.12, 0.0), assets.Placement("box", 0.08, -0.05)],
                                   table_size=(0.5, 0.4))
@@ -173,7 +174,7 @@ def test_a_small_table_above_a_large_floor_is_the_support(tmp_path):
 def test_rotation_task_scores_the_final_orientation_not_the_delta(tmp_path):
     from scipy.spatial.transform import Rotation
 
-    from vlmpose_core.bench.open6dor_eval import score_task_folder
+    from vlmpose_core.open6dor.evaluate import score_task_folder
 
     # (a second object: the evaluator in this tree wants two init_obj_pos rows; see the report)
     scene = assets.tabletop_scene([assets.Placement("box", 0.2, -0.1), assets.Placement("mug", 0.0, 0.0, rest="side")])

@@ -36,12 +36,12 @@ def test_wheel_ships_templates_and_entry_points(wheel):
     assert shipped and templates == shipped
     entry_points = next(n for n in names if n.endswith("entry_points.txt"))
     text = zipfile.ZipFile(wheel).read(entry_points).decode()
-    assert "vlmpose = vlmpose_core.cli:main" in text and "vlmpose-viewer = vlmpose_viewer.main:main" in text
+    assert "vlmpose = vlmpose_core.cli.main:main" in text and "vlmpose-viewer = vlmpose_viewer.main:main" in text
 
 
 def test_templates_load_from_the_unpacked_wheel(wheel, tmp_path):
     zipfile.ZipFile(wheel).extractall(tmp_path)
-    code = ("import vlmpose_prompts, vlmpose_core.prompts as p; "
+    code = ("import vlmpose_prompts, vlmpose_core.engine.prompts as p; "
             "print(vlmpose_prompts.__file__); print(len(p.PromptSet().text('evaluator')))")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=tmp_path,
                           env={"PYTHONPATH": str(tmp_path), "PATH": "/usr/bin:/bin"})

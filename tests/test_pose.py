@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from scripted_agent import NO, action, scripted_engine
-from vlmpose_core.pose import axis_length
+from vlmpose_core.geometry.pose import axis_length
 
 
 def _rot(axis: str, deg: float) -> np.ndarray:

@@ -7,10 +7,10 @@ from importlib import resources
 import pytest
 
 from scripted_agent import NO, YES, action, scripted_engine
-from vlmpose_core.answers import ANSWER_TYPES
+from vlmpose_core.engine.answers import ANSWER_TYPES
 from vlmpose_core.errors import TemplateError
-from vlmpose_core.frame import WorldFrame
-from vlmpose_core.prompts import TEMPLATE_NAMES, PromptSet, default_template, fill_template, frame_context
+from vlmpose_core.geometry.frame import WorldFrame
+from vlmpose_core.engine.prompts import TEMPLATE_NAMES, PromptSet, default_template, fill_template, frame_context
 
 
 def test_every_template_ships_in_the_prompt_package():
@@ -80,7 +80,7 @@ def test_override_directory_and_viewer_edit(kitchen_scene, tmp_path):
 
 
 def test_a_bad_prompt_folder_is_refused_before_any_model_call(kitchen_path, tmp_path, capsys):
-    from vlmpose_core.cli import main
+    from vlmpose_core.cli.main import main
 
     folder = tmp_path / "prompts"
     folder.mkdir()

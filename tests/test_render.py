@@ -13,9 +13,9 @@ import trimesh
 from PIL import Image
 
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.loaders import load_scene, sample_scene_path
-from vlmpose_core.render import Camera, Renderer, intrinsics_from_lens, orbit_cameras
-from vlmpose_core.scene import Scene, SceneObject
+from vlmpose_core.scene.io import load_scene, sample_scene_path
+from vlmpose_core.render.renderer import Camera, Renderer, intrinsics_from_lens, orbit_cameras
+from vlmpose_core.scene.model import Scene, SceneObject
 
 SIZE = 256
 
@@ -253,7 +253,7 @@ def test_closed_renderer_says_so(kitchen):
 
 
 def test_missing_egl_gives_install_hint():
-    code = "from vlmpose_core.render import gl_context\ngl_context()"
+    code = "from vlmpose_core.render.renderer import gl_context\ngl_context()"
     env = {"__EGL_VENDOR_LIBRARY_FILENAMES": "/nonexistent/egl.json", "PATH": "/usr/bin:/bin"}
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
     assert proc.returncode != 0
@@ -261,7 +261,7 @@ def test_missing_egl_gives_install_hint():
 
 
 def test_render_command_writes_views_masks_and_cameras(tmp_path, capsys, kitchen):
-    from vlmpose_core.cli import main
+    from vlmpose_core.cli.main import main
 
     out = tmp_path / "out"
     rc = main(["render", "--scene", str(sample_scene_path("kitchen")), "--views", "3", "--size", "128",
@@ -282,7 +282,7 @@ def test_render_command_writes_views_masks_and_cameras(tmp_path, capsys, kitchen
 
 
 def test_render_command_rejects_unknown_focus(tmp_path, capsys):
-    from vlmpose_core.cli import main
+    from vlmpose_core.cli.main import main
 
     rc = main(["render", "--scene", str(sample_scene_path("kitchen")), "--focus", "unicorn", "--out", str(tmp_path)])
     err = capsys.readouterr().err.strip().splitlines()
@@ -290,7 +290,7 @@ def test_render_command_rejects_unknown_focus(tmp_path, capsys):
 
 
 def test_z_up_scene_orbits_in_its_own_frame():
-    from vlmpose_core.frame import WorldFrame
+    from vlmpose_core.geometry.frame import WorldFrame
 
     scene = Scene([
         SceneObject("ground", "mesh", _at(0, 0, -0.01), mesh=_box([1.0, 1.0, 0.02], (180, 180, 170)), scenery=True),

@@ -3,8 +3,8 @@
 import numpy as np
 
 from scripted_agent import NO, ROLES, YES, ScriptedAgent, action, small_config
-from vlmpose_core.loop import Engine
-from vlmpose_core.pose import action_delta, axis_length
+from vlmpose_core.engine.engine import Engine
+from vlmpose_core.geometry.pose import action_delta, axis_length
 
 
 def test_replay_follows_an_action_a_person_replaced_at_the_apply_step(kitchen_scene, tmp_path):

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from vlmpose_core import assets
+from vlmpose_core.scene import assets
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.render import Camera, Renderer
-from vlmpose_core.rgbd import SegmentOptions, camera_of, load_rgbd, write_frame
+from vlmpose_core.render.renderer import Camera, Renderer
+from vlmpose_core.scene.rgbd import SegmentOptions, camera_of, load_rgbd, write_frame
 
 W, H = 320, 240
 OBJECTS = ("mug", "box", "ball")  # left to right in the rendered frame
@@ -269,7 +269,7 @@ def test_empty_mask_and_other_folder_problems(good):
 
 
 def test_every_object_of_the_kitchen_sample_is_found_within_1cm(kitchen_path, tmp_path):
-    from vlmpose_core.loaders import load_scene
+    from vlmpose_core.scene.io import load_scene
 
     mesh_scene = load_scene(kitchen_path)
     lo, hi = mesh_scene.aabb(mesh_scene.movable_names)
@@ -289,7 +289,7 @@ def test_every_object_of_the_kitchen_sample_is_found_within_1cm(kitchen_path, tm
 
 
 def test_rgbd_options_reach_segmentation_from_the_command_line(good, tmp_path, capsys):
-    from vlmpose_core.cli import main
+    from vlmpose_core.cli.main import main
 
     out = tmp_path / "views"
     assert main(["render", "--rgbd", str(good), "--rgbd-option", "outlier=radius", "--depth-scale", "1000",

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from openai_server import OpenAIServer, Reply
-from vlmpose_core.cli import main
+from vlmpose_core.cli.main import main
 from vlmpose_core.secrets import REDACTED, looks_like_key, redact
 
 LONG_KEY = "sk-proj-Zx81kQ3vLm0pRt7sWy2bNc5dFh9jGa4e"
@@ -107,7 +107,7 @@ def test_a_refused_key_reaches_neither_stderr_nor_the_session(kitchen_path, tmp_
     with OpenAIServer(default=Reply(f"Incorrect API key provided: {LONG_KEY}", status=401)) as server:
         env = {**os.environ, "VLMPOSE_FAKE_API_KEY": LONG_KEY, "LITELLM_LOG": "DEBUG"}
         out = tmp_path / "s"
-        proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli",
+        proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main",
                                *run_args(kitchen_path, out, "--model", "openai/x", "--api-base", server.url,
                                          "--api-key-env", "VLMPOSE_FAKE_API_KEY")],
                               capture_output=True, text=True, env=env, timeout=120)

@@ -14,10 +14,10 @@ import pytest
 
 from openai_server import openai_server  # noqa: F401  (fixture: loopback OpenAI-compatible server)
 from scripted_agent import NO, ROLES, YES, action, scripted_engine
-from vlmpose_core.cli import main as cli_main
+from vlmpose_core.cli.main import main as cli_main
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.loop import Engine
-from vlmpose_core.session import SESSION_VERSION, Session
+from vlmpose_core.engine.engine import Engine
+from vlmpose_core.engine.session import SESSION_VERSION, Session
 
 TESTS = Path(__file__).resolve().parent
 
@@ -197,8 +197,8 @@ def test_step_error_exits_non_zero_and_a_rerun_retries_it(kitchen_path, tmp_path
 
 
 def test_open6dor_task_gets_its_prediction(sample_scene_paths, tmp_path):
-    from vlmpose_core.loaders import load_scene
-    from vlmpose_core.open6dor import make_task_folder
+    from vlmpose_core.scene.io import load_scene
+    from vlmpose_core.open6dor.task import make_task_folder
 
     scene = load_scene(sample_scene_paths["tabletop_position"])
     task = make_task_folder(tmp_path / "task", scene, target="box", references=["bowl"], position_tag="left",
@@ -214,7 +214,7 @@ def test_open6dor_task_gets_its_prediction(sample_scene_paths, tmp_path):
 def test_a_second_process_cannot_write_the_same_session(kitchen_scene, tmp_path):
     engine, _ = scripted_engine(kitchen_scene, {"evaluator": [YES]}, session_dir=tmp_path / "s")
     engine.step()
-    code = ("import sys; from vlmpose_core.session import Session; s = Session.open(sys.argv[1]); "
+    code = ("import sys; from vlmpose_core.engine.session import Session; s = Session.open(sys.argv[1]); "
             "s.append({'event': 'stop', 'branch': 0, 'head': 0})")
     busy = subprocess.run([sys.executable, "-c", code, str(tmp_path / "s")], capture_output=True, text=True)
     assert busy.returncode != 0 and "another process is writing the session" in busy.stderr

@@ -14,10 +14,10 @@ from pathlib import Path
 
 import pytest
 
-from vlmpose_core.cli import main as cli_main
+from vlmpose_core.cli.main import main as cli_main
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.loop import Engine, LoopConfig
-from vlmpose_core.session import Session, scene_hash
+from vlmpose_core.engine.engine import Engine, LoopConfig
+from vlmpose_core.engine.session import Session, scene_hash
 
 INSTRUCTION = "Place the mug to the right of the plate, handle facing left"
 SMALL = ("--model", "heuristic", "--views", "2", "--size", "64", "--max-iterations", "2")
@@ -254,8 +254,8 @@ def test_a_changed_scene_is_refused_with_both_hashes(kitchen_path, sample_scene_
 
 
 def test_an_open6dor_task_resumes_and_embeds_although_its_prediction_was_written(sample_scene_paths, tmp_path):
-    from vlmpose_core.loaders import load_scene
-    from vlmpose_core.open6dor import make_task_folder
+    from vlmpose_core.scene.io import load_scene
+    from vlmpose_core.open6dor.task import make_task_folder
 
     task = make_task_folder(tmp_path / "task", load_scene(sample_scene_paths["tabletop_position"]), target="box",
                             references=["bowl"], position_tag="left", size=(360, 240))
@@ -276,7 +276,7 @@ def test_an_open6dor_task_resumes_and_embeds_although_its_prediction_was_written
 FULL_DISK = """
 import resource, signal, sys
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.session import Session
+from vlmpose_core.engine.session import Session
 signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # past the limit, write() fails with EFBIG as on a full disk
 session = Session.open(sys.argv[1])
 session.repair()
@@ -302,8 +302,8 @@ def test_a_write_that_fails_part_way_leaves_steps_whole(session_copy):
 
 
 def test_a_session_kept_inside_its_scene_folder_resumes(sample_scene_paths, tmp_path):
-    from vlmpose_core.loaders import load_scene
-    from vlmpose_core.open6dor import make_task_folder
+    from vlmpose_core.scene.io import load_scene
+    from vlmpose_core.open6dor.task import make_task_folder
 
     task = make_task_folder(tmp_path / "task", load_scene(sample_scene_paths["tabletop_position"]), target="box",
                             references=["bowl"], position_tag="left", size=(360, 240))

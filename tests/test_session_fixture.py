@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from vlmpose_core.loaders import load_scene, sample_scene_path
-from vlmpose_core.loop import Engine
+from vlmpose_core.scene.io import load_scene, sample_scene_path
+from vlmpose_core.engine.engine import Engine
 
 FIXTURE = Path(__file__).parent / "fixtures" / "session_v1"
 
@@ -39,7 +39,7 @@ def test_version_1_session_reopens_with_the_same_timeline(tmp_path):
 
 
 def test_replaying_the_fixture_reproduces_its_final_pose(tmp_path):
-    from vlmpose_core.cli import main
+    from vlmpose_core.cli.main import main
 
     recorded = json.loads((FIXTURE / "result.json").read_text())
     out = tmp_path / "again"

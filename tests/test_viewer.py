@@ -35,8 +35,8 @@ def free_port() -> int:
 
 
 def start_app(session_dir: Path, *, reopen: bool = False, model: str = "heuristic", size: int = 128, views: int = 4):
-    from vlmpose_core.loaders import load_scene
-    from vlmpose_core.loop import LoopConfig
+    from vlmpose_core.scene.io import load_scene
+    from vlmpose_core.engine.engine import LoopConfig
     from vlmpose_viewer.server import ViewerApp
 
     app = ViewerApp(load_scene(KITCHEN), instruction=INSTRUCTION, model=model, model_note=f"Model: {model}",
@@ -159,7 +159,7 @@ def session(tmp_path):
 
 
 def test_step_override_rewind_model_prompt_and_reopen(session):
-    from vlmpose_core.pose import action_delta
+    from vlmpose_core.geometry.pose import action_delta
 
     app = start_app(session)
     c = ViserTestClient(app.port)
@@ -230,7 +230,7 @@ def test_step_override_rewind_model_prompt_and_reopen(session):
         press_step(c, "### #6 Proposal")
         # drag the target with the gizmo: +0.1 m along x and 90 degrees about y
         pose = node_pose(c, "/scene/mug")
-        from vlmpose_core.pose import rotation_about_axis
+        from vlmpose_core.geometry.pose import rotation_about_axis
         from vlmpose_viewer.scene_view import pose_to_viser
 
         target_pose = pose.copy()
@@ -281,7 +281,7 @@ def test_step_override_rewind_model_prompt_and_reopen(session):
         assert any("for this step only" in md and "Re-run of step #2" in md for md in c.markdown_texts())
         assert any(md.startswith(f"### #{new.index} Evaluation") and "edited `evaluator` template" in md
                    for md in c.markdown_texts())
-        from vlmpose_core.prompts import default_template
+        from vlmpose_core.engine.prompts import default_template
 
         assert app.engine.prompts.text("evaluator") == default_template("evaluator")
         c.set_value("Template", "proposer")
@@ -337,7 +337,7 @@ class _SlowAgent:
     """The heuristic agent, but each answer takes ``delay`` seconds (a model call in flight)."""
 
     def __init__(self, delay: float) -> None:
-        from vlmpose_core.agents.base import make_agent
+        from vlmpose_core.engine.agent import make_agent
 
         self.inner, self.delay, self.name = make_agent("heuristic"), delay, "slowtest"
 
@@ -349,7 +349,7 @@ class _SlowAgent:
 
 
 def test_run_status_busy_controls_two_tabs_errors_and_reset(session):
-    from vlmpose_core.agents.base import register_agent
+    from vlmpose_core.engine.agent import register_agent
 
     register_agent("slowtest")(lambda name="slowtest", arg=None, **_: _SlowAgent(1.2))
     app = start_app(session)
@@ -550,8 +550,8 @@ def test_human_agent_answers_through_the_page(session):
 
 def test_point_cloud_scene_is_shown_as_points(tmp_path):
     """RGB-D scenes are point clouds: each object goes to the page once as a point cloud."""
-    from vlmpose_core.loaders import load_scene
-    from vlmpose_core.scene import Scene, SceneObject
+    from vlmpose_core.scene.io import load_scene
+    from vlmpose_core.scene.model import Scene, SceneObject
     from vlmpose_viewer.server import ViewerApp
 
     mesh_scene = load_scene(KITCHEN)
@@ -582,7 +582,7 @@ class _BlockingAgent:
     """The heuristic agent, but each answer waits for ``_RELEASE`` (up to 60 s): a long model call."""
 
     def __init__(self) -> None:
-        from vlmpose_core.agents.base import make_agent
+        from vlmpose_core.engine.agent import make_agent
 
         self.inner, self.name, self.returned = make_agent("heuristic"), "blocktest", 0
 
@@ -597,7 +597,7 @@ class _BlockingAgent:
 def test_stop_abandons_the_call_in_flight_pause_says_it_waits_and_step_resumes(session):
     import threading
 
-    from vlmpose_core.agents.base import register_agent
+    from vlmpose_core.engine.agent import register_agent
 
     global _RELEASE
     _RELEASE = threading.Event()
@@ -652,10 +652,10 @@ def test_stop_abandons_the_call_in_flight_pause_says_it_waits_and_step_resumes(s
 
 def test_rgbd_scene_segmentation_toggle_and_rename(tmp_path):
     """``--rgbd DIR``: per-object colours on/off, and object_1 … renamed before the run starts."""
-    from vlmpose_core import assets
-    from vlmpose_core.loop import LoopConfig
-    from vlmpose_core.render import Camera, Renderer
-    from vlmpose_core.rgbd import load_rgbd, write_frame
+    from vlmpose_core.scene import assets
+    from vlmpose_core.engine.engine import LoopConfig
+    from vlmpose_core.render.renderer import Camera, Renderer
+    from vlmpose_core.scene.rgbd import load_rgbd, write_frame
     from vlmpose_viewer.server import ViewerApp
 
     mesh = assets.tabletop_scene([assets.Placement("mug", -0.15, 0.0), assets.Placement("box", 0.12, -0.02)])
@@ -838,9 +838,9 @@ def test_selection_errors_model_header_look_through_reset_and_downloads(session)
 
 def test_reopened_session_shows_its_own_settings_and_reset_keeps_them(tmp_path):
     """A session recorded with 4 views at 128 px, 3 iterations and evaluator axes shows those, not the defaults."""
-    from vlmpose_core.cli import main
-    from vlmpose_core.loaders import load_scene
-    from vlmpose_core.loop import LoopConfig
+    from vlmpose_core.cli.main import main
+    from vlmpose_core.scene.io import load_scene
+    from vlmpose_core.engine.engine import LoopConfig
     from vlmpose_viewer.server import ViewerApp
 
     recorded = tmp_path / "recorded"

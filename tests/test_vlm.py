@@ -18,11 +18,11 @@ import pytest
 from PIL import Image
 
 from openai_server import OpenAIServer, Reply, openai_server  # noqa: F401 - fixture
-from vlmpose_core.agents.base import AgentRequest, ImageInput, MemoryTurn, WorldState
+from vlmpose_core.engine.agent import AgentRequest, ImageInput, MemoryTurn, WorldState
 from vlmpose_core.agents.vlm import LiteLLMAgent
-from vlmpose_core.answers import AnswerLimits, Evaluation, Proposal
+from vlmpose_core.engine.answers import AnswerLimits, Evaluation, Proposal
 from vlmpose_core.errors import StepError, VlmposeError
-from vlmpose_core.frame import WorldFrame
+from vlmpose_core.geometry.frame import WorldFrame
 
 GOOD_EVAL = '{"Faithfulness": "No", "Image number": 2, "Reasoning": "the mug is left of the plate"}'
 GOOD_PROPOSAL = ('{"Target object": "mug", "Reasoning": "move right", "Translation": [1.0, 0, 0],'
@@ -318,7 +318,7 @@ def test_offline_no_remote_host_at_import_or_call(openai_server, tmp_path):
 
 
 def test_cli_and_agent_modules_do_not_import_litellm():
-    code = ("import sys, vlmpose_core.cli as c, vlmpose_core.agents.base as b, vlmpose_core.agents.vlm; "
+    code = ("import sys, vlmpose_core.cli.main as c, vlmpose_core.engine.agent as b, vlmpose_core.agents.vlm; "
             "c.build_parser(); print(sorted(m for m in sys.modules if m.split('.')[0] in ('litellm', 'openai')))")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -326,7 +326,7 @@ def test_cli_and_agent_modules_do_not_import_litellm():
 
 
 def test_make_agent_routes_litellm_names_with_options(openai_server):
-    from vlmpose_core.agents.base import make_agent
+    from vlmpose_core.engine.agent import make_agent
 
     openai_server.script(Reply('{"Image number": 1, "Reasoning": "all objects visible"}'))
     agent = make_agent("openai/test-vlm", api_base=openai_server.url, max_images=1, unrelated_option=3)
@@ -340,7 +340,7 @@ HALF_EMOJI = "\ud83d"  # a lone UTF-16 surrogate: not encodable as UTF-8
 
 
 def _run_with_server(server: OpenAIServer, kitchen_path: Path, out: Path, *extra: str) -> int:
-    from vlmpose_core.cli import main
+    from vlmpose_core.cli.main import main
 
     return main(["run", "--scene", str(kitchen_path), "--instruction", "put the mug to the left of the plate",
                  "--model", "openai/test-vlm", "--api-base", server.url, "--target", "mug", "--related", "plate",
@@ -437,7 +437,7 @@ def test_boolean_image_number_is_reasked(openai_server):
 
 
 def test_huge_answer_is_cut_where_it_is_stored_and_quoted_back(openai_server):
-    from vlmpose_core.answers import MAX_ANSWER_CHARS
+    from vlmpose_core.engine.answers import MAX_ANSWER_CHARS
 
     huge = '{"Faithfulness": "No", "Reasoning": "' + "blah " * (5 * 1024 * 1024 // 5)  # 5 MiB, never closed
     openai_server.script(Reply(huge), Reply(GOOD_EVAL))

@@ -23,28 +23,28 @@ from vlmpose_core import offline as _offline  # noqa: F401  (sets offline defaul
 __version__ = "0.2.0"
 
 _EXPORTS = {
-    "Engine": "loop", "LoopConfig": "records", "LoopResult": "records", "StepRecord": "records",
-    "PendingStep": "steps", "StepAbandoned": "steps",
-    "load_scene": "loaders", "Scene": "scene", "SceneObject": "scene", "Renderer": "render",
-    "Agent": "agents.base", "AgentRequest": "agents.base", "AgentReply": "agents.base", "make_agent": "agents.base",
-    "register_agent": "agents.base",
-    "ViewChoice": "answers", "TargetSelection": "answers", "Evaluation": "answers", "Proposal": "answers",
-    "EulerProposal": "answers", "parse_answer": "answers",
-    "VlmposeError": "errors", "ROLES": "vocab", "STEP_KINDS": "vocab",
+    "Engine": "engine.engine", "LoopConfig": "engine.records", "LoopResult": "engine.records",
+    "StepRecord": "engine.records", "PendingStep": "engine.steps", "StepAbandoned": "engine.steps",
+    "load_scene": "scene.io", "Scene": "scene.model", "SceneObject": "scene.model", "Renderer": "render.renderer",
+    "Agent": "engine.agent", "AgentRequest": "engine.agent", "AgentReply": "engine.agent",
+    "make_agent": "engine.agent", "register_agent": "engine.agent",
+    "ViewChoice": "engine.answers", "TargetSelection": "engine.answers", "Evaluation": "engine.answers",
+    "Proposal": "engine.answers", "EulerProposal": "engine.answers", "parse_answer": "engine.answers",
+    "VlmposeError": "errors", "ROLES": "engine.vocab", "STEP_KINDS": "engine.vocab",
 }
 __all__ = sorted(_EXPORTS)
 
 if TYPE_CHECKING:  # for type checkers and IDEs; at run time names load lazily below
-    from vlmpose_core.agents.base import Agent, AgentReply, AgentRequest, make_agent, register_agent
-    from vlmpose_core.answers import EulerProposal, Evaluation, Proposal, TargetSelection, ViewChoice, parse_answer
+    from vlmpose_core.engine.agent import Agent, AgentReply, AgentRequest, make_agent, register_agent
+    from vlmpose_core.engine.answers import EulerProposal, Evaluation, Proposal, TargetSelection, ViewChoice, parse_answer
     from vlmpose_core.errors import VlmposeError
-    from vlmpose_core.loaders import load_scene
-    from vlmpose_core.loop import Engine
-    from vlmpose_core.records import LoopConfig, LoopResult, StepRecord
-    from vlmpose_core.render import Renderer
-    from vlmpose_core.scene import Scene, SceneObject
-    from vlmpose_core.steps import PendingStep, StepAbandoned
-    from vlmpose_core.vocab import ROLES, STEP_KINDS
+    from vlmpose_core.scene.io import load_scene
+    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.engine.records import LoopConfig, LoopResult, StepRecord
+    from vlmpose_core.render.renderer import Renderer
+    from vlmpose_core.scene.model import Scene, SceneObject
+    from vlmpose_core.engine.steps import PendingStep, StepAbandoned
+    from vlmpose_core.engine.vocab import ROLES, STEP_KINDS
 
 
 def __getattr__(name: str) -> Any:

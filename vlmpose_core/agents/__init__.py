@@ -1,5 +1,5 @@
 """Agents that play the loop's roles: VLMs through litellm and the offline built-ins."""
 
-from vlmpose_core.agents.base import Agent, AgentReply, AgentRequest, Attempt, ImageInput, MemoryTurn, make_agent
+from vlmpose_core.engine.agent import Agent, AgentReply, AgentRequest, Attempt, ImageInput, MemoryTurn, make_agent
 
 __all__ = ["Agent", "AgentReply", "AgentRequest", "Attempt", "ImageInput", "MemoryTurn", "make_agent"]

@@ -11,7 +11,7 @@ from __future__ import annotations
 from typing import Any
 
 from vlmpose_core.errors import StepError
-from vlmpose_core.agents.base import AgentReply, AgentRequest, register_agent
+from vlmpose_core.engine.agent import AgentReply, AgentRequest, register_agent
 
 
 class HumanAgent:

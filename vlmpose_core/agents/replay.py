@@ -14,9 +14,9 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
-from vlmpose_core.answers import parse_answer
+from vlmpose_core.engine.answers import parse_answer
 from vlmpose_core.errors import AnswerError, StepError, VlmposeError
-from vlmpose_core.agents.base import AgentReply, AgentRequest, Attempt, register_agent
+from vlmpose_core.engine.agent import AgentReply, AgentRequest, Attempt, register_agent
 
 _ROLE_OF_KIND = {"select_view": "view_choice", "select_target": "target_selection", "evaluate": "evaluator",
                  "propose": "proposer"}
@@ -24,7 +24,7 @@ _ROLE_OF_KIND = {"select_view": "view_choice", "select_target": "target_selectio
 
 def recorded_answers(session_dir: str | Path) -> dict[str, list[tuple[str, str | None]]]:
     """Role -> [(raw text to replay, model that gave it)] along the session's current branch."""
-    from vlmpose_core.session import Session
+    from vlmpose_core.engine.session import Session
 
     root = Path(session_dir).expanduser()
     session = Session.open(root)

@@ -3,7 +3,7 @@
 One :meth:`LiteLLMAgent.answer` call is one loop role's question. It builds an
 OpenAI-format chat (system prompt; one user message holding the context memory as
 text, the filled prompt, then the numbered images as data URLs), sends it through
-``litellm.completion`` and parses the answer with :func:`vlmpose_core.answers.parse_answer`.
+``litellm.completion`` and parses the answer with :func:`vlmpose_core.engine.answers.parse_answer`.
 
 Reliability:
 
@@ -12,7 +12,7 @@ Reliability:
   ``max_retries`` times with exponential backoff (``retry_base_seconds`` * 2**n, a little
   jitter), waiting what ``Retry-After`` says when the server sends it (capped at
   ``max_retry_after``); other HTTP errors (401, 403, 404, 400) fail at once;
-- every answer enters through :func:`vlmpose_core.answers.answer_text`: valid Unicode (a
+- every answer enters through :func:`vlmpose_core.engine.answers.answer_text`: valid Unicode (a
   lone surrogate becomes U+FFFD), cut to 64 k characters with the cut noted; that text is
   what is parsed, cached, returned as ``raw`` and quoted back in a re-ask;
 - an answer that does not parse (or holds two different JSON objects) is re-asked up to
@@ -33,7 +33,7 @@ spaced subset is sent (always including the first image) and the prompt says whi
 numbers were left out; answers naming a left-out image are re-asked.
 
 Structured output (``structured_output="auto"``): a JSON-schema ``response_format`` from
-:func:`vlmpose_core.answers.response_schema` when ``litellm.supports_response_schema``
+:func:`vlmpose_core.engine.answers.response_schema` when ``litellm.supports_response_schema``
 says the model has it, never for ``openai/<name>`` (and other local prefixes) on an
 ``api_base``; a 400/422 that names the response format turns it off for this agent and
 the call is repeated as plain-text JSON. Either way the answer goes through the same
@@ -66,10 +66,10 @@ from typing import Any, Literal
 import numpy as np
 
 from vlmpose_core import offline
-from vlmpose_core.answers import AnswerError, answer_text, parse_answer, response_schema
+from vlmpose_core.engine.answers import AnswerError, answer_text, parse_answer, response_schema
 from vlmpose_core.errors import StepError, VlmposeError
 from vlmpose_core.secrets import check_api_key_env, redact
-from vlmpose_core.agents.base import AgentReply, AgentRequest, Attempt, ImageInput
+from vlmpose_core.engine.agent import AgentReply, AgentRequest, Attempt, ImageInput
 from vlmpose_core.agents.cache import CachedAnswer, ResponseCache
 
 log = logging.getLogger("vlmpose.vlm")

@@ -31,7 +31,7 @@ from typing import Literal, Sequence
 import numpy as np
 
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.frame import WorldFrame
+from vlmpose_core.geometry.frame import WorldFrame
 
 ROTATION_THRESHOLD_DEG = 45.0
 """A rotation goal succeeds when its deviation is at most this many degrees."""

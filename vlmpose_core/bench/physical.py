@@ -21,8 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vlmpose_core.scene import Poses, Scene
-from vlmpose_core.pose import transform_points
+from vlmpose_core.scene.model import Poses, Scene
+from vlmpose_core.geometry.pose import transform_points
 
 PENETRATION_TOL = 0.002
 """Allowed interpenetration depth, metres."""

@@ -1,7 +1,7 @@
 """The concurrent benchmark runner behind ``vlmpose bench``.
 
 Tasks run on a bounded pool of worker threads (model calls are I/O; each worker drives one
-:class:`vlmpose_core.loop.Engine` step by step, and the renderer serialises its own GL
+:class:`vlmpose_core.engine.engine.Engine` step by step, and the renderer serialises its own GL
 work). The main thread only collects finished rows, appends them to ``results.jsonl`` (one
 writer, flushed per line) and draws the progress line, so one slow or failing task never
 blocks the others. Ctrl-C sets a stop flag: running tasks stop at their next step and are
@@ -68,7 +68,7 @@ class BenchConfig:
     """One configuration of the loop (the paper's ablations are switches of ``loop``)."""
 
     name: str
-    loop: Any  # vlmpose_core.loop.LoopConfig
+    loop: Any  # vlmpose_core.engine.engine.LoopConfig
     model: str
     agent_options: dict = field(default_factory=dict)
     oracle_target: bool = False
@@ -94,8 +94,8 @@ def _score_synthetic(ref: TaskRef, scene, poses: dict, *, physical: bool = True)
 
 
 def _score_open6dor(ref: TaskRef, result_json: dict, session_dir: Path) -> tuple[Score, dict | None]:
-    from vlmpose_core.open6dor import write_prediction
-    from vlmpose_core.bench.open6dor_eval import score_prediction
+    from vlmpose_core.open6dor.task import write_prediction
+    from vlmpose_core.open6dor.evaluate import score_prediction
 
     path = write_prediction(session_dir, result_json)
     pred = None if path is None else json.loads(Path(path).read_text())
@@ -106,7 +106,7 @@ def _score_open6dor(ref: TaskRef, result_json: dict, session_dir: Path) -> tuple
 
 def _success_at(ref: TaskRef, scene, engine, max_iterations: int) -> dict[str, bool | None]:
     """Success had the run stopped after at most m actions, m = 1..max (from the chain)."""
-    from vlmpose_core.bench.open6dor_eval import score_prediction
+    from vlmpose_core.open6dor.evaluate import score_prediction
 
     chain = engine.state().chain
     target = engine.target
@@ -192,8 +192,8 @@ def run_task(ref: TaskRef, cfg: BenchConfig, session_dir: Path, stop: threading.
     Never raises for a bad task: a scene that fails to load, a model that fails, an
     evaluator error all become a row with ``status: "error"`` and the reason.
     """
-    from vlmpose_core.loaders import load_scene
-    from vlmpose_core.loop import Engine
+    from vlmpose_core.scene.io import load_scene
+    from vlmpose_core.engine.engine import Engine
 
     t0 = time.monotonic()
     engine = None
@@ -438,7 +438,7 @@ def collect_refs(task_dirs: Iterable[Path], root: Path | None = None) -> list[Ta
     Open6DOR task ids are the folder's path below ``root`` (or from its ``task_refine_*``
     part) with ``/`` written as ``__``, so equal folder names in different tags stay apart.
     """
-    from vlmpose_core.bench.open6dor_eval import CONFIG_NAME, detect_track, _read_json
+    from vlmpose_core.open6dor.evaluate import CONFIG_NAME, detect_track, _read_json
 
     refs = []
     for d in task_dirs:

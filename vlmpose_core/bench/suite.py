@@ -17,7 +17,7 @@ Tracks and levels (Open6DOR V2):
 - ``6dof``: a level-0 position relation together with a level-0/1 rotation goal; its
   ``level`` is the rotation goal's level.
 
-Scenes hold 3-4 objects from :mod:`vlmpose_core.assets` at random non-overlapping spots
+Scenes hold 3-4 objects from :mod:`vlmpose_core.scene.assets` at random non-overlapping spots
 and yaws on the table; the initial state never already satisfies the goal. With
 ``up="+z"`` every pose is turned into the z-up frame (+x front, +y right, +z up).
 """
@@ -31,10 +31,10 @@ from typing import Sequence
 
 import numpy as np
 
-from vlmpose_core import assets
+from vlmpose_core.scene import assets
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.frame import WorldFrame
-from vlmpose_core.scene import Scene
+from vlmpose_core.geometry.frame import WorldFrame
+from vlmpose_core.scene.model import Scene
 from vlmpose_core.bench.evaluate import PositionGoal, RotationConstraint, RotationGoal, position_success, rotation_success
 
 SUITE_VERSION = 1
@@ -404,7 +404,7 @@ def _to_z_up(scene: Scene) -> Scene:
 
 def write_suite(tasks: Sequence[Task], out_dir: str | Path, *, seed: int, tracks: Sequence[str], up: str) -> list[Path]:
     """Write ``suite.json`` and one folder per task (skips folders already complete)."""
-    from vlmpose_core.loaders import save_scene_glb
+    from vlmpose_core.scene.io import save_scene_glb
 
     out = Path(out_dir)
     (out / "tasks").mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,234 @@
+"""`vlmpose bench`: run the closed loop on a task suite, concurrently, and report success.
+
+``--suite synthetic`` generates an Open6DOR-style suite (``--tasks``, ``--seed``,
+``--tracks``, ``--up``) into ``<out>/suite``; ``--suite DIR`` runs a folder of task folders
+(a suite written earlier, or Open6DOR V2 task folders with ``task_config_new5.json``).
+Re-running with the same ``--out`` skips finished tasks (``--tasks`` may change: task i
+of a seed is the same whatever the count). ``--ablations`` adds loop
+configurations (``full``, ``no-multiview``, ``no-axes``, ``euler``, ``no-memory``, joined
+with ``+`` for combinations, or ``paper`` for the paper's Table 4 set), run on the same tasks.
+Outputs: ``results.jsonl``, ``summary.json``, ``report.md``, ``sessions/<config>/<task>/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "run a task suite (synthetic or Open6DOR V2 folders) concurrently; writes results, summary and report"
+
+ABLATION_WORDS = ("no-multiview", "no-axes", "euler", "no-memory")
+PAPER_ABLATIONS = ("full", "no-memory", "euler", "no-axes", "no-multiview")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from vlmpose_core.cli.commands.loop_options import add_loop_arguments, add_model_arguments
+
+    parser.add_argument("--suite", default="synthetic", metavar="synthetic|DIR",
+                        help="'synthetic' (generated) or a folder of task folders (default synthetic)")
+    parser.add_argument("--tasks", type=int, default=None, metavar="N",
+                        help="number of tasks (synthetic: generated, default 60; DIR: the first N, default all)")
+    parser.add_argument("--seed", type=int, default=0, metavar="S", help="suite seed (default 0)")
+    parser.add_argument("--tracks", default="position,rotation,6dof", metavar="LIST",
+                        help="comma-separated tracks of the synthetic suite (default position,rotation,6dof)")
+    parser.add_argument("--up", default="+z", choices=("+z", "+y"), help="up axis of the synthetic scenes (default +z)")
+    add_model_arguments(parser)
+    parser.add_argument("--concurrency", type=int, default=8, metavar="C", help="tasks run at once (default 8)")
+    add_loop_arguments(parser)
+    parser.add_argument("--ablations", default=None, metavar="LIST",
+                        help="extra configurations run on the same tasks, e.g. 'full,no-axes,euler' or 'paper'")
+    parser.add_argument("--oracle-target", action="store_true",
+                        help="give the loop the task's target and related objects (skips selection)")
+    parser.add_argument("--out", required=True, metavar="DIR", help="output folder (resumable)")
+
+
+def _config_name(flags: dict) -> str:
+    words = [w for w in ABLATION_WORDS if flags.get(w)]
+    return "+".join(words) if words else "full"
+
+
+def _parse_config(name: str) -> dict:
+    from vlmpose_core.errors import VlmposeError
+
+    name = name.strip().lower()
+    if name in ("full", "default"):
+        return {}
+    flags = {}
+    for word in name.split("+"):
+        if word not in ABLATION_WORDS:
+            raise VlmposeError(f"unknown ablation '{word}'; use full, {', '.join(ABLATION_WORDS)} (joined with +) or paper")
+        flags[word] = True
+    return flags
+
+
+def _loop_config(args, flags: dict):
+    from vlmpose_core.engine.engine import LoopConfig
+
+    return LoopConfig(views=args.views, size=args.size, max_iterations=args.max_iterations,
+                      multiview=not flags.get("no-multiview"), axes=not flags.get("no-axes"),
+                      euler=bool(flags.get("euler")), memory=not flags.get("no-memory"))
+
+
+def _prewarm(model: str):
+    """Import litellm on a side thread while the suite is prepared (it takes seconds); returns the thread."""
+    import threading
+
+    if model.split(":", 1)[0] in ("heuristic", "human", "replay"):
+        return None
+
+    def load() -> None:
+        try:
+            import litellm  # noqa: F401
+        except Exception:  # the agent reports a missing litellm itself, with a clear message
+            pass
+
+    thread = threading.Thread(target=load, name="litellm-import", daemon=True)
+    thread.start()
+    return thread
+
+
+def _check_model(model: str, options: dict) -> None:
+    """Make the agent once, as `vlmpose run` does, so a bad model name, --api-key-env or option
+    is one line before any task starts (not one error row per task)."""
+    from vlmpose_core.engine.agent import make_agent
+
+    agent = make_agent(model, **options)
+    close = getattr(agent, "close", None)
+    if callable(close):
+        close()
+
+
+def _written_suite(suite_dir, n: int, *, seed: int, tracks, up: str):
+    """Task folders of a suite already written with these arguments (generation is deterministic), else None."""
+    import json
+
+    try:
+        meta = json.loads((suite_dir / "suite.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if (meta.get("seed"), meta.get("tracks"), meta.get("up")) != (seed, list(tracks), up) or len(meta.get("tasks", [])) != n:
+        return None
+    dirs = [suite_dir / "tasks" / t for t in meta["tasks"]]
+    if not all((d / "task.json").is_file() and (d / "scene.glb").is_file() for d in dirs):
+        return None
+    return dirs
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+    import sys
+    from pathlib import Path
+
+    from vlmpose_core.bench.report import write_outputs
+    from vlmpose_core.bench.runner import BenchConfig, Progress, collect_refs, read_results, run_pool
+    from vlmpose_core.bench.suite import TRACKS, generate_suite, write_suite
+    from vlmpose_core.errors import VlmposeError
+
+    out = Path(args.out).expanduser()
+    if out.exists() and not out.is_dir():
+        raise VlmposeError(f"--out {out} is a file; give a folder")
+    _prewarm(args.model)
+    tracks = [t.strip().lower() for t in args.tracks.split(",") if t.strip()]
+    for t in tracks:
+        if t not in TRACKS:
+            raise VlmposeError(f"unknown track '{t}' in --tracks; use any of {', '.join(TRACKS)}")
+    if args.model.split(":", 1)[0] == "human":
+        raise VlmposeError("the 'human' agent waits for a person and cannot run a benchmark; "
+                           "use a model name, heuristic or replay:<session dir>")
+    if args.concurrency < 1:
+        raise VlmposeError(f"--concurrency must be at least 1, got {args.concurrency}")
+    if args.suite != "synthetic" and not Path(args.suite).expanduser().is_dir():
+        raise VlmposeError(f"--suite {args.suite} is not a folder; give 'synthetic' or a folder of task folders")
+    if args.tasks is not None and args.tasks < 1:
+        raise VlmposeError(f"--tasks must be at least 1, got {args.tasks}")
+
+    base_flags = {w: bool(getattr(args, w.replace("-", "_"))) for w in ABLATION_WORDS}
+    names = [_config_name(base_flags)]
+    if args.ablations:
+        extra = PAPER_ABLATIONS if args.ablations.strip().lower() == "paper" else args.ablations.split(",")
+        for e in extra:
+            n = _config_name({**base_flags, **_parse_config(e)}) if e.strip().lower() not in ("full", "default") else "full"
+            if n not in names:
+                names.append(n)
+    from vlmpose_core.cli.commands.loop_options import agent_options
+
+    options = agent_options(args)
+    _check_model(args.model, options)
+    configs = [BenchConfig(name=n, loop=_loop_config(args, _parse_config(n)), model=args.model,
+                           agent_options=options, oracle_target=args.oracle_target) for n in names]
+
+    suite = args.suite
+    synthetic = suite == "synthetic"
+    settings = {"version": 1, "suite": suite if synthetic else str(Path(suite).resolve()),
+                "tasks": (args.tasks or 60) if synthetic else args.tasks, "seed": args.seed if synthetic else None,
+                "tracks": tracks if suite == "synthetic" else None, "up": args.up if suite == "synthetic" else None,
+                "model": args.model, "api_base": args.api_base, "oracle_target": args.oracle_target,
+                "configs": [{"name": c.name, "loop": c.loop.to_json()} for c in configs]}
+    out.mkdir(parents=True, exist_ok=True)
+    settings_path = out / "bench.json"
+    if settings_path.exists():
+        old = json.loads(settings_path.read_text())
+        for key in ("suite", "seed", "tracks", "up", "model", "oracle_target"):  # --tasks may grow or shrink
+            if old.get(key) != settings.get(key):
+                raise VlmposeError(f"--out {out} holds a run with other settings ({key}: {old.get(key)!r} there, "
+                                   f"{settings.get(key)!r} now); use the same arguments to resume, or a new --out")
+        old_loops = {c["name"]: c["loop"] for c in old.get("configs", [])}
+        for c in settings["configs"]:
+            if c["name"] in old_loops and old_loops[c["name"]] != c["loop"]:
+                raise VlmposeError(f"--out {out} ran configuration '{c['name']}' with other loop settings "
+                                   f"(views/size/max-iterations); use the same ones to resume, or a new --out")
+    settings_path.write_text(json.dumps(settings, indent=1))
+
+    if suite == "synthetic":
+        n = args.tasks or 60
+        dirs = _written_suite(out / "suite", n, seed=args.seed, tracks=tracks, up=args.up)
+        if dirs is None:
+            print(f"vlmpose bench: generating {n} synthetic tasks (seed {args.seed}) ...", file=sys.stderr, flush=True)
+            tasks = generate_suite(n, seed=args.seed, tracks=tracks, up=args.up)
+            dirs = write_suite(tasks, out / "suite", seed=args.seed, tracks=tracks, up=args.up)
+    else:
+        root = Path(suite).expanduser()
+        if not root.is_dir():
+            raise VlmposeError(f"--suite {root} is not a folder; give 'synthetic' or a folder of task folders")
+        dirs = sorted({p.parent for p in root.rglob("task.json")} | {p.parent for p in root.rglob("task_config_new5.json")})
+        if args.tasks:
+            dirs = dirs[: args.tasks]
+        if not dirs:
+            raise VlmposeError(f"no task folders (task.json or task_config_new5.json) under {root}")
+    refs = collect_refs(dirs, root=None if synthetic else Path(suite).expanduser())
+    seen: dict[str, Path] = {}
+    for r in refs:
+        if r.task_id in seen:
+            raise VlmposeError(f"two task folders have the id '{r.task_id}' ({seen[r.task_id]} and {r.path}); "
+                               "give --suite a folder where task ids are unique")
+        seen[r.task_id] = r.path
+    jobs = [(r, c) for c in configs for r in refs]
+    wanted = {(c.name, r.task_id) for r, c in jobs}
+    results_path = out / "results.jsonl"
+    done = {(row.get("config"), row["task_id"]) for row in read_results(results_path)} & wanted
+    if done:
+        print(f"vlmpose bench: resuming: {len(done)} of {len(jobs)} tasks already finished", file=sys.stderr, flush=True)
+    progress = Progress(total=len(jobs), already=len(done))
+    _written, interrupted = run_pool(jobs, out, concurrency=args.concurrency, done_keys=done, progress=progress)
+
+    rows = [r for r in read_results(results_path) if (r.get("config"), r["task_id"]) in wanted]
+    latest = {}
+    for r in rows:  # keep the last row of each task (a task is written once, but be safe)
+        latest[(r.get("config"), r["task_id"])] = r
+    rows = list(latest.values())
+    summary = write_outputs(out, rows, settings)
+    per_config = summary.get("configs") or {names[0]: summary}
+    rates = []
+    for name, s in per_config.items():
+        overall = s["overall"]["success_rate"]
+        rates.append(f"{name} {'n/a' if overall is None else f'{overall:.1%}'}")
+    errors = sum(s["errors"] for s in per_config.values())
+    print(f"vlmpose bench: {len(rows)}/{len(jobs)} tasks finished, success {', '.join(rates)}, errors {errors}; "
+          f"wrote {out / 'results.jsonl'}, {out / 'summary.json'}, {out / 'report.md'}")
+    if interrupted:
+        print("vlmpose bench: stopped by the user; finished tasks are kept, run the same command again to resume",
+              file=sys.stderr)
+        return 130
+    if rows and all(r["status"] == "error" for r in rows):
+        first = next((r["error"] for r in rows if r.get("error")), "see report.md")
+        raise VlmposeError(f"every task ended in an error (first: {first}); see {out / 'report.md'}")
+    return 0

@@ -1,0 +1,223 @@
+"""The contract between the loop and whatever answers its questions.
+
+The loop builds an :class:`AgentRequest` for one role (filled prompt, numbered images,
+context memory, and a read-only :class:`WorldState` for built-in agents that reason on
+geometry instead of pixels) and gets back an :class:`AgentReply` (the parsed answer, the
+raw text, and one :class:`Attempt` per model call, re-asks included).
+
+Model names (DESIGN.md): litellm names (``gpt-5.2``, ``openai/<name>`` with an api base,
+``ollama/<name>`` ...) and the built-ins ``heuristic``, ``human``, ``replay:<session dir>``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from vlmpose_core.engine.answers import AnswerLimits, AnyAnswer
+from vlmpose_core.errors import VlmposeError
+from vlmpose_core.geometry.frame import WorldFrame
+from vlmpose_core.engine.vocab import AnswerKind, role_of_answer_kind
+
+RequestKind = AnswerKind
+
+
+@dataclass(frozen=True)
+class ImageInput:
+    """One numbered image shown to the model. ``pixels`` (H, W, 3) uint8 RGB; ``number`` 1-based."""
+
+    pixels: np.ndarray
+    number: int
+    caption: str = ""
+
+
+@dataclass(frozen=True)
+class MemoryTurn:
+    """One earlier turn given back as context: ``role`` of the turn and its text summary."""
+
+    role: str
+    text: str
+
+
+@dataclass(frozen=True)
+class WorldState:
+    """What the built-in agents may read instead of images (never sent to a VLM).
+
+    scene : vlmpose_core.scene.model.Scene
+    poses : name -> (4, 4) current object->world poses (all objects)
+    target, related : names (None before target selection)
+    axis_length : L in metres (None before target selection)
+    cameras : the cameras of the images in the request (1-based image n = cameras[n-1])
+    labels : for target selection, 1-based label n -> object name
+    """
+
+    scene: Any
+    frame: WorldFrame
+    instruction: str
+    poses: Mapping[str, np.ndarray]
+    target: str | None = None
+    related: tuple[str, ...] = ()
+    axis_length: float | None = None
+    cameras: tuple[Any, ...] = ()
+    labels: Mapping[int, str] = field(default_factory=dict)
+    iteration: int = 0
+
+
+@dataclass(frozen=True)
+class AgentRequest:
+    """One question to an agent.
+
+    kind : which answer schema is expected (``vlmpose_core.engine.answers.ANSWER_TYPES`` key).
+    system, user : filled prompt texts (the system prompt and the turn's user message).
+    images : numbered images, shown after the user text.
+    memory : earlier turns (empty when memory is off).
+    limits : request-dependent bounds for the parser.
+    state : geometry for built-in agents.
+    """
+
+    kind: RequestKind
+    system: str
+    user: str
+    images: tuple[ImageInput, ...]
+    memory: tuple[MemoryTurn, ...]
+    limits: AnswerLimits
+    state: WorldState
+
+    @property
+    def role(self) -> str:
+        return role_of_answer_kind(self.kind)
+
+
+@dataclass
+class Attempt:
+    """One call to the model (or one built-in answer): what came back and what it cost."""
+
+    raw: str
+    error: str | None = None
+    seconds: float = 0.0
+    prompt_tokens: int | None = None
+    completion_tokens: int | None = None
+    cost_usd: float | None = None
+    retries: int = 0
+    cached: bool = False
+
+
+@dataclass
+class AgentReply:
+    answer: AnyAnswer
+    raw: str
+    attempts: list[Attempt]
+    model: str
+
+    @property
+    def seconds(self) -> float:
+        return sum(a.seconds for a in self.attempts)
+
+
+class Agent:
+    """Base class of anything that answers the loop's requests.
+
+    A custom agent only implements :meth:`respond`, returning its answer as an ``answers``
+    model, a wire dict (DESIGN.md keys) or raw JSON text; it is parsed against the request's
+    schema and limits. ``name`` (default: the class name) is what records and ``result.json``
+    name as the model. Agents that call a service override :meth:`answer` to report their
+    own attempts (tokens, cost, retries). Duck-typed objects with ``name`` and ``answer`` work too.
+
+        class AlwaysFaithful(Agent):
+            def respond(self, request):
+                return {"Faithfulness": "Yes", "Image number": 1, "Reasoning": "looks right"}
+    """
+
+    name: str = ""
+    waits_for_person: bool = False
+
+    def respond(self, request: AgentRequest) -> Any:
+        raise NotImplementedError(f"{type(self).__name__} must implement respond(request) or answer(request)")
+
+    def answer(self, request: AgentRequest) -> AgentReply:
+        import json
+        import time
+
+        from vlmpose_core.engine.answers import parse_answer
+
+        started = time.perf_counter()
+        value = self.respond(request)
+        if hasattr(value, "to_wire"):
+            value = value.to_wire()
+        raw = value if isinstance(value, str) else json.dumps(value)
+        answer = parse_answer(request.kind, value, request.limits)
+        return AgentReply(answer=answer, raw=raw, model=agent_name(self),
+                          attempts=[Attempt(raw=raw, seconds=time.perf_counter() - started)])
+
+
+def agent_name(agent: Any) -> str:
+    """The model name an agent object is recorded under (its ``name``, else its class name)."""
+    return str(getattr(agent, "name", "") or type(agent).__name__)
+
+
+AgentFactory = Callable[..., Agent]
+_REGISTRY: dict[str, AgentFactory] = {}
+
+
+def register_agent(prefix: str) -> Callable[[AgentFactory], AgentFactory]:
+    """Register a built-in agent factory for names equal to ``prefix`` or ``prefix:<arg>``."""
+
+    def deco(factory: AgentFactory) -> AgentFactory:
+        _REGISTRY[prefix] = factory
+        return factory
+
+    return deco
+
+
+def is_builtin(name: str) -> bool:
+    """True for the names of built-in (registered) agents: ``heuristic``, ``human``, ``replay:DIR`` ..."""
+    _load_builtins()
+    prefix, _, arg = name.partition(":")
+    return prefix in _REGISTRY and (bool(arg) or prefix == name)
+
+
+def check_model_name(name: str) -> None:
+    """Raise VlmposeError for a name that is neither built in nor routable by litellm (no network call)."""
+    if is_builtin(name):
+        return
+    from vlmpose_core import offline  # noqa: F401  (litellm must use its bundled cost map)
+    import litellm
+
+    litellm.suppress_debug_info = True
+    try:
+        litellm.get_llm_provider(name)
+    except Exception:  # noqa: BLE001 - litellm raises BadRequestError for an unknown provider
+        raise VlmposeError(f"'{name}' is not a model name litellm can route; use a built-in (heuristic, human, "
+                           "replay:DIR), a known name such as gpt-5.2, or 'provider/name', e.g. "
+                           "openai/<served-name> with an API base") from None
+
+
+BUILTIN_AGENTS = {"heuristic": "vlmpose_core.agents.heuristic", "human": "vlmpose_core.agents.human",
+                  "replay": "vlmpose_core.agents.replay"}
+"""Built-in agent name -> the module that registers it (loaded by name on first use, so this
+contract does not import the agents, which sit in the layer above it)."""
+LITELLM_AGENT = "vlmpose_core.agents.vlm"
+"""The module of :class:`LiteLLMAgent`, which plays every name litellm can route."""
+
+
+def make_agent(name: str, **options: Any) -> Agent:
+    """Agent for a model name: a built-in (``heuristic``, ``human``, ``replay:DIR``) or litellm.
+
+    ``options`` are passed to the factory (e.g. ``api_base``, ``api_key_env``, ``timeout``).
+    """
+    import importlib
+
+    if is_builtin(name):
+        prefix, _, arg = name.partition(":")
+        return _REGISTRY[prefix](name=name, arg=arg or None, **options)
+    module = importlib.import_module(LITELLM_AGENT)  # imported lazily: litellm costs seconds at import
+    return module.LiteLLMAgent(name=name, **options)
+
+
+def _load_builtins() -> None:
+    import importlib
+
+    for module in BUILTIN_AGENTS.values():
+        importlib.import_module(module)

@@ -1,0 +1,102 @@
+"""The inputs of the engine's next step: rendered, numbered views and the filled request.
+
+:class:`StepInputs` is a part of :class:`vlmpose_core.engine.engine.Engine` (a mixin): it renders the
+views each step kind needs (selection orbit, labelled view, evaluator orbit or the selection
+camera, the proposer's supporting view with the axis overlay) and fills the prompt templates.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from vlmpose_core.engine.agent import WorldState
+from vlmpose_core.engine.steps import PendingStep
+from vlmpose_core.engine.vocab import STEP_ROLE
+
+
+class StepInputs:
+    """Preparation of a :class:`PendingStep` (uses the Engine's scene, config, prompts, models)."""
+
+    def _prepare(self, st, kind: str, iteration: int) -> PendingStep:
+        from vlmpose_core.engine.prompts import build_request
+
+        role = STEP_ROLE[kind]
+        templates = dict(self._log_state.step_templates.get(self._log_state.position) or {})
+        prompts = self._prompts_with(templates)
+        common = dict(index=len(self.steps), kind=kind, iteration=iteration, branch=self.branch, role=role,
+                      pose_before=st.pose, templates=templates)
+        if kind == "apply":
+            return PendingStep(model=None, request=None, action=st.chain[-1].answer, **common)
+        poses = self.poses
+        labels: dict[int, str] = {}
+        if kind == "select_view":
+            # frame the objects that can be named (not the table), so small objects stay legible
+            cameras = self._orbit(self.scene.movable_names or self.scene.names, poses)
+            images = self._render(cameras, poses, axes=False)
+        elif kind == "select_target":
+            from vlmpose_core.render.overlay import label_objects
+
+            cameras = [self._camera(st.selection_camera)]
+            view = self._renderer_for().render(cameras, poses=poses, number_views=False)[0]
+            rgb, labels = label_objects(view, self.scene, self.scene.movable_names)
+            images = [rgb]
+            labels = {int(k): v for k, v in labels.items()}
+        elif kind == "evaluate":
+            focus = [st.target, *st.related]
+            if self.config.multiview:
+                cameras = self._orbit(focus, poses)
+            elif st.selection_camera is not None:
+                cameras = [self._camera(st.selection_camera)]
+            else:
+                cameras = self._orbit(focus, poses)[:1]
+            images = self._render(cameras, poses, axes=self.config.axes and self.config.evaluator_axes,
+                                  target=st.target)
+        else:  # propose
+            ev = st.chain[-1]
+            number = ev.answer.image_number
+            cameras = [self._camera(ev.cameras[number - 1])]
+            # drawn with the evaluator's number, so the image and the prompt's "its view N" agree
+            images = self._render(cameras, poses, axes=self.config.axes, target=st.target, first_number=number)
+        state = WorldState(scene=self.scene, frame=self.frame, instruction=self.instruction, poses=poses,
+                           target=st.target, related=tuple(st.related), axis_length=self.axis_length,
+                           cameras=tuple(cameras), labels=labels, iteration=iteration)
+        memory = ()
+        if self.config.memory:  # the proposer gets the current evaluation in its own message, not as memory
+            from vlmpose_core.engine.prompts import memory_turns
+
+            memory = memory_turns(st.chain[:-1] if kind == "propose" else st.chain, prompts, self.frame)
+        request = build_request(kind, prompts, self.config, state, images, memory, st.chain)
+        return PendingStep(model=self.models[role]["model"], request=request, cameras=tuple(cameras), labels=labels,
+                           waits_for_person=self.waiting_for_person, **common)
+
+    def _renderer_for(self):
+        if self._renderer is None:
+            from vlmpose_core.render.renderer import Renderer
+
+            self._renderer = Renderer(self.scene)
+        return self._renderer
+
+    def _orbit(self, names: list[str], poses) -> list:
+        from vlmpose_core.render.renderer import orbit_cameras
+
+        c = self.config
+        return orbit_cameras(self.scene, names, poses=poses, n_views=c.views, size=c.size, elevation_deg=c.elevation_deg)
+
+    def _camera(self, data: Any):
+        from vlmpose_core.render.renderer import Camera
+
+        return data if isinstance(data, Camera) else Camera.from_json(data)
+
+    def _render(self, cameras: list, poses, *, axes: bool, target: str | None = None,
+                first_number: int = 1) -> list[np.ndarray]:
+        """(H, W, 3) uint8 views numbered from ``first_number``; the axis overlay on ``target`` when ``axes``."""
+        arrows = None
+        if axes and target is not None:
+            from vlmpose_core.render.overlay import axis_arrows
+
+            arrows = axis_arrows(self.scene, target, poses, self.axis_length)
+        views = self._renderer_for().render(cameras, poses=poses, axes=arrows, number_views=True,
+                                            first_number=first_number)
+        return [v.rgb for v in views]

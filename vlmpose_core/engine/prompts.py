@@ -1,0 +1,231 @@
+"""Prompt templates (``static_prompts/*.txt``, package ``vlmpose_prompts``) and how they are filled.
+
+A template is plain text a person edits. ``{name}`` (a bare identifier in braces) is a
+placeholder; every other brace is literal, so JSON examples need no escaping. A line that
+is exactly ``=== USER ===`` splits a role template into the system prompt (above) and the
+user message (below); without it the whole text is the user message.
+
+Filling a template with a field it does not know raises
+:class:`~vlmpose_core.errors.TemplateError` naming the template and the field. Direction
+words come from the scene's :class:`~vlmpose_core.geometry.frame.WorldFrame`, never from code.
+
+Templates (``TEMPLATE_NAMES``): one per request kind (``view_choice``,
+``target_selection``, ``evaluator``, ``proposer``, ``proposer_euler``), the axis
+paragraphs (``axes_overlay`` when arrows are drawn, ``axes_text`` for ``--no-axes`` or
+images without arrows) and the context-memory turns (``memory_evaluation``,
+``memory_action``).
+"""
+
+from __future__ import annotations
+
+import re
+from importlib import resources
+from pathlib import Path
+from typing import Any, Mapping, Sequence, get_args
+
+import numpy as np
+
+from vlmpose_core.engine.agent import AgentRequest, ImageInput, MemoryTurn, WorldState
+from vlmpose_core.engine.answers import AnswerLimits, EulerProposal, valid_unicode
+from vlmpose_core.errors import TemplateError, VlmposeError
+from vlmpose_core.geometry.frame import AXIS_COLOR_NAMES, WorldFrame, signed_axis_name
+from vlmpose_core.engine.vocab import PROMPT_TEMPLATES, AnswerKind, step_answer_kind
+
+PROMPT_PACKAGE = "vlmpose_prompts"
+USER_SPLIT = "=== USER ==="
+REQUEST_KINDS: tuple[str, ...] = get_args(AnswerKind)
+TEMPLATE_NAMES = PROMPT_TEMPLATES
+_PLACEHOLDER = re.compile(r"\{([A-Za-z_][A-Za-z0-9_]*)\}")
+
+FRAME_FIELDS = ("x_plus", "x_minus", "y_plus", "y_minus", "z_plus", "z_minus", "x_color", "y_color", "z_color",
+                "up_axis", "down_axis", "left_axis", "right_axis", "front_axis", "back_axis", "axis_words")
+COMMON_FIELDS = ("instruction", "n_images", "image_range", "iteration", "max_iterations") + FRAME_FIELDS
+TEMPLATE_FIELDS: dict[str, tuple[str, ...]] = {
+    "view_choice": COMMON_FIELDS,
+    "target_selection": COMMON_FIELDS + ("n_labels",),
+    "evaluator": COMMON_FIELDS + ("target", "related", "axes_section"),
+    "proposer": COMMON_FIELDS + ("target", "related", "axes_section", "supporting_image", "evaluation_reasoning"),
+    "proposer_euler": COMMON_FIELDS + ("target", "related", "axes_section", "supporting_image",
+                                       "evaluation_reasoning"),
+    "axes_overlay": COMMON_FIELDS + ("target",),
+    "axes_text": COMMON_FIELDS + ("target",),
+    "memory_evaluation": ("iteration", "verdict", "image", "reasoning", "overridden"),
+    "memory_action": ("iteration", "translation", "rotation", "reasoning", "overridden"),
+}
+"""Fields each template may use (what the engine provides for it)."""
+
+
+def fill_template(name: str, text: str, context: Mapping[str, Any]) -> str:
+    """Replace every ``{field}`` in ``text``; an unknown field raises TemplateError naming both."""
+
+    def sub(match: re.Match) -> str:
+        key = match.group(1)
+        if key not in context:
+            known = ", ".join(sorted(context)) or "none"
+            raise TemplateError(f"prompt template '{name}' uses {{{key}}}, which is not a field of this template; "
+                                f"its fields are: {known}")
+        return str(context[key])
+
+    return _PLACEHOLDER.sub(sub, text)
+
+
+def split_system_user(text: str) -> tuple[str, str]:
+    """(system, user) from a filled role template (split on the ``=== USER ===`` line)."""
+    lines = text.splitlines()
+    for i, line in enumerate(lines):
+        if line.strip() == USER_SPLIT:
+            return "\n".join(lines[:i]).strip(), "\n".join(lines[i + 1:]).strip()
+    return "", text.strip()
+
+
+def default_template(name: str) -> str:
+    """The shipped text of template ``name`` (from the ``vlmpose_prompts`` package data)."""
+    if name not in TEMPLATE_NAMES:
+        raise TemplateError(f"there is no prompt template '{name}'; templates are: {', '.join(TEMPLATE_NAMES)}")
+    try:
+        return (resources.files(PROMPT_PACKAGE) / f"{name}.txt").read_text(encoding="utf-8")
+    except (FileNotFoundError, ModuleNotFoundError) as exc:
+        raise TemplateError(f"prompt template '{name}' is missing from the installation ({exc}); "
+                            "reinstall vlmpose") from None
+
+
+class PromptSet:
+    """The templates in use: per-name overrides (the viewer's edits), then ``directory``, then the shipped ones.
+
+    directory : optional folder of ``<name>.txt`` files that replace shipped templates.
+    """
+
+    def __init__(self, directory: str | Path | None = None, overrides: Mapping[str, str] | None = None) -> None:
+        self.directory = None if directory is None else Path(directory)
+        if self.directory is not None and not self.directory.is_dir():
+            raise VlmposeError(f"prompt folder {self.directory} does not exist; pass a folder of <role>.txt files")
+        if self.directory is not None:
+            self._check_directory()
+        self.overrides: dict[str, str] = {}
+        for name, text in (overrides or {}).items():
+            self.set_override(name, text)
+
+    def _check_directory(self) -> None:
+        """Every ``.txt`` in the folder must be a known template that fills (checked before any model call)."""
+        shipped = {p.name for p in resources.files(PROMPT_PACKAGE).iterdir() if p.name.endswith(".txt")}
+        for path in sorted(self.directory.glob("*.txt")):
+            if path.stem not in TEMPLATE_NAMES and path.name in shipped:
+                continue  # a copy of the shipped folder: the VLM agent's own texts (vlm_*.txt) are not overridden here
+            if path.stem not in TEMPLATE_NAMES:
+                raise TemplateError(f"prompt folder {self.directory} has '{path.name}', which is not a template "
+                                    f"name; templates are: {', '.join(TEMPLATE_NAMES)}")
+            check_template(path.stem, path.read_text(encoding="utf-8"))
+
+    def text(self, name: str) -> str:
+        """The template text in use for ``name``."""
+        if name in self.overrides:
+            return self.overrides[name]
+        if self.directory is not None and (self.directory / f"{name}.txt").is_file():
+            return (self.directory / f"{name}.txt").read_text(encoding="utf-8")
+        return default_template(name)
+
+    @staticmethod
+    def check_override(name: str, text: str | None) -> None:
+        """Raise TemplateError unless ``text`` (None: the file again) can replace template ``name``."""
+        if name not in TEMPLATE_NAMES:
+            raise TemplateError(f"there is no prompt template '{name}'; templates are: {', '.join(TEMPLATE_NAMES)}")
+        if text is not None:
+            check_template(name, text)
+
+    def set_override(self, name: str, text: str | None) -> None:
+        """Use ``text`` for template ``name`` (None: drop the override); checked for unknown fields now."""
+        self.check_override(name, text)
+        if text is None:
+            self.overrides.pop(name, None)
+        else:
+            self.overrides[name] = str(text)
+
+    def fill(self, name: str, context: Mapping[str, Any]) -> str:
+        return fill_template(name, self.text(name), context)
+
+
+def check_template(name: str, text: str) -> None:
+    """Raise TemplateError if ``text`` uses a field template ``name`` never gets."""
+    fill_template(name, text, {field: "" for field in TEMPLATE_FIELDS[name]})
+
+
+def frame_context(frame: WorldFrame) -> dict[str, str]:
+    """Direction words of the scene's frame for templates (``x_plus`` = word for +x, ``front_axis`` = "+z" ...)."""
+    ctx: dict[str, str] = {}
+    for axis in ("x", "y", "z"):
+        plus, minus = frame.axis_words(axis)
+        ctx[f"{axis}_plus"], ctx[f"{axis}_minus"] = plus, minus
+        ctx[f"{axis}_color"] = AXIS_COLOR_NAMES[axis]
+    for word in ("up", "down", "left", "right", "front", "back"):
+        ctx[f"{word}_axis"] = signed_axis_name(frame.direction(word))
+    ctx["axis_words"] = frame.describe_axes()
+    return ctx
+
+
+def _image_range(n: int) -> str:
+    return "1" if n == 1 else f"1 to {n}"
+
+
+def build_request(kind: str, prompts: PromptSet, config, state: WorldState, images: Sequence[np.ndarray],
+                  memory: Sequence[MemoryTurn], chain: Sequence) -> AgentRequest:
+    """The :class:`AgentRequest` of one step.
+
+    kind : a step kind (``select_view``, ``select_target``, ``evaluate``, ``propose``).
+    images : (H, W, 3) uint8, numbered 1.. in order. chain : the step records so far (oldest first).
+    """
+    request_kind = step_answer_kind(kind, euler=config.euler)
+    n = len(images)
+    ctx: dict[str, Any] = {"instruction": state.instruction, "n_images": n, "image_range": _image_range(n),
+                           "iteration": state.iteration, "max_iterations": config.max_iterations,
+                           **frame_context(state.frame)}
+    limits = AnswerLimits(n_images=n)
+    if kind == "select_target":
+        ctx["n_labels"] = len(state.labels)
+        limits = AnswerLimits(n_images=n, n_labels=len(state.labels))
+    if kind in ("evaluate", "propose"):
+        ctx["target"] = state.target
+        ctx["related"] = ", ".join(state.related) if state.related else "none"
+        with_arrows = config.axes and (kind == "propose" or config.evaluator_axes)
+        ctx["axes_section"] = prompts.fill("axes_overlay" if with_arrows else "axes_text", ctx).strip()
+    if kind == "propose":
+        ev = chain[-1]
+        ctx["supporting_image"] = ev.answer.image_number
+        ctx["evaluation_reasoning"] = valid_unicode(ev.answer.reasoning or "(no reasoning given)")
+    system, user = split_system_user(prompts.fill(request_kind, ctx))
+    return AgentRequest(kind=request_kind, system=system, user=user,
+                        images=tuple(ImageInput(pixels=np.asarray(im), number=i + 1) for i, im in enumerate(images)),
+                        memory=tuple(memory), limits=limits, state=state)
+
+
+def _num(x: float) -> str:
+    return f"{float(x):g}"
+
+
+def memory_turns(chain: Sequence, prompts: PromptSet, frame: WorldFrame) -> tuple[MemoryTurn, ...]:
+    """Context memory from step records (oldest first): one turn per evaluation and per applied action.
+
+    Record texts are made valid Unicode: a session written before answers were sanitised may hold half an emoji.
+    """
+    turns: list[MemoryTurn] = []
+    by_index = {rec.index: rec for rec in chain}
+    for rec in chain:
+        if rec.error is not None or rec.answer is None:
+            continue
+        if rec.kind == "evaluate":
+            a = rec.answer
+            turns.append(MemoryTurn("evaluator", valid_unicode(prompts.fill("memory_evaluation", {
+                "iteration": rec.iteration, "verdict": a.faithfulness, "image": a.image_number,
+                "reasoning": a.reasoning, "overridden": "yes" if rec.overridden else "no"}).strip())))
+        elif rec.kind == "apply":
+            a = rec.answer
+            proposal = by_index.get(rec.parent)
+            if isinstance(a, EulerProposal):
+                rotation = "[" + ", ".join(_num(v) for v in a.rotation) + "] degrees (x, y, z)"
+            else:
+                rotation = f"{_num(a.angle)} degrees about {a.dominant_rotation_axis}"
+            overridden = rec.overridden or (proposal is not None and proposal.overridden)
+            turns.append(MemoryTurn("proposer", valid_unicode(prompts.fill("memory_action", {
+                "iteration": rec.iteration, "translation": "[" + ", ".join(_num(v) for v in a.translation) + "]",
+                "rotation": rotation, "reasoning": a.reasoning,
+                "overridden": "yes" if overridden else "no"}).strip())))
+    return tuple(turns)

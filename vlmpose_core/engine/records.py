@@ -1,0 +1,254 @@
+"""The engine's records: loop settings, one finished step, and how a run ended.
+
+These are what sessions store (``session.json``'s ``config``, ``steps.jsonl``'s ``step``
+events) and what ``result.json`` is written from; loading validates types, so a damaged file
+is reported by field instead of failing later.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Literal, Mapping
+
+import numpy as np
+from pydantic import TypeAdapter, ValidationError
+
+from vlmpose_core.engine.answers import AnyAnswer, Evaluation, TargetSelection, from_wire, kind_of, recorded_kind, to_wire
+from vlmpose_core.errors import VlmposeError
+from vlmpose_core.engine.vocab import STEP_KINDS, StepKind  # noqa: F401  (re-exported)
+
+Status = Literal["running", "waiting", "faithful", "max_iterations", "stopped", "error"]
+"""``running``: a step is pending; ``waiting``: the pending step waits for a person's answer;
+the other four are terminal and match ``result.json``'s ``status``."""
+
+_ADAPTERS: dict[type, TypeAdapter] = {}
+
+
+def _validated(cls: type, data: dict[str, Any], what: str):
+    adapter = _ADAPTERS.get(cls) or _ADAPTERS.setdefault(cls, TypeAdapter(cls))
+    try:
+        return adapter.validate_python(data)
+    except ValidationError as exc:
+        problems = "; ".join(f"{'.'.join(str(p) for p in err['loc']) or what}: "
+                             f"{err['msg'].removeprefix('Value error, ')} (got {str(err.get('input'))[:40]!r})"
+                             for err in exc.errors()[:3])
+        raise VlmposeError(f"the {what} is malformed: {problems}") from None
+
+
+@dataclass
+class LoopConfig:
+    """Everything that shapes a run besides scene, instruction and models.
+
+    views : K, number of views per evaluation (and for view choice).
+    size : square image size in pixels.
+    elevation_deg : camera elevation above the horizontal plane of the world frame.
+    max_iterations : maximum proposer actions (paper: 5).
+    multiview, axes, euler, memory : the four ablation switches (True = paper default).
+    evaluator_axes : also draw the axis overlay on the evaluator's views (paper: optional).
+    final_check : evaluate once more after the last allowed action (off: paper call counts).
+    """
+
+    views: int = 10
+    size: int = 1024
+    elevation_deg: float = 20.0
+    max_iterations: int = 5
+    multiview: bool = True
+    axes: bool = True
+    euler: bool = False
+    memory: bool = True
+    evaluator_axes: bool = False
+    final_check: bool = False
+
+    def __post_init__(self) -> None:
+        if int(self.views) < 1:
+            raise VlmposeError(f"--views must be at least 1, got {self.views}")
+        if int(self.size) < 32:
+            raise VlmposeError(f"--size must be at least 32 pixels, got {self.size}")
+        if int(self.max_iterations) < 0:
+            raise VlmposeError(f"--max-iterations must be 0 or more, got {self.max_iterations}")
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> "LoopConfig":
+        """From a session header's ``config`` (unknown keys ignored; wrong types: VlmposeError naming them)."""
+        if not isinstance(data, Mapping):
+            raise VlmposeError(f"the loop settings must be a JSON object, got {type(data).__name__}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        return _validated(cls, {k: v for k, v in data.items() if k in names}, "loop settings")
+
+
+@dataclass
+class StepRecord:
+    """One finished step, exactly as written to the session (``steps.jsonl``, ``event: "step"``).
+
+    index : position in the session (0-based, over all branches).
+    parent : index of the previous step on this step's chain (None for the first step).
+    branch : branch id (0 = the first run; :meth:`Engine.rewind` opens new ones).
+    iteration : 1-based iteration for evaluate/propose/apply (0 for selection steps).
+    role, model : role played and the model name that answered (``"person"`` if a person did).
+    system, user : the filled prompt texts; ``memory`` the context turns as dicts.
+    image_files : PNG names inside the session's ``images/`` folder, 1-based image n = [n-1].
+    cameras : camera dicts (ARCHITECTURE.md cameras.json entries) of those images.
+    labels : selection labels (label number -> object name) for ``select_target``.
+    raw : the model's raw text (None if a person answered).
+    answer : the applied answer, a typed ``answers`` model (after any override); apply steps hold
+        the action they applied. On disk it is the DESIGN.md wire dict.
+    model_answer : what the model answered (typed), kept when overridden.
+    override : None or an :class:`Override` (who answered instead, and what it replaced).
+    attempts : one dict per model call (``Attempt`` fields).
+    pose_before, pose_after : (4, 4) nested lists, target object->world (None before selection).
+    target, related : the target and related objects after this step.
+    error : one line when the step failed for good (the run then ends with status "error").
+    templates : template name -> text used for this step instead of the one in use (the viewer's
+        "re-run with edited template"); empty when the step used the templates in use.
+    """
+
+    index: int
+    kind: StepKind
+    branch: int
+    parent: int | None
+    iteration: int = 0
+    role: str | None = None
+    model: str | None = None
+    system: str = ""
+    user: str = ""
+    memory: list[dict[str, str]] = field(default_factory=list)
+    image_files: list[str] = field(default_factory=list)
+    cameras: list[dict[str, Any]] = field(default_factory=list)
+    labels: dict[int, str] = field(default_factory=dict)
+    raw: str | None = None
+    answer: AnyAnswer | None = None
+    model_answer: AnyAnswer | None = None
+    override: Override | None = None
+    attempts: list[dict[str, Any]] = field(default_factory=list)
+    pose_before: list[list[float]] | None = None
+    pose_after: list[list[float]] | None = None
+    target: str | None = None
+    related: list[str] = field(default_factory=list)
+    error: str | None = None
+    started_at: float = 0.0
+    seconds: float = 0.0
+    templates: dict[str, str] = field(default_factory=dict)
+    event: Literal["step"] = "step"
+
+    @property
+    def overridden(self) -> bool:
+        return self.override is not None
+
+    @property
+    def faithful(self) -> bool | None:
+        """For evaluate steps: the applied verdict; None for other kinds."""
+        if not isinstance(self.answer, Evaluation):
+            return None
+        return self.answer.faithful
+
+    @property
+    def answer_kind(self) -> str | None:
+        """The ``answers.ANSWER_TYPES`` key of this step's answer (None when it has none)."""
+        return None if self.answer is None else kind_of(self.answer)
+
+    def to_json(self) -> dict[str, Any]:
+        """The record as JSON data, answers in wire form (what ``steps.jsonl`` holds)."""
+        data = dataclasses.asdict(dataclasses.replace(self, answer=None, model_answer=None, override=None))
+        data["labels"] = {str(k): v for k, v in self.labels.items()}
+        data["answer"], data["model_answer"] = to_wire(self.answer), to_wire(self.model_answer)
+        data["override"] = None if self.override is None else self.override.to_json()
+        return data
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> "StepRecord":
+        """From a ``step`` event (unknown keys ignored; wrong types: VlmposeError naming the fields)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        kwargs = {k: v for k, v in data.items() if k in names}
+        kwargs["labels"] = kwargs.get("labels") or {}
+        kind = str(data.get("kind"))
+        if kind not in STEP_KINDS:
+            raise VlmposeError(f"the step record is malformed: kind must be one of {', '.join(STEP_KINDS)} "
+                               f"(got {kind[:40]!r})")
+        try:
+            for key in ("answer", "model_answer"):
+                if kwargs.get(key) is not None:
+                    kwargs[key] = recorded_answer(kind, kwargs[key])
+            if kwargs.get("override") is not None:
+                kwargs["override"] = Override.from_json(kind, kwargs["override"])
+        except (VlmposeError, KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise VlmposeError(f"the step record's answer is malformed ({str(exc).splitlines()[0][:160]})") from None
+        return _validated(cls, kwargs, "step record")
+
+    def take_selection(self) -> None:
+        """Set ``target`` / ``related`` from a target-selection answer and the labels drawn."""
+        if isinstance(self.answer, TargetSelection):
+            self.target = self.labels[self.answer.target_label]
+            self.related = [self.labels[n] for n in self.answer.related_labels]
+
+    def take_override(self, answer: AnyAnswer, by: str) -> None:
+        """Replace the answer by ``answer`` (kept with what it replaced), before it takes effect."""
+        self.override = Override(by=by, answer=answer, replaced=self.answer)
+        self.answer = answer
+        self.take_selection()
+
+
+@dataclass
+class Override:
+    """An answer given instead of the model's (or of the proposer's action, on an apply step).
+
+    by : who gave it (``person`` in the viewer).  answer : the typed answer that took effect.
+    replaced : the answer it replaced (None when nobody had answered yet, e.g. a person's turn).
+    """
+
+    by: str
+    answer: AnyAnswer
+    replaced: AnyAnswer | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return {"by": self.by, "answer": to_wire(self.answer), "replaced": to_wire(self.replaced)}
+
+    @classmethod
+    def from_json(cls, step_kind: str, data: Mapping[str, Any]) -> "Override":
+        replaced = data.get("replaced")
+        return cls(by=str(data.get("by") or "person"), answer=recorded_answer(step_kind, data["answer"]),
+                   replaced=None if replaced is None else recorded_answer(step_kind, replaced))
+
+
+def recorded_answer(step_kind: str, wire: Any) -> AnyAnswer:
+    """The typed answer of a step of kind ``step_kind`` from its recorded wire dict."""
+    return from_wire(recorded_kind(step_kind, wire), wire)
+
+
+@dataclass
+class LoopResult:
+    """How a run ended; ``to_json()`` is DESIGN.md's result.json."""
+
+    status: Status
+    error: str | None
+    instruction: str
+    model: str
+    target: str | None
+    related: list[str]
+    iterations: int
+    initial_pose: np.ndarray | None
+    final_pose: np.ndarray | None
+    axis_length: float | None
+    calls: list[dict[str, Any]]
+    models: dict[str, list[str]] = field(default_factory=dict)
+
+    @property
+    def delta(self) -> np.ndarray | None:
+        """(4, 4) world-frame delta: final_world_points = delta @ initial_world_points."""
+        if self.initial_pose is None or self.final_pose is None:
+            return None
+        return self.final_pose @ np.linalg.inv(self.initial_pose)
+
+    def to_json(self) -> dict[str, Any]:
+        def mat(m: np.ndarray | None) -> list[list[float]] | None:
+            return None if m is None else np.asarray(m, dtype=float).tolist()
+
+        return {"status": self.status, "error": self.error, "instruction": self.instruction,
+                "model": self.model, "target": self.target, "related": list(self.related),
+                "iterations": int(self.iterations), "initial_pose": mat(self.initial_pose),
+                "final_pose": mat(self.final_pose), "delta": mat(self.delta),
+                "axis_length": self.axis_length, "models": {r: list(m) for r, m in self.models.items()},
+                "calls": list(self.calls)}

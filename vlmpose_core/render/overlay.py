@@ -1,0 +1,230 @@
+"""What is drawn on top of the scene for the model: axis arrows, view numbers, selection labels.
+
+- :func:`axis_arrows` builds the object-centred coordinate axes of DESIGN.md as 3D
+  geometry (three arrows, x red, y green, z blue, each starting at the centre of the
+  +x/+y/+z face of the target's current world AABB, pointing outward along that world
+  axis, length L, with an arrowhead). ``Renderer.render(..., axes=arrows)`` draws them into
+  the 3D scene, so they are occluded and foreshortened like the objects.
+- :func:`draw_view_number` writes the 1-based view number in the top-left corner.
+- :func:`label_objects` tints each visible object's mask, draws a thin bounding box and a
+  1-based numbered label, for target selection.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterable
+
+import numpy as np
+
+from vlmpose_core.errors import VlmposeError
+from vlmpose_core.geometry.frame import AXIS_COLORS_RGB, AXIS_NAMES
+from vlmpose_core.geometry.pose import axis_length
+from vlmpose_core.scene.model import Poses, Scene
+
+# Distinct tints for selection labels (RGB), cycled when there are more objects.
+LABEL_PALETTE: tuple[tuple[int, int, int], ...] = (
+    (255, 179, 0), (128, 62, 117), (255, 104, 0), (166, 189, 215), (193, 0, 32), (206, 162, 98),
+    (0, 125, 52), (246, 118, 142), (0, 83, 138), (255, 122, 92), (83, 55, 122), (179, 40, 81),
+)
+
+
+@dataclass
+class AxisArrows:
+    """Axis-arrow geometry in world metres, ready for the renderer.
+
+    vertices : (N, 3) float32 triangle corners (every 3 rows one triangle), world frame.
+    normals : (N, 3) float32 per-corner normals.
+    colors : (N, 3) uint8 per-corner colours (``frame.AXIS_COLORS_RGB``).
+    starts, tips : axis name -> (3,) float64 world point where the arrow starts / ends.
+    directions : axis name -> (3,) float64 world unit vector of the arrow.
+    length : L in metres (each arrow is one unit long for the model).
+    letters : draw "x"/"y"/"z" next to each visible tip.
+    """
+
+    target: str
+    length: float
+    vertices: np.ndarray
+    normals: np.ndarray
+    colors: np.ndarray
+    starts: dict[str, np.ndarray] = field(default_factory=dict)
+    tips: dict[str, np.ndarray] = field(default_factory=dict)
+    directions: dict[str, np.ndarray] = field(default_factory=dict)
+    letters: bool = True
+
+
+def default_axis_length(scene: Scene, target: str) -> float:
+    """Eq. 4 axis length L (metres) from ``target``'s AABB at its *initial* pose."""
+    box = scene[target].world_aabb()
+    return axis_length(box[1] - box[0])
+
+
+def _align_z(direction: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation taking +z to ``direction`` (3,) unit."""
+    z = direction / np.linalg.norm(direction)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z], axis=1)
+
+
+def _arrow_triangles(start: np.ndarray, direction: np.ndarray, length: float, *, shaft_radius: float,
+                     head_radius: float, head_length: float, segments: int = 20) -> tuple[np.ndarray, np.ndarray]:
+    """Closed arrow (cylinder shaft + cone head) as (N, 3) triangle corners and (N, 3) normals, world metres."""
+    R = _align_z(direction)
+    a = np.linspace(0.0, 2.0 * np.pi, segments + 1)
+    ring = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], axis=1)  # (S+1, 3) unit circle
+    shaft_len = max(length - head_length, 0.0)
+    tris, nrms = [], []
+    for i in range(segments):
+        r0, r1 = ring[i], ring[i + 1]
+        p00, p01 = r0 * shaft_radius, r1 * shaft_radius
+        p10, p11 = p00 + [0, 0, shaft_len], p01 + [0, 0, shaft_len]
+        tris += [p00, p01, p11, p00, p11, p10]
+        nrms += [r0, r1, r1, r0, r1, r0]
+        tris += [[0, 0, 0], p01, p00]  # shaft base cap
+        nrms += [[0, 0, -1]] * 3
+        h0, h1 = r0 * head_radius + [0, 0, shaft_len], r1 * head_radius + [0, 0, shaft_len]
+        apex = np.array([0.0, 0.0, length])
+        slope = head_radius / max(head_length, 1e-9)
+        n0 = np.array([r0[0], r0[1], slope]) / np.hypot(1.0, slope)
+        n1 = np.array([r1[0], r1[1], slope]) / np.hypot(1.0, slope)
+        tris += [h0, h1, apex]
+        nrms += [n0, n1, (n0 + n1) / np.linalg.norm(n0 + n1)]
+        tris += [[0, 0, shaft_len], h1, h0]  # head base cap
+        nrms += [[0, 0, -1]] * 3
+    tris = np.asarray(tris, dtype=float) @ R.T + start
+    nrms = np.asarray(nrms, dtype=float) @ R.T
+    return tris, nrms
+
+
+def axis_arrows(scene: Scene, target: str, poses: Poses | None, length: float, *, letters: bool = True,
+                thickness: float = 0.09) -> AxisArrows:
+    """Three world-axis arrows at the target's *current* AABB (DESIGN.md overlay).
+
+    target : object name. poses : current poses (missing = initial). length : L, metres.
+    thickness : shaft radius as a fraction of L (head radius is 2.4x, head length 0.3 L).
+    Returns :class:`AxisArrows` for ``Renderer.render(..., axes=...)``.
+    """
+    if not np.isfinite(length) or length <= 0:
+        raise VlmposeError(f"axis length must be a positive number of metres, got {length}")
+    box = scene[target].world_aabb(scene.pose_of(target, poses))
+    centre = (box[0] + box[1]) / 2.0
+    verts, norms, cols = [], [], []
+    starts, tips, dirs = {}, {}, {}
+    for i, name in enumerate(AXIS_NAMES):
+        d = np.zeros(3)
+        d[i] = 1.0
+        start = centre.copy()
+        start[i] = box[1][i]
+        t, n = _arrow_triangles(start, d, length, shaft_radius=thickness * length,
+                                head_radius=2.4 * thickness * length, head_length=0.3 * length)
+        verts.append(t)
+        norms.append(n)
+        cols.append(np.tile(np.asarray(AXIS_COLORS_RGB[name], np.uint8), (len(t), 1)))
+        starts[name], tips[name], dirs[name] = start, start + d * length, d
+    return AxisArrows(target=target, length=float(length), vertices=np.concatenate(verts).astype(np.float32),
+                      normals=np.concatenate(norms).astype(np.float32), colors=np.concatenate(cols),
+                      starts=starts, tips=tips, directions=dirs, letters=letters)
+
+
+def _text_scale(height: int) -> float:
+    return max(height, 64) / 512.0
+
+
+def draw_view_number(rgb: np.ndarray, number: int) -> np.ndarray:
+    """Return a copy of ``rgb`` (H, W, 3) uint8 with ``number`` in a white box at the top-left corner."""
+    import cv2
+
+    out = np.ascontiguousarray(rgb).copy()
+    s = _text_scale(out.shape[0])
+    text = str(int(number))
+    font, scale, thick = cv2.FONT_HERSHEY_SIMPLEX, 1.1 * s, max(1, int(round(2.2 * s)))
+    (tw, th), base = cv2.getTextSize(text, font, scale, thick)
+    pad = int(round(7 * s))
+    x0, y0 = int(round(6 * s)), int(round(6 * s))
+    x1, y1 = x0 + tw + 2 * pad, y0 + th + base + 2 * pad
+    cv2.rectangle(out, (x0, y0), (x1, y1), (255, 255, 255), -1)
+    cv2.rectangle(out, (x0, y0), (x1, y1), (20, 20, 20), max(1, int(round(1.5 * s))))
+    cv2.putText(out, text, (x0 + pad, y0 + pad + th), font, scale, (10, 10, 10), thick, cv2.LINE_AA)
+    return out
+
+
+def draw_axis_letters(view, axes: AxisArrows) -> None:
+    """Write "x"/"y"/"z" beside each arrow tip of ``view.rgb`` in place, unless an object hides the tip."""
+    import cv2
+
+    cam = view.camera
+    s = _text_scale(cam.height)
+    font, scale, thick = cv2.FONT_HERSHEY_SIMPLEX, 0.8 * s, max(1, int(round(2 * s)))
+    rgb = np.ascontiguousarray(view.rgb)
+    for name in AXIS_NAMES:
+        tip = axes.tips[name]
+        uv, z = cam.project(tip[None])
+        u, v = uv[0]
+        if z[0] <= 0 or not (0 <= u < cam.width and 0 <= v < cam.height):
+            continue
+        d = view.depth[int(round(min(v, cam.height - 1))), int(round(min(u, cam.width - 1)))]
+        if 0 < d < z[0] - 0.02 * axes.length - 1e-3:
+            continue  # an object is in front of the tip
+        # place the letter a little beyond the tip, along the arrow's image direction
+        uv2, _ = cam.project((tip + axes.directions[name] * 0.35 * axes.length)[None])
+        (tw, th), _ = cv2.getTextSize(name, font, scale, thick)
+        px = int(round(uv2[0][0] - tw / 2))
+        py = int(round(uv2[0][1] + th / 2))
+        px = min(max(px, 0), cam.width - tw)
+        py = min(max(py, th), cam.height - 1)
+        cv2.putText(rgb, name, (px, py), font, scale, (255, 255, 255), thick + max(2, int(2 * s)), cv2.LINE_AA)
+        cv2.putText(rgb, name, (px, py), font, scale, AXIS_COLORS_RGB[name], thick, cv2.LINE_AA)
+    view.rgb = rgb
+
+
+def label_objects(view, scene: Scene, names: Iterable[str] | None = None, *, alpha: float = 0.4,
+                  min_pixels: int | None = None) -> tuple[np.ndarray, dict[int, str]]:
+    """Selection image: each visible object tinted, boxed and numbered.
+
+    view : a ``render.RenderedView`` (its ``ids`` decide what is visible).
+    names : objects to label (default: the non-scenery ones), in label order.
+    Returns ``rgb`` (H, W, 3) uint8 and ``labels`` 1-based label number -> object name,
+    only for objects with at least ``min_pixels`` visible pixels (default: 30 at 512 x 512,
+    scaled with the image area, at least 3, so small renders still label small objects).
+    """
+    import cv2
+
+    chosen = scene.check_names(list(names) if names is not None else scene.movable_names)
+    out = np.ascontiguousarray(view.rgb).copy()
+    H, W = view.ids.shape
+    if min_pixels is None:
+        min_pixels = max(3, round(30 * H * W / 512**2))
+    s = _text_scale(H)
+    labels: dict[int, str] = {}
+    boxes = []
+    for name in chosen:
+        mask = view.ids == scene.index(name)
+        rows, cols = np.nonzero(mask)
+        if len(rows) < min_pixels:
+            continue
+        number = len(labels) + 1
+        labels[number] = name
+        colour = np.asarray(LABEL_PALETTE[(number - 1) % len(LABEL_PALETTE)], np.float32)
+        out[rows, cols] = ((1.0 - alpha) * out[rows, cols] + alpha * colour).astype(np.uint8)
+        r0, r1, c0, c1 = int(rows.min()), int(rows.max()), int(cols.min()), int(cols.max())
+        boxes.append((number, mask[r0:r1 + 1, c0:c1 + 1], (r0, r1, c0, c1), tuple(int(x) for x in colour)))
+    font, scale, thick = cv2.FONT_HERSHEY_SIMPLEX, 0.6 * s, max(1, int(round(1.6 * s)))
+    for number, _, (r0, r1, c0, c1), colour in boxes:
+        cv2.rectangle(out, (c0, r0), (c1, r1), colour, max(1, int(round(1.2 * s))))
+    for number, crop, (r0, r1, c0, c1), colour in boxes:
+        # the label goes at the mask point farthest from its border, so it sits on the object
+        dist = cv2.distanceTransform(np.pad(crop, 1).astype(np.uint8), cv2.DIST_L2, 3)[1:-1, 1:-1]
+        r, cidx = np.unravel_index(int(np.argmax(dist)), dist.shape)
+        r, cidx = r + r0, cidx + c0
+        text = str(number)
+        (tw, th), base = cv2.getTextSize(text, font, scale, thick)
+        pad = max(2, int(round(4 * s)))
+        x0 = int(min(max(cidx - tw // 2 - pad, 0), W - tw - 2 * pad - 1))
+        y0 = int(min(max(r - th // 2 - pad, 0), H - th - base - 2 * pad - 1))
+        x1, y1 = x0 + tw + 2 * pad, y0 + th + base + 2 * pad
+        cv2.rectangle(out, (x0, y0), (x1, y1), (255, 255, 255), -1)
+        cv2.rectangle(out, (x0, y0), (x1, y1), colour, max(1, int(round(1.5 * s))))
+        cv2.putText(out, text, (x0 + pad, y0 + pad + th), font, scale, (0, 0, 0), thick, cv2.LINE_AA)
+    return out, labels
