@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
 def _build_app(args: argparse.Namespace):
     from vlmpose_core.errors import VlmposeError
     from vlmpose_core.scene.io import scene_args_of, scene_from_args
-    from vlmpose_core.engine.engine import LoopConfig
+    from vlmpose_core.engine.records import LoopConfig
 
     from . import engine_ops
 

@@ -39,7 +39,7 @@ class ViewerApp:
                  host: str = "127.0.0.1", port: int = 8080, session_dir: Path, reopen: bool = False,
                  config: Any = None, api_base: str | None = None, verbose: bool = False,
                  scene_args: dict | None = None) -> None:
-        from vlmpose_core.engine.engine import LoopConfig
+        from vlmpose_core.engine.records import LoopConfig
 
         self.scene = scene
         self.scene_args = scene_args or ({"scene": Path(scene.source).resolve()} if scene.source else None)

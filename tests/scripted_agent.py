@@ -71,7 +71,7 @@ def action(t=(0.0, 0.0, 0.0), axis="z", angle=0.0, reasoning="scripted move") ->
 
 def small_config(**changes):
     """LoopConfig with tiny renders (fast tests)."""
-    from vlmpose_core.engine.engine import LoopConfig
+    from vlmpose_core.engine.records import LoopConfig
 
     base = dict(views=2, size=128, max_iterations=3)
     base.update(changes)

@@ -48,7 +48,8 @@ def test_run_resumes_a_session_the_viewer_stopped(kitchen_path, tmp_path):
     from types import SimpleNamespace
 
     from vlmpose_core.scene.io import load_scene, scene_args_of
-    from vlmpose_core.engine.engine import Engine, LoopConfig
+    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.engine.records import LoopConfig
 
     out = tmp_path / "s"
     args = SimpleNamespace(scene=str(kitchen_path))

@@ -300,7 +300,7 @@ def test_stop_abandons_the_call_in_flight_and_the_session_resumes(kitchen_scene,
     assert engine.request_stop("stopped by the user")
     t.join(5)
     assert time.monotonic() - began < 1.0 and not t.is_alive()
-    from vlmpose_core.engine.engine import StepAbandoned
+    from vlmpose_core.engine.steps import StepAbandoned
 
     assert isinstance(out.get("exc"), StepAbandoned) and not engine.running
     assert engine.status == "stopped" and len(engine.steps) == 1 and engine.pending() is None

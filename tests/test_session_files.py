@@ -16,7 +16,8 @@ import pytest
 
 from vlmpose_core.cli.main import main as cli_main
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.engine.engine import Engine, LoopConfig
+from vlmpose_core.engine.engine import Engine
+from vlmpose_core.engine.records import LoopConfig
 from vlmpose_core.engine.session import Session, scene_hash
 
 INSTRUCTION = "Place the mug to the right of the plate, handle facing left"

@@ -36,7 +36,7 @@ def free_port() -> int:
 
 def start_app(session_dir: Path, *, reopen: bool = False, model: str = "heuristic", size: int = 128, views: int = 4):
     from vlmpose_core.scene.io import load_scene
-    from vlmpose_core.engine.engine import LoopConfig
+    from vlmpose_core.engine.records import LoopConfig
     from vlmpose_viewer.server import ViewerApp
 
     app = ViewerApp(load_scene(KITCHEN), instruction=INSTRUCTION, model=model, model_note=f"Model: {model}",
@@ -653,7 +653,7 @@ def test_stop_abandons_the_call_in_flight_pause_says_it_waits_and_step_resumes(s
 def test_rgbd_scene_segmentation_toggle_and_rename(tmp_path):
     """``--rgbd DIR``: per-object colours on/off, and object_1 … renamed before the run starts."""
     from vlmpose_core.scene import assets
-    from vlmpose_core.engine.engine import LoopConfig
+    from vlmpose_core.engine.records import LoopConfig
     from vlmpose_core.render.renderer import Camera, Renderer
     from vlmpose_core.scene.rgbd import load_rgbd, write_frame
     from vlmpose_viewer.server import ViewerApp
@@ -840,7 +840,7 @@ def test_reopened_session_shows_its_own_settings_and_reset_keeps_them(tmp_path):
     """A session recorded with 4 views at 128 px, 3 iterations and evaluator axes shows those, not the defaults."""
     from vlmpose_core.cli.main import main
     from vlmpose_core.scene.io import load_scene
-    from vlmpose_core.engine.engine import LoopConfig
+    from vlmpose_core.engine.records import LoopConfig
     from vlmpose_viewer.server import ViewerApp
 
     recorded = tmp_path / "recorded"

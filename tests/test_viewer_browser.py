@@ -34,7 +34,7 @@ def _free_port() -> int:
 @pytest.fixture()
 def viewer(tmp_path):
     from vlmpose_core.scene.io import load_scene
-    from vlmpose_core.engine.engine import LoopConfig
+    from vlmpose_core.engine.records import LoopConfig
     from vlmpose_viewer.server import ViewerApp
 
     app = ViewerApp(load_scene(KITCHEN), instruction="Place the mug to the right of the plate, handle facing left",

@@ -42,7 +42,7 @@ import numpy as np
 
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.secrets import redact
-from vlmpose_core.bench.evaluate import Score, score_goal
+from vlmpose_core.open6dor.criteria import Score, score_goal
 from vlmpose_core.bench.suite import Task, load_task
 
 ROLES = ("view_choice", "target_selection", "evaluator", "proposer")

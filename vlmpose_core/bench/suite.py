@@ -35,7 +35,7 @@ from vlmpose_core.scene import assets
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.geometry.frame import WorldFrame
 from vlmpose_core.scene.model import Scene
-from vlmpose_core.bench.evaluate import PositionGoal, RotationConstraint, RotationGoal, position_success, rotation_success
+from vlmpose_core.open6dor.criteria import PositionGoal, RotationConstraint, RotationGoal, position_success, rotation_success
 
 SUITE_VERSION = 1
 TRACKS = ("position", "rotation", "6dof")

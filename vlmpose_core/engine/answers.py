@@ -25,7 +25,6 @@ from typing import Any, Literal, Union
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from vlmpose_core.errors import AnswerError
-from vlmpose_core.engine.vocab import ROLES, Role  # noqa: F401  (re-exported)
 
 MAX_TRANSLATION_UNITS = 50.0
 """|t-hat| components above this (axis units) are treated as absurd and re-asked."""

@@ -56,7 +56,7 @@ class StepEvent(_Event):
     @classmethod
     def _nest(cls, data: Any) -> Any:
         if isinstance(data, Mapping) and "record" not in data:
-            from vlmpose_core.engine.steps import StepRecord
+            from vlmpose_core.engine.records import StepRecord
 
             return {"event": "step", "v": data.get("v", 1), "record": StepRecord.from_json(data)}
         return data
@@ -291,7 +291,7 @@ def _resume(state: LogState, ev: ResumeEvent) -> None:
 
 
 def _abandoned(state: LogState, ev: AbandonedEvent) -> None:
-    from vlmpose_core.engine.steps import StepRecord
+    from vlmpose_core.engine.records import StepRecord
 
     state.abandoned.append(StepRecord.from_json(ev.step))
 

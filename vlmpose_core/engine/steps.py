@@ -5,17 +5,18 @@ that a stop request may abandon (the record of a finished step is :class:`vlmpos
 from __future__ import annotations
 
 import dataclasses
+import functools
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Literal, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
 from vlmpose_core.engine.agent import AgentRequest, Attempt
 from vlmpose_core.engine.answers import AnswerLimits, AnyAnswer, from_wire
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.engine.records import StepRecord  # noqa: F401  (re-exported)
+
 from vlmpose_core.engine.vocab import Role, StepKind
 
 
@@ -131,3 +132,12 @@ def attempt_json(a: Attempt) -> dict[str, Any]:
 def to_answer(kind: str, answer: Any, limits: AnswerLimits) -> AnyAnswer:
     """Validate an answer (an answers.* model, a wire dict or raw text) for ``kind`` -> typed answer."""
     return from_wire(kind, answer, limits)
+
+
+def locked(fn):
+    """Run an Engine method under the engine's lock (reads from other threads see whole changes)."""
+    @functools.wraps(fn)
+    def wrapper(self, *args, **kwargs):
+        with self._lock:
+            return fn(self, *args, **kwargs)
+    return wrapper

@@ -14,7 +14,7 @@ Inputs (the public Open6DOR V2 release used by SoFar)::
         target_position      [x, y, z]  the target's final centre, world metres
         transform_matrix     3x3 delta rotation: final = transform_matrix @ initial
 
-Criteria are those of :mod:`vlmpose_core.bench.evaluate` (z-up frame), with the reference
+Criteria are those of :mod:`vlmpose_core.open6dor.criteria` (z-up frame), with the reference
 evaluator's data conventions. Where the reference code (SoFar ``open6dor/eval_open6dor.py``
 and Open6DOR's ``evaluator.py``) is ambiguous or self-contradictory, we chose:
 
@@ -61,7 +61,7 @@ import numpy as np
 
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.geometry.frame import WorldFrame
-from vlmpose_core.bench.evaluate import RELATIONS, SIDE_RELATIONS, angle_between_deg, position_success, rotation_success
+from vlmpose_core.open6dor.criteria import RELATIONS, SIDE_RELATIONS, angle_between_deg, position_success, rotation_success
 
 CONFIG_NAME = "task_config_new5.json"
 RESULT_PATH = ("output", "result.json")

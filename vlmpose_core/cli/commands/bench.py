@@ -61,7 +61,7 @@ def _parse_config(name: str) -> dict:
 
 
 def _loop_config(args, flags: dict):
-    from vlmpose_core.engine.engine import LoopConfig
+    from vlmpose_core.engine.records import LoopConfig
 
     return LoopConfig(views=args.views, size=args.size, max_iterations=args.max_iterations,
                       multiview=not flags.get("no-multiview"), axes=not flags.get("no-axes"),

@@ -99,7 +99,9 @@ def _describe(rec) -> str:
 def run(args: argparse.Namespace) -> int:
     from vlmpose_core.errors import VlmposeError
     from vlmpose_core.scene.io import scene_args_of, scene_from_args
-    from vlmpose_core.engine.engine import LOOP_ROLES, Engine, LoopConfig
+    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.engine.records import LoopConfig
+    from vlmpose_core.engine.vocab import ROLES
     from vlmpose_core.engine.session import Session, embed_scene
     from vlmpose_core.cli.commands.loop_options import agent_options
 
@@ -138,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
                                session_dir=out, scene_args=scene_args_of(args), prompt_dir=args.prompts)
     if args.embed_scene and scene.source is not None:
         embed_scene(engine.session, scene.source)
-    for role in LOOP_ROLES:
+    for role in ROLES:
         engine.agent(role)  # a bad model name or a missing key fails now, before any rendering
     progress = _Progress()
     try:

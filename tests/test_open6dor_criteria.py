@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from vlmpose_core.scene.assets import Placement, tabletop_scene
-from vlmpose_core.bench.evaluate import (
+from vlmpose_core.open6dor.criteria import (
     PositionGoal, RotationConstraint, RotationGoal, position_success, rotation_success, score_goal,
 )
 from vlmpose_core.open6dor.evaluate import score_task_folder
