@@ -377,7 +377,7 @@ def export_glb(app, engine, *, client_id: Any = None) -> list:
 
 def export_result(app, engine, *, client_id: Any = None) -> list:
     """Write ``result.json``, copy the scene into the session (so the folder reopens anywhere), send the file."""
-    from vlmpose_core.engine.session import embed_scene
+    from vlmpose_core.engine.session_scene import embed_scene
 
     if engine.session is None:
         raise VlmposeError("this run has no session folder to write result.json to")

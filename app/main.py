@@ -133,7 +133,8 @@ def _build_app(args: argparse.Namespace):
 def _recorded_scene_arguments(args: argparse.Namespace, session_dir: Path) -> None:
     """Fill unset scene arguments from a session (e.g. an --rgbd folder and its --up), the scene
     found as the session says: its embedded copy, its relative path, its absolute path."""
-    from vlmpose_core.engine.session import Session, resolve_session_scene, session_scene_args
+    from vlmpose_core.engine.session import Session
+    from vlmpose_core.engine.session_scene import resolve_session_scene, session_scene_args
 
     session = Session.open(session_dir)
     path = resolve_session_scene(session.header, session.root)

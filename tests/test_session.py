@@ -17,7 +17,8 @@ from scripted_agent import NO, ROLES, YES, action, scripted_engine
 from vlmpose_core.cli.main import main as cli_main
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.engine.engine import Engine
-from vlmpose_core.engine.session import SESSION_VERSION, Session
+from vlmpose_core.engine.session import Session
+from vlmpose_core.engine.session_header import SESSION_VERSION
 
 TESTS = Path(__file__).resolve().parent
 

@@ -18,7 +18,8 @@ from vlmpose_core.cli.main import main as cli_main
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.engine.engine import Engine
 from vlmpose_core.engine.records import LoopConfig
-from vlmpose_core.engine.session import Session, scene_hash
+from vlmpose_core.engine.session import Session
+from vlmpose_core.engine.session_scene import scene_hash
 
 INSTRUCTION = "Place the mug to the right of the plate, handle facing left"
 SMALL = ("--model", "heuristic", "--views", "2", "--size", "64", "--max-iterations", "2")

@@ -182,7 +182,7 @@ def check_model_name(name: str) -> None:
     """Raise VlmposeError for a name that is neither built in nor routable by litellm (no network call)."""
     if is_builtin(name):
         return
-    from vlmpose_core import offline  # noqa: F401  (litellm must use its bundled cost map)
+    import vlmpose_core.offline  # noqa: F401  (litellm must use its bundled cost map)
     import litellm
 
     litellm.suppress_debug_info = True

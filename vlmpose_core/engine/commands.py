@@ -14,7 +14,7 @@ from vlmpose_core.engine.agent import Agent, agent_name, make_agent
 from vlmpose_core.engine.answers import AnswerLimits, AnyAnswer
 from vlmpose_core.engine.events import ModelSpec
 from vlmpose_core.engine.records import StepRecord
-from vlmpose_core.engine.session import agent_options_for_disk
+from vlmpose_core.engine.session_header import agent_options_for_disk
 from vlmpose_core.engine.steps import locked
 from vlmpose_core.engine.steps import to_answer as _to_answer
 from vlmpose_core.engine.vocab import ROLES

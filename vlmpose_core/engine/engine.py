@@ -53,13 +53,8 @@ from vlmpose_core.engine.inputs import StepInputs
 from vlmpose_core.engine.records import LoopConfig, StepRecord
 from vlmpose_core.engine.results import EngineResults
 from vlmpose_core.engine.running import StepRunner
-from vlmpose_core.engine.session import (
-    agent_options_for_disk,
-    check_session_scene,
-    jsonable_scene_args,
-    load_session_scene,
-    scene_reference,
-)
+from vlmpose_core.engine.session_header import agent_options_for_disk, jsonable_scene_args
+from vlmpose_core.engine.session_scene import check_session_scene, load_session_scene, scene_reference
 from vlmpose_core.engine.steps import InFlight, PendingStep, locked
 from vlmpose_core.engine.vocab import ROLES
 from vlmpose_core.errors import VlmposeError

@@ -102,7 +102,8 @@ def run(args: argparse.Namespace) -> int:
     from vlmpose_core.engine.engine import Engine
     from vlmpose_core.engine.records import LoopConfig
     from vlmpose_core.engine.vocab import ROLES
-    from vlmpose_core.engine.session import Session, embed_scene
+    from vlmpose_core.engine.session import Session
+    from vlmpose_core.engine.session_scene import embed_scene
     from vlmpose_core.cli.commands.loop_options import agent_options
 
     if "human" in (args.model, args.evaluator_model, args.proposer_model):
@@ -183,7 +184,7 @@ def _check_resume_settings(engine, out: Path, scene, config, models: dict, args:
     models, prompt folder or given target/related objects."""
     from vlmpose_core.errors import VlmposeError
     from vlmpose_core.scene.io import scene_args_of
-    from vlmpose_core.engine.session import jsonable_scene_args
+    from vlmpose_core.engine.session_header import jsonable_scene_args
 
     header = engine.session.header if engine.session is not None else {}
     recorded = header.get("frame")

@@ -1,0 +1,133 @@
+"""The session header (``session.json``): its schema, and what may be written to it (never a key).
+
+:class:`SessionHeader` checks a header read back, so a damaged one is refused in one line naming
+the field; :func:`clean_header` is what every header write goes through.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Mapping
+
+from pydantic import BaseModel, ConfigDict, ValidationError
+
+from vlmpose_core.engine.records import LoopConfig
+from vlmpose_core.errors import VlmposeError
+from vlmpose_core.secrets import looks_like_key, redact_deep
+
+SESSION_VERSION = 2
+READABLE_VERSIONS = (1, 2)
+"""Version 2 adds the ``rename`` event (version 1 kept renames in the header); both are read."""
+HEADER_FILE = "session.json"
+SECRET_OPTION_WORDS = ("api_key", "authorization", "header", "token", "secret", "password")
+"""Agent options whose name contains one of these are never written (api_key_env is allowed)."""
+
+
+def agent_options_for_disk(options: Mapping[str, Any]) -> dict[str, Any]:
+    """Agent options safe to write: drops secret-named options (keeps ``api_key_env``, a NAME) and any
+    value that looks like a key (:func:`vlmpose_core.secrets.looks_like_key`), whatever its option."""
+    safe: dict[str, Any] = {}
+    for key, value in options.items():
+        low = key.lower()
+        if low != "api_key_env" and any(word in low for word in SECRET_OPTION_WORDS):
+            continue
+        if looks_like_key(value if isinstance(value, str) else None):
+            continue
+        if isinstance(value, (str, int, float, bool, type(None))):
+            safe[key] = value
+        elif isinstance(value, Path):
+            safe[key] = str(value)
+    return safe
+
+
+def clean_header(header: Mapping[str, Any]) -> dict[str, Any]:
+    """``header`` as it may be written: models' options through :func:`agent_options_for_disk`,
+    every other string through :func:`vlmpose_core.secrets.redact`."""
+    out = dict(header)
+    models = out.get("models")
+    if isinstance(models, dict):
+        out["models"] = {role: ({**spec, "options": agent_options_for_disk(spec.get("options") or {})}
+                                if isinstance(spec, dict) and isinstance(spec.get("options"), dict) else spec)
+                         for role, spec in models.items()}
+    return redact_deep(out)
+
+
+def jsonable_scene_args(args: Mapping[str, Any] | None) -> dict[str, Any]:
+    """Scene-loading arguments (``loaders.add_scene_arguments`` dests) as JSON values; paths made absolute."""
+    out: dict[str, Any] = {}
+    for key, value in (args or {}).items():
+        if isinstance(value, Path):
+            value = str(value.resolve())
+        if isinstance(value, (list, tuple)):
+            value = [str(v) for v in value]
+        if isinstance(value, (str, int, float, bool, type(None), list)):
+            out[key] = value
+    return out
+
+
+class RoleModel(BaseModel):
+    """One role's model in the header: the name and the options (never a key)."""
+
+    model_config = ConfigDict(extra="allow")
+    model: str
+    options: dict[str, Any] = {}
+
+
+class SceneInfo(BaseModel):
+    """How the scene is loaded again: ``source`` path, scene ``args``, object names, ``ref`` (portable)."""
+
+    model_config = ConfigDict(extra="allow")
+    source: str | None = None
+    args: dict[str, Any] = {}
+    objects: list[str] | None = None
+    ref: dict[str, Any] = {}
+
+
+class SessionHeader(BaseModel):
+    """What ``session.json`` must hold to be opened (unknown keys are kept)."""
+
+    model_config = ConfigDict(extra="allow")
+    version: int
+    instruction: str
+    models: dict[str, RoleModel]
+    config: LoopConfig
+    created: float | None = None
+    frame: dict[str, str] | None = None
+    scene_path: str | None = None
+    scene: SceneInfo | None = None
+    target: str | None = None
+    related: list[str] | None = None
+    prompt_dir: str | None = None
+    renames: dict[str, str] | None = None
+
+
+def read_header(path: Path) -> dict[str, Any]:
+    """The header in ``path`` (a session.json) as a dict, checked against :class:`SessionHeader`.
+
+    The returned ``config`` holds the checked values (e.g. ``"4"`` becomes 4). Anything that
+    does not fit is refused in one line naming the file and the field.
+    """
+    damaged = f"restore {HEADER_FILE} from a copy, or start a new session in another folder"
+    try:
+        header = json.loads(path.read_bytes())
+    except OSError as exc:
+        raise VlmposeError(f"{path} cannot be read ({exc.strerror or exc})") from None
+    except ValueError as exc:
+        raise VlmposeError(f"{path} is not JSON ({exc}); the session header is damaged: {damaged}") from None
+    if not isinstance(header, dict):
+        raise VlmposeError(f"{path} holds a JSON {type(header).__name__}, not an object; the session header is "
+                           f"damaged: {damaged}")
+    version = header.get("version")
+    if version not in READABLE_VERSIONS:
+        raise VlmposeError(f"{path} has session format version {version!r}; this vlmpose reads versions "
+                           f"{', '.join(map(str, READABLE_VERSIONS))} (a newer vlmpose wrote it? upgrade)")
+    try:
+        checked = SessionHeader.model_validate(header)
+    except ValidationError as exc:
+        problems = "; ".join(f"{'.'.join(str(x) for x in err['loc']) or 'header'}: {err['msg']}"
+                             for err in exc.errors()[:3])
+        raise VlmposeError(f"{path} is damaged ({problems}); {damaged}") from None
+    except VlmposeError as exc:  # a LoopConfig value out of range
+        raise VlmposeError(f"{path} is damaged (config: {exc}); {damaged}") from None
+    return {**header, "config": {**header["config"], **checked.config.to_json()}}

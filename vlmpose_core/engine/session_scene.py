@@ -1,0 +1,221 @@
+"""Where a session's scene is: its content hash, its paths, an embedded copy, and loading it again.
+
+A session records its scene by sha256 (of the file, or of a folder's files in sorted order) and by
+path, absolute and relative to the session folder; ``--embed-scene`` (and the viewer's export)
+copies the scene into ``<session>/scene/`` so the folder alone reopens on another machine.
+Reopening looks at the embedded copy, then the relative path, then the absolute one, and takes the
+first whose hash matches; a scene whose hash changed is refused in one line naming both hashes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any, Mapping
+
+from vlmpose_core.engine.session import Session
+from vlmpose_core.errors import VlmposeError
+
+SCENE_DIR = "scene"
+"""Where an embedded scene lives inside a session folder."""
+
+
+def _scene_files(path: Path, exclude: Path | None = None) -> list[tuple[str, Path]]:
+    """``(relative name, file)`` of a scene, sorted: the file itself, or every file of a folder.
+
+    In a folder, hidden names, a top-level ``output/`` (where an Open6DOR task gets its
+    prediction written) and ``exclude`` (a session folder kept inside the scene folder) are left out.
+    """
+    if path.is_file():
+        return [(path.name, path)]
+    skip = None if exclude is None else Path(exclude).resolve()
+    if skip is not None and not skip.is_relative_to(path.resolve()):
+        skip = None  # only a session folder *inside* the scene folder is left out (not the scene inside a session)
+    files = []
+    for item in path.rglob("*"):
+        rel = item.relative_to(path)
+        if (not item.is_file() or any(part.startswith(".") for part in rel.parts) or rel.parts[0] == "output"
+                or (skip is not None and item.resolve().is_relative_to(skip))):
+            continue
+        files.append((rel.as_posix(), item))
+    return sorted(files)
+
+
+def _file_sha256(path: Path) -> hashlib._Hash:
+    digest = hashlib.sha256()
+    with path.open("rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest
+
+
+def scene_hash(path: str | Path, exclude: Path | None = None) -> str:
+    """sha256 (hex) of a scene: of the file itself (as ``sha256sum`` prints it), or, for a folder
+    (OBJ folder, RGB-D capture, Open6DOR task), of each file's name and sha256 in sorted order."""
+    path = Path(path)
+    if path.is_file():
+        return _file_sha256(path).hexdigest()
+    digest = hashlib.sha256()
+    for rel, item in _scene_files(path, exclude):
+        digest.update(rel.encode() + b"\0" + _file_sha256(item).digest())
+    return digest.hexdigest()
+
+
+def _scene_arg(scene_args: Mapping[str, Any] | None) -> str:
+    """Which scene argument names the scene's file or folder: ``rgbd`` or ``scene``."""
+    return "rgbd" if (scene_args or {}).get("rgbd") else "scene"
+
+
+def scene_reference(scene_source: str | Path | None, scene_args: Mapping[str, Any] | None,
+                    session_root: Path) -> dict[str, Any]:
+    """How a session finds its scene again on any machine (``header["scene"]["ref"]``).
+
+    ``{"arg": "scene" | "rgbd", "path": absolute, "relative": path from the session folder (None
+    if there is none), "sha256": scene_hash, "embedded": None}``; ``{}`` for a scene made in memory.
+    """
+    arg = _scene_arg(scene_args)
+    source = scene_source or (scene_args or {}).get(arg)
+    if not source or not Path(source).exists():
+        return {}
+    path = Path(source).expanduser().resolve()
+    try:
+        relative = os.path.relpath(path, Path(session_root).resolve())
+    except ValueError:  # another drive
+        relative = None
+    return {"arg": arg, "path": str(path), "relative": relative, "sha256": scene_hash(path, session_root),
+            "embedded": None}
+
+
+def _changed(root: Path, path: Path, recorded: str, found: str) -> VlmposeError:
+    return VlmposeError(f"the scene of session {root} changed: {path} has sha256 {found[:12]}, the session was "
+                        f"recorded on {recorded[:12]}; put the recorded scene back, or start anew in another folder")
+
+
+def resolve_session_scene(header: Mapping[str, Any], root: Path) -> Path | None:
+    """The scene file or folder of a session: its embedded copy, else the recorded relative path, else
+    the absolute one, the first that exists with the recorded sha256. None if the header names none.
+
+    Refuses in one line (both hashes) when the scene exists but its content changed. Sessions
+    without a hash (older ones) get their recorded path as it is.
+    """
+    root = Path(root)
+    info = header.get("scene") or {}
+    ref = info.get("ref") or {}
+    recorded = (info.get("args") or {}).get(ref.get("arg") or _scene_arg(info.get("args"))) or info.get("source")
+    candidates = [root / ref["embedded"] if ref.get("embedded") else None,
+                  root / ref["relative"] if ref.get("relative") else None,
+                  Path(ref["path"]) if ref.get("path") else None,
+                  Path(recorded) if recorded else None]
+    existing: list[Path] = []
+    for path in candidates:
+        if path is not None and path.exists() and path.resolve() not in [p.resolve() for p in existing]:
+            existing.append(path)
+    if not ref.get("sha256"):
+        return existing[0] if existing else (Path(recorded) if recorded else None)
+    first_mismatch = None
+    for path in existing:
+        found = scene_hash(path, root)
+        if found == ref["sha256"]:
+            return path
+        first_mismatch = first_mismatch or (path, found)
+    if first_mismatch is not None:
+        raise _changed(root, first_mismatch[0], ref["sha256"], first_mismatch[1])
+    raise VlmposeError(f"the scene of session {root} is not at {ref.get('path')} any more (nor embedded in the "
+                       "session); pass it with --scene, or re-record with --embed-scene to keep it in the session")
+
+
+def check_session_scene(header: Mapping[str, Any], root: Path, scene_source: str | Path | None) -> None:
+    """Refuse (one line, both hashes) a scene given for a session whose recorded content differs."""
+    ref = (header.get("scene") or {}).get("ref") or {}
+    if not ref.get("sha256") or scene_source is None or not Path(scene_source).exists():
+        return
+    found = scene_hash(scene_source, root)
+    if found != ref["sha256"]:
+        raise _changed(Path(root), Path(scene_source), ref["sha256"], found)
+
+
+def session_scene_args(header: Mapping[str, Any], root: Path, path: Path | None = ...) -> dict[str, Any]:  # type: ignore[assignment]
+    """The recorded scene arguments with the scene's path as :func:`resolve_session_scene` finds it
+    (``path``: already resolved)."""
+    info = header.get("scene") or {}
+    args = dict(info.get("args") or {})
+    if path is ...:
+        path = resolve_session_scene(header, root)
+    if args and path is not None:
+        args[(info.get("ref") or {}).get("arg") or _scene_arg(args)] = str(path)
+    return args
+
+
+def load_session_scene(header: Mapping[str, Any], root: Path):
+    """The scene of a session, loaded from its recorded arguments (or its source path), found as
+    :func:`resolve_session_scene` says (embedded copy, relative path, absolute path)."""
+    import argparse
+
+    path = resolve_session_scene(header, root)
+    args = session_scene_args(header, root, path)
+    try:
+        from vlmpose_core.scene.io import load_scene, scene_from_args
+    except ImportError as exc:
+        raise VlmposeError(f"cannot load the session's scene: {exc}") from None
+    if args:
+        return scene_from_args(argparse.Namespace(**args))
+    if path is not None:
+        frame = header.get("frame") or {}
+        return load_scene(path, up=frame.get("up"), front=frame.get("front"))
+    raise VlmposeError(f"session {root} does not record its scene; pass the scene explicitly")
+
+
+def embed_scene(session: Session, scene_path: str | Path) -> Path:
+    """Copy the scene file or folder into ``<session>/scene/`` and record it in the header, so the
+    folder alone (zipped, moved, sent) reopens anywhere. Returns the copy; does nothing when the
+    session already holds a copy. A ``.gltf`` brings the files its buffers and images name.
+    """
+    source = Path(scene_path).expanduser().resolve()
+    header = dict(session.header)
+    info = dict(header.get("scene") or {})
+    ref = dict(info.get("ref") or {}) or scene_reference(source, info.get("args"), session.root)
+    if ref.get("embedded") and (session.root / ref["embedded"]).exists():
+        return session.root / ref["embedded"]
+    if not source.exists():
+        raise VlmposeError(f"cannot embed the scene: {source} does not exist")
+    found = scene_hash(source, session.root)
+    if ref.get("sha256") and found != ref["sha256"]:
+        raise _changed(session.root, source, ref["sha256"], found)
+    session._writable()
+    target = session.root / SCENE_DIR / source.name
+    staging = Path(tempfile.mkdtemp(prefix=".scene.", dir=session.root))
+    try:
+        for rel, item in _scene_files(source, session.root) + _gltf_companions(source):
+            (staging / source.name / rel if source.is_dir() else staging / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(item, staging / source.name / rel if source.is_dir() else staging / rel)
+        if (session.root / SCENE_DIR).exists():
+            shutil.rmtree(session.root / SCENE_DIR)
+        os.replace(staging, session.root / SCENE_DIR)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    ref.update(sha256=found, embedded=target.relative_to(session.root).as_posix())
+    info["ref"] = ref
+    session.write_header({**header, "scene": info})
+    return target
+
+
+def _gltf_companions(path: Path) -> list[tuple[str, Path]]:
+    """Files a ``.gltf`` names by relative URI (buffers, images), as ``(relative name, file)``."""
+    if path.suffix.lower() != ".gltf" or not path.is_file():
+        return []
+    try:
+        doc = json.loads(path.read_bytes())
+    except ValueError:
+        return []
+    out = []
+    for item in (doc.get("buffers") or []) + (doc.get("images") or []):
+        uri = item.get("uri") if isinstance(item, dict) else None
+        if uri and ":" not in uri and (path.parent / uri).is_file():
+            out.append((uri, path.parent / uri))
+    return out
+
+
