@@ -249,20 +249,12 @@ def set_model(app, engine, *, role: str, name: str, api_base: str = "") -> list:
 
 
 def _answer_or_override(engine, answer: Any, expect: str) -> list:
-    pending = engine.pending()
-    if pending is not None and pending.waits_for_person and pending.kind == expect:
-        rec = engine.step(answer=answer, by="person")
-        return [("record", rec)] + _after_step(engine)
-    head = engine.steps[engine.head] if engine.head is not None else None
-    if head is None or head.kind != expect:
-        raise VlmposeError(f"there is no {expect} answer to override now; step until the "
-                           f"{'proposer answers' if expect == 'propose' else 'evaluator answers'}")
-    engine.override(answer, by="person")
+    """A person's answer through the engine's policy (``Engine.answer_as_person``), as page events."""
+    records = engine.answer_as_person(answer, kind=expect, by="person")
     events: list = [("timeline", None)]
-    if expect == "propose" and engine.pending() is not None and engine.pending().kind == "apply":
-        rec = engine.step()  # apply the person's action now
-        events += [("record", rec)] + _after_step(engine)
-    return events
+    for rec in records:
+        events.append(("record", rec))
+    return events + (_after_step(engine) if records else [])
 
 
 def _after_step(engine) -> list:

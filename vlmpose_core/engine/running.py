@@ -204,6 +204,28 @@ class StepRunner:
             return build("proposer_euler", translation=translation, rotation=euler, reasoning=reasoning)
         return build("proposer", translation=translation, dominant_rotation_axis=axis, angle=angle, reasoning=reasoning)
 
+
+    def answer_as_person(self, answer: AnyAnswer | Mapping[str, Any] | str, *, kind: str,
+                         by: str = "person") -> list[StepRecord]:
+        """A person's answer for the ``kind`` step in front of them (the viewer's Override tab); the records made.
+
+        If that step waits for a person, the answer is the step's answer. Otherwise it overrides the
+        last answer of that kind before it takes effect, and a person's action is applied at once
+        (the proposer's was about to be). VlmposeError when no ``kind`` answer can be given now.
+        """
+        pending = self.pending()
+        if pending is not None and pending.waits_for_person and pending.kind == kind:
+            return [self.step(answer=answer, by=by)]
+        head = self.steps[self.head] if self.head is not None else None
+        if head is None or head.kind != kind:
+            who = "the proposer answers" if kind == "propose" else "the evaluator answers"
+            raise VlmposeError(f"there is no {kind} answer to override now; step until {who}")
+        self.override(answer, by=by)
+        nxt = self.pending()
+        if kind == "propose" and nxt is not None and nxt.kind == "apply":
+            return [self.step()]
+        return []
+
     def stream(self) -> Iterator[StepRecord]:
         """Run steps until the end (or a step that waits for a person), yielding each record."""
         while True:
