@@ -19,7 +19,7 @@ DEFAULT_INSTRUCTIONS = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from vlmpose_core.scene.io import add_scene_arguments
+    from vlmpose_core.cli.scene_args import add_scene_arguments
 
     parser = argparse.ArgumentParser(
         prog="vlmpose-viewer",
@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _build_app(args: argparse.Namespace):
     from vlmpose_core.errors import VlmposeError
-    from vlmpose_core.scene.io import scene_args_of, scene_from_args
+    from vlmpose_core.cli.scene_args import scene_args_of, scene_from_args
     from vlmpose_core.engine.engine import LoopConfig
 
     from . import engine_ops

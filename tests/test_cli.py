@@ -47,7 +47,8 @@ def test_run_resumes_a_session_the_viewer_stopped(kitchen_path, tmp_path):
     import json
     from types import SimpleNamespace
 
-    from vlmpose_core.scene.io import load_scene, scene_args_of
+    from vlmpose_core.cli.scene_args import scene_args_of
+    from vlmpose_core.scene.io import load_scene
     from vlmpose_core.engine.engine import Engine, LoopConfig
 
     out = tmp_path / "s"

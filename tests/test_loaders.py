@@ -17,8 +17,9 @@ from vlmpose_core.errors import SceneError, VlmposeError
 from vlmpose_core.geometry.frame import WorldFrame
 from vlmpose_core.geometry.pose import rotation_about_axis
 from vlmpose_core.scene.model import Scene, SceneObject
-from vlmpose_core.scene.io import (add_scene_arguments, load_scene, sample_scene_path, save_scene_glb,
-                                  scene_from_args, texture_of)
+from vlmpose_core.cli.scene_args import add_scene_arguments, scene_from_args
+from vlmpose_core.scene.io import load_scene, sample_scene_path, save_scene_glb
+from vlmpose_core.scene.visuals import texture_of
 
 KITCHEN = ["table", "teapot", "bowl", "bottle", "box", "plate", "mug", "teacup", "marker", "spoon", "knife"]
 

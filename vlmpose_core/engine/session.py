@@ -523,16 +523,14 @@ def session_scene_args(header: Mapping[str, Any], root: Path, path: Path | None 
 def load_session_scene(header: Mapping[str, Any], root: Path):
     """The scene of a session, loaded from its recorded arguments (or its source path), found as
     :func:`resolve_session_scene` says (embedded copy, relative path, absolute path)."""
-    import argparse
-
     path = resolve_session_scene(header, root)
     args = session_scene_args(header, root, path)
     try:
-        from vlmpose_core.scene.io import load_scene, scene_from_args
+        from vlmpose_core.scene.io import load_scene, load_scene_from_args
     except ImportError as exc:
         raise VlmposeError(f"cannot load the session's scene: {exc}") from None
     if args:
-        return scene_from_args(argparse.Namespace(**args))
+        return load_scene_from_args(args)
     if path is not None:
         frame = header.get("frame") or {}
         return load_scene(path, up=frame.get("up"), front=frame.get("front"))

@@ -116,7 +116,7 @@ def mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray | None]:
     corner_n = vn[f]
     sharp = (corner_n * fn[:, None, :]).sum(-1) < 0.8
     corner_n = np.where(sharp[..., None], fn[:, None, :], corner_n)
-    from vlmpose_core.scene.io import flat_color_of, texture_of
+    from vlmpose_core.scene.visuals import flat_color_of, texture_of
 
     uv = np.zeros((len(f), 3, 2))
     image = None

@@ -12,7 +12,7 @@ HELP = "render multi-view images, object masks and cameras of a scene (headless)
 
 
 def add_arguments(parser) -> None:
-    from vlmpose_core.scene.io import add_scene_arguments
+    from vlmpose_core.cli.scene_args import add_scene_arguments
 
     add_scene_arguments(parser)
     parser.add_argument("--views", type=int, default=10, metavar="K", help="number of orbit views (default 10)")
@@ -40,7 +40,7 @@ def run(args) -> int:
     import numpy as np
 
     from vlmpose_core.errors import VlmposeError
-    from vlmpose_core.scene.io import scene_from_args
+    from vlmpose_core.cli.scene_args import scene_from_args
     from vlmpose_core.render.overlay import axis_arrows, default_axis_length, label_objects
     from vlmpose_core.render.renderer import Renderer, orbit_cameras
 

@@ -17,7 +17,7 @@ from pathlib import Path
 HELP = "run the closed loop on a scene and an instruction; writes result.json and the session to --out"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from vlmpose_core.scene.io import add_scene_arguments
+    from vlmpose_core.cli.scene_args import add_scene_arguments
     from vlmpose_core.cli.commands.loop_options import add_loop_arguments, add_model_arguments
 
     add_scene_arguments(parser, required=True)
@@ -98,7 +98,7 @@ def _describe(rec) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from vlmpose_core.errors import VlmposeError
-    from vlmpose_core.scene.io import scene_args_of, scene_from_args
+    from vlmpose_core.cli.scene_args import scene_args_of, scene_from_args
     from vlmpose_core.engine.engine import LOOP_ROLES, Engine, LoopConfig
     from vlmpose_core.engine.session import Session, embed_scene
     from vlmpose_core.cli.commands.loop_options import agent_options
@@ -180,7 +180,7 @@ def _check_resume_settings(engine, out: Path, scene, config, models: dict, args:
     """Resuming continues the recorded run: refuse a different frame, scene arguments, loop settings,
     models, prompt folder or given target/related objects."""
     from vlmpose_core.errors import VlmposeError
-    from vlmpose_core.scene.io import scene_args_of
+    from vlmpose_core.cli.scene_args import scene_args_of
     from vlmpose_core.engine.session import jsonable_scene_args
 
     header = engine.session.header if engine.session is not None else {}
