@@ -181,7 +181,7 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
 
         model : model name for every role; ``role_models`` overrides per role.
         agent_options : passed to ``make_agent`` (api_base, api_key_env, timeout, ...).
-        scene_args : how to load the scene again (``loaders.add_scene_arguments`` dests), for reopening.
+        scene_args : how to load the scene again (``cli.scene_args.add_scene_arguments`` dests), for reopening.
         """
         from vlmpose_core.engine.prompts import PromptSet
         from vlmpose_core.engine.session import Session
