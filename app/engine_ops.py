@@ -117,7 +117,7 @@ def step_images(engine, record) -> list[np.ndarray]:
 
 
 def camera_from_dict(data: dict) -> Any:
-    from vlmpose_core.render.renderer import Camera
+    from vlmpose_core.geometry.camera import Camera
 
     return Camera.from_json(data)
 

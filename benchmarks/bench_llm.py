@@ -55,7 +55,8 @@ def synthetic_render(size: int, seed: int) -> np.ndarray:
 def real_renders(scene_name: str, n: int, size: int) -> list[np.ndarray]:
     """``n`` orbit views of a sample scene from the project's renderer, (size, size, 3) uint8 each."""
     from vlmpose_core.scene.io import load_scene, sample_scene_path
-    from vlmpose_core.render.renderer import Renderer, orbit_cameras
+    from vlmpose_core.render.framing import orbit_cameras
+    from vlmpose_core.render.renderer import Renderer
 
     scene = load_scene(sample_scene_path(scene_name))
     return [v.rgb for v in Renderer(scene).render(orbit_cameras(scene, n_views=n, size=size))]

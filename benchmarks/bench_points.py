@@ -31,7 +31,8 @@ def _frame(scene_path: Path, folder: Path) -> int:
     from PIL import Image
 
     from vlmpose_core.scene.io import load_scene
-    from vlmpose_core.render.renderer import Camera, Renderer
+    from vlmpose_core.geometry.camera import Camera
+    from vlmpose_core.render.renderer import Renderer
 
     scene = load_scene(scene_path)
     lo, hi = scene.aabb(scene.movable_names or None)
@@ -56,7 +57,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--size", type=int, default=512)
     args = parser.parse_args(argv)
 
-    from vlmpose_core.render.renderer import Renderer, orbit_cameras
+    from vlmpose_core.render.framing import orbit_cameras
+    from vlmpose_core.render.renderer import Renderer
     from vlmpose_core.scene.rgbd import load_rgbd
 
     with tempfile.TemporaryDirectory() as tmp:

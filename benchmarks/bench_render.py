@@ -55,7 +55,8 @@ def _cold_load(path) -> float:
 
 def bench_ours(scene, sizes, repeats: int) -> dict[int, float]:
     from vlmpose_core.render.overlay import axis_arrows, default_axis_length
-    from vlmpose_core.render.renderer import Renderer, orbit_cameras
+    from vlmpose_core.render.framing import orbit_cameras
+    from vlmpose_core.render.renderer import Renderer
 
     renderer = Renderer(scene)
     L = default_axis_length(scene, TARGET_OBJECT)
@@ -73,7 +74,9 @@ def bench_ours(scene, sizes, repeats: int) -> dict[int, float]:
 def bench_points(scene, repeats: int) -> tuple[float, int]:
     """Render the kitchen as one 640x480 RGB-D frame, lift it per object, time 10 views of the clouds."""
     from vlmpose_core.render.overlay import axis_arrows, default_axis_length
-    from vlmpose_core.render.renderer import Camera, Renderer, orbit_cameras
+    from vlmpose_core.geometry.camera import Camera
+    from vlmpose_core.render.framing import orbit_cameras
+    from vlmpose_core.render.renderer import Renderer
     from vlmpose_core.scene.model import Scene, SceneObject
 
     box = scene.aabb(scene.movable_names)
@@ -130,7 +133,7 @@ def pyrender_worker(spec_path: str) -> int:
 
     from vlmpose_core.scene.io import load_scene
     from vlmpose_core.render.overlay import axis_arrows, default_axis_length
-    from vlmpose_core.render.renderer import orbit_cameras
+    from vlmpose_core.render.framing import orbit_cameras
 
     spec = json.loads(Path(spec_path).read_text())
     scene = load_scene(spec["scene"])

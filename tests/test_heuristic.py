@@ -326,7 +326,7 @@ def test_target_selection_answers_with_the_drawn_labels():
 
 
 def test_evaluator_points_at_the_front_view():
-    from vlmpose_core.render.renderer import orbit_cameras
+    from vlmpose_core.render.framing import orbit_cameras
 
     scene = build_scene(WorldFrame.z_up())
     # view 1 starts 180 degrees round, so the front view is image 3 of 4
@@ -339,7 +339,8 @@ def test_evaluator_points_at_the_front_view():
 @pytest.mark.parametrize("frame", FRAMES)
 def test_view_choice_picks_a_view_where_the_target_shows(frame):
     """A wall hides the cube from the front: the chosen view (rendered for real) shows the cube well."""
-    from vlmpose_core.render.renderer import Renderer, orbit_cameras
+    from vlmpose_core.render.framing import orbit_cameras
+    from vlmpose_core.render.renderer import Renderer
 
     base = build_scene(FRAMES[frame])
     c = Judge(base, {}).centre("cube")

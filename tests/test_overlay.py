@@ -10,7 +10,8 @@ from vlmpose_core.geometry.frame import AXIS_COLORS_RGB
 from vlmpose_core.scene.io import load_scene, sample_scene_path
 from vlmpose_core.render.overlay import axis_arrows, default_axis_length, draw_view_number, label_objects
 from vlmpose_core.geometry.pose import axis_length
-from vlmpose_core.render.renderer import Renderer, orbit_cameras
+from vlmpose_core.render.framing import orbit_cameras
+from vlmpose_core.render.renderer import Renderer
 
 SIZE = 320
 

@@ -14,7 +14,9 @@ from PIL import Image
 
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.scene.io import load_scene, sample_scene_path
-from vlmpose_core.render.renderer import Camera, Renderer, intrinsics_from_lens, orbit_cameras
+from vlmpose_core.geometry.camera import Camera, intrinsics_from_lens
+from vlmpose_core.render.framing import orbit_cameras
+from vlmpose_core.render.renderer import Renderer
 from vlmpose_core.scene.model import Scene, SceneObject
 
 SIZE = 256
@@ -253,7 +255,7 @@ def test_closed_renderer_says_so(kitchen):
 
 
 def test_missing_egl_gives_install_hint():
-    code = "from vlmpose_core.render.renderer import gl_context\ngl_context()"
+    code = "from vlmpose_core.render.gl import gl_context\ngl_context()"
     env = {"__EGL_VENDOR_LIBRARY_FILENAMES": "/nonexistent/egl.json", "PATH": "/usr/bin:/bin"}
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
     assert proc.returncode != 0

@@ -11,7 +11,8 @@ from PIL import Image
 
 from vlmpose_core.scene import assets
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.render.renderer import Camera, Renderer
+from vlmpose_core.geometry.camera import Camera
+from vlmpose_core.render.renderer import Renderer
 from vlmpose_core.scene.rgbd import SegmentOptions, camera_of, load_rgbd, write_frame
 
 W, H = 320, 240

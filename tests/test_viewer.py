@@ -654,7 +654,8 @@ def test_rgbd_scene_segmentation_toggle_and_rename(tmp_path):
     """``--rgbd DIR``: per-object colours on/off, and object_1 … renamed before the run starts."""
     from vlmpose_core.scene import assets
     from vlmpose_core.engine.records import LoopConfig
-    from vlmpose_core.render.renderer import Camera, Renderer
+    from vlmpose_core.geometry.camera import Camera
+    from vlmpose_core.render.renderer import Renderer
     from vlmpose_core.scene.rgbd import load_rgbd, write_frame
     from vlmpose_viewer.server import ViewerApp
 

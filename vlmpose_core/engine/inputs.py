@@ -79,13 +79,13 @@ class StepInputs:
         return self._renderer
 
     def _orbit(self, names: list[str], poses) -> list:
-        from vlmpose_core.render.renderer import orbit_cameras
+        from vlmpose_core.render.framing import orbit_cameras
 
         c = self.config
         return orbit_cameras(self.scene, names, poses=poses, n_views=c.views, size=c.size, elevation_deg=c.elevation_deg)
 
     def _camera(self, data: Any):
-        from vlmpose_core.render.renderer import Camera
+        from vlmpose_core.geometry.camera import Camera
 
         return data if isinstance(data, Camera) else Camera.from_json(data)
 

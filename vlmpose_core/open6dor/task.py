@@ -73,8 +73,8 @@ def intrinsics(width: int = IMAGE_SIZE[0], height: int = IMAGE_SIZE[1]) -> Intri
 
 
 def render_camera(width: int = IMAGE_SIZE[0], height: int = IMAGE_SIZE[1]):
-    """The fixed view as a :class:`vlmpose_core.render.renderer.Camera`."""
-    from vlmpose_core.render.renderer import Camera
+    """The fixed view as a :class:`vlmpose_core.geometry.camera.Camera`."""
+    from vlmpose_core.geometry.camera import Camera
 
     k = intrinsics(width, height)
     return Camera(k.width, k.height, k.fx, k.fy, k.cx, k.cy, camera_to_world())

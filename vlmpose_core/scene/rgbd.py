@@ -326,7 +326,7 @@ def write_frame(folder: str | Path, rgb: np.ndarray, depth: np.ndarray, camera, 
     """Write an RGB-D frame folder that :func:`load_rgbd` reads (e.g. from a rendered view).
 
     rgb : (H, W, 3) uint8.  depth : (H, W) float metres along the camera z, 0 = none.
-    camera : a :class:`vlmpose_core.render.renderer.Camera` (or anything with width, height, fx, fy,
+    camera : a :class:`vlmpose_core.geometry.camera.Camera` (or anything with width, height, fx, fy,
         cx, cy and cam_to_world).  masks : name -> (H, W) bool, written as masks/<name>.png.
     depth_format : ``"png"`` (uint16 millimetres) or ``"npy"`` (float32 metres).
     with_pose : also write the camera's ``camera_to_world``.
@@ -702,8 +702,8 @@ def _place_in_world(frame: RGBDFrame, cam_valid: np.ndarray, masks, valid: np.nd
 
 
 def camera_of(scene: Scene):
-    """The :class:`vlmpose_core.render.renderer.Camera` of an RGB-D scene's input frame (its original view)."""
-    from vlmpose_core.render.renderer import Camera
+    """The :class:`vlmpose_core.geometry.camera.Camera` of an RGB-D scene's input frame (its original view)."""
+    from vlmpose_core.geometry.camera import Camera
 
     if "rgbd" not in scene.metadata:
         raise VlmposeError("this scene did not come from an RGB-D frame; it has no input camera")

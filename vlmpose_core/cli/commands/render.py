@@ -42,7 +42,8 @@ def run(args) -> int:
     from vlmpose_core.errors import VlmposeError
     from vlmpose_core.scene.io import scene_from_args
     from vlmpose_core.render.overlay import axis_arrows, default_axis_length, label_objects
-    from vlmpose_core.render.renderer import Renderer, orbit_cameras
+    from vlmpose_core.render.framing import orbit_cameras
+    from vlmpose_core.render.renderer import Renderer
 
     if args.views < 1 or args.views > 360:
         raise VlmposeError(f"--views must be between 1 and 360, got {args.views}")

@@ -1,0 +1,56 @@
+"""Cameras that frame a scene's objects: the orbit views the VLM's images are rendered from."""
+
+from __future__ import annotations
+
+from typing import Iterable
+
+import numpy as np
+
+from vlmpose_core.errors import VlmposeError
+from vlmpose_core.geometry.camera import Camera, aabb_corners, intrinsics_from_lens
+from vlmpose_core.scene.model import Poses, Scene
+
+
+def orbit_cameras(scene: Scene, focus_names: Iterable[str] | None = None, *, poses: Poses | None = None,
+                  n_views: int = 10, size: int = 1024, elevation_deg: float = 20.0, lens_mm: float = 70.0,
+                  sensor_mm: float = 36.0, distance_factor: float = 2.0, azimuth0_deg: float = 0.0,
+                  margin_px: float = 2.0) -> list[Camera]:
+    """``n_views`` cameras equally spaced on a circle around the AABB centre of the focus objects.
+
+    The circle lies in the scene's world frame: elevation is measured from the plane
+    normal to ``scene.frame.up``, view 1 (azimuth ``azimuth0_deg``) looks from the frame's
+    front, and later views go round toward the right. The distance is
+    ``distance_factor`` x the AABB diagonal, increased until every focus object's
+    projected AABB corners lie at least ``margin_px`` inside every image.
+    ``focus_names`` None or empty means all non-scenery objects (all objects if none).
+    """
+    if n_views < 1:
+        raise VlmposeError(f"the number of views must be at least 1, got {n_views}")
+    if size < 16:
+        raise VlmposeError(f"image size must be at least 16 pixels, got {size}")
+    names = list(focus_names or []) or scene.movable_names or scene.names
+    scene.check_names(names)
+    boxes = [scene[n].world_aabb(scene.pose_of(n, poses)) for n in names]
+    corners = np.concatenate([aabb_corners(b) for b in boxes])
+    lo, hi = corners.min(axis=0), corners.max(axis=0)
+    centre = (lo + hi) / 2.0
+    diag = max(float(np.linalg.norm(hi - lo)), 1e-3)
+    up, front, right = scene.frame.up_vec, scene.frame.front_vec, scene.frame.right_vec
+    el = np.deg2rad(elevation_deg)
+    fx, fy, cx, cy = intrinsics_from_lens(lens_mm, sensor_mm, size, size)
+    cams: list[Camera] = []
+    for k in range(n_views):
+        az = np.deg2rad(azimuth0_deg + 360.0 * k / n_views)
+        direction = np.cos(el) * (np.cos(az) * front + np.sin(az) * right) + np.sin(el) * up
+        dist = distance_factor * diag
+        for _ in range(60):
+            cam = Camera.look_at(centre + dist * direction, centre, up, width=size, height=size,
+                                 fx=fx, fy=fy, cx=cx, cy=cy)
+            uv, z = cam.project(corners)
+            inside = (z > 0).all() and (uv >= margin_px).all() and (uv[:, 0] <= size - 1 - margin_px).all() \
+                and (uv[:, 1] <= size - 1 - margin_px).all()
+            if inside:
+                break
+            dist *= 1.08
+        cams.append(cam)
+    return cams
