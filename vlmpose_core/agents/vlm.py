@@ -28,9 +28,8 @@ at each call and never kept on the agent, written anywhere, or put into an error
 With ``api_base`` and no ``api_key_env`` a placeholder key is sent (local servers such as
 vLLM, Ollama or LM Studio ignore it), so a real OpenAI key is never sent to them.
 
-Image cap (``max_images``): when a request has more images than the cap, an evenly
-spaced subset is sent (always including the first image) and the prompt says which
-numbers were left out; answers naming a left-out image are re-asked.
+Image cap (``max_images``): see :mod:`vlmpose_core.agents.vlm_messages`, which builds the
+chat; :mod:`vlmpose_core.agents.vlm_failures` classifies what went wrong in a call.
 
 Structured output (``structured_output="auto"``): a JSON-schema ``response_format`` from
 :func:`vlmpose_core.engine.answers.response_schema` when ``litellm.supports_response_schema``
@@ -49,9 +48,6 @@ its bundled cost map, so importing this module costs nothing and contacts no hos
 
 from __future__ import annotations
 
-import base64
-import email.utils
-import io
 import logging
 import math
 import os
@@ -60,24 +56,21 @@ import re
 import time
 from dataclasses import dataclass
 from functools import lru_cache
-from importlib import resources
 from typing import Any, Literal
 
-import numpy as np
-
 from vlmpose_core import offline
+from vlmpose_core.agents.cache import CachedAnswer, ResponseCache
+from vlmpose_core.agents.vlm_failures import TransportFailure, classify_failure
+from vlmpose_core.agents.vlm_messages import check_kept, chat_messages, image_data_url, one_line, reask_turns
+from vlmpose_core.engine.agent import AgentReply, AgentRequest, Attempt, ImageInput
 from vlmpose_core.engine.answers import AnswerError, answer_text, parse_answer, response_schema
 from vlmpose_core.errors import StepError, VlmposeError
 from vlmpose_core.secrets import check_api_key_env, redact
-from vlmpose_core.engine.agent import AgentReply, AgentRequest, Attempt, ImageInput
-from vlmpose_core.agents.cache import CachedAnswer, ResponseCache
 
 log = logging.getLogger("vlmpose.vlm")
 
 PLACEHOLDER_KEY = "no-key"
 """Sent as the key to an ``api_base`` server when no ``api_key_env`` is given."""
-PNG_COMPRESS_LEVEL = 4
-"""zlib level for PNG images: a balance of upload size and encoding time (~25 ms per 1024^2 render)."""
 MAX_BACKOFF_SECONDS = 30.0
 _LOCAL_PREFIXES = ("openai/", "hosted_vllm/", "lm_studio/", "ollama/", "ollama_chat/")
 
@@ -95,11 +88,6 @@ def _litellm() -> Any:
     return litellm
 
 
-@lru_cache(maxsize=None)
-def _template(name: str) -> str:
-    return resources.files("vlmpose_prompts").joinpath(name).read_text(encoding="utf-8").strip()
-
-
 @dataclass
 class _CallResult:
     text: str
@@ -109,14 +97,6 @@ class _CallResult:
     retries: int
     seconds: float
     cached: bool = False
-
-
-class _TransportFailure(Exception):
-    """A call that failed for good; ``text`` is one line for the user, ``retries`` made."""
-
-    def __init__(self, text: str, retries: int, seconds: float) -> None:
-        super().__init__(text)
-        self.text, self.retries, self.seconds = text, retries, seconds
 
 
 class LiteLLMAgent:
@@ -192,7 +172,7 @@ class LiteLLMAgent:
         for _ in range(self.max_reasks + 1):
             try:
                 call = self._call(messages, response_format)
-            except _TransportFailure as exc:
+            except TransportFailure as exc:
                 attempts.append(Attempt(raw="", error=exc.text, seconds=exc.seconds, retries=exc.retries))
                 raise _step_error(f"{request.role} step failed: {exc.text}", attempts) from None
             attempt = Attempt(raw=call.text, seconds=call.seconds, prompt_tokens=call.prompt_tokens,
@@ -201,13 +181,10 @@ class LiteLLMAgent:
             attempts.append(attempt)
             try:
                 parsed = parse_answer(request.kind, call.text, request.limits)
-                _check_kept(parsed, kept, len(request.images))
+                check_kept(parsed, kept, len(request.images))
             except AnswerError as exc:
-                attempt.error = _one_line(str(exc))
-                messages = messages + [
-                    {"role": "assistant", "content": call.text.strip() or "(empty answer)"},
-                    {"role": "user", "content": _template("vlm_reask.txt").format(error=attempt.error)},
-                ]
+                attempt.error = one_line(str(exc))
+                messages = messages + reask_turns(call.text, attempt.error)
                 continue
             return AgentReply(answer=parsed, raw=call.text, attempts=attempts, model=self.name)
         n = len(attempts)
@@ -218,44 +195,11 @@ class LiteLLMAgent:
     # -- messages -----------------------------------------------------------------
     def build_messages(self, request: AgentRequest) -> tuple[list[dict[str, Any]], tuple[int, ...]]:
         """OpenAI-format messages for ``request`` and the image numbers actually attached."""
-        images = list(request.images)
-        kept = _select_images(images, self.max_images)
-        text = request.user
-        if request.memory:
-            turns = "\n".join(f"- [{t.role}] {_one_line(t.text)}" for t in request.memory)
-            text = _template("vlm_memory.txt").format(turns=turns) + "\n" + text
-        if len(kept) < len(images):
-            dropped = [im.number for im in images if im.number not in kept]
-            text += "\n\n" + _template("vlm_images_dropped.txt").format(
-                kept=_numbers(kept), dropped=_numbers(dropped), limit=self.max_images)
-        content: list[dict[str, Any]] = [{"type": "text", "text": text}]
-        for im in images:
-            if im.number in kept:
-                content.append({"type": "image_url", "image_url": {"url": self.encode_image(im)}})
-        messages: list[dict[str, Any]] = []
-        if request.system.strip():
-            messages.append({"role": "system", "content": request.system})
-        messages.append({"role": "user", "content": content})
-        return messages, tuple(kept)
+        return chat_messages(request, self.max_images, self.encode_image)
 
     def encode_image(self, image: ImageInput) -> str:
         """``data:image/...;base64,...`` URL of one image (downscaled and encoded as configured)."""
-        from PIL import Image
-
-        pixels = np.asarray(image.pixels)
-        if pixels.dtype != np.uint8 or pixels.ndim != 3 or pixels.shape[2] not in (3, 4):
-            raise VlmposeError(f"image {image.number} must be (H, W, 3) uint8 RGB, got {pixels.shape} {pixels.dtype}")
-        pil = Image.fromarray(np.ascontiguousarray(pixels[..., :3]))
-        side = self.max_image_side
-        if side and max(pil.size) > side:
-            scale = side / max(pil.size)
-            pil = pil.resize((max(1, round(pil.width * scale)), max(1, round(pil.height * scale))), Image.LANCZOS)
-        buf = io.BytesIO()
-        if self.image_format == "jpeg":
-            pil.save(buf, "JPEG", quality=self.jpeg_quality)
-        else:
-            pil.save(buf, "PNG", compress_level=PNG_COMPRESS_LEVEL)
-        return f"data:image/{self.image_format};base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+        return image_data_url(image, self.image_format, self.jpeg_quality, self.max_image_side)
 
     # -- provider capabilities --------------------------------------------------------
     def _is_local_server(self) -> bool:
@@ -317,7 +261,9 @@ class LiteLLMAgent:
                 response = litellm.completion(**kwargs)
                 break
             except Exception as exc:  # noqa: BLE001 - classified below, never shown raw
-                what, detail, hint, retryable, wait = self._classify(exc, secret)
+                what, detail, hint, retryable, wait = classify_failure(
+                    exc, litellm, key=_real_key(secret), timeout=self.timeout, api_base=self.api_base,
+                    api_key_env=self.api_key_env, max_retry_after=self.max_retry_after)
                 if ("response_format" in kwargs and self.structured_output == "auto"
                         and getattr(exc, "status_code", None) in (400, 422)
                         and re.search(r"(?i)response[_ ]format|json[_ ]schema|structured", str(exc))):
@@ -327,8 +273,8 @@ class LiteLLMAgent:
                     continue
                 if not retryable or retries >= self.max_retries:
                     tries = f" after {retries + 1} attempts" if retries else ""
-                    raise _TransportFailure(f"{self.name}: {what}{tries}{detail}{hint}", retries,
-                                            time.perf_counter() - start) from None
+                    raise TransportFailure(f"{self.name}: {what}{tries}{detail}{hint}", retries,
+                                           time.perf_counter() - start) from None
                 delay = wait if wait is not None else self._backoff(retries)
                 retries += 1
                 log.info("%s: %s%s; retry %d/%d in %.1f s", self.name, what, detail, retries, self.max_retries, delay)
@@ -347,69 +293,14 @@ class LiteLLMAgent:
         if self.api_key_env is not None:
             value = os.environ.get(self.api_key_env)
             if not value:
-                raise _TransportFailure(f"environment variable {self.api_key_env} is not set; export it with the "
-                                        f"API key for {self.name}", 0, 0.0)
+                raise TransportFailure(f"environment variable {self.api_key_env} is not set; export it with the "
+                                       f"API key for {self.name}", 0, 0.0)
             return value
         return PLACEHOLDER_KEY if self.api_base else None
 
     def _backoff(self, retries: int) -> float:
         base = min(MAX_BACKOFF_SECONDS, self.retry_base_seconds * 2 ** retries)
         return base * random.uniform(0.9, 1.1)
-
-    def _classify(self, exc: Exception, secret: str | None) -> tuple[str, str, str, bool, float | None]:
-        """(what happened, ': server words' or '', '; what to do' or '', retryable, Retry-After seconds or None)."""
-        litellm = _litellm()
-        status = getattr(exc, "status_code", None)
-        status = status if isinstance(status, int) else None
-        detail = redact(_detail(exc), _real_key(secret))
-        if _caused_by(exc, UnicodeError):  # litellm tags a request it could not encode as HTTP 500
-            return "could not encode the request (it was never sent)", detail, \
-                "; check the instruction and prompt texts for broken characters", False, None
-        if isinstance(exc, litellm.Timeout) or "timed out" in str(exc).lower() and status in (None, 408):
-            return f"no answer within the {self.timeout:g} s timeout", "", "; raise --timeout or check the server", \
-                True, None
-        if isinstance(exc, litellm.RateLimitError) or status == 429:
-            return "rate limited (HTTP 429)", detail, "; wait and retry, or lower the request rate", True, \
-                self._retry_after(exc)
-        if _dropped_mid_answer(exc):  # litellm tags these "Connection error" / HTTP 500 too
-            return (f"{self.api_base or 'the provider'} closed the connection in the middle of its answer", "",
-                    "; the server may have crashed or restarted, or a proxy cut the link", True, None)
-        if isinstance(exc, litellm.APIConnectionError) or _is_connection_error(exc):  # litellm tags these HTTP 500
-            return f"cannot connect to {self.api_base or 'the provider'}", "", "; is the server running?", True, None
-        if status is not None and status >= 500:
-            return f"server error (HTTP {status})", detail, "", True, self._retry_after(exc)
-        if isinstance(exc, litellm.AuthenticationError) or status in (401, 403):
-            where = f"${self.api_key_env}" if self.api_key_env else "the provider's API key variable (or --api-key-env)"
-            return f"the server refused the API key (HTTP {status or 401})", detail, f"; check {where}", False, None
-        if isinstance(exc, litellm.NotFoundError) or status == 404:
-            return "model or endpoint not found (HTTP 404)", detail, "; check the model name and --api-base", \
-                False, None
-        if status is not None:
-            return f"request rejected (HTTP {status})", detail, "", False, None
-        return type(exc).__name__, detail, "", False, None
-
-    def _retry_after(self, exc: Exception) -> float | None:
-        headers = getattr(getattr(exc, "response", None), "headers", None) or getattr(exc, "litellm_response_headers", None)
-        if not headers:
-            return None
-        try:
-            value = headers.get("retry-after-ms")
-            if value is not None:
-                seconds = float(value) / 1000.0
-            else:
-                value = headers.get("retry-after")
-                if value is None:
-                    return None
-                try:
-                    seconds = float(value)
-                except ValueError:
-                    when = email.utils.parsedate_to_datetime(value)
-                    seconds = when.timestamp() - time.time()
-        except (TypeError, ValueError, OverflowError):
-            return None
-        if not math.isfinite(seconds):
-            return None
-        return min(max(seconds, 0.0), self.max_retry_after)
 
 
 # -- helpers --------------------------------------------------------------------------
@@ -429,86 +320,9 @@ def _count(value: Any, name: str) -> int:
     return value
 
 
-def _select_images(images: list[ImageInput], cap: int | None) -> list[int]:
-    """Numbers of the images to attach: all, or ``cap`` evenly spaced ones (first included)."""
-    numbers = [im.number for im in images]
-    if cap is None or len(numbers) <= cap:
-        return numbers
-    picks = sorted({int(round(i)) for i in np.linspace(0, len(numbers) - 1, cap)})
-    return [numbers[i] for i in picks]
-
-
-def _check_kept(answer: Any, kept: tuple[int, ...], n_images: int) -> None:
-    number = getattr(answer, "image_number", None)
-    if number is not None and len(kept) < n_images and number not in kept:
-        raise AnswerError(f"\"Image number\" {number} was not attached to this request; "
-                          f"choose one of the attached images {_numbers(kept)}")
-
-
-def _numbers(numbers: list[int] | tuple[int, ...]) -> str:
-    return ", ".join(str(n) for n in numbers)
-
-
-def _one_line(text: str) -> str:
-    return " ".join(str(text).split())
-
-
 def _real_key(secret: str | None) -> str | None:
     """The key in use, unless it is the placeholder sent to local servers."""
     return None if secret == PLACEHOLDER_KEY else secret
-
-
-def _detail(exc: Exception) -> str:
-    """The server's own words, shortened: ': <message>' or ''."""
-    text = _one_line(str(exc))
-    text = re.sub(r"^(litellm\.\w+:\s*)+", "", text)
-    text = re.sub(r"^(\w+Error:\s*)+", "", text)
-    text = text.split(" - ", 1)[1] if " - " in text and "Exception" in text.split(" - ", 1)[0] else text
-    text = text.strip()
-    if not text:
-        return ""
-    return ": " + (text[:200] + "..." if len(text) > 200 else text)
-
-
-def _caused_by(exc: BaseException | None, kind: type[BaseException]) -> bool:
-    """True when ``exc`` or an exception it was raised from (or during) is a ``kind``."""
-    for _ in range(8):
-        if exc is None:
-            return False
-        if isinstance(exc, kind):
-            return True
-        exc = exc.__cause__ or exc.__context__
-    return False
-
-
-def _is_connection_error(exc: BaseException) -> bool:
-    """True when the exception (or what caused it) is a failure to reach the server at all."""
-    seen = 0
-    while exc is not None and seen < 8:
-        if isinstance(exc, ConnectionError) or type(exc).__name__ in ("APIConnectionError", "ConnectError"):
-            return True
-        exc = exc.__cause__ or exc.__context__
-        seen += 1
-    return False
-
-
-_DROPPED = ("RemoteProtocolError", "ReadError", "IncompleteRead", "ConnectionResetError", "ChunkedEncodingError",
-            "ProtocolError")
-"""Exception names (httpx, httpcore, h11, http.client, requests) of a connection that was made and then lost."""
-
-
-def _dropped_mid_answer(exc: BaseException) -> bool:
-    """True when the server was reached but the connection ended before the answer did."""
-    seen = 0
-    while exc is not None and seen < 8:
-        name = type(exc).__name__
-        if name in ("ConnectError", "ConnectionRefusedError", "ConnectTimeout"):
-            return False
-        if name in _DROPPED:
-            return True
-        exc = exc.__cause__ or exc.__context__
-        seen += 1
-    return False
 
 
 def _content(response: Any) -> str:
@@ -546,6 +360,6 @@ def _cost(litellm: Any, response: Any) -> float | None:
 
 
 def _step_error(message: str, attempts: list[Attempt]) -> StepError:
-    err = StepError(_one_line(message))
+    err = StepError(one_line(message))
     err.attempts = attempts  # every attempt of the failed step, for the session record
     return err

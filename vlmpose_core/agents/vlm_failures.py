@@ -1,0 +1,153 @@
+"""What went wrong in a litellm call: one line for the user, whether to retry, how long to wait.
+
+Transport failures (timeouts, HTTP 429, 5xx, connection errors: nothing listening, or a
+connection the server closed in the middle of its answer) are retryable, waiting what
+``Retry-After`` says when the server sends it; other HTTP errors (401, 403, 404, 400) and
+a request that could not be encoded are not. No text here ever holds the key.
+"""
+
+from __future__ import annotations
+
+import email.utils
+import math
+import re
+import time
+from typing import Any, NamedTuple
+
+from vlmpose_core.agents.vlm_messages import one_line
+from vlmpose_core.secrets import redact
+
+
+class TransportFailure(Exception):
+    """A call that failed for good; ``text`` is one line for the user, ``retries`` made."""
+
+    def __init__(self, text: str, retries: int, seconds: float) -> None:
+        super().__init__(text)
+        self.text, self.retries, self.seconds = text, retries, seconds
+
+
+class Failure(NamedTuple):
+    """One failed attempt, classified: ``what`` happened, ``detail`` (': server words' or ''),
+    ``hint`` ('; what to do' or ''), whether it is ``retryable`` and the server's ``wait``
+    (Retry-After seconds) or None."""
+
+    what: str
+    detail: str
+    hint: str
+    retryable: bool
+    wait: float | None = None
+
+
+def classify_failure(exc: Exception, litellm: Any, *, key: str | None, timeout: float, api_base: str | None,
+                     api_key_env: str | None, max_retry_after: float) -> Failure:
+    """What a failed ``litellm.completion`` call means for the user and for the retry loop.
+
+    litellm : the imported litellm module (its exception classes). key : the real key in use
+    (redacted from the server's words). timeout : seconds per call. api_base, api_key_env :
+    the agent's settings, named in the hints. max_retry_after : cap on a Retry-After (seconds).
+    """
+    status = getattr(exc, "status_code", None)
+    status = status if isinstance(status, int) else None
+    detail = redact(_detail(exc), key)
+    if _caused_by(exc, UnicodeError):  # litellm tags a request it could not encode as HTTP 500
+        return Failure("could not encode the request (it was never sent)", detail,
+                       "; check the instruction and prompt texts for broken characters", False)
+    if isinstance(exc, litellm.Timeout) or "timed out" in str(exc).lower() and status in (None, 408):
+        return Failure(f"no answer within the {timeout:g} s timeout", "", "; raise --timeout or check the server", True)
+    if isinstance(exc, litellm.RateLimitError) or status == 429:
+        return Failure("rate limited (HTTP 429)", detail, "; wait and retry, or lower the request rate", True,
+                       retry_after_seconds(exc, max_retry_after))
+    if _dropped_mid_answer(exc):  # litellm tags these "Connection error" / HTTP 500 too
+        return Failure(f"{api_base or 'the provider'} closed the connection in the middle of its answer", "",
+                       "; the server may have crashed or restarted, or a proxy cut the link", True)
+    if isinstance(exc, litellm.APIConnectionError) or _is_connection_error(exc):  # litellm tags these HTTP 500
+        return Failure(f"cannot connect to {api_base or 'the provider'}", "", "; is the server running?", True)
+    if status is not None and status >= 500:
+        return Failure(f"server error (HTTP {status})", detail, "", True, retry_after_seconds(exc, max_retry_after))
+    if isinstance(exc, litellm.AuthenticationError) or status in (401, 403):
+        where = f"${api_key_env}" if api_key_env else "the provider's API key variable (or --api-key-env)"
+        return Failure(f"the server refused the API key (HTTP {status or 401})", detail, f"; check {where}", False)
+    if isinstance(exc, litellm.NotFoundError) or status == 404:
+        return Failure("model or endpoint not found (HTTP 404)", detail, "; check the model name and --api-base", False)
+    if status is not None:
+        return Failure(f"request rejected (HTTP {status})", detail, "", False)
+    return Failure(type(exc).__name__, detail, "", False)
+
+
+def retry_after_seconds(exc: Exception, cap: float) -> float | None:
+    """Seconds the server asked to wait (``Retry-After-Ms`` or ``Retry-After``: seconds or an HTTP
+    date), clamped to [0, ``cap``]; None when it sent none that can be read."""
+    headers = getattr(getattr(exc, "response", None), "headers", None) or getattr(exc, "litellm_response_headers", None)
+    if not headers:
+        return None
+    try:
+        value = headers.get("retry-after-ms")
+        if value is not None:
+            seconds = float(value) / 1000.0
+        else:
+            value = headers.get("retry-after")
+            if value is None:
+                return None
+            try:
+                seconds = float(value)
+            except ValueError:
+                when = email.utils.parsedate_to_datetime(value)
+                seconds = when.timestamp() - time.time()
+    except (TypeError, ValueError, OverflowError):
+        return None
+    if not math.isfinite(seconds):
+        return None
+    return min(max(seconds, 0.0), cap)
+
+
+def _detail(exc: Exception) -> str:
+    """The server's own words, shortened: ': <message>' or ''."""
+    text = one_line(str(exc))
+    text = re.sub(r"^(litellm\.\w+:\s*)+", "", text)
+    text = re.sub(r"^(\w+Error:\s*)+", "", text)
+    text = text.split(" - ", 1)[1] if " - " in text and "Exception" in text.split(" - ", 1)[0] else text
+    text = text.strip()
+    if not text:
+        return ""
+    return ": " + (text[:200] + "..." if len(text) > 200 else text)
+
+
+def _caused_by(exc: BaseException | None, kind: type[BaseException]) -> bool:
+    """True when ``exc`` or an exception it was raised from (or during) is a ``kind``."""
+    for _ in range(8):
+        if exc is None:
+            return False
+        if isinstance(exc, kind):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
+def _is_connection_error(exc: BaseException) -> bool:
+    """True when the exception (or what caused it) is a failure to reach the server at all."""
+    seen = 0
+    while exc is not None and seen < 8:
+        if isinstance(exc, ConnectionError) or type(exc).__name__ in ("APIConnectionError", "ConnectError"):
+            return True
+        exc = exc.__cause__ or exc.__context__
+        seen += 1
+    return False
+
+
+_DROPPED = ("RemoteProtocolError", "ReadError", "IncompleteRead", "ConnectionResetError", "ChunkedEncodingError",
+            "ProtocolError")
+"""Exception names (httpx, httpcore, h11, http.client, requests) of a connection that was made and then lost."""
+
+
+def _dropped_mid_answer(exc: BaseException) -> bool:
+    """True when the server was reached but the connection ended before the answer did."""
+    seen = 0
+    while exc is not None and seen < 8:
+        name = type(exc).__name__
+        if name in ("ConnectError", "ConnectionRefusedError", "ConnectTimeout"):
+            return False
+        if name in _DROPPED:
+            return True
+        exc = exc.__cause__ or exc.__context__
+        seen += 1
+    return False

@@ -1,0 +1,111 @@
+"""The chat a VLM is sent for one request: OpenAI-format messages, images as data URLs.
+
+One user message holds the context memory as text, the filled prompt, then the numbered
+images; the system prompt (when not blank) comes first. With an image cap an evenly
+spaced subset is attached (the first image always) and the prompt names the numbers left
+out; an answer naming a left-out image is re-asked (:func:`check_kept`). A re-ask sends
+the bad answer back as an assistant message and the validation error as a user message
+(:func:`reask_turns`).
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+from functools import lru_cache
+from importlib import resources
+from typing import Any, Callable
+
+import numpy as np
+
+from vlmpose_core.engine.agent import AgentRequest, ImageInput
+from vlmpose_core.engine.answers import AnswerError
+from vlmpose_core.errors import VlmposeError
+
+PNG_COMPRESS_LEVEL = 4
+"""zlib level for PNG images: a balance of upload size and encoding time (~25 ms per 1024^2 render)."""
+
+
+@lru_cache(maxsize=None)
+def vlm_template(name: str) -> str:
+    """The text of a shipped ``vlmpose_prompts`` file (memory, dropped images, re-ask wording)."""
+    return resources.files("vlmpose_prompts").joinpath(name).read_text(encoding="utf-8").strip()
+
+
+def chat_messages(request: AgentRequest, max_images: int | None,
+                  encode: Callable[[ImageInput], str]) -> tuple[list[dict[str, Any]], tuple[int, ...]]:
+    """OpenAI-format messages for ``request`` and the image numbers actually attached.
+
+    max_images : attach at most this many images (None: all). encode : image -> data URL.
+    """
+    images = list(request.images)
+    kept = select_images(images, max_images)
+    text = request.user
+    if request.memory:
+        turns = "\n".join(f"- [{t.role}] {one_line(t.text)}" for t in request.memory)
+        text = vlm_template("vlm_memory.txt").format(turns=turns) + "\n" + text
+    if len(kept) < len(images):
+        dropped = [im.number for im in images if im.number not in kept]
+        text += "\n\n" + vlm_template("vlm_images_dropped.txt").format(
+            kept=_numbers(kept), dropped=_numbers(dropped), limit=max_images)
+    content: list[dict[str, Any]] = [{"type": "text", "text": text}]
+    for im in images:
+        if im.number in kept:
+            content.append({"type": "image_url", "image_url": {"url": encode(im)}})
+    messages: list[dict[str, Any]] = []
+    if request.system.strip():
+        messages.append({"role": "system", "content": request.system})
+    messages.append({"role": "user", "content": content})
+    return messages, tuple(kept)
+
+
+def reask_turns(answer: str, error: str) -> list[dict[str, Any]]:
+    """The two messages appended for a re-ask: the bad ``answer`` and the one-line ``error``."""
+    return [{"role": "assistant", "content": answer.strip() or "(empty answer)"},
+            {"role": "user", "content": vlm_template("vlm_reask.txt").format(error=error)}]
+
+
+def image_data_url(image: ImageInput, image_format: str, jpeg_quality: int, max_side: int | None) -> str:
+    """``data:image/...;base64,...`` URL of one image: downscaled so its longer side is at most
+    ``max_side`` pixels (None: as is), encoded as ``image_format`` ("png" or "jpeg")."""
+    from PIL import Image
+
+    pixels = np.asarray(image.pixels)
+    if pixels.dtype != np.uint8 or pixels.ndim != 3 or pixels.shape[2] not in (3, 4):
+        raise VlmposeError(f"image {image.number} must be (H, W, 3) uint8 RGB, got {pixels.shape} {pixels.dtype}")
+    pil = Image.fromarray(np.ascontiguousarray(pixels[..., :3]))
+    side = max_side
+    if side and max(pil.size) > side:
+        scale = side / max(pil.size)
+        pil = pil.resize((max(1, round(pil.width * scale)), max(1, round(pil.height * scale))), Image.LANCZOS)
+    buf = io.BytesIO()
+    if image_format == "jpeg":
+        pil.save(buf, "JPEG", quality=jpeg_quality)
+    else:
+        pil.save(buf, "PNG", compress_level=PNG_COMPRESS_LEVEL)
+    return f"data:image/{image_format};base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def select_images(images: list[ImageInput], cap: int | None) -> list[int]:
+    """Numbers of the images to attach: all, or ``cap`` evenly spaced ones (first included)."""
+    numbers = [im.number for im in images]
+    if cap is None or len(numbers) <= cap:
+        return numbers
+    picks = sorted({int(round(i)) for i in np.linspace(0, len(numbers) - 1, cap)})
+    return [numbers[i] for i in picks]
+
+
+def check_kept(answer: Any, kept: tuple[int, ...], n_images: int) -> None:
+    number = getattr(answer, "image_number", None)
+    if number is not None and len(kept) < n_images and number not in kept:
+        raise AnswerError(f"\"Image number\" {number} was not attached to this request; "
+                          f"choose one of the attached images {_numbers(kept)}")
+
+
+def _numbers(numbers: list[int] | tuple[int, ...]) -> str:
+    return ", ".join(str(n) for n in numbers)
+
+
+def one_line(text: str) -> str:
+    """``text`` with every run of whitespace (newlines too) collapsed to one space."""
+    return " ".join(str(text).split())
