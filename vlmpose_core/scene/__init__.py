@@ -1,1 +1,4 @@
-"""scene"""
+"""Scenes: the object model (``model``), reading and writing files (``io/``: glTF, OBJ/PLY, export),
+RGB-D captures lifted to point-cloud objects (``rgbd/``), materials and colours (``visuals``), and the
+procedural object library behind the sample scenes and the task suite (``assets``).
+"""
