@@ -54,9 +54,9 @@ def main(argv: list[str] | None = None) -> int:
         scene = str(ROOT / "sample_scenes" / "kitchen.glb")
         for i in range(args.repeats):
             for name, tree in trees.items():
-                helps[name].append(timed([sys.executable, "-m", "vlmpose_core.cli.main", "--help"], tree))
+                helps[name].append(timed([sys.executable, "-m", "vlmpose_core.cli", "--help"], tree))
                 out = work / f"out-{i}-{len(runs[name])}-{name.split()[0]}"
-                runs[name].append(timed([sys.executable, "-m", "vlmpose_core.cli.main", "run", "--scene", scene,
+                runs[name].append(timed([sys.executable, "-m", "vlmpose_core.cli", "run", "--scene", scene,
                                          "--instruction", INSTRUCTION, "--model", "heuristic", "--views", "4",
                                          "--size", "256", "--out", str(out)], tree))
         mine, theirs = (statistics.median(runs[k]) for k in trees)

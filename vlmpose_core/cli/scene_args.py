@@ -8,9 +8,10 @@ values (to store in a session), and :func:`scene_from_args` loads the scene they
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from vlmpose_core.scene.io import load_scene_from_args
-from vlmpose_core.scene.model import Scene
+if TYPE_CHECKING:  # the scene modules import numpy; --help needs neither
+    from vlmpose_core.scene.model import Scene
 
 
 def add_scene_arguments(parser, *, required: bool = False) -> None:
@@ -52,4 +53,6 @@ def scene_args_of(args) -> dict:
 
 def scene_from_args(args) -> Scene:
     """The scene named by ``--scene`` / ``--rgbd`` of parsed ``args`` (see :func:`add_scene_arguments`)."""
+    from vlmpose_core.scene.io import load_scene_from_args
+
     return load_scene_from_args(vars(args))
