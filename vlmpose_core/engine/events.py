@@ -84,29 +84,30 @@ class BranchEvent(_Event):
     from_step: int | None = None
 
 
-class CheckoutEvent(_Event):
+class _AtPosition(_Event):
+    """An event about one position of the session: branch ``branch`` at step ``head`` (None: before any)."""
+
+    branch: int
+    head: int | None = None
+
+
+class CheckoutEvent(_AtPosition):
     """Branch ``branch`` is current again, at ``head``."""
 
     event: Literal["checkout"] = "checkout"
-    branch: int
-    head: int | None = None
 
 
-class StopEvent(_Event):
+class StopEvent(_AtPosition):
     """The branch ends at ``head`` (status "stopped") until a resume."""
 
     event: Literal["stop"] = "stop"
-    branch: int
-    head: int | None = None
     reason: str = "stopped"
 
 
-class ResumeEvent(_Event):
+class ResumeEvent(_AtPosition):
     """A stopped branch goes on from ``head``."""
 
     event: Literal["resume"] = "resume"
-    branch: int
-    head: int | None = None
 
 
 class AbandonedEvent(_Event):
@@ -133,12 +134,10 @@ class SetTemplateEvent(_Event):
     text: str | None = None
 
 
-class StepTemplatesEvent(_Event):
+class StepTemplatesEvent(_AtPosition):
     """Template texts for the next step only, at (``branch``, ``head``); empty clears them."""
 
     event: Literal["step_templates"] = "step_templates"
-    branch: int
-    head: int | None = None
     templates: dict[str, str] = Field(default_factory=dict)
 
 
