@@ -230,7 +230,7 @@ class ViewerApp:
     # ---- events from the engine ------------------------------------------------------
     def _on_event(self, kind: str, data: Any) -> None:
         engine = data if kind == "engine" else self.engine
-        if kind in ("engine", "record", "timeline") and engine is not None:
+        if engine is not None and not engine.running:
             engine.pending()  # prepare (render) the next step outside the lock; the engine caches it
         with self._lock, self.server.atomic():
             if kind == "engine":

@@ -1,4 +1,5 @@
-"""The engine thread: the only thread that touches the :class:`vlmpose_core.engine.engine.Engine`.
+"""The engine thread: the only thread that changes the :class:`vlmpose_core.engine.engine.Engine`
+(the page's threads only read it, through the engine's locked accessors).
 
 UI callbacks call :meth:`EngineWorker.post` (a queue put, never blocking); the worker runs
 commands and steps one at a time and reports what happened through ``on_event(kind, data)``.

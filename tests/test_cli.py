@@ -64,3 +64,15 @@ def test_run_resumes_a_session_the_viewer_stopped(kitchen_path, tmp_path):
                  "--size", "64", "--views", "2", "--max-iterations", "2", "--out", str(out)]) == 0
     result = json.loads((out / "result.json").read_text())
     assert result["status"] in ("faithful", "max_iterations") and result["target"] == "teacup"
+
+
+def test_run_with_a_missing_key_writes_nothing(kitchen_path, tmp_path, capsys, monkeypatch):
+    """A model whose key variable is unset is refused in one line before a session folder is made."""
+    monkeypatch.delenv("VLMPOSE_TEST_UNSET_API_KEY", raising=False)
+    out = tmp_path / "run"
+    code = main(["run", "--scene", str(kitchen_path), "--instruction", "Put the mug left of the plate",
+                 "--model", "openai/local", "--api-base", "http://127.0.0.1:9/v1",
+                 "--api-key-env", "VLMPOSE_TEST_UNSET_API_KEY", "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and len(err) == 1 and "VLMPOSE_TEST_UNSET_API_KEY" in err[0], err
+    assert not out.exists()

@@ -254,3 +254,56 @@ def test_architecture_doc_lists_every_event_type():
     section = section[: section.index("\n## ", 3)] if "\n## " in section[3:] else section
     documented = set(re.findall(r"^\| `([a-z_]+)` \|", section, re.M))
     assert documented == set(events.EVENT_TYPES)
+
+
+def test_live_and_reopened_agree_on_options_keys_and_custom_agents(tmp_path, monkeypatch):
+    """What is not written (a key option, a Path) stays live only; an echoed key is redacted live too."""
+    monkeypatch.setenv("FAKE_PROVIDER_API_KEY", "sk-test-0123456789abcdefghijklmnop")
+
+    class Echo(RandomAgent):
+        def respond(self, request):
+            answer = super().respond(request)
+            return {**answer, "Reasoning": "my key is sk-test-0123456789abcdefghijklmnop"}
+
+    agent = Echo(8, yes=0.0)
+    engine = new_engine(tmp_path, agent, target="mug", related=["plate"])
+    engine.set_agent("proposer", Echo(9, name="other", yes=0.0), api_key="sk-live-secret-value-123456789012", timeout=7)
+    engine.step(), engine.step()
+    assert "sk-test" not in engine.steps[0].answer.reasoning  # applied as written: redacted
+    live = snapshot(engine)
+    again = reopened(engine, agent)
+    assert snapshot(again) == live
+    assert again.agent("evaluator") is agent  # the caller's agents are kept through a replayed set_agent
+    assert "api_key" not in again.models["proposer"]["options"]
+    assert "sk-live" not in (tmp_path / "s" / "steps.jsonl").read_text()
+
+
+def test_a_scene_renamed_before_a_reset_reopens_from_a_fresh_load(tmp_path):
+    """The viewer renames objects in place and Reset makes a new engine on that scene: the new session
+    records the loaded names and the renames, so it reopens from the file (and from the renamed scene)."""
+    scene = load_scene(sample_scene_path("kitchen"))
+    first = Engine.create(scene, "put the cup to the left of the dish", config=LoopConfig(views=2, size=64),
+                          session_dir=tmp_path / "a")
+    first.rename_object("mug", "cup")
+    first.rename_object("plate", "dish")
+    first.close()
+    second = Engine.create(scene, "put the cup to the left of the dish", config=LoopConfig(views=2, size=64),
+                           target="cup", related=["dish"], session_dir=tmp_path / "b")
+    second.run()
+    live = snapshot(second)
+    second.close()
+    fresh = Engine.open(tmp_path / "b", scene=load_scene(sample_scene_path("kitchen")))
+    assert snapshot(fresh) == live and fresh.target == "cup"
+    fresh.close()
+    in_place = Engine.open(tmp_path / "b", scene=scene)  # the renamed scene object itself
+    assert in_place.target == "cup" and "cup" in scene.names
+
+
+@pytest.mark.parametrize("changes", [{"views": "abc"}, {"bogus": 1}, {"size": None}, {"max_iterations": 2.5}])
+def test_bad_config_changes_are_refused_in_one_line_and_not_recorded(tmp_path, changes):
+    engine = new_engine(tmp_path, RandomAgent(1))
+    before = (tmp_path / "s" / "steps.jsonl").read_bytes()
+    with pytest.raises(VlmposeError) as info:
+        engine.set_config(**changes)
+    assert "\n" not in str(info.value) and next(iter(changes)) in str(info.value)
+    assert (tmp_path / "s" / "steps.jsonl").read_bytes() == before

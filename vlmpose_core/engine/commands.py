@@ -13,7 +13,7 @@ from vlmpose_core.engine import events as ev
 from vlmpose_core.engine.agent import Agent, agent_name, make_agent
 from vlmpose_core.engine.answers import AnswerLimits, AnyAnswer
 from vlmpose_core.engine.events import ModelSpec
-from vlmpose_core.engine.records import StepRecord
+from vlmpose_core.engine.records import LoopConfig, StepRecord
 from vlmpose_core.engine.session_header import agent_options_for_disk
 from vlmpose_core.engine.steps import locked
 from vlmpose_core.engine.steps import to_answer as _to_answer
@@ -26,11 +26,14 @@ class EngineCommands:
 
     @locked
     def agent(self, role: str) -> Agent:
-        """The agent playing ``role`` (made from ``models`` on first use)."""
+        """The agent playing ``role`` (made from the model in use on first use)."""
         if role not in self._agents:
-            spec = self.models[role]
-            self._agents[role] = make_agent(spec["model"], **spec["options"])
+            self._agents[role] = make_agent(self._log_state.models[role].model, **self._agent_options(role))
         return self._agents[role]
+
+    def _agent_options(self, role: str) -> dict[str, Any]:
+        """The options the role's agent is made with: the recorded ones, then those only this process has."""
+        return {**self._log_state.models[role].options, **self._runtime_options.get(role, {})}
 
     @locked
     def set_agent(self, role: str, agent: Agent | str, **options: Any) -> None:
@@ -41,11 +44,11 @@ class EngineCommands:
                 raise VlmposeError(f"unknown role '{role}'; roles are: {', '.join(ROLES)}, all")
         for r in roles:
             if isinstance(agent, str):
-                name, merged = agent, {**self._log_state.models[r].options, **options}
+                name, merged = agent, {**self._agent_options(r), **options}
             else:
                 name, merged = agent_name(agent), dict(options)
             self._record(ev.SetAgentEvent(role=r, model=name, options=agent_options_for_disk(merged)))
-            self._log_state.models[r] = ModelSpec(model=name, options=merged)  # in memory, options may hold more
+            self._runtime_options[r] = merged  # what is not recorded (a key, an object) stays in this process
             if not isinstance(agent, str):
                 self._agents[r] = agent
 
@@ -63,8 +66,11 @@ class EngineCommands:
     @locked
     def set_config(self, **changes: Any) -> None:
         """Change LoopConfig fields between steps (e.g. ``max_iterations=8``); recorded."""
-        dataclasses.replace(self.config, **changes)  # a bad value: VlmposeError before anything is recorded
-        self._record(ev.ConfigEvent(changes=changes))
+        unknown = sorted(set(changes) - set(self.config.to_json()))
+        if unknown:
+            raise VlmposeError(f"unknown loop settings: {', '.join(unknown)}; they are: {', '.join(self.config.to_json())}")
+        checked = LoopConfig.from_json({**self.config.to_json(), **changes})  # types checked: VlmposeError
+        self._record(ev.ConfigEvent(changes={k: getattr(checked, k) for k in changes}))
 
     def _prompts_with(self, templates: Mapping[str, str]):
         """The templates in use, with ``templates`` (name -> text) on top (checked)."""
@@ -132,7 +138,16 @@ class EngineCommands:
 
     @locked
     def stop(self, reason: str = "stopped by the user") -> None:
-        """End the current branch here (status "stopped"); rewinding opens a new branch."""
+        """End the current branch here (status "stopped"); rewinding opens a new branch.
+
+        While a step runs, its model call is abandoned instead (:meth:`request_stop`): the branch
+        then stops just before that step.
+        """
+        if self.request_stop(reason):
+            return
+        self._stop_here(reason)
+
+    def _stop_here(self, reason: str) -> None:
         self._record(ev.StopEvent(branch=self.branch, head=self.head, reason=reason))
 
     @locked
@@ -163,7 +178,9 @@ class EngineCommands:
     def _rename_in_scene(self, old: str, new: str) -> None:
         """Follow a rename event: the scene object (shared with callers) and what caches its name."""
         if old in self.scene and new not in self.scene:
-            self.scene[old].name = new
+            obj = self.scene[old]
+            obj.loaded_name = obj.loaded_name or old
+            obj.name = new
         self._axis_lengths.pop(old, None)
         if self._renderer is not None:  # it keeps object names
             self._renderer.close()

@@ -11,7 +11,7 @@ A caller (``vlmpose run``, the viewer, the benchmark) drives it either step by s
     while (pending := engine.pending()) is not None:
         pending.images, pending.request.user      # inspect inputs before the call
         record = engine.step()                    # or engine.step(answer={...}) to answer for the model
-    engine.result()                               # the DESIGN.md result.json dict
+    engine.result()                               # a LoopResult; .to_json() is DESIGN.md's result.json
 
 or by draining the generator ``engine.stream()`` (``engine.run()`` does that), which
 yields one :class:`StepRecord` per finished step. Between steps a caller may
@@ -58,6 +58,7 @@ from vlmpose_core.engine.session_scene import check_session_scene, load_session_
 from vlmpose_core.engine.steps import InFlight, PendingStep, locked
 from vlmpose_core.engine.vocab import ROLES
 from vlmpose_core.errors import VlmposeError
+from vlmpose_core.secrets import redact_deep
 
 __all__ = ["Engine"]
 
@@ -85,11 +86,15 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         self.instruction = str(instruction)
         self.session = session
         self._agents: dict[str, Agent] = dict(agents or {})
+        self._given_agents = dict(agents or {})  # the caller's agent objects; a replayed set_agent keeps them
+        self._runtime_options: dict[str, dict[str, Any]] = {}  # role -> options not recorded (a key, an object)
         specs: dict[str, ModelSpec] = {}
         for role in ROLES:
             spec = models.get(role) or models.get("all") or {"model": "heuristic"}
             name = agent_name(self._agents[role]) if role in self._agents else str(spec["model"])
-            specs[role] = ModelSpec(model=name, options=dict(spec.get("options") or {}))
+            options = dict(spec.get("options") or {})
+            specs[role] = ModelSpec(model=name, options=agent_options_for_disk(options))
+            self._runtime_options[role] = options
         given_target, given_related = None, []
         if target is not None:
             given_target = scene.check_names([target])[0]
@@ -155,16 +160,23 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         return list(self._log_state.abandoned)
 
     def _record(self, event) -> None:
-        """Write ``event`` to the session, then apply it: every change of the recorded state goes here."""
+        """Write ``event`` to the session, then apply it: every change of the recorded state goes here.
+
+        What is applied is what is written: a key-shaped string is redacted in both, so the live
+        state and the state of a reopened session are the same.
+        """
+        data = event.to_json()
+        written = redact_deep(data)
         if self.session is not None:
-            self.session.append(event.to_json())
-        self._apply(event)
+            self.session.append(written)
+        self._apply(event if written == data else ev.parse_event(written))
 
     def _apply(self, event) -> None:
         """Apply one event (live or replayed) and follow it where the world outside the log must change."""
         apply_event(self._log_state, event)
         if isinstance(event, ev.SetAgentEvent):
             self._agents.pop(event.role, None)
+            self._runtime_options.pop(event.role, None)
         elif isinstance(event, ev.RenameEvent):
             self._rename_in_scene(event.old, event.new)
         self._version += 1
@@ -194,6 +206,15 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         if session_dir is not None:
             engine.session = Session.create(Path(session_dir), engine._session_header(scene_args, prompt_dir,
                                                                                       Path(session_dir)))
+            renamed = {obj.loaded_name: obj.name for obj in scene.objects  # e.g. by the viewer before a Reset
+                       if obj.loaded_name is not None and obj.loaded_name != obj.name}
+            if renamed:  # the given names back to the loaded ones; the events rename them as they rename the scene
+                back = {new: old for old, new in renamed.items()}
+                state = engine._log_state
+                state.given_target = back.get(state.given_target, state.given_target)
+                state.given_related = [back.get(n, n) for n in state.given_related]
+            for event in ev.legacy_rename_events(renamed):  # recorded, so the folder reopens on a fresh load
+                engine._record(event)
         return engine
 
     @classmethod
@@ -217,14 +238,15 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         legacy = ev.legacy_rename_events(head.get("renames") or {}) if head.get("version") == 1 else []
         originals = {new: old for old, new in (head.get("renames") or {}).items()}  # version 1 headers: renamed names
         recorded = [originals.get(n, n) for n in (head.get("scene") or {}).get("objects") or []]
-        renamed = [originals.get(n, n) for n in scene.names]  # a scene renamed in place by an earlier engine
+        renamed = [originals.get(obj.loaded_name or obj.name, obj.loaded_name or obj.name)  # renamed in place
+                   for obj in scene.objects]
         if recorded and recorded not in (list(scene.names), renamed):
             raise VlmposeError(f"session {session.root} was recorded on a scene with the objects "
                                f"{', '.join(recorded)}, not this one; pass the same scene or another --out")
         if renamed != list(scene.names):  # bring the scene back to the recorded names; the events rename it again
             for obj in scene.objects:
-                obj.name = originals.get(obj.name, obj.name)
-        models = {role: {"model": spec["model"], "options": {**spec.get("options", {}), **(agent_options or {})}}
+                obj.name = originals.get(obj.loaded_name or obj.name, obj.loaded_name or obj.name)
+        models = {role: {"model": spec["model"], "options": dict(spec.get("options") or {})}
                   for role, spec in head["models"].items()}
         target = head.get("target")
         engine = cls(scene, head["instruction"], models=models, agents=agents,
@@ -241,15 +263,21 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
             except VlmposeError as exc:
                 raise VlmposeError(f"{session.root / 'steps.jsonl'} line {line}: {exc}; the session is damaged "
                                    "(restore the file, or remove that line and the ones after it)") from None
+        engine._agents.update(engine._given_agents)
+        for role in ROLES:  # e.g. a longer timeout for this process; never recorded
+            engine._runtime_options[role] = {**engine._runtime_options.get(role, {}), **(agent_options or {})}
         engine.session = session
         return engine
 
     def _session_header(self, scene_args: Mapping[str, Any] | None, prompt_dir, root: Path) -> dict[str, Any]:
+        """The header of a new session: the scene's objects under the names its file gives them."""
         source = None if self.scene.source is None else str(Path(self.scene.source).resolve())
+        loaded = {obj.name: obj.loaded_name or obj.name for obj in self.scene.objects}
         return {"instruction": self.instruction, "frame": self.frame.to_json(), "scene_path": source,
-                "scene": {"source": source, "args": jsonable_scene_args(scene_args), "objects": list(self.scene.names),
+                "scene": {"source": source, "args": jsonable_scene_args(scene_args), "objects": list(loaded.values()),
                           "ref": scene_reference(self.scene.source, scene_args, root)},
-                "config": self.config.to_json(), "target": self.given_target, "related": self.given_related,
+                "config": self.config.to_json(), "target": loaded.get(self.given_target, self.given_target),
+                "related": [loaded.get(n, n) for n in self.given_related],
                 "models": {role: {"model": spec["model"], "options": agent_options_for_disk(spec["options"])}
                            for role, spec in self.models.items()},
                 "prompt_dir": None if prompt_dir is None else str(Path(prompt_dir).resolve())}

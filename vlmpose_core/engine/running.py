@@ -121,11 +121,12 @@ class StepRunner:
                 rec.pose_after = rec.pose_before
             rec.seconds = time.time() - started
             self._record(ev.StepEvent(record=rec))
+            rec = self.steps[rec.index]  # the record as stored (what a key-shaped string became)
             with self._flight_lock:  # from here on a stop request finds no step in flight (it returns False)
                 self._inflight = None
                 stop_after = flight.abandoned
             if stop_after:  # the stop came after the answer: the step counts, the branch stops after it
-                self.stop(flight.reason)
+                self._stop_here(flight.reason)
         return rec
 
     def _abandoned(self, rec: StepRecord, flight: InFlight) -> None:
@@ -134,7 +135,7 @@ class StepRunner:
             rec.error = f"abandoned: {flight.reason} while the model call was in flight"
             rec.seconds = time.time() - rec.started_at
             self._record(ev.AbandonedEvent(step=rec.to_json()))
-            self.stop(flight.reason)
+            self._stop_here(flight.reason)
 
     def _refuse_while_running(self) -> None:
         if self._inflight is not None:

@@ -9,8 +9,9 @@ Layout of a session folder::
                      "ref" finds the scene on another machine: {"arg", "path", "relative",
                      "sha256", "embedded"} (:func:`scene_reference`, :func:`resolve_session_scene`)
     steps.jsonl      append-only events, one JSON object a line, each with an "event" tag:
-                     "step" (a StepRecord), "override", "branch", "checkout", "stop",
-                     "set_agent", "set_template", "config"
+                     the types of :data:`vlmpose_core.engine.events.EVENT_TYPES` (step, override,
+                     branch, checkout, stop, resume, abandoned, set_agent, set_template,
+                     step_templates, config, rename)
     images/          PNG files referenced by name from step records
     scene/           the scene file or folder itself, when embedded (``--embed-scene``, :func:`embed_scene`)
     result.json      written by ``vlmpose run`` (DESIGN.md schema)

@@ -35,6 +35,8 @@ class SceneObject:
     semantic_axes : part name -> (3,) unit vector in the object frame (e.g. ``"handle"``,
         ``"up"``, ``"spout"``, ``"cap"``), from glTF ``extras`` or the task suite.
     scenery : True for supports such as a table or a fitted plane: rendered, never a target.
+    loaded_name : the name the object had when its file was read, once it has been renamed
+        (``Engine.rename_object``); None while it keeps that name.
     """
 
     name: str
@@ -46,6 +48,7 @@ class SceneObject:
     semantic_axes: dict[str, np.ndarray] = field(default_factory=dict)
     scenery: bool = False
     extras: dict = field(default_factory=dict)
+    loaded_name: str | None = None
 
     def local_vertices(self) -> np.ndarray:
         """(N, 3) float64 vertices (or points) in the object frame."""

@@ -101,10 +101,9 @@ def run(args: argparse.Namespace) -> int:
     from vlmpose_core.cli.scene_args import scene_args_of, scene_from_args
     from vlmpose_core.engine.engine import Engine
     from vlmpose_core.engine.records import LoopConfig
-    from vlmpose_core.engine.vocab import ROLES
-    from vlmpose_core.engine.session import Session
-    from vlmpose_core.engine.session_scene import embed_scene
     from vlmpose_core.cli.commands.loop_options import agent_options
+    from vlmpose_core.engine.agent import make_agent
+    from vlmpose_core.engine.session import Session
 
     if "human" in (args.model, args.evaluator_model, args.proposer_model):
         raise VlmposeError("--model human waits for a person at every step; use the viewer "
@@ -123,26 +122,60 @@ def run(args: argparse.Namespace) -> int:
                         axes=not args.no_axes, euler=args.euler, memory=not args.no_memory,
                         evaluator_axes=args.evaluator_axes, final_check=args.final_check)
     role_models = {r: m for r, m in (("evaluator", args.evaluator_model), ("proposer", args.proposer_model)) if m}
-    if Session.exists(out):
+    for name in {args.model, *role_models.values()}:  # a bad model name or a missing key: one line, nothing written
+        make_agent(name, **options)
+    resumed = Session.exists(out)
+    if resumed:
         engine = Engine.open(out, scene=scene, agent_options=options)
-        if engine.instruction != instruction:
-            engine.close()
-            raise VlmposeError(f"--out {out} holds a session for another instruction "
-                               f"(\"{engine.instruction}\"); choose another --out to start a new one")
-        _check_resume_settings(engine, out, scene, config, {**{r: args.model for r in engine.models}, **role_models},
-                               args)
-        engine.session.repair()  # a torn steps.jsonl tail is cut (and said so) before the first step
-        note = engine.continue_run()  # a failed step runs again; a stopped run (Ctrl-C, Stop) resumes
-        print(f"vlmpose run: resuming the session in {out} at step {len(engine.steps)}"
-              + (f" ({note})" if note else ""), file=sys.stderr)
     else:
         engine = Engine.create(scene, instruction, model=args.model, role_models=role_models,
                                agent_options=options, config=config, target=args.target, related=args.related,
                                session_dir=out, scene_args=scene_args_of(args), prompt_dir=args.prompts)
+    try:
+        _prepare(engine, args, out, scene, instruction, config, role_models, resumed=resumed)
+        result, waiting = _drive(engine, scene)
+    finally:
+        engine.close()  # after the last write: the session's lock goes with it
+    print(f"vlmpose run: {result['status']} after {result['iterations']} action(s); wrote {out / 'result.json'}",
+          file=sys.stderr)
+    if waiting:
+        raise VlmposeError("the next step waits for a person's answer (model 'human'); "
+                           "use the viewer for --model human")
+    if result["status"] in ("faithful", "max_iterations"):
+        return 0
+    raise VlmposeError(result["error"] or f"the run ended with status {result['status']}")
+
+
+def _prepare(engine, args: argparse.Namespace, out: Path, scene, instruction: str, config, role_models: dict, *,
+             resumed: bool) -> None:
+    """Before the first step: a resumed session must match the command line, every role's agent can
+    be made, a torn tail is cut, the loop's continue policy applies (a failed step runs again, a
+    stopped run resumes), and the scene is embedded when asked."""
+    from vlmpose_core.engine.session_scene import embed_scene
+    from vlmpose_core.engine.vocab import ROLES
+    from vlmpose_core.errors import VlmposeError
+
+    if resumed:
+        if engine.instruction != instruction:
+            raise VlmposeError(f"--out {out} holds a session for another instruction "
+                               f"(\"{engine.instruction}\"); choose another --out to start a new one")
+        _check_resume_settings(engine, out, scene, config, {**{r: args.model for r in engine.models}, **role_models},
+                               args)
+    for role in ROLES:
+        engine.agent(role)  # the models in use (a resumed session may have changed one), before any event
+    if resumed:
+        engine.session.repair()  # a torn steps.jsonl tail is cut (and said so) before the first step
+        note = engine.continue_run()
+        print(f"vlmpose run: resuming the session in {out} at step {len(engine.steps)}"
+              + (f" ({note})" if note else ""), file=sys.stderr)
     if args.embed_scene and scene.source is not None:
         embed_scene(engine.session, scene.source)
-    for role in ROLES:
-        engine.agent(role)  # a bad model name or a missing key fails now, before any rendering
+
+
+def _drive(engine, scene) -> tuple[dict, bool]:
+    """Run steps to the end with a progress line; result.json is written once, however the run ends."""
+    from vlmpose_core.errors import VlmposeError
+
     progress = _Progress()
     try:
         while (nxt := engine.next_step()) is not None:
@@ -155,28 +188,18 @@ def run(args: argparse.Namespace) -> int:
             progress.start(label)  # the time shown covers rendering the inputs and the call
             rec = engine.step()
             progress.end(_describe(rec))
-        result = _write_result(engine, scene)
-        waiting = engine.waiting_for_person
     except KeyboardInterrupt:
         progress.end("interrupted")
+        reason = "interrupted; run again with the same --out to resume"
         if not engine.running:
-            engine.stop("interrupted; run again with the same --out to resume")
-        _write_result(engine, scene, status="stopped", error="interrupted; run again with the same --out to resume")
+            engine.stop(reason)
+        _write_result(engine, scene, status="stopped", error=reason)
         raise
     except VlmposeError as exc:
         progress.end(f"error: {exc}")
         _write_result(engine, scene, status="error", error=str(exc))
         raise
-    finally:
-        engine.close()  # after the last write: the session's lock goes with it
-    print(f"vlmpose run: {result['status']} after {result['iterations']} action(s); wrote {out / 'result.json'}",
-          file=sys.stderr)
-    if waiting:
-        raise VlmposeError("the next step waits for a person's answer (model 'human'); "
-                           "use the viewer for --model human")
-    if result["status"] in ("faithful", "max_iterations"):
-        return 0
-    raise VlmposeError(result["error"] or f"the run ended with status {result['status']}")
+    return _write_result(engine, scene), engine.waiting_for_person
 
 
 def _check_resume_settings(engine, out: Path, scene, config, models: dict, args: argparse.Namespace) -> None:
