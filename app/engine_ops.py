@@ -242,8 +242,7 @@ def set_model(app, engine, *, role: str, name: str, api_base: str = "") -> list:
                            "e.g. http://127.0.0.1:1234/v1")
     check_model_name(name)
     roles = "all" if role == "all roles" else role
-    options = {"api_base": api_base} if api_base else {}
-    engine.set_agent(roles, name, **options)
+    engine.set_agent(roles, name, api_base=api_base or None)  # an empty field clears the old API base
     return [("timeline", None), ("notice", {"title": "Model changed",
                                             "body": f"{roles}: {name} (from the next step)", "error": False})]
 

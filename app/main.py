@@ -31,7 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "or a litellm name such as gpt-5.2")
     parser.add_argument("--api-base", default=None, help="API base URL for openai/<name> local servers")
     parser.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
-    parser.add_argument("--port", type=int, default=8080, help="port (default 8080; the next free one if taken)")
+    parser.add_argument("--port", type=int, default=8080, help="port (default 8080; a taken port is refused)")
     parser.add_argument("--session", metavar="DIR", default=None,
                         help="session folder: reopened if it holds a session, else created")
     parser.add_argument("--max-iterations", type=int, default=5)
@@ -57,6 +57,20 @@ def exposure_note(host: str) -> str:
     return (f"vlmpose-viewer: warning: bound to {host}, so other machines on the network can open it; the viewer "
             "has no authentication: anyone who can reach this port can drive the loop (and spend your model "
             "credits) and read the session")
+
+
+def _check_port_free(host: str, port: int) -> None:
+    """Refuse a port something else listens on (viser would quietly move to another one)."""
+    import socket
+
+    from vlmpose_core.errors import VlmposeError
+
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a just-closed viewer's TIME_WAIT is no owner
+        try:
+            probe.bind((host, port))
+        except OSError:
+            raise VlmposeError(f"port {port} is taken (another viewer or server runs there); use --port N") from None
 
 
 def default_session_dir(scene_path: Path | None) -> Path:
@@ -120,8 +134,10 @@ def _build_app(args: argparse.Namespace):
                            "\"put the mug to the left of the plate\"")
     if not 1 <= args.port <= 65535:
         raise VlmposeError(f"--port must be between 1 and 65535, got {args.port}")
+    _check_port_free(args.host, args.port)
     config = LoopConfig(views=args.views, size=args.size, max_iterations=args.max_iterations)
     model, note = choose_model(args.model)
+    engine_ops.check_model_name(model)  # a name litellm cannot route: one line now, not at the first Step
     from .server import ViewerApp
 
     scene_args = scene_args_of(args)

@@ -307,3 +307,13 @@ def test_bad_config_changes_are_refused_in_one_line_and_not_recorded(tmp_path, c
         engine.set_config(**changes)
     assert "\n" not in str(info.value) and next(iter(changes)) in str(info.value)
     assert (tmp_path / "s" / "steps.jsonl").read_bytes() == before
+
+
+def test_an_emptied_api_base_is_removed_from_the_role(tmp_path):
+    engine = new_engine(tmp_path, RandomAgent(1))
+    engine.set_agent("evaluator", "heuristic", api_base="http://127.0.0.1:1234/v1")
+    assert engine.models["evaluator"]["options"]["api_base"] == "http://127.0.0.1:1234/v1"
+    engine.set_agent("evaluator", "heuristic", api_base=None)  # the viewer's API base field left empty
+    assert "api_base" not in engine.models["evaluator"]["options"]
+    assert "api_base" not in engine._agent_options("evaluator")
+    assert "api_base" not in reopened(engine, RandomAgent(1)).models["evaluator"]["options"]

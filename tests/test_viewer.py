@@ -862,3 +862,18 @@ def test_reopened_session_shows_its_own_settings_and_reset_keeps_them(tmp_path):
     finally:
         c.close()
         app.close()
+
+
+def test_unroutable_model_and_taken_port_are_one_line_before_serving(tmp_path):
+    """A model name litellm cannot route and a port something listens on are refused at start-up."""
+    proc = run_cli("--scene", str(KITCHEN), "--model", "not-a-model", "--port", str(free_port()), timeout=60)
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert proc.returncode == 1 and len(lines) == 1 and "not-a-model" in lines[0], proc.stderr
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        proc = run_cli("--scene", str(KITCHEN), "--port", str(port))
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert proc.returncode == 1 and len(lines) == 1 and f"port {port} is taken" in lines[0], proc.stderr
+    assert "http://" not in proc.stdout

@@ -37,7 +37,11 @@ class EngineCommands:
 
     @locked
     def set_agent(self, role: str, agent: Agent | str, **options: Any) -> None:
-        """Change the model of one role (or ``"all"``) between steps; recorded in the session."""
+        """Change the model of one role (or ``"all"``) between steps; recorded in the session.
+
+        ``options`` are merged into the role's options; an option given as None is removed (e.g. an
+        API base cleared in the viewer).
+        """
         roles = ROLES if role == "all" else (role,)
         for r in roles:
             if r not in ROLES:
@@ -47,6 +51,7 @@ class EngineCommands:
                 name, merged = agent, {**self._agent_options(r), **options}
             else:
                 name, merged = agent_name(agent), dict(options)
+            merged = {key: value for key, value in merged.items() if value is not None}
             self._record(ev.SetAgentEvent(role=r, model=name, options=agent_options_for_disk(merged)))
             self._runtime_options[r] = merged  # what is not recorded (a key, an object) stays in this process
             if not isinstance(agent, str):
