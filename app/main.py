@@ -34,6 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--port", type=int, default=8080, help="port (default 8080; a taken port is refused)")
     parser.add_argument("--session", metavar="DIR", default=None,
                         help="session folder: reopened if it holds a session, else created")
+    parser.add_argument("--step", type=int, default=None, metavar="N",
+                        help="with --session: open the timeline at step N (the #N the timeline shows)")
     parser.add_argument("--max-iterations", type=int, default=5)
     parser.add_argument("--views", type=int, default=10)
     parser.add_argument("--size", type=int, default=1024)
@@ -116,6 +118,8 @@ def _build_app(args: argparse.Namespace):
 
     session_dir = Path(args.session).expanduser() if args.session else None
     reopen = session_dir is not None and engine_ops.is_session(session_dir)
+    if args.step is not None and not reopen:
+        raise VlmposeError("--step N opens a saved session at step N; give the session with --session DIR")
     if reopen and not args.scene and not args.rgbd:
         _recorded_scene_arguments(args, session_dir)
     if session_dir is not None and not reopen:
@@ -143,7 +147,7 @@ def _build_app(args: argparse.Namespace):
     scene_args = scene_args_of(args)
     return ViewerApp(scene, instruction=instruction, model=model, model_note=note, host=args.host,
                      port=args.port, session_dir=session_dir, reopen=reopen, config=config,
-                     api_base=args.api_base, verbose=args.verbose, scene_args=scene_args)
+                     api_base=args.api_base, verbose=args.verbose, scene_args=scene_args, open_at_step=args.step)
 
 
 def _recorded_scene_arguments(args: argparse.Namespace, session_dir: Path) -> None:

@@ -38,7 +38,7 @@ class ViewerApp:
     def __init__(self, scene: Scene, *, instruction: str, model: str, model_note: str = "",
                  host: str = "127.0.0.1", port: int = 8080, session_dir: Path, reopen: bool = False,
                  config: Any = None, api_base: str | None = None, verbose: bool = False,
-                 scene_args: dict | None = None) -> None:
+                 scene_args: dict | None = None, open_at_step: int | None = None) -> None:
         from vlmpose_core.engine.records import LoopConfig
 
         self.scene = scene
@@ -48,6 +48,7 @@ class ViewerApp:
         self.model = model
         self.api_base = api_base or None
         self.session_dir = Path(session_dir)
+        self._open_at_step = open_at_step  # --step N: select step #N once the reopened session is shown
         self.reopen = reopen
         self.start_config = config or LoopConfig()  # for the first engine only; then the engine's config counts
         self._lock = threading.RLock()
@@ -183,6 +184,21 @@ class ViewerApp:
                 return int(self.chain[self.selected].index)
             return None
 
+    def _select_step(self, index: int) -> None:
+        """Select step #index on the timeline (it must be on the current branch's chain)."""
+        position = next((i for i, rec in enumerate(self.chain) if rec.index == index), None)
+        if position is not None:
+            self.selected = position
+            self.panels.set_timeline(len(self.chain), position)
+            self._show_selected()
+        elif self.engine is not None and 0 <= index < len(self.engine.steps):
+            branch = self.engine.steps[index].branch
+            self.notify("Step on another branch", f"step #{index} is on branch {branch}; choose that branch in the "
+                        "Timeline tab to see it", error=False)
+        else:
+            last = len(self.engine.steps) - 1 if self.engine is not None else -1
+            self.notify("No such step", f"this session has steps #0 to #{last}; showing the last", error=True)
+
     def select(self, position: int) -> None:
         with self._lock:
             if not self.chain:
@@ -252,6 +268,8 @@ class ViewerApp:
                 self.panels.show_config(data.config)
                 self.view.set_target(*engine_ops.target_and_length(data))
                 self._refresh_timeline(select_last=True)
+                if first and self._open_at_step is not None:
+                    self._select_step(self._open_at_step)
                 note = "" if first else "\n\n_Reset started this new folder; the previous run stays in its own folder._"
                 self.panels.session_md.content = f"**Session folder** (saved as it goes):\n\n`{self.session_dir}`{note}"
                 self.show_template(self.panels.prompt_role.value)
@@ -300,6 +318,13 @@ class ViewerApp:
                 self._fill_action(data)
             self._refresh_pending()
             self._refresh_status()
+            self._refresh_controls()
+
+    def _refresh_controls(self) -> None:
+        """Buttons that cannot act now are disabled: Redo needs a step; Stop needs a step running or a run to end."""
+        idle = self.busy is None
+        self.panels.rewind.disabled = not idle or not self.chain
+        self.panels.stop.disabled = idle and (not self.chain or self.done is not None)
 
     def _clear_error(self) -> None:
         self.last_error = None

@@ -190,7 +190,10 @@ class EngineWorker:
             self._emit("notice", {"title": "Retrying" if "failed" in note else "Resuming", "body": note,
                                   "error": False})
         pending = engine.pending()
-        if pending is None:
+        if pending is None:  # Step (or Run) after the run ended by itself: say so, do nothing else
+            self._emit("notice", {"title": "The run has ended",
+                                  "body": f"it ended {engine.status}; select an earlier step and press "
+                                          "Redo from this step to continue from there (a new branch)", "error": False})
             self._finished(engine)
             return
         if pending.waits_for_person:

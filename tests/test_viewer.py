@@ -394,6 +394,11 @@ def test_run_status_busy_controls_two_tabs_errors_and_reset(session):
         last = app.engine.chain()[-1].index
         for cl in (c1, c2):
             cl.wait_for(heading(cl, f"### #{last} Evaluation"), 10, "same head in both tabs")
+        # Step after the end does nothing to the run and says so
+        c1.click("Step")
+        c1.wait_for(lambda cl: any(n.get("title") == "The run has ended" for n in cl.notifications.values()), 10,
+                    "a notice that the run has ended")
+        assert len(app.engine.steps) == last + 1 and app.engine.status == "faithful"
         # Reset: a new run (with the instruction from the Run setup tab) in a new session folder
         old_dir, old_steps = app.engine.session_dir, len(app.engine.steps)
         c1.set_value("Instruction", "Put the mug on the plate")
@@ -401,7 +406,10 @@ def test_run_status_busy_controls_two_tabs_errors_and_reset(session):
         c1.wait_for(lambda cl: "Ready" in status(cl) and "0 step(s)" in status(cl), 30, "reset")
         assert app.engine.session_dir != old_dir and app.engine.instruction == "Put the mug on the plate"
         assert (old_dir / "steps.jsonl").read_text().count('"event": "step"') == old_steps  # old run kept
+        # with no step yet, Stop and Redo cannot act and are disabled
+        assert not c1.enabled("Stop") and not c1.enabled("Redo from this step")
         # Stop ends the new run where it is; the session records it
+        press_step(c1, "### #0 View choice")
         c1.click("Stop")
         c1.wait_for(lambda cl: "Finished: stopped" in status(cl), 20, "stopped")
         assert app.engine.status == "stopped"
@@ -877,3 +885,28 @@ def test_unroutable_model_and_taken_port_are_one_line_before_serving(tmp_path):
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert proc.returncode == 1 and len(lines) == 1 and f"port {port} is taken" in lines[0], proc.stderr
     assert "http://" not in proc.stdout
+
+
+def test_session_opens_at_the_step_asked_for(tmp_path):
+    """`vlmpose-viewer --session DIR --step N` shows step #N, not the last one."""
+    from vlmpose_core.cli.main import main
+    from vlmpose_core.scene.io import load_scene
+    from vlmpose_viewer.server import ViewerApp
+
+    recorded = tmp_path / "recorded"
+    assert main(["run", "--scene", str(KITCHEN), "--instruction", INSTRUCTION, "--model", "heuristic", "--views", "2",
+                 "--size", "64", "--max-iterations", "2", "--out", str(recorded)]) == 0
+    app = ViewerApp(load_scene(KITCHEN), instruction=INSTRUCTION, model="heuristic", port=free_port(),
+                    session_dir=recorded, reopen=True, open_at_step=2).start()
+    c = ViserTestClient(app.port)
+    try:
+        wait_ready(c)
+        c.wait_for(lambda cl: any(md.startswith("### #2 Evaluation") for md in cl.markdown_texts()), 20,
+                   "step #2 shown")
+        assert app.selected_index() == 2 and len(app.engine.steps) > 3
+    finally:
+        c.close()
+        app.close()
+    proc = run_cli("--scene", str(KITCHEN), "--step", "2", "--port", str(free_port()))
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert proc.returncode == 1 and len(lines) == 1 and "--session" in lines[0], proc.stderr
