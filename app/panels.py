@@ -50,6 +50,7 @@ class Panels:
         with tabs.add_tab("Timeline"):
             self.timeline = gui.add_slider("Timeline step", min=0, max=1, step=1, initial_value=0, disabled=True)
             self.branch = gui.add_dropdown("Branch", ["0"], initial_value="0")
+            self.totals_md = gui.add_markdown("")
             self.entry_md = gui.add_markdown("_No steps yet: press **Step** or **Run**._")
             self.legend = gui.add_html("")
             self.support_img = gui.add_image(np.full((8, 8, 3), 240, np.uint8), label="Supporting view",

@@ -26,7 +26,7 @@ from vlmpose_core.scene.model import Scene
 from . import engine_ops
 from .panels import Panels
 from .scene_view import SceneView
-from .state import EntryView
+from .state import EntryView, run_totals_markdown
 from .worker import EngineWorker
 
 SPINNER = "◐◓◑◒"
@@ -374,6 +374,7 @@ class ViewerApp:
         branches = engine_ops.branches(self.engine)
         self.panels.set_branches(branches, branch)
         self.panels.set_timeline(len(self.chain), max(self.selected, 0))
+        self.panels.totals_md.content = run_totals_markdown(self.chain)
         self._show_selected()
 
     def _show_selected(self) -> None:

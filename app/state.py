@@ -80,15 +80,16 @@ class EntryView:
         return lines
 
     def cost_line(self) -> str:
-        atts = self.record.attempts or []
-        ptok = [a.get("prompt_tokens") for a in atts if a.get("prompt_tokens") is not None]
-        ctok = [a.get("completion_tokens") for a in atts if a.get("completion_tokens") is not None]
-        costs = [a.get("cost_usd") for a in atts if a.get("cost_usd") is not None]
-        retries = max(len(atts) - 1, 0) + sum(int(a.get("retries") or 0) for a in atts)
-        parts = [f"latency {self.record.seconds:.2f} s"]
-        parts.append(f"tokens {sum(ptok)} in / {sum(ctok)} out" if ptok or ctok else "tokens n/a")
-        parts.append(f"cost ${sum(costs):.4f}" if costs else "cost n/a")
-        parts.append(f"retries {retries}")
+        """Model time and the whole step's time apart, tokens, cost, retries."""
+        use = self.record.usage()
+        parts = [f"model {use['seconds']:.2f} s" if use["seconds"] is not None else "no model call",
+                 f"whole step {self.record.seconds:.2f} s (with writing its images)"]
+        if use["prompt_tokens"] is not None or use["completion_tokens"] is not None:
+            parts.append(f"tokens {use['prompt_tokens'] or 0} in / {use['completion_tokens'] or 0} out")
+        else:
+            parts.append("tokens n/a")
+        parts.append(f"cost ${use['cost_usd']:.4f}" if use["cost_usd"] is not None else "cost n/a")
+        parts.append(f"retries {use['retries']}")
         return " · ".join(parts)
 
     def summary_markdown(self) -> str:
@@ -119,3 +120,20 @@ class EntryView:
             lines.append(f"**Overridden** by {rec.override.by} (model said: `{summary(rec.model_answer)}`)")
         lines.append(self.cost_line())
         return "\n\n".join(lines)
+
+
+def run_totals_markdown(chain: list[Any]) -> str:
+    """One line of totals for the chain the timeline shows: steps, model calls, times, tokens, cost."""
+    if not chain:
+        return ""
+    uses = [rec.usage() for rec in chain]
+    calls = [u for u in uses if u["seconds"] is not None]
+    model_s = sum(u["seconds"] for u in calls)
+    tokens_in = sum(u["prompt_tokens"] or 0 for u in uses)
+    tokens_out = sum(u["completion_tokens"] or 0 for u in uses)
+    costs = [u["cost_usd"] for u in uses if u["cost_usd"] is not None]
+    cost = f"${sum(costs):.4f}" if costs else "n/a"
+    return (f"**Run totals** (this branch): {len(chain)} steps · {len(calls)} model calls · "
+            f"step time {sum(rec.seconds for rec in chain):.2f} s · model time {model_s:.2f} s · "
+            f"tokens {tokens_in} in / {tokens_out} out · cost {cost}")
+

@@ -173,7 +173,9 @@ def test_step_override_rewind_model_prompt_and_reopen(session):
         assert any("not faithful" in md for md in c.markdown_texts())
         press_step(c, "### #3 Proposal")
         entry = next(md for md in c.markdown_texts() if md.startswith("### #3 Proposal"))
-        assert "t̂ = [" in entry and "world translation" in entry and "latency" in entry
+        assert "t̂ = [" in entry and "world translation" in entry and "model " in entry and "whole step" in entry
+        c.wait_for(lambda cl: any(md.startswith("**Run totals** (this branch): 4 steps · 4 model calls")
+                                  for md in cl.markdown_texts()), 10, "run totals for the four steps")
         assert any(md.startswith("**Rationale**") and len(md) > 40 for md in c.markdown_texts())
         with c._lock:
             sup = [e for e in c.gui.values() if e["type"] == "GuiImageMessage"

@@ -5,14 +5,12 @@ A part of :class:`vlmpose_core.engine.engine.Engine` (a mixin); it uses the engi
 
 from __future__ import annotations
 
-import dataclasses
 import re
 from typing import Any, Mapping
 
 from vlmpose_core.engine import events as ev
 from vlmpose_core.engine.agent import Agent, agent_name, make_agent
 from vlmpose_core.engine.answers import AnswerLimits, AnyAnswer
-from vlmpose_core.engine.events import ModelSpec
 from vlmpose_core.engine.records import LoopConfig, StepRecord
 from vlmpose_core.engine.session_header import agent_options_for_disk
 from vlmpose_core.engine.steps import locked

@@ -178,6 +178,21 @@ class StepRecord:
             raise VlmposeError(f"the step record's answer is malformed ({str(exc).splitlines()[0][:160]})") from None
         return _validated(cls, kwargs, "step record")
 
+    def usage(self) -> dict[str, Any]:
+        """What the step's model calls cost, summed over its attempts (re-asks included).
+
+        ``seconds`` is model time (None without a model call; the step's own ``seconds`` also
+        covers writing its images), ``prompt_tokens``, ``completion_tokens``, ``cost_usd`` (None
+        when no attempt reported them) and ``retries`` (extra attempts and provider retries).
+        """
+        def total(key: str):
+            values = [a.get(key) for a in self.attempts if a.get(key) is not None]
+            return sum(values) if values else None
+
+        retries = max(len(self.attempts) - 1, 0) + sum(int(a.get("retries") or 0) for a in self.attempts)
+        return {"seconds": total("seconds") if self.attempts else None, "prompt_tokens": total("prompt_tokens"),
+                "completion_tokens": total("completion_tokens"), "cost_usd": total("cost_usd"), "retries": retries}
+
     def take_selection(self) -> None:
         """Set ``target`` / ``related`` from a target-selection answer and the labels drawn."""
         if isinstance(self.answer, TargetSelection):

@@ -24,12 +24,10 @@ class EngineResults:
         for rec in st.chain:
             if not rec.attempts:
                 continue
-            def total(key: str):
-                vals = [a.get(key) for a in rec.attempts if a.get(key) is not None]
-                return sum(vals) if vals else None
-            calls.append({"role": rec.role, "model": rec.model, "seconds": float(total("seconds") or rec.seconds),
-                          "prompt_tokens": total("prompt_tokens"), "completion_tokens": total("completion_tokens"),
-                          "cost_usd": total("cost_usd")})
+            use = rec.usage()
+            calls.append({"role": rec.role, "model": rec.model, "seconds": float(use["seconds"] or rec.seconds),
+                          "prompt_tokens": use["prompt_tokens"], "completion_tokens": use["completion_tokens"],
+                          "cost_usd": use["cost_usd"]})
         called = self.models_called(st.chain)
         names = sorted({name for role_names in called.values() for name in role_names}) or \
             sorted({spec["model"] for spec in self.models.values()})
