@@ -187,8 +187,7 @@ class EngineWorker:
         note = engine.continue_run()  # after an error: retry on a new branch; after a stop: resume
         if note is not None:
             self._emit("timeline", None)
-            self._emit("notice", {"title": "Retrying" if "failed" in note else "Resuming", "body": note,
-                                  "error": False})
+            self._emit("notice", {"title": "Continuing", "body": note, "error": False})
         pending = engine.pending()
         if pending is None:  # Step (or Run) after the run ended by itself: say so, do nothing else
             self._emit("notice", {"title": "The run has ended",

@@ -122,13 +122,7 @@ def test_each_event_type_replays_to_the_same_state(tmp_path, command):
     live = snapshot(engine)
     assert snapshot(reopened(engine, agent)) == live
     kinds = [json.loads(line)["event"] for line in (tmp_path / "s" / "steps.jsonl").read_text().splitlines()]
-    expected = {"abandoned": "abandoned", "step_templates": "step_templates", "set_agent": "set_agent",
-                "config": "config", "resume": "resume"}.get(command, command if command != "rewind" else "branch")
-    if command not in ("step", "override", "checkout", "set_template"):
-        assert expected in kinds
-    else:
-        assert {"step": "step", "override": "override", "checkout": "checkout",
-                "set_template": "set_template"}[command] in kinds
+    assert {"rewind": "branch"}.get(command, command) in kinds  # the command wrote its own event
 
 
 def test_two_hundred_random_commands_replay_to_the_same_state(tmp_path):
@@ -207,7 +201,7 @@ def test_a_damaged_event_is_one_line_naming_the_file_and_line(tmp_path, damage, 
     with pytest.raises(VlmposeError) as info:
         Engine.open(copy, scene=load_scene(sample_scene_path("tabletop_position")))
     message = str(info.value)
-    assert "\n" not in message and f"steps.jsonl line 3" in message and words in message
+    assert "\n" not in message and "steps.jsonl line 3" in message and words in message
     assert path.read_bytes() == before
 
 

@@ -12,7 +12,6 @@ import numpy as np
 
 from vlmpose_core.engine import events as ev
 from vlmpose_core.engine.answers import AnswerLimits, AnyAnswer, EulerProposal, Proposal, build
-from vlmpose_core.engine.chain import ChainSummary
 from vlmpose_core.engine.records import LoopResult, Override, StepRecord
 from vlmpose_core.engine.steps import InFlight, PendingStep, StepAbandoned, locked
 from vlmpose_core.engine.steps import attempt_json as _attempt_json
@@ -85,7 +84,7 @@ class StepRunner:
                     rec.override = Override(by=by, answer=given, replaced=action)
                     action = given
                 rec.answer = action
-                rec.pose_after = _mat(self._apply_action(st, action))
+                rec.pose_after = _mat(self.pose_after(st.target, st.pose, action))
             else:
                 limits = pending.request.limits
                 given = None if answer is None else _to_answer(pending.request.kind, answer, limits)  # bad: raise now
@@ -172,9 +171,6 @@ class StepRunner:
             if self.session is not None:
                 self.session.write_image(name, im.pixels)
             rec.image_files.append(name)
-
-    def _apply_action(self, st: ChainSummary, action: Mapping[str, Any]) -> np.ndarray:
-        return self.pose_after(st.target, st.pose, action)
 
     def pose_after(self, target: str, pose: np.ndarray, action: Proposal | EulerProposal) -> np.ndarray:
         """(4, 4) pose of ``target`` after one action from ``pose`` (Eq. 5 about the centre of its AABB at
