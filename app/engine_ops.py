@@ -9,7 +9,7 @@ Two kinds of functions live here:
   engine worker thread (posted by :meth:`ViewerApp.post`) and return events for the page.
 
 The viewer never applies a pose update itself: actions go to the engine (``override`` /
-``step``); the only geometry here turns a gizmo drag into the same action form.
+``step``); a gizmo drag only fills a tab's override form (``Engine.action_to``).
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from vlmpose_core.engine.answers import build, is_action, skeleton, summary
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.engine.vocab import step_answer_kind
 
-COMMANDS = frozenset({"set_model", "override_action", "override_verdict", "send_answer", "override_from_pose",
+COMMANDS = frozenset({"set_model", "override_action", "override_verdict", "send_answer",
                       "rewind", "switch_branch", "set_template", "reset_template", "rerun", "export_glb",
                       "export_result", "rename_object"})
 """Functions below that the page may post as commands (they run on the engine thread)."""
@@ -201,6 +201,29 @@ def _compare_table(old, new) -> str:
             f"| before (`{old.model}`) | after (`{new.model}`) |\n| --- | --- |\n| {cell(old)} | {cell(new)} |")
 
 
+def compare_diff_html(old, new) -> str:
+    """Unified diffs of a re-run: the prompt sent (the filled template, before -> after) and the raw answers."""
+    import difflib
+    import html
+
+    def diff(title: str, a: str, b: str) -> str:
+        lines = list(difflib.unified_diff(a.splitlines(), b.splitlines(), f"#{old.index}", f"#{new.index}",
+                                          lineterm="", n=2))
+        if not lines:
+            return f"<div><b>{title}</b>: no difference</div>"
+        colour = {"+": "#1a7f37", "-": "#cf222e", "@": "#6f42c1"}
+        rows = "".join(f"<span style='color:{colour.get(ln[:1], 'inherit')}'>{html.escape(ln)}</span>\n"
+                       for ln in lines)
+        return (f"<div><b>{title}</b></div><pre style='white-space: pre-wrap; overflow-wrap: anywhere; "
+                f"font-size: 0.75em; margin: 0 0 6px 0'>{rows}</pre>")
+
+    def prompt(rec) -> str:
+        return (rec.system + "\n\n" + rec.user).strip()
+
+    return (diff("Prompt (template as filled), before → after", prompt(old), prompt(new))
+            + diff("Raw answer, before → after", old.raw or "", new.raw or ""))
+
+
 # ---- text for people ----------------------------------------------------------------------
 
 _MODEL_FACING = re.compile(r"\s*\.?\s*Reply with one JSON object[^.]*\.?")
@@ -288,14 +311,6 @@ def send_answer(app, engine, *, text: str) -> list:
         raise VlmposeError("no step is waiting for a person's answer")
     rec = engine.step(answer=text, by="person")
     return [("record", rec)] + _after_step(engine)
-
-
-def override_from_pose(app, engine, *, pose) -> list:
-    if engine.target is None or engine.pose is None:
-        raise VlmposeError("no target yet: step until the target is selected before dragging it")
-    action = engine.action_to(pose, reasoning="dragged by a person in the viewer")
-    events = _answer_or_override(engine, action, "propose")
-    return [("gizmo_action", action)] + events
 
 
 def rewind(app, engine, *, index: int) -> list:

@@ -1,8 +1,10 @@
-"""The GUI panel: status, run controls, timeline, run setup, model, override, prompts, objects and export tabs.
+"""One tab's GUI panel: status, run controls, timeline, run setup, model, override, prompts, objects, export.
 
-Every control callback only posts a command to the worker (``controller.post``) or
-changes what is displayed; nothing here waits on a model call. Labels are unique on the
-page so people (and the protocol tests) can find each control by its label.
+Built on one client's GUI API (``client.gui``), so every browser tab has its own drafts and
+selection. Every control callback only posts a command (``controller.post``, the tab, which
+adds the values this panel shows) or changes what this tab displays; nothing here waits on a
+model call. Labels are unique on the page so people (and the protocol tests) can find each
+control by its label.
 """
 
 from __future__ import annotations
@@ -10,7 +12,7 @@ from __future__ import annotations
 from typing import Any, Callable
 
 import numpy as np
-import viser
+from viser._messages import GuiSliderMark  # the slider's marks (viser sets them only at creation)
 
 from .state import MODEL_PRESETS, ROLE_CHOICES, TEMPLATE_CHOICES, EntryView
 
@@ -22,18 +24,17 @@ MAX_THUMBS = 12
 class Panels:
     """Handles of every GUI element; ``controller`` receives the user's commands."""
 
-    def __init__(self, server: viser.ViserServer, controller: Any, *, model: str, model_note: str,
-                 instruction: str, config: Any) -> None:
-        self.server = server
+    def __init__(self, gui: Any, controller: Any, *, model: str, model_note: str, instruction: str, config: Any,
+                 names: list[str], has_points: bool) -> None:
+        self.gui = gui
         self.c = controller
-        gui = server.gui
         gui.configure_theme(control_width="large")
         self.status = gui.add_markdown("**Starting…**")
         self.progress = gui.add_progress_bar(100.0, animated=True, visible=False)
         self.model_note = gui.add_markdown(model_note)
         self.overview = gui.add_button("Back to overview", visible=False,
                                        hint="Leave the camera view: the default view and the frusta come back")
-        self.overview.on_click(lambda e: self.c.back_to_overview(e.client))
+        self.overview.on_click(lambda _e: self.c.back_to_overview())
         with gui.add_folder("Controls"):
             self.run = gui.add_button("Run", hint="Run until the loop ends (faithful, max iterations, stop)")
             self.pause = gui.add_button("Pause", hint="Pause after the current step (a model call in flight "
@@ -49,8 +50,17 @@ class Panels:
         tabs = gui.add_tab_group()
         with tabs.add_tab("Timeline"):
             self.timeline = gui.add_slider("Timeline step", min=0, max=1, step=1, initial_value=0, disabled=True)
-            self.branch = gui.add_dropdown("Branch", ["0"], initial_value="0")
+            self.goto = gui.add_number("Go to step #", 0, min=0, step=1,
+                                       hint="A step id (#N) of any branch; that branch is shown (J / K: next / previous)")
+            self.step_list = gui.add_html("")
+            self.branch = gui.add_dropdown("Branch", ["0"], initial_value="0",
+                                           hint="The branch this tab shows (the run goes on where the status says)")
+            self.checkout = gui.add_button("Continue this branch", hint="Make the branch shown here the one Step and "
+                                           "Run continue", disabled=True)
+            self.branch_tree = gui.add_html("")
             self.totals_md = gui.add_markdown("")
+            # ---- PLOTS: the lead wires app/plots.py in here (a "Plots" folder; `self.plots_folder`) ----
+            self.plots_folder = gui.add_folder("Plots", expand_by_default=False, visible=False)
             self.entry_md = gui.add_markdown("_No steps yet: press **Step** or **Run**._")
             self.legend = gui.add_html("")
             self.support_img = gui.add_image(np.full((8, 8, 3), 240, np.uint8), label="Supporting view",
@@ -60,14 +70,17 @@ class Panels:
                 self.thumbs = [gui.add_image(np.full((8, 8, 3), 240, np.uint8), label=f"View {k + 1}",
                                              format="jpeg", visible=False) for k in range(MAX_THUMBS)]
             with gui.add_folder("Raw answer", expand_by_default=False):
-                self.raw_md = gui.add_markdown("")
+                self.raw_md = gui.add_html("")
             with gui.add_folder("Filled prompt", expand_by_default=False):
-                self.prompt_md = gui.add_markdown("")
+                self.prompt_md = gui.add_html("")
             self.rewind = gui.add_button("Redo from this step", hint="Go back to just before the selected step "
                                          "and continue from there as a new branch (the old branch stays)")
-        self.timeline.on_update(lambda _e: self.c.select(int(self.timeline.value)))
-        self.branch.on_update(lambda _e: self.c.post("switch_branch", branch=int(self.branch.value)))
-        self.rewind.on_click(lambda _e: self.c.post("rewind", index=self.c.selected_index()))
+            self.link_md = gui.add_markdown("")
+        self.timeline.on_update(lambda _e: self.c.select_position(int(self.timeline.value)))
+        self.goto.on_update(lambda _e: self.c.select_step(int(self.goto.value)))
+        self.branch.on_update(lambda _e: self.c.view_branch(int(self.branch.value)))
+        self.checkout.on_click(lambda _e: self.c.post("switch_branch", branch=int(self.branch.value)))
+        self.rewind.on_click(lambda _e: self.c.post("rewind", index=self.c.selected))
 
         with tabs.add_tab("Run setup"):
             self.instruction = gui.add_text("Instruction", instruction, multiline=True)
@@ -99,7 +112,7 @@ class Panels:
                 self.pending_thumbs = [gui.add_image(np.full((8, 8, 3), 240, np.uint8), label=f"Pending view {k + 1}",
                                                      format="jpeg", visible=False) for k in range(MAX_THUMBS)]
                 with gui.add_folder("Pending prompt", expand_by_default=False):
-                    self.pending_prompt = gui.add_markdown("")
+                    self.pending_prompt = gui.add_html("")
             self.override_md = gui.add_markdown("_Nothing to override: an action can be edited after the "
                                                 "proposer answers and before it is applied._")
             self.t_hat = gui.add_vector3("Translation t̂ (axis units)", (0.0, 0.0, 0.0), step=0.05)
@@ -124,10 +137,13 @@ class Panels:
         self.apply_verdict.on_click(lambda _e: self.c.post(
             "override_verdict", faithful=self.verdict.value == "Yes", view=int(self.verdict_view.value)))
         self.drag.on_update(lambda _e: self.c.show_gizmo(bool(self.drag.value)))
+        for handle in (self.t_hat, self.axis, self.angle, self.euler_angles):
+            handle.on_update(lambda _e: self.c.preview_override())
 
         with tabs.add_tab("Prompts"):
             self.prompt_role = gui.add_dropdown("Template", TEMPLATE_CHOICES, initial_value="evaluator")
-            self.template = gui.add_text("Template text", "", multiline=True)
+            self.template = gui.add_text("Template text", "", multiline=True,
+                                         hint="drag the lower edge to make the box taller; the full text is below")
             self.use_template = gui.add_button("Use edited template", hint="Used from the next step on")
             self.rerun = gui.add_button("Re-run selected step", hint="Ask again with the edited template, as a new "
                                         "branch; the edit applies to that step only (Use edited template keeps it)")
@@ -135,18 +151,20 @@ class Panels:
             self.save_template = gui.add_button("Save template")
             self.reset_template = gui.add_button("Reset to shipped")
             self.compare_md = gui.add_markdown("")
+            self.compare_diff = gui.add_html("")
+            with gui.add_folder("Template text in full", expand_by_default=False):
+                self.template_full = gui.add_html("")
+        self.template.on_update(lambda _e: setattr(self.template_full, "content", wrapped(self.template.value)))
         self.prompt_role.on_update(lambda _e: self.c.show_template(self.prompt_role.value))
         self.use_template.on_click(lambda _e: self.c.post("set_template", role=self.prompt_role.value,
                                                           text=self.template.value))
-        self.rerun.on_click(lambda _e: self.c.post("rerun", index=self.c.selected_index(),
+        self.rerun.on_click(lambda _e: self.c.post("rerun", index=self.c.selected,
                                                    role=self.prompt_role.value, text=self.template.value))
         self.save_template.on_click(lambda _e: self.c.save_template(self.prompt_role.value, self.template.value,
                                                                     self.template_path.value))
         self.reset_template.on_click(lambda _e: self.c.post("reset_template", role=self.prompt_role.value))
 
         with tabs.add_tab("Objects"):
-            names = list(controller.scene.names)
-            has_points = any(o.kind == "points" for o in controller.scene.objects)
             self.segmentation = gui.add_checkbox("Segmentation colours", False, visible=has_points,
                                                  hint="Colour each point-cloud object by its segment")
             self.object_name = gui.add_dropdown("Object", names, initial_value=names[0])
@@ -181,7 +199,7 @@ class Panels:
             what = f"t̂ = {t_hat}, Euler rx, ry, rz = {euler}°"
         else:
             what = f"t̂ = {t_hat}, {angle:g}° about {self.axis.value}"
-        self.c.notify("Override action", f"applying {what}", error=False)
+        self.c.notify("Override action", f"applying {what}")
         self.c.post("override_action", translation=t_hat, axis=self.axis.value, angle=angle, euler=euler)
 
     def show_pending(self, pending: Any) -> None:
@@ -204,7 +222,7 @@ class Panels:
             lines.append(f"{len(images)} image(s) below: the model would see exactly these; the prompt is "
                          "under **Pending prompt**.")
         self.pending_md.content = "\n\n".join(lines)
-        self.pending_prompt.content = _code(pending.prompt or "(no prompt)")
+        self.pending_prompt.content = wrapped(pending.prompt or "(no prompt)")
         big = {"select_target": "Labelled image (target selection)",
                "propose": "Supporting view (the proposer's input)"}.get(kind)
         if big and images:
@@ -219,12 +237,12 @@ class Panels:
     def set_busy(self, busy: bool, running_auto: bool) -> None:
         """Disable controls that conflict with a step in flight."""
         for handle in (self.step, self.run, self.reset, self.rewind, self.rerun, self.apply_override,
-                       self.apply_verdict, self.send_answer, self.branch, self.use_template, self.reset_template,
+                       self.apply_verdict, self.send_answer, self.use_template, self.reset_template,
                        self.rename):
             if busy:
                 handle.disabled = True
         if not busy:
-            for handle in (self.step, self.run, self.reset, self.rewind, self.rerun, self.branch,
+            for handle in (self.step, self.run, self.reset, self.rewind, self.rerun,
                            self.use_template, self.reset_template, self.rename):
                 handle.disabled = False
         self.pause.disabled = not running_auto
@@ -249,15 +267,32 @@ class Panels:
         if selected in names:
             self.object_name.value = selected
 
-    def set_timeline(self, n: int, selected: int) -> None:
+    def set_timeline(self, ids: list[int], selected: int) -> None:
+        """The slider over the chain's positions; its marks name step ids (#N) at both ends and at the selection.
+
+        ids : step ids of the chain shown, oldest first.  selected : position of the selected step in ``ids``.
+        """
+        n = len(ids)
         self.timeline.max = max(1, n - 1)
         self.timeline.disabled = n <= 1
-        if n and int(self.timeline.value) != selected:
-            self.timeline.value = selected
+        if n:
+            marks = {0: ids[0], n - 1: ids[-1], selected: ids[selected]}
+            self.timeline._marks = tuple(GuiSliderMark(value=float(p), label=f"#{i}") for p, i in sorted(marks.items()))
+            if int(self.timeline.value) != selected:
+                self.timeline.value = selected
+            if int(self.goto.value) != ids[selected]:
+                self.goto.value = ids[selected]
+        else:
+            self.timeline._marks = None
 
-    def set_branches(self, branches: list[int], current: int) -> None:
-        self.branch.options = [str(b) for b in branches] or ["0"]
-        self.branch.value = str(current)
+    def set_branches(self, branches: list[int], shown: int, current: int) -> None:
+        """The branch dropdown (``shown``: the one this tab views); Continue acts when it is not the run's."""
+        options = [str(b) for b in branches] or ["0"]
+        if tuple(self.branch.options) != tuple(options):
+            self.branch.options = options
+        if self.branch.value != str(shown):
+            self.branch.value = str(shown)
+        self.checkout.disabled = shown == current
 
     def set_legend(self, iterations: list[int]) -> None:
         """Colour key of the ghosts (0-based iteration numbers shown in the 3D view)."""
@@ -270,7 +305,8 @@ class Panels:
                         for i in iterations)
         self.legend.content = f'<div style="font-size: 0.85em">Ghost candidate poses by iteration: {items}</div>'
 
-    def show_entry(self, entry: EntryView | None) -> None:
+    def show_entry(self, entry: EntryView | None, *, images: bool = True) -> None:
+        """Show one step; ``images=False`` keeps the images already sent (the same step again)."""
         if entry is None:
             self.entry_md.content = "_No steps yet: press **Step** or **Run**._"
             for h in (self.rationale, self.raw_md, self.prompt_md):
@@ -281,8 +317,10 @@ class Panels:
             return
         self.entry_md.content = entry.summary_markdown()
         self.rationale.content = ("**Rationale**\n\n" + entry.rationale) if entry.rationale else ""
-        self.raw_md.content = _code(entry.raw or "(no raw answer: answered by a person or not a model step)")
-        self.prompt_md.content = _code(entry.prompt or "(no prompt for this step)")
+        self.raw_md.content = wrapped(entry.raw or "(no raw answer: answered by a person or not a model step)")
+        self.prompt_md.content = wrapped(entry.prompt or "(no prompt for this step)")
+        if not images:
+            return
         images = entry.images
         sup = entry.supporting
         if images:
@@ -329,6 +367,9 @@ def _cap(pixels: np.ndarray, max_px: int) -> np.ndarray:
     return cap_image(pixels, max_px)
 
 
-def _code(text: str) -> str:
-    fence = "````" if "```" in text else "```"
-    return f"{fence}\n{text}\n{fence}"
+def wrapped(text: str) -> str:
+    """``text`` as preformatted HTML that wraps at the panel edge (long lines stay readable in full)."""
+    import html
+
+    return ('<pre style="white-space: pre-wrap; overflow-wrap: anywhere; font-size: 0.8em; margin: 0">'
+            f"{html.escape(text)}</pre>")

@@ -1,4 +1,7 @@
-"""The 3D part of the page: scene objects, the target, ghosts, the axis overlay and camera frusta.
+"""The 3D part of one browser tab: scene objects, the target, ghosts, the axis overlay and camera frusta.
+
+Each tab has its own :class:`SceneView` on its client's scene API (``client.scene``), so one
+tab's selection, drag preview or camera view never changes another tab's.
 
 Geometry goes to the browser once per node (``add_mesh_*`` / ``add_point_cloud``); a pose
 change afterwards only sets the node's ``position`` / ``wxyz``. Ghosts (one per proposer
@@ -13,7 +16,6 @@ import math
 from typing import Any, Callable, Sequence
 
 import numpy as np
-import viser
 import viser.transforms as vtf
 
 from vlmpose_core.geometry.frame import AXIS_COLORS_RGB
@@ -75,10 +77,15 @@ def _mesh_arrays(mesh: Any) -> tuple[np.ndarray, np.ndarray, tuple[int, int, int
 
 
 class SceneView:
-    """Owns every scene node the viewer puts in the viser scene."""
+    """Owns every scene node the viewer puts in one tab's viser scene.
 
-    def __init__(self, server: viser.ViserServer, scene: Scene) -> None:
-        self.server = server
+    api : the scene API to draw on (``client.scene`` for one tab).
+    client : the tab's client handle (its camera), or None.
+    """
+
+    def __init__(self, api: Any, scene: Scene, client: Any = None) -> None:
+        self.api = api
+        self.client = client
         self.scene = scene
         self.nodes: dict[str, Any] = {}
         self._point_colors: dict[str, Any] = {}  # point-cloud object -> its own colours (segmentation off)
@@ -86,22 +93,23 @@ class SceneView:
         self.ghosts: dict[int, Any] = {}
         self.frusta: list[Any] = []
         self._frustum_cameras: list[Any] = []
-        self.looking: dict[int, float] = {}  # client id -> its fov before it looked through a camera
+        self.looking_fov: float | None = None  # the tab's fov before it looked through a camera, while it does
         self.on_look_change: Callable[[bool], None] | None = None
         self.target: str | None = None
         self.axis_length: float | None = None
         self.gizmo: Any = None
         self._axes: Any = None
-        self.on_gizmo_release: Callable[[np.ndarray], None] | None = None
+        self.on_gizmo_move: Callable[[np.ndarray, str], None] | None = None
+        self.preview: Any = None  # translucent copy of the target at the dragged pose
         up = scene.frame.up_vec
-        server.scene.set_up_direction(tuple(float(x) for x in up))
+        api.set_up_direction(tuple(float(x) for x in up))
         self._add_objects()
         self._names = list(scene.names)  # the names the nodes are keyed by (see sync_names)
         self._frame_default_camera()
 
     # ---- objects ---------------------------------------------------------------------
     def _add_objects(self) -> None:
-        s = self.server.scene
+        s = self.api
         for obj in self.scene.objects:
             wxyz, pos = pose_to_viser(obj.pose)
             name = f"/scene/{_node_name(obj.name)}"
@@ -151,9 +159,16 @@ class SceneView:
 
     def initial_camera(self) -> tuple[np.ndarray, np.ndarray]:
         """(position (3,), look_at (3,)) of a default view: in front of and above the scene."""
-        f = self.scene.frame
-        pos = self.center + self.radius * (1.6 * f.front_vec + 0.9 * f.up_vec + 0.4 * f.right_vec)
-        return pos, self.center
+        return self.default_camera(self.scene)
+
+    @staticmethod
+    def default_camera(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+        """(position (3,), look_at (3,)) in front of and above ``scene``'s bounding box centre."""
+        box = scene.aabb()
+        center = box.mean(axis=0)
+        radius = float(np.linalg.norm(box[1] - box[0])) / 2.0 or 1.0
+        f = scene.frame
+        return center + radius * (1.6 * f.front_vec + 0.9 * f.up_vec + 0.4 * f.right_vec), center
 
     def set_poses(self, poses: dict[str, np.ndarray]) -> None:
         """Move object nodes to ``poses`` (name -> (4, 4)); missing names go back to their initial pose."""
@@ -182,13 +197,14 @@ class SceneView:
         if self.gizmo is None:
             scale = float(axis_length or self.radius / 4) * 2.5
             wxyz, pos = pose_to_viser(pose)
-            self.gizmo = self.server.scene.add_transform_controls(
+            self.gizmo = self.api.add_transform_controls(
                 "/override_gizmo", scale=scale, wxyz=wxyz, position=pos, visible=False, depth_test=False)
 
             @self.gizmo.on_update
-            async def _(event: Any) -> None:  # async: runs in order on viser's loop; only posts a command
-                if getattr(event, "phase", "end") == "end" and self.on_gizmo_release is not None:
-                    self.on_gizmo_release(viser_to_pose(self.gizmo.wxyz, self.gizmo.position))
+            def _(event: Any) -> None:  # fills the tab's form; never applies anything
+                if self.on_gizmo_move is not None:  # the handle holds the latest pose, whatever the order
+                    self.on_gizmo_move(viser_to_pose(self.gizmo.wxyz, self.gizmo.position),
+                                       str(getattr(event, "phase", "end")))
 
     def show_gizmo(self, pose: np.ndarray | None) -> None:
         """Show the transform gizmo at ``pose`` (the target's current pose), or hide it with ``None``."""
@@ -196,10 +212,32 @@ class SceneView:
             return
         if pose is None:
             self.gizmo.visible = False
+            self.show_preview(None)
             return
         wxyz, pos = pose_to_viser(pose)
         self.gizmo.wxyz, self.gizmo.position = wxyz, pos
         self.gizmo.visible = True
+
+    def show_preview(self, pose: np.ndarray | None) -> None:
+        """A translucent copy of the target at ``pose`` (the pose the override form would give), or hidden."""
+        if self.target is None or pose is None:
+            if self.preview is not None:
+                self.preview.visible = False
+            return
+        wxyz, pos = pose_to_viser(pose)
+        if self.preview is None:
+            self.preview = self._add_copy("/override_preview", self.scene[self.target], (255, 255, 255), wxyz, pos)
+        else:
+            self.preview.wxyz, self.preview.position, self.preview.visible = wxyz, pos, True
+
+    def _add_copy(self, name: str, obj: Any, color: tuple[int, int, int], wxyz: Any, pos: Any) -> Any:
+        """A translucent copy of ``obj`` (mesh or points) as node ``name``."""
+        if obj.kind == "mesh":
+            v, f, _ = _mesh_arrays(obj.mesh)
+            return self.api.add_mesh_simple(name, v, f, color=color, opacity=GHOST_OPACITY,
+                                            wxyz=wxyz, position=pos, cast_shadow=False)
+        return self.api.add_point_cloud(name, np.asarray(obj.points, np.float32), color,
+                                        point_size=0.003, wxyz=wxyz, position=pos)
 
     def _draw_axes(self, pose: np.ndarray) -> None:
         """Three arrows of length L from the +x, +y, +z face centres of the target's AABB."""
@@ -219,7 +257,7 @@ class SceneView:
         colors = np.asarray(cols, dtype=np.uint8)
         thick = max(self.axis_length * 0.04, 1e-3)
         if self._axes is None:
-            self._axes = self.server.scene.add_line_segments("/target_axes", pts, colors, thickness=thick)
+            self._axes = self.api.add_line_segments("/target_axes", pts, colors, thickness=thick)
         else:
             self._axes.points = pts
             self._axes.visible = True
@@ -234,15 +272,7 @@ class SceneView:
             wxyz, pos = pose_to_viser(pose)
             ghost = self.ghosts.get(it)
             if ghost is None:
-                name = f"/ghosts/iter_{it}"
-                color = iteration_color(it)
-                if obj.kind == "mesh":
-                    v, f, _ = _mesh_arrays(obj.mesh)
-                    ghost = self.server.scene.add_mesh_simple(name, v, f, color=color, opacity=GHOST_OPACITY,
-                                                              wxyz=wxyz, position=pos, cast_shadow=False)
-                else:
-                    ghost = self.server.scene.add_point_cloud(name, np.asarray(obj.points, np.float32), color,
-                                                              point_size=0.003, wxyz=wxyz, position=pos)
+                ghost = self._add_copy(f"/ghosts/iter_{it}", obj, iteration_color(it), wxyz, pos)
                 self.ghosts[it] = ghost
             else:
                 ghost.wxyz, ghost.position, ghost.visible = wxyz, pos, True
@@ -271,28 +301,29 @@ class SceneView:
             fov = 2.0 * math.atan(h / (2.0 * float(cam.fy)))
             wxyz, pos = pose_to_viser(np.asarray(cam.cam_to_world))
             highlighted = supporting is not None and k == supporting
-            handle = self.server.scene.add_camera_frustum(
+            handle = self.api.add_camera_frustum(
                 f"/frusta/view_{k + 1}", fov=fov, aspect=w / h, scale=scale,
                 color=(255, 170, 0) if highlighted else (110, 110, 130),
                 thickness=scale * (0.07 if highlighted else 0.02),
                 image=None if img is None else cap_image(img), format="jpeg", jpeg_quality=80,
-                wxyz=wxyz, position=pos, visible=not self.looking)
+                wxyz=wxyz, position=pos, visible=self.looking_fov is None)
             handle.on_click(self._look_through(k))
             self.frusta.append(handle)
 
     def _look_through(self, k: int) -> Callable[[Any], None]:
-        def callback(event: Any) -> None:
-            self.look_through(event.client, k)
+        def callback(_event: Any) -> None:
+            self.look_through(k)
 
         return callback
 
-    def look_through(self, client: Any, k: int) -> None:
-        """Put ``client``'s camera at view ``k`` (0-based) of the shown frusta; the frusta are hidden
+    def look_through(self, k: int) -> None:
+        """Put the tab's camera at view ``k`` (0-based) of the shown frusta; the frusta are hidden
         meanwhile (the camera would sit inside one), :meth:`back_to_overview` brings them back."""
-        cam = self._frustum_cameras[k]
+        cam, client = self._frustum_cameras[k], self.client
         c2w = np.asarray(cam.cam_to_world, dtype=float)
         forward = c2w[:3, 2]
-        self.looking.setdefault(int(client.client_id), float(client.camera.fov))
+        if self.looking_fov is None:
+            self.looking_fov = float(client.camera.fov)
         for handle in self.frusta:
             handle.visible = False
         if self.on_look_change is not None:
@@ -303,27 +334,20 @@ class SceneView:
             client.camera.look_at = c2w[:3, 3] + forward * self.radius
             client.camera.up_direction = -c2w[:3, 1]
 
-
-    def back_to_overview(self, client: Any) -> None:
-        """``client``'s camera back to the default view (and its fov); the frusta are shown again."""
-        if client is None and not self.looking:
-            return  # a tab closed and nobody looks through a camera: nothing to restore
-        fov = self.looking.pop(int(client.client_id), None) if client is not None else None
-        if client is not None:
-            pos, look = self.initial_camera()
-            with client.atomic():
-                if fov is not None:
-                    client.camera.fov = fov
-                client.camera.position = pos
-                client.camera.look_at = look
-                client.camera.up_direction = tuple(float(x) for x in self.scene.frame.up_vec)
-        alive = {int(c) for c in self.server.get_clients()}
-        self.looking = {cid: f for cid, f in self.looking.items() if cid in alive}
-        if not self.looking:
-            for handle in self.frusta:
-                handle.visible = True
-            if self.on_look_change is not None:
-                self.on_look_change(False)
+    def back_to_overview(self) -> None:
+        """The tab's camera back to the default view (and its fov); the frusta are shown again."""
+        fov, self.looking_fov = self.looking_fov, None
+        pos, look = self.initial_camera()
+        with self.client.atomic():
+            if fov is not None:
+                self.client.camera.fov = fov
+            self.client.camera.position = pos
+            self.client.camera.look_at = look
+            self.client.camera.up_direction = tuple(float(x) for x in self.scene.frame.up_vec)
+        for handle in self.frusta:
+            handle.visible = True
+        if self.on_look_change is not None:
+            self.on_look_change(False)
 
 
 def _node_name(name: str) -> str:

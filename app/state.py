@@ -137,3 +137,95 @@ def run_totals_markdown(chain: list[Any]) -> str:
             f"step time {sum(rec.seconds for rec in chain):.2f} s · model time {model_s:.2f} s · "
             f"tokens {tokens_in} in / {tokens_out} out · cost {cost}")
 
+
+
+STEP_LIST_ROWS = 15
+"""Rows of the step list around the selected step (the list stays small with hundreds of steps)."""
+
+
+def step_row_cells(rec: Any) -> list[str]:
+    """One step as table cells: id, kind, iteration, verdict or action, model, model s, whole s, tokens, cost, branch."""
+    use = rec.usage()
+    ans = rec.answer
+    if rec.error:
+        what = "error"
+    elif rec.kind == "evaluate" and ans is not None:
+        what = "faithful" if rec.faithful else "not faithful"
+    elif ans is not None:
+        what = summary(ans)
+    else:
+        what = "—"
+    if rec.override:
+        what += " (overridden)"
+    tokens = ("—" if use["prompt_tokens"] is None and use["completion_tokens"] is None
+              else f"{use['prompt_tokens'] or 0}/{use['completion_tokens'] or 0}")
+    return [f"#{rec.index}", rec.kind.replace("_", " "), str(rec.iteration or "—"), what, rec.model or "—",
+            "—" if use["seconds"] is None else f"{use['seconds']:.2f}", f"{rec.seconds:.2f}", tokens,
+            "—" if use["cost_usd"] is None else f"{use['cost_usd']:.4f}", str(rec.branch)]
+
+
+STEP_LIST_HEADER = ("step", "kind", "it", "verdict / action", "model", "model s", "whole s", "tokens in/out",
+                    "cost $", "branch")
+
+
+def step_list_html(chain: list[Any], selected: int | None, rows: int = STEP_LIST_ROWS) -> str:
+    """The step list of the chain shown: a window of ``rows`` rows around step #``selected`` (highlighted).
+
+    Jump with the slider, "Go to step #" or J / K; the window says which rows of how many it shows.
+    """
+    import html
+
+    if not chain:
+        return ""
+    pos = next((i for i, r in enumerate(chain) if r.index == selected), len(chain) - 1)
+    start = max(0, min(pos - rows // 2, len(chain) - rows))
+    window = chain[start:start + rows]
+    head = "".join(f"<th style='text-align:left;padding:1px 4px'>{h}</th>" for h in STEP_LIST_HEADER)
+    body = []
+    for rec in window:
+        style = "background:#ffe8a8;font-weight:600" if rec.index == selected else ""
+        cells = "".join(f"<td style='padding:1px 4px;vertical-align:top'>{html.escape(c)}</td>"
+                        for c in step_row_cells(rec))
+        body.append(f"<tr style='{style}'>{cells}</tr>")
+    note = (f"<div style='font-size:0.8em;color:#666'>steps {start + 1}–{start + len(window)} of {len(chain)} on "
+            "this branch; jump with the slider, <b>Go to step #</b> or the J / K keys</div>")
+    return ("<div style='overflow-x:auto'><table style='border-collapse:collapse;font-size:0.75em;"
+            f"white-space:nowrap'><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table></div>{note}")
+
+
+def branch_tree_html(records: list[Any], branches: list[Any], shown: int, current: int) -> str:
+    """Branches as a tree (SVG): one lane per branch, a dot per step (by step id), a fork from the step
+    it continues after; ``shown`` is bold, ``current`` (the one the run continues) is marked "run"."""
+    if not records:
+        return ""
+    by_branch: dict[int, list[int]] = {}
+    for rec in records:
+        by_branch.setdefault(int(rec.branch), []).append(int(rec.index))
+    n = len(records)
+    width, lane, left = 300, 18, 58
+    x = (lambda i: left + (width - left - 8) * (i / max(1, n - 1)))  # noqa: E731
+    parts = []
+    for row, b in enumerate(branches):
+        y = 10 + row * lane
+        ids = by_branch.get(int(b.branch), [])
+        colour = "#d08000" if b.branch == shown else "#888"
+        label = f"{b.branch}{' run' if b.branch == current else ''}"
+        weight = "bold" if b.branch == shown else "normal"
+        parts.append(f"<text x='2' y='{y + 4}' font-size='10' font-weight='{weight}'>br {label}</text>")
+        start = x(b.base) if b.base is not None else (x(ids[0]) if ids else left)
+        end = x(ids[-1]) if ids else start
+        if b.base is not None:
+            parent = next((r.branch for r in records if r.index == b.base), 0)
+            py = 10 + next((k for k, bb in enumerate(branches) if bb.branch == parent), 0) * lane
+            parts.append(f"<line x1='{start:.1f}' y1='{py}' x2='{start:.1f}' y2='{y}' stroke='{colour}'/>")
+        parts.append(f"<line x1='{start:.1f}' y1='{y}' x2='{end:.1f}' y2='{y}' stroke='{colour}' stroke-width='2'/>")
+        for i in ids:
+            parts.append(f"<circle cx='{x(i):.1f}' cy='{y}' r='2.5' fill='{colour}'><title>#{i}</title></circle>")
+        if ids:
+            parts.append(f"<text x='{end + 4:.1f}' y='{y + 4}' font-size='9'>#{ids[-1]}</text>")
+    forks = [f"branch {b.branch} after #{b.base}" if b.base is not None else f"branch {b.branch} from the start"
+             for b in branches if b.branch != 0]
+    height = 14 + lane * len(branches)
+    caption = ("<div style='font-size:0.8em;color:#666'>Forks: " + "; ".join(forks) + "</div>") if forks else ""
+    return (f"<svg width='100%' viewBox='0 0 {width + 30} {height}' xmlns='http://www.w3.org/2000/svg'>"
+            f"{''.join(parts)}</svg>{caption}")

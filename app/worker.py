@@ -14,6 +14,11 @@ Pause still lets the step in flight finish. Events:
 - ``("done", dict)`` the run ended (the result.json dict)
 - ``("notice", {"title", "body", "error": bool})`` something for a notification
 - ``("engine", Engine)`` a new engine (start, Reset, reopened session)
+- ``("succeeded", label)`` a command from the page went through (an earlier error is over)
+
+What the worker is doing is readable at any time for the status line: :attr:`activity` (a step,
+a re-run or a Reset in flight), :attr:`auto` (an auto-run goes on), :attr:`paused` (a Pause ended
+the auto-run), :attr:`stopping` (Stop pressed while a step runs).
 """
 
 from __future__ import annotations
@@ -42,19 +47,37 @@ class EngineWorker:
         self._stop_pending = threading.Event()  # Stop pressed while no model call was in flight yet
         self.engine: Any = None
         self.activity: dict[str, Any] | None = None  # what runs now (the "busy" event's data), None when idle
+        self.paused = False  # Pause ended an auto-run (until the next Step, Run or Reset)
+        self._stopping = threading.Event()  # Stop pressed while something runs
         self._thread = threading.Thread(target=self._main, name="vlmpose-engine", daemon=True)
 
     @property
     def busy(self) -> bool:
         return self.activity is not None
 
+    @property
+    def auto(self) -> bool:
+        """An auto-run (Run) goes on after the step in flight."""
+        return self._auto
+
+    @property
+    def stopping(self) -> bool:
+        """Stop was pressed and the step in flight has not ended yet."""
+        return self._stopping.is_set() and self.activity is not None
+
     def start(self) -> None:
         self._thread.start()
 
     def post(self, name: str, /, **kwargs: Any) -> None:
         """Queue a command (``step``, ``run``, ``pause``, ``stop``, ``reset``, ``override_action`` ...)."""
+        if name == "pause" and (self._auto or (self.activity or {}).get("auto")):
+            self.paused = True
+        if name in ("step", "run", "reset"):
+            self.paused = False
         if name in ("pause", "stop"):  # Pause: after the step in flight, even during auto-run
             self._auto = False
+        if name == "stop" and self.activity is not None:
+            self._stopping.set()
         if name == "stop" and self.engine is not None and self.engine.request_stop():
             return  # the step in flight is abandoned now; _step reports it
         if name == "stop":  # e.g. the next step's views are still rendering: its model call must not start
@@ -113,12 +136,14 @@ class EngineWorker:
                                       "error": True})
             finally:
                 self._queue.task_done()
-                self.activity = None
+                self._end_activity()
                 self._emit("idle", {"auto": self._auto})
 
     def _handle(self, name: str, kw: dict[str, Any]) -> None:
         if name == "reset":
             self._auto = False
+            self.activity = {"what": "reset", "reset": True, "model": None, "started": time.time(), "auto": False}
+            self._emit("busy", self.activity)
             factory = kw.get("factory") or self._make_engine
             self.engine = factory()
             self._emit("engine", self.engine)
@@ -147,6 +172,7 @@ class EngineWorker:
                 self._emit("busy", self.activity)
             for kind, data in kw["fn"](engine) or ():
                 self._emit(kind, data)
+            self._emit("succeeded", kw.get("label"))
         else:
             raise VlmposeError(f"unknown command '{name}'")
 
@@ -161,8 +187,12 @@ class EngineWorker:
             traceback.print_exc()
             self._emit("notice", {"title": "Run stopped (internal error)", "body": _one_line(exc), "error": True})
         finally:
-            self.activity = None
+            self._end_activity()
             self._emit("idle", {"auto": self._auto})
+
+    def _end_activity(self) -> None:
+        self.activity = None
+        self._stopping.clear()
 
     def _abandoned(self, what: str, exc: BaseException) -> None:
         self._auto = False

@@ -217,7 +217,7 @@ def test_step_override_rewind_model_prompt_and_reopen(session):
         sizes = {n: f["props"]["scale"] for n, f in frusta.items()}
         colours = {tuple(f["props"]["color"]) for f in frusta.values()}
         assert len(set(sizes.values())) == 1 and len(colours) == 2, (sizes, colours)
-        pos, look = app.view.initial_camera()
+        pos, look = app.initial_camera()
         cover = [screen_fraction(f, pos, look, app.scene.frame.up_vec) for f in frusta.values()]
         assert max(cover) < 0.002, f"a frustum covers {max(cover):.2%} of a 16:9, 50° view"
         assert all(len(f["props"].get("_image_data") or b"") > 1000 for f in frusta.values())  # thumbnails sent
@@ -239,14 +239,23 @@ def test_step_override_rewind_model_prompt_and_reopen(session):
         target_pose[:3, :3] = rotation_about_axis("y", 90.0) @ pose[:3, :3]
         target_pose[:3, 3] += [0.1, 0.0, 0.0]
         wxyz, pos = pose_to_viser(target_pose)
+        c.set_value("Drag the target", True)
+        c.wait_for(lambda cl: cl.scene.get("/override_gizmo", {}).get("visible") is True, 10, "gizmo shown")
         c.drag_gizmo("/override_gizmo", tuple(wxyz), tuple(pos))
+        # the drag fills the form and previews the pose; nothing is applied until Override action
+        c.wait_for(lambda cl: abs(float(cl.value("Angle (deg)")) - 90.0) < 1e-3, 10, "the drag in the form")
+        assert len(app.engine.steps) == 7 and app.engine.steps[6].override is None
+        c.click("Override action")
         c.wait_for(heading(c, "### #7 Apply action"), 30, "apply of the dragged action")
         c.wait_for(lambda cl: np.allclose(node_pose(cl, "/scene/mug"), target_pose, atol=1e-5), 10, "mug at the drag")
         assert app.engine.steps[6].override.answer.dominant_rotation_axis == "y"
         assert abs(app.engine.steps[6].override.answer.angle - 90.0) < 1e-6
-        # switch back to branch 0: its timeline returns
+        # view branch 0: its timeline returns; Continue this branch makes the run go on from there
         c.set_value("Branch", "0")
         c.wait_for(heading(c, "### #4 Apply action"), 20, "branch 0 head")
+        assert app.engine.branch == 1  # viewing is this tab's; the run still continues branch 1
+        c.click("Continue this branch")
+        c.wait_for(lambda cl: "continues branch **0**" in status_line(cl), 20, "the run continues branch 0")
 
         # -- switch model: the evaluator becomes the human; the next step waits for a person
         c.set_value("Role", "evaluator")
@@ -277,7 +286,7 @@ def test_step_override_rewind_model_prompt_and_reopen(session):
         new = app.engine.steps[-1]
         assert new.kind == "evaluate" and new.branch == 2 and "EXTRA RULE: answer strictly." in new.system + new.user
         assert new.model.startswith("replay:")
-        c.wait_for(lambda cl: any("EXTRA RULE" in md for md in cl.markdown_texts()), 10, "filled prompt shown")
+        c.wait_for(lambda cl: any("EXTRA RULE" in h for h in cl.html_texts()), 10, "filled prompt shown")
         # the edit applied to that step only: the record says so, the template in use is still the shipped one
         assert new.templates == {"evaluator": edited}
         assert any("for this step only" in md and "Re-run of step #2" in md for md in c.markdown_texts())
@@ -380,7 +389,9 @@ def test_run_status_busy_controls_two_tabs_errors_and_reset(session):
         c1.click("Run")
         c1.wait_for(lambda cl: "Running" in status(cl) and cl.enabled("Pause"), 10, "auto-run with Pause enabled")
         c1.click("Pause")
-        c1.wait_for(lambda cl: "Ready" in status(cl), 30, "paused after the step in flight")
+        c1.wait_for(lambda cl: "Pausing" in status(cl), 5, "pausing while the step is in flight")
+        c1.wait_for(lambda cl: "Paused" in status(cl) and "Ready" not in status(cl), 30,
+                    "paused after the step in flight")
         time.sleep(1.5)  # a further slow step would have started by now
         assert [r.kind for r in app.engine.chain()] == ["select_view", "select_target"]
         # Run to the end with the heuristic; both tabs see the same finished timeline
@@ -413,7 +424,7 @@ def test_run_status_busy_controls_two_tabs_errors_and_reset(session):
         # Stop ends the new run where it is; the session records it
         press_step(c1, "### #0 View choice")
         c1.click("Stop")
-        c1.wait_for(lambda cl: "Finished: stopped" in status(cl), 20, "stopped")
+        c1.wait_for(lambda cl: "Stopped" in status(cl), 20, "stopped")
         assert app.engine.status == "stopped"
     finally:
         c1.close()
@@ -521,7 +532,7 @@ def test_human_agent_answers_through_the_page(session):
 
         c.wait_for(lambda cl: len(shown_images(cl, "Pending view")) == len(pending.images) == 4, 10, "all views")
         c.wait_for(lambda cl: any("waits for you: select view" in md for md in cl.markdown_texts())
-                   and any(INSTRUCTION in md and md.startswith("```") for md in cl.markdown_texts()), 10,
+                   and any(INSTRUCTION in h and h.startswith("<pre") for h in cl.html_texts()), 10,
                    "the filled prompt")
         c.set_value("Answer (JSON)", '{"Image number": 3, "Reasoning": "I like view 3"}')
         c.click("Send answer")
@@ -633,7 +644,7 @@ def test_stop_abandons_the_call_in_flight_pause_says_it_waits_and_step_resumes(s
         c.wait_for(lambda cl: "Pausing" in status_line(cl) and "Stop" in status_line(cl), 10, "pause says it waits")
         began = time.monotonic()
         c.click("Stop")
-        c.wait_for(lambda cl: "Finished: stopped" in status_line(cl), 10, "stopped at once")
+        c.wait_for(lambda cl: "Stopped" in status_line(cl), 10, "stopped at once")
         assert time.monotonic() - began < 3.0
         c.wait_for(lambda cl: any(n.get("title") == "Stopped" and "abandoned" in n.get("body", "")
                                   for n in cl.notifications.values()), 10, "notification")
@@ -773,14 +784,14 @@ def test_selection_errors_model_header_look_through_reset_and_downloads(session)
         c2.set_value("Model name", "human")
         c2.click("Use this model")
         c.wait_for(lambda cl: any("| evaluator | `human`" in md for md in cl.markdown_texts()), 20, "human in use")
-        assert c.value("Timeline step") == 2 and app.selected_index() == 2
+        assert c.value("Timeline step") == 2 and c.value("Go to step #") == 2
         # the header follows the engine's models, also back to the start-up model
         c.wait_for(lambda cl: "Model: **human**" in cl.markdown_texts()[1], 10, "header says human")
         c2.set_value("Model name", "heuristic")
         c2.click("Use this model")
         c.wait_for(lambda cl: "heuristic" in cl.markdown_texts()[1] and "human" not in cl.markdown_texts()[1], 10,
                    "header says heuristic again")
-        assert app.selected_index() == 2
+        assert c.value("Go to step #") == 2
         c.click("Redo from this step")
         c.wait_for(lambda cl: any("just before step #2" in n.get("body", "") for n in cl.notifications.values()),
                    20, "redo from step 2")
@@ -905,7 +916,7 @@ def test_session_opens_at_the_step_asked_for(tmp_path):
         wait_ready(c)
         c.wait_for(lambda cl: any(md.startswith("### #2 Evaluation") for md in cl.markdown_texts()), 20,
                    "step #2 shown")
-        assert app.selected_index() == 2 and len(app.engine.steps) > 3
+        assert c.value("Go to step #") == 2 and len(app.engine.steps) > 3
     finally:
         c.close()
         app.close()

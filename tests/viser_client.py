@@ -34,6 +34,8 @@ class ViserTestClient:
         self.created_counts: dict[str, int] = {}
         """scene node name -> how many times a create message for it arrived."""
         self.camera_messages: list[dict[str, Any]] = []
+        self.commands: dict[str, dict[str, Any]] = {}
+        """command-palette label -> {"uuid", "hotkey", ...} of each command the server registered."""
         self.downloads: dict[str, bytes] = {}
         """file name -> content of each complete file download the server sent (``send_file_download``)."""
         self._transfers: dict[str, dict[str, Any]] = {}
@@ -102,6 +104,10 @@ class ViserTestClient:
                         entry["value"] = value
                     else:
                         entry["props"][key] = value
+        elif kind == "RegisterCommandMessage":
+            self.commands[m["props"]["label"]] = {"uuid": m["uuid"], **dict(m["props"])}
+        elif kind == "RemoveCommandMessage":
+            self.commands = {k: v for k, v in self.commands.items() if v["uuid"] != m["uuid"]}
         elif kind == "GuiRemoveMessage":
             self.gui.pop(m["uuid"], None)
         elif kind in ("NotificationShowMessage", "NotificationUpdateMessage"):
@@ -138,7 +144,7 @@ class ViserTestClient:
             old = self.scene.get(m["name"], {})
             self.scene[m["name"]] = {"type": kind, "props": dict(m["props"]),
                                      "position": old.get("position"), "wxyz": old.get("wxyz"),
-                                     "visible": old.get("visible", True)}
+                                     "visible": old.get("visible", True), "owner": m.get("owner", "")}
             self.created_counts[m["name"]] = self.created_counts.get(m["name"], 0) + 1
 
     def send(self, message: dict[str, Any]) -> None:
@@ -193,6 +199,10 @@ class ViserTestClient:
         with self._lock:
             return [e["props"].get("_markdown", "") for e in self.gui.values() if e["type"] == "GuiMarkdownMessage"]
 
+    def html_texts(self) -> list[str]:
+        with self._lock:
+            return [e["props"].get("content", "") for e in self.gui.values() if e["type"] == "GuiHtmlMessage"]
+
     def enabled(self, label: str) -> bool:
         with self._lock:
             found = self.find(label)
@@ -224,18 +234,31 @@ class ViserTestClient:
             self.gui[uuid]["value"] = value
         self.send({"type": "GuiUpdateMessage", "uuid": uuid, "updates": {"value": value}})
 
+    def owner(self, name: str) -> str:
+        """The owner id the server stamped on node ``name`` (a tab's own nodes carry its client's); the
+        browser echoes it in every message about that node."""
+        with self._lock:
+            return str(self.scene.get(name, {}).get("owner") or "")
+
+    def press_hotkey(self, key: str, timeout: float = 10.0) -> None:
+        """What the browser sends when a command's hotkey (e.g. "S") is pressed: that command's trigger."""
+        command = self.wait_for(lambda c: next((v for v in c.commands.values() if v.get("hotkey") == key), None),
+                                timeout, f"a command with hotkey {key}")
+        self.send({"type": "CommandTriggerMessage", "uuid": command["uuid"]})
+
     def click_node(self, name: str) -> None:
         self.send({"type": "SceneNodeClickMessage", "name": name, "instance_index": None,
                    "ray_origin": (0.0, 0.0, 0.0), "ray_direction": (0.0, 0.0, 1.0),
-                   "screen_pos": (0.5, 0.5), "modifier": None, "owner": ""})
+                   "screen_pos": (0.5, 0.5), "modifier": None, "owner": self.owner(name)})
 
     def drag_gizmo(self, name: str, wxyz: tuple[float, float, float, float],
                    position: tuple[float, float, float]) -> None:
         """Move transform controls as a finished drag (start, update, end)."""
-        self.send({"type": "TransformControlsDragStartMessage", "name": name, "owner": ""})
+        owner = self.owner(name)
+        self.send({"type": "TransformControlsDragStartMessage", "name": name, "owner": owner})
         self.send({"type": "TransformControlsUpdateMessage", "name": name, "wxyz": tuple(float(x) for x in wxyz),
-                   "position": tuple(float(x) for x in position), "owner": ""})
-        self.send({"type": "TransformControlsDragEndMessage", "name": name, "owner": ""})
+                   "position": tuple(float(x) for x in position), "owner": owner})
+        self.send({"type": "TransformControlsDragEndMessage", "name": name, "owner": owner})
 
 
 def _resolve_buffers(obj: Any, buffers: list[bytes]) -> Any:

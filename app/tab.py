@@ -1,0 +1,431 @@
+"""One browser tab (one viser client): its own panel, 3D view, selected step, viewed branch and drafts.
+
+The tab keeps only what belongs to it: the step id it shows, the branch it views (None: the one
+the run continues), and keys of what it last drew (so a refresh resends only what changed). The
+rest is read from the engine on every refresh (:meth:`Tab.refresh`), never copied. A command
+posted from a tab carries the values that tab's own fields show.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+
+from vlmpose_core.engine.answers import EulerProposal, Evaluation, is_action, to_wire
+from vlmpose_core.errors import VlmposeError
+
+from . import engine_ops
+from .panels import Panels
+from .scene_view import SceneView
+from .state import EntryView, branch_tree_html, run_totals_markdown, step_list_html
+
+HOTKEYS: tuple[tuple[str, str, str], ...] = (
+    ("Step once", "S", "Run exactly one step"),
+    ("Run / Pause", "R", "Run until the loop ends, or pause a run after its step in flight"),
+    ("Next step", "J", "Select the next step on the timeline"),
+    ("Previous step", "K", "Select the previous step on the timeline"),
+    ("Overview camera", "B", "Back to the default camera and the frusta"),
+)
+"""Command-palette entries (label, hotkey, description); labels differ from the panel's buttons."""
+
+
+class Tab:
+    """A viser client's page; ``app`` is the shared :class:`.server.ViewerApp` (engine, worker, lock)."""
+
+    def __init__(self, app: Any, client: Any) -> None:
+        self.app, self.client = app, client
+        self.selected: int | None = None  # step id shown (None: the last of the chain)
+        self.follow_end = True  # the selection moves to a step appended at the end
+        self.viewed_branch: int | None = None  # None: the branch the run continues
+        self._engine_seen: Any = None
+        self._override_key: Any = None  # what the override form was last filled from
+        self._pending_key: Any = None
+        self._images_key: Any = None
+        self._tree_key: Any = None
+        scene = app.scene
+        self.view = SceneView(client.scene, scene, client)
+        self.view.on_gizmo_move = self._on_gizmo_move
+        self.panels = Panels(client.gui, self, model=app.model, model_note=app.model_note,
+                             instruction=app.instruction, config=app.config, names=list(scene.names),
+                             has_points=any(o.kind == "points" for o in scene.objects))
+        self.view.on_look_change = lambda on: setattr(self.panels.overview, "visible", on)
+        self.commands = {}
+        for label, key, description in HOTKEYS:
+            command = client.gui.add_command(label, hotkey=key, description=f"{description} ({key})")
+            command.on_trigger(self._hotkey(label))
+            self.commands[label] = command
+
+    # ---- what the tab shows -----------------------------------------------------------
+    @property
+    def engine(self) -> Any:
+        return self.app.engine
+
+    def shown_branch(self) -> int:
+        """The branch this tab views: its own choice while that branch exists, else the run's."""
+        engine = self.engine
+        if engine is None:
+            return 0
+        if self.viewed_branch is not None and 0 <= self.viewed_branch < len(engine.branches):
+            return self.viewed_branch
+        return int(engine.branch)
+
+    def chain(self) -> list[Any]:
+        """The records of the branch shown, root first (the engine's chain, derived each time)."""
+        engine = self.engine
+        if engine is None:
+            return []
+        branch = self.shown_branch()
+        if branch == int(engine.branch):
+            return engine.chain()
+        return engine.chain(head=engine.branch_heads().get(branch))
+
+    def _selected_position(self, chain: list[Any]) -> int:
+        """Position in ``chain`` of the selected step (the last when it follows the end or is not there)."""
+        if not chain:
+            return -1
+        if not self.follow_end and self.selected is not None:
+            for pos, rec in enumerate(chain):
+                if rec.index == self.selected:
+                    return pos
+        return len(chain) - 1
+
+    # ---- selection (from this tab's controls) -------------------------------------------
+    def select_position(self, position: int) -> None:
+        with self.app.lock:
+            chain = self.chain()
+            if chain:
+                pos = int(np.clip(position, 0, len(chain) - 1))
+                self._select(chain, pos)
+
+    def select_step(self, index: int) -> None:
+        """Show step #index; a step on another branch shows that branch."""
+        with self.app.lock:
+            engine = self.engine
+            if engine is None:
+                return
+            steps = engine.records()
+            if not 0 <= index < len(steps):
+                if steps:
+                    self.notify("No such step", f"this session has steps #0 to #{len(steps) - 1}", error=True)
+                self.refresh()
+                return
+            chain = self.chain()
+            if all(rec.index != index for rec in chain):
+                self.viewed_branch = int(steps[index].branch)
+                chain = self.chain()
+            pos = next((p for p, rec in enumerate(chain) if rec.index == index), None)
+            if pos is not None:
+                self._select(chain, pos)
+
+    def _select(self, chain: list[Any], pos: int) -> None:
+        self.selected = int(chain[pos].index)
+        self.follow_end = pos == len(chain) - 1
+        self.refresh()
+
+    def step_by(self, delta: int) -> None:
+        with self.app.lock:
+            chain = self.chain()
+            if chain:
+                self.select_position(self._selected_position(chain) + delta)
+
+    def view_branch(self, branch: int) -> None:
+        """View ``branch`` in this tab (the run goes on where it was; Continue this branch moves it)."""
+        with self.app.lock:
+            if branch == self.shown_branch():
+                return
+            self.viewed_branch = int(branch)
+            self.selected, self.follow_end = None, True
+            self.refresh()
+
+    # ---- commands (each carries the values this tab shows) -------------------------------
+    def post(self, command: str, /, **kw: Any) -> None:
+        if command in ("step", "run", "switch_branch"):
+            with self.app.lock:  # the tab follows the run it drives
+                self.viewed_branch, self.follow_end = None, True
+        self.app.post(command, origin=self, **kw)
+
+    def notify(self, title: str, body: str, *, error: bool = False) -> None:
+        """A notification on this tab only."""
+        try:
+            self.client.add_notification(title, body, color="red" if error else "blue",
+                                         auto_close_seconds=None if error else 6.0)
+        except Exception:  # noqa: BLE001 - the tab may have closed
+            pass
+
+    def _hotkey(self, label: str):
+        def run(_event: Any) -> None:
+            if label == "Step once":
+                self.post("step")
+            elif label == "Run / Pause":
+                busy = self.app.busy
+                self.post("pause" if self.app.worker.auto or (busy is not None and busy.get("auto")) else "run")
+            elif label == "Next step":
+                self.step_by(+1)
+            elif label == "Previous step":
+                self.step_by(-1)
+            else:
+                self.back_to_overview()
+
+        return run
+
+    def back_to_overview(self) -> None:
+        with self.app.lock:
+            self.view.back_to_overview()
+
+    def show_segmentation(self, on: bool) -> None:
+        with self.app.lock:
+            self.view.set_segmentation(on)
+
+    def show_template(self, role: str) -> None:
+        if self.engine is not None:
+            self.panels.template.value = engine_ops.template_text(self.engine, role)
+
+    def save_template(self, role: str, text: str, path: str) -> None:
+        self.app.save_template(self, role, text, path)
+
+    # ---- the gizmo: fills this tab's form and previews; never applies --------------------
+    def show_gizmo(self, on: bool) -> None:
+        with self.app.lock:
+            self.view.show_gizmo(engine_ops.current_target_pose(self.engine) if on and self.engine else None)
+            if on:
+                self.preview_override()
+
+    def _on_gizmo_move(self, pose: np.ndarray, phase: str) -> None:
+        with self.app.lock:
+            engine = self.engine
+            if engine is None or engine.target is None or engine.pose is None:
+                return
+            try:
+                action = engine.action_to(pose, reasoning="dragged by a person in the viewer")
+            except VlmposeError as exc:
+                self.notify("Drag", str(exc), error=True)
+                return
+            self._fill_action(action)
+            self.view.show_preview(pose)
+            if phase == "end":
+                self.panels.override_md.content = (
+                    "**Dragged:** the fields now hold the move you dragged (the white copy shows it). Nothing is "
+                    "applied until you press **Override action**.")
+
+    def preview_override(self) -> None:
+        """Show the pose the override fields would give the target as a white translucent copy (while the
+        gizmo is on)."""
+        with self.app.lock:
+            engine = self.engine
+            if engine is None or engine.target is None or engine.pose is None or not self.panels.drag.value:
+                self.view.show_preview(None)
+                return
+            try:
+                action = self.override_action()
+            except (VlmposeError, ValueError):
+                return
+            self.view.show_preview(engine.pose_after(engine.target, engine.pose, action))
+
+    def override_action(self) -> Any:
+        """The proposer action this tab's override fields hold (typed, exactly as shown)."""
+        from vlmpose_core.engine.answers import build
+
+        p = self.panels
+        t_hat = tuple(float(x) for x in p.t_hat.value)
+        if self.engine is not None and self.engine.config.euler:
+            return build("proposer_euler", translation=t_hat, rotation=tuple(float(x) for x in p.euler_angles.value),
+                         reasoning="set by a person in the viewer")
+        return build("proposer", translation=t_hat, dominant_rotation_axis=p.axis.value, angle=float(p.angle.value),
+                     reasoning="set by a person in the viewer")
+
+    def _fill_action(self, action: Any) -> None:
+        """Show a (typed) proposer action in this tab's override fields."""
+        p = self.panels
+        p.t_hat.value = tuple(round(float(x), 4) for x in action.translation)
+        if isinstance(action, EulerProposal):
+            p.euler_angles.value = tuple(round(float(x), 3) for x in action.rotation)
+        else:
+            p.axis.value, p.angle.value = action.dominant_rotation_axis, round(float(action.angle), 3)
+
+    # ---- refresh from the engine --------------------------------------------------------
+    def on_event(self, kind: str, data: Any) -> None:
+        """Tab-only reactions to an engine event (the rest is :meth:`refresh`)."""
+        if kind == "template" and data[0] is self:
+            self.panels.template.value = data[1]
+        elif kind == "renamed":
+            self.view.rename(*data)
+            self.panels.set_objects(list(self.app.scene.names), data[1])
+        elif kind == "rerun":
+            old, new = data
+            self.panels.compare_md.content = engine_ops.compare_markdown(old, new)
+            self.panels.compare_diff.content = engine_ops.compare_diff_html(old, new)
+
+    def refresh(self) -> None:
+        """Draw what the engine says now; parts that did not change are not sent again."""
+        app, p = self.app, self.panels
+        engine = self.engine
+        with self.client.atomic():
+            if engine is not None and engine is not self._engine_seen:
+                self._new_engine(engine)
+            chain = self.chain()
+            pos = self._selected_position(chain)
+            if pos >= 0:
+                self.selected = int(chain[pos].index)
+            ids = [int(rec.index) for rec in chain]
+            p.set_timeline(ids, max(pos, 0))
+            current = int(engine.branch) if engine is not None else 0
+            shown = self.shown_branch()
+            p.set_branches(engine_ops.branches(engine), shown, current)
+            p.step_list.content = step_list_html(chain, self.selected if pos >= 0 else None)
+            self._refresh_tree(engine, shown, current)
+            p.totals_md.content = run_totals_markdown(chain)
+            p.link_md.content = self._link_markdown(pos >= 0)
+            self._show_selected(chain, pos)
+            self._refresh_override()
+            self._refresh_pending()
+            self._refresh_controls(chain)
+            self.refresh_status()
+
+    def refresh_status(self, frame: int = 0) -> None:
+        text = self.app.status_text(frame)
+        engine = self.engine
+        if engine is not None and self.shown_branch() != int(engine.branch):
+            text += (f"\n\nThis tab shows branch **{self.shown_branch()}**; Step and Run continue branch "
+                     f"**{engine.branch}** (press **Continue this branch** to go on from the one shown).")
+        self.panels.status.content = text
+
+    def _new_engine(self, engine: Any) -> None:
+        app, p = self.app, self.panels
+        first_engine = self._engine_seen is None and app.engines == 1
+        self._engine_seen = engine
+        self.viewed_branch, self.selected, self.follow_end = None, None, True
+        self._override_key = self._pending_key = self._images_key = self._tree_key = None
+        self.view.sync_names()
+        p.set_objects(list(app.scene.names))
+        p.show_config(engine.config)
+        self.view.set_target(*engine_ops.target_and_length(engine))
+        self.show_template(p.prompt_role.value)
+        euler = bool(engine.config.euler)
+        p.euler_angles.visible = euler
+        p.axis.visible = p.angle.visible = not euler
+        p.compare_md.content = p.compare_diff.content = ""
+        if first_engine and app.open_at_step is not None:
+            steps = engine.records()
+            if 0 <= app.open_at_step < len(steps):
+                self.viewed_branch = int(steps[app.open_at_step].branch)
+                self.selected, self.follow_end = int(app.open_at_step), False
+            else:
+                self.notify("No such step", f"this session has steps #0 to #{len(steps) - 1}; showing the last",
+                            error=True)
+
+    def _refresh_tree(self, engine: Any, shown: int, current: int) -> None:
+        if engine is None:
+            return
+        key = (id(engine), len(engine.steps), len(engine.branches), shown, current)
+        if key != self._tree_key:
+            self._tree_key = key
+            self.panels.branch_tree.content = branch_tree_html(engine.records(), engine.branches, shown, current)
+
+    def _link_markdown(self, any_selected: bool) -> str:
+        """The command line that opens this session at the selected step."""
+        engine = self.engine
+        if not any_selected or engine is None or engine.session_dir is None:
+            return ""
+        return ("Open this step again later:\n\n"
+                f"`vlmpose-viewer --session {engine.session_dir} --step {self.selected}`")
+
+    def _show_selected(self, chain: list[Any], pos: int) -> None:
+        p, view, engine = self.panels, self.view, self.engine
+        if engine is not None and engine.target != view.target:
+            view.set_target(*engine_ops.target_and_length(engine))
+        if pos < 0:
+            p.show_entry(None)
+            self._images_key = None
+            view.set_poses({})
+            view.set_ghosts([])
+            view.set_frusta([], [], None, key="none")
+            p.set_legend([])
+            return
+        rec = chain[pos]
+        L = engine_ops.axis_length(engine)
+        entry = EntryView(rec, self.app.images(rec), L)
+        images_key = (str(engine.session_dir), int(rec.index))
+        p.show_entry(entry, images=images_key != self._images_key)
+        self._images_key = images_key
+        target = rec.target or view.target
+        pose = rec.pose_after or rec.pose_before
+        view.set_poses({target: np.asarray(pose, dtype=float)} if target and pose is not None else {})
+        ghosts = []
+        for r in chain[: pos + 1]:
+            if r.kind == "propose":
+                cand = engine_ops.candidate_pose(engine, r)
+                if cand is not None:
+                    ghosts.append((r.iteration - 1, cand))
+        view.set_ghosts(ghosts)
+        p.set_legend([it for it, _ in ghosts])
+        # frusta: the K views of this step, or for a proposal/apply those of the evaluation it acts on
+        shown = entry
+        if rec.kind in ("propose", "apply"):
+            for prev in reversed(chain[:pos]):
+                if prev.kind == "evaluate":
+                    shown = EntryView(prev, self.app.images(prev), L)
+                    break
+        view.set_frusta([engine_ops.camera_from_dict(c) for c in shown.record.cameras], shown.images,
+                        shown.supporting, key=(str(engine.session_dir), shown.record.index,
+                                               json.dumps(to_wire(shown.record.answer), sort_keys=True)))
+
+    def _refresh_override(self) -> None:
+        """Enable the override buttons; fill the fields only when there is a new answer to edit.
+
+        The fields are this tab's draft: a refresh (another tab's command, a model change, a
+        finished step elsewhere) never overwrites what was typed; only a new proposal or verdict
+        to override (or a drag in this tab) refills them.
+        """
+        engine, p = self.engine, self.panels
+        if engine is None:
+            return
+        info = engine_ops.override_state(engine)
+        idle = self.app.busy is None
+        p.apply_override.disabled = not info["action"] or not idle
+        p.apply_verdict.disabled = not info["verdict"] or not idle
+        p.send_answer.disabled = not info.get("person") or not idle
+        key = (id(engine), engine.branch, engine.head, info["action"], info["verdict"], bool(info.get("person")))
+        if key == self._override_key:
+            return
+        self._override_key = key
+        p.override_md.content = info["text"]
+        ans = info.get("answer")
+        if is_action(ans):
+            self._fill_action(ans)
+        elif isinstance(ans, Evaluation):
+            p.verdict.value, p.verdict_view.value = ans.faithfulness, ans.image_number
+        if p.drag.value:
+            self.view.show_gizmo(engine_ops.current_target_pose(engine))
+            self.preview_override()
+
+    def _refresh_pending(self) -> None:
+        """The inputs of the step waiting for a person (images, labels, prompt) and an answer skeleton."""
+        pending, engine = self.app.waiting, self.engine
+        key = None if pending is None else (str(engine.session_dir), pending.index, pending.kind,
+                                            pending.branch, pending.prompt)
+        if key == self._pending_key:
+            return
+        self._pending_key = key
+        self.panels.show_pending(pending)
+        if pending is not None:
+            self.panels.answer_json.value = engine_ops.answer_stub(engine)
+
+    def _refresh_controls(self, chain: list[Any]) -> None:
+        """Buttons that cannot act now are disabled: Redo needs a step; Stop needs a step running or a run to end."""
+        app, p = self.app, self.panels
+        busy = app.busy
+        p.set_busy(busy is not None, bool(busy and busy.get("auto") and app.worker.auto))
+        idle = busy is None
+        p.rewind.disabled = not idle or not chain
+        p.stop.disabled = idle and (app.engine is None or not app.engine.chain() or app.done is not None)
+        p.checkout.disabled = p.checkout.disabled or not idle
+        p.export_md.content = app.export_note
+        p.session_md.content = app.session_markdown()
+        p.models_md.content = engine_ops.models_markdown(app.engine) if app.engine is not None else ""
+        p.model_note.content = app.model_header()
+
+    def close(self) -> None:
+        """The tab closed: nothing to send any more (its nodes and handles went with its client)."""
+        self.view.on_gizmo_move = None
