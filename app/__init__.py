@@ -4,17 +4,21 @@
 
 Modules:
 - ``main``: command line, scene loading (bad input -> one line, exit 1), model choice.
-- ``server``: :class:`ViewerApp`, the viser server wiring, status line, notifications.
-- ``scene_view``: the 3D scene (meshes sent once, nodes moved), ghosts, axes, frusta, gizmo,
-  segmentation colours of point-cloud objects.
-- ``panels``: the GUI controls; callbacks only post commands.
+- ``server``: :class:`ViewerApp`, the shared part: viser server, engine worker, status line,
+  notifications; on every engine event it refreshes each tab from the engine.
+- ``tab``: :class:`Tab`, one browser tab: its own panel, 3D view, selected step, viewed branch
+  and form drafts; hotkeys (S, R, J, K, B) through viser's command palette.
+- ``scene_view``: one tab's 3D scene (meshes sent once, nodes moved), ghosts, axes, frusta, gizmo
+  (a drag fills the override form and previews the pose; it applies nothing), segmentation colours.
+- ``panels``: one tab's GUI controls; callbacks only post commands with the values they show.
 - ``worker``: the single engine thread; emits events the app turns into page updates. Stop
   abandons a model call in flight at once (``Engine.request_stop``); Pause waits for it.
 - ``engine_ops``: the thin adapter to :class:`vlmpose_core.engine.engine.Engine` (commands + read-only views).
-- ``state``: display text of one timeline entry.
+- ``state``: display text of one timeline entry, the step list and the branch tree.
 
-The timeline selection stays on the step the user chose (it follows the end only when the
-last step was selected); a step waiting for a person shows its inputs in the Override tab;
+Each tab's selection stays on the step it chose (it follows the end only when the last step
+was selected); "Branch" only views a branch in that tab, "Continue this branch" makes the run
+go on from it; a step waiting for a person shows its inputs in the Override tab;
 errors leave the status line once a later step succeeds or on Reset; exports are also sent
 to the browser as downloads.
 """

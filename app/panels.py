@@ -84,9 +84,11 @@ class Panels:
 
         with tabs.add_tab("Run setup"):
             self.instruction = gui.add_text("Instruction", instruction, multiline=True)
-            self.max_iter = gui.add_number("Max iterations", int(config.max_iterations), min=0, max=50, step=1)
-            self.views = gui.add_number("Views", int(config.views), min=1, max=24, step=1)
-            self.size = gui.add_number("Image size", int(config.size), min=64, max=2048, step=32)
+            self.max_iter = gui.add_number("Max iterations", int(config.max_iterations), min=0,
+                                           max=max(50, int(config.max_iterations)), step=1)
+            self.views = gui.add_number("Views", int(config.views), min=1, max=max(24, int(config.views)), step=1)
+            self.size = gui.add_number("Image size", int(config.size), min=64, max=max(2048, int(config.size)),
+                                       step=32)
             self.multiview = gui.add_checkbox("Multi-view", bool(config.multiview))
             self.axes = gui.add_checkbox("Coordinate overlay", bool(config.axes))
             self.euler = gui.add_checkbox("Euler rotation", bool(config.euler))
@@ -250,9 +252,10 @@ class Panels:
 
     def show_config(self, config: Any) -> None:
         """Show the run settings of the engine in use (a reopened session's, not the defaults)."""
-        self.max_iter.value = int(config.max_iterations)
-        self.views.value = int(config.views)
-        self.size.value = int(config.size)
+        for handle, value in ((self.max_iter, config.max_iterations), (self.views, config.views),
+                              (self.size, config.size)):
+            handle.max = max(handle.max, int(value))  # a recorded session may go beyond the usual range
+            handle.value = int(value)
         self.multiview.value, self.axes.value = bool(config.multiview), bool(config.axes)
         self.euler.value, self.memory.value = bool(config.euler), bool(config.memory)
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import json
 import threading
 import time
 from pathlib import Path
@@ -19,6 +20,7 @@ from typing import Any
 
 import viser
 
+from vlmpose_core.engine.answers import to_wire
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.scene.model import Scene
 
@@ -43,6 +45,7 @@ class ViewerApp:
         self.scene = scene
         self.scene_args = scene_args or ({"scene": Path(scene.source).resolve()} if scene.source else None)
         self._image_cache: dict[tuple[str, int], list] = {}
+        self._ghost_cache: dict[tuple, Any] = {}
         self.instruction = instruction
         self.model = model
         self.model_note = model_note
@@ -152,6 +155,16 @@ class ViewerApp:
                 self._image_cache.clear()
             self._image_cache[key] = engine_ops.step_images(self.engine, rec)
         return self._image_cache[key]
+
+    def candidate_pose(self, rec: Any) -> Any:
+        """(4, 4) pose proposal ``rec``'s answer gives the target (its ghost), computed once per answer."""
+        key = (str(self.engine.session_dir), int(rec.index), json.dumps(to_wire(rec.answer), sort_keys=True)
+               if rec.answer is not None else None)
+        if key not in self._ghost_cache:
+            if len(self._ghost_cache) > 4096:
+                self._ghost_cache.clear()
+            self._ghost_cache[key] = engine_ops.candidate_pose(self.engine, rec)
+        return self._ghost_cache[key]
 
     # ---- commands from the page ------------------------------------------------------
     def post(self, command: str, /, origin: Tab | None = None, **kw: Any) -> None:
@@ -323,6 +336,9 @@ class ViewerApp:
             if st == "stopped":
                 text = (f"■ **Stopped** after {done.get('iterations', 0)} action(s) — press Step or Run to "
                         "continue it")
+            elif st == "error":
+                text = (f"✖ **Error**: the run is at a failed step after {done.get('iterations', 0)} action(s) — "
+                        "press Step to run it again on a new branch (change the model or prompt first)")
             else:
                 text = f"■ **Finished: {st}** after {done.get('iterations', 0)} action(s)"
                 if done.get("error") and not self.last_error:

@@ -29,6 +29,8 @@ HOTKEYS: tuple[tuple[str, str, str], ...] = (
     ("Overview camera", "B", "Back to the default camera and the frusta"),
 )
 """Command-palette entries (label, hotkey, description); labels differ from the panel's buttons."""
+MAX_GHOSTS = 12
+"""Ghosts drawn per tab: the candidate poses of the latest iterations up to the selected step."""
 
 
 class Tab:
@@ -355,9 +357,10 @@ class Tab:
         ghosts = []
         for r in chain[: pos + 1]:
             if r.kind == "propose":
-                cand = engine_ops.candidate_pose(engine, r)
+                cand = self.app.candidate_pose(r)
                 if cand is not None:
                     ghosts.append((r.iteration - 1, cand))
+        ghosts = ghosts[-MAX_GHOSTS:]
         view.set_ghosts(ghosts)
         p.set_legend([it for it, _ in ghosts])
         # frusta: the K views of this step, or for a proposal/apply those of the evaluation it acts on

@@ -117,8 +117,11 @@ def node_pose(c: ViserTestClient, name: str) -> np.ndarray:
 
 
 def wait_ready(c: ViserTestClient) -> None:
-    c.wait_for(lambda cl: any(w in status_line(cl) for w in ("Ready", "Finished", "Waiting for you")), 60,
-               "engine ready")
+    try:
+        c.wait_for(lambda cl: any(w in status_line(cl) for w in ("Ready", "Finished", "Waiting for you", "Error", "Stopped", "Paused")), 60,
+                   "engine ready")
+    except TimeoutError as exc:
+        raise TimeoutError(f"{exc}; the status says: {status_line(c)!r}") from None
 
 
 def status_line(c: ViserTestClient) -> str:

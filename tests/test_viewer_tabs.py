@@ -1,0 +1,233 @@
+"""Per-tab viewer behaviour through the real server and viser's websocket protocol.
+
+Two clients are two browser tabs: each has its own selection, viewed branch and form drafts;
+a command carries the values of the tab that sent it. A gizmo drag fills that tab's form and
+applies nothing. The step list, the slider marks and "Go to step #" name the engine's step
+ids; hotkeys arrive as command-palette triggers, as the browser sends them.
+"""
+
+from __future__ import annotations
+
+import re
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_viewer import KITCHEN, heading, node_pose, press_step, start_app, status_line, wait_ready  # noqa: E402
+from viser_client import ViserTestClient  # noqa: E402
+
+pytestmark = pytest.mark.skipif(not KITCHEN.exists(), reason="needs sample_scenes/kitchen.glb")
+
+FIRST_FOUR = ("### #0 View choice", "### #1 Target selection", "### #2 Evaluation", "### #3 Proposal")
+
+
+def shows(c: ViserTestClient, title: str) -> bool:
+    return any(md.startswith(title) for md in c.markdown_texts())
+
+
+def step_list_ids(c: ViserTestClient) -> list[int]:
+    """Step ids in the rows of the step list table, top to bottom."""
+    table = next((h for h in c.html_texts() if "<table" in h and "verdict / action" in h), "")
+    return [int(m) for m in re.findall(r"<tr[^>]*><td[^>]*>#(\d+)</td>", table)]
+
+
+def highlighted_id(c: ViserTestClient) -> int | None:
+    table = next((h for h in c.html_texts() if "<table" in h and "verdict / action" in h), "")
+    m = re.search(r"<tr style='background[^']*'><td[^>]*>#(\d+)</td>", table)
+    return int(m.group(1)) if m else None
+
+
+def slider_mark(c: ViserTestClient) -> str | None:
+    """The mark label under the slider's current position (e.g. "#17")."""
+    with c._lock:
+        _, entry = c.find("Timeline step")
+        marks = entry["props"].get("_marks") or ()
+        value = entry["value"]
+    return next((m["label"] for m in marks if float(m["value"]) == float(value)), None)
+
+
+@pytest.fixture()
+def two_tabs(tmp_path):
+    app = start_app(tmp_path / "session")
+    a, b = ViserTestClient(app.port), ViserTestClient(app.port)
+    try:
+        wait_ready(a)
+        wait_ready(b)
+        for title in FIRST_FOUR:
+            press_step(a, title)
+        b.wait_for(lambda cl: shows(cl, "### #3 Proposal"), 10, "tab B at the proposal")
+        yield app, a, b
+    finally:
+        a.close()
+        b.close()
+        app.close()
+
+
+def test_two_tabs_have_their_own_selection_and_drafts(two_tabs):
+    from vlmpose_core.engine.prompts import default_template
+
+    app, a, b = two_tabs
+    # selection: A goes to step #1, B stays at the end
+    a.set_value("Timeline step", 1)
+    a.wait_for(lambda cl: shows(cl, "### #1 Target selection"), 10, "A shows #1")
+    time.sleep(0.3)
+    assert shows(b, "### #3 Proposal") and not shows(b, "### #1 Target selection")
+    assert (a.value("Go to step #"), b.value("Go to step #")) == (1, 3)
+    # template drafts: each tab types its own; B's button applies B's text, A keeps its draft
+    for c, mark in ((a, "RULE FROM TAB A"), (b, "RULE FROM TAB B")):
+        c.set_value("Template", "evaluator")
+        c.wait_for(lambda cl: len(str(cl.value("Template text"))) > 50, 10, "template text")
+        c.set_value("Template text", default_template("evaluator") + f"\n{mark}\n")
+    b.click("Use edited template")
+    b.wait_for(lambda cl: any(n.get("title") == "Template in use" for n in cl.notifications.values()), 20,
+               "template in use")
+    in_use = app.engine.prompts.text("evaluator")
+    assert "RULE FROM TAB B" in in_use and "RULE FROM TAB A" not in in_use
+    assert "RULE FROM TAB A" in str(a.value("Template text"))
+    # model drafts: A types a model but does not press; B's press uses B's field
+    a.set_value("Model name", "human")
+    b.click("Use this model")
+    b.wait_for(lambda cl: any(n.get("title") == "Model changed" for n in cl.notifications.values()), 20, "changed")
+    assert all(spec["model"] == "heuristic" for spec in app.engine.models.values())
+    assert a.value("Model name") == "human"
+    # jump by step id: "Go to step #" in B; A's selection stays
+    b.set_value("Go to step #", 2)
+    b.wait_for(lambda cl: shows(cl, "### #2 Evaluation"), 10, "B jumped to #2")
+    assert a.value("Go to step #") == 1
+
+
+def test_typed_override_is_applied_exactly_and_a_drag_applies_nothing(two_tabs):
+    from vlmpose_core.engine.answers import build
+    from vlmpose_core.geometry.pose import rotation_about_axis
+    from vlmpose_viewer.scene_view import pose_to_viser
+
+    app, a, b = two_tabs
+    engine = app.engine
+    proposed = tuple(engine.steps[3].answer.translation)
+    # B drags the target: B's form holds the drag, a white preview shows it, nothing is applied
+    pose = node_pose(b, "/scene/mug")
+    dragged = pose.copy()
+    dragged[:3, :3] = rotation_about_axis("y", 90.0) @ pose[:3, :3]
+    dragged[:3, 3] += [0.1, 0.0, 0.0]
+    b.set_value("Drag the target", True)
+    b.wait_for(lambda cl: cl.scene.get("/override_gizmo", {}).get("visible") is True, 10, "gizmo shown")
+    wxyz, pos = pose_to_viser(dragged)
+    b.drag_gizmo("/override_gizmo", tuple(wxyz), tuple(pos))
+    b.wait_for(lambda cl: abs(float(cl.value("Angle (deg)")) - 90.0) < 1e-3, 10, "the drag in B's form")
+    b.wait_for(lambda cl: cl.scene.get("/override_preview", {}).get("visible", True) is not False
+               and "/override_preview" in cl.scene, 10, "the preview of the dragged pose")
+    time.sleep(0.5)
+    assert len(engine.steps) == 4 and engine.steps[3].override is None  # the drag applied nothing
+    assert np.allclose(node_pose(b, "/scene/mug"), pose, atol=1e-6)  # the mug itself did not move
+    assert "/override_preview" not in a.scene  # A's 3D view has no trace of B's drag
+    assert tuple(a.value("Translation t̂ (axis units)")) == pytest.approx(proposed, abs=1e-3)
+    # A types -3 and 45 degrees; commands and refreshes from B in between do not touch A's fields
+    a.set_value("Translation t̂ (axis units)", (0.0, 0.0, -3.0))
+    a.set_value("Rotation axis", "y")
+    a.set_value("Angle (deg)", 45.0)
+    for _ in range(2):
+        b.click("Use this model")
+        b.wait_for(lambda cl: cl.enabled("Use this model"), 10, "model set")
+    time.sleep(0.5)
+    assert tuple(a.value("Translation t̂ (axis units)")) == (0.0, 0.0, -3.0) and a.value("Angle (deg)") == 45.0
+    a.click("Override action")
+    a.wait_for(heading(a, "### #4 Apply action"), 30, "the typed override applied")
+    answer = engine.steps[3].override.answer
+    assert tuple(answer.translation) == (0.0, 0.0, -3.0)
+    assert (answer.dominant_rotation_axis, answer.angle) == ("y", 45.0)
+    applied = engine.steps[4]
+    typed = build("proposer", translation=(0.0, 0.0, -3.0), dominant_rotation_axis="y", angle=45.0, reasoning="")
+    assert np.allclose(applied.pose_after, engine.pose_after("mug", np.asarray(applied.pose_before), typed))
+
+
+def test_step_list_slider_and_branches_name_the_same_ids(two_tabs):
+    app, a, b = two_tabs
+    press_step(a, "### #4 Apply action")
+    a.set_value("Timeline step", 2)
+    a.wait_for(lambda cl: shows(cl, "### #2 Evaluation"), 10, "#2 selected")
+    a.click("Redo from this step")
+    a.wait_for(lambda cl: len(cl.find("Branch")[1]["props"].get("options", ())) == 2, 20, "two branches")
+    press_step(a, "### #5 Evaluation")
+    engine = app.engine
+    for c in (a, b):
+        chain = [r.index for r in engine.chain()]
+        c.wait_for(lambda cl: step_list_ids(cl) == chain, 10, "the step list of the run's branch")
+        assert chain == [0, 1, 5]
+        assert highlighted_id(c) == 5 and slider_mark(c) == "#5" and c.value("Go to step #") == 5
+    # A views branch 0: its list is branch 0's records; B still shows branch 1; the run stays on branch 1
+    a.set_value("Branch", "0")
+    branch0 = [r.index for r in engine.chain(head=engine.branch_heads()[0])]
+    a.wait_for(lambda cl: step_list_ids(cl) == branch0, 10, "branch 0's steps in A")
+    assert branch0 == [0, 1, 2, 3, 4] and slider_mark(a) == "#4" and highlighted_id(a) == 4
+    assert step_list_ids(b) == [0, 1, 5] and engine.branch == 1
+    a.wait_for(lambda cl: "This tab shows branch **0**" in status_line(cl), 10, "A says which branch runs")
+    assert "continues branch **1**" in status_line(a) and "This tab shows branch" not in status_line(b)
+    # the branch tree names the fork; the panel offers the command line for the selected step
+    assert any("branch 1 after #1" in h for h in a.html_texts())
+    a.set_value("Timeline step", 3)
+    a.wait_for(lambda cl: slider_mark(cl) == "#3" and highlighted_id(cl) == 3, 10, "#3 in slider and list")
+    assert any(f"vlmpose-viewer --session {engine.session_dir} --step 3" in md for md in a.markdown_texts())
+    # a step id of another branch shows that branch
+    b.set_value("Go to step #", 4)
+    b.wait_for(lambda cl: shows(cl, "### #4 Apply action") and cl.value("Branch") == "0", 10, "B on branch 0")
+    # Continue this branch: the run goes on from the branch this tab shows
+    a.click("Continue this branch")
+    a.wait_for(lambda cl: engine.branch == 0 and "continues branch **0**" in status_line(cl), 20, "branch 0 runs")
+
+
+def test_hotkeys_are_command_palette_triggers(tmp_path):
+    app = start_app(tmp_path / "session")
+    c = ViserTestClient(app.port)
+    try:
+        wait_ready(c)
+        assert {v["hotkey"] for v in c.wait_for(lambda cl: len(cl.commands) == 5 and cl.commands, 10,
+                                                 "five commands").values()} == {"S", "R", "J", "K", "B"}
+        c.press_hotkey("S")
+        c.wait_for(heading(c, "### #0 View choice"), 30, "S ran a step")
+        c.press_hotkey("S")
+        c.wait_for(heading(c, "### #1 Target selection"), 30, "S ran another")
+        c.press_hotkey("K")
+        c.wait_for(lambda cl: shows(cl, "### #0 View choice") and cl.value("Go to step #") == 0, 10, "K: previous")
+        c.press_hotkey("J")
+        c.wait_for(lambda cl: shows(cl, "### #1 Target selection"), 10, "J: next")
+        c.wait_for(lambda cl: "/frusta/view_1" in cl.scene, 10, "frusta")
+        c.click_node("/frusta/view_1")
+        c.wait_for(lambda cl: cl.visible("Back to overview"), 10, "looking through view 1")
+        n_cam = len(c.camera_messages)
+        c.press_hotkey("B")
+        c.wait_for(lambda cl: len(cl.camera_messages) > n_cam and not cl.visible("Back to overview"), 10,
+                   "B: the overview camera")
+        c.press_hotkey("R")  # Run to the end (the heuristic is quick)
+        c.wait_for(lambda cl: "Finished:" in status_line(cl), 60, "R ran the loop")
+        assert app.engine.done
+    finally:
+        c.close()
+        app.close()
+
+
+def test_status_clears_a_stale_error_after_a_model_change_and_reset_answers_at_once(tmp_path):
+    app = start_app(tmp_path / "session")
+    c = ViserTestClient(app.port)
+    try:
+        wait_ready(c)
+        app.engine.set_agent("view_choice", "totally-bogus-model-xyz")
+        c.click("Step")
+        c.wait_for(lambda cl: "✖ **Error**" in status_line(cl) and "Error:" in status_line(cl), 30, "error status")
+        c.set_value("Model name", "heuristic")
+        c.click("Use this model")
+        c.wait_for(lambda cl: "**Error:" not in status_line(cl) and "press Step to run it again" in status_line(cl),
+                   20, "the model change clears the error message; the status says the run is at a failed step")
+        press_step(c, "### #1 View choice")
+        c.wait_for(lambda cl: "Ready" in status_line(cl) and "Error" not in status_line(cl), 10, "ready again")
+        began = time.monotonic()
+        c.click("Reset")
+        c.wait_for(lambda cl: any(n.get("title") == "Reset" for n in cl.notifications.values()), 5, "reset feedback")
+        assert time.monotonic() - began < 1.0
+        c.wait_for(lambda cl: "0 step(s)" in status_line(cl), 30, "the new run")
+    finally:
+        c.close()
+        app.close()
