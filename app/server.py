@@ -25,6 +25,7 @@ from vlmpose_core.errors import VlmposeError
 from vlmpose_core.scene.model import Scene
 
 from . import engine_ops
+from .state import markdown_safe
 from .tab import Tab
 from .worker import EngineWorker
 
@@ -342,7 +343,7 @@ class ViewerApp:
             else:
                 text = f"■ **Finished: {st}** after {done.get('iterations', 0)} action(s)"
                 if done.get("error") and not self.last_error:
-                    text += f" — {engine_ops.people_text(done['error'])}"  # else the Error line says it once
+                    text += f" — {markdown_safe(engine_ops.people_text(done['error']))}"  # else the Error line says it
                 text += " (Step does nothing now; Redo from an earlier step continues on a new branch)"
         elif engine is None:
             text = "**Not running** — see the error below"
@@ -353,7 +354,7 @@ class ViewerApp:
         else:
             text = f"● **Ready** — {len(engine.chain())} step(s); press Step or Run"
         if busy is None and self.last_error:
-            text += f"\n\n**Error: {self.last_error}**"
+            text += f"\n\n**Error: {markdown_safe(self.last_error)}**"
         if engine is not None:
             head = f" at step #{engine.head}" if engine.head is not None else ""
             text += f"\n\nInstruction: *{engine.instruction}* · the run continues branch **{engine.branch}**{head}"

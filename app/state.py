@@ -25,6 +25,12 @@ KIND_TITLES = {"select_view": "View choice", "select_target": "Target selection"
                "propose": "Proposal", "apply": "Apply action"}
 
 
+def markdown_safe(text: str) -> str:
+    """Plain text for a markdown element: ``<`` and ``>`` as entities, so ``openai/<served-name>`` is not
+    taken for an HTML tag (and dropped)."""
+    return str(text).replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
+
+
 @dataclass
 class EntryView:
     """One step of the timeline as the page shows it.
@@ -101,7 +107,7 @@ class EntryView:
         if rec.error:
             from .engine_ops import people_text
 
-            lines.append(f"**Error:** {people_text(rec.error)}")
+            lines.append(f"**Error:** {markdown_safe(people_text(rec.error))}")
         ans = rec.answer
         if rec.kind == "evaluate" and ans is not None:
             verdict = "**faithful**" if rec.faithful else "**not faithful**"
@@ -184,13 +190,18 @@ def step_list_html(chain: list[Any], selected: int | None, rows: int = STEP_LIST
     body = []
     for rec in window:
         style = "background:#ffe8a8;font-weight:600" if rec.index == selected else ""
-        cells = "".join(f"<td style='padding:1px 4px;vertical-align:top'>{html.escape(c)}</td>"
-                        for c in step_row_cells(rec))
+        cells = "".join(f"<td style='padding:1px 4px;vertical-align:top' title='{html.escape(c, quote=True)}'>"
+                        f"{html.escape(_short(c))}</td>" for c in step_row_cells(rec))
         body.append(f"<tr style='{style}'>{cells}</tr>")
     note = (f"<div style='font-size:0.8em;color:#666'>steps {start + 1}–{start + len(window)} of {len(chain)} on "
             "this branch; jump with the slider, <b>Go to step #</b> or the J / K keys</div>")
     return ("<div style='overflow-x:auto'><table style='border-collapse:collapse;font-size:0.75em;"
             f"white-space:nowrap'><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table></div>{note}")
+
+
+def _short(text: str, limit: int = 34) -> str:
+    """A table cell cut to ``limit`` characters (the full text is the cell's tooltip)."""
+    return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
 def branch_tree_html(records: list[Any], branches: list[Any], shown: int, current: int) -> str:

@@ -286,6 +286,9 @@ def test_step_override_rewind_model_prompt_and_reopen(session):
         c.wait_for(heading(c, "### #2 Evaluation"), 10, "step 2 selected")
         c.click("Re-run selected step")
         c.wait_for(lambda cl: any("Re-run of step #2" in md for md in cl.markdown_texts()), 30, "comparison")
+        # the comparison diffs the prompts (the edited template as filled) and the raw answers
+        c.wait_for(lambda cl: any("+EXTRA RULE: answer strictly." in h and "Raw answer, before → after" in h
+                                  for h in cl.html_texts()), 10, "the re-run diff")
         new = app.engine.steps[-1]
         assert new.kind == "evaluate" and new.branch == 2 and "EXTRA RULE: answer strictly." in new.system + new.user
         assert new.model.startswith("replay:")

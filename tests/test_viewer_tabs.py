@@ -214,6 +214,10 @@ def test_status_clears_a_stale_error_after_a_model_change_and_reset_answers_at_o
     c = ViserTestClient(app.port)
     try:
         wait_ready(c)
+        # an error naming openai/<served-name>: the status line keeps the placeholder (not read as an HTML tag)
+        c.set_value("Model name", "openai/local-model")
+        c.click("Use this model")
+        c.wait_for(lambda cl: "openai/&lt;served-name&gt;" in status_line(cl), 20, "the placeholder in the status")
         app.engine.set_agent("view_choice", "totally-bogus-model-xyz")
         c.click("Step")
         c.wait_for(lambda cl: "✖ **Error**" in status_line(cl) and "Error:" in status_line(cl), 30, "error status")
@@ -231,3 +235,37 @@ def test_status_clears_a_stale_error_after_a_model_change_and_reset_answers_at_o
     finally:
         c.close()
         app.close()
+
+
+def test_step_list_is_a_window_around_the_selection(tmp_path):
+    """With many steps the list shows a few rows around the selected step, named by the records' ids."""
+    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.engine.records import LoopConfig
+    from vlmpose_core.scene.io import load_scene
+    from vlmpose_viewer.state import branch_tree_html, step_list_html
+
+    engine = Engine.create(load_scene(KITCHEN), "Place the mug to the right of the plate, handle facing left",
+                           model="heuristic", session_dir=tmp_path / "s",
+                           config=LoopConfig(views=1, size=64, max_iterations=1))
+    while engine.next_step() is not None:
+        engine.step()
+    chain = engine.chain()
+    ids = [r.index for r in chain]
+    assert len(ids) >= 5
+
+    class Page:  # what step_list_ids reads: the HTML elements of a page
+        def __init__(self, html):
+            self._html = html
+
+        def html_texts(self):
+            return [self._html]
+
+    middle = ids[len(ids) // 2]
+    window = step_list_ids(Page(step_list_html(chain, middle, rows=3)))
+    assert window == ids[ids.index(middle) - 1: ids.index(middle) + 2]
+    assert step_list_ids(Page(step_list_html(chain, ids[-1], rows=3))) == ids[-3:]
+    assert step_list_ids(Page(step_list_html(chain, ids[0], rows=3))) == ids[:3]
+    assert f"of {len(ids)} on" in step_list_html(chain, middle, rows=3)
+    engine.rewind(ids[2])
+    tree = branch_tree_html(engine.records(), engine.branches, shown=0, current=1)
+    assert f"branch 1 after #{ids[1]}" in tree and "br 1 run" in tree
