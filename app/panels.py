@@ -69,10 +69,6 @@ class Panels:
             with gui.add_folder("All views", expand_by_default=False):
                 self.thumbs = [gui.add_image(np.full((8, 8, 3), 240, np.uint8), label=f"View {k + 1}",
                                              format="jpeg", visible=False) for k in range(MAX_THUMBS)]
-            with gui.add_folder("Raw answer", expand_by_default=False):
-                self.raw_md = gui.add_html("")
-            with gui.add_folder("Filled prompt", expand_by_default=False):
-                self.prompt_md = gui.add_html("")
             self.rewind = gui.add_button("Redo from this step", hint="Go back to just before the selected step "
                                          "and continue from there as a new branch (the old branch stays)")
             self.link_md = gui.add_markdown("")
@@ -185,6 +181,14 @@ class Panels:
             self.export_md = gui.add_markdown("")
         self.export_glb.on_click(lambda e: self.c.post("export_glb", client_id=e.client_id))
         self.export_result.on_click(lambda e: self.c.post("export_result", client_id=e.client_id))
+
+        # the selected step's raw answer and filled prompt at full length, in a window one can move and resize
+        self.details = gui.add_panel()
+        with self.details.add_tab("Raw answer"):
+            self.raw_md = gui.add_html("")
+        with self.details.add_tab("Filled prompt"):
+            self.prompt_md = gui.add_html("")
+        self.details.float(x=12, y=-12, width=460, height=260)
 
     def _post(self, name: str) -> Callable[[Any], None]:
         return lambda _event: self.c.post(name)

@@ -345,6 +345,8 @@ class ViewerApp:
                 if done.get("error") and not self.last_error:
                     text += f" — {markdown_safe(engine_ops.people_text(done['error']))}"  # else the Error line says it
                 text += " (Step does nothing now; Redo from an earlier step continues on a new branch)"
+        elif engine is None and self.engines == 0 and not self.last_error:
+            text = "**Starting…** (opening the session)" if self.reopen else "**Starting…**"
         elif engine is None:
             text = "**Not running** — see the error below"
         elif self.last_error:

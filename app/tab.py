@@ -29,6 +29,8 @@ HOTKEYS: tuple[tuple[str, str, str], ...] = (
     ("Overview camera", "B", "Back to the default camera and the frusta"),
 )
 """Command-palette entries (label, hotkey, description); labels differ from the panel's buttons."""
+FOLLOW_RUN = frozenset({"step", "run", "rewind", "rerun", "send_answer", "override_action", "override_verdict"})
+"""Commands after which the tab shows the branch the run continues (they act on it)."""
 MAX_GHOSTS = 12
 """Ghosts drawn per tab: the candidate poses of the latest iterations up to the selected step."""
 
@@ -143,7 +145,7 @@ class Tab:
 
     # ---- commands (each carries the values this tab shows) -------------------------------
     def post(self, command: str, /, **kw: Any) -> None:
-        if command in ("step", "run", "switch_branch"):
+        if command in FOLLOW_RUN:
             with self.app.lock:  # the tab follows the run it drives
                 self.viewed_branch, self.follow_end = None, True
         self.app.post(command, origin=self, **kw)
@@ -204,7 +206,7 @@ class Tab:
             except VlmposeError as exc:
                 self.notify("Drag", str(exc), error=True)
                 return
-            self._fill_action(action)
+            self._fill_action(action, digits=4)
             self.view.show_preview(pose)
             if phase == "end":
                 self.panels.override_md.content = (
@@ -237,14 +239,15 @@ class Tab:
         return build("proposer", translation=t_hat, dominant_rotation_axis=p.axis.value, angle=float(p.angle.value),
                      reasoning="set by a person in the viewer")
 
-    def _fill_action(self, action: Any) -> None:
-        """Show a (typed) proposer action in this tab's override fields."""
+    def _fill_action(self, action: Any, digits: int | None = None) -> None:
+        """Show a (typed) proposer action in this tab's override fields (``digits``: rounded, for a drag)."""
         p = self.panels
-        p.t_hat.value = tuple(round(float(x), 4) for x in action.translation)
+        r = (lambda x: float(x)) if digits is None else (lambda x: round(float(x), digits))  # noqa: E731
+        p.t_hat.value = tuple(r(x) for x in action.translation)
         if isinstance(action, EulerProposal):
-            p.euler_angles.value = tuple(round(float(x), 3) for x in action.rotation)
+            p.euler_angles.value = tuple(r(x) for x in action.rotation)
         else:
-            p.axis.value, p.angle.value = action.dominant_rotation_axis, round(float(action.angle), 3)
+            p.axis.value, p.angle.value = action.dominant_rotation_axis, r(action.angle)
 
     # ---- refresh from the engine --------------------------------------------------------
     def on_event(self, kind: str, data: Any) -> None:
