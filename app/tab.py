@@ -422,7 +422,7 @@ class Tab:
         """Buttons that cannot act now are disabled: Redo needs a step; Stop needs a step running or a run to end."""
         app, p = self.app, self.panels
         busy = app.busy
-        p.set_busy(busy is not None, bool(busy and busy.get("auto") and app.worker.auto))
+        p.set_busy(busy is not None, bool(app.worker.auto))  # Pause acts while an auto-run goes on
         idle = busy is None
         p.rewind.disabled = not idle or not chain
         p.stop.disabled = idle and (app.engine is None or not app.engine.chain() or app.done is not None)
