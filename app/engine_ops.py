@@ -95,10 +95,6 @@ def branches(engine) -> list[int]:
     return [b.branch for b in engine.branches] if engine is not None else [0]
 
 
-def current_branch(engine, chain) -> int:
-    return int(engine.branch) if engine is not None else 0
-
-
 def target_and_length(engine) -> tuple[str | None, float | None]:
     return engine.target, engine.axis_length
 

@@ -359,8 +359,8 @@ NO_PENDING = "_No step is waiting for a person now._"
 
 
 def resend(handle: Any, value: Any) -> None:
-    """Send ``value`` to every tab's copy of an input even when the server already holds it (viser skips
-    unchanged values, but the tab may show a blank or a stale text)."""
+    """Send ``value`` to the tab's input even when the server already holds it (viser skips unchanged
+    values, but the browser may show a blank or a stale text)."""
     from viser._messages import GuiUpdateMessage
 
     handle.value = value
