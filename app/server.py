@@ -239,7 +239,7 @@ class ViewerApp:
             engine.pending()  # prepare (render) the next step outside the lock; the engine caches it
         with self.lock:
             self._apply_event(kind, data)
-            for tab in list(self.tabs.values()):
+            for tab in self._live_tabs():
                 try:
                     tab.on_event(kind, data)
                     tab.refresh()
@@ -364,8 +364,13 @@ class ViewerApp:
             text += f"\n\n{self._reset_note}"
         return text
 
+    def _live_tabs(self) -> list[Tab]:
+        """The tabs whose browser is still connected (a closing one is dropped by its disconnect callback)."""
+        alive = self.server.get_clients()
+        return [tab for cid, tab in list(self.tabs.items()) if cid in alive]
+
     def _refresh_status(self, frame: int = 0) -> None:
-        for tab in list(self.tabs.values()):
+        for tab in self._live_tabs():
             try:
                 tab.refresh_status(frame)
             except Exception:  # noqa: BLE001 - the tab may be gone
