@@ -8,7 +8,7 @@ same function. So each change is coded once, and the state after a reopen is the
 before it.
 
 Events are pydantic models tagged by ``event`` (a discriminated union, :data:`Event`); each
-carries ``v``, the version of its own schema (all 1 today). Readers skip event types they do
+carries ``v``, the version of its own schema (1 today, 2 for ``step``, which added ``prompt_versions``). Readers skip event types they do
 not know (:func:`parse_event` returns None), so a newer writer's extra events do not break an
 older reader. Format version 1 sessions hold the same events, minus ``rename`` (their renames
 are in the header; :func:`legacy_rename_events` turns them into events).
@@ -47,9 +47,13 @@ class ModelSpec(BaseModel):
 
 
 class StepEvent(_Event):
-    """A finished step. On disk the record's fields sit beside ``event`` (flat, as in version 1)."""
+    """A finished step. On disk the record's fields sit beside ``event`` (flat, as in version 1).
+
+    Schema 2 adds the record's ``prompt_versions``; a schema 1 step reads with none.
+    """
 
     event: Literal["step"] = "step"
+    v: int = 2
     record: Any  # a StepRecord (kept Any so this module does not import the engine's step types)
 
     @model_validator(mode="before")

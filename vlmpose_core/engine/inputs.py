@@ -20,7 +20,7 @@ class StepInputs:
     """Preparation of a :class:`PendingStep` (uses the Engine's scene, config, prompts, models)."""
 
     def _prepare(self, st, kind: str, iteration: int) -> PendingStep:
-        from vlmpose_core.engine.prompts import build_request
+        from vlmpose_core.engine.prompts import build_request, prompt_versions
 
         role = STEP_ROLE[kind]
         templates = dict(self._log_state.step_templates.get(self._log_state.position) or {})
@@ -69,7 +69,8 @@ class StepInputs:
             memory = memory_turns(st.chain[:-1] if kind == "propose" else st.chain, prompts, self.frame)
         request = build_request(kind, prompts, self.config, state, images, memory, st.chain)
         return PendingStep(model=self.models[role]["model"], request=request, cameras=tuple(cameras), labels=labels,
-                           waits_for_person=self.waiting_for_person, **common)
+                           waits_for_person=self.waiting_for_person,
+                           prompt_versions=prompt_versions(prompts, kind, self.config, memory), **common)
 
     def _renderer_for(self):
         if self._renderer is None:

@@ -18,6 +18,7 @@ images without arrows) and the context-memory turns (``memory_evaluation``,
 
 from __future__ import annotations
 
+import hashlib
 import re
 from importlib import resources
 from pathlib import Path
@@ -144,6 +145,43 @@ class PromptSet:
         return fill_template(name, self.text(name), context)
 
 
+def template_version(text: str) -> str:
+    """The version of a template text: the first 12 hex digits of the SHA-256 of its UTF-8 bytes.
+
+    Equal texts have equal versions wherever they come from (a shipped file, a prompt folder, a
+    viewer edit), so a version names a prompt across sessions.
+    """
+    return hashlib.sha256(str(text).encode("utf-8")).hexdigest()[:12]
+
+
+def axes_template(kind: str, config) -> str:
+    """The axis paragraph an ``evaluate`` or ``propose`` step's prompt includes (arrows drawn or not)."""
+    with_arrows = config.axes and (kind == "propose" or config.evaluator_axes)
+    return "axes_overlay" if with_arrows else "axes_text"
+
+
+def templates_used(kind: str, config, memory: Sequence[MemoryTurn] = ()) -> tuple[str, ...]:
+    """Names of the templates a step of ``kind`` is filled from (``apply``: none).
+
+    memory : the step's context turns; a memory template counts only when a turn of its kind is there.
+    """
+    request_kind = step_answer_kind(kind, euler=config.euler)
+    if request_kind is None:
+        return ()
+    names = [request_kind]
+    if kind in ("evaluate", "propose"):
+        names.append(axes_template(kind, config))
+    roles = {turn.role for turn in memory}
+    names += [name for name, role in (("memory_evaluation", "evaluator"), ("memory_action", "proposer"))
+              if role in roles]
+    return tuple(names)
+
+
+def prompt_versions(prompts: "PromptSet", kind: str, config, memory: Sequence[MemoryTurn] = ()) -> dict[str, str]:
+    """Template name -> :func:`template_version` of the text ``prompts`` holds, for each template the step uses."""
+    return {name: template_version(prompts.text(name)) for name in templates_used(kind, config, memory)}
+
+
 def check_template(name: str, text: str) -> None:
     """Raise TemplateError if ``text`` uses a field template ``name`` never gets."""
     fill_template(name, text, {field: "" for field in TEMPLATE_FIELDS[name]})
@@ -185,8 +223,7 @@ def build_request(kind: str, prompts: PromptSet, config, state: WorldState, imag
     if kind in ("evaluate", "propose"):
         ctx["target"] = state.target
         ctx["related"] = ", ".join(state.related) if state.related else "none"
-        with_arrows = config.axes and (kind == "propose" or config.evaluator_axes)
-        ctx["axes_section"] = prompts.fill("axes_overlay" if with_arrows else "axes_text", ctx).strip()
+        ctx["axes_section"] = prompts.fill(axes_template(kind, config), ctx).strip()
     if kind == "propose":
         ev = chain[-1]
         ctx["supporting_image"] = ev.answer.image_number

@@ -104,6 +104,9 @@ class StepRecord:
     error : one line when the step failed for good (the run then ends with status "error").
     templates : template name -> text used for this step instead of the one in use (the viewer's
         "re-run with edited template"); empty when the step used the templates in use.
+    prompt_versions : template name -> version (:func:`vlmpose_core.engine.prompts.template_version`, a
+        content hash) of every template the step's prompt was filled from; empty for apply steps and
+        for steps recorded before versions were kept (step event schema 1).
     """
 
     index: int
@@ -132,6 +135,7 @@ class StepRecord:
     started_at: float = 0.0
     seconds: float = 0.0
     templates: dict[str, str] = field(default_factory=dict)
+    prompt_versions: dict[str, str] = field(default_factory=dict)
     event: Literal["step"] = "step"
 
     @property

@@ -72,7 +72,7 @@ class StepRunner:
             rec = StepRecord(index=pending.index, kind=pending.kind, branch=self.branch, parent=self.head,
                              iteration=pending.iteration, role=pending.role, model=pending.model,
                              pose_before=_mat(pending.pose_before), started_at=started,
-                             templates=dict(pending.templates))
+                             templates=dict(pending.templates), prompt_versions=dict(pending.prompt_versions))
             st = self.state()
             rec.target, rec.related = st.target, list(st.related)
             agent = None

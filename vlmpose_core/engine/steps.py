@@ -41,6 +41,7 @@ class PendingStep:
     action : for apply, the proposer's (typed) answer that will be applied.
     pose_before : (4, 4) current target pose (None before selection).
     templates : templates edited for this step only (see :attr:`StepRecord.templates`).
+    prompt_versions : template name -> version of each template the request was filled from.
     """
 
     index: int
@@ -56,6 +57,7 @@ class PendingStep:
     action: AnyAnswer | None = None
     pose_before: np.ndarray | None = None
     templates: Mapping[str, str] = field(default_factory=dict)
+    prompt_versions: Mapping[str, str] = field(default_factory=dict)
 
     @property
     def images(self) -> list[np.ndarray]:
