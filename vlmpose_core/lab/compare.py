@@ -1,0 +1,379 @@
+"""``vlmpose prompts compare``: a prompt variant re-run on recorded steps, concurrently and resumably.
+
+Every recorded step of the role that a model answered is asked again on its recorded inputs
+(:mod:`vlmpose_core.lab.inputs`) with the variant's templates. Worker threads (one agent each)
+make the calls; the main thread appends one row per step to ``compare.jsonl`` (flushed per
+line) and draws the progress line. A re-run with the same ``--out`` skips the steps already
+there. Output folder::
+
+    <out>/lab.json        the settings (role, model, the variant's prompt versions); a re-run must match
+    <out>/compare.jsonl   one row per step (see :func:`make_row`)
+    <out>/summary.json, report.md   written by :mod:`vlmpose_core.lab.summary`
+
+A model that stops answering (a transport failure after the agent's retries) stops the run:
+rows already written stay, no row is written for the failed step, and the error says to run
+the same command again. An answer that does not parse (after the agent's re-asks) is a row
+with ``parse_error`` and no variant answer.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+from vlmpose_core.engine.records import StepRecord
+from vlmpose_core.errors import StepError, VlmposeError
+from vlmpose_core.lab.sources import RecordedSession
+
+TRANSLATION_TOLERANCE = 0.25
+"""Two actions agree when every translation component differs by at most this (axis-length units) ..."""
+ANGLE_TOLERANCE_DEG = 10.0
+"""... and the rotations differ by at most this many degrees (single-axis: the same axis too)."""
+
+
+@dataclass
+class Case:
+    """One recorded step to ask again: its session, its record and the truth judge of its goal."""
+
+    session: RecordedSession
+    record: StepRecord
+    judge: Any = None
+    truth_source: str = ""
+
+    @property
+    def key(self) -> tuple[str, int]:
+        return str(self.session.root), self.record.index
+
+
+def find_cases(sessions: Sequence[RecordedSession], role: str) -> list[Case]:
+    """Steps of ``role`` that a model answered (a person's own answers and apply steps are not re-run)."""
+    from vlmpose_core.lab.truth import judge_for
+
+    cases = []
+    for session in sessions:
+        steps = [rec for rec in session.engine.steps
+                 if rec.role == role and rec.kind != "apply" and rec.attempts and rec.user]
+        if not steps:
+            continue
+        judge, source = judge_for(session) if role in ("evaluator", "proposer") else (None, "no truth for this role")
+        cases += [Case(session, rec, judge, source) for rec in steps]
+    return cases
+
+
+# ---- one row ---------------------------------------------------------------------------
+
+def answers_agree(role: str, a: Any, b: Any) -> bool | None:
+    """Equal verdicts / image numbers / labels, or actions within the tolerances; None when one is missing."""
+    from vlmpose_core.engine.answers import EulerProposal
+
+    if a is None or b is None:
+        return None
+    if role == "evaluator":
+        return a.faithful == b.faithful
+    if role == "view_choice":
+        return a.image_number == b.image_number
+    if role == "target_selection":
+        return a.target_label == b.target_label
+    if max(abs(x - y) for x, y in zip(a.translation, b.translation)) > TRANSLATION_TOLERANCE:
+        return False
+    if isinstance(a, EulerProposal) or isinstance(b, EulerProposal):
+        return max(abs(x - y) for x, y in zip(a.rotation, b.rotation)) <= ANGLE_TOLERANCE_DEG
+    both_still = abs(a.angle) <= ANGLE_TOLERANCE_DEG and abs(b.angle) <= ANGLE_TOLERANCE_DEG
+    return both_still or (a.dominant_rotation_axis == b.dominant_rotation_axis
+                          and abs(a.angle - b.angle) <= ANGLE_TOLERANCE_DEG)
+
+
+def _usage(attempts: Sequence[Any]) -> dict[str, Any]:
+    """Tokens, cost and model seconds summed over attempts (dicts or Attempt objects); None when unreported."""
+    def get(a, key):
+        return a.get(key) if isinstance(a, dict) else getattr(a, key, None)
+
+    def total(key):
+        values = [get(a, key) for a in attempts if get(a, key) is not None]
+        return sum(values) if values else None
+
+    return {"tokens": {"prompt": total("prompt_tokens"), "completion": total("completion_tokens")},
+            "cost_usd": total("cost_usd"), "seconds": total("seconds")}
+
+
+def step_truth(case: Case, recorded: Any, variant: Any) -> tuple[Any, dict[str, bool | None]]:
+    """(truth, {"recorded": right?, "variant": right?}) of one step; a missing answer is not right.
+
+    evaluator: truth is whether the goal is met at the step's poses; proposer: the goal distance
+    before and after each action (right = closer); None and Nones where no truth is known.
+    """
+    from vlmpose_core.lab.inputs import target_pose_before
+    from vlmpose_core.lab.truth import action_closer, evaluator_truth
+
+    rec = case.record
+    judge = case.judge
+    poses = target_pose_before(case.session, rec)
+    if rec.role == "evaluator" and judge is not None:
+        truth = evaluator_truth(judge, poses)
+        return truth, {side: (answer is not None and answer.faithful == truth)
+                       for side, answer in (("recorded", recorded), ("variant", variant))}
+    if rec.role == "proposer" and judge is not None and judge.distance is not None and rec.target is not None:
+        engine = case.session.engine
+        r_ok, before, r_after = action_closer(judge, engine, rec.target, poses, recorded)
+        v_ok, before_v, v_after = action_closer(judge, engine, rec.target, poses, variant)
+        before = before if before is not None else before_v
+        if before is None:  # neither side proposed anything
+            before = float(judge.distance(poses))
+        return ({"before": before, "recorded_after": r_after, "variant_after": v_after},
+                {"recorded": bool(r_ok), "variant": bool(v_ok)})
+    return None, {"recorded": None, "variant": None}
+
+
+def make_row(case: Case, variant: Any, attempts: Sequence[Any], error: str | None, versions: dict[str, str],
+             seconds: float) -> dict[str, Any]:
+    """One ``compare.jsonl`` row.
+
+    Keys: ``source`` (session folder), ``step`` (index), ``kind``, ``role``, ``recorded`` /
+    ``variant`` (wire answers or None), ``agree``, ``truth`` (evaluator: the goal met at the
+    step's poses; proposer: the goal distance ``before`` and after each action), ``correct``
+    (``recorded`` / ``variant``: bool or None where no truth is known), ``truth_source``,
+    ``tokens`` / ``cost_usd`` / ``seconds`` (the variant's call; ``recorded_*`` the recorded one),
+    ``parse_errors`` (one line per answer that did not parse, re-asks included), ``parse_failed``
+    (no usable answer), ``error``, ``prompt_versions`` (variant) and ``recorded_prompt_versions``.
+    """
+    from vlmpose_core.engine.answers import to_wire
+    from vlmpose_core.lab.inputs import recorded_model_answer
+
+    rec = case.record
+    recorded = recorded_model_answer(rec)
+    truth, correct = step_truth(case, recorded, variant)
+    recorded_use = rec.usage()
+    variant_use = _usage(attempts)
+    parse_errors = [_get(a, "error") for a in attempts if _get(a, "error") and _get(a, "raw")]
+    return {"source": str(case.session.root), "step": rec.index, "kind": rec.kind, "role": rec.role,
+            "recorded": to_wire(recorded), "variant": to_wire(variant),
+            "agree": answers_agree(rec.role, recorded, variant), "truth": truth, "correct": correct,
+            "truth_source": case.truth_source,
+            "tokens": variant_use["tokens"], "cost_usd": variant_use["cost_usd"],
+            "seconds": round(float(variant_use["seconds"] if variant_use["seconds"] is not None else seconds), 4),
+            "recorded_tokens": {"prompt": recorded_use["prompt_tokens"], "completion": recorded_use["completion_tokens"]},
+            "recorded_cost_usd": recorded_use["cost_usd"], "recorded_seconds": recorded_use["seconds"],
+            "parse_errors": parse_errors, "parse_failed": variant is None and bool(parse_errors), "error": error,
+            "prompt_versions": versions, "recorded_prompt_versions": dict(rec.prompt_versions)}
+
+
+def _get(a: Any, key: str) -> Any:
+    return a.get(key) if isinstance(a, dict) else getattr(a, key, None)
+
+
+def is_transport_failure(exc: StepError) -> bool:
+    """The model did not answer at all (connection, timeout, 5xx after retries), as opposed to answering badly."""
+    attempts = getattr(exc, "attempts", None) or []
+    return bool(attempts) and not _get(attempts[-1], "raw") and _get(attempts[-1], "prompt_tokens") is None
+
+
+# ---- the run ---------------------------------------------------------------------------
+
+def read_rows(path: Path) -> list[dict]:
+    """Rows of a ``compare.jsonl`` (a torn last line from a crash is ignored)."""
+    rows = []
+    if not path.exists():
+        return rows
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(row, dict) and "source" in row and "step" in row:
+            rows.append(row)
+    return rows
+
+
+class LabProgress:
+    """One line on stderr: steps done/total, agreement so far, parse failures, elapsed, ETA."""
+
+    def __init__(self, total: int, already: int, stream=None) -> None:
+        self.total, self.done, self.started = total, already, already
+        self.agree = self.compared = self.parse_failures = 0
+        self.t0 = time.monotonic()
+        self.stream = stream or sys.stderr
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+
+    def add(self, row: dict) -> None:
+        self.done += 1
+        if row["agree"] is not None:
+            self.compared += 1
+            self.agree += bool(row["agree"])
+        self.parse_failures += bool(row["parse_failed"])
+        self.draw()
+
+    def line(self) -> str:
+        ran, elapsed = self.done - self.started, time.monotonic() - self.t0
+        eta = "--" if ran == 0 else f"{elapsed / ran * (self.total - self.done):.0f}s"
+        agree = f"{self.agree / self.compared:.0%}" if self.compared else "--"
+        return (f"{self.done}/{self.total} steps | agree {agree} | parse failures {self.parse_failures} | "
+                f"elapsed {elapsed:.0f}s | ETA {eta}")
+
+    def draw(self) -> None:
+        self.stream.write(("\r" + self.line() + "\x1b[K") if self.tty else self.line() + "\n")
+        self.stream.flush()
+
+    def finish(self) -> None:
+        if self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def variant_versions(prompts, role: str) -> dict[str, str]:
+    """Template name -> version of every template the variant holds for ``role``'s requests."""
+    from vlmpose_core.engine.prompts import template_version
+    from vlmpose_core.engine.vocab import PROMPT_TEMPLATES
+
+    names = [n for n in PROMPT_TEMPLATES if n.startswith(role) or n.startswith(("axes_", "memory_"))]
+    return {n: template_version(prompts.text(n)) for n in names}
+
+
+def check_settings(out: Path, settings: dict) -> None:
+    """Write ``lab.json``, or refuse when ``out`` holds a comparison with other settings."""
+    path = out / "lab.json"
+    if path.exists():
+        old = json.loads(path.read_text())
+        for key in ("role", "model", "versions"):
+            if old.get(key) != settings.get(key):
+                what = "the variant's templates changed" if key == "versions" else \
+                    f"{key}: {old.get(key)!r} there, {settings.get(key)!r} now"
+                raise VlmposeError(f"--out {out} holds a comparison with other settings ({what}); use the same "
+                                   "arguments to resume, or a new --out")
+    path.write_text(json.dumps(settings, indent=1))
+
+
+def run_compare(sources: Sequence[str | Path], *, role: str, prompts_dir: str | Path, model: str,
+                options: dict | None = None, out: str | Path, concurrency: int = 8, stream=None) -> dict:
+    """Run the comparison (see the module docstring); returns the summary (also written to ``out``).
+
+    Raises VlmposeError, before any model call, for an unknown role, a prompt folder with an
+    unknown template or placeholder, or SOURCEs with no steps of ``role``; after writing what
+    finished, when the model stops answering.
+    """
+    from vlmpose_core.engine.agent import make_agent
+    from vlmpose_core.engine.prompts import PromptSet
+    from vlmpose_core.engine.vocab import ROLES
+    from vlmpose_core.lab.sources import open_sources
+    from vlmpose_core.lab.summary import write_outputs
+
+    if role not in ROLES:
+        raise VlmposeError(f"unknown role '{role}'; roles are: {', '.join(ROLES)}")
+    if concurrency < 1:
+        raise VlmposeError(f"--concurrency must be at least 1, got {concurrency}")
+    prompts = PromptSet(directory=prompts_dir)  # an unknown template or placeholder: one line, before any call
+    supplied = frozenset(p.stem for p in Path(prompts_dir).glob("*.txt"))
+    sessions = open_sources(list(sources))
+    try:
+        cases = find_cases(sessions, role)
+        if not cases:
+            raise VlmposeError(f"{', '.join(str(s) for s in sources)} holds no {role} steps answered by a model "
+                               f"({len(sessions)} session{'s' if len(sessions) != 1 else ''} read)")
+        out = Path(out).expanduser()
+        out.mkdir(parents=True, exist_ok=True)
+        versions = variant_versions(prompts, role)
+        settings = {"version": 1, "role": role, "model": model, "prompts": str(Path(prompts_dir).resolve()),
+                    "sources": [str(Path(s).resolve()) for s in sources], "versions": versions}
+        check_settings(out, settings)
+        make_agent(model, **(options or {}))  # a bad model name or option: one line before any call
+        wanted = {c.key for c in cases}
+        path = out / "compare.jsonl"
+        done = {(r["source"], r["step"]) for r in read_rows(path)} & wanted
+        todo = [c for c in cases if c.key not in done]
+        progress = LabProgress(len(cases), len(done), stream)
+        failure = _run_pool(todo, prompts, supplied, model, options or {}, path, concurrency, progress)
+        rows = [r for r in read_rows(path) if (r["source"], r["step"]) in wanted]
+        summary = write_outputs(out, rows, settings)
+        if failure is not None:
+            raise VlmposeError(f"{failure}; {len(rows)} of {len(cases)} steps are in {path}, run the same command "
+                               "again to continue")
+        return summary
+    finally:
+        for s in sessions:
+            s.close()
+
+
+def _run_pool(todo: list[Case], prompts, supplied: frozenset[str], model: str, options: dict, path: Path,
+              concurrency: int, progress: LabProgress) -> str | None:
+    """Ask every case on ``concurrency`` threads, append rows; the first transport failure's message, or None."""
+    from vlmpose_core.engine.agent import make_agent
+    from vlmpose_core.engine.prompts import prompt_versions
+    from vlmpose_core.lab.inputs import recorded_request
+
+    work: queue.Queue = queue.Queue()
+    for case in todo:
+        work.put(case)
+    finished: queue.Queue = queue.Queue()
+    stop = threading.Event()
+
+    def ask(agent, case: Case) -> tuple[str, Any]:
+        rec = case.record
+        request = recorded_request(case.session, rec, prompts, variant_dir_has=supplied)
+        config = case.session.config_at(rec.index)
+        versions = prompt_versions(prompts, rec.kind, config, request.memory)
+        started = time.perf_counter()
+        try:
+            reply = agent.answer(request)
+            variant, attempts, error = reply.answer, reply.attempts, None
+        except StepError as exc:
+            if is_transport_failure(exc):
+                return "failed", f"the model failed on step {rec.index} of {case.session.root}: {exc}"
+            variant, attempts, error = None, getattr(exc, "attempts", None) or [], str(exc).splitlines()[0]
+        return "row", make_row(case, variant, attempts, error, versions, time.perf_counter() - started)
+
+    def worker() -> None:
+        agent = make_agent(model, **options)
+        while not stop.is_set():
+            try:
+                case = work.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                finished.put(ask(agent, case))
+            except VlmposeError as exc:
+                finished.put(("failed", f"step {case.record.index} of {case.session.root}: {exc}"))
+            except Exception as exc:  # a bug must not hang the main thread; it ends the run with its reason
+                finished.put(("failed", f"step {case.record.index} of {case.session.root}: "
+                                        f"{type(exc).__name__}: {exc}"))
+
+    threads = [threading.Thread(target=worker, name=f"lab-{i}", daemon=True)
+               for i in range(min(concurrency, max(1, len(todo))))]
+    for t in threads:
+        t.start()
+    failure = None
+    _end_torn_line(path)
+    with path.open("a", encoding="utf-8") as fh:
+        remaining = len(todo)
+        while remaining:
+            try:
+                kind, value = finished.get(timeout=0.5)
+            except queue.Empty:
+                if not any(t.is_alive() for t in threads) and finished.empty():
+                    break
+                continue
+            remaining -= 1
+            if kind == "failed":
+                failure = failure or value
+                stop.set()  # no new calls; answers already in flight are still written
+                continue
+            fh.write(json.dumps(value) + "\n")
+            fh.flush()
+            progress.add(value)
+    progress.finish()
+    return failure
+
+
+def _end_torn_line(path: Path) -> None:
+    """A line cut by a crash gets its newline, so the next row starts on its own line."""
+    if path.exists() and path.stat().st_size:
+        with path.open("rb") as fh:
+            fh.seek(-1, 2)
+            torn = fh.read(1) != b"\n"
+        if torn:
+            with path.open("a") as fh:
+                fh.write("\n")

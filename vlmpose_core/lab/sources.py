@@ -1,0 +1,106 @@
+"""The recorded sessions behind a SOURCE and the task each one ran.
+
+A SOURCE is a session folder (``session.json``) or a ``vlmpose bench`` output folder
+(``bench.json``; its sessions are ``sessions/<config>/<task>/``). A bench session's task is
+found again from ``bench.json``'s suite: ``<out>/suite/tasks/<task>`` for the synthetic suite,
+the task folder of that id under the suite folder otherwise.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from vlmpose_core.errors import VlmposeError
+
+
+@dataclass
+class RecordedSession:
+    """One session folder opened for reading, with the task it ran (None for a free session).
+
+    engine : the reopened :class:`~vlmpose_core.engine.engine.Engine` (read only here).
+    task : the bench :class:`~vlmpose_core.bench.runner.TaskRef`, or None.
+    configs : step index -> the LoopConfig in force when that step ran (``config`` events replayed).
+    """
+
+    root: Path
+    engine: Any
+    task: Any = None
+    configs: dict[int, Any] = field(default_factory=dict)
+
+    def config_at(self, index: int):
+        return self.configs.get(index, self.engine.config)
+
+    def close(self) -> None:
+        self.engine.close()
+
+
+def session_folders(source: str | Path) -> tuple[list[Path], Path | None]:
+    """(session folders, bench output folder or None) of one SOURCE; VlmposeError when it is neither kind."""
+    root = Path(source).expanduser()
+    if (root / "session.json").is_file():
+        return [root], None
+    if (root / "bench.json").is_file():
+        found = sorted(p.parent for p in (root / "sessions").glob("*/*/session.json"))
+        if not found:
+            raise VlmposeError(f"{root} is a vlmpose bench output with no task sessions under sessions/")
+        return found, root
+    raise VlmposeError(f"{root} is neither a session folder (session.json) nor a vlmpose bench output folder "
+                       "(bench.json)")
+
+
+def bench_tasks(bench_root: Path) -> dict[str, Any]:
+    """Task id -> TaskRef of the suite a bench output ran (empty when the suite is gone)."""
+    from vlmpose_core.bench.runner import collect_refs
+
+    settings = json.loads((bench_root / "bench.json").read_text())
+    suite = settings.get("suite")
+    if suite == "synthetic":
+        dirs = sorted(p.parent for p in (bench_root / "suite" / "tasks").glob("*/task.json"))
+        refs = collect_refs(dirs)
+    elif suite and Path(suite).is_dir():
+        root = Path(suite)
+        dirs = sorted({p.parent for p in root.rglob("task.json")} | {p.parent for p in root.rglob("task_config_new5.json")})
+        refs = collect_refs(dirs, root=root)
+    else:
+        refs = []
+    return {r.task_id: r for r in refs}
+
+
+def open_sources(sources: list[str | Path]) -> list[RecordedSession]:
+    """Every session of every SOURCE, opened (scenes loaded from what each session recorded)."""
+    from vlmpose_core.engine.engine import Engine
+
+    out: list[RecordedSession] = []
+    seen: set[Path] = set()
+    for source in sources:
+        folders, bench_root = session_folders(source)
+        tasks = bench_tasks(bench_root) if bench_root is not None else {}
+        for folder in folders:
+            if folder.resolve() in seen:
+                continue
+            seen.add(folder.resolve())
+            engine = Engine.open(folder)
+            out.append(RecordedSession(folder, engine, tasks.get(folder.name), configs_at_steps(engine)))
+    return out
+
+
+def configs_at_steps(engine) -> dict[int, Any]:
+    """Step index -> LoopConfig in force when it ran (the header's, changed by ``config`` events in order)."""
+    import dataclasses
+
+    from vlmpose_core.engine.records import LoopConfig
+
+    session = engine.session
+    config = LoopConfig.from_json(session.header["config"])
+    out: dict[int, Any] = {}
+    for _line, event in session.numbered_events():
+        kind = event.get("event")
+        if kind == "config":
+            config = dataclasses.replace(config, **{k: v for k, v in (event.get("changes") or {}).items()
+                                                    if hasattr(config, k)})
+        elif kind == "step" and isinstance(event.get("index"), int):
+            out[event["index"]] = config
+    return out

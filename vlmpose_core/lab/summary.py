@@ -1,0 +1,145 @@
+"""``summary.json`` and ``report.md`` of a prompt comparison, from its ``compare.jsonl`` rows.
+
+summary.json keys:
+
+- ``steps``: rows compared; ``role``, ``model``, ``prompts``, ``versions`` from the settings;
+- ``agreement``: fraction of rows whose two answers agree (equal verdicts, image numbers or
+  labels; actions within the tolerances of :mod:`vlmpose_core.lab.compare`), over the rows where
+  both answers exist (``agreement_of``: that count); None when there is none;
+- ``flips``: ``{"yes_to_no", "no_to_yes"}`` verdict changes (evaluator only, else None);
+- ``parse_failures``: ``{"recorded": rows without a recorded answer, "variant": rows where the
+  variant gave no usable answer}``; ``reasks``: variant answers that did not parse and were re-asked;
+- ``accuracy``: ``{"n", "recorded", "variant", "difference", "ci95"}`` on the rows with a known
+  truth (fractions right; the difference is variant - recorded, paired, with its 95% interval
+  from :func:`vlmpose_core.bench.stats.paired_difference`); None when no truth is known, and
+  ``truth`` then says why;
+- ``tokens`` ``{"prompt", "completion"}``, ``cost`` (USD), ``seconds`` (median per call) of the
+  variant's calls, and ``recorded_tokens``, ``recorded_cost`` of the recorded ones (None where
+  the model reported none).
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+from pathlib import Path
+from typing import Any, Sequence
+
+
+def _sum(values) -> Any:
+    values = [v for v in values if v is not None]
+    return sum(values) if values else None
+
+
+def summarize(rows: Sequence[dict], settings: dict) -> dict:
+    """The summary of ``rows`` (see the module docstring)."""
+    from vlmpose_core.bench.stats import paired_difference
+
+    role = settings.get("role")
+    both = [r for r in rows if r["agree"] is not None]
+    flips = None
+    if role == "evaluator":
+        verdicts = [(r["recorded"]["Faithfulness"], r["variant"]["Faithfulness"]) for r in both]
+        flips = {"yes_to_no": sum(1 for a, b in verdicts if a == "Yes" and b == "No"),
+                 "no_to_yes": sum(1 for a, b in verdicts if a == "No" and b == "Yes")}
+    scored = [r for r in rows if r["correct"]["recorded"] is not None and r["correct"]["variant"] is not None]
+    accuracy = None
+    if scored:
+        paired = paired_difference([r["correct"]["recorded"] for r in scored], [r["correct"]["variant"] for r in scored])
+        accuracy = {"n": paired["n"], "recorded": paired["a"], "variant": paired["b"],
+                    "difference": paired["difference"], "ci95": paired["ci95"]}
+    sources = sorted({r["truth_source"] for r in rows if r.get("truth_source")})
+    unscored = len(rows) - len(scored)
+    truth = "; ".join(sources) if scored else ("no truth is known for these steps: " + "; ".join(sources)
+                                               if sources else "no truth is known for these steps")
+    seconds = [r["seconds"] for r in rows if r.get("seconds") is not None and not r.get("error")]
+    return {"role": role, "model": settings.get("model"), "prompts": settings.get("prompts"),
+            "versions": settings.get("versions"), "steps": len(rows),
+            "agreement": (sum(1 for r in both if r["agree"]) / len(both)) if both else None,
+            "agreement_of": len(both), "flips": flips,
+            "parse_failures": {"recorded": sum(1 for r in rows if r["recorded"] is None),
+                               "variant": sum(1 for r in rows if r["parse_failed"])},
+            "reasks": sum(len(r["parse_errors"]) for r in rows if not r["parse_failed"]),
+            "accuracy": accuracy, "unscored": unscored, "truth": truth,
+            "tokens": {"prompt": _sum(r["tokens"]["prompt"] for r in rows),
+                       "completion": _sum(r["tokens"]["completion"] for r in rows)},
+            "cost": _sum(r["cost_usd"] for r in rows),
+            "seconds": statistics.median(seconds) if seconds else None,
+            "recorded_tokens": {"prompt": _sum(r["recorded_tokens"]["prompt"] for r in rows),
+                                "completion": _sum(r["recorded_tokens"]["completion"] for r in rows)},
+            "recorded_cost": _sum(r["recorded_cost_usd"] for r in rows)}
+
+
+def _pct(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.1%}"
+
+
+def _answer_words(role: str, wire: dict | None) -> str:
+    if wire is None:
+        return "(no answer)"
+    if role == "evaluator":
+        return str(wire.get("Faithfulness"))
+    if role == "view_choice":
+        return f"image {wire.get('Image number')}"
+    if role == "target_selection":
+        return f"label {wire.get('Target label')}"
+    rotation = wire.get("Rotation") if "Rotation" in wire else \
+        f"{wire.get('Angle')} deg about {wire.get('Dominant rotation axis')}"
+    return f"t {wire.get('Translation')}, {rotation}"
+
+
+def changed_rows(rows: Sequence[dict]) -> list[dict]:
+    """Rows whose answers disagree or where one side gave no answer, in source and step order."""
+    return sorted((r for r in rows if r["agree"] is False or (r["agree"] is None and r["recorded"] != r["variant"])),
+                  key=lambda r: (r["source"], r["step"]))
+
+
+def report_markdown(summary: dict, rows: Sequence[dict]) -> str:
+    """The report: the figures as a table, then the steps whose answers changed, with viewer commands."""
+    acc = summary["accuracy"]
+    flips = summary["flips"]
+    role = summary["role"]
+    lines = [f"# Prompt lab: {role} variant", "",
+             f"Model `{summary['model']}`, templates from `{summary['prompts']}`.", "",
+             "| figure | value |", "| --- | --- |",
+             f"| steps | {summary['steps']} |",
+             f"| agreement | {_pct(summary['agreement'])} (of {summary['agreement_of']} with both answers) |"]
+    if flips is not None:
+        lines.append(f"| flips Yes -> No / No -> Yes | {flips['yes_to_no']} / {flips['no_to_yes']} |")
+    pf = summary["parse_failures"]
+    lines.append(f"| no usable answer (recorded / variant) | {pf['recorded']} / {pf['variant']} |")
+    if acc is not None:
+        ci = "n/a" if acc["ci95"] is None else f"[{acc['ci95'][0]:+.1%}, {acc['ci95'][1]:+.1%}]"
+        lines += [f"| accuracy recorded / variant | {_pct(acc['recorded'])} / {_pct(acc['variant'])} "
+                  f"(n = {acc['n']}) |",
+                  f"| paired difference (95% interval) | {acc['difference']:+.1%} {ci} |"]
+    else:
+        lines.append("| accuracy | not scored |")
+    tokens = summary["tokens"]
+    cost = "n/a" if summary["cost"] is None else f"${summary['cost']:.4f}"
+    seconds = "n/a" if summary["seconds"] is None else f"{summary['seconds']:.2f}"
+    lines += [f"| variant tokens (prompt / completion) | {tokens['prompt']} / {tokens['completion']} |",
+              f"| variant cost | {cost} |",
+              f"| median seconds per call | {seconds} |",
+              "", f"Truth: {summary['truth']}.", ""]
+    changed = changed_rows(rows)
+    lines += [f"## Changed answers ({len(changed)})", ""]
+    if not changed:
+        lines.append("Every step got the same answer.")
+    else:
+        lines += ["| session | step | recorded | variant | truth | open |", "| --- | --- | --- | --- | --- | --- |"]
+        for r in changed:
+            truth = r["truth"] if not isinstance(r["truth"], dict) else \
+                ("closer: " + ", ".join(f"{k} {'yes' if v else 'no'}" for k, v in r["correct"].items()))
+            lines.append(f"| `{Path(r['source']).name}` | {r['step']} | {_answer_words(role, r['recorded'])} | "
+                         f"{_answer_words(role, r['variant'])} | {'unknown' if truth is None else truth} | "
+                         f"`vlmpose-viewer --session {r['source']} --step {r['step']}` |")
+    return "\n".join(lines) + "\n"
+
+
+def write_outputs(out: Path, rows: Sequence[dict], settings: dict) -> dict:
+    """Write ``summary.json`` and ``report.md`` into ``out``; returns the summary."""
+    summary = summarize(rows, settings)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    (out / "report.md").write_text(report_markdown(summary, rows), encoding="utf-8")
+    return summary
