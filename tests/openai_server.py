@@ -20,6 +20,9 @@ API (import with ``from openai_server import OpenAIServer, Reply, openai_server`
 
 When the script runs out, ``server.default`` (a :class:`Reply`, default: a 500 saying
 "no scripted answer left") answers. ``server.reset()`` clears script and requests.
+``server.responder`` (a function of the :class:`RecordedRequest` returning a :class:`Reply`, a
+string, or None for the script) answers by content instead, e.g. by a word of the system prompt,
+so concurrent calls get the same answers whatever their order.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 try:  # the fixture needs pytest; benchmarks use the server without it
     import pytest
@@ -131,7 +134,7 @@ class _Handler(BaseHTTPRequestHandler):
         owner = self.server.owner
         body = self._read_body()
         request = owner._record(self, body)
-        reply = owner._next_reply()
+        reply = owner._next_reply(request)
         if reply.delay and owner._closing.wait(reply.delay):
             return
         if reply.body is not None:
@@ -198,6 +201,7 @@ class OpenAIServer:
     def __init__(self, *replies: Reply, default: Reply | None = None) -> None:
         self.requests: list[RecordedRequest] = []
         self.default = default or Reply("no scripted answer left", status=500)
+        self.responder: Callable[[RecordedRequest], Reply | str | None] | None = None
         self._script: deque[Reply] = deque(replies)
         self._lock = threading.Lock()
         self._closing = threading.Event()
@@ -254,7 +258,11 @@ class OpenAIServer:
     def chat_requests(self) -> list[RecordedRequest]:
         return [r for r in self.requests if r.path.rstrip("/").endswith("/chat/completions")]
 
-    def _next_reply(self) -> Reply:
+    def _next_reply(self, request: RecordedRequest | None = None) -> Reply:
+        if self.responder is not None and request is not None:
+            answer = self.responder(request)
+            if answer is not None:
+                return Reply(answer) if isinstance(answer, str) else answer
         with self._lock:
             return self._script.popleft() if self._script else self.default
 

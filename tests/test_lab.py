@@ -1,0 +1,206 @@
+"""The prompt lab (`vlmpose prompts compare` / `list`) against the loopback OpenAI-compatible server.
+
+The recorded session: on the kitchen, "put the mug to the left of the plate" (the mug starts
+left of it), a scripted evaluator that always says No and a scripted proposer that moves the
+mug 6 axis lengths right (off the goal, into the plate), 6 back, then not at all. So, by hand:
+
+    step  kind      pose                 truth                      recorded right?
+    0     evaluate  start (goal met)     met                        No: wrong
+    1     propose   start                +6 right: farther          no
+    3     evaluate  moved right          not met                    No: right
+    4     propose   moved right          6 back: closer             yes
+    6     evaluate  back at the start    met                        No: wrong
+    7     propose   start                no move: stays met         yes
+
+The server answers by the text of the prompt it gets, so a variant's answers follow its template.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from openai_server import OpenAIServer, Reply, openai_server  # noqa: F401 - fixture
+from scripted_agent import NO, action, scripted_engine
+from vlmpose_core.cli.main import main as cli_main
+from vlmpose_core.engine.prompts import default_template, template_version
+from vlmpose_core.engine.session import Session
+
+YES = '{"Faithfulness": "Yes", "Image number": 1, "Reasoning": "close enough"}'
+STAY = ('{"Target object": "mug", "Reasoning": "leave it", "Translation": [0, 0, 0], '
+        '"Dominant rotation axis": "z", "Angle": 0}')
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory) -> Path:
+    from vlmpose_core.scene.io import load_scene
+
+    scene = load_scene(Path(__file__).resolve().parents[1] / "sample_scenes" / "kitchen.glb")
+    root = tmp_path_factory.mktemp("lab") / "session"
+    engine, _ = scripted_engine(scene, {"evaluator": [NO], "proposer": [action((6, 0, 0)), action((-6, 0, 0)),
+                                                                         action((0, 0, 0))]}, session_dir=root)
+    engine.run()
+    engine.close()
+    assert [r.kind for r in engine.steps] == ["evaluate", "propose", "apply"] * 3
+    return root
+
+
+def variant_dir(tmp_path: Path, role: str, extra: str) -> Path:
+    folder = tmp_path / f"variant-{role}"
+    folder.mkdir(exist_ok=True)
+    (folder / f"{role}.txt").write_text(extra.strip() + "\n" + default_template(role), encoding="utf-8")  # system part
+    return folder
+
+
+def compare(sources, role, prompts, server, out, *extra) -> int:
+    return cli_main(["prompts", "compare", *map(str, sources), "--role", role, "--prompts", str(prompts),
+                     "--model", "openai/lab-test", "--api-base", server.url, "--retries", "0",
+                     "--retry-backoff", "0.01", "--out", str(out), *extra])
+
+
+def system_of(request) -> str:
+    return request.messages[0]["content"] if request.messages[0]["role"] == "system" else ""
+
+
+def test_evaluator_variant_flips_and_scores_as_counted_by_hand(recorded, openai_server, tmp_path, capsys):
+    openai_server.responder = lambda req: YES if "LENIENT" in system_of(req) else NO_TEXT
+    prompts = variant_dir(tmp_path, "evaluator", "\nLENIENT: accept a scene that is close enough.\n")
+    assert compare([recorded], "evaluator", prompts, openai_server, tmp_path / "out", "--concurrency", "3") == 0
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    # variant: Yes at steps 0, 3, 6 (truth: met, not met, met) -> right, wrong, right; recorded No: wrong, right, wrong
+    d = [1, -1, 1]
+    mean = sum(d) / 3
+    half = 1.959963984540054 * math.sqrt(sum((x - mean) ** 2 for x in d) / 2) / math.sqrt(3)
+    assert summary["steps"] == 3 and summary["agreement"] == 0.0 and summary["agreement_of"] == 3
+    assert summary["flips"] == {"yes_to_no": 0, "no_to_yes": 3}
+    assert summary["parse_failures"] == {"recorded": 0, "variant": 0} and summary["reasks"] == 0
+    acc = summary["accuracy"]
+    assert acc["n"] == 3 and acc["recorded"] == pytest.approx(1 / 3) and acc["variant"] == pytest.approx(2 / 3)
+    assert acc["difference"] == pytest.approx(1 / 3)
+    assert acc["ci95"] == pytest.approx([mean - half, 1.0])  # 1/3 + 1.31 is clipped to 1
+    assert summary["tokens"] == {"prompt": 300, "completion": 60} and summary["cost"] is None  # server: 100/20 a call
+    assert summary["recorded_tokens"] == {"prompt": 30, "completion": 15}  # the scripted agent: 10/5 a call
+    rows = {r["step"]: r for r in map(json.loads, (tmp_path / "out" / "compare.jsonl").read_text().splitlines())}
+    assert sorted(rows) == [0, 3, 6] and [rows[i]["truth"] for i in (0, 3, 6)] == [True, False, True]
+    version = template_version((prompts / "evaluator.txt").read_text())
+    assert all(r["prompt_versions"]["evaluator"] == version != r["recorded_prompt_versions"]["evaluator"]
+               for r in rows.values())
+    # the same inputs: the recorded images (pixel for pixel) and the recorded memory turns
+    session = Session.open(recorded)
+    steps = {e["index"]: e for e in session.events() if e["event"] == "step"}
+    matched = set()
+    for req in openai_server.chat_requests:  # each call is the step whose recorded turns (0, 2 or 4) it carries
+        text = "\n".join(req.texts())
+        index = max((i for i in (0, 3, 6) if all(m["text"] in text for m in steps[i]["memory"])),
+                    key=lambda i: len(steps[i]["memory"]))
+        matched.add(index)
+        assert steps[index]["user"] in text and text.count("Iteration") == len(steps[index]["memory"])
+        sent = [np.asarray(Image.open(io.BytesIO(base64.b64decode(u.split(",", 1)[1]))).convert("RGB"))
+                for u in req.images()]
+        assert len(sent) == len(steps[index]["image_files"]) == 2
+        assert all(np.array_equal(a, session.read_image(n)) for a, n in zip(sent, steps[index]["image_files"]))
+    assert matched == {0, 3, 6}
+    report = (tmp_path / "out" / "report.md").read_text()
+    assert "| flips Yes -> No / No -> Yes | 0 / 3 |" in report
+    for step in (0, 3, 6):
+        assert f"`vlmpose-viewer --session {recorded} --step {step}`" in report
+    assert "agreement 0.0%" in capsys.readouterr().out
+
+    # prompts list: the recorded version and the variant's, with the steps and scores each got
+    assert cli_main(["prompts", "list", str(recorded), str(tmp_path / "out")]) == 0
+    table = capsys.readouterr().out
+    shipped = template_version(default_template("evaluator"))
+    assert any(shipped in line and "recorded" in line and "1/3 (33%)" in line for line in table.splitlines())
+    assert any(version in line and "variant" in line and "2/3 (67%)" in line for line in table.splitlines())
+
+
+NO_TEXT = json.dumps(NO)
+
+
+def test_proposer_variant_scored_by_whether_it_brings_the_goal_closer(recorded, openai_server, tmp_path):
+    openai_server.responder = lambda req: STAY if "STILL" in system_of(req) else None
+    prompts = variant_dir(tmp_path, "proposer", "\nSTILL: prefer small moves.\n")
+    assert compare([recorded], "proposer", prompts, openai_server, tmp_path / "out") == 0
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    # recorded: farther, closer, stays met -> F T T; variant (no move): stays met, stays off, stays met -> T F T
+    assert summary["steps"] == 3 and summary["flips"] is None
+    assert summary["agreement"] == pytest.approx(1 / 3)  # only step 7 (no move against no move) agrees
+    acc = summary["accuracy"]
+    assert (acc["n"], acc["recorded"], acc["variant"], acc["difference"]) == (3, pytest.approx(2 / 3),
+                                                                               pytest.approx(2 / 3), 0.0)
+    assert acc["ci95"] == pytest.approx([-1.0, 1.0])  # d = [1, -1, 0]: 0 +- 1.96 * 1 / sqrt(3), clipped
+    rows = {r["step"]: r for r in map(json.loads, (tmp_path / "out" / "compare.jsonl").read_text().splitlines())}
+    assert [rows[i]["correct"] for i in (1, 4, 7)] == [{"recorded": False, "variant": True},
+                                                       {"recorded": True, "variant": False},
+                                                       {"recorded": True, "variant": True}]
+    assert rows[4]["truth"]["before"] > 0 == rows[4]["truth"]["recorded_after"]
+
+
+def test_unparseable_variant_answers_are_counted_not_fatal(recorded, openai_server, tmp_path):
+    openai_server.responder = lambda req: "I would rather not say." if "GARBLE" in system_of(req) else None
+    prompts = variant_dir(tmp_path, "evaluator", "\nGARBLE\n")
+    assert compare([recorded], "evaluator", prompts, openai_server, tmp_path / "out", "--reasks", "1") == 0
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["parse_failures"] == {"recorded": 0, "variant": 3} and summary["agreement"] is None
+    assert summary["accuracy"]["variant"] == 0.0 and summary["accuracy"]["recorded"] == pytest.approx(1 / 3)
+    assert len(openai_server.chat_requests) == 6  # each step asked, then re-asked once
+    assert summary["tokens"] == {"prompt": 600, "completion": 120}
+
+
+def test_a_model_failing_midway_keeps_finished_rows_and_a_rerun_continues(recorded, openai_server, tmp_path, capsys):
+    calls = []
+
+    def flaky(req):
+        calls.append(req)
+        return NO_TEXT if len(calls) <= 2 else Reply("overloaded", status=500)
+
+    openai_server.responder = flaky
+    prompts = variant_dir(tmp_path, "evaluator", "\nBe careful.\n")
+    out = tmp_path / "out"
+    assert compare([recorded], "evaluator", prompts, openai_server, out, "--concurrency", "1") == 1
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "vlmpose prompts: error: the model failed on step" in err and "run the same command again" in err
+    assert "Traceback" not in err and len((out / "compare.jsonl").read_text().splitlines()) == 2
+    openai_server.responder = lambda req: NO_TEXT
+    before = len(openai_server.chat_requests)
+    assert compare([recorded], "evaluator", prompts, openai_server, out, "--concurrency", "1") == 0
+    assert len(openai_server.chat_requests) - before == 1  # only the step that failed is asked again
+    rows = [json.loads(x) for x in (out / "compare.jsonl").read_text().splitlines()]
+    assert sorted(r["step"] for r in rows) == [0, 3, 6]
+    assert json.loads((out / "summary.json").read_text())["agreement"] == 1.0
+
+
+def test_bad_input_is_one_line_before_any_call(recorded, openai_server, tmp_path, capsys):
+    def one_line(rc: int, *words: str) -> None:
+        err = capsys.readouterr().err.strip()
+        assert rc == 1 and len(err.splitlines()) == 1 and "Traceback" not in err, err
+        assert all(w in err for w in words), err
+
+    good = variant_dir(tmp_path, "evaluator", "\n")
+    one_line(compare([recorded], "view_choice", good, openai_server, tmp_path / "o1"), "no view_choice steps")
+    bad = variant_dir(tmp_path, "proposer", "\nThe {mood} of the scene.\n")
+    one_line(compare([recorded], "proposer", bad, openai_server, tmp_path / "o2"), "{mood}", "proposer")
+    one_line(compare([tmp_path], "evaluator", good, openai_server, tmp_path / "o3"), "neither a session folder")
+    assert openai_server.chat_requests == []
+
+
+def test_a_bench_output_is_a_source_and_the_heuristic_ignores_prompts(tmp_path, capsys):
+    assert cli_main(["bench", "--tasks", "2", "--views", "2", "--size", "64", "--concurrency", "2",
+                     "--max-iterations", "2", "--out", str(tmp_path / "bench")]) == 0
+    evaluations = 0
+    for session in (tmp_path / "bench" / "sessions" / "full").iterdir():
+        evaluations += sum(1 for e in Session.open(session).events() if e.get("kind") == "evaluate")
+    prompts = variant_dir(tmp_path, "evaluator", "\nAnswer No unless you are certain.\n")
+    assert cli_main(["prompts", "compare", str(tmp_path / "bench"), "--role", "evaluator", "--prompts", str(prompts),
+                     "--model", "heuristic", "--out", str(tmp_path / "out")]) == 0
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["steps"] == evaluations and summary["agreement"] == 1.0
+    assert summary["flips"] == {"yes_to_no": 0, "no_to_yes": 0} and summary["accuracy"]["difference"] == 0.0
+    assert summary["truth"] == "the benchmark's evaluator on the synthetic task's goal"
