@@ -98,6 +98,11 @@ def _inside(points: np.ndarray, rc) -> np.ndarray:
     return leaving.reshape(n, len(_RAY_DIRS)).sum(axis=1) >= 2
 
 
+def _aabb_gap(a: np.ndarray, b: np.ndarray) -> float:
+    """Distance in metres between two (2, 3) [min, max] world AABBs (0 when they touch or overlap)."""
+    return float(np.linalg.norm(np.maximum(0.0, np.maximum(a[0] - b[1], b[0] - a[1]))))
+
+
 def _penetration(points: np.ndarray, rc) -> float:
     """Deepest distance (metres) of ``points`` (N, 3) inside the mesh of ``rc``; 0 if none inside."""
     import open3d as o3d
@@ -128,7 +133,10 @@ def physical_check(scene: Scene, target: str, poses: Poses | None = None, *, sam
     heights = tgt_pts @ up
     low = tgt_pts[heights <= heights.min() + 0.003]
     tgt_rc = _raycaster(tgt)
+    tgt_box = np.asarray(tgt.bounds, dtype=float)
     for name in others:
+        if _aabb_gap(tgt_box, scene[name].world_aabb(scene.pose_of(name, poses))) > support_tol:
+            continue  # too far to touch: it can neither be penetrated nor support the target
         other = _world_mesh(scene, name, poses)
         rc = _raycaster(other)
         depth = max(_penetration(tgt_pts, rc), _penetration(_samples(other, samples), tgt_rc))

@@ -52,18 +52,20 @@ class Case:
 
 
 def find_cases(sessions: Sequence[RecordedSession], role: str) -> list[Case]:
+    """Steps of ``role`` that a model answered, in every session (see :func:`session_cases`)."""
+    return [case for session in sessions for case in session_cases(session, role)]
+
+
+def session_cases(session: RecordedSession, role: str) -> list[Case]:
     """Steps of ``role`` that a model answered (a person's own answers and apply steps are not re-run)."""
     from vlmpose_core.lab.truth import judge_for
 
-    cases = []
-    for session in sessions:
-        steps = [rec for rec in session.engine.steps
-                 if rec.role == role and rec.kind != "apply" and rec.attempts and rec.user]
-        if not steps:
-            continue
-        judge, source = judge_for(session) if role in ("evaluator", "proposer") else (None, "no truth for this role")
-        cases += [Case(session, rec, judge, source) for rec in steps]
-    return cases
+    steps = [rec for rec in session.engine.steps
+             if rec.role == role and rec.kind != "apply" and rec.attempts and rec.user]
+    if not steps:
+        return []
+    judge, source = judge_for(session) if role in ("evaluator", "proposer") else (None, "no truth for this role")
+    return [Case(session, rec, judge, source) for rec in steps]
 
 
 # ---- one row ---------------------------------------------------------------------------
@@ -191,14 +193,21 @@ def read_rows(path: Path) -> list[dict]:
 
 
 class LabProgress:
-    """One line on stderr: steps done/total, agreement so far, parse failures, elapsed, ETA."""
+    """One line on stderr: steps done/total (total "?" while sessions are still being opened), agreement
+    so far, parse failures, elapsed, ETA. Not a terminal: a line at most every 2 s, and the last one."""
 
-    def __init__(self, total: int, already: int, stream=None) -> None:
+    def __init__(self, total: int | None, already: int, stream=None) -> None:
         self.total, self.done, self.started = total, already, already
         self.agree = self.compared = self.parse_failures = 0
         self.t0 = time.monotonic()
         self.stream = stream or sys.stderr
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self._last = 0.0
+
+    def skip(self) -> None:
+        """A step already in compare.jsonl (a resumed run)."""
+        self.done += 1
+        self.started += 1
 
     def add(self, row: dict) -> None:
         self.done += 1
@@ -210,12 +219,17 @@ class LabProgress:
 
     def line(self) -> str:
         ran, elapsed = self.done - self.started, time.monotonic() - self.t0
-        eta = "--" if ran == 0 else f"{elapsed / ran * (self.total - self.done):.0f}s"
+        total = "?" if self.total is None else str(self.total)
+        eta = "--" if ran == 0 or self.total is None else f"{elapsed / ran * (self.total - self.done):.0f}s"
         agree = f"{self.agree / self.compared:.0%}" if self.compared else "--"
-        return (f"{self.done}/{self.total} steps | agree {agree} | parse failures {self.parse_failures} | "
+        return (f"{self.done}/{total} steps | agree {agree} | parse failures {self.parse_failures} | "
                 f"elapsed {elapsed:.0f}s | ETA {eta}")
 
-    def draw(self) -> None:
+    def draw(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if not self.tty and not force and now - self._last < 2.0 and self.done != self.total:
+            return
+        self._last = now
         self.stream.write(("\r" + self.line() + "\x1b[K") if self.tty else self.line() + "\n")
         self.stream.flush()
 
@@ -234,8 +248,8 @@ def variant_versions(prompts, role: str) -> dict[str, str]:
     return {n: template_version(prompts.text(n)) for n in names}
 
 
-def check_settings(out: Path, settings: dict) -> None:
-    """Write ``lab.json``, or refuse when ``out`` holds a comparison with other settings."""
+def check_settings(out: Path, settings: dict) -> bool:
+    """Refuse when ``out`` holds a comparison with other settings; write ``lab.json``. True if it is new."""
     path = out / "lab.json"
     if path.exists():
         old = json.loads(path.read_text())
@@ -245,21 +259,26 @@ def check_settings(out: Path, settings: dict) -> None:
                     f"{key}: {old.get(key)!r} there, {settings.get(key)!r} now"
                 raise VlmposeError(f"--out {out} holds a comparison with other settings ({what}); use the same "
                                    "arguments to resume, or a new --out")
+    new = not path.exists()
+    out.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(settings, indent=1))
+    return new
 
 
 def run_compare(sources: Sequence[str | Path], *, role: str, prompts_dir: str | Path, model: str,
                 options: dict | None = None, out: str | Path, concurrency: int = 8, stream=None) -> dict:
     """Run the comparison (see the module docstring); returns the summary (also written to ``out``).
 
-    Raises VlmposeError, before any model call, for an unknown role, a prompt folder with an
-    unknown template or placeholder, or SOURCEs with no steps of ``role``; after writing what
-    finished, when the model stops answering.
+    Sessions are opened one after the other while the calls for the ones already open run, so
+    opening a large bench output overlaps the model calls. Raises VlmposeError, before any model
+    call, for an unknown role, a prompt folder with an unknown template or placeholder, a SOURCE
+    that is not a session or bench folder, or SOURCEs with no steps of ``role``; after writing
+    what finished, when the model stops answering.
     """
     from vlmpose_core.engine.agent import make_agent
     from vlmpose_core.engine.prompts import PromptSet
     from vlmpose_core.engine.vocab import ROLES
-    from vlmpose_core.lab.sources import open_sources
+    from vlmpose_core.lab.sources import session_folders
     from vlmpose_core.lab.summary import write_outputs
 
     if role not in ROLES:
@@ -267,55 +286,127 @@ def run_compare(sources: Sequence[str | Path], *, role: str, prompts_dir: str | 
     if concurrency < 1:
         raise VlmposeError(f"--concurrency must be at least 1, got {concurrency}")
     prompts = PromptSet(directory=prompts_dir)  # an unknown template or placeholder: one line, before any call
-    supplied = frozenset(p.stem for p in Path(prompts_dir).glob("*.txt"))
-    sessions = open_sources(list(sources))
+    for source in sources:
+        session_folders(source)  # neither a session nor a bench output: one line, before any call
+    make_agent(model, **(options or {}))  # a bad model name or option: one line before any call
+    out = Path(out).expanduser()
+    settings = {"version": 1, "role": role, "model": model, "prompts": str(Path(prompts_dir).resolve()),
+                "sources": [str(Path(s).resolve()) for s in sources], "versions": variant_versions(prompts, role)}
+    created = check_settings(out, settings)
+    path = out / "compare.jsonl"
+    done = {(r["source"], r["step"]) for r in read_rows(path)}
+    progress = LabProgress(None, 0, stream)
+    pool = _LabPool(prompts, frozenset(p.stem for p in Path(prompts_dir).glob("*.txt")), model, options or {},
+                    concurrency)
     try:
-        cases = find_cases(sessions, role)
-        if not cases:
+        failure = pool.run(sources, role, done, path, progress)
+        if not pool.wanted:
+            if created:  # nothing was compared: leave no trace of this run
+                (out / "lab.json").unlink()
             raise VlmposeError(f"{', '.join(str(s) for s in sources)} holds no {role} steps answered by a model "
-                               f"({len(sessions)} session{'s' if len(sessions) != 1 else ''} read)")
-        out = Path(out).expanduser()
-        out.mkdir(parents=True, exist_ok=True)
-        versions = variant_versions(prompts, role)
-        settings = {"version": 1, "role": role, "model": model, "prompts": str(Path(prompts_dir).resolve()),
-                    "sources": [str(Path(s).resolve()) for s in sources], "versions": versions}
-        check_settings(out, settings)
-        make_agent(model, **(options or {}))  # a bad model name or option: one line before any call
-        wanted = {c.key for c in cases}
-        path = out / "compare.jsonl"
-        done = {(r["source"], r["step"]) for r in read_rows(path)} & wanted
-        todo = [c for c in cases if c.key not in done]
-        progress = LabProgress(len(cases), len(done), stream)
-        failure = _run_pool(todo, prompts, supplied, model, options or {}, path, concurrency, progress)
-        rows = [r for r in read_rows(path) if (r["source"], r["step"]) in wanted]
+                               f"({len(pool.sessions)} session{'s' if len(pool.sessions) != 1 else ''} read)")
+        rows = [r for r in read_rows(path) if (r["source"], r["step"]) in pool.wanted]
         summary = write_outputs(out, rows, settings)
         if failure is not None:
-            raise VlmposeError(f"{failure}; {len(rows)} of {len(cases)} steps are in {path}, run the same command "
-                               "again to continue")
+            raise VlmposeError(f"{failure}; {len(rows)} of {len(pool.wanted)} steps are in {path}, run the same "
+                               "command again to continue")
         return summary
     finally:
-        for s in sessions:
+        for s in pool.sessions:
             s.close()
 
 
-def _run_pool(todo: list[Case], prompts, supplied: frozenset[str], model: str, options: dict, path: Path,
-              concurrency: int, progress: LabProgress) -> str | None:
-    """Ask every case on ``concurrency`` threads, append rows; the first transport failure's message, or None."""
-    from vlmpose_core.engine.agent import make_agent
-    from vlmpose_core.engine.prompts import prompt_versions
-    from vlmpose_core.lab.inputs import recorded_request
+class _LabPool:
+    """Worker threads asking the cases a feeder thread finds while it opens the sessions."""
 
-    work: queue.Queue = queue.Queue()
-    for case in todo:
-        work.put(case)
-    finished: queue.Queue = queue.Queue()
-    stop = threading.Event()
+    def __init__(self, prompts, supplied: frozenset[str], model: str, options: dict, concurrency: int) -> None:
+        self.prompts, self.supplied, self.model, self.options = prompts, supplied, model, options
+        self.concurrency = concurrency
+        self.sessions: list[RecordedSession] = []
+        self.wanted: set[tuple[str, int]] = set()
+        self.work: queue.Queue = queue.Queue()
+        self.finished: queue.Queue = queue.Queue()
+        self.stop = threading.Event()
 
-    def ask(agent, case: Case) -> tuple[str, Any]:
+    def run(self, sources, role: str, done: set, path: Path, progress: LabProgress) -> str | None:
+        """Feed, ask and write every case; the first failure's message (rows written so far stay), or None."""
+        feeder = threading.Thread(target=self._feed, args=(sources, role, done, progress), name="lab-feeder",
+                                  daemon=True)
+        feeder.start()
+        threads = [threading.Thread(target=self._worker, name=f"lab-{i}", daemon=True)
+                   for i in range(self.concurrency)]
+        for t in threads:
+            t.start()
+        failure = None
+        _end_torn_line(path)
+        with path.open("a", encoding="utf-8") as fh:
+            while True:
+                try:
+                    kind, value = self.finished.get(timeout=0.2)
+                except queue.Empty:
+                    if not feeder.is_alive() and not any(t.is_alive() for t in threads) and self.finished.empty():
+                        break
+                    continue
+                if kind == "failed":
+                    failure = failure or value
+                    self.stop.set()  # no new calls; answers already in flight are still written
+                elif kind == "row":
+                    fh.write(json.dumps(value) + "\n")
+                    fh.flush()
+                    progress.add(value)
+        progress.finish()
+        return failure
+
+    def _feed(self, sources, role: str, done: set, progress: LabProgress) -> None:
+        from vlmpose_core.lab.sources import iter_sessions
+
+        total = 0
+        try:
+            for session in iter_sessions(list(sources)):
+                self.sessions.append(session)
+                for case in session_cases(session, role):
+                    self.wanted.add(case.key)
+                    total += 1
+                    if case.key in done:
+                        progress.skip()
+                    else:
+                        self.work.put(case)
+                if self.stop.is_set():
+                    break
+        except VlmposeError as exc:
+            self.finished.put(("failed", str(exc).splitlines()[0]))
+        except Exception as exc:  # a damaged session must not hang the run
+            self.finished.put(("failed", f"{type(exc).__name__}: {exc}"))
+        finally:
+            progress.total = total
+            for _ in range(self.concurrency):
+                self.work.put(None)
+
+    def _worker(self) -> None:
+        from vlmpose_core.engine.agent import make_agent
+
+        agent = make_agent(self.model, **self.options)
+        while True:
+            case = self.work.get()
+            if case is None:
+                return
+            if self.stop.is_set():
+                continue
+            try:
+                self.finished.put(self._ask(agent, case))
+            except VlmposeError as exc:
+                self.finished.put(("failed", f"step {case.record.index} of {case.session.root}: {exc}"))
+            except Exception as exc:  # a bug must not hang the main thread; it ends the run with its reason
+                self.finished.put(("failed", f"step {case.record.index} of {case.session.root}: "
+                                             f"{type(exc).__name__}: {exc}"))
+
+    def _ask(self, agent, case: Case) -> tuple[str, Any]:
+        from vlmpose_core.engine.prompts import prompt_versions
+        from vlmpose_core.lab.inputs import recorded_request
+
         rec = case.record
-        request = recorded_request(case.session, rec, prompts, variant_dir_has=supplied)
-        config = case.session.config_at(rec.index)
-        versions = prompt_versions(prompts, rec.kind, config, request.memory)
+        request = recorded_request(case.session, rec, self.prompts, variant_dir_has=self.supplied)
+        versions = prompt_versions(self.prompts, rec.kind, case.session.config_at(rec.index), request.memory)
         started = time.perf_counter()
         try:
             reply = agent.answer(request)
@@ -325,47 +416,6 @@ def _run_pool(todo: list[Case], prompts, supplied: frozenset[str], model: str, o
                 return "failed", f"the model failed on step {rec.index} of {case.session.root}: {exc}"
             variant, attempts, error = None, getattr(exc, "attempts", None) or [], str(exc).splitlines()[0]
         return "row", make_row(case, variant, attempts, error, versions, time.perf_counter() - started)
-
-    def worker() -> None:
-        agent = make_agent(model, **options)
-        while not stop.is_set():
-            try:
-                case = work.get_nowait()
-            except queue.Empty:
-                return
-            try:
-                finished.put(ask(agent, case))
-            except VlmposeError as exc:
-                finished.put(("failed", f"step {case.record.index} of {case.session.root}: {exc}"))
-            except Exception as exc:  # a bug must not hang the main thread; it ends the run with its reason
-                finished.put(("failed", f"step {case.record.index} of {case.session.root}: "
-                                        f"{type(exc).__name__}: {exc}"))
-
-    threads = [threading.Thread(target=worker, name=f"lab-{i}", daemon=True)
-               for i in range(min(concurrency, max(1, len(todo))))]
-    for t in threads:
-        t.start()
-    failure = None
-    _end_torn_line(path)
-    with path.open("a", encoding="utf-8") as fh:
-        remaining = len(todo)
-        while remaining:
-            try:
-                kind, value = finished.get(timeout=0.5)
-            except queue.Empty:
-                if not any(t.is_alive() for t in threads) and finished.empty():
-                    break
-                continue
-            remaining -= 1
-            if kind == "failed":
-                failure = failure or value
-                stop.set()  # no new calls; answers already in flight are still written
-                continue
-            fh.write(json.dumps(value) + "\n")
-            fh.flush()
-            progress.add(value)
-    progress.finish()
-    return failure
 
 
 def _end_torn_line(path: Path) -> None:

@@ -70,21 +70,27 @@ def bench_tasks(bench_root: Path) -> dict[str, Any]:
 
 
 def open_sources(sources: list[str | Path]) -> list[RecordedSession]:
-    """Every session of every SOURCE, opened (scenes loaded from what each session recorded)."""
+    """Every session of every SOURCE, opened (see :func:`iter_sessions`)."""
+    return list(iter_sessions(sources))
+
+
+def iter_sessions(sources: list[str | Path]):
+    """Open the sessions of every SOURCE one by one (a folder named twice is opened once).
+
+    Every SOURCE is checked before the first session is opened, so a wrong one is one line at once.
+    """
     from vlmpose_core.engine.engine import Engine
 
-    out: list[RecordedSession] = []
+    found = [session_folders(source) for source in sources]
     seen: set[Path] = set()
-    for source in sources:
-        folders, bench_root = session_folders(source)
+    for folders, bench_root in found:
         tasks = bench_tasks(bench_root) if bench_root is not None else {}
         for folder in folders:
             if folder.resolve() in seen:
                 continue
             seen.add(folder.resolve())
             engine = Engine.open(folder)
-            out.append(RecordedSession(folder, engine, tasks.get(folder.name), configs_at_steps(engine)))
-    return out
+            yield RecordedSession(folder, engine, tasks.get(folder.name), configs_at_steps(engine))
 
 
 def configs_at_steps(engine) -> dict[int, Any]:
