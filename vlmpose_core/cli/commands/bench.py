@@ -38,7 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="extra configurations run on the same tasks, e.g. 'full,no-axes,euler' or 'paper'")
     parser.add_argument("--oracle-target", action="store_true",
                         help="give the loop the task's target and related objects (skips selection)")
-    parser.add_argument("--out", required=True, metavar="DIR", help="output folder (resumable)")
+    parser.add_argument("--out", metavar="DIR", help="output folder (resumable; required to run a suite)")
+    parser.add_argument("compare_runs", nargs="*", metavar="compare RUN_A RUN_B",
+                        help="compare two finished runs per track and level (see vlmpose_core/bench/compare.py)")
 
 
 def _config_name(flags: dict) -> str:
@@ -123,6 +125,12 @@ def run(args: argparse.Namespace) -> int:
     from vlmpose_core.bench.suite import TRACKS, generate_suite, write_suite
     from vlmpose_core.errors import VlmposeError
 
+    if args.compare_runs:
+        from vlmpose_core.cli.commands.bench_compare import run_bench_compare
+
+        return run_bench_compare(args)
+    if not args.out:
+        raise VlmposeError("--out DIR is required (the output folder of the run)")
     out = Path(args.out).expanduser()
     if out.exists() and not out.is_dir():
         raise VlmposeError(f"--out {out} is a file; give a folder")

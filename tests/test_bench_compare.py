@@ -1,0 +1,57 @@
+"""`vlmpose bench compare RUN_A RUN_B`: paired success per track and level, and the tasks that changed."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from vlmpose_core.cli.main import main as cli_main
+
+
+def write_run(folder, outcomes: dict[str, tuple[str, int, bool | None]]) -> None:
+    folder.mkdir()
+    rows = [{"task_id": t, "track": track, "level": level, "status": "error" if ok is False and t.endswith("e") else
+             "max_iterations", "success": ok, "config": "full"} for t, (track, level, ok) in outcomes.items()]
+    (folder / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def test_paired_intervals_and_changed_tasks_as_counted_by_hand(tmp_path, capsys):
+    pos_a = [True, True, False, False, True, False]
+    pos_b = [True, False, True, True, True, False]
+    a = {f"p{i}": ("position", 0, ok) for i, ok in enumerate(pos_a)}
+    b = {f"p{i}": ("position", 0, ok) for i, ok in enumerate(pos_b)}
+    a.update({"r0": ("rotation", 1, False), "r1e": ("rotation", 1, False), "skip": ("rotation", 1, None),
+              "only_a": ("rotation", 1, True)})
+    b.update({"r0": ("rotation", 1, True), "r1e": ("rotation", 1, True), "skip": ("rotation", 1, True),
+              "only_b": ("position", 0, True)})
+    write_run(tmp_path / "A", a)
+    write_run(tmp_path / "B", b)
+    assert cli_main(["bench", "compare", str(tmp_path / "A"), str(tmp_path / "B"), "--out", str(tmp_path / "cmp")]) == 0
+    out = capsys.readouterr().out
+    result = json.loads((tmp_path / "cmp" / "compare.json").read_text())
+    assert (result["tasks"], result["only_a"], result["only_b"], result["no_verdict"]) == (8, 1, 1, 1)  # "skip"
+    groups = {(g["track"], g["level"]): g for g in result["groups"]}
+    pos = groups[("position", 0)]
+    d = [0, -1, 1, 1, 0, 0]  # B - A per task
+    mean = sum(d) / 6
+    half = 1.959963984540054 * math.sqrt(sum((x - mean) ** 2 for x in d) / 5) / math.sqrt(6)
+    assert (pos["n"], pos["a"], pos["b"]) == (6, pytest.approx(3 / 6), pytest.approx(4 / 6))
+    assert pos["difference"] == pytest.approx(1 / 6) and pos["ci95"] == pytest.approx([mean - half, mean + half])
+    rot = groups[("rotation", 1)]
+    assert (rot["n"], rot["a"], rot["b"], rot["difference"]) == (2, 0.0, 1.0, 1.0)
+    assert rot["ci95"] == pytest.approx([1.0, 1.0])  # every pair moved from failure to success
+    total = groups[("all", None)]
+    assert (total["n"], total["a"], total["b"]) == (8, pytest.approx(3 / 8), pytest.approx(6 / 8))
+    assert sorted(c["task_id"] for c in result["changed"]) == ["p1", "p2", "p3", "r0", "r1e"]
+    assert "| full | position | 0 | 6 | 50.0% | 66.7% | +16.7% |" in out and "`p1` (full, position level 0): success -> failure" in out
+
+
+def test_bench_compare_bad_input_is_one_line(tmp_path, capsys):
+    (tmp_path / "A").mkdir()
+    assert cli_main(["bench", "compare", str(tmp_path / "A"), str(tmp_path)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "not a vlmpose bench output" in err
+    assert cli_main(["bench", "--tasks", "1"]) == 1
+    assert "--out DIR is required" in capsys.readouterr().err

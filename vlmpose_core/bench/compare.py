@@ -1,0 +1,88 @@
+"""``vlmpose bench compare RUN_A RUN_B``: two benchmark runs on the tasks both ran, paired.
+
+For every configuration both runs hold, per track and level (and per track, and overall), the
+success rate of each run on the tasks both finished with a verdict (a task the reference
+evaluator skips, ``success: null``, is left out; an error counts as a failure), the paired
+difference B - A with its 95% interval (:func:`vlmpose_core.bench.stats.paired_difference`),
+and the tasks whose outcome changed.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from vlmpose_core.errors import VlmposeError
+
+
+def _rows(run: Path) -> dict[tuple[str, str], dict]:
+    from vlmpose_core.bench.runner import read_results
+
+    path = Path(run) / "results.jsonl"
+    if not path.is_file():
+        raise VlmposeError(f"{run} is not a vlmpose bench output (no results.jsonl)")
+    return {(r.get("config") or "full", r["task_id"]): r for r in read_results(path)}
+
+
+def compare_runs(run_a: str | Path, run_b: str | Path) -> dict[str, Any]:
+    """``{"a", "b", "tasks", "only_a", "only_b", "no_verdict", "groups", "changed"}`` (see the module docstring).
+
+    tasks : ran by both with a verdict in both; no_verdict : ran by both, skipped by the evaluator in one.
+
+    groups : one dict per (config, track, level) with ``n``, ``a``, ``b`` (success rates),
+        ``difference`` and ``ci95``; ``track`` "all" and ``level`` None are the totals.
+    changed : ``{"config", "task_id", "track", "level", "a", "b"}`` for tasks whose success differs.
+    """
+    from vlmpose_core.bench.stats import paired_difference
+
+    a, b = _rows(run_a), _rows(run_b)
+    both = sorted(k for k in set(a) & set(b) if a[k]["success"] is not None and b[k]["success"] is not None)
+    if not both:
+        raise VlmposeError(f"{run_a} and {run_b} have no finished task in common (same configuration and task id)")
+    groups: dict[tuple, list] = {}
+    for key in both:
+        row = a[key]
+        for group in ((key[0], row["track"], row["level"]), (key[0], row["track"], None), (key[0], "all", None)):
+            groups.setdefault(group, []).append(key)
+    out = []
+    for (config, track, level), keys in sorted(groups.items(), key=lambda g: (g[0][0], g[0][1] == "all", g[0][1],
+                                                                               g[0][2] is None, g[0][2] or 0)):
+        paired = paired_difference([a[k]["success"] for k in keys], [b[k]["success"] for k in keys])
+        out.append({"config": config, "track": track, "level": level, "n": paired["n"], "a": paired["a"],
+                    "b": paired["b"], "difference": paired["difference"], "ci95": paired["ci95"]})
+    changed = [{"config": k[0], "task_id": k[1], "track": a[k]["track"], "level": a[k]["level"],
+                "a": a[k]["success"], "b": b[k]["success"]} for k in both if a[k]["success"] != b[k]["success"]]
+    return {"a": str(run_a), "b": str(run_b), "tasks": len(both), "only_a": len(set(a) - set(b)),
+            "only_b": len(set(b) - set(a)), "no_verdict": len(set(a) & set(b)) - len(both), "groups": out,
+            "changed": changed}
+
+
+def compare_markdown(result: dict[str, Any]) -> str:
+    """The comparison as markdown: one table row per group, then the changed tasks."""
+    def pct(x):
+        return "n/a" if x is None else f"{x:.1%}"
+
+    lines = [f"# Bench compare: A = `{result['a']}`, B = `{result['b']}`", "",
+             f"{result['tasks']} tasks in both ({result['only_a']} only in A, {result['only_b']} only in B, "
+             f"{result['no_verdict']} without a verdict in one of them).", "",
+             "| config | track | level | n | A | B | B - A | 95% interval |", "| --- | --- | --- | ---: | ---: | ---: | ---: | --- |"]
+    for g in result["groups"]:
+        ci = "n/a" if g["ci95"] is None else f"[{g['ci95'][0]:+.1%}, {g['ci95'][1]:+.1%}]"
+        level = "all" if g["level"] is None else g["level"]
+        lines.append(f"| {g['config']} | {g['track']} | {level} | {g['n']} | {pct(g['a'])} | {pct(g['b'])} | "
+                     f"{g['difference']:+.1%} | {ci} |")
+    lines += ["", f"## Changed tasks ({len(result['changed'])})", ""]
+    lines += [f"- `{c['task_id']}` ({c['config']}, {c['track']} level {c['level']}): "
+              f"{'success' if c['a'] else 'failure'} -> {'success' if c['b'] else 'failure'}"
+              for c in result["changed"]] or ["No task changed."]
+    return "\n".join(lines) + "\n"
+
+
+def write_comparison(result: dict[str, Any], out: str | Path) -> tuple[Path, Path]:
+    """Write ``compare.json`` and ``compare.md`` into ``out``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "compare.json").write_text(json.dumps(result, indent=1))
+    (out / "compare.md").write_text(compare_markdown(result))
+    return out / "compare.json", out / "compare.md"
