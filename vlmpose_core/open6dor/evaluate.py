@@ -50,6 +50,16 @@ and Open6DOR's ``evaluator.py``) is ambiguous or self-contradictory, we chose:
    the last (distractors included); ``between`` uses rows 0 and 1. The reference calls
    the position levels 1 and 2 and the rotation levels 1, 2, 3; we call them 0/1 and
    0/1/2 (``rot_tag_level`` as stored).
+
+Rules (``rules=``, ``vlmpose evaluate --rules``): ``corrected`` (the default) is the above.
+``reference`` reproduces the reference code where the points above depart from it, so scores
+compare with published tables: 1. ``between`` tests the target's x against the references' y
+range; 2. ``int(deviation) <= 45``; 3. axis ``"n"`` compares the annotation with the delta
+rotation; 5. a missing ``output/result.json`` is scored as ``[0, 0, 0]`` and the identity (with a
+``note``), and a ``transform_matrix`` that is no rotation as scipy's ``[1, 0, 0, 0]`` (180 degrees
+about x); 6. an unknown ``position_tag`` fails silently, and the rates are counted as the
+reference counts them (:func:`reference_rates`: ``sum / (len + 1e-5)``, the 6-DoF position list
+gets every task twice, rotation-skipped tasks included). Every line names the rules it used.
 """
 
 from __future__ import annotations
@@ -63,6 +73,8 @@ from vlmpose_core.errors import VlmposeError
 from vlmpose_core.geometry.frame import WorldFrame
 from vlmpose_core.open6dor.criteria import RELATIONS, SIDE_RELATIONS, angle_between_deg, position_success, rotation_success
 
+RULES = ("corrected", "reference")
+"""``corrected``: the choices of the module docstring; ``reference``: the reference code's behaviour."""
 CONFIG_NAME = "task_config_new5.json"
 RESULT_PATH = ("output", "result.json")
 _AXES = {"x": np.array([1.0, 0, 0]), "y": np.array([0, 1.0, 0]), "z": np.array([0, 0, 1.0])}
@@ -149,8 +161,16 @@ def _init_objects(config: dict) -> np.ndarray:
     return np.stack(arr)
 
 
-def score_position(config: dict, target_position) -> tuple[bool, int]:
-    """(success, level) of the position goal: level 0 for side relations, 1 for between/center."""
+def _check_rules(rules: str) -> None:
+    if rules not in RULES:
+        raise VlmposeError(f"rules must be one of {', '.join(RULES)}, got {rules!r}")
+
+
+def score_position(config: dict, target_position, rules: str = "corrected") -> tuple[bool, int | None]:
+    """(success, level) of the position goal: level 0 for side relations, 1 for between/center.
+
+    rules : ``reference`` keeps the reference's ``between`` typo and fails an unknown tag (level None).
+    """
     tag = str(config.get("position_tag", "")).lower()
     tag = "behind" if tag == "back" else tag
     objs = _init_objects(config)
@@ -159,15 +179,41 @@ def score_position(config: dict, target_position) -> tuple[bool, int]:
     frame = WorldFrame.z_up()
     if tag in SIDE_RELATIONS:
         return position_success(tag, target_position, [objs[0, :3]], frame), 0
+    if tag == "between" and rules == "reference":  # the target's x against the y range too (point 1)
+        t = np.asarray(target_position, dtype=float).reshape(3)
+        xs, ys = objs[:2, 0], objs[:2, 1]
+        return bool(xs.min() < t[0] < xs.max() or ys.min() < t[0] < ys.max()), 1
     if tag == "between":
         return position_success(tag, target_position, [objs[0, :3], objs[1, :3]], frame), 1
     if tag == "center":
         return position_success(tag, target_position, list(objs[:-1, :3]), frame), 1
+    if rules == "reference":
+        return False, None
     raise VlmposeError(f"position_tag '{config.get('position_tag')}' is not one of {', '.join(RELATIONS)}")
 
 
-def score_rotation(config: dict, transform_matrix) -> tuple[float | None, str | None]:
-    """(deviation in degrees, note); deviation None when the reference skips the task."""
+def rotation_passes(deviation_deg: float, rules: str = "corrected") -> bool:
+    """The rotation criterion: ``deviation <= 45`` (corrected) or ``int(deviation) <= 45`` (reference)."""
+    return int(deviation_deg) <= 45 if rules == "reference" else rotation_success(deviation_deg)
+
+
+def _reference_delta(transform_matrix) -> np.ndarray:
+    """The delta rotation as the reference reads it: projected, or 180 degrees about x when that fails."""
+    try:
+        m = np.asarray(transform_matrix, dtype=float)
+        u, _s, vt = np.linalg.svd(m)
+        if m.shape != (3, 3) or not np.isfinite(m).all() or np.linalg.det(u @ vt) < 0:
+            raise ValueError
+        return u @ vt
+    except (ValueError, TypeError, np.linalg.LinAlgError):
+        return quat_to_matrix([1.0, 0.0, 0.0, 0.0])
+
+
+def score_rotation(config: dict, transform_matrix, rules: str = "corrected") -> tuple[float | None, str | None]:
+    """(deviation in degrees, note); deviation None when the reference skips the task.
+
+    rules : ``reference`` reads a bad matrix as the reference does and compares axis ``n`` with the delta.
+    """
     phrase, annot = _annotation(config)
     if annot is None:
         return None, "no annotation phrase occurs in rotation_instruction (the reference skips this task)"
@@ -182,16 +228,19 @@ def score_rotation(config: dict, transform_matrix) -> tuple[float | None, str | 
     if not isinstance(quats[0], (list, tuple)):
         quats = [quats]
     r_init = quat_to_matrix(_init_objects(config)[-1, 3:7])
-    r_final = nearest_rotation(transform_matrix) @ r_init
+    r_delta = _reference_delta(transform_matrix) if rules == "reference" else nearest_rotation(transform_matrix)
+    r_final = r_delta @ r_init
     devs = []
     for q in quats:
         r_goal = quat_to_matrix(q)
-        devs.append(full_deviation_deg(r_goal, r_final) if axis_name == "n"
-                    else projection_deviation_deg(r_goal, r_final, _AXES[axis_name]))
+        if axis_name == "n":
+            devs.append(full_deviation_deg(r_goal, r_delta if rules == "reference" else r_final))
+        else:
+            devs.append(projection_deviation_deg(r_goal, r_final, _AXES[axis_name]))
     return float(min(devs)), None
 
 
-def score_task_folder(task_dir: str | Path, *, track: str | None = None) -> dict:
+def score_task_folder(task_dir: str | Path, *, track: str | None = None, rules: str = "corrected") -> dict:
     """One JSON-ready line for an Open6DOR V2 task folder (its ``output/result.json``).
 
     Keys: ``task``, ``track``, ``level``, ``position_tag``, ``position_success``,
@@ -206,23 +255,31 @@ def score_task_folder(task_dir: str | Path, *, track: str | None = None) -> dict
         error = None
     except VlmposeError as exc:
         result, error = None, str(exc)
-    return score_prediction(config, result, track=track or detect_track(d, config), name=d.name, error=error)
+    return score_prediction(config, result, track=track or detect_track(d, config), name=d.name, error=error,
+                            rules=rules)
 
 
-def score_prediction(config: dict, result: dict | None, *, track: str, name: str = "", error: str | None = None) -> dict:
+def score_prediction(config: dict, result: dict | None, *, track: str, name: str = "", error: str | None = None,
+                     rules: str = "corrected") -> dict:
     """Score one prediction dict (``target_position``, ``transform_matrix``) against a task config.
 
-    ``result`` None (with ``error`` saying why) scores as a failure. See :func:`score_task_folder`.
+    ``result`` None (with ``error`` saying why) scores as a failure (``reference`` rules: as the
+    origin and the identity). See :func:`score_task_folder`; the line's ``rules`` names the rules.
     """
+    _check_rules(rules)
+    reference_note = None
+    if result is None and rules == "reference":
+        result = {"target_position": [0.0, 0.0, 0.0], "transform_matrix": np.eye(3).tolist()}
+        reference_note = f"no prediction ({error or 'none given'}): scored as [0, 0, 0] and no rotation, as the reference does"
     trk = track
     if trk not in ("position", "rotation", "6dof"):
         raise VlmposeError(f"track must be position, rotation or 6dof, got {trk!r}")
     line = {"task": name, "track": trk, "level": None, "position_tag": config.get("position_tag"),
             "position_success": None, "rotation_success": None, "success": None, "rotation_deviation_deg": None,
-            "error": None, "note": None}
+            "error": None, "note": reference_note, "rules": rules}
     wants_pos, wants_rot = trk in ("position", "6dof"), trk in ("rotation", "6dof")
     if wants_pos:
-        line["level"] = score_position(config, [0.0, 0.0, 0.0])[1]  # validates the config first
+        line["level"] = score_position(config, [0.0, 0.0, 0.0], rules)[1]  # validates the config first
     if wants_rot:
         line["level"] = config.get("rot_tag_level")
     try:
@@ -232,12 +289,12 @@ def score_prediction(config: dict, result: dict | None, *, track: str, name: str
         if wants_pos:
             if "target_position" not in result:
                 raise VlmposeError("output/result.json has no target_position")
-            pos_ok, _ = score_position(config, result["target_position"])
+            pos_ok, _ = score_position(config, result["target_position"], rules)
         if wants_rot:
             if "transform_matrix" not in result:
                 raise VlmposeError("output/result.json has no transform_matrix")
-            rot_dev, note = score_rotation(config, result["transform_matrix"])
-            line["note"] = note
+            rot_dev, note = score_rotation(config, result["transform_matrix"], rules)
+            line["note"] = note or line["note"]
     except VlmposeError as exc:
         line.update(error=str(exc), success=False,
                     position_success=False if wants_pos else None, rotation_success=False if wants_rot else None)
@@ -245,7 +302,7 @@ def score_prediction(config: dict, result: dict | None, *, track: str, name: str
     line["position_success"] = pos_ok
     if rot_dev is not None:
         line["rotation_deviation_deg"] = round(rot_dev, 4)
-        line["rotation_success"] = rotation_success(rot_dev)
+        line["rotation_success"] = rotation_passes(rot_dev, rules)
     if wants_rot and rot_dev is None:
         line["success"] = None  # skipped, as the reference skips it
     else:
@@ -259,3 +316,35 @@ def find_task_folders(root: str | Path) -> list[Path]:
     if (root / CONFIG_NAME).is_file():
         return [root]
     return sorted(p.parent for p in root.rglob(CONFIG_NAME))
+
+
+def reference_rates(lines: list[dict]) -> dict[str, dict[str, float]]:
+    """Track -> the rates the reference prints (``sum / (len + 1e-5)``), from score lines.
+
+    position: ``level1``, ``level2`` (levels 0 and 1; an unknown tag only in ``all``), ``all``;
+    rotation: ``level1`` to ``level3`` and ``all``, skipped tasks left out; 6dof: ``pos`` (every
+    task twice, skipped rotations included), ``rot`` and ``all`` (skipped tasks left out).
+    """
+    lists: dict[str, dict[str, list[int]]] = {}
+    for line in lines:
+        track = line["track"]
+        mine = lists.setdefault(track, {})
+        if track == "position":
+            ok = int(bool(line["position_success"]))
+            if line["level"] is not None:
+                mine.setdefault(f"level{line['level'] + 1}", []).append(ok)
+            mine.setdefault("all", []).append(ok)
+        elif track == "rotation":
+            if line["rotation_success"] is None and line["error"] is None:
+                continue
+            ok = int(bool(line["rotation_success"]))
+            mine.setdefault(f"level{int(line['level'] or 0) + 1}", []).append(ok)
+            mine.setdefault("all", []).append(ok)
+        else:
+            mine.setdefault("pos", []).extend([int(bool(line["position_success"]))] * 2)
+            if line["rotation_success"] is None and line["error"] is None:
+                continue
+            mine.setdefault("rot", []).append(int(bool(line["rotation_success"])))
+            mine.setdefault("all", []).append(int(bool(line["success"])))
+    return {track: {name: sum(v) / (len(v) + 1e-5) for name, v in sorted(named.items())}
+            for track, named in sorted(lists.items())}
