@@ -70,6 +70,10 @@ def summarize(rows: Sequence[dict], settings: dict) -> dict:
             "recorded_cost": _sum(r["recorded_cost_usd"] for r in rows)}
 
 
+def _count(x: int | None) -> str:
+    return "n/a" if x is None else str(x)
+
+
 def _pct(x: float | None) -> str:
     return "n/a" if x is None else f"{x:.1%}"
 
@@ -118,7 +122,7 @@ def report_markdown(summary: dict, rows: Sequence[dict]) -> str:
     tokens = summary["tokens"]
     cost = "n/a" if summary["cost"] is None else f"${summary['cost']:.4f}"
     seconds = "n/a" if summary["seconds"] is None else f"{summary['seconds']:.2f}"
-    lines += [f"| variant tokens (prompt / completion) | {tokens['prompt']} / {tokens['completion']} |",
+    lines += [f"| variant tokens (prompt / completion) | {_count(tokens['prompt'])} / {_count(tokens['completion'])} |",
               f"| variant cost | {cost} |",
               f"| median seconds per call | {seconds} |",
               "", f"Truth: {summary['truth']}.", ""]
