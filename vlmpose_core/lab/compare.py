@@ -18,6 +18,7 @@ with ``parse_error`` and no variant answer.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import queue
 import sys
@@ -91,19 +92,6 @@ def answers_agree(role: str, a: Any, b: Any) -> bool | None:
                           and abs(a.angle - b.angle) <= ANGLE_TOLERANCE_DEG)
 
 
-def _usage(attempts: Sequence[Any]) -> dict[str, Any]:
-    """Tokens, cost and model seconds summed over attempts (dicts or Attempt objects); None when unreported."""
-    def get(a, key):
-        return a.get(key) if isinstance(a, dict) else getattr(a, key, None)
-
-    def total(key):
-        values = [get(a, key) for a in attempts if get(a, key) is not None]
-        return sum(values) if values else None
-
-    return {"tokens": {"prompt": total("prompt_tokens"), "completion": total("completion_tokens")},
-            "cost_usd": total("cost_usd"), "seconds": total("seconds")}
-
-
 def step_truth(case: Case, recorded: Any, variant: Any) -> tuple[Any, dict[str, bool | None]]:
     """(truth, {"recorded": right?, "variant": right?}) of one step; a missing answer is not right.
 
@@ -145,19 +133,22 @@ def make_row(case: Case, variant: Any, attempts: Sequence[Any], error: str | Non
     (no usable answer), ``error``, ``prompt_versions`` (variant) and ``recorded_prompt_versions``.
     """
     from vlmpose_core.engine.answers import to_wire
+    from vlmpose_core.engine.steps import attempt_json
     from vlmpose_core.lab.inputs import recorded_model_answer
 
     rec = case.record
     recorded = recorded_model_answer(rec)
     truth, correct = step_truth(case, recorded, variant)
+    tried = [attempt_json(a) for a in attempts]
     recorded_use = rec.usage()
-    variant_use = _usage(attempts)
-    parse_errors = [_get(a, "error") for a in attempts if _get(a, "error") and _get(a, "raw")]
+    variant_use = dataclasses.replace(rec, attempts=tried).usage()  # the same sums as the recorded step's
+    parse_errors = [a["error"] for a in tried if a.get("error") and a.get("raw")]
     return {"source": str(case.session.root), "step": rec.index, "kind": rec.kind, "role": rec.role,
             "recorded": to_wire(recorded), "variant": to_wire(variant),
             "agree": answers_agree(rec.role, recorded, variant), "truth": truth, "correct": correct,
             "truth_source": case.truth_source,
-            "tokens": variant_use["tokens"], "cost_usd": variant_use["cost_usd"],
+            "tokens": {"prompt": variant_use["prompt_tokens"], "completion": variant_use["completion_tokens"]},
+            "cost_usd": variant_use["cost_usd"],
             "seconds": round(float(variant_use["seconds"] if variant_use["seconds"] is not None else seconds), 4),
             "recorded_tokens": {"prompt": recorded_use["prompt_tokens"], "completion": recorded_use["completion_tokens"]},
             "recorded_cost_usd": recorded_use["cost_usd"], "recorded_seconds": recorded_use["seconds"],
@@ -165,14 +156,11 @@ def make_row(case: Case, variant: Any, attempts: Sequence[Any], error: str | Non
             "prompt_versions": versions, "recorded_prompt_versions": dict(rec.prompt_versions)}
 
 
-def _get(a: Any, key: str) -> Any:
-    return a.get(key) if isinstance(a, dict) else getattr(a, key, None)
-
-
 def is_transport_failure(exc: StepError) -> bool:
     """The model did not answer at all (connection, timeout, 5xx after retries), as opposed to answering badly."""
     attempts = getattr(exc, "attempts", None) or []
-    return bool(attempts) and not _get(attempts[-1], "raw") and _get(attempts[-1], "prompt_tokens") is None
+    last = attempts[-1] if attempts else None
+    return last is not None and not last.raw and last.prompt_tokens is None
 
 
 # ---- the run ---------------------------------------------------------------------------
