@@ -45,7 +45,8 @@ def test_paired_intervals_and_changed_tasks_as_counted_by_hand(tmp_path, capsys)
     total = groups[("all", None)]
     assert (total["n"], total["a"], total["b"]) == (8, pytest.approx(3 / 8), pytest.approx(6 / 8))
     assert sorted(c["task_id"] for c in result["changed"]) == ["p1", "p2", "p3", "r0", "r1e"]
-    assert "| full | position | 0 | 6 | 50.0% | 66.7% | +16.7% |" in out and "`p1` (full, position level 0): success -> failure" in out
+    assert "| full | position | 0 | 6 | 50.0% | 66.7% | +16.7% |" in out
+    assert "`p1` (full, position level 0): success -> failure" in out
 
 
 def test_bench_compare_bad_input_is_one_line(tmp_path, capsys):

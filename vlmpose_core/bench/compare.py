@@ -66,7 +66,8 @@ def compare_markdown(result: dict[str, Any]) -> str:
     lines = [f"# Bench compare: A = `{result['a']}`, B = `{result['b']}`", "",
              f"{result['tasks']} tasks in both ({result['only_a']} only in A, {result['only_b']} only in B, "
              f"{result['no_verdict']} without a verdict in one of them).", "",
-             "| config | track | level | n | A | B | B - A | 95% interval |", "| --- | --- | --- | ---: | ---: | ---: | ---: | --- |"]
+             "| config | track | level | n | A | B | B - A | 95% interval |",
+             "| --- | --- | --- | ---: | ---: | ---: | ---: | --- |"]
     for g in result["groups"]:
         ci = "n/a" if g["ci95"] is None else f"[{g['ci95'][0]:+.1%}, {g['ci95'][1]:+.1%}]"
         level = "all" if g["level"] is None else g["level"]

@@ -8,9 +8,9 @@ same function. So each change is coded once, and the state after a reopen is the
 before it.
 
 Events are pydantic models tagged by ``event`` (a discriminated union, :data:`Event`); each
-carries ``v``, the version of its own schema (1 today, 2 for ``step``, which added ``prompt_versions``). Readers skip event types they do
-not know (:func:`parse_event` returns None), so a newer writer's extra events do not break an
-older reader. Format version 1 sessions hold the same events, minus ``rename`` (their renames
+carries ``v``, the version of its own schema (1 today; 2 for ``step``, which added
+``prompt_versions``). Readers skip event types they do not know (:func:`parse_event` returns
+None), so a newer writer's extra events do not break an older reader. Format version 1 sessions hold the same events, minus ``rename`` (their renames
 are in the header; :func:`legacy_rename_events` turns them into events).
 """
 

@@ -150,7 +150,8 @@ def make_row(case: Case, variant: Any, attempts: Sequence[Any], error: str | Non
             "tokens": {"prompt": variant_use["prompt_tokens"], "completion": variant_use["completion_tokens"]},
             "cost_usd": variant_use["cost_usd"],
             "seconds": round(float(variant_use["seconds"] if variant_use["seconds"] is not None else seconds), 4),
-            "recorded_tokens": {"prompt": recorded_use["prompt_tokens"], "completion": recorded_use["completion_tokens"]},
+            "recorded_tokens": {"prompt": recorded_use["prompt_tokens"],
+                                "completion": recorded_use["completion_tokens"]},
             "recorded_cost_usd": recorded_use["cost_usd"], "recorded_seconds": recorded_use["seconds"],
             "parse_errors": parse_errors, "parse_failed": variant is None and bool(parse_errors), "error": error,
             "prompt_versions": versions, "recorded_prompt_versions": dict(rec.prompt_versions)}

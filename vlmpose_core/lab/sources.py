@@ -62,7 +62,8 @@ def bench_tasks(bench_root: Path) -> dict[str, Any]:
         refs = collect_refs(dirs)
     elif suite and Path(suite).is_dir():
         root = Path(suite)
-        dirs = sorted({p.parent for p in root.rglob("task.json")} | {p.parent for p in root.rglob("task_config_new5.json")})
+        dirs = sorted({p.parent for p in root.rglob("task.json")}
+                      | {p.parent for p in root.rglob("task_config_new5.json")})
         refs = collect_refs(dirs, root=root)
     else:
         refs = []

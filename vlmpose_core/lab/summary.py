@@ -45,7 +45,8 @@ def summarize(rows: Sequence[dict], settings: dict) -> dict:
     scored = [r for r in rows if r["correct"]["recorded"] is not None and r["correct"]["variant"] is not None]
     accuracy = None
     if scored:
-        paired = paired_difference([r["correct"]["recorded"] for r in scored], [r["correct"]["variant"] for r in scored])
+        paired = paired_difference([r["correct"]["recorded"] for r in scored],
+                                   [r["correct"]["variant"] for r in scored])
         accuracy = {"n": paired["n"], "recorded": paired["a"], "variant": paired["b"],
                     "difference": paired["difference"], "ci95": paired["ci95"]}
     sources = sorted({r["truth_source"] for r in rows if r.get("truth_source")})

@@ -270,7 +270,8 @@ def score_prediction(config: dict, result: dict | None, *, track: str, name: str
     reference_note = None
     if result is None and rules == "reference":
         result = {"target_position": [0.0, 0.0, 0.0], "transform_matrix": np.eye(3).tolist()}
-        reference_note = f"no prediction ({error or 'none given'}): scored as [0, 0, 0] and no rotation, as the reference does"
+        reference_note = (f"no prediction ({error or 'none given'}): scored as [0, 0, 0] and no rotation, "
+                          "as the reference does")
     trk = track
     if trk not in ("position", "rotation", "6dof"):
         raise VlmposeError(f"track must be position, rotation or 6dof, got {trk!r}")
