@@ -1,0 +1,418 @@
+"""``vlmpose prompts compare``: a prompt variant re-run on recorded steps, concurrently and resumably.
+
+Every recorded step of the role that a model answered is asked again on its recorded inputs
+(:mod:`vlmpose_core.lab.inputs`) with the variant's templates. Worker threads (one agent each)
+make the calls; the main thread appends one row per step to ``compare.jsonl`` (flushed per
+line) and draws the progress line. A re-run with the same ``--out`` skips the steps already
+there. Output folder::
+
+    <out>/lab.json        the settings (role, model, the variant's prompt versions); a re-run must match
+    <out>/compare.jsonl   one row per step (see :func:`make_row`)
+    <out>/summary.json, report.md   written by :mod:`vlmpose_core.lab.summary`
+
+A model that stops answering (a transport failure after the agent's retries) stops the run:
+rows already written stay, no row is written for the failed step, and the error says to run
+the same command again. An answer that does not parse (after the agent's re-asks) is a row
+with ``parse_error`` and no variant answer.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import queue
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+from vlmpose_core.engine.records import StepRecord
+from vlmpose_core.errors import StepError, VlmposeError
+from vlmpose_core.lab.sources import RecordedSession
+
+TRANSLATION_TOLERANCE = 0.25
+"""Two actions agree when every translation component differs by at most this (axis-length units) ..."""
+ANGLE_TOLERANCE_DEG = 10.0
+"""... and the rotations differ by at most this many degrees (single-axis: the same axis too)."""
+
+
+@dataclass
+class Case:
+    """One recorded step to ask again: its session, its record and the truth judge of its goal."""
+
+    session: RecordedSession
+    record: StepRecord
+    judge: Any = None
+    truth_source: str = ""
+
+    @property
+    def key(self) -> tuple[str, int]:
+        return str(self.session.root), self.record.index
+
+
+def find_cases(sessions: Sequence[RecordedSession], role: str) -> list[Case]:
+    """Steps of ``role`` that a model answered, in every session (see :func:`session_cases`)."""
+    return [case for session in sessions for case in session_cases(session, role)]
+
+
+def session_cases(session: RecordedSession, role: str) -> list[Case]:
+    """Steps of ``role`` that a model answered (a person's own answers and apply steps are not re-run)."""
+    from vlmpose_core.lab.truth import judge_for
+
+    steps = [rec for rec in session.engine.steps
+             if rec.role == role and rec.kind != "apply" and rec.attempts and rec.user]
+    if not steps:
+        return []
+    judge, source = judge_for(session) if role in ("evaluator", "proposer") else (None, "no truth for this role")
+    return [Case(session, rec, judge, source) for rec in steps]
+
+
+# ---- one row ---------------------------------------------------------------------------
+
+def answers_agree(role: str, a: Any, b: Any) -> bool | None:
+    """Equal verdicts / image numbers / labels, or actions within the tolerances; None when one is missing."""
+    from vlmpose_core.engine.answers import EulerProposal
+
+    if a is None or b is None:
+        return None
+    if role == "evaluator":
+        return a.faithful == b.faithful
+    if role == "view_choice":
+        return a.image_number == b.image_number
+    if role == "target_selection":
+        return a.target_label == b.target_label
+    if max(abs(x - y) for x, y in zip(a.translation, b.translation)) > TRANSLATION_TOLERANCE:
+        return False
+    if isinstance(a, EulerProposal) or isinstance(b, EulerProposal):
+        return max(abs(x - y) for x, y in zip(a.rotation, b.rotation)) <= ANGLE_TOLERANCE_DEG
+    both_still = abs(a.angle) <= ANGLE_TOLERANCE_DEG and abs(b.angle) <= ANGLE_TOLERANCE_DEG
+    return both_still or (a.dominant_rotation_axis == b.dominant_rotation_axis
+                          and abs(a.angle - b.angle) <= ANGLE_TOLERANCE_DEG)
+
+
+def step_truth(case: Case, recorded: Any, variant: Any) -> tuple[Any, dict[str, bool | None]]:
+    """(truth, {"recorded": right?, "variant": right?}) of one step; a missing answer is not right.
+
+    evaluator: truth is whether the goal is met at the step's poses; proposer: the goal distance
+    before and after each action (right = closer); None and Nones where no truth is known.
+    """
+    from vlmpose_core.lab.inputs import target_pose_before
+    from vlmpose_core.lab.truth import action_closer, evaluator_truth
+
+    rec = case.record
+    judge = case.judge
+    poses = target_pose_before(case.session, rec)
+    if rec.role == "evaluator" and judge is not None:
+        truth = evaluator_truth(judge, poses)
+        return truth, {side: (answer is not None and answer.faithful == truth)
+                       for side, answer in (("recorded", recorded), ("variant", variant))}
+    if rec.role == "proposer" and judge is not None and judge.distance is not None and rec.target is not None:
+        engine = case.session.engine
+        r_ok, before, r_after = action_closer(judge, engine, rec.target, poses, recorded)
+        v_ok, before_v, v_after = action_closer(judge, engine, rec.target, poses, variant)
+        before = before if before is not None else before_v
+        if before is None:  # neither side proposed anything
+            before = float(judge.distance(poses))
+        return ({"before": before, "recorded_after": r_after, "variant_after": v_after},
+                {"recorded": bool(r_ok), "variant": bool(v_ok)})
+    return None, {"recorded": None, "variant": None}
+
+
+def make_row(case: Case, variant: Any, attempts: Sequence[Any], error: str | None, versions: dict[str, str],
+             seconds: float) -> dict[str, Any]:
+    """One ``compare.jsonl`` row.
+
+    Keys: ``source`` (session folder), ``step`` (index), ``kind``, ``role``, ``recorded`` /
+    ``variant`` (wire answers or None), ``agree``, ``truth`` (evaluator: the goal met at the
+    step's poses; proposer: the goal distance ``before`` and after each action), ``correct``
+    (``recorded`` / ``variant``: bool or None where no truth is known), ``truth_source``,
+    ``tokens`` / ``cost_usd`` / ``seconds`` (the variant's call; ``recorded_*`` the recorded one),
+    ``parse_errors`` (one line per answer that did not parse, re-asks included), ``parse_failed``
+    (no usable answer), ``error``, ``prompt_versions`` (variant) and ``recorded_prompt_versions``.
+    """
+    from vlmpose_core.engine.answers import to_wire
+    from vlmpose_core.engine.steps import attempt_json
+    from vlmpose_core.lab.inputs import recorded_model_answer
+
+    rec = case.record
+    recorded = recorded_model_answer(rec)
+    truth, correct = step_truth(case, recorded, variant)
+    tried = [attempt_json(a) for a in attempts]
+    recorded_use = rec.usage()
+    variant_use = dataclasses.replace(rec, attempts=tried).usage()  # the same sums as the recorded step's
+    parse_errors = [a["error"] for a in tried if a.get("error") and a.get("raw")]
+    return {"source": str(case.session.root), "step": rec.index, "kind": rec.kind, "role": rec.role,
+            "recorded": to_wire(recorded), "variant": to_wire(variant),
+            "agree": answers_agree(rec.role, recorded, variant), "truth": truth, "correct": correct,
+            "truth_source": case.truth_source,
+            "tokens": {"prompt": variant_use["prompt_tokens"], "completion": variant_use["completion_tokens"]},
+            "cost_usd": variant_use["cost_usd"],
+            "seconds": round(float(variant_use["seconds"] if variant_use["seconds"] is not None else seconds), 4),
+            "recorded_tokens": {"prompt": recorded_use["prompt_tokens"],
+                                "completion": recorded_use["completion_tokens"]},
+            "recorded_cost_usd": recorded_use["cost_usd"], "recorded_seconds": recorded_use["seconds"],
+            "parse_errors": parse_errors, "parse_failed": variant is None and bool(parse_errors), "error": error,
+            "prompt_versions": versions, "recorded_prompt_versions": dict(rec.prompt_versions)}
+
+
+def is_transport_failure(exc: StepError) -> bool:
+    """The model did not answer at all (connection, timeout, 5xx after retries), as opposed to answering badly."""
+    attempts = getattr(exc, "attempts", None) or []
+    last = attempts[-1] if attempts else None
+    return last is not None and not last.raw and last.prompt_tokens is None
+
+
+# ---- the run ---------------------------------------------------------------------------
+
+def read_rows(path: Path) -> list[dict]:
+    """Rows of a ``compare.jsonl`` (a torn last line from a crash is ignored)."""
+    rows = []
+    if not path.exists():
+        return rows
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(row, dict) and "source" in row and "step" in row:
+            rows.append(row)
+    return rows
+
+
+class LabProgress:
+    """One line on stderr: steps done/total (total "?" while sessions are still being opened), agreement
+    so far, parse failures, elapsed, ETA. Not a terminal: a line at most every 2 s, and the last one."""
+
+    def __init__(self, total: int | None, already: int, stream=None) -> None:
+        self.total, self.done, self.started = total, already, already
+        self.agree = self.compared = self.parse_failures = 0
+        self.t0 = time.monotonic()
+        self.stream = stream or sys.stderr
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self._last = 0.0
+
+    def skip(self) -> None:
+        """A step already in compare.jsonl (a resumed run)."""
+        self.done += 1
+        self.started += 1
+
+    def add(self, row: dict) -> None:
+        self.done += 1
+        if row["agree"] is not None:
+            self.compared += 1
+            self.agree += bool(row["agree"])
+        self.parse_failures += bool(row["parse_failed"])
+        self.draw()
+
+    def line(self) -> str:
+        ran, elapsed = self.done - self.started, time.monotonic() - self.t0
+        total = "?" if self.total is None else str(self.total)
+        eta = "--" if ran == 0 or self.total is None else f"{elapsed / ran * (self.total - self.done):.0f}s"
+        agree = f"{self.agree / self.compared:.0%}" if self.compared else "--"
+        return (f"{self.done}/{total} steps | agree {agree} | parse failures {self.parse_failures} | "
+                f"elapsed {elapsed:.0f}s | ETA {eta}")
+
+    def draw(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if not self.tty and not force and now - self._last < 2.0 and self.done != self.total:
+            return
+        self._last = now
+        self.stream.write(("\r" + self.line() + "\x1b[K") if self.tty else self.line() + "\n")
+        self.stream.flush()
+
+    def finish(self) -> None:
+        if self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def variant_versions(prompts, role: str) -> dict[str, str]:
+    """Template name -> version of every template the variant holds for ``role``'s requests."""
+    from vlmpose_core.engine.prompts import template_version
+    from vlmpose_core.engine.vocab import PROMPT_TEMPLATES
+
+    names = [n for n in PROMPT_TEMPLATES if n.startswith(role) or n.startswith(("axes_", "memory_"))]
+    return {n: template_version(prompts.text(n)) for n in names}
+
+
+def check_settings(out: Path, settings: dict) -> bool:
+    """Refuse when ``out`` holds a comparison with other settings; write ``lab.json``. True if it is new."""
+    path = out / "lab.json"
+    if path.exists():
+        old = json.loads(path.read_text())
+        for key in ("role", "model", "versions"):
+            if old.get(key) != settings.get(key):
+                what = "the variant's templates changed" if key == "versions" else \
+                    f"{key}: {old.get(key)!r} there, {settings.get(key)!r} now"
+                raise VlmposeError(f"--out {out} holds a comparison with other settings ({what}); use the same "
+                                   "arguments to resume, or a new --out")
+    new = not path.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(settings, indent=1))
+    return new
+
+
+def run_compare(sources: Sequence[str | Path], *, role: str, prompts_dir: str | Path, model: str,
+                options: dict | None = None, out: str | Path, concurrency: int = 8, stream=None) -> dict:
+    """Run the comparison (see the module docstring); returns the summary (also written to ``out``).
+
+    Sessions are opened one after the other while the calls for the ones already open run, so
+    opening a large bench output overlaps the model calls. Raises VlmposeError, before any model
+    call, for an unknown role, a prompt folder with an unknown template or placeholder, a SOURCE
+    that is not a session or bench folder, or SOURCEs with no steps of ``role``; after writing
+    what finished, when the model stops answering.
+    """
+    from vlmpose_core.engine.agent import make_agent
+    from vlmpose_core.engine.prompts import PromptSet
+    from vlmpose_core.engine.vocab import ROLES
+    from vlmpose_core.lab.sources import session_folders
+    from vlmpose_core.lab.summary import write_outputs
+
+    if role not in ROLES:
+        raise VlmposeError(f"unknown role '{role}'; roles are: {', '.join(ROLES)}")
+    if concurrency < 1:
+        raise VlmposeError(f"--concurrency must be at least 1, got {concurrency}")
+    prompts = PromptSet(directory=prompts_dir)  # an unknown template or placeholder: one line, before any call
+    for source in sources:
+        session_folders(source)  # neither a session nor a bench output: one line, before any call
+    make_agent(model, **(options or {}))  # a bad model name or option: one line before any call
+    out = Path(out).expanduser()
+    settings = {"version": 1, "role": role, "model": model, "prompts": str(Path(prompts_dir).resolve()),
+                "sources": [str(Path(s).resolve()) for s in sources], "versions": variant_versions(prompts, role)}
+    created = check_settings(out, settings)
+    path = out / "compare.jsonl"
+    done = {(r["source"], r["step"]) for r in read_rows(path)}
+    progress = LabProgress(None, 0, stream)
+    pool = _LabPool(prompts, frozenset(p.stem for p in Path(prompts_dir).glob("*.txt")), model, options or {},
+                    concurrency)
+    try:
+        failure = pool.run(sources, role, done, path, progress)
+        if not pool.wanted:
+            if created:  # nothing was compared: leave no trace of this run
+                (out / "lab.json").unlink()
+            raise VlmposeError(f"{', '.join(str(s) for s in sources)} holds no {role} steps answered by a model "
+                               f"({len(pool.sessions)} session{'s' if len(pool.sessions) != 1 else ''} read)")
+        rows = [r for r in read_rows(path) if (r["source"], r["step"]) in pool.wanted]
+        summary = write_outputs(out, rows, settings)
+        if failure is not None:
+            raise VlmposeError(f"{failure}; {len(rows)} of {len(pool.wanted)} steps are in {path}, run the same "
+                               "command again to continue")
+        return summary
+    finally:
+        for s in pool.sessions:
+            s.close()
+
+
+class _LabPool:
+    """Worker threads asking the cases a feeder thread finds while it opens the sessions."""
+
+    def __init__(self, prompts, supplied: frozenset[str], model: str, options: dict, concurrency: int) -> None:
+        self.prompts, self.supplied, self.model, self.options = prompts, supplied, model, options
+        self.concurrency = concurrency
+        self.sessions: list[RecordedSession] = []
+        self.wanted: set[tuple[str, int]] = set()
+        self.work: queue.Queue = queue.Queue()
+        self.finished: queue.Queue = queue.Queue()
+        self.stop = threading.Event()
+
+    def run(self, sources, role: str, done: set, path: Path, progress: LabProgress) -> str | None:
+        """Feed, ask and write every case; the first failure's message (rows written so far stay), or None."""
+        feeder = threading.Thread(target=self._feed, args=(sources, role, done, progress), name="lab-feeder",
+                                  daemon=True)
+        feeder.start()
+        threads = [threading.Thread(target=self._worker, name=f"lab-{i}", daemon=True)
+                   for i in range(self.concurrency)]
+        for t in threads:
+            t.start()
+        failure = None
+        _end_torn_line(path)
+        with path.open("a", encoding="utf-8") as fh:
+            while True:
+                try:
+                    kind, value = self.finished.get(timeout=0.2)
+                except queue.Empty:
+                    if not feeder.is_alive() and not any(t.is_alive() for t in threads) and self.finished.empty():
+                        break
+                    continue
+                if kind == "failed":
+                    failure = failure or value
+                    self.stop.set()  # no new calls; answers already in flight are still written
+                elif kind == "row":
+                    fh.write(json.dumps(value) + "\n")
+                    fh.flush()
+                    progress.add(value)
+        progress.finish()
+        return failure
+
+    def _feed(self, sources, role: str, done: set, progress: LabProgress) -> None:
+        from vlmpose_core.lab.sources import iter_sessions
+
+        total = 0
+        try:
+            for session in iter_sessions(list(sources)):
+                self.sessions.append(session)
+                for case in session_cases(session, role):
+                    self.wanted.add(case.key)
+                    total += 1
+                    if case.key in done:
+                        progress.skip()
+                    else:
+                        self.work.put(case)
+                if self.stop.is_set():
+                    break
+        except VlmposeError as exc:
+            self.finished.put(("failed", str(exc).splitlines()[0]))
+        except Exception as exc:  # a damaged session must not hang the run
+            self.finished.put(("failed", f"{type(exc).__name__}: {exc}"))
+        finally:
+            progress.total = total
+            for _ in range(self.concurrency):
+                self.work.put(None)
+
+    def _worker(self) -> None:
+        from vlmpose_core.engine.agent import make_agent
+
+        agent = make_agent(self.model, **self.options)
+        while True:
+            case = self.work.get()
+            if case is None:
+                return
+            if self.stop.is_set():
+                continue
+            try:
+                self.finished.put(self._ask(agent, case))
+            except VlmposeError as exc:
+                self.finished.put(("failed", f"step {case.record.index} of {case.session.root}: {exc}"))
+            except Exception as exc:  # a bug must not hang the main thread; it ends the run with its reason
+                self.finished.put(("failed", f"step {case.record.index} of {case.session.root}: "
+                                             f"{type(exc).__name__}: {exc}"))
+
+    def _ask(self, agent, case: Case) -> tuple[str, Any]:
+        from vlmpose_core.engine.prompts import prompt_versions
+        from vlmpose_core.lab.inputs import recorded_request
+
+        rec = case.record
+        request = recorded_request(case.session, rec, self.prompts, variant_dir_has=self.supplied)
+        versions = prompt_versions(self.prompts, rec.kind, case.session.config_at(rec.index), request.memory)
+        started = time.perf_counter()
+        try:
+            reply = agent.answer(request)
+            variant, attempts, error = reply.answer, reply.attempts, None
+        except StepError as exc:
+            if is_transport_failure(exc):
+                return "failed", f"the model failed on step {rec.index} of {case.session.root}: {exc}"
+            variant, attempts, error = None, getattr(exc, "attempts", None) or [], str(exc).splitlines()[0]
+        return "row", make_row(case, variant, attempts, error, versions, time.perf_counter() - started)
+
+
+def _end_torn_line(path: Path) -> None:
+    """A line cut by a crash gets its newline, so the next row starts on its own line."""
+    if path.exists() and path.stat().st_size:
+        with path.open("rb") as fh:
+            fh.seek(-1, 2)
+            torn = fh.read(1) != b"\n"
+        if torn:
+            with path.open("a") as fh:
+                fh.write("\n")
