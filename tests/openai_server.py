@@ -39,7 +39,7 @@ try:  # the fixture needs pytest; benchmarks use the server without it
 except ModuleNotFoundError:  # pragma: no cover
     pytest = None
 
-_REASONS = {200: "OK", 400: "Bad Request", 401: "Unauthorized", 404: "Not Found",
+_REASONS = {200: "OK", 400: "Bad Request", 401: "Unauthorized", 404: "Not Found", 413: "Payload Too Large",
             429: "Too Many Requests", 500: "Internal Server Error", 502: "Bad Gateway",
             503: "Service Unavailable"}
 
@@ -56,6 +56,8 @@ class Reply:
     body : raw bytes to send instead of the generated JSON body (e.g. broken JSON).
     reset : send the headers and half of the body, then reset the connection (a server that
         dies mid-answer; the client sees its connection closed before the promised length).
+    finish : why the answer ended, in neutral words each protocol spells its own way: "stop",
+        "length" (the output token limit) or "safety" (a content filter).
     """
 
     content: str = ""
@@ -66,6 +68,7 @@ class Reply:
     body: bytes | None = None
     headers: dict[str, str] = field(default_factory=dict)
     reset: bool = False
+    finish: str = "stop"
 
 
 @dataclass
@@ -124,27 +127,31 @@ class _Handler(BaseHTTPRequestHandler):
 
     def do_GET(self) -> None:  # noqa: N802
         owner = self.server.owner
-        owner._record(self, b"")
-        self._send(200, json.dumps({"object": "list", "data": [{"id": "test", "object": "model"}]}).encode())
+        request = owner._record(self, b"")
+        status, payload = owner.answer_get(request)
+        self._send(status, payload)
 
     def do_POST(self) -> None:  # noqa: N802
         owner = self.server.owner
         body = self._read_body()
         request = owner._record(self, body)
+        side = owner.side_answer(request)
+        if side is not None:  # a lookup beside the chat route (e.g. Ollama's /api/show): no scripted reply used
+            self._send(*side)
+            return
+        problems = owner.problems(request)
+        if problems:  # a request the real provider would refuse: its own 400 body, and noted for the test
+            with owner._lock:
+                owner.violations += problems
+            self._send(*owner.rejection(request, problems))
+            return
         reply = owner._next_reply()
         if reply.delay and owner._closing.wait(reply.delay):
             return
-        if reply.body is not None:
-            payload = reply.body
-        elif reply.status == 200:
-            payload = json.dumps(_completion(reply, request, owner)).encode()
-        else:
-            payload = json.dumps({"error": {"message": reply.content or f"scripted HTTP {reply.status}",
-                                            "type": "server_error", "code": reply.status}}).encode()
-        headers = dict(reply.headers)
+        status, payload, headers = owner.answer(reply, request)
         if reply.retry_after is not None:
             headers["Retry-After"] = f"{reply.retry_after:g}"
-        self._send(reply.status, payload, headers, reset=reply.reset)
+        self._send(status, payload, headers, reset=reply.reset)
 
     def _send(self, status: int, payload: bytes, headers: dict[str, str] | None = None, *,
               reset: bool = False) -> None:
@@ -171,7 +178,7 @@ def _completion(reply: Reply, request: RecordedRequest, owner: "OpenAIServer") -
     out: dict[str, Any] = {
         "id": f"chatcmpl-test-{n}", "object": "chat.completion", "created": int(time.time()),
         "model": (request.json or {}).get("model", "test"),
-        "choices": [{"index": 0, "finish_reason": "stop",
+        "choices": [{"index": 0, "finish_reason": {"safety": "content_filter"}.get(reply.finish, reply.finish),
                      "message": {"role": "assistant", "content": reply.content}}],
     }
     if reply.usage is not None:
@@ -197,6 +204,7 @@ class OpenAIServer:
 
     def __init__(self, *replies: Reply, default: Reply | None = None) -> None:
         self.requests: list[RecordedRequest] = []
+        self.violations: list[str] = []  # what ``problems`` found in the requests received
         self.default = default or Reply("no scripted answer left", status=500)
         self._script: deque[Reply] = deque(replies)
         self._lock = threading.Lock()
@@ -238,6 +246,35 @@ class OpenAIServer:
     def url(self) -> str:
         return f"http://127.0.0.1:{self.port}/v1"
 
+    # -- the protocol (provider servers in provider_servers.py override these) -----
+    def answer(self, reply: Reply, request: RecordedRequest) -> tuple[int, bytes, dict[str, str]]:
+        """(status, body, headers) for a scripted ``reply`` to ``request``."""
+        if reply.body is not None:
+            payload = reply.body
+        elif reply.status == 200:
+            payload = json.dumps(_completion(reply, request, self)).encode()
+        else:
+            payload = json.dumps({"error": {"message": reply.content or f"scripted HTTP {reply.status}",
+                                            "type": "server_error", "code": reply.status}}).encode()
+        return reply.status, payload, dict(reply.headers)
+
+    def answer_get(self, request: RecordedRequest) -> tuple[int, bytes]:
+        """(status, body) for a GET (the model list)."""
+        return 200, json.dumps({"object": "list", "data": [{"id": "test", "object": "model"}]}).encode()
+
+    def side_answer(self, request: RecordedRequest) -> tuple[int, bytes] | None:
+        """(status, body) for a POST that is not a model call, or None (none here)."""
+        return None
+
+    def problems(self, request: RecordedRequest) -> list[str]:
+        """What the real provider would refuse in ``request`` (none here: this server takes any body)."""
+        return []
+
+    def rejection(self, request: RecordedRequest, problems: list[str]) -> tuple[int, bytes]:
+        """(status, body) refusing a request with ``problems``."""
+        return 400, json.dumps({"error": {"message": "; ".join(problems), "type": "invalid_request_error",
+                                          "code": None}}).encode()
+
     # -- scripting ---------------------------------------------------------------
     def script(self, *replies: Reply | str) -> "OpenAIServer":
         """Queue replies (a plain string is ``Reply(content=string)``)."""
@@ -249,6 +286,7 @@ class OpenAIServer:
         with self._lock:
             self._script.clear()
             self.requests.clear()
+            self.violations.clear()
 
     @property
     def chat_requests(self) -> list[RecordedRequest]:

@@ -15,6 +15,9 @@ def ensure_offline_defaults() -> None:
     os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("LITELLM_TELEMETRY", "False")
+    # litellm's own fetches (Anthropic beta-header table, tokenizers): bundled copies only
+    os.environ.setdefault("LITELLM_OFFLINE_MODE", "True")
+    os.environ.setdefault("LITELLM_LOCAL_ANTHROPIC_BETA_HEADERS", "True")
 
 
 ensure_offline_defaults()

@@ -25,8 +25,10 @@ Reliability:
 
 Keys come only from the environment: ``api_key_env`` names the variable, which is read
 at each call and never kept on the agent, written anywhere, or put into an error text.
-With ``api_base`` and no ``api_key_env`` a placeholder key is sent (local servers such as
-vLLM, Ollama or LM Studio ignore it), so a real OpenAI key is never sent to them.
+With ``api_base`` and no ``api_key_env`` a placeholder key is sent to local servers
+(``openai/``, ``hosted_vllm/``, ``ollama_chat/``... names: vLLM, Ollama or LM Studio ignore it),
+so a real OpenAI key is never sent to them; other names on an ``api_base`` (a proxy for
+``anthropic/`` or ``gemini/``) use the provider's own key variable when it is set.
 
 Image cap (``max_images``): see :mod:`vlmpose_core.agents.vlm_messages`, which builds the
 chat; :mod:`vlmpose_core.agents.vlm_failures` classifies what went wrong in a call.
@@ -60,7 +62,7 @@ from typing import Any, Literal
 
 from vlmpose_core import offline
 from vlmpose_core.agents.cache import CachedAnswer, ResponseCache
-from vlmpose_core.agents.vlm_failures import TransportFailure, classify_failure
+from vlmpose_core.agents.vlm_failures import TransportFailure, classify_failure, cut_short_note
 from vlmpose_core.agents.vlm_messages import check_kept, chat_messages, image_data_url, one_line, reask_turns
 from vlmpose_core.engine.agent import AgentReply, AgentRequest, Attempt, ImageInput
 from vlmpose_core.engine.answers import AnswerError, answer_text, parse_answer, response_schema
@@ -97,6 +99,7 @@ class _CallResult:
     retries: int
     seconds: float
     cached: bool = False
+    finish_reason: str | None = None
 
 
 class LiteLLMAgent:
@@ -183,7 +186,7 @@ class LiteLLMAgent:
                 parsed = parse_answer(request.kind, call.text, request.limits)
                 check_kept(parsed, kept, len(request.images))
             except AnswerError as exc:
-                attempt.error = one_line(str(exc))
+                attempt.error = one_line(cut_short_note(call.finish_reason) + str(exc))
                 messages = messages + reask_turns(call.text, attempt.error)
                 continue
             return AgentReply(answer=parsed, raw=call.text, attempts=attempts, model=self.name)
@@ -283,7 +286,7 @@ class LiteLLMAgent:
         text = redact(answer_text(_content(response)), _real_key(secret))
         prompt_tokens, completion_tokens = _usage(response)
         result = _CallResult(text, prompt_tokens, completion_tokens, _cost(litellm, response), retries,
-                             time.perf_counter() - start)
+                             time.perf_counter() - start, finish_reason=_finish_reason(response))
         if self.cache is not None and key is not None:
             self.cache.put(key, CachedAnswer(raw=text, model=self.name, prompt_tokens=prompt_tokens,
                                              completion_tokens=completion_tokens, cost_usd=result.cost_usd))
@@ -296,7 +299,11 @@ class LiteLLMAgent:
                 raise TransportFailure(f"environment variable {self.api_key_env} is not set; export it with the "
                                        f"API key for {self.name}", 0, 0.0)
             return value
-        return PLACEHOLDER_KEY if self.api_base else None
+        if not self.api_base:
+            return None
+        # a local server gets a placeholder; a hosted provider behind an api_base (a proxy) gets its
+        # own key variable as litellm reads it (ANTHROPIC_API_KEY, ...) when that is set
+        return None if not self._is_local_server() and _provider_key_set(self.name) else PLACEHOLDER_KEY
 
     def _backoff(self, retries: int) -> float:
         base = min(MAX_BACKOFF_SECONDS, self.retry_base_seconds * 2 ** retries)
@@ -320,6 +327,14 @@ def _count(value: Any, name: str) -> int:
     return value
 
 
+def _provider_key_set(model: str) -> bool:
+    """Whether the environment holds the key variable litellm reads for ``model``'s provider."""
+    try:
+        return bool(_litellm().validate_environment(model=model).get("keys_in_environment"))
+    except Exception:  # unknown provider
+        return False
+
+
 def _real_key(secret: str | None) -> str | None:
     """The key in use, unless it is the placeholder sent to local servers."""
     return None if secret == PLACEHOLDER_KEY else secret
@@ -333,6 +348,16 @@ def _content(response: Any) -> str:
     if isinstance(content, list):  # some providers return parts
         content = "".join(p.get("text", "") if isinstance(p, dict) else str(p) for p in content)
     return content or ""
+
+
+def _finish_reason(response: Any) -> str | None:
+    """The OpenAI-style finish reason litellm mapped from the provider's own (``length``,
+    ``content_filter``, ``stop``...), or None."""
+    try:
+        reason = response.choices[0].finish_reason
+    except (AttributeError, IndexError, KeyError, TypeError):
+        return None
+    return str(reason) if reason else None
 
 
 def _usage(response: Any) -> tuple[int | None, int | None]:

@@ -9,6 +9,7 @@ a request that could not be encoded are not. No text here ever holds the key.
 from __future__ import annotations
 
 import email.utils
+import json
 import math
 import re
 import time
@@ -48,7 +49,7 @@ def classify_failure(exc: Exception, litellm: Any, *, key: str | None, timeout: 
     """
     status = getattr(exc, "status_code", None)
     status = status if isinstance(status, int) else None
-    detail = redact(_detail(exc), key)
+    detail = redact(provider_reason(exc) or _detail(exc), key)
     if _caused_by(exc, UnicodeError):  # litellm tags a request it could not encode as HTTP 500
         return Failure("could not encode the request (it was never sent)", detail,
                        "; check the instruction and prompt texts for broken characters", False)
@@ -63,7 +64,8 @@ def classify_failure(exc: Exception, litellm: Any, *, key: str | None, timeout: 
     if isinstance(exc, litellm.APIConnectionError) or _is_connection_error(exc):  # litellm tags these HTTP 500
         return Failure(f"cannot connect to {api_base or 'the provider'}", "", "; is the server running?", True)
     if status is not None and status >= 500:
-        return Failure(f"server error (HTTP {status})", detail, "", True, retry_after_seconds(exc, max_retry_after))
+        shown = _provider_status(exc) or status  # litellm reports Anthropic's 529 "overloaded" as 500
+        return Failure(f"server error (HTTP {shown})", detail, "", True, retry_after_seconds(exc, max_retry_after))
     if isinstance(exc, litellm.AuthenticationError) or status in (401, 403):
         where = f"${api_key_env}" if api_key_env else "the provider's API key variable (or --api-key-env)"
         return Failure(f"the server refused the API key (HTTP {status or 401})", detail, f"; check {where}", False)
@@ -72,6 +74,20 @@ def classify_failure(exc: Exception, litellm: Any, *, key: str | None, timeout: 
     if status is not None:
         return Failure(f"request rejected (HTTP {status})", detail, "", False)
     return Failure(type(exc).__name__, detail, "", False)
+
+
+CUT_SHORT = {
+    "length": "the answer stopped at the output token limit (finish reason length)",
+    "content_filter": "the provider's safety filter stopped the answer (finish reason content_filter)",
+}
+"""Finish reasons (litellm's OpenAI spelling of Anthropic's max_tokens / refusal, Gemini's MAX_TOKENS /
+SAFETY, Ollama's length) that explain an answer which does not parse."""
+
+
+def cut_short_note(finish_reason: str | None) -> str:
+    """'<why the answer was cut short>: ' for a finish reason in :data:`CUT_SHORT`, else ''."""
+    note = CUT_SHORT.get(finish_reason or "")
+    return f"{note}: " if note else ""
 
 
 def retry_after_seconds(exc: Exception, cap: float) -> float | None:
@@ -100,6 +116,36 @@ def retry_after_seconds(exc: Exception, cap: float) -> float | None:
     return min(max(seconds, 0.0), cap)
 
 
+def provider_reason(exc: Exception) -> str:
+    """': <provider> says <reason>: <message>' from the provider's own error body inside ``exc``
+    (Anthropic ``error.type``, Gemini ``error.status``, Ollama's ``error`` text, vLLM / OpenAI
+    ``type`` and ``message``), or '' when the text holds no such body."""
+    text = str(exc)
+    body = None
+    decoder = json.JSONDecoder()
+    for start in (i for i, ch in enumerate(text) if ch == "{"):
+        try:
+            body, _ = decoder.raw_decode(text, start)
+            break
+        except ValueError:
+            continue
+    if not isinstance(body, dict):
+        return ""
+    error = body.get("error", body)
+    if isinstance(error, str):
+        reason, message = "", error
+    elif isinstance(error, dict):
+        reason = error.get("status") or error.get("type") or ""
+        message = error.get("message") or ""
+    else:
+        return ""
+    if not message and not reason:
+        return ""
+    provider = getattr(exc, "llm_provider", None) or "the provider"
+    words = one_line(f"{reason}: {message}" if reason and message else reason or message)
+    return f": {provider} says " + (words[:200] + "..." if len(words) > 200 else words)
+
+
 def _detail(exc: Exception) -> str:
     """The server's own words, shortened: ': <message>' or ''."""
     text = one_line(str(exc))
@@ -110,6 +156,18 @@ def _detail(exc: Exception) -> str:
     if not text:
         return ""
     return ": " + (text[:200] + "..." if len(text) > 200 else text)
+
+
+def _provider_status(exc: BaseException | None) -> int | None:
+    """The HTTP status the provider itself sent: the last one set along the chain of causes."""
+    found = None
+    for _ in range(8):
+        if exc is None:
+            break
+        code = getattr(exc, "status_code", None)
+        found = code if isinstance(code, int) else found
+        exc = exc.__cause__ or exc.__context__
+    return found
 
 
 def _caused_by(exc: BaseException | None, kind: type[BaseException]) -> bool:

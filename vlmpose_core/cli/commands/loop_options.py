@@ -16,6 +16,8 @@ AGENT_FLAGS = (  # (flag, dest, agent option, type, metavar, help)
     ("--max-images", "max_images", "max_images", int, "N", "most images per call (for servers that limit it)"),
     ("--max-image-side", "max_image_side", "max_image_side", int, "N", "downscale images sent to the model to this side"),
     ("--reasoning-effort", "reasoning_effort", "reasoning_effort", str, "LEVEL", "reasoning effort where supported"),
+    ("--structured-output", "structured_output", "structured_output", str, "auto|on|off",
+     "JSON-schema output: auto (where litellm says the provider has it), on, off"),
     ("--cache-dir", "cache_dir", "cache_dir", str, "DIR", "response cache folder (identical requests answered from disk)"),
 )
 

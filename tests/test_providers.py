@@ -1,0 +1,163 @@
+"""Conformance: `vlmpose run` against loopback emulations of each provider's own wire protocol.
+
+Each server (tests/provider_servers.py) checks the body litellm sends against the provider's
+documented shape and answers in the provider's own shape; the run must pass end to end with no
+request the provider would refuse, with tokens and cost taken from the provider's usage fields,
+and a provider's error body must come out as one line naming the provider and its reason.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from typing import Callable
+
+import pytest
+
+from openai_server import OpenAIServer, Reply
+from provider_servers import AnthropicServer, GeminiServer, OllamaServer, OpenAIChatServer, VLLMServer
+from scripted_agent import NO, YES, action
+from vlmpose_core.cli.main import main as cli_main
+
+
+@dataclass(frozen=True)
+class Provider:
+    """One protocol under test: its server, a model name litellm routes to it, the key variable."""
+
+    server: Callable[..., OpenAIServer]
+    model: str
+    key_env: str | None
+    extra: tuple[str, ...] = ()
+
+
+PROVIDERS = {
+    # with --structured-output on the OpenAI server sees (and checks) a JSON-schema response_format
+    "openai": Provider(OpenAIChatServer, "openai/gpt-4o", "FAKE_OPENAI_KEY", ("--structured-output", "on")),
+    "anthropic": Provider(AnthropicServer, "anthropic/claude-sonnet-4-5", "FAKE_ANTHROPIC_KEY"),
+    "gemini": Provider(GeminiServer, "gemini/gemini-2.5-flash", "FAKE_GEMINI_KEY"),
+    "ollama": Provider(OllamaServer, "ollama_chat/qwen2.5vl:7b", None),
+    "hosted_vllm": Provider(VLLMServer, "hosted_vllm/Qwen/Qwen2.5-VL-7B-Instruct", None),
+}
+USAGE = (1234, 56)  # (prompt, completion) tokens every scripted answer reports in the provider's own fields
+
+
+def _run(provider: Provider, server: OpenAIServer, out, kitchen_path, *extra: str) -> int:
+    args = ["run", "--scene", str(kitchen_path), "--instruction", "put the mug to the left of the plate",
+            "--model", provider.model, "--api-base", server.url, "--target", "mug", "--related", "plate",
+            "--views", "2", "--size", "96", "--max-iterations", "2", "--retries", "0", "--out", str(out),
+            *provider.extra, *extra]
+    if provider.key_env:
+        args += ["--api-key-env", provider.key_env]
+    return cli_main(args)
+
+
+@pytest.fixture
+def keys(monkeypatch):
+    for p in PROVIDERS.values():
+        if p.key_env:
+            monkeypatch.setenv(p.key_env, f"test-key-for-{p.key_env.lower()}")
+
+
+def _expected_cost(model: str, prompt: int, completion: int) -> float | None:
+    import litellm
+
+    try:
+        a, b = litellm.cost_per_token(model=model, prompt_tokens=prompt, completion_tokens=completion)
+    except Exception:  # noqa: BLE001 - not in the cost map: vlmpose records no cost
+        return None
+    return a + b
+
+
+@pytest.mark.parametrize("name", list(PROVIDERS))
+def test_run_passes_on_the_providers_own_protocol(name, kitchen_path, tmp_path, keys):
+    provider = PROVIDERS[name]
+    answers = [json.dumps(NO), json.dumps(action((0.5, 0, 0), "z", 30)), json.dumps(YES)]
+    with provider.server(*(Reply(a, usage=USAGE) for a in answers)) as server:
+        code = _run(provider, server, tmp_path / "out", kitchen_path)
+        assert server.violations == []  # nothing the real provider would have refused
+        posts = [r for r in server.requests if r.method == "POST" and server.side_answer(r) is None]
+    assert code == 0
+    assert len(posts) == 3
+    result = json.loads((tmp_path / "out" / "result.json").read_text())
+    assert result["status"] == "faithful" and result["iterations"] == 1
+    expected_cost = _expected_cost(provider.model, *USAGE)
+    for call in result["calls"]:
+        assert (call["prompt_tokens"], call["completion_tokens"]) == USAGE
+        if expected_cost is None:
+            assert call["cost_usd"] in (None, 0.0)
+        else:
+            assert call["cost_usd"] == pytest.approx(expected_cost)
+    if name in ("anthropic", "gemini"):
+        assert expected_cost  # the paid providers are priced from their own usage fields
+    if provider.key_env:  # the key went where the provider reads it, and nowhere in the session
+        secret = f"test-key-for-{provider.key_env.lower()}"
+        header = {"anthropic": "x-api-key", "gemini": "x-goog-api-key"}.get(name, "authorization")
+        assert secret in posts[0].headers.get(header, "")
+        assert not any(secret.encode() in p.read_bytes() for p in (tmp_path / "out").rglob("*") if p.is_file())
+
+
+def _structured(name: str, body: dict) -> bool:
+    """Whether the request asked for JSON-schema output in that provider's own spelling."""
+    if name == "anthropic":
+        return body.get("output_format", {}).get("type") == "json_schema"
+    if name == "gemini":
+        return "response_json_schema" in body.get("generationConfig", {})
+    return (body.get("response_format") or {}).get("type") == "json_schema"
+
+
+@pytest.mark.parametrize("name", ["openai", "anthropic", "gemini"])
+def test_structured_output_is_sent_in_the_providers_spelling(name, kitchen_path, tmp_path, keys):
+    provider = PROVIDERS[name]
+    with provider.server(Reply(json.dumps(YES), usage=USAGE)) as server:
+        _run(provider, server, tmp_path / "out", kitchen_path)
+        assert server.violations == []
+        assert _structured(name, server.requests[0].json)
+
+
+ERRORS = {  # provider -> (scripted error reply, words the one line must hold)
+    "anthropic": (Reply(status=529), ("anthropic", "overloaded", "HTTP 529")),
+    "gemini": (Reply(status=429), ("gemini", "RESOURCE_EXHAUSTED")),
+    "openai": (Reply("The server had an error while processing your request", status=500), ("openai", "500")),
+    "ollama": (Reply('model "qwen2.5vl:7b" not found, try pulling it first', status=404), ("ollama", "not found")),
+    "hosted_vllm": (Reply("The model `x` does not exist.", status=404), ("hosted_vllm", "does not exist")),
+}
+
+
+@pytest.mark.parametrize("name", list(ERRORS))
+def test_provider_error_body_becomes_one_line(name, kitchen_path, tmp_path, keys, capsys):
+    provider = PROVIDERS[name]
+    reply, words = ERRORS[name]
+    with provider.server(default=reply) as server:
+        code = _run(provider, server, tmp_path / "out", kitchen_path)
+    assert code == 1
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("vlmpose run: error: ")
+    for word in words:
+        assert word.lower() in err.lower(), err
+    assert "{" not in err and "Traceback" not in err  # the provider's reason, not its JSON body
+
+
+@pytest.mark.parametrize("name,finish,words", [("anthropic", "length", "output token limit"),
+                                               ("gemini", "safety", "safety"),
+                                               ("gemini", "length", "output token limit"),
+                                               ("ollama", "length", "output token limit")])
+def test_cut_or_blocked_answer_is_named_and_asked_again(name, finish, words, kitchen_path, tmp_path, keys):
+    provider = PROVIDERS[name]
+    cut = '{"Faithfulness": "Ye' if finish == "length" else ""
+    with provider.server(Reply(cut, finish=finish, usage=USAGE), Reply(json.dumps(YES), usage=USAGE)) as server:
+        code = _run(provider, server, tmp_path / "out", kitchen_path)
+        assert server.violations == []
+    assert code == 0
+    steps = [json.loads(line) for line in (tmp_path / "out" / "steps.jsonl").read_text().splitlines()]
+    attempts = next(s for s in steps if s.get("event") == "step")["attempts"]
+    assert len(attempts) == 2 and words in attempts[0]["error"]
+    assert attempts[1]["error"] is None
+
+
+def test_hosted_provider_behind_an_api_base_gets_its_own_key_variable(kitchen_path, tmp_path, monkeypatch):
+    """No --api-key-env: an anthropic/ name on an api_base (a proxy) sends ANTHROPIC_API_KEY, not a placeholder."""
+    monkeypatch.setenv("ANTHROPIC_API_KEY", "test-key-from-anthropic-variable")
+    provider = Provider(AnthropicServer, "anthropic/claude-sonnet-4-5", None)
+    with AnthropicServer(Reply(json.dumps(YES), usage=USAGE)) as server:
+        assert _run(provider, server, tmp_path / "out", kitchen_path) == 0
+        assert server.requests[0].headers["x-api-key"] == "test-key-from-anthropic-variable"
