@@ -83,6 +83,10 @@ class OpenAIChatServer(OpenAIServer):
     MAX_IMAGES = 500
     ROLES = ("system", "developer", "user", "assistant")
 
+    def images_sent(self, request: RecordedRequest) -> list[tuple[str | None, str]]:
+        """(media type, base64 data) of every image in ``request``, in order."""
+        return [_data_url_parts(url) for url in request.images()]
+
     def problems(self, request: RecordedRequest) -> list[str]:
         if not request.path.rstrip("/").endswith("/chat/completions"):
             return [f"no route {request.path}"]
@@ -217,6 +221,10 @@ class AnthropicServer(OpenAIServer):
     def url(self) -> str:
         return f"http://127.0.0.1:{self.port}"
 
+    def images_sent(self, request: RecordedRequest) -> list[tuple[str | None, str]]:
+        return [(b["source"].get("media_type"), b["source"].get("data", "")) for m in (request.json or {})["messages"]
+                if isinstance(m.get("content"), list) for b in m["content"] if b.get("type") == "image"]
+
     def problems(self, request: RecordedRequest) -> list[str]:
         if request.path.split("?")[0].rstrip("/") != "/v1/messages":
             return [f"no route {request.path}"]
@@ -337,6 +345,15 @@ class GeminiServer(OpenAIServer):
     def url(self) -> str:
         return f"http://127.0.0.1:{self.port}/v1beta"
 
+    def images_sent(self, request: RecordedRequest) -> list[tuple[str | None, str]]:
+        out = []
+        for turn in (request.json or {}).get("contents", []):
+            for part in turn.get("parts", []):
+                inline = part.get("inline_data", part.get("inlineData"))
+                if inline:
+                    out.append((inline.get("mime_type", inline.get("mimeType")), inline.get("data", "")))
+        return out
+
     def problems(self, request: RecordedRequest) -> list[str]:
         parts = urlsplit(request.path)
         if not re.fullmatch(r"/v1beta/models/[\w.\-]+:generateContent", parts.path):
@@ -441,6 +458,10 @@ class OllamaServer(OpenAIServer):
                                 "details": {"family": "qwen25vl", "parameter_size": "8.3B"},
                                 "model_info": {"general.architecture": "qwen25vl", "qwen25vl.context_length": 128000},
                                 "capabilities": ["completion", "vision"]}).encode()
+
+    def images_sent(self, request: RecordedRequest) -> list[tuple[str | None, str]]:
+        return [("image/jpeg" if d.startswith("/9j/") else "image/png", d)
+                for m in (request.json or {}).get("messages", []) for d in m.get("images") or []]
 
     def problems(self, request: RecordedRequest) -> list[str]:
         if request.path.rstrip("/") != "/api/chat":

@@ -89,6 +89,11 @@ def test_run_passes_on_the_providers_own_protocol(name, kitchen_path, tmp_path, 
             assert call["cost_usd"] == pytest.approx(expected_cost)
     if name in ("anthropic", "gemini"):
         assert expected_cost  # the paid providers are priced from their own usage fields
+    steps = [json.loads(line) for line in (tmp_path / "out" / "steps.jsonl").read_text().splitlines()]
+    attempts = [a for s in steps if s.get("event") == "step" for a in s["attempts"]]
+    assert len(attempts) == len(posts)  # each call notes the image bytes that reached the server
+    assert [a["image_bytes"] for a in attempts] == [sum(len(d) for _, d in server.images_sent(r)) for r in posts]
+    assert all(a["image_bytes"] > 0 for a in attempts)
     if provider.key_env:  # the key went where the provider reads it, and nowhere in the session
         secret = f"test-key-for-{provider.key_env.lower()}"
         header = {"anthropic": "x-api-key", "gemini": "x-goog-api-key"}.get(name, "authorization")

@@ -63,7 +63,8 @@ from typing import Any, Literal
 from vlmpose_core import offline
 from vlmpose_core.agents.cache import CachedAnswer, ResponseCache
 from vlmpose_core.agents.vlm_failures import TransportFailure, classify_failure, cut_short_note
-from vlmpose_core.agents.vlm_messages import check_kept, chat_messages, image_data_url, one_line, reask_turns
+from vlmpose_core.agents.image_policy import IMAGE_POLICIES, ImagePolicy, PreparedImage, prepare_images, rule_for
+from vlmpose_core.agents.vlm_messages import check_kept, chat_messages, one_line, reask_turns, select_images
 from vlmpose_core.engine.agent import AgentReply, AgentRequest, Attempt, ImageInput
 from vlmpose_core.engine.answers import AnswerError, answer_text, parse_answer, response_schema
 from vlmpose_core.errors import StepError, VlmposeError
@@ -112,6 +113,9 @@ class LiteLLMAgent:
     max_reasks : re-asks after an answer that does not parse.
     image_format : ``"png"`` or ``"jpeg"`` (with ``jpeg_quality`` 1-100).
     max_image_side : downscale images whose longer side exceeds this (pixels).
+    image_policy : ``"auto"`` (each image at the size the provider uses, JPEG where PNG would break
+        its byte limits; :mod:`vlmpose_core.agents.image_policy`) or ``"original"`` (as rendered).
+        Either way a request the provider must refuse for size is never sent.
     max_images : at most this many images per call (see the module docstring).
     reasoning_effort : passed through where litellm says the model supports it.
     structured_output : ``"auto"`` (JSON-schema ``response_format`` when litellm knows the
@@ -126,6 +130,7 @@ class LiteLLMAgent:
                  timeout: float = 120.0, max_retries: int = 3, max_reasks: int = 2,
                  image_format: Literal["png", "jpeg"] = "png", jpeg_quality: int = 90,
                  max_image_side: int | None = None, max_images: int | None = None,
+                 image_policy: ImagePolicy = "auto",
                  reasoning_effort: str | None = None, structured_output: StructuredOutput | bool = "auto",
                  cache_dir: str | os.PathLike[str] | None = None, retry_base_seconds: float = 1.0,
                  max_retry_after: float = 60.0, **ignored: Any) -> None:
@@ -151,6 +156,10 @@ class LiteLLMAgent:
         self.jpeg_quality = jpeg_quality
         self.max_image_side = None if max_image_side is None else _positive(max_image_side, "max_image_side", int)
         self.max_images = None if max_images is None else _positive(max_images, "max_images", int)
+        if image_policy not in IMAGE_POLICIES:
+            raise VlmposeError(f"image policy must be 'auto' or 'original', got {image_policy!r}")
+        self.image_policy: ImagePolicy = image_policy
+        self.image_rule = rule_for(self.name, self.api_base)
         self.reasoning_effort = reasoning_effort or None
         if isinstance(structured_output, bool):
             structured_output = "on" if structured_output else "off"
@@ -169,18 +178,23 @@ class LiteLLMAgent:
     # -- the Agent protocol ---------------------------------------------------------
     def answer(self, request: AgentRequest) -> AgentReply:
         """Ask the model, re-asking on answers that do not parse; raises StepError when it gives up."""
-        messages, kept = self.build_messages(request)
+        messages, kept, prepared = self._messages(request)
+        image_bytes = sum(p.data_bytes for p in prepared)
+        tokens = [p.tokens for p in prepared]
+        image_tokens = None if None in tokens else sum(tokens)
         response_format = self._response_format(request.kind)
         attempts: list[Attempt] = []
         for _ in range(self.max_reasks + 1):
             try:
                 call = self._call(messages, response_format)
             except TransportFailure as exc:
-                attempts.append(Attempt(raw="", error=exc.text, seconds=exc.seconds, retries=exc.retries))
+                attempts.append(Attempt(raw="", error=exc.text, seconds=exc.seconds, retries=exc.retries,
+                                        image_bytes=image_bytes, image_tokens=image_tokens))
                 raise _step_error(f"{request.role} step failed: {exc.text}", attempts) from None
             attempt = Attempt(raw=call.text, seconds=call.seconds, prompt_tokens=call.prompt_tokens,
                               completion_tokens=call.completion_tokens, cost_usd=call.cost_usd,
-                              retries=call.retries, cached=call.cached)
+                              retries=call.retries, cached=call.cached, image_bytes=image_bytes,
+                              image_tokens=image_tokens)
             attempts.append(attempt)
             try:
                 parsed = parse_answer(request.kind, call.text, request.limits)
@@ -198,11 +212,28 @@ class LiteLLMAgent:
     # -- messages -----------------------------------------------------------------
     def build_messages(self, request: AgentRequest) -> tuple[list[dict[str, Any]], tuple[int, ...]]:
         """OpenAI-format messages for ``request`` and the image numbers actually attached."""
-        return chat_messages(request, self.max_images, self.encode_image)
+        messages, kept, _ = self._messages(request)
+        return messages, kept
 
-    def encode_image(self, image: ImageInput) -> str:
-        """``data:image/...;base64,...`` URL of one image (downscaled and encoded as configured)."""
-        return image_data_url(image, self.image_format, self.jpeg_quality, self.max_image_side)
+    def _messages(self, request: AgentRequest) -> tuple[list[dict[str, Any]], tuple[int, ...], list[PreparedImage]]:
+        """The messages, the attached image numbers, and those images as sent (sizes, token estimates).
+
+        Raises StepError (one line, nothing sent) when the request would break the provider's limits.
+        """
+        images = list(request.images)
+        kept = select_images(images, self.max_images)
+        attached = [im for im in images if im.number in kept]
+        text_bytes = sum(len(t.encode("utf-8", "replace")) for t in
+                         (request.system, request.user, *(m.text for m in request.memory)))
+        try:
+            prepared = prepare_images([_pixels(im) for im in attached], self.image_rule, policy=self.image_policy,
+                                      image_format=self.image_format, jpeg_quality=self.jpeg_quality,
+                                      max_side=self.max_image_side, text_bytes=text_bytes, model=self.name)
+        except VlmposeError as exc:
+            raise _step_error(f"{request.role} step failed: {exc}", []) from None
+        by_number = {im.number: p for im, p in zip(attached, prepared)}
+        messages, kept_numbers = chat_messages(request, self.max_images, lambda im: by_number[im.number].url)
+        return messages, kept_numbers, prepared
 
     # -- provider capabilities --------------------------------------------------------
     def _is_local_server(self) -> bool:
@@ -333,6 +364,16 @@ def _provider_key_set(model: str) -> bool:
         return bool(_litellm().validate_environment(model=model).get("keys_in_environment"))
     except Exception:  # unknown provider
         return False
+
+
+def _pixels(image: ImageInput) -> Any:
+    """The (H, W, 3) uint8 RGB pixels of ``image`` (an alpha channel is dropped)."""
+    import numpy as np
+
+    pixels = np.asarray(image.pixels)
+    if pixels.dtype != np.uint8 or pixels.ndim != 3 or pixels.shape[2] not in (3, 4):
+        raise VlmposeError(f"image {image.number} must be (H, W, 3) uint8 RGB, got {pixels.shape} {pixels.dtype}")
+    return pixels[..., :3]
 
 
 def _real_key(secret: str | None) -> str | None:

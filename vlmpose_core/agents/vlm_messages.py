@@ -10,8 +10,6 @@ the bad answer back as an assistant message and the validation error as a user m
 
 from __future__ import annotations
 
-import base64
-import io
 from functools import lru_cache
 from importlib import resources
 from typing import Any, Callable
@@ -20,11 +18,6 @@ import numpy as np
 
 from vlmpose_core.engine.agent import AgentRequest, ImageInput
 from vlmpose_core.engine.answers import AnswerError
-from vlmpose_core.errors import VlmposeError
-
-PNG_COMPRESS_LEVEL = 4
-"""zlib level for PNG images: a balance of upload size and encoding time (~25 ms per 1024^2 render)."""
-
 
 @lru_cache(maxsize=None)
 def vlm_template(name: str) -> str:
@@ -36,7 +29,8 @@ def chat_messages(request: AgentRequest, max_images: int | None,
                   encode: Callable[[ImageInput], str]) -> tuple[list[dict[str, Any]], tuple[int, ...]]:
     """OpenAI-format messages for ``request`` and the image numbers actually attached.
 
-    max_images : attach at most this many images (None: all). encode : image -> data URL.
+    max_images : attach at most this many images (None: all). encode : image -> data URL
+    (called for the attached ones only).
     """
     images = list(request.images)
     kept = select_images(images, max_images)
@@ -63,27 +57,6 @@ def reask_turns(answer: str, error: str) -> list[dict[str, Any]]:
     """The two messages appended for a re-ask: the bad ``answer`` and the one-line ``error``."""
     return [{"role": "assistant", "content": answer.strip() or "(empty answer)"},
             {"role": "user", "content": vlm_template("vlm_reask.txt").format(error=error)}]
-
-
-def image_data_url(image: ImageInput, image_format: str, jpeg_quality: int, max_side: int | None) -> str:
-    """``data:image/...;base64,...`` URL of one image: downscaled so its longer side is at most
-    ``max_side`` pixels (None: as is), encoded as ``image_format`` ("png" or "jpeg")."""
-    from PIL import Image
-
-    pixels = np.asarray(image.pixels)
-    if pixels.dtype != np.uint8 or pixels.ndim != 3 or pixels.shape[2] not in (3, 4):
-        raise VlmposeError(f"image {image.number} must be (H, W, 3) uint8 RGB, got {pixels.shape} {pixels.dtype}")
-    pil = Image.fromarray(np.ascontiguousarray(pixels[..., :3]))
-    side = max_side
-    if side and max(pil.size) > side:
-        scale = side / max(pil.size)
-        pil = pil.resize((max(1, round(pil.width * scale)), max(1, round(pil.height * scale))), Image.LANCZOS)
-    buf = io.BytesIO()
-    if image_format == "jpeg":
-        pil.save(buf, "JPEG", quality=jpeg_quality)
-    else:
-        pil.save(buf, "PNG", compress_level=PNG_COMPRESS_LEVEL)
-    return f"data:image/{image_format};base64," + base64.b64encode(buf.getvalue()).decode("ascii")
 
 
 def select_images(images: list[ImageInput], cap: int | None) -> list[int]:

@@ -102,6 +102,8 @@ class Attempt:
     cost_usd: float | None = None
     retries: int = 0
     cached: bool = False
+    image_bytes: int | None = None  # base64 bytes of the images sent in this call
+    image_tokens: int | None = None  # the provider's published estimate of their input tokens
 
 
 @dataclass

@@ -13,6 +13,9 @@ AGENT_FLAGS = (  # (flag, dest, agent option, type, metavar, help)
      "first wait before a retry, doubled each time (default 1; a server's Retry-After wins)"),
     ("--image-format", "image_format", "image_format", str, "png|jpeg", "png or jpeg for images sent to the model"),
     ("--jpeg-quality", "jpeg_quality", "jpeg_quality", int, "N", "JPEG quality 1-100"),
+    ("--image-policy", "image_policy", "image_policy", str, "auto|original",
+     "auto (default): images at the size the provider uses, JPEG where PNG would break its limits; "
+     "original: as rendered"),
     ("--max-images", "max_images", "max_images", int, "N", "most images per call (for servers that limit it)"),
     ("--max-image-side", "max_image_side", "max_image_side", int, "N", "downscale images sent to the model to this side"),
     ("--reasoning-effort", "reasoning_effort", "reasoning_effort", str, "LEVEL", "reasoning effort where supported"),
