@@ -272,8 +272,8 @@ def encode(pixels: np.ndarray, size: tuple[int, int], fmt: str, jpeg_quality: in
     from PIL import Image
 
     pil = Image.fromarray(np.ascontiguousarray(pixels[..., :3]))
-    if pil.size != tuple(size):
-        pil = pil.resize(size, Image.LANCZOS)
+    if pil.size != tuple(size):  # area averaging: no ringing, so flat-shaded renders stay small as PNG
+        pil = pil.resize(size, Image.BOX)
     buf = io.BytesIO()
     if fmt == "jpeg":
         pil.save(buf, "JPEG", quality=jpeg_quality)
