@@ -89,7 +89,7 @@ LIMITS: dict[str, Limits] = {
     # https://docs.vllm.ai/en/latest/serving/openai_compatible_server.html : limits are the server's
     # flags (--limit-mm-per-prompt); none is known from here
     "vllm": Limits("the OpenAI-compatible server", "https://docs.vllm.ai/en/latest/serving/openai_compatible_server.html"),
-    "other": Limits("this provider", "(no published limits known to vlmpose)"),
+    "other": Limits("this provider", ""),  # no published limits known to vlmpose
 }
 _PREFIX_PROTOCOL = {"anthropic": "anthropic", "gemini": "gemini", "ollama": "ollama", "ollama_chat": "ollama",
                     "hosted_vllm": "vllm", "openai": "openai"}

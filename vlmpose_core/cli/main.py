@@ -12,7 +12,7 @@ import importlib
 import os
 import sys
 
-COMMANDS = ("render", "run", "bench", "evaluate")
+COMMANDS = ("render", "run", "bench", "evaluate", "doctor")
 
 
 def build_parser() -> argparse.ArgumentParser:
