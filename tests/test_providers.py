@@ -166,3 +166,84 @@ def test_hosted_provider_behind_an_api_base_gets_its_own_key_variable(kitchen_pa
     with AnthropicServer(Reply(json.dumps(YES), usage=USAGE)) as server:
         assert _run(provider, server, tmp_path / "out", kitchen_path) == 0
         assert server.requests[0].headers["x-api-key"] == "test-key-from-anthropic-variable"
+
+
+def _png(side: int = 8, fmt: str = "PNG") -> str:
+    import base64
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.full((side, side, 3), 128, np.uint8)).save(buf, fmt)
+    return base64.b64encode(buf.getvalue()).decode()
+
+
+def _anthropic(blocks, **extra) -> dict:
+    return {"model": "claude-sonnet-4-5", "max_tokens": 100,
+            "messages": [{"role": "user", "content": blocks}], **extra}
+
+
+def _image_block(data: str, media: str = "image/png") -> dict:
+    return {"type": "image", "source": {"type": "base64", "media_type": media, "data": data}}
+
+
+BAD_REQUESTS = {  # name -> (server, path, body, words in the provider's error body)
+    "anthropic system role": (AnthropicServer, "/v1/messages",
+                              {**_anthropic("hi"), "messages": [{"role": "system", "content": "be brief"},
+                                                                {"role": "user", "content": "hi"}]},
+                              "top-level system field"),
+    "anthropic media type lies": (AnthropicServer, "/v1/messages", _anthropic([_image_block(_png(fmt="JPEG"))]),
+                                  "media type says png but the data is jpeg"),
+    "anthropic data URL": (AnthropicServer, "/v1/messages",
+                           _anthropic([_image_block("data:image/png;base64," + _png())]), "bare base64"),
+    "anthropic image over 5 MB": (AnthropicServer, "/v1/messages",
+                                  _anthropic([_image_block("A" * (5 * 1024 * 1024 + 4))]), "exceeds 5 MB"),
+    "anthropic no max_tokens": (AnthropicServer, "/v1/messages",
+                                {"model": "claude-sonnet-4-5", "messages": [{"role": "user", "content": "hi"}]},
+                                "max_tokens"),
+    "gemini bad base64": (GeminiServer, "/v1beta/models/gemini-2.5-flash:generateContent",
+                          {"contents": [{"role": "user", "parts": [{"inline_data": {"mime_type": "image/png",
+                                                                                    "data": "not base64!"}}]}]},
+                          "not valid base64"),
+    "gemini system role": (GeminiServer, "/v1beta/models/gemini-2.5-flash:generateContent",
+                           {"contents": [{"role": "system", "parts": [{"text": "be brief"}]}]}, "valid role"),
+    "ollama data URL": (OllamaServer, "/api/chat",
+                        {"model": "qwen2.5vl:7b", "stream": False,
+                         "messages": [{"role": "user", "content": "hi", "images": ["data:image/png;base64," + _png()]}]},
+                        "bare base64"),
+    "openai schema name": (OpenAIChatServer, "/v1/chat/completions",
+                           {"model": "gpt-4o", "messages": [{"role": "user", "content": "hi"}],
+                            "response_format": {"type": "json_schema", "json_schema": {"name": "two words",
+                                                                                       "schema": {}}}},
+                           "not a valid name"),
+    "vllm too many images": (VLLMServer, "/v1/chat/completions",
+                             {"model": "Qwen/Qwen2.5-VL-7B-Instruct", "messages": [{"role": "user", "content": [
+                                 {"type": "image_url", "image_url": {"url": "data:image/png;base64," + _png()}}] * 17}]},
+                             "At most 16 image(s)"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_REQUESTS))
+def test_servers_refuse_what_the_provider_refuses(case, keys):
+    """The emulations are strict: a body the provider documents as invalid gets its own error body."""
+    import urllib.error
+    import urllib.request
+
+    server_class, path, body, words = BAD_REQUESTS[case]
+    with server_class(default=Reply(json.dumps(YES))) as server:
+        root = f"http://127.0.0.1:{server.port}"
+        request = urllib.request.Request(root + path, data=json.dumps(body).encode(),
+                                         headers={"Content-Type": "application/json", "x-api-key": "k",
+                                                  "anthropic-version": "2023-06-01", "x-goog-api-key": "k"})
+        with pytest.raises(urllib.error.HTTPError) as err:
+            urllib.request.urlopen(request, timeout=10)
+        assert server.violations and any(words in v for v in server.violations)
+    assert err.value.code == 400
+    error = json.loads(err.value.read())
+    assert words in json.dumps(error)
+    if server_class is AnthropicServer:
+        assert error["type"] == "error" and error["error"]["type"] == "invalid_request_error"
+    elif server_class is GeminiServer:
+        assert error["error"]["status"] == "INVALID_ARGUMENT" and error["error"]["code"] == 400
