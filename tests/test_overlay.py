@@ -8,7 +8,8 @@ import pytest
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.geometry.frame import AXIS_COLORS_RGB
 from vlmpose_core.scene.io import load_scene, sample_scene_path
-from vlmpose_core.render.overlay import axis_arrows, default_axis_length, draw_view_number, label_objects
+from vlmpose_core.render.overlay import (LABEL_PALETTE, axis_arrows, default_axis_length, draw_view_number,
+                                         label_objects)
 from vlmpose_core.geometry.pose import axis_length
 from vlmpose_core.render.framing import orbit_cameras
 from vlmpose_core.render.renderer import Renderer
@@ -111,11 +112,44 @@ def test_label_objects_numbers_visible_objects(kitchen, renderer):
     assert list(labels) == list(range(1, len(labels) + 1))
     assert "table" not in labels.values()  # scenery is not a candidate
     assert {"mug", "teapot", "plate", "bowl"} <= set(labels.values())
-    mug = view.ids == kitchen.index("mug")
-    assert (rgb[mug] != view.rgb[mug]).any(axis=1).mean() > 0.5  # tinted
     # an object hidden from this view gets no label
     hidden_view, = renderer.render([view.camera], hidden=["mug"], number_views=False)
     _, labels2 = label_objects(hidden_view, kitchen)
     assert "mug" not in labels2.values()
     with pytest.raises(VlmposeError, match="no object named"):
         label_objects(view, kitchen, ["dragon"])
+
+
+def _hue_sat(rgb_pixels: np.ndarray) -> tuple[float, float]:
+    """Median hue (degrees) and saturation (0-1) of (N, 3) uint8 pixels."""
+    import cv2
+
+    hsv = cv2.cvtColor(rgb_pixels.reshape(-1, 1, 3).astype(np.uint8), cv2.COLOR_RGB2HSV_FULL).reshape(-1, 3)
+    return float(np.median(hsv[:, 0])) * 360 / 256, float(np.median(hsv[:, 1])) / 255
+
+
+def test_selection_image_keeps_object_colours_and_outlines_them(kitchen, renderer):
+    """An instruction names colours ("the blue mug"): inside each labelled object the hue and the
+    saturation stay those of the render; the object is marked by an outline in its label colour."""
+    import cv2
+
+    view, = renderer.render(orbit_cameras(kitchen, None, n_views=1, size=SIZE), number_views=False)
+    rgb, labels = label_objects(view, kitchen)
+    old_tint, _ = label_objects(view, kitchen, alpha=0.4)  # the earlier look: a 40 % tint
+    shifted = []
+    for number, name in labels.items():
+        mask = view.ids == kitchen.index(name)
+        inner = cv2.erode(mask.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)
+        inner &= (old_tint != rgb).any(axis=2)  # the object's own pixels: not under its label box or outline
+        if inner.sum() < 20:
+            continue
+        (h0, s0), (h1, s1) = _hue_sat(view.rgb[inner]), _hue_sat(rgb[inner])
+        if s0 > 0.25:  # a coloured object: the same colour word still fits
+            assert min(abs(h0 - h1), 360 - abs(h0 - h1)) < 15, (name, h0, h1)
+            assert s1 > 0.7 * s0, (name, s0, s1)
+            h2, _ = _hue_sat(old_tint[inner])
+            shifted.append(min(abs(h0 - h2), 360 - abs(h0 - h2)) >= 15)
+        edge = mask & ~cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        colour = LABEL_PALETTE[(number - 1) % len(LABEL_PALETTE)]
+        assert _colour_mask(rgb[None, edge], colour, tol=70).mean() > 0.5, name  # outlined in its label colour
+    assert any(shifted)  # the check can fail: the old 40 % tint moved some object's hue

@@ -104,3 +104,19 @@ def test_a_copy_of_the_shipped_prompt_folder_is_a_valid_prompt_folder(tmp_path):
             (tmp_path / item.name).write_text(item.read_text(encoding="utf-8"))
     prompts = PromptSet(directory=tmp_path)
     assert prompts.text("evaluator") == default_template("evaluator")
+
+
+@pytest.mark.parametrize("evaluator_axes", [False, True])
+def test_arrow_colours_are_named_only_for_images_that_show_the_arrows(kitchen_scene, evaluator_axes):
+    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO, YES], "proposer": [action((0.5, 0, 0))]},
+                                    evaluator_axes=evaluator_axes)
+    engine.run()
+    ev, prop = agent.of_role("evaluator")[0], agent.of_role("proposer")[0]
+    import re
+
+    colours = ("red", "green", "blue")
+    def words(text: str) -> set[str]:
+        return set(re.findall(r"[a-z]+", text.lower()))
+    assert set(colours) <= words(prop.system + prop.user)  # the proposer's image always has arrows
+    named = [c for c in colours if c in words(ev.system + ev.user)]
+    assert named == (list(colours) if evaluator_axes else [])

@@ -186,6 +186,7 @@ def build_request(kind: str, prompts: PromptSet, config, state: WorldState, imag
         ctx["target"] = state.target
         ctx["related"] = ", ".join(state.related) if state.related else "none"
         with_arrows = config.axes and (kind == "propose" or config.evaluator_axes)
+        ctx["axis_words"] = state.frame.describe_axes(colors=with_arrows)  # no arrow colours for unseen arrows
         ctx["axes_section"] = prompts.fill("axes_overlay" if with_arrows else "axes_text", ctx).strip()
     if kind == "propose":
         ev = chain[-1]

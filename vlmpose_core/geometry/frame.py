@@ -135,12 +135,14 @@ class WorldFrame:
         vec = parse_signed_axis(axis)
         return self.word_for(vec), self.word_for(-vec)
 
-    def describe_axes(self) -> str:
-        """One sentence per axis: '+x (red) points right; -x points left.' for prompts."""
+    def describe_axes(self, colors: bool = True) -> str:
+        """One sentence per axis: '+x (red) points right; -x points left.' for prompts; without
+        ``colors`` (no arrows drawn on the images) the arrow colours are not named."""
         lines = []
         for axis in AXIS_NAMES:
             pos, neg = self.axis_words(axis)
-            lines.append(f"+{axis} ({AXIS_COLOR_NAMES[axis]}) points {_phrase(pos)}; -{axis} points {_phrase(neg)}.")
+            color = f" ({AXIS_COLOR_NAMES[axis]})" if colors else ""
+            lines.append(f"+{axis}{color} points {_phrase(pos)}; -{axis} points {_phrase(neg)}.")
         return "\n".join(lines)
 
     def to_json(self) -> dict:

@@ -6,8 +6,9 @@
   axis, length L, with an arrowhead). ``Renderer.render(..., axes=arrows)`` draws them into
   the 3D scene, so they are occluded and foreshortened like the objects.
 - :func:`draw_view_number` writes the 1-based view number in the top-left corner.
-- :func:`label_objects` tints each visible object's mask, draws a thin bounding box and a
-  1-based numbered label, for target selection.
+- :func:`label_objects` outlines each visible object in its label colour and puts a 1-based
+  numbered label on it, for target selection; its inside is not tinted by default (even a 12 %
+  tint turned the kitchen's cyan teapot green), so the colour an instruction names stays true.
 """
 
 from __future__ import annotations
@@ -179,9 +180,9 @@ def draw_axis_letters(view, axes: AxisArrows) -> None:
     view.rgb = rgb
 
 
-def label_objects(view, scene: Scene, names: Iterable[str] | None = None, *, alpha: float = 0.4,
+def label_objects(view, scene: Scene, names: Iterable[str] | None = None, *, alpha: float = 0.0,
                   min_pixels: int | None = None) -> tuple[np.ndarray, dict[int, str]]:
-    """Selection image: each visible object tinted, boxed and numbered.
+    """Selection image: each visible object outlined and numbered (tinted by ``alpha``, 0: not at all).
 
     view : a ``render.RenderedView`` (its ``ids`` decide what is visible).
     names : objects to label (default: the non-scenery ones), in label order.
@@ -198,7 +199,7 @@ def label_objects(view, scene: Scene, names: Iterable[str] | None = None, *, alp
         min_pixels = max(3, round(30 * H * W / 512**2))
     s = _text_scale(H)
     labels: dict[int, str] = {}
-    boxes = []
+    boxes, outlines = [], []
     for name in chosen:
         mask = view.ids == scene.index(name)
         rows, cols = np.nonzero(mask)
@@ -207,12 +208,15 @@ def label_objects(view, scene: Scene, names: Iterable[str] | None = None, *, alp
         number = len(labels) + 1
         labels[number] = name
         colour = np.asarray(LABEL_PALETTE[(number - 1) % len(LABEL_PALETTE)], np.float32)
-        out[rows, cols] = ((1.0 - alpha) * out[rows, cols] + alpha * colour).astype(np.uint8)
+        if alpha:
+            out[rows, cols] = ((1.0 - alpha) * out[rows, cols] + alpha * colour).astype(np.uint8)
         r0, r1, c0, c1 = int(rows.min()), int(rows.max()), int(cols.min()), int(cols.max())
         boxes.append((number, mask[r0:r1 + 1, c0:c1 + 1], (r0, r1, c0, c1), tuple(int(x) for x in colour)))
+        outlines.append((mask, tuple(int(x) for x in colour)))
     font, scale, thick = cv2.FONT_HERSHEY_SIMPLEX, 0.6 * s, max(1, int(round(1.6 * s)))
-    for number, _, (r0, r1, c0, c1), colour in boxes:
-        cv2.rectangle(out, (c0, r0), (c1, r1), colour, max(1, int(round(1.2 * s))))
+    for mask, colour in outlines:  # the outline marks the object; its inside keeps its own colour
+        contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        cv2.drawContours(out, contours, -1, colour, max(2, int(round(2 * s))), cv2.LINE_AA)
     for number, crop, (r0, r1, c0, c1), colour in boxes:
         # the label goes at the mask point farthest from its border, so it sits on the object
         dist = cv2.distanceTransform(np.pad(crop, 1).astype(np.uint8), cv2.DIST_L2, 3)[1:-1, 1:-1]
