@@ -153,3 +153,28 @@ def test_selection_image_keeps_object_colours_and_outlines_them(kitchen, rendere
         colour = LABEL_PALETTE[(number - 1) % len(LABEL_PALETTE)]
         assert _colour_mask(rgb[None, edge], colour, tol=70).mean() > 0.5, name  # outlined in its label colour
     assert any(shifted)  # the check can fail: the old 40 % tint moved some object's hue
+
+
+def test_proposer_close_up_shows_every_arrow_and_letter_of_an_upright_bottle(kitchen):
+    """The evaluator's views frame the objects' boxes; the proposer's image of the same view is pulled
+    back until the bottle's arrows, their heads and their letters are inside it too."""
+    from scripted_agent import NO, YES, action, scripted_engine
+    from vlmpose_core.render.overlay import arrow_extent_points, letter_margin_px
+
+    answers = {"evaluator": [{**NO, "Image number": n} for n in (1, 2)] + [YES], "proposer": [action((0.2, 0, 0))]}
+    engine, agent = scripted_engine(load_scene(sample_scene_path("kitchen")), answers, target="bottle", related=(),
+                                    views=4, size=256)
+    engine.run()
+    ev, prop = agent.of_role("evaluator")[0], agent.of_role("proposer")[0]
+    arrows = axis_arrows(prop.state.scene, "bottle", prop.state.poses, prop.state.axis_length)
+    points = arrow_extent_points(arrows)
+    margin = letter_margin_px(256)
+
+    def inside(cam) -> bool:
+        uv, z = cam.project(points)
+        return bool((z > 0).all() and (uv >= margin).all() and (uv <= 255 - margin).all())
+
+    assert inside(prop.state.cameras[0])
+    assert not inside(ev.state.cameras[0])  # the evaluator's view 1 cut them off: the check can fail
+    forward = lambda cam: cam.cam_to_world[:3, 2]  # noqa: E731
+    np.testing.assert_allclose(forward(prop.state.cameras[0]), forward(ev.state.cameras[0]), atol=1e-9)

@@ -57,6 +57,8 @@ class StepInputs:
             ev = st.chain[-1]
             number = ev.answer.image_number
             cameras = [self._camera(ev.cameras[number - 1])]
+            if self.config.axes:  # the arrows and their letters are what it measures with: all inside
+                cameras = [self._framing_arrows(cameras[0], st.target, poses)]
             # drawn with the evaluator's number, so the image and the prompt's "its view N" agree
             images = self._render(cameras, poses, axes=self.config.axes, target=st.target, first_number=number)
         state = WorldState(scene=self.scene, frame=self.frame, instruction=self.instruction, poses=poses,
@@ -70,6 +72,17 @@ class StepInputs:
         request = build_request(kind, prompts, self.config, state, images, memory, st.chain)
         return PendingStep(model=self.models[role]["model"], request=request, cameras=tuple(cameras), labels=labels,
                            waits_for_person=self.waiting_for_person, **common)
+
+    def _framing_arrows(self, camera, target: str, poses):
+        """``camera`` pulled back (same direction) until the target and its arrows, letters included, fit."""
+        from vlmpose_core.geometry.camera import aabb_corners
+        from vlmpose_core.render.framing import pull_back_to_fit
+        from vlmpose_core.render.overlay import arrow_extent_points, axis_arrows, letter_margin_px
+
+        arrows = axis_arrows(self.scene, target, poses, self.axis_length)
+        box = self.scene[target].world_aabb(self.scene.pose_of(target, poses))
+        points = np.concatenate([aabb_corners(box), arrow_extent_points(arrows)])
+        return pull_back_to_fit(camera, points, letter_margin_px(camera.height))
 
     def _renderer_for(self):
         if self._renderer is None:

@@ -54,3 +54,22 @@ def orbit_cameras(scene: Scene, focus_names: Iterable[str] | None = None, *, pos
             dist *= 1.08
         cams.append(cam)
     return cams
+
+
+def pull_back_to_fit(camera: Camera, points: np.ndarray, margin_px: float) -> Camera:
+    """``camera`` moved back along its own optical axis (same direction, same image centre line)
+    until every world point of ``points`` (N, 3) projects at least ``margin_px`` inside the image;
+    ``camera`` itself when they already do."""
+    forward = camera.cam_to_world[:3, 2]
+    step = max(float(np.linalg.norm(points - camera.position, axis=1).max()), 1e-3) * 0.08
+    out = camera
+    for _ in range(80):
+        uv, z = out.project(points)
+        if (z > 0).all() and (uv >= margin_px).all() and (uv[:, 0] <= out.width - 1 - margin_px).all() \
+                and (uv[:, 1] <= out.height - 1 - margin_px).all():
+            return out
+        pose = out.cam_to_world.copy()
+        pose[:3, 3] -= forward * step
+        out = Camera(width=out.width, height=out.height, fx=out.fx, fy=out.fy, cx=out.cx, cy=out.cy,
+                     cam_to_world=pose)
+    return out

@@ -129,6 +129,29 @@ def axis_arrows(scene: Scene, target: str, poses: Poses | None, length: float, *
                       starts=starts, tips=tips, directions=dirs, letters=letters)
 
 
+LETTER_OFFSET = 0.35
+"""A tip's letter sits this many axis lengths beyond the tip, along the arrow."""
+
+
+def arrow_extent_points(axes: AxisArrows) -> np.ndarray:
+    """(N, 3) world points an image must contain to show every arrow whole with its letter: each
+    tip, its arrowhead's rim and its letter's anchor."""
+    points = []
+    head = 2.4 * 0.09 * axes.length  # the head radius of :func:`axis_arrows`' default thickness
+    for name in AXIS_NAMES:
+        tip, d = axes.tips[name], axes.directions[name]
+        points.append(tip + d * LETTER_OFFSET * axes.length)
+        for other in AXIS_NAMES:
+            if other != name:
+                points += [tip + axes.directions[other] * head, tip - axes.directions[other] * head]
+    return np.asarray(points)
+
+
+def letter_margin_px(height: int) -> float:
+    """Pixels a letter needs around its anchor (half its size plus the halo) at image ``height``."""
+    return 22.0 * _text_scale(height)
+
+
 def _text_scale(height: int) -> float:
     return max(height, 64) / 512.0
 
@@ -169,7 +192,7 @@ def draw_axis_letters(view, axes: AxisArrows) -> None:
         if 0 < d < z[0] - 0.02 * axes.length - 1e-3:
             continue  # an object is in front of the tip
         # place the letter a little beyond the tip, along the arrow's image direction
-        uv2, _ = cam.project((tip + axes.directions[name] * 0.35 * axes.length)[None])
+        uv2, _ = cam.project((tip + axes.directions[name] * LETTER_OFFSET * axes.length)[None])
         (tw, th), _ = cv2.getTextSize(name, font, scale, thick)
         px = int(round(uv2[0][0] - tw / 2))
         py = int(round(uv2[0][1] + th / 2))
