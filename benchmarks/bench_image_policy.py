@@ -101,8 +101,11 @@ def main() -> int:
         if row["auto"] is None:
             raise SystemExit(f"{model} auto: {refusal}")
         ab, at, asec, sizes, media = row["auto"]
-        ob, ot = row["original"][:2] if row["original"] else (None, agent.image_rule.family.tokens(
-            args.size, args.size) * args.views)  # refused: the estimate had it been sent
+        if row["original"]:
+            ob, ot = row["original"][:2]
+        else:  # refused: the estimate had it been sent
+            each = agent.image_rule.family.tokens(args.size, args.size)
+            ob, ot = None, None if each is None else each * args.views
         if ot is not None and at is not None and at > ot:
             risen.append(model)
         shown = ", ".join(f"{w}x{h}" for w, h in sorted(sizes)) + " " + "/".join(sorted(media))
