@@ -75,7 +75,8 @@ log = logging.getLogger("vlmpose.vlm")
 PLACEHOLDER_KEY = "no-key"
 """Sent as the key to an ``api_base`` server when no ``api_key_env`` is given."""
 MAX_BACKOFF_SECONDS = 30.0
-_LOCAL_PREFIXES = ("openai/", "hosted_vllm/", "lm_studio/", "ollama/", "ollama_chat/")
+LOCAL_PREFIXES = ("openai/", "hosted_vllm/", "lm_studio/", "ollama/", "ollama_chat/")
+"""Model-name prefixes of local servers (on an ``api_base``: a placeholder key, plain-text JSON by default)."""
 
 StructuredOutput = Literal["auto", "on", "off"]
 
@@ -237,7 +238,7 @@ class LiteLLMAgent:
 
     # -- provider capabilities --------------------------------------------------------
     def _is_local_server(self) -> bool:
-        return self.api_base is not None and self.name.startswith(_LOCAL_PREFIXES)
+        return self.api_base is not None and self.name.startswith(LOCAL_PREFIXES)
 
     def _response_format(self, kind: str) -> dict[str, Any] | None:
         if self.structured_output == "off" or self._schema_rejected:

@@ -53,7 +53,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from vlmpose_core.agents.vlm import _LOCAL_PREFIXES, _litellm
+    from vlmpose_core.agents.vlm import LOCAL_PREFIXES, _litellm
     from vlmpose_core.errors import VlmposeError
     from vlmpose_core.secrets import check_api_key_env, looks_like_key
 
@@ -63,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     litellm = _litellm()
     name = args.model.strip()
     # a local server's name (hosted_vllm/, ollama_chat/, openai/<served name> on an api_base)
-    local = name.startswith(_LOCAL_PREFIXES) and (bool(args.api_base) or not name.startswith("openai/"))
+    local = name.startswith(LOCAL_PREFIXES) and (bool(args.api_base) or not name.startswith("openai/"))
     rows: list[Row] = []
     provider = _route(litellm, name, args.api_base, rows)
     if provider is None:
