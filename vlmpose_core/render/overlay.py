@@ -6,8 +6,8 @@
   axis, length L, with an arrowhead). ``Renderer.render(..., axes=arrows)`` draws them into
   the 3D scene, so they are occluded and foreshortened like the objects.
 - :func:`draw_view_number` writes the 1-based view number in the top-left corner.
-- :func:`label_objects` outlines each visible object in its label colour and puts a 1-based
-  numbered label on it, for target selection; its inside is not tinted by default (even a 12 %
+- :func:`label_objects` outlines each visible object's mask in its label colour, frames it by a
+  thin bounding box and puts a 1-based numbered label on it, for target selection; its inside is not tinted by default (even a 12 %
   tint turned the kitchen's cyan teapot green), so the colour an instruction names stays true.
 """
 
@@ -205,7 +205,7 @@ def draw_axis_letters(view, axes: AxisArrows) -> None:
 
 def label_objects(view, scene: Scene, names: Iterable[str] | None = None, *, alpha: float = 0.0,
                   min_pixels: int | None = None) -> tuple[np.ndarray, dict[int, str]]:
-    """Selection image: each visible object outlined and numbered (tinted by ``alpha``, 0: not at all).
+    """Selection image: each visible object outlined, boxed and numbered (tinted by ``alpha``, 0: not at all).
 
     view : a ``render.RenderedView`` (its ``ids`` decide what is visible).
     names : objects to label (default: the non-scenery ones), in label order.
@@ -237,7 +237,9 @@ def label_objects(view, scene: Scene, names: Iterable[str] | None = None, *, alp
         boxes.append((number, mask[r0:r1 + 1, c0:c1 + 1], (r0, r1, c0, c1), tuple(int(x) for x in colour)))
         outlines.append((mask, tuple(int(x) for x in colour)))
     font, scale, thick = cv2.FONT_HERSHEY_SIMPLEX, 0.6 * s, max(1, int(round(1.6 * s)))
-    for mask, colour in outlines:  # the outline marks the object; its inside keeps its own colour
+    for number, _, (r0, r1, c0, c1), colour in boxes:  # DESIGN.md's thin bounding box
+        cv2.rectangle(out, (c0, r0), (c1, r1), colour, 1)
+    for mask, colour in outlines:  # the outline marks the object's mask; its inside keeps its own colour
         contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         cv2.drawContours(out, contours, -1, colour, max(2, int(round(2 * s))), cv2.LINE_AA)
     for number, crop, (r0, r1, c0, c1), colour in boxes:
