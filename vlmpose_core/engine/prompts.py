@@ -223,6 +223,8 @@ def build_request(kind: str, prompts: PromptSet, config, state: WorldState, imag
     if kind in ("evaluate", "propose"):
         ctx["target"] = state.target
         ctx["related"] = ", ".join(state.related) if state.related else "none"
+        with_arrows = axes_template(kind, config) == "axes_overlay"
+        ctx["axis_words"] = state.frame.describe_axes(colors=with_arrows)  # no arrow colours for unseen arrows
         ctx["axes_section"] = prompts.fill(axes_template(kind, config), ctx).strip()
     if kind == "propose":
         ev = chain[-1]
