@@ -40,6 +40,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--views", type=int, default=10)
     parser.add_argument("--size", type=int, default=1024)
     parser.add_argument("--verbose", action="store_true", help="print viser's connection log")
+    parser.add_argument("--export-recording", metavar="OUT_DIR", default=None,
+                        help="with --session: write the session as a static folder a browser plays without "
+                             "vlmpose (serve it with python -m http.server), then exit")
     return parser
 
 
@@ -87,6 +90,8 @@ def main(argv: list[str] | None = None) -> int:
     from vlmpose_core.errors import VlmposeError
 
     args = build_parser().parse_args(argv)
+    if args.export_recording is not None:
+        return _export_recording(args)
     try:
         app = _build_app(args)
     except VlmposeError as exc:
@@ -106,6 +111,30 @@ def main(argv: list[str] | None = None) -> int:
         print("vlmpose-viewer: stopped; the session folder keeps every finished step", file=sys.stderr)
     finally:
         app.close()
+    return 0
+
+
+def _export_recording(args: argparse.Namespace) -> int:
+    """``--session DIR --export-recording OUT``: write the recording folder, say how to serve it."""
+    from vlmpose_core.errors import VlmposeError
+
+    try:
+        if not args.session:
+            raise VlmposeError("--export-recording OUT_DIR needs the session to export: --session DIR")
+        from .recording import export_recording
+
+        scene = None
+        if args.scene or args.rgbd:  # else the scene the session records
+            from vlmpose_core.cli.scene_args import scene_from_args
+
+            scene = scene_from_args(args)
+        out = export_recording(args.session, args.export_recording, scene=scene)
+    except (VlmposeError, OSError) as exc:
+        print(f"vlmpose-viewer: error: {exc}", file=sys.stderr)
+        return 1
+    print(f"vlmpose-viewer: recording written to {out}", flush=True)
+    print(f"  serve it: python -m http.server 8000 --bind 127.0.0.1 --directory {out}", flush=True)
+    print("  then open http://127.0.0.1:8000/ (any browser; vlmpose is not needed)", flush=True)
     return 0
 
 

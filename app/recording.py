@@ -1,0 +1,170 @@
+"""A session as a shareable recording: a static folder any browser plays without vlmpose.
+
+``vlmpose-viewer --session DIR --export-recording OUT`` writes::
+
+    OUT/index.html       a one-line page that opens the player on the recording
+    OUT/viser.html       viser's own client build (shipped inside the viser package), unchanged
+    OUT/recording.viser  the 3D scene and one frame per step of the current branch
+    OUT/README.txt       how to serve it
+
+Serve it with ``python -m http.server --bind 127.0.0.1 --directory OUT`` and open
+``http://127.0.0.1:8000/`` (it forwards to ``viser.html?playbackPath=recording.viser``, which is
+how viser's client plays a file; the client fetches it, so ``file://`` does not work).
+
+The recording is viser's scene serializer fed by the viewer's own :class:`SceneView` on a
+private loopback server: step k of the chain is shown from ``k * seconds_per_step`` seconds on
+(the target at the step's pose, the ghosts of the proposals so far, and a label with the step's
+id, kind and answer), so the player's time slider is the timeline.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import shutil
+import socket
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from vlmpose_core.errors import VlmposeError
+
+RECORDING_FILE = "recording.viser"
+CLIENT_FILE = "viser.html"
+SECONDS_PER_STEP = 1.0
+"""Player time given to each step (the player's speed control changes it when watching)."""
+
+_INDEX_HTML = """<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>vlmpose recording</title><link rel="icon" href="data:,">
+<meta http-equiv="refresh" content="0; url={client}?playbackPath={recording}">
+</head><body><p>Opening the <a href="{client}?playbackPath={recording}">recording</a>...</p></body></html>
+"""
+
+_README = """vlmpose session recording ({steps} steps of {session}).
+
+Serve this folder and open it in a browser (no vlmpose needed; viser's player is viser.html):
+
+    python -m http.server 8000 --bind 127.0.0.1 --directory {out}
+    then open http://127.0.0.1:8000/
+
+The time slider at the bottom walks through the steps ({seconds:g} s of player time each).
+"""
+
+
+def client_build_page() -> Path:
+    """viser's shipped web client (one self-contained HTML file inside the installed package)."""
+    import viser
+
+    page = Path(viser.__file__).parent / "client" / "build" / "index.html"
+    if not page.is_file():
+        raise VlmposeError(f"viser's web client is missing from the installed package ({page}); "
+                           "reinstall viser (pip install --force-reinstall viser)")
+    return page
+
+
+def step_label(rec: Any) -> str:
+    """One line naming step ``rec`` and what it decided: ``#7 Apply action (iteration 2): ...``."""
+    from vlmpose_core.engine.answers import summary
+
+    from .state import KIND_TITLES
+
+    title = KIND_TITLES.get(rec.kind, rec.kind)
+    it = f" (iteration {rec.iteration})" if rec.iteration else ""
+    what = f"error: {rec.error}" if rec.error else summary(rec.answer)
+    return f"#{rec.index} {title}{it}: {what}"
+
+
+def target_pose(rec: Any) -> np.ndarray | None:
+    """(4, 4) the target's pose shown for step ``rec`` (after it, else before it; None before selection)."""
+    pose = rec.pose_after if rec.pose_after is not None else rec.pose_before
+    return None if pose is None else np.asarray(pose, dtype=float)
+
+
+def proposal_ghosts(engine: Any, chain: Sequence[Any]) -> list[tuple[int, np.ndarray]]:
+    """``(iteration - 1, candidate pose)`` of each proposal in ``chain`` (the viewer's ghosts)."""
+    from . import engine_ops
+
+    ghosts = []
+    for rec in chain:
+        cand = engine_ops.candidate_pose(engine, rec)
+        if cand is not None:
+            ghosts.append((rec.iteration - 1, cand))
+    return ghosts
+
+
+def record_chain(engine: Any, *, seconds_per_step: float = SECONDS_PER_STEP) -> tuple[bytes, int]:
+    """The ``.viser`` bytes of the engine's current chain, and how many steps it holds."""
+    import viser
+
+    chain = engine.chain()
+    if not chain:
+        raise VlmposeError(f"session {engine.session_dir} has no steps yet; run a step, then export it")
+    with contextlib.redirect_stdout(io.StringIO()):  # viser's banner names a server nobody should open
+        server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
+        try:
+            return _record(server, engine, chain, seconds_per_step), len(chain)
+        finally:
+            server.stop()
+
+
+def _record(server: Any, engine: Any, chain: Sequence[Any], seconds_per_step: float) -> bytes:
+    """Draw each step of ``chain`` on ``server``'s scene while its serializer records; the file's bytes."""
+    from .scene_view import SceneView
+
+    view = SceneView(server, engine.scene)
+    target = engine.target
+    view.set_target(target, engine.axis_length)
+    box = engine.scene.aabb()
+    above = box.mean(axis=0) + engine.scene.frame.up_vec * 0.45 * float(np.linalg.norm(box[1] - box[0]))
+    label = server.scene.add_label("/vlmpose_step", step_label(chain[0]), position=tuple(float(x) for x in above))
+    recorder = server.get_scene_serializer()
+    position, look_at = view.initial_camera()  # the live viewer's default view, where the player starts
+    server.initial_camera.position, server.initial_camera.look_at = position, look_at
+    for k, rec in enumerate(chain):
+        pose = target_pose(rec)
+        view.set_poses({target: pose} if target and pose is not None else {})
+        view.set_ghosts(proposal_ghosts(engine, chain[: k + 1]))
+        label.text = step_label(rec)
+        recorder.insert_sleep(seconds_per_step)
+    return recorder.serialize()
+
+
+def export_recording(session_dir: str | Path, out_dir: str | Path, *, scene: Any = None,
+                     seconds_per_step: float = SECONDS_PER_STEP) -> Path:
+    """Write the static recording folder of a session (see the module docstring); returns ``out_dir``.
+
+    scene : the loaded scene (default: loaded as the session records it). ``out_dir`` must be
+    new or empty, so nothing is overwritten.
+    """
+    from vlmpose_core.engine.engine import Engine
+
+    session_dir, out = Path(session_dir).expanduser(), Path(out_dir).expanduser()
+    if not (session_dir / "session.json").is_file():
+        raise VlmposeError(f"{session_dir} is not a session folder (no session.json); give the folder "
+                           "vlmpose-viewer or vlmpose run --out wrote")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise VlmposeError(f"{out} already exists and is not an empty folder; choose a new --export-recording folder")
+    client = client_build_page()
+    engine = Engine.open(session_dir, scene=scene)
+    try:
+        data, steps = record_chain(engine, seconds_per_step=seconds_per_step)
+    finally:
+        engine.close()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(client, out / CLIENT_FILE)
+        (out / RECORDING_FILE).write_bytes(data)
+        (out / "index.html").write_text(_INDEX_HTML.format(client=CLIENT_FILE, recording=RECORDING_FILE),
+                                        encoding="utf-8")
+        (out / "README.txt").write_text(_README.format(steps=steps, session=session_dir, out=out,
+                                                       seconds=seconds_per_step), encoding="utf-8")
+    except OSError as exc:
+        raise VlmposeError(f"cannot write the recording to {out}: {exc.strerror or exc}") from None
+    return out
+
+
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])
