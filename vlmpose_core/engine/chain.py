@@ -76,8 +76,11 @@ class ChainState:
     def axis_length(self) -> float | None:
         """L (Eq. 4) from the target's AABB at its initial pose; None before selection."""
         target = self.state().target
-        if target is None:
-            return None
+        return None if target is None else self.axis_length_of(target)
+
+    @locked
+    def axis_length_of(self, target: str) -> float:
+        """L (Eq. 4) of object ``target`` from its AABB at its initial pose (cached; no walk of the chain)."""
         if target not in self._axis_lengths:
             box = self.scene[target].world_aabb(self.scene[target].pose)
             self._axis_lengths[target] = eq4_axis_length(box[1] - box[0])

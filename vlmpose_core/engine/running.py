@@ -177,10 +177,11 @@ class StepRunner:
         ``pose``, translation L * t-hat); the viewer's ghosts use this too."""
         box = self.scene[target].world_aabb(pose)
         center = (box[0] + box[1]) / 2.0
+        length = self.axis_length_of(target)  # not self.axis_length, which walks the chain each call
         if isinstance(action, EulerProposal):
-            delta = action_delta(action.translation, self.axis_length, center, euler_deg=action.rotation)
+            delta = action_delta(action.translation, length, center, euler_deg=action.rotation)
         else:
-            delta = action_delta(action.translation, self.axis_length, center,
+            delta = action_delta(action.translation, length, center,
                                  axis=action.dominant_rotation_axis, angle_deg=action.angle)
         return delta @ np.asarray(pose, dtype=float)
 
