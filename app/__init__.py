@@ -12,6 +12,9 @@ Modules:
   abandons a model call in flight at once (``Engine.request_stop``); Pause waits for it.
 - ``engine_ops``: the thin adapter to :class:`vlmpose_core.engine.engine.Engine` (commands + read-only views).
 - ``state``: display text of one timeline entry.
+- ``plots``: per-iteration plots of a chain (target's distance from its final pose, model time per
+  call by role, cumulative cost) as uPlot charts on any viser GUI (one tab's or every tab's).
+- ``recording``: ``--export-recording``: a session as a static folder viser's own client plays.
 
 The timeline selection stays on the step the user chose (it follows the end only when the
 last step was selected); a step waiting for a person shows its inputs in the Override tab;
