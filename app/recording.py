@@ -81,16 +81,12 @@ def target_pose(rec: Any) -> np.ndarray | None:
     return None if pose is None else np.asarray(pose, dtype=float)
 
 
-def proposal_ghosts(engine: Any, chain: Sequence[Any]) -> list[tuple[int, np.ndarray]]:
-    """``(iteration - 1, candidate pose)`` of each proposal in ``chain`` (the viewer's ghosts)."""
+def proposal_ghost(engine: Any, rec: Any) -> tuple[int, np.ndarray] | None:
+    """``(iteration - 1, candidate pose)`` when ``rec`` is a proposal (the viewer's ghost of it), else None."""
     from . import engine_ops
 
-    ghosts = []
-    for rec in chain:
-        cand = engine_ops.candidate_pose(engine, rec)
-        if cand is not None:
-            ghosts.append((rec.iteration - 1, cand))
-    return ghosts
+    cand = engine_ops.candidate_pose(engine, rec)
+    return None if cand is None else (rec.iteration - 1, cand)
 
 
 def record_chain(engine: Any, *, seconds_per_step: float = SECONDS_PER_STEP) -> tuple[bytes, int]:
@@ -121,10 +117,13 @@ def _record(server: Any, engine: Any, chain: Sequence[Any], seconds_per_step: fl
     recorder = server.get_scene_serializer()
     position, look_at = view.initial_camera()  # the live viewer's default view, where the player starts
     server.initial_camera.position, server.initial_camera.look_at = position, look_at
-    for k, rec in enumerate(chain):
+    ghosts: list[tuple[int, np.ndarray]] = []  # those of the proposals so far
+    for rec in chain:
         pose = target_pose(rec)
         view.set_poses({target: pose} if target and pose is not None else {})
-        view.set_ghosts(proposal_ghosts(engine, chain[: k + 1]))
+        if (ghost := proposal_ghost(engine, rec)) is not None:
+            ghosts.append(ghost)
+            view.set_ghosts(ghosts)
         label.text = step_label(rec)
         recorder.insert_sleep(seconds_per_step)
     return recorder.serialize()
