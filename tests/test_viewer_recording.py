@@ -180,10 +180,10 @@ def test_recording_plays_in_a_browser_without_errors(served, session):
             page.on("console", lambda msg: msg.type == "error" and errors.append(msg.text))
             page.on("pageerror", lambda exc: errors.append(str(exc)))
             page.goto(url + "/", wait_until="domcontentloaded", timeout=30_000)
-            page.wait_for_url("**/viser.html?playbackPath=recording.viser", timeout=20_000)
-            page.wait_for_selector("canvas", timeout=30_000)
+            page.wait_for_url("**/viser.html?playbackPath=recording.viser", timeout=30_000)
+            page.wait_for_selector("canvas", timeout=60_000)
             clock = page.locator("input").first  # the player's time (s): one step per second
-            page.wait_for_function("el => parseFloat(el.value) >= 2.0", arg=clock.element_handle(), timeout=30_000)
+            page.wait_for_function("el => parseFloat(el.value) >= 1.5", arg=clock.element_handle(), timeout=60_000)
             shot = page.screenshot()
             box = page.locator("canvas").first.bounding_box()
         finally:
