@@ -6,7 +6,9 @@ first) returning numpy arrays; :class:`PlotsPanel` draws them with viser's uPlot
 viser GUI API (``server.gui`` for every tab, or one tab's ``client.gui``) and resends a chart
 only when its numbers changed, so calling :meth:`PlotsPanel.update` after every event is cheap.
 
-Missing values (a role that made no call at a step) are NaN: uPlot leaves no point there.
+Missing values (a role that made no call at a step) are NaN: uPlot draws no point there, but it
+cannot auto-range a scale holding NaN, so the latency chart's y range is set from the data
+(:func:`latency_range`).
 """
 
 from __future__ import annotations
@@ -21,6 +23,8 @@ from vlmpose_core.engine.vocab import ROLES
 ROLE_COLORS = {"view_choice": "#8e44ad", "target_selection": "#16a085", "evaluator": "#2b7bd6",
                "proposer": "#e67e22"}
 """Line colour of each role (``vocab.ROLES``) in the latency chart."""
+PADDING = (14, 12, 0, 0)
+"""Chart padding (top, right, bottom, left) in pixels: room for the top tick labels under the title."""
 
 
 # ---- the series (no viser) -------------------------------------------------------------------
@@ -97,12 +101,24 @@ def cumulative_cost_by_iteration(chain: Sequence[Any]) -> tuple[np.ndarray, np.n
     return np.arange(last + 1), np.cumsum(per_iteration), reported
 
 
+def latency_range(series: dict[str, np.ndarray]) -> tuple[float, float]:
+    """(0, top) seconds for the latency chart: the slowest call rounded up to 1, 2 or 5 x 10^k."""
+    values = [v[np.isfinite(v)] for v in series.values()]
+    slowest = max((float(v.max()) for v in values if len(v)), default=0.0)
+    if slowest <= 0.0:
+        return 0.0, 1.0
+    scale = 10.0 ** np.floor(np.log10(slowest))
+    top = next(m * scale for m in (1.0, 2.0, 5.0, 10.0) if m * scale >= slowest)
+    return 0.0, float(top)
+
+
 @dataclass
 class PlotSeries:
     """Everything the three charts show, as uPlot data tuples (x first, then one array per series)."""
 
     displacement: tuple[np.ndarray, ...]
     latency: tuple[np.ndarray, ...]
+    latency_range: tuple[float, float]
     cost: tuple[np.ndarray, ...]
     cost_reported: bool
 
@@ -115,7 +131,7 @@ def plot_series(chain: Sequence[Any]) -> PlotSeries:
     cost_x, cost, reported = cumulative_cost_by_iteration(chain)
     as_f = lambda a: np.asarray(a, dtype=np.float64)  # noqa: E731
     return PlotSeries(displacement=(as_f(iterations), translation_cm, rotation_deg),
-                      latency=(as_f(steps), *(latency[r] for r in ROLES)),
+                      latency=(as_f(steps), *(latency[r] for r in ROLES)), latency_range=latency_range(latency),
                       cost=(as_f(cost_x), cost), cost_reported=reported)
 
 
@@ -147,23 +163,30 @@ class PlotsPanel:
             title="Target: distance from its final pose",
             scales={"x": uplot.Scale(time=False), "cm": uplot.Scale(auto=True), "deg": uplot.Scale(auto=True)},
             axes=(x_axis, uplot.Axis(scale="cm", label="cm", side=3), uplot.Axis(scale="deg", label="°", side=1)),
-            height=height)
+            height=height, padding=PADDING)
         self.latency = gui.add_uplot(
             (np.zeros(0),) * (1 + len(ROLES)),
             (uplot.Series(label="step #"),
-             *(uplot.Series(label=role, stroke=ROLE_COLORS.get(role, "#555"), width=0,
-                            points=uplot.Series_Points(show=True, size=7)) for role in ROLES)),
-            title="Model time per call (s), by role",
-            scales={"x": uplot.Scale(time=False)}, axes=(uplot.Axis(label="step #"), uplot.Axis(label="s")),
-            height=height)
+             *(uplot.Series(label=role, stroke=ROLE_COLORS[role], width=0,
+                            points=uplot.Series_Points(show=True, size=8, fill=ROLE_COLORS[role])) for role in ROLES)),
+            title="Model time per call (s), by role", scales=self._latency_scales((0.0, 1.0)),
+            axes=(uplot.Axis(label="step #"), uplot.Axis(label="s")), height=height, padding=PADDING)
         self.cost = gui.add_uplot(
             (np.zeros(0),) * 2,
             (uplot.Series(label="iteration"),
              uplot.Series(label="cost (USD)", stroke="#27ae60", width=2, points=uplot.Series_Points(show=True))),
             title="Cumulative cost (USD)",
-            scales={"x": uplot.Scale(time=False)}, axes=(x_axis, uplot.Axis(label="USD")), height=height)
+            scales={"x": uplot.Scale(time=False)}, axes=(x_axis, uplot.Axis(label="USD")), height=height,
+            padding=PADDING)
         self._sent: dict[str, tuple[np.ndarray, ...]] = {}
+        self._latency_range = (0.0, 1.0)
         self._cost_reported: bool | None = None
+
+    @staticmethod
+    def _latency_scales(y_range: tuple[float, float]) -> dict[str, Any]:
+        from viser import uplot
+
+        return {"x": uplot.Scale(time=False), "y": uplot.Scale(range=y_range)}
 
     def update(self, chain: Sequence[Any]) -> None:
         """Show ``chain`` (the branch the tab shows); charts whose data did not change are not resent."""
@@ -173,6 +196,9 @@ class PlotsPanel:
             if not _same(self._sent.get(name), data):
                 getattr(self, name).data = data
                 self._sent[name] = data
+        if series.latency_range != self._latency_range:
+            self._latency_range = series.latency_range
+            self.latency.scales = self._latency_scales(series.latency_range)
         if series.cost_reported != self._cost_reported:
             self._cost_reported = series.cost_reported
             self.cost.title = ("Cumulative cost (USD)" if series.cost_reported

@@ -21,6 +21,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from viser_client import ViserTestClient  # noqa: E402
 
 INSTRUCTION = "Place the mug to the right of the plate, handle facing left"
+DISPLACEMENT, LATENCY = "Target: distance from its final pose", "Model time per call (s), by role"
+COST = "Cumulative cost (USD): no model reported a cost"  # the heuristic's
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +67,7 @@ def test_displacement_from_the_final_pose_per_iteration(chain):
 
 def test_model_latency_per_call_by_role(chain):
     from vlmpose_core.engine.vocab import ROLES
-    from vlmpose_viewer.plots import model_latency_by_role
+    from vlmpose_viewer.plots import latency_range, model_latency_by_role
 
     steps, series = model_latency_by_role(chain)
     calls = [r for r in chain if r.attempts]  # apply steps call no model
@@ -75,6 +77,12 @@ def test_model_latency_per_call_by_role(chain):
         assert series[rec.role][n] == pytest.approx(seconds)
         assert all(np.isnan(series[role][n]) for role in ROLES if role != rec.role)
         assert seconds < rec.seconds  # model time only: the step's own time also covers rendering
+    # uPlot cannot auto-range a scale with NaN in it: the y range is set, just above the slowest call
+    low, top = latency_range(series)
+    slowest = max(sum(a["seconds"] for a in r.attempts) for r in calls)
+    assert low == 0 and slowest <= top < 5 * slowest
+    assert latency_range({"evaluator": np.array([np.nan, 0.3])}) == (0.0, 0.5)
+    assert latency_range({"evaluator": np.array([np.nan])}) == (0.0, 1.0)
 
 
 def test_cumulative_cost_per_iteration(chain):
@@ -115,29 +123,76 @@ def test_plots_panel_draws_the_series_on_one_tab_and_resends_only_changes(chain)
         def charts(c):
             return {e["props"].get("title"): e for e in c.gui.values() if e["type"] == "GuiUplotMessage"}
 
+        def data(c, title):
+            entry = charts(c).get(title)
+            return [] if entry is None else [np.frombuffer(buf, np.float64) for buf in entry["props"]["data"]]
+
+        def shows(c, series):
+            """The tab's three charts hold ``series`` (compared as the browser gets them)."""
+            if len(charts(c)) != 3:
+                return False
+            pairs = ((LATENCY, series.latency), (DISPLACEMENT, series.displacement), (COST, series.cost))
+            return all(len(got) == len(want) and all(g.shape == w.shape and np.allclose(g, w, equal_nan=True)
+                                                     for g, w in zip(got, want))
+                       for got, want in ((data(c, t), s) for t, s in pairs)) \
+                and tuple(charts(c)[LATENCY]["props"]["scales"]["y"]["range"]) == series.latency_range
+
         expected = plot_series(chain)
-        title = "Target: distance from its final pose"
-        a.wait_for(lambda c: title in charts(c) and
-                   len(np.frombuffer(charts(c)[title]["props"]["data"][0], np.float64)) == len(expected.displacement[0]),
-                   what="the displacement chart with the whole chain")
-        shown = {t: [np.frombuffer(buf, np.float64) for buf in e["props"]["data"]] for t, e in charts(a).items()}
-        for got, want in zip(shown[title], expected.displacement):
-            np.testing.assert_allclose(got, want)
-        for got, want in zip(shown["Model time per call (s), by role"], expected.latency):
-            np.testing.assert_allclose(got, want)
-        assert "no model reported a cost" in " ".join(shown)
+        a.wait_for(lambda c: shows(c, expected), what="the charts of the whole chain")
+        assert len(data(a, DISPLACEMENT)[0]) == sum(r.kind == "apply" for r in chain) + 1
+        assert expected.latency_range[1] < 1.0  # the heuristic answers in milliseconds
         assert not charts(b), "another tab's plots appeared in this tab"
 
         updates = []
         apply = a._apply
         a._apply = lambda m: (m.get("type") == "GuiUpdateMessage" and updates.append(m), apply(m))
         panel.update(list(chain))  # the same chain again: nothing to send
+        shorter = plot_series(chain[:5])
         panel.update(chain[:5])  # then a shorter one: the three charts change
-        a.wait_for(lambda c: len(np.frombuffer(charts(c)[title]["props"]["data"][0], np.float64))
-                   == len(plot_series(chain[:5]).displacement[0]), what="the shorter chain")
-        assert len(updates) == 3, [list(u["updates"]) for u in updates]
+        a.wait_for(lambda c: shows(c, shorter), what="the charts of the shorter chain")
+        assert len(updates) == 3 + (shorter.latency_range != expected.latency_range), \
+            [list(u["updates"]) for u in updates]
     finally:
         for c in (a, b):
             if c is not None:
                 c.close()
         server.stop()
+
+
+@pytest.mark.skipif(not Path("/usr/bin/chromium").exists(), reason="needs /usr/bin/chromium")
+def test_latency_chart_draws_a_point_per_call_in_a_browser(chain):
+    """uPlot cannot auto-range NaN gaps: without the set y range the chart shows no point at all."""
+    playwright_sync = pytest.importorskip("playwright.sync_api")
+    import io
+
+    import viser
+    from PIL import Image
+    from test_viewer_browser import CHROMIUM, CHROMIUM_ARGS
+
+    from vlmpose_viewer.plots import ROLE_COLORS, PlotsPanel
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
+    try:
+        PlotsPanel(server.gui).update(chain)
+        with playwright_sync.sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+            try:
+                page = browser.new_page(viewport={"width": 1200, "height": 900})
+                page.goto(f"http://127.0.0.1:{port}/", wait_until="domcontentloaded", timeout=30_000)
+                page.get_by_text(LATENCY).first.wait_for(timeout=30_000)
+                page.wait_for_timeout(1000)  # the charts draw
+                chart = page.locator(".uplot", has_text=LATENCY).first
+                shot = np.asarray(Image.open(io.BytesIO(chart.screenshot())).convert("RGB")).astype(int)
+            finally:
+                browser.close()
+    finally:
+        server.stop()
+    legend_rows = 70  # the legend under the chart shows each colour too: look above it
+    plot = shot[:-legend_rows]
+    for role in ("evaluator", "proposer"):
+        rgb = np.array([int(ROLE_COLORS[role][i:i + 2], 16) for i in (1, 3, 5)])
+        near = (np.abs(plot - rgb).sum(axis=2) < 60).sum()
+        assert near > 10, f"no {role} point drawn ({near} pixels of its colour)"
