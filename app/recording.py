@@ -41,16 +41,16 @@ _INDEX_HTML = """<!doctype html>
 </head><body><p>Opening the <a href="{client}?playbackPath={recording}">recording</a>...</p></body></html>
 """
 
-_README = """vlmpose session recording ({steps} steps of {session}).
+_README = """vlmpose session recording ({steps} steps of session {session}).
 
-Serve this folder and open it in a browser (no vlmpose needed; viser's player is viser.html):
+Serve this folder and open it in a browser (no vlmpose needed; viser's player is viser.html).
+From inside this folder:
 
-    python -m http.server 8000 --bind 127.0.0.1 --directory {out}
+    python -m http.server 8000 --bind 127.0.0.1
     then open http://127.0.0.1:8000/
 
 The time slider at the bottom walks through the steps ({seconds:g} s of player time each).
 """
-
 
 def client_build_page() -> Path:
     """viser's shipped web client (one self-contained HTML file inside the installed package)."""
@@ -156,7 +156,7 @@ def export_recording(session_dir: str | Path, out_dir: str | Path, *, scene: Any
         (out / RECORDING_FILE).write_bytes(data)
         (out / "index.html").write_text(_INDEX_HTML.format(client=CLIENT_FILE, recording=RECORDING_FILE),
                                         encoding="utf-8")
-        (out / "README.txt").write_text(_README.format(steps=steps, session=session_dir, out=out,
+        (out / "README.txt").write_text(_README.format(steps=steps, session=session_dir.name,
                                                        seconds=seconds_per_step), encoding="utf-8")
     except OSError as exc:
         raise VlmposeError(f"cannot write the recording to {out}: {exc.strerror or exc}") from None
