@@ -133,6 +133,15 @@ def candidate_pose(engine, record) -> np.ndarray | None:
     return engine.pose_after(record.target, np.asarray(record.pose_before, dtype=float), record.answer)
 
 
+def proposal_ghost(record, pose_of) -> tuple[int, np.ndarray] | None:
+    """``(iteration - 1, candidate pose)`` for a proposal's ghost (0-based iteration: its colour), else None.
+
+    pose_of : ``record -> (4, 4) | None``, e.g. a cache of :func:`candidate_pose`.
+    """
+    cand = pose_of(record) if record.kind == "propose" else None
+    return None if cand is None else (int(record.iteration) - 1, cand)
+
+
 def template_text(engine, name: str) -> str:
     return engine.template(name)
 

@@ -14,6 +14,7 @@ from typing import Any, Callable
 import numpy as np
 from viser._messages import GuiSliderMark  # the slider's marks (viser sets them only at creation)
 
+from .plots import PlotsPanel
 from .state import MODEL_PRESETS, ROLE_CHOICES, TEMPLATE_CHOICES, EntryView
 
 SUPPORT_VIEW_MAX_PX = 512
@@ -59,8 +60,6 @@ class Panels:
                                            "Run continue", disabled=True)
             self.branch_tree = gui.add_html("")
             self.totals_md = gui.add_markdown("")
-            # ---- PLOTS: the lead wires app/plots.py in here (a "Plots" folder; `self.plots_folder`) ----
-            self.plots_folder = gui.add_folder("Plots", expand_by_default=False, visible=False)
             self.entry_md = gui.add_markdown("_No steps yet: press **Step** or **Run**._")
             self.legend = gui.add_html("")
             self.support_img = gui.add_image(np.full((8, 8, 3), 240, np.uint8), label="Supporting view",
@@ -78,6 +77,9 @@ class Panels:
         self.checkout.on_click(lambda _e: self.c.post("switch_branch", branch=int(self.branch.value)))
         self.rewind.on_click(lambda _e: self.c.post("rewind", index=self.c.selected))
 
+        with tabs.add_tab("Plots"):
+            gui.add_markdown("Per iteration, for the branch shown in the Timeline tab.")
+            self.plots = PlotsPanel(gui)
         with tabs.add_tab("Run setup"):
             self.instruction = gui.add_text("Instruction", instruction, multiline=True)
             self.max_iter = gui.add_number("Max iterations", int(config.max_iterations), min=0,

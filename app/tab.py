@@ -281,6 +281,7 @@ class Tab:
             p.step_list.content = step_list_html(chain, self.selected if pos >= 0 else None)
             self._refresh_tree(engine, shown, current)
             p.totals_md.content = run_totals_markdown(chain)
+            p.plots.update(chain)
             p.link_md.content = self._link_markdown(pos >= 0)
             self._show_selected(chain, pos)
             self._refresh_override()
@@ -357,12 +358,7 @@ class Tab:
         target = rec.target or view.target
         pose = rec.pose_after or rec.pose_before
         view.set_poses({target: np.asarray(pose, dtype=float)} if target and pose is not None else {})
-        ghosts = []
-        for r in chain[: pos + 1]:
-            if r.kind == "propose":
-                cand = self.app.candidate_pose(r)
-                if cand is not None:
-                    ghosts.append((r.iteration - 1, cand))
+        ghosts = [g for r in chain[: pos + 1] if (g := engine_ops.proposal_ghost(r, self.app.candidate_pose))]
         ghosts = ghosts[-MAX_GHOSTS:]
         view.set_ghosts(ghosts)
         p.set_legend([it for it, _ in ghosts])
