@@ -71,7 +71,7 @@ class Panels:
             self.rewind = gui.add_button("Redo from this step", hint="Go back to just before the selected step "
                                          "and continue from there as a new branch (the old branch stays)")
             self.link_md = gui.add_markdown("")
-        self.timeline.on_update(lambda _e: self.c.select_position(int(self.timeline.value)))
+        self.timeline.on_update(lambda _e: self.c.select_nearest(int(self.timeline.value)))
         self.goto.on_update(lambda _e: self.c.select_step(int(self.goto.value)))
         self.branch.on_update(lambda _e: self.c.view_branch(int(self.branch.value)))
         self.checkout.on_click(lambda _e: self.c.post("switch_branch", branch=int(self.branch.value)))
@@ -277,22 +277,26 @@ class Panels:
             self.object_name.value = selected
 
     def set_timeline(self, ids: list[int], selected: int) -> None:
-        """The slider over the chain's positions; its marks name step ids (#N) at both ends and at the selection.
+        """The slider over the step ids of the chain shown, so its number is always a step id; marks name
+        the first and last id and the selection, and at a fork the last id before it (#N).
 
         ids : step ids of the chain shown, oldest first.  selected : position of the selected step in ``ids``.
+        A value between two ids of the chain (the gap a branch leaves) snaps to the nearest (``Tab.select_nearest``).
         """
         n = len(ids)
-        self.timeline.max = max(1, n - 1)
         self.timeline.disabled = n <= 1
-        if n:
-            marks = {0: ids[0], n - 1: ids[-1], selected: ids[selected]}
-            self.timeline._marks = tuple(GuiSliderMark(value=float(p), label=f"#{i}") for p, i in sorted(marks.items()))
-            if int(self.timeline.value) != selected:
-                self.timeline.value = selected
-            if int(self.goto.value) != ids[selected]:
-                self.goto.value = ids[selected]
-        else:
+        if not n:
             self.timeline._marks = None
+            return
+        self.timeline.min = ids[0]
+        self.timeline.max = max(ids[-1], ids[0] + 1)
+        forks = [a for a, b in zip(ids, ids[1:]) if b != a + 1]
+        marks = sorted({ids[0], ids[-1], ids[selected], *forks})
+        self.timeline._marks = tuple(GuiSliderMark(value=float(i), label=f"#{i}") for i in marks)
+        if int(self.timeline.value) != ids[selected]:
+            self.timeline.value = ids[selected]
+        if int(self.goto.value) != ids[selected]:
+            self.goto.value = ids[selected]
 
     def set_branches(self, branches: list[int], shown: int, current: int) -> None:
         """The branch dropdown (``shown``: the one this tab views); Continue acts when it is not the run's."""

@@ -103,6 +103,14 @@ class Tab:
                 pos = int(np.clip(position, 0, len(chain) - 1))
                 self._select(chain, pos)
 
+    def select_nearest(self, index: int) -> None:
+        """The slider moved to step id ``index``: show the chain's step nearest to it (the chain skips the
+        ids of other branches)."""
+        with self.app.lock:
+            chain = self.chain()
+            if chain:
+                self._select(chain, int(np.argmin([abs(int(rec.index) - index) for rec in chain])))
+
     def select_step(self, index: int) -> None:
         """Show step #index; a step on another branch shows that branch."""
         with self.app.lock:

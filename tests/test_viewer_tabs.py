@@ -158,6 +158,12 @@ def test_step_list_slider_and_branches_name_the_same_ids(two_tabs):
         c.wait_for(lambda cl: step_list_ids(cl) == chain, 10, "the step list of the run's branch")
         assert chain == [0, 1, 5]
         assert highlighted_id(c) == 5 and slider_mark(c) == "#5" and c.value("Go to step #") == 5
+        assert c.value("Timeline step") == 5  # the slider's own number is the step id, not the position (2)
+    # the slider skips the ids of the other branch: 4 (a step of branch 0) snaps to #5, 2 to #1
+    b.set_value("Timeline step", 4)
+    b.wait_for(lambda cl: shows(cl, "### #5 Evaluation") and cl.value("Timeline step") == 5, 10, "4 snaps to #5")
+    b.set_value("Timeline step", 2)
+    b.wait_for(lambda cl: shows(cl, "### #1 Target selection") and cl.value("Timeline step") == 1, 10, "2 -> #1")
     # A views branch 0: its list is branch 0's records; B still shows branch 1; the run stays on branch 1
     a.set_value("Branch", "0")
     branch0 = [r.index for r in engine.chain(head=engine.branch_heads()[0])]
