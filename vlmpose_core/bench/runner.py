@@ -346,6 +346,22 @@ def _fmt_seconds(s: float) -> str:
     return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
 
 
+def open_results(results_path: Path):
+    """``results.jsonl`` opened for appending rows (one JSON object a line, the caller flushes each).
+
+    A last line cut by a crash is ended first, so the next row starts on its own line; both
+    executors (this module's threads, :mod:`vlmpose_core.bench.ray_pool`) write through here.
+    """
+    if results_path.exists() and results_path.stat().st_size:
+        with results_path.open("rb") as fh:
+            fh.seek(-1, 2)
+            torn = fh.read(1) != b"\n"
+        if torn:
+            with results_path.open("a") as fh:
+                fh.write("\n")
+    return results_path.open("a")
+
+
 def run_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, concurrency: int,
              done_keys: set[tuple[str, str]], progress: Progress | None = None,
              on_row: Callable[[dict], None] | None = None) -> tuple[int, bool]:
@@ -380,17 +396,9 @@ def run_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, conc
                for i in range(min(concurrency, max(1, len(todo))))]
     for t in threads:
         t.start()
-    results_path = out_dir / "results.jsonl"
-    if results_path.exists() and results_path.stat().st_size:
-        with results_path.open("rb") as fh:
-            fh.seek(-1, 2)
-            torn = fh.read(1) != b"\n"
-        if torn:  # a line cut by a crash: end it so the next row starts on its own line
-            with results_path.open("a") as fh:
-                fh.write("\n")
     written = 0
     interrupted = False
-    with results_path.open("a") as fh:
+    with open_results(out_dir / "results.jsonl") as fh:
         try:
             remaining = len(todo)
             while remaining:

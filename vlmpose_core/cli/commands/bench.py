@@ -33,6 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--up", default="+z", choices=("+z", "+y"), help="up axis of the synthetic scenes (default +z)")
     add_model_arguments(parser)
     parser.add_argument("--concurrency", type=int, default=8, metavar="C", help="tasks run at once (default 8)")
+    add_executor_arguments(parser)
     add_loop_arguments(parser)
     parser.add_argument("--ablations", default=None, metavar="LIST",
                         help="extra configurations run on the same tasks, e.g. 'full,no-axes,euler' or 'paper'")
@@ -119,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from vlmpose_core.bench.report import write_outputs
-    from vlmpose_core.bench.runner import BenchConfig, Progress, collect_refs, read_results, run_pool
+    from vlmpose_core.bench.runner import BenchConfig, Progress, collect_refs, read_results
     from vlmpose_core.bench.suite import TRACKS, generate_suite, write_suite
     from vlmpose_core.errors import VlmposeError
 
@@ -140,6 +141,7 @@ def run(args: argparse.Namespace) -> int:
         raise VlmposeError(f"--suite {args.suite} is not a folder; give 'synthetic' or a folder of task folders")
     if args.tasks is not None and args.tasks < 1:
         raise VlmposeError(f"--tasks must be at least 1, got {args.tasks}")
+    check_executor(args)
 
     base_flags = {w: bool(getattr(args, w.replace("-", "_"))) for w in ABLATION_WORDS}
     names = [_config_name(base_flags)]
@@ -208,7 +210,7 @@ def run(args: argparse.Namespace) -> int:
     if done:
         print(f"vlmpose bench: resuming: {len(done)} of {len(jobs)} tasks already finished", file=sys.stderr, flush=True)
     progress = Progress(total=len(jobs), already=len(done))
-    _written, interrupted = run_pool(jobs, out, concurrency=args.concurrency, done_keys=done, progress=progress)
+    _written, interrupted = run_jobs(args, jobs, out, done_keys=done, progress=progress)
 
     rows = [r for r in read_results(results_path) if (r.get("config"), r["task_id"]) in wanted]
     latest = {}
@@ -232,3 +234,39 @@ def run(args: argparse.Namespace) -> int:
         first = next((r["error"] for r in rows if r.get("error")), "see report.md")
         raise VlmposeError(f"every task ended in an error (first: {first}); see {out / 'report.md'}")
     return 0
+
+
+# ----------------------------------------------------------------------------- executors (local threads, Ray)
+
+
+def add_executor_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--executor", default="local", choices=("local", "ray"),
+                        help="where episodes run: threads of this process, or Ray workers (pip install 'vlmpose[ray]')")
+    parser.add_argument("--ray-address", default=None, metavar="ADDR",
+                        help="join the Ray cluster at ADDR (host:port of its head, or 'auto'); "
+                             "default: start a local Ray for the run (loopback only, no dashboard)")
+
+
+def check_executor(args: argparse.Namespace) -> None:
+    """One line before any work when the executor cannot run (Ray missing, an address without Ray)."""
+    from vlmpose_core.errors import VlmposeError
+
+    if args.executor != "ray":
+        if args.ray_address:
+            raise VlmposeError("--ray-address needs --executor ray")
+        return
+    from vlmpose_core.bench.ray_pool import import_ray
+
+    import_ray()
+
+
+def run_jobs(args: argparse.Namespace, jobs, out, *, done_keys, progress):
+    """Run the (task, config) jobs on the chosen executor; (rows written, interrupted)."""
+    if args.executor == "ray":
+        from vlmpose_core.bench.ray_pool import run_ray_pool
+
+        return run_ray_pool(jobs, out, concurrency=args.concurrency, done_keys=done_keys, progress=progress,
+                            address=args.ray_address)
+    from vlmpose_core.bench.runner import run_pool
+
+    return run_pool(jobs, out, concurrency=args.concurrency, done_keys=done_keys, progress=progress)

@@ -1,0 +1,270 @@
+"""The benchmark's episodes on Ray (``vlmpose bench --executor ray [--ray-address ADDR]``).
+
+The driver (the ``vlmpose bench`` process) keeps the one writer of ``results.jsonl``, exactly as
+the local executor does (:func:`vlmpose_core.bench.runner.open_results`): rows come back as
+each episode ends and are appended and flushed one by one, so a resume skips the same
+(config, task) keys whichever executor wrote them.
+
+Episodes run in long-lived Ray actors, one per worker process (:class:`EpisodeWorker`), each
+running up to ``ceil(concurrency / workers)`` episodes at once on its own threads: model calls
+wait on the network, so 32 calls can be in flight on 2 cores. What is costly to set up is
+done once per worker process, not per episode: the imports (numpy, trimesh, litellm, the
+engine), the headless EGL context and the renderer's first shader compile. Each episode
+still loads its own task's scene and uploads it (every task has its own scene; ~10 ms and
+~40 ms for the synthetic ones).
+
+With no address a local Ray is started for the run and stopped after it: no dashboard, no
+usage statistics, every Ray server on 127.0.0.1 (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` makes
+Ray use the loopback address as its node address), its temp folder and logs in Ray's own
+``/tmp/ray``, never in the results folder. On an existing cluster the task folders and
+``--out`` must be at the same path on every node (a shared file system), and vlmpose must be
+installed in the nodes' Python.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import threading
+import time
+from collections import deque
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Callable, Iterator, Sequence
+
+from vlmpose_core.errors import VlmposeError
+from vlmpose_core.bench.runner import BenchConfig, Progress, TaskRef, _error_row, open_results, run_task
+
+INSTALL_HINT = "--executor ray needs Ray, which is not installed; install it with: pip install 'vlmpose[ray]'"
+LOCAL_RAY_ENV = {
+    "RAY_USAGE_STATS_ENABLED": "0",  # no usage statistics sent anywhere
+    "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",  # single-node mode: the node address is 127.0.0.1
+    "RAY_DEDUP_LOGS": "0",
+}
+"""Environment of a local Ray started by the command (read by Ray when it is imported)."""
+MAX_ATTEMPTS = 2
+"""An episode lost with a worker process that died is run once more on a new worker, then recorded as an error."""
+
+
+def import_ray():
+    """The ``ray`` module, or one line saying how to install it."""
+    try:
+        import ray
+    except ImportError:
+        raise VlmposeError(INSTALL_HINT) from None
+    return ray
+
+
+def local_ray_options(num_cpus: int | None = None) -> dict:
+    """``ray.init`` arguments of a private local Ray: its own new instance, no dashboard, quiet."""
+    return {"address": "local", "num_cpus": num_cpus, "include_dashboard": False,
+            "logging_level": logging.WARNING, "log_to_driver": False}
+
+
+@contextmanager
+def ray_runtime(address: str | None = None, *, num_cpus: int | None = None) -> Iterator:
+    """Connected to Ray inside the block: the cluster at ``address``, or a local Ray started here.
+
+    A Ray this process already joined (``ray.is_initialized()``) is used as it is and left running.
+    """
+    if address is None:
+        for key, value in LOCAL_RAY_ENV.items():
+            os.environ.setdefault(key, value)
+    else:
+        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    ray = import_ray()
+    if ray.is_initialized():
+        yield ray
+        return
+    try:
+        if address is None:
+            ray.init(**local_ray_options(num_cpus))
+        else:
+            ray.init(address=address, logging_level=logging.WARNING, log_to_driver=False)
+    except Exception as exc:  # noqa: BLE001 - Ray raises ConnectionError, ValueError, RuntimeError ...
+        why = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        where = f"the Ray cluster at --ray-address {address}" if address else "a local Ray"
+        raise VlmposeError(f"could not start or join {where} ({why})") from None
+    try:
+        yield ray
+    finally:
+        ray.shutdown()
+
+
+class EpisodeWorker:
+    """One Ray worker process that runs episodes on its threads (a threaded Ray actor).
+
+    Made once per process: the imports, the EGL context and a first small render (which
+    compiles the shaders) happen here, not in every episode.
+    """
+
+    def __init__(self) -> None:
+        self._stop = threading.Event()  # never set: the driver stops a run by ending the actors
+        self.warm_up_error = _warm_up()
+
+    def run(self, ref: TaskRef, cfg: BenchConfig, session_dir: str) -> dict | None:
+        """The episode's ``results.jsonl`` row (see :func:`vlmpose_core.bench.runner.run_task`)."""
+        try:
+            return run_task(ref, cfg, Path(session_dir), self._stop)
+        except BaseException as exc:  # pragma: no cover - run_task already catches Exception
+            return _error_row(ref, cfg, f"{type(exc).__name__}: {exc}", None, time.monotonic())
+
+    def process_id(self) -> int:
+        return os.getpid()
+
+
+def _warm_up() -> str | None:
+    """Import what an episode needs and create the GL context; returns why it failed (episodes report it too)."""
+    try:
+        from vlmpose_core.engine.engine import Engine  # noqa: F401
+        from vlmpose_core.render.renderer import Renderer
+        from vlmpose_core.scene.io import sample_scene_path, load_scene
+
+        with Renderer(load_scene(sample_scene_path())):  # the EGL context and the shaders' first compile
+            pass
+        return None
+    except Exception as exc:  # noqa: BLE001 - an episode will meet the same error and record it
+        return f"{type(exc).__name__}: {exc}"
+
+
+def worker_layout(concurrency: int, cluster_cpus: float, jobs: int) -> tuple[int, int]:
+    """(worker processes, episodes at once in each): one process per CPU at most, ``concurrency`` in all."""
+    workers = max(1, min(concurrency, int(cluster_cpus) or 1, jobs))
+    return workers, math.ceil(concurrency / workers)
+
+
+def run_ray_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, concurrency: int,
+                 done_keys: set[tuple[str, str]], progress: Progress | None = None, address: str | None = None,
+                 num_cpus: int | None = None, on_row: Callable[[dict], None] | None = None) -> tuple[int, bool]:
+    """Run ``jobs`` on Ray actors, ``concurrency`` at once; append rows to ``results.jsonl``.
+
+    Same contract as :func:`vlmpose_core.bench.runner.run_pool`: returns (rows written,
+    interrupted); keys in ``done_keys`` are skipped; Ctrl-C ends the workers, keeps every
+    finished row, and the episodes it cut are not recorded (a re-run does them again).
+    num_cpus : CPUs of a local Ray started here (default: all of this machine's).
+    """
+    if concurrency < 1:
+        raise VlmposeError(f"--concurrency must be at least 1, got {concurrency}")
+    todo = deque((r, c) for r, c in jobs if (c.name, r.task_id) not in done_keys)
+    if not todo:
+        return 0, False
+    with ray_runtime(address, num_cpus=num_cpus) as ray:
+        workers, per_worker = worker_layout(concurrency, ray.cluster_resources().get("CPU", 1), len(todo))
+        pool = _WorkerPool(ray, workers, per_worker)
+        with open_results(out_dir / "results.jsonl") as fh:
+            return _drive(ray, pool, todo, out_dir, fh, progress, on_row)
+
+
+class _WorkerPool:
+    """The actors, how many episodes each has in flight, and replacements for those that die."""
+
+    def __init__(self, ray, workers: int, per_worker: int) -> None:
+        self.ray = ray
+        self.per_worker = per_worker
+        self.actor_class = ray.remote(num_cpus=1, max_concurrency=per_worker)(EpisodeWorker)
+        self.actors = [self.actor_class.remote() for _ in range(workers)]
+        self.load = [0] * workers
+
+    def free_slot(self) -> int | None:
+        """Index of the least loaded actor with room for one more episode, else None."""
+        i = min(range(len(self.actors)), key=self.load.__getitem__)
+        return i if self.load[i] < self.per_worker else None
+
+    def replace(self, i: int) -> None:
+        try:
+            self.ray.kill(self.actors[i])
+        except Exception:  # noqa: BLE001 - it is gone already
+            pass
+        self.actors[i] = self.actor_class.remote()
+
+    def kill_all(self) -> None:
+        for actor in self.actors:
+            try:
+                self.ray.kill(actor)
+            except Exception:  # noqa: BLE001
+                pass
+
+
+def _drive(ray, pool: _WorkerPool, todo: deque, out_dir: Path, fh, progress: Progress | None,
+           on_row: Callable[[dict], None] | None) -> tuple[int, bool]:
+    """Keep every actor's slots busy, write each row as it comes back; (rows written, interrupted)."""
+    pending: dict = {}  # ObjectRef -> (actor index, actor, ref, cfg)
+    attempts: dict[tuple[str, str], int] = {}
+    written = 0
+
+    def submit() -> None:
+        while todo:
+            i = pool.free_slot()
+            if i is None:
+                return
+            ref, cfg = todo.popleft()
+            key = (cfg.name, ref.task_id)
+            attempts[key] = attempts.get(key, 0) + 1
+            session = out_dir / "sessions" / cfg.name / ref.task_id
+            actor = pool.actors[i]
+            pending[actor.run.remote(ref, cfg, str(session))] = (i, actor, ref, cfg)
+            pool.load[i] += 1
+
+    def write(row: dict | None) -> None:
+        nonlocal written
+        if row is None:
+            return
+        fh.write(json.dumps(row) + "\n")
+        fh.flush()
+        written += 1
+        if progress:
+            progress.add(row)
+        if on_row:
+            on_row(row)
+
+    try:
+        submit()
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
+            if not ready:
+                if progress:
+                    progress.draw()
+                continue
+            for obj in ready:
+                i, actor, ref, cfg = pending.pop(obj)
+                pool.load[i] -= 1
+                write(_row_or_retry(ray, obj, pool, i, actor, ref, cfg, attempts, todo))
+            submit()
+    except KeyboardInterrupt:
+        ready, _ = ray.wait(list(pending), num_returns=len(pending), timeout=0) if pending else ([], [])
+        for obj in ready:  # rows that finished while we were stopping are kept too
+            pending.pop(obj)
+            try:
+                write(ray.get(obj))
+            except Exception:  # noqa: BLE001 - its worker died; the episode is not recorded
+                pass
+        pool.kill_all()
+        if progress:
+            progress.finish()
+        return written, True
+    if progress:
+        progress.finish()
+    return written, False
+
+
+def _row_or_retry(ray, obj, pool: _WorkerPool, i: int, actor, ref: TaskRef, cfg: BenchConfig,
+                  attempts: dict, todo: deque) -> dict | None:
+    """The finished episode's row; when its worker process died, a new worker and one more attempt."""
+    try:
+        return ray.get(obj)
+    except ray.exceptions.RayActorError as exc:
+        if pool.actors[i] is actor:  # the first of its episodes to come back replaces it
+            pool.replace(i)
+        if attempts.get((cfg.name, ref.task_id), 0) < MAX_ATTEMPTS:
+            todo.appendleft((ref, cfg))
+            return None
+        return _error_row(ref, cfg, f"the Ray worker running it died twice ({_first_line(exc)})", None, time.monotonic())
+    except ray.exceptions.RayError as exc:
+        return _error_row(ref, cfg, f"Ray could not run it ({_first_line(exc)})", None, time.monotonic())
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
