@@ -1,0 +1,137 @@
+"""`vlmpose bench --executor ray` on a real local Ray: same rows as the local executor, resume, loopback only.
+
+One local Ray (2 CPUs) is started for the module the way the command starts its own
+(:func:`vlmpose_core.bench.ray_pool.ray_runtime`); the command joins it with ``--ray-address``,
+and the resume run starts (and stops) a private Ray of its own.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+SMALL = ["--size", "96", "--views", "4"]
+SUITE = ["--suite", "synthetic", "--tasks", "3", "--seed", "3", "--model", "heuristic", "--concurrency", "4", *SMALL]
+TIMING = {"seconds", "call_seconds", "model_seconds"}
+
+
+def bench(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "bench", *args], capture_output=True,
+                          text=True, timeout=180, env=env)
+
+
+def rows_by_task(out: Path) -> dict[str, dict]:
+    from vlmpose_core.bench.runner import read_results
+
+    rows = read_results(out / "results.jsonl")  # as a resume reads it: a torn line is no row
+    assert len(rows) == len({r["task_id"] for r in rows}), "a task was written twice"
+    return {r["task_id"]: {k: v for k, v in r.items() if k not in TIMING} for r in rows}
+
+
+@pytest.fixture(scope="module")
+def ray_address():
+    from vlmpose_core.bench.ray_pool import ray_runtime
+
+    saved = dict(os.environ)
+    with ray_runtime(num_cpus=2) as ray:
+        yield ray.get_runtime_context().gcs_address
+    os.environ.clear()
+    os.environ.update(saved)
+
+
+@pytest.fixture(scope="module")
+def local_rows(tmp_path_factory):
+    out = tmp_path_factory.mktemp("local") / "run"
+    proc = bench(*SUITE, "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    return rows_by_task(out)
+
+
+@pytest.fixture(scope="module")
+def ray_run(ray_address, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ray") / "run"
+    proc = bench(*SUITE, "--executor", "ray", "--ray-address", ray_address, "--out", str(out))
+    return out, proc
+
+
+def test_ray_gives_the_local_executors_rows(local_rows, ray_run):
+    out, proc = ray_run
+    assert proc.returncode == 0, proc.stderr
+    assert len(local_rows) == 3 and any(r["success"] for r in local_rows.values())
+    assert rows_by_task(out) == local_rows  # row for row, timing aside
+    for row in local_rows.values():  # each episode's session was written by its Ray worker
+        assert (out / "sessions" / row["config"] / row["task_id"] / "result.json").is_file()
+    assert json.loads((out / "summary.json").read_text())["n_tasks"] == 3
+
+
+def test_ray_resumes_a_cut_run_on_its_own_local_ray(local_rows, ray_run, tmp_path):
+    out, _ = ray_run
+    lines = (out / "results.jsonl").read_text().splitlines()
+    kept = lines[:2]
+    (out / "results.jsonl").write_text("\n".join(kept) + "\n" + lines[2][: len(lines[2]) // 2])  # a torn last line
+    proc = bench(*SUITE, "--executor", "ray", "--out", str(out))  # no address: the command starts its own Ray
+    assert proc.returncode == 0, proc.stderr
+    assert "resuming: 2 of 3 tasks already finished" in proc.stderr
+    assert (out / "results.jsonl").read_text().splitlines()[:2] == kept  # finished rows are never rewritten
+    assert rows_by_task(out) == local_rows
+    assert not list(out.rglob("session_*")) and not list(out.rglob("*.log"))  # Ray's files stay out of --out
+
+
+def _listening_addresses(pids: set[int]) -> list[str]:
+    """Local addresses (hex, as in /proc/net/tcp) of the TCP sockets these processes listen on."""
+    inodes = set()
+    for pid in pids:
+        try:
+            for fd in os.listdir(f"/proc/{pid}/fd"):
+                target = os.readlink(f"/proc/{pid}/fd/{fd}")
+                if target.startswith("socket:["):
+                    inodes.add(target[8:-1])
+        except OSError:
+            continue
+    found = []
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        for line in Path(table).read_text().splitlines()[1:]:
+            parts = line.split()
+            if parts[3] == "0A" and parts[9] in inodes:  # LISTEN
+                found.append(parts[1].split(":")[0])
+    return found
+
+
+def _descendants(root: int) -> set[int]:
+    children: dict[int, list[int]] = {}
+    for name in os.listdir("/proc"):
+        if name.isdigit():
+            try:
+                ppid = int(Path(f"/proc/{name}/stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(ppid, []).append(int(name))
+    out, todo = set(), [root]
+    while todo:
+        for c in children.get(todo.pop(), []):
+            out.add(c)
+            todo.append(c)
+    return out
+
+
+def test_a_local_ray_listens_on_loopback_only(ray_address):
+    assert ray_address.startswith("127.0.0.1:")
+    addresses = _listening_addresses(_descendants(os.getpid()) | {os.getpid()})
+    assert addresses, "no Ray server sockets found"
+    loopback = {"0100007F", "00000000000000000000000001000000", "0000000000000000FFFF00000100007F"}  # 127.0.0.1, ::1, ::ffff:127.0.0.1
+    assert set(addresses) <= loopback, addresses
+
+
+def test_executor_ray_without_ray_installed_is_one_line(tmp_path):
+    code = ("import sys; sys.modules['ray'] = None; from vlmpose_core.cli.main import main; "
+            f"sys.exit(main(['bench', '--executor', 'ray', '--model', 'heuristic', '--out', {str(tmp_path / 'o')!r}]))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    assert proc.stderr.strip().splitlines() == [proc.stderr.strip().splitlines()[-1]]
+    assert "pip install 'vlmpose[ray]'" in proc.stderr
+    assert not (tmp_path / "o" / "results.jsonl").exists()
