@@ -59,7 +59,9 @@ from functools import lru_cache
 from typing import Any, Literal
 
 from vlmpose_core import offline
+from vlmpose_core.agents import rate_limits
 from vlmpose_core.agents.cache import CachedAnswer, ResponseCache
+from vlmpose_core.agents.endpoints import answered_by, read_router_file, shared_pool
 from vlmpose_core.agents.vlm_failures import TransportFailure, classify_failure
 from vlmpose_core.agents.vlm_messages import check_kept, chat_messages, image_data_url, one_line, reask_turns
 from vlmpose_core.engine.agent import AgentReply, AgentRequest, Attempt, ImageInput
@@ -97,12 +99,15 @@ class _CallResult:
     retries: int
     seconds: float
     cached: bool = False
+    endpoint: str | None = None
 
 
 class LiteLLMAgent:
     """A VLM reached through litellm (``name`` is a litellm model name, DESIGN.md).
 
-    api_base : OpenAI-compatible server URL (vLLM, LM Studio, ...), e.g. ``http://127.0.0.1:8000/v1``.
+    api_base : OpenAI-compatible server URL (vLLM, LM Studio, ...), e.g. ``http://127.0.0.1:8000/v1``;
+        a list of several: one pool, balanced with failover (:mod:`vlmpose_core.agents.endpoints`).
+    router : a litellm Router config file (YAML/JSON) holding this model's endpoints.
     api_key_env : name of the environment variable holding the key (None: litellm's
         provider default such as ``OPENAI_API_KEY``; a placeholder for ``api_base`` servers).
     timeout : seconds per HTTP call. max_retries : transport retries per call.
@@ -119,18 +124,22 @@ class LiteLLMAgent:
     Other keyword options (meant for other agents) are ignored.
     """
 
-    def __init__(self, name: str, *, api_base: str | None = None, api_key_env: str | None = None,
+    def __init__(self, name: str, *, api_base: str | list[str] | None = None, api_key_env: str | None = None,
                  timeout: float = 120.0, max_retries: int = 3, max_reasks: int = 2,
                  image_format: Literal["png", "jpeg"] = "png", jpeg_quality: int = 90,
                  max_image_side: int | None = None, max_images: int | None = None,
                  reasoning_effort: str | None = None, structured_output: StructuredOutput | bool = "auto",
                  cache_dir: str | os.PathLike[str] | None = None, retry_base_seconds: float = 1.0,
-                 max_retry_after: float = 60.0, **ignored: Any) -> None:
+                 max_retry_after: float = 60.0, router: str | None = None, **ignored: Any) -> None:
         if not isinstance(name, str) or not name.strip():
             raise VlmposeError("the model name is empty; give a litellm model name such as 'gpt-5.2' "
                                "or 'openai/<served-name>' with --api-base")
         self.name = name.strip()
-        self.api_base = api_base or None
+        bases = [api_base] if isinstance(api_base, str) else [b for b in (api_base or []) if b]
+        self.api_base = bases[0] if bases else None  # the first of a pool names it in hints
+        self.api_bases, self.router_file = tuple(bases), router or None
+        if self.router_file:
+            read_router_file(self.router_file, self.name)  # a file that does not fit is one line now, not per call
         check_api_key_env(api_key_env)  # never repeats the value: it may be a key pasted by mistake
         if api_key_env is not None and not os.environ.get(api_key_env):
             raise VlmposeError(f"environment variable {api_key_env} is not set; export it with the API key "
@@ -177,7 +186,7 @@ class LiteLLMAgent:
                 raise _step_error(f"{request.role} step failed: {exc.text}", attempts) from None
             attempt = Attempt(raw=call.text, seconds=call.seconds, prompt_tokens=call.prompt_tokens,
                               completion_tokens=call.completion_tokens, cost_usd=call.cost_usd,
-                              retries=call.retries, cached=call.cached)
+                              retries=call.retries, cached=call.cached, endpoint=call.endpoint)
             attempts.append(attempt)
             try:
                 parsed = parse_answer(request.kind, call.text, request.limits)
@@ -246,7 +255,7 @@ class LiteLLMAgent:
         litellm = _litellm()
         kwargs: dict[str, Any] = {"model": self.name, "messages": messages, "timeout": self.timeout,
                                   "max_retries": 0, "num_retries": 0}
-        if self.api_base:
+        if self.api_base and not self._pooled():
             kwargs["api_base"] = self.api_base
         secret = self._api_key()
         if secret:
@@ -258,12 +267,14 @@ class LiteLLMAgent:
         retries = 0
         while True:
             try:
-                response = litellm.completion(**kwargs)
+                response, endpoint = self._send(litellm, kwargs)
                 break
             except Exception as exc:  # noqa: BLE001 - classified below, never shown raw
                 what, detail, hint, retryable, wait = classify_failure(
                     exc, litellm, key=_real_key(secret), timeout=self.timeout, api_base=self.api_base,
                     api_key_env=self.api_key_env, max_retry_after=self.max_retry_after)
+                if wait is not None and rate_limits.installed() is not None:  # a 429 slows every caller
+                    rate_limits.installed().pause(self.name, wait)
                 if ("response_format" in kwargs and self.structured_output == "auto"
                         and getattr(exc, "status_code", None) in (400, 422)
                         and re.search(r"(?i)response[_ ]format|json[_ ]schema|structured", str(exc))):
@@ -283,11 +294,30 @@ class LiteLLMAgent:
         text = redact(answer_text(_content(response)), _real_key(secret))
         prompt_tokens, completion_tokens = _usage(response)
         result = _CallResult(text, prompt_tokens, completion_tokens, _cost(litellm, response), retries,
-                             time.perf_counter() - start)
+                             time.perf_counter() - start, endpoint=endpoint)
         if self.cache is not None and key is not None:
             self.cache.put(key, CachedAnswer(raw=text, model=self.name, prompt_tokens=prompt_tokens,
                                              completion_tokens=completion_tokens, cost_usd=result.cost_usd))
         return result
+
+    # -- the endpoint pool and the shared rate limits (agents.endpoints, agents.rate_limits) --
+    def _pooled(self) -> bool:
+        return len(self.api_bases) > 1 or self.router_file is not None
+
+    def _send(self, litellm: Any, kwargs: dict[str, Any]) -> tuple[Any, str | None]:
+        """One HTTP call, after this process's limiter allows it; (response, the endpoint that answered)."""
+        limiter = rate_limits.installed()
+        if limiter is not None:
+            limiter.before_call(self.name)
+        if self._pooled():
+            key_ref = None if self.router_file else (f"os.environ/{self.api_key_env}" if self.api_key_env else PLACEHOLDER_KEY)
+            pool = shared_pool(litellm, self.name, api_bases=self.api_bases, router_file=self.router_file, key_ref=key_ref)
+            response = pool.complete(kwargs)
+        else:
+            response = litellm.completion(**kwargs)
+        if limiter is not None:
+            limiter.after_call(self.name, sum(n or 0 for n in _usage(response)) or None)
+        return response, answered_by(response) or self.api_base
 
     def _api_key(self) -> str | None:
         if self.api_key_env is not None:

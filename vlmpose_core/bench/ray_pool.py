@@ -31,6 +31,7 @@ import threading
 import time
 from collections import deque
 from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
 
@@ -147,7 +148,8 @@ def run_ray_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, 
     """
     if concurrency < 1:
         raise VlmposeError(f"--concurrency must be at least 1, got {concurrency}")
-    todo = deque((r, c) for r, c in jobs if (c.name, r.task_id) not in done_keys)
+    out_dir = Path(out_dir).resolve()  # workers may run in another folder (or on another node)
+    todo = deque((replace(r, path=Path(r.path).resolve()), c) for r, c in jobs if (c.name, r.task_id) not in done_keys)
     if not todo:
         return 0, False
     with ray_runtime(address, num_cpus=num_cpus) as ray:

@@ -102,6 +102,7 @@ class Attempt:
     cost_usd: float | None = None
     retries: int = 0
     cached: bool = False
+    endpoint: str | None = None  # the API base that answered (several with --api-base ... --api-base)
 
 
 @dataclass

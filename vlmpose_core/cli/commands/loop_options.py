@@ -24,7 +24,11 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     """--model, --api-base, --api-key-env and the agent's call settings."""
     parser.add_argument("--model", default="heuristic", metavar="NAME",
                         help="litellm model name, or heuristic / human / replay:<session dir> (default: heuristic)")
-    parser.add_argument("--api-base", default=None, metavar="URL", help="OpenAI-compatible server (vLLM, LM Studio)")
+    parser.add_argument("--api-base", default=None, action="append", metavar="URL",
+                        help="OpenAI-compatible server (vLLM, LM Studio); give it several times for a balanced "
+                             "pool with failover")
+    parser.add_argument("--router", default=None, metavar="FILE",
+                        help="litellm Router config (YAML/JSON) with the model's endpoints (instead of --api-base)")
     parser.add_argument("--api-key-env", default=None, metavar="VAR",
                         help="NAME of the environment variable holding the API key (never the key itself)")
     for flag, dest, _opt, typ, metavar, text in AGENT_FLAGS:
@@ -48,6 +52,8 @@ def agent_options(args: argparse.Namespace) -> dict:
     Refuses, before anything is written, an ``--api-key-env`` that is not a variable NAME
     and a model name that looks like an API key (the message never repeats the value).
     """
+    from pathlib import Path
+
     from vlmpose_core.errors import VlmposeError
     from vlmpose_core.secrets import check_api_key_env, looks_like_key
 
@@ -56,7 +62,11 @@ def agent_options(args: argparse.Namespace) -> dict:
             raise VlmposeError(f"the value of --{flag.replace('_', '-')} looks like an API key; give a model name "
                                "and put the key in an environment variable named by --api-key-env")
     check_api_key_env(args.api_key_env)
-    options = {"api_base": args.api_base, "api_key_env": args.api_key_env}
+    bases = args.api_base or []
+    if bases and getattr(args, "router", None):
+        raise VlmposeError("give the endpoints either with --api-base or in the --router file, not both")
+    options = {"api_base": bases[0] if len(bases) == 1 else (bases or None), "api_key_env": args.api_key_env,
+               "router": str(Path(args.router).expanduser().resolve()) if getattr(args, "router", None) else None}
     for _flag, dest, opt, _typ, _metavar, _text in AGENT_FLAGS:
         options[opt] = getattr(args, dest, None)
     return {k: v for k, v in options.items() if v is not None}

@@ -1,0 +1,78 @@
+"""Several endpoints behind litellm's Router, over real HTTP to loopback OpenAI-compatible servers."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from openai_server import OpenAIServer, Reply
+from test_vlm import GOOD_EVAL, make_request
+from vlmpose_core.agents.vlm import LiteLLMAgent
+from vlmpose_core.errors import VlmposeError
+
+ANSWER = json.dumps({"Image number": 1, "Reasoning": "scripted", "Faithfulness": "No",
+                     "Translation": [0.1, 0, 0], "Dominant rotation axis": "z", "Angle": 5})
+
+
+def test_bench_with_two_api_bases_one_failing_succeeds_and_records_the_healthy_one(tmp_path):
+    out = tmp_path / "run"
+    with OpenAIServer(default=Reply(ANSWER)) as good, OpenAIServer(default=Reply(status=500)) as bad:
+        proc = subprocess.run(
+            [sys.executable, "-m", "vlmpose_core.cli.main", "bench", "--tasks", "2", "--seed", "4",
+             "--model", "openai/scripted", "--api-base", bad.url, "--api-base", good.url, "--oracle-target",
+             "--max-iterations", "1", "--retry-backoff", "0.05", "--size", "64", "--views", "2", "--out", str(out)],
+            capture_output=True, text=True, timeout=180)
+        n_good, good_url = len(good.chat_requests), good.url
+    assert proc.returncode == 0, proc.stderr
+    rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
+    assert len(rows) == 2 and all(r["status"] != "error" for r in rows), [r["error"] for r in rows]
+    endpoints = []
+    for steps in out.glob("sessions/full/*/steps.jsonl"):
+        for line in steps.read_text().splitlines():
+            endpoints += [a.get("endpoint") for a in json.loads(line).get("attempts", [])]
+    assert len(endpoints) == n_good >= 4  # every call answered is in a record, each by the healthy endpoint
+    assert set(endpoints) == {good_url}
+
+
+def test_failover_to_the_next_endpoint_and_the_failed_one_is_left_out(tmp_path):
+    """A Router file whose first-priority endpoint fails: one failed call, then only the healthy one."""
+    with OpenAIServer(default=Reply(GOOD_EVAL)) as good, OpenAIServer(default=Reply(status=503)) as bad:
+        config = {"model_list": [
+            {"model_name": "openai/pool", "litellm_params": {"model": "openai/served", "api_base": bad.url,
+                                                              "api_key": "no-key", "order": 1}},
+            {"model_name": "openai/pool", "litellm_params": {"model": "openai/served", "api_base": good.url,
+                                                              "api_key": "no-key", "order": 2}}],
+            "router_settings": {"num_retries": 2, "allowed_fails": 0, "cooldown_time": 30, "retry_after": 0}}
+        path = tmp_path / "router.json"
+        path.write_text(json.dumps(config))
+        agent = LiteLLMAgent("openai/pool", router=str(path), retry_base_seconds=0.05)
+        replies = [agent.answer(make_request(n_images=2)) for _ in range(4)]
+        assert [a.endpoint for r in replies for a in r.attempts] == [good.url] * 4
+        assert len(bad.chat_requests) == 1 and len(good.chat_requests) == 4
+
+
+def test_two_healthy_api_bases_share_the_calls():
+    with OpenAIServer(default=Reply(GOOD_EVAL)) as a, OpenAIServer(default=Reply(GOOD_EVAL)) as b:
+        agent = LiteLLMAgent("openai/shared", api_base=[a.url, b.url])
+        used = [agent.answer(make_request(n_images=2)).attempts[0].endpoint for _ in range(16)]
+        assert set(used) == {a.url, b.url}  # simple-shuffle: all on one of two has odds 2 ** -15
+        assert len(a.chat_requests) == used.count(a.url) and len(b.chat_requests) == used.count(b.url)
+
+
+def test_a_router_file_without_the_model_is_one_line(tmp_path):
+    path = tmp_path / "router.yaml"
+    path.write_text("model_list:\n  - model_name: other\n    litellm_params: {model: openai/x, api_base: http://127.0.0.1:9/v1}\n")
+    with pytest.raises(VlmposeError, match=r"no deployment named 'openai/pool' \(it has: other\)"):
+        LiteLLMAgent("openai/pool", router=str(path))
+
+
+def test_api_base_and_router_together_is_one_line(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "bench", "--model", "openai/x",
+                           "--api-base", "http://127.0.0.1:9/v1", "--router", str(tmp_path / "r.yaml"),
+                           "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    assert "either with --api-base or in the --router file" in proc.stderr
