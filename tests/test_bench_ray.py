@@ -1,8 +1,8 @@
 """`vlmpose bench --executor ray` on a real local Ray: same rows as the local executor, resume, loopback only.
 
-One local Ray (2 CPUs) is started for the module the way the command starts its own
-(:func:`vlmpose_core.bench.ray_pool.ray_runtime`); the command joins it with ``--ray-address``,
-and the resume run starts (and stops) a private Ray of its own.
+One local Ray (2 CPUs) is started for the module the way the command starts its own when
+given no address (:func:`vlmpose_core.bench.ray_pool.ray_runtime`); the command joins it with
+``--ray-address``.
 """
 
 from __future__ import annotations
@@ -69,12 +69,12 @@ def test_ray_gives_the_local_executors_rows(local_rows, ray_run):
     assert json.loads((out / "summary.json").read_text())["n_tasks"] == 3
 
 
-def test_ray_resumes_a_cut_run_on_its_own_local_ray(local_rows, ray_run, tmp_path):
+def test_ray_resumes_a_cut_run(ray_address, local_rows, ray_run, tmp_path):
     out, _ = ray_run
     lines = (out / "results.jsonl").read_text().splitlines()
     kept = lines[:2]
     (out / "results.jsonl").write_text("\n".join(kept) + "\n" + lines[2][: len(lines[2]) // 2])  # a torn last line
-    proc = bench(*SUITE, "--executor", "ray", "--out", str(out))  # no address: the command starts its own Ray
+    proc = bench(*SUITE, "--executor", "ray", "--ray-address", ray_address, "--out", str(out))
     assert proc.returncode == 0, proc.stderr
     assert "resuming: 2 of 3 tasks already finished" in proc.stderr
     assert (out / "results.jsonl").read_text().splitlines()[:2] == kept  # finished rows are never rewritten
@@ -135,3 +135,28 @@ def test_executor_ray_without_ray_installed_is_one_line(tmp_path):
     assert proc.stderr.strip().splitlines() == [proc.stderr.strip().splitlines()[-1]]
     assert "pip install 'vlmpose[ray]'" in proc.stderr
     assert not (tmp_path / "o" / "results.jsonl").exists()
+
+
+def test_rpm_and_a_429_pause_hold_across_every_ray_worker(ray_address, tmp_path):
+    """Two worker processes, three episodes at once, --rpm 120 (a call each 0.5 s for the pool): the
+    server never sees the burst three free episodes make; after one 429 with Retry-After 1.5 no
+    worker calls until the pause is over."""
+    from openai_server import OpenAIServer, Reply
+
+    answer = json.dumps({"Image number": 1, "Reasoning": "scripted", "Faithfulness": "No",
+                         "Translation": [0.1, 0, 0], "Dominant rotation axis": "z", "Angle": 5})
+    out = tmp_path / "run"
+    with OpenAIServer(default=Reply(answer)) as server:
+        server.script(Reply(status=429, retry_after=1.5))
+        proc = bench("--tasks", "3", "--seed", "5", "--model", "openai/scripted", "--api-base", server.url,
+                     "--oracle-target", "--max-iterations", "1", "--size", "64", "--views", "2", "--concurrency", "3",
+                     "--rpm", "120", "--executor", "ray", "--ray-address", ray_address, "--out", str(out))
+        times = [r.time for r in server.chat_requests]
+    assert proc.returncode == 0, proc.stderr
+    assert len(rows_by_task(out)) == 3 and len(times) >= 7  # 3 x (evaluate, propose) and the 429
+    gaps = [round(b - a, 2) for a, b in zip(times, times[1:])]
+    assert gaps[0] >= 1.4, gaps  # the 429's pause held every worker back
+    # turns are 0.5 s apart; the client's own work between its turn and the request's arrival jitters
+    # (~0.3 s here), so: no burst, and at most one more than the limit's 3 in any 1.5 s
+    assert min(gaps) >= 0.1, gaps
+    assert max(sum(1 for t in times if s <= t < s + 1.5) for s in times) <= 4, gaps

@@ -17,7 +17,7 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Callable, Protocol
 
 
 class Limiter(Protocol):
@@ -95,7 +95,7 @@ class LocalLimits:
         self.book = LimitBook(rpm, tpm)
 
     def before_call(self, model: str) -> None:
-        wait_for_turn(self.book.reserve(model), lambda: self.book.paused_for(model))
+        wait_for_turn(lambda: self.book.reserve(model), lambda: self.book.paused_for(model))
 
     def after_call(self, model: str, tokens: int | None) -> None:
         self.book.spend(model, tokens)
@@ -104,11 +104,16 @@ class LocalLimits:
         self.book.pause(model, seconds)
 
 
-def wait_for_turn(wait: float, paused_for) -> None:
-    """Sleep ``wait`` seconds, then as long as ``paused_for()`` says a 429 pause lasts."""
+def wait_for_turn(reserve: Callable[[], float], paused_for: Callable[[], float]) -> None:
+    """Wait for a turn from ``reserve()``; a turn that a 429 pause overtook is given up for a new one after it."""
+    wait = reserve()
     while wait > 0:
         time.sleep(wait)
-        wait = paused_for()
+        pause = paused_for()
+        if pause <= 0:
+            return
+        time.sleep(pause)
+        wait = reserve()
 
 
 _INSTALLED: Limiter | None = None

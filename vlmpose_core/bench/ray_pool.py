@@ -101,8 +101,12 @@ class EpisodeWorker:
     compiles the shaders) happen here, not in every episode.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, limits=None) -> None:
         self._stop = threading.Event()  # never set: the driver stops a run by ending the actors
+        if limits is not None:  # every model call of this process asks the one limits actor
+            from vlmpose_core.agents import rate_limits
+
+            rate_limits.install(RayLimits(limits))
         self.warm_up_error = _warm_up()
 
     def run(self, ref: TaskRef, cfg: BenchConfig, session_dir: str) -> dict | None:
@@ -114,6 +118,30 @@ class EpisodeWorker:
 
     def process_id(self) -> int:
         return os.getpid()
+
+
+class RayLimits:
+    """A :class:`vlmpose_core.agents.rate_limits.Limiter` whose schedule lives in one Ray actor
+    (a :class:`~vlmpose_core.agents.rate_limits.LimitBook`) shared by every worker process."""
+
+    def __init__(self, actor) -> None:
+        self.actor = actor
+
+    def before_call(self, model: str) -> None:
+        import ray
+
+        from vlmpose_core.agents.rate_limits import wait_for_turn
+
+        wait_for_turn(lambda: ray.get(self.actor.reserve.remote(model)), lambda: ray.get(self.actor.paused_for.remote(model)))
+
+    def after_call(self, model: str, tokens: int | None) -> None:
+        if tokens:
+            self.actor.spend.remote(model, tokens)
+
+    def pause(self, model: str, seconds: float) -> None:
+        import ray
+
+        ray.get(self.actor.pause.remote(model, seconds))
 
 
 def _warm_up() -> str | None:
@@ -138,13 +166,15 @@ def worker_layout(concurrency: int, cluster_cpus: float, jobs: int) -> tuple[int
 
 def run_ray_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, concurrency: int,
                  done_keys: set[tuple[str, str]], progress: Progress | None = None, address: str | None = None,
-                 num_cpus: int | None = None, on_row: Callable[[dict], None] | None = None) -> tuple[int, bool]:
+                 num_cpus: int | None = None, rpm: float | None = None, tpm: float | None = None,
+                 on_row: Callable[[dict], None] | None = None) -> tuple[int, bool]:
     """Run ``jobs`` on Ray actors, ``concurrency`` at once; append rows to ``results.jsonl``.
 
     Same contract as :func:`vlmpose_core.bench.runner.run_pool`: returns (rows written,
     interrupted); keys in ``done_keys`` are skipped; Ctrl-C ends the workers, keeps every
     finished row, and the episodes it cut are not recorded (a re-run does them again).
     num_cpus : CPUs of a local Ray started here (default: all of this machine's).
+    rpm, tpm : requests / tokens per minute per model, for the whole pool (one Ray actor keeps the schedule).
     """
     if concurrency < 1:
         raise VlmposeError(f"--concurrency must be at least 1, got {concurrency}")
@@ -154,7 +184,12 @@ def run_ray_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, 
         return 0, False
     with ray_runtime(address, num_cpus=num_cpus) as ray:
         workers, per_worker = worker_layout(concurrency, ray.cluster_resources().get("CPU", 1), len(todo))
-        pool = _WorkerPool(ray, workers, per_worker)
+        limits = None
+        if rpm or tpm:
+            from vlmpose_core.agents.rate_limits import LimitBook
+
+            limits = ray.remote(num_cpus=0)(LimitBook).remote(rpm, tpm)
+        pool = _WorkerPool(ray, workers, per_worker, limits)
         with open_results(out_dir / "results.jsonl") as fh:
             return _drive(ray, pool, todo, out_dir, fh, progress, on_row)
 
@@ -162,11 +197,12 @@ def run_ray_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, 
 class _WorkerPool:
     """The actors, how many episodes each has in flight, and replacements for those that die."""
 
-    def __init__(self, ray, workers: int, per_worker: int) -> None:
+    def __init__(self, ray, workers: int, per_worker: int, limits=None) -> None:
         self.ray = ray
         self.per_worker = per_worker
+        self.limits = limits
         self.actor_class = ray.remote(num_cpus=1, max_concurrency=per_worker)(EpisodeWorker)
-        self.actors = [self.actor_class.remote() for _ in range(workers)]
+        self.actors = [self.actor_class.remote(limits) for _ in range(workers)]
         self.load = [0] * workers
 
     def free_slot(self) -> int | None:
@@ -179,7 +215,7 @@ class _WorkerPool:
             self.ray.kill(self.actors[i])
         except Exception:  # noqa: BLE001 - it is gone already
             pass
-        self.actors[i] = self.actor_class.remote()
+        self.actors[i] = self.actor_class.remote(self.limits)
 
     def kill_all(self) -> None:
         for actor in self.actors:

@@ -127,7 +127,8 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out).expanduser()
     if out.exists() and not out.is_dir():
         raise VlmposeError(f"--out {out} is a file; give a folder")
-    _prewarm(args.model)
+    if args.executor == "local":  # Ray workers import litellm themselves
+        _prewarm(args.model)
     tracks = [t.strip().lower() for t in args.tracks.split(",") if t.strip()]
     for t in tracks:
         if t not in TRACKS:
@@ -245,12 +246,20 @@ def add_executor_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ray-address", default=None, metavar="ADDR",
                         help="join the Ray cluster at ADDR (host:port of its head, or 'auto'); "
                              "default: start a local Ray for the run (loopback only, no dashboard)")
+    parser.add_argument("--rpm", type=float, default=None, metavar="N",
+                        help="most requests per minute to each model, for all workers together")
+    parser.add_argument("--tpm", type=float, default=None, metavar="N",
+                        help="most tokens per minute to each model, for all workers together")
 
 
 def check_executor(args: argparse.Namespace) -> None:
     """One line before any work when the executor cannot run (Ray missing, an address without Ray)."""
     from vlmpose_core.errors import VlmposeError
 
+    for flag in ("rpm", "tpm"):
+        value = getattr(args, flag)
+        if value is not None and not value > 0:
+            raise VlmposeError(f"--{flag} must be a positive number, got {value:g}")
     if args.executor != "ray":
         if args.ray_address:
             raise VlmposeError("--ray-address needs --executor ray")
@@ -266,7 +275,13 @@ def run_jobs(args: argparse.Namespace, jobs, out, *, done_keys, progress):
         from vlmpose_core.bench.ray_pool import run_ray_pool
 
         return run_ray_pool(jobs, out, concurrency=args.concurrency, done_keys=done_keys, progress=progress,
-                            address=args.ray_address)
+                            address=args.ray_address, rpm=args.rpm, tpm=args.tpm)
+    from vlmpose_core.agents import rate_limits
     from vlmpose_core.bench.runner import run_pool
 
-    return run_pool(jobs, out, concurrency=args.concurrency, done_keys=done_keys, progress=progress)
+    if args.rpm or args.tpm:  # the threads of this process share one schedule
+        rate_limits.install(rate_limits.LocalLimits(args.rpm, args.tpm))
+    try:
+        return run_pool(jobs, out, concurrency=args.concurrency, done_keys=done_keys, progress=progress)
+    finally:
+        rate_limits.install(None)
