@@ -76,3 +76,30 @@ def test_api_base_and_router_together_is_one_line(tmp_path):
                            "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 1 and "Traceback" not in proc.stderr
     assert "either with --api-base or in the --router file" in proc.stderr
+
+
+def test_rpm_spaces_the_calls_of_every_thread_and_a_429_pauses_them_all():
+    """The local executor's limiter: four threads, one schedule (--rpm 300: a call each 0.2 s)."""
+    import threading
+
+    from vlmpose_core.agents import rate_limits
+
+    with OpenAIServer(default=Reply(GOOD_EVAL)) as server:
+        server.script(Reply(GOOD_EVAL), Reply(GOOD_EVAL), Reply(status=429, retry_after=1.0))
+        agent = LiteLLMAgent("openai/limited", api_base=server.url, retry_base_seconds=0.05)
+        agent.answer(make_request(n_images=2))  # litellm's first-call work done, so arrivals follow the turns
+        rate_limits.install(rate_limits.LocalLimits(rpm=300))
+        try:
+            threads = [threading.Thread(target=lambda: [agent.answer(make_request(n_images=2)) for _ in range(2)])
+                       for _ in range(4)]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join(timeout=60)
+        finally:
+            rate_limits.install(None)
+        times = [r.time for r in server.chat_requests][1:]
+    assert len(times) == 9  # 8 answers and the 429
+    gaps = [round(b - a, 2) for a, b in zip(times, times[1:])]
+    assert gaps[1] >= 0.95, gaps  # after the 429 (the second call) every thread waited out its Retry-After
+    assert min(gaps) >= 0.15, gaps  # four threads, yet never two calls within a turn
