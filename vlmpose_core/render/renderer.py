@@ -70,7 +70,7 @@ class Renderer:
         ctx = gl_context()
         with gl_current(ctx):
             self.ctx = ctx
-            self._progs = ShaderPrograms.compile(ctx)
+            self._progs, fresh = ShaderPrograms.shared(ctx)
             self._bg_vao = ctx.vertex_array(self._progs.background, [])
             self._shadow_tex = ctx.depth_texture((self._shadow_size,) * 2)
             self._shadow_tex.compare_func = "<="
@@ -78,7 +78,7 @@ class Renderer:
             self._shadow_tex.repeat_x = self._shadow_tex.repeat_y = False
             self._shadow_fbo = ctx.framebuffer(depth_attachment=self._shadow_tex)
             self._items = [upload_object(ctx, self._progs, index, obj) for index, obj in enumerate(scene.objects)]
-        if warm_up and scene.objects:
+        if warm_up and fresh and scene.objects:  # the programs' first draw, once per process
             self._warm_up()
 
     def _warm_up(self) -> None:
@@ -295,8 +295,7 @@ class Renderer:
         owned += [self._bg_vao, self._shadow_fbo, self._shadow_tex]
         with gl_current(self.ctx):
             for obj in owned:
-                obj.release()
-            self._progs.release()
+                obj.release()  # the shader programs are the context's, shared: they stay
         self._items, self._fbos, self._closed = [], {}, True
 
     def __del__(self) -> None:  # a forgotten close() must not leak GL memory in the shared context

@@ -107,9 +107,15 @@ void main() {  // nearly flat colour, so the arrows read as exactly red, green a
 """
 
 
+_SHARED: dict[int, "ShaderPrograms"] = {}
+"""id(GL context) -> its programs (the process has one context: :func:`vlmpose_core.render.gl.gl_context`)."""
+
+
 @dataclass(frozen=True)
 class ShaderPrograms:
-    """The compiled programs, one set per :class:`~vlmpose_core.render.renderer.Renderer`."""
+    """The compiled programs, one set per GL context, shared by every
+    :class:`~vlmpose_core.render.renderer.Renderer` in it (each render sets every uniform it uses
+    while it holds the context's lock, so renderers never see each other's values)."""
 
     mesh: object
     textured: object
@@ -129,6 +135,19 @@ class ShaderPrograms:
                    shadow=ctx.program(vertex_shader=_SHADOW_VS, fragment_shader=_SHADOW_FS),
                    overlay=ctx.program(vertex_shader=_OVERLAY_VS, fragment_shader=_OVERLAY_FS),
                    background=ctx.program(vertex_shader=_BG_VS, fragment_shader=_BG_FS))
+
+    @classmethod
+    def shared(cls, ctx) -> tuple["ShaderPrograms", bool]:
+        """The programs of ``ctx`` (compiled on first use, with it current); True when just compiled.
+
+        Compiling (and llvmpipe's first draw with each program) costs ~0.1 s: once per
+        process instead of once per renderer, e.g. once per benchmark worker, not per episode.
+        """
+        key = id(ctx)
+        if key not in _SHARED:
+            _SHARED[key] = cls.compile(ctx)
+            return _SHARED[key], True
+        return _SHARED[key], False
 
     def mesh_programs(self) -> tuple:
         """The untextured and the textured mesh program (they share their uniforms)."""

@@ -1,0 +1,183 @@
+"""`vlmpose bench` on the local executor vs Ray (issue 14), side by side, on this machine.
+
+1. Throughput: ``--tasks`` (256) synthetic tasks against a loopback OpenAI-compatible server
+   (``tests/openai_server.py``, real HTTP on 127.0.0.1) answering each call after ``--delay``
+   (1 s), at ``--concurrency`` (32). Ideal = calls x delay / concurrency; target: the Ray run
+   within 1.3x of it. Each task: evaluate, propose, evaluate (``--oracle-target``,
+   ``--max-iterations 1``); renders are small (``--size``/``--views``) so the 2 cores are not
+   the bottleneck: the figure is the harness's, not the renderer's.
+2. Scheduling overhead: the same tasks with an instant model (delay 0): rows per second.
+
+Both columns run the same command line but ``--executor``; the Ray run starts its own local
+Ray (loopback only, no dashboard), and that start-up is inside its wall time. Each
+configuration runs ``--repeats`` times; medians are printed, with the spread.
+
+3. ``--open6dor N``: peak memory (max RSS of the ``vlmpose bench`` process) of a run over N
+   Open6DOR V2 task folders made by the project's own fixture generator
+   (:func:`vlmpose_core.open6dor.task.make_task_folder`, small images), heuristic agent.
+
+    python benchmarks/bench_ray.py [--tasks 256] [--delay 1] [--concurrency 32] [--repeats 3] [--open6dor 2000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+
+UNIVERSAL_ANSWER = json.dumps({
+    "Image number": 1, "Reasoning": "scripted", "Target label": 1, "Target object": "object",
+    "Related labels": [], "Related objects": [], "Faithfulness": "No",
+    "Translation": [0.1, 0.0, 0.0], "Dominant rotation axis": "z", "Angle": 5.0,
+})
+
+
+def run_bench(suite: Path, out: Path, server, executor: str, args) -> dict:
+    """One `vlmpose bench` command; wall seconds, rows, calls and the first-request -> last-answer span."""
+    server.reset()
+    cmd = [sys.executable, "-m", "vlmpose_core.cli.main", "bench", "--suite", str(suite), "--model", "openai/scripted",
+           "--api-base", server.url, "--concurrency", str(args.concurrency), "--oracle-target", "--max-iterations", "1",
+           "--size", str(args.size), "--views", str(args.views), "--executor", executor, "--out", str(out)]
+    t0 = time.monotonic()
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.monotonic() - t0
+    if proc.returncode != 0:
+        raise SystemExit(f"{executor} run failed:\n{proc.stderr[-2000:]}")
+    times = [r.time for r in server.chat_requests]
+    rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines() if x.strip()]
+    delay = server.default.delay
+    return {"wall": wall, "rows": len(rows), "errors": sum(r["status"] == "error" for r in rows), "calls": len(times),
+            "span": max(times) - min(times) + delay, "startup": min(times) - t0}
+
+
+def median_and_spread(values: list[float]) -> str:
+    med = statistics.median(values)
+    return f"{med:7.1f}" + (f" ({min(values):.1f}-{max(values):.1f})" if len(values) > 1 else "")
+
+
+def throughput(args, suite: Path, tmp: Path) -> None:
+    from openai_server import OpenAIServer, Reply
+
+    print(f"== throughput: {args.tasks} tasks, loopback model {args.delay:g} s per call, concurrency {args.concurrency}, "
+          f"{args.views} views at {args.size} px, {args.repeats} repeat(s)")
+    results: dict[str, list[dict]] = {"local": [], "ray": []}
+    with OpenAIServer(default=Reply(UNIVERSAL_ANSWER, delay=args.delay, usage=(500, 40))) as server:
+        for k in range(args.repeats):
+            for executor in results:
+                results[executor].append(run_bench(suite, tmp / f"thr-{executor}-{k}", server, executor, args))
+    print(f"{'executor':8} {'calls':>6} {'ideal s':>8} {'span s (first call -> last answer)':>36} {'ratio':>6} "
+          f"{'wall s (whole command)':>24} {'ratio':>6} {'start-up s':>10}")
+    for executor, runs in results.items():
+        calls = statistics.median(r["calls"] for r in runs)
+        ideal = calls * args.delay / args.concurrency
+        span = statistics.median(r["span"] for r in runs)
+        wall = statistics.median(r["wall"] for r in runs)
+        errors = sum(r["errors"] for r in runs)
+        print(f"{executor:8} {calls:6.0f} {ideal:8.1f} {median_and_spread([r['span'] for r in runs]):>36} "
+              f"{span / ideal:6.3f} {median_and_spread([r['wall'] for r in runs]):>24} {wall / ideal:6.3f} "
+              f"{statistics.median(r['startup'] for r in runs):10.1f}" + (f"  errors: {errors}" if errors else ""))
+        if executor == "ray":
+            verdict = "meets" if wall / ideal <= 1.3 else ("meets (span only)" if span / ideal <= 1.3 else "misses")
+            print(f"ray: whole command {wall / ideal:.3f}x ideal, calls {span / ideal:.3f}x ideal: {verdict} the 1.3x target")
+
+
+def overhead(args, suite: Path, tmp: Path) -> None:
+    from openai_server import OpenAIServer, Reply
+
+    print(f"\n== scheduling overhead: the same {args.tasks} tasks, instant model (delay 0), concurrency {args.concurrency}")
+    results: dict[str, list[dict]] = {"local": [], "ray": []}
+    with OpenAIServer(default=Reply(UNIVERSAL_ANSWER, delay=0.0, usage=(500, 40))) as server:
+        for k in range(args.repeats):
+            for executor in results:
+                results[executor].append(run_bench(suite, tmp / f"ovh-{executor}-{k}", server, executor, args))
+    print(f"{'executor':8} {'rows/s (first call -> last answer)':>36} {'rows/s (whole command)':>24} {'wall s':>16}")
+    rates = {}
+    for executor, runs in results.items():
+        span_rate = [r["rows"] / r["span"] for r in runs]
+        wall_rate = [r["rows"] / r["wall"] for r in runs]
+        rates[executor] = statistics.median(span_rate)
+        print(f"{executor:8} {statistics.median(span_rate):36.1f} {statistics.median(wall_rate):24.1f} "
+              f"{median_and_spread([r['wall'] for r in runs]):>16}")
+    print(f"ray / local rows per second: {rates['ray'] / rates['local']:.2f}")
+
+
+def open6dor_memory(n: int, tmp: Path, *, distinct: int = 40, size: tuple[int, int] = (96, 64)) -> None:
+    """Max RSS of `vlmpose bench --suite DIR` over n Open6DOR folders from the fixture generator."""
+    from vlmpose_core.open6dor.task import make_task_folder
+    from vlmpose_core.scene.assets import Placement, tabletop_scene
+
+    print(f"\n== Open6DOR at size: {n} task folders ({distinct} rendered by make_task_folder at {size[0]}x{size[1]}, "
+          "the rest copies), heuristic, local executor")
+    root = tmp / "open6dor"
+    t0 = time.monotonic()
+    layouts = [("left", ("mug", "box")), ("right", ("bowl", "can")), ("front", ("bottle", "plate")),
+               ("behind", ("teacup", "box"))]
+    made = []
+    for i in range(n):
+        tag, (target, ref) = layouts[i % len(layouts)]
+        folder = root / "task_refine_pos" / tag / f"Place_the_{target}_{tag}_of_the_{ref}_{i:05d}"
+        if i < distinct:  # rendered by the generator; the rest are copies of these (rendering 2,000 takes minutes)
+            scene = tabletop_scene([Placement(target, 0.12, 0.0 + 0.01 * (i % 5)), Placement(ref, -0.12, 0.04)])
+            made.append(make_task_folder(folder, scene, target=target, references=[ref], position_tag=tag,
+                                         size=size))
+        else:
+            shutil.copytree(made[i % distinct], folder)
+    print(f"generated in {time.monotonic() - t0:.0f} s: {sum(1 for _ in root.rglob('task_config_new5.json'))} folders, "
+          f"{sum(p.stat().st_size for p in root.rglob('*') if p.is_file()) / 1e6:.0f} MB")
+    out = tmp / "o6-out"
+    cmd = [sys.executable, "-m", "vlmpose_core.cli.main", "bench", "--suite", str(root), "--model", "heuristic",
+           "--size", "64", "--views", "2", "--concurrency", "8", "--out", str(out)]
+    t0 = time.monotonic()
+    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.monotonic() - t0
+    peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    if proc.returncode != 0:
+        raise SystemExit(f"open6dor run failed:\n{proc.stderr[-2000:]}")
+    rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines() if x.strip()]
+    results = sum(1 for _ in out.rglob("output/result.json"))
+    print(f"rows: {len(rows)} (errors {sum(r['status'] == 'error' for r in rows)}), output/result.json written: {results}, "
+          f"wall {wall:.0f} s ({len(rows) / wall:.1f} rows/s)")
+    print(f"peak RSS of the bench process: {peak_mb:.0f} MB (target: under 2048 MB; "
+          f"{'meets' if peak_mb < 2048 else 'misses'} it; before: {before / 1024:.0f} MB)")
+
+
+def main() -> int:
+    from vlmpose_core.bench.suite import generate_suite, write_suite
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--tasks", type=int, default=256)
+    parser.add_argument("--concurrency", type=int, default=32)
+    parser.add_argument("--delay", type=float, default=1.0, help="loopback model latency per call, seconds")
+    parser.add_argument("--size", type=int, default=64)
+    parser.add_argument("--views", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--skip-throughput", action="store_true")
+    parser.add_argument("--open6dor", type=int, default=0, metavar="N", help="also measure an N-folder Open6DOR run")
+    args = parser.parse_args()
+
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        if not args.skip_throughput:
+            suite = tmp / "suite"
+            write_suite(generate_suite(args.tasks, seed=0), suite, seed=0, tracks=("position", "rotation", "6dof"),
+                        up="+z")
+            throughput(args, suite, tmp)
+            overhead(args, suite, tmp)
+        if args.open6dor:
+            open6dor_memory(args.open6dor, tmp)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
