@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import shutil
 import statistics
@@ -46,18 +47,30 @@ def run_bench(suite: Path, out: Path, server, executor: str, args) -> dict:
     """One `vlmpose bench` command; wall seconds, rows, calls and the first-request -> last-answer span."""
     server.reset()
     cmd = [sys.executable, "-m", "vlmpose_core.cli.main", "bench", "--suite", str(suite), "--model", "openai/scripted",
-           "--api-base", server.url, "--concurrency", str(args.concurrency), "--oracle-target", "--max-iterations", "1",
+           "--api-base", server.url, "--concurrency", str(args.concurrency), "--oracle-target",
+           "--max-iterations", str(args.max_iterations),
            "--size", str(args.size), "--views", str(args.views), "--executor", executor, "--out", str(out)]
-    t0 = time.monotonic()
+    t0, machine0 = time.monotonic(), _machine_busy()
     proc = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.monotonic() - t0
+    machine1 = _machine_busy()
+    busy = (machine1[0] - machine0[0]) / max(1e-9, machine1[1] - machine0[1])  # cores busy, every process
     if proc.returncode != 0:
         raise SystemExit(f"{executor} run failed:\n{proc.stderr[-2000:]}")
     times = [r.time for r in server.chat_requests]
     rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines() if x.strip()]
     delay = server.default.delay
     return {"wall": wall, "rows": len(rows), "errors": sum(r["status"] == "error" for r in rows), "calls": len(times),
-            "span": max(times) - min(times) + delay, "startup": min(times) - t0}
+            "span": max(times) - min(times) + delay, "startup": min(times) - t0, "busy": busy}
+
+
+def _machine_busy() -> tuple[float, float]:
+    """(busy CPU seconds of the whole machine, elapsed seconds x cores) from /proc/stat: how loaded the machine
+    was during a run, this benchmark and everything else on it."""
+    fields = [float(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    tick = os.sysconf("SC_CLK_TCK")
+    idle = fields[3] + fields[4]
+    return (sum(fields) - idle) / tick, sum(fields) / tick / os.cpu_count()
 
 
 def median_and_spread(values: list[float]) -> str:
@@ -76,7 +89,7 @@ def throughput(args, suite: Path, tmp: Path) -> None:
             for executor in results:
                 results[executor].append(run_bench(suite, tmp / f"thr-{executor}-{k}", server, executor, args))
     print(f"{'executor':8} {'calls':>6} {'ideal s':>8} {'span s (first call -> last answer)':>36} {'ratio':>6} "
-          f"{'wall s (whole command)':>24} {'ratio':>6} {'start-up s':>10}")
+          f"{'wall s (whole command)':>24} {'ratio':>6} {'start-up s':>10} {'machine cores busy':>18}")
     for executor, runs in results.items():
         calls = statistics.median(r["calls"] for r in runs)
         ideal = calls * args.delay / args.concurrency
@@ -85,7 +98,8 @@ def throughput(args, suite: Path, tmp: Path) -> None:
         errors = sum(r["errors"] for r in runs)
         print(f"{executor:8} {calls:6.0f} {ideal:8.1f} {median_and_spread([r['span'] for r in runs]):>36} "
               f"{span / ideal:6.3f} {median_and_spread([r['wall'] for r in runs]):>24} {wall / ideal:6.3f} "
-              f"{statistics.median(r['startup'] for r in runs):10.1f}" + (f"  errors: {errors}" if errors else ""))
+              f"{statistics.median(r['startup'] for r in runs):10.1f} "
+              f"{statistics.median(r['busy'] for r in runs):12.2f} of {os.cpu_count()}" + (f"  errors: {errors}" if errors else ""))
         if executor == "ray":
             verdict = "meets" if wall / ideal <= 1.3 else ("meets (span only)" if span / ideal <= 1.3 else "misses")
             print(f"ray: whole command {wall / ideal:.3f}x ideal, calls {span / ideal:.3f}x ideal: {verdict} the 1.3x target")
@@ -111,7 +125,7 @@ def overhead(args, suite: Path, tmp: Path) -> None:
     print(f"ray / local rows per second: {rates['ray'] / rates['local']:.2f}")
 
 
-def open6dor_memory(n: int, tmp: Path, *, distinct: int = 40, size: tuple[int, int] = (96, 64)) -> None:
+def open6dor_memory(n: int, tmp: Path, *, distinct: int = 40, size: tuple[int, int] = (360, 240)) -> None:
     """Max RSS of `vlmpose bench --suite DIR` over n Open6DOR folders from the fixture generator."""
     from vlmpose_core.open6dor.task import make_task_folder
     from vlmpose_core.scene.assets import Placement, tabletop_scene
@@ -127,7 +141,7 @@ def open6dor_memory(n: int, tmp: Path, *, distinct: int = 40, size: tuple[int, i
         tag, (target, ref) = layouts[i % len(layouts)]
         folder = root / "task_refine_pos" / tag / f"Place_the_{target}_{tag}_of_the_{ref}_{i:05d}"
         if i < distinct:  # rendered by the generator; the rest are copies of these (rendering 2,000 takes minutes)
-            scene = tabletop_scene([Placement(target, 0.12, 0.0 + 0.01 * (i % 5)), Placement(ref, -0.12, 0.04)])
+            scene = tabletop_scene([Placement(target, 0.15, 0.0 + 0.01 * (i % 5)), Placement(ref, -0.15, 0.05)])
             made.append(make_task_folder(folder, scene, target=target, references=[ref], position_tag=tag,
                                          size=size))
         else:
@@ -136,7 +150,8 @@ def open6dor_memory(n: int, tmp: Path, *, distinct: int = 40, size: tuple[int, i
           f"{sum(p.stat().st_size for p in root.rglob('*') if p.is_file()) / 1e6:.0f} MB")
     out = tmp / "o6-out"
     cmd = [sys.executable, "-m", "vlmpose_core.cli.main", "bench", "--suite", str(root), "--model", "heuristic",
-           "--size", "64", "--views", "2", "--concurrency", "8", "--out", str(out)]
+           "--size", "64", "--views", "2", "--oracle-target", "--max-iterations", "1", "--concurrency", "8",
+           "--out", str(out)]
     t0 = time.monotonic()
     before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     proc = subprocess.run(cmd, capture_output=True, text=True)
@@ -159,10 +174,12 @@ def main() -> int:
     parser.add_argument("--tasks", type=int, default=256)
     parser.add_argument("--concurrency", type=int, default=32)
     parser.add_argument("--delay", type=float, default=1.0, help="loopback model latency per call, seconds")
+    parser.add_argument("--max-iterations", type=int, default=1, help="each task: (evaluate, propose) x N")
     parser.add_argument("--size", type=int, default=64)
     parser.add_argument("--views", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--skip-throughput", action="store_true")
+    parser.add_argument("--skip-overhead", action="store_true")
     parser.add_argument("--open6dor", type=int, default=0, metavar="N", help="also measure an N-folder Open6DOR run")
     args = parser.parse_args()
 
@@ -173,6 +190,11 @@ def main() -> int:
             write_suite(generate_suite(args.tasks, seed=0), suite, seed=0, tracks=("position", "rotation", "6dof"),
                         up="+z")
             throughput(args, suite, tmp)
+        if not args.skip_overhead:
+            if args.skip_throughput:
+                suite = tmp / "suite"
+                write_suite(generate_suite(args.tasks, seed=0), suite, seed=0, tracks=("position", "rotation", "6dof"),
+                            up="+z")
             overhead(args, suite, tmp)
         if args.open6dor:
             open6dor_memory(args.open6dor, tmp)

@@ -440,6 +440,27 @@ def run_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, conc
     return written, interrupted
 
 
+def find_task_folders(root: Path) -> list[Path]:
+    """Task folders under ``root`` (holding ``task.json`` or Open6DOR's ``task_config_new5.json``), sorted.
+
+    One pass that does not look inside a task folder once it is known as one (an Open6DOR
+    folder's images are never listed), so thousands of folders cost a directory walk and a
+    list of paths.
+    """
+    import os
+
+    from vlmpose_core.open6dor.evaluate import CONFIG_NAME
+
+    found = []
+    for here, subdirs, files in os.walk(root, followlinks=True):
+        if "task.json" in files or CONFIG_NAME in files:
+            found.append(Path(here))
+            subdirs.clear()
+        else:
+            subdirs.sort()
+    return sorted(found)
+
+
 def collect_refs(task_dirs: Iterable[Path], root: Path | None = None) -> list[TaskRef]:
     """TaskRefs for synthetic task folders (task.json) or Open6DOR V2 folders.
 

@@ -120,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from vlmpose_core.bench.report import write_outputs
-    from vlmpose_core.bench.runner import BenchConfig, Progress, collect_refs, read_results
+    from vlmpose_core.bench.runner import BenchConfig, Progress, collect_refs, find_task_folders, read_results
     from vlmpose_core.bench.suite import TRACKS, generate_suite, write_suite
     from vlmpose_core.errors import VlmposeError
 
@@ -192,7 +192,7 @@ def run(args: argparse.Namespace) -> int:
         root = Path(suite).expanduser()
         if not root.is_dir():
             raise VlmposeError(f"--suite {root} is not a folder; give 'synthetic' or a folder of task folders")
-        dirs = sorted({p.parent for p in root.rglob("task.json")} | {p.parent for p in root.rglob("task_config_new5.json")})
+        dirs = find_task_folders(root)
         if args.tasks:
             dirs = dirs[: args.tasks]
         if not dirs:
