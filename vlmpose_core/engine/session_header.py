@@ -38,6 +38,8 @@ def agent_options_for_disk(options: Mapping[str, Any]) -> dict[str, Any]:
             safe[key] = value
         elif isinstance(value, Path):
             safe[key] = str(value)
+        elif isinstance(value, (list, tuple)) and all(isinstance(v, str) and not looks_like_key(v) for v in value):
+            safe[key] = list(value)  # e.g. several api_base endpoints (one pool)
     return safe
 
 

@@ -164,7 +164,7 @@ def run(args: argparse.Namespace) -> int:
     settings = {"version": 1, "suite": suite if synthetic else str(Path(suite).resolve()),
                 "tasks": (args.tasks or 60) if synthetic else args.tasks, "seed": args.seed if synthetic else None,
                 "tracks": tracks if suite == "synthetic" else None, "up": args.up if suite == "synthetic" else None,
-                "model": args.model, "api_base": args.api_base, "oracle_target": args.oracle_target,
+                "model": args.model, "api_base": options.get("api_base"), "oracle_target": args.oracle_target,
                 "configs": [{"name": c.name, "loop": c.loop.to_json()} for c in configs]}
     out.mkdir(parents=True, exist_ok=True)
     settings_path = out / "bench.json"
