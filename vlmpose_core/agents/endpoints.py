@@ -1,4 +1,4 @@
-"""Several endpoints serving one model, behind litellm's Router (``--api-base`` given more than once, or ``--router FILE``).
+"""Several endpoints serving one model behind litellm's Router (``--api-base`` more than once, ``--router FILE``).
 
 The Router balances calls across the endpoints ("simple-shuffle"), and when one fails it
 puts that endpoint in a cooldown and answers from another (``num_retries`` over the pool):

@@ -310,8 +310,10 @@ class LiteLLMAgent:
         if limiter is not None:
             limiter.before_call(self.name)
         if self._pooled():
-            key_ref = None if self.router_file else (f"os.environ/{self.api_key_env}" if self.api_key_env else PLACEHOLDER_KEY)
-            pool = shared_pool(litellm, self.name, api_bases=self.api_bases, router_file=self.router_file, key_ref=key_ref)
+            key_ref = None if self.router_file else (  # litellm reads os.environ/NAME itself; never the key
+                f"os.environ/{self.api_key_env}" if self.api_key_env else PLACEHOLDER_KEY)
+            pool = shared_pool(litellm, self.name, api_bases=self.api_bases, router_file=self.router_file,
+                               key_ref=key_ref)
             response = pool.complete(kwargs)
         else:
             response = litellm.completion(**kwargs)

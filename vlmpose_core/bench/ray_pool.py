@@ -132,7 +132,8 @@ class RayLimits:
 
         from vlmpose_core.agents.rate_limits import wait_for_turn
 
-        wait_for_turn(lambda: ray.get(self.actor.reserve.remote(model)), lambda: ray.get(self.actor.paused_for.remote(model)))
+        wait_for_turn(lambda: ray.get(self.actor.reserve.remote(model)),
+                      lambda: ray.get(self.actor.paused_for.remote(model)))
 
     def after_call(self, model: str, tokens: int | None) -> None:
         if tokens:
