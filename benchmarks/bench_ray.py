@@ -36,11 +36,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
-UNIVERSAL_ANSWER = json.dumps({
-    "Image number": 1, "Reasoning": "scripted", "Target label": 1, "Target object": "object",
-    "Related labels": [], "Related objects": [], "Faithfulness": "No",
-    "Translation": [0.1, 0.0, 0.0], "Dominant rotation axis": "z", "Angle": 5.0,
-})
+from bench_concurrency import UNIVERSAL_ANSWER  # noqa: E402 - one answer valid for every role
 
 
 def run_bench(suite: Path, out: Path, server, executor: str, args) -> dict:

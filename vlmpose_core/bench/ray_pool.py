@@ -23,7 +23,6 @@ installed in the nodes' Python.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
@@ -36,7 +35,8 @@ from pathlib import Path
 from typing import Callable, Iterator, Sequence
 
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.bench.runner import BenchConfig, Progress, TaskRef, _error_row, open_results, run_task
+from vlmpose_core.bench.runner import (BenchConfig, Progress, TaskRef, _error_row, append_row, open_results,
+                                       run_task)
 
 INSTALL_HINT = "--executor ray needs Ray, which is not installed; install it with: pip install 'vlmpose[ray]'"
 LOCAL_RAY_ENV = {
@@ -248,15 +248,9 @@ def _drive(ray, pool: _WorkerPool, todo: deque, out_dir: Path, fh, progress: Pro
 
     def write(row: dict | None) -> None:
         nonlocal written
-        if row is None:
-            return
-        fh.write(json.dumps(row) + "\n")
-        fh.flush()
-        written += 1
-        if progress:
-            progress.add(row)
-        if on_row:
-            on_row(row)
+        if row is not None:
+            append_row(fh, row, progress, on_row)
+            written += 1
 
     try:
         submit()

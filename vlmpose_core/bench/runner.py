@@ -362,6 +362,16 @@ def open_results(results_path: Path):
     return results_path.open("a")
 
 
+def append_row(fh, row: dict, progress: Progress | None, on_row: Callable[[dict], None] | None) -> None:
+    """Write one finished row to the open ``results.jsonl`` (flushed: it survives a crash right after)."""
+    fh.write(json.dumps(row) + "\n")
+    fh.flush()
+    if progress:
+        progress.add(row)
+    if on_row:
+        on_row(row)
+
+
 def run_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, concurrency: int,
              done_keys: set[tuple[str, str]], progress: Progress | None = None,
              on_row: Callable[[dict], None] | None = None) -> tuple[int, bool]:
@@ -413,13 +423,8 @@ def run_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, conc
                 remaining -= 1
                 if row is None:
                     continue
-                fh.write(json.dumps(row) + "\n")
-                fh.flush()
+                append_row(fh, row, progress, on_row)
                 written += 1
-                if progress:
-                    progress.add(row)
-                if on_row:
-                    on_row(row)
         except KeyboardInterrupt:
             interrupted = True
             stop.set()
