@@ -346,6 +346,32 @@ def _fmt_seconds(s: float) -> str:
     return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
 
 
+def open_results(results_path: Path):
+    """``results.jsonl`` opened for appending rows (one JSON object a line, the caller flushes each).
+
+    A last line cut by a crash is ended first, so the next row starts on its own line; both
+    executors (this module's threads, :mod:`vlmpose_core.bench.ray_pool`) write through here.
+    """
+    if results_path.exists() and results_path.stat().st_size:
+        with results_path.open("rb") as fh:
+            fh.seek(-1, 2)
+            torn = fh.read(1) != b"\n"
+        if torn:
+            with results_path.open("a") as fh:
+                fh.write("\n")
+    return results_path.open("a")
+
+
+def append_row(fh, row: dict, progress: Progress | None, on_row: Callable[[dict], None] | None) -> None:
+    """Write one finished row to the open ``results.jsonl`` (flushed: it survives a crash right after)."""
+    fh.write(json.dumps(row) + "\n")
+    fh.flush()
+    if progress:
+        progress.add(row)
+    if on_row:
+        on_row(row)
+
+
 def run_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, concurrency: int,
              done_keys: set[tuple[str, str]], progress: Progress | None = None,
              on_row: Callable[[dict], None] | None = None) -> tuple[int, bool]:
@@ -380,17 +406,9 @@ def run_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, conc
                for i in range(min(concurrency, max(1, len(todo))))]
     for t in threads:
         t.start()
-    results_path = out_dir / "results.jsonl"
-    if results_path.exists() and results_path.stat().st_size:
-        with results_path.open("rb") as fh:
-            fh.seek(-1, 2)
-            torn = fh.read(1) != b"\n"
-        if torn:  # a line cut by a crash: end it so the next row starts on its own line
-            with results_path.open("a") as fh:
-                fh.write("\n")
     written = 0
     interrupted = False
-    with results_path.open("a") as fh:
+    with open_results(out_dir / "results.jsonl") as fh:
         try:
             remaining = len(todo)
             while remaining:
@@ -405,13 +423,8 @@ def run_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, conc
                 remaining -= 1
                 if row is None:
                     continue
-                fh.write(json.dumps(row) + "\n")
-                fh.flush()
+                append_row(fh, row, progress, on_row)
                 written += 1
-                if progress:
-                    progress.add(row)
-                if on_row:
-                    on_row(row)
         except KeyboardInterrupt:
             interrupted = True
             stop.set()
@@ -430,6 +443,27 @@ def run_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, conc
     if progress:
         progress.finish()
     return written, interrupted
+
+
+def find_task_folders(root: Path) -> list[Path]:
+    """Task folders under ``root`` (holding ``task.json`` or Open6DOR's ``task_config_new5.json``), sorted.
+
+    One pass that does not look inside a task folder once it is known as one (an Open6DOR
+    folder's images are never listed), so thousands of folders cost a directory walk and a
+    list of paths.
+    """
+    import os
+
+    from vlmpose_core.open6dor.evaluate import CONFIG_NAME
+
+    found = []
+    for here, subdirs, files in os.walk(root, followlinks=True):
+        if "task.json" in files or CONFIG_NAME in files:
+            found.append(Path(here))
+            subdirs.clear()
+        else:
+            subdirs.sort()
+    return sorted(found)
 
 
 def collect_refs(task_dirs: Iterable[Path], root: Path | None = None) -> list[TaskRef]:

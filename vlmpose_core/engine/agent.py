@@ -104,6 +104,7 @@ class Attempt:
     cached: bool = False
     image_bytes: int | None = None  # base64 bytes of the images sent in this call
     image_tokens: int | None = None  # the provider's published estimate of their input tokens
+    endpoint: str | None = None  # the API base that answered (several with --api-base ... --api-base)
 
 
 @dataclass

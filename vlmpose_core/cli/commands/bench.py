@@ -33,6 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--up", default="+z", choices=("+z", "+y"), help="up axis of the synthetic scenes (default +z)")
     add_model_arguments(parser)
     parser.add_argument("--concurrency", type=int, default=8, metavar="C", help="tasks run at once (default 8)")
+    add_executor_arguments(parser)
     add_loop_arguments(parser)
     parser.add_argument("--ablations", default=None, metavar="LIST",
                         help="extra configurations run on the same tasks, e.g. 'full,no-axes,euler' or 'paper'")
@@ -121,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from vlmpose_core.bench.report import write_outputs
-    from vlmpose_core.bench.runner import BenchConfig, Progress, collect_refs, read_results, run_pool
+    from vlmpose_core.bench.runner import BenchConfig, Progress, collect_refs, find_task_folders, read_results
     from vlmpose_core.bench.suite import TRACKS, generate_suite, write_suite
     from vlmpose_core.errors import VlmposeError
 
@@ -134,7 +135,8 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out).expanduser()
     if out.exists() and not out.is_dir():
         raise VlmposeError(f"--out {out} is a file; give a folder")
-    _prewarm(args.model)
+    if args.executor == "local":  # Ray workers import litellm themselves
+        _prewarm(args.model)
     tracks = [t.strip().lower() for t in args.tracks.split(",") if t.strip()]
     for t in tracks:
         if t not in TRACKS:
@@ -148,6 +150,7 @@ def run(args: argparse.Namespace) -> int:
         raise VlmposeError(f"--suite {args.suite} is not a folder; give 'synthetic' or a folder of task folders")
     if args.tasks is not None and args.tasks < 1:
         raise VlmposeError(f"--tasks must be at least 1, got {args.tasks}")
+    check_executor(args)
 
     base_flags = {w: bool(getattr(args, w.replace("-", "_"))) for w in ABLATION_WORDS}
     names = [_config_name(base_flags)]
@@ -169,7 +172,7 @@ def run(args: argparse.Namespace) -> int:
     settings = {"version": 1, "suite": suite if synthetic else str(Path(suite).resolve()),
                 "tasks": (args.tasks or 60) if synthetic else args.tasks, "seed": args.seed if synthetic else None,
                 "tracks": tracks if suite == "synthetic" else None, "up": args.up if suite == "synthetic" else None,
-                "model": args.model, "api_base": args.api_base, "oracle_target": args.oracle_target,
+                "model": args.model, "api_base": options.get("api_base"), "oracle_target": args.oracle_target,
                 "configs": [{"name": c.name, "loop": c.loop.to_json()} for c in configs]}
     out.mkdir(parents=True, exist_ok=True)
     settings_path = out / "bench.json"
@@ -197,7 +200,7 @@ def run(args: argparse.Namespace) -> int:
         root = Path(suite).expanduser()
         if not root.is_dir():
             raise VlmposeError(f"--suite {root} is not a folder; give 'synthetic' or a folder of task folders")
-        dirs = sorted({p.parent for p in root.rglob("task.json")} | {p.parent for p in root.rglob("task_config_new5.json")})
+        dirs = find_task_folders(root)
         if args.tasks:
             dirs = dirs[: args.tasks]
         if not dirs:
@@ -216,7 +219,7 @@ def run(args: argparse.Namespace) -> int:
     if done:
         print(f"vlmpose bench: resuming: {len(done)} of {len(jobs)} tasks already finished", file=sys.stderr, flush=True)
     progress = Progress(total=len(jobs), already=len(done))
-    _written, interrupted = run_pool(jobs, out, concurrency=args.concurrency, done_keys=done, progress=progress)
+    _written, interrupted = run_jobs(args, jobs, out, done_keys=done, progress=progress)
 
     rows = [r for r in read_results(results_path) if (r.get("config"), r["task_id"]) in wanted]
     latest = {}
@@ -240,3 +243,53 @@ def run(args: argparse.Namespace) -> int:
         first = next((r["error"] for r in rows if r.get("error")), "see report.md")
         raise VlmposeError(f"every task ended in an error (first: {first}); see {out / 'report.md'}")
     return 0
+
+
+# ----------------------------------------------------------------------------- executors (local threads, Ray)
+
+
+def add_executor_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--executor", default="local", choices=("local", "ray"),
+                        help="where episodes run: threads of this process, or Ray workers (pip install 'vlmpose[ray]')")
+    parser.add_argument("--ray-address", default=None, metavar="ADDR",
+                        help="join the Ray cluster at ADDR (host:port of its head, or 'auto'); "
+                             "default: start a local Ray for the run (loopback only, no dashboard)")
+    parser.add_argument("--rpm", type=float, default=None, metavar="N",
+                        help="most requests per minute to each model, for all workers together")
+    parser.add_argument("--tpm", type=float, default=None, metavar="N",
+                        help="most tokens per minute to each model, for all workers together")
+
+
+def check_executor(args: argparse.Namespace) -> None:
+    """One line before any work when the executor cannot run (Ray missing, an address without Ray)."""
+    from vlmpose_core.errors import VlmposeError
+
+    for flag in ("rpm", "tpm"):
+        value = getattr(args, flag)
+        if value is not None and not value > 0:
+            raise VlmposeError(f"--{flag} must be a positive number, got {value:g}")
+    if args.executor != "ray":
+        if args.ray_address:
+            raise VlmposeError("--ray-address needs --executor ray")
+        return
+    from vlmpose_core.bench.ray_pool import import_ray
+
+    import_ray()
+
+
+def run_jobs(args: argparse.Namespace, jobs, out, *, done_keys, progress):
+    """Run the (task, config) jobs on the chosen executor; (rows written, interrupted)."""
+    if args.executor == "ray":
+        from vlmpose_core.bench.ray_pool import run_ray_pool
+
+        return run_ray_pool(jobs, out, concurrency=args.concurrency, done_keys=done_keys, progress=progress,
+                            address=args.ray_address, rpm=args.rpm, tpm=args.tpm)
+    from vlmpose_core.agents import rate_limits
+    from vlmpose_core.bench.runner import run_pool
+
+    if args.rpm or args.tpm:  # the threads of this process share one schedule
+        rate_limits.install(rate_limits.LocalLimits(args.rpm, args.tpm))
+    try:
+        return run_pool(jobs, out, concurrency=args.concurrency, done_keys=done_keys, progress=progress)
+    finally:
+        rate_limits.install(None)

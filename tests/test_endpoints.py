@@ -1,0 +1,109 @@
+"""Several endpoints behind litellm's Router, over real HTTP to loopback OpenAI-compatible servers."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from openai_server import OpenAIServer, Reply
+from test_vlm import GOOD_EVAL, make_request
+from vlmpose_core.agents.vlm import LiteLLMAgent
+from vlmpose_core.errors import VlmposeError
+
+ANSWER = json.dumps({"Image number": 1, "Reasoning": "scripted", "Faithfulness": "No",
+                     "Translation": [0.1, 0, 0], "Dominant rotation axis": "z", "Angle": 5})
+
+
+def test_bench_with_two_api_bases_one_failing_succeeds_and_records_the_healthy_one(tmp_path):
+    out = tmp_path / "run"
+    with OpenAIServer(default=Reply(ANSWER)) as good, OpenAIServer(default=Reply(status=500)) as bad:
+        proc = subprocess.run(
+            [sys.executable, "-m", "vlmpose_core.cli.main", "bench", "--tasks", "2", "--seed", "4",
+             "--model", "openai/scripted", "--api-base", bad.url, "--api-base", good.url, "--oracle-target",
+             "--max-iterations", "1", "--retry-backoff", "0.05", "--size", "64", "--views", "2", "--out", str(out)],
+            capture_output=True, text=True, timeout=180)
+        n_good, good_url, bad_url = len(good.chat_requests), good.url, bad.url
+    assert proc.returncode == 0, proc.stderr
+    rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
+    assert len(rows) == 2 and all(r["status"] != "error" for r in rows), [r["error"] for r in rows]
+    endpoints = []
+    for steps in out.glob("sessions/full/*/steps.jsonl"):
+        for line in steps.read_text().splitlines():
+            endpoints += [a.get("endpoint") for a in json.loads(line).get("attempts", [])]
+    assert len(endpoints) == n_good >= 4  # every call answered is in a record, each by the healthy endpoint
+    assert set(endpoints) == {good_url}
+    session = json.loads(next(out.glob("sessions/full/*/session.json")).read_text())
+    assert session["models"]["evaluator"]["options"]["api_base"] == [bad_url, good_url]  # the pool is recorded
+
+
+def test_failover_to_the_next_endpoint_and_the_failed_one_is_left_out(tmp_path):
+    """A Router file whose first-priority endpoint fails: one failed call, then only the healthy one."""
+    with OpenAIServer(default=Reply(GOOD_EVAL)) as good, OpenAIServer(default=Reply(status=503)) as bad:
+        config = {"model_list": [
+            {"model_name": "openai/pool", "litellm_params": {"model": "openai/served", "api_base": bad.url,
+                                                              "api_key": "no-key", "order": 1}},
+            {"model_name": "openai/pool", "litellm_params": {"model": "openai/served", "api_base": good.url,
+                                                              "api_key": "no-key", "order": 2}}],
+            "router_settings": {"num_retries": 2, "allowed_fails": 0, "cooldown_time": 30, "retry_after": 0}}
+        path = tmp_path / "router.json"
+        path.write_text(json.dumps(config))
+        agent = LiteLLMAgent("openai/pool", router=str(path), retry_base_seconds=0.05)
+        replies = [agent.answer(make_request(n_images=2)) for _ in range(4)]
+        assert [a.endpoint for r in replies for a in r.attempts] == [good.url] * 4
+        assert len(bad.chat_requests) == 1 and len(good.chat_requests) == 4
+
+
+def test_two_healthy_api_bases_share_the_calls():
+    with OpenAIServer(default=Reply(GOOD_EVAL)) as a, OpenAIServer(default=Reply(GOOD_EVAL)) as b:
+        agent = LiteLLMAgent("openai/shared", api_base=[a.url, b.url])
+        used = [agent.answer(make_request(n_images=2)).attempts[0].endpoint for _ in range(16)]
+        assert set(used) == {a.url, b.url}  # simple-shuffle: all on one of two has odds 2 ** -15
+        assert len(a.chat_requests) == used.count(a.url) and len(b.chat_requests) == used.count(b.url)
+
+
+def test_a_router_file_without_the_model_is_one_line(tmp_path):
+    path = tmp_path / "router.yaml"
+    path.write_text("model_list:\n  - model_name: other\n    litellm_params: {model: openai/x, api_base: http://127.0.0.1:9/v1}\n")
+    with pytest.raises(VlmposeError, match=r"no deployment named 'openai/pool' \(it has: other\)"):
+        LiteLLMAgent("openai/pool", router=str(path))
+
+
+def test_api_base_and_router_together_is_one_line(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "bench", "--model", "openai/x",
+                           "--api-base", "http://127.0.0.1:9/v1", "--router", str(tmp_path / "r.yaml"),
+                           "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    assert "either with --api-base or in the --router file" in proc.stderr
+
+
+def test_rpm_spaces_the_calls_of_every_thread_and_a_429_pauses_them_all():
+    """The local executor's limiter: four threads, one schedule (--rpm 300: a call each 0.2 s)."""
+    import threading
+
+    from vlmpose_core.agents import rate_limits
+
+    with OpenAIServer(default=Reply(GOOD_EVAL)) as server:
+        server.script(Reply(GOOD_EVAL), Reply(GOOD_EVAL), Reply(status=429, retry_after=1.0))
+        agent = LiteLLMAgent("openai/limited", api_base=server.url, retry_base_seconds=0.05)
+        agent.answer(make_request(n_images=2))  # litellm's first-call work done, so arrivals follow the turns
+        rate_limits.install(rate_limits.LocalLimits(rpm=300))
+        try:
+            threads = [threading.Thread(target=lambda: [agent.answer(make_request(n_images=2)) for _ in range(2)])
+                       for _ in range(4)]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join(timeout=60)
+        finally:
+            rate_limits.install(None)
+        times = [r.time for r in server.chat_requests][1:]
+    assert len(times) == 9  # 8 answers and the 429
+    gaps = [round(b - a, 2) for a, b in zip(times, times[1:])]
+    # the second call got the 429: a call already on its way may still arrive just after it, then nobody calls
+    assert not [t for t in times if 0.4 <= t - times[1] < 0.9], gaps
+    # four threads, one turn each 0.2 s: never more than the limit (+1 for the client's jitter) in a second
+    assert max(sum(1 for t in times if s <= t < s + 1.0) for s in times) <= 6, gaps
