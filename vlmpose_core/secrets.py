@@ -103,9 +103,18 @@ def redact(text: Any, *extra: str | None) -> Any:
     """
     if not isinstance(text, str) or not text:
         return text
+    return _redact(text, _secrets_to_find(extra))
+
+
+def _secrets_to_find(extra: tuple[str | None, ...] = ()) -> list[str]:
+    """The environment's key values (long enough to search for) and ``extra``, longest first."""
     values = {v for v in secret_env_values() if len(v) >= MIN_REDACT_LENGTH}
     values |= {v for v in extra if v}
-    for value in sorted(values, key=len, reverse=True):
+    return sorted(values, key=len, reverse=True)
+
+
+def _redact(text: str, values: list[str]) -> str:
+    for value in values:
         text = text.replace(value, REDACTED)
     text = _KNOWN_SHAPES.sub(REDACTED, text)
     text = _TOKEN.sub(lambda m: REDACTED if _high_entropy(m.group(0)) else m.group(0), text)
@@ -120,13 +129,18 @@ def _redact_label(m: re.Match) -> str:
 
 
 def redact_deep(value: Any) -> Any:
-    """:func:`redact` applied to every string inside nested dicts, lists and tuples."""
+    """:func:`redact` applied to every string inside nested dicts, lists and tuples (the environment is
+    read once per call, not once per string)."""
+    return _redact_deep(value, _secrets_to_find())
+
+
+def _redact_deep(value: Any, secrets: list[str]) -> Any:
     if isinstance(value, str):
-        return redact(value)
+        return _redact(value, secrets) if value else value
     if isinstance(value, dict):
-        return {k: redact_deep(v) for k, v in value.items()}
+        return {k: _redact_deep(v, secrets) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return type(value)(redact_deep(v) for v in value)
+        return type(value)(_redact_deep(v, secrets) for v in value)
     return value
 
 
