@@ -301,3 +301,42 @@ def test_rgbd_options_reach_segmentation_from_the_command_line(good, tmp_path, c
     assert len(err) == 1 and "no_such_knob" in err[0]
     assert main(["render", "--rgbd", str(good), "--rgbd-option", "outlier", "--out", str(out)]) == 1
     assert "KEY=VALUE" in capsys.readouterr().err
+
+
+def _kitchen_frame(kitchen_path, tmp_path, name="kitchen", size=(W, H)):
+    from vlmpose_core.scene.io import load_scene
+
+    mesh_scene = load_scene(kitchen_path)
+    lo, hi = mesh_scene.aabb(mesh_scene.movable_names)
+    c, r = (lo + hi) / 2, np.linalg.norm(hi - lo)
+    up = mesh_scene.frame.up_vec
+    cam = Camera.look_at(c + mesh_scene.frame.front_vec * r * 0.6 + up * r * 0.7, c, up, width=size[0],
+                         height=size[1], hfov_deg=60)
+    with Renderer(mesh_scene) as rr:
+        view = rr.render([cam], number_views=False)[0]
+    return mesh_scene, view, load_rgbd(_write_frame(tmp_path / name, view))
+
+
+def test_a_moved_object_leaves_table_behind_not_a_hole_or_its_rim(kitchen_path, tmp_path):
+    """After the mug moves, its old place (seen from the input camera) shows table: no background
+    hole where it hid the table, and no ring of mug-coloured points left in the table."""
+    mesh_scene, view, scene = _kitchen_frame(kitchen_path, tmp_path, size=(640, 480))  # 320x240 has no rim left
+    mug_centre = _visible_centroid_world(view, mesh_scene.index("mug"))
+    mug = min((o for o in scene.objects if not o.scenery),
+              key=lambda o: np.linalg.norm(_to_mesh_world(scene, view, o.pose[:3, 3][None])[0] - mug_centre))
+    cam = camera_of(scene)
+    with Renderer(scene) as r:
+        before = r.render([cam], number_views=False)[0]
+        poses = {mug.name: mug.pose.copy()}
+        poses[mug.name][:3, 3] += scene.frame.right_vec * 0.25  # well clear of its old place
+        after = r.render([cam], number_views=False, poses=poses)[0]
+    i_mug, i_table = scene.index(mug.name), scene.index("table")
+    old_place = (before.ids == i_mug) & (after.ids != i_mug)
+    assert old_place.sum() > 200
+    hole = (after.ids[old_place] == -1).mean()
+    assert hole < 0.02, f"{hole:.0%} of the mug's old place shows background (a hole in the table)"
+    assert (after.ids[old_place] == i_table).mean() > 0.9
+    rgb = after.rgb[old_place].astype(int)
+    blue = rgb[:, 2] > rgb[:, 0] + 40  # the kitchen mug is blue; the table is brown (also in shadow)
+    assert np.median(mug.point_colors[:, 2].astype(int) - mug.point_colors[:, 0]) > 40
+    assert blue.mean() < 0.01, f"{blue.mean():.1%} of the old place is mug-coloured (its rim stayed)"

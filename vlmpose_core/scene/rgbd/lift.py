@@ -5,7 +5,8 @@ places the points in a world frame, takes the support plane as a scenery points 
 ``table`` and the objects from the masks or, without masks, by clustering what is above the
 plane (named ``object_1``, ``object_2`` ... from left to right); each object loses its
 outliers and is stored in its own frame: points centred on their centroid, pose = a pure
-translation.
+translation. Table points that are an object's bottom rim go to the object, and the table is
+filled where the objects hid it (:mod:`.fill`), so a moved object leaves table behind.
 
 World frame: ``camera_to_world`` when camera.json gives one (up: ``up=`` or the world axis
 nearest to the fitted table normal); otherwise the camera frame turned so that the table
@@ -26,6 +27,7 @@ from vlmpose_core.geometry.camera import Camera
 from vlmpose_core.geometry.frame import WorldFrame
 from vlmpose_core.scene.model import Scene, SceneObject
 from vlmpose_core.scene.rgbd.capture import Intrinsics, RGBDFrame, size_text
+from vlmpose_core.scene.rgbd.fill import claim_rim_points, fill_hidden_plane, plane_grid
 from vlmpose_core.scene.rgbd.segment import (SegmentOptions, cluster_points, fit_plane, inlier_mask,
                                              merge_minor_clusters, plane_band)
 
@@ -131,19 +133,14 @@ def scene_from_frame(frame: RGBDFrame, *, up: str | None = None, front: str | No
     height = pts_all @ plane[:3] + plane[3] if plane is not None else None
     band = plane_band(height, opts) if height is not None else opts.plane_distance
 
-    objects: list[SceneObject] = []
+    footprint = med * stride / min(frame.intrinsics.fx, frame.intrinsics.fy)  # metres between lifted pixels
+    groups: list[tuple[str, np.ndarray, str]] = []  # (name, point indices, source) of each object
     if masks:
         mask_ids = {name: m[valid] for name, m in masks.items()}
         in_any = np.zeros(len(pts_all), bool)
         for name, sel in mask_ids.items():
             in_any |= sel
-        for name in sorted(mask_ids):
-            sel = np.flatnonzero(mask_ids[name])
-            obj = _make_object(name, pts_all[sel], colors[sel], opts, source=f"mask:{name}")
-            if obj is None:
-                raise SceneError(f"mask '{name}' has too few points with valid depth after outlier removal; "
-                                 "check the mask and the depth map")
-            objects.append(obj)
+        groups = [(name, np.flatnonzero(mask_ids[name]), f"mask:{name}") for name in sorted(mask_ids)]
         support_sel = (~in_any) & (np.abs(height) < band) if height is not None else None
     else:
         if height is None:
@@ -152,31 +149,42 @@ def scene_from_frame(frame: RGBDFrame, *, up: str | None = None, front: str | No
         else:
             candidates = np.flatnonzero((height > band) & (height < opts.max_height))
         # DBSCAN radius: never below 3 pixel footprints at the median depth (coarse or strided frames)
-        footprint = med * stride / min(frame.intrinsics.fx, frame.intrinsics.fy)
         cluster_opts = replace(opts, dbscan_eps=max(opts.dbscan_eps, 3.0 * footprint))
         labels = cluster_points(pts_all[candidates], cluster_opts)
-        groups = [candidates[labels == lab] for lab in range(int(labels.max()) + 1 if len(labels) else 0)]
-        clusters, dropped = merge_minor_clusters(pts_all, groups, opts, min_points)
+        clusters_found = [candidates[labels == lab] for lab in range(int(labels.max()) + 1 if len(labels) else 0)]
+        clusters, dropped = merge_minor_clusters(pts_all, clusters_found, opts, min_points)
         if not clusters:
             warn.append("no object was found above the support plane; try a larger dbscan_eps or a smaller "
                         "min_object_points, or give masks")
-        order = _left_to_right(pts_all, clusters, world_frame)
-        for k, i in enumerate(order, start=1):
-            sel = clusters[i]
-            obj = _make_object(f"object_{k}", pts_all[sel], colors[sel], opts, source="cluster")
-            if obj is not None:
-                objects.append(obj)
+        groups = [(f"object_{k}", clusters[i], "cluster")
+                  for k, i in enumerate(_left_to_right(pts_all, clusters, world_frame), start=1)]
         if dropped:
             warn.append(f"{dropped} small cluster(s) under {min_points} points were dropped as noise")
         support_sel = np.abs(height) < band if height is not None else None
-    if support_sel is not None and support_sel.any():
+    support = np.flatnonzero(support_sel) if support_sel is not None else np.zeros(0, int)
+    fill_pts, fill_cols = np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+    if plane is not None and len(support) >= 3:
+        grid = plane_grid(plane, pts_all[support], 1.5 * footprint)
+        claimed, support = claim_rim_points(pts_all, colors, [sel for _, sel, _ in groups], support, grid)
+        groups = [(name, sel, source) for (name, _, source), sel in zip(groups, claimed)]
+        fill_pts, fill_cols = fill_hidden_plane(pts_all, colors, support, claimed, grid)
+    objects: list[SceneObject] = []
+    for name, sel, source in groups:
+        obj = _make_object(name, pts_all[sel], colors[sel], opts, source=source)
+        if obj is None and masks:
+            raise SceneError(f"mask '{name}' has too few points with valid depth after outlier removal; "
+                             "check the mask and the depth map")
+        if obj is not None:
+            objects.append(obj)
+    if len(support):
         name = SUPPORT_NAME if SUPPORT_NAME not in {o.name for o in objects} else "support_plane"
-        sel = np.flatnonzero(support_sel)
-        centre = pts_all[sel].mean(axis=0)
+        table_pts = np.concatenate([pts_all[support], fill_pts])
+        centre = table_pts.mean(axis=0)
         objects.append(SceneObject(name=name, kind="points", pose=_translation(centre),
-                                   points=(pts_all[sel] - centre).astype(np.float32),
-                                   point_colors=colors[sel].astype(np.uint8), scenery=True,
-                                   extras={"source": "plane", "plane": plane.tolist()}))
+                                   points=(table_pts - centre).astype(np.float32),
+                                   point_colors=np.concatenate([colors[support], fill_cols]).astype(np.uint8),
+                                   scenery=True, extras={"source": "plane", "plane": plane.tolist(),
+                                                         "hidden_points_filled": int(len(fill_pts))}))
     if not any(not o.scenery for o in objects):
         warn.append("the scene has no movable object")
     scene = Scene(objects=objects, frame=world_frame, source=frame.source, warnings=warn)
