@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
-
 import pytest
 
 from vlmpose_core.cli.main import main as cli_main
@@ -34,14 +32,15 @@ def test_paired_intervals_and_changed_tasks_as_counted_by_hand(tmp_path, capsys)
     assert (result["tasks"], result["only_a"], result["only_b"], result["no_verdict"]) == (8, 1, 1, 1)  # "skip"
     groups = {(g["track"], g["level"]): g for g in result["groups"]}
     pos = groups[("position", 0)]
-    d = [0, -1, 1, 1, 0, 0]  # B - A per task
-    mean = sum(d) / 6
-    half = 1.959963984540054 * math.sqrt(sum((x - mean) ** 2 for x in d) / 5) / math.sqrt(6)
+    # Agresti-Min by hand: gained 2 (p2, p3), lost 1 (p1), n 6 -> centre 1 / 8, var (4 - 1 / 8) / 64,
+    # half 1.96 * 0.24606 = 0.48227
     assert (pos["n"], pos["a"], pos["b"]) == (6, pytest.approx(3 / 6), pytest.approx(4 / 6))
-    assert pos["difference"] == pytest.approx(1 / 6) and pos["ci95"] == pytest.approx([mean - half, mean + half])
+    assert pos["difference"] == pytest.approx(1 / 6) and pos["ci95"] == pytest.approx([-0.35727, 0.60727], abs=1e-5)
     rot = groups[("rotation", 1)]
     assert (rot["n"], rot["a"], rot["b"], rot["difference"]) == (2, 0.0, 1.0, 1.0)
-    assert rot["ci95"] == pytest.approx([1.0, 1.0])  # every pair moved from failure to success
+    # every pair moved from failure to success, yet the interval is no point: gained 2, lost 0, n 2 ->
+    # centre 2 / 4 = 0.5, var (3 - 4 / 4) / 16 = 0.125, half 1.96 * 0.35355 = 0.69295, clipped at 1
+    assert rot["ci95"] == pytest.approx([-0.19295, 1.0], abs=1e-5)
     total = groups[("all", None)]
     assert (total["n"], total["a"], total["b"]) == (8, pytest.approx(3 / 8), pytest.approx(6 / 8))
     assert sorted(c["task_id"] for c in result["changed"]) == ["p1", "p2", "p3", "r0", "r1e"]

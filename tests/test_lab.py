@@ -20,7 +20,7 @@ from __future__ import annotations
 import base64
 import io
 import json
-import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -75,9 +75,6 @@ def test_evaluator_variant_flips_and_scores_as_counted_by_hand(recorded, openai_
     assert compare([recorded], "evaluator", prompts, openai_server, tmp_path / "out", "--concurrency", "3") == 0
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     # variant: Yes at steps 0, 3, 6 (truth: met, not met, met) -> right, wrong, right; recorded No: wrong, right, wrong
-    d = [1, -1, 1]
-    mean = sum(d) / 3
-    half = 1.959963984540054 * math.sqrt(sum((x - mean) ** 2 for x in d) / 2) / math.sqrt(3)
     assert summary["steps"] == 3 and summary["agreement"] == 0.0 and summary["agreement_of"] == 3
     assert summary["flips"] == {"yes_to_no": 0, "no_to_yes": 3}
     assert summary["parse_failures"] == {"recorded": 0, "variant": 0} and summary["reasks"] == 0
@@ -85,7 +82,9 @@ def test_evaluator_variant_flips_and_scores_as_counted_by_hand(recorded, openai_
     acc = summary["accuracy"]
     assert acc["n"] == 3 and acc["recorded"] == pytest.approx(1 / 3) and acc["variant"] == pytest.approx(2 / 3)
     assert acc["difference"] == pytest.approx(1 / 3)
-    assert acc["ci95"] == pytest.approx([mean - half, 1.0])  # 1/3 + 1.31 is clipped to 1
+    # Agresti-Min by hand: gained 2 (steps 0, 6), lost 1 (step 3), n 3 -> centre (2 - 1) / 5 = 0.2,
+    # var ((2 + 1 + 1) - 1 / 5) / 25 = 0.152, half 1.96 * 0.38987 = 0.76413
+    assert acc["ci95"] == pytest.approx([-0.56413, 0.96413], abs=1e-5)
     assert summary["tokens"] == {"prompt": 300, "completion": 60} and summary["cost"] is None  # server: 100/20 a call
     assert summary["recorded_tokens"] == {"prompt": 30, "completion": 15}  # the scripted agent: 10/5 a call
     rows = {r["step"]: r for r in map(json.loads, (tmp_path / "out" / "compare.jsonl").read_text().splitlines())}
@@ -136,7 +135,8 @@ def test_proposer_variant_scored_by_whether_it_brings_the_goal_closer(recorded, 
     acc = summary["accuracy"]
     assert (acc["n"], acc["recorded"], acc["variant"], acc["difference"]) == (3, pytest.approx(2 / 3),
                                                                                pytest.approx(2 / 3), 0.0)
-    assert acc["ci95"] == pytest.approx([-1.0, 1.0])  # d = [1, -1, 0]: 0 +- 1.96 * 1 / sqrt(3), clipped
+    # gained 1 (step 1), lost 1 (step 4), n 3: centre 0, var (1 + 1 + 1) / 25 = 0.12, half 1.96 * 0.34641
+    assert acc["ci95"] == pytest.approx([-0.67895, 0.67895], abs=1e-5)
     rows = {r["step"]: r for r in map(json.loads, (tmp_path / "out" / "compare.jsonl").read_text().splitlines())}
     assert [rows[i]["correct"] for i in (1, 4, 7)] == [{"recorded": False, "variant": True},
                                                        {"recorded": True, "variant": False},
@@ -155,8 +155,10 @@ def test_unparseable_variant_answers_are_counted_not_fatal(recorded, openai_serv
     assert summary["tokens"] == {"prompt": 600, "completion": 120}
 
 
-def test_a_model_failing_midway_keeps_finished_rows_and_a_rerun_continues(recorded, openai_server, tmp_path, capsys):
+def test_a_model_failing_midway_keeps_finished_rows_and_a_rerun_continues(recorded, openai_server, tmp_path, capsys,
+                                                                          monkeypatch):
     calls = []
+    monkeypatch.chdir(recorded.parent)  # the first run names the session relatively, the re-run absolutely
 
     def flaky(req):
         calls.append(req)
@@ -165,7 +167,7 @@ def test_a_model_failing_midway_keeps_finished_rows_and_a_rerun_continues(record
     openai_server.responder = flaky
     prompts = variant_dir(tmp_path, "evaluator", "\nBe careful.\n")
     out = tmp_path / "out"
-    assert compare([recorded], "evaluator", prompts, openai_server, out, "--concurrency", "1") == 1
+    assert compare([Path(recorded.name)], "evaluator", prompts, openai_server, out, "--concurrency", "1") == 1
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert "vlmpose prompts: error: the model failed on step" in err and "run the same command again" in err
     assert "Traceback" not in err and len((out / "compare.jsonl").read_text().splitlines()) == 2
@@ -175,7 +177,15 @@ def test_a_model_failing_midway_keeps_finished_rows_and_a_rerun_continues(record
     assert len(openai_server.chat_requests) - before == 1  # only the step that failed is asked again
     rows = [json.loads(x) for x in (out / "compare.jsonl").read_text().splitlines()]
     assert sorted(r["step"] for r in rows) == [0, 3, 6]
-    assert json.loads((out / "summary.json").read_text())["agreement"] == 1.0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["agreement"] == 1.0
+    # every pair agrees (gained 0, lost 0, n 3): centre 0, var 1 / 25, half 1.96 * 0.2; not the point [0, 0]
+    assert summary["accuracy"]["ci95"] == pytest.approx([-0.39199, 0.39199], abs=1e-5)
+    # prompts list with both spellings of the session: each step and the session counted once
+    assert cli_main(["prompts", "list", recorded.name, str(recorded), str(out)]) == 0
+    table = [line for line in capsys.readouterr().out.splitlines() if line.startswith("evaluator")]
+    assert len(table) == 2 and re.search(r" recorded +3 +1 ", table[0]) and re.search(r" variant \(out\) +3 +1 ",
+                                                                                       table[1]), table
 
 
 def test_bad_input_is_one_line_before_any_call(recorded, openai_server, tmp_path, capsys):
@@ -205,3 +215,31 @@ def test_a_bench_output_is_a_source_and_the_heuristic_ignores_prompts(tmp_path, 
     assert summary["steps"] == evaluations and summary["agreement"] == 1.0
     assert summary["flips"] == {"yes_to_no": 0, "no_to_yes": 0} and summary["accuracy"]["difference"] == 0.0
     assert summary["truth"] == "the benchmark's evaluator on the synthetic task's goal"
+
+
+def test_an_empty_answer_is_a_parse_failure_not_a_transport_failure(recorded, openai_server, tmp_path):
+    # a content filter's empty answer, with usage and without it: the run finishes and counts it
+    prompts = variant_dir(tmp_path, "evaluator", "\nBLOCKED\n")
+    for usage in ((100, 20), None):
+        openai_server.responder = lambda req: Reply("", usage=usage, finish="safety") \
+            if "BLOCKED" in system_of(req) else None
+        out = tmp_path / f"out-{usage is None}"
+        assert compare([recorded], "evaluator", prompts, openai_server, out, "--reasks", "0") == 0
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["steps"] == 3 and summary["parse_failures"] == {"recorded": 0, "variant": 3}
+        assert summary["accuracy"]["variant"] == 0.0 and summary["reasks"] == 0
+
+
+def test_a_damaged_session_is_its_own_error_and_leaves_nothing_behind(recorded, openai_server, tmp_path, capsys):
+    import shutil
+
+    damaged = tmp_path / "damaged"
+    shutil.copytree(recorded, damaged)
+    (damaged / "session.json").write_text("{\"version\": 1, \"header\": ", encoding="utf-8")
+    out = tmp_path / "out"
+    assert compare([damaged], "evaluator", variant_dir(tmp_path, "evaluator", "\n"), openai_server, out) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err and "session.json is not JSON" in err, err
+    assert "holds no evaluator steps" not in err
+    assert not (out / "compare.jsonl").exists() and not (out / "lab.json").exists()
+    assert openai_server.chat_requests == []

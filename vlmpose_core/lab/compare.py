@@ -49,7 +49,18 @@ class Case:
 
     @property
     def key(self) -> tuple[str, int]:
-        return str(self.session.root), self.record.index
+        """(resolved session folder, step index): how a row names its step (see :func:`row_key`)."""
+        return source_key(self.session.root), self.record.index
+
+
+def source_key(folder: str | Path) -> str:
+    """The one spelling of a session folder in rows: resolved, so a relative and an absolute SOURCE match."""
+    return str(Path(folder).expanduser().resolve())
+
+
+def row_key(row: dict) -> tuple[str, int]:
+    """(resolved session folder, step index) of a ``compare.jsonl`` row."""
+    return source_key(row["source"]), row["step"]
 
 
 def find_cases(sessions: Sequence[RecordedSession], role: str) -> list[Case]:
@@ -142,8 +153,8 @@ def make_row(case: Case, variant: Any, attempts: Sequence[Any], error: str | Non
     tried = [attempt_json(a) for a in attempts]
     recorded_use = rec.usage()
     variant_use = dataclasses.replace(rec, attempts=tried).usage()  # the same sums as the recorded step's
-    parse_errors = [a["error"] for a in tried if a.get("error") and a.get("raw")]
-    return {"source": str(case.session.root), "step": rec.index, "kind": rec.kind, "role": rec.role,
+    parse_errors = [a["error"] for a in tried if a.get("error")]  # an empty answer (e.g. blocked) included
+    return {"source": case.key[0], "step": rec.index, "kind": rec.kind, "role": rec.role,
             "recorded": to_wire(recorded), "variant": to_wire(variant),
             "agree": answers_agree(rec.role, recorded, variant), "truth": truth, "correct": correct,
             "truth_source": case.truth_source,
@@ -153,32 +164,42 @@ def make_row(case: Case, variant: Any, attempts: Sequence[Any], error: str | Non
             "recorded_tokens": {"prompt": recorded_use["prompt_tokens"],
                                 "completion": recorded_use["completion_tokens"]},
             "recorded_cost_usd": recorded_use["cost_usd"], "recorded_seconds": recorded_use["seconds"],
-            "parse_errors": parse_errors, "parse_failed": variant is None and bool(parse_errors), "error": error,
+            "parse_errors": parse_errors, "parse_failed": variant is None and bool(tried), "error": error,
             "prompt_versions": versions, "recorded_prompt_versions": dict(rec.prompt_versions)}
 
 
 def is_transport_failure(exc: StepError) -> bool:
-    """The model did not answer at all (connection, timeout, 5xx after retries), as opposed to answering badly."""
-    attempts = getattr(exc, "attempts", None) or []
-    last = attempts[-1] if attempts else None
-    return last is not None and not last.raw and last.prompt_tokens is None
+    """The model did not answer at all (connection, timeout, 5xx after retries), as opposed to answering badly.
+
+    Told by what the agent raised, never guessed from the attempts (an empty answer without usage,
+    e.g. one a content filter blocked, is an answer that did not parse): the LiteLLM agent raises
+    its StepError while handling its :class:`~vlmpose_core.agents.vlm_failures.TransportFailure`,
+    so that failure is the StepError's context.
+    """
+    from vlmpose_core.agents.vlm_failures import TransportFailure
+
+    return isinstance(exc.__context__, TransportFailure)
 
 
 # ---- the run ---------------------------------------------------------------------------
 
 def read_rows(path: Path) -> list[dict]:
-    """Rows of a ``compare.jsonl`` (a torn last line from a crash is ignored)."""
-    rows = []
+    """Rows of a ``compare.jsonl``, one per step (the first written; a torn line from a crash is ignored).
+
+    A row's ``source`` is given resolved (:func:`row_key`), also in files written before rows were.
+    """
+    rows: dict[tuple[str, int], dict] = {}
     if not path.exists():
-        return rows
+        return []
     for line in path.read_text(encoding="utf-8").splitlines():
         try:
             row = json.loads(line)
         except json.JSONDecodeError:
             continue
         if isinstance(row, dict) and "source" in row and "step" in row:
-            rows.append(row)
-    return rows
+            key = row_key(row)
+            rows.setdefault(key, {**row, "source": key[0]})
+    return list(rows.values())
 
 
 class LabProgress:
@@ -283,18 +304,22 @@ def run_compare(sources: Sequence[str | Path], *, role: str, prompts_dir: str | 
                 "sources": [str(Path(s).resolve()) for s in sources], "versions": variant_versions(prompts, role)}
     created = check_settings(out, settings)
     path = out / "compare.jsonl"
-    done = {(r["source"], r["step"]) for r in read_rows(path)}
+    done = {row_key(r) for r in read_rows(path)}
     progress = LabProgress(None, 0, stream)
     pool = _LabPool(prompts, frozenset(p.stem for p in Path(prompts_dir).glob("*.txt")), model, options or {},
                     concurrency)
     try:
         failure = pool.run(sources, role, done, path, progress)
+        if path.exists() and path.stat().st_size == 0:
+            path.unlink()  # no row written: no empty file left behind
         if not pool.wanted:
             if created:  # nothing was compared: leave no trace of this run
                 (out / "lab.json").unlink()
+            if failure is not None:  # e.g. a damaged session.json: its own reason, not "no steps"
+                raise VlmposeError(failure)
             raise VlmposeError(f"{', '.join(str(s) for s in sources)} holds no {role} steps answered by a model "
                                f"({len(pool.sessions)} session{'s' if len(pool.sessions) != 1 else ''} read)")
-        rows = [r for r in read_rows(path) if (r["source"], r["step"]) in pool.wanted]
+        rows = [r for r in read_rows(path) if row_key(r) in pool.wanted]
         summary = write_outputs(out, rows, settings)
         if failure is not None:
             raise VlmposeError(f"{failure}; {len(rows)} of {len(pool.wanted)} steps are in {path}, run the same "

@@ -20,6 +20,8 @@ from vlmpose_core.errors import VlmposeError
 class RecordedSession:
     """One session folder opened for reading, with the task it ran (None for a free session).
 
+    root : the folder, resolved (absolute, links followed): the one spelling rows are keyed by, so
+        ``bench`` and ``/abs/bench`` name the same steps.
     engine : the reopened :class:`~vlmpose_core.engine.engine.Engine` (read only here).
     task : the bench :class:`~vlmpose_core.bench.runner.TaskRef`, or None.
     configs : step index -> the LoopConfig in force when that step ran (``config`` events replayed).
@@ -86,10 +88,10 @@ def iter_sessions(sources: list[str | Path]):
     seen: set[Path] = set()
     for folders, bench_root in found:
         tasks = bench_tasks(bench_root) if bench_root is not None else {}
-        for folder in folders:
-            if folder.resolve() in seen:
+        for folder in (f.resolve() for f in folders):
+            if folder in seen:
                 continue
-            seen.add(folder.resolve())
+            seen.add(folder)
             engine = Engine.open(folder)
             yield RecordedSession(folder, engine, tasks.get(folder.name), configs_at_steps(engine))
 
