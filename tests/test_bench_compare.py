@@ -8,8 +8,10 @@ import pytest
 from vlmpose_core.cli.main import main as cli_main
 
 
-def write_run(folder, outcomes: dict[str, tuple[str, int, bool | None]]) -> None:
+def write_run(folder, outcomes: dict[str, tuple[str, int, bool | None]], seed: int = 0, suite="synthetic") -> None:
     folder.mkdir()
+    (folder / "bench.json").write_text(json.dumps({"version": 1, "suite": suite, "seed": seed, "up": "+z",
+                                                   "tracks": ["position", "rotation"], "model": "heuristic"}))
     rows = [{"task_id": t, "track": track, "level": level, "status": "error" if ok is False and t.endswith("e") else
              "max_iterations", "success": ok, "config": "full"} for t, (track, level, ok) in outcomes.items()]
     (folder / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
@@ -55,3 +57,18 @@ def test_bench_compare_bad_input_is_one_line(tmp_path, capsys):
     assert len(err.splitlines()) == 1 and "not a vlmpose bench output" in err
     assert cli_main(["bench", "--tasks", "1"]) == 1
     assert "--out DIR is required" in capsys.readouterr().err
+
+
+def test_runs_of_different_suites_are_refused_not_paired(tmp_path, capsys):
+    # the same ids, but seed 0 and seed 1 generate different tasks under them; so do two suite folders
+    same_ids = {"p0": ("position", 0, True), "p1": ("position", 0, False)}
+    write_run(tmp_path / "A", same_ids)
+    write_run(tmp_path / "B", same_ids, seed=1)
+    write_run(tmp_path / "C", same_ids, seed=None, suite="/data/suite-one")
+    write_run(tmp_path / "D", same_ids, seed=None, suite="/data/suite-two")
+    for other, word in (("B", "seed: 0 in A, 1 in B"), ("C", "suite: 'synthetic' in A")):
+        assert cli_main(["bench", "compare", str(tmp_path / "A"), str(tmp_path / other)]) == 1
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "ran different suites" in err and word in err, err
+    assert cli_main(["bench", "compare", str(tmp_path / "C"), str(tmp_path / "D"), "--out", str(tmp_path / "x")]) == 1
+    assert "suite-one" in capsys.readouterr().err and not (tmp_path / "x").exists()

@@ -5,6 +5,10 @@ success rate of each run on the tasks both finished with a verdict (a task the r
 evaluator skips, ``success: null``, is left out; an error counts as a failure), the paired
 difference B - A with its 95% interval (:func:`vlmpose_core.bench.stats.paired_difference`),
 and the tasks whose outcome changed.
+
+A task id names the same task in two runs only when they ran the same suite: the same folder,
+or the synthetic suite with the same seed, tracks and up axis (from each run's ``bench.json``).
+Runs that differ there are refused rather than paired.
 """
 
 from __future__ import annotations
@@ -25,6 +29,29 @@ def _rows(run: Path) -> dict[tuple[str, str], dict]:
     return {(r.get("config") or "full", r["task_id"]): r for r in read_results(path)}
 
 
+SAME_TASKS_KEYS = ("suite", "seed", "tracks", "up")
+"""``bench.json`` settings that decide what task each id names (``--tasks`` only adds or drops ids)."""
+
+
+def _settings(run: Path) -> dict:
+    path = Path(run) / "bench.json"
+    if not path.is_file():
+        raise VlmposeError(f"{run} is not a vlmpose bench output (no bench.json)")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise VlmposeError(f"{path} is not JSON ({exc})") from None
+
+
+def check_same_tasks(run_a: str | Path, run_b: str | Path) -> None:
+    """Raise VlmposeError (one line) when the two runs' task ids may name different tasks."""
+    a, b = _settings(Path(run_a)), _settings(Path(run_b))
+    for key in SAME_TASKS_KEYS:
+        if a.get(key) != b.get(key):
+            raise VlmposeError(f"{run_a} and {run_b} ran different suites ({key}: {a.get(key)!r} in A, "
+                               f"{b.get(key)!r} in B), so their task ids do not name the same tasks")
+
+
 def compare_runs(run_a: str | Path, run_b: str | Path) -> dict[str, Any]:
     """``{"a", "b", "tasks", "only_a", "only_b", "no_verdict", "groups", "changed"}`` (see the module docstring).
 
@@ -37,6 +64,7 @@ def compare_runs(run_a: str | Path, run_b: str | Path) -> dict[str, Any]:
     from vlmpose_core.bench.stats import paired_difference
 
     a, b = _rows(run_a), _rows(run_b)
+    check_same_tasks(run_a, run_b)
     both = sorted(k for k in set(a) & set(b) if a[k]["success"] is not None and b[k]["success"] is not None)
     if not both:
         raise VlmposeError(f"{run_a} and {run_b} have no finished task in common (same configuration and task id)")
