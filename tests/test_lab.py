@@ -243,3 +243,26 @@ def test_a_damaged_session_is_its_own_error_and_leaves_nothing_behind(recorded, 
     assert "holds no evaluator steps" not in err
     assert not (out / "compare.jsonl").exists() and not (out / "lab.json").exists()
     assert openai_server.chat_requests == []
+
+
+def test_an_open6dor_task_its_evaluator_skips_leaves_the_steps_unscored(tmp_path):
+    from vlmpose_core.open6dor.task import make_task_folder
+    from vlmpose_core.scene.assets import Placement, tabletop_scene
+
+    scene = tabletop_scene([Placement("mug", 0.15, 0.0), Placement("box", -0.15, 0.05)])
+    task = make_task_folder(tmp_path / "o6" / "task_refine_6dof" / "left" / "Place_the_mug_left", scene, target="mug",
+                            references=["box"], position_tag="left", rotation_instruction="it stands upright.",
+                            instruction="Place the mug to the left of the box on the table.", size=(360, 240))
+    config = json.loads((task / "task_config_new5.json").read_text())
+    config["anno_target"]["annotation"]["it stands upright."]["stage"] = 2  # the reference skips stage-2 tasks
+    (task / "task_config_new5.json").write_text(json.dumps(config))
+    assert cli_main(["bench", "--suite", str(tmp_path / "o6"), "--model", "heuristic", "--size", "64",
+                     "--views", "2", "--max-iterations", "2", "--out", str(tmp_path / "bench")]) == 0
+    (result,) = [json.loads(x) for x in (tmp_path / "bench" / "results.jsonl").read_text().splitlines()]
+    assert result["success"] is None  # the benchmark gives no verdict ...
+    prompts = variant_dir(tmp_path, "evaluator", "\n")
+    assert cli_main(["prompts", "compare", str(tmp_path / "bench"), "--role", "evaluator", "--prompts", str(prompts),
+                     "--model", "heuristic", "--out", str(tmp_path / "out")]) == 0
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["steps"] >= 1 and summary["unscored"] == summary["steps"]  # ... and neither does the lab
+    assert summary["accuracy"] is None and "no truth is known" in summary["truth"]

@@ -117,6 +117,8 @@ def step_truth(case: Case, recorded: Any, variant: Any) -> tuple[Any, dict[str, 
     poses = target_pose_before(case.session, rec)
     if rec.role == "evaluator" and judge is not None:
         truth = evaluator_truth(judge, poses)
+        if truth is None:  # the task's evaluator gives no verdict: the step is unscored
+            return None, {"recorded": None, "variant": None}
         return truth, {side: (answer is not None and answer.faithful == truth)
                        for side, answer in (("recorded", recorded), ("variant", variant))}
     if rec.role == "proposer" and judge is not None and judge.distance is not None and rec.target is not None:

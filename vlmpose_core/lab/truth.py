@@ -29,10 +29,11 @@ CLOSER_EPS = 1e-9
 
 @dataclass
 class Judge:
-    """satisfied(poses) -> bool; distance(poses) -> float >= 0 (0 when met) or None; ``source`` in words."""
+    """satisfied(poses) -> bool, or None where the evaluator skips the task (no verdict: the step
+    is unscored); distance(poses) -> float >= 0 (0 when met) or None; ``source`` in words."""
 
     source: str
-    satisfied: Callable[[Mapping[str, np.ndarray]], bool]
+    satisfied: Callable[[Mapping[str, np.ndarray]], bool | None]
     distance: Callable[[Mapping[str, np.ndarray]], float] | None = None
 
 
@@ -53,8 +54,9 @@ def judge_for(session) -> tuple[Judge | None, str]:
 
 
 def evaluator_truth(judge: Judge | None, poses: Mapping[str, np.ndarray]) -> bool | None:
-    """Is the goal met at ``poses``? None without a judge."""
-    return None if judge is None else bool(judge.satisfied(poses))
+    """Is the goal met at ``poses``? None without a judge, or where its evaluator gives no verdict."""
+    met = None if judge is None else judge.satisfied(poses)
+    return None if met is None else bool(met)
 
 
 def action_closer(judge: Judge | None, engine, target: str, poses: Mapping[str, np.ndarray], action: Any
@@ -139,11 +141,12 @@ def _open6dor_judge(session, ref) -> Judge:
     scene = session.engine.scene
     target = scene.metadata.get("open6dor", {}).get("target")
 
-    def satisfied(poses) -> bool:
+    def satisfied(poses) -> bool | None:
         final = scene.pose_of(target, poses)
         delta = final @ np.linalg.inv(np.asarray(scene[target].pose, dtype=float))
         pred = {"target_position": final[:3, 3].tolist(), "transform_matrix": delta[:3, :3]}
-        return bool(score_prediction(ref.config, pred, track=ref.track, name=ref.task_id)["success"])
+        success = score_prediction(ref.config, pred, track=ref.track, name=ref.task_id)["success"]
+        return None if success is None else bool(success)  # None: the evaluator skips this task
 
     return Judge("Open6DOR task", satisfied, None)
 
