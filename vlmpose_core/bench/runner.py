@@ -77,7 +77,7 @@ class BenchConfig:
 # ----------------------------------------------------------------------------- one task
 
 
-def _score_synthetic(ref: TaskRef, scene, poses: dict, *, physical: bool = True) -> tuple[Score, dict | None]:
+def score_synthetic(ref: TaskRef, scene, poses: dict, *, physical: bool = True) -> tuple[Score, dict | None]:
     """Open6DOR-style score of the task's target at ``poses`` and (optionally) the physical check."""
     from vlmpose_core.bench.physical import physical_check
 
@@ -118,7 +118,7 @@ def _success_at(ref: TaskRef, scene, engine, max_iterations: int) -> dict[str, b
             k = min(m, len(applies))
             poses[target] = np.asarray(applies[k - 1].pose_after, dtype=float)
         if ref.kind == "synthetic":
-            score, _ = _score_synthetic(ref, scene, poses, physical=False)
+            score, _ = score_synthetic(ref, scene, poses, physical=False)
             out[str(m)] = score.success
         elif target is not None:
             final, initial = poses[target], np.asarray(scene[target].pose, dtype=float)
@@ -238,7 +238,7 @@ def run_task(ref: TaskRef, cfg: BenchConfig, session_dir: Path, stop: threading.
                             iterations=result.iterations, result_calls=result.calls, seconds=time.monotonic() - t0,
                             wall=wall)
         if ref.kind == "synthetic":
-            score, physical = _score_synthetic(ref, scene, engine.poses)
+            score, physical = score_synthetic(ref, scene, engine.poses)
             success_at = _success_at(ref, scene, engine, cfg.loop.max_iterations)
         else:
             score, physical = _score_open6dor(ref, result_json, session_dir)

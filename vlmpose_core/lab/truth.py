@@ -84,15 +84,15 @@ def position_shortfall(relation: str, target_center: np.ndarray, reference_cente
     the smaller distance to the references' open range along the right or the front axis;
     ``center``: the distances outside the range along both axes, added.
     """
-    from vlmpose_core.open6dor.criteria import _SIDE_WORD, position_success
+    from vlmpose_core.open6dor.criteria import SIDE_WORD, position_success
 
     t = np.asarray(target_center, dtype=float)
     refs = [np.asarray(r, dtype=float) for r in reference_centers]
     if position_success(relation, t, refs, frame):
         return 0.0
     rel = relation.strip().lower()
-    if rel in _SIDE_WORD:
-        return max(float(-(t - refs[0]) @ frame.direction(_SIDE_WORD[rel])), CLOSER_EPS * 10)
+    if rel in SIDE_WORD:
+        return max(float(-(t - refs[0]) @ frame.direction(SIDE_WORD[rel])), CLOSER_EPS * 10)
 
     def outside(axis: np.ndarray, centres: list) -> float:
         coords = [float(r @ axis) for r in centres]
@@ -108,7 +108,7 @@ def position_shortfall(relation: str, target_center: np.ndarray, reference_cente
 
 
 def _synthetic_judge(session, ref) -> Judge:
-    from vlmpose_core.bench.runner import _score_synthetic
+    from vlmpose_core.bench.runner import score_synthetic
     from vlmpose_core.lab.inputs import target_axis_length
     from vlmpose_core.open6dor.criteria import ROTATION_THRESHOLD_DEG
 
@@ -116,10 +116,10 @@ def _synthetic_judge(session, ref) -> Judge:
     length = target_axis_length(scene, task.target)
 
     def satisfied(poses) -> bool:
-        return _score_synthetic(ref, scene, dict(poses), physical=False)[0].success
+        return score_synthetic(ref, scene, dict(poses), physical=False)[0].success
 
     def distance(poses) -> float:
-        score, _ = _score_synthetic(ref, scene, dict(poses), physical=False)
+        score, _ = score_synthetic(ref, scene, dict(poses), physical=False)
         d = 0.0
         if task.position is not None:
             final = scene.pose_of(task.target, poses)

@@ -42,7 +42,8 @@ MULTI_RELATIONS = ("between", "center")
 """Relations against several objects (Open6DOR position level 1)."""
 RELATIONS = SIDE_RELATIONS + MULTI_RELATIONS
 
-_SIDE_WORD = {"left": "left", "right": "right", "front": "front", "behind": "back", "back": "back", "top": "up"}
+SIDE_WORD = {"left": "left", "right": "right", "front": "front", "behind": "back", "back": "back", "top": "up"}
+"""Side relation -> the frame direction (:meth:`Frame.direction` name) the target must lie along from its reference."""
 
 
 def _vec3(value, what: str) -> np.ndarray:
@@ -64,10 +65,10 @@ def position_success(relation: str, target_center, reference_centers: Sequence, 
     rel = relation.strip().lower()
     t = _vec3(target_center, "target centre")
     refs = [_vec3(r, "reference centre") for r in reference_centers]
-    if rel in _SIDE_WORD:
+    if rel in SIDE_WORD:
         if not refs:
             raise VlmposeError(f"relation '{relation}' needs one reference object, got none")
-        d = float((t - refs[0]) @ frame.direction(_SIDE_WORD[rel]))
+        d = float((t - refs[0]) @ frame.direction(SIDE_WORD[rel]))
         return d >= 0.0 if rel == "top" else d > 0.0
     horizontal = (frame.right_vec, frame.front_vec)
     if rel == "between":

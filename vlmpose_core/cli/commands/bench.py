@@ -70,7 +70,7 @@ def _loop_config(args, flags: dict):
                       euler=bool(flags.get("euler")), memory=not flags.get("no-memory"))
 
 
-def _prewarm(model: str):
+def prewarm(model: str):
     """Import litellm on a side thread while the suite is prepared (it takes seconds); returns the thread."""
     import threading
 
@@ -134,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out).expanduser()
     if out.exists() and not out.is_dir():
         raise VlmposeError(f"--out {out} is a file; give a folder")
-    _prewarm(args.model)
+    prewarm(args.model)
     tracks = [t.strip().lower() for t in args.tracks.split(",") if t.strip()]
     for t in tracks:
         if t not in TRACKS:
