@@ -31,6 +31,14 @@ def _sum(values) -> Any:
     return sum(values) if values else None
 
 
+def typed_answer(row: dict, side: str) -> Any:
+    """The typed answer (:mod:`vlmpose_core.engine.answers`) of a row's ``recorded`` or ``variant`` side, or None."""
+    from vlmpose_core.engine.answers import from_wire, recorded_kind
+
+    wire = row[side]
+    return None if wire is None else from_wire(recorded_kind(row["kind"], wire), wire)
+
+
 def summarize(rows: Sequence[dict], settings: dict) -> dict:
     """The summary of ``rows`` (see the module docstring)."""
     from vlmpose_core.bench.stats import paired_difference
@@ -39,9 +47,9 @@ def summarize(rows: Sequence[dict], settings: dict) -> dict:
     both = [r for r in rows if r["agree"] is not None]
     flips = None
     if role == "evaluator":
-        verdicts = [(r["recorded"]["Faithfulness"], r["variant"]["Faithfulness"]) for r in both]
-        flips = {"yes_to_no": sum(1 for a, b in verdicts if a == "Yes" and b == "No"),
-                 "no_to_yes": sum(1 for a, b in verdicts if a == "No" and b == "Yes")}
+        verdicts = [(typed_answer(r, "recorded").faithful, typed_answer(r, "variant").faithful) for r in both]
+        flips = {"yes_to_no": sum(1 for a, b in verdicts if a and not b),
+                 "no_to_yes": sum(1 for a, b in verdicts if b and not a)}
     scored = [r for r in rows if r["correct"]["recorded"] is not None and r["correct"]["variant"] is not None]
     accuracy = None
     if scored:
@@ -79,18 +87,21 @@ def _pct(x: float | None) -> str:
     return "n/a" if x is None else f"{x:.1%}"
 
 
-def _answer_words(role: str, wire: dict | None) -> str:
-    if wire is None:
+def _answer_words(answer: Any) -> str:
+    """A typed answer in a few words for the report's table ("(no answer)" for None)."""
+    from vlmpose_core.engine.answers import EulerProposal, Evaluation, TargetSelection, ViewChoice
+
+    if answer is None:
         return "(no answer)"
-    if role == "evaluator":
-        return str(wire.get("Faithfulness"))
-    if role == "view_choice":
-        return f"image {wire.get('Image number')}"
-    if role == "target_selection":
-        return f"label {wire.get('Target label')}"
-    rotation = wire.get("Rotation") if "Rotation" in wire else \
-        f"{wire.get('Angle')} deg about {wire.get('Dominant rotation axis')}"
-    return f"t {wire.get('Translation')}, {rotation}"
+    if isinstance(answer, Evaluation):
+        return answer.faithfulness
+    if isinstance(answer, ViewChoice):
+        return f"image {answer.image_number}"
+    if isinstance(answer, TargetSelection):
+        return f"label {answer.target_label}"
+    rotation = list(answer.rotation) if isinstance(answer, EulerProposal) else \
+        f"{answer.angle} deg about {answer.dominant_rotation_axis}"
+    return f"t {list(answer.translation)}, {rotation}"
 
 
 def changed_rows(rows: Sequence[dict]) -> list[dict]:
@@ -136,8 +147,8 @@ def report_markdown(summary: dict, rows: Sequence[dict]) -> str:
         for r in changed:
             truth = r["truth"] if not isinstance(r["truth"], dict) else \
                 ("closer: " + ", ".join(f"{k} {'yes' if v else 'no'}" for k, v in r["correct"].items()))
-            lines.append(f"| `{Path(r['source']).name}` | {r['step']} | {_answer_words(role, r['recorded'])} | "
-                         f"{_answer_words(role, r['variant'])} | {'unknown' if truth is None else truth} | "
+            lines.append(f"| `{Path(r['source']).name}` | {r['step']} | {_answer_words(typed_answer(r, 'recorded'))} | "
+                         f"{_answer_words(typed_answer(r, 'variant'))} | {'unknown' if truth is None else truth} | "
                          f"`vlmpose-viewer --session {r['source']} --step {r['step']}` |")
     return "\n".join(lines) + "\n"
 
