@@ -137,6 +137,8 @@ def test_proposer_variant_scored_by_whether_it_brings_the_goal_closer(recorded, 
                                                                                pytest.approx(2 / 3), 0.0)
     # gained 1 (step 1), lost 1 (step 4), n 3: centre 0, var (1 + 1 + 1) / 25 = 0.12, half 1.96 * 0.34641
     assert acc["ci95"] == pytest.approx([-0.67895, 0.67895], abs=1e-5)
+    report = (tmp_path / "out" / "report.md").read_text()
+    assert "| `session` | 1 | t [6.0, 0.0, 0.0], 0.0 deg about z | t [0.0, 0.0, 0.0], 0.0 deg about z |" in report
     rows = {r["step"]: r for r in map(json.loads, (tmp_path / "out" / "compare.jsonl").read_text().splitlines())}
     assert [rows[i]["correct"] for i in (1, 4, 7)] == [{"recorded": False, "variant": True},
                                                        {"recorded": True, "variant": False},
@@ -266,3 +268,23 @@ def test_an_open6dor_task_its_evaluator_skips_leaves_the_steps_unscored(tmp_path
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["steps"] >= 1 and summary["unscored"] == summary["steps"]  # ... and neither does the lab
     assert summary["accuracy"] is None and "no truth is known" in summary["truth"]
+
+
+def test_a_resume_with_another_server_or_image_option_is_refused(recorded, openai_server, tmp_path, capsys):
+    openai_server.responder = lambda req: NO_TEXT
+    prompts = variant_dir(tmp_path, "evaluator", "\n")
+    out = tmp_path / "out"
+    assert compare([recorded], "evaluator", prompts, openai_server, out) == 0
+    capsys.readouterr()
+    asked = len(openai_server.chat_requests)
+    other_server = ["prompts", "compare", str(recorded), "--role", "evaluator", "--prompts", str(prompts), "--model",
+                    "openai/lab-test", "--api-base", "http://127.0.0.1:9/v1", "--out", str(out)]
+    for run, words in ((lambda: cli_main(other_server), "api_base"),
+                       (lambda: compare([recorded], "evaluator", prompts, openai_server, out, "--image-format", "jpeg"),
+                        "image_format: None there, 'jpeg' now")):
+        rc = run()
+        err = capsys.readouterr().err.strip()
+        assert rc == 1 and len(err.splitlines()) == 1 and "other settings" in err and words in err, err
+    # a call-only option (timeout) may change: the finished comparison is simply found again
+    assert compare([recorded], "evaluator", prompts, openai_server, out, "--timeout", "30") == 0
+    assert len(openai_server.chat_requests) == asked

@@ -6,7 +6,8 @@ make the calls; the main thread appends one row per step to ``compare.jsonl`` (f
 line) and draws the progress line. A re-run with the same ``--out`` skips the steps already
 there. Output folder::
 
-    <out>/lab.json        the settings (role, model, the variant's prompt versions); a re-run must match
+    <out>/lab.json        the settings (role, model, the agent options that change answers such as
+                          --api-base, the variant's prompt versions); a re-run must match
     <out>/compare.jsonl   one row per step (see :func:`make_row`)
     <out>/summary.json, report.md   written by :mod:`vlmpose_core.lab.summary`
 
@@ -260,17 +261,42 @@ def variant_versions(prompts, role: str) -> dict[str, str]:
     return {n: template_version(prompts.text(n)) for n in names}
 
 
+CALL_ONLY_OPTIONS = frozenset({"timeout", "max_retries", "retry_base_seconds", "cache_dir", "api_key_env"})
+"""Agent options that change how a call is made, not what is asked or of whom: a resumed run may change them."""
+
+
+def answer_options(options: dict) -> dict:
+    """The agent options a resumed comparison must keep (server, images, re-asks, reasoning ...)."""
+    return {k: v for k, v in sorted(options.items()) if k not in CALL_ONLY_OPTIONS}
+
+
+def _changed_setting(old: dict, new: dict) -> str | None:
+    """The first setting that differs, in words, or None."""
+    for key in ("role", "model", "agent", "versions"):
+        before, now = old.get(key, {} if key == "agent" else None), new.get(key)
+        if before == now:
+            continue
+        if key == "versions":
+            return "the variant's templates changed"
+        if key == "agent":
+            name = next(k for k in sorted({*before, *now}) if before.get(k) != now.get(k))
+            return f"{name}: {before.get(name)!r} there, {now.get(name)!r} now"
+        return f"{key}: {before!r} there, {now!r} now"
+    return None
+
+
 def check_settings(out: Path, settings: dict) -> bool:
-    """Refuse when ``out`` holds a comparison with other settings; write ``lab.json``. True if it is new."""
+    """Refuse when ``out`` holds a comparison with other settings; write ``lab.json``. True if it is new.
+
+    The settings that must match: role, model, the answer-changing agent options
+    (:func:`answer_options`, e.g. ``--api-base``) and the variant's template versions.
+    """
     path = out / "lab.json"
     if path.exists():
-        old = json.loads(path.read_text())
-        for key in ("role", "model", "versions"):
-            if old.get(key) != settings.get(key):
-                what = "the variant's templates changed" if key == "versions" else \
-                    f"{key}: {old.get(key)!r} there, {settings.get(key)!r} now"
-                raise VlmposeError(f"--out {out} holds a comparison with other settings ({what}); use the same "
-                                   "arguments to resume, or a new --out")
+        what = _changed_setting(json.loads(path.read_text()), settings)
+        if what is not None:
+            raise VlmposeError(f"--out {out} holds a comparison with other settings ({what}); use the same "
+                               "arguments to resume, or a new --out")
     new = not path.exists()
     out.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(settings, indent=1))
@@ -302,7 +328,8 @@ def run_compare(sources: Sequence[str | Path], *, role: str, prompts_dir: str | 
         session_folders(source)  # neither a session nor a bench output: one line, before any call
     make_agent(model, **(options or {}))  # a bad model name or option: one line before any call
     out = Path(out).expanduser()
-    settings = {"version": 1, "role": role, "model": model, "prompts": str(Path(prompts_dir).resolve()),
+    settings = {"version": 1, "role": role, "model": model, "agent": answer_options(options or {}),
+                "prompts": str(Path(prompts_dir).resolve()),
                 "sources": [str(Path(s).resolve()) for s in sources], "versions": variant_versions(prompts, role)}
     created = check_settings(out, settings)
     path = out / "compare.jsonl"
