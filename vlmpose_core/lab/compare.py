@@ -138,13 +138,14 @@ def make_row(case: Case, variant: Any, attempts: Sequence[Any], error: str | Non
              seconds: float) -> dict[str, Any]:
     """One ``compare.jsonl`` row.
 
-    Keys: ``source`` (session folder), ``step`` (index), ``kind``, ``role``, ``recorded`` /
+    Keys: ``source`` (session folder, resolved), ``step`` (index), ``kind``, ``role``, ``recorded`` /
     ``variant`` (wire answers or None), ``agree``, ``truth`` (evaluator: the goal met at the
     step's poses; proposer: the goal distance ``before`` and after each action), ``correct``
     (``recorded`` / ``variant``: bool or None where no truth is known), ``truth_source``,
     ``tokens`` / ``cost_usd`` / ``seconds`` (the variant's call; ``recorded_*`` the recorded one),
     ``parse_errors`` (one line per answer that did not parse, re-asks included), ``parse_failed``
-    (no usable answer), ``error``, ``prompt_versions`` (variant) and ``recorded_prompt_versions``.
+    (asked, and no variant answer after the tries: an empty or blocked answer counts), ``error``,
+    ``prompt_versions`` (variant) and ``recorded_prompt_versions``.
     """
     from vlmpose_core.engine.answers import to_wire
     from vlmpose_core.engine.steps import attempt_json
