@@ -6,7 +6,8 @@ make the calls; the main thread appends one row per step to ``compare.jsonl`` (f
 line) and draws the progress line. A re-run with the same ``--out`` skips the steps already
 there. Output folder::
 
-    <out>/lab.json        the settings (role, model, the variant's prompt versions); a re-run must match
+    <out>/lab.json        the settings (role, model, the agent options that change answers such as
+                          --api-base, the variant's prompt versions); a re-run must match
     <out>/compare.jsonl   one row per step (see :func:`make_row`)
     <out>/summary.json, report.md   written by :mod:`vlmpose_core.lab.summary`
 
@@ -49,7 +50,18 @@ class Case:
 
     @property
     def key(self) -> tuple[str, int]:
-        return str(self.session.root), self.record.index
+        """(resolved session folder, step index): how a row names its step (see :func:`row_key`)."""
+        return source_key(self.session.root), self.record.index
+
+
+def source_key(folder: str | Path) -> str:
+    """The one spelling of a session folder in rows: resolved, so a relative and an absolute SOURCE match."""
+    return str(Path(folder).expanduser().resolve())
+
+
+def row_key(row: dict) -> tuple[str, int]:
+    """(resolved session folder, step index) of a ``compare.jsonl`` row."""
+    return source_key(row["source"]), row["step"]
 
 
 def find_cases(sessions: Sequence[RecordedSession], role: str) -> list[Case]:
@@ -106,6 +118,8 @@ def step_truth(case: Case, recorded: Any, variant: Any) -> tuple[Any, dict[str, 
     poses = target_pose_before(case.session, rec)
     if rec.role == "evaluator" and judge is not None:
         truth = evaluator_truth(judge, poses)
+        if truth is None:  # the task's evaluator gives no verdict: the step is unscored
+            return None, {"recorded": None, "variant": None}
         return truth, {side: (answer is not None and answer.faithful == truth)
                        for side, answer in (("recorded", recorded), ("variant", variant))}
     if rec.role == "proposer" and judge is not None and judge.distance is not None and rec.target is not None:
@@ -124,13 +138,14 @@ def make_row(case: Case, variant: Any, attempts: Sequence[Any], error: str | Non
              seconds: float) -> dict[str, Any]:
     """One ``compare.jsonl`` row.
 
-    Keys: ``source`` (session folder), ``step`` (index), ``kind``, ``role``, ``recorded`` /
+    Keys: ``source`` (session folder, resolved), ``step`` (index), ``kind``, ``role``, ``recorded`` /
     ``variant`` (wire answers or None), ``agree``, ``truth`` (evaluator: the goal met at the
     step's poses; proposer: the goal distance ``before`` and after each action), ``correct``
     (``recorded`` / ``variant``: bool or None where no truth is known), ``truth_source``,
     ``tokens`` / ``cost_usd`` / ``seconds`` (the variant's call; ``recorded_*`` the recorded one),
     ``parse_errors`` (one line per answer that did not parse, re-asks included), ``parse_failed``
-    (no usable answer), ``error``, ``prompt_versions`` (variant) and ``recorded_prompt_versions``.
+    (asked, and no variant answer after the tries: an empty or blocked answer counts), ``error``,
+    ``prompt_versions`` (variant) and ``recorded_prompt_versions``.
     """
     from vlmpose_core.engine.answers import to_wire
     from vlmpose_core.engine.steps import attempt_json
@@ -142,8 +157,8 @@ def make_row(case: Case, variant: Any, attempts: Sequence[Any], error: str | Non
     tried = [attempt_json(a) for a in attempts]
     recorded_use = rec.usage()
     variant_use = dataclasses.replace(rec, attempts=tried).usage()  # the same sums as the recorded step's
-    parse_errors = [a["error"] for a in tried if a.get("error") and a.get("raw")]
-    return {"source": str(case.session.root), "step": rec.index, "kind": rec.kind, "role": rec.role,
+    parse_errors = [a["error"] for a in tried if a.get("error")]  # an empty answer (e.g. blocked) included
+    return {"source": case.key[0], "step": rec.index, "kind": rec.kind, "role": rec.role,
             "recorded": to_wire(recorded), "variant": to_wire(variant),
             "agree": answers_agree(rec.role, recorded, variant), "truth": truth, "correct": correct,
             "truth_source": case.truth_source,
@@ -153,32 +168,42 @@ def make_row(case: Case, variant: Any, attempts: Sequence[Any], error: str | Non
             "recorded_tokens": {"prompt": recorded_use["prompt_tokens"],
                                 "completion": recorded_use["completion_tokens"]},
             "recorded_cost_usd": recorded_use["cost_usd"], "recorded_seconds": recorded_use["seconds"],
-            "parse_errors": parse_errors, "parse_failed": variant is None and bool(parse_errors), "error": error,
+            "parse_errors": parse_errors, "parse_failed": variant is None and bool(tried), "error": error,
             "prompt_versions": versions, "recorded_prompt_versions": dict(rec.prompt_versions)}
 
 
 def is_transport_failure(exc: StepError) -> bool:
-    """The model did not answer at all (connection, timeout, 5xx after retries), as opposed to answering badly."""
-    attempts = getattr(exc, "attempts", None) or []
-    last = attempts[-1] if attempts else None
-    return last is not None and not last.raw and last.prompt_tokens is None
+    """The model did not answer at all (connection, timeout, 5xx after retries), as opposed to answering badly.
+
+    Told by what the agent raised, never guessed from the attempts (an empty answer without usage,
+    e.g. one a content filter blocked, is an answer that did not parse): the LiteLLM agent raises
+    its StepError while handling its :class:`~vlmpose_core.agents.vlm_failures.TransportFailure`,
+    so that failure is the StepError's context.
+    """
+    from vlmpose_core.agents.vlm_failures import TransportFailure
+
+    return isinstance(exc.__context__, TransportFailure)
 
 
 # ---- the run ---------------------------------------------------------------------------
 
 def read_rows(path: Path) -> list[dict]:
-    """Rows of a ``compare.jsonl`` (a torn last line from a crash is ignored)."""
-    rows = []
+    """Rows of a ``compare.jsonl``, one per step (the first written; a torn line from a crash is ignored).
+
+    A row's ``source`` is given resolved (:func:`row_key`), also in files written before rows were.
+    """
+    rows: dict[tuple[str, int], dict] = {}
     if not path.exists():
-        return rows
+        return []
     for line in path.read_text(encoding="utf-8").splitlines():
         try:
             row = json.loads(line)
         except json.JSONDecodeError:
             continue
         if isinstance(row, dict) and "source" in row and "step" in row:
-            rows.append(row)
-    return rows
+            key = row_key(row)
+            rows.setdefault(key, {**row, "source": key[0]})
+    return list(rows.values())
 
 
 class LabProgress:
@@ -237,17 +262,42 @@ def variant_versions(prompts, role: str) -> dict[str, str]:
     return {n: template_version(prompts.text(n)) for n in names}
 
 
+CALL_ONLY_OPTIONS = frozenset({"timeout", "max_retries", "retry_base_seconds", "cache_dir", "api_key_env"})
+"""Agent options that change how a call is made, not what is asked or of whom: a resumed run may change them."""
+
+
+def answer_options(options: dict) -> dict:
+    """The agent options a resumed comparison must keep (server, images, re-asks, reasoning ...)."""
+    return {k: v for k, v in sorted(options.items()) if k not in CALL_ONLY_OPTIONS}
+
+
+def _changed_setting(old: dict, new: dict) -> str | None:
+    """The first setting that differs, in words, or None."""
+    for key in ("role", "model", "agent", "versions"):
+        before, now = old.get(key, {} if key == "agent" else None), new.get(key)
+        if before == now:
+            continue
+        if key == "versions":
+            return "the variant's templates changed"
+        if key == "agent":
+            name = next(k for k in sorted({*before, *now}) if before.get(k) != now.get(k))
+            return f"{name}: {before.get(name)!r} there, {now.get(name)!r} now"
+        return f"{key}: {before!r} there, {now!r} now"
+    return None
+
+
 def check_settings(out: Path, settings: dict) -> bool:
-    """Refuse when ``out`` holds a comparison with other settings; write ``lab.json``. True if it is new."""
+    """Refuse when ``out`` holds a comparison with other settings; write ``lab.json``. True if it is new.
+
+    The settings that must match: role, model, the answer-changing agent options
+    (:func:`answer_options`, e.g. ``--api-base``) and the variant's template versions.
+    """
     path = out / "lab.json"
     if path.exists():
-        old = json.loads(path.read_text())
-        for key in ("role", "model", "versions"):
-            if old.get(key) != settings.get(key):
-                what = "the variant's templates changed" if key == "versions" else \
-                    f"{key}: {old.get(key)!r} there, {settings.get(key)!r} now"
-                raise VlmposeError(f"--out {out} holds a comparison with other settings ({what}); use the same "
-                                   "arguments to resume, or a new --out")
+        what = _changed_setting(json.loads(path.read_text()), settings)
+        if what is not None:
+            raise VlmposeError(f"--out {out} holds a comparison with other settings ({what}); use the same "
+                               "arguments to resume, or a new --out")
     new = not path.exists()
     out.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(settings, indent=1))
@@ -279,22 +329,27 @@ def run_compare(sources: Sequence[str | Path], *, role: str, prompts_dir: str | 
         session_folders(source)  # neither a session nor a bench output: one line, before any call
     make_agent(model, **(options or {}))  # a bad model name or option: one line before any call
     out = Path(out).expanduser()
-    settings = {"version": 1, "role": role, "model": model, "prompts": str(Path(prompts_dir).resolve()),
+    settings = {"version": 1, "role": role, "model": model, "agent": answer_options(options or {}),
+                "prompts": str(Path(prompts_dir).resolve()),
                 "sources": [str(Path(s).resolve()) for s in sources], "versions": variant_versions(prompts, role)}
     created = check_settings(out, settings)
     path = out / "compare.jsonl"
-    done = {(r["source"], r["step"]) for r in read_rows(path)}
+    done = {row_key(r) for r in read_rows(path)}
     progress = LabProgress(None, 0, stream)
     pool = _LabPool(prompts, frozenset(p.stem for p in Path(prompts_dir).glob("*.txt")), model, options or {},
                     concurrency)
     try:
         failure = pool.run(sources, role, done, path, progress)
+        if path.exists() and path.stat().st_size == 0:
+            path.unlink()  # no row written: no empty file left behind
         if not pool.wanted:
             if created:  # nothing was compared: leave no trace of this run
                 (out / "lab.json").unlink()
+            if failure is not None:  # e.g. a damaged session.json: its own reason, not "no steps"
+                raise VlmposeError(failure)
             raise VlmposeError(f"{', '.join(str(s) for s in sources)} holds no {role} steps answered by a model "
                                f"({len(pool.sessions)} session{'s' if len(pool.sessions) != 1 else ''} read)")
-        rows = [r for r in read_rows(path) if (r["source"], r["step"]) in pool.wanted]
+        rows = [r for r in read_rows(path) if row_key(r) in pool.wanted]
         summary = write_outputs(out, rows, settings)
         if failure is not None:
             raise VlmposeError(f"{failure}; {len(rows)} of {len(pool.wanted)} steps are in {path}, run the same "

@@ -29,10 +29,11 @@ CLOSER_EPS = 1e-9
 
 @dataclass
 class Judge:
-    """satisfied(poses) -> bool; distance(poses) -> float >= 0 (0 when met) or None; ``source`` in words."""
+    """satisfied(poses) -> bool, or None where the evaluator skips the task (no verdict: the step
+    is unscored); distance(poses) -> float >= 0 (0 when met) or None; ``source`` in words."""
 
     source: str
-    satisfied: Callable[[Mapping[str, np.ndarray]], bool]
+    satisfied: Callable[[Mapping[str, np.ndarray]], bool | None]
     distance: Callable[[Mapping[str, np.ndarray]], float] | None = None
 
 
@@ -53,8 +54,9 @@ def judge_for(session) -> tuple[Judge | None, str]:
 
 
 def evaluator_truth(judge: Judge | None, poses: Mapping[str, np.ndarray]) -> bool | None:
-    """Is the goal met at ``poses``? None without a judge."""
-    return None if judge is None else bool(judge.satisfied(poses))
+    """Is the goal met at ``poses``? None without a judge, or where its evaluator gives no verdict."""
+    met = None if judge is None else judge.satisfied(poses)
+    return None if met is None else bool(met)
 
 
 def action_closer(judge: Judge | None, engine, target: str, poses: Mapping[str, np.ndarray], action: Any
@@ -82,15 +84,15 @@ def position_shortfall(relation: str, target_center: np.ndarray, reference_cente
     the smaller distance to the references' open range along the right or the front axis;
     ``center``: the distances outside the range along both axes, added.
     """
-    from vlmpose_core.open6dor.criteria import _SIDE_WORD, position_success
+    from vlmpose_core.open6dor.criteria import SIDE_WORD, position_success
 
     t = np.asarray(target_center, dtype=float)
     refs = [np.asarray(r, dtype=float) for r in reference_centers]
     if position_success(relation, t, refs, frame):
         return 0.0
     rel = relation.strip().lower()
-    if rel in _SIDE_WORD:
-        return max(float(-(t - refs[0]) @ frame.direction(_SIDE_WORD[rel])), CLOSER_EPS * 10)
+    if rel in SIDE_WORD:
+        return max(float(-(t - refs[0]) @ frame.direction(SIDE_WORD[rel])), CLOSER_EPS * 10)
 
     def outside(axis: np.ndarray, centres: list) -> float:
         coords = [float(r @ axis) for r in centres]
@@ -106,7 +108,7 @@ def position_shortfall(relation: str, target_center: np.ndarray, reference_cente
 
 
 def _synthetic_judge(session, ref) -> Judge:
-    from vlmpose_core.bench.runner import _score_synthetic
+    from vlmpose_core.bench.runner import score_synthetic
     from vlmpose_core.lab.inputs import target_axis_length
     from vlmpose_core.open6dor.criteria import ROTATION_THRESHOLD_DEG
 
@@ -114,10 +116,10 @@ def _synthetic_judge(session, ref) -> Judge:
     length = target_axis_length(scene, task.target)
 
     def satisfied(poses) -> bool:
-        return _score_synthetic(ref, scene, dict(poses), physical=False)[0].success
+        return score_synthetic(ref, scene, dict(poses), physical=False)[0].success
 
     def distance(poses) -> float:
-        score, _ = _score_synthetic(ref, scene, dict(poses), physical=False)
+        score, _ = score_synthetic(ref, scene, dict(poses), physical=False)
         d = 0.0
         if task.position is not None:
             final = scene.pose_of(task.target, poses)
@@ -139,11 +141,12 @@ def _open6dor_judge(session, ref) -> Judge:
     scene = session.engine.scene
     target = scene.metadata.get("open6dor", {}).get("target")
 
-    def satisfied(poses) -> bool:
+    def satisfied(poses) -> bool | None:
         final = scene.pose_of(target, poses)
         delta = final @ np.linalg.inv(np.asarray(scene[target].pose, dtype=float))
         pred = {"target_position": final[:3, 3].tolist(), "transform_matrix": delta[:3, :3]}
-        return bool(score_prediction(ref.config, pred, track=ref.track, name=ref.task_id)["success"])
+        success = score_prediction(ref.config, pred, track=ref.track, name=ref.task_id)["success"]
+        return None if success is None else bool(success)  # None: the evaluator skips this task
 
     return Judge("Open6DOR task", satisfied, None)
 
