@@ -9,6 +9,7 @@ control by its label.
 
 from __future__ import annotations
 
+import threading
 from typing import Any, Callable
 
 import numpy as np
@@ -29,6 +30,7 @@ class Panels:
                  names: list[str], has_points: bool) -> None:
         self.gui = gui
         self.c = controller
+        self._setting: int | None = None  # the thread setting the step controls now (their callbacks skip it)
         gui.configure_theme(control_width="large")
         self.status = gui.add_markdown("**Starting…**")
         self.progress = gui.add_progress_bar(100.0, animated=True, visible=False)
@@ -71,8 +73,8 @@ class Panels:
             self.rewind = gui.add_button("Redo from this step", hint="Go back to just before the selected step "
                                          "and continue from there as a new branch (the old branch stays)")
             self.link_md = gui.add_markdown("")
-        self.timeline.on_update(lambda _e: self.c.select_nearest(int(self.timeline.value)))
-        self.goto.on_update(lambda _e: self.c.select_step(int(self.goto.value)))
+        self.timeline.on_update(lambda _e: self._asked() and self.c.select_nearest(int(self.timeline.value)))
+        self.goto.on_update(lambda _e: self._asked() and self.c.select_step(int(self.goto.value)))
         self.branch.on_update(lambda _e: self.c.view_branch(int(self.branch.value)))
         self.checkout.on_click(lambda _e: self.c.post("switch_branch", branch=int(self.branch.value)))
         self.rewind.on_click(lambda _e: self.c.post("rewind", index=self.c.selected))
@@ -293,10 +295,18 @@ class Panels:
         forks = [a for a, b in zip(ids, ids[1:]) if b != a + 1]
         marks = sorted({ids[0], ids[-1], ids[selected], *forks})
         self.timeline._marks = tuple(GuiSliderMark(value=float(i), label=f"#{i}") for i in marks)
-        if int(self.timeline.value) != ids[selected]:
-            self.timeline.value = ids[selected]
-        if int(self.goto.value) != ids[selected]:
-            self.goto.value = ids[selected]
+        self._setting = threading.get_ident()  # viser runs on_update inside the setter: not the person's move
+        try:
+            if int(self.timeline.value) != ids[selected]:
+                self.timeline.value = ids[selected]
+            if int(self.goto.value) != ids[selected]:
+                self.goto.value = ids[selected]
+        finally:
+            self._setting = None
+
+    def _asked(self) -> bool:
+        """The control's callback runs for a person's change, not for a value :meth:`set_timeline` sets."""
+        return self._setting != threading.get_ident()
 
     def set_branches(self, branches: list[int], shown: int, current: int) -> None:
         """The branch dropdown (``shown``: the one this tab views); Continue acts when it is not the run's."""

@@ -189,6 +189,7 @@ class SceneView:
             self.ghosts = {}
             if self._axes is not None:
                 self._axes.visible = target is not None
+            self._drop_target_handles()
         self.target, self.axis_length = target, axis_length
         if target is None:
             return
@@ -205,6 +206,14 @@ class SceneView:
                 if self.on_gizmo_move is not None:  # the handle holds the latest pose, whatever the order
                     self.on_gizmo_move(viser_to_pose(self.gizmo.wxyz, self.gizmo.position),
                                        str(getattr(event, "phase", "end")))
+
+    def _drop_target_handles(self) -> None:
+        """Remove the drag preview (a copy of the old target's shape) and the gizmo (sized for it); they are
+        made again for the new target when next shown."""
+        for handle in (self.preview, self.gizmo):
+            if handle is not None:
+                handle.remove()
+        self.preview = self.gizmo = None
 
     def show_gizmo(self, pose: np.ndarray | None) -> None:
         """Show the transform gizmo at ``pose`` (the target's current pose), or hide it with ``None``."""

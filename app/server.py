@@ -15,6 +15,7 @@ import itertools
 import json
 import threading
 import time
+import traceback
 from pathlib import Path
 from typing import Any
 
@@ -47,11 +48,12 @@ class ViewerApp:
         self.scene_args = scene_args or ({"scene": Path(scene.source).resolve()} if scene.source else None)
         self._image_cache: dict[tuple[str, int], list] = {}
         self._ghost_cache: dict[tuple, Any] = {}
-        self.instruction = instruction
+        self._start_instruction = instruction  # for the first engine only; then the engine's counts
         self.model = model
         self.model_note = model_note
         self.api_base = api_base or None
-        self.session_dir = Path(session_dir)
+        self._start_session_dir = Path(session_dir)
+        self._gone: set[int] = set()  # clients that disconnected before their connect callback ended
         self.open_at_step = open_at_step  # --step N: each tab opens the reopened session at step #N
         self.reopen = reopen
         self.start_config = config or LoopConfig()  # for the first engine only; then the engine's config counts
@@ -90,11 +92,23 @@ class ViewerApp:
         self.worker.close()
         self.server.stop()
 
+    @property
+    def instruction(self) -> str:
+        """The instruction of the run shown (the engine's; the start value until an engine exists)."""
+        return self.engine.instruction if self.engine is not None else self._start_instruction
+
+    @property
+    def session_dir(self) -> Path:
+        """The session folder of the run shown (the engine's; the start value until an engine exists)."""
+        if self.engine is not None and self.engine.session_dir is not None:
+            return Path(self.engine.session_dir)
+        return self._start_session_dir
+
     def _make_engine(self) -> Any:
         if self.reopen:
             self.reopen = False
-            return engine_ops.open_engine(self.session_dir, self.scene)
-        return engine_ops.create_engine(self.scene, self.instruction, self.model, self.session_dir,
+            return engine_ops.open_engine(self._start_session_dir, self.scene)
+        return engine_ops.create_engine(self.scene, self._start_instruction, self.model, self._start_session_dir,
                                         self.start_config, api_base=self.api_base, scene_args=self.scene_args)
 
     def _on_client_connect(self, client: Any) -> None:
@@ -105,8 +119,13 @@ class ViewerApp:
             client.camera.position = pos
             client.camera.look_at = look
             client.camera.up_direction = tuple(float(x) for x in self.scene.frame.up_vec)
+        cid = int(client.client_id)
         with self.lock:
-            self.tabs[int(client.client_id)] = tab
+            if cid in self._gone or cid not in self.server.get_clients():  # closed while its tab was built
+                self._gone.discard(cid)
+                tab.close()
+                return
+            self.tabs[cid] = tab
             tab.refresh()
         if self.last_error and self.engine is None:  # the loop could not start: that is still the case
             client.add_notification("Problem", self.last_error, color="red")
@@ -116,6 +135,8 @@ class ViewerApp:
             tab = self.tabs.pop(int(client.client_id), None)
             if tab is not None:
                 tab.close()
+            else:  # its connect callback still runs (viser calls both on its thread pool)
+                self._gone.add(int(client.client_id))
 
     def initial_camera(self) -> tuple[Any, Any]:
         """(position (3,), look_at (3,)) every tab starts with."""
@@ -194,7 +215,7 @@ class ViewerApp:
                 events = op(self, engine, **kw) or []
                 return [(kind, (origin, data) if kind in PER_TAB_EVENTS else data) for kind, data in events]
 
-            self.worker.post("call", fn=call, label=command, busy=busy)
+            self.worker.post("call", fn=call, label=command, busy=busy, origin=origin)
 
     def _post_reset(self, origin: Tab | None, say: Any) -> None:
         """A new run with the settings the asking tab shows (its Run setup tab and instruction)."""
@@ -210,7 +231,6 @@ class ViewerApp:
         say("Reset", "starting a new run in a new session folder…", error=False)
 
         def factory() -> Any:
-            self.instruction, self.session_dir = instruction, session
             models = dict(self.engine.models) if self.engine is not None else None
             return engine_ops.create_engine(self.scene, instruction, self.model, session, config,
                                             api_base=self.api_base, scene_args=self.scene_args, models=models)
@@ -240,12 +260,19 @@ class ViewerApp:
         with self.lock:
             self._apply_event(kind, data)
             for tab in self._live_tabs():
-                try:
-                    tab.on_event(kind, data)
-                    tab.refresh()
-                except Exception:  # noqa: BLE001 - a tab closing mid-refresh must not stop the others
-                    if int(tab.client.client_id) in self.server.get_clients():
-                        raise
+                self._tab_event(tab, kind, data)
+
+    def _tab_event(self, tab: Tab, kind: str, data: Any) -> None:
+        """One tab reacts to an event; a bug there is printed and told to that tab, the others go on."""
+        try:
+            tab.on_event(kind, data)
+            tab.refresh()
+        except Exception as exc:  # noqa: BLE001 - one tab's bug must not stop the other tabs or the worker
+            if int(tab.client.client_id) not in self.server.get_clients():
+                return  # the tab closed mid-refresh
+            traceback.print_exc()
+            tab.notify("This tab could not redraw", f"{type(exc).__name__}: {exc} (the run goes on; reload the "
+                       "page if it looks wrong)", error=True)
 
     def _apply_event(self, kind: str, data: Any) -> None:
         """What an event changes beyond what the engine holds: errors, notes, notifications."""
@@ -262,7 +289,7 @@ class ViewerApp:
             if getattr(data.session, "repaired", None):
                 self.notify("Session repaired", data.session.repaired, error=False)
         elif kind == "busy":
-            self.last_error = None
+            self._clear_error()
         elif kind in ("record", "succeeded"):
             if kind == "succeeded" or data.error is None:
                 self._clear_error()  # a later step or command went through: the old error is over
@@ -271,6 +298,10 @@ class ViewerApp:
                         "answer it in the Override tab", error=False)
         elif kind == "notice":
             body = engine_ops.people_text(data["body"]) if data.get("error") else data["body"]
+            origin = data.get("origin")
+            if origin is not None:  # a command of that tab failed: its mistake, not a problem of the run
+                origin.notify(data["title"], body, error=bool(data.get("error")))
+                return
             if data.get("error"):
                 self.last_error = f"{data['title']}: {body}"
             self.notify(data["title"], body, error=bool(data.get("error")))

@@ -29,8 +29,10 @@ HOTKEYS: tuple[tuple[str, str, str], ...] = (
     ("Overview camera", "B", "Back to the default camera and the frusta"),
 )
 """Command-palette entries (label, hotkey, description); labels differ from the panel's buttons."""
-FOLLOW_RUN = frozenset({"step", "run", "rewind", "rerun", "send_answer", "override_action", "override_verdict"})
-"""Commands after which the tab shows the branch the run continues (they act on it)."""
+FOLLOW_AT_ONCE = frozenset({"step", "run"})
+"""Commands after which the tab shows the branch the run continues at once (the run moves there)."""
+FOLLOW_ON_SUCCESS = frozenset({"rewind", "rerun", "send_answer", "override_action", "override_verdict"})
+"""Commands after which the tab shows the branch the run continues, once the command went through."""
 MAX_GHOSTS = 12
 """Ghosts drawn per tab: the candidate poses of the latest iterations up to the selected step."""
 
@@ -153,10 +155,13 @@ class Tab:
 
     # ---- commands (each carries the values this tab shows) -------------------------------
     def post(self, command: str, /, **kw: Any) -> None:
-        if command in FOLLOW_RUN:
+        if command in FOLLOW_AT_ONCE:
             with self.app.lock:  # the tab follows the run it drives
-                self.viewed_branch, self.follow_end = None, True
+                self._follow_run()
         self.app.post(command, origin=self, **kw)
+
+    def _follow_run(self) -> None:
+        self.viewed_branch, self.follow_end = None, True
 
     def notify(self, title: str, body: str, *, error: bool = False) -> None:
         """A notification on this tab only."""
@@ -260,7 +265,9 @@ class Tab:
     # ---- refresh from the engine --------------------------------------------------------
     def on_event(self, kind: str, data: Any) -> None:
         """Tab-only reactions to an engine event (the rest is :meth:`refresh`)."""
-        if kind == "template" and data[0] is self:
+        if kind == "succeeded" and data["origin"] is self and data["label"] in FOLLOW_ON_SUCCESS:
+            self._follow_run()  # a failed command leaves the selection where it was
+        elif kind == "template" and data[0] is self:
             self.panels.template.value = data[1]
         elif kind == "renamed":
             self.view.rename(*data)

@@ -14,7 +14,12 @@ Pause still lets the step in flight finish. Events:
 - ``("done", dict)`` the run ended (the result.json dict)
 - ``("notice", {"title", "body", "error": bool})`` something for a notification
 - ``("engine", Engine)`` a new engine (start, Reset, reopened session)
-- ``("succeeded", label)`` a command from the page went through (an earlier error is over)
+- ``("succeeded", {"label": str, "origin": Any})`` a command from the page went through (an earlier
+  error is over); ``origin`` is what the command was posted with (the asking tab), or None
+
+A command posted with ``origin=...`` that fails reports ``("notice", {..., "origin": origin})``: a
+mistake in what that tab asked for, not a problem of the run. An exception raised by ``on_event``
+is printed to stderr and never stops the worker.
 
 What the worker is doing is readable at any time for the status line: :attr:`activity` (a step,
 a re-run or a Reset in flight), :attr:`auto` (an auto-run goes on), :attr:`paused` (a Pause ended
@@ -40,7 +45,7 @@ class EngineWorker:
 
     def __init__(self, make_engine: Callable[[], Any], on_event: EventSink) -> None:
         self._make_engine = make_engine
-        self._emit = on_event
+        self._on_event = on_event
         self._queue: queue.Queue[tuple[str, dict[str, Any]]] = queue.Queue()
         self._auto = False
         self._quit = threading.Event()
@@ -101,6 +106,13 @@ class EngineWorker:
         return False
 
     # ---- the thread ------------------------------------------------------------------
+    def _emit(self, kind: str, data: Any) -> None:
+        """Report an event; a bug in the listener is printed and the worker carries on."""
+        try:
+            self._on_event(kind, data)
+        except Exception:  # noqa: BLE001 - the engine thread serves every tab: it must survive
+            traceback.print_exc()
+
     def _main(self) -> None:
         try:
             self.engine = self._make_engine()
@@ -127,13 +139,14 @@ class EngineWorker:
             except VlmposeError as exc:
                 self._auto = False
                 label = str(kwargs.get("label") or name).replace("_", " ").capitalize()
-                self._emit("notice", {"title": f"{label} failed", "body": str(exc), "error": True})
+                self._emit("notice", {"title": f"{label} failed", "body": str(exc), "error": True,
+                                      "origin": kwargs.get("origin")})
             except Exception as exc:  # noqa: BLE001 - never kill the worker
                 self._auto = False
                 traceback.print_exc()
                 label = str(kwargs.get("label") or name).replace("_", " ").capitalize()
                 self._emit("notice", {"title": f"{label} failed (internal error)", "body": _one_line(exc),
-                                      "error": True})
+                                      "error": True, "origin": kwargs.get("origin")})
             finally:
                 self._queue.task_done()
                 self._end_activity()
@@ -172,7 +185,7 @@ class EngineWorker:
                 self._emit("busy", self.activity)
             for kind, data in kw["fn"](engine) or ():
                 self._emit(kind, data)
-            self._emit("succeeded", kw.get("label"))
+            self._emit("succeeded", {"label": kw.get("label"), "origin": kw.get("origin")})
         else:
             raise VlmposeError(f"unknown command '{name}'")
 

@@ -130,8 +130,9 @@ def test_typed_override_is_applied_exactly_and_a_drag_applies_nothing(two_tabs):
     a.set_value("Rotation axis", "y")
     a.set_value("Angle (deg)", 45.0)
     for _ in range(2):
+        before = titles(b).count("Model changed")
         b.click("Use this model")
-        b.wait_for(lambda cl: cl.enabled("Use this model"), 10, "model set")
+        b.wait_for(lambda cl: titles(cl).count("Model changed") > before, 10, "model set")
     time.sleep(0.5)
     assert tuple(a.value("Translation t̂ (axis units)")) == (0.0, 0.0, -3.0) and a.value("Angle (deg)") == 45.0
     a.click("Override action")
@@ -220,10 +221,12 @@ def test_status_clears_a_stale_error_after_a_model_change_and_reset_answers_at_o
     c = ViserTestClient(app.port)
     try:
         wait_ready(c)
-        # an error naming openai/<served-name>: the status line keeps the placeholder (not read as an HTML tag)
+        # a model this tab cannot use: a notification on this tab names openai/<served-name>; the run has no error
         c.set_value("Model name", "openai/local-model")
         c.click("Use this model")
-        c.wait_for(lambda cl: "openai/&lt;served-name&gt;" in status_line(cl), 20, "the placeholder in the status")
+        c.wait_for(lambda cl: any("openai/<served-name>" in str(n.get("body"))
+                                  for n in list(cl.notifications.values())), 20, "the placeholder in the notice")
+        assert "Error" not in status_line(c)
         app.engine.set_agent("view_choice", "totally-bogus-model-xyz")
         c.click("Step")
         c.wait_for(lambda cl: "✖ **Error**" in status_line(cl) and "Error:" in status_line(cl), 30, "error status")
@@ -233,11 +236,10 @@ def test_status_clears_a_stale_error_after_a_model_change_and_reset_answers_at_o
                    20, "the model change clears the error message; the status says the run is at a failed step")
         press_step(c, "### #1 View choice")
         c.wait_for(lambda cl: "Ready" in status_line(cl) and "Error" not in status_line(cl), 10, "ready again")
-        began = time.monotonic()
         c.click("Reset")
-        c.wait_for(lambda cl: any(n.get("title") == "Reset" for n in cl.notifications.values()), 5, "reset feedback")
-        assert time.monotonic() - began < 1.0
         c.wait_for(lambda cl: "0 step(s)" in status_line(cl), 30, "the new run")
+        c.wait_for(lambda cl: "New session folder" in titles(cl), 10, "the new folder named")
+        assert titles(c).index("Reset") < titles(c).index("New session folder")  # feedback before the new run
     finally:
         c.close()
         app.close()
@@ -275,3 +277,105 @@ def test_step_list_is_a_window_around_the_selection(tmp_path):
     engine.rewind(ids[2])
     tree = branch_tree_html(engine.records(), engine.branches, shown=0, current=1)
     assert f"branch 1 after #{ids[1]}" in tree and "br 1 run" in tree
+
+
+def titles(c: ViserTestClient) -> list[str]:
+    return [n.get("title") for n in list(c.notifications.values())]
+
+
+def test_a_bug_in_one_tabs_redraw_stops_neither_the_worker_nor_the_other_tab(tmp_path, capfd):
+    app = start_app(tmp_path / "session")
+    a = ViserTestClient(app.port)
+    b = None
+    try:
+        wait_ready(a)
+        (tab_a,) = app.tabs.values()  # the only tab yet: A's
+        b = ViserTestClient(app.port)
+        wait_ready(b)
+
+        def broken(*_args):
+            raise RuntimeError("a bug in this tab's redraw")
+
+        tab_a._refresh_tree = broken  # a defect in A's drawing code (fault injected into one tab only)
+        press_step(b, "### #0 View choice")
+        a.wait_for(lambda cl: "This tab could not redraw" in titles(cl), 10, "A is told its redraw failed")
+        assert "This tab could not redraw" not in titles(b)
+        assert "a bug in this tab's redraw" in capfd.readouterr().err  # the traceback goes to stderr
+        press_step(b, "### #1 Target selection")  # the engine thread still serves every tab
+        assert app.worker._thread.is_alive() and "Error" not in status_line(b)
+        del tab_a._refresh_tree  # A's code fixed: A draws again on the next event
+        press_step(a, "### #2 Evaluation")
+    finally:
+        a.close()
+        if b is not None:
+            b.close()
+        app.close()
+
+
+def test_a_failed_command_is_told_to_its_tab_only_and_keeps_its_selection(two_tabs):
+    app, a, b = two_tabs
+    # A's rename form is left empty: A is told; B's status shows no error
+    a.click("Rename object")
+    a.wait_for(lambda cl: "Rename object failed" in titles(cl), 10, "A told its form is incomplete")
+    time.sleep(0.3)
+    assert "Error" not in status_line(a) and "Error" not in status_line(b)
+    assert "Rename object failed" not in titles(b)
+    # A re-runs an apply step (it has no prompt): the command fails and A's selection stays at #4
+    for title in ("### #4 Apply", "### #5 Evaluation"):
+        press_step(a, title)
+    a.set_value("Go to step #", 4)
+    a.wait_for(lambda cl: cl.value("Go to step #") == 4, 10, "A at #4")
+    a.click("Re-run selected step")
+    a.wait_for(lambda cl: "Rerun failed" in titles(cl), 10, "A told the re-run failed")
+    time.sleep(0.3)
+    assert a.value("Go to step #") == 4 and highlighted_id(a) == 4
+    assert len(app.engine.branches) == 1  # no branch was opened
+    # a command that goes through does follow the run: Redo from #4 shows the new branch's end
+    a.click("Redo from this step")
+    a.wait_for(lambda cl: cl.value("Go to step #") == 3, 10, "A follows the new branch")
+
+
+def test_a_page_closed_while_it_opens_leaves_no_tab_behind(tmp_path):
+    app = start_app(tmp_path / "session")
+    c = ViserTestClient(app.port)
+    try:
+        wait_ready(c)
+        for _ in range(8):  # a fast reload: the page goes before its tab is built
+            ViserTestClient(app.port).close()
+        c.wait_for(lambda _cl: len(app.server.get_clients()) == 1, 10, "the closed pages are gone")
+        c.wait_for(lambda _cl: len(app.tabs) == 1, 10, "one tab for the one page left")
+        press_step(c, "### #0 View choice")
+        assert len(app.tabs) == 1
+    finally:
+        c.close()
+        app.close()
+
+
+def test_each_event_of_a_step_redraws_each_tab_once(two_tabs, monkeypatch):
+    from vlmpose_viewer.tab import Tab
+
+    app, a, b = two_tabs
+    counts = {"refresh": 0, "depth": 0, "deepest": 0, "events": 0}
+    refresh, on_event = Tab.refresh, app.worker._on_event
+
+    def counted_refresh(self):
+        counts["refresh"] += 1
+        counts["depth"] += 1
+        counts["deepest"] = max(counts["deepest"], counts["depth"])
+        try:
+            return refresh(self)
+        finally:
+            counts["depth"] -= 1
+
+    def counted_event(kind, data):
+        counts["events"] += 1
+        return on_event(kind, data)
+
+    monkeypatch.setattr(Tab, "refresh", counted_refresh)
+    monkeypatch.setattr(app.worker, "_on_event", counted_event)
+    a.click("Step")
+    assert app.worker.wait_idle(30)
+    time.sleep(0.3)
+    assert len(app.engine.steps) == 5
+    assert counts["deepest"] == 1  # no redraw inside a redraw (the slider reporting the value it was given)
+    assert counts["refresh"] == 2 * counts["events"]  # two tabs, one redraw each per event
