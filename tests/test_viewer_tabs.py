@@ -356,7 +356,7 @@ def test_each_event_of_a_step_redraws_each_tab_once(two_tabs, monkeypatch):
 
     app, a, b = two_tabs
     counts = {"refresh": 0, "depth": 0, "deepest": 0, "events": 0}
-    refresh, on_event = Tab.refresh, app.worker._on_event
+    refresh, apply_event = Tab.refresh, app._apply_event
 
     def counted_refresh(self):
         counts["refresh"] += 1
@@ -367,15 +367,49 @@ def test_each_event_of_a_step_redraws_each_tab_once(two_tabs, monkeypatch):
         finally:
             counts["depth"] -= 1
 
-    def counted_event(kind, data):
+    def counted_event(kind, data):  # once per event of the worker
         counts["events"] += 1
-        return on_event(kind, data)
+        return apply_event(kind, data)
 
     monkeypatch.setattr(Tab, "refresh", counted_refresh)
-    monkeypatch.setattr(app.worker, "_on_event", counted_event)
+    monkeypatch.setattr(app, "_apply_event", counted_event)
     a.click("Step")
     assert app.worker.wait_idle(30)
     time.sleep(0.3)
     assert len(app.engine.steps) == 5
     assert counts["deepest"] == 1  # no redraw inside a redraw (the slider reporting the value it was given)
     assert counts["refresh"] == 2 * counts["events"]  # two tabs, one redraw each per event
+
+
+def test_drag_preview_and_gizmo_follow_a_new_target_after_reset(tmp_path):
+    app = start_app(tmp_path / "session")
+    c = ViserTestClient(app.port)
+    try:
+        wait_ready(c)
+
+        def preview_vertices(cl):
+            props = cl.scene.get("/override_preview", {}).get("props", {})
+            v = props.get("vertices")
+            return None if v is None else (len(v) // 12 if isinstance(v, (bytes, bytearray))
+                                           else np.asarray(v).reshape(-1, 3).shape[0])
+
+        for title in FIRST_FOUR:
+            press_step(c, title)
+        c.set_value("Drag the target", True)
+        c.wait_for(lambda cl: preview_vertices(cl) is not None, 10, "the mug's preview")
+        mug, bowl = (len(app.scene[name].mesh.vertices) for name in ("mug", "bowl"))
+        assert mug != bowl and preview_vertices(c) == mug
+        mug_scale = c.scene["/override_gizmo"]["props"]["scale"]
+        c.set_value("Drag the target", False)
+        c.set_value("Instruction", "Place the bowl to the left of the plate")
+        c.click("Reset")
+        c.wait_for(lambda cl: "0 step(s)" in status_line(cl), 30, "the new run")
+        for title in FIRST_FOUR:
+            press_step(c, title)
+        assert app.engine.target == "bowl"
+        c.set_value("Drag the target", True)
+        c.wait_for(lambda cl: preview_vertices(cl) == bowl, 10, "the bowl's preview")
+        assert c.scene["/override_gizmo"]["props"]["scale"] != mug_scale  # sized for the bowl
+    finally:
+        c.close()
+        app.close()
