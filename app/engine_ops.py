@@ -294,19 +294,29 @@ def _after_step(engine) -> list:
     return []
 
 
-def override_action(app, engine, *, translation, axis: str, angle: float, euler=None) -> list:
-    t_hat, why = tuple(float(x) for x in translation), "set by a person in the viewer"
+PERSON_REASONING = "set by a person in the viewer"
+"""The reasoning recorded with an action or verdict typed in the page."""
+
+
+def person_action(engine, *, translation, axis: str, angle: float, euler=None):
+    """The typed proposer action the override fields give (Euler angles when the engine's config uses
+    them, else an axis and an angle); translation in axis units, angles in degrees."""
+    t_hat = tuple(float(x) for x in translation)
     if engine.config.euler:
         rotation = tuple(float(x) for x in (euler if euler is not None else (0.0, 0.0, 0.0)))
-        action = build("proposer_euler", translation=t_hat, rotation=rotation, reasoning=why)
-    else:
-        action = build("proposer", translation=t_hat, dominant_rotation_axis=axis, angle=float(angle), reasoning=why)
+        return build("proposer_euler", translation=t_hat, rotation=rotation, reasoning=PERSON_REASONING)
+    return build("proposer", translation=t_hat, dominant_rotation_axis=axis, angle=float(angle),
+                 reasoning=PERSON_REASONING)
+
+
+def override_action(app, engine, *, translation, axis: str, angle: float, euler=None) -> list:
+    action = person_action(engine, translation=translation, axis=axis, angle=angle, euler=euler)
     return _answer_or_override(engine, action, "propose")
 
 
 def override_verdict(app, engine, *, faithful: bool, view: int) -> list:
     verdict = build("evaluator", faithfulness="Yes" if faithful else "No", image_number=int(view),
-                    reasoning="set by a person in the viewer")
+                    reasoning=PERSON_REASONING)
     return _answer_or_override(engine, verdict, "evaluate")
 
 

@@ -205,7 +205,7 @@ class Panels:
         euler = [float(x) for x in self.euler_angles.value]
         for handle, value in ((self.t_hat, tuple(t_hat)), (self.angle, angle), (self.euler_angles, tuple(euler))):
             resend(handle, value)
-        if self.euler_angles.visible:
+        if self.c.config().euler:
             what = f"t̂ = {t_hat}, Euler rx, ry, rz = {euler}°"
         else:
             what = f"t̂ = {t_hat}, {angle:g}° about {self.axis.value}"

@@ -16,6 +16,7 @@ import json
 import threading
 import time
 import traceback
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +33,9 @@ from .worker import EngineWorker
 
 SPINNER = "◐◓◑◒"
 PER_TAB_EVENTS = frozenset({"template"})
+IMAGE_CACHE_BYTES = 256 * 2**20
+"""Step images kept in memory for the tabs (least recently shown dropped first); one step of 10 views at
+1024 px is 30 MB."""
 """Events whose data goes to the tab that posted the command (as ``(tab, data)``)."""
 
 
@@ -46,13 +50,15 @@ class ViewerApp:
 
         self.scene = scene
         self.scene_args = scene_args or ({"scene": Path(scene.source).resolve()} if scene.source else None)
-        self._image_cache: dict[tuple[str, int], list] = {}
+        self._image_cache: OrderedDict[tuple[str, int], list] = OrderedDict()  # oldest use first
+        self._image_bytes = 0  # bytes of the arrays in _image_cache
         self._ghost_cache: dict[tuple, Any] = {}
         self._start_instruction = instruction  # for the first engine only; then the engine's counts
         self.model = model
         self.model_note = model_note
         self.api_base = api_base or None
         self._start_session_dir = Path(session_dir)
+        self._undelivered = False  # the last exported file found no tab to go to
         self._gone: set[int] = set()  # clients that disconnected before their connect callback ended
         self.open_at_step = open_at_step  # --step N: each tab opens the reopened session at step #N
         self.reopen = reopen
@@ -172,11 +178,15 @@ class ViewerApp:
     def images(self, rec: Any) -> list:
         """The images step ``rec`` refers to (read once per step, shared by the tabs)."""
         key = (str(self.engine.session_dir), int(rec.index))
-        if key not in self._image_cache:
-            if len(self._image_cache) > 64:
-                self._image_cache.clear()
-            self._image_cache[key] = engine_ops.step_images(self.engine, rec)
-        return self._image_cache[key]
+        cache = self._image_cache
+        if key in cache:
+            cache.move_to_end(key)
+            return cache[key]
+        images = cache[key] = engine_ops.step_images(self.engine, rec)
+        self._image_bytes += _nbytes(images)
+        while self._image_bytes > IMAGE_CACHE_BYTES and len(cache) > 1:  # least recently used go first
+            self._image_bytes -= _nbytes(cache.popitem(last=False)[1])
+        return images
 
     def candidate_pose(self, rec: Any) -> Any:
         """(4, 4) pose proposal ``rec``'s answer gives the target (its ghost), computed once per answer."""
@@ -300,15 +310,22 @@ class ViewerApp:
             body = engine_ops.people_text(data["body"]) if data.get("error") else data["body"]
             origin = data.get("origin")
             if origin is not None:  # a command of that tab failed: its mistake, not a problem of the run
-                origin.notify(data["title"], body, error=bool(data.get("error")))
+                toast = origin.notify(data["title"], body, error=bool(data.get("error")))
+                if toast is not None and data.get("error"):
+                    self._error_toasts.append(toast)  # closed once a later step or command goes through
                 return
             if data.get("error"):
                 self.last_error = f"{data['title']}: {body}"
             self.notify(data["title"], body, error=bool(data.get("error")))
         elif kind == "export":
-            self.export_note = data
+            if not self._undelivered:  # the note says the file was sent; keep the note that it was not
+                self.export_note = data
+            self._undelivered = False
         elif kind == "download":
-            self._send_download(*data)
+            self._undelivered = not self._send_download(*data)
+            if self._undelivered:
+                self.export_note = (f"`{data[1]}` is written in the session folder; the tab that asked for it has "
+                                    "closed, so it was sent to no browser")
 
     def _clear_error(self) -> None:
         self.last_error = None
@@ -319,12 +336,13 @@ class ViewerApp:
                 pass
         self._error_toasts = []
 
-    def _send_download(self, client_id: Any, filename: str, content: bytes) -> None:
-        """Send an exported file to the tab that asked for it (every tab when unknown)."""
-        clients = self.server.get_clients()
-        targets = [clients[client_id]] if client_id in clients else list(clients.values())
-        for client in targets:
-            client.send_file_download(filename, content, save_immediately=True)
+    def _send_download(self, client_id: Any, filename: str, content: bytes) -> bool:
+        """Send an exported file to the tab that asked for it; False when that tab has closed (sent to none)."""
+        client = self.server.get_clients().get(client_id)
+        if client is None:
+            return False
+        client.send_file_download(filename, content, save_immediately=True)
+        return True
 
     # ---- text every tab shows the same -----------------------------------------------
     def session_markdown(self) -> str:
@@ -425,3 +443,7 @@ class ViewerApp:
                 continue
             if error:
                 self._error_toasts.append(handle)
+
+
+def _nbytes(images: list) -> int:
+    return sum(int(getattr(im, "nbytes", 0)) for im in images)

@@ -68,6 +68,10 @@ class Tab:
     def engine(self) -> Any:
         return self.app.engine
 
+    def config(self) -> Any:
+        """The loop settings of the engine in use (``euler``: the override form takes Euler angles)."""
+        return self.app.config
+
     def shown_branch(self) -> int:
         """The branch this tab views: its own choice while that branch exists, else the run's."""
         engine = self.engine
@@ -163,13 +167,13 @@ class Tab:
     def _follow_run(self) -> None:
         self.viewed_branch, self.follow_end = None, True
 
-    def notify(self, title: str, body: str, *, error: bool = False) -> None:
-        """A notification on this tab only."""
+    def notify(self, title: str, body: str, *, error: bool = False) -> Any:
+        """A notification on this tab only; its handle (None when the tab has closed)."""
         try:
-            self.client.add_notification(title, body, color="red" if error else "blue",
-                                         auto_close_seconds=None if error else 6.0)
+            return self.client.add_notification(title, body, color="red" if error else "blue",
+                                                auto_close_seconds=None if error else 6.0)
         except Exception:  # noqa: BLE001 - the tab may have closed
-            pass
+            return None
 
     def _hotkey(self, label: str):
         def run(_event: Any) -> None:
@@ -242,15 +246,9 @@ class Tab:
 
     def override_action(self) -> Any:
         """The proposer action this tab's override fields hold (typed, exactly as shown)."""
-        from vlmpose_core.engine.answers import build
-
         p = self.panels
-        t_hat = tuple(float(x) for x in p.t_hat.value)
-        if self.engine is not None and self.engine.config.euler:
-            return build("proposer_euler", translation=t_hat, rotation=tuple(float(x) for x in p.euler_angles.value),
-                         reasoning="set by a person in the viewer")
-        return build("proposer", translation=t_hat, dominant_rotation_axis=p.axis.value, angle=float(p.angle.value),
-                     reasoning="set by a person in the viewer")
+        return engine_ops.person_action(self.engine, translation=p.t_hat.value, axis=p.axis.value,
+                                        angle=p.angle.value, euler=p.euler_angles.value)
 
     def _fill_action(self, action: Any, digits: int | None = None) -> None:
         """Show a (typed) proposer action in this tab's override fields (``digits``: rounded, for a drag)."""
@@ -436,6 +434,9 @@ class Tab:
         p.set_busy(busy is not None, bool(app.worker.auto))  # Pause acts while an auto-run goes on
         idle = busy is None
         p.rewind.disabled = not idle or not chain
+        no_engine = app.engine is None
+        p.step.disabled = p.run.disabled = not idle or no_engine  # Reset makes an engine; nothing to step yet
+        p.rename.disabled = not idle or no_engine or bool(app.engine.records())  # before the first step only
         p.stop.disabled = idle and (app.engine is None or not app.engine.chain() or app.done is not None)
         p.checkout.disabled = p.checkout.disabled or not idle
         p.export_md.content = app.export_note

@@ -244,6 +244,8 @@ class EngineWorker:
             return
         if self._stop_pending.is_set():  # Stop came while this step was being prepared: the queued stop ends it
             return
+        if auto and not self._auto:  # Pause came while this step was being prepared: no new model call
+            return
         what = pending.kind.replace("_", " ")
         self.activity = {"what": what, "model": pending.model, "started": time.time(), "auto": auto,
                          "pending": pending}

@@ -770,7 +770,7 @@ def test_selection_errors_model_header_look_through_reset_and_downloads(session)
                    "override refused")
         body = next(n["body"] for n in red_toasts(c) if "Override action failed" in n.get("title", ""))
         assert "Angle" in body and "Reply with one JSON object" not in body, body
-        c.wait_for(lambda cl: "Error:" in status_line(cl), 5, "error in the status line")
+        assert "Error" not in status_line(c)  # this tab's mistake, not an error of the run
         # -- the Angle field: text that is not a number leaves the old value, and the page shows it again
         c.set_value("Angle (deg)", 30.0)
         c.set_local_value("Angle (deg)", None)  # the field shows a blank; the server still holds 30
