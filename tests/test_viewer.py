@@ -723,12 +723,9 @@ def test_rgbd_scene_segmentation_toggle_and_rename(tmp_path):
         press_step(c, "### #1 Target selection")
         entry = next(md for md in c.markdown_texts() if md.startswith("### #1 Target selection"))
         assert "**Target:** mug" in entry and "**Related:** box" in entry
-        # after the run started, renaming says what to do
-        c.set_value("Object", "box")
-        c.set_value("New name", "crate")
-        c.click("Rename object")
-        c.wait_for(lambda cl: any("before the first step" in n.get("body", "") for n in cl.notifications.values()),
-                   10, "rename refused during a run")
+        # after the run started, Rename cannot act: its button is disabled (its hint says why)
+        c.wait_for(lambda cl: not cl.enabled("Rename object"), 10, "rename disabled during a run")
+        assert "Before the first step" in c.find("Rename object")[1]["props"].get("hint", "")
     finally:
         c.close()
         app.close()

@@ -314,12 +314,13 @@ def test_a_bug_in_one_tabs_redraw_stops_neither_the_worker_nor_the_other_tab(tmp
 
 def test_a_failed_command_is_told_to_its_tab_only_and_keeps_its_selection(two_tabs):
     app, a, b = two_tabs
-    # A's rename form is left empty: A is told; B's status shows no error
-    a.click("Rename object")
-    a.wait_for(lambda cl: "Rename object failed" in titles(cl), 10, "A told its form is incomplete")
+    # A's model name is left empty: A is told; neither status shows an error
+    a.set_value("Model name", "")
+    a.click("Use this model")
+    a.wait_for(lambda cl: "Set model failed" in titles(cl), 10, "A told its form is incomplete")
     time.sleep(0.3)
     assert "Error" not in status_line(a) and "Error" not in status_line(b)
-    assert "Rename object failed" not in titles(b)
+    assert "Set model failed" not in titles(b)
     # A re-runs an apply step (it has no prompt): the command fails and A's selection stays at #4
     for title in ("### #4 Apply", "### #5 Evaluation"):
         press_step(a, title)
