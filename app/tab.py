@@ -29,8 +29,10 @@ HOTKEYS: tuple[tuple[str, str, str], ...] = (
     ("Overview camera", "B", "Back to the default camera and the frusta"),
 )
 """Command-palette entries (label, hotkey, description); labels differ from the panel's buttons."""
-FOLLOW_RUN = frozenset({"step", "run", "rewind", "rerun", "send_answer", "override_action", "override_verdict"})
-"""Commands after which the tab shows the branch the run continues (they act on it)."""
+FOLLOW_AT_ONCE = frozenset({"step", "run"})
+"""Commands after which the tab shows the branch the run continues at once (the run moves there)."""
+FOLLOW_ON_SUCCESS = frozenset({"rewind", "rerun", "send_answer", "override_action", "override_verdict"})
+"""Commands after which the tab shows the branch the run continues, once the command went through."""
 MAX_GHOSTS = 12
 """Ghosts drawn per tab: the candidate poses of the latest iterations up to the selected step."""
 
@@ -65,6 +67,10 @@ class Tab:
     @property
     def engine(self) -> Any:
         return self.app.engine
+
+    def config(self) -> Any:
+        """The loop settings of the engine in use (``euler``: the override form takes Euler angles)."""
+        return self.app.config
 
     def shown_branch(self) -> int:
         """The branch this tab views: its own choice while that branch exists, else the run's."""
@@ -153,18 +159,21 @@ class Tab:
 
     # ---- commands (each carries the values this tab shows) -------------------------------
     def post(self, command: str, /, **kw: Any) -> None:
-        if command in FOLLOW_RUN:
+        if command in FOLLOW_AT_ONCE:
             with self.app.lock:  # the tab follows the run it drives
-                self.viewed_branch, self.follow_end = None, True
+                self._follow_run()
         self.app.post(command, origin=self, **kw)
 
-    def notify(self, title: str, body: str, *, error: bool = False) -> None:
-        """A notification on this tab only."""
+    def _follow_run(self) -> None:
+        self.viewed_branch, self.follow_end = None, True
+
+    def notify(self, title: str, body: str, *, error: bool = False) -> Any:
+        """A notification on this tab only; its handle (None when the tab has closed)."""
         try:
-            self.client.add_notification(title, body, color="red" if error else "blue",
-                                         auto_close_seconds=None if error else 6.0)
+            return self.client.add_notification(title, body, color="red" if error else "blue",
+                                                auto_close_seconds=None if error else 6.0)
         except Exception:  # noqa: BLE001 - the tab may have closed
-            pass
+            return None
 
     def _hotkey(self, label: str):
         def run(_event: Any) -> None:
@@ -237,15 +246,9 @@ class Tab:
 
     def override_action(self) -> Any:
         """The proposer action this tab's override fields hold (typed, exactly as shown)."""
-        from vlmpose_core.engine.answers import build
-
         p = self.panels
-        t_hat = tuple(float(x) for x in p.t_hat.value)
-        if self.engine is not None and self.engine.config.euler:
-            return build("proposer_euler", translation=t_hat, rotation=tuple(float(x) for x in p.euler_angles.value),
-                         reasoning="set by a person in the viewer")
-        return build("proposer", translation=t_hat, dominant_rotation_axis=p.axis.value, angle=float(p.angle.value),
-                     reasoning="set by a person in the viewer")
+        return engine_ops.person_action(self.engine, translation=p.t_hat.value, axis=p.axis.value,
+                                        angle=p.angle.value, euler=p.euler_angles.value)
 
     def _fill_action(self, action: Any, digits: int | None = None) -> None:
         """Show a (typed) proposer action in this tab's override fields (``digits``: rounded, for a drag)."""
@@ -260,7 +263,9 @@ class Tab:
     # ---- refresh from the engine --------------------------------------------------------
     def on_event(self, kind: str, data: Any) -> None:
         """Tab-only reactions to an engine event (the rest is :meth:`refresh`)."""
-        if kind == "template" and data[0] is self:
+        if kind == "succeeded" and data["origin"] is self and data["label"] in FOLLOW_ON_SUCCESS:
+            self._follow_run()  # a failed command leaves the selection where it was
+        elif kind == "template" and data[0] is self:
             self.panels.template.value = data[1]
         elif kind == "renamed":
             self.view.rename(*data)
@@ -429,6 +434,9 @@ class Tab:
         p.set_busy(busy is not None, bool(app.worker.auto))  # Pause acts while an auto-run goes on
         idle = busy is None
         p.rewind.disabled = not idle or not chain
+        no_engine = app.engine is None
+        p.step.disabled = p.run.disabled = not idle or no_engine  # Reset makes an engine; nothing to step yet
+        p.rename.disabled = not idle or no_engine or bool(app.engine.records())  # before the first step only
         p.stop.disabled = idle and (app.engine is None or not app.engine.chain() or app.done is not None)
         p.checkout.disabled = p.checkout.disabled or not idle
         p.export_md.content = app.export_note

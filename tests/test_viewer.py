@@ -723,12 +723,9 @@ def test_rgbd_scene_segmentation_toggle_and_rename(tmp_path):
         press_step(c, "### #1 Target selection")
         entry = next(md for md in c.markdown_texts() if md.startswith("### #1 Target selection"))
         assert "**Target:** mug" in entry and "**Related:** box" in entry
-        # after the run started, renaming says what to do
-        c.set_value("Object", "box")
-        c.set_value("New name", "crate")
-        c.click("Rename object")
-        c.wait_for(lambda cl: any("before the first step" in n.get("body", "") for n in cl.notifications.values()),
-                   10, "rename refused during a run")
+        # after the run started, Rename cannot act: its button is disabled (its hint says why)
+        c.wait_for(lambda cl: not cl.enabled("Rename object"), 10, "rename disabled during a run")
+        assert "Before the first step" in c.find("Rename object")[1]["props"].get("hint", "")
     finally:
         c.close()
         app.close()
@@ -770,7 +767,7 @@ def test_selection_errors_model_header_look_through_reset_and_downloads(session)
                    "override refused")
         body = next(n["body"] for n in red_toasts(c) if "Override action failed" in n.get("title", ""))
         assert "Angle" in body and "Reply with one JSON object" not in body, body
-        c.wait_for(lambda cl: "Error:" in status_line(cl), 5, "error in the status line")
+        assert "Error" not in status_line(c)  # this tab's mistake, not an error of the run
         # -- the Angle field: text that is not a number leaves the old value, and the page shows it again
         c.set_value("Angle (deg)", 30.0)
         c.set_local_value("Angle (deg)", None)  # the field shows a blank; the server still holds 30
