@@ -363,12 +363,15 @@ def rerun(app, engine, *, index: int, role: str, text: str) -> list:
 
     if text.strip():  # check the edit before opening a branch
         PromptSet(overrides={role: text})
+    was_on = int(engine.branch)
     engine.rewind(int(index))
+    nxt = engine.next_step()
+    if nxt is None or nxt[0] != old.kind:  # back where the run was, with no edited template left behind
+        engine.checkout(was_on)
+        raise VlmposeError(f"step #{index} cannot be re-run from here (the next step would be "
+                           f"{nxt[0] if nxt else 'none'})")
     engine.set_step_templates({role: text} if text.strip() else None)  # this step only
     pending = engine.pending()
-    if pending is None or pending.kind != old.kind:
-        raise VlmposeError(f"step #{index} cannot be re-run from here (the next step is "
-                           f"{pending.kind if pending else 'none'})")
     if pending.waits_for_person:
         return [("timeline", None), ("waiting", pending)]
     new = engine.step()
