@@ -86,7 +86,8 @@ class EntryView:
         return lines
 
     def cost_line(self) -> str:
-        """Model time and the whole step's time apart, tokens, cost, retries."""
+        """Model time and the whole step's time apart, tokens, cost, retries, and per call the image
+        bytes sent and the provider's image-token estimate (``Attempt.image_bytes``, ``image_tokens``)."""
         use = self.record.usage()
         parts = [f"model {use['seconds']:.2f} s" if use["seconds"] is not None else "no model call",
                  f"whole step {self.record.seconds:.2f} s (with writing its images)"]
@@ -96,6 +97,12 @@ class EntryView:
             parts.append("tokens n/a")
         parts.append(f"cost ${use['cost_usd']:.4f}" if use["cost_usd"] is not None else "cost n/a")
         parts.append(f"retries {use['retries']}")
+        sent = [a for a in self.record.attempts if a.get("image_bytes") is not None]
+        for i, a in enumerate(sent, 1):
+            tokens = a.get("image_tokens")
+            estimate = f"~{tokens} image tokens" if tokens is not None else "image tokens n/a"
+            call = f"call {i}: " if len(sent) > 1 else ""
+            parts.append(f"{call}images {_byte_size(a['image_bytes'])} sent, {estimate}")
         return " · ".join(parts)
 
     def summary_markdown(self) -> str:
@@ -197,6 +204,13 @@ def step_list_html(chain: list[Any], selected: int | None, rows: int = STEP_LIST
             "this branch; jump with the slider, <b>Go to step #</b> or the J / K keys</div>")
     return ("<div style='overflow-x:auto'><table style='border-collapse:collapse;font-size:0.75em;"
             f"white-space:nowrap'><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table></div>{note}")
+
+
+def _byte_size(n: int) -> str:
+    """Bytes as a reader takes them in: ``812 B``, ``45.6 kB``, ``1.23 MB`` (1 kB = 1000 B)."""
+    if n < 1000:
+        return f"{n} B"
+    return f"{n / 1e3:.1f} kB" if n < 1e6 else f"{n / 1e6:.2f} MB"
 
 
 def _short(text: str, limit: int = 34) -> str:

@@ -74,7 +74,7 @@ def main() -> None:
     args = ap.parse_args()
 
     from vlmpose_core.engine.agent import AgentRequest, ImageInput, WorldState
-    from vlmpose_core.agents.vlm import LiteLLMAgent, _litellm
+    from vlmpose_core.agents.vlm import LiteLLMAgent, litellm_module
     from vlmpose_core.engine.answers import AnswerLimits
     from vlmpose_core.geometry.frame import WorldFrame
 
@@ -92,7 +92,7 @@ def main() -> None:
                            "the plate. Is the scene faithful?", images=images, memory=(),
                            limits=AnswerLimits(n_images=args.images), state=state)
     t0 = time.perf_counter()
-    _litellm()
+    litellm_module()
     import_s = time.perf_counter() - t0
 
     with OpenAIServer(default=Reply(ANSWER, usage=(9000, 40))) as server:

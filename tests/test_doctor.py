@@ -84,3 +84,53 @@ def test_endpoint_down_and_unroutable_name_are_one_line(capsys):
     assert code == 1 and rows["endpoint"].startswith("FAIL") and "is the server running" in rows["endpoint"]
     code, rows, text = _doctor(capsys, "--model", "no-such-model")
     assert code == 1 and rows["provider"].startswith("FAIL") and "Traceback" not in text
+
+
+class _OddListServer(VLLMServer):
+    """A server whose model list has a shape doctor does not know (set per test)."""
+
+    body: bytes = b"[]"
+
+    def answer_get(self, request):
+        return 200, self.body
+
+
+@pytest.mark.parametrize("body", [b'[{"id": "Qwen/Qwen2.5-VL-7B-Instruct"}]', b'{"data": ["Qwen/Qwen2.5-VL-7B-Instruct"]}',
+                                  b'{"models": "Qwen/Qwen2.5-VL-7B-Instruct"}'])
+def test_a_model_list_of_another_shape_is_a_warning_row_not_a_traceback(capsys, body):
+    with _OddListServer() as server:
+        server.body = body
+        code, rows, text = _doctor(capsys, "--model", "hosted_vllm/Qwen/Qwen2.5-VL-7B-Instruct", "--api-base",
+                                   server.url)
+    assert "Traceback" not in text and code == 0
+    assert rows["endpoint"].startswith("warn") and "model list was not understood" in rows["endpoint"]
+
+
+def test_ping_asks_the_shipped_ping_prompt_with_an_image_the_policy_prepared(monkeypatch):
+    from vlmpose_core.agents.vlm import LiteLLMAgent
+    from vlmpose_core.agents.vlm_messages import vlm_template
+
+    monkeypatch.setenv("FAKE_GEMINI_KEY", SECRET)
+    with GeminiServer(Reply("ok", usage=(300, 2))) as server:
+        agent = LiteLLMAgent("gemini/gemini-2.5-flash", api_base=server.url, api_key_env="FAKE_GEMINI_KEY",
+                             image_format="jpeg", max_retries=0)
+        call = agent.ping()
+        (post,) = [r for r in server.requests if r.method == "POST"]
+        assert server.violations == []
+        media = [m for m, _ in server.images_sent(post)]
+    assert call.text == "ok" and (call.prompt_tokens, call.completion_tokens) == (300, 2)
+    assert media == ["image/jpeg"]  # the agent's own image settings apply to the ping
+    texts = [p["text"] for turn in post.json["contents"] for p in turn["parts"] if "text" in p]
+    assert texts == [vlm_template("vlm_ping.txt")]
+
+
+def test_the_vllm_command_line_has_one_copy_in_doctors_hint(capsys):
+    import re
+    from pathlib import Path
+
+    from vlmpose_core.cli.commands.doctor import VLLM_SERVE_INTERNVL3
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    assert all(c == VLLM_SERVE_INTERNVL3 for c in re.findall(r"vllm serve [^`|]*[^`|\s]", readme))
+    _, rows, _ = _doctor(capsys, "--model", "hosted_vllm/OpenGVLab/InternVL3-14B", "--timeout", "0.2")
+    assert VLLM_SERVE_INTERNVL3 in rows["hint"] and "--max-model-len 32768" in rows["hint"]

@@ -84,6 +84,29 @@ def test_auto_uses_jpeg_where_png_would_break_geminis_20_mb(monkeypatch):
     assert "\n" not in line and "20 MB per request" in line and "--image-policy auto" in line
 
 
+def test_a_reask_that_would_break_geminis_20_mb_is_not_sent(monkeypatch):
+    """The first request fits with 100 bytes to spare; the re-ask adds the 64 k-character bad answer."""
+    import dataclasses
+
+    from vlmpose_core.agents.image_policy import MB, TEXT_MARGIN_BYTES
+
+    monkeypatch.setenv("FAKE_GEMINI_KEY", "test-key")
+    images = _noise(1, 1024)
+    sent = sum(len(p.url) for p in prepare_images(images, rule_for("gemini/gemini-2.5-flash"), policy="original"))
+    request = _request(images)
+    room = 20 * MB - TEXT_MARGIN_BYTES - sent - len(request.system) - 100
+    request = dataclasses.replace(request, user=request.user.ljust(room, "."))
+    with GeminiServer(Reply("x" * 70_000), Reply(GOOD)) as server:
+        agent = LiteLLMAgent("gemini/gemini-2.5-flash", api_base=server.url, api_key_env="FAKE_GEMINI_KEY",
+                             image_policy="original")
+        with pytest.raises(StepError) as err:
+            agent.answer(request)
+        assert len(server.requests) == 1 and server.violations == []  # the re-ask was never sent
+    line = str(err.value)
+    assert "\n" not in line and "re-ask" in line and "20 MB per request" in line and "Gemini" in line
+    assert len(err.value.attempts) == 1 and err.value.attempts[0].error  # the bad answer is kept
+
+
 def test_auto_scales_claude_images_to_the_1568_px_and_1600_token_limit(monkeypatch):
     monkeypatch.setenv("FAKE_ANTHROPIC_KEY", "test-key")
     request = _request([np.full((1200, 1800, 3), 90, np.uint8)])
@@ -115,6 +138,33 @@ def test_when_even_the_smallest_jpeg_does_not_fit_the_line_says_so():
 
 
 # The providers' own worked examples (each page cited in image_policy.py).
+@pytest.mark.parametrize("model,api_base,local,limits", [
+    ("hosted_vllm/Qwen/Qwen2.5-VL-7B-Instruct", "http://127.0.0.1:8000/v1", True, "the OpenAI-compatible server"),
+    ("hosted_vllm/Qwen/Qwen2.5-VL-7B-Instruct", None, True, "the OpenAI-compatible server"),
+    ("openai/Qwen/Qwen2.5-VL-7B-Instruct", "http://127.0.0.1:8000/v1", True, "the OpenAI-compatible server"),
+    ("openai/gpt-4o", "http://127.0.0.1:4000", True, "OpenAI"),  # OpenAI behind a proxy: OpenAI's limits
+    ("openai/gpt-4o", None, False, "OpenAI"),
+    ("gpt-5.2", "http://127.0.0.1:4000", False, "OpenAI"),
+    ("ollama_chat/qwen2.5vl:7b", None, True, "Ollama"),
+    ("anthropic/claude-sonnet-4-5", "http://127.0.0.1:4000", False, "Anthropic"),
+])
+def test_one_answer_to_is_this_a_local_server(model, api_base, local, limits, capsys):
+    from vlmpose_core.agents.local_server import is_local_server
+
+    assert is_local_server(model, api_base) is local
+    assert rule_for(model, api_base).limits.provider == limits
+    argv = ["doctor", "--model", model, "--timeout", "0.2"] + (["--api-base", "http://127.0.0.1:9/v1"] if api_base else [])
+    cli_main(argv)  # doctor's structured-output row follows the same answer
+    row = next(line for line in capsys.readouterr().out.splitlines() if "structured output" in line)
+    assert ("local server" in row) is local
+
+
+def test_families_served_only_by_their_vendor_say_so():
+    vendors = {f.name.split()[0]: f.vendor for _, f in FAMILIES}
+    assert vendors["OpenAI"] == "openai" and vendors["Claude"] == "anthropic" and vendors["Gemini"] == "gemini"
+    assert vendors["Qwen2.5-VL"] is None and vendors["InternVL"] is None
+
+
 @pytest.mark.parametrize("model,size,tokens", [
     ("gpt-4o", (1024, 1024), 765),          # 768x768: 4 tiles -> 85 + 170 x 4
     ("gpt-4o", (2048, 4096), 1105),         # 768x1536: 6 tiles -> 85 + 170 x 6

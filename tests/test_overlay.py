@@ -178,3 +178,14 @@ def test_proposer_close_up_shows_every_arrow_and_letter_of_an_upright_bottle(kit
     assert not inside(ev.state.cameras[0])  # the evaluator's view 1 cut them off: the check can fail
     forward = lambda cam: cam.cam_to_world[:3, 2]  # noqa: E731
     np.testing.assert_allclose(forward(prop.state.cameras[0]), forward(ev.state.cameras[0]), atol=1e-9)
+
+
+@pytest.mark.parametrize("thickness", [0.09, 0.2])
+def test_arrow_extent_holds_every_arrow_whatever_its_thickness(kitchen, thickness):
+    """What the proposer's close-up is framed on covers the drawn arrows, heads included."""
+    from vlmpose_core.render.overlay import arrow_extent_points
+
+    arrows = axis_arrows(kitchen, "bottle", None, default_axis_length(kitchen, "bottle"), thickness=thickness)
+    points, drawn = arrow_extent_points(arrows), arrows.vertices.astype(np.float64)
+    assert (points.min(axis=0) <= drawn.min(axis=0) + 1e-6).all()
+    assert (points.max(axis=0) >= drawn.max(axis=0) - 1e-6).all()

@@ -25,6 +25,7 @@ from typing import Callable, Literal, Sequence
 
 import numpy as np
 
+from vlmpose_core.agents.local_server import is_local_server
 from vlmpose_core.errors import VlmposeError
 
 ImagePolicy = Literal["auto", "original"]
@@ -60,12 +61,17 @@ class Limits:
 @dataclass(frozen=True)
 class Family:
     """How a model family scales images (``used_size``: (w, h) -> (w, h) pixels) and counts their
-    tokens (``tokens``: (w, h) of the image as sent -> input tokens, or None when unpublished)."""
+    tokens (``tokens``: (w, h) of the image as sent -> input tokens, or None when unpublished).
+
+    vendor : the :data:`LIMITS` key of the only API serving this family (``"openai"`` for GPT
+    models), or None for open-weight families any server may run.
+    """
 
     name: str
     source: str
     used_size: Callable[[int, int], tuple[int, int]]
     tokens: Callable[[int, int], int | None]
+    vendor: str | None = None
 
 
 # -- limits by protocol ------------------------------------------------------------------
@@ -205,19 +211,21 @@ def _internvl_tokens(w: int, h: int) -> int:
 _OPENAI_COSTS = "https://platform.openai.com/docs/guides/images-vision#calculating-costs"
 FAMILIES: tuple[tuple[str, Family], ...] = (  # (regex on the model id, family), first match wins
     (r"^(gpt-4\.1-mini|gpt-5(\.\d+)?-mini)", Family("OpenAI patches x1.62", _OPENAI_COSTS, _openai_patch_size,
-                                                      _openai_patches(1.62))),
+                                                      _openai_patches(1.62), "openai")),
     (r"^(gpt-4\.1-nano|gpt-5(\.\d+)?-nano)", Family("OpenAI patches x2.46", _OPENAI_COSTS, _openai_patch_size,
-                                                      _openai_patches(2.46))),
-    (r"^o4-mini", Family("OpenAI patches x1.72", _OPENAI_COSTS, _openai_patch_size, _openai_patches(1.72))),
-    (r"^gpt-4o-mini", Family("OpenAI tiles 2833+5667", _OPENAI_COSTS, _openai_tile_size, _openai_tiles(2833, 5667))),
+                                                      _openai_patches(2.46), "openai")),
+    (r"^o4-mini", Family("OpenAI patches x1.72", _OPENAI_COSTS, _openai_patch_size, _openai_patches(1.72), "openai")),
+    (r"^gpt-4o-mini", Family("OpenAI tiles 2833+5667", _OPENAI_COSTS, _openai_tile_size, _openai_tiles(2833, 5667),
+                             "openai")),
     (r"^(gpt-4o|gpt-4\.1|gpt-4\.5|chatgpt-4o)", Family("OpenAI tiles 85+170", _OPENAI_COSTS, _openai_tile_size,
-                                                      _openai_tiles(85, 170))),
-    (r"^gpt-5", Family("OpenAI tiles 70+140", _OPENAI_COSTS, _openai_tile_size, _openai_tiles(70, 140))),
-    (r"^(o1|o3)", Family("OpenAI tiles 75+150", _OPENAI_COSTS, _openai_tile_size, _openai_tiles(75, 150))),
+                                                      _openai_tiles(85, 170), "openai")),
+    (r"^gpt-5", Family("OpenAI tiles 70+140", _OPENAI_COSTS, _openai_tile_size, _openai_tiles(70, 140), "openai")),
+    (r"^(o1|o3)", Family("OpenAI tiles 75+150", _OPENAI_COSTS, _openai_tile_size, _openai_tiles(75, 150), "openai")),
     (r"^claude-", Family("Claude w*h/750", "https://docs.claude.com/en/docs/build-with-claude/vision"
-                                           "#evaluate-image-size", _claude_size, _claude_tokens)),
+                                           "#evaluate-image-size", _claude_size, _claude_tokens, "anthropic")),
     (r"^gemini-", Family("Gemini 258 per 768 px tile", "https://ai.google.dev/gemini-api/docs/tokens"
-                                                        "#multimodal-tokens", lambda w, h: (w, h), _gemini_tokens)),
+                                                        "#multimodal-tokens", lambda w, h: (w, h), _gemini_tokens,
+                         "gemini")),
     (r"qwen2[._]?5-?vl", Family("Qwen2.5-VL 28 px patches", "https://github.com/QwenLM/Qwen2.5-VL"
                                                              "#image-resolution-for-performance-boost",
                                 _qwen25vl_size, _qwen25vl_tokens)),
@@ -246,8 +254,8 @@ def rule_for(model: str, api_base: str | None = None) -> ImageRule:
         protocol = ("openai" if re.match(r"^(gpt-|o\d|chatgpt-)", model_id) else
                     "anthropic" if model_id.startswith("claude-") else "other")
     family = next((f for pattern, f in FAMILIES if re.search(pattern, model_id)), UNKNOWN_FAMILY)
-    if protocol == "openai" and api_base and not family.name.startswith("OpenAI"):
-        protocol = "vllm"
+    if protocol == "openai" and is_local_server(model, api_base) and family.vendor != "openai":
+        protocol = "vllm"  # an OpenAI-compatible server running open weights, not OpenAI behind a proxy
     return ImageRule(LIMITS[protocol], family)
 
 
@@ -325,6 +333,18 @@ def prepare_images(images: Sequence[np.ndarray], rule: ImageRule, *, policy: Ima
     if problem:
         _refuse(model, limits, problem, policy)
     return [PreparedImage(u, s, rule.family.tokens(*s)) for u, s in zip(urls, sizes)]
+
+
+def check_request_fits(prepared: Sequence[PreparedImage], rule: ImageRule, text_bytes: int, *,
+                       model: str = "the model", what: str = "request") -> None:
+    """Raise :class:`VlmposeError` (one line) when images already prepared, with ``text_bytes`` of
+    text, break the provider's byte limits: a conversation that grew (a re-ask adds the bad answer
+    and the error) is checked again before it is sent."""
+    problem = _over([p.url for p in prepared], rule.limits, text_bytes)
+    if problem:
+        limits = rule.limits
+        raise VlmposeError(f"{model}: {what} not sent: {problem} {limits.provider} accepts ({limits.source}); "
+                           f"lower --views or --size, or set --max-images")
 
 
 def _shrink_to_jpeg(images, sizes, urls: list[str], quality: list[int | None], q: int, limits: Limits,

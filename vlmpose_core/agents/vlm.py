@@ -65,8 +65,11 @@ from vlmpose_core.agents import rate_limits
 from vlmpose_core.agents.cache import CachedAnswer, ResponseCache
 from vlmpose_core.agents.endpoints import answered_by, read_router_file, shared_pool
 from vlmpose_core.agents.vlm_failures import TransportFailure, classify_failure, cut_short_note
-from vlmpose_core.agents.image_policy import IMAGE_POLICIES, ImagePolicy, PreparedImage, prepare_images, rule_for
-from vlmpose_core.agents.vlm_messages import check_kept, chat_messages, one_line, reask_turns, select_images
+from vlmpose_core.agents.image_policy import (IMAGE_POLICIES, ImagePolicy, PreparedImage, check_request_fits,
+                                              prepare_images, rule_for)
+from vlmpose_core.agents.local_server import is_local_server
+from vlmpose_core.agents.vlm_messages import (check_kept, chat_messages, one_line, reask_turns, select_images,
+                                              vlm_template)
 from vlmpose_core.engine.agent import AgentReply, AgentRequest, Attempt, ImageInput
 from vlmpose_core.engine.answers import AnswerError, answer_text, parse_answer, response_schema
 from vlmpose_core.errors import StepError, VlmposeError
@@ -77,15 +80,16 @@ log = logging.getLogger("vlmpose.vlm")
 PLACEHOLDER_KEY = "no-key"
 """Sent as the key to an ``api_base`` server when no ``api_key_env`` is given."""
 MAX_BACKOFF_SECONDS = 30.0
-LOCAL_PREFIXES = ("openai/", "hosted_vllm/", "lm_studio/", "ollama/", "ollama_chat/")
-"""Model-name prefixes of local servers (on an ``api_base``: a placeholder key, plain-text JSON by default)."""
+PING_SIDE = 64
+"""Side (pixels) of the grey image :meth:`LiteLLMAgent.ping` sends."""
 
 StructuredOutput = Literal["auto", "on", "off"]
 
 
 @lru_cache(maxsize=1)
-def _litellm() -> Any:
-    """litellm, imported on first use with vlmpose's offline defaults in force."""
+def litellm_module() -> Any:
+    """litellm, imported on first use with vlmpose's offline defaults in force (callers outside
+    this module, such as ``vlmpose doctor``, get it here so the same defaults apply)."""
     offline.ensure_offline_defaults()
     import litellm
 
@@ -95,7 +99,9 @@ def _litellm() -> Any:
 
 
 @dataclass
-class _CallResult:
+class CallResult:
+    """One model call as it came back: the answer text, usage, cost (USD), retries made, seconds."""
+
     text: str
     prompt_tokens: int | None
     completion_tokens: int | None
@@ -188,7 +194,7 @@ class LiteLLMAgent:
     # -- the Agent protocol ---------------------------------------------------------
     def answer(self, request: AgentRequest) -> AgentReply:
         """Ask the model, re-asking on answers that do not parse; raises StepError when it gives up."""
-        messages, kept, prepared = self._messages(request)
+        messages, kept, prepared, text_bytes = self._messages(request)
         image_bytes = sum(p.data_bytes for p in prepared)
         tokens = [p.tokens for p in prepared]
         image_tokens = None if None in tokens else sum(tokens)
@@ -211,7 +217,12 @@ class LiteLLMAgent:
                 check_kept(parsed, kept, len(request.images))
             except AnswerError as exc:
                 attempt.error = one_line(cut_short_note(call.finish_reason) + str(exc))
-                messages = messages + reask_turns(call.text, attempt.error)
+                if len(attempts) > self.max_reasks:
+                    break
+                turns = reask_turns(call.text, attempt.error)
+                text_bytes += _text_bytes(turns)
+                self._check_reask_fits(request.role, prepared, text_bytes, attempts)
+                messages = messages + turns
                 continue
             return AgentReply(answer=parsed, raw=call.text, attempts=attempts, model=self.name)
         n = len(attempts)
@@ -222,32 +233,59 @@ class LiteLLMAgent:
     # -- messages -----------------------------------------------------------------
     def build_messages(self, request: AgentRequest) -> tuple[list[dict[str, Any]], tuple[int, ...]]:
         """OpenAI-format messages for ``request`` and the image numbers actually attached."""
-        messages, kept, _ = self._messages(request)
+        messages, kept, _, _ = self._messages(request)
         return messages, kept
 
-    def _messages(self, request: AgentRequest) -> tuple[list[dict[str, Any]], tuple[int, ...], list[PreparedImage]]:
-        """The messages, the attached image numbers, and those images as sent (sizes, token estimates).
+    def ping(self) -> CallResult:
+        """One tiny call (billed): a grey :data:`PING_SIDE` px image, prepared by the image policy like
+        any request, and the one-word question of ``static_prompts/vlm_ping.txt``. No JSON schema, no
+        re-ask. Raises :class:`TransportFailure` (one line) when the call fails or cannot be sent."""
+        import numpy as np
+
+        text = vlm_template("vlm_ping.txt")
+        try:
+            [image] = self._prepare([np.full((PING_SIDE, PING_SIDE, 3), 200, np.uint8)], _text_bytes(text))
+        except VlmposeError as exc:
+            raise TransportFailure(str(exc), 0, 0.0) from None
+        messages = [{"role": "user", "content": [{"type": "text", "text": text},
+                                                 {"type": "image_url", "image_url": {"url": image.url}}]}]
+        return self._call(messages, None)
+
+    def _messages(self, request: AgentRequest) -> tuple[list[dict[str, Any]], tuple[int, ...], list[PreparedImage], int]:
+        """The messages, the attached image numbers, those images as sent (sizes, token estimates), and
+        the bytes of the request's text.
 
         Raises StepError (one line, nothing sent) when the request would break the provider's limits.
         """
         images = list(request.images)
         kept = select_images(images, self.max_images)
         attached = [im for im in images if im.number in kept]
-        text_bytes = sum(len(t.encode("utf-8", "replace")) for t in
-                         (request.system, request.user, *(m.text for m in request.memory)))
+        text_bytes = _text_bytes([request.system, request.user, *(m.text for m in request.memory)])
         try:
-            prepared = prepare_images([_pixels(im) for im in attached], self.image_rule, policy=self.image_policy,
-                                      image_format=self.image_format, jpeg_quality=self.jpeg_quality,
-                                      max_side=self.max_image_side, text_bytes=text_bytes, model=self.name)
+            prepared = self._prepare([_pixels(im) for im in attached], text_bytes)
         except VlmposeError as exc:
             raise _step_error(f"{request.role} step failed: {exc}", []) from None
         by_number = {im.number: p for im, p in zip(attached, prepared)}
         messages, kept_numbers = chat_messages(request, self.max_images, lambda im: by_number[im.number].url)
-        return messages, kept_numbers, prepared
+        return messages, kept_numbers, prepared, text_bytes
+
+    def _prepare(self, pixels: list[Any], text_bytes: int) -> list[PreparedImage]:
+        """``pixels`` ((H, W, 3) uint8 each) as this agent sends them; VlmposeError when they cannot fit."""
+        return prepare_images(pixels, self.image_rule, policy=self.image_policy, image_format=self.image_format,
+                              jpeg_quality=self.jpeg_quality, max_side=self.max_image_side, text_bytes=text_bytes,
+                              model=self.name)
+
+    def _check_reask_fits(self, role: str, prepared: list[PreparedImage], text_bytes: int,
+                          attempts: list[Attempt]) -> None:
+        """Raise StepError (one line, the re-ask not sent) when the grown conversation breaks the limits."""
+        try:
+            check_request_fits(prepared, self.image_rule, text_bytes, model=self.name, what="re-ask (the earlier answer and its error added)")
+        except VlmposeError as exc:
+            raise _step_error(f"{role} step failed: {exc}", attempts) from None
 
     # -- provider capabilities --------------------------------------------------------
     def _is_local_server(self) -> bool:
-        return self.api_base is not None and self.name.startswith(LOCAL_PREFIXES)
+        return is_local_server(self.name, self.api_base)
 
     def _response_format(self, kind: str) -> dict[str, Any] | None:
         if self.structured_output == "off" or self._schema_rejected:
@@ -256,7 +294,7 @@ class LiteLLMAgent:
             if self._is_local_server():
                 return None
             try:
-                if not _litellm().supports_response_schema(model=self.name):
+                if not litellm_module().supports_response_schema(model=self.name):
                     return None
             except Exception:  # unknown model: plain-text JSON
                 return None
@@ -265,7 +303,7 @@ class LiteLLMAgent:
 
     def _supports_reasoning_effort(self) -> bool:
         if self._reasoning_ok is None:
-            litellm = _litellm()
+            litellm = litellm_module()
             try:
                 model, provider, _, _ = litellm.get_llm_provider(self.name, api_base=self.api_base)
                 params = litellm.get_supported_openai_params(model=model, custom_llm_provider=provider) or []
@@ -277,7 +315,7 @@ class LiteLLMAgent:
         return self._reasoning_ok
 
     # -- one call, with retries and the cache ----------------------------------------
-    def _call(self, messages: list[dict[str, Any]], response_format: dict[str, Any] | None) -> _CallResult:
+    def _call(self, messages: list[dict[str, Any]], response_format: dict[str, Any] | None) -> CallResult:
         start = time.perf_counter()
         key = None
         if self.cache is not None:
@@ -285,9 +323,9 @@ class LiteLLMAgent:
                                  reasoning_effort=self.reasoning_effort)
             hit = self.cache.get(key)
             if hit is not None:
-                return _CallResult(answer_text(hit.raw), hit.prompt_tokens, hit.completion_tokens, 0.0, 0,
+                return CallResult(answer_text(hit.raw), hit.prompt_tokens, hit.completion_tokens, 0.0, 0,
                                    time.perf_counter() - start, cached=True)
-        litellm = _litellm()
+        litellm = litellm_module()
         kwargs: dict[str, Any] = {"model": self.name, "messages": messages, "timeout": self.timeout,
                                   "max_retries": 0, "num_retries": 0}
         if self.api_base and not self._pooled():
@@ -328,9 +366,9 @@ class LiteLLMAgent:
         # valid Unicode, size-capped, keys redacted: what is parsed, stored, cached and re-sent
         text = redact(answer_text(_content(response)), _real_key(secret))
         prompt_tokens, completion_tokens = _usage(response)
-        result = _CallResult(text, prompt_tokens, completion_tokens, _cost(litellm, response), retries,
-                             time.perf_counter() - start, finish_reason=_finish_reason(response),
-                             endpoint=endpoint)
+        result = CallResult(text, prompt_tokens, completion_tokens, _cost(litellm, response), retries,
+                            time.perf_counter() - start, finish_reason=_finish_reason(response),
+                            endpoint=endpoint)
         if self.cache is not None and key is not None:
             self.cache.put(key, CachedAnswer(raw=text, model=self.name, prompt_tokens=prompt_tokens,
                                              completion_tokens=completion_tokens, cost_usd=result.cost_usd))
@@ -395,9 +433,25 @@ def _count(value: Any, name: str) -> int:
 def _provider_key_set(model: str) -> bool:
     """Whether the environment holds the key variable litellm reads for ``model``'s provider."""
     try:
-        return bool(_litellm().validate_environment(model=model).get("keys_in_environment"))
+        return bool(litellm_module().validate_environment(model=model).get("keys_in_environment"))
     except Exception:  # unknown provider
         return False
+
+
+def _text_bytes(texts: Any) -> int:
+    """UTF-8 bytes of a text, a list of texts, or chat messages (their string or text-part contents)."""
+    if isinstance(texts, str):
+        return len(texts.encode("utf-8", "replace"))
+    total = 0
+    for item in texts:
+        if isinstance(item, dict):
+            content = item.get("content")
+            parts = [content] if isinstance(content, str) else \
+                [p.get("text", "") for p in content or [] if isinstance(p, dict)]
+            total += sum(_text_bytes(p) for p in parts)
+        else:
+            total += _text_bytes(item)
+    return total
 
 
 def _pixels(image: ImageInput) -> Any:

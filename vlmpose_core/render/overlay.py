@@ -30,6 +30,14 @@ LABEL_PALETTE: tuple[tuple[int, int, int], ...] = (
 )
 
 
+DEFAULT_ARROW_THICKNESS = 0.09
+"""Shaft radius of an axis arrow as a fraction of its length L."""
+HEAD_RADIUS_PER_THICKNESS = 2.4
+"""An arrowhead's radius over its shaft's radius."""
+HEAD_LENGTH = 0.3
+"""An arrowhead's length as a fraction of L."""
+
+
 @dataclass
 class AxisArrows:
     """Axis-arrow geometry in world metres, ready for the renderer.
@@ -41,6 +49,7 @@ class AxisArrows:
     directions : axis name -> (3,) float64 world unit vector of the arrow.
     length : L in metres (each arrow is one unit long for the model).
     letters : draw "x"/"y"/"z" next to each visible tip.
+    thickness : shaft radius as a fraction of L (see :attr:`head_radius`).
     """
 
     target: str
@@ -52,6 +61,12 @@ class AxisArrows:
     tips: dict[str, np.ndarray] = field(default_factory=dict)
     directions: dict[str, np.ndarray] = field(default_factory=dict)
     letters: bool = True
+    thickness: float = DEFAULT_ARROW_THICKNESS
+
+    @property
+    def head_radius(self) -> float:
+        """Radius (metres) of each arrowhead's base, the widest part of an arrow."""
+        return HEAD_RADIUS_PER_THICKNESS * self.thickness * self.length
 
 
 def default_axis_length(scene: Scene, target: str) -> float:
@@ -100,11 +115,12 @@ def _arrow_triangles(start: np.ndarray, direction: np.ndarray, length: float, *,
 
 
 def axis_arrows(scene: Scene, target: str, poses: Poses | None, length: float, *, letters: bool = True,
-                thickness: float = 0.09) -> AxisArrows:
+                thickness: float = DEFAULT_ARROW_THICKNESS) -> AxisArrows:
     """Three world-axis arrows at the target's *current* AABB (DESIGN.md overlay).
 
     target : object name. poses : current poses (missing = initial). length : L, metres.
-    thickness : shaft radius as a fraction of L (head radius is 2.4x, head length 0.3 L).
+    thickness : shaft radius as a fraction of L (head radius :data:`HEAD_RADIUS_PER_THICKNESS` times it,
+    head length :data:`HEAD_LENGTH` L).
     Returns :class:`AxisArrows` for ``Renderer.render(..., axes=...)``.
     """
     if not np.isfinite(length) or length <= 0:
@@ -119,14 +135,15 @@ def axis_arrows(scene: Scene, target: str, poses: Poses | None, length: float, *
         start = centre.copy()
         start[i] = box[1][i]
         t, n = _arrow_triangles(start, d, length, shaft_radius=thickness * length,
-                                head_radius=2.4 * thickness * length, head_length=0.3 * length)
+                                head_radius=HEAD_RADIUS_PER_THICKNESS * thickness * length,
+                                head_length=HEAD_LENGTH * length)
         verts.append(t)
         norms.append(n)
         cols.append(np.tile(np.asarray(AXIS_COLORS_RGB[name], np.uint8), (len(t), 1)))
         starts[name], tips[name], dirs[name] = start, start + d * length, d
     return AxisArrows(target=target, length=float(length), vertices=np.concatenate(verts).astype(np.float32),
                       normals=np.concatenate(norms).astype(np.float32), colors=np.concatenate(cols),
-                      starts=starts, tips=tips, directions=dirs, letters=letters)
+                      starts=starts, tips=tips, directions=dirs, letters=letters, thickness=float(thickness))
 
 
 LETTER_OFFSET = 0.35
@@ -137,7 +154,7 @@ def arrow_extent_points(axes: AxisArrows) -> np.ndarray:
     """(N, 3) world points an image must contain to show every arrow whole with its letter: each
     tip, its arrowhead's rim and its letter's anchor."""
     points = []
-    head = 2.4 * 0.09 * axes.length  # the head radius of :func:`axis_arrows`' default thickness
+    head = axes.head_radius
     for name in AXIS_NAMES:
         tip, d = axes.tips[name], axes.directions[name]
         points.append(tip + d * LETTER_OFFSET * axes.length)

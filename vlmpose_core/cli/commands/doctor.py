@@ -19,13 +19,16 @@ HELP = "check a model before a run: key, litellm support, images, structured out
 
 OK, WARN, FAIL = "ok", "warn", "FAIL"
 
+VLLM_SERVE_INTERNVL3 = ("vllm serve OpenGVLab/InternVL3-14B --trust-remote-code "
+                        "--limit-mm-per-prompt '{\"image\": 10}' --max-model-len 32768")
+"""The one copy of the paper's InternVL3 server command line (README points to this hint)."""
+
 HINTS = (  # (regex on the model name, hint): the paper's models and the local servers
     (r"gpt-5", "GPT-5.2 is the paper's reasoning model: --reasoning-effort low|medium|high sets its effort "
                "(litellm passes it where supported); the key is OPENAI_API_KEY"),
     (r"gemini", "Gemini 2.5: --reasoning-effort low|medium|high becomes a thinking budget through litellm; "
                 "the paper used gemini/gemini-2.5-flash-lite; the key is GEMINI_API_KEY"),
-    (r"internvl", "InternVL3 on vLLM: vllm serve OpenGVLab/InternVL3-14B --trust-remote-code "
-                  "--limit-mm-per-prompt '{\"image\": 10}' --max-model-len 32768, then "
+    (r"internvl", f"InternVL3 on vLLM: {VLLM_SERVE_INTERNVL3}, then "
                   "--model hosted_vllm/OpenGVLab/InternVL3-14B --api-base http://127.0.0.1:8000/v1"),
     (r"^(ollama|ollama_chat)/", "Ollama: prefer ollama_chat/<name> (the chat route with images per message); "
                                 "--api-base http://127.0.0.1:11434"),
@@ -53,17 +56,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from vlmpose_core.agents.vlm import LOCAL_PREFIXES, _litellm
+    from vlmpose_core.agents.local_server import is_local_server
+    from vlmpose_core.agents.vlm import litellm_module
     from vlmpose_core.errors import VlmposeError
     from vlmpose_core.secrets import check_api_key_env, looks_like_key
 
     if looks_like_key(args.model):
         raise VlmposeError("the value of --model looks like an API key; give a model name")
     check_api_key_env(args.api_key_env)
-    litellm = _litellm()
+    litellm = litellm_module()
     name = args.model.strip()
-    # a local server's name (hosted_vllm/, ollama_chat/, openai/<served name> on an api_base)
-    local = name.startswith(LOCAL_PREFIXES) and (bool(args.api_base) or not name.startswith("openai/"))
+    local = is_local_server(name, args.api_base)
     rows: list[Row] = []
     provider = _route(litellm, name, args.api_base, rows)
     if provider is None:
@@ -192,8 +195,10 @@ def _endpoint_row(name: str, provider: str | None, api_base: str, api_key_env: s
         data = json.loads(body)
     except ValueError:
         return Row("endpoint", WARN, f"{url} answered in {ms:.0f} ms, but not with JSON")
-    listed = [m.get("id") or m.get("name") or "" for m in data.get("data") or data.get("models") or []]
-    listed = [x.removeprefix("models/") for x in listed]
+    listed = _listed_models(data)
+    if listed is None:
+        return Row("endpoint", WARN, f"{url} answered in {ms:.0f} ms, but its model list was not understood "
+                                     "(expected an object with a list of models under 'data' or 'models')")
     if provider in ("hosted_vllm", "ollama", "ollama_chat", "openai") and listed and served not in listed:
         return Row("endpoint", FAIL, f"answers in {ms:.0f} ms but does not serve {served!r} "
                                      f"(it serves: {', '.join(listed[:5])})")
@@ -201,6 +206,18 @@ def _endpoint_row(name: str, provider: str | None, api_base: str, api_key_env: s
     if provider in ("ollama", "ollama_chat"):
         detail += _ollama_vision(base, served, timeout)
     return Row("endpoint", OK, detail)
+
+
+def _listed_models(data: object) -> list[str] | None:
+    """The model names in a model-list body (OpenAI/vLLM ``{"data": [{"id"}]}``, Gemini/Ollama
+    ``{"models": [{"name"}]}``, Gemini's ``models/`` prefix dropped), or None when it has another shape."""
+    if not isinstance(data, dict):
+        return None
+    entries = data.get("data") or data.get("models") or []
+    if not isinstance(entries, list) or not all(isinstance(m, dict) for m in entries):
+        return None
+    names = [m.get("id") or m.get("name") or "" for m in entries]
+    return [str(x).removeprefix("models/") for x in names]
 
 
 def _ollama_vision(base: str, model: str, timeout: float) -> str:
@@ -242,12 +259,9 @@ def _image_rows(name: str, api_base: str | None, size: int, views: int) -> list[
 
 
 def _ping_row(name: str, args: argparse.Namespace) -> Row:
-    """One tiny call through the agent's own transport (billed): a 64 px image and a one-word question."""
-    import numpy as np
-
+    """One tiny call through the agent's own transport and image policy (billed): :meth:`LiteLLMAgent.ping`."""
     from vlmpose_core.agents.vlm import LiteLLMAgent
     from vlmpose_core.agents.vlm_failures import TransportFailure
-    from vlmpose_core.agents.image_policy import encode
     from vlmpose_core.errors import VlmposeError
 
     try:
@@ -255,11 +269,8 @@ def _ping_row(name: str, args: argparse.Namespace) -> Row:
                              max_retries=0)
     except VlmposeError as exc:
         return Row("ping", FAIL, str(exc))
-    url = encode(np.full((64, 64, 3), 200, np.uint8), (64, 64), "png", 90)
-    messages = [{"role": "user", "content": [{"type": "text", "text": "Reply with the one word: ok"},
-                                             {"type": "image_url", "image_url": {"url": url}}]}]
     try:
-        call = agent._call(messages, None)
+        call = agent.ping()
     except TransportFailure as exc:
         return Row("ping", FAIL, exc.text)
     cost = f", ${call.cost_usd:.6f}" if call.cost_usd else ""
