@@ -72,6 +72,7 @@ class ViewerApp:
         self.engines = 0  # engines made so far (start, each Reset)
         self.engine: Any = None
         self.server = viser.ViserServer(host=host, port=port, label="vlmpose viewer", verbose=verbose)
+        self._set_initial_camera()
         self.server.on_client_connect(self._on_client_connect)
         self.server.on_client_disconnect(self._on_client_disconnect)
         self.worker = EngineWorker(self._make_engine, self._on_event)
@@ -119,12 +120,8 @@ class ViewerApp:
 
     def _on_client_connect(self, client: Any) -> None:
         """A new tab: its own panel and 3D view, drawn from the engine's state now."""
-        tab = Tab(self, client)  # outside the lock: sending the scene takes a moment
-        pos, look = tab.view.initial_camera()
-        with client.atomic():
-            client.camera.position = pos
-            client.camera.look_at = look
-            client.camera.up_direction = tuple(float(x) for x in self.scene.frame.up_vec)
+        tab = Tab(self, client)  # outside the lock: sending the scene takes a moment (the camera starts at
+        # the server's initial camera, set once: moving each client's camera on connect raced its first frame)
         cid = int(client.client_id)
         with self.lock:
             if cid in self._gone or cid not in self.server.get_clients():  # closed while its tab was built
@@ -143,6 +140,14 @@ class ViewerApp:
                 tab.close()
             else:  # its connect callback still runs (viser calls both on its thread pool)
                 self._gone.add(int(client.client_id))
+
+    def _set_initial_camera(self) -> None:
+        """Every tab starts at (and "Reset View" returns to) the default view, with the scene's up."""
+        up = tuple(float(x) for x in self.scene.frame.up_vec)
+        self.server.scene.set_up_direction(up)
+        position, look_at = self.initial_camera()
+        camera = self.server.initial_camera
+        camera.position, camera.look_at, camera.up = position, look_at, up
 
     def initial_camera(self) -> tuple[Any, Any]:
         """(position (3,), look_at (3,)) every tab starts with."""
