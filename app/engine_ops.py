@@ -34,31 +34,49 @@ COMMANDS = frozenset({"set_model", "override_action", "override_verdict", "send_
 
 # ---- construction ------------------------------------------------------------------------
 
-def create_engine(scene, instruction: str, model: str, session_dir: Path, config, *, api_base: str | None = None,
-                  scene_args: dict | None = None, models: dict | None = None):
-    """A new engine; ``models`` (role -> {"model", "options"}, e.g. the old engine's on Reset) keeps every
-    role's model and options."""
+def create_engine(scene, instruction: str, model: str, session_dir: Path, config, *,
+                  agent_options: dict | None = None, scene_args: dict | None = None, models: dict | None = None):
+    """A new engine. ``agent_options``: the viewer's command-line agent options (``loop_options.agent_options``);
+    ``models`` (role -> {"model", "options"}, e.g. the old engine's on Reset) keeps every role's model and
+    options, with the command line's call settings (:func:`with_call_settings`) over them."""
     from vlmpose_core.engine.engine import Engine
 
-    options = {"api_base": api_base} if api_base else {}
+    options = dict(agent_options or {})
     if not models:
         return Engine.create(scene, instruction, model=model, agent_options=options, session_dir=session_dir,
                              config=config, scene_args=scene_args)
-    first = next(iter(models.values()))
+    role_options = {role: with_call_settings(spec.get("options") or {}, options) for role, spec in models.items()}
+    first_role, first = next(iter(models.items()))
     engine = Engine.create(scene, instruction, model=first["model"],
                            role_models={r: spec["model"] for r, spec in models.items()},
-                           agent_options=dict(first.get("options") or {}), session_dir=session_dir,
+                           agent_options=role_options[first_role], session_dir=session_dir,
                            config=config, scene_args=scene_args)
     for role, spec in models.items():
-        if dict(spec.get("options") or {}) != dict(first.get("options") or {}) and role in engine.models:
-            engine.set_agent(role, spec["model"], **dict(spec.get("options") or {}))
+        if role_options[role] != role_options[first_role] and role in engine.models:
+            engine.set_agent(role, spec["model"], **role_options[role])
     return engine
 
 
-def open_engine(session_dir: Path, scene):
+def call_settings(options: dict) -> dict:
+    """The agent's call settings among ``options`` (image policy, format, timeout, ... : the shared
+    ``AGENT_FLAGS``), not its connection (model, API base, key variable, router), which the Model tab may change."""
+    from vlmpose_core.cli.commands.loop_options import AGENT_FLAGS
+
+    names = {opt for _flag, _dest, opt, *_rest in AGENT_FLAGS}
+    return {key: value for key, value in options.items() if key in names}
+
+
+def with_call_settings(role_options: dict, command_line: dict | None) -> dict:
+    """A role's options with the command line's call settings over them (as ``Engine.open`` merges them)."""
+    return {**dict(role_options), **call_settings(command_line or {})}
+
+
+def open_engine(session_dir: Path, scene, agent_options: dict | None = None):
+    """Reopen a session; ``agent_options`` (the command line's) go over the recorded ones for this process
+    only, never recorded (as ``vlmpose run`` does on resume)."""
     from vlmpose_core.engine.engine import Engine
 
-    engine = Engine.open(session_dir, scene=scene)
+    engine = Engine.open(session_dir, scene=scene, agent_options=agent_options or None)
     engine.session.repair()  # a torn last line is cut now, so the page can say so before the first step
     return engine
 
@@ -146,11 +164,18 @@ def template_text(engine, name: str) -> str:
     return engine.template(name)
 
 
-def models_markdown(engine) -> str:
-    rows = ["| role | model |", "| --- | --- |"]
+def models_markdown(engine, command_line: dict | None = None) -> str:
+    """The Model tab's table: each role's model, API base and call settings in use, spelled as the flags
+    that set them (``command_line``: the viewer's agent options, over the recorded ones)."""
+    from vlmpose_core.cli.commands.loop_options import AGENT_FLAGS
+
+    flag_of = {opt: flag for flag, _dest, opt, *_rest in AGENT_FLAGS}
+    rows = ["| role | model | settings |", "| --- | --- | --- |"]
     for role, spec in engine.models.items():
-        base = spec.get("options", {}).get("api_base")
-        rows.append(f"| {role} | `{spec['model']}`{f' @ {base}' if base else ''} |")
+        options = with_call_settings(spec.get("options", {}), command_line)
+        base = options.get("api_base")
+        settings = " ".join(f"`{flag_of[key]} {value}`" for key, value in call_settings(options).items())
+        rows.append(f"| {role} | `{spec['model']}`{f' @ {base}' if base else ''} | {settings or 'defaults'} |")
     return "**Models in use** (changes apply from the next step):\n\n" + "\n".join(rows)
 
 

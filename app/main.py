@@ -19,6 +19,7 @@ DEFAULT_INSTRUCTIONS = {
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from vlmpose_core.cli.commands.loop_options import add_model_arguments
     from vlmpose_core.cli.scene_args import add_scene_arguments
 
     parser = argparse.ArgumentParser(
@@ -26,10 +27,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Watch, step, override and re-prompt the vlmpose loop in the browser.")
     add_scene_arguments(parser)
     parser.add_argument("--instruction", default=None, help="what to do, e.g. 'put the mug left of the plate'")
-    parser.add_argument("--model", default=None,
-                        help="model for every role: heuristic (offline default), human, replay:DIR, "
-                             "or a litellm name such as gpt-5.2")
-    parser.add_argument("--api-base", default=None, help="API base URL for openai/<name> local servers")
+    add_model_arguments(parser)  # --model, its connection and the agent's call settings, as `vlmpose run` has them
+    parser.set_defaults(model=None)  # unset: VLMPOSE_MODEL, else heuristic (choose_model)
     parser.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
     parser.add_argument("--port", type=int, default=8080, help="port (default 8080; a taken port is refused)")
     parser.add_argument("--session", metavar="DIR", default=None,
@@ -141,6 +140,7 @@ def _export_recording(args: argparse.Namespace) -> int:
 def _build_app(args: argparse.Namespace):
     from vlmpose_core.errors import VlmposeError
     from vlmpose_core.cli.scene_args import scene_args_of, scene_from_args
+    from vlmpose_core.cli.commands.loop_options import agent_options
     from vlmpose_core.engine.records import LoopConfig
 
     from . import engine_ops
@@ -171,12 +171,30 @@ def _build_app(args: argparse.Namespace):
     config = LoopConfig(views=args.views, size=args.size, max_iterations=args.max_iterations)
     model, note = choose_model(args.model)
     engine_ops.check_model_name(model)  # a name litellm cannot route: one line now, not at the first Step
+    options = agent_options(args)  # e.g. a key given as --model or --api-key-env: one line, never repeated
+    _check_agent_options(model, options, session_dir if reopen else None)
     from .server import ViewerApp
 
     scene_args = scene_args_of(args)
     return ViewerApp(scene, instruction=instruction, model=model, model_note=note, host=args.host,
                      port=args.port, session_dir=session_dir, reopen=reopen, config=config,
-                     api_base=args.api_base, verbose=args.verbose, scene_args=scene_args, open_at_step=args.step)
+                     agent_options=options, verbose=args.verbose, scene_args=scene_args, open_at_step=args.step)
+
+
+def _check_agent_options(model: str, options: dict, reopened: Path | None) -> None:
+    """Make the agent of each model the viewer starts with once with the command line's agent options, so
+    a bad value (``--image-policy big``, an unset ``--api-key-env``) is one line before serving; for a
+    reopened session, the models it records (their recorded options are not checked: a session is
+    browsed without their keys)."""
+    from vlmpose_core.engine.agent import make_agent
+
+    names = [model]
+    if reopened is not None:
+        from vlmpose_core.engine.session import Session
+
+        names = sorted({str(spec["model"]) for spec in Session.open(reopened).header["models"].values()})
+    for name in names:
+        make_agent(name, **options)
 
 
 def _recorded_scene_arguments(args: argparse.Namespace, session_dir: Path) -> None:

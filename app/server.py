@@ -44,7 +44,7 @@ class ViewerApp:
 
     def __init__(self, scene: Scene, *, instruction: str, model: str, model_note: str = "",
                  host: str = "127.0.0.1", port: int = 8080, session_dir: Path, reopen: bool = False,
-                 config: Any = None, api_base: str | None = None, verbose: bool = False,
+                 config: Any = None, agent_options: dict | None = None, verbose: bool = False,
                  scene_args: dict | None = None, open_at_step: int | None = None) -> None:
         from vlmpose_core.engine.records import LoopConfig
 
@@ -56,7 +56,7 @@ class ViewerApp:
         self._start_instruction = instruction  # for the first engine only; then the engine's counts
         self.model = model
         self.model_note = model_note
-        self.api_base = api_base or None
+        self.agent_options = dict(agent_options or {})  # the command line's (loop_options.agent_options)
         self._start_session_dir = Path(session_dir)
         self._undelivered = False  # the last exported file found no tab to go to
         self._gone: set[int] = set()  # clients that disconnected before their connect callback ended
@@ -114,9 +114,10 @@ class ViewerApp:
     def _make_engine(self) -> Any:
         if self.reopen:
             self.reopen = False
-            return engine_ops.open_engine(self._start_session_dir, self.scene)
+            return engine_ops.open_engine(self._start_session_dir, self.scene, self.agent_options)
         return engine_ops.create_engine(self.scene, self._start_instruction, self.model, self._start_session_dir,
-                                        self.start_config, api_base=self.api_base, scene_args=self.scene_args)
+                                        self.start_config, agent_options=self.agent_options,
+                                        scene_args=self.scene_args)
 
     def _on_client_connect(self, client: Any) -> None:
         """A new tab: its own panel and 3D view, drawn from the engine's state now."""
@@ -248,7 +249,8 @@ class ViewerApp:
         def factory() -> Any:
             models = dict(self.engine.models) if self.engine is not None else None
             return engine_ops.create_engine(self.scene, instruction, self.model, session, config,
-                                            api_base=self.api_base, scene_args=self.scene_args, models=models)
+                                            agent_options=self.agent_options, scene_args=self.scene_args,
+                                            models=models)
 
         self.worker.post("reset", factory=factory)
         with self.lock:

@@ -441,7 +441,7 @@ class Tab:
         p.checkout.disabled = p.checkout.disabled or not idle
         p.export_md.content = app.export_note
         p.session_md.content = app.session_markdown()
-        p.models_md.content = engine_ops.models_markdown(app.engine) if app.engine is not None else ""
+        p.models_md.content = engine_ops.models_markdown(app.engine, app.agent_options) if app.engine is not None else ""
         p.model_note.content = app.model_header()
 
     def close(self) -> None:
