@@ -208,25 +208,38 @@ def _compare_table(old, new) -> str:
 
 def compare_diff_html(old, new) -> str:
     """Unified diffs of a re-run: the prompt sent (the filled template, before -> after) and the raw answers."""
-    import difflib
-    import html
-
-    def diff(title: str, a: str, b: str) -> str:
-        lines = list(difflib.unified_diff(a.splitlines(), b.splitlines(), f"#{old.index}", f"#{new.index}",
-                                          lineterm="", n=2))
-        if not lines:
-            return f"<div><b>{title}</b>: no difference</div>"
-        colour = {"+": "#1a7f37", "-": "#cf222e", "@": "#6f42c1"}
-        rows = "".join(f"<span style='color:{colour.get(ln[:1], 'inherit')}'>{html.escape(ln)}</span>\n"
-                       for ln in lines)
-        return (f"<div><b>{title}</b></div><pre style='white-space: pre-wrap; overflow-wrap: anywhere; "
-                f"font-size: 0.75em; margin: 0 0 6px 0'>{rows}</pre>")
-
     def prompt(rec) -> str:
         return (rec.system + "\n\n" + rec.user).strip()
 
-    return (diff("Prompt (template as filled), before → after", prompt(old), prompt(new))
-            + diff("Raw answer, before → after", old.raw or "", new.raw or ""))
+    names = (f"#{old.index}", f"#{new.index}")
+    return (diff_html("Prompt (template as filled), before → after", prompt(old), prompt(new), names)
+            + diff_html("Raw answer, before → after", old.raw or "", new.raw or "", names))
+
+
+def diff_html(title: str, a: str, b: str, names: tuple[str, str] = ("before", "after")) -> str:
+    """A coloured unified diff of two texts under ``title`` (``names``: the two sides' labels), or "no difference"."""
+    import difflib
+    import html
+
+    lines = list(difflib.unified_diff(a.splitlines(), b.splitlines(), *names, lineterm="", n=2))
+    if not lines:
+        return f"<div><b>{html.escape(title)}</b>: no difference</div>"
+    colour = {"+": "#1a7f37", "-": "#cf222e", "@": "#6f42c1"}
+    rows = "".join(f"<span style='color:{colour.get(ln[:1], 'inherit')}'>{html.escape(ln)}</span>\n"
+                   for ln in lines)
+    return (f"<div><b>{html.escape(title)}</b></div><pre style='white-space: pre-wrap; overflow-wrap: anywhere; "
+            f"font-size: 0.75em; margin: 0 0 6px 0'>{rows}</pre>")
+
+
+def lab_model(engine, role: str, name: str = "", api_base: str = "") -> tuple[str, dict]:
+    """(model, agent options) for a prompt-lab run of ``role``: the role's model and options in use unless a
+    name or an API base is given (a given name drops the role's options, a given API base replaces its own)."""
+    spec = engine.models.get(role) or next(iter(engine.models.values()))
+    model = name.strip() or spec["model"]
+    options = dict(spec.get("options") or {}) if model == spec["model"] else {}
+    if api_base.strip():
+        options["api_base"] = api_base.strip()
+    return model, options
 
 
 # ---- text for people ----------------------------------------------------------------------

@@ -1,4 +1,5 @@
-"""One tab's GUI panel: status, run controls, timeline, run setup, model, override, prompts, objects, export.
+"""One tab's GUI panel: status, run controls, timeline, run setup, model, override, prompts, prompt lab,
+objects, export.
 
 Built on one client's GUI API (``client.gui``), so every browser tab has its own drafts and
 selection. Every control callback only posts a command (``controller.post``, the tab, which
@@ -15,6 +16,7 @@ from typing import Any, Callable
 import numpy as np
 from viser._messages import GuiSliderMark  # the slider's marks (viser sets them only at creation)
 
+from .lab_panel import LabPanel
 from .plots import PlotsPanel
 from .state import MODEL_PRESETS, ROLE_CHOICES, TEMPLATE_CHOICES, EntryView
 
@@ -165,6 +167,9 @@ class Panels:
         self.save_template.on_click(lambda _e: self.c.save_template(self.prompt_role.value, self.template.value,
                                                                     self.template_path.value))
         self.reset_template.on_click(lambda _e: self.c.post("reset_template", role=self.prompt_role.value))
+
+        with tabs.add_tab("Prompt lab"):
+            self.lab = LabPanel(gui, controller)
 
         with tabs.add_tab("Objects"):
             self.segmentation = gui.add_checkbox("Segmentation colours", False, visible=has_points,

@@ -445,5 +445,6 @@ class Tab:
         p.model_note.content = app.model_header()
 
     def close(self) -> None:
-        """The tab closed: nothing to send any more (its nodes and handles went with its client)."""
+        """The tab closed: nothing to send any more (its nodes and handles went with its client); its lab run stops."""
         self.view.on_gizmo_move = None
+        self.panels.lab.close()

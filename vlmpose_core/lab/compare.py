@@ -27,7 +27,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 from vlmpose_core.engine.records import StepRecord
 from vlmpose_core.errors import StepError, VlmposeError
@@ -305,8 +305,14 @@ def check_settings(out: Path, settings: dict) -> bool:
 
 
 def run_compare(sources: Sequence[str | Path], *, role: str, prompts_dir: str | Path, model: str,
-                options: dict | None = None, out: str | Path, concurrency: int = 8, stream=None) -> dict:
+                options: dict | None = None, out: str | Path, concurrency: int = 8, stream=None,
+                keep: Callable[[Case], bool] | None = None, stop: threading.Event | None = None) -> dict:
     """Run the comparison (see the module docstring); returns the summary (also written to ``out``).
+
+    stream : where the progress line goes (default stderr; anything with ``write``/``flush``).
+    keep : compare only the cases it accepts (e.g. the steps of one branch; default: every case).
+    stop : set it (from another thread) to end the run early: no new calls, answers in flight are
+        written, and the summary covers the rows written so far.
 
     Sessions are opened one after the other while the calls for the ones already open run, so
     opening a large bench output overlaps the model calls. Raises VlmposeError, before any model
@@ -337,7 +343,7 @@ def run_compare(sources: Sequence[str | Path], *, role: str, prompts_dir: str | 
     done = {row_key(r) for r in read_rows(path)}
     progress = LabProgress(None, 0, stream)
     pool = _LabPool(prompts, frozenset(p.stem for p in Path(prompts_dir).glob("*.txt")), model, options or {},
-                    concurrency)
+                    concurrency, keep, stop)
     try:
         failure = pool.run(sources, role, done, path, progress)
         if path.exists() and path.stat().st_size == 0:
@@ -363,14 +369,16 @@ def run_compare(sources: Sequence[str | Path], *, role: str, prompts_dir: str | 
 class _LabPool:
     """Worker threads asking the cases a feeder thread finds while it opens the sessions."""
 
-    def __init__(self, prompts, supplied: frozenset[str], model: str, options: dict, concurrency: int) -> None:
+    def __init__(self, prompts, supplied: frozenset[str], model: str, options: dict, concurrency: int,
+                 keep: Callable[[Case], bool] | None = None, stop: threading.Event | None = None) -> None:
         self.prompts, self.supplied, self.model, self.options = prompts, supplied, model, options
         self.concurrency = concurrency
         self.sessions: list[RecordedSession] = []
         self.wanted: set[tuple[str, int]] = set()
         self.work: queue.Queue = queue.Queue()
         self.finished: queue.Queue = queue.Queue()
-        self.stop = threading.Event()
+        self.stop = stop if stop is not None else threading.Event()
+        self.keep = keep or (lambda _case: True)
 
     def run(self, sources, role: str, done: set, path: Path, progress: LabProgress) -> str | None:
         """Feed, ask and write every case; the first failure's message (rows written so far stay), or None."""
@@ -408,7 +416,7 @@ class _LabPool:
         try:
             for session in iter_sessions(list(sources)):
                 self.sessions.append(session)
-                for case in session_cases(session, role):
+                for case in filter(self.keep, session_cases(session, role)):
                     self.wanted.add(case.key)
                     total += 1
                     if case.key in done:

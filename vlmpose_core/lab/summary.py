@@ -87,7 +87,7 @@ def _pct(x: float | None) -> str:
     return "n/a" if x is None else f"{x:.1%}"
 
 
-def _answer_words(answer: Any) -> str:
+def answer_words(answer: Any) -> str:
     """A typed answer in a few words for the report's table ("(no answer)" for None)."""
     from vlmpose_core.engine.answers import EulerProposal, Evaluation, TargetSelection, ViewChoice
 
@@ -147,8 +147,8 @@ def report_markdown(summary: dict, rows: Sequence[dict]) -> str:
         for r in changed:
             truth = r["truth"] if not isinstance(r["truth"], dict) else \
                 ("closer: " + ", ".join(f"{k} {'yes' if v else 'no'}" for k, v in r["correct"].items()))
-            lines.append(f"| `{Path(r['source']).name}` | {r['step']} | {_answer_words(typed_answer(r, 'recorded'))} | "
-                         f"{_answer_words(typed_answer(r, 'variant'))} | {'unknown' if truth is None else truth} | "
+            lines.append(f"| `{Path(r['source']).name}` | {r['step']} | {answer_words(typed_answer(r, 'recorded'))} | "
+                         f"{answer_words(typed_answer(r, 'variant'))} | {'unknown' if truth is None else truth} | "
                          f"`vlmpose-viewer --session {r['source']} --step {r['step']}` |")
     return "\n".join(lines) + "\n"
 

@@ -1,0 +1,91 @@
+"""The viewer's Prompt lab tab through the real server, viser's websocket protocol and the loopback model server.
+
+A short real session (the heuristic: view choice, target selection, two evaluations) is asked
+again from the page with an evaluator variant whose text the loopback server answers "Yes" to
+(and "No" to any other): the tab's summary must show the figures `vlmpose prompts compare`
+writes for the same inputs, and choosing a flipped step selects it with both answers and the diff.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from openai_server import openai_server  # noqa: E402,F401 - fixture
+from test_viewer import KITCHEN, press_step, start_app, wait_ready  # noqa: E402
+from viser_client import ViserTestClient  # noqa: E402
+from vlmpose_core.cli.main import main as cli_main  # noqa: E402
+
+pytestmark = pytest.mark.skipif(not KITCHEN.exists(), reason="needs sample_scenes/kitchen.glb")
+
+YES = '{"Faithfulness": "Yes", "Image number": 1, "Reasoning": "lenient"}'
+NO = '{"Faithfulness": "No", "Image number": 1, "Reasoning": "strict"}'
+FIGURES = ("steps", "agreement", "agreement_of", "flips", "parse_failures", "reasks", "accuracy", "unscored",
+           "tokens", "cost", "recorded_tokens")
+
+
+def lab_summary(c: ViserTestClient) -> str | None:
+    return next((md for md in c.markdown_texts() if md.startswith("**Lab summary**")), None)
+
+
+def test_lab_tab_runs_a_variant_matches_the_cli_and_opens_a_flipped_step(tmp_path, openai_server):  # noqa: F811
+    openai_server.responder = lambda req: YES if "LENIENT" in (req.messages[0].get("content") or "") else NO
+    app = start_app(tmp_path / "session")
+    c = ViserTestClient(app.port)
+    try:
+        wait_ready(c)
+        for title in ("### #0 View choice", "### #1 Target selection", "### #2 Evaluation", "### #3 Proposal",
+                      "### #4 Apply action", "### #5 Evaluation"):
+            press_step(c, title)
+        template = c.value("Template text")
+        c.set_value("Template text", "LENIENT: accept a scene that is close enough.\n" + template)
+        c.set_value("Lab model", "openai/lab-test")
+        c.set_value("Lab API base", openai_server.url)
+        c.set_value("Lab concurrency", 2)
+        c.wait_for(lambda cl: cl.value("Lab API base") == openai_server.url, 5, "the fields reached the server")
+        c.click("Run lab")
+        table = c.wait_for(lab_summary, 30, "the lab summary")
+        status = next(md for md in c.markdown_texts() if md.startswith("**Lab done**"))
+        out = Path(re.search(r"results in `([^`]+)`", status).group(1))
+        assert out.parent == (tmp_path / "session" / "lab").resolve() or out.parent == tmp_path / "session" / "lab"
+        tab = json.loads((out / "summary.json").read_text())
+        assert (out / "compare.jsonl").is_file() and (out / "report.md").is_file()
+        assert (out / "prompts" / "evaluator.txt").read_text().startswith("LENIENT")
+        assert len(openai_server.chat_requests) == 2  # the two evaluations, nothing else
+
+        # the CLI on the same inputs: the same figures
+        cli_out = tmp_path / "cli"
+        assert cli_main(["prompts", "compare", str(tmp_path / "session"), "--role", "evaluator", "--prompts",
+                         str(out / "prompts"), "--model", "openai/lab-test", "--api-base", openai_server.url,
+                         "--out", str(cli_out)]) == 0
+        cli = json.loads((cli_out / "summary.json").read_text())
+        assert {k: tab[k] for k in FIGURES} == {k: cli[k] for k in FIGURES}
+        assert tab["steps"] == 2 and tab["tokens"] == {"prompt": 200, "completion": 40}  # 100/20 a call
+        flips = cli["flips"]["no_to_yes"]
+        assert flips >= 1, "the heuristic said No at least once; the variant says Yes"
+        assert f"| steps | {cli['steps']} |" in table and f"| {flips} |" in table.replace(" / ", " | ")
+        assert f"{cli['agreement']:.1%}" in table and "tokens prompt / completion | 200 / 40" in table
+
+        # the flipped steps are listed; choosing one selects it with both answers and the template diff
+        _, entry = c.component("Lab changed step")
+        labels = [o for o in entry["props"]["options"] if o.startswith("#")]
+        assert len(labels) == 2 - round(cli["agreement"] * 2) and all(o.endswith("No → Yes") for o in labels)
+        first = labels[0]
+        step = int(first[1:].split(":")[0])
+        c.set_value("Timeline step", 0)
+        c.wait_for(lambda cl: cl.value("Go to step #") == 0, 10, "step #0 selected")
+        c.set_value("Lab changed step", first)
+        c.wait_for(lambda cl: cl.value("Go to step #") == step, 10, f"step #{step} selected in the timeline")
+        c.wait_for(lambda cl: any(md.startswith(f"### #{step} Evaluation") for md in cl.markdown_texts()), 10,
+                   "the step's entry")
+        answers = next(md for md in c.markdown_texts() if md.startswith(f"**Step #{step}**"))
+        assert "| No" in answers and "| Yes<br>lenient |" in answers
+        assert any("+LENIENT: accept" in h for h in c.html_texts())
+    finally:
+        c.close()
+        app.close()
