@@ -131,7 +131,7 @@ class LabPanel:
                                   options=job["options"], out=job["out"], concurrency=job["concurrency"],
                                   stream=_ProgressLine(self._progress), keep=job["keep"], stop=self.stop_event)
         except VlmposeError as exc:
-            self._say(f"**Lab stopped:** {engine_ops.people_text(str(exc))}", error=True)
+            self._say(f"**Lab run failed:** {engine_ops.people_text(str(exc))}", error=True)
             self._done()
             return
         except Exception as exc:  # noqa: BLE001 - a bug ends this lab run, never the tab

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from openai_server import openai_server  # noqa: E402,F401 - fixture
+from openai_server import Reply, openai_server  # noqa: E402,F401 - fixture
 from test_viewer import KITCHEN, press_step, start_app, wait_ready  # noqa: E402
 from viser_client import ViserTestClient  # noqa: E402
 from vlmpose_core.cli.main import main as cli_main  # noqa: E402
@@ -31,6 +31,10 @@ FIGURES = ("steps", "agreement", "agreement_of", "flips", "parse_failures", "rea
 
 def lab_summary(c: ViserTestClient) -> str | None:
     return next((md for md in c.markdown_texts() if md.startswith("**Lab summary**")), None)
+
+
+def newest_run(tmp_path: Path) -> Path:
+    return max((tmp_path / "session" / "lab").iterdir())
 
 
 def test_lab_tab_runs_a_variant_matches_the_cli_and_opens_a_flipped_step(tmp_path, openai_server):  # noqa: F811
@@ -52,7 +56,7 @@ def test_lab_tab_runs_a_variant_matches_the_cli_and_opens_a_flipped_step(tmp_pat
         table = c.wait_for(lab_summary, 30, "the lab summary")
         status = next(md for md in c.markdown_texts() if md.startswith("**Lab done**"))
         out = Path(re.search(r"results in `([^`]+)`", status).group(1))
-        assert out.parent == (tmp_path / "session" / "lab").resolve() or out.parent == tmp_path / "session" / "lab"
+        assert out.parent.resolve() == (tmp_path / "session" / "lab").resolve()
         tab = json.loads((out / "summary.json").read_text())
         assert (out / "compare.jsonl").is_file() and (out / "report.md").is_file()
         assert (out / "prompts" / "evaluator.txt").read_text().startswith("LENIENT")
@@ -86,6 +90,32 @@ def test_lab_tab_runs_a_variant_matches_the_cli_and_opens_a_flipped_step(tmp_pat
         answers = next(md for md in c.markdown_texts() if md.startswith(f"**Step #{step}**"))
         assert "| No" in answers and "| Yes<br>lenient |" in answers
         assert any("+LENIENT: accept" in h for h in c.html_texts())
+
+        # Stop: the call in flight is written, no new call is made, the figures cover what finished
+        openai_server.responder = lambda req: Reply(YES, delay=1.0)
+        c.set_value("Lab concurrency", 1)
+        c.set_value("Lab steps", "All branches")
+        calls = len(openai_server.chat_requests)
+        c.click("Run lab")
+        c.wait_for(lambda cl: len(openai_server.chat_requests) > calls, 10, "the first call of the run")
+        c.click("Stop lab")
+        c.wait_for(lambda cl: any(md.startswith("**Lab done** (stopped early") for md in cl.markdown_texts()), 10,
+                   "the stopped run's summary")
+        stopped = json.loads((newest_run(tmp_path) / "summary.json").read_text())
+        assert stopped["steps"] == 1 and len(openai_server.chat_requests) == calls + 1
+
+        # a variant folder with an unknown placeholder: one line in the tab, no call
+        bad = tmp_path / "bad"
+        bad.mkdir()
+        (bad / "evaluator.txt").write_text("Judge {no_such_placeholder}\n")
+        calls = len(openai_server.chat_requests)
+        c.set_value("Lab template folder", str(bad))
+        c.wait_for(lambda cl: cl.value("Lab template folder") == str(bad), 5, "the folder field")
+        c.click("Run lab")
+        failed = c.wait_for(lambda cl: next((md for md in cl.markdown_texts() if md.startswith("**Lab run failed:**")),
+                                            None), 10, "the refusal")
+        assert "no_such_placeholder" in failed and "\n" not in failed and "Traceback" not in failed
+        assert len(openai_server.chat_requests) == calls
     finally:
         c.close()
         app.close()
