@@ -288,3 +288,19 @@ def test_a_resume_with_another_server_or_image_option_is_refused(recorded, opena
     # a call-only option (timeout) may change: the finished comparison is simply found again
     assert compare([recorded], "evaluator", prompts, openai_server, out, "--timeout", "30") == 0
     assert len(openai_server.chat_requests) == asked
+
+
+def test_python_api_compares_only_the_steps_kept(recorded, openai_server, tmp_path):
+    """run_compare's ``keep`` (the viewer's "This branch"): only the kept steps are asked and summed."""
+    from vlmpose_core.lab.compare import run_compare
+
+    openai_server.responder = lambda req: YES if "LENIENT" in system_of(req) else NO_TEXT
+    prompts = variant_dir(tmp_path, "evaluator", "\nLENIENT: accept a scene that is close enough.\n")
+    summary = run_compare([recorded], role="evaluator", prompts_dir=prompts, model="openai/lab-test",
+                          options={"api_base": openai_server.url, "max_retries": 0}, out=tmp_path / "out",
+                          keep=lambda case: case.record.index == 3, stream=io.StringIO())
+    # step 3 alone: truth not met, recorded No (right), variant Yes (wrong)
+    assert summary["steps"] == 1 and summary["flips"] == {"yes_to_no": 0, "no_to_yes": 1}
+    assert summary["accuracy"]["recorded"] == 1.0 and summary["accuracy"]["variant"] == 0.0
+    assert len(openai_server.chat_requests) == 1
+    assert [r["step"] for r in map(json.loads, (tmp_path / "out" / "compare.jsonl").read_text().splitlines())] == [3]
