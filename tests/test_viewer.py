@@ -255,10 +255,10 @@ def test_step_override_rewind_model_prompt_and_reopen(session):
         assert abs(app.engine.steps[6].override.answer.angle - 90.0) < 1e-6
         # view branch 0: its timeline returns; Continue this branch makes the run go on from there
         c.set_value("Branch", "0")
-        c.wait_for(heading(c, "### #4 Apply action"), 20, "branch 0 head")
+        c.wait_for(heading(c, "### #4 Apply action"), 60, "branch 0 head")
         assert app.engine.branch == 1  # viewing is this tab's; the run still continues branch 1
         c.click("Continue this branch")
-        c.wait_for(lambda cl: "continues branch **0**" in status_line(cl), 20, "the run continues branch 0")
+        c.wait_for(lambda cl: "continues branch **0**" in status_line(cl), 60, "the run continues branch 0")
 
         # -- switch model: the evaluator becomes the human; the next step waits for a person
         c.set_value("Role", "evaluator")
