@@ -48,6 +48,7 @@ def test_bench_writes_every_output(first_run):
     for r in rows:
         assert ROW_FIELDS <= set(r), set(ROW_FIELDS) - set(r)
         assert set(r["calls"]) == {"evaluator", "proposer"}
+        assert r["rules"] == "corrected" and r["by_rules"] is None  # synthetic criteria have no reference variant
         assert r["status"] in ("faithful", "max_iterations", "error")
         if r["status"] == "error":
             assert r["error"] and r["success"] is False

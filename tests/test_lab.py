@@ -29,6 +29,7 @@ from PIL import Image
 
 from openai_server import OpenAIServer, Reply, openai_server  # noqa: F401 - fixture
 from scripted_agent import NO, action, scripted_engine
+from vlmpose_core.bench import plots
 from vlmpose_core.cli.main import main as cli_main
 from vlmpose_core.engine.prompts import default_template, template_version
 from vlmpose_core.engine.session import Session
@@ -109,6 +110,12 @@ def test_evaluator_variant_flips_and_scores_as_counted_by_hand(recorded, openai_
     assert matched == {0, 3, 6}
     report = (tmp_path / "out" / "report.md").read_text()
     assert "| flips Yes -> No / No -> Yes | 0 / 3 |" in report
+    assert "![Agreement and accuracy of the variant](agreement_accuracy.png)" in report
+    with Image.open(tmp_path / "out" / "agreement_accuracy.png") as im:
+        assert im.format == "PNG" and im.size == plots.SIZE_PX
+    drawn = plots.lab_data(summary)  # the figure's bars are the summary's figures, in percent
+    assert drawn["values"] == pytest.approx([0.0, 100 / 3, 200 / 3]) and drawn["difference"] == pytest.approx(100 / 3)
+    assert [drawn["low"], drawn["high"]] == pytest.approx([-56.413, 96.413], abs=1e-3)
     for step in (0, 3, 6):
         assert f"`vlmpose-viewer --session {recorded} --step {step}`" in report
     assert "agreement 0.0%" in capsys.readouterr().out

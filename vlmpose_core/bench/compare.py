@@ -86,8 +86,13 @@ def compare_runs(run_a: str | Path, run_b: str | Path) -> dict[str, Any]:
             "changed": changed}
 
 
-def compare_markdown(result: dict[str, Any]) -> str:
-    """The comparison as markdown: one table row per group, then the changed tasks."""
+COMPARE_PLOT = "compare_success.png"
+"""The figure written beside compare.md: A and B per group, and B - A with its paired 95% interval."""
+
+
+def compare_markdown(result: dict[str, Any], plot: str | None = None) -> str:
+    """The comparison as markdown: one table row per group (then ``plot``, a relative image link), then
+    the changed tasks."""
     def pct(x):
         return "n/a" if x is None else f"{x:.1%}"
 
@@ -101,6 +106,8 @@ def compare_markdown(result: dict[str, Any]) -> str:
         level = "all" if g["level"] is None else g["level"]
         lines.append(f"| {g['config']} | {g['track']} | {level} | {g['n']} | {pct(g['a'])} | {pct(g['b'])} | "
                      f"{g['difference']:+.1%} | {ci} |")
+    if plot:
+        lines += ["", f"![Success per track and level, A vs. B, with the paired 95% intervals]({plot})"]
     lines += ["", f"## Changed tasks ({len(result['changed'])})", ""]
     lines += [f"- `{c['task_id']}` ({c['config']}, {c['track']} level {c['level']}): "
               f"{'success' if c['a'] else 'failure'} -> {'success' if c['b'] else 'failure'}"
@@ -109,9 +116,12 @@ def compare_markdown(result: dict[str, Any]) -> str:
 
 
 def write_comparison(result: dict[str, Any], out: str | Path) -> tuple[Path, Path]:
-    """Write ``compare.json`` and ``compare.md`` into ``out``."""
+    """Write ``compare.json``, ``compare.md`` and its figure (:data:`COMPARE_PLOT`) into ``out``."""
+    from vlmpose_core.bench.plots import compare_data, plot_compare
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "compare.json").write_text(json.dumps(result, indent=1))
-    (out / "compare.md").write_text(compare_markdown(result))
+    plot_compare(compare_data(result["groups"]), out / COMPARE_PLOT)
+    (out / "compare.md").write_text(compare_markdown(result, COMPARE_PLOT))
     return out / "compare.json", out / "compare.md"

@@ -6,6 +6,11 @@ skips: no usable rotation annotation) are left out of the rates that need them a
 counted as ``skipped``. ``calls.<role>.per_task`` is the mean number of calls per task
 over every row; ``seconds`` are over every call of that role, wall time with the
 rendering of its images included (as the paper's runtime table counts them).
+
+``rules`` names the Open6DOR scoring rules of the verdicts (``vlmpose bench --rules``); rows
+scored both ways (``by_rules``) give ``by_rules``: each rules' overall rate per track, the
+tasks whose verdict differs and why, and, under the reference rules, the rates counted as
+the reference counts them (:func:`vlmpose_core.open6dor.evaluate.reference_rates`).
 """
 
 from __future__ import annotations
@@ -78,13 +83,51 @@ def summarize(rows: Sequence[dict]) -> dict:
     }
 
 
-def summarize_run(rows: Sequence[dict], config_names: Sequence[str]) -> dict:
+def rows_under(rows: Sequence[dict], rules: str) -> list[dict]:
+    """The rows with the verdict fields of ``rules`` where the row was scored both ways."""
+    out = []
+    for r in rows:
+        other = (r.get("by_rules") or {}).get(rules)
+        if other is None or r["status"] == "error":
+            out.append(r)
+            continue
+        out.append({**r, **{k: other[k] for k in ("success", "position_success", "rotation_success")}, "rules": rules})
+    return out
+
+
+def rules_comparison(rows: Sequence[dict], rules: str) -> dict | None:
+    """``{"corrected": {track: rate}, "reference": {track: rate}, "differ": [...], "reference_rates"}``, or
+    None when no row was scored both ways. ``differ``: ``{"config", "task_id", "track", "level",
+    "corrected", "reference", "why"}`` per task whose success differs."""
+    from vlmpose_core.open6dor.evaluate import RULES, reference_rates
+
+    both = [r for r in rows if r.get("by_rules")]
+    if not both:
+        return None
+    out: dict = {}
+    for name in RULES:
+        mine = rows_under(both, name)
+        out[name] = {t: _rate(r["success"] for r in mine if r["track"] == t) for t in ("position", "rotation", "6dof")}
+        out[name]["overall"] = _rate(r["success"] for r in mine)
+    out["differ"] = [{"config": r.get("config"), "task_id": r["task_id"], "track": r["track"], "level": r["level"],
+                      "corrected": r["by_rules"]["corrected"]["success"],
+                      "reference": r["by_rules"]["reference"]["success"], "why": r["by_rules"].get("why")}
+                     for r in both if r["status"] != "error"
+                     and r["by_rules"]["corrected"]["success"] != r["by_rules"]["reference"]["success"]]
+    if rules == "reference":
+        out["reference_rates"] = reference_rates(rows_under(both, "reference"))
+    return out
+
+
+def summarize_run(rows: Sequence[dict], config_names: Sequence[str], rules: str = "corrected") -> dict:
     """summary.json: the first configuration's summary at the top level, every one under ``configs``."""
     by = {name: [r for r in rows if r.get("config", config_names[0]) == name] for name in config_names}
     top = summarize(by[config_names[0]])
     top["config"] = config_names[0]
+    top["rules"] = rules
+    top["by_rules"] = rules_comparison(rows, rules)
     if len(config_names) > 1:
-        top["configs"] = {name: summarize(by[name]) for name in config_names}
+        top["configs"] = {name: {**summarize(by[name]), "rules": rules} for name in config_names}
     return top
 
 
@@ -107,8 +150,54 @@ def _num(x, fmt: str = "{:.2f}") -> str:
     return "–" if x is None else fmt.format(x)
 
 
-def render_report(summary: Mapping, rows: Sequence[dict], settings: Mapping) -> str:
-    """Markdown with the paper's table layouts (success per track/level, runtime, ablation, iterations)."""
+def success_vs_iterations(summary: Mapping, rows: Sequence[dict]) -> dict[str, dict[str, float | None]]:
+    """``{track: {"m": rate}}`` for position, rotation, 6dof and all (tracks with rows only): success had
+    the first configuration's runs been capped at m iterations (an error is a failure at every m)."""
+    keys = sorted(summary.get("success_vs_max_iterations") or {}, key=int)
+    if not keys:
+        return {}
+    first_rows = [r for r in rows if r.get("config", summary.get("config")) == summary.get("config")]
+    out = {}
+    for track in ("position", "rotation", "6dof", "all"):
+        mine = [r for r in first_rows if track == "all" or r["track"] == track]
+        mine = [r for r in mine if r["status"] == "error" or r.get("success_at")]
+        if mine:
+            out[track] = {k: _rate(False if r["status"] == "error" else r["success_at"].get(k) for r in mine)
+                          ["success_rate"] for k in keys}
+    return out
+
+
+PLOT_FILES = {"track_level": "success_by_track_level.png", "iterations": "success_vs_iterations.png",
+              "calls_seconds": "calls_seconds_per_task.png"}
+"""The figures written beside report.md (names relative to the output folder)."""
+
+
+def write_plots(out_dir: Path, summary: Mapping, rows: Sequence[dict]) -> dict[str, str]:
+    """Draw report.md's figures into ``out_dir``; ``{figure: file name}`` of those drawn."""
+    from vlmpose_core.bench import plots
+
+    drawn = {}
+    if summary["n_tasks"]:
+        plots.plot_track_level(plots.track_level_data(summary), out_dir / PLOT_FILES["track_level"])
+        plots.plot_calls_seconds(plots.calls_seconds_data(summary), out_dir / PLOT_FILES["calls_seconds"])
+        drawn.update(track_level=PLOT_FILES["track_level"], calls_seconds=PLOT_FILES["calls_seconds"])
+    series = success_vs_iterations(summary, rows)
+    if series:
+        plots.plot_iterations(plots.iterations_data(series), out_dir / PLOT_FILES["iterations"], summary.get("config"))
+        drawn["iterations"] = PLOT_FILES["iterations"]
+    return drawn
+
+
+def _image(plots: Mapping[str, str] | None, name: str, alt: str) -> list[str]:
+    return ["", f"![{alt}]({plots[name]})"] if plots and name in plots else []
+
+
+def render_report(summary: Mapping, rows: Sequence[dict], settings: Mapping,
+                  plots: Mapping[str, str] | None = None) -> str:
+    """Markdown with the paper's table layouts (success per track/level, runtime, ablation, iterations).
+
+    plots : ``{figure: file name}`` from :func:`write_plots`, shown below their tables (relative links).
+    """
     configs = summary.get("configs") or {summary.get("config", "default"): summary}
     loop_of = {c["name"]: c.get("loop", {}) for c in settings.get("configs", [])}
     out = ["# vlmpose benchmark report", ""]
@@ -116,6 +205,7 @@ def render_report(summary: Mapping, rows: Sequence[dict], settings: Mapping) -> 
                f"per configuration; tracks: {', '.join(settings.get('tracks') or [])}")
     out.append(f"- errors: {summary['errors']} (counted as failures); skipped by the Open6DOR criteria: "
                f"{summary.get('skipped', 0)}")
+    out.append(f"- Open6DOR scoring rules: `{summary.get('rules', 'corrected')}` (`vlmpose bench --rules`)")
     out.append("- every number below is computed from `results.jsonl` alone")
     out += ["", "## Success rate (%) — Open6DOR V2 layout", "",
             "| Config | Pos. L0 | Pos. L1 | Pos. overall | Rot. L0 | Rot. L1 | Rot. L2 | Rot. overall "
@@ -132,6 +222,7 @@ def render_report(summary: Mapping, rows: Sequence[dict], settings: Mapping) -> 
     counts += [str(first["rotation"][k]["n"]) for k in ("level0", "level1", "level2", "overall")]
     counts += [str(first["6dof"][k]["n"]) for k in ("position", "rotation", "overall")]
     out.append("| *n* | " + " | ".join(counts) + " |")
+    out += _image(plots, "track_level", "Success per track and level")
 
     out += ["", "## Open6DOR criteria vs. the stricter physical check (%)", "",
             "Physical: no interpenetration beyond 2 mm, resting on a support, on the table.", "",
@@ -149,6 +240,7 @@ def render_report(summary: Mapping, rows: Sequence[dict], settings: Mapping) -> 
         out.append(f"| {name} | {_num(c['evaluator']['per_task'], '{:.3f}')} | {_num(c['proposer']['per_task'], '{:.3f}')} "
                    f"| {_sec(c['evaluator']['seconds'])} | {_sec(c['proposer']['seconds'])} "
                    f"| {_sec(s['seconds_per_task'])} |")
+    out += _image(plots, "calls_seconds", "Calls and seconds per task")
     out += ["", "Selection calls (once per scene):", "",
             "| Config | View choice calls/scene | sec/call mean \\| p50 \\| p90 | Target selection calls/scene "
             "| sec/call mean \\| p50 \\| p90 |", "|---|---|---|---|---|"]
@@ -179,23 +271,16 @@ def render_report(summary: Mapping, rows: Sequence[dict], settings: Mapping) -> 
             out.append(f"| {name} | " + " | ".join(marks) + " | " + " | ".join(
                 _pct(s["tracks"][t]["overall"]) for t in ("position", "rotation", "6dof")) + " |")
 
-    vs = summary.get("success_vs_max_iterations") or {}
-    if vs:
-        keys = sorted(vs, key=int)
+    series = success_vs_iterations(summary, rows)
+    if series:
+        keys = sorted(next(iter(series.values())), key=int)
         out += ["", f"## Success vs. max iterations (%) — replayed from the sessions of `{summary.get('config')}`", "",
                 "| Track | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
-        first_rows = [r for r in rows if r.get("config", summary.get("config")) == summary.get("config")]
-        for track in ("position", "rotation", "6dof", "all"):
-            mine = [r for r in first_rows if track == "all" or r["track"] == track]
-            mine = [r for r in mine if r["status"] == "error" or r.get("success_at")]
-            if not mine:
-                continue
-            cells = []
-            for k in keys:
-                vals = [False if r["status"] == "error" else r["success_at"].get(k) for r in mine]
-                cells.append(_pct(_rate(vals)))
-            out.append(f"| {track} | " + " | ".join(cells) + " |")
+        for track, rates in series.items():
+            out.append(f"| {track} | " + " | ".join(_pct({"success_rate": rates[k]}) for k in keys) + " |")
+        out += _image(plots, "iterations", "Success vs. max iterations")
 
+    out += _rules_section(summary)
     errors = [r for r in rows if r["status"] == "error"]
     if errors:
         out += ["", f"## Errors ({len(errors)})", ""]
@@ -206,12 +291,37 @@ def render_report(summary: Mapping, rows: Sequence[dict], settings: Mapping) -> 
     return "\n".join(out) + "\n"
 
 
+def _rules_section(summary: Mapping) -> list[str]:
+    """Success under both Open6DOR rules, and the tasks whose verdict differs (empty when not scored both ways)."""
+    both = summary.get("by_rules")
+    if not both:
+        return []
+    out = ["", "## Open6DOR scoring rules: corrected vs. reference (%)", "",
+           f"This run's verdicts use the `{summary.get('rules')}` rules; every Open6DOR task was also scored the "
+           "other way (`vlmpose_core/open6dor/evaluate.py` lists where the rules part).", "",
+           "| Rules | Position | Rotation | 6-DoF | Overall |", "|---|---|---|---|---|"]
+    for name in ("corrected", "reference"):
+        out.append(f"| {name} | " + " | ".join(_pct(both[name][k]) for k in ("position", "rotation", "6dof", "overall"))
+                   + " |")
+    if both.get("reference_rates"):
+        out += ["", "Rates as the reference evaluator counts them (`sum / (len + 1e-5)`; 6-DoF position counts "
+                "every task twice):", ""]
+        for track, rates in both["reference_rates"].items():
+            out.append(f"- {track}: " + ", ".join(f"{k} {100 * v:.1f}" for k, v in rates.items()))
+    word = {True: "success", False: "failure", None: "skipped"}
+    out += ["", f"Tasks whose verdict differs ({len(both['differ'])}):", ""]
+    out += [f"- `{d['config']}` `{d['task_id']}` ({d['track']} level {d['level']}): corrected {word[d['corrected']]}, "
+            f"reference {word[d['reference']]} — {d['why']}" for d in both["differ"]] or ["- none"]
+    return out
+
+
 def write_outputs(out_dir: Path, rows: Sequence[dict], settings: Mapping) -> dict:
     """Write summary.json and report.md into ``out_dir``; returns the summary."""
     names = [c["name"] for c in settings.get("configs", [])] or ["default"]
-    summary = summarize_run(rows, names)
+    summary = summarize_run(rows, names, settings.get("rules", "corrected"))
     tmp = out_dir / "summary.json.tmp"
     tmp.write_text(json.dumps(summary, indent=1))
     tmp.replace(out_dir / "summary.json")
-    (out_dir / "report.md").write_text(render_report(summary, rows, settings))
+    drawn = write_plots(out_dir, summary, rows)
+    (out_dir / "report.md").write_text(render_report(summary, rows, settings, drawn))
     return summary

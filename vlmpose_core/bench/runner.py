@@ -23,7 +23,9 @@ calls {evaluator, proposer}, seconds`` and, for the reports, ``config``, ``call_
 (per role, the wall seconds of every call including its rendering, as the paper counts),
 ``model_seconds`` (the model's own seconds per call), ``tokens``, ``cost_usd``, ``physical`` and
 ``success_at`` (success had the run been capped at 1..max iterations, replayed from the
-session's steps).
+session's steps), ``rules`` (the Open6DOR scoring rules of the verdict: ``vlmpose bench --rules``;
+``corrected`` for synthetic tasks, whose criteria have no reference variant) and ``by_rules``
+(Open6DOR tasks: the verdict under each rules and why they differ).
 """
 
 from __future__ import annotations
@@ -72,6 +74,7 @@ class BenchConfig:
     model: str
     agent_options: dict = field(default_factory=dict)
     oracle_target: bool = False
+    rules: str = "corrected"  # Open6DOR scoring rules (vlmpose_core.open6dor.evaluate.RULES)
 
 
 # ----------------------------------------------------------------------------- one task
@@ -93,19 +96,25 @@ def score_synthetic(ref: TaskRef, scene, poses: dict, *, physical: bool = True) 
     return score, physical_check(scene, target, poses).to_json() if physical else None
 
 
-def _score_open6dor(ref: TaskRef, result_json: dict, session_dir: Path) -> tuple[Score, dict | None]:
+def _score_open6dor(ref: TaskRef, result_json: dict, session_dir: Path,
+                    rules: str = "corrected") -> tuple[Score, dict | None, dict]:
+    """(score under ``rules``, no physical check, the verdicts under every rules with ``why`` they differ)."""
     from vlmpose_core.open6dor.task import write_prediction
-    from vlmpose_core.open6dor.evaluate import score_prediction
+    from vlmpose_core.open6dor.evaluate import RULES, score_prediction, why_rules_differ
 
     path = write_prediction(session_dir, result_json)
     pred = None if path is None else json.loads(Path(path).read_text())
-    line = score_prediction(ref.config, pred, track=ref.track, name=ref.task_id,
-                            error=None if pred is not None else "the run produced no target pose")
-    return Score(line["position_success"], line["rotation_success"], line["rotation_deviation_deg"]), None
+    lines = {r: score_prediction(ref.config, pred, track=ref.track, name=ref.task_id, rules=r,
+                                 error=None if pred is not None else "the run produced no target pose") for r in RULES}
+    line = lines[rules]
+    by_rules = {r: {k: lines[r][k] for k in ("success", "position_success", "rotation_success",
+                                              "rotation_deviation_deg")} for r in RULES}
+    by_rules["why"] = why_rules_differ(ref.config, lines["corrected"], lines["reference"])
+    return Score(line["position_success"], line["rotation_success"], line["rotation_deviation_deg"]), None, by_rules
 
 
-def _success_at(ref: TaskRef, scene, engine, max_iterations: int) -> dict[str, bool | None]:
-    """Success had the run stopped after at most m actions, m = 1..max (from the chain)."""
+def _success_at(ref: TaskRef, scene, engine, max_iterations: int, rules: str = "corrected") -> dict[str, bool | None]:
+    """Success had the run stopped after at most m actions, m = 1..max (from the chain), under ``rules``."""
     from vlmpose_core.open6dor.evaluate import score_prediction
 
     chain = engine.state().chain
@@ -125,7 +134,7 @@ def _success_at(ref: TaskRef, scene, engine, max_iterations: int) -> dict[str, b
             # as open6dor.write_prediction: the final origin (the points' centroid) and the delta rotation
             delta = final @ np.linalg.inv(initial)
             pred = {"target_position": final[:3, 3].tolist(), "transform_matrix": delta[:3, :3]}
-            out[str(m)] = score_prediction(ref.config, pred, track=ref.track, name=ref.task_id)["success"]
+            out[str(m)] = score_prediction(ref.config, pred, track=ref.track, name=ref.task_id, rules=rules)["success"]
     return out
 
 
@@ -147,11 +156,14 @@ def _percall(result_calls: Sequence[dict]) -> tuple[dict, dict, dict, float | No
 
 def make_row(ref: TaskRef, cfg: BenchConfig, *, status: str, error: str | None, score: Score | None,
              physical: dict | None, iterations: int | None, result_calls: Sequence[dict], seconds: float,
-             success_at: dict | None = None, wall: dict | None = None) -> dict:
+             success_at: dict | None = None, wall: dict | None = None, by_rules: dict | None = None) -> dict:
     """One ``results.jsonl`` row (see the module docstring).
 
     wall : role -> wall seconds of each of its steps, rendering and model call included
         (the paper's seconds per call); the model-only seconds go to ``model_seconds``.
+    by_rules : Open6DOR tasks: ``{"corrected": {...}, "reference": {...}, "why"}`` (the verdict
+        fields under each rules; ``why`` the departure that makes them differ, or None).
+    ``rules`` names the rules the row's own verdict used (``corrected`` for synthetic tasks).
     """
     calls, secs, tokens, cost = _percall(result_calls)
     is_error = status == "error"
@@ -173,7 +185,8 @@ def make_row(ref: TaskRef, cfg: BenchConfig, *, status: str, error: str | None, 
             "strict_success": strict, "iterations": iterations, "calls": calls, "seconds": round(float(seconds), 3),
             "config": cfg.name, "call_seconds": _wall_or(wall, secs), "model_seconds": secs, "tokens": tokens,
             "cost_usd": cost, "physical": physical,
-            "success_at": success_at or {}}
+            "success_at": success_at or {}, "rules": cfg.rules if ref.kind == "open6dor" else "corrected",
+            "by_rules": by_rules}
 
 
 def _wall_or(wall: dict | None, secs: dict) -> dict:
@@ -239,13 +252,13 @@ def run_task(ref: TaskRef, cfg: BenchConfig, session_dir: Path, stop: threading.
                             wall=wall)
         if ref.kind == "synthetic":
             score, physical = score_synthetic(ref, scene, engine.poses)
-            success_at = _success_at(ref, scene, engine, cfg.loop.max_iterations)
+            success_at, by_rules = _success_at(ref, scene, engine, cfg.loop.max_iterations), None
         else:
-            score, physical = _score_open6dor(ref, result_json, session_dir)
-            success_at = _success_at(ref, scene, engine, cfg.loop.max_iterations)
+            score, physical, by_rules = _score_open6dor(ref, result_json, session_dir, cfg.rules)
+            success_at = _success_at(ref, scene, engine, cfg.loop.max_iterations, cfg.rules)
         return make_row(ref, cfg, status=status, error=error, score=score, physical=physical,
                         iterations=result.iterations, result_calls=result.calls, seconds=time.monotonic() - t0,
-                        success_at=success_at, wall=wall)
+                        success_at=success_at, wall=wall, by_rules=by_rules)
     except VlmposeError as exc:
         return _error_row(ref, cfg, str(exc), engine, t0)
     except Exception as exc:  # a bad task must never stop the run; the reason is kept

@@ -110,8 +110,9 @@ def changed_rows(rows: Sequence[dict]) -> list[dict]:
                   key=lambda r: (r["source"], r["step"]))
 
 
-def report_markdown(summary: dict, rows: Sequence[dict]) -> str:
-    """The report: the figures as a table, then the steps whose answers changed, with viewer commands."""
+def report_markdown(summary: dict, rows: Sequence[dict], plot: str | None = None) -> str:
+    """The report: the figures as a table (then ``plot``, a relative image link), then the steps whose
+    answers changed, with viewer commands."""
     acc = summary["accuracy"]
     flips = summary["flips"]
     role = summary["role"]
@@ -138,6 +139,8 @@ def report_markdown(summary: dict, rows: Sequence[dict]) -> str:
               f"| variant cost | {cost} |",
               f"| median seconds per call | {seconds} |",
               "", f"Truth: {summary['truth']}.", ""]
+    if plot:
+        lines += [f"![Agreement and accuracy of the variant]({plot})", ""]
     changed = changed_rows(rows)
     lines += [f"## Changed answers ({len(changed)})", ""]
     if not changed:
@@ -153,9 +156,16 @@ def report_markdown(summary: dict, rows: Sequence[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+LAB_PLOT = "agreement_accuracy.png"
+"""The figure beside the lab's report.md: the variant's agreement and accuracy (with the paired interval)."""
+
+
 def write_outputs(out: Path, rows: Sequence[dict], settings: dict) -> dict:
-    """Write ``summary.json`` and ``report.md`` into ``out``; returns the summary."""
+    """Write ``summary.json``, ``report.md`` and its figure (:data:`LAB_PLOT`) into ``out``; returns the summary."""
+    from vlmpose_core.bench.plots import lab_data, plot_lab
+
     summary = summarize(rows, settings)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    (out / "report.md").write_text(report_markdown(summary, rows), encoding="utf-8")
+    plot_lab(lab_data(summary), out / LAB_PLOT, f"Prompt lab: {summary['role']} variant")
+    (out / "report.md").write_text(report_markdown(summary, rows, LAB_PLOT), encoding="utf-8")
     return summary

@@ -349,3 +349,30 @@ def reference_rates(lines: list[dict]) -> dict[str, dict[str, float]]:
             mine.setdefault("all", []).append(int(bool(line["success"])))
     return {track: {name: sum(v) / (len(v) + 1e-5) for name, v in sorted(named.items())}
             for track, named in sorted(lists.items())}
+
+
+def why_rules_differ(config: dict, corrected: dict, reference: dict) -> str | None:
+    """Which documented departure (module docstring, points 1-6) makes the two lines' verdicts differ.
+
+    corrected, reference : :func:`score_prediction` lines of one prediction under each rules.
+    Returns None when both give the same ``success``.
+    """
+    if corrected["success"] == reference["success"]:
+        return None
+    if reference.get("note") and "as the reference does" in str(reference["note"]) and corrected.get("error"):
+        return "5: no prediction; the reference scores it as [0, 0, 0] and no rotation"
+    reasons = []
+    if corrected["position_success"] != reference["position_success"]:
+        tag = str(config.get("position_tag", "")).lower()
+        reasons.append("1: 'between' tests the target's x against the references' y range" if tag == "between"
+                       else "6: an unknown position_tag fails silently")
+    if corrected["rotation_success"] != reference["rotation_success"]:
+        axis = str((_annotation(config)[1] or {}).get("axis", "")).lower()
+        dev = reference.get("rotation_deviation_deg")
+        if corrected.get("error"):
+            reasons.append("5: a transform_matrix that is no rotation is read as 180 degrees about x")
+        elif axis == "n":
+            reasons.append("3: axis 'n' compares the annotation with the delta rotation")
+        elif dev is not None and 45.0 < dev < 46.0:
+            reasons.append(f"2: int(deviation) <= 45 passes a deviation of {dev:.2f} degrees")
+    return "; ".join(reasons) or "the reference's rules"

@@ -7,6 +7,9 @@ Re-running with the same ``--out`` skips finished tasks (``--tasks`` may change:
 of a seed is the same whatever the count). ``--ablations`` adds loop
 configurations (``full``, ``no-multiview``, ``no-axes``, ``euler``, ``no-memory``, joined
 with ``+`` for combinations, or ``paper`` for the paper's Table 4 set), run on the same tasks.
+``--rules reference|corrected`` scores Open6DOR V2 folders with the reference evaluator's rules or
+ours (``vlmpose_core/open6dor/evaluate.py``); every task is scored both ways and report.md lists
+the tasks whose verdict differs. A run resumes only with the rules it started with.
 Outputs: ``results.jsonl``, ``summary.json``, ``report.md``, ``sessions/<config>/<task>/``.
 """
 
@@ -39,6 +42,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="extra configurations run on the same tasks, e.g. 'full,no-axes,euler' or 'paper'")
     parser.add_argument("--oracle-target", action="store_true",
                         help="give the loop the task's target and related objects (skips selection)")
+    parser.add_argument("--rules", choices=("corrected", "reference"), default="corrected",
+                        help="Open6DOR scoring rules: corrected (default; ours where the reference evaluator is "
+                             "ambiguous) or reference (its behaviour, for published tables); synthetic tasks: corrected")
     parser.add_argument("--out", metavar="DIR", help="output folder (resumable; required to run a suite)")
     parser.add_argument("compare_runs", nargs="*", metavar="compare RUN_A RUN_B",
                         help="compare two finished runs per track and level (see vlmpose_core/bench/compare.py)")
@@ -164,20 +170,24 @@ def run(args: argparse.Namespace) -> int:
 
     options = agent_options(args)
     _check_model(args.model, options)
-    configs = [BenchConfig(name=n, loop=_loop_config(args, _parse_config(n)), model=args.model,
-                           agent_options=options, oracle_target=args.oracle_target) for n in names]
-
     suite = args.suite
     synthetic = suite == "synthetic"
+    rules = "corrected" if synthetic else args.rules
+    if synthetic and args.rules != "corrected":
+        print("vlmpose bench: --rules applies to Open6DOR V2 task folders; the synthetic suite is scored "
+              "with its own criteria (recorded as corrected)", file=sys.stderr)
+    configs = [BenchConfig(name=n, loop=_loop_config(args, _parse_config(n)), model=args.model,
+                           agent_options=options, oracle_target=args.oracle_target, rules=rules) for n in names]
     settings = {"version": 1, "suite": suite if synthetic else str(Path(suite).resolve()),
                 "tasks": (args.tasks or 60) if synthetic else args.tasks, "seed": args.seed if synthetic else None,
                 "tracks": tracks if suite == "synthetic" else None, "up": args.up if suite == "synthetic" else None,
                 "model": args.model, "api_base": options.get("api_base"), "oracle_target": args.oracle_target,
-                "configs": [{"name": c.name, "loop": c.loop.to_json()} for c in configs]}
+                "rules": rules, "configs": [{"name": c.name, "loop": c.loop.to_json()} for c in configs]}
     out.mkdir(parents=True, exist_ok=True)
     settings_path = out / "bench.json"
     if settings_path.exists():
         old = json.loads(settings_path.read_text())
+        check_same_rules(out, old, read_results(out / "results.jsonl"), rules)
         for key in ("suite", "seed", "tracks", "up", "model", "oracle_target"):  # --tasks may grow or shrink
             if old.get(key) != settings.get(key):
                 raise VlmposeError(f"--out {out} holds a run with other settings ({key}: {old.get(key)!r} there, "
@@ -243,6 +253,17 @@ def run(args: argparse.Namespace) -> int:
         first = next((r["error"] for r in rows if r.get("error")), "see report.md")
         raise VlmposeError(f"every task ended in an error (first: {first}); see {out / 'report.md'}")
     return 0
+
+
+def check_same_rules(out, old_settings: dict, old_rows: list, rules: str) -> None:
+    """Refuse (one line) to resume a run whose bench.json or rows were scored with other rules."""
+    from vlmpose_core.errors import VlmposeError
+
+    seen = {old_settings.get("rules", "corrected")}
+    seen |= {r["rules"] for r in old_rows if r.get("by_rules") is not None and r.get("rules")}
+    if seen - {rules}:
+        raise VlmposeError(f"--out {out} holds tasks scored with the {', '.join(sorted(seen - {rules}))} rules, "
+                           f"not {rules}; resume with --rules {sorted(seen - {rules})[0]}, or use a new --out")
 
 
 # ----------------------------------------------------------------------------- executors (local threads, Ray)
