@@ -298,7 +298,8 @@ def _rules_section(summary: Mapping) -> list[str]:
         return []
     out = ["", "## Open6DOR scoring rules: corrected vs. reference (%)", "",
            f"This run's verdicts use the `{summary.get('rules')}` rules; every Open6DOR task was also scored the "
-           "other way (`vlmpose_core/open6dor/evaluate.py` lists where the rules part).", "",
+           "other way (`vlmpose_core/open6dor/evaluate.py` lists where the rules part). Tasks that ended in an "
+           "error fail under both and are left out here.", "",
            "| Rules | Position | Rotation | 6-DoF | Overall |", "|---|---|---|---|---|"]
     for name in ("corrected", "reference"):
         out.append(f"| {name} | " + " | ".join(_pct(both[name][k]) for k in ("position", "rotation", "6dof", "overall"))
