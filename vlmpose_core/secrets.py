@@ -20,6 +20,7 @@ without ever repeating the value.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import re
@@ -47,8 +48,23 @@ _SECRET_ENV_NAME = re.compile(r"(?:^|_)(?:API_KEY|KEY|TOKEN|SECRET)$", re.IGNORE
 
 
 def secret_env_values() -> set[str]:
-    """Values of the environment variables named like a key holder (``*_API_KEY``, ``*_TOKEN``, ...)."""
-    return {v for k, v in os.environ.items() if v and _SECRET_ENV_NAME.search(k)}
+    """Values of the environment variables named like a key holder (``*_API_KEY``, ``*_TOKEN``, ...).
+
+    Read afresh each call (a test or a user may set a key at any time), but only the values of
+    the names that qualify are decoded; which names qualify is remembered.
+    """
+    values = set()
+    for name in os.environ:
+        if _secret_env_name(name):
+            value = os.environ.get(name)
+            if value:
+                values.add(value)
+    return values
+
+
+@functools.lru_cache(maxsize=4096)
+def _secret_env_name(name: str) -> bool:
+    return _SECRET_ENV_NAME.search(name) is not None
 
 
 def _entropy(text: str) -> float:
@@ -87,13 +103,14 @@ def looks_like_key(text: Any) -> bool:
     value = text.strip()
     if not value:
         return False
-    if value in secret_env_values():
+    env_values = secret_env_values()
+    if value in env_values:
         return True
     if _KNOWN_SHAPES.search(value):
         return True
     if any(_high_entropy(t) for t in _TOKEN.findall(value)):
         return True
-    return any(len(v) >= MIN_REDACT_LENGTH and v in value for v in secret_env_values())
+    return any(len(v) >= MIN_REDACT_LENGTH and v in value for v in env_values)
 
 
 def redact(text: Any, *extra: str | None) -> Any:

@@ -11,6 +11,7 @@ Conventions (DESIGN.md): right = up x front.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Literal
 
@@ -130,11 +131,13 @@ class WorldFrame:
         best = max(DIRECTION_WORDS, key=lambda w: float(self.direction(w) @ vec))
         return best
 
+    @functools.lru_cache(maxsize=256)  # noqa: B019 - frames are few, small and immutable
     def axis_words(self, axis: AxisName) -> tuple[str, str]:
         """World axis name -> (word for +axis, word for -axis), e.g. ``("right", "left")``."""
         vec = parse_signed_axis(axis)
         return self.word_for(vec), self.word_for(-vec)
 
+    @functools.lru_cache(maxsize=256)  # noqa: B019 - built for every prompt; the frame decides it
     def describe_axes(self, colors: bool = True) -> str:
         """One sentence per axis: '+x (red) points right; -x points left.' for prompts; without
         ``colors`` (no arrows drawn on the images) the arrow colours are not named."""

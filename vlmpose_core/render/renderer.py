@@ -51,6 +51,28 @@ class RenderedView:
         return self.ids == int(index)
 
 
+_SHADOW_MAPS: dict[tuple[int, int], tuple] = {}
+
+
+def shared_shadow_map(ctx, size: int) -> tuple:
+    """(depth texture, framebuffer) of the key light's ``size`` x ``size`` shadow map in ``ctx``.
+
+    One per context and size, like the shader programs: every render clears and redraws it
+    under the GL lock before use, so renderers can share it, and an episode's renderer
+    does not allocate (and zero) 16 MB of depth texture. Call with ``ctx`` current.
+    """
+    import moderngl
+
+    key = (id(ctx), int(size))
+    if key not in _SHADOW_MAPS:
+        tex = ctx.depth_texture((int(size),) * 2)
+        tex.compare_func = "<="
+        tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        tex.repeat_x = tex.repeat_y = False
+        _SHADOW_MAPS[key] = (tex, ctx.framebuffer(depth_attachment=tex))
+    return _SHADOW_MAPS[key]
+
+
 class Renderer:
     """Renders a :class:`Scene` headlessly; geometry and textures are uploaded once.
 
@@ -59,8 +81,6 @@ class Renderer:
 
     def __init__(self, scene: Scene, *, shadow_size: int = 2048, background: Sequence[float] = BACKGROUND_RGB,
                  warm_up: bool = True, lod_spacing_px: float = 1.5) -> None:
-        import moderngl
-
         self.scene = scene
         self.lod_spacing_px = float(lod_spacing_px)
         self.background = tuple(float(c) for c in background)
@@ -72,11 +92,7 @@ class Renderer:
             self.ctx = ctx
             self._progs, fresh = ShaderPrograms.shared(ctx)
             self._bg_vao = ctx.vertex_array(self._progs.background, [])
-            self._shadow_tex = ctx.depth_texture((self._shadow_size,) * 2)
-            self._shadow_tex.compare_func = "<="
-            self._shadow_tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
-            self._shadow_tex.repeat_x = self._shadow_tex.repeat_y = False
-            self._shadow_fbo = ctx.framebuffer(depth_attachment=self._shadow_tex)
+            self._shadow_tex, self._shadow_fbo = shared_shadow_map(ctx, self._shadow_size)
             self._items = [upload_object(ctx, self._progs, index, obj) for index, obj in enumerate(scene.objects)]
         if warm_up and fresh and scene.objects:  # the programs' first draw, once per process
             self._warm_up()
@@ -292,10 +308,10 @@ class Renderer:
             return
         owned = [it[k] for it in self._items for k in ("vao", "svao", "vbo", "tex") if it.get(k) is not None]
         owned += [x for main, over, attachments in self._fbos.values() for x in (main, over, *attachments)]
-        owned += [self._bg_vao, self._shadow_fbo, self._shadow_tex]
+        owned.append(self._bg_vao)  # the shadow map is the context's, shared like the programs
         with gl_current(self.ctx):
             for obj in owned:
-                obj.release()  # the shader programs are the context's, shared: they stay
+                obj.release()  # the shader programs and shadow map are the context's, shared: they stay
         self._items, self._fbos, self._closed = [], {}, True
 
     def __del__(self) -> None:  # a forgotten close() must not leak GL memory in the shared context
