@@ -16,6 +16,8 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
+from vlmpose_core.bench.open6dor_report import open6dor_section
+
 LEVELS = {"position": ("level0", "level1"), "rotation": ("level0", "level1", "level2")}
 
 
@@ -132,6 +134,7 @@ def render_report(summary: Mapping, rows: Sequence[dict], settings: Mapping) -> 
     counts += [str(first["rotation"][k]["n"]) for k in ("level0", "level1", "level2", "overall")]
     counts += [str(first["6dof"][k]["n"]) for k in ("position", "rotation", "overall")]
     out.append("| *n* | " + " | ".join(counts) + " |")
+    out += open6dor_section(summary, rows, settings)
 
     out += ["", "## Open6DOR criteria vs. the stricter physical check (%)", "",
             "Physical: no interpenetration beyond 2 mm, resting on a support, on the table.", "",
