@@ -168,7 +168,7 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         data = event.to_json()
         written = redact_deep(data)
         if self.session is not None:
-            self.session.append(written)
+            self.session.append(written, redacted=True)
         self._apply(event if written == data else ev.parse_event(written))
 
     def _apply(self, event) -> None:

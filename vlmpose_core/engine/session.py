@@ -237,13 +237,15 @@ class Session:
         """``(line number in steps.jsonl, 1-based; event)`` pairs, so a reader can name a bad line."""
         yield from self._records
 
-    def append(self, event: Mapping[str, Any]) -> None:
+    def append(self, event: Mapping[str, Any], *, redacted: bool = False) -> None:
         """Append one event as one line of ``steps.jsonl`` (flushed and fsync'ed); never rewrites the file.
 
         A write that fails half-way (e.g. a full disk) is cut back off, so the file stays whole.
+        redacted : the caller already passed ``event`` through :func:`redact_deep` (the engine does,
+            to apply what is written); it is not walked a second time.
         """
         self._writable()
-        line = (json.dumps(redact_deep(dict(event)), default=_json_default) + "\n").encode()
+        line = (json.dumps(dict(event) if redacted else redact_deep(dict(event)), default=_json_default) + "\n").encode()
         path = self.root / EVENTS_FILE
         try:
             _append_synced(path, line)

@@ -86,32 +86,31 @@ def _align_z(direction: np.ndarray) -> np.ndarray:
 
 def _arrow_triangles(start: np.ndarray, direction: np.ndarray, length: float, *, shaft_radius: float,
                      head_radius: float, head_length: float, segments: int = 20) -> tuple[np.ndarray, np.ndarray]:
-    """Closed arrow (cylinder shaft + cone head) as (N, 3) triangle corners and (N, 3) normals, world metres."""
+    """Closed arrow (cylinder shaft + cone head) as (N, 3) triangle corners and (N, 3) normals, world metres.
+
+    N = 15 per segment, in this order: the shaft's side quad (2 triangles), the shaft's base cap,
+    the cone's side and the cone's base cap; all segments at once (one array per corner).
+    """
     R = _align_z(direction)
     a = np.linspace(0.0, 2.0 * np.pi, segments + 1)
     ring = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], axis=1)  # (S+1, 3) unit circle
     shaft_len = max(length - head_length, 0.0)
-    tris, nrms = [], []
-    for i in range(segments):
-        r0, r1 = ring[i], ring[i + 1]
-        p00, p01 = r0 * shaft_radius, r1 * shaft_radius
-        p10, p11 = p00 + [0, 0, shaft_len], p01 + [0, 0, shaft_len]
-        tris += [p00, p01, p11, p00, p11, p10]
-        nrms += [r0, r1, r1, r0, r1, r0]
-        tris += [[0, 0, 0], p01, p00]  # shaft base cap
-        nrms += [[0, 0, -1]] * 3
-        h0, h1 = r0 * head_radius + [0, 0, shaft_len], r1 * head_radius + [0, 0, shaft_len]
-        apex = np.array([0.0, 0.0, length])
-        slope = head_radius / max(head_length, 1e-9)
-        n0 = np.array([r0[0], r0[1], slope]) / np.hypot(1.0, slope)
-        n1 = np.array([r1[0], r1[1], slope]) / np.hypot(1.0, slope)
-        tris += [h0, h1, apex]
-        nrms += [n0, n1, (n0 + n1) / np.linalg.norm(n0 + n1)]
-        tris += [[0, 0, shaft_len], h1, h0]  # head base cap
-        nrms += [[0, 0, -1]] * 3
-    tris = np.asarray(tris, dtype=float) @ R.T + start
-    nrms = np.asarray(nrms, dtype=float) @ R.T
-    return tris, nrms
+    r0, r1 = ring[:-1], ring[1:]  # (S, 3) each segment's first and second rim direction
+    lift = np.array([0.0, 0.0, shaft_len])
+    p00, p01 = r0 * shaft_radius, r1 * shaft_radius
+    p10, p11 = p00 + lift, p01 + lift
+    h0, h1 = r0 * head_radius + lift, r1 * head_radius + lift
+    origin, base = np.zeros_like(r0), np.broadcast_to(lift, r0.shape)
+    apex = np.broadcast_to(np.array([0.0, 0.0, length]), r0.shape)
+    slope = head_radius / max(head_length, 1e-9)
+    n0 = np.column_stack([r0[:, 0], r0[:, 1], np.full(segments, slope)]) / np.hypot(1.0, slope)
+    n1 = np.column_stack([r1[:, 0], r1[:, 1], np.full(segments, slope)]) / np.hypot(1.0, slope)
+    mid = n0 + n1
+    mid = mid / np.array([np.linalg.norm(m) for m in mid])[:, None]  # per row: the same rounding as one vector's
+    down = np.broadcast_to(np.array([0.0, 0.0, -1.0]), r0.shape)
+    tris = np.stack([p00, p01, p11, p00, p11, p10, origin, p01, p00, h0, h1, apex, base, h1, h0], axis=1)
+    nrms = np.stack([r0, r1, r1, r0, r1, r0, down, down, down, n0, n1, mid, down, down, down], axis=1)
+    return tris.reshape(-1, 3) @ R.T + start, nrms.reshape(-1, 3) @ R.T
 
 
 def axis_arrows(scene: Scene, target: str, poses: Poses | None, length: float, *, letters: bool = True,
