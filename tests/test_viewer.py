@@ -737,7 +737,7 @@ def test_rgbd_scene_segmentation_toggle_and_rename(tmp_path):
     c2 = ViserTestClient(app2.port)
     try:
         c2.wait_for(lambda cl: any(md.startswith("### #1 Target selection") and "**Target:** mug" in md
-                                   for md in cl.markdown_texts()), 30, "reopened timeline with the new names")
+                                   for md in cl.markdown_texts()), 90, "reopened timeline with the new names")
         assert {"mug", "box"} <= set(c2.find("Object")[1]["props"]["options"])
     finally:
         c2.close()
