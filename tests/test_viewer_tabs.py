@@ -325,7 +325,8 @@ def test_a_failed_command_is_told_to_its_tab_only_and_keeps_its_selection(two_ta
     for title in ("### #4 Apply", "### #5 Evaluation"):
         press_step(a, title)
     a.set_value("Go to step #", 4)
-    a.wait_for(lambda cl: cl.value("Go to step #") == 4, 10, "A at #4")
+    # wait until the server shows #4 (the field alone holds 4 at once; a click racing it would re-run #5)
+    a.wait_for(lambda cl: shows(cl, "### #4 Apply action"), 10, "A at #4")
     a.click("Re-run selected step")
     a.wait_for(lambda cl: "Rerun failed" in titles(cl), 10, "A told the re-run failed")
     time.sleep(0.3)
