@@ -122,13 +122,14 @@ def session_chain(session: Path) -> list[int]:
 
 
 def time_jumps(c: ViserTestClient, ids: list[int], count: int, seed: int = 0) -> list[float]:
-    """Seconds from moving the timeline to a random position until that step's panel is shown."""
+    """Seconds from moving the timeline to a random step of the chain until that step's panel is shown
+    (the slider's values are step ids)."""
     rng = random.Random(seed)
     times, current = [], len(ids) - 1
     for _ in range(count):
         position = rng.choice([p for p in range(len(ids)) if p != current])
         t0 = time.perf_counter()
-        c.set_value(CONTROLS["timeline"], position)
+        c.set_value(CONTROLS["timeline"], ids[position])
         c.wait_for(shows_step(ids[position]), 20, f"step #{ids[position]} after a jump")
         times.append(time.perf_counter() - t0)
         current = position
