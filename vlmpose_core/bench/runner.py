@@ -365,14 +365,19 @@ def open_results(results_path: Path):
     A last line cut by a crash is ended first, so the next row starts on its own line; both
     executors (this module's threads, :mod:`vlmpose_core.bench.ray_pool`) write through here.
     """
-    if results_path.exists() and results_path.stat().st_size:
-        with results_path.open("rb") as fh:
+    end_torn_line(results_path)
+    return results_path.open("a")
+
+
+def end_torn_line(path: Path) -> None:
+    """A last line cut by a crash gets its newline, so the next row appended starts on its own line."""
+    if path.exists() and path.stat().st_size:
+        with path.open("rb") as fh:
             fh.seek(-1, 2)
             torn = fh.read(1) != b"\n"
         if torn:
-            with results_path.open("a") as fh:
+            with path.open("a") as fh:
                 fh.write("\n")
-    return results_path.open("a")
 
 
 def append_row(fh, row: dict, progress: Progress | None, on_row: Callable[[dict], None] | None) -> None:

@@ -390,7 +390,9 @@ class _LabPool:
         for t in threads:
             t.start()
         failure = None
-        _end_torn_line(path)
+        from vlmpose_core.bench.runner import end_torn_line
+
+        end_torn_line(path)
         with path.open("a", encoding="utf-8") as fh:
             while True:
                 try:
@@ -470,12 +472,3 @@ class _LabPool:
         return "row", make_row(case, variant, attempts, error, versions, time.perf_counter() - started)
 
 
-def _end_torn_line(path: Path) -> None:
-    """A line cut by a crash gets its newline, so the next row starts on its own line."""
-    if path.exists() and path.stat().st_size:
-        with path.open("rb") as fh:
-            fh.seek(-1, 2)
-            torn = fh.read(1) != b"\n"
-        if torn:
-            with path.open("a") as fh:
-                fh.write("\n")
