@@ -262,8 +262,10 @@ class ViewerApp:
             return
         target = Path(path.strip()).expanduser()
         try:
+            from vlmpose_core.engine.session import atomic_write_bytes
+
             target.parent.mkdir(parents=True, exist_ok=True)
-            target.write_text(text, encoding="utf-8")
+            atomic_write_bytes(target, text.encode("utf-8"))  # never seen half-written
         except OSError as exc:
             tab.notify("Save template failed", f"{target}: {exc.strerror or exc}; choose another path", error=True)
             return
