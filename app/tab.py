@@ -277,7 +277,7 @@ class Tab:
 
     def refresh(self) -> None:
         """Draw what the engine says now; parts that did not change are not sent again."""
-        app, p = self.app, self.panels
+        p = self.panels
         engine = self.engine
         with self.client.atomic():
             if engine is not None and engine is not self._engine_seen:

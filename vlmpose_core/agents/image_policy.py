@@ -130,7 +130,7 @@ def _openai_patch_size(w: int, h: int, cap: int = 1536) -> tuple[int, int]:
     if math.ceil(w / 32) * math.ceil(h / 32) <= cap:
         return w, h
     shrink = math.sqrt(32 * 32 * cap / (w * h))
-    ws, hs = w * shrink, h * shrink
+    ws = w * shrink
     shrink *= math.floor(ws / 32) / (ws / 32)
     return _fit(w, h, shrink)
 
