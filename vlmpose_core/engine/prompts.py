@@ -223,9 +223,9 @@ def build_request(kind: str, prompts: PromptSet, config, state: WorldState, imag
     if kind in ("evaluate", "propose"):
         ctx["target"] = state.target
         ctx["related"] = ", ".join(state.related) if state.related else "none"
-        with_arrows = axes_template(kind, config) == "axes_overlay"
-        ctx["axis_words"] = state.frame.describe_axes(colors=with_arrows)  # no arrow colours for unseen arrows
-        ctx["axes_section"] = prompts.fill(axes_template(kind, config), ctx).strip()
+        axes = axes_template(kind, config)
+        ctx["axis_words"] = state.frame.describe_axes(colors=axes == "axes_overlay")  # no colours for unseen arrows
+        ctx["axes_section"] = prompts.fill(axes, ctx).strip()
     if kind == "propose":
         ev = chain[-1]
         ctx["supporting_image"] = ev.answer.image_number
