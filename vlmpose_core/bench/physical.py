@@ -48,6 +48,12 @@ class PhysicalCheck:
                 "above_support": self.above_support, "within_table": self.within_table, "reason": self.reason}
 
 
+def import_backend() -> None:
+    """Import open3d now (a second or more: it loads its plotting modules too), so the first
+    physical check of a process is not the one that pays for it while other episodes wait."""
+    import open3d  # noqa: F401
+
+
 def _world_mesh(scene: Scene, name: str, poses: Poses | None):
     import trimesh
 

@@ -102,6 +102,9 @@ class EpisodeWorker:
     """
 
     def __init__(self, limits=None) -> None:
+        import sys as _sys
+        if os.environ.get("VLMPOSE_EXP_SWITCH"):
+            _sys.setswitchinterval(float(os.environ["VLMPOSE_EXP_SWITCH"]))
         self._stop = threading.Event()  # never set: the driver stops a run by ending the actors
         if limits is not None:  # every model call of this process asks the one limits actor
             from vlmpose_core.agents import rate_limits
@@ -148,7 +151,9 @@ class RayLimits:
 def _warm_up() -> str | None:
     """Import what an episode needs and create the GL context; returns why it failed (episodes report it too)."""
     try:
+        from vlmpose_core.bench.physical import import_backend
         from vlmpose_core.engine.engine import Engine  # noqa: F401
+        import_backend()
         from vlmpose_core.render.renderer import Renderer
         from vlmpose_core.scene.io import sample_scene_path, load_scene
 
@@ -161,14 +166,86 @@ def _warm_up() -> str | None:
 
 def worker_layout(concurrency: int, cluster_cpus: float, jobs: int) -> tuple[int, int]:
     """(worker processes, episodes at once in each): one process per CPU at most, ``concurrency`` in all."""
-    workers = max(1, min(concurrency, int(cluster_cpus) or 1, jobs))
+    per_cpu = float(os.environ.get("VLMPOSE_EXP_PERCPU", "1"))
+    workers = max(1, min(concurrency, int(cluster_cpus * per_cpu) or 1, jobs))
     return workers, math.ceil(concurrency / workers)
+
+
+class RayStart:
+    """Ray joined (or a local Ray started) and the worker actors created, on a thread of its own.
+
+    The command starts it first thing, so Ray's start-up and the workers' warm-up (imports, the
+    GL context) overlap the command's own preparation (generating or listing the tasks); the
+    first episode then finds warm workers. The thread lives until :meth:`stop` (a local Ray's
+    servers end with the thread that started them), then shuts Ray down while the command
+    writes its report; the process waits for it at exit. It also stops when the main thread ends
+    (an error before the run), so a failed command never hangs.
+
+    jobs : episodes to run when known (fewer episodes than CPUs: fewer workers).
+    """
+
+    def __init__(self, address: str | None, *, concurrency: int, jobs: int | None = None, num_cpus: int | None = None,
+                 rpm: float | None = None, tpm: float | None = None) -> None:
+        self._ready, self._stop = threading.Event(), threading.Event()
+        self._result: tuple | None = None
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="vlmpose-ray", daemon=False,
+                                        args=(address, concurrency, jobs, num_cpus, rpm, tpm))
+        self._thread.start()
+
+    def _run(self, address, concurrency, jobs, num_cpus, rpm, tpm) -> None:
+        try:
+            with _quiet_off_main_thread(), ray_runtime(address, num_cpus=num_cpus) as ray:
+                workers, per_worker = worker_layout(concurrency, ray.cluster_resources().get("CPU", 1),
+                                                    jobs or concurrency)
+                limits = None
+                if rpm or tpm:
+                    from vlmpose_core.agents.rate_limits import LimitBook
+
+                    limits = ray.remote(num_cpus=0)(LimitBook).remote(rpm, tpm)
+                self._result = (ray, _WorkerPool(ray, workers, per_worker, limits))
+                self._ready.set()
+                while not self._stop.wait(0.25) and threading.main_thread().is_alive():
+                    pass
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller of wait()
+            self._error = exc
+        finally:
+            self._ready.set()
+
+    def wait(self) -> tuple:
+        """(the ``ray`` module, the worker pool) once ready; raises what starting Ray raised."""
+        self._ready.wait()
+        if self._error is not None:
+            raise self._error
+        return self._result
+
+    def stop(self, *, join: bool = False) -> None:
+        """Let the thread shut Ray down (a Ray joined by this process before is left running)."""
+        self._stop.set()
+        if join:
+            self._thread.join()
+
+
+@contextmanager
+def _quiet_off_main_thread() -> Iterator[None]:
+    """Without Ray's warning that a driver started off the main thread sets no SIGTERM handler
+    (a SIGTERM then ends the command at once; every finished row is already on disk)."""
+    log = logging.getLogger("ray._private.worker")
+
+    def keep(record: logging.LogRecord) -> bool:
+        return "SIGTERM handler" not in record.getMessage()
+
+    log.addFilter(keep)
+    try:
+        yield
+    finally:
+        log.removeFilter(keep)
 
 
 def run_ray_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, concurrency: int,
                  done_keys: set[tuple[str, str]], progress: Progress | None = None, address: str | None = None,
                  num_cpus: int | None = None, rpm: float | None = None, tpm: float | None = None,
-                 on_row: Callable[[dict], None] | None = None) -> tuple[int, bool]:
+                 on_row: Callable[[dict], None] | None = None, started: RayStart | None = None) -> tuple[int, bool]:
     """Run ``jobs`` on Ray actors, ``concurrency`` at once; append rows to ``results.jsonl``.
 
     Same contract as :func:`vlmpose_core.bench.runner.run_pool`: returns (rows written,
@@ -176,23 +253,25 @@ def run_ray_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, 
     finished row, and the episodes it cut are not recorded (a re-run does them again).
     num_cpus : CPUs of a local Ray started here (default: all of this machine's).
     rpm, tpm : requests / tokens per minute per model, for the whole pool (one Ray actor keeps the schedule).
+    started : a :class:`RayStart` begun earlier with these settings (the command's); it is stopped
+        here, and Ray shuts down in the background. Without it Ray is started here and is down on return.
     """
     if concurrency < 1:
         raise VlmposeError(f"--concurrency must be at least 1, got {concurrency}")
     out_dir = Path(out_dir).resolve()  # workers may run in another folder (or on another node)
     todo = deque((replace(r, path=Path(r.path).resolve()), c) for r, c in jobs if (c.name, r.task_id) not in done_keys)
-    if not todo:
-        return 0, False
-    with ray_runtime(address, num_cpus=num_cpus) as ray:
-        workers, per_worker = worker_layout(concurrency, ray.cluster_resources().get("CPU", 1), len(todo))
-        limits = None
-        if rpm or tpm:
-            from vlmpose_core.agents.rate_limits import LimitBook
-
-            limits = ray.remote(num_cpus=0)(LimitBook).remote(rpm, tpm)
-        pool = _WorkerPool(ray, workers, per_worker, limits)
+    start = started
+    try:
+        if not todo:
+            return 0, False
+        if start is None:
+            start = RayStart(address, concurrency=concurrency, jobs=len(todo), num_cpus=num_cpus, rpm=rpm, tpm=tpm)
+        ray, pool = start.wait()
         with open_results(out_dir / "results.jsonl") as fh:
             return _drive(ray, pool, todo, out_dir, fh, progress, on_row)
+    finally:
+        if start is not None:
+            start.stop(join=started is None)
 
 
 class _WorkerPool:
@@ -202,7 +281,7 @@ class _WorkerPool:
         self.ray = ray
         self.per_worker = per_worker
         self.limits = limits
-        self.actor_class = ray.remote(num_cpus=1, max_concurrency=per_worker)(EpisodeWorker)
+        self.actor_class = ray.remote(num_cpus=1.0 / float(os.environ.get("VLMPOSE_EXP_PERCPU", "1")), max_concurrency=per_worker)(EpisodeWorker)
         self.actors = [self.actor_class.remote(limits) for _ in range(workers)]
         self.load = [0] * workers
 

@@ -35,6 +35,7 @@ import json
 import os
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any, Iterator, Mapping
@@ -70,6 +71,54 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         raise
 
 
+_SYNC_POOL = None
+_SYNC_POOL_LOCK = threading.Lock()
+
+
+def _sync_pool():
+    """Two threads, shared by every session of the process, that make written images durable."""
+    global _SYNC_POOL
+    with _SYNC_POOL_LOCK:
+        if _SYNC_POOL is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            _SYNC_POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="vlmpose-fsync")
+        return _SYNC_POOL
+
+
+def _write_temporary(path: Path, data: bytes) -> str:
+    """``data`` in a new temporary file beside ``path`` (not yet synced); its path."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+    except BaseException:
+        _unlink_quietly(tmp)
+        raise
+    return tmp
+
+
+def _sync_and_publish(tmp: str, path: Path) -> None:
+    """fsync the temporary file, then rename it to ``path``: ``path`` appears whole or not at all."""
+    try:
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    except BaseException:
+        _unlink_quietly(tmp)
+        raise
+
+
+def _unlink_quietly(path: str) -> None:
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
+
+
 def atomic_write_json(path: Path, data: Any) -> None:
     atomic_write_bytes(Path(path), (json.dumps(data, indent=1, default=_json_default) + "\n").encode())
 
@@ -98,6 +147,7 @@ class Session:
         self._lines_read = 0  # lines of steps.jsonl seen (complete ones and a kept unterminated one)
         self._lock = None
         self._scrub_header = False  # the header on disk holds a key: rewrite it clean on the first write
+        self._publishing: list = []  # (image path, Future) of images still being synced (write_image)
 
     def _writable(self) -> None:
         """Take the folder's write lock on the first write, so two processes never write one session.
@@ -167,9 +217,13 @@ class Session:
         return self.repaired
 
     def close(self) -> None:
-        """Release this object's share of the write lock."""
+        """Release this object's share of the write lock (images still being synced are waited for)."""
         if self._lock is None:
             return
+        try:
+            self.settle_images()
+        except VlmposeError:
+            pass  # no event names them; the write that needed them already failed or never came
         held = _HELD_LOCKS.get(self._lock)
         if held is not None:
             held[1] -= 1
@@ -246,6 +300,7 @@ class Session:
         """
         self._writable()
         line = (json.dumps(dict(event) if redacted else redact_deep(dict(event)), default=_json_default) + "\n").encode()
+        self.settle_images()  # every image an event can name is on disk before the event is
         path = self.root / EVENTS_FILE
         try:
             _append_synced(path, line)
@@ -264,7 +319,11 @@ class Session:
         return self.root / IMAGES_DIR / name
 
     def write_image(self, name: str, rgb: np.ndarray) -> str:
-        """Save an (H, W, 3) uint8 image as PNG under ``images/``; returns its name."""
+        """Save an (H, W, 3) uint8 image as PNG under ``images/``; returns its name.
+
+        The file is written now and synced and renamed into place on a background thread
+        (:meth:`settle_images`): it appears whole or not at all, before any event that names it.
+        """
         self._writable()
         import io
 
@@ -272,8 +331,31 @@ class Session:
 
         buf = io.BytesIO()
         Image.fromarray(np.ascontiguousarray(np.asarray(rgb, dtype=np.uint8))).save(buf, format="PNG", compress_level=1)
-        atomic_write_bytes(self.image_path(name), buf.getvalue())
+        path = self.image_path(name)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = _write_temporary(path, buf.getvalue())
+        except OSError as exc:
+            raise _image_error(path, exc) from None
+        self._publishing.append((path, _sync_pool().submit(_sync_and_publish, tmp, path)))
         return name
+
+    def settle_images(self) -> None:
+        """Wait until every image written so far is synced and in place (see :meth:`write_image`).
+
+        Images are written at once but synced on a background thread, so the fsync overlaps the
+        model call the images were rendered for; :meth:`append` waits here first, so no event
+        on disk ever names an image that a crash could lose. A failed write is one line.
+        """
+        while self._publishing:
+            path, done = self._publishing.pop(0)
+            try:
+                done.result()
+            except OSError as exc:
+                for _, rest in self._publishing:  # the others still finish (or fail) on their own
+                    rest.exception()
+                self._publishing.clear()
+                raise _image_error(path, exc) from None
 
     def read_image(self, name: str) -> np.ndarray:
         """(H, W, 3) uint8 image recorded under ``name``."""
@@ -290,6 +372,11 @@ class Session:
         path = self.root / name
         atomic_write_json(path, redact_deep(data))
         return path
+
+
+def _image_error(path: Path, exc: OSError) -> VlmposeError:
+    return VlmposeError(f"cannot write {path} ({exc.strerror or exc}); the session keeps every step "
+                        "before this one: free some space and run again to resume")
 
 
 def _append_synced(path: Path, data: bytes) -> None:

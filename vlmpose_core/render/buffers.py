@@ -7,6 +7,10 @@ here is plain numpy that prepares the vertex data.
 
 from __future__ import annotations
 
+import hashlib
+import threading
+from collections import OrderedDict
+
 import numpy as np
 
 from vlmpose_core.geometry.camera import Camera
@@ -52,6 +56,39 @@ def mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray | None]:
             image = np.asarray(textured[1].convert("RGBA"), dtype=np.uint8)
     data = np.concatenate([v[f], corner_n, uv, col], axis=2).reshape(-1, 12)
     return data.astype(np.float32), image
+
+
+_ARRAYS_CACHE: "OrderedDict[bytes, np.ndarray]" = OrderedDict()
+_ARRAYS_CACHE_SIZE = 256
+_ARRAYS_LOCK = threading.Lock()
+
+
+def cached_mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray | None]:
+    """:func:`mesh_arrays`, remembered per process by the mesh's content (vertices, faces, colours).
+
+    The synthetic suite's scenes reuse the same object meshes, so each process flattens each
+    one once. Textured meshes are not remembered. The array is shared: never write into it.
+    """
+    visual = getattr(mesh, "visual", None)
+    kind = getattr(visual, "kind", None)
+    if kind not in ("vertex", "face"):
+        return mesh_arrays(mesh)
+    colors = visual.vertex_colors if kind == "vertex" else visual.face_colors
+    key = hashlib.blake2b(b"".join([kind.encode(), *(np.ascontiguousarray(a).tobytes() + str(np.asarray(a).dtype).encode()
+                                                   for a in (mesh.vertices, mesh.faces, colors))]),
+                          digest_size=20).digest()
+    with _ARRAYS_LOCK:
+        data = _ARRAYS_CACHE.get(key)
+        if data is not None:
+            _ARRAYS_CACHE.move_to_end(key)
+            return data, None
+    data, image = mesh_arrays(mesh)
+    data.flags.writeable = False
+    with _ARRAYS_LOCK:
+        _ARRAYS_CACHE[key] = data
+        while len(_ARRAYS_CACHE) > _ARRAYS_CACHE_SIZE:
+            _ARRAYS_CACHE.popitem(last=False)
+    return data, image
 
 
 SPLAT_FACTOR = 1.1  # splat radius / point spacing that closes a cloud's surface
@@ -103,7 +140,7 @@ def upload_object(ctx, programs: ShaderPrograms, index: int, obj) -> dict:
         return {"kind": "points", "vbo": vbo, "vao": vao, "svao": None, "tex": None,
                 "radius": splat_radius(pts), "count": len(pts), "centre": pts.mean(axis=0) if len(pts) else np.zeros(3),
                 "name": obj.name, "index": index}
-    arrays, image = mesh_arrays(obj.mesh)
+    arrays, image = cached_mesh_arrays(obj.mesh)
     if len(arrays) == 0:
         return {"kind": "empty", "vbo": None, "vao": None, "svao": None, "tex": None, "name": obj.name, "index": index}
     vbo = ctx.buffer(arrays.tobytes())

@@ -95,6 +95,26 @@ def prewarm(model: str):
     return thread
 
 
+def prewarm_physical_check(refs) -> None:
+    """Import the physical check's open3d on a side thread when synthetic tasks will need it: it takes a
+    second or more, which the first episodes spend waiting for their model; inside the first check it
+    would hold up every episode of the process."""
+    import threading
+
+    if not any(r.kind == "synthetic" for r in refs):
+        return
+
+    def load() -> None:
+        try:
+            from vlmpose_core.bench.physical import import_backend
+
+            import_backend()
+        except Exception:  # the check reports a missing open3d itself
+            pass
+
+    threading.Thread(target=load, name="open3d-import", daemon=True).start()
+
+
 def _check_model(model: str, options: dict) -> None:
     """Make the agent once, as `vlmpose run` does, so a bad model name, --api-key-env or option
     is one line before any task starts (not one error row per task)."""
@@ -198,6 +218,7 @@ def run(args: argparse.Namespace) -> int:
                 raise VlmposeError(f"--out {out} ran configuration '{c['name']}' with other loop settings "
                                    f"(views/size/max-iterations); use the same ones to resume, or a new --out")
     settings_path.write_text(json.dumps(settings, indent=1))
+    started = start_executor(args)  # Ray starts meanwhile the tasks are generated or listed
 
     if suite == "synthetic":
         n = args.tasks or 60
@@ -229,7 +250,9 @@ def run(args: argparse.Namespace) -> int:
     if done:
         print(f"vlmpose bench: resuming: {len(done)} of {len(jobs)} tasks already finished", file=sys.stderr, flush=True)
     progress = Progress(total=len(jobs), already=len(done))
-    _written, interrupted = run_jobs(args, jobs, out, done_keys=done, progress=progress)
+    if args.executor == "local":  # Ray workers import it when they start
+        prewarm_physical_check(refs)
+    _written, interrupted = run_jobs(args, jobs, out, done_keys=done, progress=progress, started=started)
 
     rows = [r for r in read_results(results_path) if (r.get("config"), r["task_id"]) in wanted]
     latest = {}
@@ -298,13 +321,25 @@ def check_executor(args: argparse.Namespace) -> None:
     import_ray()
 
 
-def run_jobs(args: argparse.Namespace, jobs, out, *, done_keys, progress):
-    """Run the (task, config) jobs on the chosen executor; (rows written, interrupted)."""
+def start_executor(args: argparse.Namespace):
+    """With ``--executor ray``: Ray and its workers starting on a thread (a ``RayStart``), else None."""
+    if args.executor != "ray":
+        return None
+    from vlmpose_core.bench.ray_pool import RayStart
+
+    return RayStart(args.ray_address, concurrency=args.concurrency, rpm=args.rpm, tpm=args.tpm)
+
+
+def run_jobs(args: argparse.Namespace, jobs, out, *, done_keys, progress, started=None):
+    """Run the (task, config) jobs on the chosen executor; (rows written, interrupted).
+
+    started : the :func:`start_executor` of this command (Ray already starting), if any.
+    """
     if args.executor == "ray":
         from vlmpose_core.bench.ray_pool import run_ray_pool
 
         return run_ray_pool(jobs, out, concurrency=args.concurrency, done_keys=done_keys, progress=progress,
-                            address=args.ray_address, rpm=args.rpm, tpm=args.tpm)
+                            address=args.ray_address, rpm=args.rpm, tpm=args.tpm, started=started)
     from vlmpose_core.agents import rate_limits
     from vlmpose_core.bench.runner import run_pool
 
