@@ -313,3 +313,37 @@ def test_a_session_kept_inside_its_scene_folder_resumes(sample_scene_paths, tmp_
             "--out", str(task / "runs" / "first")]
     assert cli_main(argv) == 0
     assert cli_main(argv) == 0  # the folder's hash leaves out the session growing inside it
+
+
+FULL_DISK_IMAGE = """
+import resource, signal, sys
+import numpy as np
+from vlmpose_core.errors import VlmposeError
+from vlmpose_core.engine.session import Session
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+session = Session.open(sys.argv[1])
+session.repair()
+resource.setrlimit(resource.RLIMIT_FSIZE, (int(sys.argv[2]), resource.RLIM_INFINITY))
+noise = np.random.default_rng(0).integers(0, 256, (256, 256, 3), dtype=np.uint8)  # ~200 kB as PNG
+try:
+    session.write_image("big.png", noise)
+    session.append({"event": "stop", "branch": 0, "head": 7})
+except VlmposeError as exc:
+    print(exc)
+session.write_image("small.png", np.zeros((8, 8, 3), np.uint8))  # synced in the background ...
+session.append({"event": "stop", "branch": 0, "head": 7})  # ... and in place before the event naming it
+print(session.read_image("small.png").shape)
+"""
+
+
+def test_an_image_that_cannot_be_written_is_one_line_and_leaves_no_file(session_copy):
+    images = session_copy / "images"
+    before = sorted(p.name for p in images.iterdir())
+    limit = (session_copy / "steps.jsonl").stat().st_size + 5000  # room for the events, not for the image
+    assert limit < 150_000
+    proc = subprocess.run([sys.executable, "-c", FULL_DISK_IMAGE, str(session_copy), str(limit)],
+                          capture_output=True, text=True, timeout=60)
+    lines = proc.stdout.splitlines()
+    assert proc.returncode == 0 and lines[0].startswith(f"cannot write {images / 'big.png'}"), proc.stdout + proc.stderr
+    assert lines[1] == "(8, 8, 3)"
+    assert sorted(p.name for p in images.iterdir()) == sorted(before + ["small.png"])  # no half image, no temporary
