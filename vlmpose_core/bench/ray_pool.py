@@ -26,6 +26,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import sys
 import threading
 import time
 from collections import deque
@@ -45,6 +46,10 @@ LOCAL_RAY_ENV = {
     "RAY_DEDUP_LOGS": "0",
 }
 """Environment of a local Ray started by the command (read by Ray when it is imported)."""
+SWITCH_INTERVAL_S = 0.001
+"""GIL switch interval of a worker process (Python's default: 5 ms). Its episode threads give up the
+GIL for every socket read and file write; one waking while another thread computes waits up to this
+long to get it back, many times per episode."""
 MAX_ATTEMPTS = 2
 """An episode lost with a worker process that died is run once more on a new worker, then recorded as an error."""
 
@@ -102,9 +107,7 @@ class EpisodeWorker:
     """
 
     def __init__(self, limits=None) -> None:
-        import sys as _sys
-        if os.environ.get("VLMPOSE_EXP_SWITCH"):
-            _sys.setswitchinterval(float(os.environ["VLMPOSE_EXP_SWITCH"]))
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         self._stop = threading.Event()  # never set: the driver stops a run by ending the actors
         if limits is not None:  # every model call of this process asks the one limits actor
             from vlmpose_core.agents import rate_limits
@@ -166,8 +169,7 @@ def _warm_up() -> str | None:
 
 def worker_layout(concurrency: int, cluster_cpus: float, jobs: int) -> tuple[int, int]:
     """(worker processes, episodes at once in each): one process per CPU at most, ``concurrency`` in all."""
-    per_cpu = float(os.environ.get("VLMPOSE_EXP_PERCPU", "1"))
-    workers = max(1, min(concurrency, int(cluster_cpus * per_cpu) or 1, jobs))
+    workers = max(1, min(concurrency, int(cluster_cpus) or 1, jobs))
     return workers, math.ceil(concurrency / workers)
 
 
@@ -281,7 +283,7 @@ class _WorkerPool:
         self.ray = ray
         self.per_worker = per_worker
         self.limits = limits
-        self.actor_class = ray.remote(num_cpus=1.0 / float(os.environ.get("VLMPOSE_EXP_PERCPU", "1")), max_concurrency=per_worker)(EpisodeWorker)
+        self.actor_class = ray.remote(num_cpus=1, max_concurrency=per_worker)(EpisodeWorker)
         self.actors = [self.actor_class.remote(limits) for _ in range(workers)]
         self.load = [0] * workers
 

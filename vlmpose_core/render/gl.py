@@ -59,28 +59,6 @@ def gl_current(ctx):
                 ctx.__exit__(None, None, None)
 
 
-_GL_FINISH = None
-
-
-def finish_without_gil() -> None:
-    """Wait for the GL work queued so far (``glFinish``) with the GIL released (call with a context current).
-
-    llvmpipe rasterises on its own threads; moderngl waits for them (when a texture drawn into
-    is sampled, or pixels are read) holding the GIL, so every other Python thread of the
-    process stands still meanwhile. Through ctypes the same wait lets them run.
-    """
-    global _GL_FINISH
-    if _GL_FINISH is None:
-        import ctypes
-
-        egl = ctypes.CDLL("libEGL.so.1")
-        egl.eglGetProcAddress.restype = ctypes.c_void_p
-        egl.eglGetProcAddress.argtypes = [ctypes.c_char_p]
-        address = egl.eglGetProcAddress(b"glFinish")
-        _GL_FINISH = ctypes.CFUNCTYPE(None)(address) if address else (lambda: None)
-    _GL_FINISH()
-
-
 def set_uniform(prog, name: str, value) -> None:
     """Set a uniform if the program uses it (GLSL compilers drop unused ones)."""
     if name in prog:

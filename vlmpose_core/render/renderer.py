@@ -20,9 +20,7 @@ import numpy as np
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.geometry.camera import Camera, aabb_corners
 from vlmpose_core.render.buffers import point_lod, upload_object
-from vlmpose_core.render.gl import finish_without_gil, gl_context, gl_current, gl_projection, set_uniform
-import os as _os
-_EXP_FINISH = _os.environ.get("VLMPOSE_EXP_FINISH") == "1"
+from vlmpose_core.render.gl import gl_context, gl_current, gl_projection, set_uniform
 from vlmpose_core.render.shaders import ShaderPrograms
 from vlmpose_core.scene.model import Poses, Scene
 
@@ -225,8 +223,6 @@ class Renderer:
             if it["kind"] == "mesh":
                 self._progs.shadow["u_model"].write(models[it["name"]].T.astype("f4").tobytes())
                 it["svao"].render()
-        if _EXP_FINISH:
-            finish_without_gil()
 
     def _draw_view(self, cam: Camera, slot: int, drawn, models, centres, light_vp, to_light, lo, hi, overlay_vao):
         """Issue the draws of one view into framebuffer set ``slot``; returns the framebuffer to read."""
@@ -289,8 +285,6 @@ class Renderer:
             self._progs.overlay["u_vp"].write(vp)
             self._progs.overlay["u_cam_pos"].value = tuple(cam_pos)
             overlay_vao.render()
-        if _EXP_FINISH:
-            finish_without_gil()
         return main
 
     def _read_view(self, main, cam: Camera, number: int) -> RenderedView:
