@@ -9,9 +9,17 @@ Episodes run in long-lived Ray actors, one per worker process (:class:`EpisodeWo
 running up to ``ceil(concurrency / workers)`` episodes at once on its own threads: model calls
 wait on the network, so 32 calls can be in flight on 2 cores. What is costly to set up is
 done once per worker process, not per episode: the imports (numpy, trimesh, litellm, the
-engine), the headless EGL context and the renderer's first shader compile. Each episode
-still loads its own task's scene and uploads it (every task has its own scene; ~10 ms and
-~40 ms for the synthetic ones).
+engine, the physical check's open3d), the headless EGL context and the renderer's first
+shader compile. Each episode still loads its own task's scene (every task has its own
+scene file), but the per-corner vertex data of a mesh is computed once per process and
+reused by content (:func:`vlmpose_core.render.buffers.cached_mesh_arrays`: the synthetic
+scenes share their object meshes). A worker's episode threads give up the GIL for every
+socket read and file write, so the process runs with a 1 ms GIL switch interval
+(:data:`SWITCH_INTERVAL_S`) instead of 5 ms.
+
+The command begins Ray's start-up (:class:`RayStart`: ``ray.init`` and the actors' warm-up)
+on a thread before it generates or lists the tasks, and Ray shuts down on that thread while
+the report is written.
 
 With no address a local Ray is started for the run and stopped after it: no dashboard, no
 usage statistics, every Ray server on 127.0.0.1 (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` makes

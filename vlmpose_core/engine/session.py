@@ -18,7 +18,10 @@ Layout of a session folder::
     .lock            flock'ed by the one process writing the session (readers never lock)
 
 Every file but ``steps.jsonl`` is written atomically (temporary file + ``os.replace``), so a
-crash leaves either the old or the new file, never half of one. ``steps.jsonl`` only grows: one
+crash leaves either the old or the new file, never half of one. Images are synced and renamed
+into place on a background thread (the fsync overlaps the model call they were rendered for);
+an event is appended only once every image written before it is in place, so no event on disk
+names an image a crash could lose. ``steps.jsonl`` only grows: one
 line appended (and fsync'ed) per event. A crash or a full disk can leave its last line cut short;
 readers skip such a torn tail, and the next writer cuts it off (keeping the bytes in
 ``steps.jsonl.torn-<time>``) and says so in one line. Any other damage (a line in the middle
