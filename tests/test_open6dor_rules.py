@@ -59,3 +59,26 @@ def test_each_documented_departure_flips_the_verdict_it_names(tmp_path, capsys):
         in err_r
     assert f"position (reference rules): all acc {0:.4f}, level2 acc {0:.4f}" in err_r
     assert "6dof: 0/2 succeeded (0.0%, corrected rules)" in err_c
+
+
+def test_reference_rules_read_tags_as_written_and_matrices_as_scipy_does(tmp_path, capsys):
+    # found by benchmarks/reference_side_by_side.py against the reference code: its position track
+    # knows `behind` but not `back`, every track matches tags as written, and scipy refuses a
+    # matrix whose determinant is not positive (the 180-degrees-about-x fallback), while it
+    # projects a scaled rotation onto the rotation
+    for tag in ("back", "Left"):
+        _write_task(tmp_path, f"pos-{tag}", tag=tag, target_position=[0.4, -0.1, 0.1], transform=np.eye(3),
+                    track_dir="task_refine_pos")
+    _write_task(tmp_path, "6dof-back", tag="back", target_position=[0.4, 0.0, 0.1], transform=np.eye(3))
+    _write_task(tmp_path, "zeros", tag="left", target_position=[0.5, -0.1, 0.1], transform=np.zeros((3, 3)))
+    _write_task(tmp_path, "scaled", tag="left", target_position=[0.5, -0.1, 0.1], transform=1.5 * np.eye(3))
+    corrected, _ = evaluate(tmp_path, "corrected", capsys)
+    reference, _ = evaluate(tmp_path, "reference", capsys)
+    verdicts = {name: (corrected[name]["success"], reference[name]["success"]) for name in corrected}
+    assert verdicts == {"pos-back": (True, False), "pos-Left": (True, False), "6dof-back": (True, True),
+                        "zeros": (False, False), "scaled": (False, True)}
+    assert reference["pos-back"]["level"] is None and corrected["pos-back"]["level"] == 0
+    # identity: the target's z stays up (0 degrees); 180 about x turns it down (180 degrees)
+    assert reference["zeros"]["rotation_deviation_deg"] == pytest.approx(180.0, abs=1e-3)
+    assert reference["scaled"]["rotation_deviation_deg"] == pytest.approx(0.0, abs=1e-3)
+    assert "not a rotation" in corrected["zeros"]["error"] and "not a rotation" in corrected["scaled"]["error"]

@@ -34,11 +34,14 @@ and Open6DOR's ``evaluator.py``) is ambiguous or self-contradictory, we chose:
 5. A missing ``output/result.json``: the reference scores ``[0, 0, 0]`` and identity; we
    score the task as failed with ``error`` set. A ``transform_matrix`` that is not a
    rotation: the reference falls back to scipy quaternion ``[1, 0, 0, 0]`` (which in
-   scipy's x, y, z, w order is a 180 degree turn about x, not the identity); we score the
+   scipy's x, y, z, w order is a 180 degree turn about x, not the identity) wherever scipy's
+   ``from_matrix`` refuses it (scipy 1.17: not 3x3, not finite, determinant <= 0); we score the
    task as failed with ``error`` set. Nearly-orthonormal matrices are projected onto the
    closest rotation (SVD), as scipy's ``from_matrix`` does.
 6. 6-DoF position counts: the reference appends each position outcome twice; we count it
-   once. An unknown ``position_tag`` is an error here (the reference silently fails it).
+   once. An unknown ``position_tag`` is an error here (the reference silently fails it). We
+   read tags in any case and ``back`` as ``behind`` on every track; the reference matches tags
+   as written (``Left`` fails) and its position track fails ``back`` (its 6-DoF track takes it).
 7. Positions: ``init_obj_pos`` holds each object's simulator root position, which the
    reference treats as its centre; we do the same and compare it with ``target_position``
    as given (the RGB-D pipeline writes the centre of the target's points there).
@@ -56,10 +59,12 @@ Rules (``rules=``, ``vlmpose evaluate --rules``): ``corrected`` (the default) is
 compare with published tables: 1. ``between`` tests the target's x against the references' y
 range; 2. ``int(deviation) <= 45``; 3. axis ``"n"`` compares the annotation with the delta
 rotation; 5. a missing ``output/result.json`` is scored as ``[0, 0, 0]`` and the identity (with a
-``note``), and a ``transform_matrix`` that is no rotation as scipy's ``[1, 0, 0, 0]`` (180 degrees
-about x); 6. an unknown ``position_tag`` fails silently, and the rates are counted as the
+``note``), and a ``transform_matrix`` that is no rotation as scipy reads it (projected onto the closest
+rotation, or ``[1, 0, 0, 0]``, 180 degrees about x, where scipy refuses it); 6. an unknown ``position_tag`` (and one not in lower case, and ``back`` on the position track) fails
+silently, and the rates are counted as the
 reference counts them (:func:`reference_rates`: ``sum / (len + 1e-5)``, the 6-DoF position list
 gets every task twice, rotation-skipped tasks included). Every line names the rules it used.
+``benchmarks/reference_side_by_side.py`` runs the reference code itself beside this module.
 """
 
 from __future__ import annotations
@@ -166,12 +171,18 @@ def _check_rules(rules: str) -> None:
         raise VlmposeError(f"rules must be one of {', '.join(RULES)}, got {rules!r}")
 
 
-def score_position(config: dict, target_position, rules: str = "corrected") -> tuple[bool, int | None]:
+def score_position(config: dict, target_position, rules: str = "corrected",
+                   track: str = "6dof") -> tuple[bool, int | None]:
     """(success, level) of the position goal: level 0 for side relations, 1 for between/center.
 
-    rules : ``reference`` keeps the reference's ``between`` typo and fails an unknown tag (level None).
+    rules : ``reference`` keeps the reference's ``between`` typo and fails an unknown tag (level
+        None): tags are matched as written (``Left`` is unknown), and ``back`` is known to the 6-DoF
+        track only (the reference's position track lists ``behind`` alone).
     """
-    tag = str(config.get("position_tag", "")).lower()
+    raw = str(config.get("position_tag", ""))
+    if rules == "reference" and (raw != raw.lower() or (raw == "back" and track == "position")):
+        return False, None
+    tag = raw.lower()
     tag = "behind" if tag == "back" else tag
     objs = _init_objects(config)
     if len(objs) < 2:
@@ -198,12 +209,13 @@ def rotation_passes(deviation_deg: float, rules: str = "corrected") -> bool:
 
 
 def _reference_delta(transform_matrix) -> np.ndarray:
-    """The delta rotation as the reference reads it: projected, or 180 degrees about x when that fails."""
+    """The delta rotation as the reference reads it (scipy's ``from_matrix``): projected onto the closest
+    rotation, or 180 degrees about x where scipy refuses it (not 3x3, not finite, determinant <= 0)."""
     try:
         m = np.asarray(transform_matrix, dtype=float)
-        u, _s, vt = np.linalg.svd(m)
-        if m.shape != (3, 3) or not np.isfinite(m).all() or np.linalg.det(u @ vt) < 0:
+        if m.shape != (3, 3) or not np.isfinite(m).all() or np.linalg.det(m) <= 0:
             raise ValueError
+        u, _s, vt = np.linalg.svd(m)
         return u @ vt
     except (ValueError, TypeError, np.linalg.LinAlgError):
         return quat_to_matrix([1.0, 0.0, 0.0, 0.0])
@@ -280,7 +292,7 @@ def score_prediction(config: dict, result: dict | None, *, track: str, name: str
             "error": None, "note": reference_note, "rules": rules}
     wants_pos, wants_rot = trk in ("position", "6dof"), trk in ("rotation", "6dof")
     if wants_pos:
-        line["level"] = score_position(config, [0.0, 0.0, 0.0], rules)[1]  # validates the config first
+        line["level"] = score_position(config, [0.0, 0.0, 0.0], rules, trk)[1]  # validates the config first
     if wants_rot:
         line["level"] = config.get("rot_tag_level")
     try:
@@ -290,7 +302,7 @@ def score_prediction(config: dict, result: dict | None, *, track: str, name: str
         if wants_pos:
             if "target_position" not in result:
                 raise VlmposeError("output/result.json has no target_position")
-            pos_ok, _ = score_position(config, result["target_position"], rules)
+            pos_ok, _ = score_position(config, result["target_position"], rules, trk)
         if wants_rot:
             if "transform_matrix" not in result:
                 raise VlmposeError("output/result.json has no transform_matrix")
@@ -362,17 +374,18 @@ def why_rules_differ(config: dict, corrected: dict, reference: dict) -> str | No
     if reference.get("note") and "as the reference does" in str(reference["note"]) and corrected.get("error"):
         return "5: no prediction; the reference scores it as [0, 0, 0] and no rotation"
     reasons = []
-    if corrected["position_success"] != reference["position_success"]:
+    if corrected["position_success"] != reference["position_success"] and not corrected.get("error"):
         tag = str(config.get("position_tag", "")).lower()
         reasons.append("1: 'between' tests the target's x against the references' y range" if tag == "between"
-                       else "6: an unknown position_tag fails silently")
+                       else "6: the reference fails an unknown position_tag silently (tags as written; no back on the position track)")
     if corrected["rotation_success"] != reference["rotation_success"]:
         axis = str((_annotation(config)[1] or {}).get("axis", "")).lower()
         dev = reference.get("rotation_deviation_deg")
         if corrected.get("error"):
-            reasons.append("5: a transform_matrix that is no rotation is read as 180 degrees about x")
+            reasons.append("5: a transform_matrix that is no rotation fails here; the reference projects it onto "
+                           "the closest rotation, or reads it as 180 degrees about x where scipy refuses it")
         elif axis == "n":
             reasons.append("3: axis 'n' compares the annotation with the delta rotation")
         elif dev is not None and 45.0 < dev < 46.0:
-            reasons.append(f"2: int(deviation) <= 45 passes a deviation of {dev:.2f} degrees")
+            reasons.append(f"2: int(deviation) <= 45 passes a deviation of {dev:.4f} degrees")
     return "; ".join(reasons) or "the reference's rules"
