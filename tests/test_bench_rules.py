@@ -118,18 +118,36 @@ def test_bench_report_shows_its_figures_and_their_data_is_the_summary(runs):
     assert rates == [100.0 * summary["success_vs_max_iterations"][str(m)]["success_rate"] for m in ms]
 
 
+def test_bench_compare_refuses_runs_of_different_rules_in_one_line(runs, tmp_path, capsys):
+    a, b = str(runs["reference"]), str(runs["corrected"])
+    assert cli_main(["bench", "compare", a, b, "--out", str(tmp_path / "refused")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    assert "with the reference rules" in err and "with the corrected rules" in err and "--rules corrected" in err
+    assert not (tmp_path / "refused").exists()
+    # read under one rules, the same trajectories give the same verdicts: nothing changed
+    for rules, rate in (("corrected", 1.0), ("reference", 0.0)):
+        assert cli_main(["bench", "compare", a, b, "--rules", rules, "--out", str(tmp_path / rules)]) == 0
+        out = capsys.readouterr().out
+        result = json.loads((tmp_path / rules / "compare.json").read_text())
+        total = next(g for g in result["groups"] if g["track"] == "all")
+        assert (result["rules"], total["n"], total["a"], total["b"], result["changed"]) == (rules, 2, rate, rate, [])
+        assert f"Open6DOR verdicts under the `{rules}` rules" in out and "No task changed." in out
+
+
 def test_bench_compare_draws_both_runs_with_the_paired_intervals(runs, tmp_path, capsys):
-    assert cli_main(["bench", "compare", str(runs["reference"]), str(runs["corrected"]), "--out", str(tmp_path)]) == 0
+    assert cli_main(["bench", "compare", str(runs["reference"]), str(runs["corrected"]), "--rules", "corrected",
+                     "--out", str(tmp_path)]) == 0
     result = json.loads((tmp_path / "compare.json").read_text())
     assert "](compare_success.png)" in (tmp_path / "compare.md").read_text()
     assert _png_size(tmp_path / "compare_success.png") == plots.SIZE_PX
     data = plots.compare_data(result["groups"])
     total = data["labels"].index("full all")
-    # both tasks gained (reference failure -> corrected success): Agresti-Min with gained 2, lost 0, n 2:
-    # centre 2 / 4 = 0.5, var (3 - 4 / 4) / 16 = 0.125, half 1.96 * 0.35355 = 0.69296 -> [-0.193, 1] (clipped)
-    assert (data["a"][total], data["b"][total], data["difference"][total]) == (0.0, 100.0, 100.0)
-    assert data["low"][total] == pytest.approx(100 * (0.5 - 1.959964 * math.sqrt(0.125)), abs=1e-3)
-    assert data["high"][total] == 100.0
+    # no pair changed: Agresti-Min with gained 0, lost 0, n 2: centre 0, var (0 + 1 - 0) / 16 = 0.0625,
+    # half 1.96 * 0.25 = 0.48999 -> [-0.49, 0.49]
+    assert (data["a"][total], data["b"][total], data["difference"][total]) == (100.0, 100.0, 0.0)
+    assert data["low"][total] == pytest.approx(-100 * 1.959964 * 0.25, abs=1e-3)
+    assert data["high"][total] == pytest.approx(100 * 1.959964 * 0.25, abs=1e-3)
     assert math.isnan(data["low"][data["labels"].index("full position L1")])  # one task: no interval
 
 

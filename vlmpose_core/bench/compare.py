@@ -8,7 +8,10 @@ and the tasks whose outcome changed.
 
 A task id names the same task in two runs only when they ran the same suite: the same folder,
 or the synthetic suite with the same seed, tracks and up axis (from each run's ``bench.json``).
-Runs that differ there are refused rather than paired.
+Runs that differ there are refused rather than paired, and so are runs whose verdicts used
+different Open6DOR rules (``vlmpose bench --rules``), unless ``--rules`` names the rules to read
+both under: every Open6DOR row holds its verdict under each rules (``by_rules``), so that needs
+no re-run.
 """
 
 from __future__ import annotations
@@ -20,13 +23,23 @@ from typing import Any
 from vlmpose_core.errors import VlmposeError
 
 
-def _rows(run: Path) -> dict[tuple[str, str], dict]:
+def _rows(run: Path, rules: str | None = None) -> dict[tuple[str, str], dict]:
+    """(config, task id) -> row; with ``rules``, each Open6DOR row's verdict under those rules."""
+    from vlmpose_core.bench.report import rows_under
     from vlmpose_core.bench.runner import read_results
 
     path = Path(run) / "results.jsonl"
     if not path.is_file():
         raise VlmposeError(f"{run} is not a vlmpose bench output (no results.jsonl)")
-    return {(r.get("config") or "full", r["task_id"]): r for r in read_results(path)}
+    rows = read_results(path)
+    if rules is not None:
+        only = sorted({r.get("rules", "corrected") for r in rows
+                       if not r.get("by_rules") and r["status"] != "error"} - {"corrected", rules})
+        if only:  # Open6DOR rows recorded before both verdicts were kept
+            raise VlmposeError(f"{run} holds tasks scored with the {only[0]} rules only, so they cannot be read "
+                               f"under the {rules} rules; compare it without --rules, with a run of its own rules")
+        rows = rows_under(rows, rules)
+    return {(r.get("config") or "full", r["task_id"]): r for r in rows}
 
 
 SAME_TASKS_KEYS = ("suite", "seed", "tracks", "up")
@@ -52,8 +65,26 @@ def check_same_tasks(run_a: str | Path, run_b: str | Path) -> None:
                                f"{b.get(key)!r} in B), so their task ids do not name the same tasks")
 
 
-def compare_runs(run_a: str | Path, run_b: str | Path) -> dict[str, Any]:
-    """``{"a", "b", "tasks", "only_a", "only_b", "no_verdict", "groups", "changed"}`` (see the module docstring).
+def run_rules(run: str | Path) -> str:
+    """The Open6DOR scoring rules a run's verdicts used (``bench.json``; runs from before: corrected)."""
+    return _settings(Path(run)).get("rules") or "corrected"
+
+
+def check_same_rules(run_a: str | Path, run_b: str | Path) -> str:
+    """The rules both runs scored with; raise VlmposeError (one line) when they differ."""
+    a, b = run_rules(run_a), run_rules(run_b)
+    if a != b:
+        raise VlmposeError(f"{run_a} scored its verdicts with the {a} rules and {run_b} with the {b} rules, so a "
+                           "change could be the rules' alone; compare both under one with --rules corrected or "
+                           "--rules reference (every Open6DOR task holds its verdict under each)")
+    return a
+
+
+def compare_runs(run_a: str | Path, run_b: str | Path, rules: str | None = None) -> dict[str, Any]:
+    """``{"a", "b", "rules", "tasks", "only_a", "only_b", "no_verdict", "groups", "changed"}`` (see the module docstring).
+
+    rules : read both runs' Open6DOR verdicts under these rules (``corrected`` | ``reference``);
+        None: each run's own, which must be the same (:func:`check_same_rules`).
 
     tasks : ran by both with a verdict in both; no_verdict : ran by both, skipped by the evaluator in one.
 
@@ -63,8 +94,9 @@ def compare_runs(run_a: str | Path, run_b: str | Path) -> dict[str, Any]:
     """
     from vlmpose_core.bench.stats import paired_difference
 
-    a, b = _rows(run_a), _rows(run_b)
     check_same_tasks(run_a, run_b)
+    rules = rules or check_same_rules(run_a, run_b)
+    a, b = _rows(run_a, rules), _rows(run_b, rules)
     both = sorted(k for k in set(a) & set(b) if a[k]["success"] is not None and b[k]["success"] is not None)
     if not both:
         raise VlmposeError(f"{run_a} and {run_b} have no finished task in common (same configuration and task id)")
@@ -81,7 +113,7 @@ def compare_runs(run_a: str | Path, run_b: str | Path) -> dict[str, Any]:
                     "b": paired["b"], "difference": paired["difference"], "ci95": paired["ci95"]})
     changed = [{"config": k[0], "task_id": k[1], "track": a[k]["track"], "level": a[k]["level"],
                 "a": a[k]["success"], "b": b[k]["success"]} for k in both if a[k]["success"] != b[k]["success"]]
-    return {"a": str(run_a), "b": str(run_b), "tasks": len(both), "only_a": len(set(a) - set(b)),
+    return {"a": str(run_a), "b": str(run_b), "rules": rules, "tasks": len(both), "only_a": len(set(a) - set(b)),
             "only_b": len(set(b) - set(a)), "no_verdict": len(set(a) & set(b)) - len(both), "groups": out,
             "changed": changed}
 
@@ -98,7 +130,8 @@ def compare_markdown(result: dict[str, Any], plot: str | None = None) -> str:
 
     lines = [f"# Bench compare: A = `{result['a']}`, B = `{result['b']}`", "",
              f"{result['tasks']} tasks in both ({result['only_a']} only in A, {result['only_b']} only in B, "
-             f"{result['no_verdict']} without a verdict in one of them).", "",
+             f"{result['no_verdict']} without a verdict in one of them). Open6DOR verdicts under the "
+             f"`{result.get('rules', 'corrected')}` rules.", "",
              "| config | track | level | n | A | B | B - A | 95% interval |",
              "| --- | --- | --- | ---: | ---: | ---: | ---: | --- |"]
     for g in result["groups"]:

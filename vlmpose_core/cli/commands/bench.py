@@ -42,9 +42,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="extra configurations run on the same tasks, e.g. 'full,no-axes,euler' or 'paper'")
     parser.add_argument("--oracle-target", action="store_true",
                         help="give the loop the task's target and related objects (skips selection)")
-    parser.add_argument("--rules", choices=("corrected", "reference"), default="corrected",
+    parser.add_argument("--rules", choices=("corrected", "reference"), default=None,
                         help="Open6DOR scoring rules: corrected (default; ours where the reference evaluator is "
-                             "ambiguous) or reference (its behaviour, for published tables); synthetic tasks: corrected")
+                             "ambiguous) or reference (its behaviour, for published tables); synthetic tasks: "
+                             "corrected; with compare: read both runs under these rules")
     parser.add_argument("--out", metavar="DIR", help="output folder (resumable; required to run a suite)")
     parser.add_argument("compare_runs", nargs="*", metavar="compare RUN_A RUN_B",
                         help="compare two finished runs per track and level (see vlmpose_core/bench/compare.py)")
@@ -172,8 +173,8 @@ def run(args: argparse.Namespace) -> int:
     _check_model(args.model, options)
     suite = args.suite
     synthetic = suite == "synthetic"
-    rules = "corrected" if synthetic else args.rules
-    if synthetic and args.rules != "corrected":
+    rules = "corrected" if synthetic else (args.rules or "corrected")
+    if synthetic and args.rules not in (None, "corrected"):
         print("vlmpose bench: --rules applies to Open6DOR V2 task folders; the synthetic suite is scored "
               "with its own criteria (recorded as corrected)", file=sys.stderr)
     configs = [BenchConfig(name=n, loop=_loop_config(args, _parse_config(n)), model=args.model,
