@@ -151,6 +151,57 @@ def test_bench_compare_draws_both_runs_with_the_paired_intervals(runs, tmp_path,
     assert math.isnan(data["low"][data["labels"].index("full position L1")])  # one task: no interval
 
 
+@pytest.fixture(scope="module")
+def broken_suite(tmp_path_factory):
+    """A real 'behind' task whose depth file is broken, so its run ends in an error before any step:
+    the reference scores the missing output/result.json as the target at [0, 0, 0], which is behind
+    the box (x 0.445), so under its rules the task succeeds; and one good task beside it."""
+    from vlmpose_core.open6dor.task import make_task_folder
+    from vlmpose_core.scene.assets import Placement, tabletop_scene
+
+    root = tmp_path_factory.mktemp("o6err") / "o6"
+    scene = tabletop_scene([Placement("mug", 0.15, 0.1), Placement("box", 0.0, -0.1)])
+    broken = make_task_folder(root / "task_refine_pos" / "behind" / "mug_behind", scene, target="mug",
+                              references=["box"], position_tag="behind", size=(240, 160))
+    for depth in broken.glob("isaac_render-depth-*.npy"):
+        depth.write_bytes(b"not a numpy file")
+    scene = tabletop_scene([Placement("mug", 0.0, 0.15), Placement("box", -0.15, 0.0), Placement("bowl", 0.15, 0.0)])
+    make_task_folder(root / "task_refine_pos" / "between" / "mug_between", scene, target="mug",
+                     references=["box", "bowl"], position_tag="between", size=(240, 160))
+    return root
+
+
+def test_an_error_fails_under_corrected_and_takes_the_reference_fallback_under_reference(broken_suite, tmp_path,
+                                                                                          capsys):
+    broken, between = "task_refine_pos__behind__mug_behind", "task_refine_pos__between__mug_between"
+    outs = {}
+    for rules in ("corrected", "reference"):
+        outs[rules] = out = tmp_path / rules
+        proc = bench("--suite", str(broken_suite), "--model", "heuristic", *SMALL, "--rules", rules,
+                     "--out", str(out))
+        assert proc.returncode == 0, proc.stderr
+        rows = {r["task_id"]: r for r in rows_of(out)}
+        row = rows[broken]
+        assert row["status"] == "error" and "depth" in row["error"]
+        assert (row["by_rules"]["corrected"]["success"], row["by_rules"]["reference"]["success"]) == (False, True)
+        assert row["by_rules"]["why"].startswith("5: no prediction")
+        assert (row["success"], row["position_success"]) == ((True, True) if rules == "reference" else (False, False))
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["errors"] == 1
+        both = summary["by_rules"]  # the error is in the rules table: corrected 0/1 + the between task's 1/1
+        assert both["corrected"]["position"] == {"n": 2, "success_rate": 0.5}
+        assert both["reference"]["position"] == {"n": 2, "success_rate": 0.5}  # fallback success, typo failure
+        assert {d["task_id"] for d in both["differ"]} == {broken, between}
+        report = (out / "report.md").read_text()
+        assert f"`{broken}` (position level 0): corrected failure, reference success — 5: no prediction" in report
+    # the reference's own rates count the fallback: level1 (side tags) 1/1, level2 (between) 0/1
+    rates = json.loads((outs["reference"] / "summary.json").read_text())["by_rules"]["reference_rates"]
+    assert rates["position"] == pytest.approx({"all": 1 / (2 + 1e-5), "level1": 1 / (1 + 1e-5), "level2": 0.0})
+    # the two runs read under one rules pair up exactly
+    assert cli_main(["bench", "compare", str(outs["corrected"]), str(outs["reference"]), "--rules", "reference"]) == 0
+    assert "No task changed." in capsys.readouterr().out
+
+
 def test_help_does_not_import_matplotlib():
     import subprocess
     import sys

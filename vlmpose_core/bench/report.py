@@ -1,7 +1,8 @@
 """``summary.json`` and ``report.md`` of a benchmark run, computed only from ``results.jsonl``.
 
 Rates are in [0, 1]; a row with ``status: "error"`` counts as a failure (its success
-fields are false). Rows whose ``success`` is null (Open6DOR tasks the reference evaluator
+fields are false), except an Open6DOR task under the reference rules, which the reference
+scores as a missing prediction (its fallback; the row's own fields say so). Rows whose ``success`` is null (Open6DOR tasks the reference evaluator
 skips: no usable rotation annotation) are left out of the rates that need them and
 counted as ``skipped``. ``calls.<role>.per_task`` is the mean number of calls per task
 over every row; ``seconds`` are over every call of that role, wall time with the
@@ -63,7 +64,7 @@ def summarize(rows: Sequence[dict]) -> dict:
     max_it = max([int(k) for r in rows for k in (r.get("success_at") or {})] or [0])
     vs_iter = {}
     for m in range(1, max_it + 1):
-        vals = [False if r["status"] == "error" else (r.get("success_at") or {}).get(str(m)) for r in rows
+        vals = [r["success"] if r["status"] == "error" else (r.get("success_at") or {}).get(str(m)) for r in rows
                 if r["status"] == "error" or r.get("success_at")]
         vs_iter[str(m)] = _rate(vals)
     prompt = [r["tokens"]["prompt"] for r in rows if (r.get("tokens") or {}).get("prompt") is not None]
@@ -90,7 +91,7 @@ def rows_under(rows: Sequence[dict], rules: str) -> list[dict]:
     out = []
     for r in rows:
         other = (r.get("by_rules") or {}).get(rules)
-        if other is None or r["status"] == "error":
+        if other is None:
             out.append(r)
             continue
         out.append({**r, **{k: other[k] for k in ("success", "position_success", "rotation_success")}, "rules": rules})
@@ -114,8 +115,7 @@ def rules_comparison(rows: Sequence[dict], rules: str) -> dict | None:
     out["differ"] = [{"config": r.get("config"), "task_id": r["task_id"], "track": r["track"], "level": r["level"],
                       "corrected": r["by_rules"]["corrected"]["success"],
                       "reference": r["by_rules"]["reference"]["success"], "why": r["by_rules"].get("why")}
-                     for r in both if r["status"] != "error"
-                     and r["by_rules"]["corrected"]["success"] != r["by_rules"]["reference"]["success"]]
+                     for r in both if r["by_rules"]["corrected"]["success"] != r["by_rules"]["reference"]["success"]]
     if rules == "reference":
         out["reference_rates"] = reference_rates(rows_under(both, "reference"))
     return out
@@ -154,7 +154,7 @@ def _num(x, fmt: str = "{:.2f}") -> str:
 
 def success_vs_iterations(summary: Mapping, rows: Sequence[dict]) -> dict[str, dict[str, float | None]]:
     """``{track: {"m": rate}}`` for position, rotation, 6dof and all (tracks with rows only): success had
-    the first configuration's runs been capped at m iterations (an error is a failure at every m)."""
+    the first configuration's runs been capped at m iterations (an error keeps its verdict at every m)."""
     keys = sorted(summary.get("success_vs_max_iterations") or {}, key=int)
     if not keys:
         return {}
@@ -164,7 +164,7 @@ def success_vs_iterations(summary: Mapping, rows: Sequence[dict]) -> dict[str, d
         mine = [r for r in first_rows if track == "all" or r["track"] == track]
         mine = [r for r in mine if r["status"] == "error" or r.get("success_at")]
         if mine:
-            out[track] = {k: _rate(False if r["status"] == "error" else r["success_at"].get(k) for r in mine)
+            out[track] = {k: _rate(r["success"] if r["status"] == "error" else r["success_at"].get(k) for r in mine)
                           ["success_rate"] for k in keys}
     return out
 
@@ -301,8 +301,9 @@ def _rules_section(summary: Mapping) -> list[str]:
         return []
     out = ["", "## Open6DOR scoring rules: corrected vs. reference (%)", "",
            f"This run's verdicts use the `{summary.get('rules')}` rules; every Open6DOR task was also scored the "
-           "other way (`vlmpose_core/open6dor/evaluate.py` lists where the rules part). Tasks that ended in an "
-           "error fail under both and are left out here.", "",
+           "other way (`vlmpose_core/open6dor/evaluate.py` lists where the rules part). A task that ended in an "
+           "error left no prediction: it fails under corrected, and under reference it is scored as the reference "
+           "scores a missing output/result.json (the target at [0, 0, 0], no rotation).", "",
            "| Rules | Position | Rotation | 6-DoF | Overall |", "|---|---|---|---|---|"]
     for name in ("corrected", "reference"):
         out.append(f"| {name} | " + " | ".join(_pct(both[name][k]) for k in ("position", "rotation", "6dof", "overall"))

@@ -104,13 +104,36 @@ def _score_open6dor(ref: TaskRef, result_json: dict, session_dir: Path,
 
     path = write_prediction(session_dir, result_json)
     pred = None if path is None else json.loads(Path(path).read_text())
-    lines = {r: score_prediction(ref.config, pred, track=ref.track, name=ref.task_id, rules=r,
-                                 error=None if pred is not None else "the run produced no target pose") for r in RULES}
-    line = lines[rules]
+    line, by_rules = _open6dor_verdicts(ref, pred, None if pred is not None else "the run produced no target pose",
+                                        rules)
+    return Score(line["position_success"], line["rotation_success"], line["rotation_deviation_deg"]), None, by_rules
+
+
+def _open6dor_verdicts(ref: TaskRef, pred: dict | None, error: str | None, rules: str) -> tuple[dict, dict]:
+    """(the score line under ``rules``, ``by_rules``: the verdict fields under every rules and ``why`` they differ).
+
+    pred : the prediction dict, or None when the run left none (``error`` says why): corrected
+        rules fail it, reference rules score it as the reference scores a missing ``output/result.json``.
+    """
+    from vlmpose_core.open6dor.evaluate import RULES, score_prediction, why_rules_differ
+
+    lines = {r: score_prediction(ref.config, pred, track=ref.track, name=ref.task_id, rules=r, error=error)
+             for r in RULES}
     by_rules = {r: {k: lines[r][k] for k in ("success", "position_success", "rotation_success",
                                               "rotation_deviation_deg")} for r in RULES}
     by_rules["why"] = why_rules_differ(ref.config, lines["corrected"], lines["reference"])
-    return Score(line["position_success"], line["rotation_success"], line["rotation_deviation_deg"]), None, by_rules
+    return lines[rules], by_rules
+
+
+def _error_verdicts(ref: TaskRef, error: str | None, rules: str) -> dict | None:
+    """``by_rules`` of an Open6DOR task that ended in an error (no prediction), or None (synthetic,
+    or a task config even the evaluator cannot read: a failure under both rules)."""
+    if ref.kind != "open6dor" or ref.config is None:
+        return None
+    try:
+        return _open6dor_verdicts(ref, None, f"the run ended in an error ({error})", rules)[1]
+    except VlmposeError:
+        return None
 
 
 def _success_at(ref: TaskRef, scene, engine, max_iterations: int, rules: str = "corrected") -> dict[str, bool | None]:
@@ -162,11 +185,15 @@ def make_row(ref: TaskRef, cfg: BenchConfig, *, status: str, error: str | None, 
     wall : role -> wall seconds of each of its steps, rendering and model call included
         (the paper's seconds per call); the model-only seconds go to ``model_seconds``.
     by_rules : Open6DOR tasks: ``{"corrected": {...}, "reference": {...}, "why"}`` (the verdict
-        fields under each rules; ``why`` the departure that makes them differ, or None).
+        fields under each rules; ``why`` the departure that makes them differ, or None). An error
+        row of an Open6DOR task gets them too (no prediction: a failure under corrected, the
+        reference's fallback under reference), and its own verdict is the one of ``cfg.rules``.
     ``rules`` names the rules the row's own verdict used (``corrected`` for synthetic tasks).
     """
     calls, secs, tokens, cost = _percall(result_calls)
     is_error = status == "error"
+    if is_error and by_rules is None:
+        by_rules = _error_verdicts(ref, error, cfg.rules)
     success = False if is_error or score is None else score.success
     if not is_error and score is not None and ref.kind == "open6dor" and score.rotation_success is None \
             and ref.track in ("rotation", "6dof"):
@@ -176,6 +203,9 @@ def make_row(ref: TaskRef, cfg: BenchConfig, *, status: str, error: str | None, 
     if is_error:
         pos = False if ref.track in ("position", "6dof") else None
         rot = False if ref.track in ("rotation", "6dof") else None
+        if by_rules is not None:  # reference rules: scored as the reference scores a missing prediction
+            own = by_rules[cfg.rules]
+            success, pos, rot = own["success"], own["position_success"], own["rotation_success"]
     strict = None
     if success is not None:
         strict = bool(success and (physical is None or physical.get("ok") is not False))

@@ -348,14 +348,14 @@ def reference_rates(lines: list[dict]) -> dict[str, dict[str, float]]:
                 mine.setdefault(f"level{line['level'] + 1}", []).append(ok)
             mine.setdefault("all", []).append(ok)
         elif track == "rotation":
-            if line["rotation_success"] is None and line["error"] is None:
+            if line["success"] is None:  # skipped (an error line is a failure, not a skip)
                 continue
             ok = int(bool(line["rotation_success"]))
             mine.setdefault(f"level{int(line['level'] or 0) + 1}", []).append(ok)
             mine.setdefault("all", []).append(ok)
         else:
             mine.setdefault("pos", []).extend([int(bool(line["position_success"]))] * 2)
-            if line["rotation_success"] is None and line["error"] is None:
+            if line["success"] is None:  # skipped (an error line is a failure, not a skip)
                 continue
             mine.setdefault("rot", []).append(int(bool(line["rotation_success"])))
             mine.setdefault("all", []).append(int(bool(line["success"])))
