@@ -68,6 +68,7 @@ def snapshot(engine: Engine) -> dict:
         "config": engine.config.to_json(),
         "renames": dict(engine._log_state.renames),
         "abandoned": [r.index for r in engine.abandoned],
+        "template_texts": engine.template_texts,
         "names": list(engine.scene.names),
         "chain": [r.index for r in engine.chain()],
         "status": engine.status, "error": engine.error, "target": engine.target,

@@ -420,6 +420,7 @@ def _edit_steps(change):
 
 
 def _step_index(lines: list[str], i: int, value) -> list[str]:
+    i = [n for n, line in enumerate(lines) if json.loads(line).get("event") == "step"][i]  # the i-th step's line
     record = json.loads(lines[i])
     record["index"] = value
     return lines[:i] + [json.dumps(record)] + lines[i + 1:]

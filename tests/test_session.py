@@ -162,7 +162,8 @@ def test_resume_after_kill_mid_step(kitchen_path, tmp_path):
         proc.send_signal(signal.SIGKILL)
         proc.wait()
     before = (out / "steps.jsonl").read_text().splitlines()
-    assert [json.loads(x)["kind"] for x in before] == ["evaluate", "propose", "apply", "evaluate"]
+    assert [json.loads(x)["kind"] for x in before if json.loads(x)["event"] == "step"] == \
+        ["evaluate", "propose", "apply", "evaluate"]
     assert not (out / "result.json").exists()
     _spec(tmp_path / "answers.json")  # the rerun answers at once
     rerun = subprocess.run(argv, capture_output=True, text=True, cwd=tmp_path, timeout=120)
@@ -170,10 +171,10 @@ def test_resume_after_kill_mid_step(kitchen_path, tmp_path):
     assert "resuming the session" in rerun.stderr and "at step 4" in rerun.stderr
     assert "step 4 propose (iteration 2/3) [scripted:" in rerun.stderr  # progress on stderr
     after = (out / "steps.jsonl").read_text().splitlines()
-    assert after[:4] == before  # nothing done before the kill was lost or redone
-    kinds = [json.loads(x)["kind"] for x in after]
+    assert after[:len(before)] == before  # nothing done before the kill was lost or redone
+    kinds = [json.loads(x)["kind"] for x in after if json.loads(x)["event"] == "step"]
     assert kinds == ["evaluate", "propose", "apply"] * 3
-    assert [json.loads(x)["index"] for x in after] == list(range(9))
+    assert [json.loads(x)["index"] for x in after if json.loads(x)["event"] == "step"] == list(range(9))
     result = json.loads((out / "result.json").read_text())
     assert result["status"] == "max_iterations" and result["iterations"] == 3
 

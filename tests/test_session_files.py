@@ -79,10 +79,12 @@ def test_steps_are_appended_to_the_same_file_never_rewritten(kitchen_scene, tmp_
             engine.step()
             grown = follower.read()
         assert path.stat().st_ino == inode
-        assert path.read_bytes() == first + grown and grown.count(b"\n") == 2
-        assert [e["index"] for e in _jsonl_objects(path)] == [0, 1, 2, 3]
+        assert path.read_bytes() == first + grown
+        assert [json.loads(x)["event"] for x in grown.splitlines()].count("step") == 2
+        assert [e["index"] for e in _jsonl_objects(path) if e["event"] == "step"] == [0, 1, 2, 3]
         numbered = list(Session.open(tmp_path / "s").numbered_events())
-        assert [n for n, _ in numbered] == [1, 2, 3, 4] and numbered[3][1]["kind"] == "propose"
+        assert [n for n, _ in numbered] == list(range(1, len(_jsonl_objects(path)) + 1))
+        assert [e["kind"] for _, e in numbered if e["event"] == "step"][3] == "propose"
     finally:
         engine.close()
 
@@ -101,7 +103,7 @@ def test_a_torn_last_line_is_cut_and_the_run_resumes_and_finishes(session_copy, 
     assert err.splitlines()[0] == notes[0]  # said at once, before the first step
     assert len(notes) == 1 and f"({len(cut)} bytes" in notes[0] and str(steps) in notes[0], err
     assert "resuming the session" in err
-    events = _jsonl_objects(steps)
+    events = [e for e in _jsonl_objects(steps) if e["event"] == "step"]
     assert [e["index"] for e in events] == list(range(8)) and events[-1]["kind"] == "apply"
     assert steps.read_bytes().startswith(torn[:len(torn) - len(cut)])  # nothing before the tear was redone
     backups = list(session_copy.glob("steps.jsonl.torn-*"))
@@ -114,7 +116,7 @@ def test_a_reader_skips_a_torn_tail_without_cutting_it(session_copy):
     steps.write_bytes(steps.read_bytes()[:-25])
     before = steps.read_bytes()
     session = Session.open(session_copy)
-    assert len(list(session.events())) == 7 and session.repaired is None
+    assert [e["event"] for e in session.events()].count("step") == 7 and session.repaired is None
     assert steps.read_bytes() == before  # only a writer (holding the lock) cuts
 
 

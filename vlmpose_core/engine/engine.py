@@ -159,6 +159,12 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         """Steps a stop abandoned while their model call was in flight (part of no chain)."""
         return list(self._log_state.abandoned)
 
+    @property
+    def template_texts(self) -> dict[str, str]:
+        """Template version -> text, for every version this session's steps used (recorded once each;
+        empty for sessions written before texts were kept)."""
+        return dict(self._log_state.template_texts)
+
     def _record(self, event) -> None:
         """Write ``event`` to the session, then apply it: every change of the recorded state goes here.
 

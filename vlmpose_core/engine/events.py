@@ -9,7 +9,7 @@ before it.
 
 Events are pydantic models tagged by ``event`` (a discriminated union, :data:`Event`); each
 carries ``v``, the version of its own schema (1 today; 2 for ``step``, which added
-``prompt_versions``). Readers skip event types they do not know (:func:`parse_event` returns
+``prompt_versions``, whose texts ``template_text`` events keep, once per session). Readers skip event types they do not know (:func:`parse_event` returns
 None), so a newer writer's extra events do not break an older reader. Format version 1 sessions hold the same events, minus ``rename`` (their renames
 are in the header; :func:`legacy_rename_events` turns them into events).
 """
@@ -145,6 +145,18 @@ class StepTemplatesEvent(_AtPosition):
     templates: dict[str, str] = Field(default_factory=dict)
 
 
+class TemplateTextEvent(_Event):
+    """The text of template version ``version`` (:func:`vlmpose_core.engine.prompts.template_version`),
+    written once per session just before the first step that used it; ``name`` is the template it
+    was first used as. Steps name versions only (``prompt_versions``); this is where their texts are.
+    """
+
+    event: Literal["template_text"] = "template_text"
+    version: str
+    name: str
+    text: str
+
+
 class ConfigEvent(_Event):
     """LoopConfig fields changed between steps."""
 
@@ -162,12 +174,12 @@ class RenameEvent(_Event):
 
 Event = Annotated[Union[StepEvent, OverrideEvent, BranchEvent, CheckoutEvent, StopEvent, ResumeEvent,
                         AbandonedEvent, SetAgentEvent, SetTemplateEvent, StepTemplatesEvent, ConfigEvent,
-                        RenameEvent], Field(discriminator="event")]
+                        RenameEvent, TemplateTextEvent], Field(discriminator="event")]
 """Any session event."""
 EVENT_TYPES: dict[str, type[_Event]] = {
     cls.model_fields["event"].default: cls
     for cls in (StepEvent, OverrideEvent, BranchEvent, CheckoutEvent, StopEvent, ResumeEvent, AbandonedEvent,
-                SetAgentEvent, SetTemplateEvent, StepTemplatesEvent, ConfigEvent, RenameEvent)}
+                SetAgentEvent, SetTemplateEvent, StepTemplatesEvent, ConfigEvent, RenameEvent, TemplateTextEvent)}
 """Event tag -> its model (the list ARCHITECTURE.md documents; a test keeps them equal)."""
 _ADAPTER: TypeAdapter = TypeAdapter(Event)
 
@@ -212,6 +224,8 @@ class LogState:
     ``set_template`` edits).  config : the LoopConfig in use.
     renames : original object name -> current name.  given_target, given_related : names given
     at the start (current names).  abandoned : records of abandoned steps.
+    template_texts : template version -> its text, for the versions steps of this session used
+    (sessions written before texts were kept have none).
     """
 
     models: dict[str, ModelSpec]
@@ -227,6 +241,7 @@ class LogState:
     step_templates: dict[tuple[int, int | None], dict[str, str]] = field(default_factory=dict)
     renames: dict[str, str] = field(default_factory=dict)
     abandoned: list[Any] = field(default_factory=list)
+    template_texts: dict[str, str] = field(default_factory=dict)
 
     @property
     def position(self) -> tuple[int, int | None]:
@@ -334,10 +349,14 @@ def _rename(state: LogState, ev: RenameEvent) -> None:
     state.given_related = [ev.new if n == ev.old else n for n in state.given_related]
 
 
+def _template_text(state: LogState, ev: TemplateTextEvent) -> None:
+    state.template_texts.setdefault(ev.version, ev.text)  # once per session; a repeat changes nothing
+
+
 _HANDLERS = {StepEvent: _step, OverrideEvent: _override, BranchEvent: _branch, CheckoutEvent: _checkout,
              StopEvent: _stop, ResumeEvent: _resume, AbandonedEvent: _abandoned, SetAgentEvent: _set_agent,
              SetTemplateEvent: _set_template, StepTemplatesEvent: _step_templates, ConfigEvent: _config,
-             RenameEvent: _rename}
+             RenameEvent: _rename, TemplateTextEvent: _template_text}
 
 
 def legacy_rename_events(renames: Mapping[str, str]) -> list[RenameEvent]:

@@ -20,7 +20,7 @@ class StepInputs:
     """Preparation of a :class:`PendingStep` (uses the Engine's scene, config, prompts, models)."""
 
     def _prepare(self, st, kind: str, iteration: int) -> PendingStep:
-        from vlmpose_core.engine.prompts import build_request, prompt_versions
+        from vlmpose_core.engine.prompts import build_request, prompt_texts
 
         role = STEP_ROLE[kind]
         templates = dict(self._log_state.step_templates.get(self._log_state.position) or {})
@@ -72,7 +72,7 @@ class StepInputs:
         request = build_request(kind, prompts, self.config, state, images, memory, st.chain)
         return PendingStep(model=self.models[role]["model"], request=request, cameras=tuple(cameras), labels=labels,
                            waits_for_person=self.waiting_for_person,
-                           prompt_versions=prompt_versions(prompts, kind, self.config, memory), **common)
+                           prompt_texts=prompt_texts(prompts, kind, self.config, memory), **common)
 
     def _framing_arrows(self, camera, target: str, poses):
         """``camera`` pulled back (same direction) until the target and its arrows, letters included, fit."""

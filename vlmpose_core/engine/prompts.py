@@ -177,9 +177,14 @@ def templates_used(kind: str, config, memory: Sequence[MemoryTurn] = ()) -> tupl
     return tuple(names)
 
 
+def prompt_texts(prompts: "PromptSet", kind: str, config, memory: Sequence[MemoryTurn] = ()) -> dict[str, str]:
+    """Template name -> the text ``prompts`` holds, for each template a step of ``kind`` uses."""
+    return {name: prompts.text(name) for name in templates_used(kind, config, memory)}
+
+
 def prompt_versions(prompts: "PromptSet", kind: str, config, memory: Sequence[MemoryTurn] = ()) -> dict[str, str]:
     """Template name -> :func:`template_version` of the text ``prompts`` holds, for each template the step uses."""
-    return {name: template_version(prompts.text(name)) for name in templates_used(kind, config, memory)}
+    return {name: template_version(text) for name, text in prompt_texts(prompts, kind, config, memory).items()}
 
 
 def check_template(name: str, text: str) -> None:

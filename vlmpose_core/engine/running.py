@@ -105,7 +105,7 @@ class StepRunner:
                 rec.model = reply.model or pending.model
                 rec.attempts = [_attempt_json(a) for a in reply.attempts]
             except StepAbandoned:
-                self._abandoned(rec, flight)
+                self._abandoned(rec, flight, pending.prompt_texts)
                 raise
             except VlmposeError as exc:
                 rec.error = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
@@ -119,6 +119,7 @@ class StepRunner:
                     rec.take_selection()
                 rec.pose_after = rec.pose_before
             rec.seconds = time.time() - started
+            self._record_template_texts(pending.prompt_texts)
             self._record(ev.StepEvent(record=rec))
             rec = self.steps[rec.index]  # the record as stored (what a key-shaped string became)
             if self.session is not None and self.next_step() is None:
@@ -130,13 +131,23 @@ class StepRunner:
                 self._stop_here(flight.reason)
         return rec
 
-    def _abandoned(self, rec: StepRecord, flight: InFlight) -> None:
+    def _abandoned(self, rec: StepRecord, flight: InFlight, texts: Mapping[str, str]) -> None:
         """Record an abandoned step (an "abandoned" event, not a step) and stop the branch before it."""
         with self._lock:
             rec.error = f"abandoned: {flight.reason} while the model call was in flight"
             rec.seconds = time.time() - rec.started_at
+            self._record_template_texts(texts)
             self._record(ev.AbandonedEvent(step=rec.to_json()))
             self._stop_here(flight.reason)
+
+    def _record_template_texts(self, texts: Mapping[str, str]) -> None:
+        """A ``template_text`` event for each template text (name -> text) this session has not kept yet."""
+        from vlmpose_core.engine.prompts import template_version
+
+        for name, text in texts.items():
+            version = template_version(text)
+            if version not in self._log_state.template_texts:
+                self._record(ev.TemplateTextEvent(version=version, name=name, text=text))
 
     def _refuse_while_running(self) -> None:
         if self._inflight is not None:

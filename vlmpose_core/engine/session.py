@@ -11,7 +11,7 @@ Layout of a session folder::
     steps.jsonl      append-only events, one JSON object a line, each with an "event" tag:
                      the types of :data:`vlmpose_core.engine.events.EVENT_TYPES` (step, override,
                      branch, checkout, stop, resume, abandoned, set_agent, set_template,
-                     step_templates, config, rename)
+                     step_templates, config, rename, template_text)
     images/          PNG files referenced by name from step records
     scene/           the scene file or folder itself, when embedded (``--embed-scene``, :func:`embed_scene`)
     result.json      written by ``vlmpose run`` (DESIGN.md schema)

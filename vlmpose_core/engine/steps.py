@@ -41,7 +41,8 @@ class PendingStep:
     action : for apply, the proposer's (typed) answer that will be applied.
     pose_before : (4, 4) current target pose (None before selection).
     templates : templates edited for this step only (see :attr:`StepRecord.templates`).
-    prompt_versions : template name -> version of each template the request was filled from.
+    prompt_texts : template name -> the text of each template the request was filled from
+        (:attr:`prompt_versions` names their versions).
     """
 
     index: int
@@ -57,7 +58,14 @@ class PendingStep:
     action: AnyAnswer | None = None
     pose_before: np.ndarray | None = None
     templates: Mapping[str, str] = field(default_factory=dict)
-    prompt_versions: Mapping[str, str] = field(default_factory=dict)
+    prompt_texts: Mapping[str, str] = field(default_factory=dict)
+
+    @property
+    def prompt_versions(self) -> dict[str, str]:
+        """Template name -> :func:`~vlmpose_core.engine.prompts.template_version` of its text."""
+        from vlmpose_core.engine.prompts import template_version
+
+        return {name: template_version(text) for name, text in self.prompt_texts.items()}
 
     @property
     def images(self) -> list[np.ndarray]:
