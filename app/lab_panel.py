@@ -6,7 +6,8 @@ model calls with its own concurrency while the tab stays usable. Its output fold
 ``SESSION/lab/<YYYYmmdd-HHMMSS>/`` with the files the CLI writes (``lab.json``, ``compare.jsonl``,
 ``summary.json``, ``report.md``) and ``prompts/``, the variant's templates when the variant is the
 Prompts tab's text box. Choosing a changed step selects it in this tab's timeline and shows both
-answers and the template diff.
+answers and the template diff: the exact text the step was asked with (its session keeps each
+template text once, by version) against the variant's.
 """
 
 from __future__ import annotations
@@ -35,7 +36,9 @@ class LabPanel:
         self.stop_event = threading.Event()
         self.out: Path | None = None
         self.rows: dict[str, dict] = {}  # dropdown label -> compare.jsonl row of a changed step
-        self.diffs = ""  # the template diff of the last run (in use now -> variant)
+        self.variant: dict[str, str] = {}  # the last run's variant: template name -> text
+        self.in_use: dict[str, str] = {}  # the templates in use when it started (for steps that kept no text)
+        self.recorded_texts: dict[str, dict[str, tuple[str, str]]] = {}  # source -> version -> (name, text)
         gui.add_markdown("Ask the recorded steps of one role again with a prompt variant and compare the answers "
                          "(the same as `vlmpose prompts compare`). The variant is the **Prompts** tab's template "
                          "text, or a folder of templates.")
@@ -73,7 +76,8 @@ class LabPanel:
             self._say(f"**Lab:** {engine_ops.people_text(str(exc))}", error=True)
             return
         self.stop_event = threading.Event()
-        self.out, self.rows, self.diffs = job["out"], {}, job.pop("diffs")
+        self.out, self.rows, self.variant, self.in_use = job["out"], {}, job.pop("variant"), job.pop("in_use")
+        self.recorded_texts = {}
         self.changed.options, self.changed.value = (NO_STEP,), NO_STEP
         self.summary.content = self.answers.content = self.diff.content = ""
         self.run.disabled, self.stop.disabled = True, False
@@ -111,11 +115,10 @@ class LabPanel:
         else:
             name = self.tab.panels.prompt_role.value
             texts, prompts = {name: self.tab.panels.template.value}, out / "prompts"
-        diffs = "".join(engine_ops.diff_html(f"Template {name}: in use now → variant", engine.template(name), text,
-                                             ("in use", "variant")) for name, text in texts.items())
         return {"sources": sources, "keep": keep, "role": role, "model": model, "options": options, "out": out,
                 "prompts": prompts, "texts": texts if not self.folder.value.strip() else None,
-                "concurrency": int(self.concurrency.value), "session": source_key(session), "diffs": diffs}
+                "concurrency": int(self.concurrency.value), "session": source_key(session), "variant": texts,
+                "in_use": {name: engine.template(name) for name in texts}}
 
     def _run(self, job: dict[str, Any]) -> None:
         """The run's thread: the lab's own pool makes the calls; the progress line and the summary land here."""
@@ -165,7 +168,7 @@ class LabPanel:
             self.answers.content = self.diff.content = ""
             return
         self.answers.content = answers_markdown(row)
-        self.diff.content = self.diffs
+        self.diff.content = self.step_diff(row)
         engine = self.tab.engine
         from vlmpose_core.lab.compare import source_key
 
@@ -174,6 +177,42 @@ class LabPanel:
         else:
             self.answers.content += (f"\n\nA step of another session: `vlmpose-viewer --session {row['source']} "
                                      f"--step {row['step']}`")
+
+    def step_diff(self, row: dict) -> str:
+        """HTML: for each template of the variant the step used, the exact text it was asked with
+        (kept in its session, by version) -> the variant's text."""
+        from vlmpose_core.engine.prompts import template_version
+        from vlmpose_core.lab.versions import shipped_template_text
+
+        recorded = row.get("recorded_prompt_versions") or {}
+        texts = self._texts_of(row["source"])
+        parts = []
+        for name, variant in self.variant.items():
+            if recorded and name not in recorded:
+                continue  # a template of the variant this step was not filled from
+            version = recorded.get(name)
+            known = texts.get(version) or (shipped_template_text(version) if version else None)
+            new = f"variant (version {template_version(variant)})"
+            if known is not None:
+                parts.append(engine_ops.diff_html(f"Template {name}: recorded (version {version}) → {new}",
+                                                  known[1], variant, (f"recorded {version}", "variant")))
+                continue
+            why = (f"its text (version {version}) is not in the session" if version else
+                   "the step names no template version") + " (recorded before template texts were kept)"
+            parts.append(engine_ops.diff_html(f"Template {name}: {why}; in use at the run's start → {new}",
+                                              self.in_use.get(name, ""), variant, ("in use", "variant")))
+        return "".join(parts)
+
+    def _texts_of(self, source: str) -> dict[str, tuple[str, str]]:
+        """Version -> (name, text) of one session's kept template texts (read once per run)."""
+        from vlmpose_core.lab.versions import recorded_template_texts
+
+        if source not in self.recorded_texts:
+            try:
+                self.recorded_texts[source] = recorded_template_texts(source)
+            except VlmposeError:  # the folder went away or is damaged: the note says no text was found
+                self.recorded_texts[source] = {}
+        return self.recorded_texts[source]
 
     def close(self) -> None:
         """The tab closed: a lab run in flight stops making calls (what finished stays in its folder)."""

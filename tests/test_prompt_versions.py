@@ -1,10 +1,12 @@
-"""Prompt versions: every step names the content hashes of the templates its prompt was filled from."""
+"""Prompt versions: every step names the content hashes of the templates its prompt was filled from,
+and the session keeps each text once, so `vlmpose prompts list --show` prints the exact text a step used."""
 
 from __future__ import annotations
 
 import json
 
 from scripted_agent import NO, ROLES, YES, action, scripted_engine
+from vlmpose_core.cli.main import main as cli_main
 from vlmpose_core.engine.engine import Engine
 from vlmpose_core.engine.prompts import default_template, template_version
 
@@ -48,3 +50,73 @@ def test_a_version_2_session_without_prompt_versions_still_opens(kitchen_scene, 
     assert [r.prompt_versions for r in reopened.steps] == [{}] * 4
     assert [r.answer for r in reopened.steps] == [r.answer for r in engine.steps]
     assert reopened.status == "faithful"
+
+
+STRICT = default_template("evaluator") + "\nBe strict.\n"
+
+
+def _events(path) -> list[dict]:
+    return [json.loads(x) for x in path.read_text().splitlines()]
+
+
+def test_each_template_text_is_kept_once_before_its_first_step_and_shows_by_version(kitchen_scene, tmp_path,
+                                                                                     capsys):
+    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO, YES, YES], "proposer": [action((0.5, 0, 0))]},
+                                    session_dir=tmp_path / "s")
+    engine.set_template("evaluator", STRICT)
+    engine.run()
+    engine.set_template("evaluator", default_template("evaluator") + "\nNow lenient.\n")  # in use now, never used
+    events = _events(tmp_path / "s" / "steps.jsonl")
+    texts = [(i, e) for i, e in enumerate(events) if e["event"] == "template_text"]
+    used = {v for e in events if e["event"] == "step" for v in e["prompt_versions"].values()}
+    assert sorted(e["version"] for _, e in texts) == sorted(used) and len(used) == 6  # each once
+    for i, e in texts:
+        assert template_version(e["text"]) == e["version"]
+        first_step = next(j for j, s in enumerate(events) if s["event"] == "step"
+                          and e["version"] in s["prompt_versions"].values())
+        assert i < first_step and events[first_step]["prompt_versions"][e["name"]] == e["version"]
+    strict = template_version(STRICT)
+    assert engine.template_texts[strict] == STRICT
+
+    # reopened: the same texts; a step that reuses them writes none again, a new text is written once
+    engine.close()
+    reopened = Engine.open(tmp_path / "s", scene=kitchen_scene, agents={r: agent for r in ROLES})
+    assert reopened.template_texts == engine.template_texts
+    reopened.set_template("evaluator", STRICT)
+    reopened.rewind(3)
+    reopened.step()
+    assert len(_events(tmp_path / "s" / "steps.jsonl")) == len(events) + 3  # set_template, branch, the step only
+    reopened.set_template("evaluator", STRICT + "Twice.\n")
+    reopened.rewind(3)
+    reopened.step()
+    added = [e for e in _events(tmp_path / "s" / "steps.jsonl")[len(events) + 3:] if e["event"] == "template_text"]
+    assert [(e["name"], e["text"]) for e in added] == [("evaluator", STRICT + "Twice.\n")]
+    reopened.close()
+
+    # the CLI prints the exact text a step used, not the one in use now
+    assert cli_main(["prompts", "list", str(tmp_path / "s"), "--show", strict]) == 0
+    shown = capsys.readouterr()
+    assert shown.out == STRICT and f"template 'evaluator', version {strict}" in shown.err
+    assert cli_main(["prompts", "list", str(tmp_path / "s"), "--show", "0123456789ab"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "no template text of version 0123456789ab" in err
+
+
+def test_a_session_without_template_texts_opens_and_shows_only_shipped_versions(kitchen_scene, tmp_path, capsys):
+    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO, YES], "proposer": [action((0.5, 0, 0))]},
+                                    session_dir=tmp_path / "s")
+    engine.set_template("evaluator", STRICT)
+    engine.run()
+    engine.close()
+    path = tmp_path / "s" / "steps.jsonl"
+    kept = [line for line in path.read_text().splitlines() if json.loads(line)["event"] != "template_text"]
+    path.write_text("\n".join(kept) + "\n")  # as written before texts were kept
+    reopened = Engine.open(tmp_path / "s", scene=kitchen_scene, agents={r: agent for r in ROLES})
+    assert reopened.template_texts == {} and reopened.status == "faithful"
+    assert [r.prompt_versions for r in reopened.steps] == [r.prompt_versions for r in engine.steps]
+    reopened.close()
+    assert cli_main(["prompts", "list", str(tmp_path / "s"), "--show", template_version(STRICT)]) == 1
+    assert "sessions recorded before texts were kept" in capsys.readouterr().err
+    shipped = template_version(default_template("proposer"))
+    assert cli_main(["prompts", "list", str(tmp_path / "s"), "--show", shipped]) == 0
+    assert capsys.readouterr().out == default_template("proposer")

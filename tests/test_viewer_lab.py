@@ -119,3 +119,52 @@ def test_lab_tab_runs_a_variant_matches_the_cli_and_opens_a_flipped_step(tmp_pat
     finally:
         c.close()
         app.close()
+
+
+def _events(session: Path) -> list[dict]:
+    return [json.loads(x) for x in (session / "steps.jsonl").read_text().splitlines() if x.strip()]
+
+
+def _use_template(c: ViserTestClient, session: Path, text: str) -> None:
+    """Type ``text`` into the Prompts tab and press Use edited template; wait for its event in the session."""
+    before = sum(e["event"] == "set_template" for e in _events(session))
+    c.set_value("Template text", text)
+    c.wait_for(lambda cl: cl.value("Template text") == text, 5, "the template text reached the server")
+    c.click("Use edited template")
+    c.wait_for(lambda cl: sum(e["event"] == "set_template" for e in _events(session)) > before, 10,
+               "the set_template event")
+
+
+def test_lab_diff_shows_the_text_the_step_was_asked_with_not_the_one_in_use(tmp_path, openai_server):  # noqa: F811
+    openai_server.responder = lambda req: YES if "LENIENT" in (req.messages[0].get("content") or "") else NO
+    session = tmp_path / "session"
+    app = start_app(session)
+    c = ViserTestClient(app.port)
+    try:
+        wait_ready(c)
+        shipped = c.wait_for(lambda cl: cl.value("Template text") or None, 10, "the evaluator template")
+        _use_template(c, session, "OLD RULES: judge as a strict referee.\n" + shipped)
+        for title in ("### #0 View choice", "### #1 Target selection", "### #2 Evaluation"):
+            press_step(c, title)
+        _use_template(c, session, "NOW RULES: in use after the step, never asked.\n" + shipped)
+        c.set_value("Template text", "LENIENT: accept a scene that is close enough.\n" + shipped)
+        c.set_value("Lab model", "openai/lab-test")
+        c.set_value("Lab API base", openai_server.url)
+        c.wait_for(lambda cl: cl.value("Lab API base") == openai_server.url, 5, "the fields reached the server")
+        c.click("Run lab")
+        c.wait_for(lab_summary, 30, "the lab summary")
+        step = next(e for e in _events(session) if e["event"] == "step" and e["kind"] == "evaluate")
+        version = step["prompt_versions"]["evaluator"]
+        kept = [e for e in _events(session) if e["event"] == "template_text" and e["version"] == version]
+        assert len(kept) == 1 and kept[0]["text"].startswith("OLD RULES")  # the session kept the asked text
+
+        _, entry = c.component("Lab changed step")
+        label = next(o for o in entry["props"]["options"] if o.startswith(f"#{step['index']}:"))
+        c.set_value("Lab changed step", label)
+        diff = c.wait_for(lambda cl: next((h for h in cl.html_texts() if f"recorded (version {version})" in h), None),
+                          10, "the template diff of the chosen step")
+        assert "-OLD RULES: judge as a strict referee." in diff and "+LENIENT: accept" in diff
+        assert "NOW RULES" not in diff  # the template in use now is not what the step was asked with
+    finally:
+        c.close()
+        app.close()

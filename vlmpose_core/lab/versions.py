@@ -5,6 +5,10 @@ from :attr:`StepRecord.prompt_versions`); steps recorded before versions were ke
 ``unrecorded``. A prompt-lab output folder (``lab.json``) lists its variant's version with the
 rows it answered. Scores are the fraction of answers that were right where the truth is known
 (:func:`vlmpose_core.lab.compare.step_truth`).
+
+``vlmpose prompts list SOURCE --show VERSION`` prints the text of one version: a session keeps
+each text its steps used once (``template_text`` events); a prompt-lab output has its variant's
+folder; the shipped templates are known everywhere (:func:`find_template_text`).
 """
 
 from __future__ import annotations
@@ -89,3 +93,59 @@ def versions_table(stats: Sequence[VersionStats]) -> str:
                      for v in stats]
     widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
     return "\n".join("  ".join(cell.ljust(w) for cell, w in zip(r, widths)).rstrip() for r in rows)
+
+
+def recorded_template_texts(session_dir: str | Path) -> dict[str, tuple[str, str]]:
+    """Version -> (template name, text) of every ``template_text`` event of one session folder
+    (empty for sessions recorded before texts were kept)."""
+    from vlmpose_core.engine.events import parse_event
+    from vlmpose_core.engine.session import Session
+
+    out: dict[str, tuple[str, str]] = {}
+    for data in Session.open(Path(session_dir)).events():
+        if data.get("event") == "template_text":
+            event = parse_event(data)
+            out.setdefault(event.version, (event.name, event.text))
+    return out
+
+
+def shipped_template_text(version: str) -> tuple[str, str] | None:
+    """(name, text) of the shipped template whose version is ``version``, or None."""
+    from vlmpose_core.engine.prompts import TEMPLATE_NAMES, default_template, template_version
+
+    for name in TEMPLATE_NAMES:
+        text = default_template(name)
+        if template_version(text) == version:
+            return name, text
+    return None
+
+
+def find_template_text(sources: Sequence[str | Path], version: str) -> tuple[str, str, str]:
+    """(template name, text, where it was found) of template version ``version``.
+
+    Looked for in each SOURCE's sessions (their ``template_text`` events), a prompt-lab output's
+    variant folder (``lab.json``'s ``prompts``), then the shipped templates. Raises VlmposeError
+    (one line) when none holds it.
+    """
+    from vlmpose_core.engine.prompts import template_version
+    from vlmpose_core.errors import VlmposeError
+    from vlmpose_core.lab.sources import session_folders
+
+    for source in sources:
+        lab = Path(source).expanduser() / "lab.json"
+        if lab.is_file():
+            folder = Path(json.loads(lab.read_text()).get("prompts") or "")
+            for path in sorted(folder.glob("*.txt")) if folder.is_dir() else []:
+                text = path.read_text(encoding="utf-8")
+                if template_version(text) == version:
+                    return path.stem, text, str(path)
+            continue
+        for folder in session_folders(source)[0]:
+            found = recorded_template_texts(folder).get(version)
+            if found is not None:
+                return found[0], found[1], str(folder)
+    shipped = shipped_template_text(version)
+    if shipped is not None:
+        return shipped[0], shipped[1], "the shipped templates"
+    raise VlmposeError(f"no template text of version {version} in {', '.join(str(s) for s in sources)} nor among "
+                       "the shipped templates (sessions recorded before texts were kept name versions only)")

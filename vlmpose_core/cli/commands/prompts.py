@@ -4,7 +4,8 @@
 with the templates of DIR (missing files: the shipped ones) on their recorded inputs and score
 the variant against the recorded answers and the task's goal (``compare.jsonl``,
 ``summary.json``, ``report.md``; resumable). ``list SOURCE...``: the prompt versions the steps
-used, with how many steps each answered and how often they were right.
+used, with how many steps each answered and how often they were right; ``--show VERSION``
+prints the text of one version (stdout; where it was found on stderr).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     compare.add_argument("--out", required=True, metavar="DIR", help="output folder (resumable)")
     listing = sub.add_parser("list", help="prompt versions used by the recorded steps, with their scores")
     listing.add_argument("sources", nargs="+", metavar="SOURCE", help="session folders or vlmpose bench outputs")
+    listing.add_argument("--show", metavar="VERSION", help="print the text of this template version instead")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -36,6 +38,15 @@ def run(args: argparse.Namespace) -> int:
 
     if args.prompts_command == "compare":
         return _compare(args)
+    if args.prompts_command == "list" and args.show:
+        import sys
+
+        from vlmpose_core.lab.versions import find_template_text
+
+        name, text, where = find_template_text(args.sources, args.show.strip())
+        print(f"vlmpose prompts: template '{name}', version {args.show.strip()} (from {where})", file=sys.stderr)
+        sys.stdout.write(text)
+        return 0
     if args.prompts_command == "list":
         from vlmpose_core.lab.versions import list_versions, versions_table
 
