@@ -14,7 +14,9 @@ folder: the verdict is the rate it prints, the deviation the one it writes) and 
 (``score_task_folder``, what ``vlmpose evaluate`` runs) under both rules. Printed: the deviations'
 largest difference, the verdict agreement under each of our rules, and each disagreement with the
 documented departure (``vlmpose_core/open6dor/evaluate.py``, points 1-6) that explains it; then
-the rates over all predictions as the reference prints them beside ``reference_rates``.
+the rates over all predictions as the reference prints them beside ``reference_rates``. Exits 1
+when our reference rules differ from the reference code anywhere (a verdict, or a deviation by
+more than 1e-3 degrees).
 
 ``--derived`` adds variants of each real task with one field changed (the position tag, the
 annotation's axis or stage, the track) so the departures the real tasks cannot reach are checked
@@ -36,6 +38,7 @@ import re
 import shutil
 import sys
 import tempfile
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -75,7 +78,8 @@ def reference_verdict(ref, track: str, config_path: Path, scratch: Path) -> dict
     out = io.StringIO()
     eval_file = scratch / "reference_eval.json"
     try:
-        with contextlib.redirect_stdout(out):
+        with contextlib.redirect_stdout(out), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # scipy on a NaN matrix
             getattr(ref, REFERENCE_FUNCTION[track])([str(config_path)], str(eval_file))
     except Exception as exc:  # the reference crashes on some inputs; that is a finding, not our error
         return {"crash": f"{type(exc).__name__}: {exc}"}
@@ -247,8 +251,11 @@ def run_task_set(ref, name: str, track: str, config: dict, n: int, seed: int, wo
     return rows
 
 
-def summarize(rows: list[dict], title: str, show_agreeing: bool) -> None:
-    """The table: deviations, verdict agreement per rules, each disagreement and its departure."""
+def summarize(rows: list[dict], title: str, show_agreeing: bool) -> int:
+    """The table: deviations, verdict agreement per rules, each disagreement and its departure.
+
+    Returns how many predictions our reference rules get wrong (a verdict, or a deviation off by
+    more than 1e-3 degrees): 0 is the target."""
     print(f"\n## {title}: {len(rows)} predictions on {len({r['task'] for r in rows})} task(s)")
     crashed = [r for r in rows if "crash" in r["reference"]]
     scored = [r for r in rows if "crash" not in r["reference"]]
@@ -290,6 +297,10 @@ def summarize(rows: list[dict], title: str, show_agreeing: bool) -> None:
             why_counts[key] = why_counts.get(key, 0) + 1
     print("\ncorrected vs. reference verdicts differ by departure: "
           + (", ".join(f"point {k}: {v}" for k, v in sorted(why_counts.items())) or "none"))
+    wrong = [r for r in scored if r["reference"]["success"] != r["ours"]["reference"]["success"]
+             or (r["reference"]["deviation"] is not None and r["ours"]["reference"]["rotation_deviation_deg"] is not None
+                 and abs(r["reference"]["deviation"] - r["ours"]["reference"]["rotation_deviation_deg"]) > 1e-3)]
+    return len(wrong)
 
 
 def explain_deviation(r: dict) -> str:
@@ -309,7 +320,8 @@ def rates_side_by_side(ref, rows: list[dict], work: Path) -> None:
         if not mine:
             continue
         out = io.StringIO()
-        with contextlib.redirect_stdout(out):
+        with contextlib.redirect_stdout(out), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # scipy on a NaN matrix
             getattr(ref, REFERENCE_FUNCTION[track])([str(r["folder"] / CONFIG_NAME) for r in mine],
                                                     str(work / "reference_eval_all.json"))
         theirs = parse_rates(out.getvalue())
@@ -348,15 +360,17 @@ def main(argv=None) -> int:
             if args.derived:
                 for name, dtrack, dconfig in derived_tasks(task.name, config):
                     derived += run_task_set(ref, name, dtrack, dconfig, args.per_derived, args.seed + k, work)
-        summarize(real, "Real tasks", args.show_agreeing)
+        wrong = summarize(real, "Real tasks", args.show_agreeing)
         rates_side_by_side(ref, real, work)
         if derived:
-            summarize(derived, "Derived tasks (one field of a real task changed)", args.show_agreeing)
+            wrong += summarize(derived, "Derived tasks (one field of a real task changed)", args.show_agreeing)
             rates_side_by_side(ref, derived, work)
     finally:
         if args.work is None:
             shutil.rmtree(work, ignore_errors=True)
-    return 0
+    print(f"\n{'OK' if not wrong else 'MISMATCH'}: our reference rules differ from the reference code on {wrong} of "
+          f"{len(real) + len(derived)} predictions")
+    return 1 if wrong else 0
 
 
 if __name__ == "__main__":
