@@ -118,19 +118,88 @@ def test_bench_report_shows_its_figures_and_their_data_is_the_summary(runs):
     assert rates == [100.0 * summary["success_vs_max_iterations"][str(m)]["success_rate"] for m in ms]
 
 
+def test_bench_compare_refuses_runs_of_different_rules_in_one_line(runs, tmp_path, capsys):
+    a, b = str(runs["reference"]), str(runs["corrected"])
+    assert cli_main(["bench", "compare", a, b, "--out", str(tmp_path / "refused")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    assert "with the reference rules" in err and "with the corrected rules" in err and "--rules corrected" in err
+    assert not (tmp_path / "refused").exists()
+    # read under one rules, the same trajectories give the same verdicts: nothing changed
+    for rules, rate in (("corrected", 1.0), ("reference", 0.0)):
+        assert cli_main(["bench", "compare", a, b, "--rules", rules, "--out", str(tmp_path / rules)]) == 0
+        out = capsys.readouterr().out
+        result = json.loads((tmp_path / rules / "compare.json").read_text())
+        total = next(g for g in result["groups"] if g["track"] == "all")
+        assert (result["rules"], total["n"], total["a"], total["b"], result["changed"]) == (rules, 2, rate, rate, [])
+        assert f"Open6DOR verdicts under the `{rules}` rules" in out and "No task changed." in out
+
+
 def test_bench_compare_draws_both_runs_with_the_paired_intervals(runs, tmp_path, capsys):
-    assert cli_main(["bench", "compare", str(runs["reference"]), str(runs["corrected"]), "--out", str(tmp_path)]) == 0
+    assert cli_main(["bench", "compare", str(runs["reference"]), str(runs["corrected"]), "--rules", "corrected",
+                     "--out", str(tmp_path)]) == 0
     result = json.loads((tmp_path / "compare.json").read_text())
     assert "](compare_success.png)" in (tmp_path / "compare.md").read_text()
     assert _png_size(tmp_path / "compare_success.png") == plots.SIZE_PX
     data = plots.compare_data(result["groups"])
     total = data["labels"].index("full all")
-    # both tasks gained (reference failure -> corrected success): Agresti-Min with gained 2, lost 0, n 2:
-    # centre 2 / 4 = 0.5, var (3 - 4 / 4) / 16 = 0.125, half 1.96 * 0.35355 = 0.69296 -> [-0.193, 1] (clipped)
-    assert (data["a"][total], data["b"][total], data["difference"][total]) == (0.0, 100.0, 100.0)
-    assert data["low"][total] == pytest.approx(100 * (0.5 - 1.959964 * math.sqrt(0.125)), abs=1e-3)
-    assert data["high"][total] == 100.0
+    # no pair changed: Agresti-Min with gained 0, lost 0, n 2: centre 0, var (0 + 1 - 0) / 16 = 0.0625,
+    # half 1.96 * 0.25 = 0.48999 -> [-0.49, 0.49]
+    assert (data["a"][total], data["b"][total], data["difference"][total]) == (100.0, 100.0, 0.0)
+    assert data["low"][total] == pytest.approx(-100 * 1.959964 * 0.25, abs=1e-3)
+    assert data["high"][total] == pytest.approx(100 * 1.959964 * 0.25, abs=1e-3)
     assert math.isnan(data["low"][data["labels"].index("full position L1")])  # one task: no interval
+
+
+@pytest.fixture(scope="module")
+def broken_suite(tmp_path_factory):
+    """A real 'behind' task whose depth file is broken, so its run ends in an error before any step:
+    the reference scores the missing output/result.json as the target at [0, 0, 0], which is behind
+    the box (x 0.445), so under its rules the task succeeds; and one good task beside it."""
+    from vlmpose_core.open6dor.task import make_task_folder
+    from vlmpose_core.scene.assets import Placement, tabletop_scene
+
+    root = tmp_path_factory.mktemp("o6err") / "o6"
+    scene = tabletop_scene([Placement("mug", 0.15, 0.1), Placement("box", 0.0, -0.1)])
+    broken = make_task_folder(root / "task_refine_pos" / "behind" / "mug_behind", scene, target="mug",
+                              references=["box"], position_tag="behind", size=(240, 160))
+    for depth in broken.glob("isaac_render-depth-*.npy"):
+        depth.write_bytes(b"not a numpy file")
+    scene = tabletop_scene([Placement("mug", 0.0, 0.15), Placement("box", -0.15, 0.0), Placement("bowl", 0.15, 0.0)])
+    make_task_folder(root / "task_refine_pos" / "between" / "mug_between", scene, target="mug",
+                     references=["box", "bowl"], position_tag="between", size=(240, 160))
+    return root
+
+
+def test_an_error_fails_under_corrected_and_takes_the_reference_fallback_under_reference(broken_suite, tmp_path,
+                                                                                          capsys):
+    broken, between = "task_refine_pos__behind__mug_behind", "task_refine_pos__between__mug_between"
+    outs = {}
+    for rules in ("corrected", "reference"):
+        outs[rules] = out = tmp_path / rules
+        proc = bench("--suite", str(broken_suite), "--model", "heuristic", *SMALL, "--rules", rules,
+                     "--out", str(out))
+        assert proc.returncode == 0, proc.stderr
+        rows = {r["task_id"]: r for r in rows_of(out)}
+        row = rows[broken]
+        assert row["status"] == "error" and "depth" in row["error"]
+        assert (row["by_rules"]["corrected"]["success"], row["by_rules"]["reference"]["success"]) == (False, True)
+        assert row["by_rules"]["why"].startswith("5: no prediction")
+        assert (row["success"], row["position_success"]) == ((True, True) if rules == "reference" else (False, False))
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["errors"] == 1
+        both = summary["by_rules"]  # the error is in the rules table: corrected 0/1 + the between task's 1/1
+        assert both["corrected"]["position"] == {"n": 2, "success_rate": 0.5}
+        assert both["reference"]["position"] == {"n": 2, "success_rate": 0.5}  # fallback success, typo failure
+        assert {d["task_id"] for d in both["differ"]} == {broken, between}
+        report = (out / "report.md").read_text()
+        assert f"`{broken}` (position level 0): corrected failure, reference success — 5: no prediction" in report
+    # the reference's own rates count the fallback: level1 (side tags) 1/1, level2 (between) 0/1
+    rates = json.loads((outs["reference"] / "summary.json").read_text())["by_rules"]["reference_rates"]
+    assert rates["position"] == pytest.approx({"all": 1 / (2 + 1e-5), "level1": 1 / (1 + 1e-5), "level2": 0.0})
+    # the two runs read under one rules pair up exactly
+    assert cli_main(["bench", "compare", str(outs["corrected"]), str(outs["reference"]), "--rules", "reference"]) == 0
+    assert "No task changed." in capsys.readouterr().out
 
 
 def test_help_does_not_import_matplotlib():
