@@ -165,17 +165,18 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         empty for sessions written before texts were kept)."""
         return dict(self._log_state.template_texts)
 
-    def _record(self, event) -> None:
-        """Write ``event`` to the session, then apply it: every change of the recorded state goes here.
+    def _record(self, *events) -> None:
+        """Write ``events`` to the session, then apply them: every change of the recorded state goes here.
 
-        What is applied is what is written: a key-shaped string is redacted in both, so the live
-        state and the state of a reopened session are the same.
+        Several events go in one write (one fsync), in order. What is applied is what is written: a
+        key-shaped string is redacted in both, so the live state and the state of a reopened session
+        are the same.
         """
-        data = event.to_json()
-        written = redact_deep(data)
+        pairs = [(event, data, redact_deep(data)) for event in events for data in [event.to_json()]]
         if self.session is not None:
-            self.session.append(written, redacted=True)
-        self._apply(event if written == data else ev.parse_event(written))
+            self.session.append(*(written for _, _, written in pairs), redacted=True)
+        for event, data, written in pairs:
+            self._apply(event if written == data else ev.parse_event(written))
 
     def _apply(self, event) -> None:
         """Apply one event (live or replayed) and follow it where the world outside the log must change."""

@@ -119,8 +119,7 @@ class StepRunner:
                     rec.take_selection()
                 rec.pose_after = rec.pose_before
             rec.seconds = time.time() - started
-            self._record_template_texts(pending.prompt_texts)
-            self._record(ev.StepEvent(record=rec))
+            self._record(*self._template_text_events(pending.prompt_texts), ev.StepEvent(record=rec))
             rec = self.steps[rec.index]  # the record as stored (what a key-shaped string became)
             if self.session is not None and self.next_step() is None:
                 self.write_result()  # the run ended with this step: result.json is there before anyone is told
@@ -136,18 +135,20 @@ class StepRunner:
         with self._lock:
             rec.error = f"abandoned: {flight.reason} while the model call was in flight"
             rec.seconds = time.time() - rec.started_at
-            self._record_template_texts(texts)
-            self._record(ev.AbandonedEvent(step=rec.to_json()))
+            self._record(*self._template_text_events(texts), ev.AbandonedEvent(step=rec.to_json()))
             self._stop_here(flight.reason)
 
-    def _record_template_texts(self, texts: Mapping[str, str]) -> None:
-        """A ``template_text`` event for each template text (name -> text) this session has not kept yet."""
+    def _template_text_events(self, texts: Mapping[str, str]) -> list[ev.TemplateTextEvent]:
+        """A ``template_text`` event for each template text (name -> text) this session has not kept yet
+        (written in the same line batch as the step that used it)."""
         from vlmpose_core.engine.prompts import template_version
 
+        new: dict[str, ev.TemplateTextEvent] = {}
         for name, text in texts.items():
             version = template_version(text)
-            if version not in self._log_state.template_texts:
-                self._record(ev.TemplateTextEvent(version=version, name=name, text=text))
+            if version not in self._log_state.template_texts and version not in new:
+                new[version] = ev.TemplateTextEvent(version=version, name=name, text=text)
+        return list(new.values())
 
     def _refuse_while_running(self) -> None:
         if self._inflight is not None:

@@ -237,23 +237,27 @@ class Session:
         """``(line number in steps.jsonl, 1-based; event)`` pairs, so a reader can name a bad line."""
         yield from self._records
 
-    def append(self, event: Mapping[str, Any], *, redacted: bool = False) -> None:
-        """Append one event as one line of ``steps.jsonl`` (flushed and fsync'ed); never rewrites the file.
+    def append(self, *events: Mapping[str, Any], redacted: bool = False) -> None:
+        """Append events, one line each, to ``steps.jsonl`` in one write (flushed and fsync'ed once);
+        never rewrites the file.
 
-        A write that fails half-way (e.g. a full disk) is cut back off, so the file stays whole.
-        redacted : the caller already passed ``event`` through :func:`redact_deep` (the engine does,
-            to apply what is written); it is not walked a second time.
+        A write that fails half-way (e.g. a full disk) is cut back off, so the file stays whole and
+        holds none of ``events``.
+        redacted : the caller already passed the events through :func:`redact_deep` (the engine does,
+            to apply what is written); they are not walked a second time.
         """
         self._writable()
-        line = (json.dumps(dict(event) if redacted else redact_deep(dict(event)), default=_json_default) + "\n").encode()
+        lines = [json.dumps(dict(event) if redacted else redact_deep(dict(event)), default=_json_default) + "\n"
+                 for event in events]
         path = self.root / EVENTS_FILE
         try:
-            _append_synced(path, line)
+            _append_synced(path, "".join(lines).encode())
         except OSError as exc:
             raise VlmposeError(f"cannot write {path} ({exc.strerror or exc}); the session keeps every step "
                                "before this one: free some space and run again to resume") from None
-        self._lines_read += 1
-        self._records.append((self._lines_read, json.loads(line)))
+        for line in lines:
+            self._lines_read += 1
+            self._records.append((self._lines_read, json.loads(line)))
 
     def write_header(self, header: Mapping[str, Any]) -> None:
         self._writable()
