@@ -159,17 +159,24 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         """Steps a stop abandoned while their model call was in flight (part of no chain)."""
         return list(self._log_state.abandoned)
 
-    def _record(self, event) -> None:
-        """Write ``event`` to the session, then apply it: every change of the recorded state goes here.
+    @property
+    def template_texts(self) -> dict[str, str]:
+        """Template version -> text, for every version this session's steps used (recorded once each;
+        empty for sessions written before texts were kept)."""
+        return dict(self._log_state.template_texts)
 
-        What is applied is what is written: a key-shaped string is redacted in both, so the live
-        state and the state of a reopened session are the same.
+    def _record(self, *events) -> None:
+        """Write ``events`` to the session, then apply them: every change of the recorded state goes here.
+
+        Several events go in one write (one fsync), in order. What is applied is what is written: a
+        key-shaped string is redacted in both, so the live state and the state of a reopened session
+        are the same.
         """
-        data = event.to_json()
-        written = redact_deep(data)
+        pairs = [(event, data, redact_deep(data)) for event in events for data in [event.to_json()]]
         if self.session is not None:
-            self.session.append(written, redacted=True)
-        self._apply(event if written == data else ev.parse_event(written))
+            self.session.append(*(written for _, _, written in pairs), redacted=True)
+        for event, data, written in pairs:
+            self._apply(event if written == data else ev.parse_event(written))
 
     def _apply(self, event) -> None:
         """Apply one event (live or replayed) and follow it where the world outside the log must change."""

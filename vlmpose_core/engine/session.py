@@ -11,7 +11,7 @@ Layout of a session folder::
     steps.jsonl      append-only events, one JSON object a line, each with an "event" tag:
                      the types of :data:`vlmpose_core.engine.events.EVENT_TYPES` (step, override,
                      branch, checkout, stop, resume, abandoned, set_agent, set_template,
-                     step_templates, config, rename)
+                     step_templates, config, rename, template_text)
     images/          PNG files referenced by name from step records
     scene/           the scene file or folder itself, when embedded (``--embed-scene``, :func:`embed_scene`)
     result.json      written by ``vlmpose run`` (DESIGN.md schema)
@@ -294,24 +294,28 @@ class Session:
         """``(line number in steps.jsonl, 1-based; event)`` pairs, so a reader can name a bad line."""
         yield from self._records
 
-    def append(self, event: Mapping[str, Any], *, redacted: bool = False) -> None:
-        """Append one event as one line of ``steps.jsonl`` (flushed and fsync'ed); never rewrites the file.
+    def append(self, *events: Mapping[str, Any], redacted: bool = False) -> None:
+        """Append events, one line each, to ``steps.jsonl`` in one write (flushed and fsync'ed once);
+        never rewrites the file.
 
-        A write that fails half-way (e.g. a full disk) is cut back off, so the file stays whole.
-        redacted : the caller already passed ``event`` through :func:`redact_deep` (the engine does,
-            to apply what is written); it is not walked a second time.
+        A write that fails half-way (e.g. a full disk) is cut back off, so the file stays whole and
+        holds none of ``events``.
+        redacted : the caller already passed the events through :func:`redact_deep` (the engine does,
+            to apply what is written); they are not walked a second time.
         """
         self._writable()
-        line = (json.dumps(dict(event) if redacted else redact_deep(dict(event)), default=_json_default) + "\n").encode()
+        lines = [json.dumps(dict(event) if redacted else redact_deep(dict(event)), default=_json_default) + "\n"
+                 for event in events]
         self.settle_images()  # every image an event can name is on disk before the event is
         path = self.root / EVENTS_FILE
         try:
-            _append_synced(path, line)
+            _append_synced(path, "".join(lines).encode())
         except OSError as exc:
             raise VlmposeError(f"cannot write {path} ({exc.strerror or exc}); the session keeps every step "
                                "before this one: free some space and run again to resume") from None
-        self._lines_read += 1
-        self._records.append((self._lines_read, json.loads(line)))
+        for line in lines:
+            self._lines_read += 1
+            self._records.append((self._lines_read, json.loads(line)))
 
     def write_header(self, header: Mapping[str, Any]) -> None:
         self._writable()
