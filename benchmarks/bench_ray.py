@@ -18,11 +18,11 @@ configuration runs ``--repeats`` times; medians are printed, with the spread.
 
     python benchmarks/bench_ray.py [--tasks 256] [--delay 1] [--concurrency 32] [--repeats 3] [--open6dor 2000]
 
-Measured (``--repeats 2 --skip-overhead``, 2026-12-16): idle, before the per-process warm-up of
-open3d, the background image fsync, the mesh-array cache and the early Ray start: calls local
-1.77x, Ray 1.31x; whole command Ray 2.0x. After them, on a loaded machine (load average 10-17):
-calls local 1.50x, Ray 1.47x; whole command local 2.14x, Ray 2.60x (before them at load 5-8:
-calls local 1.69x, Ray 1.57x). Figures on a loaded machine say little about the idle ratio.
+Measured (throughput, 2 repeats, 2026-12-16): idle, before the per-process warm-up of open3d,
+the background image fsync, the mesh-array cache, the 1 ms GIL switch interval and the early Ray
+start: calls local 1.77x, Ray 1.31x; whole command Ray 2.0x. Before -> after them, interleaved in
+one run on a loaded machine (load average 12-15): calls Ray 1.54x -> 1.44x, local 1.71x -> 1.58x;
+whole command Ray 45.2 -> 42.2 s, local 39.0 -> 37.8 s. Loaded figures say little about the idle ratio.
 """
 
 from __future__ import annotations
