@@ -17,6 +17,12 @@ configuration runs ``--repeats`` times; medians are printed, with the spread.
    (:func:`vlmpose_core.open6dor.task.make_task_folder`, small images), heuristic agent.
 
     python benchmarks/bench_ray.py [--tasks 256] [--delay 1] [--concurrency 32] [--repeats 3] [--open6dor 2000]
+
+Measured (throughput, 2 repeats, 2026-12-16): idle, before the per-process warm-up of open3d,
+the background image fsync, the mesh-array cache, the 1 ms GIL switch interval and the early Ray
+start: calls local 1.77x, Ray 1.31x; whole command Ray 2.0x. Before -> after them, interleaved in
+one run on a loaded machine (load average 12-15): calls Ray 1.54x -> 1.44x, local 1.71x -> 1.58x;
+whole command Ray 45.2 -> 42.2 s, local 39.0 -> 37.8 s. Loaded figures say little about the idle ratio.
 """
 
 from __future__ import annotations

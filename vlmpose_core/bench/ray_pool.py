@@ -9,9 +9,17 @@ Episodes run in long-lived Ray actors, one per worker process (:class:`EpisodeWo
 running up to ``ceil(concurrency / workers)`` episodes at once on its own threads: model calls
 wait on the network, so 32 calls can be in flight on 2 cores. What is costly to set up is
 done once per worker process, not per episode: the imports (numpy, trimesh, litellm, the
-engine), the headless EGL context and the renderer's first shader compile. Each episode
-still loads its own task's scene and uploads it (every task has its own scene; ~10 ms and
-~40 ms for the synthetic ones).
+engine, the physical check's open3d), the headless EGL context and the renderer's first
+shader compile. Each episode still loads its own task's scene (every task has its own
+scene file), but the per-corner vertex data of a mesh is computed once per process and
+reused by content (:func:`vlmpose_core.render.buffers.cached_mesh_arrays`: the synthetic
+scenes share their object meshes). A worker's episode threads give up the GIL for every
+socket read and file write, so the process runs with a 1 ms GIL switch interval
+(:data:`SWITCH_INTERVAL_S`) instead of 5 ms.
+
+The command begins Ray's start-up (:class:`RayStart`: ``ray.init`` and the actors' warm-up)
+on a thread before it generates or lists the tasks, and Ray shuts down on that thread while
+the report is written.
 
 With no address a local Ray is started for the run and stopped after it: no dashboard, no
 usage statistics, every Ray server on 127.0.0.1 (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` makes
@@ -26,6 +34,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import sys
 import threading
 import time
 from collections import deque
@@ -45,6 +54,10 @@ LOCAL_RAY_ENV = {
     "RAY_DEDUP_LOGS": "0",
 }
 """Environment of a local Ray started by the command (read by Ray when it is imported)."""
+SWITCH_INTERVAL_S = 0.001
+"""GIL switch interval of a worker process (Python's default: 5 ms). Its episode threads give up the
+GIL for every socket read and file write; one waking while another thread computes waits up to this
+long to get it back, many times per episode."""
 MAX_ATTEMPTS = 2
 """An episode lost with a worker process that died is run once more on a new worker, then recorded as an error."""
 
@@ -102,6 +115,7 @@ class EpisodeWorker:
     """
 
     def __init__(self, limits=None) -> None:
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         self._stop = threading.Event()  # never set: the driver stops a run by ending the actors
         if limits is not None:  # every model call of this process asks the one limits actor
             from vlmpose_core.agents import rate_limits
@@ -148,7 +162,9 @@ class RayLimits:
 def _warm_up() -> str | None:
     """Import what an episode needs and create the GL context; returns why it failed (episodes report it too)."""
     try:
+        from vlmpose_core.bench.physical import import_backend
         from vlmpose_core.engine.engine import Engine  # noqa: F401
+        import_backend()
         from vlmpose_core.render.renderer import Renderer
         from vlmpose_core.scene.io import sample_scene_path, load_scene
 
@@ -165,10 +181,81 @@ def worker_layout(concurrency: int, cluster_cpus: float, jobs: int) -> tuple[int
     return workers, math.ceil(concurrency / workers)
 
 
+class RayStart:
+    """Ray joined (or a local Ray started) and the worker actors created, on a thread of its own.
+
+    The command starts it first thing, so Ray's start-up and the workers' warm-up (imports, the
+    GL context) overlap the command's own preparation (generating or listing the tasks); the
+    first episode then finds warm workers. The thread lives until :meth:`stop` (a local Ray's
+    servers end with the thread that started them), then shuts Ray down while the command
+    writes its report; the process waits for it at exit. It also stops when the main thread ends
+    (an error before the run), so a failed command never hangs.
+
+    jobs : episodes to run when known (fewer episodes than CPUs: fewer workers).
+    """
+
+    def __init__(self, address: str | None, *, concurrency: int, jobs: int | None = None, num_cpus: int | None = None,
+                 rpm: float | None = None, tpm: float | None = None) -> None:
+        self._ready, self._stop = threading.Event(), threading.Event()
+        self._result: tuple | None = None
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="vlmpose-ray", daemon=False,
+                                        args=(address, concurrency, jobs, num_cpus, rpm, tpm))
+        self._thread.start()
+
+    def _run(self, address, concurrency, jobs, num_cpus, rpm, tpm) -> None:
+        try:
+            with _quiet_off_main_thread(), ray_runtime(address, num_cpus=num_cpus) as ray:
+                workers, per_worker = worker_layout(concurrency, ray.cluster_resources().get("CPU", 1),
+                                                    jobs or concurrency)
+                limits = None
+                if rpm or tpm:
+                    from vlmpose_core.agents.rate_limits import LimitBook
+
+                    limits = ray.remote(num_cpus=0)(LimitBook).remote(rpm, tpm)
+                self._result = (ray, _WorkerPool(ray, workers, per_worker, limits))
+                self._ready.set()
+                while not self._stop.wait(0.25) and threading.main_thread().is_alive():
+                    pass
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller of wait()
+            self._error = exc
+        finally:
+            self._ready.set()
+
+    def wait(self) -> tuple:
+        """(the ``ray`` module, the worker pool) once ready; raises what starting Ray raised."""
+        self._ready.wait()
+        if self._error is not None:
+            raise self._error
+        return self._result
+
+    def stop(self, *, join: bool = False) -> None:
+        """Let the thread shut Ray down (a Ray joined by this process before is left running)."""
+        self._stop.set()
+        if join:
+            self._thread.join()
+
+
+@contextmanager
+def _quiet_off_main_thread() -> Iterator[None]:
+    """Without Ray's warning that a driver started off the main thread sets no SIGTERM handler
+    (a SIGTERM then ends the command at once; every finished row is already on disk)."""
+    log = logging.getLogger("ray._private.worker")
+
+    def keep(record: logging.LogRecord) -> bool:
+        return "SIGTERM handler" not in record.getMessage()
+
+    log.addFilter(keep)
+    try:
+        yield
+    finally:
+        log.removeFilter(keep)
+
+
 def run_ray_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, concurrency: int,
                  done_keys: set[tuple[str, str]], progress: Progress | None = None, address: str | None = None,
                  num_cpus: int | None = None, rpm: float | None = None, tpm: float | None = None,
-                 on_row: Callable[[dict], None] | None = None) -> tuple[int, bool]:
+                 on_row: Callable[[dict], None] | None = None, started: RayStart | None = None) -> tuple[int, bool]:
     """Run ``jobs`` on Ray actors, ``concurrency`` at once; append rows to ``results.jsonl``.
 
     Same contract as :func:`vlmpose_core.bench.runner.run_pool`: returns (rows written,
@@ -176,23 +263,25 @@ def run_ray_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, 
     finished row, and the episodes it cut are not recorded (a re-run does them again).
     num_cpus : CPUs of a local Ray started here (default: all of this machine's).
     rpm, tpm : requests / tokens per minute per model, for the whole pool (one Ray actor keeps the schedule).
+    started : a :class:`RayStart` begun earlier with these settings (the command's); it is stopped
+        here, and Ray shuts down in the background. Without it Ray is started here and is down on return.
     """
     if concurrency < 1:
         raise VlmposeError(f"--concurrency must be at least 1, got {concurrency}")
     out_dir = Path(out_dir).resolve()  # workers may run in another folder (or on another node)
     todo = deque((replace(r, path=Path(r.path).resolve()), c) for r, c in jobs if (c.name, r.task_id) not in done_keys)
-    if not todo:
-        return 0, False
-    with ray_runtime(address, num_cpus=num_cpus) as ray:
-        workers, per_worker = worker_layout(concurrency, ray.cluster_resources().get("CPU", 1), len(todo))
-        limits = None
-        if rpm or tpm:
-            from vlmpose_core.agents.rate_limits import LimitBook
-
-            limits = ray.remote(num_cpus=0)(LimitBook).remote(rpm, tpm)
-        pool = _WorkerPool(ray, workers, per_worker, limits)
+    start = started
+    try:
+        if not todo:
+            return 0, False
+        if start is None:
+            start = RayStart(address, concurrency=concurrency, jobs=len(todo), num_cpus=num_cpus, rpm=rpm, tpm=tpm)
+        ray, pool = start.wait()
         with open_results(out_dir / "results.jsonl") as fh:
             return _drive(ray, pool, todo, out_dir, fh, progress, on_row)
+    finally:
+        if start is not None:
+            start.stop(join=started is None)
 
 
 class _WorkerPool:
