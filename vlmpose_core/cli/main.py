@@ -55,5 +55,14 @@ def main(argv: list[str] | None = None) -> int:
         return 1
 
 
+def entry() -> None:
+    """The ``vlmpose`` process: :func:`main`, then the exit as soon as its outputs are complete
+    (:mod:`vlmpose_core.cli.process_exit`; the interpreter's teardown after litellm takes seconds)."""
+    code = main()
+    from vlmpose_core.cli.process_exit import exit_process
+
+    exit_process(code)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    entry()

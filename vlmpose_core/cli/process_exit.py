@@ -1,0 +1,120 @@
+"""Ending a ``vlmpose`` process as soon as its outputs are complete.
+
+After a command that imported litellm, CPython's own teardown takes seconds with nothing left to
+show for it: the final garbage collections walk every object still alive (``import litellm``
+alone leaves ~420 000: its model tables and the openai SDK's pydantic types; a lab or bench run
+adds its sessions), then module teardown frees them one by one. Measured after ``vlmpose prompts
+compare`` on 200 steps: 3.5 s from the last output line to the exit on a loaded 2-core machine,
+nearly all of it in ``gc_collect_main`` (``py-spy dump --native`` during the exit).
+
+:func:`exit_process` does, in the interpreter's order, every part of that shutdown a user can
+notice, then ends the process without the teardown:
+
+1. the standard streams are flushed;
+2. non-daemon threads are waited for (threading's own shutdown, which also lets
+   ``concurrent.futures`` pools finish the work queued on them);
+3. the ``atexit`` hooks run (logging's flush, litellm's, ``weakref.finalize`` ones such as
+   temporary folders, a notebook user's own);
+4. every file object still open for writing is flushed, fsync'ed and closed (a file nobody
+   closed would otherwise be flushed by its finalizer during the teardown that is skipped);
+5. the standard streams are flushed again and the process ends with the command's exit code.
+
+Files the command closed itself are already with the operating system, as after any exit. Only
+the ``vlmpose`` entry point calls this (``python -m vlmpose_core.cli``, the console script);
+``main()`` called as a function (tests, notebooks) returns as before.
+"""
+
+from __future__ import annotations
+
+import atexit
+import gc
+import io
+import os
+import stat
+import sys
+import threading
+
+
+def exit_process(code: int) -> None:
+    """End the process with ``code`` once threads, ``atexit`` hooks and open files are done (see the module doc).
+
+    Falls back to an ordinary ``sys.exit`` (with the collector's objects frozen, so the final
+    collections have little to walk) where threading has no shutdown hook to call.
+    """
+    _flush_std_streams()
+    shutdown = getattr(threading, "_shutdown", None)
+    if shutdown is None or threading.current_thread() is not threading.main_thread():
+        gc.freeze()
+        sys.exit(code)
+    shutdown()
+    atexit._run_exitfuncs()
+    close_open_files()
+    _flush_std_streams()
+    os._exit(code)
+
+
+def close_open_files() -> int:
+    """Flush, fsync (regular files) and close every file object still open for writing; returns how many.
+
+    Text files first, then buffered ones, then raw ones, so a layer is closed by the one above it
+    with that one's buffer written. In-memory files and the standard streams are left alone. A
+    file that fails to flush (e.g. a full disk) is one line on stderr, as its finalizer would say.
+    """
+    std = {id(layer) for stream in (sys.stdin, sys.stdout, sys.stderr, sys.__stdin__, sys.__stdout__,
+                                    sys.__stderr__) for layer in _layers(stream)}
+    file_types = _file_types()  # by type: isinstance against the io ABCs takes seconds on 600k objects
+    files = [obj for obj in gc.get_objects() if type(obj) in file_types and id(obj) not in std]
+    closed = 0
+    for layer in (io.TextIOBase, io.BufferedIOBase, io.RawIOBase):
+        for obj in files:
+            if isinstance(obj, layer) and _finish_file(obj):
+                closed += 1
+    return closed
+
+
+def _file_types() -> set[type]:
+    """Every class of file object: the subclasses of the io base class all of them derive from."""
+    base = getattr(sys.modules.get("_io"), "_IOBase", io.IOBase)
+    found, todo = set(), [base]
+    while todo:
+        cls = todo.pop()
+        if cls not in found:
+            found.add(cls)
+            todo.extend(cls.__subclasses__())
+    return found
+
+
+def _layers(stream) -> list:
+    """A stream and the buffered and raw files under it."""
+    layers = []
+    while stream is not None and stream not in layers:
+        layers.append(stream)
+        stream = getattr(stream, "buffer", None) or getattr(stream, "raw", None)
+    return layers
+
+
+def _finish_file(obj: io.IOBase) -> bool:
+    """Flush, fsync and close one open, writable file backed by a descriptor; False if there was none."""
+    try:
+        if obj.closed or not obj.writable():
+            return False
+        fd = obj.fileno()
+    except (OSError, ValueError):  # in memory (no descriptor), detached, or closed meanwhile
+        return False
+    try:
+        obj.flush()
+        if stat.S_ISREG(os.fstat(fd).st_mode):
+            os.fsync(fd)
+        obj.close()
+    except (OSError, ValueError) as exc:
+        print(f"vlmpose: could not finish writing {getattr(obj, 'name', fd)}: {exc}", file=sys.stderr)
+    return True
+
+
+def _flush_std_streams() -> None:
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            if stream is not None:
+                stream.flush()
+        except (OSError, ValueError):  # a closed pipe (e.g. `| head`): nothing more can reach it
+            pass
