@@ -212,5 +212,14 @@ def _recorded_scene_arguments(args: argparse.Namespace, session_dir: Path) -> No
         args.scene = str(path)
 
 
+def entry() -> None:
+    """The ``vlmpose-viewer`` process: :func:`main`, then the prompt exit of ``vlmpose`` (threads, exit hooks
+    and open files finished; no interpreter teardown: see ``vlmpose_core/cli/process_exit.py``)."""
+    code = main()
+    from vlmpose_core.cli.process_exit import exit_process
+
+    exit_process(code)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    entry()

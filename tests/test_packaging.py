@@ -36,7 +36,7 @@ def test_wheel_ships_templates_and_entry_points(wheel):
     assert shipped and templates == shipped
     entry_points = next(n for n in names if n.endswith("entry_points.txt"))
     text = zipfile.ZipFile(wheel).read(entry_points).decode()
-    assert "vlmpose = vlmpose_core.cli.main:main" in text and "vlmpose-viewer = vlmpose_viewer.main:main" in text
+    assert "vlmpose = vlmpose_core.cli.main:entry" in text and "vlmpose-viewer = vlmpose_viewer.main:entry" in text
 
 
 def test_templates_load_from_the_unpacked_wheel(wheel, tmp_path):
