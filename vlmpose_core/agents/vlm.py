@@ -55,6 +55,7 @@ import math
 import os
 import random
 import re
+import threading
 import time
 from dataclasses import dataclass
 from functools import lru_cache
@@ -96,6 +97,45 @@ def litellm_module() -> Any:
     litellm.suppress_debug_info = True  # no "Give Feedback / Get Help" banners on errors
     litellm.telemetry = False
     return litellm
+
+
+_IMPORTING: list[threading.Thread] = []
+"""The background litellm import started by :func:`import_litellm_in_background`, if any."""
+
+NOT_LITELLM = ("heuristic", "human", "replay")
+"""Model name prefixes of the built-in agents, which never load litellm."""
+
+
+def import_litellm_in_background(model: str) -> threading.Thread | None:
+    """Start importing litellm on a daemon thread (3.5 s on an idle machine) if ``model`` will need it.
+
+    A command calls this first thing, so the import runs while it checks its arguments and opens
+    its inputs; the first call then finds litellm loaded (or waits for the import in progress).
+    Returns the thread, or None for the built-in agents.
+    """
+    if model.split(":", 1)[0] in NOT_LITELLM:
+        return None
+
+    def load() -> None:
+        try:
+            litellm_module()
+        except Exception:  # the agent reports a missing litellm itself, with a clear message
+            pass
+
+    thread = threading.Thread(target=load, name="litellm-import", daemon=True)
+    _IMPORTING.append(thread)
+    thread.start()
+    return thread
+
+
+def wait_for_litellm_import() -> None:
+    """Wait for a background litellm import in progress; return at once if none was started.
+
+    For work that can wait until the first call is on its way: on 2 busy cores, Python threads
+    doing CPU work beside the import slow it down as much as they get done (one interpreter lock).
+    """
+    for thread in list(_IMPORTING):
+        thread.join()
 
 
 @dataclass
@@ -501,7 +541,7 @@ def _usage(response: Any) -> tuple[int | None, int | None]:
 def _cost(litellm: Any, response: Any) -> float | None:
     hidden = getattr(response, "_hidden_params", None) or {}
     cost = hidden.get("response_cost")
-    if cost is None:
+    if cost is None and "response_cost" not in hidden:  # litellm did not price it (None: it tried, not in its map)
         try:
             cost = litellm.completion_cost(completion_response=response)
         except Exception:  # model not in the cost map

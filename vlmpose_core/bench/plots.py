@@ -100,6 +100,17 @@ def _figure(ncols: int = 1):
     return fig, fig.subplots(1, ncols, squeeze=False)[0]
 
 
+def warm_up() -> None:
+    """Import matplotlib and load its font by drawing a throwaway figure (the first figure of a process
+    costs 0.5-1 s more than the next ones): call it on a thread while model calls wait, and join that
+    thread before drawing (matplotlib's first-use caches are not meant to be filled by two threads)."""
+    import io
+
+    fig, axes = _figure()
+    axes[0].set_title("warm-up")
+    fig.savefig(io.BytesIO(), format="png", dpi=DPI)
+
+
 def _save(fig, path: Path) -> Path:
     fig.savefig(path, format="png", dpi=DPI)
     return path

@@ -50,8 +50,12 @@ class Case:
 
     @property
     def key(self) -> tuple[str, int]:
-        """(resolved session folder, step index): how a row names its step (see :func:`row_key`)."""
-        return source_key(self.session.root), self.record.index
+        """(resolved session folder, step index): how a row names its step (see :func:`row_key`).
+
+        The session's root is resolved when it is opened; resolving it again for every row cost
+        ~2 ms of file system calls per step on a loaded machine.
+        """
+        return str(self.session.root), self.record.index
 
 
 def source_key(folder: str | Path) -> str:
@@ -389,7 +393,7 @@ class _LabPool:
                    for i in range(self.concurrency)]
         for t in threads:
             t.start()
-        failure = None
+        failure, warming = None, None
         from vlmpose_core.bench.runner import end_torn_line
 
         end_torn_line(path)
@@ -408,13 +412,19 @@ class _LabPool:
                     fh.write(json.dumps(value) + "\n")
                     fh.flush()
                     progress.add(value)
+                    warming = warming or _start_plot_warm_up()
         progress.finish()
+        if warming:
+            warming.join()
         return failure
 
     def _feed(self, sources, role: str, done: set, progress: LabProgress) -> None:
+        """Open the sessions and queue their cases; after the first session with work, wait for a litellm
+        import in progress (the first calls need it; opening more sessions beside it only slows it down)."""
+        from vlmpose_core.agents.vlm import wait_for_litellm_import
         from vlmpose_core.lab.sources import iter_sessions
 
-        total = 0
+        total, queued = 0, False
         try:
             for session in iter_sessions(list(sources)):
                 self.sessions.append(session)
@@ -425,8 +435,11 @@ class _LabPool:
                         progress.skip()
                     else:
                         self.work.put(case)
+                        queued = True
                 if self.stop.is_set():
                     break
+                if queued:
+                    wait_for_litellm_import()
         except VlmposeError as exc:
             self.finished.put(("failed", str(exc).splitlines()[0]))
         except Exception as exc:  # a damaged session must not hang the run
@@ -472,3 +485,17 @@ class _LabPool:
         return "row", make_row(case, variant, attempts, error, versions, time.perf_counter() - started)
 
 
+def _start_plot_warm_up() -> threading.Thread:
+    """Load matplotlib for the report's figure on a thread while the calls wait on the model (the
+    figure is drawn after the last answer; a cold matplotlib made that wait 0.5-1 s longer)."""
+    from vlmpose_core.bench.plots import warm_up
+
+    def warm() -> None:
+        try:
+            warm_up()
+        except Exception:  # drawing the figure itself reports any problem, in its own words
+            pass
+
+    thread = threading.Thread(target=warm, name="lab-plot-warm-up", daemon=True)
+    thread.start()
+    return thread

@@ -77,24 +77,6 @@ def _loop_config(args, flags: dict):
                       euler=bool(flags.get("euler")), memory=not flags.get("no-memory"))
 
 
-def prewarm(model: str):
-    """Import litellm on a side thread while the suite is prepared (it takes seconds); returns the thread."""
-    import threading
-
-    if model.split(":", 1)[0] in ("heuristic", "human", "replay"):
-        return None
-
-    def load() -> None:
-        try:
-            import litellm  # noqa: F401
-        except Exception:  # the agent reports a missing litellm itself, with a clear message
-            pass
-
-    thread = threading.Thread(target=load, name="litellm-import", daemon=True)
-    thread.start()
-    return thread
-
-
 def _check_model(model: str, options: dict) -> None:
     """Make the agent once, as `vlmpose run` does, so a bad model name, --api-key-env or option
     is one line before any task starts (not one error row per task)."""
@@ -123,6 +105,10 @@ def _written_suite(suite_dir, n: int, *, seed: int, tracks, up: str):
 
 
 def run(args: argparse.Namespace) -> int:
+    if not args.compare_runs and args.executor == "local":  # Ray workers import litellm themselves
+        from vlmpose_core.agents.vlm import import_litellm_in_background
+
+        import_litellm_in_background(args.model)  # first: it loads while the suite is prepared
     import json
     import sys
     from pathlib import Path
@@ -141,8 +127,6 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out).expanduser()
     if out.exists() and not out.is_dir():
         raise VlmposeError(f"--out {out} is a file; give a folder")
-    if args.executor == "local":  # Ray workers import litellm themselves
-        prewarm(args.model)
     tracks = [t.strip().lower() for t in args.tracks.split(",") if t.strip()]
     for t in tracks:
         if t not in TRACKS:

@@ -45,14 +45,15 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _compare(args: argparse.Namespace) -> int:
+    from vlmpose_core.agents.vlm import import_litellm_in_background
+
+    import_litellm_in_background(args.model)  # first: litellm loads while the first session is opened
     from pathlib import Path
 
-    from vlmpose_core.cli.commands.bench import prewarm
     from vlmpose_core.cli.commands.loop_options import agent_options
     from vlmpose_core.errors import VlmposeError
     from vlmpose_core.lab.compare import run_compare
 
-    prewarm(args.model)  # litellm loads while the sessions are opened
     if not Path(args.prompts).expanduser().is_dir():
         raise VlmposeError(f"--prompts {args.prompts} is not a folder; give a folder of <template>.txt files")
     summary = run_compare(args.sources, role=args.role, prompts_dir=Path(args.prompts).expanduser(),

@@ -97,6 +97,11 @@ def _describe(rec) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from vlmpose_core.agents.vlm import import_litellm_in_background
+
+    for model in {args.model, args.evaluator_model, args.proposer_model} - {None}:
+        if import_litellm_in_background(model):  # first: it loads while the scene is loaded and rendered
+            break
     from vlmpose_core.errors import VlmposeError
     from vlmpose_core.cli.scene_args import scene_args_of, scene_from_args
     from vlmpose_core.engine.engine import Engine
