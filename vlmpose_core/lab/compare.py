@@ -397,15 +397,18 @@ class _LabPool:
         from vlmpose_core.bench.runner import end_torn_line
 
         end_torn_line(path)
+        exited = 0
         with path.open("a", encoding="utf-8") as fh:
-            while True:
+            while exited < len(threads):  # a worker's "exit" comes after its last row (one queue, in order)
                 try:
                     kind, value = self.finished.get(timeout=0.2)
                 except queue.Empty:
-                    if not feeder.is_alive() and not any(t.is_alive() for t in threads) and self.finished.empty():
-                        break
+                    if not any(t.is_alive() for t in threads) and self.finished.empty():
+                        break  # a worker ended without its "exit" (a bug): nothing more can come
                     continue
-                if kind == "failed":
+                if kind == "exit":
+                    exited += 1
+                elif kind == "failed":
                     failure = failure or value
                     self.stop.set()  # no new calls; answers already in flight are still written
                 elif kind == "row":
@@ -413,6 +416,7 @@ class _LabPool:
                     fh.flush()
                     progress.add(value)
                     warming = warming or _start_plot_warm_up()
+        feeder.join()  # done: the workers ended on the stop marks it queues last
         progress.finish()
         if warming:
             warming.join()
@@ -452,7 +456,13 @@ class _LabPool:
     def _worker(self) -> None:
         from vlmpose_core.engine.agent import make_agent
 
-        agent = make_agent(self.model, **self.options)
+        try:
+            self._ask_each(make_agent(self.model, **self.options))
+        finally:
+            self.finished.put(("exit", None))
+
+    def _ask_each(self, agent) -> None:
+        """Answer the queued cases until the stop mark (None); results and failures go to ``finished``."""
         while True:
             case = self.work.get()
             if case is None:
