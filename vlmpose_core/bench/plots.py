@@ -103,12 +103,16 @@ def _figure(ncols: int = 1):
 def warm_up() -> None:
     """Import matplotlib and load its font by drawing a throwaway figure (the first figure of a process
     costs 0.5-1 s more than the next ones): call it on a thread while model calls wait, and join that
-    thread before drawing (matplotlib's first-use caches are not meant to be filled by two threads)."""
+    thread before drawing (matplotlib's first-use caches are not meant to be filled by two threads).
+    Never raises: drawing the real figure reports any problem, in its own words."""
     import io
 
-    fig, axes = _figure()
-    axes[0].set_title("warm-up")
-    fig.savefig(io.BytesIO(), format="png", dpi=DPI)
+    try:
+        fig, axes = _figure()
+        axes[0].set_title("warm-up")
+        fig.savefig(io.BytesIO(), format="png", dpi=DPI)
+    except Exception:
+        pass
 
 
 def _save(fig, path: Path) -> Path:

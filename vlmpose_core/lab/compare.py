@@ -500,12 +500,6 @@ def _start_plot_warm_up() -> threading.Thread:
     figure is drawn after the last answer; a cold matplotlib made that wait 0.5-1 s longer)."""
     from vlmpose_core.bench.plots import warm_up
 
-    def warm() -> None:
-        try:
-            warm_up()
-        except Exception:  # drawing the figure itself reports any problem, in its own words
-            pass
-
-    thread = threading.Thread(target=warm, name="lab-plot-warm-up", daemon=True)
+    thread = threading.Thread(target=warm_up, name="lab-plot-warm-up", daemon=True)
     thread.start()
     return thread
