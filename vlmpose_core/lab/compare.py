@@ -50,8 +50,12 @@ class Case:
 
     @property
     def key(self) -> tuple[str, int]:
-        """(resolved session folder, step index): how a row names its step (see :func:`row_key`)."""
-        return source_key(self.session.root), self.record.index
+        """(resolved session folder, step index): how a row names its step (see :func:`row_key`).
+
+        The session's root is resolved when it is opened; resolving it again for every row cost
+        ~2 ms of file system calls per step on a loaded machine.
+        """
+        return str(self.session.root), self.record.index
 
 
 def source_key(folder: str | Path) -> str:
@@ -389,32 +393,42 @@ class _LabPool:
                    for i in range(self.concurrency)]
         for t in threads:
             t.start()
-        failure = None
+        failure, warming = None, None
         from vlmpose_core.bench.runner import end_torn_line
 
         end_torn_line(path)
+        exited = 0
         with path.open("a", encoding="utf-8") as fh:
-            while True:
+            while exited < len(threads):  # a worker's "exit" comes after its last row (one queue, in order)
                 try:
                     kind, value = self.finished.get(timeout=0.2)
                 except queue.Empty:
-                    if not feeder.is_alive() and not any(t.is_alive() for t in threads) and self.finished.empty():
-                        break
+                    if not any(t.is_alive() for t in threads) and self.finished.empty():
+                        break  # a worker ended without its "exit" (a bug): nothing more can come
                     continue
-                if kind == "failed":
+                if kind == "exit":
+                    exited += 1
+                elif kind == "failed":
                     failure = failure or value
                     self.stop.set()  # no new calls; answers already in flight are still written
                 elif kind == "row":
                     fh.write(json.dumps(value) + "\n")
                     fh.flush()
                     progress.add(value)
+                    warming = warming or _start_plot_warm_up()
+        feeder.join()  # done: the workers ended on the stop marks it queues last
         progress.finish()
+        if warming:
+            warming.join()
         return failure
 
     def _feed(self, sources, role: str, done: set, progress: LabProgress) -> None:
+        """Open the sessions and queue their cases; after the first session with work, wait for a litellm
+        import in progress (the first calls need it; opening more sessions beside it only slows it down)."""
+        from vlmpose_core.agents.vlm import wait_for_litellm_import
         from vlmpose_core.lab.sources import iter_sessions
 
-        total = 0
+        total, queued = 0, False
         try:
             for session in iter_sessions(list(sources)):
                 self.sessions.append(session)
@@ -425,8 +439,11 @@ class _LabPool:
                         progress.skip()
                     else:
                         self.work.put(case)
+                        queued = True
                 if self.stop.is_set():
                     break
+                if queued:
+                    wait_for_litellm_import()
         except VlmposeError as exc:
             self.finished.put(("failed", str(exc).splitlines()[0]))
         except Exception as exc:  # a damaged session must not hang the run
@@ -439,7 +456,13 @@ class _LabPool:
     def _worker(self) -> None:
         from vlmpose_core.engine.agent import make_agent
 
-        agent = make_agent(self.model, **self.options)
+        try:
+            self._ask_each(make_agent(self.model, **self.options))
+        finally:
+            self.finished.put(("exit", None))
+
+    def _ask_each(self, agent) -> None:
+        """Answer the queued cases until the stop mark (None); results and failures go to ``finished``."""
         while True:
             case = self.work.get()
             if case is None:
@@ -472,3 +495,11 @@ class _LabPool:
         return "row", make_row(case, variant, attempts, error, versions, time.perf_counter() - started)
 
 
+def _start_plot_warm_up() -> threading.Thread:
+    """Load matplotlib for the report's figure on a thread while the calls wait on the model (the
+    figure is drawn after the last answer; a cold matplotlib made that wait 0.5-1 s longer)."""
+    from vlmpose_core.bench.plots import warm_up
+
+    thread = threading.Thread(target=warm_up, name="lab-plot-warm-up", daemon=True)
+    thread.start()
+    return thread
