@@ -32,7 +32,7 @@ from collections import deque
 from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
-from typing import Callable, Iterator, Sequence
+from typing import Callable, Iterable, Iterator, Sized
 
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.bench.runner import (BenchConfig, Progress, TaskRef, _error_row, append_row, open_results,
@@ -165,10 +165,10 @@ def worker_layout(concurrency: int, cluster_cpus: float, jobs: int) -> tuple[int
     return workers, math.ceil(concurrency / workers)
 
 
-def run_ray_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, concurrency: int,
+def run_ray_pool(jobs: Iterable[tuple[TaskRef, BenchConfig]], out_dir: Path, *, concurrency: int,
                  done_keys: set[tuple[str, str]], progress: Progress | None = None, address: str | None = None,
                  num_cpus: int | None = None, rpm: float | None = None, tpm: float | None = None,
-                 on_row: Callable[[dict], None] | None = None) -> tuple[int, bool]:
+                 on_row: Callable[[dict], None] | None = None, n_jobs: int | None = None) -> tuple[int, bool]:
     """Run ``jobs`` on Ray actors, ``concurrency`` at once; append rows to ``results.jsonl``.
 
     Same contract as :func:`vlmpose_core.bench.runner.run_pool`: returns (rows written,
@@ -176,15 +176,19 @@ def run_ray_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, 
     finished row, and the episodes it cut are not recorded (a re-run does them again).
     num_cpus : CPUs of a local Ray started here (default: all of this machine's).
     rpm, tpm : requests / tokens per minute per model, for the whole pool (one Ray actor keeps the schedule).
+    jobs are read lazily, one as a worker slot frees up; n_jobs (how many are not done; default:
+    ``len(jobs)`` when it has one) only caps the number of worker processes.
     """
     if concurrency < 1:
         raise VlmposeError(f"--concurrency must be at least 1, got {concurrency}")
     out_dir = Path(out_dir).resolve()  # workers may run in another folder (or on another node)
-    todo = deque((replace(r, path=Path(r.path).resolve()), c) for r, c in jobs if (c.name, r.task_id) not in done_keys)
+    if n_jobs is None:
+        n_jobs = len(jobs) if isinstance(jobs, Sized) else concurrency
+    todo = _Todo((replace(r, path=Path(r.path).resolve()), c) for r, c in jobs if (c.name, r.task_id) not in done_keys)
     if not todo:
         return 0, False
     with ray_runtime(address, num_cpus=num_cpus) as ray:
-        workers, per_worker = worker_layout(concurrency, ray.cluster_resources().get("CPU", 1), len(todo))
+        workers, per_worker = worker_layout(concurrency, ray.cluster_resources().get("CPU", 1), max(1, n_jobs))
         limits = None
         if rpm or tpm:
             from vlmpose_core.agents.rate_limits import LimitBook
@@ -193,6 +197,28 @@ def run_ray_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, 
         pool = _WorkerPool(ray, workers, per_worker, limits)
         with open_results(out_dir / "results.jsonl") as fh:
             return _drive(ray, pool, todo, out_dir, fh, progress, on_row)
+
+
+class _Todo:
+    """The jobs still to submit: a lazy iterator, and in front of it the episodes to run again."""
+
+    def __init__(self, jobs: Iterable) -> None:
+        self.jobs = iter(jobs)
+        self.again: deque = deque()
+
+    def appendleft(self, item) -> None:
+        self.again.appendleft(item)
+
+    def popleft(self):
+        return self.again.popleft() if self.again else next(self.jobs)
+
+    def __bool__(self) -> bool:
+        if not self.again:
+            nxt = next(self.jobs, None)
+            if nxt is None:
+                return False
+            self.again.append(nxt)
+        return True
 
 
 class _WorkerPool:
@@ -226,7 +252,7 @@ class _WorkerPool:
                 pass
 
 
-def _drive(ray, pool: _WorkerPool, todo: deque, out_dir: Path, fh, progress: Progress | None,
+def _drive(ray, pool: _WorkerPool, todo: _Todo, out_dir: Path, fh, progress: Progress | None,
            on_row: Callable[[dict], None] | None) -> tuple[int, bool]:
     """Keep every actor's slots busy, write each row as it comes back; (rows written, interrupted)."""
     pending: dict = {}  # ObjectRef -> (actor index, actor, ref, cfg)
@@ -283,7 +309,7 @@ def _drive(ray, pool: _WorkerPool, todo: deque, out_dir: Path, fh, progress: Pro
 
 
 def _row_or_retry(ray, obj, pool: _WorkerPool, i: int, actor, ref: TaskRef, cfg: BenchConfig,
-                  attempts: dict, todo: deque) -> dict | None:
+                  attempts: dict, todo: _Todo) -> dict | None:
     """The finished episode's row; when its worker process died, a new worker and one more attempt."""
     try:
         return ray.get(obj)

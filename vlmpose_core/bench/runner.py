@@ -38,7 +38,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -63,6 +63,7 @@ class TaskRef:
     level: int | None
     task: Task | None = None
     config: dict | None = None
+    problem: str | None = None  # why the folder could not be read (the task becomes an error row)
 
 
 @dataclass
@@ -210,6 +211,8 @@ def run_task(ref: TaskRef, cfg: BenchConfig, session_dir: Path, stop: threading.
 
     t0 = time.monotonic()
     engine = None
+    if ref.problem:
+        return _error_row(ref, cfg, ref.problem, None, t0)
     try:
         if session_dir.exists():
             shutil.rmtree(session_dir)  # an unfinished earlier attempt: start it again
@@ -390,29 +393,33 @@ def append_row(fh, row: dict, progress: Progress | None, on_row: Callable[[dict]
         on_row(row)
 
 
-def run_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, concurrency: int,
+def run_pool(jobs: Iterable[tuple[TaskRef, BenchConfig]], out_dir: Path, *, concurrency: int,
              done_keys: set[tuple[str, str]], progress: Progress | None = None,
              on_row: Callable[[dict], None] | None = None) -> tuple[int, bool]:
     """Run ``jobs`` on ``concurrency`` daemon threads; append rows to ``results.jsonl``.
 
     Returns (rows written, interrupted). Jobs whose (config, task_id) is in ``done_keys``
-    are skipped. KeyboardInterrupt in the main thread stops the pool cleanly.
+    are skipped. ``jobs`` is read lazily, one job as a thread becomes free (a generator such as
+    :func:`stream_jobs` builds each task's ref only then), so thousands of tasks cost no more
+    memory than the ones running. KeyboardInterrupt in the main thread stops the pool cleanly.
     """
     if concurrency < 1:
         raise VlmposeError(f"--concurrency must be at least 1, got {concurrency}")
-    todo = [(r, c) for r, c in jobs if (c.name, r.task_id) not in done_keys]
+    todo = ((r, c) for r, c in jobs if (c.name, r.task_id) not in done_keys)
+    todo_lock = threading.Lock()  # a generator is not safe to advance from two threads at once
     stop = threading.Event()
-    work: queue.Queue = queue.Queue()
-    for item in todo:
-        work.put(item)
     finished: queue.Queue = queue.Queue()
+
+    def next_job():
+        with todo_lock:
+            return next(todo, None)
 
     def worker() -> None:
         while not stop.is_set():
-            try:
-                ref, cfg = work.get_nowait()
-            except queue.Empty:
+            item = next_job()
+            if item is None:
                 return
+            ref, cfg = item
             session = out_dir / "sessions" / cfg.name / ref.task_id
             try:
                 row = run_task(ref, cfg, session, stop)
@@ -420,16 +427,14 @@ def run_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, conc
                 row = _error_row(ref, cfg, f"{type(exc).__name__}: {exc}", None, time.monotonic())
             finished.put(row)
 
-    threads = [threading.Thread(target=worker, name=f"bench-{i}", daemon=True)
-               for i in range(min(concurrency, max(1, len(todo))))]
+    threads = [threading.Thread(target=worker, name=f"bench-{i}", daemon=True) for i in range(concurrency)]
     for t in threads:
         t.start()
     written = 0
     interrupted = False
     with open_results(out_dir / "results.jsonl") as fh:
         try:
-            remaining = len(todo)
-            while remaining:
+            while True:
                 try:
                     row = finished.get(timeout=0.5)
                 except queue.Empty:
@@ -438,7 +443,6 @@ def run_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, conc
                     if not any(t.is_alive() for t in threads) and finished.empty():
                         break
                     continue
-                remaining -= 1
                 if row is None:
                     continue
                 append_row(fh, row, progress, on_row)
@@ -464,47 +468,114 @@ def run_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, conc
 
 
 def find_task_folders(root: Path) -> list[Path]:
-    """Task folders under ``root`` (holding ``task.json`` or Open6DOR's ``task_config_new5.json``), sorted.
+    """Task folders under ``root`` (holding ``task.json`` or Open6DOR's ``task_config_new5.json``), sorted."""
+    return list(iter_task_folders(root))
 
-    One pass that does not look inside a task folder once it is known as one (an Open6DOR
-    folder's images are never listed), so thousands of folders cost a directory walk and a
-    list of paths.
+
+def iter_task_folders(root: Path) -> Iterator[Path]:
+    """Task folders under ``root`` one by one, in sorted order, found lazily.
+
+    A depth-first walk with each folder's subfolders sorted (the order of ``sorted()`` on the
+    paths); it never looks inside a task folder once it is known as one (an Open6DOR folder's
+    images are never listed) and holds only the folders on the current path.
     """
     import os
 
     from vlmpose_core.open6dor.evaluate import CONFIG_NAME
 
-    found = []
     for here, subdirs, files in os.walk(root, followlinks=True):
         if "task.json" in files or CONFIG_NAME in files:
-            found.append(Path(here))
             subdirs.clear()
+            yield Path(here)
         else:
             subdirs.sort()
-    return sorted(found)
 
 
 def collect_refs(task_dirs: Iterable[Path], root: Path | None = None) -> list[TaskRef]:
-    """TaskRefs for synthetic task folders (task.json) or Open6DOR V2 folders.
+    """TaskRefs for synthetic task folders (task.json) or Open6DOR V2 folders (see :func:`make_ref`)."""
+    return [ref for ref in (make_ref(Path(d), root) for d in task_dirs) if ref is not None]
+
+
+def task_id_of(d: Path, root: Path | None = None) -> str | None:
+    """The task id of folder ``d`` (None: not a task folder) without reading an Open6DOR folder's files.
 
     Open6DOR task ids are the folder's path below ``root`` (or from its ``task_refine_*``
-    part) with ``/`` written as ``__``, so equal folder names in different tags stay apart.
+    part) with ``/`` written as ``__``, so equal folder names in different tags stay apart;
+    a synthetic folder's id is in its (small) ``task.json``.
+    """
+    from vlmpose_core.open6dor.evaluate import CONFIG_NAME
+
+    if (d / "task.json").exists():
+        return load_task(d).task_id
+    if (d / CONFIG_NAME).exists():
+        return _open6dor_id(d, root)
+    return None
+
+
+def make_ref(d: Path, root: Path | None = None) -> TaskRef | None:
+    """The TaskRef of one task folder (None: not a task folder).
+
+    An Open6DOR folder whose config cannot be read is a ref with a ``problem``: the run records
+    it as one error row and goes on (a bad folder met mid-run never stops the others).
     """
     from vlmpose_core.open6dor.evaluate import CONFIG_NAME, detect_track, _read_json
 
-    refs = []
-    for d in task_dirs:
-        d = Path(d)
-        if (d / "task.json").exists():
-            task = load_task(d)
-            refs.append(TaskRef(task.task_id, "synthetic", d, task.track, task.level, task=task))
-        elif (d / CONFIG_NAME).exists():
-            config = _read_json(d / CONFIG_NAME, "")
-            track = detect_track(d, config)
-            level = config.get("rot_tag_level") if track != "position" else (
-                1 if str(config.get("position_tag")) in ("between", "center") else 0)
-            refs.append(TaskRef(_open6dor_id(d, root), "open6dor", d, track, level, config=config))
-    return refs
+    if (d / "task.json").exists():
+        task = load_task(d)
+        return TaskRef(task.task_id, "synthetic", d, task.track, task.level, task=task)
+    if not (d / CONFIG_NAME).exists():
+        return None
+    try:
+        config = _read_json(d / CONFIG_NAME, "")
+    except VlmposeError as exc:
+        return TaskRef(_open6dor_id(d, root), "open6dor", d, detect_track(d, {}), None, problem=str(exc))
+    track = detect_track(d, config)
+    level = config.get("rot_tag_level") if track != "position" else (
+        1 if str(config.get("position_tag")) in ("between", "center") else 0)
+    return TaskRef(_open6dor_id(d, root), "open6dor", d, track, level, config=config)
+
+
+@dataclass
+class TaskIndex:
+    """The cheap first pass over a suite's folders: their task ids in order, nothing read from an
+    Open6DOR folder but its path (a few hundred bytes a folder, whatever its images weigh)."""
+
+    ids: list[str]
+
+    @classmethod
+    def of(cls, folders: Iterable[Path], root: Path | None = None) -> "TaskIndex":
+        """The ids of ``folders``; one line when two folders have the same id."""
+        ids: list[str] = []
+        seen: dict[str, Path] = {}
+        for d in folders:
+            task_id = task_id_of(Path(d), root)
+            if task_id is None:
+                continue
+            if task_id in seen:
+                raise VlmposeError(f"two task folders have the id '{task_id}' ({seen[task_id]} and {d}); "
+                                   "give --suite a folder where task ids are unique")
+            seen[task_id] = Path(d)
+            ids.append(task_id)
+        return cls(ids)
+
+
+def stream_jobs(folders: Callable[[], Iterable[Path]], configs: Sequence[BenchConfig], done_keys: set,
+                root: Path | None = None) -> Iterator[tuple[TaskRef, BenchConfig]]:
+    """(ref, config) for every configuration and folder not yet done, each ref built only when asked for.
+
+    folders : called once per configuration for a fresh walk (e.g. ``lambda: iter_task_folders(root)``),
+        so the folders are never all held at once.
+    A done (config, task) is skipped from its path alone: a resume reads no finished task's files.
+    """
+    for cfg in configs:
+        for d in folders():
+            d = Path(d)
+            task_id = task_id_of(d, root)
+            if task_id is None or (cfg.name, task_id) in done_keys:
+                continue
+            ref = make_ref(d, root)
+            if ref is not None:
+                yield ref, cfg
 
 
 def _open6dor_id(d: Path, root: Path | None) -> str:

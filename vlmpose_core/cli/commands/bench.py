@@ -128,7 +128,10 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from vlmpose_core.bench.report import write_outputs
-    from vlmpose_core.bench.runner import BenchConfig, Progress, collect_refs, find_task_folders, read_results
+    from itertools import islice
+
+    from vlmpose_core.bench.runner import (BenchConfig, Progress, TaskIndex, iter_task_folders, read_results,
+                                           stream_jobs)
     from vlmpose_core.bench.suite import TRACKS, generate_suite, write_suite
     from vlmpose_core.errors import VlmposeError
 
@@ -206,30 +209,25 @@ def run(args: argparse.Namespace) -> int:
             print(f"vlmpose bench: generating {n} synthetic tasks (seed {args.seed}) ...", file=sys.stderr, flush=True)
             tasks = generate_suite(n, seed=args.seed, tracks=tracks, up=args.up)
             dirs = write_suite(tasks, out / "suite", seed=args.seed, tracks=tracks, up=args.up)
+        root = None
+        folders = lambda: iter(dirs)  # noqa: E731 - a fresh pass per configuration
     else:
         root = Path(suite).expanduser()
         if not root.is_dir():
             raise VlmposeError(f"--suite {root} is not a folder; give 'synthetic' or a folder of task folders")
-        dirs = find_task_folders(root)
-        if args.tasks:
-            dirs = dirs[: args.tasks]
-        if not dirs:
-            raise VlmposeError(f"no task folders (task.json or task_config_new5.json) under {root}")
-    refs = collect_refs(dirs, root=None if synthetic else Path(suite).expanduser())
-    seen: dict[str, Path] = {}
-    for r in refs:
-        if r.task_id in seen:
-            raise VlmposeError(f"two task folders have the id '{r.task_id}' ({seen[r.task_id]} and {r.path}); "
-                               "give --suite a folder where task ids are unique")
-        seen[r.task_id] = r.path
-    jobs = [(r, c) for c in configs for r in refs]
-    wanted = {(c.name, r.task_id) for r, c in jobs}
+        folders = lambda: islice(iter_task_folders(root), args.tasks)  # noqa: E731 - walked lazily, again per config
+    index = TaskIndex.of(folders(), root)  # ids only: no Open6DOR config or image is read before the run
+    if not index.ids:
+        raise VlmposeError(f"no task folders (task.json or task_config_new5.json) under {root}")
+    wanted = {(c.name, task_id) for c in configs for task_id in index.ids}
+    n_jobs = len(wanted)
     results_path = out / "results.jsonl"
     done = {(row.get("config"), row["task_id"]) for row in read_results(results_path)} & wanted
     if done:
-        print(f"vlmpose bench: resuming: {len(done)} of {len(jobs)} tasks already finished", file=sys.stderr, flush=True)
-    progress = Progress(total=len(jobs), already=len(done))
-    _written, interrupted = run_jobs(args, jobs, out, done_keys=done, progress=progress)
+        print(f"vlmpose bench: resuming: {len(done)} of {n_jobs} tasks already finished", file=sys.stderr, flush=True)
+    progress = Progress(total=n_jobs, already=len(done))
+    jobs = stream_jobs(folders, configs, done, root)
+    _written, interrupted = run_jobs(args, jobs, out, done_keys=done, progress=progress, n_jobs=n_jobs - len(done))
 
     rows = [r for r in read_results(results_path) if (r.get("config"), r["task_id"]) in wanted]
     latest = {}
@@ -243,7 +241,7 @@ def run(args: argparse.Namespace) -> int:
         overall = s["overall"]["success_rate"]
         rates.append(f"{name} {'n/a' if overall is None else f'{overall:.1%}'}")
     errors = sum(s["errors"] for s in per_config.values())
-    print(f"vlmpose bench: {len(rows)}/{len(jobs)} tasks finished, success {', '.join(rates)}, errors {errors}; "
+    print(f"vlmpose bench: {len(rows)}/{n_jobs} tasks finished, success {', '.join(rates)}, errors {errors}; "
           f"wrote {out / 'results.jsonl'}, {out / 'summary.json'}, {out / 'report.md'}")
     if interrupted:
         print("vlmpose bench: stopped by the user; finished tasks are kept, run the same command again to resume",
@@ -298,13 +296,15 @@ def check_executor(args: argparse.Namespace) -> None:
     import_ray()
 
 
-def run_jobs(args: argparse.Namespace, jobs, out, *, done_keys, progress):
-    """Run the (task, config) jobs on the chosen executor; (rows written, interrupted)."""
+def run_jobs(args: argparse.Namespace, jobs, out, *, done_keys, progress, n_jobs=None):
+    """Run the (task, config) jobs (an iterable, read lazily) on the chosen executor; (rows written, interrupted).
+
+    n_jobs : how many of ``jobs`` are not done yet (Ray sizes its worker pool by it)."""
     if args.executor == "ray":
         from vlmpose_core.bench.ray_pool import run_ray_pool
 
         return run_ray_pool(jobs, out, concurrency=args.concurrency, done_keys=done_keys, progress=progress,
-                            address=args.ray_address, rpm=args.rpm, tpm=args.tpm)
+                            address=args.ray_address, rpm=args.rpm, tpm=args.tpm, n_jobs=n_jobs)
     from vlmpose_core.agents import rate_limits
     from vlmpose_core.bench.runner import run_pool
 
