@@ -12,11 +12,14 @@ Both columns run the same command line but ``--executor``; the Ray run starts it
 Ray (loopback only, no dashboard), and that start-up is inside its wall time. Each
 configuration runs ``--repeats`` times; medians are printed, with the spread.
 
-3. ``--open6dor N``: peak memory (max RSS of the ``vlmpose bench`` process) of a run over N
-   Open6DOR V2 task folders made by the project's own fixture generator
-   (:func:`vlmpose_core.open6dor.task.make_task_folder`, small images), heuristic agent.
+3. ``--open6dor N``: peak memory of a run over N Open6DOR V2 task folders made by the project's
+   own fixture generator (:func:`vlmpose_core.open6dor.task.make_task_folder`; ``--open6dor-size``,
+   small by default, 2160x1440 as Isaac renders them), heuristic agent, on each of
+   ``--open6dor-executors``: the max RSS of the ``vlmpose bench`` process, and the peak PSS of its
+   whole process tree (Ray's raylet, GCS and workers included) sampled every 0.25 s.
 
-    python benchmarks/bench_ray.py [--tasks 256] [--delay 1] [--concurrency 32] [--repeats 3] [--open6dor 2000]
+    python benchmarks/bench_ray.py [--tasks 256] [--delay 1] [--concurrency 32] [--repeats 3]
+                                   [--open6dor 2000 [--open6dor-size 2160x1440] [--open6dor-executors local,ray]]
 """
 
 from __future__ import annotations
@@ -24,7 +27,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import shutil
 import statistics
 import subprocess
@@ -121,14 +123,11 @@ def overhead(args, suite: Path, tmp: Path) -> None:
     print(f"ray / local rows per second: {rates['ray'] / rates['local']:.2f}")
 
 
-def open6dor_memory(n: int, tmp: Path, *, distinct: int = 40, size: tuple[int, int] = (360, 240)) -> None:
-    """Max RSS of `vlmpose bench --suite DIR` over n Open6DOR folders from the fixture generator."""
+def make_open6dor_folders(n: int, root: Path, *, distinct: int = 40, size: tuple[int, int] = (360, 240)) -> None:
+    """n Open6DOR V2 folders: ``distinct`` rendered by make_task_folder, the rest hard links of them (disk stays small)."""
     from vlmpose_core.open6dor.task import make_task_folder
     from vlmpose_core.scene.assets import Placement, tabletop_scene
 
-    print(f"\n== Open6DOR at size: {n} task folders ({distinct} rendered by make_task_folder at {size[0]}x{size[1]}, "
-          "the rest copies), heuristic, local executor")
-    root = tmp / "open6dor"
     t0 = time.monotonic()
     layouts = [("left", ("mug", "box")), ("right", ("bowl", "can")), ("front", ("bottle", "plate")),
                ("behind", ("teacup", "box"))]
@@ -136,31 +135,91 @@ def open6dor_memory(n: int, tmp: Path, *, distinct: int = 40, size: tuple[int, i
     for i in range(n):
         tag, (target, ref) = layouts[i % len(layouts)]
         folder = root / "task_refine_pos" / tag / f"Place_the_{target}_{tag}_of_the_{ref}_{i:05d}"
-        if i < distinct:  # rendered by the generator; the rest are copies of these (rendering 2,000 takes minutes)
+        if i < distinct:  # rendered by the generator; the rest are links to these (rendering 2,000 takes minutes)
             scene = tabletop_scene([Placement(target, 0.15, 0.0 + 0.01 * (i % 5)), Placement(ref, -0.15, 0.05)])
             made.append(make_task_folder(folder, scene, target=target, references=[ref], position_tag=tag,
                                          size=size))
         else:
-            shutil.copytree(made[i % distinct], folder)
+            shutil.copytree(made[i % distinct], folder, copy_function=os.link)
+    files = [p for p in root.rglob("*") if p.is_file()]
     print(f"generated in {time.monotonic() - t0:.0f} s: {sum(1 for _ in root.rglob('task_config_new5.json'))} folders, "
-          f"{sum(p.stat().st_size for p in root.rglob('*') if p.is_file()) / 1e6:.0f} MB")
-    out = tmp / "o6-out"
-    cmd = [sys.executable, "-m", "vlmpose_core.cli.main", "bench", "--suite", str(root), "--model", "heuristic",
-           "--size", "64", "--views", "2", "--oracle-target", "--max-iterations", "1", "--concurrency", "8",
-           "--out", str(out)]
+          f"{sum(p.stat().st_size for p in files) / 1e6:.0f} MB of files as the loader reads them "
+          f"({sum(p.stat().st_size for p in made[0].iterdir()) / 1e6:.1f} MB a folder)")
+
+
+def _tree(pid: int) -> set[int]:
+    """pid and every process below it (Ray's raylet, GCS and workers of a local Ray are)."""
+    children: dict[int, list[int]] = {}
+    for name in os.listdir("/proc"):
+        if name.isdigit():
+            try:
+                ppid = int(Path(f"/proc/{name}/stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(ppid, []).append(int(name))
+    out, todo = {pid}, [pid]
+    while todo:
+        for c in children.get(todo.pop(), []):
+            out.add(c)
+            todo.append(c)
+    return out
+
+
+def _pss_mb(pid: int) -> float:
+    """Proportional set size (shared pages split between their users) of one process, MB."""
+    try:
+        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+            if line.startswith("Pss:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
+
+
+def run_measured(cmd: list[str]) -> tuple[subprocess.CompletedProcess, float, float, float]:
+    """(finished process, wall s, peak PSS MB of its whole process tree sampled each 0.25 s, its own peak RSS MB)."""
+    import threading
+
     t0 = time.monotonic()
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    peak = [0.0]
+    done = threading.Event()
+
+    def sample() -> None:
+        while not done.wait(0.25):
+            peak[0] = max(peak[0], sum(_pss_mb(p) for p in _tree(proc.pid)))
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
+    _, status, usage = os.wait4(proc.pid, 0)
+    done.set()
+    sampler.join()
     wall = time.monotonic() - t0
-    peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    if proc.returncode != 0:
-        raise SystemExit(f"open6dor run failed:\n{proc.stderr[-2000:]}")
-    rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines() if x.strip()]
-    results = sum(1 for _ in out.rglob("output/result.json"))
-    print(f"rows: {len(rows)} (errors {sum(r['status'] == 'error' for r in rows)}), output/result.json written: {results}, "
-          f"wall {wall:.0f} s ({len(rows) / wall:.1f} rows/s)")
-    print(f"peak RSS of the bench process: {peak_mb:.0f} MB (target: under 2048 MB; "
-          f"{'meets' if peak_mb < 2048 else 'misses'} it; before: {before / 1024:.0f} MB)")
+    stdout, stderr = proc.stdout.read(), proc.stderr.read()
+    done_proc = subprocess.CompletedProcess(cmd, os.waitstatus_to_exitcode(status), stdout, stderr)
+    return done_proc, wall, peak[0], usage.ru_maxrss / 1024
+
+
+def open6dor_memory(n: int, tmp: Path, *, executors: list[str], size: tuple[int, int], concurrency: int) -> None:
+    """Peak memory of `vlmpose bench --suite DIR` over n Open6DOR folders from the fixture generator."""
+    print(f"\n== Open6DOR at size: {n} task folders at {size[0]}x{size[1]} (40 rendered by make_task_folder, "
+          f"the rest hard links), heuristic, --concurrency {concurrency}, executors {', '.join(executors)}")
+    root = tmp / f"open6dor-{size[0]}x{size[1]}"
+    make_open6dor_folders(n, root, size=size)
+    for executor in executors:
+        out = tmp / f"o6-out-{executor}-{size[0]}"
+        cmd = [sys.executable, "-m", "vlmpose_core.cli.main", "bench", "--suite", str(root), "--model", "heuristic",
+               "--size", "64", "--views", "2", "--oracle-target", "--max-iterations", "1",
+               "--concurrency", str(concurrency), "--executor", executor, "--out", str(out)]
+        proc, wall, tree_mb, own_mb = run_measured(cmd)
+        if proc.returncode != 0:
+            raise SystemExit(f"open6dor {executor} run failed:\n{proc.stderr[-2000:]}")
+        rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines() if x.strip()]
+        results = sum(1 for _ in out.rglob("output/result.json"))
+        print(f"{executor}: rows {len(rows)} (errors {sum(r['status'] == 'error' for r in rows)}), output/result.json "
+              f"written: {results}, wall {wall:.0f} s ({len(rows) / wall:.1f} rows/s); peak RSS of the bench process "
+              f"{own_mb:.0f} MB; peak PSS of its whole process tree {tree_mb:.0f} MB (target: under 2048 MB: "
+              f"{'meets' if tree_mb < 2048 else 'misses'} it)")
 
 
 def main() -> int:
@@ -177,6 +236,9 @@ def main() -> int:
     parser.add_argument("--skip-throughput", action="store_true")
     parser.add_argument("--skip-overhead", action="store_true")
     parser.add_argument("--open6dor", type=int, default=0, metavar="N", help="also measure an N-folder Open6DOR run")
+    parser.add_argument("--open6dor-size", default="360x240", metavar="WxH", help="its images (Isaac: 2160x1440)")
+    parser.add_argument("--open6dor-executors", default="local,ray", metavar="LIST")
+    parser.add_argument("--open6dor-concurrency", type=int, default=8)
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory() as tmp_name:
@@ -193,7 +255,9 @@ def main() -> int:
                             up="+z")
             overhead(args, suite, tmp)
         if args.open6dor:
-            open6dor_memory(args.open6dor, tmp)
+            width, height = (int(x) for x in args.open6dor_size.lower().split("x"))
+            open6dor_memory(args.open6dor, tmp, executors=args.open6dor_executors.split(","), size=(width, height),
+                            concurrency=args.open6dor_concurrency)
     return 0
 
 
