@@ -160,3 +160,136 @@ def test_rpm_and_a_429_pause_hold_across_every_ray_worker(ray_address, tmp_path)
     # turns are 0.5 s apart; the client's own work between its turn and the request's arrival jitters
     # (more so on a loaded machine), so: at most one more than the limit's 3 in any 1.5 s
     assert max(sum(1 for t in times if s <= t < s + 1.5) for s in times) <= 4, gaps
+
+
+# ----------------------------------------------------------------------------- failures under Ray
+
+SCRIPTED = json.dumps({"Image number": 1, "Reasoning": "scripted", "Faithfulness": "No",
+                       "Translation": [0.1, 0, 0], "Dominant rotation axis": "z", "Angle": 5})
+
+
+def _pids_connected_to(port: int) -> set[int]:
+    """Processes below this one holding an open TCP connection to 127.0.0.1:``port`` (a model server's callers)."""
+    inodes = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        for line in Path(table).read_text().splitlines()[1:]:
+            parts = line.split()
+            if parts[3] == "01" and int(parts[2].rsplit(":", 1)[1], 16) == port:  # ESTABLISHED, remote port
+                inodes.add(parts[9])
+    found = set()
+    for pid in _descendants(os.getpid()):
+        try:
+            if any(os.readlink(f"/proc/{pid}/fd/{fd}")[8:-1] in inodes for fd in os.listdir(f"/proc/{pid}/fd")):
+                found.add(pid)
+        except OSError:
+            continue
+    return found
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
+def test_a_worker_process_killed_mid_episode_is_retried_once_then_an_error_and_resume_redoes_the_rest(
+        ray_address, tmp_path):
+    """One worker at a time; the model server kills (SIGKILL) the Ray worker process calling it on the
+    first two calls: the first task's episode dies, runs again on a new worker, dies again and is an
+    error row; the second task then runs on a third worker and succeeds."""
+    import signal
+    import threading
+    from urllib.parse import urlparse
+
+    from openai_server import OpenAIServer, Reply
+
+    killed: list[int] = []
+    lock = threading.Lock()
+    out = tmp_path / "run"
+    cmd = ["--tasks", "2", "--seed", "5", "--model", "openai/scripted", "--oracle-target", "--max-iterations", "1",
+           "--size", "64", "--views", "2", "--concurrency", "1", "--executor", "ray", "--ray-address", ray_address,
+           "--out", str(out)]
+    with OpenAIServer(default=Reply(SCRIPTED)) as server:
+        port = urlparse(server.url).port
+
+        def kill_the_caller(request):
+            with lock:
+                if len(killed) >= 2:
+                    return None
+                callers = [p for p in _pids_connected_to(port) if _cmdline(p).startswith("ray::")]
+                assert len(callers) == 1, callers  # one worker process, in its episode's first call
+                os.kill(callers[0], signal.SIGKILL)
+                killed.append(callers[0])
+            return Reply(SCRIPTED, delay=1.0)  # the caller is gone before this answer
+
+        server.responder = kill_the_caller
+        proc = bench(*cmd, "--api-base", server.url)
+        calls_first_run = len(server.chat_requests)
+        rows = rows_by_task(out)
+        assert proc.returncode == 0, proc.stderr
+        assert len(killed) == 2 and len(set(killed)) == 2  # the retry ran on a new worker process
+        assert len(rows) == 2  # every task once
+        errors = [r for r in rows.values() if r["status"] == "error"]
+        assert len(errors) == 1 and "the Ray worker running it died twice" in errors[0]["error"], rows
+        ok = [r for r in rows.values() if r["status"] != "error"]
+        assert len(ok) == 1 and ok[0]["calls"] == {"evaluator": 1, "proposer": 1}
+        assert calls_first_run == 2 + 2  # two calls cut by the kills, then the second task's evaluate, propose
+
+        lines = (out / "results.jsonl").read_text().splitlines()  # the successful task's row is lost
+        kept = [x for x in lines if json.loads(x)["status"] == "error"]
+        (out / "results.jsonl").write_text("\n".join(kept) + "\n")
+        server.reset()
+        proc = bench(*cmd, "--api-base", server.url)
+        assert proc.returncode == 0, proc.stderr
+        assert "resuming: 1 of 2 tasks already finished" in proc.stderr
+        assert len(server.chat_requests) == 2  # only the missing task ran again
+    assert (out / "results.jsonl").read_text().splitlines()[:1] == kept
+    assert rows_by_task(out).keys() == rows.keys()
+    assert {k: r["status"] for k, r in rows_by_task(out).items()} == {k: r["status"] for k, r in rows.items()}
+
+
+def test_ctrl_c_on_a_ray_run_keeps_finished_rows_leaves_no_ray_process_and_resumes(ray_address, local_rows, tmp_path):
+    """SIGINT to `vlmpose bench --executor ray` with its own local Ray, after its first row: one line
+    on stderr, exit 130, the finished rows kept, every process it started gone; a resume gives the
+    rows of an uninterrupted run."""
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_ADDRESS")}
+    proc = subprocess.Popen([sys.executable, "-m", "vlmpose_core.cli.main", "bench", *SUITE, "--concurrency", "1",
+                             "--executor", "ray", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=env)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            results = out / "results.jsonl"
+            if results.exists() and results.read_text().count("\n") >= 1:
+                break
+            time.sleep(0.05)
+        started = _descendants(proc.pid)
+        assert any(_cmdline(p).startswith("ray::") for p in started) and proc.poll() is None
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, stderr
+    assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr
+    messages = [line for line in stderr.splitlines() if not line.startswith("[")]  # the progress lines aside
+    assert messages == ["vlmpose bench: generating 3 synthetic tasks (seed 3) ...",
+                        "vlmpose bench: stopped by the user; finished tasks are kept, run the same command "
+                        "again to resume"], stderr
+    cut = rows_by_task(out)
+    assert 1 <= len(cut) < 3 and all(local_rows[k] == r for k, r in cut.items())
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and [p for p in started if Path(f"/proc/{p}").exists()]:
+        time.sleep(0.1)
+    left = {p: _cmdline(p) for p in started if Path(f"/proc/{p}").exists()}
+    assert not left, left  # raylet, GCS, workers: all gone with the command
+
+    proc = bench(*SUITE, "--executor", "ray", "--ray-address", ray_address, "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert f"resuming: {len(cut)} of 3 tasks already finished" in proc.stderr
+    assert rows_by_task(out) == local_rows

@@ -35,8 +35,8 @@ from pathlib import Path
 from typing import Callable, Iterable, Iterator, Sized
 
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.bench.runner import (BenchConfig, Progress, TaskRef, _error_row, append_row, open_results,
-                                       run_task)
+from vlmpose_core.bench.runner import (BenchConfig, Progress, TaskRef, _error_row, append_row, limit_scene_loads,
+                                       open_results, run_task)
 
 INSTALL_HINT = "--executor ray needs Ray, which is not installed; install it with: pip install 'vlmpose[ray]'"
 LOCAL_RAY_ENV = {
@@ -103,6 +103,7 @@ class EpisodeWorker:
 
     def __init__(self, limits=None) -> None:
         self._stop = threading.Event()  # never set: the driver stops a run by ending the actors
+        limit_scene_loads(1)  # the process has one CPU: one scene loading at a time bounds its memory
         if limits is not None:  # every model call of this process asks the one limits actor
             from vlmpose_core.agents import rate_limits
 

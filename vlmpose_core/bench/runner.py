@@ -31,6 +31,7 @@ session's steps), ``rules`` (the Open6DOR scoring rules of the verdict: ``vlmpos
 from __future__ import annotations
 
 import json
+import os
 import queue
 import shutil
 import sys
@@ -50,6 +51,17 @@ from vlmpose_core.bench.suite import Task, load_task
 ROLES = ("view_choice", "target_selection", "evaluator", "proposer")
 STOP_GRACE_S = 3.0
 """After Ctrl-C, how long running tasks get to reach their next step before the process exits."""
+
+_SCENE_LOADS = threading.BoundedSemaphore(os.cpu_count() or 1)
+"""Scenes loading at once in this process. Lifting an Open6DOR folder's 2160x1440 depth image
+takes ~120 MB for a few seconds of CPU, and keeps ~5 MB: loading more scenes at once than there
+are cores gains no time but multiplies that peak by ``--concurrency``."""
+
+
+def limit_scene_loads(n: int) -> None:
+    """At most ``n`` scenes load at once in this process (a Ray worker process: its one CPU)."""
+    global _SCENE_LOADS
+    _SCENE_LOADS = threading.BoundedSemaphore(max(1, int(n)))
 
 
 @dataclass
@@ -220,13 +232,15 @@ def run_task(ref: TaskRef, cfg: BenchConfig, session_dir: Path, stop: threading.
             task = ref.task
             scene_path = ref.path / task.scene_file
             frame = task.frame.to_json()
-            scene = load_scene(scene_path, up=frame["up"], front=frame["front"])
+            with _SCENE_LOADS:
+                scene = load_scene(scene_path, up=frame["up"], front=frame["front"])
             instruction = task.instruction
             scene_args = {"scene": str(scene_path), "up": frame["up"], "front": frame["front"]}
             target = task.target if cfg.oracle_target else None
             related = list(task.related) if cfg.oracle_target else []
         else:
-            scene = load_scene(ref.path)
+            with _SCENE_LOADS:
+                scene = load_scene(ref.path)
             instruction = scene.metadata.get("instruction") or str(ref.config.get("instruction") or "")
             scene_args = {"scene": str(ref.path)}
             target = scene.metadata.get("open6dor", {}).get("target") if cfg.oracle_target else None
