@@ -106,3 +106,74 @@ def test_rpm_spaces_the_calls_of_every_thread_and_a_429_pauses_them_all():
     assert not [t for t in times if 0.4 <= t - times[1] < 0.9], gaps
     # four threads, one turn each 0.2 s: never more than the limit (+1 for the client's jitter) in a second
     assert max(sum(1 for t in times if s <= t < s + 1.0) for s in times) <= 6, gaps
+
+
+def test_a_failover_to_another_endpoint_takes_its_own_turn_from_the_limiter(tmp_path):
+    """--rpm 60 (a turn each second) and a pool whose first endpoint fails: the attempt that fails
+    over to the healthy one waits for its own turn, as every HTTP attempt does."""
+    from vlmpose_core.agents import rate_limits
+
+    with OpenAIServer(default=Reply(GOOD_EVAL)) as good, OpenAIServer(default=Reply(status=503)) as bad:
+        config = {"model_list": [
+            {"model_name": "openai/pool", "litellm_params": {"model": "openai/served", "api_base": bad.url,
+                                                              "api_key": "no-key", "order": 1}},
+            {"model_name": "openai/pool", "litellm_params": {"model": "openai/served", "api_base": good.url,
+                                                              "api_key": "no-key", "order": 2}}],
+            "router_settings": {"num_retries": 2, "allowed_fails": 0, "cooldown_time": 30}}
+        path = tmp_path / "router.json"
+        path.write_text(json.dumps(config))
+        agent = LiteLLMAgent("openai/pool", router=str(path), retry_base_seconds=0.05)
+        rate_limits.install(rate_limits.LocalLimits(rpm=60))
+        try:
+            reply = agent.answer(make_request(n_images=2))
+        finally:
+            rate_limits.install(None)
+        assert [a.endpoint for a in reply.attempts] == [good.url] and reply.attempts[0].retries == 1
+        [failed], [answered] = bad.chat_requests, good.chat_requests
+    # the failover attempt's own turn, a second after the first one's (which arrives late by litellm's
+    # first-call work); a failover inside the Router would arrive a few milliseconds after the failure
+    assert answered.time - failed.time >= 0.6
+
+
+def test_tpm_reserves_the_prompts_tokens_before_the_call_so_a_first_burst_is_spaced():
+    """Four threads call at once, before any call has reported its tokens: each takes its turn with its
+    prompt's estimate reserved, so --tpm spaces them (0.5 s of budget each here)."""
+    import threading
+
+    from vlmpose_core.agents import rate_limits
+
+    with OpenAIServer(default=Reply(GOOD_EVAL, usage=(10, 2))) as server:
+        agent = LiteLLMAgent("openai/tpm-limited", api_base=server.url)
+        request = make_request(n_images=2)
+        agent.answer(request)  # litellm's first-call work done, so arrivals follow the turns
+        estimate = agent.prompt_token_estimate(request)
+        assert estimate > 0
+        rate_limits.install(rate_limits.LocalLimits(tpm=estimate * 60 / 0.5))
+        try:
+            threads = [threading.Thread(target=agent.answer, args=(request,)) for _ in range(4)]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join(timeout=60)
+        finally:
+            rate_limits.install(None)
+        times = sorted(r.time for r in server.chat_requests[1:])
+    assert len(times) == 4
+    gaps = [round(b - a, 2) for a, b in zip(times, times[1:])]
+    assert min(gaps) >= 0.4, gaps  # turns 0.5 s apart, less the client's jitter
+
+
+def test_a_settled_call_gives_back_unused_reserved_tokens_and_pays_for_extra_ones():
+    from vlmpose_core.agents.rate_limits import Budget
+
+    budget = Budget(tpm=6000)  # 100 tokens a second
+    assert budget.reserve(0.0, 200) == 0.0
+    assert budget.reserve(0.0, 0) == pytest.approx(2.0)  # the 200 reserved tokens hold the next start back
+    budget = Budget(tpm=6000)
+    budget.reserve(0.0, 200)
+    budget.settle(0.5, 50, 200)  # used 50 of 200: 1.5 s given back
+    assert budget.reserve(0.6, 100) == 0.0
+    budget.settle(1.0, 400, 100)  # used 400 of 100: 3 s more, from now
+    assert budget.reserve(1.0) == pytest.approx(3.6)
+    budget.settle(2.0, None, 100)  # usage unknown: the reservation stands
+    assert budget.reserve(2.0) == pytest.approx(2.6)

@@ -1,8 +1,11 @@
 """Several endpoints serving one model behind litellm's Router (``--api-base`` more than once, ``--router FILE``).
 
 The Router balances calls across the endpoints ("simple-shuffle"), and when one fails it
-puts that endpoint in a cooldown and answers from another (``num_retries`` over the pool):
-a dead or failing vLLM node costs one failed call, not the run. The endpoint that answered
+puts that endpoint in a cooldown, so the next attempt goes to another: a dead or failing vLLM
+node costs one failed call, not the run. The Router itself never retries nor falls back to the
+next ``order`` (``num_retries`` and ``max_fallbacks`` 0, whatever a ``--router`` file says): the
+agent's own retry loop makes the next attempt, at once while the pool has endpoints left to try,
+so every attempt takes its turn from the shared rate limiter (:mod:`vlmpose_core.agents.rate_limits`). The endpoint that answered
 is read back from the response (:func:`answered_by`) and recorded per call
 (``Attempt.endpoint``).
 
@@ -36,9 +39,15 @@ class EndpointPool:
     def __init__(self, litellm: Any, model: str, model_list: list[dict], settings: dict) -> None:
         self.model = model
         self.endpoints = [d.get("litellm_params", {}).get("api_base") for d in model_list]
-        options = {"routing_strategy": "simple-shuffle", "num_retries": len(model_list), "allowed_fails": 0,
-                   "cooldown_time": COOLDOWN_SECONDS, "retry_after": 0, **settings}
+        options = {"routing_strategy": "simple-shuffle", "allowed_fails": 0, "cooldown_time": COOLDOWN_SECONDS,
+                   "retry_after": 0, **settings,
+                   "num_retries": 0, "max_fallbacks": 0}  # every next attempt is the agent's, through the limiter
         self.router = litellm.Router(model_list=model_list, **options)
+
+    @property
+    def size(self) -> int:
+        """How many endpoints (deployments) the pool has."""
+        return len(self.endpoints)
 
     def complete(self, kwargs: dict[str, Any]) -> Any:
         """One chat completion (``kwargs`` as for ``litellm.completion``; the pool's endpoints and keys are used)."""

@@ -9,7 +9,12 @@ pool however many processes it has. :class:`vlmpose_core.agents.vlm.LiteLLMAgent
 
 The schedule (:class:`Budget`) spaces calls evenly rather than letting a minute's worth
 through at once: with ``rpm`` each call starts at least ``60 / rpm`` s after the previous
-one; with ``tpm`` the tokens a call used push the next start back by ``tokens * 60 / tpm`` s.
+one; with ``tpm`` a call's tokens push the next start back by ``tokens * 60 / tpm`` s. A call
+reserves an estimate of its prompt's tokens when it takes its turn (:func:`estimate_tokens`),
+so a burst of calls at the start is spaced before any has answered, and settles with the
+tokens the provider reported once it ends (more pushes the schedule back, fewer gives time back).
+Every HTTP attempt takes a turn: a retry, and a failover to another endpoint of a pool
+(:mod:`vlmpose_core.agents.endpoints`), which is our retry, not the Router's.
 """
 
 from __future__ import annotations
@@ -20,12 +25,23 @@ from dataclasses import dataclass
 from typing import Callable, Protocol
 
 
-class Limiter(Protocol):
-    def before_call(self, model: str) -> None:
-        """Block until ``model`` may be called."""
+TEXT_CHARS_PER_TOKEN = 4
+"""Characters of English prompt text per token, the usual rule of thumb for BPE tokenizers; the
+estimate is only a reservation, settled with the provider's count after the call."""
 
-    def after_call(self, model: str, tokens: int | None) -> None:
-        """A call to ``model`` used ``tokens`` tokens (prompt + completion; None: unknown)."""
+
+def estimate_tokens(text_chars: int, image_tokens: int) -> int:
+    """Prompt tokens a call is expected to cost: its text at :data:`TEXT_CHARS_PER_TOKEN`, plus its images'."""
+    return int(text_chars) // TEXT_CHARS_PER_TOKEN + int(image_tokens)
+
+
+class Limiter(Protocol):
+    def before_call(self, model: str, tokens: int = 0) -> None:
+        """Block until ``model`` may be called; ``tokens`` (the prompt's estimate) are reserved with the turn."""
+
+    def after_call(self, model: str, tokens: int | None, reserved: int = 0) -> None:
+        """A call to ``model`` that reserved ``reserved`` tokens used ``tokens`` (prompt + completion;
+        None: unknown, the reservation stands)."""
 
     def pause(self, model: str, seconds: float) -> None:
         """The provider asked to wait ``seconds`` (HTTP 429 Retry-After): no caller starts a call before then."""
@@ -43,15 +59,21 @@ class Budget:
     next_start: float = 0.0  # the earliest start of the next call
     paused_until: float = 0.0
 
-    def reserve(self, now: float) -> float:
-        """Claim the next start; returns the seconds to wait before it."""
+    def reserve(self, now: float, tokens: int = 0) -> float:
+        """Claim the next start for a call expected to cost ``tokens``; returns the seconds to wait before it."""
         start = max(now, self.next_start, self.paused_until)
-        self.next_start = start + (60.0 / self.rpm if self.rpm else 0.0)
+        self.next_start = start + (60.0 / self.rpm if self.rpm else 0.0) + self._seconds(tokens)
         return start - now
 
-    def spend(self, now: float, tokens: int | None) -> None:
-        if self.tpm and tokens:
-            self.next_start = max(self.next_start, now) + tokens * 60.0 / self.tpm
+    def settle(self, now: float, used: int | None, reserved: int = 0) -> None:
+        """A call that reserved ``reserved`` tokens used ``used``: the schedule moves by the difference."""
+        if used is None or not self.tpm:
+            return
+        extra = self._seconds(used - reserved)
+        self.next_start = max(self.next_start, now) + extra if extra > 0 else self.next_start + extra
+
+    def _seconds(self, tokens: int) -> float:
+        return tokens * 60.0 / self.tpm if self.tpm else 0.0
 
     def pause(self, now: float, seconds: float) -> None:
         self.paused_until = max(self.paused_until, now + max(0.0, float(seconds)))
@@ -70,13 +92,13 @@ class LimitBook:
             self._budgets[model] = Budget(self.rpm, self.tpm)
         return self._budgets[model]
 
-    def reserve(self, model: str) -> float:
+    def reserve(self, model: str, tokens: int = 0) -> float:
         with self._lock:
-            return self._budget(model).reserve(time.monotonic())
+            return self._budget(model).reserve(time.monotonic(), tokens)
 
-    def spend(self, model: str, tokens: int | None) -> None:
+    def settle(self, model: str, used: int | None, reserved: int = 0) -> None:
         with self._lock:
-            self._budget(model).spend(time.monotonic(), tokens)
+            self._budget(model).settle(time.monotonic(), used, reserved)
 
     def pause(self, model: str, seconds: float) -> None:
         with self._lock:
@@ -94,18 +116,19 @@ class LocalLimits:
     def __init__(self, rpm: float | None = None, tpm: float | None = None) -> None:
         self.book = LimitBook(rpm, tpm)
 
-    def before_call(self, model: str) -> None:
-        wait_for_turn(lambda: self.book.reserve(model), lambda: self.book.paused_for(model))
+    def before_call(self, model: str, tokens: int = 0) -> None:
+        wait_for_turn(lambda: self.book.reserve(model, tokens), lambda: self.book.paused_for(model))
 
-    def after_call(self, model: str, tokens: int | None) -> None:
-        self.book.spend(model, tokens)
+    def after_call(self, model: str, tokens: int | None, reserved: int = 0) -> None:
+        self.book.settle(model, tokens, reserved)
 
     def pause(self, model: str, seconds: float) -> None:
         self.book.pause(model, seconds)
 
 
 def wait_for_turn(reserve: Callable[[], float], paused_for: Callable[[], float]) -> None:
-    """Wait for a turn from ``reserve()``; a turn that a 429 pause overtook is given up for a new one after it."""
+    """Wait for a turn from ``reserve()``; a turn that a 429 pause overtook is given up for a new one after it
+    (its time and tokens stay spent: after a 429 the schedule errs on the slow side)."""
     wait = reserve()
     while wait > 0:
         time.sleep(wait)

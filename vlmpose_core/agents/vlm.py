@@ -198,11 +198,12 @@ class LiteLLMAgent:
         image_bytes = sum(p.data_bytes for p in prepared)
         tokens = [p.tokens for p in prepared]
         image_tokens = None if None in tokens else sum(tokens)
+        reserve_images = _images_reserve(prepared)
         response_format = self._response_format(request.kind)
         attempts: list[Attempt] = []
         for _ in range(self.max_reasks + 1):
             try:
-                call = self._call(messages, response_format)
+                call = self._call(messages, response_format, reserve_images)
             except TransportFailure as exc:
                 attempts.append(Attempt(raw="", error=exc.text, seconds=exc.seconds, retries=exc.retries,
                                         image_bytes=image_bytes, image_tokens=image_tokens))
@@ -235,6 +236,11 @@ class LiteLLMAgent:
         """OpenAI-format messages for ``request`` and the image numbers actually attached."""
         messages, kept, _, _ = self._messages(request)
         return messages, kept
+
+    def prompt_token_estimate(self, request: AgentRequest) -> int:
+        """The prompt tokens a call for ``request`` reserves from a ``--tpm`` limit before it is sent."""
+        messages, _, prepared, _ = self._messages(request)
+        return rate_limits.estimate_tokens(_text_chars(messages), _images_reserve(prepared))
 
     def ping(self) -> CallResult:
         """One tiny call (billed): a grey :data:`PING_SIDE` px image, prepared by the image policy like
@@ -315,7 +321,10 @@ class LiteLLMAgent:
         return self._reasoning_ok
 
     # -- one call, with retries and the cache ----------------------------------------
-    def _call(self, messages: list[dict[str, Any]], response_format: dict[str, Any] | None) -> CallResult:
+    def _call(self, messages: list[dict[str, Any]], response_format: dict[str, Any] | None,
+              image_tokens: int = 0) -> CallResult:
+        """One answer (with transport retries); ``image_tokens``: the images' part of the prompt, for the
+        token reservation of the shared rate limiter."""
         start = time.perf_counter()
         key = None
         if self.cache is not None:
@@ -338,9 +347,11 @@ class LiteLLMAgent:
         if response_format is not None:
             kwargs["response_format"] = response_format
         retries = 0
+        estimate = rate_limits.estimate_tokens(_text_chars(messages), image_tokens)
+        failovers = self._pool(litellm).size - 1 if self._pooled() else 0
         while True:
             try:
-                response, endpoint = self._send(litellm, kwargs)
+                response, endpoint = self._send(litellm, kwargs, estimate)
                 break
             except Exception as exc:  # noqa: BLE001 - classified below, never shown raw
                 what, detail, hint, retryable, wait = classify_failure(
@@ -355,11 +366,12 @@ class LiteLLMAgent:
                     self._schema_rejected = True
                     del kwargs["response_format"]
                     continue
-                if not retryable or retries >= self.max_retries:
+                if not retryable or retries >= self.max_retries + failovers:
                     tries = f" after {retries + 1} attempts" if retries else ""
                     raise TransportFailure(f"{self.name}: {what}{tries}{detail}{hint}", retries,
                                            time.perf_counter() - start) from None
-                delay = wait if wait is not None else self._backoff(retries)
+                # in a pool the failed endpoint is now cooling down: the next attempt goes to another, at once
+                delay = wait if wait is not None else (0.0 if retries < failovers else self._backoff(retries - failovers))
                 retries += 1
                 log.info("%s: %s%s; retry %d/%d in %.1f s", self.name, what, detail, retries, self.max_retries, delay)
                 time.sleep(delay)
@@ -378,21 +390,25 @@ class LiteLLMAgent:
     def _pooled(self) -> bool:
         return len(self.api_bases) > 1 or self.router_file is not None
 
-    def _send(self, litellm: Any, kwargs: dict[str, Any]) -> tuple[Any, str | None]:
-        """One HTTP call, after this process's limiter allows it; (response, the endpoint that answered)."""
+    def _pool(self, litellm: Any):
+        key_ref = None if self.router_file else (  # litellm reads os.environ/NAME itself; never the key
+            f"os.environ/{self.api_key_env}" if self.api_key_env else PLACEHOLDER_KEY)
+        return shared_pool(litellm, self.name, api_bases=self.api_bases, router_file=self.router_file, key_ref=key_ref)
+
+    def _send(self, litellm: Any, kwargs: dict[str, Any], tokens: int = 0) -> tuple[Any, str | None]:
+        """One HTTP attempt, after this process's limiter gives it a turn with ``tokens`` (the prompt's
+        estimate) reserved; (response, the endpoint that answered)."""
         limiter = rate_limits.installed()
         if limiter is not None:
-            limiter.before_call(self.name)
-        if self._pooled():
-            key_ref = None if self.router_file else (  # litellm reads os.environ/NAME itself; never the key
-                f"os.environ/{self.api_key_env}" if self.api_key_env else PLACEHOLDER_KEY)
-            pool = shared_pool(litellm, self.name, api_bases=self.api_bases, router_file=self.router_file,
-                               key_ref=key_ref)
-            response = pool.complete(kwargs)
-        else:
-            response = litellm.completion(**kwargs)
+            limiter.before_call(self.name, tokens)
+        try:
+            response = self._pool(litellm).complete(kwargs) if self._pooled() else litellm.completion(**kwargs)
+        except Exception:
+            if limiter is not None:  # no usage reported: the reservation stands for the attempt
+                limiter.after_call(self.name, None, tokens)
+            raise
         if limiter is not None:
-            limiter.after_call(self.name, sum(n or 0 for n in _usage(response)) or None)
+            limiter.after_call(self.name, sum(n or 0 for n in _usage(response)) or None, tokens)
         return response, answered_by(response) or self.api_base
 
     def _api_key(self) -> str | None:
@@ -517,3 +533,21 @@ def _step_error(message: str, attempts: list[Attempt]) -> StepError:
     err = StepError(one_line(message))
     err.attempts = attempts  # every attempt of the failed step, for the session record
     return err
+
+
+def _text_chars(messages: list[dict[str, Any]]) -> int:
+    """Characters of text in OpenAI-format ``messages`` (images are counted apart)."""
+    total = 0
+    for message in messages:
+        content = message.get("content")
+        if isinstance(content, str):
+            total += len(content)
+        elif isinstance(content, list):
+            total += sum(len(part.get("text") or "") for part in content if isinstance(part, dict))
+    return total
+
+
+def _images_reserve(images: list[PreparedImage]) -> int:
+    """The images' tokens by their family's formula; unpublished: (w x h) / 750, the rule Anthropic
+    publishes, as a generic estimate."""
+    return sum(int(i.tokens) if i.tokens is not None else int(i.size[0] * i.size[1] / 750) for i in images)

@@ -128,17 +128,17 @@ class RayLimits:
     def __init__(self, actor) -> None:
         self.actor = actor
 
-    def before_call(self, model: str) -> None:
+    def before_call(self, model: str, tokens: int = 0) -> None:
         import ray
 
         from vlmpose_core.agents.rate_limits import wait_for_turn
 
-        wait_for_turn(lambda: ray.get(self.actor.reserve.remote(model)),
+        wait_for_turn(lambda: ray.get(self.actor.reserve.remote(model, tokens)),
                       lambda: ray.get(self.actor.paused_for.remote(model)))
 
-    def after_call(self, model: str, tokens: int | None) -> None:
-        if tokens:
-            self.actor.spend.remote(model, tokens)
+    def after_call(self, model: str, tokens: int | None, reserved: int = 0) -> None:
+        if tokens is not None:
+            self.actor.settle.remote(model, tokens, reserved)
 
     def pause(self, model: str, seconds: float) -> None:
         import ray
