@@ -183,6 +183,40 @@ def test_open6dor_task_folders_run_and_are_scored(tmp_path):
     assert not (task / "output").exists()  # the dataset folder is left untouched
 
 
+def test_open6dor_folders_are_read_as_they_run_and_a_resume_reads_no_finished_one(tmp_path):
+    """Folders are read lazily: a broken config met mid-run is that task's error row, the others run;
+    a resume picks folders by path alone, so a finished folder's files are not even opened again."""
+    import shutil
+
+    from vlmpose_core.scene.assets import Placement, tabletop_scene
+    from vlmpose_core.open6dor.task import make_task_folder
+
+    scene = tabletop_scene([Placement("mug", 0.15, 0.0), Placement("box", -0.15, 0.05)])
+    tag = tmp_path / "o6" / "task_refine_pos" / "left"
+    first = make_task_folder(tag / "a", scene, target="mug", references=["box"], position_tag="left", size=(180, 120))
+    for name in ("b", "c"):
+        shutil.copytree(first, tag / name)
+    config = (first / "task_config_new5.json").read_text()
+    (tag / "b" / "task_config_new5.json").write_text("{broken")
+    out = tmp_path / "out"
+    proc = bench("--suite", str(tmp_path / "o6"), "--model", "heuristic", *SMALL, "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    rows = {r["task_id"].rsplit("__", 1)[1]: r for r in rows_of(out)}
+    assert sorted(rows) == ["a", "b", "c"]
+    assert rows["b"]["status"] == "error" and "task_config_new5.json is not valid JSON" in rows["b"]["error"]
+    assert rows["a"]["success"] is True and rows["c"]["success"] is True
+
+    kept = [line for line in (out / "results.jsonl").read_text().splitlines() if json.loads(line)["status"] != "error"]
+    (out / "results.jsonl").write_text("\n".join(kept) + "\n")
+    (tag / "b" / "task_config_new5.json").write_text(config)  # b fixed
+    (tag / "a" / "task_config_new5.json").write_text("{broken")  # a finished: never read again
+    proc = bench("--suite", str(tmp_path / "o6"), "--model", "heuristic", *SMALL, "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert "resuming: 2 of 3 tasks already finished" in proc.stderr
+    assert (out / "results.jsonl").read_text().splitlines()[:2] == kept
+    assert [r["success"] for r in rows_of(out)] == [True, True, True]
+
+
 def test_report_has_an_ablation_table_for_several_configurations():
     from vlmpose_core.bench.report import render_report, summarize_run
 
