@@ -181,7 +181,8 @@ def run_measured(cmd: list[str]) -> tuple[subprocess.CompletedProcess, float, fl
     import threading
 
     t0 = time.monotonic()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    logs = tempfile.TemporaryFile("w+"), tempfile.TemporaryFile("w+")  # files: a full pipe would stall the run
+    proc = subprocess.Popen(cmd, stdout=logs[0], stderr=logs[1], text=True)
     peak = [0.0]
     done = threading.Event()
 
@@ -195,7 +196,7 @@ def run_measured(cmd: list[str]) -> tuple[subprocess.CompletedProcess, float, fl
     done.set()
     sampler.join()
     wall = time.monotonic() - t0
-    stdout, stderr = proc.stdout.read(), proc.stderr.read()
+    stdout, stderr = [(f.seek(0), f.read(), f.close())[1] for f in logs]
     done_proc = subprocess.CompletedProcess(cmd, os.waitstatus_to_exitcode(status), stdout, stderr)
     return done_proc, wall, peak[0], usage.ru_maxrss / 1024
 
