@@ -39,18 +39,24 @@ def test_bench_with_two_api_bases_one_failing_succeeds_and_records_the_healthy_o
     assert session["models"]["evaluator"]["options"]["api_base"] == [bad_url, good_url]  # the pool is recorded
 
 
+def _failing_first(tmp_path, bad_url: str, good_url: str) -> str:
+    """A Router file for openai/pool: the endpoint at ``bad_url`` first (order 1), ``good_url`` next; its
+    settings ask the Router for retries of its own, which vlmpose overrides (every attempt is the agent's)."""
+    config = {"model_list": [
+        {"model_name": "openai/pool", "litellm_params": {"model": "openai/served", "api_base": bad_url,
+                                                          "api_key": "no-key", "order": 1}},
+        {"model_name": "openai/pool", "litellm_params": {"model": "openai/served", "api_base": good_url,
+                                                          "api_key": "no-key", "order": 2}}],
+        "router_settings": {"num_retries": 2, "allowed_fails": 0, "cooldown_time": 30, "retry_after": 0}}
+    path = tmp_path / "router.json"
+    path.write_text(json.dumps(config))
+    return str(path)
+
+
 def test_failover_to_the_next_endpoint_and_the_failed_one_is_left_out(tmp_path):
     """A Router file whose first-priority endpoint fails: one failed call, then only the healthy one."""
     with OpenAIServer(default=Reply(GOOD_EVAL)) as good, OpenAIServer(default=Reply(status=503)) as bad:
-        config = {"model_list": [
-            {"model_name": "openai/pool", "litellm_params": {"model": "openai/served", "api_base": bad.url,
-                                                              "api_key": "no-key", "order": 1}},
-            {"model_name": "openai/pool", "litellm_params": {"model": "openai/served", "api_base": good.url,
-                                                              "api_key": "no-key", "order": 2}}],
-            "router_settings": {"num_retries": 2, "allowed_fails": 0, "cooldown_time": 30, "retry_after": 0}}
-        path = tmp_path / "router.json"
-        path.write_text(json.dumps(config))
-        agent = LiteLLMAgent("openai/pool", router=str(path), retry_base_seconds=0.05)
+        agent = LiteLLMAgent("openai/pool", router=_failing_first(tmp_path, bad.url, good.url), retry_base_seconds=0.05)
         replies = [agent.answer(make_request(n_images=2)) for _ in range(4)]
         assert [a.endpoint for r in replies for a in r.attempts] == [good.url] * 4
         assert len(bad.chat_requests) == 1 and len(good.chat_requests) == 4
@@ -114,15 +120,7 @@ def test_a_failover_to_another_endpoint_takes_its_own_turn_from_the_limiter(tmp_
     from vlmpose_core.agents import rate_limits
 
     with OpenAIServer(default=Reply(GOOD_EVAL)) as good, OpenAIServer(default=Reply(status=503)) as bad:
-        config = {"model_list": [
-            {"model_name": "openai/pool", "litellm_params": {"model": "openai/served", "api_base": bad.url,
-                                                              "api_key": "no-key", "order": 1}},
-            {"model_name": "openai/pool", "litellm_params": {"model": "openai/served", "api_base": good.url,
-                                                              "api_key": "no-key", "order": 2}}],
-            "router_settings": {"num_retries": 2, "allowed_fails": 0, "cooldown_time": 30}}
-        path = tmp_path / "router.json"
-        path.write_text(json.dumps(config))
-        agent = LiteLLMAgent("openai/pool", router=str(path), retry_base_seconds=0.05)
+        agent = LiteLLMAgent("openai/pool", router=_failing_first(tmp_path, bad.url, good.url), retry_base_seconds=0.05)
         rate_limits.install(rate_limits.LocalLimits(rpm=60))
         try:
             reply = agent.answer(make_request(n_images=2))
