@@ -506,8 +506,13 @@ def iter_task_folders(root: Path) -> Iterator[Path]:
 
 
 def collect_refs(task_dirs: Iterable[Path], root: Path | None = None) -> list[TaskRef]:
-    """TaskRefs for synthetic task folders (task.json) or Open6DOR V2 folders (see :func:`make_ref`)."""
-    return [ref for ref in (make_ref(Path(d), root) for d in task_dirs) if ref is not None]
+    """TaskRefs for synthetic task folders (task.json) or Open6DOR V2 folders (see :func:`make_ref`), all
+    at once; a folder that cannot be read is one line (VlmposeError)."""
+    refs = [ref for ref in (make_ref(Path(d), root) for d in task_dirs) if ref is not None]
+    for ref in refs:
+        if ref.problem:
+            raise VlmposeError(ref.problem)
+    return refs
 
 
 def task_id_of(d: Path, root: Path | None = None) -> str | None:
