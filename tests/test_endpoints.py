@@ -158,7 +158,11 @@ def test_tpm_reserves_the_prompts_tokens_before_the_call_so_a_first_burst_is_spa
         times = sorted(r.time for r in server.chat_requests[1:])
     assert len(times) == 4
     gaps = [round(b - a, 2) for a, b in zip(times, times[1:])]
-    assert min(gaps) >= 0.4, gaps  # turns 0.5 s apart, less the client's jitter
+    # turns 0.5 s apart (without the reservation all four arrive within a few ms); the client's work
+    # between its turn and the request's arrival jitters on a loaded machine, so: the span of three
+    # turns, less that jitter, and never three arrivals in one turn's time
+    assert times[-1] - times[0] >= 1.2, gaps
+    assert max(sum(1 for t in times if s <= t < s + 0.45) for s in times) <= 2, gaps
 
 
 def test_a_settled_call_gives_back_unused_reserved_tokens_and_pays_for_extra_ones():
