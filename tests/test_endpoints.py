@@ -115,22 +115,22 @@ def test_rpm_spaces_the_calls_of_every_thread_and_a_429_pauses_them_all():
 
 
 def test_a_failover_to_another_endpoint_takes_its_own_turn_from_the_limiter(tmp_path):
-    """--rpm 60 (a turn each second) and a pool whose first endpoint fails: the attempt that fails
+    """--rpm 30 (a turn each 2 s) and a pool whose first endpoint fails: the attempt that fails
     over to the healthy one waits for its own turn, as every HTTP attempt does."""
     from vlmpose_core.agents import rate_limits
 
     with OpenAIServer(default=Reply(GOOD_EVAL)) as good, OpenAIServer(default=Reply(status=503)) as bad:
         agent = LiteLLMAgent("openai/pool", router=_failing_first(tmp_path, bad.url, good.url), retry_base_seconds=0.05)
-        rate_limits.install(rate_limits.LocalLimits(rpm=60))
+        rate_limits.install(rate_limits.LocalLimits(rpm=30))
         try:
             reply = agent.answer(make_request(n_images=2))
         finally:
             rate_limits.install(None)
         assert [a.endpoint for a in reply.attempts] == [good.url] and reply.attempts[0].retries == 1
         [failed], [answered] = bad.chat_requests, good.chat_requests
-    # the failover attempt's own turn, a second after the first one's (which arrives late by litellm's
-    # first-call work); a failover inside the Router would arrive a few milliseconds after the failure
-    assert answered.time - failed.time >= 0.6
+    # the failover attempt's own turn, 2 s after the first one's (which arrives late by litellm's first-call
+    # work, up to a second on a loaded machine); a failover inside the Router comes milliseconds after the failure
+    assert answered.time - failed.time >= 1.0
 
 
 def test_tpm_reserves_the_prompts_tokens_before_the_call_so_a_first_burst_is_spaced():
