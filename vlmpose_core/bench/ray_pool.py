@@ -41,11 +41,11 @@ from collections import deque
 from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
-from typing import Callable, Iterator, Sequence
+from typing import Callable, Iterable, Iterator, Sized
 
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.bench.runner import (BenchConfig, Progress, TaskRef, _error_row, append_row, open_results,
-                                       run_task)
+from vlmpose_core.bench.runner import (BenchConfig, Progress, TaskRef, _error_row, append_row, limit_scene_loads,
+                                       open_results, run_task)
 
 INSTALL_HINT = "--executor ray needs Ray, which is not installed; install it with: pip install 'vlmpose[ray]'"
 LOCAL_RAY_ENV = {
@@ -117,6 +117,7 @@ class EpisodeWorker:
     def __init__(self, limits=None) -> None:
         sys.setswitchinterval(SWITCH_INTERVAL_S)
         self._stop = threading.Event()  # never set: the driver stops a run by ending the actors
+        limit_scene_loads(1)  # the process has one CPU: one scene loading at a time bounds its memory
         if limits is not None:  # every model call of this process asks the one limits actor
             from vlmpose_core.agents import rate_limits
 
@@ -141,17 +142,17 @@ class RayLimits:
     def __init__(self, actor) -> None:
         self.actor = actor
 
-    def before_call(self, model: str) -> None:
+    def before_call(self, model: str, tokens: int = 0) -> None:
         import ray
 
         from vlmpose_core.agents.rate_limits import wait_for_turn
 
-        wait_for_turn(lambda: ray.get(self.actor.reserve.remote(model)),
+        wait_for_turn(lambda: ray.get(self.actor.reserve.remote(model, tokens)),
                       lambda: ray.get(self.actor.paused_for.remote(model)))
 
-    def after_call(self, model: str, tokens: int | None) -> None:
-        if tokens:
-            self.actor.spend.remote(model, tokens)
+    def after_call(self, model: str, tokens: int | None, reserved: int = 0) -> None:
+        if tokens is not None:
+            self.actor.settle.remote(model, tokens, reserved)
 
     def pause(self, model: str, seconds: float) -> None:
         import ray
@@ -252,10 +253,11 @@ def _quiet_off_main_thread() -> Iterator[None]:
         log.removeFilter(keep)
 
 
-def run_ray_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, concurrency: int,
+def run_ray_pool(jobs: Iterable[tuple[TaskRef, BenchConfig]], out_dir: Path, *, concurrency: int,
                  done_keys: set[tuple[str, str]], progress: Progress | None = None, address: str | None = None,
                  num_cpus: int | None = None, rpm: float | None = None, tpm: float | None = None,
-                 on_row: Callable[[dict], None] | None = None, started: RayStart | None = None) -> tuple[int, bool]:
+                 on_row: Callable[[dict], None] | None = None, n_jobs: int | None = None,
+                 started: RayStart | None = None) -> tuple[int, bool]:
     """Run ``jobs`` on Ray actors, ``concurrency`` at once; append rows to ``results.jsonl``.
 
     Same contract as :func:`vlmpose_core.bench.runner.run_pool`: returns (rows written,
@@ -263,25 +265,51 @@ def run_ray_pool(jobs: Sequence[tuple[TaskRef, BenchConfig]], out_dir: Path, *, 
     finished row, and the episodes it cut are not recorded (a re-run does them again).
     num_cpus : CPUs of a local Ray started here (default: all of this machine's).
     rpm, tpm : requests / tokens per minute per model, for the whole pool (one Ray actor keeps the schedule).
+    jobs are read lazily, one as a worker slot frees up; n_jobs (how many are not done; default:
+    ``len(jobs)`` when it has one) only caps the number of worker processes of a Ray started here.
     started : a :class:`RayStart` begun earlier with these settings (the command's); it is stopped
         here, and Ray shuts down in the background. Without it Ray is started here and is down on return.
     """
     if concurrency < 1:
         raise VlmposeError(f"--concurrency must be at least 1, got {concurrency}")
     out_dir = Path(out_dir).resolve()  # workers may run in another folder (or on another node)
-    todo = deque((replace(r, path=Path(r.path).resolve()), c) for r, c in jobs if (c.name, r.task_id) not in done_keys)
+    if n_jobs is None:
+        n_jobs = len(jobs) if isinstance(jobs, Sized) else concurrency
+    todo = _Todo((replace(r, path=Path(r.path).resolve()), c) for r, c in jobs if (c.name, r.task_id) not in done_keys)
     start = started
     try:
         if not todo:
             return 0, False
         if start is None:
-            start = RayStart(address, concurrency=concurrency, jobs=len(todo), num_cpus=num_cpus, rpm=rpm, tpm=tpm)
+            start = RayStart(address, concurrency=concurrency, jobs=max(1, n_jobs), num_cpus=num_cpus, rpm=rpm, tpm=tpm)
         ray, pool = start.wait()
         with open_results(out_dir / "results.jsonl") as fh:
             return _drive(ray, pool, todo, out_dir, fh, progress, on_row)
     finally:
         if start is not None:
             start.stop(join=started is None)
+
+
+class _Todo:
+    """The jobs still to submit: a lazy iterator, and in front of it the episodes to run again."""
+
+    def __init__(self, jobs: Iterable) -> None:
+        self.jobs = iter(jobs)
+        self.again: deque = deque()
+
+    def appendleft(self, item) -> None:
+        self.again.appendleft(item)
+
+    def popleft(self):
+        return self.again.popleft() if self.again else next(self.jobs)
+
+    def __bool__(self) -> bool:
+        if not self.again:
+            nxt = next(self.jobs, None)
+            if nxt is None:
+                return False
+            self.again.append(nxt)
+        return True
 
 
 class _WorkerPool:
@@ -315,7 +343,7 @@ class _WorkerPool:
                 pass
 
 
-def _drive(ray, pool: _WorkerPool, todo: deque, out_dir: Path, fh, progress: Progress | None,
+def _drive(ray, pool: _WorkerPool, todo: _Todo, out_dir: Path, fh, progress: Progress | None,
            on_row: Callable[[dict], None] | None) -> tuple[int, bool]:
     """Keep every actor's slots busy, write each row as it comes back; (rows written, interrupted)."""
     pending: dict = {}  # ObjectRef -> (actor index, actor, ref, cfg)
@@ -372,7 +400,7 @@ def _drive(ray, pool: _WorkerPool, todo: deque, out_dir: Path, fh, progress: Pro
 
 
 def _row_or_retry(ray, obj, pool: _WorkerPool, i: int, actor, ref: TaskRef, cfg: BenchConfig,
-                  attempts: dict, todo: deque) -> dict | None:
+                  attempts: dict, todo: _Todo) -> dict | None:
     """The finished episode's row; when its worker process died, a new worker and one more attempt."""
     try:
         return ray.get(obj)
