@@ -85,26 +85,32 @@ def test_api_base_and_router_together_is_one_line(tmp_path):
     assert "either with --api-base or in the --router file" in proc.stderr
 
 
-def test_rpm_spaces_the_calls_of_every_thread_and_a_429_pauses_them_all():
-    """The local executor's limiter: four threads, one schedule (--rpm 300: a call each 0.2 s)."""
+def _on_threads(limits, work, n: int = 4) -> None:
+    """Run ``work`` on ``n`` threads at once under the process's limiter ``limits`` (removed after)."""
     import threading
 
+    from vlmpose_core.agents import rate_limits
+
+    rate_limits.install(limits)
+    try:
+        threads = [threading.Thread(target=work) for _ in range(n)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=60)
+    finally:
+        rate_limits.install(None)
+
+
+def test_rpm_spaces_the_calls_of_every_thread_and_a_429_pauses_them_all():
+    """The local executor's limiter: four threads, one schedule (--rpm 300: a call each 0.2 s)."""
     from vlmpose_core.agents import rate_limits
 
     with OpenAIServer(default=Reply(GOOD_EVAL)) as server:
         server.script(Reply(GOOD_EVAL), Reply(GOOD_EVAL), Reply(status=429, retry_after=1.0))
         agent = LiteLLMAgent("openai/limited", api_base=server.url, retry_base_seconds=0.05)
         agent.answer(make_request(n_images=2))  # litellm's first-call work done, so arrivals follow the turns
-        rate_limits.install(rate_limits.LocalLimits(rpm=300))
-        try:
-            threads = [threading.Thread(target=lambda: [agent.answer(make_request(n_images=2)) for _ in range(2)])
-                       for _ in range(4)]
-            for t in threads:
-                t.start()
-            for t in threads:
-                t.join(timeout=60)
-        finally:
-            rate_limits.install(None)
+        _on_threads(rate_limits.LocalLimits(rpm=300), lambda: [agent.answer(make_request(n_images=2)) for _ in range(2)])
         times = [r.time for r in server.chat_requests][1:]
     assert len(times) == 9  # 8 answers and the 429
     gaps = [round(b - a, 2) for a, b in zip(times, times[1:])]
@@ -136,8 +142,6 @@ def test_a_failover_to_another_endpoint_takes_its_own_turn_from_the_limiter(tmp_
 def test_tpm_reserves_the_prompts_tokens_before_the_call_so_a_first_burst_is_spaced():
     """Four threads call at once, before any call has reported its tokens: each takes its turn with its
     prompt's estimate reserved, so --tpm spaces them (0.5 s of budget each here)."""
-    import threading
-
     from vlmpose_core.agents import rate_limits
 
     with OpenAIServer(default=Reply(GOOD_EVAL, usage=(10, 2))) as server:
@@ -146,15 +150,7 @@ def test_tpm_reserves_the_prompts_tokens_before_the_call_so_a_first_burst_is_spa
         agent.answer(request)  # litellm's first-call work done, so arrivals follow the turns
         estimate = agent.prompt_token_estimate(request)
         assert estimate > 0
-        rate_limits.install(rate_limits.LocalLimits(tpm=estimate * 60 / 0.5))
-        try:
-            threads = [threading.Thread(target=agent.answer, args=(request,)) for _ in range(4)]
-            for t in threads:
-                t.start()
-            for t in threads:
-                t.join(timeout=60)
-        finally:
-            rate_limits.install(None)
+        _on_threads(rate_limits.LocalLimits(tpm=estimate * 60 / 0.5), lambda: agent.answer(request))
         times = sorted(r.time for r in server.chat_requests[1:])
     assert len(times) == 4
     gaps = [round(b - a, 2) for a, b in zip(times, times[1:])]
