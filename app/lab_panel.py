@@ -182,7 +182,7 @@ class LabPanel:
         """HTML: for each template of the variant the step used, the exact text it was asked with
         (kept in its session, by version) -> the variant's text."""
         from vlmpose_core.engine.prompts import template_version
-        from vlmpose_core.lab.versions import shipped_template_text
+        from vlmpose_core.lab.versions import redaction_note, shipped_template_text
 
         recorded = row.get("recorded_prompt_versions") or {}
         texts = self._texts_of(row["source"])
@@ -194,8 +194,9 @@ class LabPanel:
             known = texts.get(version) or (shipped_template_text(version) if version else None)
             new = f"variant (version {template_version(variant)})"
             if known is not None:
-                parts.append(engine_ops.diff_html(f"Template {name}: recorded (version {version}) → {new}",
-                                                  known[1], variant, (f"recorded {version}", "variant")))
+                note = redaction_note(version, known[1])
+                title = f"Template {name}: recorded (version {version}{'; ' + note if note else ''}) → {new}"
+                parts.append(engine_ops.diff_html(title, known[1], variant, (f"recorded {version}", "variant")))
                 continue
             why = (f"its text (version {version}) is not in the session" if version else
                    "the step names no template version") + " (recorded before template texts were kept)"

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 
-from scripted_agent import NO, ROLES, YES, action, scripted_engine
+from scripted_agent import NO, ROLES, YES, ScriptedAgent, action, scripted_engine
 from vlmpose_core.cli.main import main as cli_main
 from vlmpose_core.engine.engine import Engine
 from vlmpose_core.engine.prompts import default_template, template_version
@@ -120,3 +120,29 @@ def test_a_session_without_template_texts_opens_and_shows_only_shipped_versions(
     shipped = template_version(default_template("proposer"))
     assert cli_main(["prompts", "list", str(tmp_path / "s"), "--show", shipped]) == 0
     assert capsys.readouterr().out == default_template("proposer")
+
+
+def test_a_kept_text_with_a_redacted_key_says_it_differs_from_what_the_model_saw(kitchen_scene, tmp_path, capsys):
+    """Sessions never hold a key, so a key-shaped string in a template is redacted in the kept text;
+    --show says so rather than passing that text off as the version the step names."""
+    keyed = default_template("evaluator") + "\nNever print sk-proj-abcdefghijklmnopqrstuvwxyz0123456789ABCD.\n"
+    from scripted_agent import small_config
+
+    prompts = tmp_path / "prompts"
+    prompts.mkdir()
+    (prompts / "evaluator.txt").write_text(keyed)  # a template folder (--prompts), read as written
+    agent = ScriptedAgent({"evaluator": [YES]})
+    engine = Engine.create(kitchen_scene, "put the mug to the left of the plate", model="scripted",
+                           agents={r: agent for r in ROLES}, config=small_config(), target="mug",
+                           related=["plate"], session_dir=tmp_path / "s", prompt_dir=prompts)
+    engine.run()
+    assert engine.steps[0].prompt_versions["evaluator"] == template_version(keyed)
+    engine.close()
+    assert "sk-proj-" not in (tmp_path / "s" / "steps.jsonl").read_text()
+    version = template_version(keyed)
+    assert cli_main(["prompts", "list", str(tmp_path / "s"), "--show", version]) == 0
+    shown = capsys.readouterr()
+    assert "sk-proj-" not in shown.out and template_version(shown.out) != version
+    assert "differs from the one the model saw where a key-shaped string was redacted" in shown.err
+    assert cli_main(["prompts", "list", str(tmp_path / "s"), "--show", template_version(STRICT)]) == 1
+    capsys.readouterr()

@@ -19,7 +19,12 @@ notice, then ends the process without the teardown:
    closed would otherwise be flushed by its finalizer during the teardown that is skipped);
 5. the standard streams are flushed again and the process ends with the command's exit code.
 
-Files the command closed itself are already with the operating system, as after any exit. Only
+Files the command closed itself are already with the operating system, as after any exit. What
+this skips, and a plain exit would do: C-level exit handlers of extension libraries; the
+finalizers of wrappers that are not file objects (a ``NamedTemporaryFile`` left open is closed
+but not deleted); and the order between two open files of the same layer that wrap each other (a
+``gzip.GzipFile`` left open over a buffered file may be closed after it, cut short). vlmpose itself
+closes every file it writes, so none of this touches its outputs. Only
 the ``vlmpose`` entry point calls this (``python -m vlmpose_core.cli``, the console script);
 ``main()`` called as a function (tests, notebooks) returns as before.
 """
@@ -54,7 +59,8 @@ def exit_process(code: int) -> None:
 
 
 def close_open_files() -> int:
-    """Flush, fsync (regular files) and close every file object still open for writing; returns how many.
+    """Flush, fsync (regular files) and close every file object still open for writing; returns how many
+    (see the module doc for the wrappers this cannot order).
 
     Text files first, then buffered ones, then raw ones, so a layer is closed by the one above it
     with that one's buffer written. In-memory files and the standard streams are left alone. A

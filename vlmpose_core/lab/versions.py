@@ -67,7 +67,6 @@ def list_versions(sources: Sequence[str | Path]) -> list[VersionStats]:
         if not lab.is_file():
             recorded_sources.append(source)
             continue
-        settings = json.loads(lab.read_text())
         for row in read_rows(lab.parent / "compare.jsonl"):
             entry(row["role"], row.get("prompt_versions") or {}, f"variant ({lab.parent.name})").add(
                 row["source"], row["correct"]["variant"])
@@ -107,6 +106,20 @@ def recorded_template_texts(session_dir: str | Path) -> dict[str, tuple[str, str
             event = parse_event(data)
             out.setdefault(event.version, (event.name, event.text))
     return out
+
+
+def redaction_note(version: str, text: str) -> str | None:
+    """Why ``text``, kept as version ``version``, does not hash to it, or None when it does.
+
+    Sessions never hold a key: a key-shaped string in a template is redacted when the session is
+    written, so the kept text differs from the one the model was asked with exactly there.
+    """
+    from vlmpose_core.engine.prompts import template_version
+
+    if template_version(text) == version:
+        return None
+    return (f"the text kept for version {version} differs from the one the model saw where a key-shaped "
+            "string was redacted when the session was written")
 
 
 def shipped_template_text(version: str) -> tuple[str, str] | None:

@@ -41,10 +41,14 @@ def run(args: argparse.Namespace) -> int:
     if args.prompts_command == "list" and args.show:
         import sys
 
-        from vlmpose_core.lab.versions import find_template_text
+        from vlmpose_core.lab.versions import find_template_text, redaction_note
 
-        name, text, where = find_template_text(args.sources, args.show.strip())
-        print(f"vlmpose prompts: template '{name}', version {args.show.strip()} (from {where})", file=sys.stderr)
+        version = args.show.strip()
+        name, text, where = find_template_text(args.sources, version)
+        print(f"vlmpose prompts: template '{name}', version {version} (from {where})", file=sys.stderr)
+        note = redaction_note(version, text)
+        if note:
+            print(f"vlmpose prompts: {note}", file=sys.stderr)
         sys.stdout.write(text)
         return 0
     if args.prompts_command == "list":
