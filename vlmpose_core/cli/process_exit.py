@@ -24,7 +24,12 @@ this skips, and a plain exit would do: C-level exit handlers of extension librar
 finalizers of wrappers that are not file objects (a ``NamedTemporaryFile`` left open is closed
 but not deleted); and the order between two open files of the same layer that wrap each other (a
 ``gzip.GzipFile`` left open over a buffered file may be closed after it, cut short). vlmpose itself
-closes every file it writes, so none of this touches its outputs. Only
+closes every file it writes, so none of this touches its outputs.
+
+Steps 2 and 3 call CPython's own shutdown functions (``threading._shutdown``,
+``atexit._run_exitfuncs``), private but unchanged from 3.8 through 3.13; where ``_shutdown`` is
+missing, :func:`exit_process` falls back to a plain exit, and ``tests/test_process_exit.py`` checks
+the whole sequence on the interpreter in use. Only
 the ``vlmpose`` entry point calls this (``python -m vlmpose_core.cli``, the console script);
 ``main()`` called as a function (tests, notebooks) returns as before.
 """
