@@ -175,3 +175,83 @@ def test_a_settled_call_gives_back_unused_reserved_tokens_and_pays_for_extra_one
     assert budget.reserve(1.0) == pytest.approx(3.6)
     budget.settle(2.0, None, 100)  # usage unknown: the reservation stands
     assert budget.reserve(2.0) == pytest.approx(2.6)
+
+
+class _RecordingLimits:
+    """The process's limiter (no rates), with the 429 pauses it was asked for kept in ``pauses``."""
+
+    def __init__(self) -> None:
+        from vlmpose_core.agents import rate_limits
+
+        self.limits, self.pauses = rate_limits.LocalLimits(), []
+
+    def before_call(self, model: str, tokens: int = 0) -> None:
+        self.limits.before_call(model, tokens)
+
+    def after_call(self, model: str, tokens: int | None, reserved: int = 0) -> None:
+        self.limits.after_call(model, tokens, reserved)
+
+    def pause(self, model: str, seconds: float) -> None:
+        self.pauses.append(seconds)
+        self.limits.pause(model, seconds)
+
+
+def _under(limiter, work):
+    """``work()`` with ``limiter`` installed as the process's limiter (removed after)."""
+    from vlmpose_core.agents import rate_limits
+
+    rate_limits.install(limiter)
+    try:
+        return work()
+    finally:
+        rate_limits.install(None)
+
+
+def test_a_429_on_the_first_ordered_endpoint_goes_to_the_next_at_once_and_pauses_nobody(tmp_path):
+    """Router file, A (order 1) always 429 with Retry-After 20 s: the call is answered by B right after A's
+    429, without waiting A's Retry-After nor pausing the model for other callers; A then rests, so later
+    calls go straight to B."""
+    with OpenAIServer(default=Reply(GOOD_EVAL)) as good, \
+            OpenAIServer(default=Reply(status=429, retry_after=20)) as bad:
+        agent = LiteLLMAgent("openai/pool", router=_failing_first(tmp_path, bad.url, good.url), retry_base_seconds=5)
+        limiter = _RecordingLimits()
+        replies = _under(limiter, lambda: [agent.answer(make_request(n_images=2)) for _ in range(3)])
+        [limited], answered, good_url = bad.chat_requests, good.chat_requests, good.url
+    assert [a.endpoint for r in replies for a in r.attempts] == [good_url] * 3
+    assert replies[0].attempts[0].retries == 1 and len(answered) == 3
+    assert limited.time < answered[0].time < limited.time + 10  # B at once, not after A's 20 s
+    assert limiter.pauses == []  # B had room: nobody else waits for A's Retry-After
+
+
+def test_a_429_on_one_of_two_api_bases_goes_to_the_other_at_once_and_pauses_nobody():
+    """--api-base twice (shuffled), A always 429 with Retry-After 20 s: whenever A is picked, B answers the same
+    call right after; A is tried once in all (then it rests), nothing is paused, every call succeeds."""
+    with OpenAIServer(default=Reply(GOOD_EVAL)) as good, \
+            OpenAIServer(default=Reply(status=429, retry_after=20)) as bad:
+        agent = LiteLLMAgent("openai/shuffled", api_base=[bad.url, good.url], retry_base_seconds=5)
+        limiter = _RecordingLimits()
+        replies = _under(limiter, lambda: [agent.answer(make_request(n_images=2)) for _ in range(16)])
+        limited, answered, good_url = bad.chat_requests, good.chat_requests, good.url
+    assert [a.endpoint for r in replies for a in r.attempts] == [good_url] * 16
+    # picked at random among two awake endpoints: A never picked in 16 calls has odds 2 ** -16
+    assert len(limited) == 1 and len(answered) == 16
+    after = min(r.time for r in answered if r.time > limited[0].time)
+    assert after < limited[0].time + 10
+    assert sum(r.attempts[0].retries for r in replies) == 1
+    assert limiter.pauses == []
+
+
+def test_when_every_endpoint_answers_429_its_retry_after_is_honoured_and_pauses_every_caller():
+    """Both endpoints of a pool 429 (Retry-After 3 s) once, then answer: the second endpoint is tried at
+    once, then the next attempt waits the Retry-After, and the limiter pauses the model that long."""
+    with OpenAIServer(default=Reply(GOOD_EVAL)) as a, OpenAIServer(default=Reply(GOOD_EVAL)) as b:
+        a.script(Reply(status=429, retry_after=3))
+        b.script(Reply(status=429, retry_after=3))
+        agent = LiteLLMAgent("openai/all-limited", api_base=[a.url, b.url], retry_base_seconds=0.05)
+        limiter = _RecordingLimits()
+        reply = _under(limiter, lambda: agent.answer(make_request(n_images=2)))
+        first, second, answered = sorted((r for r in a.chat_requests + b.chat_requests), key=lambda r: r.time)
+        urls = {a.url, b.url}
+    assert reply.attempts[0].retries == 2 and reply.attempts[0].endpoint in urls
+    assert second.time - first.time < 2.5 < answered.time - second.time  # the other endpoint at once, then the wait
+    assert limiter.pauses == [3.0]

@@ -1,26 +1,34 @@
 """Several endpoints serving one model behind litellm's Router (``--api-base`` more than once, ``--router FILE``).
 
-The Router balances calls across the endpoints ("simple-shuffle"), and when one fails it
-puts that endpoint in a cooldown, so the next attempt goes to another: a dead or failing vLLM
-node costs one failed call, not the run. The Router itself never retries nor falls back to the
-next ``order`` (``num_retries`` and ``max_fallbacks`` 0, whatever a ``--router`` file says): the
-agent's own retry loop makes the next attempt, at once while the pool has endpoints left to try,
-so every attempt takes its turn from the shared rate limiter (:mod:`vlmpose_core.agents.rate_limits`). The endpoint that answered
-is read back from the response (:func:`answered_by`) and recorded per call
-(``Attempt.endpoint``).
+The agent's retry loop (:meth:`vlmpose_core.agents.vlm.LiteLLMAgent._attempts`) picks the endpoint
+of each attempt with :meth:`EndpointPool.choose` and sends it through the Router by its deployment
+id, so every attempt, a failover too, takes its own turn from the shared rate limiter
+(:mod:`vlmpose_core.agents.rate_limits`); the Router itself never retries, falls back nor cools
+down (``num_retries`` and ``max_fallbacks`` 0, ``disable_cooldowns``, whatever a ``--router`` file
+says). The choice: an endpoint that has not failed in this call and is not resting, the lowest
+``order`` first, at random among equals (weighted by ``weight``: litellm's "simple-shuffle"); an
+endpoint that failed rests for its 429's ``Retry-After``, else for ``cooldown_time``, so a dead,
+failing or overloaded vLLM node costs one failed attempt, not the run, and its 429 does not
+hold back the endpoints that have room. Another ``routing_strategy`` in a ``--router`` file is not
+followed. The endpoint that answered is read back from the response (:func:`answered_by`) and
+recorded per call (``Attempt.endpoint``).
 
 ``--router FILE`` is a litellm Router config (YAML or JSON): ``model_list`` (deployments, the
 agent's model name as their ``model_name``) and optional ``router_settings`` (Router keyword
 arguments). Keys in it are written litellm's way, ``api_key: os.environ/NAME``, never as values.
 
 One Router per (model, endpoints or file) per process (:func:`shared_pool`), so every episode
-of a benchmark worker shares the cooldowns it learned.
+of a benchmark worker shares what the pool learned about resting endpoints.
 """
 
 from __future__ import annotations
 
 import json
+import math
+import random
 import threading
+import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -34,25 +42,79 @@ _POOLS_LOCK = threading.Lock()
 
 
 class EndpointPool:
-    """litellm's Router over one model's endpoints; :meth:`complete` is ``litellm.completion`` through it."""
+    """litellm's Router over one model's endpoints; :meth:`complete` is ``litellm.completion`` to one of them."""
 
     def __init__(self, litellm: Any, model: str, model_list: list[dict], settings: dict) -> None:
         self.model = model
-        self.endpoints = [d.get("litellm_params", {}).get("api_base") for d in model_list]
-        options = {"routing_strategy": "simple-shuffle", "allowed_fails": 0, "cooldown_time": COOLDOWN_SECONDS,
-                   "retry_after": 0, **settings,
-                   "num_retries": 0, "max_fallbacks": 0}  # every next attempt is the agent's, through the limiter
+        model_list = [_with_id(d, n) for n, d in enumerate(model_list)]
+        self.deployments = [_deployment(d) for d in model_list]
+        self.cooldown = float(settings.get("cooldown_time", COOLDOWN_SECONDS))
+        self._resting: dict[str, float] = {}  # deployment id -> monotonic time it may be tried again
+        self._lock = threading.Lock()
+        options = {"routing_strategy": "simple-shuffle", **settings, "retry_after": 0, "num_retries": 0,
+                   "max_fallbacks": 0, "disable_cooldowns": True}  # every attempt and its choice are the agent's
         self.router = litellm.Router(model_list=model_list, **options)
 
     @property
     def size(self) -> int:
         """How many endpoints (deployments) the pool has."""
-        return len(self.endpoints)
+        return len(self.deployments)
 
-    def complete(self, kwargs: dict[str, Any]) -> Any:
-        """One chat completion (``kwargs`` as for ``litellm.completion``; the pool's endpoints and keys are used)."""
+    def choose(self, failed: set[str]) -> str | None:
+        """The deployment id for the next attempt of a call whose attempts failed on ``failed`` (ids);
+        None when every deployment has. Awake ones first (lowest ``order``, then at random by ``weight``);
+        when all left are resting, the one that wakes first."""
+        left = [d for d in self.deployments if d.id not in failed]
+        if not left:
+            return None
+        now = time.monotonic()
+        with self._lock:
+            awake = [d for d in left if self._resting.get(d.id, 0.0) <= now]
+            if not awake:
+                return min(left, key=lambda d: self._resting[d.id]).id
+        first = min(d.order for d in awake)
+        candidates = [d for d in awake if d.order == first]
+        return random.choices(candidates, weights=[d.weight for d in candidates])[0].id
+
+    def rest(self, deployment: str, seconds: float | None = None) -> None:
+        """Leave ``deployment`` out for ``seconds`` (its 429's Retry-After; None: the pool's ``cooldown_time``)."""
+        with self._lock:
+            self._resting[deployment] = time.monotonic() + (self.cooldown if seconds is None else float(seconds))
+
+    def api_base_of(self, deployment: str) -> str | None:
+        """The API base of the deployment with id ``deployment`` (None: unknown, or the provider's default)."""
+        return next((d.api_base for d in self.deployments if d.id == deployment), None)
+
+    def complete(self, kwargs: dict[str, Any], deployment: str) -> Any:
+        """One chat completion to ``deployment`` (an id from :meth:`choose`; ``kwargs`` as for
+        ``litellm.completion``, the deployment's endpoint and key are used)."""
         call = {k: v for k, v in kwargs.items() if k not in ("api_base", "api_key", "max_retries", "num_retries")}
-        return self.router.completion(**call)
+        return self.router.completion(**{**call, "model": deployment})
+
+
+@dataclass(frozen=True)
+class Deployment:
+    """One endpoint of a pool: its Router id, API base, ``order`` (lower first) and ``weight``."""
+
+    id: str
+    api_base: str | None
+    order: float
+    weight: float
+
+
+def _with_id(deployment: dict, n: int) -> dict:
+    """``deployment`` with a ``model_info.id`` (its own, else ``vlmpose-<n>``): the name attempts are sent to."""
+    info = dict(deployment.get("model_info") or {})
+    info["id"] = str(info.get("id") or f"vlmpose-{n}")
+    return {**deployment, "model_info": info}
+
+
+def _deployment(entry: dict) -> Deployment:
+    params = entry.get("litellm_params") or {}
+    order, weight = params.get("order"), params.get("weight")
+    return Deployment(entry["model_info"]["id"], params.get("api_base"),
+                      float(order) if order is not None else math.inf,
+                      float(weight) if weight is not None else 1.0)
 
 
 def answered_by(response: Any) -> str | None:

@@ -151,8 +151,18 @@ def _claude_size(w: int, h: int) -> tuple[int, int]:
 
 def _claude_tokens(w: int, h: int) -> int:
     """tokens = (width px * height px) / 750 of the image Claude sees (same page)."""
-    w, h = _claude_size(w, h)
+    return _pixels_over_750(*_claude_size(w, h))
+
+
+def _pixels_over_750(w: int, h: int) -> int:
+    """(w x h) / 750, rounded up: Anthropic's published image-token rule, on an image as sent."""
     return math.ceil(w * h / 750)
+
+
+def reserved_tokens(images: Sequence[PreparedImage]) -> int:
+    """Prompt tokens of ``images`` as sent: each one's family formula (``PreparedImage.tokens``); for a
+    family that publishes none, the w x h / 750 rule as a generic estimate (a rate limiter's reservation)."""
+    return sum(int(i.tokens) if i.tokens is not None else _pixels_over_750(*i.size) for i in images)
 
 
 def _gemini_tokens(w: int, h: int) -> int:

@@ -11,7 +11,9 @@ Reliability:
   connection the server closed in the middle of its answer) are retried up to
   ``max_retries`` times with exponential backoff (``retry_base_seconds`` * 2**n, a little
   jitter), waiting what ``Retry-After`` says when the server sends it (capped at
-  ``max_retry_after``); other HTTP errors (401, 403, 404, 400) fail at once;
+  ``max_retry_after``); in a pool of endpoints the next endpoint that has not failed in this
+  call is tried at once, and the wait comes only once every one has (:meth:`LiteLLMAgent._attempts`);
+  other HTTP errors (401, 403, 404, 400) fail at once;
 - every answer enters through :func:`vlmpose_core.engine.answers.answer_text`: valid Unicode (a
   lone surrogate becomes U+FFFD), cut to 64 k characters with the cut noted; that text is
   what is parsed, cached, returned as ``raw`` and quoted back in a re-ask;
@@ -67,11 +69,11 @@ from vlmpose_core.agents.cache import CachedAnswer, ResponseCache
 from vlmpose_core.agents.endpoints import answered_by, read_router_file, shared_pool
 from vlmpose_core.agents.vlm_failures import TransportFailure, classify_failure, cut_short_note
 from vlmpose_core.agents.image_policy import (IMAGE_POLICIES, ImagePolicy, PreparedImage, check_request_fits,
-                                              prepare_images, rule_for)
+                                              prepare_images, reserved_tokens, rule_for)
 from vlmpose_core.agents.local_server import is_local_server
 from vlmpose_core.agents.vlm_messages import (check_kept, chat_messages, one_line, reask_turns, select_images,
                                               vlm_template)
-from vlmpose_core.engine.agent import AgentReply, AgentRequest, Attempt, ImageInput
+from vlmpose_core.engine.agent import BUILTIN_AGENTS, AgentReply, AgentRequest, Attempt, ImageInput
 from vlmpose_core.engine.answers import AnswerError, answer_text, parse_answer, response_schema
 from vlmpose_core.errors import StepError, VlmposeError
 from vlmpose_core.secrets import check_api_key_env, redact
@@ -102,10 +104,6 @@ def litellm_module() -> Any:
 _IMPORTING: list[threading.Thread] = []
 """The background litellm import started by :func:`import_litellm_in_background`, if any."""
 
-NOT_LITELLM = ("heuristic", "human", "replay")
-"""Model name prefixes of the built-in agents, which never load litellm."""
-
-
 def import_litellm_in_background(model: str) -> threading.Thread | None:
     """Start importing litellm on a daemon thread (3.5 s on an idle machine) if ``model`` will need it.
 
@@ -113,7 +111,7 @@ def import_litellm_in_background(model: str) -> threading.Thread | None:
     its inputs; the first call then finds litellm loaded (or waits for the import in progress).
     Returns the thread, or None for the built-in agents.
     """
-    if model.split(":", 1)[0] in NOT_LITELLM:
+    if model.split(":", 1)[0] in BUILTIN_AGENTS:  # the built-in agents never load litellm
         return None
 
     def load() -> None:
@@ -238,7 +236,7 @@ class LiteLLMAgent:
         image_bytes = sum(p.data_bytes for p in prepared)
         tokens = [p.tokens for p in prepared]
         image_tokens = None if None in tokens else sum(tokens)
-        reserve_images = _images_reserve(prepared)
+        reserve_images = reserved_tokens(prepared)
         response_format = self._response_format(request.kind)
         attempts: list[Attempt] = []
         for _ in range(self.max_reasks + 1):
@@ -280,7 +278,7 @@ class LiteLLMAgent:
     def prompt_token_estimate(self, request: AgentRequest) -> int:
         """The prompt tokens a call for ``request`` reserves from a ``--tpm`` limit before it is sent."""
         messages, _, prepared, _ = self._messages(request)
-        return rate_limits.estimate_tokens(_text_chars(messages), _images_reserve(prepared))
+        return rate_limits.estimate_tokens(_text_chars(messages), reserved_tokens(prepared))
 
     def ping(self) -> CallResult:
         """One tiny call (billed): a grey :data:`PING_SIDE` px image, prepared by the image policy like
@@ -386,35 +384,8 @@ class LiteLLMAgent:
             kwargs["reasoning_effort"] = self.reasoning_effort
         if response_format is not None:
             kwargs["response_format"] = response_format
-        retries = 0
         estimate = rate_limits.estimate_tokens(_text_chars(messages), image_tokens)
-        failovers = self._pool(litellm).size - 1 if self._pooled() else 0
-        while True:
-            try:
-                response, endpoint = self._send(litellm, kwargs, estimate)
-                break
-            except Exception as exc:  # noqa: BLE001 - classified below, never shown raw
-                what, detail, hint, retryable, wait = classify_failure(
-                    exc, litellm, key=_real_key(secret), timeout=self.timeout, api_base=self.api_base,
-                    api_key_env=self.api_key_env, max_retry_after=self.max_retry_after)
-                if wait is not None and rate_limits.installed() is not None:  # a 429 slows every caller
-                    rate_limits.installed().pause(self.name, wait)
-                if ("response_format" in kwargs and self.structured_output == "auto"
-                        and getattr(exc, "status_code", None) in (400, 422)
-                        and re.search(r"(?i)response[_ ]format|json[_ ]schema|structured", str(exc))):
-                    log.info("%s rejected the JSON-schema response format; using plain-text JSON", self.name)
-                    self._schema_rejected = True
-                    del kwargs["response_format"]
-                    continue
-                if not retryable or retries >= self.max_retries + failovers:
-                    tries = f" after {retries + 1} attempts" if retries else ""
-                    raise TransportFailure(f"{self.name}: {what}{tries}{detail}{hint}", retries,
-                                           time.perf_counter() - start) from None
-                # in a pool the failed endpoint is now cooling down: the next attempt goes to another, at once
-                delay = wait if wait is not None else (0.0 if retries < failovers else self._backoff(retries - failovers))
-                retries += 1
-                log.info("%s: %s%s; retry %d/%d in %.1f s", self.name, what, detail, retries, self.max_retries, delay)
-                time.sleep(delay)
+        response, endpoint, retries = self._attempts(litellm, kwargs, estimate, secret, start)
         # valid Unicode, size-capped, keys redacted: what is parsed, stored, cached and re-sent
         text = redact(answer_text(_content(response)), _real_key(secret))
         prompt_tokens, completion_tokens = _usage(response)
@@ -426,6 +397,73 @@ class LiteLLMAgent:
                                              completion_tokens=completion_tokens, cost_usd=result.cost_usd))
         return result
 
+    def _attempts(self, litellm: Any, kwargs: dict[str, Any], estimate: int, secret: str | None,
+                  start: float) -> tuple[Any, str | None, int]:
+        """HTTP attempts until one answers: (response, its endpoint, retries made); TransportFailure when
+        they give up.
+
+        A round ends when every endpoint (the one ``api_base``, or each of a pool's) has failed once in
+        it. Inside a round the next endpoint is tried at once: one endpoint's 429 neither waits for its
+        ``Retry-After`` nor pauses the other callers. At a round's end the next one waits: the shortest
+        ``Retry-After`` when every endpoint of the round was rate limited (and the limiter pauses the model
+        for every caller that long), else the exponential backoff.
+        """
+        pool = self._pool(litellm) if self._pooled() else None
+        budget = self.max_retries + (pool.size - 1 if pool is not None else 0)
+        retries = rounds = 0
+        tried: set[str] = set()  # the pool's deployments that failed in this round
+        waits: list[float | None] = []  # their Retry-After (None: none sent, or not a 429)
+        while True:
+            target = pool.choose(tried) if pool is not None else None
+            try:
+                return (*self._send(litellm, kwargs, estimate, target), retries)
+            except Exception as exc:  # noqa: BLE001 - classified below, never shown raw
+                what, detail, hint, retryable, wait = classify_failure(
+                    exc, litellm, key=_real_key(secret), timeout=self.timeout, api_base=self.api_base,
+                    api_key_env=self.api_key_env, max_retry_after=self.max_retry_after)
+                if self._schema_refused(exc, kwargs):
+                    continue
+                if pool is not None and target is not None and retryable:
+                    tried.add(target)
+                    pool.rest(target, wait)
+                waits.append(wait)
+                round_over = pool is None or pool.choose(tried) is None
+                delay = 0.0
+                if round_over:
+                    delay = self._round_wait(waits, rounds)
+                    rounds += 1
+                    tried.clear()
+                    waits.clear()
+                if not retryable or retries >= budget:
+                    tries = f" after {retries + 1} attempts" if retries else ""
+                    raise TransportFailure(f"{self.name}: {what}{tries}{detail}{hint}", retries,
+                                           time.perf_counter() - start) from None
+                retries += 1
+                log.info("%s: %s%s; retry %d/%d in %.1f s", self.name, what, detail, retries, budget, delay)
+                time.sleep(delay)
+
+    def _round_wait(self, waits: list[float | None], rounds: int) -> float:
+        """Seconds before the next round, after a round whose failures sent ``waits`` (see :meth:`_attempts`);
+        when all were 429s with a Retry-After the installed limiter pauses the model that long."""
+        if waits and None not in waits:
+            wait = min(w for w in waits if w is not None)
+            if rate_limits.installed() is not None:  # every endpoint is rate limited: every caller waits
+                rate_limits.installed().pause(self.name, wait)
+            return wait
+        return self._backoff(rounds)
+
+    def _schema_refused(self, exc: Exception, kwargs: dict[str, Any]) -> bool:
+        """Whether ``exc`` is a 400/422 naming the JSON-schema response format, which is then dropped
+        from ``kwargs`` for this agent (the call is repeated as plain-text JSON)."""
+        if ("response_format" in kwargs and self.structured_output == "auto"
+                and getattr(exc, "status_code", None) in (400, 422)
+                and re.search(r"(?i)response[_ ]format|json[_ ]schema|structured", str(exc))):
+            log.info("%s rejected the JSON-schema response format; using plain-text JSON", self.name)
+            self._schema_rejected = True
+            del kwargs["response_format"]
+            return True
+        return False
+
     # -- the endpoint pool and the shared rate limits (agents.endpoints, agents.rate_limits) --
     def _pooled(self) -> bool:
         return len(self.api_bases) > 1 or self.router_file is not None
@@ -435,21 +473,25 @@ class LiteLLMAgent:
             f"os.environ/{self.api_key_env}" if self.api_key_env else PLACEHOLDER_KEY)
         return shared_pool(litellm, self.name, api_bases=self.api_bases, router_file=self.router_file, key_ref=key_ref)
 
-    def _send(self, litellm: Any, kwargs: dict[str, Any], tokens: int = 0) -> tuple[Any, str | None]:
-        """One HTTP attempt, after this process's limiter gives it a turn with ``tokens`` (the prompt's
-        estimate) reserved; (response, the endpoint that answered)."""
+    def _send(self, litellm: Any, kwargs: dict[str, Any], tokens: int = 0,
+              deployment: str | None = None) -> tuple[Any, str | None]:
+        """One HTTP attempt (in a pool: to ``deployment``, the id :meth:`EndpointPool.choose` gave), after
+        this process's limiter gives it a turn with ``tokens`` (the prompt's estimate) reserved;
+        (response, the endpoint that answered)."""
         limiter = rate_limits.installed()
         if limiter is not None:
             limiter.before_call(self.name, tokens)
         try:
-            response = self._pool(litellm).complete(kwargs) if self._pooled() else litellm.completion(**kwargs)
+            response = (self._pool(litellm).complete(kwargs, deployment) if deployment is not None
+                        else litellm.completion(**kwargs))
         except Exception:
             if limiter is not None:  # no usage reported: the reservation stands for the attempt
                 limiter.after_call(self.name, None, tokens)
             raise
         if limiter is not None:
             limiter.after_call(self.name, sum(n or 0 for n in _usage(response)) or None, tokens)
-        return response, answered_by(response) or self.api_base
+        pooled_base = self._pool(litellm).api_base_of(deployment) if deployment is not None else None
+        return response, answered_by(response) or pooled_base or self.api_base
 
     def _api_key(self) -> str | None:
         if self.api_key_env is not None:
@@ -586,8 +628,3 @@ def _text_chars(messages: list[dict[str, Any]]) -> int:
             total += sum(len(part.get("text") or "") for part in content if isinstance(part, dict))
     return total
 
-
-def _images_reserve(images: list[PreparedImage]) -> int:
-    """The images' tokens by their family's formula; unpublished: (w x h) / 750, the rule Anthropic
-    publishes, as a generic estimate."""
-    return sum(int(i.tokens) if i.tokens is not None else int(i.size[0] * i.size[1] / 750) for i in images)
