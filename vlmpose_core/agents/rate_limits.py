@@ -5,7 +5,9 @@ an in-process :class:`LocalLimits` for the local executor, or a client of one Ra
 every worker process asks (``vlmpose_core.bench.ray_pool``), so the limits hold for the whole
 pool however many processes it has. :class:`vlmpose_core.agents.vlm.LiteLLMAgent` asks
 :func:`installed` before each HTTP attempt, reports the tokens a call used, and reports a
-429's ``Retry-After``, which pauses the model for every caller, not just the one that got it.
+429's ``Retry-After``, which pauses the model for every caller, not just the one that got it (in a
+pool of endpoints only once every endpoint has answered 429: one overloaded node pauses nobody
+while another has room).
 
 The schedule (:class:`Budget`) spaces calls evenly rather than letting a minute's worth
 through at once: with ``rpm`` each call starts at least ``60 / rpm`` s after the previous

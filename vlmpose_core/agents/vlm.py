@@ -423,17 +423,17 @@ class LiteLLMAgent:
                     api_key_env=self.api_key_env, max_retry_after=self.max_retry_after)
                 if self._schema_refused(exc, kwargs):
                     continue
-                if pool is not None and target is not None and retryable:
-                    tried.add(target)
-                    pool.rest(target, wait)
-                waits.append(wait)
-                round_over = pool is None or pool.choose(tried) is None
                 delay = 0.0
-                if round_over:
-                    delay = self._round_wait(waits, rounds)
-                    rounds += 1
-                    tried.clear()
-                    waits.clear()
+                if retryable:
+                    if pool is not None and target is not None:
+                        tried.add(target)
+                        pool.rest(target, wait)
+                    waits.append(wait)
+                    if pool is None or pool.choose(tried) is None:  # the round is over: every endpoint failed
+                        delay = self._round_wait(waits, rounds)
+                        rounds += 1
+                        tried.clear()
+                        waits.clear()
                 if not retryable or retries >= budget:
                     tries = f" after {retries + 1} attempts" if retries else ""
                     raise TransportFailure(f"{self.name}: {what}{tries}{detail}{hint}", retries,
