@@ -15,8 +15,9 @@ configuration runs ``--repeats`` times; medians are printed, with the spread.
 3. ``--open6dor N``: peak memory of a run over N Open6DOR V2 task folders made by the project's
    own fixture generator (:func:`vlmpose_core.open6dor.task.make_task_folder`; ``--open6dor-size``,
    small by default, 2160x1440 as Isaac renders them), heuristic agent, on each of
-   ``--open6dor-executors``: the max RSS of the ``vlmpose bench`` process, and the peak PSS of its
-   whole process tree (Ray's raylet, GCS and workers included) sampled every 0.25 s.
+   ``--open6dor-executors``: the peak RSS of the ``vlmpose bench`` process itself (its VmHWM), and
+   the peak PSS of its whole process tree (Ray's raylet, GCS and workers included) sampled every
+   0.25 s, split at that peak into driver, workers and Ray's servers.
 
     python benchmarks/bench_ray.py [--tasks 256] [--delay 1] [--concurrency 32] [--repeats 3]
                                    [--open6dor 2000 [--open6dor-size 2160x1440] [--open6dor-executors local,ray]]
@@ -26,6 +27,12 @@ the background image fsync, the mesh-array cache, the 1 ms GIL switch interval a
 start: calls local 1.77x, Ray 1.31x; whole command Ray 2.0x. Before -> after them, interleaved in
 one run on a loaded machine (load average 12-15): calls Ray 1.54x -> 1.44x, local 1.71x -> 1.58x;
 whole command Ray 45.2 -> 42.2 s, local 39.0 -> 37.8 s. Loaded figures say little about the idle ratio.
+
+Measured (``--open6dor 100 --open6dor-size 2160x1440``, 2026-12-16, one session, load average 1.4-23),
+before -> after two malloc heaps per process (``MALLOC_ARENA_MAX=2`` for Ray workers, ``mallopt`` for
+the local command): Ray tree 2,195 -> 1,544 MB (workers 1,776 -> 1,185, servers ~240, driver ~120 PSS,
+227 MB own peak RSS); local 1,378 -> 851 MB RSS. Also tried, not adopted: ``MALLOC_MMAP_THRESHOLD_`` of
+1 or 4 MB on top (Ray tree ~1,260-1,290 MB) ran 1.2-2x slower under that load.
 """
 
 from __future__ import annotations
@@ -182,29 +189,59 @@ def _pss_mb(pid: int) -> float:
     return 0.0
 
 
-def run_measured(cmd: list[str]) -> tuple[subprocess.CompletedProcess, float, float, float]:
-    """(finished process, wall s, peak PSS MB of its whole process tree sampled each 0.25 s, its own peak RSS MB)."""
+def _role(pid: int, driver: int) -> str:
+    """Which part of a run a process is: the bench command itself, a Ray worker, or one of Ray's servers."""
+    if pid == driver:
+        return "driver"
+    try:
+        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[0].decode(errors="replace")
+    except OSError:
+        return "servers"
+    return "workers" if cmdline.startswith("ray::") or "default_worker.py" in cmdline else "servers"
+
+
+def _own_peak_mb(pid: int) -> float:
+    """VmHWM of one living process (its own peak resident set, not its children's), MB."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
+
+
+def run_measured(cmd: list[str], env: dict | None = None) -> tuple[subprocess.CompletedProcess, float, dict]:
+    """(finished process, wall s, memory): memory has ``tree`` (peak PSS MB of the whole process tree,
+    sampled each 0.25 s), ``at_peak`` (that PSS split by role: driver, workers, servers) and ``driver``
+    (the bench process's own peak RSS, its VmHWM; ``wait4``'s ru_maxrss would be the largest of it and
+    every descendant it reaped, Ray's servers and workers included)."""
     import threading
 
     t0 = time.monotonic()
     logs = tempfile.TemporaryFile("w+"), tempfile.TemporaryFile("w+")  # files: a full pipe would stall the run
-    proc = subprocess.Popen(cmd, stdout=logs[0], stderr=logs[1], text=True)
-    peak = [0.0]
+    proc = subprocess.Popen(cmd, stdout=logs[0], stderr=logs[1], text=True, env=env)
+    mem = {"tree": 0.0, "at_peak": {}, "driver": 0.0}
     done = threading.Event()
 
     def sample() -> None:
         while not done.wait(0.25):
-            peak[0] = max(peak[0], sum(_pss_mb(p) for p in _tree(proc.pid)))
+            split: dict[str, float] = {"driver": 0.0, "workers": 0.0, "servers": 0.0}
+            for p in _tree(proc.pid):
+                split[_role(p, proc.pid)] += _pss_mb(p)
+            if sum(split.values()) > mem["tree"]:
+                mem["tree"], mem["at_peak"] = sum(split.values()), split
+            mem["driver"] = max(mem["driver"], _own_peak_mb(proc.pid))
 
     sampler = threading.Thread(target=sample, daemon=True)
     sampler.start()
-    _, status, usage = os.wait4(proc.pid, 0)
+    _, status, _usage = os.wait4(proc.pid, 0)
     done.set()
     sampler.join()
     wall = time.monotonic() - t0
     stdout, stderr = [(f.seek(0), f.read(), f.close())[1] for f in logs]
     done_proc = subprocess.CompletedProcess(cmd, os.waitstatus_to_exitcode(status), stdout, stderr)
-    return done_proc, wall, peak[0], usage.ru_maxrss / 1024
+    return done_proc, wall, mem
 
 
 def open6dor_memory(n: int, tmp: Path, *, executors: list[str], size: tuple[int, int], concurrency: int) -> None:
@@ -218,15 +255,17 @@ def open6dor_memory(n: int, tmp: Path, *, executors: list[str], size: tuple[int,
         cmd = [sys.executable, "-m", "vlmpose_core.cli.main", "bench", "--suite", str(root), "--model", "heuristic",
                "--size", "64", "--views", "2", "--oracle-target", "--max-iterations", "1",
                "--concurrency", str(concurrency), "--executor", executor, "--out", str(out)]
-        proc, wall, tree_mb, own_mb = run_measured(cmd)
+        proc, wall, mem = run_measured(cmd)
+        tree_mb = mem["tree"]
         if proc.returncode != 0:
             raise SystemExit(f"open6dor {executor} run failed:\n{proc.stderr[-2000:]}")
         rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines() if x.strip()]
         results = sum(1 for _ in out.rglob("output/result.json"))
         print(f"{executor}: rows {len(rows)} (errors {sum(r['status'] == 'error' for r in rows)}), output/result.json "
               f"written: {results}, wall {wall:.0f} s ({len(rows) / wall:.1f} rows/s); peak RSS of the bench process "
-              f"{own_mb:.0f} MB; peak PSS of its whole process tree {tree_mb:.0f} MB (target: under 2048 MB: "
-              f"{'meets' if tree_mb < 2048 else 'misses'} it)")
+              f"itself {mem['driver']:.0f} MB; peak PSS of its whole process tree {tree_mb:.0f} MB (target: under "
+              f"2048 MB: {'meets' if tree_mb < 2048 else 'misses'} it), at that peak "
+              + ", ".join(f"{k} {v:.0f}" for k, v in mem["at_peak"].items() if v) + " MB")
 
 
 def main() -> int:

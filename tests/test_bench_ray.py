@@ -193,11 +193,18 @@ def _cmdline(pid: int) -> str:
         return ""
 
 
+def _environ(pid: int) -> dict[str, str]:
+    """The environment a process started with."""
+    raw = Path(f"/proc/{pid}/environ").read_bytes()
+    return dict(item.split("=", 1) for item in raw.decode(errors="replace").split("\0") if "=" in item)
+
+
 def test_a_worker_process_killed_mid_episode_is_retried_once_then_an_error_and_resume_redoes_the_rest(
         ray_address, tmp_path):
     """One worker at a time; the model server kills (SIGKILL) the Ray worker process calling it on the
     first two calls: the first task's episode dies, runs again on a new worker, dies again and is an
-    error row; the second task then runs on a third worker and succeeds."""
+    error row; the second task then runs on a third worker and succeeds. Every worker process started
+    with two malloc heaps (MALLOC_ARENA_MAX), what bounds a worker's memory at large images."""
     import signal
     import threading
     from urllib.parse import urlparse
@@ -205,6 +212,7 @@ def test_a_worker_process_killed_mid_episode_is_retried_once_then_an_error_and_r
     from openai_server import OpenAIServer, Reply
 
     killed: list[int] = []
+    arenas: list[str | None] = []
     lock = threading.Lock()
     out = tmp_path / "run"
     cmd = ["--tasks", "2", "--seed", "5", "--model", "openai/scripted", "--oracle-target", "--max-iterations", "1",
@@ -219,6 +227,7 @@ def test_a_worker_process_killed_mid_episode_is_retried_once_then_an_error_and_r
                     return None
                 callers = [p for p in _pids_connected_to(port) if _cmdline(p).startswith("ray::")]
                 assert len(callers) == 1, callers  # one worker process, in its episode's first call
+                arenas.append(_environ(callers[0]).get("MALLOC_ARENA_MAX"))
                 os.kill(callers[0], signal.SIGKILL)
                 killed.append(callers[0])
             return Reply(SCRIPTED, delay=1.0)  # the caller is gone before this answer
@@ -229,6 +238,7 @@ def test_a_worker_process_killed_mid_episode_is_retried_once_then_an_error_and_r
         rows = rows_by_task(out)
         assert proc.returncode == 0, proc.stderr
         assert len(killed) == 2 and len(set(killed)) == 2  # the retry ran on a new worker process
+        assert arenas == ["2", "2"]
         assert len(rows) == 2  # every task once
         errors = [r for r in rows.values() if r["status"] == "error"]
         assert len(errors) == 1 and "the Ray worker running it died twice" in errors[0]["error"], rows

@@ -44,6 +44,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Iterator, Sized
 
 from vlmpose_core.errors import VlmposeError
+from vlmpose_core.bench.malloc_arenas import MALLOC_ARENAS
 from vlmpose_core.bench.runner import (BenchConfig, Progress, TaskRef, _error_row, append_row, limit_scene_loads,
                                        open_results, run_task)
 
@@ -60,6 +61,11 @@ GIL for every socket read and file write; one waking while another thread comput
 long to get it back, many times per episode."""
 MAX_ATTEMPTS = 2
 """An episode lost with a worker process that died is run once more on a new worker, then recorded as an error."""
+WORKER_MALLOC_ENV = {"MALLOC_ARENA_MAX": str(MALLOC_ARENAS)}
+"""Environment of every worker process (its actors' ``runtime_env``; a value already in the driver's
+environment wins). glibc gives each thread that allocates its own heap ("arena"), up to 8 per core; a worker
+runs Ray's threads and its episode threads, and the ~120 MB that lifting one 2160x1440 depth image takes for
+a few seconds stays spread over those heaps once freed. Two heaps: measured in benchmarks/bench_ray.py."""
 
 
 def import_ray():
@@ -174,6 +180,11 @@ def _warm_up() -> str | None:
         return None
     except Exception as exc:  # noqa: BLE001 - an episode will meet the same error and record it
         return f"{type(exc).__name__}: {exc}"
+
+
+def worker_env() -> dict[str, str]:
+    """The environment variables every worker process starts with (:data:`WORKER_MALLOC_ENV`)."""
+    return {key: os.environ.get(key, value) for key, value in WORKER_MALLOC_ENV.items()}
 
 
 def worker_layout(concurrency: int, cluster_cpus: float, jobs: int) -> tuple[int, int]:
@@ -319,7 +330,8 @@ class _WorkerPool:
         self.ray = ray
         self.per_worker = per_worker
         self.limits = limits
-        self.actor_class = ray.remote(num_cpus=1, max_concurrency=per_worker)(EpisodeWorker)
+        self.actor_class = ray.remote(num_cpus=1, max_concurrency=per_worker,
+                                      runtime_env={"env_vars": worker_env()})(EpisodeWorker)
         self.actors = [self.actor_class.remote(limits) for _ in range(workers)]
         self.load = [0] * workers
 

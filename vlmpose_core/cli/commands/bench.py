@@ -124,6 +124,9 @@ def _written_suite(suite_dir, n: int, *, seed: int, tracks, up: str):
 
 def run(args: argparse.Namespace) -> int:
     if not args.compare_runs and args.executor == "local":  # Ray workers import litellm themselves
+        from vlmpose_core.bench.malloc_arenas import limit_malloc_arenas
+
+        limit_malloc_arenas()  # before any thread starts: episodes run on threads of this process
         from vlmpose_core.agents.vlm import import_litellm_in_background
 
         import_litellm_in_background(args.model)  # first: it loads while the suite is prepared
