@@ -178,15 +178,20 @@ def _tree(pid: int) -> set[int]:
     return out
 
 
-def _pss_mb(pid: int) -> float:
-    """Proportional set size (shared pages split between their users) of one process, MB."""
+def _proc_mb(path: str, field: str) -> float:
+    """A ``field:  N kB`` line of a /proc file, MB (0 when the process is gone)."""
     try:
-        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
-            if line.startswith("Pss:"):
+        for line in Path(path).read_text().splitlines():
+            if line.startswith(field + ":"):
                 return int(line.split()[1]) / 1024
     except OSError:
         pass
     return 0.0
+
+
+def _pss_mb(pid: int) -> float:
+    """Proportional set size (shared pages split between their users) of one process, MB."""
+    return _proc_mb(f"/proc/{pid}/smaps_rollup", "Pss")
 
 
 def _role(pid: int, driver: int) -> str:
@@ -202,13 +207,7 @@ def _role(pid: int, driver: int) -> str:
 
 def _own_peak_mb(pid: int) -> float:
     """VmHWM of one living process (its own peak resident set, not its children's), MB."""
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return 0.0
+    return _proc_mb(f"/proc/{pid}/status", "VmHWM")
 
 
 def run_measured(cmd: list[str], env: dict | None = None) -> tuple[subprocess.CompletedProcess, float, dict]:
