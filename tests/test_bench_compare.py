@@ -72,3 +72,31 @@ def test_runs_of_different_suites_are_refused_not_paired(tmp_path, capsys):
         assert len(err.splitlines()) == 1 and "ran different suites" in err and word in err, err
     assert cli_main(["bench", "compare", str(tmp_path / "C"), str(tmp_path / "D"), "--out", str(tmp_path / "x")]) == 1
     assert "suite-one" in capsys.readouterr().err and not (tmp_path / "x").exists()
+
+
+def test_rules_refuses_an_open6dor_run_whose_rows_hold_one_verdict_but_not_a_synthetic_one(tmp_path, capsys):
+    # A: rows scored both ways; B: the same tasks from an older run, rows without by_rules nor rules
+    # (their verdict is the corrected one); so a reference reading of B would be corrected verdicts in disguise
+    outcomes = {"p0": ("position", 0, True), "p1": ("position", 0, False)}
+    write_run(tmp_path / "A", outcomes, seed=None, suite="/data/open6dor")
+    write_run(tmp_path / "B", outcomes, seed=None, suite="/data/open6dor")
+    rows = [json.loads(line) for line in (tmp_path / "A" / "results.jsonl").read_text().splitlines()]
+    for r in rows:
+        verdict = {"success": r["success"], "position_success": r["success"], "rotation_success": None,
+                   "rotation_deviation_deg": None}
+        r.update(rules="corrected", by_rules={"corrected": verdict, "reference": {**verdict, "success": True},
+                                              "why": None})
+    (tmp_path / "A" / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    a, b = str(tmp_path / "A"), str(tmp_path / "B")
+    assert cli_main(["bench", "compare", a, b, "--rules", "reference", "--out", str(tmp_path / "ref")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and b in err and "corrected rules only" in err, err
+    assert not (tmp_path / "ref").exists()
+    assert cli_main(["bench", "compare", a, b, "--rules", "corrected", "--out", str(tmp_path / "cor")]) == 0
+    assert "No task changed." in capsys.readouterr().out
+    # a synthetic run's rows never hold by_rules (its criteria have one variant): read as they are
+    write_run(tmp_path / "S1", outcomes)
+    write_run(tmp_path / "S2", outcomes)
+    assert cli_main(["bench", "compare", str(tmp_path / "S1"), str(tmp_path / "S2"), "--rules", "reference",
+                     "--out", str(tmp_path / "syn")]) == 0
+    assert "under the `reference` rules" in capsys.readouterr().out

@@ -293,3 +293,69 @@ def test_ctrl_c_on_a_ray_run_keeps_finished_rows_leaves_no_ray_process_and_resum
     assert proc.returncode == 0, proc.stderr
     assert f"resuming: {len(cut)} of 3 tasks already finished" in proc.stderr
     assert rows_by_task(out) == local_rows
+
+
+def _synthetic_jobs(tmp_path: Path, n: int) -> list:
+    """(ref, config) of ``n`` small synthetic tasks, as the command streams them."""
+    from vlmpose_core.bench.runner import BenchConfig, stream_jobs
+    from vlmpose_core.bench.suite import generate_suite, write_suite
+    from vlmpose_core.engine.records import LoopConfig
+
+    dirs = write_suite(generate_suite(n, seed=3, tracks=["position"]), tmp_path / "suite", seed=3,
+                       tracks=["position"], up="+z")
+    cfg = BenchConfig(name="full", loop=LoopConfig(views=4, size=96), model="heuristic")
+    return list(stream_jobs(lambda: iter(dirs), [cfg], set()))
+
+
+def _episode_workers(ray, job_id: str | None = None) -> dict[str, str]:
+    """actor id -> state of the bench's worker actors (of one Ray job, or of all)."""
+    return {k: a["State"] for k, a in ray._private.state.actors().items()
+            if a["ActorClassName"] == "EpisodeWorker" and (job_id is None or a["JobID"] == job_id)}
+
+
+def test_a_ray_start_begun_before_the_count_keeps_only_the_workers_the_episodes_left_need(ray_address, tmp_path):
+    """The command starts Ray's workers before it knows how many episodes are left (a resume): with one
+    left, one worker runs it and the others (each a CPU, an EGL context, its imports) are ended."""
+    import ray
+
+    from vlmpose_core.bench.ray_pool import RayStart, run_ray_pool
+
+    job = ray.get_runtime_context().get_job_id()
+    alive_at_rows = []
+    start = RayStart(ray_address, concurrency=4)  # as the command: no count yet, so min(4, 2 CPUs) workers
+    (out := tmp_path / "out").mkdir()
+    written, interrupted = run_ray_pool(
+        _synthetic_jobs(tmp_path, 1), out, concurrency=4, done_keys=set(), n_jobs=1, started=start,
+        on_row=lambda row: alive_at_rows.append(list(_episode_workers(ray, job).values()).count("ALIVE")))
+    assert (written, interrupted, alive_at_rows) == (1, False, [1])
+    assert "ALIVE" not in _episode_workers(ray, job).values()  # and none is left holding the cluster's CPUs
+
+
+def test_executor_ray_with_tasks_1_starts_one_worker(ray_address, tmp_path):
+    import ray
+
+    before = set(_episode_workers(ray))
+    out = tmp_path / "run"
+    proc = bench("--suite", "synthetic", "--tasks", "1", "--seed", "3", "--model", "heuristic", "--concurrency", "4",
+                 *SMALL, "--executor", "ray", "--ray-address", ray_address, "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert len(rows_by_task(out)) == 1
+    assert len(set(_episode_workers(ray)) - before) == 1  # the cluster has 2 CPUs, --concurrency 4
+
+
+def test_a_failing_task_listing_stops_a_ray_run_with_one_line_and_keeps_finished_rows(ray_address, tmp_path):
+    """Before, the failing job generator raised inside the driver's loop (a traceback, the rest unreported)."""
+    from vlmpose_core.bench.ray_pool import run_ray_pool
+    from vlmpose_core.bench.runner import JobsFailed, read_results
+
+    (job,) = _synthetic_jobs(tmp_path, 1)
+
+    def jobs():
+        yield job
+        raise OSError("the suite's disk went away")
+
+    (out := tmp_path / "out").mkdir()
+    with pytest.raises(JobsFailed, match="listing the next task failed .OSError: the suite's disk went away"):
+        run_ray_pool(jobs(), out, concurrency=2, done_keys=set(), address=ray_address, n_jobs=2)
+    (row,) = read_results(out / "results.jsonl")
+    assert row["task_id"] == job[0].task_id and row["status"] != "error"

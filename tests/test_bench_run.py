@@ -242,3 +242,65 @@ def test_report_has_an_ablation_table_for_several_configurations():
     assert "| no-axes | ✓ |  | ✓ | ✓ | 0.0 | 0.0 | – |" in report
     assert "| full | 2.000 | 1.000 | 3.00 \\| 3.00 \\| 3.00 | 9.00 \\| 9.00 \\| 9.00 |" in report
     assert "| full | 200 | 20 | 110 | 0.0200 | 0.01000 |" in report
+
+
+def _open6dor_tag(root: Path, names) -> Path:
+    """Open6DOR V2 folders ``names`` under ``root`` (copies of one rendered task), their tag folder."""
+    from vlmpose_core.scene.assets import Placement, tabletop_scene
+    from vlmpose_core.open6dor.task import make_task_folder
+
+    scene = tabletop_scene([Placement("mug", 0.15, 0.0), Placement("box", -0.15, 0.05)])
+    tag = root / "mytag" / "left"
+    first = make_task_folder(tag / names[0], scene, target="mug", references=["box"], position_tag="left",
+                             size=(180, 120))
+    for name in names[1:]:
+        shutil.copytree(first, tag / name)
+    return tag
+
+
+def test_a_config_the_evaluator_chokes_on_is_that_tasks_error_row_and_the_rest_run(tmp_path):
+    """Valid JSON whose annotation is no object makes reading the task raise (AttributeError inside the
+    evaluator's track detection): that task is one error row, the folders after it still run."""
+    tag = _open6dor_tag(tmp_path / "o6", ["a", "b", "c", "d"])
+    config = tag / "b" / "task_config_new5.json"
+    config.write_text(json.dumps({**json.loads(config.read_text()), "anno_target": "oops",
+                                  "rotation_instruction": "x"}))
+    out = tmp_path / "out"
+    proc = bench("--suite", str(tmp_path / "o6"), "--model", "heuristic", *SMALL, "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr and "4/4 tasks finished" in proc.stdout, proc.stdout + proc.stderr
+    rows = {r["task_id"].rsplit("__", 1)[1]: r for r in rows_of(out)}
+    assert sorted(rows) == ["a", "b", "c", "d"]
+    assert rows["b"]["status"] == "error" and rows["b"]["error"].startswith("AttributeError: "), rows["b"]
+    assert [rows[k]["success"] for k in "acd"] == [True, True, True]
+
+
+def _one_job_then_failure(tmp_path: Path):
+    """(jobs: one real synthetic task then a listing that raises OSError, the task's id)."""
+    from vlmpose_core.bench.runner import BenchConfig, stream_jobs
+    from vlmpose_core.bench.suite import generate_suite, write_suite
+    from vlmpose_core.engine.records import LoopConfig
+
+    tasks = generate_suite(1, seed=2, tracks=["position"])
+    dirs = write_suite(tasks, tmp_path / "suite", seed=2, tracks=["position"], up="+z")
+    cfg = BenchConfig(name="full", loop=LoopConfig(views=4, size=96), model="heuristic")
+
+    def jobs():
+        yield from stream_jobs(lambda: iter(dirs), [cfg], set())
+        raise OSError("the suite's disk went away")
+
+    return jobs(), tasks[0].task_id
+
+
+def test_a_failing_task_listing_stops_the_run_with_one_line_and_keeps_finished_rows(tmp_path):
+    """A generator of jobs that raises is finished: before, every worker then read "no more jobs"
+    and the run ended quietly with exit 0. Now the run takes no new task and says why (JobsFailed)."""
+    from vlmpose_core.bench.runner import JobsFailed, read_results, run_pool
+
+    jobs, task_id = _one_job_then_failure(tmp_path)
+    out = tmp_path / "out"
+    out.mkdir()
+    with pytest.raises(JobsFailed, match="listing the next task failed .OSError: the suite's disk went away"):
+        run_pool(jobs, out, concurrency=2, done_keys=set())
+    (row,) = read_results(out / "results.jsonl")  # the task taken before the failure finished and is kept
+    assert row["task_id"] == task_id and row["status"] != "error"

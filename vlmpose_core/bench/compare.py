@@ -32,10 +32,13 @@ def _rows(run: Path, rules: str | None = None) -> dict[tuple[str, str], dict]:
     if not path.is_file():
         raise VlmposeError(f"{run} is not a vlmpose bench output (no results.jsonl)")
     rows = read_results(path)
-    if rules is not None:
-        only = sorted({r.get("rules", "corrected") for r in rows
-                       if not r.get("by_rules") and r["status"] != "error"} - {"corrected", rules})
-        if only:  # Open6DOR rows recorded before both verdicts were kept
+    if rules is not None and _settings(Path(run)).get("suite") != "synthetic":
+        # an Open6DOR run's rows recorded before both verdicts were kept hold only their own rules' verdict
+        # (the synthetic suite's criteria have one variant: its rows are read under any rules as they are)
+        own = run_rules(run)
+        only = sorted({r.get("rules") or own for r in rows if not r.get("by_rules") and r["status"] != "error"}
+                      - {rules})
+        if only:
             raise VlmposeError(f"{run} holds tasks scored with the {only[0]} rules only, so they cannot be read "
                                f"under the {rules} rules; compare it without --rules, with a run of its own rules")
         rows = rows_under(rows, rules)

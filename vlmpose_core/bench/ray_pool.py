@@ -44,8 +44,8 @@ from pathlib import Path
 from typing import Callable, Iterable, Iterator, Sized
 
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.bench.runner import (BenchConfig, Progress, TaskRef, _error_row, append_row, limit_scene_loads,
-                                       open_results, run_task)
+from vlmpose_core.bench.runner import (BenchConfig, GuardedJobs, Progress, TaskRef, _error_row, append_row,
+                                       limit_scene_loads, open_results, run_task)
 
 INSTALL_HINT = "--executor ray needs Ray, which is not installed; install it with: pip install 'vlmpose[ray]'"
 LOCAL_RAY_ENV = {
@@ -192,7 +192,9 @@ class RayStart:
     writes its report; the process waits for it at exit. It also stops when the main thread ends
     (an error before the run), so a failed command never hangs.
 
-    jobs : episodes to run when known (fewer episodes than CPUs: fewer workers).
+    jobs : the most episodes the run can have, when known before the tasks are listed (e.g. ``--tasks``;
+        fewer episodes than CPUs: fewer workers). Once the episodes left are counted,
+        :func:`run_ray_pool` ends the workers beyond them (:meth:`_WorkerPool.keep`).
     """
 
     def __init__(self, address: str | None, *, concurrency: int, jobs: int | None = None, num_cpus: int | None = None,
@@ -275,19 +277,28 @@ def run_ray_pool(jobs: Iterable[tuple[TaskRef, BenchConfig]], out_dir: Path, *, 
     out_dir = Path(out_dir).resolve()  # workers may run in another folder (or on another node)
     if n_jobs is None:
         n_jobs = len(jobs) if isinstance(jobs, Sized) else concurrency
-    todo = _Todo((replace(r, path=Path(r.path).resolve()), c) for r, c in jobs if (c.name, r.task_id) not in done_keys)
-    start = started
+    listed = GuardedJobs((replace(r, path=Path(r.path).resolve()), c) for r, c in jobs
+                         if (c.name, r.task_id) not in done_keys)
+    todo = _Todo(listed)
+    start, pool = started, None
+    written, interrupted = 0, False
     try:
-        if not todo:
-            return 0, False
-        if start is None:
-            start = RayStart(address, concurrency=concurrency, jobs=max(1, n_jobs), num_cpus=num_cpus, rpm=rpm, tpm=tpm)
-        ray, pool = start.wait()
-        with open_results(out_dir / "results.jsonl") as fh:
-            return _drive(ray, pool, todo, out_dir, fh, progress, on_row)
+        if todo:
+            if start is None:
+                start = RayStart(address, concurrency=concurrency, jobs=max(1, n_jobs), num_cpus=num_cpus, rpm=rpm,
+                                 tpm=tpm)
+            ray, pool = start.wait()
+            pool.keep(max(1, n_jobs))  # a RayStart begun before the count: no idle warm workers
+            with open_results(out_dir / "results.jsonl") as fh:
+                written, interrupted = _drive(ray, pool, todo, out_dir, fh, progress, on_row)
     finally:
+        if pool is not None:
+            pool.kill_all()  # on a joined cluster, its CPUs are free at once
         if start is not None:
             start.stop(join=started is None)
+    if not interrupted:
+        listed.raise_if_failed()
+    return written, interrupted
 
 
 class _Todo:
@@ -334,6 +345,16 @@ class _WorkerPool:
         except Exception:  # noqa: BLE001 - it is gone already
             pass
         self.actors[i] = self.actor_class.remote(self.limits)
+
+    def keep(self, n: int) -> None:
+        """End the actors beyond the first ``n`` (a run with fewer episodes left than workers): each
+        holds a CPU, an EGL context and its imports. The ones kept still have slots for ``n`` episodes."""
+        for actor in self.actors[n:]:
+            try:
+                self.ray.kill(actor)
+            except Exception:  # noqa: BLE001 - it is gone already
+                pass
+        del self.actors[n:], self.load[n:]
 
     def kill_all(self) -> None:
         for actor in self.actors:

@@ -308,13 +308,21 @@ def run_task(ref: TaskRef, cfg: BenchConfig, session_dir: Path, stop: threading.
     except VlmposeError as exc:
         return _error_row(ref, cfg, str(exc), engine, t0)
     except Exception as exc:  # a bad task must never stop the run; the reason is kept
-        return _error_row(ref, cfg, f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}", engine, t0)
+        return _error_row(ref, cfg, failure_reason(exc), engine, t0)
     finally:
         if engine is not None:
             try:
                 engine.close()
             except Exception:
                 pass
+
+
+def failure_reason(exc: BaseException) -> str:
+    """One line for an error row: a VlmposeError's own message, else the exception's type and first line."""
+    text = str(exc).strip()
+    if isinstance(exc, VlmposeError):
+        return text.splitlines()[0] if text else type(exc).__name__
+    return f"{type(exc).__name__}: {text.splitlines()[0] if text else ''}"
 
 
 def _error_row(ref, cfg, reason: str, engine, t0: float) -> dict:
@@ -448,7 +456,7 @@ def run_pool(jobs: Iterable[tuple[TaskRef, BenchConfig]], out_dir: Path, *, conc
     """
     if concurrency < 1:
         raise VlmposeError(f"--concurrency must be at least 1, got {concurrency}")
-    todo = ((r, c) for r, c in jobs if (c.name, r.task_id) not in done_keys)
+    todo = GuardedJobs((r, c) for r, c in jobs if (c.name, r.task_id) not in done_keys)
     todo_lock = threading.Lock()  # a generator is not safe to advance from two threads at once
     stop = threading.Event()
     finished: queue.Queue = queue.Queue()
@@ -507,7 +515,46 @@ def run_pool(jobs: Iterable[tuple[TaskRef, BenchConfig]], out_dir: Path, *, conc
                     written += 1
     if progress:
         progress.finish()
+    if not interrupted:
+        todo.raise_if_failed()
     return written, interrupted
+
+
+class JobsFailed(VlmposeError):
+    """Listing the next task raised: the run took no new task (those running finished and are kept)."""
+
+
+class GuardedJobs:
+    """An iterator over ``jobs`` that ends, instead of raising, when advancing ``jobs`` raises.
+
+    A generator that raised is finished: every later ``next`` would quietly say "no more", so the
+    rest of the run would vanish with exit 0. Here the first failure is kept, the iteration ends
+    (workers take no new task; the ones running finish and their rows are written) and
+    :meth:`raise_if_failed` turns it into one line (:class:`JobsFailed`) once the pool is done.
+    """
+
+    def __init__(self, jobs: Iterable) -> None:
+        self._jobs = iter(jobs)
+        self.failure: BaseException | None = None
+
+    def __iter__(self) -> "GuardedJobs":
+        return self
+
+    def __next__(self):
+        if self.failure is not None:
+            raise StopIteration
+        try:
+            return next(self._jobs)
+        except StopIteration:
+            raise
+        except Exception as exc:  # noqa: BLE001 - reported by raise_if_failed
+            self.failure = exc
+            raise StopIteration from None
+
+    def raise_if_failed(self) -> None:
+        if self.failure is not None:
+            raise JobsFailed(f"the run stopped early: listing the next task failed ({failure_reason(self.failure)}); "
+                             "the finished tasks are kept, run the same command again to resume") from None
 
 
 def find_task_folders(root: Path) -> list[Path]:
@@ -614,6 +661,8 @@ def stream_jobs(folders: Callable[[], Iterable[Path]], configs: Sequence[BenchCo
     folders : called once per configuration for a fresh walk (e.g. ``lambda: iter_task_folders(root)``),
         so the folders are never all held at once.
     A done (config, task) is skipped from its path alone: a resume reads no finished task's files.
+    A folder whose files cannot be read into a ref (whatever the error: a config the evaluator
+    cannot parse, an unreadable file, a task.json changed mid-run) is that task's error row.
     """
     for cfg in configs:
         for d in folders():
@@ -621,9 +670,21 @@ def stream_jobs(folders: Callable[[], Iterable[Path]], configs: Sequence[BenchCo
             task_id = task_id_of(d, root)
             if task_id is None or (cfg.name, task_id) in done_keys:
                 continue
-            ref = make_ref(d, root)
+            try:
+                ref = make_ref(d, root)
+            except Exception as exc:  # noqa: BLE001 - the task's error row says why
+                ref = unreadable_ref(d, task_id, failure_reason(exc))
             if ref is not None:
                 yield ref, cfg
+
+
+def unreadable_ref(d: Path, task_id: str, problem: str) -> TaskRef:
+    """The ref of a task folder that could not be read: it runs as one error row saying ``problem``."""
+    from vlmpose_core.open6dor.evaluate import detect_track
+
+    if (d / "task.json").exists():
+        return TaskRef(task_id, "synthetic", d, "unknown", None, problem=problem)
+    return TaskRef(task_id, "open6dor", d, detect_track(d, {}), None, problem=problem)
 
 
 def _open6dor_id(d: Path, root: Path | None) -> str:

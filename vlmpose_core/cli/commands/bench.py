@@ -134,8 +134,8 @@ def run(args: argparse.Namespace) -> int:
     from vlmpose_core.bench.report import write_outputs
     from itertools import islice
 
-    from vlmpose_core.bench.runner import (BenchConfig, Progress, TaskIndex, iter_task_folders, read_results,
-                                           stream_jobs)
+    from vlmpose_core.bench.runner import (BenchConfig, JobsFailed, Progress, TaskIndex, iter_task_folders,
+                                           read_results, stream_jobs)
     from vlmpose_core.bench.suite import TRACKS, generate_suite, write_suite
     from vlmpose_core.errors import VlmposeError
 
@@ -203,7 +203,8 @@ def run(args: argparse.Namespace) -> int:
                 raise VlmposeError(f"--out {out} ran configuration '{c['name']}' with other loop settings "
                                    f"(views/size/max-iterations); use the same ones to resume, or a new --out")
     settings_path.write_text(json.dumps(settings, indent=1))
-    started = start_executor(args)  # Ray starts meanwhile the tasks are generated or listed
+    most = (args.tasks or 60) if synthetic else args.tasks  # tasks the suite can give, when known before listing
+    started = start_executor(args, jobs=None if most is None else most * len(configs))  # starts while tasks are listed
 
     if suite == "synthetic":
         n = args.tasks or 60
@@ -232,8 +233,12 @@ def run(args: argparse.Namespace) -> int:
     if args.executor == "local" and synthetic:  # Ray workers import it when they start
         prewarm_physical_check()
     jobs = stream_jobs(folders, configs, done, root)
-    _written, interrupted = run_jobs(args, jobs, out, done_keys=done, progress=progress, n_jobs=n_jobs - len(done),
-                                     started=started)
+    stopped_early = None
+    try:
+        _written, interrupted = run_jobs(args, jobs, out, done_keys=done, progress=progress,
+                                         n_jobs=n_jobs - len(done), started=started)
+    except JobsFailed as exc:  # the finished rows still get their report, then the one line
+        stopped_early, interrupted = exc, False
 
     rows = [r for r in read_results(results_path) if (r.get("config"), r["task_id"]) in wanted]
     latest = {}
@@ -249,6 +254,8 @@ def run(args: argparse.Namespace) -> int:
     errors = sum(s["errors"] for s in per_config.values())
     print(f"vlmpose bench: {len(rows)}/{n_jobs} tasks finished, success {', '.join(rates)}, errors {errors}; "
           f"wrote {out / 'results.jsonl'}, {out / 'summary.json'}, {out / 'report.md'}")
+    if stopped_early is not None:
+        raise stopped_early
     if interrupted:
         print("vlmpose bench: stopped by the user; finished tasks are kept, run the same command again to resume",
               file=sys.stderr)
@@ -302,13 +309,17 @@ def check_executor(args: argparse.Namespace) -> None:
     import_ray()
 
 
-def start_executor(args: argparse.Namespace):
-    """With ``--executor ray``: Ray and its workers starting on a thread (a ``RayStart``), else None."""
+def start_executor(args: argparse.Namespace, jobs: int | None = None):
+    """With ``--executor ray``: Ray and its workers starting on a thread (a ``RayStart``), else None.
+
+    jobs : the most episodes the run can have, if known (caps the workers started; :func:`run_jobs` ends
+        those beyond the episodes actually left).
+    """
     if args.executor != "ray":
         return None
     from vlmpose_core.bench.ray_pool import RayStart
 
-    return RayStart(args.ray_address, concurrency=args.concurrency, rpm=args.rpm, tpm=args.tpm)
+    return RayStart(args.ray_address, concurrency=args.concurrency, jobs=jobs, rpm=args.rpm, tpm=args.tpm)
 
 
 def run_jobs(args: argparse.Namespace, jobs, out, *, done_keys, progress, n_jobs=None, started=None):
