@@ -268,7 +268,9 @@ def run_ray_pool(jobs: Iterable[tuple[TaskRef, BenchConfig]], out_dir: Path, *, 
     num_cpus : CPUs of a local Ray started here (default: all of this machine's).
     rpm, tpm : requests / tokens per minute per model, for the whole pool (one Ray actor keeps the schedule).
     jobs are read lazily, one as a worker slot frees up; n_jobs (how many are not done; default:
-    ``len(jobs)`` when it has one) only caps the number of worker processes of a Ray started here.
+    ``len(jobs)`` when it has one) caps the number of worker processes (those of ``started`` beyond
+    it are ended before the first episode). A job listing that raises ends the run with
+    :class:`~vlmpose_core.bench.runner.JobsFailed` once the episodes running have been written.
     started : a :class:`RayStart` begun earlier with these settings (the command's); it is stopped
         here, and Ray shuts down in the background. Without it Ray is started here and is down on return.
     """

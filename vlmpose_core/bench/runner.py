@@ -453,6 +453,8 @@ def run_pool(jobs: Iterable[tuple[TaskRef, BenchConfig]], out_dir: Path, *, conc
     are skipped. ``jobs`` is read lazily, one job as a thread becomes free (a generator such as
     :func:`stream_jobs` builds each task's ref only then), so thousands of tasks cost no more
     memory than the ones running. KeyboardInterrupt in the main thread stops the pool cleanly.
+    When reading ``jobs`` raises, no new job starts, the running ones finish and are written, then
+    :class:`JobsFailed` says why (one line; a re-run resumes).
     """
     if concurrency < 1:
         raise VlmposeError(f"--concurrency must be at least 1, got {concurrency}")
