@@ -359,3 +359,17 @@ def test_a_failing_task_listing_stops_a_ray_run_with_one_line_and_keeps_finished
         run_ray_pool(jobs(), out, concurrency=2, done_keys=set(), address=ray_address, n_jobs=2)
     (row,) = read_results(out / "results.jsonl")
     assert row["task_id"] == job[0].task_id and row["status"] != "error"
+
+
+def test_resuming_a_finished_ray_run_starts_no_worker(ray_address, ray_run, tmp_path):
+    import shutil
+
+    import ray
+
+    out = tmp_path / "run"
+    shutil.copytree(ray_run[0], out)
+    before = set(_episode_workers(ray))
+    proc = bench(*SUITE, "--executor", "ray", "--ray-address", ray_address, "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert "resuming: 3 of 3 tasks already finished" in proc.stderr and "3/3 tasks finished" in proc.stdout
+    assert set(_episode_workers(ray)) == before

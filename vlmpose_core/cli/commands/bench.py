@@ -190,9 +190,10 @@ def run(args: argparse.Namespace) -> int:
                 "rules": rules, "configs": [{"name": c.name, "loop": c.loop.to_json()} for c in configs]}
     out.mkdir(parents=True, exist_ok=True)
     settings_path = out / "bench.json"
+    old_rows = read_results(out / "results.jsonl") if settings_path.exists() else []
     if settings_path.exists():
         old = json.loads(settings_path.read_text())
-        check_same_rules(out, old, read_results(out / "results.jsonl"), rules)
+        check_same_rules(out, old, old_rows, rules)
         for key in ("suite", "seed", "tracks", "up", "model", "oracle_target"):  # --tasks may grow or shrink
             if old.get(key) != settings.get(key):
                 raise VlmposeError(f"--out {out} holds a run with other settings ({key}: {old.get(key)!r} there, "
@@ -203,8 +204,11 @@ def run(args: argparse.Namespace) -> int:
                 raise VlmposeError(f"--out {out} ran configuration '{c['name']}' with other loop settings "
                                    f"(views/size/max-iterations); use the same ones to resume, or a new --out")
     settings_path.write_text(json.dumps(settings, indent=1))
-    most = (args.tasks or 60) if synthetic else args.tasks  # tasks the suite can give, when known before listing
-    started = start_executor(args, jobs=None if most is None else most * len(configs))  # starts while tasks are listed
+    # the most jobs the suite can give, known before listing it (a folder without --tasks: not known)
+    most = None if settings["tasks"] is None else settings["tasks"] * len(configs)
+    finished = len({(r.get("config"), r["task_id"]) for r in old_rows if r.get("config") in names})
+    # Ray starts while the tasks are listed; not for a resume that likely has nothing left (if it has, Ray starts then)
+    started = None if most is not None and finished >= most else start_executor(args, jobs=most)
 
     if suite == "synthetic":
         n = args.tasks or 60
