@@ -19,7 +19,9 @@ socket read and file write, so the process runs with a 1 ms GIL switch interval
 
 The command begins Ray's start-up (:class:`RayStart`: ``ray.init`` and the actors' warm-up)
 on a thread before it generates or lists the tasks, and Ray shuts down on that thread while
-the report is written.
+the report is written. The workers started then are capped by the most tasks the suite can give
+(``--tasks``) and, once the episodes left are counted, those beyond them are ended; a resume whose
+every task is already finished starts no Ray at all.
 
 With no address a local Ray is started for the run and stopped after it: no dashboard, no
 usage statistics, every Ray server on 127.0.0.1 (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` makes
