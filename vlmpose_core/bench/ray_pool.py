@@ -21,7 +21,8 @@ The command begins Ray's start-up (:class:`RayStart`: ``ray.init`` and the actor
 on a thread before it generates or lists the tasks, and Ray shuts down on that thread while
 the report is written. The workers started then are capped by the most tasks the suite can give
 (``--tasks``) and, once the episodes left are counted, those beyond them are ended; a resume whose
-every task is already finished starts no Ray at all.
+every task is already finished starts no Ray at all (when that bound is known: the synthetic
+suite, or a folder with ``--tasks``).
 
 With no address a local Ray is started for the run and stopped after it: no dashboard, no
 usage statistics, every Ray server on 127.0.0.1 (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` makes
