@@ -137,8 +137,8 @@ def run(args: argparse.Namespace) -> int:
     from vlmpose_core.bench.report import write_outputs
     from itertools import islice
 
-    from vlmpose_core.bench.runner import (BenchConfig, Progress, TaskIndex, iter_task_folders, read_results,
-                                           stream_jobs)
+    from vlmpose_core.bench.runner import (BenchConfig, JobsFailed, Progress, TaskIndex, iter_task_folders,
+                                           read_results, stream_jobs)
     from vlmpose_core.bench.suite import TRACKS, generate_suite, write_suite
     from vlmpose_core.errors import VlmposeError
 
@@ -193,9 +193,10 @@ def run(args: argparse.Namespace) -> int:
                 "rules": rules, "configs": [{"name": c.name, "loop": c.loop.to_json()} for c in configs]}
     out.mkdir(parents=True, exist_ok=True)
     settings_path = out / "bench.json"
+    old_rows = read_results(out / "results.jsonl") if settings_path.exists() else []
     if settings_path.exists():
         old = json.loads(settings_path.read_text())
-        check_same_rules(out, old, read_results(out / "results.jsonl"), rules)
+        check_same_rules(out, old, old_rows, rules)
         for key in ("suite", "seed", "tracks", "up", "model", "oracle_target"):  # --tasks may grow or shrink
             if old.get(key) != settings.get(key):
                 raise VlmposeError(f"--out {out} holds a run with other settings ({key}: {old.get(key)!r} there, "
@@ -206,7 +207,11 @@ def run(args: argparse.Namespace) -> int:
                 raise VlmposeError(f"--out {out} ran configuration '{c['name']}' with other loop settings "
                                    f"(views/size/max-iterations); use the same ones to resume, or a new --out")
     settings_path.write_text(json.dumps(settings, indent=1))
-    started = start_executor(args)  # Ray starts meanwhile the tasks are generated or listed
+    # the most jobs the suite can give, known before listing it (a folder without --tasks: not known)
+    most = None if settings["tasks"] is None else settings["tasks"] * len(configs)
+    finished = len({(r.get("config"), r["task_id"]) for r in old_rows if r.get("config") in names})
+    # Ray starts while the tasks are listed; not for a resume that likely has nothing left (if it has, Ray starts then)
+    started = None if most is not None and finished >= most else start_executor(args, jobs=most)
 
     if suite == "synthetic":
         n = args.tasks or 60
@@ -235,8 +240,12 @@ def run(args: argparse.Namespace) -> int:
     if args.executor == "local" and synthetic:  # Ray workers import it when they start
         prewarm_physical_check()
     jobs = stream_jobs(folders, configs, done, root)
-    _written, interrupted = run_jobs(args, jobs, out, done_keys=done, progress=progress, n_jobs=n_jobs - len(done),
-                                     started=started)
+    stopped_early = None
+    try:
+        _written, interrupted = run_jobs(args, jobs, out, done_keys=done, progress=progress,
+                                         n_jobs=n_jobs - len(done), started=started)
+    except JobsFailed as exc:  # the finished rows still get their report, then the one line
+        stopped_early, interrupted = exc, False
 
     rows = [r for r in read_results(results_path) if (r.get("config"), r["task_id"]) in wanted]
     latest = {}
@@ -252,6 +261,8 @@ def run(args: argparse.Namespace) -> int:
     errors = sum(s["errors"] for s in per_config.values())
     print(f"vlmpose bench: {len(rows)}/{n_jobs} tasks finished, success {', '.join(rates)}, errors {errors}; "
           f"wrote {out / 'results.jsonl'}, {out / 'summary.json'}, {out / 'report.md'}")
+    if stopped_early is not None:
+        raise stopped_early
     if interrupted:
         print("vlmpose bench: stopped by the user; finished tasks are kept, run the same command again to resume",
               file=sys.stderr)
@@ -305,13 +316,17 @@ def check_executor(args: argparse.Namespace) -> None:
     import_ray()
 
 
-def start_executor(args: argparse.Namespace):
-    """With ``--executor ray``: Ray and its workers starting on a thread (a ``RayStart``), else None."""
+def start_executor(args: argparse.Namespace, jobs: int | None = None):
+    """With ``--executor ray``: Ray and its workers starting on a thread (a ``RayStart``), else None.
+
+    jobs : the most episodes the run can have, if known (caps the workers started; :func:`run_jobs` ends
+        those beyond the episodes actually left).
+    """
     if args.executor != "ray":
         return None
     from vlmpose_core.bench.ray_pool import RayStart
 
-    return RayStart(args.ray_address, concurrency=args.concurrency, rpm=args.rpm, tpm=args.tpm)
+    return RayStart(args.ray_address, concurrency=args.concurrency, jobs=jobs, rpm=args.rpm, tpm=args.tpm)
 
 
 def run_jobs(args: argparse.Namespace, jobs, out, *, done_keys, progress, n_jobs=None, started=None):
