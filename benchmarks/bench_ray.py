@@ -162,20 +162,9 @@ def make_open6dor_folders(n: int, root: Path, *, distinct: int = 40, size: tuple
 
 def _tree(pid: int) -> set[int]:
     """pid and every process below it (Ray's raylet, GCS and workers of a local Ray are)."""
-    children: dict[int, list[int]] = {}
-    for name in os.listdir("/proc"):
-        if name.isdigit():
-            try:
-                ppid = int(Path(f"/proc/{name}/stat").read_text().rsplit(")", 1)[1].split()[1])
-            except (OSError, IndexError, ValueError):
-                continue
-            children.setdefault(ppid, []).append(int(name))
-    out, todo = {pid}, [pid]
-    while todo:
-        for c in children.get(todo.pop(), []):
-            out.add(c)
-            todo.append(c)
-    return out
+    from proc_tree import descendants
+
+    return {pid} | descendants(pid)
 
 
 def _proc_mb(path: str, field: str) -> float:

@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from proc_tree import descendants
 
 SMALL = ["--size", "96", "--views", "4"]
 SUITE = ["--suite", "synthetic", "--tasks", "3", "--seed", "3", "--model", "heuristic", "--concurrency", "4", *SMALL]
@@ -102,26 +103,9 @@ def _listening_addresses(pids: set[int]) -> list[str]:
     return found
 
 
-def _descendants(root: int) -> set[int]:
-    children: dict[int, list[int]] = {}
-    for name in os.listdir("/proc"):
-        if name.isdigit():
-            try:
-                ppid = int(Path(f"/proc/{name}/stat").read_text().rsplit(")", 1)[1].split()[1])
-            except (OSError, IndexError, ValueError):
-                continue
-            children.setdefault(ppid, []).append(int(name))
-    out, todo = set(), [root]
-    while todo:
-        for c in children.get(todo.pop(), []):
-            out.add(c)
-            todo.append(c)
-    return out
-
-
 def test_a_local_ray_listens_on_loopback_only(ray_address):
     assert ray_address.startswith("127.0.0.1:")
-    addresses = _listening_addresses(_descendants(os.getpid()) | {os.getpid()})
+    addresses = _listening_addresses(descendants(os.getpid()) | {os.getpid()})
     assert addresses, "no Ray server sockets found"
     loopback = {"0100007F", "00000000000000000000000001000000", "0000000000000000FFFF00000100007F"}  # 127.0.0.1, ::1, ::ffff:127.0.0.1
     assert set(addresses) <= loopback, addresses
@@ -177,7 +161,7 @@ def _pids_connected_to(port: int) -> set[int]:
             if parts[3] == "01" and int(parts[2].rsplit(":", 1)[1], 16) == port:  # ESTABLISHED, remote port
                 inodes.add(parts[9])
     found = set()
-    for pid in _descendants(os.getpid()):
+    for pid in descendants(os.getpid()):
         try:
             if any(os.readlink(f"/proc/{pid}/fd/{fd}")[8:-1] in inodes for fd in os.listdir(f"/proc/{pid}/fd")):
                 found.add(pid)
@@ -278,7 +262,7 @@ def test_ctrl_c_on_a_ray_run_keeps_finished_rows_leaves_no_ray_process_and_resum
             if results.exists() and results.read_text().count("\n") >= 1:
                 break
             time.sleep(0.05)
-        started = _descendants(proc.pid)
+        started = descendants(proc.pid)
         assert any(_cmdline(p).startswith("ray::") for p in started) and proc.poll() is None
         proc.send_signal(signal.SIGINT)
         stdout, stderr = proc.communicate(timeout=60)
