@@ -22,11 +22,10 @@ configuration runs ``--repeats`` times; medians are printed, with the spread.
     python benchmarks/bench_ray.py [--tasks 256] [--delay 1] [--concurrency 32] [--repeats 3]
                                    [--open6dor 2000 [--open6dor-size 2160x1440] [--open6dor-executors local,ray]]
 
-Measured (throughput, 2 repeats, 2026-12-16): idle, before the per-process warm-up of open3d,
-the background image fsync, the mesh-array cache, the 1 ms GIL switch interval and the early Ray
-start: calls local 1.77x, Ray 1.31x; whole command Ray 2.0x. Before -> after them, interleaved in
-one run on a loaded machine (load average 12-15): calls Ray 1.54x -> 1.44x, local 1.71x -> 1.58x;
-whole command Ray 45.2 -> 42.2 s, local 39.0 -> 37.8 s. Loaded figures say little about the idle ratio.
+Measured (throughput, 2 repeats, idle machine, 2026-12-16, three runs): calls Ray 1.20x-1.24x,
+local 1.50x-1.67x; whole command Ray 1.9x-2.0x (9.4-10.8 s before the first call). Last round,
+before the per-process warm-up of open3d, the background image fsync, the mesh-array cache and the
+early Ray start: calls Ray 1.31x, local 1.77x.
 
 Measured (``--open6dor 100 --open6dor-size 2160x1440``, 2026-12-16, one session, load average 1.4-23),
 before -> after two malloc heaps per process (``MALLOC_ARENA_MAX=2`` for Ray workers, ``mallopt`` for
