@@ -34,7 +34,6 @@ import json
 import os
 import queue
 import shutil
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -47,6 +46,7 @@ from vlmpose_core.errors import VlmposeError
 from vlmpose_core.secrets import redact
 from vlmpose_core.open6dor.criteria import Score, score_goal
 from vlmpose_core.bench.suite import Task, load_task
+from vlmpose_core.bench.status_line import StatusLine
 
 ROLES = ("view_choice", "target_selection", "evaluator", "proposer")
 STOP_GRACE_S = 3.0
@@ -358,16 +358,12 @@ def read_results(path: Path) -> list[dict]:
     return rows
 
 
-class Progress:
+class Progress(StatusLine):
     """One status line on stderr: done/total, success so far, errors, ETA."""
 
     def __init__(self, total: int, already: int, stream=None) -> None:
-        self.total, self.done, self.started = total, already, already
+        super().__init__(total, already, stream)
         self.ok = self.failed = self.errors = 0
-        self.t0 = time.monotonic()
-        self.stream = stream or sys.stderr
-        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
-        self._last = 0.0
 
     def add(self, row: dict) -> None:
         self.done += 1
@@ -392,20 +388,11 @@ class Progress:
                 f"({self.ok}/{scored}) | errors {self.errors} | elapsed {_fmt_seconds(elapsed)} | ETA {eta}")
 
     def draw(self, force: bool = False) -> None:
-        now = time.monotonic()
-        if not force and now - self._last < 1.0:
+        if force:
+            self._last = time.monotonic()
+        elif not self._due(1.0):
             return
-        self._last = now
-        if self.tty:
-            self.stream.write("\r" + self.line() + "\x1b[K")
-        elif force:
-            self.stream.write(self.line() + "\n")
-        self.stream.flush()
-
-    def finish(self) -> None:
-        if self.tty:
-            self.stream.write("\n")
-            self.stream.flush()
+        self._write(as_line=force)
 
 
 def _fmt_seconds(s: float) -> str:

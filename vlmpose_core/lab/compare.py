@@ -22,13 +22,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import queue
-import sys
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from vlmpose_core.bench.status_line import StatusLine
 from vlmpose_core.engine.records import StepRecord
 from vlmpose_core.errors import StepError, VlmposeError
 from vlmpose_core.lab.sources import RecordedSession
@@ -210,17 +210,13 @@ def read_rows(path: Path) -> list[dict]:
     return list(rows.values())
 
 
-class LabProgress:
+class LabProgress(StatusLine):
     """One line on stderr: steps done/total (total "?" while sessions are still being opened), agreement
     so far, parse failures, elapsed, ETA. Not a terminal: a line at most every 2 s, and the last one."""
 
     def __init__(self, total: int | None, already: int, stream=None) -> None:
-        self.total, self.done, self.started = total, already, already
+        super().__init__(total, already, stream)
         self.agree = self.compared = self.parse_failures = 0
-        self.t0 = time.monotonic()
-        self.stream = stream or sys.stderr
-        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
-        self._last = 0.0
 
     def skip(self) -> None:
         """A step already in compare.jsonl (a resumed run)."""
@@ -244,17 +240,11 @@ class LabProgress:
                 f"elapsed {elapsed:.0f}s | ETA {eta}")
 
     def draw(self, force: bool = False) -> None:
-        now = time.monotonic()
-        if not self.tty and not force and now - self._last < 2.0 and self.done != self.total:
+        if self.tty or force or self.done == self.total:
+            self._last = time.monotonic()
+        elif not self._due(2.0):
             return
-        self._last = now
-        self.stream.write(("\r" + self.line() + "\x1b[K") if self.tty else self.line() + "\n")
-        self.stream.flush()
-
-    def finish(self) -> None:
-        if self.tty:
-            self.stream.write("\n")
-            self.stream.flush()
+        self._write(as_line=True)
 
 
 def variant_versions(prompts, role: str) -> dict[str, str]:
