@@ -10,7 +10,9 @@ control by its label.
 
 from __future__ import annotations
 
-import threading
+import asyncio
+import collections
+import traceback
 from typing import Any, Callable
 
 import numpy as np
@@ -32,7 +34,7 @@ class Panels:
                  names: list[str], has_points: bool) -> None:
         self.gui = gui
         self.c = controller
-        self._setting: int | None = None  # the thread setting the step controls now (their callbacks skip it)
+        self._moves: collections.deque = collections.deque()  # a person's changes not yet acted on, oldest first
         gui.configure_theme(control_width="large")
         self.status = gui.add_markdown("**Starting…**")
         self.progress = gui.add_progress_bar(100.0, animated=True, visible=False)
@@ -75,9 +77,9 @@ class Panels:
             self.rewind = gui.add_button("Redo from this step", hint="Go back to just before the selected step "
                                          "and continue from there as a new branch (the old branch stays)")
             self.link_md = gui.add_markdown("")
-        self.timeline.on_update(lambda _e: self._asked() and self.c.select_nearest(int(self.timeline.value)))
-        self.goto.on_update(lambda _e: self._asked() and self.c.select_step(int(self.goto.value)))
-        self.branch.on_update(lambda _e: self.c.view_branch(int(self.branch.value)))
+        self.timeline.on_update(self._in_order(lambda value: self.c.select_nearest(int(value))))
+        self.goto.on_update(self._in_order(lambda value: self.c.select_step(int(value))))
+        self.branch.on_update(self._in_order(lambda value: self.c.view_branch(int(value))))
         self.checkout.on_click(lambda _e: self.c.post("switch_branch", branch=int(self.branch.value)))
         self.rewind.on_click(lambda _e: self.c.post("rewind", index=self.c.selected))
 
@@ -140,7 +142,7 @@ class Panels:
         self.send_answer.on_click(lambda _e: self.c.post("send_answer", text=self.answer_json.value))
         self.apply_verdict.on_click(lambda _e: self.c.post(
             "override_verdict", faithful=self.verdict.value == "Yes", view=int(self.verdict_view.value)))
-        self.drag.on_update(lambda _e: self.c.show_gizmo(bool(self.drag.value)))
+        self.drag.on_update(self._in_order(lambda on: self.c.show_gizmo(bool(on))))
         for handle in (self.t_hat, self.axis, self.angle, self.euler_angles):
             handle.on_update(lambda _e: self.c.preview_override())
 
@@ -179,7 +181,7 @@ class Panels:
             self.rename = gui.add_button("Rename object", hint="Before the first step of a run (Reset starts one)")
             self.objects_md = gui.add_markdown("_Names are what the model reads and the timeline shows; rename "
                                                "segmented objects (object_1 …) before the run starts._")
-        self.segmentation.on_update(lambda _e: self.c.show_segmentation(bool(self.segmentation.value)))
+        self.segmentation.on_update(self._in_order(lambda on: self.c.show_segmentation(bool(on))))
         self.rename.on_click(lambda _e: self.c.post("rename_object", old=self.object_name.value,
                                                     new=self.new_name.value))
 
@@ -300,18 +302,34 @@ class Panels:
         forks = [a for a, b in zip(ids, ids[1:]) if b != a + 1]
         marks = sorted({ids[0], ids[-1], ids[selected], *forks})
         self.timeline._marks = tuple(GuiSliderMark(value=float(i), label=f"#{i}") for i in marks)
-        self._setting = threading.get_ident()  # viser runs on_update inside the setter: not the person's move
-        try:
-            if int(self.timeline.value) != ids[selected]:
-                self.timeline.value = ids[selected]
-            if int(self.goto.value) != ids[selected]:
-                self.goto.value = ids[selected]
-        finally:
-            self._setting = None
+        if int(self.timeline.value) != ids[selected]:
+            self.timeline.value = ids[selected]
+        if int(self.goto.value) != ids[selected]:
+            self.goto.value = ids[selected]
 
-    def _asked(self) -> bool:
-        """The control's callback runs for a person's change, not for a value :meth:`set_timeline` sets."""
-        return self._setting != threading.get_ident()
+    def _in_order(self, act: Callable[[Any], None]) -> Callable[[Any], Any]:
+        """A control's callback that acts on each of a person's changes in the order the page sent them.
+
+        viser runs a plain callback on a thread pool, where two quick moves of the slider can take the app
+        lock in either order (and a value read there may be one the server has set since). A coroutine
+        callback runs on the event loop, in message order, while the control holds that message's value:
+        it queues ``act`` with the value, and a pool thread acts on the queue, oldest first, under the lock.
+        A value the server sets (``event.client`` is None) is not a person's change and is not acted on."""
+        async def on_update(event: Any) -> None:
+            if event.client is None:
+                return
+            self._moves.append((act, event.target.value))
+            asyncio.get_running_loop().run_in_executor(None, self._act_on_moves)
+        return on_update
+
+    def _act_on_moves(self) -> None:
+        with self.c.app.lock:
+            while self._moves:
+                act, value = self._moves.popleft()
+                try:
+                    act(value)
+                except Exception:  # a defect in one control's handling: said on stderr, the rest still act
+                    traceback.print_exc()
 
     def set_branches(self, branches: list[int], shown: int, current: int) -> None:
         """The branch dropdown (``shown``: the one this tab views); Continue acts when it is not the run's."""

@@ -415,3 +415,21 @@ def test_drag_preview_and_gizmo_follow_a_new_target_after_reset(tmp_path):
     finally:
         c.close()
         app.close()
+
+
+def test_a_quick_run_of_slider_moves_ends_on_the_last_one(two_tabs):
+    """viser runs each move's callback on a thread pool, so they can run out of order; the tab still
+    shows the step the slider was last moved to, as a person dragging the slider expects."""
+    app, a, _ = two_tabs
+    for _ in range(3):
+        for value in (3, 0, 2, 3, 2, 0, 3, 2) * 4:  # #1 only last: showing it means the last move was acted on
+            a.set_value("Timeline step", value)
+        a.set_value("Go to step #", 3)
+        for value in (0, 2, 3, 0, 2):
+            a.set_value("Timeline step", value)
+        a.set_value("Timeline step", 1)
+        a.wait_for(lambda cl: shows(cl, "### #1 Target selection") and highlighted_id(cl) == 1, 10, "#1 shown")
+        time.sleep(0.3)  # the moves still queued must not take it elsewhere
+        assert shows(a, "### #1 Target selection") and highlighted_id(a) == 1 and a.value("Timeline step") == 1
+        a.set_value("Timeline step", 3)
+        a.wait_for(lambda cl: shows(cl, "### #3 Proposal"), 10, "#3 shown")
