@@ -367,3 +367,24 @@ def test_resuming_a_finished_ray_run_starts_no_worker(ray_address, ray_run, tmp_
     assert proc.returncode == 0, proc.stderr
     assert "resuming: 3 of 3 tasks already finished" in proc.stderr and "3/3 tasks finished" in proc.stdout
     assert set(_episode_workers(ray)) == before
+
+
+def test_resuming_a_finished_folder_suite_without_tasks_starts_no_ray(ray_address, ray_run, tmp_path):
+    """A folder suite's size is known only once listed: resuming it with every task done ends at once,
+    with no Ray worker started (and so no Ray start-up paid)."""
+    import shutil
+
+    import ray
+
+    suite = tmp_path / "suite"
+    shutil.copytree(ray_run[0] / "suite" / "tasks", suite)
+    args = ["--suite", str(suite), "--model", "heuristic", "--concurrency", "4", *SMALL, "--executor", "ray",
+            "--ray-address", ray_address, "--out", str(tmp_path / "run")]
+    proc = bench(*args)
+    assert proc.returncode == 0 and "3/3 tasks finished" in proc.stdout, proc.stderr
+    before = set(_episode_workers(ray))
+    proc = bench(*args)
+    assert proc.returncode == 0, proc.stderr
+    assert "resuming: 3 of 3 tasks already finished" in proc.stderr and "3/3 tasks finished" in proc.stdout
+    assert set(_episode_workers(ray)) == before
+

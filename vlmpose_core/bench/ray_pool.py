@@ -39,7 +39,6 @@ import math
 import os
 import sys
 import threading
-import time
 from collections import deque
 from contextlib import contextmanager
 from dataclasses import replace
@@ -48,8 +47,8 @@ from typing import Callable, Iterable, Iterator, Sized
 
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.bench.malloc_arenas import MALLOC_ARENAS
-from vlmpose_core.bench.runner import (BenchConfig, GuardedJobs, Progress, TaskRef, _error_row, append_row,
-                                       limit_scene_loads, open_results, run_task)
+from vlmpose_core.bench.runner import (BenchConfig, GuardedJobs, Progress, TaskRef, append_row, error_row,
+                                       first_line, limit_scene_loads, open_results, run_task)
 
 INSTALL_HINT = "--executor ray needs Ray, which is not installed; install it with: pip install 'vlmpose[ray]'"
 LOCAL_RAY_ENV = {
@@ -138,7 +137,7 @@ class EpisodeWorker:
         try:
             return run_task(ref, cfg, Path(session_dir), self._stop)
         except BaseException as exc:  # pragma: no cover - run_task already catches Exception
-            return _error_row(ref, cfg, f"{type(exc).__name__}: {exc}", None, time.monotonic())
+            return error_row(ref, cfg, f"{type(exc).__name__}: {exc}")
 
     def process_id(self) -> int:
         return os.getpid()
@@ -448,11 +447,6 @@ def _row_or_retry(ray, obj, pool: _WorkerPool, i: int, actor, ref: TaskRef, cfg:
         if attempts.get((cfg.name, ref.task_id), 0) < MAX_ATTEMPTS:
             todo.appendleft((ref, cfg))
             return None
-        return _error_row(ref, cfg, f"the Ray worker running it died twice ({_first_line(exc)})", None, time.monotonic())
+        return error_row(ref, cfg, f"the Ray worker running it died twice ({first_line(exc)})")
     except ray.exceptions.RayError as exc:
-        return _error_row(ref, cfg, f"Ray could not run it ({_first_line(exc)})", None, time.monotonic())
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
+        return error_row(ref, cfg, f"Ray could not run it ({first_line(exc)})")

@@ -253,7 +253,7 @@ def run_task(ref: TaskRef, cfg: BenchConfig, session_dir: Path, stop: threading.
     t0 = time.monotonic()
     engine = None
     if ref.problem:
-        return _error_row(ref, cfg, ref.problem, None, t0)
+        return error_row(ref, cfg, ref.problem, None, t0)
     try:
         if session_dir.exists():
             shutil.rmtree(session_dir)  # an unfinished earlier attempt: start it again
@@ -306,9 +306,9 @@ def run_task(ref: TaskRef, cfg: BenchConfig, session_dir: Path, stop: threading.
                         iterations=result.iterations, result_calls=result.calls, seconds=time.monotonic() - t0,
                         success_at=success_at, wall=wall, by_rules=by_rules)
     except VlmposeError as exc:
-        return _error_row(ref, cfg, str(exc), engine, t0)
+        return error_row(ref, cfg, str(exc), engine, t0)
     except Exception as exc:  # a bad task must never stop the run; the reason is kept
-        return _error_row(ref, cfg, failure_reason(exc), engine, t0)
+        return error_row(ref, cfg, failure_reason(exc), engine, t0)
     finally:
         if engine is not None:
             try:
@@ -317,15 +317,23 @@ def run_task(ref: TaskRef, cfg: BenchConfig, session_dir: Path, stop: threading.
                 pass
 
 
+def first_line(exc: BaseException) -> str:
+    """The first line of an exception's message, or its type's name when it has none."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
 def failure_reason(exc: BaseException) -> str:
     """One line for an error row: a VlmposeError's own message, else the exception's type and first line."""
-    text = str(exc).strip()
     if isinstance(exc, VlmposeError):
-        return text.splitlines()[0] if text else type(exc).__name__
+        return first_line(exc)
+    text = str(exc).strip()
     return f"{type(exc).__name__}: {text.splitlines()[0] if text else ''}"
 
 
-def _error_row(ref, cfg, reason: str, engine, t0: float) -> dict:
+def error_row(ref: TaskRef, cfg: BenchConfig, reason: str, engine: Any = None, t0: float | None = None) -> dict:
+    """The ``results.jsonl`` row of a task that failed for ``reason`` (one line): the calls and iterations
+    its engine got to, if it had one; ``seconds`` from ``t0`` (monotonic), 0 when not given."""
     calls, iterations = [], None
     if engine is not None:
         try:
@@ -334,7 +342,7 @@ def _error_row(ref, cfg, reason: str, engine, t0: float) -> dict:
         except Exception:
             pass
     return make_row(ref, cfg, status="error", error=reason, score=None, physical=None, iterations=iterations,
-                    result_calls=calls, seconds=time.monotonic() - t0)
+                    result_calls=calls, seconds=0.0 if t0 is None else time.monotonic() - t0)
 
 
 # ----------------------------------------------------------------------------- the pool
@@ -464,7 +472,7 @@ def run_pool(jobs: Iterable[tuple[TaskRef, BenchConfig]], out_dir: Path, *, conc
             try:
                 row = run_task(ref, cfg, session, stop)
             except BaseException as exc:  # pragma: no cover - run_task already catches Exception
-                row = _error_row(ref, cfg, f"{type(exc).__name__}: {exc}", None, time.monotonic())
+                row = error_row(ref, cfg, f"{type(exc).__name__}: {exc}")
             finished.put(row)
 
     threads = [threading.Thread(target=worker, name=f"bench-{i}", daemon=True) for i in range(concurrency)]

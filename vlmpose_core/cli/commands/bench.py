@@ -210,8 +210,11 @@ def run(args: argparse.Namespace) -> int:
     # the most jobs the suite can give, known before listing it (a folder without --tasks: not known)
     most = None if settings["tasks"] is None else settings["tasks"] * len(configs)
     finished = len({(r.get("config"), r["task_id"]) for r in old_rows if r.get("config") in names})
-    # Ray starts while the tasks are listed; not for a resume that likely has nothing left (if it has, Ray starts then)
-    started = None if most is not None and finished >= most else start_executor(args, jobs=most)
+    # Ray starts while the tasks are listed, but not for a resume that may have nothing left: one whose count is
+    # reached, or any resume of a folder without --tasks (its count is known only once listed; if work is left,
+    # Ray starts then)
+    may_be_done = finished and (most is None or finished >= most)
+    started = None if may_be_done else start_executor(args, jobs=most)
 
     if suite == "synthetic":
         n = args.tasks or 60
