@@ -161,7 +161,7 @@ class Panels:
             with gui.add_folder("Template text in full", expand_by_default=False):
                 self.template_full = gui.add_html("")
         self.template.on_update(lambda _e: setattr(self.template_full, "content", wrapped(self.template.value)))
-        self.prompt_role.on_update(lambda _e: self.c.show_template(self.prompt_role.value))
+        self.prompt_role.on_update(self._in_order(lambda role: self.c.show_template(role)))
         self.use_template.on_click(lambda _e: self.c.post("set_template", role=self.prompt_role.value,
                                                           text=self.template.value))
         self.rerun.on_click(lambda _e: self.c.post("rerun", index=self.c.selected,

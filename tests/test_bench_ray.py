@@ -257,14 +257,15 @@ def test_ctrl_c_on_a_ray_run_keeps_finished_rows_leaves_no_ray_process_and_resum
                             text=True, env=env)
     try:
         deadline = time.monotonic() + 120
+        started: dict[int, str] = {}  # pid -> command line of every process it starts, read as they appear
         while time.monotonic() < deadline and proc.poll() is None:
+            started.update({p: started.get(p) or _cmdline(p) for p in descendants(proc.pid)})
             results = out / "results.jsonl"
             if results.exists() and results.read_text().count("\n") >= 1:
                 break
             time.sleep(0.05)
-        started = descendants(proc.pid)
-        assert any(_cmdline(p).startswith("ray::") for p in started) and proc.poll() is None
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(signal.SIGINT)  # at once: two episodes are left, one at a time
+        assert any(line.startswith("ray::") for line in started.values()), started
         stdout, stderr = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
