@@ -259,7 +259,7 @@ def test_ctrl_c_on_a_ray_run_keeps_finished_rows_leaves_no_ray_process_and_resum
         deadline = time.monotonic() + 120
         started: dict[int, str] = {}  # pid -> command line of every process it starts, read as they appear
         while time.monotonic() < deadline and proc.poll() is None:
-            started.update({p: started.get(p) or _cmdline(p) for p in descendants(proc.pid)})
+            started.update({p: _cmdline(p) or started.get(p, "") for p in descendants(proc.pid)})  # a worker renames itself
             results = out / "results.jsonl"
             if results.exists() and results.read_text().count("\n") >= 1:
                 break

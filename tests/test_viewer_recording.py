@@ -184,11 +184,13 @@ def test_recording_plays_in_a_browser_without_errors(served, session):
             page.wait_for_selector("canvas", timeout=60_000)
             clock = page.locator("input").first  # the player's time (s): one step per second
             page.wait_for_function("el => parseFloat(el.value) >= 1.5", arg=clock.element_handle(), timeout=60_000)
-            shot = page.screenshot()
             box = page.locator("canvas").first.bounding_box()
+            deadline, spread = time.monotonic() + 30, 0.0  # a loaded machine draws the meshes a little later
+            while spread <= 10.0 and time.monotonic() < deadline:
+                img = np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB")).astype(float)
+                spread = img[int(box["y"]):int(box["y"] + box["height"]),
+                             int(box["x"]):int(box["x"] + box["width"])].std()
         finally:
             browser.close()
     assert errors == []
-    img = np.asarray(Image.open(io.BytesIO(shot)).convert("RGB")).astype(float)
-    canvas = img[int(box["y"]):int(box["y"] + box["height"]), int(box["x"]):int(box["x"] + box["width"])]
-    assert canvas.std() > 10.0, "the player drew a blank canvas"
+    assert spread > 10.0, "the player drew a blank canvas"
