@@ -103,25 +103,27 @@ class SceneView:
         self.preview: Any = None  # translucent copy of the target at the dragged pose
         up = scene.frame.up_vec
         api.set_up_direction(tuple(float(x) for x in up))
+        self._names: list[str] = []  # the name each object's node is keyed by, in object order (see sync_names)
         self._add_objects()
-        self._names = list(scene.names)  # the names the nodes are keyed by (see sync_names)
         self._frame_default_camera()
 
     # ---- objects ---------------------------------------------------------------------
     def _add_objects(self) -> None:
         s = self.api
         for obj in self.scene.objects:
+            key = obj.name  # read once: a tab is built outside the app lock, while the engine may rename objects
+            self._names.append(key)
             wxyz, pos = pose_to_viser(obj.pose)
-            name = f"/scene/{_node_name(obj.name)}"
+            name = f"/scene/{_node_name(key)}"
             if obj.kind == "mesh":
-                self.nodes[obj.name] = s.add_mesh_trimesh(name, obj.mesh, wxyz=wxyz, position=pos)
+                self.nodes[key] = s.add_mesh_trimesh(name, obj.mesh, wxyz=wxyz, position=pos)
             else:
                 pts = np.asarray(obj.points, dtype=np.float32)
                 colors = obj.point_colors if obj.point_colors is not None else (160, 160, 160)
-                self._point_colors[obj.name] = colors
+                self._point_colors[key] = colors
                 ext = np.ptp(pts, axis=0).max() if len(pts) else 1.0
-                self.nodes[obj.name] = s.add_point_cloud(name, pts, colors, point_size=float(ext) / 150.0,
-                                                         wxyz=wxyz, position=pos)
+                self.nodes[key] = s.add_point_cloud(name, pts, colors, point_size=float(ext) / 150.0,
+                                                    wxyz=wxyz, position=pos)
 
     def set_segmentation(self, on: bool) -> None:
         """Colour each point-cloud object by its segment (one colour per object) or back to its own colours."""

@@ -433,3 +433,35 @@ def test_a_quick_run_of_slider_moves_ends_on_the_last_one(two_tabs):
         assert shows(a, "### #1 Target selection") and highlighted_id(a) == 1 and a.value("Timeline step") == 1
         a.set_value("Timeline step", 3)
         a.wait_for(lambda cl: shows(cl, "### #3 Proposal"), 10, "#3 shown")
+
+
+def test_a_tab_drawn_while_the_engine_renames_an_object_keys_each_node_by_its_object(tmp_path):
+    """A tab's 3D view is built outside the app lock (sending meshes takes a while), so opening a session
+    can rename an object in the middle of it (a reopened RGB-D session names object_1 "mug" again). Each
+    node stays its own object's, under the object's new name, once the tab catches up."""
+    import viser
+
+    from test_viewer import free_port
+    from vlmpose_core.scene.io import load_scene
+    from vlmpose_viewer.scene_view import SceneView
+
+    scene = load_scene(KITCHEN)
+    first, second = scene.objects[0].name, scene.objects[1].name
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    try:
+        api = server.scene
+        add_mesh = api.add_mesh_trimesh
+
+        def add_then_rename(name, *args, **kwargs):  # the first object is renamed while the second is sent
+            if name == f"/scene/{second}":
+                scene.objects[0].name = "renamed_first"
+            return add_mesh(name, *args, **kwargs)
+
+        api.add_mesh_trimesh = add_then_rename
+        view = SceneView(api, scene)
+        view.sync_names()  # what the tab does when it takes the engine (Tab._new_engine)
+        assert set(view.nodes) == set(scene.names)
+        assert view.nodes["renamed_first"].name == f"/scene/{first}"  # the node made for it, kept
+        assert view.nodes[second].name == f"/scene/{second}"
+    finally:
+        server.stop()
