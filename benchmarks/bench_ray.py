@@ -32,6 +32,10 @@ before -> after two malloc heaps per process (``MALLOC_ARENA_MAX=2`` for Ray wor
 the local command): Ray tree 2,195 -> 1,544 MB (workers 1,776 -> 1,185, servers ~240, driver ~120 PSS,
 227 MB own peak RSS); local 1,378 -> 851 MB RSS. Also tried, not adopted: ``MALLOC_MMAP_THRESHOLD_`` of
 1 or 4 MB on top (Ray tree ~1,260-1,290 MB) ran 1.2-2x slower under that load.
+
+Measured (``--open6dor 2000 --open6dor-size 2160x1440``, 2026-12-23, machine shared with other work):
+local 810 MB own peak RSS (732 MB PSS), 1,461 s; Ray tree 1,560 MB PSS (driver 122, workers 1,192,
+servers 246; driver's own peak RSS 222 MB), 1,444 s; 2,000 rows and result.json files each, no errors.
 """
 
 from __future__ import annotations
