@@ -83,6 +83,10 @@ def test_ray_resumes_a_cut_run(ray_address, local_rows, ray_run, tmp_path):
     assert not list(out.rglob("session_*")) and not list(out.rglob("*.log"))  # Ray's files stay out of --out
 
 
+LOOPBACK = {"0100007F", "00000000000000000000000001000000", "0000000000000000FFFF00000100007F"}
+"""127.0.0.1, ::1 and ::ffff:127.0.0.1 as /proc/net/tcp{,6} write them."""
+
+
 def _listening_addresses(pids: set[int]) -> list[str]:
     """Local addresses (hex, as in /proc/net/tcp) of the TCP sockets these processes listen on."""
     inodes = set()
@@ -107,8 +111,7 @@ def test_a_local_ray_listens_on_loopback_only(ray_address):
     assert ray_address.startswith("127.0.0.1:")
     addresses = _listening_addresses(descendants(os.getpid()) | {os.getpid()})
     assert addresses, "no Ray server sockets found"
-    loopback = {"0100007F", "00000000000000000000000001000000", "0000000000000000FFFF00000100007F"}  # 127.0.0.1, ::1, ::ffff:127.0.0.1
-    assert set(addresses) <= loopback, addresses
+    assert set(addresses) <= LOOPBACK, addresses
 
 
 def test_executor_ray_without_ray_installed_is_one_line(tmp_path):
@@ -244,28 +247,31 @@ def test_a_worker_process_killed_mid_episode_is_retried_once_then_an_error_and_r
 
 
 def test_ctrl_c_on_a_ray_run_keeps_finished_rows_leaves_no_ray_process_and_resumes(ray_address, local_rows, tmp_path):
-    """SIGINT to `vlmpose bench --executor ray` with its own local Ray, after its first row: one line
-    on stderr, exit 130, the finished rows kept, every process it started gone; a resume gives the
+    """SIGINT to `vlmpose bench --executor ray` with its own local Ray (every server on loopback only),
+    after its first row: one line on stderr, exit 130, the finished rows kept, every process it started gone; a resume gives the
     rows of an uninterrupted run."""
     import signal
     import time
 
     out = tmp_path / "run"
-    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_ADDRESS")}
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}  # a shell, not the fixture's Ray settings
     proc = subprocess.Popen([sys.executable, "-m", "vlmpose_core.cli.main", "bench", *SUITE, "--concurrency", "1",
                              "--executor", "ray", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, env=env)
     try:
         deadline = time.monotonic() + 120
         started: dict[int, str] = {}  # pid -> command line of every process it starts, read as they appear
+        listening: set[str] = set()  # where its servers listen (the command imports Ray before starting one)
         while time.monotonic() < deadline and proc.poll() is None:
             started.update({p: _cmdline(p) or started.get(p, "") for p in descendants(proc.pid)})  # a worker renames itself
+            listening |= set(_listening_addresses(set(started) | {proc.pid}))
             results = out / "results.jsonl"
             if results.exists() and results.read_text().count("\n") >= 1:
                 break
             time.sleep(0.05)
         proc.send_signal(signal.SIGINT)  # at once: two episodes are left, one at a time
         assert any(line.startswith("ray::") for line in started.values()), started
+        assert listening and listening <= LOOPBACK, listening
         stdout, stderr = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:

@@ -21,12 +21,13 @@ The command begins Ray's start-up (:class:`RayStart`: ``ray.init`` and the actor
 on a thread before it generates or lists the tasks, and Ray shuts down on that thread while
 the report is written. The workers started then are capped by the most tasks the suite can give
 (``--tasks``) and, once the episodes left are counted, those beyond them are ended; a resume whose
-every task is already finished starts no Ray at all (when that bound is known: the synthetic
-suite, or a folder with ``--tasks``).
+every task may already be finished starts no Ray before the tasks are listed, and none at all when
+nothing is left.
 
 With no address a local Ray is started for the run and stopped after it: no dashboard, no
 usage statistics, every Ray server on 127.0.0.1 (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` makes
-Ray use the loopback address as its node address), its temp folder and logs in Ray's own
+Ray use the loopback address as its node address; Ray reads it when imported, so :func:`import_ray`
+sets it first), its temp folder and logs in Ray's own
 ``/tmp/ray``, never in the results folder. On an existing cluster the task folders and
 ``--out`` must be at the same path on every node (a shared file system), and vlmpose must be
 installed in the nodes' Python.
@@ -51,9 +52,11 @@ from vlmpose_core.bench.runner import (BenchConfig, GuardedJobs, Progress, TaskR
                                        first_line, limit_scene_loads, open_results, run_task)
 
 INSTALL_HINT = "--executor ray needs Ray, which is not installed; install it with: pip install 'vlmpose[ray]'"
+LOOPBACK_ONLY_VAR = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+"""At "0", Ray's single-node mode: its node address, where every server listens, is 127.0.0.1."""
 LOCAL_RAY_ENV = {
     "RAY_USAGE_STATS_ENABLED": "0",  # no usage statistics sent anywhere
-    "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",  # single-node mode: the node address is 127.0.0.1
+    LOOPBACK_ONLY_VAR: "0",
     "RAY_DEDUP_LOGS": "0",
 }
 """Environment of a local Ray started by the command (read by Ray when it is imported)."""
@@ -70,12 +73,23 @@ runs Ray's threads and its episode threads, and the ~120 MB that lifting one 216
 a few seconds stays spread over those heaps once freed. Two heaps: measured in benchmarks/bench_ray.py."""
 
 
-def import_ray():
-    """The ``ray`` module, or one line saying how to install it."""
+def import_ray(*, local: bool = False):
+    """The ``ray`` module, or one line saying how to install it.
+
+    local : a local Ray is to be started. :data:`LOCAL_RAY_ENV` goes into the environment first (a value
+    the user set wins), since Ray reads it when imported; without it every Ray server listens on the
+    machine's network address. A ``ray`` imported earlier is told the same (its import-time setting)."""
+    if local:
+        for key, value in LOCAL_RAY_ENV.items():
+            os.environ.setdefault(key, value)
     try:
         import ray
     except ImportError:
         raise VlmposeError(INSTALL_HINT) from None
+    if local and os.environ.get(LOOPBACK_ONLY_VAR) == "0":
+        from ray._private import ray_constants
+
+        ray_constants.ENABLE_RAY_CLUSTER = False  # what the variable gives at import; read where the node address is chosen
     return ray
 
 
@@ -91,12 +105,9 @@ def ray_runtime(address: str | None = None, *, num_cpus: int | None = None) -> I
 
     A Ray this process already joined (``ray.is_initialized()``) is used as it is and left running.
     """
-    if address is None:
-        for key, value in LOCAL_RAY_ENV.items():
-            os.environ.setdefault(key, value)
-    else:
+    if address is not None:
         os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    ray = import_ray()
+    ray = import_ray(local=address is None)
     if ray.is_initialized():
         yield ray
         return

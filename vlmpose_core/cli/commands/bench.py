@@ -316,7 +316,7 @@ def check_executor(args: argparse.Namespace) -> None:
         return
     from vlmpose_core.bench.ray_pool import import_ray
 
-    import_ray()
+    import_ray(local=args.ray_address is None)
 
 
 def start_executor(args: argparse.Namespace, jobs: int | None = None):
