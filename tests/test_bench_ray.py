@@ -248,8 +248,8 @@ def test_a_worker_process_killed_mid_episode_is_retried_once_then_an_error_and_r
 
 def test_ctrl_c_on_a_ray_run_keeps_finished_rows_leaves_no_ray_process_and_resumes(ray_address, local_rows, tmp_path):
     """SIGINT to `vlmpose bench --executor ray` with its own local Ray (every server on loopback only),
-    after its first row: one line on stderr, exit 130, the finished rows kept, every process it started gone; a resume gives the
-    rows of an uninterrupted run."""
+    after its first row: one line on stderr, exit 130, the finished rows kept, every process it
+    started gone; a resume gives the rows of an uninterrupted run."""
     import signal
     import time
 
@@ -263,7 +263,8 @@ def test_ctrl_c_on_a_ray_run_keeps_finished_rows_leaves_no_ray_process_and_resum
         started: dict[int, str] = {}  # pid -> command line of every process it starts, read as they appear
         listening: set[str] = set()  # where its servers listen (the command imports Ray before starting one)
         while time.monotonic() < deadline and proc.poll() is None:
-            started.update({p: _cmdline(p) or started.get(p, "") for p in descendants(proc.pid)})  # a worker renames itself
+            # read again each time: a Ray worker takes its "ray::" name only after it starts
+            started.update({p: _cmdline(p) or started.get(p, "") for p in descendants(proc.pid)})
             listening |= set(_listening_addresses(set(started) | {proc.pid}))
             results = out / "results.jsonl"
             if results.exists() and results.read_text().count("\n") >= 1:
@@ -394,4 +395,3 @@ def test_resuming_a_finished_folder_suite_without_tasks_starts_no_ray(ray_addres
     assert proc.returncode == 0, proc.stderr
     assert "resuming: 3 of 3 tasks already finished" in proc.stderr and "3/3 tasks finished" in proc.stdout
     assert set(_episode_workers(ray)) == before
-

@@ -420,7 +420,7 @@ def test_drag_preview_and_gizmo_follow_a_new_target_after_reset(tmp_path):
 def test_a_quick_run_of_slider_moves_ends_on_the_last_one(two_tabs):
     """viser runs each move's callback on a thread pool, so they can run out of order; the tab still
     shows the step the slider was last moved to, as a person dragging the slider expects."""
-    app, a, _ = two_tabs
+    _, a, _ = two_tabs
     for _ in range(3):
         for value in (3, 0, 2, 3, 2, 0, 3, 2) * 4:  # #1 only last: showing it means the last move was acted on
             a.set_value("Timeline step", value)

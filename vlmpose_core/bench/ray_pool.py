@@ -89,7 +89,8 @@ def import_ray(*, local: bool = False):
     if local and os.environ.get(LOOPBACK_ONLY_VAR) == "0":
         from ray._private import ray_constants
 
-        ray_constants.ENABLE_RAY_CLUSTER = False  # what the variable gives at import; read where the node address is chosen
+        # the variable's import-time value (Ray reads it where it chooses the node address); a private name
+        ray_constants.ENABLE_RAY_CLUSTER = False
     return ray
 
 

@@ -213,7 +213,7 @@ def run(args: argparse.Namespace) -> int:
     # Ray starts while the tasks are listed, but not for a resume that may have nothing left: one whose count is
     # reached, or any resume of a folder without --tasks (its count is known only once listed; if work is left,
     # Ray starts then)
-    may_be_done = finished and (most is None or finished >= most)
+    may_be_done = finished > 0 and (most is None or finished >= most)
     started = None if may_be_done else start_executor(args, jobs=most)
 
     if suite == "synthetic":
