@@ -373,8 +373,9 @@ def test_each_event_of_a_step_redraws_each_tab_once(two_tabs, monkeypatch):
         counts["events"] += 1
         return apply_event(kind, data)
 
-    monkeypatch.setattr(Tab, "refresh", counted_refresh)
-    monkeypatch.setattr(app, "_apply_event", counted_event)
+    with app.lock:  # an event is applied and its redraws made under the lock: each is counted whole or not at all
+        monkeypatch.setattr(Tab, "refresh", counted_refresh)
+        monkeypatch.setattr(app, "_apply_event", counted_event)
     a.click("Step")
     assert app.worker.wait_idle(30)
     time.sleep(0.3)
