@@ -45,6 +45,8 @@ class Tab:
         self.selected: int | None = None  # step id shown (None: the last of the chain)
         self.follow_end = True  # the selection moves to a step appended at the end
         self.viewed_branch: int | None = None  # None: the branch the run continues
+        self._moves = 0  # the person's selections and branch choices so far (a command's follow must not undo one)
+        self._moves_at_post = 0  # ... when the last command that follows the run on success was posted
         self._engine_seen: Any = None
         self._override_key: Any = None  # what the override form was last filled from
         self._pending_key: Any = None
@@ -138,6 +140,7 @@ class Tab:
                 self._select(chain, pos)
 
     def _select(self, chain: list[Any], pos: int) -> None:
+        self._moves += 1
         self.selected = int(chain[pos].index)
         self.follow_end = pos == len(chain) - 1
         self.refresh()
@@ -153,6 +156,7 @@ class Tab:
         with self.app.lock:
             if branch == self.shown_branch():
                 return
+            self._moves += 1
             self.viewed_branch = int(branch)
             self.selected, self.follow_end = None, True
             self.refresh()
@@ -162,6 +166,8 @@ class Tab:
         if command in FOLLOW_AT_ONCE:
             with self.app.lock:  # the tab follows the run it drives
                 self._follow_run()
+        elif command in FOLLOW_ON_SUCCESS:
+            self._moves_at_post = self._moves
         self.app.post(command, origin=self, **kw)
 
     def _follow_run(self) -> None:
@@ -264,7 +270,8 @@ class Tab:
     def on_event(self, kind: str, data: Any) -> None:
         """Tab-only reactions to an engine event (the rest is :meth:`refresh`)."""
         if kind == "succeeded" and data["origin"] is self and data["label"] in FOLLOW_ON_SUCCESS:
-            self._follow_run()  # a failed command leaves the selection where it was
+            if self._moves == self._moves_at_post:  # a step or branch chosen since the command stays chosen
+                self._follow_run()  # a failed command leaves the selection where it was
         elif kind == "template" and data[0] is self:
             self.panels.template.value = data[1]
         elif kind == "renamed":
