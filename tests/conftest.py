@@ -33,7 +33,7 @@ def kitchen_scene(kitchen_path):
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus, config):
-    """The fault-injection table (tests/fault_table.py) after a run that included tests/test_faults.py."""
-    from fault_table import print_table
+    """The fault-injection and hostile-input tables (tests/fault_table.py) after a run that included their cases."""
+    from fault_table import print_tables
 
-    print_table(terminalreporter, config)
+    print_tables(terminalreporter, config)
