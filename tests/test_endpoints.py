@@ -177,6 +177,52 @@ def test_a_settled_call_gives_back_unused_reserved_tokens_and_pays_for_extra_one
     assert budget.reserve(2.0) == pytest.approx(2.6)
 
 
+class _FakeTime:
+    """A monotonic clock that only ``sleep`` (and a reply's trip) moves."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def clock(self) -> float:
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.now += max(0.0, seconds)
+
+
+def test_a_turn_is_a_time_so_a_late_reply_from_the_book_does_not_push_the_call_back():
+    """--rpm 120 (a turn each 0.5 s); every answer to "when is my turn?" arrives 0.1 s after it was
+    given (a Ray actor's reply on a busy machine). Calls still start on the schedule, not 0.1 s after
+    it; after a 429 pause of 1.5 s the next call starts when the pause ends."""
+    from vlmpose_core.agents.rate_limits import LimitBook, wait_for_turn
+
+    fake = _FakeTime()
+    book = LimitBook(rpm=120, clock=fake.clock)
+
+    def late_turn():
+        stamp = book.turn("m")
+        fake.now += 0.1  # the reply's trip
+        return stamp
+
+    def take_turn() -> float:
+        wait_for_turn(late_turn, lambda: book.pause_end("m"), clock=fake.clock, sleep=fake.sleep)
+        return round(fake.now, 6)
+
+    starts = [take_turn() for _ in range(4)]
+    assert starts == [0.1, 0.5, 1.0, 1.5]  # the first one's reply came 0.1 s late; the rest are on time
+    book.pause("m", 1.5)
+    assert take_turn() == 3.0
+
+
+def test_a_turn_from_a_book_on_another_machine_is_placed_by_the_round_trip_not_its_clock():
+    from vlmpose_core.agents.rate_limits import CLOCK_ID, Stamp
+
+    here = Stamp(at=10.0, now=8.0)
+    assert here.clock == CLOCK_ID and here.local(sent=100.0, received=100.2) == 10.0  # one clock: as it is
+    there = Stamp(at=10.0, now=8.0, clock="another boot")  # its clock reads 8 when ours reads ~100.1
+    assert there.local(sent=100.0, received=100.2) == pytest.approx(102.1)
+
+
 class _RecordingLimits:
     """The process's limiter (no rates), with the 429 pauses it was asked for kept in ``pauses``."""
 

@@ -17,6 +17,13 @@ so a burst of calls at the start is spaced before any has answered, and settles 
 tokens the provider reported once it ends (more pushes the schedule back, fewer gives time back).
 Every HTTP attempt takes a turn: a retry, and a failover to another endpoint of a pool
 (:mod:`vlmpose_core.agents.endpoints`), which is our retry, not the Router's.
+
+Turns are absolute times (:class:`Stamp`), not waits: a caller whose answer from the book comes
+late (a Ray actor's reply on a loaded machine) still starts at its turn, instead of sleeping a wait
+that was already partly spent. On one machine every process shares the monotonic clock, so a stamp
+is used as it is; a caller on another machine (another boot of the clock) places it on its own clock
+from the round trip (the book's time taken as the midpoint of the request and the reply), so clock
+skew between nodes never enters, only half the round trip's asymmetry does.
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable, Protocol
 
 
@@ -81,35 +89,73 @@ class Budget:
         self.paused_until = max(self.paused_until, now + max(0.0, float(seconds)))
 
 
-class LimitBook:
-    """Budgets by model name; models without limits are not slowed (except by a 429 pause)."""
+def _clock_id() -> str:
+    """Which monotonic clock this process reads: the machine's boot (Linux), else this process alone."""
+    try:
+        return Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+    except OSError:
+        import os
+        import socket
 
-    def __init__(self, rpm: float | None = None, tpm: float | None = None) -> None:
+        return f"{socket.gethostname()}:{os.getpid()}"
+
+
+CLOCK_ID = _clock_id()
+
+
+@dataclass(frozen=True)
+class Stamp:
+    """A time given by a :class:`LimitBook`: ``at`` on the book's monotonic clock, which read ``now``
+    when the stamp was made; ``clock`` says which clock that is (:data:`CLOCK_ID` of the book's machine)."""
+
+    at: float
+    now: float
+    clock: str = CLOCK_ID
+
+    def local(self, sent: float, received: float) -> float:
+        """``at`` on this process's monotonic clock, for a stamp asked for at ``sent`` and received at ``received``."""
+        if self.clock == CLOCK_ID:
+            return self.at
+        return (sent + received) / 2.0 + (self.at - self.now)
+
+
+class LimitBook:
+    """Budgets by model name; models without limits are not slowed (except by a 429 pause).
+
+    clock : the monotonic clock the schedule is kept on (injected by tests).
+    """
+
+    def __init__(self, rpm: float | None = None, tpm: float | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.rpm, self.tpm = rpm, tpm
         self._budgets: dict[str, Budget] = {}
         self._lock = threading.Lock()
+        self._clock = clock
 
     def _budget(self, model: str) -> Budget:
         if model not in self._budgets:
             self._budgets[model] = Budget(self.rpm, self.tpm)
         return self._budgets[model]
 
-    def reserve(self, model: str, tokens: int = 0) -> float:
+    def turn(self, model: str, tokens: int = 0) -> Stamp:
+        """The start of the next call to ``model``, which reserves ``tokens``."""
         with self._lock:
-            return self._budget(model).reserve(time.monotonic(), tokens)
+            now = self._clock()
+            return Stamp(now + self._budget(model).reserve(now, tokens), now)
 
     def settle(self, model: str, used: int | None, reserved: int = 0) -> None:
         with self._lock:
-            self._budget(model).settle(time.monotonic(), used, reserved)
+            self._budget(model).settle(self._clock(), used, reserved)
 
     def pause(self, model: str, seconds: float) -> None:
         with self._lock:
-            self._budget(model).pause(time.monotonic(), seconds)
+            self._budget(model).pause(self._clock(), seconds)
 
-    def paused_for(self, model: str) -> float:
-        """Seconds left of a 429 pause (a call reserved before the pause waits for it too)."""
+    def pause_end(self, model: str) -> Stamp:
+        """When the 429 pause of ``model`` ends (a time already past: none; a turn given before the pause
+        waits for it too)."""
         with self._lock:
-            return max(0.0, self._budget(model).paused_until - time.monotonic())
+            return Stamp(self._budget(model).paused_until, self._clock())
 
 
 class LocalLimits:
@@ -119,7 +165,7 @@ class LocalLimits:
         self.book = LimitBook(rpm, tpm)
 
     def before_call(self, model: str, tokens: int = 0) -> None:
-        wait_for_turn(lambda: self.book.reserve(model, tokens), lambda: self.book.paused_for(model))
+        wait_for_turn(lambda: self.book.turn(model, tokens), lambda: self.book.pause_end(model))
 
     def after_call(self, model: str, tokens: int | None, reserved: int = 0) -> None:
         self.book.settle(model, tokens, reserved)
@@ -128,17 +174,28 @@ class LocalLimits:
         self.book.pause(model, seconds)
 
 
-def wait_for_turn(reserve: Callable[[], float], paused_for: Callable[[], float]) -> None:
-    """Wait for a turn from ``reserve()``; a turn that a 429 pause overtook is given up for a new one after it
-    (its time and tokens stay spent: after a 429 the schedule errs on the slow side)."""
-    wait = reserve()
-    while wait > 0:
-        time.sleep(wait)
-        pause = paused_for()
-        if pause <= 0:
+def wait_for_turn(turn: Callable[[], Stamp], pause_end: Callable[[], Stamp], *,
+                  clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep) -> None:
+    """Wait for the turn ``turn()`` gives; a turn that a 429 pause overtook is given up for a new one after it
+    (its time and tokens stay spent: after a 429 the schedule errs on the slow side).
+
+    ``turn`` and ``pause_end`` ask the book (maybe a remote actor); ``clock``/``sleep`` are this
+    process's (injected by tests).
+    """
+
+    def ask(question: Callable[[], Stamp]) -> float:
+        sent = clock()
+        stamp = question()
+        return stamp.local(sent, clock())
+
+    start = ask(turn)
+    while start > clock():
+        sleep(start - clock())
+        resume = ask(pause_end)
+        if resume <= clock():
             return
-        time.sleep(pause)
-        wait = reserve()
+        sleep(resume - clock())
+        start = ask(turn)
 
 
 _INSTALLED: Limiter | None = None

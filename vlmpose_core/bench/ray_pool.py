@@ -167,8 +167,8 @@ class RayLimits:
 
         from vlmpose_core.agents.rate_limits import wait_for_turn
 
-        wait_for_turn(lambda: ray.get(self.actor.reserve.remote(model, tokens)),
-                      lambda: ray.get(self.actor.paused_for.remote(model)))
+        wait_for_turn(lambda: ray.get(self.actor.turn.remote(model, tokens)),
+                      lambda: ray.get(self.actor.pause_end.remote(model)))
 
     def after_call(self, model: str, tokens: int | None, reserved: int = 0) -> None:
         if tokens is not None:
