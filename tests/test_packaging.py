@@ -48,3 +48,15 @@ def test_templates_load_from_the_unpacked_wheel(wheel, tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     where, length = proc.stdout.split()
     assert where.startswith(str(tmp_path)) and int(length) > 200
+
+
+def test_sample_scenes_load_from_the_unpacked_wheel(wheel, tmp_path):
+    """A node with vlmpose pip-installed (no checkout) has the bundled scenes: a Ray worker's warm-up uses them."""
+    zipfile.ZipFile(wheel).extractall(tmp_path)
+    code = ("from vlmpose_core.scene.io import sample_scene_path, load_scene; p = sample_scene_path('kitchen'); "
+            "print(p); print(len(load_scene(p).objects))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path,
+                          env={"PYTHONPATH": str(tmp_path), "PATH": "/usr/bin:/bin"})
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    where, count = proc.stdout.split()
+    assert where.startswith(str(tmp_path)) and int(count) > 3

@@ -32,6 +32,7 @@ semantic axes.
 
 from __future__ import annotations
 
+from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -49,8 +50,9 @@ from vlmpose_core.scene.model import Scene, SceneObject
 __all__ = ["MESH_SUFFIXES", "SAMPLE_SCENES_DIR", "load_scene", "load_scene_from_args", "rgbd_options_of",
            "sample_scene_path", "save_scene_glb"]
 
-SAMPLE_SCENES_DIR = Path(__file__).resolve().parents[3] / "sample_scenes"
-"""The bundled sample scenes (``kitchen.glb``, ...) of a source checkout."""
+SAMPLE_SCENES_DIR = Path(str(resources.files("vlmpose_samples")))
+"""The bundled sample scenes (``kitchen.glb``, ...): the package data ``vlmpose_samples`` (``sample_scenes/``
+of a source checkout)."""
 
 ABSURD_EXTENT_M = 20.0
 """A scene larger than this (metres, AABB edge) is probably in millimetres/centimetres."""
