@@ -395,3 +395,16 @@ def test_resuming_a_finished_folder_suite_without_tasks_starts_no_ray(ray_addres
     assert proc.returncode == 0, proc.stderr
     assert "resuming: 3 of 3 tasks already finished" in proc.stderr and "3/3 tasks finished" in proc.stdout
     assert set(_episode_workers(ray)) == before
+
+
+def test_a_worker_that_cannot_prepare_says_so_in_one_line_and_the_run_goes_on(tmp_path):
+    """Workers without a usable EGL (the command's own local Ray inherits this environment): one line names
+    the node and the cause, once however many workers fail the same way; every task still gets its row."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}  # not the module's running Ray
+    env["__EGL_VENDOR_LIBRARY_FILENAMES"] = str(tmp_path / "no-such-vendor.json")
+    out = tmp_path / "run"
+    proc = bench("--suite", "synthetic", "--tasks", "2", "--seed", "1", "--model", "heuristic", *SMALL,
+                 "--executor", "ray", "--concurrency", "2", "--out", str(out), env=env)
+    said = [line for line in proc.stderr.splitlines() if "could not prepare" in line]
+    assert len(said) == 1 and "EGL" in said[0], proc.stderr
+    assert len(rows_by_task(out)) == 2 and "Traceback" not in proc.stderr

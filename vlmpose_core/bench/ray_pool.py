@@ -154,6 +154,14 @@ class EpisodeWorker:
     def process_id(self) -> int:
         return os.getpid()
 
+    def warm_up_report(self) -> str | None:
+        """Why this worker could not prepare (``"on HOST: error"``), or None when it could."""
+        if self.warm_up_error is None:
+            return None
+        import socket
+
+        return f"on {socket.gethostname()}: {self.warm_up_error}"
+
 
 class RayLimits:
     """A :class:`vlmpose_core.agents.rate_limits.Limiter` whose schedule lives in one Ray actor
@@ -361,6 +369,21 @@ class _WorkerPool:
                                       runtime_env={"env_vars": worker_env()})(EpisodeWorker)
         self.actors = [self.actor_class.remote(limits) for _ in range(workers)]
         self.load = [0] * workers
+        self.warm_ups = {actor.warm_up_report.remote(): actor for actor in self.actors}  # answered once ready
+        self.warm_up_failures: set[str] = set()
+
+    def say_warm_up(self, obj, stream) -> None:
+        """A worker's warm-up answer: a failure not yet told is one line on ``stream`` (the run goes on:
+        that worker's episodes meet the same error and each is its error row)."""
+        self.warm_ups.pop(obj, None)
+        try:
+            failure = self.ray.get(obj)
+        except Exception:  # noqa: BLE001 - the worker died; its episodes say so
+            return
+        if failure and failure not in self.warm_up_failures:
+            self.warm_up_failures.add(failure)
+            print(f"bench: a Ray worker could not prepare its episodes ({failure}); they will end as error rows",
+                  file=stream, flush=True)
 
     def free_slot(self) -> int | None:
         """Index of the least loaded actor with room for one more episode, else None."""
@@ -373,6 +396,7 @@ class _WorkerPool:
         except Exception:  # noqa: BLE001 - it is gone already
             pass
         self.actors[i] = self.actor_class.remote(self.limits)
+        self.warm_ups[self.actors[i].warm_up_report.remote()] = self.actors[i]
 
     def keep(self, n: int) -> None:
         """End the actors beyond the first ``n`` (a run with fewer episodes left than workers): each
@@ -382,6 +406,8 @@ class _WorkerPool:
                 self.ray.kill(actor)
             except Exception:  # noqa: BLE001 - it is gone already
                 pass
+        kept = {id(actor) for actor in self.actors[:n]}
+        self.warm_ups = {obj: actor for obj, actor in self.warm_ups.items() if id(actor) in kept}
         del self.actors[n:], self.load[n:]
 
     def kill_all(self) -> None:
@@ -421,12 +447,15 @@ def _drive(ray, pool: _WorkerPool, todo: _Todo, out_dir: Path, fh, progress: Pro
     try:
         submit()
         while pending:
-            ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
+            ready, _ = ray.wait([*pending, *pool.warm_ups], num_returns=1, timeout=0.5)
             if not ready:
                 if progress:
                     progress.draw()
                 continue
             for obj in ready:
+                if obj in pool.warm_ups:
+                    pool.say_warm_up(obj, progress.note_stream() if progress else sys.stderr)
+                    continue
                 i, actor, ref, cfg = pending.pop(obj)
                 pool.load[i] -= 1
                 write(_row_or_retry(ray, obj, pool, i, actor, ref, cfg, attempts, todo))

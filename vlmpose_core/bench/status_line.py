@@ -40,6 +40,12 @@ class StatusLine:
             self.stream.write(self.line() + "\n")
         self.stream.flush()
 
+    def note_stream(self):
+        """The stream to write a line of its own to, the progress line cleared first on a terminal."""
+        if self.tty:
+            self.stream.write("\r\x1b[K")
+        return self.stream
+
     def finish(self) -> None:
         if self.tty:
             self.stream.write("\n")
