@@ -85,6 +85,19 @@ def test_api_base_and_router_together_is_one_line(tmp_path):
     assert "either with --api-base or in the --router file" in proc.stderr
 
 
+def test_a_router_file_asking_for_a_strategy_we_do_not_follow_is_one_line(tmp_path):
+    """litellm's "least-busy" (or any strategy but its shuffle) would be silently ignored: it is refused, before any call."""
+    path = tmp_path / "router.yaml"
+    path.write_text("model_list:\n  - model_name: openai/x\n    litellm_params: {model: openai/x, api_base: http://127.0.0.1:9/v1}\n"
+                    "router_settings: {routing_strategy: least-busy}\n")
+    proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "bench", "--model", "openai/x",
+                           "--router", str(path), "--tasks", "1", "--out", str(tmp_path / "o")],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    [line] = [x for x in proc.stderr.splitlines() if "routing_strategy" in x]
+    assert "'least-busy' is not followed" in line and "simple-shuffle" in line
+
+
 def _on_threads(limits, work, n: int = 4) -> None:
     """Run ``work`` on ``n`` threads at once under the process's limiter ``limits`` (removed after)."""
     import threading

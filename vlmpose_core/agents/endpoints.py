@@ -9,9 +9,10 @@ says). The choice: an endpoint that has not failed in this call and is not resti
 ``order`` first, at random among equals (weighted by ``weight``: litellm's "simple-shuffle"); an
 endpoint that failed rests for its 429's ``Retry-After``, else for ``cooldown_time``, so a dead,
 failing or overloaded vLLM node costs one failed attempt, not the run, and its 429 does not
-hold back the endpoints that have room. Another ``routing_strategy`` in a ``--router`` file is not
-followed. The endpoint that answered is read back from the response (:func:`answered_by`) and
-recorded per call (``Attempt.endpoint``).
+hold back the endpoints that have room. A ``--router`` file that asks for another
+``routing_strategy`` is refused in one line (:data:`FOLLOWED_STRATEGIES`). The endpoint that
+answered is read back from the response (:func:`answered_by`) and recorded per call
+(``Attempt.endpoint``).
 
 ``--router FILE`` is a litellm Router config (YAML or JSON): ``model_list`` (deployments, the
 agent's model name as their ``model_name``) and optional ``router_settings`` (Router keyword
@@ -146,6 +147,10 @@ def shared_pool(litellm: Any, model: str, *, api_bases: Sequence[str] = (), rout
         return _POOLS[key]
 
 
+FOLLOWED_STRATEGIES = ("simple-shuffle", "shuffle")
+"""The Router ``routing_strategy`` values whose choice :meth:`EndpointPool.choose` makes (litellm's default)."""
+
+
 def read_router_file(path: str, model: str) -> tuple[list[dict], dict]:
     """(``model_list``, ``router_settings``) of a litellm Router config; one line when it does not fit."""
     file = Path(path).expanduser()
@@ -174,4 +179,9 @@ def read_router_file(path: str, model: str) -> tuple[list[dict], dict]:
     settings = data.get("router_settings") or {}
     if not isinstance(settings, dict):
         raise VlmposeError(f"--router {path}: 'router_settings' must be a mapping of Router options")
+    strategy = settings.get("routing_strategy", FOLLOWED_STRATEGIES[0])
+    if strategy not in FOLLOWED_STRATEGIES:
+        raise VlmposeError(f"--router {path}: routing_strategy {strategy!r} is not followed here (vlmpose picks each "
+                           "attempt's endpoint itself: lowest 'order' first, shuffled by 'weight' among equals); "
+                           "remove it or set 'simple-shuffle'")
     return mine, settings
