@@ -1,6 +1,6 @@
 """Concurrency of `vlmpose bench`: 64 tasks against a loopback server that answers after 2 s.
 
-Target (issue 6): with ``--concurrency 16`` the run finishes within 1.3x of the ideal
+Target: with ``--concurrency 16`` the run finishes within 1.3x of the ideal
 ``total calls x 2 s / 16``. The server (``tests/openai_server.py``, real HTTP on
 127.0.0.1) gives every request the same scripted answer, valid for every role (parsers
 ignore unknown keys): view 1, label 1 as the target, "not faithful", a small move. So each

@@ -1,7 +1,7 @@
 """Concurrency of `vlmpose prompts compare`: 200 recorded evaluator steps against a loopback server
 that answers after 1 s.
 
-Target (issue 13): with ``--concurrency 16`` the comparison finishes within 1.3x of the ideal
+Target: with ``--concurrency 16`` the comparison finishes within 1.3x of the ideal
 ``200 x 1 s / 16 = 12.5 s``. The recorded steps: one session on the kitchen scene (a scripted
 evaluator saying No for 10 iterations, small renders: 2 views at 128 px), copied 20 times, so
 every step carries its own images, memory turns and truth (the heuristic parser's goal checks

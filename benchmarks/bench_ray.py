@@ -1,4 +1,4 @@
-"""`vlmpose bench` on the local executor vs Ray (issue 14), side by side, on this machine.
+"""`vlmpose bench` on the local executor vs Ray, side by side, on this machine.
 
 1. Throughput: ``--tasks`` (256) synthetic tasks against a loopback OpenAI-compatible server
    (``tests/openai_server.py``, real HTTP on 127.0.0.1) answering each call after ``--delay``

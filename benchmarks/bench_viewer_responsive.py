@@ -1,6 +1,6 @@
 """Viewer responsiveness with the heuristic agent, through the real viewer process and websocket.
 
-Targets (issue 12): a click on Step until the new step is drawn <= 0.5 s median (4 views of
+Targets: a click on Step until the new step is drawn <= 0.5 s median (4 views of
 256 px); a timeline jump <= 0.2 s median; a session of 300 steps opens in <= 3 s (process start
 to the page showing its last step) and its timeline stays responsive; the viewer's memory (RSS)
 after 300 steps is reported.

@@ -1,6 +1,6 @@
 """Viewer start-up time: from process start to the HTTP port answering, for kitchen.glb.
 
-Target (issue 5): ready to serve <= 3 s after launch. Prints each run, the median and
+Target: ready to serve <= 3 s after launch. Prints each run, the median and
 the ratio median / target (below 1.0 meets it).
 
     python benchmarks/bench_viewer_start.py [--runs 5] [--scene sample_scenes/kitchen.glb]

@@ -1,7 +1,7 @@
 """Run the fault-injection suite (tests/test_faults.py) and print its table of cases survived.
 
-The README's reliability section quotes this table. Cases whose fix lives on another
-branch show as "expected failure" until the lead merges it and removes their xfail mark.
+docs/reliability.md quotes this table. A case marked xfail (a known failure not yet fixed)
+shows as "expected failure" until its mark is removed.
 
 Usage: ``python benchmarks/fault_table.py [--out fault_table.md]``
 """

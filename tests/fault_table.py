@@ -6,7 +6,7 @@ suite (``tests/test_hostile_*.py``) calls :func:`hostile_case`. At the end of th
 terminal summary lists every recorded case with its outcome and per-group counts, and the
 same table is written as Markdown to ``fault_table.md`` / ``hostile_table.md`` in pytest's
 temporary folder (or to ``$VLMPOSE_FAULT_TABLE`` / ``$VLMPOSE_HOSTILE_TABLE`` when set). The
-README's reliability section quotes them.
+tables in docs/reliability.md are taken from them.
 """
 
 from __future__ import annotations
@@ -75,7 +75,7 @@ def _rows(terminalreporter, table: Table) -> "OrderedDict[str, tuple[str, str, s
 
 def markdown(rows, groups: tuple[str, ...] = FAULTS.groups) -> str:
     """The table as Markdown: a per-group summary, then one line per case."""
-    lines = ["| group | cases | survived | expected failures (fixed on another branch) | failed |",
+    lines = ["| group | cases | survived | expected failures | failed |",
              "|---|---:|---:|---:|---:|"]
     for group in groups:
         outs = [o for g, _c, o in rows.values() if g == group]

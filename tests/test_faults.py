@@ -1,4 +1,4 @@
-"""Fault injection: what `vlmpose run` survives (issue 11).
+"""Fault injection: what `vlmpose run` survives.
 
 Every case is a real `vlmpose run` on the bundled kitchen scene (``--views 2 --size 64``),
 with the model behind the loopback OpenAI-compatible server (real HTTP through litellm)

@@ -1,4 +1,4 @@
-"""World frame: direction words follow the scene's up/front axes (DESIGN.md)."""
+"""World frame: direction words follow the scene's up/front axes (docs/contracts.md)."""
 
 import numpy as np
 import pytest

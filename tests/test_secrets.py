@@ -1,4 +1,4 @@
-"""No API key reaches a session, result, cache, bench output, log or stderr (issue 11, items 1 and 8).
+"""No API key reaches a session, result, cache, bench output, log or stderr.
 
 Real CLI runs on the bundled kitchen scene; model calls go over real HTTP to the loopback
 OpenAI-compatible server through litellm. Every key here is fake.

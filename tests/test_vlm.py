@@ -335,7 +335,7 @@ def test_make_agent_routes_litellm_names_with_options(openai_server):
     assert len(openai_server.chat_requests[0].images()) == 1
 
 
-# -- answers that are not clean text (issue 11 items 3 and 7) -------------------------------
+# -- answers that are not clean text ---------------------------------------------------------
 HALF_EMOJI = "\ud83d"  # a lone UTF-16 surrogate: not encodable as UTF-8
 
 

@@ -152,7 +152,7 @@ class CallResult:
 
 
 class LiteLLMAgent:
-    """A VLM reached through litellm (``name`` is a litellm model name, DESIGN.md).
+    """A VLM reached through litellm (``name`` is a litellm model name, docs/contracts.md).
 
     api_base : OpenAI-compatible server URL (vLLM, LM Studio, ...), e.g. ``http://127.0.0.1:8000/v1``;
         a list of several: one pool, balanced with failover (:mod:`vlmpose_core.agents.endpoints`).

@@ -48,7 +48,7 @@ def _role_calls(rows: Sequence[dict], role: str) -> dict:
 
 
 def summarize(rows: Sequence[dict]) -> dict:
-    """The issue's summary schema (plus extra keys) for the rows of one configuration."""
+    """The summary schema (plus extra keys) for the rows of one configuration."""
     tracks: dict[str, dict] = {}
     for track, levels in LEVELS.items():
         mine = [r for r in rows if r["track"] == track]

@@ -17,7 +17,7 @@ Output folder::
     <out>/sessions/<config>/<task>/   the loop's session folder of each task
     <out>/summary.json, report.md     written by :mod:`vlmpose_core.bench.report`
 
-A row has the issue's fields ``task_id, track, level, status, error, success,
+A row has the fields ``task_id, track, level, status, error, success,
 position_success, rotation_success, rotation_deviation_deg, strict_success, iterations,
 calls {evaluator, proposer}, seconds`` and, for the reports, ``config``, ``call_seconds``
 (per role, the wall seconds of every call including its rendering, as the paper counts),

@@ -5,7 +5,7 @@ context memory, and a read-only :class:`WorldState` for built-in agents that rea
 geometry instead of pixels) and gets back an :class:`AgentReply` (the parsed answer, the
 raw text, and one :class:`Attempt` per model call, re-asks included).
 
-Model names (DESIGN.md): litellm names (``gpt-5.2``, ``openai/<name>`` with an api base,
+Model names (docs/contracts.md): litellm names (``gpt-5.2``, ``openai/<name>`` with an api base,
 ``ollama/<name>`` ...) and the built-ins ``heuristic``, ``human``, ``replay:<session dir>``.
 """
 
@@ -123,7 +123,7 @@ class Agent:
     """Base class of anything that answers the loop's requests.
 
     A custom agent only implements :meth:`respond`, returning its answer as an ``answers``
-    model, a wire dict (DESIGN.md keys) or raw JSON text; it is parsed against the request's
+    model, a wire dict (the wire keys) or raw JSON text; it is parsed against the request's
     schema and limits. ``name`` (default: the class name) is what records and ``result.json``
     name as the model. Agents that call a service override :meth:`answer` to report their
     own attempts (tokens, cost, retries). Duck-typed objects with ``name`` and ``answer`` work too.

@@ -1,4 +1,4 @@
-"""Wire format of the model's answers (DESIGN.md) as pydantic models, and a lenient parser.
+"""Wire format of the model's answers (docs/contracts.md) as pydantic models, and a lenient parser.
 
 Each role answers one JSON object. The parser accepts code fences, text around the
 object, and case/space/underscore/hyphen variants of keys; unknown keys are ignored.
@@ -80,7 +80,7 @@ class _Answer(BaseModel):
         return v
 
     def to_wire(self) -> dict[str, Any]:
-        """The answer as the model would write it (DESIGN.md keys)."""
+        """The answer as the model would write it (the wire keys)."""
         return self.model_dump(by_alias=True, mode="json")
 
 
@@ -302,7 +302,7 @@ def _check_limits(answer: _Answer, limits: AnswerLimits) -> None:
 
 
 def response_schema(kind: str) -> dict[str, Any]:
-    """JSON schema (with DESIGN.md keys) for structured-output requests."""
+    """JSON schema (with the wire keys) for structured-output requests."""
     return ANSWER_TYPES[kind].model_json_schema(by_alias=True)
 
 
@@ -332,7 +332,7 @@ def from_wire(kind: str, wire: Any, limits: AnswerLimits | None = None) -> AnyAn
 
 
 def to_wire(answer: AnyAnswer | None) -> dict[str, Any] | None:
-    """The wire dict (DESIGN.md keys) of a typed answer; None stays None."""
+    """The wire dict (the wire keys) of a typed answer; None stays None."""
     return None if answer is None else answer.to_wire()
 
 

@@ -11,7 +11,7 @@ A caller (``vlmpose run``, the viewer, the benchmark) drives it either step by s
     while (pending := engine.pending()) is not None:
         pending.images, pending.request.user      # inspect inputs before the call
         record = engine.step()                    # or engine.step(answer={...}) to answer for the model
-    engine.result()                               # a LoopResult; .to_json() is DESIGN.md's result.json
+    engine.result()                               # a LoopResult; .to_json() is result.json (docs/contracts.md)
 
 or by draining the generator ``engine.stream()`` (``engine.run()`` does that), which
 yields one :class:`StepRecord` per finished step. Between steps a caller may

@@ -95,7 +95,7 @@ class StepRecord:
     labels : selection labels (label number -> object name) for ``select_target``.
     raw : the model's raw text (None if a person answered).
     answer : the applied answer, a typed ``answers`` model (after any override); apply steps hold
-        the action they applied. On disk it is the DESIGN.md wire dict.
+        the action they applied. On disk it is the wire dict (docs/contracts.md).
     model_answer : what the model answered (typed), kept when overridden.
     override : None or an :class:`Override` (who answered instead, and what it replaced).
     attempts : one dict per model call (``Attempt`` fields).
@@ -239,7 +239,7 @@ def recorded_answer(step_kind: str, wire: Any) -> AnyAnswer:
 
 @dataclass
 class LoopResult:
-    """How a run ended; ``to_json()`` is DESIGN.md's result.json."""
+    """How a run ended; ``to_json()`` is result.json (docs/contracts.md)."""
 
     status: Status
     error: str | None

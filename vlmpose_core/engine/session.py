@@ -14,7 +14,7 @@ Layout of a session folder::
                      step_templates, config, rename, template_text)
     images/          PNG files referenced by name from step records
     scene/           the scene file or folder itself, when embedded (``--embed-scene``, :func:`embed_scene`)
-    result.json      written by ``vlmpose run`` (DESIGN.md schema)
+    result.json      written by ``vlmpose run`` (docs/contracts.md)
     .lock            flock'ed by the one process writing the session (readers never lock)
 
 Every file but ``steps.jsonl`` is written atomically (temporary file + ``os.replace``), so a

@@ -4,7 +4,7 @@ This module is the one place that turns world axes into direction words ("left",
 "front", ...). Prompts, the heuristic agent, the overlay legend and the benchmark all ask
 a :class:`WorldFrame` instead of hard-coding words.
 
-Conventions (DESIGN.md): right = up x front.
+Conventions (docs/contracts.md): right = up x front.
 - y-up (glTF/OBJ default): +x right, +y up, +z front.
 - z-up (robotics): +x front, +y right, +z up.
 """
@@ -84,7 +84,7 @@ class WorldFrame:
 
     @classmethod
     def from_spec(cls, up: str | None = None, front: str | None = None) -> "WorldFrame":
-        """Frame from ``--up``/``--front`` strings; defaults follow DESIGN.md for the given up."""
+        """Frame from ``--up``/``--front`` strings; defaults follow docs/contracts.md for the given up."""
         if up is None and front is None:
             return cls.y_up()
         up_v = parse_signed_axis(up or "+y")

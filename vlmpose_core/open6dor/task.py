@@ -236,7 +236,7 @@ def _name_objects(scene: Scene, config: dict, max_distance: float = 0.15) -> str
 # ----------------------------------------------------------------------------- prediction
 
 def write_prediction(task_dir: str | Path, result: Mapping) -> Path | None:
-    """Write ``<task>/output/result.json`` from a vlmpose result dict (DESIGN.md schema).
+    """Write ``<task>/output/result.json`` from a vlmpose result dict (docs/contracts.md).
 
     target_position : (3,) world xyz of the target's final centre (its points' centroid:
         the object frame origin of a lifted object), ``final_pose`` translation.

@@ -1,6 +1,6 @@
 """What is drawn on top of the scene for the model: axis arrows, view numbers, selection labels.
 
-- :func:`axis_arrows` builds the object-centred coordinate axes of DESIGN.md as 3D
+- :func:`axis_arrows` builds the object-centred coordinate axes (docs/contracts.md) as 3D
   geometry (three arrows, x red, y green, z blue, each starting at the centre of the
   +x/+y/+z face of the target's current world AABB, pointing outward along that world
   axis, length L, with an arrowhead). ``Renderer.render(..., axes=arrows)`` draws them into
@@ -115,7 +115,7 @@ def _arrow_triangles(start: np.ndarray, direction: np.ndarray, length: float, *,
 
 def axis_arrows(scene: Scene, target: str, poses: Poses | None, length: float, *, letters: bool = True,
                 thickness: float = DEFAULT_ARROW_THICKNESS) -> AxisArrows:
-    """Three world-axis arrows at the target's *current* AABB (DESIGN.md overlay).
+    """Three world-axis arrows at the target's *current* AABB (the overlay of docs/contracts.md).
 
     target : object name. poses : current poses (missing = initial). length : L, metres.
     thickness : shaft radius as a fraction of L (head radius :data:`HEAD_RADIUS_PER_THICKNESS` times it,
@@ -253,7 +253,7 @@ def label_objects(view, scene: Scene, names: Iterable[str] | None = None, *, alp
         boxes.append((number, mask[r0:r1 + 1, c0:c1 + 1], (r0, r1, c0, c1), tuple(int(x) for x in colour)))
         outlines.append((mask, tuple(int(x) for x in colour)))
     font, scale, thick = cv2.FONT_HERSHEY_SIMPLEX, 0.6 * s, max(1, int(round(1.6 * s)))
-    for number, _, (r0, r1, c0, c1), colour in boxes:  # DESIGN.md's thin bounding box
+    for number, _, (r0, r1, c0, c1), colour in boxes:  # the thin bounding box of the selection image
         cv2.rectangle(out, (c0, r0), (c1, r1), colour, 1)
     for mask, colour in outlines:  # the outline marks the object's mask; its inside keeps its own colour
         contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)

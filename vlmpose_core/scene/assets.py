@@ -25,7 +25,7 @@ Public surface
 ``pose_on_table(asset, x, z, ...) -> (4, 4)``
     The pose used by ``tabletop_scene``, for callers that place objects themselves.
 
-The world frame is DESIGN.md's y-up frame: +x right, +y up, +z front (toward the viewer).
+The world frame is the y-up frame of docs/contracts.md: +x right, +y up, +z front (toward the viewer).
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ spot that meets the instruction), :mod:`.views` (which view shows it best).
 
 An instruction it cannot parse raises ``StepError("heuristic agent cannot interpret the
 instruction: ...")`` from :meth:`HeuristicAgent.answer`, which the loop records as the stop reason.
-The pose update the loop applies is DESIGN.md Eq. 5 (rotation about the centre of the
+The pose update the loop applies is Eq. 5 (docs/contracts.md) (rotation about the centre of the
 target's current world AABB, then translation L * t-hat in world axes), which this agent
 simulates with :func:`vlmpose_core.geometry.pose.action_delta` before answering.
 """
