@@ -31,6 +31,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.set_defaults(model=None)  # unset: VLMPOSE_MODEL, else heuristic (choose_model)
     parser.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
     parser.add_argument("--port", type=int, default=8080, help="port (default 8080; a taken port is refused)")
+    parser.add_argument("--no-token", action="store_true",
+                        help="no per-launch token in the URL: any process on this machine (and, with --host, "
+                             "anyone who reaches the port) can drive the viewer; other web sites' pages stay refused")
     parser.add_argument("--session", metavar="DIR", default=None,
                         help="session folder: reopened if it holds a session, else created")
     parser.add_argument("--step", type=int, default=None, metavar="N",
@@ -56,11 +59,18 @@ def choose_model(requested: str | None) -> tuple[str, str]:
                          "(pass --model or pick one in the Model tab; VLMs need their API key in the environment)")
 
 
-def exposure_note(host: str) -> str:
+def exposure_note(host: str, token: bool) -> str:
     """The one-line warning for a --host other than this machine."""
-    return (f"vlmpose-viewer: warning: bound to {host}, so other machines on the network can open it; the viewer "
-            "has no authentication: anyone who can reach this port can drive the loop (and spend your model "
-            "credits) and read the session")
+    who = ("anyone with the printed link can drive the loop (and spend your model credits) and read the session; "
+           "plain http: others on the network can read the link" if token else
+           "with --no-token, anyone who can reach this port can drive the loop (and spend your model credits) and "
+           "read the session")
+    return f"vlmpose-viewer: warning: bound to {host}, so other machines on the network can open it; {who}"
+
+
+NO_TOKEN_NOTE = ("vlmpose-viewer: --no-token: the viewer asks for no token, so any process on this machine can "
+                 "drive it (press its buttons, choose where model calls and your key go); pages of other web "
+                 "sites are still refused")
 
 
 def _check_port_free(host: str, port: int) -> None:
@@ -101,8 +111,10 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     app.start()
     print(f"vlmpose-viewer: serving {app.url}  (session: {app.session_dir})", flush=True)
+    if args.no_token:
+        print(NO_TOKEN_NOTE, file=sys.stderr, flush=True)
     if args.host not in ("127.0.0.1", "localhost", "::1"):
-        print(exposure_note(args.host), file=sys.stderr, flush=True)
+        print(exposure_note(args.host, not args.no_token), file=sys.stderr, flush=True)
     try:
         while True:
             time.sleep(3600)
@@ -178,7 +190,8 @@ def _build_app(args: argparse.Namespace):
     scene_args = scene_args_of(args)
     return ViewerApp(scene, instruction=instruction, model=model, model_note=note, host=args.host,
                      port=args.port, session_dir=session_dir, reopen=reopen, config=config,
-                     agent_options=options, verbose=args.verbose, scene_args=scene_args, open_at_step=args.step)
+                     agent_options=options, verbose=args.verbose, scene_args=scene_args, open_at_step=args.step,
+                     require_token=not args.no_token)
 
 
 def _check_agent_options(model: str, options: dict, reopened: Path | None) -> None:

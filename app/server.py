@@ -20,13 +20,11 @@ from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
-import viser
-
 from vlmpose_core.engine.answers import to_wire
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.scene.model import Scene
 
-from . import engine_ops
+from . import access, engine_ops
 from .state import markdown_safe
 from .tab import Tab
 from .worker import EngineWorker
@@ -45,7 +43,8 @@ class ViewerApp:
     def __init__(self, scene: Scene, *, instruction: str, model: str, model_note: str = "",
                  host: str = "127.0.0.1", port: int = 8080, session_dir: Path, reopen: bool = False,
                  config: Any = None, agent_options: dict | None = None, verbose: bool = False,
-                 scene_args: dict | None = None, open_at_step: int | None = None) -> None:
+                 scene_args: dict | None = None, open_at_step: int | None = None,
+                 require_token: bool = True) -> None:
         from vlmpose_core.engine.records import LoopConfig
 
         self.scene = scene
@@ -71,7 +70,9 @@ class ViewerApp:
         self._reset_note: str | None = None  # "new session folder" line after a Reset
         self.engines = 0  # engines made so far (start, each Reset)
         self.engine: Any = None
-        self.server = viser.ViserServer(host=host, port=port, label="vlmpose viewer", verbose=verbose)
+        self.token = access.new_token() if require_token else None  # this launch's; the printed URL carries it
+        self.server, self.access = access.guarded_viser_server(host, port, self.token, label="vlmpose viewer",
+                                                               verbose=verbose)
         self._set_initial_camera()
         self.server.on_client_connect(self._on_client_connect)
         self.server.on_client_disconnect(self._on_client_disconnect)
@@ -86,8 +87,9 @@ class ViewerApp:
 
     @property
     def url(self) -> str:
-        host = self.server.get_host()
-        return f"http://{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{self.port}"
+        """The address to open: the page, with this launch's token when there is one."""
+        query = f"?token={self.token}" if self.token is not None else ""
+        return f"http://{access.url_host(self.server.get_host())}:{self.port}/{query}"
 
     def start(self) -> "ViewerApp":
         self.worker.start()

@@ -27,12 +27,11 @@ import subprocess
 import sys
 import tempfile
 import time
-import urllib.request
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
-from viser_client import ViserTestClient  # noqa: E402
+from viser_client import ViserTestClient, printed_url  # noqa: E402
 
 STEP_TARGET_S, JUMP_TARGET_S, OPEN_TARGET_S = 0.5, 0.2, 3.0
 INSTRUCTION = "Place the mug to the left of the plate and to the right of the plate"  # never faithful
@@ -69,20 +68,13 @@ class Viewer:
         self.port = free_port()
         self.started = time.perf_counter()
         self.proc = subprocess.Popen([sys.executable, "-m", "vlmpose_viewer.main", "--port", str(self.port), *args],
-                                     cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        deadline = self.started + 60
-        while True:
-            if self.proc.poll() is not None:
-                raise SystemExit(f"viewer exited: {self.proc.stderr.read().decode(errors='replace')[-800:]}")
-            try:
-                urllib.request.urlopen(f"http://127.0.0.1:{self.port}/", timeout=1).close()
-                break
-            except OSError:
-                pass
-            if time.perf_counter() > deadline:
-                raise SystemExit("viewer did not open its port within 60 s")
-            time.sleep(0.01)
-        self.client = ViserTestClient(self.port)
+                                     cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            url = printed_url(self.proc.stdout, 60)  # the printed URL carries the launch's token
+        except TimeoutError:
+            self.proc.kill()
+            raise SystemExit(f"viewer did not start within 60 s: {self.proc.stderr.read()[-800:]}") from None
+        self.client = ViserTestClient(url)
 
     def close(self) -> None:
         self.client.close()

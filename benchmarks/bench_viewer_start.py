@@ -15,6 +15,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import urllib.error
 import urllib.request
 from pathlib import Path
 
@@ -43,6 +44,8 @@ def one_run(scene: Path, timeout: float = 30.0) -> float:
                     with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=0.5) as resp:
                         if resp.status == 200:
                             return time.perf_counter() - t0
+                except urllib.error.HTTPError:  # the page without the launch's token: answered all the same
+                    return time.perf_counter() - t0
                 except OSError:
                     pass
                 if time.perf_counter() - t0 > timeout:

@@ -169,9 +169,10 @@ def test_the_value_of_a_key_variable_is_a_key_at_any_length(monkeypatch):
     assert not looks_like_key("abc124")
 
 
-def test_the_viewer_warns_that_it_has_no_authentication():
+def test_the_viewer_warns_who_can_drive_it_when_bound_to_the_network():
     from vlmpose_viewer.main import exposure_note
 
-    note = exposure_note("0.0.0.0")
-    assert "0.0.0.0" in note and "no authentication" in note and "read the session" in note
-    assert len(note.splitlines()) == 1
+    for token, who in ((True, "anyone with the printed link"), (False, "anyone who can reach this port")):
+        note = exposure_note("0.0.0.0", token)
+        assert "0.0.0.0" in note and who in note and "read the session" in note
+        assert len(note.splitlines()) == 1

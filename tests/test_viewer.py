@@ -165,7 +165,7 @@ def test_step_override_rewind_model_prompt_and_reopen(session):
     from vlmpose_core.geometry.pose import action_delta
 
     app = start_app(session)
-    c = ViserTestClient(app.port)
+    c = ViserTestClient(app.url)
     try:
         wait_ready(c)
         assert any("heuristic" in md for md in c.markdown_texts())
@@ -331,7 +331,7 @@ def test_step_override_rewind_model_prompt_and_reopen(session):
     from vlmpose_viewer.main import _build_app, build_parser
 
     app2 = _build_app(build_parser().parse_args(["--session", str(session), "--port", str(free_port())])).start()
-    c2 = ViserTestClient(app2.port)
+    c2 = ViserTestClient(app2.url)
     try:
         wait_ready(c2)
         assert len(app2.engine.steps) == n_steps
@@ -370,7 +370,7 @@ def test_run_status_busy_controls_two_tabs_errors_and_reset(session):
 
     register_agent("slowtest")(lambda name="slowtest", arg=None, **_: _SlowAgent(1.2))
     app = start_app(session)
-    c1, c2 = ViserTestClient(app.port), ViserTestClient(app.port)
+    c1, c2 = ViserTestClient(app.url), ViserTestClient(app.url)
     try:
         wait_ready(c1)
         # a bad model choice is a notification that says what to do
@@ -479,7 +479,7 @@ class _FakeOpenAI:
 def test_vlm_chosen_in_the_page_answers_through_its_api_base(session):
     fake = _FakeOpenAI('{"Image number": 2, "Reasoning": "view 2 shows every object clearly"}')
     app = start_app(session)
-    c = ViserTestClient(app.port)
+    c = ViserTestClient(app.url)
     try:
         wait_ready(c)
         # a model name litellm cannot route is refused when it is set (no network call), in one line
@@ -521,7 +521,7 @@ def test_vlm_chosen_in_the_page_answers_through_its_api_base(session):
 
 def test_human_agent_answers_through_the_page(session):
     app = start_app(session, model="human")
-    c = ViserTestClient(app.port)
+    c = ViserTestClient(app.url)
     try:
         wait_ready(c)
         c.click("Step")
@@ -591,7 +591,7 @@ def test_point_cloud_scene_is_shown_as_points(tmp_path):
     scene = Scene(objects=objects, frame=mesh_scene.frame, source=None)
     app = ViewerApp(scene, instruction=INSTRUCTION, model="heuristic", port=free_port(),
                     session_dir=tmp_path / "s").start()
-    c = ViserTestClient(app.port)
+    c = ViserTestClient(app.url)
     try:
         c.wait_for(lambda cl: "/scene/mug" in cl.scene and "/scene/table" in cl.scene, 20, "scene nodes")
         with c._lock:
@@ -631,7 +631,7 @@ def test_stop_abandons_the_call_in_flight_pause_says_it_waits_and_step_resumes(s
     made: list = []
     register_agent("blocktest")(lambda name="blocktest", arg=None, **_: made.append(_BlockingAgent()) or made[-1])
     app = start_app(session)
-    c = ViserTestClient(app.port)
+    c = ViserTestClient(app.url)
     try:
         wait_ready(c)
         press_step(c, "### #0 View choice")
@@ -698,7 +698,7 @@ def test_rgbd_scene_segmentation_toggle_and_rename(tmp_path):
     app = ViewerApp(scene, instruction="Place the mug to the right of the box", model="heuristic", port=free_port(),
                     session_dir=tmp_path / "s", config=LoopConfig(views=2, size=128),
                     scene_args={"rgbd": folder}).start()
-    c = ViserTestClient(app.port)
+    c = ViserTestClient(app.url)
     try:
         wait_ready(c)
         node = "/scene/object_1"
@@ -734,7 +734,7 @@ def test_rgbd_scene_segmentation_toggle_and_rename(tmp_path):
 
     app2 = _build_app(build_parser().parse_args(["--session", str(tmp_path / "s"), "--port", str(free_port())]))
     app2.start()
-    c2 = ViserTestClient(app2.port)
+    c2 = ViserTestClient(app2.url)
     try:
         c2.wait_for(lambda cl: any(md.startswith("### #1 Target selection") and "**Target:** mug" in md
                                    for md in cl.markdown_texts()), 90, "reopened timeline with the new names")
@@ -754,7 +754,7 @@ def test_selection_errors_model_header_look_through_reset_and_downloads(session)
     the engine; looking through a frustum hides the frusta; Reset says where the new run is saved;
     exports arrive as downloads; the Angle field shows what is applied."""
     app = start_app(session)
-    c = ViserTestClient(app.port)
+    c = ViserTestClient(app.url)
     c2 = None
     try:
         wait_ready(c)
@@ -780,7 +780,7 @@ def test_selection_errors_model_header_look_through_reset_and_downloads(session)
         c.wait_for(lambda cl: "Error:" not in status_line(cl) and not red_toasts(cl), 10, "stale error cleared")
 
         # -- the selection stays on step 2 through a model change from another tab; Redo branches from it
-        c2 = ViserTestClient(app.port)
+        c2 = ViserTestClient(app.url)
         c2.component("Use this model")
         c.set_value("Timeline step", 2)
         c.wait_for(lambda cl: any(md.startswith("### #2 Evaluation") for md in cl.markdown_texts()), 10, "step 2")
@@ -843,7 +843,7 @@ def test_selection_errors_model_header_look_through_reset_and_downloads(session)
         assert "change the instruction in Run setup, then press Reset" in body and "Model tab" not in body, body
         c.wait_for(lambda cl: "Error:" in status_line(cl), 5, "error shown")
         # a newly opened tab sees the status, but no old toast
-        c3 = ViserTestClient(app.port)
+        c3 = ViserTestClient(app.url)
         try:
             c3.wait_for(lambda cl: "Error:" in status_line(cl), 10, "status in the new tab")
             time.sleep(0.3)
@@ -873,7 +873,7 @@ def test_reopened_session_shows_its_own_settings_and_reset_keeps_them(tmp_path):
                  "--size", "128", "--max-iterations", "3", "--evaluator-axes", "--out", str(recorded)]) == 0
     app = ViewerApp(load_scene(KITCHEN), instruction=INSTRUCTION, model="heuristic", port=free_port(),
                     session_dir=recorded, reopen=True, config=LoopConfig()).start()
-    c = ViserTestClient(app.port)
+    c = ViserTestClient(app.url)
     try:
         wait_ready(c)
         c.wait_for(lambda cl: cl.value("Views") == 4, 20, "the session's view count")
@@ -914,7 +914,7 @@ def test_session_opens_at_the_step_asked_for(tmp_path):
                  "--size", "64", "--max-iterations", "2", "--out", str(recorded)]) == 0
     app = ViewerApp(load_scene(KITCHEN), instruction=INSTRUCTION, model="heuristic", port=free_port(),
                     session_dir=recorded, reopen=True, open_at_step=2).start()
-    c = ViserTestClient(app.port)
+    c = ViserTestClient(app.url)
     try:
         wait_ready(c)
         c.wait_for(lambda cl: any(md.startswith("### #2 Evaluation") for md in cl.markdown_texts()), 20,

@@ -61,7 +61,7 @@ def test_viewer_flags_reach_the_model_through_reset_and_over_a_reopened_session(
     with OpenAIChatServer(default=Reply(VIEW_CHOICE)) as server:
         connection = ("--model", "openai/gpt-4o", "--api-base", server.url, "--api-key-env", "FAKE_OPENAI_KEY")
         app = _viewer(*connection, "--image-policy", "original", "--image-format", "jpeg", "--session", str(session))
-        c = ViserTestClient(app.port)
+        c = ViserTestClient(app.url)
         try:
             wait_ready(c)
             row = _settings_row(c, "view_choice")
@@ -80,7 +80,7 @@ def test_viewer_flags_reach_the_model_through_reset_and_over_a_reopened_session(
             app.close()
         # reopened: the recorded JPEG applies, the policy given now goes over the recorded one
         app = _viewer(*connection, "--image-policy", "auto", "--session", str(session))
-        c = ViserTestClient(app.port)
+        c = ViserTestClient(app.url)
         try:
             wait_ready(c)
             row = _settings_row(c, "view_choice")

@@ -40,7 +40,7 @@ def newest_run(tmp_path: Path) -> Path:
 def test_lab_tab_runs_a_variant_matches_the_cli_and_opens_a_flipped_step(tmp_path, openai_server):  # noqa: F811
     openai_server.responder = lambda req: YES if "LENIENT" in (req.messages[0].get("content") or "") else NO
     app = start_app(tmp_path / "session")
-    c = ViserTestClient(app.port)
+    c = ViserTestClient(app.url)
     try:
         wait_ready(c)
         for title in ("### #0 View choice", "### #1 Target selection", "### #2 Evaluation", "### #3 Proposal",
@@ -139,7 +139,7 @@ def test_lab_diff_shows_the_text_the_step_was_asked_with_not_the_one_in_use(tmp_
     openai_server.responder = lambda req: YES if "LENIENT" in (req.messages[0].get("content") or "") else NO
     session = tmp_path / "session"
     app = start_app(session)
-    c = ViserTestClient(app.port)
+    c = ViserTestClient(app.url)
     try:
         wait_ready(c)
         shipped = c.wait_for(lambda cl: cl.value("Template text") or None, 10, "the evaluator template")

@@ -53,7 +53,7 @@ def slider_mark(c: ViserTestClient) -> str | None:
 @pytest.fixture()
 def two_tabs(tmp_path):
     app = start_app(tmp_path / "session")
-    a, b = ViserTestClient(app.port), ViserTestClient(app.port)
+    a, b = ViserTestClient(app.url), ViserTestClient(app.url)
     try:
         wait_ready(a)
         wait_ready(b)
@@ -188,7 +188,7 @@ def test_step_list_slider_and_branches_name_the_same_ids(two_tabs):
 
 def test_hotkeys_are_command_palette_triggers(tmp_path):
     app = start_app(tmp_path / "session")
-    c = ViserTestClient(app.port)
+    c = ViserTestClient(app.url)
     try:
         wait_ready(c)
         assert {v["hotkey"] for v in c.wait_for(lambda cl: len(cl.commands) == 5 and cl.commands, 10,
@@ -218,7 +218,7 @@ def test_hotkeys_are_command_palette_triggers(tmp_path):
 
 def test_status_clears_a_stale_error_after_a_model_change_and_reset_answers_at_once(tmp_path):
     app = start_app(tmp_path / "session")
-    c = ViserTestClient(app.port)
+    c = ViserTestClient(app.url)
     try:
         wait_ready(c)
         # a model this tab cannot use: a notification on this tab names openai/<served-name>; the run has no error
@@ -285,12 +285,12 @@ def titles(c: ViserTestClient) -> list[str]:
 
 def test_a_bug_in_one_tabs_redraw_stops_neither_the_worker_nor_the_other_tab(tmp_path, capfd):
     app = start_app(tmp_path / "session")
-    a = ViserTestClient(app.port)
+    a = ViserTestClient(app.url)
     b = None
     try:
         wait_ready(a)
         (tab_a,) = app.tabs.values()  # the only tab yet: A's
-        b = ViserTestClient(app.port)
+        b = ViserTestClient(app.url)
         wait_ready(b)
 
         def broken(*_args):
@@ -339,11 +339,11 @@ def test_a_failed_command_is_told_to_its_tab_only_and_keeps_its_selection(two_ta
 
 def test_a_page_closed_while_it_opens_leaves_no_tab_behind(tmp_path):
     app = start_app(tmp_path / "session")
-    c = ViserTestClient(app.port)
+    c = ViserTestClient(app.url)
     try:
         wait_ready(c)
         for _ in range(8):  # a fast reload: the page goes before its tab is built
-            ViserTestClient(app.port).close()
+            ViserTestClient(app.url).close()
         c.wait_for(lambda _cl: len(app.server.get_clients()) == 1, 10, "the closed pages are gone")
         c.wait_for(lambda _cl: len(app.tabs) == 1, 10, "one tab for the one page left")
         press_step(c, "### #0 View choice")
@@ -386,7 +386,7 @@ def test_each_event_of_a_step_redraws_each_tab_once(two_tabs, monkeypatch):
 
 def test_drag_preview_and_gizmo_follow_a_new_target_after_reset(tmp_path):
     app = start_app(tmp_path / "session")
-    c = ViserTestClient(app.port)
+    c = ViserTestClient(app.url)
     try:
         wait_ready(c)
 

@@ -23,11 +23,40 @@ import websockets
 import zstandard
 
 
-class ViserTestClient:
-    """Connect to ``ws://host:port`` and mirror what the server shows."""
+def websocket_url(target: Any, host: str = "127.0.0.1") -> str:
+    """The websocket address of a viewer: ``target`` is the URL it printed or its ``.url`` (``http://...
+    /?token=...``: the token goes along), a ViewerApp, or a bare port (a plain viser server, no token)."""
+    if isinstance(target, int):
+        return f"ws://{host}:{target}"
+    url = getattr(target, "url", target)
+    if not str(url).startswith("http://"):
+        raise ValueError(f"expected the viewer's http:// URL, got {url!r}")
+    return "ws://" + str(url)[len("http://"):]
 
-    def __init__(self, port: int, host: str = "127.0.0.1") -> None:
-        self.url = f"ws://{host}:{port}"
+
+def printed_url(stream: Any, timeout: float = 60.0) -> str:
+    """The URL in the ``vlmpose-viewer: serving URL`` line of a viewer subprocess's stdout (text mode)."""
+    found: list[str] = []
+
+    def read() -> None:
+        for line in stream:
+            if line.startswith("vlmpose-viewer: serving "):
+                found.append(line.split()[2])
+                return
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    reader.join(timeout)
+    if not found:
+        raise TimeoutError(f"no 'vlmpose-viewer: serving' line within {timeout:g} s")
+    return found[0]
+
+
+class ViserTestClient:
+    """Connect to a viewer (see :func:`websocket_url` for ``target``) and mirror what the server shows."""
+
+    def __init__(self, target: Any, host: str = "127.0.0.1") -> None:
+        self.url = websocket_url(target, host)
         self.gui: dict[str, dict[str, Any]] = {}
         self.scene: dict[str, dict[str, Any]] = {}
         self.notifications: dict[str, dict[str, Any]] = {}
