@@ -1,6 +1,7 @@
 """vlmpose viewer: a viser web app that watches and steers the loop.
 
-``vlmpose-viewer --scene sample_scenes/kitchen.glb`` prints a URL (127.0.0.1 by default).
+``vlmpose-viewer --scene sample_scenes/kitchen.glb`` prints a URL (127.0.0.1 by default) carrying
+this launch's token; only that page may drive the viewer.
 
 Modules:
 - ``main``: command line, scene loading (bad input -> one line, exit 1), model choice.
@@ -17,6 +18,8 @@ Modules:
 - ``state``: display text of one timeline entry, the step list and the branch tree.
 - ``plots``: per-iteration plots of a chain (target's distance from its final pose, model time per
   call by role, cumulative cost) as uPlot charts on any viser GUI (one tab's or every tab's).
+- ``access``: who may open the websocket: the viewer's own page (``Origin``) with this launch's token
+  (the printed URL carries it; ``--no-token`` drops it); the one patch of viser's handshake.
 - ``recording``: ``--export-recording``: a session as a static folder viser's own client plays.
 
 Each tab's selection stays on the step it chose (it follows the end only when the last step

@@ -6,8 +6,9 @@ from the environment) go. So the websocket handshake is refused (HTTP 403, nothi
 unless
 
 - its ``Origin`` is the page's own: ``http://localhost:PORT``, ``http://127.0.0.1:PORT``,
-  ``http://[::1]:PORT``, or ``http://HOST:PORT`` for a non-loopback ``--host HOST``; a request
-  without ``Origin`` (a non-browser client) passes only with the token; and
+  ``http://[::1]:PORT``, or ``http://HOST:PORT`` for a non-loopback ``--host HOST`` (for
+  ``--host 0.0.0.0`` with a token: the address the page was opened at); a request without
+  ``Origin`` (a non-browser client) passes only with the token; and
 - it carries this launch's token (:func:`new_token`, Jupyter-style): as ``?token=`` on the
   websocket URL (non-browser clients), or as the cookie the page request ``/?token=...`` sets
   (viser's page opens its websocket at ``/`` without the page's query string; a same-origin cookie
@@ -72,6 +73,13 @@ class Guard:
             origins.add(f"http://{url_host(self.host)}:{self.port}")
         return origins
 
+    def _own_page_on_wildcard(self, origin: str, request: Any) -> bool:
+        """Bound to every address (``--host 0.0.0.0``): the page is its own at whatever address it was
+        opened, so ``Origin`` must be the ``Host`` asked for; only with a token (a DNS-rebound page of
+        another site passes this check, and the token is what it lacks)."""
+        return (self.host in WILDCARD_HOSTS and self.token is not None
+                and origin == f"http://{request.headers.get('Host', '')}")
+
     def _token_of(self, request: Any) -> tuple[str | None, str | None]:
         """(token in the URL's query, token in this viewer's cookie) of a request."""
         query = parse_qs(urlsplit(request.path).query).get("token", [None])[0]
@@ -93,7 +101,8 @@ class Guard:
         if len(origins) > 1:
             return "more than one Origin header"
         origin = origins[0] if origins else None
-        if origin is not None and origin not in self.allowed_origins():
+        if origin is not None and origin not in self.allowed_origins() and not self._own_page_on_wildcard(
+                origin, request):
             return f"Origin {origin[:80]!r} is not this viewer's page"
         if self.token is None:
             return None

@@ -171,3 +171,22 @@ def test_browser_opens_the_printed_url_and_without_token_is_told_why(viewer, rec
             page.get_by_text("Step", exact=True).first.wait_for(timeout=30_000)
         finally:
             browser.close()
+
+
+def test_bound_to_every_address_the_page_is_its_own_only_with_the_token(record_property):
+    hostile_case(record_property, GROUP, "--host 0.0.0.0: the page opened at the machine's address passes with "
+                 "the token; with --no-token only loopback pages do")
+    from websockets.datastructures import Headers
+    from websockets.http11 import Request
+
+    from vlmpose_viewer.access import Guard
+
+    def request(path: str, origin: str, host: str) -> Request:
+        return Request(path, Headers({"Host": host, "Origin": origin, "Upgrade": "websocket"}))
+
+    with_token, without = Guard("0.0.0.0", "t" * 43), Guard("0.0.0.0", None)
+    with_token.port = without.port = 8080
+    assert with_token.refusal(request("/?token=" + "t" * 43, "http://10.1.2.3:8080", "10.1.2.3:8080")) is None
+    assert with_token.refusal(request("/?token=" + "t" * 43, "http://evil.example", "10.1.2.3:8080"))
+    assert without.refusal(request("/", "http://10.1.2.3:8080", "10.1.2.3:8080"))
+    assert without.refusal(request("/", "http://127.0.0.1:8080", "127.0.0.1:8080")) is None
