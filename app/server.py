@@ -71,8 +71,8 @@ class ViewerApp:
         self.engines = 0  # engines made so far (start, each Reset)
         self.engine: Any = None
         self.token = access.new_token() if require_token else None  # this launch's; the printed URL carries it
-        self.server, self.access = access.guarded_viser_server(host, port, self.token, label="vlmpose viewer",
-                                                               verbose=verbose)
+        self.server, self.guard = access.guarded_viser_server(host, port, self.token, label="vlmpose viewer",
+                                                              verbose=verbose)
         self._set_initial_camera()
         self.server.on_client_connect(self._on_client_connect)
         self.server.on_client_disconnect(self._on_client_disconnect)

@@ -69,8 +69,8 @@ def open_viewer(tmp_path_factory):
 
 
 def handshake(url: str, origin: str | None = None, cookie: str | None = None) -> int | list:
-    """Open a websocket as a browser page would (``origin``); the HTTP status of a refusal, else the
-    message types of the first frames the server sends (a frame arrives at once: the GUI backlog)."""
+    """Open a websocket as a browser page would (``origin``): the HTTP status of a refusal, else
+    [size of the first frame the server sends] (one arrives at once: the GUI backlog)."""
     async def go() -> int | list:
         headers = {"Cookie": cookie} if cookie else None
         try:
