@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from vlmpose_core.engine.answers import build, is_action, skeleton, summary
+from vlmpose_core.engine.session_header import routing_words
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.engine.vocab import step_answer_kind
 
@@ -55,6 +56,16 @@ def create_engine(scene, instruction: str, model: str, session_dir: Path, config
         if role_options[role] != role_options[first_role] and role in engine.models:
             engine.set_agent(role, spec["model"], **role_options[role])
     return engine
+
+
+def models_to_keep(engine, model: str, command_line: dict) -> dict:
+    """Role -> {"model", "options"} a Reset keeps: each role's model with the options it is made with here
+    (routing only from this process); a role whose recorded routing waits for the person
+    (``Engine.routing_to_confirm``) gets the command line's ``model`` and options instead."""
+    waiting = engine.routing_to_confirm
+    return {role: ({"model": model, "options": dict(command_line)} if role in waiting else
+                   {"model": spec["model"], "options": engine.agent_options(role)})
+            for role, spec in engine.models.items()}
 
 
 def call_settings(options: dict) -> dict:
@@ -172,11 +183,32 @@ def models_markdown(engine, command_line: dict | None = None) -> str:
     flag_of = {opt: flag for flag, _dest, opt, *_rest in AGENT_FLAGS}
     rows = ["| role | model | settings |", "| --- | --- | --- |"]
     for role, spec in engine.models.items():
-        options = with_call_settings(spec.get("options", {}), command_line)
+        options = with_call_settings(engine.agent_options(role), command_line)  # routing: this process's only
         base = options.get("api_base")
         settings = " ".join(f"`{flag_of[key]} {value}`" for key, value in call_settings(options).items())
         rows.append(f"| {role} | `{spec['model']}`{f' @ {base}' if base else ''} | {settings or 'defaults'} |")
-    return "**Models in use** (changes apply from the next step):\n\n" + "\n".join(rows)
+    text = "**Models in use** (changes apply from the next step):\n\n" + "\n".join(rows)
+    if engine.routing_to_confirm:
+        text += ("\n\n**Recorded, not used:** this session was recorded with "
+                 f"`{routing_words(engine.routing_to_confirm)}`. A session's files never choose where requests go: "
+                 "nothing is called until you press **Use this model** (the fields below suggest the recorded "
+                 "model) or start the viewer with these options.")
+    return text
+
+
+def routing_suggestion(engine) -> tuple[str, str, str] | None:
+    """(role choice, model name, API base) the Model tab suggests for a reopened session whose recorded
+    routing this process was not given (``Engine.routing_to_confirm``); None when there is none."""
+    missing = engine.routing_to_confirm
+    if not missing:
+        return None
+    first = next(iter(missing))
+    model = engine.models[first]["model"]
+    base = missing[first].get("api_base") or ""
+    base = str(base[0] if isinstance(base, (list, tuple)) and base else base)
+    same = all(engine.models[r]["model"] == model and missing[r].get("api_base") == missing[first].get("api_base")
+               for r in missing)
+    return ("all roles" if same and len(missing) == len(engine.models) else first), model, base
 
 
 def override_state(engine) -> dict[str, Any]:
@@ -259,11 +291,14 @@ def diff_html(title: str, a: str, b: str, names: tuple[str, str] = ("before", "a
 def lab_model(engine, role: str, name: str = "", api_base: str = "") -> tuple[str, dict]:
     """(model, agent options) for a prompt-lab run of ``role``: the role's model and options in use unless a
     name or an API base is given (a given name drops the role's options, a given API base replaces its own)."""
-    spec = engine.models.get(role) or next(iter(engine.models.values()))
+    role = role if role in engine.models else next(iter(engine.models))
+    spec = engine.models[role]
     model = name.strip() or spec["model"]
-    options = dict(spec.get("options") or {}) if model == spec["model"] else {}
+    options = engine.agent_options(role) if model == spec["model"] else {}  # routing: this process's only
     if api_base.strip():
         options["api_base"] = api_base.strip()
+    elif model == spec["model"]:
+        engine.check_routing(role)  # the recorded routing is not used: the person chooses it first
     return model, options
 
 

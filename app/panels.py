@@ -274,6 +274,13 @@ class Panels:
         self.multiview.value, self.axes.value = bool(config.multiview), bool(config.axes)
         self.euler.value, self.memory.value = bool(config.euler), bool(config.memory)
 
+    def suggest_model(self, suggestion: tuple[str, str, str] | None) -> None:
+        """Fill the Model tab with a reopened session's recorded model and API base (``engine_ops.routing_suggestion``):
+        a suggestion, used only once the person presses Use this model."""
+        if suggestion is None:
+            return
+        self.role.value, self.model_name.value, self.api_base.value = suggestion
+
     def config_changes(self) -> dict[str, Any]:
         """The LoopConfig fields the Run setup tab sets (the others stay as the engine in use has them)."""
         return {"views": int(self.views.value), "size": int(self.size.value), "max_iterations": int(self.max_iter.value),

@@ -247,7 +247,8 @@ class ViewerApp:
         say("Reset", "starting a new run in a new session folder…", error=False)
 
         def factory() -> Any:
-            models = dict(self.engine.models) if self.engine is not None else None
+            engine = self.engine
+            models = None if engine is None else engine_ops.models_to_keep(engine, self.model, self.agent_options)
             return engine_ops.create_engine(self.scene, instruction, self.model, session, config,
                                             agent_options=self.agent_options, scene_args=self.scene_args,
                                             models=models)

@@ -326,6 +326,7 @@ class Tab:
         self.view.sync_names()
         p.set_objects(list(app.scene.names))
         p.show_config(engine.config)
+        p.suggest_model(engine_ops.routing_suggestion(engine))
         self.view.set_target(*engine_ops.target_and_length(engine))
         self.show_template(p.prompt_role.value)
         euler = bool(engine.config.euler)

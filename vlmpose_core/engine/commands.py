@@ -12,7 +12,7 @@ from vlmpose_core.engine import events as ev
 from vlmpose_core.engine.agent import Agent, agent_name, make_agent
 from vlmpose_core.engine.answers import AnswerLimits, AnyAnswer
 from vlmpose_core.engine.records import LoopConfig, StepRecord
-from vlmpose_core.engine.session_header import agent_options_for_disk
+from vlmpose_core.engine.session_header import agent_options_for_disk, routing_words, without_routing
 from vlmpose_core.engine.steps import locked
 from vlmpose_core.engine.steps import to_answer as _to_answer
 from vlmpose_core.engine.vocab import ROLES
@@ -26,12 +26,29 @@ class EngineCommands:
     def agent(self, role: str) -> Agent:
         """The agent playing ``role`` (made from the model in use on first use)."""
         if role not in self._agents:
+            self.check_routing(role)
             self._agents[role] = make_agent(self._log_state.models[role].model, **self._agent_options(role))
         return self._agents[role]
 
+    @locked
+    def check_routing(self, role: str) -> None:
+        """Raise VlmposeError (one line) while ``role`` has recorded routing this process was not given
+        (:attr:`routing_to_confirm`): a session's files never choose where requests go."""
+        if role in self._routing_to_confirm:
+            raise VlmposeError(f"the session's {role} model {self._log_state.models[role].model} was recorded "
+                               f"with {routing_words({role: self._routing_to_confirm[role]})}, and a session's "
+                               "files never choose where requests go: give the option on the command line "
+                               "(or confirm the model in the viewer's Model tab)")
+
     def _agent_options(self, role: str) -> dict[str, Any]:
-        """The options the role's agent is made with: the recorded ones, then those only this process has."""
-        return {**self._log_state.models[role].options, **self._runtime_options.get(role, {})}
+        """The options the role's agent is made with: the recorded ones but their routing
+        (:data:`~vlmpose_core.engine.session_header.ROUTING_OPTIONS`), then those this process has."""
+        return {**without_routing(self._log_state.models[role].options), **self._runtime_options.get(role, {})}
+
+    @locked
+    def agent_options(self, role: str) -> dict[str, Any]:
+        """The options ``role``'s agent is made with in this process (a copy; routing only from this process)."""
+        return self._agent_options(role)
 
     @locked
     def set_agent(self, role: str, agent: Agent | str, **options: Any) -> None:
@@ -52,6 +69,7 @@ class EngineCommands:
             merged = {key: value for key, value in merged.items() if value is not None}
             self._record(ev.SetAgentEvent(role=r, model=name, options=agent_options_for_disk(merged)))
             self._runtime_options[r] = merged  # what is not recorded (a key, an object) stays in this process
+            self._routing_to_confirm.pop(r, None)  # the caller chose this role's routing
             if not isinstance(agent, str):
                 self._agents[r] = agent
 

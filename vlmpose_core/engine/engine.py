@@ -53,7 +53,7 @@ from vlmpose_core.engine.inputs import StepInputs
 from vlmpose_core.engine.records import LoopConfig, StepRecord
 from vlmpose_core.engine.results import EngineResults
 from vlmpose_core.engine.running import StepRunner
-from vlmpose_core.engine.session_header import agent_options_for_disk, jsonable_scene_args
+from vlmpose_core.engine.session_header import agent_options_for_disk, jsonable_scene_args, routing_not_given
 from vlmpose_core.engine.session_scene import check_session_scene, load_session_scene, scene_reference
 from vlmpose_core.engine.steps import InFlight, PendingStep, locked
 from vlmpose_core.engine.vocab import ROLES
@@ -88,6 +88,7 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         self._agents: dict[str, Agent] = dict(agents or {})
         self._given_agents = dict(agents or {})  # the caller's agent objects; a replayed set_agent keeps them
         self._runtime_options: dict[str, dict[str, Any]] = {}  # role -> options not recorded (a key, an object)
+        self._routing_to_confirm: dict[str, dict[str, Any]] = {}  # role -> recorded routing this process lacks
         specs: dict[str, ModelSpec] = {}
         for role in ROLES:
             spec = models.get(role) or models.get("all") or {"model": "heuristic"}
@@ -145,6 +146,13 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         """Role -> ``{"model": name, "options": {...}}`` in use now (a copy)."""
         return {role: {"model": spec.model, "options": dict(spec.options)}
                 for role, spec in self._log_state.models.items()}
+
+    @property
+    def routing_to_confirm(self) -> dict[str, dict[str, Any]]:
+        """Role -> {option: recorded value} of the recorded routing (API base, router file, key variable,
+        cache folder) a reopened session's roles used and this process was not given: such a role makes
+        no agent (so no call) until :meth:`set_agent` chooses its model again (a copy)."""
+        return {role: dict(options) for role, options in self._routing_to_confirm.items()}
 
     @property
     def given_target(self) -> str | None:
@@ -226,12 +234,17 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
 
     @classmethod
     def open(cls, session_dir: str | Path, *, scene=None, agents: Mapping[str, Agent] | None = None,
-             agent_options: Mapping[str, Any] | None = None) -> "Engine":
+             agent_options: Mapping[str, Any] | None = None, prompt_dir: str | Path | None = None) -> "Engine":
         """Reopen a session folder: same state, same branches; a step in flight at a crash is pending again.
 
         scene : the loaded scene (default: loaded again from the recorded scene arguments); objects
             renamed in the session (:meth:`rename_object`) are renamed in it.
-        agent_options : extra options merged into every recorded role's options (e.g. a timeout).
+        agent_options : this process's options, merged into every recorded role's options (e.g. a
+            timeout). The recorded routing (:data:`ROUTING_OPTIONS`: API base, router file, key
+            variable, cache folder) is never used: it comes from here, and a role whose recorded routing
+            is not given here makes no agent until :meth:`set_agent` chooses it
+            (:attr:`routing_to_confirm`).
+        prompt_dir : this process's prompt folder (the recorded ``prompt_dir`` is never read).
         """
         from vlmpose_core.engine.prompts import PromptSet
         from vlmpose_core.engine.session import Session
@@ -259,7 +272,7 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         engine = cls(scene, head["instruction"], models=models, agents=agents,
                      config=LoopConfig.from_json(head["config"]), target=originals.get(target, target),
                      related=[originals.get(n, n) for n in head.get("related") or []], session=None,
-                     prompts=PromptSet(directory=head.get("prompt_dir")))
+                     prompts=PromptSet(directory=prompt_dir))
         for event in legacy:
             engine._apply(event)
         for line, data in session.numbered_events():
@@ -272,7 +285,10 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
                                    "(restore the file, or remove that line and the ones after it)") from None
         engine._agents.update(engine._given_agents)
         for role in ROLES:  # e.g. a longer timeout for this process; never recorded
-            engine._runtime_options[role] = {**engine._runtime_options.get(role, {}), **(agent_options or {})}
+            engine._runtime_options[role] = dict(agent_options or {})
+        engine._routing_to_confirm = {role: options for role, options in
+                                      routing_not_given(engine.models, agent_options or {}).items()
+                                      if role not in engine._given_agents}
         engine.session = session
         return engine
 

@@ -91,12 +91,12 @@ class StepRunner:
                 if given is None and pending.waits_for_person:
                     raise VlmposeError(f"the {pending.kind} step waits for a person's answer "
                                        f"(model 'human'); give it with step(answer=...)")
+                if given is None:
+                    agent = self.agent(pending.role)  # one that cannot be made (e.g. routing to confirm): nothing written
                 self._fill_inputs(rec, pending)
                 if given is not None:
                     rec.model, rec.answer = by, given
                     rec.override = Override(by=by, answer=given)
-                else:
-                    agent = self.agent(pending.role)
         if agent is not None:  # the model call, outside the lock; a stop request abandons it
             try:
                 reply = flight.call(lambda: agent.answer(pending.request))

@@ -12,9 +12,11 @@ from typing import Any, Mapping
 
 from pydantic import BaseModel, ConfigDict, ValidationError
 
+from vlmpose_core.engine.agent import is_builtin
 from vlmpose_core.engine.records import LoopConfig
+from vlmpose_core.engine.vocab import ROLES
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.secrets import looks_like_key, redact_deep
+from vlmpose_core.secrets import looks_like_key, redact, redact_deep
 
 SESSION_VERSION = 2
 READABLE_VERSIONS = (1, 2)
@@ -22,6 +24,46 @@ READABLE_VERSIONS = (1, 2)
 HEADER_FILE = "session.json"
 SECRET_OPTION_WORDS = ("api_key", "authorization", "header", "token", "secret", "password")
 """Agent options whose name contains one of these are never written (api_key_env is allowed)."""
+
+
+ROUTING_OPTIONS = frozenset({"api_base", "router", "api_key_env", "cache_dir"})
+"""Agent options that choose where a request goes, which key it carries or which files are read and
+written. A session records them (the record) but they are never taken from a session's files: they
+come from this process (its command line, the viewer's Model tab). Each is the flag ``--<name>``."""
+ENDPOINT_OPTIONS = frozenset({"api_base", "router"})
+"""Either of these names the endpoints: one given on the command line covers a recorded other."""
+
+
+def without_routing(options: Mapping[str, Any]) -> dict[str, Any]:
+    """``options`` without :data:`ROUTING_OPTIONS` (what a session's recorded options may still choose)."""
+    return {key: value for key, value in options.items() if key not in ROUTING_OPTIONS}
+
+
+def routing_not_given(models: Mapping[str, Mapping[str, Any]], given: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+    """Role -> {routing option: recorded value} for each routing option a role's recorded options hold
+    and ``given`` (this process's options) does not; built-in agents (heuristic ...) call nothing, so skipped."""
+    missing: dict[str, dict[str, Any]] = {}
+    for role, spec in models.items():
+        if is_builtin(str(spec.get("model", ""))):
+            continue
+        for key, value in (spec.get("options") or {}).items():
+            covered = ENDPOINT_OPTIONS if key in ENDPOINT_OPTIONS else {key}
+            if key in ROUTING_OPTIONS and value not in (None, "", []) and not any(given.get(k) for k in covered):
+                missing.setdefault(role, {})[key] = value
+    return missing
+
+
+def routing_words(missing: Mapping[str, Mapping[str, Any]]) -> str:
+    """``missing`` (:func:`routing_not_given`) as flags with their recorded values (redacted), e.g.
+    ``--api-base http://host/v1 (evaluator, proposer)`` (no roles named when it is every role)."""
+    roles_of: dict[tuple[str, str], list[str]] = {}
+    for role, options in missing.items():
+        for key, value in options.items():
+            shown = " ".join(map(str, value)) if isinstance(value, (list, tuple)) else str(value)
+            roles_of.setdefault((key, redact(shown)), []).append(role)
+    return "; ".join(f"--{key.replace('_', '-')} {shown}"
+                     + ("" if set(roles) == set(ROLES) else f" ({', '.join(roles)})")
+                     for (key, shown), roles in roles_of.items())
 
 
 def agent_options_for_disk(options: Mapping[str, Any]) -> dict[str, Any]:

@@ -131,7 +131,7 @@ def run(args: argparse.Namespace) -> int:
         make_agent(name, **options)
     resumed = Session.exists(out)
     if resumed:
-        engine = Engine.open(out, scene=scene, agent_options=options)
+        engine = Engine.open(out, scene=scene, agent_options=options, prompt_dir=args.prompts)
     else:
         engine = Engine.create(scene, instruction, model=args.model, role_models=role_models,
                                agent_options=options, config=config, target=args.target, related=args.related,
@@ -159,9 +159,10 @@ def _prepare(engine, args: argparse.Namespace, out: Path, scene, instruction: st
     from vlmpose_core.engine.session_scene import embed_scene
     from vlmpose_core.engine.vocab import ROLES
     from vlmpose_core.errors import VlmposeError
+    from vlmpose_core.secrets import redact
 
     if resumed:
-        if engine.instruction != instruction:
+        if engine.instruction not in (instruction, redact(instruction)):  # stored redacted: a key in it is not kept
             raise VlmposeError(f"--out {out} holds a session for another instruction "
                                f"(\"{engine.instruction}\"); choose another --out to start a new one")
         _check_resume_settings(engine, out, scene, config, {**{r: args.model for r in engine.models}, **role_models},
@@ -209,10 +210,11 @@ def _drive(engine, scene) -> tuple[dict, bool]:
 
 def _check_resume_settings(engine, out: Path, scene, config, models: dict, args: argparse.Namespace) -> None:
     """Resuming continues the recorded run: refuse a different frame, scene arguments, loop settings,
-    models, prompt folder or given target/related objects."""
+    models, prompt folder or given target/related objects, and recorded routing (API base, router file,
+    key variable, cache folder) the command line does not give again."""
     from vlmpose_core.errors import VlmposeError
     from vlmpose_core.cli.scene_args import scene_args_of
-    from vlmpose_core.engine.session_header import jsonable_scene_args
+    from vlmpose_core.engine.session_header import jsonable_scene_args, routing_words
 
     header = engine.session.header if engine.session is not None else {}
     recorded = header.get("frame")
@@ -240,6 +242,11 @@ def _check_resume_settings(engine, out: Path, scene, config, models: dict, args:
         engine.close()
         raise VlmposeError(f"--out {out} holds a session recorded with {'; '.join(problems)}; run again with the "
                            "same settings to resume it, or choose another --out to start a new run")
+    if engine.routing_to_confirm:  # a session's files never choose where requests go or which files are used
+        engine.close()
+        raise VlmposeError(f"--out {out} holds a session recorded with {routing_words(engine.routing_to_confirm)}, "
+                           "which this command line does not give; a session's files never choose where requests "
+                           "go: give the same options again to resume it (nothing was called)")
 
 
 def _write_result(engine, scene, *, status: str | None = None, error: str | None = None) -> dict:
