@@ -165,8 +165,9 @@ def test_a_planted_cache_dir_is_neither_written_nor_read(attacker, kitchen_path,
 
 def test_prompts_list_and_compare_use_neither_the_recorded_prompt_folder_nor_routing(attacker, kitchen_path, tmp_path,
                                                                                     capfd, record_property):
-    hostile_case(record_property, GROUP, "session.json names a prompt_dir outside the session and a set_agent names the "
-                 "attacker's api_base; prompts list and compare read neither, compare calls only the --api-base given")
+    hostile_case(record_property, GROUP, "session.json names a prompt_dir outside the session and a set_agent names "
+                 "the attacker's api_base; prompts list and compare read neither, compare calls only the --api-base "
+                 "given")
     out = tmp_path / "shared"
     _victim_session(kitchen_path, out, capfd)
     outside = tmp_path / "outside-prompts"
@@ -217,8 +218,7 @@ def test_the_viewer_suggests_the_recorded_api_base_and_calls_nothing_until_the_p
         with OpenAIServer(default=Reply(json.dumps(MOVE))) as own:
             c.set_value("API base", own.url)
             c.click("Use this model")
-            c.wait_for(lambda cl: any("Model changed" in str(n) for n in getattr(cl, "notifications", [])) or
-                       app.engine.routing_to_confirm == {}, 20, "the person's model in use")
+            c.wait_for(lambda cl: app.engine.routing_to_confirm == {}, 20, "the person's model in use")
             c.click("Step")
             c.wait_for(lambda cl: len(own.requests) >= 1, 60, "the step's call to the person's server")
             assert "authorization" not in own.requests[0].headers or KEY not in own.requests[0].headers["authorization"]

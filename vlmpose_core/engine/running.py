@@ -92,7 +92,7 @@ class StepRunner:
                     raise VlmposeError(f"the {pending.kind} step waits for a person's answer "
                                        f"(model 'human'); give it with step(answer=...)")
                 if given is None:
-                    agent = self.agent(pending.role)  # one that cannot be made (e.g. routing to confirm): nothing written
+                    agent = self.agent(pending.role)  # cannot be made (routing to confirm ...): nothing written
                 self._fill_inputs(rec, pending)
                 if given is not None:
                     rec.model, rec.answer = by, given
