@@ -205,7 +205,7 @@ def test_the_viewer_suggests_the_recorded_api_base_and_calls_nothing_until_the_p
     _edit_header(out, api_base=attacker.url, api_key_env="VICTIM_KEY")
     args = build_parser().parse_args(["--session", str(out), "--model", MODEL, "--port", str(free_port())])
     app = _build_app(args).start()
-    c = ViserTestClient(app.port)
+    c = ViserTestClient(app.url)
     try:
         wait_ready(c)
         c.wait_for(lambda cl: any("Recorded, not used" in md and attacker.url in md for md in cl.markdown_texts()),
@@ -244,7 +244,7 @@ def test_the_viewer_with_its_own_api_base_never_uses_a_replayed_set_agent_s_even
         args = build_parser().parse_args(["--session", str(out), "--model", MODEL, "--api-base", own.url,
                                           "--port", str(free_port())])
         app = _build_app(args).start()
-        c = ViserTestClient(app.port)
+        c = ViserTestClient(app.url)
         try:
             wait_ready(c)
             assert not any("Recorded, not used" in md for md in c.markdown_texts())
