@@ -21,6 +21,7 @@ DEFAULT_INSTRUCTIONS = {
 def build_parser() -> argparse.ArgumentParser:
     from vlmpose_core.cli.commands.loop_options import add_model_arguments
     from vlmpose_core.cli.scene_args import add_scene_arguments
+    from vlmpose_core.engine.records import LoopConfig
 
     parser = argparse.ArgumentParser(
         prog="vlmpose-viewer",
@@ -35,9 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="session folder: reopened if it holds a session, else created")
     parser.add_argument("--step", type=int, default=None, metavar="N",
                         help="with --session: open the timeline at step N (the #N the timeline shows)")
-    parser.add_argument("--max-iterations", type=int, default=5)
-    parser.add_argument("--views", type=int, default=10)
-    parser.add_argument("--size", type=int, default=1024)
+    parser.add_argument("--max-iterations", type=int, default=LoopConfig.max_iterations)
+    parser.add_argument("--views", type=int, default=LoopConfig.views)
+    parser.add_argument("--size", type=int, default=LoopConfig.size)
     parser.add_argument("--verbose", action="store_true", help="print viser's connection log")
     parser.add_argument("--export-recording", metavar="OUT_DIR", default=None,
                         help="with --session: write the session as a static folder a browser plays without "

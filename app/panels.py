@@ -18,6 +18,8 @@ from typing import Any, Callable
 import numpy as np
 from viser._messages import GuiSliderMark  # the slider's marks (viser sets them only at creation)
 
+from vlmpose_core.engine.records import LOOP_BOUNDS
+
 from .lab_panel import LabPanel
 from .plots import PlotsPanel
 from .state import MODEL_PRESETS, ROLE_CHOICES, TEMPLATE_CHOICES, EntryView
@@ -88,11 +90,11 @@ class Panels:
             self.plots = PlotsPanel(gui)
         with tabs.add_tab("Run setup"):
             self.instruction = gui.add_text("Instruction", instruction, multiline=True)
-            self.max_iter = gui.add_number("Max iterations", int(config.max_iterations), min=0,
-                                           max=max(50, int(config.max_iterations)), step=1)
-            self.views = gui.add_number("Views", int(config.views), min=1, max=max(24, int(config.views)), step=1)
-            self.size = gui.add_number("Image size", int(config.size), min=64, max=max(2048, int(config.size)),
-                                       step=32)
+            (it_low, it_high), (v_low, v_high), (s_low, s_high) = (LOOP_BOUNDS[k] for k in ("max_iterations", "views",
+                                                                                            "size"))
+            self.max_iter = gui.add_number("Max iterations", int(config.max_iterations), min=it_low, max=it_high, step=1)
+            self.views = gui.add_number("Views", int(config.views), min=v_low, max=v_high, step=1)
+            self.size = gui.add_number("Image size", int(config.size), min=s_low, max=s_high, step=32)
             self.multiview = gui.add_checkbox("Multi-view", bool(config.multiview))
             self.axes = gui.add_checkbox("Coordinate overlay", bool(config.axes))
             self.euler = gui.add_checkbox("Euler rotation", bool(config.euler))

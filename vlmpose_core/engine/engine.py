@@ -50,7 +50,7 @@ from vlmpose_core.engine.chain import ChainState
 from vlmpose_core.engine.commands import EngineCommands
 from vlmpose_core.engine.events import LogState, ModelSpec, apply_event
 from vlmpose_core.engine.inputs import StepInputs
-from vlmpose_core.engine.records import LoopConfig, StepRecord
+from vlmpose_core.engine.records import LoopConfig, StepRecord, pose_reach
 from vlmpose_core.engine.results import EngineResults
 from vlmpose_core.engine.running import StepRunner
 from vlmpose_core.engine.session_header import agent_options_for_disk, jsonable_scene_args
@@ -262,9 +262,12 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
                      prompts=PromptSet(directory=head.get("prompt_dir")))
         for event in legacy:
             engine._apply(event)
+        reach = pose_reach(scene)
         for line, data in session.numbered_events():
             try:
                 event = ev.parse_event(data)
+                if isinstance(event, ev.StepEvent):
+                    event.record.check_poses(reach)  # finite, rigid, within the scene's scale
                 if event is not None:  # an event type this version does not know: skipped
                     engine._apply(event)
             except VlmposeError as exc:

@@ -8,6 +8,7 @@ is reported by field instead of failing later.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any, Literal, Mapping
 
@@ -36,6 +37,32 @@ def _validated(cls: type, data: dict[str, Any], what: str):
         raise VlmposeError(f"the {what} is malformed: {problems}") from None
 
 
+LOOP_BOUNDS: dict[str, tuple[int, int]] = {"views": (1, 360), "size": (32, 4096), "max_iterations": (0, 100)}
+"""Allowed (lowest, highest) of the numeric loop settings: the one definition the CLI (``--views``,
+``--size``, ``--max-iterations``), a session header's ``config`` and the viewer's fields all use."""
+_OPTION_OF = {"views": "--views", "size": "--size", "max_iterations": "--max-iterations"}
+
+
+def check_loop_bound(name: str, value: Any) -> None:
+    """Refuse (one line) a value of ``views``, ``size`` or ``max_iterations`` outside :data:`LOOP_BOUNDS`."""
+    low, high = LOOP_BOUNDS[name]
+    if not low <= int(value) <= high:
+        unit = " pixels" if name == "size" else ""
+        raise VlmposeError(f"{_OPTION_OF[name]} must be between {low} and {high}{unit}, got {value}")
+
+
+POSE_REACH_SCENES = 1000.0
+"""A recorded pose's translation may reach this many scene sizes beyond the scene's box (far more than
+any run of actions moves: each is at most ``MAX_TRANSLATION_UNITS`` axis lengths)."""
+
+
+def pose_reach(scene) -> float:
+    """How far from the world origin a recorded pose of ``scene`` may put an object (see :data:`POSE_REACH_SCENES`)."""
+    box = np.asarray(scene.aabb(), dtype=float)
+    size = float(np.ptp(box, axis=0).max()) if np.isfinite(box).all() else 1.0
+    return float(np.abs(box).max() if np.isfinite(box).all() else 0.0) + POSE_REACH_SCENES * max(size, 1e-3)
+
+
 @dataclass
 class LoopConfig:
     """Everything that shapes a run besides scene, instruction and models.
@@ -61,12 +88,10 @@ class LoopConfig:
     final_check: bool = False
 
     def __post_init__(self) -> None:
-        if int(self.views) < 1:
-            raise VlmposeError(f"--views must be at least 1, got {self.views}")
-        if int(self.size) < 32:
-            raise VlmposeError(f"--size must be at least 32 pixels, got {self.size}")
-        if int(self.max_iterations) < 0:
-            raise VlmposeError(f"--max-iterations must be 0 or more, got {self.max_iterations}")
+        for name in LOOP_BOUNDS:
+            check_loop_bound(name, getattr(self, name))
+        if not math.isfinite(float(self.elevation_deg)) or abs(float(self.elevation_deg)) > 90:
+            raise VlmposeError(f"the camera elevation must be a finite angle within ±90 degrees, got {self.elevation_deg}")
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -78,6 +103,13 @@ class LoopConfig:
             raise VlmposeError(f"the loop settings must be a JSON object, got {type(data).__name__}")
         names = {f.name for f in dataclasses.fields(cls)}
         return _validated(cls, {k: v for k, v in data.items() if k in names}, "loop settings")
+
+
+def _check_image_name(name: str) -> None:
+    """An image name of a step record is a plain file name (of ``images/``): no folder, no ``..``."""
+    if not name or name in (".", "..") or "/" in name or "\\" in name or "\0" in name:
+        raise VlmposeError(f"the step record names the image {name[:80]!r}, which is not a file name inside the "
+                           "session's images/ folder (an absolute name or a path leading out)")
 
 
 @dataclass
@@ -180,7 +212,27 @@ class StepRecord:
                 kwargs["override"] = Override.from_json(kind, kwargs["override"])
         except (VlmposeError, KeyError, TypeError, ValueError, AttributeError) as exc:
             raise VlmposeError(f"the step record's answer is malformed ({str(exc).splitlines()[0][:160]})") from None
-        return _validated(cls, kwargs, "step record")
+        record = _validated(cls, kwargs, "step record")
+        for name in record.image_files:
+            _check_image_name(name)
+        return record
+
+    def check_poses(self, reach: float) -> None:
+        """Refuse (one line) a recorded pose that is not a rigid (4, 4) transform of finite numbers whose
+        translation stays within ``reach`` (:func:`pose_reach` of the scene) of the world origin."""
+        for name in ("pose_before", "pose_after"):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            m = np.asarray(value, dtype=float)
+            if m.shape != (4, 4) or not np.isfinite(m).all():
+                raise VlmposeError(f"the step record's {name} is not a (4, 4) matrix of finite numbers")
+            if np.abs(m[:3, :3]).max() > 1.0 + 1e-3 or np.abs(m[3] - (0, 0, 0, 1)).max() > 1e-6:
+                raise VlmposeError(f"the step record's {name} is not a rigid transform (rotation entries within ±1, "
+                                   "last row 0 0 0 1)")
+            if np.abs(m[:3, 3]).max() > reach:
+                raise VlmposeError(f"the step record's {name} moves the object {np.abs(m[:3, 3]).max():.3g} from the "
+                                   f"origin, beyond the {reach:.3g} a scene of this size allows")
 
     def usage(self) -> dict[str, Any]:
         """What the step's model calls cost, summed over its attempts (re-asks included).

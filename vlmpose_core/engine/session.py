@@ -45,6 +45,8 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 
+from vlmpose_core.engine.session_files import (MAX_EVENTS_BYTES, MAX_IMAGE_BYTES, MAX_LINE_BYTES, SessionFileError,
+                                               TooDeep, confined, json_value, read_limited)
 from vlmpose_core.engine.session_header import HEADER_FILE, SESSION_VERSION, clean_header, read_header
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.secrets import redact_deep
@@ -166,7 +168,11 @@ class Session:
         if held is None:
             import fcntl
 
-            fh = open(self.root / LOCK_FILE, "a+b")
+            try:  # never through a link: a session from elsewhere cannot make this create a file outside it
+                fh = os.fdopen(os.open(self.root / LOCK_FILE, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644), "r+b")
+            except OSError as exc:
+                raise VlmposeError(f"cannot open {self.root / LOCK_FILE} ({exc.strerror or exc}); it must be a "
+                                   "plain file of the session (delete it if it is a link)") from None
             try:
                 fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError:
@@ -191,24 +197,23 @@ class Session:
         path = self.root / EVENTS_FILE
         if not path.is_file():
             return
-        data = path.read_bytes()
-        keep = data.rfind(b"\n") + 1
-        tail = data[keep:]
-        if not tail:
+        keep, size, tail = _last_line_start(path)
+        if keep == size:
             return
-        if _event_or_none(tail) is not None:
+        if size - keep <= MAX_LINE_BYTES and _event_or_none(tail) is not None:
             _append_synced(path, b"\n")
             return
         backup = path.with_name(f"{EVENTS_FILE}.torn-{time.strftime('%Y%m%d-%H%M%S')}")
         while backup.exists():
             backup = backup.with_name(backup.name + "+")
-        atomic_write_bytes(backup, tail)
+        atomic_write_bytes(backup, tail)  # at most MAX_LINE_BYTES: a longer tail is no line of an event
         with path.open("r+b") as fh:
             fh.truncate(keep)
             fh.flush()
             os.fsync(fh.fileno())
-        self.repaired = (f"cut a torn last line ({len(tail)} bytes, what a crash or a full disk leaves) from "
-                         f"{path}; the cut bytes are in {backup.name}")
+        kept = "" if len(tail) == size - keep else f" (its first {len(tail):,} kept)"
+        self.repaired = (f"cut a torn last line ({size - keep} bytes, what a crash or a full disk leaves) from "
+                         f"{path}; the cut bytes are in {backup.name}{kept}")
         print(f"vlmpose: {self.repaired}", file=sys.stderr, flush=True)
 
     def repair(self) -> str | None:
@@ -277,12 +282,14 @@ class Session:
         if not path.is_file():
             raise VlmposeError(f"{root} is not a vlmpose session (no {HEADER_FILE}); pass a folder written by "
                                "'vlmpose run --out' or the viewer")
-        header = read_header(path)
+        header = read_header(confined(root, ".", HEADER_FILE, "session header"))
         session = cls(root, clean_header(header))
         session._scrub_header = session.header != header
         events = root / EVENTS_FILE
-        if events.is_file():
-            session._records, session._lines_read = parse_events(events.read_bytes(), events)
+        if events.is_file() or events.is_symlink():
+            confined(root, ".", EVENTS_FILE, "session events file")
+            session._records, session._lines_read = parse_events(
+                read_limited(events, MAX_EVENTS_BYTES, "session events file"), events)
         return session
 
     def events(self) -> Iterator[dict[str, Any]]:
@@ -323,7 +330,8 @@ class Session:
         atomic_write_json(self.root / HEADER_FILE, self.header)
 
     def image_path(self, name: str) -> Path:
-        return self.root / IMAGES_DIR / name
+        """Where image ``name`` is: inside ``images/`` (a name leading out of it is refused in one line)."""
+        return confined(self.root, IMAGES_DIR, name, "session image")
 
     def write_image(self, name: str, rgb: np.ndarray) -> str:
         """Save an (H, W, 3) uint8 image as PNG under ``images/``; returns its name.
@@ -365,14 +373,19 @@ class Session:
                 raise _image_error(path, exc) from None
 
     def read_image(self, name: str) -> np.ndarray:
-        """(H, W, 3) uint8 image recorded under ``name``."""
-        from PIL import Image
+        """(H, W, 3) uint8 image recorded under ``name`` (a regular file inside ``images/``, bounded)."""
+        import io
+
+        from PIL import Image, UnidentifiedImageError
 
         path = self.image_path(name)
-        if not path.is_file():
-            raise VlmposeError(f"session image {path} is missing")
-        with Image.open(path) as im:
-            return np.asarray(im.convert("RGB"))
+        data = read_limited(path, MAX_IMAGE_BYTES, "session image")
+        try:
+            with Image.open(io.BytesIO(data)) as im:
+                return np.asarray(im.convert("RGB"))
+        except (UnidentifiedImageError, Image.DecompressionBombError, OSError, ValueError) as exc:
+            raise SessionFileError(f"session image {path} is not a readable image ({exc}); restore it from a "
+                                   "copy of the session") from None
 
     def write_json(self, name: str, data: Any) -> Path:
         self._writable()
@@ -406,10 +419,41 @@ def _append_synced(path: Path, data: bytes) -> None:
 def _event_or_none(line: bytes) -> dict[str, Any] | None:
     """The JSON object on one line of ``steps.jsonl``, or None if the line is not one."""
     try:
-        value = json.loads(line)
-    except ValueError:  # JSONDecodeError, and UnicodeDecodeError for bytes that are not UTF-8
+        value = json_value(line)
+    except ValueError:  # JSONDecodeError, UnicodeDecodeError for bytes that are not UTF-8, nesting too deep
         return None
     return value if isinstance(value, dict) else None
+
+
+def _why_not(line: bytes) -> str:
+    """`` (nested deeper than N levels)`` when that is why ``line`` is refused, else ``""``."""
+    try:
+        json_value(line)
+    except TooDeep as exc:
+        return f" ({exc})"
+    except ValueError:
+        pass
+    return ""
+
+
+def _last_line_start(path: Path) -> tuple[int, int, bytes]:
+    """(offset after the last newline of ``path``, its size, at most MAX_LINE_BYTES of the bytes from there).
+
+    Read backwards in chunks, so a file is never read whole here.
+    """
+    with path.open("rb") as fh:
+        size = end = fh.seek(0, os.SEEK_END)
+        keep = 0
+        while end > 0:
+            start = max(0, end - (1 << 20))
+            fh.seek(start)
+            found = fh.read(end - start).rfind(b"\n")
+            if found >= 0:
+                keep = start + found + 1
+                break
+            end = start
+        fh.seek(keep)
+        return keep, size, fh.read(min(size - keep, MAX_LINE_BYTES))
 
 
 def parse_events(data: bytes, path: Path) -> tuple[list[tuple[int, dict[str, Any]]], int]:
@@ -423,15 +467,19 @@ def parse_events(data: bytes, path: Path) -> tuple[list[tuple[int, dict[str, Any
     tail = lines.pop()  # b"" when the file ends with a newline
     records: list[tuple[int, dict[str, Any]]] = []
     for number, line in enumerate(lines, 1):
+        if len(line) > MAX_LINE_BYTES:
+            raise SessionFileError(f"{path} line {number} is {len(line):,} bytes, longer than the {MAX_LINE_BYTES:,} "
+                                   "an event may take (the file is damaged or was made so); restore it from a copy, "
+                                   "or start anew in another folder")
         if not line.strip():
             continue
         event = _event_or_none(line)
         if event is None:
-            raise VlmposeError(f"{path} line {number} is not a JSON object (the file is damaged); restore it "
+            raise VlmposeError(f"{path} line {number} is not a JSON object{_why_not(line)} (the file is damaged); restore it "
                                f"from a copy, or delete line {number} and the lines after it to go back to the "
                                "steps before, or start anew in another folder")
         records.append((number, event))
-    event = _event_or_none(tail) if tail.strip() else None
+    event = _event_or_none(tail) if tail.strip() and len(tail) <= MAX_LINE_BYTES else None
     if event is not None:
         records.append((len(lines) + 1, event))
         return records, len(lines) + 1

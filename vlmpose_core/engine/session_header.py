@@ -6,13 +6,13 @@ the field; :func:`clean_header` is what every header write goes through.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any, Mapping
 
 from pydantic import BaseModel, ConfigDict, ValidationError
 
 from vlmpose_core.engine.records import LoopConfig
+from vlmpose_core.engine.session_files import MAX_HEADER_BYTES, json_value, read_limited
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.secrets import looks_like_key, redact_deep
 
@@ -112,9 +112,7 @@ def read_header(path: Path) -> dict[str, Any]:
     """
     damaged = f"restore {HEADER_FILE} from a copy, or start a new session in another folder"
     try:
-        header = json.loads(path.read_bytes())
-    except OSError as exc:
-        raise VlmposeError(f"{path} cannot be read ({exc.strerror or exc})") from None
+        header = json_value(read_limited(path, MAX_HEADER_BYTES, "session header"))
     except ValueError as exc:
         raise VlmposeError(f"{path} is not JSON ({exc}); the session header is damaged: {damaged}") from None
     if not isinstance(header, dict):

@@ -13,11 +13,13 @@ import hashlib
 import json
 import os
 import shutil
+import stat
 import tempfile
 from pathlib import Path
 from typing import Any, Mapping
 
 from vlmpose_core.engine.session import Session
+from vlmpose_core.engine.session_files import SessionFileError, check_regular, confined
 from vlmpose_core.errors import VlmposeError
 
 SCENE_DIR = "scene"
@@ -106,26 +108,85 @@ def resolve_session_scene(header: Mapping[str, Any], root: Path) -> Path | None:
     info = header.get("scene") or {}
     ref = info.get("ref") or {}
     recorded = (info.get("args") or {}).get(ref.get("arg") or _scene_arg(info.get("args"))) or info.get("source")
-    candidates = [root / ref["embedded"] if ref.get("embedded") else None,
-                  root / ref["relative"] if ref.get("relative") else None,
-                  Path(ref["path"]) if ref.get("path") else None,
-                  Path(recorded) if recorded else None]
-    existing: list[Path] = []
-    for path in candidates:
-        if path is not None and path.exists() and path.resolve() not in [p.resolve() for p in existing]:
-            existing.append(path)
-    if not ref.get("sha256"):
-        return existing[0] if existing else (Path(recorded) if recorded else None)
+    candidates = [lambda: _embedded_copy(root, ref["embedded"]) if ref.get("embedded") else None,
+                  lambda: _outside_scene(root / _name(ref["relative"], "scene.ref.relative"))
+                  if ref.get("relative") else None,
+                  lambda: _outside_scene(Path(_name(ref["path"], "scene.ref.path"))) if ref.get("path") else None,
+                  lambda: _outside_scene(Path(_name(recorded, "scene path"))) if recorded else None]
+    seen: list[Path] = []
     first_mismatch = None
-    for path in existing:
+    for candidate in candidates:  # one by one: nothing after the first match is looked at
+        path = candidate()
+        if path is None or path.resolve() in seen:
+            continue
+        seen.append(path.resolve())
+        if not ref.get("sha256"):
+            return path
         found = scene_hash(path, root)
         if found == ref["sha256"]:
             return path
         first_mismatch = first_mismatch or (path, found)
+    if not ref.get("sha256"):
+        return Path(_name(recorded, "scene path")) if recorded else None
     if first_mismatch is not None:
         raise _changed(root, first_mismatch[0], ref["sha256"], first_mismatch[1])
     raise VlmposeError(f"the scene of session {root} is not at {ref.get('path')} any more (nor embedded in the "
                        "session); pass it with --scene, or re-record with --embed-scene to keep it in the session")
+
+
+MAX_SCENE_FILE_BYTES = 8 << 30
+"""Largest single scene file a session may name (a big scanned mesh is a few GB)."""
+SCENE_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".stl", ".off")
+"""File scenes a session may name (``load_scene``'s formats); folders are OBJ, RGB-D or Open6DOR scenes."""
+
+
+def _name(value: Any, field: str) -> str:
+    if not isinstance(value, str) or not value or "\0" in value:
+        raise SessionFileError(f"the session header's {field} {str(value)[:80]!r} is not a path; the session "
+                               "header is damaged: restore it from a copy")
+    return value
+
+
+def _embedded_copy(root: Path, name: Any) -> Path:
+    """The embedded scene ``name`` (``scene/...``), confined to ``<root>/scene/``, every file in it regular."""
+    name = _name(name, "scene.ref.embedded")
+    if not name.startswith(SCENE_DIR + "/"):
+        raise SessionFileError(f"the session's embedded scene {name!r} is not inside {Path(root) / SCENE_DIR}; the "
+                               "session header is damaged or was made to read other files: use another copy")
+    path = confined(root, SCENE_DIR, name.removeprefix(SCENE_DIR + "/"), "the session's embedded scene")
+    if not path.exists():
+        raise SessionFileError(f"the session's embedded scene {path} is missing; restore the session folder from "
+                               "a copy, or pass the scene with --scene")
+    _check_tree(path, (Path(root) / SCENE_DIR).resolve(), "the session's embedded scene")
+    return path
+
+
+def _outside_scene(path: Path) -> Path | None:
+    """A scene path the header names outside the session, if it exists: a folder, or a regular scene file
+    (a FIFO, device, a file of no scene format such as ``/etc/shadow`` is refused, never opened)."""
+    if not path.exists():
+        return None
+    if path.is_dir():
+        _check_tree(path, None, "the session's scene")
+        return path
+    if path.suffix.lower() not in SCENE_SUFFIXES:
+        raise SessionFileError(f"the session's scene {path} is not a scene file ({', '.join(SCENE_SUFFIXES)} or a "
+                               "folder); the session header is damaged or was made to read other files: pass the "
+                               "scene with --scene, or use another copy of the session")
+    check_regular(path, path.stat(), MAX_SCENE_FILE_BYTES, "the session's scene")
+    return path
+
+
+def _check_tree(folder: Path, inside: Path | None, what: str) -> None:
+    """Refuse a scene folder holding anything but folders and regular files (or, with ``inside``, a link out)."""
+    for item in [folder, *folder.rglob("*")]:
+        if inside is not None and not item.resolve().is_relative_to(inside):
+            raise SessionFileError(f"{what} {item} is a link to {item.resolve()}, outside {inside}; the session "
+                                   "folder is damaged or was made to read other files: use another copy")
+        mode = item.stat().st_mode
+        if not (stat.S_ISDIR(mode) or stat.S_ISREG(mode)):
+            raise SessionFileError(f"{what} {item} is not a regular file (a FIFO, device or socket); the session "
+                                   "folder is damaged or was made so: use another copy")
 
 
 def check_session_scene(header: Mapping[str, Any], root: Path, scene_source: str | Path | None) -> None:
@@ -146,7 +207,9 @@ def session_scene_args(header: Mapping[str, Any], root: Path, path: Path | None 
     if path is ...:
         path = resolve_session_scene(header, root)
     if args and path is not None:
-        args[(info.get("ref") or {}).get("arg") or _scene_arg(args)] = str(path)
+        key = (info.get("ref") or {}).get("arg") or _scene_arg(args)
+        args = {k: v for k, v in args.items() if k not in ("scene", "rgbd")}  # no second path from the header
+        args["scene" if key != "rgbd" else "rgbd"] = str(path)
     return args
 
 
@@ -176,8 +239,8 @@ def embed_scene(session: Session, scene_path: str | Path) -> Path:
     header = dict(session.header)
     info = dict(header.get("scene") or {})
     ref = dict(info.get("ref") or {}) or scene_reference(source, info.get("args"), session.root)
-    if ref.get("embedded") and (session.root / ref["embedded"]).exists():
-        return session.root / ref["embedded"]
+    if ref.get("embedded") and (session.root / _name(ref["embedded"], "scene.ref.embedded")).exists():
+        return _embedded_copy(session.root, ref["embedded"])
     if not source.exists():
         raise VlmposeError(f"cannot embed the scene: {source} does not exist")
     found = scene_hash(source, session.root)

@@ -82,6 +82,10 @@ def run(args: argparse.Namespace) -> int:
         rows.append(_endpoint_row(name, provider, base, args.api_key_env, args.timeout))
     elif local:
         rows.append(Row("endpoint", FAIL, "a local server's model needs --api-base URL (where the server listens)"))
+    from vlmpose_core.engine.records import check_loop_bound
+
+    check_loop_bound("size", args.size)  # the bounds vlmpose run has
+    check_loop_bound("views", args.views)
     rows += _image_rows(name, args.api_base, args.size, args.views)
     rows += [Row("hint", "", text) for pattern, text in HINTS if re.search(pattern, name, re.I)]
     if args.ping:

@@ -42,9 +42,17 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
 
 def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
     """--max-iterations, --views, --size and the four ablation switches."""
-    parser.add_argument("--max-iterations", type=int, default=5, metavar="N", help="most actions (default 5)")
-    parser.add_argument("--views", type=int, default=10, metavar="K", help="views per evaluation (default 10)")
-    parser.add_argument("--size", type=int, default=1024, metavar="PX", help="image size in pixels (default 1024)")
+    from vlmpose_core.engine.records import LOOP_BOUNDS, LoopConfig
+
+    def bounds(name: str) -> str:
+        return f"{LOOP_BOUNDS[name][0]}-{LOOP_BOUNDS[name][1]}, default {getattr(LoopConfig, name)}"
+
+    parser.add_argument("--max-iterations", type=int, default=LoopConfig.max_iterations, metavar="N",
+                        help=f"most actions ({bounds('max_iterations')})")
+    parser.add_argument("--views", type=int, default=LoopConfig.views, metavar="K",
+                        help=f"views per evaluation ({bounds('views')})")
+    parser.add_argument("--size", type=int, default=LoopConfig.size, metavar="PX",
+                        help=f"image size in pixels ({bounds('size')})")
     parser.add_argument("--no-multiview", action="store_true", help="ablation: the evaluator sees one view")
     parser.add_argument("--no-axes", action="store_true", help="ablation: no axis overlay, axes described in text")
     parser.add_argument("--euler", action="store_true", help="ablation: Euler angles instead of one axis")

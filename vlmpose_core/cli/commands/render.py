@@ -45,10 +45,10 @@ def run(args) -> int:
     from vlmpose_core.render.framing import orbit_cameras
     from vlmpose_core.render.renderer import Renderer
 
-    if args.views < 1 or args.views > 360:
-        raise VlmposeError(f"--views must be between 1 and 360, got {args.views}")
-    if args.size < 16 or args.size > 8192:
-        raise VlmposeError(f"--size must be between 16 and 8192 pixels, got {args.size}")
+    from vlmpose_core.engine.records import check_loop_bound
+
+    check_loop_bound("views", args.views)  # the same bounds as vlmpose run's
+    check_loop_bound("size", args.size)
     out = Path(args.out).expanduser()
     scene = scene_from_args(args)
     for warning in scene.warnings:

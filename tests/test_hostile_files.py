@@ -1,0 +1,292 @@
+"""Hostile session folders: names leading out of the session, files that are not files, input without bounds.
+
+A session folder may come from anyone, so each case here is a real session (a quick heuristic
+``vlmpose run`` on the kitchen scene, its scene embedded), copied and edited by hand the way an
+attacker would, then given to ``vlmpose run`` (resume), ``vlmpose prompts list``, ``vlmpose
+prompts compare`` (against the loopback model server) and the viewer's ``--export-recording``.
+Each asserts what the person sees: exit 1 with one line naming the offending file (and line),
+no traceback, and nothing outside the session read: a planted outside PNG never reaches a
+request, an outside file's hash is never printed, a FIFO never blocks, a sparse file is never
+read whole and its torn-tail copy never written.
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import io
+import json
+import os
+import shutil
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from fault_table import hostile_case
+from openai_server import openai_server  # noqa: F401 - fixture
+from vlmpose_core.cli.main import main as cli_main
+
+OUTSIDE = "reads and writes outside the session"
+BOUNDED = "bounded input"
+INSTRUCTION = "Place the mug to the right of the plate, handle facing left"
+SMALL = ["--model", "heuristic", "--views", "2", "--size", "64", "--max-iterations", "2"]
+MAGENTA = (255, 0, 255)
+NO = '{"Faithfulness": "No", "Image number": 1, "Reasoning": "not yet"}'
+
+
+@pytest.fixture(scope="module")
+def base(kitchen_path, tmp_path_factory) -> Path:
+    """A finished heuristic session with its scene embedded (so it is whole by itself)."""
+    out = tmp_path_factory.mktemp("hostile") / "base"
+    assert cli_main(["run", "--scene", str(kitchen_path), "--instruction", INSTRUCTION, *SMALL, "--out", str(out),
+                     "--embed-scene"]) == 0
+    return out
+
+
+@pytest.fixture
+def hostile(base, tmp_path) -> Path:
+    """A copy of the base session, in ``tmp_path/box/session`` (``tmp_path/box`` holds what is "outside")."""
+    copy = tmp_path / "box" / "session"
+    shutil.copytree(base, copy, ignore=shutil.ignore_patterns(".lock"))
+    return copy
+
+
+def lines(path: Path) -> list[dict]:
+    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+
+
+def write_lines(path: Path, events: list[dict]) -> None:
+    path.write_text("".join(json.dumps(e) + "\n" for e in events))
+
+
+def edit_first_step(session: Path, change) -> int:
+    """Apply ``change`` to the first step event with images; its 1-based line number in steps.jsonl."""
+    events = lines(session / "steps.jsonl")
+    number = next(i for i, e in enumerate(events) if e.get("event") == "step" and e.get("image_files"))
+    change(events[number])
+    write_lines(session / "steps.jsonl", events)
+    return number + 1
+
+
+def edit_header(session: Path, change) -> None:
+    header = json.loads((session / "session.json").read_text())
+    change(header)
+    (session / "session.json").write_text(json.dumps(header))
+
+
+def outside_png(path: Path) -> Path:
+    Image.fromarray(np.full((64, 64, 3), MAGENTA, dtype=np.uint8)).save(path)
+    return path
+
+
+def one_line(capsys, rc: int, *words: str) -> str:
+    """The run ended with exit 1 and one line on stderr holding ``words``, no traceback; that line."""
+    err = capsys.readouterr().err
+    assert rc == 1, err
+    assert "Traceback" not in err
+    last = err.strip().splitlines()[-1]
+    assert len(last) < 600 and all(w in last for w in words), err
+    return last
+
+
+def prompts_list(session: Path) -> int:
+    return cli_main(["prompts", "list", str(session)])
+
+
+def resume(session: Path, kitchen_path: Path) -> int:
+    return cli_main(["run", "--scene", str(kitchen_path), "--instruction", INSTRUCTION, *SMALL, "--out", str(session)])
+
+
+def compare(session: Path, server, out: Path) -> int:
+    prompts = out.parent / "variant"
+    prompts.mkdir(exist_ok=True)
+    return cli_main(["prompts", "compare", str(session), "--role", "evaluator", "--prompts", str(prompts),
+                     "--model", "openai/hostile", "--api-base", server.url, "--retries", "0",
+                     "--retry-backoff", "0.01", "--out", str(out)])
+
+
+def export(session: Path, out: Path) -> int:
+    from vlmpose_viewer.main import main as viewer_main
+
+    return viewer_main(["--session", str(session), "--export-recording", str(out)])
+
+
+def magenta_sent(server) -> bool:
+    """Did any request carry the planted outside image (decoded: a solid magenta picture)?"""
+    for request in server.chat_requests:
+        for url in request.images():
+            pixels = np.asarray(Image.open(io.BytesIO(base64.b64decode(url.split(",", 1)[1]))).convert("RGB"))
+            if np.abs(pixels.reshape(-1, 3).mean(axis=0) - MAGENTA).max() < 20:
+                return True
+    return False
+
+
+# ---- reads and writes outside the session ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("kind", ["absolute", "dotdot", "etc_passwd"])
+def test_an_image_name_leading_out_of_images_is_refused_with_its_line(kind, hostile, openai_server, capsys,
+                                                                      record_property):
+    hostile_case(record_property, OUTSIDE, f"a step's image name leading out of images/ ({kind}): prompts list and "
+                                           "compare refuse it naming steps.jsonl and the line; no request carries it")
+    planted = outside_png(hostile.parent / "x.png")
+    name = {"absolute": str(planted), "dotdot": "../../x.png", "etc_passwd": "/etc/passwd"}[kind]
+    line = edit_first_step(hostile, lambda e: e["image_files"].__setitem__(0, name))
+    one_line(capsys, prompts_list(hostile), "steps.jsonl", f"line {line}", "images/")
+    openai_server.responder = lambda req: NO
+    one_line(capsys, compare(hostile, openai_server, hostile.parent / "cmp"), "steps.jsonl", f"line {line}")
+    assert openai_server.chat_requests == [] and not magenta_sent(openai_server)
+
+
+def test_a_symlink_in_images_pointing_out_is_never_read(hostile, openai_server, capsys, record_property):
+    hostile_case(record_property, OUTSIDE, "a symlink in images/ to a PNG outside: compare never sends it, the "
+                                           "viewer's step images leave it out, the error names the link")
+    planted = outside_png(hostile.parent / "x.png")
+    name = next(e for e in lines(hostile / "steps.jsonl") if e.get("kind") == "evaluate")["image_files"][0]
+    (hostile / "images" / name).unlink()
+    (hostile / "images" / name).symlink_to(planted)
+    openai_server.responder = lambda req: NO
+    rc = compare(hostile, openai_server, hostile.parent / "cmp")
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and not magenta_sent(openai_server)
+    assert rc == 1 and name in err and "outside" in err, err
+
+    from vlmpose_core.engine.engine import Engine
+    from vlmpose_viewer import engine_ops
+
+    engine = Engine.open(hostile)
+    try:
+        rec = next(r for r in engine.steps if name in r.image_files)
+        assert engine_ops.step_images(engine, rec) == []  # the viewer's thumbnails: nothing from outside
+    finally:
+        engine.close()
+
+
+def test_a_scene_entry_leading_out_is_refused_without_reading_it(hostile, tmp_path, capsys, record_property):
+    hostile_case(record_property, OUTSIDE, "the header's scene entries point at ../../outside (a secret file): "
+                                           "prompts list and the viewer export refuse it, its hash never printed")
+    secret = hostile.parent.parent / "outside"
+    secret.write_bytes(b"root:secret-hash:19000:0:99999:7:::\n")
+    digest = hashlib.sha256(secret.read_bytes()).hexdigest()
+
+    def point_out(header):
+        ref = header["scene"]["ref"]
+        ref.update(embedded=None, relative="../../outside", path=str(secret))
+        header["scene"]["args"]["scene"] = header["scene"]["source"] = str(secret)
+
+    edit_header(hostile, point_out)
+    shutil.rmtree(hostile / "scene")
+    last = one_line(capsys, prompts_list(hostile), "outside", "not a scene file")
+    assert digest[:12] not in last
+    last = one_line(capsys, export(hostile, tmp_path / "rec"), "outside", "not a scene file")
+    assert digest[:12] not in last and not (tmp_path / "rec").exists()
+
+
+def test_an_embedded_entry_leading_out_is_refused(hostile, capsys, record_property):
+    hostile_case(record_property, OUTSIDE, "the embedded scene entry is scene/../../outside.glb: prompts list "
+                                           "refuses it in one line")
+    shutil.copy(next((hostile / "scene").iterdir()), hostile.parent / "outside.glb")
+    edit_header(hostile, lambda h: h["scene"]["ref"].update(embedded="scene/../../outside.glb"))
+    one_line(capsys, prompts_list(hostile), "outside.glb", "outside")
+
+
+def test_a_fifo_as_the_sessions_scene_does_not_block(hostile, capsys, record_property):
+    hostile_case(record_property, OUTSIDE, "the embedded scene is a FIFO: prompts list ends at once with one line "
+                                           "(never waits for a writer)")
+    scene = next((hostile / "scene").iterdir())
+    scene.unlink()
+    os.mkfifo(scene)
+    unblock = threading.Timer(20, _feed_fifo, args=(scene,))  # a blocked reader is released, the test then fails
+    unblock.start()
+    started = time.monotonic()
+    try:
+        rc = prompts_list(hostile)
+    finally:
+        unblock.cancel()
+    assert time.monotonic() - started < 15
+    one_line(capsys, rc, str(scene), "not a regular file")
+
+
+def _feed_fifo(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_NONBLOCK)
+        os.close(fd)
+    except OSError:
+        pass
+
+
+# ---- bounded input -----------------------------------------------------------------------------------------------
+
+
+def test_a_sparse_two_gigabyte_events_file_is_refused_before_it_is_read(hostile, kitchen_path, capsys,
+                                                                        record_property):
+    hostile_case(record_property, BOUNDED, "a sparse 2 GB steps.jsonl (holes): list and resume refuse it at once, "
+                                           "no memory taken, no torn-tail copy written")
+    events = hostile / "steps.jsonl"
+    with events.open("r+b") as fh:
+        fh.truncate(2 << 30)
+    started = time.monotonic()
+    one_line(capsys, prompts_list(hostile), "steps.jsonl", "sparse")
+    one_line(capsys, resume(hostile, kitchen_path), "steps.jsonl", "sparse")
+    assert time.monotonic() - started < 20
+    assert not list(hostile.glob("steps.jsonl.torn-*"))
+
+
+def test_a_torn_tail_longer_than_a_line_is_kept_only_up_to_a_line(hostile, kitchen_path, capsys, record_property):
+    from vlmpose_core.engine.session_files import MAX_LINE_BYTES
+
+    hostile_case(record_property, BOUNDED, "a torn tail longer than an event may be: resume cuts it and keeps at "
+                                           "most one line's bytes of it")
+    events = hostile / "steps.jsonl"
+    whole = events.stat().st_size
+    with events.open("ab") as fh:
+        fh.write(b"[" * (MAX_LINE_BYTES + (1 << 20)))
+    assert resume(hostile, kitchen_path) == 0
+    err = capsys.readouterr().err
+    assert "torn last line" in err and "Traceback" not in err
+    torn = list(hostile.glob("steps.jsonl.torn-*"))
+    assert len(torn) == 1 and torn[0].stat().st_size == MAX_LINE_BYTES
+    assert events.stat().st_size >= whole
+
+
+@pytest.mark.parametrize("tool", ["list", "resume", "export"])
+def test_a_deeply_nested_line_is_one_line_naming_it(tool, hostile, kitchen_path, tmp_path, capsys, record_property):
+    hostile_case(record_property, BOUNDED, f"a line of 200,000 nested arrays in steps.jsonl: {tool} says which line, "
+                                           "no RecursionError")
+    events = lines(hostile / "steps.jsonl")
+    text = "".join(json.dumps(e) + "\n" for e in events[:2]) + "[" * 200_000 + "]" * 200_000 + "\n" + \
+        "".join(json.dumps(e) + "\n" for e in events[2:])
+    (hostile / "steps.jsonl").write_text(text)
+    rc = {"list": lambda: prompts_list(hostile), "resume": lambda: resume(hostile, kitchen_path),
+          "export": lambda: export(hostile, tmp_path / "rec")}[tool]()
+    one_line(capsys, rc, "steps.jsonl", "line 3", "nested deeper")
+
+
+@pytest.mark.parametrize("value", [1e308, -1e308, float("nan")])
+def test_a_pose_beyond_the_scene_is_one_line(value, hostile, tmp_path, capsys, record_property):
+    hostile_case(record_property, BOUNDED, f"a recorded pose holding {value}: prompts list and the viewer export "
+                                           "refuse it naming the line")
+    events = lines(hostile / "steps.jsonl")
+    number = next(i for i, e in enumerate(events) if e.get("event") == "step" and e.get("pose_after"))
+    events[number]["pose_after"][0][3] = value
+    (hostile / "steps.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events))  # NaN as JSON's NaN
+    one_line(capsys, prompts_list(hostile), "steps.jsonl", f"line {number + 1}")
+    one_line(capsys, export(hostile, tmp_path / "rec"), "steps.jsonl", f"line {number + 1}")
+
+
+def test_a_header_asking_for_huge_views_and_size_is_refused(hostile, kitchen_path, capsys, record_property):
+    from vlmpose_core.engine.records import LOOP_BOUNDS
+
+    hostile_case(record_property, BOUNDED, "a header with views 100000 and size 1000000: list and resume refuse "
+                                           "it with the bounds the CLI has")
+    edit_header(hostile, lambda h: h["config"].update(views=100000, size=1000000))
+    low, high = LOOP_BOUNDS["views"]
+    one_line(capsys, prompts_list(hostile), "session.json", "--views", f"between {low} and {high}")
+    one_line(capsys, resume(hostile, kitchen_path), "session.json", "--views")
+    rc = cli_main(["run", "--scene", str(kitchen_path), "--instruction", INSTRUCTION, "--model", "heuristic",
+                   "--views", str(high + 1), "--out", str(hostile.parent / "new")])
+    one_line(capsys, rc, "--views", f"between {low} and {high}")  # the same bound on the command line
