@@ -105,7 +105,9 @@ class LabPanel:
             if scope == "This branch":
                 here, ids = source_key(session), {int(r.index) for r in self.tab.chain()}
                 keep = lambda case: case.key[0] == here and case.record.index in ids  # noqa: E731
-        out = session / "lab" / time.strftime("%Y%m%d-%H%M%S")
+        from vlmpose_core.engine.session_files import confined
+
+        out = confined(session, ".", "lab", "the session's lab folder") / time.strftime("%Y%m%d-%H%M%S")
         while out.exists():
             out = out.with_name(out.name + "+")
         model, options = engine_ops.lab_model(engine, role, self.model.value, self.api_base.value)

@@ -90,11 +90,13 @@ class Panels:
             self.plots = PlotsPanel(gui)
         with tabs.add_tab("Run setup"):
             self.instruction = gui.add_text("Instruction", instruction, multiline=True)
-            (it_low, it_high), (v_low, v_high), (s_low, s_high) = (LOOP_BOUNDS[k] for k in ("max_iterations", "views",
-                                                                                            "size"))
-            self.max_iter = gui.add_number("Max iterations", int(config.max_iterations), min=it_low, max=it_high, step=1)
-            self.views = gui.add_number("Views", int(config.views), min=v_low, max=v_high, step=1)
-            self.size = gui.add_number("Image size", int(config.size), min=s_low, max=s_high, step=32)
+            def bounded(label: str, name: str, step: int):  # the bounds vlmpose run and session headers have
+                low, high = LOOP_BOUNDS[name]
+                return gui.add_number(label, int(getattr(config, name)), min=low, max=high, step=step)
+
+            self.max_iter = bounded("Max iterations", "max_iterations", 1)
+            self.views = bounded("Views", "views", 1)
+            self.size = bounded("Image size", "size", 32)
             self.multiview = gui.add_checkbox("Multi-view", bool(config.multiview))
             self.axes = gui.add_checkbox("Coordinate overlay", bool(config.axes))
             self.euler = gui.add_checkbox("Euler rotation", bool(config.euler))

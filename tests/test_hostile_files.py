@@ -35,6 +35,8 @@ BOUNDED = "bounded input"
 INSTRUCTION = "Place the mug to the right of the plate, handle facing left"
 SMALL = ["--model", "heuristic", "--views", "2", "--size", "64", "--max-iterations", "2"]
 MAGENTA = (255, 0, 255)
+MAX_LINE_BYTES = 16 << 20  # the longest event line (vlmpose_core.engine.session_files), at most kept of a torn tail
+VIEWS = (1, 360)  # LOOP_BOUNDS["views"] (vlmpose_core.engine.records)
 NO = '{"Faithfulness": "No", "Image number": 1, "Reasoning": "not yet"}'
 
 
@@ -219,6 +221,24 @@ def _feed_fifo(path: Path) -> None:
         pass
 
 
+def test_the_viewers_glb_export_never_writes_through_a_link_the_session_ships(hostile, record_property):
+    hostile_case(record_property, OUTSIDE, "the session ships final_scene.glb.tmp as a link to an outside file: the "
+                                           "viewer's Export GLB writes final_scene.glb inside, the outside file intact")
+    from vlmpose_core.engine.engine import Engine
+    from vlmpose_viewer import engine_ops
+
+    victim = hostile.parent / "victim.txt"
+    victim.write_text("keep me\n")
+    (hostile / "final_scene.glb.tmp").symlink_to(victim)
+    engine = Engine.open(hostile)
+    try:
+        engine_ops.export_glb(None, engine)
+    finally:
+        engine.close()
+    assert victim.read_bytes() == b"keep me\n"
+    assert (hostile / "final_scene.glb").read_bytes()[:4] == b"glTF"
+
+
 # ---- bounded input -----------------------------------------------------------------------------------------------
 
 
@@ -237,8 +257,6 @@ def test_a_sparse_two_gigabyte_events_file_is_refused_before_it_is_read(hostile,
 
 
 def test_a_torn_tail_longer_than_a_line_is_kept_only_up_to_a_line(hostile, kitchen_path, capsys, record_property):
-    from vlmpose_core.engine.session_files import MAX_LINE_BYTES
-
     hostile_case(record_property, BOUNDED, "a torn tail longer than an event may be: resume cuts it and keeps at "
                                            "most one line's bytes of it")
     events = hostile / "steps.jsonl"
@@ -251,6 +269,9 @@ def test_a_torn_tail_longer_than_a_line_is_kept_only_up_to_a_line(hostile, kitch
     torn = list(hostile.glob("steps.jsonl.torn-*"))
     assert len(torn) == 1 and torn[0].stat().st_size == MAX_LINE_BYTES
     assert events.stat().st_size >= whole
+    from vlmpose_core.engine import session_files
+
+    assert session_files.MAX_LINE_BYTES == MAX_LINE_BYTES
 
 
 @pytest.mark.parametrize("tool", ["list", "resume", "export"])
@@ -279,14 +300,15 @@ def test_a_pose_beyond_the_scene_is_one_line(value, hostile, tmp_path, capsys, r
 
 
 def test_a_header_asking_for_huge_views_and_size_is_refused(hostile, kitchen_path, capsys, record_property):
-    from vlmpose_core.engine.records import LOOP_BOUNDS
-
     hostile_case(record_property, BOUNDED, "a header with views 100000 and size 1000000: list and resume refuse "
                                            "it with the bounds the CLI has")
     edit_header(hostile, lambda h: h["config"].update(views=100000, size=1000000))
-    low, high = LOOP_BOUNDS["views"]
+    low, high = VIEWS
     one_line(capsys, prompts_list(hostile), "session.json", "--views", f"between {low} and {high}")
     one_line(capsys, resume(hostile, kitchen_path), "session.json", "--views")
     rc = cli_main(["run", "--scene", str(kitchen_path), "--instruction", INSTRUCTION, "--model", "heuristic",
                    "--views", str(high + 1), "--out", str(hostile.parent / "new")])
     one_line(capsys, rc, "--views", f"between {low} and {high}")  # the same bound on the command line
+    from vlmpose_core.engine.records import LOOP_BOUNDS
+
+    assert LOOP_BOUNDS["views"] == VIEWS

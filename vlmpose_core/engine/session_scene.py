@@ -10,6 +10,7 @@ first whose hash matches; a scene whose hash changed is refused in one line nami
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import os
 import shutil
@@ -136,6 +137,8 @@ def resolve_session_scene(header: Mapping[str, Any], root: Path) -> Path | None:
 
 MAX_SCENE_FILE_BYTES = 8 << 30
 """Largest single scene file a session may name (a big scanned mesh is a few GB)."""
+MAX_SCENE_FOLDER_FILES = 20_000
+"""Most files and folders a scene folder a session names may hold (so ``..`` up to a home folder is not walked)."""
 SCENE_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".stl", ".off")
 """File scenes a session may name (``load_scene``'s formats); folders are OBJ, RGB-D or Open6DOR scenes."""
 
@@ -179,7 +182,11 @@ def _outside_scene(path: Path) -> Path | None:
 
 def _check_tree(folder: Path, inside: Path | None, what: str) -> None:
     """Refuse a scene folder holding anything but folders and regular files (or, with ``inside``, a link out)."""
-    for item in [folder, *folder.rglob("*")]:
+    for count, item in enumerate(itertools.chain([folder], folder.rglob("*"))):
+        if count > MAX_SCENE_FOLDER_FILES:
+            raise SessionFileError(f"{what} {folder} holds more than {MAX_SCENE_FOLDER_FILES:,} files, more than a "
+                                   "scene folder does; the session header names a folder that is no scene: pass the "
+                                   "scene with --scene, or use another copy of the session")
         if inside is not None and not item.resolve().is_relative_to(inside):
             raise SessionFileError(f"{what} {item} is a link to {item.resolve()}, outside {inside}; the session "
                                    "folder is damaged or was made to read other files: use another copy")

@@ -199,10 +199,12 @@ def read_rows(path: Path) -> list[dict]:
     rows: dict[tuple[str, int], dict] = {}
     if not path.exists():
         return []
-    for line in path.read_text(encoding="utf-8").splitlines():
+    from vlmpose_core.engine.session_files import MAX_EVENTS_BYTES, MAX_LINE_BYTES, json_value, read_limited
+
+    for line in read_limited(path, MAX_EVENTS_BYTES, "prompt-lab rows file").decode("utf-8", "replace").splitlines():
         try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
+            row = json_value(line) if len(line) <= MAX_LINE_BYTES else None
+        except ValueError:  # a torn line, or one nested too deep
             continue
         if isinstance(row, dict) and "source" in row and "step" in row:
             key = row_key(row)

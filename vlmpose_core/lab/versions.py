@@ -13,7 +13,6 @@ folder; the shipped templates are known everywhere (:func:`find_template_text`).
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -141,15 +140,19 @@ def find_template_text(sources: Sequence[str | Path], version: str) -> tuple[str
     (one line) when none holds it.
     """
     from vlmpose_core.engine.prompts import template_version
+    from vlmpose_core.engine.session_files import read_limited
     from vlmpose_core.errors import VlmposeError
     from vlmpose_core.lab.sources import session_folders
 
+    skipped = []
     for source in sources:
         lab = Path(source).expanduser() / "lab.json"
         if lab.is_file():
-            folder = Path(json.loads(lab.read_text()).get("prompts") or "")
-            for path in sorted(folder.glob("*.txt")) if folder.is_dir() else []:
-                text = path.read_text(encoding="utf-8")
+            folder = variant_folder(lab)
+            if folder is None:
+                skipped.append(str(lab))
+            for path in sorted(folder.glob("*.txt")) if folder is not None else []:
+                text = read_limited(path, MAX_TEMPLATE_BYTES, "variant template").decode("utf-8", "replace")
                 if template_version(text) == version:
                     return path.stem, text, str(path)
             continue
@@ -160,5 +163,28 @@ def find_template_text(sources: Sequence[str | Path], version: str) -> tuple[str
     shipped = shipped_template_text(version)
     if shipped is not None:
         return shipped[0], shipped[1], "the shipped templates"
+    outside = (f"; the variant folders that {', '.join(skipped)} name lie outside their lab folders and are not "
+               "read") if skipped else ""
     raise VlmposeError(f"no template text of version {version} in {', '.join(str(s) for s in sources)} nor among "
-                       "the shipped templates (sessions recorded before texts were kept name versions only)")
+                       f"the shipped templates (sessions recorded before texts were kept name versions only){outside}")
+
+
+MAX_TEMPLATE_BYTES = 1 << 20
+"""Largest variant template file read back."""
+
+
+def variant_folder(lab: Path) -> Path | None:
+    """The variant folder a lab output's ``lab.json`` names, when it lies inside that output (as the
+    viewer's lab writes it, ``<out>/prompts``); None otherwise: a folder elsewhere is never read."""
+    from vlmpose_core.engine.session_files import MAX_HEADER_BYTES, json_value, read_limited
+    from vlmpose_core.errors import VlmposeError
+
+    try:
+        settings = json_value(read_limited(lab, MAX_HEADER_BYTES, "lab settings"))
+    except ValueError as exc:
+        raise VlmposeError(f"{lab} is not JSON ({exc}); the lab output is damaged") from None
+    name = settings.get("prompts") if isinstance(settings, dict) else None
+    if not isinstance(name, str) or not name:
+        return None
+    folder = (lab.parent / name).resolve()
+    return folder if folder.is_relative_to(lab.parent.resolve()) and folder.is_dir() else None

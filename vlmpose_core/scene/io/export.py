@@ -42,9 +42,17 @@ def save_scene_glb(scene: Scene, path: str | Path, poses: Poses | None = None) -
         out.metadata["vlmpose_frame"] = scene.frame.to_json()
     data = out.export(file_type="glb")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    tmp.replace(path)
+    import os
+    import tempfile
+
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)  # new, never through a link
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path)  # replaces a link named ``path`` itself, never the file it points at
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
     return path
 
 
