@@ -168,9 +168,11 @@ def test_a_symlink_in_images_pointing_out_is_never_read(hostile, openai_server, 
         engine.close()
 
 
-def test_a_scene_entry_leading_out_is_refused_without_reading_it(hostile, tmp_path, capsys, record_property):
+def test_a_scene_entry_leading_out_is_refused_without_reading_it(hostile, tmp_path, openai_server, capsys,
+                                                                 record_property):
     hostile_case(record_property, OUTSIDE, "the header's scene entries point at ../../outside (a secret file): "
-                                           "prompts list and the viewer export refuse it, its hash never printed")
+                                           "prompts list, compare and the viewer export refuse it, its hash never "
+                                           "printed, no call made")
     secret = hostile.parent.parent / "outside"
     secret.write_bytes(b"root:secret-hash:19000:0:99999:7:::\n")
     digest = hashlib.sha256(secret.read_bytes()).hexdigest()
@@ -186,6 +188,8 @@ def test_a_scene_entry_leading_out_is_refused_without_reading_it(hostile, tmp_pa
     assert digest[:12] not in last
     last = one_line(capsys, export(hostile, tmp_path / "rec"), "outside", "not a scene file")
     assert digest[:12] not in last and not (tmp_path / "rec").exists()
+    last = one_line(capsys, compare(hostile, openai_server, tmp_path / "cmp"), "outside", "not a scene file")
+    assert digest[:12] not in last and openai_server.chat_requests == []
 
 
 def test_an_embedded_entry_leading_out_is_refused(hostile, capsys, record_property):
@@ -312,3 +316,13 @@ def test_a_header_asking_for_huge_views_and_size_is_refused(hostile, kitchen_pat
     from vlmpose_core.engine.records import LOOP_BOUNDS
 
     assert LOOP_BOUNDS["views"] == VIEWS
+
+
+@pytest.mark.parametrize("views", [100000, "many"])
+def test_a_config_event_out_of_bounds_is_one_line_naming_it(views, hostile, capsys, record_property):
+    hostile_case(record_property, BOUNDED, f"a config event in steps.jsonl setting views to {views!r}: prompts list "
+                                           "refuses it naming the line")
+    events = lines(hostile / "steps.jsonl")
+    events.insert(3, {"event": "config", "changes": {"views": views}})
+    write_lines(hostile / "steps.jsonl", events)
+    one_line(capsys, prompts_list(hostile), "steps.jsonl", "line 4", "views")

@@ -335,7 +335,9 @@ def _config(state: LogState, ev: ConfigEvent) -> None:
     unknown = sorted(set(ev.changes) - names)
     if unknown:
         raise EventError(f"a config event changes unknown settings: {', '.join(unknown)}")
-    state.config = dataclasses.replace(state.config, **ev.changes)
+    from vlmpose_core.engine.records import LoopConfig
+
+    state.config = LoopConfig.from_json({**dataclasses.asdict(state.config), **ev.changes})  # types and bounds checked
 
 
 def _rename(state: LogState, ev: RenameEvent) -> None:
