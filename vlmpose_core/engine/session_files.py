@@ -119,14 +119,6 @@ def read_limited(path: Path, limit: int, what: str) -> bytes:
     return data
 
 
-def tail_bytes(path: Path, start: int, limit: int) -> tuple[bytes, int]:
-    """(at most ``limit`` bytes of ``path`` from offset ``start``, the number of bytes from there to its end)."""
-    with open(path, "rb") as fh:
-        end = fh.seek(0, os.SEEK_END)
-        fh.seek(start)
-        return fh.read(min(limit, max(end - start, 0))), max(end - start, 0)
-
-
 class TooDeep(ValueError):
     """JSON nested deeper than :data:`MAX_JSON_DEPTH`."""
 

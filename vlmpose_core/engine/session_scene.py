@@ -190,7 +190,10 @@ def _check_tree(folder: Path, inside: Path | None, what: str) -> None:
         if inside is not None and not item.resolve().is_relative_to(inside):
             raise SessionFileError(f"{what} {item} is a link to {item.resolve()}, outside {inside}; the session "
                                    "folder is damaged or was made to read other files: use another copy")
-        mode = item.stat().st_mode
+        try:
+            mode = item.stat().st_mode
+        except OSError:  # a dangling link: nothing to read (the hash and the loader pass it by)
+            continue
         if not (stat.S_ISDIR(mode) or stat.S_ISREG(mode)):
             raise SessionFileError(f"{what} {item} is not a regular file (a FIFO, device or socket); the session "
                                    "folder is damaged or was made so: use another copy")
