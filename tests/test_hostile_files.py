@@ -326,3 +326,16 @@ def test_a_config_event_out_of_bounds_is_one_line_naming_it(views, hostile, caps
     events.insert(3, {"event": "config", "changes": {"views": views}})
     write_lines(hostile / "steps.jsonl", events)
     one_line(capsys, prompts_list(hostile), "steps.jsonl", "line 4", "views")
+
+
+@pytest.mark.parametrize("figure", [{"seconds": "x"}, {"prompt_tokens": -1000}, {"cost_usd": 1e308}])
+def test_a_recorded_calls_figures_out_of_range_are_one_line(figure, hostile, kitchen_path, capsys, record_property):
+    hostile_case(record_property, BOUNDED, f"a step's recorded call holding {figure}: resume and prompts list refuse "
+                                           "it naming the line (nothing summed from it)")
+    events = lines(hostile / "steps.jsonl")
+    number = next(i for i, e in enumerate(events) if e.get("kind") == "evaluate")
+    events[number]["attempts"] = [{**(events[number]["attempts"] or [{"raw": ""}])[0], **figure}]
+    write_lines(hostile / "steps.jsonl", events)
+    key = next(iter(figure))
+    one_line(capsys, resume(hostile, kitchen_path), "steps.jsonl", f"line {number + 1}", key)
+    one_line(capsys, prompts_list(hostile), "steps.jsonl", f"line {number + 1}", key)

@@ -112,6 +112,28 @@ def _check_image_name(name: str) -> None:
                            "session's images/ folder (an absolute name or a path leading out)")
 
 
+MAX_ATTEMPT_NUMBER = 1e15
+"""Largest value a recorded call's seconds, token, byte or cost figure may hold."""
+
+
+def _attempt_numbers() -> tuple[str, ...]:
+    """The numeric fields of :class:`~vlmpose_core.engine.agent.Attempt` (seconds, tokens, cost, retries, bytes)."""
+    from vlmpose_core.engine.agent import Attempt
+
+    return tuple(f.name for f in dataclasses.fields(Attempt) if str(f.type).split(" |")[0] in ("int", "float"))
+
+
+def _check_attempt_numbers(attempt: Mapping[str, Any]) -> None:
+    """A recorded call's figures are None or finite numbers from 0 to :data:`MAX_ATTEMPT_NUMBER` (they are summed)."""
+    for key in _attempt_numbers():
+        value = attempt.get(key)
+        if value is None:
+            continue
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= MAX_ATTEMPT_NUMBER:
+            raise VlmposeError(f"the step record's attempts hold {key} {str(value)[:40]!r}; it must be a number "
+                               f"from 0 to {MAX_ATTEMPT_NUMBER:g}")
+
+
 @dataclass
 class StepRecord:
     """One finished step, exactly as written to the session (``steps.jsonl``, ``event: "step"``).
@@ -215,6 +237,8 @@ class StepRecord:
         record = _validated(cls, kwargs, "step record")
         for name in record.image_files:
             _check_image_name(name)
+        for attempt in record.attempts:
+            _check_attempt_numbers(attempt)
         return record
 
     def check_poses(self, reach: float) -> None:
