@@ -339,3 +339,12 @@ def test_a_recorded_calls_figures_out_of_range_are_one_line(figure, hostile, kit
     key = next(iter(figure))
     one_line(capsys, resume(hostile, kitchen_path), "steps.jsonl", f"line {number + 1}", key)
     one_line(capsys, prompts_list(hostile), "steps.jsonl", f"line {number + 1}", key)
+
+
+def test_a_bench_output_with_a_deeply_nested_settings_file_is_one_line(base, tmp_path, capsys, record_property):
+    hostile_case(record_property, BOUNDED, "a bench output whose bench.json is 200,000 nested arrays: prompts list "
+                                           "names bench.json, no RecursionError")
+    bench = tmp_path / "bench"
+    shutil.copytree(base, bench / "sessions" / "heuristic" / "task-0", ignore=shutil.ignore_patterns(".lock"))
+    (bench / "bench.json").write_text("[" * 200_000 + "]" * 200_000)
+    one_line(capsys, prompts_list(bench), "bench.json", "nested deeper")

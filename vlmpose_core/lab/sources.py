@@ -8,7 +8,6 @@ the task folder of that id under the suite folder otherwise.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -57,8 +56,16 @@ def bench_tasks(bench_root: Path) -> dict[str, Any]:
     """Task id -> TaskRef of the suite a bench output ran (empty when the suite is gone)."""
     from vlmpose_core.bench.runner import collect_refs
 
-    settings = json.loads((bench_root / "bench.json").read_text())
-    suite = settings.get("suite")
+    from vlmpose_core.engine.session_files import MAX_HEADER_BYTES, json_value, read_limited
+
+    path = bench_root / "bench.json"
+    try:
+        settings = json_value(read_limited(path, MAX_HEADER_BYTES, "bench settings"))
+    except ValueError as exc:
+        raise VlmposeError(f"{path} is not JSON ({exc}); the bench output is damaged") from None
+    suite = settings.get("suite") if isinstance(settings, dict) else None
+    if suite is not None and not isinstance(suite, str):
+        raise VlmposeError(f"{path} names the suite {str(suite)[:80]!r}, not a folder; the bench output is damaged")
     if suite == "synthetic":
         dirs = sorted(p.parent for p in (bench_root / "suite" / "tasks").glob("*/task.json"))
         refs = collect_refs(dirs)
