@@ -117,6 +117,21 @@ def export(session: Path, out: Path) -> int:
     return viewer_main(["--session", str(session), "--export-recording", str(out)])
 
 
+def viewer(session: Path) -> int:
+    """``vlmpose-viewer --session DIR`` (a refused session ends before anything is served)."""
+    from vlmpose_viewer.main import main as viewer_main
+
+    return viewer_main(["--session", str(session), "--port", str(free_port())])
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])
+
+
 def magenta_sent(server) -> bool:
     """Did any request carry the planted outside image (decoded: a solid magenta picture)?"""
     for request in server.chat_requests:
@@ -171,8 +186,8 @@ def test_a_symlink_in_images_pointing_out_is_never_read(hostile, openai_server, 
 def test_a_scene_entry_leading_out_is_refused_without_reading_it(hostile, tmp_path, openai_server, capsys,
                                                                  record_property):
     hostile_case(record_property, OUTSIDE, "the header's scene entries point at ../../outside (a secret file): "
-                                           "prompts list, compare and the viewer export refuse it, its hash never "
-                                           "printed, no call made")
+                                           "prompts list, compare, the viewer and its export refuse it, its hash "
+                                           "never printed, no call made")
     secret = hostile.parent.parent / "outside"
     secret.write_bytes(b"root:secret-hash:19000:0:99999:7:::\n")
     digest = hashlib.sha256(secret.read_bytes()).hexdigest()
@@ -190,6 +205,8 @@ def test_a_scene_entry_leading_out_is_refused_without_reading_it(hostile, tmp_pa
     assert digest[:12] not in last and not (tmp_path / "rec").exists()
     last = one_line(capsys, compare(hostile, openai_server, tmp_path / "cmp"), "outside", "not a scene file")
     assert digest[:12] not in last and openai_server.chat_requests == []
+    last = one_line(capsys, viewer(hostile), "outside", "not a scene file")  # reopening it in the viewer
+    assert digest[:12] not in last
 
 
 def test_an_embedded_entry_leading_out_is_refused(hostile, capsys, record_property):
@@ -248,14 +265,15 @@ def test_the_viewers_glb_export_never_writes_through_a_link_the_session_ships(ho
 
 def test_a_sparse_two_gigabyte_events_file_is_refused_before_it_is_read(hostile, kitchen_path, capsys,
                                                                         record_property):
-    hostile_case(record_property, BOUNDED, "a sparse 2 GB steps.jsonl (holes): list and resume refuse it at once, "
-                                           "no memory taken, no torn-tail copy written")
+    hostile_case(record_property, BOUNDED, "a sparse 2 GB steps.jsonl (holes): list, resume and the viewer refuse it "
+                                           "at once, no memory taken, no torn-tail copy written")
     events = hostile / "steps.jsonl"
     with events.open("r+b") as fh:
         fh.truncate(2 << 30)
     started = time.monotonic()
     one_line(capsys, prompts_list(hostile), "steps.jsonl", "sparse")
     one_line(capsys, resume(hostile, kitchen_path), "steps.jsonl", "sparse")
+    one_line(capsys, viewer(hostile), "steps.jsonl", "sparse")
     assert time.monotonic() - started < 20
     assert not list(hostile.glob("steps.jsonl.torn-*"))
 
