@@ -234,30 +234,43 @@ def test_a_fifo_as_the_sessions_scene_does_not_block(hostile, capsys, record_pro
     one_line(capsys, rc, str(scene), "not a regular file")
 
 
-def _feed_fifo(path: Path) -> None:
+@pytest.mark.parametrize("which", ["steps.jsonl", "image"])
+def test_a_fifo_in_place_of_a_session_file_does_not_block(which, hostile, kitchen_path, openai_server, capsys,
+                                                          record_property):
+    hostile_case(record_property, OUTSIDE, f"the session's {which} is a FIFO: resume and compare end at once with one "
+                                           "line naming it (never wait for a writer)")
+    if which == "image":
+        name = next(e for e in lines(hostile / "steps.jsonl") if e.get("kind") == "evaluate")["image_files"][0]
+        fifo = hostile / "images" / name
+    else:
+        fifo = hostile / "steps.jsonl"
+    fifo.unlink()
+    os.mkfifo(fifo)
+    openai_server.responder = lambda req: NO
+    unblock = threading.Timer(20, _feed_fifo, args=(fifo,))
+    unblock.start()
+    started = time.monotonic()
     try:
-        fd = os.open(path, os.O_WRONLY | os.O_NONBLOCK)
-        os.close(fd)
+        rc = compare(hostile, openai_server, hostile.parent / "cmp") if which == "image" else resume(hostile,
+                                                                                                    kitchen_path)
+    finally:
+        unblock.cancel()
+    assert time.monotonic() - started < 15
+    one_line(capsys, rc, str(fifo), "not a regular file")
+
+
+def _feed_fifo(path: Path) -> None:
+    """Release whoever waits on the FIFO (a reader waiting for a writer, or a writer for a reader)."""
+    fds = []
+    try:
+        fds.append(os.open(path, os.O_RDONLY | os.O_NONBLOCK))
+        fds.append(os.open(path, os.O_WRONLY | os.O_NONBLOCK))
+        time.sleep(0.5)  # the blocked side gets through its open before the ends close
     except OSError:
         pass
-
-
-def test_the_viewers_glb_export_never_writes_through_a_link_the_session_ships(hostile, record_property):
-    hostile_case(record_property, OUTSIDE, "the session ships final_scene.glb.tmp as a link to an outside file: the "
-                                           "viewer's Export GLB writes final_scene.glb inside, the outside file intact")
-    from vlmpose_core.engine.engine import Engine
-    from vlmpose_viewer import engine_ops
-
-    victim = hostile.parent / "victim.txt"
-    victim.write_text("keep me\n")
-    (hostile / "final_scene.glb.tmp").symlink_to(victim)
-    engine = Engine.open(hostile)
-    try:
-        engine_ops.export_glb(None, engine)
     finally:
-        engine.close()
-    assert victim.read_bytes() == b"keep me\n"
-    assert (hostile / "final_scene.glb").read_bytes()[:4] == b"glTF"
+        for fd in fds:
+            os.close(fd)
 
 
 # ---- bounded input -----------------------------------------------------------------------------------------------

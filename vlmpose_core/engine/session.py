@@ -286,7 +286,7 @@ class Session:
         session = cls(root, clean_header(header))
         session._scrub_header = session.header != header
         events = root / EVENTS_FILE
-        if events.is_file() or events.is_symlink():
+        if os.path.lexists(events):  # whatever it is: a FIFO or a link out is refused, not skipped
             confined(root, ".", EVENTS_FILE, "session events file")
             session._records, session._lines_read = parse_events(
                 read_limited(events, MAX_EVENTS_BYTES, "session events file"), events)
