@@ -273,6 +273,15 @@ def _feed_fifo(path: Path) -> None:
             os.close(fd)
 
 
+def test_a_lock_file_linking_out_creates_nothing_outside(hostile, kitchen_path, capsys, record_property):
+    hostile_case(record_property, OUTSIDE, "the session ships .lock as a link to a path outside: resume refuses it in "
+                                           "one line and creates nothing there")
+    target = hostile.parent / "created-by-lock"
+    (hostile / ".lock").symlink_to(target)
+    one_line(capsys, resume(hostile, kitchen_path), ".lock", "link")
+    assert not target.exists()
+
+
 # ---- bounded input -----------------------------------------------------------------------------------------------
 
 
