@@ -30,6 +30,11 @@ line naming the file and line. A step in flight at a crash is simply not recorde
 again on reopen. No API key or Authorization header is ever written: the header keeps only
 the *name* of the environment variable (``api_key_env``), and every string written passes
 through :func:`vlmpose_core.secrets.redact` first.
+
+A session folder may come from anyone: every file of it is read through
+:mod:`vlmpose_core.engine.session_files` (image names stay inside ``images/``, links leading out
+are refused, only regular files are opened, sizes, line lengths and JSON nesting are bounded,
+sparse files are refused before they are read), and the torn-tail copy keeps at most one line's bytes.
 """
 
 from __future__ import annotations
