@@ -282,6 +282,24 @@ def test_a_lock_file_linking_out_creates_nothing_outside(hostile, kitchen_path, 
     assert not target.exists()
 
 
+def test_the_viewers_glb_export_never_writes_through_a_link_the_session_ships(hostile, record_property):
+    hostile_case(record_property, OUTSIDE, "the session ships final_scene.glb.tmp as a link to an outside file: the "
+                                           "viewer's Export GLB writes final_scene.glb inside, the outside file intact")
+    from vlmpose_core.engine.engine import Engine
+    from vlmpose_viewer import engine_ops
+
+    victim = hostile.parent / "victim.txt"
+    victim.write_bytes(b"keep me\n")
+    (hostile / "final_scene.glb.tmp").symlink_to(victim)
+    engine = Engine.open(hostile)
+    try:
+        engine_ops.export_glb(None, engine)
+    finally:
+        engine.close()
+    assert victim.read_bytes() == b"keep me\n"
+    assert (hostile / "final_scene.glb").read_bytes()[:4] == b"glTF"
+
+
 # ---- bounded input -----------------------------------------------------------------------------------------------
 
 
