@@ -111,11 +111,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"vlmpose-viewer: error: {exc}", file=sys.stderr)
         return 1
     app.start()
-    print(f"vlmpose-viewer: serving {app.url}  (session: {app.session_dir})", flush=True)
-    if args.no_token:
+    if args.no_token:  # said before the URL, so whoever reads the URL has read these too
         print(NO_TOKEN_NOTE, file=sys.stderr, flush=True)
     if args.host not in ("127.0.0.1", "localhost", "::1"):
         print(exposure_note(args.host, not args.no_token), file=sys.stderr, flush=True)
+    print(f"vlmpose-viewer: serving {app.url}  (session: {app.session_dir})", flush=True)
     try:
         while True:
             time.sleep(3600)

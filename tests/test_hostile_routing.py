@@ -210,7 +210,8 @@ def test_the_viewer_suggests_the_recorded_api_base_and_calls_nothing_until_the_p
         wait_ready(c)
         c.wait_for(lambda cl: any("Recorded, not used" in md and attacker.url in md for md in cl.markdown_texts()),
                    20, "the recorded API base shown as not used")
-        assert c.value("API base") == attacker.url and c.value("Model name") == MODEL  # the suggestion
+        c.wait_for(lambda cl: cl.value("API base") == attacker.url and cl.value("Model name") == MODEL, 20,
+                   "the recorded routing filled in as the suggestion")  # sent after the table: wait for it too
         c.click("Step")
         c.wait_for(lambda cl: app.last_error and "recorded with --api-base" in app.last_error, 30,
                    "Step refused while the recorded routing waits for the person")
