@@ -61,6 +61,10 @@ class Reply:
         dies mid-answer; the client sees its connection closed before the promised length).
     finish : why the answer ended, in neutral words each protocol spells its own way: "stop",
         "length" (the output token limit) or "safety" (a content filter).
+    drip : seconds between bytes: the (valid) body is sent one byte at a time, each read by the
+        client answered well within any read timeout (None: in one write).
+    endless : send the headers of a chunked body, then a chunk of one space every 0.2 s until the
+        client goes away: a body that never ends.
     """
 
     content: str = ""
@@ -72,6 +76,8 @@ class Reply:
     headers: dict[str, str] = field(default_factory=dict)
     reset: bool = False
     finish: str = "stop"
+    drip: float | None = None
+    endless: bool = False
 
 
 @dataclass
@@ -154,7 +160,33 @@ class _Handler(BaseHTTPRequestHandler):
         status, payload, headers = owner.answer(reply, request)
         if reply.retry_after is not None:
             headers["Retry-After"] = f"{reply.retry_after:g}"
+        if reply.drip is not None or reply.endless:
+            self._trickle(status, payload, headers, reply)
+            return
         self._send(status, payload, headers, reset=reply.reset)
+
+    def _trickle(self, status: int, payload: bytes, headers: dict[str, str], reply: Reply) -> None:
+        """A slow body (:attr:`Reply.drip`) or one that never ends (:attr:`Reply.endless`)."""
+        closing = self.server.owner._closing
+        length = "Transfer-Encoding: chunked" if reply.endless else f"Content-Length: {len(payload)}"
+        lines = [f"HTTP/1.1 {status} {_REASONS.get(status, 'Status')}", "Content-Type: application/json", length]
+        lines += [f"{k}: {v}" for k, v in headers.items()]
+        self.close_connection = True
+        try:
+            self.wfile.write(("\r\n".join(lines) + "\r\n\r\n").encode("latin-1"))
+            self.wfile.flush()
+            if reply.endless:
+                while not closing.wait(0.2):
+                    self.wfile.write(b"1\r\n \r\n")
+                    self.wfile.flush()
+                return
+            for i in range(len(payload)):
+                if closing.wait(reply.drip):
+                    return
+                self.wfile.write(payload[i:i + 1])
+                self.wfile.flush()
+        except OSError:  # the client gave up and closed the connection
+            pass
 
     def _send(self, status: int, payload: bytes, headers: dict[str, str] | None = None, *,
               reset: bool = False) -> None:

@@ -11,7 +11,8 @@ Reliability:
   connection the server closed in the middle of its answer) are retried up to
   ``max_retries`` times with exponential backoff (``retry_base_seconds`` * 2**n, a little
   jitter), waiting what ``Retry-After`` says when the server sends it (capped at
-  ``max_retry_after``); in a pool of endpoints the next endpoint that has not failed in this
+  ``max_retry_after`` or 3 x ``timeout``, whichever is less, and a warning line says so); ``timeout``
+  bounds each whole attempt, a slow or endless body included (:mod:`vlmpose_core.agents.deadline`); in a pool of endpoints the next endpoint that has not failed in this
   call is tried at once, and the wait comes only once every one has (:meth:`LiteLLMAgent._attempts`);
   other HTTP errors (401, 403, 404, 400) fail at once;
 - every answer enters through :func:`vlmpose_core.engine.answers.answer_text`: valid Unicode (a
@@ -83,6 +84,8 @@ log = logging.getLogger("vlmpose.vlm")
 PLACEHOLDER_KEY = "no-key"
 """Sent as the key to an ``api_base`` server when no ``api_key_env`` is given."""
 MAX_BACKOFF_SECONDS = 30.0
+RETRY_AFTER_TIMEOUTS = 3
+"""A server's Retry-After is followed up to this many times ``timeout`` (and at most ``max_retry_after``)."""
 PING_SIDE = 64
 """Side (pixels) of the grey image :meth:`LiteLLMAgent.ping` sends."""
 
@@ -95,6 +98,10 @@ def litellm_module() -> Any:
     this module, such as ``vlmpose doctor``, get it here so the same defaults apply)."""
     offline.ensure_offline_defaults()
     import litellm
+
+    from vlmpose_core.agents import deadline
+
+    deadline.install()  # --timeout bounds each whole call, not each read (agents.deadline)
 
     litellm.suppress_debug_info = True  # no "Give Feedback / Get Help" banners on errors
     litellm.telemetry = False
@@ -159,7 +166,8 @@ class LiteLLMAgent:
     router : a litellm Router config file (YAML/JSON) holding this model's endpoints.
     api_key_env : name of the environment variable holding the key (None: litellm's
         provider default such as ``OPENAI_API_KEY``; a placeholder for ``api_base`` servers).
-    timeout : seconds per HTTP call. max_retries : transport retries per call.
+    timeout : seconds for each whole HTTP call (connect, headers and body: :mod:`vlmpose_core.agents.deadline`);
+        an answer not complete by then is a timeout, retried like one. max_retries : transport retries per call.
     max_reasks : re-asks after an answer that does not parse.
     image_format : ``"png"`` or ``"jpeg"`` (with ``jpeg_quality`` 1-100).
     max_image_side : downscale images whose longer side exceeds this (pixels).
@@ -172,7 +180,8 @@ class LiteLLMAgent:
         provider supports it; plain-text JSON for ``openai/<name>`` + ``api_base`` servers),
         ``"on"`` (always send it), ``"off"`` (never).
     cache_dir : directory of an on-disk :class:`ResponseCache` (None: no cache).
-    retry_base_seconds, max_retry_after : backoff base and cap on a server's Retry-After.
+    retry_base_seconds, max_retry_after : backoff base and cap on a server's Retry-After (lowered to
+        :data:`RETRY_AFTER_TIMEOUTS` times ``timeout`` when that is less; a capped wait is logged as a warning).
     Other keyword options (meant for other agents) are ignored.
     """
 
@@ -222,7 +231,8 @@ class LiteLLMAgent:
         self.structured_output: StructuredOutput = structured_output
         self.cache = ResponseCache(cache_dir) if cache_dir else None
         self.retry_base_seconds = float(retry_base_seconds)
-        self.max_retry_after = float(max_retry_after)
+        # a server's Retry-After is capped: at max_retry_after, or a few whole calls when that is less
+        self.max_retry_after = min(float(max_retry_after), RETRY_AFTER_TIMEOUTS * self.timeout)
         self._schema_rejected = False
         self._reasoning_ok: bool | None = None
 
@@ -388,7 +398,7 @@ class LiteLLMAgent:
         response, endpoint, retries = self._attempts(litellm, kwargs, estimate, secret, start)
         # valid Unicode, size-capped, keys redacted: what is parsed, stored, cached and re-sent
         text = redact(answer_text(_content(response)), _real_key(secret))
-        prompt_tokens, completion_tokens = _usage(response)
+        prompt_tokens, completion_tokens = _usage(response, self.name)
         result = CallResult(text, prompt_tokens, completion_tokens, _cost(litellm, response), retries,
                             time.perf_counter() - start, finish_reason=_finish_reason(response),
                             endpoint=endpoint)
@@ -418,7 +428,7 @@ class LiteLLMAgent:
             try:
                 return (*self._send(litellm, kwargs, estimate, target), retries)
             except Exception as exc:  # noqa: BLE001 - classified below, never shown raw
-                what, detail, hint, retryable, wait = classify_failure(
+                what, detail, hint, retryable, wait, capped = classify_failure(
                     exc, litellm, key=_real_key(secret), timeout=self.timeout, api_base=self.api_base,
                     api_key_env=self.api_key_env, max_retry_after=self.max_retry_after)
                 if self._schema_refused(exc, kwargs):
@@ -439,7 +449,9 @@ class LiteLLMAgent:
                     raise TransportFailure(f"{self.name}: {what}{tries}{detail}{hint}", retries,
                                            time.perf_counter() - start) from None
                 retries += 1
-                log.info("%s: %s%s; retry %d/%d in %.1f s", self.name, what, detail, retries, budget, delay)
+                # a capped Retry-After is said on stderr (a warning): the wait differs from what the server asked
+                log.log(logging.WARNING if capped else logging.INFO, "%s: %s%s; retry %d/%d in %.1f s", self.name,
+                        what, detail, retries, budget, delay)
                 time.sleep(delay)
 
     def _round_wait(self, waits: list[float | None], rounds: int) -> float:
@@ -481,9 +493,12 @@ class LiteLLMAgent:
         limiter = rate_limits.installed()
         if limiter is not None:
             limiter.before_call(self.name, tokens)
+        from vlmpose_core.agents.deadline import call_deadline
+
         try:
-            response = (self._pool(litellm).complete(kwargs, deployment) if deployment is not None
-                        else litellm.completion(**kwargs))
+            with call_deadline(self.timeout):
+                response = (self._pool(litellm).complete(kwargs, deployment) if deployment is not None
+                            else litellm.completion(**kwargs))
         except Exception:
             if limiter is not None:  # no usage reported: the reservation stands for the attempt
                 limiter.after_call(self.name, None, tokens)
@@ -587,16 +602,45 @@ def _finish_reason(response: Any) -> str | None:
     return str(reason) if reason else None
 
 
-def _usage(response: Any) -> tuple[int | None, int | None]:
-    usage = getattr(response, "usage", None)
-    p = getattr(usage, "prompt_tokens", None)
-    c = getattr(usage, "completion_tokens", None)
+def _usage(response: Any, model: str | None = None) -> tuple[int | None, int | None]:
+    """(prompt, completion) tokens the provider reported, each None when it sent none or a count that
+    cannot be one (negative, fractional, not a number): such a count is refused, never summed, and
+    with ``model`` given a warning line says so."""
+    p, c = _reported_usage(response)
     if not p and not c:  # litellm fills zeros when the server sent no usage
         return None, None
-    return (int(p) if p is not None else None), (int(c) if c is not None else None)
+    counts = _token_count(p), _token_count(c)
+    refused = _refused_counts(response)
+    if refused and model is not None:
+        log.warning("%s: the provider reported impossible token counts (%s); recorded as unknown",
+                    model, ", ".join(refused)[:200])
+    return counts
+
+
+def _reported_usage(response: Any) -> tuple[Any, Any]:
+    """The (prompt, completion) token counts of ``response`` as the provider sent them."""
+    usage = getattr(response, "usage", None)
+    return getattr(usage, "prompt_tokens", None), getattr(usage, "completion_tokens", None)
+
+
+def _refused_counts(response: Any) -> list[str]:
+    """'prompt -1000'... for each reported token count of ``response`` that cannot be one."""
+    named = zip(("prompt", "completion"), _reported_usage(response))
+    return [f"{name} {value!r}" for name, value in named if value is not None and _token_count(value) is None]
+
+
+def _token_count(value: Any) -> int | None:
+    """``value`` as a token count (a whole number >= 0), or None when it is not one."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        return None
+    return int(value) if value >= 0 and value == int(value) else None
 
 
 def _cost(litellm: Any, response: Any) -> float | None:
+    """The call's cost (USD) as litellm prices it; None when it cannot, or the usage it would be priced
+    from is impossible, or the price is negative."""
+    if _refused_counts(response):
+        return None
     hidden = getattr(response, "_hidden_params", None) or {}
     cost = hidden.get("response_cost")
     if cost is None and "response_cost" not in hidden:  # litellm did not price it (None: it tried, not in its map)
@@ -608,7 +652,7 @@ def _cost(litellm: Any, response: Any) -> float | None:
         cost = float(cost)
     except (TypeError, ValueError):
         return None
-    return cost if math.isfinite(cost) else None
+    return cost if math.isfinite(cost) and cost >= 0 else None
 
 
 def _step_error(message: str, attempts: list[Attempt]) -> StepError:

@@ -29,14 +29,15 @@ class TransportFailure(Exception):
 
 class Failure(NamedTuple):
     """One failed attempt, classified: ``what`` happened, ``detail`` (': server words' or ''),
-    ``hint`` ('; what to do' or ''), whether it is ``retryable`` and the server's ``wait``
-    (Retry-After seconds) or None."""
+    ``hint`` ('; what to do' or ''), whether it is ``retryable``, the server's ``wait``
+    (Retry-After seconds) or None, and whether that wait was ``capped`` (``detail`` says so)."""
 
     what: str
     detail: str
     hint: str
     retryable: bool
     wait: float | None = None
+    capped: bool = False
 
 
 def classify_failure(exc: Exception, litellm: Any, *, key: str | None, timeout: float, api_base: str | None,
@@ -44,7 +45,7 @@ def classify_failure(exc: Exception, litellm: Any, *, key: str | None, timeout: 
     """What a failed ``litellm.completion`` call means for the user and for the retry loop.
 
     litellm : the imported litellm module (its exception classes). key : the real key in use
-    (redacted from the server's words). timeout : seconds per call. api_base, api_key_env :
+    (redacted from the server's words). timeout : seconds per call (its whole deadline). api_base, api_key_env :
     the agent's settings, named in the hints. max_retry_after : cap on a Retry-After (seconds).
     """
     status = getattr(exc, "status_code", None)
@@ -56,8 +57,13 @@ def classify_failure(exc: Exception, litellm: Any, *, key: str | None, timeout: 
     if isinstance(exc, litellm.Timeout) or "timed out" in str(exc).lower() and status in (None, 408):
         return Failure(f"no answer within the {timeout:g} s timeout", "", "; raise --timeout or check the server", True)
     if isinstance(exc, litellm.RateLimitError) or status == 429:
-        return Failure("rate limited (HTTP 429)", detail, "; wait and retry, or lower the request rate", True,
-                       retry_after_seconds(exc, max_retry_after))
+        note = capped_note(exc, max_retry_after)
+        return Failure("rate limited (HTTP 429)", detail + note, "; wait and retry, or lower the request rate", True,
+                       retry_after_seconds(exc, max_retry_after), bool(note))
+    decoding = _decoding_error(exc)
+    if decoding:  # litellm tags a body httpx could not decode "Connection error" too; the server was reached
+        return Failure(f"{api_base or 'the provider'} sent an answer that could not be decoded ({decoding})", "",
+                       "; the server or a proxy in between sent a broken compressed answer", True)
     if _dropped_mid_answer(exc):  # litellm tags these "Connection error" / HTTP 500 too
         return Failure(f"{api_base or 'the provider'} closed the connection in the middle of its answer", "",
                        "; the server may have crashed or restarted, or a proxy cut the link", True)
@@ -65,7 +71,9 @@ def classify_failure(exc: Exception, litellm: Any, *, key: str | None, timeout: 
         return Failure(f"cannot connect to {api_base or 'the provider'}", "", "; is the server running?", True)
     if status is not None and status >= 500:
         shown = _provider_status(exc) or status  # litellm reports Anthropic's 529 "overloaded" as 500
-        return Failure(f"server error (HTTP {shown})", detail, "", True, retry_after_seconds(exc, max_retry_after))
+        note = capped_note(exc, max_retry_after)
+        return Failure(f"server error (HTTP {shown})", detail + note, "", True,
+                       retry_after_seconds(exc, max_retry_after), bool(note))
     if isinstance(exc, litellm.AuthenticationError) or status in (401, 403):
         where = f"${api_key_env}" if api_key_env else "the provider's API key variable (or --api-key-env)"
         return Failure(f"the server refused the API key (HTTP {status or 401})", detail, f"; check {where}", False)
@@ -91,8 +99,23 @@ def cut_short_note(finish_reason: str | None) -> str:
 
 
 def retry_after_seconds(exc: Exception, cap: float) -> float | None:
+    """Seconds the server asked to wait (:func:`requested_wait`), clamped to [0, ``cap``]; None when it
+    sent none that can be read."""
+    seconds = requested_wait(exc)
+    return None if seconds is None else min(max(seconds, 0.0), cap)
+
+
+def capped_note(exc: Exception, cap: float) -> str:
+    """' (the server asked to wait N s; waiting at most CAP s)' when its Retry-After is over ``cap``, else ''."""
+    seconds = requested_wait(exc)
+    if seconds is None or seconds <= cap:
+        return ""
+    return f" (the server asked to wait {seconds:g} s; waiting at most {cap:g} s)"
+
+
+def requested_wait(exc: Exception) -> float | None:
     """Seconds the server asked to wait (``Retry-After-Ms`` or ``Retry-After``: seconds or an HTTP
-    date), clamped to [0, ``cap``]; None when it sent none that can be read."""
+    date), as sent; None when it sent none that can be read."""
     headers = getattr(getattr(exc, "response", None), "headers", None) or getattr(exc, "litellm_response_headers", None)
     if not headers:
         return None
@@ -111,9 +134,7 @@ def retry_after_seconds(exc: Exception, cap: float) -> float | None:
                 seconds = when.timestamp() - time.time()
     except (TypeError, ValueError, OverflowError):
         return None
-    if not math.isfinite(seconds):
-        return None
-    return min(max(seconds, 0.0), cap)
+    return seconds if math.isfinite(seconds) else None
 
 
 def provider_reason(exc: Exception) -> str:
@@ -190,6 +211,18 @@ def _is_connection_error(exc: BaseException) -> bool:
         exc = exc.__cause__ or exc.__context__
         seen += 1
     return False
+
+
+def _decoding_error(exc: BaseException | None) -> str:
+    """The decoder's words when ``exc`` comes from a response body httpx could not decode (a
+    ``Content-Encoding: gzip`` that is not gzip...), else ''."""
+    for _ in range(8):
+        if exc is None:
+            return ""
+        if type(exc).__name__ == "DecodingError":
+            return one_line(str(exc))[:200] or "DecodingError"
+        exc = exc.__cause__ or exc.__context__
+    return ""
 
 
 _DROPPED = ("RemoteProtocolError", "ReadError", "IncompleteRead", "ConnectionResetError", "ChunkedEncodingError",

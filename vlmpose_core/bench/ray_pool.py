@@ -38,6 +38,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import socket
 import sys
 import threading
 from collections import deque
@@ -64,6 +65,11 @@ SWITCH_INTERVAL_S = 0.001
 """GIL switch interval of a worker process (Python's default: 5 ms). Its episode threads give up the
 GIL for every socket read and file write; one waking while another thread computes waits up to this
 long to get it back, many times per episode."""
+PROBE_SECONDS = 5.0
+"""How long ``--ray-address`` has to accept a connection and answer an HTTP/2 greeting before the command
+says nothing answers there (:func:`check_cluster_answers`)."""
+_HTTP2_HELLO = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])
+"""The HTTP/2 connection preface and an empty SETTINGS frame: a gRPC server (Ray's GCS) answers with its SETTINGS."""
 MAX_ATTEMPTS = 2
 """An episode lost with a worker process that died is run once more on a new worker, then recorded as an error."""
 WORKER_MALLOC_ENV = {"MALLOC_ARENA_MAX": str(MALLOC_ARENAS)}
@@ -100,6 +106,51 @@ def local_ray_options(num_cpus: int | None = None) -> dict:
             "logging_level": logging.WARNING, "log_to_driver": False}
 
 
+def check_cluster_answers(address: str) -> None:
+    """One line (VlmposeError) naming ``address`` when nothing there speaks Ray's protocol (gRPC over
+    HTTP/2) within :data:`PROBE_SECONDS`: ``ray.init`` itself retries such an address for ever,
+    printing nothing. ``auto`` and an address this cannot read are left to Ray; behind TLS
+    (``RAY_USE_TLS``) only the TCP connection is checked."""
+    where = _host_port(address)
+    if where is None:
+        return
+    hint = "; start the cluster (ray start --head) or give the address of its head node (host:port)"
+    try:
+        with socket.create_connection(where, timeout=PROBE_SECONDS) as sock:
+            if os.environ.get("RAY_USE_TLS", "0").lower() not in ("0", "false", ""):
+                return
+            sock.sendall(_HTTP2_HELLO)
+            head = _receive(sock, 9)
+    except OSError as exc:
+        why = f"no answer within {PROBE_SECONDS:g} s" if isinstance(exc, TimeoutError) else \
+            (exc.strerror or type(exc).__name__).lower()
+        raise VlmposeError(f"no Ray cluster answers at --ray-address {address} ({why}){hint}") from None
+    if len(head) < 9 or head[3] != 0x04:  # a gRPC server's first frame is its SETTINGS (type 4)
+        raise VlmposeError(f"what answers at --ray-address {address} is not a Ray cluster (it does not speak "
+                           f"Ray's gRPC protocol){hint}")
+
+
+def _host_port(address: str) -> tuple[str, int] | None:
+    """(host, port) of a ``host:port``, ``[v6]:port`` or ``ray://host:port`` address; None for others."""
+    rest = address.strip()
+    rest = rest[len("ray://"):] if rest.startswith("ray://") else rest
+    host, sep, port = rest.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        return None
+    return host.strip("[]"), int(port)
+
+
+def _receive(sock: socket.socket, n: int) -> bytes:
+    """Up to ``n`` bytes from ``sock`` (fewer when it closes first)."""
+    data = b""
+    while len(data) < n:
+        chunk = sock.recv(n - len(data))
+        if not chunk:
+            break
+        data += chunk
+    return data
+
+
 @contextmanager
 def ray_runtime(address: str | None = None, *, num_cpus: int | None = None) -> Iterator:
     """Connected to Ray inside the block: the cluster at ``address``, or a local Ray started here.
@@ -108,6 +159,7 @@ def ray_runtime(address: str | None = None, *, num_cpus: int | None = None) -> I
     """
     if address is not None:
         os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+        check_cluster_answers(address)  # ray.init waits for an address that does not answer without end
     ray = import_ray(local=address is None)
     if ray.is_initialized():
         yield ray

@@ -8,6 +8,7 @@ is reported by field instead of failing later.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any, Literal, Mapping
 
@@ -23,6 +24,11 @@ Status = Literal["running", "waiting", "faithful", "max_iterations", "stopped", 
 the other four are terminal and match ``result.json``'s ``status``."""
 
 _ADAPTERS: dict[type, TypeAdapter] = {}
+
+
+def _amount(value: Any) -> bool:
+    """Whether ``value`` can be summed as a token count, a cost or seconds: a finite number >= 0."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value >= 0
 
 
 def _validated(cls: type, data: dict[str, Any], what: str):
@@ -187,10 +193,12 @@ class StepRecord:
 
         ``seconds`` is model time (None without a model call; the step's own ``seconds`` also
         covers writing its images), ``prompt_tokens``, ``completion_tokens``, ``cost_usd`` (None
-        when no attempt reported them) and ``retries`` (extra attempts and provider retries).
+        when no attempt reported them) and ``retries`` (extra attempts and provider retries). A value
+        that cannot be a count or a cost (negative, not a finite number: a session from elsewhere) is
+        left out of the sums, as if not reported.
         """
         def total(key: str):
-            values = [a.get(key) for a in self.attempts if a.get(key) is not None]
+            values = [v for v in (a.get(key) for a in self.attempts) if _amount(v)]
             return sum(values) if values else None
 
         retries = max(len(self.attempts) - 1, 0) + sum(int(a.get("retries") or 0) for a in self.attempts)

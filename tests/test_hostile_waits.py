@@ -1,0 +1,172 @@
+"""Hostile servers and addresses: every wait `vlmpose` does has a bound, and what went wrong is one line.
+
+Each case is a real `vlmpose run` (``--views 2 --size 64``) against the loopback OpenAI-compatible
+server through litellm, or a real `vlmpose bench --executor ray`, with a time limit (a child process,
+or this process's `main` on a thread): a regression fails the test at the limit instead of hanging
+the suite. Warnings are checked in a child, whose stderr is what a user sees.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from fault_table import hostile_case
+from openai_server import OpenAIServer, Reply
+from vlmpose_core.cli.main import main
+
+INSTRUCTION = "Put the teacup behind the bowl"
+YES = json.dumps({"Faithfulness": "Yes", "Image number": 1, "Reasoning": "the teacup is behind the bowl"})
+GROUP = "bounded waits"
+BOUND = 20.0
+"""Seconds a run against a hostile server may take with ``--timeout 2 --retries 1`` (two 2 s calls and a
+short backoff, plus a child's start-up)."""
+
+
+def run_argv(kitchen_path: Path, out: Path, url: str, timeout: str = "2") -> list[str]:
+    return ["run", "--scene", str(kitchen_path), "--instruction", INSTRUCTION, "--views", "2", "--size", "64",
+            "--max-iterations", "1", "--target", "teacup", "--related", "bowl", "--out", str(out),
+            "--model", "openai/hostile", "--api-base", url, "--timeout", timeout, "--retries", "1",
+            "--retry-backoff", "0.05", "--reasks", "0"]
+
+
+def bounded(argv: list[str], limit: float) -> tuple[int, str, float]:
+    """`vlmpose <argv>` in a child process: (exit code, stderr, seconds); fails the test past ``limit``."""
+    start = time.monotonic()
+    try:
+        proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", *argv], capture_output=True,
+                              text=True, timeout=limit)
+    except subprocess.TimeoutExpired as exc:
+        pytest.fail(f"vlmpose {argv[0]} still running after {limit:g} s; stderr: {exc.stderr!r}")
+    return proc.returncode, proc.stderr, time.monotonic() - start
+
+
+def bounded_here(capfd, argv: list[str], limit: float) -> tuple[int, str, float]:
+    """`vlmpose <argv>` in this process on a thread: (exit code, stderr, seconds); fails the test past
+    ``limit`` (the test's server then closes, which ends a call still waiting on it)."""
+    box: dict = {}
+    capfd.readouterr()
+    start = time.monotonic()
+    thread = threading.Thread(target=lambda: box.setdefault("rc", main(argv)), daemon=True)
+    thread.start()
+    thread.join(limit)
+    seconds = time.monotonic() - start
+    stderr = capfd.readouterr().err
+    if thread.is_alive():
+        pytest.fail(f"vlmpose {argv[0]} still running after {limit:g} s; stderr: {stderr!r}")
+    return box["rc"], stderr, seconds
+
+
+def last_line(stderr: str) -> str:
+    lines = stderr.strip().splitlines()
+    return lines[-1] if lines else ""
+
+
+@pytest.mark.parametrize("case, reply", [
+    ("a valid answer dripped one byte every 0.5 s", Reply(YES, drip=0.5)),
+    ("a chunked body that never ends", Reply(endless=True)),
+])
+def test_a_slow_or_endless_body_ends_as_a_timeout_and_is_retried(case, reply, kitchen_path, tmp_path, capfd,
+                                                                  record_property):
+    hostile_case(record_property, GROUP, f"{case}, --timeout 2: the call ends at 2 s, is retried, one line")
+    with OpenAIServer(default=reply) as server:
+        rc, stderr, seconds = bounded_here(capfd, run_argv(kitchen_path, tmp_path / "s", server.url), BOUND)
+        calls = len(server.chat_requests)
+    assert rc == 1 and "Traceback" not in stderr, stderr
+    assert "no answer within the 2 s timeout after 2 attempts" in last_line(stderr), stderr
+    assert calls == 2  # retried like any timeout
+    assert seconds < BOUND
+    assert json.loads((tmp_path / "s" / "result.json").read_text())["status"] == "error"
+
+
+def test_a_retry_after_of_hours_is_capped_and_said(kitchen_path, tmp_path, record_property):
+    hostile_case(record_property, GROUP, "429 with Retry-After: 7200, --timeout 1: waits 3 s (3 x --timeout), "
+                                         "says so in one line, then the run goes on")
+    with OpenAIServer(Reply(status=429, retry_after=7200), Reply(YES)) as server:
+        rc, stderr, seconds = bounded(run_argv(kitchen_path, tmp_path / "s", server.url, timeout="1"), BOUND)
+    assert rc == 0 and "Traceback" not in stderr, stderr
+    notes = [line for line in stderr.splitlines() if "asked to wait 7200 s" in line]
+    assert len(notes) == 1 and "waiting at most 3 s" in notes[0], stderr
+    assert 3.0 < seconds < BOUND
+    assert json.loads((tmp_path / "s" / "result.json").read_text())["status"] == "faithful"
+
+
+def test_a_bad_gzip_body_is_a_decoding_error_not_a_connection_error(kitchen_path, tmp_path, capfd,
+                                                                    record_property):
+    hostile_case(record_property, GROUP, "Content-Encoding: gzip over garbage: one line naming the decoding "
+                                         "error, not 'cannot connect'")
+    garbage = Reply(body=b"\x1f\x8b this is not gzip", headers={"Content-Encoding": "gzip"})
+    with OpenAIServer(default=garbage) as server:
+        capfd.readouterr()
+        rc = main(run_argv(kitchen_path, tmp_path / "s", server.url))
+        stderr = capfd.readouterr().err
+    assert rc == 1 and "Traceback" not in stderr, stderr
+    line = last_line(stderr)
+    assert "sent an answer that could not be decoded" in line and "decompressing" in line, line
+    assert "cannot connect" not in stderr and "is the server running" not in stderr
+
+
+def test_negative_token_counts_are_refused_not_summed(kitchen_path, tmp_path, record_property):
+    hostile_case(record_property, "bounded input", "usage of -1000 / -5 tokens: recorded as unknown with a "
+                                                   "warning line, never summed into result.json")
+    with OpenAIServer(Reply(YES, usage=(-1000, -5))) as server:  # a child: its warnings go to stderr as a user sees
+        rc, stderr, _ = bounded(run_argv(kitchen_path, tmp_path / "s", server.url), BOUND)
+    assert rc == 0 and "Traceback" not in stderr, stderr
+    assert "impossible token counts (prompt -1000, completion -5); recorded as unknown" in stderr
+    [call] = json.loads((tmp_path / "s" / "result.json").read_text())["calls"]
+    assert call["prompt_tokens"] is None and call["completion_tokens"] is None
+
+
+def test_negative_token_counts_in_a_session_file_are_not_summed(kitchen_path, tmp_path, capfd, record_property):
+    hostile_case(record_property, "bounded input", "a session's steps.jsonl with -1000 tokens: left out of "
+                                                   "the totals of the rewritten result.json")
+    from vlmpose_core.engine.engine import Engine
+
+    with OpenAIServer(Reply(YES, usage=(100, 20))) as server:
+        assert main(run_argv(kitchen_path, tmp_path / "s", server.url)) == 0
+    steps = tmp_path / "s" / "steps.jsonl"
+    lines = []
+    for raw in steps.read_text(encoding="utf-8").splitlines():
+        event = json.loads(raw)
+        if event.get("event") == "step":
+            event["attempts"].append({**event["attempts"][0], "prompt_tokens": -1000, "cost_usd": -5.0})
+        lines.append(json.dumps(event))
+    steps.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    engine = Engine.open(tmp_path / "s")
+    try:
+        [call] = engine.result().calls
+    finally:
+        engine.close()
+    assert call["prompt_tokens"] == 100 and call["completion_tokens"] == 40
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="Ray is not installed")
+def test_a_ray_address_where_nothing_answers_is_one_line(tmp_path, record_property):
+    hostile_case(record_property, GROUP, "bench --executor ray --ray-address 127.0.0.1:1: one line naming it, "
+                                         "within 30 s")
+    argv = ["bench", "--suite", "synthetic", "--tasks", "1", "--seed", "3", "--model", "heuristic", "--views", "2",
+            "--size", "64", "--executor", "ray", "--ray-address", "127.0.0.1:1", "--out", str(tmp_path / "b")]
+    rc, stderr, _ = bounded(argv, 30.0)
+    assert rc == 1 and "Traceback" not in stderr, stderr
+    line = last_line(stderr)
+    assert "no Ray cluster answers at --ray-address 127.0.0.1:1 (connection refused)" in line, line
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="Ray is not installed")
+def test_a_ray_address_of_a_server_that_is_not_ray_is_one_line(tmp_path, record_property):
+    hostile_case(record_property, GROUP, "bench --ray-address of an HTTP server that is not Ray: one line, "
+                                         "within 30 s")
+    with OpenAIServer() as server:
+        address = f"127.0.0.1:{server.port}"
+        argv = ["bench", "--suite", "synthetic", "--tasks", "1", "--seed", "3", "--model", "heuristic", "--views",
+                "2", "--size", "64", "--executor", "ray", "--ray-address", address, "--out", str(tmp_path / "b")]
+        rc, stderr, _ = bounded(argv, 30.0)
+    assert rc == 1 and "Traceback" not in stderr, stderr
+    assert f"what answers at --ray-address {address} is not a Ray cluster" in last_line(stderr), stderr

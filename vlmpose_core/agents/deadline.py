@@ -1,0 +1,124 @@
+"""A deadline for one whole model call: connect, request, headers and body together.
+
+httpx (which litellm uses for every provider, directly or through the OpenAI and Anthropic SDKs)
+bounds each network operation, not a request: a server that drips its answer one byte every
+second, or sends a chunked body that never ends, answers every read in time and is never cut
+off. :func:`call_deadline` sets a deadline for the calls this thread makes inside it; the sync
+httpx transport, wrapped once by :func:`install` (whatever client, pool or proxy mount litellm
+builds), then
+
+- lowers each of the request's connect / write / pool / read timeouts to the time left,
+- checks the deadline between the pieces of the body as they arrive, and
+- shuts the socket down when the deadline passes while a read waits (a server silent after its
+  headers),
+
+and a request past its deadline raises :class:`httpx.ReadTimeout`, which litellm reports as its
+``Timeout``: the call is classified and retried like any timeout. Outside a deadline (or on
+another thread) the transport behaves as before. Imported with litellm (it imports httpx).
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from contextlib import contextmanager
+from typing import Any, Iterator
+
+import httpx
+
+_local = threading.local()
+_install_lock = threading.Lock()
+_PAST = "timed out: the whole call ran past its deadline"
+
+
+@contextmanager
+def call_deadline(seconds: float) -> Iterator[None]:
+    """HTTP requests this thread makes inside the block end by ``seconds`` from now (a deadline
+    already set outside, if sooner, stays)."""
+    before = getattr(_local, "deadline", None)
+    mine = time.monotonic() + seconds
+    _local.deadline = mine if before is None else min(before, mine)
+    try:
+        yield
+    finally:
+        _local.deadline = before
+
+
+def install() -> None:
+    """Wrap ``httpx.HTTPTransport.handle_request`` once so requests honour :func:`call_deadline`."""
+    with _install_lock:
+        original = httpx.HTTPTransport.handle_request
+        if getattr(original, "_vlmpose_deadline", False):
+            return
+
+        def handle_request(self: Any, request: Any) -> Any:
+            deadline = getattr(_local, "deadline", None)
+            if deadline is None:
+                return original(self, request)
+            _clamp_timeouts(request, deadline)
+            response = original(self, request)
+            response.stream = _DeadlineStream(response, deadline, request)
+            return response
+
+        handle_request._vlmpose_deadline = True  # type: ignore[attr-defined]
+        httpx.HTTPTransport.handle_request = handle_request  # type: ignore[method-assign]
+
+
+def _left(deadline: float, request: Any) -> float:
+    """Seconds left before ``deadline``; httpx.ReadTimeout when none are."""
+    left = deadline - time.monotonic()
+    if left <= 0:
+        raise httpx.ReadTimeout(_PAST, request=request)
+    return left
+
+
+def _clamp_timeouts(request: Any, deadline: float) -> None:
+    """No single wait of ``request`` (connect, write, pool, each read) may outlast the deadline."""
+    left = _left(deadline, request)
+    timeouts = dict(request.extensions.get("timeout") or {})
+    for name in ("connect", "read", "write", "pool"):
+        value = timeouts.get(name)
+        timeouts[name] = left if value is None else min(value, left)
+    request.extensions = {**request.extensions, "timeout": timeouts}
+
+
+class _DeadlineStream(httpx.SyncByteStream):
+    """A response body that ends with httpx.ReadTimeout at the deadline, however the server sends it."""
+
+    def __init__(self, response: Any, deadline: float, request: Any) -> None:
+        self._inner, self._deadline, self._request = response.stream, deadline, request
+        self._socket = _socket_of(response)
+        self._timer = threading.Timer(max(0.0, deadline - time.monotonic()), self._cut)
+        self._timer.daemon = True
+        self._timer.start()
+
+    def _cut(self) -> None:
+        """At the deadline: wake a read that waits (it then fails and is reported as the timeout)."""
+        if self._socket is not None:
+            try:
+                self._socket.shutdown(socket.SHUT_RDWR)
+            except OSError:  # already closed
+                pass
+
+    def __iter__(self) -> Iterator[bytes]:
+        try:
+            for chunk in self._inner:
+                _left(self._deadline, self._request)
+                yield chunk
+        except Exception:
+            _left(self._deadline, self._request)  # past the deadline: whatever broke is the timeout
+            raise
+
+    def close(self) -> None:
+        self._timer.cancel()
+        self._inner.close()
+
+
+def _socket_of(response: Any) -> socket.socket | None:
+    stream = (getattr(response, "extensions", None) or {}).get("network_stream")
+    try:
+        sock = stream.get_extra_info("socket") if stream is not None else None
+    except Exception:  # a transport without one
+        return None
+    return sock if isinstance(sock, socket.socket) else None
