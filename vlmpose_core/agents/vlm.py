@@ -11,9 +11,10 @@ Reliability:
   connection the server closed in the middle of its answer) are retried up to
   ``max_retries`` times with exponential backoff (``retry_base_seconds`` * 2**n, a little
   jitter), waiting what ``Retry-After`` says when the server sends it (capped at
-  ``max_retry_after`` or 3 x ``timeout``, whichever is less, and a warning line says so); ``timeout``
-  bounds each whole attempt, a slow or endless body included (:mod:`vlmpose_core.agents.deadline`); in a pool of endpoints the next endpoint that has not failed in this
-  call is tried at once, and the wait comes only once every one has (:meth:`LiteLLMAgent._attempts`);
+  ``max_retry_after`` or 3 x ``timeout``, whichever is less, and a warning line says so);
+  ``timeout`` bounds each whole attempt, a slow or endless body included
+  (:mod:`vlmpose_core.agents.deadline`); in a pool of endpoints the next endpoint that has not
+  failed in this call is tried at once, and the wait comes only once every one has (:meth:`LiteLLMAgent._attempts`);
   other HTTP errors (401, 403, 404, 400) fail at once;
 - every answer enters through :func:`vlmpose_core.engine.answers.answer_text`: valid Unicode (a
   lone surrogate becomes U+FFFD), cut to 64 k characters with the cut noted; that text is

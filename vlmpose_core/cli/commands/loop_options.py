@@ -6,11 +6,13 @@ from __future__ import annotations
 import argparse
 
 AGENT_FLAGS = (  # (flag, dest, agent option, type, metavar, help)
-    ("--timeout", "timeout", "timeout", float, "SEC", "seconds per model call (default: the agent's, 120)"),
+    ("--timeout", "timeout", "timeout", float, "SEC",
+     "seconds each model call may take in all, connect to last byte (default: the agent's, 120)"),
     ("--retries", "retries", "max_retries", int, "N", "retries on timeouts / 429 / 5xx / connection errors"),
     ("--reasks", "reasks", "max_reasks", int, "N", "re-asks when an answer does not parse"),
     ("--retry-backoff", "retry_backoff", "retry_base_seconds", float, "SEC",
-     "first wait before a retry, doubled each time (default 1; a server's Retry-After wins)"),
+     "first wait before a retry, doubled each time (default 1; a server's Retry-After wins, up to 60 s "
+     "or 3 x --timeout)"),
     ("--image-format", "image_format", "image_format", str, "png|jpeg", "png or jpeg for images sent to the model"),
     ("--jpeg-quality", "jpeg_quality", "jpeg_quality", int, "N", "JPEG quality 1-100"),
     ("--image-policy", "image_policy", "image_policy", str, "auto|original",
