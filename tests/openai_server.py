@@ -18,6 +18,7 @@ API (import with ``from openai_server import OpenAIServer, Reply, openai_server`
         server.requests[0].images()    # data URLs, in order
         server.requests[0].time        # time.monotonic() when it arrived
 
+``server.get_reply = Reply(drip=...)`` (or ``endless=True``) sends the GET model list slowly.
 When the script runs out, ``server.default`` (a :class:`Reply`, default: a 500 saying
 "no scripted answer left") answers. ``server.reset()`` clears script and requests.
 ``server.responder`` (a function of the :class:`RecordedRequest` returning a :class:`Reply`, a
@@ -138,6 +139,10 @@ class _Handler(BaseHTTPRequestHandler):
         owner = self.server.owner
         request = owner._record(self, b"")
         status, payload = owner.answer_get(request)
+        slow = owner.get_reply
+        if slow is not None and (slow.drip is not None or slow.endless):
+            self._trickle(status, payload, dict(slow.headers), slow)
+            return
         self._send(status, payload)
 
     def do_POST(self) -> None:  # noqa: N802
@@ -242,6 +247,7 @@ class OpenAIServer:
         self.violations: list[str] = []  # what ``problems`` found in the requests received
         self.default = default or Reply("no scripted answer left", status=500)
         self.responder: Callable[[RecordedRequest], Reply | str | None] | None = None
+        self.get_reply: Reply | None = None  # its drip / endless apply to GET answers (the model list) too
         self._script: deque[Reply] = deque(replies)
         self._lock = threading.Lock()
         self._closing = threading.Event()

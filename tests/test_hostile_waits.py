@@ -48,9 +48,9 @@ def bounded(argv: list[str], limit: float) -> tuple[int, str, float]:
     return proc.returncode, proc.stderr, time.monotonic() - start
 
 
-def bounded_here(capfd, argv: list[str], limit: float) -> tuple[int, str, float]:
-    """`vlmpose <argv>` in this process on a thread: (exit code, stderr, seconds); fails the test past
-    ``limit`` (the test's server then closes, which ends a call still waiting on it)."""
+def bounded_here(capfd, argv: list[str], limit: float, out: str = "err") -> tuple[int, str, float]:
+    """`vlmpose <argv>` in this process on a thread: (exit code, stderr (``out="out"``: stdout), seconds);
+    fails the test past ``limit`` (the test's server then closes, which ends a call still waiting on it)."""
     box: dict = {}
     capfd.readouterr()
     start = time.monotonic()
@@ -58,9 +58,9 @@ def bounded_here(capfd, argv: list[str], limit: float) -> tuple[int, str, float]
     thread.start()
     thread.join(limit)
     seconds = time.monotonic() - start
-    stderr = capfd.readouterr().err
+    stderr = getattr(capfd.readouterr(), out)
     if thread.is_alive():
-        pytest.fail(f"vlmpose {argv[0]} still running after {limit:g} s; stderr: {stderr!r}")
+        pytest.fail(f"vlmpose {argv[0]} still running after {limit:g} s; std{out}: {stderr!r}")
     return box["rc"], stderr, seconds
 
 
@@ -170,3 +170,15 @@ def test_a_ray_address_of_a_server_that_is_not_ray_is_one_line(tmp_path, record_
         rc, stderr, _ = bounded(argv, 30.0)
     assert rc == 1 and "Traceback" not in stderr, stderr
     assert f"what answers at --ray-address {address} is not a Ray cluster" in last_line(stderr), stderr
+
+
+def test_doctor_endpoint_check_of_a_model_list_that_never_ends_is_bounded(capfd, record_property):
+    hostile_case(record_property, GROUP, "doctor's endpoint check on a model list that never ends, --timeout 2: "
+                                         "one failing row within the bound")
+    with OpenAIServer() as server:
+        server.get_reply = Reply(endless=True)
+        rc, stdout, seconds = bounded_here(capfd, ["doctor", "--model", "openai/test", "--api-base", server.url,
+                                                   "--timeout", "2"], BOUND, out="out")
+    assert "Traceback" not in stdout
+    assert "did not finish answering within 2 s (--timeout)" in stdout, stdout
+    assert rc == 1 and seconds < BOUND

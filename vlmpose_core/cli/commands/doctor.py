@@ -184,9 +184,11 @@ def _endpoint_row(name: str, provider: str | None, api_base: str, api_key_env: s
     start = time.perf_counter()
     try:
         with urllib.request.urlopen(urllib.request.Request(url, headers=headers), timeout=timeout) as resp:
-            body = resp.read()
+            body = _read_within(resp, start + timeout)
     except urllib.error.HTTPError as exc:
         return Row("endpoint", FAIL, f"{url} answered HTTP {exc.code}")
+    except TimeoutError:  # a read, or the whole body, past --timeout
+        return Row("endpoint", FAIL, f"{url} did not finish answering within {timeout:g} s (--timeout)")
     except (urllib.error.URLError, OSError) as exc:
         reason = getattr(exc, "reason", exc)
         return Row("endpoint", FAIL, f"no answer from {base} ({reason}); is the server running?")
@@ -206,6 +208,24 @@ def _endpoint_row(name: str, provider: str | None, api_base: str, api_key_env: s
     if provider in ("ollama", "ollama_chat"):
         detail += _ollama_vision(base, served, timeout)
     return Row("endpoint", OK, detail)
+
+
+MAX_LIST_BYTES = 8 << 20
+"""The most of a model-list body the endpoint check reads."""
+
+
+def _read_within(resp, deadline: float) -> bytes:
+    """``resp``'s body, read by ``deadline`` (a ``time.perf_counter()`` value; TimeoutError after it, so a
+    body dripped or never ending is an answer in time) and at most :data:`MAX_LIST_BYTES` of it."""
+    body = b""
+    while len(body) < MAX_LIST_BYTES:
+        if time.perf_counter() > deadline:
+            raise TimeoutError("the answer did not end in time")
+        chunk = resp.read1(64 << 10)
+        if not chunk:
+            break
+        body += chunk
+    return body
 
 
 def _listed_models(data: object) -> list[str] | None:
@@ -229,7 +249,7 @@ def _ollama_vision(base: str, model: str, timeout: float) -> str:
                                      headers={"Content-Type": "application/json"})
     try:
         with urllib.request.urlopen(request, timeout=timeout) as resp:
-            capabilities = json.loads(resp.read()).get("capabilities")
+            capabilities = json.loads(_read_within(resp, time.perf_counter() + timeout)).get("capabilities")
     except (OSError, ValueError):
         return ""
     if not isinstance(capabilities, list):
