@@ -124,9 +124,9 @@ def test_negative_token_counts_are_refused_not_summed(kitchen_path, tmp_path, re
     assert call["prompt_tokens"] is None and call["completion_tokens"] is None
 
 
-def test_negative_token_counts_in_a_session_file_are_not_summed(kitchen_path, tmp_path, capfd, record_property):
-    hostile_case(record_property, "bounded input", "a session's steps.jsonl with -1000 tokens: left out of "
-                                                   "the totals of the rewritten result.json")
+def test_negative_token_counts_in_a_session_file_are_not_summed(kitchen_path, tmp_path, record_property):
+    hostile_case(record_property, "bounded input", "a session's steps.jsonl with -1000 tokens and a -5 USD cost: "
+                                                   "left out of the totals result.json is written from")
     from vlmpose_core.engine.engine import Engine
 
     with OpenAIServer(Reply(YES, usage=(100, 20))) as server:
@@ -144,7 +144,8 @@ def test_negative_token_counts_in_a_session_file_are_not_summed(kitchen_path, tm
         [call] = engine.result().calls
     finally:
         engine.close()
-    assert call["prompt_tokens"] == 100 and call["completion_tokens"] == 40
+    assert call["prompt_tokens"] == 100 and call["completion_tokens"] == 40  # the -1000 left out, the 20s summed
+    assert call["cost_usd"] is None  # unpriced, and the -5 USD left out
 
 
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="Ray is not installed")
