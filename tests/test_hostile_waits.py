@@ -1,7 +1,8 @@
 """Hostile servers and addresses: every wait `vlmpose` does has a bound, and what went wrong is one line.
 
 Each case is a real `vlmpose run` (``--views 2 --size 64``) against the loopback OpenAI-compatible
-server through litellm, or a real `vlmpose bench --executor ray`, with a time limit (a child process,
+server through litellm, a real `vlmpose bench --executor ray` or `vlmpose doctor`, or one agent call
+on each provider's protocol (tests/provider_servers.py), with a time limit (a child process,
 or this process's `main` on a thread): a regression fails the test at the limit instead of hanging
 the suite. Warnings are checked in a child, whose stderr is what a user sees.
 """
@@ -183,3 +184,45 @@ def test_doctor_endpoint_check_of_a_model_list_that_never_ends_is_bounded(capfd,
     assert "Traceback" not in stdout
     assert "did not finish answering within 2 s (--timeout)" in stdout, stdout
     assert rc == 1 and seconds < BOUND
+
+
+PROTOCOLS = {  # litellm prefix -> (its loopback server, a model name routed to it, its key variable)
+    "openai": ("OpenAIChatServer", "openai/gpt-4o", "FAKE_OPENAI_KEY"),
+    "hosted_vllm": ("VLLMServer", "hosted_vllm/Qwen/Qwen2.5-VL-7B-Instruct", None),
+    "anthropic": ("AnthropicServer", "anthropic/claude-sonnet-4-5", "FAKE_ANTHROPIC_KEY"),
+    "gemini": ("GeminiServer", "gemini/gemini-2.5-flash", "FAKE_GEMINI_KEY"),
+    "ollama_chat": ("OllamaServer", "ollama_chat/qwen2.5vl:7b", None),
+}
+
+
+@pytest.mark.parametrize("protocol", sorted(PROTOCOLS))
+def test_every_provider_route_ends_an_endless_body_at_the_timeout(protocol, monkeypatch, record_property):
+    import provider_servers
+
+    from vlmpose_core.agents.vlm import LiteLLMAgent, litellm_module
+    from vlmpose_core.agents.vlm_failures import TransportFailure
+
+    litellm_module()  # imported before the clock starts
+
+    server_name, model, key_env = PROTOCOLS[protocol]
+    hostile_case(record_property, GROUP, f"a body that never ends on the {protocol}/ route, timeout 1 s: a timeout "
+                                         "at 1 s")
+    if key_env:
+        monkeypatch.setenv(key_env, "test-key")
+    with getattr(provider_servers, server_name)() as server:
+        server.default = Reply(endless=True)
+        agent = LiteLLMAgent(model, api_base=server.url, api_key_env=key_env, timeout=1, max_retries=0)
+        box: dict = {}
+
+        def ping() -> None:
+            try:
+                agent.ping()
+            except TransportFailure as exc:
+                box["error"] = exc.text
+
+        thread = threading.Thread(target=ping, daemon=True)
+        thread.start()
+        thread.join(5.0)  # a call still waiting then ends when the server closes
+        assert not thread.is_alive(), f"the {protocol}/ call is still waiting after 5 s"
+        assert len(server.requests) == 1, [r.path for r in server.requests]
+    assert "no answer within the 1 s timeout" in box.get("error", ""), box
