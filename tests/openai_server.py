@@ -18,6 +18,7 @@ API (import with ``from openai_server import OpenAIServer, Reply, openai_server`
         server.requests[0].images()    # data URLs, in order
         server.requests[0].time        # time.monotonic() when it arrived
 
+``server.get_reply = Reply(drip=...)`` (or ``endless=True``) sends the GET model list slowly.
 When the script runs out, ``server.default`` (a :class:`Reply`, default: a 500 saying
 "no scripted answer left") answers. ``server.reset()`` clears script and requests.
 ``server.responder`` (a function of the :class:`RecordedRequest` returning a :class:`Reply`, a
@@ -61,6 +62,10 @@ class Reply:
         dies mid-answer; the client sees its connection closed before the promised length).
     finish : why the answer ended, in neutral words each protocol spells its own way: "stop",
         "length" (the output token limit) or "safety" (a content filter).
+    drip : seconds between bytes: the (valid) body is sent one byte at a time, each read by the
+        client answered well within any read timeout (None: in one write).
+    endless : send the headers of a chunked body, then a chunk of one space every 0.2 s until the
+        client goes away: a body that never ends.
     """
 
     content: str = ""
@@ -72,6 +77,8 @@ class Reply:
     headers: dict[str, str] = field(default_factory=dict)
     reset: bool = False
     finish: str = "stop"
+    drip: float | None = None
+    endless: bool = False
 
 
 @dataclass
@@ -132,6 +139,10 @@ class _Handler(BaseHTTPRequestHandler):
         owner = self.server.owner
         request = owner._record(self, b"")
         status, payload = owner.answer_get(request)
+        slow = owner.get_reply
+        if slow is not None and (slow.drip is not None or slow.endless):
+            self._trickle(status, payload, dict(slow.headers), slow)
+            return
         self._send(status, payload)
 
     def do_POST(self) -> None:  # noqa: N802
@@ -154,7 +165,33 @@ class _Handler(BaseHTTPRequestHandler):
         status, payload, headers = owner.answer(reply, request)
         if reply.retry_after is not None:
             headers["Retry-After"] = f"{reply.retry_after:g}"
+        if reply.drip is not None or reply.endless:
+            self._trickle(status, payload, headers, reply)
+            return
         self._send(status, payload, headers, reset=reply.reset)
+
+    def _trickle(self, status: int, payload: bytes, headers: dict[str, str], reply: Reply) -> None:
+        """A slow body (:attr:`Reply.drip`) or one that never ends (:attr:`Reply.endless`)."""
+        closing = self.server.owner._closing
+        length = "Transfer-Encoding: chunked" if reply.endless else f"Content-Length: {len(payload)}"
+        lines = [f"HTTP/1.1 {status} {_REASONS.get(status, 'Status')}", "Content-Type: application/json", length]
+        lines += [f"{k}: {v}" for k, v in headers.items()]
+        self.close_connection = True
+        try:
+            self.wfile.write(("\r\n".join(lines) + "\r\n\r\n").encode("latin-1"))
+            self.wfile.flush()
+            if reply.endless:
+                while not closing.wait(0.2):
+                    self.wfile.write(b"1\r\n \r\n")
+                    self.wfile.flush()
+                return
+            for i in range(len(payload)):
+                if closing.wait(reply.drip):
+                    return
+                self.wfile.write(payload[i:i + 1])
+                self.wfile.flush()
+        except OSError:  # the client gave up and closed the connection
+            pass
 
     def _send(self, status: int, payload: bytes, headers: dict[str, str] | None = None, *,
               reset: bool = False) -> None:
@@ -210,6 +247,7 @@ class OpenAIServer:
         self.violations: list[str] = []  # what ``problems`` found in the requests received
         self.default = default or Reply("no scripted answer left", status=500)
         self.responder: Callable[[RecordedRequest], Reply | str | None] | None = None
+        self.get_reply: Reply | None = None  # its drip / endless apply to GET answers (the model list) too
         self._script: deque[Reply] = deque(replies)
         self._lock = threading.Lock()
         self._closing = threading.Event()
