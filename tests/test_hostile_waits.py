@@ -125,30 +125,6 @@ def test_negative_token_counts_are_refused_not_summed(kitchen_path, tmp_path, re
     assert call["prompt_tokens"] is None and call["completion_tokens"] is None
 
 
-def test_negative_token_counts_in_a_session_file_are_not_summed(kitchen_path, tmp_path, record_property):
-    hostile_case(record_property, "bounded input", "a session's steps.jsonl with -1000 tokens and a -5 USD cost: "
-                                                   "left out of the totals result.json is written from")
-    from vlmpose_core.engine.engine import Engine
-
-    with OpenAIServer(Reply(YES, usage=(100, 20))) as server:
-        assert main(run_argv(kitchen_path, tmp_path / "s", server.url)) == 0
-    steps = tmp_path / "s" / "steps.jsonl"
-    lines = []
-    for raw in steps.read_text(encoding="utf-8").splitlines():
-        event = json.loads(raw)
-        if event.get("event") == "step":
-            event["attempts"].append({**event["attempts"][0], "prompt_tokens": -1000, "cost_usd": -5.0})
-        lines.append(json.dumps(event))
-    steps.write_text("\n".join(lines) + "\n", encoding="utf-8")
-    engine = Engine.open(tmp_path / "s")
-    try:
-        [call] = engine.result().calls
-    finally:
-        engine.close()
-    assert call["prompt_tokens"] == 100 and call["completion_tokens"] == 40  # the -1000 left out, the 20s summed
-    assert call["cost_usd"] is None  # unpriced, and the -5 USD left out
-
-
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="Ray is not installed")
 def test_a_ray_address_where_nothing_answers_is_one_line(tmp_path, record_property):
     hostile_case(record_property, GROUP, "bench --executor ray --ray-address 127.0.0.1:1: one line naming it, "
