@@ -169,13 +169,15 @@ def models_markdown(engine, command_line: dict | None = None) -> str:
     that set them (``command_line``: the viewer's agent options, over the recorded ones)."""
     from vlmpose_core.cli.commands.loop_options import AGENT_FLAGS
 
+    from vlmpose_core.secrets import redact
+
     flag_of = {opt: flag for flag, _dest, opt, *_rest in AGENT_FLAGS}
     rows = ["| role | model | settings |", "| --- | --- | --- |"]
     for role, spec in engine.models.items():
         options = with_call_settings(spec.get("options", {}), command_line)
         base = options.get("api_base")
         settings = " ".join(f"`{flag_of[key]} {value}`" for key, value in call_settings(options).items())
-        rows.append(f"| {role} | `{spec['model']}`{f' @ {base}' if base else ''} | {settings or 'defaults'} |")
+        rows.append(f"| {role} | `{spec['model']}`{f' @ {redact(base)}' if base else ''} | {settings or 'defaults'} |")
     return "**Models in use** (changes apply from the next step):\n\n" + "\n".join(rows)
 
 

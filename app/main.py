@@ -21,8 +21,9 @@ DEFAULT_INSTRUCTIONS = {
 def build_parser() -> argparse.ArgumentParser:
     from vlmpose_core.cli.commands.loop_options import add_model_arguments
     from vlmpose_core.cli.scene_args import add_scene_arguments
+    from vlmpose_core.cli.values import Parser, loop_setting, path_value, whole_number
 
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="vlmpose-viewer",
         description="Watch, step, override and re-prompt the vlmpose loop in the browser.")
     add_scene_arguments(parser)
@@ -30,16 +31,16 @@ def build_parser() -> argparse.ArgumentParser:
     add_model_arguments(parser)  # --model, its connection and the agent's call settings, as `vlmpose run` has them
     parser.set_defaults(model=None)  # unset: VLMPOSE_MODEL, else heuristic (choose_model)
     parser.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
-    parser.add_argument("--port", type=int, default=8080, help="port (default 8080; a taken port is refused)")
-    parser.add_argument("--session", metavar="DIR", default=None,
+    parser.add_argument("--port", type=whole_number(1, 65535), default=8080, help="port (default 8080; a taken port is refused)")
+    parser.add_argument("--session", metavar="DIR", default=None, type=path_value,
                         help="session folder: reopened if it holds a session, else created")
-    parser.add_argument("--step", type=int, default=None, metavar="N",
+    parser.add_argument("--step", type=whole_number(0), default=None, metavar="N",
                         help="with --session: open the timeline at step N (the #N the timeline shows)")
-    parser.add_argument("--max-iterations", type=int, default=5)
-    parser.add_argument("--views", type=int, default=10)
-    parser.add_argument("--size", type=int, default=1024)
+    parser.add_argument("--max-iterations", type=loop_setting("max_iterations"), default=5)
+    parser.add_argument("--views", type=loop_setting("views"), default=10)
+    parser.add_argument("--size", type=loop_setting("size"), default=1024)
     parser.add_argument("--verbose", action="store_true", help="print viser's connection log")
-    parser.add_argument("--export-recording", metavar="OUT_DIR", default=None,
+    parser.add_argument("--export-recording", metavar="OUT_DIR", default=None, type=path_value,
                         help="with --session: write the session as a static folder a browser plays without "
                              "vlmpose (serve it with python -m http.server), then exit")
     return parser

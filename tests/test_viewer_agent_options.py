@@ -101,7 +101,7 @@ def test_viewer_flags_reach_the_model_through_reset_and_over_a_reopened_session(
 def test_a_bad_agent_flag_is_one_line_before_serving():
     proc = run_cli("--scene", str(KITCHEN), "--model", "openai/gpt-4o", "--api-base", "http://127.0.0.1:9/v1",
                    "--image-policy", "big", "--port", str(free_port()), timeout=60)
-    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
-    assert proc.returncode == 1 and len(lines) == 1, proc.stderr
-    assert "image policy must be 'auto' or 'original', got 'big'" in lines[0], lines[0]
+    lines = [ln for ln in proc.stderr.splitlines() if "error:" in ln]  # argparse: its usage, then one error line
+    assert proc.returncode == 2 and len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert "argument --image-policy: invalid choice: 'big' (choose from 'auto', 'original')" in lines[0], lines[0]
     assert "http://" not in proc.stdout

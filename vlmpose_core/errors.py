@@ -6,6 +6,8 @@ entry points print ``str(error)`` as one line and exit non-zero, never a traceba
 
 from __future__ import annotations
 
+import contextlib
+
 
 class VlmposeError(Exception):
     """An error whose message says what was wrong and what to do about it."""
@@ -25,3 +27,24 @@ class TemplateError(VlmposeError):
 
 class StepError(VlmposeError):
     """A loop step that failed for good (after retries); the session keeps everything before it."""
+
+
+def cannot_write(path, exc: OSError, kept: str) -> VlmposeError:
+    """The one line for a failed write of ``path``: the file, why (a full disk said as such), what is kept
+    (``kept``, e.g. "the session keeps every step before this one") and what to do."""
+    import errno
+
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        return VlmposeError(f"cannot write {path}: the disk is full; {kept}: free some space and run the same "
+                            "command again to resume")
+    return VlmposeError(f"cannot write {path} ({exc.strerror or exc}); {kept}: fix that and run the same command "
+                        "again to resume")
+
+
+@contextlib.contextmanager
+def writing(path, kept: str):
+    """Inside this block an OSError becomes :func:`cannot_write`'s one line naming ``path``."""
+    try:
+        yield
+    except OSError as exc:
+        raise cannot_write(path, exc, kept) from None

@@ -13,7 +13,9 @@ The one place for that fact. A string *looks like a key* when it is
   (also ``_KEY`` and ``_SECRET``; or is exactly one of those words), whatever its length.
 
 :func:`redact` replaces every such string in a text with :data:`REDACTED`, and also what
-follows a credential label (``Authorization: Bearer ...``, ``api_key=...``).
+follows a credential label (``Authorization: Bearer ...``, ``api_key=...``) and, in every URL
+(:func:`redact_url`), the userinfo password and each query value whose name says it is a
+credential (key, token, secret, sig, password, ...) or that looks like a key.
 :func:`check_api_key_env` refuses an ``--api-key-env`` value that is not a variable NAME,
 without ever repeating the value.
 """
@@ -44,6 +46,9 @@ _KNOWN_SHAPES = re.compile(
 _TOKEN = re.compile(r"[A-Za-z0-9_\-.]{%d,}" % MIN_TOKEN_LENGTH)
 _LABELLED = re.compile(
     r"(?i)(\bauthorization\b|\bx-api-key\b|\bapi[-_]?key\b)([\"':= ]+)(bearer\s+)?([^\s\"',;&}]{8,})")
+_URL = re.compile(r"(?i)\b[a-z][a-z0-9+.\-]*://[^\s\"'<>]+")
+_URL_PARTS = re.compile(r"(?is)([a-z][a-z0-9+.\-]*://)([^/?#]*)([^?#]*)(\?[^#]*)?(#.*)?")
+_SECRET_PARAM = re.compile(r"(?i)key|token|secret|password|passwd|credential|signature|(?:^|[^a-z])(?:sig|auth|pwd)")
 _SECRET_ENV_NAME = re.compile(r"(?:^|_)(?:API_KEY|KEY|TOKEN|SECRET)$", re.IGNORECASE)
 
 
@@ -130,7 +135,48 @@ def _secrets_to_find(extra: tuple[str | None, ...] = ()) -> list[str]:
     return sorted(values, key=len, reverse=True)
 
 
+def redact_url(url: str) -> str:
+    """``url`` with its userinfo password (or a key-shaped user name) and every query or fragment value
+    whose parameter name says it is a credential (``key``, ``token``, ``secret``, ``sig``, ``password``,
+    ...) or that looks like a key replaced by :data:`REDACTED`; other parts kept as they are."""
+    m = _URL_PARTS.fullmatch(url)
+    if m is None:
+        return url
+    scheme, authority, path, query, fragment = (g or "" for g in m.groups())
+    if "@" in authority:
+        userinfo, host = authority.rsplit("@", 1)
+        user, colon, password = userinfo.partition(":")
+        if password and not password.startswith("[redacted"):
+            password = REDACTED
+        elif not colon and looks_like_key(_unquote(user)):
+            user = REDACTED
+        authority = f"{user}{colon}{password}@{host}"
+    return scheme + authority + path + _redact_params(query) + _redact_params(fragment)
+
+
+def _unquote(text: str) -> str:
+    from urllib.parse import unquote
+
+    return unquote(text)
+
+
+def _redact_params(part: str) -> str:
+    """A ``?query`` or ``#fragment`` with the credential values of its ``name=value`` pairs redacted."""
+    if len(part) < 2:
+        return part
+    pairs = []
+    for pair in part[1:].split("&"):
+        name, eq, value = pair.partition("=")
+        if eq and value and not value.startswith("[redacted") and (
+                _SECRET_PARAM.search(_unquote(name)) or looks_like_key(_unquote(value))):
+            value = REDACTED
+        pairs.append(f"{name}{eq}{value}")
+    return part[0] + "&".join(pairs)
+
+
 def _redact(text: str, values: list[str]) -> str:
+    if "://" in text:
+        text = _URL.sub(lambda m: redact_url(m.group(0)), text)
     for value in values:
         text = text.replace(value, REDACTED)
     text = _KNOWN_SHAPES.sub(REDACTED, text)

@@ -21,15 +21,14 @@ import io
 import math
 import re
 from dataclasses import dataclass
-from typing import Callable, Literal, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
+from vlmpose_core.agents.call_options import ImagePolicy
 from vlmpose_core.agents.local_server import is_local_server
 from vlmpose_core.errors import VlmposeError
 
-ImagePolicy = Literal["auto", "original"]
-IMAGE_POLICIES = ("auto", "original")
 PNG_COMPRESS_LEVEL = 4
 """zlib level for PNG images: a balance of upload size and encoding time (~25 ms per 1024^2 render)."""
 SMALLEST_JPEG_QUALITY = 60

@@ -61,15 +61,17 @@ import threading
 import time
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any, Literal
+from typing import Any
 
 from vlmpose_core import offline
 from vlmpose_core.agents import rate_limits
 from vlmpose_core.agents.cache import CachedAnswer, ResponseCache
 from vlmpose_core.agents.endpoints import answered_by, read_router_file, shared_pool
 from vlmpose_core.agents.vlm_failures import TransportFailure, classify_failure, cut_short_note
-from vlmpose_core.agents.image_policy import (IMAGE_POLICIES, ImagePolicy, PreparedImage, check_request_fits,
-                                              prepare_images, reserved_tokens, rule_for)
+from vlmpose_core.agents.call_options import (IMAGE_FORMATS, IMAGE_POLICIES, STRUCTURED_OUTPUTS, ImageFormat,
+                                              ImagePolicy, StructuredOutput, count, jpeg_quality as _jpeg_quality,
+                                              non_negative, one_of, positive)
+from vlmpose_core.agents.image_policy import PreparedImage, check_request_fits, prepare_images, reserved_tokens, rule_for
 from vlmpose_core.agents.local_server import is_local_server
 from vlmpose_core.agents.vlm_messages import (check_kept, chat_messages, one_line, reask_turns, select_images,
                                               vlm_template)
@@ -85,8 +87,6 @@ PLACEHOLDER_KEY = "no-key"
 MAX_BACKOFF_SECONDS = 30.0
 PING_SIDE = 64
 """Side (pixels) of the grey image :meth:`LiteLLMAgent.ping` sends."""
-
-StructuredOutput = Literal["auto", "on", "off"]
 
 
 @lru_cache(maxsize=1)
@@ -178,7 +178,7 @@ class LiteLLMAgent:
 
     def __init__(self, name: str, *, api_base: str | list[str] | None = None, api_key_env: str | None = None,
                  timeout: float = 120.0, max_retries: int = 3, max_reasks: int = 2,
-                 image_format: Literal["png", "jpeg"] = "png", jpeg_quality: int = 90,
+                 image_format: ImageFormat = "png", jpeg_quality: int = 90,
                  max_image_side: int | None = None, max_images: int | None = None,
                  image_policy: ImagePolicy = "auto",
                  reasoning_effort: str | None = None, structured_output: StructuredOutput | bool = "auto",
@@ -198,31 +198,22 @@ class LiteLLMAgent:
             raise VlmposeError(f"environment variable {api_key_env} is not set; export it with the API key "
                                f"for {self.name} (keys are read only from the environment)")
         self.api_key_env = api_key_env
-        self.timeout = _positive(timeout, "timeout", float)
-        self.max_retries = _count(max_retries, "max_retries")
-        self.max_reasks = _count(max_reasks, "max_reasks")
-        fmt = str(image_format).lower().replace("jpg", "jpeg")
-        if fmt not in ("png", "jpeg"):
-            raise VlmposeError(f"image format must be 'png' or 'jpeg', got {image_format!r}")
-        self.image_format = fmt
-        if not isinstance(jpeg_quality, int) or not 1 <= jpeg_quality <= 100:
-            raise VlmposeError(f"JPEG quality must be an integer from 1 to 100, got {jpeg_quality!r}")
-        self.jpeg_quality = jpeg_quality
-        self.max_image_side = None if max_image_side is None else _positive(max_image_side, "max_image_side", int)
-        self.max_images = None if max_images is None else _positive(max_images, "max_images", int)
-        if image_policy not in IMAGE_POLICIES:
-            raise VlmposeError(f"image policy must be 'auto' or 'original', got {image_policy!r}")
-        self.image_policy: ImagePolicy = image_policy
+        self.timeout = positive(timeout, "timeout", float)
+        self.max_retries = count(max_retries, "max_retries")
+        self.max_reasks = count(max_reasks, "max_reasks")
+        self.image_format = one_of(str(image_format).lower().replace("jpg", "jpeg"), IMAGE_FORMATS, "image format")
+        self.jpeg_quality = _jpeg_quality(jpeg_quality)
+        self.max_image_side = None if max_image_side is None else positive(max_image_side, "max_image_side", int)
+        self.max_images = None if max_images is None else positive(max_images, "max_images", int)
+        self.image_policy: ImagePolicy = one_of(image_policy, IMAGE_POLICIES, "image policy")
         self.image_rule = rule_for(self.name, self.api_base)
         self.reasoning_effort = reasoning_effort or None
         if isinstance(structured_output, bool):
             structured_output = "on" if structured_output else "off"
-        if structured_output not in ("auto", "on", "off"):
-            raise VlmposeError(f"structured output must be 'auto', 'on' or 'off', got {structured_output!r}")
-        self.structured_output: StructuredOutput = structured_output
+        self.structured_output: StructuredOutput = one_of(structured_output, STRUCTURED_OUTPUTS, "structured output")
         self.cache = ResponseCache(cache_dir) if cache_dir else None
-        self.retry_base_seconds = float(retry_base_seconds)
-        self.max_retry_after = float(max_retry_after)
+        self.retry_base_seconds = non_negative(retry_base_seconds, "retry_base_seconds")
+        self.max_retry_after = non_negative(max_retry_after, "max_retry_after")
         self._schema_rejected = False
         self._reasoning_ok: bool | None = None
 
@@ -512,22 +503,6 @@ class LiteLLMAgent:
 
 
 # -- helpers --------------------------------------------------------------------------
-def _positive(value: Any, name: str, kind: type) -> Any:
-    try:
-        out = kind(value)
-    except (TypeError, ValueError):
-        raise VlmposeError(f"{name} must be a positive number, got {value!r}") from None
-    if not out > 0 or (kind is float and not math.isfinite(out)):
-        raise VlmposeError(f"{name} must be a positive number, got {value!r}")
-    return out
-
-
-def _count(value: Any, name: str) -> int:
-    if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-        raise VlmposeError(f"{name} must be a whole number >= 0, got {value!r}")
-    return value
-
-
 def _provider_key_set(model: str) -> bool:
     """Whether the environment holds the key variable litellm reads for ``model``'s provider."""
     try:

@@ -23,6 +23,8 @@ from typing import Iterable, Mapping, Sequence
 import numpy as np
 
 from vlmpose_core.bench.open6dor_report import open6dor_section
+from vlmpose_core.bench.runner import RESULTS_KEPT
+from vlmpose_core.errors import writing
 
 LEVELS = {"position": ("level0", "level1"), "rotation": ("level0", "level1", "level2")}
 
@@ -325,8 +327,11 @@ def write_outputs(out_dir: Path, rows: Sequence[dict], settings: Mapping) -> dic
     names = [c["name"] for c in settings.get("configs", [])] or ["default"]
     summary = summarize_run(rows, names, settings.get("rules", "corrected"))
     tmp = out_dir / "summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=1))
-    tmp.replace(out_dir / "summary.json")
-    drawn = write_plots(out_dir, summary, rows)
-    (out_dir / "report.md").write_text(render_report(summary, rows, settings, drawn))
+    with writing(out_dir / "summary.json", RESULTS_KEPT):
+        tmp.write_text(json.dumps(summary, indent=1))
+        tmp.replace(out_dir / "summary.json")
+    with writing(out_dir, RESULTS_KEPT):  # the plots: several files
+        drawn = write_plots(out_dir, summary, rows)
+    with writing(out_dir / "report.md", RESULTS_KEPT):
+        (out_dir / "report.md").write_text(render_report(summary, rows, settings, drawn))
     return summary

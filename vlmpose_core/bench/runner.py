@@ -42,7 +42,7 @@ from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
-from vlmpose_core.errors import VlmposeError
+from vlmpose_core.errors import VlmposeError, writing
 from vlmpose_core.secrets import redact
 from vlmpose_core.open6dor.criteria import Score, score_goal
 from vlmpose_core.bench.suite import Task, load_task
@@ -414,8 +414,12 @@ def open_results(results_path: Path):
     A last line cut by a crash is ended first, so the next row starts on its own line; both
     executors (this module's threads, :mod:`vlmpose_core.bench.ray_pool`) write through here.
     """
-    end_torn_line(results_path)
-    return results_path.open("a")
+    with writing(results_path, RESULTS_KEPT):
+        end_torn_line(results_path)
+        return results_path.open("a")
+
+
+RESULTS_KEPT = "results.jsonl keeps every task finished so far"
 
 
 def end_torn_line(path: Path) -> None:
@@ -430,9 +434,11 @@ def end_torn_line(path: Path) -> None:
 
 
 def append_row(fh, row: dict, progress: Progress | None, on_row: Callable[[dict], None] | None) -> None:
-    """Write one finished row to the open ``results.jsonl`` (flushed: it survives a crash right after)."""
-    fh.write(json.dumps(row) + "\n")
-    fh.flush()
+    """Write one finished row to the open ``results.jsonl`` (flushed: it survives a crash right after);
+    a failed write (a full disk) is one line naming the file."""
+    with writing(fh.name, RESULTS_KEPT):
+        fh.write(json.dumps(row) + "\n")
+        fh.flush()
     if progress:
         progress.add(row)
     if on_row:
@@ -480,7 +486,7 @@ def run_pool(jobs: Iterable[tuple[TaskRef, BenchConfig]], out_dir: Path, *, conc
         t.start()
     written = 0
     interrupted = False
-    with open_results(out_dir / "results.jsonl") as fh:
+    with writing(out_dir / "results.jsonl", RESULTS_KEPT), open_results(out_dir / "results.jsonl") as fh:
         try:
             while True:
                 try:
@@ -507,8 +513,7 @@ def run_pool(jobs: Iterable[tuple[TaskRef, BenchConfig]], out_dir: Path, *, conc
                 except queue.Empty:
                     break
                 if row is not None:
-                    fh.write(json.dumps(row) + "\n")
-                    fh.flush()
+                    append_row(fh, row, None, None)
                     written += 1
     if progress:
         progress.finish()

@@ -32,7 +32,7 @@ from typing import Sequence
 import numpy as np
 
 from vlmpose_core.scene import assets
-from vlmpose_core.errors import VlmposeError
+from vlmpose_core.errors import VlmposeError, writing
 from vlmpose_core.geometry.frame import WorldFrame
 from vlmpose_core.scene.model import Scene
 from vlmpose_core.open6dor.criteria import PositionGoal, RotationConstraint, RotationGoal, position_success, rotation_success
@@ -141,12 +141,28 @@ def load_task(task_dir: str | Path) -> Task:
 # ----------------------------------------------------------------------------- generation
 
 
-def generate_suite(n: int, *, seed: int = 0, tracks: Sequence[str] = TRACKS, up: str = "+z") -> list[Task]:
-    """``n`` tasks cycling over ``tracks`` and, within a track, over its tags; deterministic."""
-    tracks = [t.strip().lower() for t in tracks]
+def suite_tracks(tracks: Sequence[str]) -> list[str]:
+    """``tracks`` lower-cased, blanks dropped; a VlmposeError when none is left or one is unknown."""
+    tracks = [t.strip().lower() for t in tracks if t.strip()]
+    if not tracks:
+        raise VlmposeError(f"no track given; use any of {', '.join(TRACKS)}, comma-separated")
     for t in tracks:
         if t not in TRACKS:
             raise VlmposeError(f"unknown track '{t}'; use any of {', '.join(TRACKS)}")
+    return tracks
+
+
+def check_seed(seed: int) -> int:
+    """``seed`` if it can seed the suite (a whole number, 0 or more), else a VlmposeError."""
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise VlmposeError(f"the suite seed must be a whole number, 0 or more, got {seed!r}")
+    return seed
+
+
+def generate_suite(n: int, *, seed: int = 0, tracks: Sequence[str] = TRACKS, up: str = "+z") -> list[Task]:
+    """``n`` tasks cycling over ``tracks`` and, within a track, over its tags; deterministic."""
+    tracks = suite_tracks(tracks)
+    check_seed(seed)
     if n < 1:
         raise VlmposeError(f"--tasks must be at least 1, got {n}")
     if up not in ("+z", "+y"):
@@ -414,11 +430,16 @@ def write_suite(tasks: Sequence[Task], out_dir: str | Path, *, seed: int, tracks
         dirs.append(d)
         if (d / "task.json").exists() and (d / task.scene_file).exists():
             continue
-        d.mkdir(parents=True, exist_ok=True)
-        save_scene_glb(task.scene, d / task.scene_file)
-        tmp = d / "task.json.tmp"
-        tmp.write_text(json.dumps(task.to_json(), indent=1))
-        tmp.replace(d / "task.json")
-    (out / "suite.json").write_text(json.dumps({"version": SUITE_VERSION, "seed": seed, "tracks": list(tracks), "up": up,
-                                                "tasks": [t.task_id for t in tasks]}, indent=1))
+        with writing(d, SUITE_KEPT):
+            d.mkdir(parents=True, exist_ok=True)
+            save_scene_glb(task.scene, d / task.scene_file)
+            tmp = d / "task.json.tmp"
+            tmp.write_text(json.dumps(task.to_json(), indent=1))
+            tmp.replace(d / "task.json")
+    with writing(out / "suite.json", SUITE_KEPT):
+        (out / "suite.json").write_text(json.dumps({"version": SUITE_VERSION, "seed": seed, "tracks": list(tracks),
+                                                    "up": up, "tasks": [t.task_id for t in tasks]}, indent=1))
     return dirs
+
+
+SUITE_KEPT = "the task folders written so far are kept"

@@ -16,7 +16,9 @@ COMMANDS = ("render", "run", "bench", "evaluate", "prompts", "doctor")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    from vlmpose_core.cli.values import Parser
+
+    parser = Parser(
         prog="vlmpose",
         description="Text-guided 6D object pose rearrangement with closed-loop VLM agents.",
     )
@@ -51,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:
         if os.environ.get("VLMPOSE_DEBUG"):
             raise
-        print(f"vlmpose {args.command}: error: {exc}", file=sys.stderr)
+        print(f"vlmpose {args.command}: error: {redact(str(exc))}", file=sys.stderr)
         return 1
 
 

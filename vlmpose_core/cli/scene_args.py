@@ -20,15 +20,17 @@ def add_scene_arguments(parser, *, required: bool = False) -> None:
     required : say in the help that one of ``--scene``/``--rgbd`` must be given;
         :func:`scene_from_args` refuses a missing scene either way (one clear line).
     """
+    from vlmpose_core.cli.values import path_value, positive_number
+
     group = parser.add_argument_group("scene (one of --scene PATH or --rgbd DIR is required)" if required else "scene")
-    group.add_argument("--scene", metavar="PATH", default=None,
+    group.add_argument("--scene", metavar="PATH", default=None, type=path_value,
                        help="scene file or folder: .glb/.gltf, .obj/.ply, a folder of .obj (+manifest.json), "
                             "or an Open6DOR task folder")
-    group.add_argument("--rgbd", metavar="DIR", default=None, help="RGB-D capture folder (lifted to point clouds)")
+    group.add_argument("--rgbd", metavar="DIR", default=None, type=path_value, help="RGB-D capture folder (lifted to point clouds)")
     group.add_argument("--up", metavar="AXIS", default=None, help="world up axis, e.g. +y (glTF/OBJ default) or +z")
     group.add_argument("--front", metavar="AXIS", default=None, help="world front axis (toward the default viewer)")
     group.add_argument("--split", action="store_true", help="one object per connected component of each mesh (e.g. a single scanned scene)")
-    group.add_argument("--depth-scale", type=float, default=None, metavar="N",
+    group.add_argument("--depth-scale", type=positive_number(), default=None, metavar="N",
                        help="RGB-D: depth.png units per metre (default 1000 = millimetres)")
     group.add_argument("--rgbd-option", action="append", default=[], metavar="KEY=VALUE",
                        help="RGB-D segmentation setting, e.g. dbscan_eps=0.02 or outlier=radius (repeatable; "

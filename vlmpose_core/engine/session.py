@@ -46,7 +46,7 @@ from typing import Any, Iterator, Mapping
 import numpy as np
 
 from vlmpose_core.engine.session_header import HEADER_FILE, SESSION_VERSION, clean_header, read_header
-from vlmpose_core.errors import VlmposeError
+from vlmpose_core.errors import VlmposeError, cannot_write, writing
 from vlmpose_core.secrets import redact_deep
 
 EVENTS_FILE = "steps.jsonl"
@@ -179,7 +179,8 @@ class Session:
         self._settle_tail()
         if self._scrub_header:  # the cleaned header, its version kept
             self._scrub_header = False
-            atomic_write_json(self.root / HEADER_FILE, self.header)
+            with _writing(self.root / HEADER_FILE):
+                atomic_write_json(self.root / HEADER_FILE, self.header)
 
     def _settle_tail(self) -> None:
         """Make ``steps.jsonl`` end with a newline after its last complete record (the writer does this).
@@ -250,7 +251,8 @@ class Session:
             session.close()
             raise VlmposeError(f"{root / EVENTS_FILE} appeared while the session was being created; "
                                "choose another folder") from None
-        atomic_write_json(root / HEADER_FILE, head)
+        with _writing(root / HEADER_FILE):
+            atomic_write_json(root / HEADER_FILE, head)
         return session
 
     @staticmethod
@@ -308,11 +310,8 @@ class Session:
                  for event in events]
         self.settle_images()  # every image an event can name is on disk before the event is
         path = self.root / EVENTS_FILE
-        try:
+        with _writing(path):
             _append_synced(path, "".join(lines).encode())
-        except OSError as exc:
-            raise VlmposeError(f"cannot write {path} ({exc.strerror or exc}); the session keeps every step "
-                               "before this one: free some space and run again to resume") from None
         for line in lines:
             self._lines_read += 1
             self._records.append((self._lines_read, json.loads(line)))
@@ -320,7 +319,8 @@ class Session:
     def write_header(self, header: Mapping[str, Any]) -> None:
         self._writable()
         self.header = clean_header({**dict(header), "version": SESSION_VERSION})
-        atomic_write_json(self.root / HEADER_FILE, self.header)
+        with _writing(self.root / HEADER_FILE):
+            atomic_write_json(self.root / HEADER_FILE, self.header)
 
     def image_path(self, name: str) -> Path:
         return self.root / IMAGES_DIR / name
@@ -339,11 +339,9 @@ class Session:
         buf = io.BytesIO()
         Image.fromarray(np.ascontiguousarray(np.asarray(rgb, dtype=np.uint8))).save(buf, format="PNG", compress_level=1)
         path = self.image_path(name)
-        try:
+        with _writing(path):
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = _write_temporary(path, buf.getvalue())
-        except OSError as exc:
-            raise _image_error(path, exc) from None
         self._publishing.append((path, _sync_pool().submit(_sync_and_publish, tmp, path)))
         return name
 
@@ -362,7 +360,7 @@ class Session:
                 for _, rest in self._publishing:  # the others still finish (or fail) on their own
                     rest.exception()
                 self._publishing.clear()
-                raise _image_error(path, exc) from None
+                raise cannot_write(path, exc, SESSION_KEPT) from None
 
     def read_image(self, name: str) -> np.ndarray:
         """(H, W, 3) uint8 image recorded under ``name``."""
@@ -377,13 +375,17 @@ class Session:
     def write_json(self, name: str, data: Any) -> Path:
         self._writable()
         path = self.root / name
-        atomic_write_json(path, redact_deep(data))
+        with _writing(path):
+            atomic_write_json(path, redact_deep(data))
         return path
 
 
-def _image_error(path: Path, exc: OSError) -> VlmposeError:
-    return VlmposeError(f"cannot write {path} ({exc.strerror or exc}); the session keeps every step "
-                        "before this one: free some space and run again to resume")
+SESSION_KEPT = "the session keeps every step finished so far"
+
+
+def _writing(path: Path):
+    """An OSError while writing ``path`` becomes one line naming it (a full disk said as such)."""
+    return writing(path, SESSION_KEPT)
 
 
 def _append_synced(path: Path, data: bytes) -> None:

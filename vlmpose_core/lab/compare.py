@@ -32,6 +32,7 @@ from vlmpose_core.bench.status_line import StatusLine
 from vlmpose_core.engine.records import StepRecord
 from vlmpose_core.errors import StepError, VlmposeError
 from vlmpose_core.lab.sources import RecordedSession
+from vlmpose_core.secrets import redact_deep
 
 TRANSLATION_TOLERANCE = 0.25
 """Two actions agree when every translation component differs by at most this (axis-length units) ..."""
@@ -329,9 +330,10 @@ def run_compare(sources: Sequence[str | Path], *, role: str, prompts_dir: str | 
         session_folders(source)  # neither a session nor a bench output: one line, before any call
     make_agent(model, **(options or {}))  # a bad model name or option: one line before any call
     out = Path(out).expanduser()
-    settings = {"version": 1, "role": role, "model": model, "agent": answer_options(options or {}),
-                "prompts": str(Path(prompts_dir).resolve()),
-                "sources": [str(Path(s).resolve()) for s in sources], "versions": variant_versions(prompts, role)}
+    settings = redact_deep({"version": 1, "role": role, "model": model, "agent": answer_options(options or {}),
+                            "prompts": str(Path(prompts_dir).resolve()),
+                            "sources": [str(Path(s).resolve()) for s in sources],
+                            "versions": variant_versions(prompts, role)})
     created = check_settings(out, settings)
     path = out / "compare.jsonl"
     done = {row_key(r) for r in read_rows(path)}

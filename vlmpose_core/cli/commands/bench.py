@@ -25,17 +25,22 @@ PAPER_ABLATIONS = ("full", "no-memory", "euler", "no-axes", "no-multiview")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from vlmpose_core.cli.commands.loop_options import add_loop_arguments, add_model_arguments
+    from vlmpose_core.cli.values import checked, path_value, whole_number
 
-    parser.add_argument("--suite", default="synthetic", metavar="synthetic|DIR",
+    parser.add_argument("--suite", default="synthetic", type=path_value, metavar="synthetic|DIR",
                         help="'synthetic' (generated) or a folder of task folders (default synthetic)")
-    parser.add_argument("--tasks", type=int, default=None, metavar="N",
+    parser.add_argument("--tasks", type=whole_number(1), default=None, metavar="N",
                         help="number of tasks (synthetic: generated, default 60; DIR: the first N, default all)")
-    parser.add_argument("--seed", type=int, default=0, metavar="S", help="suite seed (default 0)")
-    parser.add_argument("--tracks", default="position,rotation,6dof", metavar="LIST",
+    parser.add_argument("--seed", type=checked(int, _suite_check("check_seed"), what="a whole number"), default=0,
+                        metavar="S", help="suite seed (default 0)")
+    parser.add_argument("--tracks", default="position,rotation,6dof",
+                        type=checked(lambda text: text.split(","), _suite_check("suite_tracks"), what="a list"),
+                        metavar="LIST",
                         help="comma-separated tracks of the synthetic suite (default position,rotation,6dof)")
     parser.add_argument("--up", default="+z", choices=("+z", "+y"), help="up axis of the synthetic scenes (default +z)")
     add_model_arguments(parser)
-    parser.add_argument("--concurrency", type=int, default=8, metavar="C", help="tasks run at once (default 8)")
+    parser.add_argument("--concurrency", type=whole_number(1), default=8, metavar="C",
+                        help="tasks run at once (default 8)")
     add_executor_arguments(parser)
     add_loop_arguments(parser)
     parser.add_argument("--ablations", default=None, metavar="LIST",
@@ -46,9 +51,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Open6DOR scoring rules: corrected (default; ours where the reference evaluator is "
                              "ambiguous) or reference (its behaviour, for published tables); synthetic tasks: "
                              "corrected; with compare: read both runs under these rules")
-    parser.add_argument("--out", metavar="DIR", help="output folder (resumable; required to run a suite)")
+    parser.add_argument("--out", type=path_value, metavar="DIR", help="output folder (resumable; required to run a suite)")
     parser.add_argument("compare_runs", nargs="*", metavar="compare RUN_A RUN_B",
                         help="compare two finished runs per track and level (see vlmpose_core/bench/compare.py)")
+
+
+def _suite_check(name: str):
+    """The suite's own check ``vlmpose_core.bench.suite.<name>`` (imported when the option is parsed)."""
+
+    def check(value):
+        from vlmpose_core.bench import suite
+
+        return getattr(suite, name)(value)
+
+    return check
 
 
 def _config_name(flags: dict) -> str:
@@ -139,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
 
     from vlmpose_core.bench.runner import (BenchConfig, JobsFailed, Progress, TaskIndex, iter_task_folders,
                                            read_results, stream_jobs)
-    from vlmpose_core.bench.suite import TRACKS, generate_suite, write_suite
+    from vlmpose_core.bench.suite import generate_suite, write_suite
     from vlmpose_core.errors import VlmposeError
 
     if args.compare_runs:
@@ -151,19 +167,12 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out).expanduser()
     if out.exists() and not out.is_dir():
         raise VlmposeError(f"--out {out} is a file; give a folder")
-    tracks = [t.strip().lower() for t in args.tracks.split(",") if t.strip()]
-    for t in tracks:
-        if t not in TRACKS:
-            raise VlmposeError(f"unknown track '{t}' in --tracks; use any of {', '.join(TRACKS)}")
+    tracks = args.tracks
     if args.model.split(":", 1)[0] == "human":
         raise VlmposeError("the 'human' agent waits for a person and cannot run a benchmark; "
                            "use a model name, heuristic or replay:<session dir>")
-    if args.concurrency < 1:
-        raise VlmposeError(f"--concurrency must be at least 1, got {args.concurrency}")
     if args.suite != "synthetic" and not Path(args.suite).expanduser().is_dir():
         raise VlmposeError(f"--suite {args.suite} is not a folder; give 'synthetic' or a folder of task folders")
-    if args.tasks is not None and args.tasks < 1:
-        raise VlmposeError(f"--tasks must be at least 1, got {args.tasks}")
     check_executor(args)
 
     base_flags = {w: bool(getattr(args, w.replace("-", "_"))) for w in ABLATION_WORDS}
@@ -186,11 +195,13 @@ def run(args: argparse.Namespace) -> int:
               "with its own criteria (recorded as corrected)", file=sys.stderr)
     configs = [BenchConfig(name=n, loop=_loop_config(args, _parse_config(n)), model=args.model,
                            agent_options=options, oracle_target=args.oracle_target, rules=rules) for n in names]
-    settings = {"version": 1, "suite": suite if synthetic else str(Path(suite).resolve()),
+    from vlmpose_core.secrets import redact_deep
+
+    settings = redact_deep({"version": 1, "suite": suite if synthetic else str(Path(suite).resolve()),
                 "tasks": (args.tasks or 60) if synthetic else args.tasks, "seed": args.seed if synthetic else None,
                 "tracks": tracks if suite == "synthetic" else None, "up": args.up if suite == "synthetic" else None,
                 "model": args.model, "api_base": options.get("api_base"), "oracle_target": args.oracle_target,
-                "rules": rules, "configs": [{"name": c.name, "loop": c.loop.to_json()} for c in configs]}
+                "rules": rules, "configs": [{"name": c.name, "loop": c.loop.to_json()} for c in configs]})
     out.mkdir(parents=True, exist_ok=True)
     settings_path = out / "bench.json"
     old_rows = read_results(out / "results.jsonl") if settings_path.exists() else []
@@ -206,7 +217,11 @@ def run(args: argparse.Namespace) -> int:
             if c["name"] in old_loops and old_loops[c["name"]] != c["loop"]:
                 raise VlmposeError(f"--out {out} ran configuration '{c['name']}' with other loop settings "
                                    f"(views/size/max-iterations); use the same ones to resume, or a new --out")
-    settings_path.write_text(json.dumps(settings, indent=1))
+    from vlmpose_core.bench.runner import RESULTS_KEPT
+    from vlmpose_core.errors import writing
+
+    with writing(settings_path, RESULTS_KEPT):
+        settings_path.write_text(json.dumps(settings, indent=1))
     # the most jobs the suite can give, known before listing it (a folder without --tasks: not known)
     most = None if settings["tasks"] is None else settings["tasks"] * len(configs)
     finished = len({(r.get("config"), r["task_id"]) for r in old_rows if r.get("config") in names})
@@ -293,12 +308,14 @@ def check_same_rules(out, old_settings: dict, old_rows: list, rules: str) -> Non
 def add_executor_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--executor", default="local", choices=("local", "ray"),
                         help="where episodes run: threads of this process, or Ray workers (pip install 'vlmpose[ray]')")
-    parser.add_argument("--ray-address", default=None, metavar="ADDR",
+    from vlmpose_core.cli.values import checked, not_blank, positive_number
+
+    parser.add_argument("--ray-address", default=None, type=checked(str, not_blank), metavar="ADDR",
                         help="join the Ray cluster at ADDR (host:port of its head, or 'auto'); "
                              "default: start a local Ray for the run (loopback only, no dashboard)")
-    parser.add_argument("--rpm", type=float, default=None, metavar="N",
+    parser.add_argument("--rpm", type=positive_number(), default=None, metavar="N",
                         help="most requests per minute to each model, for all workers together")
-    parser.add_argument("--tpm", type=float, default=None, metavar="N",
+    parser.add_argument("--tpm", type=positive_number(), default=None, metavar="N",
                         help="most tokens per minute to each model, for all workers together")
 
 
@@ -306,10 +323,6 @@ def check_executor(args: argparse.Namespace) -> None:
     """One line before any work when the executor cannot run (Ray missing, an address without Ray)."""
     from vlmpose_core.errors import VlmposeError
 
-    for flag in ("rpm", "tpm"):
-        value = getattr(args, flag)
-        if value is not None and not value > 0:
-            raise VlmposeError(f"--{flag} must be a positive number, got {value:g}")
     if args.executor != "ray":
         if args.ray_address:
             raise VlmposeError("--ray-address needs --executor ray")

@@ -45,14 +45,17 @@ class Row:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", required=True, metavar="NAME", help="litellm model name to check")
-    parser.add_argument("--api-base", default=None, metavar="URL", help="the server to check (vLLM, Ollama, a proxy)")
+    from vlmpose_core.cli.values import loop_setting, model_name, positive_number, url
+
+    parser.add_argument("--model", required=True, type=model_name, metavar="NAME", help="litellm model name to check")
+    parser.add_argument("--api-base", default=None, type=url, metavar="URL",
+                        help="the server to check (vLLM, Ollama, a proxy)")
     parser.add_argument("--api-key-env", default=None, metavar="VAR",
                         help="NAME of the environment variable holding the key (default: the provider's own)")
     parser.add_argument("--ping", action="store_true", help="make one tiny model call (billed by the provider)")
-    parser.add_argument("--timeout", type=float, default=10.0, metavar="SEC", help="seconds for the endpoint check and ping")
-    parser.add_argument("--size", type=int, default=1024, metavar="PX", help="view size for the image row (default 1024)")
-    parser.add_argument("--views", type=int, default=10, metavar="K", help="views per evaluation (default 10)")
+    parser.add_argument("--timeout", type=positive_number(), default=10.0, metavar="SEC", help="seconds for the endpoint check and ping")
+    parser.add_argument("--size", type=loop_setting("size"), default=1024, metavar="PX", help="view size for the image row (default 1024)")
+    parser.add_argument("--views", type=loop_setting("views"), default=10, metavar="K", help="views per evaluation (default 10)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -279,8 +282,11 @@ def _ping_row(name: str, args: argparse.Namespace) -> Row:
 
 
 def _print_table(name: str, rows: list[Row]) -> None:
+    """The table on stdout, every line redacted (an --api-base may carry a key in its userinfo or query)."""
+    from vlmpose_core.secrets import redact
+
     width = max(len(r.check) for r in rows)
-    print(f"vlmpose doctor: {name}")
+    print(redact(f"vlmpose doctor: {name}"))
     for r in rows:
-        print(f"  {r.check:<{width}}  {r.status:<4}  {r.detail}")
+        print(redact(f"  {r.check:<{width}}  {r.status:<4}  {r.detail}"))
     sys.stdout.flush()

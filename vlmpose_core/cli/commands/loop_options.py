@@ -5,46 +5,65 @@ from __future__ import annotations
 
 import argparse
 
-AGENT_FLAGS = (  # (flag, dest, agent option, type, metavar, help)
-    ("--timeout", "timeout", "timeout", float, "SEC", "seconds per model call (default: the agent's, 120)"),
-    ("--retries", "retries", "max_retries", int, "N", "retries on timeouts / 429 / 5xx / connection errors"),
-    ("--reasks", "reasks", "max_reasks", int, "N", "re-asks when an answer does not parse"),
-    ("--retry-backoff", "retry_backoff", "retry_base_seconds", float, "SEC",
+from vlmpose_core.agents import call_options as co
+from vlmpose_core.cli.values import checked, finite_float, loop_setting, model_name, not_blank, path_value, url
+
+_text = checked(str, not_blank, what="a value")
+AGENT_FLAGS = (  # (flag, dest, agent option, argparse type or choices, metavar, help); bounds: agents/call_options.py
+    ("--timeout", "timeout", "timeout", checked(finite_float, lambda v: co.positive(v, "--timeout"), what="seconds"),
+     "SEC", "seconds per model call (default: the agent's, 120)"),
+    ("--retries", "retries", "max_retries", checked(int, lambda v: co.count(v, "--retries"), what="a whole number"),
+     "N", "retries on timeouts / 429 / 5xx / connection errors"),
+    ("--reasks", "reasks", "max_reasks", checked(int, lambda v: co.count(v, "--reasks"), what="a whole number"),
+     "N", "re-asks when an answer does not parse"),
+    ("--retry-backoff", "retry_backoff", "retry_base_seconds",
+     checked(finite_float, lambda v: co.non_negative(v, "--retry-backoff"), what="seconds"), "SEC",
      "first wait before a retry, doubled each time (default 1; a server's Retry-After wins)"),
-    ("--image-format", "image_format", "image_format", str, "png|jpeg", "png or jpeg for images sent to the model"),
-    ("--jpeg-quality", "jpeg_quality", "jpeg_quality", int, "N", "JPEG quality 1-100"),
-    ("--image-policy", "image_policy", "image_policy", str, "auto|original",
+    ("--image-format", "image_format", "image_format", co.IMAGE_FORMATS, "png|jpeg",
+     "png or jpeg for images sent to the model"),
+    ("--jpeg-quality", "jpeg_quality", "jpeg_quality",
+     checked(int, lambda v: co.jpeg_quality(v, "--jpeg-quality"), what="a whole number"), "N", "JPEG quality 1-100"),
+    ("--image-policy", "image_policy", "image_policy", co.IMAGE_POLICIES, "auto|original",
      "auto (default): images at the size the provider uses, JPEG where PNG would break its limits; "
      "original: as rendered"),
-    ("--max-images", "max_images", "max_images", int, "N", "most images per call (for servers that limit it)"),
-    ("--max-image-side", "max_image_side", "max_image_side", int, "N", "downscale images sent to the model to this side"),
-    ("--reasoning-effort", "reasoning_effort", "reasoning_effort", str, "LEVEL", "reasoning effort where supported"),
-    ("--structured-output", "structured_output", "structured_output", str, "auto|on|off",
+    ("--max-images", "max_images", "max_images", checked(int, lambda v: co.positive(v, "--max-images", int),
+                                                         what="a whole number"),
+     "N", "most images per call (for servers that limit it)"),
+    ("--max-image-side", "max_image_side", "max_image_side",
+     checked(int, lambda v: co.positive(v, "--max-image-side", int), what="a whole number"), "N",
+     "downscale images sent to the model to this side"),
+    ("--reasoning-effort", "reasoning_effort", "reasoning_effort", _text, "LEVEL", "reasoning effort where supported"),
+    ("--structured-output", "structured_output", "structured_output", co.STRUCTURED_OUTPUTS, "auto|on|off",
      "JSON-schema output: auto (where litellm says the provider has it), on, off"),
-    ("--cache-dir", "cache_dir", "cache_dir", str, "DIR", "response cache folder (identical requests answered from disk)"),
+    ("--cache-dir", "cache_dir", "cache_dir", path_value, "DIR",
+     "response cache folder (identical requests answered from disk)"),
 )
 
 
 def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     """--model, --api-base, --api-key-env and the agent's call settings."""
-    parser.add_argument("--model", default="heuristic", metavar="NAME",
+    parser.add_argument("--model", default="heuristic", type=model_name, metavar="NAME",
                         help="litellm model name, or heuristic / human / replay:<session dir> (default: heuristic)")
-    parser.add_argument("--api-base", default=None, action="append", metavar="URL",
+    parser.add_argument("--api-base", default=None, action="append", type=url, metavar="URL",
                         help="OpenAI-compatible server (vLLM, LM Studio); give it several times for a balanced "
                              "pool with failover")
-    parser.add_argument("--router", default=None, metavar="FILE",
+    parser.add_argument("--router", default=None, type=path_value, metavar="FILE",
                         help="litellm Router config (YAML/JSON) with the model's endpoints (instead of --api-base)")
     parser.add_argument("--api-key-env", default=None, metavar="VAR",
                         help="NAME of the environment variable holding the API key (never the key itself)")
-    for flag, dest, _opt, typ, metavar, text in AGENT_FLAGS:
-        parser.add_argument(flag, dest=dest, type=typ, default=None, metavar=metavar, help=text)
+    for flag, dest, _opt, kind, metavar, text in AGENT_FLAGS:
+        values = {"choices": kind} if isinstance(kind, tuple) else {"type": kind}
+        parser.add_argument(flag, dest=dest, default=None, metavar=metavar, help=text, **values)
 
 
 def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
     """--max-iterations, --views, --size and the four ablation switches."""
-    parser.add_argument("--max-iterations", type=int, default=5, metavar="N", help="most actions (default 5)")
-    parser.add_argument("--views", type=int, default=10, metavar="K", help="views per evaluation (default 10)")
-    parser.add_argument("--size", type=int, default=1024, metavar="PX", help="image size in pixels (default 1024)")
+    parser.add_argument("--max-iterations", type=loop_setting("max_iterations"), default=5, metavar="N",
+                        help="most actions (default 5)")
+    parser.add_argument("--views", type=loop_setting("views"), default=10, metavar="K",
+                        help="views per evaluation (default 10)")
+    parser.add_argument("--size", type=loop_setting("size"), default=1024, metavar="PX",
+                        help="image size in pixels (default 1024)")
     parser.add_argument("--no-multiview", action="store_true", help="ablation: the evaluator sees one view")
     parser.add_argument("--no-axes", action="store_true", help="ablation: no axis overlay, axes described in text")
     parser.add_argument("--euler", action="store_true", help="ablation: Euler angles instead of one axis")

@@ -17,19 +17,20 @@ HELP = "prompt lab: compare a prompt variant on recorded steps (compare), list p
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from vlmpose_core.cli.commands.loop_options import add_model_arguments
+    from vlmpose_core.cli.values import path_value, whole_number
     from vlmpose_core.engine.vocab import ROLES
 
     sub = parser.add_subparsers(dest="prompts_command", metavar="compare|list")
     compare = sub.add_parser("compare", help="re-run the steps of a role with a prompt variant and score it")
-    compare.add_argument("sources", nargs="+", metavar="SOURCE", help="session folders or vlmpose bench outputs")
+    compare.add_argument("sources", nargs="+", type=path_value, metavar="SOURCE", help="session folders or vlmpose bench outputs")
     compare.add_argument("--role", required=True, choices=ROLES, help="the role whose steps are asked again")
-    compare.add_argument("--prompts", required=True, metavar="DIR",
+    compare.add_argument("--prompts", required=True, type=path_value, metavar="DIR",
                          help="folder of <template>.txt files (missing ones: the shipped templates)")
     add_model_arguments(compare)
-    compare.add_argument("--concurrency", type=int, default=8, metavar="N", help="calls at once (default 8)")
-    compare.add_argument("--out", required=True, metavar="DIR", help="output folder (resumable)")
+    compare.add_argument("--concurrency", type=whole_number(1), default=8, metavar="N", help="calls at once (default 8)")
+    compare.add_argument("--out", required=True, type=path_value, metavar="DIR", help="output folder (resumable)")
     listing = sub.add_parser("list", help="prompt versions used by the recorded steps, with their scores")
-    listing.add_argument("sources", nargs="+", metavar="SOURCE", help="session folders or vlmpose bench outputs")
+    listing.add_argument("sources", nargs="+", type=path_value, metavar="SOURCE", help="session folders or vlmpose bench outputs")
     listing.add_argument("--show", metavar="VERSION", help="print the text of this template version instead")
 
 

@@ -12,6 +12,8 @@ HELP = "render multi-view images, object masks and cameras of a scene (headless)
 
 
 def add_arguments(parser) -> None:
+    from vlmpose_core.cli.values import checked, finite_float, path_value, positive_number
+
     from vlmpose_core.cli.scene_args import add_scene_arguments
 
     add_scene_arguments(parser)
@@ -20,14 +22,14 @@ def add_arguments(parser) -> None:
     parser.add_argument("--focus", nargs="+", default=None, metavar="NAME",
                         help="objects the cameras frame (default: every non-scenery object)")
     parser.add_argument("--axes", default=None, metavar="NAME", help="draw the coordinate-axis overlay at this object")
-    parser.add_argument("--elevation", type=float, default=20.0, metavar="DEG", help="camera elevation in degrees (default 20)")
-    parser.add_argument("--lens", type=float, default=70.0, metavar="MM", help="lens focal length in mm, 36 mm sensor (default 70)")
-    parser.add_argument("--distance-factor", type=float, default=2.0, metavar="F",
+    parser.add_argument("--elevation", type=checked(finite_float, what="a number"), default=20.0, metavar="DEG", help="camera elevation in degrees (default 20)")
+    parser.add_argument("--lens", type=positive_number(), default=70.0, metavar="MM", help="lens focal length in mm, 36 mm sensor (default 70)")
+    parser.add_argument("--distance-factor", type=positive_number(), default=2.0, metavar="F",
                         help="camera distance as a multiple of the focus AABB diagonal (default 2)")
     parser.add_argument("--no-numbers", action="store_true", help="do not draw view numbers")
     parser.add_argument("--labels", action="store_true", help="also write label_XX.png selection images (numbered objects)")
     parser.add_argument("--depth", action="store_true", help="also write depth_XX.png (uint16 millimetres)")
-    parser.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
+    parser.add_argument("--out", required=True, type=path_value, metavar="DIR", help="output folder (created if missing)")
 
 
 def run(args) -> int:

@@ -19,6 +19,7 @@ HELP = "run the closed loop on a scene and an instruction; writes result.json an
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from vlmpose_core.cli.scene_args import add_scene_arguments
     from vlmpose_core.cli.commands.loop_options import add_loop_arguments, add_model_arguments
+    from vlmpose_core.cli.values import loop_setting, model_name, path_value
 
     add_scene_arguments(parser, required=True)
     parser.add_argument("--instruction", default=None, metavar="TEXT",
@@ -26,16 +27,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "which carry their own)")
     add_model_arguments(parser)
     for role in ("evaluator", "proposer"):
-        parser.add_argument(f"--{role}-model", default=None, metavar="NAME", help=f"model for the {role} only")
+        parser.add_argument(f"--{role}-model", default=None, type=model_name, metavar="NAME",
+                            help=f"model for the {role} only")
     parser.add_argument("--target", default=None, metavar="NAME", help="target object (skips selection)")
     parser.add_argument("--related", nargs="*", default=[], metavar="NAME", help="related objects (with --target)")
     add_loop_arguments(parser)
-    parser.add_argument("--elevation", type=float, default=20.0, metavar="DEG", help="camera elevation (default 20)")
+    parser.add_argument("--elevation", type=loop_setting("elevation_deg", float), default=20.0, metavar="DEG", help="camera elevation (default 20)")
     parser.add_argument("--evaluator-axes", action="store_true", help="draw the axis overlay for the evaluator too")
     parser.add_argument("--final-check", action="store_true",
                         help="evaluate once more after the last allowed action (off: paper call counts)")
-    parser.add_argument("--prompts", default=None, metavar="DIR", help="folder of <template>.txt overriding prompts")
-    parser.add_argument("--out", required=True, metavar="DIR", help="output folder (result.json + session)")
+    parser.add_argument("--prompts", default=None, type=path_value, metavar="DIR", help="folder of <template>.txt overriding prompts")
+    parser.add_argument("--out", required=True, type=path_value, metavar="DIR", help="output folder (result.json + session)")
     parser.add_argument("--embed-scene", action="store_true",
                         help="copy the scene into the session (<out>/scene/), so the folder reopens on any machine")
 
@@ -70,7 +72,9 @@ class _Progress:
         self._stop.set()
         if self._thread is not None:
             self._thread.join()
-        elapsed = time.monotonic() - self.t0
+        from vlmpose_core.secrets import redact
+
+        elapsed, text = time.monotonic() - self.t0, redact(text)
         prefix = "\r\033[K" if self.tty else ""
         print(f"{prefix}vlmpose run: {self.label}: {text} ({elapsed:.1f} s)", file=sys.stderr, flush=True)
 
