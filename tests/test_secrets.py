@@ -175,3 +175,19 @@ def test_the_viewer_warns_that_it_has_no_authentication():
     note = exposure_note("0.0.0.0")
     assert "0.0.0.0" in note and "no authentication" in note and "read the session" in note
     assert len(note.splitlines()) == 1
+
+
+@pytest.mark.parametrize("url,redacted", [
+    ("http://user:hunter2@host:8000/v1", "http://user:[redacted key]@host:8000/v1"),
+    ("https://host/v1?key=abc&model=x", "https://host/v1?key=[redacted key]&model=x"),
+    ("https://host/v1?api_key=abc&access_token=def&sig=ghi&X-Amz-Signature=jkl",
+     "https://host/v1?api_key=[redacted key]&access_token=[redacted key]&sig=[redacted key]"
+     "&X-Amz-Signature=[redacted key]"),
+    ("http://127.0.0.1:8000/v1?design=a&user=me", "http://127.0.0.1:8000/v1?design=a&user=me"),
+    ("see http://u:p4ss@h/v1, then", "see http://u:[redacted key]@h/v1, then"),
+])
+def test_urls_lose_their_credentials_and_keep_the_rest(url, redacted):
+    from vlmpose_core.secrets import redact_deep
+
+    assert redact(url) == redacted
+    assert redact_deep({"api_base": [url]}) == {"api_base": [redacted]}
