@@ -85,6 +85,19 @@ def test_api_base_and_router_together_is_one_line(tmp_path):
     assert "either with --api-base or in the --router file" in proc.stderr
 
 
+def test_a_router_file_asking_for_a_strategy_we_do_not_follow_is_one_line(tmp_path):
+    """litellm's "least-busy" (or any strategy but its shuffle) would be silently ignored: it is refused, before any call."""
+    path = tmp_path / "router.yaml"
+    path.write_text("model_list:\n  - model_name: openai/x\n    litellm_params: {model: openai/x, api_base: http://127.0.0.1:9/v1}\n"
+                    "router_settings: {routing_strategy: least-busy}\n")
+    proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "bench", "--model", "openai/x",
+                           "--router", str(path), "--tasks", "1", "--out", str(tmp_path / "o")],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    [line] = [x for x in proc.stderr.splitlines() if "routing_strategy" in x]
+    assert "'least-busy' is not followed" in line and "simple-shuffle" in line
+
+
 def _on_threads(limits, work, n: int = 4) -> None:
     """Run ``work`` on ``n`` threads at once under the process's limiter ``limits`` (removed after)."""
     import threading
@@ -175,6 +188,52 @@ def test_a_settled_call_gives_back_unused_reserved_tokens_and_pays_for_extra_one
     assert budget.reserve(1.0) == pytest.approx(3.6)
     budget.settle(2.0, None, 100)  # usage unknown: the reservation stands
     assert budget.reserve(2.0) == pytest.approx(2.6)
+
+
+class _FakeTime:
+    """A monotonic clock that only ``sleep`` (and a reply's trip) moves."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def clock(self) -> float:
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.now += max(0.0, seconds)
+
+
+def test_a_turn_is_a_time_so_a_late_reply_from_the_book_does_not_push_the_call_back():
+    """--rpm 120 (a turn each 0.5 s); every answer to "when is my turn?" arrives 0.1 s after it was
+    given (a Ray actor's reply on a busy machine). Calls still start on the schedule, not 0.1 s after
+    it; after a 429 pause of 1.5 s the next call starts when the pause ends."""
+    from vlmpose_core.agents.rate_limits import LimitBook, wait_for_turn
+
+    fake = _FakeTime()
+    book = LimitBook(rpm=120, clock=fake.clock)
+
+    def late_turn():
+        stamp = book.turn("m")
+        fake.now += 0.1  # the reply's trip
+        return stamp
+
+    def take_turn() -> float:
+        wait_for_turn(late_turn, lambda: book.pause_end("m"), clock=fake.clock, sleep=fake.sleep)
+        return round(fake.now, 6)
+
+    starts = [take_turn() for _ in range(4)]
+    assert starts == [0.1, 0.5, 1.0, 1.5]  # the first one's reply came 0.1 s late; the rest are on time
+    book.pause("m", 1.5)
+    assert take_turn() == 3.0
+
+
+def test_a_turn_from_a_book_on_another_machine_is_placed_by_the_round_trip_not_its_clock():
+    from vlmpose_core.agents.rate_limits import CLOCK_ID, Stamp
+
+    here = Stamp(at=10.0, now=8.0)
+    assert here.clock == CLOCK_ID and here.local(sent=100.0, received=100.2) == 10.0  # one clock: as it is
+    there = Stamp(at=10.0, now=8.0, clock="another boot")  # its clock reads 8 when ours reads ~100.1
+    assert there.local(sent=100.0, received=100.2) == pytest.approx(102.1)
 
 
 class _RecordingLimits:
