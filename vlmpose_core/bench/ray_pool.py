@@ -46,9 +46,9 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Callable, Iterable, Iterator, Sized
 
-from vlmpose_core.errors import VlmposeError, writing
+from vlmpose_core.errors import VlmposeError
 from vlmpose_core.bench.malloc_arenas import MALLOC_ARENAS
-from vlmpose_core.bench.runner import (RESULTS_KEPT, BenchConfig, GuardedJobs, Progress, TaskRef, append_row, error_row,
+from vlmpose_core.bench.runner import (BenchConfig, GuardedJobs, Progress, TaskRef, append_row, error_row,
                                        first_line, limit_scene_loads, open_results, run_task)
 
 INSTALL_HINT = "--executor ray needs Ray, which is not installed; install it with: pip install 'vlmpose[ray]'"
@@ -324,7 +324,7 @@ def run_ray_pool(jobs: Iterable[tuple[TaskRef, BenchConfig]], out_dir: Path, *, 
                                  tpm=tpm)
             ray, pool = start.wait()
             pool.keep(max(1, n_jobs))  # a RayStart begun before the count: no idle warm workers
-            with writing(out_dir / "results.jsonl", RESULTS_KEPT), open_results(out_dir / "results.jsonl") as fh:
+            with open_results(out_dir / "results.jsonl") as fh:
                 written, interrupted = _drive(ray, pool, todo, out_dir, fh, progress, on_row)
     finally:
         if pool is not None:

@@ -409,14 +409,15 @@ def _fmt_seconds(s: float) -> str:
 
 
 def open_results(results_path: Path):
-    """``results.jsonl`` opened for appending rows (one JSON object a line, the caller flushes each).
+    """``results.jsonl`` opened for appending rows (one JSON object a line, written by :func:`append_row`;
+    unbuffered, so a row is on disk when it returns and closing the file writes nothing more).
 
     A last line cut by a crash is ended first, so the next row starts on its own line; both
     executors (this module's threads, :mod:`vlmpose_core.bench.ray_pool`) write through here.
     """
     with writing(results_path, RESULTS_KEPT):
         end_torn_line(results_path)
-        return results_path.open("a")
+        return results_path.open("ab", buffering=0)
 
 
 RESULTS_KEPT = "results.jsonl keeps every task finished so far"
@@ -434,11 +435,17 @@ def end_torn_line(path: Path) -> None:
 
 
 def append_row(fh, row: dict, progress: Progress | None, on_row: Callable[[dict], None] | None) -> None:
-    """Write one finished row to the open ``results.jsonl`` (flushed: it survives a crash right after);
-    a failed write (a full disk) is one line naming the file."""
+    """Write one finished row to the open ``results.jsonl`` (:func:`open_results`: it survives a crash right
+    after); a failed write (a full disk) is cut back off and is one line naming the file."""
+    data = memoryview((json.dumps(row) + "\n").encode())
     with writing(fh.name, RESULTS_KEPT):
-        fh.write(json.dumps(row) + "\n")
-        fh.flush()
+        size = os.fstat(fh.fileno()).st_size
+        try:
+            while data:
+                data = data[fh.write(data):]
+        except OSError:
+            os.ftruncate(fh.fileno(), size)
+            raise
     if progress:
         progress.add(row)
     if on_row:
@@ -486,7 +493,7 @@ def run_pool(jobs: Iterable[tuple[TaskRef, BenchConfig]], out_dir: Path, *, conc
         t.start()
     written = 0
     interrupted = False
-    with writing(out_dir / "results.jsonl", RESULTS_KEPT), open_results(out_dir / "results.jsonl") as fh:
+    with open_results(out_dir / "results.jsonl") as fh:
         try:
             while True:
                 try:
