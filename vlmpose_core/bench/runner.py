@@ -42,7 +42,7 @@ from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
-from vlmpose_core.errors import VlmposeError
+from vlmpose_core.errors import VlmposeError, writing
 from vlmpose_core.secrets import redact
 from vlmpose_core.open6dor.criteria import Score, score_goal
 from vlmpose_core.bench.suite import Task, load_task
@@ -409,13 +409,18 @@ def _fmt_seconds(s: float) -> str:
 
 
 def open_results(results_path: Path):
-    """``results.jsonl`` opened for appending rows (one JSON object a line, the caller flushes each).
+    """``results.jsonl`` opened for appending rows (one JSON object a line, written by :func:`append_row`;
+    unbuffered, so a row is on disk when it returns and closing the file writes nothing more).
 
     A last line cut by a crash is ended first, so the next row starts on its own line; both
     executors (this module's threads, :mod:`vlmpose_core.bench.ray_pool`) write through here.
     """
-    end_torn_line(results_path)
-    return results_path.open("a")
+    with writing(results_path, RESULTS_KEPT):
+        end_torn_line(results_path)
+        return results_path.open("ab", buffering=0)
+
+
+RESULTS_KEPT = "results.jsonl keeps every task finished so far"
 
 
 def end_torn_line(path: Path) -> None:
@@ -430,9 +435,17 @@ def end_torn_line(path: Path) -> None:
 
 
 def append_row(fh, row: dict, progress: Progress | None, on_row: Callable[[dict], None] | None) -> None:
-    """Write one finished row to the open ``results.jsonl`` (flushed: it survives a crash right after)."""
-    fh.write(json.dumps(row) + "\n")
-    fh.flush()
+    """Write one finished row to the open ``results.jsonl`` (:func:`open_results`: it survives a crash right
+    after); a failed write (a full disk) is cut back off and is one line naming the file."""
+    data = memoryview((json.dumps(row) + "\n").encode())
+    with writing(fh.name, RESULTS_KEPT):
+        size = os.fstat(fh.fileno()).st_size
+        try:
+            while data:
+                data = data[fh.write(data):]
+        except OSError:
+            os.ftruncate(fh.fileno(), size)
+            raise
     if progress:
         progress.add(row)
     if on_row:
@@ -507,8 +520,7 @@ def run_pool(jobs: Iterable[tuple[TaskRef, BenchConfig]], out_dir: Path, *, conc
                 except queue.Empty:
                     break
                 if row is not None:
-                    fh.write(json.dumps(row) + "\n")
-                    fh.flush()
+                    append_row(fh, row, None, None)
                     written += 1
     if progress:
         progress.finish()
