@@ -368,9 +368,11 @@ def test_a_header_asking_for_huge_views_and_size_is_refused(hostile, kitchen_pat
     low, high = VIEWS
     one_line(capsys, prompts_list(hostile), "session.json", "--views", f"between {low} and {high}")
     one_line(capsys, resume(hostile, kitchen_path), "session.json", "--views")
-    rc = cli_main(["run", "--scene", str(kitchen_path), "--instruction", INSTRUCTION, "--model", "heuristic",
-                   "--views", str(high + 1), "--out", str(hostile.parent / "new")])
-    one_line(capsys, rc, "--views", f"between {low} and {high}")  # the same bound on the command line
+    with pytest.raises(SystemExit) as refused:  # the same bound on the command line: argparse's one line, exit 2
+        cli_main(["run", "--scene", str(kitchen_path), "--instruction", INSTRUCTION, "--model", "heuristic",
+                  "--views", str(high + 1), "--out", str(hostile.parent / "new")])
+    assert refused.value.code == 2
+    one_line(capsys, 1, "--views", f"between {low} and {high}")
     from vlmpose_core.engine.records import LOOP_BOUNDS
 
     assert LOOP_BOUNDS["views"] == VIEWS
