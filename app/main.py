@@ -94,6 +94,13 @@ def default_session_dir(scene_path: Path | None) -> Path:
     return Path.cwd() / "vlmpose_sessions" / f"{stem}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
+def _say_error(exc: BaseException) -> None:
+    """The one line a failed start or export ends with (anything key-shaped in it redacted)."""
+    from vlmpose_core.secrets import redact
+
+    print(f"vlmpose-viewer: error: {redact(str(exc))}", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     from vlmpose_core.offline import ensure_offline_defaults
 
@@ -105,11 +112,8 @@ def main(argv: list[str] | None = None) -> int:
         return _export_recording(args)
     try:
         app = _build_app(args)
-    except VlmposeError as exc:
-        print(f"vlmpose-viewer: error: {exc}", file=sys.stderr)
-        return 1
-    except OSError as exc:
-        print(f"vlmpose-viewer: error: {exc}", file=sys.stderr)
+    except (VlmposeError, OSError) as exc:
+        _say_error(exc)
         return 1
     app.start()
     if args.no_token:  # said before the URL, so whoever reads the URL has read these too
@@ -143,7 +147,7 @@ def _export_recording(args: argparse.Namespace) -> int:
             scene = scene_from_args(args)
         out = export_recording(args.session, args.export_recording, scene=scene)
     except (VlmposeError, OSError) as exc:
-        print(f"vlmpose-viewer: error: {exc}", file=sys.stderr)
+        _say_error(exc)
         return 1
     print(f"vlmpose-viewer: recording written to {out}", flush=True)
     print(f"  serve it: python -m http.server 8000 --bind 127.0.0.1 --directory {out}", flush=True)
