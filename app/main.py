@@ -19,7 +19,7 @@ DEFAULT_INSTRUCTIONS = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from vlmpose_core.cli.commands.loop_options import add_model_arguments
+    from vlmpose_core.cli.commands.loop_options import add_model_arguments, add_preset_argument
     from vlmpose_core.cli.scene_args import add_scene_arguments
 
     parser = argparse.ArgumentParser(
@@ -38,6 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-iterations", type=int, default=5)
     parser.add_argument("--views", type=int, default=10)
     parser.add_argument("--size", type=int, default=1024)
+    add_preset_argument(parser)
     parser.add_argument("--verbose", action="store_true", help="print viser's connection log")
     parser.add_argument("--export-recording", metavar="OUT_DIR", default=None,
                         help="with --session: write the session as a static folder a browser plays without "
@@ -168,7 +169,7 @@ def _build_app(args: argparse.Namespace):
     if not 1 <= args.port <= 65535:
         raise VlmposeError(f"--port must be between 1 and 65535, got {args.port}")
     _check_port_free(args.host, args.port)
-    config = LoopConfig(views=args.views, size=args.size, max_iterations=args.max_iterations)
+    config = LoopConfig(views=args.views, size=args.size, max_iterations=args.max_iterations, preset=args.preset)
     model, note = choose_model(args.model)
     engine_ops.check_model_name(model)  # a name litellm cannot route: one line now, not at the first Step
     options = agent_options(args)  # e.g. a key given as --model or --api-key-env: one line, never repeated

@@ -18,6 +18,8 @@ from typing import Any, Callable
 import numpy as np
 from viser._messages import GuiSliderMark  # the slider's marks (viser sets them only at creation)
 
+from vlmpose_core.engine.vocab import PRESETS
+
 from .lab_panel import LabPanel
 from .plots import PlotsPanel
 from .state import MODEL_PRESETS, ROLE_CHOICES, TEMPLATE_CHOICES, EntryView
@@ -97,6 +99,9 @@ class Panels:
             self.axes = gui.add_checkbox("Coordinate overlay", bool(config.axes))
             self.euler = gui.add_checkbox("Euler rotation", bool(config.euler))
             self.memory = gui.add_checkbox("Context memory", bool(config.memory))
+            self.view_preset = gui.add_dropdown("What the model sees", PRESETS, initial_value=config.preset,
+                                                hint="paper: the paper's images and wording; default: views that "
+                                                     "name their side, one unit, readable arrows")
             gui.add_markdown("_These settings apply to the next run: press **Reset**._")
 
         with tabs.add_tab("Model"):
@@ -273,12 +278,13 @@ class Panels:
             handle.value = int(value)
         self.multiview.value, self.axes.value = bool(config.multiview), bool(config.axes)
         self.euler.value, self.memory.value = bool(config.euler), bool(config.memory)
+        self.view_preset.value = config.preset
 
     def config_changes(self) -> dict[str, Any]:
         """The LoopConfig fields the Run setup tab sets (the others stay as the engine in use has them)."""
         return {"views": int(self.views.value), "size": int(self.size.value), "max_iterations": int(self.max_iter.value),
                 "multiview": bool(self.multiview.value), "axes": bool(self.axes.value),
-                "euler": bool(self.euler.value), "memory": bool(self.memory.value)}
+                "euler": bool(self.euler.value), "memory": bool(self.memory.value), "preset": self.view_preset.value}
 
     def set_objects(self, names: list[str], selected: str | None = None) -> None:
         self.object_name.options = list(names)

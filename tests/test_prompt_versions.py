@@ -5,28 +5,33 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from scripted_agent import NO, ROLES, YES, ScriptedAgent, action, scripted_engine
 from vlmpose_core.cli.main import main as cli_main
 from vlmpose_core.engine.engine import Engine
 from vlmpose_core.engine.prompts import default_template, template_version
 
 
-def test_steps_name_the_versions_of_the_templates_they_used(kitchen_scene, tmp_path):
+@pytest.mark.parametrize("preset", ["paper", "default"])
+def test_steps_name_the_versions_of_the_templates_they_used(kitchen_scene, tmp_path, preset):
     engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO, YES], "proposer": [action((0.5, 0, 0))]},
-                                    session_dir=tmp_path / "s")
-    engine.set_template("evaluator", default_template("evaluator") + "\nBe strict.\n")
+                                    session_dir=tmp_path / "s", preset=preset)
+    engine.set_template("evaluator", default_template("evaluator", preset) + "\nBe strict.\n")
     engine.run()
     first, propose, apply, second = engine.steps
-    shipped = {name: template_version(default_template(name)) for name in
-               ("proposer", "axes_overlay", "axes_text", "memory_evaluation", "memory_action")}
-    edited = template_version(default_template("evaluator") + "\nBe strict.\n")
-    assert first.prompt_versions == {"evaluator": edited, "axes_text": shipped["axes_text"]}  # no memory yet
-    assert propose.prompt_versions == {"proposer": shipped["proposer"], "axes_overlay": shipped["axes_overlay"]}
+    shipped = {name: template_version(default_template(name, preset)) for name in
+               ("proposer", "axes_overlay", "axes_text", "memory_evaluation", "memory_action", "unit")}
+    unit = {} if preset == "paper" else {"unit": shipped["unit"]}  # the default preset's one unit, in both roles
+    edited = template_version(default_template("evaluator", preset) + "\nBe strict.\n")
+    assert first.prompt_versions == {"evaluator": edited, "axes_text": shipped["axes_text"], **unit}  # no memory yet
+    assert propose.prompt_versions == {"proposer": shipped["proposer"], "axes_overlay": shipped["axes_overlay"],
+                                       **unit}
     assert apply.prompt_versions == {}
-    assert second.prompt_versions == {"evaluator": edited, "axes_text": shipped["axes_text"],
+    assert second.prompt_versions == {"evaluator": edited, "axes_text": shipped["axes_text"], **unit,
                                       "memory_evaluation": shipped["memory_evaluation"],
                                       "memory_action": shipped["memory_action"]}
-    assert edited != template_version(default_template("evaluator")) and len(edited) == 12
+    assert edited != template_version(default_template("evaluator", preset)) and len(edited) == 12
     lines = [json.loads(x) for x in (tmp_path / "s" / "steps.jsonl").read_text().splitlines()]
     steps = [e for e in lines if e["event"] == "step"]
     assert [e["v"] for e in steps] == [2] * 4 and steps[0]["prompt_versions"] == first.prompt_versions
@@ -69,7 +74,7 @@ def test_each_template_text_is_kept_once_before_its_first_step_and_shows_by_vers
     events = _events(tmp_path / "s" / "steps.jsonl")
     texts = [(i, e) for i, e in enumerate(events) if e["event"] == "template_text"]
     used = {v for e in events if e["event"] == "step" for v in e["prompt_versions"].values()}
-    assert sorted(e["version"] for _, e in texts) == sorted(used) and len(used) == 6  # each once
+    assert sorted(e["version"] for _, e in texts) == sorted(used) and len(used) == 7  # each once (with the unit)
     for i, e in texts:
         assert template_version(e["text"]) == e["version"]
         first_step = next(j for j, s in enumerate(events) if s["event"] == "step"

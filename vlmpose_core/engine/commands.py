@@ -58,7 +58,7 @@ class EngineCommands:
     @locked
     def template(self, name: str) -> str:
         """The text of template ``name`` in use (an edit set with :meth:`set_template`, else the file)."""
-        return self.prompts.text(name)
+        return self.prompts.text(name, self.config.preset)
 
     @locked
     def set_template(self, name: str, text: str | None) -> None:
@@ -92,7 +92,7 @@ class EngineCommands:
         Returns the templates that will apply.
         """
         clean = {str(k): str(v) for k, v in (templates or {}).items()
-                 if v is not None and str(v) != self.prompts.text(str(k))}
+                 if v is not None and str(v) != self.prompts.text(str(k), self.config.preset)}
         self._prompts_with(clean)  # unknown template or field: TemplateError now
         self._record(ev.StepTemplatesEvent(branch=self.branch, head=self.head, templates=clean))
         return clean

@@ -30,6 +30,7 @@ class StepInputs:
         if kind == "apply":
             return PendingStep(model=None, request=None, action=st.chain[-1].answer, **common)
         poses = self.poses
+        paper = self.config.preset == "paper"
         labels: dict[int, str] = {}
         if kind == "select_view":
             # frame the objects that can be named (not the table), so small objects stay legible
@@ -51,9 +52,10 @@ class StepInputs:
                 cameras = [self._camera(st.selection_camera)]
             else:
                 cameras = self._orbit(focus, poses)[:1]
+            captions = None if paper else self._captions(cameras)
             images = self._render(cameras, poses, axes=self.config.axes and self.config.evaluator_axes,
-                                  target=st.target)
-        else:  # propose
+                                  target=st.target, captions=captions)
+        elif paper:  # propose, as the paper preset shows it: the supporting view alone
             ev = st.chain[-1]
             number = ev.answer.image_number
             cameras = [self._camera(ev.cameras[number - 1])]
@@ -61,6 +63,17 @@ class StepInputs:
                 cameras = [self._framing_arrows(cameras[0], st.target, poses)]
             # drawn with the evaluator's number, so the image and the prompt's "its view N" agree
             images = self._render(cameras, poses, axes=self.config.axes, target=st.target, first_number=number)
+        else:  # propose: the supporting view under the evaluator's caption, then a close-up of the arrows
+            ev = st.chain[-1]
+            number = ev.answer.image_number
+            seen = self._camera(ev.cameras[number - 1])
+            whole = self._framing_arrows(seen, st.target, poses) if self.config.axes else seen
+            cameras = [whole, self._close_up(seen, st.target, poses)]
+            from vlmpose_core.render.overlay import CAPTION_SEPARATOR, CLOSE_UP
+
+            captions = self._captions(cameras[:1], first_number=number)
+            captions += [f"{captions[0]}{CAPTION_SEPARATOR}{CLOSE_UP}"] * (len(cameras) - 1)
+            images = self._render(cameras, poses, axes=self.config.axes, target=st.target, captions=captions)
         state = WorldState(scene=self.scene, frame=self.frame, instruction=self.instruction, poses=poses,
                            target=st.target, related=tuple(st.related), axis_length=self.axis_length,
                            cameras=tuple(cameras), labels=labels, iteration=iteration)
@@ -78,12 +91,36 @@ class StepInputs:
         """``camera`` pulled back (same direction) until the target and its arrows, letters included, fit."""
         from vlmpose_core.geometry.camera import aabb_corners
         from vlmpose_core.render.framing import pull_back_to_fit
-        from vlmpose_core.render.overlay import arrow_extent_points, axis_arrows, letter_margin_px
+        from vlmpose_core.render.overlay import arrow_extent_points, letter_margin_px
 
-        arrows = axis_arrows(self.scene, target, poses, self.axis_length)
+        arrows = self._arrows(target, poses)
         box = self.scene[target].world_aabb(self.scene.pose_of(target, poses))
         points = np.concatenate([aabb_corners(box), arrow_extent_points(arrows)])
         return pull_back_to_fit(camera, points, letter_margin_px(camera.height))
+
+    def _arrows(self, target: str, poses):
+        from vlmpose_core.render.overlay import axis_arrows
+
+        return axis_arrows(self.scene, target, poses, self.axis_length, readable=self.config.preset != "paper")
+
+    def _close_up(self, camera, target: str, poses):
+        """A camera of ``camera``'s direction as close to the target's arrows as fits them whole, letters
+        and end-on marks included (below the caption): the arrows as large as the image allows."""
+        from vlmpose_core.geometry.camera import aabb_corners
+        from vlmpose_core.render.framing import close_up
+        from vlmpose_core.render.overlay import arrow_extent_points, caption_height_px, letter_margin_px
+
+        box = self.scene[target].world_aabb(self.scene.pose_of(target, poses))
+        points = aabb_corners(box)
+        if self.config.axes:
+            points = np.concatenate([points, arrow_extent_points(self._arrows(target, poses))])
+        return close_up(camera, points, letter_margin_px(camera.height), caption_height_px(camera.height))
+
+    def _captions(self, cameras: list, first_number: int = 1) -> list[str]:
+        """Each view's caption: its number and the side of the scene it looks from ("1 · front")."""
+        from vlmpose_core.render.overlay import camera_side, view_caption
+
+        return [view_caption(first_number + k, camera_side(cam, self.frame)) for k, cam in enumerate(cameras)]
 
     def _renderer_for(self):
         if self._renderer is None:
@@ -104,13 +141,10 @@ class StepInputs:
         return data if isinstance(data, Camera) else Camera.from_json(data)
 
     def _render(self, cameras: list, poses, *, axes: bool, target: str | None = None,
-                first_number: int = 1) -> list[np.ndarray]:
-        """(H, W, 3) uint8 views numbered from ``first_number``; the axis overlay on ``target`` when ``axes``."""
-        arrows = None
-        if axes and target is not None:
-            from vlmpose_core.render.overlay import axis_arrows
-
-            arrows = axis_arrows(self.scene, target, poses, self.axis_length)
+                first_number: int = 1, captions: list[str] | None = None) -> list[np.ndarray]:
+        """(H, W, 3) uint8 views numbered from ``first_number`` (or under ``captions``); the axis overlay on
+        ``target`` when ``axes``."""
+        arrows = self._arrows(target, poses) if axes and target is not None else None
         views = self._renderer_for().render(cameras, poses=poses, axes=arrows, number_views=True,
-                                            first_number=first_number)
+                                            first_number=first_number, captions=captions)
         return [v.rgb for v in views]

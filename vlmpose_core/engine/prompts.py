@@ -13,7 +13,11 @@ Templates (``TEMPLATE_NAMES``): one per request kind (``view_choice``,
 ``target_selection``, ``evaluator``, ``proposer``, ``proposer_euler``), the axis
 paragraphs (``axes_overlay`` when arrows are drawn, ``axes_text`` for ``--no-axes`` or
 images without arrows) and the context-memory turns (``memory_evaluation``,
-``memory_action``).
+``memory_action``) and the unit (``unit``, the ``default`` preset's one definition of a distance
+unit, included in both axis paragraphs).
+
+Presets (``LoopConfig.preset``): ``static_prompts/<name>.txt`` is the ``paper`` preset's text;
+``static_prompts/<preset>/<name>.txt``, where there is one, replaces it in another preset.
 """
 
 from __future__ import annotations
@@ -44,12 +48,14 @@ COMMON_FIELDS = ("instruction", "n_images", "image_range", "iteration", "max_ite
 TEMPLATE_FIELDS: dict[str, tuple[str, ...]] = {
     "view_choice": COMMON_FIELDS,
     "target_selection": COMMON_FIELDS + ("n_labels",),
-    "evaluator": COMMON_FIELDS + ("target", "related", "axes_section"),
-    "proposer": COMMON_FIELDS + ("target", "related", "axes_section", "supporting_image", "evaluation_reasoning"),
+    "evaluator": COMMON_FIELDS + ("target", "related", "axes_section", "view_list"),
+    "proposer": COMMON_FIELDS + ("target", "related", "axes_section", "supporting_image", "evaluation_reasoning",
+                                 "supporting_view"),
     "proposer_euler": COMMON_FIELDS + ("target", "related", "axes_section", "supporting_image",
-                                       "evaluation_reasoning"),
-    "axes_overlay": COMMON_FIELDS + ("target",),
-    "axes_text": COMMON_FIELDS + ("target",),
+                                       "evaluation_reasoning", "supporting_view"),
+    "axes_overlay": COMMON_FIELDS + ("target", "unit_section"),
+    "axes_text": COMMON_FIELDS + ("target", "unit_section"),
+    "unit": COMMON_FIELDS + ("target", "unit_size"),
     "memory_evaluation": ("iteration", "verdict", "image", "reasoning", "overridden"),
     "memory_action": ("iteration", "translation", "rotation", "reasoning", "overridden"),
 }
@@ -79,11 +85,14 @@ def split_system_user(text: str) -> tuple[str, str]:
     return "", text.strip()
 
 
-def default_template(name: str) -> str:
-    """The shipped text of template ``name`` (from the ``vlmpose_prompts`` package data)."""
+def default_template(name: str, preset: str = "paper") -> str:
+    """The shipped text of template ``name`` in ``preset`` (from the ``vlmpose_prompts`` package data)."""
     if name not in TEMPLATE_NAMES:
         raise TemplateError(f"there is no prompt template '{name}'; templates are: {', '.join(TEMPLATE_NAMES)}")
     try:
+        own = resources.files(PROMPT_PACKAGE) / preset / f"{name}.txt"
+        if preset != "paper" and own.is_file():
+            return own.read_text(encoding="utf-8")
         return (resources.files(PROMPT_PACKAGE) / f"{name}.txt").read_text(encoding="utf-8")
     except (FileNotFoundError, ModuleNotFoundError) as exc:
         raise TemplateError(f"prompt template '{name}' is missing from the installation ({exc}); "
@@ -117,13 +126,13 @@ class PromptSet:
                                     f"name; templates are: {', '.join(TEMPLATE_NAMES)}")
             check_template(path.stem, path.read_text(encoding="utf-8"))
 
-    def text(self, name: str) -> str:
-        """The template text in use for ``name``."""
+    def text(self, name: str, preset: str = "paper") -> str:
+        """The template text in use for ``name`` (``preset``: which shipped text when nothing replaces it)."""
         if name in self.overrides:
             return self.overrides[name]
         if self.directory is not None and (self.directory / f"{name}.txt").is_file():
             return (self.directory / f"{name}.txt").read_text(encoding="utf-8")
-        return default_template(name)
+        return default_template(name, preset)
 
     @staticmethod
     def check_override(name: str, text: str | None) -> None:
@@ -141,8 +150,8 @@ class PromptSet:
         else:
             self.overrides[name] = str(text)
 
-    def fill(self, name: str, context: Mapping[str, Any]) -> str:
-        return fill_template(name, self.text(name), context)
+    def fill(self, name: str, context: Mapping[str, Any], preset: str = "paper") -> str:
+        return fill_template(name, self.text(name, preset), context)
 
 
 def template_version(text: str) -> str:
@@ -171,6 +180,8 @@ def templates_used(kind: str, config, memory: Sequence[MemoryTurn] = ()) -> tupl
     names = [request_kind]
     if kind in ("evaluate", "propose"):
         names.append(axes_template(kind, config))
+        if config.preset != "paper":
+            names.append("unit")
     roles = {turn.role for turn in memory}
     names += [name for name, role in (("memory_evaluation", "evaluator"), ("memory_action", "proposer"))
               if role in roles]
@@ -179,7 +190,7 @@ def templates_used(kind: str, config, memory: Sequence[MemoryTurn] = ()) -> tupl
 
 def prompt_texts(prompts: "PromptSet", kind: str, config, memory: Sequence[MemoryTurn] = ()) -> dict[str, str]:
     """Template name -> the text ``prompts`` holds, for each template a step of ``kind`` uses."""
-    return {name: prompts.text(name) for name in templates_used(kind, config, memory)}
+    return {name: prompts.text(name, config.preset) for name in templates_used(kind, config, memory)}
 
 
 def prompt_versions(prompts: "PromptSet", kind: str, config, memory: Sequence[MemoryTurn] = ()) -> dict[str, str]:
@@ -209,6 +220,23 @@ def _image_range(n: int) -> str:
     return "1" if n == 1 else f"1 to {n}"
 
 
+def unit_size(state: WorldState) -> str:
+    """What one unit (L, Eq. 4) is for the target, in words: "the mug's height", "half the teacup's width"."""
+    from vlmpose_core.geometry.pose import axis_length_edge
+
+    box = state.scene[state.target].world_aabb()
+    edge, half = axis_length_edge(box[1] - box[0])
+    words = f"the {state.target}'s {state.frame.extent_word(edge)}"
+    return f"half {words}" if half else words
+
+
+def view_list(state: WorldState, first_number: int = 1) -> list[str]:
+    """Each camera's caption as its image carries it ("1 · front")."""
+    from vlmpose_core.render.overlay import camera_side, view_caption
+
+    return [view_caption(first_number + k, camera_side(cam, state.frame)) for k, cam in enumerate(state.cameras)]
+
+
 def build_request(kind: str, prompts: PromptSet, config, state: WorldState, images: Sequence[np.ndarray],
                   memory: Sequence[MemoryTurn], chain: Sequence) -> AgentRequest:
     """The :class:`AgentRequest` of one step.
@@ -217,6 +245,7 @@ def build_request(kind: str, prompts: PromptSet, config, state: WorldState, imag
     images : (H, W, 3) uint8, numbered 1.. in order. chain : the step records so far (oldest first).
     """
     request_kind = step_answer_kind(kind, euler=config.euler)
+    preset = config.preset
     n = len(images)
     ctx: dict[str, Any] = {"instruction": state.instruction, "n_images": n, "image_range": _image_range(n),
                            "iteration": state.iteration, "max_iterations": config.max_iterations,
@@ -230,12 +259,19 @@ def build_request(kind: str, prompts: PromptSet, config, state: WorldState, imag
         ctx["related"] = ", ".join(state.related) if state.related else "none"
         axes = axes_template(kind, config)
         ctx["axis_words"] = state.frame.describe_axes(colors=axes == "axes_overlay")  # no colours for unseen arrows
-        ctx["axes_section"] = prompts.fill(axes, ctx).strip()
+        if preset != "paper":
+            ctx["unit_size"] = unit_size(state)
+            ctx["unit_section"] = prompts.fill("unit", ctx, preset).strip()
+        ctx["axes_section"] = prompts.fill(axes, ctx, preset).strip()
+    if kind == "evaluate" and preset != "paper":
+        ctx["view_list"] = ", ".join(f'"{caption}"' for caption in view_list(state))
     if kind == "propose":
         ev = chain[-1]
         ctx["supporting_image"] = ev.answer.image_number
         ctx["evaluation_reasoning"] = valid_unicode(ev.answer.reasoning or "(no reasoning given)")
-    system, user = split_system_user(prompts.fill(request_kind, ctx))
+        if preset != "paper":
+            ctx["supporting_view"] = view_list(state, ev.answer.image_number)[0]
+    system, user = split_system_user(prompts.fill(request_kind, ctx, preset))
     return AgentRequest(kind=request_kind, system=system, user=user,
                         images=tuple(ImageInput(pixels=np.asarray(im), number=i + 1) for i, im in enumerate(images)),
                         memory=tuple(memory), limits=limits, state=state)

@@ -16,7 +16,7 @@ from pydantic import TypeAdapter, ValidationError
 
 from vlmpose_core.engine.answers import AnyAnswer, Evaluation, TargetSelection, from_wire, kind_of, recorded_kind, to_wire
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.engine.vocab import STEP_KINDS, StepKind  # noqa: F401  (re-exported)
+from vlmpose_core.engine.vocab import PRESETS, STEP_KINDS, Preset, StepKind  # noqa: F401  (re-exported)
 
 Status = Literal["running", "waiting", "faithful", "max_iterations", "stopped", "error"]
 """``running``: a step is pending; ``waiting``: the pending step waits for a person's answer;
@@ -36,6 +36,10 @@ def _validated(cls: type, data: dict[str, Any], what: str):
         raise VlmposeError(f"the {what} is malformed: {problems}") from None
 
 
+RECORDED_BEFORE = {"preset": "paper"}
+"""LoopConfig fields that settings recorded before the field existed take (instead of the field's default)."""
+
+
 @dataclass
 class LoopConfig:
     """Everything that shapes a run besides scene, instruction and models.
@@ -47,6 +51,7 @@ class LoopConfig:
     multiview, axes, euler, memory : the four ablation switches (True = paper default).
     evaluator_axes : also draw the axis overlay on the evaluator's views (paper: optional).
     final_check : evaluate once more after the last allowed action (off: paper call counts).
+    preset : what the model is shown (``vocab.PRESETS``); settings recorded without it are ``paper``.
     """
 
     views: int = 10
@@ -59,6 +64,7 @@ class LoopConfig:
     memory: bool = True
     evaluator_axes: bool = False
     final_check: bool = False
+    preset: Preset = "default"
 
     def __post_init__(self) -> None:
         if int(self.views) < 1:
@@ -67,6 +73,8 @@ class LoopConfig:
             raise VlmposeError(f"--size must be at least 32 pixels, got {self.size}")
         if int(self.max_iterations) < 0:
             raise VlmposeError(f"--max-iterations must be 0 or more, got {self.max_iterations}")
+        if self.preset not in PRESETS:
+            raise VlmposeError(f"--preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -77,7 +85,8 @@ class LoopConfig:
         if not isinstance(data, Mapping):
             raise VlmposeError(f"the loop settings must be a JSON object, got {type(data).__name__}")
         names = {f.name for f in dataclasses.fields(cls)}
-        return _validated(cls, {k: v for k, v in data.items() if k in names}, "loop settings")
+        known = {**RECORDED_BEFORE, **{k: v for k, v in data.items() if k in names}}
+        return _validated(cls, known, "loop settings")
 
 
 @dataclass

@@ -12,7 +12,7 @@ from typing import Any, Mapping
 
 from pydantic import BaseModel, ConfigDict, ValidationError
 
-from vlmpose_core.engine.records import LoopConfig
+from vlmpose_core.engine.records import RECORDED_BEFORE, LoopConfig
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.secrets import looks_like_key, redact_deep
 
@@ -124,6 +124,8 @@ def read_header(path: Path) -> dict[str, Any]:
     if version not in READABLE_VERSIONS:
         raise VlmposeError(f"{path} has session format version {version!r}; this vlmpose reads versions "
                            f"{', '.join(map(str, READABLE_VERSIONS))} (a newer vlmpose wrote it? upgrade)")
+    if isinstance(header.get("config"), dict):
+        header = {**header, "config": {**RECORDED_BEFORE, **header["config"]}}
     try:
         checked = SessionHeader.model_validate(header)
     except ValidationError as exc:

@@ -23,11 +23,17 @@ STEP_ROLE: dict[StepKind, Role | None] = {
 }
 """The role that answers each step kind (``apply`` is a pose update, no model call)."""
 
+Preset = Literal["default", "paper"]
+PRESETS: tuple[Preset, ...] = ("default", "paper")
+"""What the model is shown: ``paper`` is the paper's images and wording as first implemented (kept so
+its results reproduce; a session recorded before presets existed is ``paper``), ``default`` adds views
+that name their side, one unit for both roles, wording that matches the loop and readable arrows."""
+
 AnswerKind = Literal["view_choice", "target_selection", "evaluator", "proposer", "proposer_euler"]
 """Keys of ``answers.ANSWER_TYPES``: the role's schema, with the Euler ablation's proposer apart."""
 
 PROMPT_TEMPLATES: tuple[str, ...] = ("evaluator", "proposer", "proposer_euler", "view_choice", "target_selection",
-                                     "axes_overlay", "axes_text", "memory_evaluation", "memory_action")
+                                     "axes_overlay", "axes_text", "memory_evaluation", "memory_action", "unit")
 """Template names (``static_prompts/<name>.txt``) a person may edit."""
 
 

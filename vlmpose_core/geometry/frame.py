@@ -28,6 +28,11 @@ AXIS_COLOR_NAMES: dict[str, str] = {"x": "red", "y": "green", "z": "blue"}
 DIRECTION_WORDS = ("right", "left", "up", "down", "front", "back")
 """The six direction words, in +right, -right, +up, -up, +front, -front order."""
 
+VIEW_SIDES = ("front", "front-right", "right", "back-right", "back", "back-left", "left", "front-left")
+"""The side of the scene a view looks from, by azimuth in 45° steps from the front toward the right."""
+TOP_VIEW_DEG = 30.0
+"""A camera within this many degrees of straight above looks from the "top"."""
+
 _SYNONYMS = {
     "right": "right", "left": "left",
     "up": "up", "top": "up", "above": "up", "upward": "up", "upwards": "up",
@@ -147,6 +152,24 @@ class WorldFrame:
             color = f" ({AXIS_COLOR_NAMES[axis]})" if colors else ""
             lines.append(f"+{axis}{color} points {_phrase(pos)}; -{axis} points {_phrase(neg)}.")
         return "\n".join(lines)
+
+    def view_side(self, toward_camera: np.ndarray) -> str:
+        """The side of the scene a camera looks from: ``toward_camera`` (3,) points from what it looks at
+        to the camera. One of :data:`VIEW_SIDES` ("front", "front-right", ... clockwise seen from above),
+        or "top" when the camera is within :data:`TOP_VIEW_DEG` of straight above."""
+        v = np.asarray(toward_camera, dtype=float)
+        v = v / max(float(np.linalg.norm(v)), 1e-12)
+        if float(v @ self.up_vec) >= np.cos(np.deg2rad(TOP_VIEW_DEG)):
+            return "top"
+        azimuth = np.rad2deg(np.arctan2(float(v @ self.right_vec), float(v @ self.front_vec)))
+        return VIEW_SIDES[int(round(azimuth / 45.0)) % len(VIEW_SIDES)]
+
+    def extent_word(self, axis: int) -> str:
+        """Word for an object's size along world axis ``axis`` (0, 1, 2): "height", "width" or "depth"."""
+        vec = np.zeros(3)
+        vec[axis] = 1.0
+        word = self.word_for(vec)
+        return {"up": "height", "down": "height", "left": "width", "right": "width"}.get(word, "depth")
 
     def to_json(self) -> dict:
         return {"up": signed_axis_name(self.up_vec), "front": signed_axis_name(self.front_vec)}

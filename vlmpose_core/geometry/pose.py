@@ -26,11 +26,19 @@ def axis_length(extents: np.ndarray) -> float:
     is positive or one is not finite.
     """
     b = np.asarray(extents, dtype=float).reshape(3)
+    edge, half = axis_length_edge(b)
+    return float(b[edge]) / 2.0 if half else float(b[edge])
+
+
+def axis_length_edge(extents: np.ndarray) -> tuple[int, bool]:
+    """Which AABB edge Eq. 4 measures L by (its world axis index) and whether L is half of it (a
+    cube-like box: the shortest edge more than half the longest). ValueError as :func:`axis_length`."""
+    b = np.asarray(extents, dtype=float).reshape(3)
     hi = float(b.max())
     if not np.isfinite(b).all() or hi <= 0:
         raise ValueError(f"AABB extents must be finite with one positive, got {b.tolist()}")
-    lo = float(b[b > FLAT_RATIO * hi].min())
-    return lo if 2.0 * lo <= hi else lo / 2.0
+    edge = int(np.argmin(np.where(b > FLAT_RATIO * hi, b, np.inf)))
+    return edge, 2.0 * float(b[edge]) > hi
 
 
 FLAT_RATIO = 1e-6

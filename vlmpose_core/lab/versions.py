@@ -125,11 +125,13 @@ def redaction_note(version: str, text: str) -> str | None:
 def shipped_template_text(version: str) -> tuple[str, str] | None:
     """(name, text) of the shipped template whose version is ``version``, or None."""
     from vlmpose_core.engine.prompts import TEMPLATE_NAMES, default_template, template_version
+    from vlmpose_core.engine.vocab import PRESETS
 
-    for name in TEMPLATE_NAMES:
-        text = default_template(name)
-        if template_version(text) == version:
-            return name, text
+    for preset in PRESETS:
+        for name in TEMPLATE_NAMES:
+            text = default_template(name, preset)
+            if template_version(text) == version:
+                return name, text
     return None
 
 

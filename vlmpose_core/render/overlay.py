@@ -50,6 +50,9 @@ class AxisArrows:
     length : L in metres (each arrow is one unit long for the model).
     letters : draw "x"/"y"/"z" next to each visible tip.
     thickness : shaft radius as a fraction of L (see :attr:`head_radius`).
+    readable : letters with a dark outline, kept whole inside the image, and an arrow within
+        :data:`END_ON_DEG` of the view direction marked ⊙ (toward the camera) or ⊗ (away), as the
+        ``default`` preset draws them; False draws them as the paper preset does.
     """
 
     target: str
@@ -62,6 +65,7 @@ class AxisArrows:
     directions: dict[str, np.ndarray] = field(default_factory=dict)
     letters: bool = True
     thickness: float = DEFAULT_ARROW_THICKNESS
+    readable: bool = False
 
     @property
     def head_radius(self) -> float:
@@ -114,12 +118,12 @@ def _arrow_triangles(start: np.ndarray, direction: np.ndarray, length: float, *,
 
 
 def axis_arrows(scene: Scene, target: str, poses: Poses | None, length: float, *, letters: bool = True,
-                thickness: float = DEFAULT_ARROW_THICKNESS) -> AxisArrows:
+                thickness: float = DEFAULT_ARROW_THICKNESS, readable: bool = False) -> AxisArrows:
     """Three world-axis arrows at the target's *current* AABB (the overlay of docs/contracts.md).
 
     target : object name. poses : current poses (missing = initial). length : L, metres.
     thickness : shaft radius as a fraction of L (head radius :data:`HEAD_RADIUS_PER_THICKNESS` times it,
-    head length :data:`HEAD_LENGTH` L).
+    head length :data:`HEAD_LENGTH` L). readable : see :class:`AxisArrows`.
     Returns :class:`AxisArrows` for ``Renderer.render(..., axes=...)``.
     """
     if not np.isfinite(length) or length <= 0:
@@ -142,7 +146,8 @@ def axis_arrows(scene: Scene, target: str, poses: Poses | None, length: float, *
         starts[name], tips[name], dirs[name] = start, start + d * length, d
     return AxisArrows(target=target, length=float(length), vertices=np.concatenate(verts).astype(np.float32),
                       normals=np.concatenate(norms).astype(np.float32), colors=np.concatenate(cols),
-                      starts=starts, tips=tips, directions=dirs, letters=letters, thickness=float(thickness))
+                      starts=starts, tips=tips, directions=dirs, letters=letters, thickness=float(thickness),
+                     readable=bool(readable))
 
 
 LETTER_OFFSET = 0.35
@@ -190,10 +195,70 @@ def draw_view_number(rgb: np.ndarray, number: int) -> np.ndarray:
     return out
 
 
+CAPTION_SEPARATOR = " · "
+"""Between a view's number and its side in a caption ("1 · front")."""
+CLOSE_UP = "close-up"
+"""The last word of the caption of a close-up of the target's arrows ("2 · back-right · close-up")."""
+
+
+def view_caption(number: int, side: str | None, *extra: str) -> str:
+    """The words in a view's top-left box: "2" (paper), "2 · back-right", "2 · back-right · close-up"."""
+    return CAPTION_SEPARATOR.join([str(int(number)), *([side] if side else []), *extra])
+
+
+def caption_height_px(height: int) -> float:
+    """Pixels from the top of an image of ``height`` to the bottom of its caption box, plus a gap."""
+    return 62.0 * _text_scale(height)
+
+
+def camera_side(camera, frame) -> str:
+    """The side of the scene ``camera`` looks from (``WorldFrame.view_side`` of its viewing direction)."""
+    return frame.view_side(-np.asarray(camera.cam_to_world)[:3, 2])
+
+
+def draw_view_caption(rgb: np.ndarray, caption: str) -> np.ndarray:
+    """Return a copy of ``rgb`` (H, W, 3) uint8 with ``caption`` (:func:`view_caption`) in a white box at
+    the top-left corner; the number as :func:`draw_view_number` draws it, the rest smaller, each
+    separator a dot (the font has no "·")."""
+    import cv2
+
+    number, *rest = caption.split(CAPTION_SEPARATOR)
+    if not rest:
+        return draw_view_number(rgb, int(number))
+    out = np.ascontiguousarray(rgb).copy()
+    s = _text_scale(out.shape[0])
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    big, big_thick = 1.1 * s, max(1, int(round(2.2 * s)))
+    small, small_thick = 0.7 * s, max(1, int(round(1.6 * s)))
+    (nw, nh), base = cv2.getTextSize(number, font, big, big_thick)
+    gap = int(round(18 * s))
+    widths = [cv2.getTextSize(word, font, small, small_thick)[0][0] for word in rest]
+    dot_y = int(round(cv2.getTextSize("x", font, small, small_thick)[0][1] / 2))
+    pad = int(round(7 * s))
+    x0, y0 = int(round(6 * s)), int(round(6 * s))
+    width = nw + sum(gap + w for w in widths)
+    x1 = min(x0 + width + 2 * pad, out.shape[1] - 1)
+    y1 = y0 + nh + base + 2 * pad
+    cv2.rectangle(out, (x0, y0), (x1, y1), (255, 255, 255), -1)
+    cv2.rectangle(out, (x0, y0), (x1, y1), (20, 20, 20), max(1, int(round(1.5 * s))))
+    baseline = y0 + pad + nh
+    cv2.putText(out, number, (x0 + pad, baseline), font, big, (10, 10, 10), big_thick, cv2.LINE_AA)
+    x = x0 + pad + nw
+    for word, w in zip(rest, widths):
+        cv2.circle(out, (x + gap // 2, baseline - dot_y), max(1, int(round(2.5 * s))), (10, 10, 10), -1, cv2.LINE_AA)
+        x += gap
+        cv2.putText(out, word, (x, baseline), font, small, (10, 10, 10), small_thick, cv2.LINE_AA)
+        x += w
+    return out
+
+
 def draw_axis_letters(view, axes: AxisArrows) -> None:
     """Write "x"/"y"/"z" beside each arrow tip of ``view.rgb`` in place, unless an object hides the tip."""
     import cv2
 
+    if axes.readable:
+        draw_readable_letters(view, axes)
+        return
     cam = view.camera
     s = _text_scale(cam.height)
     font, scale, thick = cv2.FONT_HERSHEY_SIMPLEX, 0.8 * s, max(1, int(round(2 * s)))
@@ -216,6 +281,83 @@ def draw_axis_letters(view, axes: AxisArrows) -> None:
         py = min(max(py, th), cam.height - 1)
         cv2.putText(rgb, name, (px, py), font, scale, (255, 255, 255), thick + max(2, int(2 * s)), cv2.LINE_AA)
         cv2.putText(rgb, name, (px, py), font, scale, AXIS_COLORS_RGB[name], thick, cv2.LINE_AA)
+    view.rgb = rgb
+
+
+END_ON_DEG = 25.0
+"""An arrow within this many degrees of a view's direction is drawn end-on: ⊙ or ⊗ with its letter."""
+
+
+def end_on(axes: AxisArrows, camera, name: str) -> int:
+    """+1 when arrow ``name`` points at ``camera`` (within :data:`END_ON_DEG`), -1 when it points away, else 0."""
+    forward = camera.cam_to_world[:3, 2]
+    cos = float(axes.directions[name] @ forward)
+    if abs(cos) < np.cos(np.deg2rad(END_ON_DEG)):
+        return 0
+    return 1 if cos < 0 else -1
+
+
+def _tip_hidden(view, axes: AxisArrows, point: np.ndarray) -> bool:
+    cam = view.camera
+    uv, z = cam.project(point[None])
+    u, v = uv[0]
+    if z[0] <= 0 or not (0 <= u < cam.width and 0 <= v < cam.height):
+        return True
+    d = view.depth[int(round(min(v, cam.height - 1))), int(round(min(u, cam.width - 1)))]
+    return bool(0 < d < z[0] - 0.02 * axes.length - 1e-3)
+
+
+def _outlined_text(rgb, text, org, scale, thick, colour, s) -> None:
+    import cv2
+
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    cv2.putText(rgb, text, org, font, scale, (15, 15, 15), thick + max(4, int(round(5 * s))), cv2.LINE_AA)
+    cv2.putText(rgb, text, org, font, scale, (255, 255, 255), thick + max(2, int(round(2.5 * s))), cv2.LINE_AA)
+    cv2.putText(rgb, text, org, font, scale, colour, thick, cv2.LINE_AA)
+
+
+def draw_readable_letters(view, axes: AxisArrows) -> None:
+    """The ``readable`` letters: each outlined dark, then white, in its axis colour, whole inside the image;
+    an end-on arrow (:func:`end_on`) gets ⊙ (out of the image, toward the camera) or ⊗ (into it) at its tip."""
+    import cv2
+
+    cam = view.camera
+    s = _text_scale(cam.height)
+    font, scale, thick = cv2.FONT_HERSHEY_SIMPLEX, 0.9 * s, max(1, int(round(2 * s)))
+    rgb = np.ascontiguousarray(view.rgb)
+    for name in AXIS_NAMES:
+        colour = AXIS_COLORS_RGB[name]
+        facing = end_on(axes, cam, name)
+        tip = axes.tips[name]
+        if facing == 0 and _tip_hidden(view, axes, tip):
+            continue  # an object is in front of the tip
+        (tw, th), _ = cv2.getTextSize(name, font, scale, thick)
+        if facing:
+            uv, _ = cam.project(tip[None])
+            cu, cv_ = uv[0]
+            r = int(round(11 * s)) + 2
+            cu = int(round(min(max(cu, r + 2), cam.width - r - 3)))
+            cv_ = int(round(min(max(cv_, r + 2), cam.height - r - 3)))
+            cv2.circle(rgb, (cu, cv_), r + max(2, int(round(2 * s))), (15, 15, 15), -1, cv2.LINE_AA)
+            cv2.circle(rgb, (cu, cv_), r, (255, 255, 255), -1, cv2.LINE_AA)
+            cv2.circle(rgb, (cu, cv_), r, colour, max(2, int(round(2.5 * s))), cv2.LINE_AA)
+            if facing > 0:  # ⊙: the arrow comes out of the image toward the viewer
+                cv2.circle(rgb, (cu, cv_), max(2, int(round(3.5 * s))), colour, -1, cv2.LINE_AA)
+            else:  # ⊗: the arrow goes into the image, away from the viewer
+                k = int(round(r * 0.62))
+                for a, b in (((cu - k, cv_ - k), (cu + k, cv_ + k)), ((cu - k, cv_ + k), (cu + k, cv_ - k))):
+                    cv2.line(rgb, a, b, colour, max(2, int(round(2.5 * s))), cv2.LINE_AA)
+            px, py = cu + r + int(round(4 * s)), cv_ + th // 2
+            if px + tw >= cam.width - 2:
+                px = cu - r - int(round(4 * s)) - tw
+        else:
+            uv, _ = cam.project((tip + axes.directions[name] * LETTER_OFFSET * axes.length)[None])
+            u2, v2 = uv[0]
+            px, py = int(round(u2 - tw / 2)), int(round(v2 + th / 2))
+        edge = int(round(4 * s)) + 1  # the outline too stays inside
+        px = min(max(px, edge), cam.width - tw - edge)
+        py = min(max(py, th + edge), cam.height - 1 - edge)
+        _outlined_text(rgb, name, (px, py), scale, thick, colour, s)
     view.rgb = rgb
 
 

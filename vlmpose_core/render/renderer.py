@@ -123,7 +123,8 @@ class Renderer:
 
     # -- render
     def render(self, cameras: Sequence[Camera], *, poses: Poses | None = None, axes=None, number_views: bool = True,
-               hidden: Iterable[str] = (), first_number: int = 1) -> list[RenderedView]:
+               hidden: Iterable[str] = (), first_number: int = 1,
+               captions: Sequence[str] | None = None) -> list[RenderedView]:
         """Render each camera; returns one :class:`RenderedView` per camera, numbered from ``first_number``.
 
         poses : name -> (4, 4) current object->world (missing names keep the initial pose).
@@ -132,6 +133,8 @@ class Renderer:
             never written into ``ids``/``depth``.
         number_views : draw the view number in each image's top-left corner.
         hidden : names of objects not to draw.
+        captions : with ``number_views``, each view's top-left words instead of its number alone
+            (``overlay.view_caption``: "1 · front"), one per camera.
         """
         import moderngl
 
@@ -186,7 +189,12 @@ class Renderer:
 
             for v in views:
                 draw_axis_letters(v, axes)
-        if number_views:
+        if number_views and captions is not None:
+            from vlmpose_core.render.overlay import draw_view_caption
+
+            for v, caption in zip(views, captions, strict=True):
+                v.rgb = draw_view_caption(v.rgb, caption)
+        elif number_views:
             for v in views:
                 v.rgb = draw_view_number(v.rgb, v.number)
         return views

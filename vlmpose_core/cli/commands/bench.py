@@ -75,7 +75,7 @@ def _loop_config(args, flags: dict):
 
     return LoopConfig(views=args.views, size=args.size, max_iterations=args.max_iterations,
                       multiview=not flags.get("no-multiview"), axes=not flags.get("no-axes"),
-                      euler=bool(flags.get("euler")), memory=not flags.get("no-memory"))
+                      euler=bool(flags.get("euler")), memory=not flags.get("no-memory"), preset=args.preset)
 
 
 def prewarm_physical_check() -> None:

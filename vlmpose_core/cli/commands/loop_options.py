@@ -49,6 +49,18 @@ def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-axes", action="store_true", help="ablation: no axis overlay, axes described in text")
     parser.add_argument("--euler", action="store_true", help="ablation: Euler angles instead of one axis")
     parser.add_argument("--no-memory", action="store_true", help="ablation: no context memory")
+    add_preset_argument(parser)
+
+
+def add_preset_argument(parser: argparse.ArgumentParser) -> None:
+    """--preset: what the model is shown (the choices and the default are LoopConfig's)."""
+    from vlmpose_core.engine.records import LoopConfig
+    from vlmpose_core.engine.vocab import PRESETS
+
+    parser.add_argument("--preset", choices=PRESETS, default=LoopConfig.preset,
+                        help=f"what the model is shown: paper = the paper's images and wording, default = views "
+                             f"that name their side, one unit for both roles, readable arrows "
+                             f"(default {LoopConfig.preset})")
 
 
 def agent_options(args: argparse.Namespace) -> dict:
