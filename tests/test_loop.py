@@ -141,17 +141,22 @@ def test_no_multiview_sends_the_selection_view_only(kitchen_scene):
     assert len(agent2.of_role("evaluator")[0].images) == 3
 
 
-def test_no_axes_sends_no_overlay_and_the_axis_text(kitchen_scene):
+@pytest.mark.parametrize("preset", ["paper", "default"])
+def test_no_axes_sends_no_overlay_and_the_axis_text(kitchen_scene, preset):
+    from vlmpose_core.engine.prompts import view_list
+
     runs = {}
     for axes in (True, False):
         engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((0.5, 0, 0))]},
-                                        max_iterations=1, axes=axes)
+                                        max_iterations=1, axes=axes, preset=preset)
         engine.run()
         runs[axes] = (engine, agent.of_role("proposer")[0])
     engine, req = runs[False]
-    plain = Renderer(kitchen_scene).render([req.state.cameras[0]], poses={"mug": kitchen_scene["mug"].pose})[0].rgb
+    captions = None if preset == "paper" else view_list(req.state)[:1]  # the default preset's "1 · front"
+    plain = Renderer(kitchen_scene).render([req.state.cameras[0]], poses={"mug": kitchen_scene["mug"].pose},
+                                           captions=captions)[0].rgb
     np.testing.assert_array_equal(req.images[0].pixels, plain)
-    assert "not drawn on the images" in req.system and "red arrow" not in req.system
+    assert "not drawn on" in req.system and "red arrow" not in req.system
     engine_ax, req_ax = runs[True]
     assert not np.array_equal(req_ax.images[0].pixels, plain)
     assert "red arrow is +x" in req_ax.system and "exactly 1 unit long" in req_ax.system
@@ -384,16 +389,17 @@ def test_reads_from_another_thread_see_whole_changes(kitchen_scene):
     assert reads[0] > 0 and engine.status == "max_iterations"
 
 
-def test_the_proposer_image_carries_the_supporting_view_number(kitchen_scene):
+@pytest.mark.parametrize("preset", ["paper", "default"])
+def test_the_proposer_image_carries_the_supporting_view_number(kitchen_scene, preset):
     from scripted_agent import NO, YES, action, scripted_engine
 
     no_on_view_2 = {**NO, "Image number": 2}
     engine, agent = scripted_engine(kitchen_scene, {"evaluator": [no_on_view_2, YES], "proposer": [action((0.5, 0, 0))]},
-                                    views=3, size=128)
+                                    views=3, size=128, preset=preset)
     engine.run()
     evaluation, proposal = agent.of_role("evaluator")[0], agent.of_role("proposer")[0]
-    assert "its view 2" in proposal.user
-    [shown] = proposal.images
+    assert ("its view 2" if preset == "paper" else "its view 2 · back-right") in proposal.user
+    shown = proposal.images[0]  # the default preset adds a close-up after it
     corner = (slice(0, 24), slice(0, 24))  # the number box in the top-left corner
     same_as_2 = np.array_equal(shown.pixels[corner], evaluation.images[1].pixels[corner])
     same_as_1 = np.array_equal(shown.pixels[corner], evaluation.images[0].pixels[corner])
