@@ -66,13 +66,13 @@ class StepInputs:
         else:  # propose: the supporting view under the evaluator's caption, then a close-up of the arrows
             ev = st.chain[-1]
             number = ev.answer.image_number
-            seen = self._camera(ev.cameras[number - 1])
-            whole = self._framing_arrows(seen, st.target, poses) if self.config.axes else seen
-            cameras = [whole, self._close_up(seen, st.target, poses)]
             from vlmpose_core.render.overlay import CAPTION_SEPARATOR, CLOSE_UP
 
-            captions = self._captions(cameras[:1], first_number=number)
-            captions += [f"{captions[0]}{CAPTION_SEPARATOR}{CLOSE_UP}"] * (len(cameras) - 1)
+            seen = self._camera(ev.cameras[number - 1])
+            whole = self._framing_arrows(seen, st.target, poses) if self.config.axes else seen
+            [caption] = self._captions([seen], first_number=number)
+            captions = [caption, f"{caption}{CAPTION_SEPARATOR}{CLOSE_UP}"]
+            cameras = [whole, self._close_up(seen, st.target, poses, captions[1])]
             images = self._render(cameras, poses, axes=self.config.axes, target=st.target, captions=captions)
         state = WorldState(scene=self.scene, frame=self.frame, instruction=self.instruction, poses=poses,
                            target=st.target, related=tuple(st.related), axis_length=self.axis_length,
@@ -103,18 +103,19 @@ class StepInputs:
 
         return axis_arrows(self.scene, target, poses, self.axis_length, readable=self.config.preset != "paper")
 
-    def _close_up(self, camera, target: str, poses):
+    def _close_up(self, camera, target: str, poses, caption: str):
         """A camera of ``camera``'s direction as close to the target's arrows as fits them whole, letters
-        and end-on marks included (below the caption): the arrows as large as the image allows."""
+        included (clear of the caption): the arrows as large as the image allows (without arrows: the target)."""
         from vlmpose_core.geometry.camera import aabb_corners
         from vlmpose_core.render.framing import close_up
-        from vlmpose_core.render.overlay import arrow_extent_points, caption_height_px, letter_margin_px
+        from vlmpose_core.render.overlay import arrow_extent_points, caption_box_px, letter_margin_px
 
-        box = self.scene[target].world_aabb(self.scene.pose_of(target, poses))
-        points = aabb_corners(box)
-        if self.config.axes:
-            points = np.concatenate([points, arrow_extent_points(self._arrows(target, poses))])
-        return close_up(camera, points, letter_margin_px(camera.height), caption_height_px(camera.height))
+        if self.config.axes:  # the arrows whole (from their bases to their letters), the target as it falls
+            arrows = self._arrows(target, poses)
+            points = np.concatenate([np.stack(list(arrows.starts.values())), arrow_extent_points(arrows)])
+        else:
+            points = aabb_corners(self.scene[target].world_aabb(self.scene.pose_of(target, poses)))
+        return close_up(camera, points, letter_margin_px(camera.height), caption_box_px(caption, camera.height))
 
     def _captions(self, cameras: list, first_number: int = 1) -> list[str]:
         """Each view's caption: its number and the side of the scene it looks from ("1 · front")."""

@@ -75,17 +75,19 @@ def pull_back_to_fit(camera: Camera, points: np.ndarray, margin_px: float) -> Ca
     return out
 
 
-def _fits(camera: Camera, points: np.ndarray, margin_px: float, top_px: float) -> bool:
+def _fits(camera: Camera, points: np.ndarray, margin_px: float, corner: tuple[float, float]) -> bool:
     uv, z = camera.project(points)
-    return bool((z > 0).all() and (uv[:, 0] >= margin_px).all() and (uv[:, 1] >= max(margin_px, top_px)).all()
+    under_corner = (uv[:, 0] < corner[0] + margin_px) & (uv[:, 1] < corner[1] + margin_px)
+    return bool((z > 0).all() and (uv >= margin_px).all() and not under_corner.any()
                 and (uv[:, 0] <= camera.width - 1 - margin_px).all()
                 and (uv[:, 1] <= camera.height - 1 - margin_px).all())
 
 
-def close_up(camera: Camera, points: np.ndarray, margin_px: float, top_px: float = 0.0) -> Camera:
+def close_up(camera: Camera, points: np.ndarray, margin_px: float, corner: tuple[float, float] = (0.0, 0.0)
+             ) -> Camera:
     """A camera looking the same way as ``camera`` at the centre of ``points`` (N, 3), as close as it can
-    be with every point at least ``margin_px`` inside the image (``top_px`` from its top edge, where the
-    caption is): the close-up of a target and its arrows."""
+    be with every point at least ``margin_px`` inside the image and away from the top-left ``corner``
+    (right, bottom pixel: where the caption is): the close-up of a target and its arrows."""
     forward = camera.cam_to_world[:3, 2]
     lo, hi = points.min(axis=0), points.max(axis=0)
     centre = (lo + hi) / 2.0
@@ -97,11 +99,11 @@ def close_up(camera: Camera, points: np.ndarray, margin_px: float, top_px: float
                       cy=camera.cy, cam_to_world=pose)
 
     near, far = 1e-4, max(float(np.linalg.norm(hi - lo)), 1e-3)
-    while not _fits(at(far), points, margin_px, top_px):
+    while not _fits(at(far), points, margin_px, corner):
         far *= 2.0
         if far > 1e6:
             return camera
     for _ in range(40):
         mid = (near + far) / 2.0
-        near, far = (near, mid) if _fits(at(mid), points, margin_px, top_px) else (mid, far)
+        near, far = (near, mid) if _fits(at(mid), points, margin_px, corner) else (mid, far)
     return at(far)

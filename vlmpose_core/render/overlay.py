@@ -206,14 +206,33 @@ def view_caption(number: int, side: str | None, *extra: str) -> str:
     return CAPTION_SEPARATOR.join([str(int(number)), *([side] if side else []), *extra])
 
 
-def caption_height_px(height: int) -> float:
-    """Pixels from the top of an image of ``height`` to the bottom of its caption box, plus a gap."""
-    return 62.0 * _text_scale(height)
+def caption_box_px(caption: str, height: int) -> tuple[int, int]:
+    """(right, bottom) pixel of the box :func:`draw_view_caption` draws ``caption`` in, at image ``height``."""
+    return _caption_layout(caption, height)["box"][2:]
 
 
 def camera_side(camera, frame) -> str:
     """The side of the scene ``camera`` looks from (``WorldFrame.view_side`` of its viewing direction)."""
     return frame.view_side(-np.asarray(camera.cam_to_world)[:3, 2])
+
+
+def _caption_layout(caption: str, height: int) -> dict:
+    import cv2
+
+    number, *rest = caption.split(CAPTION_SEPARATOR)
+    s = _text_scale(height)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    big, big_thick = 1.1 * s, max(1, int(round(2.2 * s)))
+    small, small_thick = 0.7 * s, max(1, int(round(1.6 * s)))
+    (nw, nh), base = cv2.getTextSize(number, font, big, big_thick)
+    gap = int(round(18 * s))
+    widths = [cv2.getTextSize(word, font, small, small_thick)[0][0] for word in rest]
+    pad = int(round(7 * s))
+    x0, y0 = int(round(6 * s)), int(round(6 * s))
+    box = (x0, y0, x0 + nw + sum(gap + w for w in widths) + 2 * pad, y0 + nh + base + 2 * pad)
+    return dict(s=s, font=font, big=big, big_thick=big_thick, small=small, small_thick=small_thick, nw=nw, nh=nh,
+                gap=gap, widths=widths, pad=pad, box=box,
+                dot_y=int(round(cv2.getTextSize("x", font, small, small_thick)[0][1] / 2)))
 
 
 def draw_view_caption(rgb: np.ndarray, caption: str) -> np.ndarray:
@@ -226,19 +245,12 @@ def draw_view_caption(rgb: np.ndarray, caption: str) -> np.ndarray:
     if not rest:
         return draw_view_number(rgb, int(number))
     out = np.ascontiguousarray(rgb).copy()
-    s = _text_scale(out.shape[0])
-    font = cv2.FONT_HERSHEY_SIMPLEX
-    big, big_thick = 1.1 * s, max(1, int(round(2.2 * s)))
-    small, small_thick = 0.7 * s, max(1, int(round(1.6 * s)))
-    (nw, nh), base = cv2.getTextSize(number, font, big, big_thick)
-    gap = int(round(18 * s))
-    widths = [cv2.getTextSize(word, font, small, small_thick)[0][0] for word in rest]
-    dot_y = int(round(cv2.getTextSize("x", font, small, small_thick)[0][1] / 2))
-    pad = int(round(7 * s))
-    x0, y0 = int(round(6 * s)), int(round(6 * s))
-    width = nw + sum(gap + w for w in widths)
-    x1 = min(x0 + width + 2 * pad, out.shape[1] - 1)
-    y1 = y0 + nh + base + 2 * pad
+    lay = _caption_layout(caption, out.shape[0])
+    s, font, big, big_thick, small, small_thick = (lay[k] for k in ("s", "font", "big", "big_thick", "small",
+                                                                     "small_thick"))
+    nw, nh, gap, widths, dot_y, pad = (lay[k] for k in ("nw", "nh", "gap", "widths", "dot_y", "pad"))
+    x0, y0, x1, y1 = lay["box"]
+    x1 = min(x1, out.shape[1] - 1)
     cv2.rectangle(out, (x0, y0), (x1, y1), (255, 255, 255), -1)
     cv2.rectangle(out, (x0, y0), (x1, y1), (20, 20, 20), max(1, int(round(1.5 * s))))
     baseline = y0 + pad + nh
@@ -316,9 +328,40 @@ def _outlined_text(rgb, text, org, scale, thick, colour, s) -> None:
     cv2.putText(rgb, text, org, font, scale, colour, thick, cv2.LINE_AA)
 
 
+def _draw_dashed_arrow(rgb: np.ndarray, cam, axes: AxisArrows, name: str, s: float) -> None:
+    """Arrow ``name`` as a dashed line with an open head, over whatever hides it (outlined like the letters)."""
+    import cv2
+
+    uv, _ = cam.project(np.stack([axes.starts[name], axes.tips[name]]))
+    (u0, v0), (u1, v1) = uv
+    length = float(np.hypot(u1 - u0, v1 - v0))
+    if length < 2:
+        return
+    colour, thick = AXIS_COLORS_RGB[name], max(2, int(round(3 * s)))
+    dash = max(4.0, 9.0 * s)
+    segments = []
+    t = 0.0
+    while t < length:
+        a, b = t / length, min(t + dash, length) / length
+        segments.append(((int(round(u0 + a * (u1 - u0))), int(round(v0 + a * (v1 - v0)))),
+                         (int(round(u0 + b * (u1 - u0))), int(round(v0 + b * (v1 - v0))))))
+        t += 2 * dash
+    d = np.array([u1 - u0, v1 - v0]) / length
+    n = np.array([-d[1], d[0]])
+    head = max(5.0, 12.0 * s)
+    tip = np.array([u1, v1])
+    for side in (n, -n):
+        end = tip - d * head + side * head * 0.6
+        segments.append(((int(round(tip[0])), int(round(tip[1]))), (int(round(end[0])), int(round(end[1])))))
+    for width, c in ((thick + max(2, int(round(2 * s))), (15, 15, 15)), (thick, colour)):
+        for a, b in segments:
+            cv2.line(rgb, a, b, c, width, cv2.LINE_AA)
+
+
 def draw_readable_letters(view, axes: AxisArrows) -> None:
     """The ``readable`` letters: each outlined dark, then white, in its axis colour, whole inside the image;
-    an end-on arrow (:func:`end_on`) gets ⊙ (out of the image, toward the camera) or ⊗ (into it) at its tip."""
+    an end-on arrow (:func:`end_on`) gets ⊙ (out of the image, toward the camera) or ⊗ (into it) at its tip,
+    and an arrow whose tip an object hides is drawn dashed over it."""
     import cv2
 
     cam = view.camera
@@ -330,7 +373,7 @@ def draw_readable_letters(view, axes: AxisArrows) -> None:
         facing = end_on(axes, cam, name)
         tip = axes.tips[name]
         if facing == 0 and _tip_hidden(view, axes, tip):
-            continue  # an object is in front of the tip
+            _draw_dashed_arrow(rgb, cam, axes, name, s)  # behind an object: drawn through it, dashed
         (tw, th), _ = cv2.getTextSize(name, font, scale, thick)
         if facing:
             uv, _ = cam.project(tip[None])
@@ -359,6 +402,50 @@ def draw_readable_letters(view, axes: AxisArrows) -> None:
         py = min(max(py, th + edge), cam.height - 1 - edge)
         _outlined_text(rgb, name, (px, py), scale, thick, colour, s)
     view.rgb = rgb
+
+
+def _label_font(height: int) -> tuple[int, float, int]:
+    import cv2
+
+    s = _text_scale(height)
+    return cv2.FONT_HERSHEY_SIMPLEX, 0.6 * s, max(1, int(round(1.6 * s)))
+
+
+def _label_box(crop: np.ndarray, origin: tuple[int, int], text: str, shape: tuple[int, int]
+               ) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1) of a selection label: at the mask point farthest from its border, so it sits on the
+    object. crop : the object's mask inside its bounding box, whose top-left pixel is ``origin`` (row, col)."""
+    import cv2
+
+    H, W = shape
+    font, scale, thick = _label_font(H)
+    dist = cv2.distanceTransform(np.pad(crop, 1).astype(np.uint8), cv2.DIST_L2, 3)[1:-1, 1:-1]
+    r, cidx = np.unravel_index(int(np.argmax(dist)), dist.shape)
+    r, cidx = r + origin[0], cidx + origin[1]
+    (tw, th), base = cv2.getTextSize(text, font, scale, thick)
+    pad = max(2, int(round(4 * _text_scale(H))))
+    x0 = int(min(max(cidx - tw // 2 - pad, 0), W - tw - 2 * pad - 1))
+    y0 = int(min(max(r - th // 2 - pad, 0), H - th - base - 2 * pad - 1))
+    return x0, y0, x0 + tw + 2 * pad, y0 + th + base + 2 * pad
+
+
+def label_placements(view, scene: Scene, names: Iterable[str] | None = None, *, min_pixels: int | None = None
+                     ) -> list[tuple[int, str, tuple[int, int, int, int]]]:
+    """(label number, object name, (x0, y0, x1, y1) of its label box) as :func:`label_objects` draws them."""
+    chosen = scene.check_names(list(names) if names is not None else scene.movable_names)
+    H, W = view.ids.shape
+    if min_pixels is None:
+        min_pixels = max(3, round(30 * H * W / 512**2))
+    out = []
+    for name in chosen:
+        mask = view.ids == scene.index(name)
+        rows, cols = np.nonzero(mask)
+        if len(rows) < min_pixels:
+            continue
+        r0, r1, c0, c1 = int(rows.min()), int(rows.max()), int(cols.min()), int(cols.max())
+        number = len(out) + 1
+        out.append((number, name, _label_box(mask[r0:r1 + 1, c0:c1 + 1], (r0, c0), str(number), (H, W))))
+    return out
 
 
 def label_objects(view, scene: Scene, names: Iterable[str] | None = None, *, alpha: float = 0.0,
@@ -401,16 +488,10 @@ def label_objects(view, scene: Scene, names: Iterable[str] | None = None, *, alp
         contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         cv2.drawContours(out, contours, -1, colour, max(2, int(round(2 * s))), cv2.LINE_AA)
     for number, crop, (r0, r1, c0, c1), colour in boxes:
-        # the label goes at the mask point farthest from its border, so it sits on the object
-        dist = cv2.distanceTransform(np.pad(crop, 1).astype(np.uint8), cv2.DIST_L2, 3)[1:-1, 1:-1]
-        r, cidx = np.unravel_index(int(np.argmax(dist)), dist.shape)
-        r, cidx = r + r0, cidx + c0
         text = str(number)
-        (tw, th), base = cv2.getTextSize(text, font, scale, thick)
+        x0, y0, x1, y1 = _label_box(crop, (r0, c0), text, (H, W))
         pad = max(2, int(round(4 * s)))
-        x0 = int(min(max(cidx - tw // 2 - pad, 0), W - tw - 2 * pad - 1))
-        y0 = int(min(max(r - th // 2 - pad, 0), H - th - base - 2 * pad - 1))
-        x1, y1 = x0 + tw + 2 * pad, y0 + th + base + 2 * pad
+        (tw, th), base = cv2.getTextSize(text, font, scale, thick)
         cv2.rectangle(out, (x0, y0), (x1, y1), (255, 255, 255), -1)
         cv2.rectangle(out, (x0, y0), (x1, y1), colour, max(1, int(round(1.5 * s))))
         cv2.putText(out, text, (x0 + pad, y0 + pad + th), font, scale, (0, 0, 0), thick, cv2.LINE_AA)
