@@ -32,6 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 SAMPLE_CASES = (("kitchen", "teacup", ["teapot"]), ("kitchen", "spoon", ["bowl"]), ("kitchen", "mug", ["plate"]),
                 ("tabletop_position", "ball", ["box"]), ("tabletop_rotation", "teacup", []))
 MIN_FRACTION = 0.08
+BESIDE = 0.2  # overlay.BESIDE_SHARE
 
 
 def cases(n_tasks: int):
@@ -86,20 +87,22 @@ def arrow_figures(engine, request, renderer):
     return out
 
 
-def label_overlap(engine_view_scene):
-    """Share of each labelled object's mask covered by its label box, in the selection image."""
+def label_overlap(scene, size: int, preset: str, views: int) -> list[float]:
+    """Share of each labelled object's mask covered by its label box, in the selection image of each of
+    the ``views`` selection views (as the target-selection step would label it)."""
     from vlmpose_core.render.framing import orbit_cameras
-    from vlmpose_core.render.overlay import label_objects, label_placements
+    from vlmpose_core.render.overlay import label_placements
     from vlmpose_core.render.renderer import Renderer
 
-    scene, size = engine_view_scene
-    cam = orbit_cameras(scene, scene.movable_names, n_views=1, size=size)[0]
-    view = Renderer(scene).render([cam], number_views=False)[0]
-    _, labels = label_objects(view, scene, scene.movable_names)
+    renderer = Renderer(scene)
     shares = []
-    for number, name, (x0, y0, x1, y1) in label_placements(view, scene, scene.movable_names):
-        mask = view.ids == scene.index(name)
-        shares.append(float(mask[y0:y1 + 1, x0:x1 + 1].sum()) / max(int(mask.sum()), 1))
+    for view in renderer.render(orbit_cameras(scene, scene.movable_names, n_views=views, size=size),
+                                number_views=False):
+        for p in label_placements(view, scene, scene.movable_names, beside=preset != "paper"):
+            mask = view.ids == scene.index(p.name)
+            x0, y0, x1, y1 = p.box
+            shares.append(float(mask[y0:y1 + 1, x0:x1 + 1].sum()) / max(int(mask.sum()), 1))
+    renderer.close()
     return shares
 
 
@@ -114,6 +117,9 @@ def main() -> None:
     from vlmpose_core.render.renderer import Renderer
 
     all_cases = list(cases(args.tasks))
+    label_scenes = [(c[0], c[1]) for c in all_cases if c[0].split(":")[0] in ("kitchen", "tabletop_position",
+                                                                                "tabletop_rotation")]
+    label_scenes = list({stem.split(":")[0]: (stem, scene) for stem, scene in label_scenes}.values())
     for preset in ("paper", *[p for p in PRESETS if p != "paper"]):
         fractions, hidden, cut, arrows, requests_ok, requests = [], 0, 0, 0, 0, 0
         named, evaluator_images = 0, 0
@@ -135,7 +141,7 @@ def main() -> None:
                     named += " · " in caption and f'"{caption}"' in req.system
             renderer.close()
             engine.close()
-        overlaps = [s for case_id, scene, *_ in all_cases[:3] for s in label_overlap((scene, args.size))]
+        overlaps = [s for stem, scene in label_scenes for s in label_overlap(scene, args.size, preset, args.views)]
         q = np.quantile(fractions, [0.0, 0.1, 0.5])
         print(f"preset {preset}: {len(all_cases)} cases, {requests} proposer requests, {args.views} views, "
               f"{args.size} px")
@@ -145,7 +151,8 @@ def main() -> None:
         print(f"  evaluator views with a named side: {named}/{evaluator_images}")
         print(f"  arrows hidden: {hidden}/{arrows}; arrows cut: {cut}/{arrows}")
         print(f"  selection labels over their object: mean {statistics.mean(overlaps):.0%} of the mask, "
-              f"max {max(overlaps):.0%} ({len(overlaps)} labels, 3 scenes)")
+              f"max {max(overlaps):.0%}, over {BESIDE:.0%}: {np.mean(np.asarray(overlaps) > BESIDE):.0%} "
+              f"({len(overlaps)} labels, {len(label_scenes)} sample scenes x {args.views} views)")
 
 
 if __name__ == "__main__":

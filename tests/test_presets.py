@@ -57,10 +57,12 @@ def test_the_default_preset_differs_from_paper_and_is_the_default(sample_scene_p
     assert LoopConfig().preset == "default"
     got = capture(sample_scene_paths["kitchen"])
     paper = read_fixture("kitchen.glb")
-    for role in ("view_choice", "target_selection"):  # selection is the same in both presets
-        assert got[role]["system"] == paper[role]["system"]
-    for role in ("evaluator", "proposer"):
+    assert got["view_choice"]["system"] == paper["view_choice"]["system"]  # the view choice is the same
+    assert all(np.array_equal(a, b) for a, b in zip(got["view_choice"]["images"], paper["view_choice"]["images"]))
+    for role in ("target_selection", "evaluator", "proposer"):
         assert got[role]["system"] != paper[role]["system"]
+    # labels beside small objects
+    assert not np.array_equal(got["target_selection"]["images"][0], paper["target_selection"]["images"][0])
     assert '"1 · front", "2 · back-right", "3 · back-left"' in got["evaluator"]["system"]
     assert not np.array_equal(got["evaluator"]["images"][0], paper["evaluator"]["images"][0])
 

@@ -145,3 +145,28 @@ def test_an_arrow_behind_the_target_is_drawn_dashed_over_it(sample_scene_paths):
     assert blue_share(req.images[0].pixels) >= 0.4
     _, paper = _episode(scene, "box", [], views=3, size=256, pick=(2,), preset="paper")
     assert blue_share(paper.of_role("proposer")[0].images[0].pixels) == 0.0
+
+
+def test_selection_labels_sit_beside_small_objects_with_a_leader_line(kitchen_scene):
+    from vlmpose_core.render.framing import orbit_cameras
+    from vlmpose_core.render.overlay import label_objects, label_placements
+
+    cam = orbit_cameras(kitchen_scene, kitchen_scene.movable_names, n_views=1, size=384)[0]
+    view = Renderer(kitchen_scene).render([cam], number_views=False)[0]
+
+    def covered(beside: bool) -> dict[str, float]:
+        out = {}
+        for p in label_placements(view, kitchen_scene, kitchen_scene.movable_names, beside=beside):
+            mask = view.ids == kitchen_scene.index(p.name)
+            x0, y0, x1, y1 = p.box
+            out[p.name] = float(mask[y0:y1 + 1, x0:x1 + 1].sum()) / mask.sum()
+            if p.anchor is not None:  # the leader line ends on the object
+                assert mask[p.anchor[1], p.anchor[0]]
+        return out
+
+    on, beside = covered(False), covered(True)
+    assert set(on) == set(beside) and max(on.values()) > 0.5  # on top, a label hides most of a small object
+    assert max(beside.values()) <= 0.2
+    rgb_on, labels_on = label_objects(view, kitchen_scene, kitchen_scene.movable_names)
+    rgb_beside, labels_beside = label_objects(view, kitchen_scene, kitchen_scene.movable_names, beside=True)
+    assert labels_on == labels_beside and not np.array_equal(rgb_on, rgb_beside)

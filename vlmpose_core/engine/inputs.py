@@ -41,7 +41,7 @@ class StepInputs:
 
             cameras = [self._camera(st.selection_camera)]
             view = self._renderer_for().render(cameras, poses=poses, number_views=False)[0]
-            rgb, labels = label_objects(view, self.scene, self.scene.movable_names)
+            rgb, labels = label_objects(view, self.scene, self.scene.movable_names, beside=not paper)
             images = [rgb]
             labels = {int(k): v for k, v in labels.items()}
         elif kind == "evaluate":

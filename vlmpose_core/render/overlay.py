@@ -411,6 +411,25 @@ def _label_font(height: int) -> tuple[int, float, int]:
     return cv2.FONT_HERSHEY_SIMPLEX, 0.6 * s, max(1, int(round(1.6 * s)))
 
 
+def _inner_point(crop: np.ndarray, origin: tuple[int, int]) -> tuple[int, int]:
+    """(row, col) of the mask point farthest from the mask's border (``crop`` starts at ``origin``)."""
+    import cv2
+
+    dist = cv2.distanceTransform(np.pad(crop, 1).astype(np.uint8), cv2.DIST_L2, 3)[1:-1, 1:-1]
+    r, c = np.unravel_index(int(np.argmax(dist)), dist.shape)
+    return int(r + origin[0]), int(c + origin[1])
+
+
+def _label_size(text: str, height: int) -> tuple[int, int]:
+    """(width, height) in pixels of a selection label box holding ``text``."""
+    import cv2
+
+    font, scale, thick = _label_font(height)
+    (tw, th), base = cv2.getTextSize(text, font, scale, thick)
+    pad = max(2, int(round(4 * _text_scale(height))))
+    return tw + 2 * pad, th + base + 2 * pad
+
+
 def _label_box(crop: np.ndarray, origin: tuple[int, int], text: str, shape: tuple[int, int]
                ) -> tuple[int, int, int, int]:
     """(x0, y0, x1, y1) of a selection label: at the mask point farthest from its border, so it sits on the
@@ -419,9 +438,7 @@ def _label_box(crop: np.ndarray, origin: tuple[int, int], text: str, shape: tupl
 
     H, W = shape
     font, scale, thick = _label_font(H)
-    dist = cv2.distanceTransform(np.pad(crop, 1).astype(np.uint8), cv2.DIST_L2, 3)[1:-1, 1:-1]
-    r, cidx = np.unravel_index(int(np.argmax(dist)), dist.shape)
-    r, cidx = r + origin[0], cidx + origin[1]
+    r, cidx = _inner_point(crop, origin)
     (tw, th), base = cv2.getTextSize(text, font, scale, thick)
     pad = max(2, int(round(4 * _text_scale(H))))
     x0 = int(min(max(cidx - tw // 2 - pad, 0), W - tw - 2 * pad - 1))
@@ -429,14 +446,61 @@ def _label_box(crop: np.ndarray, origin: tuple[int, int], text: str, shape: tupl
     return x0, y0, x0 + tw + 2 * pad, y0 + th + base + 2 * pad
 
 
-def label_placements(view, scene: Scene, names: Iterable[str] | None = None, *, min_pixels: int | None = None
-                     ) -> list[tuple[int, str, tuple[int, int, int, int]]]:
-    """(label number, object name, (x0, y0, x1, y1) of its label box) as :func:`label_objects` draws them."""
+BESIDE_SHARE = 0.2
+"""In the ``default`` preset a selection label that would cover more than this share of its object's
+visible mask goes beside the object, joined to it by a leader line."""
+
+
+@dataclass(frozen=True)
+class LabelPlacement:
+    """Where a selection label goes: ``box`` (x0, y0, x1, y1); ``anchor`` (x, y), the object point a leader
+    line joins it to, when it sits beside its object (None: on it)."""
+
+    number: int
+    name: str
+    box: tuple[int, int, int, int]
+    anchor: tuple[int, int] | None = None
+
+
+def _overlap(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> bool:
+    return a[0] <= b[2] and b[0] <= a[2] and a[1] <= b[3] and b[1] <= a[3]
+
+
+def _beside_box(bbox: tuple[int, int, int, int], size: tuple[int, int], shape: tuple[int, int], ids: np.ndarray,
+                taken: list[tuple[int, int, int, int]], gap: int) -> tuple[int, int, int, int] | None:
+    """A label box of ``size`` next to the object's ``bbox`` (r0, r1, c0, c1): inside the image, clear of
+    the other labels, over as few object pixels as possible (None when nothing fits)."""
+    r0, r1, c0, c1 = bbox
+    bw, bh = size
+    H, W = shape
+    rm, cm = (r0 + r1) // 2, (c0 + c1) // 2
+    candidates = [(c1 + gap, rm - bh // 2), (c0 - gap - bw, rm - bh // 2), (cm - bw // 2, r0 - gap - bh),
+                  (cm - bw // 2, r1 + gap), (c1 + gap, r0 - gap - bh), (c0 - gap - bw, r0 - gap - bh),
+                  (c1 + gap, r1 + gap), (c0 - gap - bw, r1 + gap)]
+    best, best_cover = None, None
+    for x0, y0 in candidates:
+        box = (x0, y0, x0 + bw, y0 + bh)
+        if x0 < 0 or y0 < 0 or box[2] >= W or box[3] >= H or any(_overlap(box, t) for t in taken):
+            continue
+        cover = int((ids[y0:box[3] + 1, x0:box[2] + 1] >= 0).sum())
+        if best_cover is None or cover < best_cover:
+            best, best_cover = box, cover
+    return best
+
+
+def label_placements(view, scene: Scene, names: Iterable[str] | None = None, *, min_pixels: int | None = None,
+                     beside: bool = False) -> list[LabelPlacement]:
+    """Where :func:`label_objects` puts each label, in label order (objects with ``min_pixels`` visible).
+
+    beside : a label that would cover more than :data:`BESIDE_SHARE` of its object goes next to it.
+    """
     chosen = scene.check_names(list(names) if names is not None else scene.movable_names)
     H, W = view.ids.shape
     if min_pixels is None:
         min_pixels = max(3, round(30 * H * W / 512**2))
-    out = []
+    movable = np.isin(view.ids, [scene.index(n) for n in scene.movable_names]) if beside else None
+    ids = np.where(movable, 0, -1) if beside else None
+    out: list[LabelPlacement] = []
     for name in chosen:
         mask = view.ids == scene.index(name)
         rows, cols = np.nonzero(mask)
@@ -444,55 +508,68 @@ def label_placements(view, scene: Scene, names: Iterable[str] | None = None, *, 
             continue
         r0, r1, c0, c1 = int(rows.min()), int(rows.max()), int(cols.min()), int(cols.max())
         number = len(out) + 1
-        out.append((number, name, _label_box(mask[r0:r1 + 1, c0:c1 + 1], (r0, c0), str(number), (H, W))))
+        crop = mask[r0:r1 + 1, c0:c1 + 1]
+        box = _label_box(crop, (r0, c0), str(number), (H, W))
+        anchor = None
+        covered = int(mask[box[1]:box[3] + 1, box[0]:box[2] + 1].sum()) / len(rows)
+        if beside and covered > BESIDE_SHARE:
+            taken = [p.box for p in out]
+            gap = max(3, int(round(8 * _text_scale(H))))
+            moved = _beside_box((r0, r1, c0, c1), _label_size(str(number), H), (H, W), ids, taken, gap)
+            if moved is not None:
+                r, c = _inner_point(crop, (r0, c0))
+                box, anchor = moved, (c, r)
+        out.append(LabelPlacement(number, name, box, anchor))
     return out
 
 
 def label_objects(view, scene: Scene, names: Iterable[str] | None = None, *, alpha: float = 0.0,
-                  min_pixels: int | None = None) -> tuple[np.ndarray, dict[int, str]]:
+                  min_pixels: int | None = None, beside: bool = False) -> tuple[np.ndarray, dict[int, str]]:
     """Selection image: each visible object outlined, boxed and numbered (tinted by ``alpha``, 0: not at all).
 
     view : a ``render.RenderedView`` (its ``ids`` decide what is visible).
     names : objects to label (default: the non-scenery ones), in label order.
+    beside : labels that would hide much of a small object sit beside it with a leader line
+        (:func:`label_placements`; the ``default`` preset); False puts every label on its object.
     Returns ``rgb`` (H, W, 3) uint8 and ``labels`` 1-based label number -> object name,
     only for objects with at least ``min_pixels`` visible pixels (default: 30 at 512 x 512,
     scaled with the image area, at least 3, so small renders still label small objects).
     """
     import cv2
 
-    chosen = scene.check_names(list(names) if names is not None else scene.movable_names)
     out = np.ascontiguousarray(view.rgb).copy()
     H, W = view.ids.shape
-    if min_pixels is None:
-        min_pixels = max(3, round(30 * H * W / 512**2))
     s = _text_scale(H)
-    labels: dict[int, str] = {}
-    boxes, outlines = [], []
-    for name in chosen:
-        mask = view.ids == scene.index(name)
-        rows, cols = np.nonzero(mask)
-        if len(rows) < min_pixels:
-            continue
-        number = len(labels) + 1
-        labels[number] = name
-        colour = np.asarray(LABEL_PALETTE[(number - 1) % len(LABEL_PALETTE)], np.float32)
-        if alpha:
+    placements = label_placements(view, scene, names, min_pixels=min_pixels, beside=beside)
+    labels = {p.number: p.name for p in placements}
+    colours = {p.number: tuple(int(x) for x in LABEL_PALETTE[(p.number - 1) % len(LABEL_PALETTE)])
+               for p in placements}
+    masks = {p.number: view.ids == scene.index(p.name) for p in placements}
+    if alpha:
+        for p in placements:
+            rows, cols = np.nonzero(masks[p.number])
+            colour = np.asarray(colours[p.number], np.float32)
             out[rows, cols] = ((1.0 - alpha) * out[rows, cols] + alpha * colour).astype(np.uint8)
-        r0, r1, c0, c1 = int(rows.min()), int(rows.max()), int(cols.min()), int(cols.max())
-        boxes.append((number, mask[r0:r1 + 1, c0:c1 + 1], (r0, r1, c0, c1), tuple(int(x) for x in colour)))
-        outlines.append((mask, tuple(int(x) for x in colour)))
-    font, scale, thick = cv2.FONT_HERSHEY_SIMPLEX, 0.6 * s, max(1, int(round(1.6 * s)))
-    for number, _, (r0, r1, c0, c1), colour in boxes:  # the thin bounding box of the selection image
-        cv2.rectangle(out, (c0, r0), (c1, r1), colour, 1)
-    for mask, colour in outlines:  # the outline marks the object's mask; its inside keeps its own colour
-        contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        cv2.drawContours(out, contours, -1, colour, max(2, int(round(2 * s))), cv2.LINE_AA)
-    for number, crop, (r0, r1, c0, c1), colour in boxes:
-        text = str(number)
-        x0, y0, x1, y1 = _label_box(crop, (r0, c0), text, (H, W))
+    for p in placements:  # the thin bounding box of the selection image
+        rows, cols = np.nonzero(masks[p.number])
+        cv2.rectangle(out, (int(cols.min()), int(rows.min())), (int(cols.max()), int(rows.max())), colours[p.number], 1)
+    for p in placements:  # the outline marks the object's mask; its inside keeps its own colour
+        contours, _ = cv2.findContours(masks[p.number].astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        cv2.drawContours(out, contours, -1, colours[p.number], max(2, int(round(2 * s))), cv2.LINE_AA)
+    font, scale, thick = _label_font(H)
+    for p in placements:
+        if p.anchor is not None:  # the leader line from the label beside the object to a point inside it
+            x0, y0, x1, y1 = p.box
+            start = (min(max(p.anchor[0], x0), x1), min(max(p.anchor[1], y0), y1))
+            cv2.line(out, start, p.anchor, (20, 20, 20), max(2, int(round(3 * s))), cv2.LINE_AA)
+            cv2.line(out, start, p.anchor, colours[p.number], max(1, int(round(1.5 * s))), cv2.LINE_AA)
+            cv2.circle(out, p.anchor, max(2, int(round(3 * s))), colours[p.number], -1, cv2.LINE_AA)
+    for p in placements:
+        text = str(p.number)
+        x0, y0, x1, y1 = p.box
         pad = max(2, int(round(4 * s)))
         (tw, th), base = cv2.getTextSize(text, font, scale, thick)
         cv2.rectangle(out, (x0, y0), (x1, y1), (255, 255, 255), -1)
-        cv2.rectangle(out, (x0, y0), (x1, y1), colour, max(1, int(round(1.5 * s))))
+        cv2.rectangle(out, (x0, y0), (x1, y1), colours[p.number], max(1, int(round(1.5 * s))))
         cv2.putText(out, text, (x0 + pad, y0 + pad + th), font, scale, (0, 0, 0), thick, cv2.LINE_AA)
     return out, labels
