@@ -169,7 +169,8 @@ def _build_app(args: argparse.Namespace):
     if not 1 <= args.port <= 65535:
         raise VlmposeError(f"--port must be between 1 and 65535, got {args.port}")
     _check_port_free(args.host, args.port)
-    config = LoopConfig(views=args.views, size=args.size, max_iterations=args.max_iterations, preset=args.preset)
+    config = LoopConfig(views=args.views, size=args.size, max_iterations=args.max_iterations, preset=args.preset,
+                        top_view=args.top_view)
     model, note = choose_model(args.model)
     engine_ops.check_model_name(model)  # a name litellm cannot route: one line now, not at the first Step
     options = agent_options(args)  # e.g. a key given as --model or --api-key-env: one line, never repeated

@@ -102,6 +102,8 @@ class Panels:
             self.view_preset = gui.add_dropdown("What the model sees", PRESETS, initial_value=config.preset,
                                                 hint="paper: the paper's images and wording; default: views that "
                                                      "name their side, one unit, readable arrows")
+            self.top_view = gui.add_checkbox("Top-down view", bool(config.top_view),
+                                             hint="one more image looking straight down (not with the paper preset)")
             gui.add_markdown("_These settings apply to the next run: press **Reset**._")
 
         with tabs.add_tab("Model"):
@@ -278,13 +280,14 @@ class Panels:
             handle.value = int(value)
         self.multiview.value, self.axes.value = bool(config.multiview), bool(config.axes)
         self.euler.value, self.memory.value = bool(config.euler), bool(config.memory)
-        self.view_preset.value = config.preset
+        self.view_preset.value, self.top_view.value = config.preset, bool(config.top_view)
 
     def config_changes(self) -> dict[str, Any]:
         """The LoopConfig fields the Run setup tab sets (the others stay as the engine in use has them)."""
         return {"views": int(self.views.value), "size": int(self.size.value), "max_iterations": int(self.max_iter.value),
                 "multiview": bool(self.multiview.value), "axes": bool(self.axes.value),
-                "euler": bool(self.euler.value), "memory": bool(self.memory.value), "preset": self.view_preset.value}
+                "euler": bool(self.euler.value), "memory": bool(self.memory.value), "preset": self.view_preset.value,
+                "top_view": bool(self.top_view.value)}
 
     def set_objects(self, names: list[str], selected: str | None = None) -> None:
         self.object_name.options = list(names)

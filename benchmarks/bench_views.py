@@ -112,7 +112,7 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--tasks", type=int, default=6)
     args = ap.parse_args()
-    from vlmpose_core.engine.prompts import view_list
+    from vlmpose_core.engine.prompts import image_captions
     from vlmpose_core.engine.vocab import PRESETS
     from vlmpose_core.render.renderer import Renderer
 
@@ -136,7 +136,7 @@ def main() -> None:
                 cut += sum(c for _, _, c in figures)
                 arrows += len(figures)
             for req in agent.of_role("evaluator")[:1]:
-                for caption in view_list(req.state):
+                for caption in image_captions("evaluate", req.state.cameras, req.state.frame):
                     evaluator_images += 1
                     named += " · " in caption and f'"{caption}"' in req.system
             renderer.close()

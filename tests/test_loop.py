@@ -143,7 +143,7 @@ def test_no_multiview_sends_the_selection_view_only(kitchen_scene):
 
 @pytest.mark.parametrize("preset", ["paper", "default"])
 def test_no_axes_sends_no_overlay_and_the_axis_text(kitchen_scene, preset):
-    from vlmpose_core.engine.prompts import view_list
+    from vlmpose_core.render.overlay import camera_side, view_caption
 
     runs = {}
     for axes in (True, False):
@@ -152,7 +152,8 @@ def test_no_axes_sends_no_overlay_and_the_axis_text(kitchen_scene, preset):
         engine.run()
         runs[axes] = (engine, agent.of_role("proposer")[0])
     engine, req = runs[False]
-    captions = None if preset == "paper" else view_list(req.state)[:1]  # the default preset's "1 · front"
+    # the default preset's caption "1 · front" (its close-up comes second)
+    captions = None if preset == "paper" else [view_caption(1, camera_side(req.state.cameras[0], engine.frame))]
     plain = Renderer(kitchen_scene).render([req.state.cameras[0]], poses={"mug": kitchen_scene["mug"].pose},
                                            captions=captions)[0].rgb
     np.testing.assert_array_equal(req.images[0].pixels, plain)

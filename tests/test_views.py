@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from scripted_agent import NO, ROLES, ScriptedAgent, action
+from vlmpose_core.cli.main import main as cli_main
 from vlmpose_core.engine.engine import Engine
 from vlmpose_core.engine.records import LoopConfig
 from vlmpose_core.geometry.frame import AXIS_COLORS_RGB
@@ -20,11 +21,13 @@ def _suite_task(index: int):
     return generate_suite(index + 1, seed=0)[index]  # z-up: +z up, +x front
 
 
-def _episode(scene, target, related, *, views=4, size=128, preset="default", pick=(2,), instruction="move it"):
+def _episode(scene, target, related, *, views=4, size=128, preset="default", pick=(2,), instruction="move it",
+             top=False):
     answers = {"evaluator": [{**NO, "Image number": n} for n in pick], "proposer": [action((0, 0, 0))]}
     agent = ScriptedAgent(answers)
     engine = Engine.create(scene, instruction, agents={r: agent for r in ROLES}, target=target, related=related,
-                           config=LoopConfig(views=views, size=size, max_iterations=len(pick), preset=preset))
+                           config=LoopConfig(views=views, size=size, max_iterations=len(pick), preset=preset,
+                                             top_view=top))
     engine.run()
     return engine, agent
 
@@ -170,3 +173,29 @@ def test_selection_labels_sit_beside_small_objects_with_a_leader_line(kitchen_sc
     rgb_on, labels_on = label_objects(view, kitchen_scene, kitchen_scene.movable_names)
     rgb_beside, labels_beside = label_objects(view, kitchen_scene, kitchen_scene.movable_names, beside=True)
     assert labels_on == labels_beside and not np.array_equal(rgb_on, rgb_beside)
+
+
+def test_top_view_is_one_more_image_looking_down_with_the_front_at_the_bottom(kitchen_scene):
+    engine, agent = _episode(kitchen_scene, "mug", ["plate"], views=2, pick=(1,), top=True)
+    ev, prop = agent.of_role("evaluator")[0], agent.of_role("proposer")[0]
+    assert len(ev.images) == 3 and '"1 · front", "2 · back", "3 · top"' in ev.system
+    assert 'Image 3, labelled "3 · top", looks straight down' in ev.system
+    assert "front is at the bottom of that image" in ev.system
+    top = ev.state.cameras[2]
+    centre = kitchen_scene["mug"].world_aabb().mean(axis=0)
+    (c, f, r), _ = top.project(np.stack([centre, centre + 0.1 * engine.frame.front_vec,
+                                         centre + 0.1 * engine.frame.right_vec]))
+    assert f[1] > c[1] + 5 and abs(f[0] - c[0]) < 1  # the scene's front is down the image
+    assert r[0] > c[0] + 5 and abs(r[1] - c[1]) < 1  # its right is on the right
+    assert len(prop.images) == 3 and 'Image 3, labelled "3 · top"' in prop.system  # the proposer gets it too
+    assert np.array_equal(prop.state.cameras[2].cam_to_world, top.cam_to_world)  # the same camera, with arrows
+    _, plain = _episode(kitchen_scene, "mug", ["plate"], views=2, pick=(1,))
+    assert len(plain.of_role("evaluator")[0].images) == 2 and "· top" not in plain.of_role("evaluator")[0].system
+
+
+def test_top_view_with_the_paper_preset_is_refused_in_one_line(capsys, sample_scene_paths, tmp_path):
+    code = cli_main(["run", "--scene", str(sample_scene_paths["kitchen"]), "--instruction", "x", "--preset", "paper",
+                     "--top-view", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip()
+    assert code != 0 and len(err.splitlines()) == 1 and "--top-view" in err and "Traceback" not in err
+    assert not (tmp_path / "o").exists()

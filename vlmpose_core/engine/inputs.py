@@ -20,7 +20,7 @@ class StepInputs:
     """Preparation of a :class:`PendingStep` (uses the Engine's scene, config, prompts, models)."""
 
     def _prepare(self, st, kind: str, iteration: int) -> PendingStep:
-        from vlmpose_core.engine.prompts import build_request, prompt_texts
+        from vlmpose_core.engine.prompts import build_request, image_captions, prompt_texts
 
         role = STEP_ROLE[kind]
         templates = dict(self._log_state.step_templates.get(self._log_state.position) or {})
@@ -52,7 +52,9 @@ class StepInputs:
                 cameras = [self._camera(st.selection_camera)]
             else:
                 cameras = self._orbit(focus, poses)[:1]
-            captions = None if paper else self._captions(cameras)
+            if self.config.top_view:
+                cameras = [*cameras, self._top(focus, poses)]
+            captions = None if paper else image_captions(kind, cameras, self.frame)
             images = self._render(cameras, poses, axes=self.config.axes and self.config.evaluator_axes,
                                   target=st.target, captions=captions)
         elif paper:  # propose, as the paper preset shows it: the supporting view alone
@@ -66,13 +68,16 @@ class StepInputs:
         else:  # propose: the supporting view under the evaluator's caption, then a close-up of the arrows
             ev = st.chain[-1]
             number = ev.answer.image_number
-            from vlmpose_core.render.overlay import CAPTION_SEPARATOR, CLOSE_UP
+            from vlmpose_core.render.overlay import camera_side
 
             seen = self._camera(ev.cameras[number - 1])
             whole = self._framing_arrows(seen, st.target, poses) if self.config.axes else seen
-            [caption] = self._captions([seen], first_number=number)
-            captions = [caption, f"{caption}{CAPTION_SEPARATOR}{CLOSE_UP}"]
-            cameras = [whole, self._close_up(seen, st.target, poses, captions[1])]
+            cameras = [whole, self._close_up(seen, st.target, poses, image_captions(kind, [seen, seen], self.frame,
+                                                                                     st.chain)[1])]
+            top = self._camera(ev.cameras[-1])  # the evaluator's top-down view, its last, goes along too
+            if self.config.top_view and number != len(ev.cameras) and camera_side(top, self.frame) == "top":
+                cameras.append(top)
+            captions = image_captions(kind, cameras, self.frame, st.chain)
             images = self._render(cameras, poses, axes=self.config.axes, target=st.target, captions=captions)
         state = WorldState(scene=self.scene, frame=self.frame, instruction=self.instruction, poses=poses,
                            target=st.target, related=tuple(st.related), axis_length=self.axis_length,
@@ -117,11 +122,12 @@ class StepInputs:
             points = aabb_corners(self.scene[target].world_aabb(self.scene.pose_of(target, poses)))
         return close_up(camera, points, letter_margin_px(camera.height), caption_box_px(caption, camera.height))
 
-    def _captions(self, cameras: list, first_number: int = 1) -> list[str]:
-        """Each view's caption: its number and the side of the scene it looks from ("1 · front")."""
-        from vlmpose_core.render.overlay import camera_side, view_caption
+    def _top(self, focus: list[str], poses):
+        from vlmpose_core.render.framing import top_camera
+        from vlmpose_core.render.overlay import letter_margin_px
 
-        return [view_caption(first_number + k, camera_side(cam, self.frame)) for k, cam in enumerate(cameras)]
+        return top_camera(self.scene, focus, poses=poses, size=self.config.size,
+                          margin_px=2 * letter_margin_px(self.config.size))  # room for the proposer's arrows
 
     def _renderer_for(self):
         if self._renderer is None:

@@ -48,11 +48,12 @@ COMMON_FIELDS = ("instruction", "n_images", "image_range", "iteration", "max_ite
 TEMPLATE_FIELDS: dict[str, tuple[str, ...]] = {
     "view_choice": COMMON_FIELDS,
     "target_selection": COMMON_FIELDS + ("n_labels",),
-    "evaluator": COMMON_FIELDS + ("target", "related", "axes_section", "view_list"),
+    "evaluator": COMMON_FIELDS + ("target", "related", "axes_section", "view_list", "top_view_section"),
     "proposer": COMMON_FIELDS + ("target", "related", "axes_section", "supporting_image", "evaluation_reasoning",
-                                 "supporting_view"),
+                                 "supporting_view", "top_view_section"),
     "proposer_euler": COMMON_FIELDS + ("target", "related", "axes_section", "supporting_image",
-                                       "evaluation_reasoning", "supporting_view"),
+                                       "evaluation_reasoning", "supporting_view", "top_view_section"),
+    "top_view": COMMON_FIELDS + ("target", "top_view", "top_image"),
     "axes_overlay": COMMON_FIELDS + ("target", "unit_section"),
     "axes_text": COMMON_FIELDS + ("target", "unit_section"),
     "unit": COMMON_FIELDS + ("target", "unit_size"),
@@ -182,6 +183,8 @@ def templates_used(kind: str, config, memory: Sequence[MemoryTurn] = ()) -> tupl
         names.append(axes_template(kind, config))
         if config.preset != "paper":
             names.append("unit")
+        if config.top_view:
+            names.append("top_view")
     roles = {turn.role for turn in memory}
     names += [name for name, role in (("memory_evaluation", "evaluator"), ("memory_action", "proposer"))
               if role in roles]
@@ -230,11 +233,18 @@ def unit_size(state: WorldState) -> str:
     return f"half {words}" if half else words
 
 
-def view_list(state: WorldState, first_number: int = 1) -> list[str]:
-    """Each camera's caption as its image carries it ("1 · front")."""
-    from vlmpose_core.render.overlay import camera_side, view_caption
+def image_captions(kind: str, cameras: Sequence, frame: WorldFrame, chain: Sequence = ()) -> list[str]:
+    """The caption each image of an ``evaluate`` or ``propose`` step carries in the default preset, as drawn
+    and as the prompt lists it: the evaluator's views "1 · front" ...; the proposer's its supporting view
+    under the evaluator's number, the close-up ("2 · right · close-up"), then the evaluator's top-down view."""
+    from vlmpose_core.render.overlay import CLOSE_UP, camera_side, view_caption
 
-    return [view_caption(first_number + k, camera_side(cam, state.frame)) for k, cam in enumerate(state.cameras)]
+    if kind != "propose":
+        return [view_caption(k + 1, camera_side(cam, frame)) for k, cam in enumerate(cameras)]
+    ev = chain[-1]
+    number, side = ev.answer.image_number, camera_side(cameras[0], frame)
+    return [view_caption(number, side), view_caption(number, side, CLOSE_UP),
+            *[view_caption(len(ev.cameras), camera_side(cam, frame)) for cam in cameras[2:]]]
 
 
 def build_request(kind: str, prompts: PromptSet, config, state: WorldState, images: Sequence[np.ndarray],
@@ -263,14 +273,22 @@ def build_request(kind: str, prompts: PromptSet, config, state: WorldState, imag
             ctx["unit_size"] = unit_size(state)
             ctx["unit_section"] = prompts.fill("unit", ctx, preset).strip()
         ctx["axes_section"] = prompts.fill(axes, ctx, preset).strip()
-    if kind == "evaluate" and preset != "paper":
-        ctx["view_list"] = ", ".join(f'"{caption}"' for caption in view_list(state))
+    if kind in ("evaluate", "propose") and preset != "paper":
+        from vlmpose_core.render.overlay import camera_side
+
+        captions = image_captions(kind, state.cameras, state.frame, chain)
+        ctx["view_list"] = ", ".join(f'"{caption}"' for caption in captions)
+        ctx["top_view_section"] = ""
+        tops = [i for i, cam in enumerate(state.cameras) if camera_side(cam, state.frame) == "top"]
+        if tops and config.top_view:
+            ctx.update(top_image=tops[0] + 1, top_view=captions[tops[0]])
+            ctx["top_view_section"] = "\n" + prompts.fill("top_view", ctx, preset).strip()
     if kind == "propose":
         ev = chain[-1]
         ctx["supporting_image"] = ev.answer.image_number
         ctx["evaluation_reasoning"] = valid_unicode(ev.answer.reasoning or "(no reasoning given)")
         if preset != "paper":
-            ctx["supporting_view"] = view_list(state, ev.answer.image_number)[0]
+            ctx["supporting_view"] = captions[0]
     system, user = split_system_user(prompts.fill(request_kind, ctx, preset))
     return AgentRequest(kind=request_kind, system=system, user=user,
                         images=tuple(ImageInput(pixels=np.asarray(im), number=i + 1) for i, im in enumerate(images)),

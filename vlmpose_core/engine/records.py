@@ -52,6 +52,8 @@ class LoopConfig:
     evaluator_axes : also draw the axis overlay on the evaluator's views (paper: optional).
     final_check : evaluate once more after the last allowed action (off: paper call counts).
     preset : what the model is shown (``vocab.PRESETS``); settings recorded without it are ``paper``.
+    top_view : one more evaluator image looking straight down (``default`` preset only), also given to
+        the proposer.
     """
 
     views: int = 10
@@ -65,6 +67,7 @@ class LoopConfig:
     evaluator_axes: bool = False
     final_check: bool = False
     preset: Preset = "default"
+    top_view: bool = False
 
     def __post_init__(self) -> None:
         if int(self.views) < 1:
@@ -75,6 +78,8 @@ class LoopConfig:
             raise VlmposeError(f"--max-iterations must be 0 or more, got {self.max_iterations}")
         if self.preset not in PRESETS:
             raise VlmposeError(f"--preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
+        if self.top_view and self.preset == "paper":
+            raise VlmposeError("--top-view is a view of the default preset; drop --preset paper to use it")
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -33,7 +33,8 @@ AnswerKind = Literal["view_choice", "target_selection", "evaluator", "proposer",
 """Keys of ``answers.ANSWER_TYPES``: the role's schema, with the Euler ablation's proposer apart."""
 
 PROMPT_TEMPLATES: tuple[str, ...] = ("evaluator", "proposer", "proposer_euler", "view_choice", "target_selection",
-                                     "axes_overlay", "axes_text", "memory_evaluation", "memory_action", "unit")
+                                     "axes_overlay", "axes_text", "memory_evaluation", "memory_action", "unit",
+                                     "top_view")
 """Template names (``static_prompts/<name>.txt``) a person may edit."""
 
 

@@ -107,3 +107,18 @@ def close_up(camera: Camera, points: np.ndarray, margin_px: float, corner: tuple
         mid = (near + far) / 2.0
         near, far = (near, mid) if _fits(at(mid), points, margin_px, corner) else (mid, far)
     return at(far)
+
+
+def top_camera(scene: Scene, focus_names: Iterable[str], *, poses: Poses | None = None, size: int = 1024,
+               lens_mm: float = 70.0, sensor_mm: float = 36.0, margin_px: float = 2.0) -> Camera:
+    """A camera straight above the focus objects looking down, the scene's front at the bottom of the
+    image and its right on the right, as close as fits every focus object's box (the top-down view)."""
+    names = list(focus_names) or scene.movable_names or scene.names
+    corners = np.concatenate([aabb_corners(scene[n].world_aabb(scene.pose_of(n, poses))) for n in names])
+    lo, hi = corners.min(axis=0), corners.max(axis=0)
+    centre = (lo + hi) / 2.0
+    diag = max(float(np.linalg.norm(hi - lo)), 1e-3)
+    up, front = scene.frame.up_vec, scene.frame.front_vec
+    fx, fy, cx, cy = intrinsics_from_lens(lens_mm, sensor_mm, size, size)
+    cam = Camera.look_at(centre + up * diag, centre, -front, width=size, height=size, fx=fx, fy=fy, cx=cx, cy=cy)
+    return pull_back_to_fit(cam, corners, margin_px)

@@ -75,7 +75,8 @@ def _loop_config(args, flags: dict):
 
     return LoopConfig(views=args.views, size=args.size, max_iterations=args.max_iterations,
                       multiview=not flags.get("no-multiview"), axes=not flags.get("no-axes"),
-                      euler=bool(flags.get("euler")), memory=not flags.get("no-memory"), preset=args.preset)
+                      euler=bool(flags.get("euler")), memory=not flags.get("no-memory"), preset=args.preset,
+                      top_view=args.top_view)
 
 
 def prewarm_physical_check() -> None:

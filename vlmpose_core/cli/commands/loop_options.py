@@ -61,6 +61,9 @@ def add_preset_argument(parser: argparse.ArgumentParser) -> None:
                         help=f"what the model is shown: paper = the paper's images and wording, default = views "
                              f"that name their side, one unit for both roles, readable arrows "
                              f"(default {LoopConfig.preset})")
+    parser.add_argument("--top-view", action="store_true",
+                        help="one more image looking straight down, the scene's front at the bottom (for the "
+                             "evaluator, and the proposer beside its view); not with --preset paper")
 
 
 def agent_options(args: argparse.Namespace) -> dict:

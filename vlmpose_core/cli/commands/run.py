@@ -125,7 +125,8 @@ def run(args: argparse.Namespace) -> int:
     config = LoopConfig(views=args.views, size=args.size, elevation_deg=args.elevation,
                         max_iterations=args.max_iterations, multiview=not args.no_multiview,
                         axes=not args.no_axes, euler=args.euler, memory=not args.no_memory,
-                        evaluator_axes=args.evaluator_axes, final_check=args.final_check, preset=args.preset)
+                        evaluator_axes=args.evaluator_axes, final_check=args.final_check, preset=args.preset,
+                        top_view=args.top_view)
     role_models = {r: m for r, m in (("evaluator", args.evaluator_model), ("proposer", args.proposer_model)) if m}
     for name in {args.model, *role_models.values()}:  # a bad model name or a missing key: one line, nothing written
         make_agent(name, **options)
