@@ -862,7 +862,8 @@ def test_selection_errors_model_header_look_through_reset_and_downloads(session)
 
 
 def test_reopened_session_shows_its_own_settings_and_reset_keeps_them(tmp_path):
-    """A session recorded with 4 views at 128 px, 3 iterations and evaluator axes shows those, not the defaults."""
+    """A session recorded with 4 views at 128 px, 3 iterations, evaluator axes and the paper preset shows
+    those, not the defaults."""
     from vlmpose_core.cli.main import main
     from vlmpose_core.scene.io import load_scene
     from vlmpose_core.engine.records import LoopConfig
@@ -870,7 +871,8 @@ def test_reopened_session_shows_its_own_settings_and_reset_keeps_them(tmp_path):
 
     recorded = tmp_path / "recorded"
     assert main(["run", "--scene", str(KITCHEN), "--instruction", INSTRUCTION, "--model", "heuristic", "--views", "4",
-                 "--size", "128", "--max-iterations", "3", "--evaluator-axes", "--out", str(recorded)]) == 0
+                 "--size", "128", "--max-iterations", "3", "--evaluator-axes", "--preset", "paper",
+                 "--out", str(recorded)]) == 0
     app = ViewerApp(load_scene(KITCHEN), instruction=INSTRUCTION, model="heuristic", port=free_port(),
                     session_dir=recorded, reopen=True, config=LoopConfig()).start()
     c = ViserTestClient(app.port)
@@ -878,11 +880,13 @@ def test_reopened_session_shows_its_own_settings_and_reset_keeps_them(tmp_path):
         wait_ready(c)
         c.wait_for(lambda cl: cl.value("Views") == 4, 20, "the session's view count")
         assert (c.value("Views"), c.value("Image size"), c.value("Max iterations")) == (4, 128, 3)
+        assert c.value("What the model sees") == "paper" and c.value("Top-down view") is False
         c.click("Reset")
         c.wait_for(lambda cl: app.session_dir != recorded and app.engine is not None
                    and app.engine.session_dir == app.session_dir, 30, "a new run after Reset")
         config = app.engine.config
         assert (config.views, config.size, config.max_iterations, config.evaluator_axes) == (4, 128, 3, True)
+        assert config.preset == "paper" and not config.top_view
     finally:
         c.close()
         app.close()
