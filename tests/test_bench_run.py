@@ -242,6 +242,9 @@ def test_report_has_an_ablation_table_for_several_configurations():
     assert "| no-axes | ✓ |  | ✓ | ✓ | 0.0 | 0.0 | – |" in report
     assert "| full | 2.000 | 1.000 | 3.00 \\| 3.00 \\| 3.00 | 9.00 \\| 9.00 \\| 9.00 |" in report
     assert "| full | 200 | 20 | 110 | 0.0200 | 0.01000 |" in report
+    assert "- what the model is shown: preset `paper`" in report  # settings recorded before presets
+    settings["configs"][1]["loop"] = {"axes": False, "preset": "default", "top_view": True}
+    assert "`full`: preset `paper`; `no-axes`: preset `default + top view`" in render_report(summary, rows, settings)
 
 
 def _open6dor_tag(root: Path, names) -> Path:

@@ -194,6 +194,17 @@ def _image(plots: Mapping[str, str] | None, name: str, alt: str) -> list[str]:
     return ["", f"![{alt}]({plots[name]})"] if plots and name in plots else []
 
 
+def _presets_line(loop_of: Mapping[str, Mapping]) -> str:
+    """The preset of each configuration ("preset `default`" when all share it; settings without one: paper)."""
+    from vlmpose_core.engine.records import LoopConfig
+
+    presets = {name: LoopConfig.from_json(loop).preset + (" + top view" if loop.get("top_view") else "")
+               for name, loop in loop_of.items()}
+    if len(set(presets.values())) <= 1:
+        return f"preset `{next(iter(presets.values()), 'paper')}`"
+    return "; ".join(f"`{name}`: preset `{p}`" for name, p in presets.items())
+
+
 def render_report(summary: Mapping, rows: Sequence[dict], settings: Mapping,
                   plots: Mapping[str, str] | None = None) -> str:
     """Markdown with the paper's table layouts (success per track/level, runtime, ablation, iterations).
@@ -208,6 +219,7 @@ def render_report(summary: Mapping, rows: Sequence[dict], settings: Mapping,
     out.append(f"- errors: {summary['errors']} (counted as failures); skipped by the Open6DOR criteria: "
                f"{summary.get('skipped', 0)}")
     out.append(f"- Open6DOR scoring rules: `{summary.get('rules', 'corrected')}` (`vlmpose bench --rules`)")
+    out.append(f"- what the model is shown: {_presets_line(loop_of)} (`vlmpose bench --preset`)")
     out.append("- every number below is computed from `results.jsonl` alone")
     out += ["", "## Success rate (%) — Open6DOR V2 layout", "",
             "| Config | Pos. L0 | Pos. L1 | Pos. overall | Rot. L0 | Rot. L1 | Rot. L2 | Rot. overall "
