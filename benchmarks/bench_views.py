@@ -122,6 +122,7 @@ def main() -> None:
     label_scenes = list({stem.split(":")[0]: (stem, scene) for stem, scene in label_scenes}.values())
     for preset in ("paper", *[p for p in PRESETS if p != "paper"]):
         fractions, hidden, cut, arrows, requests_ok, requests = [], 0, 0, 0, 0, 0
+        suite_ok, suite_requests, short = 0, 0, []
         named, evaluator_images = 0, 0
         for case_id, scene, instruction, target, related in all_cases:
             engine, agent = episode(scene, instruction, target, related, preset, args.views, args.size)
@@ -130,7 +131,12 @@ def main() -> None:
                 figures = arrow_figures(engine, req, renderer)
                 requests += 1
                 seen = [f for f, _, _ in figures if f is not None]
-                requests_ok += all(f >= MIN_FRACTION for f in seen)
+                ok = all(f >= MIN_FRACTION for f in seen)
+                requests_ok += ok
+                if ":" not in case_id:  # a synthetic-suite task
+                    suite_ok, suite_requests = suite_ok + ok, suite_requests + 1
+                if not ok:
+                    short.append(case_id)
                 fractions += seen
                 hidden += sum(h for _, h, _ in figures)
                 cut += sum(c for _, _, c in figures)
@@ -147,7 +153,9 @@ def main() -> None:
               f"{args.size} px")
         print(f"  arrow length / image side: min {q[0]:.3f}, p10 {q[1]:.3f}, median {q[2]:.3f}; "
               f">= {MIN_FRACTION:.0%}: {np.mean(np.asarray(fractions) >= MIN_FRACTION):.0%} of {len(fractions)} arrows")
-        print(f"  proposer requests with every arrow >= {MIN_FRACTION:.0%}: {requests_ok}/{requests}")
+        print(f"  proposer requests with every arrow >= {MIN_FRACTION:.0%}: {requests_ok}/{requests} "
+              f"(synthetic suite {suite_ok}/{suite_requests}; short in: "
+              f"{', '.join(sorted(set(short))) or 'none'})")
         print(f"  evaluator views with a named side: {named}/{evaluator_images}")
         print(f"  arrows hidden: {hidden}/{arrows}; arrows cut: {cut}/{arrows}")
         print(f"  selection labels over their object: mean {statistics.mean(overlaps):.0%} of the mask, "
