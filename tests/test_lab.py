@@ -123,7 +123,7 @@ def test_evaluator_variant_flips_and_scores_as_counted_by_hand(recorded, openai_
     # prompts list: the recorded version and the variant's, with the steps and scores each got
     assert cli_main(["prompts", "list", str(recorded), str(tmp_path / "out")]) == 0
     table = capsys.readouterr().out
-    shipped = template_version(default_template("evaluator"))
+    shipped = template_version(default_template("evaluator", "default"))  # the recorded run's preset
     assert any(shipped in line and "recorded" in line and "1/3 (33%)" in line for line in table.splitlines())
     assert any(version in line and "variant" in line and "2/3 (67%)" in line for line in table.splitlines())
 
