@@ -21,8 +21,10 @@ DEFAULT_INSTRUCTIONS = {
 def build_parser() -> argparse.ArgumentParser:
     from vlmpose_core.cli.commands.loop_options import add_model_arguments, add_preset_argument
     from vlmpose_core.cli.scene_args import add_scene_arguments
+    from vlmpose_core.cli.values import Parser, loop_setting, path_value, whole_number
+    from vlmpose_core.engine.records import LoopConfig
 
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="vlmpose-viewer",
         description="Watch, step, override and re-prompt the vlmpose loop in the browser.")
     add_scene_arguments(parser)
@@ -30,17 +32,20 @@ def build_parser() -> argparse.ArgumentParser:
     add_model_arguments(parser)  # --model, its connection and the agent's call settings, as `vlmpose run` has them
     parser.set_defaults(model=None)  # unset: VLMPOSE_MODEL, else heuristic (choose_model)
     parser.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
-    parser.add_argument("--port", type=int, default=8080, help="port (default 8080; a taken port is refused)")
-    parser.add_argument("--session", metavar="DIR", default=None,
+    parser.add_argument("--port", type=whole_number(1, 65535), default=8080, help="port (default 8080; a taken port is refused)")
+    parser.add_argument("--no-token", action="store_true",
+                        help="no per-launch token in the URL: any process on this machine (and, with --host, "
+                             "anyone who reaches the port) can drive the viewer; other web sites' pages stay refused")
+    parser.add_argument("--session", metavar="DIR", default=None, type=path_value,
                         help="session folder: reopened if it holds a session, else created")
-    parser.add_argument("--step", type=int, default=None, metavar="N",
+    parser.add_argument("--step", type=whole_number(0), default=None, metavar="N",
                         help="with --session: open the timeline at step N (the #N the timeline shows)")
-    parser.add_argument("--max-iterations", type=int, default=5)
-    parser.add_argument("--views", type=int, default=10)
-    parser.add_argument("--size", type=int, default=1024)
+    parser.add_argument("--max-iterations", type=loop_setting("max_iterations"), default=LoopConfig.max_iterations)
+    parser.add_argument("--views", type=loop_setting("views"), default=LoopConfig.views)
+    parser.add_argument("--size", type=loop_setting("size"), default=LoopConfig.size)
     add_preset_argument(parser)
     parser.add_argument("--verbose", action="store_true", help="print viser's connection log")
-    parser.add_argument("--export-recording", metavar="OUT_DIR", default=None,
+    parser.add_argument("--export-recording", metavar="OUT_DIR", default=None, type=path_value,
                         help="with --session: write the session as a static folder a browser plays without "
                              "vlmpose (serve it with python -m http.server), then exit")
     return parser
@@ -57,11 +62,18 @@ def choose_model(requested: str | None) -> tuple[str, str]:
                          "(pass --model or pick one in the Model tab; VLMs need their API key in the environment)")
 
 
-def exposure_note(host: str) -> str:
+def exposure_note(host: str, token: bool) -> str:
     """The one-line warning for a --host other than this machine."""
-    return (f"vlmpose-viewer: warning: bound to {host}, so other machines on the network can open it; the viewer "
-            "has no authentication: anyone who can reach this port can drive the loop (and spend your model "
-            "credits) and read the session")
+    who = ("anyone with the printed link can drive the loop (and spend your model credits) and read the session; "
+           "plain http: others on the network can read the link" if token else
+           "with --no-token, anyone who can reach this port can drive the loop (and spend your model credits) and "
+           "read the session")
+    return f"vlmpose-viewer: warning: bound to {host}, so other machines on the network can open it; {who}"
+
+
+NO_TOKEN_NOTE = ("vlmpose-viewer: --no-token: the viewer asks for no token, so any process on this machine can "
+                 "drive it (press its buttons, choose where model calls and your key go); pages of other web "
+                 "sites are still refused")
 
 
 def _check_port_free(host: str, port: int) -> None:
@@ -101,9 +113,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"vlmpose-viewer: error: {exc}", file=sys.stderr)
         return 1
     app.start()
-    print(f"vlmpose-viewer: serving {app.url}  (session: {app.session_dir})", flush=True)
+    if args.no_token:  # said before the URL, so whoever reads the URL has read these too
+        print(NO_TOKEN_NOTE, file=sys.stderr, flush=True)
     if args.host not in ("127.0.0.1", "localhost", "::1"):
-        print(exposure_note(args.host), file=sys.stderr, flush=True)
+        print(exposure_note(args.host, not args.no_token), file=sys.stderr, flush=True)
+    print(f"vlmpose-viewer: serving {app.url}  (session: {app.session_dir})", flush=True)
     try:
         while True:
             time.sleep(3600)
@@ -180,7 +194,8 @@ def _build_app(args: argparse.Namespace):
     scene_args = scene_args_of(args)
     return ViewerApp(scene, instruction=instruction, model=model, model_note=note, host=args.host,
                      port=args.port, session_dir=session_dir, reopen=reopen, config=config,
-                     agent_options=options, verbose=args.verbose, scene_args=scene_args, open_at_step=args.step)
+                     agent_options=options, verbose=args.verbose, scene_args=scene_args, open_at_step=args.step,
+                     require_token=not args.no_token)
 
 
 def _check_agent_options(model: str, options: dict, reopened: Path | None) -> None:

@@ -30,6 +30,11 @@ line naming the file and line. A step in flight at a crash is simply not recorde
 again on reopen. No API key or Authorization header is ever written: the header keeps only
 the *name* of the environment variable (``api_key_env``), and every string written passes
 through :func:`vlmpose_core.secrets.redact` first.
+
+A session folder may come from anyone: every file of it is read through
+:mod:`vlmpose_core.engine.session_files` (image names stay inside ``images/``, links leading out
+are refused, only regular files are opened, sizes, line lengths and JSON nesting are bounded,
+sparse files are refused before they are read), and the torn-tail copy keeps at most one line's bytes.
 """
 
 from __future__ import annotations
@@ -45,8 +50,10 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 
+from vlmpose_core.engine.session_files import (MAX_EVENTS_BYTES, MAX_IMAGE_BYTES, MAX_LINE_BYTES, SessionFileError,
+                                               TooDeep, confined, json_value, read_limited)
 from vlmpose_core.engine.session_header import HEADER_FILE, SESSION_VERSION, clean_header, read_header
-from vlmpose_core.errors import VlmposeError
+from vlmpose_core.errors import VlmposeError, cannot_write, writing
 from vlmpose_core.secrets import redact_deep
 
 EVENTS_FILE = "steps.jsonl"
@@ -166,7 +173,11 @@ class Session:
         if held is None:
             import fcntl
 
-            fh = open(self.root / LOCK_FILE, "a+b")
+            try:  # never through a link: a session from elsewhere cannot make this create a file outside it
+                fh = os.fdopen(os.open(self.root / LOCK_FILE, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644), "r+b")
+            except OSError as exc:
+                raise VlmposeError(f"cannot open {self.root / LOCK_FILE} ({exc.strerror or exc}); it must be a "
+                                   "plain file of the session (delete it if it is a link)") from None
             try:
                 fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError:
@@ -179,7 +190,8 @@ class Session:
         self._settle_tail()
         if self._scrub_header:  # the cleaned header, its version kept
             self._scrub_header = False
-            atomic_write_json(self.root / HEADER_FILE, self.header)
+            with _writing(self.root / HEADER_FILE):
+                atomic_write_json(self.root / HEADER_FILE, self.header)
 
     def _settle_tail(self) -> None:
         """Make ``steps.jsonl`` end with a newline after its last complete record (the writer does this).
@@ -191,24 +203,23 @@ class Session:
         path = self.root / EVENTS_FILE
         if not path.is_file():
             return
-        data = path.read_bytes()
-        keep = data.rfind(b"\n") + 1
-        tail = data[keep:]
-        if not tail:
+        keep, size, tail = _last_line_start(path)
+        if keep == size:
             return
-        if _event_or_none(tail) is not None:
+        if size - keep <= MAX_LINE_BYTES and _event_or_none(tail) is not None:
             _append_synced(path, b"\n")
             return
         backup = path.with_name(f"{EVENTS_FILE}.torn-{time.strftime('%Y%m%d-%H%M%S')}")
         while backup.exists():
             backup = backup.with_name(backup.name + "+")
-        atomic_write_bytes(backup, tail)
+        atomic_write_bytes(backup, tail)  # at most MAX_LINE_BYTES: a longer tail is no line of an event
         with path.open("r+b") as fh:
             fh.truncate(keep)
             fh.flush()
             os.fsync(fh.fileno())
-        self.repaired = (f"cut a torn last line ({len(tail)} bytes, what a crash or a full disk leaves) from "
-                         f"{path}; the cut bytes are in {backup.name}")
+        kept = "" if len(tail) == size - keep else f" (its first {len(tail):,} kept)"
+        self.repaired = (f"cut a torn last line ({size - keep} bytes, what a crash or a full disk leaves) from "
+                         f"{path}; the cut bytes are in {backup.name}{kept}")
         print(f"vlmpose: {self.repaired}", file=sys.stderr, flush=True)
 
     def repair(self) -> str | None:
@@ -250,7 +261,8 @@ class Session:
             session.close()
             raise VlmposeError(f"{root / EVENTS_FILE} appeared while the session was being created; "
                                "choose another folder") from None
-        atomic_write_json(root / HEADER_FILE, head)
+        with _writing(root / HEADER_FILE):
+            atomic_write_json(root / HEADER_FILE, head)
         return session
 
     @staticmethod
@@ -277,12 +289,14 @@ class Session:
         if not path.is_file():
             raise VlmposeError(f"{root} is not a vlmpose session (no {HEADER_FILE}); pass a folder written by "
                                "'vlmpose run --out' or the viewer")
-        header = read_header(path)
+        header = read_header(confined(root, ".", HEADER_FILE, "session header"))
         session = cls(root, clean_header(header))
         session._scrub_header = session.header != header
         events = root / EVENTS_FILE
-        if events.is_file():
-            session._records, session._lines_read = parse_events(events.read_bytes(), events)
+        if os.path.lexists(events):  # whatever it is: a FIFO or a link out is refused, not skipped
+            confined(root, ".", EVENTS_FILE, "session events file")
+            session._records, session._lines_read = parse_events(
+                read_limited(events, MAX_EVENTS_BYTES, "session events file"), events)
         return session
 
     def events(self) -> Iterator[dict[str, Any]]:
@@ -308,11 +322,8 @@ class Session:
                  for event in events]
         self.settle_images()  # every image an event can name is on disk before the event is
         path = self.root / EVENTS_FILE
-        try:
+        with _writing(path):
             _append_synced(path, "".join(lines).encode())
-        except OSError as exc:
-            raise VlmposeError(f"cannot write {path} ({exc.strerror or exc}); the session keeps every step "
-                               "before this one: free some space and run again to resume") from None
         for line in lines:
             self._lines_read += 1
             self._records.append((self._lines_read, json.loads(line)))
@@ -320,10 +331,12 @@ class Session:
     def write_header(self, header: Mapping[str, Any]) -> None:
         self._writable()
         self.header = clean_header({**dict(header), "version": SESSION_VERSION})
-        atomic_write_json(self.root / HEADER_FILE, self.header)
+        with _writing(self.root / HEADER_FILE):
+            atomic_write_json(self.root / HEADER_FILE, self.header)
 
     def image_path(self, name: str) -> Path:
-        return self.root / IMAGES_DIR / name
+        """Where image ``name`` is: inside ``images/`` (a name leading out of it is refused in one line)."""
+        return confined(self.root, IMAGES_DIR, name, "session image")
 
     def write_image(self, name: str, rgb: np.ndarray) -> str:
         """Save an (H, W, 3) uint8 image as PNG under ``images/``; returns its name.
@@ -339,11 +352,9 @@ class Session:
         buf = io.BytesIO()
         Image.fromarray(np.ascontiguousarray(np.asarray(rgb, dtype=np.uint8))).save(buf, format="PNG", compress_level=1)
         path = self.image_path(name)
-        try:
+        with _writing(path):
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = _write_temporary(path, buf.getvalue())
-        except OSError as exc:
-            raise _image_error(path, exc) from None
         self._publishing.append((path, _sync_pool().submit(_sync_and_publish, tmp, path)))
         return name
 
@@ -362,28 +373,37 @@ class Session:
                 for _, rest in self._publishing:  # the others still finish (or fail) on their own
                     rest.exception()
                 self._publishing.clear()
-                raise _image_error(path, exc) from None
+                raise cannot_write(path, exc, SESSION_KEPT) from None
 
     def read_image(self, name: str) -> np.ndarray:
-        """(H, W, 3) uint8 image recorded under ``name``."""
-        from PIL import Image
+        """(H, W, 3) uint8 image recorded under ``name`` (a regular file inside ``images/``, bounded)."""
+        import io
+
+        from PIL import Image, UnidentifiedImageError
 
         path = self.image_path(name)
-        if not path.is_file():
-            raise VlmposeError(f"session image {path} is missing")
-        with Image.open(path) as im:
-            return np.asarray(im.convert("RGB"))
+        data = read_limited(path, MAX_IMAGE_BYTES, "session image")
+        try:
+            with Image.open(io.BytesIO(data)) as im:
+                return np.asarray(im.convert("RGB"))
+        except (UnidentifiedImageError, Image.DecompressionBombError, OSError, ValueError) as exc:
+            raise SessionFileError(f"session image {path} is not a readable image ({exc}); restore it from a "
+                                   "copy of the session") from None
 
     def write_json(self, name: str, data: Any) -> Path:
         self._writable()
         path = self.root / name
-        atomic_write_json(path, redact_deep(data))
+        with _writing(path):
+            atomic_write_json(path, redact_deep(data))
         return path
 
 
-def _image_error(path: Path, exc: OSError) -> VlmposeError:
-    return VlmposeError(f"cannot write {path} ({exc.strerror or exc}); the session keeps every step "
-                        "before this one: free some space and run again to resume")
+SESSION_KEPT = "the session keeps every step finished so far"
+
+
+def _writing(path: Path):
+    """An OSError while writing ``path`` becomes one line naming it (a full disk said as such)."""
+    return writing(path, SESSION_KEPT)
 
 
 def _append_synced(path: Path, data: bytes) -> None:
@@ -406,10 +426,41 @@ def _append_synced(path: Path, data: bytes) -> None:
 def _event_or_none(line: bytes) -> dict[str, Any] | None:
     """The JSON object on one line of ``steps.jsonl``, or None if the line is not one."""
     try:
-        value = json.loads(line)
-    except ValueError:  # JSONDecodeError, and UnicodeDecodeError for bytes that are not UTF-8
+        value = json_value(line)
+    except ValueError:  # JSONDecodeError, UnicodeDecodeError for bytes that are not UTF-8, nesting too deep
         return None
     return value if isinstance(value, dict) else None
+
+
+def _why_not(line: bytes) -> str:
+    """`` (nested deeper than N levels)`` when that is why ``line`` is refused, else ``""``."""
+    try:
+        json_value(line)
+    except TooDeep as exc:
+        return f" ({exc})"
+    except ValueError:
+        pass
+    return ""
+
+
+def _last_line_start(path: Path) -> tuple[int, int, bytes]:
+    """(offset after the last newline of ``path``, its size, at most MAX_LINE_BYTES of the bytes from there).
+
+    Read backwards in chunks, so a file is never read whole here.
+    """
+    with path.open("rb") as fh:
+        size = end = fh.seek(0, os.SEEK_END)
+        keep = 0
+        while end > 0:
+            start = max(0, end - (1 << 20))
+            fh.seek(start)
+            found = fh.read(end - start).rfind(b"\n")
+            if found >= 0:
+                keep = start + found + 1
+                break
+            end = start
+        fh.seek(keep)
+        return keep, size, fh.read(min(size - keep, MAX_LINE_BYTES))
 
 
 def parse_events(data: bytes, path: Path) -> tuple[list[tuple[int, dict[str, Any]]], int]:
@@ -423,15 +474,19 @@ def parse_events(data: bytes, path: Path) -> tuple[list[tuple[int, dict[str, Any
     tail = lines.pop()  # b"" when the file ends with a newline
     records: list[tuple[int, dict[str, Any]]] = []
     for number, line in enumerate(lines, 1):
+        if len(line) > MAX_LINE_BYTES:
+            raise SessionFileError(f"{path} line {number} is {len(line):,} bytes, longer than the {MAX_LINE_BYTES:,} "
+                                   "an event may take (the file is damaged or was made so); restore it from a copy, "
+                                   "or start anew in another folder")
         if not line.strip():
             continue
         event = _event_or_none(line)
         if event is None:
-            raise VlmposeError(f"{path} line {number} is not a JSON object (the file is damaged); restore it "
+            raise VlmposeError(f"{path} line {number} is not a JSON object{_why_not(line)} (the file is damaged); restore it "
                                f"from a copy, or delete line {number} and the lines after it to go back to the "
                                "steps before, or start anew in another folder")
         records.append((number, event))
-    event = _event_or_none(tail) if tail.strip() else None
+    event = _event_or_none(tail) if tail.strip() and len(tail) <= MAX_LINE_BYTES else None
     if event is not None:
         records.append((len(lines) + 1, event))
         return records, len(lines) + 1

@@ -32,6 +32,7 @@ from vlmpose_core.bench.status_line import StatusLine
 from vlmpose_core.engine.records import StepRecord
 from vlmpose_core.errors import StepError, VlmposeError
 from vlmpose_core.lab.sources import RecordedSession
+from vlmpose_core.secrets import redact_deep
 
 TRANSLATION_TOLERANCE = 0.25
 """Two actions agree when every translation component differs by at most this (axis-length units) ..."""
@@ -199,10 +200,12 @@ def read_rows(path: Path) -> list[dict]:
     rows: dict[tuple[str, int], dict] = {}
     if not path.exists():
         return []
-    for line in path.read_text(encoding="utf-8").splitlines():
+    from vlmpose_core.engine.session_files import MAX_EVENTS_BYTES, MAX_LINE_BYTES, json_value, read_limited
+
+    for line in read_limited(path, MAX_EVENTS_BYTES, "prompt-lab rows file").decode("utf-8", "replace").splitlines():
         try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
+            row = json_value(line) if len(line) <= MAX_LINE_BYTES else None
+        except ValueError:  # a torn line, or one nested too deep
             continue
         if isinstance(row, dict) and "source" in row and "step" in row:
             key = row_key(row)
@@ -329,9 +332,10 @@ def run_compare(sources: Sequence[str | Path], *, role: str, prompts_dir: str | 
         session_folders(source)  # neither a session nor a bench output: one line, before any call
     make_agent(model, **(options or {}))  # a bad model name or option: one line before any call
     out = Path(out).expanduser()
-    settings = {"version": 1, "role": role, "model": model, "agent": answer_options(options or {}),
-                "prompts": str(Path(prompts_dir).resolve()),
-                "sources": [str(Path(s).resolve()) for s in sources], "versions": variant_versions(prompts, role)}
+    settings = redact_deep({"version": 1, "role": role, "model": model, "agent": answer_options(options or {}),
+                            "prompts": str(Path(prompts_dir).resolve()),
+                            "sources": [str(Path(s).resolve()) for s in sources],
+                            "versions": variant_versions(prompts, role)})
     created = check_settings(out, settings)
     path = out / "compare.jsonl"
     done = {row_key(r) for r in read_rows(path)}

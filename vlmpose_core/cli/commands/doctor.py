@@ -45,14 +45,17 @@ class Row:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", required=True, metavar="NAME", help="litellm model name to check")
-    parser.add_argument("--api-base", default=None, metavar="URL", help="the server to check (vLLM, Ollama, a proxy)")
+    from vlmpose_core.cli.values import loop_setting, model_name, positive_number, url
+
+    parser.add_argument("--model", required=True, type=model_name, metavar="NAME", help="litellm model name to check")
+    parser.add_argument("--api-base", default=None, type=url, metavar="URL",
+                        help="the server to check (vLLM, Ollama, a proxy)")
     parser.add_argument("--api-key-env", default=None, metavar="VAR",
                         help="NAME of the environment variable holding the key (default: the provider's own)")
     parser.add_argument("--ping", action="store_true", help="make one tiny model call (billed by the provider)")
-    parser.add_argument("--timeout", type=float, default=10.0, metavar="SEC", help="seconds for the endpoint check and ping")
-    parser.add_argument("--size", type=int, default=1024, metavar="PX", help="view size for the image row (default 1024)")
-    parser.add_argument("--views", type=int, default=10, metavar="K", help="views per evaluation (default 10)")
+    parser.add_argument("--timeout", type=positive_number(), default=10.0, metavar="SEC", help="seconds for the endpoint check and ping")
+    parser.add_argument("--size", type=loop_setting("size"), default=1024, metavar="PX", help="view size for the image row (default 1024)")
+    parser.add_argument("--views", type=loop_setting("views"), default=10, metavar="K", help="views per evaluation (default 10)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -82,6 +85,10 @@ def run(args: argparse.Namespace) -> int:
         rows.append(_endpoint_row(name, provider, base, args.api_key_env, args.timeout))
     elif local:
         rows.append(Row("endpoint", FAIL, "a local server's model needs --api-base URL (where the server listens)"))
+    from vlmpose_core.engine.records import check_loop_bound
+
+    check_loop_bound("size", args.size)  # the bounds vlmpose run has
+    check_loop_bound("views", args.views)
     rows += _image_rows(name, args.api_base, args.size, args.views)
     rows += [Row("hint", "", text) for pattern, text in HINTS if re.search(pattern, name, re.I)]
     if args.ping:
@@ -184,9 +191,11 @@ def _endpoint_row(name: str, provider: str | None, api_base: str, api_key_env: s
     start = time.perf_counter()
     try:
         with urllib.request.urlopen(urllib.request.Request(url, headers=headers), timeout=timeout) as resp:
-            body = resp.read()
+            body = _read_within(resp, start + timeout)
     except urllib.error.HTTPError as exc:
         return Row("endpoint", FAIL, f"{url} answered HTTP {exc.code}")
+    except TimeoutError:  # a read, or the whole body, past --timeout
+        return Row("endpoint", FAIL, f"{url} did not finish answering within {timeout:g} s (--timeout)")
     except (urllib.error.URLError, OSError) as exc:
         reason = getattr(exc, "reason", exc)
         return Row("endpoint", FAIL, f"no answer from {base} ({reason}); is the server running?")
@@ -206,6 +215,24 @@ def _endpoint_row(name: str, provider: str | None, api_base: str, api_key_env: s
     if provider in ("ollama", "ollama_chat"):
         detail += _ollama_vision(base, served, timeout)
     return Row("endpoint", OK, detail)
+
+
+MAX_LIST_BYTES = 8 << 20
+"""The most of a model-list body the endpoint check reads."""
+
+
+def _read_within(resp, deadline: float) -> bytes:
+    """``resp``'s body, read by ``deadline`` (a ``time.perf_counter()`` value; TimeoutError after it, so a
+    body dripped or never ending is an answer in time) and at most :data:`MAX_LIST_BYTES` of it."""
+    body = b""
+    while len(body) < MAX_LIST_BYTES:
+        if time.perf_counter() > deadline:
+            raise TimeoutError("the answer did not end in time")
+        chunk = resp.read1(64 << 10)
+        if not chunk:
+            break
+        body += chunk
+    return body
 
 
 def _listed_models(data: object) -> list[str] | None:
@@ -229,7 +256,7 @@ def _ollama_vision(base: str, model: str, timeout: float) -> str:
                                      headers={"Content-Type": "application/json"})
     try:
         with urllib.request.urlopen(request, timeout=timeout) as resp:
-            capabilities = json.loads(resp.read()).get("capabilities")
+            capabilities = json.loads(_read_within(resp, time.perf_counter() + timeout)).get("capabilities")
     except (OSError, ValueError):
         return ""
     if not isinstance(capabilities, list):
@@ -279,8 +306,11 @@ def _ping_row(name: str, args: argparse.Namespace) -> Row:
 
 
 def _print_table(name: str, rows: list[Row]) -> None:
+    """The table on stdout, every line redacted (an --api-base may carry a key in its userinfo or query)."""
+    from vlmpose_core.secrets import redact
+
     width = max(len(r.check) for r in rows)
-    print(f"vlmpose doctor: {name}")
+    print(redact(f"vlmpose doctor: {name}"))
     for r in rows:
-        print(f"  {r.check:<{width}}  {r.status:<4}  {r.detail}")
+        print(redact(f"  {r.check:<{width}}  {r.status:<4}  {r.detail}"))
     sys.stdout.flush()

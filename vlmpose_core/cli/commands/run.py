@@ -19,6 +19,7 @@ HELP = "run the closed loop on a scene and an instruction; writes result.json an
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from vlmpose_core.cli.scene_args import add_scene_arguments
     from vlmpose_core.cli.commands.loop_options import add_loop_arguments, add_model_arguments
+    from vlmpose_core.cli.values import loop_setting, model_name, path_value
 
     add_scene_arguments(parser, required=True)
     parser.add_argument("--instruction", default=None, metavar="TEXT",
@@ -26,16 +27,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "which carry their own)")
     add_model_arguments(parser)
     for role in ("evaluator", "proposer"):
-        parser.add_argument(f"--{role}-model", default=None, metavar="NAME", help=f"model for the {role} only")
+        parser.add_argument(f"--{role}-model", default=None, type=model_name, metavar="NAME",
+                            help=f"model for the {role} only")
     parser.add_argument("--target", default=None, metavar="NAME", help="target object (skips selection)")
     parser.add_argument("--related", nargs="*", default=[], metavar="NAME", help="related objects (with --target)")
     add_loop_arguments(parser)
-    parser.add_argument("--elevation", type=float, default=20.0, metavar="DEG", help="camera elevation (default 20)")
+    parser.add_argument("--elevation", type=loop_setting("elevation_deg", float), default=20.0, metavar="DEG", help="camera elevation (default 20)")
     parser.add_argument("--evaluator-axes", action="store_true", help="draw the axis overlay for the evaluator too")
     parser.add_argument("--final-check", action="store_true",
                         help="evaluate once more after the last allowed action (off: paper call counts)")
-    parser.add_argument("--prompts", default=None, metavar="DIR", help="folder of <template>.txt overriding prompts")
-    parser.add_argument("--out", required=True, metavar="DIR", help="output folder (result.json + session)")
+    parser.add_argument("--prompts", default=None, type=path_value, metavar="DIR", help="folder of <template>.txt overriding prompts")
+    parser.add_argument("--out", required=True, type=path_value, metavar="DIR", help="output folder (result.json + session)")
     parser.add_argument("--embed-scene", action="store_true",
                         help="copy the scene into the session (<out>/scene/), so the folder reopens on any machine")
 
@@ -70,7 +72,9 @@ class _Progress:
         self._stop.set()
         if self._thread is not None:
             self._thread.join()
-        elapsed = time.monotonic() - self.t0
+        from vlmpose_core.secrets import redact
+
+        elapsed, text = time.monotonic() - self.t0, redact(text)
         prefix = "\r\033[K" if self.tty else ""
         print(f"{prefix}vlmpose run: {self.label}: {text} ({elapsed:.1f} s)", file=sys.stderr, flush=True)
 
@@ -132,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
         make_agent(name, **options)
     resumed = Session.exists(out)
     if resumed:
-        engine = Engine.open(out, scene=scene, agent_options=options)
+        engine = Engine.open(out, scene=scene, agent_options=options, prompt_dir=args.prompts)
     else:
         engine = Engine.create(scene, instruction, model=args.model, role_models=role_models,
                                agent_options=options, config=config, target=args.target, related=args.related,
@@ -160,9 +164,10 @@ def _prepare(engine, args: argparse.Namespace, out: Path, scene, instruction: st
     from vlmpose_core.engine.session_scene import embed_scene
     from vlmpose_core.engine.vocab import ROLES
     from vlmpose_core.errors import VlmposeError
+    from vlmpose_core.secrets import redact
 
     if resumed:
-        if engine.instruction != instruction:
+        if engine.instruction not in (instruction, redact(instruction)):  # stored redacted: a key in it is not kept
             raise VlmposeError(f"--out {out} holds a session for another instruction "
                                f"(\"{engine.instruction}\"); choose another --out to start a new one")
         _check_resume_settings(engine, out, scene, config, {**{r: args.model for r in engine.models}, **role_models},
@@ -210,10 +215,11 @@ def _drive(engine, scene) -> tuple[dict, bool]:
 
 def _check_resume_settings(engine, out: Path, scene, config, models: dict, args: argparse.Namespace) -> None:
     """Resuming continues the recorded run: refuse a different frame, scene arguments, loop settings,
-    models, prompt folder or given target/related objects."""
+    models, prompt folder or given target/related objects, and recorded routing (API base, router file,
+    key variable, cache folder) the command line does not give again."""
     from vlmpose_core.errors import VlmposeError
     from vlmpose_core.cli.scene_args import scene_args_of
-    from vlmpose_core.engine.session_header import jsonable_scene_args
+    from vlmpose_core.engine.session_header import jsonable_scene_args, routing_words
 
     header = engine.session.header if engine.session is not None else {}
     recorded = header.get("frame")
@@ -241,6 +247,11 @@ def _check_resume_settings(engine, out: Path, scene, config, models: dict, args:
         engine.close()
         raise VlmposeError(f"--out {out} holds a session recorded with {'; '.join(problems)}; run again with the "
                            "same settings to resume it, or choose another --out to start a new run")
+    if engine.routing_to_confirm:  # a session's files never choose where requests go or which files are used
+        engine.close()
+        raise VlmposeError(f"--out {out} holds a session recorded with {routing_words(engine.routing_to_confirm)}, "
+                           "which this command line does not give; a session's files never choose where requests "
+                           "go: give the same options again to resume it (nothing was called)")
 
 
 def _write_result(engine, scene, *, status: str | None = None, error: str | None = None) -> dict:
