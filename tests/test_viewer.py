@@ -300,11 +300,12 @@ def test_step_override_rewind_model_prompt_and_reopen(session):
                    for md in c.markdown_texts())
         from vlmpose_core.engine.prompts import default_template
 
-        assert app.engine.prompts.text("evaluator") == default_template("evaluator")
+        shipped = default_template("evaluator", app.engine.config.preset)
+        assert app.engine.template("evaluator") == shipped
         c.set_value("Template", "proposer")
         c.wait_for(lambda cl: "EXTRA RULE" not in str(cl.value("Template text")), 10, "proposer template")
         c.set_value("Template", "evaluator")
-        c.wait_for(lambda cl: str(cl.value("Template text")) == default_template("evaluator"), 10,
+        c.wait_for(lambda cl: str(cl.value("Template text")) == shipped, 10,
                    "the evaluator template in use is the shipped one")
         # save the template to a file
         out = session.parent / "evaluator_edited.txt"
@@ -569,7 +570,8 @@ def test_human_agent_answers_through_the_page(session):
         c.click("Override verdict")
         c.wait_for(lambda cl: any("waits for you: propose" in md for md in cl.markdown_texts())
                    and shown_images(cl, "Supporting view (the proposer's input)")
-                   and not shown_images(cl, "Pending view"), 30, "the proposer's supporting view")
+                   and len(shown_images(cl, "Pending view")) == 2, 30,  # the default preset adds a close-up
+                   "the proposer's supporting view and its close-up")
     finally:
         c.close()
         app.close()

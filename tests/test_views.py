@@ -57,7 +57,7 @@ def test_both_roles_define_the_unit_by_one_fragment_in_plain_words(kitchen_scene
     engine, agent = _episode(kitchen_scene, "teacup", ["teapot"], views=2, pick=(1,))
     ev, prop = agent.of_role("evaluator")[0], agent.of_role("proposer")[0]
     unit = engine.prompts.fill("unit", {"unit_size": "half the teacup's height", "target": "teacup"}, "default")
-    # the teacup's box: 2 L tall (its shortest side), wider than twice that? no: cube-like, so half of it
+    # the teacup's shortest side is its height, and its longest is less than twice that: L is half the height
     assert "One unit of distance is half the teacup's height." in unit
     assert unit.strip() in ev.system and unit.strip() in prop.system
     assert "cube-like" not in ev.system and "Treat each arrow" not in prop.system  # the two old definitions are gone

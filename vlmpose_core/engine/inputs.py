@@ -66,10 +66,10 @@ class StepInputs:
             # drawn with the evaluator's number, so the image and the prompt's "its view N" agree
             images = self._render(cameras, poses, axes=self.config.axes, target=st.target, first_number=number)
         else:  # propose: the supporting view under the evaluator's caption, then a close-up of the arrows
-            ev = st.chain[-1]
-            number = ev.answer.image_number
             from vlmpose_core.render.overlay import camera_side
 
+            ev = st.chain[-1]
+            number = ev.answer.image_number
             seen = self._camera(ev.cameras[number - 1])
             whole = self._framing_arrows(seen, st.target, poses) if self.config.axes else seen
             cameras = [whole, self._close_up(seen, st.target, poses, image_captions(kind, [seen, seen], self.frame,

@@ -51,8 +51,9 @@ class AxisArrows:
     letters : draw "x"/"y"/"z" next to each visible tip.
     thickness : shaft radius as a fraction of L (see :attr:`head_radius`).
     readable : letters with a dark outline, kept whole inside the image, and an arrow within
-        :data:`END_ON_DEG` of the view direction marked ⊙ (toward the camera) or ⊗ (away), as the
-        ``default`` preset draws them; False draws them as the paper preset does.
+        :data:`END_ON_DEG` of the view direction marked ⊙ (toward the camera) or ⊗ (away), one whose
+        tip an object hides drawn dashed over it, as the ``default`` preset draws them; False draws them
+        as the paper preset does.
     """
 
     target: str
@@ -147,7 +148,7 @@ def axis_arrows(scene: Scene, target: str, poses: Poses | None, length: float, *
     return AxisArrows(target=target, length=float(length), vertices=np.concatenate(verts).astype(np.float32),
                       normals=np.concatenate(norms).astype(np.float32), colors=np.concatenate(cols),
                       starts=starts, tips=tips, directions=dirs, letters=letters, thickness=float(thickness),
-                     readable=bool(readable))
+                      readable=bool(readable))
 
 
 LETTER_OFFSET = 0.35
@@ -310,11 +311,12 @@ def end_on(axes: AxisArrows, camera, name: str) -> int:
 
 
 def _tip_hidden(view, axes: AxisArrows, point: np.ndarray) -> bool:
+    """Whether an object is in front of ``point`` (inside the image) in ``view``."""
     cam = view.camera
     uv, z = cam.project(point[None])
     u, v = uv[0]
     if z[0] <= 0 or not (0 <= u < cam.width and 0 <= v < cam.height):
-        return True
+        return False
     d = view.depth[int(round(min(v, cam.height - 1))), int(round(min(u, cam.width - 1)))]
     return bool(0 < d < z[0] - 0.02 * axes.length - 1e-3)
 
