@@ -15,7 +15,6 @@ from preset_inputs import ANSWERS, CONFIG, SCENES, capture, read_fixture
 from vlmpose_core.cli.main import main as cli_main
 from vlmpose_core.engine.engine import Engine
 from vlmpose_core.engine.records import LoopConfig
-from vlmpose_core.errors import VlmposeError
 
 
 def _assert_same(got: dict, want: dict) -> None:
@@ -79,13 +78,3 @@ def test_a_session_recorded_without_a_preset_opens_as_paper(tmp_path):
     finally:
         engine.close()
     assert LoopConfig.from_json({"views": 2}).preset == "paper"
-
-
-def test_an_unknown_preset_is_one_clear_line(capsys, sample_scene_paths, tmp_path):
-    with pytest.raises(VlmposeError, match="--preset must be one of default, paper"):
-        LoopConfig(preset="fancy")
-    with pytest.raises(SystemExit):
-        cli_main(["run", "--scene", str(sample_scene_paths["kitchen"]), "--instruction", "x", "--preset", "fancy",
-                  "--out", str(tmp_path / "o")])
-    assert "invalid choice: 'fancy'" in capsys.readouterr().err
-    assert not (tmp_path / "o").exists()

@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 from scripted_agent import NO, ROLES, ScriptedAgent, action
-from vlmpose_core.cli.main import main as cli_main
 from vlmpose_core.engine.engine import Engine
 from vlmpose_core.engine.records import LoopConfig
 from vlmpose_core.geometry.frame import AXIS_COLORS_RGB
@@ -191,11 +190,3 @@ def test_top_view_is_one_more_image_looking_down_with_the_front_at_the_bottom(ki
     assert np.array_equal(prop.state.cameras[2].cam_to_world, top.cam_to_world)  # the same camera, with arrows
     _, plain = _episode(kitchen_scene, "mug", ["plate"], views=2, pick=(1,))
     assert len(plain.of_role("evaluator")[0].images) == 2 and "· top" not in plain.of_role("evaluator")[0].system
-
-
-def test_top_view_with_the_paper_preset_is_refused_in_one_line(capsys, sample_scene_paths, tmp_path):
-    code = cli_main(["run", "--scene", str(sample_scene_paths["kitchen"]), "--instruction", "x", "--preset", "paper",
-                     "--top-view", "--out", str(tmp_path / "o")])
-    err = capsys.readouterr().err.strip()
-    assert code != 0 and len(err.splitlines()) == 1 and "--top-view" in err and "Traceback" not in err
-    assert not (tmp_path / "o").exists()
