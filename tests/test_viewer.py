@@ -300,11 +300,12 @@ def test_step_override_rewind_model_prompt_and_reopen(session):
                    for md in c.markdown_texts())
         from vlmpose_core.engine.prompts import default_template
 
-        assert app.engine.prompts.text("evaluator") == default_template("evaluator")
+        shipped = default_template("evaluator", app.engine.config.preset)
+        assert app.engine.template("evaluator") == shipped
         c.set_value("Template", "proposer")
         c.wait_for(lambda cl: "EXTRA RULE" not in str(cl.value("Template text")), 10, "proposer template")
         c.set_value("Template", "evaluator")
-        c.wait_for(lambda cl: str(cl.value("Template text")) == default_template("evaluator"), 10,
+        c.wait_for(lambda cl: str(cl.value("Template text")) == shipped, 10,
                    "the evaluator template in use is the shipped one")
         # save the template to a file
         out = session.parent / "evaluator_edited.txt"
@@ -569,7 +570,8 @@ def test_human_agent_answers_through_the_page(session):
         c.click("Override verdict")
         c.wait_for(lambda cl: any("waits for you: propose" in md for md in cl.markdown_texts())
                    and shown_images(cl, "Supporting view (the proposer's input)")
-                   and not shown_images(cl, "Pending view"), 30, "the proposer's supporting view")
+                   and len(shown_images(cl, "Pending view")) == 2, 30,  # the default preset adds a close-up
+                   "the proposer's supporting view and its close-up")
     finally:
         c.close()
         app.close()
@@ -862,7 +864,8 @@ def test_selection_errors_model_header_look_through_reset_and_downloads(session)
 
 
 def test_reopened_session_shows_its_own_settings_and_reset_keeps_them(tmp_path):
-    """A session recorded with 4 views at 128 px, 3 iterations and evaluator axes shows those, not the defaults."""
+    """A session recorded with 4 views at 128 px, 3 iterations, evaluator axes and the paper preset shows
+    those, not the defaults."""
     from vlmpose_core.cli.main import main
     from vlmpose_core.scene.io import load_scene
     from vlmpose_core.engine.records import LoopConfig
@@ -870,7 +873,8 @@ def test_reopened_session_shows_its_own_settings_and_reset_keeps_them(tmp_path):
 
     recorded = tmp_path / "recorded"
     assert main(["run", "--scene", str(KITCHEN), "--instruction", INSTRUCTION, "--model", "heuristic", "--views", "4",
-                 "--size", "128", "--max-iterations", "3", "--evaluator-axes", "--out", str(recorded)]) == 0
+                 "--size", "128", "--max-iterations", "3", "--evaluator-axes", "--preset", "paper",
+                 "--out", str(recorded)]) == 0
     app = ViewerApp(load_scene(KITCHEN), instruction=INSTRUCTION, model="heuristic", port=free_port(),
                     session_dir=recorded, reopen=True, config=LoopConfig()).start()
     c = ViserTestClient(app.url)
@@ -878,11 +882,13 @@ def test_reopened_session_shows_its_own_settings_and_reset_keeps_them(tmp_path):
         wait_ready(c)
         c.wait_for(lambda cl: cl.value("Views") == 4, 20, "the session's view count")
         assert (c.value("Views"), c.value("Image size"), c.value("Max iterations")) == (4, 128, 3)
+        assert c.value("What the model sees") == "paper" and c.value("Top-down view") is False
         c.click("Reset")
         c.wait_for(lambda cl: app.session_dir != recorded and app.engine is not None
                    and app.engine.session_dir == app.session_dir, 30, "a new run after Reset")
         config = app.engine.config
         assert (config.views, config.size, config.max_iterations, config.evaluator_axes) == (4, 128, 3, True)
+        assert config.preset == "paper" and not config.top_view
     finally:
         c.close()
         app.close()

@@ -20,7 +20,7 @@ class StepInputs:
     """Preparation of a :class:`PendingStep` (uses the Engine's scene, config, prompts, models)."""
 
     def _prepare(self, st, kind: str, iteration: int) -> PendingStep:
-        from vlmpose_core.engine.prompts import build_request, prompt_texts
+        from vlmpose_core.engine.prompts import build_request, image_captions, prompt_texts
 
         role = STEP_ROLE[kind]
         templates = dict(self._log_state.step_templates.get(self._log_state.position) or {})
@@ -30,6 +30,7 @@ class StepInputs:
         if kind == "apply":
             return PendingStep(model=None, request=None, action=st.chain[-1].answer, **common)
         poses = self.poses
+        paper = self.config.preset == "paper"
         labels: dict[int, str] = {}
         if kind == "select_view":
             # frame the objects that can be named (not the table), so small objects stay legible
@@ -40,7 +41,7 @@ class StepInputs:
 
             cameras = [self._camera(st.selection_camera)]
             view = self._renderer_for().render(cameras, poses=poses, number_views=False)[0]
-            rgb, labels = label_objects(view, self.scene, self.scene.movable_names)
+            rgb, labels = label_objects(view, self.scene, self.scene.movable_names, beside=not paper)
             images = [rgb]
             labels = {int(k): v for k, v in labels.items()}
         elif kind == "evaluate":
@@ -51,9 +52,12 @@ class StepInputs:
                 cameras = [self._camera(st.selection_camera)]
             else:
                 cameras = self._orbit(focus, poses)[:1]
+            if self.config.top_view:
+                cameras = [*cameras, self._top(focus, poses)]
+            captions = None if paper else image_captions(kind, cameras, self.frame)
             images = self._render(cameras, poses, axes=self.config.axes and self.config.evaluator_axes,
-                                  target=st.target)
-        else:  # propose
+                                  target=st.target, captions=captions)
+        elif paper:  # propose, as the paper preset shows it: the supporting view alone
             ev = st.chain[-1]
             number = ev.answer.image_number
             cameras = [self._camera(ev.cameras[number - 1])]
@@ -61,6 +65,20 @@ class StepInputs:
                 cameras = [self._framing_arrows(cameras[0], st.target, poses)]
             # drawn with the evaluator's number, so the image and the prompt's "its view N" agree
             images = self._render(cameras, poses, axes=self.config.axes, target=st.target, first_number=number)
+        else:  # propose: the supporting view under the evaluator's caption, then a close-up of the arrows
+            from vlmpose_core.render.overlay import camera_side
+
+            ev = st.chain[-1]
+            number = ev.answer.image_number
+            seen = self._camera(ev.cameras[number - 1])
+            whole = self._framing_arrows(seen, st.target, poses) if self.config.axes else seen
+            cameras = [whole, self._close_up(seen, st.target, poses, image_captions(kind, [seen, seen], self.frame,
+                                                                                     st.chain)[1])]
+            top = self._camera(ev.cameras[-1])  # the evaluator's top-down view, its last, goes along too
+            if self.config.top_view and number != len(ev.cameras) and camera_side(top, self.frame) == "top":
+                cameras.append(top)
+            captions = image_captions(kind, cameras, self.frame, st.chain)
+            images = self._render(cameras, poses, axes=self.config.axes, target=st.target, captions=captions)
         state = WorldState(scene=self.scene, frame=self.frame, instruction=self.instruction, poses=poses,
                            target=st.target, related=tuple(st.related), axis_length=self.axis_length,
                            cameras=tuple(cameras), labels=labels, iteration=iteration)
@@ -78,12 +96,38 @@ class StepInputs:
         """``camera`` pulled back (same direction) until the target and its arrows, letters included, fit."""
         from vlmpose_core.geometry.camera import aabb_corners
         from vlmpose_core.render.framing import pull_back_to_fit
-        from vlmpose_core.render.overlay import arrow_extent_points, axis_arrows, letter_margin_px
+        from vlmpose_core.render.overlay import arrow_extent_points, letter_margin_px
 
-        arrows = axis_arrows(self.scene, target, poses, self.axis_length)
+        arrows = self._arrows(target, poses)
         box = self.scene[target].world_aabb(self.scene.pose_of(target, poses))
         points = np.concatenate([aabb_corners(box), arrow_extent_points(arrows)])
         return pull_back_to_fit(camera, points, letter_margin_px(camera.height))
+
+    def _arrows(self, target: str, poses):
+        from vlmpose_core.render.overlay import axis_arrows
+
+        return axis_arrows(self.scene, target, poses, self.axis_length, readable=self.config.preset != "paper")
+
+    def _close_up(self, camera, target: str, poses, caption: str):
+        """A camera of ``camera``'s direction as close to the target's arrows as fits them whole, letters
+        included (clear of the caption): the arrows as large as the image allows (without arrows: the target)."""
+        from vlmpose_core.geometry.camera import aabb_corners
+        from vlmpose_core.render.framing import close_up
+        from vlmpose_core.render.overlay import arrow_extent_points, caption_box_px, letter_margin_px
+
+        if self.config.axes:  # the arrows whole (from their bases to their letters), the target as it falls
+            arrows = self._arrows(target, poses)
+            points = np.concatenate([np.stack(list(arrows.starts.values())), arrow_extent_points(arrows)])
+        else:
+            points = aabb_corners(self.scene[target].world_aabb(self.scene.pose_of(target, poses)))
+        return close_up(camera, points, letter_margin_px(camera.height), caption_box_px(caption, camera.height))
+
+    def _top(self, focus: list[str], poses):
+        from vlmpose_core.render.framing import top_camera
+        from vlmpose_core.render.overlay import letter_margin_px
+
+        return top_camera(self.scene, focus, poses=poses, size=self.config.size,
+                          margin_px=2 * letter_margin_px(self.config.size))  # room for the proposer's arrows
 
     def _renderer_for(self):
         if self._renderer is None:
@@ -104,13 +148,10 @@ class StepInputs:
         return data if isinstance(data, Camera) else Camera.from_json(data)
 
     def _render(self, cameras: list, poses, *, axes: bool, target: str | None = None,
-                first_number: int = 1) -> list[np.ndarray]:
-        """(H, W, 3) uint8 views numbered from ``first_number``; the axis overlay on ``target`` when ``axes``."""
-        arrows = None
-        if axes and target is not None:
-            from vlmpose_core.render.overlay import axis_arrows
-
-            arrows = axis_arrows(self.scene, target, poses, self.axis_length)
+                first_number: int = 1, captions: list[str] | None = None) -> list[np.ndarray]:
+        """(H, W, 3) uint8 views numbered from ``first_number`` (or under ``captions``); the axis overlay on
+        ``target`` when ``axes``."""
+        arrows = self._arrows(target, poses) if axes and target is not None else None
         views = self._renderer_for().render(cameras, poses=poses, axes=arrows, number_views=True,
-                                            first_number=first_number)
+                                            first_number=first_number, captions=captions)
         return [v.rgb for v in views]

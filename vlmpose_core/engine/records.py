@@ -17,7 +17,7 @@ from pydantic import TypeAdapter, ValidationError
 
 from vlmpose_core.engine.answers import AnyAnswer, Evaluation, TargetSelection, from_wire, kind_of, recorded_kind, to_wire
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.engine.vocab import STEP_KINDS, StepKind  # noqa: F401  (re-exported)
+from vlmpose_core.engine.vocab import PRESETS, STEP_KINDS, Preset, StepKind  # noqa: F401  (re-exported)
 
 Status = Literal["running", "waiting", "faithful", "max_iterations", "stopped", "error"]
 """``running``: a step is pending; ``waiting``: the pending step waits for a person's answer;
@@ -40,6 +40,10 @@ def _validated(cls: type, data: dict[str, Any], what: str):
                              f"{err['msg'].removeprefix('Value error, ')} (got {str(err.get('input'))[:40]!r})"
                              for err in exc.errors()[:3])
         raise VlmposeError(f"the {what} is malformed: {problems}") from None
+
+
+RECORDED_BEFORE = {"preset": "paper"}
+"""LoopConfig fields that settings recorded before the field existed take (instead of the field's default)."""
 
 
 LOOP_BOUNDS: dict[str, tuple[int, int]] = {"views": (1, 360), "size": (32, 4096), "max_iterations": (0, 100)}
@@ -79,6 +83,9 @@ class LoopConfig:
     multiview, axes, euler, memory : the four ablation switches (True = paper default).
     evaluator_axes : also draw the axis overlay on the evaluator's views (paper: optional).
     final_check : evaluate once more after the last allowed action (off: paper call counts).
+    preset : what the model is shown (``vocab.PRESETS``); settings recorded without it are ``paper``.
+    top_view : one more evaluator image looking straight down (``default`` preset only), also given to
+        the proposer.
     """
 
     views: int = 10
@@ -91,12 +98,18 @@ class LoopConfig:
     memory: bool = True
     evaluator_axes: bool = False
     final_check: bool = False
+    preset: Preset = "default"
+    top_view: bool = False
 
     def __post_init__(self) -> None:
         for name in LOOP_BOUNDS:
             check_loop_bound(name, getattr(self, name))
         if not math.isfinite(float(self.elevation_deg)) or abs(float(self.elevation_deg)) > 90:
             raise VlmposeError(f"the camera elevation must be a finite angle within ±90 degrees, got {self.elevation_deg}")
+        if self.preset not in PRESETS:
+            raise VlmposeError(f"--preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
+        if self.top_view and self.preset == "paper":
+            raise VlmposeError("--top-view is a view of the default preset; drop --preset paper to use it")
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -107,7 +120,8 @@ class LoopConfig:
         if not isinstance(data, Mapping):
             raise VlmposeError(f"the loop settings must be a JSON object, got {type(data).__name__}")
         names = {f.name for f in dataclasses.fields(cls)}
-        return _validated(cls, {k: v for k, v in data.items() if k in names}, "loop settings")
+        known = {**RECORDED_BEFORE, **{k: v for k, v in data.items() if k in names}}
+        return _validated(cls, known, "loop settings")
 
 
 def _check_image_name(name: str) -> None:

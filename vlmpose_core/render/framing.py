@@ -73,3 +73,52 @@ def pull_back_to_fit(camera: Camera, points: np.ndarray, margin_px: float) -> Ca
         out = Camera(width=out.width, height=out.height, fx=out.fx, fy=out.fy, cx=out.cx, cy=out.cy,
                      cam_to_world=pose)
     return out
+
+
+def _fits(camera: Camera, points: np.ndarray, margin_px: float, corner: tuple[float, float]) -> bool:
+    uv, z = camera.project(points)
+    under_corner = (uv[:, 0] < corner[0] + margin_px) & (uv[:, 1] < corner[1] + margin_px)
+    return bool((z > 0).all() and (uv >= margin_px).all() and not under_corner.any()
+                and (uv[:, 0] <= camera.width - 1 - margin_px).all()
+                and (uv[:, 1] <= camera.height - 1 - margin_px).all())
+
+
+def close_up(camera: Camera, points: np.ndarray, margin_px: float, corner: tuple[float, float] = (0.0, 0.0)
+             ) -> Camera:
+    """A camera looking the same way as ``camera`` at the centre of ``points`` (N, 3), as close as it can
+    be with every point at least ``margin_px`` inside the image and away from the top-left ``corner``
+    (right, bottom pixel: where the caption is): the close-up of a target and its arrows."""
+    forward = camera.cam_to_world[:3, 2]
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    centre = (lo + hi) / 2.0
+
+    def at(distance: float) -> Camera:
+        pose = camera.cam_to_world.copy()
+        pose[:3, 3] = centre - forward * distance
+        return Camera(width=camera.width, height=camera.height, fx=camera.fx, fy=camera.fy, cx=camera.cx,
+                      cy=camera.cy, cam_to_world=pose)
+
+    near, far = 1e-4, max(float(np.linalg.norm(hi - lo)), 1e-3)
+    while not _fits(at(far), points, margin_px, corner):
+        far *= 2.0
+        if far > 1e6:
+            return camera
+    for _ in range(40):
+        mid = (near + far) / 2.0
+        near, far = (near, mid) if _fits(at(mid), points, margin_px, corner) else (mid, far)
+    return at(far)
+
+
+def top_camera(scene: Scene, focus_names: Iterable[str], *, poses: Poses | None = None, size: int = 1024,
+               lens_mm: float = 70.0, sensor_mm: float = 36.0, margin_px: float = 2.0) -> Camera:
+    """A camera straight above the focus objects looking down, the scene's front at the bottom of the
+    image and its right on the right, as close as fits every focus object's box (the top-down view)."""
+    names = list(focus_names) or scene.movable_names or scene.names
+    corners = np.concatenate([aabb_corners(scene[n].world_aabb(scene.pose_of(n, poses))) for n in names])
+    lo, hi = corners.min(axis=0), corners.max(axis=0)
+    centre = (lo + hi) / 2.0
+    diag = max(float(np.linalg.norm(hi - lo)), 1e-3)
+    up, front = scene.frame.up_vec, scene.frame.front_vec
+    fx, fy, cx, cy = intrinsics_from_lens(lens_mm, sensor_mm, size, size)
+    cam = Camera.look_at(centre + up * diag, centre, -front, width=size, height=size, fx=fx, fy=fy, cx=cx, cy=cy)
+    return pull_back_to_fit(cam, corners, margin_px)
