@@ -16,7 +16,6 @@ import traceback
 from typing import Any, Callable
 
 import numpy as np
-from viser._messages import GuiSliderMark  # the slider's marks (viser sets them only at creation)
 
 from vlmpose_core.engine.records import LOOP_BOUNDS
 from vlmpose_core.engine.vocab import PRESETS
@@ -58,7 +57,8 @@ class Panels:
             button.on_click(self._post(name))
 
         tabs = gui.add_tab_group()
-        with tabs.add_tab("Timeline"):
+        self.timeline_tab = tabs.add_tab("Timeline")  # the slider is rebuilt into it when its marks change
+        with self.timeline_tab:
             self.timeline = gui.add_slider("Timeline step", min=0, max=1, step=1, initial_value=0, disabled=True)
             self.goto = gui.add_number("Go to step #", 0, min=0, step=1,
                                        hint="A step id (#N) of any branch; that branch is shown (J / K: next / previous)")
@@ -80,7 +80,9 @@ class Panels:
             self.rewind = gui.add_button("Redo from this step", hint="Go back to just before the selected step "
                                          "and continue from there as a new branch (the old branch stays)")
             self.link_md = gui.add_markdown("")
-        self.timeline.on_update(self._in_order(lambda value: self.c.select_nearest(int(value))))
+        self._timeline_marks: tuple[tuple[int, str], ...] | None = None
+        self._on_timeline_move = self._in_order(lambda value: self.c.select_nearest(int(value)))
+        self.timeline.on_update(self._on_timeline_move)
         self.goto.on_update(self._in_order(lambda value: self.c.select_step(int(value))))
         self.branch.on_update(self._in_order(lambda value: self.c.view_branch(int(value))))
         self.checkout.on_click(lambda _e: self.c.post("switch_branch", branch=int(self.branch.value)))
@@ -306,25 +308,40 @@ class Panels:
 
     def set_timeline(self, ids: list[int], selected: int) -> None:
         """The slider over the step ids of the chain shown, so its number is always a step id; marks name
-        the first and last id and the selection, and at a fork the last id before it (#N).
+        the first and last id and, at a fork, the last id before it (#N); the thumb and the number beside
+        the slider show the selection.
 
         ids : step ids of the chain shown, oldest first.  selected : position of the selected step in ``ids``.
         A value between two ids of the chain (the gap a branch leaves) snaps to the nearest (``Tab.select_nearest``).
         """
         n = len(ids)
+        marks = timeline_marks(ids)
+        if marks != self._timeline_marks:
+            self._rebuild_timeline(marks, ids[selected] if n else int(self.timeline.value))
         self.timeline.disabled = n <= 1
         if not n:
-            self.timeline._marks = None
             return
         self.timeline.min = ids[0]
         self.timeline.max = max(ids[-1], ids[0] + 1)
-        forks = [a for a, b in zip(ids, ids[1:]) if b != a + 1]
-        marks = sorted({ids[0], ids[-1], ids[selected], *forks})
-        self.timeline._marks = tuple(GuiSliderMark(value=float(i), label=f"#{i}") for i in marks)
         if int(self.timeline.value) != ids[selected]:
             self.timeline.value = ids[selected]
         if int(self.goto.value) != ids[selected]:
             self.goto.value = ids[selected]
+
+    def _rebuild_timeline(self, marks: tuple[tuple[int, str], ...] | None, value: int) -> None:
+        """A new timeline slider with ``marks`` in the old one's place (same tab, same ``order``): viser
+        sets a slider's marks only when it is made. Only the chain changes marks, never a selection, so
+        a person dragging the slider keeps hold of it."""
+        old = self.timeline
+        low, high = (marks[0][0], max(marks[-1][0], marks[0][0] + 1)) if marks else (int(old.min), int(old.max))
+        disabled, order = old.disabled, old.order
+        old.remove()
+        with self.timeline_tab:
+            self.timeline = self.gui.add_slider("Timeline step", min=low, max=high, step=1,
+                                                initial_value=min(max(int(value), low), high), marks=marks,
+                                                disabled=disabled, order=order)
+        self.timeline.on_update(self._on_timeline_move)
+        self._timeline_marks = marks
 
     def _in_order(self, act: Callable[[Any], None]) -> Callable[[Any], Any]:
         """A control's callback that acts on each of a person's changes in the order the page sent them.
@@ -416,14 +433,21 @@ def _show_thumbnails(handles, images) -> None:
 NO_PENDING = "_No step is waiting for a person now._"
 
 
+def timeline_marks(ids: list[int]) -> tuple[tuple[int, str], ...] | None:
+    """The timeline slider's marks for a chain of step ids: its first and last id and the last id before
+    each fork, as ``(id, "#id")``; None (viser's own min / max labels) for no steps."""
+    if not ids:
+        return None
+    forks = [a for a, b in zip(ids, ids[1:]) if b != a + 1]
+    return tuple((i, f"#{i}") for i in sorted({ids[0], ids[-1], *forks}))
+
+
 def resend(handle: Any, value: Any) -> None:
     """Send ``value`` to the tab's input even when the server already holds it (viser skips unchanged
-    values, but the browser may show a blank or a stale text)."""
-    from viser._messages import GuiUpdateMessage
-
+    values, but the browser may show a blank or a stale text): the input is set to another value first,
+    so the page ends on ``value`` (viser's send queue keeps only the later of two unsent updates)."""
+    handle.value = tuple(float(v) + 1.0 for v in value) if isinstance(value, tuple) else value + 1
     handle.value = value
-    impl = handle._impl
-    impl.gui_api._websock_interface.queue_message(GuiUpdateMessage(impl.uuid, {"value": impl.value}))
 
 
 def _cap(pixels: np.ndarray, max_px: int) -> np.ndarray:

@@ -3,7 +3,7 @@
 ``vlmpose-viewer --session DIR --export-recording OUT`` writes::
 
     OUT/index.html       a one-line page that opens the player on the recording
-    OUT/viser.html       viser's own client build (shipped inside the viser package), unchanged
+    OUT/viser.html       viser's own web client, as a viser server serves it (unchanged)
     OUT/recording.viser  the 3D scene and one frame per step of the current branch
     OUT/README.txt       how to serve it
 
@@ -21,8 +21,8 @@ from __future__ import annotations
 
 import contextlib
 import io
-import shutil
 import socket
+import urllib.request
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -54,14 +54,18 @@ From inside this folder:
 The time slider at the bottom walks through the steps ({seconds:g} s of player time each).
 """
 
-def client_build_page() -> Path:
-    """viser's shipped web client (one self-contained HTML file inside the installed package)."""
-    import viser
-
-    page = Path(viser.__file__).parent / "client" / "build" / "index.html"
-    if not page.is_file():
-        raise VlmposeError(f"viser's web client is missing from the installed package ({page}); "
-                           "reinstall viser (pip install --force-reinstall viser)")
+def client_page(server: Any) -> bytes:
+    """viser's web client (one self-contained HTML file) as ``server``, a loopback viser server, serves it
+    at ``/``: the page a browser gets, without reading viser's package layout."""
+    no_proxy = urllib.request.build_opener(urllib.request.ProxyHandler({}))  # loopback: never through a proxy
+    try:
+        with no_proxy.open(f"http://127.0.0.1:{int(server.get_port())}/", timeout=60) as response:
+            page = response.read()
+    except OSError as exc:
+        raise VlmposeError(f"viser's web client could not be read from its server ({exc}); "
+                           "reinstall viser (pip install --force-reinstall viser)") from None
+    if b"<html" not in page[:4096].lower():
+        raise VlmposeError("viser's server sent no web client page; reinstall viser (pip install --force-reinstall viser)")
     return page
 
 
@@ -83,8 +87,9 @@ def target_pose(rec: Any) -> np.ndarray | None:
     return None if pose is None else np.asarray(pose, dtype=float)
 
 
-def record_chain(engine: Any, *, seconds_per_step: float = SECONDS_PER_STEP) -> tuple[bytes, int]:
-    """The ``.viser`` bytes of the engine's current chain, and how many steps it holds."""
+def record_chain(engine: Any, *, seconds_per_step: float = SECONDS_PER_STEP) -> tuple[bytes, int, bytes]:
+    """The ``.viser`` bytes of the engine's current chain, how many steps it holds, and the web client
+    page that plays it (:func:`client_page`)."""
     import viser
 
     chain = engine.chain()
@@ -93,7 +98,7 @@ def record_chain(engine: Any, *, seconds_per_step: float = SECONDS_PER_STEP) -> 
     with contextlib.redirect_stdout(io.StringIO()):  # viser's banner names a server nobody should open
         server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
         try:
-            return _record(server, engine, chain, seconds_per_step), len(chain)
+            return _record(server, engine, chain, seconds_per_step), len(chain), client_page(server)
         finally:
             server.stop()
 
@@ -138,15 +143,14 @@ def export_recording(session_dir: str | Path, out_dir: str | Path, *, scene: Any
                            "vlmpose-viewer or vlmpose run --out wrote")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise VlmposeError(f"{out} already exists and is not an empty folder; choose a new --export-recording folder")
-    client = client_build_page()
     engine = Engine.open(session_dir, scene=scene)
     try:
-        data, steps = record_chain(engine, seconds_per_step=seconds_per_step)
+        data, steps, client = record_chain(engine, seconds_per_step=seconds_per_step)
     finally:
         engine.close()
     try:
         out.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(client, out / CLIENT_FILE)
+        (out / CLIENT_FILE).write_bytes(client)
         (out / RECORDING_FILE).write_bytes(data)
         (out / "index.html").write_text(_INDEX_HTML.format(client=CLIENT_FILE, recording=RECORDING_FILE),
                                         encoding="utf-8")

@@ -145,9 +145,17 @@ def test_typed_override_is_applied_exactly_and_a_drag_applies_nothing(two_tabs):
     assert np.allclose(applied.pose_after, engine.pose_after("mug", np.asarray(applied.pose_before), typed))
 
 
+def timeline_sliders(c: ViserTestClient) -> list[dict]:
+    """Every timeline slider on the page (``uuid`` added): there is one."""
+    with c._lock:
+        return [{**e, "uuid": u} for u, e in c.gui.items() if e["props"].get("label") == "Timeline step"]
+
+
 def test_step_list_slider_and_branches_name_the_same_ids(two_tabs):
     app, a, b = two_tabs
     press_step(a, "### #4 Apply action")
+    a.wait_for(lambda cl: slider_mark(cl) == "#4", 10, "#4 marked at the end of the slider")
+    (before,) = timeline_sliders(a)
     a.set_value("Timeline step", 2)
     a.wait_for(lambda cl: shows(cl, "### #2 Evaluation"), 10, "#2 selected")
     a.click("Redo from this step")
@@ -160,6 +168,10 @@ def test_step_list_slider_and_branches_name_the_same_ids(two_tabs):
         assert chain == [0, 1, 5]
         assert highlighted_id(c) == 5 and slider_mark(c) == "#5" and c.value("Go to step #") == 5
         assert c.value("Timeline step") == 5  # the slider's own number is the step id, not the position (2)
+    # the fork's marks came with a new slider: one, where the old one was (same tab, same place in it)
+    (after,) = timeline_sliders(a)
+    assert [m["label"] for m in after["props"]["_marks"]] == ["#0", "#1", "#5"]
+    assert (after["container"], after["props"]["order"]) == (before["container"], before["props"]["order"])
     # the slider skips the ids of the other branch: 4 (a step of branch 0) snaps to #5, 2 to #1
     b.set_value("Timeline step", 4)
     b.wait_for(lambda cl: shows(cl, "### #5 Evaluation") and cl.value("Timeline step") == 5, 10, "4 snaps to #5")
@@ -175,8 +187,10 @@ def test_step_list_slider_and_branches_name_the_same_ids(two_tabs):
     assert "continues branch **1**" in status_line(a) and "This tab shows branch" not in status_line(b)
     # the branch tree names the fork; the panel offers the command line for the selected step
     assert any("branch 1 after #1" in h for h in a.html_texts())
+    (held,) = timeline_sliders(a)
     a.set_value("Timeline step", 3)
-    a.wait_for(lambda cl: slider_mark(cl) == "#3" and highlighted_id(cl) == 3, 10, "#3 in slider and list")
+    a.wait_for(lambda cl: cl.value("Timeline step") == 3 and highlighted_id(cl) == 3, 10, "#3 in slider and list")
+    assert [s["uuid"] for s in timeline_sliders(a)] == [held["uuid"]]  # a move keeps the slider a person holds
     assert any(f"vlmpose-viewer --session {engine.session_dir} --step 3" in md for md in a.markdown_texts())
     # a step id of another branch shows that branch
     b.set_value("Go to step #", 4)
