@@ -163,15 +163,25 @@ def test_tpm_reserves_the_prompts_tokens_before_the_call_so_a_first_burst_is_spa
         agent.answer(request)  # litellm's first-call work done, so arrivals follow the turns
         estimate = agent.prompt_token_estimate(request)
         assert estimate > 0
-        _on_threads(rate_limits.LocalLimits(tpm=estimate * 60 / 0.5), lambda: agent.answer(request))
+        limits = rate_limits.LocalLimits(tpm=estimate * 60 / 0.5)
+        turns: list[float] = []
+        give_turn = limits.book.turn
+
+        def recorded_turn(model: str, tokens: int = 0):
+            stamp = give_turn(model, tokens)
+            turns.append(stamp.at)
+            return stamp
+
+        limits.book.turn = recorded_turn
+        _on_threads(limits, lambda: agent.answer(request))
         times = sorted(r.time for r in server.chat_requests[1:])
-    assert len(times) == 4
-    gaps = [round(b - a, 2) for a, b in zip(times, times[1:])]
-    # turns 0.5 s apart (without the reservation all four arrive within a few ms); the client's work
-    # between its turn and the request's arrival jitters on a loaded machine, so: the span of three
-    # turns, less that jitter, and never three arrivals in one turn's time
-    assert times[-1] - times[0] >= 1.2, gaps
-    assert max(sum(1 for t in times if s <= t < s + 0.45) for s in times) <= 2, gaps
+    turns.sort()
+    assert len(times) == 4 and len(turns) == 4
+    # the turns the four got before any had answered: 0.5 s apart (without the reservation all four
+    # would share one start); each request reached the server no earlier than its turn (a loaded
+    # machine only delays it, by the client's work between its turn and the request)
+    assert [round(b - a, 3) for a, b in zip(turns, turns[1:])] == [0.5, 0.5, 0.5], turns
+    assert all(arrived >= turn for arrived, turn in zip(times, turns)), (times, turns)
 
 
 def test_a_settled_call_gives_back_unused_reserved_tokens_and_pays_for_extra_ones():
