@@ -39,24 +39,23 @@ def test_wheel_ships_templates_and_entry_points(wheel):
     assert "vlmpose = vlmpose_core.cli.main:entry" in text and "vlmpose-viewer = vlmpose_viewer.main:entry" in text
 
 
-def test_templates_load_from_the_unpacked_wheel(wheel, tmp_path):
-    zipfile.ZipFile(wheel).extractall(tmp_path)
-    code = ("import vlmpose_prompts, vlmpose_core.engine.prompts as p; "
-            "print(vlmpose_prompts.__file__); print(len(p.PromptSet().text('evaluator')))")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=tmp_path,
-                          env={"PYTHONPATH": str(tmp_path), "PATH": "/usr/bin:/bin"})
+def _run_unpacked(wheel, folder, code: str) -> list[str]:
+    """The words ``code`` prints, run with only the unpacked ``wheel`` on the path (no checkout)."""
+    zipfile.ZipFile(wheel).extractall(folder)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=folder,
+                          env={"PYTHONPATH": str(folder), "PATH": "/usr/bin:/bin"})
     assert proc.returncode == 0, proc.stderr[-2000:]
-    where, length = proc.stdout.split()
+    return proc.stdout.split()
+
+
+def test_templates_load_from_the_unpacked_wheel(wheel, tmp_path):
+    where, length = _run_unpacked(wheel, tmp_path, "import vlmpose_prompts, vlmpose_core.engine.prompts as p; "
+                                  "print(vlmpose_prompts.__file__); print(len(p.PromptSet().text('evaluator')))")
     assert where.startswith(str(tmp_path)) and int(length) > 200
 
 
 def test_sample_scenes_load_from_the_unpacked_wheel(wheel, tmp_path):
     """A node with vlmpose pip-installed (no checkout) has the bundled scenes: a Ray worker's warm-up uses them."""
-    zipfile.ZipFile(wheel).extractall(tmp_path)
-    code = ("from vlmpose_core.scene.io import sample_scene_path, load_scene; p = sample_scene_path('kitchen'); "
-            "print(p); print(len(load_scene(p).objects))")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path,
-                          env={"PYTHONPATH": str(tmp_path), "PATH": "/usr/bin:/bin"})
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    where, count = proc.stdout.split()
+    where, count = _run_unpacked(wheel, tmp_path, "from vlmpose_core.scene.io import sample_scene_path, load_scene; "
+                                 "p = sample_scene_path('kitchen'); print(p); print(len(load_scene(p).objects))")
     assert where.startswith(str(tmp_path)) and int(count) > 3
