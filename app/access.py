@@ -164,16 +164,25 @@ _pending: Guard | None = None  # the Guard of the ViserServer being built now (u
 
 
 def guarded_viser_server(host: str, port: int, token: str | None, **kwargs: Any) -> tuple[Any, Guard]:
-    """``viser.ViserServer(host=host, port=port, **kwargs)`` whose handshakes go through a :class:`Guard`."""
+    """``viser.ViserServer(host=host, port=port, **kwargs)`` whose handshakes go through a :class:`Guard`.
+
+    With a token, viser's own start-up panel (its URL, which lacks the token and so opens only the
+    "needs its link" page) is not shown unless ``verbose``; the caller prints the URL that works.
+    """
+    import contextlib
+    import io
+
     import viser
 
     global _pending
     _install()
     guard = Guard(host, token)
+    quiet = token is not None and not kwargs.get("verbose", True)
     with _building:
         _pending = guard
         try:
-            server = viser.ViserServer(host=host, port=port, **kwargs)
+            with contextlib.redirect_stdout(io.StringIO()) if quiet else contextlib.nullcontext():
+                server = viser.ViserServer(host=host, port=port, **kwargs)
         finally:
             _pending = None
     guard.port = int(server.get_port())
