@@ -40,7 +40,7 @@ def create_engine(scene, instruction: str, model: str, session_dir: Path, config
     """A new engine. ``agent_options``: the viewer's command-line agent options (``loop_options.agent_options``);
     ``models`` (role -> {"model", "options"}, e.g. the old engine's on Reset) keeps every role's model and
     options, with the command line's call settings (:func:`with_call_settings`) over them."""
-    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.agents.registry import Engine
 
     options = dict(agent_options or {})
     if not models:
@@ -85,7 +85,7 @@ def with_call_settings(role_options: dict, command_line: dict | None) -> dict:
 def open_engine(session_dir: Path, scene, agent_options: dict | None = None):
     """Reopen a session; ``agent_options`` (the command line's) go over the recorded ones for this process
     only, never recorded (as ``vlmpose run`` does on resume)."""
-    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.agents.registry import Engine
 
     engine = Engine.open(session_dir, scene=scene, agent_options=agent_options or None)
     engine.session.repair()  # a torn last line is cut now, so the page can say so before the first step
@@ -330,7 +330,7 @@ def people_text(text: str) -> str:
 
 def check_model_name(name: str) -> None:
     """Refuse a model name litellm cannot route (no network call; see ``engine.agent.check_model_name``)."""
-    from vlmpose_core.engine.agent import check_model_name as check
+    from vlmpose_core.agents.registry import check_model_name as check
 
     check(name)
 

@@ -207,7 +207,7 @@ def _check_agent_options(model: str, options: dict, reopened: Path | None) -> No
     a bad value (``--image-policy big``, an unset ``--api-key-env``) is one line before serving; for a
     reopened session, the models it records (their recorded options are not checked: a session is
     browsed without their keys)."""
-    from vlmpose_core.engine.agent import make_agent
+    from vlmpose_core.agents.registry import make_agent
 
     names = [model]
     if reopened is not None:

@@ -130,7 +130,7 @@ def export_recording(session_dir: str | Path, out_dir: str | Path, *, scene: Any
     scene : the loaded scene (default: loaded as the session records it). ``out_dir`` must be
     new or empty, so nothing is overwritten.
     """
-    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.agents.registry import Engine
 
     session_dir, out = Path(session_dir).expanduser(), Path(out_dir).expanduser()
     if not (session_dir / "session.json").is_file():

@@ -13,7 +13,7 @@ Ray (loopback only, no dashboard), and that start-up is inside its wall time. Ea
 configuration runs ``--repeats`` times; medians are printed, with the spread.
 
 3. ``--open6dor N``: peak memory of a run over N Open6DOR V2 task folders made by the project's
-   own fixture generator (:func:`vlmpose_core.open6dor.task.make_task_folder`; ``--open6dor-size``,
+   own fixture generator (``tests/open6dor_fixture.py``: ``make_task_folder``; ``--open6dor-size``,
    small by default, 2160x1440 as Isaac renders them), heuristic agent, on each of
    ``--open6dor-executors``: the peak RSS of the ``vlmpose bench`` process itself (its VmHWM), and
    the peak PSS of its whole process tree (Ray's raylet, GCS and workers included) sampled every
@@ -141,7 +141,7 @@ def overhead(args, suite: Path, tmp: Path) -> None:
 
 def make_open6dor_folders(n: int, root: Path, *, distinct: int = 40, size: tuple[int, int] = (360, 240)) -> None:
     """n Open6DOR V2 folders: ``distinct`` rendered by make_task_folder, the rest hard links of them (disk stays small)."""
-    from vlmpose_core.open6dor.task import make_task_folder
+    from open6dor_fixture import make_task_folder
     from vlmpose_core.scene.assets import Placement, tabletop_scene
 
     t0 = time.monotonic()

@@ -90,7 +90,7 @@ def new_session(folder: Path, iterations: int, *, views: int, size: int) -> Path
 
     Made here rather than with ``vlmpose-viewer --max-iterations``, whose Run setup field stops at 50.
     """
-    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.agents.registry import Engine
     from vlmpose_core.engine.records import LoopConfig
     from vlmpose_core.scene.io import load_scene
 
@@ -103,7 +103,7 @@ def new_session(folder: Path, iterations: int, *, views: int, size: int) -> Path
 
 def session_chain(session: Path) -> list[int]:
     """Step ids of the session's current chain, in timeline order (read without the viewer)."""
-    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.agents.registry import Engine
     from vlmpose_core.scene.io import load_scene
 
     engine = Engine.open(session, scene=load_scene(ROOT / "sample_scenes" / "kitchen.glb"))

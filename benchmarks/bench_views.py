@@ -47,7 +47,7 @@ def cases(n_tasks: int):
 
 def episode(scene, instruction, target, related, preset, views, size):
     from scripted_agent import NO, ROLES, ScriptedAgent, action
-    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.agents.registry import Engine
     from vlmpose_core.engine.records import LoopConfig
 
     evaluations = [{**NO, "Image number": n} for n in range(1, views + 1)]

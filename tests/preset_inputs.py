@@ -31,7 +31,7 @@ def capture(scene_path: str | Path, **config) -> dict[str, dict]:
     """Role -> {"system", "user", "images": [(H, W, 3) uint8]} of the first request of each role."""
     sys.path.insert(0, str(Path(__file__).parent))
     from scripted_agent import ROLES, ScriptedAgent
-    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.agents.registry import Engine
     from vlmpose_core.engine.records import LoopConfig
     from vlmpose_core.scene.io import load_scene
 

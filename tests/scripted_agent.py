@@ -15,7 +15,8 @@ import time
 from pathlib import Path
 from typing import Any, Mapping
 
-from vlmpose_core.engine.agent import AgentReply, AgentRequest, Attempt, register_agent
+from vlmpose_core.agents.registry import register_agent
+from vlmpose_core.engine.agent import AgentReply, AgentRequest, Attempt
 from vlmpose_core.engine.answers import parse_answer
 
 
@@ -80,7 +81,7 @@ def small_config(**changes):
 
 def scripted_engine(scene, answers, *, target="mug", related=("plate",), session_dir=None, **config):
     """(Engine, ScriptedAgent) on ``scene`` with every role played by one scripted agent."""
-    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.agents.registry import Engine
 
     agent = ScriptedAgent(answers)
     engine = Engine.create(scene, "put the mug to the left of the plate", model="scripted",

@@ -27,7 +27,7 @@ def suite(tmp_path_factory):
     fails a target placed between them; axis n: the mug starts at its goal orientation (yawed
     60 degrees) and the reference compares the goal with the delta rotation (the identity).
     """
-    from vlmpose_core.open6dor.task import make_task_folder
+    from open6dor_fixture import make_task_folder
     from vlmpose_core.scene.assets import Placement, tabletop_scene
 
     root = tmp_path_factory.mktemp("o6") / "o6"
@@ -156,7 +156,7 @@ def broken_suite(tmp_path_factory):
     """A real 'behind' task whose depth file is broken, so its run ends in an error before any step:
     the reference scores the missing output/result.json as the target at [0, 0, 0], which is behind
     the box (x 0.445), so under its rules the task succeeds; and one good task beside it."""
-    from vlmpose_core.open6dor.task import make_task_folder
+    from open6dor_fixture import make_task_folder
     from vlmpose_core.scene.assets import Placement, tabletop_scene
 
     root = tmp_path_factory.mktemp("o6err") / "o6"

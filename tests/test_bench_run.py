@@ -165,7 +165,7 @@ def test_ctrl_c_keeps_finished_rows_and_the_next_run_resumes(first_run, tmp_path
 def test_open6dor_task_folders_run_and_are_scored(tmp_path):
     """An Open6DOR V2 folder rendered by our renderer (RGB-D), run by the heuristic, scored by the evaluator."""
     from vlmpose_core.scene.assets import Placement, tabletop_scene
-    from vlmpose_core.open6dor.task import make_task_folder
+    from open6dor_fixture import make_task_folder
 
     scene = tabletop_scene([Placement("mug", 0.15, 0.0), Placement("box", -0.15, 0.05)])
     task = make_task_folder(tmp_path / "o6" / "task_refine_pos" / "left" / "Place_the_mug_left", scene, target="mug",
@@ -189,7 +189,7 @@ def test_open6dor_folders_are_read_as_they_run_and_a_resume_reads_no_finished_on
     import shutil
 
     from vlmpose_core.scene.assets import Placement, tabletop_scene
-    from vlmpose_core.open6dor.task import make_task_folder
+    from open6dor_fixture import make_task_folder
 
     scene = tabletop_scene([Placement("mug", 0.15, 0.0), Placement("box", -0.15, 0.05)])
     tag = tmp_path / "o6" / "task_refine_pos" / "left"
@@ -250,7 +250,7 @@ def test_report_has_an_ablation_table_for_several_configurations():
 def _open6dor_tag(root: Path, names) -> Path:
     """Open6DOR V2 folders ``names`` under ``root`` (copies of one rendered task), their tag folder."""
     from vlmpose_core.scene.assets import Placement, tabletop_scene
-    from vlmpose_core.open6dor.task import make_task_folder
+    from open6dor_fixture import make_task_folder
 
     scene = tabletop_scene([Placement("mug", 0.15, 0.0), Placement("box", -0.15, 0.05)])
     tag = root / "mytag" / "left"

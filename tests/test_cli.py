@@ -49,7 +49,7 @@ def test_run_resumes_a_session_the_viewer_stopped(kitchen_path, tmp_path):
 
     from vlmpose_core.cli.scene_args import scene_args_of
     from vlmpose_core.scene.io import load_scene
-    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.agents.registry import Engine
     from vlmpose_core.engine.records import LoopConfig
 
     out = tmp_path / "s"

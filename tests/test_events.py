@@ -19,7 +19,7 @@ import pytest
 from vlmpose_core.engine import events
 from vlmpose_core.engine.agent import Agent
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.engine.engine import Engine
+from vlmpose_core.agents.registry import Engine
 from vlmpose_core.engine.records import LoopConfig
 from vlmpose_core.scene.io import load_scene, sample_scene_path
 from vlmpose_core.engine.vocab import ROLES

@@ -99,7 +99,7 @@ def check_chain(out: Path, *, one_branch: bool = False) -> list[dict]:
 
 
 def check_readable(out: Path) -> None:
-    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.agents.registry import Engine
 
     engine = Engine.open(out)
     try:

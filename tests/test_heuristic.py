@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from vlmpose_core.engine.agent import AgentRequest, WorldState, make_agent
+from vlmpose_core.agents.registry import make_agent
+from vlmpose_core.engine.agent import AgentRequest, WorldState
 from vlmpose_core.engine.answers import AnswerLimits, parse_answer
 from vlmpose_core.errors import StepError
 from vlmpose_core.geometry.frame import WorldFrame

@@ -172,7 +172,7 @@ def test_a_symlink_in_images_pointing_out_is_never_read(hostile, openai_server, 
     assert "Traceback" not in err and not magenta_sent(openai_server)
     assert rc == 1 and name in err and "outside" in err, err
 
-    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.agents.registry import Engine
     from vlmpose_viewer import engine_ops
 
     engine = Engine.open(hostile)
@@ -285,7 +285,7 @@ def test_a_lock_file_linking_out_creates_nothing_outside(hostile, kitchen_path, 
 def test_the_viewers_glb_export_never_writes_through_a_link_the_session_ships(hostile, record_property):
     hostile_case(record_property, OUTSIDE, "the session ships final_scene.glb.tmp as a link to an outside file: the "
                                            "viewer's Export GLB writes final_scene.glb inside, the outside file intact")
-    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.agents.registry import Engine
     from vlmpose_viewer import engine_ops
 
     victim = hostile.parent / "victim.txt"

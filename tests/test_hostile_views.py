@@ -11,7 +11,7 @@ import pytest
 
 from fault_table import hostile_case
 from vlmpose_core.cli.main import main as cli_main
-from vlmpose_core.engine.engine import Engine
+from vlmpose_core.agents.registry import Engine
 from vlmpose_core.engine.records import LoopConfig
 from vlmpose_core.errors import VlmposeError
 

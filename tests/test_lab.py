@@ -255,7 +255,7 @@ def test_a_damaged_session_is_its_own_error_and_leaves_nothing_behind(recorded, 
 
 
 def test_an_open6dor_task_its_evaluator_skips_leaves_the_steps_unscored(tmp_path):
-    from vlmpose_core.open6dor.task import make_task_folder
+    from open6dor_fixture import make_task_folder
     from vlmpose_core.scene.assets import Placement, tabletop_scene
 
     scene = tabletop_scene([Placement("mug", 0.15, 0.0), Placement("box", -0.15, 0.05)])

@@ -9,7 +9,7 @@ import pytest
 
 from scripted_agent import NO, ROLES, YES, ScriptedAgent, action, scripted_engine, small_config
 from vlmpose_core.errors import StepError, VlmposeError
-from vlmpose_core.engine.engine import Engine
+from vlmpose_core.agents.registry import Engine
 from vlmpose_core.render.renderer import Renderer
 
 
@@ -414,7 +414,7 @@ def test_rewind_checkout_and_override_wait_for_a_running_step(kitchen_scene):
     import pytest
     from scripted_agent import NO, ROLES, ScriptedAgent, action, small_config
     from vlmpose_core.errors import VlmposeError
-    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.agents.registry import Engine
 
     class SlowProposer(ScriptedAgent):
         def answer(self, request):
@@ -440,7 +440,7 @@ def test_rewind_checkout_and_override_wait_for_a_running_step(kitchen_scene):
 
 def test_a_stop_that_comes_too_late_says_so(kitchen_scene):
     from scripted_agent import NO, ROLES, ScriptedAgent, action, small_config
-    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.agents.registry import Engine
 
     class LateStop(Engine):
         def _step(self, flight, *args):
@@ -458,7 +458,7 @@ def test_a_stop_that_comes_too_late_says_so(kitchen_scene):
 
 def test_swapped_names_survive_a_reopen(kitchen_path, tmp_path):
     from vlmpose_core.scene.io import load_scene
-    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.agents.registry import Engine
 
     engine = Engine.create(load_scene(kitchen_path), "put the mug left of the plate", session_dir=tmp_path / "s",
                            scene_args={"scene": str(kitchen_path)})

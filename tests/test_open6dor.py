@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 
 from vlmpose_core.scene import assets
-from vlmpose_core.open6dor import task as open6dor
+import open6dor_fixture as fixture
+from vlmpose_core.open6dor.predictions import write_prediction
+from vlmpose_core.scene.io.open6dor_task import load_task, render_camera
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.render.renderer import Renderer
 from vlmpose_core.scene.rgbd import load_rgbd
@@ -28,7 +30,7 @@ def _scene():
 def task(tmp_path_factory):
     root = tmp_path_factory.mktemp("open6dor")
     d = root / "task_refine_6dof" / "left" / "Place_the_mug_to_the_left_of_the_box" / "20240101-000000_no_interaction"
-    open6dor.make_task_folder(d, _scene(), target="mug", references=["box"], position_tag="left",
+    fixture.make_task_folder(d, _scene(), target="mug", references=["box"], position_tag="left",
                               rotation_instruction="the mug stays upright.", size=SIZE)
     return d
 
@@ -48,7 +50,7 @@ def test_folder_has_the_open6dor_layout(task):
     assert "to the left of the box" in cfg["instruction"]
     # every object sits on the 0.3 m table in front of the camera
     pos = np.array([r[:3] for r in cfg["init_obj_pos"]])
-    assert np.all(np.abs(pos[:, 0] - 0.5) < 0.25) and np.all(pos[:, 2] > open6dor.TABLE_TOP_Z)
+    assert np.all(np.abs(pos[:, 0] - 0.5) < 0.25) and np.all(pos[:, 2] > fixture.TABLE_TOP_Z)
 
 
 def test_load_task_lifts_into_the_benchmark_frame(task):
@@ -59,10 +61,10 @@ def test_load_task_lifts_into_the_benchmark_frame(task):
     assert scene.metadata["open6dor"]["target"] == "mug"
     assert "mug" in scene.metadata["instruction"]
     table_z = np.median(scene["table"].world_vertices()[:, 2])
-    assert abs(table_z - open6dor.TABLE_TOP_Z) < 0.004
+    assert abs(table_z - fixture.TABLE_TOP_Z) < 0.004
     # each lifted centroid matches the visible surface of the mesh seen by the same camera
-    world = open6dor.to_benchmark_world(_scene())
-    cam = open6dor.render_camera(*SIZE)
+    world = fixture.to_benchmark_world(_scene())
+    cam = render_camera(*SIZE)
     with Renderer(world) as r:
         view = r.render([cam], number_views=False)[0]
     for name in ("mug", "box", "ball"):
@@ -73,7 +75,7 @@ def test_load_task_lifts_into_the_benchmark_frame(task):
         assert np.linalg.norm(scene[name].pose[:3, 3] - truth) < 0.01, name
     # the mug is left of the box: -y in this frame (+y is right)
     assert scene["mug"].pose[1, 3] < scene["box"].pose[1, 3]
-    generic = open6dor.load_task(task, names="generic")
+    generic = load_task(task, names="generic")
     assert sorted(generic.movable_names) == ["object_1", "object_2", "object_3"]
 
 
@@ -90,21 +92,21 @@ def _result(scene, dy, angle_deg=0.0):
 def test_write_prediction_is_scored_by_the_open6dor_evaluator(task):
     from vlmpose_core.open6dor.evaluate import score_task_folder
 
-    scene = open6dor.load_task(task)
-    path = open6dor.write_prediction(task, _result(scene, -0.2))
+    scene = load_task(task)
+    path = write_prediction(task, _result(scene, -0.2))
     out = json.loads(path.read_text())
     assert path == task / "output" / "result.json"
     assert np.allclose(out["target_position"], scene["mug"].pose[:3, 3] + [0, -0.2, 0], atol=1e-6)
     assert np.allclose(out["transform_matrix"], np.eye(3))
     line = score_task_folder(task)
     assert line["track"] == "6dof" and line["position_success"] and line["rotation_success"] and line["success"]
-    open6dor.write_prediction(task, _result(scene, +0.3))  # to the right: wrong side
+    write_prediction(task, _result(scene, +0.3))  # to the right: wrong side
     assert score_task_folder(task)["position_success"] is False
-    open6dor.write_prediction(task, _result(scene, -0.2, angle_deg=90))  # lying down: not upright
+    write_prediction(task, _result(scene, -0.2, angle_deg=90))  # lying down: not upright
     line = score_task_folder(task)
     assert line["position_success"] and not line["rotation_success"]
     assert line["rotation_deviation_deg"] == pytest.approx(90, abs=0.5)
-    assert open6dor.write_prediction(task, {"status": "error", "final_pose": None, "initial_pose": None}) is None
+    assert write_prediction(task, {"status": "error", "final_pose": None, "initial_pose": None}) is None
 
 
 def test_vlmpose_run_heuristic_writes_a_scored_prediction(tmp_path_factory):
@@ -112,7 +114,7 @@ def test_vlmpose_run_heuristic_writes_a_scored_prediction(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("o6run")
     d = root / "task_refine_pos" / "left" / "Place_the_mug_to_the_left_of_the_box" / "run"
-    open6dor.make_task_folder(d, _scene(), target="mug", references=["box"], position_tag="left", size=SIZE)
+    fixture.make_task_folder(d, _scene(), target="mug", references=["box"], position_tag="left", size=SIZE)
     instruction = json.loads((d / "task_config_new5.json").read_text())["instruction"]
     # no --instruction: a task folder carries its own
     proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "run", "--scene", str(d),
@@ -137,19 +139,19 @@ def test_bad_task_folders(tmp_path, task):
     (tmp_path / "bad").mkdir()
     (tmp_path / "bad" / "task_config_new5.json").write_text(json.dumps({"instruction": "x"}))
     with pytest.raises(VlmposeError, match="init_obj_pos must be a list"):
-        open6dor.load_task(tmp_path / "bad")
+        load_task(tmp_path / "bad")
     d = tmp_path / "nodepth"
     d.mkdir()
     for f in ("task_config_new5.json", "isaac_render-rgb-0-1.png"):
         (d / f).write_bytes((task / f).read_bytes())
     np.save(d / "isaac_render-depth-0-1.npy", np.full((SIZE[1], SIZE[0]), -np.inf, np.float32))
     with pytest.raises(VlmposeError, match="no valid depth"):
-        open6dor.load_task(d)
+        load_task(d)
     np.save(d / "isaac_render-depth-0-1.npy", np.full((10, 10), -1.0, np.float32))
     with pytest.raises(VlmposeError, match="same size"):
-        open6dor.load_task(d)
+        load_task(d)
     with pytest.raises(VlmposeError, match=r"\+z up"):
-        open6dor.load_task(task, up="+y")
+        load_task(task, up="+y")
 
 
 def test_a_small_table_above_a_large_floor_is_the_support(tmp_path):
@@ -164,11 +166,11 @@ def test_a_small_table_above_a_large_floor_is_the_support(tmp_path):
     pose = np.eye(4)
     pose[1, 3] = -0.01
     scene.objects.append(SceneObject(name="floor", kind="mesh", pose=pose, mesh=floor, scenery=True))
-    d = open6dor.make_task_folder(tmp_path / "t", scene, target="mug", references=["box"], position_tag="left",
+    d = fixture.make_task_folder(tmp_path / "t", scene, target="mug", references=["box"], position_tag="left",
                                   size=SIZE)
-    lifted = open6dor.load_task(d)
+    lifted = load_task(d)
     assert sorted(lifted.movable_names) == ["box", "mug"] and not lifted.warnings
-    assert abs(np.median(lifted["table"].world_vertices()[:, 2]) - open6dor.TABLE_TOP_Z) < 0.004
+    assert abs(np.median(lifted["table"].world_vertices()[:, 2]) - fixture.TABLE_TOP_Z) < 0.004
 
 
 def test_rotation_task_scores_the_final_orientation_not_the_delta(tmp_path):
@@ -179,31 +181,20 @@ def test_rotation_task_scores_the_final_orientation_not_the_delta(tmp_path):
     # (a second object: the evaluator in this tree wants two init_obj_pos rows; see the report)
     scene = assets.tabletop_scene([assets.Placement("box", 0.2, -0.1), assets.Placement("mug", 0.0, 0.0, rest="side")])
     d = tmp_path / "task_refine_rot" / "upright" / "mug_upright" / "run"
-    m = open6dor.to_benchmark_world(scene)["mug"].pose[:3, :3]  # lying on its side
+    m = fixture.to_benchmark_world(scene)["mug"].pose[:3, :3]  # lying on its side
     r_goal = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # the mug's own up (+y) along world +z
-    open6dor.make_task_folder(d, scene, target="mug", position_tag=None, rotation_instruction="it stands upright.",
+    fixture.make_task_folder(d, scene, target="mug", position_tag=None, rotation_instruction="it stands upright.",
                               goal_quat=Rotation.from_matrix(r_goal).as_quat().tolist(), size=SIZE)
     cfg = json.loads((d / "task_config_new5.json").read_text())
     assert cfg["position_tag"] is None and cfg["instruction"] == "it stands upright."
-    lifted = open6dor.load_task(d)
+    lifted = load_task(d)
     assert sorted(lifted.movable_names) == ["box", "mug"]
     assert lifted.metadata["instruction"] == "Pick the mug. it stands upright."
     init = lifted["mug"].pose
     for rot, ok in ((r_goal @ m.T, True), (np.eye(3), False)):
         delta = np.eye(4)
         delta[:3, :3] = rot
-        open6dor.write_prediction(d, {"initial_pose": init.tolist(), "final_pose": (delta @ init).tolist(),
+        write_prediction(d, {"initial_pose": init.tolist(), "final_pose": (delta @ init).tolist(),
                                       "delta": delta.tolist()})
         line = score_task_folder(d)
         assert line["track"] == "rotation" and line["rotation_success"] is ok, line
-
-
-def test_make_task_command(tmp_path, capsys, sample_scene_paths):
-    scene = str(sample_scene_paths["tabletop_position"])
-    out = tmp_path / "task_refine_pos" / "left" / "demo"
-    assert open6dor.main([str(out), "--scene", scene, "--target", "mug", "--reference", "bowl", "--tag", "left",
-                          "--size", "240x160"]) == 0
-    assert (out / "task_config_new5.json").is_file() and (out / "isaac_render-depth-0-1.npy").is_file()
-    assert open6dor.main([str(tmp_path / "x"), "--scene", scene, "--target", "cup", "--reference", "mug", "--tag",
-                          "left"]) == 1
-    assert "no object named 'cup'" in capsys.readouterr().err

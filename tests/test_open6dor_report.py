@@ -17,7 +17,7 @@ def _cell(rate):
 
 
 def test_open6dor_report_uses_the_papers_table_layout(tmp_path):
-    from vlmpose_core.open6dor.task import make_task_folder
+    from open6dor_fixture import make_task_folder
     from vlmpose_core.scene.assets import Placement, tabletop_scene
 
     root = tmp_path / "open6dor"

@@ -13,7 +13,7 @@ import pytest
 import scripted_agent  # noqa: F401  (registers the "scripted" agent the command line runs)
 from preset_inputs import ANSWERS, CONFIG, SCENES, capture, read_fixture
 from vlmpose_core.cli.main import main as cli_main
-from vlmpose_core.engine.engine import Engine
+from vlmpose_core.agents.registry import Engine
 from vlmpose_core.engine.records import LoopConfig
 
 

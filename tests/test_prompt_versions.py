@@ -9,7 +9,7 @@ import pytest
 
 from scripted_agent import NO, ROLES, YES, ScriptedAgent, action, scripted_engine
 from vlmpose_core.cli.main import main as cli_main
-from vlmpose_core.engine.engine import Engine
+from vlmpose_core.agents.registry import Engine
 from vlmpose_core.engine.prompts import default_template, template_version
 
 

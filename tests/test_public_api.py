@@ -49,3 +49,29 @@ def test_import_is_lazy_and_every_exported_name_resolves():
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "[]"
     assert (ROOT / "vlmpose_core" / "py.typed").is_file()
+
+
+def test_an_engine_makes_its_agents_with_the_factory_it_is_handed():
+    import pytest
+
+    from vlmpose_core import Engine, LoopConfig, VlmposeError, load_scene, make_agent
+    from vlmpose_core.engine.agent import AgentFactory
+    from vlmpose_core.engine.engine import Engine as BareEngine
+
+    scene = load_scene(ROOT / "sample_scenes" / "kitchen.glb")
+    asked: list[str] = []
+
+    def factory(name, **options):
+        asked.append(name)
+        return make_agent("heuristic", **options)
+
+    config = LoopConfig(views=2, size=64, max_iterations=1)
+    engine = BareEngine.create(scene, "Put the teacup behind the bowl", model="my-model", config=config,
+                               agent_factory=AgentFactory(make=factory))
+    engine.step()
+    assert asked == ["my-model"] and engine.models["view_choice"]["model"] == "my-model"
+    bare = BareEngine.create(scene, "Put the teacup behind the bowl", config=config)  # the engine layer knows no agent
+    with pytest.raises(VlmposeError, match="no agent factory") as refused:
+        bare.step()
+    assert "\n" not in str(refused.value)
+    assert Engine.create(scene, "Put the teacup behind the bowl", config=config).agent("proposer").name == "heuristic"

@@ -3,7 +3,7 @@
 import numpy as np
 
 from scripted_agent import NO, ROLES, YES, ScriptedAgent, action, small_config
-from vlmpose_core.engine.engine import Engine
+from vlmpose_core.agents.registry import Engine
 from vlmpose_core.geometry.pose import action_delta, axis_length
 
 

@@ -16,7 +16,7 @@ from openai_server import openai_server  # noqa: F401  (fixture: loopback OpenAI
 from scripted_agent import NO, ROLES, YES, action, scripted_engine
 from vlmpose_core.cli.main import main as cli_main
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.engine.engine import Engine
+from vlmpose_core.agents.registry import Engine
 from vlmpose_core.engine.session import Session
 from vlmpose_core.engine.session_header import SESSION_VERSION
 
@@ -200,7 +200,7 @@ def test_step_error_exits_non_zero_and_a_rerun_retries_it(kitchen_path, tmp_path
 
 def test_open6dor_task_gets_its_prediction(sample_scene_paths, tmp_path):
     from vlmpose_core.scene.io import load_scene
-    from vlmpose_core.open6dor.task import make_task_folder
+    from open6dor_fixture import make_task_folder
 
     scene = load_scene(sample_scene_paths["tabletop_position"])
     task = make_task_folder(tmp_path / "task", scene, target="box", references=["bowl"], position_tag="left",

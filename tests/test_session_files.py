@@ -16,7 +16,7 @@ import pytest
 
 from vlmpose_core.cli.main import main as cli_main
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.engine.engine import Engine
+from vlmpose_core.agents.registry import Engine
 from vlmpose_core.engine.records import LoopConfig
 from vlmpose_core.engine.session import Session
 from vlmpose_core.engine.session_scene import scene_hash
@@ -259,7 +259,7 @@ def test_a_changed_scene_is_refused_with_both_hashes(kitchen_path, sample_scene_
 
 def test_an_open6dor_task_resumes_and_embeds_although_its_prediction_was_written(sample_scene_paths, tmp_path):
     from vlmpose_core.scene.io import load_scene
-    from vlmpose_core.open6dor.task import make_task_folder
+    from open6dor_fixture import make_task_folder
 
     task = make_task_folder(tmp_path / "task", load_scene(sample_scene_paths["tabletop_position"]), target="box",
                             references=["bowl"], position_tag="left", size=(360, 240))
@@ -307,7 +307,7 @@ def test_a_write_that_fails_part_way_leaves_steps_whole(session_copy):
 
 def test_a_session_kept_inside_its_scene_folder_resumes(sample_scene_paths, tmp_path):
     from vlmpose_core.scene.io import load_scene
-    from vlmpose_core.open6dor.task import make_task_folder
+    from open6dor_fixture import make_task_folder
 
     task = make_task_folder(tmp_path / "task", load_scene(sample_scene_paths["tabletop_position"]), target="box",
                             references=["bowl"], position_tag="left", size=(360, 240))

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from vlmpose_core.scene.io import load_scene, sample_scene_path
-from vlmpose_core.engine.engine import Engine
+from vlmpose_core.agents.registry import Engine
 
 FIXTURE = Path(__file__).parent / "fixtures" / "session_v1"
 

@@ -355,7 +355,7 @@ class _SlowAgent:
     """The heuristic agent, but each answer takes ``delay`` seconds (a model call in flight)."""
 
     def __init__(self, delay: float) -> None:
-        from vlmpose_core.engine.agent import make_agent
+        from vlmpose_core.agents.registry import make_agent
 
         self.inner, self.delay, self.name = make_agent("heuristic"), delay, "slowtest"
 
@@ -367,7 +367,7 @@ class _SlowAgent:
 
 
 def test_run_status_busy_controls_two_tabs_errors_and_reset(session):
-    from vlmpose_core.engine.agent import register_agent
+    from vlmpose_core.agents.registry import register_agent
 
     register_agent("slowtest")(lambda name="slowtest", arg=None, **_: _SlowAgent(1.2))
     app = start_app(session)
@@ -611,7 +611,7 @@ class _BlockingAgent:
     """The heuristic agent, but each answer waits for ``_RELEASE`` (up to 60 s): a long model call."""
 
     def __init__(self) -> None:
-        from vlmpose_core.engine.agent import make_agent
+        from vlmpose_core.agents.registry import make_agent
 
         self.inner, self.name, self.returned = make_agent("heuristic"), "blocktest", 0
 
@@ -626,7 +626,7 @@ class _BlockingAgent:
 def test_stop_abandons_the_call_in_flight_pause_says_it_waits_and_step_resumes(session):
     import threading
 
-    from vlmpose_core.engine.agent import register_agent
+    from vlmpose_core.agents.registry import register_agent
 
     global _RELEASE
     _RELEASE = threading.Event()

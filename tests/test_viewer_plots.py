@@ -28,7 +28,7 @@ COST = "Cumulative cost (USD): no model reported a cost"  # the heuristic's
 @pytest.fixture(scope="module")
 def chain(tmp_path_factory):
     """The chain of a finished heuristic run (two actions, each -90 degrees about world y)."""
-    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.agents.registry import Engine
     from vlmpose_core.engine.records import LoopConfig
     from vlmpose_core.scene.io import load_scene, sample_scene_path
 

@@ -247,7 +247,7 @@ def test_status_clears_a_stale_error_after_a_model_change_and_reset_answers_at_o
 
 def test_step_list_is_a_window_around_the_selection(tmp_path):
     """With many steps the list shows a few rows around the selected step, named by the records' ids."""
-    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.agents.registry import Engine
     from vlmpose_core.engine.records import LoopConfig
     from vlmpose_core.scene.io import load_scene
     from vlmpose_viewer.state import branch_tree_html, step_list_html

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from scripted_agent import NO, ROLES, ScriptedAgent, action
-from vlmpose_core.engine.engine import Engine
+from vlmpose_core.agents.registry import Engine
 from vlmpose_core.engine.records import LoopConfig
 from vlmpose_core.geometry.frame import AXIS_COLORS_RGB
 from vlmpose_core.render.overlay import axis_arrows, end_on, view_caption

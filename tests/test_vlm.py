@@ -326,7 +326,7 @@ def test_cli_and_agent_modules_do_not_import_litellm():
 
 
 def test_make_agent_routes_litellm_names_with_options(openai_server):
-    from vlmpose_core.engine.agent import make_agent
+    from vlmpose_core.agents.registry import make_agent
 
     openai_server.script(Reply('{"Image number": 1, "Reasoning": "all objects visible"}'))
     agent = make_agent("openai/test-vlm", api_base=openai_server.url, max_images=1, unrelated_option=3)

@@ -4,7 +4,7 @@ import json
 import time
 
 from scripted_agent import NO, ROLES, ScriptedAgent, action
-from vlmpose_core.engine.engine import Engine
+from vlmpose_core.agents.registry import Engine
 from vlmpose_core.engine.records import LoopConfig
 from vlmpose_viewer.worker import EngineWorker
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 from typing import Any
 
 from vlmpose_core.errors import StepError
-from vlmpose_core.engine.agent import AgentReply, AgentRequest, register_agent
+from vlmpose_core.engine.agent import AgentReply, AgentRequest
 
 
 class HumanAgent:
@@ -27,6 +27,5 @@ class HumanAgent:
                         "answer it in the viewer, or choose a model with --model")
 
 
-@register_agent("human")
 def make_human(name: str = "human", arg: str | None = None, **options: Any) -> HumanAgent:
     return HumanAgent(name=name)

@@ -2,7 +2,7 @@
 
 ``vlmpose bench --rpm N --tpm N`` installs one limiter per process (:func:`install`):
 an in-process :class:`LocalLimits` for the local executor, or a client of one Ray actor that
-every worker process asks (``vlmpose_core.bench.ray_pool``), so the limits hold for the whole
+every worker process asks (the benchmark's Ray pool), so the limits hold for the whole
 pool however many processes it has. :class:`vlmpose_core.agents.vlm.LiteLLMAgent` asks
 :func:`installed` before each HTTP attempt, reports the tokens a call used, and reports a
 429's ``Retry-After``, which pauses the model for every caller, not just the one that got it (in a

@@ -16,7 +16,7 @@ from typing import Any
 
 from vlmpose_core.engine.answers import parse_answer
 from vlmpose_core.errors import AnswerError, StepError, VlmposeError
-from vlmpose_core.engine.agent import AgentReply, AgentRequest, Attempt, register_agent
+from vlmpose_core.engine.agent import AgentReply, AgentRequest, Attempt
 
 _ROLE_OF_KIND = {"select_view": "view_choice", "select_target": "target_selection", "evaluate": "evaluator",
                  "propose": "proposer"}
@@ -87,7 +87,6 @@ class ReplayAgent:
         return AgentReply(answer=parsed, raw=raw, attempts=[Attempt(raw=raw, seconds=0.0)], model=self.name)
 
 
-@register_agent("replay")
 def make_replay(name: str, arg: str | None = None, **_options: Any) -> ReplayAgent:
     if not arg:
         raise VlmposeError("'replay' needs a session folder: --model replay:<session dir>")

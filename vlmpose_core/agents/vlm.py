@@ -77,7 +77,7 @@ from vlmpose_core.agents.image_policy import PreparedImage, check_request_fits, 
 from vlmpose_core.agents.local_server import is_local_server
 from vlmpose_core.agents.vlm_messages import (check_kept, chat_messages, one_line, reask_turns, select_images,
                                               vlm_template)
-from vlmpose_core.engine.agent import BUILTIN_AGENTS, AgentReply, AgentRequest, Attempt, ImageInput
+from vlmpose_core.engine.agent import AgentReply, AgentRequest, Attempt, ImageInput
 from vlmpose_core.engine.answers import AnswerError, answer_text, parse_answer, response_schema
 from vlmpose_core.errors import StepError, VlmposeError
 from vlmpose_core.secrets import check_api_key_env, redact
@@ -110,17 +110,12 @@ def litellm_module() -> Any:
 
 
 _IMPORTING: list[threading.Thread] = []
-"""The background litellm import started by :func:`import_litellm_in_background`, if any."""
+"""The background litellm import started by :func:`start_litellm_import`, if any."""
 
-def import_litellm_in_background(model: str) -> threading.Thread | None:
-    """Start importing litellm on a daemon thread (3.5 s on an idle machine) if ``model`` will need it.
 
-    A command calls this first thing, so the import runs while it checks its arguments and opens
-    its inputs; the first call then finds litellm loaded (or waits for the import in progress).
-    Returns the thread, or None for the built-in agents.
-    """
-    if model.split(":", 1)[0] in BUILTIN_AGENTS:  # the built-in agents never load litellm
-        return None
+def start_litellm_import() -> threading.Thread:
+    """Start importing litellm on a daemon thread (3.5 s on an idle machine); see
+    ``registry.import_litellm_in_background``, which starts it only for a model that needs litellm."""
 
     def load() -> None:
         try:

@@ -112,7 +112,7 @@ def score_synthetic(ref: TaskRef, scene, poses: dict, *, physical: bool = True) 
 def _score_open6dor(ref: TaskRef, result_json: dict, session_dir: Path,
                     rules: str = "corrected") -> tuple[Score, dict | None, dict]:
     """(score under ``rules``, no physical check, the verdicts under every rules with ``why`` they differ)."""
-    from vlmpose_core.open6dor.task import write_prediction
+    from vlmpose_core.open6dor.predictions import write_prediction
 
     path = write_prediction(session_dir, result_json)
     pred = None if path is None else json.loads(Path(path).read_text())
@@ -248,7 +248,7 @@ def run_task(ref: TaskRef, cfg: BenchConfig, session_dir: Path, stop: threading.
     evaluator error all become a row with ``status: "error"`` and the reason.
     """
     from vlmpose_core.scene.io import load_scene
-    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.agents.registry import Engine
 
     t0 = time.monotonic()
     engine = None

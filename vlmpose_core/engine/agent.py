@@ -6,7 +6,8 @@ geometry instead of pixels) and gets back an :class:`AgentReply` (the parsed ans
 raw text, and one :class:`Attempt` per model call, re-asks included).
 
 Model names (docs/contracts.md): litellm names (``gpt-5.2``, ``openai/<name>`` with an api base,
-``ollama/<name>`` ...) and the built-ins ``heuristic``, ``human``, ``replay:<session dir>``.
+``ollama/<name>`` ...) and the built-ins ``heuristic``, ``human``, ``replay:<session dir>``; the engine
+turns a name into an agent through the :class:`AgentFactory` its caller hands it.
 """
 
 from __future__ import annotations
@@ -160,67 +161,28 @@ def agent_name(agent: Any) -> str:
     return str(getattr(agent, "name", "") or type(agent).__name__)
 
 
-AgentFactory = Callable[..., Agent]
-_REGISTRY: dict[str, AgentFactory] = {}
+def _no_builtins(name: str) -> bool:
+    return False
 
 
-def register_agent(prefix: str) -> Callable[[AgentFactory], AgentFactory]:
-    """Register a built-in agent factory for names equal to ``prefix`` or ``prefix:<arg>``."""
-
-    def deco(factory: AgentFactory) -> AgentFactory:
-        _REGISTRY[prefix] = factory
-        return factory
-
-    return deco
+def _no_agent_for(name: str, **options: Any) -> Agent:
+    raise VlmposeError(f"no agent for the model name '{name}': this engine was given no agent factory; pass "
+                       "agent_factory=..., use vlmpose_core.Engine (built-in agents and litellm), or give the "
+                       "role an Agent object")
 
 
-def is_builtin(name: str) -> bool:
-    """True for the names of built-in (registered) agents: ``heuristic``, ``human``, ``replay:DIR`` ..."""
-    _load_builtins()
-    prefix, _, arg = name.partition(":")
-    return prefix in _REGISTRY and (bool(arg) or prefix == name)
+@dataclass(frozen=True)
+class AgentFactory:
+    """How an engine turns a model name into an :class:`Agent`; the engine layer knows no agent, so its
+    callers hand it one (the built-ins and litellm: ``vlmpose_core.Engine`` has them).
 
-
-def check_model_name(name: str) -> None:
-    """Raise VlmposeError for a name that is neither built in nor routable by litellm (no network call)."""
-    if is_builtin(name):
-        return
-    import vlmpose_core.offline  # noqa: F401  (litellm must use its bundled cost map)
-    import litellm
-
-    litellm.suppress_debug_info = True
-    try:
-        litellm.get_llm_provider(name)
-    except Exception:  # noqa: BLE001 - litellm raises BadRequestError for an unknown provider
-        raise VlmposeError(f"'{name}' is not a model name litellm can route; use a built-in (heuristic, human, "
-                           "replay:DIR), a known name such as gpt-5.2, or 'provider/name', e.g. "
-                           "openai/<served-name> with an API base") from None
-
-
-BUILTIN_AGENTS = {"heuristic": "vlmpose_core.agents.heuristic", "human": "vlmpose_core.agents.human",
-                  "replay": "vlmpose_core.agents.replay"}
-"""Built-in agent name -> the module that registers it (loaded by name on first use, so this
-contract does not import the agents, which sit in the layer above it)."""
-LITELLM_AGENT = "vlmpose_core.agents.vlm"
-"""The module of :class:`LiteLLMAgent`, which plays every name litellm can route."""
-
-
-def make_agent(name: str, **options: Any) -> Agent:
-    """Agent for a model name: a built-in (``heuristic``, ``human``, ``replay:DIR``) or litellm.
-
-    ``options`` are passed to the factory (e.g. ``api_base``, ``api_key_env``, ``timeout``).
+    make : ``make(name, **options) -> Agent``.
+    is_builtin : True for names that call no service, whose recorded routing options are not asked for.
     """
-    import importlib
 
-    if is_builtin(name):
-        prefix, _, arg = name.partition(":")
-        return _REGISTRY[prefix](name=name, arg=arg or None, **options)
-    module = importlib.import_module(LITELLM_AGENT)  # imported lazily: litellm costs seconds at import
-    return module.LiteLLMAgent(name=name, **options)
+    make: Callable[..., Agent]
+    is_builtin: Callable[[str], bool] = _no_builtins
 
 
-def _load_builtins() -> None:
-    import importlib
-
-    for module in BUILTIN_AGENTS.values():
-        importlib.import_module(module)
+NO_AGENT_FACTORY = AgentFactory(make=_no_agent_for)
+"""The factory of an engine given none: it makes no agent (every role needs an Agent object)."""

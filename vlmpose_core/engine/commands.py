@@ -9,7 +9,7 @@ import re
 from typing import Any, Mapping
 
 from vlmpose_core.engine import events as ev
-from vlmpose_core.engine.agent import Agent, agent_name, make_agent
+from vlmpose_core.engine.agent import Agent, agent_name
 from vlmpose_core.engine.answers import AnswerLimits, AnyAnswer
 from vlmpose_core.engine.records import LoopConfig, StepRecord
 from vlmpose_core.engine.session_header import agent_options_for_disk, routing_words, without_routing
@@ -27,7 +27,8 @@ class EngineCommands:
         """The agent playing ``role`` (made from the model in use on first use)."""
         if role not in self._agents:
             self.check_routing(role)
-            self._agents[role] = make_agent(self._log_state.models[role].model, **self._agent_options(role))
+            model = self._log_state.models[role].model
+            self._agents[role] = self._agent_factory.make(model, **self._agent_options(role))
         return self._agents[role]
 
     @locked

@@ -42,10 +42,10 @@ from __future__ import annotations
 
 import threading
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, ClassVar, Mapping
 
 from vlmpose_core.engine import events as ev
-from vlmpose_core.engine.agent import Agent, agent_name
+from vlmpose_core.engine.agent import NO_AGENT_FACTORY, Agent, AgentFactory, agent_name
 from vlmpose_core.engine.chain import ChainState
 from vlmpose_core.engine.commands import EngineCommands
 from vlmpose_core.engine.events import LogState, ModelSpec, apply_event
@@ -71,12 +71,17 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
     models : role -> ``{"model": name, "options": {...}}`` (what the session records).
     target, related : given names skip selection (checked against the scene).
     session : a :class:`vlmpose_core.engine.session.Session` to write to (None: in memory only).
+    agent_factory : makes the agents of model names (default: the class's :attr:`agent_factory`).
     """
+
+    agent_factory: ClassVar[AgentFactory] = NO_AGENT_FACTORY
+    """The factory of engines given none; this class makes no agents (``vlmpose_core.Engine`` makes the
+    built-in ones and litellm's)."""
 
     def __init__(self, scene, instruction: str, *, models: Mapping[str, Mapping[str, Any]],
                  agents: Mapping[str, Agent] | None = None, config: LoopConfig | None = None,
                  target: str | None = None, related: list[str] | tuple[str, ...] = (),
-                 session=None, prompts=None) -> None:
+                 session=None, prompts=None, agent_factory: AgentFactory | None = None) -> None:
         from vlmpose_core.engine.prompts import PromptSet
 
         if not str(instruction).strip():
@@ -85,6 +90,7 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         self.frame = scene.frame
         self.instruction = str(instruction)
         self.session = session
+        self._agent_factory = agent_factory or type(self).agent_factory
         self._agents: dict[str, Agent] = dict(agents or {})
         self._given_agents = dict(agents or {})  # the caller's agent objects; a replayed set_agent keeps them
         self._runtime_options: dict[str, dict[str, Any]] = {}  # role -> options not recorded (a key, an object)
@@ -203,11 +209,11 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
                agents: Mapping[str, Agent] | None = None, config: LoopConfig | None = None,
                target: str | None = None, related: list[str] | tuple[str, ...] = (),
                session_dir: str | Path | None = None, scene_args: Mapping[str, Any] | None = None,
-               prompt_dir: str | Path | None = None) -> "Engine":
+               prompt_dir: str | Path | None = None, agent_factory: AgentFactory | None = None) -> "Engine":
         """New engine (and a new session folder when ``session_dir`` is given).
 
         model : model name for every role; ``role_models`` overrides per role.
-        agent_options : passed to ``make_agent`` (api_base, api_key_env, timeout, ...).
+        agent_options : passed to the agent factory (api_base, api_key_env, timeout, ...).
         scene_args : how to load the scene again (``cli.scene_args.add_scene_arguments`` dests), for reopening.
         """
         from vlmpose_core.engine.prompts import PromptSet
@@ -217,7 +223,7 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         models = {role: {"model": (role_models or {}).get(role, model), "options": options} for role in ROLES}
         prompts = PromptSet(directory=prompt_dir)
         engine = cls(scene, instruction, models=models, agents=agents, config=config, target=target,
-                     related=related, prompts=prompts)
+                     related=related, prompts=prompts, agent_factory=agent_factory)
         if session_dir is not None:
             engine.session = Session.create(Path(session_dir), engine._session_header(scene_args, prompt_dir,
                                                                                       Path(session_dir)))
@@ -234,7 +240,8 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
 
     @classmethod
     def open(cls, session_dir: str | Path, *, scene=None, agents: Mapping[str, Agent] | None = None,
-             agent_options: Mapping[str, Any] | None = None, prompt_dir: str | Path | None = None) -> "Engine":
+             agent_options: Mapping[str, Any] | None = None, prompt_dir: str | Path | None = None,
+             agent_factory: AgentFactory | None = None) -> "Engine":
         """Reopen a session folder: same state, same branches; a step in flight at a crash is pending again.
 
         scene : the loaded scene (default: loaded again from the recorded scene arguments); objects
@@ -272,7 +279,7 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         engine = cls(scene, head["instruction"], models=models, agents=agents,
                      config=LoopConfig.from_json(head["config"]), target=originals.get(target, target),
                      related=[originals.get(n, n) for n in head.get("related") or []], session=None,
-                     prompts=PromptSet(directory=prompt_dir))
+                     prompts=PromptSet(directory=prompt_dir), agent_factory=agent_factory)
         for event in legacy:
             engine._apply(event)
         reach = pose_reach(scene)
@@ -290,7 +297,8 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         for role in ROLES:  # e.g. a longer timeout for this process; never recorded
             engine._runtime_options[role] = dict(agent_options or {})
         engine._routing_to_confirm = {role: options for role, options in
-                                      routing_not_given(engine.models, agent_options or {}).items()
+                                      routing_not_given(engine.models, agent_options or {},
+                                                        engine._agent_factory.is_builtin).items()
                                       if role not in engine._given_agents}
         engine.session = session
         return engine

@@ -7,11 +7,10 @@ the field; :func:`clean_header` is what every header write goes through.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 from pydantic import BaseModel, ConfigDict, ValidationError
 
-from vlmpose_core.engine.agent import is_builtin
 from vlmpose_core.engine.records import RECORDED_BEFORE, LoopConfig
 from vlmpose_core.engine.session_files import MAX_HEADER_BYTES, json_value, read_limited
 from vlmpose_core.engine.vocab import ROLES
@@ -39,9 +38,11 @@ def without_routing(options: Mapping[str, Any]) -> dict[str, Any]:
     return {key: value for key, value in options.items() if key not in ROUTING_OPTIONS}
 
 
-def routing_not_given(models: Mapping[str, Mapping[str, Any]], given: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+def routing_not_given(models: Mapping[str, Mapping[str, Any]], given: Mapping[str, Any],
+                      is_builtin: Callable[[str], bool]) -> dict[str, dict[str, Any]]:
     """Role -> {routing option: recorded value} for each routing option a role's recorded options hold
-    and ``given`` (this process's options) does not; built-in agents (heuristic ...) call nothing, so skipped."""
+    and ``given`` (this process's options) does not; built-in agents (``is_builtin``: heuristic ...) call
+    nothing, so skipped."""
     missing: dict[str, dict[str, Any]] = {}
     for role, spec in models.items():
         if is_builtin(str(spec.get("model", ""))):

@@ -4,7 +4,7 @@ Cameras follow the OpenCV convention: camera x right, y down, z forward; ``cam_t
 is (4, 4) float64 in metres; intrinsics are in pixels, and the pixel in row ``r``,
 column ``c`` is centred at ``(u, v) = (c, r)``, so ``round(uv)`` picks the pixel a point
 falls in. ``cameras.json`` stores a list of :meth:`Camera.to_json` dicts. The cameras that
-frame a scene's objects (the orbit views) are built in :mod:`vlmpose_core.render.framing`.
+frame a scene's objects (the orbit views) are built by the render layer.
 """
 
 from __future__ import annotations

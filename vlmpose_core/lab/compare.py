@@ -317,7 +317,7 @@ def run_compare(sources: Sequence[str | Path], *, role: str, prompts_dir: str | 
     that is not a session or bench folder, or SOURCEs with no steps of ``role``; after writing
     what finished, when the model stops answering.
     """
-    from vlmpose_core.engine.agent import make_agent
+    from vlmpose_core.agents.registry import make_agent
     from vlmpose_core.engine.prompts import PromptSet
     from vlmpose_core.engine.vocab import ROLES
     from vlmpose_core.lab.sources import session_folders
@@ -448,7 +448,7 @@ class _LabPool:
                 self.work.put(None)
 
     def _worker(self) -> None:
-        from vlmpose_core.engine.agent import make_agent
+        from vlmpose_core.agents.registry import make_agent
 
         try:
             self._ask_each(make_agent(self.model, **self.options))

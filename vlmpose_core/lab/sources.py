@@ -89,7 +89,7 @@ def iter_sessions(sources: list[str | Path]):
 
     Every SOURCE is checked before the first session is opened, so a wrong one is one line at once.
     """
-    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.agents.registry import Engine
 
     found = [session_folders(source) for source in sources]
     seen: set[Path] = set()

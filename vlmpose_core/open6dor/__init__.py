@@ -1,2 +1,3 @@
-"""Open6DOR: its success criteria (``criteria``), its V2 task folders in and predictions out (``task``),
-and scoring those folders (``evaluate``)."""
+"""Open6DOR: its success criteria (``criteria``), the prediction a run writes into a V2 task folder
+(``predictions``), and scoring those folders (``evaluate``). The task folders themselves are read as
+scenes by :mod:`vlmpose_core.scene.io.open6dor_task`."""

@@ -27,14 +27,13 @@ from vlmpose_core.agents.heuristic.instructions import Goal, InstructionError, p
 from vlmpose_core.agents.heuristic.orientation import AXES, choose_rotation
 from vlmpose_core.agents.heuristic.placement import choose_translation
 from vlmpose_core.agents.heuristic.views import best_view
-from vlmpose_core.engine.agent import AgentReply, AgentRequest, Attempt, register_agent
+from vlmpose_core.engine.agent import AgentReply, AgentRequest, Attempt
 from vlmpose_core.engine.answers import EulerProposal, Evaluation, Proposal, TargetSelection, ViewChoice
 from vlmpose_core.errors import StepError
 
 TAG = "Rule-based heuristic agent (not a VLM)"
 
 
-@register_agent("heuristic")
 def make_heuristic(name: str = "heuristic", arg: str | None = None, **options) -> "HeuristicAgent":
     """Factory for ``--model heuristic``; loop options meant for VLMs (api_base, ...) are ignored."""
     keep = {k: options[k] for k in ("max_step_units", "min_step_m", "max_angle_deg", "angle_tolerance_deg")

@@ -115,7 +115,7 @@ def prewarm_physical_check() -> None:
 def _check_model(model: str, options: dict) -> None:
     """Make the agent once, as `vlmpose run` does, so a bad model name, --api-key-env or option
     is one line before any task starts (not one error row per task)."""
-    from vlmpose_core.engine.agent import make_agent
+    from vlmpose_core.agents.registry import make_agent
 
     agent = make_agent(model, **options)
     close = getattr(agent, "close", None)
@@ -144,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
         from vlmpose_core.bench.malloc_arenas import limit_malloc_arenas
 
         limit_malloc_arenas()  # before any thread starts: episodes run on threads of this process
-        from vlmpose_core.agents.vlm import import_litellm_in_background
+        from vlmpose_core.agents.registry import import_litellm_in_background
 
         import_litellm_in_background(args.model)  # first: it loads while the suite is prepared
     import json

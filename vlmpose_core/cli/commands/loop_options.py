@@ -92,7 +92,7 @@ def add_preset_argument(parser: argparse.ArgumentParser) -> None:
 
 
 def agent_options(args: argparse.Namespace) -> dict:
-    """Options for ``agents.make_agent`` from the parsed flags (only the ones given).
+    """Options for ``agents.registry.make_agent`` from the parsed flags (only the ones given).
 
     Refuses, before anything is written, an ``--api-key-env`` that is not a variable NAME
     and a model name that looks like an API key (the message never repeats the value).

@@ -61,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _compare(args: argparse.Namespace) -> int:
-    from vlmpose_core.agents.vlm import import_litellm_in_background
+    from vlmpose_core.agents.registry import import_litellm_in_background
 
     import_litellm_in_background(args.model)  # first: litellm loads while the first session is opened
     from pathlib import Path

@@ -101,17 +101,17 @@ def _describe(rec) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from vlmpose_core.agents.vlm import import_litellm_in_background
+    from vlmpose_core.agents.registry import import_litellm_in_background
 
     for model in {args.model, args.evaluator_model, args.proposer_model} - {None}:
         if import_litellm_in_background(model):  # first: it loads while the scene is loaded and rendered
             break
     from vlmpose_core.errors import VlmposeError
     from vlmpose_core.cli.scene_args import scene_args_of, scene_from_args
-    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.agents.registry import Engine
     from vlmpose_core.engine.records import LoopConfig
     from vlmpose_core.cli.commands.loop_options import agent_options
-    from vlmpose_core.engine.agent import make_agent
+    from vlmpose_core.agents.registry import make_agent
     from vlmpose_core.engine.session import Session
 
     if "human" in (args.model, args.evaluator_model, args.proposer_model):
@@ -261,7 +261,7 @@ def _write_result(engine, scene, *, status: str | None = None, error: str | None
     result = json.loads(engine.write_result(status=status, error=error).read_text())
     task = (scene.metadata or {}).get("open6dor_task")
     if task:
-        from vlmpose_core.open6dor.task import write_prediction
+        from vlmpose_core.open6dor.predictions import write_prediction
 
         write_prediction(task, result)
     return result

@@ -8,8 +8,8 @@
 - a directory of ``.obj`` files (+ ``.mtl`` + textures), optionally with a ``manifest.json``
   or in a ``mesh/`` / ``meshes/`` subfolder, and a single ``.obj`` / ``.ply`` / ``.stl`` /
   ``.off`` (:mod:`~vlmpose_core.scene.io.mesh`). A PLY without faces is a coloured point cloud.
-- a folder of a kind loaded above the scene layer, such as an Open6DOR V2 task folder
-  (:mod:`~vlmpose_core.scene.io.folder_kinds`).
+- a folder of a kind with its own reader, such as an Open6DOR V2 task folder
+  (:mod:`~vlmpose_core.scene.io.folder_kinds`, :mod:`~vlmpose_core.scene.io.open6dor_task`).
 
 ``split=True`` (any format) turns each mesh object into one object per connected
 component (``<name>_1``, ``<name>_2`` ...), e.g. a single scanned tabletop mesh.
@@ -22,8 +22,7 @@ a warning) and an object with no size (every vertex at one point) are refused at
 
 ``load_scene_from_args(args)`` loads the scene that recorded scene arguments name
 (``scene``, ``rgbd``, ``up``, ``front``, ``split``, ``depth_scale``, ``rgbd_option``; the
-command line's ``--scene`` ... options, see :mod:`vlmpose_core.cli.scene_args`), so a
-session reopens its scene exactly.
+command line's ``--scene`` ... options make them), so a session reopens its scene exactly.
 
 ``save_scene_glb(scene, path, poses=None)`` (:mod:`~vlmpose_core.scene.io.export`) writes a
 scene (at ``poses``) as a .glb that ``load_scene`` reads back with the same names, poses and
@@ -214,7 +213,7 @@ def load_scene_from_args(args: Mapping[str, Any]) -> Scene:
     """The scene that scene arguments name: ``scene`` (a path for :func:`load_scene`, with ``up``,
     ``front``, ``split``) or ``rgbd`` (an RGB-D folder, with ``up``, ``front``, ``depth_scale``,
     ``rgbd_option``); missing keys mean "not given". These are the command line's ``--scene``
-    ... options as :func:`vlmpose_core.cli.scene_args.scene_args_of` records them in a session."""
+    ... options as a session records them."""
     scene_path, rgbd_path = args.get("scene"), args.get("rgbd")
     up, front = args.get("up"), args.get("front")
     if scene_path and rgbd_path:

@@ -1,21 +1,17 @@
-"""Scene folders of a kind that a package above the scene layer loads (a small plugin table).
+"""Scene folders of a kind with a reader of its own (a small table), recognised by a marker file.
 
 An Open6DOR V2 task folder (it holds ``task_config_new5.json``) is a scene too: ``load_scene``
-and ``load_rgbd`` accept it, so a session recorded on one reopens from the engine layer. Its
-loader, :func:`vlmpose_core.open6dor.task.load_task`, sits in a layer above the scene layer,
-which must not import it. :data:`FOLDER_KINDS` therefore names each loader by a
-``"module:function"`` string, and :func:`load_folder_kind` imports that module with
-:mod:`importlib` only when a folder of that kind is loaded (as ``engine.agent.BUILTIN_AGENTS``
-does for the agents): no static import goes upward.
+and ``load_rgbd`` accept it (:func:`vlmpose_core.scene.io.open6dor_task.load_task`), so a session
+recorded on one reopens like any other.
 """
 
 from __future__ import annotations
 
-import importlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
-from vlmpose_core.errors import VlmposeError
+from vlmpose_core.scene.io import open6dor_task
 from vlmpose_core.scene.model import Scene
 
 
@@ -24,15 +20,15 @@ class FolderKind:
     """A kind of scene folder.
 
     marker : name of the file whose presence makes a folder this kind (the file itself may be given too).
-    loader : ``"module:function"``, called as ``function(folder, up=..., front=..., **options) -> Scene``.
+    loader : called as ``loader(folder, up=..., front=..., **options) -> Scene``.
     """
 
     marker: str
-    loader: str
+    loader: Callable[..., Scene]
 
 
 FOLDER_KINDS: dict[str, FolderKind] = {
-    "open6dor_task": FolderKind(marker="task_config_new5.json", loader="vlmpose_core.open6dor.task:load_task"),
+    "open6dor_task": FolderKind(marker=open6dor_task.CONFIG_NAME, loader=open6dor_task.load_task),
 }
 """Folder kind -> how to recognise and load it."""
 
@@ -49,10 +45,5 @@ def folder_kind_of(path: Path) -> tuple[str, Path] | None:
 
 
 def load_folder_kind(kind: str, folder: Path, **options) -> Scene:
-    """The scene of a ``kind`` folder, by its loader (imported now); ``options`` go to the loader."""
-    module_name, _, function = FOLDER_KINDS[kind].loader.partition(":")
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as exc:
-        raise VlmposeError(f"{folder}: a {kind} folder needs {module_name}, which is not available ({exc})") from None
-    return getattr(module, function)(folder, **options)
+    """The scene of a ``kind`` folder, by its loader; ``options`` go to the loader."""
+    return FOLDER_KINDS[kind].loader(folder, **options)

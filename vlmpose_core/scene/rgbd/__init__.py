@@ -8,8 +8,8 @@ from the masks or, without masks, from clustering what is above the plane (DBSCA
 ``cluster_dbscan``), each without its outliers (:mod:`~vlmpose_core.scene.rgbd.segment`).
 
 Open6DOR V2 task folders (``task_config_new5.json``) are delegated to
-:func:`vlmpose_core.open6dor.task.load_task` through the folder-kind table of
-:mod:`vlmpose_core.scene.io.folder_kinds` (imported by name only when such a folder is loaded).
+:func:`vlmpose_core.scene.io.open6dor_task.load_task` through the folder-kind table of
+:mod:`vlmpose_core.scene.io.folder_kinds`.
 """
 
 from __future__ import annotations
@@ -17,7 +17,6 @@ from __future__ import annotations
 from pathlib import Path
 
 from vlmpose_core.errors import SceneError
-from vlmpose_core.scene.io.folder_kinds import folder_kind_of, load_folder_kind
 from vlmpose_core.scene.model import Scene
 from vlmpose_core.scene.rgbd.capture import (Intrinsics, RGBDFrame, read_camera, read_color, read_depth, read_frame,
                                              read_masks, write_frame)
@@ -42,6 +41,8 @@ def load_rgbd(path: str | Path, *, up: str | None = None, front: str | None = No
     options : :class:`SegmentOptions` fields (``outlier="both"``, ``dbscan_eps=0.02`` ...).
     Raises :class:`SceneError` with one line naming the file and the problem.
     """
+    from vlmpose_core.scene.io.folder_kinds import folder_kind_of, load_folder_kind  # its readers use this package
+
     folder = Path(path)
     special = folder_kind_of(folder)
     if special is not None:
