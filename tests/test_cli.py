@@ -76,3 +76,32 @@ def test_run_with_a_missing_key_writes_nothing(kitchen_path, tmp_path, capsys, m
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1 and len(err) == 1 and "VLMPOSE_TEST_UNSET_API_KEY" in err[0], err
     assert not out.exists()
+
+
+def test_the_core_names_fields_and_the_command_line_names_their_flags(kitchen_path, tmp_path, capsys):
+    from vlmpose_core.engine.records import LoopConfig
+    from vlmpose_core.errors import VlmposeError
+    from vlmpose_core.scene.io import load_scene_from_args
+
+    with pytest.raises(VlmposeError) as size:
+        LoopConfig(size=8)
+    with pytest.raises(VlmposeError) as scene:
+        load_scene_from_args({})
+    for exc in (size, scene):  # the Python API's names, no flag of a command line
+        assert "--" not in str(exc.value)
+    assert str(size.value) == "`size` must be between 32 and 4096 pixels, got 8"
+    assert "pass `scene` (a path" in str(scene.value) and "`rgbd` (a folder)" in str(scene.value)
+
+    assert main(["run", "--instruction", "x", "--out", str(tmp_path / "a")]) == 1
+    no_scene = capsys.readouterr().err.strip().splitlines()
+    assert main(["run", "--scene", str(kitchen_path), "--instruction", "x", "--related", "bowl",
+                 "--out", str(tmp_path / "b")]) == 1
+    related = capsys.readouterr().err.strip().splitlines()
+    with pytest.raises(SystemExit):
+        main(["run", "--scene", str(kitchen_path), "--instruction", "x", "--size", "8", "--out", str(tmp_path / "c")])
+    bound = capsys.readouterr().err.strip().splitlines()[-1]
+    assert len(no_scene) == 1 and "pass --scene (a path" in no_scene[0] and "or --rgbd (a folder)" in no_scene[0]
+    assert related == ["vlmpose run: error: --related needs --target too (or give neither and let the model select)"]
+    assert bound.endswith("argument --size: --size must be between 32 and 4096 pixels, got 8")
+    assert "`" not in " ".join(no_scene + related + [bound])
+    assert not any((tmp_path / name).exists() for name in "abc")  # nothing written

@@ -21,7 +21,7 @@ FIXTURE = Path(__file__).parent / "fixtures" / "session_v1"
 def test_an_unknown_preset_is_one_line(record_property, capsys, sample_scene_paths, tmp_path):
     hostile_case(record_property, "command-line values", "vlmpose run --preset fancy: argparse names the choices; "
                  "nothing written")
-    with pytest.raises(VlmposeError, match="--preset must be one of default, paper"):
+    with pytest.raises(VlmposeError, match="`preset` must be one of default, paper"):
         LoopConfig(preset="fancy")
     with pytest.raises(SystemExit):
         cli_main(["run", "--scene", str(sample_scene_paths["kitchen"]), "--instruction", "x", "--preset", "fancy",

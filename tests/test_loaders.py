@@ -364,7 +364,7 @@ def test_scene_arguments(kitchen_path, tmp_path):
     assert parts.aabb(mug_parts) == pytest.approx(scene["mug"].world_aabb(), abs=1e-6)
     zup = scene_from_args(_parse(["--scene", str(kitchen_path), "--up", "+z"]))
     assert zup.frame.to_json() == {"up": "+z", "front": "+x"}
-    with pytest.raises(VlmposeError, match="no scene given; pass --scene PATH"):
+    with pytest.raises(VlmposeError, match="no scene given; pass `scene`"):
         scene_from_args(_parse([]))
     with pytest.raises(VlmposeError, match="not both"):
         scene_from_args(_parse(["--scene", str(kitchen_path), "--rgbd", str(tmp_path)]))

@@ -2,6 +2,10 @@
 
 Every error meant for a person derives from :class:`VlmposeError`; the command-line
 entry points print ``str(error)`` as one line and exit non-zero, never a traceback.
+
+A message of the core names what its caller gave by the field's name in backticks, as the Python API
+spells it (`` `views` must be between 1 and 360``, ``pass `scene` (a path)``), never by a command-line
+flag: the command line prints each such name as its flag (``--views``, ``--scene``).
 """
 
 from __future__ import annotations

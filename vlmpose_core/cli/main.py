@@ -45,7 +45,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args._run(args) or 0)
     except VlmposeError as exc:
-        print(f"vlmpose {args.command}: error: {redact(str(exc))}", file=sys.stderr)
+        from vlmpose_core.cli.fields import as_flags
+
+        print(f"vlmpose {args.command}: error: {redact(as_flags(str(exc)))}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print(f"vlmpose {args.command}: stopped by the user; everything finished so far is kept", file=sys.stderr)

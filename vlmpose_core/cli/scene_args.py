@@ -45,11 +45,11 @@ def scene_args_of(args) -> dict:
     probe = argparse.ArgumentParser(add_help=False)
     add_scene_arguments(probe)
     out = {}
-    for action in probe._actions:
-        value = getattr(args, action.dest, action.default)
-        if action.dest in ("scene", "rgbd") and value:
+    for name, default in vars(probe.parse_args([])).items():  # every scene option with its default
+        value = getattr(args, name, default)
+        if name in ("scene", "rgbd") and value:
             value = str(Path(value).expanduser().resolve())
-        out[action.dest] = value
+        out[name] = value
     return out
 
 

@@ -15,6 +15,7 @@ import argparse
 import math
 from typing import Any, Callable
 
+from vlmpose_core.cli.fields import as_flags
 from vlmpose_core.errors import VlmposeError
 
 
@@ -41,7 +42,7 @@ def checked(convert: Callable[[str], Any], check: Callable[[Any], Any] | None = 
         try:
             out = check(value)
         except VlmposeError as exc:
-            raise argparse.ArgumentTypeError(str(exc)) from None
+            raise argparse.ArgumentTypeError(as_flags(str(exc))) from None
         return value if out is None else out
 
     parse.__name__ = what

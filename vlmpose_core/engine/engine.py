@@ -85,7 +85,7 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         from vlmpose_core.engine.prompts import PromptSet
 
         if not str(instruction).strip():
-            raise VlmposeError("the instruction is empty; pass --instruction TEXT")
+            raise VlmposeError("the instruction is empty; pass `instruction` (the text of the task)")
         self.scene = scene
         self.frame = scene.frame
         self.instruction = str(instruction)
@@ -110,7 +110,7 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
                                    f"{', '.join(scene.movable_names)}")
             given_related = scene.check_names(list(related))
         elif related:
-            raise VlmposeError("--related needs --target too (or give neither and let the model select)")
+            raise VlmposeError("`related` needs `target` too (or give neither and let the model select)")
         self._log_state = LogState(models=specs, prompts=prompts or PromptSet(), config=config or LoopConfig(),
                                    given_target=given_target, given_related=given_related)
         self._version = 0
@@ -214,7 +214,7 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
 
         model : model name for every role; ``role_models`` overrides per role.
         agent_options : passed to the agent factory (api_base, api_key_env, timeout, ...).
-        scene_args : how to load the scene again (``cli.scene_args.add_scene_arguments`` dests), for reopening.
+        scene_args : how to load the scene again (``scene.io.load_scene_from_args`` keys), for reopening.
         """
         from vlmpose_core.engine.prompts import PromptSet
         from vlmpose_core.engine.session import Session
@@ -269,7 +269,7 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
                    for obj in scene.objects]
         if recorded and recorded not in (list(scene.names), renamed):
             raise VlmposeError(f"session {session.root} was recorded on a scene with the objects "
-                               f"{', '.join(recorded)}, not this one; pass the same scene or another --out")
+                               f"{', '.join(recorded)}, not this one; pass the same scene or another `session_dir`")
         if renamed != list(scene.names):  # bring the scene back to the recorded names; the events rename it again
             for obj in scene.objects:
                 obj.name = originals.get(obj.loaded_name or obj.name, obj.loaded_name or obj.name)

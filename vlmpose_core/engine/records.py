@@ -47,9 +47,8 @@ RECORDED_BEFORE = {"preset": "paper"}
 
 
 LOOP_BOUNDS: dict[str, tuple[int, int]] = {"views": (1, 360), "size": (32, 4096), "max_iterations": (0, 100)}
-"""Allowed (lowest, highest) of the numeric loop settings: the one definition the CLI (``--views``,
-``--size``, ``--max-iterations``), a session header's ``config`` and the viewer's fields all use."""
-_OPTION_OF = {"views": "--views", "size": "--size", "max_iterations": "--max-iterations"}
+"""Allowed (lowest, highest) of the numeric loop settings: the one definition the command line's
+flags, a session header's ``config`` and the viewer's fields all use."""
 
 
 def check_loop_bound(name: str, value: Any) -> None:
@@ -57,7 +56,7 @@ def check_loop_bound(name: str, value: Any) -> None:
     low, high = LOOP_BOUNDS[name]
     if not low <= int(value) <= high:
         unit = " pixels" if name == "size" else ""
-        raise VlmposeError(f"{_OPTION_OF[name]} must be between {low} and {high}{unit}, got {value}")
+        raise VlmposeError(f"`{name}` must be between {low} and {high}{unit}, got {value}")
 
 
 POSE_REACH_SCENES = 1000.0
@@ -107,9 +106,9 @@ class LoopConfig:
         if not math.isfinite(float(self.elevation_deg)) or abs(float(self.elevation_deg)) > 90:
             raise VlmposeError(f"the camera elevation must be a finite angle within ±90 degrees, got {self.elevation_deg}")
         if self.preset not in PRESETS:
-            raise VlmposeError(f"--preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
+            raise VlmposeError(f"`preset` must be one of {', '.join(PRESETS)}, got {self.preset!r}")
         if self.top_view and self.preset == "paper":
-            raise VlmposeError("--top-view is a view of the default preset; drop --preset paper to use it")
+            raise VlmposeError("`top_view` is a view of the default preset; drop `preset` paper to use it")
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -183,7 +183,7 @@ class Session:
             except OSError:
                 fh.close()
                 raise VlmposeError(f"another process is writing the session in {self.root}; wait for it to "
-                                   "finish or stop it, or choose another --out") from None
+                                   "finish or stop it, or choose another `session_dir`") from None
             held = _HELD_LOCKS[key] = [fh, 0]
         held[1] += 1
         self._lock = key
@@ -271,11 +271,11 @@ class Session:
         ``steps.jsonl`` of one whose header is gone (never overwritten)."""
         root = Path(root)
         if (root / HEADER_FILE).exists():
-            raise VlmposeError(f"{root} already holds a session; open it to resume, or choose another --out")
+            raise VlmposeError(f"{root} already holds a session; open it to resume, or choose another `session_dir`")
         if (root / EVENTS_FILE).exists():
             raise VlmposeError(f"{root} holds {EVENTS_FILE} but no {HEADER_FILE} (the steps of a session whose "
                                f"header is gone); restore {HEADER_FILE} from a copy to resume it, or choose "
-                               "another folder (--out, --session)")
+                               "another folder (`session_dir`)")
 
     @classmethod
     def exists(cls, root: Path) -> bool:
@@ -287,8 +287,8 @@ class Session:
         root = Path(root)
         path = root / HEADER_FILE
         if not path.is_file():
-            raise VlmposeError(f"{root} is not a vlmpose session (no {HEADER_FILE}); pass a folder written by "
-                               "'vlmpose run --out' or the viewer")
+            raise VlmposeError(f"{root} is not a vlmpose session (no {HEADER_FILE}); pass a folder a run "
+                               "or the viewer wrote (`session_dir`)")
         header = read_header(confined(root, ".", HEADER_FILE, "session header"))
         session = cls(root, clean_header(header))
         session._scrub_header = session.header != header

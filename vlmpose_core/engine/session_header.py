@@ -100,7 +100,7 @@ def clean_header(header: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def jsonable_scene_args(args: Mapping[str, Any] | None) -> dict[str, Any]:
-    """Scene-loading arguments (``cli.scene_args.add_scene_arguments`` dests) as JSON values; paths made absolute."""
+    """Scene-loading arguments (``scene.io.load_scene_from_args`` keys) as JSON values; paths made absolute."""
     out: dict[str, Any] = {}
     for key, value in (args or {}).items():
         if isinstance(value, Path):

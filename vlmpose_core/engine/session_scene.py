@@ -132,7 +132,7 @@ def resolve_session_scene(header: Mapping[str, Any], root: Path) -> Path | None:
     if first_mismatch is not None:
         raise _changed(root, first_mismatch[0], ref["sha256"], first_mismatch[1])
     raise VlmposeError(f"the scene of session {root} is not at {ref.get('path')} any more (nor embedded in the "
-                       "session); pass it with --scene, or re-record with --embed-scene to keep it in the session")
+                       "session); pass it as `scene`, or re-record with `embed_scene` to keep it in the session")
 
 
 MAX_SCENE_FILE_BYTES = 8 << 30
@@ -159,7 +159,7 @@ def _embedded_copy(root: Path, name: Any) -> Path:
     path = confined(root, SCENE_DIR, name.removeprefix(SCENE_DIR + "/"), "the session's embedded scene")
     if not path.exists():
         raise SessionFileError(f"the session's embedded scene {path} is missing; restore the session folder from "
-                               "a copy, or pass the scene with --scene")
+                               "a copy, or pass the scene as `scene`")
     _check_tree(path, (Path(root) / SCENE_DIR).resolve(), "the session's embedded scene")
     return path
 
@@ -175,7 +175,7 @@ def _outside_scene(path: Path) -> Path | None:
     if path.suffix.lower() not in SCENE_SUFFIXES:
         raise SessionFileError(f"the session's scene {path} is not a scene file ({', '.join(SCENE_SUFFIXES)} or a "
                                "folder); the session header is damaged or was made to read other files: pass the "
-                               "scene with --scene, or use another copy of the session")
+                               "scene as `scene`, or use another copy of the session")
     check_regular(path, path.stat(), MAX_SCENE_FILE_BYTES, "the session's scene")
     return path
 
@@ -186,7 +186,7 @@ def _check_tree(folder: Path, inside: Path | None, what: str) -> None:
         if count > MAX_SCENE_FOLDER_FILES:
             raise SessionFileError(f"{what} {folder} holds more than {MAX_SCENE_FOLDER_FILES:,} files, more than a "
                                    "scene folder does; the session header names a folder that is no scene: pass the "
-                                   "scene with --scene, or use another copy of the session")
+                                   "scene as `scene`, or use another copy of the session")
         if inside is not None and not item.resolve().is_relative_to(inside):
             raise SessionFileError(f"{what} {item} is a link to {item.resolve()}, outside {inside}; the session "
                                    "folder is damaged or was made to read other files: use another copy")

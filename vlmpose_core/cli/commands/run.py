@@ -106,6 +106,7 @@ def run(args: argparse.Namespace) -> int:
     for model in {args.model, args.evaluator_model, args.proposer_model} - {None}:
         if import_litellm_in_background(model):  # first: it loads while the scene is loaded and rendered
             break
+    from vlmpose_core.cli.fields import as_flags
     from vlmpose_core.errors import VlmposeError
     from vlmpose_core.cli.scene_args import scene_args_of, scene_from_args
     from vlmpose_core.agents.registry import Engine
@@ -207,7 +208,7 @@ def _drive(engine, scene) -> tuple[dict, bool]:
         _write_result(engine, scene, status="stopped", error=reason)
         raise
     except VlmposeError as exc:
-        progress.end(f"error: {exc}")
+        progress.end(f"error: {as_flags(str(exc))}")
         _write_result(engine, scene, status="error", error=str(exc))
         raise
     return _write_result(engine, scene), engine.waiting_for_person

@@ -195,7 +195,7 @@ def rgbd_options_of(args: Mapping[str, Any]) -> dict:
     for item in args.get("rgbd_option") or []:
         key, sep, text = item.partition("=")
         if not sep or not key.strip():
-            raise VlmposeError(f"--rgbd-option '{item}' is not KEY=VALUE, e.g. --rgbd-option dbscan_eps=0.02")
+            raise VlmposeError(f"`rgbd_option` '{item}' is not KEY=VALUE, e.g. dbscan_eps=0.02")
         value: object = text.strip()
         for convert in (int, float):
             try:
@@ -217,13 +217,13 @@ def load_scene_from_args(args: Mapping[str, Any]) -> Scene:
     scene_path, rgbd_path = args.get("scene"), args.get("rgbd")
     up, front = args.get("up"), args.get("front")
     if scene_path and rgbd_path:
-        raise VlmposeError("give either --scene PATH or --rgbd DIR, not both")
+        raise VlmposeError("give either `scene` (a path) or `rgbd` (a folder), not both")
     if rgbd_path:
         path = Path(rgbd_path).expanduser()
         if not path.exists():
             raise SceneError(f"{path}: no such RGB-D folder")
         return _load_rgbd(path, up=up, front=front, **rgbd_options_of(args))
     if not scene_path:
-        raise VlmposeError(f"no scene given; pass --scene PATH (e.g. --scene {SAMPLE_SCENES_DIR / 'kitchen.glb'}) "
-                           "or --rgbd DIR")
+        raise VlmposeError(f"no scene given; pass `scene` (a path, e.g. {SAMPLE_SCENES_DIR / 'kitchen.glb'}) "
+                           "or `rgbd` (a folder)")
     return load_scene(scene_path, up=up, front=front, split=bool(args.get("split", False)))

@@ -129,7 +129,7 @@ def load_task(task_dir: str | Path, *, view: int | None = None, names: str = "co
     """
     d = Path(task_dir)
     if (up and up != "+z") or (front and front != "+x"):
-        raise VlmposeError(f"Open6DOR tasks use the benchmark's frame (+z up, +x front); drop --up/--front "
+        raise VlmposeError(f"Open6DOR tasks use the benchmark's frame (+z up, +x front); drop `up`/`front` "
                            f"(got up={up}, front={front})")
     if names not in ("config", "generic"):
         raise VlmposeError(f"names must be 'config' or 'generic', got {names!r}")
