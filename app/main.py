@@ -235,9 +235,9 @@ def _recorded_scene_arguments(args: argparse.Namespace, session_dir: Path) -> No
 
 def entry() -> None:
     """The ``vlmpose-viewer`` process: :func:`main`, then the prompt exit of ``vlmpose`` (threads, exit hooks
-    and open files finished; no interpreter teardown: see ``vlmpose_core/cli/process_exit.py``)."""
+    and open files finished; no interpreter teardown: see ``vlmpose_core/process.py``)."""
     code = main()
-    from vlmpose_core.cli.process_exit import exit_process
+    from vlmpose_core.process import exit_process
 
     exit_process(code)
 

@@ -53,7 +53,7 @@ FLOOR_STEPS = {
 
 
 TEARDOWN_EXIT = "import sys\nfrom vlmpose_core.cli.main import main\nsys.exit(main(sys.argv[1:]))"
-"""The command as it ended before vlmpose_core/cli/process_exit.py: main() returned to sys.exit."""
+"""The command as it ended before vlmpose_core/process.py: main() returned to sys.exit."""
 
 
 def seconds_to(code: str, *argv: str) -> float:

@@ -15,7 +15,8 @@ import numpy as np
 
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.geometry.frame import WorldFrame
-from vlmpose_core.scene.io.open6dor_task import CAMERA_TARGET, CONFIG_NAME, HFOV_DEG, camera_to_world, render_camera
+from vlmpose_core.scene.io.open6dor_task import (CAMERA_TARGET, CONFIG_NAME, HFOV_DEG, IMAGE_SIZE, camera_to_world,
+                                                 intrinsics)
 from vlmpose_core.scene.model import Scene, SceneObject
 
 TABLE_TOP_Z = 0.3
@@ -23,6 +24,14 @@ TABLE_TOP_Z = 0.3
 POSITION_PHRASES = {"left": "to the left of the {ref}", "right": "to the right of the {ref}",
                     "front": "in front of the {ref}", "behind": "behind the {ref}", "top": "on top of the {ref}",
                     "between": "between the {ref} and the {ref2}", "center": "at the center of all the objects"}
+
+
+def render_camera(width: int = IMAGE_SIZE[0], height: int = IMAGE_SIZE[1]):
+    """The fixed view as a :class:`vlmpose_core.geometry.camera.Camera`."""
+    from vlmpose_core.geometry.camera import Camera
+
+    k = intrinsics(width, height)
+    return Camera(k.width, k.height, k.fx, k.fy, k.cx, k.cy, camera_to_world())
 
 
 def to_benchmark_world(scene: Scene, *, table_top: float = TABLE_TOP_Z,

@@ -13,7 +13,7 @@ import pytest
 from vlmpose_core.scene import assets
 import open6dor_fixture as fixture
 from vlmpose_core.open6dor.predictions import write_prediction
-from vlmpose_core.scene.io.open6dor_task import load_task, render_camera
+from vlmpose_core.scene.io.open6dor_task import load_task
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.render.renderer import Renderer
 from vlmpose_core.scene.rgbd import load_rgbd
@@ -64,7 +64,7 @@ def test_load_task_lifts_into_the_benchmark_frame(task):
     assert abs(table_z - fixture.TABLE_TOP_Z) < 0.004
     # each lifted centroid matches the visible surface of the mesh seen by the same camera
     world = fixture.to_benchmark_world(_scene())
-    cam = render_camera(*SIZE)
+    cam = fixture.render_camera(*SIZE)
     with Renderer(world) as r:
         view = r.render([cam], number_views=False)[0]
     for name in ("mug", "box", "ball"):

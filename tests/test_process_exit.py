@@ -1,4 +1,4 @@
-"""The ``vlmpose`` process ends as soon as its outputs are complete (``vlmpose_core/cli/process_exit.py``).
+"""The ``vlmpose`` process ends as soon as its outputs are complete (``vlmpose_core/process.py``).
 
 A real ``vlmpose prompts compare`` (litellm, real HTTP to the loopback server) on the committed
 session fixture, run as a user runs it: a new interpreter through the ``vlmpose`` entry point.

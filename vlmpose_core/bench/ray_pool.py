@@ -48,7 +48,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Iterator, Sized
 
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.bench.malloc_arenas import MALLOC_ARENAS
+from vlmpose_core.process import MALLOC_ARENAS
 from vlmpose_core.bench.runner import (BenchConfig, GuardedJobs, Progress, TaskRef, append_row, error_row,
                                        first_line, limit_scene_loads, open_results, run_task)
 

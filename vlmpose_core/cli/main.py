@@ -61,9 +61,9 @@ def main(argv: list[str] | None = None) -> int:
 
 def entry() -> None:
     """The ``vlmpose`` process: :func:`main`, then the exit as soon as its outputs are complete
-    (:mod:`vlmpose_core.cli.process_exit`; the interpreter's teardown after litellm takes seconds)."""
+    (:mod:`vlmpose_core.process`; the interpreter's teardown after litellm takes seconds)."""
     code = main()
-    from vlmpose_core.cli.process_exit import exit_process
+    from vlmpose_core.process import exit_process
 
     exit_process(code)
 

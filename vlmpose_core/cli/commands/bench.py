@@ -141,7 +141,7 @@ def _written_suite(suite_dir, n: int, *, seed: int, tracks, up: str):
 
 def run(args: argparse.Namespace) -> int:
     if not args.compare_runs and args.executor == "local":  # Ray workers import litellm themselves
-        from vlmpose_core.bench.malloc_arenas import limit_malloc_arenas
+        from vlmpose_core.process import limit_malloc_arenas
 
         limit_malloc_arenas()  # before any thread starts: episodes run on threads of this process
         from vlmpose_core.agents.registry import import_litellm_in_background

@@ -62,14 +62,6 @@ def intrinsics(width: int = IMAGE_SIZE[0], height: int = IMAGE_SIZE[1]) -> Intri
     return Intrinsics(f, f, width / 2.0, height / 2.0, int(width), int(height))
 
 
-def render_camera(width: int = IMAGE_SIZE[0], height: int = IMAGE_SIZE[1]):
-    """The fixed view as a :class:`vlmpose_core.geometry.camera.Camera`."""
-    from vlmpose_core.geometry.camera import Camera
-
-    k = intrinsics(width, height)
-    return Camera(k.width, k.height, k.fx, k.fy, k.cx, k.cy, camera_to_world())
-
-
 # ----------------------------------------------------------------------------- loading
 
 def read_config(task_dir: str | Path) -> dict:

@@ -1,6 +1,14 @@
-"""Ending a ``vlmpose`` process as soon as its outputs are complete.
+"""The two things vlmpose does to its own process, each for a reason measured, and nothing else.
 
-After a command that imported litellm, CPython's own teardown takes seconds with nothing left to
+**Two malloc heaps** (:func:`limit_malloc_arenas`, at the start of ``vlmpose bench`` on the local
+executor; Ray workers get ``MALLOC_ARENA_MAX`` = :data:`MALLOC_ARENAS` in their environment instead).
+glibc keeps one malloc heap ("arena") per allocating thread, up to 8 per core, and the ~120 MB a scene
+load takes stays spread over them once freed: a local bench over 100 Open6DOR folders of 2160x1440
+peaked at 1,378 MB resident with the default and 851 MB with two heaps (``benchmarks/bench_ray.py
+--open6dor 100 --open6dor-size 2160x1440``; docs/ray.md).
+
+**A prompt exit** (:func:`exit_process`, the last thing the ``vlmpose`` and ``vlmpose-viewer`` entry
+points do). After a command that imported litellm, CPython's own teardown takes seconds with nothing left to
 show for it: the final garbage collections walk every object still alive (``import litellm``
 alone leaves ~420 000: its model tables and the openai SDK's pydantic types; a lab or bench run
 adds its sessions), then module teardown frees them one by one. Measured after ``vlmpose prompts
@@ -30,7 +38,7 @@ Steps 2 and 3 call CPython's own shutdown functions (``threading._shutdown``,
 ``atexit._run_exitfuncs``), private but unchanged from 3.8 through 3.13; where ``_shutdown`` is
 missing, :func:`exit_process` falls back to a plain exit, and ``tests/test_process_exit.py`` checks
 the whole sequence on the interpreter in use. Only
-the ``vlmpose`` entry point calls this (``python -m vlmpose_core.cli``, the console script);
+the ``vlmpose`` and ``vlmpose-viewer`` entry points call this (the console scripts, ``python -m``);
 ``main()`` called as a function (tests, notebooks) returns as before.
 """
 
@@ -43,6 +51,24 @@ import os
 import stat
 import sys
 import threading
+
+MALLOC_ARENAS = 2
+"""glibc malloc heaps of a bench process (see the module doc)."""
+
+
+def limit_malloc_arenas(n: int = MALLOC_ARENAS) -> None:
+    """At most ``n`` malloc heaps for the threads this process starts from now on (glibc's
+    ``mallopt(M_ARENA_MAX)``); nothing when ``MALLOC_ARENA_MAX`` is set already or libc is not glibc."""
+    if os.environ.get("MALLOC_ARENA_MAX") or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        ctypes.CDLL(None).mallopt(-8, int(n))  # -8: M_ARENA_MAX in glibc's malloc.h
+    except (OSError, AttributeError):  # musl and others have no mallopt
+        pass
+
+
 
 
 def exit_process(code: int) -> None:
