@@ -294,6 +294,24 @@ def test_a_scene_renamed_before_a_reset_reopens_from_a_fresh_load(tmp_path):
     assert in_place.target == "cup" and "cup" in scene.names
 
 
+def test_swapped_names_before_a_reset_record_the_target_the_user_meant(tmp_path):
+    scene = load_scene(sample_scene_path("kitchen"))
+    mug_pose = scene["mug"].pose.copy()
+    first = Engine.create(scene, "put the plate left of the mug", config=LoopConfig(views=2, size=64),
+                          session_dir=tmp_path / "a")
+    for old, new in (("mug", "tmp"), ("plate", "mug"), ("tmp", "plate")):
+        first.rename_object(old, new)
+    first.close()
+    second = Engine.create(scene, "put the plate left of the mug", config=LoopConfig(views=2, size=64),
+                           target="plate", related=["mug"], session_dir=tmp_path / "b")  # plate: the loaded mug
+    assert second.target == "plate" and second.given_related == ["mug"]
+    second.close()
+    fresh = Engine.open(tmp_path / "b", scene=load_scene(sample_scene_path("kitchen")))
+    assert fresh.target == "plate" and fresh.given_related == ["mug"]
+    np.testing.assert_allclose(fresh.scene["plate"].pose, mug_pose)
+    fresh.close()
+
+
 @pytest.mark.parametrize("changes", [{"views": "abc"}, {"bogus": 1}, {"size": None}, {"max_iterations": 2.5}])
 def test_bad_config_changes_are_refused_in_one_line_and_not_recorded(tmp_path, changes):
     engine = new_engine(tmp_path, RandomAgent(1))

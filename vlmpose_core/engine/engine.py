@@ -72,6 +72,9 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
     target, related : given names skip selection (checked against the scene).
     session : a :class:`vlmpose_core.engine.session.Session` to write to (None: in memory only).
     agent_factory : makes the agents of model names (default: the class's :attr:`agent_factory`).
+    loaded_names : current object name -> the name the scene's file gives it, for objects renamed before
+        the session starts; the given target and related objects are recorded under those names (the
+        rename events then rename them, as they rename the scene).
     """
 
     agent_factory: ClassVar[AgentFactory] = NO_AGENT_FACTORY
@@ -81,7 +84,8 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
     def __init__(self, scene, instruction: str, *, models: Mapping[str, Mapping[str, Any]],
                  agents: Mapping[str, Agent] | None = None, config: LoopConfig | None = None,
                  target: str | None = None, related: list[str] | tuple[str, ...] = (),
-                 session=None, prompts=None, agent_factory: AgentFactory | None = None) -> None:
+                 session=None, prompts=None, agent_factory: AgentFactory | None = None,
+                 loaded_names: Mapping[str, str] | None = None) -> None:
         from vlmpose_core.engine.prompts import PromptSet
 
         if not str(instruction).strip():
@@ -111,8 +115,10 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
             given_related = scene.check_names(list(related))
         elif related:
             raise VlmposeError("`related` needs `target` too (or give neither and let the model select)")
+        loaded = dict(loaded_names or {})
         self._log_state = LogState(models=specs, prompts=prompts or PromptSet(), config=config or LoopConfig(),
-                                   given_target=given_target, given_related=given_related)
+                                   given_target=loaded.get(given_target, given_target) if given_target else None,
+                                   given_related=[loaded.get(n, n) for n in given_related])
         self._version = 0
         self._pending: tuple[int, PendingStep | None] | None = None
         self._renderer = None
@@ -222,18 +228,14 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         options = dict(agent_options or {})
         models = {role: {"model": (role_models or {}).get(role, model), "options": options} for role in ROLES}
         prompts = PromptSet(directory=prompt_dir)
+        renamed = {obj.loaded_name: obj.name for obj in scene.objects  # e.g. by the viewer before a Reset
+                   if obj.loaded_name is not None and obj.loaded_name != obj.name} if session_dir is not None else {}
         engine = cls(scene, instruction, models=models, agents=agents, config=config, target=target,
-                     related=related, prompts=prompts, agent_factory=agent_factory)
+                     related=related, prompts=prompts, agent_factory=agent_factory,
+                     loaded_names={new: old for old, new in renamed.items()})
         if session_dir is not None:
             engine.session = Session.create(Path(session_dir), engine._session_header(scene_args, prompt_dir,
                                                                                       Path(session_dir)))
-            renamed = {obj.loaded_name: obj.name for obj in scene.objects  # e.g. by the viewer before a Reset
-                       if obj.loaded_name is not None and obj.loaded_name != obj.name}
-            if renamed:  # the given names back to the loaded ones; the events rename them as they rename the scene
-                back = {new: old for old, new in renamed.items()}
-                state = engine._log_state
-                state.given_target = back.get(state.given_target, state.given_target)
-                state.given_related = [back.get(n, n) for n in state.given_related]
             for event in ev.legacy_rename_events(renamed):  # recorded, so the folder reopens on a fresh load
                 engine._record(event)
         return engine
@@ -310,8 +312,8 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         return {"instruction": self.instruction, "frame": self.frame.to_json(), "scene_path": source,
                 "scene": {"source": source, "args": jsonable_scene_args(scene_args), "objects": list(loaded.values()),
                           "ref": scene_reference(self.scene.source, scene_args, root)},
-                "config": self.config.to_json(), "target": loaded.get(self.given_target, self.given_target),
-                "related": [loaded.get(n, n) for n in self.given_related],
+                "config": self.config.to_json(), "target": self.given_target,  # loaded names until the renames
+                "related": self.given_related,
                 "models": {role: {"model": spec["model"], "options": agent_options_for_disk(spec["options"])}
                            for role, spec in self.models.items()},
                 "prompt_dir": None if prompt_dir is None else str(Path(prompt_dir).resolve())}
