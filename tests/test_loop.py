@@ -62,6 +62,18 @@ def test_unknown_target_is_one_clear_error(kitchen_scene):
         scripted_engine(kitchen_scene, {}, target="saucer")
 
 
+def test_an_override_leaves_the_record_a_reader_holds_as_it_was(kitchen_scene):
+    engine, _ = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((1, 0, 0), "z", 10)]},
+                                max_iterations=1)
+    engine.step()
+    proposed = engine.step()  # e.g. what the viewer drew
+    overridden = engine.override(action((0, 0, -1), "y", -90, reasoning="typed by a person"))
+    assert proposed.override is None and list(proposed.answer.translation) == [1.0, 0.0, 0.0]
+    assert overridden is engine.steps[proposed.index] and overridden is not proposed
+    assert list(overridden.answer.translation) == [0.0, 0.0, -1.0]
+    assert list(overridden.override.replaced.translation) == [1.0, 0.0, 0.0]
+
+
 def test_override_replaces_the_applied_action_and_is_recorded(kitchen_scene, tmp_path):
     engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((1, 0, 0), "z", 10)]},
                                     max_iterations=1, session_dir=tmp_path / "s")

@@ -129,7 +129,7 @@ class EngineCommands:
         given = _to_answer(rec.answer_kind, answer, AnswerLimits(n_images=len(rec.image_files) or None,
                                                                  n_labels=len(rec.labels) or None))
         self._record(ev.OverrideEvent(step=rec.index, by=by, answer=given.to_wire()))
-        return rec
+        return self.steps[rec.index]  # the record with the override (the reducer makes a new one)
 
     @locked
     def rewind(self, step: int) -> int:

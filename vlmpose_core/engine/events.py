@@ -254,7 +254,8 @@ class LogState:
 
 
 def apply_event(state: LogState, event: _Event) -> None:
-    """Apply one event to ``state`` in place: the only code that changes an engine's recorded state.
+    """Apply one event to ``state`` in place: the only code that changes an engine's recorded state. A
+    recorded step is never changed: an override puts a new record in its place.
 
     Raises EventError when the event does not fit the state (a damaged or hand-edited log).
     """
@@ -282,7 +283,7 @@ def _override(state: LogState, ev: OverrideEvent) -> None:
     from vlmpose_core.engine.records import recorded_answer
 
     rec = state.steps[ev.step]
-    rec.take_override(recorded_answer(rec.kind, dict(ev.answer)), ev.by)
+    state.steps[ev.step] = rec.with_override(recorded_answer(rec.kind, dict(ev.answer)), ev.by)
 
 
 def _branch(state: LogState, ev: BranchEvent) -> None:

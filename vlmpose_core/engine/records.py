@@ -299,11 +299,13 @@ class StepRecord:
             self.target = self.labels[self.answer.target_label]
             self.related = [self.labels[n] for n in self.answer.related_labels]
 
-    def take_override(self, answer: AnyAnswer, by: str) -> None:
-        """Replace the answer by ``answer`` (kept with what it replaced), before it takes effect."""
-        self.override = Override(by=by, answer=answer, replaced=self.answer)
-        self.answer = answer
-        self.take_selection()
+    def with_override(self, answer: AnyAnswer, by: str) -> "StepRecord":
+        """A copy of this record whose answer is ``answer`` (kept with what it replaced), before it takes
+        effect; this record is left as it was (a reader may hold it)."""
+        copy = dataclasses.replace(self, override=Override(by=by, answer=answer, replaced=self.answer),
+                                   answer=answer, related=list(self.related))
+        copy.take_selection()
+        return copy
 
 
 @dataclass
