@@ -207,7 +207,7 @@ def _check_agent_options(model: str, options: dict, reopened: Path | None) -> No
     a bad value (``--image-policy big``, an unset ``--api-key-env``) is one line before serving; for a
     reopened session, the models it records (their recorded options are not checked: a session is
     browsed without their keys)."""
-    from vlmpose_core.engine.agent import make_agent
+    from vlmpose_core.agents.registry import make_agent
 
     names = [model]
     if reopened is not None:
@@ -235,9 +235,9 @@ def _recorded_scene_arguments(args: argparse.Namespace, session_dir: Path) -> No
 
 def entry() -> None:
     """The ``vlmpose-viewer`` process: :func:`main`, then the prompt exit of ``vlmpose`` (threads, exit hooks
-    and open files finished; no interpreter teardown: see ``vlmpose_core/cli/process_exit.py``)."""
+    and open files finished; no interpreter teardown: see ``vlmpose_core/process.py``)."""
     code = main()
-    from vlmpose_core.cli.process_exit import exit_process
+    from vlmpose_core.process import exit_process
 
     exit_process(code)
 
