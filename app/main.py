@@ -96,10 +96,12 @@ def default_session_dir(scene_path: Path | None) -> Path:
 
 
 def _say_error(exc: BaseException) -> None:
-    """The one line a failed start or export ends with (anything key-shaped in it redacted)."""
+    """The one line a failed start or export ends with: fields named by this command's flags, anything
+    key-shaped redacted."""
+    from vlmpose_core.cli.fields import as_flags
     from vlmpose_core.secrets import redact
 
-    print(f"vlmpose-viewer: error: {redact(str(exc))}", file=sys.stderr)
+    print(f"vlmpose-viewer: error: {redact(as_flags(str(exc), {'session_dir': '--session'}))}", file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:
