@@ -70,6 +70,7 @@ from vlmpose_core.agents import rate_limits
 from vlmpose_core.agents.cache import CachedAnswer, ResponseCache
 from vlmpose_core.agents.endpoints import answered_by, read_router_file, shared_pool
 from vlmpose_core.agents.vlm_failures import TransportFailure, classify_failure, cut_short_note
+from vlmpose_core.agents import call_options as co
 from vlmpose_core.agents.call_options import (IMAGE_FORMATS, IMAGE_POLICIES, STRUCTURED_OUTPUTS, ImageFormat,
                                               ImagePolicy, StructuredOutput, count, jpeg_quality as _jpeg_quality,
                                               non_negative, one_of, positive)
@@ -203,9 +204,9 @@ class LiteLLMAgent:
             raise VlmposeError(f"environment variable {api_key_env} is not set; export it with the API key "
                                f"for {self.name} (keys are read only from the environment)")
         self.api_key_env = api_key_env
-        self.timeout = positive(timeout, "timeout", float)
-        self.max_retries = count(max_retries, "max_retries")
-        self.max_reasks = count(max_reasks, "max_reasks")
+        self.timeout = positive(timeout, "timeout", float, co.MOST_TIMEOUT_S)
+        self.max_retries = count(max_retries, "max_retries", co.MOST_RETRIES)
+        self.max_reasks = count(max_reasks, "max_reasks", co.MOST_REASKS)
         self.image_format = one_of(str(image_format).lower().replace("jpg", "jpeg"), IMAGE_FORMATS, "image format")
         self.jpeg_quality = _jpeg_quality(jpeg_quality)
         self.max_image_side = None if max_image_side is None else positive(max_image_side, "max_image_side", int)
@@ -217,9 +218,10 @@ class LiteLLMAgent:
             structured_output = "on" if structured_output else "off"
         self.structured_output: StructuredOutput = one_of(structured_output, STRUCTURED_OUTPUTS, "structured output")
         self.cache = ResponseCache(cache_dir) if cache_dir else None
-        self.retry_base_seconds = non_negative(retry_base_seconds, "retry_base_seconds")
+        self.retry_base_seconds = non_negative(retry_base_seconds, "retry_base_seconds", co.MOST_WAIT_S)
         # a server's Retry-After is capped: at max_retry_after, or a few whole calls when that is less
-        self.max_retry_after = min(non_negative(max_retry_after, "max_retry_after"), RETRY_AFTER_TIMEOUTS * self.timeout)
+        self.max_retry_after = min(non_negative(max_retry_after, "max_retry_after", co.MOST_WAIT_S),
+                                   RETRY_AFTER_TIMEOUTS * self.timeout)
         self._schema_rejected = False
         self._reasoning_ok: bool | None = None
 

@@ -28,7 +28,12 @@ class EngineCommands:
         if role not in self._agents:
             self.check_routing(role)
             model = self._log_state.models[role].model
-            self._agents[role] = self._agent_factory.make(model, **self._agent_options(role))
+            try:
+                self._agents[role] = self._agent_factory.make(model, **self._agent_options(role))
+            except VlmposeError as exc:  # e.g. a session recorded with --retries 100000
+                raise VlmposeError(f"the {role} model {model} cannot be made with its options ({exc}); options "
+                                   "this command line does not give come from the session: give them on the "
+                                   "command line") from None
         return self._agents[role]
 
     @locked

@@ -59,11 +59,24 @@ def confined(root: Path, folder: str, name: Any, what: str) -> Path:
     if rel.is_absolute() or ".." in rel.parts:
         raise SessionFileError(f"{what} {name!r} points outside {base} (an absolute name or '..'); "
                                f"{_untrusted_note()}")
-    inside = base.resolve()
+    inside = inside_folder(root, folder, what)
     path = (base / rel).resolve()
     if not path.is_relative_to(inside):
         raise SessionFileError(f"{what} {base / rel} is a link to {path}, outside {base}; {_untrusted_note()}")
     return path
+
+
+def inside_folder(root: Path, folder: str, what: str) -> Path:
+    """``root/folder`` resolved, refused (one line) when it is itself a link or lies outside ``root``
+    (an ``images/`` that links to another folder would take every name in it along)."""
+    base = Path(root) / folder
+    if base.is_symlink():
+        raise SessionFileError(f"{what}: {base} is a link to {base.resolve()}, not a folder of the session; "
+                               f"{_untrusted_note()}")
+    inside = base.resolve()
+    if not inside.is_relative_to(Path(root).resolve()):
+        raise SessionFileError(f"{what}: {base} lies outside the session folder {root}; {_untrusted_note()}")
+    return inside
 
 
 def check_regular(path: Path, st: os.stat_result, limit: int, what: str) -> None:

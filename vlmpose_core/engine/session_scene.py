@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from vlmpose_core.engine.session import Session
-from vlmpose_core.engine.session_files import SessionFileError, check_regular, confined
+from vlmpose_core.engine.session_files import SessionFileError, check_regular, confined, inside_folder
 from vlmpose_core.errors import VlmposeError
 
 SCENE_DIR = "scene"
@@ -160,7 +160,11 @@ def _embedded_copy(root: Path, name: Any) -> Path:
     if not path.exists():
         raise SessionFileError(f"the session's embedded scene {path} is missing; restore the session folder from "
                                "a copy, or pass the scene as `scene`")
-    _check_tree(path, (Path(root) / SCENE_DIR).resolve(), "the session's embedded scene")
+    if path.is_file() and path.suffix.lower() not in SCENE_SUFFIXES:
+        raise SessionFileError(f"the session's embedded scene {path} is not a scene file ({', '.join(SCENE_SUFFIXES)} "
+                               "or a folder); the session header is damaged or was made to read other files: use "
+                               "another copy")
+    _check_tree(path, inside_folder(root, SCENE_DIR, "the session's embedded scene"), "the session's embedded scene")
     return path
 
 
@@ -181,7 +185,9 @@ def _outside_scene(path: Path) -> Path | None:
 
 
 def _check_tree(folder: Path, inside: Path | None, what: str) -> None:
-    """Refuse a scene folder holding anything but folders and regular files (or, with ``inside``, a link out)."""
+    """Refuse a scene folder holding anything but folders and regular files (or, with ``inside``, a link out),
+    a file over :data:`MAX_SCENE_FILE_BYTES` or sparse, or more than that in all."""
+    total = 0
     for count, item in enumerate(itertools.chain([folder], folder.rglob("*"))):
         if count > MAX_SCENE_FOLDER_FILES:
             raise SessionFileError(f"{what} {folder} holds more than {MAX_SCENE_FOLDER_FILES:,} files, more than a "
@@ -197,6 +203,12 @@ def _check_tree(folder: Path, inside: Path | None, what: str) -> None:
         if not (stat.S_ISDIR(mode) or stat.S_ISREG(mode)):
             raise SessionFileError(f"{what} {item} is not a regular file (a FIFO, device or socket); the session "
                                    "folder is damaged or was made so: use another copy")
+        if stat.S_ISREG(mode):  # hashed and loaded whole: bounded, never a sparse file's holes
+            check_regular(item, item.stat(), MAX_SCENE_FILE_BYTES, what)
+            total += item.stat().st_size
+            if total > MAX_SCENE_FILE_BYTES:
+                raise SessionFileError(f"{what} {folder} holds more than {MAX_SCENE_FILE_BYTES:,} bytes, more than a "
+                                       "scene does; use another copy of the session")
 
 
 def check_session_scene(header: Mapping[str, Any], root: Path, scene_source: str | Path | None) -> None:

@@ -10,14 +10,14 @@ from vlmpose_core.cli.values import checked, finite_float, loop_setting, model_n
 
 _text = checked(str, not_blank, what="a value")
 AGENT_FLAGS = (  # (flag, dest, agent option, argparse type or choices, metavar, help); bounds: agents/call_options.py
-    ("--timeout", "timeout", "timeout", checked(finite_float, lambda v: co.positive(v, "--timeout"), what="seconds"),
+    ("--timeout", "timeout", "timeout", checked(finite_float, lambda v: co.positive(v, "--timeout", float, co.MOST_TIMEOUT_S), what="seconds"),
      "SEC", "seconds each model call may take in all, connect to last byte (default: the agent's, 120)"),
-    ("--retries", "retries", "max_retries", checked(int, lambda v: co.count(v, "--retries"), what="a whole number"),
+    ("--retries", "retries", "max_retries", checked(int, lambda v: co.count(v, "--retries", co.MOST_RETRIES), what="a whole number"),
      "N", "retries on timeouts / 429 / 5xx / connection errors"),
-    ("--reasks", "reasks", "max_reasks", checked(int, lambda v: co.count(v, "--reasks"), what="a whole number"),
+    ("--reasks", "reasks", "max_reasks", checked(int, lambda v: co.count(v, "--reasks", co.MOST_REASKS), what="a whole number"),
      "N", "re-asks when an answer does not parse"),
     ("--retry-backoff", "retry_backoff", "retry_base_seconds",
-     checked(finite_float, lambda v: co.non_negative(v, "--retry-backoff"), what="seconds"), "SEC",
+     checked(finite_float, lambda v: co.non_negative(v, "--retry-backoff", co.MOST_WAIT_S), what="seconds"), "SEC",
      "first wait before a retry, doubled each time (default 1; a server's Retry-After wins, up to 60 s "
      "or 3 x --timeout)"),
     ("--image-format", "image_format", "image_format", co.IMAGE_FORMATS, "png|jpeg",
