@@ -19,6 +19,8 @@ from proc_tree import descendants
 SMALL = ["--size", "96", "--views", "4"]
 SUITE = ["--suite", "synthetic", "--tasks", "3", "--seed", "3", "--model", "heuristic", "--concurrency", "4", *SMALL]
 TIMING = {"seconds", "call_seconds", "model_seconds"}
+NOT_COMPARED = TIMING | {"node"}
+"""Fields that differ between two runs of the same tasks: the timings, and which Ray node ran the episode."""
 
 
 def bench(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
@@ -31,7 +33,7 @@ def rows_by_task(out: Path) -> dict[str, dict]:
 
     rows = read_results(out / "results.jsonl")  # as a resume reads it: a torn line is no row
     assert len(rows) == len({r["task_id"] for r in rows}), "a task was written twice"
-    return {r["task_id"]: {k: v for k, v in r.items() if k not in TIMING} for r in rows}
+    return {r["task_id"]: {k: v for k, v in r.items() if k not in NOT_COMPARED} for r in rows}
 
 
 @pytest.fixture(scope="module")

@@ -194,14 +194,21 @@ class EpisodeWorker:
             from vlmpose_core.agents import rate_limits
 
             rate_limits.install(RayLimits(limits))
+        import ray
+
+        self.node = ray.get_runtime_context().get_node_id()
         self.warm_up_error = _warm_up()
 
     def run(self, ref: TaskRef, cfg: BenchConfig, session_dir: str) -> dict | None:
-        """The episode's ``results.jsonl`` row (see :func:`vlmpose_core.bench.runner.run_task`)."""
+        """The episode's ``results.jsonl`` row (see :func:`vlmpose_core.bench.runner.run_task`), with the
+        Ray node that ran it (``node``: its node id). Raises :class:`OutNotShared` when this node does not see
+        the run's ``--out`` folder (or the task's folder) that the driver wrote."""
+        check_shared(Path(session_dir).parents[2], ref, self.node)
         try:
-            return run_task(ref, cfg, Path(session_dir), self._stop)
+            row = run_task(ref, cfg, Path(session_dir), self._stop)
         except BaseException as exc:  # pragma: no cover - run_task already catches Exception
-            return error_row(ref, cfg, f"{type(exc).__name__}: {exc}")
+            row = error_row(ref, cfg, f"{type(exc).__name__}: {exc}")
+        return None if row is None else {**row, "node": self.node}
 
     def process_id(self) -> int:
         return os.getpid()
@@ -213,6 +220,25 @@ class EpisodeWorker:
         import socket
 
         return f"on {socket.gethostname()}: {self.warm_up_error}"
+
+
+class OutNotShared(VlmposeError):
+    """A worker's node does not see the folders the driver wrote (``--out``, the suite): they are not shared."""
+
+
+NOT_SHARED_HINT = ("--out and the suite folder must be one shared folder (NFS, a ReadWriteMany volume) mounted at the "
+                   "same path on every node; finished rows are kept, run the same command again once it is")
+
+
+def check_shared(out_dir: Path, ref: TaskRef, node: str) -> None:
+    """Raise :class:`OutNotShared` unless this node sees the driver's ``results.jsonl`` in ``out_dir`` (opened
+    before any episode is sent) and the task's folder: without them its session folder would be written on
+    this node's own disk, out of the driver's sight."""
+    where = f"the Ray node {node[:12]} on {socket.gethostname()}"
+    if not (out_dir / "results.jsonl").is_file():
+        raise OutNotShared(f"{where} does not see --out {out_dir} (no results.jsonl there): {NOT_SHARED_HINT}")
+    if not ref.problem and not Path(ref.path).exists():
+        raise OutNotShared(f"{where} does not see the task folder {ref.path}: {NOT_SHARED_HINT}")
 
 
 class RayLimits:
@@ -259,6 +285,11 @@ def _warm_up() -> str | None:
 def worker_env() -> dict[str, str]:
     """The environment variables every worker process starts with (:data:`WORKER_MALLOC_ENV`)."""
     return {key: os.environ.get(key, value) for key, value in WORKER_MALLOC_ENV.items()}
+
+
+def live_cpus(ray) -> float:
+    """CPUs of the cluster's nodes that are alive (a node that died is marked so before its actors are)."""
+    return sum(node.get("Resources", {}).get("CPU", 0) for node in ray.nodes() if node.get("Alive"))
 
 
 def worker_layout(concurrency: int, cluster_cpus: float, jobs: int) -> tuple[int, int]:
@@ -439,14 +470,22 @@ class _WorkerPool:
 
     def free_slot(self) -> int | None:
         """Index of the least loaded actor with room for one more episode, else None."""
-        i = min(range(len(self.actors)), key=self.load.__getitem__)
+        live = [i for i, actor in enumerate(self.actors) if actor is not None]
+        i = min(live, key=self.load.__getitem__)
         return i if self.load[i] < self.per_worker else None
 
     def replace(self, i: int) -> None:
+        """A new worker in place of the dead one at ``i``; when the cluster's live nodes have no CPU for
+        it (its node is gone), the slot is retired and the other workers take its episodes (a new
+        worker would wait for a CPU for ever)."""
         try:
             self.ray.kill(self.actors[i])
         except Exception:  # noqa: BLE001 - it is gone already
             pass
+        others = sum(1 for k, actor in enumerate(self.actors) if actor is not None and k != i)
+        if others and live_cpus(self.ray) < others + 1:
+            self.actors[i] = None
+            return
         self.actors[i] = self.actor_class.remote(self.limits)
         self.warm_ups[self.actors[i].warm_up_report.remote()] = self.actors[i]
 
@@ -463,7 +502,7 @@ class _WorkerPool:
         del self.actors[n:], self.load[n:]
 
     def kill_all(self) -> None:
-        for actor in self.actors:
+        for actor in filter(None, self.actors):
             try:
                 self.ray.kill(actor)
             except Exception:  # noqa: BLE001
@@ -541,5 +580,9 @@ def _row_or_retry(ray, obj, pool: _WorkerPool, i: int, actor, ref: TaskRef, cfg:
             todo.appendleft((ref, cfg))
             return None
         return error_row(ref, cfg, f"the Ray worker running it died twice ({first_line(exc)})")
+    except ray.exceptions.RayTaskError as exc:
+        if isinstance(exc.cause, OutNotShared):  # every episode sent to that node would be lost the same way
+            raise VlmposeError(str(exc.cause)) from None
+        return error_row(ref, cfg, f"Ray could not run it ({first_line(exc)})")
     except ray.exceptions.RayError as exc:
         return error_row(ref, cfg, f"Ray could not run it ({first_line(exc)})")

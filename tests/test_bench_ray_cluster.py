@@ -1,0 +1,233 @@
+"""`vlmpose bench --executor ray --ray-address` on a real Ray cluster of two nodes on this machine.
+
+Each node is its own ``ray start --block`` (GCS and raylet on the head, a raylet on the second), every
+server on 127.0.0.1 (:data:`NODE_LAUNCHER`). The second node runs in a fresh venv holding vlmpose
+installed from the wheel (``--no-deps``; its dependencies come from this venv's packages through a
+``.pth``), started from a folder outside the checkout with no ``PYTHONPATH``: its workers import the
+installed package and its bundled sample scenes, never the checkout.
+
+The tests run in file order on one cluster: the two nodes' rows, then a node killed mid-run, then
+the head killed mid-run. Each node's processes are stopped by their process ids (never
+``ray stop``, which would stop every Ray of the machine).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from proc_tree import descendants
+from test_bench_ray import LOOPBACK, SMALL, _cmdline, _listening_addresses, _pids_connected_to, rows_by_task
+
+ROOT = Path(__file__).resolve().parents[1]
+NODE_LAUNCHER = """
+import sys
+from ray._private import ray_constants, services
+from ray.scripts.scripts import main
+ray_constants.ENABLE_RAY_CLUSTER = True  # the environment's "0" (loopback addresses) would refuse a second node
+services.resolve_ip_for_localhost = lambda host: host  # keep --node-ip-address 127.0.0.1 (Ray turns it into the LAN address)
+sys.argv[0] = "ray"
+sys.exit(main())
+"""
+"""``ray start`` with every server of the node on 127.0.0.1: Ray's own loopback mode
+(``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``, which its processes read) refuses a second node, and
+outside it Ray replaces a loopback ``--node-ip-address`` by the machine's network address."""
+NODE_ENV = {
+    "RAY_USAGE_STATS_ENABLED": "0",
+    "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",  # every Ray process of the node: its own address is 127.0.0.1
+    # a dead node is known to the cluster in ~1 s rather than ~15 s (the default: every 3 s, 5 misses)
+    "RAY_health_check_initial_delay_ms": "0",
+    "RAY_health_check_period_ms": "500",
+    "RAY_health_check_timeout_ms": "500",
+    "RAY_health_check_failure_threshold": "2",
+}
+SUITE = ["--suite", "synthetic", "--tasks", "4", "--seed", "3", "--model", "heuristic", *SMALL]
+SCRIPTED = json.dumps({"Image number": 1, "Reasoning": "scripted", "Faithfulness": "No",
+                       "Translation": [0.1, 0, 0], "Dominant rotation axis": "z", "Angle": 5})
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def _wheel_venv(tmp: Path) -> Path:
+    """A fresh venv with vlmpose installed from a wheel built of the tracked files; its Python."""
+    src, dist, venv = tmp / "src", tmp / "dist", tmp / "venv"
+    files = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True).stdout.split(b"\0")
+    for name in filter(None, (f.decode() for f in files)):
+        if (ROOT / name).is_file():
+            (src / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ROOT / name, src / name)
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", str(src),
+                    "-w", str(dist)], check=True, capture_output=True, timeout=300)
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
+    [wheel] = dist.glob("vlmpose-*.whl")
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--disable-pip-version-check",
+                    "--target", str(next(venv.glob("lib/python3.*/site-packages"))), str(wheel)],
+                   check=True, capture_output=True, timeout=300)
+    # the dependencies (ray, numpy, ...): the site folder holding ray, not this checkout's editable install
+    deps = Path(__import__("ray").__file__).parents[1]
+    (next(venv.glob("lib/python3.*/site-packages")) / "deps.pth").write_text(f"{deps}\n")
+    return venv / "bin" / "python"
+
+
+class Node:
+    """One ``ray start --block`` process and everything it started."""
+
+    def __init__(self, python: Path, args: list[str], log: Path, cwd: Path) -> None:
+        env = {"PATH": "/usr/bin:/bin", "HOME": os.environ.get("HOME", "/root"), **NODE_ENV}
+        self.log = log
+        self.proc = subprocess.Popen([str(python), "-c", NODE_LAUNCHER, "start", "--block", *args],
+                                     stdout=log.open("w"), stderr=subprocess.STDOUT, cwd=cwd, env=env)
+
+    def wait_started(self, timeout: float = 90) -> None:
+        deadline = time.monotonic() + timeout
+        while "Ray runtime started" not in self.log.read_text():
+            assert self.proc.poll() is None and time.monotonic() < deadline, self.log.read_text()[-3000:]
+            time.sleep(0.2)
+
+    def pids(self) -> set[int]:
+        return {self.proc.pid} | descendants(self.proc.pid)
+
+    def node_id(self) -> str:
+        for pid in self.pids():
+            for arg in _cmdline(pid).split():
+                if arg.startswith("--node_id="):
+                    return arg.split("=", 1)[1]
+        raise AssertionError("no raylet in " + self.log.read_text()[-2000:])
+
+    def kill(self) -> None:
+        """SIGKILL to the node's every process at once (what a machine losing power looks like)."""
+        for pid in self.pids():
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except OSError:
+                pass
+        self.proc.wait(timeout=30)
+
+
+class LoopbackCluster:
+    def __init__(self, tmp: Path, worker_python: Path) -> None:
+        self.tmp, self.worker_python = tmp, worker_python
+        self.port = _free_port()
+        self.address = f"127.0.0.1:{self.port}"
+        # Ray's files in a folder of this cluster (short: its unix sockets' paths are limited to 107 bytes)
+        self.temp_dir = Path(tempfile.mkdtemp(prefix="vr", dir="/tmp"))
+        self.nodes: list[Node] = []
+        self.head = self._add(Path(sys.executable), ["--head", "--port", str(self.port), "--include-dashboard", "false"])
+        self.worker = self.add_worker()
+
+    def _add(self, python: Path, args: list[str]) -> Node:
+        node = Node(python, [*args, "--node-ip-address", "127.0.0.1", "--num-cpus", "1", "--disable-usage-stats",
+                             "--temp-dir", str(self.temp_dir)], self.tmp / f"node{len(self.nodes)}.log", self.tmp)
+        self.nodes.append(node)
+        node.wait_started()
+        return node
+
+    def add_worker(self) -> Node:
+        return self._add(self.worker_python, ["--address", self.address])
+
+    def stop(self) -> None:
+        for node in self.nodes:
+            if node.proc.poll() is None:
+                node.kill()
+        # what a node left running on its own (none expected): found by this cluster's own temp folder
+        for name in os.listdir("/proc"):
+            if name.isdigit() and str(self.temp_dir) in _cmdline(int(name)):
+                try:
+                    os.kill(int(name), signal.SIGKILL)
+                except OSError:
+                    pass
+        shutil.rmtree(self.temp_dir, ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("cluster")
+    python = _wheel_venv(tmp)
+    proc = subprocess.run([str(python), "-c", "import vlmpose_core, sys; print(vlmpose_core.__file__)"],
+                          capture_output=True, text=True, cwd=tmp, env={"PATH": "/usr/bin:/bin"}, timeout=60)
+    assert proc.stdout.startswith(str(tmp / "venv")), proc  # the wheel's package, not the checkout
+    made = None
+    try:
+        made = LoopbackCluster(tmp, python)
+        yield made
+    finally:
+        if made is not None:
+            made.stop()
+
+
+def bench(cluster: LoopbackCluster, *args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+    return subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "bench", *args, "--executor", "ray",
+                           "--ray-address", cluster.address], capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def test_two_nodes_give_the_local_rows_spread_over_both_and_a_resume_does_nothing(cluster, tmp_path):
+    from vlmpose_core.cli.main import main
+
+    local = tmp_path / "local"
+    assert main(["bench", *SUITE, "--out", str(local)]) == 0
+    out = tmp_path / "ray"
+    proc = bench(cluster, *SUITE, "--concurrency", "4", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr and "could not prepare" not in proc.stderr, proc.stderr
+    assert rows_by_task(out) == rows_by_task(local)  # row for row, timing and node aside
+    nodes = {r["node"] for r in map(json.loads, (out / "results.jsonl").read_text().splitlines())}
+    assert nodes == {cluster.head.node_id(), cluster.worker.node_id()}  # the wheel-installed node ran episodes too
+    raylet = next(_cmdline(p) for p in cluster.worker.pids() if "raylet/raylet" in _cmdline(p))
+    assert f"--python_worker_command={cluster.worker_python} " in raylet  # its workers: the wheel venv's Python
+    addresses = _listening_addresses(set().union(*(n.pids() for n in cluster.nodes)))
+    assert addresses and set(addresses) <= LOOPBACK, addresses
+
+    before = (out / "results.jsonl").read_bytes()
+    proc = bench(cluster, *SUITE, "--concurrency", "4", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert "resuming: 4 of 4 tasks already finished" in proc.stderr and "4/4 tasks finished" in proc.stdout
+    assert (out / "results.jsonl").read_bytes() == before
+
+
+def test_a_node_killed_mid_run_has_its_episodes_rerun_on_the_other(cluster, tmp_path):
+    """The model server kills the second node (every process of it, SIGKILL) when its worker makes its first
+    call: that episode runs again on the head node and every task gets its row, none an error. (Before, the
+    dead worker's replacement waited for a CPU the cluster no longer had, and the episodes sent to it for ever.)"""
+    from urllib.parse import urlparse
+
+    from openai_server import OpenAIServer, Reply
+
+    killed = threading.Event()
+    lock = threading.Lock()
+    victim = cluster.worker
+    out = tmp_path / "run"
+    with OpenAIServer(default=Reply(SCRIPTED)) as server:
+        port = urlparse(server.url).port
+
+        def kill_the_second_node(request):
+            with lock:
+                if not killed.is_set() and _pids_connected_to(port) & victim.pids():
+                    victim.kill()
+                    killed.set()
+                    return Reply(SCRIPTED, delay=0.5)  # its caller is gone before this answer
+            return None
+
+        server.responder = kill_the_second_node
+        proc = bench(cluster, "--tasks", "6", "--seed", "5", "--model", "openai/scripted", "--api-base", server.url,
+                     "--oracle-target", "--max-iterations", "1", "--size", "64", "--views", "2", "--concurrency", "2",
+                     "--out", str(out), timeout=90)
+    assert killed.is_set() and proc.returncode == 0, proc.stderr
+    rows = rows_by_task(out)
+    assert len(rows) == 6 and not [r for r in rows.values() if r["status"] == "error"], rows
+    ran_on = [json.loads(x)["node"] for x in (out / "results.jsonl").read_text().splitlines()]
+    assert ran_on.count(cluster.head.node_id()) >= 5, ran_on  # the killed node's episode ran again on the head
