@@ -231,3 +231,39 @@ def test_a_node_killed_mid_run_has_its_episodes_rerun_on_the_other(cluster, tmp_
     assert len(rows) == 6 and not [r for r in rows.values() if r["status"] == "error"], rows
     ran_on = [json.loads(x)["node"] for x in (out / "results.jsonl").read_text().splitlines()]
     assert ran_on.count(cluster.head.node_id()) >= 5, ran_on  # the killed node's episode ran again on the head
+
+
+def test_a_cluster_that_loses_its_head_mid_run_ends_in_one_line_and_keeps_finished_rows(cluster, tmp_path):
+    """The head node (the GCS) is killed once two rows are written: the command ends within a bound with
+    one line, the finished rows on disk, exit status non-zero."""
+    from openai_server import OpenAIServer, Reply
+
+    if cluster.worker.proc.poll() is not None:
+        cluster.worker = cluster.add_worker()
+    out = tmp_path / "run"
+    killed = threading.Event()
+    with OpenAIServer(default=Reply(SCRIPTED)) as server:
+        def kill_the_head(request):
+            results = out / "results.jsonl"
+            if not killed.is_set() and results.exists() and results.read_text().count("\n") >= 2:
+                cluster.head.kill()
+                killed.set()
+                return Reply(SCRIPTED, delay=0.5)
+            return None
+
+        server.responder = kill_the_head
+        t0 = time.monotonic()
+        proc = bench(cluster, "--tasks", "8", "--seed", "5", "--model", "openai/scripted", "--api-base", server.url,
+                     "--oracle-target", "--max-iterations", "1", "--size", "64", "--views", "2", "--concurrency", "2",
+                     "--out", str(out), timeout=150)
+        took = time.monotonic() - t0
+    assert killed.is_set()
+    messages = [line for line in proc.stderr.splitlines() if not line.startswith("[")]  # the progress lines aside
+    assert proc.returncode == 1 and messages[1:] == [messages[-1]], proc.stderr
+    assert "Ray cluster's head at 127.0.0.1:" in messages[-1] and "every finished row is kept" in messages[-1]
+    assert "Traceback" not in proc.stderr
+    assert took < 30, took  # Ray alone: silent, then ended by its GCS reconnect timeout (60 s)
+    rows = rows_by_task(out)
+    assert 2 <= len(rows) < 8 and not [r for r in rows.values() if r["status"] == "error"], rows
+    said = messages[-1].split("(")[-1].split(" from this run")[0]
+    assert int(said) == len(rows)

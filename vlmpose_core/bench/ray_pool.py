@@ -41,6 +41,7 @@ import os
 import socket
 import sys
 import threading
+import time
 from collections import deque
 from contextlib import contextmanager
 from dataclasses import replace
@@ -70,6 +71,9 @@ PROBE_SECONDS = 5.0
 says nothing answers there (:func:`check_cluster_answers`)."""
 _HTTP2_HELLO = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])
 """The HTTP/2 connection preface and an empty SETTINGS frame: a gRPC server (Ray's GCS) answers with its SETTINGS."""
+HEAD_PROBE_S = 2.0
+"""How often, during a run, the driver checks that the cluster's head (its GCS) still accepts connections
+(:class:`ClusterLost`); without it a lost head leaves the command silent until Ray ends it a minute later."""
 MAX_ATTEMPTS = 2
 """An episode lost with a worker process that died is run once more on a new worker, then recorded as an error."""
 WORKER_MALLOC_ENV = {"MALLOC_ARENA_MAX": str(MALLOC_ARENAS)}
@@ -152,10 +156,12 @@ def _receive(sock: socket.socket, n: int) -> bytes:
 
 
 @contextmanager
-def ray_runtime(address: str | None = None, *, num_cpus: int | None = None) -> Iterator:
+def ray_runtime(address: str | None = None, *, num_cpus: int | None = None,
+                lost: Callable[[], bool] = lambda: False) -> Iterator:
     """Connected to Ray inside the block: the cluster at ``address``, or a local Ray started here.
 
     A Ray this process already joined (``ray.is_initialized()``) is used as it is and left running.
+    lost : true once the cluster's head is gone; then nothing is shut down (``ray.shutdown`` would wait on it).
     """
     if address is not None:
         os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
@@ -176,7 +182,20 @@ def ray_runtime(address: str | None = None, *, num_cpus: int | None = None) -> I
     try:
         yield ray
     finally:
-        ray.shutdown()
+        if lost():
+            _forget_lost_cluster(ray)
+        else:
+            ray.shutdown()
+
+
+def _forget_lost_cluster(ray) -> None:
+    """Leave a cluster whose head is gone without a word to it: Ray's exit hook (``ray.shutdown``) would
+    wait on the head, then Ray would end the process a minute later (its GCS reconnect timeout)."""
+    import atexit
+
+    from ray._private import worker
+
+    atexit.unregister(worker.shutdown)
 
 
 class EpisodeWorker:
@@ -220,6 +239,22 @@ class EpisodeWorker:
         import socket
 
         return f"on {socket.gethostname()}: {self.warm_up_error}"
+
+
+class ClusterLost(VlmposeError):
+    """The cluster's head stopped answering mid-run: the run ends, its finished rows kept."""
+
+
+def head_answers(gcs_address: str, timeout: float = 2.0) -> bool:
+    """Whether the head's GCS at ``host:port`` accepts a TCP connection within ``timeout`` seconds."""
+    where = _host_port(gcs_address)
+    if where is None:
+        return True
+    try:
+        with socket.create_connection(where, timeout=timeout):
+            return True
+    except OSError:
+        return False
 
 
 class OutNotShared(VlmposeError):
@@ -318,13 +353,14 @@ class RayStart:
         self._ready, self._stop = threading.Event(), threading.Event()
         self._result: tuple | None = None
         self._error: BaseException | None = None
+        self._lost = False
         self._thread = threading.Thread(target=self._run, name="vlmpose-ray", daemon=False,
                                         args=(address, concurrency, jobs, num_cpus, rpm, tpm))
         self._thread.start()
 
     def _run(self, address, concurrency, jobs, num_cpus, rpm, tpm) -> None:
         try:
-            with _quiet_off_main_thread(), ray_runtime(address, num_cpus=num_cpus) as ray:
+            with _quiet_off_main_thread(), ray_runtime(address, num_cpus=num_cpus, lost=lambda: self._lost) as ray:
                 workers, per_worker = worker_layout(concurrency, ray.cluster_resources().get("CPU", 1),
                                                     jobs or concurrency)
                 limits = None
@@ -348,8 +384,12 @@ class RayStart:
             raise self._error
         return self._result
 
-    def stop(self, *, join: bool = False) -> None:
-        """Let the thread shut Ray down (a Ray joined by this process before is left running)."""
+    def stop(self, *, join: bool = False, lost: bool = False) -> None:
+        """Let the thread shut Ray down (a Ray joined by this process before is left running).
+
+        lost : the cluster's head is gone; the thread leaves without ``ray.shutdown`` (it would wait
+            on the head), and so does the process at exit."""
+        self._lost = lost
         self._stop.set()
         if join:
             self._thread.join()
@@ -399,7 +439,7 @@ def run_ray_pool(jobs: Iterable[tuple[TaskRef, BenchConfig]], out_dir: Path, *, 
                          if (c.name, r.task_id) not in done_keys)
     todo = _Todo(listed)
     start, pool = started, None
-    written, interrupted = 0, False
+    written, interrupted, lost = 0, False, False
     try:
         if todo:
             if start is None:
@@ -409,11 +449,14 @@ def run_ray_pool(jobs: Iterable[tuple[TaskRef, BenchConfig]], out_dir: Path, *, 
             pool.keep(max(1, n_jobs))  # a RayStart begun before the count: no idle warm workers
             with open_results(out_dir / "results.jsonl") as fh:
                 written, interrupted = _drive(ray, pool, todo, out_dir, fh, progress, on_row)
+    except ClusterLost:
+        lost = True
+        raise
     finally:
-        if pool is not None:
+        if pool is not None and not lost:
             pool.kill_all()  # on a joined cluster, its CPUs are free at once
         if start is not None:
-            start.stop(join=started is None)
+            start.stop(join=started is None, lost=lost)
     if not interrupted:
         listed.raise_if_failed()
     return written, interrupted
@@ -515,6 +558,19 @@ def _drive(ray, pool: _WorkerPool, todo: _Todo, out_dir: Path, fh, progress: Pro
     pending: dict = {}  # ObjectRef -> (actor index, actor, ref, cfg)
     attempts: dict[tuple[str, str], int] = {}
     written = 0
+    gcs = ray.get_runtime_context().gcs_address
+    next_probe = time.monotonic() + HEAD_PROBE_S
+
+    def check_head() -> None:
+        nonlocal next_probe
+        if time.monotonic() < next_probe:
+            return
+        if not head_answers(gcs):
+            if progress:
+                progress.finish()
+            raise ClusterLost(f"the Ray cluster's head at {gcs} stopped answering mid-run; every finished row is kept "
+                              f"({written} from this run): run the same command again to resume once the cluster is back")
+        next_probe = time.monotonic() + HEAD_PROBE_S
 
     def submit() -> None:
         while todo:
@@ -539,6 +595,7 @@ def _drive(ray, pool: _WorkerPool, todo: _Todo, out_dir: Path, fh, progress: Pro
         submit()
         while pending:
             ready, _ = ray.wait([*pending, *pool.warm_ups], num_returns=1, timeout=0.5)
+            check_head()
             if not ready:
                 if progress:
                     progress.draw()
