@@ -86,10 +86,14 @@ def _wheel_venv(tmp: Path) -> Path:
 class Node:
     """One ``ray start --block`` process and everything it started."""
 
-    def __init__(self, python: Path, args: list[str], log: Path, cwd: Path) -> None:
+    def __init__(self, python: Path, args: list[str], log: Path, cwd: Path, hide: Path | None = None) -> None:
+        """hide : a folder this node sees empty (its own mount namespace, a tmpfs over it): a machine
+        that does not share it."""
         env = {"PATH": "/usr/bin:/bin", "HOME": os.environ.get("HOME", "/root"), **NODE_ENV}
         self.log = log
-        self.proc = subprocess.Popen([str(python), "-c", NODE_LAUNCHER, "start", "--block", *args],
+        wrap = [] if hide is None else ["unshare", "--mount", "--propagation", "private", "sh", "-c",
+                                        'mount -t tmpfs tmpfs "$0" && exec "$@"', str(hide)]
+        self.proc = subprocess.Popen([*wrap, str(python), "-c", NODE_LAUNCHER, "start", "--block", *args],
                                      stdout=log.open("w"), stderr=subprocess.STDOUT, cwd=cwd, env=env)
 
     def wait_started(self, timeout: float = 90) -> None:
@@ -129,15 +133,15 @@ class LoopbackCluster:
         self.head = self._add(Path(sys.executable), ["--head", "--port", str(self.port), "--include-dashboard", "false"])
         self.worker = self.add_worker()
 
-    def _add(self, python: Path, args: list[str]) -> Node:
+    def _add(self, python: Path, args: list[str], hide: Path | None = None) -> Node:
         node = Node(python, [*args, "--node-ip-address", "127.0.0.1", "--num-cpus", "1", "--disable-usage-stats",
-                             "--temp-dir", str(self.temp_dir)], self.tmp / f"node{len(self.nodes)}.log", self.tmp)
+                             "--temp-dir", str(self.temp_dir)], self.tmp / f"node{len(self.nodes)}.log", self.tmp, hide)
         self.nodes.append(node)
         node.wait_started()
         return node
 
-    def add_worker(self) -> Node:
-        return self._add(self.worker_python, ["--address", self.address])
+    def add_worker(self, hide: Path | None = None) -> Node:
+        return self._add(self.worker_python, ["--address", self.address], hide)
 
     def stop(self) -> None:
         for node in self.nodes:
@@ -197,6 +201,38 @@ def test_two_nodes_give_the_local_rows_spread_over_both_and_a_resume_does_nothin
     assert proc.returncode == 0, proc.stderr
     assert "resuming: 4 of 4 tasks already finished" in proc.stderr and "4/4 tasks finished" in proc.stdout
     assert (out / "results.jsonl").read_bytes() == before
+
+
+def _can_unshare_mounts() -> bool:
+    try:
+        return subprocess.run(["unshare", "--mount", "true"], capture_output=True, timeout=10).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+
+
+@pytest.mark.skipif(not _can_unshare_mounts(), reason="needs a mount namespace of its own (unshare --mount)")
+def test_a_node_that_does_not_share_out_stops_the_run_in_one_line(cluster, tmp_path):
+    """A third node sees the folder holding --out empty (it is not shared with it): the first episode sent
+    to it stops the run with one line naming --out, and no row is written for what it could not run
+    (before, it ran the episode against a folder of its own disk: a scene-load error row per task, each
+    one a task a resume would skip, and its session folders lost on that node)."""
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    private = cluster.add_worker(hide=shared)
+    private_id = private.node_id()
+    try:
+        out = shared / "run"
+        proc = bench(cluster, *SUITE, "--concurrency", "3", "--out", str(out), timeout=90)
+    finally:
+        private.kill()
+        cluster.nodes.remove(private)
+    messages = [line for line in proc.stderr.splitlines() if not line.startswith("[")]
+    assert proc.returncode == 1 and messages[1:] == [messages[-1]], proc.stderr
+    assert f"does not see --out {out}" in messages[-1] and "same path on every node" in messages[-1]
+    assert "Traceback" not in proc.stderr
+    rows = rows_by_task(out)
+    assert len(rows) < 4 and not [r for r in rows.values() if r["status"] == "error"], rows
+    assert private_id not in {json.loads(x).get("node") for x in (out / "results.jsonl").read_text().splitlines()}
 
 
 def test_a_node_killed_mid_run_has_its_episodes_rerun_on_the_other(cluster, tmp_path):
