@@ -12,6 +12,13 @@ Both columns run the same command line but ``--executor``; the Ray run starts it
 Ray (loopback only, no dashboard), and that start-up is inside its wall time. Each
 configuration runs ``--repeats`` times; medians are printed, with the spread.
 
+``--nodes 2`` adds a third column to 1. and 2.: the same command joining a Ray cluster of two nodes
+started on this machine (``tests/loopback_ray.py``: two ``ray start`` of one CPU each, every server on
+127.0.0.1) with ``--ray-address``, and the peak memory (PSS) of each node's processes (raylet, the
+head's GCS, its workers) and of the driver. On 2 cores the two nodes share the same cores as one node
+does: the figure is the cost of the cluster's machinery (a second raylet, object transfers between
+nodes, scheduling across them), not a gain in cores.
+
 3. ``--open6dor N``: peak memory of a run over N Open6DOR V2 task folders made by the project's
    own fixture generator (:func:`vlmpose_core.open6dor.task.make_task_folder`; ``--open6dor-size``,
    small by default, 2160x1440 as Isaac renders them), heuristic agent, on each of
@@ -19,7 +26,7 @@ configuration runs ``--repeats`` times; medians are printed, with the spread.
    the peak PSS of its whole process tree (Ray's raylet, GCS and workers included) sampled every
    0.25 s, split at that peak into driver, workers and Ray's servers.
 
-    python benchmarks/bench_ray.py [--tasks 256] [--delay 1] [--concurrency 32] [--repeats 3]
+    python benchmarks/bench_ray.py [--tasks 256] [--delay 1] [--concurrency 32] [--repeats 3] [--nodes 2]
                                    [--open6dor 2000 [--open6dor-size 2160x1440] [--open6dor-executors local,ray]]
 
 Measured (throughput, 2 repeats, idle machine, 2026-12-16, three runs): calls Ray 1.20x-1.24x,
@@ -57,15 +64,28 @@ sys.path.insert(0, str(ROOT / "tests"))
 from bench_concurrency import UNIVERSAL_ANSWER  # noqa: E402 - one answer valid for every role
 
 
-def run_bench(suite: Path, out: Path, server, executor: str, args) -> dict:
-    """One `vlmpose bench` command; wall seconds, rows, calls and the first-request -> last-answer span."""
+TWO_NODES = "ray 2 nodes"
+"""The column of a run on the two-node loopback cluster (``--nodes 2``)."""
+
+
+def run_bench(suite: Path, out: Path, server, executor: str, args, cluster=None) -> dict:
+    """One `vlmpose bench` command; wall seconds, rows, calls and the first-request -> last-answer span.
+    With ``cluster`` (executor ``TWO_NODES``): on it, and the peak PSS of each node's processes (``nodes_mb``)."""
     server.reset()
     cmd = [sys.executable, "-m", "vlmpose_core.cli.main", "bench", "--suite", str(suite), "--model", "openai/scripted",
            "--api-base", server.url, "--concurrency", str(args.concurrency), "--oracle-target",
            "--max-iterations", str(args.max_iterations),
-           "--size", str(args.size), "--views", str(args.views), "--executor", executor, "--out", str(out)]
+           "--size", str(args.size), "--views", str(args.views), "--out", str(out)]
+    env = None
+    if cluster is None:
+        cmd += ["--executor", executor]
+    else:
+        from loopback_ray import DRIVER_ENV
+
+        cmd += ["--executor", "ray", "--ray-address", cluster.address]
+        env = {**os.environ, **DRIVER_ENV}
     t0, machine0 = time.monotonic(), _machine_busy()
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    proc, _, mem = run_measured(cmd, env=env, nodes=cluster.nodes if cluster else ())
     wall = time.monotonic() - t0
     machine1 = _machine_busy()
     busy = (machine1[0] - machine0[0]) / max(1e-9, machine1[1] - machine0[1])  # cores busy, every process
@@ -75,7 +95,8 @@ def run_bench(suite: Path, out: Path, server, executor: str, args) -> dict:
     rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines() if x.strip()]
     delay = server.default.delay
     return {"wall": wall, "rows": len(rows), "errors": sum(r["status"] == "error" for r in rows), "calls": len(times),
-            "span": max(times) - min(times) + delay, "startup": min(times) - t0, "busy": busy}
+            "span": max(times) - min(times) + delay, "startup": min(times) - t0, "busy": busy,
+            "nodes_mb": mem["nodes"], "driver_mb": mem["driver"]}
 
 
 def _machine_busy() -> tuple[float, float]:
@@ -92,17 +113,35 @@ def median_and_spread(values: list[float]) -> str:
     return f"{med:7.1f}" + (f" ({min(values):.1f}-{max(values):.1f})" if len(values) > 1 else "")
 
 
-def throughput(args, suite: Path, tmp: Path) -> None:
+def executors(cluster) -> dict[str, list[dict]]:
+    """The columns: local, ray (the command's own one-node local Ray), and the two-node cluster's if given."""
+    return {"local": [], "ray": [], **({TWO_NODES: []} if cluster else {})}
+
+
+def run_all(results: dict, suite: Path, tmp: Path, server, args, cluster, tag: str) -> None:
+    for k in range(args.repeats):
+        for executor in results:
+            results[executor].append(run_bench(suite, tmp / f"{tag}-{executor.replace(' ', '-')}-{k}", server, executor,
+                                               args, cluster if executor == TWO_NODES else None))
+
+
+def print_memory(runs: list[dict]) -> None:
+    """Peak PSS of each node's processes and the driver's own peak RSS, medians of the runs on the cluster."""
+    per_node = [statistics.median(r["nodes_mb"][k] for r in runs) for k in range(len(runs[0]["nodes_mb"]))]
+    print(f"{TWO_NODES}: peak memory (PSS of each node's processes) head {per_node[0]:.0f} MB, "
+          + ", ".join(f"node {k + 1} {mb:.0f} MB" for k, mb in enumerate(per_node[1:], 1))
+          + f"; driver's own peak RSS {statistics.median(r['driver_mb'] for r in runs):.0f} MB")
+
+
+def throughput(args, suite: Path, tmp: Path, cluster=None) -> None:
     from openai_server import OpenAIServer, Reply
 
     print(f"== throughput: {args.tasks} tasks, loopback model {args.delay:g} s per call, concurrency {args.concurrency}, "
           f"{args.views} views at {args.size} px, {args.repeats} repeat(s)")
-    results: dict[str, list[dict]] = {"local": [], "ray": []}
+    results = executors(cluster)
     with OpenAIServer(default=Reply(UNIVERSAL_ANSWER, delay=args.delay, usage=(500, 40))) as server:
-        for k in range(args.repeats):
-            for executor in results:
-                results[executor].append(run_bench(suite, tmp / f"thr-{executor}-{k}", server, executor, args))
-    print(f"{'executor':8} {'calls':>6} {'ideal s':>8} {'span s (first call -> last answer)':>36} {'ratio':>6} "
+        run_all(results, suite, tmp, server, args, cluster, "thr")
+    print(f"{'executor':11} {'calls':>6} {'ideal s':>8} {'span s (first call -> last answer)':>36} {'ratio':>6} "
           f"{'wall s (whole command)':>24} {'ratio':>6} {'start-up s':>10} {'machine cores busy':>18}")
     for executor, runs in results.items():
         calls = statistics.median(r["calls"] for r in runs)
@@ -110,33 +149,37 @@ def throughput(args, suite: Path, tmp: Path) -> None:
         span = statistics.median(r["span"] for r in runs)
         wall = statistics.median(r["wall"] for r in runs)
         errors = sum(r["errors"] for r in runs)
-        print(f"{executor:8} {calls:6.0f} {ideal:8.1f} {median_and_spread([r['span'] for r in runs]):>36} "
+        print(f"{executor:11} {calls:6.0f} {ideal:8.1f} {median_and_spread([r['span'] for r in runs]):>36} "
               f"{span / ideal:6.3f} {median_and_spread([r['wall'] for r in runs]):>24} {wall / ideal:6.3f} "
               f"{statistics.median(r['startup'] for r in runs):10.1f} "
               f"{statistics.median(r['busy'] for r in runs):12.2f} of {os.cpu_count()}" + (f"  errors: {errors}" if errors else ""))
-        if executor == "ray":
+        if executor != "local":
             verdict = "meets" if wall / ideal <= 1.3 else ("meets (span only)" if span / ideal <= 1.3 else "misses")
-            print(f"ray: whole command {wall / ideal:.3f}x ideal, calls {span / ideal:.3f}x ideal: {verdict} the 1.3x target")
+            print(f"{executor}: whole command {wall / ideal:.3f}x ideal, calls {span / ideal:.3f}x ideal: {verdict} the "
+                  "1.3x target")
+    if cluster:
+        print_memory(results[TWO_NODES])
 
 
-def overhead(args, suite: Path, tmp: Path) -> None:
+def overhead(args, suite: Path, tmp: Path, cluster=None) -> None:
     from openai_server import OpenAIServer, Reply
 
     print(f"\n== scheduling overhead: the same {args.tasks} tasks, instant model (delay 0), concurrency {args.concurrency}")
-    results: dict[str, list[dict]] = {"local": [], "ray": []}
+    results = executors(cluster)
     with OpenAIServer(default=Reply(UNIVERSAL_ANSWER, delay=0.0, usage=(500, 40))) as server:
-        for k in range(args.repeats):
-            for executor in results:
-                results[executor].append(run_bench(suite, tmp / f"ovh-{executor}-{k}", server, executor, args))
-    print(f"{'executor':8} {'rows/s (first call -> last answer)':>36} {'rows/s (whole command)':>24} {'wall s':>16}")
+        run_all(results, suite, tmp, server, args, cluster, "ovh")
+    print(f"{'executor':11} {'rows/s (first call -> last answer)':>36} {'rows/s (whole command)':>24} {'wall s':>16}")
     rates = {}
     for executor, runs in results.items():
         span_rate = [r["rows"] / r["span"] for r in runs]
         wall_rate = [r["rows"] / r["wall"] for r in runs]
         rates[executor] = statistics.median(span_rate)
-        print(f"{executor:8} {statistics.median(span_rate):36.1f} {statistics.median(wall_rate):24.1f} "
+        print(f"{executor:11} {statistics.median(span_rate):36.1f} {statistics.median(wall_rate):24.1f} "
               f"{median_and_spread([r['wall'] for r in runs]):>16}")
-    print(f"ray / local rows per second: {rates['ray'] / rates['local']:.2f}")
+    print(f"ray / local rows per second: {rates['ray'] / rates['local']:.2f}"
+          + (f"; {TWO_NODES} / ray: {rates[TWO_NODES] / rates['ray']:.2f}" if cluster else ""))
+    if cluster:
+        print_memory(results[TWO_NODES])
 
 
 def make_open6dor_folders(n: int, root: Path, *, distinct: int = 40, size: tuple[int, int] = (360, 240)) -> None:
@@ -202,21 +245,24 @@ def _own_peak_mb(pid: int) -> float:
     return _proc_mb(f"/proc/{pid}/status", "VmHWM")
 
 
-def run_measured(cmd: list[str], env: dict | None = None) -> tuple[subprocess.CompletedProcess, float, dict]:
+def run_measured(cmd: list[str], env: dict | None = None, nodes=()) -> tuple[subprocess.CompletedProcess, float, dict]:
     """(finished process, wall s, memory): memory has ``tree`` (peak PSS MB of the whole process tree,
-    sampled each 0.25 s), ``at_peak`` (that PSS split by role: driver, workers, servers) and ``driver``
+    sampled each 0.25 s), ``at_peak`` (that PSS split by role: driver, workers, servers), ``driver``
     (the bench process's own peak RSS, its VmHWM; ``wait4``'s ru_maxrss would be the largest of it and
-    every descendant it reaped, Ray's servers and workers included)."""
+    every descendant it reaped, Ray's servers and workers included) and ``nodes`` (the peak PSS MB of
+    each of ``nodes``' process trees, :class:`loopback_ray.Node`, sampled alike)."""
     import threading
 
     t0 = time.monotonic()
     logs = tempfile.TemporaryFile("w+"), tempfile.TemporaryFile("w+")  # files: a full pipe would stall the run
     proc = subprocess.Popen(cmd, stdout=logs[0], stderr=logs[1], text=True, env=env)
-    mem = {"tree": 0.0, "at_peak": {}, "driver": 0.0}
+    mem = {"tree": 0.0, "at_peak": {}, "driver": 0.0, "nodes": [0.0] * len(nodes)}
     done = threading.Event()
 
     def sample() -> None:
         while not done.wait(0.25):
+            for k, node in enumerate(nodes):
+                mem["nodes"][k] = max(mem["nodes"][k], sum(_pss_mb(p) for p in node.pids()))
             split: dict[str, float] = {"driver": 0.0, "workers": 0.0, "servers": 0.0}
             for p in _tree(proc.pid):
                 split[_role(p, proc.pid)] += _pss_mb(p)
@@ -270,6 +316,8 @@ def main() -> int:
     parser.add_argument("--size", type=int, default=64)
     parser.add_argument("--views", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--nodes", type=int, default=1, choices=(1, 2),
+                        help="2: also on a two-node Ray cluster started on this machine (loopback)")
     parser.add_argument("--skip-throughput", action="store_true")
     parser.add_argument("--skip-overhead", action="store_true")
     parser.add_argument("--open6dor", type=int, default=0, metavar="N", help="also measure an N-folder Open6DOR run")
@@ -278,23 +326,35 @@ def main() -> int:
     parser.add_argument("--open6dor-concurrency", type=int, default=8)
     args = parser.parse_args()
 
+    print(f"load average before: {' '.join(Path('/proc/loadavg').read_text().split()[:3])}")
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
-        if not args.skip_throughput:
-            suite = tmp / "suite"
-            write_suite(generate_suite(args.tasks, seed=0), suite, seed=0, tracks=("position", "rotation", "6dof"),
-                        up="+z")
-            throughput(args, suite, tmp)
-        if not args.skip_overhead:
-            if args.skip_throughput:
+        cluster = None
+        try:
+            if args.nodes == 2 and not (args.skip_throughput and args.skip_overhead):
+                from loopback_ray import LoopbackCluster
+
+                (tmp / "cluster").mkdir()
+                cluster = LoopbackCluster(tmp / "cluster", Path(sys.executable))
+            if not args.skip_throughput:
                 suite = tmp / "suite"
                 write_suite(generate_suite(args.tasks, seed=0), suite, seed=0, tracks=("position", "rotation", "6dof"),
                             up="+z")
-            overhead(args, suite, tmp)
+                throughput(args, suite, tmp, cluster)
+            if not args.skip_overhead:
+                if args.skip_throughput:
+                    suite = tmp / "suite"
+                    write_suite(generate_suite(args.tasks, seed=0), suite, seed=0,
+                                tracks=("position", "rotation", "6dof"), up="+z")
+                overhead(args, suite, tmp, cluster)
+        finally:
+            if cluster is not None:
+                cluster.stop()
         if args.open6dor:
             width, height = (int(x) for x in args.open6dor_size.lower().split("x"))
             open6dor_memory(args.open6dor, tmp, executors=args.open6dor_executors.split(","), size=(width, height),
                             concurrency=args.open6dor_concurrency)
+    print(f"load average after: {' '.join(Path('/proc/loadavg').read_text().split()[:3])}")
     return 0
 
 

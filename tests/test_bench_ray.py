@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from loopback_ray import cmdline as _cmdline
 from proc_tree import descendants
 
 SMALL = ["--size", "96", "--views", "4"]
@@ -173,13 +174,6 @@ def _pids_connected_to(port: int) -> set[int]:
         except OSError:
             continue
     return found
-
-
-def _cmdline(pid: int) -> str:
-    try:
-        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-    except OSError:
-        return ""
 
 
 def _environ(pid: int) -> dict[str, str]:

@@ -1,14 +1,13 @@
 """`vlmpose bench --executor ray --ray-address` on a real Ray cluster of two nodes on this machine.
 
 Each node is its own ``ray start --block`` (GCS and raylet on the head, a raylet on the second), every
-server on 127.0.0.1 (:data:`NODE_LAUNCHER`). The second node runs in a fresh venv holding vlmpose
+server on 127.0.0.1 (``tests/loopback_ray.py``). The second node runs in a fresh venv holding vlmpose
 installed from the wheel (``--no-deps``; its dependencies come from this venv's packages through a
 ``.pth``), started from a folder outside the checkout with no ``PYTHONPATH``: its workers import the
 installed package and its bundled sample scenes, never the checkout.
 
-The tests run in file order on one cluster: the two nodes' rows, then a node killed mid-run, then
-the head killed mid-run. Each node's processes are stopped by their process ids (never
-``ray stop``, which would stop every Ray of the machine).
+The tests run in file order on one cluster: the two nodes' rows, a third node that does not share
+``--out``, then a node killed mid-run, then the head killed mid-run.
 """
 
 from __future__ import annotations
@@ -16,50 +15,20 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import signal
-import socket
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
 
 import pytest
-from proc_tree import descendants
-from test_bench_ray import LOOPBACK, SMALL, _cmdline, _listening_addresses, _pids_connected_to, rows_by_task
+from loopback_ray import DRIVER_ENV, LoopbackCluster, cmdline
+from test_bench_ray import LOOPBACK, SMALL, _listening_addresses, _pids_connected_to, rows_by_task
 
 ROOT = Path(__file__).resolve().parents[1]
-NODE_LAUNCHER = """
-import sys
-from ray._private import ray_constants, services
-from ray.scripts.scripts import main
-ray_constants.ENABLE_RAY_CLUSTER = True  # the environment's "0" (loopback addresses) would refuse a second node
-services.resolve_ip_for_localhost = lambda host: host  # keep --node-ip-address 127.0.0.1 (Ray turns it into the LAN address)
-sys.argv[0] = "ray"
-sys.exit(main())
-"""
-"""``ray start`` with every server of the node on 127.0.0.1: Ray's own loopback mode
-(``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``, which its processes read) refuses a second node, and
-outside it Ray replaces a loopback ``--node-ip-address`` by the machine's network address."""
-NODE_ENV = {
-    "RAY_USAGE_STATS_ENABLED": "0",
-    "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",  # every Ray process of the node: its own address is 127.0.0.1
-    # a dead node is known to the cluster in ~1 s rather than ~15 s (the default: every 3 s, 5 misses)
-    "RAY_health_check_initial_delay_ms": "0",
-    "RAY_health_check_period_ms": "500",
-    "RAY_health_check_timeout_ms": "500",
-    "RAY_health_check_failure_threshold": "2",
-}
 SUITE = ["--suite", "synthetic", "--tasks", "4", "--seed", "3", "--model", "heuristic", *SMALL]
 SCRIPTED = json.dumps({"Image number": 1, "Reasoning": "scripted", "Faithfulness": "No",
                        "Translation": [0.1, 0, 0], "Dominant rotation axis": "z", "Angle": 5})
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def _wheel_venv(tmp: Path) -> Path:
@@ -83,80 +52,6 @@ def _wheel_venv(tmp: Path) -> Path:
     return venv / "bin" / "python"
 
 
-class Node:
-    """One ``ray start --block`` process and everything it started."""
-
-    def __init__(self, python: Path, args: list[str], log: Path, cwd: Path, hide: Path | None = None) -> None:
-        """hide : a folder this node sees empty (its own mount namespace, a tmpfs over it): a machine
-        that does not share it."""
-        env = {"PATH": "/usr/bin:/bin", "HOME": os.environ.get("HOME", "/root"), **NODE_ENV}
-        self.log = log
-        wrap = [] if hide is None else ["unshare", "--mount", "--propagation", "private", "sh", "-c",
-                                        'mount -t tmpfs tmpfs "$0" && exec "$@"', str(hide)]
-        self.proc = subprocess.Popen([*wrap, str(python), "-c", NODE_LAUNCHER, "start", "--block", *args],
-                                     stdout=log.open("w"), stderr=subprocess.STDOUT, cwd=cwd, env=env)
-
-    def wait_started(self, timeout: float = 90) -> None:
-        deadline = time.monotonic() + timeout
-        while "Ray runtime started" not in self.log.read_text():
-            assert self.proc.poll() is None and time.monotonic() < deadline, self.log.read_text()[-3000:]
-            time.sleep(0.2)
-
-    def pids(self) -> set[int]:
-        return {self.proc.pid} | descendants(self.proc.pid)
-
-    def node_id(self) -> str:
-        for pid in self.pids():
-            for arg in _cmdline(pid).split():
-                if arg.startswith("--node_id="):
-                    return arg.split("=", 1)[1]
-        raise AssertionError("no raylet in " + self.log.read_text()[-2000:])
-
-    def kill(self) -> None:
-        """SIGKILL to the node's every process at once (what a machine losing power looks like)."""
-        for pid in self.pids():
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except OSError:
-                pass
-        self.proc.wait(timeout=30)
-
-
-class LoopbackCluster:
-    def __init__(self, tmp: Path, worker_python: Path) -> None:
-        self.tmp, self.worker_python = tmp, worker_python
-        self.port = _free_port()
-        self.address = f"127.0.0.1:{self.port}"
-        # Ray's files in a folder of this cluster (short: its unix sockets' paths are limited to 107 bytes)
-        self.temp_dir = Path(tempfile.mkdtemp(prefix="vr", dir="/tmp"))
-        self.nodes: list[Node] = []
-        self.head = self._add(Path(sys.executable), ["--head", "--port", str(self.port), "--include-dashboard", "false"])
-        self.worker = self.add_worker()
-
-    def _add(self, python: Path, args: list[str], hide: Path | None = None) -> Node:
-        node = Node(python, [*args, "--node-ip-address", "127.0.0.1", "--num-cpus", "1", "--disable-usage-stats",
-                             "--temp-dir", str(self.temp_dir)], self.tmp / f"node{len(self.nodes)}.log", self.tmp, hide)
-        self.nodes.append(node)
-        node.wait_started()
-        return node
-
-    def add_worker(self, hide: Path | None = None) -> Node:
-        return self._add(self.worker_python, ["--address", self.address], hide)
-
-    def stop(self) -> None:
-        for node in self.nodes:
-            if node.proc.poll() is None:
-                node.kill()
-        # what a node left running on its own (none expected): found by this cluster's own temp folder
-        for name in os.listdir("/proc"):
-            if name.isdigit() and str(self.temp_dir) in _cmdline(int(name)):
-                try:
-                    os.kill(int(name), signal.SIGKILL)
-                except OSError:
-                    pass
-        shutil.rmtree(self.temp_dir, ignore_errors=True)
-
-
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("cluster")
@@ -174,7 +69,7 @@ def cluster(tmp_path_factory):
 
 
 def bench(cluster: LoopbackCluster, *args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+    env = {**os.environ, **DRIVER_ENV}
     return subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "bench", *args, "--executor", "ray",
                            "--ray-address", cluster.address], capture_output=True, text=True, timeout=timeout, env=env)
 
@@ -191,7 +86,7 @@ def test_two_nodes_give_the_local_rows_spread_over_both_and_a_resume_does_nothin
     assert rows_by_task(out) == rows_by_task(local)  # row for row, timing and node aside
     nodes = {r["node"] for r in map(json.loads, (out / "results.jsonl").read_text().splitlines())}
     assert nodes == {cluster.head.node_id(), cluster.worker.node_id()}  # the wheel-installed node ran episodes too
-    raylet = next(_cmdline(p) for p in cluster.worker.pids() if "raylet/raylet" in _cmdline(p))
+    raylet = next(cmdline(p) for p in cluster.worker.pids() if "raylet/raylet" in cmdline(p))
     assert f"--python_worker_command={cluster.worker_python} " in raylet  # its workers: the wheel venv's Python
     addresses = _listening_addresses(set().union(*(n.pids() for n in cluster.nodes)))
     assert addresses and set(addresses) <= LOOPBACK, addresses
