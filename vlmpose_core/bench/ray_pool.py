@@ -30,7 +30,10 @@ Ray use the loopback address as its node address; Ray reads it when imported, so
 sets it first), its temp folder and logs in Ray's own
 ``/tmp/ray``, never in the results folder. On an existing cluster the task folders and
 ``--out`` must be at the same path on every node (a shared file system), and vlmpose must be
-installed in the nodes' Python.
+installed in the nodes' Python. A worker whose node does not see them stops the run in one line
+(:func:`check_shared`); a node lost mid-run leaves its episodes to the workers left
+(:meth:`_WorkerPool.replace`); a head lost mid-run ends it in one line (:class:`ClusterLost`).
+Every row says which node ran it (``node``).
 """
 
 from __future__ import annotations
@@ -558,7 +561,7 @@ def _drive(ray, pool: _WorkerPool, todo: _Todo, out_dir: Path, fh, progress: Pro
     pending: dict = {}  # ObjectRef -> (actor index, actor, ref, cfg)
     attempts: dict[tuple[str, str], int] = {}
     written = 0
-    gcs = ray.get_runtime_context().gcs_address
+    gcs = _gcs_address(ray)
     next_probe = time.monotonic() + HEAD_PROBE_S
 
     def check_head() -> None:
@@ -623,6 +626,14 @@ def _drive(ray, pool: _WorkerPool, todo: _Todo, out_dir: Path, fh, progress: Pro
     if progress:
         progress.finish()
     return written, False
+
+
+def _gcs_address(ray) -> str:
+    """The head's GCS ``host:port`` this driver is connected to ('' when Ray does not say: nothing is probed)."""
+    try:
+        return ray.get_runtime_context().gcs_address or ""
+    except Exception:  # noqa: BLE001 - e.g. a Ray Client (ray://) connection
+        return ""
 
 
 def _row_or_retry(ray, obj, pool: _WorkerPool, i: int, actor, ref: TaskRef, cfg: BenchConfig,

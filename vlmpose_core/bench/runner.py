@@ -25,7 +25,8 @@ calls {evaluator, proposer}, seconds`` and, for the reports, ``config``, ``call_
 ``success_at`` (success had the run been capped at 1..max iterations, replayed from the
 session's steps), ``rules`` (the Open6DOR scoring rules of the verdict: ``vlmpose bench --rules``;
 ``corrected`` for synthetic tasks, whose criteria have no reference variant) and ``by_rules``
-(Open6DOR tasks: the verdict under each rules and why they differ).
+(Open6DOR tasks: the verdict under each rules and why they differ). Rows of ``--executor ray`` also
+have ``node``: the id of the Ray node that ran the episode (it differs between two runs; not compared).
 """
 
 from __future__ import annotations
