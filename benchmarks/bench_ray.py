@@ -34,6 +34,10 @@ local 1.50x-1.67x; whole command Ray 1.9x-2.0x (9.4-10.8 s before the first call
 before the per-process warm-up of open3d, the background image fsync, the mesh-array cache and the
 early Ray start: calls Ray 1.31x, local 1.77x.
 
+Measured (``--repeats 1 --nodes 2``, 2026-12-24, load average 7.8-10.8, both cores busy): calls local 1.99x,
+Ray one node 1.65x, two nodes 1.85x ideal; whole command 40.0, 45.0, 43.2 s; instant model 7.4, 8.2, 7.3 rows/s;
+peak PSS head node 874 MB, second node 709 MB, driver 194 MB RSS.
+
 Measured (``--open6dor 100 --open6dor-size 2160x1440``, 2026-12-16, one session, load average 1.4-23),
 before -> after two malloc heaps per process (``MALLOC_ARENA_MAX=2`` for Ray workers, ``mallopt`` for
 the local command): Ray tree 2,195 -> 1,544 MB (workers 1,776 -> 1,185, servers ~240, driver ~120 PSS,
