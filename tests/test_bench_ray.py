@@ -14,11 +14,14 @@ import sys
 from pathlib import Path
 
 import pytest
+from loopback_ray import cmdline as _cmdline
 from proc_tree import descendants
 
 SMALL = ["--size", "96", "--views", "4"]
 SUITE = ["--suite", "synthetic", "--tasks", "3", "--seed", "3", "--model", "heuristic", "--concurrency", "4", *SMALL]
 TIMING = {"seconds", "call_seconds", "model_seconds"}
+NOT_COMPARED = TIMING | {"node"}
+"""Fields that differ between two runs of the same tasks: the timings, and which Ray node ran the episode."""
 
 
 def bench(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
@@ -31,7 +34,7 @@ def rows_by_task(out: Path) -> dict[str, dict]:
 
     rows = read_results(out / "results.jsonl")  # as a resume reads it: a torn line is no row
     assert len(rows) == len({r["task_id"] for r in rows}), "a task was written twice"
-    return {r["task_id"]: {k: v for k, v in r.items() if k not in TIMING} for r in rows}
+    return {r["task_id"]: {k: v for k, v in r.items() if k not in NOT_COMPARED} for r in rows}
 
 
 @pytest.fixture(scope="module")
@@ -171,13 +174,6 @@ def _pids_connected_to(port: int) -> set[int]:
         except OSError:
             continue
     return found
-
-
-def _cmdline(pid: int) -> str:
-    try:
-        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-    except OSError:
-        return ""
 
 
 def _environ(pid: int) -> dict[str, str]:

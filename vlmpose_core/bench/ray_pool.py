@@ -30,7 +30,10 @@ Ray use the loopback address as its node address; Ray reads it when imported, so
 sets it first), its temp folder and logs in Ray's own
 ``/tmp/ray``, never in the results folder. On an existing cluster the task folders and
 ``--out`` must be at the same path on every node (a shared file system), and vlmpose must be
-installed in the nodes' Python.
+installed in the nodes' Python. A worker whose node does not see them stops the run in one line
+(:func:`check_shared`); a node lost mid-run leaves its episodes to the workers left
+(:meth:`_WorkerPool.replace`); a head lost mid-run ends it in one line (:class:`ClusterLost`).
+Every row says which node ran it (``node``).
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ import os
 import socket
 import sys
 import threading
+import time
 from collections import deque
 from contextlib import contextmanager
 from dataclasses import replace
@@ -70,6 +74,9 @@ PROBE_SECONDS = 5.0
 says nothing answers there (:func:`check_cluster_answers`)."""
 _HTTP2_HELLO = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])
 """The HTTP/2 connection preface and an empty SETTINGS frame: a gRPC server (Ray's GCS) answers with its SETTINGS."""
+HEAD_PROBE_S = 2.0
+"""How often, during a run, the driver checks that the cluster's head (its GCS) still accepts connections
+(:class:`ClusterLost`); without it a lost head leaves the command silent until Ray ends it a minute later."""
 MAX_ATTEMPTS = 2
 """An episode lost with a worker process that died is run once more on a new worker, then recorded as an error."""
 WORKER_MALLOC_ENV = {"MALLOC_ARENA_MAX": str(MALLOC_ARENAS)}
@@ -152,10 +159,12 @@ def _receive(sock: socket.socket, n: int) -> bytes:
 
 
 @contextmanager
-def ray_runtime(address: str | None = None, *, num_cpus: int | None = None) -> Iterator:
+def ray_runtime(address: str | None = None, *, num_cpus: int | None = None,
+                lost: Callable[[], bool] = lambda: False) -> Iterator:
     """Connected to Ray inside the block: the cluster at ``address``, or a local Ray started here.
 
     A Ray this process already joined (``ray.is_initialized()``) is used as it is and left running.
+    lost : true once the cluster's head is gone; then nothing is shut down (``ray.shutdown`` would wait on it).
     """
     if address is not None:
         os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
@@ -176,7 +185,20 @@ def ray_runtime(address: str | None = None, *, num_cpus: int | None = None) -> I
     try:
         yield ray
     finally:
-        ray.shutdown()
+        if lost():
+            _forget_lost_cluster(ray)
+        else:
+            ray.shutdown()
+
+
+def _forget_lost_cluster(ray) -> None:
+    """Leave a cluster whose head is gone without a word to it: Ray's exit hook (``ray.shutdown``) would
+    wait on the head, then Ray would end the process a minute later (its GCS reconnect timeout)."""
+    import atexit
+
+    from ray._private import worker
+
+    atexit.unregister(worker.shutdown)
 
 
 class EpisodeWorker:
@@ -194,14 +216,21 @@ class EpisodeWorker:
             from vlmpose_core.agents import rate_limits
 
             rate_limits.install(RayLimits(limits))
+        import ray
+
+        self.node = ray.get_runtime_context().get_node_id()
         self.warm_up_error = _warm_up()
 
     def run(self, ref: TaskRef, cfg: BenchConfig, session_dir: str) -> dict | None:
-        """The episode's ``results.jsonl`` row (see :func:`vlmpose_core.bench.runner.run_task`)."""
+        """The episode's ``results.jsonl`` row (see :func:`vlmpose_core.bench.runner.run_task`), with the
+        Ray node that ran it (``node``: its node id). Raises :class:`OutNotShared` when this node does not see
+        the run's ``--out`` folder (or the task's folder) that the driver wrote."""
+        check_shared(Path(session_dir).parents[2], ref, self.node)
         try:
-            return run_task(ref, cfg, Path(session_dir), self._stop)
+            row = run_task(ref, cfg, Path(session_dir), self._stop)
         except BaseException as exc:  # pragma: no cover - run_task already catches Exception
-            return error_row(ref, cfg, f"{type(exc).__name__}: {exc}")
+            row = error_row(ref, cfg, f"{type(exc).__name__}: {exc}")
+        return None if row is None else {**row, "node": self.node}
 
     def process_id(self) -> int:
         return os.getpid()
@@ -213,6 +242,41 @@ class EpisodeWorker:
         import socket
 
         return f"on {socket.gethostname()}: {self.warm_up_error}"
+
+
+class ClusterLost(VlmposeError):
+    """The cluster's head stopped answering mid-run: the run ends, its finished rows kept."""
+
+
+def head_answers(gcs_address: str, timeout: float = 2.0) -> bool:
+    """Whether the head's GCS at ``host:port`` accepts a TCP connection within ``timeout`` seconds."""
+    where = _host_port(gcs_address)
+    if where is None:
+        return True
+    try:
+        with socket.create_connection(where, timeout=timeout):
+            return True
+    except OSError:
+        return False
+
+
+class OutNotShared(VlmposeError):
+    """A worker's node does not see the folders the driver wrote (``--out``, the suite): they are not shared."""
+
+
+NOT_SHARED_HINT = ("--out and the suite folder must be one shared folder (NFS, a ReadWriteMany volume) mounted at the "
+                   "same path on every node; finished rows are kept, run the same command again once it is")
+
+
+def check_shared(out_dir: Path, ref: TaskRef, node: str) -> None:
+    """Raise :class:`OutNotShared` unless this node sees the driver's ``results.jsonl`` in ``out_dir`` (opened
+    before any episode is sent) and the task's folder: without them its session folder would be written on
+    this node's own disk, out of the driver's sight."""
+    where = f"the Ray node {node[:12]} on {socket.gethostname()}"
+    if not (out_dir / "results.jsonl").is_file():
+        raise OutNotShared(f"{where} does not see --out {out_dir} (no results.jsonl there): {NOT_SHARED_HINT}")
+    if not ref.problem and not Path(ref.path).exists():
+        raise OutNotShared(f"{where} does not see the task folder {ref.path}: {NOT_SHARED_HINT}")
 
 
 class RayLimits:
@@ -261,6 +325,11 @@ def worker_env() -> dict[str, str]:
     return {key: os.environ.get(key, value) for key, value in WORKER_MALLOC_ENV.items()}
 
 
+def live_cpus(ray) -> float:
+    """CPUs of the cluster's nodes that are alive (a node that died is marked so before its actors are)."""
+    return sum(node.get("Resources", {}).get("CPU", 0) for node in ray.nodes() if node.get("Alive"))
+
+
 def worker_layout(concurrency: int, cluster_cpus: float, jobs: int) -> tuple[int, int]:
     """(worker processes, episodes at once in each): one process per CPU at most, ``concurrency`` in all."""
     workers = max(1, min(concurrency, int(cluster_cpus) or 1, jobs))
@@ -287,13 +356,14 @@ class RayStart:
         self._ready, self._stop = threading.Event(), threading.Event()
         self._result: tuple | None = None
         self._error: BaseException | None = None
+        self._lost = False
         self._thread = threading.Thread(target=self._run, name="vlmpose-ray", daemon=False,
                                         args=(address, concurrency, jobs, num_cpus, rpm, tpm))
         self._thread.start()
 
     def _run(self, address, concurrency, jobs, num_cpus, rpm, tpm) -> None:
         try:
-            with _quiet_off_main_thread(), ray_runtime(address, num_cpus=num_cpus) as ray:
+            with _quiet_off_main_thread(), ray_runtime(address, num_cpus=num_cpus, lost=lambda: self._lost) as ray:
                 workers, per_worker = worker_layout(concurrency, ray.cluster_resources().get("CPU", 1),
                                                     jobs or concurrency)
                 limits = None
@@ -317,8 +387,12 @@ class RayStart:
             raise self._error
         return self._result
 
-    def stop(self, *, join: bool = False) -> None:
-        """Let the thread shut Ray down (a Ray joined by this process before is left running)."""
+    def stop(self, *, join: bool = False, lost: bool = False) -> None:
+        """Let the thread shut Ray down (a Ray joined by this process before is left running).
+
+        lost : the cluster's head is gone; the thread leaves without ``ray.shutdown`` (it would wait
+            on the head), and so does the process at exit."""
+        self._lost = lost
         self._stop.set()
         if join:
             self._thread.join()
@@ -368,7 +442,7 @@ def run_ray_pool(jobs: Iterable[tuple[TaskRef, BenchConfig]], out_dir: Path, *, 
                          if (c.name, r.task_id) not in done_keys)
     todo = _Todo(listed)
     start, pool = started, None
-    written, interrupted = 0, False
+    written, interrupted, lost = 0, False, False
     try:
         if todo:
             if start is None:
@@ -378,11 +452,14 @@ def run_ray_pool(jobs: Iterable[tuple[TaskRef, BenchConfig]], out_dir: Path, *, 
             pool.keep(max(1, n_jobs))  # a RayStart begun before the count: no idle warm workers
             with open_results(out_dir / "results.jsonl") as fh:
                 written, interrupted = _drive(ray, pool, todo, out_dir, fh, progress, on_row)
+    except ClusterLost:
+        lost = True
+        raise
     finally:
-        if pool is not None:
+        if pool is not None and not lost:
             pool.kill_all()  # on a joined cluster, its CPUs are free at once
         if start is not None:
-            start.stop(join=started is None)
+            start.stop(join=started is None, lost=lost)
     if not interrupted:
         listed.raise_if_failed()
     return written, interrupted
@@ -439,14 +516,22 @@ class _WorkerPool:
 
     def free_slot(self) -> int | None:
         """Index of the least loaded actor with room for one more episode, else None."""
-        i = min(range(len(self.actors)), key=self.load.__getitem__)
+        live = [i for i, actor in enumerate(self.actors) if actor is not None]
+        i = min(live, key=self.load.__getitem__)
         return i if self.load[i] < self.per_worker else None
 
     def replace(self, i: int) -> None:
+        """A new worker in place of the dead one at ``i``; when the cluster's live nodes have no CPU for
+        it (its node is gone), the slot is retired and the other workers take its episodes (a new
+        worker would wait for a CPU for ever)."""
         try:
             self.ray.kill(self.actors[i])
         except Exception:  # noqa: BLE001 - it is gone already
             pass
+        others = sum(1 for k, actor in enumerate(self.actors) if actor is not None and k != i)
+        if others and live_cpus(self.ray) < others + 1:
+            self.actors[i] = None
+            return
         self.actors[i] = self.actor_class.remote(self.limits)
         self.warm_ups[self.actors[i].warm_up_report.remote()] = self.actors[i]
 
@@ -463,7 +548,7 @@ class _WorkerPool:
         del self.actors[n:], self.load[n:]
 
     def kill_all(self) -> None:
-        for actor in self.actors:
+        for actor in filter(None, self.actors):
             try:
                 self.ray.kill(actor)
             except Exception:  # noqa: BLE001
@@ -476,6 +561,19 @@ def _drive(ray, pool: _WorkerPool, todo: _Todo, out_dir: Path, fh, progress: Pro
     pending: dict = {}  # ObjectRef -> (actor index, actor, ref, cfg)
     attempts: dict[tuple[str, str], int] = {}
     written = 0
+    gcs = _gcs_address(ray)
+    next_probe = time.monotonic() + HEAD_PROBE_S
+
+    def check_head() -> None:
+        nonlocal next_probe
+        if time.monotonic() < next_probe:
+            return
+        if not head_answers(gcs):
+            if progress:
+                progress.finish()
+            raise ClusterLost(f"the Ray cluster's head at {gcs} stopped answering mid-run; every finished row is kept "
+                              f"({written} from this run): run the same command again to resume once the cluster is back")
+        next_probe = time.monotonic() + HEAD_PROBE_S
 
     def submit() -> None:
         while todo:
@@ -500,6 +598,7 @@ def _drive(ray, pool: _WorkerPool, todo: _Todo, out_dir: Path, fh, progress: Pro
         submit()
         while pending:
             ready, _ = ray.wait([*pending, *pool.warm_ups], num_returns=1, timeout=0.5)
+            check_head()
             if not ready:
                 if progress:
                     progress.draw()
@@ -529,6 +628,14 @@ def _drive(ray, pool: _WorkerPool, todo: _Todo, out_dir: Path, fh, progress: Pro
     return written, False
 
 
+def _gcs_address(ray) -> str:
+    """The head's GCS ``host:port`` this driver is connected to ('' when Ray does not say: nothing is probed)."""
+    try:
+        return ray.get_runtime_context().gcs_address or ""
+    except Exception:  # noqa: BLE001 - e.g. a Ray Client (ray://) connection
+        return ""
+
+
 def _row_or_retry(ray, obj, pool: _WorkerPool, i: int, actor, ref: TaskRef, cfg: BenchConfig,
                   attempts: dict, todo: _Todo) -> dict | None:
     """The finished episode's row; when its worker process died, a new worker and one more attempt."""
@@ -541,5 +648,9 @@ def _row_or_retry(ray, obj, pool: _WorkerPool, i: int, actor, ref: TaskRef, cfg:
             todo.appendleft((ref, cfg))
             return None
         return error_row(ref, cfg, f"the Ray worker running it died twice ({first_line(exc)})")
+    except ray.exceptions.RayTaskError as exc:
+        if isinstance(exc.cause, OutNotShared):  # every episode sent to that node would be lost the same way
+            raise VlmposeError(str(exc.cause)) from None
+        return error_row(ref, cfg, f"Ray could not run it ({first_line(exc)})")
     except ray.exceptions.RayError as exc:
         return error_row(ref, cfg, f"Ray could not run it ({first_line(exc)})")
