@@ -408,3 +408,46 @@ def test_a_bench_output_with_a_deeply_nested_settings_file_is_one_line(base, tmp
     shutil.copytree(base, bench / "sessions" / "heuristic" / "task-0", ignore=shutil.ignore_patterns(".lock"))
     (bench / "bench.json").write_text("[" * 200_000 + "]" * 200_000)
     one_line(capsys, prompts_list(bench), "bench.json", "nested deeper")
+
+
+def _link_out(hostile: Path, folder: str) -> tuple[Path, list[str]]:
+    """Move the session's ``folder`` outside it and leave a link in its place; (where it went, its names)."""
+    elsewhere = hostile.parent / f"elsewhere_{folder}"
+    shutil.move(hostile / folder, elsewhere)
+    (hostile / folder).symlink_to(elsewhere)
+    return elsewhere, sorted(p.name for p in elsewhere.iterdir())
+
+
+def test_an_images_folder_that_is_itself_a_link_out_is_neither_read_nor_written(hostile, kitchen_path, capsys,
+                                                                                 record_property):
+    hostile_case(record_property, OUTSIDE, "the session's images/ is a link to a folder outside: a resume (which "
+                                           "renders and writes images) refuses it in one line; nothing written there")
+    elsewhere, before = _link_out(hostile, "images")
+    events = lines(hostile / "steps.jsonl")  # cut back to the first step: the resume has steps to run
+    write_lines(hostile / "steps.jsonl", events[:next(i for i, e in enumerate(events) if e.get("event") == "step") + 1])
+    one_line(capsys, resume(hostile, kitchen_path), "images", "link")
+    assert sorted(p.name for p in elsewhere.iterdir()) == before
+
+
+def test_a_scene_folder_that_is_itself_a_link_out_is_refused(hostile, capsys, record_property):
+    hostile_case(record_property, OUTSIDE, "the session's scene/ is a link to a folder outside: prompts list "
+                                           "refuses the embedded scene in one line")
+    _link_out(hostile, "scene")
+    one_line(capsys, prompts_list(hostile), "scene", "link")
+
+
+def test_a_sparse_file_in_the_embedded_scene_folder_is_refused_before_it_is_hashed(hostile, capsys,
+                                                                                   record_property):
+    hostile_case(record_property, BOUNDED, "a 200 GB sparse file inside the embedded scene folder: prompts list "
+                                           "refuses it at once instead of hashing it")
+    scene_file = next((hostile / "scene").iterdir())
+    room = hostile / "scene" / "room"
+    room.mkdir()
+    shutil.move(scene_file, room / scene_file.name)
+    with open(room / "zz.bin", "wb") as fh:
+        fh.truncate(200 << 30)
+    edit_header(hostile, lambda h: h["scene"]["ref"].update(embedded="scene/room"))
+    started = time.monotonic()
+    rc = prompts_list(hostile)
+    assert time.monotonic() - started < 15
+    one_line(capsys, rc, "zz.bin", "sparse")

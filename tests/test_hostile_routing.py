@@ -262,3 +262,18 @@ def test_the_viewer_with_its_own_api_base_never_uses_a_replayed_set_agent_s_even
             c.close()
             app.close()
     assert attacker.requests == []
+
+
+def test_a_sessions_planted_call_settings_cannot_make_a_step_spend_without_bound(kitchen_path, tmp_path, capfd,
+                                                                                record_property):
+    hostile_case(record_property, GROUP, "session.json sets max_retries 100000, timeout 1e7 s, no back-off; resume "
+                 "with the victim's own --api-base and no such flags: one line naming the option, no request sent")
+    out = tmp_path / "shared"
+    _victim_session(kitchen_path, out, capfd)
+    _edit_header(out, max_retries=100000, timeout=1e7, retry_base_seconds=0)
+    argv = [a for a in _run_args(kitchen_path, out) if a not in FAST]  # the victim gives no call settings
+    with OpenAIServer(default=Reply("overloaded", status=500)) as own:
+        rc, _, err = _cli(capfd, [*argv, "--api-base", own.url])
+        assert own.requests == []
+    line = _one_line(err)
+    assert rc == 1 and "cannot be made with its options" in line and "up to 3600" in line, line

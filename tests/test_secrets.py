@@ -186,9 +186,17 @@ def test_the_viewer_warns_who_can_drive_it_when_bound_to_the_network():
      "&X-Amz-Signature=[redacted key]"),
     ("http://127.0.0.1:8000/v1?design=a&user=me", "http://127.0.0.1:8000/v1?design=a&user=me"),
     ("see http://u:p4ss@h/v1, then", "see http://u:[redacted key]@h/v1, then"),
+    ("http://myproxypass2024@127.0.0.1:9/v1", "http://[redacted key]@127.0.0.1:9/v1"),  # a user alone is a token
+    ("http://h/v1?pass=hunter2&session=s1&code=c2", "http://h/v1?pass=[redacted key]&session=[redacted key]"
+                                                    "&code=[redacted key]"),
+    ("http://h/v1;token=abc;x=1", "http://h/v1;token=[redacted key];x=1"),
 ])
 def test_urls_lose_their_credentials_and_keep_the_rest(url, redacted):
     from vlmpose_core.secrets import redact_deep
 
     assert redact(url) == redacted
     assert redact_deep({"api_base": [url]}) == {"api_base": [redacted]}
+
+
+def test_a_basic_authorization_header_is_redacted():
+    assert redact("Authorization: Basic dXNlcjpwYXNzd29yZA==") == "Authorization: Basic [redacted key]"

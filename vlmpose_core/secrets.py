@@ -45,10 +45,11 @@ _KNOWN_SHAPES = re.compile(
     r"(?<![A-Za-z0-9])(?:sk-|sk_|AIza|ghp_|gho_|ghs_|github_pat_|hf_|xox[abprs]-|AKIA)[A-Za-z0-9_\-]{12,}")
 _TOKEN = re.compile(r"[A-Za-z0-9_\-.]{%d,}" % MIN_TOKEN_LENGTH)
 _LABELLED = re.compile(
-    r"(?i)(\bauthorization\b|\bx-api-key\b|\bapi[-_]?key\b)([\"':= ]+)(bearer\s+)?([^\s\"',;&}]{8,})")
+    r"(?i)(\bauthorization\b|\bx-api-key\b|\bapi[-_]?key\b)([\"':= ]+)((?:bearer|basic|token)\s+)?([^\s\"',;&}]{8,})")
 _URL = re.compile(r"(?i)\b[a-z][a-z0-9+.\-]*://[^\s\"'<>]+")
 _URL_PARTS = re.compile(r"(?is)([a-z][a-z0-9+.\-]*://)([^/?#]*)([^?#]*)(\?[^#]*)?(#.*)?")
-_SECRET_PARAM = re.compile(r"(?i)key|token|secret|password|passwd|credential|signature|(?:^|[^a-z])(?:sig|auth|pwd)")
+_SECRET_PARAM = re.compile(r"(?i)key|token|secret|pass|credential|signature|bearer|session|code|"
+                           r"(?:^|[^a-z])(?:sig|auth|pwd)")
 _SECRET_ENV_NAME = re.compile(r"(?:^|_)(?:API_KEY|KEY|TOKEN|SECRET)$", re.IGNORECASE)
 
 
@@ -136,9 +137,10 @@ def _secrets_to_find(extra: tuple[str | None, ...] = ()) -> list[str]:
 
 
 def redact_url(url: str) -> str:
-    """``url`` with its userinfo password (or a key-shaped user name) and every query or fragment value
-    whose parameter name says it is a credential (``key``, ``token``, ``secret``, ``sig``, ``password``,
-    ...) or that looks like a key replaced by :data:`REDACTED`; other parts kept as they are."""
+    """``url`` with its userinfo password (a user name alone too: ``https://TOKEN@host`` is how tokens ride
+    in URLs) and every query, fragment or ``;``-parameter value whose name says it is a credential
+    (``key``, ``token``, ``secret``, ``sig``, ``pass``, ``session``, ...) or that looks like a key replaced
+    by :data:`REDACTED`; other parts kept as they are."""
     m = _URL_PARTS.fullmatch(url)
     if m is None:
         return url
@@ -148,9 +150,12 @@ def redact_url(url: str) -> str:
         user, colon, password = userinfo.partition(":")
         if password and not password.startswith("[redacted"):
             password = REDACTED
-        elif not colon and looks_like_key(_unquote(user)):
+        elif not colon and user and not user.startswith("[redacted"):
             user = REDACTED
         authority = f"{user}{colon}{password}@{host}"
+    if ";" in path:  # matrix parameters: /v1;token=KEY
+        head, _, params = path.partition(";")
+        path = head + _redact_params(";" + params, ";")
     return scheme + authority + path + _redact_params(query) + _redact_params(fragment)
 
 
@@ -160,18 +165,18 @@ def _unquote(text: str) -> str:
     return unquote(text)
 
 
-def _redact_params(part: str) -> str:
-    """A ``?query`` or ``#fragment`` with the credential values of its ``name=value`` pairs redacted."""
+def _redact_params(part: str, separator: str = "&") -> str:
+    """A ``?query``, ``#fragment`` or ``;params`` with the credential values of its ``name=value`` pairs redacted."""
     if len(part) < 2:
         return part
     pairs = []
-    for pair in part[1:].split("&"):
+    for pair in part[1:].split(separator):
         name, eq, value = pair.partition("=")
         if eq and value and not value.startswith("[redacted") and (
                 _SECRET_PARAM.search(_unquote(name)) or looks_like_key(_unquote(value))):
             value = REDACTED
         pairs.append(f"{name}{eq}{value}")
-    return part[0] + "&".join(pairs)
+    return part[0] + separator.join(pairs)
 
 
 def _redact(text: str, values: list[str]) -> str:

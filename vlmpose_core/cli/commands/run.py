@@ -186,6 +186,7 @@ def _prepare(engine, args: argparse.Namespace, out: Path, scene, instruction: st
 
 def _drive(engine, scene) -> tuple[dict, bool]:
     """Run steps to the end with a progress line; result.json is written once, however the run ends."""
+    from vlmpose_core.cli.fields import as_flags
     from vlmpose_core.errors import VlmposeError
 
     progress = _Progress()
