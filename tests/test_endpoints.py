@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+import threading
 import sys
 
 import pytest
@@ -166,10 +167,12 @@ def test_tpm_reserves_the_prompts_tokens_before_the_call_so_a_first_burst_is_spa
         limits = rate_limits.LocalLimits(tpm=estimate * 60 / 0.5)
         turns: list[float] = []
         give_turn = limits.book.turn
+        all_reserved = threading.Barrier(4)  # a thread started late must not find a call already settled
 
         def recorded_turn(model: str, tokens: int = 0):
             stamp = give_turn(model, tokens)
             turns.append(stamp.at)
+            all_reserved.wait(timeout=60)
             return stamp
 
         limits.book.turn = recorded_turn

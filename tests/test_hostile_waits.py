@@ -88,14 +88,14 @@ def test_a_slow_or_endless_body_ends_as_a_timeout_and_is_retried(case, reply, ki
 
 
 def test_a_retry_after_of_hours_is_capped_and_said(kitchen_path, tmp_path, record_property):
-    hostile_case(record_property, GROUP, "429 with Retry-After: 7200, --timeout 1: waits 3 s (3 x --timeout), "
+    hostile_case(record_property, GROUP, "429 with Retry-After: 7200, --timeout 2: waits 6 s (3 x --timeout), "
                                          "says so in one line, then the run goes on")
     with OpenAIServer(Reply(status=429, retry_after=7200), Reply(YES)) as server:
-        rc, stderr, seconds = bounded(run_argv(kitchen_path, tmp_path / "s", server.url, timeout="1"), BOUND)
+        rc, stderr, seconds = bounded(run_argv(kitchen_path, tmp_path / "s", server.url), BOUND + 6)
     assert rc == 0 and "Traceback" not in stderr, stderr
     notes = [line for line in stderr.splitlines() if "asked to wait 7200 s" in line]
-    assert len(notes) == 1 and "waiting at most 3 s" in notes[0], stderr
-    assert 3.0 < seconds < BOUND
+    assert len(notes) == 1 and "waiting at most 6 s" in notes[0], stderr
+    assert 6.0 < seconds < BOUND + 6
     assert json.loads((tmp_path / "s" / "result.json").read_text())["status"] == "faithful"
 
 
