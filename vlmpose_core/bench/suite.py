@@ -128,12 +128,14 @@ class Task:
 
 def load_task(task_dir: str | Path) -> Task:
     """Read ``<task_dir>/task.json`` (the scene itself is loaded by the caller)."""
+    from vlmpose_core.engine.session_files import MAX_HEADER_BYTES, json_value, read_limited
+
     path = Path(task_dir) / "task.json"
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise VlmposeError(f"{path} does not exist; a synthetic task folder holds task.json and scene.glb") from None
-    except json.JSONDecodeError as exc:
+    if not path.exists():
+        raise VlmposeError(f"{path} does not exist; a synthetic task folder holds task.json and scene.glb")
+    try:  # a regular file of bounded size and nesting (a suite folder may come from elsewhere)
+        data = json_value(read_limited(path, MAX_HEADER_BYTES, "the task file"))
+    except ValueError as exc:
         raise VlmposeError(f"{path} is not valid JSON ({exc}); regenerate the suite") from None
     return Task.from_json(data)
 

@@ -71,12 +71,32 @@ def bench_tasks(bench_root: Path) -> dict[str, Any]:
         refs = collect_refs(dirs)
     elif suite and Path(suite).is_dir():
         root = Path(suite)
-        dirs = sorted({p.parent for p in root.rglob("task.json")}
-                      | {p.parent for p in root.rglob("task_config_new5.json")})
-        refs = collect_refs(dirs, root=root)
+        refs = collect_refs(sorted(_task_dirs(root, path)), root=root)
     else:
         refs = []
     return {r.task_id: r for r in refs}
+
+
+MAX_SUITE_ENTRIES = 500_000
+"""Most files and folders walked in a suite folder a ``bench.json`` names (a suite of 2,000 Open6DOR
+task folders holds about 20,000): a shared bench output cannot make the lab walk a whole disk."""
+TASK_FILES = ("task.json", "task_config_new5.json")
+
+
+def _task_dirs(root: Path, settings_file: Path) -> set[Path]:
+    """The task folders below ``root`` (links not followed), refused past :data:`MAX_SUITE_ENTRIES` entries."""
+    import os
+
+    found: set[Path] = set()
+    seen = 0
+    for folder, subfolders, files in os.walk(root):
+        seen += len(subfolders) + len(files)
+        if seen > MAX_SUITE_ENTRIES:
+            raise VlmposeError(f"{settings_file} names the suite {root}, which holds more than {MAX_SUITE_ENTRIES:,} "
+                               "files and folders: no task suite; the bench output is damaged or was made so")
+        if any(name in files for name in TASK_FILES):
+            found.add(Path(folder))
+    return found
 
 
 def open_sources(sources: list[str | Path]) -> list[RecordedSession]:
