@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import threading
 
 import numpy as np
 import pytest
@@ -268,23 +269,20 @@ class _BlockingAgent:
     """Answers like ``inner`` but each call waits until ``release`` is set (a model call in flight)."""
 
     def __init__(self, inner) -> None:
-        import threading
-
         self.inner, self.name = inner, "blocking"
         self.release, self.started = threading.Event(), threading.Event()
         self.returned = 0
+        self.thread: threading.Thread | None = None  # the thread the call runs on
 
     def answer(self, request):
+        self.thread = threading.current_thread()
         self.started.set()
-        self.release.wait(30)
+        self.release.wait(60)
         self.returned += 1
         return self.inner.answer(request)
 
 
 def test_stop_abandons_the_call_in_flight_and_the_session_resumes(kitchen_scene, tmp_path):
-    import threading
-    import time
-
     engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((0.5, 0, 0))]},
                                     session_dir=tmp_path / "s")
     engine.step()  # evaluate
@@ -302,17 +300,17 @@ def test_stop_abandons_the_call_in_flight_and_the_session_resumes(kitchen_scene,
     t.start()
     assert slow.started.wait(10) and engine.running
     assert engine.state().chain[-1].kind == "evaluate"  # reads while the call is in flight do not block
-    began = time.monotonic()
     assert engine.request_stop("stopped by the user")
-    t.join(5)
-    assert time.monotonic() - began < 1.0 and not t.is_alive()
+    t.join(30)
+    assert not t.is_alive() and slow.returned == 0  # the step ended while its model call was still blocked
     from vlmpose_core.engine.steps import StepAbandoned
 
     assert isinstance(out.get("exc"), StepAbandoned) and not engine.running
     assert engine.status == "stopped" and len(engine.steps) == 1 and engine.pending() is None
     slow.release.set()  # the late answer arrives and is dropped
-    time.sleep(0.3)
-    assert slow.returned == 1 and len(engine.steps) == 1
+    slow.thread.join(30)  # the call's thread has handed its answer over and ended
+    assert not slow.thread.is_alive() and slow.returned == 1
+    assert len(engine.steps) == 1 and engine.state().chain[-1].kind == "evaluate"
     events = [json.loads(ln) for ln in (tmp_path / "s" / "steps.jsonl").read_text().splitlines()]
     abandoned = [e for e in events if e["event"] == "abandoned"]
     assert len(abandoned) == 1 and abandoned[0]["step"]["kind"] == "propose"
@@ -408,32 +406,35 @@ def test_the_proposer_image_carries_the_supporting_view_number(kitchen_scene, pr
 
 
 def test_rewind_checkout_and_override_wait_for_a_running_step(kitchen_scene):
-    import threading
-    import time
-
     import pytest
     from scripted_agent import NO, ROLES, ScriptedAgent, action, small_config
     from vlmpose_core.errors import VlmposeError
     from vlmpose_core.engine.engine import Engine
 
-    class SlowProposer(ScriptedAgent):
+    called, release = threading.Event(), threading.Event()
+
+    class HeldProposer(ScriptedAgent):
         def answer(self, request):
             if request.role == "proposer":
-                time.sleep(0.8)
+                called.set()
+                release.wait(60)
             return super().answer(request)
 
-    agent = SlowProposer({"evaluator": [NO], "proposer": [action((1, 0, 0))]})
+    agent = HeldProposer({"evaluator": [NO], "proposer": [action((1, 0, 0))]})
     engine = Engine.create(kitchen_scene, "put the mug left of the plate", agents={r: agent for r in ROLES},
                            config=small_config(max_iterations=2), target="mug", related=["plate"])
     engine.step()  # evaluate
-    worker = threading.Thread(target=engine.step)  # propose, in flight for 0.8 s
+    worker = threading.Thread(target=engine.step)  # propose, held in its model call until released
     worker.start()
-    time.sleep(0.3)
-    assert engine.running
-    for change in (lambda: engine.rewind(0), lambda: engine.checkout(0), lambda: engine.override(NO)):
-        with pytest.raises(VlmposeError, match="a step is running"):
-            change()
-    worker.join()
+    try:
+        assert called.wait(30) and engine.running
+        for change in (lambda: engine.rewind(0), lambda: engine.checkout(0), lambda: engine.override(NO)):
+            with pytest.raises(VlmposeError, match="a step is running"):
+                change()
+    finally:
+        release.set()
+        worker.join(30)
+    assert not worker.is_alive()
     assert [r.kind for r in engine.chain()] == ["evaluate", "propose"] and engine.branch == 0
     assert engine.rewind(0) == 1  # once it has landed, rewinding works
 

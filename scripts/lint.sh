@@ -1,0 +1,8 @@
+#!/usr/bin/env bash
+# Check the code without running it: ruff (lint rules in pyproject.toml [tool.ruff]) and mypy on the
+# modules listed in [tool.mypy]. Sets up .venv with the test extra on first use, like ./test.sh.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh --test
+.venv/bin/ruff check --no-cache .
+.venv/bin/mypy --no-incremental
