@@ -223,14 +223,14 @@ def test_a_fifo_as_the_sessions_scene_does_not_block(hostile, capsys, record_pro
     scene = next((hostile / "scene").iterdir())
     scene.unlink()
     os.mkfifo(scene)
-    unblock = threading.Timer(20, _feed_fifo, args=(scene,))  # a blocked reader is released, the test then fails
+    fed: list[Path] = []
+    unblock = threading.Timer(FIFO_RESCUE_SECONDS, _feed_fifo, args=(scene, fed))  # a blocked reader is released
     unblock.start()
-    started = time.monotonic()
     try:
         rc = prompts_list(hostile)
     finally:
         unblock.cancel()
-    assert time.monotonic() - started < 15
+    assert not fed, "prompts list waited on the FIFO until the test fed it"
     one_line(capsys, rc, str(scene), "not a regular file")
 
 
@@ -247,20 +247,26 @@ def test_a_fifo_in_place_of_a_session_file_does_not_block(which, hostile, kitche
     fifo.unlink()
     os.mkfifo(fifo)
     openai_server.responder = lambda req: NO
-    unblock = threading.Timer(20, _feed_fifo, args=(fifo,))
+    fed: list[Path] = []
+    unblock = threading.Timer(FIFO_RESCUE_SECONDS, _feed_fifo, args=(fifo, fed))
     unblock.start()
-    started = time.monotonic()
     try:
         rc = compare(hostile, openai_server, hostile.parent / "cmp") if which == "image" else resume(hostile,
                                                                                                     kitchen_path)
     finally:
         unblock.cancel()
-    assert time.monotonic() - started < 15
+    assert not fed, f"{'compare' if which == 'image' else 'resume'} waited on the FIFO until the test fed it"
     one_line(capsys, rc, str(fifo), "not a regular file")
 
 
-def _feed_fifo(path: Path) -> None:
+FIFO_RESCUE_SECONDS = 60
+"""After this the test opens both ends of the FIFO, so a command blocked on it ends (and the test fails on
+``fed``) instead of hanging; it only bounds the failing case, so it can be generous."""
+
+
+def _feed_fifo(path: Path, fed: list[Path]) -> None:
     """Release whoever waits on the FIFO (a reader waiting for a writer, or a writer for a reader)."""
+    fed.append(path)
     fds = []
     try:
         fds.append(os.open(path, os.O_RDONLY | os.O_NONBLOCK))
@@ -310,12 +316,26 @@ def test_a_sparse_two_gigabyte_events_file_is_refused_before_it_is_read(hostile,
     events = hostile / "steps.jsonl"
     with events.open("r+b") as fh:
         fh.truncate(2 << 30)
-    started = time.monotonic()
+    read_before, peak_before = _bytes_read(), _peak_memory()
     one_line(capsys, prompts_list(hostile), "steps.jsonl", "sparse")
     one_line(capsys, resume(hostile, kitchen_path), "steps.jsonl", "sparse")
     one_line(capsys, viewer(hostile), "steps.jsonl", "sparse")
-    assert time.monotonic() - started < 20
+    assert _bytes_read() - read_before < 256 << 20  # the three together read less than an eighth of the file
+    assert _peak_memory() - peak_before < 256 << 20
     assert not list(hostile.glob("steps.jsonl.torn-*"))
+
+
+def _bytes_read() -> int:
+    """Bytes this process has read through read() calls so far (Linux ``/proc/self/io``)."""
+    fields = dict(line.split(": ") for line in Path("/proc/self/io").read_text().splitlines())
+    return int(fields["rchar"])
+
+
+def _peak_memory() -> int:
+    """This process's peak resident memory in bytes so far."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
 def test_a_torn_tail_longer_than_a_line_is_kept_only_up_to_a_line(hostile, kitchen_path, capsys, record_property):
