@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from fnmatch import fnmatch
 from pathlib import Path
 
 import pytest
@@ -37,3 +38,20 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config):
     from fault_table import print_tables
 
     print_tables(terminalreporter, config)
+
+
+FILE_MARKERS = {
+    "viewer": ("test_viewer*.py", "test_hostile_viewer.py", "test_worker.py"),
+    "ray": ("test_bench_ray.py",),
+    # the slowest of the other files (pytest --durations): real subprocesses, whole runs, timeouts waited out
+    "slow": ("test_bench_run.py", "test_hostile_waits.py", "test_faults.py", "test_setup.py"),
+}
+"""Marker -> the test files whose every test gets it (registered in pyproject.toml; select with ``-m``)."""
+
+
+def pytest_collection_modifyitems(config, items):
+    """Mark each test by its file (:data:`FILE_MARKERS`), e.g. ``-m "not viewer and not ray"``."""
+    for item in items:
+        for marker, patterns in FILE_MARKERS.items():
+            if any(fnmatch(item.path.name, pattern) for pattern in patterns):
+                item.add_marker(marker)
