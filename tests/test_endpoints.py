@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import json
+import logging
 import subprocess
 import sys
 
 import pytest
 
 from openai_server import OpenAIServer, Reply
-from test_vlm import GOOD_EVAL, make_request
+from test_vlm import GOOD_EVAL, make_request, retry_waits
 from vlmpose_core.agents.vlm import LiteLLMAgent
 from vlmpose_core.errors import VlmposeError
 
@@ -266,10 +267,11 @@ def _under(limiter, work):
         rate_limits.install(None)
 
 
-def test_a_429_on_the_first_ordered_endpoint_goes_to_the_next_at_once_and_pauses_nobody(tmp_path):
+def test_a_429_on_the_first_ordered_endpoint_goes_to_the_next_at_once_and_pauses_nobody(tmp_path, caplog):
     """Router file, A (order 1) always 429 with Retry-After 20 s: the call is answered by B right after A's
     429, without waiting A's Retry-After nor pausing the model for other callers; A then rests, so later
     calls go straight to B."""
+    caplog.set_level(logging.INFO, logger="vlmpose.vlm")
     with OpenAIServer(default=Reply(GOOD_EVAL)) as good, \
             OpenAIServer(default=Reply(status=429, retry_after=20)) as bad:
         agent = LiteLLMAgent("openai/pool", router=_failing_first(tmp_path, bad.url, good.url), retry_base_seconds=5)
@@ -278,13 +280,14 @@ def test_a_429_on_the_first_ordered_endpoint_goes_to_the_next_at_once_and_pauses
         [limited], answered, good_url = bad.chat_requests, good.chat_requests, good.url
     assert [a.endpoint for r in replies for a in r.attempts] == [good_url] * 3
     assert replies[0].attempts[0].retries == 1 and len(answered) == 3
-    assert limited.time < answered[0].time < limited.time + 10  # B at once, not after A's 20 s
+    assert limited.time < answered[0].time and retry_waits(caplog) == [0.0]  # B at once, not after A's 20 s
     assert limiter.pauses == []  # B had room: nobody else waits for A's Retry-After
 
 
-def test_a_429_on_one_of_two_api_bases_goes_to_the_other_at_once_and_pauses_nobody():
+def test_a_429_on_one_of_two_api_bases_goes_to_the_other_at_once_and_pauses_nobody(caplog):
     """--api-base twice (shuffled), A always 429 with Retry-After 20 s: whenever A is picked, B answers the same
     call right after; A is tried once in all (then it rests), nothing is paused, every call succeeds."""
+    caplog.set_level(logging.INFO, logger="vlmpose.vlm")
     with OpenAIServer(default=Reply(GOOD_EVAL)) as good, \
             OpenAIServer(default=Reply(status=429, retry_after=20)) as bad:
         agent = LiteLLMAgent("openai/shuffled", api_base=[bad.url, good.url], retry_base_seconds=5)
@@ -294,15 +297,15 @@ def test_a_429_on_one_of_two_api_bases_goes_to_the_other_at_once_and_pauses_nobo
     assert [a.endpoint for r in replies for a in r.attempts] == [good_url] * 16
     # picked at random among two awake endpoints: A never picked in 16 calls has odds 2 ** -16
     assert len(limited) == 1 and len(answered) == 16
-    after = min(r.time for r in answered if r.time > limited[0].time)
-    assert after < limited[0].time + 10
+    assert retry_waits(caplog) == [0.0]  # B answers the same call at once, not after A's 20 s
     assert sum(r.attempts[0].retries for r in replies) == 1
     assert limiter.pauses == []
 
 
-def test_when_every_endpoint_answers_429_its_retry_after_is_honoured_and_pauses_every_caller():
+def test_when_every_endpoint_answers_429_its_retry_after_is_honoured_and_pauses_every_caller(caplog):
     """Both endpoints of a pool 429 (Retry-After 3 s) once, then answer: the second endpoint is tried at
     once, then the next attempt waits the Retry-After, and the limiter pauses the model that long."""
+    caplog.set_level(logging.INFO, logger="vlmpose.vlm")
     with OpenAIServer(default=Reply(GOOD_EVAL)) as a, OpenAIServer(default=Reply(GOOD_EVAL)) as b:
         a.script(Reply(status=429, retry_after=3))
         b.script(Reply(status=429, retry_after=3))
@@ -312,5 +315,6 @@ def test_when_every_endpoint_answers_429_its_retry_after_is_honoured_and_pauses_
         first, second, answered = sorted((r for r in a.chat_requests + b.chat_requests), key=lambda r: r.time)
         urls = {a.url, b.url}
     assert reply.attempts[0].retries == 2 and reply.attempts[0].endpoint in urls
-    assert second.time - first.time < 2.5 < answered.time - second.time  # the other endpoint at once, then the wait
+    assert retry_waits(caplog) == [0.0, 3.0]  # the other endpoint at once, then the Retry-After
+    assert answered.time - second.time > 2.5  # and it was waited (a loaded machine only makes it longer)
     assert limiter.pauses == [3.0]

@@ -156,20 +156,37 @@ def test_reask_limit_gives_a_one_line_step_error(openai_server):
     assert all(a.error for a in info.value.attempts)
 
 
-def test_429_waits_for_retry_after_then_succeeds(openai_server):
+def retry_lines(caplog) -> list[tuple[str, str]]:
+    """(level, message) of each retry the agent announced in this test ("...; retry 1/3 in 1.0 s"); the test
+    sets ``caplog.set_level(logging.INFO, logger="vlmpose.vlm")``."""
+    return [(r.levelname, r.getMessage()) for r in caplog.get_records("call")
+            if r.name == "vlmpose.vlm" and "; retry " in r.getMessage()]
+
+
+def retry_waits(caplog) -> list[float]:
+    """Seconds the agent said it would wait before each retry (:func:`retry_lines`)."""
+    return [float(line.rsplit(" in ", 1)[1].removesuffix(" s")) for _, line in retry_lines(caplog)]
+
+
+def test_429_waits_for_retry_after_then_succeeds(openai_server, caplog):
+    caplog.set_level(logging.INFO, logger="vlmpose.vlm")
     openai_server.script(Reply(status=429, retry_after=1), Reply(GOOD_EVAL))
     # a 5 s backoff base would show if Retry-After were ignored
     reply = agent_for(openai_server, retry_base_seconds=5.0).answer(make_request())
     first, second = openai_server.chat_requests
-    assert 0.95 <= second.time - first.time < 2.5
+    ((level, line),) = retry_lines(caplog)
+    assert level == "INFO" and line.endswith("retry 1/3 in 1.0 s")  # the wait the server asked for, said as such
+    assert second.time - first.time >= 0.95  # and waited (a loaded machine only makes it longer)
     assert reply.attempts[0].retries == 1 and reply.attempts[0].seconds >= 0.95
 
 
-def test_retry_after_is_capped(openai_server):
+def test_retry_after_is_capped(openai_server, caplog):
+    caplog.set_level(logging.INFO, logger="vlmpose.vlm")
     openai_server.script(Reply(status=503, retry_after=3600), Reply(GOOD_EVAL))
     reply = agent_for(openai_server, max_retry_after=0.2).answer(make_request())
-    first, second = openai_server.chat_requests
-    assert second.time - first.time < 1.5 and reply.attempts[0].retries == 1
+    assert len(openai_server.chat_requests) == 2 and reply.attempts[0].retries == 1
+    ((level, line),) = retry_lines(caplog)
+    assert level == "WARNING" and line.endswith("retry 1/3 in 0.2 s")  # capped, and the user is told
 
 
 def test_500s_are_retried_with_backoff_then_succeed(openai_server):
