@@ -43,8 +43,9 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config):
 FILE_MARKERS = {
     "viewer": ("test_viewer*.py", "test_hostile_viewer.py", "test_worker.py"),
     "ray": ("test_bench_ray.py",),
-    # the slowest of the other files (pytest --durations): real subprocesses, whole runs, timeouts waited out
-    "slow": ("test_bench_run.py", "test_hostile_waits.py", "test_faults.py", "test_setup.py"),
+    # the slowest of the other files (pytest --durations, about 30-40 s each on 2 cores): whole benchmark runs,
+    # real retries and rate-limit waits, timeouts waited out
+    "slow": ("test_bench_run.py", "test_vlm.py", "test_endpoints.py", "test_hostile_waits.py"),
 }
 """Marker -> the test files whose every test gets it (registered in pyproject.toml; select with ``-m``)."""
 
