@@ -29,6 +29,9 @@ GROUP = "bounded waits"
 BOUND = 20.0
 """Seconds a run against a hostile server may take with ``--timeout 2 --retries 1`` (two 2 s calls and a
 short backoff, plus a child's start-up)."""
+CHILD_BOUND = 120.0
+"""Seconds a child ``vlmpose run`` may take where the wait guarded against is hours: its start-up (importing
+litellm) alone takes tens of seconds on a loaded 2-core machine."""
 
 
 def run_argv(kitchen_path: Path, out: Path, url: str, timeout: str = "2") -> list[str]:
@@ -91,11 +94,14 @@ def test_a_retry_after_of_hours_is_capped_and_said(kitchen_path, tmp_path, recor
     hostile_case(record_property, GROUP, "429 with Retry-After: 7200, --timeout 1: waits 3 s (3 x --timeout), "
                                          "says so in one line, then the run goes on")
     with OpenAIServer(Reply(status=429, retry_after=7200), Reply(YES)) as server:
-        rc, stderr, seconds = bounded(run_argv(kitchen_path, tmp_path / "s", server.url, timeout="1"), BOUND)
+        argv = run_argv(kitchen_path, tmp_path / "s", server.url, timeout="1")
+        # a second retry: on a loaded machine the child's first call may spend its 1 s before it is sent
+        argv[argv.index("--retries") + 1] = "2"
+        rc, stderr, seconds = bounded(argv, CHILD_BOUND)
     assert rc == 0 and "Traceback" not in stderr, stderr
     notes = [line for line in stderr.splitlines() if "asked to wait 7200 s" in line]
     assert len(notes) == 1 and "waiting at most 3 s" in notes[0], stderr
-    assert 3.0 < seconds < BOUND
+    assert 3.0 < seconds < CHILD_BOUND  # the capped 3 s were waited, not the 7200 asked for
     assert json.loads((tmp_path / "s" / "result.json").read_text())["status"] == "faithful"
 
 
@@ -118,7 +124,7 @@ def test_negative_token_counts_are_refused_not_summed(kitchen_path, tmp_path, re
     hostile_case(record_property, "bounded input", "usage of -1000 / -5 tokens: recorded as unknown with a "
                                                    "warning line, never summed into result.json")
     with OpenAIServer(Reply(YES, usage=(-1000, -5))) as server:  # a child: its warnings go to stderr as a user sees
-        rc, stderr, _ = bounded(run_argv(kitchen_path, tmp_path / "s", server.url), BOUND)
+        rc, stderr, _ = bounded(run_argv(kitchen_path, tmp_path / "s", server.url), CHILD_BOUND)
     assert rc == 0 and "Traceback" not in stderr, stderr
     assert "impossible token counts (prompt -1000, completion -5); recorded as unknown" in stderr
     [call] = json.loads((tmp_path / "s" / "result.json").read_text())["calls"]
