@@ -96,10 +96,12 @@ def default_session_dir(scene_path: Path | None) -> Path:
 
 
 def _say_error(exc: BaseException) -> None:
-    """The one line a failed start or export ends with (anything key-shaped in it redacted)."""
+    """The one line a failed start or export ends with: fields named by this command's flags, anything
+    key-shaped redacted."""
+    from vlmpose_core.cli.fields import as_flags
     from vlmpose_core.secrets import redact
 
-    print(f"vlmpose-viewer: error: {redact(str(exc))}", file=sys.stderr)
+    print(f"vlmpose-viewer: error: {redact(as_flags(str(exc), {'session_dir': '--session'}))}", file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -207,7 +209,7 @@ def _check_agent_options(model: str, options: dict, reopened: Path | None) -> No
     a bad value (``--image-policy big``, an unset ``--api-key-env``) is one line before serving; for a
     reopened session, the models it records (their recorded options are not checked: a session is
     browsed without their keys)."""
-    from vlmpose_core.engine.agent import make_agent
+    from vlmpose_core.agents.registry import make_agent
 
     names = [model]
     if reopened is not None:
@@ -235,9 +237,9 @@ def _recorded_scene_arguments(args: argparse.Namespace, session_dir: Path) -> No
 
 def entry() -> None:
     """The ``vlmpose-viewer`` process: :func:`main`, then the prompt exit of ``vlmpose`` (threads, exit hooks
-    and open files finished; no interpreter teardown: see ``vlmpose_core/cli/process_exit.py``)."""
+    and open files finished; no interpreter teardown: see ``vlmpose_core/process.py``)."""
     code = main()
-    from vlmpose_core.cli.process_exit import exit_process
+    from vlmpose_core.process import exit_process
 
     exit_process(code)
 

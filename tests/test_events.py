@@ -19,7 +19,7 @@ import pytest
 from vlmpose_core.engine import events
 from vlmpose_core.engine.agent import Agent
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.engine.engine import Engine
+from vlmpose_core.agents.registry import Engine
 from vlmpose_core.engine.records import LoopConfig
 from vlmpose_core.scene.io import load_scene, sample_scene_path
 from vlmpose_core.engine.vocab import ROLES
@@ -292,6 +292,24 @@ def test_a_scene_renamed_before_a_reset_reopens_from_a_fresh_load(tmp_path):
     fresh.close()
     in_place = Engine.open(tmp_path / "b", scene=scene)  # the renamed scene object itself
     assert in_place.target == "cup" and "cup" in scene.names
+
+
+def test_swapped_names_before_a_reset_record_the_target_the_user_meant(tmp_path):
+    scene = load_scene(sample_scene_path("kitchen"))
+    mug_pose = scene["mug"].pose.copy()
+    first = Engine.create(scene, "put the plate left of the mug", config=LoopConfig(views=2, size=64),
+                          session_dir=tmp_path / "a")
+    for old, new in (("mug", "tmp"), ("plate", "mug"), ("tmp", "plate")):
+        first.rename_object(old, new)
+    first.close()
+    second = Engine.create(scene, "put the plate left of the mug", config=LoopConfig(views=2, size=64),
+                           target="plate", related=["mug"], session_dir=tmp_path / "b")  # plate: the loaded mug
+    assert second.target == "plate" and second.given_related == ["mug"]
+    second.close()
+    fresh = Engine.open(tmp_path / "b", scene=load_scene(sample_scene_path("kitchen")))
+    assert fresh.target == "plate" and fresh.given_related == ["mug"]
+    np.testing.assert_allclose(fresh.scene["plate"].pose, mug_pose)
+    fresh.close()
 
 
 @pytest.mark.parametrize("changes", [{"views": "abc"}, {"bogus": 1}, {"size": None}, {"max_iterations": 2.5}])

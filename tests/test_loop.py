@@ -10,7 +10,7 @@ import pytest
 
 from scripted_agent import NO, ROLES, YES, ScriptedAgent, action, scripted_engine, small_config
 from vlmpose_core.errors import StepError, VlmposeError
-from vlmpose_core.engine.engine import Engine
+from vlmpose_core.agents.registry import Engine
 from vlmpose_core.render.renderer import Renderer
 
 
@@ -61,6 +61,18 @@ def test_selection_names_target_and_related_from_labels(kitchen_scene):
 def test_unknown_target_is_one_clear_error(kitchen_scene):
     with pytest.raises(VlmposeError, match="no object named 'saucer'.*its objects are: table, teapot"):
         scripted_engine(kitchen_scene, {}, target="saucer")
+
+
+def test_an_override_leaves_the_record_a_reader_holds_as_it_was(kitchen_scene):
+    engine, _ = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((1, 0, 0), "z", 10)]},
+                                max_iterations=1)
+    engine.step()
+    proposed = engine.step()  # e.g. what the viewer drew
+    overridden = engine.override(action((0, 0, -1), "y", -90, reasoning="typed by a person"))
+    assert proposed.override is None and list(proposed.answer.translation) == [1.0, 0.0, 0.0]
+    assert overridden is engine.steps[proposed.index] and overridden is not proposed
+    assert list(overridden.answer.translation) == [0.0, 0.0, -1.0]
+    assert list(overridden.override.replaced.translation) == [1.0, 0.0, 0.0]
 
 
 def test_override_replaces_the_applied_action_and_is_recorded(kitchen_scene, tmp_path):
@@ -409,7 +421,7 @@ def test_rewind_checkout_and_override_wait_for_a_running_step(kitchen_scene):
     import pytest
     from scripted_agent import NO, ROLES, ScriptedAgent, action, small_config
     from vlmpose_core.errors import VlmposeError
-    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.agents.registry import Engine
 
     called, release = threading.Event(), threading.Event()
 
@@ -441,7 +453,7 @@ def test_rewind_checkout_and_override_wait_for_a_running_step(kitchen_scene):
 
 def test_a_stop_that_comes_too_late_says_so(kitchen_scene):
     from scripted_agent import NO, ROLES, ScriptedAgent, action, small_config
-    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.agents.registry import Engine
 
     class LateStop(Engine):
         def _step(self, flight, *args):
@@ -459,7 +471,7 @@ def test_a_stop_that_comes_too_late_says_so(kitchen_scene):
 
 def test_swapped_names_survive_a_reopen(kitchen_path, tmp_path):
     from vlmpose_core.scene.io import load_scene
-    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.agents.registry import Engine
 
     engine = Engine.create(load_scene(kitchen_path), "put the mug left of the plate", session_dir=tmp_path / "s",
                            scene_args={"scene": str(kitchen_path)})

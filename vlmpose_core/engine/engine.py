@@ -42,10 +42,10 @@ from __future__ import annotations
 
 import threading
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, ClassVar, Mapping
 
 from vlmpose_core.engine import events as ev
-from vlmpose_core.engine.agent import Agent, agent_name
+from vlmpose_core.engine.agent import NO_AGENT_FACTORY, Agent, AgentFactory, agent_name
 from vlmpose_core.engine.chain import ChainState
 from vlmpose_core.engine.commands import EngineCommands
 from vlmpose_core.engine.events import LogState, ModelSpec, apply_event
@@ -71,20 +71,30 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
     models : role -> ``{"model": name, "options": {...}}`` (what the session records).
     target, related : given names skip selection (checked against the scene).
     session : a :class:`vlmpose_core.engine.session.Session` to write to (None: in memory only).
+    agent_factory : makes the agents of model names (default: the class's :attr:`agent_factory`).
+    loaded_names : current object name -> the name the scene's file gives it, for objects renamed before
+        the session starts; the given target and related objects are recorded under those names (the
+        rename events then rename them, as they rename the scene).
     """
+
+    agent_factory: ClassVar[AgentFactory] = NO_AGENT_FACTORY
+    """The factory of engines given none; this class makes no agents (``vlmpose_core.Engine`` makes the
+    built-in ones and litellm's)."""
 
     def __init__(self, scene, instruction: str, *, models: Mapping[str, Mapping[str, Any]],
                  agents: Mapping[str, Agent] | None = None, config: LoopConfig | None = None,
                  target: str | None = None, related: list[str] | tuple[str, ...] = (),
-                 session=None, prompts=None) -> None:
+                 session=None, prompts=None, agent_factory: AgentFactory | None = None,
+                 loaded_names: Mapping[str, str] | None = None) -> None:
         from vlmpose_core.engine.prompts import PromptSet
 
         if not str(instruction).strip():
-            raise VlmposeError("the instruction is empty; pass --instruction TEXT")
+            raise VlmposeError("the instruction is empty; pass `instruction` (the text of the task)")
         self.scene = scene
         self.frame = scene.frame
         self.instruction = str(instruction)
         self.session = session
+        self._agent_factory = agent_factory or type(self).agent_factory
         self._agents: dict[str, Agent] = dict(agents or {})
         self._given_agents = dict(agents or {})  # the caller's agent objects; a replayed set_agent keeps them
         self._runtime_options: dict[str, dict[str, Any]] = {}  # role -> options not recorded (a key, an object)
@@ -104,9 +114,11 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
                                    f"{', '.join(scene.movable_names)}")
             given_related = scene.check_names(list(related))
         elif related:
-            raise VlmposeError("--related needs --target too (or give neither and let the model select)")
+            raise VlmposeError("`related` needs `target` too (or give neither and let the model select)")
+        loaded = dict(loaded_names or {})
         self._log_state = LogState(models=specs, prompts=prompts or PromptSet(), config=config or LoopConfig(),
-                                   given_target=given_target, given_related=given_related)
+                                   given_target=loaded.get(given_target, given_target) if given_target else None,
+                                   given_related=[loaded.get(n, n) for n in given_related])
         self._version = 0
         self._pending: tuple[int, PendingStep | None] | None = None
         self._renderer = None
@@ -203,12 +215,12 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
                agents: Mapping[str, Agent] | None = None, config: LoopConfig | None = None,
                target: str | None = None, related: list[str] | tuple[str, ...] = (),
                session_dir: str | Path | None = None, scene_args: Mapping[str, Any] | None = None,
-               prompt_dir: str | Path | None = None) -> "Engine":
+               prompt_dir: str | Path | None = None, agent_factory: AgentFactory | None = None) -> "Engine":
         """New engine (and a new session folder when ``session_dir`` is given).
 
         model : model name for every role; ``role_models`` overrides per role.
-        agent_options : passed to ``make_agent`` (api_base, api_key_env, timeout, ...).
-        scene_args : how to load the scene again (``cli.scene_args.add_scene_arguments`` dests), for reopening.
+        agent_options : passed to the agent factory (api_base, api_key_env, timeout, ...).
+        scene_args : how to load the scene again (``scene.io.load_scene_from_args`` keys), for reopening.
         """
         from vlmpose_core.engine.prompts import PromptSet
         from vlmpose_core.engine.session import Session
@@ -216,25 +228,22 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         options = dict(agent_options or {})
         models = {role: {"model": (role_models or {}).get(role, model), "options": options} for role in ROLES}
         prompts = PromptSet(directory=prompt_dir)
+        renamed = {obj.loaded_name: obj.name for obj in scene.objects  # e.g. by the viewer before a Reset
+                   if obj.loaded_name is not None and obj.loaded_name != obj.name} if session_dir is not None else {}
         engine = cls(scene, instruction, models=models, agents=agents, config=config, target=target,
-                     related=related, prompts=prompts)
+                     related=related, prompts=prompts, agent_factory=agent_factory,
+                     loaded_names={new: old for old, new in renamed.items()})
         if session_dir is not None:
             engine.session = Session.create(Path(session_dir), engine._session_header(scene_args, prompt_dir,
                                                                                       Path(session_dir)))
-            renamed = {obj.loaded_name: obj.name for obj in scene.objects  # e.g. by the viewer before a Reset
-                       if obj.loaded_name is not None and obj.loaded_name != obj.name}
-            if renamed:  # the given names back to the loaded ones; the events rename them as they rename the scene
-                back = {new: old for old, new in renamed.items()}
-                state = engine._log_state
-                state.given_target = back.get(state.given_target, state.given_target)
-                state.given_related = [back.get(n, n) for n in state.given_related]
             for event in ev.legacy_rename_events(renamed):  # recorded, so the folder reopens on a fresh load
                 engine._record(event)
         return engine
 
     @classmethod
     def open(cls, session_dir: str | Path, *, scene=None, agents: Mapping[str, Agent] | None = None,
-             agent_options: Mapping[str, Any] | None = None, prompt_dir: str | Path | None = None) -> "Engine":
+             agent_options: Mapping[str, Any] | None = None, prompt_dir: str | Path | None = None,
+             agent_factory: AgentFactory | None = None) -> "Engine":
         """Reopen a session folder: same state, same branches; a step in flight at a crash is pending again.
 
         scene : the loaded scene (default: loaded again from the recorded scene arguments); objects
@@ -262,7 +271,7 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
                    for obj in scene.objects]
         if recorded and recorded not in (list(scene.names), renamed):
             raise VlmposeError(f"session {session.root} was recorded on a scene with the objects "
-                               f"{', '.join(recorded)}, not this one; pass the same scene or another --out")
+                               f"{', '.join(recorded)}, not this one; pass the same scene or another `session_dir`")
         if renamed != list(scene.names):  # bring the scene back to the recorded names; the events rename it again
             for obj in scene.objects:
                 obj.name = originals.get(obj.loaded_name or obj.name, obj.loaded_name or obj.name)
@@ -272,7 +281,7 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         engine = cls(scene, head["instruction"], models=models, agents=agents,
                      config=LoopConfig.from_json(head["config"]), target=originals.get(target, target),
                      related=[originals.get(n, n) for n in head.get("related") or []], session=None,
-                     prompts=PromptSet(directory=prompt_dir))
+                     prompts=PromptSet(directory=prompt_dir), agent_factory=agent_factory)
         for event in legacy:
             engine._apply(event)
         reach = pose_reach(scene)
@@ -290,7 +299,8 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         for role in ROLES:  # e.g. a longer timeout for this process; never recorded
             engine._runtime_options[role] = dict(agent_options or {})
         engine._routing_to_confirm = {role: options for role, options in
-                                      routing_not_given(engine.models, agent_options or {}).items()
+                                      routing_not_given(engine.models, agent_options or {},
+                                                        engine._agent_factory.is_builtin).items()
                                       if role not in engine._given_agents}
         engine.session = session
         return engine
@@ -302,8 +312,8 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         return {"instruction": self.instruction, "frame": self.frame.to_json(), "scene_path": source,
                 "scene": {"source": source, "args": jsonable_scene_args(scene_args), "objects": list(loaded.values()),
                           "ref": scene_reference(self.scene.source, scene_args, root)},
-                "config": self.config.to_json(), "target": loaded.get(self.given_target, self.given_target),
-                "related": [loaded.get(n, n) for n in self.given_related],
+                "config": self.config.to_json(), "target": self.given_target,  # loaded names until the renames
+                "related": self.given_related,
                 "models": {role: {"model": spec["model"], "options": agent_options_for_disk(spec["options"])}
                            for role, spec in self.models.items()},
                 "prompt_dir": None if prompt_dir is None else str(Path(prompt_dir).resolve())}
