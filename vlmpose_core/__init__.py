@@ -40,7 +40,6 @@ if TYPE_CHECKING:  # for type checkers and IDEs; at run time names load lazily b
     from vlmpose_core.engine.answers import EulerProposal, Evaluation, Proposal, TargetSelection, ViewChoice, parse_answer
     from vlmpose_core.errors import VlmposeError
     from vlmpose_core.scene.io import load_scene
-    from vlmpose_core.agents.registry import Engine
     from vlmpose_core.engine.records import LoopConfig, LoopResult, StepRecord
     from vlmpose_core.render.renderer import Renderer
     from vlmpose_core.scene.model import Scene, SceneObject

@@ -106,7 +106,6 @@ def run(args: argparse.Namespace) -> int:
     for model in {args.model, args.evaluator_model, args.proposer_model} - {None}:
         if import_litellm_in_background(model):  # first: it loads while the scene is loaded and rendered
             break
-    from vlmpose_core.cli.fields import as_flags
     from vlmpose_core.errors import VlmposeError
     from vlmpose_core.cli.scene_args import scene_args_of, scene_from_args
     from vlmpose_core.agents.registry import Engine
