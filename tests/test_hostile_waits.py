@@ -90,6 +90,59 @@ def test_a_slow_or_endless_body_ends_as_a_timeout_and_is_retried(case, reply, ki
     assert json.loads((tmp_path / "s" / "result.json").read_text())["status"] == "error"
 
 
+class HeaderDripServer:
+    """A loopback server that reads a request, then sends its response headers one byte every 0.3 s
+    (and never a body): each read of the client answers in time, the whole call never would."""
+
+    def __init__(self) -> None:
+        import socket
+
+        self.sock = socket.create_server(("127.0.0.1", 0))
+        self.url = f"http://127.0.0.1:{self.sock.getsockname()[1]}/v1"
+        self.requests = 0
+        self.stop = threading.Event()
+        threading.Thread(target=self._serve, daemon=True).start()
+
+    def _serve(self) -> None:
+        self.sock.settimeout(0.2)
+        while not self.stop.is_set():
+            try:
+                conn, _ = self.sock.accept()
+            except OSError:
+                continue
+            threading.Thread(target=self._drip, args=(conn,), daemon=True).start()
+
+    def _drip(self, conn) -> None:
+        with conn:
+            conn.recv(1 << 20)
+            self.requests += 1
+            for byte in b"HTTP/1.1 200 OK\r\nContent-Type: application/json\r\n" * 100:
+                if self.stop.wait(0.3):
+                    return
+                try:
+                    conn.sendall(bytes([byte]))
+                except OSError:
+                    return
+
+    def close(self) -> None:
+        self.stop.set()
+        self.sock.close()
+
+
+def test_response_headers_dripped_a_byte_at_a_time_end_at_the_timeout(kitchen_path, tmp_path, capfd,
+                                                                     record_property):
+    hostile_case(record_property, GROUP, "response headers dripped one byte every 0.3 s, --timeout 2: each call "
+                                         "ends at 2 s, is retried, one line")
+    server = HeaderDripServer()
+    try:
+        rc, stderr, seconds = bounded_here(capfd, run_argv(kitchen_path, tmp_path / "s", server.url), BOUND)
+    finally:
+        server.close()
+    assert rc == 1 and "Traceback" not in stderr, stderr
+    assert "timeout" in last_line(stderr), stderr
+    assert server.requests == 2 and seconds < BOUND
+
+
 def test_a_retry_after_of_hours_is_capped_and_said(kitchen_path, tmp_path, record_property):
     hostile_case(record_property, GROUP, "429 with Retry-After: 7200, --timeout 2: waits 6 s (3 x --timeout), "
                                          "says so in one line, then the run goes on")

@@ -8,6 +8,10 @@ httpx transport, wrapped once by :func:`install` (whatever client, pool or proxy
 builds), then
 
 - lowers each of the request's connect / write / pool / read timeouts to the time left,
+- lowers each single socket read (headers included: a server may drip those too) to the time left
+  and refuses a read once none is left, through every stream httpcore's sync backend opens
+  (:func:`_install_stream_clamp`; a kept-alive connection made earlier is clamped by the deadline of
+  the thread reading it now),
 - checks the deadline between the pieces of the body as they arrive, and
 - shuts the socket down when the deadline passes while a read waits (a server silent after its
   headers),
@@ -63,6 +67,61 @@ def install() -> None:
 
         handle_request._vlmpose_deadline = True  # type: ignore[attr-defined]
         httpx.HTTPTransport.handle_request = handle_request  # type: ignore[method-assign]
+        _install_stream_clamp()
+
+
+class _ClampedStream:
+    """An httpcore network stream whose reads and writes never wait past this thread's deadline."""
+
+    def __init__(self, inner: Any) -> None:
+        self._inner = inner
+
+    def read(self, max_bytes: int, timeout: float | None = None) -> bytes:
+        return self._inner.read(max_bytes, _clamped(timeout, "read"))
+
+    def write(self, buffer: bytes, timeout: float | None = None) -> None:
+        self._inner.write(buffer, _clamped(timeout, "write"))
+
+    def start_tls(self, *args: Any, **kwargs: Any) -> "_ClampedStream":
+        return _ClampedStream(self._inner.start_tls(*args, **kwargs))
+
+    def close(self) -> None:
+        self._inner.close()
+
+    def get_extra_info(self, info: str) -> Any:
+        return self._inner.get_extra_info(info)
+
+
+def _clamped(timeout: float | None, what: str) -> float | None:
+    """``timeout`` lowered to this thread's time left; httpcore's timeout error when none is left."""
+    import httpcore
+
+    deadline = getattr(_local, "deadline", None)
+    if deadline is None:
+        return timeout
+    left = deadline - time.monotonic()
+    if left <= 0:
+        raise (httpcore.ReadTimeout if what == "read" else httpcore.WriteTimeout)(_PAST)
+    return left if timeout is None else min(timeout, left)
+
+
+def _install_stream_clamp() -> None:
+    """Wrap the streams httpcore's (public) ``SyncBackend`` opens in :class:`_ClampedStream` (once)."""
+    import httpcore
+
+    backend = httpcore.SyncBackend
+    if getattr(backend.connect_tcp, "_vlmpose_deadline", False):
+        return
+    connect_tcp, connect_unix = backend.connect_tcp, backend.connect_unix_socket
+
+    def tcp(self: Any, *args: Any, **kwargs: Any) -> Any:
+        return _ClampedStream(connect_tcp(self, *args, **kwargs))
+
+    def unix(self: Any, *args: Any, **kwargs: Any) -> Any:
+        return _ClampedStream(connect_unix(self, *args, **kwargs))
+
+    tcp._vlmpose_deadline = True  # type: ignore[attr-defined]
+    backend.connect_tcp, backend.connect_unix_socket = tcp, unix  # type: ignore[method-assign]
 
 
 def _left(deadline: float, request: Any) -> float:
