@@ -214,8 +214,11 @@ def _check_agent_options(model: str, options: dict, reopened: Path | None) -> No
     names = [model]
     if reopened is not None:
         from vlmpose_core.engine.session import Session
+        from vlmpose_core.engine.session_header import FOLDER_MODEL_PREFIX
 
-        names = sorted({str(spec["model"]) for spec in Session.open(reopened).header["models"].values()})
+        recorded = {str(spec["model"]) for spec in Session.open(reopened).header["models"].values()}
+        # a recorded replay:DIR reads a folder the session names: not opened until the person confirms it
+        names = sorted(n for n in recorded if not n.startswith(FOLDER_MODEL_PREFIX) or n == model)
     for name in names:
         make_agent(name, **options)
 

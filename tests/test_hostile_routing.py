@@ -17,6 +17,7 @@ import pytest
 from fault_table import hostile_case
 from openai_server import OpenAIServer, Reply
 from vlmpose_core.cli.main import main
+from vlmpose_core.errors import VlmposeError
 
 GROUP = "routing and keys"
 INSTRUCTION = "Put the teacup behind the bowl"
@@ -277,3 +278,32 @@ def test_a_sessions_planted_call_settings_cannot_make_a_step_spend_without_bound
         assert own.requests == []
     line = _one_line(err)
     assert rc == 1 and "cannot be made with its options" in line and "up to 3600" in line, line
+
+
+def test_a_recorded_replay_model_reads_no_folder_until_this_process_names_it(kitchen_path, tmp_path, capfd,
+                                                                             record_property):
+    hostile_case(record_property, GROUP, "session.json names replay:<a folder elsewhere> as every role's model: "
+                 "reopening it reads nothing there; a step waits for the person to name that model")
+    from vlmpose_core.agents.registry import Engine
+
+    out = tmp_path / "shared"
+    _victim_session(kitchen_path, out, capfd)
+    elsewhere = tmp_path / "elsewhere"  # not a session: opening it would fail loudly
+    elsewhere.mkdir()
+    path = out / "session.json"
+    header = json.loads(path.read_text())
+    for role in header["models"]:
+        header["models"][role] = {"model": f"replay:{elsewhere}", "options": {}}
+    path.write_text(json.dumps(header))
+    engine = Engine.open(out)
+    try:
+        assert set(engine.routing_to_confirm) == set(header["models"])
+        with pytest.raises(VlmposeError, match="--model replay:"):  # the agent a step would make
+            engine.agent("evaluator")
+    finally:
+        engine.close()
+    engine = Engine.open(out, named_models={f"replay:{elsewhere}"})  # named by this process: its choice
+    try:
+        assert engine.routing_to_confirm == {}
+    finally:
+        engine.close()

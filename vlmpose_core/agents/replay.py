@@ -23,10 +23,19 @@ _ROLE_OF_KIND = {"select_view": "view_choice", "select_target": "target_selectio
 
 
 def recorded_answers(session_dir: str | Path) -> dict[str, list[tuple[str, str | None]]]:
-    """Role -> [(raw text to replay, model that gave it)] along the session's current branch."""
+    """Role -> [(raw text to replay, model that gave it)] along the session's current branch; a session
+    whose events do not fit is one line (it may come from elsewhere)."""
+    root = Path(session_dir).expanduser()
+    try:
+        return _answers_of(root)
+    except (KeyError, ValueError, TypeError, AttributeError) as exc:
+        raise VlmposeError(f"replay:{root}: its steps.jsonl does not hold a session's events ({type(exc).__name__}: "
+                           f"{str(exc)[:120]}); replay another session folder") from None
+
+
+def _answers_of(root: Path) -> dict[str, list[tuple[str, str | None]]]:
     from vlmpose_core.engine.session import Session
 
-    root = Path(session_dir).expanduser()
     session = Session.open(root)
     steps: dict[int, dict] = {}
     branch, head = 0, None

@@ -42,7 +42,7 @@ from __future__ import annotations
 
 import threading
 from pathlib import Path
-from typing import Any, ClassVar, Mapping
+from typing import Any, ClassVar, Collection, Mapping
 
 from vlmpose_core.engine import events as ev
 from vlmpose_core.engine.agent import NO_AGENT_FACTORY, Agent, AgentFactory, agent_name
@@ -243,7 +243,7 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
     @classmethod
     def open(cls, session_dir: str | Path, *, scene=None, agents: Mapping[str, Agent] | None = None,
              agent_options: Mapping[str, Any] | None = None, prompt_dir: str | Path | None = None,
-             agent_factory: AgentFactory | None = None) -> "Engine":
+             agent_factory: AgentFactory | None = None, named_models: Collection[str] = ()) -> "Engine":
         """Reopen a session folder: same state, same branches; a step in flight at a crash is pending again.
 
         scene : the loaded scene (default: loaded again from the recorded scene arguments); objects
@@ -254,6 +254,8 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
             is not given here makes no agent until :meth:`set_agent` chooses it
             (:attr:`routing_to_confirm`).
         prompt_dir : this process's prompt folder (the recorded ``prompt_dir`` is never read).
+        named_models : model names this process names itself; a recorded model that reads a folder
+            (``replay:DIR``) is used only when named here, else it waits like recorded routing.
         """
         from vlmpose_core.engine.prompts import PromptSet
         from vlmpose_core.engine.session import Session
@@ -300,7 +302,7 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
             engine._runtime_options[role] = dict(agent_options or {})
         engine._routing_to_confirm = {role: options for role, options in
                                       routing_not_given(engine.models, agent_options or {},
-                                                        engine._agent_factory.is_builtin).items()
+                                                        engine._agent_factory.is_builtin, named_models).items()
                                       if role not in engine._given_agents}
         engine.session = session
         return engine

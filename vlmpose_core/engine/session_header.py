@@ -7,7 +7,7 @@ the field; :func:`clean_header` is what every header write goes through.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Collection, Mapping
 
 from pydantic import BaseModel, ConfigDict, ValidationError
 
@@ -38,14 +38,23 @@ def without_routing(options: Mapping[str, Any]) -> dict[str, Any]:
     return {key: value for key, value in options.items() if key not in ROUTING_OPTIONS}
 
 
+FOLDER_MODEL_PREFIX = "replay:"
+"""A model name that names a folder to read (``replay:<session dir>``): from a session's files it is
+routing too, until this process names the same model."""
+
+
 def routing_not_given(models: Mapping[str, Mapping[str, Any]], given: Mapping[str, Any],
-                      is_builtin: Callable[[str], bool]) -> dict[str, dict[str, Any]]:
+                      is_builtin: Callable[[str], bool], named: Collection[str] = ()) -> dict[str, dict[str, Any]]:
     """Role -> {routing option: recorded value} for each routing option a role's recorded options hold
-    and ``given`` (this process's options) does not; built-in agents (``is_builtin``: heuristic ...) call
-    nothing, so skipped."""
+    and ``given`` (this process's options) does not, and ``{"model": name}`` for a recorded model that
+    reads a folder (``replay:DIR``) this process does not name (``named``); other built-in agents
+    (``is_builtin``: heuristic ...) call nothing, so skipped."""
     missing: dict[str, dict[str, Any]] = {}
     for role, spec in models.items():
-        if is_builtin(str(spec.get("model", ""))):
+        name = str(spec.get("model", ""))
+        if name.startswith(FOLDER_MODEL_PREFIX) and name not in named:
+            missing.setdefault(role, {})["model"] = name
+        if is_builtin(name):
             continue
         for key, value in (spec.get("options") or {}).items():
             covered = ENDPOINT_OPTIONS if key in ENDPOINT_OPTIONS else {key}

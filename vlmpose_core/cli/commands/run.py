@@ -136,7 +136,8 @@ def run(args: argparse.Namespace) -> int:
         make_agent(name, **options)
     resumed = Session.exists(out)
     if resumed:
-        engine = Engine.open(out, scene=scene, agent_options=options, prompt_dir=args.prompts)
+        engine = Engine.open(out, scene=scene, agent_options=options, prompt_dir=args.prompts,
+                             named_models={args.model, *role_models.values()})
     else:
         engine = Engine.create(scene, instruction, model=args.model, role_models=role_models,
                                agent_options=options, config=config, target=args.target, related=args.related,
