@@ -114,7 +114,7 @@ class Guard:
         """websockets' ``process_request`` hook: refuse bad handshakes, then hand on to viser's page server."""
 
         def check(connection: Any, request: Any) -> Any:
-            if request.headers.get("Upgrade", "").lower() == "websocket":
+            if any(value.strip().lower() == "websocket" for value in request.headers.get_all("Upgrade")):
                 reason = self.refusal(request)
                 if reason is not None:
                     self._tell(reason)

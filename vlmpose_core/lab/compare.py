@@ -192,6 +192,14 @@ def is_transport_failure(exc: StepError) -> bool:
 
 # ---- the run ---------------------------------------------------------------------------
 
+def _row_fits(row: Any) -> bool:
+    """A row as :func:`make_row` writes it, in the fields readers index (a rows file may come from elsewhere:
+    one that does not fit is skipped like a torn line, and a resume compares that step again)."""
+    return (isinstance(row, dict) and isinstance(row.get("source"), str) and isinstance(row.get("step"), int)
+            and isinstance(row.get("role"), str) and isinstance(row.get("correct"), dict)
+            and all(isinstance(row.get(k), (dict, type(None))) for k in ("recorded", "variant")))
+
+
 def read_rows(path: Path) -> list[dict]:
     """Rows of a ``compare.jsonl``, one per step (the first written; a torn line from a crash is ignored).
 
@@ -207,7 +215,7 @@ def read_rows(path: Path) -> list[dict]:
             row = json_value(line) if len(line) <= MAX_LINE_BYTES else None
         except ValueError:  # a torn line, or one nested too deep
             continue
-        if isinstance(row, dict) and "source" in row and "step" in row:
+        if _row_fits(row):
             key = row_key(row)
             rows.setdefault(key, {**row, "source": key[0]})
     return list(rows.values())
