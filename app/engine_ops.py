@@ -214,18 +214,20 @@ def routing_suggestion(engine) -> tuple[str, str, str] | None:
 
 
 def override_state(engine) -> dict[str, Any]:
-    """What the Override tab may do now: {"action", "verdict", "answer": wire | None, "text"}."""
-    pending = engine.pending()
+    """What the Override tab may do now: {"action", "verdict", "answer": wire | None, "text"}.
+
+    Read without preparing (rendering) the next step: a redraw never waits for a render."""
+    nxt = engine.next_step()
+    next_kind = None if nxt is None else nxt[0]
     head = engine.steps[engine.head] if engine.head is not None else None
-    if pending is not None and pending.waits_for_person:
-        kind = pending.kind
+    if next_kind is not None and engine.waiting_for_person:
+        kind = next_kind
         return {"action": kind == "propose", "verdict": kind == "evaluate", "answer": None, "person": True,
                 "text": f"**The {kind.replace('_', ' ')} step waits for your answer.** "
                         + {"propose": "Set t̂ / axis / angle (or drag the target) and press **Override action**.",
                            "evaluate": "Choose the verdict and the supporting view, then **Override verdict**."}
                         .get(kind, "Type the answer as JSON below and press **Send answer**.")}
-    if head is not None and head.kind == "propose" and head.error is None and pending is not None \
-            and pending.kind == "apply":
+    if head is not None and head.kind == "propose" and head.error is None and next_kind == "apply":
         return {"action": True, "verdict": False, "answer": head.answer, "person": False,
                 "text": "The proposer's action is **not applied yet**: edit it (or drag the target) and press "
                         "**Override action** to apply your version, or press Step to apply it as it is."}
@@ -239,10 +241,10 @@ def override_state(engine) -> dict[str, Any]:
 
 def answer_stub(engine) -> str:
     """A JSON answer skeleton for the step waiting for a person (shown in the answer box)."""
-    pending = engine.pending()
-    if pending is None or not pending.waits_for_person:
+    nxt = engine.next_step()
+    if nxt is None or not engine.waiting_for_person:
         return ""
-    return json.dumps(skeleton(step_answer_kind(pending.kind, euler=engine.config.euler)))
+    return json.dumps(skeleton(step_answer_kind(nxt[0], euler=engine.config.euler)))
 
 
 def compare_markdown(old, new) -> str:

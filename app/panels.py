@@ -34,9 +34,12 @@ class Panels:
     """Handles of every GUI element; ``controller`` receives the user's commands."""
 
     def __init__(self, gui: Any, controller: Any, *, model: str, model_note: str, instruction: str, config: Any,
-                 names: list[str], has_points: bool) -> None:
+                 names: list[str], has_points: bool, capped: Any = None) -> None:
+        from .scene_view import CappedImages
+
         self.gui = gui
         self.c = controller
+        self.capped = capped or CappedImages()  # shrunk images, made once per (image, size)
         self._moves: collections.deque = collections.deque()  # a person's changes not yet acted on, oldest first
         gui.configure_theme(control_width="large")
         self.status = gui.add_markdown("**Starting…**")
@@ -390,7 +393,7 @@ class Panels:
         sup = entry.supporting
         if images:
             k = sup if sup is not None and 0 <= sup < len(images) else 0
-            self.support_img.image = _cap(images[k], SUPPORT_VIEW_MAX_PX)
+            self.support_img.image = self.capped.get(entry.image_key(k), images[k], SUPPORT_VIEW_MAX_PX)
             if entry.record.kind == "propose":
                 self.support_img.label = "Supporting view (the proposer's input)"
             elif entry.record.kind == "select_view":
@@ -400,14 +403,15 @@ class Panels:
             self.support_img.visible = True
         else:
             self.support_img.visible = False
-        _show_thumbnails(self.thumbs, images)
+        _show_thumbnails(self.thumbs, images, lambda k: self.capped.get(entry.image_key(k), images[k], THUMB_MAX_PX))
 
 
-def _show_thumbnails(handles, images) -> None:
-    """Fill the first ``len(images)`` thumbnail handles (size-capped) and hide the rest."""
+def _show_thumbnails(handles, images, small=None) -> None:
+    """Fill the first ``len(images)`` thumbnail handles (size-capped; ``small(k)``: image k shrunk) and hide
+    the rest."""
     for k, t in enumerate(handles):
         if k < len(images):
-            t.image = _cap(images[k], THUMB_MAX_PX)
+            t.image = small(k) if small is not None else _cap(images[k], THUMB_MAX_PX)
             t.visible = True
         else:
             t.visible = False

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import colorsys
 import math
+import threading
+from collections import OrderedDict
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -64,6 +66,48 @@ def cap_image(pixels: np.ndarray, max_px: int = THUMBNAIL_MAX_PX) -> np.ndarray:
     return np.asarray(Image.fromarray(img[..., :3].astype(np.uint8)).resize(size, Image.BILINEAR))
 
 
+SHRINK_BASE_PX = 512
+"""The largest size the page shows (the supporting view); the smaller ones are made from it."""
+CAPPED_CACHE_BYTES = 64 * 2**20
+"""Shrunk images kept for the page (about 20 steps of 10 views: thumbnails, supporting view, frusta)."""
+
+
+class CappedImages:
+    """Images shrunk for the page (thumbnails, the supporting view, frustum pictures), each made once per
+    (image, longest side) and kept in a bounded LRU shared by every tab (least recently used dropped first).
+
+    key : what identifies the image, e.g. (session folder, step id, 0-based view); None: not cached.
+    """
+
+    def __init__(self, max_bytes: int = CAPPED_CACHE_BYTES) -> None:
+        self.max_bytes = max_bytes
+        self._cache: OrderedDict[tuple, np.ndarray] = OrderedDict()
+        self._bytes = 0
+        self._lock = threading.Lock()  # tabs redraw on viser's threads and the redraw thread
+
+    def get(self, key: Any, pixels: np.ndarray, max_px: int) -> np.ndarray:
+        """``pixels`` (H, W, 3) shrunk to a longest side of at most ``max_px``; smaller sizes are made from the
+        ``SHRINK_BASE_PX`` one (a quarter of the work of shrinking a 1024 px image again)."""
+        if key is None:
+            return cap_image(pixels, max_px)
+        full = (key, int(max_px))
+        with self._lock:
+            if full in self._cache:
+                self._cache.move_to_end(full)
+                return self._cache[full]
+        source = pixels
+        if max_px < SHRINK_BASE_PX < max(np.shape(pixels)[:2]):
+            source = self.get(key, pixels, SHRINK_BASE_PX)
+        small = cap_image(source, max_px)
+        with self._lock:
+            if full not in self._cache:
+                self._cache[full] = small
+                self._bytes += small.nbytes
+                while self._bytes > self.max_bytes and len(self._cache) > 1:
+                    self._bytes -= self._cache.popitem(last=False)[1].nbytes
+        return small
+
+
 def _mesh_arrays(mesh: Any) -> tuple[np.ndarray, np.ndarray, tuple[int, int, int]]:
     """Vertices (N, 3) float32, faces (M, 3) uint32 and a mean colour of a trimesh mesh."""
     color = (180, 180, 180)
@@ -83,8 +127,9 @@ class SceneView:
     client : the tab's client handle (its camera), or None.
     """
 
-    def __init__(self, api: Any, scene: Scene, client: Any = None) -> None:
+    def __init__(self, api: Any, scene: Scene, client: Any = None, capped: CappedImages | None = None) -> None:
         self.api = api
+        self.capped = capped or CappedImages()
         self.client = client
         self.scene = scene
         self.nodes: dict[str, Any] = {}
@@ -293,31 +338,42 @@ class SceneView:
 
     # ---- camera frusta ---------------------------------------------------------------
     def set_frusta(self, cameras: Sequence[Any], images: Sequence[np.ndarray | None], supporting: int | None,
-                   key: Any = None) -> None:
+                   key: Any = None, image_keys: Sequence[Any] | None = None) -> None:
         """Show the K cameras of a step with their thumbnails; ``supporting`` (0-based) highlighted.
 
         cameras : objects with ``width, height, fy, cam_to_world`` (OpenCV convention, (4, 4)).
         key : identifies what is shown; the same key again keeps the frusta already sent.
+        image_keys : per image, what identifies it for the shrunk-image cache (None: not cached).
+        Frusta already on the page are moved and given their new picture; only a change in their number
+        adds or removes nodes.
         """
         if key is not None and key == getattr(self, "_frusta_key", None):
             return
         self._frusta_key = key
-        for handle in self.frusta:
+        for handle in self.frusta[len(cameras):]:
             handle.remove()
-        self.frusta, self._frustum_cameras = [], list(cameras)
+        self.frusta, self._frustum_cameras = self.frusta[:len(cameras)], list(cameras)
         scale = max(self.radius * FRUSTUM_SCALE, 0.01)
         for k, cam in enumerate(cameras):
             img = images[k] if k < len(images) else None
+            if img is not None:
+                img = self.capped.get(image_keys[k] if image_keys else None, img, THUMBNAIL_MAX_PX)
             w, h = float(cam.width), float(cam.height)
             fov = 2.0 * math.atan(h / (2.0 * float(cam.fy)))
             wxyz, pos = pose_to_viser(np.asarray(cam.cam_to_world))
             highlighted = supporting is not None and k == supporting
+            color = (255, 170, 0) if highlighted else (110, 110, 130)
+            thickness = scale * (0.07 if highlighted else 0.02)
+            if k < len(self.frusta):  # move the node already there (no new node, no new click handler)
+                handle = self.frusta[k]
+                handle.fov, handle.aspect, handle.color, handle.thickness = fov, w / h, color, thickness
+                handle.image = img
+                handle.wxyz, handle.position = wxyz, pos
+                continue
             handle = self.api.add_camera_frustum(
-                f"/frusta/view_{k + 1}", fov=fov, aspect=w / h, scale=scale,
-                color=(255, 170, 0) if highlighted else (110, 110, 130),
-                thickness=scale * (0.07 if highlighted else 0.02),
-                image=None if img is None else cap_image(img), format="jpeg", jpeg_quality=80,
-                wxyz=wxyz, position=pos, visible=self.looking_fov is None)
+                f"/frusta/view_{k + 1}", fov=fov, aspect=w / h, scale=scale, color=color, thickness=thickness,
+                image=img, format="jpeg", jpeg_quality=80, wxyz=wxyz, position=pos,
+                visible=self.looking_fov is None)
             handle.on_click(self._look_through(k))
             self.frusta.append(handle)
 

@@ -2,7 +2,9 @@
 
 Threads: viser's callback threads only post commands (:meth:`ViewerApp.post`) or change what
 one tab displays; the engine worker (:mod:`.worker`) runs the engine and sends events to
-:meth:`ViewerApp._on_event`, which refreshes every tab from the engine under one lock. Each
+:meth:`ViewerApp._on_event`, which applies each under one lock and moves the app's
+:attr:`ViewerApp.version` on; the redraw thread then redraws each tab once from the engine
+(a burst of events, one redraw: a tab redraws at most once per version). Each
 tab has its own panel, 3D view, selection and drafts (built on its client's GUI and scene API
 when it connects); this object keeps only what is global: the engine, the worker, the last
 error and notes about the run. A ticker thread animates the status line while a step runs.
@@ -25,16 +27,18 @@ from vlmpose_core.errors import VlmposeError
 from vlmpose_core.scene.model import Scene
 
 from . import access, engine_ops
+from .scene_view import CappedImages
 from .state import markdown_safe
 from .tab import Tab
 from .worker import EngineWorker
 
 SPINNER = "◐◓◑◒"
 PER_TAB_EVENTS = frozenset({"template"})
-IMAGE_CACHE_BYTES = 256 * 2**20
-"""Step images kept in memory for the tabs (least recently shown dropped first); one step of 10 views at
-1024 px is 30 MB."""
 """Events whose data goes to the tab that posted the command (as ``(tab, data)``)."""
+IMAGE_CACHE_BYTES = 96 * 2**20
+"""Step images at full size kept in memory for the tabs (least recently shown dropped first); one step of 10
+views at 1024 px is 30 MB. The page gets them shrunk (``CappedImages``, cached on its own: a step shown again
+is not shrunk again)."""
 
 
 class ViewerApp:
@@ -52,6 +56,9 @@ class ViewerApp:
         self._image_cache: OrderedDict[tuple[str, int], list] = OrderedDict()  # oldest use first
         self._image_bytes = 0  # bytes of the arrays in _image_cache
         self._ghost_cache: dict[tuple, Any] = {}
+        self.capped = CappedImages()  # images shrunk for the page, shared by the tabs
+        self.version = 0  # moves on with each event of the worker; each tab redraws once per version
+        self._stale = threading.Event()  # set: some tab has not drawn the latest version yet
         self._start_instruction = instruction  # for the first engine only; then the engine's counts
         self.model = model
         self.model_note = model_note
@@ -78,6 +85,7 @@ class ViewerApp:
         self.server.on_client_disconnect(self._on_client_disconnect)
         self.worker = EngineWorker(self._make_engine, self._on_event)
         self._ticker = threading.Thread(target=self._tick, name="vlmpose-status", daemon=True)
+        self._redrawer = threading.Thread(target=self._redraw_loop, name="vlmpose-redraw", daemon=True)
         self._closed = threading.Event()
 
     # ---- lifecycle -------------------------------------------------------------------
@@ -94,6 +102,7 @@ class ViewerApp:
     def start(self) -> "ViewerApp":
         self.worker.start()
         self._ticker.start()
+        self._redrawer.start()
         return self
 
     def close(self) -> None:
@@ -276,19 +285,31 @@ class ViewerApp:
 
     # ---- events from the engine ------------------------------------------------------
     def _on_event(self, kind: str, data: Any) -> None:
-        engine = data if kind == "engine" else self.engine
-        if engine is not None and not engine.running:
-            engine.pending()  # prepare (render) the next step outside the lock; the engine caches it
+        """Apply one event of the worker (and each tab's own reaction to it); the redraw thread draws it."""
         with self.lock:
             self._apply_event(kind, data)
             for tab in self._live_tabs():
-                self._tab_event(tab, kind, data)
+                self._tab_do(tab, tab.on_event, kind, data)
+            self.version += 1
+        self._stale.set()
 
-    def _tab_event(self, tab: Tab, kind: str, data: Any) -> None:
-        """One tab reacts to an event; a bug there is printed and told to that tab, the others go on."""
+    def _redraw_loop(self) -> None:
+        """Redraw each tab that has not drawn the latest version, once; then the worker may prepare
+        (render) the next step while nobody waits for it."""
+        while not self._closed.is_set():
+            if not self._stale.wait(0.25):
+                continue
+            self._stale.clear()
+            with self.lock:
+                for tab in self._live_tabs():
+                    if tab.drawn_version != self.version:
+                        self._tab_do(tab, tab.refresh)
+            self.worker.prepare_next()
+
+    def _tab_do(self, tab: Tab, act: Any, *args: Any) -> None:
+        """One tab reacts or redraws; a bug there is printed and told to that tab, the others go on."""
         try:
-            tab.on_event(kind, data)
-            tab.refresh()
+            act(*args)
         except Exception as exc:  # noqa: BLE001 - one tab's bug must not stop the other tabs or the worker
             if int(tab.client.client_id) not in self.server.get_clients():
                 return  # the tab closed mid-refresh

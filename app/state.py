@@ -38,11 +38,18 @@ class EntryView:
     record : vlmpose_core.engine.engine.StepRecord
     images : (H, W, 3) uint8 images the model saw, 1-based image n = images[n-1]
     axis_length : L in metres (None before target selection)
+    source : what identifies these images (session folder, step id), for the page's shrunk-image cache;
+        None: not cached
     """
 
     record: Any
     images: list[np.ndarray] = field(default_factory=list)
     axis_length: float | None = None
+    source: tuple | None = None
+
+    def image_key(self, k: int) -> tuple | None:
+        """What identifies image ``k`` (0-based) in the shrunk-image cache (None: not cached)."""
+        return None if self.source is None else (*self.source, int(k))
 
     @property
     def supporting(self) -> int | None:

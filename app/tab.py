@@ -52,12 +52,13 @@ class Tab:
         self._pending_key: Any = None
         self._images_key: Any = None
         self._tree_key: Any = None
+        self.drawn_version = -1  # the app's version this tab last drew
         scene = app.scene
-        self.view = SceneView(client.scene, scene, client)
+        self.view = SceneView(client.scene, scene, client, capped=app.capped)
         self.view.on_gizmo_move = self._on_gizmo_move
         self.panels = Panels(client.gui, self, model=app.model, model_note=app.model_note,
                              instruction=app.instruction, config=app.config, names=list(scene.names),
-                             has_points=any(o.kind == "points" for o in scene.objects))
+                             has_points=any(o.kind == "points" for o in scene.objects), capped=app.capped)
         self.view.on_look_change = lambda on: setattr(self.panels.overview, "visible", on)
         self.commands = {}
         for label, key, description in HOTKEYS:
@@ -286,6 +287,7 @@ class Tab:
         """Draw what the engine says now; parts that did not change are not sent again."""
         p = self.panels
         engine = self.engine
+        self.drawn_version = self.app.version
         with self.client.atomic():
             if engine is not None and engine is not self._engine_seen:
                 self._new_engine(engine)
@@ -372,8 +374,8 @@ class Tab:
             return
         rec = chain[pos]
         L = engine_ops.axis_length(engine)
-        entry = EntryView(rec, self.app.images(rec), L)
         images_key = (str(engine.session_dir), int(rec.index))
+        entry = EntryView(rec, self.app.images(rec), L, source=images_key)
         p.show_entry(entry, images=images_key != self._images_key)
         self._images_key = images_key
         target = rec.target or view.target
@@ -388,11 +390,12 @@ class Tab:
         if rec.kind in ("propose", "apply"):
             for prev in reversed(chain[:pos]):
                 if prev.kind == "evaluate":
-                    shown = EntryView(prev, self.app.images(prev), L)
+                    shown = EntryView(prev, self.app.images(prev), L, source=(str(engine.session_dir), int(prev.index)))
                     break
         view.set_frusta([engine_ops.camera_from_dict(c) for c in shown.record.cameras], shown.images,
                         shown.supporting, key=(str(engine.session_dir), shown.record.index,
-                                               json.dumps(to_wire(shown.record.answer), sort_keys=True)))
+                                               json.dumps(to_wire(shown.record.answer), sort_keys=True)),
+                        image_keys=[shown.image_key(k) for k in range(len(shown.images))])
 
     def _refresh_override(self) -> None:
         """Enable the override buttons; fill the fields only when there is a new answer to edit.

@@ -54,6 +54,7 @@ class EngineWorker:
         self.activity: dict[str, Any] | None = None  # what runs now (the "busy" event's data), None when idle
         self.paused = False  # Pause ended an auto-run (until the next Step, Run or Reset)
         self._stopping = threading.Event()  # Stop pressed while something runs
+        self._prepare = threading.Event()  # set: prepare (render) the next step once nothing else is to do
         self._thread = threading.Thread(target=self._main, name="vlmpose-engine", daemon=True)
 
     @property
@@ -89,6 +90,11 @@ class EngineWorker:
             self._stop_pending.set()
         self._queue.put((name, kwargs))
 
+    def prepare_next(self) -> None:
+        """Prepare (render) the next step when the worker has nothing else to do, so a Step does not wait for
+        its views; called once the page shows the latest step (a redraw never waits for a render)."""
+        self._prepare.set()
+
     def close(self, timeout: float = 5.0) -> None:
         self._quit.set()
         if self.engine is not None:
@@ -108,6 +114,7 @@ class EngineWorker:
     # ---- the thread ------------------------------------------------------------------
     def _emit(self, kind: str, data: Any) -> None:
         """Report an event; a bug in the listener is printed and the worker carries on."""
+        self._prepare.clear()  # the page has something new to draw first (prepare_next says when it has)
         try:
             self._on_event(kind, data)
         except Exception:  # noqa: BLE001 - the engine thread serves every tab: it must survive
@@ -129,6 +136,9 @@ class EngineWorker:
             except queue.Empty:
                 if self._auto:
                     self._auto_step()
+                elif self._prepare.is_set():
+                    self._prepare.clear()
+                    self._prepare_next_step()
                 continue
             try:
                 if name == "quit":
@@ -203,6 +213,17 @@ class EngineWorker:
             self._end_activity()
             self._emit("idle", {"auto": self._auto})
 
+    def _prepare_next_step(self) -> None:
+        engine = self.engine
+        if engine is None or self._stop_pending.is_set():
+            return
+        try:
+            engine.pending()  # the engine keeps it for the step
+        except VlmposeError:
+            pass  # the step meets it again and says so
+        except Exception:  # noqa: BLE001 - never kill the worker
+            traceback.print_exc()
+
     def _end_activity(self) -> None:
         self.activity = None
         self._stopping.clear()
@@ -270,12 +291,11 @@ class EngineWorker:
             self._auto = False
             self._emit("notice", {"title": f"The {what} step failed",
                                   "body": f"{record.error} — {_advice(record.error)}", "error": True})
-        nxt = engine.pending()
-        if nxt is None:
+        if engine.next_step() is None:  # read without preparing the next step: the page redraws first
             self._finished(engine)
-        elif nxt.waits_for_person:
+        elif engine.waiting_for_person:
             self._auto = False
-            self._emit("waiting", nxt)
+            self._emit("waiting", engine.pending())
 
 
 def _advice(error: str) -> str:

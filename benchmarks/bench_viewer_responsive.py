@@ -1,25 +1,35 @@
-"""Viewer responsiveness with the heuristic agent, through the real viewer process and websocket.
+"""Viewer responsiveness and memory at the defaults a user gets (10 views of 1024 px, heuristic agent),
+through the real viewer process, measured both over the websocket and in headless Chromium.
 
-Targets: a click on Step until the new step is drawn <= 0.5 s median (4 views of
-256 px); a timeline jump <= 0.2 s median; a session of 300 steps opens in <= 3 s (process start
-to the page showing its last step) and its timeline stays responsive; the viewer's memory (RSS)
-after 300 steps is reported.
+Targets (ratio = median / target; <= 1.0 meets it): a click on Step until the new step is shown
+<= 0.5 s; a timeline jump (slider over the websocket, the J / K keys in the browser) <= 0.2 s; a
+1,500-step session (4 views of 128 px) opens in <= 3 s (process start to its last step shown); the
+viewer's memory (RSS) after ``--steps`` steps run live <= 500 MB, and it stops growing with length
+(RSS at a third of the run and at its end are both printed).
 
-    env -u PYTHONDONTWRITEBYTECODE .venv/bin/python benchmarks/bench_viewer_responsive.py [--steps 302]
+    env -u PYTHONDONTWRITEBYTECODE .venv/bin/python benchmarks/bench_viewer_responsive.py \
+        [--baseline main] [--steps 300] [--clicks 20] [--jumps 20] [--long 1500] [--no-browser]
 
-What it does: creates an empty session of kitchen.glb with an instruction the heuristic can never
-satisfy ("left of the plate and right of the plate"), so the loop runs until ``--steps`` steps;
-opens it with ``vlmpose-viewer --session`` (a subprocess, as a person would); a websocket client
-(tests/viser_client.py) clicks Step ``--clicks`` times, then Run to the end, then jumps the
-timeline; then the same session is reopened ``--opens`` times. Prints each median and its ratio to the
-target (<= 1.0 meets it) and the viewer's RSS.
+``--baseline REV`` runs the same measurements on git revision REV (checked out in a temporary
+``git worktree``, imported through a PYTHONPATH of links to its packages, the same venv) in the
+same run, and prints both figures side by side. The load average is printed with the figures:
+on a shared machine, medians move with it.
+
+What it does: makes an empty session of kitchen.glb with an instruction the heuristic can never
+satisfy, so the loop runs until ``--steps`` steps; opens it with ``vlmpose-viewer --session`` (a
+subprocess, as a person would); a websocket client (tests/viser_client.py) clicks Step
+``--clicks`` times, then Run to the end, then jumps the timeline; headless Chromium (Playwright,
+/usr/bin/chromium) then clicks Step and presses J / K on the same viewer. A ``--long``-step session
+of 4 views of 128 px is built once with the engine and reopened ``--opens`` times.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import random
+import re
 import shutil
 import socket
 import statistics
@@ -33,8 +43,16 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 from viser_client import ViserTestClient, printed_url  # noqa: E402
 
-STEP_TARGET_S, JUMP_TARGET_S, OPEN_TARGET_S = 0.5, 0.2, 3.0
+STEP_TARGET_S, JUMP_TARGET_S, OPEN_TARGET_S, RSS_TARGET_MB = 0.5, 0.2, 3.0, 500.0
 INSTRUCTION = "Place the mug to the left of the plate and to the right of the plate"  # never faithful
+KITCHEN = ROOT / "sample_scenes" / "kitchen.glb"
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--use-gl=angle", "--use-angle=swiftshader",
+                 "--enable-unsafe-swiftshader", "--disable-background-networking", "--disable-component-update",
+                 "--disable-sync", "--no-first-run"]
+PACKAGES = {"vlmpose_core": "vlmpose_core", "vlmpose_viewer": "app", "vlmpose_prompts": "static_prompts",
+            "vlmpose_samples": "sample_scenes"}
+"""Import name -> folder in a checkout (pyproject's package-dir), for ``--baseline``."""
 
 CONTROLS = {"step": "Step", "run": "Run", "timeline": "Timeline step", "redo": "Redo from this step"}
 """The page's controls by what they do -> their label (change here when the panel renames them)."""
@@ -61,6 +79,10 @@ def shows_step(index: int):
     return lambda c: any(md.startswith(heading) or f"\n{heading}" in md for md in c.markdown_texts())
 
 
+def load() -> str:
+    return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+
+
 class Viewer:
     """A ``vlmpose-viewer`` subprocess and a websocket client connected to it."""
 
@@ -70,11 +92,11 @@ class Viewer:
         self.proc = subprocess.Popen([sys.executable, "-m", "vlmpose_viewer.main", "--port", str(self.port), *args],
                                      cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
-            url = printed_url(self.proc.stdout, 60)  # the printed URL carries the launch's token
+            self.url = printed_url(self.proc.stdout, 60)  # the printed URL carries the launch's token
         except TimeoutError:
             self.proc.kill()
             raise SystemExit(f"viewer did not start within 60 s: {self.proc.stderr.read()[-800:]}") from None
-        self.client = ViserTestClient(url)
+        self.client = ViserTestClient(self.url)
 
     def close(self) -> None:
         self.client.close()
@@ -94,11 +116,35 @@ def new_session(folder: Path, iterations: int, *, views: int, size: int) -> Path
     from vlmpose_core.engine.records import LoopConfig
     from vlmpose_core.scene.io import load_scene
 
-    kitchen = ROOT / "sample_scenes" / "kitchen.glb"
-    Engine.create(load_scene(kitchen), INSTRUCTION, model="heuristic", session_dir=folder,
+    Engine.create(load_scene(KITCHEN), INSTRUCTION, model="heuristic", session_dir=folder,
                   config=LoopConfig(views=views, size=size, max_iterations=iterations),
-                  scene_args={"scene": kitchen}).close()
+                  scene_args={"scene": KITCHEN}).close()
     return folder
+
+
+def run_session(folder: Path, steps: int) -> Path:
+    """A session of ``steps`` recorded steps (4 views of 128 px), run with the engine (no viewer).
+
+    A branch holds at most 302 steps (100 iterations, the bound of ``max_iterations``), so a longer
+    session is several branches: run to the end, then redo from step #2 (a new branch), as a person
+    trying the run again would; the viewer opens it on the last branch."""
+    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.scene.io import load_scene
+
+    new_session(folder, iterations_for(min(steps, 302)), views=4, size=128)
+    engine = Engine.open(folder, scene=load_scene(KITCHEN))
+    try:
+        while len(engine.records()) < steps:
+            if engine.pending() is None:
+                engine.rewind(2)
+            engine.step()
+    finally:
+        engine.close()
+    return folder
+
+
+def iterations_for(steps: int) -> int:
+    return max(1, (steps - 2 + 2) // 3)  # 2 selection steps, then 3 per iteration
 
 
 def session_chain(session: Path) -> list[int]:
@@ -106,7 +152,7 @@ def session_chain(session: Path) -> list[int]:
     from vlmpose_core.engine.engine import Engine
     from vlmpose_core.scene.io import load_scene
 
-    engine = Engine.open(session, scene=load_scene(ROOT / "sample_scenes" / "kitchen.glb"))
+    engine = Engine.open(session, scene=load_scene(KITCHEN))
     try:
         return [rec.index for rec in engine.chain()]
     finally:
@@ -139,90 +185,205 @@ def time_clicks(c: ViserTestClient, new_ids: range) -> list[float]:
     return times
 
 
-def line(what: str, times: list[float], target: float) -> str:
+def browser_times(url: str, first_new: int, clicks: int, jumps: int) -> tuple[list[float], list[float], float]:
+    """In headless Chromium: seconds from a click on Step until the new step's heading is on the page (and
+    Step is enabled again), and from a J / K key press until the neighbouring step's heading is; the
+    seconds from opening the page to the last step's heading shown."""
+    from playwright.sync_api import sync_playwright
+
+    def heading(page, index: int):
+        return page.locator("h3").filter(has_text=re.compile(rf"^#{index} "))
+
+    step_times, jump_times = [], []
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 800})
+            t0 = time.perf_counter()
+            page.goto(url, wait_until="domcontentloaded", timeout=60_000)
+            heading(page, first_new - 1).first.wait_for(timeout=60_000)
+            page_open = time.perf_counter() - t0
+            step = page.get_by_role("button", name=CONTROLS["step"], exact=True).first
+            for index in range(first_new, first_new + clicks):
+                step.wait_for(timeout=60_000)
+                page.wait_for_function("b => !b.disabled", arg=step.element_handle(), timeout=60_000)
+                t0 = time.perf_counter()
+                step.click()
+                heading(page, index).first.wait_for(timeout=60_000)
+                page.wait_for_function("b => !b.disabled", arg=step.element_handle(), timeout=60_000)
+                step_times.append(time.perf_counter() - t0)
+            page.evaluate("document.activeElement && document.activeElement.blur()")  # keys go to the page
+            shown = first_new + clicks - 1
+            for n in range(jumps):
+                key, target = ("k", shown - 1) if n % 2 == 0 else ("j", shown + 1)
+                t0 = time.perf_counter()
+                page.keyboard.press(key)
+                heading(page, target).first.wait_for(timeout=20_000)
+                jump_times.append(time.perf_counter() - t0)
+                shown = target
+        finally:
+            browser.close()
+    return step_times, jump_times, page_open
+
+
+def median_line(what: str, times: list[float], target: float, unit: str = "s") -> str:
     med = statistics.median(times)
-    return (f"{what}: median {med:.3f} s over {len(times)} (min {min(times):.3f}, max {max(times):.3f}); "
-            f"target {target:g} s; ratio {med / target:.2f}")
+    return (f"{what}: median {med:.3f} {unit} over {len(times)} (min {min(times):.3f}, max {max(times):.3f}); "
+            f"target {target:g} {unit}; ratio {med / target:.2f}")
+
+
+def measure(args: argparse.Namespace) -> dict:
+    """Every figure, as a dict (``lines``: the printed lines)."""
+    work = Path(tempfile.mkdtemp(prefix="vlmpose-bench-viewer-"))
+    lines = [f"load average before: {load()}"]
+    out: dict = {"lines": lines}
+    try:
+        session = new_session(work / "session", iterations_for(args.steps), views=args.views, size=args.size)
+        viewer = Viewer(["--session", str(session)])
+        c = viewer.client
+        try:
+            c.wait_for(lambda cl: any(READY in md for md in cl.markdown_texts()), 120, "the engine to be ready")
+            clicks = time_clicks(c, range(args.clicks))
+            lines.append(median_line("websocket: click Step -> new step shown", clicks, STEP_TARGET_S))
+            if not args.no_browser:
+                b_steps, b_jumps, b_open = browser_times(viewer.url, args.clicks, args.clicks, args.jumps)
+                lines.append(median_line("browser: click Step -> new step's heading on the page", b_steps,
+                                         STEP_TARGET_S))
+                lines.append(median_line("browser: J / K -> neighbouring step's heading", b_jumps, JUMP_TARGET_S))
+                lines.append(f"browser: page open -> step #{args.clicks - 1} shown: {b_open:.2f} s")
+            done = 2 * args.clicks if not args.no_browser else args.clicks
+            ws_jumps = time_jumps(c, list(range(done)), args.jumps)
+            lines.append(median_line(f"websocket: timeline jump, {done}-step session", ws_jumps, JUMP_TARGET_S))
+            third = max(args.steps // 3, done)
+            rss_third = None
+            t0 = time.perf_counter()
+            c.click(CONTROLS["run"])
+            if third < args.steps:
+                c.wait_for(shows_step(third), 3600, f"step #{third}")
+                rss_third = rss_mb(viewer.proc.pid)
+            c.wait_for(lambda cl: any(FINISHED in md for md in cl.markdown_texts()), 3600, "the run to finish")
+            run_s = time.perf_counter() - t0
+            rss_end = rss_mb(viewer.proc.pid)
+            ids = session_chain(session)
+            live_jumps = time_jumps(c, ids, args.jumps)
+            lines.append(f"Run to {len(ids)} steps: {run_s:.1f} s ({run_s / max(len(ids) - done, 1) * 1000:.0f} ms "
+                         "per step)")
+            lines.append(median_line(f"websocket: timeline jump, live {len(ids)}-step session", live_jumps,
+                                     JUMP_TARGET_S))
+            grew = "" if rss_third is None else (f"; at step #{third}: {rss_third[0]:.0f} MiB (growth over the last "
+                                                 f"{len(ids) - third} steps {rss_end[0] - rss_third[0]:+.0f} MiB)")
+            lines.append(f"viewer RSS after {len(ids)} steps run live: {rss_end[0]:.0f} MiB (peak {rss_end[1]:.0f} "
+                         f"MiB); target {RSS_TARGET_MB:g} MiB; ratio {rss_end[0] / RSS_TARGET_MB:.2f}{grew}")
+            out.update(step_ws=statistics.median(clicks), jump_ws=statistics.median(live_jumps), rss=rss_end[0])
+            if not args.no_browser:
+                out.update(step_browser=statistics.median(b_steps), jump_browser=statistics.median(b_jumps))
+        finally:
+            viewer.close()
+
+        long_session = Path(args.long_session)
+        shown = session_chain(long_session)
+        opens: list[float] = []
+        rss_open = (0.0, 0.0)
+        long_jumps: list[float] = []
+        for n in range(args.opens):
+            viewer = Viewer(["--session", str(long_session)])
+            try:
+                viewer.client.wait_for(shows_step(shown[-1]), 120, f"the last step #{shown[-1]}")
+                opens.append(time.perf_counter() - viewer.started)
+                if n == 0:
+                    long_jumps = time_jumps(viewer.client, shown, args.jumps, seed=1)
+                    rss_open = rss_mb(viewer.proc.pid)
+            finally:
+                viewer.close()
+        lines.append(median_line(f"open a {len(shown)}-step session of 4 x 128 px (process start -> last step "
+                                 "shown)", opens, OPEN_TARGET_S))
+        lines.append(median_line(f"websocket: timeline jump, reopened {len(shown)}-step session", long_jumps,
+                                 JUMP_TARGET_S))
+        lines.append(f"viewer RSS, reopened {len(shown)}-step session + {args.jumps} jumps: {rss_open[0]:.0f} MiB "
+                     f"(peak {rss_open[1]:.0f} MiB)")
+        out.update(open=statistics.median(opens), rss_long=rss_open[0])
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    lines.append(f"load average after: {load()}")
+    return out
+
+
+def baseline_env(rev: str, work: Path) -> tuple[Path, dict]:
+    """A temporary worktree of ``rev`` and the environment that imports its packages instead of ours."""
+    tree = work / "tree"
+    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(tree), rev], check=True,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    links = work / "links"
+    links.mkdir()
+    for name, folder in PACKAGES.items():
+        (links / name).symlink_to(tree / folder)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(links), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
+    return tree, env
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=302, help="session length to build and reopen (default 302)")
-    parser.add_argument("--clicks", type=int, default=20, help="timed Step clicks (default 20)")
-    parser.add_argument("--jumps", type=int, default=30, help="timed timeline jumps (default 30)")
-    parser.add_argument("--opens", type=int, default=3, help="timed reopenings of the long session (default 3)")
-    parser.add_argument("--views", type=int, default=4)
-    parser.add_argument("--size", type=int, default=256)
+    parser.add_argument("--steps", type=int, default=300, help="steps to run live before measuring memory (300)")
+    parser.add_argument("--clicks", type=int, default=20, help="timed Step clicks, websocket and browser each (20)")
+    parser.add_argument("--jumps", type=int, default=20, help="timed timeline jumps per measurement (20)")
+    parser.add_argument("--opens", type=int, default=3, help="timed reopenings of the long session (3)")
+    parser.add_argument("--long", type=int, default=1500, help="steps of the long session, 4 x 128 px (1500)")
+    parser.add_argument("--long-session", help="the long session's folder: used when it exists, else built there "
+                        "and kept (default: built in a temporary folder)")
+    parser.add_argument("--views", type=int, default=10)
+    parser.add_argument("--size", type=int, default=1024)
+    parser.add_argument("--no-browser", action="store_true", help="skip the Chromium measurements")
+    parser.add_argument("--baseline", metavar="REV", help="measure git revision REV too, in the same run")
+    parser.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # a baseline child's output
     args = parser.parse_args(argv)
     if os.environ.get("PYTHONDONTWRITEBYTECODE"):
         print("note: PYTHONDONTWRITEBYTECODE is set, so every process compiles its imports again; "
               "measure with `env -u PYTHONDONTWRITEBYTECODE`", file=sys.stderr)
-    iterations = max(1, (args.steps - 2 + 2) // 3)  # 2 selection steps, then 3 per iteration
-    work = Path(tempfile.mkdtemp(prefix="vlmpose-bench-viewer-"))
-    session = new_session(work / "session", iterations, views=args.views, size=args.size)
-    viewer = Viewer(["--session", str(session)])
-    c = viewer.client
+    if args.no_browser is False and not os.path.exists(CHROMIUM):
+        print(f"note: {CHROMIUM} not found; the browser figures are skipped", file=sys.stderr)
+        args.no_browser = True
+    work = Path(tempfile.mkdtemp(prefix="vlmpose-bench-long-"))
     try:
-        c.wait_for(lambda cl: any(READY in md for md in cl.markdown_texts()), 60, "the engine to be ready")
-        clicks = time_clicks(c, range(args.clicks))
-        t0 = time.perf_counter()
-        c.click(CONTROLS["run"])
-        c.wait_for(lambda cl: any(FINISHED in md for md in cl.markdown_texts()), 1800, "the run to finish")
-        run_s = time.perf_counter() - t0
-        rss_live = rss_mb(viewer.proc.pid)
-        ids = session_chain(session)
-        live_jumps = time_jumps(c, ids, args.jumps)
-        rss_live_after_jumps = rss_mb(viewer.proc.pid)
-        # late clicks: redo from the step `clicks` before the end, then Step on that long chain
-        c.set_value(CONTROLS["timeline"], len(ids) - args.clicks)
-        c.wait_for(shows_step(ids[len(ids) - args.clicks]), 20, "the step to redo from")
-        c.click(CONTROLS["redo"])
-        c.wait_for(lambda cl: shows_step(ids[len(ids) - args.clicks - 1])(cl) and cl.enabled(CONTROLS["step"]), 60,
-                   "the new branch")
-        late_clicks = time_clicks(c, range(len(ids), len(ids) + args.clicks))
+        if args.long_session is None or not Path(args.long_session).exists():
+            t0 = time.perf_counter()
+            args.long_session = str(run_session(Path(args.long_session or work / "long"), args.long))
+            print(f"built the {args.long}-step session in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+        if args.json:
+            print(json.dumps(measure(args)))
+            return 0
+        results = {}
+        if args.baseline:
+            tree, env = baseline_env(args.baseline, work / "baseline")
+            try:
+                child = [sys.executable, __file__, *(argv if argv is not None else sys.argv[1:])]
+                i = child.index("--baseline")
+                del child[i:i + 2]
+                child += ["--json", "--long-session", args.long_session]
+                done = subprocess.run(child, env=env, cwd=ROOT, capture_output=True, text=True)
+                if done.returncode:
+                    raise SystemExit(f"the baseline run failed: {done.stderr[-1500:]}")
+                results[f"baseline {args.baseline}"] = json.loads(done.stdout.strip().splitlines()[-1])
+            finally:
+                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], check=False)
+        rev = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True).stdout.strip()
+        results[f"this checkout ({rev}{' + changes' if dirty else ''})"] = measure(args)
     finally:
-        viewer.close()
-    shown_ids = session_chain(session)  # the chain the reopened viewer shows: the redone branch
-
-    empty = new_session(work / "empty", iterations, views=args.views, size=args.size)
-    empty_opens = []
-    for _ in range(args.opens):
-        viewer = Viewer(["--session", str(empty)])
-        try:
-            viewer.client.wait_for(lambda cl: any(READY in md for md in cl.markdown_texts()), 60, "an empty session")
-            empty_opens.append(time.perf_counter() - viewer.started)
-        finally:
-            viewer.close()
-
-    opens: list[float] = []
-    reopened_jumps: list[float] = []
-    rss_open = (0.0, 0.0)
-    for n in range(args.opens):
-        viewer = Viewer(["--session", str(session)])
-        try:
-            viewer.client.wait_for(shows_step(shown_ids[-1]), 60, f"the last step #{shown_ids[-1]} of the reopened session")
-            opens.append(time.perf_counter() - viewer.started)
-            if n == 0:
-                reopened_jumps = time_jumps(viewer.client, shown_ids, args.jumps, seed=1)
-                rss_open = rss_mb(viewer.proc.pid)
-        finally:
-            viewer.close()
-
-    shutil.rmtree(work, ignore_errors=True)
-    print(f"viewer responsiveness, heuristic agent, kitchen.glb, {args.views} views of {args.size} px "
-          f"(PYTHONDONTWRITEBYTECODE {'set' if os.environ.get('PYTHONDONTWRITEBYTECODE') else 'unset'})")
-    print(line("click Step -> new step drawn", clicks, STEP_TARGET_S))
-    print(f"Run to {len(ids)} steps: {run_s:.1f} s ({run_s / max(len(ids) - args.clicks, 1) * 1000:.0f} ms per step)")
-    print(line(f"timeline jump, live {len(ids)}-step session", live_jumps, JUMP_TARGET_S))
-    print(line(f"click Step at step {len(ids) - args.clicks} of {len(ids)} (after Redo)", late_clicks,
-               STEP_TARGET_S))
-    total = len(ids) + args.clicks
-    print(line(f"open a {total}-step session ({len(shown_ids)} on its branch; process start -> last step shown)",
-               opens, OPEN_TARGET_S) + f"; an empty session: median {statistics.median(empty_opens):.3f} s")
-    print(line(f"timeline jump, reopened {total}-step session", reopened_jumps, JUMP_TARGET_S))
-    print(f"viewer RSS after {len(ids)} steps run live: {rss_live[0]:.0f} MiB (peak {rss_live[1]:.0f} MiB); "
-          f"after {args.jumps} jumps: {rss_live_after_jumps[0]:.0f} MiB; reopened + {args.jumps} jumps: "
-          f"{rss_open[0]:.0f} MiB (peak {rss_open[1]:.0f} MiB)")
+        shutil.rmtree(work, ignore_errors=True)
+    print(f"viewer responsiveness, heuristic agent, kitchen.glb, {args.views} views of {args.size} px, "
+          f"{os.cpu_count()} cores (PYTHONDONTWRITEBYTECODE {'set' if os.environ.get('PYTHONDONTWRITEBYTECODE') else 'unset'})")
+    for name, res in results.items():
+        print(f"-- {name}")
+        for text in res["lines"]:
+            print("  " + text)
+    if len(results) == 2:
+        (_, before), (_, after) = results.items()
+        print("-- after / before")
+        for key in ("step_ws", "step_browser", "jump_ws", "jump_browser", "open", "rss", "rss_long"):
+            if key in before and key in after:
+                print(f"  {key}: {before[key]:.3f} -> {after[key]:.3f} ({after[key] / before[key]:.2f}x)")
     return 0
 
 

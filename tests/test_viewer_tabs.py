@@ -353,7 +353,7 @@ def test_a_page_closed_while_it_opens_leaves_no_tab_behind(tmp_path):
         app.close()
 
 
-def test_each_event_of_a_step_redraws_each_tab_once(two_tabs, monkeypatch):
+def test_each_event_of_a_step_redraws_each_tab_at_most_once(two_tabs, monkeypatch):
     from vlmpose_viewer.tab import Tab
 
     app, a, b = two_tabs
@@ -381,7 +381,31 @@ def test_each_event_of_a_step_redraws_each_tab_once(two_tabs, monkeypatch):
     time.sleep(0.3)
     assert len(app.engine.steps) == 5
     assert counts["deepest"] == 1  # no redraw inside a redraw (the slider reporting the value it was given)
-    assert counts["refresh"] == 2 * counts["events"]  # two tabs, one redraw each per event
+    assert 2 <= counts["refresh"] <= 2 * counts["events"]  # two tabs, at most one redraw each per event
+
+
+def test_a_burst_of_events_redraws_each_tab_once(two_tabs, monkeypatch):
+    from vlmpose_viewer.tab import Tab
+
+    app, a, b = two_tabs
+    assert app.worker.wait_idle(30)
+    drawn: list[int] = []
+    refresh = Tab.refresh
+
+    def counted_refresh(self):
+        drawn.append(id(self))
+        return refresh(self)
+
+    with app.lock:  # five events while a redraw cannot start: the tabs draw them once, together
+        monkeypatch.setattr(Tab, "refresh", counted_refresh)
+        for _ in range(5):
+            app._on_event("timeline", None)
+    tabs = list(app.tabs.values())
+    deadline = time.monotonic() + 20
+    while any(t.drawn_version != app.version for t in tabs) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert all(t.drawn_version == app.version for t in tabs), "a tab did not draw the last event"
+    assert sorted(drawn) == sorted(id(t) for t in tabs)  # one redraw per tab for the burst
 
 
 def test_drag_preview_and_gizmo_follow_a_new_target_after_reset(tmp_path):
