@@ -79,6 +79,12 @@ def shows_step(index: int):
     return lambda c: any(md.startswith(heading) or f"\n{heading}" in md for md in c.markdown_texts())
 
 
+def shown_step(c: ViserTestClient) -> int:
+    """The step id the page's step panel shows (-1: none)."""
+    found = [int(m.group(1)) for md in c.markdown_texts() for m in [re.search(r"(?:^|\n)### #(\d+) ", md)] if m]
+    return max(found, default=-1)
+
+
 def load() -> str:
     return " ".join(Path("/proc/loadavg").read_text().split()[:3])
 
@@ -259,7 +265,7 @@ def measure(args: argparse.Namespace) -> dict:
             t0 = time.perf_counter()
             c.click(CONTROLS["run"])
             if third < args.steps:
-                c.wait_for(shows_step(third), 3600, f"step #{third}")
+                c.wait_for(lambda cl: shown_step(cl) >= third, 3600, f"step #{third}")  # a redraw may skip a step
                 rss_third = rss_mb(viewer.proc.pid)
             c.wait_for(lambda cl: any(FINISHED in md for md in cl.markdown_texts()), 3600, "the run to finish")
             run_s = time.perf_counter() - t0
@@ -308,17 +314,32 @@ def measure(args: argparse.Namespace) -> dict:
     return out
 
 
+def package_links(tree: Path, links: Path) -> Path:
+    """A folder of links named as the packages import, to their folders in checkout ``tree``."""
+    links.mkdir(parents=True)
+    for name, folder in PACKAGES.items():
+        (links / name).symlink_to(tree / folder)
+    return links
+
+
+def with_path(links: Path) -> dict:
+    return dict(os.environ, PYTHONPATH=os.pathsep.join([str(links), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
+
+
+def use_this_checkout(work: Path) -> None:
+    """Import (here and in the viewers started) the packages of the checkout this script is in, whichever
+    checkout the venv was installed from."""
+    links = package_links(ROOT, work / "this")
+    os.environ.update(PYTHONPATH=with_path(links)["PYTHONPATH"])
+    sys.path.insert(0, str(links))
+
+
 def baseline_env(rev: str, work: Path) -> tuple[Path, dict]:
     """A temporary worktree of ``rev`` and the environment that imports its packages instead of ours."""
     tree = work / "tree"
     subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(tree), rev], check=True,
                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    links = work / "links"
-    links.mkdir()
-    for name, folder in PACKAGES.items():
-        (links / name).symlink_to(tree / folder)
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(links), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
-    return tree, env
+    return tree, with_path(package_links(tree, work / "links"))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -344,6 +365,8 @@ def main(argv: list[str] | None = None) -> int:
         args.no_browser = True
     work = Path(tempfile.mkdtemp(prefix="vlmpose-bench-long-"))
     try:
+        if not args.json:  # a baseline child imports its revision's packages (PYTHONPATH set by the parent)
+            use_this_checkout(work)
         if args.long_session is None or not Path(args.long_session).exists():
             t0 = time.perf_counter()
             args.long_session = str(run_session(Path(args.long_session or work / "long"), args.long))
@@ -363,6 +386,8 @@ def main(argv: list[str] | None = None) -> int:
                 if done.returncode:
                     raise SystemExit(f"the baseline run failed: {done.stderr[-1500:]}")
                 results[f"baseline {args.baseline}"] = json.loads(done.stdout.strip().splitlines()[-1])
+                for text in results[f"baseline {args.baseline}"]["lines"]:  # seen even if the rest fails
+                    print(f"baseline {args.baseline}: {text}", file=sys.stderr, flush=True)
             finally:
                 subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], check=False)
         rev = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
