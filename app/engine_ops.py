@@ -6,7 +6,8 @@ Two kinds of functions live here:
   templates, what can be overridden), called under the app lock; the Engine's accessors take
   its own lock, so these are safe from viser's callback threads too;
 - commands, ``op(app, engine, **kwargs) -> [(event, data), ...]``, which run only on the
-  engine worker thread (posted by :meth:`ViewerApp.post`) and return events for the page.
+  engine worker thread and return events for the page; each is what one typed command of
+  :mod:`.commands` runs (the page posts those, :meth:`ViewerApp.post`).
 
 The viewer never applies a pose update itself: actions go to the engine (``override`` /
 ``step``); a gizmo drag only fills a tab's override form (``Engine.action_to``).
@@ -17,6 +18,7 @@ from __future__ import annotations
 import json
 import re
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -26,12 +28,6 @@ from vlmpose_core.engine.answers import build, is_action, skeleton, summary
 from vlmpose_core.engine.session_header import routing_words
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.engine.vocab import step_answer_kind
-
-COMMANDS = frozenset({"set_model", "override_action", "override_verdict", "send_answer",
-                      "rewind", "switch_branch", "set_template", "reset_template", "rerun", "export_glb",
-                      "export_result", "rename_object"})
-"""Functions below that the page may post as commands (they run on the engine thread)."""
-
 
 # ---- construction ------------------------------------------------------------------------
 
@@ -115,7 +111,21 @@ def _header(path: Path) -> dict:
 
 
 def session_instruction(path: Path) -> str | None:
+    """The session's instruction; its whole folder is read and checked (a damaged one refused in one line)."""
     return _header(path).get("instruction")
+
+
+def session_header(path: Path) -> dict:
+    """The header (session.json) of session folder ``path``, checked as ``Session.open`` checks it, without
+    reading its steps (a long session's events take seconds to parse)."""
+    from vlmpose_core.engine.session import Session
+    from vlmpose_core.engine.session_files import confined
+    from vlmpose_core.engine.session_header import HEADER_FILE, clean_header, read_header
+
+    root = Path(path)
+    if not (root / HEADER_FILE).is_file():
+        return Session.open(root).header  # refused in one line, as Session.open says it
+    return clean_header(read_header(confined(root, ".", HEADER_FILE, "session header")))
 
 
 # ---- read-only views ---------------------------------------------------------------------
@@ -132,11 +142,18 @@ def axis_length(engine) -> float | None:
     return None if engine is None else engine.axis_length
 
 
+_IMAGE_READERS = ThreadPoolExecutor(max_workers=2, thread_name_prefix="vlmpose-images")
+"""Decode a step's images side by side (PNG decoding lets go of the GIL): ten views of 1024 px take half
+the time on two cores."""
+
+
 def step_images(engine, record) -> list[np.ndarray]:
+    """(H, W, 3) uint8 images step ``record`` showed the model, read back from the session ([] when one
+    cannot be read: the page shows the step without them)."""
     if engine is None or engine.session is None:
         return []
     try:
-        return engine.step_images(record)
+        return list(_IMAGE_READERS.map(engine.session.read_image, record.image_files))
     except VlmposeError:
         return []
 

@@ -211,9 +211,9 @@ def _check_agent_options(model: str, options: dict, reopened: Path | None) -> No
 
     names = [model]
     if reopened is not None:
-        from vlmpose_core.engine.session import Session
+        from . import engine_ops
 
-        names = sorted({str(spec["model"]) for spec in Session.open(reopened).header["models"].values()})
+        names = sorted({str(spec["model"]) for spec in engine_ops.session_header(reopened)["models"].values()})
     for name in names:
         make_agent(name, **options)
 
@@ -221,12 +221,13 @@ def _check_agent_options(model: str, options: dict, reopened: Path | None) -> No
 def _recorded_scene_arguments(args: argparse.Namespace, session_dir: Path) -> None:
     """Fill unset scene arguments from a session (e.g. an --rgbd folder and its --up), the scene
     found as the session says: its embedded copy, its relative path, its absolute path."""
-    from vlmpose_core.engine.session import Session
     from vlmpose_core.engine.session_scene import resolve_session_scene, session_scene_args
 
-    session = Session.open(session_dir)
-    path = resolve_session_scene(session.header, session.root)
-    for key, value in session_scene_args(session.header, session.root, path).items():
+    from . import engine_ops
+
+    header, root = engine_ops.session_header(session_dir), Path(session_dir)  # its steps are read once, later
+    path = resolve_session_scene(header, root)
+    for key, value in session_scene_args(header, root, path).items():
         if not getattr(args, key, None) and value:  # unset here (None, False, []) but recorded
             setattr(args, key, value)
     if not args.scene and not args.rgbd and path is not None:

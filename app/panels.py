@@ -21,6 +21,7 @@ from viser._messages import GuiSliderMark  # the slider's marks (viser sets them
 from vlmpose_core.engine.records import LOOP_BOUNDS
 from vlmpose_core.engine.vocab import PRESETS
 
+from . import commands as cmd
 from .lab_panel import LabPanel
 from .plots import PlotsPanel
 from .state import MODEL_PRESETS, ROLE_CHOICES, TEMPLATE_CHOICES, EntryView
@@ -86,8 +87,8 @@ class Panels:
         self.timeline.on_update(self._in_order(lambda value: self.c.select_nearest(int(value))))
         self.goto.on_update(self._in_order(lambda value: self.c.select_step(int(value))))
         self.branch.on_update(self._in_order(lambda value: self.c.view_branch(int(value))))
-        self.checkout.on_click(lambda _e: self.c.post("switch_branch", branch=int(self.branch.value)))
-        self.rewind.on_click(lambda _e: self.c.post("rewind", index=self.c.selected))
+        self.checkout.on_click(lambda _e: self.c.post(cmd.SwitchBranch(int(self.branch.value))))
+        self.rewind.on_click(lambda _e: self.c.post(cmd.Rewind(self.c.selected)))
 
         with tabs.add_tab("Plots"):
             gui.add_markdown("Per iteration, for the branch shown in the Timeline tab.")
@@ -121,7 +122,7 @@ class Panels:
             self.apply_model = gui.add_button("Use this model", hint="Takes effect at the next step")
         self.preset.on_update(lambda _e: setattr(self.model_name, "value", self.preset.value))
         self.apply_model.on_click(lambda _e: self.c.post(
-            "set_model", role=self.role.value, name=self.model_name.value.strip(), api_base=self.api_base.value.strip()))
+            cmd.SetModel(self.role.value, self.model_name.value.strip(), self.api_base.value.strip())))
 
         with tabs.add_tab("Override"):
             with gui.add_folder("Step waiting for you"):
@@ -152,9 +153,9 @@ class Panels:
                                             hint="for the human agent: the answer in the model's JSON format")
             self.send_answer = gui.add_button("Send answer", disabled=True)
         self.apply_override.on_click(lambda _e: self._override_action())
-        self.send_answer.on_click(lambda _e: self.c.post("send_answer", text=self.answer_json.value))
+        self.send_answer.on_click(lambda _e: self.c.post(cmd.SendAnswer(self.answer_json.value)))
         self.apply_verdict.on_click(lambda _e: self.c.post(
-            "override_verdict", faithful=self.verdict.value == "Yes", view=int(self.verdict_view.value)))
+            cmd.OverrideVerdict(self.verdict.value == "Yes", int(self.verdict_view.value))))
         self.drag.on_update(self._in_order(lambda on: self.c.show_gizmo(bool(on))))
         for handle in (self.t_hat, self.axis, self.angle, self.euler_angles):
             handle.on_update(lambda _e: self.c.preview_override())
@@ -175,13 +176,13 @@ class Panels:
                 self.template_full = gui.add_html("")
         self.template.on_update(lambda _e: setattr(self.template_full, "content", wrapped(self.template.value)))
         self.prompt_role.on_update(self._in_order(lambda role: self.c.show_template(role)))
-        self.use_template.on_click(lambda _e: self.c.post("set_template", role=self.prompt_role.value,
-                                                          text=self.template.value))
-        self.rerun.on_click(lambda _e: self.c.post("rerun", index=self.c.selected,
-                                                   role=self.prompt_role.value, text=self.template.value))
+        self.use_template.on_click(lambda _e: self.c.post(cmd.SetTemplate(self.prompt_role.value,
+                                                                          self.template.value)))
+        self.rerun.on_click(lambda _e: self.c.post(cmd.Rerun(self.c.selected, self.prompt_role.value,
+                                                             self.template.value)))
         self.save_template.on_click(lambda _e: self.c.save_template(self.prompt_role.value, self.template.value,
                                                                     self.template_path.value))
-        self.reset_template.on_click(lambda _e: self.c.post("reset_template", role=self.prompt_role.value))
+        self.reset_template.on_click(lambda _e: self.c.post(cmd.ResetTemplate(self.prompt_role.value)))
 
         with tabs.add_tab("Prompt lab"):
             self.lab = LabPanel(gui, controller)
@@ -195,16 +196,16 @@ class Panels:
             self.objects_md = gui.add_markdown("_Names are what the model reads and the timeline shows; rename "
                                                "segmented objects (object_1 …) before the run starts._")
         self.segmentation.on_update(self._in_order(lambda on: self.c.show_segmentation(bool(on))))
-        self.rename.on_click(lambda _e: self.c.post("rename_object", old=self.object_name.value,
-                                                    new=self.new_name.value))
+        self.rename.on_click(lambda _e: self.c.post(cmd.RenameObject(self.object_name.value,
+                                                                    self.new_name.value)))
 
         with tabs.add_tab("Export"):
             self.session_md = gui.add_markdown("")
             self.export_glb = gui.add_button("Export final scene (.glb)")
             self.export_result = gui.add_button("Write result.json")
             self.export_md = gui.add_markdown("")
-        self.export_glb.on_click(lambda e: self.c.post("export_glb", client_id=e.client_id))
-        self.export_result.on_click(lambda e: self.c.post("export_result", client_id=e.client_id))
+        self.export_glb.on_click(lambda e: self.c.post(cmd.ExportGlb(e.client_id)))
+        self.export_result.on_click(lambda e: self.c.post(cmd.ExportResult(e.client_id)))
 
         # the selected step's raw answer and filled prompt at full length, in a window one can move and resize
         self.details = gui.add_panel()
@@ -230,7 +231,7 @@ class Panels:
         else:
             what = f"t̂ = {t_hat}, {angle:g}° about {self.axis.value}"
         self.c.notify("Override action", f"applying {what}")
-        self.c.post("override_action", translation=t_hat, axis=self.axis.value, angle=angle, euler=euler)
+        self.c.post(cmd.OverrideAction(tuple(t_hat), self.axis.value, angle, tuple(euler)))
 
     def show_pending(self, pending: Any) -> None:
         """What a person answering a step sees: its images, the labels (target selection) and the prompt."""

@@ -27,15 +27,18 @@ from vlmpose_core.errors import VlmposeError
 from vlmpose_core.scene.model import Scene
 
 from . import access, engine_ops
+from .commands import NEEDS_SELECTION, Command
 from .scene_view import CappedImages
 from .state import markdown_safe
 from .tab import Tab
 from .worker import EngineWorker
 
 SPINNER = "◐◓◑◒"
+LOOP_CONTROLS = ("step", "run", "pause", "stop")
+"""The loop's own controls, posted to the worker as they are (it drives the loop)."""
 PER_TAB_EVENTS = frozenset({"template"})
 """Events whose data goes to the tab that posted the command (as ``(tab, data)``)."""
-IMAGE_CACHE_BYTES = 96 * 2**20
+IMAGE_CACHE_BYTES = 128 * 2**20
 """Step images at full size kept in memory for the tabs (least recently shown dropped first); one step of 10
 views at 1024 px is 30 MB. The page gets them shrunk (``CappedImages``, cached on its own: a step shown again
 is not shrunk again)."""
@@ -216,33 +219,35 @@ class ViewerApp:
         return self._ghost_cache[key]
 
     # ---- commands from the page ------------------------------------------------------
-    def post(self, command: str, /, origin: Tab | None = None, **kw: Any) -> None:
-        """Turn a control into a worker command (never blocks); ``origin`` is the tab that asked."""
+    def post(self, command: Command | str, /, origin: Tab | None = None) -> None:
+        """Turn a control into a worker command (never blocks); ``origin`` is the tab that asked.
+
+        command : a :class:`.commands.Command` (run on the engine thread, in order), or one of the loop's
+            controls :data:`LOOP_CONTROLS` and "reset"."""
         say = origin.notify if origin is not None else (lambda title, body, error=False: self.notify(
             title, body, error=error))
+        name = command if isinstance(command, str) else command.label
         if self.busy is not None and command not in ("pause", "stop"):
-            say("Busy", f"a step is running; '{command.replace('_', ' ')}' waits until it finishes", error=False)
+            say("Busy", f"a step is running; '{name.replace('_', ' ')}' waits until it finishes", error=False)
         if command == "reset":
             self._post_reset(origin, say)
-        elif command in ("step", "run", "pause", "stop"):
+        elif command in LOOP_CONTROLS:
             self.worker.post(command)
             if command in ("pause", "stop"):
                 with self.lock:
                     self._refresh_status()
-        else:
-            op = getattr(engine_ops, command, None) if command in engine_ops.COMMANDS else None
-            if op is None:
-                raise VlmposeError(f"unknown command '{command}'")
-            if command in ("rewind", "rerun") and kw.get("index") is None:
+        elif isinstance(command, Command):
+            if isinstance(command, NEEDS_SELECTION) and command.index is None:
                 say("Nothing selected", "select a step on the timeline first", error=True)
                 return
-            busy = f"re-run of step #{kw['index']}" if command == "rerun" else None
 
             def call(engine: Any) -> list:
-                events = op(self, engine, **kw) or []
+                events = command.run(self, engine) or []
                 return [(kind, (origin, data) if kind in PER_TAB_EVENTS else data) for kind, data in events]
 
-            self.worker.post("call", fn=call, label=command, busy=busy, origin=origin)
+            self.worker.post("call", fn=call, label=command.label, busy=command.busy, origin=origin)
+        else:
+            raise VlmposeError(f"unknown command '{command}'")
 
     def _post_reset(self, origin: Tab | None, say: Any) -> None:
         """A new run with the settings the asking tab shows (its Run setup tab and instruction)."""

@@ -16,6 +16,7 @@ import numpy as np
 from vlmpose_core.engine.answers import EulerProposal, Evaluation, is_action, to_wire
 from vlmpose_core.errors import VlmposeError
 
+from . import commands as cmd
 from . import engine_ops
 from .panels import Panels
 from .scene_view import SceneView
@@ -31,7 +32,7 @@ HOTKEYS: tuple[tuple[str, str, str], ...] = (
 """Command-palette entries (label, hotkey, description); labels differ from the panel's buttons."""
 FOLLOW_AT_ONCE = frozenset({"step", "run"})
 """Commands after which the tab shows the branch the run continues at once (the run moves there)."""
-FOLLOW_ON_SUCCESS = frozenset({"rewind", "rerun", "send_answer", "override_action", "override_verdict"})
+FOLLOW_ON_SUCCESS = (cmd.Rewind, cmd.Rerun, cmd.SendAnswer, cmd.OverrideAction, cmd.OverrideVerdict)
 """Commands after which the tab shows the branch the run continues, once the command went through."""
 MAX_GHOSTS = 12
 """Ghosts drawn per tab: the candidate poses of the latest iterations up to the selected step."""
@@ -163,13 +164,14 @@ class Tab:
             self.refresh()
 
     # ---- commands (each carries the values this tab shows) -------------------------------
-    def post(self, command: str, /, **kw: Any) -> None:
+    def post(self, command: cmd.Command | str, /) -> None:
+        """Post a command of this tab (or a loop control: "step", "run", "pause", "stop", "reset")."""
         if command in FOLLOW_AT_ONCE:
             with self.app.lock:  # the tab follows the run it drives
                 self._follow_run()
-        elif command in FOLLOW_ON_SUCCESS:
+        elif isinstance(command, FOLLOW_ON_SUCCESS):
             self._moves_at_post = self._moves
-        self.app.post(command, origin=self, **kw)
+        self.app.post(command, origin=self)
 
     def _follow_run(self) -> None:
         self.viewed_branch, self.follow_end = None, True
@@ -270,7 +272,7 @@ class Tab:
     # ---- refresh from the engine --------------------------------------------------------
     def on_event(self, kind: str, data: Any) -> None:
         """Tab-only reactions to an engine event (the rest is :meth:`refresh`)."""
-        if kind == "succeeded" and data["origin"] is self and data["label"] in FOLLOW_ON_SUCCESS:
+        if kind == "succeeded" and data["origin"] is self and data["label"] in {c.label for c in FOLLOW_ON_SUCCESS}:
             if self._moves == self._moves_at_post:  # a step or branch chosen since the command stays chosen
                 self._follow_run()  # a failed command leaves the selection where it was
         elif kind == "template" and data[0] is self:

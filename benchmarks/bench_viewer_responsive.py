@@ -301,8 +301,8 @@ def measure(args: argparse.Namespace) -> dict:
                     rss_open = rss_mb(viewer.proc.pid)
             finally:
                 viewer.close()
-        lines.append(median_line(f"open a {len(shown)}-step session of 4 x 128 px (process start -> last step "
-                                 "shown)", opens, OPEN_TARGET_S))
+        lines.append(median_line(f"open a {args.long}-step session of 4 x 128 px ({len(shown)} steps on the branch "
+                                 "shown; process start -> its last step shown)", opens, OPEN_TARGET_S))
         lines.append(median_line(f"websocket: timeline jump, reopened {len(shown)}-step session", long_jumps,
                                  JUMP_TARGET_S))
         lines.append(f"viewer RSS, reopened {len(shown)}-step session + {args.jumps} jumps: {rss_open[0]:.0f} MiB "
