@@ -21,6 +21,10 @@ A command posted with ``origin=...`` that fails reports ``("notice", {..., "orig
 mistake in what that tab asked for, not a problem of the run. An exception raised by ``on_event``
 is printed to stderr and never stops the worker.
 
+The next step is prepared (its views rendered) only when nothing else is queued and the page has
+drawn what happened (:meth:`EngineWorker.prepare_next`, called by the viewer's redraw): a redraw
+never waits behind a render, and a Step pressed later finds its views ready.
+
 What the worker is doing is readable at any time for the status line: :attr:`activity` (a step,
 a re-run or a Reset in flight), :attr:`auto` (an auto-run goes on), :attr:`paused` (a Pause ended
 the auto-run), :attr:`stopping` (Stop pressed while a step runs).
