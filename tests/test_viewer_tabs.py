@@ -401,11 +401,16 @@ def test_a_burst_of_events_redraws_each_tab_once(two_tabs, monkeypatch):
         for _ in range(5):
             app._on_event("timeline", None)
     tabs = list(app.tabs.values())
+
+    def all_drawn() -> bool:  # each tab has drawn the last event (a tab redrawn at once has nothing left to draw)
+        version = getattr(app, "version", None)
+        return all(id(t) in drawn and getattr(t, "drawn_version", version) == version for t in tabs)
+
     deadline = time.monotonic() + 20
-    while any(t.drawn_version != app.version for t in tabs) and time.monotonic() < deadline:
+    while not all_drawn() and time.monotonic() < deadline:
         time.sleep(0.02)
-    assert all(t.drawn_version == app.version for t in tabs), "a tab did not draw the last event"
-    assert sorted(drawn) == sorted(id(t) for t in tabs)  # one redraw per tab for the burst
+    assert all_drawn(), "a tab did not draw the last event"
+    assert sorted(drawn) == sorted(id(t) for t in tabs)  # one redraw per tab for the burst, not one per event
 
 
 def test_drag_preview_and_gizmo_follow_a_new_target_after_reset(tmp_path):
