@@ -296,8 +296,8 @@ def test_step_override_rewind_model_prompt_and_reopen(session):
         # the edit applied to that step only: the record says so, the template in use is still the shipped one
         assert new.templates == {"evaluator": edited}
         assert any("for this step only" in md and "Re-run of step #2" in md for md in c.markdown_texts())
-        assert any(md.startswith(f"### #{new.index} Evaluation") and "edited `evaluator` template" in md
-                   for md in c.markdown_texts())
+        c.wait_for(lambda cl: any(md.startswith(f"### #{new.index} Evaluation") and "edited `evaluator` template" in md
+                                  for md in cl.markdown_texts()), 10, "the re-run step, its edit named")
         from vlmpose_core.engine.prompts import default_template
 
         shipped = default_template("evaluator", app.engine.config.preset)
