@@ -20,6 +20,7 @@ import numpy as np
 from vlmpose_core.engine.records import LOOP_BOUNDS
 from vlmpose_core.engine.vocab import PRESETS
 
+from . import commands as cmd
 from .lab_panel import LabPanel
 from .plots import PlotsPanel
 from .state import MODEL_PRESETS, ROLE_CHOICES, TEMPLATE_CHOICES, EntryView
@@ -33,9 +34,12 @@ class Panels:
     """Handles of every GUI element; ``controller`` receives the user's commands."""
 
     def __init__(self, gui: Any, controller: Any, *, model: str, model_note: str, instruction: str, config: Any,
-                 names: list[str], has_points: bool) -> None:
+                 names: list[str], has_points: bool, capped: Any = None) -> None:
+        from .scene_view import CappedImages
+
         self.gui = gui
         self.c = controller
+        self.capped = capped or CappedImages()  # shrunk images, made once per (image, size)
         self._moves: collections.deque = collections.deque()  # a person's changes not yet acted on, oldest first
         gui.configure_theme(control_width="large")
         self.status = gui.add_markdown("**Starting…**")
@@ -85,8 +89,8 @@ class Panels:
         self.timeline.on_update(self._on_timeline_move)
         self.goto.on_update(self._in_order(lambda value: self.c.select_step(int(value))))
         self.branch.on_update(self._in_order(lambda value: self.c.view_branch(int(value))))
-        self.checkout.on_click(lambda _e: self.c.post("switch_branch", branch=int(self.branch.value)))
-        self.rewind.on_click(lambda _e: self.c.post("rewind", index=self.c.selected))
+        self.checkout.on_click(lambda _e: self.c.post(cmd.SwitchBranch(int(self.branch.value))))
+        self.rewind.on_click(lambda _e: self.c.post(cmd.Rewind(self.c.selected)))
 
         with tabs.add_tab("Plots"):
             gui.add_markdown("Per iteration, for the branch shown in the Timeline tab.")
@@ -120,7 +124,7 @@ class Panels:
             self.apply_model = gui.add_button("Use this model", hint="Takes effect at the next step")
         self.preset.on_update(lambda _e: setattr(self.model_name, "value", self.preset.value))
         self.apply_model.on_click(lambda _e: self.c.post(
-            "set_model", role=self.role.value, name=self.model_name.value.strip(), api_base=self.api_base.value.strip()))
+            cmd.SetModel(self.role.value, self.model_name.value.strip(), self.api_base.value.strip())))
 
         with tabs.add_tab("Override"):
             with gui.add_folder("Step waiting for you"):
@@ -151,9 +155,9 @@ class Panels:
                                             hint="for the human agent: the answer in the model's JSON format")
             self.send_answer = gui.add_button("Send answer", disabled=True)
         self.apply_override.on_click(lambda _e: self._override_action())
-        self.send_answer.on_click(lambda _e: self.c.post("send_answer", text=self.answer_json.value))
+        self.send_answer.on_click(lambda _e: self.c.post(cmd.SendAnswer(self.answer_json.value)))
         self.apply_verdict.on_click(lambda _e: self.c.post(
-            "override_verdict", faithful=self.verdict.value == "Yes", view=int(self.verdict_view.value)))
+            cmd.OverrideVerdict(self.verdict.value == "Yes", int(self.verdict_view.value))))
         self.drag.on_update(self._in_order(lambda on: self.c.show_gizmo(bool(on))))
         for handle in (self.t_hat, self.axis, self.angle, self.euler_angles):
             handle.on_update(lambda _e: self.c.preview_override())
@@ -174,13 +178,13 @@ class Panels:
                 self.template_full = gui.add_html("")
         self.template.on_update(lambda _e: setattr(self.template_full, "content", wrapped(self.template.value)))
         self.prompt_role.on_update(self._in_order(lambda role: self.c.show_template(role)))
-        self.use_template.on_click(lambda _e: self.c.post("set_template", role=self.prompt_role.value,
-                                                          text=self.template.value))
-        self.rerun.on_click(lambda _e: self.c.post("rerun", index=self.c.selected,
-                                                   role=self.prompt_role.value, text=self.template.value))
+        self.use_template.on_click(lambda _e: self.c.post(cmd.SetTemplate(self.prompt_role.value,
+                                                                          self.template.value)))
+        self.rerun.on_click(lambda _e: self.c.post(cmd.Rerun(self.c.selected, self.prompt_role.value,
+                                                             self.template.value)))
         self.save_template.on_click(lambda _e: self.c.save_template(self.prompt_role.value, self.template.value,
                                                                     self.template_path.value))
-        self.reset_template.on_click(lambda _e: self.c.post("reset_template", role=self.prompt_role.value))
+        self.reset_template.on_click(lambda _e: self.c.post(cmd.ResetTemplate(self.prompt_role.value)))
 
         with tabs.add_tab("Prompt lab"):
             self.lab = LabPanel(gui, controller)
@@ -194,16 +198,16 @@ class Panels:
             self.objects_md = gui.add_markdown("_Names are what the model reads and the timeline shows; rename "
                                                "segmented objects (object_1 …) before the run starts._")
         self.segmentation.on_update(self._in_order(lambda on: self.c.show_segmentation(bool(on))))
-        self.rename.on_click(lambda _e: self.c.post("rename_object", old=self.object_name.value,
-                                                    new=self.new_name.value))
+        self.rename.on_click(lambda _e: self.c.post(cmd.RenameObject(self.object_name.value,
+                                                                    self.new_name.value)))
 
         with tabs.add_tab("Export"):
             self.session_md = gui.add_markdown("")
             self.export_glb = gui.add_button("Export final scene (.glb)")
             self.export_result = gui.add_button("Write result.json")
             self.export_md = gui.add_markdown("")
-        self.export_glb.on_click(lambda e: self.c.post("export_glb", client_id=e.client_id))
-        self.export_result.on_click(lambda e: self.c.post("export_result", client_id=e.client_id))
+        self.export_glb.on_click(lambda e: self.c.post(cmd.ExportGlb(e.client_id)))
+        self.export_result.on_click(lambda e: self.c.post(cmd.ExportResult(e.client_id)))
 
         # the selected step's raw answer and filled prompt at full length, in a window one can move and resize
         self.details = gui.add_panel()
@@ -229,7 +233,7 @@ class Panels:
         else:
             what = f"t̂ = {t_hat}, {angle:g}° about {self.axis.value}"
         self.c.notify("Override action", f"applying {what}")
-        self.c.post("override_action", translation=t_hat, axis=self.axis.value, angle=angle, euler=euler)
+        self.c.post(cmd.OverrideAction(tuple(t_hat), self.axis.value, angle, tuple(euler)))
 
     def show_pending(self, pending: Any) -> None:
         """What a person answering a step sees: its images, the labels (target selection) and the prompt."""
@@ -407,7 +411,7 @@ class Panels:
         sup = entry.supporting
         if images:
             k = sup if sup is not None and 0 <= sup < len(images) else 0
-            self.support_img.image = _cap(images[k], SUPPORT_VIEW_MAX_PX)
+            self.support_img.image = self.capped.get(entry.image_key(k), images[k], SUPPORT_VIEW_MAX_PX)
             if entry.record.kind == "propose":
                 self.support_img.label = "Supporting view (the proposer's input)"
             elif entry.record.kind == "select_view":
@@ -417,14 +421,15 @@ class Panels:
             self.support_img.visible = True
         else:
             self.support_img.visible = False
-        _show_thumbnails(self.thumbs, images)
+        _show_thumbnails(self.thumbs, images, lambda k: self.capped.get(entry.image_key(k), images[k], THUMB_MAX_PX))
 
 
-def _show_thumbnails(handles, images) -> None:
-    """Fill the first ``len(images)`` thumbnail handles (size-capped) and hide the rest."""
+def _show_thumbnails(handles, images, small=None) -> None:
+    """Fill the first ``len(images)`` thumbnail handles (size-capped; ``small(k)``: image k shrunk) and hide
+    the rest."""
     for k, t in enumerate(handles):
         if k < len(images):
-            t.image = _cap(images[k], THUMB_MAX_PX)
+            t.image = small(k) if small is not None else _cap(images[k], THUMB_MAX_PX)
             t.visible = True
         else:
             t.visible = False

@@ -16,6 +16,7 @@ import numpy as np
 from vlmpose_core.engine.answers import EulerProposal, Evaluation, is_action, to_wire
 from vlmpose_core.errors import VlmposeError
 
+from . import commands as cmd
 from . import engine_ops
 from .panels import Panels
 from .scene_view import SceneView
@@ -31,7 +32,7 @@ HOTKEYS: tuple[tuple[str, str, str], ...] = (
 """Command-palette entries (label, hotkey, description); labels differ from the panel's buttons."""
 FOLLOW_AT_ONCE = frozenset({"step", "run"})
 """Commands after which the tab shows the branch the run continues at once (the run moves there)."""
-FOLLOW_ON_SUCCESS = frozenset({"rewind", "rerun", "send_answer", "override_action", "override_verdict"})
+FOLLOW_ON_SUCCESS = (cmd.Rewind, cmd.Rerun, cmd.SendAnswer, cmd.OverrideAction, cmd.OverrideVerdict)
 """Commands after which the tab shows the branch the run continues, once the command went through."""
 MAX_GHOSTS = 12
 """Ghosts drawn per tab: the candidate poses of the latest iterations up to the selected step."""
@@ -52,12 +53,13 @@ class Tab:
         self._pending_key: Any = None
         self._images_key: Any = None
         self._tree_key: Any = None
+        self.drawn_version = -1  # the app's version this tab last drew
         scene = app.scene
-        self.view = SceneView(client.scene, scene, client)
+        self.view = SceneView(client.scene, scene, client, capped=app.capped)
         self.view.on_gizmo_move = self._on_gizmo_move
         self.panels = Panels(client.gui, self, model=app.model, model_note=app.model_note,
                              instruction=app.instruction, config=app.config, names=list(scene.names),
-                             has_points=any(o.kind == "points" for o in scene.objects))
+                             has_points=any(o.kind == "points" for o in scene.objects), capped=app.capped)
         self.view.on_look_change = lambda on: setattr(self.panels.overview, "visible", on)
         self.commands = {}
         for label, key, description in HOTKEYS:
@@ -162,13 +164,14 @@ class Tab:
             self.refresh()
 
     # ---- commands (each carries the values this tab shows) -------------------------------
-    def post(self, command: str, /, **kw: Any) -> None:
+    def post(self, command: cmd.Command | str, /) -> None:
+        """Post a command of this tab (or a loop control: "step", "run", "pause", "stop", "reset")."""
         if command in FOLLOW_AT_ONCE:
             with self.app.lock:  # the tab follows the run it drives
                 self._follow_run()
-        elif command in FOLLOW_ON_SUCCESS:
+        elif isinstance(command, FOLLOW_ON_SUCCESS):
             self._moves_at_post = self._moves
-        self.app.post(command, origin=self, **kw)
+        self.app.post(command, origin=self)
 
     def _follow_run(self) -> None:
         self.viewed_branch, self.follow_end = None, True
@@ -269,7 +272,7 @@ class Tab:
     # ---- refresh from the engine --------------------------------------------------------
     def on_event(self, kind: str, data: Any) -> None:
         """Tab-only reactions to an engine event (the rest is :meth:`refresh`)."""
-        if kind == "succeeded" and data["origin"] is self and data["label"] in FOLLOW_ON_SUCCESS:
+        if kind == "succeeded" and data["origin"] is self and data["label"] in {c.label for c in FOLLOW_ON_SUCCESS}:
             if self._moves == self._moves_at_post:  # a step or branch chosen since the command stays chosen
                 self._follow_run()  # a failed command leaves the selection where it was
         elif kind == "template" and data[0] is self:
@@ -286,6 +289,7 @@ class Tab:
         """Draw what the engine says now; parts that did not change are not sent again."""
         p = self.panels
         engine = self.engine
+        self.drawn_version = self.app.version
         with self.client.atomic():
             if engine is not None and engine is not self._engine_seen:
                 self._new_engine(engine)
@@ -372,8 +376,8 @@ class Tab:
             return
         rec = chain[pos]
         L = engine_ops.axis_length(engine)
-        entry = EntryView(rec, self.app.images(rec), L)
         images_key = (str(engine.session_dir), int(rec.index))
+        entry = EntryView(rec, self.app.images(rec), L, source=images_key)
         p.show_entry(entry, images=images_key != self._images_key)
         self._images_key = images_key
         target = rec.target or view.target
@@ -388,11 +392,12 @@ class Tab:
         if rec.kind in ("propose", "apply"):
             for prev in reversed(chain[:pos]):
                 if prev.kind == "evaluate":
-                    shown = EntryView(prev, self.app.images(prev), L)
+                    shown = EntryView(prev, self.app.images(prev), L, source=(str(engine.session_dir), int(prev.index)))
                     break
         view.set_frusta([engine_ops.camera_from_dict(c) for c in shown.record.cameras], shown.images,
                         shown.supporting, key=(str(engine.session_dir), shown.record.index,
-                                               json.dumps(to_wire(shown.record.answer), sort_keys=True)))
+                                               json.dumps(to_wire(shown.record.answer), sort_keys=True)),
+                        image_keys=[shown.image_key(k) for k in range(len(shown.images))])
 
     def _refresh_override(self) -> None:
         """Enable the override buttons; fill the fields only when there is a new answer to edit.

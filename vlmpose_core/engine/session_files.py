@@ -70,6 +70,8 @@ def inside_folder(root: Path, folder: str, what: str) -> Path:
     """``root/folder`` resolved, refused (one line) when it is itself a link or lies outside ``root``
     (an ``images/`` that links to another folder would take every name in it along)."""
     base = Path(root) / folder
+    if folder in ("", "."):  # the session folder itself: named by the person, a link to it is theirs
+        return base.resolve()
     if base.is_symlink():
         raise SessionFileError(f"{what}: {base} is a link to {base.resolve()}, not a folder of the session; "
                                f"{_untrusted_note()}")
