@@ -740,7 +740,8 @@ def test_rgbd_scene_segmentation_toggle_and_rename(tmp_path):
     try:
         c2.wait_for(lambda cl: any(md.startswith("### #1 Target selection") and "**Target:** mug" in md
                                    for md in cl.markdown_texts()), 90, "reopened timeline with the new names")
-        assert {"mug", "box"} <= set(c2.find("Object")[1]["props"]["options"])
+        c2.wait_for(lambda cl: {"mug", "box"} <= set(cl.find("Object")[1]["props"]["options"]), 20,
+                    "the Object choices renamed too")  # sent after the timeline: wait for it as well
     finally:
         c2.close()
         app2.close()
@@ -925,7 +926,8 @@ def test_session_opens_at_the_step_asked_for(tmp_path):
         wait_ready(c)
         c.wait_for(lambda cl: any(md.startswith("### #2 Evaluation") for md in cl.markdown_texts()), 20,
                    "step #2 shown")
-        assert c.value("Go to step #") == 2 and len(app.engine.steps) > 3
+        c.wait_for(lambda cl: cl.value("Go to step #") == 2, 20, "Go to step # at 2")  # a later message
+        assert len(app.engine.steps) > 3
     finally:
         c.close()
         app.close()

@@ -193,11 +193,16 @@ class ViserTestClient:
     # ---- queries ---------------------------------------------------------------------
     def wait_for(self, predicate: Callable[["ViserTestClient"], Any], timeout: float = 20.0,
                  what: str = "condition") -> Any:
-        """Block until ``predicate(self)`` is truthy (evaluated under the mirror's lock)."""
+        """Block until ``predicate(self)`` is truthy (evaluated under the mirror's lock). A component the
+        predicate asks for that the page has not been sent yet (``KeyError``, ``TypeError`` of a missing
+        entry) counts as "not yet": the panel is built and updated in several messages."""
         deadline = time.monotonic() + timeout
         with self._changed:
             while True:
-                result = predicate(self)
+                try:
+                    result = predicate(self)
+                except (KeyError, TypeError):
+                    result = None
                 if result:
                     return result
                 if self._error is not None:
