@@ -42,7 +42,7 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config):
 
 FILE_MARKERS = {
     "viewer": ("test_viewer*.py", "test_hostile_viewer.py", "test_worker.py"),
-    "ray": ("test_bench_ray.py",),
+    "ray": ("test_bench_ray*.py",),  # the one-node tests and the two-node cluster
     # the slowest of the other files (pytest --durations, about 30-40 s each on 2 cores): whole benchmark runs,
     # real retries and rate-limit waits, timeouts waited out
     "slow": ("test_bench_run.py", "test_vlm.py", "test_endpoints.py", "test_hostile_waits.py"),
