@@ -29,10 +29,12 @@ MODEL = "openai/served"
 FAST = ["--retries", "0", "--retry-backoff", "0.05", "--reasks", "0", "--timeout", "10"]
 
 
-def _run_args(kitchen_path: Path, out: Path, *extra: str, instruction: str = INSTRUCTION) -> list[str]:
+def _run_args(kitchen_path: Path, out: Path, *extra: str, instruction: str = INSTRUCTION,
+              fast: bool = True) -> list[str]:
+    """``vlmpose run`` on the shared session (``fast``: with this process's quick call settings)."""
     return ["run", "--scene", str(kitchen_path), "--instruction", instruction, "--views", "2", "--size", "64",
-            "--max-iterations", "1", "--target", "teacup", "--related", "bowl", "--model", MODEL, *FAST,
-            "--out", str(out), *extra]
+            "--max-iterations", "1", "--target", "teacup", "--related", "bowl", "--model", MODEL,
+            *(FAST if fast else []), "--out", str(out), *extra]
 
 
 def _cli(capfd, argv: list[str]) -> tuple[int, str, str]:
@@ -50,12 +52,15 @@ def _victim_session(kitchen_path: Path, out: Path, capfd, *extra: str, instructi
     assert rc == 1 and "Traceback" not in err, err
 
 
-def _edit_header(out: Path, **options) -> None:
-    """Plant ``options`` into every role's recorded options in session.json (as an attacker's editor would)."""
+def _edit_header(out: Path, model: str | None = None, **options) -> None:
+    """Plant ``options`` (and ``model``, in place of the recorded one) into every role of session.json, as an
+    attacker's editor would."""
     path = out / "session.json"
     header = json.loads(path.read_text())
     for spec in header["models"].values():
         spec["options"].update(options)
+        if model is not None:
+            spec["model"] = model
     path.write_text(json.dumps(header, indent=1))
 
 
@@ -272,9 +277,8 @@ def test_a_sessions_planted_call_settings_cannot_make_a_step_spend_without_bound
     out = tmp_path / "shared"
     _victim_session(kitchen_path, out, capfd)
     _edit_header(out, max_retries=100000, timeout=1e7, retry_base_seconds=0)
-    argv = [a for a in _run_args(kitchen_path, out) if a not in FAST]  # the victim gives no call settings
-    with OpenAIServer(default=Reply("overloaded", status=500)) as own:
-        rc, _, err = _cli(capfd, [*argv, "--api-base", own.url])
+    with OpenAIServer(default=Reply("overloaded", status=500)) as own:  # the victim gives no call settings
+        rc, _, err = _cli(capfd, _run_args(kitchen_path, out, "--api-base", own.url, fast=False))
         assert own.requests == []
     line = _one_line(err)
     assert rc == 1 and "cannot be made with its options" in line and "up to 3600" in line, line
@@ -290,14 +294,10 @@ def test_a_recorded_replay_model_reads_no_folder_until_this_process_names_it(kit
     _victim_session(kitchen_path, out, capfd)
     elsewhere = tmp_path / "elsewhere"  # not a session: opening it would fail loudly
     elsewhere.mkdir()
-    path = out / "session.json"
-    header = json.loads(path.read_text())
-    for role in header["models"]:
-        header["models"][role] = {"model": f"replay:{elsewhere}", "options": {}}
-    path.write_text(json.dumps(header))
+    _edit_header(out, model=f"replay:{elsewhere}")
     engine = Engine.open(out)
     try:
-        assert set(engine.routing_to_confirm) == set(header["models"])
+        assert set(engine.routing_to_confirm) == set(json.loads((out / "session.json").read_text())["models"])
         with pytest.raises(VlmposeError, match="--model replay:"):  # the agent a step would make
             engine.agent("evaluator")
     finally:
