@@ -181,16 +181,17 @@ def test_a_cluster_that_loses_its_head_mid_run_ends_in_one_line_and_keeps_finish
             results = out / "results.jsonl"
             if not killed.is_set() and results.exists() and results.read_text().count("\n") >= 2:
                 cluster.head.kill()
+                killed_at.append(time.monotonic())
                 killed.set()
                 return Reply(SCRIPTED, delay=0.5)
             return None
 
+        killed_at: list[float] = []
         server.responder = kill_the_head
-        t0 = time.monotonic()
         proc = bench(cluster, "--tasks", "8", "--seed", "5", "--model", "openai/scripted", "--api-base", server.url,
                      "--oracle-target", "--max-iterations", "1", "--size", "64", "--views", "2", "--concurrency", "2",
                      "--out", str(out), timeout=150)
-        took = time.monotonic() - t0
+        took = time.monotonic() - killed_at[0]  # from the head's death to the command's end
     assert killed.is_set()
     messages = [line for line in proc.stderr.splitlines() if not line.startswith("[")]  # the progress lines aside
     assert proc.returncode == 1 and messages[1:] == [messages[-1]], proc.stderr

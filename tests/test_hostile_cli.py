@@ -175,6 +175,7 @@ def test_a_key_in_the_api_base_query_is_in_no_lab_file_or_line(tmp_path, capfd, 
         rc = main(["prompts", "compare", str(source), "--role", "evaluator", "--prompts", str(prompts),
                    "--model", "openai/lab-key", "--api-base", f"{server.url}?key={QUERY_KEY}&api_key={QUERY_KEY}x",
                    "--retries", "0", "--out", str(out)])
+        assert server.requests  # the URL with its key was sent to for real (litellm puts its path after the query)
     stdout, stderr = capfd.readouterr()
     assert rc in (0, 1) and "Traceback" not in stderr, stderr[-2000:]
     assert QUERY_KEY not in stdout + stderr

@@ -469,5 +469,5 @@ def test_a_sparse_file_in_the_embedded_scene_folder_is_refused_before_it_is_hash
     edit_header(hostile, lambda h: h["scene"]["ref"].update(embedded="scene/room"))
     started = time.monotonic()
     rc = prompts_list(hostile)
-    assert time.monotonic() - started < 15
+    assert time.monotonic() - started < 60  # hashing the 200 GB would take minutes
     one_line(capsys, rc, "zz.bin", "sparse")

@@ -254,6 +254,8 @@ def test_the_viewer_with_its_own_api_base_never_uses_a_replayed_set_agent_s_even
         c = ViserTestClient(app.url)
         try:
             wait_ready(c)
+            c.wait_for(lambda cl: any(own.url in md for md in cl.markdown_texts()), 20,
+                       "the Model tab's table drawn with this process's URL")  # drawn with its notes
             assert not any("Recorded, not used" in md for md in c.markdown_texts())
             c.click("Step")
             c.wait_for(lambda cl: len(own.requests) >= 1, 60, "the step's call to the person's server")

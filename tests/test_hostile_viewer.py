@@ -88,10 +88,15 @@ def without_token(url: str) -> str:
     return url.split("?", 1)[0]
 
 
-def test_printed_url_carries_a_fresh_token(viewer, record_property):
+def test_printed_url_carries_a_fresh_token(viewer, tmp_path, record_property):
     hostile_case(record_property, GROUP, "the printed URL carries this launch's token (a new one each start)")
     token = parse_qs(urlsplit(viewer.url).query)["token"][0]
     assert viewer.url.startswith(f"http://127.0.0.1:{viewer.port}/?token=") and len(token) >= 32
+    again = Viewer(tmp_path)
+    try:
+        assert parse_qs(urlsplit(again.url).query)["token"][0] != token
+    finally:
+        again.close()
 
 
 def test_foreign_origin_with_the_token_is_refused(viewer, record_property):

@@ -190,7 +190,7 @@ def test_a_ray_address_where_nothing_answers_is_one_line(tmp_path, record_proper
                                          "within 30 s")
     argv = ["bench", "--suite", "synthetic", "--tasks", "1", "--seed", "3", "--model", "heuristic", "--views", "2",
             "--size", "64", "--executor", "ray", "--ray-address", "127.0.0.1:1", "--out", str(tmp_path / "b")]
-    rc, stderr, _ = bounded(argv, 30.0)
+    rc, stderr, _ = bounded(argv, CHILD_BOUND)
     assert rc == 1 and "Traceback" not in stderr, stderr
     line = last_line(stderr)
     assert "no Ray cluster answers at --ray-address 127.0.0.1:1 (connection refused)" in line, line
@@ -204,7 +204,7 @@ def test_a_ray_address_of_a_server_that_is_not_ray_is_one_line(tmp_path, record_
         address = f"127.0.0.1:{server.port}"
         argv = ["bench", "--suite", "synthetic", "--tasks", "1", "--seed", "3", "--model", "heuristic", "--views",
                 "2", "--size", "64", "--executor", "ray", "--ray-address", address, "--out", str(tmp_path / "b")]
-        rc, stderr, _ = bounded(argv, 30.0)
+        rc, stderr, _ = bounded(argv, CHILD_BOUND)
     assert rc == 1 and "Traceback" not in stderr, stderr
     assert f"what answers at --ray-address {address} is not a Ray cluster" in last_line(stderr), stderr
 

@@ -881,9 +881,10 @@ def test_reopened_session_shows_its_own_settings_and_reset_keeps_them(tmp_path):
     c = ViserTestClient(app.url)
     try:
         wait_ready(c)
-        c.wait_for(lambda cl: cl.value("Views") == 4, 20, "the session's view count")
+        c.wait_for(lambda cl: cl.value("Views") == 4 and cl.value("What the model sees") == "paper", 20,
+                   "the session's view count and preset")
         assert (c.value("Views"), c.value("Image size"), c.value("Max iterations")) == (4, 128, 3)
-        assert c.value("What the model sees") == "paper" and c.value("Top-down view") is False
+        assert c.value("Top-down view") is False
         c.click("Reset")
         c.wait_for(lambda cl: app.session_dir != recorded and app.engine is not None
                    and app.engine.session_dir == app.session_dir, 30, "a new run after Reset")
