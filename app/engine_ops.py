@@ -104,15 +104,9 @@ def is_session(path: Path) -> bool:
     return (Path(path) / "session.json").is_file()
 
 
-def _header(path: Path) -> dict:
-    from vlmpose_core.engine.session import Session
-
-    return Session.open(Path(path)).header
-
-
 def session_instruction(path: Path) -> str | None:
-    """The session's instruction; its whole folder is read and checked (a damaged one refused in one line)."""
-    return _header(path).get("instruction")
+    """The session's instruction, from its header alone (its steps are read once, when the engine opens it)."""
+    return session_header(path).get("instruction")
 
 
 def session_header(path: Path) -> dict:

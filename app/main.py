@@ -186,8 +186,6 @@ def _build_app(args: argparse.Namespace):
     if not instruction:
         raise VlmposeError("no instruction given; pass --instruction TEXT, e.g. --instruction "
                            "\"put the mug to the left of the plate\"")
-    if not 1 <= args.port <= 65535:
-        raise VlmposeError(f"--port must be between 1 and 65535, got {args.port}")
     _check_port_free(args.host, args.port)
     config = LoopConfig(views=args.views, size=args.size, max_iterations=args.max_iterations, preset=args.preset,
                         top_view=args.top_view)

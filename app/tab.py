@@ -33,6 +33,7 @@ HOTKEYS: tuple[tuple[str, str, str], ...] = (
 FOLLOW_AT_ONCE = frozenset({"step", "run"})
 """Commands after which the tab shows the branch the run continues at once (the run moves there)."""
 FOLLOW_ON_SUCCESS = (cmd.Rewind, cmd.Rerun, cmd.SendAnswer, cmd.OverrideAction, cmd.OverrideVerdict)
+FOLLOW_LABELS = frozenset(c.label for c in FOLLOW_ON_SUCCESS)
 """Commands after which the tab shows the branch the run continues, once the command went through."""
 MAX_GHOSTS = 12
 """Ghosts drawn per tab: the candidate poses of the latest iterations up to the selected step."""
@@ -272,7 +273,7 @@ class Tab:
     # ---- refresh from the engine --------------------------------------------------------
     def on_event(self, kind: str, data: Any) -> None:
         """Tab-only reactions to an engine event (the rest is :meth:`refresh`)."""
-        if kind == "succeeded" and data["origin"] is self and data["label"] in {c.label for c in FOLLOW_ON_SUCCESS}:
+        if kind == "succeeded" and data["origin"] is self and data["label"] in FOLLOW_LABELS:
             if self._moves == self._moves_at_post:  # a step or branch chosen since the command stays chosen
                 self._follow_run()  # a failed command leaves the selection where it was
         elif kind == "template" and data[0] is self:

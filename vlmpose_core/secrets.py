@@ -48,8 +48,10 @@ _LABELLED = re.compile(
     r"(?i)(\bauthorization\b|\bx-api-key\b|\bapi[-_]?key\b)([\"':= ]+)((?:bearer|basic|token)\s+)?([^\s\"',;&}]{8,})")
 _URL = re.compile(r"(?i)\b[a-z][a-z0-9+.\-]*://[^\s\"'<>]+")
 _URL_PARTS = re.compile(r"(?is)([a-z][a-z0-9+.\-]*://)([^/?#]*)([^?#]*)(\?[^#]*)?(#.*)?")
-_SECRET_PARAM = re.compile(r"(?i)key|token|secret|pass|credential|signature|bearer|session|code|"
-                           r"(?:^|[^a-z])(?:sig|auth|pwd)")
+_SECRET_PARAM = re.compile(r"(?i)(?:^|[^a-z])(?:api_?key|key|token|secret|pass(?:word|wd)?|pwd|sig(?:nature)?|auth|"
+                           r"credentials?|bearer|session|code)(?:$|[^a-z])")
+"""A URL parameter name that says its value is a credential, as a whole word of the name (``access_token``,
+``X-Amz-Signature``; not ``keyword`` or ``unicode``)."""
 _SECRET_ENV_NAME = re.compile(r"(?:^|_)(?:API_KEY|KEY|TOKEN|SECRET)$", re.IGNORECASE)
 
 

@@ -189,12 +189,11 @@ def wait_for_turn(turn: Callable[[], Stamp], pause_end: Callable[[], Stamp], *,
         return stamp.local(sent, clock())
 
     start = ask(turn)
-    while start > clock():
-        sleep(start - clock())
-        resume = ask(pause_end)
-        if resume <= clock():
+    while (left := start - clock()) > 0:  # one reading of the clock per wait: never a negative sleep
+        sleep(left)
+        if (left := ask(pause_end) - clock()) <= 0:
             return
-        sleep(resume - clock())
+        sleep(left)
         start = ask(turn)
 
 

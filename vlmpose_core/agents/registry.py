@@ -74,7 +74,7 @@ def import_litellm_in_background(model: str) -> threading.Thread | None:
     its inputs; the first call then finds litellm loaded (or waits for the import in progress).
     Returns the thread, or None for the built-in agents, which never load litellm.
     """
-    if model.partition(":")[0] in _REGISTRY:
+    if is_builtin(model):
         return None
     return start_litellm_import()
 

@@ -239,8 +239,6 @@ class EpisodeWorker:
         """Why this worker could not prepare (``"on HOST: error"``), or None when it could."""
         if self.warm_up_error is None:
             return None
-        import socket
-
         return f"on {socket.gethostname()}: {self.warm_up_error}"
 
 

@@ -8,6 +8,7 @@ is reported by field instead of failing later.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any, Literal, Mapping
@@ -134,6 +135,7 @@ MAX_ATTEMPT_NUMBER = 1e15
 """Largest value a recorded call's seconds, token, byte or cost figure may hold."""
 
 
+@functools.lru_cache(maxsize=1)
 def _attempt_numbers() -> tuple[str, ...]:
     """The numeric fields of :class:`~vlmpose_core.engine.agent.Attempt` (seconds, tokens, cost, retries, bytes)."""
     from vlmpose_core.engine.agent import Attempt

@@ -197,15 +197,16 @@ def _check_tree(folder: Path, inside: Path | None, what: str) -> None:
             raise SessionFileError(f"{what} {item} is a link to {item.resolve()}, outside {inside}; the session "
                                    "folder is damaged or was made to read other files: use another copy")
         try:
-            mode = item.stat().st_mode
+            st = item.stat()
         except OSError:  # a dangling link: nothing to read (the hash and the loader pass it by)
             continue
+        mode = st.st_mode
         if not (stat.S_ISDIR(mode) or stat.S_ISREG(mode)):
             raise SessionFileError(f"{what} {item} is not a regular file (a FIFO, device or socket); the session "
                                    "folder is damaged or was made so: use another copy")
         if stat.S_ISREG(mode):  # hashed and loaded whole: bounded, never a sparse file's holes
-            check_regular(item, item.stat(), MAX_SCENE_FILE_BYTES, what)
-            total += item.stat().st_size
+            check_regular(item, st, MAX_SCENE_FILE_BYTES, what)
+            total += st.st_size
             if total > MAX_SCENE_FILE_BYTES:
                 raise SessionFileError(f"{what} {folder} holds more than {MAX_SCENE_FILE_BYTES:,} bytes, more than a "
                                        "scene does; use another copy of the session")

@@ -46,6 +46,7 @@ class Row:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from vlmpose_core.cli.values import loop_setting, model_name, positive_number, url
+    from vlmpose_core.engine.records import LoopConfig
 
     parser.add_argument("--model", required=True, type=model_name, metavar="NAME", help="litellm model name to check")
     parser.add_argument("--api-base", default=None, type=url, metavar="URL",
@@ -54,8 +55,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="NAME of the environment variable holding the key (default: the provider's own)")
     parser.add_argument("--ping", action="store_true", help="make one tiny model call (billed by the provider)")
     parser.add_argument("--timeout", type=positive_number(), default=10.0, metavar="SEC", help="seconds for the endpoint check and ping")
-    parser.add_argument("--size", type=loop_setting("size"), default=1024, metavar="PX", help="view size for the image row (default 1024)")
-    parser.add_argument("--views", type=loop_setting("views"), default=10, metavar="K", help="views per evaluation (default 10)")
+    parser.add_argument("--size", type=loop_setting("size"), default=LoopConfig.size, metavar="PX", help="view size for the image row (default 1024)")
+    parser.add_argument("--views", type=loop_setting("views"), default=LoopConfig.views, metavar="K", help="views per evaluation (default 10)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -85,10 +86,6 @@ def run(args: argparse.Namespace) -> int:
         rows.append(_endpoint_row(name, provider, base, args.api_key_env, args.timeout))
     elif local:
         rows.append(Row("endpoint", FAIL, "a local server's model needs --api-base URL (where the server listens)"))
-    from vlmpose_core.engine.records import check_loop_bound
-
-    check_loop_bound("size", args.size)  # the bounds vlmpose run has
-    check_loop_bound("views", args.views)
     rows += _image_rows(name, args.api_base, args.size, args.views)
     rows += [Row("hint", "", text) for pattern, text in HINTS if re.search(pattern, name, re.I)]
     if args.ping:
