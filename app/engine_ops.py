@@ -105,8 +105,11 @@ def is_session(path: Path) -> bool:
 
 
 def session_instruction(path: Path) -> str | None:
-    """The session's instruction, from its header alone (its steps are read once, when the engine opens it)."""
-    return session_header(path).get("instruction")
+    """The session's instruction; its whole folder is read and checked, so a damaged session is refused in
+    one line before anything is served (the engine, opened in the background, reads it again)."""
+    from vlmpose_core.engine.session import Session
+
+    return Session.open(Path(path)).header.get("instruction")
 
 
 def session_header(path: Path) -> dict:
