@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 from loopback_ray import cmdline as _cmdline
 from proc_tree import descendants
+from waiting import wait_until
 
 SMALL = ["--size", "96", "--views", "4"]
 SUITE = ["--suite", "synthetic", "--tasks", "3", "--seed", "3", "--model", "heuristic", "--concurrency", "4", *SMALL]
@@ -326,7 +327,9 @@ def test_a_ray_start_begun_before_the_count_keeps_only_the_workers_the_episodes_
         _synthetic_jobs(tmp_path, 1), out, concurrency=4, done_keys=set(), n_jobs=1, started=start,
         on_row=lambda row: alive_at_rows.append(list(_episode_workers(ray, job).values()).count("ALIVE")))
     assert (written, interrupted, alive_at_rows) == (1, False, [1])
-    assert "ALIVE" not in _episode_workers(ray, job).values()  # and none is left holding the cluster's CPUs
+    # and none is left holding the cluster's CPUs (Ray ends a killed actor a moment after the call)
+    wait_until(lambda: "ALIVE" not in _episode_workers(ray, job).values(), timeout=30,
+               what="the last episode worker ending")
 
 
 def test_executor_ray_with_tasks_1_starts_one_worker(ray_address, tmp_path):
