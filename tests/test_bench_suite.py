@@ -11,7 +11,7 @@ from vlmpose_core.scene.assets import TABLE_TOP
 from vlmpose_core.open6dor.criteria import position_success, rotation_success
 from vlmpose_core.bench.suite import generate_suite, load_task, write_suite
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.agents.heuristic.instructions import parse_instruction
+from vlmpose_core.truth.instructions import parse_instruction
 from vlmpose_core.scene.io import load_scene
 
 TRACKS = ("position", "rotation", "6dof")

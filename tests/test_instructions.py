@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.agents.heuristic.instructions import Orientation, Relation, name_aliases, parse_instruction
+from vlmpose_core.truth.instructions import Orientation, Relation, name_aliases, parse_instruction
 
 NAMES = ["mug", "plate", "teapot", "teacup", "bowl", "bottle", "marker", "spoon", "box"]
 PARTS = {"mug": ["up", "handle"], "teapot": ["up", "spout", "handle"], "bottle": ["up", "cap"],

@@ -79,7 +79,7 @@ def test_evaluator_variant_flips_and_scores_as_counted_by_hand(recorded, openai_
     assert summary["steps"] == 3 and summary["agreement"] == 0.0 and summary["agreement_of"] == 3
     assert summary["flips"] == {"yes_to_no": 0, "no_to_yes": 3}
     assert summary["parse_failures"] == {"recorded": 0, "variant": 0} and summary["reasks"] == 0
-    assert summary["unscored"] == 0 and "heuristic's reading of the instruction" in summary["truth"]
+    assert summary["unscored"] == 0 and "the instruction's parse and geometric checks" in summary["truth"]
     acc = summary["accuracy"]
     assert acc["n"] == 3 and acc["recorded"] == pytest.approx(1 / 3) and acc["variant"] == pytest.approx(2 / 3)
     assert acc["difference"] == pytest.approx(1 / 3)

@@ -1,7 +1,7 @@
 """The package layout is a contract: layers import only downward, and no modules import each other in a circle.
 
 The layers (pyproject.toml, ``[tool.importlinter]``), bottom up: errors < offline, secrets, process < geometry <
-scene < render < engine < agents < open6dor < bench < lab < cli < the viewer. No module names a module
+scene < render < truth < engine < agents < open6dor < bench < lab < cli < the viewer. No module names a module
 of a higher layer even in a string (a module loaded by name, a docstring pointing up), so nothing
 below is written in terms of what sits above it.
 """

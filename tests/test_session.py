@@ -100,7 +100,8 @@ def test_result_json_schema_and_no_key_written(kitchen_path, tmp_path, monkeypat
     assert openai_server.chat_requests  # the real litellm path was used
     result = json.loads((out / "result.json").read_text())
     assert set(result) == {"status", "error", "instruction", "model", "target", "related", "iterations",
-                           "initial_pose", "final_pose", "delta", "axis_length", "models", "calls"}
+                           "initial_pose", "final_pose", "delta", "axis_length", "models", "calls", "truth",
+                           "failure"}
     assert result["status"] == "faithful" and result["error"] is None and result["iterations"] == 1
     assert result["model"] == "openai/test-vlm" and result["target"] == "mug" and result["related"] == ["plate"]
     init, final, delta = (np.array(result[k]) for k in ("initial_pose", "final_pose", "delta"))

@@ -118,7 +118,24 @@ def compare_runs(run_a: str | Path, run_b: str | Path, rules: str | None = None)
                 "a": a[k]["success"], "b": b[k]["success"]} for k in both if a[k]["success"] != b[k]["success"]]
     return {"a": str(run_a), "b": str(run_b), "rules": rules, "tasks": len(both), "only_a": len(set(a) - set(b)),
             "only_b": len(set(b) - set(a)), "no_verdict": len(set(a) & set(b)) - len(both), "groups": out,
-            "changed": changed}
+            "changed": changed, "failures": failure_moves(a, b, both)}
+
+
+def failure_moves(a: dict, b: dict, keys) -> dict[str, Any]:
+    """How the failure classes moved on the paired tasks: ``counts`` (class -> {"a", "b"} episodes; ``none``:
+    ended faithful and true) and ``moves`` ({"a", "b", "n"} per change of class, most first). Tasks whose
+    rows predate failure classes (in either run) are left out (``unknown`` counts them)."""
+    known = [k for k in keys if "failure" in a[k] and "failure" in b[k]]
+    counts: dict[str, dict[str, int]] = {}
+    moves: dict[tuple[str, str], int] = {}
+    for k in known:
+        fa, fb = a[k]["failure"] or "none", b[k]["failure"] or "none"
+        for side, cls in (("a", fa), ("b", fb)):
+            counts.setdefault(cls, {"a": 0, "b": 0})[side] += 1
+        if fa != fb:
+            moves[(fa, fb)] = moves.get((fa, fb), 0) + 1
+    return {"counts": dict(sorted(counts.items())), "unknown": len(keys) - len(known),
+            "moves": [{"a": fa, "b": fb, "n": n} for (fa, fb), n in sorted(moves.items(), key=lambda m: (-m[1], m[0]))]}
 
 
 COMPARE_PLOT = "compare_success.png"
@@ -144,11 +161,25 @@ def compare_markdown(result: dict[str, Any], plot: str | None = None) -> str:
                      f"{g['difference']:+.1%} | {ci} |")
     if plot:
         lines += ["", f"![Success per track and level, A vs. B, with the paired 95% intervals]({plot})"]
+    lines += _failure_lines(result.get("failures"))
     lines += ["", f"## Changed tasks ({len(result['changed'])})", ""]
     lines += [f"- `{c['task_id']}` ({c['config']}, {c['track']} level {c['level']}): "
               f"{'success' if c['a'] else 'failure'} -> {'success' if c['b'] else 'failure'}"
               for c in result["changed"]] or ["No task changed."]
     return "\n".join(lines) + "\n"
+
+
+def _failure_lines(failures: dict[str, Any] | None) -> list[str]:
+    """The failure classes of A and B on the paired tasks, and the moves between them."""
+    if not failures or not failures["counts"]:
+        return []
+    lines = ["", "## Failure classes (episodes)", "", "| class | A | B | B - A |", "| --- | ---: | ---: | ---: |"]
+    lines += [f"| {cls} | {c['a']} | {c['b']} | {c['b'] - c['a']:+d} |" for cls, c in failures["counts"].items()]
+    if failures["unknown"]:
+        lines += ["", f"{failures['unknown']} paired tasks have no failure class in one run (rows written before)."]
+    lines += ["", "Moves: " + (", ".join(f"{m['a']} -> {m['b']}: {m['n']}" for m in failures["moves"])
+                               or "no task changed its class") + "."]
+    return lines
 
 
 def write_comparison(result: dict[str, Any], out: str | Path) -> tuple[Path, Path]:

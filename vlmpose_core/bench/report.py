@@ -85,7 +85,27 @@ def summarize(rows: Sequence[dict]) -> dict:
         "cost_usd": round(sum(costs), 6) if costs else None,
         "seconds_per_task": _stats([float(r["seconds"]) for r in rows]),
         "success_vs_max_iterations": vs_iter,
+        "failures": failure_table(rows),
     }
+
+
+FAILURE_CLASSES = ("false_yes", "false_no", "regress", "oscillation", "iteration_limit", "error")
+"""The failure classes of ``result.json`` (docs/contracts.md), in the report's column order."""
+
+
+def failure_table(rows: Sequence[dict]) -> dict[str, dict[str, dict[str, int]]]:
+    """track -> ``levelN`` -> ``{"n", "none" (ended faithful and true), <each failure class>}``: episode
+    counts; rows written before episodes had a failure class are left out."""
+    out: dict[str, dict[str, dict[str, int]]] = {}
+    for r in rows:
+        if "failure" not in r:
+            continue
+        cell = out.setdefault(r["track"], {}).setdefault(
+            f"level{r['level']}", {"n": 0, "none": 0, **{c: 0 for c in FAILURE_CLASSES}})
+        cell["n"] += 1
+        key = r["failure"] if r["failure"] in FAILURE_CLASSES else "none"
+        cell[key] += 1
+    return {t: dict(sorted(levels.items())) for t, levels in sorted(out.items())}
 
 
 def rows_under(rows: Sequence[dict], rules: str) -> list[dict]:
@@ -297,6 +317,7 @@ def render_report(summary: Mapping, rows: Sequence[dict], settings: Mapping,
             out.append(f"| {track} | " + " | ".join(_pct({"success_rate": rates[k]}) for k in keys) + " |")
         out += _image(plots, "iterations", "Success vs. max iterations")
 
+    out += _failure_section(configs)
     out += _rules_section(summary)
     errors = [r for r in rows if r["status"] == "error"]
     if errors:
@@ -306,6 +327,24 @@ def render_report(summary: Mapping, rows: Sequence[dict], settings: Mapping,
         if len(errors) > 30:
             out.append(f"- … and {len(errors) - 30} more (see results.jsonl)")
     return "\n".join(out) + "\n"
+
+
+def _failure_section(configs: Mapping[str, Mapping]) -> list[str]:
+    """Episodes per failure class (``result.json``'s ``failure``), per configuration, track and level."""
+    if not any(s.get("failures") for s in configs.values()):
+        return []
+    out = ["", "## Why episodes failed (episodes per failure class)", "",
+           "From each episode's `result.json`: `false_yes` stopped on a Yes the geometry refutes, `false_no` went "
+           "on past a true scene, `regress` ended farther from the goal than it began, `oscillation` came back to a "
+           "pose it had left, `iteration_limit` ran out of actions otherwise; `none`: ended faithful and true.", "",
+           "| Config | Track | Level | n | none | " + " | ".join(FAILURE_CLASSES) + " |",
+           "|---|---|---|---|---|" + "---|" * len(FAILURE_CLASSES)]
+    for name, s in configs.items():
+        for track, levels in (s.get("failures") or {}).items():
+            for level, cell in levels.items():
+                out.append(f"| {name} | {track} | {level.removeprefix('level')} | {cell['n']} | {cell['none']} | "
+                           + " | ".join(str(cell[c]) for c in FAILURE_CLASSES) + " |")
+    return out
 
 
 def _rules_section(summary: Mapping) -> list[str]:

@@ -192,7 +192,8 @@ def _percall(result_calls: Sequence[dict]) -> tuple[dict, dict, dict, float | No
 
 def make_row(ref: TaskRef, cfg: BenchConfig, *, status: str, error: str | None, score: Score | None,
              physical: dict | None, iterations: int | None, result_calls: Sequence[dict], seconds: float,
-             success_at: dict | None = None, wall: dict | None = None, by_rules: dict | None = None) -> dict:
+             success_at: dict | None = None, wall: dict | None = None, by_rules: dict | None = None,
+             failure: str | None = None) -> dict:
     """One ``results.jsonl`` row (see the module docstring).
 
     wall : role -> wall seconds of each of its steps, rendering and model call included
@@ -202,6 +203,7 @@ def make_row(ref: TaskRef, cfg: BenchConfig, *, status: str, error: str | None, 
         row of an Open6DOR task gets them too (no prediction: a failure under corrected, the
         reference's fallback under reference), and its own verdict is the one of ``cfg.rules``.
     ``rules`` names the rules the row's own verdict used (``corrected`` for synthetic tasks).
+    failure : the episode's failure class (``result.json``'s ``failure``; ``error`` for an error row).
     """
     calls, secs, tokens, cost = _percall(result_calls)
     is_error = status == "error"
@@ -229,7 +231,7 @@ def make_row(ref: TaskRef, cfg: BenchConfig, *, status: str, error: str | None, 
             "config": cfg.name, "call_seconds": _wall_or(wall, secs), "model_seconds": secs, "tokens": tokens,
             "cost_usd": cost, "physical": physical,
             "success_at": success_at or {}, "rules": cfg.rules if ref.kind == "open6dor" else "corrected",
-            "by_rules": by_rules}
+            "by_rules": by_rules, "failure": "error" if is_error else failure}
 
 
 def _wall_or(wall: dict | None, secs: dict) -> dict:
@@ -305,7 +307,7 @@ def run_task(ref: TaskRef, cfg: BenchConfig, session_dir: Path, stop: threading.
             success_at = _success_at(ref, scene, engine, cfg.loop.max_iterations, cfg.rules)
         return make_row(ref, cfg, status=status, error=error, score=score, physical=physical,
                         iterations=result.iterations, result_calls=result.calls, seconds=time.monotonic() - t0,
-                        success_at=success_at, wall=wall, by_rules=by_rules)
+                        success_at=success_at, wall=wall, by_rules=by_rules, failure=result.failure)
     except VlmposeError as exc:
         return error_row(ref, cfg, str(exc), engine, t0)
     except Exception as exc:  # a bad task must never stop the run; the reason is kept

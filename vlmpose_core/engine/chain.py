@@ -140,10 +140,10 @@ class ChainState:
     @property
     @locked
     def status(self) -> Status:
-        pending = self.pending()
-        if pending is not None:
-            return "waiting" if pending.waits_for_person else "running"
+        """How the run stands (found without preparing the next step: no rendering)."""
         st = self.state()
+        if self._next_kind(st) is not None:
+            return "waiting" if self.waiting_for_person else "running"
         last = st.chain[-1] if st.chain else None
         if last is not None and last.error is not None:
             return "error"

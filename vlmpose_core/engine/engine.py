@@ -59,6 +59,7 @@ from vlmpose_core.engine.steps import InFlight, PendingStep, locked
 from vlmpose_core.engine.vocab import ROLES
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.secrets import redact_deep
+from vlmpose_core.truth.state import TruthJudge
 
 __all__ = ["Engine"]
 
@@ -123,6 +124,8 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         self._pending: tuple[int, PendingStep | None] | None = None
         self._renderer = None
         self._axis_lengths: dict[str, float] = {}
+        self._judge = TruthJudge(scene, self.instruction)
+        self._result_written: dict[str, Any] | None = None  # what this engine last wrote to result.json
         self._lock = threading.RLock()  # state changes and the read accessors (the viewer reads from other threads)
         self._flight_lock = threading.Lock()
         self._inflight: InFlight | None = None
@@ -197,6 +200,7 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
             self.session.append(*(written for _, _, written in pairs), redacted=True)
         for event, data, written in pairs:
             self._apply(event if written == data else ev.parse_event(written))
+        self.refresh_result()
 
     def _apply(self, event) -> None:
         """Apply one event (live or replayed) and follow it where the world outside the log must change."""

@@ -49,11 +49,12 @@ class ModelSpec(BaseModel):
 class StepEvent(_Event):
     """A finished step. On disk the record's fields sit beside ``event`` (flat, as in version 1).
 
-    Schema 2 adds the record's ``prompt_versions``; a schema 1 step reads with none.
+    Schema 2 adds the record's ``prompt_versions``, schema 3 its ``truth`` and ``distance_after``; an
+    older step reads with none.
     """
 
     event: Literal["step"] = "step"
-    v: int = 2
+    v: int = 3
     record: Any  # a StepRecord (kept Any so this module does not import the engine's step types)
 
     @model_validator(mode="before")

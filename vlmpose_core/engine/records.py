@@ -18,11 +18,15 @@ from pydantic import TypeAdapter, ValidationError
 
 from vlmpose_core.engine.answers import AnyAnswer, Evaluation, TargetSelection, from_wire, kind_of, recorded_kind, to_wire
 from vlmpose_core.errors import VlmposeError
+from vlmpose_core.truth.state import SceneTruth
 from vlmpose_core.engine.vocab import PRESETS, STEP_KINDS, Preset, StepKind  # noqa: F401  (re-exported)
 
 Status = Literal["running", "waiting", "faithful", "max_iterations", "stopped", "error"]
 """``running``: a step is pending; ``waiting``: the pending step waits for a person's answer;
 the other four are terminal and match ``result.json``'s ``status``."""
+
+Failure = Literal["false_yes", "false_no", "regress", "oscillation", "iteration_limit", "error"]
+"""Why a run did not end faithful and true (``result.json``'s ``failure``; docs/contracts.md)."""
 
 _ADAPTERS: dict[type, TypeAdapter] = {}
 
@@ -181,6 +185,11 @@ class StepRecord:
     prompt_versions : template name -> version (:func:`vlmpose_core.engine.prompts.template_version`, a
         content hash) of every template the step's prompt was filled from; empty for apply steps and
         for steps recorded before versions were kept (step event schema 1).
+    truth : the geometric truth (:class:`~vlmpose_core.truth.state.SceneTruth`) of the scene state the
+        step saw (``pose_before``), for evaluate, propose and apply steps once a target is known; None for
+        steps recorded before truth was kept.
+    distance_after : propose and apply steps: the distance to the goal after the action (before it:
+        ``truth.distance``); None where unknown.
     """
 
     index: int
@@ -210,6 +219,8 @@ class StepRecord:
     seconds: float = 0.0
     templates: dict[str, str] = field(default_factory=dict)
     prompt_versions: dict[str, str] = field(default_factory=dict)
+    truth: SceneTruth | None = None
+    distance_after: float | None = None
     event: Literal["step"] = "step"
 
     @property
@@ -230,7 +241,8 @@ class StepRecord:
 
     def to_json(self) -> dict[str, Any]:
         """The record as JSON data, answers in wire form (what ``steps.jsonl`` holds)."""
-        data = dataclasses.asdict(dataclasses.replace(self, answer=None, model_answer=None, override=None))
+        data = dataclasses.asdict(dataclasses.replace(self, answer=None, model_answer=None, override=None, truth=None))
+        data["truth"] = None if self.truth is None else self.truth.model_dump()
         data["labels"] = {str(k): v for k, v in self.labels.items()}
         data["answer"], data["model_answer"] = to_wire(self.answer), to_wire(self.model_answer)
         data["override"] = None if self.override is None else self.override.to_json()
@@ -353,6 +365,8 @@ class LoopResult:
     axis_length: float | None
     calls: list[dict[str, Any]]
     models: dict[str, list[str]] = field(default_factory=dict)
+    truth: SceneTruth | None = None
+    failure: Failure | None = None
 
     @property
     def delta(self) -> np.ndarray | None:
@@ -370,4 +384,8 @@ class LoopResult:
                 "iterations": int(self.iterations), "initial_pose": mat(self.initial_pose),
                 "final_pose": mat(self.final_pose), "delta": mat(self.delta),
                 "axis_length": self.axis_length, "models": {r: list(m) for r, m in self.models.items()},
-                "calls": list(self.calls)}
+                "calls": list(self.calls),
+                "truth": None if self.truth is None else {"faithful": self.truth.faithful, "reason": self.truth.reason,
+                                                          "distance": self.truth.distance,
+                                                          "constraints": [c.model_dump() for c in self.truth.constraints]},
+                "failure": self.failure}

@@ -1,17 +1,29 @@
-"""How a run ended: the result.json record, the models called, and its one writer.
+"""How a run ended: the result.json record, its truth and failure class, the models called, and its one writer.
 
 A part of :class:`vlmpose_core.engine.engine.Engine` (a mixin); it uses the engine's state and lock.
+The truth of a scene state (:mod:`vlmpose_core.truth.state`) is recorded on each evaluate, propose
+and apply step (:meth:`EngineResults.fill_truth`); ``result.json`` is rewritten after every event
+that changes it (:meth:`EngineResults.refresh_result`), a verdict flip included.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any, Sequence
 
 import numpy as np
 
-from vlmpose_core.engine.records import LoopResult, Status, StepRecord
+from vlmpose_core.engine.answers import EulerProposal, Proposal
+from vlmpose_core.engine.records import Failure, LoopResult, Status, StepRecord
 from vlmpose_core.engine.steps import locked
 from vlmpose_core.engine.vocab import ROLES
+from vlmpose_core.truth.state import SceneTruth
+
+REVISIT_UNITS = 0.25
+"""Oscillation: the target comes back within this many axis lengths ..."""
+REVISIT_DEG = 10.0
+"""... and this many degrees of a pose it held two or more actions before, having left it."""
+DISTANCE_EPS = 1e-6
 
 
 class EngineResults:
@@ -36,12 +48,78 @@ class EngineResults:
         initial = None if st.target is None else np.asarray(self.scene[st.target].pose, dtype=float)
         status, error = self.status, self.error
         if status in ("running", "waiting"):  # exported mid-run: result.json only knows four statuses
-            pending = self.pending()
-            status, error = "stopped", f"not finished; the next step would be {pending.kind}"
+            status, error = "stopped", f"not finished; the next step would be {self.next_step()[0]}"
+        truth = self.truth_at(st.target, st.pose)
         return LoopResult(status=status, error=error if status in ("error", "stopped") else None,
                           instruction=self.instruction, model=model, target=st.target, related=st.related,
                           iterations=st.iterations, initial_pose=initial, final_pose=st.pose,
-                          axis_length=self.axis_length, calls=calls, models=called)
+                          axis_length=self.axis_length, calls=calls, models=called, truth=truth,
+                          failure=self.failure_of(st.chain, status, truth))
+
+    # ------------------------------------------------------------------ truth
+    def truth_at(self, target: str | None, pose) -> SceneTruth:
+        """The geometric truth of the scene with ``target`` at ``pose`` (the others where they began)."""
+        return self._judge.truth(target, pose, None if target is None else self.axis_length_of(target))
+
+    def instruction_goal(self, target: str):
+        """The instruction's parsed goal with ``target`` moving (a ``truth.instructions.Goal``), or why it
+        cannot be parsed (a str)."""
+        return self._judge.goal(target)
+
+    def step_truth(self, rec: StepRecord) -> SceneTruth:
+        """The truth of the state step ``rec`` saw: as recorded, or computed for a step recorded without it."""
+        return rec.truth if rec.truth is not None else self.truth_at(rec.target, rec.pose_before)
+
+    def fill_truth(self, rec: StepRecord) -> None:
+        """Set ``rec.truth`` (evaluate, propose, apply) and ``rec.distance_after`` (propose: after the
+        proposed action; apply: after the applied one)."""
+        if rec.kind not in ("evaluate", "propose", "apply") or rec.target is None or rec.pose_before is None:
+            return
+        rec.truth = self.truth_at(rec.target, rec.pose_before)
+        after = None
+        if rec.kind == "apply":
+            after = rec.pose_after
+        elif isinstance(rec.answer, (Proposal, EulerProposal)):
+            after = self.pose_after(rec.target, np.asarray(rec.pose_before, dtype=float), rec.answer)
+        if after is not None:
+            rec.distance_after = self.truth_at(rec.target, after).distance
+
+    def failure_of(self, chain: Sequence[StepRecord], status: Status, truth: SceneTruth) -> Failure | None:
+        """Why the run on ``chain`` did not end faithful and true (None when it did, or cannot be told).
+
+        ``error``: it ended on an error. ``false_yes``: it stopped on a Yes the geometry refutes.
+        ``false_no``: an evaluator said No to a scene the geometry finds faithful. ``oscillation``: the
+        target came back to a pose it had left. ``regress``: the actions left it farther from the goal
+        than it began. ``iteration_limit``: the actions ran out otherwise. A run still going (or
+        stopped by a person) gets one of the first four that applies, else None.
+        """
+        if status == "error":
+            return "error"
+        if status == "faithful":
+            return "false_yes" if truth.faithful is False else None
+        if any(rec.kind == "evaluate" and rec.faithful is False and self.step_truth(rec).faithful is True
+               for rec in chain):
+            return "false_no"
+        applies = [rec for rec in chain if rec.kind == "apply" and rec.pose_before is not None]
+        if applies and self._revisits(applies):
+            return "oscillation"
+        start = self.step_truth(applies[0]).distance if applies else None
+        if start is not None and truth.distance is not None and truth.distance > start + DISTANCE_EPS:
+            return "regress"
+        return "iteration_limit" if status == "max_iterations" else None
+
+    def _revisits(self, applies: Sequence[StepRecord]) -> bool:
+        """Whether the target returns near a pose it held two or more actions before, having left it."""
+        poses = [np.asarray(applies[0].pose_before, dtype=float)] + \
+            [np.asarray(rec.pose_after, dtype=float) for rec in applies if rec.pose_after is not None]
+        length = self.axis_length_of(applies[0].target)
+
+        def near(a: np.ndarray, b: np.ndarray) -> bool:
+            turn = np.degrees(np.arccos(np.clip((np.trace(a[:3, :3].T @ b[:3, :3]) - 1) / 2, -1.0, 1.0)))
+            return bool(np.linalg.norm(a[:3, 3] - b[:3, 3]) <= REVISIT_UNITS * length and turn <= REVISIT_DEG)
+
+        return any(near(poses[i], poses[j]) and not all(near(poses[i], poses[m]) for m in range(i + 1, j))
+                   for j in range(2, len(poses)) for i in range(j - 1))
 
     @staticmethod
     def models_called(chain: list[StepRecord]) -> dict[str, list[str]]:
@@ -66,5 +144,19 @@ class EngineResults:
         data = self.result().to_json()
         if status is not None:
             data["status"], data["error"] = status, error
-        return self.session.write_json("result.json", data)
+        path = self.session.write_json("result.json", data)
+        self._result_written = data
+        return path
+
+    @locked
+    def refresh_result(self) -> None:
+        """Rewrite ``result.json`` when what it would say changed: after each event, once the run has ended
+        or the file is there (a verdict flip, a rewind or the next step after the end make it stale)."""
+        if self.session is None or not self.steps:  # nothing has run (e.g. the renames of a new session)
+            return
+        if self._result_written is None and self.next_step() is not None \
+                and not (self.session.root / "result.json").exists():
+            return
+        if self.result().to_json() != self._result_written:
+            self.write_result()
 

@@ -119,10 +119,10 @@ class StepRunner:
                     rec.take_selection()
                 rec.pose_after = rec.pose_before
             rec.seconds = time.time() - started
+            self.fill_truth(rec)
+            # recording rewrites result.json when the run ended with this step, before anyone is told
             self._record(*self._template_text_events(pending.prompt_texts), ev.StepEvent(record=rec))
             rec = self.steps[rec.index]  # the record as stored (what a key-shaped string became)
-            if self.session is not None and self.next_step() is None:
-                self.write_result()  # the run ended with this step: result.json is there before anyone is told
             with self._flight_lock:  # from here on a stop request finds no step in flight (it returns False)
                 self._inflight = None
                 stop_after = flight.abandoned

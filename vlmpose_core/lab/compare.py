@@ -109,6 +109,16 @@ def answers_agree(role: str, a: Any, b: Any) -> bool | None:
                           and abs(a.angle - b.angle) <= ANGLE_TOLERANCE_DEG)
 
 
+def step_reason(case: Case) -> str | None:
+    """Why the goal is (not) met at the step's poses, in words (what holds and by how much), or None."""
+    from vlmpose_core.lab.inputs import target_pose_before
+    from vlmpose_core.lab.truth import truth_reason
+
+    if case.record.role != "evaluator":
+        return None
+    return truth_reason(case.judge, target_pose_before(case.session, case.record))
+
+
 def step_truth(case: Case, recorded: Any, variant: Any) -> tuple[Any, dict[str, bool | None]]:
     """(truth, {"recorded": right?, "variant": right?}) of one step; a missing answer is not right.
 
@@ -145,7 +155,8 @@ def make_row(case: Case, variant: Any, attempts: Sequence[Any], error: str | Non
 
     Keys: ``source`` (session folder, resolved), ``step`` (index), ``kind``, ``role``, ``recorded`` /
     ``variant`` (wire answers or None), ``agree``, ``truth`` (evaluator: the goal met at the
-    step's poses; proposer: the goal distance ``before`` and after each action), ``correct``
+    step's poses; proposer: the goal distance ``before`` and after each action), ``truth_reason``
+    (evaluator: why, in words: each failing constraint and by how much; None where unknown), ``correct``
     (``recorded`` / ``variant``: bool or None where no truth is known), ``truth_source``,
     ``tokens`` / ``cost_usd`` / ``seconds`` (the variant's call; ``recorded_*`` the recorded one),
     ``parse_errors`` (one line per answer that did not parse, re-asks included), ``parse_failed``
@@ -166,7 +177,7 @@ def make_row(case: Case, variant: Any, attempts: Sequence[Any], error: str | Non
     return {"source": case.key[0], "step": rec.index, "kind": rec.kind, "role": rec.role,
             "recorded": to_wire(recorded), "variant": to_wire(variant),
             "agree": answers_agree(rec.role, recorded, variant), "truth": truth, "correct": correct,
-            "truth_source": case.truth_source,
+            "truth_source": case.truth_source, "truth_reason": step_reason(case),
             "tokens": {"prompt": variant_use["prompt_tokens"], "completion": variant_use["completion_tokens"]},
             "cost_usd": variant_use["cost_usd"],
             "seconds": round(float(variant_use["seconds"] if variant_use["seconds"] is not None else seconds), 4),

@@ -104,6 +104,11 @@ def answer_words(answer: Any) -> str:
     return f"t {list(answer.translation)}, {rotation}"
 
 
+def _cell(text: str) -> str:
+    """``text`` fit for one markdown table cell (no pipe, no line break)."""
+    return " ".join(str(text).split()).replace("|", "/")
+
+
 def changed_rows(rows: Sequence[dict]) -> list[dict]:
     """Rows whose answers disagree or where one side gave no answer, in source and step order."""
     return sorted((r for r in rows if r["agree"] is False or (r["agree"] is None and r["recorded"] != r["variant"])),
@@ -150,6 +155,8 @@ def report_markdown(summary: dict, rows: Sequence[dict], plot: str | None = None
         for r in changed:
             truth = r["truth"] if not isinstance(r["truth"], dict) else \
                 ("closer: " + ", ".join(f"{k} {'yes' if v else 'no'}" for k, v in r["correct"].items()))
+            if r.get("truth_reason") and not isinstance(r["truth"], dict):
+                truth = f"{truth} ({_cell(r['truth_reason'])})"
             lines.append(f"| `{Path(r['source']).name}` | {r['step']} | {answer_words(typed_answer(r, 'recorded'))} | "
                          f"{answer_words(typed_answer(r, 'variant'))} | {'unknown' if truth is None else truth} | "
                          f"`vlmpose-viewer --session {r['source']} --step {r['step']}` |")

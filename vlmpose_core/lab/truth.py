@@ -7,9 +7,10 @@ i.e. lower :meth:`Judge.distance` (or keep it at 0)? Each judge says where its t
 - a synthetic bench task: the benchmark's own evaluator (Open6DOR criteria on the task's goal);
   distance = position shortfall / L + rotation deviation beyond 45 degrees / 45;
 - an Open6DOR V2 task folder: the Open6DOR evaluator (no distance: proposer truth unknown);
-- a free session: the heuristic's instruction parser gives the goal, its relation and
-  orientation checks judge it, and the physical check (:mod:`vlmpose_core.bench.physical`) must
-  pass; distance = failing checks + orientation error beyond tolerance / 90 degrees (coarse).
+- a free session: the engine's truth (:mod:`vlmpose_core.truth.state`: the instruction's parse and
+  geometric checks, the same each step records) judges it, and the physical check
+  (:mod:`vlmpose_core.bench.physical`) must pass; distance = the truth's distance + 1 when the
+  physical check fails.
 
 Where no truth is known (an instruction that does not parse, no target) the judge is None
 and the lab says why instead of scoring.
@@ -30,11 +31,18 @@ CLOSER_EPS = 1e-9
 @dataclass
 class Judge:
     """satisfied(poses) -> bool, or None where the evaluator skips the task (no verdict: the step
-    is unscored); distance(poses) -> float >= 0 (0 when met) or None; ``source`` in words."""
+    is unscored); distance(poses) -> float >= 0 (0 when met) or None; explain(poses) -> why, in
+    words (what holds and by how much), or None; ``source`` in words."""
 
     source: str
     satisfied: Callable[[Mapping[str, np.ndarray]], bool | None]
     distance: Callable[[Mapping[str, np.ndarray]], float] | None = None
+    explain: Callable[[Mapping[str, np.ndarray]], str] | None = None
+
+
+def truth_reason(judge: Judge | None, poses: Mapping[str, np.ndarray]) -> str | None:
+    """Why the goal is (not) met at ``poses``, in words; None where the judge cannot say."""
+    return None if judge is None or judge.explain is None else judge.explain(poses)
 
 
 def judge_for(session) -> tuple[Judge | None, str]:
@@ -50,7 +58,7 @@ def judge_for(session) -> tuple[Judge | None, str]:
         return None, f"no truth: {str(exc).splitlines()[0]}"
     if judge is None:
         return None, "no truth: the session has no selected target"
-    return judge, "the heuristic's reading of the instruction, its goal checks and the physical check"
+    return judge, "the recorded truth of each scene state (the instruction's parse and geometric checks) and the physical check"
 
 
 def evaluator_truth(judge: Judge | None, poses: Mapping[str, np.ndarray]) -> bool | None:
@@ -130,7 +138,15 @@ def _synthetic_judge(session, ref) -> Judge:
             d += max(0.0, score.rotation_deviation_deg - ROTATION_THRESHOLD_DEG) / ROTATION_THRESHOLD_DEG
         return d
 
-    return Judge("synthetic task", satisfied, distance)
+    def explain(poses) -> str:
+        score, _ = score_synthetic(ref, scene, dict(poses), physical=False)
+        parts = [] if score.position_success is None else \
+            [f"{task.position.relation} {', '.join(task.position.references)}: {'yes' if score.position_success else 'no'}"]
+        if score.rotation_deviation_deg is not None:
+            parts.append(f"rotation {score.rotation_deviation_deg:.0f} degrees off (allowed {ROTATION_THRESHOLD_DEG:.0f})")
+        return "; ".join(parts)
+
+    return Judge("synthetic task", satisfied, distance, explain)
 
 
 # ---- Open6DOR task folders -------------------------------------------------------------
@@ -154,61 +170,38 @@ def _open6dor_judge(session, ref) -> Judge:
 # ---- free sessions ---------------------------------------------------------------------
 
 def _free_judge(session) -> Judge | None:
-    from vlmpose_core.agents.heuristic.agent import HeuristicAgent
-    from vlmpose_core.agents.heuristic.instructions import parse_instruction
+    """The engine's own truth (:mod:`vlmpose_core.truth.state`, what each step records) and the physical check."""
+    from vlmpose_core.bench.physical import physical_check
 
     engine = session.engine
     scene = engine.scene
     target = next((r.target for r in engine.steps if r.target is not None), engine.given_target)
     if target is None:
         return None
-    goal = parse_instruction(engine.instruction, scene.movable_names,
-                             scenery=[o.name for o in scene.objects if o.scenery],
-                             parts={o.name: list(o.semantic_axes) for o in scene.objects}, target=target)
-    agent = HeuristicAgent()
-    cache: dict[bytes, tuple[int, float, bool]] = {}
+    goal = engine.instruction_goal(target)
+    if isinstance(goal, str):
+        raise VlmposeError(goal)
+    cache: dict[bytes, tuple[Any, bool]] = {}
 
-    def checks(poses) -> tuple[int, float, bool]:
-        """(failing goal checks, orientation error beyond tolerance in degrees, physical check passed)."""
-        key = np.asarray(scene.pose_of(goal.target, poses), dtype=float).tobytes()
+    def checks(poses) -> tuple[Any, bool]:
+        """(the scene's truth, physical check passed)."""
+        pose = np.asarray(scene.pose_of(target, poses), dtype=float)
+        key = pose.tobytes()
         if key not in cache:
-            cache[key] = _goal_checks(engine, goal, agent, poses)
+            cache[key] = (engine.truth_at(target, pose),
+                          physical_check(scene, target, dict(poses)).ok is not False)
         return cache[key]
 
     def satisfied(poses) -> bool:
-        failing, _excess, physical_ok = checks(poses)
-        return failing == 0 and physical_ok
+        truth, physical_ok = checks(poses)
+        return bool(truth.faithful) and physical_ok
 
     def distance(poses) -> float:
-        failing, excess, physical_ok = checks(poses)
-        return failing + (0 if physical_ok else 1) + excess / 90.0
+        truth, physical_ok = checks(poses)
+        return float(truth.distance or 0.0) + (0 if physical_ok else 1)
 
-    return Judge("free session", satisfied, distance)
+    def explain(poses) -> str:
+        truth, physical_ok = checks(poses)
+        return truth.summary() + ("" if physical_ok else "; the physical check fails")
 
-
-def _goal_checks(engine, goal, agent, poses) -> tuple[int, float, bool]:
-    from vlmpose_core.agents.heuristic.checks import relation_check
-    from vlmpose_core.agents.heuristic.geometry import SceneGeometry
-    from vlmpose_core.agents.heuristic.orientation import constraints, orientation_errors
-    from vlmpose_core.bench.physical import physical_check
-    from vlmpose_core.engine.agent import AgentRequest, WorldState
-    from vlmpose_core.engine.answers import AnswerLimits
-    from vlmpose_core.lab.inputs import target_axis_length
-
-    scene = engine.scene
-    state = WorldState(scene=scene, frame=engine.frame, instruction=engine.instruction, poses=dict(poses),
-                       target=goal.target, related=goal.related,
-                       axis_length=target_axis_length(scene, goal.target))
-    request = AgentRequest(kind="evaluator", system="", user="", images=(), memory=(), limits=AnswerLimits(),
-                           state=state)
-    geo = SceneGeometry(request, goal, agent)
-    pose, box = geo.poses[geo.target], geo.boxes[geo.target]
-    failing = sum(not relation_check(geo, rel, box, pose).ok for rel in goal.relations)
-    excess = 0.0
-    cons = constraints(geo)
-    if cons:
-        errors = orientation_errors(geo, cons, np.eye(3)[None])[0]
-        failing += int(np.sum(errors > agent.angle_tolerance_deg))
-        excess = float(np.sum(np.maximum(errors - agent.angle_tolerance_deg, 0.0)))
-    physical = physical_check(scene, goal.target, dict(poses)).ok
-    return failing, excess, physical is not False
+    return Judge("free session", satisfied, distance, explain)

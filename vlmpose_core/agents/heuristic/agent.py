@@ -1,14 +1,14 @@
 """The ``heuristic`` built-in agent: a transparent rule-based player of every loop role.
 
-It reads the instruction with :func:`vlmpose_core.agents.heuristic.instructions.parse_instruction` and the
+It reads the instruction with :func:`vlmpose_core.truth.instructions.parse_instruction` and the
 scene geometry from the request's :class:`WorldState` (world AABBs, semantic axes carried
 by the current poses, the cameras of the images) -- never the pixels. It answers in the
 same wire format as a VLM, with a rationale that says it is a rule-based heuristic.
 
-The pieces: :mod:`.geometry` (boxes in the frame's (right, front, up) words, supports,
-contacts), :mod:`.checks` (the evaluator's geometric checks), :mod:`.orientation` (the one
-capped world-axis rotation per action), :mod:`.placement` (the capped move toward a free
-spot that meets the instruction), :mod:`.views` (which view shows it best).
+The pieces: :mod:`vlmpose_core.truth` (the parse, boxes in the frame's (right, front, up) words,
+supports, contacts, and the evaluator's geometric checks: the same truth the engine records),
+:mod:`.orientation` (the one capped world-axis rotation per action), :mod:`.placement` (the capped
+move toward a free spot that meets the instruction), :mod:`.views` (which view shows it best).
 
 An instruction it cannot parse raises ``StepError("heuristic agent cannot interpret the
 instruction: ...")`` from :meth:`HeuristicAgent.answer`, which the loop records as the stop reason.
@@ -21,15 +21,16 @@ from __future__ import annotations
 import json
 import time
 
-from vlmpose_core.agents.heuristic.checks import evaluator_checks
-from vlmpose_core.agents.heuristic.geometry import SceneGeometry
-from vlmpose_core.agents.heuristic.instructions import Goal, InstructionError, parse_instruction
 from vlmpose_core.agents.heuristic.orientation import AXES, choose_rotation
 from vlmpose_core.agents.heuristic.placement import choose_translation
 from vlmpose_core.agents.heuristic.views import best_view
 from vlmpose_core.engine.agent import AgentReply, AgentRequest, Attempt
 from vlmpose_core.engine.answers import EulerProposal, Evaluation, Proposal, TargetSelection, ViewChoice
 from vlmpose_core.errors import StepError
+from vlmpose_core.truth.checks import evaluator_checks
+from vlmpose_core.truth.geometry import SceneGeometry
+from vlmpose_core.truth.instructions import Goal, InstructionError
+from vlmpose_core.truth.state import goal_of
 
 TAG = "Rule-based heuristic agent (not a VLM)"
 
@@ -74,11 +75,12 @@ class HeuristicAgent:
     # ---- roles -------------------------------------------------------------------------
 
     def _goal(self, request: AgentRequest) -> Goal:
+        return goal_of(request.state.scene, request.state.instruction, request.state.target)
+
+    def _geometry(self, request: AgentRequest) -> SceneGeometry:
         st = request.state
-        scene = st.scene
-        parts = {o.name: list(o.semantic_axes) for o in scene.objects}
-        return parse_instruction(st.instruction, scene.movable_names, scenery=[o.name for o in scene.objects if o.scenery],
-                                 parts=parts, target=st.target)
+        return SceneGeometry(st.scene, st.poses, self._goal(request), axis_length=st.axis_length,
+                             angle_tolerance_deg=self.angle_tolerance_deg)
 
     def _view_choice(self, request: AgentRequest) -> ViewChoice:
         st = request.state
@@ -108,7 +110,7 @@ class HeuristicAgent:
                                related_labels=[by_name[r] for r in related], related_objects=related, reasoning=why)
 
     def _evaluate(self, request: AgentRequest) -> Evaluation:
-        geo = SceneGeometry(request, self._goal(request), self)
+        geo = self._geometry(request)
         checks = evaluator_checks(geo)
         failing = [c for c in checks if not c.ok]
         number, _ = best_view(request, [geo.target, *geo.goal.related], geo.goal.relations)
@@ -119,9 +121,9 @@ class HeuristicAgent:
         return Evaluation(faithfulness="No" if failing else "Yes", image_number=number, reasoning=why)
 
     def _propose(self, request: AgentRequest) -> Proposal | EulerProposal:
-        geo = SceneGeometry(request, self._goal(request), self)
-        axis, angle, rot_note = choose_rotation(geo)
-        t_units, move_note = choose_translation(geo, axis, angle)
+        geo = self._geometry(request)
+        axis, angle, rot_note = choose_rotation(geo, self.max_angle_deg)
+        t_units, move_note = choose_translation(geo, axis, angle, max(self.max_step_units * geo.L, self.min_step_m))
         why = f"{TAG}: goal '{geo.goal.describe()}'. {move_note} {rot_note}".strip()
         t = tuple(float(round(v, 4)) for v in t_units)
         if request.kind == "proposer_euler":

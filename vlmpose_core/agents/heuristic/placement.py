@@ -12,13 +12,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from vlmpose_core.agents.heuristic.checks import SIDES, center_goal, relation_check, relation_mask
-from vlmpose_core.agents.heuristic.geometry import SceneGeometry
 from vlmpose_core.geometry.pose import action_delta
+from vlmpose_core.truth.checks import SIDES, center_goal, relation_check, relation_mask
+from vlmpose_core.truth.geometry import SceneGeometry
 
 
-def choose_translation(geo: SceneGeometry, axis: str, angle: float) -> tuple[np.ndarray, str]:
-    """t-hat (world axis units) after the chosen rotation, capped, landing on the support."""
+def choose_translation(geo: SceneGeometry, axis: str, angle: float, cap: float) -> tuple[np.ndarray, str]:
+    """t-hat (world axis units) after the chosen rotation, its horizontal move capped at ``cap`` metres,
+    landing on the support."""
     pose = geo.poses[geo.target]
     b = geo.scene[geo.target].world_aabb(pose).mean(axis=0)
     rotated = action_delta(np.zeros(3), geo.L, b, axis=axis, angle_deg=angle) @ pose
@@ -29,7 +30,6 @@ def choose_translation(geo: SceneGeometry, axis: str, angle: float) -> tuple[np.
     goal, found = placement(geo, T, rotated)
     move = goal - T.mean(axis=1)
     horiz = float(np.linalg.norm(move[:2]))
-    cap = max(geo.agent.max_step_units * geo.L, geo.agent.min_step_m)
     note = "" if found else " (no spot satisfies every check with a margin; moving to the closest try)"
     if horiz > 1.5 * cap:
         move[:2] *= cap / horiz

@@ -1,4 +1,4 @@
-"""The heuristic agent's view of one request: boxes in the frame's own words, supports, contacts.
+"""A scene state in the frame's own words: boxes, supports, contacts (the truth's and the heuristic's view).
 
 Geometry works in the frame's own words: every box is expressed in (right, front, up)
 coordinates from :class:`WorldFrame`, so +y-up and +z-up scenes behave the same. A box is
@@ -8,33 +8,34 @@ Eq. 4 axis length ``L`` of the target.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import Mapping
 
 import numpy as np
 
-from vlmpose_core.agents.heuristic.instructions import Goal, InstructionError
-from vlmpose_core.engine.agent import AgentRequest
-from vlmpose_core.geometry.pose import axis_length
+from vlmpose_core.geometry.pose import axis_length as eq4_axis_length
+from vlmpose_core.truth.instructions import Goal, InstructionError
 
-if TYPE_CHECKING:
-    from vlmpose_core.agents.heuristic.agent import HeuristicAgent
+ANGLE_TOLERANCE_DEG = 20.0
+"""An orientation constraint holds within this many degrees (stricter than the benchmark's 45)."""
 
 
 class SceneGeometry:
-    """Boxes in (right, front, up) coordinates of one request, its goal and the agent's limits.
+    """Boxes in (right, front, up) coordinates of one scene state and its goal.
 
-    The checks (:mod:`.checks`), rotations (:mod:`.orientation`) and moves (:mod:`.placement`)
-    all read this.
+    scene : the Scene; poses : name -> (4, 4) pose (objects not named keep their initial pose);
+    axis_length : L of the target in metres (None: Eq. 4 on its initial box).
+    The checks (:mod:`.checks`) read this, and the heuristic agent's rotations and moves too.
     """
 
-    def __init__(self, request: AgentRequest, goal: Goal, agent: HeuristicAgent) -> None:
-        st = request.state
-        self.agent, self.goal, self.scene, self.frame = agent, goal, st.scene, st.frame
+    def __init__(self, scene, poses: Mapping[str, np.ndarray], goal: Goal, *, axis_length: float | None = None,
+                 angle_tolerance_deg: float = ANGLE_TOLERANCE_DEG) -> None:
+        self.goal, self.scene, self.frame = goal, scene, scene.frame
+        self.angle_tolerance_deg = float(angle_tolerance_deg)
         self.target = goal.target
-        self.poses = {n: self.scene.pose_of(n, st.poses) for n in self.scene.names}
+        self.poses = {n: self.scene.pose_of(n, poses) for n in self.scene.names}
         self.A = np.stack([self.frame.right_vec, self.frame.front_vec, self.frame.up_vec])  # world -> (r, f, u)
         self.obj = self.scene[self.target]
-        self.L = float(st.axis_length) if st.axis_length else axis_length(np.ptp(self.obj.world_aabb(), axis=0))
+        self.L = float(axis_length) if axis_length else eq4_axis_length(np.ptp(self.obj.world_aabb(), axis=0))
         self.tol_rest = max(0.004, 0.15 * self.L)
         self.tol_pen = max(0.003, 0.1 * self.L)
         self.gap = max(0.01, 0.5 * self.L)
@@ -118,19 +119,19 @@ class SceneGeometry:
 
     def collisions(self, T: np.ndarray, strict: bool) -> list[str]:
         """Names whose AABB the target box ``T`` interpenetrates (beyond tolerance; ``strict`` keeps clearance)."""
-        hits = []
+        return [n for n, depth in self.penetrations(T).items()
+                if depth > (-self.clear if strict and self.allowed.get(n) != "touch" else self.tol_pen)]
+
+    def penetrations(self, T: np.ndarray) -> dict[str, float]:
+        """Name -> how deep (m; the smallest overlap of the two AABBs, negative: the gap) the target box
+        ``T`` reaches into each other object it may not enter."""
+        depths = {}
         for n in self.others:
-            mode = self.allowed.get(n)
-            if mode == "skip":
+            if self.allowed.get(n) == "skip":
                 continue
             O = self.boxes[n]
-            overlap = np.minimum(T[:, 1], O[:, 1]) - np.maximum(T[:, 0], O[:, 0])
-            if strict and mode != "touch":
-                if overlap.min() > -self.clear:
-                    hits.append(n)
-            elif overlap.min() > self.tol_pen:
-                hits.append(n)
-        return hits
+            depths[n] = float((np.minimum(T[:, 1], O[:, 1]) - np.maximum(T[:, 0], O[:, 0])).min())
+        return depths
 
     def rest_height(self, T: np.ndarray, pose: np.ndarray) -> tuple[float, str]:
         """Height the target's AABB bottom should rest at for box ``T`` and what it rests on."""
