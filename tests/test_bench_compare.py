@@ -50,6 +50,23 @@ def test_paired_intervals_and_changed_tasks_as_counted_by_hand(tmp_path, capsys)
     assert "`p1` (full, position level 0): success -> failure" in out
 
 
+def test_bench_compare_shows_how_the_failure_classes_moved(tmp_path, capsys):
+    outcomes = {f"t{i}": ("position", 0, ok) for i, ok in enumerate([False, False, True, False])}
+    write_run(tmp_path / "A", outcomes)
+    write_run(tmp_path / "B", outcomes)
+    for run, classes in (("A", ["false_yes", "false_yes", None, "regress"]), ("B", ["false_no", None, None, "regress"])):
+        path = tmp_path / run / "results.jsonl"
+        rows = [json.loads(line) for line in path.read_text().splitlines()]
+        path.write_text("".join(json.dumps({**r, "failure": c}) + "\n" for r, c in zip(rows, classes)))
+    assert cli_main(["bench", "compare", str(tmp_path / "A"), str(tmp_path / "B"), "--out", str(tmp_path / "cmp")]) == 0
+    out = capsys.readouterr().out
+    failures = json.loads((tmp_path / "cmp" / "compare.json").read_text())["failures"]
+    assert failures["counts"] == {"false_no": {"a": 0, "b": 1}, "false_yes": {"a": 2, "b": 0},
+                                  "none": {"a": 1, "b": 2}, "regress": {"a": 1, "b": 1}}
+    assert failures["moves"] == [{"a": "false_yes", "b": "false_no", "n": 1}, {"a": "false_yes", "b": "none", "n": 1}]
+    assert "| false_yes | 2 | 0 | -2 |" in out and "Moves: false_yes -> false_no: 1, false_yes -> none: 1." in out
+
+
 def test_bench_compare_bad_input_is_one_line(tmp_path, capsys):
     (tmp_path / "A").mkdir()
     assert cli_main(["bench", "compare", str(tmp_path / "A"), str(tmp_path)]) == 1

@@ -90,6 +90,27 @@ def test_summary_equals_a_recount_of_results_jsonl(first_run):
         assert rate is None or 0.0 <= rate <= 1.0
 
 
+def test_each_episode_has_its_failure_class_and_the_report_counts_them(first_run):
+    out, _ = first_run
+    rows = rows_of(out)
+    classes = {None, "false_yes", "false_no", "regress", "oscillation", "iteration_limit", "error"}
+    for r in rows:
+        assert r["failure"] in classes
+        if r["status"] != "error":  # the row's class is its episode's result.json's
+            result = json.loads((out / "sessions" / r["config"] / r["task_id"] / "result.json").read_text())
+            assert r["failure"] == result["failure"] and result["truth"]["constraints"]
+    summary = json.loads((out / "summary.json").read_text())
+    report = (out / "report.md").read_text()
+    assert "## Why episodes failed" in report
+    for track, levels in summary["failures"].items():
+        for level, cell in levels.items():
+            mine = [r for r in rows if r["track"] == track and f"level{r['level']}" == level]
+            assert cell["n"] == len(mine) and cell["none"] == sum(r["failure"] is None for r in mine)
+            assert cell["false_yes"] == sum(r["failure"] == "false_yes" for r in mine)
+            assert f"| full | {track} | {level.removeprefix('level')} | {cell['n']} | {cell['none']} |" in report
+    assert sum(c["n"] for levels in summary["failures"].values() for c in levels.values()) == len(rows)
+
+
 def test_second_run_skips_finished_tasks(first_run):
     out, _ = first_run
     before = (out / "results.jsonl").read_text()
