@@ -159,3 +159,25 @@ def test_a_session_recorded_without_truth_opens_resumes_and_gets_its_truth(tmp_p
     assert result["status"] == "faithful" and result["truth"]["faithful"] is True and result["failure"] is None
     steps = steps_of(copy)
     assert "truth" not in steps[2] and steps[-1]["kind"] == "evaluate" and steps[-1]["truth"]["faithful"] is True
+
+
+def test_compare_prints_both_sessions_by_iteration_and_marks_the_first_divergence(kitchen_path, tmp_path,
+                                                                                 openai_server, capsys):
+    step = action((3, 0, 0), "z", 0)
+    run_vlm(kitchen_path, tmp_path / "A", openai_server, RIGHT, NO, step, NO, step, YES)
+    run_vlm(kitchen_path, tmp_path / "B", openai_server, RIGHT, NO, step, YES)
+    capsys.readouterr()
+    assert cli_main(["compare", str(tmp_path / "A"), str(tmp_path / "B")]) == 0
+    out = capsys.readouterr().out
+    rows = {line.split("|")[2].strip(): [c.strip() for c in line.split("|")[1:-1]]
+            for line in out.splitlines() if line.startswith("| ") and "---" not in line and " it " not in line}
+    assert set(rows) == {"sel", "1", "2", "3"}
+    one = rows["1"]
+    assert one[0] == "" and one[2] == one[7] == "No"  # the same first iteration: not marked
+    assert one[3] == one[8] == "no: right of plate, clearance -42.66 cm, offset 2 cm"
+    assert one[4] == one[9] == "t [3, 0, 0], 0 deg about z" and int(one[5]) > 0 and float(one[6]) >= 0
+    two = rows["2"]
+    assert two[0] == ">>" and (two[2], two[7]) == ("No", "Yes")
+    assert rows["3"][0] == "" and rows["3"][7] == "–"  # B ended at iteration 2
+    assert "first divergence (>>): iteration 2, verdict" in out
+    assert "failure false_yes" in out  # B stopped on a Yes the geometry refutes

@@ -12,7 +12,7 @@ import importlib
 import os
 import sys
 
-COMMANDS = ("render", "run", "bench", "evaluate", "prompts", "doctor")
+COMMANDS = ("render", "run", "compare", "bench", "evaluate", "prompts", "doctor")
 
 
 def build_parser() -> argparse.ArgumentParser:
