@@ -119,6 +119,12 @@ def test_evaluator_variant_flips_and_scores_as_counted_by_hand(recorded, openai_
     for step in (0, 3, 6):
         assert f"`vlmpose-viewer --session {recorded} --step {step}`" in report
     assert "agreement 0.0%" in capsys.readouterr().out
+    # the truth says why: the mug moved 6 L right is no longer left of the plate, and is in it
+    assert rows[0]["truth_reason"] == rows[6]["truth_reason"] == "yes"
+    assert rows[3]["truth_reason"].startswith("no: left of the plate: no (clearance ")
+    assert "it interpenetrates the plate" in rows[3]["truth_reason"]
+    row3 = next(line for line in report.splitlines() if f"--step 3`" in line)
+    assert "| False (no: left of the plate: no (clearance " in row3 and "interpenetrates the plate" in row3
 
     # prompts list: the recorded version and the variant's, with the steps and scores each got
     assert cli_main(["prompts", "list", str(recorded), str(tmp_path / "out")]) == 0
@@ -129,6 +135,29 @@ def test_evaluator_variant_flips_and_scores_as_counted_by_hand(recorded, openai_
 
 
 NO_TEXT = json.dumps(NO)
+
+
+def test_a_recorded_call_that_got_no_answer_is_counted_apart_and_not_scored(recorded, openai_server, tmp_path):
+    """A session whose evaluator call failed on the wire (a 503 after the retries) is no wrong answer."""
+    failed = tmp_path / "failed"
+    openai_server.script(Reply(status=503))
+    assert cli_main(["run", "--scene", str(Path(__file__).resolve().parents[1] / "sample_scenes" / "kitchen.glb"),
+                     "--instruction", "put the mug to the left of the plate", "--model", "openai/rec-test",
+                     "--api-base", openai_server.url, "--retries", "0", "--target", "mug", "--related", "plate",
+                     "--views", "2", "--size", "64", "--out", str(failed)]) == 1
+    openai_server.reset()
+    openai_server.responder = lambda req: YES if "LENIENT" in system_of(req) else NO_TEXT
+    prompts = variant_dir(tmp_path, "evaluator", "\nLENIENT: accept a scene that is close enough.\n")
+    assert compare([recorded, failed], "evaluator", prompts, openai_server, tmp_path / "out") == 0
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["steps"] == 4
+    acc = summary["accuracy"]  # the three scored steps of the recorded session only, as counted by hand above
+    assert acc["n"] == 3 and acc["recorded"] == pytest.approx(1 / 3) and acc["variant"] == pytest.approx(2 / 3)
+    assert acc["difference"] == pytest.approx(1 / 3)
+    assert summary["parse_failures"] == {"recorded": 0, "variant": 0}
+    assert summary["transport_failures"] == {"recorded": 1, "variant": 0}
+    report = (tmp_path / "out" / "report.md").read_text()
+    assert "| no answer at all, not scored (recorded / variant) | 1 / 0 |" in report
 
 
 def test_proposer_variant_scored_by_whether_it_brings_the_goal_closer(recorded, openai_server, tmp_path):

@@ -243,7 +243,7 @@ class LiteLLMAgent:
                 call = self._call(messages, response_format, reserve_images)
             except TransportFailure as exc:
                 attempts.append(Attempt(raw="", error=exc.text, seconds=exc.seconds, retries=exc.retries,
-                                        image_bytes=image_bytes, image_tokens=image_tokens))
+                                        image_bytes=image_bytes, image_tokens=image_tokens, transport=True))
                 raise _step_error(f"{request.role} step failed: {exc.text}", attempts) from None
             attempt = Attempt(raw=call.text, seconds=call.seconds, prompt_tokens=call.prompt_tokens,
                               completion_tokens=call.completion_tokens, cost_usd=call.cost_usd,

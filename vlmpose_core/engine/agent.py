@@ -106,6 +106,7 @@ class Attempt:
     image_bytes: int | None = None  # base64 bytes of the images sent in this call
     image_tokens: int | None = None  # the provider's published estimate of their input tokens
     endpoint: str | None = None  # the API base that answered (several with --api-base ... --api-base)
+    transport: bool = False  # no answer came at all (connection, timeout, 5xx after the retries)
 
 
 @dataclass

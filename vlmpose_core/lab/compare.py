@@ -161,6 +161,7 @@ def make_row(case: Case, variant: Any, attempts: Sequence[Any], error: str | Non
     ``tokens`` / ``cost_usd`` / ``seconds`` (the variant's call; ``recorded_*`` the recorded one),
     ``parse_errors`` (one line per answer that did not parse, re-asks included), ``parse_failed``
     (asked, and no variant answer after the tries: an empty or blocked answer counts), ``error``,
+    ``recorded_transport_failed`` (the recorded call got no answer at all: such a row is not scored),
     ``prompt_versions`` (variant) and ``recorded_prompt_versions``.
     """
     from vlmpose_core.engine.answers import to_wire
@@ -170,6 +171,9 @@ def make_row(case: Case, variant: Any, attempts: Sequence[Any], error: str | Non
     rec = case.record
     recorded = recorded_model_answer(rec)
     truth, correct = step_truth(case, recorded, variant)
+    recorded_transport = recorded_transport_failure(rec)
+    if recorded_transport:  # the recorded model never answered: not a wrong answer, and no pair to score
+        correct = {"recorded": None, "variant": None}
     tried = [attempt_json(a) for a in attempts]
     recorded_use = rec.usage()
     variant_use = dataclasses.replace(rec, attempts=tried).usage()  # the same sums as the recorded step's
@@ -185,7 +189,15 @@ def make_row(case: Case, variant: Any, attempts: Sequence[Any], error: str | Non
                                 "completion": recorded_use["completion_tokens"]},
             "recorded_cost_usd": recorded_use["cost_usd"], "recorded_seconds": recorded_use["seconds"],
             "parse_errors": parse_errors, "parse_failed": variant is None and bool(tried), "error": error,
+            "recorded_transport_failed": recorded_transport,
             "prompt_versions": versions, "recorded_prompt_versions": dict(rec.prompt_versions)}
+
+
+def recorded_transport_failure(rec) -> bool:
+    """Whether the recorded step failed because its model call got no answer at all (its last attempt
+    says ``transport``, as the LiteLLM agent records it), as opposed to an answer that did not parse.
+    Steps recorded before attempts said so read as answers that did not parse."""
+    return rec.error is not None and bool(rec.attempts) and bool(rec.attempts[-1].get("transport"))
 
 
 def is_transport_failure(exc: StepError) -> bool:

@@ -9,6 +9,10 @@ summary.json keys:
 - ``flips``: ``{"yes_to_no", "no_to_yes"}`` verdict changes (evaluator only, else None);
 - ``parse_failures``: ``{"recorded": rows without a recorded answer, "variant": rows where the
   variant gave no usable answer}``; ``reasks``: variant answers that did not parse and were re-asked;
+- ``transport_failures``: ``{"recorded": rows whose recorded call got no answer at all (connection,
+  timeout, 5xx after the retries), "variant": 0}``: counted apart from the parse failures and left out
+  of ``accuracy`` and its paired difference (a variant call that gets no answer ends the run instead,
+  its step unwritten, so a rerun asks it again);
 - ``accuracy``: ``{"n", "recorded", "variant", "difference", "ci95"}`` on the rows with a known
   truth (fractions right; the difference is variant - recorded, paired, with its 95% interval
   from :func:`vlmpose_core.bench.stats.paired_difference`); None when no truth is known, and
@@ -66,8 +70,11 @@ def summarize(rows: Sequence[dict], settings: dict) -> dict:
             "versions": settings.get("versions"), "steps": len(rows),
             "agreement": (sum(1 for r in both if r["agree"]) / len(both)) if both else None,
             "agreement_of": len(both), "flips": flips,
-            "parse_failures": {"recorded": sum(1 for r in rows if r["recorded"] is None),
+            "parse_failures": {"recorded": sum(1 for r in rows if r["recorded"] is None
+                                               and not r.get("recorded_transport_failed")),
                                "variant": sum(1 for r in rows if r["parse_failed"])},
+            "transport_failures": {"recorded": sum(1 for r in rows if r.get("recorded_transport_failed")),
+                                   "variant": 0},
             "reasks": sum(len(r["parse_errors"]) for r in rows if not r["parse_failed"]),
             "accuracy": accuracy, "unscored": unscored, "truth": truth,
             "tokens": {"prompt": _sum(r["tokens"]["prompt"] for r in rows),
@@ -130,6 +137,8 @@ def report_markdown(summary: dict, rows: Sequence[dict], plot: str | None = None
         lines.append(f"| flips Yes -> No / No -> Yes | {flips['yes_to_no']} / {flips['no_to_yes']} |")
     pf = summary["parse_failures"]
     lines.append(f"| no usable answer (recorded / variant) | {pf['recorded']} / {pf['variant']} |")
+    tf = summary.get("transport_failures") or {"recorded": 0, "variant": 0}
+    lines.append(f"| no answer at all, not scored (recorded / variant) | {tf['recorded']} / {tf['variant']} |")
     if acc is not None:
         ci = "n/a" if acc["ci95"] is None else f"[{acc['ci95'][0]:+.1%}, {acc['ci95'][1]:+.1%}]"
         lines += [f"| accuracy recorded / variant | {_pct(acc['recorded'])} / {_pct(acc['variant'])} "
