@@ -80,6 +80,17 @@ def test_a_bad_run_value_is_one_line_naming_its_option(flag, value, tmp_path, ca
     assert not out.exists()
 
 
+@pytest.mark.parametrize("flag,value", [("--views", "0"), ("--size", "99999")])
+def test_a_bad_render_size_is_refused_as_the_run_refuses_it(flag, value, tmp_path, capsys, record_property):
+    """Before, `vlmpose render` checked views and size after parsing (exit 1, unlike run's exit 2)."""
+    hostile_case(record_property, "command-line values", f"vlmpose render {flag} {value}: argparse's one line "
+                                                         "naming it, exit 2, nothing rendered")
+    out = tmp_path / "renders"
+    line = refused(capsys, ["render", "--scene", str(KITCHEN), flag, value, "--out", str(out)])
+    assert line.startswith(f"vlmpose render: error: argument {flag}: {flag} must be between"), line
+    assert not out.exists()
+
+
 def test_an_empty_out_is_refused_not_the_current_folder(tmp_path, capsys, monkeypatch, record_property):
     hostile_case(record_property, "command-line values", "vlmpose run --out '': refused in one line; the current "
                                                          "folder is left alone")

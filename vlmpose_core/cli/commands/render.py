@@ -12,13 +12,13 @@ HELP = "render multi-view images, object masks and cameras of a scene (headless)
 
 
 def add_arguments(parser) -> None:
-    from vlmpose_core.cli.values import checked, finite_float, path_value, positive_number
+    from vlmpose_core.cli.values import checked, finite_float, loop_setting, path_value, positive_number
 
     from vlmpose_core.cli.scene_args import add_scene_arguments
 
     add_scene_arguments(parser)
-    parser.add_argument("--views", type=int, default=10, metavar="K", help="number of orbit views (default 10)")
-    parser.add_argument("--size", type=int, default=1024, metavar="PX", help="image width and height in pixels (default 1024)")
+    parser.add_argument("--views", type=loop_setting("views"), default=10, metavar="K", help="number of orbit views (default 10)")
+    parser.add_argument("--size", type=loop_setting("size"), default=1024, metavar="PX", help="image width and height in pixels (default 1024)")
     parser.add_argument("--focus", nargs="+", default=None, metavar="NAME",
                         help="objects the cameras frame (default: every non-scenery object)")
     parser.add_argument("--axes", default=None, metavar="NAME", help="draw the coordinate-axis overlay at this object")
@@ -46,11 +46,6 @@ def run(args) -> int:
     from vlmpose_core.render.overlay import axis_arrows, default_axis_length, label_objects
     from vlmpose_core.render.framing import orbit_cameras
     from vlmpose_core.render.renderer import Renderer
-
-    from vlmpose_core.engine.records import check_loop_bound
-
-    check_loop_bound("views", args.views)  # the same bounds as vlmpose run's
-    check_loop_bound("size", args.size)
     out = Path(args.out).expanduser()
     scene = scene_from_args(args)
     for warning in scene.warnings:
