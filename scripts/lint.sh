@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Check the code without running it: ruff (lint rules in pyproject.toml [tool.ruff]) and mypy on the
-# modules listed in [tool.mypy]. Sets up .venv with the test extra on first use, like ./test.sh.
+# Check the code without running it: ruff (lint rules in pyproject.toml [tool.ruff]) and mypy on all of
+# vlmpose_core (the modules not yet passing are listed in [tool.mypy]). Sets up .venv like ./test.sh.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh --test

@@ -10,9 +10,10 @@ frame a scene's objects (the orbit views) are built by the render layer.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Mapping, Sequence
+from typing import Mapping
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from vlmpose_core.errors import VlmposeError
 
@@ -102,7 +103,7 @@ class Camera:
             raise VlmposeError(f"camera entry is not valid (needs width, height, fx, fy, cx, cy, cam_to_world): {exc}") from None
 
     @classmethod
-    def look_at(cls, eye: Sequence[float], target: Sequence[float], up: Sequence[float] = (0.0, 1.0, 0.0), *,
+    def look_at(cls, eye: ArrayLike, target: ArrayLike, up: ArrayLike = (0.0, 1.0, 0.0), *,
                 width: int = 1024, height: int = 1024, lens_mm: float = 70.0, sensor_mm: float = 36.0,
                 fx: float | None = None, fy: float | None = None, cx: float | None = None,
                 cy: float | None = None, hfov_deg: float | None = None) -> "Camera":
@@ -111,18 +112,18 @@ class Camera:
         Intrinsics come from ``fx``/``fy``/``cx``/``cy`` when given, else from a horizontal
         field of view ``hfov_deg``, else from ``lens_mm`` and ``sensor_mm``.
         """
-        eye, target, up = (np.asarray(a, dtype=float).reshape(3) for a in (eye, target, up))
-        z = target - eye
+        eye_v, target_v, up_v = (np.asarray(a, dtype=float).reshape(3) for a in (eye, target, up))
+        z = target_v - eye_v
         if np.linalg.norm(z) < 1e-12:
             raise VlmposeError("camera eye and target are the same point")
         z /= np.linalg.norm(z)
-        x = np.cross(z, up)
+        x = np.cross(z, up_v)
         if np.linalg.norm(x) < 1e-9:  # looking along up: pick any perpendicular
-            x = np.cross(z, np.roll(up, 1))
+            x = np.cross(z, np.roll(up_v, 1))
         x /= np.linalg.norm(x)
         y = np.cross(z, x)
         m = np.eye(4)
-        m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = x, y, z, eye
+        m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = x, y, z, eye_v
         if hfov_deg is not None:
             f0 = (width / 2.0) / np.tan(np.deg2rad(hfov_deg) / 2.0)
             dfx, dfy, dcx, dcy = f0, f0, (width - 1) / 2.0, (height - 1) / 2.0

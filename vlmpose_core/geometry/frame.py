@@ -61,6 +61,11 @@ def signed_axis_name(vec: np.ndarray) -> str:
     return ("+" if vec[i] > 0 else "-") + AXIS_NAMES[i]
 
 
+def _triple(v: np.ndarray) -> tuple[float, float, float]:
+    x, y, z = (float(c) for c in v)
+    return x, y, z
+
+
 @dataclass(frozen=True)
 class WorldFrame:
     """Up and front world axes of a scene; both are signed world axes.
@@ -98,10 +103,11 @@ class WorldFrame:
             if np.allclose(up_v, default.up):
                 return default
             # any axis orthogonal to up, preferring +z, then +x
-            for cand in ((0, 0, 1), (1, 0, 0), (0, 1, 0)):
-                if abs(float(np.dot(cand, up_v))) < 1e-9:
-                    return cls(tuple(up_v), tuple(float(c) for c in cand))
-        return cls(tuple(up_v), tuple(parse_signed_axis(front)))
+            front_v = next(np.asarray(c, dtype=float) for c in ((0, 0, 1), (1, 0, 0), (0, 1, 0))
+                           if abs(float(np.dot(c, up_v))) < 1e-9)
+        else:
+            front_v = parse_signed_axis(front)
+        return cls(_triple(up_v), _triple(front_v))
 
     @property
     def up_vec(self) -> np.ndarray:
