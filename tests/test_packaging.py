@@ -31,8 +31,9 @@ def wheel(tmp_path_factory):
 
 def test_wheel_ships_templates_and_entry_points(wheel):
     names = zipfile.ZipFile(wheel).namelist()
-    templates = {n.split("/")[-1] for n in names if n.startswith("vlmpose_prompts/") and n.endswith(".txt")}
-    shipped = {p.name for p in (ROOT / "static_prompts").glob("*.txt")}  # tracked: the test copies git's files
+    templates = {n.removeprefix("vlmpose_prompts/") for n in names if n.startswith("vlmpose_prompts/") and n.endswith(".txt")}
+    folder = ROOT / "static_prompts"  # tracked: the test copies git's files; default/ is the default preset's
+    shipped = {p.relative_to(folder).as_posix() for p in [*folder.glob("*.txt"), *folder.glob("default/*.txt")]}
     assert shipped and templates == shipped
     entry_points = next(n for n in names if n.endswith("entry_points.txt"))
     text = zipfile.ZipFile(wheel).read(entry_points).decode()
