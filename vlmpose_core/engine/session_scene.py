@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import hashlib
 import itertools
-import json
 import os
 import shutil
 import stat
@@ -22,6 +21,7 @@ from typing import Any, Mapping
 from vlmpose_core.engine.session import Session
 from vlmpose_core.engine.session_files import SessionFileError, check_regular, confined, inside_folder
 from vlmpose_core.errors import VlmposeError
+from vlmpose_core.scene.io.gltf import gltf_companions
 
 SCENE_DIR = "scene"
 """Where an embedded scene lives inside a session folder."""
@@ -273,7 +273,7 @@ def embed_scene(session: Session, scene_path: str | Path) -> Path:
     target = session.root / SCENE_DIR / source.name
     staging = Path(tempfile.mkdtemp(prefix=".scene.", dir=session.root))
     try:
-        for rel, item in _scene_files(source, session.root) + _gltf_companions(source):
+        for rel, item in _scene_files(source, session.root) + gltf_companions(source):
             (staging / source.name / rel if source.is_dir() else staging / rel).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(item, staging / source.name / rel if source.is_dir() else staging / rel)
         if (session.root / SCENE_DIR).exists():
@@ -285,21 +285,3 @@ def embed_scene(session: Session, scene_path: str | Path) -> Path:
     info["ref"] = ref
     session.write_header({**header, "scene": info})
     return target
-
-
-def _gltf_companions(path: Path) -> list[tuple[str, Path]]:
-    """Files a ``.gltf`` names by relative URI (buffers, images), as ``(relative name, file)``."""
-    if path.suffix.lower() != ".gltf" or not path.is_file():
-        return []
-    try:
-        doc = json.loads(path.read_bytes())
-    except ValueError:
-        return []
-    out = []
-    for item in (doc.get("buffers") or []) + (doc.get("images") or []):
-        uri = item.get("uri") if isinstance(item, dict) else None
-        if uri and ":" not in uri and (path.parent / uri).is_file():
-            out.append((uri, path.parent / uri))
-    return out
-
-

@@ -19,6 +19,7 @@ import numpy as np
 from vlmpose_core.errors import SceneError, VlmposeError
 from vlmpose_core.geometry.frame import WorldFrame
 from vlmpose_core.scene.io.messages import first_line
+from vlmpose_core.scene.io.references import is_data_uri, referenced_file
 from vlmpose_core.scene.model import SceneObject
 from vlmpose_core.scene.visuals import fix_visual, point_colors_of, warn_if_no_pillow
 
@@ -121,19 +122,34 @@ def _declared_frame(path: Path, header: dict, warnings: list[str]) -> WorldFrame
         return None
 
 
-def _check_gltf_images(path: Path, header: dict, warnings: list[str]) -> None:
-    from urllib.parse import unquote
+def gltf_references(path: Path, header: dict) -> list[tuple[str, str, Path]]:
+    """``(kind, relative name, file)`` of each buffer and image a ``.gltf`` names by URI (``data:`` URIs
+    aside); a URI leading outside the file's folder is refused (:func:`references.referenced_file`)."""
+    out = []
+    for kind in ("buffer", "image"):
+        for item in header.get(kind + "s") or []:
+            uri = item.get("uri") if isinstance(item, dict) else None
+            if isinstance(uri, str) and uri and not is_data_uri(uri):
+                out.append((kind, *referenced_file(path, uri, f"{kind} file")))
+    return out
 
+
+def gltf_companions(path: Path) -> list[tuple[str, Path]]:
+    """The files a ``.gltf`` names that exist, as ``(relative name, file)`` (a ``.glb`` holds its own)."""
+    if path.suffix.lower() != ".gltf" or not path.is_file():
+        return []
+    return [(rel, file) for _, rel, file in gltf_references(path, _gltf_header(path)) if file.is_file()]
+
+
+def _check_gltf_images(path: Path, header: dict, warnings: list[str]) -> None:
     if header.get("images"):
         warn_if_no_pillow(path, warnings)
-    for buffer in header.get("buffers") or []:
-        uri = buffer.get("uri")
-        if uri and not uri.startswith("data:") and not (path.parent / unquote(uri)).exists():
-            raise SceneError(f"{path}: its buffer file '{uri}' is missing; put it next to the .gltf or export a .glb")
-    for image in header.get("images") or []:
-        uri = image.get("uri")
-        if uri and not uri.startswith("data:") and not (path.parent / unquote(uri)).exists():
-            warnings.append(f"{path}: texture '{uri}' not found; using the material's flat colour")
+    for kind, rel, file in gltf_references(path, header):
+        if file.exists():
+            continue
+        if kind == "buffer":
+            raise SceneError(f"{path}: its buffer file '{rel}' is missing; put it next to the .gltf or export a .glb")
+        warnings.append(f"{path}: texture '{rel}' not found; using the material's flat colour")
 
 
 def _object_from_parts(path: Path, name: str, parts: list, extras: dict, warnings: list[str]) -> SceneObject | None:

@@ -23,6 +23,7 @@ import numpy as np
 from vlmpose_core.errors import SceneError
 from vlmpose_core.geometry.frame import WorldFrame
 from vlmpose_core.scene.io.messages import first_line
+from vlmpose_core.scene.io.references import referenced_file
 from vlmpose_core.scene.model import SceneObject
 from vlmpose_core.scene.visuals import fix_visual, point_colors_of, warn_if_no_pillow
 
@@ -36,6 +37,8 @@ def _load_mesh(path: Path):
 
     if path.stat().st_size == 0:
         raise SceneError(f"{path}: file is empty")
+    if path.suffix.lower() == ".obj":
+        _obj_texture_refs(path)  # before trimesh opens what the file names
     try:
         with np.errstate(all="ignore"):
             # trimesh's default vertex handling: split where uv seams are, and each part of a
@@ -59,8 +62,13 @@ def _load_mesh(path: Path):
     return geom
 
 
+MTL_FILE_KEYS = ("bump", "disp", "decal", "refl", "norm")
+"""Statements of a .mtl file that name a file, besides ``map_*``."""
+
+
 def _obj_texture_refs(obj_path: Path) -> list[Path]:
-    """Texture files named by the .mtl files an .obj refers to (for missing-texture warnings)."""
+    """Texture files named by the .mtl files an .obj refers to (for missing-texture warnings). A material
+    or texture file named outside the file's folder is refused (:func:`references.referenced_file`)."""
     refs = []
     try:
         lines = obj_path.read_text(errors="replace").splitlines()
@@ -68,13 +76,15 @@ def _obj_texture_refs(obj_path: Path) -> list[Path]:
         return refs
     for line in lines:
         if line.startswith("mtllib "):
-            mtl = obj_path.parent / line.split(None, 1)[1].strip()
-            if not mtl.exists():
+            _, mtl = referenced_file(obj_path, line.split(None, 1)[1].strip(), "material file")
+            if not mtl.is_file():
                 continue
             for mline in mtl.read_text(errors="replace").splitlines():
                 parts = mline.strip().split()
-                if parts and parts[0].lower() in ("map_kd", "map_ka") and len(parts) > 1:
-                    refs.append(mtl.parent / parts[-1])
+                if len(parts) > 1 and (parts[0].lower().startswith("map_") or parts[0].lower() in MTL_FILE_KEYS):
+                    texture = referenced_file(mtl, parts[-1], "texture file")[1]
+                    if parts[0].lower() in ("map_kd", "map_ka"):
+                        refs.append(texture)
     return refs
 
 
