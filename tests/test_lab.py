@@ -123,7 +123,7 @@ def test_evaluator_variant_flips_and_scores_as_counted_by_hand(recorded, openai_
     assert rows[0]["truth_reason"] == rows[6]["truth_reason"] == "yes"
     assert rows[3]["truth_reason"].startswith("no: left of the plate: no (clearance ")
     assert "it interpenetrates the plate" in rows[3]["truth_reason"]
-    row3 = next(line for line in report.splitlines() if f"--step 3`" in line)
+    row3 = next(line for line in report.splitlines() if "--step 3`" in line)
     assert "| False (no: left of the plate: no (clearance " in row3 and "interpenetrates the plate" in row3
 
     # prompts list: the recorded version and the variant's, with the steps and scores each got

@@ -9,7 +9,7 @@ that changes it (:meth:`EngineResults.refresh_result`), a verdict flip included.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Sequence
 
 import numpy as np
 
