@@ -11,6 +11,7 @@ from scripted_agent import NO, ROLES, YES, ScriptedAgent, action, scripted_engin
 from vlmpose_core.cli.main import main as cli_main
 from vlmpose_core.agents.registry import Engine
 from vlmpose_core.engine.prompts import default_template, template_version
+from vlmpose_core.engine.events import StepEvent
 
 
 @pytest.mark.parametrize("preset", ["paper", "default"])
@@ -34,7 +35,7 @@ def test_steps_name_the_versions_of_the_templates_they_used(kitchen_scene, tmp_p
     assert edited != template_version(default_template("evaluator", preset)) and len(edited) == 12
     lines = [json.loads(x) for x in (tmp_path / "s" / "steps.jsonl").read_text().splitlines()]
     steps = [e for e in lines if e["event"] == "step"]
-    assert [e["v"] for e in steps] == [2] * 4 and steps[0]["prompt_versions"] == first.prompt_versions
+    assert [e["v"] for e in steps] == [StepEvent.model_fields["v"].default] * 4 and steps[0]["prompt_versions"] == first.prompt_versions
 
 
 def test_a_version_2_session_without_prompt_versions_still_opens(kitchen_scene, tmp_path):
