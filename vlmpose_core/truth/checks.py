@@ -16,6 +16,8 @@ import numpy as np
 
 from vlmpose_core.truth.geometry import SceneGeometry
 from vlmpose_core.truth.instructions import InstructionError, Relation
+from vlmpose_core.truth.strictness import (BETWEEN_FROM, BETWEEN_OFF_LINE, BETWEEN_TO, CENTER_L, INSIDE_BELOW_TOP,
+                                            INSIDE_FOOTPRINT, ON_FOOTPRINT)
 from vlmpose_core.truth.orientation import constraints, orientation_errors
 
 SIDES = {"left": (0, -1), "right": (0, 1), "front": (1, 1), "back": (1, -1)}
@@ -113,9 +115,9 @@ def relation_check(geo: SceneGeometry, rel: Relation, T: np.ndarray, pose: np.nd
         size = np.maximum((R[:2, 1] - R[:2, 0]) / 2, 1e-9)
         off = np.abs(c[:2] - R[:2].mean(axis=1)) / size
         if rel.kind == "inside":
-            shrink = lim(0.75, 0.4)
+            shrink = lim(INSIDE_FOOTPRINT, 0.4)
         else:
-            shrink = 0.9 if geo.scene[rel.refs[0]].scenery else lim(0.9, 0.5)
+            shrink = ON_FOOTPRINT if geo.scene[rel.refs[0]].scenery else lim(ON_FOOTPRINT, 0.5)
         beyond = float(np.max((off - shrink) * size))  # metres outside the allowed footprint
         if rel.kind == "on":
             height = float(T[2, 0] - R[2, 1])
@@ -124,7 +126,7 @@ def relation_check(geo: SceneGeometry, rel: Relation, T: np.ndarray, pose: np.nd
                              f"{height * 100:+.1f} cm from its top, centre offset {off.max():.0%} of its half-size)",
                          "relation", name, _short(ok, beyond, abs(height) - geo.tol_rest),
                          {"height_m": height, "offset_ratio": float(off.max())}, rel.refs)
-        low, high = R[2, 0] - geo.tol_pen, R[2, 1] - 0.1 * (R[2, 1] - R[2, 0])
+        low, high = R[2, 0] - geo.tol_pen, R[2, 1] - INSIDE_BELOW_TOP * (R[2, 1] - R[2, 0])
         ok = ok and low <= T[2, 0] <= high
         return Check(ok, f"inside the {rel.refs[0]}: {'yes' if ok else 'no'} (bottom "
                          f"{(T[2, 0] - R[2, 0]) * 100:.1f} cm above its base, centre offset {off.max():.0%} of its half-size)",
@@ -138,7 +140,8 @@ def relation_check(geo: SceneGeometry, rel: Relation, T: np.ndarray, pose: np.nd
         n = float(np.sqrt(d @ d))
         return Check(ok, f"between the {rel.refs[0]} and the {rel.refs[1]}: {'yes' if ok else 'no'} "
                          f"({s:.0%} of the way, {lateral * 100:.1f} cm off the line)", "relation", name,
-                     _short(ok, (lim(0.25, 0.4) - s) * n, (s - lim(0.75, 0.6)) * n, lateral - lim(0.25, 0.1) * n),
+                     _short(ok, (lim(BETWEEN_FROM, 0.4) - s) * n, (s - lim(BETWEEN_TO, 0.6)) * n,
+                            lateral - lim(BETWEEN_OFF_LINE, 0.1) * n),
                      {"fraction": s, "offset_m": lateral}, rel.refs)
     if rel.kind == "center":
         centre, tol, what = center_goal(geo, rel)
@@ -174,9 +177,9 @@ def relation_mask(geo: SceneGeometry, rel: Relation, cands: np.ndarray, half: np
     if rel.kind in ("on", "inside"):
         R = geo.boxes[rel.refs[0]]
         if rel.kind == "inside":
-            shrink = lim(0.75, 0.4)
+            shrink = lim(INSIDE_FOOTPRINT, 0.4)
         else:  # anywhere on the table will do
-            shrink = 0.9 if geo.scene[rel.refs[0]].scenery else lim(0.9, 0.5)
+            shrink = ON_FOOTPRINT if geo.scene[rel.refs[0]].scenery else lim(ON_FOOTPRINT, 0.5)
         off = np.abs(cands - R[:2].mean(axis=1)) / np.maximum((R[:2, 1] - R[:2, 0]) / 2, 1e-9)
         return off.max(axis=1) <= shrink
     if rel.kind == "between":
@@ -185,7 +188,8 @@ def relation_mask(geo: SceneGeometry, rel: Relation, cands: np.ndarray, half: np
         dd = max(float(d @ d), 1e-12)
         t = (cands - a) @ d / dd
         lateral = np.linalg.norm(cands - a - t[:, None] * d, axis=1)
-        return (t >= lim(0.25, 0.4)) & (t <= lim(0.75, 0.6)) & (lateral <= lim(0.25, 0.1) * np.sqrt(dd))
+        return ((t >= lim(BETWEEN_FROM, 0.4)) & (t <= lim(BETWEEN_TO, 0.6))
+                & (lateral <= lim(BETWEEN_OFF_LINE, 0.1) * np.sqrt(dd)))
     if rel.kind == "center":
         centre, tol, _ = center_goal(geo, rel)
         return np.linalg.norm(cands - centre, axis=1) <= lim(1.0, 0.5) * tol
@@ -200,9 +204,9 @@ def center_goal(geo: SceneGeometry, rel: Relation) -> tuple[np.ndarray, float, s
     scenery = [r for r in refs if geo.scene[r].scenery]
     if scenery:
         b = geo.boxes[scenery[0]]
-        return b[:2].mean(axis=1), max(1.5 * geo.L, 0.1 * float(np.min(b[:2, 1] - b[:2, 0]))), f"the {scenery[0]}"
+        return b[:2].mean(axis=1), max(CENTER_L * geo.L, 0.1 * float(np.min(b[:2, 1] - b[:2, 0]))), f"the {scenery[0]}"
     pts = np.stack([geo.boxes[r].mean(axis=1)[:2] for r in refs])
     centre = pts.mean(axis=0)
     spread = float(np.linalg.norm(pts - centre, axis=1).max())
     what = f"the {', '.join(rel.refs)}" if rel.refs else "the other objects"
-    return centre, max(1.5 * geo.L, 0.25 * spread), what
+    return centre, max(CENTER_L * geo.L, 0.25 * spread), what

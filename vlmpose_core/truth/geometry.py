@@ -13,6 +13,7 @@ from typing import Mapping
 import numpy as np
 
 from vlmpose_core.geometry.pose import axis_length as eq4_axis_length
+from vlmpose_core.truth.strictness import REST_L, REST_MIN_M, SIDE_OVERLAP_L, SIDE_OVERLAP_MIN_M, tolerance_m
 from vlmpose_core.truth.instructions import Goal, InstructionError
 
 ANGLE_TOLERANCE_DEG = 20.0
@@ -36,8 +37,8 @@ class SceneGeometry:
         self.A = np.stack([self.frame.right_vec, self.frame.front_vec, self.frame.up_vec])  # world -> (r, f, u)
         self.obj = self.scene[self.target]
         self.L = float(axis_length) if axis_length else eq4_axis_length(np.ptp(self.obj.world_aabb(), axis=0))
-        self.tol_rest = max(0.004, 0.15 * self.L)
-        self.tol_pen = max(0.003, 0.1 * self.L)
+        self.tol_rest = tolerance_m(REST_L, REST_MIN_M, self.L)
+        self.tol_pen = tolerance_m(SIDE_OVERLAP_L, SIDE_OVERLAP_MIN_M, self.L)
         self.gap = max(0.01, 0.5 * self.L)
         self.clear = max(0.004, 0.1 * self.L)
         self.others = [o.name for o in self.scene.objects if not o.scenery and o.name != self.target]
