@@ -24,6 +24,7 @@ from . import commands as cmd
 from .lab_panel import LabPanel
 from .plots import PlotsPanel
 from .state import MODEL_PRESETS, ROLE_CHOICES, TEMPLATE_CHOICES, EntryView
+from .state import wrapped_text
 
 SUPPORT_VIEW_MAX_PX = 512
 THUMB_MAX_PX = 160
@@ -176,7 +177,7 @@ class Panels:
             self.compare_diff = gui.add_html("")
             with gui.add_folder("Template text in full", expand_by_default=False):
                 self.template_full = gui.add_html("")
-        self.template.on_update(lambda _e: setattr(self.template_full, "content", wrapped(self.template.value)))
+        self.template.on_update(lambda _e: setattr(self.template_full, "content", wrapped_text(self.template.value)))
         self.prompt_role.on_update(self._in_order(lambda role: self.c.show_template(role)))
         self.use_template.on_click(lambda _e: self.c.post(cmd.SetTemplate(self.prompt_role.value,
                                                                           self.template.value)))
@@ -255,7 +256,7 @@ class Panels:
             lines.append(f"{len(images)} image(s) below: the model would see exactly these; the prompt is "
                          "under **Pending prompt**.")
         self.pending_md.content = "\n\n".join(lines)
-        self.pending_prompt.content = wrapped(pending.prompt or "(no prompt)")
+        self.pending_prompt.content = wrapped_text(pending.prompt or "(no prompt)")
         big = {"select_target": "Labelled image (target selection)",
                "propose": "Supporting view (the proposer's input)"}.get(kind)
         if big and images:
@@ -403,8 +404,8 @@ class Panels:
             return
         self.entry_md.content = entry.summary_markdown()
         self.rationale.content = ("**Rationale**\n\n" + entry.rationale) if entry.rationale else ""
-        self.raw_md.content = wrapped(entry.raw or "(no raw answer: answered by a person or not a model step)")
-        self.prompt_md.content = wrapped(entry.prompt or "(no prompt for this step)")
+        self.raw_md.content = entry.calls_html()
+        self.prompt_md.content = wrapped_text(entry.prompt or "(no prompt for this step)")
         if not images:
             return
         images = entry.images
@@ -459,11 +460,3 @@ def _cap(pixels: np.ndarray, max_px: int) -> np.ndarray:
     from .scene_view import cap_image
 
     return cap_image(pixels, max_px)
-
-
-def wrapped(text: str) -> str:
-    """``text`` as preformatted HTML that wraps at the panel edge (long lines stay readable in full)."""
-    import html
-
-    return ('<pre style="white-space: pre-wrap; overflow-wrap: anywhere; font-size: 0.8em; margin: 0">'
-            f"{html.escape(text)}</pre>")

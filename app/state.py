@@ -67,6 +67,11 @@ class EntryView:
     def raw(self) -> str:
         return self.record.raw or ""
 
+    def calls_html(self) -> str:
+        """The Raw answer window: every model call of the step (re-asks included), each with its timing,
+        tokens, provider retries, its error and the text that came back, in full (:func:`calls_html`)."""
+        return calls_html(self.record)
+
     @property
     def prompt(self) -> str:
         return (self.record.system + "\n\n" + self.record.user).strip()
@@ -140,6 +145,78 @@ class EntryView:
             lines.append(f"**Overridden** by {rec.override.by} (model said: `{summary(rec.model_answer)}`)")
         lines.append(self.cost_line())
         return "\n\n".join(lines)
+
+
+def no_call_text(rec: Any) -> str:
+    """Why a step has no model call to show (an apply step, a person's answer, a call never made)."""
+    if rec.kind == "apply":
+        return "(an apply step makes no model call: it applies the proposer's action)"
+    if rec.override is not None and rec.model_answer is None:
+        return f"(answered by {rec.override.by}: no model call)"
+    if rec.error:
+        return f"(no model call was made: {rec.error})"
+    return "(no model call was recorded for this step)"
+
+
+def attempt_heading(k: int, n: int, attempt: dict[str, Any]) -> str:
+    """'Call 2 of 3 · 1.23 s · tokens 10 in / 5 out · cost $0.0001 · 1 provider retry · via URL · cached'."""
+    parts = [f"Call {k} of {n}"]
+    seconds = attempt.get("seconds")
+    if isinstance(seconds, (int, float)):
+        parts.append(f"{seconds:.2f} s")
+    parts.append(tokens_text(attempt.get("prompt_tokens"), attempt.get("completion_tokens")))
+    if attempt.get("cost_usd") is not None:
+        parts.append(f"cost ${attempt['cost_usd']:.4f}")
+    retries = int(attempt.get("retries") or 0)
+    if retries:
+        parts.append(f"{retries} provider {'retry' if retries == 1 else 'retries'}")
+    if attempt.get("endpoint"):
+        parts.append(f"via {attempt['endpoint']}")
+    if attempt.get("cached"):
+        parts.append("from the cache")
+    return " · ".join(parts)
+
+
+def calls_html(rec: Any) -> str:
+    """Every recorded call of step ``rec`` as HTML: a heading per call (:func:`attempt_heading`), the
+    problem with its answer or its failure (re-asked, or the step failed), and the raw text in full.
+    A step without calls says why (:func:`no_call_text`)."""
+    import html
+
+    attempts = list(rec.attempts or [])
+    if not attempts:
+        if rec.raw:
+            return wrapped_text(rec.raw)
+        return wrapped_text(no_call_text(rec))
+    parts = []
+    if rec.error:
+        parts.append(f"<div style='color:#b00020;font-weight:600'>The step failed: {html.escape(rec.error)}</div>")
+    n = len(attempts)
+    for k, attempt in enumerate(attempts, 1):
+        parts.append(f"<div style='font-weight:600;margin-top:4px'>{html.escape(attempt_heading(k, n, attempt))}</div>")
+        if attempt.get("error"):
+            then = ("re-asked" if k < n else "the step failed") if rec.error or k < n else ""
+            tail = f" ({then})" if then else ""
+            parts.append(f"<div style='color:#b00020'>Problem{tail}: {html.escape(str(attempt['error']))}</div>")
+        raw = attempt.get("raw")
+        parts.append(wrapped_text(raw) if raw else wrapped_text("(no text came back)"))
+    return "".join(parts)
+
+
+def tokens_text(prompt_tokens: Any, completion_tokens: Any) -> str:
+    """Tokens in one wording wherever they are shown: 'tokens 10 in / 5 out', or 'tokens not reported'
+    (a call whose provider gave no counts, or no model call)."""
+    if prompt_tokens is None and completion_tokens is None:
+        return "tokens not reported"
+    return f"tokens {prompt_tokens or 0} in / {completion_tokens or 0} out"
+
+
+def wrapped_text(text: str) -> str:
+    """``text`` as preformatted HTML that wraps at the panel edge (long lines stay readable in full)."""
+    import html
+
+    return ('<pre style="white-space: pre-wrap; overflow-wrap: anywhere; font-size: 0.8em; margin: 0">'
+            f"{html.escape(text)}</pre>")
 
 
 def run_totals_markdown(chain: list[Any]) -> str:
