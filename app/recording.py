@@ -71,13 +71,11 @@ def client_page(server: Any) -> bytes:
 
 def step_label(rec: Any) -> str:
     """One line naming step ``rec`` and what it decided: ``#7 Apply action (iteration 2): ...``."""
-    from vlmpose_core.engine.answers import summary
-
-    from .state import KIND_TITLES
+    from .state import KIND_TITLES, answer_text, answered_by_text
 
     title = KIND_TITLES.get(rec.kind, rec.kind)
     it = f" (iteration {rec.iteration})" if rec.iteration else ""
-    what = f"error: {rec.error}" if rec.error else summary(rec.answer)
+    what = " ".join(t for t in (answer_text(rec), answered_by_text(rec)) if t)
     return f"#{rec.index} {title}{it}: {what}"
 
 

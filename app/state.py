@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from vlmpose_core.engine.answers import EulerProposal, is_action, summary
+from vlmpose_core.engine.answers import EulerProposal, Evaluation, TargetSelection, is_action, summary
 from vlmpose_core.engine.vocab import PROMPT_TEMPLATES, ROLES
 
 MODEL_PRESETS: tuple[str, ...] = (
@@ -141,8 +141,11 @@ class EntryView:
         if getattr(rec, "templates", None):
             names = ", ".join(f"`{n}`" for n in rec.templates)
             lines.append(f"**Prompt:** edited {names} template, for this step only")
-        if rec.override:
-            lines.append(f"**Overridden** by {rec.override.by} (model said: `{summary(rec.model_answer)}`)")
+        if rec.override and answered_by_text(rec).startswith("(answered"):
+            lines.append(f"**Answered** by {rec.override.by} (no model call)")
+        elif rec.override:
+            said = summary(rec.model_answer) if rec.model_answer is not None else summary(rec.override.replaced)
+            lines.append(f"**Overridden** by {rec.override.by} (replaced: `{said}`)")
         lines.append(self.cost_line())
         return "\n\n".join(lines)
 
@@ -240,29 +243,58 @@ STEP_LIST_ROWS = 15
 """Rows of the step list around the selected step (the list stays small with hundreds of steps)."""
 
 
-def step_row_cells(rec: Any) -> list[str]:
-    """One step as table cells: id, kind, iteration, verdict or action, model, model s, whole s, tokens, cost, branch."""
-    use = rec.usage()
+def answer_text(rec: Any) -> str:
+    """What step ``rec`` decided, in full, on one line: the verdict and its view, the chosen view, the target
+    and related objects, or the action (t̂, axis and angle, or Euler angles); an error in full."""
     ans = rec.answer
     if rec.error:
-        what = "error"
-    elif rec.kind == "evaluate" and ans is not None:
-        what = "faithful" if rec.faithful else "not faithful"
-    elif ans is not None:
-        what = summary(ans)
+        return f"error: {rec.error}"
+    if ans is None:
+        return "—"
+    if isinstance(ans, Evaluation):
+        return f"{'faithful' if ans.faithful else 'not faithful'} (view {ans.image_number})"
+    if rec.kind == "select_view":
+        return f"view {ans.image_number}"
+    if isinstance(ans, TargetSelection):
+        return f"target {rec.target or ans.target_label}; related {', '.join(rec.related) or 'none'}"
+    if is_action(ans):
+        t_hat = "t̂ [" + ", ".join(f"{x:+.2f}" for x in ans.translation) + "]"
+        if isinstance(ans, EulerProposal):
+            turn = "Euler [" + ", ".join(f"{x:+.1f}" for x in ans.rotation) + "]°"
+        else:
+            turn = f"{ans.angle:+.1f}° about {ans.dominant_rotation_axis}"
+        named = f"{ans.target_object}: " if ans.target_object else ""
+        return f"{named}{t_hat}, {turn}"
+    return summary(ans)
+
+
+def answered_by_text(rec: Any) -> str:
+    """'' for a model's answer, '(answered by person)' for a person's turn, '(overridden by person)' for a
+    person's answer that replaced the model's (or the proposer's action)."""
+    if rec.override is None:
+        return ""
+    if rec.override.replaced is None and rec.model_answer is None:
+        return f"(answered by {rec.override.by})"
+    return f"(overridden by {rec.override.by})"
+
+
+def step_row_cells(rec: Any) -> list[str]:
+    """One step as the step list's cells (see :data:`STEP_LIST_HEADER`), each in full."""
+    use = rec.usage()
+    what = " ".join(t for t in (answer_text(rec), answered_by_text(rec)) if t)
+    where = f"it {rec.iteration} · br {rec.branch}" if rec.iteration else f"br {rec.branch}"
+    if use["seconds"] is None:
+        usage = f"no model call · step {rec.seconds:.2f} s"
     else:
-        what = "—"
-    if rec.override:
-        what += " (overridden)"
-    tokens = ("—" if use["prompt_tokens"] is None and use["completion_tokens"] is None
-              else f"{use['prompt_tokens'] or 0}/{use['completion_tokens'] or 0}")
-    return [f"#{rec.index}", rec.kind.replace("_", " "), str(rec.iteration or "—"), what, rec.model or "—",
-            "—" if use["seconds"] is None else f"{use['seconds']:.2f}", f"{rec.seconds:.2f}", tokens,
-            "—" if use["cost_usd"] is None else f"{use['cost_usd']:.4f}", str(rec.branch)]
+        cost = "" if use["cost_usd"] is None else f" · ${use['cost_usd']:.4f}"
+        usage = (f"model {use['seconds']:.2f} s · step {rec.seconds:.2f} s · "
+                 f"{tokens_text(use['prompt_tokens'], use['completion_tokens'])}{cost}")
+    return [f"#{rec.index}", f"{rec.kind.replace('_', ' ')} · {where}", what, rec.model or "—", usage]
 
 
-STEP_LIST_HEADER = ("step", "kind", "it", "verdict / action", "model", "model s", "whole s", "tokens in/out",
-                    "cost $", "branch")
+STEP_LIST_HEADER = ("step", "kind", "verdict / action", "model", "time · tokens · cost")
+STEP_LIST_WIDTHS = ("9%", "17%", "36%", "16%", "22%")
+"""Column widths: the table takes the panel's width and its cells wrap (nothing is cut, nothing scrolls)."""
 
 
 def step_list_html(chain: list[Any], selected: int | None, rows: int = STEP_LIST_ROWS) -> str:
@@ -277,17 +309,20 @@ def step_list_html(chain: list[Any], selected: int | None, rows: int = STEP_LIST
     pos = next((i for i, r in enumerate(chain) if r.index == selected), len(chain) - 1)
     start = max(0, min(pos - rows // 2, len(chain) - rows))
     window = chain[start:start + rows]
-    head = "".join(f"<th style='text-align:left;padding:1px 4px'>{h}</th>" for h in STEP_LIST_HEADER)
+    cols = "".join(f"<col style='width:{w}'>" for w in STEP_LIST_WIDTHS)
+    head = "".join(f"<th style='text-align:left;padding:1px 3px'>{h}</th>" for h in STEP_LIST_HEADER)
     body = []
     for rec in window:
         style = "background:#ffe8a8;font-weight:600" if rec.index == selected else ""
-        cells = "".join(f"<td style='padding:1px 4px;vertical-align:top' title='{html.escape(c, quote=True)}'>"
-                        f"{html.escape(_short(c))}</td>" for c in step_row_cells(rec))
+        cells = "".join(f"<td style='padding:1px 3px;vertical-align:top'>{html.escape(c)}</td>"
+                        for c in step_row_cells(rec))
         body.append(f"<tr style='{style}'>{cells}</tr>")
     note = (f"<div style='font-size:0.8em;color:#666'>steps {start + 1}–{start + len(window)} of {len(chain)} on "
             "this branch; jump with the slider, <b>Go to step #</b> or the J / K keys</div>")
-    return ("<div style='overflow-x:auto'><table style='border-collapse:collapse;font-size:0.75em;"
-            f"white-space:nowrap'><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table></div>{note}")
+    return ("<div class='vlmpose-step-list'><table style='border-collapse:collapse;font-size:0.75em;width:100%;"
+            "table-layout:fixed;white-space:normal;overflow-wrap:anywhere'>"
+            f"<colgroup>{cols}</colgroup><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table></div>"
+            f"{note}")
 
 
 def _byte_size(n: int) -> str:
@@ -295,11 +330,6 @@ def _byte_size(n: int) -> str:
     if n < 1000:
         return f"{n} B"
     return f"{n / 1e3:.1f} kB" if n < 1e6 else f"{n / 1e6:.2f} MB"
-
-
-def _short(text: str, limit: int = 34) -> str:
-    """A table cell cut to ``limit`` characters (the full text is the cell's tooltip)."""
-    return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
 def branch_tree_html(records: list[Any], branches: list[Any], shown: int, current: int) -> str:

@@ -73,3 +73,55 @@ def test_raw_answer_window_shows_every_call_of_a_failed_step(tmp_path, monkeypat
         finally:
             c.close()
             app.close()
+
+
+def person_session(folder: Path, max_iterations: int = 2):
+    """A heuristic run of four steps, a person's view choice first and a person's action applied at step #4."""
+    from vlmpose_core import Engine
+    from vlmpose_core.engine.records import LoopConfig
+    from vlmpose_core.scene.io import load_scene
+
+    engine = Engine.create(load_scene(KITCHEN), INSTRUCTION, session_dir=folder, scene_args={"scene": KITCHEN},
+                           config=LoopConfig(views=2, size=64, max_iterations=max_iterations))
+    engine.step(answer={"Image number": 2, "Reasoning": "view 2 shows the mug"})
+    for _ in range(3):  # target selection, evaluation, proposal by the heuristic
+        engine.step()
+    engine.step(answer={"Target object": "mug", "Translation": [0.125, 0.0, -0.05], "Dominant rotation axis": "z",
+                        "Angle": 30, "Reasoning": "a person's move"})
+    return engine
+
+
+def step_list(c: ViserTestClient) -> str:
+    return next((h for h in c.html_texts() if "<table" in h and "verdict / action" in h), "")
+
+
+def row(table: str, index: int) -> str:
+    import html
+    import re
+
+    found = re.search(rf"<tr[^>]*><td[^>]*>#{index}</td>(.*?)</tr>", table)
+    return html.unescape(re.sub(r"<[^>]+>", " | ", found.group(1))) if found else ""
+
+
+def test_step_list_shows_each_answer_in_full_and_who_gave_it(tmp_path):
+    """The action column holds t̂, axis and angle in full; a person's turn reads "answered by person", a
+    person's action over the proposer's "overridden by person"; the model's own answers carry neither."""
+    engine = person_session(tmp_path / "s")
+    proposal = engine.steps[3].answer
+    engine.session.close()
+    app = start_app(tmp_path / "s", reopen=True)
+    c = ViserTestClient(app.url)
+    try:
+        wait_ready(c)
+        c.wait_for(lambda cl: row(step_list(cl), 4), 20, "the step list")
+        table = step_list(c)
+        assert "…" not in table
+        assert "view 2 (answered by person)" in row(table, 0), row(table, 0)
+        assert "mug: t̂ [+0.12, +0.00, -0.05], +30.0° about z (overridden by person)" in row(table, 4), row(table, 4)
+        t_hat = ", ".join(f"{x:+.2f}" for x in proposal.translation)
+        assert f"t̂ [{t_hat}], {proposal.angle:+.1f}° about {proposal.dominant_rotation_axis}" in row(table, 3)
+        assert "(overridden" not in row(table, 3) and "(answered" not in row(table, 1)
+        assert "(view " in row(table, 2) and "faithful" in row(table, 2)
+    finally:
+        c.close()
+        app.close()

@@ -1,0 +1,54 @@
+"""Headless Chromium at 1400×900 on a real viewer: what a person sees without scrolling sideways.
+
+Debian's chromium driven by Playwright (as tests/test_viewer_browser.py); skipped without them.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_viewer import KITCHEN, start_app  # noqa: E402
+from test_viewer_browser import CHROMIUM, CHROMIUM_ARGS  # noqa: E402
+from test_viewer_qa import person_session  # noqa: E402
+
+playwright_sync = pytest.importorskip("playwright.sync_api")
+pytestmark = pytest.mark.skipif(not (os.path.exists(CHROMIUM) and KITCHEN.exists()),
+                                reason="needs /usr/bin/chromium and sample_scenes/kitchen.glb")
+
+FITS = """() => {
+  const table = [...document.querySelectorAll('table')].find(t => t.textContent.includes('verdict / action'));
+  if (!table) return null;
+  const box = table.parentElement;
+  const cells = [...table.querySelectorAll('td, th')];
+  return {table: table.scrollWidth, box: box.clientWidth, right: table.getBoundingClientRect().right,
+          window: window.innerWidth, overflowing: cells.filter(c => c.scrollWidth > c.clientWidth + 1).length,
+          text: table.innerText};
+}"""
+
+
+def test_step_list_fits_the_panel_at_1400x900(tmp_path):
+    """Every column of the step list (the action in full, model, time, tokens, cost, branch) is in view at
+    1400×900: no cell spills over and the table is no wider than the panel."""
+    person_session(tmp_path / "s").session.close()
+    app = start_app(tmp_path / "s", reopen=True)
+    try:
+        with playwright_sync.sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+            try:
+                page = browser.new_page(viewport={"width": 1400, "height": 900})
+                page.goto(app.url, wait_until="domcontentloaded", timeout=30_000)
+                page.get_by_text("verdict / action", exact=True).first.wait_for(timeout=30_000)
+                fit = page.evaluate(FITS)
+            finally:
+                browser.close()
+    finally:
+        app.close()
+    assert fit is not None
+    assert fit["table"] <= fit["box"] + 1 and fit["right"] <= fit["window"], fit
+    assert fit["overflowing"] == 0, fit
+    assert "overridden by person" in fit["text"] and "br 0" in fit["text"] and "tokens" in fit["text"]
