@@ -16,6 +16,7 @@ The viewer never applies a pose update itself: actions go to the engine (``overr
 from __future__ import annotations
 
 import json
+import os
 import re
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -78,14 +79,48 @@ def with_call_settings(role_options: dict, command_line: dict | None) -> dict:
     return {**dict(role_options), **call_settings(command_line or {})}
 
 
-def open_engine(session_dir: Path, scene, agent_options: dict | None = None):
-    """Reopen a session; ``agent_options`` (the command line's) go over the recorded ones for this process
-    only, never recorded (as ``vlmpose run`` does on resume)."""
+def open_engine(session_dir: Path, scene, agent_options: dict | None = None) -> tuple[Any, str | None]:
+    """Reopen a session: (engine, None), or (engine, why it is read-only) when another process writes it
+    (a viewer or ``vlmpose run``: readers never lock, so its steps are shown; running it is refused).
+    ``agent_options`` (the command line's) go over the recorded ones for this process only, never recorded
+    (as ``vlmpose run`` does on resume)."""
     from vlmpose_core.agents.registry import Engine
 
     engine = Engine.open(session_dir, scene=scene, agent_options=agent_options or None)
-    engine.session.repair()  # a torn last line is cut now, so the page can say so before the first step
-    return engine
+    try:
+        engine.session.repair()  # a torn last line is cut now, so the page can say so before the first step
+    except VlmposeError:
+        if not written_elsewhere(session_dir):
+            raise
+        return engine, read_only_reason(session_dir)
+    return engine, None
+
+
+def written_elsewhere(session_dir: Path) -> bool:
+    """True when another process holds the session's write lock (``flock`` on its lock file, which every
+    writer takes and the system drops when that process ends); this process's own lock never counts."""
+    import fcntl
+
+    from vlmpose_core.engine.session import LOCK_FILE
+
+    try:
+        fd = os.open(Path(session_dir) / LOCK_FILE, os.O_RDONLY | os.O_NOFOLLOW)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except OSError:
+        return True
+    finally:
+        os.close(fd)  # closing drops the probe's own shared lock
+    return False
+
+
+def read_only_reason(session_dir: Path) -> str:
+    """The one line a read-only viewer answers Step, Run and every other change with."""
+    return (f"another process (a viewer or vlmpose run) is writing this session, so this viewer shows it "
+            f"read-only; to run it here, end that process and open it again with vlmpose-viewer --session "
+            f"{session_dir}")
 
 
 def new_session_dir(old: Path) -> Path:

@@ -282,6 +282,13 @@ class Panels:
         self.pause.disabled = not running_auto
         self.progress.visible = busy
 
+    def set_read_only(self) -> None:
+        """Disable every control that would change the session (another process writes it)."""
+        for handle in (self.step, self.run, self.pause, self.stop, self.reset, self.rewind, self.rerun,
+                       self.checkout, self.apply_override, self.apply_verdict, self.send_answer, self.use_template,
+                       self.reset_template, self.rename, self.apply_model, self.export_result, self.export_glb):
+            handle.disabled = True
+
     def show_config(self, config: Any) -> None:
         """Show the run settings of the engine in use (a reopened session's, not the defaults)."""
         for handle, value in ((self.max_iter, config.max_iterations), (self.views, config.views),

@@ -71,6 +71,7 @@ class ViewerApp:
         self._gone: set[int] = set()  # clients that disconnected before their connect callback ended
         self.open_at_step = open_at_step  # --step N: each tab opens the reopened session at step #N
         self.reopen = reopen
+        self.read_only: str | None = None  # why the session is shown read-only (another process writes it)
         self.start_config = config or LoopConfig()  # for the first engine only; then the engine's config counts
         self.lock = threading.RLock()
         self.tabs: dict[int, Tab] = {}  # client id -> its tab
@@ -128,7 +129,8 @@ class ViewerApp:
     def _make_engine(self) -> Any:
         if self.reopen:
             self.reopen = False
-            return engine_ops.open_engine(self._start_session_dir, self.scene, self.agent_options)
+            engine, self.read_only = engine_ops.open_engine(self._start_session_dir, self.scene, self.agent_options)
+            return engine
         return engine_ops.create_engine(self.scene, self._start_instruction, self.model, self._start_session_dir,
                                         self.start_config, agent_options=self.agent_options,
                                         scene_args=self.scene_args)
@@ -227,6 +229,9 @@ class ViewerApp:
         say = origin.notify if origin is not None else (lambda title, body, error=False: self.notify(
             title, body, error=error))
         name = command if isinstance(command, str) else command.label
+        if self.read_only is not None:
+            say("Read-only session", self.read_only, error=True)
+            return
         if self.busy is not None and command not in ("pause", "stop"):
             say("Busy", f"a step is running; '{name.replace('_', ' ')}' waits until it finishes", error=False)
         if command == "reset":
@@ -402,7 +407,9 @@ class ViewerApp:
     def status_text(self, frame: int = 0) -> str:
         """The one status line: the engine's state and what the worker does now, and why nothing happens."""
         busy, engine, worker = self.busy, self.engine, self.worker
-        if busy is not None and busy.get("reset"):
+        if self.read_only is not None and engine is not None:
+            text = (f"**Read-only** — {len(engine.chain())} step(s) shown; {markdown_safe(self.read_only)}")
+        elif busy is not None and busy.get("reset"):
             text = f"{SPINNER[frame % len(SPINNER)]} **Resetting**: starting a new run in a new session folder…"
         elif busy is not None:
             elapsed = time.time() - busy["started"]

@@ -453,6 +453,8 @@ class Tab:
         p.rename.disabled = not idle or no_engine or bool(app.engine.records())  # before the first step only
         p.stop.disabled = idle and (app.engine is None or not app.engine.chain() or app.done is not None)
         p.checkout.disabled = p.checkout.disabled or not idle
+        if app.read_only is not None:  # another process writes the session: nothing here may change it
+            p.set_read_only()
         p.export_md.content = app.export_note
         p.session_md.content = app.session_markdown()
         p.models_md.content = engine_ops.models_markdown(app.engine, app.agent_options) if app.engine is not None else ""

@@ -125,3 +125,50 @@ def test_step_list_shows_each_answer_in_full_and_who_gave_it(tmp_path):
     finally:
         c.close()
         app.close()
+
+
+HOLD_SESSION = """
+import sys, time
+from vlmpose_core.engine.session import Session
+Session.open(sys.argv[1]).repair()  # takes the write lock, as a viewer or vlmpose run writing it does
+print("writing", flush=True)
+time.sleep(120)
+"""
+
+
+def test_a_session_another_process_writes_opens_read_only(tmp_path):
+    """A second viewer shows the session's steps; Step (button off, hotkey refused) changes nothing and
+    says so in one line naming --session, not a flag of vlmpose run."""
+    import subprocess
+
+    folder = tmp_path / "s"
+    person_session(folder).session.close()
+    before = (folder / "steps.jsonl").read_bytes()
+    writer = subprocess.Popen([sys.executable, "-c", HOLD_SESSION, str(folder)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert writer.stdout.readline().strip() == "writing"
+        app = start_app(folder, reopen=True)
+        c = ViserTestClient(app.url)
+        try:
+            c.wait_for(lambda cl: "Read-only" in status_line(cl) and len(re_ids(step_list(cl))) == 5, 30,
+                       "the steps, read-only")
+            assert "5 step(s)" in status_line(c) and "No steps yet" not in "".join(c.markdown_texts())
+            assert not c.enabled("Step") and not c.enabled("Run") and not c.enabled("Override action")
+            c.press_hotkey("S")
+            c.wait_for(lambda cl: any(n.get("title") == "Read-only session" for n in cl.notifications.values()),
+                       10, "the refusal")
+            body = next(n["body"] for n in c.notifications.values() if n.get("title") == "Read-only session")
+            assert "\n" not in body and f"--session {folder}" in body and "--out" not in body, body
+            assert app.worker.wait_idle(10) and (folder / "steps.jsonl").read_bytes() == before
+        finally:
+            c.close()
+            app.close()
+    finally:
+        writer.kill()
+        writer.wait(10)
+
+
+def re_ids(table: str) -> list[int]:
+    import re
+
+    return [int(m) for m in re.findall(r"<tr[^>]*><td[^>]*>#(\d+)</td>", table)]
