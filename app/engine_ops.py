@@ -280,7 +280,7 @@ def override_state(engine) -> dict[str, Any]:
         return {"action": True, "verdict": False, "answer": head.answer, "person": False,
                 "text": "The proposer's action is **not applied yet**: edit it (or drag the target) and press "
                         "**Override action** to apply your version, or press Step to apply it as it is."}
-    if head is not None and head.kind == "evaluate" and head.error is None:
+    if head is not None and head.kind == "evaluate" and head.error is None and next_kind is not None:
         return {"action": False, "verdict": True, "answer": head.answer, "person": False,
                 "text": "The last verdict has not taken effect yet: you may override it."}
     return {"action": False, "verdict": False, "answer": None, "person": False,

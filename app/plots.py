@@ -124,13 +124,18 @@ class PlotSeries:
 
 
 def plot_series(chain: Sequence[Any]) -> PlotSeries:
-    """The three charts' data for ``chain`` (float64 arrays, equal length per chart)."""
+    """The three charts' data for ``chain`` (float64 arrays, equal length per chart; iterations 1-based, as the
+    timeline numbers them)."""
     iterations, poses = target_pose_by_iteration(chain)
     translation_cm, rotation_deg = displacement_from_final(poses)
     steps, latency = model_latency_by_role(chain)
     cost_x, cost, reported = cumulative_cost_by_iteration(chain)
     as_f = lambda a: np.asarray(a, dtype=np.float64)  # noqa: E731
-    return PlotSeries(displacement=(as_f(iterations), translation_cm, rotation_deg),
+    # the x axes count iterations as the timeline does (1 = the first): the pose before action k is the one
+    # iteration k's evaluation saw, and the selection steps' cost is counted in iteration 1
+    if len(cost_x):
+        cost_x, cost = cost_x[1:] if len(cost_x) > 1 else np.ones(1, dtype=int), cost[1:] if len(cost) > 1 else cost
+    return PlotSeries(displacement=(as_f(iterations + 1), translation_cm, rotation_deg),
                       latency=(as_f(steps), *(latency[r] for r in ROLES)), latency_range=latency_range(latency),
                       cost=(as_f(cost_x), cost), cost_reported=reported)
 

@@ -34,6 +34,9 @@ from .tab import Tab
 from .worker import EngineWorker
 
 SPINNER = "◐◓◑◒"
+MARKS = {"ready": "●", "paused": "❚❚", "stopped": "■", "error": "✖"}
+"""The status line's marks: characters the fonts of a plain Linux desktop (DejaVu) have, so none is drawn as
+an empty box (⏸, U+23F8, is in no font there)."""
 LOOP_CONTROLS = ("step", "run", "pause", "stop")
 """The loop's own controls, posted to the worker as they are (it drives the loop)."""
 PER_TAB_EVENTS = frozenset({"template"})
@@ -416,9 +419,9 @@ class ViewerApp:
             model = f" with `{busy['model']}`" if busy.get("model") else ""
             running = f"**Running {busy['what']}**{model} — {elapsed:.0f} s"
             if worker.stopping:
-                text = f"■ **Stopping**: abandoning the {busy['what']} call ({running})"
+                text = f"{MARKS['stopped']} **Stopping**: abandoning the {busy['what']} call ({running})"
             elif busy.get("auto") and not worker.auto:
-                text = (f"⏸ **Pausing**: the run pauses when this {busy['what']} step finishes (a large model may "
+                text = (f"{MARKS['paused']} **Pausing**: the run pauses when this {busy['what']} step finishes (a large model may "
                         f"take a minute); press **Stop** to abandon the call now\n\n{SPINNER[frame % 4]} {running}")
             elif busy.get("auto"):
                 text = f"{SPINNER[frame % 4]} {running} (auto-run: Pause waits for this step; Stop abandons it)"
@@ -429,13 +432,13 @@ class ViewerApp:
         elif (done := self.done) is not None:
             st = done.get("status")
             if st == "stopped":
-                text = (f"■ **Stopped** after {done.get('iterations', 0)} action(s) — press Step or Run to "
+                text = (f"{MARKS['stopped']} **Stopped** after {done.get('iterations', 0)} action(s) — press Step or Run to "
                         "continue it")
             elif st == "error":
-                text = (f"✖ **Error**: the run is at a failed step after {done.get('iterations', 0)} action(s) — "
+                text = (f"{MARKS['error']} **Error**: the run is at a failed step after {done.get('iterations', 0)} action(s) — "
                         "press Step to run it again on a new branch (change the model or prompt first)")
             else:
-                text = f"■ **Finished: {st}** after {done.get('iterations', 0)} action(s)"
+                text = f"{MARKS['stopped']} **Finished: {st}** after {done.get('iterations', 0)} action(s)"
                 if done.get("error") and not self.last_error:
                     text += f" — {markdown_safe(engine_ops.people_text(done['error']))}"  # else the Error line says it
                 text += " (Step does nothing now; Redo from an earlier step continues on a new branch)"
@@ -444,11 +447,11 @@ class ViewerApp:
         elif engine is None:
             text = "**Not running** — see the error below"
         elif self.last_error:
-            text = f"✖ **Error** — {len(engine.chain())} step(s); fix what the error says, then press Step or Reset"
+            text = f"{MARKS['error']} **Error** — {len(engine.chain())} step(s); fix what the error says, then press Step or Reset"
         elif worker.paused:
-            text = f"⏸ **Paused** — {len(engine.chain())} step(s); press Run to go on or Step for one step"
+            text = f"{MARKS['paused']} **Paused** — {len(engine.chain())} step(s); press Run to go on or Step for one step"
         else:
-            text = f"● **Ready** — {len(engine.chain())} step(s); press Step or Run"
+            text = f"{MARKS['ready']} **Ready** — {len(engine.chain())} step(s); press Step or Run"
         if busy is None and self.last_error:
             text += f"\n\n**Error: {markdown_safe(self.last_error)}**"
         if engine is not None:

@@ -103,11 +103,8 @@ class EntryView:
         use = self.record.usage()
         parts = [f"model {use['seconds']:.2f} s" if use["seconds"] is not None else "no model call",
                  f"whole step {self.record.seconds:.2f} s (with writing its images)"]
-        if use["prompt_tokens"] is not None or use["completion_tokens"] is not None:
-            parts.append(f"tokens {use['prompt_tokens'] or 0} in / {use['completion_tokens'] or 0} out")
-        else:
-            parts.append("tokens n/a")
-        parts.append(f"cost ${use['cost_usd']:.4f}" if use["cost_usd"] is not None else "cost n/a")
+        parts.append(tokens_text(use["prompt_tokens"], use["completion_tokens"]))
+        parts.append(f"cost ${use['cost_usd']:.4f}" if use["cost_usd"] is not None else "cost not reported")
         parts.append(f"retries {use['retries']}")
         sent = [a for a in self.record.attempts if a.get("image_bytes") is not None]
         for i, a in enumerate(sent, 1):
@@ -229,13 +226,14 @@ def run_totals_markdown(chain: list[Any]) -> str:
     uses = [rec.usage() for rec in chain]
     calls = [u for u in uses if u["seconds"] is not None]
     model_s = sum(u["seconds"] for u in calls)
-    tokens_in = sum(u["prompt_tokens"] or 0 for u in uses)
-    tokens_out = sum(u["completion_tokens"] or 0 for u in uses)
+    tokens_in = [u["prompt_tokens"] for u in uses if u["prompt_tokens"] is not None]
+    tokens_out = [u["completion_tokens"] for u in uses if u["completion_tokens"] is not None]
+    tokens = tokens_text(sum(tokens_in) if tokens_in else None, sum(tokens_out) if tokens_out else None)
     costs = [u["cost_usd"] for u in uses if u["cost_usd"] is not None]
-    cost = f"${sum(costs):.4f}" if costs else "n/a"
+    cost = f"${sum(costs):.4f}" if costs else "not reported"
     return (f"**Run totals** (this branch): {len(chain)} steps · {len(calls)} model calls · "
             f"step time {sum(rec.seconds for rec in chain):.2f} s · model time {model_s:.2f} s · "
-            f"tokens {tokens_in} in / {tokens_out} out · cost {cost}")
+            f"{tokens} · cost {cost}")
 
 
 

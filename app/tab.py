@@ -64,7 +64,7 @@ class Tab:
         self.view.on_look_change = lambda on: setattr(self.panels.overview, "visible", on)
         self.commands = {}
         for label, key, description in HOTKEYS:
-            command = client.gui.add_command(label, hotkey=key, description=f"{description} ({key})")
+            command = client.gui.add_command(label, hotkey=key, description=description)  # the palette shows the key
             command.on_trigger(self._hotkey(label))
             self.commands[label] = command
 
@@ -442,7 +442,7 @@ class Tab:
             self.panels.answer_json.value = engine_ops.answer_stub(engine)
 
     def _refresh_controls(self, chain: list[Any]) -> None:
-        """Buttons that cannot act now are disabled: Redo needs a step; Stop needs a step running or a run to end."""
+        """Buttons that cannot act now are disabled: Redo needs a step; Stop needs a step running or an auto-run."""
         app, p = self.app, self.panels
         busy = app.busy
         p.set_busy(busy is not None, bool(app.worker.auto))  # Pause acts while an auto-run goes on
@@ -451,7 +451,7 @@ class Tab:
         no_engine = app.engine is None
         p.step.disabled = p.run.disabled = not idle or no_engine  # Reset makes an engine; nothing to step yet
         p.rename.disabled = not idle or no_engine or bool(app.engine.records())  # before the first step only
-        p.stop.disabled = idle and (app.engine is None or not app.engine.chain() or app.done is not None)
+        p.stop.disabled = idle and not app.worker.auto  # Stop ends a step in flight or an auto-run, nothing else
         p.checkout.disabled = p.checkout.disabled or not idle
         if app.read_only is not None:  # another process writes the session: nothing here may change it
             p.set_read_only()

@@ -428,11 +428,10 @@ def test_run_status_busy_controls_two_tabs_errors_and_reset(session):
         assert (old_dir / "steps.jsonl").read_text().count('"event": "step"') == old_steps  # old run kept
         # with no step yet, Stop and Redo cannot act and are disabled
         assert not c1.enabled("Stop") and not c1.enabled("Redo from this step")
-        # Stop ends the new run where it is; the session records it
+        # Ready after a step: nothing runs, so Stop has nothing to end and stays off
         press_step(c1, "### #0 View choice")
-        c1.click("Stop")
-        c1.wait_for(lambda cl: "Stopped" in status(cl), 20, "stopped")
-        assert app.engine.status == "stopped"
+        c1.wait_for(lambda cl: "Ready" in status(cl) and "1 step(s)" in status(cl), 20, "ready")
+        assert not c1.enabled("Stop") and app.engine.status == "running"
     finally:
         c1.close()
         c2.close()

@@ -52,3 +52,43 @@ def test_step_list_fits_the_panel_at_1400x900(tmp_path):
     assert fit["table"] <= fit["box"] + 1 and fit["right"] <= fit["window"], fit
     assert fit["overflowing"] == 0, fit
     assert "overridden by person" in fit["text"] and "br 0" in fit["text"] and "tokens" in fit["text"]
+
+
+DRAWN = """(chars) => {
+  const status = [...document.querySelectorAll('p, div')].find(e => e.textContent.includes('Ready'));
+  const font = getComputedStyle(status).fontSize + ' ' + getComputedStyle(status).fontFamily;
+  const pixels = (text) => {
+    const canvas = document.createElement('canvas');
+    canvas.width = 64; canvas.height = 32;
+    const g = canvas.getContext('2d');
+    g.font = font; g.fillStyle = '#000'; g.fillText(text, 4, 24);
+    return Array.from(g.getImageData(0, 0, 64, 32).data).join(',');
+  };
+  const box = pixels('\\u{10FFFD}');  // a code point no font has: the empty box
+  return chars.filter(ch => pixels(ch) === box);
+}"""
+
+
+def test_status_marks_are_drawn_not_boxes(tmp_path):
+    """Each mark the status line uses (ready, paused, stopped, error, the spinner) is a glyph the page's fonts
+    have on a plain Linux machine, not the empty box a missing one is drawn as."""
+    from vlmpose_viewer.server import MARKS, SPINNER
+
+    app = start_app(tmp_path / "s")
+    try:
+        with playwright_sync.sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+            try:
+                page = browser.new_page(viewport={"width": 1400, "height": 900})
+                page.goto(app.url, wait_until="domcontentloaded", timeout=30_000)
+                page.get_by_text("Ready", exact=False).first.wait_for(timeout=30_000)
+                marks = sorted({ch for mark in (*MARKS.values(), SPINNER) for ch in mark})
+                boxes = page.evaluate(DRAWN, marks)
+                control = page.evaluate(DRAWN, ["\u23f8"])  # the pause sign the status had: no font here has it
+            finally:
+                browser.close()
+    finally:
+        app.close()
+    if control != ["\u23f8"]:
+        pytest.skip("this machine has a font with ⏸, so a missing glyph cannot be told apart")
+    assert boxes == [], f"drawn as empty boxes: {boxes}"

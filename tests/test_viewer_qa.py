@@ -172,3 +172,50 @@ def re_ids(table: str) -> list[int]:
     import re
 
     return [int(m) for m in re.findall(r"<tr[^>]*><td[^>]*>#(\d+)</td>", table)]
+
+
+YES = {"Faithfulness": "Yes", "Image number": 1, "Reasoning": "a person says it is done"}
+
+
+def uplot_x(c: ViserTestClient, title_start: str) -> list[float]:
+    import numpy as np
+
+    with c._lock:
+        entry = next((e for e in c.gui.values() if e["type"] == "GuiUplotMessage"
+                      and str(e["props"].get("title", "")).startswith(title_start)), None)
+        return [] if entry is None else np.frombuffer(entry["props"]["data"][0], np.float64).tolist()
+
+
+def test_small_things_a_new_user_noticed(tmp_path):
+    """Ready: Stop is off; one wording for tokens not reported (entry, step list, totals); the command palette
+    names each key once. Finished faithful: no Override verdict under "Step does nothing now"; the Plots
+    count iterations 1, 2 as the timeline does."""
+    person_session(tmp_path / "ready").session.close()
+    app = start_app(tmp_path / "ready", reopen=True)
+    c = ViserTestClient(app.url)
+    try:
+        c.wait_for(lambda cl: "Ready" in status_line(cl) and row(step_list(cl), 4), 30, "ready")
+        assert not c.enabled("Stop") and c.enabled("Step")
+        shown = "\n".join(c.markdown_texts()) + step_list(c)
+        assert shown.count("tokens not reported") >= 3 and "n/a" not in shown and "0/0" not in shown, shown
+        commands = c.wait_for(lambda cl: len(cl.commands) == 5 and cl.commands, 10, "the palette")
+        for command in commands.values():
+            assert f"({command['hotkey']})" not in command.get("description", ""), command
+    finally:
+        c.close()
+        app.close()
+    engine = person_session(tmp_path / "done")
+    engine.step(answer=YES)  # iteration 2's evaluation: faithful, the run has ended
+    engine.session.close()
+    app = start_app(tmp_path / "done", reopen=True)
+    c = ViserTestClient(app.url)
+    try:
+        c.wait_for(lambda cl: "Finished: faithful" in status_line(cl) and row(step_list(cl), 5), 30, "finished")
+        assert not c.enabled("Override verdict") and not c.enabled("Stop")
+        iterations = sorted({r.iteration for r in engine.steps if r.iteration})
+        assert iterations == [1, 2]
+        c.wait_for(lambda cl: uplot_x(cl, "Target: distance") == [1.0, 2.0], 10, "the pose plot over iterations 1-2")
+        c.wait_for(lambda cl: uplot_x(cl, "Cumulative cost") == [1.0, 2.0], 10, "the cost plot over iterations 1-2")
+    finally:
+        c.close()
+        app.close()
