@@ -23,7 +23,7 @@ from vlmpose_core.engine.vocab import PRESETS
 from . import commands as cmd
 from .lab_panel import LabPanel
 from .plots import PlotsPanel
-from .state import MODEL_PRESETS, ROLE_CHOICES, TEMPLATE_CHOICES, EntryView
+from .state import MODEL_PRESETS, ROLE_CHOICES, SHOW_CHOICES, TEMPLATE_CHOICES, EntryView
 from .state import wrapped_text
 
 SUPPORT_VIEW_MAX_PX = 512
@@ -67,6 +67,12 @@ class Panels:
             self.timeline = gui.add_slider("Timeline step", min=0, max=1, step=1, initial_value=0, disabled=True)
             self.goto = gui.add_number("Go to step #", 0, min=0, step=1,
                                        hint="A step id (#N) of any branch; that branch is shown (J / K: next / previous)")
+            self.show_steps = gui.add_dropdown("Show steps", SHOW_CHOICES, initial_value=SHOW_CHOICES[0],
+                                               hint="all steps of the branch shown, or the steps of every branch "
+                                                    "that failed, that a person answered or overrode, or whose "
+                                                    "verdict changed")
+            self.search_steps = gui.add_text("Search steps", "", hint="words of the answer, raw text or error; "
+                                             "role:evaluator, model:gpt, prompt:VERSION, kind:propose, branch:1")
             self.step_list = gui.add_html("")
             self.branch = gui.add_dropdown("Branch", ["0"], initial_value="0",
                                            hint="The branch this tab shows (the run goes on where the status says)")
@@ -89,6 +95,8 @@ class Panels:
         self._on_timeline_move = self._in_order(lambda value: self.c.select_nearest(int(value)))
         self.timeline.on_update(self._on_timeline_move)
         self.goto.on_update(self._in_order(lambda value: self.c.select_step(int(value))))
+        for handle in (self.show_steps, self.search_steps):
+            handle.on_update(self._in_order(lambda _value: self.c.refresh()))
         self.branch.on_update(self._in_order(lambda value: self.c.view_branch(int(value))))
         self.checkout.on_click(lambda _e: self.c.post(cmd.SwitchBranch(int(self.branch.value))))
         self.rewind.on_click(lambda _e: self.c.post(cmd.Rewind(self.c.selected)))
@@ -378,6 +386,11 @@ class Panels:
                     act(value)
                 except Exception:  # a defect in one control's handling: said on stderr, the rest still act
                     traceback.print_exc()
+
+    def step_filter(self) -> tuple[str, str] | None:
+        """(Show steps, Search steps) as this tab has them, or None for the plain list of the branch shown."""
+        show, search = str(self.show_steps.value), str(self.search_steps.value).strip()
+        return None if show == SHOW_CHOICES[0] and not search else (show, search)
 
     def set_branches(self, branches: list[int], shown: int, current: int) -> None:
         """The branch dropdown (``shown``: the one this tab views); Continue acts when it is not the run's."""

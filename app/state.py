@@ -295,14 +295,96 @@ STEP_LIST_WIDTHS = ("9%", "17%", "36%", "16%", "22%")
 """Column widths: the table takes the panel's width and its cells wrap (nothing is cut, nothing scrolls)."""
 
 
-def step_list_html(chain: list[Any], selected: int | None, rows: int = STEP_LIST_ROWS) -> str:
+SHOW_CHOICES: tuple[str, ...] = ("all steps", "errors", "a person's answers", "verdict flips")
+"""The step list's "Show steps" choices: every step of the branch shown, or the steps of every branch that
+failed, that a person answered or overrode, or whose verdict differs from the evaluation before it."""
+SEARCH_FIELDS = ("role", "model", "prompt", "kind", "branch")
+"""``field:value`` words of the step search; other words are looked for in a step's text."""
+
+
+def verdict_flips(records: list[Any]) -> set[int]:
+    """Ids of the evaluations whose verdict differs from the one before it on their chain, or from the model's
+    verdict it replaced (a person's override)."""
+    by_id = {int(r.index): r for r in records}
+    flips = set()
+    for rec in records:
+        if not isinstance(rec.answer, Evaluation):
+            continue
+        replaced = rec.model_answer if rec.model_answer is not None else getattr(rec.override, "replaced", None)
+        if isinstance(replaced, Evaluation) and replaced.faithful != rec.answer.faithful:
+            flips.add(int(rec.index))
+            continue
+        parent = by_id.get(rec.parent) if rec.parent is not None else None
+        while parent is not None and not (parent.kind == "evaluate" and isinstance(parent.answer, Evaluation)):
+            parent = by_id.get(parent.parent) if parent.parent is not None else None
+        if parent is not None and parent.answer.faithful != rec.answer.faithful:
+            flips.add(int(rec.index))
+    return flips
+
+
+def step_text(rec: Any) -> str:
+    """Everything a search's plain words are looked for in: kind, role, model, the answer and its reasoning,
+    who answered, every call's raw text and problem, the error (lower case)."""
+    parts = [rec.kind, rec.role or "", rec.model or "", answer_text(rec), answered_by_text(rec),
+             getattr(rec.answer, "reasoning", "") or "", rec.raw or "", rec.error or ""]
+    for attempt in rec.attempts or []:
+        parts += [str(attempt.get("raw") or ""), str(attempt.get("error") or "")]
+    return "\n".join(parts).lower()
+
+
+def search_words(text: str) -> list[tuple[str | None, str]]:
+    """A search as (field or None, lower-case value) words: ``role:evaluator``, ``model:gpt``, ``prompt:1a2b``,
+    ``kind:propose``, ``branch:1``; other words (or a "quoted phrase") are looked for in a step's text."""
+    import shlex
+
+    try:
+        words = shlex.split(text)
+    except ValueError:  # an unclosed quote: the words as typed
+        words = text.split()
+    out: list[tuple[str | None, str]] = []
+    for word in words:
+        field, sep, value = word.partition(":")
+        if sep and field.lower() in SEARCH_FIELDS and value:
+            out.append((field.lower(), value.lower()))
+        else:
+            out.append((None, word.lower()))
+    return out
+
+
+def _word_matches(rec: Any, field: str | None, value: str) -> bool:
+    if field is None:
+        return value in step_text(rec)
+    if field == "prompt":
+        return any(value in f"{name}:{version}".lower() for name, version in (rec.prompt_versions or {}).items())
+    if field == "branch":
+        return value == str(rec.branch)
+    return value in str({"role": rec.role, "model": rec.model, "kind": rec.kind}[field] or "").lower()
+
+
+def filter_steps(records: list[Any], show: str, search: str) -> list[Any]:
+    """The steps of ``records`` that ``show`` (one of :data:`SHOW_CHOICES`) keeps and every word of ``search``
+    (:func:`search_words`) matches, oldest first."""
+    keep = {"errors": lambda r: bool(r.error), "a person's answers": lambda r: r.override is not None}.get(show)
+    if show == "verdict flips":
+        flips = verdict_flips(records)
+        keep = lambda r: int(r.index) in flips  # noqa: E731
+    words = search_words(search)
+    return [r for r in records if (keep is None or keep(r)) and all(_word_matches(r, f, v) for f, v in words)]
+
+
+def step_list_html(chain: list[Any], selected: int | None, rows: int = STEP_LIST_ROWS,
+                   found_of: int | None = None) -> str:
     """The step list of the chain shown: a window of ``rows`` rows around step #``selected`` (highlighted).
 
     Jump with the slider, "Go to step #" or J / K; the window says which rows of how many it shows.
+    found_of : the list holds the steps a filter found among this many of the session (every branch).
     """
     import html
 
     if not chain:
+        if found_of is not None:
+            return (f"<div style='font-size:0.8em;color:#666'>No step of the {found_of} in this session matches; "
+                    "change <b>Show steps</b> or <b>Search steps</b></div>")
         return ""
     pos = next((i for i, r in enumerate(chain) if r.index == selected), len(chain) - 1)
     start = max(0, min(pos - rows // 2, len(chain) - rows))
@@ -315,8 +397,13 @@ def step_list_html(chain: list[Any], selected: int | None, rows: int = STEP_LIST
         cells = "".join(f"<td style='padding:1px 3px;vertical-align:top'>{html.escape(c)}</td>"
                         for c in step_row_cells(rec))
         body.append(f"<tr style='{style}'>{cells}</tr>")
-    note = (f"<div style='font-size:0.8em;color:#666'>steps {start + 1}–{start + len(window)} of {len(chain)} on "
-            "this branch; jump with the slider, <b>Go to step #</b> or the J / K keys</div>")
+    if found_of is None:
+        where = (f"steps {start + 1}–{start + len(window)} of {len(chain)} on this branch; jump with the slider, "
+                 "<b>Go to step #</b> or the J / K keys")
+    else:
+        where = (f"{len(chain)} of the {found_of} steps of this session (every branch) match; rows "
+                 f"{start + 1}–{start + len(window)}; <b>Go to step #</b> shows one")
+    note = f"<div style='font-size:0.8em;color:#666'>{where}</div>"
     return ("<div class='vlmpose-step-list'><table style='border-collapse:collapse;font-size:0.75em;width:100%;"
             "table-layout:fixed;white-space:normal;overflow-wrap:anywhere'>"
             f"<colgroup>{cols}</colgroup><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table></div>"

@@ -20,7 +20,7 @@ from . import commands as cmd
 from . import engine_ops
 from .panels import Panels
 from .scene_view import SceneView
-from .state import EntryView, branch_tree_html, run_totals_markdown, step_list_html
+from .state import EntryView, branch_tree_html, filter_steps, run_totals_markdown, step_list_html
 
 HOTKEYS: tuple[tuple[str, str, str], ...] = (
     ("Step once", "S", "Run exactly one step"),
@@ -303,7 +303,7 @@ class Tab:
             current = int(engine.branch) if engine is not None else 0
             shown = self.shown_branch()
             p.set_branches(engine_ops.branches(engine), shown, current)
-            p.step_list.content = step_list_html(chain, self.selected if pos >= 0 else None)
+            p.step_list.content = self._step_list(chain, pos)
             self._refresh_tree(engine, shown, current)
             p.totals_md.content = run_totals_markdown(chain)
             p.plots.update(chain)
@@ -313,6 +313,15 @@ class Tab:
             self._refresh_pending()
             self._refresh_controls(chain)
             self.refresh_status()
+
+    def _step_list(self, chain: list[Any], pos: int) -> str:
+        """The step list: the chain shown, or the steps of the whole session this tab's filter finds."""
+        chosen = self.panels.step_filter()
+        selected = self.selected if pos >= 0 else None
+        if chosen is None or self.engine is None:
+            return step_list_html(chain, selected)
+        records = self.engine.records()
+        return step_list_html(filter_steps(records, *chosen), selected, found_of=len(records))
 
     def refresh_status(self, frame: int = 0) -> None:
         text = self.app.status_text(frame)

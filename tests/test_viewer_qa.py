@@ -92,7 +92,8 @@ def person_session(folder: Path, max_iterations: int = 2):
 
 
 def step_list(c: ViserTestClient) -> str:
-    return next((h for h in c.html_texts() if "<table" in h and "verdict / action" in h), "")
+    """The step list's HTML: its table, or the line saying no step matches the filter."""
+    return next((h for h in c.html_texts() if "verdict / action" in h or "No step of the" in h), "")
 
 
 def row(table: str, index: int) -> str:
@@ -216,6 +217,69 @@ def test_small_things_a_new_user_noticed(tmp_path):
         assert iterations == [1, 2]
         c.wait_for(lambda cl: uplot_x(cl, "Target: distance") == [1.0, 2.0], 10, "the pose plot over iterations 1-2")
         c.wait_for(lambda cl: uplot_x(cl, "Cumulative cost") == [1.0, 2.0], 10, "the cost plot over iterations 1-2")
+    finally:
+        c.close()
+        app.close()
+
+
+def filter_session(folder: Path):
+    """Steps: #0 #1 selection (heuristic), #2 an evaluation that fails, #3 its re-run on branch 1 ("No"),
+    #4 a proposal, #5 a person's action over it, #6 a person's "Yes" (a verdict flip)."""
+    from vlmpose_core import Agent, Engine
+    from vlmpose_core.engine.records import LoopConfig
+    from vlmpose_core.errors import VlmposeError
+    from vlmpose_core.scene.io import load_scene
+
+    class FlakyEvaluator(Agent):
+        name = "flaky-evaluator"
+        calls = 0
+
+        def respond(self, request):
+            FlakyEvaluator.calls += 1
+            if FlakyEvaluator.calls == 1:
+                raise VlmposeError("the evaluator said nothing useful")
+            return {"Faithfulness": "No", "Image number": 2, "Reasoning": "the handle still points right"}
+
+    engine = Engine.create(load_scene(KITCHEN), INSTRUCTION, session_dir=folder, scene_args={"scene": KITCHEN},
+                           agents={"evaluator": FlakyEvaluator()}, config=LoopConfig(views=2, size=64, max_iterations=3))
+    engine.step()
+    engine.step()
+    engine.step()  # fails
+    engine.continue_run()
+    engine.step()  # the evaluation again, on branch 1
+    engine.step()  # proposal
+    engine.step(answer={"Translation": [0.1, 0.0, 0.0], "Dominant rotation axis": "z", "Angle": 15, "Reasoning": ""})
+    engine.step(answer=YES)
+    return engine
+
+
+def test_step_filter_and_search_find_steps_of_every_branch(tmp_path):
+    engine = filter_session(tmp_path / "s")
+    records = engine.records()
+    assert [r.branch for r in records] == [0, 0, 0, 1, 1, 1, 1] and records[2].error
+    evaluator_version = records[3].prompt_versions["evaluator"]
+    engine.session.close()
+    app = start_app(tmp_path / "s", reopen=True)
+    c = ViserTestClient(app.url)
+    try:
+        c.wait_for(lambda cl: re_ids(step_list(cl)) == [0, 1, 3, 4, 5, 6], 30, "branch 1's steps")
+        for show, search, ids in (("errors", "", [2]), ("a person's answers", "", [5, 6]), ("verdict flips", "", [6]),
+                                  ("all steps", "role:evaluator", [2, 3, 6]),
+                                  ("all steps", "model:flaky", [2, 3]),
+                                  ("all steps", "said nothing", [2]),
+                                  ("all steps", '"handle still points"', [3]),
+                                  ("all steps", f"prompt:{evaluator_version[:8]}", [2, 3, 6]),
+                                  ("a person's answers", "kind:evaluate", [6]),
+                                  ("errors", "branch:1", [])):
+            c.set_value("Show steps", show)
+            c.set_value("Search steps", search)
+            c.wait_for(lambda cl: re_ids(step_list(cl)) == ids and (ids or "No step of the 7" in step_list(cl)), 10,
+                       f"{show} / {search!r}: {ids} (shows {step_list(c)[-300:]})")
+        c.set_value("Search steps", "")
+        c.set_value("Show steps", "errors")
+        c.wait_for(lambda cl: "1 of the 7 steps of this session" in step_list(cl), 10, "how many match")
+        c.set_value("Show steps", "all steps")
+        c.wait_for(lambda cl: re_ids(step_list(cl)) == [0, 1, 3, 4, 5, 6], 10, "the branch again")
     finally:
         c.close()
         app.close()
