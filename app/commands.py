@@ -164,5 +164,18 @@ class ExportResult(Command):
         return engine_ops.export_result(app, engine, client_id=self.client_id)
 
 
-NEEDS_SELECTION = (Rewind, Rerun)
+@dataclass(frozen=True)
+class AddNote(Command):
+    """A person's note on step ``index`` (None: no step selected): a comment and/or a score."""
+
+    index: int | None
+    text: str
+    score: int | None = None
+    label: ClassVar[str] = "add_note"
+
+    def run(self, app: Any, engine: Any) -> list:
+        return engine_ops.add_note(app, engine, index=self.index, text=self.text, score=self.score)
+
+
+NEEDS_SELECTION = (Rewind, Rerun, AddNote)
 """Commands that act on the selected step (refused with a note when none is selected)."""

@@ -515,6 +515,20 @@ def rename_object(app, engine, *, old: str, new: str) -> list:
                         "error": False})]
 
 
+def add_note(app, engine, *, index: int, text: str, score: int | None) -> list:
+    """Record a person's note on step #index (the step list and the exported recording show it)."""
+    engine.add_note(index, text, score)
+    return [("timeline", None), ("notice", {"title": "Note added", "body": f"on step #{index}", "error": False})]
+
+
+def notes_by_step(engine) -> dict[int, list]:
+    """Step id -> the notes on it (``events.NoteEvent``), oldest first."""
+    notes: dict[int, list] = {}
+    for note in engine.notes:
+        notes.setdefault(int(note.step), []).append(note)
+    return notes
+
+
 def export_glb(app, engine, *, client_id: Any = None) -> list:
     """Write ``final_scene.glb`` in the session folder and send it to the tab as a download."""
     from vlmpose_core.scene.io import save_scene_glb

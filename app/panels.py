@@ -17,6 +17,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from vlmpose_core.engine.events import NOTE_SCORES
 from vlmpose_core.engine.records import LOOP_BOUNDS
 from vlmpose_core.engine.vocab import PRESETS
 
@@ -26,6 +27,8 @@ from .plots import PlotsPanel
 from .state import MODEL_PRESETS, ROLE_CHOICES, SHOW_CHOICES, TEMPLATE_CHOICES, EntryView
 from .state import wrapped_text
 
+NOTE_SCORE_CHOICES = ("no score", *(str(n) for n in range(NOTE_SCORES[0], NOTE_SCORES[1] + 1)))
+"""The note's Score dropdown: none, or a whole number of ``events.NOTE_SCORES``."""
 SUPPORT_VIEW_MAX_PX = 512
 THUMB_MAX_PX = 160
 MAX_THUMBS = 12
@@ -90,6 +93,13 @@ class Panels:
                                              format="jpeg", visible=False) for k in range(MAX_THUMBS)]
             self.rewind = gui.add_button("Redo from this step", hint="Go back to just before the selected step "
                                          "and continue from there as a new branch (the old branch stays)")
+            with gui.add_folder("Note on this step", expand_by_default=False):
+                self.note_text = gui.add_text("Note", "", multiline=True,
+                                              hint="your comment on the selected step (kept in the session)")
+                self.note_score = gui.add_dropdown("Score", NOTE_SCORE_CHOICES, initial_value=NOTE_SCORE_CHOICES[0],
+                                                   hint="1: the step got it wrong … 5: right")
+                self.add_note = gui.add_button("Add note", hint="Keep the note (and score) with the selected step: "
+                                               "the step list, the search and the exported recording show it")
             self.link_md = gui.add_markdown("")
         self._timeline_marks: tuple[tuple[int, str], ...] | None = None
         self._on_timeline_move = self._in_order(lambda value: self.c.select_nearest(int(value)))
@@ -100,6 +110,9 @@ class Panels:
         self.branch.on_update(self._in_order(lambda value: self.c.view_branch(int(value))))
         self.checkout.on_click(lambda _e: self.c.post(cmd.SwitchBranch(int(self.branch.value))))
         self.rewind.on_click(lambda _e: self.c.post(cmd.Rewind(self.c.selected)))
+        self.add_note.on_click(lambda _e: self.c.post(cmd.AddNote(
+            self.c.selected, self.note_text.value, None if self.note_score.value == NOTE_SCORE_CHOICES[0]
+            else int(self.note_score.value))))
 
         with tabs.add_tab("Plots"):
             gui.add_markdown("Per iteration, for the branch shown in the Timeline tab.")
@@ -294,7 +307,8 @@ class Panels:
         """Disable every control that would change the session (another process writes it)."""
         for handle in (self.step, self.run, self.pause, self.stop, self.reset, self.rewind, self.rerun,
                        self.checkout, self.apply_override, self.apply_verdict, self.send_answer, self.use_template,
-                       self.reset_template, self.rename, self.apply_model, self.export_result, self.export_glb):
+                       self.reset_template, self.rename, self.apply_model, self.export_result, self.export_glb,
+                       self.add_note):
             handle.disabled = True
 
     def show_config(self, config: Any) -> None:

@@ -69,14 +69,16 @@ def client_page(server: Any) -> bytes:
     return page
 
 
-def step_label(rec: Any) -> str:
-    """One line naming step ``rec`` and what it decided: ``#7 Apply action (iteration 2): ...``."""
-    from .state import KIND_TITLES, answer_text, answered_by_text
+def step_label(rec: Any, notes: Sequence[Any] = ()) -> str:
+    """One line naming step ``rec``, what it decided and the people's ``notes`` on it:
+    ``#7 Apply action (iteration 2): ... — note: score 4/5 · ...``."""
+    from .state import KIND_TITLES, answer_text, answered_by_text, notes_line
 
     title = KIND_TITLES.get(rec.kind, rec.kind)
     it = f" (iteration {rec.iteration})" if rec.iteration else ""
     what = " ".join(t for t in (answer_text(rec), answered_by_text(rec)) if t)
-    return f"#{rec.index} {title}{it}: {what}"
+    noted = f" — {notes_line(list(notes))}" if notes else ""
+    return f"#{rec.index} {title}{it}: {what}{noted}"
 
 
 def target_pose(rec: Any) -> np.ndarray | None:
@@ -106,11 +108,13 @@ def _record(server: Any, engine: Any, chain: Sequence[Any], seconds_per_step: fl
     from .scene_view import SceneView
 
     view = SceneView(server.scene, engine.scene)
+    notes = engine_ops.notes_by_step(engine)
     target = engine.target
     view.set_target(target, engine.axis_length)
     box = engine.scene.aabb()
     above = box.mean(axis=0) + engine.scene.frame.up_vec * 0.45 * float(np.linalg.norm(box[1] - box[0]))
-    label = server.scene.add_label("/vlmpose_step", step_label(chain[0]), position=tuple(float(x) for x in above))
+    label = server.scene.add_label("/vlmpose_step", step_label(chain[0], notes.get(int(chain[0].index), ())),
+                                   position=tuple(float(x) for x in above))
     recorder = server.get_scene_serializer()
     position, look_at = view.initial_camera()  # the live viewer's default view, where the player starts
     server.initial_camera.position, server.initial_camera.look_at = position, look_at
@@ -121,7 +125,7 @@ def _record(server: Any, engine: Any, chain: Sequence[Any], seconds_per_step: fl
         if (ghost := engine_ops.proposal_ghost(rec, lambda r: engine_ops.candidate_pose(engine, r))) is not None:
             ghosts.append(ghost)
             view.set_ghosts(ghosts)
-        label.text = step_label(rec)
+        label.text = step_label(rec, notes.get(int(rec.index), ()))
         recorder.insert_sleep(seconds_per_step)
     return recorder.serialize()
 

@@ -7,7 +7,7 @@ images it refers to (read from the session's ``images/`` folder) and display tex
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -40,12 +40,14 @@ class EntryView:
     axis_length : L in metres (None before target selection)
     source : what identifies these images (session folder, step id), for the page's shrunk-image cache;
         None: not cached
+    notes : the people's notes on this step (``events.NoteEvent``), oldest first
     """
 
     record: Any
     images: list[np.ndarray] = field(default_factory=list)
     axis_length: float | None = None
     source: tuple | None = None
+    notes: list[Any] = field(default_factory=list)
 
     def image_key(self, k: int) -> tuple | None:
         """What identifies image ``k`` (0-based) in the shrunk-image cache (None: not cached)."""
@@ -144,6 +146,8 @@ class EntryView:
             said = summary(rec.model_answer) if rec.model_answer is not None else summary(rec.override.replaced)
             lines.append(f"**Overridden** by {rec.override.by} (replaced: `{said}`)")
         lines.append(self.cost_line())
+        for note in self.notes:
+            lines.append(f"**Note** by {markdown_safe(note.by)}: {markdown_safe(note_text(note))}")
         return "\n\n".join(lines)
 
 
@@ -266,6 +270,19 @@ def answer_text(rec: Any) -> str:
     return summary(ans)
 
 
+def note_text(note: Any) -> str:
+    """One note as read in the list: 'score 4/5 · the comment'."""
+    from vlmpose_core.engine.events import NOTE_SCORES
+
+    score = f"score {note.score}/{NOTE_SCORES[1]}" if note.score is not None else ""
+    return " · ".join(t for t in (score, " ".join(note.text.split())) if t)
+
+
+def notes_line(notes: list[Any]) -> str:
+    """The notes of a step on one line: 'note: …; note: …' ('' without notes)."""
+    return "; ".join(f"note: {note_text(n)}" for n in notes)
+
+
 def answered_by_text(rec: Any) -> str:
     """'' for a model's answer, '(answered by person)' for a person's turn, '(overridden by person)' for a
     person's answer that replaced the model's (or the proposer's action)."""
@@ -276,10 +293,12 @@ def answered_by_text(rec: Any) -> str:
     return f"(overridden by {rec.override.by})"
 
 
-def step_row_cells(rec: Any) -> list[str]:
-    """One step as the step list's cells (see :data:`STEP_LIST_HEADER`), each in full."""
+def step_row_cells(rec: Any, notes: list[Any] = ()) -> list[str]:
+    """One step as the step list's cells (see :data:`STEP_LIST_HEADER`), each in full; ``notes``: its notes."""
     use = rec.usage()
     what = " ".join(t for t in (answer_text(rec), answered_by_text(rec)) if t)
+    if notes:
+        what += " — " + notes_line(list(notes))
     where = f"it {rec.iteration} · br {rec.branch}" if rec.iteration else f"br {rec.branch}"
     if use["seconds"] is None:
         usage = f"no model call · step {rec.seconds:.2f} s"
@@ -295,9 +314,10 @@ STEP_LIST_WIDTHS = ("9%", "17%", "36%", "16%", "22%")
 """Column widths: the table takes the panel's width and its cells wrap (nothing is cut, nothing scrolls)."""
 
 
-SHOW_CHOICES: tuple[str, ...] = ("all steps", "errors", "a person's answers", "verdict flips")
+SHOW_CHOICES: tuple[str, ...] = ("all steps", "errors", "a person's answers", "verdict flips", "with a note")
 """The step list's "Show steps" choices: every step of the branch shown, or the steps of every branch that
-failed, that a person answered or overrode, or whose verdict differs from the evaluation before it."""
+failed, that a person answered or overrode, whose verdict differs from the evaluation before it, or that
+a person wrote a note on."""
 SEARCH_FIELDS = ("role", "model", "prompt", "kind", "branch")
 """``field:value`` words of the step search; other words are looked for in a step's text."""
 
@@ -322,11 +342,11 @@ def verdict_flips(records: list[Any]) -> set[int]:
     return flips
 
 
-def step_text(rec: Any) -> str:
+def step_text(rec: Any, notes: list[Any] = ()) -> str:
     """Everything a search's plain words are looked for in: kind, role, model, the answer and its reasoning,
-    who answered, every call's raw text and problem, the error (lower case)."""
+    who answered, every call's raw text and problem, the error, the notes (lower case)."""
     parts = [rec.kind, rec.role or "", rec.model or "", answer_text(rec), answered_by_text(rec),
-             getattr(rec.answer, "reasoning", "") or "", rec.raw or "", rec.error or ""]
+             getattr(rec.answer, "reasoning", "") or "", rec.raw or "", rec.error or "", notes_line(list(notes))]
     for attempt in rec.attempts or []:
         parts += [str(attempt.get("raw") or ""), str(attempt.get("error") or "")]
     return "\n".join(parts).lower()
@@ -351,9 +371,9 @@ def search_words(text: str) -> list[tuple[str | None, str]]:
     return out
 
 
-def _word_matches(rec: Any, field: str | None, value: str) -> bool:
+def _word_matches(rec: Any, field: str | None, value: str, notes: list[Any]) -> bool:
     if field is None:
-        return value in step_text(rec)
+        return value in step_text(rec, notes)
     if field == "prompt":
         return any(value in f"{name}:{version}".lower() for name, version in (rec.prompt_versions or {}).items())
     if field == "branch":
@@ -361,24 +381,29 @@ def _word_matches(rec: Any, field: str | None, value: str) -> bool:
     return value in str({"role": rec.role, "model": rec.model, "kind": rec.kind}[field] or "").lower()
 
 
-def filter_steps(records: list[Any], show: str, search: str) -> list[Any]:
+def filter_steps(records: list[Any], show: str, search: str, notes: Mapping[int, list] | None = None) -> list[Any]:
     """The steps of ``records`` that ``show`` (one of :data:`SHOW_CHOICES`) keeps and every word of ``search``
-    (:func:`search_words`) matches, oldest first."""
-    keep = {"errors": lambda r: bool(r.error), "a person's answers": lambda r: r.override is not None}.get(show)
+    (:func:`search_words`) matches, oldest first; ``notes``: step id -> its notes."""
+    notes = notes or {}
+    keep = {"errors": lambda r: bool(r.error), "a person's answers": lambda r: r.override is not None,
+            "with a note": lambda r: bool(notes.get(int(r.index)))}.get(show)
     if show == "verdict flips":
         flips = verdict_flips(records)
         keep = lambda r: int(r.index) in flips  # noqa: E731
     words = search_words(search)
-    return [r for r in records if (keep is None or keep(r)) and all(_word_matches(r, f, v) for f, v in words)]
+    return [r for r in records if (keep is None or keep(r))
+            and all(_word_matches(r, f, v, notes.get(int(r.index), [])) for f, v in words)]
 
 
 def step_list_html(chain: list[Any], selected: int | None, rows: int = STEP_LIST_ROWS,
-                   found_of: int | None = None) -> str:
+                   found_of: int | None = None, notes: Mapping[int, list] | None = None) -> str:
     """The step list of the chain shown: a window of ``rows`` rows around step #``selected`` (highlighted).
 
     Jump with the slider, "Go to step #" or J / K; the window says which rows of how many it shows.
     found_of : the list holds the steps a filter found among this many of the session (every branch).
+    notes : step id -> the notes on it (shown in its row).
     """
+    notes = notes or {}
     import html
 
     if not chain:
@@ -395,7 +420,7 @@ def step_list_html(chain: list[Any], selected: int | None, rows: int = STEP_LIST
     for rec in window:
         style = "background:#ffe8a8;font-weight:600" if rec.index == selected else ""
         cells = "".join(f"<td style='padding:1px 3px;vertical-align:top'>{html.escape(c)}</td>"
-                        for c in step_row_cells(rec))
+                        for c in step_row_cells(rec, notes.get(int(rec.index), ())))
         body.append(f"<tr style='{style}'>{cells}</tr>")
     if found_of is None:
         where = (f"steps {start + 1}–{start + len(window)} of {len(chain)} on this branch; jump with the slider, "

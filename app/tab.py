@@ -273,7 +273,9 @@ class Tab:
     # ---- refresh from the engine --------------------------------------------------------
     def on_event(self, kind: str, data: Any) -> None:
         """Tab-only reactions to an engine event (the rest is :meth:`refresh`)."""
-        if kind == "succeeded" and data["origin"] is self and data["label"] in FOLLOW_LABELS:
+        if kind == "succeeded" and data["origin"] is self and data["label"] == cmd.AddNote.label:
+            self.panels.note_text.value = ""  # the note is in the list now; the box is ready for the next
+        elif kind == "succeeded" and data["origin"] is self and data["label"] in FOLLOW_LABELS:
             if self._moves == self._moves_at_post:  # a step or branch chosen since the command stays chosen
                 self._follow_run()  # a failed command leaves the selection where it was
         elif kind == "template" and data[0] is self:
@@ -318,10 +320,11 @@ class Tab:
         """The step list: the chain shown, or the steps of the whole session this tab's filter finds."""
         chosen = self.panels.step_filter()
         selected = self.selected if pos >= 0 else None
+        notes = engine_ops.notes_by_step(self.engine) if self.engine is not None else {}
         if chosen is None or self.engine is None:
-            return step_list_html(chain, selected)
+            return step_list_html(chain, selected, notes=notes)
         records = self.engine.records()
-        return step_list_html(filter_steps(records, *chosen), selected, found_of=len(records))
+        return step_list_html(filter_steps(records, *chosen, notes=notes), selected, found_of=len(records), notes=notes)
 
     def refresh_status(self, frame: int = 0) -> None:
         text = self.app.status_text(frame)
@@ -387,7 +390,8 @@ class Tab:
         rec = chain[pos]
         L = engine_ops.axis_length(engine)
         images_key = (str(engine.session_dir), int(rec.index))
-        entry = EntryView(rec, self.app.images(rec), L, source=images_key)
+        entry = EntryView(rec, self.app.images(rec), L, source=images_key,
+                          notes=engine_ops.notes_by_step(engine).get(int(rec.index), []))
         p.show_entry(entry, images=images_key != self._images_key)
         self._images_key = images_key
         target = rec.target or view.target

@@ -283,3 +283,40 @@ def test_step_filter_and_search_find_steps_of_every_branch(tmp_path):
     finally:
         c.close()
         app.close()
+
+
+def test_a_note_on_a_step_is_shown_kept_and_found(tmp_path):
+    """A note typed in the page is in the step's row and its details, is kept in steps.jsonl, shows again in
+    a reopened viewer, and Show steps "with a note" and Search steps find it."""
+    person_session(tmp_path / "s").session.close()
+    app = start_app(tmp_path / "s", reopen=True)
+    c = ViserTestClient(app.url)
+    try:
+        c.wait_for(lambda cl: row(step_list(cl), 4), 30, "the step list")
+        c.set_value("Go to step #", 2)
+        c.wait_for(lambda cl: any(md.startswith("### #2 Evaluation") for md in cl.markdown_texts()), 10, "#2")
+        c.set_value("Note", "the verdict ignores the handle")
+        c.set_value("Score", "2")
+        c.click("Add note")
+        c.wait_for(lambda cl: "note: score 2/5 · the verdict ignores the handle" in row(step_list(cl), 2), 10,
+                   "the note in the row")
+        assert any("**Note** by person: score 2/5 · the verdict ignores the handle" in md for md in c.markdown_texts())
+        c.wait_for(lambda cl: cl.value("Note") == "", 10, "the note box emptied")
+    finally:
+        c.close()
+        app.close()
+    notes = [json.loads(x) for x in (tmp_path / "s" / "steps.jsonl").read_text().splitlines()
+             if json.loads(x)["event"] == "note"]
+    assert [(n["step"], n["score"], n["text"]) for n in notes] == [(2, 2, "the verdict ignores the handle")]
+    app = start_app(tmp_path / "s", reopen=True)
+    c = ViserTestClient(app.url)
+    try:
+        c.wait_for(lambda cl: "the verdict ignores the handle" in row(step_list(cl), 2), 30, "the note after a reopen")
+        c.set_value("Show steps", "with a note")
+        c.wait_for(lambda cl: re_ids(step_list(cl)) == [2], 10, "the steps with a note")
+        c.set_value("Show steps", "all steps")
+        c.set_value("Search steps", "ignores the handle")
+        c.wait_for(lambda cl: re_ids(step_list(cl)) == [2], 10, "the note found by its words")
+    finally:
+        c.close()
+        app.close()

@@ -91,6 +91,28 @@ class EngineCommands:
         self._record(ev.SetTemplateEvent(name=name, text=text))
 
     @locked
+    def add_note(self, step: int, text: str = "", score: int | None = None, *, by: str = "person") -> ev.NoteEvent:
+        """Record a person's note on step ``step``: a comment and/or a score (``events.NOTE_SCORES``); the note.
+
+        Allowed at any time (a note changes nothing of the run); an empty note, an unknown step, a score out
+        of range or a comment over ``events.NOTE_TEXT_CHARS`` characters is refused in one line."""
+        import time
+
+        text = str(text or "").strip()
+        if not 0 <= int(step) < len(self.steps):
+            raise VlmposeError(f"there is no step {step} to note; steps are 0 to {len(self.steps) - 1}")
+        if not text and score is None:
+            raise VlmposeError("a note needs a comment or a score")
+        low, high = ev.NOTE_SCORES
+        if score is not None and (isinstance(score, bool) or not isinstance(score, int) or not low <= score <= high):
+            raise VlmposeError(f"a note's score is a whole number from {low} to {high}, got {score!r}")
+        if len(text) > ev.NOTE_TEXT_CHARS:
+            raise VlmposeError(f"a note holds at most {ev.NOTE_TEXT_CHARS} characters, got {len(text)}; shorten it")
+        note = ev.NoteEvent(step=int(step), text=text, score=score, by=str(by)[:80], at=time.time())
+        self._record(note)
+        return note
+
+    @locked
     def set_config(self, **changes: Any) -> None:
         """Change LoopConfig fields between steps (e.g. ``max_iterations=8``); recorded."""
         unknown = sorted(set(changes) - set(self.config.to_json()))

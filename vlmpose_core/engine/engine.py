@@ -185,6 +185,12 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         empty for sessions written before texts were kept)."""
         return dict(self._log_state.template_texts)
 
+    @property
+    def notes(self) -> list[Any]:
+        """The people's notes on steps (``events.NoteEvent``: ``step``, ``text``, ``score``, ``by``, ``at``),
+        oldest first; :meth:`add_note` writes one."""
+        return list(self._log_state.notes)
+
     def _record(self, *events) -> None:
         """Write ``events`` to the session, then apply them: every change of the recorded state goes here.
 

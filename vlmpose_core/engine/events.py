@@ -157,6 +157,24 @@ class TemplateTextEvent(_Event):
     text: str
 
 
+NOTE_TEXT_CHARS = 4000
+"""Longest comment a note may hold (characters)."""
+NOTE_SCORES = (1, 5)
+"""Lowest and highest score a note may give a step (1: wrong, 5: right)."""
+
+
+class NoteEvent(_Event):
+    """A person's note on step ``step``: a comment (``text``) and/or a ``score`` (:data:`NOTE_SCORES`), by ``by``
+    at ``at`` (seconds since the epoch). A note only annotates: the run's state does not change."""
+
+    event: Literal["note"] = "note"
+    step: int
+    text: str = Field(default="", max_length=NOTE_TEXT_CHARS)
+    score: int | None = Field(default=None, ge=NOTE_SCORES[0], le=NOTE_SCORES[1])
+    by: str = Field(default="person", max_length=80)
+    at: float = 0.0
+
+
 class ConfigEvent(_Event):
     """LoopConfig fields changed between steps."""
 
@@ -174,12 +192,13 @@ class RenameEvent(_Event):
 
 Event = Annotated[Union[StepEvent, OverrideEvent, BranchEvent, CheckoutEvent, StopEvent, ResumeEvent,
                         AbandonedEvent, SetAgentEvent, SetTemplateEvent, StepTemplatesEvent, ConfigEvent,
-                        RenameEvent, TemplateTextEvent], Field(discriminator="event")]
+                        RenameEvent, TemplateTextEvent, NoteEvent], Field(discriminator="event")]
 """Any session event."""
 EVENT_TYPES: dict[str, type[_Event]] = {
     cls.model_fields["event"].default: cls
     for cls in (StepEvent, OverrideEvent, BranchEvent, CheckoutEvent, StopEvent, ResumeEvent, AbandonedEvent,
-                SetAgentEvent, SetTemplateEvent, StepTemplatesEvent, ConfigEvent, RenameEvent, TemplateTextEvent)}
+                SetAgentEvent, SetTemplateEvent, StepTemplatesEvent, ConfigEvent, RenameEvent, TemplateTextEvent,
+                NoteEvent)}
 """Event tag -> its model (the list ARCHITECTURE.md documents; a test keeps them equal)."""
 _ADAPTER: TypeAdapter = TypeAdapter(Event)
 
@@ -226,6 +245,7 @@ class LogState:
     at the start (current names).  abandoned : records of abandoned steps.
     template_texts : template version -> its text, for the versions steps of this session used
     (sessions written before texts were kept have none).
+    notes : the people's notes on steps (:class:`NoteEvent`), oldest first (none in older sessions).
     """
 
     models: dict[str, ModelSpec]
@@ -242,6 +262,7 @@ class LogState:
     renames: dict[str, str] = field(default_factory=dict)
     abandoned: list[Any] = field(default_factory=list)
     template_texts: dict[str, str] = field(default_factory=dict)
+    notes: list[NoteEvent] = field(default_factory=list)
 
     @property
     def position(self) -> tuple[int, int | None]:
@@ -356,10 +377,16 @@ def _template_text(state: LogState, ev: TemplateTextEvent) -> None:
     state.template_texts.setdefault(ev.version, ev.text)  # once per session; a repeat changes nothing
 
 
+def _note(state: LogState, ev: NoteEvent) -> None:
+    if not 0 <= ev.step < len(state.steps):
+        raise EventError(f"a note names step {ev.step}, which does not exist")
+    state.notes.append(ev)
+
+
 _HANDLERS = {StepEvent: _step, OverrideEvent: _override, BranchEvent: _branch, CheckoutEvent: _checkout,
              StopEvent: _stop, ResumeEvent: _resume, AbandonedEvent: _abandoned, SetAgentEvent: _set_agent,
              SetTemplateEvent: _set_template, StepTemplatesEvent: _step_templates, ConfigEvent: _config,
-             RenameEvent: _rename, TemplateTextEvent: _template_text}
+             RenameEvent: _rename, TemplateTextEvent: _template_text, NoteEvent: _note}
 
 
 def legacy_rename_events(renames: Mapping[str, str]) -> list[RenameEvent]:
