@@ -148,11 +148,12 @@ def _export_recording(args: argparse.Namespace) -> int:
             from vlmpose_core.cli.scene_args import scene_from_args
 
             scene = scene_from_args(args)
-        out = export_recording(args.session, args.export_recording, scene=scene)
+        out, steps, branches = export_recording(args.session, args.export_recording, scene=scene)
     except (VlmposeError, OSError) as exc:
         _say_error(exc)
         return 1
-    print(f"vlmpose-viewer: recording written to {out}", flush=True)
+    print(f"vlmpose-viewer: recording written to {out} (every branch: {steps} steps on {branches} "
+          f"branch{'es' if branches != 1 else ''})", flush=True)
     print(f"  serve it: python -m http.server 8000 --bind 127.0.0.1 --directory {out}", flush=True)
     print("  then open http://127.0.0.1:8000/ (any browser; vlmpose is not needed)", flush=True)
     return 0

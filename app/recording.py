@@ -4,7 +4,7 @@
 
     OUT/index.html       a one-line page that opens the player on the recording
     OUT/viser.html       viser's own web client, as a viser server serves it (unchanged)
-    OUT/recording.viser  the 3D scene and one frame per step of the current branch
+    OUT/recording.viser  the 3D scene and one frame per step of every branch
     OUT/README.txt       how to serve it
 
 Serve it with ``python -m http.server --bind 127.0.0.1 --directory OUT`` and open
@@ -12,9 +12,10 @@ Serve it with ``python -m http.server --bind 127.0.0.1 --directory OUT`` and ope
 how viser's client plays a file; the client fetches it, so ``file://`` does not work).
 
 The recording is viser's scene serializer fed by the viewer's own :class:`SceneView` on a
-private loopback server: step k of the chain is shown from ``k * seconds_per_step`` seconds on
+private loopback server: the k-th step shown is drawn from ``k * seconds_per_step`` seconds on
 (the target at the step's pose, the ghosts of the proposals so far, and a label with the step's
-id, kind and answer), so the player's time slider is the timeline.
+id, kind, answer and notes), so the player's time slider is the timeline. Branch 0 comes first, then
+each later branch from its fork (its label names the branch), so every recorded step is in it once.
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ _INDEX_HTML = """<!doctype html>
 </head><body><p>Opening the <a href="{client}?playbackPath={recording}">recording</a>...</p></body></html>
 """
 
-_README = """vlmpose session recording ({steps} steps of session {session}).
+_README = """vlmpose session recording of session {session}: every branch ({branches}), {steps} steps in all.
 
 Serve this folder and open it in a browser (no vlmpose needed; viser's player is viser.html).
 From inside this folder:
@@ -51,7 +52,8 @@ From inside this folder:
     python -m http.server 8000 --bind 127.0.0.1
     then open http://127.0.0.1:8000/
 
-The time slider at the bottom walks through the steps ({seconds:g} s of player time each).
+The time slider at the bottom walks through the steps ({seconds:g} s of player time each): branch 0
+first, then each later branch from the step it continues after.
 """
 
 def client_page(server: Any) -> bytes:
@@ -87,24 +89,41 @@ def target_pose(rec: Any) -> np.ndarray | None:
     return None if pose is None else np.asarray(pose, dtype=float)
 
 
-def record_chain(engine: Any, *, seconds_per_step: float = SECONDS_PER_STEP) -> tuple[bytes, int, bytes]:
-    """The ``.viser`` bytes of the engine's current chain, how many steps it holds, and the web client
-    page that plays it (:func:`client_page`)."""
+def branch_segments(engine: Any) -> list[tuple[int, list[Any], list[Any]]]:
+    """Every branch of the session as ``(branch, steps before its fork, its own steps)``, by branch id: each
+    recorded step (abandoned ones aside) is in exactly one segment, after the steps it continues from."""
+    heads = engine.branch_heads()
+    segments = []
+    for branch in sorted(heads):
+        chain = engine.chain(head=heads[branch])
+        own = [rec for rec in chain if int(rec.branch) == branch]
+        if own:
+            segments.append((branch, [rec for rec in chain if int(rec.branch) != branch], own))
+    return segments
+
+
+def record_session(engine: Any, *, seconds_per_step: float = SECONDS_PER_STEP) -> tuple[bytes, int, int, bytes]:
+    """The ``.viser`` bytes of every branch of the session, how many steps and branches it holds, and the web
+    client page that plays it (:func:`client_page`)."""
     import viser
 
-    chain = engine.chain()
-    if not chain:
+    segments = branch_segments(engine)
+    if not segments:
         raise VlmposeError(f"session {engine.session_dir} has no steps yet; run a step, then export it")
     with contextlib.redirect_stdout(io.StringIO()):  # viser's banner names a server nobody should open
         server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
         try:
-            return _record(server, engine, chain, seconds_per_step), len(chain), client_page(server)
+            data = _record(server, engine, segments, seconds_per_step)
+            return data, sum(len(own) for _, _, own in segments), len(segments), client_page(server)
         finally:
             server.stop()
 
 
-def _record(server: Any, engine: Any, chain: Sequence[Any], seconds_per_step: float) -> bytes:
-    """Draw each step of ``chain`` on ``server``'s scene while its serializer records; the file's bytes."""
+def _record(server: Any, engine: Any, segments: Sequence[tuple[int, list, list]], seconds_per_step: float) -> bytes:
+    """Draw each step of each branch segment on ``server``'s scene while its serializer records; the file's bytes.
+
+    A branch starts from its fork: the target where the step it continues after left it, with the ghosts of
+    the proposals before the fork; with several branches each label says which branch it is on."""
     from .scene_view import SceneView
 
     view = SceneView(server.scene, engine.scene)
@@ -113,26 +132,37 @@ def _record(server: Any, engine: Any, chain: Sequence[Any], seconds_per_step: fl
     view.set_target(target, engine.axis_length)
     box = engine.scene.aabb()
     above = box.mean(axis=0) + engine.scene.frame.up_vec * 0.45 * float(np.linalg.norm(box[1] - box[0]))
-    label = server.scene.add_label("/vlmpose_step", step_label(chain[0], notes.get(int(chain[0].index), ())),
+    several = len(segments) > 1
+
+    def text(branch: int, rec: Any) -> str:
+        label = step_label(rec, notes.get(int(rec.index), ()))
+        return f"branch {branch} · {label}" if several else label
+
+    first_branch, _, first_own = segments[0]
+    label = server.scene.add_label("/vlmpose_step", text(first_branch, first_own[0]),
                                    position=tuple(float(x) for x in above))
     recorder = server.get_scene_serializer()
     position, look_at = view.initial_camera()  # the live viewer's default view, where the player starts
     server.initial_camera.position, server.initial_camera.look_at = position, look_at
-    ghosts: list[tuple[int, np.ndarray]] = []  # those of the proposals so far
-    for rec in chain:
-        pose = target_pose(rec)
-        view.set_poses({target: pose} if target and pose is not None else {})
-        if (ghost := engine_ops.proposal_ghost(rec, lambda r: engine_ops.candidate_pose(engine, r))) is not None:
-            ghosts.append(ghost)
-            view.set_ghosts(ghosts)
-        label.text = step_label(rec, notes.get(int(rec.index), ()))
-        recorder.insert_sleep(seconds_per_step)
+    ghost_of = lambda r: engine_ops.proposal_ghost(r, lambda q: engine_ops.candidate_pose(engine, q))  # noqa: E731
+    for branch, before, own in segments:
+        ghosts = [g for r in before if (g := ghost_of(r)) is not None]  # those of the proposals so far
+        view.set_ghosts(ghosts)
+        for rec in own:
+            pose = target_pose(rec)
+            view.set_poses({target: pose} if target and pose is not None else {})
+            if (ghost := ghost_of(rec)) is not None:
+                ghosts.append(ghost)
+                view.set_ghosts(ghosts)
+            label.text = text(branch, rec)
+            recorder.insert_sleep(seconds_per_step)
     return recorder.serialize()
 
 
 def export_recording(session_dir: str | Path, out_dir: str | Path, *, scene: Any = None,
-                     seconds_per_step: float = SECONDS_PER_STEP) -> Path:
-    """Write the static recording folder of a session (see the module docstring); returns ``out_dir``.
+                     seconds_per_step: float = SECONDS_PER_STEP) -> tuple[Path, int, int]:
+    """Write the static recording folder of a session (see the module docstring); returns ``out_dir`` and how
+    many steps and branches the recording holds.
 
     scene : the loaded scene (default: loaded as the session records it). ``out_dir`` must be
     new or empty, so nothing is overwritten.
@@ -147,7 +177,7 @@ def export_recording(session_dir: str | Path, out_dir: str | Path, *, scene: Any
         raise VlmposeError(f"{out} already exists and is not an empty folder; choose a new --export-recording folder")
     engine = Engine.open(session_dir, scene=scene)
     try:
-        data, steps, client = record_chain(engine, seconds_per_step=seconds_per_step)
+        data, steps, branches, client = record_session(engine, seconds_per_step=seconds_per_step)
     finally:
         engine.close()
     try:
@@ -156,11 +186,11 @@ def export_recording(session_dir: str | Path, out_dir: str | Path, *, scene: Any
         (out / RECORDING_FILE).write_bytes(data)
         (out / "index.html").write_text(_INDEX_HTML.format(client=CLIENT_FILE, recording=RECORDING_FILE),
                                         encoding="utf-8")
-        (out / "README.txt").write_text(_README.format(steps=steps, session=session_dir.name,
+        (out / "README.txt").write_text(_README.format(steps=steps, session=session_dir.name, branches=branches,
                                                        seconds=seconds_per_step), encoding="utf-8")
     except OSError as exc:
         raise VlmposeError(f"cannot write the recording to {out}: {exc.strerror or exc}") from None
-    return out
+    return out, steps, branches
 
 
 def _free_port() -> int:

@@ -36,3 +36,15 @@ def test_the_recording_shows_the_notes_on_each_step(tmp_path, capsys):
     assert len(labels) == 5
     assert labels[2].startswith("#2 ") and labels[2].endswith("— note: score 2/5 · the verdict ignores the handle")
     assert all("note:" not in label for k, label in enumerate(labels) if k != 2)
+
+
+def test_the_recording_holds_every_branch_and_says_so(tmp_path, capsys):
+    """A session of two branches (a failed evaluation, run again on branch 1): all 7 steps are in the recording,
+    each once, each label naming its branch; the command and README.txt say it holds every branch."""
+    filter_session(tmp_path / "s").close()
+    labels, printed = export(tmp_path / "s", tmp_path / "out", capsys)
+    assert [label.split(" · ", 1)[1].split(" ", 1)[0] for label in labels] == [f"#{i}" for i in range(7)], labels
+    assert [label.split(" · ", 1)[0] for label in labels] == ["branch 0"] * 3 + ["branch 1"] * 4
+    assert "error: the evaluator said nothing useful" in labels[2]
+    assert "every branch: 7 steps on 2 branches" in printed
+    assert "every branch (2), 7 steps in all" in (tmp_path / "out" / "README.txt").read_text()
