@@ -25,6 +25,8 @@ from vlmpose_core.scene.model import Scene
 
 THUMBNAIL_MAX_PX = 256
 """Longest side of a frustum thumbnail sent to the page."""
+GIZMO_PIXELS = 110
+"""On-screen size of the drag gizmo in pixels, whatever the zoom (sized by the object it was about 25 px)."""
 GHOST_OPACITY = 0.3
 FRUSTUM_SCALE = 0.045
 """Frustum depth as a fraction of the scene's radius: small enough not to cover the scene from the
@@ -243,10 +245,10 @@ class SceneView:
         pose = self.scene.pose_of(target)
         self._draw_axes(pose)
         if self.gizmo is None:
-            scale = float(axis_length or self.radius / 4) * 2.5
             wxyz, pos = pose_to_viser(pose)
             self.gizmo = self.api.add_transform_controls(
-                "/override_gizmo", scale=scale, wxyz=wxyz, position=pos, visible=False, depth_test=False)
+                "/override_gizmo", scale=GIZMO_PIXELS, fixed=True, wxyz=wxyz, position=pos, visible=False,
+                depth_test=False)
 
             @self.gizmo.on_update
             def _(event: Any) -> None:  # fills the tab's form; never applies anything

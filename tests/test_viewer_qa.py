@@ -320,3 +320,21 @@ def test_a_note_on_a_step_is_shown_kept_and_found(tmp_path):
     finally:
         c.close()
         app.close()
+
+
+def test_the_drag_gizmo_keeps_a_size_one_can_grab(tmp_path):
+    """The gizmo is drawn at a fixed size on screen (pixels), not sized by the target (about 25 px)."""
+    from vlmpose_viewer.scene_view import GIZMO_PIXELS
+
+    person_session(tmp_path / "s").session.close()
+    app = start_app(tmp_path / "s", reopen=True)
+    c = ViserTestClient(app.url)
+    try:
+        c.wait_for(lambda cl: "/override_gizmo" in cl.scene, 30, "the gizmo")
+        c.set_value("Drag the target", True)
+        c.wait_for(lambda cl: cl.scene["/override_gizmo"].get("visible", True), 10, "the gizmo shown")
+        props = c.scene["/override_gizmo"]["props"]
+        assert props["fixed"] is True and props["scale"] == GIZMO_PIXELS >= 100, props
+    finally:
+        c.close()
+        app.close()

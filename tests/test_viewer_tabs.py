@@ -445,7 +445,6 @@ def test_drag_preview_and_gizmo_follow_a_new_target_after_reset(tmp_path):
         c.wait_for(lambda cl: preview_vertices(cl) is not None, 10, "the mug's preview")
         mug, bowl = (len(app.scene[name].mesh.vertices) for name in ("mug", "bowl"))
         assert mug != bowl and preview_vertices(c) == mug
-        mug_scale = c.scene["/override_gizmo"]["props"]["scale"]
         c.set_value("Drag the target", False)
         c.set_value("Instruction", "Place the bowl to the left of the plate")
         c.click("Reset")
@@ -455,7 +454,9 @@ def test_drag_preview_and_gizmo_follow_a_new_target_after_reset(tmp_path):
         assert app.engine.target == "bowl"
         c.set_value("Drag the target", True)
         c.wait_for(lambda cl: preview_vertices(cl) == bowl, 10, "the bowl's preview")
-        assert c.scene["/override_gizmo"]["props"]["scale"] != mug_scale  # sized for the bowl
+        bowl_at = np.asarray(app.engine.pose)[:3, 3]  # the gizmo has a fixed size on screen: it moved to the bowl
+        c.wait_for(lambda cl: np.allclose(node_pose(cl, "/override_gizmo")[:3, 3], bowl_at, atol=1e-4), 10,
+                   "the gizmo on the bowl")
     finally:
         c.close()
         app.close()
