@@ -24,8 +24,7 @@ from vlmpose_core.engine.vocab import PRESETS
 from . import commands as cmd
 from .lab_panel import LabPanel
 from .plots import PlotsPanel
-from .state import MODEL_PRESETS, ROLE_CHOICES, SHOW_CHOICES, TEMPLATE_CHOICES, EntryView
-from .state import wrapped_text
+from .state import MODEL_PRESETS, ROLE_CHOICES, SHOW_CHOICES, TEMPLATE_CHOICES, EntryView, wrapped_text
 
 NOTE_SCORE_CHOICES = ("no score", *(str(n) for n in range(NOTE_SCORES[0], NOTE_SCORES[1] + 1)))
 """The note's Score dropdown: none, or a whole number of ``events.NOTE_SCORES``."""

@@ -421,8 +421,9 @@ class ViewerApp:
             if worker.stopping:
                 text = f"{MARKS['stopped']} **Stopping**: abandoning the {busy['what']} call ({running})"
             elif busy.get("auto") and not worker.auto:
-                text = (f"{MARKS['paused']} **Pausing**: the run pauses when this {busy['what']} step finishes (a large model may "
-                        f"take a minute); press **Stop** to abandon the call now\n\n{SPINNER[frame % 4]} {running}")
+                text = (f"{MARKS['paused']} **Pausing**: the run pauses when this {busy['what']} step finishes (a "
+                        f"large model may take a minute); press **Stop** to abandon the call now\n\n"
+                        f"{SPINNER[frame % 4]} {running}")
             elif busy.get("auto"):
                 text = f"{SPINNER[frame % 4]} {running} (auto-run: Pause waits for this step; Stop abandons it)"
             else:
@@ -432,11 +433,11 @@ class ViewerApp:
         elif (done := self.done) is not None:
             st = done.get("status")
             if st == "stopped":
-                text = (f"{MARKS['stopped']} **Stopped** after {done.get('iterations', 0)} action(s) — press Step or Run to "
-                        "continue it")
+                text = (f"{MARKS['stopped']} **Stopped** after {done.get('iterations', 0)} action(s) — press Step or "
+                        "Run to continue it")
             elif st == "error":
-                text = (f"{MARKS['error']} **Error**: the run is at a failed step after {done.get('iterations', 0)} action(s) — "
-                        "press Step to run it again on a new branch (change the model or prompt first)")
+                text = (f"{MARKS['error']} **Error**: the run is at a failed step after {done.get('iterations', 0)} "
+                        "action(s) — press Step to run it again on a new branch (change the model or prompt first)")
             else:
                 text = f"{MARKS['stopped']} **Finished: {st}** after {done.get('iterations', 0)} action(s)"
                 if done.get("error") and not self.last_error:
@@ -447,9 +448,11 @@ class ViewerApp:
         elif engine is None:
             text = "**Not running** — see the error below"
         elif self.last_error:
-            text = f"{MARKS['error']} **Error** — {len(engine.chain())} step(s); fix what the error says, then press Step or Reset"
+            text = (f"{MARKS['error']} **Error** — {len(engine.chain())} step(s); fix what the error says, then press "
+                    "Step or Reset")
         elif worker.paused:
-            text = f"{MARKS['paused']} **Paused** — {len(engine.chain())} step(s); press Run to go on or Step for one step"
+            text = (f"{MARKS['paused']} **Paused** — {len(engine.chain())} step(s); press Run to go on or Step for "
+                    "one step")
         else:
             text = f"{MARKS['ready']} **Ready** — {len(engine.chain())} step(s); press Step or Run"
         if busy is None and self.last_error:

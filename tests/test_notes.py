@@ -1,4 +1,5 @@
-"""A person's notes on steps (the ``note`` session event): written, reopened, refused when bad, absent in old sessions."""
+"""A person's notes on steps (the ``note`` session event): written, reopened, refused when bad, absent in old
+sessions."""
 
 from __future__ import annotations
 

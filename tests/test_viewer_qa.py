@@ -241,7 +241,8 @@ def filter_session(folder: Path):
             return {"Faithfulness": "No", "Image number": 2, "Reasoning": "the handle still points right"}
 
     engine = Engine.create(load_scene(KITCHEN), INSTRUCTION, session_dir=folder, scene_args={"scene": KITCHEN},
-                           agents={"evaluator": FlakyEvaluator()}, config=LoopConfig(views=2, size=64, max_iterations=3))
+                           agents={"evaluator": FlakyEvaluator()},
+                           config=LoopConfig(views=2, size=64, max_iterations=3))
     engine.step()
     engine.step()
     engine.step()  # fails
