@@ -143,7 +143,9 @@ class Panels:
             self.model_name = gui.add_text("Model name", model, hint="litellm name, or heuristic / human / replay:DIR")
             self.api_base = gui.add_text("API base", "", hint="e.g. http://127.0.0.1:1234/v1 for a local server")
             self.apply_model = gui.add_button("Use this model", hint="Takes effect at the next step")
-        self.preset.on_update(lambda _e: setattr(self.model_name, "value", self.preset.value))
+        self.preset.on_update(self._in_order(lambda value: setattr(self.model_name, "value", value)))
+        self._models_shown: Any = None  # (role, models in use) the Preset was last set from
+        self.role.on_update(self._in_order(lambda _value: self.c.refresh()))  # the Preset shows that role's model
         self.apply_model.on_click(lambda _e: self.c.post(
             cmd.SetModel(self.role.value, self.model_name.value.strip(), self.api_base.value.strip())))
 
@@ -319,6 +321,28 @@ class Panels:
         self.multiview.value, self.axes.value = bool(config.multiview), bool(config.axes)
         self.euler.value, self.memory.value = bool(config.euler), bool(config.memory)
         self.view_preset.value, self.top_view.value = config.preset, bool(config.top_view)
+
+    def show_model_in_use(self, models: dict[str, Any]) -> None:
+        """The Preset dropdown shows the model playing the Role chosen (for all roles: the evaluator's, or the
+        one model every role has) once the models in use or the Role change; a name that is no preset is added
+        to its choices. The Model name field is the person's draft and is left as typed."""
+        role = self.role.value
+        key = (role, tuple(sorted((r, spec["model"]) for r, spec in models.items())))
+        if key == self._models_shown:  # nothing changed: a preset the person picked since stays picked
+            return
+        self._models_shown = key
+        names = {spec["model"] for spec in models.values()}
+        if role in models:
+            name = models[role]["model"]
+        elif len(names) == 1:
+            name = next(iter(names))
+        else:
+            name = models.get("evaluator", {}).get("model", MODEL_PRESETS[0])
+        options = MODEL_PRESETS if name in MODEL_PRESETS else (*MODEL_PRESETS, name)
+        if tuple(self.preset.options) != tuple(options):
+            self.preset.options = options
+        if self.preset.value != name:
+            self.preset.value = name
 
     def suggest_model(self, suggestion: tuple[str, str, str] | None) -> None:
         """Fill the Model tab with a reopened session's recorded model and API base (``engine_ops.routing_suggestion``):

@@ -199,11 +199,11 @@ def calls_html(rec: Any) -> str:
     for k, attempt in enumerate(attempts, 1):
         parts.append(f"<div style='font-weight:600;margin-top:4px'>{html.escape(attempt_heading(k, n, attempt))}</div>")
         if attempt.get("error"):
-            then = ("re-asked" if k < n else "the step failed") if rec.error or k < n else ""
+            then = "re-asked" if k < n else "the step failed" if rec.error else ""
             tail = f" ({then})" if then else ""
             parts.append(f"<div style='color:#b00020'>Problem{tail}: {html.escape(str(attempt['error']))}</div>")
         raw = attempt.get("raw")
-        parts.append(wrapped_text(raw) if raw else wrapped_text("(no text came back)"))
+        parts.append(wrapped_text(str(raw)) if raw else wrapped_text("(no text came back)"))
     return "".join(parts)
 
 

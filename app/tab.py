@@ -471,6 +471,8 @@ class Tab:
         p.export_md.content = app.export_note
         p.session_md.content = app.session_markdown()
         p.models_md.content = engine_ops.models_markdown(app.engine, app.agent_options) if app.engine is not None else ""
+        if app.engine is not None:
+            p.show_model_in_use(app.engine.models)
         p.model_note.content = app.model_header()
 
     def close(self) -> None:

@@ -339,3 +339,26 @@ def test_the_drag_gizmo_keeps_a_size_one_can_grab(tmp_path):
     finally:
         c.close()
         app.close()
+
+
+def test_the_preset_shows_the_model_in_use_after_a_swap(tmp_path):
+    """After Use this model the Preset names the model now in use (the Model name draft is left as typed);
+    choosing another Role shows that role's model."""
+    app = start_app(tmp_path / "s", size=64, views=2)
+    c = ViserTestClient(app.url)
+    try:
+        wait_ready(c)
+        assert c.value("Preset") == "heuristic"
+        c.set_value("Role", "evaluator")
+        c.set_value("Model name", "human")
+        c.click("Use this model")
+        c.wait_for(lambda cl: any("| evaluator | `human`" in md for md in cl.markdown_texts()), 20, "the table")
+        c.wait_for(lambda cl: cl.value("Preset") == "human", 10, "the Preset follows the swap")
+        assert c.value("Model name") == "human"
+        c.set_value("Role", "proposer")
+        c.wait_for(lambda cl: cl.value("Preset") == "heuristic", 10, "the proposer's model")
+        c.set_value("Role", "all roles")
+        c.wait_for(lambda cl: cl.value("Preset") == "human", 10, "all roles: the evaluator's model")
+    finally:
+        c.close()
+        app.close()
