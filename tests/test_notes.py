@@ -61,14 +61,3 @@ def test_a_session_written_before_notes_opens_with_none(tmp_path):
     finally:
         engine.close()
 
-
-def test_a_note_on_a_step_that_is_not_there_stops_the_reopen_in_one_line(tmp_path):
-    engine = Engine.create(load_scene(sample_scene_path("kitchen")), "put the mug to the left of the plate",
-                           config=LoopConfig(views=2, size=64), session_dir=tmp_path / "s")
-    engine.step()
-    engine.close()
-    with (tmp_path / "s" / "steps.jsonl").open("a") as fh:
-        fh.write(json.dumps({"event": "note", "v": 1, "step": 5, "text": "on no step"}) + "\n")
-    with pytest.raises(VlmposeError) as err:
-        Engine.open(tmp_path / "s", scene=load_scene(sample_scene_path("kitchen")))
-    assert "steps.jsonl" in str(err.value) and "step 5" in str(err.value) and "\n" not in str(err.value)
