@@ -140,7 +140,7 @@ class EntryView:
         if getattr(rec, "templates", None):
             names = ", ".join(f"`{n}`" for n in rec.templates)
             lines.append(f"**Prompt:** edited {names} template, for this step only")
-        if rec.override and answered_by_text(rec).startswith("(answered"):
+        if answered_by_person(rec):
             lines.append(f"**Answered** by {rec.override.by} (no model call)")
         elif rec.override:
             said = summary(rec.model_answer) if rec.model_answer is not None else summary(rec.override.replaced)
@@ -155,7 +155,7 @@ def no_call_text(rec: Any) -> str:
     """Why a step has no model call to show (an apply step, a person's answer, a call never made)."""
     if rec.kind == "apply":
         return "(an apply step makes no model call: it applies the proposer's action)"
-    if rec.override is not None and rec.model_answer is None:
+    if answered_by_person(rec):
         return f"(answered by {rec.override.by}: no model call)"
     if rec.error:
         return f"(no model call was made: {rec.error})"
@@ -283,14 +283,17 @@ def notes_line(notes: list[Any]) -> str:
     return "; ".join(f"note: {note_text(n)}" for n in notes)
 
 
+def answered_by_person(rec: Any) -> bool:
+    """True when a person gave step ``rec``'s answer in the model's place (their turn: nothing was replaced)."""
+    return rec.override is not None and rec.override.replaced is None and rec.model_answer is None
+
+
 def answered_by_text(rec: Any) -> str:
     """'' for a model's answer, '(answered by person)' for a person's turn, '(overridden by person)' for a
     person's answer that replaced the model's (or the proposer's action)."""
     if rec.override is None:
         return ""
-    if rec.override.replaced is None and rec.model_answer is None:
-        return f"(answered by {rec.override.by})"
-    return f"(overridden by {rec.override.by})"
+    return f"({'answered' if answered_by_person(rec) else 'overridden'} by {rec.override.by})"
 
 
 def step_row_cells(rec: Any, notes: list[Any] = ()) -> list[str]:
@@ -429,7 +432,7 @@ def step_list_html(chain: list[Any], selected: int | None, rows: int = STEP_LIST
         where = (f"{len(chain)} of the {found_of} steps of this session (every branch) match; rows "
                  f"{start + 1}–{start + len(window)}; <b>Go to step #</b> shows one")
     note = f"<div style='font-size:0.8em;color:#666'>{where}</div>"
-    return ("<div class='vlmpose-step-list'><table style='border-collapse:collapse;font-size:0.75em;width:100%;"
+    return ("<div><table style='border-collapse:collapse;font-size:0.75em;width:100%;"
             "table-layout:fixed;white-space:normal;overflow-wrap:anywhere'>"
             f"<colgroup>{cols}</colgroup><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table></div>"
             f"{note}")
