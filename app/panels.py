@@ -17,14 +17,17 @@ from typing import Any, Callable
 
 import numpy as np
 
+from vlmpose_core.engine.events import NOTE_SCORES
 from vlmpose_core.engine.records import LOOP_BOUNDS
 from vlmpose_core.engine.vocab import PRESETS
 
 from . import commands as cmd
 from .lab_panel import LabPanel
 from .plots import PlotsPanel
-from .state import MODEL_PRESETS, ROLE_CHOICES, TEMPLATE_CHOICES, EntryView
+from .state import MODEL_PRESETS, ROLE_CHOICES, SHOW_CHOICES, TEMPLATE_CHOICES, EntryView, wrapped_text
 
+NOTE_SCORE_CHOICES = ("no score", *(str(n) for n in range(NOTE_SCORES[0], NOTE_SCORES[1] + 1)))
+"""The note's Score dropdown: none, or a whole number of ``events.NOTE_SCORES``."""
 SUPPORT_VIEW_MAX_PX = 512
 THUMB_MAX_PX = 160
 MAX_THUMBS = 12
@@ -66,6 +69,12 @@ class Panels:
             self.timeline = gui.add_slider("Timeline step", min=0, max=1, step=1, initial_value=0, disabled=True)
             self.goto = gui.add_number("Go to step #", 0, min=0, step=1,
                                        hint="A step id (#N) of any branch; that branch is shown (J / K: next / previous)")
+            self.show_steps = gui.add_dropdown("Show steps", SHOW_CHOICES, initial_value=SHOW_CHOICES[0],
+                                               hint="all steps of the branch shown, or the steps of every branch "
+                                                    "that failed, that a person answered or overrode, or whose "
+                                                    "verdict changed")
+            self.search_steps = gui.add_text("Search steps", "", hint="words of the answer, raw text or error; "
+                                             "role:evaluator, model:gpt, prompt:VERSION, kind:propose, branch:1")
             self.step_list = gui.add_html("")
             self.branch = gui.add_dropdown("Branch", ["0"], initial_value="0",
                                            hint="The branch this tab shows (the run goes on where the status says)")
@@ -83,14 +92,26 @@ class Panels:
                                              format="jpeg", visible=False) for k in range(MAX_THUMBS)]
             self.rewind = gui.add_button("Redo from this step", hint="Go back to just before the selected step "
                                          "and continue from there as a new branch (the old branch stays)")
+            with gui.add_folder("Note on this step", expand_by_default=False):
+                self.note_text = gui.add_text("Note", "", multiline=True,
+                                              hint="your comment on the selected step (kept in the session)")
+                self.note_score = gui.add_dropdown("Score", NOTE_SCORE_CHOICES, initial_value=NOTE_SCORE_CHOICES[0],
+                                                   hint="1: the step got it wrong … 5: right")
+                self.add_note = gui.add_button("Add note", hint="Keep the note (and score) with the selected step: "
+                                               "the step list, the search and the exported recording show it")
             self.link_md = gui.add_markdown("")
         self._timeline_marks: tuple[tuple[int, str], ...] | None = None
         self._on_timeline_move = self._in_order(lambda value: self.c.select_nearest(int(value)))
         self.timeline.on_update(self._on_timeline_move)
         self.goto.on_update(self._in_order(lambda value: self.c.select_step(int(value))))
+        for handle in (self.show_steps, self.search_steps):
+            handle.on_update(self._in_order(lambda _value: self.c.refresh()))
         self.branch.on_update(self._in_order(lambda value: self.c.view_branch(int(value))))
         self.checkout.on_click(lambda _e: self.c.post(cmd.SwitchBranch(int(self.branch.value))))
         self.rewind.on_click(lambda _e: self.c.post(cmd.Rewind(self.c.selected)))
+        self.add_note.on_click(lambda _e: self.c.post(cmd.AddNote(
+            self.c.selected, self.note_text.value, None if self.note_score.value == NOTE_SCORE_CHOICES[0]
+            else int(self.note_score.value))))
 
         with tabs.add_tab("Plots"):
             gui.add_markdown("Per iteration, for the branch shown in the Timeline tab.")
@@ -122,7 +143,9 @@ class Panels:
             self.model_name = gui.add_text("Model name", model, hint="litellm name, or heuristic / human / replay:DIR")
             self.api_base = gui.add_text("API base", "", hint="e.g. http://127.0.0.1:1234/v1 for a local server")
             self.apply_model = gui.add_button("Use this model", hint="Takes effect at the next step")
-        self.preset.on_update(lambda _e: setattr(self.model_name, "value", self.preset.value))
+        self.preset.on_update(self._in_order(lambda value: setattr(self.model_name, "value", value)))
+        self._models_shown: Any = None  # (role, models in use) the Preset was last set from
+        self.role.on_update(self._in_order(lambda _value: self.c.refresh()))  # the Preset shows that role's model
         self.apply_model.on_click(lambda _e: self.c.post(
             cmd.SetModel(self.role.value, self.model_name.value.strip(), self.api_base.value.strip())))
 
@@ -176,7 +199,7 @@ class Panels:
             self.compare_diff = gui.add_html("")
             with gui.add_folder("Template text in full", expand_by_default=False):
                 self.template_full = gui.add_html("")
-        self.template.on_update(lambda _e: setattr(self.template_full, "content", wrapped(self.template.value)))
+        self.template.on_update(lambda _e: setattr(self.template_full, "content", wrapped_text(self.template.value)))
         self.prompt_role.on_update(self._in_order(lambda role: self.c.show_template(role)))
         self.use_template.on_click(lambda _e: self.c.post(cmd.SetTemplate(self.prompt_role.value,
                                                                           self.template.value)))
@@ -255,7 +278,7 @@ class Panels:
             lines.append(f"{len(images)} image(s) below: the model would see exactly these; the prompt is "
                          "under **Pending prompt**.")
         self.pending_md.content = "\n\n".join(lines)
-        self.pending_prompt.content = wrapped(pending.prompt or "(no prompt)")
+        self.pending_prompt.content = wrapped_text(pending.prompt or "(no prompt)")
         big = {"select_target": "Labelled image (target selection)",
                "propose": "Supporting view (the proposer's input)"}.get(kind)
         if big and images:
@@ -281,6 +304,14 @@ class Panels:
         self.pause.disabled = not running_auto
         self.progress.visible = busy
 
+    def set_read_only(self) -> None:
+        """Disable every control that would change the session (another process writes it)."""
+        for handle in (self.step, self.run, self.pause, self.stop, self.reset, self.rewind, self.rerun,
+                       self.checkout, self.apply_override, self.apply_verdict, self.send_answer, self.use_template,
+                       self.reset_template, self.rename, self.apply_model, self.export_result, self.export_glb,
+                       self.add_note):
+            handle.disabled = True
+
     def show_config(self, config: Any) -> None:
         """Show the run settings of the engine in use (a reopened session's, not the defaults)."""
         for handle, value in ((self.max_iter, config.max_iterations), (self.views, config.views),
@@ -290,6 +321,28 @@ class Panels:
         self.multiview.value, self.axes.value = bool(config.multiview), bool(config.axes)
         self.euler.value, self.memory.value = bool(config.euler), bool(config.memory)
         self.view_preset.value, self.top_view.value = config.preset, bool(config.top_view)
+
+    def show_model_in_use(self, models: dict[str, Any]) -> None:
+        """The Preset dropdown shows the model playing the Role chosen (for all roles: the evaluator's, or the
+        one model every role has) once the models in use or the Role change; a name that is no preset is added
+        to its choices. The Model name field is the person's draft and is left as typed."""
+        role = self.role.value
+        key = (role, tuple(sorted((r, spec["model"]) for r, spec in models.items())))
+        if key == self._models_shown:  # nothing changed: a preset the person picked since stays picked
+            return
+        self._models_shown = key
+        names = {spec["model"] for spec in models.values()}
+        if role in models:
+            name = models[role]["model"]
+        elif len(names) == 1:
+            name = next(iter(names))
+        else:
+            name = models.get("evaluator", {}).get("model", MODEL_PRESETS[0])
+        options = MODEL_PRESETS if name in MODEL_PRESETS else (*MODEL_PRESETS, name)
+        if tuple(self.preset.options) != tuple(options):
+            self.preset.options = options
+        if self.preset.value != name:
+            self.preset.value = name
 
     def suggest_model(self, suggestion: tuple[str, str, str] | None) -> None:
         """Fill the Model tab with a reopened session's recorded model and API base (``engine_ops.routing_suggestion``):
@@ -371,6 +424,11 @@ class Panels:
                 except Exception:  # a defect in one control's handling: said on stderr, the rest still act
                     traceback.print_exc()
 
+    def step_filter(self) -> tuple[str, str] | None:
+        """(Show steps, Search steps) as this tab has them, or None for the plain list of the branch shown."""
+        show, search = str(self.show_steps.value), str(self.search_steps.value).strip()
+        return None if show == SHOW_CHOICES[0] and not search else (show, search)
+
     def set_branches(self, branches: list[int], shown: int, current: int) -> None:
         """The branch dropdown (``shown``: the one this tab views); Continue acts when it is not the run's."""
         options = [str(b) for b in branches] or ["0"]
@@ -403,8 +461,8 @@ class Panels:
             return
         self.entry_md.content = entry.summary_markdown()
         self.rationale.content = ("**Rationale**\n\n" + entry.rationale) if entry.rationale else ""
-        self.raw_md.content = wrapped(entry.raw or "(no raw answer: answered by a person or not a model step)")
-        self.prompt_md.content = wrapped(entry.prompt or "(no prompt for this step)")
+        self.raw_md.content = entry.calls_html()
+        self.prompt_md.content = wrapped_text(entry.prompt or "(no prompt for this step)")
         if not images:
             return
         images = entry.images
@@ -459,11 +517,3 @@ def _cap(pixels: np.ndarray, max_px: int) -> np.ndarray:
     from .scene_view import cap_image
 
     return cap_image(pixels, max_px)
-
-
-def wrapped(text: str) -> str:
-    """``text`` as preformatted HTML that wraps at the panel edge (long lines stay readable in full)."""
-    import html
-
-    return ('<pre style="white-space: pre-wrap; overflow-wrap: anywhere; font-size: 0.8em; margin: 0">'
-            f"{html.escape(text)}</pre>")

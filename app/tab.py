@@ -20,7 +20,7 @@ from . import commands as cmd
 from . import engine_ops
 from .panels import Panels
 from .scene_view import SceneView
-from .state import EntryView, branch_tree_html, run_totals_markdown, step_list_html
+from .state import EntryView, branch_tree_html, filter_steps, run_totals_markdown, step_list_html
 
 HOTKEYS: tuple[tuple[str, str, str], ...] = (
     ("Step once", "S", "Run exactly one step"),
@@ -64,7 +64,7 @@ class Tab:
         self.view.on_look_change = lambda on: setattr(self.panels.overview, "visible", on)
         self.commands = {}
         for label, key, description in HOTKEYS:
-            command = client.gui.add_command(label, hotkey=key, description=f"{description} ({key})")
+            command = client.gui.add_command(label, hotkey=key, description=description)  # the palette shows the key
             command.on_trigger(self._hotkey(label))
             self.commands[label] = command
 
@@ -273,7 +273,9 @@ class Tab:
     # ---- refresh from the engine --------------------------------------------------------
     def on_event(self, kind: str, data: Any) -> None:
         """Tab-only reactions to an engine event (the rest is :meth:`refresh`)."""
-        if kind == "succeeded" and data["origin"] is self and data["label"] in FOLLOW_LABELS:
+        if kind == "succeeded" and data["origin"] is self and data["label"] == cmd.AddNote.label:
+            self.panels.note_text.value = ""  # the note is in the list now; the box is ready for the next
+        elif kind == "succeeded" and data["origin"] is self and data["label"] in FOLLOW_LABELS:
             if self._moves == self._moves_at_post:  # a step or branch chosen since the command stays chosen
                 self._follow_run()  # a failed command leaves the selection where it was
         elif kind == "template" and data[0] is self:
@@ -303,7 +305,7 @@ class Tab:
             current = int(engine.branch) if engine is not None else 0
             shown = self.shown_branch()
             p.set_branches(engine_ops.branches(engine), shown, current)
-            p.step_list.content = step_list_html(chain, self.selected if pos >= 0 else None)
+            p.step_list.content = self._step_list(chain, pos)
             self._refresh_tree(engine, shown, current)
             p.totals_md.content = run_totals_markdown(chain)
             p.plots.update(chain)
@@ -313,6 +315,16 @@ class Tab:
             self._refresh_pending()
             self._refresh_controls(chain)
             self.refresh_status()
+
+    def _step_list(self, chain: list[Any], pos: int) -> str:
+        """The step list: the chain shown, or the steps of the whole session this tab's filter finds."""
+        chosen = self.panels.step_filter()
+        selected = self.selected if pos >= 0 else None
+        notes = engine_ops.notes_by_step(self.engine) if self.engine is not None else {}
+        if chosen is None or self.engine is None:
+            return step_list_html(chain, selected, notes=notes)
+        records = self.engine.records()
+        return step_list_html(filter_steps(records, *chosen, notes=notes), selected, found_of=len(records), notes=notes)
 
     def refresh_status(self, frame: int = 0) -> None:
         text = self.app.status_text(frame)
@@ -378,7 +390,8 @@ class Tab:
         rec = chain[pos]
         L = engine_ops.axis_length(engine)
         images_key = (str(engine.session_dir), int(rec.index))
-        entry = EntryView(rec, self.app.images(rec), L, source=images_key)
+        entry = EntryView(rec, self.app.images(rec), L, source=images_key,
+                          notes=engine_ops.notes_by_step(engine).get(int(rec.index), []))
         p.show_entry(entry, images=images_key != self._images_key)
         self._images_key = images_key
         target = rec.target or view.target
@@ -442,7 +455,7 @@ class Tab:
             self.panels.answer_json.value = engine_ops.answer_stub(engine)
 
     def _refresh_controls(self, chain: list[Any]) -> None:
-        """Buttons that cannot act now are disabled: Redo needs a step; Stop needs a step running or a run to end."""
+        """Buttons that cannot act now are disabled: Redo needs a step; Stop needs a step running or an auto-run."""
         app, p = self.app, self.panels
         busy = app.busy
         p.set_busy(busy is not None, bool(app.worker.auto))  # Pause acts while an auto-run goes on
@@ -451,11 +464,15 @@ class Tab:
         no_engine = app.engine is None
         p.step.disabled = p.run.disabled = not idle or no_engine  # Reset makes an engine; nothing to step yet
         p.rename.disabled = not idle or no_engine or bool(app.engine.records())  # before the first step only
-        p.stop.disabled = idle and (app.engine is None or not app.engine.chain() or app.done is not None)
+        p.stop.disabled = idle and not app.worker.auto  # Stop ends a step in flight or an auto-run, nothing else
         p.checkout.disabled = p.checkout.disabled or not idle
+        if app.read_only is not None:  # another process writes the session: nothing here may change it
+            p.set_read_only()
         p.export_md.content = app.export_note
         p.session_md.content = app.session_markdown()
         p.models_md.content = engine_ops.models_markdown(app.engine, app.agent_options) if app.engine is not None else ""
+        if app.engine is not None:
+            p.show_model_in_use(app.engine.models)
         p.model_note.content = app.model_header()
 
     def close(self) -> None:
