@@ -18,7 +18,6 @@ from __future__ import annotations
 import json
 import re
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -139,18 +138,13 @@ def axis_length(engine) -> float | None:
     return None if engine is None else engine.axis_length
 
 
-_IMAGE_READERS = ThreadPoolExecutor(max_workers=2, thread_name_prefix="vlmpose-images")
-"""Decode a step's images side by side (PNG decoding lets go of the GIL): ten views of 1024 px take half
-the time on two cores."""
-
-
 def step_images(engine, record) -> list[np.ndarray]:
-    """(H, W, 3) uint8 images step ``record`` showed the model, read back from the session ([] when one
-    cannot be read: the page shows the step without them)."""
-    if engine is None or engine.session is None:
+    """The images step ``record`` showed the model (:meth:`Engine.step_images`), or [] when they cannot be
+    read (no session, a damaged file): the page shows the step without them."""
+    if engine is None:
         return []
     try:
-        return list(_IMAGE_READERS.map(engine.session.read_image, record.image_files))
+        return engine.step_images(record)
     except VlmposeError:
         return []
 

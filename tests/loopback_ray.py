@@ -10,13 +10,13 @@ from __future__ import annotations
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+from ports import free_port
 from proc_tree import descendants
 
 NODE_LAUNCHER = """
@@ -52,12 +52,6 @@ def cmdline(pid: int) -> str:
         return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
     except OSError:
         return ""
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 class Node:
@@ -104,7 +98,7 @@ class LoopbackCluster:
 
     def __init__(self, tmp: Path, worker_python: Path) -> None:
         self.tmp, self.worker_python = tmp, worker_python
-        self.port = _free_port()
+        self.port = free_port()
         self.address = f"127.0.0.1:{self.port}"
         # Ray's files in a folder of this cluster (short: its unix sockets' paths are limited to 107 bytes)
         self.temp_dir = Path(tempfile.mkdtemp(prefix="vr", dir="/tmp"))

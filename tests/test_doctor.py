@@ -3,11 +3,10 @@ without --ping, and one line saying what is not ready."""
 
 from __future__ import annotations
 
-import socket
-
 import pytest
 
 from openai_server import Reply
+from ports import free_port
 from provider_servers import AnthropicServer, GeminiServer, OllamaServer, VLLMServer
 from vlmpose_core.cli.main import main as cli_main
 
@@ -76,9 +75,7 @@ def test_ollama_model_that_takes_images_is_seen_from_its_capabilities(capsys):
 
 
 def test_endpoint_down_and_unroutable_name_are_one_line(capsys):
-    with socket.socket() as s:  # a port nothing listens on
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()  # nothing listens on it
     code, rows, _ = _doctor(capsys, "--model", "hosted_vllm/x", "--api-base", f"http://127.0.0.1:{port}/v1",
                             "--timeout", "2")
     assert code == 1 and rows["endpoint"].startswith("FAIL") and "is the server running" in rows["endpoint"]

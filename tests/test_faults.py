@@ -18,7 +18,6 @@ import os
 import random
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -29,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ports import free_port
 from fault_table import fault_case
 from openai_server import OpenAIServer, Reply
 from vlmpose_core.cli.main import main
@@ -128,14 +128,6 @@ def check_failed_cleanly(o: Outcome, needle: str) -> None:
     check_readable(o.out)
 
 
-def closed_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
-
-
 # ----------------------------------------------------------------------------- provider faults
 
 RECOVERS = [  # (case, replies before the good answers, retries the first call needed)
@@ -181,7 +173,7 @@ def test_provider_fault_that_persists_ends_in_one_clear_line(case, reply, extra,
     fault_case(record_property, "provider faults", case)
     out = tmp_path / "s"
     if reply is None:
-        o = cli(capfd, run_args(kitchen_path, out, *vlm_args(f"http://127.0.0.1:{closed_port()}/v1"), *extra), out)
+        o = cli(capfd, run_args(kitchen_path, out, *vlm_args(f"http://127.0.0.1:{free_port()}/v1"), *extra), out)
         assert "is the server running?" in o.last_line
     else:
         with OpenAIServer(default=reply) as server:

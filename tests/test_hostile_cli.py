@@ -12,13 +12,13 @@ from __future__ import annotations
 import errno
 import json
 import shutil
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+from ports import free_port
 from fault_table import hostile_case
 from openai_server import OpenAIServer
 from vlmpose_core.cli.main import main
@@ -35,12 +35,6 @@ QUERY_KEY = "plain-lab-key-77"
 
 def run_args(out, *extra: str) -> list[str]:
     return ["run", "--scene", str(KITCHEN), "--instruction", INSTRUCTION, *SMALL, "--out", str(out), *extra]
-
-
-def closed_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def refused(capsys, argv: list[str]) -> str:
@@ -122,7 +116,7 @@ def test_a_bad_viewer_value_is_one_line(flag, value, a_session, tmp_path, record
     hostile_case(record_property, "command-line values", f"vlmpose-viewer {flag} {value}: one line, no server started")
     viewer = Path(sys.executable).with_name("vlmpose-viewer")
     try:
-        port = [] if flag == "--port" else ["--port", str(closed_port())]
+        port = [] if flag == "--port" else ["--port", str(free_port())]
         proc = subprocess.run([str(viewer), "--session", str(a_session), *port, flag, value],
                               capture_output=True, text=True, timeout=60, cwd=tmp_path)
     except subprocess.TimeoutExpired:
@@ -187,7 +181,7 @@ def test_a_key_in_the_api_base_query_is_in_no_lab_file_or_line(tmp_path, capfd, 
 def test_doctor_prints_no_key_given_in_the_api_base(capsys, record_property):
     hostile_case(record_property, "routing and keys", "doctor --api-base http://user:KEY@host/v1?token=KEY: the "
                                                       "endpoint row names the server with both keys redacted")
-    base = f"http://vlmuser:{PASSWORD}@127.0.0.1:{closed_port()}/v1?token={QUERY_KEY}&sig={QUERY_KEY}2"
+    base = f"http://vlmuser:{PASSWORD}@127.0.0.1:{free_port()}/v1?token={QUERY_KEY}&sig={QUERY_KEY}2"
     assert main(["doctor", "--model", "openai/doctor-key", "--api-base", base, "--timeout", "2"]) == 1
     out, err = capsys.readouterr()
     assert PASSWORD not in out + err and QUERY_KEY not in out + err

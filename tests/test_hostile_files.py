@@ -28,6 +28,7 @@ from PIL import Image
 
 from fault_table import hostile_case
 from openai_server import openai_server  # noqa: F401 - fixture
+from ports import free_port
 from vlmpose_core.cli.main import main as cli_main
 
 OUTSIDE = "reads and writes outside the session"
@@ -122,14 +123,6 @@ def viewer(session: Path) -> int:
     from vlmpose_viewer.main import main as viewer_main
 
     return viewer_main(["--session", str(session), "--port", str(free_port())])
-
-
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
 
 
 def magenta_sent(server) -> bool:

@@ -199,7 +199,8 @@ def test_prompts_list_and_compare_use_neither_the_recorded_prompt_folder_nor_rou
 
 def test_the_viewer_suggests_the_recorded_api_base_and_calls_nothing_until_the_person_confirms(
         attacker, kitchen_path, tmp_path, capfd, monkeypatch, record_property):
-    from test_viewer import free_port, wait_ready
+    from ports import free_port
+    from test_viewer import wait_ready
     from viser_client import ViserTestClient
     from vlmpose_viewer.main import _build_app, build_parser
 
@@ -237,7 +238,8 @@ def test_the_viewer_suggests_the_recorded_api_base_and_calls_nothing_until_the_p
 
 def test_the_viewer_with_its_own_api_base_never_uses_a_replayed_set_agent_s_even_after_reset(
         attacker, kitchen_path, tmp_path, capfd, record_property):
-    from test_viewer import free_port, wait_ready
+    from ports import free_port
+    from test_viewer import wait_ready
     from viser_client import ViserTestClient
     from vlmpose_viewer.main import _build_app, build_parser
 

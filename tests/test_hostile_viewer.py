@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import asyncio
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -17,6 +16,7 @@ import pytest
 import viser
 import websockets
 
+from ports import free_port
 from fault_table import hostile_case
 from viser_client import ViserTestClient, printed_url, websocket_url
 
@@ -26,17 +26,11 @@ GROUP = "viewer access"
 CHROMIUM = "/usr/bin/chromium"
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 class Viewer:
     """A ``vlmpose-viewer`` process on a free loopback port: its printed URL and its stderr so far."""
 
     def __init__(self, tmp: Path, *extra: str) -> None:
-        self.port = _free_port()
+        self.port = free_port()
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "vlmpose_viewer.main", "--scene", str(KITCHEN), "--port", str(self.port),
              "--views", "2", "--size", "64", "--session", str(tmp / "session"), *extra],

@@ -311,3 +311,26 @@ def test_python_api_compares_only_the_steps_kept(recorded, openai_server, tmp_pa
     assert summary["accuracy"]["recorded"] == 1.0 and summary["accuracy"]["variant"] == 0.0
     assert len(openai_server.chat_requests) == 1
     assert [r["step"] for r in map(json.loads, (tmp_path / "out" / "compare.jsonl").read_text().splitlines())] == [3]
+
+
+def test_a_bench_outputs_tasks_are_the_folders_bench_ran_not_folders_inside_them(recorded, tmp_path):
+    """The lab finds a bench output's tasks as ``vlmpose bench`` does, stopping at a task folder: a folder
+    inside one (here an old copy of the task whose config is cut short) is no task and stops nothing."""
+    import shutil
+
+    from vlmpose_core.lab.sources import open_sources
+
+    task = tmp_path / "suite" / "task_refine_6dof" / "left" / "Place_the_mug_left"
+    (task / "old").mkdir(parents=True)
+    (task / "task_config_new5.json").write_text(json.dumps({"position_tag": "left"}))
+    (task / "old" / "task_config_new5.json").write_text('{"position_tag": "le')
+    bench = tmp_path / "bench"
+    bench.mkdir()
+    (bench / "bench.json").write_text(json.dumps({"suite": str(tmp_path / "suite")}))
+    shutil.copytree(recorded, bench / "sessions" / "default" / "task_refine_6dof__left__Place_the_mug_left")
+    sessions = open_sources([bench])
+    try:
+        assert [(s.task.path, s.task.problem) for s in sessions] == [(task, None)]
+    finally:
+        for s in sessions:
+            s.close()

@@ -198,3 +198,34 @@ def test_rotation_task_scores_the_final_orientation_not_the_delta(tmp_path):
                                       "delta": delta.tolist()})
         line = score_task_folder(d)
         assert line["track"] == "rotation" and line["rotation_success"] is ok, line
+
+
+def test_two_runs_writing_one_task_prediction_at_once_leave_one_whole_file(tmp_path):
+    """Two runs of the same task folder (two bench processes, a rerun) may write its prediction at the same
+    moment: neither fails, and the file is always one of the two whole predictions."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    def moved_by(dx: float) -> dict:
+        final = np.eye(4)
+        final[0, 3] = dx
+        return {"status": "faithful", "initial_pose": np.eye(4).tolist(), "final_pose": final.tolist()}
+
+    results = [moved_by(0.1), moved_by(0.2)]
+    start = threading.Barrier(2)
+
+    def writer(result) -> None:
+        try:
+            for _ in range(200):
+                start.wait(10)
+                write_prediction(tmp_path, result)
+        except BaseException:
+            start.abort()  # the other writer stops waiting too
+            raise
+
+    with ThreadPoolExecutor(2) as pool:
+        errors = [done.exception(60) for done in [pool.submit(writer, r) for r in results]]
+    assert errors == [None, None], [e for e in errors if not isinstance(e, threading.BrokenBarrierError)]
+    out = json.loads((tmp_path / "output" / "result.json").read_text())
+    assert out["delta_position"] in ([0.1, 0.0, 0.0], [0.2, 0.0, 0.0])
+    assert sorted(os.listdir(tmp_path / "output")) == ["result.json"]  # no temporary file left behind

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import random
 import shutil
-import socket
 import subprocess
 import sys
 import time
@@ -20,6 +19,7 @@ from vlmpose_core.agents.registry import Engine
 from vlmpose_core.engine.records import LoopConfig
 from vlmpose_core.engine.session import Session
 from vlmpose_core.engine.session_scene import scene_hash
+from ports import free_port
 
 INSTRUCTION = "Place the mug to the right of the plate, handle facing left"
 SMALL = ("--model", "heuristic", "--views", "2", "--size", "64", "--max-iterations", "2")
@@ -31,12 +31,6 @@ def _run(scene: Path, out: Path, *extra: str) -> int:
 
 def _files(root: Path) -> dict[str, bytes]:
     return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _jsonl_objects(path: Path) -> list[dict]:
@@ -164,7 +158,7 @@ def test_a_damaged_file_is_one_line_naming_it_and_nothing_is_overwritten(case, s
     assert len(err) == 1 and err[0].startswith("vlmpose run: error: ") and str(session_copy / name) in err[0], err
     assert words in err[0] and ("restore" in err[0] or "another folder" in err[0]), err
     viewer = subprocess.run([sys.executable, "-m", "vlmpose_viewer.main", "--session", str(session_copy),
-                             "--port", str(_free_port())], capture_output=True, text=True, timeout=60)
+                             "--port", str(free_port())], capture_output=True, text=True, timeout=60)
     lines = viewer.stderr.strip().splitlines()
     assert viewer.returncode == 1 and len(lines) == 1, viewer.stderr
     assert lines[0].startswith("vlmpose-viewer: error: ") and str(session_copy / name) in lines[0] and words in lines[0]
@@ -179,7 +173,7 @@ def test_steps_without_a_header_are_refused_and_kept(session_copy, kitchen_path,
     assert len(err) == 1 and "holds steps.jsonl but no session.json" in err[0] and "another folder" in err[0], err
     assert _files(session_copy) == before
     viewer = subprocess.run([sys.executable, "-m", "vlmpose_viewer.main", "--session", str(session_copy),
-                             "--scene", str(kitchen_path), "--port", str(_free_port())],
+                             "--scene", str(kitchen_path), "--port", str(free_port())],
                             capture_output=True, text=True, timeout=60)
     lines = viewer.stderr.strip().splitlines()
     assert viewer.returncode == 1 and len(lines) == 1 and "no session.json" in lines[0], viewer.stderr
@@ -210,7 +204,7 @@ def test_an_embedded_scene_reopens_after_folder_and_scene_moved(kitchen_path, tm
         engine.close()
     from vlmpose_viewer.main import _build_app, build_parser  # the viewer reopens it too (no --scene)
 
-    app = _build_app(build_parser().parse_args(["--session", str(moved), "--port", str(_free_port())])).start()
+    app = _build_app(build_parser().parse_args(["--session", str(moved), "--port", str(free_port())])).start()
     try:
         deadline = time.monotonic() + 30
         while getattr(app, "engine", None) is None and time.monotonic() < deadline:

@@ -16,8 +16,9 @@ import json
 from PIL import Image
 
 from openai_server import Reply
+from ports import free_port
 from provider_servers import OpenAIChatServer
-from test_viewer import KITCHEN, INSTRUCTION, free_port, press_step, run_cli, wait_ready
+from test_viewer import KITCHEN, INSTRUCTION, press_step, run_cli, wait_ready
 from viser_client import ViserTestClient
 
 VIEW_CHOICE = json.dumps({"Image number": 1, "Reasoning": "view 1 shows every object"})

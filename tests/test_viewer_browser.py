@@ -8,11 +8,12 @@ from __future__ import annotations
 
 import io
 import os
-import socket
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from ports import free_port
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--use-gl=angle", "--use-angle=swiftshader",
@@ -25,12 +26,6 @@ pytestmark = pytest.mark.skipif(not (os.path.exists(CHROMIUM) and KITCHEN.exists
                                 reason="needs /usr/bin/chromium and sample_scenes/kitchen.glb")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture()
 def viewer(tmp_path):
     from vlmpose_core.scene.io import load_scene
@@ -38,7 +33,7 @@ def viewer(tmp_path):
     from vlmpose_viewer.server import ViewerApp
 
     app = ViewerApp(load_scene(KITCHEN), instruction="Place the mug to the right of the plate, handle facing left",
-                    model="heuristic", model_note="Model: **heuristic** (offline)", port=_free_port(),
+                    model="heuristic", model_note="Model: **heuristic** (offline)", port=free_port(),
                     session_dir=tmp_path / "session", config=LoopConfig(views=6, size=256)).start()
     for _ in range(5):  # view choice, target, evaluation, proposal, apply: frusta, axes and a ghost to show
         app.post("step")

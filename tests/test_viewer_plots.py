@@ -9,7 +9,6 @@ numbers, and an update with nothing new sends nothing.
 from __future__ import annotations
 
 import dataclasses
-import socket
 import sys
 import time
 from pathlib import Path
@@ -18,6 +17,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from ports import free_port  # noqa: E402
 from viser_client import ViserTestClient  # noqa: E402
 
 INSTRUCTION = "Place the mug to the right of the plate, handle facing left"
@@ -105,9 +105,7 @@ def test_plots_panel_draws_the_series_on_one_tab_and_resends_only_changes(chain)
 
     from vlmpose_viewer.plots import PlotsPanel, plot_series
 
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]
+    port = free_port()
     server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
     a = b = None
     try:
@@ -171,9 +169,7 @@ def test_latency_chart_draws_a_point_per_call_in_a_browser(chain):
 
     from vlmpose_viewer.plots import ROLE_COLORS, PlotsPanel
 
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]
+    port = free_port()
     server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
     try:
         PlotsPanel(server.gui).update(chain)

@@ -16,13 +16,13 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 from vlmpose_core.errors import VlmposeError
+from vlmpose_core.scene.files import atomic_write_bytes
 
 CACHE_VERSION = 1
 
@@ -81,10 +81,7 @@ class ResponseCache:
             record = {"version": CACHE_VERSION, **asdict(answer)}
             if not record["created"]:
                 record["created"] = time.time()
-            fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=".tmp-", suffix=".json")
-            with os.fdopen(fd, "w", encoding="utf-8") as fh:
-                json.dump(record, fh, ensure_ascii=False)
-            os.replace(tmp, target)
+            atomic_write_bytes(target, json.dumps(record, ensure_ascii=False).encode("utf-8"))
         except OSError as exc:
             raise VlmposeError(f"cannot write the response cache at {self.root}: {exc.strerror or exc}; "
                                "check the directory is writable or turn the cache off") from None

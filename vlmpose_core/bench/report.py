@@ -25,6 +25,7 @@ import numpy as np
 from vlmpose_core.bench.open6dor_report import open6dor_section
 from vlmpose_core.bench.runner import RESULTS_KEPT
 from vlmpose_core.errors import writing
+from vlmpose_core.scene.files import atomic_write_bytes
 
 LEVELS = {"position": ("level0", "level1"), "rotation": ("level0", "level1", "level2")}
 
@@ -338,10 +339,8 @@ def write_outputs(out_dir: Path, rows: Sequence[dict], settings: Mapping) -> dic
     """Write summary.json and report.md into ``out_dir``; returns the summary."""
     names = [c["name"] for c in settings.get("configs", [])] or ["default"]
     summary = summarize_run(rows, names, settings.get("rules", "corrected"))
-    tmp = out_dir / "summary.json.tmp"
     with writing(out_dir / "summary.json", RESULTS_KEPT):
-        tmp.write_text(json.dumps(summary, indent=1))
-        tmp.replace(out_dir / "summary.json")
+        atomic_write_bytes(out_dir / "summary.json", json.dumps(summary, indent=1).encode())
     with writing(out_dir, RESULTS_KEPT):  # the plots: several files
         drawn = write_plots(out_dir, summary, rows)
     with writing(out_dir / "report.md", RESULTS_KEPT):

@@ -572,18 +572,26 @@ def find_task_folders(root: Path) -> list[Path]:
     return list(iter_task_folders(root))
 
 
-def iter_task_folders(root: Path) -> Iterator[Path]:
+class TooManyEntries(VlmposeError):
+    """A folder walked for task folders lists more files and folders than the walk was allowed."""
+
+
+def iter_task_folders(root: Path, *, follow_links: bool = True, max_entries: int | None = None) -> Iterator[Path]:
     """Task folders under ``root`` one by one, in sorted order, found lazily.
 
     A depth-first walk with each folder's subfolders sorted (the order of ``sorted()`` on the
     paths); it never looks inside a task folder once it is known as one (an Open6DOR folder's
     images are never listed) and holds only the folders on the current path.
+    follow_links : walk into linked folders (a suite the user gave); False for one a file names.
+    max_entries : raise :class:`TooManyEntries` once the folders walked list more files and folders.
     """
-    import os
-
     from vlmpose_core.open6dor.evaluate import CONFIG_NAME
 
-    for here, subdirs, files in os.walk(root, followlinks=True):
+    seen = 0
+    for here, subdirs, files in os.walk(root, followlinks=follow_links):
+        seen += len(subdirs) + len(files)
+        if max_entries is not None and seen > max_entries:
+            raise TooManyEntries(f"{root} holds more than {max_entries:,} files and folders")
         if "task.json" in files or CONFIG_NAME in files:
             subdirs.clear()
             yield Path(here)

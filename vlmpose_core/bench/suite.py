@@ -34,6 +34,7 @@ import numpy as np
 from vlmpose_core.scene import assets
 from vlmpose_core.errors import VlmposeError, writing
 from vlmpose_core.geometry.frame import WorldFrame
+from vlmpose_core.scene.files import atomic_write_bytes
 from vlmpose_core.scene.model import Scene
 from vlmpose_core.open6dor.criteria import PositionGoal, RotationConstraint, RotationGoal, position_success, rotation_success
 
@@ -435,9 +436,7 @@ def write_suite(tasks: Sequence[Task], out_dir: str | Path, *, seed: int, tracks
         with writing(d, SUITE_KEPT):
             d.mkdir(parents=True, exist_ok=True)
             save_scene_glb(task.scene, d / task.scene_file)
-            tmp = d / "task.json.tmp"
-            tmp.write_text(json.dumps(task.to_json(), indent=1))
-            tmp.replace(d / "task.json")
+            atomic_write_bytes(d / "task.json", json.dumps(task.to_json(), indent=1).encode())
     with writing(out / "suite.json", SUITE_KEPT):
         (out / "suite.json").write_text(json.dumps({"version": SUITE_VERSION, "seed": seed, "tracks": list(tracks),
                                                     "up": up, "tasks": [t.task_id for t in tasks]}, indent=1))

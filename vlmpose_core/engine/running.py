@@ -6,6 +6,7 @@ A part of :class:`vlmpose_core.engine.engine.Engine` (a mixin); it uses the engi
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Iterator, Mapping
 
 import numpy as np
@@ -20,6 +21,9 @@ from vlmpose_core.engine.steps import to_answer as _to_answer
 from vlmpose_core.engine.vocab import answer_kind
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.geometry.pose import action_delta, action_for_delta
+
+_IMAGE_READERS = ThreadPoolExecutor(max_workers=2, thread_name_prefix="vlmpose-images")
+"""Two threads (started on first use), shared by every engine of the process, that decode recorded images."""
 
 
 class StepRunner:
@@ -259,8 +263,8 @@ class StepRunner:
         return self.result()
 
     def step_images(self, record: StepRecord) -> list[np.ndarray]:
-        """(H, W, 3) uint8 images a recorded step showed the model, read back from the session."""
+        """(H, W, 3) uint8 images a recorded step showed the model, read back from the session (decoded side
+        by side: PNG decoding lets go of the GIL, so ten views of 1024 px take half the time on two cores)."""
         if self.session is None:
             raise VlmposeError("this engine has no session folder, so recorded images are not kept")
-        return [self.session.read_image(name) for name in record.image_files]
-
+        return list(_IMAGE_READERS.map(self.session.read_image, record.image_files))

@@ -17,7 +17,7 @@ Layout of a session folder::
     result.json      written by ``vlmpose run`` (docs/contracts.md)
     .lock            flock'ed by the one process writing the session (readers never lock)
 
-Every file but ``steps.jsonl`` is written atomically (temporary file + ``os.replace``), so a
+Every file but ``steps.jsonl`` is written atomically (:mod:`vlmpose_core.scene.files`), so a
 crash leaves either the old or the new file, never half of one. Images are synced and renamed
 into place on a background thread (the fsync overlaps the model call they were rendered for);
 an event is appended only once every image written before it is in place, so no event on disk
@@ -42,7 +42,6 @@ from __future__ import annotations
 import json
 import os
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -54,31 +53,13 @@ from vlmpose_core.engine.session_files import (MAX_EVENTS_BYTES, MAX_IMAGE_BYTES
                                                TooDeep, confined, json_value, read_limited)
 from vlmpose_core.engine.session_header import HEADER_FILE, SESSION_VERSION, clean_header, read_header
 from vlmpose_core.errors import VlmposeError, cannot_write, writing
+from vlmpose_core.scene.files import atomic_write_bytes, publish, write_temporary
 from vlmpose_core.secrets import redact_deep
 
 EVENTS_FILE = "steps.jsonl"
 IMAGES_DIR = "images"
 LOCK_FILE = ".lock"
 _HELD_LOCKS: dict[str, list] = {}  # resolved root -> [locked file, number of Session objects sharing it]
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (temporary file in the same folder, then os.replace)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
 
 
 _SYNC_POOL = None
@@ -94,39 +75,6 @@ def _sync_pool():
 
             _SYNC_POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="vlmpose-fsync")
         return _SYNC_POOL
-
-
-def _write_temporary(path: Path, data: bytes) -> str:
-    """``data`` in a new temporary file beside ``path`` (not yet synced); its path."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-    except BaseException:
-        _unlink_quietly(tmp)
-        raise
-    return tmp
-
-
-def _sync_and_publish(tmp: str, path: Path) -> None:
-    """fsync the temporary file, then rename it to ``path``: ``path`` appears whole or not at all."""
-    try:
-        fd = os.open(tmp, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, path)
-    except BaseException:
-        _unlink_quietly(tmp)
-        raise
-
-
-def _unlink_quietly(path: str) -> None:
-    try:
-        os.unlink(path)
-    except FileNotFoundError:
-        pass
 
 
 def atomic_write_json(path: Path, data: Any) -> None:
@@ -354,8 +302,8 @@ class Session:
         path = self.image_path(name)
         with _writing(path):
             path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = _write_temporary(path, buf.getvalue())
-        self._publishing.append((path, _sync_pool().submit(_sync_and_publish, tmp, path)))
+            tmp = write_temporary(path, buf.getvalue())
+        self._publishing.append((path, _sync_pool().submit(publish, tmp, path)))
         return name
 
     def settle_images(self) -> None:

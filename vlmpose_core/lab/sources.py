@@ -71,7 +71,7 @@ def bench_tasks(bench_root: Path) -> dict[str, Any]:
         refs = collect_refs(dirs)
     elif suite and Path(suite).is_dir():
         root = Path(suite)
-        refs = collect_refs(sorted(_task_dirs(root, path)), root=root)
+        refs = collect_refs(_task_dirs(root, path), root=root)
     else:
         refs = []
     return {r.task_id: r for r in refs}
@@ -80,23 +80,18 @@ def bench_tasks(bench_root: Path) -> dict[str, Any]:
 MAX_SUITE_ENTRIES = 500_000
 """Most files and folders walked in a suite folder a ``bench.json`` names (a suite of 2,000 Open6DOR
 task folders holds about 20,000): a shared bench output cannot make the lab walk a whole disk."""
-TASK_FILES = ("task.json", "task_config_new5.json")
 
 
-def _task_dirs(root: Path, settings_file: Path) -> set[Path]:
-    """The task folders below ``root`` (links not followed), refused past :data:`MAX_SUITE_ENTRIES` entries."""
-    import os
+def _task_dirs(root: Path, settings_file: Path) -> list[Path]:
+    """The task folders below ``root``, as ``vlmpose bench`` finds them (links not followed), refused past
+    :data:`MAX_SUITE_ENTRIES` entries."""
+    from vlmpose_core.bench.runner import TooManyEntries, iter_task_folders
 
-    found: set[Path] = set()
-    seen = 0
-    for folder, subfolders, files in os.walk(root):
-        seen += len(subfolders) + len(files)
-        if seen > MAX_SUITE_ENTRIES:
-            raise VlmposeError(f"{settings_file} names the suite {root}, which holds more than {MAX_SUITE_ENTRIES:,} "
-                               "files and folders: no task suite; the bench output is damaged or was made so")
-        if any(name in files for name in TASK_FILES):
-            found.add(Path(folder))
-    return found
+    try:
+        return list(iter_task_folders(root, follow_links=False, max_entries=MAX_SUITE_ENTRIES))
+    except TooManyEntries:
+        raise VlmposeError(f"{settings_file} names the suite {root}, which holds more than {MAX_SUITE_ENTRIES:,} "
+                           "files and folders: no task suite; the bench output is damaged or was made so") from None
 
 
 def open_sources(sources: list[str | Path]) -> list[RecordedSession]:

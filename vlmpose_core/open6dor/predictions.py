@@ -9,6 +9,7 @@ from typing import Mapping
 import numpy as np
 
 from vlmpose_core.errors import VlmposeError
+from vlmpose_core.scene.files import atomic_write_bytes
 
 
 def write_prediction(task_dir: str | Path, result: Mapping) -> Path | None:
@@ -42,8 +43,5 @@ def write_prediction(task_dir: str | Path, result: Mapping) -> Path | None:
         "vlmpose": {k: result.get(k) for k in ("status", "target", "related", "iterations", "model", "instruction")},
     }
     path = d / "output" / "result.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(out, indent=2))
-    tmp.replace(path)
+    atomic_write_bytes(path, json.dumps(out, indent=2).encode())
     return path

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from vlmpose_core.geometry.frame import WorldFrame
+from vlmpose_core.scene.files import atomic_write_bytes
 from vlmpose_core.scene.model import Poses, Scene
 
 
@@ -40,19 +41,7 @@ def save_scene_glb(scene: Scene, path: str | Path, poses: Poses | None = None) -
                          metadata=extras)
     if scene.frame != WorldFrame.y_up():
         out.metadata["vlmpose_frame"] = scene.frame.to_json()
-    data = out.export(file_type="glb")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    import os
-    import tempfile
-
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)  # new, never through a link
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)  # replaces a link named ``path`` itself, never the file it points at
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_bytes(path, out.export(file_type="glb"))  # replaces a link named ``path``, never writes through it
     return path
 
 
