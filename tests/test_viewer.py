@@ -19,19 +19,15 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from ports import free_port  # noqa: E402
 from viser_client import ViserTestClient  # noqa: E402
+from waiting import wait_until  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 KITCHEN = ROOT / "sample_scenes" / "kitchen.glb"
 INSTRUCTION = "Place the mug to the right of the plate, handle facing left"
 
 pytestmark = pytest.mark.skipif(not KITCHEN.exists(), reason="needs sample_scenes/kitchen.glb")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def start_app(session_dir: Path, *, reopen: bool = False, model: str = "heuristic", size: int = 128, views: int = 4):
@@ -70,21 +66,29 @@ def test_bad_scene_is_one_line_and_exit_1(tmp_path, make_bad):
 def test_cli_prints_url_binds_loopback_and_stays_offline(tmp_path):
     """The console script serves on 127.0.0.1, says it uses the heuristic, and never imports litellm."""
     port = free_port()
-    code = (
-        "import os, socket, sys, threading, time\n"
-        "from vlmpose_viewer import main as m\n"
+    code = (  # litellm is looked for once the viewer has started: its URL printed, its engine made and idle
+        "import io, os, sys, threading, time\n"
+        "from vlmpose_viewer import main as m, server\n"
+        "class Seen(io.StringIO):\n"
+        "    def write(self, text):\n"
+        "        sys.__stdout__.write(text)\n"
+        "        sys.__stdout__.flush()\n"
+        "        return super().write(text)\n"
+        "seen = sys.stdout = Seen()\n"
+        "apps, start = [], server.ViewerApp.start\n"
+        "server.ViewerApp.start = lambda self: apps.append(self) or start(self)\n"
         f"args = ['--scene', {str(KITCHEN)!r}, '--port', '{port}', '--session', {str(tmp_path / 's')!r}]\n"
         "threading.Thread(target=m.main, args=(args,), daemon=True).start()\n"
-        "for _ in range(600):\n"
-        "    with socket.socket() as s:\n"
-        f"        if s.connect_ex(('127.0.0.1', {port})) == 0: break\n"
+        "deadline = time.monotonic() + 50\n"
+        "started = lambda: 'serving' in seen.getvalue() and apps[0].engine is not None and apps[0].worker.wait_idle(1)\n"
+        "while not started() and time.monotonic() < deadline:\n"
         "    time.sleep(0.05)\n"
-        "time.sleep(1.0)\n"
+        "print('STARTED', started(), flush=True)\n"
         "print('LITELLM', 'litellm' in sys.modules, flush=True)\n"
         "os._exit(0)\n"
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT)
-    assert f"http://127.0.0.1:{port}" in proc.stdout, proc.stdout + proc.stderr
+    assert f"http://127.0.0.1:{port}" in proc.stdout and "STARTED True" in proc.stdout, proc.stdout + proc.stderr
     assert "LITELLM False" in proc.stdout, "litellm was imported at startup with the heuristic agent"
 
 
@@ -122,6 +126,32 @@ def wait_ready(c: ViserTestClient) -> None:
                    "engine ready")
     except TimeoutError as exc:
         raise TimeoutError(f"{exc}; the status says: {status_line(c)!r}") from None
+
+
+def settled(app, *clients: ViserTestClient, timeout: float = 20.0) -> None:
+    """Wait until the viewer has done what it was going to do about everything so far and these pages have it.
+
+    The engine worker is idle and has been through its idle pass (where it prepares the next step, and where
+    a further step would begin), then ran a command posted after that pass; every tab has drawn the app's
+    latest version; and a marker the server sent each page after that has arrived (a page's messages arrive
+    in order). Before asserting that something did not happen."""
+    worker = app.worker
+    assert worker.wait_idle(timeout), "the engine worker did not go idle"
+    worker.prepare_next()  # what each redraw asks for: the worker's idle pass
+    wait_until(lambda: not worker._prepare.is_set(), timeout, what="the worker's idle pass")
+    worker.post("pause")  # changes nothing while nothing runs; taken after that pass and any step it began
+    assert worker.wait_idle(timeout), "the engine worker did not go idle after its idle pass"
+
+    def drawn() -> bool:
+        with app.lock:
+            return all(tab.drawn_version == app.version for tab in app._live_tabs())
+
+    wait_until(drawn, timeout, what="every tab drawing the latest version")
+    before = [c.marks for c in clients]
+    for handle in list(app.server.get_clients().values()):
+        handle.gui.set_panel_label(None)  # the page shows no label, as before; it comes after all sent so far
+    for c, n in zip(clients, before):
+        c.wait_for(lambda cl, n=n: cl.marks > n, timeout, "the marker sent after everything else")
 
 
 def status_line(c: ViserTestClient) -> str:
@@ -399,8 +429,8 @@ def test_run_status_busy_controls_two_tabs_errors_and_reset(session):
         c1.wait_for(lambda cl: "Pausing" in status(cl), 5, "pausing while the step is in flight")
         c1.wait_for(lambda cl: "Paused" in status(cl) and "Ready" not in status(cl), 30,
                     "paused after the step in flight")
-        time.sleep(1.5)  # a further slow step would have started by now
-        assert [r.kind for r in app.engine.chain()] == ["select_view", "select_target"]
+        settled(app, c1)  # the worker is idle: no further slow step started
+        assert [r.kind for r in app.engine.chain()] == ["select_view", "select_target"] and "Paused" in status(c1)
         # Run to the end with the heuristic; both tabs see the same finished timeline
         c1.set_value("Model name", "heuristic")
         c1.click("Use this model")
@@ -659,7 +689,9 @@ def test_stop_abandons_the_call_in_flight_pause_says_it_waits_and_step_resumes(s
         assert len(app.engine.records()) == 2 and app.engine.status == "stopped"
         _RELEASE.set()  # the late answer arrives: dropped
         c.wait_for(lambda cl: made and made[0].returned == 1, 10, "late answer returned")
-        time.sleep(0.3)
+        wait_until(lambda: not any(t.name == "vlmpose-model-call" for t in threading.enumerate()), 10,
+                   what="the abandoned call's thread ending with its late answer")
+        settled(app, c)
         assert len(app.engine.records()) == 2
         events = (session / "steps.jsonl").read_text()
         assert events.count('"event": "abandoned"') == 1
@@ -849,7 +881,7 @@ def test_selection_errors_model_header_look_through_reset_and_downloads(session)
         c3 = ViserTestClient(app.url)
         try:
             c3.wait_for(lambda cl: "Error:" in status_line(cl), 10, "status in the new tab")
-            time.sleep(0.3)
+            settled(app, c3)  # everything the new tab was sent on connecting has arrived
             assert not c3.notifications
         finally:
             c3.close()

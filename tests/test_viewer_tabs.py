@@ -10,15 +10,15 @@ from __future__ import annotations
 
 import re
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from test_viewer import KITCHEN, heading, node_pose, press_step, start_app, status_line, wait_ready  # noqa: E402
+from test_viewer import KITCHEN, heading, node_pose, press_step, settled, start_app, status_line, wait_ready  # noqa: E402
 from viser_client import ViserTestClient  # noqa: E402
+from waiting import wait_until  # noqa: E402
 
 pytestmark = pytest.mark.skipif(not KITCHEN.exists(), reason="needs sample_scenes/kitchen.glb")
 
@@ -74,7 +74,7 @@ def test_two_tabs_have_their_own_selection_and_drafts(two_tabs):
     # selection: A goes to step #1, B stays at the end
     a.set_value("Timeline step", 1)
     a.wait_for(lambda cl: shows(cl, "### #1 Target selection"), 10, "A shows #1")
-    time.sleep(0.3)
+    settled(app, a, b)
     assert shows(b, "### #3 Proposal") and not shows(b, "### #1 Target selection")
     assert (a.value("Go to step #"), b.value("Go to step #")) == (1, 3)
     # template drafts: each tab types its own; B's button applies B's text, A keeps its draft
@@ -120,7 +120,8 @@ def test_typed_override_is_applied_exactly_and_a_drag_applies_nothing(two_tabs):
     b.wait_for(lambda cl: abs(float(cl.value("Angle (deg)")) - 90.0) < 1e-3, 10, "the drag in B's form")
     b.wait_for(lambda cl: cl.scene.get("/override_preview", {}).get("visible", True) is not False
                and "/override_preview" in cl.scene, 10, "the preview of the dragged pose")
-    time.sleep(0.5)
+    b.wait_for(lambda cl: any(md.startswith("**Dragged:**") for md in cl.markdown_texts()), 10, "the drag's end")
+    settled(app, a, b)
     assert len(engine.steps) == 4 and engine.steps[3].override is None  # the drag applied nothing
     assert np.allclose(node_pose(b, "/scene/mug"), pose, atol=1e-6)  # the mug itself did not move
     assert "/override_preview" not in a.scene  # A's 3D view has no trace of B's drag
@@ -133,7 +134,7 @@ def test_typed_override_is_applied_exactly_and_a_drag_applies_nothing(two_tabs):
         before = titles(b).count("Model changed")
         b.click("Use this model")
         b.wait_for(lambda cl: titles(cl).count("Model changed") > before, 10, "model set")
-    time.sleep(0.5)
+    settled(app, a, b)
     assert tuple(a.value("Translation t̂ (axis units)")) == (0.0, 0.0, -3.0) and a.value("Angle (deg)") == 45.0
     a.click("Override action")
     a.wait_for(heading(a, "### #4 Apply action"), 30, "the typed override applied")
@@ -332,7 +333,7 @@ def test_a_failed_command_is_told_to_its_tab_only_and_keeps_its_selection(two_ta
     a.set_value("Model name", "")
     a.click("Use this model")
     a.wait_for(lambda cl: "Set model failed" in titles(cl), 10, "A told its form is incomplete")
-    time.sleep(0.3)
+    settled(app, a, b)
     assert "Error" not in status_line(a) and "Error" not in status_line(b)
     assert "Set model failed" not in titles(b)
     # A re-runs an apply step (it has no prompt): the command fails and A's selection stays at #4
@@ -343,7 +344,7 @@ def test_a_failed_command_is_told_to_its_tab_only_and_keeps_its_selection(two_ta
     a.wait_for(lambda cl: shows(cl, "### #4 Apply action"), 10, "A at #4")
     a.click("Re-run selected step")
     a.wait_for(lambda cl: "Rerun failed" in titles(cl), 10, "A told the re-run failed")
-    time.sleep(0.3)
+    settled(app, a)
     assert a.value("Go to step #") == 4 and highlighted_id(a) == 4
     assert len(app.engine.branches) == 1  # no branch was opened
     # a command that goes through does follow the run: Redo from #4 shows the new branch's end
@@ -391,8 +392,8 @@ def test_each_event_of_a_step_redraws_each_tab_at_most_once(two_tabs, monkeypatc
         monkeypatch.setattr(Tab, "refresh", counted_refresh)
         monkeypatch.setattr(app, "_apply_event", counted_event)
     a.click("Step")
-    assert app.worker.wait_idle(30)
-    time.sleep(0.3)
+    a.wait_for(lambda cl: shows(cl, "### #4 Apply"), 30, "the step shown")
+    settled(app, a, b)  # every event of the step applied and drawn
     assert len(app.engine.steps) == 5
     assert counts["deepest"] == 1  # no redraw inside a redraw (the slider reporting the value it was given)
     assert 2 <= counts["refresh"] <= 2 * counts["events"]  # two tabs, at most one redraw each per event
@@ -420,10 +421,7 @@ def test_a_burst_of_events_redraws_each_tab_once(two_tabs, monkeypatch):
         version = getattr(app, "version", None)
         return all(id(t) in drawn and getattr(t, "drawn_version", version) == version for t in tabs)
 
-    deadline = time.monotonic() + 20
-    while not all_drawn() and time.monotonic() < deadline:
-        time.sleep(0.02)
-    assert all_drawn(), "a tab did not draw the last event"
+    wait_until(all_drawn, 20, interval=0.02, what="each tab drawing the last event")
     assert sorted(drawn) == sorted(id(t) for t in tabs)  # one redraw per tab for the burst, not one per event
 
 
@@ -464,7 +462,12 @@ def test_drag_preview_and_gizmo_follow_a_new_target_after_reset(tmp_path):
 def test_a_quick_run_of_slider_moves_ends_on_the_last_one(two_tabs):
     """viser runs each move's callback on a thread pool, so they can run out of order; the tab still
     shows the step the slider was last moved to, as a person dragging the slider expects."""
-    _, a, _ = two_tabs
+    app, a, _ = two_tabs
+
+    def moves_acted_on(app) -> bool:  # each tab acts on its queue of moves under the app lock
+        with app.lock:
+            return all(not tab.panels._moves for tab in app._live_tabs())
+
     for _ in range(3):
         for value in (3, 0, 2, 3, 2, 0, 3, 2) * 4:  # #1 only last: showing it means the last move was acted on
             a.set_value("Timeline step", value)
@@ -473,7 +476,8 @@ def test_a_quick_run_of_slider_moves_ends_on_the_last_one(two_tabs):
             a.set_value("Timeline step", value)
         a.set_value("Timeline step", 1)
         a.wait_for(lambda cl: shows(cl, "### #1 Target selection") and highlighted_id(cl) == 1, 10, "#1 shown")
-        time.sleep(0.3)  # the moves still queued must not take it elsewhere
+        wait_until(lambda: moves_acted_on(app), 10, what="every move acted on")  # none still queued takes it elsewhere
+        settled(app, a)
         assert shows(a, "### #1 Target selection") and highlighted_id(a) == 1 and a.value("Timeline step") == 1
         a.set_value("Timeline step", 3)
         a.wait_for(lambda cl: shows(cl, "### #3 Proposal"), 10, "#3 shown")
@@ -485,7 +489,7 @@ def test_a_tab_drawn_while_the_engine_renames_an_object_keys_each_node_by_its_ob
     node stays its own object's, under the object's new name, once the tab catches up."""
     import viser
 
-    from test_viewer import free_port
+    from ports import free_port
     from vlmpose_core.scene.io import load_scene
     from vlmpose_viewer.scene_view import SceneView
 

@@ -4,6 +4,7 @@ import json
 import time
 
 from scripted_agent import NO, ROLES, ScriptedAgent, action
+from waiting import wait_until
 from vlmpose_core.agents.registry import Engine
 from vlmpose_core.engine.records import LoopConfig
 from vlmpose_viewer.worker import EngineWorker
@@ -20,14 +21,12 @@ def test_stop_while_the_views_render_starts_no_model_call(kitchen_scene, tmp_pat
 
     worker = EngineWorker(make, lambda kind, data: None)
     worker.start()
-    deadline = time.monotonic() + 30
-    while worker.engine is None and time.monotonic() < deadline:
-        time.sleep(0.02)
+    wait_until(lambda: worker.engine is not None, 30, interval=0.02, what="the engine")
     worker.engine.set_template("evaluator", worker.engine.template("evaluator") + "\n(edited)")  # next views not ready
     started = time.monotonic()
     worker.post("step")
-    time.sleep(0.1)  # the 10 evaluator views are rendering now; no model call is in flight yet
-    worker.post("stop")
+    wait_until(lambda: worker._queue.empty(), 10, interval=0.005, what="the worker taking the step")
+    worker.post("stop")  # the 10 evaluator views are rendering now; no model call is in flight yet
     assert worker.wait_idle(30)
     elapsed = time.monotonic() - started
     try:

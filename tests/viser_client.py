@@ -67,6 +67,9 @@ class ViserTestClient:
         """command-palette label -> {"uuid", "hotkey", ...} of each command the server registered."""
         self.downloads: dict[str, bytes] = {}
         """file name -> content of each complete file download the server sent (``send_file_download``)."""
+        self.marks = 0
+        """How many panel-label messages arrived: a test's server sends one as a marker that everything it
+        sent this page before has arrived (a page's messages arrive in order)."""
         self._transfers: dict[str, dict[str, Any]] = {}
         self._lock = threading.RLock()
         self._changed = threading.Condition(self._lock)
@@ -159,6 +162,8 @@ class ViserTestClient:
         elif kind == "SetSceneNodeVisibilityMessage":
             node = self.scene.setdefault(m["name"], {"type": None, "props": {}})
             node["visible"] = m.get("visible")
+        elif kind == "SetGuiPanelLabelMessage":
+            self.marks += 1
         elif kind.startswith("SetCamera"):
             self.camera_messages.append(m)
         elif kind == "FileTransferStartDownload":
