@@ -8,7 +8,6 @@ import random
 import shutil
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -20,6 +19,7 @@ from vlmpose_core.engine.records import LoopConfig
 from vlmpose_core.engine.session import Session
 from vlmpose_core.engine.session_scene import scene_hash
 from ports import free_port
+from waiting import wait_until
 
 INSTRUCTION = "Place the mug to the right of the plate, handle facing left"
 SMALL = ("--model", "heuristic", "--views", "2", "--size", "64", "--max-iterations", "2")
@@ -206,9 +206,7 @@ def test_an_embedded_scene_reopens_after_folder_and_scene_moved(kitchen_path, tm
 
     app = _build_app(build_parser().parse_args(["--session", str(moved), "--port", str(free_port())])).start()
     try:
-        deadline = time.monotonic() + 30
-        while getattr(app, "engine", None) is None and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_until(lambda: app.engine is not None, 30, what="the viewer opening the session")
         assert app.engine.status == "max_iterations" and len(app.engine.steps) == 8
     finally:
         app.close()

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +18,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from ports import free_port  # noqa: E402
 from viser_client import ViserTestClient  # noqa: E402
+from waiting import wait_until  # noqa: E402
 
 INSTRUCTION = "Place the mug to the right of the plate, handle facing left"
 DISPLACEMENT, LATENCY = "Target: distance from its final pose", "Model time per call (s), by role"
@@ -110,9 +110,8 @@ def test_plots_panel_draws_the_series_on_one_tab_and_resends_only_changes(chain)
     a = b = None
     try:
         a, b = ViserTestClient(port), ViserTestClient(port)
-        deadline = time.monotonic() + 10
-        while len(server_clients := server.get_clients()) < 2 and time.monotonic() < deadline:
-            time.sleep(0.05)
+        server_clients = wait_until(lambda: len(clients := server.get_clients()) >= 2 and clients, 10,
+                                    what="both pages connecting")
         first = min(server_clients)  # a connected first
         panel = PlotsPanel(server_clients[first].gui)
         panel.update(chain[:5])
