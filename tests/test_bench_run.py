@@ -125,9 +125,9 @@ def test_a_bad_task_is_an_error_row_and_the_run_goes_on(first_run, tmp_path):
 def test_ctrl_c_keeps_finished_rows_and_the_next_run_resumes(first_run, tmp_path):
     """Real HTTP on loopback: a slow OpenAI-compatible server; SIGINT mid-run; resume."""
     import signal
-    import time
 
     from openai_server import OpenAIServer, Reply
+    from waiting import wait_until
 
     out, _ = first_run
     suite = tmp_path / "suite"
@@ -141,10 +141,9 @@ def test_ctrl_c_keeps_finished_rows_and_the_next_run_resumes(first_run, tmp_path
     with OpenAIServer(default=Reply(answer, delay=0.7)) as server:
         proc = subprocess.Popen([*args, "--api-base", server.url], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 text=True)
-        deadline = time.monotonic() + 120
         results = run3 / "results.jsonl"
-        while time.monotonic() < deadline and not (results.exists() and results.read_text().count("\n") >= 1):
-            time.sleep(0.1)
+        wait_until(lambda: (results.exists() and results.read_text().count("\n") >= 1) or proc.poll() is not None,
+                   120, interval=0.1, what="a first finished task")
         proc.send_signal(signal.SIGINT)
         stdout, stderr = proc.communicate(timeout=60)
         assert proc.returncode == 130, (proc.returncode, stderr[-3000:])

@@ -6,7 +6,6 @@ import json
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +18,7 @@ from vlmpose_core.errors import VlmposeError
 from vlmpose_core.agents.registry import Engine
 from vlmpose_core.engine.session import Session
 from vlmpose_core.engine.session_header import SESSION_VERSION
+from waiting import wait_until
 
 TESTS = Path(__file__).resolve().parent
 
@@ -153,9 +153,7 @@ def test_resume_after_kill_mid_step(kitchen_path, tmp_path):
             "--out", str(out)]
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path)
     try:
-        deadline = time.monotonic() + 60
-        while not marker.exists() and time.monotonic() < deadline and proc.poll() is None:
-            time.sleep(0.05)
+        wait_until(lambda: marker.exists() or proc.poll() is not None, 60, what="the marker or the run's end")
         assert marker.exists(), proc.stderr.read().decode() if proc.poll() is not None else "no marker"
         assert marker.read_text().strip() == "proposer 1"
     finally:
