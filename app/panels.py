@@ -71,8 +71,8 @@ class Panels:
                                        hint="A step id (#N) of any branch; that branch is shown (J / K: next / previous)")
             self.show_steps = gui.add_dropdown("Show steps", SHOW_CHOICES, initial_value=SHOW_CHOICES[0],
                                                hint="all steps of the branch shown, or the steps of every branch "
-                                                    "that failed, that a person answered or overrode, or whose "
-                                                    "verdict changed")
+                                                    "that failed, that a person answered or overrode, whose "
+                                                    "verdict changed or whose verdict the geometry contradicts")
             self.search_steps = gui.add_text("Search steps", "", hint="words of the answer, raw text or error; "
                                              "role:evaluator, model:gpt, prompt:VERSION, kind:propose, branch:1")
             self.step_list = gui.add_html("")

@@ -296,10 +296,16 @@ def answered_by_text(rec: Any) -> str:
     return f"({'answered' if answered_by_person(rec) else 'overridden'} by {rec.override.by})"
 
 
-def step_row_cells(rec: Any, notes: list[Any] = ()) -> list[str]:
-    """One step as the step list's cells (see :data:`STEP_LIST_HEADER`), each in full; ``notes``: its notes."""
+def step_row_cells(rec: Any, notes: list[Any] = (), truth: Any = None) -> list[str]:
+    """One step as the step list's cells (see :data:`STEP_LIST_HEADER`), each in full; ``notes``: its notes;
+    ``truth``: the truth of the scene it saw (an evaluation's verdict is shown with ✓ / ✗ / ? beside it)."""
+    from .truth_panel import verdict_with_truth
+
     use = rec.usage()
     what = " ".join(t for t in (answer_text(rec), answered_by_text(rec)) if t)
+    judged = verdict_with_truth(rec, truth)
+    if judged:
+        what = f"{judged} · {what}"
     if notes:
         what += " — " + notes_line(list(notes))
     where = f"it {rec.iteration} · br {rec.branch}" if rec.iteration else f"br {rec.branch}"
@@ -317,10 +323,11 @@ STEP_LIST_WIDTHS = ("9%", "17%", "36%", "16%", "22%")
 """Column widths: the table takes the panel's width and its cells wrap (nothing is cut, nothing scrolls)."""
 
 
-SHOW_CHOICES: tuple[str, ...] = ("all steps", "errors", "a person's answers", "verdict flips", "with a note")
+SHOW_CHOICES: tuple[str, ...] = ("all steps", "errors", "a person's answers", "verdict flips", "with a note",
+                                 "wrong verdicts")
 """The step list's "Show steps" choices: every step of the branch shown, or the steps of every branch that
-failed, that a person answered or overrode, whose verdict differs from the evaluation before it, or that
-a person wrote a note on."""
+failed, that a person answered or overrode, whose verdict differs from the evaluation before it, that
+a person wrote a note on, or whose verdict the geometry contradicts."""
 SEARCH_FIELDS = ("role", "model", "prompt", "kind", "branch")
 """``field:value`` words of the step search; other words are looked for in a step's text."""
 
@@ -384,27 +391,35 @@ def _word_matches(rec: Any, field: str | None, value: str, notes: list[Any]) -> 
     return value in str({"role": rec.role, "model": rec.model, "kind": rec.kind}[field] or "").lower()
 
 
-def filter_steps(records: list[Any], show: str, search: str, notes: Mapping[int, list] | None = None) -> list[Any]:
+def filter_steps(records: list[Any], show: str, search: str, notes: Mapping[int, list] | None = None,
+                 truth_of: Any = None) -> list[Any]:
     """The steps of ``records`` that ``show`` (one of :data:`SHOW_CHOICES`) keeps and every word of ``search``
-    (:func:`search_words`) matches, oldest first; ``notes``: step id -> its notes."""
+    (:func:`search_words`) matches, oldest first; ``notes``: step id -> its notes; ``truth_of``: a step ->
+    the truth of the scene it saw (for "wrong verdicts")."""
+    from .truth_panel import is_wrong_verdict
+
     notes = notes or {}
     keep = {"errors": lambda r: bool(r.error), "a person's answers": lambda r: r.override is not None,
             "with a note": lambda r: bool(notes.get(int(r.index)))}.get(show)
     if show == "verdict flips":
         flips = verdict_flips(records)
         keep = lambda r: int(r.index) in flips  # noqa: E731
+    elif show == "wrong verdicts":
+        keep = lambda r: truth_of is not None and is_wrong_verdict(r, truth_of(r))  # noqa: E731
     words = search_words(search)
     return [r for r in records if (keep is None or keep(r))
             and all(_word_matches(r, f, v, notes.get(int(r.index), [])) for f, v in words)]
 
 
 def step_list_html(chain: list[Any], selected: int | None, rows: int = STEP_LIST_ROWS,
-                   found_of: int | None = None, notes: Mapping[int, list] | None = None) -> str:
+                   found_of: int | None = None, notes: Mapping[int, list] | None = None,
+                   truth_of: Any = None) -> str:
     """The step list of the chain shown: a window of ``rows`` rows around step #``selected`` (highlighted).
 
     Jump with the slider, "Go to step #" or J / K; the window says which rows of how many it shows.
     found_of : the list holds the steps a filter found among this many of the session (every branch).
     notes : step id -> the notes on it (shown in its row).
+    truth_of : a step -> the truth of the scene it saw (its verdict is marked ✓ / ✗ / ?).
     """
     notes = notes or {}
     import html
@@ -423,7 +438,8 @@ def step_list_html(chain: list[Any], selected: int | None, rows: int = STEP_LIST
     for rec in window:
         style = "background:#ffe8a8;font-weight:600" if rec.index == selected else ""
         cells = "".join(f"<td style='padding:1px 3px;vertical-align:top'>{html.escape(c)}</td>"
-                        for c in step_row_cells(rec, notes.get(int(rec.index), ())))
+                        for c in step_row_cells(rec, notes.get(int(rec.index), ()),
+                                                None if truth_of is None else truth_of(rec)))
         body.append(f"<tr style='{style}'>{cells}</tr>")
     if found_of is None:
         where = (f"steps {start + 1}–{start + len(window)} of {len(chain)} on this branch; jump with the slider, "

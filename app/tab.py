@@ -28,6 +28,7 @@ HOTKEYS: tuple[tuple[str, str, str], ...] = (
     ("Next step", "J", "Select the next step on the timeline"),
     ("Previous step", "K", "Select the previous step on the timeline"),
     ("Overview camera", "B", "Back to the default camera and the frusta"),
+    ("First wrong step", "W", "Select the first evaluation whose verdict the geometry contradicts (✗)"),
 )
 """Command-palette entries (label, hotkey, description); labels differ from the panel's buttons."""
 FOLLOW_AT_ONCE = frozenset({"step", "run"})
@@ -196,10 +197,29 @@ class Tab:
                 self.step_by(+1)
             elif label == "Previous step":
                 self.step_by(-1)
+            elif label == "First wrong step":
+                self.select_first_wrong()
             else:
                 self.back_to_overview()
 
         return run
+
+    def truth_of(self, rec: Any) -> Any:
+        """The truth of the scene step ``rec`` saw (recorded, or computed for an older step)."""
+        return self.engine.step_truth(rec) if self.engine is not None else None
+
+    def select_first_wrong(self) -> None:
+        """Show the first step with a wrong verdict: on the branch shown, else anywhere in the session."""
+        from .truth_panel import first_wrong
+
+        with self.app.lock:
+            if self.engine is None:
+                return
+            found = first_wrong(self.chain(), self.truth_of) or first_wrong(self.engine.records(), self.truth_of)
+            if found is None:
+                self.notify("First wrong step", "no verdict in this session contradicts the geometry")
+                return
+            self.select_step(int(found.index))
 
     def back_to_overview(self) -> None:
         with self.app.lock:
@@ -321,10 +341,12 @@ class Tab:
         chosen = self.panels.step_filter()
         selected = self.selected if pos >= 0 else None
         notes = engine_ops.notes_by_step(self.engine) if self.engine is not None else {}
+        truth_of = self.truth_of
         if chosen is None or self.engine is None:
-            return step_list_html(chain, selected, notes=notes)
+            return step_list_html(chain, selected, notes=notes, truth_of=truth_of)
         records = self.engine.records()
-        return step_list_html(filter_steps(records, *chosen, notes=notes), selected, found_of=len(records), notes=notes)
+        return step_list_html(filter_steps(records, *chosen, notes=notes, truth_of=truth_of), selected,
+                              found_of=len(records), notes=notes, truth_of=truth_of)
 
     def refresh_status(self, frame: int = 0) -> None:
         text = self.app.status_text(frame)

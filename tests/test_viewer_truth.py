@@ -1,0 +1,77 @@
+"""The geometric truth of each step in the viewer, through the real viser server and its websocket protocol.
+
+The session is real: kitchen.glb, a person's verdicts (one right, one wrong against the geometry) around a
+heuristic proposal and its apply step; the viewer opens it as ``vlmpose-viewer --session`` does.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_viewer import INSTRUCTION, KITCHEN, start_app, wait_ready  # noqa: E402
+from test_viewer_qa import row, step_list  # noqa: E402
+from viser_client import ViserTestClient  # noqa: E402
+
+pytestmark = pytest.mark.skipif(not KITCHEN.exists(), reason="needs sample_scenes/kitchen.glb")
+
+
+def judged_session(folder: Path, final_verdict: str = "Yes"):
+    """#0 a person's No (the mug is not right of the plate: right), #1 the heuristic's proposal, #2 its apply,
+    #3 a person's ``final_verdict`` (Yes: wrong, the mug is still short of the plate's right side)."""
+    from vlmpose_core import Engine
+    from vlmpose_core.engine.records import LoopConfig
+    from vlmpose_core.scene.io import load_scene
+
+    engine = Engine.create(load_scene(KITCHEN), INSTRUCTION, session_dir=folder, scene_args={"scene": KITCHEN},
+                           config=LoopConfig(views=2, size=64, max_iterations=3), target="mug", related=["plate"])
+    engine.step(answer={"Faithfulness": "No", "Image number": 1, "Reasoning": "the mug is left of the plate"})
+    engine.step()
+    engine.step()
+    engine.step(answer={"Faithfulness": final_verdict, "Image number": 2, "Reasoning": "it looks done"})
+    engine.close()
+    return folder
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    return judged_session(tmp_path_factory.mktemp("truth") / "s")
+
+
+@pytest.fixture
+def page(session):
+    app = start_app(session, reopen=True, views=2, size=64)
+    c = ViserTestClient(app.url)
+    try:
+        wait_ready(c)
+        c.wait_for(lambda cl: row(step_list(cl), 3), 20, "the step list")
+        yield app, c
+    finally:
+        c.close()
+        app.close()
+
+
+def selected_heading(c: ViserTestClient) -> str:
+    return next((m for m in c.markdown_texts() if m.startswith("### #")), "")
+
+
+def test_step_list_marks_each_verdict_by_the_geometry_and_w_jumps_to_the_first_wrong_one(page):
+    """The list reads "No ✓" for the right verdict and "Yes ✗" for the wrong one; Show steps "wrong verdicts"
+    keeps only the wrong one; the palette lists "First wrong step" once, under W, and W selects step #3."""
+    _app, c = page
+    table = step_list(c)
+    assert "No ✓" in row(table, 0) and "Yes ✗" in row(table, 3), (row(table, 0), row(table, 3))
+    assert "✓" not in row(table, 1) and "✗" not in row(table, 2)  # a proposal gives no verdict
+    c.set_value("Show steps", "wrong verdicts")
+    c.wait_for(lambda cl: "1 of the 4 steps" in step_list(cl), 20, "only the wrong verdict listed")
+    assert row(step_list(c), 3) and not row(step_list(c), 0)
+    c.set_value("Show steps", "all steps")
+    c.set_value("Go to step #", 0)
+    c.wait_for(lambda cl: selected_heading(cl).startswith("### #0 "), 20, "step #0 selected")
+    commands = [v for v in c.commands.values() if v.get("hotkey") == "W"]
+    assert len(commands) == 1, commands
+    c.press_hotkey("W")
+    c.wait_for(lambda cl: selected_heading(cl).startswith("### #3 "), 20, "W selects the wrong verdict #3")
