@@ -83,6 +83,8 @@ class Panels:
             self.branch_tree = gui.add_html("")
             self.totals_md = gui.add_markdown("")
             self.entry_md = gui.add_markdown("_No steps yet: press **Step** or **Run**._")
+            with gui.add_folder("Truth of this step"):  # truth_panel.truth_html: the verdict beside the geometry
+                self.truth_html = gui.add_html("")
             self.legend = gui.add_html("")
             self.support_img = gui.add_image(np.full((8, 8, 3), 240, np.uint8), label="Supporting view",
                                              format="jpeg", visible=False)

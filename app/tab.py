@@ -21,6 +21,7 @@ from . import engine_ops
 from .panels import Panels
 from .scene_view import SceneView
 from .state import EntryView, branch_tree_html, filter_steps, run_totals_markdown, step_list_html
+from .truth_panel import truth_html
 
 HOTKEYS: tuple[tuple[str, str, str], ...] = (
     ("Step once", "S", "Run exactly one step"),
@@ -403,6 +404,7 @@ class Tab:
             view.set_target(*engine_ops.target_and_length(engine))
         if pos < 0:
             p.show_entry(None)
+            p.truth_html.content = ""
             self._images_key = None
             view.set_poses({})
             view.set_ghosts([])
@@ -415,6 +417,7 @@ class Tab:
         entry = EntryView(rec, self.app.images(rec), L, source=images_key,
                           notes=engine_ops.notes_by_step(engine).get(int(rec.index), []))
         p.show_entry(entry, images=images_key != self._images_key)
+        p.truth_html.content = truth_html(rec, self.truth_of(rec))
         self._images_key = images_key
         target = rec.target or view.target
         pose = rec.pose_after or rec.pose_before

@@ -75,3 +75,35 @@ def test_step_list_marks_each_verdict_by_the_geometry_and_w_jumps_to_the_first_w
     assert len(commands) == 1, commands
     c.press_hotkey("W")
     c.wait_for(lambda cl: selected_heading(cl).startswith("### #3 "), 20, "W selects the wrong verdict #3")
+
+
+def truth_section(c: ViserTestClient) -> str:
+    import html
+    import re
+
+    found = next((h for h in c.html_texts() if "<b>Truth</b>" in h), "")
+    return html.unescape(re.sub(r"<[^>]+>", " | ", found))
+
+
+def test_truth_section_shows_the_constraints_beside_the_verdict_and_the_distance_before_and_after(page, session):
+    """The selected evaluation shows its verdict against the truth and every constraint with its measurement
+    in cm / degrees and its objects; the apply step shows the distance to the goal before and after."""
+    from vlmpose_core.agents.registry import Engine
+
+    engine = Engine.open(session)
+    truth, apply = engine.step_truth(engine.steps[3]), engine.steps[2]
+    engine.close()
+    _app, c = page
+    c.set_value("Go to step #", 3)
+    c.wait_for(lambda cl: "Yes ✗" in truth_section(cl), 20, "the truth of step #3")
+    text = truth_section(c)
+    assert "contradicts the geometry" in text
+    clearance = next(con for con in truth.constraints if "clearance_cm" in con.values)
+    assert clearance.name in text and f"clearance {clearance.values['clearance_cm']:g} cm" in text, text
+    assert "mug, plate" in text and "error 90°" in text, text
+    c.set_value("Go to step #", 2)
+    c.wait_for(lambda cl: "Distance to the goal" in truth_section(cl) and "Verdict" not in truth_section(cl), 20,
+               "the truth of the apply step #2")
+    text = truth_section(c)
+    assert f"before {apply.truth.distance:.3f} · after {apply.distance_after:.3f}" in text, text
+    assert apply.distance_after < apply.truth.distance
