@@ -1,5 +1,6 @@
-"""Per-iteration plots of a chain of steps: how far the target still is from where it ended,
-how long each model call took (by role), and what the run has cost so far.
+"""Per-iteration plots of a chain of steps: how far the target still is from where it ended, how far
+the scene is from meeting the instruction (the recorded truth's distance), how long each model call
+took (by role), and what the run has cost so far.
 
 The series are pure functions of a chain (``Engine.chain()``: :class:`StepRecord` s, oldest
 first) returning numpy arrays; :class:`PlotsPanel` draws them with viser's uPlot charts on any
@@ -101,6 +102,50 @@ def cumulative_cost_by_iteration(chain: Sequence[Any]) -> tuple[np.ndarray, np.n
     return np.arange(last + 1), np.cumsum(per_iteration), reported
 
 
+def truth_distance_by_iteration(chain: Sequence[Any]) -> tuple[np.ndarray, np.ndarray]:
+    """The recorded truth's distance to the goal (axis units; 0: every constraint holds) per iteration.
+
+    Returns ``(iterations (N,) 1-based as the timeline counts them, distance (N,))``: iteration k is the
+    state iteration k's evaluation judged (before action k), and after the last action the state it left
+    (iteration k + 1). Steps recorded without truth, or whose truth is unknown, give no point.
+    """
+    by_iteration: dict[int, float] = {}
+    for rec in chain:
+        truth = getattr(rec, "truth", None)
+        if rec.kind in ("evaluate", "propose") and truth is not None and truth.distance is not None:
+            by_iteration.setdefault(int(rec.iteration), float(truth.distance))
+        elif rec.kind == "apply" and getattr(rec, "distance_after", None) is not None:
+            by_iteration.setdefault(int(rec.iteration) + 1, float(rec.distance_after))
+    keys = sorted(by_iteration)
+    return np.asarray(keys, dtype=np.float64), np.asarray([by_iteration[k] for k in keys], dtype=np.float64)
+
+
+def distance_range(series: Sequence[np.ndarray]) -> tuple[float, float]:
+    """(0, top) for a distance chart (uPlot cannot auto-range NaN): the largest distance, 10 % above it."""
+    finite = [v[np.isfinite(v)] for v in series]
+    top = max((float(v.max()) for v in finite if len(v)), default=0.0)
+    return 0.0, float(top * 1.1) if top > 0 else 1.0
+
+
+def add_distance_chart(gui: Any, labels: Sequence[tuple[str, str]], *, title: str, height: int = 170) -> Any:
+    """A uPlot chart of the truth distance per iteration, one line per ``(label, colour)``."""
+    from viser import uplot
+
+    return gui.add_uplot(
+        (np.zeros(0),) * (1 + len(labels)),
+        (uplot.Series(label="iteration"),
+         *(uplot.Series(label=label, stroke=colour, width=2, points=uplot.Series_Points(show=True))
+           for label, colour in labels)),
+        title=title, scales={"x": uplot.Scale(time=False), "y": uplot.Scale(range=(0.0, 1.0))},
+        axes=(uplot.Axis(label="iteration"), uplot.Axis(label="axis units")), height=height, padding=PADDING)
+
+
+def distance_scales(y_range: tuple[float, float]) -> dict[str, Any]:
+    from viser import uplot
+
+    return {"x": uplot.Scale(time=False), "y": uplot.Scale(range=y_range)}
+
+
 def latency_range(series: dict[str, np.ndarray]) -> tuple[float, float]:
     """(0, top) seconds for the latency chart: the slowest call rounded up to 1, 2 or 5 x 10^k."""
     values = [v[np.isfinite(v)] for v in series.values()]
@@ -121,6 +166,7 @@ class PlotSeries:
     latency_range: tuple[float, float]
     cost: tuple[np.ndarray, ...]
     cost_reported: bool
+    distance: tuple[np.ndarray, ...] = ()
 
 
 def plot_series(chain: Sequence[Any]) -> PlotSeries:
@@ -137,7 +183,8 @@ def plot_series(chain: Sequence[Any]) -> PlotSeries:
         cost_x, cost = cost_x[1:] if len(cost_x) > 1 else np.ones(1, dtype=int), cost[1:] if len(cost) > 1 else cost
     return PlotSeries(displacement=(as_f(iterations + 1), translation_cm, rotation_deg),
                       latency=(as_f(steps), *(latency[r] for r in ROLES)), latency_range=latency_range(latency),
-                      cost=(as_f(cost_x), cost), cost_reported=reported)
+                      cost=(as_f(cost_x), cost), cost_reported=reported,
+                      distance=truth_distance_by_iteration(chain))
 
 
 # ---- the panel (viser) -----------------------------------------------------------------------
@@ -148,7 +195,7 @@ def _same(a: tuple[np.ndarray, ...] | None, b: tuple[np.ndarray, ...]) -> bool:
 
 
 class PlotsPanel:
-    """Three uPlot charts added to ``gui`` (``server.gui`` or ``client.gui``), in its current container.
+    """Four uPlot charts added to ``gui`` (``server.gui`` or ``client.gui``), in its current container.
 
     ``update(chain)`` recomputes the series (about a millisecond for 300 steps) and sends only
     the charts whose numbers changed.
@@ -183,6 +230,9 @@ class PlotsPanel:
             title="Cumulative cost (USD)",
             scales={"x": uplot.Scale(time=False)}, axes=(x_axis, uplot.Axis(label="USD")), height=height,
             padding=PADDING)
+        self.distance = add_distance_chart(gui, (("distance to the goal", "#8e44ad"),), height=height,
+                                           title="Truth: distance to the goal (0: the instruction holds)")
+        self._distance_range = (0.0, 1.0)
         self._sent: dict[str, tuple[np.ndarray, ...]] = {}
         self._latency_range = (0.0, 1.0)
         self._cost_reported: bool | None = None
@@ -196,7 +246,7 @@ class PlotsPanel:
     def update(self, chain: Sequence[Any]) -> None:
         """Show ``chain`` (the branch the tab shows); charts whose data did not change are not resent."""
         series = plot_series(chain)
-        for name in ("displacement", "latency", "cost"):
+        for name in ("displacement", "latency", "cost", "distance"):
             data = getattr(series, name)
             if not _same(self._sent.get(name), data):
                 getattr(self, name).data = data
@@ -204,11 +254,15 @@ class PlotsPanel:
         if series.latency_range != self._latency_range:
             self._latency_range = series.latency_range
             self.latency.scales = self._latency_scales(series.latency_range)
+        y_range = distance_range(series.distance[1:])
+        if y_range != self._distance_range:
+            self._distance_range = y_range
+            self.distance.scales = distance_scales(y_range)
         if series.cost_reported != self._cost_reported:
             self._cost_reported = series.cost_reported
             self.cost.title = ("Cumulative cost (USD)" if series.cost_reported
                                else "Cumulative cost (USD): no model reported a cost")
 
     def remove(self) -> None:
-        for handle in (self.displacement, self.latency, self.cost):
+        for handle in (self.displacement, self.latency, self.cost, self.distance):
             handle.remove()

@@ -23,6 +23,7 @@ from waiting import wait_until  # noqa: E402
 INSTRUCTION = "Place the mug to the right of the plate, handle facing left"
 DISPLACEMENT, LATENCY = "Target: distance from its final pose", "Model time per call (s), by role"
 COST = "Cumulative cost (USD): no model reported a cost"  # the heuristic's
+DISTANCE = "Truth: distance to the goal (0: the instruction holds)"
 
 
 @pytest.fixture(scope="module")
@@ -103,7 +104,7 @@ def test_cumulative_cost_per_iteration(chain):
 def test_plots_panel_draws_the_series_on_one_tab_and_resends_only_changes(chain):
     import viser
 
-    from vlmpose_viewer.plots import PlotsPanel, plot_series
+    from vlmpose_viewer.plots import PlotsPanel, distance_range, plot_series
 
     port = free_port()
     server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
@@ -125,10 +126,11 @@ def test_plots_panel_draws_the_series_on_one_tab_and_resends_only_changes(chain)
             return [] if entry is None else [np.frombuffer(buf, np.float64) for buf in entry["props"]["data"]]
 
         def shows(c, series):
-            """The tab's three charts hold ``series`` (compared as the browser gets them)."""
-            if len(charts(c)) != 3:
+            """The tab's four charts hold ``series`` (compared as the browser gets them)."""
+            if len(charts(c)) != 4:
                 return False
-            pairs = ((LATENCY, series.latency), (DISPLACEMENT, series.displacement), (COST, series.cost))
+            pairs = ((LATENCY, series.latency), (DISPLACEMENT, series.displacement), (COST, series.cost),
+                     (DISTANCE, series.distance))
             return all(len(got) == len(want) and all(g.shape == w.shape and np.allclose(g, w, equal_nan=True)
                                                      for g, w in zip(got, want))
                        for got, want in ((data(c, t), s) for t, s in pairs)) \
@@ -145,10 +147,14 @@ def test_plots_panel_draws_the_series_on_one_tab_and_resends_only_changes(chain)
         a._apply = lambda m: (m.get("type") == "GuiUpdateMessage" and updates.append(m), apply(m))
         panel.update(list(chain))  # the same chain again: nothing to send
         shorter = plot_series(chain[:5])
-        panel.update(chain[:5])  # then a shorter one: the three charts change
+        panel.update(chain[:5])  # then a shorter one: the charts whose numbers changed are sent again
         a.wait_for(lambda c: shows(c, shorter), what="the charts of the shorter chain")
-        assert len(updates) == 3 + (shorter.latency_range != expected.latency_range), \
-            [list(u["updates"]) for u in updates]
+        changed = sum(not (len(x) == len(y) and all(np.array_equal(u, v, equal_nan=True) for u, v in zip(x, y)))
+                      for x, y in ((getattr(expected, n), getattr(shorter, n))
+                                   for n in ("displacement", "latency", "cost", "distance")))
+        ranges = (shorter.latency_range != expected.latency_range) + \
+            (distance_range(shorter.distance[1:]) != distance_range(expected.distance[1:]))
+        assert changed >= 3 and len(updates) == changed + ranges, [list(u["updates"]) for u in updates]
     finally:
         for c in (a, b):
             if c is not None:

@@ -107,3 +107,26 @@ def test_truth_section_shows_the_constraints_beside_the_verdict_and_the_distance
     text = truth_section(c)
     assert f"before {apply.truth.distance:.3f} · after {apply.distance_after:.3f}" in text, text
     assert apply.distance_after < apply.truth.distance
+
+
+def test_plots_tab_draws_the_truth_distance_per_iteration(page, session):
+    """The Plots tab's distance chart: iteration 1 (counted as the timeline does) holds the distance the first
+    evaluation judged, iteration 2 the distance after the one action."""
+    import numpy as np
+
+    from vlmpose_core.agents.registry import Engine
+
+    engine = Engine.open(session)
+    first, apply = engine.steps[0].truth.distance, engine.steps[2].distance_after
+    engine.close()
+    _app, c = page
+
+    def chart(cl):
+        entry = next((e for e in cl.gui.values() if e["type"] == "GuiUplotMessage"
+                      and str(e["props"].get("title", "")).startswith("Truth: distance to the goal")), None)
+        return None if entry is None else [np.frombuffer(b, np.float64) for b in entry["props"]["data"]]
+
+    data = c.wait_for(lambda cl: (d := chart(cl)) is not None and len(d[0]) == 2 and d, 20, "the distance chart")
+    assert data[0].tolist() == [1.0, 2.0]
+    np.testing.assert_allclose(data[1], [first, apply])
+    assert first > apply > 0
