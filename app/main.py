@@ -38,6 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
                              "anyone who reaches the port) can drive the viewer; other web sites' pages stay refused")
     parser.add_argument("--session", metavar="DIR", default=None, type=path_value,
                         help="session folder: reopened if it holds a session, else created")
+    parser.add_argument("--compare", metavar="DIR", default=None, type=path_value,
+                        help="another session of the same scene to show beside this one (read-only): the runs "
+                             "aligned by iteration, both runs' poses and distances (the Compare tab)")
     parser.add_argument("--step", type=whole_number(0), default=None, metavar="N",
                         help="with --session: open the timeline at step N (the #N the timeline shows)")
     parser.add_argument("--max-iterations", type=loop_setting("max_iterations"), default=LoopConfig.max_iterations)
@@ -194,13 +197,19 @@ def _build_app(args: argparse.Namespace):
     engine_ops.check_model_name(model)  # a name litellm cannot route: one line now, not at the first Step
     options = agent_options(args)  # e.g. a key given as --model or --api-key-env: one line, never repeated
     _check_agent_options(model, options, session_dir if reopen else None)
+    compared = None
+    if args.compare is not None:
+        from .compare import open_compared
+
+        compared = open_compared(args.compare, scene)
     from .server import ViewerApp
 
     scene_args = scene_args_of(args)
     return ViewerApp(scene, instruction=instruction, model=model, model_note=note, host=args.host,
                      port=args.port, session_dir=session_dir, reopen=reopen, config=config,
                      agent_options=options, verbose=args.verbose, scene_args=scene_args, open_at_step=args.step,
-                     require_token=not args.no_token)
+                     require_token=not args.no_token, compare=compared,
+                     compare_dir=None if args.compare is None else Path(args.compare))
 
 
 def _check_agent_options(model: str, options: dict, reopened: Path | None) -> None:

@@ -63,7 +63,7 @@ class Panels:
                              (self.stop, "stop"), (self.reset, "reset")):
             button.on_click(self._post(name))
 
-        tabs = gui.add_tab_group()
+        tabs = self.tabs = gui.add_tab_group()  # a tab may add its own (compare.ComparePanel)
         self.timeline_tab = tabs.add_tab("Timeline")  # the slider is rebuilt into it when its marks change
         with self.timeline_tab:
             self.timeline = gui.add_slider("Timeline step", min=0, max=1, step=1, initial_value=0, disabled=True)

@@ -54,10 +54,11 @@ class ViewerApp:
                  host: str = "127.0.0.1", port: int = 8080, session_dir: Path, reopen: bool = False,
                  config: Any = None, agent_options: dict | None = None, verbose: bool = False,
                  scene_args: dict | None = None, open_at_step: int | None = None,
-                 require_token: bool = True) -> None:
+                 require_token: bool = True, compare: Any = None, compare_dir: Path | None = None) -> None:
         from vlmpose_core.engine.records import LoopConfig
 
         self.scene = scene
+        self.compared, self.compared_dir = compare, compare_dir  # --compare B: its engine, opened read-only
         self.scene_args = scene_args or ({"scene": Path(scene.source).resolve()} if scene.source else None)
         self._image_cache: OrderedDict[tuple[str, int], list] = OrderedDict()  # oldest use first
         self._image_bytes = 0  # bytes of the arrays in _image_cache
@@ -116,6 +117,8 @@ class ViewerApp:
         self._closed.set()
         self.worker.close()
         self.server.stop()
+        if self.compared is not None:
+            self.compared.close()
 
     @property
     def instruction(self) -> str:

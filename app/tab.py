@@ -64,6 +64,9 @@ class Tab:
                              instruction=app.instruction, config=app.config, names=list(scene.names),
                              has_points=any(o.kind == "points" for o in scene.objects), capped=app.capped)
         self.view.on_look_change = lambda on: setattr(self.panels.overview, "visible", on)
+        from .compare import ComparePanel
+
+        self.compare = ComparePanel(self)
         self.commands = {}
         for label, key, description in HOTKEYS:
             command = client.gui.add_command(label, hotkey=key, description=description)  # the palette shows the key
@@ -330,6 +333,7 @@ class Tab:
             self._refresh_tree(engine, shown, current)
             p.totals_md.content = run_totals_markdown(chain)
             p.plots.update(chain)
+            self.compare.update(chain)
             p.link_md.content = self._link_markdown(pos >= 0)
             self._show_selected(chain, pos)
             self._refresh_override()

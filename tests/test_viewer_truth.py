@@ -130,3 +130,101 @@ def test_plots_tab_draws_the_truth_distance_per_iteration(page, session):
     assert data[0].tolist() == [1.0, 2.0]
     np.testing.assert_allclose(data[1], [first, apply])
     assert first > apply > 0
+
+
+@pytest.fixture(scope="module")
+def two_runs(tmp_path_factory):
+    """A: the judged session with a second branch (a No in #3's place, as #4, the branch it continues); B: another
+    judged session (its Yes at iteration 2, as A's branch 0). A's current branch and B part at iteration 2's
+    verdict."""
+    from vlmpose_core.agents.registry import Engine
+
+    root = tmp_path_factory.mktemp("compare")
+    a = judged_session(root / "A")
+    engine = Engine.open(a)
+    engine.rewind(3)
+    engine.step(answer={"Faithfulness": "No", "Image number": 2, "Reasoning": "still short of the plate"})
+    engine.close()
+    return a, judged_session(root / "B", final_verdict="Yes")
+
+
+def compare_page(a: Path, b: Path | None):
+    from vlmpose_core.engine.records import LoopConfig
+    from vlmpose_core.scene.io import load_scene
+    from vlmpose_viewer.compare import open_compared
+    from vlmpose_viewer.server import ViewerApp
+    from ports import free_port
+
+    scene = load_scene(KITCHEN)
+    app = ViewerApp(scene, instruction=INSTRUCTION, model="heuristic", port=free_port(), session_dir=a, reopen=True,
+                    config=LoopConfig(views=2, size=64), compare=None if b is None else open_compared(b, scene),
+                    compare_dir=b).start()
+    return app, ViserTestClient(app.url)
+
+
+def compare_rows(c: ViserTestClient) -> dict[str, str]:
+    import html
+    import re
+
+    table = next((h for h in c.html_texts() if "A verdict" in h), "")
+    out = {}
+    for tr in re.findall(r"<tr style='[^']*' data-differs='[^']*'>.*?</tr>", table):
+        cells = [html.unescape(x) for x in re.findall(r"<td[^>]*>(.*?)</td>", tr)]
+        out[cells[0].split()[0]] = tr
+    return out
+
+
+def test_compare_tab_aligns_two_sessions_with_both_poses_and_distances(two_runs):
+    """--compare B: the Compare tab's table aligns A (the branch shown) and B by iteration with the first
+    divergence (iteration 2, the verdict) highlighted; both runs' target poses are ghosts in A's and B's
+    colours and both distances share one chart; B's folder is left as it was."""
+    import numpy as np
+
+    from vlmpose_viewer.compare import COLORS
+
+    a, b = two_runs
+    before = {p: p.read_bytes() for p in b.rglob("*") if p.is_file()}
+    app, c = compare_page(a, b)
+    try:
+        wait_ready(c)
+        rows = c.wait_for(lambda cl: len(r := compare_rows(cl)) == 3 and r, 20, "the aligned table")
+        assert "first divergence" in rows["2"] and "background:#ffd6d6" in rows["2"]
+        assert "data-differs='verdict'" in rows["2"] and "No" in rows["2"] and "Yes" in rows["2"]
+        assert "data-differs=''" in rows["1"] and "background" not in rows["1"]
+        assert "right of plate" in rows["1"]  # the truth column
+        assert any("first divergence: iteration 2, verdict" in m for m in c.markdown_texts())
+        ghosts = c.wait_for(lambda cl: {n: e for n, e in cl.scene.items() if n.startswith("/compare/")
+                                        and e.get("visible", True)} or None, 20, "the compare ghosts")
+        assert {"/compare/A/iter_0", "/compare/A/iter_1", "/compare/B/iter_0", "/compare/B/iter_1"} <= set(ghosts)
+        assert tuple(ghosts["/compare/A/iter_1"]["props"]["color"]) == COLORS["A"]
+        assert tuple(ghosts["/compare/B/iter_1"]["props"]["color"]) == COLORS["B"]
+
+        def chart(cl):
+            entry = next((e for e in cl.gui.values() if e["type"] == "GuiUplotMessage"
+                          and e["props"].get("title") == "Truth: distance to the goal, A and B"), None)
+            return None if entry is None else [np.frombuffer(x, np.float64) for x in entry["props"]["data"]]
+
+        data = c.wait_for(lambda cl: (d := chart(cl)) is not None and len(d[0]) == 2 and d, 20, "both distances")
+        assert data[0].tolist() == [1.0, 2.0] and np.allclose(data[1], data[2]) and data[1][0] > data[1][1]
+    finally:
+        c.close()
+        app.close()
+    assert {p: p.read_bytes() for p in b.rglob("*") if p.is_file()} == before
+
+
+def test_compare_with_another_branch_of_the_same_session(two_runs):
+    """Without --compare, "Compare with" branch 0 aligns the branch shown (1) with branch 0: they part at
+    iteration 2's verdict."""
+    a, _b = two_runs
+    app, c = compare_page(a, None)
+    try:
+        wait_ready(c)
+        c.wait_for(lambda cl: "branch 0" in cl.component("Compare with")[1]["props"]["options"], 20, "the branches")
+        assert not compare_rows(c)
+        c.set_value("Compare with", "branch 0")
+        rows = c.wait_for(lambda cl: len(r := compare_rows(cl)) == 3 and r, 20, "the aligned table")
+        assert "data-differs='verdict'" in rows["2"] and "first divergence" in rows["2"]
+        assert any("B** (orange): branch 0 of this session" in m for m in c.markdown_texts())
+    finally:
+        c.close()
+        app.close()
