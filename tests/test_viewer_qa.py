@@ -199,7 +199,10 @@ def test_small_things_a_new_user_noticed(tmp_path):
         assert not c.enabled("Stop") and c.enabled("Step")
         shown = "\n".join(c.markdown_texts()) + step_list(c)
         assert shown.count("tokens not reported") >= 3 and "n/a" not in shown and "0/0" not in shown, shown
-        commands = c.wait_for(lambda cl: len(cl.commands) == 5 and cl.commands, 10, "the palette")
+        from vlmpose_viewer.tab import HOTKEYS
+
+        commands = c.wait_for(lambda cl: len(cl.commands) == len(HOTKEYS) and cl.commands, 10, "the palette")
+        assert len({command["hotkey"] for command in commands.values()}) == len(HOTKEYS)
         for command in commands.values():
             assert f"({command['hotkey']})" not in command.get("description", ""), command
     finally:

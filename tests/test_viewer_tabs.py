@@ -206,8 +206,8 @@ def test_hotkeys_are_command_palette_triggers(tmp_path):
     c = ViserTestClient(app.url)
     try:
         wait_ready(c)
-        assert {v["hotkey"] for v in c.wait_for(lambda cl: len(cl.commands) == 5 and cl.commands, 10,
-                                                 "five commands").values()} == {"S", "R", "J", "K", "B"}
+        assert {v["hotkey"] for v in c.wait_for(lambda cl: len(cl.commands) == 6 and cl.commands, 10,
+                                                 "six commands").values()} == {"S", "R", "J", "K", "B", "W"}
         c.press_hotkey("S")
         c.wait_for(heading(c, "### #0 View choice"), 30, "S ran a step")
         c.press_hotkey("S")
