@@ -22,8 +22,10 @@ def test_steps_name_the_versions_of_the_templates_they_used(kitchen_scene, tmp_p
     engine.run()
     first, propose, apply, second = engine.steps
     shipped = {name: template_version(default_template(name, preset)) for name in
-               ("proposer", "axes_overlay", "axes_text", "memory_evaluation", "memory_action", "unit")}
-    unit = {} if preset == "paper" else {"unit": shipped["unit"]}  # the default preset's one unit, in both roles
+               ("proposer", "axes_overlay", "axes_text", "memory_evaluation", "memory_action", "unit",
+                "relation_rules")}
+    # the default preset's one unit and its relation rules, in both roles
+    unit = {} if preset == "paper" else {"unit": shipped["unit"], "relation_rules": shipped["relation_rules"]}
     edited = template_version(default_template("evaluator", preset) + "\nBe strict.\n")
     assert first.prompt_versions == {"evaluator": edited, "axes_text": shipped["axes_text"], **unit}  # no memory yet
     assert propose.prompt_versions == {"proposer": shipped["proposer"], "axes_overlay": shipped["axes_overlay"],
@@ -75,7 +77,7 @@ def test_each_template_text_is_kept_once_before_its_first_step_and_shows_by_vers
     events = _events(tmp_path / "s" / "steps.jsonl")
     texts = [(i, e) for i, e in enumerate(events) if e["event"] == "template_text"]
     used = {v for e in events if e["event"] == "step" for v in e["prompt_versions"].values()}
-    assert sorted(e["version"] for _, e in texts) == sorted(used) and len(used) == 7  # each once (with the unit)
+    assert sorted(e["version"] for _, e in texts) == sorted(used) and len(used) == 8  # each once (with the unit and the relation rules)
     for i, e in texts:
         assert template_version(e["text"]) == e["version"]
         first_step = next(j for j, s in enumerate(events) if s["event"] == "step"

@@ -35,6 +35,9 @@ from vlmpose_core.engine.answers import AnswerLimits, EulerProposal, valid_unico
 from vlmpose_core.errors import TemplateError, VlmposeError
 from vlmpose_core.geometry.frame import AXIS_COLOR_NAMES, WorldFrame, signed_axis_name
 from vlmpose_core.engine.vocab import PROMPT_TEMPLATES, AnswerKind, step_answer_kind
+from vlmpose_core.truth.instructions import RELATION_PHRASES, InstructionError
+from vlmpose_core.truth.state import goal_of
+from vlmpose_core.truth.strictness import RULE_FIELDS, rule_fields
 
 PROMPT_PACKAGE = "vlmpose_prompts"
 USER_SPLIT = "=== USER ==="
@@ -48,15 +51,18 @@ COMMON_FIELDS = ("instruction", "n_images", "image_range", "iteration", "max_ite
 TEMPLATE_FIELDS: dict[str, tuple[str, ...]] = {
     "view_choice": COMMON_FIELDS,
     "target_selection": COMMON_FIELDS + ("n_labels",),
-    "evaluator": COMMON_FIELDS + ("target", "related", "axes_section", "view_list", "top_view_section"),
+    "evaluator": COMMON_FIELDS + ("target", "related", "axes_section", "view_list", "top_view_section",
+                                  "relation_rules_section"),
     "proposer": COMMON_FIELDS + ("target", "related", "axes_section", "supporting_image", "evaluation_reasoning",
-                                 "supporting_view", "top_view_section"),
+                                 "supporting_view", "top_view_section", "relation_rules_section"),
     "proposer_euler": COMMON_FIELDS + ("target", "related", "axes_section", "supporting_image",
-                                       "evaluation_reasoning", "supporting_view", "top_view_section"),
+                                       "evaluation_reasoning", "supporting_view", "top_view_section",
+                                       "relation_rules_section"),
     "top_view": COMMON_FIELDS + ("target", "top_view", "top_image"),
     "axes_overlay": COMMON_FIELDS + ("target", "unit_section"),
     "axes_text": COMMON_FIELDS + ("target", "unit_section"),
     "unit": COMMON_FIELDS + ("target", "unit_size"),
+    "relation_rules": RULE_FIELDS,
     "memory_evaluation": ("iteration", "verdict", "image", "reasoning", "overridden"),
     "memory_action": ("iteration", "translation", "rotation", "reasoning", "overridden"),
 }
@@ -182,7 +188,7 @@ def templates_used(kind: str, config, memory: Sequence[MemoryTurn] = ()) -> tupl
     if kind in ("evaluate", "propose"):
         names.append(axes_template(kind, config))
         if config.preset != "paper":
-            names.append("unit")
+            names += ["unit", "relation_rules"]
         if config.top_view:
             names.append("top_view")
     roles = {turn.role for turn in memory}
@@ -217,6 +223,30 @@ def frame_context(frame: WorldFrame) -> dict[str, str]:
         ctx[f"{word}_axis"] = signed_axis_name(frame.direction(word))
     ctx["axis_words"] = frame.describe_axes()
     return ctx
+
+
+_RULE_LINE = re.compile(r"^\s*([a-z_]+)\s*:\s*(.*)$")
+
+
+def relation_rules(text: str, state: WorldState) -> str:
+    """The ``relation_rules`` template filled for the relations the instruction asks of the target: its
+    heading (the lines not starting with a relation kind and a colon), then one filled line per relation,
+    with the limits the geometric truth checks (:mod:`vlmpose_core.truth.strictness`). "" when the
+    instruction has no relation the truth can parse."""
+    try:
+        relations = goal_of(state.scene, state.instruction, state.target).relations
+    except InstructionError:
+        return ""
+    heading, rules = [], {}
+    for line in text.splitlines():
+        match = _RULE_LINE.match(line)
+        if match and match.group(1) in RELATION_PHRASES:
+            rules[match.group(1)] = match.group(2)
+        elif line.strip():
+            heading.append(line.strip())
+    lines = [fill_template("relation_rules", rules[rel.kind], rule_fields(rel.refs, state.target, state.axis_length))
+             for rel in relations if rel.kind in rules]
+    return "\n".join([*heading, *(f"- {line}" for line in lines)]) if lines else ""
 
 
 def _image_range(n: int) -> str:
@@ -273,6 +303,8 @@ def build_request(kind: str, prompts: PromptSet, config, state: WorldState, imag
             ctx["unit_size"] = unit_size(state)
             ctx["unit_section"] = prompts.fill("unit", ctx, preset).strip()
         ctx["axes_section"] = prompts.fill(axes, ctx, preset).strip()
+        rules = relation_rules(prompts.text("relation_rules", preset), state) if preset != "paper" else ""
+        ctx["relation_rules_section"] = f"\n\n{rules}" if rules else ""
     if kind in ("evaluate", "propose") and preset != "paper":
         from vlmpose_core.render.overlay import camera_side
 

@@ -34,7 +34,7 @@ AnswerKind = Literal["view_choice", "target_selection", "evaluator", "proposer",
 
 PROMPT_TEMPLATES: tuple[str, ...] = ("evaluator", "proposer", "proposer_euler", "view_choice", "target_selection",
                                      "axes_overlay", "axes_text", "memory_evaluation", "memory_action", "unit",
-                                     "top_view")
+                                     "top_view", "relation_rules")
 """Template names (``static_prompts/<name>.txt``) a person may edit."""
 
 
