@@ -148,14 +148,15 @@ def _export_recording(args: argparse.Namespace) -> int:
             from vlmpose_core.cli.scene_args import scene_from_args
 
             scene = scene_from_args(args)
-        out, steps, branches = export_recording(args.session, args.export_recording, scene=scene)
+        exported = export_recording(args.session, args.export_recording, scene=scene)
     except (VlmposeError, OSError) as exc:
         _say_error(exc)
         return 1
-    print(f"vlmpose-viewer: recording written to {out} (every branch: {steps} steps on {branches} "
-          f"branch{'es' if branches != 1 else ''})", flush=True)
+    out = exported.out
+    print(f"vlmpose-viewer: {exported.line()}", flush=True)
     print(f"  serve it: python -m http.server 8000 --bind 127.0.0.1 --directory {out}", flush=True)
-    print("  then open http://127.0.0.1:8000/ (any browser; vlmpose is not needed)", flush=True)
+    print("  then open http://127.0.0.1:8000/ (any browser; vlmpose is not needed); "
+          f"the step report {out / 'steps.html'} also opens without a server", flush=True)
     return 0
 
 

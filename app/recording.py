@@ -2,14 +2,17 @@
 
 ``vlmpose-viewer --session DIR --export-recording OUT`` writes::
 
-    OUT/index.html       a one-line page that opens the player on the recording
+    OUT/index.html       the player and the step report side by side (two frames, links to each alone)
     OUT/viser.html       viser's own web client, as a viser server serves it (unchanged)
     OUT/recording.viser  the 3D scene and one frame per step of every branch
+    OUT/steps.html       every step of every branch in full, as HTML (``report_html``)
+    OUT/images/          the images the models saw, under their session names
     OUT/README.txt       how to serve it
 
 Serve it with ``python -m http.server --bind 127.0.0.1 --directory OUT`` and open
-``http://127.0.0.1:8000/`` (it forwards to ``viser.html?playbackPath=recording.viser``, which is
-how viser's client plays a file; the client fetches it, so ``file://`` does not work).
+``http://127.0.0.1:8000/`` (its player frame opens ``viser.html?playbackPath=recording.viser``, which is
+how viser's client plays a file; the client fetches it, so the player needs the server; ``steps.html``
+also opens straight from the folder).
 
 The recording is viser's scene serializer fed by the viewer's own :class:`SceneView` on a
 private loopback server: the k-th step shown is drawn from ``k * seconds_per_step`` seconds on
@@ -24,6 +27,7 @@ import contextlib
 import io
 import socket
 import urllib.request
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -40,8 +44,18 @@ SECONDS_PER_STEP = 1.0
 
 _INDEX_HTML = """<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>vlmpose recording</title><link rel="icon" href="data:,">
-<meta http-equiv="refresh" content="0; url={client}?playbackPath={recording}">
-</head><body><p>Opening the <a href="{client}?playbackPath={recording}">recording</a>...</p></body></html>
+<style>
+html,body{{margin:0;height:100%;font:14px system-ui,sans-serif}}
+body{{display:flex;flex-direction:column}}
+nav{{padding:4px 10px;border-bottom:1px solid #ccc}}nav a{{margin-right:14px}}
+main{{flex:1;display:flex;min-height:0}}iframe{{border:0;height:100%}}
+#player{{flex:3}}#report{{flex:2;border-left:1px solid #ccc}}
+</style></head><body>
+<nav><a href="{client}?playbackPath={recording}">3D recording alone</a><a href="{report}">Step report alone</a>
+<span>(served folder needed for the 3D player; the report also opens from the folder)</span></nav>
+<main><iframe id="player" name="player" title="3D recording" src="{client}?playbackPath={recording}"></iframe>
+<iframe id="report" name="report" title="step report" src="{report}"></iframe></main>
+</body></html>
 """
 
 _README = """vlmpose session recording of session {session}: every branch ({branches}), {steps} steps in all.
@@ -54,6 +68,10 @@ From inside this folder:
 
 The time slider at the bottom walks through the steps ({seconds:g} s of player time each): branch 0
 first, then each later branch from the step it continues after.
+
+steps.html (shown beside the player, and openable by itself straight from this folder) holds every
+step in full: verdict or action, truth, rationale, prompt, raw answers, timing, notes, and the
+{images} images the models saw (images/, full size, shown scaled down).
 """
 
 def client_page(server: Any) -> bytes:
@@ -159,15 +177,35 @@ def _record(server: Any, engine: Any, segments: Sequence[tuple[int, list, list]]
     return recorder.serialize()
 
 
+@dataclass
+class Exported:
+    """What an export wrote: its folder, the steps and branches it holds, the images, the folder's bytes."""
+
+    out: Path
+    steps: int
+    branches: int
+    images: int
+    bytes: int
+
+    def line(self) -> str:
+        """``wrote OUT (every branch: 42 steps on 3 branches, 118 images, 7.4 MB)``."""
+        from .report_html import size_text
+
+        return (f"wrote {self.out} (every branch: {self.steps} steps on {self.branches} "
+                f"branch{'es' if self.branches != 1 else ''}, {self.images} image{'s' if self.images != 1 else ''}, "
+                f"{size_text(self.bytes)})")
+
+
 def export_recording(session_dir: str | Path, out_dir: str | Path, *, scene: Any = None,
-                     seconds_per_step: float = SECONDS_PER_STEP) -> tuple[Path, int, int]:
-    """Write the static recording folder of a session (see the module docstring); returns ``out_dir`` and how
-    many steps and branches the recording holds.
+                     seconds_per_step: float = SECONDS_PER_STEP) -> Exported:
+    """Write the static recording folder of a session (see the module docstring); what it holds.
 
     scene : the loaded scene (default: loaded as the session records it). ``out_dir`` must be
     new or empty, so nothing is overwritten.
     """
     from vlmpose_core.agents.registry import Engine
+
+    from .report_html import REPORT_FILE, folder_bytes, write_report
 
     session_dir, out = Path(session_dir).expanduser(), Path(out_dir).expanduser()
     if not (session_dir / "session.json").is_file():
@@ -178,19 +216,21 @@ def export_recording(session_dir: str | Path, out_dir: str | Path, *, scene: Any
     engine = Engine.open(session_dir, scene=scene)
     try:
         data, steps, branches, client = record_session(engine, seconds_per_step=seconds_per_step)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            report = write_report(engine, out, branch_segments(engine))
+            (out / CLIENT_FILE).write_bytes(client)
+            (out / RECORDING_FILE).write_bytes(data)
+            (out / "index.html").write_text(_INDEX_HTML.format(client=CLIENT_FILE, recording=RECORDING_FILE,
+                                                               report=REPORT_FILE), encoding="utf-8")
+            (out / "README.txt").write_text(_README.format(steps=steps, session=session_dir.name, branches=branches,
+                                                           seconds=seconds_per_step, images=report.images),
+                                            encoding="utf-8")
+        except OSError as exc:
+            raise VlmposeError(f"cannot write the recording to {out}: {exc.strerror or exc}") from None
     finally:
         engine.close()
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / CLIENT_FILE).write_bytes(client)
-        (out / RECORDING_FILE).write_bytes(data)
-        (out / "index.html").write_text(_INDEX_HTML.format(client=CLIENT_FILE, recording=RECORDING_FILE),
-                                        encoding="utf-8")
-        (out / "README.txt").write_text(_README.format(steps=steps, session=session_dir.name, branches=branches,
-                                                       seconds=seconds_per_step), encoding="utf-8")
-    except OSError as exc:
-        raise VlmposeError(f"cannot write the recording to {out}: {exc.strerror or exc}") from None
-    return out, steps, branches
+    return Exported(out, steps, branches, report.images, folder_bytes(out))
 
 
 def _free_port() -> int:

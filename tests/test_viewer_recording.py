@@ -5,7 +5,7 @@ A real short heuristic session of kitchen.glb is exported with ``vlmpose-viewer 
 as a person would run it); the page and the ``.viser`` file are fetched over HTTP, the file is
 decoded as viser's client decodes it (an 8-byte size, zstd, an 8-byte length, msgpack), and its
 messages are played in time order: at each step's time the target stands at that step's recorded
-pose and the label names the step. Headless chromium then opens the folder and plays it.
+pose and the label names the step. Headless chromium then opens the folder and plays it beside the step report.
 """
 
 from __future__ import annotations
@@ -113,7 +113,8 @@ def scene_at(messages: list, t: float) -> dict:
 def test_export_prints_the_folder_and_how_to_serve_it(served):
     out, stdout, _ = served
     assert str(out) in stdout and f"python -m http.server 8000 --bind 127.0.0.1 --directory {out}" in stdout
-    assert sorted(p.name for p in out.iterdir()) == ["README.txt", "index.html", "recording.viser", "viser.html"]
+    assert sorted(p.name for p in out.iterdir()) == ["README.txt", "images", "index.html", "recording.viser",
+                                                     "steps.html", "viser.html"]
 
 
 def test_served_recording_holds_the_target_pose_and_label_of_every_step(served, session):
@@ -174,12 +175,14 @@ def test_recording_plays_in_a_browser_without_errors(served, session):
             page = browser.new_page(viewport={"width": 1100, "height": 700})
             page.on("console", lambda msg: msg.type == "error" and errors.append(msg.text))
             page.on("pageerror", lambda exc: errors.append(str(exc)))
-            page.goto(url + "/", wait_until="domcontentloaded", timeout=30_000)
-            page.wait_for_url("**/viser.html?playbackPath=recording.viser", timeout=30_000)
-            page.wait_for_selector("canvas", timeout=60_000)
-            clock = page.locator("input").first  # the player's time (s): one step per second
-            page.wait_for_function("el => parseFloat(el.value) >= 1.5", arg=clock.element_handle(), timeout=60_000)
-            box = page.locator("canvas").first.bounding_box()
+            page.goto(url + "/", wait_until="domcontentloaded", timeout=30_000)  # the player beside the report
+            page.frame_locator("#report").get_by_text("Branch 0").first.wait_for(timeout=30_000)
+            player = page.frame(name="player")
+            assert player is not None and player.url.endswith("/viser.html?playbackPath=recording.viser")
+            player.wait_for_selector("canvas", timeout=60_000)
+            clock = player.locator("input").first  # the player's time (s): one step per second
+            player.wait_for_function("el => parseFloat(el.value) >= 1.5", arg=clock.element_handle(), timeout=60_000)
+            box = player.locator("canvas").first.bounding_box()
             deadline, spread = time.monotonic() + 30, 0.0  # a loaded machine draws the meshes a little later
             while spread <= 10.0 and time.monotonic() < deadline:
                 img = np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB")).astype(float)
