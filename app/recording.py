@@ -186,6 +186,7 @@ class Exported:
     branches: int
     images: int
     bytes: int
+    unreadable: int = 0
 
     def line(self) -> str:
         """``wrote OUT (every branch: 42 steps on 3 branches, 118 images, 7.4 MB)``."""
@@ -193,7 +194,12 @@ class Exported:
 
         return (f"wrote {self.out} (every branch: {self.steps} steps on {self.branches} "
                 f"branch{'es' if self.branches != 1 else ''}, {self.images} image{'s' if self.images != 1 else ''}, "
-                f"{size_text(self.bytes)})")
+                f"{size_text(self.bytes)}{self._unreadable_text()})")
+
+    def _unreadable_text(self) -> str:
+        if not self.unreadable:
+            return ""
+        return f"; {self.unreadable} session image{'s' if self.unreadable != 1 else ''} unreadable, named in steps.html"
 
 
 def export_recording(session_dir: str | Path, out_dir: str | Path, *, scene: Any = None,
@@ -230,7 +236,7 @@ def export_recording(session_dir: str | Path, out_dir: str | Path, *, scene: Any
             raise VlmposeError(f"cannot write the recording to {out}: {exc.strerror or exc}") from None
     finally:
         engine.close()
-    return Exported(out, steps, branches, report.images, folder_bytes(out))
+    return Exported(out, steps, branches, report.images, folder_bytes(out), len(report.unreadable))
 
 
 def _free_port() -> int:

@@ -39,7 +39,8 @@ class Tags(HTMLParser):
 
 def hostile_session(folder: Path) -> None:
     """A heuristic run whose evaluator answers with markup, a note with markup, and an image renamed (in the
-    folder and in steps.jsonl) to a name full of markup that ends in ``.html``."""
+    folder and in steps.jsonl) to a name full of markup that ends in ``.html``; the target selection's image is
+    a script, not an image."""
     from vlmpose_core import Agent, Engine
     from vlmpose_core.engine.records import LoopConfig
     from vlmpose_core.scene.io import load_scene
@@ -62,6 +63,7 @@ def hostile_session(folder: Path) -> None:
     (folder / "images" / step["image_files"][0]).rename(folder / "images" / IMAGE_NAME)
     step["image_files"][0] = IMAGE_NAME
     events.write_text("".join(json.dumps(e) + "\n" for e in lines))
+    (folder / "images" / "step0001_1.png").write_text("<script>alert('file')</script>")  # no image at all
 
 
 def test_markup_in_a_session_is_text_in_the_report(tmp_path, capsys, record_property):
@@ -69,12 +71,13 @@ def test_markup_in_a_session_is_text_in_the_report(tmp_path, capsys, record_prop
 
     hostile_case(record_property, "viewer access",
                  "markup (script, an onerror image, a link) in a rationale, a raw answer, a note and an image name: "
-                 "the exported steps.html shows it as text, runs none of it, and requests nothing outside its folder")
+                 "the exported steps.html shows it as text, runs none of it, and requests nothing outside its folder; a session image that is no "
+                 "image is named as unreadable, not copied")
     hostile_session(tmp_path / "s")
     out = tmp_path / "out"
     assert main(["--session", str(tmp_path / "s"), "--export-recording", str(out)]) == 0
     captured = capsys.readouterr()
-    assert "Traceback" not in captured.err and "wrote" in captured.out
+    assert "Traceback" not in captured.err and "; 1 session image unreadable, named in steps.html)" in captured.out
     text = (out / "steps.html").read_text(encoding="utf-8")
     tags = Tags(text).tags
     assert not [t for t, _ in tags if t in ("script", "iframe", "object", "embed")]
@@ -86,6 +89,7 @@ def test_markup_in_a_session_is_text_in_the_report(tmp_path, capsys, record_prop
     assert shown.count(RATIONALE) == 2 and NOTE in shown and IMAGE_NAME in shown  # as text, in full (rationale, raw)
     written = sorted(p.name for p in (out / "images").iterdir())
     assert f"{IMAGE_NAME}.png" in written and all(name.endswith(".png") for name in written), written
+    assert "step0001_1.png" not in written and "step0001_1.png could not be read" in shown  # said, not copied
     if not os.path.exists(CHROMIUM):
         return
     playwright_sync = pytest.importorskip("playwright.sync_api")
