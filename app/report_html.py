@@ -95,8 +95,8 @@ class ReportWriter:
                "</title><link rel='icon' href='data:,'><meta name='viewport' content='width=device-width'>"
                f"<style>{_CSS}</style></head><body>")
         yield f"<h1>vlmpose session {esc(name)}</h1>"
-        yield ("<nav><a href='index.html'>3D recording and report side by side</a>"
-               "<a href='viser.html?playbackPath=recording.viser'>3D recording alone</a></nav>")
+        yield ("<nav><a href='index.html' target='_top'>3D recording and report side by side</a>"  # not in a frame
+               "<a href='viser.html?playbackPath=recording.viser' target='_top'>3D recording alone</a></nav>")
         yield f"<p><b>Instruction:</b> {esc(engine.instruction)}</p>"
         yield self._models_and_settings()
         yield self._result()
