@@ -20,8 +20,8 @@ import numpy as np
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.lab.alignment import align, divergence_words, iteration_cells, iterations_of
 
-from .plots import add_distance_chart, distance_range, distance_scales, target_pose_by_iteration
-from .plots import truth_distance_by_iteration
+from .plots import (add_distance_chart, distance_range, distance_scales, target_pose_by_iteration,
+                    truth_distance_by_iteration)
 
 COLORS = {"A": (43, 123, 214), "B": (230, 126, 34)}
 """Each run's colour: its ghosts in the 3D view and its line in the distance chart."""
@@ -180,7 +180,7 @@ class ComparePanel:
 
     def _show_ghosts(self, chains: dict[str, list[Any]]) -> None:
         """Each run's target at each iteration's pose, in the run's colour; the other ghosts hidden."""
-        scene, api, wanted = self.tab.app.scene, self.tab.client.scene, set()
+        scene, wanted = self.tab.app.scene, set()
         for run, chain in chains.items():
             target = next((r.target for r in reversed(chain) if r.target), None)
             if target is None or target not in scene.names:
