@@ -77,6 +77,28 @@ def test_step_list_marks_each_verdict_by_the_geometry_and_w_jumps_to_the_first_w
     c.wait_for(lambda cl: selected_heading(cl).startswith("### #3 "), 20, "W selects the wrong verdict #3")
 
 
+def test_a_verdict_whose_truth_is_unknown_reads_a_question_mark(tmp_path):
+    """An instruction the checks cannot read: the verdict is "No ?" in the list and the Truth section says why."""
+    from vlmpose_core import Engine
+    from vlmpose_core.engine.records import LoopConfig
+    from vlmpose_core.scene.io import load_scene
+
+    engine = Engine.create(load_scene(KITCHEN), "make the table look tidy", session_dir=tmp_path / "s",
+                           scene_args={"scene": KITCHEN}, config=LoopConfig(views=2, size=64), target="mug")
+    engine.step(answer={"Faithfulness": "No", "Image number": 1, "Reasoning": "untidy"})
+    engine.close()
+    app = start_app(tmp_path / "s", reopen=True, views=2, size=64)
+    c = ViserTestClient(app.url)
+    try:
+        wait_ready(c)
+        c.wait_for(lambda cl: "No ? ·" in row(step_list(cl), 0), 20, "the unknown verdict")
+        c.wait_for(lambda cl: "cannot be checked" in truth_section(cl) and "unknown:" in truth_section(cl), 20,
+                   "why the truth is unknown")
+    finally:
+        c.close()
+        app.close()
+
+
 def truth_section(c: ViserTestClient) -> str:
     import html
     import re
