@@ -134,7 +134,7 @@ def run_session(folder: Path, steps: int) -> Path:
     A branch holds at most 302 steps (100 iterations, the bound of ``max_iterations``), so a longer
     session is several branches: run to the end, then redo from step #2 (a new branch), as a person
     trying the run again would; the viewer opens it on the last branch."""
-    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.agents.registry import Engine
     from vlmpose_core.scene.io import load_scene
 
     new_session(folder, iterations_for(min(steps, 302)), views=4, size=128)
