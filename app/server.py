@@ -12,6 +12,8 @@ error and notes about the run. A ticker thread animates the status line while a 
 
 from __future__ import annotations
 
+import asyncio
+import concurrent.futures
 import dataclasses
 import itertools
 import json
@@ -38,6 +40,10 @@ LOOP_CONTROLS = ("step", "run", "pause", "stop")
 """The loop's own controls, posted to the worker as they are (it drives the loop)."""
 PER_TAB_EVENTS = frozenset({"template"})
 """Events whose data goes to the tab that posted the command (as ``(tab, data)``)."""
+BATCH_WAIT_S = 0.1
+"""How long a redraw waits for viser's sender to take the panel's batch before it queues the 3D view's."""
+LOOP_TURNS = 8
+"""Event-loop turns that take a woken message window: wake, the flush wait, the window gathered (with room)."""
 IMAGE_CACHE_BYTES = 128 * 2**20
 """Step images at full size kept in memory for the tabs (least recently shown dropped first); one step of 10
 views at 1024 px is 30 MB. The page gets them shrunk (``CappedImages``, cached on its own: a step shown again
@@ -217,6 +223,16 @@ class ViewerApp:
                 self._ghost_cache.clear()
             self._ghost_cache[key] = engine_ops.candidate_pose(self.engine, rec)
         return self._ghost_cache[key]
+
+    def let_batch_go(self, client: Any) -> None:
+        """Send what was queued for ``client`` now, as a batch of its own: viser's sender (on its event loop)
+        takes the queued messages before anything queued after this returns joins them. Bounded: on a
+        busy loop it waits at most ``BATCH_WAIT_S``, and the next messages may then travel with these."""
+        client.flush()
+        try:
+            asyncio.run_coroutine_threadsafe(_loop_turns(), self.server.get_event_loop()).result(BATCH_WAIT_S)
+        except (concurrent.futures.TimeoutError, RuntimeError):  # a busy or closed loop: nothing lost
+            pass
 
     # ---- commands from the page ------------------------------------------------------
     def post(self, command: Command | str, /, origin: Tab | None = None) -> None:
@@ -481,6 +497,12 @@ class ViewerApp:
                 continue
             if error:
                 self._error_toasts.append(handle)
+
+
+async def _loop_turns() -> None:
+    """A few turns of the event loop: the window of messages woken before this was scheduled is taken."""
+    for _ in range(LOOP_TURNS):
+        await asyncio.sleep(0)
 
 
 def _nbytes(images: list) -> int:

@@ -287,7 +287,12 @@ class Tab:
             self.panels.compare_diff.content = engine_ops.compare_diff_html(old, new)
 
     def refresh(self) -> None:
-        """Draw what the engine says now; parts that did not change are not sent again."""
+        """Draw what the engine says now; parts that did not change are not sent again.
+
+        The panel goes first, as a batch of GUI updates only, which the page applies at once; the 3D
+        view follows in a batch of its own, which the page applies in its next WebGL frame. Sent as one
+        batch, the new step's text would wait for that frame (hundreds of ms where WebGL is drawn on
+        the CPU)."""
         p = self.panels
         engine = self.engine
         self.drawn_version = self.app.version
@@ -308,11 +313,15 @@ class Tab:
             p.totals_md.content = run_totals_markdown(chain)
             p.plots.update(chain)
             p.link_md.content = self._link_markdown(pos >= 0)
-            self._show_selected(chain, pos)
+            selected = self._show_selected(chain, pos)
             self._refresh_override()
             self._refresh_pending()
             self._refresh_controls(chain)
             self.refresh_status()
+        self.app.let_batch_go(self.client)
+        with self.client.atomic():
+            self._draw_selected(chain, pos, selected)
+        self.app.let_batch_go(self.client)  # nor does a later redraw's panel wait with this
 
     def refresh_status(self, frame: int = 0) -> None:
         text = self.app.status_text(frame)
@@ -363,37 +372,48 @@ class Tab:
         return ("Open this step again later:\n\n"
                 f"`vlmpose-viewer --session {engine.session_dir} --step {self.selected}`")
 
-    def _show_selected(self, chain: list[Any], pos: int) -> None:
-        p, view, engine = self.panels, self.view, self.engine
-        if engine is not None and engine.target != view.target:
-            view.set_target(*engine_ops.target_and_length(engine))
+    def _show_selected(self, chain: list[Any], pos: int) -> tuple[Any, list] | None:
+        """The panel's part of showing the selected step (its text, images and the ghosts' legend); returns
+        what the 3D view draws of it (:meth:`_draw_selected`): (its entry, its ghosts), None for no step."""
+        p, engine = self.panels, self.engine
         if pos < 0:
             p.show_entry(None)
             self._images_key = None
+            p.set_legend([])
+            return None
+        rec = chain[pos]
+        images_key = (str(engine.session_dir), int(rec.index))
+        entry = EntryView(rec, self.app.images(rec), engine_ops.axis_length(engine), source=images_key)
+        p.show_entry(entry, images=images_key != self._images_key)
+        self._images_key = images_key
+        ghosts = [g for r in chain[: pos + 1] if (g := engine_ops.proposal_ghost(r, self.app.candidate_pose))]
+        ghosts = ghosts[-MAX_GHOSTS:]
+        p.set_legend([it for it, _ in ghosts])
+        return entry, ghosts
+
+    def _draw_selected(self, chain: list[Any], pos: int, selected: tuple[Any, list] | None) -> None:
+        """The 3D view's part: the target at the step's pose, the ghosts, and the frusta of the step's views
+        (for a proposal or an apply, those of the evaluation it acts on)."""
+        view, engine = self.view, self.engine
+        if engine is not None and engine.target != view.target:
+            view.set_target(*engine_ops.target_and_length(engine))
+        if selected is None:
             view.set_poses({})
             view.set_ghosts([])
             view.set_frusta([], [], None, key="none")
-            p.set_legend([])
             return
-        rec = chain[pos]
-        L = engine_ops.axis_length(engine)
-        images_key = (str(engine.session_dir), int(rec.index))
-        entry = EntryView(rec, self.app.images(rec), L, source=images_key)
-        p.show_entry(entry, images=images_key != self._images_key)
-        self._images_key = images_key
+        entry, ghosts = selected
+        rec = entry.record
         target = rec.target or view.target
         pose = rec.pose_after or rec.pose_before
         view.set_poses({target: np.asarray(pose, dtype=float)} if target and pose is not None else {})
-        ghosts = [g for r in chain[: pos + 1] if (g := engine_ops.proposal_ghost(r, self.app.candidate_pose))]
-        ghosts = ghosts[-MAX_GHOSTS:]
         view.set_ghosts(ghosts)
-        p.set_legend([it for it, _ in ghosts])
-        # frusta: the K views of this step, or for a proposal/apply those of the evaluation it acts on
         shown = entry
         if rec.kind in ("propose", "apply"):
             for prev in reversed(chain[:pos]):
                 if prev.kind == "evaluate":
-                    shown = EntryView(prev, self.app.images(prev), L, source=(str(engine.session_dir), int(prev.index)))
+                    shown = EntryView(prev, self.app.images(prev), entry.axis_length,
+                                      source=(str(engine.session_dir), int(prev.index)))
                     break
         view.set_frusta([engine_ops.camera_from_dict(c) for c in shown.record.cameras], shown.images,
                         shown.supporting, key=(str(engine.session_dir), shown.record.index,

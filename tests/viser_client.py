@@ -65,6 +65,9 @@ class ViserTestClient:
         self.camera_messages: list[dict[str, Any]] = []
         self.commands: dict[str, dict[str, Any]] = {}
         """command-palette label -> {"uuid", "hotkey", ...} of each command the server registered."""
+        self.batches: list[list[tuple[str, str | None]]] = []
+        """Per frame received (one batch of the server's messages, applied by the page together): each message's
+        type and, for a markdown update, its text."""
         self.downloads: dict[str, bytes] = {}
         """file name -> content of each complete file download the server sent (``send_file_download``)."""
         self._transfers: dict[str, dict[str, Any]] = {}
@@ -115,6 +118,8 @@ class ViserTestClient:
                 offset += n
             payload["messages"] = _resolve_buffers(payload["messages"], buffers)
         with self._changed:
+            self.batches.append([(m.get("type", ""), (m.get("updates") or {}).get("_markdown"))
+                                 for m in payload["messages"]])
             for message in payload["messages"]:
                 self._apply(message)
             self._changed.notify_all()
