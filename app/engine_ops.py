@@ -139,18 +139,26 @@ def axis_length(engine) -> float | None:
     return None if engine is None else engine.axis_length
 
 
+from .scene_view import cap_image  # noqa: E402
+
 _IMAGE_READERS = ThreadPoolExecutor(max_workers=2, thread_name_prefix="vlmpose-images")
 """Decode a step's images side by side (PNG decoding lets go of the GIL): ten views of 1024 px take half
 the time on two cores."""
 
 
-def step_images(engine, record) -> list[np.ndarray]:
+def step_images(engine, record, max_px: int | None = None) -> list[np.ndarray]:
     """(H, W, 3) uint8 images step ``record`` showed the model, read back from the session ([] when one
-    cannot be read: the page shows the step without them)."""
+    cannot be read: the page shows the step without them); ``max_px``: each shrunk to that longest side as
+    it is read (the full-size image is not kept)."""
     if engine is None or engine.session is None:
         return []
+
+    def read(name: str) -> np.ndarray:
+        pixels = engine.session.read_image(name)
+        return pixels if max_px is None else cap_image(pixels, max_px)
+
     try:
-        return list(_IMAGE_READERS.map(engine.session.read_image, record.image_files))
+        return list(_IMAGE_READERS.map(read, record.image_files))
     except VlmposeError:
         return []
 

@@ -113,6 +113,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.export_recording is not None:
         return _export_recording(args)
+    from vlmpose_core.process import limit_malloc_arenas
+
+    limit_malloc_arenas()  # before the viewer's threads start (each redraw gives the heaps' free pages back)
     try:
         app = _build_app(args)
     except (VlmposeError, OSError) as exc:

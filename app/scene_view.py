@@ -68,8 +68,9 @@ def cap_image(pixels: np.ndarray, max_px: int = THUMBNAIL_MAX_PX) -> np.ndarray:
 
 SHRINK_BASE_PX = 512
 """The largest size the page shows (the supporting view); the smaller ones are made from it."""
-CAPPED_CACHE_BYTES = 64 * 2**20
-"""Shrunk images kept for the page (about 20 steps of 10 views: thumbnails, supporting view, frusta)."""
+CAPPED_CACHE_BYTES = 32 * 2**20
+"""Shrunk images kept for the page (about 4 steps of 10 views: supporting view, thumbnails, frusta; an image
+already at its size is the caller's array, not a copy)."""
 
 
 class CappedImages:

@@ -26,11 +26,12 @@ from typing import Any
 
 from vlmpose_core.engine.answers import to_wire
 from vlmpose_core.errors import VlmposeError
+from vlmpose_core.process import give_back_free_memory
 from vlmpose_core.scene.model import Scene
 
 from . import access, engine_ops
 from .commands import NEEDS_SELECTION, Command
-from .scene_view import CappedImages
+from .scene_view import SHRINK_BASE_PX, CappedImages
 from .state import markdown_safe
 from .tab import Tab
 from .worker import EngineWorker
@@ -44,10 +45,10 @@ BATCH_WAIT_S = 0.1
 """How long a redraw waits for viser's sender to take the panel's batch before it queues the 3D view's."""
 LOOP_TURNS = 8
 """Event-loop turns that take a woken message window: wake, the flush wait, the window gathered (with room)."""
-IMAGE_CACHE_BYTES = 128 * 2**20
-"""Step images at full size kept in memory for the tabs (least recently shown dropped first); one step of 10
-views at 1024 px is 30 MB. The page gets them shrunk (``CappedImages``, cached on its own: a step shown again
-is not shrunk again)."""
+IMAGE_CACHE_BYTES = 32 * 2**20
+"""Step images kept in memory for the tabs (least recently shown dropped first), each shrunk as it is read to
+the largest size the page shows (``SHRINK_BASE_PX``): one step of 10 views is 7.5 MB (30 MB at full size,
+1024 px). Smaller sizes are made from them once (``CappedImages``: a step shown again is not shrunk again)."""
 
 
 class ViewerApp:
@@ -202,13 +203,14 @@ class ViewerApp:
         return self.engine.config if self.engine is not None else self.start_config
 
     def images(self, rec: Any) -> list:
-        """The images step ``rec`` refers to (read once per step, shared by the tabs)."""
+        """The images step ``rec`` refers to, at most ``SHRINK_BASE_PX`` on a side (read once per step, shared
+        by the tabs)."""
         key = (str(self.engine.session_dir), int(rec.index))
         cache = self._image_cache
         if key in cache:
             cache.move_to_end(key)
             return cache[key]
-        images = cache[key] = engine_ops.step_images(self.engine, rec)
+        images = cache[key] = engine_ops.step_images(self.engine, rec, SHRINK_BASE_PX)
         self._image_bytes += _nbytes(images)
         while self._image_bytes > IMAGE_CACHE_BYTES and len(cache) > 1:  # least recently used go first
             self._image_bytes -= _nbytes(cache.popitem(last=False)[1])
@@ -325,6 +327,7 @@ class ViewerApp:
                 for tab in self._live_tabs():
                     if tab.drawn_version != self.version:
                         self._tab_do(tab, tab.refresh)
+            give_back_free_memory()  # the images a step freed: else glibc keeps their pages
             self.worker.prepare_next()
 
     def _tab_do(self, tab: Tab, act: Any, *args: Any) -> None:

@@ -36,7 +36,7 @@ class EntryView:
     """One step of the timeline as the page shows it.
 
     record : vlmpose_core.engine.engine.StepRecord
-    images : (H, W, 3) uint8 images the model saw, 1-based image n = images[n-1]
+    images : (H, W, 3) uint8 images the model saw, at most 512 px a side (the page's largest), 1-based n = images[n-1]
     axis_length : L in metres (None before target selection)
     source : what identifies these images (session folder, step id), for the page's shrunk-image cache;
         None: not cached

@@ -1,4 +1,4 @@
-"""The two things vlmpose does to its own process, each for a reason measured, and nothing else.
+"""The things vlmpose does to its own process, each for a reason measured, and nothing else.
 
 **Two malloc heaps** (:func:`limit_malloc_arenas`, at the start of ``vlmpose bench`` on the local
 executor; Ray workers get ``MALLOC_ARENA_MAX`` = :data:`MALLOC_ARENAS` in their environment instead).
@@ -6,6 +6,14 @@ glibc keeps one malloc heap ("arena") per allocating thread, up to 8 per core, a
 load takes stays spread over them once freed: a local bench over 100 Open6DOR folders of 2160x1440
 peaked at 1,378 MB resident with the default and 851 MB with two heaps (``benchmarks/bench_ray.py
 --open6dor 100 --open6dor-size 2160x1440``; docs/ray.md).
+
+**Free memory given back in the viewer** (:func:`give_back_free_memory` after each redraw, and two heaps,
+from the start of ``vlmpose-viewer``). Each step at the defaults allocates and frees dozens of images of a
+few MB (10 views of 1024 px rendered, written, read back and shrunk); glibc keeps the freed space of its
+heaps resident, spread among the blocks still in use, so the viewer's memory stayed near its peak. Pages
+of their own for large blocks (``M_MMAP_THRESHOLD``) gave it back too, but made a timeline jump about
+0.15 s slower (a fresh mapping, and its page faults, for every image); ``malloc_trim`` after a redraw
+costs no measurable time.
 
 **A prompt exit** (:func:`exit_process`, the last thing the ``vlmpose`` and ``vlmpose-viewer`` entry
 points do). After a command that imported litellm, CPython's own teardown takes seconds with nothing left to
@@ -45,12 +53,14 @@ the ``vlmpose`` and ``vlmpose-viewer`` entry points call this (the console scrip
 from __future__ import annotations
 
 import atexit
+import functools
 import gc
 import io
 import os
 import stat
 import sys
 import threading
+from typing import Any
 
 MALLOC_ARENAS = 2
 """glibc malloc heaps of a bench process (see the module doc)."""
@@ -69,6 +79,26 @@ def limit_malloc_arenas(n: int = MALLOC_ARENAS) -> None:
         pass
 
 
+
+
+def give_back_free_memory() -> None:
+    """Return the free pages of every malloc heap to the system (glibc's ``malloc_trim(0)``); nothing where
+    libc is not glibc."""
+    trim = _malloc_trim()
+    if trim is not None:
+        trim(0)
+
+
+@functools.lru_cache(maxsize=1)
+def _malloc_trim() -> Any:
+    if not sys.platform.startswith("linux"):
+        return None
+    import ctypes
+
+    try:
+        return ctypes.CDLL(None).malloc_trim
+    except (OSError, AttributeError):  # musl and others have no malloc_trim
+        return None
 
 
 def exit_process(code: int) -> None:
