@@ -37,6 +37,9 @@ from .tab import Tab
 from .worker import EngineWorker
 
 SPINNER = "◐◓◑◒"
+MARKS = {"ready": "●", "paused": "❚❚", "stopped": "■", "error": "✖"}
+"""The status line's marks: characters the fonts of a plain Linux desktop (DejaVu) have, so none is drawn as
+an empty box (⏸, U+23F8, is in no font there)."""
 LOOP_CONTROLS = ("step", "run", "pause", "stop")
 """The loop's own controls, posted to the worker as they are (it drives the loop)."""
 PER_TAB_EVENTS = frozenset({"template"})
@@ -78,6 +81,7 @@ class ViewerApp:
         self._gone: set[int] = set()  # clients that disconnected before their connect callback ended
         self.open_at_step = open_at_step  # --step N: each tab opens the reopened session at step #N
         self.reopen = reopen
+        self.read_only: str | None = None  # why the session is shown read-only (another process writes it)
         self.start_config = config or LoopConfig()  # for the first engine only; then the engine's config counts
         self.lock = threading.RLock()
         self.tabs: dict[int, Tab] = {}  # client id -> its tab
@@ -135,7 +139,8 @@ class ViewerApp:
     def _make_engine(self) -> Any:
         if self.reopen:
             self.reopen = False
-            return engine_ops.open_engine(self._start_session_dir, self.scene, self.agent_options)
+            engine, self.read_only = engine_ops.open_engine(self._start_session_dir, self.scene, self.agent_options)
+            return engine
         return engine_ops.create_engine(self.scene, self._start_instruction, self.model, self._start_session_dir,
                                         self.start_config, agent_options=self.agent_options,
                                         scene_args=self.scene_args)
@@ -245,6 +250,9 @@ class ViewerApp:
         say = origin.notify if origin is not None else (lambda title, body, error=False: self.notify(
             title, body, error=error))
         name = command if isinstance(command, str) else command.label
+        if self.read_only is not None:
+            say("Read-only session", self.read_only, error=True)
+            return
         if self.busy is not None and command not in ("pause", "stop"):
             say("Busy", f"a step is running; '{name.replace('_', ' ')}' waits until it finishes", error=False)
         if command == "reset":
@@ -421,17 +429,20 @@ class ViewerApp:
     def status_text(self, frame: int = 0) -> str:
         """The one status line: the engine's state and what the worker does now, and why nothing happens."""
         busy, engine, worker = self.busy, self.engine, self.worker
-        if busy is not None and busy.get("reset"):
+        if self.read_only is not None and engine is not None:
+            text = (f"**Read-only** — {len(engine.chain())} step(s) shown; {markdown_safe(self.read_only)}")
+        elif busy is not None and busy.get("reset"):
             text = f"{SPINNER[frame % len(SPINNER)]} **Resetting**: starting a new run in a new session folder…"
         elif busy is not None:
             elapsed = time.time() - busy["started"]
             model = f" with `{busy['model']}`" if busy.get("model") else ""
             running = f"**Running {busy['what']}**{model} — {elapsed:.0f} s"
             if worker.stopping:
-                text = f"■ **Stopping**: abandoning the {busy['what']} call ({running})"
+                text = f"{MARKS['stopped']} **Stopping**: abandoning the {busy['what']} call ({running})"
             elif busy.get("auto") and not worker.auto:
-                text = (f"⏸ **Pausing**: the run pauses when this {busy['what']} step finishes (a large model may "
-                        f"take a minute); press **Stop** to abandon the call now\n\n{SPINNER[frame % 4]} {running}")
+                text = (f"{MARKS['paused']} **Pausing**: the run pauses when this {busy['what']} step finishes (a "
+                        f"large model may take a minute); press **Stop** to abandon the call now\n\n"
+                        f"{SPINNER[frame % 4]} {running}")
             elif busy.get("auto"):
                 text = f"{SPINNER[frame % 4]} {running} (auto-run: Pause waits for this step; Stop abandons it)"
             else:
@@ -441,13 +452,13 @@ class ViewerApp:
         elif (done := self.done) is not None:
             st = done.get("status")
             if st == "stopped":
-                text = (f"■ **Stopped** after {done.get('iterations', 0)} action(s) — press Step or Run to "
-                        "continue it")
+                text = (f"{MARKS['stopped']} **Stopped** after {done.get('iterations', 0)} action(s) — press Step or "
+                        "Run to continue it")
             elif st == "error":
-                text = (f"✖ **Error**: the run is at a failed step after {done.get('iterations', 0)} action(s) — "
-                        "press Step to run it again on a new branch (change the model or prompt first)")
+                text = (f"{MARKS['error']} **Error**: the run is at a failed step after {done.get('iterations', 0)} "
+                        "action(s) — press Step to run it again on a new branch (change the model or prompt first)")
             else:
-                text = f"■ **Finished: {st}** after {done.get('iterations', 0)} action(s)"
+                text = f"{MARKS['stopped']} **Finished: {st}** after {done.get('iterations', 0)} action(s)"
                 if done.get("error") and not self.last_error:
                     text += f" — {markdown_safe(engine_ops.people_text(done['error']))}"  # else the Error line says it
                 text += " (Step does nothing now; Redo from an earlier step continues on a new branch)"
@@ -456,11 +467,13 @@ class ViewerApp:
         elif engine is None:
             text = "**Not running** — see the error below"
         elif self.last_error:
-            text = f"✖ **Error** — {len(engine.chain())} step(s); fix what the error says, then press Step or Reset"
+            text = (f"{MARKS['error']} **Error** — {len(engine.chain())} step(s); fix what the error says, then press "
+                    "Step or Reset")
         elif worker.paused:
-            text = f"⏸ **Paused** — {len(engine.chain())} step(s); press Run to go on or Step for one step"
+            text = (f"{MARKS['paused']} **Paused** — {len(engine.chain())} step(s); press Run to go on or Step for "
+                    "one step")
         else:
-            text = f"● **Ready** — {len(engine.chain())} step(s); press Step or Run"
+            text = f"{MARKS['ready']} **Ready** — {len(engine.chain())} step(s); press Step or Run"
         if busy is None and self.last_error:
             text += f"\n\n**Error: {markdown_safe(self.last_error)}**"
         if engine is not None:
