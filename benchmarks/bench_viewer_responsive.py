@@ -95,7 +95,9 @@ class Viewer:
     def __init__(self, args: list[str]) -> None:
         self.port = free_port()
         self.started = time.perf_counter()
-        self.proc = subprocess.Popen([sys.executable, "-m", "vlmpose_viewer.main", "--port", str(self.port), *args],
+        # -P: the checkout's own vlmpose_core/ folder (cwd) must not come before the PYTHONPATH's packages
+        self.proc = subprocess.Popen([sys.executable, "-P", "-m", "vlmpose_viewer.main", "--port", str(self.port),
+                                      *args],
                                      cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
             self.url = printed_url(self.proc.stdout, 60)  # the printed URL carries the launch's token
