@@ -173,15 +173,21 @@ def axis_length(engine) -> float | None:
     return None if engine is None else engine.axis_length
 
 
-def step_images(engine, record) -> list[np.ndarray]:
+def step_images(engine, record, max_px: int | None = None) -> list[np.ndarray]:
     """The images step ``record`` showed the model (:meth:`Engine.step_images`), or [] when they cannot be
-    read (no session, a damaged file): the page shows the step without them."""
+    read (no session, a damaged file): the page shows the step without them; ``max_px``: each shrunk to
+    that longest side (the full-size images are not kept)."""
     if engine is None:
         return []
     try:
-        return engine.step_images(record)
+        images = engine.step_images(record)
     except VlmposeError:
         return []
+    if max_px is None:
+        return images
+    from .scene_view import cap_image
+
+    return [cap_image(pixels, max_px) for pixels in images]
 
 
 def camera_from_dict(data: dict) -> Any:

@@ -12,6 +12,8 @@ error and notes about the run. A ticker thread animates the status line while a 
 
 from __future__ import annotations
 
+import asyncio
+import concurrent.futures
 import dataclasses
 import itertools
 import json
@@ -24,11 +26,12 @@ from typing import Any
 
 from vlmpose_core.engine.answers import to_wire
 from vlmpose_core.errors import VlmposeError
+from vlmpose_core.process import give_back_free_memory
 from vlmpose_core.scene.model import Scene
 
 from . import access, engine_ops
 from .commands import NEEDS_SELECTION, Command
-from .scene_view import CappedImages
+from .scene_view import SHRINK_BASE_PX, CappedImages
 from .state import markdown_safe
 from .tab import Tab
 from .worker import EngineWorker
@@ -41,10 +44,14 @@ LOOP_CONTROLS = ("step", "run", "pause", "stop")
 """The loop's own controls, posted to the worker as they are (it drives the loop)."""
 PER_TAB_EVENTS = frozenset({"template"})
 """Events whose data goes to the tab that posted the command (as ``(tab, data)``)."""
-IMAGE_CACHE_BYTES = 128 * 2**20
-"""Step images at full size kept in memory for the tabs (least recently shown dropped first); one step of 10
-views at 1024 px is 30 MB. The page gets them shrunk (``CappedImages``, cached on its own: a step shown again
-is not shrunk again)."""
+BATCH_WAIT_S = 0.1
+"""How long a redraw waits for viser's sender to take the panel's batch before it queues the 3D view's."""
+LOOP_TURNS = 8
+"""Event-loop turns that take a woken message window: wake, the flush wait, the window gathered (with room)."""
+IMAGE_CACHE_BYTES = 32 * 2**20
+"""Step images kept in memory for the tabs (least recently shown dropped first), each shrunk as it is read to
+the largest size the page shows (``SHRINK_BASE_PX``): one step of 10 views is 7.5 MB (30 MB at full size,
+1024 px). Smaller sizes are made from them once (``CappedImages``: a step shown again is not shrunk again)."""
 
 
 class ViewerApp:
@@ -201,13 +208,14 @@ class ViewerApp:
         return self.engine.config if self.engine is not None else self.start_config
 
     def images(self, rec: Any) -> list:
-        """The images step ``rec`` refers to (read once per step, shared by the tabs)."""
+        """The images step ``rec`` refers to, at most ``SHRINK_BASE_PX`` on a side (read once per step, shared
+        by the tabs)."""
         key = (str(self.engine.session_dir), int(rec.index))
         cache = self._image_cache
         if key in cache:
             cache.move_to_end(key)
             return cache[key]
-        images = cache[key] = engine_ops.step_images(self.engine, rec)
+        images = cache[key] = engine_ops.step_images(self.engine, rec, SHRINK_BASE_PX)
         self._image_bytes += _nbytes(images)
         while self._image_bytes > IMAGE_CACHE_BYTES and len(cache) > 1:  # least recently used go first
             self._image_bytes -= _nbytes(cache.popitem(last=False)[1])
@@ -222,6 +230,16 @@ class ViewerApp:
                 self._ghost_cache.clear()
             self._ghost_cache[key] = engine_ops.candidate_pose(self.engine, rec)
         return self._ghost_cache[key]
+
+    def let_batch_go(self, client: Any) -> None:
+        """Send what was queued for ``client`` now, as a batch of its own: viser's sender (on its event loop)
+        takes the queued messages before anything queued after this returns joins them. Bounded: on a
+        busy loop it waits at most ``BATCH_WAIT_S``, and the next messages may then travel with these."""
+        client.flush()
+        try:
+            asyncio.run_coroutine_threadsafe(_loop_turns(), self.server.get_event_loop()).result(BATCH_WAIT_S)
+        except (concurrent.futures.TimeoutError, RuntimeError):  # a busy or closed loop: nothing lost
+            pass
 
     # ---- commands from the page ------------------------------------------------------
     def post(self, command: Command | str, /, origin: Tab | None = None) -> None:
@@ -317,6 +335,7 @@ class ViewerApp:
                 for tab in self._live_tabs():
                     if tab.drawn_version != self.version:
                         self._tab_do(tab, tab.refresh)
+            give_back_free_memory()  # the images a step freed: else glibc keeps their pages
             self.worker.prepare_next()
 
     def _tab_do(self, tab: Tab, act: Any, *args: Any) -> None:
@@ -494,6 +513,12 @@ class ViewerApp:
                 continue
             if error:
                 self._error_toasts.append(handle)
+
+
+async def _loop_turns() -> None:
+    """A few turns of the event loop: the window of messages woken before this was scheduled is taken."""
+    for _ in range(LOOP_TURNS):
+        await asyncio.sleep(0)
 
 
 def _nbytes(images: list) -> int:
