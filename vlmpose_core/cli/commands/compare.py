@@ -35,7 +35,7 @@ def compare_table(a, b) -> tuple[list[str], tuple[int, str] | None]:
         mark = ">>" if row.first else ""
         lines.append(f"| {mark} | {'sel' if row.number == 0 else row.number} | " + " | ".join(_cell(c) for c in cells)
                      + " |")
-    return lines, None if first is None else (first.number, first.differs)
+    return lines, None if first is None else (first.number, first.differs or "")
 
 
 def run(args) -> int:
