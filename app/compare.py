@@ -67,19 +67,31 @@ def _hex(rgb: tuple[int, int, int]) -> str:
     return "#%02x%02x%02x" % rgb
 
 
+def _run_cell(cells: list[str]) -> str:
+    """One run's part of a row, stacked to fit the panel: verdict · truth, then the action, then tokens · s."""
+    verdict, truth, action, tokens, seconds = (html.escape(c) for c in cells)
+    first = " · ".join(x for x in (f"<b>{verdict}</b>" if verdict else "", truth) if x)
+    last = " · ".join(x for x in (f"{tokens} tokens" if tokens and tokens != "–" else tokens, f"{seconds} s"
+                                  if seconds != "–" else "") if x)
+    return "<br>".join(x for x in (first, action, last) if x)
+
+
 def aligned_table_html(rows: list[Any]) -> str:
-    """The aligned table: one row per iteration, A's cells then B's; the first divergence highlighted."""
-    head = ["it"] + [f"{run} {h}" for run in "AB" for h in ("verdict", "truth", "action", "tokens", "s")]
-    ths = "".join(f"<th style='text-align:left;padding:1px 2px'>{h}</th>" for h in head)
+    """The aligned table: one row per iteration, A's cell then B's (each: verdict · truth, action,
+    tokens · seconds); the first divergence highlighted."""
+    head = ["it"] + [f"{run} verdict · truth / action / tokens · s" for run in "AB"]
+    widths = ["14%", "43%", "43%"]
+    ths = "".join(f"<th style='text-align:left;padding:1px 3px;width:{w}'>{h}</th>" for h, w in zip(head, widths))
     body = []
     for row in rows:
         style = "background:#ffd6d6;font-weight:600" if row.first else ""
         number = "sel" if row.number == 0 else str(row.number)
-        cells = [number + (" ▶ first divergence" if row.first else "")] + iteration_cells(row.a) + \
-            iteration_cells(row.b)
-        tds = "".join(f"<td style='padding:1px 2px;vertical-align:top'>{html.escape(c)}</td>" for c in cells)
+        cells = [html.escape(number + (" ▶ first divergence" if row.first else "")),
+                 _run_cell(iteration_cells(row.a)), _run_cell(iteration_cells(row.b))]
+        tds = "".join(f"<td style='padding:2px 3px;vertical-align:top;border-top:1px solid #ddd'>{c}</td>"
+                      for c in cells)
         body.append(f"<tr style='{style}' data-differs='{html.escape(row.differs or '')}'>{tds}</tr>")
-    return ("<table style='border-collapse:collapse;font-size:0.7em;width:100%;table-layout:fixed;"
+    return ("<table style='border-collapse:collapse;font-size:0.75em;width:100%;table-layout:fixed;"
             "overflow-wrap:anywhere'>"
             f"<thead><tr>{ths}</tr></thead><tbody>{''.join(body)}</tbody></table>")
 
