@@ -66,6 +66,18 @@ class Reply:
         client answered well within any read timeout (None: in one write).
     endless : send the headers of a chunked body, then a chunk of one space every 0.2 s until the
         client goes away: a body that never ends.
+    reasoning : the model's thinking text, sent apart from the answer in the provider's own field.
+
+    Streaming: a request that asks for a stream (``"stream": true``; Gemini's ``streamGenerateContent``)
+    gets the answer in the provider's streaming wire format (:meth:`OpenAIServer.stream_events`),
+    written as one chunk of a chunked body per event:
+
+    pieces : the answer (and the reasoning) is cut into this many pieces, one event each.
+    piece_delay : seconds between events (the first is sent at once).
+    stream_break : None (the whole stream), ``"cut"`` (the connection closes after half of the events,
+        no end marker: a server that died), ``"error"`` (the provider's error event after half of them)
+        or ``"endless"`` (after half, keep-alives every 0.2 s until the client goes away). ``reset``
+        cuts a stream too.
     """
 
     content: str = ""
@@ -79,6 +91,10 @@ class Reply:
     finish: str = "stop"
     drip: float | None = None
     endless: bool = False
+    reasoning: str = ""
+    pieces: int = 4
+    piece_delay: float = 0.0
+    stream_break: str | None = None
 
 
 @dataclass
@@ -168,7 +184,79 @@ class _Handler(BaseHTTPRequestHandler):
         if reply.drip is not None or reply.endless:
             self._trickle(status, payload, headers, reply)
             return
+        if status == 200 and reply.body is None and owner.wants_stream(request):
+            self._stream(owner.stream_events(reply, request), reply, request)
+            return
         self._send(status, payload, headers, reset=reply.reset)
+
+    def _stream(self, events: list[bytes], reply: Reply, request: RecordedRequest) -> None:
+        """A streamed answer: one chunk per event, :attr:`Reply.piece_delay` apart, broken as
+        :attr:`Reply.stream_break` says; how it ended goes to ``owner.stream_ends``."""
+        owner = self.server.owner
+        broken = "cut" if reply.reset and not reply.stream_break else reply.stream_break
+        half = max(1, len(events) // 2)
+        head = [f"HTTP/1.1 200 OK", f"Content-Type: {owner.stream_content_type}", "Transfer-Encoding: chunked",
+                "Cache-Control: no-cache"] + [f"{k}: {v}" for k, v in reply.headers.items()]
+        self.close_connection = True
+        outcome = "complete"
+        try:
+            self.wfile.write(("\r\n".join(head) + "\r\n\r\n").encode("latin-1"))
+            for i, event in enumerate(events):
+                if broken and i == half:
+                    outcome = self._break_stream(broken, request)
+                    return
+                if i and reply.piece_delay and self._client_gone_within(reply.piece_delay):
+                    outcome = "client closed"
+                    return
+                self._chunk(event)
+                owner.note_sent(request, i)
+            self.wfile.write(b"0\r\n\r\n")
+            self.wfile.flush()
+        except OSError:
+            outcome = "client closed"
+        finally:
+            owner.stream_ends.append((outcome, time.monotonic()))
+
+    def _chunk(self, data: bytes) -> None:
+        self.wfile.write(f"{len(data):x}\r\n".encode() + data + b"\r\n")
+        self.wfile.flush()
+
+    def _break_stream(self, how: str, request: RecordedRequest) -> str:
+        owner = self.server.owner
+        if how == "cut":  # no end marker, no last chunk: the connection just closes
+            self.wfile.flush()
+            return "cut"
+        if how == "error":
+            self._chunk(owner.stream_error(request))
+            self.wfile.write(b"0\r\n\r\n")
+            self.wfile.flush()
+            return "error sent"
+        while not self._client_gone_within(0.2):  # endless
+            keep = owner.keepalive()
+            if keep:
+                self._chunk(keep)
+        return "client closed"
+
+    def _client_gone_within(self, seconds: float) -> bool:
+        """Wait ``seconds`` (or until the server closes); True as soon as the client closed its end."""
+        import select
+
+        end = time.monotonic() + seconds
+        closing = self.server.owner._closing
+        while True:
+            left = end - time.monotonic()
+            if closing.is_set():
+                return True
+            if left <= 0:
+                return False
+            readable, _, _ = select.select([self.connection], [], [], min(left, 0.02))
+            if readable:
+                try:
+                    if self.connection.recv(1, socket.MSG_PEEK) == b"":
+                        return True
+                except OSError:
+                    return True
+                time.sleep(min(left, 0.02))
 
     def _trickle(self, status: int, payload: bytes, headers: dict[str, str], reply: Reply) -> None:
         """A slow body (:attr:`Reply.drip`) or one that never ends (:attr:`Reply.endless`)."""
@@ -221,10 +309,25 @@ def _completion(reply: Reply, request: RecordedRequest, owner: "OpenAIServer") -
         "choices": [{"index": 0, "finish_reason": {"safety": "content_filter"}.get(reply.finish, reply.finish),
                      "message": {"role": "assistant", "content": reply.content}}],
     }
+    if reply.reasoning and owner.REASONING_FIELD:
+        out["choices"][0]["message"][owner.REASONING_FIELD] = reply.reasoning
     if reply.usage is not None:
         p, c = reply.usage
         out["usage"] = {"prompt_tokens": p, "completion_tokens": c, "total_tokens": p + c}
     return out
+
+
+def sse(obj: Any, event: str | None = None) -> bytes:
+    """One server-sent event holding ``obj`` as JSON (with an ``event:`` line when given)."""
+    head = f"event: {event}\n" if event else ""
+    return (head + "data: " + json.dumps(obj) + "\n\n").encode()
+
+
+def split(text: str, pieces: int) -> list[str]:
+    """``text`` cut into at most ``pieces`` consecutive non-empty pieces (none for an empty text)."""
+    n = max(1, pieces)
+    cuts = [len(text) * i // n for i in range(n + 1)]
+    return [text[a:b] for a, b in zip(cuts, cuts[1:]) if b > a]
 
 
 class _HTTPServer(ThreadingHTTPServer):
@@ -242,8 +345,14 @@ class OpenAIServer:
     default : the :class:`Reply` used when the script is empty.
     """
 
+    REASONING_FIELD: str | None = "reasoning_content"
+    """The message / delta field that carries :attr:`Reply.reasoning` (vLLM's and DeepSeek's spelling)."""
+    stream_content_type = "text/event-stream"
+
     def __init__(self, *replies: Reply, default: Reply | None = None) -> None:
         self.requests: list[RecordedRequest] = []
+        self.stream_ends: list[tuple[str, float]] = []  # (how a stream ended, time.monotonic()) per stream
+        self.first_sent: dict[int, float] = {}  # id(request) -> time.monotonic() its first event went out
         self.violations: list[str] = []  # what ``problems`` found in the requests received
         self.default = default or Reply("no scripted answer left", status=500)
         self.responder: Callable[[RecordedRequest], Reply | str | None] | None = None
@@ -299,6 +408,47 @@ class OpenAIServer:
             payload = json.dumps({"error": {"message": reply.content or f"scripted HTTP {reply.status}",
                                             "type": "server_error", "code": reply.status}}).encode()
         return reply.status, payload, dict(reply.headers)
+
+    # -- streaming (the OpenAI chat-completion chunk format; provider servers override these) --
+    def wants_stream(self, request: RecordedRequest) -> bool:
+        """Whether ``request`` asked for a streamed answer."""
+        return isinstance(request.json, dict) and request.json.get("stream") is True
+
+    def stream_events(self, reply: Reply, request: RecordedRequest) -> list[bytes]:
+        """The answer as this provider streams it: one item per event, in order."""
+        body = request.json or {}
+        with self._lock:
+            self._counter += 1
+            n = self._counter
+        base = {"id": f"chatcmpl-test-{n}", "object": "chat.completion.chunk", "created": int(time.time()),
+                "model": body.get("model", "test")}
+
+        def chunk(delta: dict, finish: str | None = None) -> bytes:
+            return sse({**base, "choices": [{"index": 0, "delta": delta, "finish_reason": finish}]})
+
+        events = [chunk({"role": "assistant", "content": ""})]
+        if reply.reasoning and self.REASONING_FIELD:
+            events += [chunk({self.REASONING_FIELD: piece}) for piece in split(reply.reasoning, reply.pieces)]
+        events += [chunk({"content": piece}) for piece in split(reply.content, reply.pieces)]
+        events.append(chunk({}, {"safety": "content_filter"}.get(reply.finish, reply.finish)))
+        if reply.usage is not None and (body.get("stream_options") or {}).get("include_usage"):
+            p, c = reply.usage
+            events.append(sse({**base, "choices": [], "usage": {"prompt_tokens": p, "completion_tokens": c,
+                                                                 "total_tokens": p + c}}))
+        return events + [b"data: [DONE]\n\n"]
+
+    def stream_error(self, request: RecordedRequest) -> bytes:
+        """The provider's error event in the middle of a stream."""
+        return sse({"error": {"message": "The server had an error while processing your request.",
+                              "type": "server_error", "code": None}})
+
+    def keepalive(self) -> bytes:
+        """What the provider sends on a quiet stream (b"": nothing)."""
+        return b": keep-alive\n\n"
+
+    def note_sent(self, request: RecordedRequest, index: int) -> None:
+        if index == 1:  # the first event with words in it (event 0 opens the message)
+            self.first_sent.setdefault(id(request), time.monotonic())
 
     def answer_get(self, request: RecordedRequest) -> tuple[int, bytes]:
         """(status, body) for a GET (the model list)."""

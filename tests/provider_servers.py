@@ -36,7 +36,7 @@ import time
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
-from openai_server import OpenAIServer, RecordedRequest, Reply
+from openai_server import OpenAIServer, RecordedRequest, Reply, split, sse
 
 MB = 1024 * 1024
 
@@ -81,6 +81,7 @@ class OpenAIChatServer(OpenAIServer):
     MEDIA_TYPES = ("image/png", "image/jpeg", "image/gif", "image/webp")
     MAX_REQUEST_BYTES = 50 * MB
     MAX_IMAGES = 500
+    REASONING_FIELD = None  # chat completions carry no reasoning text (vLLM's do: VLLMServer)
     ROLES = ("system", "developer", "user", "assistant")
 
     def images_sent(self, request: RecordedRequest) -> list[tuple[str | None, str]]:
@@ -153,6 +154,8 @@ class VLLMServer(OpenAIChatServer):
     ``response_format`` or the older ``guided_json`` extra parameter. Errors have vLLM's
     ``{"object": "error", "message", "type", "param", "code"}`` body.
     """
+
+    REASONING_FIELD = "reasoning_content"  # --reasoning-parser: in the message and in each delta
 
     def __init__(self, *replies: Reply, served: str = "Qwen/Qwen2.5-VL-7B-Instruct", max_images: int = 16,
                  default: Reply | None = None) -> None:
@@ -306,11 +309,46 @@ class AnthropicServer(OpenAIServer):
         p, c = reply.usage or (0, 0)
         out = {"id": f"msg_test{len(self.requests)}", "type": "message", "role": "assistant",
                "model": (request.json or {}).get("model"),
-               "content": [{"type": "text", "text": reply.content}] if reply.content else [],
+               "content": ([{"type": "thinking", "thinking": reply.reasoning, "signature": "sig-test"}]
+                           if reply.reasoning else []) +
+                          ([{"type": "text", "text": reply.content}] if reply.content else []),
                "stop_reason": self.STOP_REASONS[reply.finish], "stop_sequence": None,
                "usage": {"input_tokens": p, "output_tokens": c, "cache_creation_input_tokens": 0,
                          "cache_read_input_tokens": 0}}
         return 200, json.dumps(out).encode(), dict(reply.headers)
+
+    def stream_events(self, reply: Reply, request: RecordedRequest) -> list[bytes]:
+        """Messages streaming (https://docs.claude.com/en/docs/build-with-claude/streaming): message_start
+        (input tokens), a thinking block, a text block, message_delta (stop reason, output tokens), message_stop."""
+        p, c = reply.usage or (0, 0)
+        events = [sse({"type": "message_start", "message": {
+            "id": f"msg_test{len(self.requests)}", "type": "message", "role": "assistant",
+            "model": (request.json or {}).get("model"), "content": [], "stop_reason": None, "stop_sequence": None,
+            "usage": {"input_tokens": p, "output_tokens": 1, "cache_creation_input_tokens": 0,
+                      "cache_read_input_tokens": 0}}}, "message_start")]
+        blocks = []
+        if reply.reasoning:
+            blocks.append(("thinking", [{"type": "thinking_delta", "thinking": t} for t in split(reply.reasoning, reply.pieces)]
+                           + [{"type": "signature_delta", "signature": "sig-test"}]))
+        if reply.content:
+            blocks.append(("text", [{"type": "text_delta", "text": t} for t in split(reply.content, reply.pieces)]))
+        for index, (kind, deltas) in enumerate(blocks):
+            start = {"type": "thinking", "thinking": ""} if kind == "thinking" else {"type": "text", "text": ""}
+            events.append(sse({"type": "content_block_start", "index": index, "content_block": start},
+                              "content_block_start"))
+            events += [sse({"type": "content_block_delta", "index": index, "delta": d}, "content_block_delta")
+                       for d in deltas]
+            events.append(sse({"type": "content_block_stop", "index": index}, "content_block_stop"))
+        events.append(sse({"type": "message_delta", "delta": {"stop_reason": self.STOP_REASONS[reply.finish],
+                                                              "stop_sequence": None},
+                           "usage": {"output_tokens": c}}, "message_delta"))
+        return events + [sse({"type": "message_stop"}, "message_stop")]
+
+    def stream_error(self, request: RecordedRequest) -> bytes:
+        return sse({"type": "error", "error": {"type": "overloaded_error", "message": "Overloaded"}}, "error")
+
+    def keepalive(self) -> bytes:
+        return sse({"type": "ping"}, "ping")
 
     def answer_get(self, request: RecordedRequest) -> tuple[int, bytes]:
         if not request.headers.get("x-api-key"):
@@ -356,7 +394,7 @@ class GeminiServer(OpenAIServer):
 
     def problems(self, request: RecordedRequest) -> list[str]:
         parts = urlsplit(request.path)
-        if not re.fullmatch(r"/v1beta/models/[\w.\-]+:generateContent", parts.path):
+        if not re.fullmatch(r"/v1beta/models/[\w.\-]+:(generateContent|streamGenerateContent)", parts.path):
             return [f"no route {parts.path}"]
         out = []
         if not (request.headers.get("x-goog-api-key") or parse_qs(parts.query).get("key")):
@@ -414,12 +452,41 @@ class GeminiServer(OpenAIServer):
             candidate["safetyRatings"] = [{"category": "HARM_CATEGORY_DANGEROUS_CONTENT", "probability": "HIGH",
                                            "blocked": True}]
         else:
-            candidate["content"] = {"parts": [{"text": reply.content}], "role": "model"}
+            thought = [{"text": reply.reasoning, "thought": True}] if reply.reasoning else []
+            candidate["content"] = {"parts": thought + [{"text": reply.content}], "role": "model"}
         model = urlsplit(request.path).path.split("/models/")[1].split(":")[0]
         out = {"candidates": [candidate],
                "usageMetadata": {"promptTokenCount": p, "candidatesTokenCount": c, "totalTokenCount": p + c},
                "modelVersion": model, "responseId": f"test{len(self.requests)}"}
         return 200, json.dumps(out).encode(), dict(reply.headers)
+
+    def wants_stream(self, request: RecordedRequest) -> bool:
+        return urlsplit(request.path).path.endswith(":streamGenerateContent")
+
+    def stream_events(self, reply: Reply, request: RecordedRequest) -> list[bytes]:
+        """``streamGenerateContent?alt=sse``: one GenerateContentResponse per event, the prompt's tokens on
+        each, the finish reason and the whole usage on the last."""
+        p, c = reply.usage or (0, 0)
+        model = urlsplit(request.path).path.split("/models/")[1].split(":")[0]
+        parts = [{"text": t, "thought": True} for t in split(reply.reasoning, reply.pieces)]
+        parts += [{"text": t} for t in split(reply.content, reply.pieces)] if reply.finish != "safety" else []
+        events = []
+        for i, part in enumerate(parts or [None]):
+            last = i == max(len(parts), 1) - 1
+            candidate: dict[str, Any] = {"index": 0}
+            if part is not None:
+                candidate["content"] = {"parts": [part], "role": "model"}
+            usage = {"promptTokenCount": p, "totalTokenCount": p}
+            if last:
+                candidate["finishReason"] = self.FINISH[reply.finish]
+                usage = {"promptTokenCount": p, "candidatesTokenCount": c, "totalTokenCount": p + c}
+            events.append(sse({"candidates": [candidate], "usageMetadata": usage, "modelVersion": model,
+                               "responseId": f"test{len(self.requests)}"}).replace(b"\n\n", b"\r\n\r\n"))
+        return events
+
+    def stream_error(self, request: RecordedRequest) -> bytes:
+        return sse({"error": {"code": 503, "message": "The model is overloaded. Please try again later.",
+                              "status": "UNAVAILABLE"}})
 
     def answer_get(self, request: RecordedRequest) -> tuple[int, bytes]:
         return 200, json.dumps({"models": [{"name": "models/gemini-2.5-flash",
@@ -472,8 +539,6 @@ class OllamaServer(OpenAIServer):
         if body["model"] not in self.models:
             return [f'model "{body["model"]}" not found, try pulling it first']
         out = []
-        if body.get("stream", True) is not False:
-            out.append("vlmpose expects one JSON answer: stream must be false")
         if "format" in body and not (body["format"] == "json" or isinstance(body["format"], dict)):
             out.append("format must be \"json\" or a JSON schema")
         for i, msg in enumerate(body.get("messages") or []):
@@ -499,11 +564,39 @@ class OllamaServer(OpenAIServer):
             return reply.status, json.dumps({"error": reply.content or "scripted error"}).encode(), dict(reply.headers)
         p, c = reply.usage or (0, 0)
         out = {"model": (request.json or {}).get("model"), "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ"),
-               "message": {"role": "assistant", "content": reply.content}, "done": True,
+               "message": {"role": "assistant", "content": reply.content,
+                           **({"thinking": reply.reasoning} if reply.reasoning else {})}, "done": True,
                "done_reason": "length" if reply.finish == "length" else "stop",
                "total_duration": 1_000_000, "load_duration": 1000, "prompt_eval_count": p,
                "prompt_eval_duration": 1000, "eval_count": c, "eval_duration": 1000}
         return 200, json.dumps(out).encode(), dict(reply.headers)
+
+    stream_content_type = "application/x-ndjson"
+
+    def wants_stream(self, request: RecordedRequest) -> bool:
+        return isinstance(request.json, dict) and request.json.get("stream", True) is not False
+
+    def stream_events(self, reply: Reply, request: RecordedRequest) -> list[bytes]:
+        """NDJSON: one message object per line (``thinking`` or ``content`` pieces, ``done`` false), then
+        the ``done`` line with the reason and the counts."""
+        p, c = reply.usage or (0, 0)
+        model, when = (request.json or {}).get("model"), time.strftime("%Y-%m-%dT%H:%M:%SZ")
+
+        def line(message: dict, **extra: Any) -> bytes:
+            return json.dumps({"model": model, "created_at": when, "message": {"role": "assistant", **message},
+                               **extra}).encode() + b"\n"
+
+        events = [line({"content": "", "thinking": t}, done=False) for t in split(reply.reasoning, reply.pieces)]
+        events += [line({"content": t}, done=False) for t in split(reply.content, reply.pieces)]
+        return events + [line({"content": ""}, done=True, done_reason="length" if reply.finish == "length" else "stop",
+                              total_duration=1_000_000, load_duration=1000, prompt_eval_count=p,
+                              prompt_eval_duration=1000, eval_count=c, eval_duration=1000)]
+
+    def stream_error(self, request: RecordedRequest) -> bytes:
+        return json.dumps({"error": "an error was encountered while running the model: unexpected EOF"}).encode() + b"\n"
+
+    def keepalive(self) -> bytes:
+        return b""  # Ollama sends nothing while it waits
 
     def answer_get(self, request: RecordedRequest) -> tuple[int, bytes]:
         return 200, json.dumps({"models": [{"name": m, "model": m} for m in self.models]}).encode()

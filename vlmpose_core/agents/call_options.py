@@ -74,6 +74,13 @@ def jpeg_quality(value: Any, name: str = "JPEG quality") -> int:
     return value
 
 
+def flag(value: Any, name: str) -> bool:
+    """``value`` if it is True or False, else a VlmposeError naming ``name``."""
+    if not isinstance(value, bool):
+        raise VlmposeError(f"{name} must be true or false, got {value!r}")
+    return value
+
+
 def one_of(value: Any, choices: tuple[str, ...], name: str) -> str:
     if value not in choices:
         raise VlmposeError(f"{name} must be {' or '.join(repr(c) for c in choices)}, got {value!r}")

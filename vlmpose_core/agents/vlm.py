@@ -44,6 +44,17 @@ says the model has it, never for ``openai/<name>`` (and other local prefixes) on
 the call is repeated as plain-text JSON. Either way the answer goes through the same
 lenient parser. ``reasoning_effort`` is sent only where litellm lists it as supported.
 
+Streaming (``stream=True``, the default; ``--no-stream`` turns it off): the answer is asked for
+as a stream (``litellm.completion(stream=True)``, with ``stream_options.include_usage`` where litellm
+lists it), each piece handed to the request's ``on_progress`` as it arrives, and the pieces put
+together with ``litellm.stream_chunk_builder``: the answer, finish reason, tokens and cost recorded
+are those of the same call made without streaming. A stream that ends without a finish reason (the
+connection closed midway) is a dropped connection, retried like one; the whole call, stream
+included, stays bounded by ``timeout``. Thinking text the provider sends (``reasoning_content``) is
+kept in ``Attempt.reasoning``, apart from the answer. Each attempt also keeps what was sent
+(``Attempt.request``: messages with the images by reference, every parameter, never the key) and
+how long each phase took (``Attempt.timing``).
+
 Tokens and cost come from litellm's usage and cost map (``None`` when the server sent no
 usage or litellm has no price for the model). With ``cache_dir`` an identical call is
 answered from disk: ``Attempt.cached`` is True, ``cost_usd`` 0.0, tokens as first recorded.
@@ -63,13 +74,13 @@ import threading
 import time
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any
+from typing import Any, Iterator
 
 from vlmpose_core import offline
 from vlmpose_core.agents import rate_limits
 from vlmpose_core.agents.cache import CachedAnswer, ResponseCache
 from vlmpose_core.agents.endpoints import answered_by, read_router_file, shared_pool
-from vlmpose_core.agents.vlm_failures import TransportFailure, classify_failure, cut_short_note
+from vlmpose_core.agents.vlm_failures import IncompleteStream, TransportFailure, classify_failure, cut_short_note
 from vlmpose_core.agents import call_options as co
 from vlmpose_core.agents.call_options import (IMAGE_FORMATS, IMAGE_POLICIES, STRUCTURED_OUTPUTS, ImageFormat,
                                               ImagePolicy, StructuredOutput, count, jpeg_quality as _jpeg_quality,
@@ -77,8 +88,8 @@ from vlmpose_core.agents.call_options import (IMAGE_FORMATS, IMAGE_POLICIES, STR
 from vlmpose_core.agents.image_policy import PreparedImage, check_request_fits, prepare_images, reserved_tokens, rule_for
 from vlmpose_core.agents.local_server import is_local_server
 from vlmpose_core.agents.vlm_messages import (check_kept, chat_messages, one_line, reask_turns, select_images,
-                                              vlm_template)
-from vlmpose_core.engine.agent import AgentReply, AgentRequest, Attempt, ImageInput
+                                              sent_request, vlm_template)
+from vlmpose_core.engine.agent import AgentReply, AgentRequest, Attempt, CallCancelled, CallProgress, ImageInput
 from vlmpose_core.engine.answers import AnswerError, answer_text, parse_answer, response_schema
 from vlmpose_core.errors import StepError, VlmposeError
 from vlmpose_core.secrets import check_api_key_env, redact
@@ -153,6 +164,9 @@ class CallResult:
     cached: bool = False
     finish_reason: str | None = None
     endpoint: str | None = None
+    reasoning: str | None = None
+    params: dict[str, Any] | None = None  # what went with the messages (model, timeout, schema ...; no key)
+    tries: list[dict[str, Any]] | None = None  # per HTTP try: seconds of its phases, and its error
 
 
 class LiteLLMAgent:
@@ -179,6 +193,7 @@ class LiteLLMAgent:
     cache_dir : directory of an on-disk :class:`ResponseCache` (None: no cache).
     retry_base_seconds, max_retry_after : backoff base and cap on a server's Retry-After (lowered to
         :data:`RETRY_AFTER_TIMEOUTS` times ``timeout`` when that is less; a capped wait is logged as a warning).
+    stream : ask for the answer as a stream (see the module docstring); False: one whole answer.
     Other keyword options (meant for other agents) are ignored.
     """
 
@@ -189,7 +204,8 @@ class LiteLLMAgent:
                  image_policy: ImagePolicy = "auto",
                  reasoning_effort: str | None = None, structured_output: StructuredOutput | bool = "auto",
                  cache_dir: str | os.PathLike[str] | None = None, retry_base_seconds: float = 1.0,
-                 max_retry_after: float = 60.0, router: str | None = None, **ignored: Any) -> None:
+                 max_retry_after: float = 60.0, router: str | None = None, stream: bool = True,
+                 **ignored: Any) -> None:
         if not isinstance(name, str) or not name.strip():
             raise VlmposeError("the model name is empty; give a litellm model name such as 'gpt-5.2' "
                                "or 'openai/<served-name>' with --api-base")
@@ -222,8 +238,10 @@ class LiteLLMAgent:
         # a server's Retry-After is capped: at max_retry_after, or a few whole calls when that is less
         self.max_retry_after = min(non_negative(max_retry_after, "max_retry_after", co.MOST_WAIT_S),
                                    RETRY_AFTER_TIMEOUTS * self.timeout)
+        self.stream = co.flag(stream, "stream")
         self._schema_rejected = False
         self._reasoning_ok: bool | None = None
+        self._stream_usage_ok: bool | None = None
 
     def __repr__(self) -> str:  # never shows a key
         return f"LiteLLMAgent({self.name!r}, api_base={self.api_base!r}, api_key_env={self.api_key_env!r})"
@@ -231,29 +249,40 @@ class LiteLLMAgent:
     # -- the Agent protocol ---------------------------------------------------------
     def answer(self, request: AgentRequest) -> AgentReply:
         """Ask the model, re-asking on answers that do not parse; raises StepError when it gives up."""
+        encoding = time.perf_counter()
         messages, kept, prepared, text_bytes = self._messages(request)
+        encode_s = time.perf_counter() - encoding
         image_bytes = sum(p.data_bytes for p in prepared)
         tokens = [p.tokens for p in prepared]
         image_tokens = None if None in tokens else sum(tokens)
         reserve_images = reserved_tokens(prepared)
         response_format = self._response_format(request.kind)
         attempts: list[Attempt] = []
-        for _ in range(self.max_reasks + 1):
+        for ask in range(self.max_reasks + 1):
+            sent = sent_request(messages, self._params(response_format), prepared)
+            timing: dict[str, Any] = {"encode_s": encode_s if ask == 0 else 0.0}
             try:
-                call = self._call(messages, response_format, reserve_images)
+                call = self._call(messages, response_format, reserve_images, _reporter(request, ask))
             except TransportFailure as exc:
+                timing["tries"] = exc.tries
                 attempts.append(Attempt(raw="", error=exc.text, seconds=exc.seconds, retries=exc.retries,
-                                        image_bytes=image_bytes, image_tokens=image_tokens))
+                                        image_bytes=image_bytes, image_tokens=image_tokens, request=sent,
+                                        timing=timing))
                 raise _step_error(f"{request.role} step failed: {exc.text}", attempts) from None
+            timing["tries"] = call.tries or []
             attempt = Attempt(raw=call.text, seconds=call.seconds, prompt_tokens=call.prompt_tokens,
                               completion_tokens=call.completion_tokens, cost_usd=call.cost_usd,
                               retries=call.retries, cached=call.cached, image_bytes=image_bytes,
-                              image_tokens=image_tokens, endpoint=call.endpoint)
+                              image_tokens=image_tokens, endpoint=call.endpoint, reasoning=call.reasoning,
+                              request=sent, timing=timing)
             attempts.append(attempt)
+            parsing = time.perf_counter()
             try:
                 parsed = parse_answer(request.kind, call.text, request.limits)
                 check_kept(parsed, kept, len(request.images))
+                timing["parse_s"] = time.perf_counter() - parsing
             except AnswerError as exc:
+                timing["parse_s"] = time.perf_counter() - parsing
                 attempt.error = one_line(cut_short_note(call.finish_reason) + str(exc))
                 if len(attempts) > self.max_reasks:
                     break
@@ -358,10 +387,29 @@ class LiteLLMAgent:
         return self._reasoning_ok
 
     # -- one call, with retries and the cache ----------------------------------------
+    def _params(self, response_format: dict[str, Any] | None) -> dict[str, Any]:
+        """Everything sent beside the messages, as litellm is given it (never the key)."""
+        params: dict[str, Any] = {"model": self.name, "timeout": self.timeout}
+        if self.api_base and not self._pooled():
+            params["api_base"] = self.api_base
+        elif self._pooled():
+            params["api_bases"] = list(self.api_bases) or None
+            params["router"] = self.router_file
+        if self.reasoning_effort and self._supports_reasoning_effort():
+            params["reasoning_effort"] = self.reasoning_effort
+        if response_format is not None:
+            params["response_format"] = response_format
+        if self.stream:
+            params["stream"] = True
+            if self._stream_usage():
+                params["stream_options"] = {"include_usage": True}
+        return {k: v for k, v in params.items() if v is not None}
+
     def _call(self, messages: list[dict[str, Any]], response_format: dict[str, Any] | None,
-              image_tokens: int = 0) -> CallResult:
+              image_tokens: int = 0, progress: Any = None) -> CallResult:
         """One answer (with transport retries); ``image_tokens``: the images' part of the prompt, for the
-        token reservation of the shared rate limiter."""
+        token reservation of the shared rate limiter; ``progress(text, reasoning)``: called as a streamed
+        answer arrives."""
         start = time.perf_counter()
         key = None
         if self.cache is not None:
@@ -370,7 +418,7 @@ class LiteLLMAgent:
             hit = self.cache.get(key)
             if hit is not None:
                 return CallResult(answer_text(hit.raw), hit.prompt_tokens, hit.completion_tokens, 0.0, 0,
-                                   time.perf_counter() - start, cached=True)
+                                   time.perf_counter() - start, cached=True, tries=[])
         litellm = litellm_module()
         kwargs: dict[str, Any] = {"model": self.name, "messages": messages, "timeout": self.timeout,
                                   "max_retries": 0, "num_retries": 0}
@@ -384,20 +432,24 @@ class LiteLLMAgent:
         if response_format is not None:
             kwargs["response_format"] = response_format
         estimate = rate_limits.estimate_tokens(_text_chars(messages), image_tokens)
-        response, endpoint, retries = self._attempts(litellm, kwargs, estimate, secret, start)
+        tries: list[dict[str, Any]] = []
+        response, endpoint, retries = self._attempts(litellm, kwargs, estimate, secret, start, progress, tries)
         # valid Unicode, size-capped, keys redacted: what is parsed, stored, cached and re-sent
         text = redact(answer_text(_content(response)), _real_key(secret))
+        thinking = _reasoning(response)
         prompt_tokens, completion_tokens = _usage(response, self.name)
         result = CallResult(text, prompt_tokens, completion_tokens, _cost(litellm, response), retries,
                             time.perf_counter() - start, finish_reason=_finish_reason(response),
-                            endpoint=endpoint)
+                            endpoint=endpoint, tries=tries,
+                            reasoning=redact(answer_text(thinking), _real_key(secret)) if thinking else None)
         if self.cache is not None and key is not None:
             self.cache.put(key, CachedAnswer(raw=text, model=self.name, prompt_tokens=prompt_tokens,
                                              completion_tokens=completion_tokens, cost_usd=result.cost_usd))
         return result
 
     def _attempts(self, litellm: Any, kwargs: dict[str, Any], estimate: int, secret: str | None,
-                  start: float) -> tuple[Any, str | None, int]:
+                  start: float, progress: Any = None,
+                  tries: list[dict[str, Any]] | None = None) -> tuple[Any, str | None, int]:
         """HTTP attempts until one answers: (response, its endpoint, retries made); TransportFailure when
         they give up.
 
@@ -412,14 +464,21 @@ class LiteLLMAgent:
         retries = rounds = 0
         tried: set[str] = set()  # the pool's deployments that failed in this round
         waits: list[float | None] = []  # their Retry-After (None: none sent, or not a 429)
+        tries = [] if tries is None else tries
         while True:
             target = pool.choose(tried) if pool is not None else None
+            phases: dict[str, Any] = {}
+            tries.append(phases)
             try:
-                return (*self._send(litellm, kwargs, estimate, target), retries)
+                return (*self._send(litellm, kwargs, estimate, target, progress, phases), retries)
+            except CallCancelled:
+                phases["error"] = "cancelled"
+                raise
             except Exception as exc:  # noqa: BLE001 - classified below, never shown raw
                 what, detail, hint, retryable, wait, capped = classify_failure(
                     exc, litellm, key=_real_key(secret), timeout=self.timeout, api_base=self.api_base,
                     api_key_env=self.api_key_env, max_retry_after=self.max_retry_after)
+                phases["error"] = what
                 if self._schema_refused(exc, kwargs):
                     continue
                 delay = 0.0
@@ -434,13 +493,14 @@ class LiteLLMAgent:
                         tried.clear()
                         waits.clear()
                 if not retryable or retries >= budget:
-                    tries = f" after {retries + 1} attempts" if retries else ""
-                    raise TransportFailure(f"{self.name}: {what}{tries}{detail}{hint}", retries,
-                                           time.perf_counter() - start) from None
+                    tries_note = f" after {retries + 1} attempts" if retries else ""
+                    raise TransportFailure(f"{self.name}: {what}{tries_note}{detail}{hint}", retries,
+                                           time.perf_counter() - start, tries) from None
                 retries += 1
                 # a capped Retry-After is said on stderr (a warning): the wait differs from what the server asked
                 log.log(logging.WARNING if capped else logging.INFO, "%s: %s%s; retry %d/%d in %.1f s", self.name,
                         what, detail, retries, budget, delay)
+                phases["backoff_s"] = delay
                 time.sleep(delay)
 
     def _round_wait(self, waits: list[float | None], rounds: int) -> float:
@@ -475,19 +535,28 @@ class LiteLLMAgent:
         return shared_pool(litellm, self.name, api_bases=self.api_bases, router_file=self.router_file, key_ref=key_ref)
 
     def _send(self, litellm: Any, kwargs: dict[str, Any], tokens: int = 0,
-              deployment: str | None = None) -> tuple[Any, str | None]:
+              deployment: str | None = None, progress: Any = None,
+              phases: dict[str, Any] | None = None) -> tuple[Any, str | None]:
         """One HTTP attempt (in a pool: to ``deployment``, the id :meth:`EndpointPool.choose` gave), after
         this process's limiter gives it a turn with ``tokens`` (the prompt's estimate) reserved;
-        (response, the endpoint that answered)."""
+        (response, the endpoint that answered). ``phases`` gets the seconds of each part of it."""
+        phases = {} if phases is None else phases
         limiter = rate_limits.installed()
+        queued = time.perf_counter()
         if limiter is not None:
             limiter.before_call(self.name, tokens)
+        phases["queue_s"] = time.perf_counter() - queued
         from vlmpose_core.agents.deadline import call_deadline
 
         try:
             with call_deadline(self.timeout):
-                response = (self._pool(litellm).complete(kwargs, deployment) if deployment is not None
-                            else litellm.completion(**kwargs))
+                if self.stream:
+                    response = self._streamed(litellm, kwargs, deployment, progress, phases)
+                else:
+                    sent = time.perf_counter()
+                    response = (self._pool(litellm).complete(kwargs, deployment) if deployment is not None
+                                else litellm.completion(**kwargs))
+                    phases["answer_s"] = time.perf_counter() - sent
         except Exception:
             if limiter is not None:  # no usage reported: the reservation stands for the attempt
                 limiter.after_call(self.name, None, tokens)
@@ -496,6 +565,73 @@ class LiteLLMAgent:
             limiter.after_call(self.name, sum(n or 0 for n in _usage(response)) or None, tokens)
         pooled_base = self._pool(litellm).api_base_of(deployment) if deployment is not None else None
         return response, answered_by(response) or pooled_base or self.api_base
+
+    def _streamed(self, litellm: Any, kwargs: dict[str, Any], deployment: str | None, progress: Any,
+                  phases: dict[str, Any]) -> Any:
+        """One streamed HTTP attempt, its pieces handed to ``progress(text, reasoning)`` as they come; the
+        response put together from them (the same fields a call without streaming returns).
+
+        Raises :class:`IncompleteStream` when the stream ends without a finish reason (cut midway) and
+        :class:`CallCancelled` when ``progress`` does (the stream is closed at once)."""
+        call = {**kwargs, "stream": True}
+        if self._stream_usage():
+            call["stream_options"] = {"include_usage": True}
+        sent = time.perf_counter()
+        stream = (self._pool(litellm).complete(call, deployment) if deployment is not None
+                  else litellm.completion(**call))
+        phases["headers_s"] = time.perf_counter() - sent
+        raw, usage_sent = getattr(stream, "completion_stream", None), []
+        if raw is not None:  # litellm counts tokens itself when the server sent none: note whether it did
+            stream.completion_stream = _noting_usage(raw, usage_sent)
+        chunks: list[Any] = []
+        text: list[str] = []
+        thinking: list[str] = []
+        finished = False
+        try:
+            for chunk in stream:
+                chunks.append(chunk)
+                choice = (getattr(chunk, "choices", None) or [None])[0]
+                delta = getattr(choice, "delta", None)
+                piece = getattr(delta, "content", None) or ""
+                thought = getattr(delta, "reasoning_content", None) or ""
+                finished = finished or bool(getattr(choice, "finish_reason", None))
+                if not (piece or thought):
+                    continue
+                phases.setdefault("first_token_s", time.perf_counter() - sent)
+                text.append(piece if isinstance(piece, str) else str(piece))
+                thinking.append(thought if isinstance(thought, str) else str(thought))
+                if progress is not None:
+                    progress("".join(text), "".join(thinking))
+        finally:
+            _close_stream(stream)
+            _close_stream(raw)
+        phases["last_token_s"] = time.perf_counter() - sent
+        if not finished:
+            raise IncompleteStream("the stream ended before the answer did (no finish reason)")
+        response = litellm.stream_chunk_builder(chunks, messages=kwargs.get("messages"))
+        if response is None:
+            raise IncompleteStream("the stream held no answer")
+        if raw is not None and not usage_sent and getattr(response, "usage", None) is not None:
+            response.usage.prompt_tokens = response.usage.completion_tokens = 0  # litellm's own count: none sent
+        hidden = getattr(response, "_hidden_params", None)
+        if isinstance(hidden, dict):  # a stream's api_base is the whole URL it read: the endpoint is said apart
+            hidden.pop("api_base", None)
+        if thinking and not _reasoning(response):  # a builder that drops it: what streamed is what was said
+            response.choices[0].message.reasoning_content = "".join(thinking)
+        return response
+
+    def _stream_usage(self) -> bool:
+        """Whether litellm lists ``stream_options`` for this model (the usage then comes in the last chunk;
+        other providers send it in their own stream events)."""
+        if self._stream_usage_ok is None:
+            litellm = litellm_module()
+            try:
+                model, provider, _, _ = litellm.get_llm_provider(self.name, api_base=self.api_base)
+                params = litellm.get_supported_openai_params(model=model, custom_llm_provider=provider) or []
+            except Exception:  # unknown provider: do not send it
+                params = []
+            self._stream_usage_ok = "stream_options" in params
+        return self._stream_usage_ok
 
     def _api_key(self) -> str | None:
         if self.api_key_env is not None:
@@ -563,6 +699,50 @@ def _content(response: Any) -> str:
     if isinstance(content, list):  # some providers return parts
         content = "".join(p.get("text", "") if isinstance(p, dict) else str(p) for p in content)
     return content or ""
+
+
+def _reasoning(response: Any) -> str:
+    """The thinking text litellm mapped from the provider's own field (``reasoning_content``), or ''."""
+    try:
+        text = response.choices[0].message.reasoning_content
+    except (AttributeError, IndexError, KeyError, TypeError):
+        return ""
+    return text if isinstance(text, str) else ""
+
+
+def _reporter(request: AgentRequest, ask: int) -> Any:
+    """``progress(text, reasoning)`` for one ask of ``request``: a :class:`CallProgress` to its ``on_progress``."""
+    listener = request.on_progress
+    if listener is None:
+        return None
+    started = time.perf_counter()
+
+    def progress(text: str, reasoning: str) -> None:
+        listener(CallProgress(text=text, reasoning=reasoning, ask=ask, seconds=time.perf_counter() - started))
+
+    return progress
+
+
+def _noting_usage(chunks: Any, seen: list[bool]) -> Iterator[Any]:
+    """The provider's raw stream ``chunks`` as they come; ``seen`` gets True once one carries usage."""
+    for chunk in chunks:
+        usage = chunk.get("usage") if isinstance(chunk, dict) else getattr(chunk, "usage", None)
+        if usage and not seen:
+            seen.append(True)
+        yield chunk
+
+
+def _close_stream(stream: Any) -> None:
+    """End a litellm stream's HTTP response now (a stream given up midway is not read to its end)."""
+    for holder in (stream, getattr(stream, "completion_stream", None)):
+        for name in ("close", "response"):
+            target = getattr(holder, name, None)
+            target = getattr(target, "close", None) if name == "response" else target
+            if callable(target):
+                try:
+                    target()
+                except Exception:  # noqa: BLE001 - already closed, or no such thing
+                    pass
 
 
 def _finish_reason(response: Any) -> str | None:

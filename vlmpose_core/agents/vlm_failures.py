@@ -20,11 +20,16 @@ from vlmpose_core.secrets import redact
 
 
 class TransportFailure(Exception):
-    """A call that failed for good; ``text`` is one line for the user, ``retries`` made."""
+    """A call that failed for good; ``text`` is one line for the user, ``retries`` made, ``tries`` the
+    seconds of each HTTP try's phases."""
 
-    def __init__(self, text: str, retries: int, seconds: float) -> None:
+    def __init__(self, text: str, retries: int, seconds: float, tries: list | None = None) -> None:
         super().__init__(text)
-        self.text, self.retries, self.seconds = text, retries, seconds
+        self.text, self.retries, self.seconds, self.tries = text, retries, seconds, list(tries or [])
+
+
+class IncompleteStream(Exception):
+    """A streamed answer that ended before its finish reason came: the connection closed midway."""
 
 
 class Failure(NamedTuple):
@@ -60,6 +65,10 @@ def classify_failure(exc: Exception, litellm: Any, *, key: str | None, timeout: 
         note = capped_note(exc, max_retry_after)
         return Failure("rate limited (HTTP 429)", detail + note, "; wait and retry, or lower the request rate", True,
                        retry_after_seconds(exc, max_retry_after), bool(note))
+    ollama = _ollama_stream_error(exc)
+    if ollama:  # an {"error": ...} line in the middle of Ollama's NDJSON stream (litellm tags it HTTP 400)
+        return Failure(f"{api_base or 'the provider'} sent an error in the middle of its answer",
+                       redact(f": ollama says {ollama}", key), "; the model server failed while answering", True)
     decoding = _decoding_error(exc)
     if decoding:  # litellm tags a body httpx could not decode "Connection error" too; the server was reached
         return Failure(f"{api_base or 'the provider'} sent an answer that could not be decoded ({decoding})", "",
@@ -167,6 +176,12 @@ def provider_reason(exc: Exception) -> str:
     return f": {provider} says " + (words[:200] + "..." if len(words) > 200 else words)
 
 
+def _ollama_stream_error(exc: Exception) -> str:
+    """The words of an ``{"error": ...}`` line litellm met in Ollama's stream, or ''."""
+    match = re.search(r"unexpected response from Ollama: \{['\"]error['\"]: ['\"](.{1,300}?)['\"]\}", str(exc))
+    return one_line(match.group(1)) if match else ""
+
+
 def _detail(exc: Exception) -> str:
     """The server's own words, shortened: ': <message>' or ''."""
     text = one_line(str(exc))
@@ -226,7 +241,7 @@ def _decoding_error(exc: BaseException | None) -> str:
 
 
 _DROPPED = ("RemoteProtocolError", "ReadError", "IncompleteRead", "ConnectionResetError", "ChunkedEncodingError",
-            "ProtocolError")
+            "ProtocolError", "IncompleteStream")
 """Exception names (httpx, httpcore, h11, http.client, requests) of a connection that was made and then lost."""
 
 

@@ -53,6 +53,32 @@ def chat_messages(request: AgentRequest, max_images: int | None,
     return messages, tuple(kept)
 
 
+def sent_request(messages: list[dict[str, Any]], params: dict[str, Any], prepared: list[Any]) -> dict[str, Any]:
+    """What one attempt sends, for the record: ``messages`` in order with each image part replaced by a
+    reference (its place among the attached images, media type, pixel size, base64 bytes) and ``params``
+    (every parameter beside them, the schema included; never the key). ``prepared``: the attached images
+    as sent (``image_policy.PreparedImage``), in the order their parts appear."""
+    images = iter(enumerate(prepared, start=1))
+    out: list[dict[str, Any]] = []
+    for message in messages:
+        content = message.get("content")
+        if isinstance(content, list):
+            parts = []
+            for part in content:
+                if part.get("type") != "image_url":
+                    parts.append(dict(part))
+                    continue
+                url = str((part.get("image_url") or {}).get("url", ""))
+                place, image = next(images, (0, None))
+                parts.append({"type": "image_url", "image": {
+                    "attached": place, "media_type": url[5:url.index(";")] if url.startswith("data:") and ";" in url
+                    else None, "size": list(image.size) if image is not None else None,
+                    "bytes": image.data_bytes if image is not None else None}})
+            message = {**message, "content": parts}
+        out.append(dict(message))
+    return {"messages": out, "params": dict(params)}
+
+
 def reask_turns(answer: str, error: str) -> list[dict[str, Any]]:
     """The two messages appended for a re-ask: the bad ``answer`` and the one-line ``error``."""
     return [{"role": "assistant", "content": answer.strip() or "(empty answer)"},

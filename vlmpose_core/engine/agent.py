@@ -67,6 +67,24 @@ class WorldState:
 
 
 @dataclass(frozen=True)
+class CallProgress:
+    """What a model call has sent back so far while its answer streams in (``AgentRequest.on_progress``).
+
+    text : the answer so far. reasoning : the model's thinking text so far (kept apart from the answer).
+    ask : 0 for the first ask, then 1, 2 ... for each re-ask. seconds : since this ask was sent.
+    """
+
+    text: str
+    reasoning: str = ""
+    ask: int = 0
+    seconds: float = 0.0
+
+
+class CallCancelled(Exception):
+    """Raised by an ``on_progress`` callback to end the call at once (its stream is closed)."""
+
+
+@dataclass(frozen=True)
 class AgentRequest:
     """One question to an agent.
 
@@ -76,6 +94,8 @@ class AgentRequest:
     memory : earlier turns (empty when memory is off).
     limits : request-dependent bounds for the parser.
     state : geometry for built-in agents.
+    on_progress : called with a :class:`CallProgress` as a streamed answer arrives (agents that stream
+        call it; others need not); it may raise :class:`CallCancelled` to end the call.
     """
 
     kind: RequestKind
@@ -85,6 +105,7 @@ class AgentRequest:
     memory: tuple[MemoryTurn, ...]
     limits: AnswerLimits
     state: WorldState
+    on_progress: Callable[[CallProgress], None] | None = field(default=None, compare=False, repr=False)
 
     @property
     def role(self) -> str:
@@ -106,6 +127,9 @@ class Attempt:
     image_bytes: int | None = None  # base64 bytes of the images sent in this call
     image_tokens: int | None = None  # the provider's published estimate of their input tokens
     endpoint: str | None = None  # the API base that answered (several with --api-base ... --api-base)
+    reasoning: str | None = None  # the model's thinking text, when the provider sent it (never parsed)
+    request: dict[str, Any] | None = None  # what was sent: messages (images by reference), parameters; no key
+    timing: dict[str, Any] | None = None  # seconds of each phase: encode, each try (queue, headers, tokens), parse
 
 
 @dataclass

@@ -55,6 +55,9 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     for flag, dest, _opt, kind, metavar, text in AGENT_FLAGS:
         values = {"choices": kind} if isinstance(kind, tuple) else {"type": kind}
         parser.add_argument(flag, dest=dest, default=None, metavar=metavar, help=text, **values)
+    parser.add_argument("--no-stream", dest="stream", action="store_false", default=None,
+                        help="ask each model call for its whole answer at once instead of as a stream (the "
+                             "recorded answer, tokens and cost are the same; the viewer then shows no partial text)")
 
 
 def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
@@ -114,4 +117,6 @@ def agent_options(args: argparse.Namespace) -> dict:
                "router": str(Path(args.router).expanduser().resolve()) if getattr(args, "router", None) else None}
     for _flag, dest, opt, _typ, _metavar, _text in AGENT_FLAGS:
         options[opt] = getattr(args, dest, None)
+    if getattr(args, "stream", None) is False:
+        options["stream"] = False
     return {k: v for k, v in options.items() if v is not None}
