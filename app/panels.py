@@ -22,6 +22,7 @@ from vlmpose_core.engine.vocab import PRESETS
 
 from . import commands as cmd
 from .lab_panel import LabPanel
+from .live_call import LiveAnswer
 from .plots import PlotsPanel
 from .state import MODEL_PRESETS, ROLE_CHOICES, TEMPLATE_CHOICES, EntryView
 
@@ -215,6 +216,8 @@ class Panels:
             self.raw_md = gui.add_html("")
         with self.details.add_tab("Filled prompt"):
             self.prompt_md = gui.add_html("")
+        with self.details.add_tab("Live answer"):
+            self.live = LiveAnswer(gui)  # the call in flight, as it streams in
         self.details.float(x=12, y=-12, width=460, height=260)
 
     def _post(self, name: str) -> Callable[[Any], None]:

@@ -13,7 +13,6 @@ error and notes about the run. A ticker thread animates the status line while a 
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import json
 import threading
 import time
@@ -26,7 +25,7 @@ from vlmpose_core.engine.answers import to_wire
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.scene.model import Scene
 
-from . import access, engine_ops
+from . import access, engine_ops, live_call
 from .commands import NEEDS_SELECTION, Command
 from .scene_view import CappedImages
 from .state import markdown_safe
@@ -86,7 +85,8 @@ class ViewerApp:
         self._set_initial_camera()
         self.server.on_client_connect(self._on_client_connect)
         self.server.on_client_disconnect(self._on_client_disconnect)
-        self.worker = EngineWorker(self._make_engine, self._on_event)
+        self.worker = EngineWorker(self._make_engine, self._on_event, self._on_partial)
+        self._partial = threading.Event()  # a streamed answer grew: the status thread draws it (throttled)
         self._ticker = threading.Thread(target=self._tick, name="vlmpose-status", daemon=True)
         self._redrawer = threading.Thread(target=self._redraw_loop, name="vlmpose-redraw", daemon=True)
         self._closed = threading.Event()
@@ -407,7 +407,7 @@ class ViewerApp:
         elif busy is not None:
             elapsed = time.time() - busy["started"]
             model = f" with `{busy['model']}`" if busy.get("model") else ""
-            running = f"**Running {busy['what']}**{model} — {elapsed:.0f} s"
+            running = f"**Running {busy['what']}**{model} — {elapsed:.0f} s{live_call.status_markdown(busy.get('partial'))}"
             if worker.stopping:
                 text = f"■ **Stopping**: abandoning the {busy['what']} call ({running})"
             elif busy.get("auto") and not worker.auto:
@@ -463,13 +463,27 @@ class ViewerApp:
             except Exception:  # noqa: BLE001 - the tab may be gone
                 pass
 
+    def _on_partial(self, progress: Any) -> None:
+        """A streamed answer grew (on the model call's thread): wake the status thread, which draws it."""
+        self._partial.set()
+
     def _tick(self) -> None:
-        for frame in itertools.count():
-            if self._closed.wait(0.25):
+        """Redraw the status line (and the live answer) every 0.25 s while something runs, and as a streamed
+        answer grows, at most :data:`live_call.MOST_UPDATES_PER_S` times a second."""
+        gap = 1.0 / live_call.MOST_UPDATES_PER_S
+        drawn = 0.0
+        while not self._closed.is_set():
+            self._partial.wait(max(0.0, min(0.25, drawn + 0.25 - time.monotonic())))
+            wait = drawn + gap - time.monotonic()
+            if wait > 0 and self._closed.wait(wait):
                 return
+            self._partial.clear()
+            if self._closed.is_set():
+                return
+            drawn = time.monotonic()
             with self.lock:
                 if self.busy is not None:
-                    self._refresh_status(frame)
+                    self._refresh_status(int(drawn / 0.25))
 
     def notify(self, title: str, body: str, *, error: bool) -> None:
         """A notification on every open tab (errors stay until closed, or until the error is over)."""

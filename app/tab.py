@@ -321,6 +321,7 @@ class Tab:
             text += (f"\n\nThis tab shows branch **{self.shown_branch()}**; Step and Run continue branch "
                      f"**{engine.branch}** (press **Continue this branch** to go on from the one shown).")
         self.panels.status.content = text
+        self.panels.live.show(self.app.busy)
 
     def _new_engine(self, engine: Any) -> None:
         app, p = self.app, self.panels

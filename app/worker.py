@@ -7,7 +7,9 @@ Stop is the exception: it abandons a model call in flight at once (``Engine.requ
 thread-safe), the step is not recorded and the branch stops before it; Step or Run resumes it.
 Pause still lets the step in flight finish. Events:
 
-- ``("busy", {"what": str, "model": str|None, "started": float, "auto": bool})`` a step started
+- ``("busy", {"what": str, "model": str|None, "started": float, "auto": bool})`` a step started; while its
+  answer streams in, ``activity["partial"]`` is the latest ``CallProgress`` and ``on_partial(progress)``
+  is called with each (on the model call's thread; the listener throttles what it draws)
 - ``("idle", {"auto": bool})`` nothing is running
 - ``("record", StepRecord)`` a step finished (or a rewind/override changed the timeline)
 - ``("timeline", None)`` the set of records or the branch head changed
@@ -47,9 +49,11 @@ EventSink = Callable[[str, Any], None]
 class EngineWorker:
     """One background thread that owns the engine; commands are handled in order."""
 
-    def __init__(self, make_engine: Callable[[], Any], on_event: EventSink) -> None:
+    def __init__(self, make_engine: Callable[[], Any], on_event: EventSink,
+                 on_partial: Callable[[Any], None] | None = None) -> None:
         self._make_engine = make_engine
         self._on_event = on_event
+        self._on_partial = on_partial
         self._queue: queue.Queue[tuple[str, dict[str, Any]]] = queue.Queue()
         self._auto = False
         self._quit = threading.Event()
@@ -126,7 +130,7 @@ class EngineWorker:
 
     def _main(self) -> None:
         try:
-            self.engine = self._make_engine()
+            self.engine = self._watched(self._make_engine())
             self._emit("engine", self.engine)
         except VlmposeError as exc:
             self._emit("notice", {"title": "Could not start the loop", "body": str(exc), "error": True})
@@ -172,7 +176,7 @@ class EngineWorker:
             self.activity = {"what": "reset", "reset": True, "model": None, "started": time.time(), "auto": False}
             self._emit("busy", self.activity)
             factory = kw.get("factory") or self._make_engine
-            self.engine = factory()
+            self.engine = self._watched(factory())
             self._emit("engine", self.engine)
             return
         if name == "pause":
@@ -227,6 +231,26 @@ class EngineWorker:
             pass  # the step meets it again and says so
         except Exception:  # noqa: BLE001 - never kill the worker
             traceback.print_exc()
+
+    def _watched(self, engine: Any) -> Any:
+        """``engine``, its streamed partial answers reported to this worker (:meth:`_partial`)."""
+        try:
+            engine.on_progress = self._partial
+        except AttributeError:  # an engine-like object without the hook: no partial answers
+            pass
+        return engine
+
+    def _partial(self, progress: Any) -> None:
+        """A streamed partial answer of the call in flight (on the model call's thread)."""
+        activity = self.activity
+        if activity is None:
+            return
+        activity["partial"] = progress
+        if self._on_partial is not None:
+            try:
+                self._on_partial(progress)
+            except Exception:  # noqa: BLE001 - a drawing bug must not end the model call
+                traceback.print_exc()
 
     def _end_activity(self) -> None:
         self.activity = None

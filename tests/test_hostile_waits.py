@@ -259,5 +259,6 @@ def test_every_provider_route_ends_an_endless_body_at_the_timeout(protocol, monk
         thread.start()
         thread.join(5.0)  # a call still waiting then ends when the server closes
         assert not thread.is_alive(), f"the {protocol}/ call is still waiting after 5 s"
-        assert len(server.requests) == 1, [r.path for r in server.requests]
+        calls = [r for r in server.requests if server.side_answer(r) is None]  # not Ollama's /api/show lookup
+        assert len(calls) == 1, [r.path for r in server.requests]
     assert "no answer within the 1 s timeout" in box.get("error", ""), box

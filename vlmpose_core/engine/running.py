@@ -5,12 +5,14 @@ A part of :class:`vlmpose_core.engine.engine.Engine` (a mixin); it uses the engi
 
 from __future__ import annotations
 
+import dataclasses
 import time
-from typing import Any, Iterator, Mapping
+from typing import Any, Callable, Iterator, Mapping
 
 import numpy as np
 
 from vlmpose_core.engine import events as ev
+from vlmpose_core.engine.agent import CallCancelled, CallProgress
 from vlmpose_core.engine.answers import AnswerLimits, AnyAnswer, EulerProposal, Proposal, build
 from vlmpose_core.engine.records import LoopResult, Override, StepRecord
 from vlmpose_core.engine.steps import InFlight, PendingStep, StepAbandoned, locked
@@ -24,6 +26,9 @@ from vlmpose_core.geometry.pose import action_delta, action_for_delta
 
 class StepRunner:
     """Running steps: the pending step, one step (its model call abandonable from any thread), streams."""
+
+    on_progress: Callable[[CallProgress], None] | None = None
+    """Called (on the model call's thread) with each partial answer of a streaming agent's call in flight."""
 
     @locked
     def pending(self) -> PendingStep | None:
@@ -97,9 +102,10 @@ class StepRunner:
                 if given is not None:
                     rec.model, rec.answer = by, given
                     rec.override = Override(by=by, answer=given)
-        if agent is not None:  # the model call, outside the lock; a stop request abandons it
+        if agent is not None:  # the model call, outside the lock; a stop request abandons it (and ends its stream)
+            request = dataclasses.replace(pending.request, on_progress=self._progress_of(flight))
             try:
-                reply = flight.call(lambda: agent.answer(pending.request))
+                reply = flight.call(lambda: agent.answer(request))
                 answered = _to_answer(pending.request.kind, reply.answer, limits)
                 rec.raw, rec.answer, rec.model_answer = reply.raw, answered, answered
                 rec.model = reply.model or pending.model
@@ -129,6 +135,19 @@ class StepRunner:
             if stop_after:  # the stop came after the answer: the step counts, the branch stops after it
                 self._stop_here(flight.reason)
         return rec
+
+    def _progress_of(self, flight: InFlight) -> Callable[[CallProgress], None]:
+        """The ``on_progress`` of a step's request: the partial answer goes to :attr:`on_progress` (if set);
+        once the step is abandoned the agent's stream is ended (CallCancelled)."""
+
+        def progress(update: CallProgress) -> None:
+            if flight.abandoned:
+                raise CallCancelled(flight.reason)
+            listener = self.on_progress
+            if listener is not None:
+                listener(update)
+
+        return progress
 
     def _abandoned(self, rec: StepRecord, flight: InFlight, texts: Mapping[str, str]) -> None:
         """Record an abandoned step (an "abandoned" event, not a step) and stop the branch before it."""
