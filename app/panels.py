@@ -22,6 +22,7 @@ from vlmpose_core.engine.vocab import PRESETS
 
 from . import commands as cmd
 from .lab_panel import LabPanel
+from .call_record import RequestView
 from .live_call import LiveAnswer
 from .plots import PlotsPanel
 from .state import MODEL_PRESETS, ROLE_CHOICES, TEMPLATE_CHOICES, EntryView
@@ -218,6 +219,8 @@ class Panels:
             self.prompt_md = gui.add_html("")
         with self.details.add_tab("Live answer"):
             self.live = LiveAnswer(gui)  # the call in flight, as it streams in
+        with self.details.add_tab("Request"):
+            self.request_view = RequestView(gui, controller)  # what each attempt of the selected step sent
         self.details.float(x=12, y=-12, width=460, height=260)
 
     def _post(self, name: str) -> Callable[[Any], None]:
@@ -396,6 +399,7 @@ class Panels:
 
     def show_entry(self, entry: EntryView | None, *, images: bool = True) -> None:
         """Show one step; ``images=False`` keeps the images already sent (the same step again)."""
+        self.request_view.show(entry.record if entry is not None else None)
         if entry is None:
             self.entry_md.content = "_No steps yet: press **Step** or **Run**._"
             for h in (self.rationale, self.raw_md, self.prompt_md):

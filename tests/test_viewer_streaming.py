@@ -64,6 +64,7 @@ def test_the_answer_shows_as_it_streams_in_the_status_line_and_the_live_tab(tmp_
             c.wait_for(press_step_done, 30, "the evaluation recorded")
             c.wait_for(lambda cl: not _live(cl), 10, "the live tab empty again")
             assert app.engine.records()[-1].raw == ANSWER
+            _the_request_tab_gives_what_was_sent(c, server)
         finally:
             c.close()
             app.close()
@@ -88,3 +89,29 @@ def test_stop_during_a_stream_closes_the_connection_at_once(tmp_path):
         finally:
             c.close()
             app.close()
+
+
+def _the_request_tab_gives_what_was_sent(c: ViserTestClient, server: OpenAIServer) -> None:
+    """The selected (streamed) step's Request tab: the body as sent, images by reference; curl with the key
+    as a variable; the timing waterfall with the first token."""
+    c.wait_for(lambda cl: any("Attempt 1" in t for t in cl.html_texts()), 10, "the request summary")
+    summary = next(t for t in c.html_texts() if "Attempt 1" in t)
+    assert "to the first token" in summary and "streaming" in summary and "images/step0002_1.png" in summary
+    (sent,) = server.chat_requests
+    c.click("Request as JSON")
+    c.wait_for(lambda cl: cl.value("Request text").startswith("{"), 10, "the request as JSON")
+    shown = json.loads(c.value("Request text"))
+    assert shown["model"] == "streamtest" and shown["stream"] is True
+    assert [m["role"] for m in shown["messages"]] == [m["role"] for m in sent.messages]
+    texts = [p["text"] for m in shown["messages"] if isinstance(m["content"], list) for p in m["content"]
+             if p["type"] == "text"] + [m["content"] for m in shown["messages"] if isinstance(m["content"], str)]
+    assert sorted(texts) == sorted(sent.texts())  # the very words sent, in full
+    urls = [p["image_url"]["url"] for m in shown["messages"] if isinstance(m["content"], list)
+            for p in m["content"] if p["type"] == "image_url"]
+    assert len(urls) == len(sent.images()) == 2
+    assert all(u.startswith(f"<image {k}: images/step0002_{k}.png") for k, u in enumerate(urls, start=1))
+    assert all(str(len(d.split(",", 1)[1])) in u for u, d in zip(urls, sent.images()))  # its bytes as sent
+    c.click("Request as curl")
+    c.wait_for(lambda cl: cl.value("Request text").startswith("# images"), 10, "the request as curl")
+    curl = c.value("Request text")
+    assert f"{server.url}/chat/completions" in curl and "Bearer $OPENAI_API_KEY" in curl and "no-key" not in curl
