@@ -2,7 +2,7 @@
 
 Per attempt (``StepRecord.attempts[i]``, written by ``LiteLLMAgent``): the messages in order with the
 images by reference (place, media type, pixel size, base64 bytes), every parameter and the schema (never
-a key), the thinking text the provider returned (folded), and a timing waterfall (encode, each HTTP try:
+a key), the thinking text the provider returned (folded), and a timing waterfall (render, encode, each HTTP try:
 queue wait, time to the response headers, to the first token, streaming, back-off; parse). Two buttons put
 the attempt's request into a text box, ready to copy: as JSON (the chat-completions body) and as a
 ``curl`` command (the key as ``$OPENAI_API_KEY``, the images as placeholders naming their files).
@@ -83,10 +83,11 @@ def _seconds(value: Any) -> float:
 
 
 def phases(attempt: dict[str, Any]) -> list[tuple[str, float]]:
-    """(phase, seconds) of one attempt in order: encode, per try queue / headers / first token / streaming /
+    """(phase, seconds) of one attempt in order: render (the first attempt of a step), encode, per try queue / headers / first token / streaming /
     answer / back-off, then parse."""
     timing = attempt.get("timing") if isinstance(attempt.get("timing"), dict) else {}
-    out = [("encode images", _seconds(timing.get("encode_s")))]
+    out = [("render views", _seconds(timing["render_s"]))] if "render_s" in timing else []
+    out.append(("encode images", _seconds(timing.get("encode_s"))))
     tries = [t for t in timing.get("tries") or [] if isinstance(t, dict)]
     for n, t in enumerate(tries, start=1):
         tag = f"try {n}" if len(tries) > 1 else "call"
@@ -122,7 +123,7 @@ def waterfall_html(attempts: list[dict[str, Any]]) -> str:
                      f"width:{BAR_PX + 4}px;position:relative;height:0.8em'><span style='position:absolute;"
                      f"left:{left:.0f}px;width:{width:.0f}px;height:0.8em;background:#4a7bd0'></span></span> "
                      f"{seconds:.3f} s {html.escape(name)}</div>")
-    return "<p><b>Timing</b> (render: the step's views, before the call)</p>" + "".join(lines)
+    return "<p><b>Timing</b></p>" + "".join(lines)
 
 
 def summary_html(record: Any) -> str:

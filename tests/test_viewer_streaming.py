@@ -96,7 +96,7 @@ def _the_request_tab_gives_what_was_sent(c: ViserTestClient, server: OpenAIServe
     as a variable; the timing waterfall with the first token."""
     c.wait_for(lambda cl: any("Attempt 1" in t for t in cl.html_texts()), 10, "the request summary")
     summary = next(t for t in c.html_texts() if "Attempt 1" in t)
-    assert "to the first token" in summary and "streaming" in summary and "images/step0002_1.png" in summary
+    assert "render views" in summary and "to the first token" in summary and "streaming" in summary and "images/step0002_1.png" in summary
     (sent,) = server.chat_requests
     c.click("Request as JSON")
     c.wait_for(lambda cl: cl.value("Request text").startswith("{"), 10, "the request as JSON")

@@ -37,7 +37,10 @@ class StepRunner:
             return self._pending[1]
         st = self.state()
         nxt = self._next_kind(st)
+        started = time.perf_counter()
         pending = None if nxt is None else self._prepare(st, *nxt)
+        if pending is not None:
+            pending = dataclasses.replace(pending, render_seconds=time.perf_counter() - started)
         self._pending = (self._version, pending)
         return pending
 
@@ -110,12 +113,14 @@ class StepRunner:
                 rec.raw, rec.answer, rec.model_answer = reply.raw, answered, answered
                 rec.model = reply.model or pending.model
                 rec.attempts = [_attempt_json(a) for a in reply.attempts]
+                _note_render_time(rec.attempts, pending.render_seconds)
             except StepAbandoned:
                 self._abandoned(rec, flight, pending.prompt_texts)
                 raise
             except VlmposeError as exc:
                 rec.error = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
                 rec.attempts = [_attempt_json(a) for a in getattr(exc, "attempts", None) or []]
+                _note_render_time(rec.attempts, pending.render_seconds)
             except Exception as exc:  # a bug in an agent still ends the run cleanly, recorded
                 first = str(exc).splitlines()[0] if str(exc) else ""
                 rec.error = f"the {pending.role} agent failed unexpectedly: {type(exc).__name__}: {first}"
@@ -283,3 +288,8 @@ class StepRunner:
             raise VlmposeError("this engine has no session folder, so recorded images are not kept")
         return [self.session.read_image(name) for name in record.image_files]
 
+
+def _note_render_time(attempts: list[dict[str, Any]], seconds: float) -> None:
+    """The first attempt's timing (an agent that records one) starts with the step's render time."""
+    if attempts and isinstance(attempts[0].get("timing"), dict):
+        attempts[0]["timing"] = {"render_s": seconds, **attempts[0]["timing"]}

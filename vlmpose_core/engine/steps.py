@@ -43,6 +43,7 @@ class PendingStep:
     templates : templates edited for this step only (see :attr:`StepRecord.templates`).
     prompt_texts : template name -> the text of each template the request was filled from
         (:attr:`prompt_versions` names their versions).
+    render_seconds : how long preparing it took (rendering its views, filling its prompt).
     """
 
     index: int
@@ -59,6 +60,7 @@ class PendingStep:
     pose_before: np.ndarray | None = None
     templates: Mapping[str, str] = field(default_factory=dict)
     prompt_texts: Mapping[str, str] = field(default_factory=dict)
+    render_seconds: float = 0.0
 
     @property
     def prompt_versions(self) -> dict[str, str]:
