@@ -6,7 +6,12 @@ protocol: it checks the request body against that provider's documented shape (i
 media types, base64 validity, per-image and per-request limits, where the system prompt goes),
 refuses a request the provider would refuse with that provider's own error body (and adds the
 reasons to ``server.violations``), and answers with the provider's response shape, usage fields,
-finish reasons and error bodies. ``server.url`` is what to give as ``--api-base``.
+finish reasons and error bodies; a request that asks for a stream gets the provider's own streaming
+format (:meth:`stream_events`: OpenAI and vLLM chat-completion chunks, the usage in the last one when
+``stream_options.include_usage`` asks for it; Anthropic Messages events; Gemini
+``streamGenerateContent`` server-sent events; Ollama's NDJSON), the :attr:`Reply.reasoning` as each
+provider spells thinking text, and :attr:`Reply.stream_break` for a stream cut midway, one with the
+provider's error event, or one that never ends. ``server.url`` is what to give as ``--api-base``.
 
 =================  =========================  ==============================================
 litellm prefix     server                     where litellm sends the call (api_base = url)
@@ -498,7 +503,7 @@ class OllamaServer(OpenAIServer):
 
     Request rules: ``messages`` of ``system``/``user``/``assistant`` turns whose ``content`` is a
     string and whose ``images`` is a list of bare base64 strings (no data-URL prefix); ``stream``
-    false for one JSON answer; ``format`` is ``"json"`` or a JSON schema. Ollama documents no
+    false for one JSON answer (else NDJSON lines); ``format`` is ``"json"`` or a JSON schema. Ollama documents no
     size limit for images. Response: ``message``, ``done``, ``done_reason`` (stop / length),
     ``prompt_eval_count`` and ``eval_count`` as the usage; errors ``{"error": "..."}``.
     """
