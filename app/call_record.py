@@ -78,8 +78,13 @@ def as_curl(record: Any, attempt: dict[str, Any]) -> str:
             f"{as_json(record, attempt)}\nJSON")
 
 
+MOST_SECONDS = 86_400.0
+"""A recorded phase longer than this (or not a number of seconds) is drawn as 0."""
+
+
 def _seconds(value: Any) -> float:
-    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) and value >= 0 else 0.0
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and 0 <= value <= MOST_SECONDS
+    return float(value) if ok else 0.0
 
 
 def phases(attempt: dict[str, Any]) -> list[tuple[str, float]]:

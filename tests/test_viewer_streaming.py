@@ -115,3 +115,33 @@ def _the_request_tab_gives_what_was_sent(c: ViserTestClient, server: OpenAIServe
     c.wait_for(lambda cl: cl.value("Request text").startswith("# images"), 10, "the request as curl")
     curl = c.value("Request text")
     assert f"{server.url}/chat/completions" in curl and "Bearer $OPENAI_API_KEY" in curl and "no-key" not in curl
+
+
+class _CountingClient(ViserTestClient):
+    """A client that also counts the status-line updates holding a partial answer."""
+
+    partial_updates = 0
+
+    def _apply(self, m: dict) -> None:
+        super()._apply(m)
+        if m.get("type") == "GuiUpdateMessage" and "characters so far" in str(m.get("updates", {}).get("_markdown", "")):
+            self.partial_updates += 1
+
+
+def test_a_fast_stream_is_drawn_at_most_ten_times_a_second(tmp_path):
+    with OpenAIServer(Reply(ANSWER, pieces=150, piece_delay=0.02)) as server:  # 50 pieces a second for 3 s
+        app = _app(tmp_path / "session", server)
+        c = _CountingClient(app.url)
+        try:
+            _to_the_streamed_evaluation(c, server)
+            c.wait_for(lambda cl: any(md.startswith("### #2 Evaluation") for md in cl.markdown_texts()), 30,
+                       "the evaluation recorded")
+            from waiting import wait_until
+
+            wait_until(lambda: server.stream_ends, timeout=5, what="the stream to end")
+            first = server.first_sent[id(server.chat_requests[0])]
+            seconds = server.stream_ends[0][1] - first
+        finally:
+            c.close()
+            app.close()
+    assert 3 <= c.partial_updates <= 10 * seconds + 3, (c.partial_updates, seconds)

@@ -580,7 +580,7 @@ class LiteLLMAgent:
         stream = (self._pool(litellm).complete(call, deployment) if deployment is not None
                   else litellm.completion(**call))
         phases["headers_s"] = time.perf_counter() - sent
-        raw, usage_sent = getattr(stream, "completion_stream", None), []
+        raw, usage_sent = getattr(stream, "completion_stream", None), list[bool]()
         if raw is not None:  # litellm counts tokens itself when the server sent none: note whether it did
             stream.completion_stream = _noting_usage(raw, usage_sent)
         chunks: list[Any] = []
