@@ -195,7 +195,7 @@ class _Handler(BaseHTTPRequestHandler):
         owner = self.server.owner
         broken = "cut" if reply.reset and not reply.stream_break else reply.stream_break
         half = max(1, len(events) // 2)
-        head = [f"HTTP/1.1 200 OK", f"Content-Type: {owner.stream_content_type}", "Transfer-Encoding: chunked",
+        head = ["HTTP/1.1 200 OK", f"Content-Type: {owner.stream_content_type}", "Transfer-Encoding: chunked",
                 "Cache-Control: no-cache"] + [f"{k}: {v}" for k, v in reply.headers.items()]
         self.close_connection = True
         outcome = "complete"

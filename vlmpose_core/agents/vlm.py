@@ -266,8 +266,8 @@ class LiteLLMAgent:
             except TransportFailure as exc:
                 timing["tries"] = exc.tries
                 attempts.append(Attempt(raw="", error=exc.text, seconds=exc.seconds, retries=exc.retries,
-                                        image_bytes=image_bytes, image_tokens=image_tokens, request=sent,
-                                        timing=timing))
+                                        image_bytes=image_bytes, image_tokens=image_tokens, transport=True,
+                                        request=sent, timing=timing))
                 raise _step_error(f"{request.role} step failed: {exc.text}", attempts) from None
             timing["tries"] = call.tries or []
             attempt = Attempt(raw=call.text, seconds=call.seconds, prompt_tokens=call.prompt_tokens,

@@ -127,6 +127,7 @@ class Attempt:
     image_bytes: int | None = None  # base64 bytes of the images sent in this call
     image_tokens: int | None = None  # the provider's published estimate of their input tokens
     endpoint: str | None = None  # the API base that answered (several with --api-base ... --api-base)
+    transport: bool = False  # no answer came at all (connection, timeout, 5xx after the retries)
     reasoning: str | None = None  # the model's thinking text, when the provider sent it (never parsed)
     request: dict[str, Any] | None = None  # what was sent: messages (images by reference), parameters; no key
     timing: dict[str, Any] | None = None  # seconds of each phase: encode, each try (queue, headers, tokens), parse

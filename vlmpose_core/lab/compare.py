@@ -109,6 +109,16 @@ def answers_agree(role: str, a: Any, b: Any) -> bool | None:
                           and abs(a.angle - b.angle) <= ANGLE_TOLERANCE_DEG)
 
 
+def step_reason(case: Case) -> str | None:
+    """Why the goal is (not) met at the step's poses, in words (what holds and by how much), or None."""
+    from vlmpose_core.lab.inputs import target_pose_before
+    from vlmpose_core.lab.truth import truth_reason
+
+    if case.record.role != "evaluator":
+        return None
+    return truth_reason(case.judge, target_pose_before(case.session, case.record))
+
+
 def step_truth(case: Case, recorded: Any, variant: Any) -> tuple[Any, dict[str, bool | None]]:
     """(truth, {"recorded": right?, "variant": right?}) of one step; a missing answer is not right.
 
@@ -145,11 +155,13 @@ def make_row(case: Case, variant: Any, attempts: Sequence[Any], error: str | Non
 
     Keys: ``source`` (session folder, resolved), ``step`` (index), ``kind``, ``role``, ``recorded`` /
     ``variant`` (wire answers or None), ``agree``, ``truth`` (evaluator: the goal met at the
-    step's poses; proposer: the goal distance ``before`` and after each action), ``correct``
+    step's poses; proposer: the goal distance ``before`` and after each action), ``truth_reason``
+    (evaluator: why, in words: each failing constraint and by how much; None where unknown), ``correct``
     (``recorded`` / ``variant``: bool or None where no truth is known), ``truth_source``,
     ``tokens`` / ``cost_usd`` / ``seconds`` (the variant's call; ``recorded_*`` the recorded one),
     ``parse_errors`` (one line per answer that did not parse, re-asks included), ``parse_failed``
     (asked, and no variant answer after the tries: an empty or blocked answer counts), ``error``,
+    ``recorded_transport_failed`` (the recorded call got no answer at all: such a row is not scored),
     ``prompt_versions`` (variant) and ``recorded_prompt_versions``.
     """
     from vlmpose_core.engine.answers import to_wire
@@ -159,6 +171,9 @@ def make_row(case: Case, variant: Any, attempts: Sequence[Any], error: str | Non
     rec = case.record
     recorded = recorded_model_answer(rec)
     truth, correct = step_truth(case, recorded, variant)
+    recorded_transport = recorded_transport_failure(rec)
+    if recorded_transport:  # the recorded model never answered: not a wrong answer, and no pair to score
+        correct = {"recorded": None, "variant": None}
     tried = [attempt_json(a) for a in attempts]
     recorded_use = rec.usage()
     variant_use = dataclasses.replace(rec, attempts=tried).usage()  # the same sums as the recorded step's
@@ -166,7 +181,7 @@ def make_row(case: Case, variant: Any, attempts: Sequence[Any], error: str | Non
     return {"source": case.key[0], "step": rec.index, "kind": rec.kind, "role": rec.role,
             "recorded": to_wire(recorded), "variant": to_wire(variant),
             "agree": answers_agree(rec.role, recorded, variant), "truth": truth, "correct": correct,
-            "truth_source": case.truth_source,
+            "truth_source": case.truth_source, "truth_reason": step_reason(case),
             "tokens": {"prompt": variant_use["prompt_tokens"], "completion": variant_use["completion_tokens"]},
             "cost_usd": variant_use["cost_usd"],
             "seconds": round(float(variant_use["seconds"] if variant_use["seconds"] is not None else seconds), 4),
@@ -174,7 +189,15 @@ def make_row(case: Case, variant: Any, attempts: Sequence[Any], error: str | Non
                                 "completion": recorded_use["completion_tokens"]},
             "recorded_cost_usd": recorded_use["cost_usd"], "recorded_seconds": recorded_use["seconds"],
             "parse_errors": parse_errors, "parse_failed": variant is None and bool(tried), "error": error,
+            "recorded_transport_failed": recorded_transport,
             "prompt_versions": versions, "recorded_prompt_versions": dict(rec.prompt_versions)}
+
+
+def recorded_transport_failure(rec) -> bool:
+    """Whether the recorded step failed because its model call got no answer at all (its last attempt
+    says ``transport``, as the LiteLLM agent records it), as opposed to an answer that did not parse.
+    Steps recorded before attempts said so read as answers that did not parse."""
+    return rec.error is not None and bool(rec.attempts) and bool(rec.attempts[-1].get("transport"))
 
 
 def is_transport_failure(exc: StepError) -> bool:
