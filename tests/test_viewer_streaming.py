@@ -71,15 +71,19 @@ def test_the_answer_shows_as_it_streams_in_the_status_line_and_the_live_tab(tmp_
 
 
 def test_stop_during_a_stream_closes_the_connection_at_once(tmp_path):
-    with OpenAIServer(Reply(ANSWER, pieces=40, piece_delay=0.25)) as server:  # 10 s of streaming
+    """The server goes quiet for 4 s after each piece (a model thinking): Stop still ends the call at once."""
+    with OpenAIServer(Reply(ANSWER, pieces=3, piece_delay=4.0)) as server:
         app = _app(tmp_path / "session", server)
         c = ViserTestClient(app.url)
         try:
             _to_the_streamed_evaluation(c, server)
-            c.wait_for(lambda cl: "characters so far" in status_line(cl), 20, "the answer streaming in")
+            c.wait_for(lambda cl: "characters so far" in status_line(cl), 30, "the answer streaming in")
             stopped = time.monotonic()
             c.click("Stop")
-            c.wait_for(lambda cl: "Stopped" in status_line(cl), 10, "stopped")
+            try:
+                c.wait_for(lambda cl: "Stopped" in status_line(cl), 10, "stopped")
+            except TimeoutError:
+                raise AssertionError(status_line(c)) from None
             from waiting import wait_until
 
             wait_until(lambda: server.stream_ends, timeout=5, what="the server to see its stream end")

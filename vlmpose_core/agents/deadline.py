@@ -19,6 +19,10 @@ builds), then
 and a request past its deadline raises :class:`httpx.ReadTimeout`, which litellm reports as its
 ``Timeout``: the call is classified and retried like any timeout. Outside a deadline (or on
 another thread) the transport behaves as before. Imported with litellm (it imports httpx).
+
+:func:`cuttable` gives a call a ``cut()`` that any thread may call to end it at once (a Stop in the
+viewer): the socket the call's thread waits on (headers or body) is shut down and its next read or
+write fails; :func:`was_cut` then tells the caller the failure was the cut, not the server.
 """
 
 from __future__ import annotations
@@ -27,12 +31,14 @@ import socket
 import threading
 import time
 from contextlib import contextmanager
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import httpx
 
 _local = threading.local()
 _install_lock = threading.Lock()
+_busy: dict[int, Any] = {}  # thread id -> the network stream that thread reads or writes now
+_cut: set[int] = set()  # threads whose call was cut: their reads and writes fail at once
 _PAST = "timed out: the whole call ran past its deadline"
 
 
@@ -47,6 +53,37 @@ def call_deadline(seconds: float) -> Iterator[None]:
         yield
     finally:
         _local.deadline = before
+
+
+@contextmanager
+def cuttable() -> Iterator[Callable[[], None]]:
+    """Inside the block, ``cut()`` (from any thread) ends this thread's HTTP call at once."""
+    me = threading.get_ident()
+
+    def cut() -> None:
+        _cut.add(me)  # before looking: a read that starts now sees it; one under way is woken below
+        stream = _busy.get(me)
+        if stream is not None:
+            _shutdown(stream)
+
+    try:
+        yield cut
+    finally:
+        _cut.discard(me)
+
+
+def was_cut() -> bool:
+    """Whether this thread's call was cut (inside :func:`cuttable`)."""
+    return threading.get_ident() in _cut
+
+
+def _shutdown(stream: Any) -> None:
+    try:
+        sock = stream.get_extra_info("socket")
+        if isinstance(sock, socket.socket):
+            sock.shutdown(socket.SHUT_RDWR)
+    except Exception:  # noqa: BLE001 - already closed, or a stream without a socket
+        pass
 
 
 def install() -> None:
@@ -77,10 +114,26 @@ class _ClampedStream:
         self._inner = inner
 
     def read(self, max_bytes: int, timeout: float | None = None) -> bytes:
-        return self._inner.read(max_bytes, _clamped(timeout, "read"))
+        with self._busy():
+            return self._inner.read(max_bytes, _clamped(timeout, "read"))
 
     def write(self, buffer: bytes, timeout: float | None = None) -> None:
-        self._inner.write(buffer, _clamped(timeout, "write"))
+        with self._busy():
+            self._inner.write(buffer, _clamped(timeout, "write"))
+
+    @contextmanager
+    def _busy(self) -> Iterator[None]:
+        """This thread waits on this stream meanwhile (a :func:`cuttable` cut shuts it down)."""
+        import httpcore
+
+        me = threading.get_ident()
+        _busy[me] = self._inner
+        try:
+            if me in _cut:
+                raise httpcore.ReadError("the call was cut")
+            yield
+        finally:
+            _busy.pop(me, None)
 
     def start_tls(self, *args: Any, **kwargs: Any) -> "_ClampedStream":
         return _ClampedStream(self._inner.start_tls(*args, **kwargs))

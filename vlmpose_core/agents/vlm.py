@@ -262,7 +262,8 @@ class LiteLLMAgent:
             sent = sent_request(messages, self._params(response_format), prepared)
             timing: dict[str, Any] = {"encode_s": encode_s if ask == 0 else 0.0}
             try:
-                call = self._call(messages, response_format, reserve_images, _reporter(request, ask))
+                call = self._call(messages, response_format, reserve_images, _reporter(request, ask),
+                                  request.on_cancel)
             except TransportFailure as exc:
                 timing["tries"] = exc.tries
                 attempts.append(Attempt(raw="", error=exc.text, seconds=exc.seconds, retries=exc.retries,
@@ -406,10 +407,10 @@ class LiteLLMAgent:
         return {k: v for k, v in params.items() if v is not None}
 
     def _call(self, messages: list[dict[str, Any]], response_format: dict[str, Any] | None,
-              image_tokens: int = 0, progress: Any = None) -> CallResult:
+              image_tokens: int = 0, progress: Any = None, on_cancel: Any = None) -> CallResult:
         """One answer (with transport retries); ``image_tokens``: the images' part of the prompt, for the
         token reservation of the shared rate limiter; ``progress(text, reasoning)``: called as a streamed
-        answer arrives."""
+        answer arrives; ``on_cancel(cut)``: handed a function that ends the call at once."""
         start = time.perf_counter()
         key = None
         if self.cache is not None:
@@ -433,7 +434,8 @@ class LiteLLMAgent:
             kwargs["response_format"] = response_format
         estimate = rate_limits.estimate_tokens(_text_chars(messages), image_tokens)
         tries: list[dict[str, Any]] = []
-        response, endpoint, retries = self._attempts(litellm, kwargs, estimate, secret, start, progress, tries)
+        response, endpoint, retries = self._attempts(litellm, kwargs, estimate, secret, start, progress, tries,
+                                                     on_cancel)
         # valid Unicode, size-capped, keys redacted: what is parsed, stored, cached and re-sent
         text = redact(answer_text(_content(response)), _real_key(secret))
         thinking = _reasoning(response)
@@ -449,7 +451,8 @@ class LiteLLMAgent:
 
     def _attempts(self, litellm: Any, kwargs: dict[str, Any], estimate: int, secret: str | None,
                   start: float, progress: Any = None,
-                  tries: list[dict[str, Any]] | None = None) -> tuple[Any, str | None, int]:
+                  tries: list[dict[str, Any]] | None = None,
+                  on_cancel: Any = None) -> tuple[Any, str | None, int]:
         """HTTP attempts until one answers: (response, its endpoint, retries made); TransportFailure when
         they give up.
 
@@ -470,7 +473,7 @@ class LiteLLMAgent:
             phases: dict[str, Any] = {}
             tries.append(phases)
             try:
-                return (*self._send(litellm, kwargs, estimate, target, progress, phases), retries)
+                return (*self._send(litellm, kwargs, estimate, target, progress, phases, on_cancel), retries)
             except CallCancelled:
                 phases["error"] = "cancelled"
                 raise
@@ -536,7 +539,7 @@ class LiteLLMAgent:
 
     def _send(self, litellm: Any, kwargs: dict[str, Any], tokens: int = 0,
               deployment: str | None = None, progress: Any = None,
-              phases: dict[str, Any] | None = None) -> tuple[Any, str | None]:
+              phases: dict[str, Any] | None = None, on_cancel: Any = None) -> tuple[Any, str | None]:
         """One HTTP attempt (in a pool: to ``deployment``, the id :meth:`EndpointPool.choose` gave), after
         this process's limiter gives it a turn with ``tokens`` (the prompt's estimate) reserved;
         (response, the endpoint that answered). ``phases`` gets the seconds of each part of it."""
@@ -546,17 +549,24 @@ class LiteLLMAgent:
         if limiter is not None:
             limiter.before_call(self.name, tokens)
         phases["queue_s"] = time.perf_counter() - queued
-        from vlmpose_core.agents.deadline import call_deadline
+        from vlmpose_core.agents.deadline import call_deadline, cuttable, was_cut
 
         try:
-            with call_deadline(self.timeout):
-                if self.stream:
-                    response = self._streamed(litellm, kwargs, deployment, progress, phases)
-                else:
-                    sent = time.perf_counter()
-                    response = (self._pool(litellm).complete(kwargs, deployment) if deployment is not None
-                                else litellm.completion(**kwargs))
-                    phases["answer_s"] = time.perf_counter() - sent
+            with call_deadline(self.timeout), cuttable() as cut:
+                if on_cancel is not None:
+                    on_cancel(cut)  # a Stop from another thread shuts the socket this call waits on
+                try:
+                    if self.stream:
+                        response = self._streamed(litellm, kwargs, deployment, progress, phases)
+                    else:
+                        sent = time.perf_counter()
+                        response = (self._pool(litellm).complete(kwargs, deployment) if deployment is not None
+                                    else litellm.completion(**kwargs))
+                        phases["answer_s"] = time.perf_counter() - sent
+                except Exception:
+                    if was_cut():  # what broke was the cut, not the server: no retry
+                        raise CallCancelled("the call was ended") from None
+                    raise
         except Exception:
             if limiter is not None:  # no usage reported: the reservation stands for the attempt
                 limiter.after_call(self.name, None, tokens)

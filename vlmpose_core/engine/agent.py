@@ -96,6 +96,9 @@ class AgentRequest:
     state : geometry for built-in agents.
     on_progress : called with a :class:`CallProgress` as a streamed answer arrives (agents that stream
         call it; others need not); it may raise :class:`CallCancelled` to end the call.
+    on_cancel : an agent that calls a service may hand it a function ending the call in flight at once;
+        it is called from another thread when the step is abandoned (the agent then raises
+        :class:`CallCancelled`).
     """
 
     kind: RequestKind
@@ -106,6 +109,7 @@ class AgentRequest:
     limits: AnswerLimits
     state: WorldState
     on_progress: Callable[[CallProgress], None] | None = field(default=None, compare=False, repr=False)
+    on_cancel: Callable[[Callable[[], None]], None] | None = field(default=None, compare=False, repr=False)
 
     @property
     def role(self) -> str:

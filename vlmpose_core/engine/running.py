@@ -106,7 +106,8 @@ class StepRunner:
                     rec.model, rec.answer = by, given
                     rec.override = Override(by=by, answer=given)
         if agent is not None:  # the model call, outside the lock; a stop request abandons it (and ends its stream)
-            request = dataclasses.replace(pending.request, on_progress=self._progress_of(flight))
+            request = dataclasses.replace(pending.request, on_progress=self._progress_of(flight),
+                                          on_cancel=flight.on_abandon)
             try:
                 reply = flight.call(lambda: agent.answer(request))
                 answered = _to_answer(pending.request.kind, reply.answer, limits)

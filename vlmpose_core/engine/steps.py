@@ -13,7 +13,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from vlmpose_core.engine.agent import AgentRequest, Attempt
+from vlmpose_core.engine.agent import AgentRequest, Attempt, CallCancelled
 from vlmpose_core.engine.answers import AnswerLimits, AnyAnswer, from_wire
 from vlmpose_core.errors import VlmposeError
 
@@ -101,6 +101,7 @@ class InFlight:
         self.started = time.time()
         self._abandon = threading.Event()
         self.reason = "stopped by the user"
+        self._enders: list[Callable[[], None]] = []
 
     @property
     def abandoned(self) -> bool:
@@ -109,6 +110,14 @@ class InFlight:
     def abandon(self, reason: str) -> None:
         self.reason = reason
         self._abandon.set()
+        for end in list(self._enders):
+            _quietly(end)
+
+    def on_abandon(self, end: Callable[[], None]) -> None:
+        """Call ``end`` (it ends the model call in flight) when the step is abandoned, now if it already is."""
+        self._enders.append(end)
+        if self.abandoned:
+            _quietly(end)
 
     def call(self, fn: Callable[[], Any]) -> Any:
         if self.abandoned:
@@ -129,8 +138,17 @@ class InFlight:
             if self.abandoned:
                 raise StepAbandoned(self.reason)
         if "error" in box:
+            if isinstance(box["error"], CallCancelled):  # the abandon ended the call before this loop saw it
+                raise StepAbandoned(self.reason)
             raise box["error"]
         return box["value"]
+
+
+def _quietly(end: Callable[[], None]) -> None:
+    try:
+        end()
+    except Exception:  # noqa: BLE001 - ending a call that already ended
+        pass
 
 
 def mat(m: np.ndarray | None) -> list[list[float]] | None:
