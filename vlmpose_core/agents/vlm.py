@@ -259,18 +259,19 @@ class LiteLLMAgent:
         response_format = self._response_format(request.kind)
         attempts: list[Attempt] = []
         for ask in range(self.max_reasks + 1):
-            sent = sent_request(messages, self._params(response_format), prepared)
             timing: dict[str, Any] = {"encode_s": encode_s if ask == 0 else 0.0}
             try:
                 call = self._call(messages, response_format, reserve_images, _reporter(request, ask),
                                   request.on_cancel)
             except TransportFailure as exc:
+                sent = sent_request(messages, self._params(response_format), prepared)
                 timing["tries"] = exc.tries
                 attempts.append(Attempt(raw="", error=exc.text, seconds=exc.seconds, retries=exc.retries,
                                         image_bytes=image_bytes, image_tokens=image_tokens, transport=True,
                                         request=sent, timing=timing))
                 raise _step_error(f"{request.role} step failed: {exc.text}", attempts) from None
             timing["tries"] = call.tries or []
+            sent = sent_request(messages, self._params(response_format), prepared)
             attempt = Attempt(raw=call.text, seconds=call.seconds, prompt_tokens=call.prompt_tokens,
                               completion_tokens=call.completion_tokens, cost_usd=call.cost_usd,
                               retries=call.retries, cached=call.cached, image_bytes=image_bytes,
@@ -389,20 +390,21 @@ class LiteLLMAgent:
 
     # -- one call, with retries and the cache ----------------------------------------
     def _params(self, response_format: dict[str, Any] | None) -> dict[str, Any]:
-        """Everything sent beside the messages, as litellm is given it (never the key)."""
+        """Everything sent beside the messages, as litellm is given it (never the key); after the call, whose
+        first send decided what the model takes (an answer from the cache imports no litellm for it)."""
         params: dict[str, Any] = {"model": self.name, "timeout": self.timeout}
         if self.api_base and not self._pooled():
             params["api_base"] = self.api_base
         elif self._pooled():
             params["api_bases"] = list(self.api_bases) or None
             params["router"] = self.router_file
-        if self.reasoning_effort and self._supports_reasoning_effort():
+        if self.reasoning_effort and self._reasoning_ok is not False:
             params["reasoning_effort"] = self.reasoning_effort
-        if response_format is not None:
+        if response_format is not None and not self._schema_rejected:  # a refused schema: sent without it
             params["response_format"] = response_format
         if self.stream:
             params["stream"] = True
-            if self._stream_usage():
+            if self._stream_usage_ok:
                 params["stream_options"] = {"include_usage": True}
         return {k: v for k, v in params.items() if v is not None}
 
