@@ -7,11 +7,11 @@ images it refers to (read from the session's ``images/`` folder) and display tex
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 
-from vlmpose_core.engine.answers import EulerProposal, is_action, summary
+from vlmpose_core.engine.answers import EulerProposal, Evaluation, TargetSelection, is_action, summary
 from vlmpose_core.engine.vocab import PROMPT_TEMPLATES, ROLES
 
 MODEL_PRESETS: tuple[str, ...] = (
@@ -40,12 +40,14 @@ class EntryView:
     axis_length : L in metres (None before target selection)
     source : what identifies these images (session folder, step id), for the page's shrunk-image cache;
         None: not cached
+    notes : the people's notes on this step (``events.NoteEvent``), oldest first
     """
 
     record: Any
     images: list[np.ndarray] = field(default_factory=list)
     axis_length: float | None = None
     source: tuple | None = None
+    notes: list[Any] = field(default_factory=list)
 
     def image_key(self, k: int) -> tuple | None:
         """What identifies image ``k`` (0-based) in the shrunk-image cache (None: not cached)."""
@@ -66,6 +68,11 @@ class EntryView:
     @property
     def raw(self) -> str:
         return self.record.raw or ""
+
+    def calls_html(self) -> str:
+        """The Raw answer window: every model call of the step (re-asks included), each with its timing,
+        tokens, provider retries, its error and the text that came back, in full (:func:`calls_html`)."""
+        return calls_html(self.record)
 
     @property
     def prompt(self) -> str:
@@ -98,11 +105,8 @@ class EntryView:
         use = self.record.usage()
         parts = [f"model {use['seconds']:.2f} s" if use["seconds"] is not None else "no model call",
                  f"whole step {self.record.seconds:.2f} s (with writing its images)"]
-        if use["prompt_tokens"] is not None or use["completion_tokens"] is not None:
-            parts.append(f"tokens {use['prompt_tokens'] or 0} in / {use['completion_tokens'] or 0} out")
-        else:
-            parts.append("tokens n/a")
-        parts.append(f"cost ${use['cost_usd']:.4f}" if use["cost_usd"] is not None else "cost n/a")
+        parts.append(tokens_text(use["prompt_tokens"], use["completion_tokens"]))
+        parts.append(f"cost ${use['cost_usd']:.4f}" if use["cost_usd"] is not None else "cost not reported")
         parts.append(f"retries {use['retries']}")
         sent = [a for a in self.record.attempts if a.get("image_bytes") is not None]
         for i, a in enumerate(sent, 1):
@@ -136,10 +140,87 @@ class EntryView:
         if getattr(rec, "templates", None):
             names = ", ".join(f"`{n}`" for n in rec.templates)
             lines.append(f"**Prompt:** edited {names} template, for this step only")
-        if rec.override:
-            lines.append(f"**Overridden** by {rec.override.by} (model said: `{summary(rec.model_answer)}`)")
+        if answered_by_person(rec):
+            lines.append(f"**Answered** by {rec.override.by} (no model call)")
+        elif rec.override:
+            said = summary(rec.model_answer) if rec.model_answer is not None else summary(rec.override.replaced)
+            lines.append(f"**Overridden** by {rec.override.by} (replaced: `{said}`)")
         lines.append(self.cost_line())
+        for note in self.notes:
+            lines.append(f"**Note** by {markdown_safe(note.by)}: {markdown_safe(note_text(note))}")
         return "\n\n".join(lines)
+
+
+def no_call_text(rec: Any) -> str:
+    """Why a step has no model call to show (an apply step, a person's answer, a call never made)."""
+    if rec.kind == "apply":
+        return "(an apply step makes no model call: it applies the proposer's action)"
+    if answered_by_person(rec):
+        return f"(answered by {rec.override.by}: no model call)"
+    if rec.error:
+        return f"(no model call was made: {rec.error})"
+    return "(no model call was recorded for this step)"
+
+
+def attempt_heading(k: int, n: int, attempt: dict[str, Any]) -> str:
+    """'Call 2 of 3 · 1.23 s · tokens 10 in / 5 out · cost $0.0001 · 1 provider retry · via URL · cached'."""
+    parts = [f"Call {k} of {n}"]
+    seconds = attempt.get("seconds")
+    if isinstance(seconds, (int, float)):
+        parts.append(f"{seconds:.2f} s")
+    parts.append(tokens_text(attempt.get("prompt_tokens"), attempt.get("completion_tokens")))
+    if attempt.get("cost_usd") is not None:
+        parts.append(f"cost ${attempt['cost_usd']:.4f}")
+    retries = int(attempt.get("retries") or 0)
+    if retries:
+        parts.append(f"{retries} provider {'retry' if retries == 1 else 'retries'}")
+    if attempt.get("endpoint"):
+        parts.append(f"via {attempt['endpoint']}")
+    if attempt.get("cached"):
+        parts.append("from the cache")
+    return " · ".join(parts)
+
+
+def calls_html(rec: Any) -> str:
+    """Every recorded call of step ``rec`` as HTML: a heading per call (:func:`attempt_heading`), the
+    problem with its answer or its failure (re-asked, or the step failed), and the raw text in full.
+    A step without calls says why (:func:`no_call_text`)."""
+    import html
+
+    attempts = list(rec.attempts or [])
+    if not attempts:
+        if rec.raw:
+            return wrapped_text(rec.raw)
+        return wrapped_text(no_call_text(rec))
+    parts = []
+    if rec.error:
+        parts.append(f"<div style='color:#b00020;font-weight:600'>The step failed: {html.escape(rec.error)}</div>")
+    n = len(attempts)
+    for k, attempt in enumerate(attempts, 1):
+        parts.append(f"<div style='font-weight:600;margin-top:4px'>{html.escape(attempt_heading(k, n, attempt))}</div>")
+        if attempt.get("error"):
+            then = "re-asked" if k < n else "the step failed" if rec.error else ""
+            tail = f" ({then})" if then else ""
+            parts.append(f"<div style='color:#b00020'>Problem{tail}: {html.escape(str(attempt['error']))}</div>")
+        raw = attempt.get("raw")
+        parts.append(wrapped_text(str(raw)) if raw else wrapped_text("(no text came back)"))
+    return "".join(parts)
+
+
+def tokens_text(prompt_tokens: Any, completion_tokens: Any) -> str:
+    """Tokens in one wording wherever they are shown: 'tokens 10 in / 5 out', or 'tokens not reported'
+    (a call whose provider gave no counts, or no model call)."""
+    if prompt_tokens is None and completion_tokens is None:
+        return "tokens not reported"
+    return f"tokens {prompt_tokens or 0} in / {completion_tokens or 0} out"
+
+
+def wrapped_text(text: str) -> str:
+    """``text`` as preformatted HTML that wraps at the panel edge (long lines stay readable in full)."""
+    import html
+
+    return ('<pre style="white-space: pre-wrap; overflow-wrap: anywhere; font-size: 0.8em; margin: 0">'
+            f"{html.escape(text)}</pre>")
 
 
 def run_totals_markdown(chain: list[Any]) -> str:
@@ -149,13 +230,14 @@ def run_totals_markdown(chain: list[Any]) -> str:
     uses = [rec.usage() for rec in chain]
     calls = [u for u in uses if u["seconds"] is not None]
     model_s = sum(u["seconds"] for u in calls)
-    tokens_in = sum(u["prompt_tokens"] or 0 for u in uses)
-    tokens_out = sum(u["completion_tokens"] or 0 for u in uses)
+    tokens_in = [u["prompt_tokens"] for u in uses if u["prompt_tokens"] is not None]
+    tokens_out = [u["completion_tokens"] for u in uses if u["completion_tokens"] is not None]
+    tokens = tokens_text(sum(tokens_in) if tokens_in else None, sum(tokens_out) if tokens_out else None)
     costs = [u["cost_usd"] for u in uses if u["cost_usd"] is not None]
-    cost = f"${sum(costs):.4f}" if costs else "n/a"
+    cost = f"${sum(costs):.4f}" if costs else "not reported"
     return (f"**Run totals** (this branch): {len(chain)} steps · {len(calls)} model calls · "
             f"step time {sum(rec.seconds for rec in chain):.2f} s · model time {model_s:.2f} s · "
-            f"tokens {tokens_in} in / {tokens_out} out · cost {cost}")
+            f"{tokens} · cost {cost}")
 
 
 
@@ -163,54 +245,197 @@ STEP_LIST_ROWS = 15
 """Rows of the step list around the selected step (the list stays small with hundreds of steps)."""
 
 
-def step_row_cells(rec: Any) -> list[str]:
-    """One step as table cells: id, kind, iteration, verdict or action, model, model s, whole s, tokens, cost, branch."""
-    use = rec.usage()
+def answer_text(rec: Any) -> str:
+    """What step ``rec`` decided, in full, on one line: the verdict and its view, the chosen view, the target
+    and related objects, or the action (t̂, axis and angle, or Euler angles); an error in full."""
     ans = rec.answer
     if rec.error:
-        what = "error"
-    elif rec.kind == "evaluate" and ans is not None:
-        what = "faithful" if rec.faithful else "not faithful"
-    elif ans is not None:
-        what = summary(ans)
+        return f"error: {rec.error}"
+    if ans is None:
+        return "—"
+    if isinstance(ans, Evaluation):
+        return f"{'faithful' if ans.faithful else 'not faithful'} (view {ans.image_number})"
+    if rec.kind == "select_view":
+        return f"view {ans.image_number}"
+    if isinstance(ans, TargetSelection):
+        return f"target {rec.target or ans.target_label}; related {', '.join(rec.related) or 'none'}"
+    if is_action(ans):
+        t_hat = "t̂ [" + ", ".join(f"{x:+.2f}" for x in ans.translation) + "]"
+        if isinstance(ans, EulerProposal):
+            turn = "Euler [" + ", ".join(f"{x:+.1f}" for x in ans.rotation) + "]°"
+        else:
+            turn = f"{ans.angle:+.1f}° about {ans.dominant_rotation_axis}"
+        named = f"{ans.target_object}: " if ans.target_object else ""
+        return f"{named}{t_hat}, {turn}"
+    return summary(ans)
+
+
+def note_text(note: Any) -> str:
+    """One note as read in the list: 'score 4/5 · the comment'."""
+    from vlmpose_core.engine.events import NOTE_SCORES
+
+    score = f"score {note.score}/{NOTE_SCORES[1]}" if note.score is not None else ""
+    return " · ".join(t for t in (score, " ".join(note.text.split())) if t)
+
+
+def notes_line(notes: list[Any]) -> str:
+    """The notes of a step on one line: 'note: …; note: …' ('' without notes)."""
+    return "; ".join(f"note: {note_text(n)}" for n in notes)
+
+
+def answered_by_person(rec: Any) -> bool:
+    """True when a person gave step ``rec``'s answer in the model's place (their turn: nothing was replaced)."""
+    return rec.override is not None and rec.override.replaced is None and rec.model_answer is None
+
+
+def answered_by_text(rec: Any) -> str:
+    """'' for a model's answer, '(answered by person)' for a person's turn, '(overridden by person)' for a
+    person's answer that replaced the model's (or the proposer's action)."""
+    if rec.override is None:
+        return ""
+    return f"({'answered' if answered_by_person(rec) else 'overridden'} by {rec.override.by})"
+
+
+def step_row_cells(rec: Any, notes: list[Any] = ()) -> list[str]:
+    """One step as the step list's cells (see :data:`STEP_LIST_HEADER`), each in full; ``notes``: its notes."""
+    use = rec.usage()
+    what = " ".join(t for t in (answer_text(rec), answered_by_text(rec)) if t)
+    if notes:
+        what += " — " + notes_line(list(notes))
+    where = f"it {rec.iteration} · br {rec.branch}" if rec.iteration else f"br {rec.branch}"
+    if use["seconds"] is None:
+        usage = f"no model call · step {rec.seconds:.2f} s"
     else:
-        what = "—"
-    if rec.override:
-        what += " (overridden)"
-    tokens = ("—" if use["prompt_tokens"] is None and use["completion_tokens"] is None
-              else f"{use['prompt_tokens'] or 0}/{use['completion_tokens'] or 0}")
-    return [f"#{rec.index}", rec.kind.replace("_", " "), str(rec.iteration or "—"), what, rec.model or "—",
-            "—" if use["seconds"] is None else f"{use['seconds']:.2f}", f"{rec.seconds:.2f}", tokens,
-            "—" if use["cost_usd"] is None else f"{use['cost_usd']:.4f}", str(rec.branch)]
+        cost = "" if use["cost_usd"] is None else f" · ${use['cost_usd']:.4f}"
+        usage = (f"model {use['seconds']:.2f} s · step {rec.seconds:.2f} s · "
+                 f"{tokens_text(use['prompt_tokens'], use['completion_tokens'])}{cost}")
+    return [f"#{rec.index}", f"{rec.kind.replace('_', ' ')} · {where}", what, rec.model or "—", usage]
 
 
-STEP_LIST_HEADER = ("step", "kind", "it", "verdict / action", "model", "model s", "whole s", "tokens in/out",
-                    "cost $", "branch")
+STEP_LIST_HEADER = ("step", "kind", "verdict / action", "model", "time · tokens · cost")
+STEP_LIST_WIDTHS = ("9%", "17%", "36%", "16%", "22%")
+"""Column widths: the table takes the panel's width and its cells wrap (nothing is cut, nothing scrolls)."""
 
 
-def step_list_html(chain: list[Any], selected: int | None, rows: int = STEP_LIST_ROWS) -> str:
+SHOW_CHOICES: tuple[str, ...] = ("all steps", "errors", "a person's answers", "verdict flips", "with a note")
+"""The step list's "Show steps" choices: every step of the branch shown, or the steps of every branch that
+failed, that a person answered or overrode, whose verdict differs from the evaluation before it, or that
+a person wrote a note on."""
+SEARCH_FIELDS = ("role", "model", "prompt", "kind", "branch")
+"""``field:value`` words of the step search; other words are looked for in a step's text."""
+
+
+def verdict_flips(records: list[Any]) -> set[int]:
+    """Ids of the evaluations whose verdict differs from the one before it on their chain, or from the model's
+    verdict it replaced (a person's override)."""
+    by_id = {int(r.index): r for r in records}
+    flips = set()
+    for rec in records:
+        if not isinstance(rec.answer, Evaluation):
+            continue
+        replaced = rec.model_answer if rec.model_answer is not None else getattr(rec.override, "replaced", None)
+        if isinstance(replaced, Evaluation) and replaced.faithful != rec.answer.faithful:
+            flips.add(int(rec.index))
+            continue
+        parent = by_id.get(rec.parent) if rec.parent is not None else None
+        while parent is not None and not (parent.kind == "evaluate" and isinstance(parent.answer, Evaluation)):
+            parent = by_id.get(parent.parent) if parent.parent is not None else None
+        if parent is not None and parent.answer.faithful != rec.answer.faithful:
+            flips.add(int(rec.index))
+    return flips
+
+
+def step_text(rec: Any, notes: list[Any] = ()) -> str:
+    """Everything a search's plain words are looked for in: kind, role, model, the answer and its reasoning,
+    who answered, every call's raw text and problem, the error, the notes (lower case)."""
+    parts = [rec.kind, rec.role or "", rec.model or "", answer_text(rec), answered_by_text(rec),
+             getattr(rec.answer, "reasoning", "") or "", rec.raw or "", rec.error or "", notes_line(list(notes))]
+    for attempt in rec.attempts or []:
+        parts += [str(attempt.get("raw") or ""), str(attempt.get("error") or "")]
+    return "\n".join(parts).lower()
+
+
+def search_words(text: str) -> list[tuple[str | None, str]]:
+    """A search as (field or None, lower-case value) words: ``role:evaluator``, ``model:gpt``, ``prompt:1a2b``,
+    ``kind:propose``, ``branch:1``; other words (or a "quoted phrase") are looked for in a step's text."""
+    import shlex
+
+    try:
+        words = shlex.split(text)
+    except ValueError:  # an unclosed quote: the words as typed
+        words = text.split()
+    out: list[tuple[str | None, str]] = []
+    for word in words:
+        field, sep, value = word.partition(":")
+        if sep and field.lower() in SEARCH_FIELDS and value:
+            out.append((field.lower(), value.lower()))
+        else:
+            out.append((None, word.lower()))
+    return out
+
+
+def _word_matches(rec: Any, field: str | None, value: str, notes: list[Any]) -> bool:
+    if field is None:
+        return value in step_text(rec, notes)
+    if field == "prompt":
+        return any(value in f"{name}:{version}".lower() for name, version in (rec.prompt_versions or {}).items())
+    if field == "branch":
+        return value == str(rec.branch)
+    return value in str({"role": rec.role, "model": rec.model, "kind": rec.kind}[field] or "").lower()
+
+
+def filter_steps(records: list[Any], show: str, search: str, notes: Mapping[int, list] | None = None) -> list[Any]:
+    """The steps of ``records`` that ``show`` (one of :data:`SHOW_CHOICES`) keeps and every word of ``search``
+    (:func:`search_words`) matches, oldest first; ``notes``: step id -> its notes."""
+    notes = notes or {}
+    keep = {"errors": lambda r: bool(r.error), "a person's answers": lambda r: r.override is not None,
+            "with a note": lambda r: bool(notes.get(int(r.index)))}.get(show)
+    if show == "verdict flips":
+        flips = verdict_flips(records)
+        keep = lambda r: int(r.index) in flips  # noqa: E731
+    words = search_words(search)
+    return [r for r in records if (keep is None or keep(r))
+            and all(_word_matches(r, f, v, notes.get(int(r.index), [])) for f, v in words)]
+
+
+def step_list_html(chain: list[Any], selected: int | None, rows: int = STEP_LIST_ROWS,
+                   found_of: int | None = None, notes: Mapping[int, list] | None = None) -> str:
     """The step list of the chain shown: a window of ``rows`` rows around step #``selected`` (highlighted).
 
     Jump with the slider, "Go to step #" or J / K; the window says which rows of how many it shows.
+    found_of : the list holds the steps a filter found among this many of the session (every branch).
+    notes : step id -> the notes on it (shown in its row).
     """
+    notes = notes or {}
     import html
 
     if not chain:
+        if found_of is not None:
+            return (f"<div style='font-size:0.8em;color:#666'>No step of the {found_of} in this session matches; "
+                    "change <b>Show steps</b> or <b>Search steps</b></div>")
         return ""
     pos = next((i for i, r in enumerate(chain) if r.index == selected), len(chain) - 1)
     start = max(0, min(pos - rows // 2, len(chain) - rows))
     window = chain[start:start + rows]
-    head = "".join(f"<th style='text-align:left;padding:1px 4px'>{h}</th>" for h in STEP_LIST_HEADER)
+    cols = "".join(f"<col style='width:{w}'>" for w in STEP_LIST_WIDTHS)
+    head = "".join(f"<th style='text-align:left;padding:1px 3px'>{h}</th>" for h in STEP_LIST_HEADER)
     body = []
     for rec in window:
         style = "background:#ffe8a8;font-weight:600" if rec.index == selected else ""
-        cells = "".join(f"<td style='padding:1px 4px;vertical-align:top' title='{html.escape(c, quote=True)}'>"
-                        f"{html.escape(_short(c))}</td>" for c in step_row_cells(rec))
+        cells = "".join(f"<td style='padding:1px 3px;vertical-align:top'>{html.escape(c)}</td>"
+                        for c in step_row_cells(rec, notes.get(int(rec.index), ())))
         body.append(f"<tr style='{style}'>{cells}</tr>")
-    note = (f"<div style='font-size:0.8em;color:#666'>steps {start + 1}–{start + len(window)} of {len(chain)} on "
-            "this branch; jump with the slider, <b>Go to step #</b> or the J / K keys</div>")
-    return ("<div style='overflow-x:auto'><table style='border-collapse:collapse;font-size:0.75em;"
-            f"white-space:nowrap'><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table></div>{note}")
+    if found_of is None:
+        where = (f"steps {start + 1}–{start + len(window)} of {len(chain)} on this branch; jump with the slider, "
+                 "<b>Go to step #</b> or the J / K keys")
+    else:
+        where = (f"{len(chain)} of the {found_of} steps of this session (every branch) match; rows "
+                 f"{start + 1}–{start + len(window)}; <b>Go to step #</b> shows one")
+    note = f"<div style='font-size:0.8em;color:#666'>{where}</div>"
+    return ("<div><table style='border-collapse:collapse;font-size:0.75em;width:100%;"
+            "table-layout:fixed;white-space:normal;overflow-wrap:anywhere'>"
+            f"<colgroup>{cols}</colgroup><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table></div>"
+            f"{note}")
 
 
 def _byte_size(n: int) -> str:
@@ -218,11 +443,6 @@ def _byte_size(n: int) -> str:
     if n < 1000:
         return f"{n} B"
     return f"{n / 1e3:.1f} kB" if n < 1e6 else f"{n / 1e6:.2f} MB"
-
-
-def _short(text: str, limit: int = 34) -> str:
-    """A table cell cut to ``limit`` characters (the full text is the cell's tooltip)."""
-    return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
 def branch_tree_html(records: list[Any], branches: list[Any], shown: int, current: int) -> str:
