@@ -145,3 +145,22 @@ def test_a_streamed_run_records_the_same_session_as_one_without_streaming(name, 
     assert len(attempts) == 3 and all(a["request"]["params"]["stream"] is True for a in attempts)
     if thinks:
         assert all(a["reasoning"] == THINKING for a in attempts)
+
+
+def test_a_server_that_ignores_stream_is_asked_again_for_the_whole_answer(keys):
+    """Some OpenAI-compatible servers answer "stream": true with one JSON body: the answer is still taken."""
+    from openai_server import OpenAIServer
+
+    whole = json.dumps({"id": "c1", "object": "chat.completion", "created": 0, "model": "test",
+                        "choices": [{"index": 0, "finish_reason": "stop",
+                                     "message": {"role": "assistant", "content": GOOD_EVAL}}],
+                        "usage": {"prompt_tokens": 10, "completion_tokens": 5, "total_tokens": 15}}).encode()
+    with OpenAIServer(default=Reply(body=whole)) as server:
+        agent = LiteLLMAgent("openai/test", api_base=server.url, max_retries=0)
+        first = agent.answer(make_request()).attempts
+        second = agent.answer(make_request()).attempts
+        asked = [r.json.get("stream") for r in server.chat_requests]
+    assert first[0].raw == second[0].raw == GOOD_EVAL and (first[0].prompt_tokens, first[0].completion_tokens) == (10, 5)
+    assert "no stream came back" in first[0].timing["tries"][0]["error"] and first[0].retries == 0
+    assert asked == [True, None, None]  # asked once more at once, and whole answers from then on
+    assert "stream" not in second[0].request["params"]

@@ -49,7 +49,9 @@ as a stream (``litellm.completion(stream=True)``, with ``stream_options.include_
 lists it), each piece handed to the request's ``on_progress`` as it arrives, and the pieces put
 together with ``litellm.stream_chunk_builder``: the answer, finish reason, tokens and cost recorded
 are those of the same call made without streaming. A stream that ends without a finish reason (the
-connection closed midway) is a dropped connection, retried like one; the whole call, stream
+connection closed midway) is a dropped connection, retried like one; a server that answers a stream
+request with no stream at all (one that ignores ``"stream": true``) is asked again at once for the
+whole answer, and this agent asks it for whole answers from then on; the whole call, stream
 included, stays bounded by ``timeout``. Thinking text the provider sends (``reasoning_content``) is
 kept in ``Attempt.reasoning``, apart from the answer. Each attempt also keeps what was sent
 (``Attempt.request``: messages with the images by reference, every parameter, never the key) and
@@ -242,6 +244,7 @@ class LiteLLMAgent:
         self._schema_rejected = False
         self._reasoning_ok: bool | None = None
         self._stream_usage_ok: bool | None = None
+        self._stream_refused = False  # the server answered a stream request with no stream: ask whole answers
 
     def __repr__(self) -> str:  # never shows a key
         return f"LiteLLMAgent({self.name!r}, api_base={self.api_base!r}, api_key_env={self.api_key_env!r})"
@@ -402,7 +405,7 @@ class LiteLLMAgent:
             params["reasoning_effort"] = self.reasoning_effort
         if response_format is not None and not self._schema_rejected:  # a refused schema: sent without it
             params["response_format"] = response_format
-        if self.stream:
+        if self._streams():
             params["stream"] = True
             if self._stream_usage_ok:
                 params["stream_options"] = {"include_usage": True}
@@ -479,6 +482,11 @@ class LiteLLMAgent:
             except CallCancelled:
                 phases["error"] = "cancelled"
                 raise
+            except NoStream:
+                phases["error"] = "no stream came back: asked again for the whole answer"
+                log.info("%s sent no stream; asking it for whole answers from now on", self.name)
+                self._stream_refused = True
+                continue
             except Exception as exc:  # noqa: BLE001 - classified below, never shown raw
                 what, detail, hint, retryable, wait, capped = classify_failure(
                     exc, litellm, key=_real_key(secret), timeout=self.timeout, api_base=self.api_base,
@@ -558,7 +566,7 @@ class LiteLLMAgent:
                 if on_cancel is not None:
                     on_cancel(cut)  # a Stop from another thread shuts the socket this call waits on
                 try:
-                    if self.stream:
+                    if self._streams():
                         response = self._streamed(litellm, kwargs, deployment, progress, phases)
                     else:
                         sent = time.perf_counter()
@@ -592,9 +600,9 @@ class LiteLLMAgent:
         stream = (self._pool(litellm).complete(call, deployment) if deployment is not None
                   else litellm.completion(**call))
         phases["headers_s"] = time.perf_counter() - sent
-        raw, usage_sent = getattr(stream, "completion_stream", None), list[bool]()
+        raw, seen = getattr(stream, "completion_stream", None), {"chunks": 0, "usage": 0}
         if raw is not None:  # litellm counts tokens itself when the server sent none: note whether it did
-            stream.completion_stream = _noting_usage(raw, usage_sent)
+            stream.completion_stream = _noting_usage(raw, seen)
         chunks: list[Any] = []
         text: list[str] = []
         thinking: list[str] = []
@@ -618,12 +626,14 @@ class LiteLLMAgent:
             _close_stream(stream)
             _close_stream(raw)
         phases["last_token_s"] = time.perf_counter() - sent
+        if raw is not None and not seen["chunks"]:  # not one event: a server that ignores "stream": true
+            raise NoStream()
         if not finished:
             raise IncompleteStream("the stream ended before the answer did (no finish reason)")
         response = litellm.stream_chunk_builder(chunks, messages=kwargs.get("messages"))
         if response is None:
             raise IncompleteStream("the stream held no answer")
-        if raw is not None and not usage_sent and getattr(response, "usage", None) is not None:
+        if raw is not None and not seen["usage"] and getattr(response, "usage", None) is not None:
             response.usage.prompt_tokens = response.usage.completion_tokens = 0  # litellm's own count: none sent
         hidden = getattr(response, "_hidden_params", None)
         if isinstance(hidden, dict):  # a stream's api_base is the whole URL it read: the endpoint is said apart
@@ -631,6 +641,10 @@ class LiteLLMAgent:
         if thinking and not _reasoning(response):  # a builder that drops it: what streamed is what was said
             response.choices[0].message.reasoning_content = "".join(thinking)
         return response
+
+    def _streams(self) -> bool:
+        """Whether calls ask for a stream now (``stream``, unless the server answered one without any)."""
+        return self.stream and not self._stream_refused
 
     def _stream_usage(self) -> bool:
         """Whether litellm lists ``stream_options`` for this model (the usage then comes in the last chunk;
@@ -713,6 +727,10 @@ def _content(response: Any) -> str:
     return content or ""
 
 
+class NoStream(Exception):
+    """A stream request answered with nothing a stream holds (the server ignored ``"stream": true``)."""
+
+
 def _reasoning(response: Any) -> str:
     """The thinking text litellm mapped from the provider's own field (``reasoning_content``), or ''."""
     try:
@@ -735,12 +753,13 @@ def _reporter(request: AgentRequest, ask: int) -> Any:
     return progress
 
 
-def _noting_usage(chunks: Any, seen: list[bool]) -> Iterator[Any]:
-    """The provider's raw stream ``chunks`` as they come; ``seen`` gets True once one carries usage."""
+def _noting_usage(chunks: Any, seen: dict[str, int]) -> Iterator[Any]:
+    """The provider's raw stream ``chunks`` as they come, counted in ``seen`` (``chunks``, and ``usage``: those
+    that carry a usage)."""
     for chunk in chunks:
         usage = chunk.get("usage") if isinstance(chunk, dict) else getattr(chunk, "usage", None)
-        if usage and not seen:
-            seen.append(True)
+        seen["chunks"] += 1
+        seen["usage"] += 1 if usage else 0
         yield chunk
 
 
