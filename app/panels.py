@@ -65,7 +65,7 @@ class Panels:
                              (self.stop, "stop"), (self.reset, "reset")):
             button.on_click(self._post(name))
 
-        tabs = gui.add_tab_group()
+        tabs = self.tabs = gui.add_tab_group()  # a tab may add its own (compare.ComparePanel)
         self.timeline_tab = tabs.add_tab("Timeline")  # the slider is rebuilt into it when its marks change
         with self.timeline_tab:
             self.timeline = gui.add_slider("Timeline step", min=0, max=1, step=1, initial_value=0, disabled=True)
@@ -73,8 +73,8 @@ class Panels:
                                        hint="A step id (#N) of any branch; that branch is shown (J / K: next / previous)")
             self.show_steps = gui.add_dropdown("Show steps", SHOW_CHOICES, initial_value=SHOW_CHOICES[0],
                                                hint="all steps of the branch shown, or the steps of every branch "
-                                                    "that failed, that a person answered or overrode, or whose "
-                                                    "verdict changed")
+                                                    "that failed, that a person answered or overrode, whose "
+                                                    "verdict changed or whose verdict the geometry contradicts")
             self.search_steps = gui.add_text("Search steps", "", hint="words of the answer, raw text or error; "
                                              "role:evaluator, model:gpt, prompt:VERSION, kind:propose, branch:1")
             self.step_list = gui.add_html("")
@@ -85,6 +85,8 @@ class Panels:
             self.branch_tree = gui.add_html("")
             self.totals_md = gui.add_markdown("")
             self.entry_md = gui.add_markdown("_No steps yet: press **Step** or **Run**._")
+            with gui.add_folder("Truth of this step"):  # truth_panel.truth_html: the verdict beside the geometry
+                self.truth_html = gui.add_html("")
             self.legend = gui.add_html("")
             self.support_img = gui.add_image(np.full((8, 8, 3), 240, np.uint8), label="Supporting view",
                                              format="jpeg", visible=False)

@@ -95,7 +95,9 @@ class Viewer:
     def __init__(self, args: list[str]) -> None:
         self.port = free_port()
         self.started = time.perf_counter()
-        self.proc = subprocess.Popen([sys.executable, "-m", "vlmpose_viewer.main", "--port", str(self.port), *args],
+        # -P: the checkout's own vlmpose_core/ folder (cwd) must not come before the PYTHONPATH's packages
+        self.proc = subprocess.Popen([sys.executable, "-P", "-m", "vlmpose_viewer.main", "--port", str(self.port),
+                                      *args],
                                      cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
             self.url = printed_url(self.proc.stdout, 60)  # the printed URL carries the launch's token
@@ -134,7 +136,7 @@ def run_session(folder: Path, steps: int) -> Path:
     A branch holds at most 302 steps (100 iterations, the bound of ``max_iterations``), so a longer
     session is several branches: run to the end, then redo from step #2 (a new branch), as a person
     trying the run again would; the viewer opens it on the last branch."""
-    from vlmpose_core.engine.engine import Engine
+    from vlmpose_core.agents.registry import Engine
     from vlmpose_core.scene.io import load_scene
 
     new_session(folder, iterations_for(min(steps, 302)), views=4, size=128)
