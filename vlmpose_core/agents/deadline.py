@@ -72,6 +72,11 @@ def cuttable() -> Iterator[Callable[[], None]]:
         _cut.discard(me)
 
 
+def last_content_type() -> str:
+    """The Content-Type of the last response this thread received inside a :func:`call_deadline` ('' if none)."""
+    return str(getattr(_local, "content_type", ""))
+
+
 def was_cut() -> bool:
     """Whether this thread's call was cut (inside :func:`cuttable`)."""
     return threading.get_ident() in _cut
@@ -99,6 +104,7 @@ def install() -> None:
                 return original(self, request)
             _clamp_timeouts(request, deadline)
             response = original(self, request)
+            _local.content_type = str(response.headers.get("content-type", ""))
             response.stream = _DeadlineStream(response, deadline, request)
             return response
 

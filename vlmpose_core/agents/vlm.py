@@ -596,6 +596,8 @@ class LiteLLMAgent:
         call = {**kwargs, "stream": True}
         if self._stream_usage():
             call["stream_options"] = {"include_usage": True}
+        from vlmpose_core.agents.deadline import last_content_type
+
         sent = time.perf_counter()
         stream = (self._pool(litellm).complete(call, deployment) if deployment is not None
                   else litellm.completion(**call))
@@ -626,14 +628,14 @@ class LiteLLMAgent:
             _close_stream(stream)
             _close_stream(raw)
         phases["last_token_s"] = time.perf_counter() - sent
-        if raw is not None and not seen["chunks"]:  # not one event: a server that ignores "stream": true
-            raise NoStream()
+        if "first_token_s" not in phases and last_content_type().startswith("application/json"):
+            raise NoStream()  # one JSON body, not a stream: a server that ignores "stream": true
         if not finished:
             raise IncompleteStream("the stream ended before the answer did (no finish reason)")
         response = litellm.stream_chunk_builder(chunks, messages=kwargs.get("messages"))
         if response is None:
             raise IncompleteStream("the stream held no answer")
-        if raw is not None and not seen["usage"] and getattr(response, "usage", None) is not None:
+        if seen["chunks"] and not seen["usage"] and getattr(response, "usage", None) is not None:
             response.usage.prompt_tokens = response.usage.completion_tokens = 0  # litellm's own count: none sent
         hidden = getattr(response, "_hidden_params", None)
         if isinstance(hidden, dict):  # a stream's api_base is the whole URL it read: the endpoint is said apart
