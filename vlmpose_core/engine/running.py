@@ -5,13 +5,15 @@ A part of :class:`vlmpose_core.engine.engine.Engine` (a mixin); it uses the engi
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any, Iterator, Mapping
+from typing import Any, Callable, Iterator, Mapping
 
 import numpy as np
 
 from vlmpose_core.engine import events as ev
+from vlmpose_core.engine.agent import CallCancelled, CallProgress
 from vlmpose_core.engine.answers import AnswerLimits, AnyAnswer, EulerProposal, Proposal, build
 from vlmpose_core.engine.records import LoopResult, Override, StepRecord
 from vlmpose_core.engine.steps import InFlight, PendingStep, StepAbandoned, locked
@@ -29,6 +31,9 @@ _IMAGE_READERS = ThreadPoolExecutor(max_workers=2, thread_name_prefix="vlmpose-i
 class StepRunner:
     """Running steps: the pending step, one step (its model call abandonable from any thread), streams."""
 
+    on_progress: Callable[[CallProgress], None] | None = None
+    """Called (on the model call's thread) with each partial answer of a streaming agent's call in flight."""
+
     @locked
     def pending(self) -> PendingStep | None:
         """The next step with its inputs (rendered images, filled prompt), or None when the run ended."""
@@ -36,7 +41,10 @@ class StepRunner:
             return self._pending[1]
         st = self.state()
         nxt = self._next_kind(st)
+        started = time.perf_counter()
         pending = None if nxt is None else self._prepare(st, *nxt)
+        if pending is not None:
+            pending = dataclasses.replace(pending, render_seconds=time.perf_counter() - started)
         self._pending = (self._version, pending)
         return pending
 
@@ -101,19 +109,23 @@ class StepRunner:
                 if given is not None:
                     rec.model, rec.answer = by, given
                     rec.override = Override(by=by, answer=given)
-        if agent is not None:  # the model call, outside the lock; a stop request abandons it
+        if agent is not None:  # the model call, outside the lock; a stop request abandons it (and ends its stream)
+            request = dataclasses.replace(pending.request, on_progress=self._progress_of(flight),
+                                          on_cancel=flight.on_abandon)
             try:
-                reply = flight.call(lambda: agent.answer(pending.request))
+                reply = flight.call(lambda: agent.answer(request))
                 answered = _to_answer(pending.request.kind, reply.answer, limits)
                 rec.raw, rec.answer, rec.model_answer = reply.raw, answered, answered
                 rec.model = reply.model or pending.model
                 rec.attempts = [_attempt_json(a) for a in reply.attempts]
+                _note_render_time(rec.attempts, pending.render_seconds)
             except StepAbandoned:
                 self._abandoned(rec, flight, pending.prompt_texts)
                 raise
             except VlmposeError as exc:
                 rec.error = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
                 rec.attempts = [_attempt_json(a) for a in getattr(exc, "attempts", None) or []]
+                _note_render_time(rec.attempts, pending.render_seconds)
             except Exception as exc:  # a bug in an agent still ends the run cleanly, recorded
                 first = str(exc).splitlines()[0] if str(exc) else ""
                 rec.error = f"the {pending.role} agent failed unexpectedly: {type(exc).__name__}: {first}"
@@ -133,6 +145,19 @@ class StepRunner:
             if stop_after:  # the stop came after the answer: the step counts, the branch stops after it
                 self._stop_here(flight.reason)
         return rec
+
+    def _progress_of(self, flight: InFlight) -> Callable[[CallProgress], None]:
+        """The ``on_progress`` of a step's request: the partial answer goes to :attr:`on_progress` (if set);
+        once the step is abandoned the agent's stream is ended (CallCancelled)."""
+
+        def progress(update: CallProgress) -> None:
+            if flight.abandoned:
+                raise CallCancelled(flight.reason)
+            listener = self.on_progress
+            if listener is not None:
+                listener(update)
+
+        return progress
 
     def _abandoned(self, rec: StepRecord, flight: InFlight, texts: Mapping[str, str]) -> None:
         """Record an abandoned step (an "abandoned" event, not a step) and stop the branch before it."""
@@ -268,3 +293,9 @@ class StepRunner:
         if self.session is None:
             raise VlmposeError("this engine has no session folder, so recorded images are not kept")
         return list(_IMAGE_READERS.map(self.session.read_image, record.image_files))
+
+
+def _note_render_time(attempts: list[dict[str, Any]], seconds: float) -> None:
+    """The first attempt's timing (an agent that records one) starts with the step's render time."""
+    if attempts and isinstance(attempts[0].get("timing"), dict):
+        attempts[0]["timing"] = {"render_s": seconds, **attempts[0]["timing"]}
