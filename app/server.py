@@ -239,10 +239,19 @@ class ViewerApp:
         takes the queued messages before anything queued after this returns joins them. Bounded: on a
         busy loop it waits at most ``BATCH_WAIT_S``, and the next messages may then travel with these."""
         client.flush()
+        loop = self.server.get_event_loop()
+        if loop.is_closed() or not loop.is_running():  # the server is stopping: nothing to wait for
+            return
+        turns = _loop_turns()
         try:
-            asyncio.run_coroutine_threadsafe(_loop_turns(), self.server.get_event_loop()).result(BATCH_WAIT_S)
-        except (concurrent.futures.TimeoutError, RuntimeError):  # a busy or closed loop: nothing lost
-            pass
+            done = asyncio.run_coroutine_threadsafe(turns, loop)
+        except RuntimeError:  # the loop closed just now
+            turns.close()
+            return
+        try:
+            done.result(BATCH_WAIT_S)
+        except concurrent.futures.TimeoutError:  # a busy loop: the next messages may travel with these
+            done.cancel()
 
     # ---- commands from the page ------------------------------------------------------
     def post(self, command: Command | str, /, origin: Tab | None = None) -> None:
