@@ -70,45 +70,78 @@ def cap_image(pixels: np.ndarray, max_px: int = THUMBNAIL_MAX_PX) -> np.ndarray:
 
 SHRINK_BASE_PX = 512
 """The largest size the page shows (the supporting view); the smaller ones are made from it."""
-CAPPED_CACHE_BYTES = 32 * 2**20
-"""Shrunk images kept for the page (about 4 steps of 10 views: supporting view, thumbnails, frusta; an image
-already at its size is the caller's array, not a copy)."""
+CAPPED_CACHE_BYTES = 64 * 2**20
+"""Shrunk images kept for the page, JPEG-encoded: a step of 10 views of 1024 px at the three sizes the page
+uses (10 frustum pictures of 256 px, 10 thumbnails of 160 px, one supporting view of 512 px) is about
+0.2 MB, so a few hundred steps are kept and a jump back to any of them decodes no PNG."""
+PREVIEW_JPEG_QUALITY = 92
+"""Quality of the kept previews (viser encodes what the page gets again, as JPEG of quality 75-80)."""
 
 
 class CappedImages:
     """Images shrunk for the page (thumbnails, the supporting view, frustum pictures), each made once per
-    (image, longest side) and kept in a bounded LRU shared by every tab (least recently used dropped first).
+    (image, longest side) and kept JPEG-encoded in a bounded LRU shared by every tab (least recently used
+    dropped first).
 
     key : what identifies the image, e.g. (session folder, step id, 0-based view); None: not cached.
+    pixels : (H, W, 3) uint8, or a function giving it, called only when the size asked for is not kept.
     """
 
     def __init__(self, max_bytes: int = CAPPED_CACHE_BYTES) -> None:
         self.max_bytes = max_bytes
-        self._cache: OrderedDict[tuple, np.ndarray] = OrderedDict()
+        self._cache: OrderedDict[tuple, bytes] = OrderedDict()
+        self._sizes: dict[Any, int] = {}  # image key -> how many of its sizes are kept
         self._bytes = 0
         self._lock = threading.Lock()  # tabs redraw on viser's threads and the redraw thread
 
-    def get(self, key: Any, pixels: np.ndarray, max_px: int) -> np.ndarray:
-        """``pixels`` (H, W, 3) shrunk to a longest side of at most ``max_px``; smaller sizes are made from the
-        ``SHRINK_BASE_PX`` one (a quarter of the work of shrinking a 1024 px image again)."""
+    def holds(self, key: Any) -> bool:
+        """Whether some size of image ``key`` is kept (its step was read and shown before)."""
+        with self._lock:
+            return key in self._sizes
+
+    def get(self, key: Any, pixels: np.ndarray | Callable[[], np.ndarray], max_px: int) -> np.ndarray:
+        """``pixels`` shrunk to a longest side of at most ``max_px``."""
         if key is None:
-            return cap_image(pixels, max_px)
+            return cap_image(_resolve(pixels), max_px)
         full = (key, int(max_px))
         with self._lock:
-            if full in self._cache:
+            data = self._cache.get(full)
+            if data is not None:
                 self._cache.move_to_end(full)
-                return self._cache[full]
-        source = pixels
-        if max_px < SHRINK_BASE_PX < max(np.shape(pixels)[:2]):
-            source = self.get(key, pixels, SHRINK_BASE_PX)
-        small = cap_image(source, max_px)
+        if data is not None:
+            return _decode_jpeg(data)
+        small = cap_image(_resolve(pixels), max_px)
+        data = _encode_jpeg(small)
         with self._lock:
             if full not in self._cache:
-                self._cache[full] = small
-                self._bytes += small.nbytes
+                self._cache[full] = data
+                self._sizes[key] = self._sizes.get(key, 0) + 1
+                self._bytes += len(data)
                 while self._bytes > self.max_bytes and len(self._cache) > 1:
-                    self._bytes -= self._cache.popitem(last=False)[1].nbytes
+                    (old, _), dropped = self._cache.popitem(last=False)
+                    self._bytes -= len(dropped)
+                    self._sizes[old] -= 1
+                    if not self._sizes[old]:
+                        del self._sizes[old]
         return small
+
+
+def _resolve(pixels: np.ndarray | Callable[[], np.ndarray]) -> np.ndarray:
+    return pixels() if callable(pixels) else pixels
+
+
+def _encode_jpeg(pixels: np.ndarray) -> bytes:
+    import cv2
+
+    ok, data = cv2.imencode(".jpg", np.ascontiguousarray(pixels[..., 2::-1]), [cv2.IMWRITE_JPEG_QUALITY,
+                                                                               PREVIEW_JPEG_QUALITY])
+    return data.tobytes()
+
+
+def _decode_jpeg(data: bytes) -> np.ndarray:
+    import cv2
+
+    return np.ascontiguousarray(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)[..., ::-1])
 
 
 def _mesh_arrays(mesh: Any) -> tuple[np.ndarray, np.ndarray, tuple[int, int, int]]:

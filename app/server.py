@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import dataclasses
+import functools
 import itertools
 import json
 import threading
@@ -23,6 +24,8 @@ import traceback
 from collections import OrderedDict
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from vlmpose_core.engine.answers import to_wire
 from vlmpose_core.errors import VlmposeError
@@ -48,10 +51,11 @@ BATCH_WAIT_S = 0.1
 """How long a redraw waits for viser's sender to take the panel's batch before it queues the 3D view's."""
 LOOP_TURNS = 8
 """Event-loop turns that take a woken message window: wake, the flush wait, the window gathered (with room)."""
-IMAGE_CACHE_BYTES = 32 * 2**20
-"""Step images kept in memory for the tabs (least recently shown dropped first), each shrunk as it is read to
-the largest size the page shows (``SHRINK_BASE_PX``): one step of 10 views is 7.5 MB (30 MB at full size,
-1024 px). Smaller sizes are made from them once (``CappedImages``: a step shown again is not shrunk again)."""
+IMAGE_CACHE_BYTES = 16 * 2**20
+"""Step images kept in memory for the tabs while a step is first shown (least recently read dropped first),
+each shrunk as it is read to the largest size the page shows (``SHRINK_BASE_PX``): one step of 10 views is
+7.5 MB (30 MB at full size, 1024 px). What the page shows of them is kept longer, JPEG-encoded at each size it
+uses (``CappedImages``): a step shown before is not read again."""
 
 
 class ViewerApp:
@@ -212,17 +216,32 @@ class ViewerApp:
 
     def images(self, rec: Any) -> list:
         """The images step ``rec`` refers to, at most ``SHRINK_BASE_PX`` on a side (read once per step, shared
-        by the tabs)."""
+        by the tabs). For a step shown before, each is a function that reads the step again only if the size
+        the page asks for is no longer kept (``CappedImages.get`` calls it on a miss)."""
         key = (str(self.engine.session_dir), int(rec.index))
         cache = self._image_cache
         if key in cache:
             cache.move_to_end(key)
             return cache[key]
+        files = list(getattr(rec, "image_files", None) or [])
+        if files and all(self.capped.holds((*key, k)) for k in range(len(files))):
+            return [functools.partial(self._step_image, rec, k) for k in range(len(files))]
+        return self._read_images(key, rec)
+
+    def _read_images(self, key: tuple[str, int], rec: Any) -> list:
+        cache = self._image_cache
         images = cache[key] = engine_ops.step_images(self.engine, rec, SHRINK_BASE_PX)
         self._image_bytes += _nbytes(images)
         while self._image_bytes > IMAGE_CACHE_BYTES and len(cache) > 1:  # least recently used go first
             self._image_bytes -= _nbytes(cache.popitem(last=False)[1])
         return images
+
+    def _step_image(self, rec: Any, k: int) -> Any:
+        """Image ``k`` (0-based) of step ``rec`` at most ``SHRINK_BASE_PX`` on a side, read with the step's others
+        (a grey square if the step can no longer be read: it was read before, so its file was damaged since)."""
+        key = (str(self.engine.session_dir), int(rec.index))
+        images = self._image_cache[key] if key in self._image_cache else self._read_images(key, rec)
+        return images[k] if k < len(images) else np.full((8, 8, 3), 200, np.uint8)
 
     def candidate_pose(self, rec: Any) -> Any:
         """(4, 4) pose proposal ``rec``'s answer gives the target (its ghost), computed once per answer."""
