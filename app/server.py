@@ -204,10 +204,15 @@ class ViewerApp:
 
     @property
     def done(self) -> dict[str, Any] | None:
-        """The result.json dict once the run has ended, else None."""
-        if self.engine is None or self.engine.next_step() is not None:
+        """How the run ended (result.json's ``status``, ``iterations`` and ``error``), else None while it goes on.
+        Read from the engine's state, not from ``Engine.result()``, which judges the geometry of the whole chain
+        as well (about 1 s at 300 steps, on every redraw of a finished run)."""
+        engine = self.engine
+        if engine is None or engine.next_step() is not None:
             return None
-        return self.engine.result().to_json()
+        status = engine.status
+        return {"status": status, "iterations": engine.iterations,
+                "error": engine.error if status in ("error", "stopped") else None}
 
     @property
     def config(self) -> Any:
