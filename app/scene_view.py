@@ -70,10 +70,11 @@ def cap_image(pixels: np.ndarray, max_px: int = THUMBNAIL_MAX_PX) -> np.ndarray:
 
 SHRINK_BASE_PX = 512
 """The largest size the page shows (the supporting view); the smaller ones are made from it."""
-CAPPED_CACHE_BYTES = 64 * 2**20
+CAPPED_CACHE_BYTES = 48 * 2**20
 """Shrunk images kept for the page, JPEG-encoded: a step of 10 views of 1024 px at the three sizes the page
 uses (10 frustum pictures of 256 px, 10 thumbnails of 160 px, one supporting view of 512 px) is about
-0.2 MB, so a few hundred steps are kept and a jump back to any of them decodes no PNG."""
+0.2 MB, so the evaluations of a 700-step chain are kept and a jump back to any step shown before decodes no
+PNG. With the 16 MB of read images (``server.IMAGE_CACHE_BYTES``) the viewer keeps at most 64 MB of images."""
 PREVIEW_JPEG_QUALITY = 92
 """Quality of the kept previews (viser encodes what the page gets again, as JPEG of quality 75-80)."""
 
