@@ -134,8 +134,8 @@ def _resolve(pixels: np.ndarray | Callable[[], np.ndarray]) -> np.ndarray:
 def _encode_jpeg(pixels: np.ndarray) -> bytes:
     import cv2
 
-    ok, data = cv2.imencode(".jpg", np.ascontiguousarray(pixels[..., 2::-1]), [cv2.IMWRITE_JPEG_QUALITY,
-                                                                               PREVIEW_JPEG_QUALITY])
+    bgr = pixels if pixels.ndim == 2 else np.ascontiguousarray(pixels[..., 2::-1])
+    _, data = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, PREVIEW_JPEG_QUALITY])
     return data.tobytes()
 
 
