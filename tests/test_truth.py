@@ -11,6 +11,7 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from openai_server import Reply, openai_server  # noqa: F401  (fixture: loopback OpenAI-compatible server)
@@ -91,6 +92,32 @@ def test_coming_back_to_a_pose_it_left_is_an_oscillation(kitchen_path, tmp_path,
     result = run_vlm(kitchen_path, tmp_path / "out", openai_server, RIGHT, NO, there, NO, back, NO, there,
                      iterations=3)
     assert result["status"] == "max_iterations" and result["failure"] == "oscillation"
+
+
+def _revisits_by_definition(poses, radius, turn) -> bool:
+    def near(a, b):
+        angle = np.degrees(np.arccos(np.clip((np.trace(a[:3, :3].T @ b[:3, :3]) - 1) / 2, -1.0, 1.0)))
+        return bool(np.linalg.norm(a[:3, 3] - b[:3, 3]) <= radius and angle <= turn)
+
+    return any(near(poses[i], poses[j]) and not all(near(poses[i], poses[m]) for m in range(i + 1, j))
+               for j in range(2, len(poses)) for i in range(j - 1))
+
+
+def test_the_oscillation_check_is_its_definition():
+    """The check runs on every result.json write (and, before, on each redraw of the viewer's status line):
+    it is now O(N^2) in numpy instead of comparing every pair of poses with every pose between them (about
+    a second per call in a 300-step run); here it must still say what that definition says."""
+    from scipy.spatial.transform import Rotation
+
+    from vlmpose_core.engine.results import revisits
+
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        n = int(rng.integers(0, 9))
+        poses = np.tile(np.eye(4), (n, 1, 1))
+        poses[:, :3, 3] = rng.integers(0, 3, (n, 3)) * 0.05  # on a coarse grid: revisits happen
+        poses[:, :3, :3] = Rotation.from_euler("z", rng.integers(0, 3, (n, 1)) * 20.0, degrees=True).as_matrix()
+        assert revisits(poses, 0.06, 10.0) == _revisits_by_definition(poses, 0.06, 10.0)
 
 
 def test_a_run_that_ends_faithful_and_true_has_no_failure(kitchen_path, tmp_path):

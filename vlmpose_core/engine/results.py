@@ -110,16 +110,9 @@ class EngineResults:
 
     def _revisits(self, applies: Sequence[StepRecord]) -> bool:
         """Whether the target returns near a pose it held two or more actions before, having left it."""
-        poses = [np.asarray(applies[0].pose_before, dtype=float)] + \
-            [np.asarray(rec.pose_after, dtype=float) for rec in applies if rec.pose_after is not None]
-        length = self.axis_length_of(applies[0].target)
-
-        def near(a: np.ndarray, b: np.ndarray) -> bool:
-            turn = np.degrees(np.arccos(np.clip((np.trace(a[:3, :3].T @ b[:3, :3]) - 1) / 2, -1.0, 1.0)))
-            return bool(np.linalg.norm(a[:3, 3] - b[:3, 3]) <= REVISIT_UNITS * length and turn <= REVISIT_DEG)
-
-        return any(near(poses[i], poses[j]) and not all(near(poses[i], poses[m]) for m in range(i + 1, j))
-                   for j in range(2, len(poses)) for i in range(j - 1))
+        poses = np.stack([np.asarray(applies[0].pose_before, dtype=float)]
+                         + [np.asarray(rec.pose_after, dtype=float) for rec in applies if rec.pose_after is not None])
+        return revisits(poses, REVISIT_UNITS * self.axis_length_of(applies[0].target), REVISIT_DEG)
 
     @staticmethod
     def models_called(chain: list[StepRecord]) -> dict[str, list[str]]:
@@ -160,3 +153,21 @@ class EngineResults:
         if self.result().to_json() != self._result_written:
             self.write_result()
 
+
+def revisits(poses: np.ndarray, radius_m: float, turn_deg: float) -> bool:
+    """Whether a pose sequence comes back: some pose ``j`` is near pose ``i <= j - 2`` (within ``radius_m``
+    metres and ``turn_deg`` degrees) while a pose between them is not near ``i``.
+
+    poses : (N, 4, 4) object->world, in order. O(N^2) in numpy (a run's applies, re-judged on every
+    result.json write)."""
+    n = len(poses)
+    if n < 3:
+        return False
+    t, rot = poses[:, :3, 3], poses[:, :3, :3]
+    apart = np.linalg.norm(t[:, None, :] - t[None, :, :], axis=-1)
+    cos = (np.einsum("akl,bkl->ab", rot, rot) - 1.0) / 2.0  # trace(Ra^T Rb) = 1 + 2 cos(angle)
+    near = (apart <= radius_m) & (np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) <= turn_deg)
+    i, j = np.arange(n)[:, None], np.arange(n)[None, :]
+    left = ~near & (j > i)  # pose j (after i) is not near pose i
+    first_left = np.where(left.any(axis=1), left.argmax(axis=1), n)
+    return bool(np.any(near & (j >= i + 2) & (first_left[:, None] < j)))
