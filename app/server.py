@@ -12,8 +12,6 @@ error and notes about the run. A ticker thread animates the status line while a 
 
 from __future__ import annotations
 
-import asyncio
-import concurrent.futures
 import dataclasses
 import functools
 import json
@@ -266,16 +264,19 @@ class ViewerApp:
         loop = self.server.get_event_loop()
         if loop.is_closed() or not loop.is_running():  # the server is stopping: nothing to wait for
             return
-        turns = _loop_turns()
+        turned = threading.Event()
+
+        def turn(left: int = LOOP_TURNS) -> None:  # a few turns of the loop, as callbacks (no task is left)
+            if left <= 0:
+                turned.set()
+            else:
+                loop.call_soon(turn, left - 1)
+
         try:
-            done = asyncio.run_coroutine_threadsafe(turns, loop)
+            loop.call_soon_threadsafe(turn)
         except RuntimeError:  # the loop closed just now
-            turns.close()
             return
-        try:
-            done.result(BATCH_WAIT_S)
-        except concurrent.futures.TimeoutError:  # a busy loop: the next messages may travel with these
-            done.cancel()
+        turned.wait(BATCH_WAIT_S)  # a busy loop: the next messages may travel with these
 
     # ---- commands from the page ------------------------------------------------------
     def post(self, command: Command | str, /, origin: Tab | None = None) -> None:
@@ -564,12 +565,6 @@ class ViewerApp:
                 continue
             if error:
                 self._error_toasts.append(handle)
-
-
-async def _loop_turns() -> None:
-    """A few turns of the event loop: the window of messages woken before this was scheduled is taken."""
-    for _ in range(LOOP_TURNS):
-        await asyncio.sleep(0)
 
 
 def _nbytes(images: list) -> int:

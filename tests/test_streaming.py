@@ -164,3 +164,15 @@ def test_a_server_that_ignores_stream_is_asked_again_for_the_whole_answer(keys):
     assert "no stream came back" in first[0].timing["tries"][0]["error"] and first[0].retries == 0
     assert asked == [True, None, None]  # asked once more at once, and whole answers from then on
     assert "stream" not in second[0].request["params"]
+
+
+def test_a_cut_that_comes_after_its_call_ended_never_ends_a_later_call():
+    """A Stop's cut of a call that had already returned used to mark the thread's id for good; a later call
+    on a thread with the same id (ids are reused) then failed at once as "stopped by the user"."""
+    from vlmpose_core.agents.deadline import cuttable, was_cut
+
+    with cuttable() as late:
+        pass
+    late()  # e.g. the step abandoned after this attempt returned
+    with cuttable():
+        assert not was_cut()

@@ -57,11 +57,17 @@ def call_deadline(seconds: float) -> Iterator[None]:
 
 @contextmanager
 def cuttable() -> Iterator[Callable[[], None]]:
-    """Inside the block, ``cut()`` (from any thread) ends this thread's HTTP call at once."""
+    """Inside the block, ``cut()`` (from any thread) ends this thread's HTTP call at once; after the block it
+    does nothing (a thread's id is reused by later threads: a late cut must not end their calls)."""
     me = threading.get_ident()
+    open_ = [True]
+    guard = threading.Lock()
 
     def cut() -> None:
-        _cut.add(me)  # before looking: a read that starts now sees it; one under way is woken below
+        with guard:
+            if not open_[0]:
+                return
+            _cut.add(me)  # before looking: a read that starts now sees it; one under way is woken below
         stream = _busy.get(me)
         if stream is not None:
             _shutdown(stream)
@@ -69,7 +75,9 @@ def cuttable() -> Iterator[Callable[[], None]]:
     try:
         yield cut
     finally:
-        _cut.discard(me)
+        with guard:
+            open_[0] = False
+            _cut.discard(me)
 
 
 def last_content_type() -> str:
