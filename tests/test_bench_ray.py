@@ -330,6 +330,15 @@ def test_a_ray_start_begun_before_the_count_keeps_only_the_workers_the_episodes_
     # and none is left holding the cluster's CPUs (Ray ends a killed actor a moment after the call)
     wait_until(lambda: "ALIVE" not in _episode_workers(ray, job).values(), timeout=30,
                what="the last episode worker ending")
+    # and nothing of Ray is left to collect once the start's thread is done (where it shuts Ray down, a handle
+    # collected after that made Ray end the command with status 1)
+    import gc
+
+    start.stop(join=True)
+    gc.collect()
+    handles = [o for o in gc.get_objects() if isinstance(o, ray.actor.ActorHandle)
+               and "EpisodeWorker" in repr(o)]
+    assert handles == [], handles
 
 
 def test_executor_ray_with_tasks_1_starts_one_worker(ray_address, tmp_path):

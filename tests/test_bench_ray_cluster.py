@@ -159,7 +159,7 @@ def test_a_node_killed_mid_run_has_its_episodes_rerun_on_the_other(cluster, tmp_
         server.responder = kill_the_second_node
         proc = bench(cluster, "--tasks", "6", "--seed", "5", "--model", "openai/scripted", "--api-base", server.url,
                      "--oracle-target", "--max-iterations", "1", "--size", "64", "--views", "2", "--concurrency", "2",
-                     "--out", str(out), timeout=90)
+                     "--out", str(out), timeout=240)  # a hang guard: under two busy loops this took over 90 s
     assert killed.is_set() and proc.returncode == 0, proc.stderr
     rows = rows_by_task(out)
     assert len(rows) == 6 and not [r for r in rows.values() if r["status"] == "error"], rows
@@ -190,7 +190,7 @@ def test_a_cluster_that_loses_its_head_mid_run_ends_in_one_line_and_keeps_finish
         server.responder = kill_the_head
         proc = bench(cluster, "--tasks", "8", "--seed", "5", "--model", "openai/scripted", "--api-base", server.url,
                      "--oracle-target", "--max-iterations", "1", "--size", "64", "--views", "2", "--concurrency", "2",
-                     "--out", str(out), timeout=150)
+                     "--out", str(out), timeout=240)  # a hang guard; the bound that matters is `took` below
         took = time.monotonic() - killed_at[0]  # from the head's death to the command's end
     assert killed.is_set()
     messages = [line for line in proc.stderr.splitlines() if not line.startswith("[")]  # the progress lines aside

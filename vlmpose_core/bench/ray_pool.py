@@ -38,6 +38,7 @@ Every row says which node ran it (``node``).
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import os
@@ -373,6 +374,10 @@ class RayStart:
                 self._ready.set()
                 while not self._stop.wait(0.25) and threading.main_thread().is_alive():
                     pass
+                if not self._lost:  # nothing of Ray may be left to collect once it is shut down
+                    self._result[1].release()
+                    self._result = None
+                    gc.collect()
         except BaseException as exc:  # noqa: BLE001 - handed to the caller of wait()
             self._error = exc
         finally:
@@ -456,6 +461,7 @@ def run_ray_pool(jobs: Iterable[tuple[TaskRef, BenchConfig]], out_dir: Path, *, 
     finally:
         if pool is not None and not lost:
             pool.kill_all()  # on a joined cluster, its CPUs are free at once
+            pool.release()
         if start is not None:
             start.stop(join=started is None, lost=lost)
     if not interrupted:
@@ -544,6 +550,12 @@ class _WorkerPool:
         kept = {id(actor) for actor in self.actors[:n]}
         self.warm_ups = {obj: actor for obj, actor in self.warm_ups.items() if id(actor) in kept}
         del self.actors[n:], self.load[n:]
+
+    def release(self) -> None:
+        """Drop every handle and reference this pool holds into Ray. Done before Ray shuts down: a handle
+        garbage-collected after ``ray.shutdown`` makes Ray end the process with status 1 ("the core worker
+        has already been shutdown"), which happened now and then at the end of a finished bench."""
+        self.actors, self.load, self.warm_ups, self.limits = [], [], {}, None
 
     def kill_all(self) -> None:
         for actor in filter(None, self.actors):
