@@ -380,13 +380,7 @@ class LiteLLMAgent:
 
     def _supports_reasoning_effort(self) -> bool:
         if self._reasoning_ok is None:
-            litellm = litellm_module()
-            try:
-                model, provider, _, _ = litellm.get_llm_provider(self.name, api_base=self.api_base)
-                params = litellm.get_supported_openai_params(model=model, custom_llm_provider=provider) or []
-            except Exception:  # unknown provider: do not send it
-                params = []
-            self._reasoning_ok = "reasoning_effort" in params
+            self._reasoning_ok = "reasoning_effort" in self._supported_params()
             if not self._reasoning_ok:
                 log.warning("%s: litellm does not list reasoning_effort for this model; not sending it", self.name)
         return self._reasoning_ok
@@ -652,14 +646,18 @@ class LiteLLMAgent:
         """Whether litellm lists ``stream_options`` for this model (the usage then comes in the last chunk;
         other providers send it in their own stream events)."""
         if self._stream_usage_ok is None:
-            litellm = litellm_module()
-            try:
-                model, provider, _, _ = litellm.get_llm_provider(self.name, api_base=self.api_base)
-                params = litellm.get_supported_openai_params(model=model, custom_llm_provider=provider) or []
-            except Exception:  # unknown provider: do not send it
-                params = []
-            self._stream_usage_ok = "stream_options" in params
+            self._stream_usage_ok = "stream_options" in self._supported_params()
         return self._stream_usage_ok
+
+    def _supported_params(self) -> list[str]:
+        """The OpenAI parameters litellm lists for this model's provider ([] for one it does not know: then
+        no optional parameter is sent)."""
+        litellm = litellm_module()
+        try:
+            model, provider, _, _ = litellm.get_llm_provider(self.name, api_base=self.api_base)
+            return list(litellm.get_supported_openai_params(model=model, custom_llm_provider=provider) or [])
+        except Exception:  # noqa: BLE001 - unknown provider
+            return []
 
     def _api_key(self) -> str | None:
         if self.api_key_env is not None:
