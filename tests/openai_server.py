@@ -206,8 +206,7 @@ class _Handler(BaseHTTPRequestHandler):
                     outcome = self._break_stream(broken, request)
                     return
                 if i and reply.piece_delay and self._client_gone_within(reply.piece_delay):
-                    # a client may close once it has the answer's stop reason, before the last (end) event
-                    outcome = "complete" if i == len(events) - 1 else "client closed"
+                    outcome = "client closed"
                     return
                 self._chunk(event)
                 owner.note_sent(request, i)

@@ -54,7 +54,10 @@ def test_a_stream_cut_midway_or_broken_by_an_error_event_is_retried(protocol, ho
         reply = _agent(protocol, server, monkeypatch, max_retries=1, timeout=10).answer(make_request())
         assert server.violations == []
         wait_until(lambda: len(server.stream_ends) == 2, timeout=5, what="the server to end both streams")
-        assert [end for end, _ in server.stream_ends] == ["cut" if how == "cut" else "error sent", "complete"]
+        first_end, second_end = (end for end, _ in server.stream_ends)
+        # the retry's stream is read to its answer (checked below); a client may close it before the server's
+        # last event, once it has the stop reason, so the server sees "complete" or "client closed"
+        assert first_end == ("cut" if how == "cut" else "error sent") and second_end in ("complete", "client closed")
     (attempt,) = reply.attempts
     assert attempt.raw == GOOD_EVAL and attempt.retries == 1 and attempt.error is None
     first, second = attempt.timing["tries"]

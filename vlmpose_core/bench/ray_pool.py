@@ -574,9 +574,10 @@ def _drive(ray, pool: _WorkerPool, todo: _Todo, out_dir: Path, fh, progress: Pro
     gcs = _gcs_address(ray)
     next_probe = time.monotonic() + HEAD_PROBE_S
 
-    def check_head() -> None:
+    def check_head(now: bool = False) -> None:
+        """Raise ClusterLost when the head stopped answering (probed every HEAD_PROBE_S, or ``now``)."""
         nonlocal next_probe
-        if time.monotonic() < next_probe:
+        if not now and time.monotonic() < next_probe:
             return
         if not head_answers(gcs):
             if progress:
@@ -619,7 +620,7 @@ def _drive(ray, pool: _WorkerPool, todo: _Todo, out_dir: Path, fh, progress: Pro
                     continue
                 i, actor, ref, cfg = pending.pop(obj)
                 pool.load[i] -= 1
-                write(_row_or_retry(ray, obj, pool, i, actor, ref, cfg, attempts, todo))
+                write(_row_or_retry(ray, obj, pool, i, actor, ref, cfg, attempts, todo, check_head))
             submit()
     except KeyboardInterrupt:
         ready, _ = ray.wait(list(pending), num_returns=len(pending), timeout=0) if pending else ([], [])
@@ -647,11 +648,15 @@ def _gcs_address(ray) -> str:
 
 
 def _row_or_retry(ray, obj, pool: _WorkerPool, i: int, actor, ref: TaskRef, cfg: BenchConfig,
-                  attempts: dict, todo: _Todo) -> dict | None:
-    """The finished episode's row; when its worker process died, a new worker and one more attempt."""
+                  attempts: dict, todo: _Todo, check_head: Callable[..., None]) -> dict | None:
+    """The finished episode's row; when its worker process died, a new worker and one more attempt.
+
+    check_head(now=True) runs first when a worker died: the head may be what died with it, and making a
+    replacement asks the head (which, gone, would hold the command until Ray ends it a minute later)."""
     try:
         return ray.get(obj)
     except ray.exceptions.RayActorError as exc:
+        check_head(now=True)
         if pool.actors[i] is actor:  # the first of its episodes to come back replaces it
             pool.replace(i)
         if attempts.get((cfg.name, ref.task_id), 0) < MAX_ATTEMPTS:
