@@ -73,10 +73,15 @@ def teacup_axis_length(scene) -> float:
 
 
 def test_an_instruction_without_a_relation_states_no_rule_and_the_paper_preset_none(kitchen_scene):
+    from vlmpose_core.engine.prompts import default_template
+
+    heading = default_template("relation_rules").splitlines()[0].strip()  # what a stated rule section starts with
+    _, steps = first_requests(kitchen_scene, "default")
+    assert heading in steps["evaluate"].system  # so its absence below means something
     _, steps = first_requests(kitchen_scene, "default", "Turn the teacup upside down")
-    assert "How each relation is judged" not in steps["evaluate"].system
+    assert heading not in steps["evaluate"].system
     _, steps = first_requests(kitchen_scene, "paper")
-    assert "How each relation is judged" not in steps["evaluate"].system
+    assert heading not in steps["evaluate"].system
     assert "relation_rules" not in steps["evaluate"].prompt_versions
 
 
