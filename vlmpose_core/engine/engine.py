@@ -210,7 +210,7 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
 
     def _apply(self, event) -> None:
         """Apply one event (live or replayed) and follow it where the world outside the log must change."""
-        apply_event(self._log_state, event)
+        self._log_state = apply_event(self._log_state, event)
         if isinstance(event, ev.SetAgentEvent):
             self._agents.pop(event.role, None)
             self._runtime_options.pop(event.role, None)

@@ -225,16 +225,19 @@ def parse_event(data: Mapping[str, Any]) -> _Event | None:
 
 # ---- the state and the reducer ---------------------------------------------------------------
 
-@dataclass
+@dataclass(frozen=True)
 class Branch:
     branch: int
     base: int | None = None
     from_step: int | None = None
 
 
-@dataclass
+@dataclass(frozen=True)
 class LogState:
     """Everything the event log implies; the engine derives the rest (pose, status, next step) from it.
+
+    Frozen: :func:`apply_event` makes a new state for each event (the containers of a state are never
+    changed after it is made, so a reader holding one sees it whole).
 
     steps : every recorded step, all branches, by index.  branches : by id.
     branch, head : the current branch and its head step (None: before the first step).
@@ -275,19 +278,22 @@ class LogState:
         return mine[-1] if mine else self.branches[branch].base
 
 
-def apply_event(state: LogState, event: _Event) -> None:
-    """Apply one event to ``state`` in place: the only code that changes an engine's recorded state. A
-    recorded step is never changed: an override puts a new record in its place.
+def apply_event(state: LogState, event: _Event) -> LogState:
+    """The state after ``event``: the only code that makes an engine's recorded state. ``state`` is left
+    as it was; a recorded step is never changed: an override puts a new record in its place.
 
     Raises EventError when the event does not fit the state (a damaged or hand-edited log).
     """
     try:
-        _HANDLERS[type(event)](state, event)
+        return _HANDLERS[type(event)](state, event)
     except (KeyError, IndexError, ValueError, TypeError) as exc:  # e.g. an override naming a label never drawn
         raise EventError(f"a '{event.event}' event does not fit the session ({type(exc).__name__}: {exc})") from None
 
 
-def _step(state: LogState, ev: StepEvent) -> None:
+_replace = dataclasses.replace
+
+
+def _step(state: LogState, ev: StepEvent) -> LogState:
     rec = ev.record
     if rec.index != len(state.steps):
         raise EventError(f"step {rec.index} is out of order (expected step {len(state.steps)})")
@@ -295,93 +301,94 @@ def _step(state: LogState, ev: StepEvent) -> None:
         raise EventError(f"step {rec.index} names parent {rec.parent}, which is not an earlier step")
     if not 0 <= rec.branch < len(state.branches):
         raise EventError(f"step {rec.index} is on branch {rec.branch}, which was never opened")
-    state.steps.append(rec)
-    state.branch, state.head = rec.branch, rec.index
+    return _replace(state, steps=[*state.steps, rec], branch=rec.branch, head=rec.index)
 
 
-def _override(state: LogState, ev: OverrideEvent) -> None:
+def _override(state: LogState, ev: OverrideEvent) -> LogState:
     if not 0 <= ev.step < len(state.steps):
         raise EventError(f"an override names step {ev.step}, which does not exist")
     from vlmpose_core.engine.records import recorded_answer
 
     rec = state.steps[ev.step]
-    state.steps[ev.step] = rec.with_override(recorded_answer(rec.kind, dict(ev.answer)), ev.by)
+    steps = list(state.steps)
+    steps[ev.step] = rec.with_override(recorded_answer(rec.kind, dict(ev.answer)), ev.by)
+    return _replace(state, steps=steps)
 
 
-def _branch(state: LogState, ev: BranchEvent) -> None:
+def _branch(state: LogState, ev: BranchEvent) -> LogState:
     if ev.branch != len(state.branches):
         raise EventError(f"branch {ev.branch} is out of order (expected branch {len(state.branches)})")
     if ev.base is not None and not 0 <= ev.base < len(state.steps):
         raise EventError(f"branch {ev.branch} starts after step {ev.base}, which does not exist")
-    state.branches.append(Branch(ev.branch, ev.base, ev.from_step))
-    state.branch, state.head = ev.branch, ev.base
+    return _replace(state, branches=[*state.branches, Branch(ev.branch, ev.base, ev.from_step)],
+                    branch=ev.branch, head=ev.base)
 
 
-def _checkout(state: LogState, ev: CheckoutEvent) -> None:
+def _checkout(state: LogState, ev: CheckoutEvent) -> LogState:
     if not 0 <= ev.branch < len(state.branches):
         raise EventError(f"a checkout names branch {ev.branch}, which does not exist")
-    state.branch, state.head = ev.branch, ev.head
+    return _replace(state, branch=ev.branch, head=ev.head)
 
 
-def _stop(state: LogState, ev: StopEvent) -> None:
-    state.stops[(ev.branch, ev.head)] = ev.reason
+def _stop(state: LogState, ev: StopEvent) -> LogState:
+    return _replace(state, stops={**state.stops, (ev.branch, ev.head): ev.reason})
 
 
-def _resume(state: LogState, ev: ResumeEvent) -> None:
-    state.stops.pop((ev.branch, ev.head), None)
+def _resume(state: LogState, ev: ResumeEvent) -> LogState:
+    return _replace(state, stops={k: v for k, v in state.stops.items() if k != (ev.branch, ev.head)})
 
 
-def _abandoned(state: LogState, ev: AbandonedEvent) -> None:
+def _abandoned(state: LogState, ev: AbandonedEvent) -> LogState:
     from vlmpose_core.engine.records import StepRecord
 
-    state.abandoned.append(StepRecord.from_json(ev.step))
+    return _replace(state, abandoned=[*state.abandoned, StepRecord.from_json(ev.step)])
 
 
-def _set_agent(state: LogState, ev: SetAgentEvent) -> None:
-    state.models[ev.role] = ModelSpec(model=ev.model, options=dict(ev.options))
+def _set_agent(state: LogState, ev: SetAgentEvent) -> LogState:
+    return _replace(state, models={**state.models, ev.role: ModelSpec(model=ev.model, options=dict(ev.options))})
 
 
-def _set_template(state: LogState, ev: SetTemplateEvent) -> None:
-    state.prompts.set_override(ev.name, ev.text)
+def _set_template(state: LogState, ev: SetTemplateEvent) -> LogState:
+    return _replace(state, prompts=state.prompts.with_override(ev.name, ev.text))
 
 
-def _step_templates(state: LogState, ev: StepTemplatesEvent) -> None:
+def _step_templates(state: LogState, ev: StepTemplatesEvent) -> LogState:
     key = (ev.branch, ev.head)
-    if ev.templates:
-        state.step_templates[key] = dict(ev.templates)
-    else:
-        state.step_templates.pop(key, None)
+    kept = {k: v for k, v in state.step_templates.items() if k != key}
+    return _replace(state, step_templates={**kept, key: dict(ev.templates)} if ev.templates else kept)
 
 
-def _config(state: LogState, ev: ConfigEvent) -> None:
+def _config(state: LogState, ev: ConfigEvent) -> LogState:
     names = {f.name for f in dataclasses.fields(state.config)}
     unknown = sorted(set(ev.changes) - names)
     if unknown:
         raise EventError(f"a config event changes unknown settings: {', '.join(unknown)}")
     from vlmpose_core.engine.records import LoopConfig
 
-    state.config = LoopConfig.from_json({**dataclasses.asdict(state.config), **ev.changes})  # types and bounds checked
+    # types and bounds checked
+    return _replace(state, config=LoopConfig.from_json({**dataclasses.asdict(state.config), **ev.changes}))
 
 
-def _rename(state: LogState, ev: RenameEvent) -> None:
+def _rename(state: LogState, ev: RenameEvent) -> LogState:
     if state.steps:
         raise EventError(f"'{ev.old}' is renamed after the first step; renames must come before it")
     original = next((k for k, v in state.renames.items() if v == ev.old), ev.old)
-    state.renames[original] = ev.new
-    state.renames = {k: v for k, v in state.renames.items() if k != v}
-    if state.given_target == ev.old:
-        state.given_target = ev.new
-    state.given_related = [ev.new if n == ev.old else n for n in state.given_related]
+    renames = {k: v for k, v in {**state.renames, original: ev.new}.items() if k != v}
+    return _replace(state, renames=renames,
+                    given_target=ev.new if state.given_target == ev.old else state.given_target,
+                    given_related=[ev.new if n == ev.old else n for n in state.given_related])
 
 
-def _template_text(state: LogState, ev: TemplateTextEvent) -> None:
-    state.template_texts.setdefault(ev.version, ev.text)  # once per session; a repeat changes nothing
+def _template_text(state: LogState, ev: TemplateTextEvent) -> LogState:
+    if ev.version in state.template_texts:  # once per session; a repeat changes nothing
+        return state
+    return _replace(state, template_texts={**state.template_texts, ev.version: ev.text})
 
 
-def _note(state: LogState, ev: NoteEvent) -> None:
+def _note(state: LogState, ev: NoteEvent) -> LogState:
     if not 0 <= ev.step < len(state.steps):
         raise EventError(f"a note names step {ev.step}, which does not exist")
-    state.notes.append(ev)
+    return _replace(state, notes=[*state.notes, ev])
 
 
 _HANDLERS = {StepEvent: _step, OverrideEvent: _override, BranchEvent: _branch, CheckoutEvent: _checkout,

@@ -22,6 +22,7 @@ Presets (``LoopConfig.preset``): ``static_prompts/<name>.txt`` is the ``paper`` 
 
 from __future__ import annotations
 
+import copy as _copy
 import hashlib
 import re
 from importlib import resources
@@ -156,6 +157,16 @@ class PromptSet:
             self.overrides.pop(name, None)
         else:
             self.overrides[name] = str(text)
+
+    def with_override(self, name: str, text: str | None) -> "PromptSet":
+        """A copy of this set using ``text`` for template ``name`` (None: without its override); this set
+        is left as it was (checked for unknown fields now; the folder is not read again)."""
+        self.check_override(name, text)
+        copy = _copy.copy(self)
+        copy.overrides = {k: v for k, v in self.overrides.items() if k != name}
+        if text is not None:
+            copy.overrides[name] = str(text)
+        return copy
 
     def fill(self, name: str, context: Mapping[str, Any], preset: str = "paper") -> str:
         return fill_template(name, self.text(name, preset), context)

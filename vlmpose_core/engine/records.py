@@ -158,7 +158,7 @@ def _check_attempt_numbers(attempt: Mapping[str, Any]) -> None:
                                f"from 0 to {MAX_ATTEMPT_NUMBER:g}")
 
 
-@dataclass
+@dataclass(frozen=True)
 class StepRecord:
     """One finished step, exactly as written to the session (``steps.jsonl``, ``event: "step"``).
 
@@ -307,22 +307,22 @@ class StepRecord:
         return {"seconds": total("seconds") if self.attempts else None, "prompt_tokens": total("prompt_tokens"),
                 "completion_tokens": total("completion_tokens"), "cost_usd": total("cost_usd"), "retries": retries}
 
-    def take_selection(self) -> None:
-        """Set ``target`` / ``related`` from a target-selection answer and the labels drawn."""
-        if isinstance(self.answer, TargetSelection):
-            self.target = self.labels[self.answer.target_label]
-            self.related = [self.labels[n] for n in self.answer.related_labels]
+    def with_selection(self) -> "StepRecord":
+        """This record with ``target`` / ``related`` taken from its target-selection answer and the labels
+        drawn (itself for any other answer)."""
+        if not isinstance(self.answer, TargetSelection):
+            return self
+        return dataclasses.replace(self, target=self.labels[self.answer.target_label],
+                                   related=[self.labels[n] for n in self.answer.related_labels])
 
     def with_override(self, answer: AnyAnswer, by: str) -> "StepRecord":
         """A copy of this record whose answer is ``answer`` (kept with what it replaced), before it takes
         effect; this record is left as it was (a reader may hold it)."""
-        copy = dataclasses.replace(self, override=Override(by=by, answer=answer, replaced=self.answer),
-                                   answer=answer, related=list(self.related))
-        copy.take_selection()
-        return copy
+        return dataclasses.replace(self, override=Override(by=by, answer=answer, replaced=self.answer),
+                                   answer=answer, related=list(self.related)).with_selection()
 
 
-@dataclass
+@dataclass(frozen=True)
 class Override:
     """An answer given instead of the model's (or of the proposer's action, on an apply step).
 
@@ -349,7 +349,7 @@ def recorded_answer(step_kind: str, wire: Any) -> AnyAnswer:
     return from_wire(recorded_kind(step_kind, wire), wire)
 
 
-@dataclass
+@dataclass(frozen=True)
 class LoopResult:
     """How a run ended; ``to_json()`` is result.json (docs/contracts.md)."""
 

@@ -2,12 +2,13 @@
 
 A part of :class:`vlmpose_core.engine.engine.Engine` (a mixin); it uses the engine's state and lock.
 The truth of a scene state (:mod:`vlmpose_core.truth.state`) is recorded on each evaluate, propose
-and apply step (:meth:`EngineResults.fill_truth`); ``result.json`` is rewritten after every event
+and apply step (:meth:`EngineResults.with_truth`); ``result.json`` is rewritten after every event
 that changes it (:meth:`EngineResults.refresh_result`), a verdict flip included.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Sequence
 
@@ -70,19 +71,18 @@ class EngineResults:
         """The truth of the state step ``rec`` saw: as recorded, or computed for a step recorded without it."""
         return rec.truth if rec.truth is not None else self.truth_at(rec.target, rec.pose_before)
 
-    def fill_truth(self, rec: StepRecord) -> None:
-        """Set ``rec.truth`` (evaluate, propose, apply) and ``rec.distance_after`` (propose: after the
-        proposed action; apply: after the applied one)."""
+    def with_truth(self, rec: StepRecord) -> StepRecord:
+        """``rec`` with its ``truth`` (evaluate, propose, apply) and ``distance_after`` (propose: after the
+        proposed action; apply: after the applied one); ``rec`` itself for other steps."""
         if rec.kind not in ("evaluate", "propose", "apply") or rec.target is None or rec.pose_before is None:
-            return
-        rec.truth = self.truth_at(rec.target, rec.pose_before)
+            return rec
         after = None
         if rec.kind == "apply":
             after = rec.pose_after
         elif isinstance(rec.answer, (Proposal, EulerProposal)):
             after = self.pose_after(rec.target, np.asarray(rec.pose_before, dtype=float), rec.answer)
-        if after is not None:
-            rec.distance_after = self.truth_at(rec.target, after).distance
+        return dataclasses.replace(rec, truth=self.truth_at(rec.target, rec.pose_before),
+                                   distance_after=None if after is None else self.truth_at(rec.target, after).distance)
 
     def failure_of(self, chain: Sequence[StepRecord], status: Status, truth: SceneTruth) -> Failure | None:
         """Why the run on ``chain`` did not end faithful and true (None when it did, or cannot be told).

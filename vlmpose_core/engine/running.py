@@ -81,22 +81,22 @@ class StepRunner:
             if pending is None:
                 raise VlmposeError(f"the run has ended ({self.status}); rewind to an earlier step to continue")
             started = time.time()
-            rec = StepRecord(index=pending.index, kind=pending.kind, branch=self.branch, parent=self.head,
-                             iteration=pending.iteration, role=pending.role, model=pending.model,
-                             pose_before=_mat(pending.pose_before), started_at=started,
-                             templates=dict(pending.templates), prompt_versions=dict(pending.prompt_versions))
             st = self.state()
-            rec.target, rec.related = st.target, list(st.related)
+            fields: dict[str, Any] = dict(  # the record's fields, made into the (frozen) record once known
+                index=pending.index, kind=pending.kind, branch=self.branch, parent=self.head,
+                iteration=pending.iteration, role=pending.role, model=pending.model,
+                pose_before=_mat(pending.pose_before), started_at=started, templates=dict(pending.templates),
+                prompt_versions=dict(pending.prompt_versions), target=st.target, related=list(st.related))
             agent = None
             if pending.kind == "apply":
                 action = pending.action
                 if answer is not None:
                     kind = answer_kind("proposer", euler=self.config.euler)
                     given = _to_answer(kind, answer, AnswerLimits())
-                    rec.override = Override(by=by, answer=given, replaced=action)
+                    fields["override"] = Override(by=by, answer=given, replaced=action)
                     action = given
-                rec.answer = action
-                rec.pose_after = _mat(self.pose_after(st.target, st.pose, action))
+                fields["answer"] = action
+                fields["pose_after"] = _mat(self.pose_after(st.target, st.pose, action))
             else:
                 limits = pending.request.limits
                 given = None if answer is None else _to_answer(pending.request.kind, answer, limits)  # bad: raise now
@@ -105,37 +105,34 @@ class StepRunner:
                                        f"(model 'human'); give it with step(answer=...)")
                 if given is None:
                     agent = self.agent(pending.role)  # cannot be made (routing to confirm ...): nothing written
-                self._fill_inputs(rec, pending)
+                fields.update(self._inputs_of(pending))
                 if given is not None:
-                    rec.model, rec.answer = by, given
-                    rec.override = Override(by=by, answer=given)
+                    fields.update(model=by, answer=given, override=Override(by=by, answer=given))
         if agent is not None:  # the model call, outside the lock; a stop request abandons it (and ends its stream)
             request = dataclasses.replace(pending.request, on_progress=self._progress_of(flight),
                                           on_cancel=flight.on_abandon)
             try:
                 reply = flight.call(lambda: agent.answer(request))
                 answered = _to_answer(pending.request.kind, reply.answer, limits)
-                rec.raw, rec.answer, rec.model_answer = reply.raw, answered, answered
-                rec.model = reply.model or pending.model
-                rec.attempts = [_attempt_json(a) for a in reply.attempts]
-                _note_render_time(rec.attempts, pending.render_seconds)
+                fields.update(raw=reply.raw, answer=answered, model_answer=answered,
+                              model=reply.model or pending.model,
+                              attempts=_attempts_json(reply.attempts, pending.render_seconds))
             except StepAbandoned:
-                self._abandoned(rec, flight, pending.prompt_texts)
+                self._abandoned(fields, flight, pending.prompt_texts)
                 raise
             except VlmposeError as exc:
-                rec.error = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-                rec.attempts = [_attempt_json(a) for a in getattr(exc, "attempts", None) or []]
-                _note_render_time(rec.attempts, pending.render_seconds)
+                fields["error"] = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+                fields["attempts"] = _attempts_json(getattr(exc, "attempts", None) or [], pending.render_seconds)
             except Exception as exc:  # a bug in an agent still ends the run cleanly, recorded
                 first = str(exc).splitlines()[0] if str(exc) else ""
-                rec.error = f"the {pending.role} agent failed unexpectedly: {type(exc).__name__}: {first}"
+                fields["error"] = f"the {pending.role} agent failed unexpectedly: {type(exc).__name__}: {first}"
         with self._lock:
             if pending.kind != "apply":
-                if rec.error is None:
-                    rec.take_selection()
-                rec.pose_after = rec.pose_before
-            rec.seconds = time.time() - started
-            self.fill_truth(rec)
+                fields["pose_after"] = fields["pose_before"]
+            rec = StepRecord(**fields, seconds=time.time() - started)
+            if pending.kind != "apply" and rec.error is None:
+                rec = rec.with_selection()
+            rec = self.with_truth(rec)
             # recording rewrites result.json when the run ended with this step, before anyone is told
             self._record(*self._template_text_events(pending.prompt_texts), ev.StepEvent(record=rec))
             rec = self.steps[rec.index]  # the record as stored (what a key-shaped string became)
@@ -159,11 +156,11 @@ class StepRunner:
 
         return progress
 
-    def _abandoned(self, rec: StepRecord, flight: InFlight, texts: Mapping[str, str]) -> None:
+    def _abandoned(self, fields: Mapping[str, Any], flight: InFlight, texts: Mapping[str, str]) -> None:
         """Record an abandoned step (an "abandoned" event, not a step) and stop the branch before it."""
         with self._lock:
-            rec.error = f"abandoned: {flight.reason} while the model call was in flight"
-            rec.seconds = time.time() - rec.started_at
+            rec = StepRecord(**fields, error=f"abandoned: {flight.reason} while the model call was in flight",
+                             seconds=time.time() - fields["started_at"])
             self._record(*self._template_text_events(texts), ev.AbandonedEvent(step=rec.to_json()))
             self._stop_here(flight.reason)
 
@@ -196,22 +193,23 @@ class StepRunner:
         """True while :meth:`step` runs (on any thread)."""
         return self._inflight is not None
 
-    def _fill_inputs(self, rec: StepRecord, pending: PendingStep) -> None:
+    def _inputs_of(self, pending: PendingStep) -> dict[str, Any]:
+        """The record fields of a step's inputs (prompt texts, memory, cameras, labels), its images written."""
         req = pending.request
-        rec.system, rec.user = req.system, req.user
-        rec.memory = [{"role": m.role, "text": m.text} for m in req.memory]
-        rec.cameras = [c.to_json() for c in pending.cameras]
-        rec.labels = dict(pending.labels)
-        stem = f"step{rec.index:04d}"
+        stem = f"step{pending.index:04d}"
         if self.session is not None:  # a step abandoned at this index keeps its images: take a fresh stem
             tries = 1
             while (self.session.root / "images" / f"{stem}_1.png").exists():
-                stem, tries = f"step{rec.index:04d}-{tries}", tries + 1
+                stem, tries = f"step{pending.index:04d}-{tries}", tries + 1
+        image_files = []
         for im in req.images:
             name = f"{stem}_{im.number}.png"
             if self.session is not None:
                 self.session.write_image(name, im.pixels)
-            rec.image_files.append(name)
+            image_files.append(name)
+        return dict(system=req.system, user=req.user, memory=[{"role": m.role, "text": m.text} for m in req.memory],
+                    cameras=[c.to_json() for c in pending.cameras], labels=dict(pending.labels),
+                    image_files=image_files)
 
     def pose_after(self, target: str, pose: np.ndarray, action: Proposal | EulerProposal) -> np.ndarray:
         """(4, 4) pose of ``target`` after one action from ``pose`` (Eq. 5 about the centre of its AABB at
@@ -295,7 +293,10 @@ class StepRunner:
         return list(_IMAGE_READERS.map(self.session.read_image, record.image_files))
 
 
-def _note_render_time(attempts: list[dict[str, Any]], seconds: float) -> None:
-    """The first attempt's timing (an agent that records one) starts with the step's render time."""
-    if attempts and isinstance(attempts[0].get("timing"), dict):
-        attempts[0]["timing"] = {"render_s": seconds, **attempts[0]["timing"]}
+def _attempts_json(attempts, render_seconds: float) -> list[dict[str, Any]]:
+    """The recorded attempts of a model call; the first one's timing (an agent that records one) starts with
+    the step's render time."""
+    out = [_attempt_json(a) for a in attempts]
+    if out and isinstance(out[0].get("timing"), dict):
+        out[0]["timing"] = {"render_s": render_seconds, **out[0]["timing"]}
+    return out
