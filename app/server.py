@@ -65,7 +65,7 @@ class ViewerApp:
                  require_token: bool = True, compare: Any = None, compare_dir: Path | None = None) -> None:
         from vlmpose_core.engine.records import LoopConfig
 
-        self.scene = scene
+        self._loaded_scene = scene
         self.compared, self.compared_dir = compare, compare_dir  # --compare B: its engine, opened read-only
         self.scene_args = scene_args or ({"scene": Path(scene.source).resolve()} if scene.source else None)
         self._image_cache: OrderedDict[tuple[str, int], list] = OrderedDict()  # oldest use first
@@ -133,6 +133,12 @@ class ViewerApp:
     def instruction(self) -> str:
         """The instruction of the run shown (the engine's; the start value until an engine exists)."""
         return self.engine.instruction if self.engine is not None else self._start_instruction
+
+    @property
+    def scene(self) -> Scene:
+        """The scene under the names in use: the engine's (its renames), the one loaded until an engine exists."""
+        engine = getattr(self, "engine", None)
+        return self._loaded_scene if engine is None else engine.scene
 
     @property
     def session_dir(self) -> Path:

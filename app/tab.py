@@ -305,6 +305,7 @@ class Tab:
         elif kind == "template" and data[0] is self:
             self.panels.template.value = data[1]
         elif kind == "renamed":
+            self.view.scene = self.app.scene  # the engine's scene under the new name (a copy)
             self.view.rename(*data)
             self.panels.set_objects(list(self.app.scene.names), data[1])
         elif kind == "rerun":
@@ -377,6 +378,7 @@ class Tab:
         self._engine_seen = engine
         self.viewed_branch, self.selected, self.follow_end = None, None, True
         self._override_key = self._pending_key = self._images_key = self._tree_key = None
+        self.view.scene = engine.scene  # under the names the engine's session uses
         self.view.sync_names()
         p.set_objects(list(app.scene.names))
         p.show_config(engine.config)

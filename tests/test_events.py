@@ -274,7 +274,7 @@ def test_live_and_reopened_agree_on_options_keys_and_custom_agents(tmp_path, mon
 
 
 def test_a_scene_renamed_before_a_reset_reopens_from_a_fresh_load(tmp_path):
-    """The viewer renames objects in place and Reset makes a new engine on that scene: the new session
+    """The viewer's Reset makes a new engine on the renamed scene (``engine.scene``): the new session
     records the loaded names and the renames, so it reopens from the file (and from the renamed scene)."""
     scene = load_scene(sample_scene_path("kitchen"))
     first = Engine.create(scene, "put the cup to the left of the dish", config=LoopConfig(views=2, size=64),
@@ -282,7 +282,8 @@ def test_a_scene_renamed_before_a_reset_reopens_from_a_fresh_load(tmp_path):
     first.rename_object("mug", "cup")
     first.rename_object("plate", "dish")
     first.close()
-    second = Engine.create(scene, "put the cup to the left of the dish", config=LoopConfig(views=2, size=64),
+    renamed = first.scene
+    second = Engine.create(renamed, "put the cup to the left of the dish", config=LoopConfig(views=2, size=64),
                            target="cup", related=["dish"], session_dir=tmp_path / "b")
     second.run()
     live = snapshot(second)
@@ -290,8 +291,8 @@ def test_a_scene_renamed_before_a_reset_reopens_from_a_fresh_load(tmp_path):
     fresh = Engine.open(tmp_path / "b", scene=load_scene(sample_scene_path("kitchen")))
     assert snapshot(fresh) == live and fresh.target == "cup"
     fresh.close()
-    in_place = Engine.open(tmp_path / "b", scene=scene)  # the renamed scene object itself
-    assert in_place.target == "cup" and "cup" in scene.names
+    in_place = Engine.open(tmp_path / "b", scene=renamed)  # the renamed scene itself
+    assert in_place.target == "cup" and "cup" in in_place.scene.names and "cup" in renamed.names
 
 
 def test_swapped_names_before_a_reset_record_the_target_the_user_meant(tmp_path):
@@ -302,7 +303,7 @@ def test_swapped_names_before_a_reset_record_the_target_the_user_meant(tmp_path)
     for old, new in (("mug", "tmp"), ("plate", "mug"), ("tmp", "plate")):
         first.rename_object(old, new)
     first.close()
-    second = Engine.create(scene, "put the plate left of the mug", config=LoopConfig(views=2, size=64),
+    second = Engine.create(first.scene, "put the plate left of the mug", config=LoopConfig(views=2, size=64),
                            target="plate", related=["mug"], session_dir=tmp_path / "b")  # plate: the loaded mug
     assert second.target == "plate" and second.given_related == ["mug"]
     second.close()

@@ -351,7 +351,7 @@ def test_rename_object_before_the_first_step(kitchen_scene, tmp_path):
     with pytest.raises(VlmposeError, match="already an object named 'plate'"):
         engine.rename_object("mug", "plate")
     engine.rename_object("mug", "cup")
-    assert "cup" in kitchen_scene.names and "mug" not in kitchen_scene.names
+    assert "cup" in engine.scene.names and "mug" not in engine.scene.names
     engine.step()
     rec = engine.step()
     assert "cup" in rec.labels.values() and "mug" not in rec.labels.values()

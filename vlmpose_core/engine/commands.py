@@ -211,8 +211,8 @@ class EngineCommands:
     def rename_object(self, old: str, new: str) -> None:
         """Rename a scene object (e.g. rgbd's ``object_1``) before the first step; kept in the session.
 
-        The name is what prompts, labels, the timeline and ``result.json`` use. The scene object is
-        renamed in place (callers sharing the scene see it).
+        The name is what prompts, labels, the timeline and ``result.json`` use (:attr:`scene` has it); the
+        scene given to the engine keeps its names.
         """
         new = str(new).strip()
         if self.steps:
@@ -224,13 +224,13 @@ class EngineCommands:
             raise VlmposeError(f"there is already an object named '{new}'; choose another name")
         self._record(ev.RenameEvent(old=old, new=new))
 
-    def _rename_in_scene(self, old: str, new: str) -> None:
-        """Follow a rename event: the scene object (shared with callers) and what caches its name."""
-        if old in self.scene and new not in self.scene:
-            obj = self.scene[old]
-            obj.loaded_name = obj.loaded_name or old
-            obj.name = new
-        self._axis_lengths.pop(old, None)
+    def _follow_renames(self) -> None:
+        """Follow a rename event: the scene under the names in use, and what keeps object names."""
+        from vlmpose_core.truth.state import TruthJudge
+
+        self._scene = self._loaded_scene.renamed(self._log_state.renames)
+        self._judge = TruthJudge(self._scene, self.instruction)
+        self._axis_lengths.clear()
         if self._renderer is not None:  # it keeps object names
             self._renderer.close()
             self._renderer = None

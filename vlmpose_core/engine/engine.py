@@ -75,7 +75,11 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
     agent_factory : makes the agents of model names (default: the class's :attr:`agent_factory`).
     loaded_names : current object name -> the name the scene's file gives it, for objects renamed before
         the session starts; the given target and related objects are recorded under those names (the
-        rename events then rename them, as they rename the scene).
+        rename events then rename them, as they rename :attr:`scene`).
+
+    A rename never changes ``scene``: the log state's name map (original name -> name in use) gives
+    :attr:`scene`, a copy of it under the names in use, which every prompt, label, truth and result
+    reads.
     """
 
     agent_factory: ClassVar[AgentFactory] = NO_AGENT_FACTORY
@@ -91,7 +95,6 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
 
         if not str(instruction).strip():
             raise VlmposeError("the instruction is empty; pass `instruction` (the text of the task)")
-        self.scene = scene
         self.frame = scene.frame
         self.instruction = str(instruction)
         self.session = session
@@ -117,6 +120,8 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         elif related:
             raise VlmposeError("`related` needs `target` too (or give neither and let the model select)")
         loaded = dict(loaded_names or {})
+        self._loaded_scene = scene.renamed(loaded)  # under its file's names; a rename never changes it
+        self._scene = self._loaded_scene  # under the names in use (the log state's name map on the loaded scene)
         self._log_state = LogState(models=specs, prompts=prompts or PromptSet(), config=config or LoopConfig(),
                                    given_target=loaded.get(given_target, given_target) if given_target else None,
                                    given_related=[loaded.get(n, n) for n in given_related])
@@ -124,13 +129,24 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         self._pending: tuple[int, PendingStep | None] | None = None
         self._renderer = None
         self._axis_lengths: dict[str, float] = {}
-        self._judge = TruthJudge(scene, self.instruction)
+        self._judge = TruthJudge(self._scene, self.instruction)
         self._result_written: dict[str, Any] | None = None  # what this engine last wrote to result.json
         self._lock = threading.RLock()  # state changes and the read accessors (the viewer reads from other threads)
         self._flight_lock = threading.Lock()
         self._inflight: InFlight | None = None
 
     # ------------------------------------------------------------------ the recorded state (read-only views)
+    @property
+    def scene(self):
+        """The scene under the names in use: the scene given, with the session's renames applied to a copy
+        (the renamed objects are copies sharing its geometry; the scene given is never changed)."""
+        return self._scene
+
+    @property
+    def renamed_objects(self) -> dict[str, str]:
+        """Name in use -> the scene object's own name, for each object renamed in this session (a copy)."""
+        return {new: old for old, new in self._log_state.renames.items()}
+
     @property
     def steps(self) -> list[StepRecord]:
         """Every recorded step (all branches), by index (the engine's own list: do not change it)."""
@@ -215,7 +231,7 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
             self._agents.pop(event.role, None)
             self._runtime_options.pop(event.role, None)
         elif isinstance(event, ev.RenameEvent):
-            self._rename_in_scene(event.old, event.new)
+            self._follow_renames()
         self._version += 1
 
     # ------------------------------------------------------------------ construction
@@ -284,9 +300,8 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         if recorded and recorded not in (list(scene.names), renamed):
             raise VlmposeError(f"session {session.root} was recorded on a scene with the objects "
                                f"{', '.join(recorded)}, not this one; pass the same scene or another `session_dir`")
-        if renamed != list(scene.names):  # bring the scene back to the recorded names; the events rename it again
-            for obj in scene.objects:
-                obj.name = originals.get(obj.loaded_name or obj.name, obj.loaded_name or obj.name)
+        if renamed != list(scene.names):  # a copy under the recorded names; the events rename it again
+            scene = scene.renamed(dict(zip(scene.names, renamed)))
         models = {role: {"model": spec["model"], "options": dict(spec.get("options") or {})}
                   for role, spec in head["models"].items()}
         target = head.get("target")

@@ -9,6 +9,7 @@ The scene holds the *initial* poses; the loop keeps the current ones in a mappin
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Literal, Mapping
@@ -35,8 +36,9 @@ class SceneObject:
     semantic_axes : part name -> (3,) unit vector in the object frame (e.g. ``"handle"``,
         ``"up"``, ``"spout"``, ``"cap"``), from glTF ``extras`` or the task suite.
     scenery : True for supports such as a table or a fitted plane: rendered, never a target.
-    loaded_name : the name the object had when its file was read, once it has been renamed
-        (``Engine.rename_object``); None while it keeps that name.
+    loaded_name : the name the object had when its file was read, on a copy under another name
+        (:meth:`Scene.renamed`: ``Engine.scene`` after ``Engine.rename_object``); None (or ``name``) while
+        it has that name.
     """
 
     name: str
@@ -123,6 +125,17 @@ class Scene:
         if not boxes:
             raise VlmposeError("cannot take the bounding box of no objects")
         return np.stack([np.min([b[0] for b in boxes], axis=0), np.max([b[1] for b in boxes], axis=0)])
+
+    def renamed(self, names: Mapping[str, str]) -> "Scene":
+        """This scene with the objects ``names`` maps (name -> new name) under their new names: a new Scene
+        whose renamed objects are copies (geometry shared) keeping the name they had as ``loaded_name``.
+        This scene and its objects are left as they are; with nothing to rename, this scene itself."""
+        if all(names.get(o.name, o.name) == o.name for o in self.objects):
+            return self
+        objects = [o if names.get(o.name, o.name) == o.name else
+                   dataclasses.replace(o, name=names[o.name], loaded_name=o.loaded_name or o.name)
+                   for o in self.objects]
+        return dataclasses.replace(self, objects=objects)
 
     def check_names(self, names: Iterable[str]) -> list[str]:
         """Return ``names`` if they all exist, else raise one error listing the scene's objects."""
