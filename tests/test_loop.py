@@ -455,15 +455,17 @@ def test_a_stop_that_comes_too_late_says_so(kitchen_scene):
     from scripted_agent import NO, ROLES, ScriptedAgent, action, small_config
     from vlmpose_core.agents.registry import Engine
 
-    class LateStop(Engine):
-        def _step(self, flight, *args):
-            rec = super()._step(flight, *args)
-            self.late = self.request_stop("late stop")  # the answer has landed already
-            return rec
-
     agent = ScriptedAgent({"evaluator": [NO], "proposer": [action((0.5, 0, 0))]})
-    engine = LateStop.create(kitchen_scene, "put the mug left of the plate", agents={r: agent for r in ROLES},
-                             config=small_config(), target="mug", related=["plate"])
+    engine = Engine.create(kitchen_scene, "put the mug left of the plate", agents={r: agent for r in ROLES},
+                           config=small_config(), target="mug", related=["plate"])
+    run_step = engine._runner._step
+
+    def late_stop(flight, *args):
+        rec = run_step(flight, *args)
+        engine.late = engine.request_stop("late stop")  # the answer has landed already
+        return rec
+
+    engine._runner._step = late_stop
     engine.step()
     assert engine.late is False and not engine.running  # the caller learns it must stop the run itself
     assert engine.status == "running" and [r.kind for r in engine.chain()] == ["evaluate"]

@@ -1,35 +1,73 @@
 """The inputs of the engine's next step: rendered, numbered views and the filled request.
 
-:class:`StepInputs` is a part of :class:`vlmpose_core.engine.engine.Engine` (a mixin): it renders the
-views each step kind needs (selection orbit, labelled view, evaluator orbit or the selection
+:class:`StepInputs` is a part of :class:`vlmpose_core.engine.engine.Engine` (``engine._inputs``), handed
+the :class:`~vlmpose_core.engine.log.EngineLog` and the :class:`~vlmpose_core.engine.chain.Chain`: it renders
+the views each step kind needs (selection orbit, labelled view, evaluator orbit or the selection
 camera, the proposer's supporting view with the axis overlay) and fills the prompt templates.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 
 from vlmpose_core.engine.agent import WorldState
+from vlmpose_core.engine.chain import Chain, ChainSummary
+from vlmpose_core.engine.log import EngineLog
 from vlmpose_core.engine.steps import PendingStep
 from vlmpose_core.engine.vocab import STEP_ROLE
 
 
-class StepInputs:
-    """Preparation of a :class:`PendingStep` (uses the Engine's scene, config, prompts, models)."""
+def prompts_with(prompts, templates: Mapping[str, str]):
+    """The templates ``prompts`` (a PromptSet), with ``templates`` (name -> text) on top (checked)."""
+    if not templates:
+        return prompts
+    from vlmpose_core.engine.prompts import PromptSet
 
-    def _prepare(self, st, kind: str, iteration: int) -> PendingStep:
+    return PromptSet(directory=prompts.directory, overrides={**prompts.overrides, **templates})
+
+
+class StepInputs:
+    """Preparation of a :class:`PendingStep` (from the scene, config, prompts and models in use)."""
+
+    def __init__(self, log: EngineLog, chain: Chain, instruction: str) -> None:
+        self._log = log
+        self._chain = chain
+        self.instruction = instruction
+        self._renderer: Any = None
+
+    @property
+    def scene(self):
+        return self._log.scene
+
+    @property
+    def frame(self):
+        return self._log.scene.frame
+
+    @property
+    def config(self):
+        return self._log.state.config
+
+    def close(self) -> None:
+        """Free the renderer (made again on next use; also after a rename: it keeps object names)."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def prepare(self, st: ChainSummary, kind: str, iteration: int) -> PendingStep:
+        """The step ``kind`` (iteration ``iteration``) after the chain ``st``, its inputs made."""
         from vlmpose_core.engine.prompts import build_request, image_captions, prompt_texts
 
+        log = self._log.state
         role = STEP_ROLE[kind]
-        templates = dict(self._log_state.step_templates.get(self._log_state.position) or {})
-        prompts = self._prompts_with(templates)
-        common = dict(index=len(self.steps), kind=kind, iteration=iteration, branch=self.branch, role=role,
+        templates = dict(log.step_templates.get(log.position) or {})
+        prompts = prompts_with(log.prompts, templates)
+        common = dict(index=len(log.steps), kind=kind, iteration=iteration, branch=log.branch, role=role,
                       pose_before=st.pose, templates=templates)
         if kind == "apply":
             return PendingStep(model=None, request=None, action=st.chain[-1].answer, **common)
-        poses = self.poses
+        poses = self._chain.poses()
         paper = self.config.preset == "paper"
         labels: dict[int, str] = {}
         if kind == "select_view":
@@ -80,7 +118,7 @@ class StepInputs:
             captions = image_captions(kind, cameras, self.frame, st.chain)
             images = self._render(cameras, poses, axes=self.config.axes, target=st.target, captions=captions)
         state = WorldState(scene=self.scene, frame=self.frame, instruction=self.instruction, poses=poses,
-                           target=st.target, related=tuple(st.related), axis_length=self.axis_length,
+                           target=st.target, related=tuple(st.related), axis_length=self._chain.axis_length(),
                            cameras=tuple(cameras), labels=labels, iteration=iteration)
         memory = ()
         if self.config.memory:  # the proposer gets the current evaluation in its own message, not as memory
@@ -88,8 +126,8 @@ class StepInputs:
 
             memory = memory_turns(st.chain[:-1] if kind == "propose" else st.chain, prompts, self.frame)
         request = build_request(kind, prompts, self.config, state, images, memory, st.chain)
-        return PendingStep(model=self.models[role]["model"], request=request, cameras=tuple(cameras), labels=labels,
-                           waits_for_person=self.waiting_for_person,
+        return PendingStep(model=log.models[role].model, request=request, cameras=tuple(cameras), labels=labels,
+                           waits_for_person=self._chain.waiting_for_person(),
                            prompt_texts=prompt_texts(prompts, kind, self.config, memory), **common)
 
     def _framing_arrows(self, camera, target: str, poses):
@@ -106,7 +144,7 @@ class StepInputs:
     def _arrows(self, target: str, poses):
         from vlmpose_core.render.overlay import axis_arrows
 
-        return axis_arrows(self.scene, target, poses, self.axis_length, readable=self.config.preset != "paper")
+        return axis_arrows(self.scene, target, poses, self._chain.axis_length(), readable=self.config.preset != "paper")
 
     def _close_up(self, camera, target: str, poses, caption: str):
         """A camera of ``camera``'s direction as close to the target's arrows as fits them whole, letters

@@ -1,6 +1,8 @@
 """How a run ended: the result.json record, its truth and failure class, the models called, and its one writer.
 
-A part of :class:`vlmpose_core.engine.engine.Engine` (a mixin); it uses the engine's state and lock.
+A part of :class:`vlmpose_core.engine.engine.Engine` (``engine._results``), handed the
+:class:`~vlmpose_core.engine.log.EngineLog` (the state, the scene, the session) and the
+:class:`~vlmpose_core.engine.chain.Chain`.
 The truth of a scene state (:mod:`vlmpose_core.truth.state`) is recorded on each evaluate, propose
 and apply step (:meth:`EngineResults.with_truth`); ``result.json`` is rewritten after every event
 that changes it (:meth:`EngineResults.refresh_result`), a verdict flip included.
@@ -15,10 +17,12 @@ from typing import Sequence
 import numpy as np
 
 from vlmpose_core.engine.answers import EulerProposal, Proposal
+from vlmpose_core.engine.chain import Chain
+from vlmpose_core.engine.log import EngineLog
 from vlmpose_core.engine.records import Failure, LoopResult, Status, StepRecord
 from vlmpose_core.engine.steps import locked
 from vlmpose_core.engine.vocab import ROLES
-from vlmpose_core.truth.state import SceneTruth
+from vlmpose_core.truth.state import SceneTruth, TruthJudge
 
 REVISIT_UNITS = 0.25
 """Oscillation: the target comes back within this many axis lengths ..."""
@@ -30,9 +34,22 @@ DISTANCE_EPS = 1e-6
 class EngineResults:
     """How a run ended: the result.json record, the models called, and its one writer."""
 
+    def __init__(self, log: EngineLog, chain: Chain, instruction: str) -> None:
+        self._log = log
+        self._chain = chain
+        self._lock = log.lock
+        self.instruction = instruction
+        self._judge = TruthJudge(log.scene, instruction)
+        self._written: dict | None = None  # what this engine last wrote to result.json
+
+    def forget_names(self) -> None:
+        """Objects were renamed: the instruction is judged against the names in use."""
+        self._judge = TruthJudge(self._log.scene, self.instruction)
+
     @locked
     def result(self) -> LoopResult:
-        st = self.state()
+        chain = self._chain
+        st = chain.state()
         calls = []
         for rec in st.chain:
             if not rec.attempts:
@@ -42,25 +59,26 @@ class EngineResults:
                           "prompt_tokens": use["prompt_tokens"], "completion_tokens": use["completion_tokens"],
                           "cost_usd": use["cost_usd"]})
         called = self.models_called(st.chain)
+        models = self._log.state.models
         names = sorted({name for role_names in called.values() for name in role_names}) or \
-            sorted({spec["model"] for spec in self.models.values()})
+            sorted({spec.model for spec in models.values()})
         model = names[0] if len(names) == 1 else ", ".join(
-            f"{role}={'+'.join(called.get(role) or [self.models[role]['model']])}" for role in ROLES)
-        initial = None if st.target is None else np.asarray(self.scene[st.target].pose, dtype=float)
-        status, error = self.status, self.error
+            f"{role}={'+'.join(called.get(role) or [models[role].model])}" for role in ROLES)
+        initial = None if st.target is None else np.asarray(self._log.scene[st.target].pose, dtype=float)
+        status, error = chain.status(), chain.error()
         if status in ("running", "waiting"):  # exported mid-run: result.json only knows four statuses
-            status, error = "stopped", f"not finished; the next step would be {self.next_step()[0]}"
+            status, error = "stopped", f"not finished; the next step would be {chain.next_step()[0]}"
         truth = self.truth_at(st.target, st.pose)
         return LoopResult(status=status, error=error if status in ("error", "stopped") else None,
                           instruction=self.instruction, model=model, target=st.target, related=st.related,
                           iterations=st.iterations, initial_pose=initial, final_pose=st.pose,
-                          axis_length=self.axis_length, calls=calls, models=called, truth=truth,
+                          axis_length=chain.axis_length(), calls=calls, models=called, truth=truth,
                           failure=self.failure_of(st.chain, status, truth))
 
     # ------------------------------------------------------------------ truth
     def truth_at(self, target: str | None, pose) -> SceneTruth:
         """The geometric truth of the scene with ``target`` at ``pose`` (the others where they began)."""
-        return self._judge.truth(target, pose, None if target is None else self.axis_length_of(target))
+        return self._judge.truth(target, pose, None if target is None else self._chain.axis_length_of(target))
 
     def instruction_goal(self, target: str):
         """The instruction's parsed goal with ``target`` moving (a ``truth.instructions.Goal``), or why it
@@ -80,7 +98,7 @@ class EngineResults:
         if rec.kind == "apply":
             after = rec.pose_after
         elif isinstance(rec.answer, (Proposal, EulerProposal)):
-            after = self.pose_after(rec.target, np.asarray(rec.pose_before, dtype=float), rec.answer)
+            after = self._chain.pose_after(rec.target, np.asarray(rec.pose_before, dtype=float), rec.answer)
         return dataclasses.replace(rec, truth=self.truth_at(rec.target, rec.pose_before),
                                    distance_after=None if after is None else self.truth_at(rec.target, after).distance)
 
@@ -112,7 +130,7 @@ class EngineResults:
         """Whether the target returns near a pose it held two or more actions before, having left it."""
         poses = np.stack([np.asarray(applies[0].pose_before, dtype=float)]
                          + [np.asarray(rec.pose_after, dtype=float) for rec in applies if rec.pose_after is not None])
-        return revisits(poses, REVISIT_UNITS * self.axis_length_of(applies[0].target), REVISIT_DEG)
+        return revisits(poses, REVISIT_UNITS * self._chain.axis_length_of(applies[0].target), REVISIT_DEG)
 
     @staticmethod
     def models_called(chain: list[StepRecord]) -> dict[str, list[str]]:
@@ -132,25 +150,27 @@ class EngineResults:
         status, error : how the caller ended the run when the log cannot say (an interrupt, a crash
         outside any step). Returns the path, or None for an engine without a session folder.
         """
-        if self.session is None:
+        session = self._log.session
+        if session is None:
             return None
         data = self.result().to_json()
         if status is not None:
             data["status"], data["error"] = status, error
-        path = self.session.write_json("result.json", data)
-        self._result_written = data
+        path = session.write_json("result.json", data)
+        self._written = data
         return path
 
     @locked
     def refresh_result(self) -> None:
         """Rewrite ``result.json`` when what it would say changed: after each event, once the run has ended
         or the file is there (a verdict flip, a rewind or the next step after the end make it stale)."""
-        if self.session is None or not self.steps:  # nothing has run (e.g. the renames of a new session)
+        session = self._log.session
+        if session is None or not self._log.state.steps:  # nothing has run (e.g. the renames of a new session)
             return
-        if self._result_written is None and self.next_step() is not None \
-                and not (self.session.root / "result.json").exists():
+        if self._written is None and self._chain.next_step() is not None \
+                and not (session.root / "result.json").exists():
             return
-        if self.result().to_json() != self._result_written:
+        if self.result().to_json() != self._written:
             self.write_result()
 
 

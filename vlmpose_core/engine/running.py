@@ -1,6 +1,7 @@
 """Running steps: the pending step, one step (its model call abandonable from any thread), streams.
 
-A part of :class:`vlmpose_core.engine.engine.Engine` (a mixin); it uses the engine's state and lock.
+A part of :class:`vlmpose_core.engine.engine.Engine` (``engine._runner``), handed the
+:class:`~vlmpose_core.engine.log.EngineLog`, the engine's ``record`` and the other parts it runs steps with.
 """
 
 from __future__ import annotations
@@ -15,37 +16,59 @@ import numpy as np
 from vlmpose_core.engine import events as ev
 from vlmpose_core.engine.agent import CallCancelled, CallProgress
 from vlmpose_core.engine.answers import AnswerLimits, AnyAnswer, EulerProposal, Proposal, build
+from vlmpose_core.engine.chain import Chain
+from vlmpose_core.engine.commands import EngineCommands
+from vlmpose_core.engine.inputs import StepInputs
+from vlmpose_core.engine.log import EngineLog
 from vlmpose_core.engine.records import LoopResult, Override, StepRecord
-from vlmpose_core.engine.steps import InFlight, PendingStep, StepAbandoned, locked
+from vlmpose_core.engine.results import EngineResults
+from vlmpose_core.engine.roles import Roles
+from vlmpose_core.engine.steps import Flights, InFlight, PendingStep, StepAbandoned, locked
 from vlmpose_core.engine.steps import attempt_json as _attempt_json
 from vlmpose_core.engine.steps import mat as _mat
 from vlmpose_core.engine.steps import to_answer as _to_answer
 from vlmpose_core.engine.vocab import answer_kind
 from vlmpose_core.errors import VlmposeError
-from vlmpose_core.geometry.pose import action_delta, action_for_delta
+from vlmpose_core.geometry.pose import action_for_delta
 
 _IMAGE_READERS = ThreadPoolExecutor(max_workers=2, thread_name_prefix="vlmpose-images")
 """Two threads (started on first use), shared by every engine of the process, that decode recorded images."""
 
 
 class StepRunner:
-    """Running steps: the pending step, one step (its model call abandonable from any thread), streams."""
+    """Running steps: the pending step, one step (its model call abandonable from any thread), streams.
 
-    on_progress: Callable[[CallProgress], None] | None = None
-    """Called (on the model call's thread) with each partial answer of a streaming agent's call in flight."""
+    listener : gives the engine's ``on_progress`` (None: nobody listens) when a partial answer comes.
+    """
+
+    def __init__(self, log: EngineLog, record: Callable[..., None], *, chain: Chain, inputs: StepInputs,
+                 results: EngineResults, roles: Roles, commands: EngineCommands, flights: Flights,
+                 listener: Callable[[], Callable[[CallProgress], None] | None]) -> None:
+        self._log = log
+        self._record = record
+        self._chain = chain
+        self._inputs = inputs
+        self._results = results
+        self._roles = roles
+        self._commands = commands
+        self._flights = flights
+        self._listener = listener
+        self._lock = log.lock
+        self._pending: tuple[int, PendingStep | None] | None = None
+        self.result = results.result
 
     @locked
     def pending(self) -> PendingStep | None:
         """The next step with its inputs (rendered images, filled prompt), or None when the run ended."""
-        if self._pending is not None and self._pending[0] == self._version:
+        if self._pending is not None and self._pending[0] == self._log.version:
             return self._pending[1]
-        st = self.state()
-        nxt = self._next_kind(st)
+        st = self._chain.state()
+        nxt = self._chain.next_kind(st)
         started = time.perf_counter()
-        pending = None if nxt is None else self._prepare(st, *nxt)
+        pending = None if nxt is None else self._inputs.prepare(st, *nxt)
         if pending is not None:
             pending = dataclasses.replace(pending, render_seconds=time.perf_counter() - started)
-        self._pending = (self._version, pending)
+        self._pending = (self._log.version, pending)
         return pending
 
     def step(self, answer: AnyAnswer | Mapping[str, Any] | str | None = None, *, by: str = "person",
@@ -61,29 +84,24 @@ class StepRunner:
         flight: nothing is recorded as a step, the branch is stopped just before it.
         The model call runs without the engine's lock, so other threads can read the state meanwhile.
         """
-        flight = InFlight()
-        with self._flight_lock:
-            if self._inflight is not None:
-                raise VlmposeError("a step is already running; wait for it or stop it")
-            self._inflight = flight
+        flight = self._flights.start()
         try:
             return self._step(flight, answer, by, templates)
         finally:
-            with self._flight_lock:
-                if self._inflight is flight:
-                    self._inflight = None
+            self._flights.end(flight)
 
     def _step(self, flight: InFlight, answer, by: str, templates) -> StepRecord:
         with self._lock:
             if templates is not None:
-                self.set_step_templates(templates)
+                self._commands.set_step_templates(templates)
             pending = self.pending()
             if pending is None:
-                raise VlmposeError(f"the run has ended ({self.status}); rewind to an earlier step to continue")
+                raise VlmposeError(f"the run has ended ({self._chain.status()}); rewind to an earlier step to "
+                                   "continue")
             started = time.time()
-            st = self.state()
+            st = self._chain.state()
             fields: dict[str, Any] = dict(  # the record's fields, made into the (frozen) record once known
-                index=pending.index, kind=pending.kind, branch=self.branch, parent=self.head,
+                index=pending.index, kind=pending.kind, branch=self._log.state.branch, parent=self._log.state.head,
                 iteration=pending.iteration, role=pending.role, model=pending.model,
                 pose_before=_mat(pending.pose_before), started_at=started, templates=dict(pending.templates),
                 prompt_versions=dict(pending.prompt_versions), target=st.target, related=list(st.related))
@@ -91,12 +109,12 @@ class StepRunner:
             if pending.kind == "apply":
                 action = pending.action
                 if answer is not None:
-                    kind = answer_kind("proposer", euler=self.config.euler)
+                    kind = answer_kind("proposer", euler=self._log.state.config.euler)
                     given = _to_answer(kind, answer, AnswerLimits())
                     fields["override"] = Override(by=by, answer=given, replaced=action)
                     action = given
                 fields["answer"] = action
-                fields["pose_after"] = _mat(self.pose_after(st.target, st.pose, action))
+                fields["pose_after"] = _mat(self._chain.pose_after(st.target, st.pose, action))
             else:
                 limits = pending.request.limits
                 given = None if answer is None else _to_answer(pending.request.kind, answer, limits)  # bad: raise now
@@ -104,7 +122,7 @@ class StepRunner:
                     raise VlmposeError(f"the {pending.kind} step waits for a person's answer "
                                        f"(model 'human'); give it with step(answer=...)")
                 if given is None:
-                    agent = self.agent(pending.role)  # cannot be made (routing to confirm ...): nothing written
+                    agent = self._roles.agent(pending.role)  # cannot be made (routing to confirm ...): nothing written
                 fields.update(self._inputs_of(pending))
                 if given is not None:
                     fields.update(model=by, answer=given, override=Override(by=by, answer=given))
@@ -132,15 +150,13 @@ class StepRunner:
             rec = StepRecord(**fields, seconds=time.time() - started)
             if pending.kind != "apply" and rec.error is None:
                 rec = rec.with_selection()
-            rec = self.with_truth(rec)
+            rec = self._results.with_truth(rec)
             # recording rewrites result.json when the run ended with this step, before anyone is told
             self._record(*self._template_text_events(pending.prompt_texts), ev.StepEvent(record=rec))
-            rec = self.steps[rec.index]  # the record as stored (what a key-shaped string became)
-            with self._flight_lock:  # from here on a stop request finds no step in flight (it returns False)
-                self._inflight = None
-                stop_after = flight.abandoned
+            rec = self._log.state.steps[rec.index]  # the record as stored (what a key-shaped string became)
+            stop_after = self._flights.end(flight)  # from here on a stop request finds no step in flight
             if stop_after:  # the stop came after the answer: the step counts, the branch stops after it
-                self._stop_here(flight.reason)
+                self._commands.stop_here(flight.reason)
         return rec
 
     def _progress_of(self, flight: InFlight) -> Callable[[CallProgress], None]:
@@ -150,7 +166,7 @@ class StepRunner:
         def progress(update: CallProgress) -> None:
             if flight.abandoned:
                 raise CallCancelled(flight.reason)
-            listener = self.on_progress
+            listener = self._listener()
             if listener is not None:
                 listener(update)
 
@@ -162,7 +178,7 @@ class StepRunner:
             rec = StepRecord(**fields, error=f"abandoned: {flight.reason} while the model call was in flight",
                              seconds=time.time() - fields["started_at"])
             self._record(*self._template_text_events(texts), ev.AbandonedEvent(step=rec.to_json()))
-            self._stop_here(flight.reason)
+            self._commands.stop_here(flight.reason)
 
     def _template_text_events(self, texts: Mapping[str, str]) -> list[ev.TemplateTextEvent]:
         """A ``template_text`` event for each template text (name -> text) this session has not kept yet
@@ -172,57 +188,28 @@ class StepRunner:
         new: dict[str, ev.TemplateTextEvent] = {}
         for name, text in texts.items():
             version = template_version(text)
-            if version not in self._log_state.template_texts and version not in new:
+            if version not in self._log.state.template_texts and version not in new:
                 new[version] = ev.TemplateTextEvent(version=version, name=name, text=text)
         return list(new.values())
-
-    def _refuse_while_running(self) -> None:
-        if self._inflight is not None:
-            raise VlmposeError("a step is running; wait for it to finish or stop it first")
-
-    def request_stop(self, reason: str = "stopped by the user") -> bool:
-        """Abandon the step in flight now (any thread; its late answer is dropped). False if none runs."""
-        with self._flight_lock:
-            if self._inflight is None:
-                return False
-            self._inflight.abandon(reason)
-            return True
-
-    @property
-    def running(self) -> bool:
-        """True while :meth:`step` runs (on any thread)."""
-        return self._inflight is not None
 
     def _inputs_of(self, pending: PendingStep) -> dict[str, Any]:
         """The record fields of a step's inputs (prompt texts, memory, cameras, labels), its images written."""
         req = pending.request
         stem = f"step{pending.index:04d}"
-        if self.session is not None:  # a step abandoned at this index keeps its images: take a fresh stem
+        session = self._log.session
+        if session is not None:  # a step abandoned at this index keeps its images: take a fresh stem
             tries = 1
-            while (self.session.root / "images" / f"{stem}_1.png").exists():
+            while (session.root / "images" / f"{stem}_1.png").exists():
                 stem, tries = f"step{pending.index:04d}-{tries}", tries + 1
         image_files = []
         for im in req.images:
             name = f"{stem}_{im.number}.png"
-            if self.session is not None:
-                self.session.write_image(name, im.pixels)
+            if session is not None:
+                session.write_image(name, im.pixels)
             image_files.append(name)
         return dict(system=req.system, user=req.user, memory=[{"role": m.role, "text": m.text} for m in req.memory],
                     cameras=[c.to_json() for c in pending.cameras], labels=dict(pending.labels),
                     image_files=image_files)
-
-    def pose_after(self, target: str, pose: np.ndarray, action: Proposal | EulerProposal) -> np.ndarray:
-        """(4, 4) pose of ``target`` after one action from ``pose`` (Eq. 5 about the centre of its AABB at
-        ``pose``, translation L * t-hat); the viewer's ghosts use this too."""
-        box = self.scene[target].world_aabb(pose)
-        center = (box[0] + box[1]) / 2.0
-        length = self.axis_length_of(target)  # not self.axis_length, which walks the chain each call
-        if isinstance(action, EulerProposal):
-            delta = action_delta(action.translation, length, center, euler_deg=action.rotation)
-        else:
-            delta = action_delta(action.translation, length, center,
-                                 axis=action.dominant_rotation_axis, angle_deg=action.angle)
-        return delta @ np.asarray(pose, dtype=float)
 
     @locked
     def action_to(self, new_pose: np.ndarray, *, reasoning: str = "") -> Proposal | EulerProposal:
@@ -231,13 +218,13 @@ class StepRunner:
         In single-axis mode the rotation is reduced to its dominant world axis, so the result is
         the closest action a proposer could have given; the viewer turns a gizmo drag into one.
         """
-        st = self.state()
+        st = self._chain.state()
         if st.target is None or st.pose is None:
             raise VlmposeError("no target yet: step until the target is selected before moving it")
-        box = self.scene[st.target].world_aabb(st.pose)
+        box = self._log.scene[st.target].world_aabb(st.pose)
         delta = np.asarray(new_pose, dtype=float) @ np.linalg.inv(st.pose)
-        t_hat, axis, angle, euler = action_for_delta(delta, self.axis_length, (box[0] + box[1]) / 2.0,
-                                                     euler=self.config.euler)
+        t_hat, axis, angle, euler = action_for_delta(delta, self._chain.axis_length(), (box[0] + box[1]) / 2.0,
+                                                     euler=self._log.state.config.euler)
         translation = tuple(float(x) for x in t_hat)
         if euler is not None:
             return build("proposer_euler", translation=translation, rotation=euler, reasoning=reasoning)
@@ -255,15 +242,36 @@ class StepRunner:
         pending = self.pending()
         if pending is not None and pending.waits_for_person and pending.kind == kind:
             return [self.step(answer=answer, by=by)]
-        head = self.steps[self.head] if self.head is not None else None
+        log = self._log.state
+        head = log.steps[log.head] if log.head is not None else None
         if head is None or head.kind != kind:
             who = "the proposer answers" if kind == "propose" else "the evaluator answers"
             raise VlmposeError(f"there is no {kind} answer to override now; step until {who}")
-        self.override(answer, by=by)
+        self._commands.override(answer, by=by)
         nxt = self.pending()
         if kind == "propose" and nxt is not None and nxt.kind == "apply":
             return [self.step()]
         return []
+
+    @locked
+    def continue_run(self) -> str | None:
+        """Make an ended run go on, as Step does: the loop's one policy for it. Returns what it did, or None.
+
+        After a failed step, that step runs again on a new branch (with the models in use now);
+        after a stop (Stop, Ctrl-C, a closed viewer), the branch resumes. A run that ended by
+        itself (faithful, or out of iterations) stays ended: :meth:`step` then says so.
+        """
+        if self._flights.running or self.pending() is not None:
+            return None
+        chain = self._chain.chain()
+        if chain and chain[-1].error is not None:
+            failed = chain[-1]
+            self._commands.rewind(failed.index)
+            return (f"step #{failed.index} failed before; it runs again on a new branch with the current "
+                    "model settings")
+        if self._commands.resume():
+            return "the stopped run continues from its last step"
+        return None
 
     def stream(self) -> Iterator[StepRecord]:
         """Run steps until the end (or a step that waits for a person), yielding each record."""
@@ -288,9 +296,10 @@ class StepRunner:
     def step_images(self, record: StepRecord) -> list[np.ndarray]:
         """(H, W, 3) uint8 images a recorded step showed the model, read back from the session (decoded side
         by side: PNG decoding lets go of the GIL, so ten views of 1024 px take half the time on two cores)."""
-        if self.session is None:
+        session = self._log.session
+        if session is None:
             raise VlmposeError("this engine has no session folder, so recorded images are not kept")
-        return list(_IMAGE_READERS.map(self.session.read_image, record.image_files))
+        return list(_IMAGE_READERS.map(session.read_image, record.image_files))
 
 
 def _attempts_json(attempts, render_seconds: float) -> list[dict[str, Any]]:

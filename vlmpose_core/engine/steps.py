@@ -144,6 +144,46 @@ class InFlight:
         return box["value"]
 
 
+class Flights:
+    """The step in flight of one engine (at most one): what a stop request from any thread abandons."""
+
+    def __init__(self) -> None:
+        self.current: InFlight | None = None
+        self._lock = threading.Lock()
+
+    def start(self) -> InFlight:
+        """A new step in flight; VlmposeError while another one runs."""
+        flight = InFlight()
+        with self._lock:
+            if self.current is not None:
+                raise VlmposeError("a step is already running; wait for it or stop it")
+            self.current = flight
+        return flight
+
+    def end(self, flight: InFlight) -> bool:
+        """``flight`` is no longer in flight (a stop request then finds none); whether it was abandoned."""
+        with self._lock:
+            if self.current is flight:
+                self.current = None
+            return flight.abandoned
+
+    def request_stop(self, reason: str) -> bool:
+        """Abandon the step in flight now (any thread); False if none runs."""
+        with self._lock:
+            if self.current is None:
+                return False
+            self.current.abandon(reason)
+            return True
+
+    @property
+    def running(self) -> bool:
+        return self.current is not None
+
+    def refuse_while_running(self) -> None:
+        if self.current is not None:
+            raise VlmposeError("a step is running; wait for it to finish or stop it first")
+
+
 def _quietly(end: Callable[[], None]) -> None:
     try:
         end()
