@@ -9,7 +9,7 @@ step in flight (:class:`~vlmpose_core.engine.steps.Flights`).
 from __future__ import annotations
 
 import re
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, cast
 
 from vlmpose_core.engine import events as ev
 from vlmpose_core.engine.agent import Agent, agent_name
@@ -22,7 +22,7 @@ from vlmpose_core.engine.roles import Roles
 from vlmpose_core.engine.session_header import agent_options_for_disk
 from vlmpose_core.engine.steps import Flights, locked
 from vlmpose_core.engine.steps import to_answer as _to_answer
-from vlmpose_core.engine.vocab import ROLES
+from vlmpose_core.engine.vocab import ROLES, Role
 from vlmpose_core.errors import VlmposeError
 
 
@@ -45,10 +45,9 @@ class EngineCommands:
         ``options`` are merged into the role's options; an option given as None is removed (e.g. an
         API base cleared in the viewer).
         """
-        roles = ROLES if role == "all" else (role,)
-        for r in roles:
-            if r not in ROLES:
-                raise VlmposeError(f"unknown role '{role}'; roles are: {', '.join(ROLES)}, all")
+        if role != "all" and role not in ROLES:
+            raise VlmposeError(f"unknown role '{role}'; roles are: {', '.join(ROLES)}, all")
+        roles: tuple[Role, ...] = ROLES if role == "all" else (cast(Role, role),)
         for r in roles:
             if isinstance(agent, str):
                 name, merged = agent, {**self._roles.options(r), **options}

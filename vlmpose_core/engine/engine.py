@@ -117,7 +117,8 @@ class Engine:
             options = dict(spec.get("options") or {})
             specs[role] = ModelSpec(model=name, options=agent_options_for_disk(options))
             runtime_options[role] = options
-        given_target, given_related = None, []
+        given_target: str | None = None
+        given_related: list[str] = []
         if target is not None:
             given_target = scene.check_names([target])[0]
             if scene[target].scenery:
@@ -276,7 +277,8 @@ class Engine:
         from vlmpose_core.engine.session import Session
 
         options = dict(agent_options or {})
-        models = {role: {"model": (role_models or {}).get(role, model), "options": options} for role in ROLES}
+        models: dict[str, dict[str, Any]] = {role: {"model": (role_models or {}).get(role, model), "options": options}
+                                             for role in ROLES}
         prompts = PromptSet(directory=prompt_dir)
         renamed = {obj.loaded_name: obj.name for obj in scene.objects  # e.g. by the viewer before a Reset
                    if obj.loaded_name is not None and obj.loaded_name != obj.name} if session_dir is not None else {}
@@ -333,8 +335,8 @@ class Engine:
                      config=LoopConfig.from_json(head["config"]), target=originals.get(target, target),
                      related=[originals.get(n, n) for n in head.get("related") or []], session=None,
                      prompts=PromptSet(directory=prompt_dir), agent_factory=agent_factory)
-        for event in legacy:
-            engine._apply(event)
+        for rename in legacy:
+            engine._apply(rename)
         reach = pose_reach(scene)
         for line, data in session.numbered_events():
             try:

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Annotated, Any, Literal, Mapping, Union
+from typing import Annotated, Any, Callable, Literal, Mapping, Union
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_serializer, model_validator
 
@@ -287,7 +287,8 @@ def apply_event(state: LogState, event: _Event) -> LogState:
     try:
         return _HANDLERS[type(event)](state, event)
     except (KeyError, IndexError, ValueError, TypeError) as exc:  # e.g. an override naming a label never drawn
-        raise EventError(f"a '{event.event}' event does not fit the session ({type(exc).__name__}: {exc})") from None
+        name = getattr(event, "event", type(event).__name__)
+        raise EventError(f"a '{name}' event does not fit the session ({type(exc).__name__}: {exc})") from None
 
 
 _replace = dataclasses.replace
@@ -391,10 +392,11 @@ def _note(state: LogState, ev: NoteEvent) -> LogState:
     return _replace(state, notes=[*state.notes, ev])
 
 
-_HANDLERS = {StepEvent: _step, OverrideEvent: _override, BranchEvent: _branch, CheckoutEvent: _checkout,
-             StopEvent: _stop, ResumeEvent: _resume, AbandonedEvent: _abandoned, SetAgentEvent: _set_agent,
-             SetTemplateEvent: _set_template, StepTemplatesEvent: _step_templates, ConfigEvent: _config,
-             RenameEvent: _rename, TemplateTextEvent: _template_text, NoteEvent: _note}
+_HANDLERS: dict[type, Callable[[LogState, Any], LogState]] = {
+    StepEvent: _step, OverrideEvent: _override, BranchEvent: _branch, CheckoutEvent: _checkout, StopEvent: _stop,
+    ResumeEvent: _resume, AbandonedEvent: _abandoned, SetAgentEvent: _set_agent, SetTemplateEvent: _set_template,
+    StepTemplatesEvent: _step_templates, ConfigEvent: _config, RenameEvent: _rename,
+    TemplateTextEvent: _template_text, NoteEvent: _note}
 
 
 def legacy_rename_events(renames: Mapping[str, str]) -> list[RenameEvent]:

@@ -8,15 +8,16 @@ camera, the proposer's supporting view with the axis overlay) and fills the prom
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from typing import Any, Mapping, cast
 
 import numpy as np
 
-from vlmpose_core.engine.agent import WorldState
+from vlmpose_core.engine.agent import MemoryTurn, WorldState
+from vlmpose_core.engine.answers import Evaluation
 from vlmpose_core.engine.chain import Chain, ChainSummary
 from vlmpose_core.engine.log import EngineLog
 from vlmpose_core.engine.steps import PendingStep
-from vlmpose_core.engine.vocab import STEP_ROLE
+from vlmpose_core.engine.vocab import STEP_ROLE, StepKind
 
 
 def prompts_with(prompts, templates: Mapping[str, str]):
@@ -55,7 +56,7 @@ class StepInputs:
             self._renderer.close()
             self._renderer = None
 
-    def prepare(self, st: ChainSummary, kind: str, iteration: int) -> PendingStep:
+    def prepare(self, st: ChainSummary, kind: StepKind, iteration: int) -> PendingStep:
         """The step ``kind`` (iteration ``iteration``) after the chain ``st``, its inputs made."""
         from vlmpose_core.engine.prompts import build_request, image_captions, prompt_texts
 
@@ -63,10 +64,11 @@ class StepInputs:
         role = STEP_ROLE[kind]
         templates = dict(log.step_templates.get(log.position) or {})
         prompts = prompts_with(log.prompts, templates)
-        common = dict(index=len(log.steps), kind=kind, iteration=iteration, branch=log.branch, role=role,
-                      pose_before=st.pose, templates=templates)
-        if kind == "apply":
+        common: dict[str, Any] = dict(index=len(log.steps), kind=kind, iteration=iteration, branch=log.branch,
+                                      role=role, pose_before=st.pose, templates=templates)
+        if kind == "apply" or role is None:
             return PendingStep(model=None, request=None, action=st.chain[-1].answer, **common)
+        target = cast(str, st.target)  # known from evaluate on
         poses = self._chain.poses()
         paper = self.config.preset == "paper"
         labels: dict[int, str] = {}
@@ -83,7 +85,7 @@ class StepInputs:
             images = [rgb]
             labels = {int(k): v for k, v in labels.items()}
         elif kind == "evaluate":
-            focus = [st.target, *st.related]
+            focus = [target, *st.related]
             if self.config.multiview:
                 cameras = self._orbit(focus, poses)
             elif st.selection_camera is not None:
@@ -94,33 +96,33 @@ class StepInputs:
                 cameras = [*cameras, self._top(focus, poses)]
             captions = None if paper else image_captions(kind, cameras, self.frame)
             images = self._render(cameras, poses, axes=self.config.axes and self.config.evaluator_axes,
-                                  target=st.target, captions=captions)
+                                  target=target, captions=captions)
         elif paper:  # propose, as the paper preset shows it: the supporting view alone
             ev = st.chain[-1]
-            number = ev.answer.image_number
+            number = cast(Evaluation, ev.answer).image_number
             cameras = [self._camera(ev.cameras[number - 1])]
             if self.config.axes:  # the arrows and their letters are what it measures with: all inside
-                cameras = [self._framing_arrows(cameras[0], st.target, poses)]
+                cameras = [self._framing_arrows(cameras[0], target, poses)]
             # drawn with the evaluator's number, so the image and the prompt's "its view N" agree
-            images = self._render(cameras, poses, axes=self.config.axes, target=st.target, first_number=number)
+            images = self._render(cameras, poses, axes=self.config.axes, target=target, first_number=number)
         else:  # propose: the supporting view under the evaluator's caption, then a close-up of the arrows
             from vlmpose_core.render.overlay import camera_side
 
             ev = st.chain[-1]
-            number = ev.answer.image_number
+            number = cast(Evaluation, ev.answer).image_number
             seen = self._camera(ev.cameras[number - 1])
-            whole = self._framing_arrows(seen, st.target, poses) if self.config.axes else seen
-            cameras = [whole, self._close_up(seen, st.target, poses, image_captions(kind, [seen, seen], self.frame,
+            whole = self._framing_arrows(seen, target, poses) if self.config.axes else seen
+            cameras = [whole, self._close_up(seen, target, poses, image_captions(kind, [seen, seen], self.frame,
                                                                                      st.chain)[1])]
             top = self._camera(ev.cameras[-1])  # the evaluator's top-down view, its last, goes along too
             if self.config.top_view and number != len(ev.cameras) and camera_side(top, self.frame) == "top":
                 cameras.append(top)
             captions = image_captions(kind, cameras, self.frame, st.chain)
-            images = self._render(cameras, poses, axes=self.config.axes, target=st.target, captions=captions)
+            images = self._render(cameras, poses, axes=self.config.axes, target=target, captions=captions)
         state = WorldState(scene=self.scene, frame=self.frame, instruction=self.instruction, poses=poses,
                            target=st.target, related=tuple(st.related), axis_length=self._chain.axis_length(),
                            cameras=tuple(cameras), labels=labels, iteration=iteration)
-        memory = ()
+        memory: tuple[MemoryTurn, ...] = ()
         if self.config.memory:  # the proposer gets the current evaluation in its own message, not as memory
             from vlmpose_core.engine.prompts import memory_turns
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -94,7 +94,7 @@ class EngineResults:
         proposed action; apply: after the applied one); ``rec`` itself for other steps."""
         if rec.kind not in ("evaluate", "propose", "apply") or rec.target is None or rec.pose_before is None:
             return rec
-        after = None
+        after: Any = None
         if rec.kind == "apply":
             after = rec.pose_after
         elif isinstance(rec.answer, (Proposal, EulerProposal)):

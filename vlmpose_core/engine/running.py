@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any, Callable, Iterator, Mapping
+from typing import Any, Callable, Iterator, Mapping, cast
 
 import numpy as np
 
@@ -107,12 +107,12 @@ class StepRunner:
                 prompt_versions=dict(pending.prompt_versions), target=st.target, related=list(st.related))
             agent = None
             if pending.kind == "apply":
-                action = pending.action
+                action = cast("Proposal | EulerProposal", pending.action)  # the proposer's answer
                 if answer is not None:
                     kind = answer_kind("proposer", euler=self._log.state.config.euler)
-                    given = _to_answer(kind, answer, AnswerLimits())
-                    fields["override"] = Override(by=by, answer=given, replaced=action)
-                    action = given
+                    instead = cast("Proposal | EulerProposal", _to_answer(kind, answer, AnswerLimits()))
+                    fields["override"] = Override(by=by, answer=instead, replaced=action)
+                    action = instead
                 fields["answer"] = action
                 fields["pose_after"] = _mat(self._chain.pose_after(st.target, st.pose, action))
             else:
@@ -195,6 +195,7 @@ class StepRunner:
     def _inputs_of(self, pending: PendingStep) -> dict[str, Any]:
         """The record fields of a step's inputs (prompt texts, memory, cameras, labels), its images written."""
         req = pending.request
+        assert req is not None, "an apply step has no inputs"
         stem = f"step{pending.index:04d}"
         session = self._log.session
         if session is not None:  # a step abandoned at this index keeps its images: take a fresh stem
@@ -227,8 +228,10 @@ class StepRunner:
                                                      euler=self._log.state.config.euler)
         translation = tuple(float(x) for x in t_hat)
         if euler is not None:
-            return build("proposer_euler", translation=translation, rotation=euler, reasoning=reasoning)
-        return build("proposer", translation=translation, dominant_rotation_axis=axis, angle=angle, reasoning=reasoning)
+            return cast(EulerProposal, build("proposer_euler", translation=translation, rotation=euler,
+                                             reasoning=reasoning))
+        return cast(Proposal, build("proposer", translation=translation, dominant_rotation_axis=axis, angle=angle,
+                                    reasoning=reasoning))
 
 
     def answer_as_person(self, answer: AnyAnswer | Mapping[str, Any] | str, *, kind: str,
