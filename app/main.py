@@ -19,10 +19,9 @@ DEFAULT_INSTRUCTIONS = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from vlmpose_core.cli.commands.loop_options import add_model_arguments, add_preset_argument
+    from vlmpose_core.cli.commands.loop_options import add_config_arguments, add_model_arguments
     from vlmpose_core.cli.scene_args import add_scene_arguments
-    from vlmpose_core.cli.values import Parser, loop_setting, path_value, whole_number
-    from vlmpose_core.engine.records import LoopConfig
+    from vlmpose_core.cli.values import Parser, path_value, whole_number
 
     parser = Parser(
         prog="vlmpose-viewer",
@@ -43,10 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "aligned by iteration, both runs' poses and distances (the Compare tab)")
     parser.add_argument("--step", type=whole_number(0), default=None, metavar="N",
                         help="with --session: open the timeline at step N (the #N the timeline shows)")
-    parser.add_argument("--max-iterations", type=loop_setting("max_iterations"), default=LoopConfig.max_iterations)
-    parser.add_argument("--views", type=loop_setting("views"), default=LoopConfig.views)
-    parser.add_argument("--size", type=loop_setting("size"), default=LoopConfig.size)
-    add_preset_argument(parser)
+    add_config_arguments(parser, ("max_iterations", "views", "size", "preset", "top_view"))
     parser.add_argument("--verbose", action="store_true", help="print viser's connection log")
     parser.add_argument("--export-recording", metavar="OUT_DIR", default=None, type=path_value,
                         help="with --session: write the session as a static folder a browser plays without "
@@ -169,8 +165,7 @@ def _export_recording(args: argparse.Namespace) -> int:
 def _build_app(args: argparse.Namespace):
     from vlmpose_core.errors import VlmposeError
     from vlmpose_core.cli.scene_args import scene_args_of, scene_from_args
-    from vlmpose_core.cli.commands.loop_options import agent_options
-    from vlmpose_core.engine.records import LoopConfig
+    from vlmpose_core.cli.commands.loop_options import agent_options, loop_config_of
 
     from . import engine_ops
 
@@ -195,8 +190,7 @@ def _build_app(args: argparse.Namespace):
         raise VlmposeError("no instruction given; pass --instruction TEXT, e.g. --instruction "
                            "\"put the mug to the left of the plate\"")
     _check_port_free(args.host, args.port)
-    config = LoopConfig(views=args.views, size=args.size, max_iterations=args.max_iterations, preset=args.preset,
-                        top_view=args.top_view)
+    config = loop_config_of(args)
     model, note = choose_model(args.model)
     engine_ops.check_model_name(model)  # a name litellm cannot route: one line now, not at the first Step
     options = agent_options(args)  # e.g. a key given as --model or --api-key-env: one line, never repeated

@@ -28,7 +28,7 @@ def test_round_trip_reopens_the_same_state(kitchen_scene, tmp_path):
                                     session_dir=tmp_path / "s")
     result = engine.run()
     header = json.loads((tmp_path / "s" / "session.json").read_text())
-    assert header["version"] == SESSION_VERSION == 2
+    assert header["version"] == SESSION_VERSION == 3
     reopened = Engine.open(tmp_path / "s", scene=kitchen_scene, agents={r: agent for r in ROLES})
     assert [r.to_json() for r in reopened.steps] == [r.to_json() for r in engine.steps]
     np.testing.assert_allclose(reopened.pose, result.final_pose)

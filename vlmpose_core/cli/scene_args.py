@@ -1,60 +1,72 @@
-"""The command line's scene options: ``--scene PATH`` / ``--rgbd DIR`` and how to load them.
+"""The command line's scene options: ``--scene PATH`` / ``--rgbd DIR`` ..., made from the scene spec.
 
-:func:`add_scene_arguments` adds the options to a parser, :func:`scene_args_of` records their
-values (to store in a session), and :func:`scene_from_args` loads the scene they name through
-:func:`vlmpose_core.scene.io.load_scene_from_args`, which also reopens a recorded session's scene.
+:func:`add_scene_arguments` adds one option per field of
+:class:`~vlmpose_core.scene.spec.SceneSpec` (its help and metavar, the flag :func:`flag_of` the
+field), :func:`scene_spec_of` reads them back as a SceneSpec (to store in a session), and
+:func:`scene_from_args` loads the scene they name.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
-from typing import TYPE_CHECKING
+import dataclasses
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:  # the scene modules import numpy; --help needs neither
+    from vlmpose_core.scene.spec import SceneSpec
     from vlmpose_core.scene.model import Scene
 
 
+def _argument(spec_field: dataclasses.Field) -> dict[str, Any]:
+    """argparse keywords of one SceneSpec field (a path, a switch, a positive number, repeated KEY=VALUE)."""
+    from vlmpose_core.cli.values import path_value, positive_number
+
+    meta, kind = spec_field.metadata, spec_field.type
+    words: dict[str, Any] = {"dest": spec_field.name, "help": meta["help"]}
+    if kind == "bool":
+        return {**words, "action": "store_true"}
+    words["metavar"] = meta["metavar"]
+    if kind.startswith("dict"):
+        return {**words, "action": "append", "default": []}  # KEY=VALUE texts, read by scene_spec_of
+    words["default"] = spec_field.default
+    if meta["path"]:
+        return {**words, "type": path_value}
+    if kind.startswith("float"):
+        return {**words, "type": positive_number()}
+    return words
+
+
 def add_scene_arguments(parser, *, required: bool = False) -> None:
-    """Add ``--scene PATH``, ``--rgbd DIR``, ``--up``, ``--front``, ``--split`` to an argparse parser.
+    """Add ``--scene PATH``, ``--rgbd DIR``, ``--up``, ``--front``, ``--split``, ``--depth-scale``,
+    ``--rgbd-option`` (one per SceneSpec field) to an argparse parser.
 
     required : say in the help that one of ``--scene``/``--rgbd`` must be given;
         :func:`scene_from_args` refuses a missing scene either way (one clear line).
     """
-    from vlmpose_core.cli.values import path_value, positive_number
+    from vlmpose_core.cli.fields import flag_of
+    from vlmpose_core.scene.spec import SceneSpec
 
     group = parser.add_argument_group("scene (one of --scene PATH or --rgbd DIR is required)" if required else "scene")
-    group.add_argument("--scene", metavar="PATH", default=None, type=path_value,
-                       help="scene file or folder: .glb/.gltf, .obj/.ply, a folder of .obj (+manifest.json), "
-                            "or an Open6DOR task folder")
-    group.add_argument("--rgbd", metavar="DIR", default=None, type=path_value, help="RGB-D capture folder (lifted to point clouds)")
-    group.add_argument("--up", metavar="AXIS", default=None, help="world up axis, e.g. +y (glTF/OBJ default) or +z")
-    group.add_argument("--front", metavar="AXIS", default=None, help="world front axis (toward the default viewer)")
-    group.add_argument("--split", action="store_true", help="one object per connected component of each mesh (e.g. a single scanned scene)")
-    group.add_argument("--depth-scale", type=positive_number(), default=None, metavar="N",
-                       help="RGB-D: depth.png units per metre (default 1000 = millimetres)")
-    group.add_argument("--rgbd-option", action="append", default=[], metavar="KEY=VALUE",
-                       help="RGB-D segmentation setting, e.g. dbscan_eps=0.02 or outlier=radius (repeatable; "
-                            "see vlmpose_core.scene.rgbd.SegmentOptions)")
+    for spec_field in dataclasses.fields(SceneSpec):
+        group.add_argument(flag_of(spec_field.name), **_argument(spec_field))
+
+
+def scene_spec_of(args) -> SceneSpec:
+    """The :class:`SceneSpec` of parsed ``args`` (an option not in ``args`` takes the field's default)."""
+    from vlmpose_core.scene.spec import SceneSpec, rgbd_option_pairs
+
+    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(SceneSpec) if hasattr(args, f.name)}
+    if isinstance(values.get("rgbd_options"), list):  # --rgbd-option KEY=VALUE ... (a bad one: one line)
+        values["rgbd_options"] = rgbd_option_pairs(values["rgbd_options"])
+    return SceneSpec(**values)
 
 
 def scene_args_of(args) -> dict:
-    """Every :func:`add_scene_arguments` value of parsed ``args`` (paths absolute), to record in a
-    session so the scene can be loaded again exactly (:func:`vlmpose_core.scene.io.load_scene_from_args`)."""
-    import argparse
-
-    probe = argparse.ArgumentParser(add_help=False)
-    add_scene_arguments(probe)
-    out = {}
-    for name, default in vars(probe.parse_args([])).items():  # every scene option with its default
-        value = getattr(args, name, default)
-        if name in ("scene", "rgbd") and value:
-            value = str(Path(value).expanduser().resolve())
-        out[name] = value
-    return out
+    """The scene spec of parsed ``args`` as a session records it (field names, paths absolute)."""
+    return scene_spec_of(args).to_json()
 
 
 def scene_from_args(args) -> Scene:
     """The scene named by ``--scene`` / ``--rgbd`` of parsed ``args`` (see :func:`add_scene_arguments`)."""
-    from vlmpose_core.scene.io import load_scene_from_args
+    from vlmpose_core.scene.io import load_scene_from_spec
 
-    return load_scene_from_args(vars(args))
+    return load_scene_from_spec(scene_spec_of(args))

@@ -4,7 +4,7 @@ schema of each option, and the parser whose error line never repeats a key.
 A value that does not fit is refused by argparse as one line (``vlmpose run: error: argument
 --timeout: ...``, exit code 2) before anything runs. The bounds live with what they bound: the
 agent's call settings in :mod:`vlmpose_core.agents.call_options`, the loop settings in
-:class:`vlmpose_core.engine.records.LoopConfig` (imported only when such an option is given, so
+:class:`vlmpose_core.engine.config.LoopConfig` (imported only when such an option is given, so
 ``--help`` stays fast); this module only converts the text and turns their VlmposeError into
 argparse's error.
 """
@@ -86,7 +86,7 @@ def loop_setting(field: str, convert: Callable[[str], Any] = int) -> Callable[[s
     a float must be finite."""
 
     def check(value: Any) -> Any:
-        from vlmpose_core.engine.records import LoopConfig
+        from vlmpose_core.engine.config import LoopConfig
 
         LoopConfig.from_json({field: value})
         return value

@@ -53,7 +53,7 @@ from vlmpose_core.engine.inputs import StepInputs
 from vlmpose_core.engine.records import LoopConfig, StepRecord, pose_reach
 from vlmpose_core.engine.results import EngineResults
 from vlmpose_core.engine.running import StepRunner
-from vlmpose_core.engine.session_header import agent_options_for_disk, jsonable_scene_args, routing_not_given
+from vlmpose_core.engine.session_header import agent_options_for_disk, routing_not_given, scene_spec_json
 from vlmpose_core.engine.session_scene import check_session_scene, load_session_scene, scene_reference
 from vlmpose_core.engine.steps import InFlight, PendingStep, locked
 from vlmpose_core.engine.vocab import ROLES
@@ -230,7 +230,7 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
 
         model : model name for every role; ``role_models`` overrides per role.
         agent_options : passed to the agent factory (api_base, api_key_env, timeout, ...).
-        scene_args : how to load the scene again (``scene.io.load_scene_from_args`` keys), for reopening.
+        scene_args : how to load the scene again (a ``SceneSpec``'s fields), for reopening.
         """
         from vlmpose_core.engine.prompts import PromptSet
         from vlmpose_core.engine.session import Session
@@ -322,7 +322,7 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         source = None if self.scene.source is None else str(Path(self.scene.source).resolve())
         loaded = {obj.name: obj.loaded_name or obj.name for obj in self.scene.objects}
         return {"instruction": self.instruction, "frame": self.frame.to_json(), "scene_path": source,
-                "scene": {"source": source, "args": jsonable_scene_args(scene_args), "objects": list(loaded.values()),
+                "scene": {"source": source, "spec": scene_spec_json(scene_args), "objects": list(loaded.values()),
                           "ref": scene_reference(self.scene.source, scene_args, root)},
                 "config": self.config.to_json(), "target": self.given_target,  # loaded names until the renames
                 "related": self.given_related,

@@ -1,4 +1,5 @@
-"""The engine's records: loop settings, one finished step, and how a run ended.
+"""The engine's records: loop settings (:mod:`~vlmpose_core.engine.config`, re-exported), one finished step, and
+how a run ended.
 
 These are what sessions store (``session.json``'s ``config``, ``steps.jsonl``'s ``step``
 events) and what ``result.json`` is written from; loading validates types, so a damaged file
@@ -14,8 +15,9 @@ from dataclasses import dataclass, field
 from typing import Any, Literal, Mapping
 
 import numpy as np
-from pydantic import TypeAdapter, ValidationError
 
+from vlmpose_core.engine.config import (LOOP_BOUNDS, RECORDED_BEFORE, LoopConfig,  # noqa: F401  (re-exported)
+                                        check_loop_bound, validated)
 from vlmpose_core.engine.answers import AnyAnswer, Evaluation, TargetSelection, from_wire, kind_of, recorded_kind, to_wire
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.truth.state import SceneTruth
@@ -28,40 +30,9 @@ the other four are terminal and match ``result.json``'s ``status``."""
 Failure = Literal["false_yes", "false_no", "regress", "oscillation", "iteration_limit", "error"]
 """Why a run did not end faithful and true (``result.json``'s ``failure``; docs/contracts.md)."""
 
-_ADAPTERS: dict[type, TypeAdapter] = {}
-
-
 def _amount(value: Any) -> bool:
     """Whether ``value`` can be summed as a token count, a cost or seconds: a finite number >= 0."""
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value >= 0
-
-
-def _validated(cls: type, data: dict[str, Any], what: str):
-    adapter = _ADAPTERS.get(cls) or _ADAPTERS.setdefault(cls, TypeAdapter(cls))
-    try:
-        return adapter.validate_python(data)
-    except ValidationError as exc:
-        problems = "; ".join(f"{'.'.join(str(p) for p in err['loc']) or what}: "
-                             f"{err['msg'].removeprefix('Value error, ')} (got {str(err.get('input'))[:40]!r})"
-                             for err in exc.errors()[:3])
-        raise VlmposeError(f"the {what} is malformed: {problems}") from None
-
-
-RECORDED_BEFORE = {"preset": "paper"}
-"""LoopConfig fields that settings recorded before the field existed take (instead of the field's default)."""
-
-
-LOOP_BOUNDS: dict[str, tuple[int, int]] = {"views": (1, 360), "size": (32, 4096), "max_iterations": (0, 100)}
-"""Allowed (lowest, highest) of the numeric loop settings: the one definition the command line's
-flags, a session header's ``config`` and the viewer's fields all use."""
-
-
-def check_loop_bound(name: str, value: Any) -> None:
-    """Refuse (one line) a value of ``views``, ``size`` or ``max_iterations`` outside :data:`LOOP_BOUNDS`."""
-    low, high = LOOP_BOUNDS[name]
-    if not low <= int(value) <= high:
-        unit = " pixels" if name == "size" else ""
-        raise VlmposeError(f"`{name}` must be between {low} and {high}{unit}, got {value}")
 
 
 POSE_REACH_SCENES = 1000.0
@@ -74,58 +45,6 @@ def pose_reach(scene) -> float:
     box = np.asarray(scene.aabb(), dtype=float)
     size = float(np.ptp(box, axis=0).max()) if np.isfinite(box).all() else 1.0
     return float(np.abs(box).max() if np.isfinite(box).all() else 0.0) + POSE_REACH_SCENES * max(size, 1e-3)
-
-
-@dataclass
-class LoopConfig:
-    """Everything that shapes a run besides scene, instruction and models.
-
-    views : K, number of views per evaluation (and for view choice).
-    size : square image size in pixels.
-    elevation_deg : camera elevation above the horizontal plane of the world frame.
-    max_iterations : maximum proposer actions (paper: 5).
-    multiview, axes, euler, memory : the four ablation switches (True = paper default).
-    evaluator_axes : also draw the axis overlay on the evaluator's views (paper: optional).
-    final_check : evaluate once more after the last allowed action (off: paper call counts).
-    preset : what the model is shown (``vocab.PRESETS``); settings recorded without it are ``paper``.
-    top_view : one more evaluator image looking straight down (``default`` preset only), also given to
-        the proposer.
-    """
-
-    views: int = 10
-    size: int = 1024
-    elevation_deg: float = 20.0
-    max_iterations: int = 5
-    multiview: bool = True
-    axes: bool = True
-    euler: bool = False
-    memory: bool = True
-    evaluator_axes: bool = False
-    final_check: bool = False
-    preset: Preset = "default"
-    top_view: bool = False
-
-    def __post_init__(self) -> None:
-        for name in LOOP_BOUNDS:
-            check_loop_bound(name, getattr(self, name))
-        if not math.isfinite(float(self.elevation_deg)) or abs(float(self.elevation_deg)) > 90:
-            raise VlmposeError(f"the camera elevation must be a finite angle within ±90 degrees, got {self.elevation_deg}")
-        if self.preset not in PRESETS:
-            raise VlmposeError(f"`preset` must be one of {', '.join(PRESETS)}, got {self.preset!r}")
-        if self.top_view and self.preset == "paper":
-            raise VlmposeError("`top_view` is a view of the default preset; drop `preset` paper to use it")
-
-    def to_json(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_json(cls, data: Mapping[str, Any]) -> "LoopConfig":
-        """From a session header's ``config`` (unknown keys ignored; wrong types: VlmposeError naming them)."""
-        if not isinstance(data, Mapping):
-            raise VlmposeError(f"the loop settings must be a JSON object, got {type(data).__name__}")
-        names = {f.name for f in dataclasses.fields(cls)}
-        known = {**RECORDED_BEFORE, **{k: v for k, v in data.items() if k in names}}
-        return _validated(cls, known, "loop settings")
 
 
 def _check_image_name(name: str) -> None:
@@ -266,7 +185,7 @@ class StepRecord:
                 kwargs["override"] = Override.from_json(kind, kwargs["override"])
         except (VlmposeError, KeyError, TypeError, ValueError, AttributeError) as exc:
             raise VlmposeError(f"the step record's answer is malformed ({str(exc).splitlines()[0][:160]})") from None
-        record = _validated(cls, kwargs, "step record")
+        record = validated(cls, kwargs, "step record")
         for name in record.image_files:
             _check_image_name(name)
         for attempt in record.attempts:

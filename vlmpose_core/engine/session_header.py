@@ -6,20 +6,24 @@ the field; :func:`clean_header` is what every header write goes through.
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any, Callable, Collection, Mapping
 
 from pydantic import BaseModel, ConfigDict, ValidationError
 
-from vlmpose_core.engine.records import RECORDED_BEFORE, LoopConfig
+from vlmpose_core.engine.config import RECORDED_BEFORE, LoopConfig
 from vlmpose_core.engine.session_files import MAX_HEADER_BYTES, json_value, read_limited
 from vlmpose_core.engine.vocab import ROLES
 from vlmpose_core.errors import VlmposeError
+from vlmpose_core.scene.spec import SceneSpec
 from vlmpose_core.secrets import looks_like_key, redact, redact_deep
 
-SESSION_VERSION = 2
-READABLE_VERSIONS = (1, 2)
-"""Version 2 adds the ``rename`` event (version 1 kept renames in the header); both are read."""
+SESSION_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
+"""Version 2 adds the ``rename`` event (version 1 kept renames in the header); version 3 records the scene by
+the fields of its :class:`~vlmpose_core.scene.spec.SceneSpec` (``scene.spec``; versions 1 and 2 kept the
+command line's option names in ``scene.args``). All three are read."""
 HEADER_FILE = "session.json"
 SECRET_OPTION_WORDS = ("api_key", "authorization", "header", "token", "secret", "password")
 """Agent options whose name contains one of these are never written (api_key_env is allowed)."""
@@ -108,6 +112,19 @@ def clean_header(header: Mapping[str, Any]) -> dict[str, Any]:
     return redact_deep(out)
 
 
+def scene_spec_json(args: Mapping[str, Any] | None) -> dict[str, Any]:
+    """A header's ``scene.spec``: the :class:`SceneSpec` fields of ``args`` (a spec's fields, or a version 1/2
+    ``scene.args``), paths absolute; ``{}`` when the scene was not named by a spec (made in memory)."""
+    return SceneSpec.from_json(jsonable_scene_args(args)).to_json() if args else {}
+
+
+def recorded_scene_spec(info: Mapping[str, Any]) -> dict[str, Any]:
+    """The spec a header's ``scene`` records, by field (a version 1/2 header's ``args`` read as one), as it is
+    on disk (paths not looked up); ``{}`` when none is recorded."""
+    data = info.get("spec") if "spec" in info else info.get("args")
+    return dataclasses.asdict(SceneSpec.from_json(data)) if data else {}
+
+
 def jsonable_scene_args(args: Mapping[str, Any] | None) -> dict[str, Any]:
     """Scene-loading arguments (``scene.io.load_scene_from_args`` keys) as JSON values; paths made absolute."""
     out: dict[str, Any] = {}
@@ -130,11 +147,12 @@ class RoleModel(BaseModel):
 
 
 class SceneInfo(BaseModel):
-    """How the scene is loaded again: ``source`` path, scene ``args``, object names, ``ref`` (portable)."""
+    """How the scene is loaded again: ``source`` path, its ``spec`` (SceneSpec fields; versions 1 and 2:
+    ``args``), object names, ``ref`` (portable)."""
 
     model_config = ConfigDict(extra="allow")
     source: str | None = None
-    args: dict[str, Any] = {}
+    spec: dict[str, Any] = {}
     objects: list[str] | None = None
     ref: dict[str, Any] = {}
 
@@ -177,6 +195,12 @@ def read_header(path: Path) -> dict[str, Any]:
                            f"{', '.join(map(str, READABLE_VERSIONS))} (a newer vlmpose wrote it? upgrade)")
     if isinstance(header.get("config"), dict):
         header = {**header, "config": {**RECORDED_BEFORE, **header["config"]}}
+    if isinstance(header.get("scene"), dict):  # versions 1 and 2: the spec under the options' names
+        try:
+            spec = recorded_scene_spec(header["scene"])
+        except VlmposeError as exc:
+            raise VlmposeError(f"{path} is damaged (scene: {exc}); {damaged}") from None
+        header = {**header, "scene": {**{k: v for k, v in header["scene"].items() if k != "args"}, "spec": spec}}
     try:
         checked = SessionHeader.model_validate(header)
     except ValidationError as exc:

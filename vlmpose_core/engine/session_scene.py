@@ -20,6 +20,7 @@ from typing import Any, Mapping
 
 from vlmpose_core.engine.session import Session
 from vlmpose_core.engine.session_files import SessionFileError, check_regular, confined, inside_folder
+from vlmpose_core.engine.session_header import recorded_scene_spec
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.scene.io.gltf import gltf_companions
 
@@ -108,7 +109,8 @@ def resolve_session_scene(header: Mapping[str, Any], root: Path) -> Path | None:
     root = Path(root)
     info = header.get("scene") or {}
     ref = info.get("ref") or {}
-    recorded = (info.get("args") or {}).get(ref.get("arg") or _scene_arg(info.get("args"))) or info.get("source")
+    spec = recorded_scene_spec(info)
+    recorded = spec.get(ref.get("arg") or _scene_arg(spec)) or info.get("source")
     candidates = [lambda: _embedded_copy(root, ref["embedded"]) if ref.get("embedded") else None,
                   lambda: _outside_scene(root / _name(ref["relative"], "scene.ref.relative"))
                   if ref.get("relative") else None,
@@ -223,10 +225,10 @@ def check_session_scene(header: Mapping[str, Any], root: Path, scene_source: str
 
 
 def session_scene_args(header: Mapping[str, Any], root: Path, path: Path | None = ...) -> dict[str, Any]:  # type: ignore[assignment]
-    """The recorded scene arguments with the scene's path as :func:`resolve_session_scene` finds it
-    (``path``: already resolved)."""
+    """The recorded scene spec (SceneSpec fields) with the scene's path as :func:`resolve_session_scene` finds
+    it (``path``: already resolved)."""
     info = header.get("scene") or {}
-    args = dict(info.get("args") or {})
+    args = recorded_scene_spec(info)
     if path is ...:
         path = resolve_session_scene(header, root)
     if args and path is not None:
@@ -261,7 +263,7 @@ def embed_scene(session: Session, scene_path: str | Path) -> Path:
     source = Path(scene_path).expanduser().resolve()
     header = dict(session.header)
     info = dict(header.get("scene") or {})
-    ref = dict(info.get("ref") or {}) or scene_reference(source, info.get("args"), session.root)
+    ref = dict(info.get("ref") or {}) or scene_reference(source, recorded_scene_spec(info), session.root)
     if ref.get("embedded") and (session.root / _name(ref["embedded"], "scene.ref.embedded")).exists():
         return _embedded_copy(session.root, ref["embedded"])
     if not source.exists():

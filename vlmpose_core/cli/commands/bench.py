@@ -19,7 +19,8 @@ import argparse
 
 HELP = "run a task suite (synthetic or Open6DOR V2 folders) concurrently; writes results, summary and report"
 
-ABLATION_WORDS = ("no-multiview", "no-axes", "euler", "no-memory")
+ABLATION_FIELDS = ("multiview", "axes", "euler", "memory")
+"""The LoopConfig switches ``--ablations`` turns, each named by its flag without the dashes."""
 PAPER_ABLATIONS = ("full", "no-memory", "euler", "no-axes", "no-multiview")
 
 
@@ -68,7 +69,7 @@ def _suite_check(name: str):
 
 
 def _config_name(flags: dict) -> str:
-    words = [w for w in ABLATION_WORDS if flags.get(w)]
+    words = [w for w in _ablation_words() if flags.get(w)]
     return "+".join(words) if words else "full"
 
 
@@ -80,19 +81,30 @@ def _parse_config(name: str) -> dict:
         return {}
     flags = {}
     for word in name.split("+"):
-        if word not in ABLATION_WORDS:
-            raise VlmposeError(f"unknown ablation '{word}'; use full, {', '.join(ABLATION_WORDS)} (joined with +) or paper")
+        if word not in _ablation_words():
+            raise VlmposeError(f"unknown ablation '{word}'; use full, {', '.join(_ablation_words())} (joined with +) or paper")
         flags[word] = True
     return flags
 
 
-def _loop_config(args, flags: dict):
-    from vlmpose_core.engine.records import LoopConfig
+def _ablation_words() -> dict[str, str]:
+    """Ablation word (``no-multiview``: the switch's flag without the dashes) -> the LoopConfig switch."""
+    from vlmpose_core.cli.fields import flag_of
 
-    return LoopConfig(views=args.views, size=args.size, max_iterations=args.max_iterations,
-                      multiview=not flags.get("no-multiview"), axes=not flags.get("no-axes"),
-                      euler=bool(flags.get("euler")), memory=not flags.get("no-memory"), preset=args.preset,
-                      top_view=args.top_view)
+    return {flag_of(name).removeprefix("--"): name for name in ABLATION_FIELDS}
+
+
+def _ablation_field(word: str) -> str:
+    return _ablation_words()[word]
+
+
+def _loop_config(args, flags: dict):
+    """The loop settings of ``args``, each ablation of ``flags`` (word -> on) switched from its default."""
+    from vlmpose_core.cli.commands.loop_options import loop_config_of
+    from vlmpose_core.engine.config import default_of
+
+    return loop_config_of(args, **{name: default_of(name) for name in ABLATION_FIELDS},
+                          **{_ablation_field(w): not default_of(_ablation_field(w)) for w, on in flags.items() if on})
 
 
 def prewarm_physical_check() -> None:
@@ -176,7 +188,9 @@ def run(args: argparse.Namespace) -> int:
         raise VlmposeError(f"--suite {args.suite} is not a folder; give 'synthetic' or a folder of task folders")
     check_executor(args)
 
-    base_flags = {w: bool(getattr(args, w.replace("-", "_"))) for w in ABLATION_WORDS}
+    from vlmpose_core.engine.config import default_of
+
+    base_flags = {w: getattr(args, _ablation_field(w)) != default_of(_ablation_field(w)) for w in _ablation_words()}
     names = [_config_name(base_flags)]
     if args.ablations:
         extra = PAPER_ABLATIONS if args.ablations.strip().lower() == "paper" else args.ablations.split(",")

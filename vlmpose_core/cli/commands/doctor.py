@@ -45,8 +45,8 @@ class Row:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from vlmpose_core.cli.values import loop_setting, model_name, positive_number, url
-    from vlmpose_core.engine.records import LoopConfig
+    from vlmpose_core.cli.commands.loop_options import add_config_arguments
+    from vlmpose_core.cli.values import model_name, positive_number, url
 
     parser.add_argument("--model", required=True, type=model_name, metavar="NAME", help="litellm model name to check")
     parser.add_argument("--api-base", default=None, type=url, metavar="URL",
@@ -55,8 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="NAME of the environment variable holding the key (default: the provider's own)")
     parser.add_argument("--ping", action="store_true", help="make one tiny model call (billed by the provider)")
     parser.add_argument("--timeout", type=positive_number(), default=10.0, metavar="SEC", help="seconds for the endpoint check and ping")
-    parser.add_argument("--size", type=loop_setting("size"), default=LoopConfig.size, metavar="PX", help="view size for the image row (default 1024)")
-    parser.add_argument("--views", type=loop_setting("views"), default=LoopConfig.views, metavar="K", help="views per evaluation (default 10)")
+    add_config_arguments(parser, ("size", "views"), help={"size": "view size for the image row"})
 
 
 def run(args: argparse.Namespace) -> int:

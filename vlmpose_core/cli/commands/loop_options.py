@@ -60,38 +60,46 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
                              "recorded answer, tokens and cost are the same; the viewer then shows no partial text)")
 
 
+LOOP_FLAGS = ("max_iterations", "views", "size", "multiview", "axes", "euler", "memory", "preset", "top_view")
+"""The loop settings ``vlmpose run``, ``vlmpose bench`` and the viewer share (``run`` adds the rest)."""
+
+
+def add_config_arguments(parser: argparse.ArgumentParser, names: tuple[str, ...],
+                         help: dict[str, str] | None = None) -> None:
+    """One flag per :class:`~vlmpose_core.engine.config.LoopConfig` field in ``names`` (in that order),
+    made from the field: its flag (:func:`~vlmpose_core.cli.fields.flag_of`), type, default, bounds and
+    help (``help``: a command's own words for a field, before the bounds and default). The value is
+    the field's (``dest`` is its name); :func:`loop_config_of` reads them back."""
+    from vlmpose_core.cli.fields import as_flags, flag_of
+    from vlmpose_core.engine.config import loop_fields
+
+    fields = {f.name: f for f in loop_fields()}
+    for name in names:
+        spec, default = fields[name].metadata["setting"], fields[name].default
+        text, flag = as_flags((help or {}).get(name, spec.help)), flag_of(name)
+        if fields[name].type == "bool":
+            parser.add_argument(flag, dest=name, action="store_false" if default else "store_true", help=text)
+        elif spec.choices is not None:
+            parser.add_argument(flag, dest=name, choices=spec.choices, default=default,
+                                help=f"{text} (default {default})")
+        else:
+            number = fields[name].type == "int"
+            shown = (f"{spec.bounds[0]:g}-{spec.bounds[1]:g}, " if spec.bounds and spec.show_bounds else "")
+            parser.add_argument(flag, dest=name, type=loop_setting(name, int if number else float), default=default,
+                                metavar=spec.metavar, help=f"{text} ({shown}default {default:g})")
+
+
 def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
-    """--max-iterations, --views, --size and the four ablation switches."""
-    from vlmpose_core.engine.records import LOOP_BOUNDS, LoopConfig
-
-    def bounds(name: str) -> str:
-        return f"{LOOP_BOUNDS[name][0]}-{LOOP_BOUNDS[name][1]}, default {getattr(LoopConfig, name)}"
-
-    parser.add_argument("--max-iterations", type=loop_setting("max_iterations"), default=LoopConfig.max_iterations,
-                        metavar="N", help=f"most actions ({bounds('max_iterations')})")
-    parser.add_argument("--views", type=loop_setting("views"), default=LoopConfig.views, metavar="K",
-                        help=f"views per evaluation ({bounds('views')})")
-    parser.add_argument("--size", type=loop_setting("size"), default=LoopConfig.size, metavar="PX",
-                        help=f"image size in pixels ({bounds('size')})")
-    parser.add_argument("--no-multiview", action="store_true", help="ablation: the evaluator sees one view")
-    parser.add_argument("--no-axes", action="store_true", help="ablation: no axis overlay, axes described in text")
-    parser.add_argument("--euler", action="store_true", help="ablation: Euler angles instead of one axis")
-    parser.add_argument("--no-memory", action="store_true", help="ablation: no context memory")
-    add_preset_argument(parser)
+    """--max-iterations, --views, --size, the four ablation switches, --preset and --top-view."""
+    add_config_arguments(parser, LOOP_FLAGS)
 
 
-def add_preset_argument(parser: argparse.ArgumentParser) -> None:
-    """--preset: what the model is shown (the choices and the default are LoopConfig's)."""
-    from vlmpose_core.engine.records import LoopConfig
-    from vlmpose_core.engine.vocab import PRESETS
+def loop_config_of(args: argparse.Namespace, **changes):
+    """The LoopConfig of parsed ``args`` (a field without a flag in ``args`` takes its default), with ``changes``."""
+    from vlmpose_core.engine.config import LoopConfig, loop_fields
 
-    parser.add_argument("--preset", choices=PRESETS, default=LoopConfig.preset,
-                        help=f"what the model is shown: paper = the paper's images and wording, default = views "
-                             f"that name their side, one unit for both roles, readable arrows "
-                             f"(default {LoopConfig.preset})")
-    parser.add_argument("--top-view", action="store_true",
-                        help="one more image looking straight down, the scene's front at the bottom (for the "
-                             "evaluator, and the proposer beside its view); not with --preset paper")
+    values = {f.name: getattr(args, f.name) for f in loop_fields() if hasattr(args, f.name)}
+    return LoopConfig(**{**values, **changes})
 
 
 def agent_options(args: argparse.Namespace) -> dict:

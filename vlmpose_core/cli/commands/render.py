@@ -12,17 +12,18 @@ HELP = "render multi-view images, object masks and cameras of a scene (headless)
 
 
 def add_arguments(parser) -> None:
-    from vlmpose_core.cli.values import checked, finite_float, loop_setting, path_value, positive_number
+    from vlmpose_core.cli.commands.loop_options import add_config_arguments
+    from vlmpose_core.cli.values import path_value, positive_number
 
     from vlmpose_core.cli.scene_args import add_scene_arguments
 
     add_scene_arguments(parser)
-    parser.add_argument("--views", type=loop_setting("views"), default=10, metavar="K", help="number of orbit views (default 10)")
-    parser.add_argument("--size", type=loop_setting("size"), default=1024, metavar="PX", help="image width and height in pixels (default 1024)")
+    add_config_arguments(parser, ("views", "size"), help={"views": "number of orbit views",
+                                                          "size": "image width and height in pixels"})
     parser.add_argument("--focus", nargs="+", default=None, metavar="NAME",
                         help="objects the cameras frame (default: every non-scenery object)")
     parser.add_argument("--axes", default=None, metavar="NAME", help="draw the coordinate-axis overlay at this object")
-    parser.add_argument("--elevation", type=checked(finite_float, what="a number"), default=20.0, metavar="DEG", help="camera elevation in degrees (default 20)")
+    add_config_arguments(parser, ("elevation_deg",), help={"elevation_deg": "camera elevation in degrees"})
     parser.add_argument("--lens", type=positive_number(), default=70.0, metavar="MM", help="lens focal length in mm, 36 mm sensor (default 70)")
     parser.add_argument("--distance-factor", type=positive_number(), default=2.0, metavar="F",
                         help="camera distance as a multiple of the focus AABB diagonal (default 2)")
@@ -60,7 +61,7 @@ def run(args) -> int:
     renderer = Renderer(scene)
     try:
         t0 = time.perf_counter()
-        cameras = orbit_cameras(scene, focus, n_views=args.views, size=args.size, elevation_deg=args.elevation,
+        cameras = orbit_cameras(scene, focus, n_views=args.views, size=args.size, elevation_deg=args.elevation_deg,
                                 lens_mm=args.lens, distance_factor=args.distance_factor)
         axes = axis_arrows(scene, args.axes, None, default_axis_length(scene, args.axes)) if args.axes else None
         views = renderer.render(cameras, axes=axes, number_views=not args.no_numbers)

@@ -18,8 +18,8 @@ HELP = "run the closed loop on a scene and an instruction; writes result.json an
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from vlmpose_core.cli.scene_args import add_scene_arguments
-    from vlmpose_core.cli.commands.loop_options import add_loop_arguments, add_model_arguments
-    from vlmpose_core.cli.values import loop_setting, model_name, path_value
+    from vlmpose_core.cli.commands.loop_options import add_config_arguments, add_loop_arguments, add_model_arguments
+    from vlmpose_core.cli.values import model_name, path_value
 
     add_scene_arguments(parser, required=True)
     parser.add_argument("--instruction", default=None, metavar="TEXT",
@@ -32,10 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--target", default=None, metavar="NAME", help="target object (skips selection)")
     parser.add_argument("--related", nargs="*", default=[], metavar="NAME", help="related objects (with --target)")
     add_loop_arguments(parser)
-    parser.add_argument("--elevation", type=loop_setting("elevation_deg", float), default=20.0, metavar="DEG", help="camera elevation (default 20)")
-    parser.add_argument("--evaluator-axes", action="store_true", help="draw the axis overlay for the evaluator too")
-    parser.add_argument("--final-check", action="store_true",
-                        help="evaluate once more after the last allowed action (off: paper call counts)")
+    add_config_arguments(parser, ("elevation_deg", "evaluator_axes", "final_check"))
     parser.add_argument("--prompts", default=None, type=path_value, metavar="DIR", help="folder of <template>.txt overriding prompts")
     parser.add_argument("--out", required=True, type=path_value, metavar="DIR", help="output folder (result.json + session)")
     parser.add_argument("--embed-scene", action="store_true",
@@ -109,8 +106,7 @@ def run(args: argparse.Namespace) -> int:
     from vlmpose_core.errors import VlmposeError
     from vlmpose_core.cli.scene_args import scene_args_of, scene_from_args
     from vlmpose_core.agents.registry import Engine
-    from vlmpose_core.engine.records import LoopConfig
-    from vlmpose_core.cli.commands.loop_options import agent_options
+    from vlmpose_core.cli.commands.loop_options import agent_options, loop_config_of
     from vlmpose_core.agents.registry import make_agent
     from vlmpose_core.engine.session import Session
 
@@ -126,11 +122,7 @@ def run(args: argparse.Namespace) -> int:
         raise VlmposeError("--instruction TEXT is required: say what the scene should look like, "
                            "e.g. --instruction \"Place the mug to the left of the plate\"")
     options = agent_options(args)
-    config = LoopConfig(views=args.views, size=args.size, elevation_deg=args.elevation,
-                        max_iterations=args.max_iterations, multiview=not args.no_multiview,
-                        axes=not args.no_axes, euler=args.euler, memory=not args.no_memory,
-                        evaluator_axes=args.evaluator_axes, final_check=args.final_check, preset=args.preset,
-                        top_view=args.top_view)
+    config = loop_config_of(args)
     role_models = {r: m for r, m in (("evaluator", args.evaluator_model), ("proposer", args.proposer_model)) if m}
     for name in {args.model, *role_models.values()}:  # a bad model name or a missing key: one line, nothing written
         make_agent(name, **options)
@@ -220,17 +212,18 @@ def _check_resume_settings(engine, out: Path, scene, config, models: dict, args:
     models, prompt folder or given target/related objects, and recorded routing (API base, router file,
     key variable, cache folder) the command line does not give again."""
     from vlmpose_core.errors import VlmposeError
+    from vlmpose_core.cli.fields import flag_of
     from vlmpose_core.cli.scene_args import scene_args_of
-    from vlmpose_core.engine.session_header import jsonable_scene_args, routing_words
+    from vlmpose_core.engine.session_header import recorded_scene_spec, routing_words
 
     header = engine.session.header if engine.session is not None else {}
     recorded = header.get("frame")
     problems = []
-    old_args = (header.get("scene") or {}).get("args") or {}
-    new_args = jsonable_scene_args(scene_args_of(args))
+    old_args = recorded_scene_spec(header.get("scene") or {})
+    new_args = scene_args_of(args)
     # a scene recorded by content hash was checked by Engine.open: at another path it is the same scene
     moved_ok = ("scene", "rgbd") if ((header.get("scene") or {}).get("ref") or {}).get("sha256") else ()
-    problems += [f"--{key.replace('_', '-')} {old_args[key]} (now {new_args.get(key)})" for key in old_args
+    problems += [f"{flag_of(key)} {old_args[key]} (now {new_args.get(key)})" for key in old_args
                  if key in new_args and old_args[key] != new_args[key] and key not in ("up", "front", *moved_ok)]
     prompts = None if args.prompts is None else str(Path(args.prompts).expanduser().resolve())
     if header.get("prompt_dir") != prompts:
@@ -242,7 +235,7 @@ def _check_resume_settings(engine, out: Path, scene, config, models: dict, args:
         problems.append(f"frame up {recorded['up']} front {recorded['front']} (now up {scene.frame.to_json()['up']} "
                         f"front {scene.frame.to_json()['front']})")
     old, new = engine.config.to_json(), config.to_json()
-    problems += [f"{key} {old[key]} (now {new[key]})" for key in old if key in new and old[key] != new[key]]
+    problems += [f"{flag_of(key)} {old[key]} (now {new[key]})" for key in old if key in new and old[key] != new[key]]
     problems += [f"{role} model {spec['model']} (now {models[role]})" for role, spec in engine.models.items()
                  if role in models and spec["model"] != models[role]]
     if problems:

@@ -20,9 +20,10 @@ line naming the file; recoverable ones (missing texture, duplicate names, odd sc
 to ``scene.warnings``. A scene under 1e-6 m or over 1e4 m across (a wrong unit, far beyond
 a warning) and an object with no size (every vertex at one point) are refused at load.
 
-``load_scene_from_args(args)`` loads the scene that recorded scene arguments name
-(``scene``, ``rgbd``, ``up``, ``front``, ``split``, ``depth_scale``, ``rgbd_option``; the
-command line's ``--scene`` ... options make them), so a session reopens its scene exactly.
+``load_scene_from_spec(spec)`` loads the scene a :class:`~vlmpose_core.scene.spec.SceneSpec` names
+(``scene``, ``rgbd``, ``up``, ``front``, ``split``, ``depth_scale``, ``rgbd_options``; the command
+line's ``--scene`` ... options are made from it), so a session reopens its scene exactly;
+``load_scene_from_args(mapping)`` the same from recorded fields (a version 1/2 session's ``scene.args`` too).
 
 ``save_scene_glb(scene, path, poses=None)`` (:mod:`~vlmpose_core.scene.io.export`) writes a
 scene (at ``poses``) as a .glb that ``load_scene`` reads back with the same names, poses and
@@ -44,9 +45,11 @@ from vlmpose_core.scene.io.folder_kinds import folder_kind_of, load_folder_kind
 from vlmpose_core.scene.io.gltf import load_gltf
 from vlmpose_core.scene.io.mesh import MESH_SUFFIXES, load_mesh_file, load_obj_dir, obj_folder, split_objects
 from vlmpose_core.scene.io.messages import quiet_trimesh
+from vlmpose_core.scene.spec import SceneSpec
 from vlmpose_core.scene.model import Scene, SceneObject
 
-__all__ = ["MESH_SUFFIXES", "SAMPLE_SCENES_DIR", "load_scene", "load_scene_from_args", "rgbd_options_of",
+__all__ = ["MESH_SUFFIXES", "SAMPLE_SCENES_DIR", "load_scene", "load_scene_from_args", "load_scene_from_spec",
+           "rgbd_options_of", "SceneSpec",
            "sample_scene_path", "save_scene_glb"]
 
 SAMPLE_SCENES_DIR = Path(str(resources.files("vlmpose_samples")))
@@ -186,44 +189,34 @@ def _check_sizes(scene: Scene, path: Path) -> None:
 
 # ----------------------------------------------------------------------------- recorded arguments
 
-def rgbd_options_of(args: Mapping[str, Any]) -> dict:
-    """``depth_scale`` and ``rgbd_option`` (``["KEY=VALUE", ...]``) of scene arguments as keyword
-    options of ``rgbd.load_rgbd`` (numbers parsed, ``none`` -> None)."""
-    options: dict = {}
-    if args.get("depth_scale") is not None:
-        options["depth_scale"] = float(args["depth_scale"])
-    for item in args.get("rgbd_option") or []:
-        key, sep, text = item.partition("=")
-        if not sep or not key.strip():
-            raise VlmposeError(f"`rgbd_option` '{item}' is not KEY=VALUE, e.g. dbscan_eps=0.02")
-        value: object = text.strip()
-        for convert in (int, float):
-            try:
-                value = convert(text)
-                break
-            except ValueError:
-                pass
-        if text.strip().lower() == "none":
-            value = None
-        options[key.strip()] = value
+def rgbd_options_of(spec: SceneSpec | Mapping[str, Any]) -> dict:
+    """``depth_scale`` and ``rgbd_options`` of a scene spec (or recorded scene arguments) as keyword
+    options of ``rgbd.load_rgbd``."""
+    spec = spec if isinstance(spec, SceneSpec) else SceneSpec.from_json(spec)
+    options: dict = dict(spec.rgbd_options)
+    if spec.depth_scale is not None:
+        options["depth_scale"] = float(spec.depth_scale)
     return options
 
 
 def load_scene_from_args(args: Mapping[str, Any]) -> Scene:
-    """The scene that scene arguments name: ``scene`` (a path for :func:`load_scene`, with ``up``,
-    ``front``, ``split``) or ``rgbd`` (an RGB-D folder, with ``up``, ``front``, ``depth_scale``,
-    ``rgbd_option``); missing keys mean "not given". These are the command line's ``--scene``
-    ... options as a session records them."""
-    scene_path, rgbd_path = args.get("scene"), args.get("rgbd")
-    up, front = args.get("up"), args.get("front")
+    """The scene that recorded scene arguments name (a :class:`SceneSpec`'s fields, or a version 1/2
+    session's ``scene.args``; missing keys mean "not given"): see :func:`load_scene_from_spec`."""
+    return load_scene_from_spec(SceneSpec.from_json(args))
+
+
+def load_scene_from_spec(spec: SceneSpec) -> Scene:
+    """The scene that ``spec`` names: ``scene`` (a path for :func:`load_scene`, with ``up``, ``front``,
+    ``split``) or ``rgbd`` (an RGB-D folder, with ``up``, ``front``, ``depth_scale``, ``rgbd_options``)."""
+    scene_path, rgbd_path, up, front = spec.scene, spec.rgbd, spec.up, spec.front
     if scene_path and rgbd_path:
         raise VlmposeError("give either `scene` (a path) or `rgbd` (a folder), not both")
     if rgbd_path:
         path = Path(rgbd_path).expanduser()
         if not path.exists():
             raise SceneError(f"{path}: no such RGB-D folder")
-        return _load_rgbd(path, up=up, front=front, **rgbd_options_of(args))
+        return _load_rgbd(path, up=up, front=front, **rgbd_options_of(spec))
     if not scene_path:
         raise VlmposeError(f"no scene given; pass `scene` (a path, e.g. {SAMPLE_SCENES_DIR / 'kitchen.glb'}) "
                            "or `rgbd` (a folder)")
-    return load_scene(scene_path, up=up, front=front, split=bool(args.get("split", False)))
+    return load_scene(scene_path, up=up, front=front, split=spec.split)
