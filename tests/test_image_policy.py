@@ -81,7 +81,7 @@ def test_auto_uses_jpeg_where_png_would_break_geminis_20_mb(monkeypatch):
             agent.answer(request)
         assert server.requests == []  # refused before sending, not by the provider
     line = str(err.value)
-    assert "\n" not in line and "20 MB per request" in line and "--image-policy auto" in line
+    assert "\n" not in line and "20 MB per request" in line and "`image_policy` auto" in line
 
 
 def test_a_reask_that_would_break_geminis_20_mb_is_not_sent(monkeypatch):
@@ -123,7 +123,7 @@ def test_more_images_than_the_provider_takes_is_one_line_and_nothing_is_sent(mon
     monkeypatch.setenv("FAKE_ANTHROPIC_KEY", "test-key")
     with AnthropicServer(Reply(GOOD)) as server:
         agent = LiteLLMAgent("anthropic/claude-sonnet-4-5", api_base=server.url, api_key_env="FAKE_ANTHROPIC_KEY")
-        with pytest.raises(StepError, match=r"101 images in one request, over Anthropic's 100 .*--max-images"):
+        with pytest.raises(StepError, match=r"101 images in one request, over Anthropic's 100 .*`max_images`"):
             agent.answer(_request([np.zeros((8, 8, 3), np.uint8)] * 101))
         assert server.requests == []
 
@@ -186,3 +186,20 @@ def test_auto_never_raises_a_token_estimate_or_enlarges(model, size):
     w, h = target_size(*size, rule, "auto", None)
     assert w <= size[0] and h <= size[1]
     assert rule.family.tokens(w, h) <= rule.family.tokens(*size)
+
+
+def test_run_names_the_flags_to_change_when_a_request_has_more_images_than_the_provider_takes(
+        kitchen_path, tmp_path, monkeypatch, capsys):
+    """The agent's refusal names the settings (`views`, `max_images`); `vlmpose run` says them as its flags."""
+    monkeypatch.setenv("FAKE_ANTHROPIC_KEY", "test-key")
+    with AnthropicServer(Reply(GOOD)) as server:
+        code = cli_main(["run", "--scene", str(kitchen_path), "--instruction", "put the mug left of the plate",
+                         "--model", "anthropic/claude-sonnet-4-5", "--api-base", server.url,
+                         "--api-key-env", "FAKE_ANTHROPIC_KEY", "--target", "mug", "--related", "plate",
+                         "--views", "101", "--size", "32", "--out", str(tmp_path / "out")])
+        assert server.requests == []
+    assert code == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    said = [line for line in err if "over Anthropic's 100" in line]
+    assert said and all("lower --views or set --max-images" in line and "`" not in line for line in said), err
+    assert err[-1].startswith("vlmpose run: error: ") and "Traceback" not in "\n".join(err)

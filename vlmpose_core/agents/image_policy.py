@@ -324,7 +324,7 @@ def prepare_images(images: Sequence[np.ndarray], rule: ImageRule, *, policy: Ima
     limits, n = rule.limits, len(images)
     if limits.max_images is not None and n > limits.max_images:
         raise VlmposeError(f"{model}: {n} images in one request, over {limits.provider}'s {limits.max_images} "
-                           f"({limits.source}); lower --views or set --max-images")
+                           f"({limits.source}); lower `views` or set `max_images`")
     sizes = [target_size(im.shape[1], im.shape[0], rule, policy, max_side) for im in images]
     largest = limits.largest_side(n)
     if largest is not None and any(max(s) > largest for s in sizes):
@@ -353,7 +353,7 @@ def check_request_fits(prepared: Sequence[PreparedImage], rule: ImageRule, text_
     if problem:
         limits = rule.limits
         raise VlmposeError(f"{model}: {what} not sent: {problem} {limits.provider} accepts ({limits.source}); "
-                           f"lower --views or --size, or set --max-images")
+                           f"lower `views` or `size`, or set `max_images`")
 
 
 def _shrink_to_jpeg(images, sizes, urls: list[str], quality: list[int | None], q: int, limits: Limits,
@@ -391,7 +391,7 @@ def _over(urls: list[str], limits: Limits, text_bytes: int) -> str:
 
 
 def _refuse(model: str, limits: Limits, problem: str, policy: ImagePolicy) -> None:
-    hint = ("lower --views or --size, or set --max-images" if policy == "auto" else
-            "use --image-policy auto (scales and re-encodes to fit), or lower --views or --size")
+    hint = ("lower `views` or `size`, or set `max_images`" if policy == "auto" else
+            "use `image_policy` auto (scales and re-encodes to fit), or lower `views` or `size`")
     smallest = f" even as JPEG quality {SMALLEST_JPEG_QUALITY}" if policy == "auto" else ""
     raise VlmposeError(f"{model}: not sent: {problem} {limits.provider} accepts{smallest} ({limits.source}); {hint}")

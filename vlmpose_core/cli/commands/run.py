@@ -69,9 +69,10 @@ class _Progress:
         self._stop.set()
         if self._thread is not None:
             self._thread.join()
+        from vlmpose_core.cli.fields import as_flags
         from vlmpose_core.secrets import redact
 
-        elapsed, text = time.monotonic() - self.t0, redact(text)
+        elapsed, text = time.monotonic() - self.t0, redact(as_flags(text))  # a step's error names fields
         prefix = "\r\033[K" if self.tty else ""
         print(f"{prefix}vlmpose run: {self.label}: {text} ({elapsed:.1f} s)", file=sys.stderr, flush=True)
 
@@ -178,7 +179,6 @@ def _prepare(engine, args: argparse.Namespace, out: Path, scene, instruction: st
 
 def _drive(engine, scene) -> tuple[dict, bool]:
     """Run steps to the end with a progress line; result.json is written once, however the run ends."""
-    from vlmpose_core.cli.fields import as_flags
     from vlmpose_core.errors import VlmposeError
 
     progress = _Progress()
@@ -201,7 +201,7 @@ def _drive(engine, scene) -> tuple[dict, bool]:
         _write_result(engine, scene, status="stopped", error=reason)
         raise
     except VlmposeError as exc:
-        progress.end(f"error: {as_flags(str(exc))}")
+        progress.end(f"error: {exc}")
         _write_result(engine, scene, status="error", error=str(exc))
         raise
     return _write_result(engine, scene), engine.waiting_for_person
