@@ -72,7 +72,7 @@ class SceneSpec:
         try:
             return _ADAPTER.validate_python(known)
         except ValidationError as exc:
-            problems = "; ".join(f"`{'.'.join(str(p) for p in err['loc'])}`: {err['msg']} "
+            problems = "; ".join(f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']} "
                                  f"(got {str(err.get('input'))[:40]!r})" for err in exc.errors()[:3])
             raise VlmposeError(f"the scene spec is malformed: {problems}") from None
 
