@@ -105,3 +105,39 @@ def test_the_core_names_fields_and_the_command_line_names_their_flags(kitchen_pa
     assert bound.endswith("argument --size: --size must be between 32 and 4096 pixels, got 8")
     assert "`" not in " ".join(no_scene + related + [bound])
     assert not any((tmp_path / name).exists() for name in "abc")  # nothing written
+
+
+@pytest.mark.parametrize("command, needed", [
+    (["run"], ["--out", "x"]), (["bench"], []), (["render"], ["--out", "x"]), (["doctor"], ["--model", "m"]), ("viewer", []),
+])
+def test_every_loop_flag_takes_its_default_and_bounds_from_the_loop_settings(command, needed):
+    """`--views`, `--size`, `--max-iterations` ... of every command (and the viewer) are LoopConfig's fields:
+    the same default, the bounds it checks stated in the help, the value read back as the field's."""
+    import dataclasses
+    import re
+
+    import argparse
+    import importlib
+
+    from vlmpose_core.engine.config import LOOP_BOUNDS, LoopConfig
+
+    if command == "viewer":
+        from vlmpose_viewer.main import build_parser as viewer_parser
+
+        parser = viewer_parser()
+    else:  # the command's own parser, as `vlmpose COMMAND` has it
+        parser = argparse.ArgumentParser(prog=f"vlmpose {command[0]}")
+        importlib.import_module(f"vlmpose_core.cli.commands.{command[0]}").add_arguments(parser)
+    text = parser.format_help()
+    args = vars(parser.parse_args(needed))
+    defaults = dataclasses.asdict(LoopConfig())
+    from vlmpose_core.cli.fields import flag_of
+
+    given = {name: value for name, value in args.items()  # render's --axes NAME is no loop setting
+             if name in defaults and re.search(rf"{flag_of(name)}\b", text)}
+    assert given and given == {name: defaults[name] for name in given}
+    text = " ".join(text.split())
+    for name, (low, high) in LOOP_BOUNDS.items():
+        flag = "--" + name.replace("_", "-")
+        if name in given:
+            assert re.search(rf"{flag} \S+ [^(]*\({low}-{high}, default {defaults[name]}\)", text), (flag, text)

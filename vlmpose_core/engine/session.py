@@ -2,8 +2,9 @@
 
 Layout of a session folder::
 
-    session.json     {"version": 2 (1 is read too), "created", "instruction", "frame": {"up", "front"},
-                      "scene_path", "scene": {"source", "args", "objects", "ref"}, "config" (LoopConfig),
+    session.json     {"version": 3 (1 and 2 are read too), "created", "instruction", "frame": {"up", "front"},
+                      "scene_path", "scene": {"source", "spec" (SceneSpec fields; versions 1 and 2: "args",
+                      the option names, read as the spec), "objects", "ref"}, "config" (LoopConfig fields),
                       "target", "related" (given names or None), "prompt_dir",
                       "models": {role: {"model", "options"}}}  (options never hold a key);
                      "ref" finds the scene on another machine: {"arg", "path", "relative",
