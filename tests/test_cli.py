@@ -137,6 +137,10 @@ def test_every_loop_flag_takes_its_default_and_bounds_from_the_loop_settings(com
              if name in defaults and re.search(rf"{flag_of(name)}\b", text)}
     assert given and given == {name: defaults[name] for name in given}
     text = " ".join(text.split())
+    from vlmpose_core.cli.commands.loop_options import AGENT_FLAGS
+    from vlmpose_core.cli.fields import fields_with_flags
+
+    assert all(fields_with_flags()[opt] == flag for flag, _dest, opt, *_ in AGENT_FLAGS if opt in fields_with_flags())
     for name, (low, high) in LOOP_BOUNDS.items():
         flag = "--" + name.replace("_", "-")
         if name in given:

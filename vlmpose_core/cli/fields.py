@@ -15,8 +15,10 @@ import re
 FLAG_OF_FIELD = {"elevation_deg": "--elevation", "session_dir": "--out", "rgbd_options": "--rgbd-option"}
 """The fields whose flag is not ``--<field with dashes>``."""
 
-OTHER_FIELDS = ("instruction", "target", "related", "embed_scene", "session_dir")
-"""Fields of ``vlmpose run`` besides the loop settings, the scene and the agent's call settings."""
+OTHER_FIELDS = ("instruction", "target", "related", "embed_scene", "session_dir", "max_images", "image_policy",
+                "image_format", "max_image_side", "jpeg_quality")
+"""Fields of ``vlmpose run`` besides the loop settings and the scene: its own, and the agent's call settings
+a core message names (their flags, in ``loop_options.AGENT_FLAGS``, follow :func:`flag_of`)."""
 
 _FIELD = re.compile(r"`(\w+)`")
 
@@ -39,15 +41,12 @@ def flag_of(name: str) -> str:
 
 @functools.lru_cache(maxsize=1)
 def fields_with_flags() -> dict[str, str]:
-    """Every field the command line has a flag for -> that flag: the loop settings, the scene spec and
-    :data:`OTHER_FIELDS` by :func:`flag_of`, the agent's call settings as ``AGENT_FLAGS`` names them
-    (``max_retries`` is ``--retries``)."""
-    from vlmpose_core.cli.commands.loop_options import AGENT_FLAGS
+    """Every field the command line has a flag for -> that flag (:func:`flag_of`): the loop settings, the
+    scene spec and :data:`OTHER_FIELDS`."""
     from vlmpose_core.engine.config import loop_fields
     from vlmpose_core.scene.spec import scene_fields
 
-    names = [*(f.name for f in loop_fields()), *scene_fields(), *OTHER_FIELDS]
-    return {**{row[2]: row[0] for row in AGENT_FLAGS}, **{name: flag_of(name) for name in names}}
+    return {name: flag_of(name) for name in [*(f.name for f in loop_fields()), *scene_fields(), *OTHER_FIELDS]}
 
 
 def as_flags(message: str, flags: dict[str, str] | None = None) -> str:

@@ -1,7 +1,7 @@
 """The loop settings: :class:`LoopConfig`, the one schema of them (names, types, defaults, bounds, help).
 
 Everything that offers or checks a loop setting reads it from here: the command line's flags are made
-from the fields (:func:`vlmpose_core.cli.commands.loop_options.add_config_arguments`), a session header's
+from the fields (its ``add_config_arguments``), a session header's
 ``config`` is a LoopConfig's fields, and the viewer's number fields take :data:`LOOP_BOUNDS`.
 """
 

@@ -1,7 +1,7 @@
 """The scene spec: what names a scene to load, the one schema of it (:class:`SceneSpec`).
 
-The command line's ``--scene`` family of options is made from its fields
-(:func:`vlmpose_core.cli.scene_args.add_scene_arguments`), a session stores it by these field names
+The command line's ``--scene`` family of options is made from its fields (its ``add_scene_arguments``),
+a session stores it by these field names
 (``session.json``'s ``scene.spec``), and :func:`vlmpose_core.scene.io.load_scene_from_spec` loads it.
 """
 
