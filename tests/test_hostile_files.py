@@ -188,7 +188,7 @@ def test_a_scene_entry_leading_out_is_refused_without_reading_it(hostile, tmp_pa
     def point_out(header):
         ref = header["scene"]["ref"]
         ref.update(embedded=None, relative="../../outside", path=str(secret))
-        header["scene"]["args"]["scene"] = header["scene"]["source"] = str(secret)
+        header["scene"]["spec"]["scene"] = header["scene"]["source"] = str(secret)
 
     edit_header(hostile, point_out)
     shutil.rmtree(hostile / "scene")

@@ -32,7 +32,7 @@ def base(kitchen_path, tmp_path_factory) -> Path:
     ("split", "maybe", "split"),
     ("scene", {"nested": "object"}, "scene"),
     ("rgbd_options", "dbscan_eps=0.02", "rgbd_options"),
-    ("depth_scale", -3, "depth_scale"),
+    ("depth_scale", -3, "--depth-scale must be a positive number"),  # the bound the command line has
 ])
 def test_a_scene_spec_of_the_wrong_type_is_one_line_naming_the_field(field, value, said, base, kitchen_path, tmp_path,
                                                                       capsys, record_property):

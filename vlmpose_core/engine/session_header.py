@@ -175,12 +175,6 @@ class SessionHeader(BaseModel):
     renames: dict[str, str] | None = None
 
 
-def as_file_fields(exc: Exception) -> str:
-    """A schema's refusal as said of a file's fields: the fields bare (in backticks the command line
-    would say them as its flags, which did not give these values)."""
-    return str(exc).replace("`", "")
-
-
 def read_header(path: Path) -> dict[str, Any]:
     """The header in ``path`` (a session.json) as a dict, checked against :class:`SessionHeader`.
 
@@ -205,7 +199,7 @@ def read_header(path: Path) -> dict[str, Any]:
         try:
             spec = recorded_scene_spec(header["scene"])
         except VlmposeError as exc:
-            raise VlmposeError(f"{path} is damaged (scene.spec: {as_file_fields(exc)}); {damaged}") from None
+            raise VlmposeError(f"{path} is damaged (scene.spec: {exc}); {damaged}") from None
         header = {**header, "scene": {**{k: v for k, v in header["scene"].items() if k != "args"}, "spec": spec}}
     try:
         checked = SessionHeader.model_validate(header)
@@ -214,5 +208,5 @@ def read_header(path: Path) -> dict[str, Any]:
                              for err in exc.errors()[:3])
         raise VlmposeError(f"{path} is damaged ({problems}); {damaged}") from None
     except VlmposeError as exc:  # a LoopConfig value out of range
-        raise VlmposeError(f"{path} is damaged (config: {as_file_fields(exc)}); {damaged}") from None
+        raise VlmposeError(f"{path} is damaged (config: {exc}); {damaged}") from None
     return {**header, "config": {**header["config"], **checked.config.to_json()}}
