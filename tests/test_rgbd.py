@@ -340,3 +340,29 @@ def test_a_moved_object_leaves_table_behind_not_a_hole_or_its_rim(kitchen_path, 
     blue = rgb[:, 2] > rgb[:, 0] + 40  # the kitchen mug is blue; the table is brown (also in shadow)
     assert np.median(mug.point_colors[:, 2].astype(int) - mug.point_colors[:, 0]) > 40
     assert blue.mean() < 0.01, f"{blue.mean():.1%} of the old place is mug-coloured (its rim stayed)"
+
+
+def test_an_rgbd_run_records_its_segmentation_settings_and_resumes_with_them(good, tmp_path, capsys):
+    """``--rgbd-option`` reaches the session's scene spec (``rgbd_options``), so the session reopens the
+    scene segmented the same way, and the same command resumes it."""
+    import json
+
+    from vlmpose_core.agents.registry import Engine
+    from vlmpose_core.cli.main import main
+
+    out = tmp_path / "s"
+    run = ["run", "--rgbd", str(good), "--rgbd-option", "outlier=radius", "--depth-scale", "1000",
+           "--instruction", "move the first object to the left", "--views", "2", "--size", "64",
+           "--max-iterations", "1", "--out", str(out)]
+    first = main(run)
+    spec = json.loads((out / "session.json").read_text())["scene"]["spec"]
+    assert spec["rgbd_options"] == {"outlier": "radius"} and spec["depth_scale"] == 1000
+    assert spec["rgbd"] == str(good.resolve()) and spec["scene"] is None
+    capsys.readouterr()
+    assert main(run) == first  # the same command: the recorded settings match, the session resumes
+    assert "holds a session recorded with" not in capsys.readouterr().err
+    engine = Engine.open(out)  # the scene loaded again from the spec alone
+    try:
+        assert engine.scene.names and engine.session.header["scene"]["spec"] == spec
+    finally:
+        engine.close()

@@ -126,14 +126,17 @@ def recorded_scene_spec(info: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def jsonable_scene_args(args: Mapping[str, Any] | None) -> dict[str, Any]:
-    """Scene-loading arguments (``scene.io.load_scene_from_args`` keys) as JSON values; paths made absolute."""
+    """Scene-loading arguments (a SceneSpec's fields) as JSON values; paths made absolute."""
+    scalar = (str, int, float, bool, type(None))
     out: dict[str, Any] = {}
     for key, value in (args or {}).items():
         if isinstance(value, Path):
             value = str(value.resolve())
         if isinstance(value, (list, tuple)):
             value = [str(v) for v in value]
-        if isinstance(value, (str, int, float, bool, type(None), list)):
+        if isinstance(value, Mapping) and all(isinstance(v, scalar) for v in value.values()):
+            value = {str(k): v for k, v in value.items()}  # rgbd_options: setting -> value
+        if isinstance(value, (*scalar, list, dict)):
             out[key] = value
     return out
 
