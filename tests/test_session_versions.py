@@ -90,3 +90,21 @@ def test_a_new_session_records_the_loop_settings_and_the_scene_by_their_fields(k
                                                              elevation_deg=30.0))
     assert "args" not in header["scene"]
     assert header["scene"]["spec"] == dataclasses.asdict(SceneSpec(scene=str(kitchen_path.resolve()), up="+y"))
+
+
+def test_the_python_api_records_a_scene_spec_given_as_one(kitchen_path, tmp_path):
+    from vlmpose_core.agents.registry import Engine
+    from vlmpose_core.scene.io import load_scene_from_spec
+
+    spec = SceneSpec(scene=str(kitchen_path), split=False, up="+y")
+    engine = Engine.create(load_scene_from_spec(spec), INSTRUCTION, config=LoopConfig(views=2, size=64),
+                           session_dir=tmp_path / "s", scene_args=spec)
+    engine.close()
+    header = json.loads((tmp_path / "s" / "session.json").read_text())
+    assert SceneSpec.from_json(header["scene"]["spec"]) == spec
+    assert header["scene"]["ref"]["arg"] == "scene" and header["scene"]["ref"]["path"] == str(kitchen_path.resolve())
+    reopened = Engine.open(tmp_path / "s")  # the scene loaded from the recorded spec
+    try:
+        assert reopened.scene.names == engine.scene.names
+    finally:
+        reopened.close()

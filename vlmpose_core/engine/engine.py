@@ -224,13 +224,13 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
                role_models: Mapping[str, str] | None = None, agent_options: Mapping[str, Any] | None = None,
                agents: Mapping[str, Agent] | None = None, config: LoopConfig | None = None,
                target: str | None = None, related: list[str] | tuple[str, ...] = (),
-               session_dir: str | Path | None = None, scene_args: Mapping[str, Any] | None = None,
+               session_dir: str | Path | None = None, scene_args: Any = None,
                prompt_dir: str | Path | None = None, agent_factory: AgentFactory | None = None) -> "Engine":
         """New engine (and a new session folder when ``session_dir`` is given).
 
         model : model name for every role; ``role_models`` overrides per role.
         agent_options : passed to the agent factory (api_base, api_key_env, timeout, ...).
-        scene_args : how to load the scene again (a ``SceneSpec``'s fields), for reopening.
+        scene_args : how to load the scene again (a ``SceneSpec`` or its fields), for reopening.
         """
         from vlmpose_core.engine.prompts import PromptSet
         from vlmpose_core.engine.session import Session
@@ -317,13 +317,13 @@ class Engine(ChainState, EngineCommands, StepRunner, EngineResults, StepInputs):
         engine.session = session
         return engine
 
-    def _session_header(self, scene_args: Mapping[str, Any] | None, prompt_dir, root: Path) -> dict[str, Any]:
+    def _session_header(self, scene_args, prompt_dir, root: Path) -> dict[str, Any]:
         """The header of a new session: the scene's objects under the names its file gives them."""
         source = None if self.scene.source is None else str(Path(self.scene.source).resolve())
-        loaded = {obj.name: obj.loaded_name or obj.name for obj in self.scene.objects}
+        loaded, spec = {obj.name: obj.loaded_name or obj.name for obj in self.scene.objects}, scene_spec_json(scene_args)
         return {"instruction": self.instruction, "frame": self.frame.to_json(), "scene_path": source,
-                "scene": {"source": source, "spec": scene_spec_json(scene_args), "objects": list(loaded.values()),
-                          "ref": scene_reference(self.scene.source, scene_args, root)},
+                "scene": {"source": source, "spec": spec, "objects": list(loaded.values()),
+                          "ref": scene_reference(self.scene.source, spec, root)},
                 "config": self.config.to_json(), "target": self.given_target,  # loaded names until the renames
                 "related": self.given_related,
                 "models": {role: {"model": spec["model"], "options": agent_options_for_disk(spec["options"])}

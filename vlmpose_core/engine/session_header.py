@@ -112,9 +112,11 @@ def clean_header(header: Mapping[str, Any]) -> dict[str, Any]:
     return redact_deep(out)
 
 
-def scene_spec_json(args: Mapping[str, Any] | None) -> dict[str, Any]:
-    """A header's ``scene.spec``: the :class:`SceneSpec` fields of ``args`` (a spec's fields, or a version 1/2
-    ``scene.args``), paths absolute; ``{}`` when the scene was not named by a spec (made in memory)."""
+def scene_spec_json(args: SceneSpec | Mapping[str, Any] | None) -> dict[str, Any]:
+    """A header's ``scene.spec``: the :class:`SceneSpec` fields of ``args`` (a SceneSpec, its fields, or a version
+    1/2 ``scene.args``), paths absolute; ``{}`` when the scene was not named by a spec (made in memory)."""
+    if isinstance(args, SceneSpec):
+        return args.to_json()
     return SceneSpec.from_json(jsonable_scene_args(args)).to_json() if args else {}
 
 
