@@ -58,7 +58,7 @@ from vlmpose_core.engine.records import Failure, LoopConfig, LoopResult, Status,
 from vlmpose_core.engine.results import EngineResults
 from vlmpose_core.engine.roles import Roles
 from vlmpose_core.engine.running import StepRunner
-from vlmpose_core.engine.session_header import agent_options_for_disk, jsonable_scene_args
+from vlmpose_core.engine.session_header import agent_options_for_disk, scene_spec_json
 from vlmpose_core.engine.session_scene import check_session_scene, load_session_scene, scene_reference
 from vlmpose_core.engine.steps import Flights, PendingStep, locked
 from vlmpose_core.engine.vocab import ROLES
@@ -265,13 +265,13 @@ class Engine:
                role_models: Mapping[str, str] | None = None, agent_options: Mapping[str, Any] | None = None,
                agents: Mapping[str, Agent] | None = None, config: LoopConfig | None = None,
                target: str | None = None, related: list[str] | tuple[str, ...] = (),
-               session_dir: str | Path | None = None, scene_args: Mapping[str, Any] | None = None,
+               session_dir: str | Path | None = None, scene_args: Any = None,
                prompt_dir: str | Path | None = None, agent_factory: AgentFactory | None = None) -> "Engine":
         """New engine (and a new session folder when ``session_dir`` is given).
 
         model : model name for every role; ``role_models`` overrides per role.
         agent_options : passed to the agent factory (api_base, api_key_env, timeout, ...).
-        scene_args : how to load the scene again (``scene.io.load_scene_from_args`` keys), for reopening.
+        scene_args : how to load the scene again (a ``SceneSpec`` or its fields), for reopening.
         """
         from vlmpose_core.engine.prompts import PromptSet
         from vlmpose_core.engine.session import Session
@@ -352,13 +352,13 @@ class Engine:
         engine.session = session
         return engine
 
-    def _session_header(self, scene_args: Mapping[str, Any] | None, prompt_dir, root: Path) -> dict[str, Any]:
+    def _session_header(self, scene_args, prompt_dir, root: Path) -> dict[str, Any]:
         """The header of a new session: the scene's objects under the names its file gives them."""
         source = None if self.scene.source is None else str(Path(self.scene.source).resolve())
-        loaded = {obj.name: obj.loaded_name or obj.name for obj in self.scene.objects}
+        loaded, spec = {obj.name: obj.loaded_name or obj.name for obj in self.scene.objects}, scene_spec_json(scene_args)
         return {"instruction": self.instruction, "frame": self.frame.to_json(), "scene_path": source,
-                "scene": {"source": source, "args": jsonable_scene_args(scene_args), "objects": list(loaded.values()),
-                          "ref": scene_reference(self.scene.source, scene_args, root)},
+                "scene": {"source": source, "spec": spec, "objects": list(loaded.values()),
+                          "ref": scene_reference(self.scene.source, spec, root)},
                 "config": self.config.to_json(), "target": self.given_target,  # loaded names until the renames
                 "related": self.given_related,
                 "models": {role: {"model": spec["model"], "options": agent_options_for_disk(spec["options"])}
