@@ -331,3 +331,27 @@ def test_an_emptied_api_base_is_removed_from_the_role(tmp_path):
     assert "api_base" not in engine.models["evaluator"]["options"]
     assert "api_base" not in engine._agent_options("evaluator")
     assert "api_base" not in reopened(engine, RandomAgent(1)).models["evaluator"]["options"]
+
+
+def test_what_a_reader_holds_is_never_changed_by_later_events(tmp_path):
+    """A reader on another thread (the viewer) holds the step list, a record or the prompts while the engine
+    goes on: each event makes new state, so what it holds stays as it was; records cannot be edited."""
+    import dataclasses
+
+    engine = Engine.create(load_scene(sample_scene_path("kitchen")), "put the mug to the left of the plate",
+                           config=LoopConfig(views=2, size=64, max_iterations=1), target="mug", related=["plate"],
+                           session_dir=tmp_path / "s")
+    steps, prompts = engine.steps, engine.prompts
+    first = engine.step()  # evaluate
+    assert steps == [] and engine.steps == [first]  # the list held before the step is that moment's
+    engine.set_template("evaluator", engine.template("evaluator") + "\nLook twice.")
+    assert "Look twice." not in prompts.text("evaluator", engine.config.preset)  # the PromptSet held: unchanged
+    assert "Look twice." in engine.template("evaluator")
+    engine.override({"Faithfulness": "No" if first.faithful else "Yes", "Image number": 1, "Reasoning": "by hand"})
+    assert engine.steps[0].overridden and not first.overridden  # the record held keeps its answer
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        first.error = "edited"  # type: ignore[misc]
+    reopened = Engine.open(tmp_path / "s")
+    assert reopened.steps[0].to_json() == engine.steps[0].to_json()
+    reopened.close()
+    engine.close()
