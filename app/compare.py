@@ -54,7 +54,7 @@ def _check_same_scene(folder: Path, scene: Any) -> None:
     """Refuse a session recorded on another scene (its recorded scene file's sha256 is not this scene's)."""
     from vlmpose_core.engine.session_scene import check_session_scene
 
-    from .engine_ops import session_header
+    from .sessions import session_header
 
     try:
         check_session_scene(session_header(folder), Path(folder), scene.source)

@@ -20,7 +20,8 @@ from typing import Any
 from vlmpose_core.engine.vocab import ROLES
 from vlmpose_core.errors import VlmposeError
 
-from . import engine_ops
+from .diffs import diff_html
+from .state import people_text
 
 SCOPES = ("This branch", "All branches", "A folder")
 """Which recorded steps a lab run asks again: the branch this tab shows, every branch, or a SOURCE folder."""
@@ -73,7 +74,7 @@ class LabPanel:
             with self.tab.app.lock:
                 job = self._job()
         except VlmposeError as exc:
-            self._say(f"**Lab:** {engine_ops.people_text(str(exc))}", error=True)
+            self._say(f"**Lab:** {people_text(str(exc))}", error=True)
             return
         self.stop_event = threading.Event()
         self.out, self.rows, self.variant, self.in_use = job["out"], {}, job.pop("variant"), job.pop("in_use")
@@ -110,7 +111,7 @@ class LabPanel:
         out = confined(session, ".", "lab", "the session's lab folder") / time.strftime("%Y%m%d-%H%M%S")
         while out.exists():
             out = out.with_name(out.name + "+")
-        model, options = engine_ops.lab_model(engine, role, self.model.value, self.api_base.value)
+        model, options = lab_model(engine, role, self.model.value, self.api_base.value)
         if self.folder.value.strip():
             prompts = Path(self.folder.value.strip()).expanduser()
             texts = {p.stem: p.read_text(encoding="utf-8") for p in sorted(prompts.glob("*.txt"))}
@@ -136,7 +137,7 @@ class LabPanel:
                                   options=job["options"], out=job["out"], concurrency=job["concurrency"],
                                   stream=_ProgressLine(self._progress), keep=job["keep"], stop=self.stop_event)
         except VlmposeError as exc:
-            self._say(f"**Lab run failed:** {engine_ops.people_text(str(exc))}", error=True)
+            self._say(f"**Lab run failed:** {people_text(str(exc))}", error=True)
             self._done()
             return
         except Exception as exc:  # noqa: BLE001 - a bug ends this lab run, never the tab
@@ -198,11 +199,11 @@ class LabPanel:
             if known is not None:
                 note = redaction_note(version, known[1])
                 title = f"Template {name}: recorded (version {version}{'; ' + note if note else ''}) → {new}"
-                parts.append(engine_ops.diff_html(title, known[1], variant, (f"recorded {version}", "variant")))
+                parts.append(diff_html(title, known[1], variant, (f"recorded {version}", "variant")))
                 continue
             why = (f"its text (version {version}) is not in the session" if version else
                    "the step names no template version") + " (recorded before template texts were kept)"
-            parts.append(engine_ops.diff_html(f"Template {name}: {why}; in use at the run's start → {new}",
+            parts.append(diff_html(f"Template {name}: {why}; in use at the run's start → {new}",
                                               self.in_use.get(name, ""), variant, ("in use", "variant")))
         return "".join(parts)
 
@@ -287,3 +288,17 @@ def answers_markdown(row: dict) -> str:
 
     return (f"**Step #{row['step']}** ({row['kind']})\n\n| recorded | variant |\n| --- | --- |\n"
             f"| {cell('recorded')} | {cell('variant')} |")
+
+
+def lab_model(engine, role: str, name: str = "", api_base: str = "") -> tuple[str, dict]:
+    """(model, agent options) for a prompt-lab run of ``role``: the role's model and options in use unless a
+    name or an API base is given (a given name drops the role's options, a given API base replaces its own)."""
+    role = role if role in engine.models else next(iter(engine.models))
+    spec = engine.models[role]
+    model = name.strip() or spec["model"]
+    options = engine.agent_options(role) if model == spec["model"] else {}  # routing: this process's only
+    if api_base.strip():
+        options["api_base"] = api_base.strip()
+    elif model == spec["model"]:
+        engine.check_routing(role)  # the recorded routing is not used: the person chooses it first
+    return model, options

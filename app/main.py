@@ -172,10 +172,10 @@ def _build_app(args: argparse.Namespace):
     from vlmpose_core.cli.commands.loop_options import agent_options
     from vlmpose_core.engine.records import LoopConfig
 
-    from . import engine_ops
+    from . import sessions
 
     session_dir = Path(args.session).expanduser() if args.session else None
-    reopen = session_dir is not None and engine_ops.is_session(session_dir)
+    reopen = session_dir is not None and sessions.is_session(session_dir)
     if args.step is not None and not reopen:
         raise VlmposeError("--step N opens a saved session at step N; give the session with --session DIR")
     if reopen and not args.scene and not args.rgbd:
@@ -190,7 +190,7 @@ def _build_app(args: argparse.Namespace):
         session_dir = default_session_dir(scene_path)
     instruction = args.instruction or DEFAULT_INSTRUCTIONS.get(scene_path.stem if scene_path else "", "")
     if reopen:
-        instruction = engine_ops.session_instruction(session_dir) or instruction
+        instruction = sessions.session_instruction(session_dir) or instruction
     if not instruction:
         raise VlmposeError("no instruction given; pass --instruction TEXT, e.g. --instruction "
                            "\"put the mug to the left of the plate\"")
@@ -198,7 +198,7 @@ def _build_app(args: argparse.Namespace):
     config = LoopConfig(views=args.views, size=args.size, max_iterations=args.max_iterations, preset=args.preset,
                         top_view=args.top_view)
     model, note = choose_model(args.model)
-    engine_ops.check_model_name(model)  # a name litellm cannot route: one line now, not at the first Step
+    sessions.check_model_name(model)  # a name litellm cannot route: one line now, not at the first Step
     options = agent_options(args)  # e.g. a key given as --model or --api-key-env: one line, never repeated
     _check_agent_options(model, options, session_dir if reopen else None)
     compared = None
@@ -227,9 +227,9 @@ def _check_agent_options(model: str, options: dict, reopened: Path | None) -> No
     if reopened is not None:
         from vlmpose_core.engine.session_header import FOLDER_MODEL_PREFIX
 
-        from . import engine_ops
+        from . import sessions
 
-        recorded = {str(spec["model"]) for spec in engine_ops.session_header(reopened)["models"].values()}
+        recorded = {str(spec["model"]) for spec in sessions.session_header(reopened)["models"].values()}
         # a recorded replay:DIR reads a folder the session names: not opened until the person confirms it
         names = sorted(n for n in recorded if not n.startswith(FOLDER_MODEL_PREFIX) or n == model)
     for name in names:
@@ -241,9 +241,9 @@ def _recorded_scene_arguments(args: argparse.Namespace, session_dir: Path) -> No
     found as the session says: its embedded copy, its relative path, its absolute path."""
     from vlmpose_core.engine.session_scene import resolve_session_scene, session_scene_args
 
-    from . import engine_ops
+    from . import sessions
 
-    header, root = engine_ops.session_header(session_dir), Path(session_dir)  # its steps are read once, later
+    header, root = sessions.session_header(session_dir), Path(session_dir)  # its steps are read once, later
     path = resolve_session_scene(header, root)
     for key, value in session_scene_args(header, root, path).items():
         if not getattr(args, key, None) and value:  # unset here (None, False, []) but recorded

@@ -61,9 +61,9 @@ class Panels:
             self.stop = gui.add_button("Stop", hint="Stop now: a model call in flight is abandoned (the session "
                                        "keeps every finished step; Step or Run continues)")
             self.reset = gui.add_button("Reset", hint="Start a new run with the settings in 'Run setup'")
-        for button, name in ((self.run, "run"), (self.pause, "pause"), (self.step, "step"),
-                             (self.stop, "stop"), (self.reset, "reset")):
-            button.on_click(self._post(name))
+        for button, control in ((self.run, cmd.Run()), (self.pause, cmd.Pause()), (self.step, cmd.Step()),
+                                (self.stop, cmd.Stop()), (self.reset, cmd.Reset())):
+            button.on_click(self._post(control))
 
         tabs = self.tabs = gui.add_tab_group()  # a tab may add its own (compare.ComparePanel)
         self.timeline_tab = tabs.add_tab("Timeline")  # the slider is rebuilt into it when its marks change
@@ -248,8 +248,8 @@ class Panels:
             self.request_view = RequestView(gui, controller)  # what each attempt of the selected step sent
         self.details.float(x=12, y=-12, width=460, height=260)
 
-    def _post(self, name: str) -> Callable[[Any], None]:
-        return lambda _event: self.c.post(name)
+    def _post(self, command: cmd.Command) -> Callable[[Any], None]:
+        return lambda _event: self.c.post(command)
 
     def _override_action(self) -> None:
         """Post the action in the fields; every field is sent back first, so what the page shows is what
@@ -353,7 +353,7 @@ class Panels:
             self.preset.value = name
 
     def suggest_model(self, suggestion: tuple[str, str, str] | None) -> None:
-        """Fill the Model tab with a reopened session's recorded model and API base (``engine_ops.routing_suggestion``):
+        """Fill the Model tab with a reopened session's recorded model and API base (``model_view.routing_suggestion``):
         a suggestion, used only once the person presses Use this model."""
         if suggestion is None:
             return
@@ -422,6 +422,11 @@ class Panels:
             self._moves.append((act, event.target.value))
             asyncio.get_running_loop().run_in_executor(None, self._act_on_moves)
         return on_update
+
+    @property
+    def moves_waiting(self) -> int:
+        """A person's changes of this tab's controls not yet acted on."""
+        return len(self._moves)
 
     def _act_on_moves(self) -> None:
         with self.c.app.lock:

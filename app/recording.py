@@ -35,7 +35,7 @@ import numpy as np
 
 from vlmpose_core.errors import VlmposeError
 
-from . import engine_ops
+from .state import candidate_pose, notes_by_step, proposal_ghost
 
 RECORDING_FILE = "recording.viser"
 CLIENT_FILE = "viser.html"
@@ -145,7 +145,7 @@ def _record(server: Any, engine: Any, segments: Sequence[tuple[int, list, list]]
     from .scene_view import SceneView
 
     view = SceneView(server.scene, engine.scene)
-    notes = engine_ops.notes_by_step(engine)
+    notes = notes_by_step(engine)
     target = engine.target
     view.set_target(target, engine.axis_length)
     box = engine.scene.aabb()
@@ -162,7 +162,7 @@ def _record(server: Any, engine: Any, segments: Sequence[tuple[int, list, list]]
     recorder = server.get_scene_serializer()
     position, look_at = view.initial_camera()  # the live viewer's default view, where the player starts
     server.initial_camera.position, server.initial_camera.look_at = position, look_at
-    ghost_of = lambda r: engine_ops.proposal_ghost(r, lambda q: engine_ops.candidate_pose(engine, q))  # noqa: E731
+    ghost_of = lambda r: proposal_ghost(r, lambda q: candidate_pose(engine, q))  # noqa: E731
     for branch, before, own in segments:
         ghosts = [g for r in before if (g := ghost_of(r)) is not None]  # those of the proposals so far
         view.set_ghosts(ghosts)

@@ -73,10 +73,10 @@ class ReportWriter:
     """Write ``steps.html`` and ``images/`` of an open engine's session into ``out`` (an existing folder)."""
 
     def __init__(self, engine: Any, out: Path, segments: Sequence[tuple[int, list, list]]):
-        from . import engine_ops
+        from .state import notes_by_step
 
         self.engine, self.out, self.segments = engine, Path(out), segments
-        self.notes = engine_ops.notes_by_step(engine)
+        self.notes = notes_by_step(engine)
         self.stats = ReportStats()
         self._written: dict[str, str | None] = {}  # session image name -> None, or why it could not be read
 

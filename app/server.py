@@ -1,10 +1,11 @@
 """The viewer application: one viser server, the engine worker, and one :class:`.tab.Tab` per browser tab.
 
 Threads: viser's callback threads only post commands (:meth:`ViewerApp.post`) or change what
-one tab displays; the engine worker (:mod:`.worker`) runs the engine and sends events to
-:meth:`ViewerApp._on_event`, which applies each under one lock and moves the app's
-:attr:`ViewerApp.version` on; the redraw thread then redraws each tab once from the engine
-(a burst of events, one redraw: a tab redraws at most once per version). Each
+one tab displays; the engine worker (:mod:`.worker`) runs the engine and sends typed events
+(:mod:`.events`) to :meth:`ViewerApp.on_event`, which applies each under one lock; a
+:class:`.events.Changed` moves :attr:`ViewerApp.version` on and wakes the redraw thread, which
+computes the shared view state once (:meth:`ViewerApp.view_state`) and redraws each tab from it
+(a burst of changes, one redraw with the latest: a tab redraws at most once per version). Each
 tab has its own panel, 3D view, selection and drafts (built on its client's GUI and scene API
 when it connects); this object keeps only what is global: the engine, the worker, the last
 error and notes about the run. A ticker thread animates the status line while a step runs.
@@ -29,21 +30,15 @@ from vlmpose_core.errors import VlmposeError
 from vlmpose_core.process import give_back_free_memory
 from vlmpose_core.scene.model import Scene
 
-from . import access, engine_ops, live_call
-from .commands import NEEDS_SELECTION, Command
+from . import access, live_call, sessions
+from .commands import NEEDS_SELECTION, Command, Pause, Reset, Stop
+from .events import Busy, Changed, EngineReplaced, Event, Exported, Notice, Succeeded, WaitingForPerson
 from .scene_view import SHRINK_BASE_PX, CappedImages
-from .state import markdown_safe
+from .state import candidate_pose, people_text, step_images
 from .tab import Tab
+from .view_state import AppView
 from .worker import EngineWorker
 
-SPINNER = "◐◓◑◒"
-MARKS = {"ready": "●", "paused": "❚❚", "stopped": "■", "error": "✖"}
-"""The status line's marks: characters the fonts of a plain Linux desktop (DejaVu) have, so none is drawn as
-an empty box (⏸, U+23F8, is in no font there)."""
-LOOP_CONTROLS = ("step", "run", "pause", "stop")
-"""The loop's own controls, posted to the worker as they are (it drives the loop)."""
-PER_TAB_EVENTS = frozenset({"template"})
-"""Events whose data goes to the tab that posted the command (as ``(tab, data)``)."""
 BATCH_WAIT_S = 0.1
 """How long a redraw waits for viser's sender to take the panel's batch before it queues the 3D view's."""
 LOOP_TURNS = 8
@@ -72,14 +67,13 @@ class ViewerApp:
         self._image_bytes = 0  # bytes of the arrays in _image_cache
         self._ghost_cache: dict[tuple, Any] = {}
         self.capped = CappedImages()  # images shrunk for the page, shared by the tabs
-        self.version = 0  # moves on with each event of the worker; each tab redraws once per version
+        self.version = 0  # the latest Changed of the worker; each tab redraws once per version
         self._stale = threading.Event()  # set: some tab has not drawn the latest version yet
         self._start_instruction = instruction  # for the first engine only; then the engine's counts
         self.model = model
         self.model_note = model_note
         self.agent_options = dict(agent_options or {})  # the command line's (loop_options.agent_options)
         self._start_session_dir = Path(session_dir)
-        self._undelivered = False  # the last exported file found no tab to go to
         self._gone: set[int] = set()  # clients that disconnected before their connect callback ended
         self.open_at_step = open_at_step  # --step N: each tab opens the reopened session at step #N
         self.reopen = reopen
@@ -90,7 +84,7 @@ class ViewerApp:
         self.last_error: str | None = None
         self.export_note = ""  # what the last export wrote
         self._error_toasts: list[Any] = []  # red notifications still open (removed once the error is over)
-        self._reset_note: str | None = None  # "new session folder" line after a Reset
+        self.reset_note: str | None = None  # "new session folder" line after a Reset
         self.engines = 0  # engines made so far (start, each Reset)
         self.engine: Any = None
         self.token = access.new_token() if require_token else None  # this launch's; the printed URL carries it
@@ -99,7 +93,7 @@ class ViewerApp:
         self._set_initial_camera()
         self.server.on_client_connect(self._on_client_connect)
         self.server.on_client_disconnect(self._on_client_disconnect)
-        self.worker = EngineWorker(self._make_engine, self._on_event, self._on_partial)
+        self.worker = EngineWorker(self._make_engine, self.on_event, self._on_partial)
         self._partial = threading.Event()  # a streamed answer grew: the status thread draws it (throttled)
         self._ticker = threading.Thread(target=self._tick, name="vlmpose-status", daemon=True)
         self._redrawer = threading.Thread(target=self._redraw_loop, name="vlmpose-redraw", daemon=True)
@@ -144,9 +138,9 @@ class ViewerApp:
     def _make_engine(self) -> Any:
         if self.reopen:
             self.reopen = False
-            engine, self.read_only = engine_ops.open_engine(self._start_session_dir, self.scene, self.agent_options)
+            engine, self.read_only = sessions.open_engine(self._start_session_dir, self.scene, self.agent_options)
             return engine
-        return engine_ops.create_engine(self.scene, self._start_instruction, self.model, self._start_session_dir,
+        return sessions.create_engine(self.scene, self._start_instruction, self.model, self._start_session_dir,
                                         self.start_config, agent_options=self.agent_options,
                                         scene_args=self.scene_args)
 
@@ -194,25 +188,6 @@ class ViewerApp:
         return self.worker.activity
 
     @property
-    def waiting(self) -> Any:
-        """The pending step when it waits for a person's answer, else None."""
-        if self.engine is None or self.busy is not None or not self.engine.waiting_for_person:
-            return None
-        return self.engine.pending()
-
-    @property
-    def done(self) -> dict[str, Any] | None:
-        """How the run ended (result.json's ``status``, ``iterations`` and ``error``), else None while it goes on.
-        Read from the engine's state, not from ``Engine.result()``, which judges the geometry of the whole chain
-        as well (about 1 s at 300 steps, on every redraw of a finished run)."""
-        engine = self.engine
-        if engine is None or engine.next_step() is not None:
-            return None
-        status = engine.status
-        return {"status": status, "iterations": engine.iterations,
-                "error": engine.error if status in ("error", "stopped") else None}
-
-    @property
     def config(self) -> Any:
         """The loop settings of the engine in use."""
         return self.engine.config if self.engine is not None else self.start_config
@@ -233,7 +208,7 @@ class ViewerApp:
 
     def _read_images(self, key: tuple[str, int], rec: Any) -> list:
         cache = self._image_cache
-        images = cache[key] = engine_ops.step_images(self.engine, rec, SHRINK_BASE_PX)
+        images = cache[key] = step_images(self.engine, rec, SHRINK_BASE_PX)
         self._image_bytes += _nbytes(images)
         while self._image_bytes > IMAGE_CACHE_BYTES and len(cache) > 1:  # least recently used go first
             self._image_bytes -= _nbytes(cache.popitem(last=False)[1])
@@ -253,7 +228,7 @@ class ViewerApp:
         if key not in self._ghost_cache:
             if len(self._ghost_cache) > 4096:
                 self._ghost_cache.clear()
-            self._ghost_cache[key] = engine_ops.candidate_pose(self.engine, rec)
+            self._ghost_cache[key] = candidate_pose(self.engine, rec)
         return self._ghost_cache[key]
 
     def let_batch_go(self, client: Any) -> None:
@@ -279,38 +254,26 @@ class ViewerApp:
         turned.wait(BATCH_WAIT_S)  # a busy loop: the next messages may travel with these
 
     # ---- commands from the page ------------------------------------------------------
-    def post(self, command: Command | str, /, origin: Tab | None = None) -> None:
-        """Turn a control into a worker command (never blocks); ``origin`` is the tab that asked.
-
-        command : a :class:`.commands.Command` (run on the engine thread, in order), or one of the loop's
-            controls :data:`LOOP_CONTROLS` and "reset"."""
+    def post(self, command: Command, /, origin: Tab | None = None) -> None:
+        """Hand a typed command (:mod:`.commands`) to the engine worker (never blocks); ``origin`` is the tab that
+        asked. A Reset gets the factory of its new engine here (the asking tab's Run setup)."""
         say = origin.notify if origin is not None else (lambda title, body, error=False: self.notify(
             title, body, error=error))
-        name = command if isinstance(command, str) else command.label
         if self.read_only is not None:
             say("Read-only session", self.read_only, error=True)
             return
-        if self.busy is not None and command not in ("pause", "stop"):
-            say("Busy", f"a step is running; '{name.replace('_', ' ')}' waits until it finishes", error=False)
-        if command == "reset":
+        if self.busy is not None and not isinstance(command, (Pause, Stop)):
+            say("Busy", f"a step is running; '{command.label.replace('_', ' ')}' waits until it finishes", error=False)
+        if isinstance(command, Reset):
             self._post_reset(origin, say)
-        elif command in LOOP_CONTROLS:
-            self.worker.post(command)
-            if command in ("pause", "stop"):
-                with self.lock:
-                    self._refresh_status()
-        elif isinstance(command, Command):
-            if isinstance(command, NEEDS_SELECTION) and command.index is None:
-                say("Nothing selected", "select a step on the timeline first", error=True)
-                return
-
-            def call(engine: Any) -> list:
-                events = command.run(self, engine) or []
-                return [(kind, (origin, data) if kind in PER_TAB_EVENTS else data) for kind, data in events]
-
-            self.worker.post("call", fn=call, label=command.label, busy=command.busy, origin=origin)
-        else:
-            raise VlmposeError(f"unknown command '{command}'")
+            return
+        if isinstance(command, NEEDS_SELECTION) and command.index is None:
+            say("Nothing selected", "select a step on the timeline first", error=True)
+            return
+        self.worker.post(command, origin=origin)
+        if isinstance(command, (Pause, Stop)):
+            with self.lock:
+                self._refresh_status()
 
     def _post_reset(self, origin: Tab | None, say: Any) -> None:
         """A new run with the settings the asking tab shows (its Run setup tab and instruction)."""
@@ -322,17 +285,17 @@ class ViewerApp:
             say("Reset failed", str(exc), error=True)
             return
         instruction = (p.instruction.value.strip() if p is not None else "") or self.instruction
-        session = engine_ops.new_session_dir(self.session_dir)
+        session = sessions.new_session_dir(self.session_dir)
         say("Reset", "starting a new run in a new session folder…", error=False)
 
         def factory() -> Any:
             engine = self.engine
-            models = None if engine is None else engine_ops.models_to_keep(engine, self.model, self.agent_options)
-            return engine_ops.create_engine(self.scene, instruction, self.model, session, config,
+            models = None if engine is None else sessions.models_to_keep(engine, self.model, self.agent_options)
+            return sessions.create_engine(self.scene, instruction, self.model, session, config,
                                             agent_options=self.agent_options, scene_args=self.scene_args,
                                             models=models)
 
-        self.worker.post("reset", factory=factory)
+        self.worker.post(Reset(factory), origin=origin)
         with self.lock:
             self._refresh_status()
 
@@ -352,26 +315,34 @@ class ViewerApp:
         tab.notify("Template saved", f"{role} template written to {target}")
 
     # ---- events from the engine ------------------------------------------------------
-    def _on_event(self, kind: str, data: Any) -> None:
-        """Apply one event of the worker (and each tab's own reaction to it); the redraw thread draws it."""
+    def on_event(self, event: Event) -> None:
+        """Apply one event of the worker (and each tab's own reaction to it); a :class:`.events.Changed` wakes
+        the redraw thread, which draws the latest version once."""
         with self.lock:
-            self._apply_event(kind, data)
-            for tab in self._live_tabs():
-                self._tab_do(tab, tab.on_event, kind, data)
-            self.version += 1
-        self._stale.set()
+            self._apply_event(event)
+            for tab in self.live_tabs():
+                self._tab_do(tab, tab.on_event, event)
+            if isinstance(event, Changed):
+                self.version = event.version
+                self._stale.set()
+
+    def view_state(self) -> AppView:
+        """What every tab shows the same now, read once (from the engine and the worker) for one redraw."""
+        with self.lock:
+            return AppView.of(self)
 
     def _redraw_loop(self) -> None:
-        """Redraw each tab that has not drawn the latest version, once; then the worker may prepare
-        (render) the next step while nobody waits for it."""
+        """Redraw each tab that has not drawn the latest version, once, from one view state; then the worker
+        may prepare (render) the next step while nobody waits for it."""
         while not self._closed.is_set():
             if not self._stale.wait(0.25):
                 continue
             self._stale.clear()
             with self.lock:
-                for tab in self._live_tabs():
-                    if tab.drawn_version != self.version:
-                        self._tab_do(tab, tab.refresh)
+                stale = [tab for tab in self.live_tabs() if tab.drawn_version != self.version]
+                view = self.view_state() if stale else None
+                for tab in stale:
+                    self._tab_do(tab, tab.refresh, view)
             give_back_free_memory()  # the images a step freed: else glibc keeps their pages
             self.worker.prepare_next()
 
@@ -386,48 +357,42 @@ class ViewerApp:
             tab.notify("This tab could not redraw", f"{type(exc).__name__}: {exc} (the run goes on; reload the "
                        "page if it looks wrong)", error=True)
 
-    def _apply_event(self, kind: str, data: Any) -> None:
-        """What an event changes beyond what the engine holds: errors, notes, notifications."""
-        if kind == "engine":
-            first = self.engines == 0
-            self.engines += 1
-            self.engine = data
-            self._clear_error()
-            self.export_note = ""
-            if not first:
-                self._reset_note = f"New run: session folder `{self.session_dir}`"
-                self.notify("New session folder", f"Reset started a new run; it is saved in {self.session_dir} "
-                            "(the previous run stays in its own folder)", error=False)
-            if getattr(data.session, "repaired", None):
-                self.notify("Session repaired", data.session.repaired, error=False)
-        elif kind == "busy":
-            self._clear_error()
-        elif kind in ("record", "succeeded"):
-            if kind == "succeeded" or data.error is None:
-                self._clear_error()  # a later step or command went through: the old error is over
-        elif kind == "waiting":
-            self.notify("Your turn", f"the {data.kind.replace('_', ' ')} step waits for a person: "
-                        "answer it in the Override tab", error=False)
-        elif kind == "notice":
-            body = engine_ops.people_text(data["body"]) if data.get("error") else data["body"]
-            origin = data.get("origin")
-            if origin is not None:  # a command of that tab failed: its mistake, not a problem of the run
-                toast = origin.notify(data["title"], body, error=bool(data.get("error")))
-                if toast is not None and data.get("error"):
-                    self._error_toasts.append(toast)  # closed once a later step or command goes through
-                return
-            if data.get("error"):
-                self.last_error = f"{data['title']}: {body}"
-            self.notify(data["title"], body, error=bool(data.get("error")))
-        elif kind == "export":
-            if not self._undelivered:  # the note says the file was sent; keep the note that it was not
-                self.export_note = data
-            self._undelivered = False
-        elif kind == "download":
-            self._undelivered = not self._send_download(*data)
-            if self._undelivered:
-                self.export_note = (f"`{data[1]}` is written in the session folder; the tab that asked for it has "
-                                    "closed, so it was sent to no browser")
+    def _apply_event(self, event: Event) -> None:
+        """What an event changes beyond what the engine holds: errors, notes, notifications, downloads."""
+        match event:
+            case EngineReplaced(engine=engine):
+                first = self.engines == 0
+                self.engines += 1
+                self.engine = engine
+                self._clear_error()
+                self.export_note = ""
+                if not first:
+                    self.reset_note = f"New run: session folder `{self.session_dir}`"
+                    self.notify("New session folder", f"Reset started a new run; it is saved in {self.session_dir} "
+                                "(the previous run stays in its own folder)", error=False)
+                if getattr(engine.session, "repaired", None):
+                    self.notify("Session repaired", engine.session.repaired, error=False)
+            case Busy() | Succeeded():
+                self._clear_error()  # a later step or command went through (or begins): the old error is over
+            case WaitingForPerson(kind=kind):
+                self.notify("Your turn", f"the {kind.replace('_', ' ')} step waits for a person: "
+                            "answer it in the Override tab", error=False)
+            case Notice(title=title, body=body, error=error, origin=origin):
+                body = people_text(body) if error else body
+                if origin is not None:  # a command of that tab failed: its mistake, not a problem of the run
+                    toast = origin.notify(title, body, error=error)
+                    if toast is not None and error:
+                        self._error_toasts.append(toast)  # closed once a later step or command goes through
+                    return
+                if error:
+                    self.last_error = f"{title}: {body}"
+                self.notify(title, body, error=error)
+            case Exported(client_id=client_id, filename=filename, content=content, note=note):
+                if self._send_download(client_id, filename, content):
+                    self.export_note = note
+                else:
+                    self.export_note = (f"`{filename}` is written in the session folder; the tab that asked for it "
+                                        "has closed, so it was sent to no browser")
 
     def _clear_error(self) -> None:
         self.last_error = None
@@ -446,90 +411,16 @@ class ViewerApp:
         client.send_file_download(filename, content, save_immediately=True)
         return True
 
-    # ---- text every tab shows the same -----------------------------------------------
-    def session_markdown(self) -> str:
-        note = ("\n\n_Reset started this new folder; the previous run stays in its own folder._"
-                if self.engines > 1 else "")
-        return f"**Session folder** (saved as it goes):\n\n`{self.session_dir}`{note}"
-
-    def model_header(self) -> str:
-        """The "Model:" line under the status, from the engine's models in use now."""
-        if self.engine is None:
-            return self.model_note
-        names = sorted({spec["model"] for spec in self.engine.models.values()})
-        if names == [self.model] and f"**{self.model}**" in (self.model_note or ""):
-            return self.model_note  # the start-up note (it says why this model) is still true
-        if len(names) == 1:
-            return f"Model: **{names[0]}** (change it in the Model tab)"
-        return "Models: " + ", ".join(f"**{n}**" for n in names) + " (per role; see the Model tab)"
-
-    def status_text(self, frame: int = 0) -> str:
-        """The one status line: the engine's state and what the worker does now, and why nothing happens."""
-        busy, engine, worker = self.busy, self.engine, self.worker
-        if self.read_only is not None and engine is not None:
-            text = (f"**Read-only** — {len(engine.chain())} step(s) shown; {markdown_safe(self.read_only)}")
-        elif busy is not None and busy.get("reset"):
-            text = f"{SPINNER[frame % len(SPINNER)]} **Resetting**: starting a new run in a new session folder…"
-        elif busy is not None:
-            elapsed = time.time() - busy["started"]
-            model = f" with `{busy['model']}`" if busy.get("model") else ""
-            so_far = live_call.status_markdown(busy.get("partial"))  # a streaming answer's first words
-            running = f"**Running {busy['what']}**{model} — {elapsed:.0f} s{so_far}"
-            if worker.stopping:
-                text = f"{MARKS['stopped']} **Stopping**: abandoning the {busy['what']} call ({running})"
-            elif busy.get("auto") and not worker.auto:
-                text = (f"{MARKS['paused']} **Pausing**: the run pauses when this {busy['what']} step finishes (a "
-                        f"large model may take a minute); press **Stop** to abandon the call now\n\n"
-                        f"{SPINNER[frame % 4]} {running}")
-            elif busy.get("auto"):
-                text = f"{SPINNER[frame % 4]} {running} (auto-run: Pause waits for this step; Stop abandons it)"
-            else:
-                text = f"{SPINNER[frame % 4]} {running} (Stop abandons it)"
-        elif (waiting := self.waiting) is not None:
-            text = f"**Waiting for you**: answer the {waiting.kind.replace('_', ' ')} step in the Override tab"
-        elif (done := self.done) is not None:
-            st = done.get("status")
-            if st == "stopped":
-                text = (f"{MARKS['stopped']} **Stopped** after {done.get('iterations', 0)} action(s) — press Step or "
-                        "Run to continue it")
-            elif st == "error":
-                text = (f"{MARKS['error']} **Error**: the run is at a failed step after {done.get('iterations', 0)} "
-                        "action(s) — press Step to run it again on a new branch (change the model or prompt first)")
-            else:
-                text = f"{MARKS['stopped']} **Finished: {st}** after {done.get('iterations', 0)} action(s)"
-                if done.get("error") and not self.last_error:
-                    text += f" — {markdown_safe(engine_ops.people_text(done['error']))}"  # else the Error line says it
-                text += " (Step does nothing now; Redo from an earlier step continues on a new branch)"
-        elif engine is None and self.engines == 0 and not self.last_error:
-            text = "**Starting…** (opening the session)" if self.reopen else "**Starting…**"
-        elif engine is None:
-            text = "**Not running** — see the error below"
-        elif self.last_error:
-            text = (f"{MARKS['error']} **Error** — {len(engine.chain())} step(s); fix what the error says, then press "
-                    "Step or Reset")
-        elif worker.paused:
-            text = (f"{MARKS['paused']} **Paused** — {len(engine.chain())} step(s); press Run to go on or Step for "
-                    "one step")
-        else:
-            text = f"{MARKS['ready']} **Ready** — {len(engine.chain())} step(s); press Step or Run"
-        if busy is None and self.last_error:
-            text += f"\n\n**Error: {markdown_safe(self.last_error)}**"
-        if engine is not None:
-            head = f" at step #{engine.head}" if engine.head is not None else ""
-            text += f"\n\nInstruction: *{engine.instruction}* · the run continues branch **{engine.branch}**{head}"
-        if self._reset_note:
-            text += f"\n\n{self._reset_note}"
-        return text
-
-    def _live_tabs(self) -> list[Tab]:
+    def live_tabs(self) -> list[Tab]:
         """The tabs whose browser is still connected (a closing one is dropped by its disconnect callback)."""
         alive = self.server.get_clients()
         return [tab for cid, tab in list(self.tabs.items()) if cid in alive]
 
     def _refresh_status(self, frame: int = 0) -> None:
-        for tab in self._live_tabs():
+        view = self.view_state()
+        for tab in self.live_tabs():
             try:
-                tab.refresh_status(frame)
+                tab.refresh_status(view, frame)
             except Exception:  # noqa: BLE001 - the tab may be gone
                 pass
 

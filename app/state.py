@@ -6,6 +6,7 @@ images it refers to (read from the session's ``images/`` folder) and display tex
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -13,6 +14,7 @@ import numpy as np
 
 from vlmpose_core.engine.answers import EulerProposal, Evaluation, TargetSelection, is_action, summary
 from vlmpose_core.engine.vocab import PROMPT_TEMPLATES, ROLES
+from vlmpose_core.errors import VlmposeError
 
 MODEL_PRESETS: tuple[str, ...] = (
     "heuristic", "human", "gpt-5.2", "gemini/gemini-2.5-flash-lite", "openai/local-model",
@@ -123,8 +125,6 @@ class EntryView:
         lines = [f"### #{rec.index} {title}{it}",
                  f"**Role:** {rec.role or '—'} · **Model:** `{rec.model or '—'}` · **Branch:** {rec.branch}"]
         if rec.error:
-            from .engine_ops import people_text
-
             lines.append(f"**Error:** {markdown_safe(people_text(rec.error))}")
         ans = rec.answer
         if rec.kind == "evaluate" and ans is not None:
@@ -497,3 +497,75 @@ def branch_tree_html(records: list[Any], branches: list[Any], shown: int, curren
     caption = ("<div style='font-size:0.8em;color:#666'>Forks: " + "; ".join(forks) + "</div>") if forks else ""
     return (f"<svg width='100%' viewBox='0 0 {width + 30} {height}' xmlns='http://www.w3.org/2000/svg'>"
             f"{''.join(parts)}</svg>{caption}")
+
+
+# ---- read from the engine for display ----------------------------------------------------
+
+def step_images(engine, record, max_px: int | None = None) -> list[np.ndarray]:
+    """The images step ``record`` showed the model (:meth:`Engine.step_images`), or [] when they cannot be
+    read (no session, a damaged file): the page shows the step without them; ``max_px``: each shrunk to
+    that longest side (the full-size images are not kept)."""
+    if engine is None:
+        return []
+    try:
+        images = engine.step_images(record)
+    except VlmposeError:
+        return []
+    if max_px is None:
+        return images
+    from .scene_view import cap_image
+
+    return [cap_image(pixels, max_px) for pixels in images]
+
+
+
+def candidate_pose(engine, record) -> np.ndarray | None:
+    """(4, 4) pose a proposal's (applied or overriding) answer gives the target, from its ``pose_before``.
+
+    Computed by the engine (:meth:`Engine.pose_after`, Eq. 5), for the ghost of a proposal that
+    is not applied yet.
+    """
+    if record.kind != "propose" or record.pose_before is None or not is_action(record.answer) or not record.target:
+        return None
+    return engine.pose_after(record.target, np.asarray(record.pose_before, dtype=float), record.answer)
+
+
+def proposal_ghost(record, pose_of) -> tuple[int, np.ndarray] | None:
+    """``(iteration - 1, candidate pose)`` for a proposal's ghost (0-based iteration: its colour), else None.
+
+    pose_of : ``record -> (4, 4) | None``, e.g. a cache of :func:`candidate_pose`.
+    """
+    cand = pose_of(record) if record.kind == "propose" else None
+    return None if cand is None else (int(record.iteration) - 1, cand)
+
+
+def notes_by_step(engine) -> dict[int, list]:
+    """Step id -> the notes on it (``events.NoteEvent``), oldest first."""
+    notes: dict[int, list] = {}
+    for note in engine.notes:
+        notes.setdefault(int(note.step), []).append(note)
+    return notes
+
+
+
+# ---- error text for people ------------------------------------------------------------------
+
+_MODEL_FACING = re.compile(r"\s*\.?\s*Reply with one JSON object[^.]*\.?")
+_PROVIDER = re.compile(r"LLM Provider NOT provided\..*?(?=\s—\s|$)", re.S)
+MAX_LINE = 320
+
+
+def people_text(text: str) -> str:
+    """The one rewording of an error for the page (notifications, the status line, a step's Error line, the
+    prompt lab): without the sentence meant for the model, litellm's advice shortened
+    to one line, a repeated "<role> step failed:" prefix dropped."""
+    out = _MODEL_FACING.sub(".", str(text)).replace("..", ".")
+    out = _PROVIDER.sub("litellm knows no provider for this model name (check the spelling, or use "
+                        "'provider/name', e.g. 'openai/<served-name>' with an API base)", out)
+    out = re.sub(r"^(evaluator|proposer|view_choice|target_selection) step failed: ", "", out)
+    out = " ".join(out.split())
+    if len(out) > MAX_LINE:
+        advice = out.rfind(" — ")
+        tail = out[advice:] if advice > 0 and len(out) - advice < 160 else ""
+        out = out[: MAX_LINE - len(tail)].rstrip() + "…" + tail
+    return out

@@ -2,8 +2,10 @@
 
 The tab keeps only what belongs to it: the step id it shows, the branch it views (None: the one
 the run continues), and keys of what it last drew (so a refresh resends only what changed). The
-rest is read from the engine on every refresh (:meth:`Tab.refresh`), never copied. A command
-posted from a tab carries the values that tab's own fields show.
+rest is read from the engine and the app's view state (:class:`.view_state.AppView`, read once per
+redraw) on every refresh (:meth:`Tab.refresh`), never copied. A command posted from a tab carries the
+values that tab's own fields show; :meth:`Tab.on_event` is the tab's own reaction to the worker's
+notices (:mod:`.events`).
 """
 
 from __future__ import annotations
@@ -15,13 +17,19 @@ import numpy as np
 
 from vlmpose_core.engine.answers import EulerProposal, Evaluation, is_action, to_wire
 from vlmpose_core.errors import VlmposeError
+from vlmpose_core.geometry.camera import Camera
 
 from . import commands as cmd
-from . import engine_ops
+from .diffs import compare_diff_html, compare_markdown
+from .events import Event, Renamed, RerunCompared, Succeeded
+from .model_view import routing_suggestion
+from .override_view import answer_stub, override_state
 from .panels import Panels
 from .scene_view import SceneView
-from .state import EntryView, branch_tree_html, filter_steps, run_totals_markdown, step_list_html
+from .state import (EntryView, branch_tree_html, filter_steps, notes_by_step, proposal_ghost, run_totals_markdown,
+                    step_list_html)
 from .truth_panel import truth_html
+from .view_state import AppView
 
 HOTKEYS: tuple[tuple[str, str, str], ...] = (
     ("Step once", "S", "Run exactly one step"),
@@ -32,10 +40,9 @@ HOTKEYS: tuple[tuple[str, str, str], ...] = (
     ("First wrong step", "W", "Select the first evaluation whose verdict the geometry contradicts (✗)"),
 )
 """Command-palette entries (label, hotkey, description); labels differ from the panel's buttons."""
-FOLLOW_AT_ONCE = frozenset({"step", "run"})
+FOLLOW_AT_ONCE = (cmd.Step, cmd.Run)
 """Commands after which the tab shows the branch the run continues at once (the run moves there)."""
 FOLLOW_ON_SUCCESS = (cmd.Rewind, cmd.Rerun, cmd.SendAnswer, cmd.OverrideAction, cmd.OverrideVerdict)
-FOLLOW_LABELS = frozenset(c.label for c in FOLLOW_ON_SUCCESS)
 """Commands after which the tab shows the branch the run continues, once the command went through."""
 MAX_GHOSTS = 12
 """Ghosts drawn per tab: the candidate poses of the latest iterations up to the selected step."""
@@ -57,6 +64,7 @@ class Tab:
         self._images_key: Any = None
         self._tree_key: Any = None
         self.drawn_version = -1  # the app's version this tab last drew
+        self.redraws = 0  # redraws so far (each from one view state)
         scene = app.scene
         self.view = SceneView(client.scene, scene, client, capped=app.capped)
         self.view.on_gizmo_move = self._on_gizmo_move
@@ -170,9 +178,9 @@ class Tab:
             self.refresh()
 
     # ---- commands (each carries the values this tab shows) -------------------------------
-    def post(self, command: cmd.Command | str, /) -> None:
-        """Post a command of this tab (or a loop control: "step", "run", "pause", "stop", "reset")."""
-        if command in FOLLOW_AT_ONCE:
+    def post(self, command: cmd.Command, /) -> None:
+        """Post a command of this tab (a loop control too: Step, Run, Pause, Stop, Reset)."""
+        if isinstance(command, FOLLOW_AT_ONCE):
             with self.app.lock:  # the tab follows the run it drives
                 self._follow_run()
         elif isinstance(command, FOLLOW_ON_SUCCESS):
@@ -193,10 +201,11 @@ class Tab:
     def _hotkey(self, label: str):
         def run(_event: Any) -> None:
             if label == "Step once":
-                self.post("step")
+                self.post(cmd.Step())
             elif label == "Run / Pause":
                 busy = self.app.busy
-                self.post("pause" if self.app.worker.auto or (busy is not None and busy.get("auto")) else "run")
+                running = self.app.worker.auto or (busy is not None and busy.get("auto"))
+                self.post(cmd.Pause() if running else cmd.Run())
             elif label == "Next step":
                 self.step_by(+1)
             elif label == "Previous step":
@@ -235,7 +244,7 @@ class Tab:
 
     def show_template(self, role: str) -> None:
         if self.engine is not None:
-            self.panels.template.value = engine_ops.template_text(self.engine, role)
+            self.panels.template.value = self.engine.template(role)
 
     def save_template(self, role: str, text: str, path: str) -> None:
         self.app.save_template(self, role, text, path)
@@ -243,7 +252,7 @@ class Tab:
     # ---- the gizmo: fills this tab's form and previews; never applies --------------------
     def show_gizmo(self, on: bool) -> None:
         with self.app.lock:
-            self.view.show_gizmo(engine_ops.current_target_pose(self.engine) if on and self.engine else None)
+            self.view.show_gizmo(self.engine.pose if on and self.engine else None)
             if on:
                 self.preview_override()
 
@@ -281,7 +290,7 @@ class Tab:
     def override_action(self) -> Any:
         """The proposer action this tab's override fields hold (typed, exactly as shown)."""
         p = self.panels
-        return engine_ops.person_action(self.engine, translation=p.t_hat.value, axis=p.axis.value,
+        return cmd.person_action(self.engine, translation=p.t_hat.value, axis=p.axis.value,
                                         angle=p.angle.value, euler=p.euler_angles.value)
 
     def _fill_action(self, action: Any, digits: int | None = None) -> None:
@@ -295,33 +304,36 @@ class Tab:
             p.axis.value, p.angle.value = action.dominant_rotation_axis, r(action.angle)
 
     # ---- refresh from the engine --------------------------------------------------------
-    def on_event(self, kind: str, data: Any) -> None:
-        """Tab-only reactions to an engine event (the rest is :meth:`refresh`)."""
-        if kind == "succeeded" and data["origin"] is self and data["label"] == cmd.AddNote.label:
-            self.panels.note_text.value = ""  # the note is in the list now; the box is ready for the next
-        elif kind == "succeeded" and data["origin"] is self and data["label"] in FOLLOW_LABELS:
-            if self._moves == self._moves_at_post:  # a step or branch chosen since the command stays chosen
-                self._follow_run()  # a failed command leaves the selection where it was
-        elif kind == "template" and data[0] is self:
-            self.panels.template.value = data[1]
-        elif kind == "renamed":
-            self.view.rename(*data)
-            self.panels.set_objects(list(self.app.scene.names), data[1])
-        elif kind == "rerun":
-            old, new = data
-            self.panels.compare_md.content = engine_ops.compare_markdown(old, new)
-            self.panels.compare_diff.content = engine_ops.compare_diff_html(old, new)
+    def on_event(self, event: Event) -> None:
+        """Tab-only reactions to a notice of the worker (the rest is :meth:`refresh`, once per ``Changed``)."""
+        match event:
+            case Succeeded(command=cmd.AddNote(), origin=origin) if origin is self:
+                self.panels.note_text.value = ""  # the note is in the list now; the box is ready for the next
+            case Succeeded(command=cmd.ResetTemplate(role=role), origin=origin) if origin is self:
+                self.panels.template.value = self.engine.template(role)
+            case Succeeded(command=command, origin=origin) if origin is self and isinstance(command, FOLLOW_ON_SUCCESS):
+                if self._moves == self._moves_at_post:  # a step or branch chosen since the command stays chosen
+                    self._follow_run()  # a failed command leaves the selection where it was
+            case Renamed(old=old, new=new):
+                self.view.rename(old, new)
+                self.panels.set_objects(list(self.app.scene.names), new)
+            case RerunCompared(old=old, new=new):
+                self.panels.compare_md.content = compare_markdown(old, new)
+                self.panels.compare_diff.content = compare_diff_html(old, new)
 
-    def refresh(self) -> None:
-        """Draw what the engine says now; parts that did not change are not sent again.
+    def refresh(self, view: AppView | None = None) -> None:
+        """Draw what the engine says now, from ``view`` (the app's view state of this redraw; None: read now);
+        parts that did not change are not sent again.
 
         The panel goes first, as a batch of GUI updates only, which the page applies at once; the 3D
         view follows in a batch of its own, which the page applies in its next WebGL frame. Sent as one
         batch, the new step's text would wait for that frame (hundreds of ms where WebGL is drawn on
         the CPU)."""
         p = self.panels
-        engine = self.engine
-        self.drawn_version = self.app.version
+        view = view if view is not None else self.app.view_state()
+        engine = view.engine
+        self.drawn_version = view.version
+        self.redraws += 1
         with self.client.atomic():
             if engine is not None and engine is not self._engine_seen:
                 self._new_engine(engine)
@@ -333,7 +345,7 @@ class Tab:
             p.set_timeline(ids, max(pos, 0))
             current = int(engine.branch) if engine is not None else 0
             shown = self.shown_branch()
-            p.set_branches(engine_ops.branches(engine), shown, current)
+            p.set_branches([b.branch for b in engine.branches] if engine is not None else [0], shown, current)
             p.step_list.content = self._step_list(chain, pos)
             self._refresh_tree(engine, shown, current)
             p.totals_md.content = run_totals_markdown(chain)
@@ -341,10 +353,10 @@ class Tab:
             self.compare.update(chain)
             p.link_md.content = self._link_markdown(pos >= 0)
             selected = self._show_selected(chain, pos)
-            self._refresh_override()
-            self._refresh_pending()
-            self._refresh_controls(chain)
-            self.refresh_status()
+            self._refresh_override(view)
+            self._refresh_pending(view)
+            self._refresh_controls(view, chain)
+            self.refresh_status(view)
         self.app.let_batch_go(self.client)
         with self.client.atomic():
             self._draw_selected(chain, pos, selected)
@@ -354,7 +366,7 @@ class Tab:
         """The step list: the chain shown, or the steps of the whole session this tab's filter finds."""
         chosen = self.panels.step_filter()
         selected = self.selected if pos >= 0 else None
-        notes = engine_ops.notes_by_step(self.engine) if self.engine is not None else {}
+        notes = notes_by_step(self.engine) if self.engine is not None else {}
         truth_of = self.truth_of
         if chosen is None or self.engine is None:
             return step_list_html(chain, selected, notes=notes, truth_of=truth_of)
@@ -362,14 +374,16 @@ class Tab:
         return step_list_html(filter_steps(records, *chosen, notes=notes, truth_of=truth_of), selected,
                               found_of=len(records), notes=notes, truth_of=truth_of)
 
-    def refresh_status(self, frame: int = 0) -> None:
-        text = self.app.status_text(frame)
-        engine = self.engine
+    def refresh_status(self, view: AppView | None = None, frame: int = 0) -> None:
+        """The status line (and the live answer) from ``view`` (None: read now)."""
+        view = view if view is not None else self.app.view_state()
+        text = view.status_text(frame)
+        engine = view.engine
         if engine is not None and self.shown_branch() != int(engine.branch):
             text += (f"\n\nThis tab shows branch **{self.shown_branch()}**; Step and Run continue branch "
                      f"**{engine.branch}** (press **Continue this branch** to go on from the one shown).")
         self.panels.status.content = text
-        self.panels.live.show(self.app.busy)
+        self.panels.live.show(view.busy)
 
     def _new_engine(self, engine: Any) -> None:
         app, p = self.app, self.panels
@@ -380,8 +394,8 @@ class Tab:
         self.view.sync_names()
         p.set_objects(list(app.scene.names))
         p.show_config(engine.config)
-        p.suggest_model(engine_ops.routing_suggestion(engine))
-        self.view.set_target(*engine_ops.target_and_length(engine))
+        p.suggest_model(routing_suggestion(engine))
+        self.view.set_target(engine.target, engine.axis_length)
         self.show_template(p.prompt_role.value)
         euler = bool(engine.config.euler)
         p.euler_angles.visible = euler
@@ -424,12 +438,12 @@ class Tab:
             return None
         rec = chain[pos]
         images_key = (str(engine.session_dir), int(rec.index))
-        entry = EntryView(rec, self.app.images(rec), engine_ops.axis_length(engine), source=images_key,
-                          notes=engine_ops.notes_by_step(engine).get(int(rec.index), []))
+        entry = EntryView(rec, self.app.images(rec), engine.axis_length, source=images_key,
+                          notes=notes_by_step(engine).get(int(rec.index), []))
         p.show_entry(entry, images=images_key != self._images_key)
         p.truth_html.content = truth_html(rec, self.truth_of(rec))
         self._images_key = images_key
-        ghosts = [g for r in chain[: pos + 1] if (g := engine_ops.proposal_ghost(r, self.app.candidate_pose))]
+        ghosts = [g for r in chain[: pos + 1] if (g := proposal_ghost(r, self.app.candidate_pose))]
         ghosts = ghosts[-MAX_GHOSTS:]
         p.set_legend([it for it, _ in ghosts])
         return entry, ghosts
@@ -439,7 +453,7 @@ class Tab:
         (for a proposal or an apply, those of the evaluation it acts on)."""
         view, engine = self.view, self.engine
         if engine is not None and engine.target != view.target:
-            view.set_target(*engine_ops.target_and_length(engine))
+            view.set_target(engine.target, engine.axis_length)
         if selected is None:
             view.set_poses({})
             view.set_ghosts([])
@@ -458,12 +472,12 @@ class Tab:
                     shown = EntryView(prev, self.app.images(prev), entry.axis_length,
                                       source=(str(engine.session_dir), int(prev.index)))
                     break
-        view.set_frusta([engine_ops.camera_from_dict(c) for c in shown.record.cameras], shown.images,
+        view.set_frusta([Camera.from_json(c) for c in shown.record.cameras], shown.images,
                         shown.supporting, key=(str(engine.session_dir), shown.record.index,
                                                json.dumps(to_wire(shown.record.answer), sort_keys=True)),
                         image_keys=[shown.image_key(k) for k in range(len(shown.images))])
 
-    def _refresh_override(self) -> None:
+    def _refresh_override(self, view: AppView) -> None:
         """Enable the override buttons; fill the fields only when there is a new answer to edit.
 
         The fields are this tab's draft: a refresh (another tab's command, a model change, a
@@ -473,8 +487,8 @@ class Tab:
         engine, p = self.engine, self.panels
         if engine is None:
             return
-        info = engine_ops.override_state(engine)
-        idle = self.app.busy is None
+        info = override_state(engine)
+        idle = view.idle
         p.apply_override.disabled = not info["action"] or not idle
         p.apply_verdict.disabled = not info["verdict"] or not idle
         p.send_answer.disabled = not info.get("person") or not idle
@@ -489,12 +503,12 @@ class Tab:
         elif isinstance(ans, Evaluation):
             p.verdict.value, p.verdict_view.value = ans.faithfulness, ans.image_number
         if p.drag.value:
-            self.view.show_gizmo(engine_ops.current_target_pose(engine))
+            self.view.show_gizmo(engine.pose)
             self.preview_override()
 
-    def _refresh_pending(self) -> None:
+    def _refresh_pending(self, view: AppView) -> None:
         """The inputs of the step waiting for a person (images, labels, prompt) and an answer skeleton."""
-        pending, engine = self.app.waiting, self.engine
+        pending, engine = view.waiting, view.engine
         key = None if pending is None else (str(engine.session_dir), pending.index, pending.kind,
                                             pending.branch, pending.prompt)
         if key == self._pending_key:
@@ -502,28 +516,27 @@ class Tab:
         self._pending_key = key
         self.panels.show_pending(pending)
         if pending is not None:
-            self.panels.answer_json.value = engine_ops.answer_stub(engine)
+            self.panels.answer_json.value = answer_stub(engine)
 
-    def _refresh_controls(self, chain: list[Any]) -> None:
+    def _refresh_controls(self, view: AppView, chain: list[Any]) -> None:
         """Buttons that cannot act now are disabled: Redo needs a step; Stop needs a step running or an auto-run."""
-        app, p = self.app, self.panels
-        busy = app.busy
-        p.set_busy(busy is not None, bool(app.worker.auto))  # Pause acts while an auto-run goes on
-        idle = busy is None
+        p, engine = self.panels, view.engine
+        p.set_busy(not view.idle, view.auto)  # Pause acts while an auto-run goes on
+        idle = view.idle
         p.rewind.disabled = not idle or not chain
-        no_engine = app.engine is None
+        no_engine = engine is None
         p.step.disabled = p.run.disabled = not idle or no_engine  # Reset makes an engine; nothing to step yet
-        p.rename.disabled = not idle or no_engine or bool(app.engine.records())  # before the first step only
-        p.stop.disabled = idle and not app.worker.auto  # Stop ends a step in flight or an auto-run, nothing else
+        p.rename.disabled = not idle or no_engine or bool(engine.records())  # before the first step only
+        p.stop.disabled = idle and not view.auto  # Stop ends a step in flight or an auto-run, nothing else
         p.checkout.disabled = p.checkout.disabled or not idle
-        if app.read_only is not None:  # another process writes the session: nothing here may change it
+        if view.read_only is not None:  # another process writes the session: nothing here may change it
             p.set_read_only()
-        p.export_md.content = app.export_note
-        p.session_md.content = app.session_markdown()
-        p.models_md.content = engine_ops.models_markdown(app.engine, app.agent_options) if app.engine is not None else ""
-        if app.engine is not None:
-            p.show_model_in_use(app.engine.models)
-        p.model_note.content = app.model_header()
+        p.export_md.content = view.export_note
+        p.session_md.content = view.session_markdown()
+        p.models_md.content = view.models_markdown
+        if engine is not None:
+            p.show_model_in_use(engine.models)
+        p.model_note.content = view.model_header()
 
     def close(self) -> None:
         """The tab closed: nothing to send any more (its nodes and handles went with its client); its lab run stops."""

@@ -166,12 +166,12 @@ def test_a_symlink_in_images_pointing_out_is_never_read(hostile, openai_server, 
     assert rc == 1 and name in err and "outside" in err, err
 
     from vlmpose_core.agents.registry import Engine
-    from vlmpose_viewer import engine_ops
+    from vlmpose_viewer.state import step_images
 
     engine = Engine.open(hostile)
     try:
         rec = next(r for r in engine.steps if name in r.image_files)
-        assert engine_ops.step_images(engine, rec) == []  # the viewer's thumbnails: nothing from outside
+        assert step_images(engine, rec) == []  # the viewer's thumbnails: nothing from outside
     finally:
         engine.close()
 
@@ -285,14 +285,14 @@ def test_the_viewers_glb_export_never_writes_through_a_link_the_session_ships(ho
     hostile_case(record_property, OUTSIDE, "the session ships final_scene.glb.tmp as a link to an outside file: the "
                                            "viewer's Export GLB writes final_scene.glb inside, the outside file intact")
     from vlmpose_core.agents.registry import Engine
-    from vlmpose_viewer import engine_ops
+    from vlmpose_viewer.commands import ExportGlb
 
     victim = hostile.parent / "victim.txt"
     victim.write_bytes(b"keep me\n")
     (hostile / "final_scene.glb.tmp").symlink_to(victim)
     engine = Engine.open(hostile)
     try:
-        engine_ops.export_glb(None, engine)
+        ExportGlb().run(engine)
     finally:
         engine.close()
     assert victim.read_bytes() == b"keep me\n"

@@ -135,16 +135,17 @@ def settled(app, *clients: ViserTestClient, timeout: float = 20.0) -> None:
     a further step would begin), then ran a command posted after that pass; every tab has drawn the app's
     latest version; and a marker the server sent each page after that has arrived (a page's messages arrive
     in order). Before asserting that something did not happen."""
+    from vlmpose_viewer.commands import Pause
+
     worker = app.worker
     assert worker.wait_idle(timeout), "the engine worker did not go idle"
-    worker.prepare_next()  # what each redraw asks for: the worker's idle pass
-    wait_until(lambda: not worker._prepare.is_set(), timeout, what="the worker's idle pass")
-    worker.post("pause")  # changes nothing while nothing runs; taken after that pass and any step it began
+    assert worker.wait_idle_pass(timeout), "the worker's idle pass did not come"
+    worker.post(Pause())  # changes nothing while nothing runs; taken after that pass and any step it began
     assert worker.wait_idle(timeout), "the engine worker did not go idle after its idle pass"
 
     def drawn() -> bool:
         with app.lock:
-            return all(tab.drawn_version == app.version for tab in app._live_tabs())
+            return all(tab.drawn_version == app.version for tab in app.live_tabs())
 
     wait_until(drawn, timeout, what="every tab drawing the latest version")
     before = [c.marks for c in clients]

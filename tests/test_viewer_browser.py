@@ -35,8 +35,10 @@ def viewer(tmp_path):
     app = ViewerApp(load_scene(KITCHEN), instruction="Place the mug to the right of the plate, handle facing left",
                     model="heuristic", model_note="Model: **heuristic** (offline)", port=free_port(),
                     session_dir=tmp_path / "session", config=LoopConfig(views=6, size=256)).start()
+    from vlmpose_viewer.commands import Step
+
     for _ in range(5):  # view choice, target, evaluation, proposal, apply: frusta, axes and a ghost to show
-        app.post("step")
+        app.post(Step())
     assert app.worker.wait_idle(60)
     yield app
     app.close()

@@ -369,24 +369,25 @@ def test_a_page_closed_while_it_opens_leaves_no_tab_behind(tmp_path):
 
 
 def test_each_event_of_a_step_redraws_each_tab_at_most_once(two_tabs, monkeypatch):
+    from vlmpose_viewer.events import Changed
     from vlmpose_viewer.tab import Tab
 
     app, a, b = two_tabs
     counts = {"refresh": 0, "depth": 0, "deepest": 0, "events": 0}
     refresh, apply_event = Tab.refresh, app._apply_event
 
-    def counted_refresh(self):
+    def counted_refresh(self, view=None):
         counts["refresh"] += 1
         counts["depth"] += 1
         counts["deepest"] = max(counts["deepest"], counts["depth"])
         try:
-            return refresh(self)
+            return refresh(self, view)
         finally:
             counts["depth"] -= 1
 
-    def counted_event(kind, data):  # once per event of the worker
-        counts["events"] += 1
-        return apply_event(kind, data)
+    def counted_event(event):  # once per change the worker reports
+        counts["events"] += isinstance(event, Changed)
+        return apply_event(event)
 
     with app.lock:  # an event is applied and its redraws made under the lock: each is counted whole or not at all
         monkeypatch.setattr(Tab, "refresh", counted_refresh)
@@ -396,33 +397,29 @@ def test_each_event_of_a_step_redraws_each_tab_at_most_once(two_tabs, monkeypatc
     settled(app, a, b)  # every event of the step applied and drawn
     assert len(app.engine.steps) == 5
     assert counts["deepest"] == 1  # no redraw inside a redraw (the slider reporting the value it was given)
-    assert 2 <= counts["refresh"] <= 2 * counts["events"]  # two tabs, at most one redraw each per event
+    assert 2 <= counts["refresh"] <= 2 * counts["events"]  # two tabs, at most one redraw each per change
 
 
-def test_a_burst_of_events_redraws_each_tab_once(two_tabs, monkeypatch):
-    from vlmpose_viewer.tab import Tab
+def test_a_burst_of_changes_while_drawing_is_one_redraw_of_the_latest(two_tabs):
+    """Five changes while the tabs cannot draw (a redraw holds the app's lock): each tab then redraws once,
+    from the latest version, not once per change."""
+    from vlmpose_viewer.events import Changed
 
     app, a, b = two_tabs
-    assert app.worker.wait_idle(30)
-    drawn: list[int] = []
-    refresh = Tab.refresh
+    settled(app, a, b)
+    tabs = app.live_tabs()
+    before = {id(t): t.redraws for t in tabs}
+    latest = app.worker.version + 5
+    with app.lock:  # what a tab's redraw holds: the burst comes while it draws
+        for version in range(app.worker.version + 1, latest + 1):
+            app.on_event(Changed(version))
 
-    def counted_refresh(self):
-        drawn.append(id(self))
-        return refresh(self)
+    def all_drawn() -> bool:
+        with app.lock:
+            return all(t.drawn_version == latest for t in tabs)
 
-    with app.lock:  # five events while a redraw cannot start: the tabs draw them once, together
-        monkeypatch.setattr(Tab, "refresh", counted_refresh)
-        for _ in range(5):
-            app._on_event("timeline", None)
-    tabs = list(app.tabs.values())
-
-    def all_drawn() -> bool:  # each tab has drawn the last event (a tab redrawn at once has nothing left to draw)
-        version = getattr(app, "version", None)
-        return all(id(t) in drawn and getattr(t, "drawn_version", version) == version for t in tabs)
-
-    wait_until(all_drawn, 20, interval=0.02, what="each tab drawing the last event")
-    assert sorted(drawn) == sorted(id(t) for t in tabs)  # one redraw per tab for the burst, not one per event
+    wait_until(all_drawn, 20, interval=0.02, what="each tab drawing the latest version")
+    assert {id(t): t.redraws - before[id(t)] for t in tabs} == {id(t): 1 for t in tabs}
 
 
 def test_drag_preview_and_gizmo_follow_a_new_target_after_reset(tmp_path):
@@ -467,7 +464,7 @@ def test_a_quick_run_of_slider_moves_ends_on_the_last_one(two_tabs):
 
     def moves_acted_on(app) -> bool:  # each tab acts on its queue of moves under the app lock
         with app.lock:
-            return all(not tab.panels._moves for tab in app._live_tabs())
+            return all(not tab.panels.moves_waiting for tab in app.live_tabs())
 
     for _ in range(3):
         for value in (3, 0, 2, 3, 2, 0, 3, 2) * 4:  # #1 only last: showing it means the last move was acted on

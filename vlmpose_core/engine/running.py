@@ -267,11 +267,15 @@ class StepRunner:
             return [self.step()]
         return []
 
-    def stream(self) -> Iterator[StepRecord]:
-        """Run steps until the end (or a step that waits for a person), yielding each record."""
+    def stream(self, should_continue: Callable[[PendingStep], bool] | None = None) -> Iterator[StepRecord]:
+        """Run steps until the end (or a step that waits for a person, a failed or an abandoned step), yielding
+        each record. ``should_continue(pending)``, when given, is asked before each step runs (its inputs
+        prepared): False ends the stream there, the step not run (e.g. the viewer's Pause)."""
         while True:
             pending = self.pending()
             if pending is None or pending.waits_for_person:
+                return
+            if should_continue is not None and not should_continue(pending):
                 return
             try:
                 rec = self.step()
