@@ -204,7 +204,7 @@ class LabPanel:
             why = (f"its text (version {version}) is not in the session" if version else
                    "the step names no template version") + " (recorded before template texts were kept)"
             parts.append(diff_html(f"Template {name}: {why}; in use at the run's start → {new}",
-                                              self.in_use.get(name, ""), variant, ("in use", "variant")))
+                                   self.in_use.get(name, ""), variant, ("in use", "variant")))
         return "".join(parts)
 
     def _texts_of(self, source: str) -> dict[str, tuple[str, str]]:

@@ -198,7 +198,9 @@ def _build_app(args: argparse.Namespace):
     config = LoopConfig(views=args.views, size=args.size, max_iterations=args.max_iterations, preset=args.preset,
                         top_view=args.top_view)
     model, note = choose_model(args.model)
-    sessions.check_model_name(model)  # a name litellm cannot route: one line now, not at the first Step
+    from vlmpose_core.agents.registry import check_model_name
+
+    check_model_name(model)  # a name litellm cannot route: one line now, not at the first Step (no network call)
     options = agent_options(args)  # e.g. a key given as --model or --api-key-env: one line, never repeated
     _check_agent_options(model, options, session_dir if reopen else None)
     compared = None

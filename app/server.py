@@ -31,7 +31,7 @@ from vlmpose_core.process import give_back_free_memory
 from vlmpose_core.scene.model import Scene
 
 from . import access, live_call, sessions
-from .commands import NEEDS_SELECTION, Command, Pause, Reset, Stop
+from .commands import NEEDS_SELECTION, Command, LoopControl, Pause, Reset, Stop
 from .events import Busy, Changed, EngineReplaced, Event, Exported, Notice, Succeeded, WaitingForPerson
 from .scene_view import SHRINK_BASE_PX, CappedImages
 from .state import candidate_pose, people_text, step_images
@@ -141,8 +141,8 @@ class ViewerApp:
             engine, self.read_only = sessions.open_engine(self._start_session_dir, self.scene, self.agent_options)
             return engine
         return sessions.create_engine(self.scene, self._start_instruction, self.model, self._start_session_dir,
-                                        self.start_config, agent_options=self.agent_options,
-                                        scene_args=self.scene_args)
+                                      self.start_config, agent_options=self.agent_options,
+                                      scene_args=self.scene_args)
 
     def _on_client_connect(self, client: Any) -> None:
         """A new tab: its own panel and 3D view, drawn from the engine's state now."""
@@ -270,7 +270,8 @@ class ViewerApp:
         if isinstance(command, NEEDS_SELECTION) and command.index is None:
             say("Nothing selected", "select a step on the timeline first", error=True)
             return
-        self.worker.post(command, origin=origin)
+        # a loop control's failure is news of the run (every tab); a page command's, a mistake of the asking tab
+        self.worker.post(command, origin=None if isinstance(command, LoopControl) else origin)
         if isinstance(command, (Pause, Stop)):
             with self.lock:
                 self._refresh_status()
@@ -292,10 +293,10 @@ class ViewerApp:
             engine = self.engine
             models = None if engine is None else sessions.models_to_keep(engine, self.model, self.agent_options)
             return sessions.create_engine(self.scene, instruction, self.model, session, config,
-                                            agent_options=self.agent_options, scene_args=self.scene_args,
-                                            models=models)
+                                          agent_options=self.agent_options, scene_args=self.scene_args,
+                                          models=models)
 
-        self.worker.post(Reset(factory), origin=origin)
+        self.worker.post(Reset(factory))
         with self.lock:
             self._refresh_status()
 
@@ -316,8 +317,9 @@ class ViewerApp:
 
     # ---- events from the engine ------------------------------------------------------
     def on_event(self, event: Event) -> None:
-        """Apply one event of the worker (and each tab's own reaction to it); a :class:`.events.Changed` wakes
-        the redraw thread, which draws the latest version once."""
+        """Apply one event of the worker (and each tab's own reaction, :meth:`.tab.Tab.on_event`); a
+        :class:`.events.Changed` keeps its version and wakes :meth:`_redraw_loop`, which calls each tab's
+        :meth:`.tab.Tab.refresh` once for the latest version."""
         with self.lock:
             self._apply_event(event)
             for tab in self.live_tabs():

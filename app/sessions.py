@@ -13,6 +13,7 @@ from typing import Any
 
 from vlmpose_core.errors import VlmposeError
 
+
 def create_engine(scene, instruction: str, model: str, session_dir: Path, config, *,
                   agent_options: dict | None = None, scene_args: dict | None = None, models: dict | None = None):
     """A new engine. ``agent_options``: the viewer's command-line agent options (``loop_options.agent_options``);
@@ -139,12 +140,3 @@ def session_header(path: Path) -> dict:
     if not (root / HEADER_FILE).is_file():
         return Session.open(root).header  # refused in one line, as Session.open says it
     return clean_header(read_header(confined(root, ".", HEADER_FILE, "session header")))
-
-
-def check_model_name(name: str) -> None:
-    """Refuse a model name litellm cannot route (no network call; see ``engine.agent.check_model_name``)."""
-    from vlmpose_core.agents.registry import check_model_name as check
-
-    check(name)
-
-

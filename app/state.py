@@ -42,7 +42,7 @@ class EntryView:
     axis_length : L in metres (None before target selection)
     source : what identifies these images (session folder, step id), for the page's shrunk-image cache;
         None: not cached
-    notes : the people's notes on this step (``events.NoteEvent``), oldest first
+    notes : the people's notes on this step (``vlmpose_core.engine.events.NoteEvent``), oldest first
     """
 
     record: Any
@@ -518,7 +518,6 @@ def step_images(engine, record, max_px: int | None = None) -> list[np.ndarray]:
     return [cap_image(pixels, max_px) for pixels in images]
 
 
-
 def candidate_pose(engine, record) -> np.ndarray | None:
     """(4, 4) pose a proposal's (applied or overriding) answer gives the target, from its ``pose_before``.
 
@@ -540,12 +539,11 @@ def proposal_ghost(record, pose_of) -> tuple[int, np.ndarray] | None:
 
 
 def notes_by_step(engine) -> dict[int, list]:
-    """Step id -> the notes on it (``events.NoteEvent``), oldest first."""
+    """Step id -> the notes on it (``vlmpose_core.engine.events.NoteEvent``), oldest first."""
     notes: dict[int, list] = {}
     for note in engine.notes:
         notes.setdefault(int(note.step), []).append(note)
     return notes
-
 
 
 # ---- error text for people ------------------------------------------------------------------

@@ -311,7 +311,8 @@ class Tab:
                 self.panels.note_text.value = ""  # the note is in the list now; the box is ready for the next
             case Succeeded(command=cmd.ResetTemplate(role=role), origin=origin) if origin is self:
                 self.panels.template.value = self.engine.template(role)
-            case Succeeded(command=command, origin=origin) if origin is self and isinstance(command, FOLLOW_ON_SUCCESS):
+            case Succeeded(command=command, origin=origin) if origin is self and isinstance(
+                    command, FOLLOW_ON_SUCCESS):
                 if self._moves == self._moves_at_post:  # a step or branch chosen since the command stays chosen
                     self._follow_run()  # a failed command leaves the selection where it was
             case Renamed(old=old, new=new):
@@ -321,8 +322,8 @@ class Tab:
                 self.panels.compare_md.content = compare_markdown(old, new)
                 self.panels.compare_diff.content = compare_diff_html(old, new)
 
-    def refresh(self, view: AppView | None = None) -> None:
-        """Draw what the engine says now, from ``view`` (the app's view state of this redraw; None: read now);
+    def refresh(self, state: AppView | None = None) -> None:
+        """Draw what the engine says now, from ``state`` (the app's view state of this redraw; None: read now);
         parts that did not change are not sent again.
 
         The panel goes first, as a batch of GUI updates only, which the page applies at once; the 3D
@@ -330,9 +331,9 @@ class Tab:
         batch, the new step's text would wait for that frame (hundreds of ms where WebGL is drawn on
         the CPU)."""
         p = self.panels
-        view = view if view is not None else self.app.view_state()
-        engine = view.engine
-        self.drawn_version = view.version
+        state = state if state is not None else self.app.view_state()
+        engine = state.engine
+        self.drawn_version = state.version
         self.redraws += 1
         with self.client.atomic():
             if engine is not None and engine is not self._engine_seen:
@@ -353,10 +354,10 @@ class Tab:
             self.compare.update(chain)
             p.link_md.content = self._link_markdown(pos >= 0)
             selected = self._show_selected(chain, pos)
-            self._refresh_override(view)
-            self._refresh_pending(view)
-            self._refresh_controls(view, chain)
-            self.refresh_status(view)
+            self._refresh_override(state)
+            self._refresh_pending(state)
+            self._refresh_controls(state, chain)
+            self.refresh_status(state)
         self.app.let_batch_go(self.client)
         with self.client.atomic():
             self._draw_selected(chain, pos, selected)
@@ -374,16 +375,16 @@ class Tab:
         return step_list_html(filter_steps(records, *chosen, notes=notes, truth_of=truth_of), selected,
                               found_of=len(records), notes=notes, truth_of=truth_of)
 
-    def refresh_status(self, view: AppView | None = None, frame: int = 0) -> None:
-        """The status line (and the live answer) from ``view`` (None: read now)."""
-        view = view if view is not None else self.app.view_state()
-        text = view.status_text(frame)
-        engine = view.engine
+    def refresh_status(self, state: AppView | None = None, frame: int = 0) -> None:
+        """The status line (and the live answer) from ``state`` (None: read now)."""
+        state = state if state is not None else self.app.view_state()
+        text = state.status_text(frame)
+        engine = state.engine
         if engine is not None and self.shown_branch() != int(engine.branch):
             text += (f"\n\nThis tab shows branch **{self.shown_branch()}**; Step and Run continue branch "
                      f"**{engine.branch}** (press **Continue this branch** to go on from the one shown).")
         self.panels.status.content = text
-        self.panels.live.show(view.busy)
+        self.panels.live.show(state.busy)
 
     def _new_engine(self, engine: Any) -> None:
         app, p = self.app, self.panels
@@ -477,7 +478,7 @@ class Tab:
                                                json.dumps(to_wire(shown.record.answer), sort_keys=True)),
                         image_keys=[shown.image_key(k) for k in range(len(shown.images))])
 
-    def _refresh_override(self, view: AppView) -> None:
+    def _refresh_override(self, state: AppView) -> None:
         """Enable the override buttons; fill the fields only when there is a new answer to edit.
 
         The fields are this tab's draft: a refresh (another tab's command, a model change, a
@@ -488,7 +489,7 @@ class Tab:
         if engine is None:
             return
         info = override_state(engine)
-        idle = view.idle
+        idle = state.idle
         p.apply_override.disabled = not info["action"] or not idle
         p.apply_verdict.disabled = not info["verdict"] or not idle
         p.send_answer.disabled = not info.get("person") or not idle
@@ -506,9 +507,9 @@ class Tab:
             self.view.show_gizmo(engine.pose)
             self.preview_override()
 
-    def _refresh_pending(self, view: AppView) -> None:
+    def _refresh_pending(self, state: AppView) -> None:
         """The inputs of the step waiting for a person (images, labels, prompt) and an answer skeleton."""
-        pending, engine = view.waiting, view.engine
+        pending, engine = state.waiting, state.engine
         key = None if pending is None else (str(engine.session_dir), pending.index, pending.kind,
                                             pending.branch, pending.prompt)
         if key == self._pending_key:
@@ -518,25 +519,25 @@ class Tab:
         if pending is not None:
             self.panels.answer_json.value = answer_stub(engine)
 
-    def _refresh_controls(self, view: AppView, chain: list[Any]) -> None:
+    def _refresh_controls(self, state: AppView, chain: list[Any]) -> None:
         """Buttons that cannot act now are disabled: Redo needs a step; Stop needs a step running or an auto-run."""
-        p, engine = self.panels, view.engine
-        p.set_busy(not view.idle, view.auto)  # Pause acts while an auto-run goes on
-        idle = view.idle
+        p, engine = self.panels, state.engine
+        p.set_busy(not state.idle, state.auto)  # Pause acts while an auto-run goes on
+        idle = state.idle
         p.rewind.disabled = not idle or not chain
         no_engine = engine is None
         p.step.disabled = p.run.disabled = not idle or no_engine  # Reset makes an engine; nothing to step yet
         p.rename.disabled = not idle or no_engine or bool(engine.records())  # before the first step only
-        p.stop.disabled = idle and not view.auto  # Stop ends a step in flight or an auto-run, nothing else
+        p.stop.disabled = idle and not state.auto  # Stop ends a step in flight or an auto-run, nothing else
         p.checkout.disabled = p.checkout.disabled or not idle
-        if view.read_only is not None:  # another process writes the session: nothing here may change it
+        if state.read_only is not None:  # another process writes the session: nothing here may change it
             p.set_read_only()
-        p.export_md.content = view.export_note
-        p.session_md.content = view.session_markdown()
-        p.models_md.content = view.models_markdown
+        p.export_md.content = state.export_note
+        p.session_md.content = state.session_markdown()
+        p.models_md.content = state.models_markdown
         if engine is not None:
             p.show_model_in_use(engine.models)
-        p.model_note.content = view.model_header()
+        p.model_note.content = state.model_header()
 
     def close(self) -> None:
         """The tab closed: nothing to send any more (its nodes and handles went with its client); its lab run stops."""
