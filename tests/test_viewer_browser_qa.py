@@ -72,7 +72,7 @@ DRAWN = """(chars) => {
 def test_status_marks_are_drawn_not_boxes(tmp_path):
     """Each mark the status line uses (ready, paused, stopped, error, the spinner) is a glyph the page's fonts
     have on a plain Linux machine, not the empty box a missing one is drawn as."""
-    from vlmpose_viewer.server import MARKS, SPINNER
+    from vlmpose_viewer.view_state import MARKS, SPINNER
 
     app = start_app(tmp_path / "s")
     try:
