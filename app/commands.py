@@ -119,13 +119,13 @@ def person_action(engine: Any, *, translation: Any, axis: str, angle: float, eul
                  reasoning=PERSON_REASONING)
 
 
-def answer_as_person(engine: Any, answer: Any, kind: str) -> list:
+def _answer_as_person(engine: Any, answer: Any, kind: str) -> list:
     """A person's answer through the engine's policy (``Engine.answer_as_person``); the notices after it."""
     records = engine.answer_as_person(answer, kind=kind, by="person")
-    return after_step(engine) if records else []
+    return _after_person_step(engine) if records else []
 
 
-def after_step(engine: Any) -> list:
+def _after_person_step(engine: Any) -> list:
     """What the page is told after a person's step: the run ended (result.json written) or waits for them again."""
     nxt = engine.pending()
     if nxt is None:
@@ -147,7 +147,7 @@ class OverrideAction(Command):
     def run(self, engine: Any) -> list:
         action = person_action(engine, translation=self.translation, axis=self.axis, angle=self.angle,
                                euler=self.euler)
-        return answer_as_person(engine, action, "propose")
+        return _answer_as_person(engine, action, "propose")
 
 
 @dataclass(frozen=True)
@@ -159,7 +159,7 @@ class OverrideVerdict(Command):
     def run(self, engine: Any) -> list:
         verdict = build("evaluator", faithfulness="Yes" if self.faithful else "No", image_number=int(self.view),
                         reasoning=PERSON_REASONING)
-        return answer_as_person(engine, verdict, "evaluate")
+        return _answer_as_person(engine, verdict, "evaluate")
 
 
 @dataclass(frozen=True)
@@ -172,7 +172,7 @@ class SendAnswer(Command):
         if pending is None or not pending.waits_for_person:
             raise VlmposeError("no step is waiting for a person's answer")
         engine.step(answer=self.text, by="person")
-        return after_step(engine)
+        return _after_person_step(engine)
 
 
 @dataclass(frozen=True)

@@ -115,6 +115,8 @@ class EngineWorker:
         """Queue a command (``origin``: the tab that posted it, told when it fails or goes through).
 
         Pause and Stop act at once: an auto-run ends after the step in flight; Stop abandons its model call."""
+        if not isinstance(command, Command):
+            raise TypeError(f"post a command of vlmpose_viewer.commands, not {command!r}")
         if isinstance(command, Pause) and (self._auto or (self.activity or {}).get("auto")):
             self.paused = True
         if isinstance(command, (Step, Run, Reset)):
