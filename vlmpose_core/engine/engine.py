@@ -532,8 +532,8 @@ class Engine:
     def continue_run(self) -> str | None:
         return self._runner.continue_run()
 
-    def stream(self) -> Iterator[StepRecord]:
-        return self._runner.stream()
+    def stream(self, should_continue: Callable[[PendingStep], bool] | None = None) -> Iterator[StepRecord]:
+        return self._runner.stream(should_continue)
 
     def run(self) -> LoopResult:
         return self._runner.run()
