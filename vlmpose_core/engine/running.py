@@ -55,7 +55,7 @@ class StepRunner:
         self._listener = listener
         self._lock = log.lock
         self._pending: tuple[int, PendingStep | None] | None = None
-        self.result = results.result
+        self.result = results.result  # what run() returns
 
     @locked
     def pending(self) -> PendingStep | None:
