@@ -53,7 +53,13 @@ def test_a_version_2_session_without_prompt_versions_still_opens(kitchen_scene, 
             event["v"] = 1
         old.append(json.dumps(event))
     path.write_text("\n".join(old) + "\n")
-    assert json.loads((tmp_path / "s" / "session.json").read_text())["version"] == 2
+    header_path = tmp_path / "s" / "session.json"
+    header = json.loads(header_path.read_text())
+    spec = header["scene"].pop("spec", None)  # format 2 named the scene options as the command line did
+    if spec is not None:
+        header["scene"]["args"] = {**{k: v for k, v in spec.items() if k != "rgbd_options"},
+                                   "rgbd_option": spec.get("rgbd_options", [])}
+    header_path.write_text(json.dumps({**header, "version": 2}))
     reopened = Engine.open(tmp_path / "s", scene=kitchen_scene, agents={r: agent for r in ROLES})
     assert [r.prompt_versions for r in reopened.steps] == [{}] * 4
     assert [r.answer for r in reopened.steps] == [r.answer for r in engine.steps]
