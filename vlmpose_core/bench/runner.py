@@ -46,6 +46,7 @@ import numpy as np
 from vlmpose_core.errors import VlmposeError, writing
 from vlmpose_core.secrets import redact
 from vlmpose_core.open6dor.criteria import Score, score_goal
+from vlmpose_core.open6dor.evaluate import CONFIG_NAME, walk_task_folders
 from vlmpose_core.bench.suite import Task, load_task
 from vlmpose_core.bench.status_line import StatusLine
 
@@ -569,36 +570,15 @@ class GuardedJobs:
                              "the finished tasks are kept, run the same command again to resume") from None
 
 
-def find_task_folders(root: Path) -> list[Path]:
-    """Task folders under ``root`` (holding ``task.json`` or Open6DOR's ``task_config_new5.json``), sorted."""
-    return list(iter_task_folders(root))
-
-
-class TooManyEntries(VlmposeError):
-    """A folder walked for task folders lists more files and folders than the walk was allowed."""
+TASK_MARKS = ("task.json", CONFIG_NAME)
+"""A task folder holds one of these: a synthetic task (:mod:`vlmpose_core.bench.suite`) or an Open6DOR V2 one."""
 
 
 def iter_task_folders(root: Path, *, follow_links: bool = True, max_entries: int | None = None) -> Iterator[Path]:
-    """Task folders under ``root`` one by one, in sorted order, found lazily.
-
-    A depth-first walk with each folder's subfolders sorted (the order of ``sorted()`` on the
-    paths); it never looks inside a task folder once it is known as one (an Open6DOR folder's
-    images are never listed) and holds only the folders on the current path.
-    follow_links : walk into linked folders (a suite the user gave); False for one a file names.
-    max_entries : raise :class:`TooManyEntries` once the folders walked list more files and folders.
-    """
-    from vlmpose_core.open6dor.evaluate import CONFIG_NAME
-
-    seen = 0
-    for here, subdirs, files in os.walk(root, followlinks=follow_links):
-        seen += len(subdirs) + len(files)
-        if max_entries is not None and seen > max_entries:
-            raise TooManyEntries(f"{root} holds more than {max_entries:,} files and folders")
-        if "task.json" in files or CONFIG_NAME in files:
-            subdirs.clear()
-            yield Path(here)
-        else:
-            subdirs.sort()
+    """Task folders under ``root`` one by one, in sorted order, found lazily: synthetic or Open6DOR V2
+    (:data:`TASK_MARKS`); see :func:`~vlmpose_core.open6dor.evaluate.walk_task_folders` (raises its
+    :class:`~vlmpose_core.open6dor.evaluate.TooManyEntries` past ``max_entries``)."""
+    return walk_task_folders(root, TASK_MARKS, follow_links=follow_links, max_entries=max_entries)
 
 
 def collect_refs(task_dirs: Iterable[Path], root: Path | None = None) -> list[TaskRef]:
@@ -618,8 +598,6 @@ def task_id_of(d: Path, root: Path | None = None) -> str | None:
     part) with ``/`` written as ``__``, so equal folder names in different tags stay apart;
     a synthetic folder's id is in its (small) ``task.json``.
     """
-    from vlmpose_core.open6dor.evaluate import CONFIG_NAME
-
     if (d / "task.json").exists():
         return load_task(d).task_id
     if (d / CONFIG_NAME).exists():
@@ -633,7 +611,7 @@ def make_ref(d: Path, root: Path | None = None) -> TaskRef | None:
     An Open6DOR folder whose config cannot be read is a ref with a ``problem``: the run records
     it as one error row and goes on (a bad folder met mid-run never stops the others).
     """
-    from vlmpose_core.open6dor.evaluate import CONFIG_NAME, detect_track, _read_json
+    from vlmpose_core.open6dor.evaluate import detect_track, _read_json
 
     if (d / "task.json").exists():
         task = load_task(d)

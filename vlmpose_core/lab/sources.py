@@ -85,7 +85,8 @@ task folders holds about 20,000): a shared bench output cannot make the lab walk
 def _task_dirs(root: Path, settings_file: Path) -> list[Path]:
     """The task folders below ``root``, as ``vlmpose bench`` finds them (links not followed), refused past
     :data:`MAX_SUITE_ENTRIES` entries."""
-    from vlmpose_core.bench.runner import TooManyEntries, iter_task_folders
+    from vlmpose_core.bench.runner import iter_task_folders
+    from vlmpose_core.open6dor.evaluate import TooManyEntries
 
     try:
         return list(iter_task_folders(root, follow_links=False, max_entries=MAX_SUITE_ENTRIES))

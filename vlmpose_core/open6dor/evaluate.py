@@ -70,7 +70,9 @@ gets every task twice, rotation-skipped tasks included). Every line names the ru
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
@@ -324,11 +326,35 @@ def score_prediction(config: dict, result: dict | None, *, track: str, name: str
 
 
 def find_task_folders(root: str | Path) -> list[Path]:
-    """Every folder under (or equal to) ``root`` holding ``task_config_new5.json``, sorted."""
-    root = Path(root)
-    if (root / CONFIG_NAME).is_file():
-        return [root]
-    return sorted(p.parent for p in root.rglob(CONFIG_NAME))
+    """Every folder under (or equal to) ``root`` holding ``task_config_new5.json``, sorted (links not followed)."""
+    return list(walk_task_folders(Path(root), (CONFIG_NAME,), follow_links=False))
+
+
+class TooManyEntries(VlmposeError):
+    """A folder walked for task folders lists more files and folders than the walk was allowed."""
+
+
+def walk_task_folders(root: Path, marks: tuple[str, ...], *, follow_links: bool = True,
+                      max_entries: int | None = None) -> Iterator[Path]:
+    """Task folders under (or equal to) ``root``, those holding a file named in ``marks``, one by one in
+    sorted order, found lazily.
+
+    A depth-first walk with each folder's subfolders sorted (the order of ``sorted()`` on the
+    paths); it never looks inside a task folder once it is known as one (an Open6DOR folder's
+    images are never listed) and holds only the folders on the current path.
+    follow_links : walk into linked folders (a suite the user gave); False for one a file names.
+    max_entries : raise :class:`TooManyEntries` once the folders walked list more files and folders.
+    """
+    seen = 0
+    for here, subdirs, files in os.walk(root, followlinks=follow_links):
+        seen += len(subdirs) + len(files)
+        if max_entries is not None and seen > max_entries:
+            raise TooManyEntries(f"{root} holds more than {max_entries:,} files and folders")
+        if any(mark in files for mark in marks):
+            subdirs.clear()
+            yield Path(here)
+        else:
+            subdirs.sort()
 
 
 def reference_rates(lines: list[dict]) -> dict[str, dict[str, float]]:
