@@ -57,10 +57,12 @@ def cmdline(pid: int) -> str:
 class Node:
     """One ``ray start --block`` process and everything it started."""
 
-    def __init__(self, python: Path, args: list[str], log: Path, cwd: Path, hide: Path | None = None) -> None:
+    def __init__(self, python: Path, args: list[str], log: Path, cwd: Path, hide: Path | None = None,
+                 env: dict[str, str] | None = None) -> None:
         """hide : a folder this node sees empty (its own mount namespace, a tmpfs over it): a machine
-        that does not share it."""
-        env = {"PATH": "/usr/bin:/bin", "HOME": os.environ.get("HOME", "/root"), **NODE_ENV}
+        that does not share it.
+        env : settings of the node's Ray over :data:`NODE_ENV`'s."""
+        env = {"PATH": "/usr/bin:/bin", "HOME": os.environ.get("HOME", "/root"), **NODE_ENV, **(env or {})}
         self.log = log
         wrap = [] if hide is None else ["unshare", "--mount", "--propagation", "private", "sh", "-c",
                                         'mount -t tmpfs tmpfs "$0" && exec "$@"', str(hide)]
@@ -94,10 +96,13 @@ class Node:
 
 
 class LoopbackCluster:
-    """A head node (this Python) and a second node (``worker_python``), one CPU each; :meth:`stop` ends both."""
+    """A head node (this Python) and a second node (``worker_python``), one CPU each; :meth:`stop` ends both.
 
-    def __init__(self, tmp: Path, worker_python: Path) -> None:
-        self.tmp, self.worker_python = tmp, worker_python
+    env : settings of every node's Ray over :data:`NODE_ENV`'s (e.g. its health checks: how soon the head
+        marks a lost node dead)."""
+
+    def __init__(self, tmp: Path, worker_python: Path, env: dict[str, str] | None = None) -> None:
+        self.tmp, self.worker_python, self.env = tmp, worker_python, env
         self.port = free_port()
         self.address = f"127.0.0.1:{self.port}"
         # Ray's files in a folder of this cluster (short: its unix sockets' paths are limited to 107 bytes)
@@ -113,7 +118,8 @@ class LoopbackCluster:
 
     def _add(self, python: Path, args: list[str], hide: Path | None = None) -> Node:
         node = Node(python, [*args, "--node-ip-address", "127.0.0.1", "--num-cpus", "1", "--disable-usage-stats",
-                             "--temp-dir", str(self.temp_dir)], self.tmp / f"node{len(self.nodes)}.log", self.tmp, hide)
+                             "--temp-dir", str(self.temp_dir)], self.tmp / f"node{len(self.nodes)}.log", self.tmp, hide,
+                    self.env)
         self.nodes.append(node)
         node.wait_started()
         return node

@@ -137,34 +137,67 @@ def test_a_node_killed_mid_run_has_its_episodes_rerun_on_the_other(cluster, tmp_
     """The model server kills the second node (every process of it, SIGKILL) when its worker makes its first
     call: that episode runs again on the head node and every task gets its row, none an error. (Before, the
     dead worker's replacement waited for a CPU the cluster no longer had, and the episodes sent to it for ever.)"""
+    out = tmp_path / "run"
+    proc = bench_killing_the_second_node(cluster, out, timeout=240)  # a hang guard: under two busy loops, over 90 s
+    assert proc.returncode == 0, proc.stderr
+    assert_every_row_ran_on_the_head_but_one(cluster, out)
+
+
+def bench_killing_the_second_node(cluster: LoopbackCluster, out: Path, *, timeout: float,
+                                  head_busy_s: float | None = None) -> subprocess.CompletedProcess:
+    """A 6-task bench (two episodes at once, one on each node) whose model server kills ``cluster.worker``
+    (every process of it, SIGKILL) at the first call of that node's worker; asserts it was killed.
+
+    head_busy_s : the kill waits (bounded) until a call of the head's worker is in the server too, and that
+        call is answered this long after the kill: the head's worker is busy while the driver learns that
+        the other one died, so the episode's retry is not simply given to the head's idle worker."""
     from urllib.parse import urlparse
 
     from openai_server import OpenAIServer, Reply
 
-    killed = threading.Event()
+    killed, victim_called, head_held = threading.Event(), threading.Event(), threading.Event()
     lock = threading.Lock()
     victim = cluster.worker
-    out = tmp_path / "run"
     with OpenAIServer(default=Reply(SCRIPTED)) as server:
         port = urlparse(server.url).port
 
         def kill_the_second_node(request):
             with lock:
-                if not killed.is_set() and _pids_connected_to(port) & victim.pids():
+                if killed.is_set():
+                    return None
+                from_victim = not victim_called.is_set() and bool(_pids_connected_to(port) & victim.pids())
+                if from_victim:
+                    victim_called.set()
+                if from_victim and head_busy_s is None:
                     victim.kill()
                     killed.set()
                     return Reply(SCRIPTED, delay=0.5)  # its caller is gone before this answer
-            return None
+            if head_busy_s is None:
+                return None
+            if from_victim:
+                head_held.wait(120)
+                victim.kill()
+                killed.set()
+            else:  # the head's worker: in this call until the other node is killed, and a while after
+                head_held.set()
+                killed.wait(120)
+            return Reply(SCRIPTED, delay=head_busy_s)
 
         server.responder = kill_the_second_node
         proc = bench(cluster, "--tasks", "6", "--seed", "5", "--model", "openai/scripted", "--api-base", server.url,
                      "--oracle-target", "--max-iterations", "1", "--size", "64", "--views", "2", "--concurrency", "2",
-                     "--out", str(out), timeout=240)  # a hang guard: under two busy loops this took over 90 s
-    assert killed.is_set() and proc.returncode == 0, proc.stderr
+                     "--out", str(out), timeout=timeout)
+    assert killed.is_set(), proc.stderr
+    return proc
+
+
+def assert_every_row_ran_on_the_head_but_one(cluster: LoopbackCluster, out: Path) -> None:
+    """Every task of :func:`bench_killing_the_second_node` has its row, none an error, and the killed node's
+    episode ran again on the head."""
     rows = rows_by_task(out)
     assert len(rows) == 6 and not [r for r in rows.values() if r["status"] == "error"], rows
     ran_on = [json.loads(x)["node"] for x in (out / "results.jsonl").read_text().splitlines()]
-    assert ran_on.count(cluster.head.node_id()) >= 5, ran_on  # the killed node's episode ran again on the head
+    assert ran_on.count(cluster.head.node_id()) >= 5, ran_on
 
 
 def test_a_cluster_that_loses_its_head_mid_run_ends_in_one_line_and_keeps_finished_rows(cluster, tmp_path):

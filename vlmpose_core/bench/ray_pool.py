@@ -31,8 +31,8 @@ sets it first), its temp folder and logs in Ray's own
 ``/tmp/ray``, never in the results folder. On an existing cluster the task folders and
 ``--out`` must be at the same path on every node (a shared file system), and vlmpose must be
 installed in the nodes' Python. A worker whose node does not see them stops the run in one line
-(:func:`check_shared`); a node lost mid-run leaves its episodes to the workers left
-(:meth:`_WorkerPool.replace`); a head lost mid-run ends it in one line (:class:`ClusterLost`).
+(:func:`check_shared`); a node lost mid-run leaves its episodes to the workers left, on the nodes that
+still answer (:meth:`_WorkerPool.replace`); a head lost mid-run ends it in one line (:class:`ClusterLost`).
 Every row says which node ran it (``node``).
 """
 
@@ -80,6 +80,9 @@ HEAD_PROBE_S = 2.0
 (:class:`ClusterLost`); without it a lost head leaves the command silent until Ray ends it a minute later."""
 MAX_ATTEMPTS = 2
 """An episode lost with a worker process that died is run once more on a new worker, then recorded as an error."""
+NODE_PROBE_S = 1.0
+"""How long a node's raylet has to accept a connection, when a worker died, for its node to count as alive
+(:func:`node_states`)."""
 WORKER_MALLOC_ENV = {"MALLOC_ARENA_MAX": str(MALLOC_ARENAS)}
 """Environment of every worker process (its actors' ``runtime_env``; a value already in the driver's
 environment wins). glibc gives each thread that allocates its own heap ("arena"), up to 8 per core; a worker
@@ -236,11 +239,11 @@ class EpisodeWorker:
     def process_id(self) -> int:
         return os.getpid()
 
-    def warm_up_report(self) -> str | None:
-        """Why this worker could not prepare (``"on HOST: error"``), or None when it could."""
+    def warm_up_report(self) -> tuple[str, str | None]:
+        """(this worker's node id, why it could not prepare (``"on HOST: error"``) or None when it could)."""
         if self.warm_up_error is None:
-            return None
-        return f"on {socket.gethostname()}: {self.warm_up_error}"
+            return self.node, None
+        return self.node, f"on {socket.gethostname()}: {self.warm_up_error}"
 
 
 class ClusterLost(VlmposeError):
@@ -250,12 +253,15 @@ class ClusterLost(VlmposeError):
 def head_answers(gcs_address: str, timeout: float = 2.0) -> bool:
     """Whether the head's GCS at ``host:port`` accepts a TCP connection within ``timeout`` seconds."""
     where = _host_port(gcs_address)
-    if where is None:
-        return True
+    return where is None or _accepts(where, timeout)
+
+
+def _accepts(where: tuple[str, int], timeout: float) -> bool:
+    """Whether ``(host, port)`` accepts a TCP connection within ``timeout`` seconds."""
     try:
         with socket.create_connection(where, timeout=timeout):
             return True
-    except OSError:
+    except (OSError, ValueError, TypeError):  # ValueError, TypeError: no address listed
         return False
 
 
@@ -324,9 +330,22 @@ def worker_env() -> dict[str, str]:
     return {key: os.environ.get(key, value) for key, value in WORKER_MALLOC_ENV.items()}
 
 
-def live_cpus(ray) -> float:
-    """CPUs of the cluster's nodes that are alive (a node that died is marked so before its actors are)."""
-    return sum(node.get("Resources", {}).get("CPU", 0) for node in ray.nodes() if node.get("Alive"))
+def node_states(ray) -> tuple[dict[str, float], set[str]]:
+    """({node id: CPUs} of the cluster's nodes that are alive, ids of the nodes the cluster still lists as alive
+    whose raylet accepts no connection within :data:`NODE_PROBE_S`: dying).
+
+    Ray's own "alive" is not enough: a node killed outright (every process at once, a machine losing power)
+    is marked dead only once its health checks have failed (15 s or more by default), while the driver
+    learns within about a second that its workers died. Until then Ray would place a new worker there."""
+    live, dying = {}, set()
+    for node in ray.nodes():
+        if not node.get("Alive"):
+            continue
+        if _accepts((node.get("NodeManagerAddress"), node.get("NodeManagerPort")), NODE_PROBE_S):
+            live[node["NodeID"]] = node.get("Resources", {}).get("CPU", 0)
+        else:
+            dying.add(node["NodeID"])
+    return live, dying
 
 
 def worker_layout(concurrency: int, cluster_cpus: float, jobs: int) -> tuple[int, int]:
@@ -502,41 +521,65 @@ class _WorkerPool:
                                       runtime_env={"env_vars": worker_env()})(EpisodeWorker)
         self.actors = [self.actor_class.remote(limits) for _ in range(workers)]
         self.load = [0] * workers
+        self.nodes: list[str | None] = [None] * workers  # each actor's node, once its warm-up has answered
+        self.gone: set[str] = set()  # nodes found dead or dying: their actors get no more episodes
         self.warm_ups = {actor.warm_up_report.remote(): actor for actor in self.actors}  # answered once ready
         self.warm_up_failures: set[str] = set()
 
     def say_warm_up(self, obj, stream) -> None:
         """A worker's warm-up answer: a failure not yet told is one line on ``stream`` (the run goes on:
         that worker's episodes meet the same error and each is its error row)."""
-        self.warm_ups.pop(obj, None)
+        actor = self.warm_ups.pop(obj, None)
         try:
-            failure = self.ray.get(obj)
+            node, failure = self.ray.get(obj)
         except Exception:  # noqa: BLE001 - the worker died; its episodes say so
             return
+        for i, known in enumerate(self.actors):
+            if known is actor and actor is not None:
+                self.nodes[i] = node
+                self.gone.discard(node)  # a worker of it just answered
         if failure and failure not in self.warm_up_failures:
             self.warm_up_failures.add(failure)
             print(f"bench: a Ray worker could not prepare its episodes ({failure}); they will end as error rows",
                   file=stream, flush=True)
 
+    def on_answering_nodes(self) -> list[int]:
+        """Indexes of the actors not retired and not on a node found gone."""
+        return [i for i, actor in enumerate(self.actors) if actor is not None and self.nodes[i] not in self.gone]
+
+    def usable(self) -> list[int]:
+        """Indexes of the actors that may be given episodes: :meth:`on_answering_nodes`, or when every one is
+        on a node found gone, all that are not retired (a wrong guess may cost an episode its retry, never
+        its row)."""
+        return self.on_answering_nodes() or [i for i, actor in enumerate(self.actors) if actor is not None]
+
     def free_slot(self) -> int | None:
-        """Index of the least loaded actor with room for one more episode, else None."""
-        live = [i for i, actor in enumerate(self.actors) if actor is not None]
-        i = min(live, key=self.load.__getitem__)
-        return i if self.load[i] < self.per_worker else None
+        """Index of the least loaded usable actor with room for one more episode, else None."""
+        usable = self.usable()
+        i = min(usable, key=self.load.__getitem__, default=None)
+        return i if i is not None and self.load[i] < self.per_worker else None
 
     def replace(self, i: int) -> None:
-        """A new worker in place of the dead one at ``i``; when the cluster's live nodes have no CPU for
-        it (its node is gone), the slot is retired and the other workers take its episodes (a new
-        worker would wait for a CPU for ever)."""
+        """A new worker in place of the dead one at ``i``, unless its node is gone: then the slot is retired
+        and the workers on the other nodes take its episodes (a new worker would wait for a CPU for ever, or
+        be placed on the dying node and die with the episode's one retry).
+
+        Its node is gone when it no longer answers (:func:`node_states`); so is any node the cluster still
+        lists as alive that does not answer when the dead worker's node is not known yet, and the slot is
+        retired too when the live nodes have no CPU for a new worker. The last usable slot is always
+        replaced: its new worker waits for a CPU (a node that joins)."""
         try:
             self.ray.kill(self.actors[i])
         except Exception:  # noqa: BLE001 - it is gone already
             pass
-        others = sum(1 for k, actor in enumerate(self.actors) if actor is not None and k != i)
-        if others and live_cpus(self.ray) < others + 1:
+        live, dying = node_states(self.ray)
+        self.gone |= dying | {node for node in self.nodes if node is not None and node not in live}
+        node_gone = self.nodes[i] in self.gone if self.nodes[i] is not None else bool(dying)
+        others = [k for k in self.on_answering_nodes() if k != i]
+        if others and (node_gone or sum(live.values()) < len(others) + 1):
             self.actors[i] = None
             return
-        self.actors[i] = self.actor_class.remote(self.limits)
+        self.actors[i], self.nodes[i] = self.actor_class.remote(self.limits), None
         self.warm_ups[self.actors[i].warm_up_report.remote()] = self.actors[i]
 
     def keep(self, n: int) -> None:
@@ -549,13 +592,13 @@ class _WorkerPool:
                 pass
         kept = {id(actor) for actor in self.actors[:n]}
         self.warm_ups = {obj: actor for obj, actor in self.warm_ups.items() if id(actor) in kept}
-        del self.actors[n:], self.load[n:]
+        del self.actors[n:], self.load[n:], self.nodes[n:]
 
     def release(self) -> None:
         """Drop every handle and reference this pool holds into Ray. Done before Ray shuts down: a handle
         garbage-collected after ``ray.shutdown`` makes Ray end the process with status 1 ("the core worker
         has already been shutdown"), which happened now and then at the end of a finished bench."""
-        self.actors, self.load, self.warm_ups, self.limits = [], [], {}, None
+        self.actors, self.load, self.nodes, self.warm_ups, self.limits = [], [], [], {}, None
 
     def kill_all(self) -> None:
         for actor in filter(None, self.actors):
