@@ -248,6 +248,7 @@ class EngineWorker:
                 self._require_engine()
                 self._auto = True
             case Stop():
+                self._stop_pending.clear()  # this Stop is taken up now, whether or not there is a loop to stop
                 self._stop(self._require_engine())
             case LoopControl():
                 raise VlmposeError(f"the worker does not know the loop control '{command.label}'")
@@ -265,7 +266,6 @@ class EngineWorker:
 
     def _stop(self, engine: Any) -> None:
         self._auto = False
-        self._stop_pending.clear()
         if engine.pending() is None:
             self._emit(Notice("Nothing to stop", "the run has already ended"))
             return

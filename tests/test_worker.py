@@ -82,3 +82,37 @@ def test_pause_during_an_auto_run_stops_after_the_step_in_flight(kitchen_scene, 
     finally:
         agent.go.set()
         worker.close()
+
+
+def test_a_stop_pressed_while_no_loop_runs_does_not_block_the_next_run(kitchen_scene, tmp_path):
+    """Stop pressed while the loop could not start (its failure is said) leaves nothing behind: once Reset has
+    made an engine, Step runs a step (it used to do nothing, silently, for ever)."""
+    from vlmpose_core.errors import VlmposeError
+    from vlmpose_viewer.commands import Reset
+    from vlmpose_viewer.events import Notice
+
+    agent = ScriptedAgent({"evaluator": [NO], "proposer": [action((0.5, 0, 0))]})
+    events: list = []
+
+    def broken():
+        raise VlmposeError("the scene cannot be loaded")
+
+    def working():
+        return Engine.create(kitchen_scene, "put the mug left of the plate", model="scripted",
+                             agents={r: agent for r in ROLES}, config=LoopConfig(views=2, size=64),
+                             target="mug", related=["plate"], session_dir=tmp_path / "s")
+
+    worker = EngineWorker(broken, events.append)
+    worker.start()
+    try:
+        assert worker.wait_idle(30) and worker.engine is None
+        worker.post(Stop())  # no loop to stop: said, and forgotten
+        assert worker.wait_idle(30)
+        assert any(isinstance(e, Notice) and e.error and "Stop failed" in e.title for e in events)
+        worker.post(Reset(working))
+        wait_until(lambda: worker.engine is not None, 30, interval=0.02, what="the engine of the Reset")
+        worker.post(Step())
+        assert worker.wait_idle(30)
+        assert [r.kind for r in worker.engine.chain()] == ["evaluate"]
+    finally:
+        worker.close()
