@@ -9,7 +9,7 @@ Modules:
   each event of the worker (``ViewerApp.on_event``) and, on a ``Changed``, redraws each tab once from one
   view state.
 - ``tab``: :class:`Tab`, one browser tab: its own panel, 3D view, selected step, viewed branch
-  and form drafts; hotkeys (S, R, J, K, B) through viser's command palette.
+  and form drafts; hotkeys (S, R, J, K, B, W) through viser's command palette.
 - ``scene_view``: one tab's 3D scene (meshes sent once, nodes moved), ghosts, axes, frusta, gizmo
   (a drag fills the override form and previews the pose; it applies nothing), segmentation colours.
 - ``panels``: one tab's GUI controls; callbacks only post typed commands with the values they show.
@@ -28,14 +28,21 @@ Modules:
   comparison and diffs.
 - ``plots``: per-iteration plots of a chain (target's distance from its final pose, model time per
   call by role, cumulative cost) as uPlot charts on any viser GUI (one tab's or every tab's).
+- ``truth_panel``: each verdict against the geometric truth its step recorded (✓ / ✗ / ?, the first wrong step).
+- ``compare``: the Compare tab (the branch shown against ``--compare B`` or another branch).
+- ``lab_panel``: the Prompt lab tab (a prompt variant scored on recorded steps, on a thread of its own).
+- ``live_call``, ``call_record``: the details window's "Live answer" and "Request" tabs.
 - ``access``: who may open the websocket: the viewer's own page (``Origin``) with this launch's token
   (the printed URL carries it; ``--no-token`` drops it); the one patch of viser's handshake.
-- ``recording``: ``--export-recording``: a session as a static folder viser's own client plays.
+- ``recording``, ``report_html``: ``--export-recording``: a session as a static folder viser's own client
+  plays, and its step report (``steps.html``).
 
-An Override click, end to end: ``Panels._override_action`` posts :class:`commands.OverrideAction`
-(``Tab.post`` -> ``ViewerApp.post`` -> ``EngineWorker.post``); the worker runs ``OverrideAction.run``,
-which calls ``Engine.answer_as_person``; the worker sends ``Succeeded`` and ``Changed``; ``ViewerApp.on_event``
-keeps the version and its redraw thread calls ``Tab.refresh`` of each tab once, from one ``AppView``.
+An Override click, end to end (docs/ARCHITECTURE.md traces it in full): ``Panels._override_action`` builds
+:class:`commands.OverrideAction` and posts it (``Tab.post`` -> ``ViewerApp.post`` -> ``EngineWorker.post``);
+the worker's ``EngineWorker._run_command`` calls ``OverrideAction.run``, which calls
+``Engine.answer_as_person``; the worker then sends ``Succeeded``, ``Idle`` and ``Changed``;
+``ViewerApp.on_event`` keeps the version and its redraw thread (``ViewerApp._redraw_loop``) calls
+``Tab.refresh`` of each tab once, from one ``AppView``.
 
 Each tab's selection stays on the step it chose (it follows the end only when the last step
 was selected); "Branch" only views a branch in that tab, "Continue this branch" makes the run

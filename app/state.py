@@ -1,7 +1,10 @@
 """What the page displays, derived from the engine's step records (no viser, no threads).
 
-:class:`EntryView` is one timeline entry: a :class:`vlmpose_core.engine.engine.StepRecord` plus the
-images it refers to (read from the session's ``images/`` folder) and display text.
+:class:`EntryView` is one timeline entry: a :class:`vlmpose_core.engine.records.StepRecord` plus the
+images it refers to (read from the session's ``images/`` folder) and display text. Beside it: the step
+list, its search and the branch tree; what the page reads of an engine for display (``step_images``,
+``candidate_pose`` and ``proposal_ghost``, ``notes_by_step``); and ``people_text``, the one rewording of an
+error for people.
 """
 
 from __future__ import annotations

@@ -51,3 +51,67 @@ def test_the_licence_is_declared_and_shipped():
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     assert project["license"] == "MIT" and project["license-files"] == ["LICENSE"]
     assert (ROOT / "LICENSE").read_text().startswith("MIT License")
+
+
+ARCHITECTURE = ROOT / "docs" / "ARCHITECTURE.md"
+CODE_MAP = {"app": "vlmpose_viewer", "vlmpose_core/engine": "vlmpose_core.engine"}
+"""The packages whose every module the code map names (folder -> import name)."""
+
+
+def _modules_of(folder: str) -> list[str]:
+    return sorted(p.stem for p in (ROOT / folder).glob("*.py") if p.name != "__init__.py")
+
+
+def test_the_code_map_names_every_module_of_the_viewer_and_the_engine_and_no_other():
+    text = ARCHITECTURE.read_text(encoding="utf-8")
+    missing = [f"{short}/{name}.py" for folder, short in (("app", "app"), ("vlmpose_core/engine", "engine"))
+               for name in _modules_of(folder) if f"{short}/{name}.py" not in text
+               and not (short == "engine" and name.startswith("session"))]  # engine/session*.py: one row
+    named = set(re.findall(r"`(app|engine)/(\w+)\.py", text))
+    gone = [f"{short}/{name}.py" for short, name in sorted(named)
+            if not (ROOT / ("app" if short == "app" else "vlmpose_core/engine") / f"{name}.py").exists()]
+    assert not missing and not gone, f"not in docs/ARCHITECTURE.md: {missing}; named there, no such file: {gone}"
+
+
+def _names_of_the_code() -> tuple[dict[str, type], dict[str, object]]:
+    """(class name -> class, module name -> module) of the viewer and the engine (a name two define is left out)."""
+    import importlib
+    import inspect
+
+    classes: dict[str, type] = {}
+    modules: dict[str, object] = {}
+    twice: set[str] = set()
+    for folder, package in CODE_MAP.items():
+        for name in _modules_of(folder):
+            module = importlib.import_module(f"{package}.{name}")
+            twice |= {name} & set(modules)
+            modules[name] = module
+            for value in vars(module).values():
+                if inspect.isclass(value) and value.__module__ == module.__name__:
+                    twice |= {value.__name__} & set(classes)
+                    classes[value.__name__] = value
+    return ({k: v for k, v in classes.items() if k not in twice}, {k: v for k, v in modules.items() if k not in twice})
+
+
+FILE_SUFFIXES = ("jsonl", "json", "py", "md", "txt", "html", "glb")
+"""``steps.jsonl`` names a file, not ``steps``'s attribute ``jsonl``."""
+
+
+def test_the_trace_of_a_click_names_functions_that_exist():
+    """Each ``Class.name`` and ``module.name`` of "How a change flows" is there to go to (a rename breaks this)."""
+    import inspect
+
+    text = ARCHITECTURE.read_text(encoding="utf-8")
+    section = text[text.index("## How a change flows"):]
+    section = section[: section.index("\n## ", 3)]
+    classes, modules = _names_of_the_code()
+    unknown = []
+    for owner, attr in re.findall(r"`([A-Za-z_]\w*)\.([A-Za-z_]\w*)", section):
+        holder = classes.get(owner) or modules.get(owner)
+        if holder is None or attr in FILE_SUFFIXES or hasattr(holder, attr):
+            continue
+        if owner in classes and re.search(rf"self\.{attr}\b\s*(:[^=]*)?=", inspect.getsource(holder)):
+            continue  # an attribute each instance sets
+        unknown.append(f"{owner}.{attr}")
+    assert "Panels" in classes and "Engine" in classes and "EngineWorker" in classes
+    assert not unknown, f"docs/ARCHITECTURE.md names what the code does not have: {unknown}"

@@ -1,2 +1,4 @@
 """The benchmark: the synthetic Open6DOR-style suite (``suite``), running tasks concurrently and
-scoring them (``runner``), the strict physical check (``physical``) and the report (``report``)."""
+scoring them (``runner``; on a Ray cluster ``ray_pool``), the strict physical check (``physical``), the
+report (``report``, ``open6dor_report``, ``plots``), two runs paired (``compare``, ``stats``) and the progress
+line (``status_line``)."""

@@ -8,8 +8,8 @@ same function. So each change is coded once, and the state after a reopen is the
 before it.
 
 Events are pydantic models tagged by ``event`` (a discriminated union, :data:`Event`); each
-carries ``v``, the version of its own schema (1 today; 2 for ``step``, which added
-``prompt_versions``, whose texts ``template_text`` events keep, once per session). Readers skip event types they do not know (:func:`parse_event` returns
+carries ``v``, the version of its own schema (1 today; 3 for ``step``: 2 added ``prompt_versions``,
+whose texts ``template_text`` events keep, once per session, and 3 ``truth`` and ``distance_after``). Readers skip event types they do not know (:func:`parse_event` returns
 None), so a newer writer's extra events do not break an older reader. Format version 1 sessions hold the same events, minus ``rename`` (their renames
 are in the header; :func:`legacy_rename_events` turns them into events).
 """
