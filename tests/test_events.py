@@ -329,7 +329,7 @@ def test_an_emptied_api_base_is_removed_from_the_role(tmp_path):
     assert engine.models["evaluator"]["options"]["api_base"] == "http://127.0.0.1:1234/v1"
     engine.set_agent("evaluator", "heuristic", api_base=None)  # the viewer's API base field left empty
     assert "api_base" not in engine.models["evaluator"]["options"]
-    assert "api_base" not in engine._agent_options("evaluator")
+    assert "api_base" not in engine.agent_options("evaluator")
     assert "api_base" not in reopened(engine, RandomAgent(1)).models["evaluator"]["options"]
 
 

@@ -454,9 +454,6 @@ class Engine:
     def check_routing(self, role: str) -> None:
         self._roles.check_routing(role)
 
-    def _agent_options(self, role: str) -> dict[str, Any]:
-        return self._roles.options(role)
-
     @locked
     def agent_options(self, role: str) -> dict[str, Any]:
         """The options ``role``'s agent is made with in this process (a copy; routing only from this process)."""
@@ -573,7 +570,7 @@ def _documented_as_parts() -> None:
         fn = member.fget if isinstance(member, property) else member
         if name.startswith("__") or not callable(fn) or getattr(fn, "__doc__", None):
             continue
-        part_name = {"_agent_options": "options", "agent_options": "options"}.get(name, name)
+        part_name = {"agent_options": "options"}.get(name, name)
         for part in parts:
             source = getattr(part, part_name, None)
             source = source.fget if isinstance(source, property) else source
