@@ -36,6 +36,11 @@ class Command:
         raise NotImplementedError
 
     @property
+    def words(self) -> str:
+        """``label`` as the page says it ("set model")."""
+        return self.label.replace("_", " ")
+
+    @property
     def busy(self) -> str | None:
         """What the status line says while it runs, when it calls a model (Stop can abandon it); else None."""
         return None

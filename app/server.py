@@ -269,7 +269,7 @@ class ViewerApp:
             say("Read-only session", self.read_only, error=True)
             return
         if self.busy is not None and not isinstance(command, (Pause, Stop)):
-            say("Busy", f"a step is running; '{command.label.replace('_', ' ')}' waits until it finishes", error=False)
+            say("Busy", f"a step is running; '{command.words}' waits until it finishes", error=False)
         if isinstance(command, Reset):
             self._post_reset(origin, say)
             return

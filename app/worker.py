@@ -52,7 +52,6 @@ from .commands import Command, LoopControl, Pause, Reset, Run, Step, Stop
 from .events import Busy, Changed, EngineReplaced, Event, Idle, Notice, Succeeded, WaitingForPerson
 
 EventSink = Callable[[Event], None]
-STOP_REASON = "stopped by the user"
 _QUIT = object()
 
 
@@ -68,7 +67,6 @@ class EngineWorker:
         self._auto = False
         self._quit = threading.Event()
         self._stop_pending = threading.Event()  # Stop pressed while no model call was in flight yet
-        self._stop_reason = STOP_REASON
         self.engine: Any = None
         self.activity: dict[str, Any] | None = None  # what runs now, None when idle
         self.paused = False  # Pause ended an auto-run (until the next Step, Run or Reset)
@@ -126,8 +124,7 @@ class EngineWorker:
         if isinstance(command, Stop):
             if self.activity is not None:
                 self._stopping.set()
-            self._stop_reason = STOP_REASON
-            if self.engine is not None and self.engine.request_stop(STOP_REASON):
+            if self.engine is not None and self.engine.request_stop():  # the engine's reason: stopped by the user
                 return  # the step in flight is abandoned now; the stream it runs in ends, and says so
             self._stop_pending.set()  # e.g. the next step's views are still rendering: its model call must not start
         self._queue.put((command, origin))
@@ -153,8 +150,7 @@ class EngineWorker:
     def close(self, timeout: float = 5.0) -> None:
         self._quit.set()
         if self.engine is not None:
-            self._stop_reason = "the viewer was closed"
-            self.engine.request_stop(self._stop_reason)  # do not wait for a model call in flight
+            self.engine.request_stop("the viewer was closed")  # do not wait for a model call in flight
         self._queue.put((_QUIT, None))
         self._thread.join(timeout)
 
@@ -209,7 +205,7 @@ class EngineWorker:
             try:
                 self._handle(command, origin)
             except StepAbandoned as exc:  # a re-run stopped while its model call was in flight
-                self._abandoned(command.label.replace("_", " "), str(exc))
+                self._abandoned(command.words, str(exc))
             except VlmposeError as exc:
                 self._auto = False
                 self._emit(Notice(f"{_title(command)} failed", str(exc), error=True, origin=origin))
@@ -385,7 +381,7 @@ class EngineWorker:
         finally:
             self.activity = None
         if started:  # let start, never recorded: Stop abandoned its model call (the stream ends there)
-            self._abandoned(started.pop(), self._stop_reason)
+            self._abandoned(started.pop(), engine.error or "stopped")  # the stop's reason, as recorded
             return
         if engine.next_step() is None:  # read without preparing the next step: the page redraws first
             self._finished(engine)
@@ -405,7 +401,7 @@ class EngineWorker:
 
 
 def _title(command: Command) -> str:
-    return command.label.replace("_", " ").capitalize()
+    return command.words.capitalize()
 
 
 def _advice(error: str) -> str:
