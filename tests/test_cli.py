@@ -145,3 +145,21 @@ def test_every_loop_flag_takes_its_default_and_bounds_from_the_loop_settings(com
         flag = "--" + name.replace("_", "-")
         if name in given:
             assert re.search(rf"{flag} \S+ [^(]*\({low}-{high}, default {defaults[name]}\)", text), (flag, text)
+
+
+def test_bench_ablation_flags_and_ablations_run_each_configuration(tmp_path, capsys):
+    """`vlmpose bench --no-memory --ablations euler,full` runs the configurations its flags name, each with its own
+    switches (an ablation flag or `--ablations` used to end the command with a traceback)."""
+    import json
+
+    out = tmp_path / "bench"
+    code = main(["bench", "--tasks", "1", "--model", "heuristic", "--views", "2", "--size", "64",
+                 "--max-iterations", "1", "--concurrency", "1", "--no-memory", "--ablations", "euler,full",
+                 "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 0 and "Traceback" not in err, err
+    configs = {c["name"]: c["loop"] for c in json.loads((out / "bench.json").read_text())["configs"]}
+    assert {name: (loop["memory"], loop["euler"]) for name, loop in configs.items()} == {
+        "no-memory": (False, False), "euler+no-memory": (False, True), "full": (True, False)}
+    rows = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
+    assert sorted(r["config"] for r in rows) == sorted(configs)  # one task, each configuration

@@ -103,8 +103,9 @@ def _loop_config(args, flags: dict):
     from vlmpose_core.cli.commands.loop_options import loop_config_of
     from vlmpose_core.engine.config import default_of
 
-    return loop_config_of(args, **{name: default_of(name) for name in ABLATION_FIELDS},
-                          **{_ablation_field(w): not default_of(_ablation_field(w)) for w, on in flags.items() if on})
+    switches = {name: default_of(name) for name in ABLATION_FIELDS}  # each set by the name (base flags in it)
+    switches.update({_ablation_field(w): not default_of(_ablation_field(w)) for w, on in flags.items() if on})
+    return loop_config_of(args, **switches)
 
 
 def prewarm_physical_check() -> None:
