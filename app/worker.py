@@ -73,7 +73,7 @@ class EngineWorker:
         self._stopping = threading.Event()  # Stop pressed while something runs
         self._prepare = threading.Event()  # set: prepare (render) the next step once nothing else is to do
         self._passes = threading.Condition()
-        self._idle_passes = 0
+        self._idle_passes = 0  # idle passes done so far (each: nothing queued, the page had drawn, next step prepared)
         self._version = 0
         self._thread = threading.Thread(target=self._main, name="vlmpose-engine", daemon=True)
 
@@ -100,11 +100,6 @@ class EngineWorker:
     def queued(self) -> int:
         """Commands posted and not yet taken up."""
         return self._queue.qsize()
-
-    @property
-    def idle_passes(self) -> int:
-        """Idle passes done so far (each: nothing queued, the page had drawn, the next step prepared)."""
-        return self._idle_passes
 
     def start(self) -> None:
         self._thread.start()
