@@ -18,7 +18,7 @@ from typing import Any, Callable
 import numpy as np
 
 from vlmpose_core.engine.events import NOTE_SCORES
-from vlmpose_core.engine.records import LOOP_BOUNDS
+from vlmpose_core.engine.config import LOOP_BOUNDS
 from vlmpose_core.engine.vocab import PRESETS
 
 from . import commands as cmd

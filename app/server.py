@@ -58,7 +58,7 @@ class ViewerApp:
                  config: Any = None, agent_options: dict | None = None, verbose: bool = False,
                  scene_args: dict | None = None, open_at_step: int | None = None,
                  require_token: bool = True, compare: Any = None, compare_dir: Path | None = None) -> None:
-        from vlmpose_core.engine.records import LoopConfig
+        from vlmpose_core.engine.config import LoopConfig
 
         self._loaded_scene = scene
         self.compared, self.compared_dir = compare, compare_dir  # --compare B: its engine, opened read-only
