@@ -101,10 +101,12 @@ class SetModel(Command):
     def run(self, engine: Any) -> list:
         from vlmpose_core.agents.registry import check_model_name
 
+        from .state import LOCAL_MODEL_PRESET
+
         name, api_base = self.name, self.api_base
         if not name:
             raise VlmposeError("type a model name (or pick a preset) first")
-        if name == "openai/local-model" and not api_base:
+        if name == LOCAL_MODEL_PRESET and not api_base:
             raise VlmposeError("'openai/<served-name>' needs the API base of your local server, "
                                "e.g. http://127.0.0.1:1234/v1")
         check_model_name(name)  # no network call

@@ -19,10 +19,10 @@ from vlmpose_core.engine.answers import EulerProposal, Evaluation, TargetSelecti
 from vlmpose_core.engine.vocab import PROMPT_TEMPLATES, ROLES
 from vlmpose_core.errors import VlmposeError
 
-MODEL_PRESETS: tuple[str, ...] = (
-    "heuristic", "human", "gpt-5.2", "gemini/gemini-2.5-flash-lite", "openai/local-model",
-)
-"""Model dropdown presets; ``openai/<served-name>`` needs an API base (vLLM, LM Studio)."""
+LOCAL_MODEL_PRESET = "openai/local-model"
+"""The preset for a local server: ``openai/<served-name>``, which needs an API base (vLLM, LM Studio)."""
+MODEL_PRESETS: tuple[str, ...] = ("heuristic", "human", "gpt-5.2", "gemini/gemini-2.5-flash-lite", LOCAL_MODEL_PRESET)
+"""Model dropdown presets."""
 ROLE_CHOICES: tuple[str, ...] = ("all roles", *sorted(ROLES, key=lambda r: r not in ("evaluator", "proposer")))
 """The Model tab's role dropdown: every role (``vocab.ROLES``), the two of every iteration first."""
 TEMPLATE_CHOICES: tuple[str, ...] = PROMPT_TEMPLATES
