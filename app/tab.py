@@ -291,7 +291,7 @@ class Tab:
         """The proposer action this tab's override fields hold (typed, exactly as shown)."""
         p = self.panels
         return cmd.person_action(self.engine, translation=p.t_hat.value, axis=p.axis.value,
-                                        angle=p.angle.value, euler=p.euler_angles.value)
+                                 angle=p.angle.value, euler=p.euler_angles.value)
 
     def _fill_action(self, action: Any, digits: int | None = None) -> None:
         """Show a (typed) proposer action in this tab's override fields (``digits``: rounded, for a drag)."""
