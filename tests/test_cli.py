@@ -32,7 +32,9 @@ def test_resuming_with_other_settings_is_refused_and_the_same_command_resumes(ki
     assert main(base) == 0
     steps = (tmp_path / "s" / "steps.jsonl").read_text()
     capsys.readouterr()
-    for extra, needle in ((["--euler"], "euler False (now True)"), (["--up", "+z"], "frame up +y"),
+    for extra, needle in ((["--euler"], "--euler not given (now given)"), (["--up", "+z"], "frame up +y"),
+                          (["--no-multiview"], "--no-multiview not given (now given)"),
+                          (["--views", "3"], "--views 2 (now 3)"),
                           (["--model", "gpt-5.2"], "proposer model heuristic (now gpt-5.2)"),
                           (["--target", "teacup", "--related", "bowl"], "--target None"),
                           (["--prompts", str(tmp_path)], "--prompts None")):

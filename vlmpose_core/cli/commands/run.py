@@ -214,6 +214,7 @@ def _check_resume_settings(engine, out: Path, scene, config, models: dict, args:
     from vlmpose_core.errors import VlmposeError
     from vlmpose_core.cli.fields import flag_of
     from vlmpose_core.cli.scene_args import scene_args_of
+    from vlmpose_core.engine.config import default_of
     from vlmpose_core.engine.session_header import recorded_scene_spec, routing_words
 
     header = engine.session.header if engine.session is not None else {}
@@ -223,7 +224,7 @@ def _check_resume_settings(engine, out: Path, scene, config, models: dict, args:
     new_args = scene_args_of(args)
     # a scene recorded by content hash was checked by Engine.open: at another path it is the same scene
     moved_ok = ("scene", "rgbd") if ((header.get("scene") or {}).get("ref") or {}).get("sha256") else ()
-    problems += [f"{flag_of(key)} {old_args[key]} (now {new_args.get(key)})" for key in old_args
+    problems += [_setting_change(flag_of(key), old_args[key], new_args.get(key), False) for key in old_args
                  if key in new_args and old_args[key] != new_args[key] and key not in ("up", "front", *moved_ok)]
     prompts = None if args.prompts is None else str(Path(args.prompts).expanduser().resolve())
     if header.get("prompt_dir") != prompts:
@@ -235,7 +236,8 @@ def _check_resume_settings(engine, out: Path, scene, config, models: dict, args:
         problems.append(f"frame up {recorded['up']} front {recorded['front']} (now up {scene.frame.to_json()['up']} "
                         f"front {scene.frame.to_json()['front']})")
     old, new = engine.config.to_json(), config.to_json()
-    problems += [f"{flag_of(key)} {old[key]} (now {new[key]})" for key in old if key in new and old[key] != new[key]]
+    problems += [_setting_change(flag_of(key), old[key], new[key], default_of(key))
+                 for key in old if key in new and old[key] != new[key]]
     problems += [f"{role} model {spec['model']} (now {models[role]})" for role, spec in engine.models.items()
                  if role in models and spec["model"] != models[role]]
     if problems:
@@ -260,3 +262,11 @@ def _write_result(engine, scene, *, status: str | None = None, error: str | None
 
         write_prediction(task, result)
     return result
+
+
+def _setting_change(flag: str, old, new, default) -> str:
+    """A recorded setting and the one given now, as the flag says them: a switch (``--no-multiview``, ``--split``)
+    as given or not (its value is the field's, which a ``--no-`` flag turns off), any other flag with its values."""
+    if isinstance(old, bool) and isinstance(new, bool):
+        return f"{flag} {'given' if old != default else 'not given'} (now {'given' if new != default else 'not given'})"
+    return f"{flag} {old} (now {new})"
