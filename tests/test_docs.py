@@ -67,10 +67,12 @@ def test_the_code_map_names_every_module_of_the_viewer_and_the_engine_and_no_oth
     missing = [f"{short}/{name}.py" for folder, short in (("app", "app"), ("vlmpose_core/engine", "engine"))
                for name in _modules_of(folder) if f"{short}/{name}.py" not in text
                and not (short == "engine" and name.startswith("session"))]  # engine/session*.py: one row
-    named = set(re.findall(r"`(app|engine)/(\w+)\.py", text))
-    gone = [f"{short}/{name}.py" for short, name in sorted(named)
-            if not (ROOT / ("app" if short == "app" else "vlmpose_core/engine") / f"{name}.py").exists()]
-    assert not missing and not gone, f"not in docs/ARCHITECTURE.md: {missing}; named there, no such file: {gone}"
+    gone = []
+    for path, name in sorted(set(re.findall(r"`([\w/]+\.py)(?:::(\w+))?`", text))):  # app/x.py, agents/y.py::f
+        found = next((f for f in (ROOT / path, ROOT / "vlmpose_core" / path) if f.is_file()), None)
+        if found is None or name and not re.search(rf"^(\s*(def|class) {name}\b|{name}\s*[:=])", found.read_text(), re.M):
+            gone.append(f"{path}::{name}" if name else path)
+    assert not missing and not gone, f"not in docs/ARCHITECTURE.md: {missing}; named there, not in the code: {gone}"
 
 
 def _names_of_the_code() -> tuple[dict[str, type], dict[str, object]]:
