@@ -58,7 +58,7 @@ class ViewerApp:
                  config: Any = None, agent_options: dict | None = None, verbose: bool = False,
                  scene_args: dict | None = None, open_at_step: int | None = None,
                  require_token: bool = True, compare: Any = None, compare_dir: Path | None = None) -> None:
-        from vlmpose_core.engine.records import LoopConfig
+        from vlmpose_core.engine.config import LoopConfig
 
         self._loaded_scene = scene
         self.compared, self.compared_dir = compare, compare_dir  # --compare B: its engine, opened read-only
@@ -269,7 +269,7 @@ class ViewerApp:
             say("Read-only session", self.read_only, error=True)
             return
         if self.busy is not None and not isinstance(command, (Pause, Stop)):
-            say("Busy", f"a step is running; '{command.label.replace('_', ' ')}' waits until it finishes", error=False)
+            say("Busy", f"a step is running; '{command.words}' waits until it finishes", error=False)
         if isinstance(command, Reset):
             self._post_reset(origin, say)
             return

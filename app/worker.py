@@ -52,7 +52,6 @@ from .commands import Command, LoopControl, Pause, Reset, Run, Step, Stop
 from .events import Busy, Changed, EngineReplaced, Event, Idle, Notice, Succeeded, WaitingForPerson
 
 EventSink = Callable[[Event], None]
-STOP_REASON = "stopped by the user"
 _QUIT = object()
 
 
@@ -68,14 +67,13 @@ class EngineWorker:
         self._auto = False
         self._quit = threading.Event()
         self._stop_pending = threading.Event()  # Stop pressed while no model call was in flight yet
-        self._stop_reason = STOP_REASON
         self.engine: Any = None
         self.activity: dict[str, Any] | None = None  # what runs now, None when idle
         self.paused = False  # Pause ended an auto-run (until the next Step, Run or Reset)
         self._stopping = threading.Event()  # Stop pressed while something runs
         self._prepare = threading.Event()  # set: prepare (render) the next step once nothing else is to do
         self._passes = threading.Condition()
-        self._idle_passes = 0
+        self._idle_passes = 0  # idle passes done so far (each: nothing queued, the page had drawn, next step prepared)
         self._version = 0
         self._thread = threading.Thread(target=self._main, name="vlmpose-engine", daemon=True)
 
@@ -103,11 +101,6 @@ class EngineWorker:
         """Commands posted and not yet taken up."""
         return self._queue.qsize()
 
-    @property
-    def idle_passes(self) -> int:
-        """Idle passes done so far (each: nothing queued, the page had drawn, the next step prepared)."""
-        return self._idle_passes
-
     def start(self) -> None:
         self._thread.start()
 
@@ -126,8 +119,7 @@ class EngineWorker:
         if isinstance(command, Stop):
             if self.activity is not None:
                 self._stopping.set()
-            self._stop_reason = STOP_REASON
-            if self.engine is not None and self.engine.request_stop(STOP_REASON):
+            if self.engine is not None and self.engine.request_stop():  # the engine's reason: stopped by the user
                 return  # the step in flight is abandoned now; the stream it runs in ends, and says so
             self._stop_pending.set()  # e.g. the next step's views are still rendering: its model call must not start
         self._queue.put((command, origin))
@@ -153,8 +145,7 @@ class EngineWorker:
     def close(self, timeout: float = 5.0) -> None:
         self._quit.set()
         if self.engine is not None:
-            self._stop_reason = "the viewer was closed"
-            self.engine.request_stop(self._stop_reason)  # do not wait for a model call in flight
+            self.engine.request_stop("the viewer was closed")  # do not wait for a model call in flight
         self._queue.put((_QUIT, None))
         self._thread.join(timeout)
 
@@ -209,7 +200,7 @@ class EngineWorker:
             try:
                 self._handle(command, origin)
             except StepAbandoned as exc:  # a re-run stopped while its model call was in flight
-                self._abandoned(command.label.replace("_", " "), str(exc))
+                self._abandoned(command.words, str(exc))
             except VlmposeError as exc:
                 self._auto = False
                 self._emit(Notice(f"{_title(command)} failed", str(exc), error=True, origin=origin))
@@ -248,6 +239,7 @@ class EngineWorker:
                 self._require_engine()
                 self._auto = True
             case Stop():
+                self._stop_pending.clear()  # this Stop is taken up now, whether or not there is a loop to stop
                 self._stop(self._require_engine())
             case LoopControl():
                 raise VlmposeError(f"the worker does not know the loop control '{command.label}'")
@@ -265,7 +257,6 @@ class EngineWorker:
 
     def _stop(self, engine: Any) -> None:
         self._auto = False
-        self._stop_pending.clear()
         if engine.pending() is None:
             self._emit(Notice("Nothing to stop", "the run has already ended"))
             return
@@ -385,7 +376,7 @@ class EngineWorker:
         finally:
             self.activity = None
         if started:  # let start, never recorded: Stop abandoned its model call (the stream ends there)
-            self._abandoned(started.pop(), self._stop_reason)
+            self._abandoned(started.pop(), engine.error or "stopped")  # the stop's reason, as recorded
             return
         if engine.next_step() is None:  # read without preparing the next step: the page redraws first
             self._finished(engine)
@@ -405,7 +396,7 @@ class EngineWorker:
 
 
 def _title(command: Command) -> str:
-    return command.label.replace("_", " ").capitalize()
+    return command.words.capitalize()
 
 
 def _advice(error: str) -> str:
