@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import argparse
 import math
-from typing import Any, Callable
+from typing import Any, Callable, NoReturn
 
 from vlmpose_core.cli.fields import as_flags
 from vlmpose_core.errors import VlmposeError
@@ -22,7 +22,7 @@ from vlmpose_core.errors import VlmposeError
 class Parser(argparse.ArgumentParser):
     """An ArgumentParser whose error line is redacted (a key pasted into any option is never echoed)."""
 
-    def error(self, message: str):  # type: ignore[override]
+    def error(self, message: str) -> NoReturn:
         from vlmpose_core.secrets import redact
 
         super().error(redact(message))

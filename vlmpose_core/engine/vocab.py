@@ -44,7 +44,7 @@ def answer_kind(role: Role | str, *, euler: bool) -> AnswerKind:
         raise ValueError(f"unknown role {role!r}; roles are: {', '.join(ROLES)}")
     if role == "proposer" and euler:
         return "proposer_euler"
-    return role  # type: ignore[return-value]
+    return role  # narrowed to Role by the membership test above
 
 
 def step_answer_kind(kind: StepKind | str, *, euler: bool) -> AnswerKind | None:

@@ -12,13 +12,16 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Literal, Mapping
+from typing import TYPE_CHECKING, Iterable, Literal, Mapping
 
 import numpy as np
 
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.geometry.frame import WorldFrame
 from vlmpose_core.geometry.pose import transform_points
+
+if TYPE_CHECKING:  # only for the annotation: importing this module stays light
+    import trimesh
 
 Poses = Mapping[str, np.ndarray]
 """Current poses by object name; objects not in the mapping keep their initial pose."""
@@ -44,7 +47,7 @@ class SceneObject:
     name: str
     kind: Literal["mesh", "points"]
     pose: np.ndarray
-    mesh: "object | None" = None  # trimesh.Trimesh; kept untyped so importing this module stays light
+    mesh: "trimesh.Trimesh | None" = None
     points: np.ndarray | None = None
     point_colors: np.ndarray | None = None
     semantic_axes: dict[str, np.ndarray] = field(default_factory=dict)
@@ -55,6 +58,7 @@ class SceneObject:
     def local_vertices(self) -> np.ndarray:
         """(N, 3) float64 vertices (or points) in the object frame."""
         if self.kind == "mesh":
+            assert self.mesh is not None, "a mesh object carries its mesh (every loader sets it)"
             return np.asarray(self.mesh.vertices, dtype=float)
         return np.asarray(self.points, dtype=float)
 

@@ -86,6 +86,9 @@ def evaluator_checks(geo: SceneGeometry) -> list[Check]:
     return out
 
 
+_ONE_REF = "every relation but center and between names its one reference (the parser always gives it)"
+
+
 def relation_check(geo: SceneGeometry, rel: Relation, T: np.ndarray, pose: np.ndarray, k: float = 0.0) -> Check:
     """Is ``rel`` satisfied by target box ``T`` (at ``pose``)?
 
@@ -103,6 +106,7 @@ def relation_check(geo: SceneGeometry, rel: Relation, T: np.ndarray, pose: np.nd
     if rel.kind in ("left", "right", "front", "back"):
         i, sign = SIDES[rel.kind]
         j = 1 - i
+        assert R is not None, _ONE_REF
         sep = T[i, 0] - R[i, 1] if sign > 0 else R[i, 0] - T[i, 1]
         lateral = abs(c[j] - R[j].mean())
         lat_max = ((R[j, 1] - R[j, 0]) / 2 + half[j]) * lim(1.0, 0.5)
@@ -112,6 +116,7 @@ def relation_check(geo: SceneGeometry, rel: Relation, T: np.ndarray, pose: np.nd
                      _short(ok, lim(-geo.tol_pen, 0.5 * geo.gap) - sep, lateral - lat_max),
                      {"clearance_m": float(sep), "offset_m": float(lateral)}, rel.refs)
     if rel.kind in ("on", "inside"):
+        assert R is not None, _ONE_REF
         size = np.maximum((R[:2, 1] - R[:2, 0]) / 2, 1e-9)
         off = np.abs(c[:2] - R[:2].mean(axis=1)) / size
         if rel.kind == "inside":
@@ -151,6 +156,7 @@ def relation_check(geo: SceneGeometry, rel: Relation, T: np.ndarray, pose: np.nd
                      {"distance_m": dist, "allowed_m": float(tol)}, rel.refs)
     # pour: the spout tip is over the cup and not below its rim
     tip = geo.tip(pose)
+    assert R is not None, _ONE_REF
     size = np.maximum((R[:2, 1] - R[:2, 0]) / 2, 1e-9)
     off = np.abs(tip[:2] - R[:2].mean(axis=1)) / size
     above = float(tip[2] - R[2, 1])

@@ -73,7 +73,7 @@ class SceneGeometry:
                 best, top = o.name, b[2, 1]
         if best is None:  # off or below every support: the widest one (the table) brings it back
             area = {o.name: float(np.prod(np.ptp(self.boxes[o.name][:2], axis=1))) for o in self.scene.objects if o.scenery}
-            best = max(area, key=area.get) if area else None
+            best = max(area, key=area.__getitem__) if area else None
         return best
 
     def floor(self) -> float:

@@ -239,7 +239,7 @@ def parse_instruction(
                   rf"objects|items|things|them|scene|everything|others))?"):
         refs = tuple(obj(k) for k in re.findall(_OBJ, m.group("objs") or ""))
         relations.append(Relation("center", refs))
-    side = {"left": "left", "right": "right"}
+    side: dict[str, RelationKind] = {"left": "left", "right": "right"}
     for word, kind in side.items():
         for m in take(rf"\b(?:to|on|at|towards?)?\s*(?:the\s+)?{word}(?:\s+hand)?(?:\s+side)?\s+of\s+{_FILL}{_OBJ}"):
             relations.append(Relation(kind, (obj(m.group(1)),)))
