@@ -67,7 +67,7 @@ class ResponseCache:
             return None
         if not isinstance(data, dict) or data.get("version") != CACHE_VERSION or not isinstance(data.get("raw"), str):
             return None
-        fields = {k: data.get(k) for k in CachedAnswer.__dataclass_fields__ if k in data}
+        fields: dict[str, Any] = {k: data[k] for k in CachedAnswer.__dataclass_fields__ if k in data}
         try:
             return CachedAnswer(**fields)
         except TypeError:

@@ -11,10 +11,10 @@ from __future__ import annotations
 from typing import Any
 
 from vlmpose_core.errors import StepError
-from vlmpose_core.engine.agent import AgentReply, AgentRequest
+from vlmpose_core.engine.agent import Agent, AgentReply, AgentRequest
 
 
-class HumanAgent:
+class HumanAgent(Agent):
     """Stands for a person at the viewer; ``answer`` is never meant to be called."""
 
     waits_for_person = True

@@ -16,7 +16,7 @@ from typing import Any
 
 from vlmpose_core.engine.answers import parse_answer
 from vlmpose_core.errors import AnswerError, StepError, VlmposeError
-from vlmpose_core.engine.agent import AgentReply, AgentRequest, Attempt
+from vlmpose_core.engine.agent import Agent, AgentReply, AgentRequest, Attempt
 
 _ROLE_OF_KIND = {"select_view": "view_choice", "select_target": "target_selection", "evaluate": "evaluator",
                  "propose": "proposer"}
@@ -71,7 +71,7 @@ def _answers_of(root: Path) -> dict[str, list[tuple[str, str | None]]]:
     return answers
 
 
-class ReplayAgent:
+class ReplayAgent(Agent):
     """Answers each role from a recorded session, in the recorded order."""
 
     def __init__(self, name: str, session_dir: str | Path) -> None:

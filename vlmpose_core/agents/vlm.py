@@ -91,7 +91,7 @@ from vlmpose_core.agents.image_policy import PreparedImage, check_request_fits, 
 from vlmpose_core.agents.local_server import is_local_server
 from vlmpose_core.agents.vlm_messages import (check_kept, chat_messages, one_line, reask_turns, select_images,
                                               sent_request, vlm_template)
-from vlmpose_core.engine.agent import AgentReply, AgentRequest, Attempt, CallCancelled, CallProgress, ImageInput
+from vlmpose_core.engine.agent import Agent, AgentReply, AgentRequest, Attempt, CallCancelled, CallProgress, ImageInput
 from vlmpose_core.engine.answers import AnswerError, answer_text, parse_answer, response_schema
 from vlmpose_core.errors import StepError, VlmposeError
 from vlmpose_core.secrets import check_api_key_env, redact
@@ -171,7 +171,7 @@ class CallResult:
     tries: list[dict[str, Any]] | None = None  # per HTTP try: seconds of its phases, and its error
 
 
-class LiteLLMAgent:
+class LiteLLMAgent(Agent):
     """A VLM reached through litellm (``name`` is a litellm model name, docs/contracts.md).
 
     api_base : OpenAI-compatible server URL (vLLM, LM Studio, ...), e.g. ``http://127.0.0.1:8000/v1``;

@@ -220,10 +220,11 @@ def _caused_by(exc: BaseException | None, kind: type[BaseException]) -> bool:
 def _is_connection_error(exc: BaseException) -> bool:
     """True when the exception (or what caused it) is a failure to reach the server at all."""
     seen = 0
-    while exc is not None and seen < 8:
-        if isinstance(exc, ConnectionError) or type(exc).__name__ in ("APIConnectionError", "ConnectError"):
+    cur: BaseException | None = exc
+    while cur is not None and seen < 8:
+        if isinstance(cur, ConnectionError) or type(cur).__name__ in ("APIConnectionError", "ConnectError"):
             return True
-        exc = exc.__cause__ or exc.__context__
+        cur = cur.__cause__ or cur.__context__
         seen += 1
     return False
 
@@ -248,12 +249,13 @@ _DROPPED = ("RemoteProtocolError", "ReadError", "IncompleteRead", "ConnectionRes
 def _dropped_mid_answer(exc: BaseException) -> bool:
     """True when the server was reached but the connection ended before the answer did."""
     seen = 0
-    while exc is not None and seen < 8:
-        name = type(exc).__name__
+    cur: BaseException | None = exc
+    while cur is not None and seen < 8:
+        name = type(cur).__name__
         if name in ("ConnectError", "ConnectionRefusedError", "ConnectTimeout"):
             return False
         if name in _DROPPED:
             return True
-        exc = exc.__cause__ or exc.__context__
+        cur = cur.__cause__ or cur.__context__
         seen += 1
     return False

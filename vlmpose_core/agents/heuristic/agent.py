@@ -24,7 +24,7 @@ import time
 from vlmpose_core.agents.heuristic.orientation import AXES, choose_rotation
 from vlmpose_core.agents.heuristic.placement import choose_translation
 from vlmpose_core.agents.heuristic.views import best_view
-from vlmpose_core.engine.agent import AgentReply, AgentRequest, Attempt
+from vlmpose_core.engine.agent import Agent, AgentReply, AgentRequest, Attempt
 from vlmpose_core.engine.answers import EulerProposal, Evaluation, Proposal, TargetSelection, ViewChoice
 from vlmpose_core.errors import StepError
 from vlmpose_core.truth.checks import evaluator_checks
@@ -42,7 +42,7 @@ def make_heuristic(name: str = "heuristic", arg: str | None = None, **options) -
     return HeuristicAgent(name=name, **keep)
 
 
-class HeuristicAgent:
+class HeuristicAgent(Agent):
     """Rule-based agent; see the module docstring. ``name`` is recorded as the model name."""
 
     def __init__(self, name: str = "heuristic", *, max_step_units: float = 8.0, min_step_m: float = 0.2,

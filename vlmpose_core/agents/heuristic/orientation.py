@@ -10,18 +10,20 @@ from __future__ import annotations
 
 import numpy as np
 
-from vlmpose_core.geometry.pose import rotation_about_axis
+from vlmpose_core.geometry.pose import AxisName, rotation_about_axis
 from vlmpose_core.truth.geometry import SceneGeometry
 from vlmpose_core.truth.orientation import Constraint, constraints, orientation_errors
 
-AXES = ("x", "y", "z")
+AXES: tuple[AxisName, ...] = ("x", "y", "z")
 
 
 def goal_rotation(geo: SceneGeometry, cons: list[Constraint]) -> np.ndarray:
     """(3, 3) world rotation from the current pose to the nearest orientation meeting ``cons``."""
     Rp = geo.poses[geo.target][:3, :3]
     up = geo.frame.up_vec
-    src, dst, w = [], [], []
+    src: list[np.ndarray] = []
+    dst: list[np.ndarray] = []
+    w: list[float] = []
     for c in cons:
         a = Rp @ c.local
         a = a / np.linalg.norm(a)
@@ -33,18 +35,20 @@ def goal_rotation(geo: SceneGeometry, cons: list[Constraint]) -> np.ndarray:
             b = h / np.linalg.norm(h) if np.linalg.norm(h) > 0.2 else fallback
         else:
             b = c.world
-        src.append(a), dst.append(b), w.append(0.5 if c.label == "kept upright" else 1.0)
-    src, dst = np.asarray(src), np.asarray(dst)
-    if len(cons) > 1 and np.linalg.matrix_rank(src, tol=1e-3) > 1:
-        H = (src * np.asarray(w)[:, None]).T @ dst
+        src.append(a)
+        dst.append(b)
+        w.append(0.5 if c.label == "kept upright" else 1.0)
+    sources, targets = np.asarray(src), np.asarray(dst)
+    if len(cons) > 1 and np.linalg.matrix_rank(sources, tol=1e-3) > 1:
+        H = (sources * np.asarray(w)[:, None]).T @ targets
         U, _, Vt = np.linalg.svd(H)
         D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
         return Vt.T @ D @ U.T
     first = next((i for i, c in enumerate(cons) if c.mode == "align"), 0)  # an exact direction beats 'horizontal'
-    return _minimal_rotation(src[first], dst[first], up)
+    return _minimal_rotation(sources[first], targets[first], up)
 
 
-def choose_rotation(geo: SceneGeometry, max_angle_deg: float) -> tuple[str, float, str]:
+def choose_rotation(geo: SceneGeometry, max_angle_deg: float) -> tuple[AxisName, float, str]:
     """Single world-axis rotation (capped) that brings the pose closest to the goal orientation
     -> (axis, degrees, rationale sentence). Always strictly closer, so the loop never oscillates."""
     cons = constraints(geo)

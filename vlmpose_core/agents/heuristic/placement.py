@@ -12,12 +12,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from vlmpose_core.geometry.pose import action_delta
+from vlmpose_core.geometry.pose import AxisName, action_delta
 from vlmpose_core.truth.checks import SIDES, center_goal, relation_check, relation_mask
 from vlmpose_core.truth.geometry import SceneGeometry
 
 
-def choose_translation(geo: SceneGeometry, axis: str, angle: float, cap: float) -> tuple[np.ndarray, str]:
+def choose_translation(geo: SceneGeometry, axis: AxisName, angle: float, cap: float) -> tuple[np.ndarray, str]:
     """t-hat (world axis units) after the chosen rotation, its horizontal move capped at ``cap`` metres,
     landing on the support."""
     pose = geo.poses[geo.target]

@@ -30,9 +30,12 @@ def save_scene_glb(scene: Scene, path: str | Path, poses: Poses | None = None) -
         extras = {"semantic_axes": {k: [float(x) for x in np.round(v, 9)] for k, v in obj.semantic_axes.items()},
                   "scenery": bool(obj.scenery)}
         extras.update({k: v for k, v in obj.extras.items() if _jsonable(v)})
+        geom: trimesh.Trimesh | trimesh.PointCloud
         if obj.kind == "mesh":
+            assert obj.mesh is not None, "a mesh object carries its mesh (every loader sets it)"
             geom = obj.mesh.copy()
         else:
+            assert obj.points is not None, "a point object carries its points (every loader sets them)"
             colors = np.concatenate([np.asarray(obj.point_colors, np.uint8)[:, :3],
                                      np.full((len(obj.points), 1), 255, np.uint8)], axis=1)
             geom = trimesh.PointCloud(np.asarray(obj.points, dtype=float), colors=colors)

@@ -65,6 +65,7 @@ def load_gltf(path: Path, warnings: list[str]) -> tuple[list[SceneObject], World
         raise
     except Exception as exc:  # trimesh raises many types on bad input
         raise SceneError(f"{path}: cannot read glTF ({exc.__class__.__name__}: {first_line(exc)})") from None
+    assert isinstance(loaded, trimesh.Scene), "force='scene' always gives a Scene"
 
     # trimesh names graph nodes with trimesh.util.unique_name over the raw node names;
     # repeat it to map each graph node back to its glTF node index
@@ -83,7 +84,8 @@ def load_gltf(path: Path, warnings: list[str]) -> tuple[list[SceneObject], World
         key: int | str = name_index.get(node, node)
         if node not in name_index:  # one primitive of a multi-primitive mesh: belongs to its parent node
             parent = graph.transforms.parents.get(node)
-            key = name_index.get(parent, node)
+            if parent is not None:
+                key = name_index.get(parent, node)
         if key not in objects:
             objects[key] = {"node": node, "parts": []}
             order.append(key)
@@ -92,7 +94,7 @@ def load_gltf(path: Path, warnings: list[str]) -> tuple[list[SceneObject], World
 
     # glTF node order (trimesh's traversal order is not the file's)
     order.sort(key=lambda k: (0, k, "") if isinstance(k, int) else (1, 0, str(k)))
-    result = []
+    result: list[SceneObject] = []
     for key in order:
         entry = objects[key]
         node_json = nodes[key] if isinstance(key, int) and key < len(nodes) else {}
@@ -183,6 +185,7 @@ def _object_from_parts(path: Path, name: str, parts: list, extras: dict, warning
     other = {k: v for k, v in extras.items() if k not in ("semantic_axes", "scenery")}
     if meshes:
         mesh = meshes[0] if len(meshes) == 1 else trimesh.util.concatenate(meshes)
+        assert isinstance(mesh, trimesh.Trimesh), "the parts are meshes, so is their concatenation"
         return SceneObject(name=name, kind="mesh", pose=pose, mesh=mesh, semantic_axes=axes, scenery=scenery, extras=other)
     if points:
         return SceneObject(name=name, kind="points", pose=pose, points=np.concatenate(points).astype(np.float32),

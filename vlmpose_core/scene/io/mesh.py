@@ -69,7 +69,7 @@ MTL_FILE_KEYS = ("bump", "disp", "decal", "refl", "norm")
 def _obj_texture_refs(obj_path: Path) -> list[Path]:
     """Texture files named by the .mtl files an .obj refers to (for missing-texture warnings). A material
     or texture file named outside the file's folder is refused (:func:`references.referenced_file`)."""
-    refs = []
+    refs: list[Path] = []
     try:
         lines = obj_path.read_text(errors="replace").splitlines()
     except OSError:
@@ -140,6 +140,7 @@ def split_objects(objects: list[SceneObject], frame: WorldFrame, path: Path, war
         if obj.kind != "mesh" or obj.scenery:
             out.append(obj)
             continue
+        assert obj.mesh is not None, "a mesh object carries its mesh (every loader sets it)"
         merged = trimesh.Trimesh(obj.mesh.vertices, obj.mesh.faces, process=False)
         merged.merge_vertices(merge_tex=True, merge_norm=True)
         labels = trimesh.graph.connected_component_labels(merged.face_adjacency, node_count=len(merged.faces))
@@ -153,6 +154,7 @@ def split_objects(objects: list[SceneObject], frame: WorldFrame, path: Path, war
         parts = []
         for faces in keep:
             part = obj.mesh.submesh([faces], append=True, repair=False)
+            assert isinstance(part, trimesh.Trimesh), "append=True joins the faces into one mesh"
             world = np.asarray(part.vertices) @ R.T + t
             parts.append((world.min(axis=0), world.max(axis=0), part))
         parts.sort(key=lambda p: tuple(np.round(p[0], 6)))

@@ -83,8 +83,10 @@ def _views(task_dir: Path) -> dict[int, tuple[Path, Path]]:
     found = {}
     for rgb in task_dir.glob("isaac_render-rgb-0-*.png"):
         m = re.fullmatch(r"isaac_render-rgb-0-(\d+)\.png", rgb.name)
-        depth = task_dir / f"isaac_render-depth-0-{m.group(1)}.npy" if m else None
-        if depth is not None and depth.is_file():
+        if m is None:
+            continue
+        depth = task_dir / f"isaac_render-depth-0-{m.group(1)}.npy"
+        if depth.is_file():
             found[int(m.group(1))] = (rgb, depth)
     return found
 
@@ -169,7 +171,8 @@ def _config_names(config: dict) -> list[str]:
         raw = [f"object_{i + 1}" for i in range(n)]
         if config.get("target_obj_name"):
             raw[-1] = str(config["target_obj_name"])
-    out, seen = [], {}
+    out: list[str] = []
+    seen: dict[str, int] = {}
     for name in raw:
         base = re.sub(r"\s+", "_", str(name).strip().lower()) or "object"
         seen[base] = seen.get(base, 0) + 1
