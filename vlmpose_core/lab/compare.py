@@ -26,7 +26,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Sequence, TypeGuard
 
 from vlmpose_core.bench.status_line import StatusLine
 from vlmpose_core.engine.records import StepRecord
@@ -169,6 +169,7 @@ def make_row(case: Case, variant: Any, attempts: Sequence[Any], error: str | Non
     from vlmpose_core.lab.inputs import recorded_model_answer
 
     rec = case.record
+    assert rec.role is not None, "a case is a step of its role (session_cases)"
     recorded = recorded_model_answer(rec)
     truth, correct = step_truth(case, recorded, variant)
     recorded_transport = recorded_transport_failure(rec)
@@ -215,7 +216,7 @@ def is_transport_failure(exc: StepError) -> bool:
 
 # ---- the run ---------------------------------------------------------------------------
 
-def _row_fits(row: Any) -> bool:
+def _row_fits(row: Any) -> TypeGuard[dict[str, Any]]:
     """A row as :func:`make_row` writes it, in the fields readers index (a rows file may come from elsewhere:
     one that does not fit is skipped like a torn line, and a resume compares that step again)."""
     return (isinstance(row, dict) and isinstance(row.get("source"), str) and isinstance(row.get("step"), int)
@@ -308,10 +309,30 @@ def _changed_setting(old: dict, new: dict) -> str | None:
         if key == "versions":
             return "the variant's templates changed"
         if key == "agent":
+            if not isinstance(before, dict) or not isinstance(now, dict):
+                return f"agent options: {before!r} there, {now!r} now"
             name = next(k for k in sorted({*before, *now}) if before.get(k) != now.get(k))
             return f"{name}: {before.get(name)!r} there, {now.get(name)!r} now"
         return f"{key}: {before!r} there, {now!r} now"
     return None
+
+
+MAX_SETTINGS_BYTES = 1 << 20
+"""Largest ``lab.json`` read (a comparison's settings are a few hundred bytes)."""
+
+
+def _recorded_settings(path: Path) -> dict:
+    """The settings in ``lab.json``; a file that holds no settings object is refused in one line (and kept)."""
+    from vlmpose_core.engine.session_files import json_value, read_limited
+
+    try:
+        old = json_value(read_limited(path, MAX_SETTINGS_BYTES, "prompt-lab settings file"))
+    except ValueError:
+        old = None
+    if not isinstance(old, dict):
+        raise VlmposeError(f"{path} holds no comparison's settings (not a JSON object); delete it to resume "
+                           "with these arguments, or use a new --out")
+    return old
 
 
 def check_settings(out: Path, settings: dict) -> bool:
@@ -322,7 +343,7 @@ def check_settings(out: Path, settings: dict) -> bool:
     """
     path = out / "lab.json"
     if path.exists():
-        what = _changed_setting(json.loads(path.read_text()), settings)
+        what = _changed_setting(_recorded_settings(path), settings)
         if what is not None:
             raise VlmposeError(f"--out {out} holds a comparison with other settings ({what}); use the same "
                                "arguments to resume, or a new --out")

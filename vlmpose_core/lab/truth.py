@@ -122,6 +122,7 @@ def _synthetic_judge(session, ref) -> Judge:
 
     scene, task = session.engine.scene, ref.task
     length = target_axis_length(scene, task.target)
+    assert length is not None, "a benchmark task always names its target"
 
     def satisfied(poses) -> bool:
         return score_synthetic(ref, scene, dict(poses), physical=False)[0].success

@@ -96,13 +96,14 @@ def versions_table(stats: Sequence[VersionStats]) -> str:
 def recorded_template_texts(session_dir: str | Path) -> dict[str, tuple[str, str]]:
     """Version -> (template name, text) of every ``template_text`` event of one session folder
     (empty for sessions recorded before texts were kept)."""
-    from vlmpose_core.engine.events import parse_event
+    from vlmpose_core.engine.events import TemplateTextEvent, parse_event
     from vlmpose_core.engine.session import Session
 
     out: dict[str, tuple[str, str]] = {}
     for data in Session.open(Path(session_dir)).events():
         if data.get("event") == "template_text":
             event = parse_event(data)
+            assert isinstance(event, TemplateTextEvent), "parse_event types a template_text event (or raises)"
             out.setdefault(event.version, (event.name, event.text))
     return out
 
