@@ -290,7 +290,7 @@ def encode(pixels: np.ndarray, size: tuple[int, int], fmt: str, jpeg_quality: in
 
     pil = Image.fromarray(np.ascontiguousarray(pixels[..., :3]))
     if pil.size != tuple(size):  # area averaging: no ringing, so flat-shaded renders stay small as PNG
-        pil = pil.resize(size, Image.BOX)
+        pil = pil.resize(size, Image.Resampling.BOX)
     buf = io.BytesIO()
     if fmt == "jpeg":
         pil.save(buf, "JPEG", quality=jpeg_quality)
@@ -361,7 +361,8 @@ def _shrink_to_jpeg(images, sizes, urls: list[str], quality: list[int | None], q
     """Re-encode as JPEG ``q``, in place: every image over the per-image limit, then the largest ones
     first until the request fits (an image already JPEG at ``q`` or lower is left alone)."""
     def shrink(i: int) -> None:
-        if quality[i] is None or quality[i] > q:
+        now = quality[i]
+        if now is None or now > q:
             urls[i], quality[i] = encode(images[i], sizes[i], "jpeg", q), q
 
     for i, url in enumerate(urls):

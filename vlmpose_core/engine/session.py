@@ -104,7 +104,7 @@ class Session:
         self.repaired: str | None = None
         self._records: list[tuple[int, dict[str, Any]]] = []  # (1-based line number, event)
         self._lines_read = 0  # lines of steps.jsonl seen (complete ones and a kept unterminated one)
-        self._lock = None
+        self._lock: str | None = None  # the key of the lock held in _HELD_LOCKS
         self._scrub_header = False  # the header on disk holds a key: rewrite it clean on the first write
         self._publishing: list = []  # (image path, Future) of images still being synced (write_image)
 

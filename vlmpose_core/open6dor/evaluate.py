@@ -160,6 +160,8 @@ def _annotation(config: dict) -> tuple[str | None, dict | None]:
 def _init_objects(config: dict) -> np.ndarray:
     rows = config.get("init_obj_pos")
     try:
+        if not isinstance(rows, list):
+            raise TypeError("not a list")
         arr = [np.asarray(r[:7], dtype=float) for r in rows]
     except (TypeError, ValueError):
         raise VlmposeError("init_obj_pos must be a list of [x, y, z, qx, qy, qz, qw, ...] rows") from None

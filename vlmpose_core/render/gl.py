@@ -32,7 +32,8 @@ def gl_context():
             except ImportError as exc:  # pragma: no cover - dependency of the package
                 raise VlmposeError(f"the renderer needs moderngl ({exc}); run 'pip install moderngl'") from None
             try:
-                ctx = moderngl.create_standalone_context(backend="egl", require=330)
+                # moderngl's stub types each **settings value as a dict; the backend is a string
+                ctx = moderngl.create_standalone_context(backend="egl", require=330)  # type: ignore[arg-type]
             except Exception as exc:  # noqa: BLE001 - any failure here means no EGL
                 raise VlmposeError(_EGL_HELP.format(why=str(exc).splitlines()[0] if str(exc) else type(exc).__name__)) from None
             ctx.__exit__(None, None, None)  # not current on the creating thread; every user enters it

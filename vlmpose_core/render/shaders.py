@@ -8,6 +8,10 @@ depth along the camera z (metres, 0 background).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # only for the annotations: moderngl is imported where a context is made
+    import moderngl
 
 _V = "#version 330\n"
 _OUTPUTS = ("layout(location = 0) out vec4 f_rgb;\nlayout(location = 1) out int f_id;\n"
@@ -117,12 +121,12 @@ class ShaderPrograms:
     :class:`~vlmpose_core.render.renderer.Renderer` in it (each render sets every uniform it uses
     while it holds the context's lock, so renderers never see each other's values)."""
 
-    mesh: object
-    textured: object
-    points: object
-    shadow: object
-    overlay: object
-    background: object
+    mesh: moderngl.Program
+    textured: moderngl.Program
+    points: moderngl.Program
+    shadow: moderngl.Program
+    overlay: moderngl.Program
+    background: moderngl.Program
 
     @classmethod
     def compile(cls, ctx) -> "ShaderPrograms":

@@ -147,6 +147,7 @@ def _ellipsoid(radii: Sequence[float], center: Sequence[float], color: RGB, subd
 
 def _join(parts: Sequence[trimesh.Trimesh]) -> trimesh.Trimesh:
     mesh = trimesh.util.concatenate(list(parts))
+    assert isinstance(mesh, trimesh.Trimesh), "the parts are meshes, so is their concatenation"
     mesh.metadata.clear()
     return mesh
 
@@ -342,7 +343,7 @@ def table(*, size: Sequence[float] = TABLE_SIZE, height: float = TABLE_TOP, colo
     w, d = size
     th, leg = 0.04, 0.05
     parts = [_box((w, th, d), (0.0, height - th / 2, 0.0), color)]
-    leg_color = tuple(int(c * 0.8) for c in color)
+    leg_color: RGB = (int(color[0] * 0.8), int(color[1] * 0.8), int(color[2] * 0.8))
     for sx in (-1, 1):
         for sz in (-1, 1):
             parts.append(_box((leg, height - th, leg), (sx * (w / 2 - leg), (height - th) / 2, sz * (d / 2 - leg)), leg_color))

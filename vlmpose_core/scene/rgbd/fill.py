@@ -129,10 +129,10 @@ def fill_hidden_plane(points: np.ndarray, colors: np.ndarray, support: np.ndarra
     import cv2
 
     rows, cols = grid.cells(points[support])
-    seen = np.zeros(grid.shape, np.uint8)
+    seen: np.ndarray = np.zeros(grid.shape, np.uint8)
     seen[rows, cols] = 1
     seen = cv2.morphologyEx(seen, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))  # sparse far rows are not holes
-    footprint = seen.copy()
+    footprint: np.ndarray = seen.copy()
     for sel in objects:
         footprint |= _mask(grid, points[sel])
     ys, xs = np.nonzero(footprint)
