@@ -11,6 +11,7 @@ flag: the command line prints each such name as its flag (``--views``, ``--scene
 from __future__ import annotations
 
 import contextlib
+from typing import Any, Sequence
 
 
 class VlmposeError(Exception):
@@ -31,6 +32,9 @@ class TemplateError(VlmposeError):
 
 class StepError(VlmposeError):
     """A loop step that failed for good (after retries); the session keeps everything before it."""
+
+    attempts: Sequence[Any] = ()
+    """Every call the failed step made (``engine.agent.Attempt``), set by an agent that made calls."""
 
 
 def cannot_write(path, exc: OSError, kept: str) -> VlmposeError:

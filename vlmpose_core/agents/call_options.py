@@ -9,7 +9,7 @@ numpy or litellm.
 from __future__ import annotations
 
 import math
-from typing import Any, Literal, get_args
+from typing import Any, Literal, TypeVar, get_args
 
 from vlmpose_core.errors import VlmposeError
 
@@ -17,8 +17,8 @@ ImageFormat = Literal["png", "jpeg"]
 ImagePolicy = Literal["auto", "original"]
 StructuredOutput = Literal["auto", "on", "off"]
 IMAGE_FORMATS: tuple[str, ...] = get_args(ImageFormat)
-IMAGE_POLICIES: tuple[str, ...] = get_args(ImagePolicy)
-STRUCTURED_OUTPUTS: tuple[str, ...] = get_args(StructuredOutput)
+IMAGE_POLICIES: tuple[ImagePolicy, ...] = get_args(ImagePolicy)
+STRUCTURED_OUTPUTS: tuple[StructuredOutput, ...] = get_args(StructuredOutput)
 JPEG_QUALITY_RANGE = (1, 100)
 MOST_TIMEOUT_S = 3600.0
 """Longest whole model call allowed (the paper's slowest calls take about 100 s)."""
@@ -81,7 +81,10 @@ def flag(value: Any, name: str) -> bool:
     return value
 
 
-def one_of(value: Any, choices: tuple[str, ...], name: str) -> str:
+Choice = TypeVar("Choice", bound=str)
+
+
+def one_of(value: Any, choices: tuple[Choice, ...], name: str) -> Choice:
     if value not in choices:
         raise VlmposeError(f"{name} must be {' or '.join(repr(c) for c in choices)}, got {value!r}")
     return value

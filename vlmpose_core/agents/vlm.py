@@ -256,8 +256,8 @@ class LiteLLMAgent(Agent):
         messages, kept, prepared, text_bytes = self._messages(request)
         encode_s = time.perf_counter() - encoding
         image_bytes = sum(p.data_bytes for p in prepared)
-        tokens = [p.tokens for p in prepared]
-        image_tokens = None if None in tokens else sum(tokens)
+        tokens = [p.tokens for p in prepared if p.tokens is not None]
+        image_tokens = sum(tokens) if len(tokens) == len(prepared) else None
         reserve_images = reserved_tokens(prepared)
         response_format = self._response_format(request.kind)
         attempts: list[Attempt] = []
@@ -515,8 +515,9 @@ class LiteLLMAgent(Agent):
         when all were 429s with a Retry-After the installed limiter pauses the model that long."""
         if waits and None not in waits:
             wait = min(w for w in waits if w is not None)
-            if rate_limits.installed() is not None:  # every endpoint is rate limited: every caller waits
-                rate_limits.installed().pause(self.name, wait)
+            limiter = rate_limits.installed()
+            if limiter is not None:  # every endpoint is rate limited: every caller waits
+                limiter.pause(self.name, wait)
             return wait
         return self._backoff(rounds)
 
@@ -832,6 +833,8 @@ def _cost(litellm: Any, response: Any) -> float | None:
             cost = litellm.completion_cost(completion_response=response)
         except Exception:  # model not in the cost map
             return None
+    if cost is None:
+        return None
     try:
         cost = float(cost)
     except (TypeError, ValueError):

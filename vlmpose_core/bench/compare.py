@@ -23,7 +23,7 @@ from typing import Any
 from vlmpose_core.errors import VlmposeError
 
 
-def _rows(run: Path, rules: str | None = None) -> dict[tuple[str, str], dict]:
+def _rows(run: str | Path, rules: str | None = None) -> dict[tuple[str, str], dict]:
     """(config, task id) -> row; with ``rules``, each Open6DOR row's verdict under those rules."""
     from vlmpose_core.bench.report import rows_under
     from vlmpose_core.bench.runner import read_results

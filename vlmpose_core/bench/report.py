@@ -201,14 +201,15 @@ def write_plots(out_dir: Path, summary: Mapping, rows: Sequence[dict]) -> dict[s
     """Draw report.md's figures into ``out_dir``; ``{figure: file name}`` of those drawn."""
     from vlmpose_core.bench import plots
 
-    drawn = {}
+    drawn: dict[str, str] = {}
     if summary["n_tasks"]:
         plots.plot_track_level(plots.track_level_data(summary), out_dir / PLOT_FILES["track_level"])
         plots.plot_calls_seconds(plots.calls_seconds_data(summary), out_dir / PLOT_FILES["calls_seconds"])
         drawn.update(track_level=PLOT_FILES["track_level"], calls_seconds=PLOT_FILES["calls_seconds"])
     series = success_vs_iterations(summary, rows)
     if series:
-        plots.plot_iterations(plots.iterations_data(series), out_dir / PLOT_FILES["iterations"], summary.get("config"))
+        plots.plot_iterations(plots.iterations_data(series), out_dir / PLOT_FILES["iterations"],
+                              summary.get("config", "default"))
         drawn["iterations"] = PLOT_FILES["iterations"]
     return drawn
 

@@ -212,7 +212,7 @@ def _try_task(track, level, tag, index, seed, rng, up) -> Task | None:
         target_kind = str(rng.choice(_TOP_TARGETS))
     if target_kind is None:
         target_kind = str(rng.choice(_SMALL if pos_tag in ("between", "center") else _MOVABLE))
-    n_refs = {"between": 2, "center": 3}.get(pos_tag, 1 if pos_tag else 0)
+    n_refs = {"between": 2, "center": 3}.get(pos_tag or "", 1 if pos_tag else 0)
     pool = [k for k in _MOVABLE if k != target_kind and k not in extra]
     ref_kinds = ["box"] if pos_tag == "top" else [str(k) for k in rng.choice(pool, size=n_refs, replace=False)]
     others = [k for k in pool if k not in ref_kinds]
@@ -243,7 +243,7 @@ def _try_task(track, level, tag, index, seed, rng, up) -> Task | None:
 
     position = PositionGoal(pos_tag, tuple(refs)) if pos_tag else None
     rotation = _rotation_goal(rot_tag, scene, target, names, frame) if rot_tag else None
-    if position is not None and position_success(pos_tag, centers[target], [centers[r] for r in refs], frame):
+    if position is not None and position_success(position.relation, centers[target], [centers[r] for r in refs], frame):
         return None  # already satisfied: draw again
     if rotation is not None and rotation_success(rotation.deviation_deg(scene[target].pose[:3, :3])):
         return None
@@ -305,16 +305,21 @@ def _rotation_setup(tag: str, rng) -> tuple[str, str, float | None, list[str]]:
     raise VlmposeError(f"unknown rotation tag '{tag}'")
 
 
+def _vec3(v: np.ndarray) -> tuple[float, float, float]:
+    x, y, z = (float(c) for c in v)  # a direction: three numbers
+    return x, y, z
+
+
 def _rotation_goal(tag: str, scene: Scene, target: str, names: list[str], frame: WorldFrame) -> RotationGoal:
     obj = scene[target]
     kind = obj.extras.get("kind", target.split("_")[0])
 
     def axis(part: str) -> tuple[float, float, float]:
-        return tuple(float(v) for v in obj.semantic_axes[part])
+        return _vec3(obj.semantic_axes[part])
 
     def c(part: str, word_or_vec, mode="align", toward=None) -> RotationConstraint:
         w = frame.direction(word_or_vec) if isinstance(word_or_vec, str) else np.asarray(word_or_vec, float)
-        return RotationConstraint(part, axis(part), tuple(float(v) for v in w), mode, toward)
+        return RotationConstraint(part, axis(part), _vec3(w), mode, toward)
 
     if tag == "upright":
         return RotationGoal("upright", (c("up", "up"),))
@@ -433,6 +438,7 @@ def write_suite(tasks: Sequence[Task], out_dir: str | Path, *, seed: int, tracks
         dirs.append(d)
         if (d / "task.json").exists() and (d / task.scene_file).exists():
             continue
+        assert task.scene is not None, "a task to write is a generated one, which carries its scene"
         with writing(d, SUITE_KEPT):
             d.mkdir(parents=True, exist_ok=True)
             save_scene_glb(task.scene, d / task.scene_file)

@@ -195,9 +195,9 @@ def run(args: argparse.Namespace) -> int:
     if args.ablations:
         extra = PAPER_ABLATIONS if args.ablations.strip().lower() == "paper" else args.ablations.split(",")
         for e in extra:
-            n = _config_name({**base_flags, **_parse_config(e)}) if e.strip().lower() not in ("full", "default") else "full"
-            if n not in names:
-                names.append(n)
+            name = _config_name({**base_flags, **_parse_config(e)}) if e.strip().lower() not in ("full", "default") else "full"
+            if name not in names:
+                names.append(name)
     from vlmpose_core.cli.commands.loop_options import agent_options
 
     options = agent_options(args)
