@@ -20,7 +20,7 @@ import json
 import math
 import re
 from dataclasses import dataclass
-from typing import Any, Literal, Union
+from typing import Any, Literal, Union, cast
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
@@ -132,6 +132,15 @@ def _finite_vector(v: Any, name: str) -> list[float]:
     return out
 
 
+def _checked_translation(v: Any) -> list[float]:
+    """A proposal's translation: three finite numbers, none implausibly large."""
+    out = _finite_vector(v, "Translation")
+    if max(abs(x) for x in out) > MAX_TRANSLATION_UNITS:
+        raise ValueError(f"Translation {out} is implausibly large (each component must be within "
+                         f"±{MAX_TRANSLATION_UNITS:g} axis units)")
+    return out
+
+
 class Proposal(_Answer):
     target_object: str = Field(alias="Target object", default="")
     reasoning: str = Field(alias="Reasoning", default="")
@@ -142,11 +151,7 @@ class Proposal(_Answer):
     @field_validator("translation", mode="before")
     @classmethod
     def _translation(cls, v: Any) -> list[float]:
-        out = _finite_vector(v, "Translation")
-        if max(abs(x) for x in out) > MAX_TRANSLATION_UNITS:
-            raise ValueError(f"Translation {out} is implausibly large (each component must be within "
-                             f"±{MAX_TRANSLATION_UNITS:g} axis units)")
-        return out
+        return _checked_translation(v)
 
     @field_validator("dominant_rotation_axis", mode="before")
     @classmethod
@@ -172,7 +177,10 @@ class EulerProposal(_Answer):
     translation: tuple[float, float, float] = Field(alias="Translation")
     rotation: tuple[float, float, float] = Field(alias="Rotation", description="[rx, ry, rz] degrees, applied x then y then z")
 
-    _translation = field_validator("translation", mode="before")(Proposal._translation.__func__)
+    @field_validator("translation", mode="before")
+    @classmethod
+    def _translation(cls, v: Any) -> list[float]:
+        return _checked_translation(v)
 
     @field_validator("rotation", mode="before")
     @classmethod
@@ -277,15 +285,15 @@ def parse_answer(kind: str, text: str | dict, limits: AnswerLimits | None = None
     except ValidationError as exc:
         problems = []
         for err in exc.errors():
-            field = ".".join(str(p) for p in err["loc"]) or "answer"
+            where = ".".join(str(p) for p in err["loc"]) or "answer"
             msg = err["msg"].removeprefix("Value error, ")
             msg = msg if len(msg) <= MAX_PROBLEM_CHARS else msg[:MAX_PROBLEM_CHARS] + "…"  # may quote a huge value
-            problems.append(f"\"{field}\": {msg}")
+            problems.append(f"\"{where}\": {msg}")
         expected = ", ".join(f'"{f.alias}"' for f in model.model_fields.values())
         raise AnswerError("the answer did not match the required format: " + "; ".join(problems)
                           + f". Reply with one JSON object with the keys {expected}.") from None
     _check_limits(answer, limits or AnswerLimits())
-    return answer
+    return cast(AnyAnswer, answer)  # validated by ANSWER_TYPES[kind], one of AnyAnswer's models
 
 
 def _check_limits(answer: _Answer, limits: AnswerLimits) -> None:
@@ -318,9 +326,9 @@ def kind_of(answer: AnyAnswer) -> str:
 
 def recorded_kind(step_kind: str, wire: Any) -> str:
     """The answer schema of a recorded step's wire answer (apply steps hold the proposer's action)."""
-    from vlmpose_core.engine.vocab import STEP_ROLE, answer_kind
+    from vlmpose_core.engine.vocab import STEP_KINDS, STEP_ROLE, answer_kind
 
-    role = STEP_ROLE.get(step_kind, "proposer") or "proposer"  # type: ignore[arg-type]
+    role = (STEP_ROLE[step_kind] if step_kind in STEP_KINDS else None) or "proposer"
     return answer_kind(role, euler=isinstance(wire, dict) and "Rotation" in wire)
 
 
@@ -343,11 +351,12 @@ def is_action(answer: Any) -> bool:
 
 def skeleton(kind: str) -> dict[str, Any]:
     """An answer with every key and neutral values, for a person to fill in (wire form)."""
-    values = {"view_choice": {"image_number": 1}, "target_selection": {"target_label": 1},
-              "evaluator": {"faithfulness": "No", "image_number": 1},
-              "proposer": {"translation": (0.0, 0.0, 0.0), "dominant_rotation_axis": "y", "angle": 0.0},
-              "proposer_euler": {"translation": (0.0, 0.0, 0.0), "rotation": (0.0, 0.0, 0.0)}}[kind]
-    return ANSWER_TYPES[kind](**values).to_wire()
+    values: dict[str, dict[str, Any]] = {
+        "view_choice": {"image_number": 1}, "target_selection": {"target_label": 1},
+        "evaluator": {"faithfulness": "No", "image_number": 1},
+        "proposer": {"translation": (0.0, 0.0, 0.0), "dominant_rotation_axis": "y", "angle": 0.0},
+        "proposer_euler": {"translation": (0.0, 0.0, 0.0), "rotation": (0.0, 0.0, 0.0)}}
+    return ANSWER_TYPES[kind](**values[kind]).to_wire()
 
 
 def summary(answer: AnyAnswer | None) -> str:

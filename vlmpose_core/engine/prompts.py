@@ -126,6 +126,7 @@ class PromptSet:
     def _check_directory(self) -> None:
         """Every ``.txt`` in the folder must be a known template that fills (checked before any model call)."""
         shipped = {p.name for p in resources.files(PROMPT_PACKAGE).iterdir() if p.name.endswith(".txt")}
+        assert self.directory is not None, "called only when a folder is given"
         for path in sorted(self.directory.glob("*.txt")):
             if path.stem not in TEMPLATE_NAMES and path.name in shipped:
                 continue  # a copy of the shipped folder: the VLM agent's own texts (vlm_*.txt) are not overridden here
@@ -195,7 +196,7 @@ def templates_used(kind: str, config, memory: Sequence[MemoryTurn] = ()) -> tupl
     request_kind = step_answer_kind(kind, euler=config.euler)
     if request_kind is None:
         return ()
-    names = [request_kind]
+    names: list[str] = [request_kind]
     if kind in ("evaluate", "propose"):
         names.append(axes_template(kind, config))
         if config.preset != "paper":
@@ -245,7 +246,7 @@ def relation_rules(text: str, state: WorldState) -> str:
     with the limits the geometric truth checks (:mod:`vlmpose_core.truth.strictness`). "" when the
     instruction has no relation the truth can parse."""
     try:
-        relations = goal_of(state.scene, state.instruction, state.target).relations
+        goal = goal_of(state.scene, state.instruction, state.target)
     except InstructionError:
         return ""
     heading, rules = [], {}
@@ -255,8 +256,8 @@ def relation_rules(text: str, state: WorldState) -> str:
             rules[match.group(1)] = match.group(2)
         elif line.strip():
             heading.append(line.strip())
-    lines = [fill_template("relation_rules", rules[rel.kind], rule_fields(rel.refs, state.target, state.axis_length))
-             for rel in relations if rel.kind in rules]
+    lines = [fill_template("relation_rules", rules[rel.kind], rule_fields(rel.refs, goal.target, state.axis_length))
+             for rel in goal.relations if rel.kind in rules]
     return "\n".join([*heading, *(f"- {line}" for line in lines)]) if lines else ""
 
 
@@ -296,6 +297,8 @@ def build_request(kind: str, prompts: PromptSet, config, state: WorldState, imag
     images : (H, W, 3) uint8, numbered 1.. in order. chain : the step records so far (oldest first).
     """
     request_kind = step_answer_kind(kind, euler=config.euler)
+    if request_kind is None:
+        raise ValueError(f"a {kind} step asks no agent: it has no request")
     preset = config.preset
     n = len(images)
     ctx: dict[str, Any] = {"instruction": state.instruction, "n_images": n, "image_range": _image_range(n),

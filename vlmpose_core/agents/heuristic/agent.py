@@ -25,7 +25,7 @@ from vlmpose_core.agents.heuristic.orientation import AXES, choose_rotation
 from vlmpose_core.agents.heuristic.placement import choose_translation
 from vlmpose_core.agents.heuristic.views import best_view
 from vlmpose_core.engine.agent import Agent, AgentReply, AgentRequest, Attempt
-from vlmpose_core.engine.answers import EulerProposal, Evaluation, Proposal, TargetSelection, ViewChoice
+from vlmpose_core.engine.answers import AnyAnswer, EulerProposal, Evaluation, Proposal, TargetSelection, ViewChoice
 from vlmpose_core.errors import StepError
 from vlmpose_core.truth.checks import evaluator_checks
 from vlmpose_core.truth.geometry import SceneGeometry
@@ -55,6 +55,7 @@ class HeuristicAgent(Agent):
 
     def answer(self, request: AgentRequest) -> AgentReply:
         start = time.perf_counter()
+        answer: AnyAnswer
         try:
             if request.kind == "view_choice":
                 answer = self._view_choice(request)
