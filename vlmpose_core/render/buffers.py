@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import threading
+from typing import Any
 from collections import OrderedDict
 
 import numpy as np
@@ -38,7 +39,7 @@ def mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray | None]:
 
     uv = np.zeros((len(f), 3, 2))
     image = None
-    visual = getattr(mesh, "visual", None)
+    visual: Any = getattr(mesh, "visual", None)  # duck-typed: a trimesh visual (colour or texture) or none
     kind = getattr(visual, "kind", None)
     if kind == "vertex":
         col = np.asarray(visual.vertex_colors, dtype=float)[f] / 255.0
@@ -69,7 +70,7 @@ def cached_mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray | None]:
     The synthetic suite's scenes reuse the same object meshes, so each process flattens each
     one once. Textured meshes are not remembered. The array is shared: never write into it.
     """
-    visual = getattr(mesh, "visual", None)
+    visual: Any = getattr(mesh, "visual", None)  # duck-typed: a trimesh visual (colour or texture) or none
     kind = getattr(visual, "kind", None)
     if kind not in ("vertex", "face"):
         return mesh_arrays(mesh)

@@ -9,11 +9,15 @@ from __future__ import annotations
 
 import threading
 from contextlib import contextmanager
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.geometry.camera import Camera
+
+if TYPE_CHECKING:  # only for the annotations: moderngl is imported when the context is made
+    import moderngl
 
 _EGL_HELP = ("no headless OpenGL (EGL) context could be created ({why}); install Mesa's EGL, e.g. "
              "'apt-get install -y libegl1 libegl-mesa0 libgl1-mesa-dri', then retry")
@@ -67,6 +71,15 @@ def set_uniform(prog, name: str, value) -> None:
             prog[name].write(value)
         else:
             prog[name].value = value
+
+
+def uniform(prog: moderngl.Program, name: str) -> moderngl.Uniform:
+    """The uniform ``name`` of ``prog``, one its shaders use (a KeyError when they do not)."""
+    import moderngl
+
+    member = prog[name]
+    assert isinstance(member, moderngl.Uniform), f"'{name}' of the program is not a uniform"
+    return member
 
 
 def gl_projection(cam: Camera, near: float, far: float) -> np.ndarray:

@@ -132,7 +132,9 @@ def axis_arrows(scene: Scene, target: str, poses: Poses | None, length: float, *
     box = scene[target].world_aabb(scene.pose_of(target, poses))
     centre = (box[0] + box[1]) / 2.0
     verts, norms, cols = [], [], []
-    starts, tips, dirs = {}, {}, {}
+    starts: dict[str, np.ndarray] = {}
+    tips: dict[str, np.ndarray] = {}
+    dirs: dict[str, np.ndarray] = {}
     for i, name in enumerate(AXIS_NAMES):
         d = np.zeros(3)
         d[i] = 1.0
@@ -356,8 +358,8 @@ def _draw_dashed_arrow(rgb: np.ndarray, cam, axes: AxisArrows, name: str, s: flo
         end = tip - d * head + side * head * 0.6
         segments.append(((int(round(tip[0])), int(round(tip[1]))), (int(round(end[0])), int(round(end[1])))))
     for width, c in ((thick + max(2, int(round(2 * s))), (15, 15, 15)), (thick, colour)):
-        for a, b in segments:
-            cv2.line(rgb, a, b, c, width, cv2.LINE_AA)
+        for p0, p1 in segments:
+            cv2.line(rgb, p0, p1, c, width, cv2.LINE_AA)
 
 
 def draw_readable_letters(view, axes: AxisArrows) -> None:
@@ -501,7 +503,7 @@ def label_placements(view, scene: Scene, names: Iterable[str] | None = None, *, 
     if min_pixels is None:
         min_pixels = max(3, round(30 * H * W / 512**2))
     movable = np.isin(view.ids, [scene.index(n) for n in scene.movable_names]) if beside else None
-    ids = np.where(movable, 0, -1) if beside else None
+    ids = None if movable is None else np.where(movable, 0, -1)  # set exactly when ``beside``
     out: list[LabelPlacement] = []
     for name in chosen:
         mask = view.ids == scene.index(name)
@@ -514,7 +516,7 @@ def label_placements(view, scene: Scene, names: Iterable[str] | None = None, *, 
         box = _label_box(crop, (r0, c0), str(number), (H, W))
         anchor = None
         covered = int(mask[box[1]:box[3] + 1, box[0]:box[2] + 1].sum()) / len(rows)
-        if beside and covered > BESIDE_SHARE:
+        if ids is not None and covered > BESIDE_SHARE:
             taken = [p.box for p in out]
             gap = max(3, int(round(8 * _text_scale(H))))
             moved = _beside_box((r0, r1, c0, c1), _label_size(str(number), H), (H, W), ids, taken, gap)

@@ -20,7 +20,7 @@ import numpy as np
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.geometry.camera import Camera, aabb_corners
 from vlmpose_core.render.buffers import point_lod, upload_object
-from vlmpose_core.render.gl import gl_context, gl_current, gl_projection, set_uniform
+from vlmpose_core.render.gl import gl_context, gl_current, gl_projection, set_uniform, uniform
 from vlmpose_core.render.shaders import ShaderPrograms
 from vlmpose_core.scene.model import Poses, Scene
 
@@ -85,7 +85,7 @@ class Renderer:
         self.lod_spacing_px = float(lod_spacing_px)
         self.background = tuple(float(c) for c in background)
         self._shadow_size = int(shadow_size)
-        self._fbos: dict[tuple[int, int], tuple] = {}
+        self._fbos: dict[tuple[int, int, int], tuple] = {}  # (width, height, slot) -> framebuffers
         self._closed = False
         ctx = gl_context()
         with gl_current(ctx):
@@ -226,10 +226,10 @@ class Renderer:
     def _shadow_pass(self, drawn, models, light_vp) -> None:
         self._shadow_fbo.use()
         self._shadow_fbo.clear(depth=1.0)
-        self._progs.shadow["u_light_vp"].write(light_vp.T.astype("f4").tobytes())
+        uniform(self._progs.shadow, "u_light_vp").write(light_vp.T.astype("f4").tobytes())
         for it in drawn:  # meshes cast shadows; point clouds carry their captured shading already
             if it["kind"] == "mesh":
-                self._progs.shadow["u_model"].write(models[it["name"]].T.astype("f4").tobytes())
+                uniform(self._progs.shadow, "u_model").write(models[it["name"]].T.astype("f4").tobytes())
                 it["svao"].render()
 
     def _draw_view(self, cam: Camera, slot: int, drawn, models, centres, light_vp, to_light, lo, hi, overlay_vao):
@@ -249,7 +249,7 @@ class Renderer:
         # one full-screen pass clears everything: colour, id -1, depth 0 and the depth buffer (far plane);
         # a float clear colour cannot fill the integer attachment
         self.ctx.depth_func = "1"
-        self._progs.background["u_bg"].value = self.background
+        uniform(self._progs.background, "u_bg").value = self.background
         self._bg_vao.render(vertices=3)
         self.ctx.depth_func = "<"
         cam_pos = cam.position.astype("f4")
@@ -290,8 +290,8 @@ class Renderer:
                 it["vao"].render()
         if overlay_vao is not None:
             over.use()
-            self._progs.overlay["u_vp"].write(vp)
-            self._progs.overlay["u_cam_pos"].value = tuple(cam_pos)
+            uniform(self._progs.overlay, "u_vp").write(vp)
+            uniform(self._progs.overlay, "u_cam_pos").value = tuple(cam_pos)
             overlay_vao.render()
         return main
 
