@@ -59,17 +59,25 @@ def _world_mesh(scene: Scene, name: str, poses: Poses | None):
 
     obj = scene[name]
     mesh = obj.mesh
+    assert mesh is not None, "the physical check is made on mesh objects only"
     world = trimesh.Trimesh(vertices=transform_points(scene.pose_of(name, poses), np.asarray(mesh.vertices)),
                             faces=np.asarray(mesh.faces), process=False)
     return world
+
+
+def _tensor(a: np.ndarray):
+    """An open3d tensor holding a copy of ``a`` (its dtype, on the CPU)."""
+    import open3d as o3d
+
+    return o3d.core.Tensor(a)  # type: ignore[call-overload]  # the stub makes dtype and device required; they default
 
 
 def _raycaster(mesh):
     import open3d as o3d
 
     rc = o3d.t.geometry.RaycastingScene()
-    rc.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
-                     o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
+    rc.add_triangles(_tensor(np.asarray(mesh.vertices, dtype=np.float32)),
+                     _tensor(np.asarray(mesh.faces, dtype=np.uint32)))
     return rc
 
 
@@ -92,12 +100,10 @@ def _inside(points: np.ndarray, rc) -> np.ndarray:
     ray leaves a solid); two votes of three decide. Unlike ray-parity counting this stays
     right for meshes made of overlapping closed parts (a mug body and its handle).
     """
-    import open3d as o3d
-
     n = len(points)
     rays = np.concatenate([np.repeat(points, len(_RAY_DIRS), axis=0),
                            np.tile(_RAY_DIRS, (n, 1))], axis=1).astype(np.float32)
-    hit = rc.cast_rays(o3d.core.Tensor(rays))
+    hit = rc.cast_rays(_tensor(rays))
     t = hit["t_hit"].numpy()
     normals = hit["primitive_normals"].numpy()
     leaving = np.isfinite(t) & (np.einsum("ij,ij->i", normals, rays[:, 3:]) > 0)
@@ -111,12 +117,10 @@ def _aabb_gap(a: np.ndarray, b: np.ndarray) -> float:
 
 def _penetration(points: np.ndarray, rc) -> float:
     """Deepest distance (metres) of ``points`` (N, 3) inside the mesh of ``rc``; 0 if none inside."""
-    import open3d as o3d
-
     inside = _inside(points, rc)
     if not inside.any():
         return 0.0
-    d = rc.compute_distance(o3d.core.Tensor(points[inside])).numpy()
+    d = rc.compute_distance(_tensor(points[inside])).numpy()
     return float(d.max())
 
 
@@ -126,7 +130,7 @@ def physical_check(scene: Scene, target: str, poses: Poses | None = None, *, sam
 
     scene : the task's scene; poses : current poses (missing names = initial pose).
     """
-    import open3d as o3d
+    import open3d  # noqa: F401 - a missing open3d fails here, as it always did, before any work
 
     if any(o.kind != "mesh" for o in scene.objects):
         return PhysicalCheck(ok=None, reason="point-cloud scene: no closed surfaces to test")
@@ -148,7 +152,7 @@ def physical_check(scene: Scene, target: str, poses: Poses | None = None, *, sam
         depth = max(_penetration(tgt_pts, rc), _penetration(_samples(other, samples), tgt_rc))
         if depth > worst:
             worst, worst_name = depth, name
-        gap = float(rc.compute_distance(o3d.core.Tensor(low)).numpy().min())
+        gap = float(rc.compute_distance(_tensor(low)).numpy().min())
         if gap <= support_tol:
             near_support = True
 

@@ -92,6 +92,18 @@ class BenchConfig:
     rules: str = "corrected"  # Open6DOR scoring rules (vlmpose_core.open6dor.evaluate.RULES)
 
 
+def _task_of(ref: TaskRef) -> Task:
+    """The task of a synthetic ref (every one without a ``problem`` has it: :func:`make_ref`)."""
+    assert ref.task is not None, f"synthetic ref {ref.task_id} has no task"
+    return ref.task
+
+
+def _config_of(ref: TaskRef) -> dict:
+    """The task config of an Open6DOR ref (every one without a ``problem`` has it: :func:`make_ref`)."""
+    assert ref.config is not None, f"Open6DOR ref {ref.task_id} has no config"
+    return ref.config
+
+
 # ----------------------------------------------------------------------------- one task
 
 
@@ -99,7 +111,7 @@ def score_synthetic(ref: TaskRef, scene, poses: dict, *, physical: bool = True) 
     """Open6DOR-style score of the task's target at ``poses`` and (optionally) the physical check."""
     from vlmpose_core.bench.physical import physical_check
 
-    task = ref.task
+    task = _task_of(ref)
     target = task.target
     final = np.asarray(poses.get(target, scene[target].pose), dtype=float)
     centre = scene[target].world_aabb(final).mean(axis=0)
@@ -131,11 +143,12 @@ def _open6dor_verdicts(ref: TaskRef, pred: dict | None, error: str | None, rules
     """
     from vlmpose_core.open6dor.evaluate import RULES, score_prediction, why_rules_differ
 
-    lines = {r: score_prediction(ref.config, pred, track=ref.track, name=ref.task_id, rules=r, error=error)
+    config = _config_of(ref)
+    lines = {r: score_prediction(config, pred, track=ref.track, name=ref.task_id, rules=r, error=error)
              for r in RULES}
-    by_rules = {r: {k: lines[r][k] for k in ("success", "position_success", "rotation_success",
+    by_rules: dict[str, Any] = {r: {k: lines[r][k] for k in ("success", "position_success", "rotation_success",
                                               "rotation_deviation_deg")} for r in RULES}
-    by_rules["why"] = why_rules_differ(ref.config, lines["corrected"], lines["reference"])
+    by_rules["why"] = why_rules_differ(config, lines["corrected"], lines["reference"])
     return lines[rules], by_rules
 
 
@@ -171,13 +184,13 @@ def _success_at(ref: TaskRef, scene, engine, max_iterations: int, rules: str = "
             # as open6dor.write_prediction: the final origin (the points' centroid) and the delta rotation
             delta = final @ np.linalg.inv(initial)
             pred = {"target_position": final[:3, 3].tolist(), "transform_matrix": delta[:3, :3]}
-            out[str(m)] = score_prediction(ref.config, pred, track=ref.track, name=ref.task_id, rules=rules)["success"]
+            out[str(m)] = score_prediction(_config_of(ref), pred, track=ref.track, name=ref.task_id, rules=rules)["success"]
     return out
 
 
 def _percall(result_calls: Sequence[dict]) -> tuple[dict, dict, dict, float | None]:
-    secs: dict[str, list[float]] = {r: [] for r in ROLES}
-    tokens = {"prompt": None, "completion": None}
+    secs: dict[str | None, list[float]] = {r: [] for r in ROLES}  # None: a call record naming no role
+    tokens: dict[str, int | None] = {"prompt": None, "completion": None}
     cost = None
     for c in result_calls:
         role = c.get("role")
@@ -210,7 +223,7 @@ def make_row(ref: TaskRef, cfg: BenchConfig, *, status: str, error: str | None, 
     is_error = status == "error"
     if is_error and by_rules is None:
         by_rules = _error_verdicts(ref, error, cfg.rules)
-    success = False if is_error or score is None else score.success
+    success: bool | None = False if is_error or score is None else score.success
     if not is_error and score is not None and ref.kind == "open6dor" and score.rotation_success is None \
             and ref.track in ("rotation", "6dof"):
         success = None  # the reference evaluator skips this task (no usable annotation)
@@ -222,7 +235,7 @@ def make_row(ref: TaskRef, cfg: BenchConfig, *, status: str, error: str | None, 
         if by_rules is not None:  # reference rules: scored as the reference scores a missing prediction
             own = by_rules[cfg.rules]
             success, pos, rot = own["success"], own["position_success"], own["rotation_success"]
-    strict = None
+    strict: bool | None = None
     if success is not None:
         strict = bool(success and (physical is None or physical.get("ok") is not False))
     return {"task_id": ref.task_id, "track": ref.track, "level": ref.level, "status": status, "error": redact(error),
@@ -262,7 +275,7 @@ def run_task(ref: TaskRef, cfg: BenchConfig, session_dir: Path, stop: threading.
         if session_dir.exists():
             shutil.rmtree(session_dir)  # an unfinished earlier attempt: start it again
         if ref.kind == "synthetic":
-            task = ref.task
+            task = _task_of(ref)
             scene_path = ref.path / task.scene_file
             frame = task.frame.to_json()
             with _SCENE_LOADS:
@@ -274,7 +287,7 @@ def run_task(ref: TaskRef, cfg: BenchConfig, session_dir: Path, stop: threading.
         else:
             with _SCENE_LOADS:
                 scene = load_scene(ref.path)
-            instruction = scene.metadata.get("instruction") or str(ref.config.get("instruction") or "")
+            instruction = scene.metadata.get("instruction") or str(_config_of(ref).get("instruction") or "")
             scene_args = {"scene": str(ref.path)}
             target = scene.metadata.get("open6dor", {}).get("target") if cfg.oracle_target else None
             related = []
@@ -354,7 +367,7 @@ def error_row(ref: TaskRef, cfg: BenchConfig, reason: str, engine: Any = None, t
 
 def read_results(path: Path) -> list[dict]:
     """Rows of a ``results.jsonl`` (a torn line from a crash, or a line that is not a row, is ignored)."""
-    rows = []
+    rows: list[dict] = []
     if not path.exists():
         return rows
     for line in path.read_text().splitlines():
@@ -390,6 +403,7 @@ class Progress(StatusLine):
     def line(self) -> str:
         ran = self.done - self.started
         elapsed = time.monotonic() - self.t0
+        assert self.total is not None, "a benchmark's progress knows its total (Progress takes it)"
         left = self.total - self.done
         eta = "--" if ran == 0 else _fmt_seconds(elapsed / ran * left)
         scored = self.ok + self.failed + self.errors
