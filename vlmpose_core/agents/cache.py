@@ -21,6 +21,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from pydantic import TypeAdapter, ValidationError
+
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.scene.files import atomic_write_bytes
 
@@ -37,6 +39,10 @@ class CachedAnswer:
     completion_tokens: int | None = None
     cost_usd: float | None = None
     created: float = 0.0
+
+
+_ENTRY = TypeAdapter(CachedAnswer)
+"""A stored entry's fields checked against :class:`CachedAnswer`'s types (the file may come from elsewhere)."""
 
 
 class ResponseCache:
@@ -60,17 +66,18 @@ class ResponseCache:
         return self.root / key[:2] / f"{key}.json"
 
     def get(self, key: str) -> CachedAnswer | None:
-        """The stored answer for ``key``, or None (a missing or unreadable entry is a miss)."""
+        """The stored answer for ``key``, or None (a missing or unreadable entry, or one whose fields are not
+        of their types, e.g. token counts that are not numbers, is a miss)."""
         try:
             data = json.loads(self.path(key).read_text(encoding="utf-8"))
         except (OSError, ValueError):
             return None
         if not isinstance(data, dict) or data.get("version") != CACHE_VERSION or not isinstance(data.get("raw"), str):
             return None
-        fields: dict[str, Any] = {k: data[k] for k in CachedAnswer.__dataclass_fields__ if k in data}
+        fields = {k: data[k] for k in CachedAnswer.__dataclass_fields__ if k in data}
         try:
-            return CachedAnswer(**fields)
-        except TypeError:
+            return _ENTRY.validate_python(fields)
+        except ValidationError:
             return None
 
     def put(self, key: str, answer: CachedAnswer) -> Path:
