@@ -23,9 +23,9 @@ def session(tmp_path_factory):
 CASES = {
     "whose agent options are not an object": ('{"version": 1, "role": "evaluator", "model": "heuristic", "agent": 5}',
                                               "agent options: 5 there"),
-    "a list": ("[1, 2]", "holds no comparison's settings"),
-    "a string": ('"settings"', "holds no comparison's settings"),
-    "torn mid-write": ('{"version": 1, "role": "evaluator", "agent": {', "holds no comparison's settings"),
+    "that is a list": ("[1, 2]", "holds no comparison's settings"),
+    "that is a string": ('"settings"', "holds no comparison's settings"),
+    "that is torn mid-write": ('{"version": 1, "role": "evaluator", "agent": {', "holds no comparison's settings"),
 }
 
 
