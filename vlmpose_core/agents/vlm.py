@@ -91,7 +91,7 @@ from vlmpose_core.agents.image_policy import PreparedImage, check_request_fits, 
 from vlmpose_core.agents.local_server import is_local_server
 from vlmpose_core.agents.vlm_messages import (check_kept, chat_messages, one_line, reask_turns, select_images,
                                               sent_request, vlm_template)
-from vlmpose_core.engine.agent import AgentReply, AgentRequest, Attempt, CallCancelled, CallProgress, ImageInput
+from vlmpose_core.engine.agent import Agent, AgentReply, AgentRequest, Attempt, CallCancelled, CallProgress, ImageInput
 from vlmpose_core.engine.answers import AnswerError, answer_text, parse_answer, response_schema
 from vlmpose_core.errors import StepError, VlmposeError
 from vlmpose_core.secrets import check_api_key_env, redact
@@ -171,7 +171,7 @@ class CallResult:
     tries: list[dict[str, Any]] | None = None  # per HTTP try: seconds of its phases, and its error
 
 
-class LiteLLMAgent:
+class LiteLLMAgent(Agent):
     """A VLM reached through litellm (``name`` is a litellm model name, docs/contracts.md).
 
     api_base : OpenAI-compatible server URL (vLLM, LM Studio, ...), e.g. ``http://127.0.0.1:8000/v1``;
@@ -256,8 +256,8 @@ class LiteLLMAgent:
         messages, kept, prepared, text_bytes = self._messages(request)
         encode_s = time.perf_counter() - encoding
         image_bytes = sum(p.data_bytes for p in prepared)
-        tokens = [p.tokens for p in prepared]
-        image_tokens = None if None in tokens else sum(tokens)
+        tokens = [p.tokens for p in prepared if p.tokens is not None]
+        image_tokens = sum(tokens) if len(tokens) == len(prepared) else None
         reserve_images = reserved_tokens(prepared)
         response_format = self._response_format(request.kind)
         attempts: list[Attempt] = []
@@ -515,8 +515,9 @@ class LiteLLMAgent:
         when all were 429s with a Retry-After the installed limiter pauses the model that long."""
         if waits and None not in waits:
             wait = min(w for w in waits if w is not None)
-            if rate_limits.installed() is not None:  # every endpoint is rate limited: every caller waits
-                rate_limits.installed().pause(self.name, wait)
+            limiter = rate_limits.installed()
+            if limiter is not None:  # every endpoint is rate limited: every caller waits
+                limiter.pause(self.name, wait)
             return wait
         return self._backoff(rounds)
 
@@ -832,6 +833,8 @@ def _cost(litellm: Any, response: Any) -> float | None:
             cost = litellm.completion_cost(completion_response=response)
         except Exception:  # model not in the cost map
             return None
+    if cost is None:
+        return None
     try:
         cost = float(cost)
     except (TypeError, ValueError):
