@@ -52,7 +52,7 @@ def test_a_hand_made_version_1_or_2_session_resumes_with_the_same_command(versio
         run += ["--preset", "paper"]
     assert main([*run, "--split", "--out", str(out)]) == 1  # the recorded scene options still count, by their flag
     refused = capsys.readouterr().err.strip().splitlines()
-    assert len(refused) == 1 and "--split False (now True)" in refused[0] and "Traceback" not in refused[0]
+    assert len(refused) == 1 and "--split not given (now given)" in refused[0] and "Traceback" not in refused[0]
     assert (out / "steps.jsonl").read_text() == ""
 
     assert main([*run, "--out", str(out)]) == 0
