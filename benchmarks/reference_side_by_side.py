@@ -46,8 +46,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from vlmpose_core.open6dor.evaluate import (CONFIG_NAME, RULES, detect_track, find_task_folders,  # noqa: E402
-                                            quat_to_matrix, reference_rates, score_task_folder, why_rules_differ)
+from vlmpose_core.open6dor.evaluate import (  # noqa: E402 (after the path is set)
+    CONFIG_NAME, RULES, detect_track, find_task_folders, quat_to_matrix, reference_rates, score_task_folder,
+    why_rules_differ)
 
 TRACK_DIR = {"position": "task_refine_pos", "rotation": "task_refine_rot", "6dof": "task_refine_6dof"}
 REFERENCE_FUNCTION = {"position": "evaluate_spatial_pos", "rotation": "evaluate_spatial_rot",

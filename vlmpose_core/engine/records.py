@@ -16,8 +16,8 @@ from typing import Any, Literal, Mapping
 
 import numpy as np
 
-from vlmpose_core.engine.config import (LOOP_BOUNDS, RECORDED_BEFORE, LoopConfig,  # noqa: F401  (re-exported)
-                                        check_loop_bound, validated)
+from vlmpose_core.engine.config import LOOP_BOUNDS, RECORDED_BEFORE, LoopConfig, check_loop_bound  # noqa: F401 (re-exported)
+from vlmpose_core.engine.config import validated
 from vlmpose_core.engine.answers import AnyAnswer, Evaluation, TargetSelection, from_wire, kind_of, recorded_kind, to_wire
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.truth.state import SceneTruth
