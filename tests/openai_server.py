@@ -43,6 +43,9 @@ try:  # the fixture needs pytest; benchmarks use the server without it
 except ModuleNotFoundError:  # pragma: no cover
     pytest = None
 
+HOLD_LIMIT = 120.0
+"""Seconds a held answer (:attr:`Reply.hold`) waits at most: a test that forgets to let it go still ends."""
+
 _REASONS = {200: "OK", 400: "Bad Request", 401: "Unauthorized", 404: "Not Found", 413: "Payload Too Large",
             429: "Too Many Requests", 500: "Internal Server Error", 502: "Bad Gateway",
             503: "Service Unavailable"}
@@ -67,6 +70,8 @@ class Reply:
     endless : send the headers of a chunked body, then a chunk of one space every 0.2 s until the
         client goes away: a body that never ends.
     reasoning : the model's thinking text, sent apart from the answer in the provider's own field.
+    hold : an event the answer waits for (at most :data:`HOLD_LIMIT` seconds, or until the server closes)
+        before its ``delay``: a test holds calls until it has done something (None: no wait).
 
     Streaming: a request that asks for a stream (``"stream": true``; Gemini's ``streamGenerateContent``)
     gets the answer in the provider's streaming wire format (:meth:`OpenAIServer.stream_events`),
@@ -95,6 +100,7 @@ class Reply:
     pieces: int = 4
     piece_delay: float = 0.0
     stream_break: str | None = None
+    hold: threading.Event | None = None
 
 
 @dataclass
@@ -176,6 +182,8 @@ class _Handler(BaseHTTPRequestHandler):
             self._send(*owner.rejection(request, problems))
             return
         reply = owner._next_reply(request)
+        if reply.hold is not None and not owner._held(reply.hold):
+            return
         if reply.delay and owner._closing.wait(reply.delay):
             return
         status, payload, headers = owner.answer(reply, request)
@@ -348,6 +356,14 @@ class OpenAIServer:
     REASONING_FIELD: str | None = "reasoning_content"
     """The message / delta field that carries :attr:`Reply.reasoning` (vLLM's and DeepSeek's spelling)."""
     stream_content_type = "text/event-stream"
+
+    def _held(self, hold: threading.Event) -> bool:
+        """Wait until ``hold`` is set: True when it was, False when the server closed or the wait ran out."""
+        deadline = time.monotonic() + HOLD_LIMIT
+        while not hold.wait(0.05):
+            if self._closing.is_set() or time.monotonic() > deadline:
+                return False
+        return True
 
     def __init__(self, *replies: Reply, default: Reply | None = None) -> None:
         self.requests: list[RecordedRequest] = []

@@ -25,9 +25,13 @@ NOT_COMPARED = TIMING | {"node"}
 """Fields that differ between two runs of the same tasks: the timings, and which Ray node ran the episode."""
 
 
+BENCH_LIMIT = 240
+"""Seconds one bench command may take: a Ray worker takes tens of seconds to start on a busy 2-core machine."""
+
+
 def bench(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "bench", *args], capture_output=True,
-                          text=True, timeout=180, env=env)
+                          text=True, timeout=BENCH_LIMIT, env=env)
 
 
 def rows_by_task(out: Path) -> dict[str, dict]:
@@ -183,6 +187,7 @@ def _environ(pid: int) -> dict[str, str]:
     return dict(item.split("=", 1) for item in raw.decode(errors="replace").split("\0") if "=" in item)
 
 
+@pytest.mark.timeout(2 * BENCH_LIMIT + 60)  # two bench commands, each with Ray workers to start
 def test_a_worker_process_killed_mid_episode_is_retried_once_then_an_error_and_resume_redoes_the_rest(
         ray_address, tmp_path):
     """One worker at a time; the model server kills (SIGKILL) the Ray worker process calling it on the
@@ -259,13 +264,14 @@ def test_ctrl_c_on_a_ray_run_keeps_finished_rows_leaves_no_ray_process_and_resum
         deadline = time.monotonic() + 120
         started: dict[int, str] = {}  # pid -> command line of every process it starts, read as they appear
         listening: set[str] = set()  # where its servers listen (the command imports Ray before starting one)
+        results = out / "results.jsonl"
         while time.monotonic() < deadline and proc.poll() is None:
+            seen_workers = any(line.startswith("ray::") for line in started.values())
+            if seen_workers and listening and results.exists() and results.read_text().count("\n") >= 1:
+                break  # looked at first: the scan below takes a while on a busy machine, the episodes go on
             # read again each time: a Ray worker takes its "ray::" name only after it starts
             started.update({p: _cmdline(p) or started.get(p, "") for p in descendants(proc.pid)})
             listening |= set(_listening_addresses(set(started) | {proc.pid}))
-            results = out / "results.jsonl"
-            if results.exists() and results.read_text().count("\n") >= 1:
-                break
             time.sleep(0.05)
         proc.send_signal(signal.SIGINT)  # at once: two episodes are left, one at a time
         assert any(line.startswith("ray::") for line in started.values()), started

@@ -146,6 +146,7 @@ def test_a_bad_task_is_an_error_row_and_the_run_goes_on(first_run, tmp_path):
 def test_ctrl_c_keeps_finished_rows_and_the_next_run_resumes(first_run, tmp_path):
     """Real HTTP on loopback: a slow OpenAI-compatible server; SIGINT mid-run; resume."""
     import signal
+    import threading
 
     from openai_server import OpenAIServer, Reply
     from waiting import wait_until
@@ -159,14 +160,19 @@ def test_ctrl_c_keeps_finished_rows_and_the_next_run_resumes(first_run, tmp_path
     run3 = tmp_path / "run3"
     args = [sys.executable, "-m", "vlmpose_core.cli.main", "bench", "--suite", str(suite), "--model", "openai/scripted",
             "--oracle-target", "--max-iterations", "1", "--concurrency", "2", *SMALL, "--out", str(run3)]
-    with OpenAIServer(default=Reply(answer, delay=0.7)) as server:
+    interrupted = threading.Event()  # the calls of the tasks after the first two wait for the SIGINT
+    first_two = [Reply(answer, delay=0.2) for _ in range(4)]  # two tasks of two calls each, side by side
+    with OpenAIServer(*first_two, default=Reply(answer, hold=interrupted)) as server:
         proc = subprocess.Popen([*args, "--api-base", server.url], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 text=True)
         results = run3 / "results.jsonl"
         wait_until(lambda: (results.exists() and results.read_text().count("\n") >= 1) or proc.poll() is not None,
                    120, interval=0.1, what="a first finished task")
         proc.send_signal(signal.SIGINT)
-        stdout, stderr = proc.communicate(timeout=60)
+        try:
+            stdout, stderr = proc.communicate(timeout=60)
+        finally:
+            interrupted.set()
         assert proc.returncode == 130, (proc.returncode, stderr[-3000:])
         assert "stopped by the user" in stderr and "Traceback" not in stderr
         rows = rows_of(run3)
