@@ -219,12 +219,15 @@ class Panels:
         with tabs.add_tab("Objects"):
             self.segmentation = gui.add_checkbox("Segmentation colours", False, visible=has_points,
                                                  hint="Colour each point-cloud object by its segment")
+            self.shadows = gui.add_checkbox("Shadows", False, hint="Objects cast shadows (slower where the browser "
+                                            "has no GPU)")
             self.object_name = gui.add_dropdown("Object", names, initial_value=names[0])
             self.new_name = gui.add_text("New name", "", hint="e.g. mug; the prompts and the timeline use it")
             self.rename = gui.add_button("Rename object", hint="Before the first step of a run (Reset starts one)")
             self.objects_md = gui.add_markdown("_Names are what the model reads and the timeline shows; rename "
                                                "segmented objects (object_1 …) before the run starts._")
         self.segmentation.on_update(self._in_order(lambda on: self.c.show_segmentation(bool(on))))
+        self.shadows.on_update(self._in_order(lambda on: self.c.show_shadows(bool(on))))
         self.rename.on_click(lambda _e: self.c.post(cmd.RenameObject(self.object_name.value,
                                                                     self.new_name.value)))
 

@@ -33,6 +33,10 @@ FRUSTUM_SCALE = 0.045
 default camera, large enough that the thumbnail on it can be read when zoomed in. The supporting
 view's frustum has the same size; it stands out by colour and line weight."""
 SCENERY_SEGMENT_COLOR = (200, 200, 200)
+SHADOWS_BY_DEFAULT = False
+"""Whether the default lights cast shadows when a tab opens. Off: where WebGL is drawn on the CPU (a browser
+without a GPU, headless Chromium) each frame of the kitchen scene costs about a third less without the
+shadow cascades, and the page's main thread waits for every frame; the Objects tab turns them on."""
 
 
 def pose_to_viser(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -185,6 +189,8 @@ class SceneView:
         self.preview: Any = None  # translucent copy of the target at the dragged pose
         up = scene.frame.up_vec
         api.set_up_direction(tuple(float(x) for x in up))
+        self.shadows = SHADOWS_BY_DEFAULT
+        api.configure_default_lights(enabled=True, cast_shadow=self.shadows)
         self._names: list[str] = []  # the name each object's node is keyed by, in object order (see sync_names)
         self._add_objects()
         self._frame_default_camera()
@@ -222,6 +228,11 @@ class SceneView:
                 if not isinstance(colors, np.ndarray):
                     colors = np.tile(np.asarray(colors, np.uint8), (len(obj.points), 1))
             self.nodes[obj.name].colors = np.asarray(colors, np.uint8)
+
+    def set_shadows(self, on: bool) -> None:
+        """Whether the scene's default lights cast shadows (objects on the table, onto it)."""
+        self.shadows = bool(on)
+        self.api.configure_default_lights(enabled=True, cast_shadow=self.shadows)
 
     def rename(self, old: str, new: str) -> None:
         """The scene object ``old`` is now called ``new`` (its node and geometry stay)."""
@@ -410,7 +421,7 @@ class SceneView:
             handle = self.api.add_camera_frustum(
                 f"/frusta/view_{k + 1}", fov=fov, aspect=w / h, scale=scale, color=color, thickness=thickness,
                 image=img, format="jpeg", jpeg_quality=80, wxyz=wxyz, position=pos,
-                visible=self.looking_fov is None)
+                visible=self.looking_fov is None, cast_shadow=False, receive_shadow=False)
             handle.on_click(self._look_through(k))
             self.frusta.append(handle)
 

@@ -242,6 +242,10 @@ class Tab:
         with self.app.lock:
             self.view.set_segmentation(on)
 
+    def show_shadows(self, on: bool) -> None:
+        with self.app.lock:
+            self.view.set_shadows(on)
+
     def show_template(self, role: str) -> None:
         if self.engine is not None:
             self.panels.template.value = self.engine.template(role)
