@@ -70,6 +70,8 @@ class ViserTestClient:
         type and, for a markdown update, its text."""
         self.downloads: dict[str, bytes] = {}
         """file name -> content of each complete file download the server sent (``send_file_download``)."""
+        self.lights: dict[str, Any] | None = None
+        """The last default-lights setting the server sent (``enabled``, ``cast_shadow``), or None."""
         self.marks = 0
         """How many panel-label messages arrived: a test's server sends one as a marker that everything it
         sent this page before has arrived (a page's messages arrive in order)."""
@@ -167,6 +169,8 @@ class ViserTestClient:
         elif kind == "SetSceneNodeVisibilityMessage":
             node = self.scene.setdefault(m["name"], {"type": None, "props": {}})
             node["visible"] = m.get("visible")
+        elif kind == "EnableLightsMessage":
+            self.lights = {"enabled": m.get("enabled"), "cast_shadow": m.get("cast_shadow")}
         elif kind == "SetGuiPanelLabelMessage":
             self.marks += 1
         elif kind.startswith("SetCamera"):
