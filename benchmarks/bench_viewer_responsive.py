@@ -169,9 +169,11 @@ def session_chain(session: Path) -> list[int]:
 
 def time_jumps(c: ViserTestClient, ids: list[int], count: int, seed: int = 0) -> list[float]:
     """Seconds from moving the timeline to a random step of the chain until that step's panel is shown
-    (the slider's values are step ids)."""
+    (the slider's values are step ids); none when the chain has fewer than two steps to jump between."""
     rng = random.Random(seed)
     times, current = [], len(ids) - 1
+    if len(ids) < 2:
+        return times
     for _ in range(count):
         position = rng.choice([p for p in range(len(ids)) if p != current])
         t0 = time.perf_counter()
@@ -235,9 +237,17 @@ def browser_times(url: str, first_new: int, clicks: int, jumps: int) -> tuple[li
 
 
 def median_line(what: str, times: list[float], target: float, unit: str = "s") -> str:
+    """The line of one measurement; "not measured" when it was asked for zero times (``--opens 0`` ...)."""
+    if not times:
+        return f"{what}: not measured"
     med = statistics.median(times)
     return (f"{what}: median {med:.3f} {unit} over {len(times)} (min {min(times):.3f}, max {max(times):.3f}); "
             f"target {target:g} {unit}; ratio {med / target:.2f}")
+
+
+def medians(**times: list[float]) -> dict[str, float]:
+    """The median of each measurement that was taken (one asked for zero times has none)."""
+    return {key: statistics.median(values) for key, values in times.items() if values}
 
 
 def measure(args: argparse.Namespace) -> dict:
@@ -253,13 +263,16 @@ def measure(args: argparse.Namespace) -> dict:
             c.wait_for(lambda cl: any(READY in md for md in cl.markdown_texts()), 120, "the engine to be ready")
             clicks = time_clicks(c, range(args.clicks))
             lines.append(median_line("websocket: click Step -> new step shown", clicks, STEP_TARGET_S))
-            if not args.no_browser:
+            browser = not args.no_browser and args.clicks > 0  # the page's figures start from a stepped session
+            if args.no_browser is False and not browser:
+                lines.append("browser: not measured (--clicks 0)")
+            if browser:
                 b_steps, b_jumps, b_open = browser_times(viewer.url, args.clicks, args.clicks, args.jumps)
                 lines.append(median_line("browser: click Step -> new step's heading on the page", b_steps,
                                          STEP_TARGET_S))
                 lines.append(median_line("browser: J / K -> neighbouring step's heading", b_jumps, JUMP_TARGET_S))
                 lines.append(f"browser: page open -> step #{args.clicks - 1} shown: {b_open:.2f} s")
-            done = 2 * args.clicks if not args.no_browser else args.clicks
+            done = 2 * args.clicks if browser else args.clicks
             ws_jumps = time_jumps(c, list(range(done)), args.jumps)
             lines.append(median_line(f"websocket: timeline jump, {done}-step session", ws_jumps, JUMP_TARGET_S))
             third = max(args.steps // 3, done)
@@ -282,9 +295,9 @@ def measure(args: argparse.Namespace) -> dict:
                                                  f"{len(ids) - third} steps {rss_end[0] - rss_third[0]:+.0f} MiB)")
             lines.append(f"viewer RSS after {len(ids)} steps run live: {rss_end[0]:.0f} MiB (peak {rss_end[1]:.0f} "
                          f"MiB); target {RSS_TARGET_MB:g} MiB; ratio {rss_end[0] / RSS_TARGET_MB:.2f}{grew}")
-            out.update(step_ws=statistics.median(clicks), jump_ws=statistics.median(live_jumps), rss=rss_end[0])
-            if not args.no_browser:
-                out.update(step_browser=statistics.median(b_steps), jump_browser=statistics.median(b_jumps))
+            out.update(medians(step_ws=clicks, jump_ws=live_jumps), rss=rss_end[0])
+            if browser:
+                out.update(medians(step_browser=b_steps, jump_browser=b_jumps))
         finally:
             viewer.close()
 
@@ -307,9 +320,13 @@ def measure(args: argparse.Namespace) -> dict:
                                  "shown; process start -> its last step shown)", opens, OPEN_TARGET_S))
         lines.append(median_line(f"websocket: timeline jump, reopened {len(shown)}-step session", long_jumps,
                                  JUMP_TARGET_S))
-        lines.append(f"viewer RSS, reopened {len(shown)}-step session + {args.jumps} jumps: {rss_open[0]:.0f} MiB "
-                     f"(peak {rss_open[1]:.0f} MiB)")
-        out.update(open=statistics.median(opens), rss_long=rss_open[0])
+        if opens:  # the RSS is read on the first opening
+            lines.append(f"viewer RSS, reopened {len(shown)}-step session + {args.jumps} jumps: {rss_open[0]:.0f} MiB "
+                         f"(peak {rss_open[1]:.0f} MiB)")
+            out.update(rss_long=rss_open[0])
+        else:
+            lines.append(f"viewer RSS, reopened {len(shown)}-step session: not measured")
+        out.update(medians(open=opens))
     finally:
         shutil.rmtree(work, ignore_errors=True)
     lines.append(f"load average after: {load()}")
