@@ -20,7 +20,7 @@ from vlmpose_core.engine.log import EngineLog
 from vlmpose_core.engine.records import LoopConfig, StepRecord
 from vlmpose_core.engine.roles import Roles
 from vlmpose_core.engine.session_header import agent_options_for_disk
-from vlmpose_core.engine.steps import Flights, locked
+from vlmpose_core.engine.steps import STOPPED_BY_USER, Flights, locked
 from vlmpose_core.engine.steps import to_answer as _to_answer
 from vlmpose_core.engine.vocab import ROLES, Role
 from vlmpose_core.errors import VlmposeError
@@ -162,7 +162,7 @@ class EngineCommands:
         self._record(ev.CheckoutEvent(branch=int(branch), head=self._log.state.latest_on(int(branch))))
 
     @locked
-    def stop(self, reason: str = "stopped by the user") -> None:
+    def stop(self, reason: str = STOPPED_BY_USER) -> None:
         """End the current branch here (status "stopped"); rewinding opens a new branch.
 
         While a step runs, its model call is abandoned instead (:meth:`request_stop`): the branch

@@ -60,7 +60,7 @@ from vlmpose_core.engine.roles import Roles
 from vlmpose_core.engine.running import StepRunner
 from vlmpose_core.engine.session_header import agent_options_for_disk, scene_spec_json
 from vlmpose_core.engine.session_scene import check_session_scene, load_session_scene, scene_reference
-from vlmpose_core.engine.steps import Flights, PendingStep, locked
+from vlmpose_core.engine.steps import STOPPED_BY_USER, Flights, PendingStep, locked
 from vlmpose_core.engine.vocab import ROLES
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.secrets import redact_deep
@@ -490,7 +490,7 @@ class Engine:
     def checkout(self, branch: int) -> None:
         self._commands.checkout(branch)
 
-    def stop(self, reason: str = "stopped by the user") -> None:
+    def stop(self, reason: str = STOPPED_BY_USER) -> None:
         self._commands.stop(reason)
 
     def resume(self) -> bool:
@@ -510,7 +510,7 @@ class Engine:
              templates: Mapping[str, str] | None = None) -> StepRecord:
         return self._runner.step(answer, by=by, templates=templates)
 
-    def request_stop(self, reason: str = "stopped by the user") -> bool:
+    def request_stop(self, reason: str = STOPPED_BY_USER) -> bool:
         """Abandon the step in flight now (any thread; its late answer is dropped). False if none runs."""
         return self._flights.request_stop(reason)
 

@@ -19,6 +19,9 @@ from vlmpose_core.errors import VlmposeError
 
 from vlmpose_core.engine.vocab import Role, StepKind
 
+STOPPED_BY_USER = "stopped by the user"
+"""Why a branch ended or a step was abandoned when the person (or a caller) stopped it without a reason."""
+
 
 class StepAbandoned(VlmposeError):
     """The step was stopped while its model call was in flight; nothing was recorded as a step.
@@ -100,7 +103,7 @@ class InFlight:
     def __init__(self) -> None:
         self.started = time.time()
         self._abandon = threading.Event()
-        self.reason = "stopped by the user"
+        self.reason = STOPPED_BY_USER
         self._enders: list[Callable[[], None]] = []
 
     @property
