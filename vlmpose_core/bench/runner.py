@@ -625,7 +625,7 @@ def make_ref(d: Path, root: Path | None = None) -> TaskRef | None:
     An Open6DOR folder whose config cannot be read is a ref with a ``problem``: the run records
     it as one error row and goes on (a bad folder met mid-run never stops the others).
     """
-    from vlmpose_core.open6dor.evaluate import detect_track, _read_json
+    from vlmpose_core.open6dor.evaluate import detect_track, read_json_object
 
     if (d / "task.json").exists():
         task = load_task(d)
@@ -633,7 +633,7 @@ def make_ref(d: Path, root: Path | None = None) -> TaskRef | None:
     if not (d / CONFIG_NAME).exists():
         return None
     try:
-        config = _read_json(d / CONFIG_NAME, "")
+        config = read_json_object(d / CONFIG_NAME, "")
     except VlmposeError as exc:
         return TaskRef(_open6dor_id(d, root), "open6dor", d, detect_track(d, {}), None, problem=str(exc))
     track = detect_track(d, config)

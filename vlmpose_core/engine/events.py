@@ -30,7 +30,9 @@ class EventError(VlmposeError):
     """An event that does not fit the state it is applied to (e.g. an override of a missing step)."""
 
 
-class _Event(BaseModel):
+class RecordedEvent(BaseModel):
+    """The base of every event the session log records (one JSON line each)."""
+
     model_config = ConfigDict(extra="ignore", frozen=True)
     v: int = 1
 
@@ -46,7 +48,7 @@ class ModelSpec(BaseModel):
     options: dict[str, Any] = Field(default_factory=dict)
 
 
-class StepEvent(_Event):
+class StepEvent(RecordedEvent):
     """A finished step. On disk the record's fields sit beside ``event`` (flat, as in version 1).
 
     Schema 2 adds the record's ``prompt_versions``, schema 3 its ``truth`` and ``distance_after``; an
@@ -71,7 +73,7 @@ class StepEvent(_Event):
         return {**self.record.to_json(), "event": "step", "v": self.v}
 
 
-class OverrideEvent(_Event):
+class OverrideEvent(RecordedEvent):
     """A person (or a script) replaced the answer of step ``step`` before it took effect."""
 
     event: Literal["override"] = "override"
@@ -80,7 +82,7 @@ class OverrideEvent(_Event):
     answer: dict[str, Any]
 
 
-class BranchEvent(_Event):
+class BranchEvent(RecordedEvent):
     """A rewind: branch ``branch`` continues from step ``base`` (None: from the start), re-running ``from_step``."""
 
     event: Literal["branch"] = "branch"
@@ -89,7 +91,7 @@ class BranchEvent(_Event):
     from_step: int | None = None
 
 
-class _AtPosition(_Event):
+class _AtPosition(RecordedEvent):
     """An event about one position of the session: branch ``branch`` at step ``head`` (None: before any)."""
 
     branch: int
@@ -115,14 +117,14 @@ class ResumeEvent(_AtPosition):
     event: Literal["resume"] = "resume"
 
 
-class AbandonedEvent(_Event):
+class AbandonedEvent(RecordedEvent):
     """A step whose model call a stop gave up on: kept for the record, part of no chain."""
 
     event: Literal["abandoned"] = "abandoned"
     step: dict[str, Any]
 
 
-class SetAgentEvent(_Event):
+class SetAgentEvent(RecordedEvent):
     """Role ``role`` is played by ``model`` from the next step on."""
 
     event: Literal["set_agent"] = "set_agent"
@@ -131,7 +133,7 @@ class SetAgentEvent(_Event):
     options: dict[str, Any] = Field(default_factory=dict)
 
 
-class SetTemplateEvent(_Event):
+class SetTemplateEvent(RecordedEvent):
     """Template ``name`` is ``text`` from the next step on (None: back to the file)."""
 
     event: Literal["set_template"] = "set_template"
@@ -146,7 +148,7 @@ class StepTemplatesEvent(_AtPosition):
     templates: dict[str, str] = Field(default_factory=dict)
 
 
-class TemplateTextEvent(_Event):
+class TemplateTextEvent(RecordedEvent):
     """The text of template version ``version`` (:func:`vlmpose_core.engine.prompts.template_version`),
     written once per session just before the first step that used it; ``name`` is the template it
     was first used as. Steps name versions only (``prompt_versions``); this is where their texts are.
@@ -164,7 +166,7 @@ NOTE_SCORES = (1, 5)
 """Lowest and highest score a note may give a step (1: wrong, 5: right)."""
 
 
-class NoteEvent(_Event):
+class NoteEvent(RecordedEvent):
     """A person's note on step ``step``: a comment (``text``) and/or a ``score`` (:data:`NOTE_SCORES`), by ``by``
     at ``at`` (seconds since the epoch). A note only annotates: the run's state does not change."""
 
@@ -176,14 +178,14 @@ class NoteEvent(_Event):
     at: float = 0.0
 
 
-class ConfigEvent(_Event):
+class ConfigEvent(RecordedEvent):
     """LoopConfig fields changed between steps."""
 
     event: Literal["config"] = "config"
     changes: dict[str, Any]
 
 
-class RenameEvent(_Event):
+class RenameEvent(RecordedEvent):
     """Object ``old`` is called ``new`` from now on (allowed only before the first step)."""
 
     event: Literal["rename"] = "rename"
@@ -195,7 +197,7 @@ Event = Annotated[Union[StepEvent, OverrideEvent, BranchEvent, CheckoutEvent, St
                         AbandonedEvent, SetAgentEvent, SetTemplateEvent, StepTemplatesEvent, ConfigEvent,
                         RenameEvent, TemplateTextEvent, NoteEvent], Field(discriminator="event")]
 """Any session event."""
-EVENT_TYPES: dict[str, type[_Event]] = {
+EVENT_TYPES: dict[str, type[RecordedEvent]] = {
     cls.model_fields["event"].default: cls
     for cls in (StepEvent, OverrideEvent, BranchEvent, CheckoutEvent, StopEvent, ResumeEvent, AbandonedEvent,
                 SetAgentEvent, SetTemplateEvent, StepTemplatesEvent, ConfigEvent, RenameEvent, TemplateTextEvent,
@@ -204,7 +206,7 @@ EVENT_TYPES: dict[str, type[_Event]] = {
 _ADAPTER: TypeAdapter = TypeAdapter(Event)
 
 
-def parse_event(data: Mapping[str, Any]) -> _Event | None:
+def parse_event(data: Mapping[str, Any]) -> RecordedEvent | None:
     """The typed event of one ``steps.jsonl`` object; None for an event type this code does not know.
 
     Raises EventError naming the fields that are wrong.
@@ -278,7 +280,7 @@ class LogState:
         return mine[-1] if mine else self.branches[branch].base
 
 
-def apply_event(state: LogState, event: _Event) -> LogState:
+def apply_event(state: LogState, event: RecordedEvent) -> LogState:
     """The state after ``event``: the only code that makes an engine's recorded state. ``state`` is left
     as it was; a recorded step is never changed: an override puts a new record in its place.
 

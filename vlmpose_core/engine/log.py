@@ -11,7 +11,7 @@ from __future__ import annotations
 import threading
 from typing import Any
 
-from vlmpose_core.engine.events import LogState, RenameEvent, _Event, apply_event
+from vlmpose_core.engine.events import LogState, RenameEvent, RecordedEvent, apply_event
 
 
 class EngineLog:
@@ -33,7 +33,7 @@ class EngineLog:
         self.session: Any = None
         self.lock = lock
 
-    def apply(self, event: _Event) -> None:
+    def apply(self, event: RecordedEvent) -> None:
         """The state after ``event`` (the reducer's), and the scene under the names it leaves in use."""
         self.state = apply_event(self.state, event)
         if isinstance(event, RenameEvent):

@@ -121,7 +121,9 @@ def full_deviation_deg(r_goal: np.ndarray, r_final: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-def _read_json(path: Path, what: str) -> dict:
+def read_json_object(path: Path, what: str) -> dict:
+    """The JSON object in ``path``; a missing file (``what`` says what it should hold), bad JSON or any
+    other value is one clear VlmposeError."""
     try:
         data = json.loads(path.read_text())
     except FileNotFoundError:
@@ -265,9 +267,9 @@ def score_task_folder(task_dir: str | Path, *, track: str | None = None, rules: 
     ``error`` set; a malformed ``task_config_new5.json`` raises :class:`VlmposeError`.
     """
     d = Path(task_dir)
-    config = _read_json(d / CONFIG_NAME, "an Open6DOR V2 task folder holds task_config_new5.json")
+    config = read_json_object(d / CONFIG_NAME, "an Open6DOR V2 task folder holds task_config_new5.json")
     try:
-        result = _read_json(d.joinpath(*RESULT_PATH), "the method writes its prediction there")
+        result = read_json_object(d.joinpath(*RESULT_PATH), "the method writes its prediction there")
         error = None
     except VlmposeError as exc:
         result, error = None, str(exc)
