@@ -31,7 +31,8 @@ class AppView:
     busy : what the worker runs (its ``activity``: ``what``, ``model``, ``started``, ``auto``), or None
     auto, paused, stopping : an auto-run goes on; a Pause ended one; Stop was pressed while a step runs
     waiting : the pending step when it waits for a person's answer (and nothing runs), else None
-    done : how the run ended (``status``, ``iterations``, ``error``), None while it goes on
+    done : how the run ended (``status``, ``iterations``, ``error``), None while it goes on; not read while the worker
+      runs something (None then), so a redraw during a step never waits on the engine's lock for it
     """
 
     version: int
@@ -58,11 +59,13 @@ class AppView:
         """Read ``app`` (a :class:`.server.ViewerApp`, under its lock) once."""
         worker, engine = app.worker, app.engine
         busy = worker.activity
-        waiting = None
-        if engine is not None and busy is None and engine.waiting_for_person:
-            waiting = engine.pending()
+        waiting = done = None
+        if busy is None:  # while a step runs, the status line says so: neither is shown
+            if engine is not None and engine.waiting_for_person:
+                waiting = engine.pending()
+            done = run_ended(engine)
         return cls(version=app.version, engine=engine, busy=busy, auto=bool(worker.auto), paused=bool(worker.paused),
-                   stopping=bool(worker.stopping), waiting=waiting, done=run_ended(engine),
+                   stopping=bool(worker.stopping), waiting=waiting, done=done,
                    last_error=app.last_error, read_only=app.read_only, engines=app.engines, opening=bool(app.reopen),
                    reset_note=app.reset_note, model=app.model, model_note=app.model_note,
                    agent_options=dict(app.agent_options), session_dir=app.session_dir, export_note=app.export_note)
