@@ -264,7 +264,7 @@ def measure(args: argparse.Namespace) -> dict:
             clicks = time_clicks(c, range(args.clicks))
             lines.append(median_line("websocket: click Step -> new step shown", clicks, STEP_TARGET_S))
             browser = not args.no_browser and args.clicks > 0  # the page's figures start from a stepped session
-            if args.no_browser is False and not browser:
+            if not args.no_browser and not browser:
                 lines.append("browser: not measured (--clicks 0)")
             if browser:
                 b_steps, b_jumps, b_open = browser_times(viewer.url, args.clicks, args.clicks, args.jumps)
