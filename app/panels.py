@@ -219,8 +219,9 @@ class Panels:
         with tabs.add_tab("Objects"):
             self.segmentation = gui.add_checkbox("Segmentation colours", False, visible=has_points,
                                                  hint="Colour each point-cloud object by its segment")
-            self.shadows = gui.add_checkbox("Shadows", False, hint="Objects cast shadows (slower where the browser "
-                                            "has no GPU)")
+            self.shadows = gui.add_checkbox("Shadows and soft light", False,
+                                            hint="Objects cast shadows, lit by an environment map (slower where "
+                                            "the browser has no GPU)")
             self.object_name = gui.add_dropdown("Object", names, initial_value=names[0])
             self.new_name = gui.add_text("New name", "", hint="e.g. mug; the prompts and the timeline use it")
             self.rename = gui.add_button("Rename object", hint="Before the first step of a run (Reset starts one)")

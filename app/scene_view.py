@@ -34,9 +34,17 @@ default camera, large enough that the thumbnail on it can be read when zoomed in
 view's frustum has the same size; it stands out by colour and line weight."""
 SCENERY_SEGMENT_COLOR = (200, 200, 200)
 SHADOWS_BY_DEFAULT = False
-"""Whether the default lights cast shadows when a tab opens. Off: where WebGL is drawn on the CPU (a browser
-without a GPU, headless Chromium) each frame of the kitchen scene costs about a third less without the
-shadow cascades, and the page's main thread waits for every frame; the Objects tab turns them on."""
+"""Whether a tab opens with shadows and soft light (the default lights cast shadows, the environment map
+lights the objects). Off: where WebGL is drawn on the CPU (a browser without a GPU, headless Chromium) each
+frame of the kitchen scene costs about half as much without the shadow cascades and the environment map,
+and the page's main thread waits for every frame; the Objects tab turns them on."""
+SOFT_LIGHT_HDRI = "city"
+"""The environment map with shadows on: viser's built-in default (the look before either was turned off)."""
+FILL_LIGHTS = ((1.6, 0.9, 0.4, 2.0), (-1.0, 0.5, -1.0, 0.8))
+"""Directional lights (front, up, right: where each shines from; intensity) standing in for the environment
+map while it is off: one from the default camera's side, a weaker one from behind. The meshes are metallic
+(glTF's default material), so ambient and hemisphere lights do not reach them; a directional light without
+shadows costs little per frame."""
 
 
 def pose_to_viser(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -190,7 +198,8 @@ class SceneView:
         up = scene.frame.up_vec
         api.set_up_direction(tuple(float(x) for x in up))
         self.shadows = SHADOWS_BY_DEFAULT
-        api.configure_default_lights(enabled=True, cast_shadow=self.shadows)
+        self._fill_lights = self._add_fill_lights()
+        self._apply_lighting()
         self._names: list[str] = []  # the name each object's node is keyed by, in object order (see sync_names)
         self._add_objects()
         self._frame_default_camera()
@@ -230,9 +239,25 @@ class SceneView:
             self.nodes[obj.name].colors = np.asarray(colors, np.uint8)
 
     def set_shadows(self, on: bool) -> None:
-        """Whether the scene's default lights cast shadows (objects on the table, onto it)."""
+        """Shadows and soft light (objects cast shadows on the table, the environment map lights them) or
+        the cheaper fill lights."""
         self.shadows = bool(on)
+        self._apply_lighting()
+
+    def _add_fill_lights(self) -> list[Any]:
+        f = self.scene.frame
+        lights = []
+        for k, (front, up, right, intensity) in enumerate(FILL_LIGHTS):
+            toward = front * f.front_vec + up * f.up_vec + right * f.right_vec  # a light shines toward the origin
+            lights.append(self.api.add_light_directional(f"/fill_light_{k}", intensity=intensity, cast_shadow=False,
+                                                         position=tuple(float(x) for x in toward)))
+        return lights
+
+    def _apply_lighting(self) -> None:
         self.api.configure_default_lights(enabled=True, cast_shadow=self.shadows)
+        self.api.configure_environment_map(SOFT_LIGHT_HDRI if self.shadows else None)
+        for light in self._fill_lights:
+            light.visible = not self.shadows
 
     def rename(self, old: str, new: str) -> None:
         """The scene object ``old`` is now called ``new`` (its node and geometry stay)."""

@@ -72,6 +72,9 @@ class ViserTestClient:
         """file name -> content of each complete file download the server sent (``send_file_download``)."""
         self.lights: dict[str, Any] | None = None
         """The last default-lights setting the server sent (``enabled``, ``cast_shadow``), or None."""
+        self.environment_map: dict[str, Any] | None = None
+        """The last environment map the server sent (``on``: it carries an image; ``environment_intensity``),
+        or None (the page then shows viser's built-in map)."""
         self.marks = 0
         """How many panel-label messages arrived: a test's server sends one as a marker that everything it
         sent this page before has arrived (a page's messages arrive in order)."""
@@ -171,6 +174,9 @@ class ViserTestClient:
             node["visible"] = m.get("visible")
         elif kind == "EnableLightsMessage":
             self.lights = {"enabled": m.get("enabled"), "cast_shadow": m.get("cast_shadow")}
+        elif kind == "EnvironmentMapMessage":
+            self.environment_map = {"on": m.get("hdri_data") is not None,
+                                    "environment_intensity": m.get("environment_intensity")}
         elif kind == "SetGuiPanelLabelMessage":
             self.marks += 1
         elif kind.startswith("SetCamera"):
