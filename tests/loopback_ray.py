@@ -39,6 +39,8 @@ NODE_ENV = {
     "RAY_health_check_period_ms": "500",
     "RAY_health_check_timeout_ms": "500",
     "RAY_health_check_failure_threshold": "2",
+    # the workers at the priority of the test (Ray's default, 15, starves them behind any other work)
+    "RAY_worker_niceness": "0",
 }
 
 DRIVER_ENV = {"RAY_USAGE_STATS_ENABLED": "0", "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}

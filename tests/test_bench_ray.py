@@ -30,8 +30,12 @@ BENCH_LIMIT = 240
 
 
 def bench(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "bench", *args], capture_output=True,
-                          text=True, timeout=BENCH_LIMIT, env=env)
+    try:
+        return subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "bench", *args], capture_output=True,
+                              text=True, timeout=BENCH_LIMIT, env=env)
+    except subprocess.TimeoutExpired as exc:  # say what it was doing, not only that it took too long
+        said = exc.stderr.decode(errors="replace") if isinstance(exc.stderr, bytes) else (exc.stderr or "")
+        pytest.fail(f"vlmpose bench ran past {BENCH_LIMIT} s; its stderr so far:\n{said[-4000:]}")
 
 
 def rows_by_task(out: Path) -> dict[str, dict]:
@@ -193,7 +197,8 @@ def test_a_worker_process_killed_mid_episode_is_retried_once_then_an_error_and_r
     """One worker at a time; the model server kills (SIGKILL) the Ray worker process calling it on the
     first two calls: the first task's episode dies, runs again on a new worker, dies again and is an
     error row; the second task then runs on a third worker and succeeds. Every worker process started
-    with two malloc heaps (MALLOC_ARENA_MAX), what bounds a worker's memory at large images."""
+    with two malloc heaps (MALLOC_ARENA_MAX), what bounds a worker's memory at large images, and at the
+    command's priority."""
     import signal
     import threading
     from urllib.parse import urlparse
@@ -202,6 +207,7 @@ def test_a_worker_process_killed_mid_episode_is_retried_once_then_an_error_and_r
 
     killed: list[int] = []
     arenas: list[str | None] = []
+    priorities: list[int] = []
     lock = threading.Lock()
     out = tmp_path / "run"
     cmd = ["--tasks", "2", "--seed", "5", "--model", "openai/scripted", "--oracle-target", "--max-iterations", "1",
@@ -217,6 +223,7 @@ def test_a_worker_process_killed_mid_episode_is_retried_once_then_an_error_and_r
                 callers = [p for p in _pids_connected_to(port) if _cmdline(p).startswith("ray::")]
                 assert len(callers) == 1, callers  # one worker process, in its episode's first call
                 arenas.append(_environ(callers[0]).get("MALLOC_ARENA_MAX"))
+                priorities.append(os.getpriority(os.PRIO_PROCESS, callers[0]))
                 os.kill(callers[0], signal.SIGKILL)
                 killed.append(callers[0])
             return Reply(SCRIPTED, delay=1.0)  # the caller is gone before this answer
@@ -228,6 +235,7 @@ def test_a_worker_process_killed_mid_episode_is_retried_once_then_an_error_and_r
         assert proc.returncode == 0, proc.stderr
         assert len(killed) == 2 and len(set(killed)) == 2  # the retry ran on a new worker process
         assert arenas == ["2", "2"]
+        assert priorities == [os.getpriority(os.PRIO_PROCESS, 0)] * 2  # the command's own, not Ray's default 15
         assert len(rows) == 2  # every task once
         errors = [r for r in rows.values() if r["status"] == "error"]
         assert len(errors) == 1 and "the Ray worker running it died twice" in errors[0]["error"], rows

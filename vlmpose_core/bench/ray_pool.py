@@ -64,8 +64,10 @@ LOCAL_RAY_ENV = {
     "RAY_USAGE_STATS_ENABLED": "0",  # no usage statistics sent anywhere
     LOOPBACK_ONLY_VAR: "0",
     "RAY_DEDUP_LOGS": "0",
+    "RAY_worker_niceness": "0",  # Ray's default, 15, starves the episodes behind any other work of the machine
 }
-"""Environment of a local Ray started by the command (read by Ray when it is imported)."""
+"""Environment of a local Ray started by the command (read by Ray when it is imported). Its workers run at
+the command's own priority, as the local executor's episodes do."""
 SWITCH_INTERVAL_S = 0.001
 """GIL switch interval of a worker process (Python's default: 5 ms). Its episode threads give up the
 GIL for every socket read and file write; one waking while another thread computes waits up to this
