@@ -77,8 +77,11 @@ class Guard:
         """Bound to every address (``--host 0.0.0.0``): the page is its own at whatever address it was
         opened, so ``Origin`` must be the ``Host`` asked for; only with a token (a DNS-rebound page of
         another site passes this check, and the token is what it lacks)."""
-        return (self.host in WILDCARD_HOSTS and self.token is not None
-                and origin == f"http://{request.headers.get('Host', '')}")
+        return (
+            self.host in WILDCARD_HOSTS
+            and self.token is not None
+            and origin == f"http://{request.headers.get('Host', '')}"
+        )
 
     def _token_of(self, request: Any) -> tuple[str | None, str | None]:
         """(token in the URL's query, token in this viewer's cookie) of a request."""
@@ -101,8 +104,11 @@ class Guard:
         if len(origins) > 1:
             return "more than one Origin header"
         origin = origins[0] if origins else None
-        if origin is not None and origin not in self.allowed_origins() and not self._own_page_on_wildcard(
-                origin, request):
+        if (
+            origin is not None
+            and origin not in self.allowed_origins()
+            and not self._own_page_on_wildcard(origin, request)
+        ):
             return f"Origin {origin[:80]!r} is not this viewer's page"
         if self.token is None:
             return None

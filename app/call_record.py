@@ -26,7 +26,11 @@ BAR_PX = 260
 
 def attempts_of(record: Any) -> list[dict[str, Any]]:
     """The step's attempts that recorded a request (dicts only)."""
-    return [a for a in (getattr(record, "attempts", None) or []) if isinstance(a, dict) and isinstance(a.get("request"), dict)]
+    return [
+        a
+        for a in (getattr(record, "attempts", None) or [])
+        if isinstance(a, dict) and isinstance(a.get("request"), dict)
+    ]
 
 
 def body(record: Any, attempt: dict[str, Any]) -> dict[str, Any]:
@@ -59,8 +63,10 @@ def _placeholder(record: Any, image: dict[str, Any]) -> str:
     name = files[place - 1] if isinstance(place, int) and 0 < place <= len(files) else "?"
     size = image.get("size")
     shape = f"{size[0]}x{size[1]} px, " if isinstance(size, list) and len(size) == 2 else ""
-    return (f"<image {place}: images/{name} as sent: {shape}{image.get('media_type') or '?'}, "
-            f"{image.get('bytes') or '?'} bytes of base64>")
+    return (
+        f"<image {place}: images/{name} as sent: {shape}{image.get('media_type') or '?'}, "
+        f"{image.get('bytes') or '?'} bytes of base64>"
+    )
 
 
 def as_json(record: Any, attempt: dict[str, Any]) -> str:
@@ -72,10 +78,12 @@ def as_curl(record: Any, attempt: dict[str, Any]) -> str:
     params = attempt["request"].get("params") if isinstance(attempt["request"].get("params"), dict) else {}
     base = params.get("api_base") if isinstance(params.get("api_base"), str) else "https://api.openai.com/v1"
     url = base.rstrip("/") + "/chat/completions"
-    return (f"# images are placeholders: put each one's data URL (data:image/...;base64,...) in its place\n"
-            f"curl -sS {shlex.quote(url)} \\\n  -H 'Content-Type: application/json' \\\n"
-            f"  -H \"Authorization: Bearer $OPENAI_API_KEY\" \\\n  --data-binary @- <<'JSON'\n"
-            f"{as_json(record, attempt)}\nJSON")
+    return (
+        f"# images are placeholders: put each one's data URL (data:image/...;base64,...) in its place\n"
+        f"curl -sS {shlex.quote(url)} \\\n  -H 'Content-Type: application/json' \\\n"
+        f"  -H \"Authorization: Bearer $OPENAI_API_KEY\" \\\n  --data-binary @- <<'JSON'\n"
+        f"{as_json(record, attempt)}\nJSON"
+    )
 
 
 MOST_SECONDS = 86_400.0
@@ -124,10 +132,12 @@ def waterfall_html(attempts: list[dict[str, Any]]) -> str:
     lines = []
     for name, start, seconds in rows:
         left, width = BAR_PX * start / total, max(1.0, BAR_PX * seconds / total)
-        lines.append(f"<div style='font-size:0.8em;white-space:nowrap'><span style='display:inline-block;"
-                     f"width:{BAR_PX + 4}px;position:relative;height:0.8em'><span style='position:absolute;"
-                     f"left:{left:.0f}px;width:{width:.0f}px;height:0.8em;background:#4a7bd0'></span></span> "
-                     f"{seconds:.3f} s {html.escape(name)}</div>")
+        lines.append(
+            f"<div style='font-size:0.8em;white-space:nowrap'><span style='display:inline-block;"
+            f"width:{BAR_PX + 4}px;position:relative;height:0.8em'><span style='position:absolute;"
+            f"left:{left:.0f}px;width:{width:.0f}px;height:0.8em;background:#4a7bd0'></span></span> "
+            f"{seconds:.3f} s {html.escape(name)}</div>"
+        )
     return "<p><b>Timing</b></p>" + "".join(lines)
 
 
@@ -142,22 +152,37 @@ def summary_html(record: Any) -> str:
         lines = []
         for m in sent["messages"]:
             content = m["content"]
-            texts = [p.get("text", "") for p in content if isinstance(p, dict) and p.get("type") == "text"] \
-                if isinstance(content, list) else [content]
-            images = [p["image_url"]["url"] for p in content if isinstance(p, dict) and p.get("type") == "image_url"] \
-                if isinstance(content, list) else []
+            texts = (
+                [p.get("text", "") for p in content if isinstance(p, dict) and p.get("type") == "text"]
+                if isinstance(content, list)
+                else [content]
+            )
+            images = (
+                [p["image_url"]["url"] for p in content if isinstance(p, dict) and p.get("type") == "image_url"]
+                if isinstance(content, list)
+                else []
+            )
             chars = sum(len(str(t)) for t in texts)
-            lines.append(f"<li>{html.escape(m['role'])}: {chars} characters of text"
-                         + "".join(f"<br>{html.escape(i)}" for i in images) + "</li>")
+            lines.append(
+                f"<li>{html.escape(m['role'])}: {chars} characters of text"
+                + "".join(f"<br>{html.escape(i)}" for i in images)
+                + "</li>"
+            )
         params = {k2: v for k2, v in sent.items() if k2 != "messages"}
         error = attempt.get("error")
-        out.append(f"<p><b>Attempt {k}</b>{' — ' + html.escape(str(error)[:300]) if error else ''}</p><ol>"
-                   + "".join(lines) + "</ol><pre style='white-space:pre-wrap;font-size:0.8em'>"
-                   + html.escape(json.dumps(params, indent=1)[:20000]) + "</pre>")
+        out.append(
+            f"<p><b>Attempt {k}</b>{' — ' + html.escape(str(error)[:300]) if error else ''}</p><ol>"
+            + "".join(lines)
+            + "</ol><pre style='white-space:pre-wrap;font-size:0.8em'>"
+            + html.escape(json.dumps(params, indent=1)[:20000])
+            + "</pre>"
+        )
         thinking = attempt.get("reasoning")
         if isinstance(thinking, str) and thinking:
-            out.append(f"<details><summary>Thinking ({len(thinking)} characters)</summary><pre style='white-space:"
-                       f"pre-wrap;font-size:0.8em'>{html.escape(thinking[:20000])}</pre></details>")
+            out.append(
+                f"<details><summary>Thinking ({len(thinking)} characters)</summary><pre style='white-space:"
+                f"pre-wrap;font-size:0.8em'>{html.escape(thinking[:20000])}</pre></details>"
+            )
     return "".join(out) + waterfall_html(attempts)
 
 
@@ -169,10 +194,14 @@ class RequestView:
         self.note = gui.add_markdown(NOT_RECORDED)
         self.summary = gui.add_html("")
         self.attempt = gui.add_number("Attempt to copy", 1, min=1, step=1)
-        self.as_json = gui.add_button("Request as JSON", hint="The chat-completions body this attempt sent, in the "
-                                      "box below to copy (images by reference)")
-        self.as_curl = gui.add_button("Request as curl", hint="A curl command sending it again (the key as "
-                                      "$OPENAI_API_KEY), in the box below to copy")
+        self.as_json = gui.add_button(
+            "Request as JSON",
+            hint="The chat-completions body this attempt sent, in the box below to copy (images by reference)",
+        )
+        self.as_curl = gui.add_button(
+            "Request as curl",
+            hint="A curl command sending it again (the key as $OPENAI_API_KEY), in the box below to copy",
+        )
         self.text = gui.add_text("Request text", "", multiline=True, hint="select all and copy")
         self.as_json.on_click(lambda _e: self._fill(as_json))
         self.as_curl.on_click(lambda _e: self._fill(as_curl))

@@ -48,6 +48,7 @@ class Command:
 
 # ---- the loop's controls (the worker carries them out) --------------------------------------
 
+
 @dataclass(frozen=True)
 class LoopControl(Command):
     """A control of the loop itself; :class:`.worker.EngineWorker` carries it out (it has no ``run`` of its own)."""
@@ -91,6 +92,7 @@ class Reset(LoopControl):
 
 # ---- commands the page posts with the values it shows ----------------------------------------
 
+
 @dataclass(frozen=True)
 class SetModel(Command):
     role: str
@@ -107,8 +109,9 @@ class SetModel(Command):
         if not name:
             raise VlmposeError("type a model name (or pick a preset) first")
         if name == LOCAL_MODEL_PRESET and not api_base:
-            raise VlmposeError("'openai/<served-name>' needs the API base of your local server, "
-                               "e.g. http://127.0.0.1:1234/v1")
+            raise VlmposeError(
+                "'openai/<served-name>' needs the API base of your local server, e.g. http://127.0.0.1:1234/v1"
+            )
         check_model_name(name)  # no network call
         roles = "all" if self.role == "all roles" else self.role
         engine.set_agent(roles, name, api_base=api_base or None)  # an empty field clears the old API base
@@ -122,8 +125,9 @@ def person_action(engine: Any, *, translation: Any, axis: str, angle: float, eul
     if engine.config.euler:
         rotation = tuple(float(x) for x in (euler if euler is not None else (0.0, 0.0, 0.0)))
         return build("proposer_euler", translation=t_hat, rotation=rotation, reasoning=PERSON_REASONING)
-    return build("proposer", translation=t_hat, dominant_rotation_axis=axis, angle=float(angle),
-                 reasoning=PERSON_REASONING)
+    return build(
+        "proposer", translation=t_hat, dominant_rotation_axis=axis, angle=float(angle), reasoning=PERSON_REASONING
+    )
 
 
 def _answer_as_person(engine: Any, answer: Any, kind: str) -> list:
@@ -152,8 +156,7 @@ class OverrideAction(Command):
     label: ClassVar[str] = "override_action"
 
     def run(self, engine: Any) -> list:
-        action = person_action(engine, translation=self.translation, axis=self.axis, angle=self.angle,
-                               euler=self.euler)
+        action = person_action(engine, translation=self.translation, axis=self.axis, angle=self.angle, euler=self.euler)
         return _answer_as_person(engine, action, "propose")
 
 
@@ -164,8 +167,12 @@ class OverrideVerdict(Command):
     label: ClassVar[str] = "override_verdict"
 
     def run(self, engine: Any) -> list:
-        verdict = build("evaluator", faithfulness="Yes" if self.faithful else "No", image_number=int(self.view),
-                        reasoning=PERSON_REASONING)
+        verdict = build(
+            "evaluator",
+            faithfulness="Yes" if self.faithful else "No",
+            image_number=int(self.view),
+            reasoning=PERSON_REASONING,
+        )
         return _answer_as_person(engine, verdict, "evaluate")
 
 
@@ -251,8 +258,9 @@ class Rerun(Command):
         nxt = engine.next_step()
         if nxt is None or nxt[0] != old.kind:  # back where the run was, with no edited template left behind
             engine.checkout(was_on)
-            raise VlmposeError(f"step #{index} cannot be re-run from here (the next step would be "
-                               f"{nxt[0] if nxt else 'none'})")
+            raise VlmposeError(
+                f"step #{index} cannot be re-run from here (the next step would be {nxt[0] if nxt else 'none'})"
+            )
         engine.set_step_templates({role: text} if text.strip() else None)  # this step only
         pending = engine.pending()
         if pending.waits_for_person:
@@ -277,8 +285,7 @@ class RenameObject(Command):
         if not old or not new:
             raise VlmposeError("choose an object and type its new name first")
         engine.rename_object(old, new)
-        return [Renamed(old, new),
-                Notice("Object renamed", f"'{old}' is now '{new}' in the prompts and the timeline")]
+        return [Renamed(old, new), Notice("Object renamed", f"'{old}' is now '{new}' in the prompts and the timeline")]
 
 
 @dataclass(frozen=True)
@@ -295,8 +302,14 @@ class ExportGlb(Command):
         if engine.session_dir is None:
             raise VlmposeError("this run has no session folder to write final_scene.glb to")
         path = Path(save_scene_glb(engine.scene, Path(engine.session_dir) / "final_scene.glb", engine.poses))
-        return [Exported(self.client_id, path.name, path.read_bytes(),
-                         f"Final scene written to `{path}` and sent to your browser as a download")]
+        return [
+            Exported(
+                self.client_id,
+                path.name,
+                path.read_bytes(),
+                f"Final scene written to `{path}` and sent to your browser as a download",
+            )
+        ]
 
 
 @dataclass(frozen=True)
@@ -318,8 +331,14 @@ class ExportResult(Command):
             note = "; the scene is copied into the session folder, so the folder alone reopens on another machine"
         status = engine.result().to_json()["status"]
         path = Path(engine.write_result())
-        return [Exported(self.client_id, "result.json", path.read_bytes(),
-                         f"`result.json` ({status}) written to `{path}` and sent to your browser as a download{note}")]
+        return [
+            Exported(
+                self.client_id,
+                "result.json",
+                path.read_bytes(),
+                f"`result.json` ({status}) written to `{path}` and sent to your browser as a download{note}",
+            )
+        ]
 
 
 @dataclass(frozen=True)

@@ -20,8 +20,13 @@ import numpy as np
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.lab.alignment import align, divergence_words, iteration_cells, iterations_of
 
-from .plots import (add_distance_chart, distance_range, distance_scales, target_pose_by_iteration,
-                    truth_distance_by_iteration)
+from .plots import (
+    add_distance_chart,
+    distance_range,
+    distance_scales,
+    target_pose_by_iteration,
+    truth_distance_by_iteration,
+)
 
 COLORS = {"A": (43, 123, 214), "B": (230, 126, 34)}
 """Each run's colour: its ghosts in the 3D view and its line in the distance chart."""
@@ -59,8 +64,9 @@ def _check_same_scene(folder: Path, scene: Any) -> None:
     try:
         check_session_scene(session_header(folder), Path(folder), scene.source)
     except VlmposeError:
-        raise VlmposeError(f"a session of another scene (not {Path(scene.source).name}); compare two sessions "
-                           "of the same scene") from None
+        raise VlmposeError(
+            f"a session of another scene (not {Path(scene.source).name}); compare two sessions of the same scene"
+        ) from None
 
 
 def _hex(rgb: tuple[int, int, int]) -> str:
@@ -71,8 +77,11 @@ def _run_cell(cells: list[str]) -> str:
     """One run's part of a row, stacked to fit the panel: verdict · truth, then the action, then tokens · s."""
     verdict, truth, action, tokens, seconds = (html.escape(c) for c in cells)
     first = " · ".join(x for x in (f"<b>{verdict}</b>" if verdict else "", truth) if x)
-    last = " · ".join(x for x in (f"{tokens} tokens" if tokens and tokens != "–" else tokens, f"{seconds} s"
-                                  if seconds != "–" else "") if x)
+    last = " · ".join(
+        x
+        for x in (f"{tokens} tokens" if tokens and tokens != "–" else tokens, f"{seconds} s" if seconds != "–" else "")
+        if x
+    )
     return "<br>".join(x for x in (first, action, last) if x)
 
 
@@ -86,14 +95,20 @@ def aligned_table_html(rows: list[Any]) -> str:
     for row in rows:
         style = "background:#ffd6d6;font-weight:600" if row.first else ""
         number = "sel" if row.number == 0 else str(row.number)
-        cells = [html.escape(number + (" ▶ first divergence" if row.first else "")),
-                 _run_cell(iteration_cells(row.a)), _run_cell(iteration_cells(row.b))]
-        tds = "".join(f"<td style='padding:2px 3px;vertical-align:top;border-top:1px solid #ddd'>{c}</td>"
-                      for c in cells)
+        cells = [
+            html.escape(number + (" ▶ first divergence" if row.first else "")),
+            _run_cell(iteration_cells(row.a)),
+            _run_cell(iteration_cells(row.b)),
+        ]
+        tds = "".join(
+            f"<td style='padding:2px 3px;vertical-align:top;border-top:1px solid #ddd'>{c}</td>" for c in cells
+        )
         body.append(f"<tr style='{style}' data-differs='{html.escape(row.differs or '')}'>{tds}</tr>")
-    return ("<table style='border-collapse:collapse;font-size:0.75em;width:100%;table-layout:fixed;"
-            "overflow-wrap:anywhere'>"
-            f"<thead><tr>{ths}</tr></thead><tbody>{''.join(body)}</tbody></table>")
+    return (
+        "<table style='border-collapse:collapse;font-size:0.75em;width:100%;table-layout:fixed;"
+        "overflow-wrap:anywhere'>"
+        f"<thead><tr>{ths}</tr></thead><tbody>{''.join(body)}</tbody></table>"
+    )
 
 
 def distance_pair(a_chain: list[Any], b_chain: list[Any]) -> tuple[np.ndarray, ...]:
@@ -117,14 +132,18 @@ class ComparePanel:
         compared = tab.app.compared
         with tab.panels.tabs.add_tab("Compare"):
             self.what = gui.add_markdown("")
-            self.choice = gui.add_dropdown("Compare with", self._options(), initial_value=SESSION_B if compared
-                                           is not None else NOTHING,
-                                           hint="the branch this tab shows (A) against the session given with "
-                                                "--compare, or against another branch of this session (B)")
+            self.choice = gui.add_dropdown(
+                "Compare with",
+                self._options(),
+                initial_value=SESSION_B if compared is not None else NOTHING,
+                hint="the branch this tab shows (A) against the session given with "
+                "--compare, or against another branch of this session (B)",
+            )
             self.divergence = gui.add_markdown("")
             self.table = gui.add_html("")
-            self.distance = add_distance_chart(gui, (("A", _hex(COLORS["A"])), ("B", _hex(COLORS["B"]))),
-                                               title="Truth: distance to the goal, A and B")
+            self.distance = add_distance_chart(
+                gui, (("A", _hex(COLORS["A"])), ("B", _hex(COLORS["B"]))), title="Truth: distance to the goal, A and B"
+            )
         self.choice.on_update(self._changed)
         self._ghosts: dict[tuple[str, int], Any] = {}
         self._key: Any = None
@@ -163,24 +182,32 @@ class ComparePanel:
             self.choice.value = value if value in options else NOTHING
         engine, compared = self.tab.engine, self.tab.app.compared
         b = self._b()
-        key = (id(engine), len(engine.steps) if engine is not None else 0, self.tab.shown_branch(),
-               str(self.choice.value), id(compared), tuple(int(r.index) for r in a_chain[-1:]))
+        key = (
+            id(engine),
+            len(engine.steps) if engine is not None else 0,
+            self.tab.shown_branch(),
+            str(self.choice.value),
+            id(compared),
+            tuple(int(r.index) for r in a_chain[-1:]),
+        )
         if key == self._key:
             return
         self._key = key
         if b is None or engine is None:
-            self.what.content = ("_Choose what to compare the branch shown with: another branch, or the session "
-                                 "given with `vlmpose-viewer --compare B`._")
+            self.what.content = (
+                "_Choose what to compare the branch shown with: another branch, or the session "
+                "given with `vlmpose-viewer --compare B`._"
+            )
             self.divergence.content = self.table.content = ""
             self.distance.data = (np.zeros(0),) * 3
             self._show_ghosts({})
             return
         b_engine, b_chain, what = b
         rows, first = align(iterations_of(engine, a_chain), iterations_of(b_engine, b_chain))
-        self.what.content = (f"**A** (blue): branch {self.tab.shown_branch()} of this session · "
-                             f"**B** (orange): {what}")
-        self.divergence.content = "**" + divergence_words(None if first is None else (first.number, first.differs)) \
-            + "**"
+        self.what.content = f"**A** (blue): branch {self.tab.shown_branch()} of this session · **B** (orange): {what}"
+        self.divergence.content = (
+            "**" + divergence_words(None if first is None else (first.number, first.differs)) + "**"
+        )
         self.table.content = aligned_table_html(rows)
         data = distance_pair(a_chain, b_chain)
         self.distance.data = data
@@ -215,10 +242,18 @@ class ComparePanel:
             return
         api, name = self.tab.client.scene, f"/compare/{run}/iter_{it}"
         if obj.kind == "mesh":
-            handle = api.add_mesh_simple(name, np.asarray(obj.mesh.vertices, np.float32),
-                                         np.asarray(obj.mesh.faces, np.uint32), color=COLORS[run],
-                                         opacity=GHOST_OPACITY, wxyz=wxyz, position=pos, cast_shadow=False)
+            handle = api.add_mesh_simple(
+                name,
+                np.asarray(obj.mesh.vertices, np.float32),
+                np.asarray(obj.mesh.faces, np.uint32),
+                color=COLORS[run],
+                opacity=GHOST_OPACITY,
+                wxyz=wxyz,
+                position=pos,
+                cast_shadow=False,
+            )
         else:
-            handle = api.add_point_cloud(name, np.asarray(obj.points, np.float32), COLORS[run], point_size=0.003,
-                                         wxyz=wxyz, position=pos)
+            handle = api.add_point_cloud(
+                name, np.asarray(obj.points, np.float32), COLORS[run], point_size=0.003, wxyz=wxyz, position=pos
+            )
         self._ghosts[(run, it)] = handle

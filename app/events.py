@@ -100,6 +100,7 @@ class RerunCompared:
     new: Any
 
 
-Event = Changed | Busy | Idle | EngineReplaced | Notice | Succeeded | WaitingForPerson | Exported | Renamed \
-    | RerunCompared
+Event = (
+    Changed | Busy | Idle | EngineReplaced | Notice | Succeeded | WaitingForPerson | Exported | Renamed | RerunCompared
+)
 """Any event the worker reports."""

@@ -40,25 +40,39 @@ class LabPanel:
         self.variant: dict[str, str] = {}  # the last run's variant: template name -> text
         self.in_use: dict[str, str] = {}  # the templates in use when it started (for steps that kept no text)
         self.recorded_texts: dict[str, dict[str, tuple[str, str]]] = {}  # source -> version -> (name, text)
-        gui.add_markdown("Ask the recorded steps of one role again with a prompt variant and compare the answers "
-                         "(the same as `vlmpose prompts compare`). The variant is the **Prompts** tab's template "
-                         "text, or a folder of templates.")
+        gui.add_markdown(
+            "Ask the recorded steps of one role again with a prompt variant and compare the answers "
+            "(the same as `vlmpose prompts compare`). The variant is the **Prompts** tab's template "
+            "text, or a folder of templates."
+        )
         self.scope = gui.add_dropdown("Lab steps", SCOPES, initial_value=SCOPES[0])
         self.source = gui.add_text("Lab source folder", "", hint="a session or vlmpose bench folder (for 'A folder')")
         self.role = gui.add_dropdown("Lab role", ROLES, initial_value="evaluator")
-        self.folder = gui.add_text("Lab template folder", "", hint="blank: the Prompts tab's template text; "
-                                   "templates missing from a folder are the shipped ones")
+        self.folder = gui.add_text(
+            "Lab template folder",
+            "",
+            hint="blank: the Prompts tab's template text; templates missing from a folder are the shipped ones",
+        )
         self.model = gui.add_text("Lab model", "", hint="blank: the role's model in use")
         self.api_base = gui.add_text("Lab API base", "", hint="blank: the role's API base in use")
         self.concurrency = gui.add_number("Lab concurrency", 8, min=1, max=64, step=1)
-        self.run = gui.add_button("Run lab", hint="Ask every chosen step again with the variant (a thread of its "
-                                  "own: the timeline stays usable)")
-        self.stop = gui.add_button("Stop lab", disabled=True, hint="No new calls; answers in flight are written "
-                                   "and the summary covers what finished")
+        self.run = gui.add_button(
+            "Run lab",
+            hint="Ask every chosen step again with the variant (a thread of its own: the timeline stays usable)",
+        )
+        self.stop = gui.add_button(
+            "Stop lab",
+            disabled=True,
+            hint="No new calls; answers in flight are written and the summary covers what finished",
+        )
         self.status = gui.add_markdown("_No lab run yet._")
         self.summary = gui.add_markdown("")
-        self.changed = gui.add_dropdown("Lab changed step", (NO_STEP,), initial_value=NO_STEP,
-                                        hint="the steps whose answers changed; choosing one selects it in the timeline")
+        self.changed = gui.add_dropdown(
+            "Lab changed step",
+            (NO_STEP,),
+            initial_value=NO_STEP,
+            hint="the steps whose answers changed; choosing one selects it in the timeline",
+        )
         self.answers = gui.add_markdown("")
         self.diff = gui.add_html("")
         self.run.on_click(lambda _e: self.start())
@@ -118,10 +132,20 @@ class LabPanel:
         else:
             name = self.tab.panels.prompt_role.value
             texts, prompts = {name: self.tab.panels.template.value}, out / "prompts"
-        return {"sources": sources, "keep": keep, "role": role, "model": model, "options": options, "out": out,
-                "prompts": prompts, "texts": texts if not self.folder.value.strip() else None,
-                "concurrency": int(self.concurrency.value), "session": source_key(session), "variant": texts,
-                "in_use": {name: engine.template(name) for name in texts}}
+        return {
+            "sources": sources,
+            "keep": keep,
+            "role": role,
+            "model": model,
+            "options": options,
+            "out": out,
+            "prompts": prompts,
+            "texts": texts if not self.folder.value.strip() else None,
+            "concurrency": int(self.concurrency.value),
+            "session": source_key(session),
+            "variant": texts,
+            "in_use": {name: engine.template(name) for name in texts},
+        }
 
     def _run(self, job: dict[str, Any]) -> None:
         """The run's thread: the lab's own pool makes the calls; the progress line and the summary land here."""
@@ -133,9 +157,18 @@ class LabPanel:
                 job["prompts"].mkdir(parents=True, exist_ok=True)
                 for name, text in job["texts"].items():
                     (job["prompts"] / f"{name}.txt").write_text(text, encoding="utf-8")
-            summary = run_compare(job["sources"], role=job["role"], prompts_dir=job["prompts"], model=job["model"],
-                                  options=job["options"], out=job["out"], concurrency=job["concurrency"],
-                                  stream=_ProgressLine(self._progress), keep=job["keep"], stop=self.stop_event)
+            summary = run_compare(
+                job["sources"],
+                role=job["role"],
+                prompts_dir=job["prompts"],
+                model=job["model"],
+                options=job["options"],
+                out=job["out"],
+                concurrency=job["concurrency"],
+                stream=_ProgressLine(self._progress),
+                keep=job["keep"],
+                stop=self.stop_event,
+            )
         except VlmposeError as exc:
             self._say(f"**Lab run failed:** {people_text(str(exc))}", error=True)
             self._done()
@@ -178,8 +211,9 @@ class LabPanel:
         if engine is not None and engine.session_dir is not None and row["source"] == source_key(engine.session_dir):
             self.tab.select_step(int(row["step"]))
         else:
-            self.answers.content += (f"\n\nA step of another session: `vlmpose-viewer --session {row['source']} "
-                                     f"--step {row['step']}`")
+            self.answers.content += (
+                f"\n\nA step of another session: `vlmpose-viewer --session {row['source']} --step {row['step']}`"
+            )
 
     def step_diff(self, row: dict) -> str:
         """HTML: for each template of the variant the step used, the exact text it was asked with
@@ -201,10 +235,19 @@ class LabPanel:
                 title = f"Template {name}: recorded (version {version}{'; ' + note if note else ''}) → {new}"
                 parts.append(diff_html(title, known[1], variant, (f"recorded {version}", "variant")))
                 continue
-            why = (f"its text (version {version}) is not in the session" if version else
-                   "the step names no template version") + " (recorded before template texts were kept)"
-            parts.append(diff_html(f"Template {name}: {why}; in use at the run's start → {new}",
-                                   self.in_use.get(name, ""), variant, ("in use", "variant")))
+            why = (
+                f"its text (version {version}) is not in the session"
+                if version
+                else "the step names no template version"
+            ) + " (recorded before template texts were kept)"
+            parts.append(
+                diff_html(
+                    f"Template {name}: {why}; in use at the run's start → {new}",
+                    self.in_use.get(name, ""),
+                    variant,
+                    ("in use", "variant"),
+                )
+            )
         return "".join(parts)
 
     def _texts_of(self, source: str) -> dict[str, tuple[str, str]]:
@@ -246,19 +289,26 @@ def changed_label(row: dict, session: str) -> str:
     from vlmpose_core.lab.summary import answer_words, typed_answer
 
     where = "" if row["source"] == session else f" ({Path(row['source']).name})"
-    return (f"#{row['step']}{where}: {answer_words(typed_answer(row, 'recorded'))} → "
-            f"{answer_words(typed_answer(row, 'variant'))}")
+    return (
+        f"#{row['step']}{where}: {answer_words(typed_answer(row, 'recorded'))} → "
+        f"{answer_words(typed_answer(row, 'variant'))}"
+    )
 
 
 def summary_markdown(summary: dict) -> str:
     """The figures of a lab run's summary.json as a table (the same numbers, rounded for reading)."""
+
     def pct(x: float | None) -> str:
         return "n/a" if x is None else f"{x:.1%}"
 
-    rows = [f"| steps | {summary['steps']} |",
-            f"| agreement | {pct(summary['agreement'])} (of {summary['agreement_of']}) |"]
+    rows = [
+        f"| steps | {summary['steps']} |",
+        f"| agreement | {pct(summary['agreement'])} (of {summary['agreement_of']}) |",
+    ]
     if summary["flips"] is not None:
-        rows.append(f"| flips Yes → No / No → Yes | {summary['flips']['yes_to_no']} / {summary['flips']['no_to_yes']} |")
+        rows.append(
+            f"| flips Yes → No / No → Yes | {summary['flips']['yes_to_no']} / {summary['flips']['no_to_yes']} |"
+        )
     pf = summary["parse_failures"]
     rows.append(f"| parse failures recorded / variant | {pf['recorded']} / {pf['variant']} |")
     acc = summary["accuracy"]
@@ -266,8 +316,10 @@ def summary_markdown(summary: dict) -> str:
         rows.append(f"| accuracy | not scored: {summary['truth']} |")
     else:
         ci = "n/a" if acc["ci95"] is None else f"[{acc['ci95'][0]:+.1%}, {acc['ci95'][1]:+.1%}]"
-        rows.append(f"| accuracy recorded / variant | {pct(acc['recorded'])} / {pct(acc['variant'])} "
-                    f"(n = {acc['n']}; difference {acc['difference']:+.1%}, 95% interval {ci}) |")
+        rows.append(
+            f"| accuracy recorded / variant | {pct(acc['recorded'])} / {pct(acc['variant'])} "
+            f"(n = {acc['n']}; difference {acc['difference']:+.1%}, 95% interval {ci}) |"
+        )
     tokens = summary["tokens"]
     rows.append(f"| tokens prompt / completion | {tokens['prompt']} / {tokens['completion']} |")
     cost = summary["cost"]
@@ -286,8 +338,10 @@ def answers_markdown(row: dict) -> str:
         reason = answer.reasoning.replace("|", "/").replace("\n", " ")
         return f"{answer_words(answer)}<br>{reason}" if reason else answer_words(answer)
 
-    return (f"**Step #{row['step']}** ({row['kind']})\n\n| recorded | variant |\n| --- | --- |\n"
-            f"| {cell('recorded')} | {cell('variant')} |")
+    return (
+        f"**Step #{row['step']}** ({row['kind']})\n\n| recorded | variant |\n| --- | --- |\n"
+        f"| {cell('recorded')} | {cell('variant')} |"
+    )
 
 
 def lab_model(engine, role: str, name: str = "", api_base: str = "") -> tuple[str, dict]:

@@ -51,7 +51,7 @@ def status_words(progress: Any) -> str:
 
 def _closed_reasoning(text: str) -> bool:
     match = _REASONING.search(text)
-    return bool(match) and text[match.end():match.end() + 1] == '"'
+    return bool(match) and text[match.end() : match.end() + 1] == '"'
 
 
 def status_markdown(progress: Any) -> str:
@@ -70,11 +70,15 @@ def live_html(progress: Any) -> str:
         return ""
     text, thinking = str(progress.text or ""), str(progress.reasoning or "")
     ask = f" (re-ask {progress.ask})" if getattr(progress, "ask", 0) else ""
-    parts = [f"<p><b>Answer so far</b>{ask}: {len(text)} characters, {progress.seconds:.1f} s</p>",
-             f"<pre style='white-space:pre-wrap'>{html.escape(_tail(text))}</pre>"]
+    parts = [
+        f"<p><b>Answer so far</b>{ask}: {len(text)} characters, {progress.seconds:.1f} s</p>",
+        f"<pre style='white-space:pre-wrap'>{html.escape(_tail(text))}</pre>",
+    ]
     if thinking:
-        parts.append(f"<details><summary>Thinking ({len(thinking)} characters)</summary>"
-                     f"<pre style='white-space:pre-wrap'>{html.escape(_tail(thinking))}</pre></details>")
+        parts.append(
+            f"<details><summary>Thinking ({len(thinking)} characters)</summary>"
+            f"<pre style='white-space:pre-wrap'>{html.escape(_tail(thinking))}</pre></details>"
+        )
     return "".join(parts)
 
 

@@ -24,29 +24,54 @@ def build_parser() -> argparse.ArgumentParser:
     from vlmpose_core.cli.values import Parser, path_value, whole_number
 
     parser = Parser(
-        prog="vlmpose-viewer",
-        description="Watch, step, override and re-prompt the vlmpose loop in the browser.")
+        prog="vlmpose-viewer", description="Watch, step, override and re-prompt the vlmpose loop in the browser."
+    )
     add_scene_arguments(parser)
     parser.add_argument("--instruction", default=None, help="what to do, e.g. 'put the mug left of the plate'")
     add_model_arguments(parser)  # --model, its connection and the agent's call settings, as `vlmpose run` has them
     parser.set_defaults(model=None)  # unset: VLMPOSE_MODEL, else heuristic (choose_model)
     parser.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
-    parser.add_argument("--port", type=whole_number(1, 65535), default=8080, help="port (default 8080; a taken port is refused)")
-    parser.add_argument("--no-token", action="store_true",
-                        help="no per-launch token in the URL: any process on this machine (and, with --host, "
-                             "anyone who reaches the port) can drive the viewer; other web sites' pages stay refused")
-    parser.add_argument("--session", metavar="DIR", default=None, type=path_value,
-                        help="session folder: reopened if it holds a session, else created")
-    parser.add_argument("--compare", metavar="DIR", default=None, type=path_value,
-                        help="another session of the same scene to show beside this one (read-only): the runs "
-                             "aligned by iteration, both runs' poses and distances (the Compare tab)")
-    parser.add_argument("--step", type=whole_number(0), default=None, metavar="N",
-                        help="with --session: open the timeline at step N (the #N the timeline shows)")
+    parser.add_argument(
+        "--port", type=whole_number(1, 65535), default=8080, help="port (default 8080; a taken port is refused)"
+    )
+    parser.add_argument(
+        "--no-token",
+        action="store_true",
+        help="no per-launch token in the URL: any process on this machine (and, with --host, "
+        "anyone who reaches the port) can drive the viewer; other web sites' pages stay refused",
+    )
+    parser.add_argument(
+        "--session",
+        metavar="DIR",
+        default=None,
+        type=path_value,
+        help="session folder: reopened if it holds a session, else created",
+    )
+    parser.add_argument(
+        "--compare",
+        metavar="DIR",
+        default=None,
+        type=path_value,
+        help="another session of the same scene to show beside this one (read-only): the runs "
+        "aligned by iteration, both runs' poses and distances (the Compare tab)",
+    )
+    parser.add_argument(
+        "--step",
+        type=whole_number(0),
+        default=None,
+        metavar="N",
+        help="with --session: open the timeline at step N (the #N the timeline shows)",
+    )
     add_config_arguments(parser, ("max_iterations", "views", "size", "preset", "top_view"))
     parser.add_argument("--verbose", action="store_true", help="print viser's connection log")
-    parser.add_argument("--export-recording", metavar="OUT_DIR", default=None, type=path_value,
-                        help="with --session: write the session as a static folder a browser plays without "
-                             "vlmpose (serve it with python -m http.server), then exit")
+    parser.add_argument(
+        "--export-recording",
+        metavar="OUT_DIR",
+        default=None,
+        type=path_value,
+        help="with --session: write the session as a static folder a browser plays without "
+        "vlmpose (serve it with python -m http.server), then exit",
+    )
     return parser
 
 
@@ -57,22 +82,29 @@ def choose_model(requested: str | None) -> tuple[str, str]:
     env = os.environ.get("VLMPOSE_MODEL", "").strip()
     if env:
         return env, f"Model: **{env}** (from VLMPOSE_MODEL)"
-    return "heuristic", ("Model: **heuristic** — the offline built-in agent, because no model was configured "
-                         "(pass --model or pick one in the Model tab; VLMs need their API key in the environment)")
+    return "heuristic", (
+        "Model: **heuristic** — the offline built-in agent, because no model was configured "
+        "(pass --model or pick one in the Model tab; VLMs need their API key in the environment)"
+    )
 
 
 def exposure_note(host: str, token: bool) -> str:
     """The one-line warning for a --host other than this machine."""
-    who = ("anyone with the printed link can drive the loop (and spend your model credits) and read the session; "
-           "plain http: others on the network can read the link" if token else
-           "with --no-token, anyone who can reach this port can drive the loop (and spend your model credits) and "
-           "read the session")
+    who = (
+        "anyone with the printed link can drive the loop (and spend your model credits) and read the session; "
+        "plain http: others on the network can read the link"
+        if token
+        else "with --no-token, anyone who can reach this port can drive the loop (and spend your model credits) and "
+        "read the session"
+    )
     return f"vlmpose-viewer: warning: bound to {host}, so other machines on the network can open it; {who}"
 
 
-NO_TOKEN_NOTE = ("vlmpose-viewer: --no-token: the viewer asks for no token, so any process on this machine can "
-                 "drive it (press its buttons, choose where model calls and your key go); pages of other web "
-                 "sites are still refused")
+NO_TOKEN_NOTE = (
+    "vlmpose-viewer: --no-token: the viewer asks for no token, so any process on this machine can "
+    "drive it (press its buttons, choose where model calls and your key go); pages of other web "
+    "sites are still refused"
+)
 
 
 def _check_port_free(host: str, port: int) -> None:
@@ -157,8 +189,11 @@ def _export_recording(args: argparse.Namespace) -> int:
     out = exported.out
     print(f"vlmpose-viewer: {exported.line()}", flush=True)
     print(f"  serve it: python -m http.server 8000 --bind 127.0.0.1 --directory {out}", flush=True)
-    print("  then open http://127.0.0.1:8000/ (any browser; vlmpose is not needed); "
-          f"the step report {out / 'steps.html'} also opens without a server", flush=True)
+    print(
+        "  then open http://127.0.0.1:8000/ (any browser; vlmpose is not needed); "
+        f"the step report {out / 'steps.html'} also opens without a server",
+        flush=True,
+    )
     return 0
 
 
@@ -187,8 +222,9 @@ def _build_app(args: argparse.Namespace):
     if reopen:
         instruction = sessions.session_instruction(session_dir) or instruction
     if not instruction:
-        raise VlmposeError("no instruction given; pass --instruction TEXT, e.g. --instruction "
-                           "\"put the mug to the left of the plate\"")
+        raise VlmposeError(
+            'no instruction given; pass --instruction TEXT, e.g. --instruction "put the mug to the left of the plate"'
+        )
     _check_port_free(args.host, args.port)
     config = loop_config_of(args)
     model, note = choose_model(args.model)
@@ -205,11 +241,24 @@ def _build_app(args: argparse.Namespace):
     from .server import ViewerApp
 
     scene_args = scene_args_of(args)
-    return ViewerApp(scene, instruction=instruction, model=model, model_note=note, host=args.host,
-                     port=args.port, session_dir=session_dir, reopen=reopen, config=config,
-                     agent_options=options, verbose=args.verbose, scene_args=scene_args, open_at_step=args.step,
-                     require_token=not args.no_token, compare=compared,
-                     compare_dir=None if args.compare is None else Path(args.compare))
+    return ViewerApp(
+        scene,
+        instruction=instruction,
+        model=model,
+        model_note=note,
+        host=args.host,
+        port=args.port,
+        session_dir=session_dir,
+        reopen=reopen,
+        config=config,
+        agent_options=options,
+        verbose=args.verbose,
+        scene_args=scene_args,
+        open_at_step=args.step,
+        require_token=not args.no_token,
+        compare=compared,
+        compare_dir=None if args.compare is None else Path(args.compare),
+    )
 
 
 def _check_agent_options(model: str, options: dict, reopened: Path | None) -> None:

@@ -23,10 +23,12 @@ def models_markdown(engine, command_line: dict | None = None) -> str:
         rows.append(f"| {role} | `{spec['model']}`{f' @ {redact(base)}' if base else ''} | {settings or 'defaults'} |")
     text = "**Models in use** (changes apply from the next step):\n\n" + "\n".join(rows)
     if engine.routing_to_confirm:
-        text += ("\n\n**Recorded, not used:** this session was recorded with "
-                 f"`{routing_words(engine.routing_to_confirm)}`. A session's files never choose where requests go: "
-                 "nothing is called until you press **Use this model** (the fields below suggest the recorded "
-                 "model) or start the viewer with these options.")
+        text += (
+            "\n\n**Recorded, not used:** this session was recorded with "
+            f"`{routing_words(engine.routing_to_confirm)}`. A session's files never choose where requests go: "
+            "nothing is called until you press **Use this model** (the fields below suggest the recorded "
+            "model) or start the viewer with these options."
+        )
     return text
 
 
@@ -40,8 +42,8 @@ def routing_suggestion(engine) -> tuple[str, str, str] | None:
     model = engine.models[first]["model"]
     base = missing[first].get("api_base") or ""
     base = str(base[0] if isinstance(base, (list, tuple)) and base else base)
-    same = all(engine.models[r]["model"] == model and missing[r].get("api_base") == missing[first].get("api_base")
-               for r in missing)
+    same = all(
+        engine.models[r]["model"] == model and missing[r].get("api_base") == missing[first].get("api_base")
+        for r in missing
+    )
     return ("all roles" if same and len(missing) == len(engine.models) else first), model, base
-
-

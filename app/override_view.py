@@ -18,21 +18,42 @@ def override_state(engine) -> dict[str, Any]:
     head = engine.steps[engine.head] if engine.head is not None else None
     if next_kind is not None and engine.waiting_for_person:
         kind = next_kind
-        return {"action": kind == "propose", "verdict": kind == "evaluate", "answer": None, "person": True,
-                "text": f"**The {kind.replace('_', ' ')} step waits for your answer.** "
-                        + {"propose": "Set t̂ / axis / angle (or drag the target) and press **Override action**.",
-                           "evaluate": "Choose the verdict and the supporting view, then **Override verdict**."}
-                        .get(kind, "Type the answer as JSON below and press **Send answer**.")}
+        return {
+            "action": kind == "propose",
+            "verdict": kind == "evaluate",
+            "answer": None,
+            "person": True,
+            "text": f"**The {kind.replace('_', ' ')} step waits for your answer.** "
+            + {
+                "propose": "Set t̂ / axis / angle (or drag the target) and press **Override action**.",
+                "evaluate": "Choose the verdict and the supporting view, then **Override verdict**.",
+            }.get(kind, "Type the answer as JSON below and press **Send answer**."),
+        }
     if head is not None and head.kind == "propose" and head.error is None and next_kind == "apply":
-        return {"action": True, "verdict": False, "answer": head.answer, "person": False,
-                "text": "The proposer's action is **not applied yet**: edit it (or drag the target) and press "
-                        "**Override action** to apply your version, or press Step to apply it as it is."}
+        return {
+            "action": True,
+            "verdict": False,
+            "answer": head.answer,
+            "person": False,
+            "text": "The proposer's action is **not applied yet**: edit it (or drag the target) and press "
+            "**Override action** to apply your version, or press Step to apply it as it is.",
+        }
     if head is not None and head.kind == "evaluate" and head.error is None and next_kind is not None:
-        return {"action": False, "verdict": True, "answer": head.answer, "person": False,
-                "text": "The last verdict has not taken effect yet: you may override it."}
-    return {"action": False, "verdict": False, "answer": None, "person": False,
-            "text": "_Nothing to override now: an action can be edited after the proposer answers and before "
-                    "it is applied; a verdict right after the evaluation._"}
+        return {
+            "action": False,
+            "verdict": True,
+            "answer": head.answer,
+            "person": False,
+            "text": "The last verdict has not taken effect yet: you may override it.",
+        }
+    return {
+        "action": False,
+        "verdict": False,
+        "answer": None,
+        "person": False,
+        "text": "_Nothing to override now: an action can be edited after the proposer answers and before "
+        "it is applied; a verdict right after the evaluation._",
+    }
 
 
 def answer_stub(engine) -> str:
@@ -41,5 +62,3 @@ def answer_stub(engine) -> str:
     if nxt is None or not engine.waiting_for_person:
         return ""
     return json.dumps(skeleton(step_answer_kind(nxt[0], euler=engine.config.euler)))
-
-

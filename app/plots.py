@@ -21,14 +21,14 @@ import numpy as np
 
 from vlmpose_core.engine.vocab import ROLES
 
-ROLE_COLORS = {"view_choice": "#8e44ad", "target_selection": "#16a085", "evaluator": "#2b7bd6",
-               "proposer": "#e67e22"}
+ROLE_COLORS = {"view_choice": "#8e44ad", "target_selection": "#16a085", "evaluator": "#2b7bd6", "proposer": "#e67e22"}
 """Line colour of each role (``vocab.ROLES``) in the latency chart."""
 PADDING = (14, 12, 0, 0)
 """Chart padding (top, right, bottom, left) in pixels: room for the top tick labels under the title."""
 
 
 # ---- the series (no viser) -------------------------------------------------------------------
+
 
 def target_pose_by_iteration(chain: Sequence[Any]) -> tuple[np.ndarray, np.ndarray]:
     """The target's pose after each applied action.
@@ -133,11 +133,19 @@ def add_distance_chart(gui: Any, labels: Sequence[tuple[str, str]], *, title: st
 
     return gui.add_uplot(
         (np.zeros(0),) * (1 + len(labels)),
-        (uplot.Series(label="iteration"),
-         *(uplot.Series(label=label, stroke=colour, width=2, points=uplot.Series_Points(show=True))
-           for label, colour in labels)),
-        title=title, scales={"x": uplot.Scale(time=False), "y": uplot.Scale(range=(0.0, 1.0))},
-        axes=(uplot.Axis(label="iteration"), uplot.Axis(label="axis units")), height=height, padding=PADDING)
+        (
+            uplot.Series(label="iteration"),
+            *(
+                uplot.Series(label=label, stroke=colour, width=2, points=uplot.Series_Points(show=True))
+                for label, colour in labels
+            ),
+        ),
+        title=title,
+        scales={"x": uplot.Scale(time=False), "y": uplot.Scale(range=(0.0, 1.0))},
+        axes=(uplot.Axis(label="iteration"), uplot.Axis(label="axis units")),
+        height=height,
+        padding=PADDING,
+    )
 
 
 def distance_scales(y_range: tuple[float, float]) -> dict[str, Any]:
@@ -181,17 +189,25 @@ def plot_series(chain: Sequence[Any]) -> PlotSeries:
     # iteration k's evaluation saw, and the selection steps' cost is counted in iteration 1
     if len(cost_x):
         cost_x, cost = cost_x[1:] if len(cost_x) > 1 else np.ones(1, dtype=int), cost[1:] if len(cost) > 1 else cost
-    return PlotSeries(displacement=(as_f(iterations + 1), translation_cm, rotation_deg),
-                      latency=(as_f(steps), *(latency[r] for r in ROLES)), latency_range=latency_range(latency),
-                      cost=(as_f(cost_x), cost), cost_reported=reported,
-                      distance=truth_distance_by_iteration(chain))
+    return PlotSeries(
+        displacement=(as_f(iterations + 1), translation_cm, rotation_deg),
+        latency=(as_f(steps), *(latency[r] for r in ROLES)),
+        latency_range=latency_range(latency),
+        cost=(as_f(cost_x), cost),
+        cost_reported=reported,
+        distance=truth_distance_by_iteration(chain),
+    )
 
 
 # ---- the panel (viser) -----------------------------------------------------------------------
 
+
 def _same(a: tuple[np.ndarray, ...] | None, b: tuple[np.ndarray, ...]) -> bool:
-    return a is not None and len(a) == len(b) and all(
-        x.shape == y.shape and np.array_equal(x, y, equal_nan=True) for x, y in zip(a, b))
+    return (
+        a is not None
+        and len(a) == len(b)
+        and all(x.shape == y.shape and np.array_equal(x, y, equal_nan=True) for x, y in zip(a, b))
+    )
 
 
 class PlotsPanel:
@@ -207,31 +223,63 @@ class PlotsPanel:
         x_axis = uplot.Axis(label="iteration")
         self.displacement = gui.add_uplot(
             (np.zeros(0),) * 3,
-            (uplot.Series(label="iteration"),
-             uplot.Series(label="translation (cm)", stroke="#2b7bd6", width=2, scale="cm",
-                          points=uplot.Series_Points(show=True)),
-             uplot.Series(label="rotation (°)", stroke="#e74c3c", width=2, scale="deg",
-                          points=uplot.Series_Points(show=True))),
+            (
+                uplot.Series(label="iteration"),
+                uplot.Series(
+                    label="translation (cm)",
+                    stroke="#2b7bd6",
+                    width=2,
+                    scale="cm",
+                    points=uplot.Series_Points(show=True),
+                ),
+                uplot.Series(
+                    label="rotation (°)", stroke="#e74c3c", width=2, scale="deg", points=uplot.Series_Points(show=True)
+                ),
+            ),
             title="Target: distance from its final pose",
             scales={"x": uplot.Scale(time=False), "cm": uplot.Scale(auto=True), "deg": uplot.Scale(auto=True)},
             axes=(x_axis, uplot.Axis(scale="cm", label="cm", side=3), uplot.Axis(scale="deg", label="°", side=1)),
-            height=height, padding=PADDING)
+            height=height,
+            padding=PADDING,
+        )
         self.latency = gui.add_uplot(
             (np.zeros(0),) * (1 + len(ROLES)),
-            (uplot.Series(label="step #"),
-             *(uplot.Series(label=role, stroke=ROLE_COLORS[role], width=0,
-                            points=uplot.Series_Points(show=True, size=8, fill=ROLE_COLORS[role])) for role in ROLES)),
-            title="Model time per call (s), by role", scales=self._latency_scales((0.0, 1.0)),
-            axes=(uplot.Axis(label="step #"), uplot.Axis(label="s")), height=height, padding=PADDING)
+            (
+                uplot.Series(label="step #"),
+                *(
+                    uplot.Series(
+                        label=role,
+                        stroke=ROLE_COLORS[role],
+                        width=0,
+                        points=uplot.Series_Points(show=True, size=8, fill=ROLE_COLORS[role]),
+                    )
+                    for role in ROLES
+                ),
+            ),
+            title="Model time per call (s), by role",
+            scales=self._latency_scales((0.0, 1.0)),
+            axes=(uplot.Axis(label="step #"), uplot.Axis(label="s")),
+            height=height,
+            padding=PADDING,
+        )
         self.cost = gui.add_uplot(
             (np.zeros(0),) * 2,
-            (uplot.Series(label="iteration"),
-             uplot.Series(label="cost (USD)", stroke="#27ae60", width=2, points=uplot.Series_Points(show=True))),
+            (
+                uplot.Series(label="iteration"),
+                uplot.Series(label="cost (USD)", stroke="#27ae60", width=2, points=uplot.Series_Points(show=True)),
+            ),
             title="Cumulative cost (USD)",
-            scales={"x": uplot.Scale(time=False)}, axes=(x_axis, uplot.Axis(label="USD")), height=height,
-            padding=PADDING)
-        self.distance = add_distance_chart(gui, (("distance to the goal", "#8e44ad"),), height=height,
-                                           title="Truth: distance to the goal (0: the instruction holds)")
+            scales={"x": uplot.Scale(time=False)},
+            axes=(x_axis, uplot.Axis(label="USD")),
+            height=height,
+            padding=PADDING,
+        )
+        self.distance = add_distance_chart(
+            gui,
+            (("distance to the goal", "#8e44ad"),),
+            height=height,
+            title="Truth: distance to the goal (0: the instruction holds)",
+        )
         self._distance_range = (0.0, 1.0)
         self._sent: dict[str, tuple[np.ndarray, ...]] = {}
         self._latency_range = (0.0, 1.0)
@@ -260,8 +308,9 @@ class PlotsPanel:
             self.distance.scales = distance_scales(y_range)
         if series.cost_reported != self._cost_reported:
             self._cost_reported = series.cost_reported
-            self.cost.title = ("Cumulative cost (USD)" if series.cost_reported
-                               else "Cumulative cost (USD): no model reported a cost")
+            self.cost.title = (
+                "Cumulative cost (USD)" if series.cost_reported else "Cumulative cost (USD): no model reported a cost"
+            )
 
     def remove(self) -> None:
         for handle in (self.displacement, self.latency, self.cost, self.distance):

@@ -74,6 +74,7 @@ step in full: verdict or action, truth, rationale, prompt, raw answers, timing, 
 {images} images the models saw (images/, full size, shown scaled down).
 """
 
+
 def client_page(server: Any) -> bytes:
     """viser's web client (one self-contained HTML file) as ``server``, a loopback viser server, serves it
     at ``/``: the page a browser gets, without reading viser's package layout."""
@@ -82,10 +83,14 @@ def client_page(server: Any) -> bytes:
         with no_proxy.open(f"http://127.0.0.1:{int(server.get_port())}/", timeout=60) as response:
             page = response.read()
     except OSError as exc:
-        raise VlmposeError(f"viser's web client could not be read from its server ({exc}); "
-                           "reinstall viser (pip install --force-reinstall viser)") from None
+        raise VlmposeError(
+            f"viser's web client could not be read from its server ({exc}); "
+            "reinstall viser (pip install --force-reinstall viser)"
+        ) from None
     if b"<html" not in page[:4096].lower():
-        raise VlmposeError("viser's server sent no web client page; reinstall viser (pip install --force-reinstall viser)")
+        raise VlmposeError(
+            "viser's server sent no web client page; reinstall viser (pip install --force-reinstall viser)"
+        )
     return page
 
 
@@ -157,8 +162,9 @@ def _record(server: Any, engine: Any, segments: Sequence[tuple[int, list, list]]
         return f"branch {branch} · {label}" if several else label
 
     first_branch, _, first_own = segments[0]
-    label = server.scene.add_label("/vlmpose_step", text(first_branch, first_own[0]),
-                                   position=tuple(float(x) for x in above))
+    label = server.scene.add_label(
+        "/vlmpose_step", text(first_branch, first_own[0]), position=tuple(float(x) for x in above)
+    )
     recorder = server.get_scene_serializer()
     position, look_at = view.initial_camera()  # the live viewer's default view, where the player starts
     server.initial_camera.position, server.initial_camera.look_at = position, look_at
@@ -192,9 +198,11 @@ class Exported:
         """``wrote OUT (every branch: 42 steps on 3 branches, 118 images, 7.4 MB)``."""
         from .report_html import size_text
 
-        return (f"wrote {self.out} (every branch: {self.steps} steps on {self.branches} "
-                f"branch{'es' if self.branches != 1 else ''}, {self.images} image{'s' if self.images != 1 else ''}, "
-                f"{size_text(self.bytes)}{self._unreadable_text()})")
+        return (
+            f"wrote {self.out} (every branch: {self.steps} steps on {self.branches} "
+            f"branch{'es' if self.branches != 1 else ''}, {self.images} image{'s' if self.images != 1 else ''}, "
+            f"{size_text(self.bytes)}{self._unreadable_text()})"
+        )
 
     def _unreadable_text(self) -> str:
         if not self.unreadable:
@@ -202,8 +210,9 @@ class Exported:
         return f"; {self.unreadable} session image{'s' if self.unreadable != 1 else ''} unreadable, named in steps.html"
 
 
-def export_recording(session_dir: str | Path, out_dir: str | Path, *, scene: Any = None,
-                     seconds_per_step: float = SECONDS_PER_STEP) -> Exported:
+def export_recording(
+    session_dir: str | Path, out_dir: str | Path, *, scene: Any = None, seconds_per_step: float = SECONDS_PER_STEP
+) -> Exported:
     """Write the static recording folder of a session (see the module docstring); what it holds.
 
     scene : the loaded scene (default: loaded as the session records it). ``out_dir`` must be
@@ -215,8 +224,10 @@ def export_recording(session_dir: str | Path, out_dir: str | Path, *, scene: Any
 
     session_dir, out = Path(session_dir).expanduser(), Path(out_dir).expanduser()
     if not (session_dir / "session.json").is_file():
-        raise VlmposeError(f"{session_dir} is not a session folder (no session.json); give the folder "
-                           "vlmpose-viewer or vlmpose run --out wrote")
+        raise VlmposeError(
+            f"{session_dir} is not a session folder (no session.json); give the folder "
+            "vlmpose-viewer or vlmpose run --out wrote"
+        )
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise VlmposeError(f"{out} already exists and is not an empty folder; choose a new --export-recording folder")
     engine = Engine.open(session_dir, scene=scene)
@@ -227,11 +238,19 @@ def export_recording(session_dir: str | Path, out_dir: str | Path, *, scene: Any
             report = write_report(engine, out, branch_segments(engine))
             (out / CLIENT_FILE).write_bytes(client)
             (out / RECORDING_FILE).write_bytes(data)
-            (out / "index.html").write_text(_INDEX_HTML.format(client=CLIENT_FILE, recording=RECORDING_FILE,
-                                                               report=REPORT_FILE), encoding="utf-8")
-            (out / "README.txt").write_text(_README.format(steps=steps, session=session_dir.name, branches=branches,
-                                                           seconds=seconds_per_step, images=report.images),
-                                            encoding="utf-8")
+            (out / "index.html").write_text(
+                _INDEX_HTML.format(client=CLIENT_FILE, recording=RECORDING_FILE, report=REPORT_FILE), encoding="utf-8"
+            )
+            (out / "README.txt").write_text(
+                _README.format(
+                    steps=steps,
+                    session=session_dir.name,
+                    branches=branches,
+                    seconds=seconds_per_step,
+                    images=report.images,
+                ),
+                encoding="utf-8",
+            )
         except OSError as exc:
             raise VlmposeError(f"cannot write the recording to {out}: {exc.strerror or exc}") from None
     finally:

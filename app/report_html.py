@@ -91,12 +91,16 @@ class ReportWriter:
     def _page(self) -> Iterable[str]:
         engine = self.engine
         name = engine.session_dir.name if engine.session_dir else "session"
-        yield (f"<!doctype html><html lang='en'><head><meta charset='utf-8'><title>vlmpose session {esc(name)}"
-               "</title><link rel='icon' href='data:,'><meta name='viewport' content='width=device-width'>"
-               f"<style>{_CSS}</style></head><body>")
+        yield (
+            f"<!doctype html><html lang='en'><head><meta charset='utf-8'><title>vlmpose session {esc(name)}"
+            "</title><link rel='icon' href='data:,'><meta name='viewport' content='width=device-width'>"
+            f"<style>{_CSS}</style></head><body>"
+        )
         yield f"<h1>vlmpose session {esc(name)}</h1>"
-        yield ("<nav><a href='index.html' target='_top'>3D recording and report side by side</a>"  # not in a frame
-               "<a href='viser.html?playbackPath=recording.viser' target='_top'>3D recording alone</a></nav>")
+        yield (
+            "<nav><a href='index.html' target='_top'>3D recording and report side by side</a>"  # not in a frame
+            "<a href='viser.html?playbackPath=recording.viser' target='_top'>3D recording alone</a></nav>"
+        )
         yield f"<p><b>Instruction:</b> {esc(engine.instruction)}</p>"
         yield self._models_and_settings()
         yield self._result()
@@ -104,27 +108,32 @@ class ReportWriter:
         for branch, before, own in self.segments:
             yield from self._branch(branch, before, own)
         if engine.abandoned:
-            yield ("<h2 id='abandoned'>Abandoned steps</h2><p class='muted'>Steps whose model call a stop gave "
-                   "up on: part of no branch.</p>")
+            yield (
+                "<h2 id='abandoned'>Abandoned steps</h2><p class='muted'>Steps whose model call a stop gave "
+                "up on: part of no branch.</p>"
+            )
             for rec in engine.abandoned:
                 yield self._step(rec)
         yield "</body></html>"
 
     def _models_and_settings(self) -> str:
-        models = ", ".join(f"{esc(role)}: <code>{esc(spec.get('model'))}</code>"
-                           for role, spec in self.engine.models.items())
+        models = ", ".join(
+            f"{esc(role)}: <code>{esc(spec.get('model'))}</code>" for role, spec in self.engine.models.items()
+        )
         config = self.engine.config.to_json()
         settings = ", ".join(f"{esc(k)} {esc(v)}" for k, v in config.items())
         return f"<p><b>Models:</b> {models}</p><p class='muted'><b>Settings:</b> {settings}</p>"
 
     def _result(self) -> str:
         res = self.engine.result()
-        parts = [f"<h2 id='result'>Result (branch {esc(self.engine.branch)}, as result.json has it)</h2>",
-                 "<table>",
-                 _row("status", esc(res.status)),
-                 _row("failure", esc(res.failure) if res.failure else "none"),
-                 _row("target", esc(res.target or "—")),
-                 _row("iterations", esc(res.iterations))]
+        parts = [
+            f"<h2 id='result'>Result (branch {esc(self.engine.branch)}, as result.json has it)</h2>",
+            "<table>",
+            _row("status", esc(res.status)),
+            _row("failure", esc(res.failure) if res.failure else "none"),
+            _row("target", esc(res.target or "—")),
+            _row("iterations", esc(res.iterations)),
+        ]
         if res.error:
             parts.append(_row("error", f"<span class='bad'>{esc(res.error)}</span>"))
         parts.append("</table>")
@@ -137,8 +146,10 @@ class ReportWriter:
         items = []
         for branch, before, own in self.segments:
             fork = f", continues after #{before[-1].index}" if before else ""
-            items.append(f"<li><a href='#branch-{branch}'>Branch {branch}</a>: {len(own)} step"
-                         f"{'s' if len(own) != 1 else ''} (#{own[0].index}–#{own[-1].index}){esc(fork)}</li>")
+            items.append(
+                f"<li><a href='#branch-{branch}'>Branch {branch}</a>: {len(own)} step"
+                f"{'s' if len(own) != 1 else ''} (#{own[0].index}–#{own[-1].index}){esc(fork)}</li>"
+            )
         if self.engine.abandoned:
             items.append(f"<li><a href='#abandoned'>Abandoned steps</a>: {len(self.engine.abandoned)}</li>")
         return "<h2>Branches</h2><ul>" + "".join(items) + "</ul>"
@@ -147,8 +158,10 @@ class ReportWriter:
         yield f"<h2 id='branch-{branch}'>Branch {branch}</h2>"
         if before:
             fork = before[-1]
-            yield (f"<p class='muted'>Continues after <a href='#step-{fork.index}'>#{fork.index}</a> "
-                   f"(branch {fork.branch}); the steps before it are on the branches above.</p>")
+            yield (
+                f"<p class='muted'>Continues after <a href='#step-{fork.index}'>#{fork.index}</a> "
+                f"(branch {fork.branch}); the steps before it are on the branches above.</p>"
+            )
         for rec in own:
             yield self._step(rec)
 
@@ -165,25 +178,49 @@ class ReportWriter:
         decided_html = f"<span class='bad'>{esc(decided)}</span>" if rec.error else esc(decided)
         if who:
             decided_html += f" <span class='who'>{esc(who)}</span>"
-        rows = [_row("branch", esc(rec.branch)), _row("iteration", esc(rec.iteration)),
-                _row("kind", esc(rec.kind)), _row("role", esc(rec.role or "—")),
-                _row("model", f"<code>{esc(rec.model or '—')}</code>"),
-                _row("verdict / action", decided_html)]
+        rows = [
+            _row("branch", esc(rec.branch)),
+            _row("iteration", esc(rec.iteration)),
+            _row("kind", esc(rec.kind)),
+            _row("role", esc(rec.role or "—")),
+            _row("model", f"<code>{esc(rec.model or '—')}</code>"),
+            _row("verdict / action", decided_html),
+        ]
         if rec.override is not None:
             from vlmpose_core.engine.answers import summary
 
             replaced = rec.model_answer if rec.model_answer is not None else rec.override.replaced
             if replaced is not None:
-                rows.append(_row("replaced", f"<span class='who'>{esc(summary(replaced))}</span> "
-                                             f"(what {esc(rec.override.by)}'s answer replaced)"))
+                rows.append(
+                    _row(
+                        "replaced",
+                        f"<span class='who'>{esc(summary(replaced))}</span> "
+                        f"(what {esc(rec.override.by)}'s answer replaced)",
+                    )
+                )
         if rec.templates:
-            rows.append(_row("prompt", "edited template " + ", ".join(f"<code>{esc(n)}</code>" for n in rec.templates)
-                             + ", for this step only"))
+            rows.append(
+                _row(
+                    "prompt",
+                    "edited template "
+                    + ", ".join(f"<code>{esc(n)}</code>" for n in rec.templates)
+                    + ", for this step only",
+                )
+            )
         rows.append(_row("timing", esc(EntryView(record=rec).cost_line())))
-        parts = [f"<article id='step-{rec.index}'><h3>#{rec.index} {esc(title)}{esc(it)}</h3>",
-                 "<table>", *rows, "</table>",
-                 self._truth(rec), self._rationale(rec), self._notes(rec), self._images(rec),
-                 self._prompt(rec), self._calls(rec), "</article>"]
+        parts = [
+            f"<article id='step-{rec.index}'><h3>#{rec.index} {esc(title)}{esc(it)}</h3>",
+            "<table>",
+            *rows,
+            "</table>",
+            self._truth(rec),
+            self._rationale(rec),
+            self._notes(rec),
+            self._images(rec),
+            self._prompt(rec),
+            self._calls(rec),
+            "</article>",
+        ]
         return "".join(p for p in parts if p)
 
     def _truth(self, rec: Any) -> str:
@@ -196,13 +233,17 @@ class ReportWriter:
             agrees = rec.faithful == truth.faithful
             said = "faithful" if rec.faithful else "not faithful"
             wrong = "a false yes" if rec.faithful else "a false no"
-            parts.append(f" · the verdict ({said}) " + ("<span class='ok'>✓ agrees</span>" if agrees else
-                                                        f"<span class='bad'>✗ disagrees: {wrong}</span>"))
+            parts.append(
+                f" · the verdict ({said}) "
+                + ("<span class='ok'>✓ agrees</span>" if agrees else f"<span class='bad'>✗ disagrees: {wrong}</span>")
+            )
         if moved:
             closer = rec.distance_after < truth.distance
             mark = "<span class='ok'>✓ closer</span>" if closer else "<span class='bad'>✗ not closer</span>"
-            parts.append(f" · distance to the goal {truth.distance:.3f} → {float(rec.distance_after):.3f} "
-                         f"after the action {mark}")
+            parts.append(
+                f" · distance to the goal {truth.distance:.3f} → {float(rec.distance_after):.3f} "
+                f"after the action {mark}"
+            )
         parts.append("</p>")
         parts.append(_constraints_table(truth))
         return "".join(parts)
@@ -236,15 +277,18 @@ class ReportWriter:
             problem = self._write_image(name)
             caption = f"image {n}" + (" (chosen)" if chosen == n else "")
             if problem:
-                figures.append(f"<figure><figcaption class='bad'>{esc(caption)}: {esc(name)} could not be read "
-                               f"({esc(problem)})</figcaption></figure>")
+                figures.append(
+                    f"<figure><figcaption class='bad'>{esc(caption)}: {esc(name)} could not be read "
+                    f"({esc(problem)})</figcaption></figure>"
+                )
                 continue
             href = image_href(name)
-            figures.append(f"<figure{' class=chosen' if chosen == n else ''}><a href='{href}'>"
-                           f"<img src='{href}' alt='{esc(caption)}' loading='lazy'></a>"
-                           f"<figcaption>{esc(caption)} · {esc(name)}</figcaption></figure>")
-        return ("<p><b>Images the model saw</b> <span class='muted'>(full size: click one)</span></p>"
-                + "".join(figures))
+            figures.append(
+                f"<figure{' class=chosen' if chosen == n else ''}><a href='{href}'>"
+                f"<img src='{href}' alt='{esc(caption)}' loading='lazy'></a>"
+                f"<figcaption>{esc(caption)} · {esc(name)}</figcaption></figure>"
+            )
+        return "<p><b>Images the model saw</b> <span class='muted'>(full size: click one)</span></p>" + "".join(figures)
 
     def _write_image(self, name: str) -> str | None:
         """Write session image ``name`` into ``images/`` once (decoded by the session's confined read, saved as
@@ -275,7 +319,9 @@ class ReportWriter:
         if rec.system:
             parts.append(f"<p><b>System</b></p><pre>{esc(rec.system)}</pre>")
         for turn in rec.memory:
-            parts.append(f"<p><b>Memory turn ({esc(turn.get('role', ''))})</b></p><pre>{esc(turn.get('text', ''))}</pre>")
+            parts.append(
+                f"<p><b>Memory turn ({esc(turn.get('role', ''))})</b></p><pre>{esc(turn.get('text', ''))}</pre>"
+            )
         if rec.user:
             parts.append(f"<p><b>User</b></p><pre>{esc(rec.user)}</pre>")
         parts.append("</details>")
@@ -319,8 +365,10 @@ def _constraints_table(truth: Any) -> str:
     for c in truth.constraints:
         mark = "<span class='ok'>✓</span>" if c.ok else "<span class='bad'>✗</span>"
         values = ", ".join(f"{k} {v:g}" for k, v in sorted(c.values.items()))
-        rows.append(f"<tr><td>{esc(c.name)}</td><td>{esc(c.kind)}</td><td>{mark}</td><td>{esc(c.text)}</td>"
-                    f"<td>{esc(values)}</td></tr>")
+        rows.append(
+            f"<tr><td>{esc(c.name)}</td><td>{esc(c.kind)}</td><td>{mark}</td><td>{esc(c.text)}</td>"
+            f"<td>{esc(values)}</td></tr>"
+        )
     rows.append("</table>")
     return "".join(rows)
 

@@ -219,8 +219,9 @@ class SceneView:
                 colors = obj.point_colors if obj.point_colors is not None else (160, 160, 160)
                 self._point_colors[key] = colors
                 ext = np.ptp(pts, axis=0).max() if len(pts) else 1.0
-                self.nodes[key] = s.add_point_cloud(name, pts, colors, point_size=float(ext) / 150.0,
-                                                    wxyz=wxyz, position=pos)
+                self.nodes[key] = s.add_point_cloud(
+                    name, pts, colors, point_size=float(ext) / 150.0, wxyz=wxyz, position=pos
+                )
 
     def set_segmentation(self, on: bool) -> None:
         """Colour each point-cloud object by its segment (one colour per object) or back to its own colours."""
@@ -249,8 +250,11 @@ class SceneView:
         lights = []
         for k, (front, up, right, intensity) in enumerate(FILL_LIGHTS):
             toward = front * f.front_vec + up * f.up_vec + right * f.right_vec  # a light shines toward the origin
-            lights.append(self.api.add_light_directional(f"/fill_light_{k}", intensity=intensity, cast_shadow=False,
-                                                         position=tuple(float(x) for x in toward)))
+            lights.append(
+                self.api.add_light_directional(
+                    f"/fill_light_{k}", intensity=intensity, cast_shadow=False, position=tuple(float(x) for x in toward)
+                )
+            )
         return lights
 
     def _apply_lighting(self) -> None:
@@ -318,14 +322,21 @@ class SceneView:
         if self.gizmo is None:
             wxyz, pos = pose_to_viser(pose)
             self.gizmo = self.api.add_transform_controls(
-                "/override_gizmo", scale=GIZMO_PIXELS, fixed=True, wxyz=wxyz, position=pos, visible=False,
-                depth_test=False)
+                "/override_gizmo",
+                scale=GIZMO_PIXELS,
+                fixed=True,
+                wxyz=wxyz,
+                position=pos,
+                visible=False,
+                depth_test=False,
+            )
 
             @self.gizmo.on_update
             def _(event: Any) -> None:  # fills the tab's form; never applies anything
                 if self.on_gizmo_move is not None:  # the handle holds the latest pose, whatever the order
-                    self.on_gizmo_move(viser_to_pose(self.gizmo.wxyz, self.gizmo.position),
-                                       str(getattr(event, "phase", "end")))
+                    self.on_gizmo_move(
+                        viser_to_pose(self.gizmo.wxyz, self.gizmo.position), str(getattr(event, "phase", "end"))
+                    )
 
     def _drop_target_handles(self) -> None:
         """Remove the drag preview (a copy of the old target's shape) and the gizmo (sized for it); they are
@@ -363,10 +374,12 @@ class SceneView:
         """A translucent copy of ``obj`` (mesh or points) as node ``name``."""
         if obj.kind == "mesh":
             v, f, _ = _mesh_arrays(obj.mesh)
-            return self.api.add_mesh_simple(name, v, f, color=color, opacity=GHOST_OPACITY,
-                                            wxyz=wxyz, position=pos, cast_shadow=False)
-        return self.api.add_point_cloud(name, np.asarray(obj.points, np.float32), color,
-                                        point_size=0.003, wxyz=wxyz, position=pos)
+            return self.api.add_mesh_simple(
+                name, v, f, color=color, opacity=GHOST_OPACITY, wxyz=wxyz, position=pos, cast_shadow=False
+            )
+        return self.api.add_point_cloud(
+            name, np.asarray(obj.points, np.float32), color, point_size=0.003, wxyz=wxyz, position=pos
+        )
 
     def _draw_axes(self, pose: np.ndarray) -> None:
         """Three arrows of length L from the +x, +y, +z face centres of the target's AABB."""
@@ -410,8 +423,14 @@ class SceneView:
                 ghost.visible = False
 
     # ---- camera frusta ---------------------------------------------------------------
-    def set_frusta(self, cameras: Sequence[Any], images: Sequence[np.ndarray | None], supporting: int | None,
-                   key: Any = None, image_keys: Sequence[Any] | None = None) -> None:
+    def set_frusta(
+        self,
+        cameras: Sequence[Any],
+        images: Sequence[np.ndarray | None],
+        supporting: int | None,
+        key: Any = None,
+        image_keys: Sequence[Any] | None = None,
+    ) -> None:
         """Show the K cameras of a step with their thumbnails; ``supporting`` (0-based) highlighted.
 
         cameras : objects with ``width, height, fy, cam_to_world`` (OpenCV convention, (4, 4)).
@@ -423,9 +442,9 @@ class SceneView:
         if key is not None and key == getattr(self, "_frusta_key", None):
             return
         self._frusta_key = key
-        for handle in self.frusta[len(cameras):]:
+        for handle in self.frusta[len(cameras) :]:
             handle.remove()
-        self.frusta, self._frustum_cameras = self.frusta[:len(cameras)], list(cameras)
+        self.frusta, self._frustum_cameras = self.frusta[: len(cameras)], list(cameras)
         scale = max(self.radius * FRUSTUM_SCALE, 0.01)
         for k, cam in enumerate(cameras):
             img = images[k] if k < len(images) else None
@@ -444,9 +463,21 @@ class SceneView:
                 handle.wxyz, handle.position = wxyz, pos
                 continue
             handle = self.api.add_camera_frustum(
-                f"/frusta/view_{k + 1}", fov=fov, aspect=w / h, scale=scale, color=color, thickness=thickness,
-                image=img, format="jpeg", jpeg_quality=80, wxyz=wxyz, position=pos,
-                visible=self.looking_fov is None, cast_shadow=False, receive_shadow=False)
+                f"/frusta/view_{k + 1}",
+                fov=fov,
+                aspect=w / h,
+                scale=scale,
+                color=color,
+                thickness=thickness,
+                image=img,
+                format="jpeg",
+                jpeg_quality=80,
+                wxyz=wxyz,
+                position=pos,
+                visible=self.looking_fov is None,
+                cast_shadow=False,
+                receive_shadow=False,
+            )
             handle.on_click(self._look_through(k))
             self.frusta.append(handle)
 

@@ -53,11 +53,26 @@ uses (``CappedImages``): a step shown before is not read again."""
 class ViewerApp:
     """Build with a loaded scene; :meth:`start` opens the server and starts the engine thread."""
 
-    def __init__(self, scene: Scene, *, instruction: str, model: str, model_note: str = "",
-                 host: str = "127.0.0.1", port: int = 8080, session_dir: Path, reopen: bool = False,
-                 config: Any = None, agent_options: dict | None = None, verbose: bool = False,
-                 scene_args: dict | None = None, open_at_step: int | None = None,
-                 require_token: bool = True, compare: Any = None, compare_dir: Path | None = None) -> None:
+    def __init__(
+        self,
+        scene: Scene,
+        *,
+        instruction: str,
+        model: str,
+        model_note: str = "",
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        session_dir: Path,
+        reopen: bool = False,
+        config: Any = None,
+        agent_options: dict | None = None,
+        verbose: bool = False,
+        scene_args: dict | None = None,
+        open_at_step: int | None = None,
+        require_token: bool = True,
+        compare: Any = None,
+        compare_dir: Path | None = None,
+    ) -> None:
         from vlmpose_core.engine.config import LoopConfig
 
         self._loaded_scene = scene
@@ -88,8 +103,9 @@ class ViewerApp:
         self.engines = 0  # engines made so far (start, each Reset)
         self.engine: Any = None
         self.token = access.new_token() if require_token else None  # this launch's; the printed URL carries it
-        self.server, self.guard = access.guarded_viser_server(host, port, self.token, label="vlmpose viewer",
-                                                              verbose=verbose)
+        self.server, self.guard = access.guarded_viser_server(
+            host, port, self.token, label="vlmpose viewer", verbose=verbose
+        )
         self._set_initial_camera()
         self.server.on_client_connect(self._on_client_connect)
         self.server.on_client_disconnect(self._on_client_disconnect)
@@ -146,9 +162,15 @@ class ViewerApp:
             self.reopen = False
             engine, self.read_only = sessions.open_engine(self._start_session_dir, self.scene, self.agent_options)
             return engine
-        return sessions.create_engine(self.scene, self._start_instruction, self.model, self._start_session_dir,
-                                      self.start_config, agent_options=self.agent_options,
-                                      scene_args=self.scene_args)
+        return sessions.create_engine(
+            self.scene,
+            self._start_instruction,
+            self.model,
+            self._start_session_dir,
+            self.start_config,
+            agent_options=self.agent_options,
+            scene_args=self.scene_args,
+        )
 
     def _on_client_connect(self, client: Any) -> None:
         """A new tab: its own panel and 3D view, drawn from the engine's state now."""
@@ -229,8 +251,11 @@ class ViewerApp:
 
     def candidate_pose(self, rec: Any) -> Any:
         """(4, 4) pose proposal ``rec``'s answer gives the target (its ghost), computed once per answer."""
-        key = (str(self.engine.session_dir), int(rec.index), json.dumps(to_wire(rec.answer), sort_keys=True)
-               if rec.answer is not None else None)
+        key = (
+            str(self.engine.session_dir),
+            int(rec.index),
+            json.dumps(to_wire(rec.answer), sort_keys=True) if rec.answer is not None else None,
+        )
         if key not in self._ghost_cache:
             if len(self._ghost_cache) > 4096:
                 self._ghost_cache.clear()
@@ -263,8 +288,11 @@ class ViewerApp:
     def post(self, command: Command, /, origin: Tab | None = None) -> None:
         """Hand a typed command (:mod:`.commands`) to the engine worker (never blocks); ``origin`` is the tab that
         asked. A Reset gets the factory of its new engine here (the asking tab's Run setup)."""
-        say = origin.notify if origin is not None else (lambda title, body, error=False: self.notify(
-            title, body, error=error))
+        say = (
+            origin.notify
+            if origin is not None
+            else (lambda title, body, error=False: self.notify(title, body, error=error))
+        )
         if self.read_only is not None:
             say("Read-only session", self.read_only, error=True)
             return
@@ -298,9 +326,16 @@ class ViewerApp:
         def factory() -> Any:
             engine = self.engine
             models = None if engine is None else sessions.models_to_keep(engine, self.model, self.agent_options)
-            return sessions.create_engine(self.scene, instruction, self.model, session, config,
-                                          agent_options=self.agent_options, scene_args=self.scene_args,
-                                          models=models)
+            return sessions.create_engine(
+                self.scene,
+                instruction,
+                self.model,
+                session,
+                config,
+                agent_options=self.agent_options,
+                scene_args=self.scene_args,
+                models=models,
+            )
 
         self.worker.post(Reset(factory))
         with self.lock:
@@ -362,8 +397,11 @@ class ViewerApp:
             if int(tab.client.client_id) not in self.server.get_clients():
                 return  # the tab closed mid-refresh
             traceback.print_exc()
-            tab.notify("This tab could not redraw", f"{type(exc).__name__}: {exc} (the run goes on; reload the "
-                       "page if it looks wrong)", error=True)
+            tab.notify(
+                "This tab could not redraw",
+                f"{type(exc).__name__}: {exc} (the run goes on; reload the page if it looks wrong)",
+                error=True,
+            )
 
     def _apply_event(self, event: Event) -> None:
         """What an event changes beyond what the engine holds: errors, notes, notifications, downloads."""
@@ -376,15 +414,22 @@ class ViewerApp:
                 self.export_note = ""
                 if not first:
                     self.reset_note = f"New run: session folder `{self.session_dir}`"
-                    self.notify("New session folder", f"Reset started a new run; it is saved in {self.session_dir} "
-                                "(the previous run stays in its own folder)", error=False)
+                    self.notify(
+                        "New session folder",
+                        f"Reset started a new run; it is saved in {self.session_dir} "
+                        "(the previous run stays in its own folder)",
+                        error=False,
+                    )
                 if getattr(engine.session, "repaired", None):
                     self.notify("Session repaired", engine.session.repaired, error=False)
             case Busy() | Succeeded():
                 self._clear_error()  # a later step or command went through (or begins): the old error is over
             case WaitingForPerson(kind=kind):
-                self.notify("Your turn", f"the {kind.replace('_', ' ')} step waits for a person: "
-                            "answer it in the Override tab", error=False)
+                self.notify(
+                    "Your turn",
+                    f"the {kind.replace('_', ' ')} step waits for a person: answer it in the Override tab",
+                    error=False,
+                )
             case Notice(title=title, body=body, error=error, origin=origin):
                 body = people_text(body) if error else body
                 if origin is not None:  # a command of that tab failed: its mistake, not a problem of the run
@@ -399,8 +444,10 @@ class ViewerApp:
                 if self._send_download(client_id, filename, content):
                     self.export_note = note
                 else:
-                    self.export_note = (f"`{filename}` is written in the session folder; the tab that asked for it "
-                                        "has closed, so it was sent to no browser")
+                    self.export_note = (
+                        f"`{filename}` is written in the session folder; the tab that asked for it "
+                        "has closed, so it was sent to no browser"
+                    )
 
     def _clear_error(self) -> None:
         self.last_error = None
@@ -458,8 +505,9 @@ class ViewerApp:
         """A notification on every open tab (errors stay until closed, or until the error is over)."""
         for client in self.server.get_clients().values():
             try:
-                handle = client.add_notification(title, body, color="red" if error else "blue",
-                                                 auto_close_seconds=None if error else 6.0)
+                handle = client.add_notification(
+                    title, body, color="red" if error else "blue", auto_close_seconds=None if error else 6.0
+                )
             except Exception:  # noqa: BLE001 - the tab may be gone
                 continue
             if error:

@@ -14,8 +14,17 @@ from typing import Any
 from vlmpose_core.errors import VlmposeError
 
 
-def create_engine(scene, instruction: str, model: str, session_dir: Path, config, *,
-                  agent_options: dict | None = None, scene_args: dict | None = None, models: dict | None = None):
+def create_engine(
+    scene,
+    instruction: str,
+    model: str,
+    session_dir: Path,
+    config,
+    *,
+    agent_options: dict | None = None,
+    scene_args: dict | None = None,
+    models: dict | None = None,
+):
     """A new engine. ``agent_options``: the viewer's command-line agent options (``loop_options.agent_options``);
     ``models`` (role -> {"model", "options"}, e.g. the old engine's on Reset) keeps every role's model and
     options, with the command line's call settings (:func:`with_call_settings`) over them."""
@@ -23,14 +32,27 @@ def create_engine(scene, instruction: str, model: str, session_dir: Path, config
 
     options = dict(agent_options or {})
     if not models:
-        return Engine.create(scene, instruction, model=model, agent_options=options, session_dir=session_dir,
-                             config=config, scene_args=scene_args)
+        return Engine.create(
+            scene,
+            instruction,
+            model=model,
+            agent_options=options,
+            session_dir=session_dir,
+            config=config,
+            scene_args=scene_args,
+        )
     role_options = {role: with_call_settings(spec.get("options") or {}, options) for role, spec in models.items()}
     first_role, first = next(iter(models.items()))
-    engine = Engine.create(scene, instruction, model=first["model"],
-                           role_models={r: spec["model"] for r, spec in models.items()},
-                           agent_options=role_options[first_role], session_dir=session_dir,
-                           config=config, scene_args=scene_args)
+    engine = Engine.create(
+        scene,
+        instruction,
+        model=first["model"],
+        role_models={r: spec["model"] for r, spec in models.items()},
+        agent_options=role_options[first_role],
+        session_dir=session_dir,
+        config=config,
+        scene_args=scene_args,
+    )
     for role, spec in models.items():
         if role_options[role] != role_options[first_role] and role in engine.models:
             engine.set_agent(role, spec["model"], **role_options[role])
@@ -42,9 +64,14 @@ def models_to_keep(engine, model: str, command_line: dict) -> dict:
     (routing only from this process); a role whose recorded routing waits for the person
     (``Engine.routing_to_confirm``) gets the command line's ``model`` and options instead."""
     waiting = engine.routing_to_confirm
-    return {role: ({"model": model, "options": dict(command_line)} if role in waiting else
-                   {"model": spec["model"], "options": engine.agent_options(role)})
-            for role, spec in engine.models.items()}
+    return {
+        role: (
+            {"model": model, "options": dict(command_line)}
+            if role in waiting
+            else {"model": spec["model"], "options": engine.agent_options(role)}
+        )
+        for role, spec in engine.models.items()
+    }
 
 
 def call_settings(options: dict) -> dict:
@@ -100,9 +127,11 @@ def written_elsewhere(session_dir: Path) -> bool:
 
 def read_only_reason(session_dir: Path) -> str:
     """The one line a read-only viewer answers Step, Run and every other change with."""
-    return (f"another process (a viewer or vlmpose run) is writing this session, so this viewer shows it "
-            f"read-only; to run it here, end that process and open it again with vlmpose-viewer --session "
-            f"{session_dir}")
+    return (
+        f"another process (a viewer or vlmpose run) is writing this session, so this viewer shows it "
+        f"read-only; to run it here, end that process and open it again with vlmpose-viewer --session "
+        f"{session_dir}"
+    )
 
 
 def new_session_dir(old: Path) -> Path:

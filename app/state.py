@@ -26,8 +26,13 @@ MODEL_PRESETS: tuple[str, ...] = ("heuristic", "human", "gpt-5.2", "gemini/gemin
 ROLE_CHOICES: tuple[str, ...] = ("all roles", *sorted(ROLES, key=lambda r: r not in ("evaluator", "proposer")))
 """The Model tab's role dropdown: every role (``vocab.ROLES``), the two of every iteration first."""
 TEMPLATE_CHOICES: tuple[str, ...] = PROMPT_TEMPLATES
-KIND_TITLES = {"select_view": "View choice", "select_target": "Target selection", "evaluate": "Evaluation",
-               "propose": "Proposal", "apply": "Apply action"}
+KIND_TITLES = {
+    "select_view": "View choice",
+    "select_target": "Target selection",
+    "evaluate": "Evaluation",
+    "propose": "Proposal",
+    "apply": "Apply action",
+}
 
 
 def markdown_safe(text: str) -> str:
@@ -108,8 +113,10 @@ class EntryView:
         """Model time and the whole step's time apart, tokens, cost, retries, and per call the image
         bytes sent and the provider's image-token estimate (``Attempt.image_bytes``, ``image_tokens``)."""
         use = self.record.usage()
-        parts = [f"model {use['seconds']:.2f} s" if use["seconds"] is not None else "no model call",
-                 f"whole step {self.record.seconds:.2f} s (with writing its images)"]
+        parts = [
+            f"model {use['seconds']:.2f} s" if use["seconds"] is not None else "no model call",
+            f"whole step {self.record.seconds:.2f} s (with writing its images)",
+        ]
         parts.append(tokens_text(use["prompt_tokens"], use["completion_tokens"]))
         parts.append(f"cost ${use['cost_usd']:.4f}" if use["cost_usd"] is not None else "cost not reported")
         parts.append(f"retries {use['retries']}")
@@ -125,8 +132,10 @@ class EntryView:
         rec = self.record
         title = KIND_TITLES.get(rec.kind, rec.kind)
         it = f" — iteration {rec.iteration}" if rec.iteration else ""
-        lines = [f"### #{rec.index} {title}{it}",
-                 f"**Role:** {rec.role or '—'} · **Model:** `{rec.model or '—'}` · **Branch:** {rec.branch}"]
+        lines = [
+            f"### #{rec.index} {title}{it}",
+            f"**Role:** {rec.role or '—'} · **Model:** `{rec.model or '—'}` · **Branch:** {rec.branch}",
+        ]
         if rec.error:
             lines.append(f"**Error:** {markdown_safe(people_text(rec.error))}")
         ans = rec.answer
@@ -222,8 +231,10 @@ def wrapped_text(text: str) -> str:
     """``text`` as preformatted HTML that wraps at the panel edge (long lines stay readable in full)."""
     import html
 
-    return ('<pre style="white-space: pre-wrap; overflow-wrap: anywhere; font-size: 0.8em; margin: 0">'
-            f"{html.escape(text)}</pre>")
+    return (
+        '<pre style="white-space: pre-wrap; overflow-wrap: anywhere; font-size: 0.8em; margin: 0">'
+        f"{html.escape(text)}</pre>"
+    )
 
 
 def run_totals_markdown(chain: list[Any]) -> str:
@@ -238,10 +249,11 @@ def run_totals_markdown(chain: list[Any]) -> str:
     tokens = tokens_text(sum(tokens_in) if tokens_in else None, sum(tokens_out) if tokens_out else None)
     costs = [u["cost_usd"] for u in uses if u["cost_usd"] is not None]
     cost = f"${sum(costs):.4f}" if costs else "not reported"
-    return (f"**Run totals** (this branch): {len(chain)} steps · {len(calls)} model calls · "
-            f"step time {sum(rec.seconds for rec in chain):.2f} s · model time {model_s:.2f} s · "
-            f"{tokens} · cost {cost}")
-
+    return (
+        f"**Run totals** (this branch): {len(chain)} steps · {len(calls)} model calls · "
+        f"step time {sum(rec.seconds for rec in chain):.2f} s · model time {model_s:.2f} s · "
+        f"{tokens} · cost {cost}"
+    )
 
 
 STEP_LIST_ROWS = 15
@@ -316,8 +328,10 @@ def step_row_cells(rec: Any, notes: list[Any] = (), truth: Any = None) -> list[s
         usage = f"no model call · step {rec.seconds:.2f} s"
     else:
         cost = "" if use["cost_usd"] is None else f" · ${use['cost_usd']:.4f}"
-        usage = (f"model {use['seconds']:.2f} s · step {rec.seconds:.2f} s · "
-                 f"{tokens_text(use['prompt_tokens'], use['completion_tokens'])}{cost}")
+        usage = (
+            f"model {use['seconds']:.2f} s · step {rec.seconds:.2f} s · "
+            f"{tokens_text(use['prompt_tokens'], use['completion_tokens'])}{cost}"
+        )
     return [f"#{rec.index}", f"{rec.kind.replace('_', ' ')} · {where}", what, rec.model or "—", usage]
 
 
@@ -326,8 +340,14 @@ STEP_LIST_WIDTHS = ("9%", "17%", "36%", "16%", "22%")
 """Column widths: the table takes the panel's width and its cells wrap (nothing is cut, nothing scrolls)."""
 
 
-SHOW_CHOICES: tuple[str, ...] = ("all steps", "errors", "a person's answers", "verdict flips", "with a note",
-                                 "wrong verdicts")
+SHOW_CHOICES: tuple[str, ...] = (
+    "all steps",
+    "errors",
+    "a person's answers",
+    "verdict flips",
+    "with a note",
+    "wrong verdicts",
+)
 """The step list's "Show steps" choices: every step of the branch shown, or the steps of every branch that
 failed, that a person answered or overrode, whose verdict differs from the evaluation before it, that
 a person wrote a note on, or whose verdict the geometry contradicts."""
@@ -358,8 +378,17 @@ def verdict_flips(records: list[Any]) -> set[int]:
 def step_text(rec: Any, notes: list[Any] = ()) -> str:
     """Everything a search's plain words are looked for in: kind, role, model, the answer and its reasoning,
     who answered, every call's raw text and problem, the error, the notes (lower case)."""
-    parts = [rec.kind, rec.role or "", rec.model or "", answer_text(rec), answered_by_text(rec),
-             getattr(rec.answer, "reasoning", "") or "", rec.raw or "", rec.error or "", notes_line(list(notes))]
+    parts = [
+        rec.kind,
+        rec.role or "",
+        rec.model or "",
+        answer_text(rec),
+        answered_by_text(rec),
+        getattr(rec.answer, "reasoning", "") or "",
+        rec.raw or "",
+        rec.error or "",
+        notes_line(list(notes)),
+    ]
     for attempt in rec.attempts or []:
         parts += [str(attempt.get("raw") or ""), str(attempt.get("error") or "")]
     return "\n".join(parts).lower()
@@ -394,29 +423,41 @@ def _word_matches(rec: Any, field: str | None, value: str, notes: list[Any]) -> 
     return value in str({"role": rec.role, "model": rec.model, "kind": rec.kind}[field] or "").lower()
 
 
-def filter_steps(records: list[Any], show: str, search: str, notes: Mapping[int, list] | None = None,
-                 truth_of: Any = None) -> list[Any]:
+def filter_steps(
+    records: list[Any], show: str, search: str, notes: Mapping[int, list] | None = None, truth_of: Any = None
+) -> list[Any]:
     """The steps of ``records`` that ``show`` (one of :data:`SHOW_CHOICES`) keeps and every word of ``search``
     (:func:`search_words`) matches, oldest first; ``notes``: step id -> its notes; ``truth_of``: a step ->
     the truth of the scene it saw (for "wrong verdicts")."""
     from .truth_panel import is_wrong_verdict
 
     notes = notes or {}
-    keep = {"errors": lambda r: bool(r.error), "a person's answers": lambda r: r.override is not None,
-            "with a note": lambda r: bool(notes.get(int(r.index)))}.get(show)
+    keep = {
+        "errors": lambda r: bool(r.error),
+        "a person's answers": lambda r: r.override is not None,
+        "with a note": lambda r: bool(notes.get(int(r.index))),
+    }.get(show)
     if show == "verdict flips":
         flips = verdict_flips(records)
         keep = lambda r: int(r.index) in flips  # noqa: E731
     elif show == "wrong verdicts":
         keep = lambda r: truth_of is not None and is_wrong_verdict(r, truth_of(r))  # noqa: E731
     words = search_words(search)
-    return [r for r in records if (keep is None or keep(r))
-            and all(_word_matches(r, f, v, notes.get(int(r.index), [])) for f, v in words)]
+    return [
+        r
+        for r in records
+        if (keep is None or keep(r)) and all(_word_matches(r, f, v, notes.get(int(r.index), [])) for f, v in words)
+    ]
 
 
-def step_list_html(chain: list[Any], selected: int | None, rows: int = STEP_LIST_ROWS,
-                   found_of: int | None = None, notes: Mapping[int, list] | None = None,
-                   truth_of: Any = None) -> str:
+def step_list_html(
+    chain: list[Any],
+    selected: int | None,
+    rows: int = STEP_LIST_ROWS,
+    found_of: int | None = None,
+    notes: Mapping[int, list] | None = None,
+    truth_of: Any = None,
+) -> str:
     """The step list of the chain shown: a window of ``rows`` rows around step #``selected`` (highlighted).
 
     Jump with the slider, "Go to step #" or J / K; the window says which rows of how many it shows.
@@ -429,32 +470,41 @@ def step_list_html(chain: list[Any], selected: int | None, rows: int = STEP_LIST
 
     if not chain:
         if found_of is not None:
-            return (f"<div style='font-size:0.8em;color:#666'>No step of the {found_of} in this session matches; "
-                    "change <b>Show steps</b> or <b>Search steps</b></div>")
+            return (
+                f"<div style='font-size:0.8em;color:#666'>No step of the {found_of} in this session matches; "
+                "change <b>Show steps</b> or <b>Search steps</b></div>"
+            )
         return ""
     pos = next((i for i, r in enumerate(chain) if r.index == selected), len(chain) - 1)
     start = max(0, min(pos - rows // 2, len(chain) - rows))
-    window = chain[start:start + rows]
+    window = chain[start : start + rows]
     cols = "".join(f"<col style='width:{w}'>" for w in STEP_LIST_WIDTHS)
     head = "".join(f"<th style='text-align:left;padding:1px 3px'>{h}</th>" for h in STEP_LIST_HEADER)
     body = []
     for rec in window:
         style = "background:#ffe8a8;font-weight:600" if rec.index == selected else ""
-        cells = "".join(f"<td style='padding:1px 3px;vertical-align:top'>{html.escape(c)}</td>"
-                        for c in step_row_cells(rec, notes.get(int(rec.index), ()),
-                                                None if truth_of is None else truth_of(rec)))
+        cells = "".join(
+            f"<td style='padding:1px 3px;vertical-align:top'>{html.escape(c)}</td>"
+            for c in step_row_cells(rec, notes.get(int(rec.index), ()), None if truth_of is None else truth_of(rec))
+        )
         body.append(f"<tr style='{style}'>{cells}</tr>")
     if found_of is None:
-        where = (f"steps {start + 1}–{start + len(window)} of {len(chain)} on this branch; jump with the slider, "
-                 "<b>Go to step #</b> or the J / K keys")
+        where = (
+            f"steps {start + 1}–{start + len(window)} of {len(chain)} on this branch; jump with the slider, "
+            "<b>Go to step #</b> or the J / K keys"
+        )
     else:
-        where = (f"{len(chain)} of the {found_of} steps of this session (every branch) match; rows "
-                 f"{start + 1}–{start + len(window)}; <b>Go to step #</b> shows one")
+        where = (
+            f"{len(chain)} of the {found_of} steps of this session (every branch) match; rows "
+            f"{start + 1}–{start + len(window)}; <b>Go to step #</b> shows one"
+        )
     note = f"<div style='font-size:0.8em;color:#666'>{where}</div>"
-    return ("<div><table style='border-collapse:collapse;font-size:0.75em;width:100%;"
-            "table-layout:fixed;white-space:normal;overflow-wrap:anywhere'>"
-            f"<colgroup>{cols}</colgroup><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table></div>"
-            f"{note}")
+    return (
+        "<div><table style='border-collapse:collapse;font-size:0.75em;width:100%;"
+        "table-layout:fixed;white-space:normal;overflow-wrap:anywhere'>"
+        f"<colgroup>{cols}</colgroup><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table></div>"
+        f"{note}"
+    )
 
 
 def _byte_size(n: int) -> str:
@@ -474,7 +524,7 @@ def branch_tree_html(records: list[Any], branches: list[Any], shown: int, curren
         by_branch.setdefault(int(rec.branch), []).append(int(rec.index))
     n = len(records)
     width, lane, left = 300, 18, 58
-    x = (lambda i: left + (width - left - 8) * (i / max(1, n - 1)))  # noqa: E731
+    x = lambda i: left + (width - left - 8) * (i / max(1, n - 1))  # noqa: E731
     parts = []
     for row, b in enumerate(branches):
         y = 10 + row * lane
@@ -494,15 +544,21 @@ def branch_tree_html(records: list[Any], branches: list[Any], shown: int, curren
             parts.append(f"<circle cx='{x(i):.1f}' cy='{y}' r='2.5' fill='{colour}'><title>#{i}</title></circle>")
         if ids:
             parts.append(f"<text x='{end + 4:.1f}' y='{y + 4}' font-size='9'>#{ids[-1]}</text>")
-    forks = [f"branch {b.branch} after #{b.base}" if b.base is not None else f"branch {b.branch} from the start"
-             for b in branches if b.branch != 0]
+    forks = [
+        f"branch {b.branch} after #{b.base}" if b.base is not None else f"branch {b.branch} from the start"
+        for b in branches
+        if b.branch != 0
+    ]
     height = 14 + lane * len(branches)
     caption = ("<div style='font-size:0.8em;color:#666'>Forks: " + "; ".join(forks) + "</div>") if forks else ""
-    return (f"<svg width='100%' viewBox='0 0 {width + 30} {height}' xmlns='http://www.w3.org/2000/svg'>"
-            f"{''.join(parts)}</svg>{caption}")
+    return (
+        f"<svg width='100%' viewBox='0 0 {width + 30} {height}' xmlns='http://www.w3.org/2000/svg'>"
+        f"{''.join(parts)}</svg>{caption}"
+    )
 
 
 # ---- read from the engine for display ----------------------------------------------------
+
 
 def step_images(engine, record, max_px: int | None = None) -> list[np.ndarray]:
     """The images step ``record`` showed the model (:meth:`Engine.step_images`), or [] when they cannot be
@@ -561,8 +617,11 @@ def people_text(text: str) -> str:
     prompt lab): without the sentence meant for the model, litellm's advice shortened
     to one line, a repeated "<role> step failed:" prefix dropped."""
     out = _MODEL_FACING.sub(".", str(text)).replace("..", ".")
-    out = _PROVIDER.sub("litellm knows no provider for this model name (check the spelling, or use "
-                        "'provider/name', e.g. 'openai/<served-name>' with an API base)", out)
+    out = _PROVIDER.sub(
+        "litellm knows no provider for this model name (check the spelling, or use "
+        "'provider/name', e.g. 'openai/<served-name>' with an API base)",
+        out,
+    )
     out = re.sub(r"^(evaluator|proposer|view_choice|target_selection) step failed: ", "", out)
     out = " ".join(out.split())
     if len(out) > MAX_LINE:

@@ -26,8 +26,15 @@ from .model_view import routing_suggestion
 from .override_view import answer_stub, override_state
 from .panels import Panels
 from .scene_view import SceneView
-from .state import (EntryView, branch_tree_html, filter_steps, notes_by_step, proposal_ghost, run_totals_markdown,
-                    step_list_html)
+from .state import (
+    EntryView,
+    branch_tree_html,
+    filter_steps,
+    notes_by_step,
+    proposal_ghost,
+    run_totals_markdown,
+    step_list_html,
+)
 from .truth_panel import truth_html
 from .view_state import AppView
 
@@ -68,9 +75,17 @@ class Tab:
         scene = app.scene
         self.view = SceneView(client.scene, scene, client, capped=app.capped)
         self.view.on_gizmo_move = self._on_gizmo_move
-        self.panels = Panels(client.gui, self, model=app.model, model_note=app.model_note,
-                             instruction=app.instruction, config=app.config, names=list(scene.names),
-                             has_points=any(o.kind == "points" for o in scene.objects), capped=app.capped)
+        self.panels = Panels(
+            client.gui,
+            self,
+            model=app.model,
+            model_note=app.model_note,
+            instruction=app.instruction,
+            config=app.config,
+            names=list(scene.names),
+            has_points=any(o.kind == "points" for o in scene.objects),
+            capped=app.capped,
+        )
         self.view.on_look_change = lambda on: setattr(self.panels.overview, "visible", on)
         from .compare import ComparePanel
 
@@ -193,8 +208,9 @@ class Tab:
     def notify(self, title: str, body: str, *, error: bool = False) -> Any:
         """A notification on this tab only; its handle (None when the tab has closed)."""
         try:
-            return self.client.add_notification(title, body, color="red" if error else "blue",
-                                                auto_close_seconds=None if error else 6.0)
+            return self.client.add_notification(
+                title, body, color="red" if error else "blue", auto_close_seconds=None if error else 6.0
+            )
         except Exception:  # noqa: BLE001 - the tab may have closed
             return None
 
@@ -275,7 +291,8 @@ class Tab:
             if phase == "end":
                 self.panels.override_md.content = (
                     "**Dragged:** the fields now hold the move you dragged (the white copy shows it). Nothing is "
-                    "applied until you press **Override action**.")
+                    "applied until you press **Override action**."
+                )
 
     def preview_override(self) -> None:
         """Show the pose the override fields would give the target as a white translucent copy (while the
@@ -294,8 +311,9 @@ class Tab:
     def override_action(self) -> Any:
         """The proposer action this tab's override fields hold (typed, exactly as shown)."""
         p = self.panels
-        return cmd.person_action(self.engine, translation=p.t_hat.value, axis=p.axis.value,
-                                 angle=p.angle.value, euler=p.euler_angles.value)
+        return cmd.person_action(
+            self.engine, translation=p.t_hat.value, axis=p.axis.value, angle=p.angle.value, euler=p.euler_angles.value
+        )
 
     def _fill_action(self, action: Any, digits: int | None = None) -> None:
         """Show a (typed) proposer action in this tab's override fields (``digits``: rounded, for a drag)."""
@@ -315,8 +333,7 @@ class Tab:
                 self.panels.note_text.value = ""  # the note is in the list now; the box is ready for the next
             case Succeeded(command=cmd.ResetTemplate(role=role), origin=origin) if origin is self:
                 self.panels.template.value = self.engine.template(role)
-            case Succeeded(command=command, origin=origin) if origin is self and isinstance(
-                    command, FOLLOW_ON_SUCCESS):
+            case Succeeded(command=command, origin=origin) if origin is self and isinstance(command, FOLLOW_ON_SUCCESS):
                 if self._moves == self._moves_at_post:  # a step or branch chosen since the command stays chosen
                     self._follow_run()  # a failed command leaves the selection where it was
             case Renamed(old=old, new=new):
@@ -377,8 +394,13 @@ class Tab:
         if chosen is None or self.engine is None:
             return step_list_html(chain, selected, notes=notes, truth_of=truth_of)
         records = self.engine.records()
-        return step_list_html(filter_steps(records, *chosen, notes=notes, truth_of=truth_of), selected,
-                              found_of=len(records), notes=notes, truth_of=truth_of)
+        return step_list_html(
+            filter_steps(records, *chosen, notes=notes, truth_of=truth_of),
+            selected,
+            found_of=len(records),
+            notes=notes,
+            truth_of=truth_of,
+        )
 
     def refresh_status(self, state: AppView | None = None, frame: int = 0) -> None:
         """The status line (and the live answer) from ``state`` (None: read now)."""
@@ -386,8 +408,10 @@ class Tab:
         text = state.status_text(frame)
         engine = state.engine
         if engine is not None and self.shown_branch() != int(engine.branch):
-            text += (f"\n\nThis tab shows branch **{self.shown_branch()}**; Step and Run continue branch "
-                     f"**{engine.branch}** (press **Continue this branch** to go on from the one shown).")
+            text += (
+                f"\n\nThis tab shows branch **{self.shown_branch()}**; Step and Run continue branch "
+                f"**{engine.branch}** (press **Continue this branch** to go on from the one shown)."
+            )
         self.panels.status.content = text
         self.panels.live.show(state.busy)
 
@@ -414,8 +438,9 @@ class Tab:
                 self.viewed_branch = int(steps[app.open_at_step].branch)
                 self.selected, self.follow_end = int(app.open_at_step), False
             else:
-                self.notify("No such step", f"this session has steps #0 to #{len(steps) - 1}; showing the last",
-                            error=True)
+                self.notify(
+                    "No such step", f"this session has steps #0 to #{len(steps) - 1}; showing the last", error=True
+                )
 
     def _refresh_tree(self, engine: Any, shown: int, current: int) -> None:
         if engine is None:
@@ -430,8 +455,7 @@ class Tab:
         engine = self.engine
         if not any_selected or engine is None or engine.session_dir is None:
             return ""
-        return ("Open this step again later:\n\n"
-                f"`vlmpose-viewer --session {engine.session_dir} --step {self.selected}`")
+        return f"Open this step again later:\n\n`vlmpose-viewer --session {engine.session_dir} --step {self.selected}`"
 
     def _show_selected(self, chain: list[Any], pos: int) -> tuple[Any, list] | None:
         """The panel's part of showing the selected step (its text, images and the ghosts' legend); returns
@@ -445,8 +469,13 @@ class Tab:
             return None
         rec = chain[pos]
         images_key = (str(engine.session_dir), int(rec.index))
-        entry = EntryView(rec, self.app.images(rec), engine.axis_length, source=images_key,
-                          notes=notes_by_step(engine).get(int(rec.index), []))
+        entry = EntryView(
+            rec,
+            self.app.images(rec),
+            engine.axis_length,
+            source=images_key,
+            notes=notes_by_step(engine).get(int(rec.index), []),
+        )
         p.show_entry(entry, images=images_key != self._images_key)
         p.truth_html.content = truth_html(rec, self.truth_of(rec))
         self._images_key = images_key
@@ -476,13 +505,20 @@ class Tab:
         if rec.kind in ("propose", "apply"):
             for prev in reversed(chain[:pos]):
                 if prev.kind == "evaluate":
-                    shown = EntryView(prev, self.app.images(prev), entry.axis_length,
-                                      source=(str(engine.session_dir), int(prev.index)))
+                    shown = EntryView(
+                        prev,
+                        self.app.images(prev),
+                        entry.axis_length,
+                        source=(str(engine.session_dir), int(prev.index)),
+                    )
                     break
-        view.set_frusta([Camera.from_json(c) for c in shown.record.cameras], shown.images,
-                        shown.supporting, key=(str(engine.session_dir), shown.record.index,
-                                               json.dumps(to_wire(shown.record.answer), sort_keys=True)),
-                        image_keys=[shown.image_key(k) for k in range(len(shown.images))])
+        view.set_frusta(
+            [Camera.from_json(c) for c in shown.record.cameras],
+            shown.images,
+            shown.supporting,
+            key=(str(engine.session_dir), shown.record.index, json.dumps(to_wire(shown.record.answer), sort_keys=True)),
+            image_keys=[shown.image_key(k) for k in range(len(shown.images))],
+        )
 
     def _refresh_override(self, state: AppView) -> None:
         """Enable the override buttons; fill the fields only when there is a new answer to edit.
@@ -516,8 +552,11 @@ class Tab:
     def _refresh_pending(self, state: AppView) -> None:
         """The inputs of the step waiting for a person (images, labels, prompt) and an answer skeleton."""
         pending, engine = state.waiting, state.engine
-        key = None if pending is None else (str(engine.session_dir), pending.index, pending.kind,
-                                            pending.branch, pending.prompt)
+        key = (
+            None
+            if pending is None
+            else (str(engine.session_dir), pending.index, pending.kind, pending.branch, pending.prompt)
+        )
         if key == self._pending_key:
             return
         self._pending_key = key

@@ -71,34 +71,50 @@ def truth_html(rec: Any, truth: Any) -> str:
         return ""
     if truth is None:
         return "<div style='font-size:0.8em'><b>Truth:</b> not recorded for this step</div>"
-    parts = ["<div style='font-size:0.8em'><b>Truth</b> of the scene this step saw: "
-             f"{html.escape(truth_word(truth))}</div>"]
+    parts = [
+        f"<div style='font-size:0.8em'><b>Truth</b> of the scene this step saw: {html.escape(truth_word(truth))}</div>"
+    ]
     mark = verdict_mark(rec, truth)
     if mark is not None:
-        agree = {AGREES: "agrees with the geometry", WRONG: "contradicts the geometry (a wrong verdict)",
-                 UNKNOWN: "cannot be checked"}[mark]
+        agree = {
+            AGREES: "agrees with the geometry",
+            WRONG: "contradicts the geometry (a wrong verdict)",
+            UNKNOWN: "cannot be checked",
+        }[mark]
         colour = {AGREES: "#1a7f37", WRONG: "#b00020", UNKNOWN: "#666"}[mark]
-        parts.append(f"<div style='font-size:0.8em;color:{colour}'><b>Verdict:</b> {rec.answer.faithfulness} "
-                     f"{mark} — {agree}</div>")
+        parts.append(
+            f"<div style='font-size:0.8em;color:{colour}'><b>Verdict:</b> {rec.answer.faithfulness} "
+            f"{mark} — {agree}</div>"
+        )
     if rec.kind in ("propose", "apply"):
-        parts.append(f"<div style='font-size:0.8em'><b>Distance to the goal:</b> before "
-                     f"{distance_text(truth.distance)} · after {distance_text(rec.distance_after)} (axis units)</div>")
+        parts.append(
+            f"<div style='font-size:0.8em'><b>Distance to the goal:</b> before "
+            f"{distance_text(truth.distance)} · after {distance_text(rec.distance_after)} (axis units)</div>"
+        )
     elif truth.distance is not None:
-        parts.append(f"<div style='font-size:0.8em'><b>Distance to the goal:</b> {distance_text(truth.distance)} "
-                     "(axis units)</div>")
+        parts.append(
+            f"<div style='font-size:0.8em'><b>Distance to the goal:</b> {distance_text(truth.distance)} "
+            "(axis units)</div>"
+        )
     if truth.constraints:
-        head = "".join(f"<th style='text-align:left;padding:1px 3px'>{h}</th>"
-                       for h in ("constraint", "holds?", "measurement", "objects"))
+        head = "".join(
+            f"<th style='text-align:left;padding:1px 3px'>{h}</th>"
+            for h in ("constraint", "holds?", "measurement", "objects")
+        )
         rows = []
         for c in truth.constraints:
             colour = "#1a7f37" if c.ok else "#b00020"
-            cells = (f"<td style='padding:1px 3px'>{html.escape(c.name)}</td>"
-                     f"<td style='padding:1px 3px;color:{colour}'>{'yes' if c.ok else 'no'}</td>"
-                     f"<td style='padding:1px 3px'>{html.escape(measurement_text(c.values))}</td>"
-                     f"<td style='padding:1px 3px'>{html.escape(', '.join(objects_of(rec, c)))}</td>")
+            cells = (
+                f"<td style='padding:1px 3px'>{html.escape(c.name)}</td>"
+                f"<td style='padding:1px 3px;color:{colour}'>{'yes' if c.ok else 'no'}</td>"
+                f"<td style='padding:1px 3px'>{html.escape(measurement_text(c.values))}</td>"
+                f"<td style='padding:1px 3px'>{html.escape(', '.join(objects_of(rec, c)))}</td>"
+            )
             rows.append(f"<tr>{cells}</tr>")
-        parts.append("<table style='border-collapse:collapse;font-size:0.75em;width:100%;overflow-wrap:anywhere'>"
-                     f"<thead><tr>{head}</tr></thead><tbody>{''.join(rows)}</tbody></table>")
+        parts.append(
+            "<table style='border-collapse:collapse;font-size:0.75em;width:100%;overflow-wrap:anywhere'>"
+            f"<thead><tr>{head}</tr></thead><tbody>{''.join(rows)}</tbody></table>"
+        )
     return "".join(parts)
 
 

@@ -64,11 +64,26 @@ class AppView:
             if engine is not None and engine.waiting_for_person:
                 waiting = engine.pending()
             done = run_ended(engine)
-        return cls(version=app.version, engine=engine, busy=busy, auto=bool(worker.auto), paused=bool(worker.paused),
-                   stopping=bool(worker.stopping), waiting=waiting, done=done,
-                   last_error=app.last_error, read_only=app.read_only, engines=app.engines, opening=bool(app.reopen),
-                   reset_note=app.reset_note, model=app.model, model_note=app.model_note,
-                   agent_options=dict(app.agent_options), session_dir=app.session_dir, export_note=app.export_note)
+        return cls(
+            version=app.version,
+            engine=engine,
+            busy=busy,
+            auto=bool(worker.auto),
+            paused=bool(worker.paused),
+            stopping=bool(worker.stopping),
+            waiting=waiting,
+            done=done,
+            last_error=app.last_error,
+            read_only=app.read_only,
+            engines=app.engines,
+            opening=bool(app.reopen),
+            reset_note=app.reset_note,
+            model=app.model,
+            model_note=app.model_note,
+            agent_options=dict(app.agent_options),
+            session_dir=app.session_dir,
+            export_note=app.export_note,
+        )
 
     @property
     def idle(self) -> bool:
@@ -86,8 +101,9 @@ class AppView:
         return models_markdown(self.engine, self.agent_options) if self.engine is not None else ""
 
     def session_markdown(self) -> str:
-        note = ("\n\n_Reset started this new folder; the previous run stays in its own folder._"
-                if self.engines > 1 else "")
+        note = (
+            "\n\n_Reset started this new folder; the previous run stays in its own folder._" if self.engines > 1 else ""
+        )
         return f"**Session folder** (saved as it goes):\n\n`{self.session_dir}`{note}"
 
     def model_header(self) -> str:
@@ -105,7 +121,7 @@ class AppView:
         """The one status line: the engine's state and what the worker does now, and why nothing happens."""
         busy, engine = self.busy, self.engine
         if self.read_only is not None and engine is not None:
-            text = (f"**Read-only** — {self.steps_in_chain} step(s) shown; {markdown_safe(self.read_only)}")
+            text = f"**Read-only** — {self.steps_in_chain} step(s) shown; {markdown_safe(self.read_only)}"
         elif busy is not None and busy.get("reset"):
             text = f"{SPINNER[frame % len(SPINNER)]} **Resetting**: starting a new run in a new session folder…"
         elif busy is not None:
@@ -116,9 +132,11 @@ class AppView:
             if self.stopping:
                 text = f"{MARKS['stopped']} **Stopping**: abandoning the {busy['what']} call ({running})"
             elif busy.get("auto") and not self.auto:
-                text = (f"{MARKS['paused']} **Pausing**: the run pauses when this {busy['what']} step finishes (a "
-                        f"large model may take a minute); press **Stop** to abandon the call now\n\n"
-                        f"{SPINNER[frame % 4]} {running}")
+                text = (
+                    f"{MARKS['paused']} **Pausing**: the run pauses when this {busy['what']} step finishes (a "
+                    f"large model may take a minute); press **Stop** to abandon the call now\n\n"
+                    f"{SPINNER[frame % 4]} {running}"
+                )
             elif busy.get("auto"):
                 text = f"{SPINNER[frame % 4]} {running} (auto-run: Pause waits for this step; Stop abandons it)"
             else:
@@ -128,11 +146,15 @@ class AppView:
         elif (done := self.done) is not None:
             st = done.get("status")
             if st == "stopped":
-                text = (f"{MARKS['stopped']} **Stopped** after {done.get('iterations', 0)} action(s) — press Step or "
-                        "Run to continue it")
+                text = (
+                    f"{MARKS['stopped']} **Stopped** after {done.get('iterations', 0)} action(s) — press Step or "
+                    "Run to continue it"
+                )
             elif st == "error":
-                text = (f"{MARKS['error']} **Error**: the run is at a failed step after {done.get('iterations', 0)} "
-                        "action(s) — press Step to run it again on a new branch (change the model or prompt first)")
+                text = (
+                    f"{MARKS['error']} **Error**: the run is at a failed step after {done.get('iterations', 0)} "
+                    "action(s) — press Step to run it again on a new branch (change the model or prompt first)"
+                )
             else:
                 text = f"{MARKS['stopped']} **Finished: {st}** after {done.get('iterations', 0)} action(s)"
                 if done.get("error") and not self.last_error:
@@ -143,11 +165,14 @@ class AppView:
         elif engine is None:
             text = "**Not running** — see the error below"
         elif self.last_error:
-            text = (f"{MARKS['error']} **Error** — {self.steps_in_chain} step(s); fix what the error says, then press "
-                    "Step or Reset")
+            text = (
+                f"{MARKS['error']} **Error** — {self.steps_in_chain} step(s); fix what the error says, then press "
+                "Step or Reset"
+            )
         elif self.paused:
-            text = (f"{MARKS['paused']} **Paused** — {self.steps_in_chain} step(s); press Run to go on or Step for "
-                    "one step")
+            text = (
+                f"{MARKS['paused']} **Paused** — {self.steps_in_chain} step(s); press Run to go on or Step for one step"
+            )
         else:
             text = f"{MARKS['ready']} **Ready** — {self.steps_in_chain} step(s); press Step or Run"
         if busy is None and self.last_error:
@@ -167,5 +192,8 @@ def run_ended(engine: Any) -> dict[str, Any] | None:
     if engine is None or engine.next_step() is not None:
         return None
     status = engine.status
-    return {"status": status, "iterations": engine.iterations,
-            "error": engine.error if status in ("error", "stopped") else None}
+    return {
+        "status": status,
+        "iterations": engine.iterations,
+        "error": engine.error if status in ("error", "stopped") else None,
+    }

@@ -58,8 +58,9 @@ _QUIT = object()
 class EngineWorker:
     """One background thread that owns the engine; commands are handled in order."""
 
-    def __init__(self, make_engine: Callable[[], Any], on_event: EventSink,
-                 on_partial: Callable[[Any], None] | None = None) -> None:
+    def __init__(
+        self, make_engine: Callable[[], Any], on_event: EventSink, on_partial: Callable[[Any], None] | None = None
+    ) -> None:
         self._make_engine = make_engine
         self._on_event = on_event
         self._on_partial = on_partial
@@ -207,8 +208,9 @@ class EngineWorker:
             except Exception as exc:  # noqa: BLE001 - never kill the worker
                 self._auto = False
                 traceback.print_exc()
-                self._emit(Notice(f"{_title(command)} failed (internal error)", _one_line(exc), error=True,
-                                  origin=origin))
+                self._emit(
+                    Notice(f"{_title(command)} failed (internal error)", _one_line(exc), error=True, origin=origin)
+                )
             finally:
                 self._queue.task_done()
                 self._idle()
@@ -316,8 +318,13 @@ class EngineWorker:
 
     def _abandoned(self, what: str, reason: str) -> None:
         self._auto = False
-        self._emit(Notice("Stopped", f"the {what} step was abandoned while its model call was in flight ({reason}); "
-                          "a late answer is dropped. Press Step or Run to run it again."))
+        self._emit(
+            Notice(
+                "Stopped",
+                f"the {what} step was abandoned while its model call was in flight ({reason}); "
+                "a late answer is dropped. Press Step or Run to run it again.",
+            )
+        )
         self._finished(self.engine)
 
     def _finished(self, engine: Any) -> None:
@@ -347,8 +354,13 @@ class EngineWorker:
             self._emit(Notice("Continuing", note))
             self._changed()
         if engine.pending() is None:  # Step (or Run) after the run ended by itself: say so, do nothing else
-            self._emit(Notice("The run has ended", f"it ended {engine.status}; select an earlier step and press "
-                              "Redo from this step to continue from there (a new branch)"))
+            self._emit(
+                Notice(
+                    "The run has ended",
+                    f"it ended {engine.status}; select an earlier step and press "
+                    "Redo from this step to continue from there (a new branch)",
+                )
+            )
             self._finished(engine)
             return
         started: list[str] = []  # the step let start and not recorded yet
@@ -370,8 +382,13 @@ class EngineWorker:
             if not started:
                 raise
             self._auto = False
-            self._emit(Notice(f"The {started.pop()} step failed",
-                              f"{exc} — check the model settings, then press Step to retry.", error=True))
+            self._emit(
+                Notice(
+                    f"The {started.pop()} step failed",
+                    f"{exc} — check the model settings, then press Step to retry.",
+                    error=True,
+                )
+            )
             return
         finally:
             self.activity = None

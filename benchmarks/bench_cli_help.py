@@ -19,9 +19,11 @@ import time
 
 TARGET_S = 1.0
 HEAVY = ("litellm", "openai", "open3d", "trimesh", "moderngl", "viser", "scipy", "cv2", "torch", "PIL", "numpy")
-PROBE = ("import sys\nsys.argv = ['vlmpose', '--help']\ntry:\n    from vlmpose_core.cli.main import main; main()\n"
-         "except SystemExit:\n    pass\nprint('HEAVY=' + ','.join(sorted({m.split('.')[0] for m in sys.modules} & set(%r))),"
-         " file=sys.stderr)\n" % (HEAVY,))
+PROBE = (
+    "import sys\nsys.argv = ['vlmpose', '--help']\ntry:\n    from vlmpose_core.cli.main import main; main()\n"
+    "except SystemExit:\n    pass\nprint('HEAVY=' + ','.join(sorted({m.split('.')[0] for m in sys.modules} & set(%r))),"
+    " file=sys.stderr)\n" % (HEAVY,)
+)
 
 
 def main() -> None:
@@ -54,8 +56,7 @@ def main() -> None:
     print(f"vlmpose --help median of {args.runs}: {med:.3f} s (runs: {', '.join(f'{t:.2f}' for t in times)})")
     print(f"target <= {TARGET_S:.1f} s: {med / TARGET_S:.2f}x of target {'OK' if med <= TARGET_S else 'OVER TARGET'}")
     print(f"heavy libraries imported by --help: {heavy or 'none'}")
-    print("slowest top-level imports (cumulative): "
-          + ", ".join(f"{name} {us / 1e3:.0f} ms" for us, name in top))
+    print("slowest top-level imports (cumulative): " + ", ".join(f"{name} {us / 1e3:.0f} ms" for us, name in top))
 
 
 if __name__ == "__main__":

@@ -28,11 +28,20 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
-UNIVERSAL_ANSWER = json.dumps({
-    "Image number": 1, "Reasoning": "scripted", "Target label": 1, "Target object": "object",
-    "Related labels": [], "Related objects": [], "Faithfulness": "No",
-    "Translation": [0.1, 0.0, 0.0], "Dominant rotation axis": "z", "Angle": 5.0,
-})
+UNIVERSAL_ANSWER = json.dumps(
+    {
+        "Image number": 1,
+        "Reasoning": "scripted",
+        "Target label": 1,
+        "Target object": "object",
+        "Related labels": [],
+        "Related objects": [],
+        "Faithfulness": "No",
+        "Translation": [0.1, 0.0, 0.0],
+        "Dominant rotation axis": "z",
+        "Angle": 5.0,
+    }
+)
 
 
 def main() -> int:
@@ -54,10 +63,28 @@ def main() -> int:
         tasks = generate_suite(args.tasks, seed=0)
         write_suite(tasks, suite_dir, seed=0, tracks=("position", "rotation", "6dof"), up="+z")
         with OpenAIServer(default=Reply(UNIVERSAL_ANSWER, delay=args.delay, usage=(500, 40))) as server:
-            cmd = [sys.executable, "-m", "vlmpose_core.cli.main", "bench", "--suite", str(suite_dir), "--model",
-                   "openai/scripted", "--api-base", server.url, "--concurrency", str(args.concurrency),
-                   "--max-iterations", str(args.max_iterations), "--size", str(args.size), "--views", str(args.views),
-                   "--out", str(Path(tmp) / "out")]
+            cmd = [
+                sys.executable,
+                "-m",
+                "vlmpose_core.cli.main",
+                "bench",
+                "--suite",
+                str(suite_dir),
+                "--model",
+                "openai/scripted",
+                "--api-base",
+                server.url,
+                "--concurrency",
+                str(args.concurrency),
+                "--max-iterations",
+                str(args.max_iterations),
+                "--size",
+                str(args.size),
+                "--views",
+                str(args.views),
+                "--out",
+                str(Path(tmp) / "out"),
+            ]
             t0 = time.monotonic()
             proc = subprocess.run(cmd, capture_output=True, text=True)
             wall = time.monotonic() - t0
@@ -70,17 +97,22 @@ def main() -> int:
     calls = len(requests)
     span = (max(r.time for r in requests) - min(r.time for r in requests) + args.delay) if requests else float("nan")
     ideal = calls * args.delay / args.concurrency
-    print(f"tasks: {len(rows)} (errors: {len(errors)}), model calls: {calls}, concurrency: {args.concurrency}, "
-          f"server delay: {args.delay:g} s, renders: {args.views} views at {args.size} px")
+    print(
+        f"tasks: {len(rows)} (errors: {len(errors)}), model calls: {calls}, concurrency: {args.concurrency}, "
+        f"server delay: {args.delay:g} s, renders: {args.views} views at {args.size} px"
+    )
     print(f"ideal (calls x delay / concurrency): {ideal:.1f} s")
-    print(f"first request -> last answer: {span:.1f} s   ratio to ideal: {span / ideal:.3f}   "
-          f"({'meets' if span / ideal <= 1.3 else 'misses'} the 1.3 target)")
+    print(
+        f"first request -> last answer: {span:.1f} s   ratio to ideal: {span / ideal:.3f}   "
+        f"({'meets' if span / ideal <= 1.3 else 'misses'} the 1.3 target)"
+    )
     if requests:
         first = min(r.time for r in requests) - t0
-        print(f"start-up before the first request: {first:.1f} s; after the last answer: "
-              f"{wall - first - span:.1f} s")
-    print(f"whole `vlmpose bench` command (incl. start-up, scene loading, reports): {wall:.1f} s   "
-          f"ratio to ideal: {wall / ideal:.3f}   ({'meets' if wall / ideal <= 1.3 else 'misses'} the 1.3 target)")
+        print(f"start-up before the first request: {first:.1f} s; after the last answer: {wall - first - span:.1f} s")
+    print(
+        f"whole `vlmpose bench` command (incl. start-up, scene loading, reports): {wall:.1f} s   "
+        f"ratio to ideal: {wall / ideal:.3f}   ({'meets' if wall / ideal <= 1.3 else 'misses'} the 1.3 target)"
+    )
     if errors:
         print(f"first error: {errors[0]['error']}")
     return 0

@@ -45,8 +45,9 @@ def main(argv: list[str] | None = None) -> int:
 
     work = Path(tempfile.mkdtemp(prefix="vlmpose-bench-engine-"))
     base = work / "baseline"
-    subprocess.run(["git", "worktree", "add", "--detach", str(base), args.baseline], cwd=ROOT, check=True,
-                   capture_output=True)
+    subprocess.run(
+        ["git", "worktree", "add", "--detach", str(base), args.baseline], cwd=ROOT, check=True, capture_output=True
+    )
     try:
         trees = {"this checkout": ROOT, f"baseline {args.baseline}": base}
         helps: dict[str, list[float]] = {k: [] for k in trees}
@@ -56,14 +57,36 @@ def main(argv: list[str] | None = None) -> int:
             for name, tree in trees.items():
                 helps[name].append(timed([sys.executable, "-m", "vlmpose_core.cli", "--help"], tree))
                 out = work / f"out-{i}-{len(runs[name])}-{name.split()[0]}"
-                runs[name].append(timed([sys.executable, "-m", "vlmpose_core.cli", "run", "--scene", scene,
-                                         "--instruction", INSTRUCTION, "--model", "heuristic", "--views", "4",
-                                         "--size", "256", "--out", str(out)], tree))
+                runs[name].append(
+                    timed(
+                        [
+                            sys.executable,
+                            "-m",
+                            "vlmpose_core.cli",
+                            "run",
+                            "--scene",
+                            scene,
+                            "--instruction",
+                            INSTRUCTION,
+                            "--model",
+                            "heuristic",
+                            "--views",
+                            "4",
+                            "--size",
+                            "256",
+                            "--out",
+                            str(out),
+                        ],
+                        tree,
+                    )
+                )
         mine, theirs = (statistics.median(runs[k]) for k in trees)
         help_mine = statistics.median(helps["this checkout"])
         for name in trees:
-            print(f"{name:>22}: vlmpose --help {statistics.median(helps[name]):.2f} s, "
-                  f"heuristic run {statistics.median(runs[name]):.2f} s (median of {args.repeats})")
+            print(
+                f"{name:>22}: vlmpose --help {statistics.median(helps[name]):.2f} s, "
+                f"heuristic run {statistics.median(runs[name]):.2f} s (median of {args.repeats})"
+            )
         print(f"vlmpose --help / target {HELP_TARGET_S:.0f} s = {help_mine / HELP_TARGET_S:.2f}")
         print(f"heuristic run, this checkout / baseline = {mine / theirs:.2f}")
     finally:

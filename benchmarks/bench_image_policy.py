@@ -63,22 +63,33 @@ def main() -> int:
         grain = np.random.default_rng(0).normal(0, args.grain, pictures[0].shape)
         pictures = [np.clip(p + grain, 0, 255).astype(np.uint8) for p in pictures]
     state = WorldState(scene=None, frame=WorldFrame.y_up(), instruction="put the mug right of the plate", poses={})
-    request = AgentRequest(kind="evaluator", system="You judge 3D scenes.", user="Is the scene faithful?",
-                           images=tuple(ImageInput(p, i + 1) for i, p in enumerate(pictures)), memory=(),
-                           limits=AnswerLimits(n_images=args.views), state=state)
+    request = AgentRequest(
+        kind="evaluator",
+        system="You judge 3D scenes.",
+        user="Is the scene faithful?",
+        images=tuple(ImageInput(p, i + 1) for i, p in enumerate(pictures)),
+        memory=(),
+        limits=AnswerLimits(n_images=args.views),
+        state=state,
+    )
     os.environ.setdefault("BENCH_FAKE_KEY", "bench-key")
-    print(f"{args.views} views of kitchen.glb at {args.size} px per evaluator call"
-          f"{f', grain {args.grain:g}' if args.grain else ''}, median of {args.calls} calls")
-    print(f"{'model':38s} {'original MB':>11s} {'auto MB':>8s} {'bytes x':>8s} {'orig tok':>9s} {'auto tok':>9s}"
-          f" {'auto s':>7s}  sent as (auto)")
+    print(
+        f"{args.views} views of kitchen.glb at {args.size} px per evaluator call"
+        f"{f', grain {args.grain:g}' if args.grain else ''}, median of {args.calls} calls"
+    )
+    print(
+        f"{'model':38s} {'original MB':>11s} {'auto MB':>8s} {'bytes x':>8s} {'orig tok':>9s} {'auto tok':>9s}"
+        f" {'auto s':>7s}  sent as (auto)"
+    )
     risen = []
     for model, server_class in PROVIDERS:
         row = {}
         for policy in ("original", "auto"):
             kwargs = {"served": model.split("/", 1)[1]} if server_class is VLLMServer else {}
             with server_class(default=Reply(ANSWER, usage=(9000, 40)), **kwargs) as server:
-                agent = LiteLLMAgent(model, api_base=server.url, api_key_env="BENCH_FAKE_KEY", max_retries=0,
-                                     image_policy=policy)
+                agent = LiteLLMAgent(
+                    model, api_base=server.url, api_key_env="BENCH_FAKE_KEY", max_retries=0, image_policy=policy
+                )
                 seconds = []
                 try:
                     for _ in range(args.calls):
@@ -96,8 +107,13 @@ def main() -> int:
                 calls = [r for r in server.requests if r.method == "POST" and server.side_answer(r) is None]
                 sizes = {_size(d) for _, d in server.images_sent(calls[-1])}
                 media = {m.split("/")[-1] for m, _ in server.images_sent(calls[-1])}
-                row[policy] = (statistics.median(len(r.body) for r in calls), reply.attempts[-1].image_tokens,
-                               statistics.median(seconds), sizes, media)
+                row[policy] = (
+                    statistics.median(len(r.body) for r in calls),
+                    reply.attempts[-1].image_tokens,
+                    statistics.median(seconds),
+                    sizes,
+                    media,
+                )
         if row["auto"] is None:
             raise SystemExit(f"{model} auto: {refusal}")
         ab, at, asec, sizes, media = row["auto"]

@@ -45,9 +45,11 @@ NO = json.dumps({"Faithfulness": "No", "Image number": 1, "Reasoning": "scripted
 FLOOR_STEPS = {
     "interpreter": "",
     "litellm import": "import vlmpose_core.offline, litellm",
-    "floor": ("import vlmpose_core.cli.main, vlmpose_core.lab.compare, vlmpose_core.agents.vlm, litellm\n"
-              "from vlmpose_core.lab.sources import iter_sessions\n"
-              "next(iter_sessions([sys.argv[1]]))"),
+    "floor": (
+        "import vlmpose_core.cli.main, vlmpose_core.lab.compare, vlmpose_core.agents.vlm, litellm\n"
+        "from vlmpose_core.lab.sources import iter_sessions\n"
+        "next(iter_sessions([sys.argv[1]]))"
+    ),
 }
 """What each start-up figure runs in a fresh interpreter; each prints the monotonic clock when done."""
 
@@ -71,8 +73,13 @@ def recorded_sessions(folder: Path, steps: int, per_session: int = 10) -> list[P
 
     scene = load_scene(ROOT / "sample_scenes" / "kitchen.glb")
     first = folder / "session-00"
-    engine, _ = scripted_engine(scene, {"evaluator": [SCRIPTED_NO], "proposer": [action((0.2, 0, 0))]},
-                                session_dir=first, max_iterations=per_session - 1, final_check=True)
+    engine, _ = scripted_engine(
+        scene,
+        {"evaluator": [SCRIPTED_NO], "proposer": [action((0.2, 0, 0))]},
+        session_dir=first,
+        max_iterations=per_session - 1,
+        final_check=True,
+    )
     engine.run()
     engine.close()
     copies = [first]
@@ -89,9 +96,12 @@ def main() -> int:
     parser.add_argument("--concurrency", type=int, default=16)
     parser.add_argument("--delay", type=float, default=1.0, help="server latency per call, seconds")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--with-teardown", action="store_true",
-                        help="also run the command ending with the interpreter's own teardown (main() returned to "
-                             "sys.exit), interleaved, to show what the prompt exit saves")
+    parser.add_argument(
+        "--with-teardown",
+        action="store_true",
+        help="also run the command ending with the interpreter's own teardown (main() returned to "
+        "sys.exit), interleaved, to show what the prompt exit saves",
+    )
     args = parser.parse_args()
 
     spans, walls, counts, firsts = [], [], [], []
@@ -107,23 +117,40 @@ def main() -> int:
             for run in range(args.repeats):
                 for name, code in FLOOR_STEPS.items():  # interleaved with the runs: the same load
                     floors[name].append(seconds_to(code, str(sources[0])))
-                argv = ["prompts", "compare", *map(str, sources), "--role", "evaluator", "--prompts", str(prompts),
-                        "--model", "openai/scripted", "--api-base", server.url, "--concurrency",
-                        str(args.concurrency)]
+                argv = [
+                    "prompts",
+                    "compare",
+                    *map(str, sources),
+                    "--role",
+                    "evaluator",
+                    "--prompts",
+                    str(prompts),
+                    "--model",
+                    "openai/scripted",
+                    "--api-base",
+                    server.url,
+                    "--concurrency",
+                    str(args.concurrency),
+                ]
                 if args.with_teardown:
                     server.reset()
                     out = Path(tmp) / f"teardown-{run}"
                     t0 = time.monotonic()
-                    proc = subprocess.run([sys.executable, "-c", TEARDOWN_EXIT, *argv, "--out", str(out)],
-                                          capture_output=True, text=True)
+                    proc = subprocess.run(
+                        [sys.executable, "-c", TEARDOWN_EXIT, *argv, "--out", str(out)], capture_output=True, text=True
+                    )
                     teardown_walls.append(time.monotonic() - t0)
-                    teardown_tails.append(teardown_walls[-1] - (max(r.time for r in server.chat_requests) - t0)
-                                          - args.delay)
+                    teardown_tails.append(
+                        teardown_walls[-1] - (max(r.time for r in server.chat_requests) - t0) - args.delay
+                    )
                 server.reset()
                 out = Path(tmp) / f"out-{run}"
                 t0 = time.monotonic()
-                proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", *argv, "--out", str(out)],
-                                      capture_output=True, text=True)
+                proc = subprocess.run(
+                    [sys.executable, "-m", "vlmpose_core.cli.main", *argv, "--out", str(out)],
+                    capture_output=True,
+                    text=True,
+                )
                 walls.append(time.monotonic() - t0)
                 if proc.returncode != 0:
                     print(proc.stderr[-2000:], file=sys.stderr)
@@ -137,28 +164,41 @@ def main() -> int:
     span, wall, first = statistics.median(spans), statistics.median(walls), statistics.median(firsts)
     runs = lambda values: ", ".join(f"{v:.2f}" for v in values)  # noqa: E731
     verdict = lambda ratio: "meets" if ratio <= 1.3 else "misses"  # noqa: E731
-    print(f"recorded evaluator steps: {summary['steps']} in {len(sources)} sessions, calls per run: {counts}, "
-          f"concurrency: {args.concurrency}, server delay: {args.delay:g} s, runs: {args.repeats}, "
-          f"load average at the end: {os.getloadavg()[0]:.1f}")
+    print(
+        f"recorded evaluator steps: {summary['steps']} in {len(sources)} sessions, calls per run: {counts}, "
+        f"concurrency: {args.concurrency}, server delay: {args.delay:g} s, runs: {args.repeats}, "
+        f"load average at the end: {os.getloadavg()[0]:.1f}"
+    )
     print(f"ideal (steps x delay / concurrency): {ideal:.1f} s")
-    print(f"call phase (first request -> last answer), median: {span:.2f} s (runs: {runs(spans)})   "
-          f"ratio to ideal: {span / ideal:.3f}   ({verdict(span / ideal)} the 1.3 target)")
-    print(f"whole command, median: {wall:.2f} s (runs: {runs(walls)})   ratio to ideal: {wall / ideal:.3f}   "
-          f"({verdict(wall / ideal)} the 1.3 target)")
-    print(f"  start-up before the first request: {first:.2f} s; last answer -> process exit: "
-          f"{wall - first - span:.2f} s")
+    print(
+        f"call phase (first request -> last answer), median: {span:.2f} s (runs: {runs(spans)})   "
+        f"ratio to ideal: {span / ideal:.3f}   ({verdict(span / ideal)} the 1.3 target)"
+    )
+    print(
+        f"whole command, median: {wall:.2f} s (runs: {runs(walls)})   ratio to ideal: {wall / ideal:.3f}   "
+        f"({verdict(wall / ideal)} the 1.3 target)"
+    )
+    print(
+        f"  start-up before the first request: {first:.2f} s; last answer -> process exit: {wall - first - span:.2f} s"
+    )
     if teardown_walls:
-        print(f"  the same command ending with the interpreter's teardown, median: whole "
-              f"{statistics.median(teardown_walls):.2f} s (runs: {runs(teardown_walls)}), last answer -> process exit "
-              f"{statistics.median(teardown_tails):.2f} s (runs: {runs(teardown_tails)})")
+        print(
+            f"  the same command ending with the interpreter's teardown, median: whole "
+            f"{statistics.median(teardown_walls):.2f} s (runs: {runs(teardown_walls)}), last answer -> process exit "
+            f"{statistics.median(teardown_tails):.2f} s (runs: {runs(teardown_tails)})"
+        )
     floor = {name: statistics.median(values) for name, values in floors.items()}
-    print(f"start-up floor, median: {floor['floor']:.2f} s (runs: {runs(floors['floor'])}): the imports of the "
-          f"command line, the lab and litellm, and the first session opened, one after the other; of it the "
-          f"interpreter {floor['interpreter']:.2f} s and the litellm import alone {floor['litellm import']:.2f} s")
+    print(
+        f"start-up floor, median: {floor['floor']:.2f} s (runs: {runs(floors['floor'])}): the imports of the "
+        f"command line, the lab and litellm, and the first session opened, one after the other; of it the "
+        f"interpreter {floor['interpreter']:.2f} s and the litellm import alone {floor['litellm import']:.2f} s"
+    )
     best = floor["floor"] + math.ceil(args.steps / args.concurrency) * args.delay
-    print(f"best whole command on this machine (floor + {math.ceil(args.steps / args.concurrency)} rounds of "
-          f"{args.delay:g} s): {best:.2f} s, ratio {best / ideal:.3f}: 1.3x is "
-          f"{'reachable' if best / ideal <= 1.3 else 'out of reach while the litellm import costs what it does'}")
+    print(
+        f"best whole command on this machine (floor + {math.ceil(args.steps / args.concurrency)} rounds of "
+        f"{args.delay:g} s): {best:.2f} s, ratio {best / ideal:.3f}: 1.3x is "
+        f"{'reachable' if best / ideal <= 1.3 else 'out of reach while the litellm import costs what it does'}"
+    )
     return 0
 
 

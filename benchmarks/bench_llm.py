@@ -42,8 +42,9 @@ def synthetic_render(size: int, seed: int) -> np.ndarray:
     check = ((xx * 8).astype(int) + (yy * 8).astype(int) + seed) % 2
     shade = 0.55 + 0.1 * check[floor] - 0.2 * (yy[floor] - 0.55)
     img[floor] = np.stack([shade, shade * 0.95, shade * 0.9], -1)
-    for k, (cx, cy, r, col) in enumerate([(0.35, 0.6, 0.12, (0.8, 0.2, 0.2)), (0.65, 0.62, 0.09, (0.2, 0.5, 0.8)),
-                                           (0.5, 0.45, 0.07, (0.9, 0.8, 0.3))]):
+    for k, (cx, cy, r, col) in enumerate(
+        [(0.35, 0.6, 0.12, (0.8, 0.2, 0.2)), (0.65, 0.62, 0.09, (0.2, 0.5, 0.8)), (0.5, 0.45, 0.07, (0.9, 0.8, 0.3))]
+    ):
         cx += 0.03 * np.sin(seed + k)
         d = ((xx - cx) ** 2 + (yy - cy) ** 2) / r**2
         disc = d < 1
@@ -67,10 +68,20 @@ def main() -> None:
     ap.add_argument("--calls", type=int, default=20)
     ap.add_argument("--size", type=int, default=1024)
     ap.add_argument("--images", type=int, default=10)
-    ap.add_argument("--render", metavar="SCENE", nargs="?", const="kitchen", default=None,
-                    help="use real renders of a sample scene (default kitchen) instead of the synthetic image")
-    ap.add_argument("--grain", type=float, default=0.0,
-                    help="add deterministic per-pixel grain of this many grey levels (bigger PNGs, like textured renders)")
+    ap.add_argument(
+        "--render",
+        metavar="SCENE",
+        nargs="?",
+        const="kitchen",
+        default=None,
+        help="use real renders of a sample scene (default kitchen) instead of the synthetic image",
+    )
+    ap.add_argument(
+        "--grain",
+        type=float,
+        default=0.0,
+        help="add deterministic per-pixel grain of this many grey levels (bigger PNGs, like textured renders)",
+    )
     args = ap.parse_args()
 
     from vlmpose_core.engine.agent import AgentRequest, ImageInput, WorldState
@@ -88,9 +99,15 @@ def main() -> None:
         pictures = [np.clip(p + grain, 0, 255).astype(np.uint8) for p in pictures]
     images = tuple(ImageInput(p, i + 1) for i, p in enumerate(pictures))
     state = WorldState(scene=None, frame=WorldFrame.y_up(), instruction="put the mug right of the plate", poses={})
-    request = AgentRequest(kind="evaluator", system="You judge 3D scenes.", user="Instruction: put the mug right of "
-                           "the plate. Is the scene faithful?", images=images, memory=(),
-                           limits=AnswerLimits(n_images=args.images), state=state)
+    request = AgentRequest(
+        kind="evaluator",
+        system="You judge 3D scenes.",
+        user="Instruction: put the mug right of the plate. Is the scene faithful?",
+        images=images,
+        memory=(),
+        limits=AnswerLimits(n_images=args.images),
+        state=state,
+    )
     t0 = time.perf_counter()
     litellm_module()
     import_s = time.perf_counter() - t0
@@ -102,8 +119,11 @@ def main() -> None:
         encode_s = time.perf_counter() - t0
         agent._call(messages, None)  # warm: client created, connection open
         body = server.chat_requests[-1].body
-        headers = {k: v for k, v in server.chat_requests[-1].headers.items()
-                   if k in ("content-type", "authorization", "accept")}
+        headers = {
+            k: v
+            for k, v in server.chat_requests[-1].headers.items()
+            if k in ("content-type", "authorization", "accept")
+        }
         url = urlparse(server.url)
         conn = http.client.HTTPConnection(url.hostname, url.port, timeout=30)
 
@@ -122,21 +142,31 @@ def main() -> None:
         for _ in range(3):
             raw_post(), via_litellm()
         for _ in range(args.calls):  # interleaved so drift hits both alike
-            t = time.perf_counter(); raw_post(); raw.append(time.perf_counter() - t)  # noqa: E702
-            t = time.perf_counter(); via_litellm(); lite.append(time.perf_counter() - t)  # noqa: E702
+            t = time.perf_counter()
+            raw_post()
+            raw.append(time.perf_counter() - t)  # noqa: E702
+            t = time.perf_counter()
+            via_litellm()
+            lite.append(time.perf_counter() - t)  # noqa: E702
         for _ in range(max(3, args.calls // 4)):
-            t = time.perf_counter(); agent.answer(request); full.append(time.perf_counter() - t)  # noqa: E702
+            t = time.perf_counter()
+            agent.answer(request)
+            full.append(time.perf_counter() - t)  # noqa: E702
         conn.close()
 
     raw_ms, lite_ms = statistics.median(raw) * 1e3, statistics.median(lite) * 1e3
     diff = lite_ms - raw_ms
-    print(f"request body: {len(body) / 1e6:.1f} MB ({args.images} PNG images of {args.size}^2, {source}), "
-          f"image encoding {encode_s * 1e3:.0f} ms, litellm import {import_s:.1f} s")
+    print(
+        f"request body: {len(body) / 1e6:.1f} MB ({args.images} PNG images of {args.size}^2, {source}), "
+        f"image encoding {encode_s * 1e3:.0f} ms, litellm import {import_s:.1f} s"
+    )
     print(f"raw HTTP post     median of {args.calls}: {raw_ms:8.1f} ms")
     print(f"litellm (agent)   median of {args.calls}: {lite_ms:8.1f} ms")
     print(f"full answer()     median of {len(full)}: {statistics.median(full) * 1e3:8.1f} ms (incl. encoding)")
     verdict = "OK" if diff <= TARGET_MS else "OVER TARGET"
-    print(f"litellm overhead: {diff:.1f} ms (target <= {TARGET_MS:.0f} ms, {diff / TARGET_MS:.2f}x of target) {verdict}")
+    print(
+        f"litellm overhead: {diff:.1f} ms (target <= {TARGET_MS:.0f} ms, {diff / TARGET_MS:.2f}x of target) {verdict}"
+    )
 
 
 if __name__ == "__main__":

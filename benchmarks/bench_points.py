@@ -86,11 +86,15 @@ def main(argv: list[str] | None = None) -> int:
     renderer.close()
     covered = float(np.mean([(v.ids >= 0).mean() for v in views]))
     med = statistics.median(runs)
-    print(f"lift + segment 640x480 frame ({pixels} pixels with depth): median {statistics.median(lifts):.3f} s "
-          f"(first call, with the Open3D import: {first_lift_s:.3f} s) -> {len(scene.objects)} objects, {n_points} points")
+    print(
+        f"lift + segment 640x480 frame ({pixels} pixels with depth): median {statistics.median(lifts):.3f} s "
+        f"(first call, with the Open3D import: {first_lift_s:.3f} s) -> {len(scene.objects)} objects, {n_points} points"
+    )
     print(f"first render (upload + {args.views} views): {first_s:.3f} s")
-    print(f"render {args.views} views of {n_points} points at {args.size}x{args.size}: median of {len(runs)} = "
-          f"{med:.3f} s; target {TARGET_S:.1f} s; ratio {med / TARGET_S:.2f} (mean coverage {covered:.0%})")
+    print(
+        f"render {args.views} views of {n_points} points at {args.size}x{args.size}: median of {len(runs)} = "
+        f"{med:.3f} s; target {TARGET_S:.1f} s; ratio {med / TARGET_S:.2f} (mean coverage {covered:.0%})"
+    )
     return 0
 
 

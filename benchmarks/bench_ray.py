@@ -76,10 +76,29 @@ def run_bench(suite: Path, out: Path, server, executor: str, args, cluster=None)
     """One `vlmpose bench` command; wall seconds, rows, calls and the first-request -> last-answer span.
     With ``cluster`` (executor ``TWO_NODES``): on it, and the peak PSS of each node's processes (``nodes_mb``)."""
     server.reset()
-    cmd = [sys.executable, "-m", "vlmpose_core.cli.main", "bench", "--suite", str(suite), "--model", "openai/scripted",
-           "--api-base", server.url, "--concurrency", str(args.concurrency), "--oracle-target",
-           "--max-iterations", str(args.max_iterations),
-           "--size", str(args.size), "--views", str(args.views), "--out", str(out)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "vlmpose_core.cli.main",
+        "bench",
+        "--suite",
+        str(suite),
+        "--model",
+        "openai/scripted",
+        "--api-base",
+        server.url,
+        "--concurrency",
+        str(args.concurrency),
+        "--oracle-target",
+        "--max-iterations",
+        str(args.max_iterations),
+        "--size",
+        str(args.size),
+        "--views",
+        str(args.views),
+        "--out",
+        str(out),
+    ]
     env = None
     if cluster is None:
         cmd += ["--executor", executor]
@@ -98,9 +117,17 @@ def run_bench(suite: Path, out: Path, server, executor: str, args, cluster=None)
     times = [r.time for r in server.chat_requests]
     rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines() if x.strip()]
     delay = server.default.delay
-    return {"wall": wall, "rows": len(rows), "errors": sum(r["status"] == "error" for r in rows), "calls": len(times),
-            "span": max(times) - min(times) + delay, "startup": min(times) - t0, "busy": busy,
-            "nodes_mb": mem["nodes"], "driver_mb": mem["driver"]}
+    return {
+        "wall": wall,
+        "rows": len(rows),
+        "errors": sum(r["status"] == "error" for r in rows),
+        "calls": len(times),
+        "span": max(times) - min(times) + delay,
+        "startup": min(times) - t0,
+        "busy": busy,
+        "nodes_mb": mem["nodes"],
+        "driver_mb": mem["driver"],
+    }
 
 
 def _machine_busy() -> tuple[float, float]:
@@ -125,42 +152,61 @@ def executors(cluster) -> dict[str, list[dict]]:
 def run_all(results: dict, suite: Path, tmp: Path, server, args, cluster, tag: str) -> None:
     for k in range(args.repeats):
         for executor in results:
-            results[executor].append(run_bench(suite, tmp / f"{tag}-{executor.replace(' ', '-')}-{k}", server, executor,
-                                               args, cluster if executor == TWO_NODES else None))
+            results[executor].append(
+                run_bench(
+                    suite,
+                    tmp / f"{tag}-{executor.replace(' ', '-')}-{k}",
+                    server,
+                    executor,
+                    args,
+                    cluster if executor == TWO_NODES else None,
+                )
+            )
 
 
 def print_memory(runs: list[dict]) -> None:
     """Peak PSS of each node's processes and the driver's own peak RSS, medians of the runs on the cluster."""
     per_node = [statistics.median(r["nodes_mb"][k] for r in runs) for k in range(len(runs[0]["nodes_mb"]))]
-    print(f"{TWO_NODES}: peak memory (PSS of each node's processes) head {per_node[0]:.0f} MB, "
-          + ", ".join(f"node {k + 1} {mb:.0f} MB" for k, mb in enumerate(per_node[1:], 1))
-          + f"; driver's own peak RSS {statistics.median(r['driver_mb'] for r in runs):.0f} MB")
+    print(
+        f"{TWO_NODES}: peak memory (PSS of each node's processes) head {per_node[0]:.0f} MB, "
+        + ", ".join(f"node {k + 1} {mb:.0f} MB" for k, mb in enumerate(per_node[1:], 1))
+        + f"; driver's own peak RSS {statistics.median(r['driver_mb'] for r in runs):.0f} MB"
+    )
 
 
 def throughput(args, suite: Path, tmp: Path, cluster=None) -> None:
     from openai_server import OpenAIServer, Reply
 
-    print(f"== throughput: {args.tasks} tasks, loopback model {args.delay:g} s per call, concurrency {args.concurrency}, "
-          f"{args.views} views at {args.size} px, {args.repeats} repeat(s)")
+    print(
+        f"== throughput: {args.tasks} tasks, loopback model {args.delay:g} s per call, concurrency {args.concurrency}, "
+        f"{args.views} views at {args.size} px, {args.repeats} repeat(s)"
+    )
     results = executors(cluster)
     with OpenAIServer(default=Reply(UNIVERSAL_ANSWER, delay=args.delay, usage=(500, 40))) as server:
         run_all(results, suite, tmp, server, args, cluster, "thr")
-    print(f"{'executor':11} {'calls':>6} {'ideal s':>8} {'span s (first call -> last answer)':>36} {'ratio':>6} "
-          f"{'wall s (whole command)':>24} {'ratio':>6} {'start-up s':>10} {'machine cores busy':>18}")
+    print(
+        f"{'executor':11} {'calls':>6} {'ideal s':>8} {'span s (first call -> last answer)':>36} {'ratio':>6} "
+        f"{'wall s (whole command)':>24} {'ratio':>6} {'start-up s':>10} {'machine cores busy':>18}"
+    )
     for executor, runs in results.items():
         calls = statistics.median(r["calls"] for r in runs)
         ideal = calls * args.delay / args.concurrency
         span = statistics.median(r["span"] for r in runs)
         wall = statistics.median(r["wall"] for r in runs)
         errors = sum(r["errors"] for r in runs)
-        print(f"{executor:11} {calls:6.0f} {ideal:8.1f} {median_and_spread([r['span'] for r in runs]):>36} "
-              f"{span / ideal:6.3f} {median_and_spread([r['wall'] for r in runs]):>24} {wall / ideal:6.3f} "
-              f"{statistics.median(r['startup'] for r in runs):10.1f} "
-              f"{statistics.median(r['busy'] for r in runs):12.2f} of {os.cpu_count()}" + (f"  errors: {errors}" if errors else ""))
+        print(
+            f"{executor:11} {calls:6.0f} {ideal:8.1f} {median_and_spread([r['span'] for r in runs]):>36} "
+            f"{span / ideal:6.3f} {median_and_spread([r['wall'] for r in runs]):>24} {wall / ideal:6.3f} "
+            f"{statistics.median(r['startup'] for r in runs):10.1f} "
+            f"{statistics.median(r['busy'] for r in runs):12.2f} of {os.cpu_count()}"
+            + (f"  errors: {errors}" if errors else "")
+        )
         if executor != "local":
             verdict = "meets" if wall / ideal <= 1.3 else ("meets (span only)" if span / ideal <= 1.3 else "misses")
-            print(f"{executor}: whole command {wall / ideal:.3f}x ideal, calls {span / ideal:.3f}x ideal: {verdict} the "
-                  "1.3x target")
+            print(
+                f"{executor}: whole command {wall / ideal:.3f}x ideal, calls {span / ideal:.3f}x ideal: {verdict} the "
+                "1.3x target"
+            )
     if cluster:
         print_memory(results[TWO_NODES])
 
@@ -168,7 +214,9 @@ def throughput(args, suite: Path, tmp: Path, cluster=None) -> None:
 def overhead(args, suite: Path, tmp: Path, cluster=None) -> None:
     from openai_server import OpenAIServer, Reply
 
-    print(f"\n== scheduling overhead: the same {args.tasks} tasks, instant model (delay 0), concurrency {args.concurrency}")
+    print(
+        f"\n== scheduling overhead: the same {args.tasks} tasks, instant model (delay 0), concurrency {args.concurrency}"
+    )
     results = executors(cluster)
     with OpenAIServer(default=Reply(UNIVERSAL_ANSWER, delay=0.0, usage=(500, 40))) as server:
         run_all(results, suite, tmp, server, args, cluster, "ovh")
@@ -178,10 +226,14 @@ def overhead(args, suite: Path, tmp: Path, cluster=None) -> None:
         span_rate = [r["rows"] / r["span"] for r in runs]
         wall_rate = [r["rows"] / r["wall"] for r in runs]
         rates[executor] = statistics.median(span_rate)
-        print(f"{executor:11} {statistics.median(span_rate):36.1f} {statistics.median(wall_rate):24.1f} "
-              f"{median_and_spread([r['wall'] for r in runs]):>16}")
-    print(f"ray / local rows per second: {rates['ray'] / rates['local']:.2f}"
-          + (f"; {TWO_NODES} / ray: {rates[TWO_NODES] / rates['ray']:.2f}" if cluster else ""))
+        print(
+            f"{executor:11} {statistics.median(span_rate):36.1f} {statistics.median(wall_rate):24.1f} "
+            f"{median_and_spread([r['wall'] for r in runs]):>16}"
+        )
+    print(
+        f"ray / local rows per second: {rates['ray'] / rates['local']:.2f}"
+        + (f"; {TWO_NODES} / ray: {rates[TWO_NODES] / rates['ray']:.2f}" if cluster else "")
+    )
     if cluster:
         print_memory(results[TWO_NODES])
 
@@ -192,22 +244,27 @@ def make_open6dor_folders(n: int, root: Path, *, distinct: int = 40, size: tuple
     from vlmpose_core.scene.assets import Placement, tabletop_scene
 
     t0 = time.monotonic()
-    layouts = [("left", ("mug", "box")), ("right", ("bowl", "can")), ("front", ("bottle", "plate")),
-               ("behind", ("teacup", "box"))]
+    layouts = [
+        ("left", ("mug", "box")),
+        ("right", ("bowl", "can")),
+        ("front", ("bottle", "plate")),
+        ("behind", ("teacup", "box")),
+    ]
     made = []
     for i in range(n):
         tag, (target, ref) = layouts[i % len(layouts)]
         folder = root / "task_refine_pos" / tag / f"Place_the_{target}_{tag}_of_the_{ref}_{i:05d}"
         if i < distinct:  # rendered by the generator; the rest are links to these (rendering 2,000 takes minutes)
             scene = tabletop_scene([Placement(target, 0.15, 0.0 + 0.01 * (i % 5)), Placement(ref, -0.15, 0.05)])
-            made.append(make_task_folder(folder, scene, target=target, references=[ref], position_tag=tag,
-                                         size=size))
+            made.append(make_task_folder(folder, scene, target=target, references=[ref], position_tag=tag, size=size))
         else:
             shutil.copytree(made[i % distinct], folder, copy_function=os.link)
     files = [p for p in root.rglob("*") if p.is_file()]
-    print(f"generated in {time.monotonic() - t0:.0f} s: {sum(1 for _ in root.rglob('task_config_new5.json'))} folders, "
-          f"{sum(p.stat().st_size for p in files) / 1e6:.0f} MB of files as the loader reads them "
-          f"({sum(p.stat().st_size for p in made[0].iterdir()) / 1e6:.1f} MB a folder)")
+    print(
+        f"generated in {time.monotonic() - t0:.0f} s: {sum(1 for _ in root.rglob('task_config_new5.json'))} folders, "
+        f"{sum(p.stat().st_size for p in files) / 1e6:.0f} MB of files as the loader reads them "
+        f"({sum(p.stat().st_size for p in made[0].iterdir()) / 1e6:.1f} MB a folder)"
+    )
 
 
 def _tree(pid: int) -> set[int]:
@@ -287,26 +344,51 @@ def run_measured(cmd: list[str], env: dict | None = None, nodes=()) -> tuple[sub
 
 def open6dor_memory(n: int, tmp: Path, *, executors: list[str], size: tuple[int, int], concurrency: int) -> None:
     """Peak memory of `vlmpose bench --suite DIR` over n Open6DOR folders from the fixture generator."""
-    print(f"\n== Open6DOR at size: {n} task folders at {size[0]}x{size[1]} (40 rendered by make_task_folder, "
-          f"the rest hard links), heuristic, --concurrency {concurrency}, executors {', '.join(executors)}")
+    print(
+        f"\n== Open6DOR at size: {n} task folders at {size[0]}x{size[1]} (40 rendered by make_task_folder, "
+        f"the rest hard links), heuristic, --concurrency {concurrency}, executors {', '.join(executors)}"
+    )
     root = tmp / f"open6dor-{size[0]}x{size[1]}"
     make_open6dor_folders(n, root, size=size)
     for executor in executors:
         out = tmp / f"o6-out-{executor}-{size[0]}"
-        cmd = [sys.executable, "-m", "vlmpose_core.cli.main", "bench", "--suite", str(root), "--model", "heuristic",
-               "--size", "64", "--views", "2", "--oracle-target", "--max-iterations", "1",
-               "--concurrency", str(concurrency), "--executor", executor, "--out", str(out)]
+        cmd = [
+            sys.executable,
+            "-m",
+            "vlmpose_core.cli.main",
+            "bench",
+            "--suite",
+            str(root),
+            "--model",
+            "heuristic",
+            "--size",
+            "64",
+            "--views",
+            "2",
+            "--oracle-target",
+            "--max-iterations",
+            "1",
+            "--concurrency",
+            str(concurrency),
+            "--executor",
+            executor,
+            "--out",
+            str(out),
+        ]
         proc, wall, mem = run_measured(cmd)
         tree_mb = mem["tree"]
         if proc.returncode != 0:
             raise SystemExit(f"open6dor {executor} run failed:\n{proc.stderr[-2000:]}")
         rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines() if x.strip()]
         results = sum(1 for _ in out.rglob("output/result.json"))
-        print(f"{executor}: rows {len(rows)} (errors {sum(r['status'] == 'error' for r in rows)}), output/result.json "
-              f"written: {results}, wall {wall:.0f} s ({len(rows) / wall:.1f} rows/s); peak RSS of the bench process "
-              f"itself {mem['driver']:.0f} MB; peak PSS of its whole process tree {tree_mb:.0f} MB (target: under "
-              f"2048 MB: {'meets' if tree_mb < 2048 else 'misses'} it), at that peak "
-              + ", ".join(f"{k} {v:.0f}" for k, v in mem["at_peak"].items() if v) + " MB")
+        print(
+            f"{executor}: rows {len(rows)} (errors {sum(r['status'] == 'error' for r in rows)}), output/result.json "
+            f"written: {results}, wall {wall:.0f} s ({len(rows) / wall:.1f} rows/s); peak RSS of the bench process "
+            f"itself {mem['driver']:.0f} MB; peak PSS of its whole process tree {tree_mb:.0f} MB (target: under "
+            f"2048 MB: {'meets' if tree_mb < 2048 else 'misses'} it), at that peak "
+            + ", ".join(f"{k} {v:.0f}" for k, v in mem["at_peak"].items() if v)
+            + " MB"
+        )
 
 
 def main() -> int:
@@ -320,8 +402,13 @@ def main() -> int:
     parser.add_argument("--size", type=int, default=64)
     parser.add_argument("--views", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--nodes", type=int, default=1, choices=(1, 2),
-                        help="2: also on a two-node Ray cluster started on this machine (loopback)")
+    parser.add_argument(
+        "--nodes",
+        type=int,
+        default=1,
+        choices=(1, 2),
+        help="2: also on a two-node Ray cluster started on this machine (loopback)",
+    )
     parser.add_argument("--skip-throughput", action="store_true")
     parser.add_argument("--skip-overhead", action="store_true")
     parser.add_argument("--open6dor", type=int, default=0, metavar="N", help="also measure an N-folder Open6DOR run")
@@ -342,22 +429,33 @@ def main() -> int:
                 cluster = LoopbackCluster(tmp / "cluster", Path(sys.executable))
             if not args.skip_throughput:
                 suite = tmp / "suite"
-                write_suite(generate_suite(args.tasks, seed=0), suite, seed=0, tracks=("position", "rotation", "6dof"),
-                            up="+z")
+                write_suite(
+                    generate_suite(args.tasks, seed=0), suite, seed=0, tracks=("position", "rotation", "6dof"), up="+z"
+                )
                 throughput(args, suite, tmp, cluster)
             if not args.skip_overhead:
                 if args.skip_throughput:
                     suite = tmp / "suite"
-                    write_suite(generate_suite(args.tasks, seed=0), suite, seed=0,
-                                tracks=("position", "rotation", "6dof"), up="+z")
+                    write_suite(
+                        generate_suite(args.tasks, seed=0),
+                        suite,
+                        seed=0,
+                        tracks=("position", "rotation", "6dof"),
+                        up="+z",
+                    )
                 overhead(args, suite, tmp, cluster)
         finally:
             if cluster is not None:
                 cluster.stop()
         if args.open6dor:
             width, height = (int(x) for x in args.open6dor_size.lower().split("x"))
-            open6dor_memory(args.open6dor, tmp, executors=args.open6dor_executors.split(","), size=(width, height),
-                            concurrency=args.open6dor_concurrency)
+            open6dor_memory(
+                args.open6dor,
+                tmp,
+                executors=args.open6dor_executors.split(","),
+                size=(width, height),
+                concurrency=args.open6dor_concurrency,
+            )
     print(f"load average after: {' '.join(Path('/proc/loadavg').read_text().split()[:3])}")
     return 0
 

@@ -42,14 +42,18 @@ def _median(fn, repeats: int) -> float:
 
 
 def _line(label: str, seconds: float, target: float) -> None:
-    print(f"{label:<44s} {seconds:7.3f} s   target <= {target:.2f} s   ratio to target {seconds / target:5.2f}"
-          f"   {'OK' if seconds <= target else 'MISSED'}")
+    print(
+        f"{label:<44s} {seconds:7.3f} s   target <= {target:.2f} s   ratio to target {seconds / target:5.2f}"
+        f"   {'OK' if seconds <= target else 'MISSED'}"
+    )
 
 
 def _cold_load(path) -> float:
     """Seconds to import the loader and load ``path`` in a fresh interpreter (interpreter start excluded)."""
-    code = ("import time; t = time.perf_counter(); from vlmpose_core.scene.io import load_scene; "
-            f"load_scene({str(path)!r}); print(time.perf_counter() - t)")
+    code = (
+        "import time; t = time.perf_counter(); from vlmpose_core.scene.io import load_scene; "
+        f"load_scene({str(path)!r}); print(time.perf_counter() - t)"
+    )
     return float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
 
 
@@ -62,9 +66,11 @@ def bench_ours(scene, sizes, repeats: int) -> dict[int, float]:
     L = default_axis_length(scene, TARGET_OBJECT)
     out = {}
     for size in sizes:
+
         def once():
             cams = orbit_cameras(scene, None, n_views=N_VIEWS, size=size)
             renderer.render(cams, axes=axis_arrows(scene, TARGET_OBJECT, None, L))
+
         once()  # first use of this size allocates its framebuffers
         out[size] = _median(once, repeats)
     renderer.close()
@@ -84,7 +90,7 @@ def bench_points(scene, repeats: int) -> tuple[float, int]:
     eye = centre + scene.frame.front_vec * 0.3 + scene.frame.up_vec * 0.3  # the table fills the frame
     cam = Camera.look_at(eye, centre, scene.frame.up_vec, width=640, height=480, hfov_deg=60)
     with Renderer(scene) as r:
-        frame, = r.render([cam], number_views=False)
+        (frame,) = r.render([cam], number_views=False)
     rows, cols = np.nonzero(frame.ids >= 0)
     z = frame.depth[rows, cols].astype(float)
     pc = np.stack([(cols - cam.cx) / cam.fx * z, (rows - cam.cy) / cam.fy * z, z], axis=1)
@@ -94,8 +100,16 @@ def bench_points(scene, repeats: int) -> tuple[float, int]:
         sel = frame.ids[rows, cols] == i
         if sel.sum() < 10:
             continue
-        objects.append(SceneObject(obj.name, "points", np.eye(4), points=pw[sel].astype(np.float32),
-                                   point_colors=frame.rgb[rows[sel], cols[sel]], scenery=obj.scenery))
+        objects.append(
+            SceneObject(
+                obj.name,
+                "points",
+                np.eye(4),
+                points=pw[sel].astype(np.float32),
+                point_colors=frame.rgb[rows[sel], cols[sel]],
+                scenery=obj.scenery,
+            )
+        )
     clouds = Scene(objects, scene.frame)
     n_points = int(sum(len(o.points) for o in objects))
     renderer = Renderer(clouds)
@@ -104,6 +118,7 @@ def bench_points(scene, repeats: int) -> tuple[float, int]:
     def once():
         cams = orbit_cameras(clouds, None, n_views=N_VIEWS, size=512)
         renderer.render(cams, axes=axis_arrows(clouds, TARGET_OBJECT, None, L))
+
     once()
     seconds = _median(once, repeats)
     renderer.close()
@@ -116,8 +131,13 @@ def run_pyrender(scene_path: str, sizes, repeats: int) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         spec = Path(tmp) / "spec.json"
         spec.write_text(json.dumps({"scene": scene_path, "sizes": list(sizes), "repeats": repeats}))
-        proc = subprocess.run([sys.executable, __file__, "--pyrender-worker", str(spec)], capture_output=True,
-                              text=True, env=env, timeout=900)
+        proc = subprocess.run(
+            [sys.executable, __file__, "--pyrender-worker", str(spec)],
+            capture_output=True,
+            text=True,
+            env=env,
+            timeout=900,
+        )
     if proc.returncode != 0:
         tail = (proc.stderr or proc.stdout).strip().splitlines()
         return {"error": tail[-1] if tail else f"exit code {proc.returncode}"}
@@ -160,12 +180,18 @@ def pyrender_worker(spec_path: str) -> int:
         def once():
             cams = orbit_cameras(scene, None, n_views=N_VIEWS, size=size)
             arrows = axis_arrows(scene, TARGET_OBJECT, None, L)
-            tri = trimesh.Trimesh(arrows.vertices.reshape(-1, 3), np.arange(len(arrows.vertices)).reshape(-1, 3),
-                                  vertex_colors=arrows.colors, process=False)
+            tri = trimesh.Trimesh(
+                arrows.vertices.reshape(-1, 3),
+                np.arange(len(arrows.vertices)).reshape(-1, 3),
+                vertex_colors=arrows.colors,
+                process=False,
+            )
             arrow_node = pr_scene.add(pyrender.Mesh.from_trimesh(tri, smooth=False))
             for cam in cams:
-                node = pr_scene.add(pyrender.IntrinsicsCamera(cam.fx, cam.fy, cam.cx, cam.cy, znear=0.05, zfar=20.0),
-                                    pose=cam.cam_to_world @ flip)
+                node = pr_scene.add(
+                    pyrender.IntrinsicsCamera(cam.fx, cam.fy, cam.cx, cam.cy, znear=0.05, zfar=20.0),
+                    pose=cam.cam_to_world @ flip,
+                )
                 renderer.render(pr_scene, flags=pyrender.RenderFlags.SHADOWS_DIRECTIONAL)
                 renderer.render(pr_scene, flags=pyrender.RenderFlags.SEG, seg_node_map=seg_map)
                 pr_scene.remove_node(node)
@@ -195,12 +221,17 @@ def main(argv=None) -> int:
     load_scene(path)  # imports and caches warmed once
     print(f"kitchen.glb, {N_VIEWS} views with masks and axis overlay ({TARGET_OBJECT}), median of {args.repeats}")
     _line("scene load (kitchen.glb, in process)", _median(lambda: load_scene(path), args.repeats), TARGETS["load"])
-    _line("scene load (fresh process, imports incl.)", statistics.median(_cold_load(path) for _ in range(min(args.repeats, 3))),
-          TARGETS["load"])
+    _line(
+        "scene load (fresh process, imports incl.)",
+        statistics.median(_cold_load(path) for _ in range(min(args.repeats, 3))),
+        TARGETS["load"],
+    )
     scene = load_scene(path)
     ours = bench_ours(scene, args.sizes, args.repeats)
     for size, seconds in ours.items():
-        _line(f"ours (moderngl/EGL) {N_VIEWS} views {size}x{size}", seconds, TARGETS.get(size, 0.8 * (size / 1024) ** 2))
+        _line(
+            f"ours (moderngl/EGL) {N_VIEWS} views {size}x{size}", seconds, TARGETS.get(size, 0.8 * (size / 1024) ** 2)
+        )
     if not args.no_pyrender:
         result = run_pyrender(str(path), args.sizes, args.repeats)
         if "error" in result:
@@ -209,10 +240,12 @@ def main(argv=None) -> int:
             for size, seconds in ours.items():
                 theirs = result["times"][str(size)]
                 ratio = theirs / seconds
-                print(f"{'pyrender 0.1.45 (EGL) ' + str(N_VIEWS) + ' views ' + f'{size}x{size}':<44s} {theirs:7.3f} s   "
-                      f"speed-up ours vs pyrender {ratio:5.2f}x   target >= {TARGETS['pyrender_ratio']:.0f}x   "
-                      f"ratio to target {ratio / TARGETS['pyrender_ratio']:5.2f}   "
-                      f"{'OK' if ratio >= TARGETS['pyrender_ratio'] else 'MISSED'}")
+                print(
+                    f"{'pyrender 0.1.45 (EGL) ' + str(N_VIEWS) + ' views ' + f'{size}x{size}':<44s} {theirs:7.3f} s   "
+                    f"speed-up ours vs pyrender {ratio:5.2f}x   target >= {TARGETS['pyrender_ratio']:.0f}x   "
+                    f"ratio to target {ratio / TARGETS['pyrender_ratio']:5.2f}   "
+                    f"{'OK' if ratio >= TARGETS['pyrender_ratio'] else 'MISSED'}"
+                )
     if not args.no_points:
         seconds, n_points = bench_points(scene, args.repeats)
         _line(f"RGB-D clouds ({n_points} points) {N_VIEWS} views 512x512", seconds, TARGETS["points"])

@@ -38,8 +38,9 @@ def main(argv: list[str] | None = None) -> int:
 
     first = []
     for _ in range(args.repeats):
-        out = subprocess.run([sys.executable, "-c", _FIRST_LOAD, str(args.scene)], capture_output=True, text=True,
-                             check=True)
+        out = subprocess.run(
+            [sys.executable, "-c", _FIRST_LOAD, str(args.scene)], capture_output=True, text=True, check=True
+        )
         seconds, count = out.stdout.split()
         first.append(float(seconds))
 
@@ -55,8 +56,10 @@ def main(argv: list[str] | None = None) -> int:
     name = args.scene.name
     for label, runs in (("first load (incl. imports)", first), ("warm load", warm)):
         med = statistics.median(runs)
-        print(f"scene load {name} {label}: median of {len(runs)} = {med:.3f} s; "
-              f"target {TARGET_S:.1f} s; ratio {med / TARGET_S:.2f} ({count} objects)")
+        print(
+            f"scene load {name} {label}: median of {len(runs)} = {med:.3f} s; "
+            f"target {TARGET_S:.1f} s; ratio {med / TARGET_S:.2f} ({count} objects)"
+        )
     return 0
 
 

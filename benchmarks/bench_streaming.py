@@ -42,10 +42,18 @@ TARGET_S = 0.3
 SHOWN = "characters so far"
 """Words of the status line while an answer streams (``app/live_call.status_markdown``)."""
 INSTRUCTION = "Place the mug to the left of the plate and to the right of the plate"  # never faithful
-EVALUATION = json.dumps({"Faithfulness": "No", "Image number": 1,
-                         "Reasoning": "the mug is not yet where the instruction puts it; " * 6})
-ACTION = json.dumps({"Target object": "mug", "Reasoning": "move it a little to the right and turn it " * 6,
-                     "Translation": [0.2, 0.0, 0.0], "Dominant rotation axis": "z", "Angle": 10})
+EVALUATION = json.dumps(
+    {"Faithfulness": "No", "Image number": 1, "Reasoning": "the mug is not yet where the instruction puts it; " * 6}
+)
+ACTION = json.dumps(
+    {
+        "Target object": "mug",
+        "Reasoning": "move it a little to the right and turn it " * 6,
+        "Translation": [0.2, 0.0, 0.0],
+        "Dominant rotation axis": "z",
+        "Angle": 10,
+    }
+)
 
 
 def cpu_seconds(pid: int) -> float:
@@ -64,8 +72,14 @@ def new_session(folder: Path) -> Path:
     from vlmpose_core.engine.records import LoopConfig
     from vlmpose_core.scene.io import load_scene
 
-    Engine.create(load_scene(KITCHEN), INSTRUCTION, model="heuristic", session_dir=folder,
-                  config=LoopConfig(views=2, size=64, max_iterations=50), scene_args={"scene": KITCHEN}).close()
+    Engine.create(
+        load_scene(KITCHEN),
+        INSTRUCTION,
+        model="heuristic",
+        session_dir=folder,
+        config=LoopConfig(views=2, size=64, max_iterations=50),
+        scene_args={"scene": KITCHEN},
+    ).close()
     return folder
 
 
@@ -187,12 +201,22 @@ def main(argv: list[str] | None = None) -> int:
                 c.click("Use this model")
                 c.wait_for(lambda cl: any("`openai/bench`" in md for md in cl.markdown_texts()), 30, "the model")
                 ws, cpu, updates = websocket_rounds(viewer, server, args.rounds, args.seconds)
-                lines.append(median_line(f"websocket: first token sent -> shown in the status line ({args.seconds:g} s "
-                                         f"streams of {args.pieces} pieces)", ws, TARGET_S))
-                lines.append(f"viewer CPU while streaming: median {statistics.median(cpu) * 100:.0f} % of one core "
-                             f"(min {min(cpu) * 100:.0f} %, max {max(cpu) * 100:.0f} %)")
-                lines.append(f"status-line updates received while streaming: median {statistics.median(updates):.1f} "
-                             f"per second ({args.pieces / args.seconds:.1f} pieces per second sent)")
+                lines.append(
+                    median_line(
+                        f"websocket: first token sent -> shown in the status line ({args.seconds:g} s "
+                        f"streams of {args.pieces} pieces)",
+                        ws,
+                        TARGET_S,
+                    )
+                )
+                lines.append(
+                    f"viewer CPU while streaming: median {statistics.median(cpu) * 100:.0f} % of one core "
+                    f"(min {min(cpu) * 100:.0f} %, max {max(cpu) * 100:.0f} %)"
+                )
+                lines.append(
+                    f"status-line updates received while streaming: median {statistics.median(updates):.1f} "
+                    f"per second ({args.pieces / args.seconds:.1f} pieces per second sent)"
+                )
                 if not args.no_browser:
                     br = browser_rounds(viewer.url, server, args.browser_rounds, args.seconds)
                     lines.append(median_line("browser: first token sent -> shown on the page", br, TARGET_S))

@@ -47,11 +47,24 @@ STEP_TARGET_S, JUMP_TARGET_S, OPEN_TARGET_S, RSS_TARGET_MB = 0.5, 0.2, 3.0, 500.
 INSTRUCTION = "Place the mug to the left of the plate and to the right of the plate"  # never faithful
 KITCHEN = ROOT / "sample_scenes" / "kitchen.glb"
 CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--use-gl=angle", "--use-angle=swiftshader",
-                 "--enable-unsafe-swiftshader", "--disable-background-networking", "--disable-component-update",
-                 "--disable-sync", "--no-first-run"]
-PACKAGES = {"vlmpose_core": "vlmpose_core", "vlmpose_viewer": "app", "vlmpose_prompts": "static_prompts",
-            "vlmpose_samples": "sample_scenes"}
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--use-gl=angle",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+PACKAGES = {
+    "vlmpose_core": "vlmpose_core",
+    "vlmpose_viewer": "app",
+    "vlmpose_prompts": "static_prompts",
+    "vlmpose_samples": "sample_scenes",
+}
 """Import name -> folder in a checkout (pyproject's package-dir), for ``--baseline``."""
 
 CONTROLS = {"step": "Step", "run": "Run", "timeline": "Timeline step", "redo": "Redo from this step"}
@@ -96,9 +109,13 @@ class Viewer:
         self.port = free_port()
         self.started = time.perf_counter()
         # -P: the checkout's own vlmpose_core/ folder (cwd) must not come before the PYTHONPATH's packages
-        self.proc = subprocess.Popen([sys.executable, "-P", "-m", "vlmpose_viewer.main", "--port", str(self.port),
-                                      *args],
-                                     cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-P", "-m", "vlmpose_viewer.main", "--port", str(self.port), *args],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         try:
             self.url = printed_url(self.proc.stdout, 60)  # the printed URL carries the launch's token
         except TimeoutError:
@@ -124,9 +141,14 @@ def new_session(folder: Path, iterations: int, *, views: int, size: int) -> Path
     from vlmpose_core.engine.records import LoopConfig
     from vlmpose_core.scene.io import load_scene
 
-    Engine.create(load_scene(KITCHEN), INSTRUCTION, model="heuristic", session_dir=folder,
-                  config=LoopConfig(views=views, size=size, max_iterations=iterations),
-                  scene_args={"scene": KITCHEN}).close()
+    Engine.create(
+        load_scene(KITCHEN),
+        INSTRUCTION,
+        model="heuristic",
+        session_dir=folder,
+        config=LoopConfig(views=views, size=size, max_iterations=iterations),
+        scene_args={"scene": KITCHEN},
+    ).close()
     return folder
 
 
@@ -241,8 +263,10 @@ def median_line(what: str, times: list[float], target: float, unit: str = "s") -
     if not times:
         return f"{what}: not measured"
     med = statistics.median(times)
-    return (f"{what}: median {med:.3f} {unit} over {len(times)} (min {min(times):.3f}, max {max(times):.3f}); "
-            f"target {target:g} {unit}; ratio {med / target:.2f}")
+    return (
+        f"{what}: median {med:.3f} {unit} over {len(times)} (min {min(times):.3f}, max {max(times):.3f}); "
+        f"target {target:g} {unit}; ratio {med / target:.2f}"
+    )
 
 
 def medians(**times: list[float]) -> dict[str, float]:
@@ -268,8 +292,9 @@ def measure(args: argparse.Namespace) -> dict:
                 lines.append("browser: not measured (--clicks 0)")
             if browser:
                 b_steps, b_jumps, b_open = browser_times(viewer.url, args.clicks, args.clicks, args.jumps)
-                lines.append(median_line("browser: click Step -> new step's heading on the page", b_steps,
-                                         STEP_TARGET_S))
+                lines.append(
+                    median_line("browser: click Step -> new step's heading on the page", b_steps, STEP_TARGET_S)
+                )
                 lines.append(median_line("browser: J / K -> neighbouring step's heading", b_jumps, JUMP_TARGET_S))
                 lines.append(f"browser: page open -> step #{args.clicks - 1} shown: {b_open:.2f} s")
             done = 2 * args.clicks if browser else args.clicks
@@ -287,14 +312,24 @@ def measure(args: argparse.Namespace) -> dict:
             rss_end = rss_mb(viewer.proc.pid)
             ids = session_chain(session)
             live_jumps = time_jumps(c, ids, args.jumps)
-            lines.append(f"Run to {len(ids)} steps: {run_s:.1f} s ({run_s / max(len(ids) - done, 1) * 1000:.0f} ms "
-                         "per step)")
-            lines.append(median_line(f"websocket: timeline jump, live {len(ids)}-step session", live_jumps,
-                                     JUMP_TARGET_S))
-            grew = "" if rss_third is None else (f"; at step #{third}: {rss_third[0]:.0f} MiB (growth over the last "
-                                                 f"{len(ids) - third} steps {rss_end[0] - rss_third[0]:+.0f} MiB)")
-            lines.append(f"viewer RSS after {len(ids)} steps run live: {rss_end[0]:.0f} MiB (peak {rss_end[1]:.0f} "
-                         f"MiB); target {RSS_TARGET_MB:g} MiB; ratio {rss_end[0] / RSS_TARGET_MB:.2f}{grew}")
+            lines.append(
+                f"Run to {len(ids)} steps: {run_s:.1f} s ({run_s / max(len(ids) - done, 1) * 1000:.0f} ms per step)"
+            )
+            lines.append(
+                median_line(f"websocket: timeline jump, live {len(ids)}-step session", live_jumps, JUMP_TARGET_S)
+            )
+            grew = (
+                ""
+                if rss_third is None
+                else (
+                    f"; at step #{third}: {rss_third[0]:.0f} MiB (growth over the last "
+                    f"{len(ids) - third} steps {rss_end[0] - rss_third[0]:+.0f} MiB)"
+                )
+            )
+            lines.append(
+                f"viewer RSS after {len(ids)} steps run live: {rss_end[0]:.0f} MiB (peak {rss_end[1]:.0f} "
+                f"MiB); target {RSS_TARGET_MB:g} MiB; ratio {rss_end[0] / RSS_TARGET_MB:.2f}{grew}"
+            )
             out.update(medians(step_ws=clicks, jump_ws=live_jumps), rss=rss_end[0])
             if browser:
                 out.update(medians(step_browser=b_steps, jump_browser=b_jumps))
@@ -316,13 +351,22 @@ def measure(args: argparse.Namespace) -> dict:
                     rss_open = rss_mb(viewer.proc.pid)
             finally:
                 viewer.close()
-        lines.append(median_line(f"open a {args.long}-step session of 4 x 128 px ({len(shown)} steps on the branch "
-                                 "shown; process start -> its last step shown)", opens, OPEN_TARGET_S))
-        lines.append(median_line(f"websocket: timeline jump, reopened {len(shown)}-step session", long_jumps,
-                                 JUMP_TARGET_S))
+        lines.append(
+            median_line(
+                f"open a {args.long}-step session of 4 x 128 px ({len(shown)} steps on the branch "
+                "shown; process start -> its last step shown)",
+                opens,
+                OPEN_TARGET_S,
+            )
+        )
+        lines.append(
+            median_line(f"websocket: timeline jump, reopened {len(shown)}-step session", long_jumps, JUMP_TARGET_S)
+        )
         if opens:  # the RSS is read on the first opening
-            lines.append(f"viewer RSS, reopened {len(shown)}-step session + {args.jumps} jumps: {rss_open[0]:.0f} MiB "
-                         f"(peak {rss_open[1]:.0f} MiB)")
+            lines.append(
+                f"viewer RSS, reopened {len(shown)}-step session + {args.jumps} jumps: {rss_open[0]:.0f} MiB "
+                f"(peak {rss_open[1]:.0f} MiB)"
+            )
             out.update(rss_long=rss_open[0])
         else:
             lines.append(f"viewer RSS, reopened {len(shown)}-step session: not measured")
@@ -342,7 +386,9 @@ def package_links(tree: Path, links: Path) -> Path:
 
 
 def with_path(links: Path) -> dict:
-    return dict(os.environ, PYTHONPATH=os.pathsep.join([str(links), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
+    return dict(
+        os.environ, PYTHONPATH=os.pathsep.join([str(links), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    )
 
 
 def use_this_checkout(work: Path) -> None:
@@ -356,8 +402,12 @@ def use_this_checkout(work: Path) -> None:
 def baseline_env(rev: str, work: Path) -> tuple[Path, dict]:
     """A temporary worktree of ``rev`` and the environment that imports its packages instead of ours."""
     tree = work / "tree"
-    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(tree), rev], check=True,
-                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    subprocess.run(
+        ["git", "-C", str(ROOT), "worktree", "add", "--detach", str(tree), rev],
+        check=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     return tree, with_path(package_links(tree, work / "links"))
 
 
@@ -368,8 +418,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--jumps", type=int, default=20, help="timed timeline jumps per measurement (20)")
     parser.add_argument("--opens", type=int, default=3, help="timed reopenings of the long session (3)")
     parser.add_argument("--long", type=int, default=1500, help="steps of the long session, 4 x 128 px (1500)")
-    parser.add_argument("--long-session", help="the long session's folder: used when it exists, else built there "
-                        "and kept (default: built in a temporary folder)")
+    parser.add_argument(
+        "--long-session",
+        help="the long session's folder: used when it exists, else built there "
+        "and kept (default: built in a temporary folder)",
+    )
     parser.add_argument("--views", type=int, default=10)
     parser.add_argument("--size", type=int, default=1024)
     parser.add_argument("--no-browser", action="store_true", help="skip the Chromium measurements")
@@ -377,8 +430,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # a baseline child's output
     args = parser.parse_args(argv)
     if os.environ.get("PYTHONDONTWRITEBYTECODE"):
-        print("note: PYTHONDONTWRITEBYTECODE is set, so every process compiles its imports again; "
-              "measure with `env -u PYTHONDONTWRITEBYTECODE`", file=sys.stderr)
+        print(
+            "note: PYTHONDONTWRITEBYTECODE is set, so every process compiles its imports again; "
+            "measure with `env -u PYTHONDONTWRITEBYTECODE`",
+            file=sys.stderr,
+        )
     if args.no_browser is False and not os.path.exists(CHROMIUM):
         print(f"note: {CHROMIUM} not found; the browser figures are skipped", file=sys.stderr)
         args.no_browser = True
@@ -399,7 +455,7 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 child = [sys.executable, __file__, *(argv if argv is not None else sys.argv[1:])]
                 i = child.index("--baseline")
-                del child[i:i + 2]
+                del child[i : i + 2]
                 child += ["--json", "--long-session", args.long_session]
                 done = subprocess.run(child, env=env, cwd=ROOT, capture_output=True, text=True)
                 if done.returncode:
@@ -409,15 +465,19 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"baseline {args.baseline}: {text}", file=sys.stderr, flush=True)
             finally:
                 subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], check=False)
-        rev = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
-                             text=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True).stdout.strip()
+        rev = subprocess.run(
+            ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True
+        ).stdout.strip()
         results[f"this checkout ({rev}{' + changes' if dirty else ''})"] = measure(args)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    print(f"viewer responsiveness, heuristic agent, kitchen.glb, {args.views} views of {args.size} px, "
-          f"{os.cpu_count()} cores (PYTHONDONTWRITEBYTECODE {'set' if os.environ.get('PYTHONDONTWRITEBYTECODE') else 'unset'})")
+    print(
+        f"viewer responsiveness, heuristic agent, kitchen.glb, {args.views} views of {args.size} px, "
+        f"{os.cpu_count()} cores (PYTHONDONTWRITEBYTECODE {'set' if os.environ.get('PYTHONDONTWRITEBYTECODE') else 'unset'})"
+    )
     for name, res in results.items():
         print(f"-- {name}")
         for text in res["lines"]:

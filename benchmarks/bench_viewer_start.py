@@ -32,8 +32,17 @@ def free_port() -> int:
 def one_run(scene: Path, timeout: float = 30.0) -> float:
     port = free_port()
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, "-m", "vlmpose_viewer.main", "--scene", str(scene), "--port", str(port),
-               "--session", str(Path(tmp) / "session")]
+        cmd = [
+            sys.executable,
+            "-m",
+            "vlmpose_viewer.main",
+            "--scene",
+            str(scene),
+            "--port",
+            str(port),
+            "--session",
+            str(Path(tmp) / "session"),
+        ]
         t0 = time.perf_counter()
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         try:
@@ -70,8 +79,10 @@ def main() -> int:
         times.append(t)
         print(f"run {i + 1}: {t:.2f} s")
     med = statistics.median(times)
-    print(f"viewer start (process start -> HTTP 200), {args.scene.name}: median {med:.2f} s over {args.runs} runs; "
-          f"target {TARGET_S:.1f} s; ratio {med / TARGET_S:.2f}")
+    print(
+        f"viewer start (process start -> HTTP 200), {args.scene.name}: median {med:.2f} s over {args.runs} runs; "
+        f"target {TARGET_S:.1f} s; ratio {med / TARGET_S:.2f}"
+    )
     return 0
 
 

@@ -29,8 +29,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-SAMPLE_CASES = (("kitchen", "teacup", ["teapot"]), ("kitchen", "spoon", ["bowl"]), ("kitchen", "mug", ["plate"]),
-                ("tabletop_position", "ball", ["box"]), ("tabletop_rotation", "teacup", []))
+SAMPLE_CASES = (
+    ("kitchen", "teacup", ["teapot"]),
+    ("kitchen", "spoon", ["bowl"]),
+    ("kitchen", "mug", ["plate"]),
+    ("tabletop_position", "ball", ["box"]),
+    ("tabletop_rotation", "teacup", []),
+)
 MIN_FRACTION = 0.08
 BESIDE = 0.2  # overlay.BESIDE_SHARE
 
@@ -52,8 +57,14 @@ def episode(scene, instruction, target, related, preset, views, size):
 
     evaluations = [{**NO, "Image number": n} for n in range(1, views + 1)]
     agent = ScriptedAgent({"evaluator": evaluations, "proposer": [action((0, 0, 0))]})
-    engine = Engine.create(scene, instruction, agents={r: agent for r in ROLES}, target=target, related=related,
-                           config=LoopConfig(views=views, size=size, max_iterations=views, preset=preset))
+    engine = Engine.create(
+        scene,
+        instruction,
+        agents={r: agent for r in ROLES},
+        target=target,
+        related=related,
+        config=LoopConfig(views=views, size=size, max_iterations=views, preset=preset),
+    )
     engine.run()
     return engine, agent
 
@@ -74,7 +85,9 @@ def arrow_figures(engine, request, renderer):
         for cam, dep in zip(st.cameras, depth):
             uv, z = cam.project(np.stack([arrows.starts[name], tip, letter]))
             lengths.append(float(np.linalg.norm(uv[1] - uv[0])) / cam.width)
-            inside = (z > 0).all() and (uv >= 0).all() and (uv[:, 0] < cam.width).all() and (uv[:, 1] < cam.height).all()
+            inside = (
+                (z > 0).all() and (uv >= 0).all() and (uv[:, 0] < cam.width).all() and (uv[:, 1] < cam.height).all()
+            )
             cut.append(not inside)
             u, v = uv[1]
             behind = False
@@ -96,12 +109,13 @@ def label_overlap(scene, size: int, preset: str, views: int) -> list[float]:
 
     renderer = Renderer(scene)
     shares = []
-    for view in renderer.render(orbit_cameras(scene, scene.movable_names, n_views=views, size=size),
-                                number_views=False):
+    for view in renderer.render(
+        orbit_cameras(scene, scene.movable_names, n_views=views, size=size), number_views=False
+    ):
         for p in label_placements(view, scene, scene.movable_names, beside=preset != "paper"):
             mask = view.ids == scene.index(p.name)
             x0, y0, x1, y1 = p.box
-            shares.append(float(mask[y0:y1 + 1, x0:x1 + 1].sum()) / max(int(mask.sum()), 1))
+            shares.append(float(mask[y0 : y1 + 1, x0 : x1 + 1].sum()) / max(int(mask.sum()), 1))
     renderer.close()
     return shares
 
@@ -117,8 +131,9 @@ def main() -> None:
     from vlmpose_core.render.renderer import Renderer
 
     all_cases = list(cases(args.tasks))
-    label_scenes = [(c[0], c[1]) for c in all_cases if c[0].split(":")[0] in ("kitchen", "tabletop_position",
-                                                                                "tabletop_rotation")]
+    label_scenes = [
+        (c[0], c[1]) for c in all_cases if c[0].split(":")[0] in ("kitchen", "tabletop_position", "tabletop_rotation")
+    ]
     label_scenes = list({stem.split(":")[0]: (stem, scene) for stem, scene in label_scenes}.values())
     for preset in ("paper", *[p for p in PRESETS if p != "paper"]):
         fractions, hidden, cut, arrows, requests_ok, requests = [], 0, 0, 0, 0, 0
@@ -149,18 +164,25 @@ def main() -> None:
             engine.close()
         overlaps = [s for stem, scene in label_scenes for s in label_overlap(scene, args.size, preset, args.views)]
         q = np.quantile(fractions, [0.0, 0.1, 0.5])
-        print(f"preset {preset}: {len(all_cases)} cases, {requests} proposer requests, {args.views} views, "
-              f"{args.size} px")
-        print(f"  arrow length / image side: min {q[0]:.3f}, p10 {q[1]:.3f}, median {q[2]:.3f}; "
-              f">= {MIN_FRACTION:.0%}: {np.mean(np.asarray(fractions) >= MIN_FRACTION):.0%} of {len(fractions)} arrows")
-        print(f"  proposer requests with every arrow >= {MIN_FRACTION:.0%}: {requests_ok}/{requests} "
-              f"(synthetic suite {suite_ok}/{suite_requests}; short in: "
-              f"{', '.join(sorted(set(short))) or 'none'})")
+        print(
+            f"preset {preset}: {len(all_cases)} cases, {requests} proposer requests, {args.views} views, {args.size} px"
+        )
+        print(
+            f"  arrow length / image side: min {q[0]:.3f}, p10 {q[1]:.3f}, median {q[2]:.3f}; "
+            f">= {MIN_FRACTION:.0%}: {np.mean(np.asarray(fractions) >= MIN_FRACTION):.0%} of {len(fractions)} arrows"
+        )
+        print(
+            f"  proposer requests with every arrow >= {MIN_FRACTION:.0%}: {requests_ok}/{requests} "
+            f"(synthetic suite {suite_ok}/{suite_requests}; short in: "
+            f"{', '.join(sorted(set(short))) or 'none'})"
+        )
         print(f"  evaluator views with a named side: {named}/{evaluator_images}")
         print(f"  arrows hidden: {hidden}/{arrows}; arrows cut: {cut}/{arrows}")
-        print(f"  selection labels over their object: mean {statistics.mean(overlaps):.0%} of the mask, "
-              f"max {max(overlaps):.0%}, over {BESIDE:.0%}: {np.mean(np.asarray(overlaps) > BESIDE):.0%} "
-              f"({len(overlaps)} labels, {len(label_scenes)} sample scenes x {args.views} views)")
+        print(
+            f"  selection labels over their object: mean {statistics.mean(overlaps):.0%} of the mask, "
+            f"max {max(overlaps):.0%}, over {BESIDE:.0%}: {np.mean(np.asarray(overlaps) > BESIDE):.0%} "
+            f"({len(overlaps)} labels, {len(label_scenes)} sample scenes x {args.views} views)"
+        )
 
 
 if __name__ == "__main__":

@@ -21,8 +21,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 SUITES = {  # suite -> (its test files, the variable tests/fault_table.py writes its table to)
     "faults": (["tests/test_faults.py"], "VLMPOSE_FAULT_TABLE"),
-    "hostile": (sorted(str(p.relative_to(ROOT)) for p in (ROOT / "tests").glob("test_hostile_*.py")),
-                "VLMPOSE_HOSTILE_TABLE"),
+    "hostile": (
+        sorted(str(p.relative_to(ROOT)) for p in (ROOT / "tests").glob("test_hostile_*.py")),
+        "VLMPOSE_HOSTILE_TABLE",
+    ),
 }
 
 
@@ -34,8 +36,13 @@ def main() -> int:
     files, variable = SUITES[args.suite]
     table = Path(args.out).resolve() if args.out else Path(tempfile.mkdtemp()) / f"{args.suite}_table.md"
     t0 = time.monotonic()
-    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:warnings", *files],
-                          cwd=ROOT, env={**os.environ, variable: str(table)}, capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:warnings", *files],
+        cwd=ROOT,
+        env={**os.environ, variable: str(table)},
+        capture_output=True,
+        text=True,
+    )
     seconds = time.monotonic() - t0
     if not table.is_file():
         print(proc.stdout[-3000:] + proc.stderr[-3000:], file=sys.stderr)

@@ -47,12 +47,22 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from vlmpose_core.open6dor.evaluate import (  # noqa: E402 (after the path is set)
-    CONFIG_NAME, RULES, detect_track, find_task_folders, quat_to_matrix, reference_rates, score_task_folder,
-    why_rules_differ)
+    CONFIG_NAME,
+    RULES,
+    detect_track,
+    find_task_folders,
+    quat_to_matrix,
+    reference_rates,
+    score_task_folder,
+    why_rules_differ,
+)
 
 TRACK_DIR = {"position": "task_refine_pos", "rotation": "task_refine_rot", "6dof": "task_refine_6dof"}
-REFERENCE_FUNCTION = {"position": "evaluate_spatial_pos", "rotation": "evaluate_spatial_rot",
-                      "6dof": "evaluate_spatial_6dof"}
+REFERENCE_FUNCTION = {
+    "position": "evaluate_spatial_pos",
+    "rotation": "evaluate_spatial_rot",
+    "6dof": "evaluate_spatial_6dof",
+}
 VERDICT_RATE = {"position": "all acc", "rotation": "all acc", "6dof": "6-dof all acc"}
 DEVIATIONS = (0.0, 20.0, 44.9, 44.9999, 45.0001, 45.2, 45.5, 45.8, 45.9999, 46.0001, 46.5, 90.0, 179.0)
 """Rotation deviations (degrees) the predictions aim at: around 45 and the truncation band 45..46."""
@@ -88,9 +98,12 @@ def reference_verdict(ref, track: str, config_path: Path, scratch: Path) -> dict
     entry = next(iter(json.loads(eval_file.read_text()).values()))
     deviation = entry.get("deviation")
     skipped = track != "position" and isinstance(deviation, str)
-    return {"success": None if skipped else printed[VERDICT_RATE[track]] > 0.5,
-            "deviation": deviation if isinstance(deviation, (int, float)) else None,
-            "position_success": bool(entry["pos_success"]) if "pos_success" in entry else None, "printed": printed}
+    return {
+        "success": None if skipped else printed[VERDICT_RATE[track]] > 0.5,
+        "deviation": deviation if isinstance(deviation, (int, float)) else None,
+        "position_success": bool(entry["pos_success"]) if "pos_success" in entry else None,
+        "printed": printed,
+    }
 
 
 def parse_rates(text: str) -> dict[str, float]:
@@ -141,11 +154,16 @@ def position_cases(config: dict) -> list[tuple[str, list[float]]]:
         (x0, y0), (x1, y1) = refs[:, :2].min(axis=0), refs[:, :2].max(axis=0)
         xm, ym, far_x, far_y = (x0 + x1) / 2, (y0 + y1) / 2, x1 + 0.2, y1 + 0.2
         in_y_range_x = ym if not x0 < ym < x1 else (y0 + ym) / 2  # an x inside the y range: the typo's case
-        cases = [("inside both ranges", at(x=xm, y=ym)), ("x inside, y outside", at(x=xm, y=far_y)),
-                 ("x outside, y inside", at(x=far_x, y=ym)), ("both outside", at(x=far_x, y=far_y)),
-                 ("x outside but in the y range, y outside", at(x=in_y_range_x, y=far_y)),
-                 ("x on the x range's edge", at(x=x1, y=far_y)), ("x just inside", at(x=x1 - 1e-4, y=far_y)),
-                 ("y just inside, x outside", at(x=far_x, y=y1 - 1e-4))]
+        cases = [
+            ("inside both ranges", at(x=xm, y=ym)),
+            ("x inside, y outside", at(x=xm, y=far_y)),
+            ("x outside, y inside", at(x=far_x, y=ym)),
+            ("both outside", at(x=far_x, y=far_y)),
+            ("x outside but in the y range, y outside", at(x=in_y_range_x, y=far_y)),
+            ("x on the x range's edge", at(x=x1, y=far_y)),
+            ("x just inside", at(x=x1 - 1e-4, y=far_y)),
+            ("y just inside, x outside", at(x=far_x, y=y1 - 1e-4)),
+        ]
         return cases
     return [("anywhere (unknown tag)", base.tolist()), ("origin", [0.0, 0.0, 0.0])]
 
@@ -176,9 +194,15 @@ def rotation_cases(config: dict, rng: np.random.Generator) -> list[tuple[str, ob
             cases.append((f"delta {dev:g} from the goal", goal @ rot(u, dev)))
     good = goal @ init.T
     noise = rng.normal(size=(3, 3))
-    cases += [("1.5 x a rotation", 1.5 * good), ("a rotation + 1% noise", good + 0.01 * noise),
-              ("a rotation + 10% noise", good + 0.1 * noise), ("a reflection", good @ np.diag([1.0, 1.0, -1.0])),
-              ("zeros", np.zeros((3, 3))), ("NaN", np.full((3, 3), np.nan)), ("2 x 2", np.eye(2))]
+    cases += [
+        ("1.5 x a rotation", 1.5 * good),
+        ("a rotation + 1% noise", good + 0.01 * noise),
+        ("a rotation + 10% noise", good + 0.1 * noise),
+        ("a reflection", good @ np.diag([1.0, 1.0, -1.0])),
+        ("zeros", np.zeros((3, 3))),
+        ("NaN", np.full((3, 3), np.nan)),
+        ("2 x 2", np.eye(2)),
+    ]
     return cases
 
 
@@ -194,8 +218,15 @@ def predictions(config: dict, track: str, n: int, seed: int) -> list[tuple[str, 
         # every position in turn
         label = pl if track == "position" else rl if track == "rotation" else f"{pl}; {rl}"
         matrix = np.asarray(r, dtype=float)
-        out.append((label, {"target_position": [float(v) for v in p],
-                            "transform_matrix": [[float(v) for v in row] for row in matrix]}))
+        out.append(
+            (
+                label,
+                {
+                    "target_position": [float(v) for v in p],
+                    "transform_matrix": [[float(v) for v in row] for row in matrix],
+                },
+            )
+        )
         i += 1
     return out
 
@@ -247,8 +278,18 @@ def run_task_set(ref, name: str, track: str, config: dict, n: int, seed: int, wo
     for i, (label, result) in enumerate(predictions(config, track, n, seed)):
         folder = write_prediction_folder(root, config, f"pred{i:03d}", result)
         ours = score_both(folder, track)
-        rows.append({"task": name, "track": track, "i": i, "label": label, "folder": folder, "config": config,
-                     "reference": reference_verdict(ref, track, folder / CONFIG_NAME, work), "ours": ours})
+        rows.append(
+            {
+                "task": name,
+                "track": track,
+                "i": i,
+                "label": label,
+                "folder": folder,
+                "config": config,
+                "reference": reference_verdict(ref, track, folder / CONFIG_NAME, work),
+                "ours": ours,
+            }
+        )
     return rows
 
 
@@ -261,19 +302,30 @@ def summarize(rows: list[dict], title: str, show_agreeing: bool) -> int:
     crashed = [r for r in rows if "crash" in r["reference"]]
     scored = [r for r in rows if "crash" not in r["reference"]]
     for rules in RULES:
-        diffs = [abs(r["reference"]["deviation"] - r["ours"][rules]["rotation_deviation_deg"]) for r in scored
-                 if r["reference"]["deviation"] is not None and r["ours"][rules]["rotation_deviation_deg"] is not None]
-        far = [r for r in scored if r["reference"]["deviation"] is not None
-               and r["ours"][rules]["rotation_deviation_deg"] is not None
-               and abs(r["reference"]["deviation"] - r["ours"][rules]["rotation_deviation_deg"]) > 1e-3]
+        diffs = [
+            abs(r["reference"]["deviation"] - r["ours"][rules]["rotation_deviation_deg"])
+            for r in scored
+            if r["reference"]["deviation"] is not None and r["ours"][rules]["rotation_deviation_deg"] is not None
+        ]
+        far = [
+            r
+            for r in scored
+            if r["reference"]["deviation"] is not None
+            and r["ours"][rules]["rotation_deviation_deg"] is not None
+            and abs(r["reference"]["deviation"] - r["ours"][rules]["rotation_deviation_deg"]) > 1e-3
+        ]
         agree = sum(r["reference"]["success"] == r["ours"][rules]["success"] for r in scored)
-        print(f"- {rules:9s} rules: deviations compared {len(diffs)}, max |diff| "
-              f"{max(diffs) if diffs else float('nan'):.2e} deg ({len(far)} over 1e-3); "
-              f"verdicts agree {agree}/{len(scored)}")
+        print(
+            f"- {rules:9s} rules: deviations compared {len(diffs)}, max |diff| "
+            f"{max(diffs) if diffs else float('nan'):.2e} deg ({len(far)} over 1e-3); "
+            f"verdicts agree {agree}/{len(scored)}"
+        )
         for r in far:
-            print(f"    deviation differs, {r['task']} #{r['i']} ({r['label']}): reference "
-                  f"{r['reference']['deviation']:.4f}, ours {r['ours'][rules]['rotation_deviation_deg']:.4f} "
-                  f"({explain_deviation(r)})")
+            print(
+                f"    deviation differs, {r['task']} #{r['i']} ({r['label']}): reference "
+                f"{r['reference']['deviation']:.4f}, ours {r['ours'][rules]['rotation_deviation_deg']:.4f} "
+                f"({explain_deviation(r)})"
+            )
     word = {True: "success", False: "failure", None: "skipped"}
     print("\n| task | # | prediction | reference code | ours, reference rules | ours, corrected rules | why |")
     print("|---|---|---|---|---|---|---|")
@@ -284,23 +336,36 @@ def summarize(rows: list[dict], title: str, show_agreeing: bool) -> int:
         why = why_rules_differ(r["config"], ours["corrected"], ours["reference"]) or ""
         if ref_ok != ours["reference"]["success"]:
             why = "UNEXPLAINED: our reference rules disagree with the reference code"
-        print(f"| {r['task']} | {r['i']} | {r['label']} | {word[ref_ok]} | {word[ours['reference']['success']]} | "
-              f"{word[ours['corrected']['success']]} | {why} |")
+        print(
+            f"| {r['task']} | {r['i']} | {r['label']} | {word[ref_ok]} | {word[ours['reference']['success']]} | "
+            f"{word[ours['corrected']['success']]} | {why} |"
+        )
     for r in crashed:
-        print(f"| {r['task']} | {r['i']} | {r['label']} | crashed: {r['reference']['crash'][:80]} | "
-              f"{word[r['ours']['reference']['success']]} | {word[r['ours']['corrected']['success']]} | "
-              "the reference raises (ours: a null verdict with a note, point 4) |")
+        print(
+            f"| {r['task']} | {r['i']} | {r['label']} | crashed: {r['reference']['crash'][:80]} | "
+            f"{word[r['ours']['reference']['success']]} | {word[r['ours']['corrected']['success']]} | "
+            "the reference raises (ours: a null verdict with a note, point 4) |"
+        )
     why_counts: dict[str, int] = {}
     for r in scored:
         w = why_rules_differ(r["config"], r["ours"]["corrected"], r["ours"]["reference"])
         if w:
             key = w.split(":")[0]
             why_counts[key] = why_counts.get(key, 0) + 1
-    print("\ncorrected vs. reference verdicts differ by departure: "
-          + (", ".join(f"point {k}: {v}" for k, v in sorted(why_counts.items())) or "none"))
-    wrong = [r for r in scored if r["reference"]["success"] != r["ours"]["reference"]["success"]
-             or (r["reference"]["deviation"] is not None and r["ours"]["reference"]["rotation_deviation_deg"] is not None
-                 and abs(r["reference"]["deviation"] - r["ours"]["reference"]["rotation_deviation_deg"]) > 1e-3)]
+    print(
+        "\ncorrected vs. reference verdicts differ by departure: "
+        + (", ".join(f"point {k}: {v}" for k, v in sorted(why_counts.items())) or "none")
+    )
+    wrong = [
+        r
+        for r in scored
+        if r["reference"]["success"] != r["ours"]["reference"]["success"]
+        or (
+            r["reference"]["deviation"] is not None
+            and r["ours"]["reference"]["rotation_deviation_deg"] is not None
+            and abs(r["reference"]["deviation"] - r["ours"]["reference"]["rotation_deviation_deg"]) > 1e-3
+        )
+    ]
     return len(wrong)
 
 
@@ -323,20 +388,32 @@ def rates_side_by_side(ref, rows: list[dict], work: Path) -> None:
         out = io.StringIO()
         with contextlib.redirect_stdout(out), warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # scipy on a NaN matrix
-            getattr(ref, REFERENCE_FUNCTION[track])([str(r["folder"] / CONFIG_NAME) for r in mine],
-                                                    str(work / "reference_eval_all.json"))
+            getattr(ref, REFERENCE_FUNCTION[track])(
+                [str(r["folder"] / CONFIG_NAME) for r in mine], str(work / "reference_eval_all.json")
+            )
         theirs = parse_rates(out.getvalue())
         ours = reference_rates([r["ours"]["reference"] for r in mine]).get(track, {})
-        names = {"level1 acc": "level1", "level2 acc": "level2", "level3 acc": "level3", "all acc": "all",
-                 "6-dof pos acc": "pos", "6-dof rot acc": "rot", "6-dof all acc": "all"}
+        names = {
+            "level1 acc": "level1",
+            "level2 acc": "level2",
+            "level3 acc": "level3",
+            "all acc": "all",
+            "6-dof pos acc": "pos",
+            "6-dof rot acc": "rot",
+            "6-dof all acc": "all",
+        }
         cells = [f"{k} {v:.5f} | {ours.get(names.get(k, k), 0.0):.5f}" for k, v in theirs.items()]
         print(f"- {track} ({len(mine)}): " + "; ".join(cells))
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--reference-code", type=Path, required=True,
-                        help="a SoFar checkout (or its open6dor/ folder) holding eval_open6dor.py and evaluator.py")
+    parser.add_argument(
+        "--reference-code",
+        type=Path,
+        required=True,
+        help="a SoFar checkout (or its open6dor/ folder) holding eval_open6dor.py and evaluator.py",
+    )
     parser.add_argument("--tasks", type=Path, required=True, help="folder with Open6DOR V2 task folders")
     parser.add_argument("--per-task", type=int, default=77, help="predictions per real task (default 77)")
     parser.add_argument("--per-derived", type=int, default=30, help="predictions per derived task (default 30)")
@@ -369,8 +446,10 @@ def main(argv=None) -> int:
     finally:
         if args.work is None:
             shutil.rmtree(work, ignore_errors=True)
-    print(f"\n{'OK' if not wrong else 'MISMATCH'}: our reference rules differ from the reference code on {wrong} of "
-          f"{len(real) + len(derived)} predictions")
+    print(
+        f"\n{'OK' if not wrong else 'MISMATCH'}: our reference rules differ from the reference code on {wrong} of "
+        f"{len(real) + len(derived)} predictions"
+    )
     return 1 if wrong else 0
 
 

@@ -39,11 +39,11 @@ SCENES: dict[str, list[Placement]] = {
     ],
     # rotation instructions: objects away from their canonical orientation
     "tabletop_rotation": [
-        Placement("mug", -0.3, 0.05, rest="side"),                # lying on its side, opening toward -x
-        Placement("bottle", 0.32, -0.1, rest="upside_down"),      # standing on its cap
-        Placement("teapot", 0.0, -0.17, yaw_deg=90.0),            # spout toward the back
-        Placement("teacup", 0.05, 0.2, yaw_deg=-90.0),            # handle toward the front
-        Placement("marker", 0.36, 0.22),                          # standing on its end, cap up
+        Placement("mug", -0.3, 0.05, rest="side"),  # lying on its side, opening toward -x
+        Placement("bottle", 0.32, -0.1, rest="upside_down"),  # standing on its cap
+        Placement("teapot", 0.0, -0.17, yaw_deg=90.0),  # spout toward the back
+        Placement("teacup", 0.05, 0.2, yaw_deg=-90.0),  # handle toward the front
+        Placement("marker", 0.36, 0.22),  # standing on its end, cap up
     ],
 }
 

@@ -24,8 +24,16 @@ from viser_client import printed_url  # noqa: E402
 KITCHEN = ROOT / "sample_scenes" / "kitchen.glb"
 INSTRUCTION = "Place the mug to the right of the plate, handle facing left"
 CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--use-gl=angle", "--use-angle=swiftshader",
-                 "--enable-unsafe-swiftshader", "--disable-background-networking", "--no-first-run"]
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--use-gl=angle",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--no-first-run",
+]
 
 CLOSE_WEBGL_WARNING = """() => {  // viser's notice that WebGL runs in software: headless Chromium's, not a user's
   let box = null;
@@ -41,15 +49,30 @@ def sessions(folder: Path) -> tuple[Path, Path]:
     from vlmpose_core.scene.io import load_scene
 
     config = LoopConfig(views=6, size=384, max_iterations=4)
-    a = Engine.create(load_scene(KITCHEN), INSTRUCTION, session_dir=folder / "A", scene_args={"scene": KITCHEN},
-                      config=config, target="mug", related=["plate"])
+    a = Engine.create(
+        load_scene(KITCHEN),
+        INSTRUCTION,
+        session_dir=folder / "A",
+        scene_args={"scene": KITCHEN},
+        config=config,
+        target="mug",
+        related=["plate"],
+    )
     a.step(answer={"Faithfulness": "No", "Image number": 1, "Reasoning": "the mug is left of the plate"})
     a.step()
     a.step()
     a.step(answer={"Faithfulness": "Yes", "Image number": 2, "Reasoning": "it looks done to me"})
     a.close()
-    b = Engine.create(load_scene(KITCHEN), INSTRUCTION, model="heuristic", session_dir=folder / "B",
-                      scene_args={"scene": KITCHEN}, config=config, target="mug", related=["plate"])
+    b = Engine.create(
+        load_scene(KITCHEN),
+        INSTRUCTION,
+        model="heuristic",
+        session_dir=folder / "B",
+        scene_args={"scene": KITCHEN},
+        config=config,
+        target="mug",
+        related=["plate"],
+    )
     b.run()
     b.close()
     return folder / "A", folder / "B"
@@ -59,9 +82,20 @@ def photograph(a: Path, b: Path, out: Path) -> None:
     from playwright.sync_api import sync_playwright
 
     port = free_port()
-    viewer = subprocess.Popen([str(Path(sys.executable).with_name("vlmpose-viewer")), "--session", str(a),
-                               "--compare", str(b), "--port", str(port)], stdout=subprocess.PIPE,
-                              stderr=subprocess.STDOUT, text=True)
+    viewer = subprocess.Popen(
+        [
+            str(Path(sys.executable).with_name("vlmpose-viewer")),
+            "--session",
+            str(a),
+            "--compare",
+            str(b),
+            "--port",
+            str(port),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         url = printed_url(viewer.stdout, timeout=120)
         with sync_playwright() as pw:

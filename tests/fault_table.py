@@ -29,11 +29,27 @@ class Table:
     env_var: str
 
 
-FAULTS = Table("fault_case", ("provider faults", "malformed answers", "kill -9 and resume", "damaged session files"),
-               "fault injection: cases survived", "fault_table.md", "VLMPOSE_FAULT_TABLE")
-HOSTILE = Table("hostile_case", ("routing and keys", "reads and writes outside the session", "bounded input",
-                                 "viewer access", "bounded waits", "command-line values"),
-                "hostile sessions and input: cases held", "hostile_table.md", "VLMPOSE_HOSTILE_TABLE")
+FAULTS = Table(
+    "fault_case",
+    ("provider faults", "malformed answers", "kill -9 and resume", "damaged session files"),
+    "fault injection: cases survived",
+    "fault_table.md",
+    "VLMPOSE_FAULT_TABLE",
+)
+HOSTILE = Table(
+    "hostile_case",
+    (
+        "routing and keys",
+        "reads and writes outside the session",
+        "bounded input",
+        "viewer access",
+        "bounded waits",
+        "command-line values",
+    ),
+    "hostile sessions and input: cases held",
+    "hostile_table.md",
+    "VLMPOSE_HOSTILE_TABLE",
+)
 TABLES = (FAULTS, HOSTILE)
 GROUPS = FAULTS.groups
 
@@ -61,8 +77,11 @@ def _outcome(report) -> str:
 
 def _rows(terminalreporter, table: Table) -> "OrderedDict[str, tuple[str, str, str]]":
     rows: OrderedDict[str, tuple[str, str, str]] = OrderedDict()
-    reports = [r for key in ("passed", "failed", "xfailed", "xpassed", "skipped", "error")
-               for r in terminalreporter.stats.get(key, [])]
+    reports = [
+        r
+        for key in ("passed", "failed", "xfailed", "xpassed", "skipped", "error")
+        for r in terminalreporter.stats.get(key, [])
+    ]
     for report in sorted(reports, key=lambda r: r.nodeid):
         props = dict(getattr(report, "user_properties", ()) or ())
         if table.property not in props:
@@ -75,13 +94,14 @@ def _rows(terminalreporter, table: Table) -> "OrderedDict[str, tuple[str, str, s
 
 def markdown(rows, groups: tuple[str, ...] = FAULTS.groups) -> str:
     """The table as Markdown: a per-group summary, then one line per case."""
-    lines = ["| group | cases | survived | expected failures | failed |",
-             "|---|---:|---:|---:|---:|"]
+    lines = ["| group | cases | survived | expected failures | failed |", "|---|---:|---:|---:|---:|"]
     for group in groups:
         outs = [o for g, _c, o in rows.values() if g == group]
         if outs:
-            lines.append(f"| {group} | {len(outs)} | {sum(o == 'survived' or o.startswith('passes') for o in outs)} "
-                         f"| {sum(o.startswith('expected failure') for o in outs)} | {outs.count('FAILED')} |")
+            lines.append(
+                f"| {group} | {len(outs)} | {sum(o == 'survived' or o.startswith('passes') for o in outs)} "
+                f"| {sum(o.startswith('expected failure') for o in outs)} | {outs.count('FAILED')} |"
+            )
     lines += ["", "| group | case | outcome |", "|---|---|---|"]
     lines += [f"| {g} | {c} | {o} |" for g in groups for g2, c, o in rows.values() if g2 == g]
     return "\n".join(lines) + "\n"

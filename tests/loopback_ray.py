@@ -59,17 +59,41 @@ def cmdline(pid: int) -> str:
 class Node:
     """One ``ray start --block`` process and everything it started."""
 
-    def __init__(self, python: Path, args: list[str], log: Path, cwd: Path, hide: Path | None = None,
-                 env: dict[str, str] | None = None) -> None:
+    def __init__(
+        self,
+        python: Path,
+        args: list[str],
+        log: Path,
+        cwd: Path,
+        hide: Path | None = None,
+        env: dict[str, str] | None = None,
+    ) -> None:
         """hide : a folder this node sees empty (its own mount namespace, a tmpfs over it): a machine
         that does not share it.
         env : settings of the node's Ray over :data:`NODE_ENV`'s."""
         env = {"PATH": "/usr/bin:/bin", "HOME": os.environ.get("HOME", "/root"), **NODE_ENV, **(env or {})}
         self.log = log
-        wrap = [] if hide is None else ["unshare", "--mount", "--propagation", "private", "sh", "-c",
-                                        'mount -t tmpfs tmpfs "$0" && exec "$@"', str(hide)]
-        self.proc = subprocess.Popen([*wrap, str(python), "-c", NODE_LAUNCHER, "start", "--block", *args],
-                                     stdout=log.open("w"), stderr=subprocess.STDOUT, cwd=cwd, env=env)
+        wrap = (
+            []
+            if hide is None
+            else [
+                "unshare",
+                "--mount",
+                "--propagation",
+                "private",
+                "sh",
+                "-c",
+                'mount -t tmpfs tmpfs "$0" && exec "$@"',
+                str(hide),
+            ]
+        )
+        self.proc = subprocess.Popen(
+            [*wrap, str(python), "-c", NODE_LAUNCHER, "start", "--block", *args],
+            stdout=log.open("w"),
+            stderr=subprocess.STDOUT,
+            cwd=cwd,
+            env=env,
+        )
 
     def wait_started(self, timeout: float = 90) -> None:
         deadline = time.monotonic() + timeout
@@ -111,17 +135,32 @@ class LoopbackCluster:
         self.temp_dir = Path(tempfile.mkdtemp(prefix="vr", dir="/tmp"))
         self.nodes: list[Node] = []
         try:
-            self.head = self._add(Path(sys.executable), ["--head", "--port", str(self.port), "--include-dashboard",
-                                                         "false"])
+            self.head = self._add(
+                Path(sys.executable), ["--head", "--port", str(self.port), "--include-dashboard", "false"]
+            )
             self.worker = self.add_worker()
         except BaseException:
             self.stop()
             raise
 
     def _add(self, python: Path, args: list[str], hide: Path | None = None) -> Node:
-        node = Node(python, [*args, "--node-ip-address", "127.0.0.1", "--num-cpus", "1", "--disable-usage-stats",
-                             "--temp-dir", str(self.temp_dir)], self.tmp / f"node{len(self.nodes)}.log", self.tmp, hide,
-                    self.env)
+        node = Node(
+            python,
+            [
+                *args,
+                "--node-ip-address",
+                "127.0.0.1",
+                "--num-cpus",
+                "1",
+                "--disable-usage-stats",
+                "--temp-dir",
+                str(self.temp_dir),
+            ],
+            self.tmp / f"node{len(self.nodes)}.log",
+            self.tmp,
+            hide,
+            self.env,
+        )
         self.nodes.append(node)
         node.wait_started()
         return node

@@ -46,9 +46,17 @@ except ModuleNotFoundError:  # pragma: no cover
 HOLD_LIMIT = 120.0
 """Seconds a held answer (:attr:`Reply.hold`) waits at most: a test that forgets to let it go still ends."""
 
-_REASONS = {200: "OK", 400: "Bad Request", 401: "Unauthorized", 404: "Not Found", 413: "Payload Too Large",
-            429: "Too Many Requests", 500: "Internal Server Error", 502: "Bad Gateway",
-            503: "Service Unavailable"}
+_REASONS = {
+    200: "OK",
+    400: "Bad Request",
+    401: "Unauthorized",
+    404: "Not Found",
+    413: "Payload Too Large",
+    429: "Too Many Requests",
+    500: "Internal Server Error",
+    502: "Bad Gateway",
+    503: "Service Unavailable",
+}
 
 
 @dataclass
@@ -203,8 +211,12 @@ class _Handler(BaseHTTPRequestHandler):
         owner = self.server.owner
         broken = "cut" if reply.reset and not reply.stream_break else reply.stream_break
         half = max(1, len(events) // 2)
-        head = ["HTTP/1.1 200 OK", f"Content-Type: {owner.stream_content_type}", "Transfer-Encoding: chunked",
-                "Cache-Control: no-cache"] + [f"{k}: {v}" for k, v in reply.headers.items()]
+        head = [
+            "HTTP/1.1 200 OK",
+            f"Content-Type: {owner.stream_content_type}",
+            "Transfer-Encoding: chunked",
+            "Cache-Control: no-cache",
+        ] + [f"{k}: {v}" for k, v in reply.headers.items()]
         self.close_connection = True
         outcome = "complete"
         try:
@@ -284,15 +296,17 @@ class _Handler(BaseHTTPRequestHandler):
             for i in range(len(payload)):
                 if closing.wait(reply.drip):
                     return
-                self.wfile.write(payload[i:i + 1])
+                self.wfile.write(payload[i : i + 1])
                 self.wfile.flush()
         except OSError:  # the client gave up and closed the connection
             pass
 
-    def _send(self, status: int, payload: bytes, headers: dict[str, str] | None = None, *,
-              reset: bool = False) -> None:
-        lines = [f"HTTP/1.1 {status} {_REASONS.get(status, 'Status')}",
-                 "Content-Type: application/json", f"Content-Length: {len(payload)}"]
+    def _send(self, status: int, payload: bytes, headers: dict[str, str] | None = None, *, reset: bool = False) -> None:
+        lines = [
+            f"HTTP/1.1 {status} {_REASONS.get(status, 'Status')}",
+            "Content-Type: application/json",
+            f"Content-Length: {len(payload)}",
+        ]
         lines += [f"{k}: {v}" for k, v in (headers or {}).items()]
         head = ("\r\n".join(lines) + "\r\n\r\n").encode("latin-1")
         data = head + (payload[: len(payload) // 2] if reset else payload)
@@ -312,10 +326,17 @@ def _completion(reply: Reply, request: RecordedRequest, owner: "OpenAIServer") -
         owner._counter += 1
         n = owner._counter
     out: dict[str, Any] = {
-        "id": f"chatcmpl-test-{n}", "object": "chat.completion", "created": int(time.time()),
+        "id": f"chatcmpl-test-{n}",
+        "object": "chat.completion",
+        "created": int(time.time()),
         "model": (request.json or {}).get("model", "test"),
-        "choices": [{"index": 0, "finish_reason": {"safety": "content_filter"}.get(reply.finish, reply.finish),
-                     "message": {"role": "assistant", "content": reply.content}}],
+        "choices": [
+            {
+                "index": 0,
+                "finish_reason": {"safety": "content_filter"}.get(reply.finish, reply.finish),
+                "message": {"role": "assistant", "content": reply.content},
+            }
+        ],
     }
     if reply.reasoning and owner.REASONING_FIELD:
         out["choices"][0]["message"][owner.REASONING_FIELD] = reply.reasoning
@@ -385,8 +406,9 @@ class OpenAIServer:
         self._closing.clear()
         self._httpd = _HTTPServer(("127.0.0.1", 0), _Handler)
         self._httpd.owner = self
-        self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.05},
-                                        name="openai-test-server", daemon=True)
+        self._thread = threading.Thread(
+            target=self._httpd.serve_forever, kwargs={"poll_interval": 0.05}, name="openai-test-server", daemon=True
+        )
         self._thread.start()
         return self
 
@@ -421,8 +443,15 @@ class OpenAIServer:
         elif reply.status == 200:
             payload = json.dumps(_completion(reply, request, self)).encode()
         else:
-            payload = json.dumps({"error": {"message": reply.content or f"scripted HTTP {reply.status}",
-                                            "type": "server_error", "code": reply.status}}).encode()
+            payload = json.dumps(
+                {
+                    "error": {
+                        "message": reply.content or f"scripted HTTP {reply.status}",
+                        "type": "server_error",
+                        "code": reply.status,
+                    }
+                }
+            ).encode()
         return reply.status, payload, dict(reply.headers)
 
     # -- streaming (the OpenAI chat-completion chunk format; provider servers override these) --
@@ -436,8 +465,12 @@ class OpenAIServer:
         with self._lock:
             self._counter += 1
             n = self._counter
-        base = {"id": f"chatcmpl-test-{n}", "object": "chat.completion.chunk", "created": int(time.time()),
-                "model": body.get("model", "test")}
+        base = {
+            "id": f"chatcmpl-test-{n}",
+            "object": "chat.completion.chunk",
+            "created": int(time.time()),
+            "model": body.get("model", "test"),
+        }
 
         def chunk(delta: dict, finish: str | None = None) -> bytes:
             return sse({**base, "choices": [{"index": 0, "delta": delta, "finish_reason": finish}]})
@@ -449,14 +482,28 @@ class OpenAIServer:
         events.append(chunk({}, {"safety": "content_filter"}.get(reply.finish, reply.finish)))
         if reply.usage is not None and (body.get("stream_options") or {}).get("include_usage"):
             p, c = reply.usage
-            events.append(sse({**base, "choices": [], "usage": {"prompt_tokens": p, "completion_tokens": c,
-                                                                 "total_tokens": p + c}}))
+            events.append(
+                sse(
+                    {
+                        **base,
+                        "choices": [],
+                        "usage": {"prompt_tokens": p, "completion_tokens": c, "total_tokens": p + c},
+                    }
+                )
+            )
         return events + [b"data: [DONE]\n\n"]
 
     def stream_error(self, request: RecordedRequest) -> bytes:
         """The provider's error event in the middle of a stream."""
-        return sse({"error": {"message": "The server had an error while processing your request.",
-                              "type": "server_error", "code": None}})
+        return sse(
+            {
+                "error": {
+                    "message": "The server had an error while processing your request.",
+                    "type": "server_error",
+                    "code": None,
+                }
+            }
+        )
 
     def keepalive(self) -> bytes:
         """What the provider sends on a quiet stream (b"": nothing)."""
@@ -480,8 +527,9 @@ class OpenAIServer:
 
     def rejection(self, request: RecordedRequest, problems: list[str]) -> tuple[int, bytes]:
         """(status, body) refusing a request with ``problems``."""
-        return 400, json.dumps({"error": {"message": "; ".join(problems), "type": "invalid_request_error",
-                                          "code": None}}).encode()
+        return 400, json.dumps(
+            {"error": {"message": "; ".join(problems), "type": "invalid_request_error", "code": None}}
+        ).encode()
 
     # -- scripting ---------------------------------------------------------------
     def script(self, *replies: Reply | str) -> "OpenAIServer":
@@ -513,8 +561,14 @@ class OpenAIServer:
             parsed = json.loads(body) if body else None
         except ValueError:
             parsed = None
-        rec = RecordedRequest(handler.command, handler.path, {k.lower(): v for k, v in handler.headers.items()},
-                              body, parsed, time.monotonic())
+        rec = RecordedRequest(
+            handler.command,
+            handler.path,
+            {k.lower(): v for k, v in handler.headers.items()},
+            body,
+            parsed,
+            time.monotonic(),
+        )
         with self._lock:
             self.requests.append(rec)
         return rec

@@ -19,11 +19,25 @@ SCENES = ("kitchen.glb", "tabletop_position.glb")
 CONFIG = dict(views=3, size=128, max_iterations=1)
 ANSWERS = {
     "view_choice": [{"Image number": 1, "Reasoning": "all objects visible"}],
-    "target_selection": [{"Target label": 1, "Target object": "first", "Related labels": [],
-                          "Related objects": [], "Reasoning": "scripted"}],
+    "target_selection": [
+        {
+            "Target label": 1,
+            "Target object": "first",
+            "Related labels": [],
+            "Related objects": [],
+            "Reasoning": "scripted",
+        }
+    ],
     "evaluator": [{"Faithfulness": "No", "Image number": 2, "Reasoning": "not there yet"}],
-    "proposer": [{"Target object": "", "Reasoning": "scripted move", "Translation": [0.5, 0, 0],
-                  "Dominant rotation axis": "z", "Angle": 0}],
+    "proposer": [
+        {
+            "Target object": "",
+            "Reasoning": "scripted move",
+            "Translation": [0.5, 0, 0],
+            "Dominant rotation axis": "z",
+            "Angle": 0,
+        }
+    ],
 }
 
 
@@ -36,8 +50,12 @@ def capture(scene_path: str | Path, **config) -> dict[str, dict]:
     from vlmpose_core.scene.io import load_scene
 
     agent = ScriptedAgent(ANSWERS)
-    engine = Engine.create(load_scene(scene_path), "put the first object to the left of the second",
-                           agents={r: agent for r in ROLES}, config=LoopConfig(**{**CONFIG, **config}))
+    engine = Engine.create(
+        load_scene(scene_path),
+        "put the first object to the left of the second",
+        agents={r: agent for r in ROLES},
+        config=LoopConfig(**{**CONFIG, **config}),
+    )
     engine.run()
     out = {}
     for role in ROLES:

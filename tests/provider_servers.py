@@ -162,8 +162,13 @@ class VLLMServer(OpenAIChatServer):
 
     REASONING_FIELD = "reasoning_content"  # --reasoning-parser: in the message and in each delta
 
-    def __init__(self, *replies: Reply, served: str = "Qwen/Qwen2.5-VL-7B-Instruct", max_images: int = 16,
-                 default: Reply | None = None) -> None:
+    def __init__(
+        self,
+        *replies: Reply,
+        served: str = "Qwen/Qwen2.5-VL-7B-Instruct",
+        max_images: int = 16,
+        default: Reply | None = None,
+    ) -> None:
         super().__init__(*replies, default=default)
         self.served, self.max_images = served, max_images
 
@@ -172,8 +177,13 @@ class VLLMServer(OpenAIChatServer):
         body = request.json or {}
         if body.get("model") not in (None, self.served):
             return [f"The model `{body.get('model')}` does not exist."]
-        n = sum(1 for m in body.get("messages") or [] if isinstance(m.get("content"), list)
-                for p in m["content"] if p.get("type") == "image_url")
+        n = sum(
+            1
+            for m in body.get("messages") or []
+            if isinstance(m.get("content"), list)
+            for p in m["content"]
+            if p.get("type") == "image_url"
+        )
         if n > self.max_images:
             out.append(f"At most {self.max_images} image(s) may be provided in one request.")
         if "guided_json" in body and not isinstance(body["guided_json"], (dict, str)):
@@ -190,8 +200,12 @@ class VLLMServer(OpenAIChatServer):
         return super().answer(reply, request)
 
     def answer_get(self, request: RecordedRequest) -> tuple[int, bytes]:
-        return 200, json.dumps({"object": "list", "data": [{"id": self.served, "object": "model",
-                                                            "owned_by": "vllm", "max_model_len": 32768}]}).encode()
+        return 200, json.dumps(
+            {
+                "object": "list",
+                "data": [{"id": self.served, "object": "model", "owned_by": "vllm", "max_model_len": 32768}],
+            }
+        ).encode()
 
 
 def _vllm_error(status: int, message: str) -> bytes:
@@ -220,9 +234,16 @@ class AnthropicServer(OpenAIServer):
     MAX_IMAGE_BYTES = 5 * MB
     MAX_IMAGES = 100
     MAX_REQUEST_BYTES = 32 * MB
-    ERROR_TYPES = {400: "invalid_request_error", 401: "authentication_error", 403: "permission_error",
-                   404: "not_found_error", 413: "request_too_large", 429: "rate_limit_error", 500: "api_error",
-                   529: "overloaded_error"}
+    ERROR_TYPES = {
+        400: "invalid_request_error",
+        401: "authentication_error",
+        403: "permission_error",
+        404: "not_found_error",
+        413: "request_too_large",
+        429: "rate_limit_error",
+        500: "api_error",
+        529: "overloaded_error",
+    }
     STOP_REASONS = {"stop": "end_turn", "length": "max_tokens", "safety": "refusal"}
 
     @property
@@ -230,8 +251,13 @@ class AnthropicServer(OpenAIServer):
         return f"http://127.0.0.1:{self.port}"
 
     def images_sent(self, request: RecordedRequest) -> list[tuple[str | None, str]]:
-        return [(b["source"].get("media_type"), b["source"].get("data", "")) for m in (request.json or {})["messages"]
-                if isinstance(m.get("content"), list) for b in m["content"] if b.get("type") == "image"]
+        return [
+            (b["source"].get("media_type"), b["source"].get("data", ""))
+            for m in (request.json or {})["messages"]
+            if isinstance(m.get("content"), list)
+            for b in m["content"]
+            if b.get("type") == "image"
+        ]
 
     def problems(self, request: RecordedRequest) -> list[str]:
         if request.path.split("?")[0].rstrip("/") != "/v1/messages":
@@ -249,8 +275,10 @@ class AnthropicServer(OpenAIServer):
         if not isinstance(body.get("max_tokens"), int) or body["max_tokens"] < 1:
             out.append("max_tokens: field required (a positive integer)")
         system = body.get("system")
-        if system is not None and not (isinstance(system, str) or all(
-                isinstance(b, dict) and b.get("type") == "text" and isinstance(b.get("text"), str) for b in system)):
+        if system is not None and not (
+            isinstance(system, str)
+            or all(isinstance(b, dict) and b.get("type") == "text" and isinstance(b.get("text"), str) for b in system)
+        ):
             out.append("system must be a string or a list of text blocks")
         messages = body.get("messages")
         if not isinstance(messages, list) or not messages:
@@ -258,8 +286,10 @@ class AnthropicServer(OpenAIServer):
         images = []
         for i, msg in enumerate(messages):
             if msg.get("role") not in ("user", "assistant"):
-                out.append(f"messages.{i}.role: {msg.get('role')!r} is not user or assistant "
-                           "(the system prompt goes in the top-level system field)")
+                out.append(
+                    f"messages.{i}.role: {msg.get('role')!r} is not user or assistant "
+                    "(the system prompt goes in the top-level system field)"
+                )
             content = msg.get("content")
             if isinstance(content, str):
                 continue
@@ -278,8 +308,10 @@ class AnthropicServer(OpenAIServer):
                     continue
                 data = source.get("data", "")
                 if len(data) > self.MAX_IMAGE_BYTES:
-                    out.append(f"{where}.source.data: image exceeds 5 MB maximum: {len(data)} bytes > "
-                               f"{self.MAX_IMAGE_BYTES} bytes")
+                    out.append(
+                        f"{where}.source.data: image exceeds 5 MB maximum: {len(data)} bytes > "
+                        f"{self.MAX_IMAGE_BYTES} bytes"
+                    )
                 found, size = image_problems(data, source.get("media_type"), self.MEDIA_TYPES, where)
                 out += found
                 images.append(size)
@@ -300,53 +332,102 @@ class AnthropicServer(OpenAIServer):
         return status, self._error(status, "; ".join(problems))
 
     def _error(self, status: int, message: str) -> bytes:
-        return json.dumps({"type": "error", "error": {"type": self.ERROR_TYPES.get(status, "api_error"),
-                                                      "message": message},
-                           "request_id": f"req_test{len(self.requests)}"}).encode()
+        return json.dumps(
+            {
+                "type": "error",
+                "error": {"type": self.ERROR_TYPES.get(status, "api_error"), "message": message},
+                "request_id": f"req_test{len(self.requests)}",
+            }
+        ).encode()
 
     def answer(self, reply: Reply, request: RecordedRequest) -> tuple[int, bytes, dict[str, str]]:
         if reply.body is not None:
             return reply.status, reply.body, dict(reply.headers)
         if reply.status != 200:
             default = {529: "Overloaded", 429: "Number of request tokens has exceeded your per-minute rate limit"}
-            return reply.status, self._error(reply.status, reply.content or default.get(reply.status, "error")), \
-                dict(reply.headers)
+            return (
+                reply.status,
+                self._error(reply.status, reply.content or default.get(reply.status, "error")),
+                dict(reply.headers),
+            )
         p, c = reply.usage or (0, 0)
-        out = {"id": f"msg_test{len(self.requests)}", "type": "message", "role": "assistant",
-               "model": (request.json or {}).get("model"),
-               "content": ([{"type": "thinking", "thinking": reply.reasoning, "signature": "sig-test"}]
-                           if reply.reasoning else []) +
-                          ([{"type": "text", "text": reply.content}] if reply.content else []),
-               "stop_reason": self.STOP_REASONS[reply.finish], "stop_sequence": None,
-               "usage": {"input_tokens": p, "output_tokens": c, "cache_creation_input_tokens": 0,
-                         "cache_read_input_tokens": 0}}
+        out = {
+            "id": f"msg_test{len(self.requests)}",
+            "type": "message",
+            "role": "assistant",
+            "model": (request.json or {}).get("model"),
+            "content": (
+                [{"type": "thinking", "thinking": reply.reasoning, "signature": "sig-test"}] if reply.reasoning else []
+            )
+            + ([{"type": "text", "text": reply.content}] if reply.content else []),
+            "stop_reason": self.STOP_REASONS[reply.finish],
+            "stop_sequence": None,
+            "usage": {
+                "input_tokens": p,
+                "output_tokens": c,
+                "cache_creation_input_tokens": 0,
+                "cache_read_input_tokens": 0,
+            },
+        }
         return 200, json.dumps(out).encode(), dict(reply.headers)
 
     def stream_events(self, reply: Reply, request: RecordedRequest) -> list[bytes]:
         """Messages streaming (https://docs.claude.com/en/docs/build-with-claude/streaming): message_start
         (input tokens), a thinking block, a text block, message_delta (stop reason, output tokens), message_stop."""
         p, c = reply.usage or (0, 0)
-        events = [sse({"type": "message_start", "message": {
-            "id": f"msg_test{len(self.requests)}", "type": "message", "role": "assistant",
-            "model": (request.json or {}).get("model"), "content": [], "stop_reason": None, "stop_sequence": None,
-            "usage": {"input_tokens": p, "output_tokens": 1, "cache_creation_input_tokens": 0,
-                      "cache_read_input_tokens": 0}}}, "message_start")]
+        events = [
+            sse(
+                {
+                    "type": "message_start",
+                    "message": {
+                        "id": f"msg_test{len(self.requests)}",
+                        "type": "message",
+                        "role": "assistant",
+                        "model": (request.json or {}).get("model"),
+                        "content": [],
+                        "stop_reason": None,
+                        "stop_sequence": None,
+                        "usage": {
+                            "input_tokens": p,
+                            "output_tokens": 1,
+                            "cache_creation_input_tokens": 0,
+                            "cache_read_input_tokens": 0,
+                        },
+                    },
+                },
+                "message_start",
+            )
+        ]
         blocks = []
         if reply.reasoning:
-            blocks.append(("thinking", [{"type": "thinking_delta", "thinking": t} for t in split(reply.reasoning, reply.pieces)]
-                           + [{"type": "signature_delta", "signature": "sig-test"}]))
+            blocks.append(
+                (
+                    "thinking",
+                    [{"type": "thinking_delta", "thinking": t} for t in split(reply.reasoning, reply.pieces)]
+                    + [{"type": "signature_delta", "signature": "sig-test"}],
+                )
+            )
         if reply.content:
             blocks.append(("text", [{"type": "text_delta", "text": t} for t in split(reply.content, reply.pieces)]))
         for index, (kind, deltas) in enumerate(blocks):
             start = {"type": "thinking", "thinking": ""} if kind == "thinking" else {"type": "text", "text": ""}
-            events.append(sse({"type": "content_block_start", "index": index, "content_block": start},
-                              "content_block_start"))
-            events += [sse({"type": "content_block_delta", "index": index, "delta": d}, "content_block_delta")
-                       for d in deltas]
+            events.append(
+                sse({"type": "content_block_start", "index": index, "content_block": start}, "content_block_start")
+            )
+            events += [
+                sse({"type": "content_block_delta", "index": index, "delta": d}, "content_block_delta") for d in deltas
+            ]
             events.append(sse({"type": "content_block_stop", "index": index}, "content_block_stop"))
-        events.append(sse({"type": "message_delta", "delta": {"stop_reason": self.STOP_REASONS[reply.finish],
-                                                              "stop_sequence": None},
-                           "usage": {"output_tokens": c}}, "message_delta"))
+        events.append(
+            sse(
+                {
+                    "type": "message_delta",
+                    "delta": {"stop_reason": self.STOP_REASONS[reply.finish], "stop_sequence": None},
+                    "usage": {"output_tokens": c},
+                },
+                "message_delta",
+            )
+        )
         return events + [sse({"type": "message_stop"}, "message_stop")]
 
     def stream_error(self, request: RecordedRequest) -> bytes:
@@ -358,8 +439,12 @@ class AnthropicServer(OpenAIServer):
     def answer_get(self, request: RecordedRequest) -> tuple[int, bytes]:
         if not request.headers.get("x-api-key"):
             return 401, self._error(401, "x-api-key header is required")
-        return 200, json.dumps({"data": [{"type": "model", "id": "claude-sonnet-4-5",
-                                          "display_name": "Claude Sonnet 4.5"}], "has_more": False}).encode()
+        return 200, json.dumps(
+            {
+                "data": [{"type": "model", "id": "claude-sonnet-4-5", "display_name": "Claude Sonnet 4.5"}],
+                "has_more": False,
+            }
+        ).encode()
 
 
 class GeminiServer(OpenAIServer):
@@ -380,8 +465,15 @@ class GeminiServer(OpenAIServer):
 
     MEDIA_TYPES = ("image/png", "image/jpeg", "image/webp", "image/heic", "image/heif")
     MAX_REQUEST_BYTES = 20 * MB
-    STATUSES = {400: "INVALID_ARGUMENT", 403: "PERMISSION_DENIED", 404: "NOT_FOUND", 429: "RESOURCE_EXHAUSTED",
-                500: "INTERNAL", 503: "UNAVAILABLE", 504: "DEADLINE_EXCEEDED"}
+    STATUSES = {
+        400: "INVALID_ARGUMENT",
+        403: "PERMISSION_DENIED",
+        404: "NOT_FOUND",
+        429: "RESOURCE_EXHAUSTED",
+        500: "INTERNAL",
+        503: "UNAVAILABLE",
+        504: "DEADLINE_EXCEEDED",
+    }
     FINISH = {"stop": "STOP", "length": "MAX_TOKENS", "safety": "SAFETY"}
 
     @property
@@ -422,8 +514,9 @@ class GeminiServer(OpenAIServer):
                 if len(kinds) != 1:
                     out.append(f"{where}: a part holds exactly one of text or inline_data, got {kinds}")
                 elif inline is not None:
-                    out += image_problems(inline.get("data", ""), inline.get("mime_type", inline.get("mimeType")),
-                                          self.MEDIA_TYPES, where)[0]
+                    out += image_problems(
+                        inline.get("data", ""), inline.get("mime_type", inline.get("mimeType")), self.MEDIA_TYPES, where
+                    )[0]
             if not turn.get("parts"):
                 out.append(f"contents[{i}].parts must not be empty")
         system = body.get("system_instruction", body.get("systemInstruction"))
@@ -431,8 +524,10 @@ class GeminiServer(OpenAIServer):
             out.append("system_instruction holds text parts")
         config = body.get("generationConfig", body.get("generation_config")) or {}
         schema_keys = ("response_json_schema", "responseJsonSchema", "response_schema", "responseSchema")
-        if any(k in config for k in schema_keys) and \
-                config.get("response_mime_type", config.get("responseMimeType")) != "application/json":
+        if (
+            any(k in config for k in schema_keys)
+            and config.get("response_mime_type", config.get("responseMimeType")) != "application/json"
+        ):
             out.append("a response schema needs response_mime_type application/json")
         return out
 
@@ -441,28 +536,36 @@ class GeminiServer(OpenAIServer):
         return status, self._error(status, "; ".join(problems))
 
     def _error(self, status: int, message: str) -> bytes:
-        return json.dumps({"error": {"code": status, "message": message,
-                                     "status": self.STATUSES.get(status, "UNKNOWN")}}).encode()
+        return json.dumps(
+            {"error": {"code": status, "message": message, "status": self.STATUSES.get(status, "UNKNOWN")}}
+        ).encode()
 
     def answer(self, reply: Reply, request: RecordedRequest) -> tuple[int, bytes, dict[str, str]]:
         if reply.body is not None:
             return reply.status, reply.body, dict(reply.headers)
         if reply.status != 200:
             default = {429: "Resource has been exhausted (e.g. check quota).", 503: "The model is overloaded."}
-            return reply.status, self._error(reply.status, reply.content or default.get(reply.status, "error")), \
-                dict(reply.headers)
+            return (
+                reply.status,
+                self._error(reply.status, reply.content or default.get(reply.status, "error")),
+                dict(reply.headers),
+            )
         p, c = reply.usage or (0, 0)
         candidate: dict[str, Any] = {"finishReason": self.FINISH[reply.finish], "index": 0}
         if reply.finish == "safety":  # a blocked answer has no content, only the ratings that blocked it
-            candidate["safetyRatings"] = [{"category": "HARM_CATEGORY_DANGEROUS_CONTENT", "probability": "HIGH",
-                                           "blocked": True}]
+            candidate["safetyRatings"] = [
+                {"category": "HARM_CATEGORY_DANGEROUS_CONTENT", "probability": "HIGH", "blocked": True}
+            ]
         else:
             thought = [{"text": reply.reasoning, "thought": True}] if reply.reasoning else []
             candidate["content"] = {"parts": thought + [{"text": reply.content}], "role": "model"}
         model = urlsplit(request.path).path.split("/models/")[1].split(":")[0]
-        out = {"candidates": [candidate],
-               "usageMetadata": {"promptTokenCount": p, "candidatesTokenCount": c, "totalTokenCount": p + c},
-               "modelVersion": model, "responseId": f"test{len(self.requests)}"}
+        out = {
+            "candidates": [candidate],
+            "usageMetadata": {"promptTokenCount": p, "candidatesTokenCount": c, "totalTokenCount": p + c},
+            "modelVersion": model,
+            "responseId": f"test{len(self.requests)}",
+        }
         return 200, json.dumps(out).encode(), dict(reply.headers)
 
     def wants_stream(self, request: RecordedRequest) -> bool:
@@ -485,17 +588,33 @@ class GeminiServer(OpenAIServer):
             if last:
                 candidate["finishReason"] = self.FINISH[reply.finish]
                 usage = {"promptTokenCount": p, "candidatesTokenCount": c, "totalTokenCount": p + c}
-            events.append(sse({"candidates": [candidate], "usageMetadata": usage, "modelVersion": model,
-                               "responseId": f"test{len(self.requests)}"}).replace(b"\n\n", b"\r\n\r\n"))
+            events.append(
+                sse(
+                    {
+                        "candidates": [candidate],
+                        "usageMetadata": usage,
+                        "modelVersion": model,
+                        "responseId": f"test{len(self.requests)}",
+                    }
+                ).replace(b"\n\n", b"\r\n\r\n")
+            )
         return events
 
     def stream_error(self, request: RecordedRequest) -> bytes:
-        return sse({"error": {"code": 503, "message": "The model is overloaded. Please try again later.",
-                              "status": "UNAVAILABLE"}})
+        return sse(
+            {
+                "error": {
+                    "code": 503,
+                    "message": "The model is overloaded. Please try again later.",
+                    "status": "UNAVAILABLE",
+                }
+            }
+        )
 
     def answer_get(self, request: RecordedRequest) -> tuple[int, bytes]:
-        return 200, json.dumps({"models": [{"name": "models/gemini-2.5-flash",
-                                            "supportedGenerationMethods": ["generateContent"]}]}).encode()
+        return 200, json.dumps(
+            {"models": [{"name": "models/gemini-2.5-flash", "supportedGenerationMethods": ["generateContent"]}]}
+        ).encode()
 
 
 class OllamaServer(OpenAIServer):
@@ -510,8 +629,9 @@ class OllamaServer(OpenAIServer):
 
     MEDIA_TYPES = ("image/png", "image/jpeg")
 
-    def __init__(self, *replies: Reply, models: tuple[str, ...] = ("qwen2.5vl:7b",),
-                 default: Reply | None = None) -> None:
+    def __init__(
+        self, *replies: Reply, models: tuple[str, ...] = ("qwen2.5vl:7b",), default: Reply | None = None
+    ) -> None:
         super().__init__(*replies, default=default)
         self.models = models
 
@@ -526,14 +646,23 @@ class OllamaServer(OpenAIServer):
         name = (request.json or {}).get("model") or (request.json or {}).get("name")
         if name not in self.models:
             return 404, json.dumps({"error": f"model '{name}' not found"}).encode()
-        return 200, json.dumps({"modelfile": "", "parameters": "", "template": "{{ .Prompt }}",
-                                "details": {"family": "qwen25vl", "parameter_size": "8.3B"},
-                                "model_info": {"general.architecture": "qwen25vl", "qwen25vl.context_length": 128000},
-                                "capabilities": ["completion", "vision"]}).encode()
+        return 200, json.dumps(
+            {
+                "modelfile": "",
+                "parameters": "",
+                "template": "{{ .Prompt }}",
+                "details": {"family": "qwen25vl", "parameter_size": "8.3B"},
+                "model_info": {"general.architecture": "qwen25vl", "qwen25vl.context_length": 128000},
+                "capabilities": ["completion", "vision"],
+            }
+        ).encode()
 
     def images_sent(self, request: RecordedRequest) -> list[tuple[str | None, str]]:
-        return [("image/jpeg" if d.startswith("/9j/") else "image/png", d)
-                for m in (request.json or {}).get("messages", []) for d in m.get("images") or []]
+        return [
+            ("image/jpeg" if d.startswith("/9j/") else "image/png", d)
+            for m in (request.json or {}).get("messages", [])
+            for d in m.get("images") or []
+        ]
 
     def problems(self, request: RecordedRequest) -> list[str]:
         if request.path.rstrip("/") != "/api/chat":
@@ -545,7 +674,7 @@ class OllamaServer(OpenAIServer):
             return [f'model "{body["model"]}" not found, try pulling it first']
         out = []
         if "format" in body and not (body["format"] == "json" or isinstance(body["format"], dict)):
-            out.append("format must be \"json\" or a JSON schema")
+            out.append('format must be "json" or a JSON schema')
         for i, msg in enumerate(body.get("messages") or []):
             if msg.get("role") not in ("system", "user", "assistant", "tool"):
                 out.append(f"messages[{i}].role {msg.get('role')!r} is not a chat role")
@@ -568,12 +697,23 @@ class OllamaServer(OpenAIServer):
         if reply.status != 200:
             return reply.status, json.dumps({"error": reply.content or "scripted error"}).encode(), dict(reply.headers)
         p, c = reply.usage or (0, 0)
-        out = {"model": (request.json or {}).get("model"), "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ"),
-               "message": {"role": "assistant", "content": reply.content,
-                           **({"thinking": reply.reasoning} if reply.reasoning else {})}, "done": True,
-               "done_reason": "length" if reply.finish == "length" else "stop",
-               "total_duration": 1_000_000, "load_duration": 1000, "prompt_eval_count": p,
-               "prompt_eval_duration": 1000, "eval_count": c, "eval_duration": 1000}
+        out = {
+            "model": (request.json or {}).get("model"),
+            "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ"),
+            "message": {
+                "role": "assistant",
+                "content": reply.content,
+                **({"thinking": reply.reasoning} if reply.reasoning else {}),
+            },
+            "done": True,
+            "done_reason": "length" if reply.finish == "length" else "stop",
+            "total_duration": 1_000_000,
+            "load_duration": 1000,
+            "prompt_eval_count": p,
+            "prompt_eval_duration": 1000,
+            "eval_count": c,
+            "eval_duration": 1000,
+        }
         return 200, json.dumps(out).encode(), dict(reply.headers)
 
     stream_content_type = "application/x-ndjson"
@@ -588,17 +728,33 @@ class OllamaServer(OpenAIServer):
         model, when = (request.json or {}).get("model"), time.strftime("%Y-%m-%dT%H:%M:%SZ")
 
         def line(message: dict, **extra: Any) -> bytes:
-            return json.dumps({"model": model, "created_at": when, "message": {"role": "assistant", **message},
-                               **extra}).encode() + b"\n"
+            return (
+                json.dumps(
+                    {"model": model, "created_at": when, "message": {"role": "assistant", **message}, **extra}
+                ).encode()
+                + b"\n"
+            )
 
         events = [line({"content": "", "thinking": t}, done=False) for t in split(reply.reasoning, reply.pieces)]
         events += [line({"content": t}, done=False) for t in split(reply.content, reply.pieces)]
-        return events + [line({"content": ""}, done=True, done_reason="length" if reply.finish == "length" else "stop",
-                              total_duration=1_000_000, load_duration=1000, prompt_eval_count=p,
-                              prompt_eval_duration=1000, eval_count=c, eval_duration=1000)]
+        return events + [
+            line(
+                {"content": ""},
+                done=True,
+                done_reason="length" if reply.finish == "length" else "stop",
+                total_duration=1_000_000,
+                load_duration=1000,
+                prompt_eval_count=p,
+                prompt_eval_duration=1000,
+                eval_count=c,
+                eval_duration=1000,
+            )
+        ]
 
     def stream_error(self, request: RecordedRequest) -> bytes:
-        return json.dumps({"error": "an error was encountered while running the model: unexpected EOF"}).encode() + b"\n"
+        return (
+            json.dumps({"error": "an error was encountered while running the model: unexpected EOF"}).encode() + b"\n"
+        )
 
     def keepalive(self) -> bytes:
         return b""  # Ollama sends nothing while it waits

@@ -26,8 +26,15 @@ class ScriptedAgent:
     Every request is kept in ``requests`` so tests can check what the engine sent.
     """
 
-    def __init__(self, answers: Mapping[str, list[Any]], *, name: str = "scripted", delay: float = 0.0,
-                 marker: str | None = None, slow: Mapping[str, Any] | None = None) -> None:
+    def __init__(
+        self,
+        answers: Mapping[str, list[Any]],
+        *,
+        name: str = "scripted",
+        delay: float = 0.0,
+        marker: str | None = None,
+        slow: Mapping[str, Any] | None = None,
+    ) -> None:
         self.name = name
         self.answers = {role: list(items) for role, items in answers.items()}
         self.delay = float(delay)
@@ -52,8 +59,12 @@ class ScriptedAgent:
         if self.delay and is_slow:
             time.sleep(self.delay)
         parsed = parse_answer(request.kind, raw, request.limits)
-        return AgentReply(answer=parsed, raw=raw, attempts=[Attempt(raw=raw, seconds=self.delay, prompt_tokens=10,
-                                                                     completion_tokens=5)], model=self.name)
+        return AgentReply(
+            answer=parsed,
+            raw=raw,
+            attempts=[Attempt(raw=raw, seconds=self.delay, prompt_tokens=10, completion_tokens=5)],
+            model=self.name,
+        )
 
     def of_role(self, role: str) -> list[AgentRequest]:
         return [r for r in self.requests if r.role == role]
@@ -66,8 +77,13 @@ YES = {"Faithfulness": "Yes", "Image number": 1, "Reasoning": "looks right"}
 
 def action(t=(0.0, 0.0, 0.0), axis="z", angle=0.0, reasoning="scripted move") -> dict:
     """A proposer answer in wire format."""
-    return {"Target object": "", "Reasoning": reasoning, "Translation": list(t), "Dominant rotation axis": axis,
-            "Angle": angle}
+    return {
+        "Target object": "",
+        "Reasoning": reasoning,
+        "Translation": list(t),
+        "Dominant rotation axis": axis,
+        "Angle": angle,
+    }
 
 
 def small_config(**changes):
@@ -84,17 +100,25 @@ def scripted_engine(scene, answers, *, target="mug", related=("plate",), session
     from vlmpose_core.agents.registry import Engine
 
     agent = ScriptedAgent(answers)
-    engine = Engine.create(scene, "put the mug to the left of the plate", model="scripted",
-                           agents={r: agent for r in ROLES}, config=small_config(**config), target=target,
-                           related=list(related) if target else [], session_dir=session_dir)
+    engine = Engine.create(
+        scene,
+        "put the mug to the left of the plate",
+        model="scripted",
+        agents={r: agent for r in ROLES},
+        config=small_config(**config),
+        target=target,
+        related=list(related) if target else [],
+        session_dir=session_dir,
+    )
     return engine, agent
 
 
 @register_agent("scripted")
 def _make_scripted(name: str, arg: str | None = None, **_options: Any) -> ScriptedAgent:
     spec = json.loads(Path(arg).read_text())  # read at creation: a rerun may change it
-    return ScriptedAgent(spec["answers"], name=name, delay=spec.get("delay", 0.0), marker=spec.get("marker"),
-                         slow=spec.get("slow"))
+    return ScriptedAgent(
+        spec["answers"], name=name, delay=spec.get("delay", 0.0), marker=spec.get("marker"), slow=spec.get("slow")
+    )
 
 
 if __name__ == "__main__":

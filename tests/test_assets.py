@@ -102,11 +102,13 @@ def test_bottle_and_marker_caps_have_their_own_colour_at_plus_y():
 
 
 def test_tabletop_scene_rests_objects_on_the_table_and_numbers_repeats():
-    scene = assets.tabletop_scene([
-        assets.Placement("mug", -0.2, 0.1),
-        assets.Placement("mug", 0.2, 0.1, yaw_deg=180.0),
-        assets.Placement("bottle", 0.0, -0.2, rest="side"),
-    ])
+    scene = assets.tabletop_scene(
+        [
+            assets.Placement("mug", -0.2, 0.1),
+            assets.Placement("mug", 0.2, 0.1, yaw_deg=180.0),
+            assets.Placement("bottle", 0.0, -0.2, rest="side"),
+        ]
+    )
     assert scene.names == ["table", "mug", "mug_2", "bottle"]
     assert scene["table"].scenery and scene.movable_names == ["mug", "mug_2", "bottle"]
     for name in scene.movable_names:

@@ -10,10 +10,29 @@ from vlmpose_core.cli.main import main as cli_main
 
 def write_run(folder, outcomes: dict[str, tuple[str, int, bool | None]], seed: int = 0, suite="synthetic") -> None:
     folder.mkdir()
-    (folder / "bench.json").write_text(json.dumps({"version": 1, "suite": suite, "seed": seed, "up": "+z",
-                                                   "tracks": ["position", "rotation"], "model": "heuristic"}))
-    rows = [{"task_id": t, "track": track, "level": level, "status": "error" if ok is False and t.endswith("e") else
-             "max_iterations", "success": ok, "config": "full"} for t, (track, level, ok) in outcomes.items()]
+    (folder / "bench.json").write_text(
+        json.dumps(
+            {
+                "version": 1,
+                "suite": suite,
+                "seed": seed,
+                "up": "+z",
+                "tracks": ["position", "rotation"],
+                "model": "heuristic",
+            }
+        )
+    )
+    rows = [
+        {
+            "task_id": t,
+            "track": track,
+            "level": level,
+            "status": "error" if ok is False and t.endswith("e") else "max_iterations",
+            "success": ok,
+            "config": "full",
+        }
+        for t, (track, level, ok) in outcomes.items()
+    ]
     (folder / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
 
 
@@ -22,10 +41,22 @@ def test_paired_intervals_and_changed_tasks_as_counted_by_hand(tmp_path, capsys)
     pos_b = [True, False, True, True, True, False]
     a = {f"p{i}": ("position", 0, ok) for i, ok in enumerate(pos_a)}
     b = {f"p{i}": ("position", 0, ok) for i, ok in enumerate(pos_b)}
-    a.update({"r0": ("rotation", 1, False), "r1e": ("rotation", 1, False), "skip": ("rotation", 1, None),
-              "only_a": ("rotation", 1, True)})
-    b.update({"r0": ("rotation", 1, True), "r1e": ("rotation", 1, True), "skip": ("rotation", 1, True),
-              "only_b": ("position", 0, True)})
+    a.update(
+        {
+            "r0": ("rotation", 1, False),
+            "r1e": ("rotation", 1, False),
+            "skip": ("rotation", 1, None),
+            "only_a": ("rotation", 1, True),
+        }
+    )
+    b.update(
+        {
+            "r0": ("rotation", 1, True),
+            "r1e": ("rotation", 1, True),
+            "skip": ("rotation", 1, True),
+            "only_b": ("position", 0, True),
+        }
+    )
     write_run(tmp_path / "A", a)
     write_run(tmp_path / "B", b)
     assert cli_main(["bench", "compare", str(tmp_path / "A"), str(tmp_path / "B"), "--out", str(tmp_path / "cmp")]) == 0
@@ -54,15 +85,22 @@ def test_bench_compare_shows_how_the_failure_classes_moved(tmp_path, capsys):
     outcomes = {f"t{i}": ("position", 0, ok) for i, ok in enumerate([False, False, True, False])}
     write_run(tmp_path / "A", outcomes)
     write_run(tmp_path / "B", outcomes)
-    for run, classes in (("A", ["false_yes", "false_yes", None, "regress"]), ("B", ["false_no", None, None, "regress"])):
+    for run, classes in (
+        ("A", ["false_yes", "false_yes", None, "regress"]),
+        ("B", ["false_no", None, None, "regress"]),
+    ):
         path = tmp_path / run / "results.jsonl"
         rows = [json.loads(line) for line in path.read_text().splitlines()]
         path.write_text("".join(json.dumps({**r, "failure": c}) + "\n" for r, c in zip(rows, classes)))
     assert cli_main(["bench", "compare", str(tmp_path / "A"), str(tmp_path / "B"), "--out", str(tmp_path / "cmp")]) == 0
     out = capsys.readouterr().out
     failures = json.loads((tmp_path / "cmp" / "compare.json").read_text())["failures"]
-    assert failures["counts"] == {"false_no": {"a": 0, "b": 1}, "false_yes": {"a": 2, "b": 0},
-                                  "none": {"a": 1, "b": 2}, "regress": {"a": 1, "b": 1}}
+    assert failures["counts"] == {
+        "false_no": {"a": 0, "b": 1},
+        "false_yes": {"a": 2, "b": 0},
+        "none": {"a": 1, "b": 2},
+        "regress": {"a": 1, "b": 1},
+    }
     assert failures["moves"] == [{"a": "false_yes", "b": "false_no", "n": 1}, {"a": "false_yes", "b": "none", "n": 1}]
     assert "| false_yes | 2 | 0 | -2 |" in out and "Moves: false_yes -> false_no: 1, false_yes -> none: 1." in out
 
@@ -99,10 +137,15 @@ def test_rules_refuses_an_open6dor_run_whose_rows_hold_one_verdict_but_not_a_syn
     write_run(tmp_path / "B", outcomes, seed=None, suite="/data/open6dor")
     rows = [json.loads(line) for line in (tmp_path / "A" / "results.jsonl").read_text().splitlines()]
     for r in rows:
-        verdict = {"success": r["success"], "position_success": r["success"], "rotation_success": None,
-                   "rotation_deviation_deg": None}
-        r.update(rules="corrected", by_rules={"corrected": verdict, "reference": {**verdict, "success": True},
-                                              "why": None})
+        verdict = {
+            "success": r["success"],
+            "position_success": r["success"],
+            "rotation_success": None,
+            "rotation_deviation_deg": None,
+        }
+        r.update(
+            rules="corrected", by_rules={"corrected": verdict, "reference": {**verdict, "success": True}, "why": None}
+        )
     (tmp_path / "A" / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     a, b = str(tmp_path / "A"), str(tmp_path / "B")
     assert cli_main(["bench", "compare", a, b, "--rules", "reference", "--out", str(tmp_path / "ref")]) == 1
@@ -114,6 +157,19 @@ def test_rules_refuses_an_open6dor_run_whose_rows_hold_one_verdict_but_not_a_syn
     # a synthetic run's rows never hold by_rules (its criteria have one variant): read as they are
     write_run(tmp_path / "S1", outcomes)
     write_run(tmp_path / "S2", outcomes)
-    assert cli_main(["bench", "compare", str(tmp_path / "S1"), str(tmp_path / "S2"), "--rules", "reference",
-                     "--out", str(tmp_path / "syn")]) == 0
+    assert (
+        cli_main(
+            [
+                "bench",
+                "compare",
+                str(tmp_path / "S1"),
+                str(tmp_path / "S2"),
+                "--rules",
+                "reference",
+                "--out",
+                str(tmp_path / "syn"),
+            ]
+        )
+        == 0
+    )
     assert "under the `reference` rules" in capsys.readouterr().out

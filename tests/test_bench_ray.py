@@ -31,8 +31,13 @@ BENCH_LIMIT = 240
 
 def bench(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
     try:
-        return subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "bench", *args], capture_output=True,
-                              text=True, timeout=BENCH_LIMIT, env=env)
+        return subprocess.run(
+            [sys.executable, "-m", "vlmpose_core.cli.main", "bench", *args],
+            capture_output=True,
+            text=True,
+            timeout=BENCH_LIMIT,
+            env=env,
+        )
     except subprocess.TimeoutExpired as exc:  # say what it was doing, not only that it took too long
         said = exc.stderr.decode(errors="replace") if isinstance(exc.stderr, bytes) else (exc.stderr or "")
         pytest.fail(f"vlmpose bench ran past {BENCH_LIMIT} s; its stderr so far:\n{said[-4000:]}")
@@ -127,8 +132,10 @@ def test_a_local_ray_listens_on_loopback_only(ray_address):
 
 
 def test_executor_ray_without_ray_installed_is_one_line(tmp_path):
-    code = ("import sys; sys.modules['ray'] = None; from vlmpose_core.cli.main import main; "
-            f"sys.exit(main(['bench', '--executor', 'ray', '--model', 'heuristic', '--out', {str(tmp_path / 'o')!r}]))")
+    code = (
+        "import sys; sys.modules['ray'] = None; from vlmpose_core.cli.main import main; "
+        f"sys.exit(main(['bench', '--executor', 'ray', '--model', 'heuristic', '--out', {str(tmp_path / 'o')!r}]))"
+    )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert proc.returncode != 0 and "Traceback" not in proc.stderr
     assert proc.stderr.strip().splitlines() == [proc.stderr.strip().splitlines()[-1]]
@@ -141,14 +148,46 @@ def test_rpm_and_a_429_pause_hold_across_every_ray_worker(ray_address, tmp_path)
     burst free episodes make; after one 429 with Retry-After 1.5 no worker calls until it is over."""
     from openai_server import OpenAIServer, Reply
 
-    answer = json.dumps({"Image number": 1, "Reasoning": "scripted", "Faithfulness": "No",
-                         "Translation": [0.1, 0, 0], "Dominant rotation axis": "z", "Angle": 5})
+    answer = json.dumps(
+        {
+            "Image number": 1,
+            "Reasoning": "scripted",
+            "Faithfulness": "No",
+            "Translation": [0.1, 0, 0],
+            "Dominant rotation axis": "z",
+            "Angle": 5,
+        }
+    )
     out = tmp_path / "run"
     with OpenAIServer(default=Reply(answer)) as server:
         server.script(Reply(status=429, retry_after=1.5))
-        proc = bench("--tasks", "3", "--seed", "5", "--model", "openai/scripted", "--api-base", server.url,
-                     "--oracle-target", "--max-iterations", "1", "--size", "64", "--views", "2", "--concurrency", "3",
-                     "--rpm", "120", "--executor", "ray", "--ray-address", ray_address, "--out", str(out))
+        proc = bench(
+            "--tasks",
+            "3",
+            "--seed",
+            "5",
+            "--model",
+            "openai/scripted",
+            "--api-base",
+            server.url,
+            "--oracle-target",
+            "--max-iterations",
+            "1",
+            "--size",
+            "64",
+            "--views",
+            "2",
+            "--concurrency",
+            "3",
+            "--rpm",
+            "120",
+            "--executor",
+            "ray",
+            "--ray-address",
+            ray_address,
+            "--out",
+            str(out),
+        )
         times = [r.time for r in server.chat_requests]
     assert proc.returncode == 0, proc.stderr
     assert len(rows_by_task(out)) == 3 and len(times) >= 7  # 3 x (evaluate, propose) and the 429
@@ -163,8 +202,16 @@ def test_rpm_and_a_429_pause_hold_across_every_ray_worker(ray_address, tmp_path)
 
 # ----------------------------------------------------------------------------- failures under Ray
 
-SCRIPTED = json.dumps({"Image number": 1, "Reasoning": "scripted", "Faithfulness": "No",
-                       "Translation": [0.1, 0, 0], "Dominant rotation axis": "z", "Angle": 5})
+SCRIPTED = json.dumps(
+    {
+        "Image number": 1,
+        "Reasoning": "scripted",
+        "Faithfulness": "No",
+        "Translation": [0.1, 0, 0],
+        "Dominant rotation axis": "z",
+        "Angle": 5,
+    }
+)
 
 
 def _pids_connected_to(port: int) -> set[int]:
@@ -193,7 +240,8 @@ def _environ(pid: int) -> dict[str, str]:
 
 @pytest.mark.timeout(2 * BENCH_LIMIT + 60)  # two bench commands, each with Ray workers to start
 def test_a_worker_process_killed_mid_episode_is_retried_once_then_an_error_and_resume_redoes_the_rest(
-        ray_address, tmp_path):
+    ray_address, tmp_path
+):
     """One worker at a time; the model server kills (SIGKILL) the Ray worker process calling it on the
     first two calls: the first task's episode dies, runs again on a new worker, dies again and is an
     error row; the second task then runs on a third worker and succeeds. Every worker process started
@@ -210,9 +258,29 @@ def test_a_worker_process_killed_mid_episode_is_retried_once_then_an_error_and_r
     priorities: list[int] = []
     lock = threading.Lock()
     out = tmp_path / "run"
-    cmd = ["--tasks", "2", "--seed", "5", "--model", "openai/scripted", "--oracle-target", "--max-iterations", "1",
-           "--size", "64", "--views", "2", "--concurrency", "1", "--executor", "ray", "--ray-address", ray_address,
-           "--out", str(out)]
+    cmd = [
+        "--tasks",
+        "2",
+        "--seed",
+        "5",
+        "--model",
+        "openai/scripted",
+        "--oracle-target",
+        "--max-iterations",
+        "1",
+        "--size",
+        "64",
+        "--views",
+        "2",
+        "--concurrency",
+        "1",
+        "--executor",
+        "ray",
+        "--ray-address",
+        ray_address,
+        "--out",
+        str(out),
+    ]
     with OpenAIServer(default=Reply(SCRIPTED)) as server:
         port = urlparse(server.url).port
 
@@ -265,9 +333,25 @@ def test_ctrl_c_on_a_ray_run_keeps_finished_rows_leaves_no_ray_process_and_resum
 
     out = tmp_path / "run"
     env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}  # a shell, not the fixture's Ray settings
-    proc = subprocess.Popen([sys.executable, "-m", "vlmpose_core.cli.main", "bench", *SUITE, "--concurrency", "1",
-                             "--executor", "ray", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=env)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "vlmpose_core.cli.main",
+            "bench",
+            *SUITE,
+            "--concurrency",
+            "1",
+            "--executor",
+            "ray",
+            "--out",
+            str(out),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     try:
         deadline = time.monotonic() + 120
         started: dict[int, str] = {}  # pid -> command line of every process it starts, read as they appear
@@ -291,9 +375,10 @@ def test_ctrl_c_on_a_ray_run_keeps_finished_rows_leaves_no_ray_process_and_resum
     assert proc.returncode == 130, stderr
     assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr
     messages = [line for line in stderr.splitlines() if not line.startswith("[")]  # the progress lines aside
-    assert messages == ["vlmpose bench: generating 3 synthetic tasks (seed 3) ...",
-                        "vlmpose bench: stopped by the user; finished tasks are kept, run the same command "
-                        "again to resume"], stderr
+    assert messages == [
+        "vlmpose bench: generating 3 synthetic tasks (seed 3) ...",
+        "vlmpose bench: stopped by the user; finished tasks are kept, run the same command again to resume",
+    ], stderr
     cut = rows_by_task(out)
     assert 1 <= len(cut) < 3 and all(local_rows[k] == r for k, r in cut.items())
     deadline = time.monotonic() + 10
@@ -314,16 +399,20 @@ def _synthetic_jobs(tmp_path: Path, n: int) -> list:
     from vlmpose_core.bench.suite import generate_suite, write_suite
     from vlmpose_core.engine.records import LoopConfig
 
-    dirs = write_suite(generate_suite(n, seed=3, tracks=["position"]), tmp_path / "suite", seed=3,
-                       tracks=["position"], up="+z")
+    dirs = write_suite(
+        generate_suite(n, seed=3, tracks=["position"]), tmp_path / "suite", seed=3, tracks=["position"], up="+z"
+    )
     cfg = BenchConfig(name="full", loop=LoopConfig(views=4, size=96), model="heuristic")
     return list(stream_jobs(lambda: iter(dirs), [cfg], set()))
 
 
 def _episode_workers(ray, job_id: str | None = None) -> dict[str, str]:
     """actor id -> state of the bench's worker actors (of one Ray job, or of all)."""
-    return {k: a["State"] for k, a in ray._private.state.actors().items()
-            if a["ActorClassName"] == "EpisodeWorker" and (job_id is None or a["JobID"] == job_id)}
+    return {
+        k: a["State"]
+        for k, a in ray._private.state.actors().items()
+        if a["ActorClassName"] == "EpisodeWorker" and (job_id is None or a["JobID"] == job_id)
+    }
 
 
 def test_a_ray_start_begun_before_the_count_keeps_only_the_workers_the_episodes_left_need(ray_address, tmp_path):
@@ -338,20 +427,26 @@ def test_a_ray_start_begun_before_the_count_keeps_only_the_workers_the_episodes_
     start = RayStart(ray_address, concurrency=4)  # as the command: no count yet, so min(4, 2 CPUs) workers
     (out := tmp_path / "out").mkdir()
     written, interrupted = run_ray_pool(
-        _synthetic_jobs(tmp_path, 1), out, concurrency=4, done_keys=set(), n_jobs=1, started=start,
-        on_row=lambda row: alive_at_rows.append(list(_episode_workers(ray, job).values()).count("ALIVE")))
+        _synthetic_jobs(tmp_path, 1),
+        out,
+        concurrency=4,
+        done_keys=set(),
+        n_jobs=1,
+        started=start,
+        on_row=lambda row: alive_at_rows.append(list(_episode_workers(ray, job).values()).count("ALIVE")),
+    )
     assert (written, interrupted, alive_at_rows) == (1, False, [1])
     # and none is left holding the cluster's CPUs (Ray ends a killed actor a moment after the call)
-    wait_until(lambda: "ALIVE" not in _episode_workers(ray, job).values(), timeout=30,
-               what="the last episode worker ending")
+    wait_until(
+        lambda: "ALIVE" not in _episode_workers(ray, job).values(), timeout=30, what="the last episode worker ending"
+    )
     # and nothing of Ray is left to collect once the start's thread is done (where it shuts Ray down, a handle
     # collected after that made Ray end the command with status 1)
     import gc
 
     start.stop(join=True)
     gc.collect()
-    handles = [o for o in gc.get_objects() if isinstance(o, ray.actor.ActorHandle)
-               and "EpisodeWorker" in repr(o)]
+    handles = [o for o in gc.get_objects() if isinstance(o, ray.actor.ActorHandle) and "EpisodeWorker" in repr(o)]
     assert handles == [], handles
 
 
@@ -360,8 +455,25 @@ def test_executor_ray_with_tasks_1_starts_one_worker(ray_address, tmp_path):
 
     before = set(_episode_workers(ray))
     out = tmp_path / "run"
-    proc = bench("--suite", "synthetic", "--tasks", "1", "--seed", "3", "--model", "heuristic", "--concurrency", "4",
-                 *SMALL, "--executor", "ray", "--ray-address", ray_address, "--out", str(out))
+    proc = bench(
+        "--suite",
+        "synthetic",
+        "--tasks",
+        "1",
+        "--seed",
+        "3",
+        "--model",
+        "heuristic",
+        "--concurrency",
+        "4",
+        *SMALL,
+        "--executor",
+        "ray",
+        "--ray-address",
+        ray_address,
+        "--out",
+        str(out),
+    )
     assert proc.returncode == 0, proc.stderr
     assert len(rows_by_task(out)) == 1
     assert len(set(_episode_workers(ray)) - before) == 1  # the cluster has 2 CPUs, --concurrency 4
@@ -408,8 +520,21 @@ def test_resuming_a_finished_folder_suite_without_tasks_starts_no_ray(ray_addres
 
     suite = tmp_path / "suite"
     shutil.copytree(ray_run[0] / "suite" / "tasks", suite)
-    args = ["--suite", str(suite), "--model", "heuristic", "--concurrency", "4", *SMALL, "--executor", "ray",
-            "--ray-address", ray_address, "--out", str(tmp_path / "run")]
+    args = [
+        "--suite",
+        str(suite),
+        "--model",
+        "heuristic",
+        "--concurrency",
+        "4",
+        *SMALL,
+        "--executor",
+        "ray",
+        "--ray-address",
+        ray_address,
+        "--out",
+        str(tmp_path / "run"),
+    ]
     proc = bench(*args)
     assert proc.returncode == 0 and "3/3 tasks finished" in proc.stdout, proc.stderr
     before = set(_episode_workers(ray))
@@ -425,8 +550,24 @@ def test_a_worker_that_cannot_prepare_says_so_in_one_line_and_the_run_goes_on(tm
     env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}  # not the module's running Ray
     env["__EGL_VENDOR_LIBRARY_FILENAMES"] = str(tmp_path / "no-such-vendor.json")
     out = tmp_path / "run"
-    proc = bench("--suite", "synthetic", "--tasks", "2", "--seed", "1", "--model", "heuristic", *SMALL,
-                 "--executor", "ray", "--concurrency", "2", "--out", str(out), env=env)
+    proc = bench(
+        "--suite",
+        "synthetic",
+        "--tasks",
+        "2",
+        "--seed",
+        "1",
+        "--model",
+        "heuristic",
+        *SMALL,
+        "--executor",
+        "ray",
+        "--concurrency",
+        "2",
+        "--out",
+        str(out),
+        env=env,
+    )
     said = [line for line in proc.stderr.splitlines() if "could not prepare" in line]
     assert len(said) == 1 and "EGL" in said[0], proc.stderr
     assert len(rows_by_task(out)) == 2 and "Traceback" not in proc.stderr

@@ -27,8 +27,16 @@ from test_bench_ray import LOOPBACK, SMALL, _listening_addresses, _pids_connecte
 
 ROOT = Path(__file__).resolve().parents[1]
 SUITE = ["--suite", "synthetic", "--tasks", "4", "--seed", "3", "--model", "heuristic", *SMALL]
-SCRIPTED = json.dumps({"Image number": 1, "Reasoning": "scripted", "Faithfulness": "No",
-                       "Translation": [0.1, 0, 0], "Dominant rotation axis": "z", "Angle": 5})
+SCRIPTED = json.dumps(
+    {
+        "Image number": 1,
+        "Reasoning": "scripted",
+        "Faithfulness": "No",
+        "Translation": [0.1, 0, 0],
+        "Dominant rotation axis": "z",
+        "Angle": 5,
+    }
+)
 
 
 def _wheel_venv(tmp: Path) -> Path:
@@ -39,16 +47,34 @@ def _wheel_venv(tmp: Path) -> Path:
         if (ROOT / name).is_file():
             (src / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(ROOT / name, src / name)
-    proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", str(src),
-                           "-w", str(dist)], capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", str(src), "-w", str(dist)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     if proc.returncode != 0 and "setuptools" in proc.stderr and "No module named" in proc.stderr:
         pytest.skip("setuptools is not installed in this environment")  # as tests/test_packaging.py
     assert proc.returncode == 0, proc.stderr[-2000:]
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
     [wheel] = dist.glob("vlmpose-*.whl")
-    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--disable-pip-version-check",
-                    "--target", str(next(venv.glob("lib/python3.*/site-packages"))), str(wheel)],
-                   check=True, capture_output=True, timeout=300)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "-q",
+            "--no-deps",
+            "--disable-pip-version-check",
+            "--target",
+            str(next(venv.glob("lib/python3.*/site-packages"))),
+            str(wheel),
+        ],
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
     # the dependencies (ray, numpy, ...): the site folder holding ray, not this checkout's editable install
     deps = Path(__import__("ray").__file__).parents[1]
     (next(venv.glob("lib/python3.*/site-packages")) / "deps.pth").write_text(f"{deps}\n")
@@ -59,8 +85,14 @@ def _wheel_venv(tmp: Path) -> Path:
 def cluster(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("cluster")
     python = _wheel_venv(tmp)
-    proc = subprocess.run([str(python), "-c", "import vlmpose_core, sys; print(vlmpose_core.__file__)"],
-                          capture_output=True, text=True, cwd=tmp, env={"PATH": "/usr/bin:/bin"}, timeout=60)
+    proc = subprocess.run(
+        [str(python), "-c", "import vlmpose_core, sys; print(vlmpose_core.__file__)"],
+        capture_output=True,
+        text=True,
+        cwd=tmp,
+        env={"PATH": "/usr/bin:/bin"},
+        timeout=60,
+    )
     assert proc.stdout.startswith(str(tmp / "venv")), proc  # the wheel's package, not the checkout
     made = None
     try:
@@ -73,8 +105,23 @@ def cluster(tmp_path_factory):
 
 def bench(cluster: LoopbackCluster, *args: str, timeout: float = 120) -> subprocess.CompletedProcess:
     env = {**os.environ, **DRIVER_ENV}
-    return subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "bench", *args, "--executor", "ray",
-                           "--ray-address", cluster.address], capture_output=True, text=True, timeout=timeout, env=env)
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vlmpose_core.cli.main",
+            "bench",
+            *args,
+            "--executor",
+            "ray",
+            "--ray-address",
+            cluster.address,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+    )
 
 
 def test_two_nodes_give_the_local_rows_spread_over_both_and_a_resume_does_nothing(cluster, tmp_path):
@@ -143,8 +190,9 @@ def test_a_node_killed_mid_run_has_its_episodes_rerun_on_the_other(cluster, tmp_
     assert_every_row_ran_on_the_head_but_one(cluster, out)
 
 
-def bench_killing_the_second_node(cluster: LoopbackCluster, out: Path, *, timeout: float,
-                                  head_busy_s: float | None = None) -> subprocess.CompletedProcess:
+def bench_killing_the_second_node(
+    cluster: LoopbackCluster, out: Path, *, timeout: float, head_busy_s: float | None = None
+) -> subprocess.CompletedProcess:
     """A 6-task bench (two episodes at once, one on each node) whose model server kills ``cluster.worker``
     (every process of it, SIGKILL) at the first call of that node's worker; asserts it was killed.
 
@@ -184,9 +232,29 @@ def bench_killing_the_second_node(cluster: LoopbackCluster, out: Path, *, timeou
             return Reply(SCRIPTED, delay=head_busy_s)
 
         server.responder = kill_the_second_node
-        proc = bench(cluster, "--tasks", "6", "--seed", "5", "--model", "openai/scripted", "--api-base", server.url,
-                     "--oracle-target", "--max-iterations", "1", "--size", "64", "--views", "2", "--concurrency", "2",
-                     "--out", str(out), timeout=timeout)
+        proc = bench(
+            cluster,
+            "--tasks",
+            "6",
+            "--seed",
+            "5",
+            "--model",
+            "openai/scripted",
+            "--api-base",
+            server.url,
+            "--oracle-target",
+            "--max-iterations",
+            "1",
+            "--size",
+            "64",
+            "--views",
+            "2",
+            "--concurrency",
+            "2",
+            "--out",
+            str(out),
+            timeout=timeout,
+        )
     assert killed.is_set(), proc.stderr
     return proc
 
@@ -210,6 +278,7 @@ def test_a_cluster_that_loses_its_head_mid_run_ends_in_one_line_and_keeps_finish
     out = tmp_path / "run"
     killed = threading.Event()
     with OpenAIServer(default=Reply(SCRIPTED)) as server:
+
         def kill_the_head(request):
             results = out / "results.jsonl"
             if not killed.is_set() and results.exists() and results.read_text().count("\n") >= 2:
@@ -221,9 +290,29 @@ def test_a_cluster_that_loses_its_head_mid_run_ends_in_one_line_and_keeps_finish
 
         killed_at: list[float] = []
         server.responder = kill_the_head
-        proc = bench(cluster, "--tasks", "8", "--seed", "5", "--model", "openai/scripted", "--api-base", server.url,
-                     "--oracle-target", "--max-iterations", "1", "--size", "64", "--views", "2", "--concurrency", "2",
-                     "--out", str(out), timeout=240)  # a hang guard; the bound that matters is `took` below
+        proc = bench(
+            cluster,
+            "--tasks",
+            "8",
+            "--seed",
+            "5",
+            "--model",
+            "openai/scripted",
+            "--api-base",
+            server.url,
+            "--oracle-target",
+            "--max-iterations",
+            "1",
+            "--size",
+            "64",
+            "--views",
+            "2",
+            "--concurrency",
+            "2",
+            "--out",
+            str(out),
+            timeout=240,
+        )  # a hang guard; the bound that matters is `took` below
         took = time.monotonic() - killed_at[0]  # from the head's death to the command's end
     assert killed.is_set()
     messages = [line for line in proc.stderr.splitlines() if not line.startswith("[")]  # the progress lines aside

@@ -32,11 +32,24 @@ def suite(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("o6") / "o6"
     scene = tabletop_scene([Placement("mug", 0.0, 0.15), Placement("box", -0.15, 0.0), Placement("bowl", 0.15, 0.0)])
-    make_task_folder(root / "task_refine_pos" / "between" / "mug_between", scene, target="mug",
-                     references=["box", "bowl"], position_tag="between", size=(240, 160))
+    make_task_folder(
+        root / "task_refine_pos" / "between" / "mug_between",
+        scene,
+        target="mug",
+        references=["box", "bowl"],
+        position_tag="between",
+        size=(240, 160),
+    )
     scene = tabletop_scene([Placement("mug", 0.15, 0.0, yaw_deg=60), Placement("box", -0.15, 0.05)])
-    make_task_folder(root / "task_refine_rot" / "n" / "mug_upright", scene, target="mug", position_tag=None,
-                     rotation_instruction="the mug stands upright.", axis="n", size=(240, 160))
+    make_task_folder(
+        root / "task_refine_rot" / "n" / "mug_upright",
+        scene,
+        target="mug",
+        position_tag=None,
+        rotation_instruction="the mug stands upright.",
+        axis="n",
+        size=(240, 160),
+    )
     return root
 
 
@@ -58,8 +71,9 @@ def test_each_run_scores_with_its_rules_records_them_and_lists_the_verdicts_that
         assert {r["rules"] for r in rows.values()} == {rules}
         assert {k: r["success"] for k, r in rows.items()} == expected[rules]
         assert all(r["success_at"][str(len(r["success_at"]))] is r["success"] for r in rows.values())
-        assert {k: (r["by_rules"]["corrected"]["success"], r["by_rules"]["reference"]["success"])
-                for k, r in rows.items()} == {BETWEEN: (True, False), FULL_N: (True, False)}
+        assert {
+            k: (r["by_rules"]["corrected"]["success"], r["by_rules"]["reference"]["success"]) for k, r in rows.items()
+        } == {BETWEEN: (True, False), FULL_N: (True, False)}
         assert json.loads((out / "bench.json").read_text())["rules"] == rules
         summary = json.loads((out / "summary.json").read_text())
         assert summary["rules"] == rules
@@ -81,8 +95,9 @@ def test_each_run_scores_with_its_rules_records_them_and_lists_the_verdicts_that
 
 def test_a_resume_with_other_rules_is_refused_in_one_line(runs, suite):
     before = (runs["reference"] / "results.jsonl").read_text()
-    proc = bench("--suite", str(suite), "--model", "heuristic", *SMALL, "--rules", "corrected",
-                 "--out", str(runs["reference"]))
+    proc = bench(
+        "--suite", str(suite), "--model", "heuristic", *SMALL, "--rules", "corrected", "--out", str(runs["reference"])
+    )
     assert proc.returncode != 0 and "Traceback" not in proc.stderr
     assert "scored with the reference rules, not corrected; resume with --rules reference" in proc.stderr
     assert (runs["reference"] / "results.jsonl").read_text() == before
@@ -136,8 +151,21 @@ def test_bench_compare_refuses_runs_of_different_rules_in_one_line(runs, tmp_pat
 
 
 def test_bench_compare_draws_both_runs_with_the_paired_intervals(runs, tmp_path, capsys):
-    assert cli_main(["bench", "compare", str(runs["reference"]), str(runs["corrected"]), "--rules", "corrected",
-                     "--out", str(tmp_path)]) == 0
+    assert (
+        cli_main(
+            [
+                "bench",
+                "compare",
+                str(runs["reference"]),
+                str(runs["corrected"]),
+                "--rules",
+                "corrected",
+                "--out",
+                str(tmp_path),
+            ]
+        )
+        == 0
+    )
     result = json.loads((tmp_path / "compare.json").read_text())
     assert "](compare_success.png)" in (tmp_path / "compare.md").read_text()
     assert _png_size(tmp_path / "compare_success.png") == plots.SIZE_PX
@@ -161,24 +189,36 @@ def broken_suite(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("o6err") / "o6"
     scene = tabletop_scene([Placement("mug", 0.15, 0.1), Placement("box", 0.0, -0.1)])
-    broken = make_task_folder(root / "task_refine_pos" / "behind" / "mug_behind", scene, target="mug",
-                              references=["box"], position_tag="behind", size=(240, 160))
+    broken = make_task_folder(
+        root / "task_refine_pos" / "behind" / "mug_behind",
+        scene,
+        target="mug",
+        references=["box"],
+        position_tag="behind",
+        size=(240, 160),
+    )
     for depth in broken.glob("isaac_render-depth-*.npy"):
         depth.write_bytes(b"not a numpy file")
     scene = tabletop_scene([Placement("mug", 0.0, 0.15), Placement("box", -0.15, 0.0), Placement("bowl", 0.15, 0.0)])
-    make_task_folder(root / "task_refine_pos" / "between" / "mug_between", scene, target="mug",
-                     references=["box", "bowl"], position_tag="between", size=(240, 160))
+    make_task_folder(
+        root / "task_refine_pos" / "between" / "mug_between",
+        scene,
+        target="mug",
+        references=["box", "bowl"],
+        position_tag="between",
+        size=(240, 160),
+    )
     return root
 
 
-def test_an_error_fails_under_corrected_and_takes_the_reference_fallback_under_reference(broken_suite, tmp_path,
-                                                                                          capsys):
+def test_an_error_fails_under_corrected_and_takes_the_reference_fallback_under_reference(
+    broken_suite, tmp_path, capsys
+):
     broken, between = "task_refine_pos__behind__mug_behind", "task_refine_pos__between__mug_between"
     outs = {}
     for rules in ("corrected", "reference"):
         outs[rules] = out = tmp_path / rules
-        proc = bench("--suite", str(broken_suite), "--model", "heuristic", *SMALL, "--rules", rules,
-                     "--out", str(out))
+        proc = bench("--suite", str(broken_suite), "--model", "heuristic", *SMALL, "--rules", rules, "--out", str(out))
         assert proc.returncode == 0, proc.stderr
         rows = {r["task_id"]: r for r in rows_of(out)}
         row = rows[broken]
@@ -206,9 +246,11 @@ def test_help_does_not_import_matplotlib():
     import subprocess
     import sys
 
-    code = ("import sys\nfrom vlmpose_core.cli.main import main\nfor argv in (['--help'], ['bench', '--help']):\n"
-            "    try:\n        main(argv)\n    except SystemExit:\n        pass\n"
-            "assert 'matplotlib' not in sys.modules, 'help imported matplotlib'\n")
+    code = (
+        "import sys\nfrom vlmpose_core.cli.main import main\nfor argv in (['--help'], ['bench', '--help']):\n"
+        "    try:\n        main(argv)\n    except SystemExit:\n        pass\n"
+        "assert 'matplotlib' not in sys.modules, 'help imported matplotlib'\n"
+    )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     assert "--rules {corrected,reference}" in proc.stdout  # bench --help shows the option

@@ -11,14 +11,28 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-ROW_FIELDS = {"task_id", "track", "level", "status", "error", "success", "position_success", "rotation_success",
-              "rotation_deviation_deg", "strict_success", "iterations", "calls", "seconds"}
+ROW_FIELDS = {
+    "task_id",
+    "track",
+    "level",
+    "status",
+    "error",
+    "success",
+    "position_success",
+    "rotation_success",
+    "rotation_deviation_deg",
+    "strict_success",
+    "iterations",
+    "calls",
+    "seconds",
+}
 SMALL = ["--size", "128", "--views", "4"]
 
 
 def bench(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "bench", *args], capture_output=True, text=True,
-                          timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "vlmpose_core.cli.main", "bench", *args], capture_output=True, text=True, timeout=timeout
+    )
 
 
 def rows_of(out: Path) -> list[dict]:
@@ -33,8 +47,23 @@ def _rate(values):
 @pytest.fixture(scope="module")
 def first_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench") / "run"
-    proc = bench("--suite", "synthetic", "--tasks", "6", "--seed", "1", "--tracks", "position,rotation,6dof",
-                 "--model", "heuristic", "--concurrency", "3", *SMALL, "--out", str(out))
+    proc = bench(
+        "--suite",
+        "synthetic",
+        "--tasks",
+        "6",
+        "--seed",
+        "1",
+        "--tracks",
+        "position,rotation,6dof",
+        "--model",
+        "heuristic",
+        "--concurrency",
+        "3",
+        *SMALL,
+        "--out",
+        str(out),
+    )
     return out, proc
 
 
@@ -114,13 +143,29 @@ def test_each_episode_has_its_failure_class_and_the_report_counts_them(first_run
 def test_second_run_skips_finished_tasks(first_run):
     out, _ = first_run
     before = (out / "results.jsonl").read_text()
-    proc = bench("--suite", "synthetic", "--tasks", "6", "--seed", "1", "--tracks", "position,rotation,6dof",
-                 "--model", "heuristic", "--concurrency", "3", *SMALL, "--out", str(out))
+    proc = bench(
+        "--suite",
+        "synthetic",
+        "--tasks",
+        "6",
+        "--seed",
+        "1",
+        "--tracks",
+        "position,rotation,6dof",
+        "--model",
+        "heuristic",
+        "--concurrency",
+        "3",
+        *SMALL,
+        "--out",
+        str(out),
+    )
     assert proc.returncode == 0, proc.stderr
     assert "resuming: 6 of 6 tasks already finished" in proc.stderr
     assert (out / "results.jsonl").read_text() == before
-    proc = bench("--suite", "synthetic", "--tasks", "6", "--seed", "2", "--model", "heuristic", *SMALL,
-                 "--out", str(out))
+    proc = bench(
+        "--suite", "synthetic", "--tasks", "6", "--seed", "2", "--model", "heuristic", *SMALL, "--out", str(out)
+    )
     assert proc.returncode == 1 and "other settings (seed" in proc.stderr and "Traceback" not in proc.stderr
 
 
@@ -155,19 +200,48 @@ def test_ctrl_c_keeps_finished_rows_and_the_next_run_resumes(first_run, tmp_path
     suite = tmp_path / "suite"
     for t in sorted((out / "suite" / "tasks").iterdir())[:6]:
         shutil.copytree(t, suite / t.name)
-    answer = json.dumps({"Image number": 1, "Reasoning": "scripted", "Faithfulness": "No",
-                         "Translation": [0.1, 0, 0], "Dominant rotation axis": "z", "Angle": 5})
+    answer = json.dumps(
+        {
+            "Image number": 1,
+            "Reasoning": "scripted",
+            "Faithfulness": "No",
+            "Translation": [0.1, 0, 0],
+            "Dominant rotation axis": "z",
+            "Angle": 5,
+        }
+    )
     run3 = tmp_path / "run3"
-    args = [sys.executable, "-m", "vlmpose_core.cli.main", "bench", "--suite", str(suite), "--model", "openai/scripted",
-            "--oracle-target", "--max-iterations", "1", "--concurrency", "2", *SMALL, "--out", str(run3)]
+    args = [
+        sys.executable,
+        "-m",
+        "vlmpose_core.cli.main",
+        "bench",
+        "--suite",
+        str(suite),
+        "--model",
+        "openai/scripted",
+        "--oracle-target",
+        "--max-iterations",
+        "1",
+        "--concurrency",
+        "2",
+        *SMALL,
+        "--out",
+        str(run3),
+    ]
     interrupted = threading.Event()  # the calls of the tasks after the first two wait for the SIGINT
     first_two = [Reply(answer, delay=0.2) for _ in range(4)]  # two tasks of two calls each, side by side
     with OpenAIServer(*first_two, default=Reply(answer, hold=interrupted)) as server:
-        proc = subprocess.Popen([*args, "--api-base", server.url], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                text=True)
+        proc = subprocess.Popen(
+            [*args, "--api-base", server.url], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
         results = run3 / "results.jsonl"
-        wait_until(lambda: (results.exists() and results.read_text().count("\n") >= 1) or proc.poll() is not None,
-                   120, interval=0.1, what="a first finished task")
+        wait_until(
+            lambda: (results.exists() and results.read_text().count("\n") >= 1) or proc.poll() is not None,
+            120,
+            interval=0.1,
+            what="a first finished task",
+        )
         proc.send_signal(signal.SIGINT)
         try:
             stdout, stderr = proc.communicate(timeout=60)
@@ -194,8 +268,13 @@ def test_open6dor_task_folders_run_and_are_scored(tmp_path):
     from open6dor_fixture import make_task_folder
 
     scene = tabletop_scene([Placement("mug", 0.15, 0.0), Placement("box", -0.15, 0.05)])
-    task = make_task_folder(tmp_path / "o6" / "task_refine_pos" / "left" / "Place_the_mug_left", scene, target="mug",
-                            references=["box"], position_tag="left")
+    task = make_task_folder(
+        tmp_path / "o6" / "task_refine_pos" / "left" / "Place_the_mug_left",
+        scene,
+        target="mug",
+        references=["box"],
+        position_tag="left",
+    )
     out = tmp_path / "out"
     proc = bench("--suite", str(tmp_path / "o6"), "--model", "heuristic", *SMALL, "--out", str(out))
     assert proc.returncode == 0, proc.stderr
@@ -247,17 +326,39 @@ def test_report_has_an_ablation_table_for_several_configurations():
     from vlmpose_core.bench.report import render_report, summarize_run
 
     def row(config, task, track, level, success, calls=(2, 1)):
-        return {"task_id": task, "track": track, "level": level, "status": "faithful", "error": None,
-                "success": success, "position_success": success if track != "rotation" else None,
-                "rotation_success": success if track != "position" else None, "rotation_deviation_deg": None,
-                "strict_success": success, "iterations": calls[1], "calls": {"evaluator": calls[0], "proposer": calls[1]},
-                "seconds": 1.0, "config": config, "call_seconds": {"evaluator": [3.0] * calls[0], "proposer": [9.0] * calls[1]},
-                "tokens": {"prompt": 100, "completion": 10}, "cost_usd": 0.01, "success_at": {"1": False, "2": success}}
+        return {
+            "task_id": task,
+            "track": track,
+            "level": level,
+            "status": "faithful",
+            "error": None,
+            "success": success,
+            "position_success": success if track != "rotation" else None,
+            "rotation_success": success if track != "position" else None,
+            "rotation_deviation_deg": None,
+            "strict_success": success,
+            "iterations": calls[1],
+            "calls": {"evaluator": calls[0], "proposer": calls[1]},
+            "seconds": 1.0,
+            "config": config,
+            "call_seconds": {"evaluator": [3.0] * calls[0], "proposer": [9.0] * calls[1]},
+            "tokens": {"prompt": 100, "completion": 10},
+            "cost_usd": 0.01,
+            "success_at": {"1": False, "2": success},
+        }
 
-    rows = [row("full", "a", "position", 0, True), row("full", "b", "rotation", 2, False),
-            row("no-axes", "a", "position", 0, False), row("no-axes", "b", "rotation", 2, False)]
-    settings = {"model": "m", "suite": "synthetic", "tracks": ["position", "rotation"],
-                "configs": [{"name": "full", "loop": {"axes": True}}, {"name": "no-axes", "loop": {"axes": False}}]}
+    rows = [
+        row("full", "a", "position", 0, True),
+        row("full", "b", "rotation", 2, False),
+        row("no-axes", "a", "position", 0, False),
+        row("no-axes", "b", "rotation", 2, False),
+    ]
+    settings = {
+        "model": "m",
+        "suite": "synthetic",
+        "tracks": ["position", "rotation"],
+        "configs": [{"name": "full", "loop": {"axes": True}}, {"name": "no-axes", "loop": {"axes": False}}],
+    }
     summary = summarize_run(rows, ["full", "no-axes"])
     assert summary["tracks"]["position"]["overall"]["success_rate"] == 1.0
     assert summary["configs"]["no-axes"]["tracks"]["position"]["overall"]["success_rate"] == 0.0
@@ -280,8 +381,9 @@ def _open6dor_tag(root: Path, names) -> Path:
 
     scene = tabletop_scene([Placement("mug", 0.15, 0.0), Placement("box", -0.15, 0.05)])
     tag = root / "mytag" / "left"
-    first = make_task_folder(tag / names[0], scene, target="mug", references=["box"], position_tag="left",
-                             size=(180, 120))
+    first = make_task_folder(
+        tag / names[0], scene, target="mug", references=["box"], position_tag="left", size=(180, 120)
+    )
     for name in names[1:]:
         shutil.copytree(first, tag / name)
     return tag
@@ -292,8 +394,9 @@ def test_a_config_the_evaluator_chokes_on_is_that_tasks_error_row_and_the_rest_r
     evaluator's track detection): that task is one error row, the folders after it still run."""
     tag = _open6dor_tag(tmp_path / "o6", ["a", "b", "c", "d"])
     config = tag / "b" / "task_config_new5.json"
-    config.write_text(json.dumps({**json.loads(config.read_text()), "anno_target": "oops",
-                                  "rotation_instruction": "x"}))
+    config.write_text(
+        json.dumps({**json.loads(config.read_text()), "anno_target": "oops", "rotation_instruction": "x"})
+    )
     out = tmp_path / "out"
     proc = bench("--suite", str(tmp_path / "o6"), "--model", "heuristic", *SMALL, "--out", str(out))
     assert proc.returncode == 0, proc.stderr

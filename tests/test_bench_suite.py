@@ -39,11 +39,33 @@ def test_same_seed_same_suite_files(tmp_path):
 
 def test_tracks_and_levels_are_all_covered(suite):
     seen = {(t.track, t.level) for t in suite}
-    assert {("position", 0), ("position", 1), ("rotation", 0), ("rotation", 1), ("rotation", 2),
-            ("6dof", 0), ("6dof", 1)} <= seen
+    assert {
+        ("position", 0),
+        ("position", 1),
+        ("rotation", 0),
+        ("rotation", 1),
+        ("rotation", 2),
+        ("6dof", 0),
+        ("6dof", 1),
+    } <= seen
     tags = {t.tags.get("position") for t in suite} | {t.tags.get("rotation") for t in suite}
-    for tag in ("left", "right", "front", "behind", "top", "between", "center", "upright", "upside_down", "side",
-                "handle_left", "spout_toward", "cap_front", "upright_handle_right", "lying_cap_right"):
+    for tag in (
+        "left",
+        "right",
+        "front",
+        "behind",
+        "top",
+        "between",
+        "center",
+        "upright",
+        "upside_down",
+        "side",
+        "handle_left",
+        "spout_toward",
+        "cap_front",
+        "upright_handle_right",
+        "lying_cap_right",
+    ):
         assert tag in tags, tag
     assert len({t.instruction for t in suite}) == len(suite)
 
@@ -79,7 +101,7 @@ def test_initial_state_never_satisfies_the_goal_and_objects_rest_on_the_table(su
             boxes[o.name] = box
         names = list(boxes)
         for i, a in enumerate(names):  # footprints do not overlap
-            for b in names[i + 1:]:
+            for b in names[i + 1 :]:
                 A, B = boxes[a], boxes[b]
                 overlap = all(A[0][k] < B[1][k] and B[0][k] < A[1][k] for k in (0, 1))
                 assert not overlap, (t.task_id, a, b)
@@ -96,8 +118,10 @@ def test_side_relations_leave_room_for_the_target_before_the_table_edge():
         table = scene.aabb([o.name for o in scene.objects if o.scenery])
         ref = scene[t.position.references[0]].world_aabb()
         room = (table[1] @ d - ref[1] @ d) if d.sum() > 0 else (table[0] @ d - ref[0] @ d)
-        widest = max(np.ptp(scene[t.target].world_aabb(), axis=0) @ np.abs(frame.right_vec),
-                     np.ptp(scene[t.target].world_aabb(), axis=0) @ np.abs(frame.front_vec))
+        widest = max(
+            np.ptp(scene[t.target].world_aabb(), axis=0) @ np.abs(frame.right_vec),
+            np.ptp(scene[t.target].world_aabb(), axis=0) @ np.abs(frame.front_vec),
+        )
         assert room >= widest, (t.task_id, room, widest)
         checked += 1
     assert checked >= 5

@@ -19,9 +19,15 @@ GOOD_EVAL = '{"Faithfulness": "Yes", "Image number": 1, "Reasoning": "the mug is
 def make_request(instruction: str = "put the mug right of the plate", shade: int = 0) -> AgentRequest:
     pixels = np.full((32, 32, 3), shade, np.uint8)
     state = WorldState(scene=None, frame=WorldFrame.y_up(), instruction=instruction, poses={})
-    return AgentRequest(kind="evaluator", system="Judge the scene.", user=f"Instruction: {instruction}",
-                        images=(ImageInput(pixels, 1), ImageInput(pixels + 1, 2)), memory=(),
-                        limits=AnswerLimits(n_images=2), state=state)
+    return AgentRequest(
+        kind="evaluator",
+        system="Judge the scene.",
+        user=f"Instruction: {instruction}",
+        images=(ImageInput(pixels, 1), ImageInput(pixels + 1, 2)),
+        memory=(),
+        limits=AnswerLimits(n_images=2),
+        state=state,
+    )
 
 
 def test_same_question_is_answered_from_disk_without_http(openai_server, tmp_path):

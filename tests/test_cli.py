@@ -5,17 +5,34 @@ import pytest
 from vlmpose_core.cli.main import main
 
 
-@pytest.mark.parametrize("argv, needle", [
-    (["run", "--scene", "{kitchen}", "--out", "{tmp}/a"], "--instruction TEXT is required"),
-    (["run", "--scene", "{kitchen}", "--instruction", "put the mug left of the plate", "--target", "cup",
-      "--out", "{tmp}/b"], "no object named 'cup'"),
-    (["run", "--instruction", "x", "--out", "{tmp}/c"], "no scene given"),
-    (["run", "--scene", "{kitchen}", "--instruction", "move the table", "--target", "table", "--out", "{tmp}/g"],
-     "'table' is scenery"),
-    (["render", "--scene", "{tmp}/missing.glb", "--out", "{tmp}/d"], "missing.glb"),
-    (["render", "--scene", "{kitchen}", "--up", "+w", "--out", "{tmp}/e"], "+w"),
-    (["render", "--scene", "{kitchen}", "--focus", "spaceship", "--out", "{tmp}/f"], "spaceship"),
-])
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["run", "--scene", "{kitchen}", "--out", "{tmp}/a"], "--instruction TEXT is required"),
+        (
+            [
+                "run",
+                "--scene",
+                "{kitchen}",
+                "--instruction",
+                "put the mug left of the plate",
+                "--target",
+                "cup",
+                "--out",
+                "{tmp}/b",
+            ],
+            "no object named 'cup'",
+        ),
+        (["run", "--instruction", "x", "--out", "{tmp}/c"], "no scene given"),
+        (
+            ["run", "--scene", "{kitchen}", "--instruction", "move the table", "--target", "table", "--out", "{tmp}/g"],
+            "'table' is scenery",
+        ),
+        (["render", "--scene", "{tmp}/missing.glb", "--out", "{tmp}/d"], "missing.glb"),
+        (["render", "--scene", "{kitchen}", "--up", "+w", "--out", "{tmp}/e"], "+w"),
+        (["render", "--scene", "{kitchen}", "--focus", "spaceship", "--out", "{tmp}/f"], "spaceship"),
+    ],
+)
 def test_user_mistakes_are_one_clear_line(argv, needle, kitchen_path, tmp_path, capsys):
     argv = [a.format(kitchen=kitchen_path, tmp=tmp_path) for a in argv]
     assert main(argv) == 1
@@ -27,17 +44,33 @@ def test_user_mistakes_are_one_clear_line(argv, needle, kitchen_path, tmp_path, 
 
 
 def test_resuming_with_other_settings_is_refused_and_the_same_command_resumes(kitchen_path, tmp_path, capsys):
-    base = ["run", "--scene", str(kitchen_path), "--instruction", "Put the teacup behind the bowl",
-            "--size", "64", "--views", "2", "--max-iterations", "1", "--out", str(tmp_path / "s")]
+    base = [
+        "run",
+        "--scene",
+        str(kitchen_path),
+        "--instruction",
+        "Put the teacup behind the bowl",
+        "--size",
+        "64",
+        "--views",
+        "2",
+        "--max-iterations",
+        "1",
+        "--out",
+        str(tmp_path / "s"),
+    ]
     assert main(base) == 0
     steps = (tmp_path / "s" / "steps.jsonl").read_text()
     capsys.readouterr()
-    for extra, needle in ((["--euler"], "--euler not given (now given)"), (["--up", "+z"], "frame up +y"),
-                          (["--no-multiview"], "--no-multiview not given (now given)"),
-                          (["--views", "3"], "--views 2 (now 3)"),
-                          (["--model", "gpt-5.2"], "proposer model heuristic (now gpt-5.2)"),
-                          (["--target", "teacup", "--related", "bowl"], "--target None"),
-                          (["--prompts", str(tmp_path)], "--prompts None")):
+    for extra, needle in (
+        (["--euler"], "--euler not given (now given)"),
+        (["--up", "+z"], "frame up +y"),
+        (["--no-multiview"], "--no-multiview not given (now given)"),
+        (["--views", "3"], "--views 2 (now 3)"),
+        (["--model", "gpt-5.2"], "proposer model heuristic (now gpt-5.2)"),
+        (["--target", "teacup", "--related", "bowl"], "--target None"),
+        (["--prompts", str(tmp_path)], "--prompts None"),
+    ):
         assert main(base + extra) == 1
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and needle in err[0] and "another --out" in err[0]
@@ -56,14 +89,37 @@ def test_run_resumes_a_session_the_viewer_stopped(kitchen_path, tmp_path):
 
     out = tmp_path / "s"
     args = SimpleNamespace(scene=str(kitchen_path))
-    engine = Engine.create(load_scene(kitchen_path), "Put the teacup behind the bowl", model="heuristic",
-                           config=LoopConfig(views=2, size=64, max_iterations=2), session_dir=out,
-                           scene_args=scene_args_of(args))
+    engine = Engine.create(
+        load_scene(kitchen_path),
+        "Put the teacup behind the bowl",
+        model="heuristic",
+        config=LoopConfig(views=2, size=64, max_iterations=2),
+        session_dir=out,
+        scene_args=scene_args_of(args),
+    )
     engine.step()
     engine.stop("stopped by the user")  # what the viewer's Stop (or closing it) leaves behind
     engine.close()
-    assert main(["run", "--scene", str(kitchen_path), "--instruction", "Put the teacup behind the bowl",
-                 "--size", "64", "--views", "2", "--max-iterations", "2", "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "--scene",
+                str(kitchen_path),
+                "--instruction",
+                "Put the teacup behind the bowl",
+                "--size",
+                "64",
+                "--views",
+                "2",
+                "--max-iterations",
+                "2",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     result = json.loads((out / "result.json").read_text())
     assert result["status"] in ("faithful", "max_iterations") and result["target"] == "teacup"
 
@@ -72,9 +128,23 @@ def test_run_with_a_missing_key_writes_nothing(kitchen_path, tmp_path, capsys, m
     """A model whose key variable is unset is refused in one line before a session folder is made."""
     monkeypatch.delenv("VLMPOSE_TEST_UNSET_API_KEY", raising=False)
     out = tmp_path / "run"
-    code = main(["run", "--scene", str(kitchen_path), "--instruction", "Put the mug left of the plate",
-                 "--model", "openai/local", "--api-base", "http://127.0.0.1:9/v1",
-                 "--api-key-env", "VLMPOSE_TEST_UNSET_API_KEY", "--out", str(out)])
+    code = main(
+        [
+            "run",
+            "--scene",
+            str(kitchen_path),
+            "--instruction",
+            "Put the mug left of the plate",
+            "--model",
+            "openai/local",
+            "--api-base",
+            "http://127.0.0.1:9/v1",
+            "--api-key-env",
+            "VLMPOSE_TEST_UNSET_API_KEY",
+            "--out",
+            str(out),
+        ]
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1 and len(err) == 1 and "VLMPOSE_TEST_UNSET_API_KEY" in err[0], err
     assert not out.exists()
@@ -96,8 +166,22 @@ def test_the_core_names_fields_and_the_command_line_names_their_flags(kitchen_pa
 
     assert main(["run", "--instruction", "x", "--out", str(tmp_path / "a")]) == 1
     no_scene = capsys.readouterr().err.strip().splitlines()
-    assert main(["run", "--scene", str(kitchen_path), "--instruction", "x", "--related", "bowl",
-                 "--out", str(tmp_path / "b")]) == 1
+    assert (
+        main(
+            [
+                "run",
+                "--scene",
+                str(kitchen_path),
+                "--instruction",
+                "x",
+                "--related",
+                "bowl",
+                "--out",
+                str(tmp_path / "b"),
+            ]
+        )
+        == 1
+    )
     related = capsys.readouterr().err.strip().splitlines()
     with pytest.raises(SystemExit):
         main(["run", "--scene", str(kitchen_path), "--instruction", "x", "--size", "8", "--out", str(tmp_path / "c")])
@@ -109,9 +193,16 @@ def test_the_core_names_fields_and_the_command_line_names_their_flags(kitchen_pa
     assert not any((tmp_path / name).exists() for name in "abc")  # nothing written
 
 
-@pytest.mark.parametrize("command, needed", [
-    (["run"], ["--out", "x"]), (["bench"], []), (["render"], ["--out", "x"]), (["doctor"], ["--model", "m"]), ("viewer", []),
-])
+@pytest.mark.parametrize(
+    "command, needed",
+    [
+        (["run"], ["--out", "x"]),
+        (["bench"], []),
+        (["render"], ["--out", "x"]),
+        (["doctor"], ["--model", "m"]),
+        ("viewer", []),
+    ],
+)
 def test_every_loop_flag_takes_its_default_and_bounds_from_the_loop_settings(command, needed):
     """`--views`, `--size`, `--max-iterations` ... of every command (and the viewer) are LoopConfig's fields:
     the same default, the bounds it checks stated in the help, the value read back as the field's."""
@@ -135,8 +226,11 @@ def test_every_loop_flag_takes_its_default_and_bounds_from_the_loop_settings(com
     defaults = dataclasses.asdict(LoopConfig())
     from vlmpose_core.cli.fields import flag_of
 
-    given = {name: value for name, value in args.items()  # render's --axes NAME is no loop setting
-             if name in defaults and re.search(rf"{flag_of(name)}\b", text)}
+    given = {
+        name: value
+        for name, value in args.items()  # render's --axes NAME is no loop setting
+        if name in defaults and re.search(rf"{flag_of(name)}\b", text)
+    }
     assert given and given == {name: defaults[name] for name in given}
     text = " ".join(text.split())
     from vlmpose_core.cli.commands.loop_options import AGENT_FLAGS
@@ -155,13 +249,35 @@ def test_bench_ablation_flags_and_ablations_run_each_configuration(tmp_path, cap
     import json
 
     out = tmp_path / "bench"
-    code = main(["bench", "--tasks", "1", "--model", "heuristic", "--views", "2", "--size", "64",
-                 "--max-iterations", "1", "--concurrency", "1", "--no-memory", "--ablations", "euler,full",
-                 "--out", str(out)])
+    code = main(
+        [
+            "bench",
+            "--tasks",
+            "1",
+            "--model",
+            "heuristic",
+            "--views",
+            "2",
+            "--size",
+            "64",
+            "--max-iterations",
+            "1",
+            "--concurrency",
+            "1",
+            "--no-memory",
+            "--ablations",
+            "euler,full",
+            "--out",
+            str(out),
+        ]
+    )
     err = capsys.readouterr().err
     assert code == 0 and "Traceback" not in err, err
     configs = {c["name"]: c["loop"] for c in json.loads((out / "bench.json").read_text())["configs"]}
     assert {name: (loop["memory"], loop["euler"]) for name, loop in configs.items()} == {
-        "no-memory": (False, False), "euler+no-memory": (False, True), "full": (True, False)}
+        "no-memory": (False, False),
+        "euler+no-memory": (False, True),
+        "full": (True, False),
+    }
     rows = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
     assert sorted(r["config"] for r in rows) == sorted(configs)  # one task, each configuration

@@ -25,10 +25,13 @@ def anchors(markdown: str) -> set[str]:
 
 
 def test_no_file_points_outside_the_repository():
-    hits = [f"{f.relative_to(ROOT)}:{n}: {line.strip()[:80]}"
-            for f in tracked_text_files() if f.name != "test_docs.py"
-            for n, line in enumerate(f.read_text(encoding="utf-8", errors="replace").splitlines(), 1)
-            if OUTSIDE.search(line)]
+    hits = [
+        f"{f.relative_to(ROOT)}:{n}: {line.strip()[:80]}"
+        for f in tracked_text_files()
+        if f.name != "test_docs.py"
+        for n, line in enumerate(f.read_text(encoding="utf-8", errors="replace").splitlines(), 1)
+        if OUTSIDE.search(line)
+    ]
     assert not hits, "\n".join(hits)
 
 
@@ -64,13 +67,20 @@ def _modules_of(folder: str) -> list[str]:
 
 def test_the_code_map_names_every_module_of_the_viewer_and_the_engine_and_no_other():
     text = ARCHITECTURE.read_text(encoding="utf-8")
-    missing = [f"{short}/{name}.py" for folder, short in (("app", "app"), ("vlmpose_core/engine", "engine"))
-               for name in _modules_of(folder) if f"{short}/{name}.py" not in text
-               and not (short == "engine" and name.startswith("session"))]  # engine/session*.py: one row
+    missing = [
+        f"{short}/{name}.py"
+        for folder, short in (("app", "app"), ("vlmpose_core/engine", "engine"))
+        for name in _modules_of(folder)
+        if f"{short}/{name}.py" not in text and not (short == "engine" and name.startswith("session"))
+    ]  # engine/session*.py: one row
     gone = []
     for path, name in sorted(set(re.findall(r"`([\w/]+\.py)(?:::(\w+))?`", text))):  # app/x.py, agents/y.py::f
         found = next((f for f in (ROOT / path, ROOT / "vlmpose_core" / path) if f.is_file()), None)
-        if found is None or name and not re.search(rf"^(\s*(def|class) {name}\b|{name}\s*[:=])", found.read_text(), re.M):
+        if (
+            found is None
+            or name
+            and not re.search(rf"^(\s*(def|class) {name}\b|{name}\s*[:=])", found.read_text(), re.M)
+        ):
             gone.append(f"{path}::{name}" if name else path)
     assert not missing and not gone, f"not in docs/ARCHITECTURE.md: {missing}; named there, not in the code: {gone}"
 
@@ -104,7 +114,7 @@ def test_the_trace_of_a_click_names_functions_that_exist():
     import inspect
 
     text = ARCHITECTURE.read_text(encoding="utf-8")
-    section = text[text.index("## How a change flows"):]
+    section = text[text.index("## How a change flows") :]
     section = section[: section.index("\n## ", 3)]
     classes, modules = _names_of_the_code()
     unknown = []

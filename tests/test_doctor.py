@@ -26,8 +26,15 @@ def _doctor(capsys, *argv: str) -> tuple[int, dict[str, str], str]:
 def test_ready_provider_table_without_a_billed_call(capsys, monkeypatch):
     monkeypatch.setenv("FAKE_ANTHROPIC_KEY", SECRET)
     with AnthropicServer() as server:
-        code, rows, text = _doctor(capsys, "--model", "anthropic/claude-sonnet-4-5", "--api-base", server.url,
-                                   "--api-key-env", "FAKE_ANTHROPIC_KEY")
+        code, rows, text = _doctor(
+            capsys,
+            "--model",
+            "anthropic/claude-sonnet-4-5",
+            "--api-base",
+            server.url,
+            "--api-key-env",
+            "FAKE_ANTHROPIC_KEY",
+        )
         assert all(r.method == "GET" for r in server.requests) and server.requests  # the free model list only
     assert code == 0
     assert rows["key"].startswith("ok") and "FAKE_ANTHROPIC_KEY set" in rows["key"]
@@ -42,8 +49,16 @@ def test_ready_provider_table_without_a_billed_call(capsys, monkeypatch):
 def test_ping_makes_one_call_and_reports_its_usage(capsys, monkeypatch):
     monkeypatch.setenv("FAKE_GEMINI_KEY", SECRET)
     with GeminiServer(Reply("ok", usage=(300, 2))) as server:
-        code, rows, _ = _doctor(capsys, "--model", "gemini/gemini-2.5-flash", "--api-base", server.url,
-                                "--api-key-env", "FAKE_GEMINI_KEY", "--ping")
+        code, rows, _ = _doctor(
+            capsys,
+            "--model",
+            "gemini/gemini-2.5-flash",
+            "--api-base",
+            server.url,
+            "--api-key-env",
+            "FAKE_GEMINI_KEY",
+            "--ping",
+        )
         posts = [r for r in server.requests if r.method == "POST"]
         assert len(posts) == 1 and server.violations == [] and server.images_sent(posts[0])
     assert code == 0
@@ -76,8 +91,9 @@ def test_ollama_model_that_takes_images_is_seen_from_its_capabilities(capsys):
 
 def test_endpoint_down_and_unroutable_name_are_one_line(capsys):
     port = free_port()  # nothing listens on it
-    code, rows, _ = _doctor(capsys, "--model", "hosted_vllm/x", "--api-base", f"http://127.0.0.1:{port}/v1",
-                            "--timeout", "2")
+    code, rows, _ = _doctor(
+        capsys, "--model", "hosted_vllm/x", "--api-base", f"http://127.0.0.1:{port}/v1", "--timeout", "2"
+    )
     assert code == 1 and rows["endpoint"].startswith("FAIL") and "is the server running" in rows["endpoint"]
     code, rows, text = _doctor(capsys, "--model", "no-such-model")
     assert code == 1 and rows["provider"].startswith("FAIL") and "Traceback" not in text
@@ -92,13 +108,20 @@ class _OddListServer(VLLMServer):
         return 200, self.body
 
 
-@pytest.mark.parametrize("body", [b'[{"id": "Qwen/Qwen2.5-VL-7B-Instruct"}]', b'{"data": ["Qwen/Qwen2.5-VL-7B-Instruct"]}',
-                                  b'{"models": "Qwen/Qwen2.5-VL-7B-Instruct"}'])
+@pytest.mark.parametrize(
+    "body",
+    [
+        b'[{"id": "Qwen/Qwen2.5-VL-7B-Instruct"}]',
+        b'{"data": ["Qwen/Qwen2.5-VL-7B-Instruct"]}',
+        b'{"models": "Qwen/Qwen2.5-VL-7B-Instruct"}',
+    ],
+)
 def test_a_model_list_of_another_shape_is_a_warning_row_not_a_traceback(capsys, body):
     with _OddListServer() as server:
         server.body = body
-        code, rows, text = _doctor(capsys, "--model", "hosted_vllm/Qwen/Qwen2.5-VL-7B-Instruct", "--api-base",
-                                   server.url)
+        code, rows, text = _doctor(
+            capsys, "--model", "hosted_vllm/Qwen/Qwen2.5-VL-7B-Instruct", "--api-base", server.url
+        )
     assert "Traceback" not in text and code == 0
     assert rows["endpoint"].startswith("warn") and "model list was not understood" in rows["endpoint"]
 
@@ -109,8 +132,13 @@ def test_ping_asks_the_shipped_ping_prompt_with_an_image_the_policy_prepared(mon
 
     monkeypatch.setenv("FAKE_GEMINI_KEY", SECRET)
     with GeminiServer(Reply("ok", usage=(300, 2))) as server:
-        agent = LiteLLMAgent("gemini/gemini-2.5-flash", api_base=server.url, api_key_env="FAKE_GEMINI_KEY",
-                             image_format="jpeg", max_retries=0)
+        agent = LiteLLMAgent(
+            "gemini/gemini-2.5-flash",
+            api_base=server.url,
+            api_key_env="FAKE_GEMINI_KEY",
+            image_format="jpeg",
+            max_retries=0,
+        )
         call = agent.ping()
         (post,) = [r for r in server.requests if r.method == "POST"]
         assert server.violations == []

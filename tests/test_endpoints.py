@@ -15,18 +15,53 @@ from test_vlm import GOOD_EVAL, make_request, retry_waits
 from vlmpose_core.agents.vlm import LiteLLMAgent
 from vlmpose_core.errors import VlmposeError
 
-ANSWER = json.dumps({"Image number": 1, "Reasoning": "scripted", "Faithfulness": "No",
-                     "Translation": [0.1, 0, 0], "Dominant rotation axis": "z", "Angle": 5})
+ANSWER = json.dumps(
+    {
+        "Image number": 1,
+        "Reasoning": "scripted",
+        "Faithfulness": "No",
+        "Translation": [0.1, 0, 0],
+        "Dominant rotation axis": "z",
+        "Angle": 5,
+    }
+)
 
 
 def test_bench_with_two_api_bases_one_failing_succeeds_and_records_the_healthy_one(tmp_path):
     out = tmp_path / "run"
     with OpenAIServer(default=Reply(ANSWER)) as good, OpenAIServer(default=Reply(status=500)) as bad:
         proc = subprocess.run(
-            [sys.executable, "-m", "vlmpose_core.cli.main", "bench", "--tasks", "2", "--seed", "4",
-             "--model", "openai/scripted", "--api-base", bad.url, "--api-base", good.url, "--oracle-target",
-             "--max-iterations", "1", "--retry-backoff", "0.05", "--size", "64", "--views", "2", "--out", str(out)],
-            capture_output=True, text=True, timeout=180)
+            [
+                sys.executable,
+                "-m",
+                "vlmpose_core.cli.main",
+                "bench",
+                "--tasks",
+                "2",
+                "--seed",
+                "4",
+                "--model",
+                "openai/scripted",
+                "--api-base",
+                bad.url,
+                "--api-base",
+                good.url,
+                "--oracle-target",
+                "--max-iterations",
+                "1",
+                "--retry-backoff",
+                "0.05",
+                "--size",
+                "64",
+                "--views",
+                "2",
+                "--out",
+                str(out),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=180,
+        )
         n_good, good_url, bad_url = len(good.chat_requests), good.url, bad.url
     assert proc.returncode == 0, proc.stderr
     rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
@@ -44,12 +79,19 @@ def test_bench_with_two_api_bases_one_failing_succeeds_and_records_the_healthy_o
 def _failing_first(tmp_path, bad_url: str, good_url: str) -> str:
     """A Router file for openai/pool: the endpoint at ``bad_url`` first (order 1), ``good_url`` next; its
     settings ask the Router for retries of its own, which vlmpose overrides (every attempt is the agent's)."""
-    config = {"model_list": [
-        {"model_name": "openai/pool", "litellm_params": {"model": "openai/served", "api_base": bad_url,
-                                                          "api_key": "no-key", "order": 1}},
-        {"model_name": "openai/pool", "litellm_params": {"model": "openai/served", "api_base": good_url,
-                                                          "api_key": "no-key", "order": 2}}],
-        "router_settings": {"num_retries": 2, "allowed_fails": 0, "cooldown_time": 30, "retry_after": 0}}
+    config = {
+        "model_list": [
+            {
+                "model_name": "openai/pool",
+                "litellm_params": {"model": "openai/served", "api_base": bad_url, "api_key": "no-key", "order": 1},
+            },
+            {
+                "model_name": "openai/pool",
+                "litellm_params": {"model": "openai/served", "api_base": good_url, "api_key": "no-key", "order": 2},
+            },
+        ],
+        "router_settings": {"num_retries": 2, "allowed_fails": 0, "cooldown_time": 30, "retry_after": 0},
+    }
     path = tmp_path / "router.json"
     path.write_text(json.dumps(config))
     return str(path)
@@ -74,15 +116,33 @@ def test_two_healthy_api_bases_share_the_calls():
 
 def test_a_router_file_without_the_model_is_one_line(tmp_path):
     path = tmp_path / "router.yaml"
-    path.write_text("model_list:\n  - model_name: other\n    litellm_params: {model: openai/x, api_base: http://127.0.0.1:9/v1}\n")
+    path.write_text(
+        "model_list:\n  - model_name: other\n    litellm_params: {model: openai/x, api_base: http://127.0.0.1:9/v1}\n"
+    )
     with pytest.raises(VlmposeError, match=r"no deployment named 'openai/pool' \(it has: other\)"):
         LiteLLMAgent("openai/pool", router=str(path))
 
 
 def test_api_base_and_router_together_is_one_line(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "bench", "--model", "openai/x",
-                           "--api-base", "http://127.0.0.1:9/v1", "--router", str(tmp_path / "r.yaml"),
-                           "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vlmpose_core.cli.main",
+            "bench",
+            "--model",
+            "openai/x",
+            "--api-base",
+            "http://127.0.0.1:9/v1",
+            "--router",
+            str(tmp_path / "r.yaml"),
+            "--out",
+            str(tmp_path / "o"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 1 and "Traceback" not in proc.stderr
     assert "either with --api-base or in the --router file" in proc.stderr
 
@@ -90,11 +150,29 @@ def test_api_base_and_router_together_is_one_line(tmp_path):
 def test_a_router_file_asking_for_a_strategy_we_do_not_follow_is_one_line(tmp_path):
     """litellm's "least-busy" (or any strategy but its shuffle) would be silently ignored: it is refused, before any call."""
     path = tmp_path / "router.yaml"
-    path.write_text("model_list:\n  - model_name: openai/x\n    litellm_params: {model: openai/x, api_base: http://127.0.0.1:9/v1}\n"
-                    "router_settings: {routing_strategy: least-busy}\n")
-    proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "bench", "--model", "openai/x",
-                           "--router", str(path), "--tasks", "1", "--out", str(tmp_path / "o")],
-                          capture_output=True, text=True, timeout=60)
+    path.write_text(
+        "model_list:\n  - model_name: openai/x\n    litellm_params: {model: openai/x, api_base: http://127.0.0.1:9/v1}\n"
+        "router_settings: {routing_strategy: least-busy}\n"
+    )
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vlmpose_core.cli.main",
+            "bench",
+            "--model",
+            "openai/x",
+            "--router",
+            str(path),
+            "--tasks",
+            "1",
+            "--out",
+            str(tmp_path / "o"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
     [line] = [x for x in proc.stderr.splitlines() if "routing_strategy" in x]
     assert "'least-busy' is not followed" in line and "simple-shuffle" in line
@@ -125,7 +203,9 @@ def test_rpm_spaces_the_calls_of_every_thread_and_a_429_pauses_them_all():
         server.script(Reply(GOOD_EVAL), Reply(GOOD_EVAL), Reply(status=429, retry_after=1.0))
         agent = LiteLLMAgent("openai/limited", api_base=server.url, retry_base_seconds=0.05)
         agent.answer(make_request(n_images=2))  # litellm's first-call work done, so arrivals follow the turns
-        _on_threads(rate_limits.LocalLimits(rpm=300), lambda: [agent.answer(make_request(n_images=2)) for _ in range(2)])
+        _on_threads(
+            rate_limits.LocalLimits(rpm=300), lambda: [agent.answer(make_request(n_images=2)) for _ in range(2)]
+        )
         times = [r.time for r in server.chat_requests][1:]
     assert len(times) == 9  # 8 answers and the 429
     gaps = [round(b - a, 2) for a, b in zip(times, times[1:])]
@@ -285,8 +365,7 @@ def test_a_429_on_the_first_ordered_endpoint_goes_to_the_next_at_once_and_pauses
     429, without waiting A's Retry-After nor pausing the model for other callers; A then rests, so later
     calls go straight to B."""
     caplog.set_level(logging.INFO, logger="vlmpose.vlm")
-    with OpenAIServer(default=Reply(GOOD_EVAL)) as good, \
-            OpenAIServer(default=Reply(status=429, retry_after=20)) as bad:
+    with OpenAIServer(default=Reply(GOOD_EVAL)) as good, OpenAIServer(default=Reply(status=429, retry_after=20)) as bad:
         agent = LiteLLMAgent("openai/pool", router=_failing_first(tmp_path, bad.url, good.url), retry_base_seconds=5)
         limiter = _RecordingLimits()
         replies = _under(limiter, lambda: [agent.answer(make_request(n_images=2)) for _ in range(3)])
@@ -301,8 +380,7 @@ def test_a_429_on_one_of_two_api_bases_goes_to_the_other_at_once_and_pauses_nobo
     """--api-base twice (shuffled), A always 429 with Retry-After 20 s: whenever A is picked, B answers the same
     call right after; A is tried once in all (then it rests), nothing is paused, every call succeeds."""
     caplog.set_level(logging.INFO, logger="vlmpose.vlm")
-    with OpenAIServer(default=Reply(GOOD_EVAL)) as good, \
-            OpenAIServer(default=Reply(status=429, retry_after=20)) as bad:
+    with OpenAIServer(default=Reply(GOOD_EVAL)) as good, OpenAIServer(default=Reply(status=429, retry_after=20)) as bad:
         agent = LiteLLMAgent("openai/shuffled", api_base=[bad.url, good.url], retry_base_seconds=5)
         limiter = _RecordingLimits()
         replies = _under(limiter, lambda: [agent.answer(make_request(n_images=2)) for _ in range(16)])

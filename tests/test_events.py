@@ -44,12 +44,18 @@ class RandomAgent(Agent):
             target = self.rng.choice(labels)
             return {"Target label": target, "Related labels": [x for x in labels if x != target][:1]}
         if request.kind == "evaluator":
-            return {"Faithfulness": "Yes" if self.rng.random() < self.yes else "No",
-                    "Image number": self.rng.randint(1, n)}
+            return {
+                "Faithfulness": "Yes" if self.rng.random() < self.yes else "No",
+                "Image number": self.rng.randint(1, n),
+            }
         t = [round(self.rng.uniform(-1, 1), 3) for _ in range(3)]
         if request.kind == "proposer_euler":
             return {"Translation": t, "Rotation": [self.rng.choice([0, 15, -30]) for _ in range(3)]}
-        return {"Translation": t, "Dominant rotation axis": self.rng.choice("xyz"), "Angle": self.rng.choice([0, 20, -45])}
+        return {
+            "Translation": t,
+            "Dominant rotation axis": self.rng.choice("xyz"),
+            "Angle": self.rng.choice([0, 20, -45]),
+        }
 
 
 def snapshot(engine: Engine) -> dict:
@@ -71,26 +77,51 @@ def snapshot(engine: Engine) -> dict:
         "template_texts": engine.template_texts,
         "names": list(engine.scene.names),
         "chain": [r.index for r in engine.chain()],
-        "status": engine.status, "error": engine.error, "target": engine.target,
+        "status": engine.status,
+        "error": engine.error,
+        "target": engine.target,
         "pose": None if engine.pose is None else np.round(engine.pose, 12).tolist(),
-        "next": engine.next_step(), "result": result,
+        "next": engine.next_step(),
+        "result": result,
     }
 
 
 def reopened(engine: Engine, agent: Agent) -> Engine:
     engine.close()
-    return Engine.open(engine.session_dir, scene=load_scene(sample_scene_path("kitchen")),
-                       agents={r: agent for r in ROLES})
+    return Engine.open(
+        engine.session_dir, scene=load_scene(sample_scene_path("kitchen")), agents={r: agent for r in ROLES}
+    )
 
 
 def new_engine(tmp_path: Path, agent: Agent, **kw) -> Engine:
     config = LoopConfig(views=2, size=64, max_iterations=3)
-    return Engine.create(load_scene(sample_scene_path("kitchen")), "put the mug to the left of the plate",
-                         agents={r: agent for r in ROLES}, config=config, session_dir=tmp_path / "s", **kw)
+    return Engine.create(
+        load_scene(sample_scene_path("kitchen")),
+        "put the mug to the left of the plate",
+        agents={r: agent for r in ROLES},
+        config=config,
+        session_dir=tmp_path / "s",
+        **kw,
+    )
 
 
-@pytest.mark.parametrize("command", ["step", "override", "rewind", "checkout", "stop", "resume", "set_agent",
-                                     "set_template", "step_templates", "config", "rename", "abandoned"])
+@pytest.mark.parametrize(
+    "command",
+    [
+        "step",
+        "override",
+        "rewind",
+        "checkout",
+        "stop",
+        "resume",
+        "set_agent",
+        "set_template",
+        "step_templates",
+        "config",
+        "rename",
+        "abandoned",
+    ],
+)
 def test_each_event_type_replays_to_the_same_state(tmp_path, command):
     agent = RandomAgent(1, yes=0.0)
     engine = new_engine(tmp_path, agent, target="mug", related=["plate"])
@@ -132,8 +163,22 @@ def test_two_hundred_random_commands_replay_to_the_same_state(tmp_path):
     engine = new_engine(tmp_path, agent)
     applied, refused = 0, 0
     for _ in range(200):
-        command = rng.choice(["step"] * 6 + ["override", "rewind", "checkout", "stop", "resume", "set_agent",
-                                             "set_template", "step_templates", "config", "continue", "rename"])
+        command = rng.choice(
+            ["step"] * 6
+            + [
+                "override",
+                "rewind",
+                "checkout",
+                "stop",
+                "resume",
+                "set_agent",
+                "set_template",
+                "step_templates",
+                "config",
+                "continue",
+                "rename",
+            ]
+        )
         try:
             if command == "step":
                 engine.step()
@@ -186,11 +231,14 @@ def test_version_1_session_resumes_and_finishes(tmp_path):
     assert json.loads((copy / "session.json").read_text())["version"] == 1  # the header is not rewritten
 
 
-@pytest.mark.parametrize("damage, words", [
-    (lambda rec: {**rec, "index": "abc"}, "index"),
-    (lambda rec: {"event": "override", "step": 99, "answer": {"Faithfulness": "Yes"}}, "step 99"),
-    (lambda rec: {**rec, "kind": "dance"}, "kind"),
-])
+@pytest.mark.parametrize(
+    "damage, words",
+    [
+        (lambda rec: {**rec, "index": "abc"}, "index"),
+        (lambda rec: {"event": "override", "step": 99, "answer": {"Faithfulness": "Yes"}}, "step 99"),
+        (lambda rec: {**rec, "kind": "dance"}, "kind"),
+    ],
+)
 def test_a_damaged_event_is_one_line_naming_the_file_and_line(tmp_path, damage, words):
     copy = tmp_path / "v1"
     shutil.copytree(FIXTURE, copy)
@@ -220,9 +268,15 @@ def test_a_custom_agent_is_named_in_records_and_result(tmp_path):
         def respond(self, request):
             return {"Faithfulness": "Yes", "Image number": 1, "Reasoning": "fine"}
 
-    engine = Engine.create(load_scene(sample_scene_path("kitchen")), "put the mug to the left of the plate",
-                           agents={"evaluator": Nodder()}, config=LoopConfig(views=2, size=64),
-                           target="mug", related=["plate"], session_dir=tmp_path / "s")
+    engine = Engine.create(
+        load_scene(sample_scene_path("kitchen")),
+        "put the mug to the left of the plate",
+        agents={"evaluator": Nodder()},
+        config=LoopConfig(views=2, size=64),
+        target="mug",
+        related=["plate"],
+        session_dir=tmp_path / "s",
+    )
     result = engine.run()
     assert engine.chain()[-1].model == "Nodder"
     assert result.model == "Nodder" and result.models == {"evaluator": ["Nodder"]}
@@ -245,7 +299,7 @@ def test_result_names_the_models_actually_called_per_role(tmp_path):
 
 def test_architecture_doc_lists_every_event_type():
     text = DOCS.read_text()
-    section = text[text.index("## Session events"):]
+    section = text[text.index("## Session events") :]
     section = section[: section.index("\n## ", 3)] if "\n## " in section[3:] else section
     documented = set(re.findall(r"^\| `([a-z_]+)` \|", section, re.M))
     assert documented == set(events.EVENT_TYPES)
@@ -277,14 +331,21 @@ def test_a_scene_renamed_before_a_reset_reopens_from_a_fresh_load(tmp_path):
     """The viewer's Reset makes a new engine on the renamed scene (``engine.scene``): the new session
     records the loaded names and the renames, so it reopens from the file (and from the renamed scene)."""
     scene = load_scene(sample_scene_path("kitchen"))
-    first = Engine.create(scene, "put the cup to the left of the dish", config=LoopConfig(views=2, size=64),
-                          session_dir=tmp_path / "a")
+    first = Engine.create(
+        scene, "put the cup to the left of the dish", config=LoopConfig(views=2, size=64), session_dir=tmp_path / "a"
+    )
     first.rename_object("mug", "cup")
     first.rename_object("plate", "dish")
     first.close()
     renamed = first.scene
-    second = Engine.create(renamed, "put the cup to the left of the dish", config=LoopConfig(views=2, size=64),
-                           target="cup", related=["dish"], session_dir=tmp_path / "b")
+    second = Engine.create(
+        renamed,
+        "put the cup to the left of the dish",
+        config=LoopConfig(views=2, size=64),
+        target="cup",
+        related=["dish"],
+        session_dir=tmp_path / "b",
+    )
     second.run()
     live = snapshot(second)
     second.close()
@@ -298,13 +359,20 @@ def test_a_scene_renamed_before_a_reset_reopens_from_a_fresh_load(tmp_path):
 def test_swapped_names_before_a_reset_record_the_target_the_user_meant(tmp_path):
     scene = load_scene(sample_scene_path("kitchen"))
     mug_pose = scene["mug"].pose.copy()
-    first = Engine.create(scene, "put the plate left of the mug", config=LoopConfig(views=2, size=64),
-                          session_dir=tmp_path / "a")
+    first = Engine.create(
+        scene, "put the plate left of the mug", config=LoopConfig(views=2, size=64), session_dir=tmp_path / "a"
+    )
     for old, new in (("mug", "tmp"), ("plate", "mug"), ("tmp", "plate")):
         first.rename_object(old, new)
     first.close()
-    second = Engine.create(first.scene, "put the plate left of the mug", config=LoopConfig(views=2, size=64),
-                           target="plate", related=["mug"], session_dir=tmp_path / "b")  # plate: the loaded mug
+    second = Engine.create(
+        first.scene,
+        "put the plate left of the mug",
+        config=LoopConfig(views=2, size=64),
+        target="plate",
+        related=["mug"],
+        session_dir=tmp_path / "b",
+    )  # plate: the loaded mug
     assert second.target == "plate" and second.given_related == ["mug"]
     second.close()
     fresh = Engine.open(tmp_path / "b", scene=load_scene(sample_scene_path("kitchen")))
@@ -338,9 +406,14 @@ def test_what_a_reader_holds_is_never_changed_by_later_events(tmp_path):
     goes on: each event makes new state, so what it holds stays as it was; records cannot be edited."""
     import dataclasses
 
-    engine = Engine.create(load_scene(sample_scene_path("kitchen")), "put the mug to the left of the plate",
-                           config=LoopConfig(views=2, size=64, max_iterations=1), target="mug", related=["plate"],
-                           session_dir=tmp_path / "s")
+    engine = Engine.create(
+        load_scene(sample_scene_path("kitchen")),
+        "put the mug to the left of the plate",
+        config=LoopConfig(views=2, size=64, max_iterations=1),
+        target="mug",
+        related=["plate"],
+        session_dir=tmp_path / "s",
+    )
     steps, prompts = engine.steps, engine.prompts
     first = engine.step()  # evaluate
     assert steps == [] and engine.steps == [first]  # the list held before the step is that moment's

@@ -35,8 +35,14 @@ from vlmpose_core.cli.main import main
 
 INSTRUCTION = "Put the teacup behind the bowl"
 YES = {"Faithfulness": "Yes", "Image number": 1, "Reasoning": "the teacup is behind the bowl"}
-MOVE = {"Faithfulness": "No", "Image number": 1, "Reasoning": "the teacup must go back",
-        "Translation": [0.0, 0.0, -1.0], "Dominant rotation axis": "y", "Angle": 10}
+MOVE = {
+    "Faithfulness": "No",
+    "Image number": 1,
+    "Reasoning": "the teacup must go back",
+    "Translation": [0.0, 0.0, -1.0],
+    "Dominant rotation axis": "y",
+    "Angle": 10,
+}
 SMALL = ["--views", "2", "--size", "64", "--max-iterations", "2"]
 FAST_RETRIES = ["--retries", "2", "--retry-backoff", "0.05", "--reasks", "1", "--timeout", "5"]
 KILL_SEED = 11
@@ -140,8 +146,9 @@ RECOVERS = [  # (case, replies before the good answers, retries the first call n
 
 
 @pytest.mark.parametrize("case, faults, retries", RECOVERS, ids=[c[0] for c in RECOVERS])
-def test_provider_fault_is_retried_and_the_run_recovers(case, faults, retries, kitchen_path, tmp_path, capfd,
-                                                       record_property):
+def test_provider_fault_is_retried_and_the_run_recovers(
+    case, faults, retries, kitchen_path, tmp_path, capfd, record_property
+):
     fault_case(record_property, "provider faults", case)
     with OpenAIServer(*faults, default=Reply(text(YES))) as server:
         argv = run_args(kitchen_path, tmp_path / "s", *vlm_args(server.url))
@@ -159,17 +166,26 @@ def test_provider_fault_is_retried_and_the_run_recovers(case, faults, retries, k
 FAILS = [  # (case, server default reply or None for nothing listening, extra flags, the line says)
     ("HTTP 500 on every call", Reply(status=500), [], "server error (HTTP 500) after 3 attempts"),
     ("HTTP 401 (bad key)", Reply("invalid api key", status=401), [], "the server refused the API key (HTTP 401)"),
-    ("timeout on every call", Reply(text(YES), delay=1.5), ["--timeout", "0.4", "--retries", "1"],
-     "no answer within the 0.4 s timeout"),
-    ("connection reset mid-body on every call", Reply(text(YES), reset=True), [],
-     "closed the connection in the middle of its answer"),
+    (
+        "timeout on every call",
+        Reply(text(YES), delay=1.5),
+        ["--timeout", "0.4", "--retries", "1"],
+        "no answer within the 0.4 s timeout",
+    ),
+    (
+        "connection reset mid-body on every call",
+        Reply(text(YES), reset=True),
+        [],
+        "closed the connection in the middle of its answer",
+    ),
     ("nothing listening on the port", None, [], "cannot connect to http://127.0.0.1:"),
 ]
 
 
 @pytest.mark.parametrize("case, reply, extra, needle", FAILS, ids=[c[0] for c in FAILS])
-def test_provider_fault_that_persists_ends_in_one_clear_line(case, reply, extra, needle, kitchen_path, tmp_path,
-                                                            capfd, record_property):
+def test_provider_fault_that_persists_ends_in_one_clear_line(
+    case, reply, extra, needle, kitchen_path, tmp_path, capfd, record_property
+):
     fault_case(record_property, "provider faults", case)
     out = tmp_path / "s"
     if reply is None:
@@ -200,8 +216,7 @@ REASKED = [  # (case, the first answer); the model is re-asked once and then ans
 
 
 @pytest.mark.parametrize("case, answer", REASKED, ids=[c[0] for c in REASKED])
-def test_malformed_answer_is_reasked_and_the_run_recovers(case, answer, kitchen_path, tmp_path, capfd,
-                                                         record_property):
+def test_malformed_answer_is_reasked_and_the_run_recovers(case, answer, kitchen_path, tmp_path, capfd, record_property):
     fault_case(record_property, "malformed answers", case)
     with OpenAIServer(Reply(text(answer)), default=Reply(text(YES))) as server:
         o = cli(capfd, run_args(kitchen_path, tmp_path / "s", *vlm_args(server.url)), tmp_path / "s")
@@ -228,8 +243,7 @@ def test_answers_that_never_parse_end_in_one_clear_line(kitchen_path, tmp_path, 
     check_failed_cleanly(o, "gave no usable answer in 2 tries")
 
 
-def test_a_lone_surrogate_in_an_answer_does_not_break_the_next_request(kitchen_path, tmp_path, capfd,
-                                                                       record_property):
+def test_a_lone_surrogate_in_an_answer_does_not_break_the_next_request(kitchen_path, tmp_path, capfd, record_property):
     fault_case(record_property, "malformed answers", "lone UTF-16 surrogate in the reasoning")
     half_emoji = json.dumps({**MOVE, "Reasoning": "\ud83d"})  # the text holds the escape \ud83d
     with OpenAIServer(Reply(half_emoji), Reply(text(MOVE)), default=Reply(text(YES))) as server:
@@ -277,8 +291,10 @@ def kill_points() -> list[KillPoint]:
     litellm import, twice per point, so there is one of those)."""
     rng = random.Random(KILL_SEED)
     points = [KillPoint("vlm-0", "vlm", requests=rng.randint(1, 4), delay=rng.uniform(0.0, 0.15))]
-    points += [KillPoint(f"heuristic-{i}", "heuristic", lines=n, delay=rng.uniform(0, 0.06))
-               for i, n in enumerate(sorted(rng.sample(range(7), 3)))]  # three different step counts
+    points += [
+        KillPoint(f"heuristic-{i}", "heuristic", lines=n, delay=rng.uniform(0, 0.06))
+        for i, n in enumerate(sorted(rng.sample(range(7), 3)))
+    ]  # three different step counts
     return points
 
 
@@ -287,8 +303,12 @@ KILL_POINTS = kill_points()
 
 def _subprocess_run(argv: list[str], trigger, timeout: float = 120) -> tuple[int, str, bool]:
     """Run `vlmpose <argv>`; when ``trigger()`` turns true, SIGKILL it. (returncode, stderr, killed)."""
-    proc = subprocess.Popen([sys.executable, "-m", "vlmpose_core.cli.main", *argv], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "vlmpose_core.cli.main", *argv],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     killed = False
     if trigger is not None:
         deadline = time.monotonic() + timeout
@@ -336,8 +356,9 @@ def _one_kill(point: KillPoint, kitchen_path: Path, root: Path) -> dict:
     else:
         with OpenAIServer(default=Reply(text(MOVE), delay=0.4)) as server:  # kill points fall inside the 0.4 s
             argv = run_args(kitchen_path, out, *vlm_args(server.url))
-            killed_rc, killed_err, killed = _subprocess_run(argv, _requests_trigger(server, point.requests,
-                                                                                    point.delay))
+            killed_rc, killed_err, killed = _subprocess_run(
+                argv, _requests_trigger(server, point.requests, point.delay)
+            )
             rc, err, _ = _subprocess_run(argv, None)
     return {"killed": killed, "killed_rc": killed_rc, "killed_err": killed_err, "rc": rc, "err": err, "out": out}
 
@@ -400,6 +421,7 @@ def _edit_header(change):
     def damage(out: Path) -> None:
         header = json.loads((out / "session.json").read_text())
         (out / "session.json").write_text(json.dumps(change(header)))
+
     return damage
 
 
@@ -407,6 +429,7 @@ def _edit_steps(change):
     def damage(out: Path) -> None:
         lines = (out / "steps.jsonl").read_text().splitlines()
         (out / "steps.jsonl").write_text("\n".join(change(lines)) + "\n")
+
     return damage
 
 
@@ -414,32 +437,38 @@ def _step_index(lines: list[str], i: int, value) -> list[str]:
     i = [n for n, line in enumerate(lines) if json.loads(line).get("event") == "step"][i]  # the i-th step's line
     record = json.loads(lines[i])
     record["index"] = value
-    return lines[:i] + [json.dumps(record)] + lines[i + 1:]
+    return lines[:i] + [json.dumps(record)] + lines[i + 1 :]
 
 
 DAMAGED = [  # (case, damage, file the line must name)
-    ("session.json is random bytes", lambda out: (out / "session.json").write_bytes(os.urandom(300)),
-     "session.json"),
-    ("session.json is {\"version\": 1}", lambda out: (out / "session.json").write_text('{"version": 1}'),
-     "session.json"),
+    ("session.json is random bytes", lambda out: (out / "session.json").write_bytes(os.urandom(300)), "session.json"),
+    ('session.json is {"version": 1}', lambda out: (out / "session.json").write_text('{"version": 1}'), "session.json"),
     ("session.json 'models' is a string", _edit_header(lambda h: {**h, "models": "gpt-5.2"}), "session.json"),
-    ("session.json views: \"four\"", _edit_header(lambda h: {**h, "config": {**h["config"], "views": "four"}}),
-     "session.json"),
-    ("steps.jsonl holds a line of random bytes", _edit_steps(lambda ls: ls[:3] + ["\x07\x1b~~" * 20] + ls[3:]),
-     "steps.jsonl"),
+    (
+        'session.json views: "four"',
+        _edit_header(lambda h: {**h, "config": {**h["config"], "views": "four"}}),
+        "session.json",
+    ),
+    (
+        "steps.jsonl holds a line of random bytes",
+        _edit_steps(lambda ls: ls[:3] + ["\x07\x1b~~" * 20] + ls[3:]),
+        "steps.jsonl",
+    ),
     ("steps.jsonl holds a [1,2,3] line", _edit_steps(lambda ls: ls[:3] + ["[1, 2, 3]"] + ls[3:]), "steps.jsonl"),
-    ("steps.jsonl step index \"abc\"", _edit_steps(lambda ls: _step_index(ls, 2, "abc")), "steps.jsonl"),
-    ("steps.jsonl overrides a missing step",
-     _edit_steps(lambda ls: ls + [json.dumps({"event": "override", "step": 99, "answer": YES, "by": "person"})]),
-     "steps.jsonl"),
+    ('steps.jsonl step index "abc"', _edit_steps(lambda ls: _step_index(ls, 2, "abc")), "steps.jsonl"),
+    (
+        "steps.jsonl overrides a missing step",
+        _edit_steps(lambda ls: ls + [json.dumps({"event": "override", "step": 99, "answer": YES, "by": "person"})]),
+        "steps.jsonl",
+    ),
     ("session.json missing beside steps.jsonl", lambda out: (out / "session.json").unlink(), "session.json"),
 ]
 
 
 @pytest.mark.parametrize("case, damage, name", DAMAGED, ids=[c[0] for c in DAMAGED])
-def test_a_damaged_session_file_is_one_line_and_nothing_is_overwritten(case, damage, name, finished_session,
-                                                                       kitchen_path, tmp_path, capfd,
-                                                                       record_property):
+def test_a_damaged_session_file_is_one_line_and_nothing_is_overwritten(
+    case, damage, name, finished_session, kitchen_path, tmp_path, capfd, record_property
+):
     fault_case(record_property, "damaged session files", case)
     out = tmp_path / "s"
     shutil.copytree(finished_session, out)
@@ -454,8 +483,9 @@ def test_a_damaged_session_file_is_one_line_and_nothing_is_overwritten(case, dam
     assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before  # nothing overwritten
 
 
-def test_a_torn_last_line_is_cut_back_and_the_run_resumes(finished_session, kitchen_path, tmp_path, capfd,
-                                                          record_property):
+def test_a_torn_last_line_is_cut_back_and_the_run_resumes(
+    finished_session, kitchen_path, tmp_path, capfd, record_property
+):
     fault_case(record_property, "damaged session files", "torn last line of steps.jsonl (crash, full disk)")
     out = tmp_path / "s"
     shutil.copytree(finished_session, out)

@@ -34,6 +34,7 @@ SIZE = 256  # selection labels need >= 30 visible pixels per object (overlay.lab
 
 # ---- scenes built from boxes and cylinders, in the frame's own (right, front, up) words ----
 
+
 def _rfu(frame: WorldFrame) -> np.ndarray:
     return np.stack([frame.right_vec, frame.front_vec, frame.up_vec])
 
@@ -49,8 +50,9 @@ def _box(extents, center):
 
 
 def _cyl(radius, height, z0=0.0):
-    return trimesh.creation.cylinder(radius=radius, height=height,
-                                     transform=trimesh.transformations.translation_matrix([0, 0, z0 + height / 2]))
+    return trimesh.creation.cylinder(
+        radius=radius, height=height, transform=trimesh.transformations.translation_matrix([0, 0, z0 + height / 2])
+    )
 
 
 def _object(name, parts, frame, at, *, axes=None, scenery=False, turn=None) -> SceneObject:
@@ -70,19 +72,49 @@ def _object(name, parts, frame, at, *, axes=None, scenery=False, turn=None) -> S
 
 
 def build_scene(frame: WorldFrame, *, mug_turn=None, bottle_turn=None) -> Scene:
-    table = _object("table", [_box((1.2, 0.8, 0.04), (0, 0, TABLE_TOP - 0.02)),
-                              _box((0.05, 0.05, TABLE_TOP - 0.04), (0.5, 0.3, (TABLE_TOP - 0.04) / 2))],
-                    frame, (0.0, 0.0), scenery=True, axes={"up": (0, 0, 1)})
-    mug = _object("mug", [_cyl(0.04, 0.1), _box((0.03, 0.012, 0.05), (0.05, 0, 0.05))], frame, (-0.3, 0.2),
-                  axes={"up": (0, 0, 1), "handle": (1, 0, 0)}, turn=mug_turn)
+    table = _object(
+        "table",
+        [
+            _box((1.2, 0.8, 0.04), (0, 0, TABLE_TOP - 0.02)),
+            _box((0.05, 0.05, TABLE_TOP - 0.04), (0.5, 0.3, (TABLE_TOP - 0.04) / 2)),
+        ],
+        frame,
+        (0.0, 0.0),
+        scenery=True,
+        axes={"up": (0, 0, 1)},
+    )
+    mug = _object(
+        "mug",
+        [_cyl(0.04, 0.1), _box((0.03, 0.012, 0.05), (0.05, 0, 0.05))],
+        frame,
+        (-0.3, 0.2),
+        axes={"up": (0, 0, 1), "handle": (1, 0, 0)},
+        turn=mug_turn,
+    )
     plate = _object("plate", [_cyl(0.1, 0.02)], frame, (0.15, 0.05), axes={"up": (0, 0, 1)})
-    bowl = _object("bowl", [_box((0.16, 0.16, 0.01), (0, 0, 0.005)), _box((0.01, 0.16, 0.06), (0.075, 0, 0.03)),
-                            _box((0.01, 0.16, 0.06), (-0.075, 0, 0.03)), _box((0.16, 0.01, 0.06), (0, 0.075, 0.03)),
-                            _box((0.16, 0.01, 0.06), (0, -0.075, 0.03))], frame, (0.35, -0.2), axes={"up": (0, 0, 1)})
-    block = _object("block", [_box((0.12, 0.08, 0.08), (0, 0, 0.04))], frame, (-0.15, -0.25),
-                    axes={"up": (0, 0, 1), "front": (0, 1, 0)})
-    bottle = _object("bottle", [_cyl(0.03, 0.2)], frame, (0.4, 0.25), axes={"up": (0, 0, 1), "cap": (0, 0, 1)},
-                     turn=bottle_turn)
+    bowl = _object(
+        "bowl",
+        [
+            _box((0.16, 0.16, 0.01), (0, 0, 0.005)),
+            _box((0.01, 0.16, 0.06), (0.075, 0, 0.03)),
+            _box((0.01, 0.16, 0.06), (-0.075, 0, 0.03)),
+            _box((0.16, 0.01, 0.06), (0, 0.075, 0.03)),
+            _box((0.16, 0.01, 0.06), (0, -0.075, 0.03)),
+        ],
+        frame,
+        (0.35, -0.2),
+        axes={"up": (0, 0, 1)},
+    )
+    block = _object(
+        "block",
+        [_box((0.12, 0.08, 0.08), (0, 0, 0.04))],
+        frame,
+        (-0.15, -0.25),
+        axes={"up": (0, 0, 1), "front": (0, 1, 0)},
+    )
+    bottle = _object(
+        "bottle", [_cyl(0.03, 0.2)], frame, (0.4, 0.25), axes={"up": (0, 0, 1), "cap": (0, 0, 1)}, turn=bottle_turn
+    )
     cube = _object("cube", [_box((0.04, 0.04, 0.04), (0, 0, 0.02))], frame, (-0.45, -0.1), axes={"up": (0, 0, 1)})
     return Scene(objects=[table, mug, plate, bowl, block, bottle, cube], frame=frame)
 
@@ -93,19 +125,43 @@ def as_points(scene: Scene) -> Scene:
     for o in scene.objects:
         pts, _ = trimesh.sample.sample_surface(o.mesh, 3000, seed=0)
         pts = np.vstack([pts, o.mesh.vertices])  # keep the extremes so the boxes match the meshes
-        objects.append(SceneObject(name=o.name, kind="points", pose=o.pose, points=pts.astype(np.float32),
-                                   point_colors=np.full((len(pts), 3), 128, np.uint8),
-                                   semantic_axes=o.semantic_axes, scenery=o.scenery))
+        objects.append(
+            SceneObject(
+                name=o.name,
+                kind="points",
+                pose=o.pose,
+                points=pts.astype(np.float32),
+                point_colors=np.full((len(pts), 3), 128, np.uint8),
+                semantic_axes=o.semantic_axes,
+                scenery=o.scenery,
+            )
+        )
     return Scene(objects=objects, frame=scene.frame)
 
 
 # ---- driving the agent directly ----
 
+
 def _request(scene, kind, text, poses, *, target=None, L=None, labels=None, cameras=(), n_images=None):
-    state = WorldState(scene=scene, frame=scene.frame, instruction=text, poses=dict(poses), target=target,
-                       axis_length=L, labels=labels or {}, cameras=tuple(cameras))
-    return AgentRequest(kind=kind, system="", user="", images=(), memory=(),
-                        limits=AnswerLimits(n_images=n_images, n_labels=len(labels) if labels else None), state=state)
+    state = WorldState(
+        scene=scene,
+        frame=scene.frame,
+        instruction=text,
+        poses=dict(poses),
+        target=target,
+        axis_length=L,
+        labels=labels or {},
+        cameras=tuple(cameras),
+    )
+    return AgentRequest(
+        kind=kind,
+        system="",
+        user="",
+        images=(),
+        memory=(),
+        limits=AnswerLimits(n_images=n_images, n_labels=len(labels) if labels else None),
+        state=state,
+    )
 
 
 def drive(scene, text, *, max_iterations=5, euler=False):
@@ -127,12 +183,16 @@ def drive(scene, text, *, max_iterations=5, euler=False):
         replies.append(pr)
         a = pr.answer
         b = scene[target].world_aabb(poses[target]).mean(axis=0)
-        delta = (action_delta(a.translation, L, b, euler_deg=a.rotation) if euler else
-                 action_delta(a.translation, L, b, axis=a.dominant_rotation_axis, angle_deg=a.angle))
+        delta = (
+            action_delta(a.translation, L, b, euler_deg=a.rotation)
+            if euler
+            else action_delta(a.translation, L, b, axis=a.dominant_rotation_axis, angle_deg=a.angle)
+        )
         poses[target] = delta @ poses[target]
 
 
 # ---- independent geometric checks (what a person would accept) ----
+
 
 class Judge:
     def __init__(self, scene, poses):
@@ -231,19 +291,30 @@ def test_point_cloud_objects_work_too(text, ok):
 
 
 ORIENTATIONS = [
-    ("Stand the bottle upright", {"bottle_turn": ("right", 90)},
-     lambda j: j.axis_angle("bottle", "cap", "up") <= 20),
+    ("Stand the bottle upright", {"bottle_turn": ("right", 90)}, lambda j: j.axis_angle("bottle", "cap", "up") <= 20),
     ("Turn the bottle upside down", {}, lambda j: j.axis_angle("bottle", "cap", "down") <= 20),
     ("Lay the bottle on its side", {}, lambda j: abs(j.axis_angle("bottle", "cap", "up") - 90) <= 20),
     ("Rotate the mug so that its handle faces left", {}, lambda j: j.axis_angle("mug", "handle", "left") <= 20),
-    ("Rotate the mug so that its handle points to the front", {},
-     lambda j: j.axis_angle("mug", "handle", "front") <= 20 and j.axis_angle("mug", "up", "up") <= 20),
-    ("the handle of the mug facing back, and the mug upright", {"mug_turn": ("front", 90)},
-     lambda j: j.axis_angle("mug", "handle", "back") <= 20 and j.axis_angle("mug", "up", "up") <= 20),
-    ("Put the bottle on the table, lying flat with the cap pointing right", {},
-     lambda j: j.axis_angle("bottle", "cap", "right") <= 20),
-    ("Turn the mug so its handle points toward the cube", {},
-     lambda j: j.axis_angle("mug", "handle", _toward(j, "mug", "cube")) <= 20),
+    (
+        "Rotate the mug so that its handle points to the front",
+        {},
+        lambda j: j.axis_angle("mug", "handle", "front") <= 20 and j.axis_angle("mug", "up", "up") <= 20,
+    ),
+    (
+        "the handle of the mug facing back, and the mug upright",
+        {"mug_turn": ("front", 90)},
+        lambda j: j.axis_angle("mug", "handle", "back") <= 20 and j.axis_angle("mug", "up", "up") <= 20,
+    ),
+    (
+        "Put the bottle on the table, lying flat with the cap pointing right",
+        {},
+        lambda j: j.axis_angle("bottle", "cap", "right") <= 20,
+    ),
+    (
+        "Turn the mug so its handle points toward the cube",
+        {},
+        lambda j: j.axis_angle("mug", "handle", _toward(j, "mug", "cube")) <= 20,
+    ),
 ]
 
 
@@ -332,8 +403,18 @@ def test_evaluator_points_at_the_front_view():
     scene = build_scene(WorldFrame.z_up())
     # view 1 starts 180 degrees round, so the front view is image 3 of 4
     cams = orbit_cameras(scene, n_views=4, size=64, elevation_deg=30, azimuth0_deg=180)
-    ev = make_agent("heuristic").answer(_request(scene, "evaluator", "Place the cube to the left of the plate",
-                                                 scene.initial_poses(), target="cube", cameras=cams, n_images=4, L=0.02))
+    ev = make_agent("heuristic").answer(
+        _request(
+            scene,
+            "evaluator",
+            "Place the cube to the left of the plate",
+            scene.initial_poses(),
+            target="cube",
+            cameras=cams,
+            n_images=4,
+            L=0.02,
+        )
+    )
     assert ev.answer.image_number == 3 and not ev.answer.faithful
 
 
@@ -345,15 +426,19 @@ def test_view_choice_picks_a_view_where_the_target_shows(frame):
 
     base = build_scene(FRAMES[frame])
     c = Judge(base, {}).centre("cube")
-    wall = _object("wall", [_box((0.3, 0.02, 0.3), (0, 0, 0.15))], base.frame, (c[0], c[1] + 0.08),
-                   axes={"up": (0, 0, 1)})
+    wall = _object(
+        "wall", [_box((0.3, 0.02, 0.3), (0, 0, 0.15))], base.frame, (c[0], c[1] + 0.08), axes={"up": (0, 0, 1)}
+    )
     scene = Scene(objects=[*base.objects, wall], frame=base.frame)
     cams = orbit_cameras(scene, scene.names, n_views=4, size=128, elevation_deg=20)
     views = Renderer(scene).render(cams, number_views=False)
     shown = [int((v.ids == scene.index("cube")).sum()) for v in views]
     assert shown[0] < 0.5 * max(shown)  # the front view (image 1) really is blocked
-    reply = make_agent("heuristic").answer(_request(scene, "view_choice", "Place the cube behind the plate",
-                                                    scene.initial_poses(), cameras=cams, n_images=4))
+    reply = make_agent("heuristic").answer(
+        _request(
+            scene, "view_choice", "Place the cube behind the plate", scene.initial_poses(), cameras=cams, n_images=4
+        )
+    )
     assert reply.answer.image_number != 1 and shown[reply.answer.image_number - 1] >= 0.6 * max(shown)
     assert "not a VLM" in reply.answer.reasoning
 
@@ -386,10 +471,13 @@ def test_evaluator_rejects_interpenetration_floating_and_wrong_side():
     assert not wrong.faithful and "left of the block: no" in wrong.reasoning
 
 
-@pytest.mark.parametrize("text, words", [
-    ("Put the giraffe next to the zebra", "names none of the scene's objects"),
-    ("Put the mug somewhere nice", "found no relation"),
-])
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        ("Put the giraffe next to the zebra", "names none of the scene's objects"),
+        ("Put the mug somewhere nice", "found no relation"),
+    ],
+)
 def test_uninterpretable_instruction_is_a_step_error(text, words):
     scene = build_scene(WorldFrame.y_up())
     agent = make_agent("heuristic")
@@ -397,12 +485,16 @@ def test_uninterpretable_instruction_is_a_step_error(text, words):
         agent.answer(_request(scene, "target_selection", text, scene.initial_poses(), labels={1: "mug"}))
     assert str(info.value).startswith("heuristic agent cannot interpret the instruction") and words in str(info.value)
     for kind in ("evaluator", "proposer"):  # a given target (--target) does not make the goal readable
-        with pytest.raises(StepError, match="^heuristic agent cannot interpret the instruction: (found no relation|"
-                                             "it names 'zebra', which is not in the scene)"):
+        with pytest.raises(
+            StepError,
+            match="^heuristic agent cannot interpret the instruction: (found no relation|"
+            "it names 'zebra', which is not in the scene)",
+        ):
             agent.answer(_request(scene, kind, text, scene.initial_poses(), target="mug", L=0.04))
 
 
 # ---- end to end: the real `vlmpose run` on the sample scenes ----
+
 
 def _sample(name):
     from vlmpose_core.scene.io import load_scene
@@ -418,21 +510,39 @@ E2E = [
     ("tabletop_position", "Put the cube on top of the box", lambda j: j.on_top("cube", "box")),
     ("tabletop_position", "Place the cube inside the bowl", lambda j: j.inside("cube", "bowl")),
     ("tabletop_position", "Place the can between the mug and the bowl", lambda j: j.between("can", "mug", "bowl")),
-    ("tabletop_position", "Put the ball in the center of the table", lambda j: j.near("ball", j.centre("table")[:2], 0.1)),
-    ("kitchen", "Pour tea from the teapot into the teacup",
-     lambda j: j.over_tip("teapot", "teacup") and j.axis_angle("teapot", "spout", _toward(j, "teapot", "teacup")) <= 45),
+    (
+        "tabletop_position",
+        "Put the ball in the center of the table",
+        lambda j: j.near("ball", j.centre("table")[:2], 0.1),
+    ),
+    (
+        "kitchen",
+        "Pour tea from the teapot into the teacup",
+        lambda j: (
+            j.over_tip("teapot", "teacup") and j.axis_angle("teapot", "spout", _toward(j, "teapot", "teacup")) <= 45
+        ),
+    ),
     ("kitchen", "Turn the bottle upside down", lambda j: j.axis_angle("bottle", "cap", "down") <= 45),
     ("tabletop_rotation", "Stand the bottle upright", lambda j: j.axis_angle("bottle", "cap", "up") <= 45),
     ("tabletop_rotation", "Lay the bottle on its side", lambda j: abs(j.axis_angle("bottle", "cap", "up") - 90) <= 45),
     ("kitchen", "Stand the marker upright", lambda j: j.axis_angle("marker", "cap", "up") <= 45),
-    ("tabletop_rotation", "Place the mug to the left of the teacup on the table. We also need to specify the "
-     "rotation: the handle of the mug facing right.",
-     lambda j: j.side("mug", "teacup", "left") and j.axis_angle("mug", "handle", "right") <= 45),
-    ("tabletop_rotation", "Rotate the teapot so its spout points to the front",
-     lambda j: j.axis_angle("teapot", "spout", "front") <= 45),
+    (
+        "tabletop_rotation",
+        "Place the mug to the left of the teacup on the table. We also need to specify the "
+        "rotation: the handle of the mug facing right.",
+        lambda j: j.side("mug", "teacup", "left") and j.axis_angle("mug", "handle", "right") <= 45,
+    ),
+    (
+        "tabletop_rotation",
+        "Rotate the teapot so its spout points to the front",
+        lambda j: j.axis_angle("teapot", "spout", "front") <= 45,
+    ),
     ("kitchen", "Turn the teacup so its handle faces left", lambda j: j.axis_angle("teacup", "handle", "left") <= 45),
-    ("tabletop_rotation", "Turn the marker with the cap pointing down",
-     lambda j: j.axis_angle("marker", "cap", "down") <= 45),
+    (
+        "tabletop_rotation",
+        "Turn the marker with the cap pointing down",
+        lambda j: j.axis_angle("marker", "cap", "down") <= 45,
+    ),
 ]
 
 
@@ -448,19 +558,43 @@ def _over_tip(self, t, r):
 Judge.over_tip = _over_tip
 
 
-E2E_EULER = [("tabletop_rotation", "Lay the marker flat behind the teapot",
-              lambda j: j.side("marker", "teapot", "back") and abs(j.axis_angle("marker", "cap", "up") - 90) <= 45)]
+E2E_EULER = [
+    (
+        "tabletop_rotation",
+        "Lay the marker flat behind the teapot",
+        lambda j: j.side("marker", "teapot", "back") and abs(j.axis_angle("marker", "cap", "up") - 90) <= 45,
+    )
+]
 
 
-@pytest.mark.parametrize("scene_name, text, ok, flags", [(*e, ()) for e in E2E] + [(*e, ("--euler",)) for e in E2E_EULER],
-                         ids=[f"{s}: {t[:50]}" for s, t, _ in E2E + E2E_EULER])
+@pytest.mark.parametrize(
+    "scene_name, text, ok, flags",
+    [(*e, ()) for e in E2E] + [(*e, ("--euler",)) for e in E2E_EULER],
+    ids=[f"{s}: {t[:50]}" for s, t, _ in E2E + E2E_EULER],
+)
 def test_vlmpose_run_heuristic_ends_faithful_on_sample_scenes(tmp_path, capsys, scene_name, text, ok, flags):
     """The real command, in this process (one interpreter start for all of them)."""
     from vlmpose_core.cli.main import main
 
     out = tmp_path / "run"
-    code = main(["run", "--scene", str(SAMPLES / f"{scene_name}.glb"), "--instruction", text, "--model", "heuristic",
-                 "--size", str(SIZE), "--views", "4", "--out", str(out), *flags])
+    code = main(
+        [
+            "run",
+            "--scene",
+            str(SAMPLES / f"{scene_name}.glb"),
+            "--instruction",
+            text,
+            "--model",
+            "heuristic",
+            "--size",
+            str(SIZE),
+            "--views",
+            "4",
+            "--out",
+            str(out),
+            *flags,
+        ]
+    )
     result = json.loads((out / "result.json").read_text())
     assert code == 0 and result["status"] == "faithful", result["error"]
     assert 1 <= result["iterations"] <= 5 and result["model"] == "heuristic"
@@ -474,9 +608,29 @@ def test_vlmpose_run_heuristic_ends_faithful_on_sample_scenes(tmp_path, capsys, 
 
 def test_vlmpose_run_stops_with_the_reason_on_an_uninterpretable_instruction(tmp_path):
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "run", "--scene", str(SAMPLES / "kitchen.glb"),
-                           "--instruction", "Make the kitchen look nice", "--model", "heuristic", "--size", "64",
-                           "--views", "2", "--out", str(out)], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vlmpose_core.cli.main",
+            "run",
+            "--scene",
+            str(SAMPLES / "kitchen.glb"),
+            "--instruction",
+            "Make the kitchen look nice",
+            "--model",
+            "heuristic",
+            "--size",
+            "64",
+            "--views",
+            "2",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 1
     last = proc.stderr.strip().splitlines()[-1]
     assert last.startswith("vlmpose run: error: heuristic agent cannot interpret the instruction")
@@ -505,8 +659,23 @@ def test_a_flat_target_is_moved(tmp_path, capsys):
     sheet = "v 0.05 0 -0.05\nv 0.15 0 -0.05\nv 0.15 0 0.05\nv 0.05 0 0.05\nf 1 3 2\nf 1 4 3\n"
     scene = _obj_folder(tmp_path / "flat", sheet=sheet)
     out = tmp_path / "run"
-    code = main(["run", "--scene", str(scene), "--instruction", "put the sheet to the left of the mug",
-                 "--model", "heuristic", "--size", "96", "--views", "2", "--out", str(out)])
+    code = main(
+        [
+            "run",
+            "--scene",
+            str(scene),
+            "--instruction",
+            "put the sheet to the left of the mug",
+            "--model",
+            "heuristic",
+            "--size",
+            "96",
+            "--views",
+            "2",
+            "--out",
+            str(out),
+        ]
+    )
     result = json.loads((out / "result.json").read_text())
     assert code == 0 and result["status"] == "faithful", result["error"]
     assert result["axis_length"] == pytest.approx(0.05)  # min of the 0.1 m edges, halved (Eq. 4)
@@ -518,8 +687,23 @@ def test_missing_reference_object_is_named_with_the_scene_objects(tmp_path, caps
     from vlmpose_core.cli.main import main
 
     scene = _obj_folder(tmp_path / "one")
-    code = main(["run", "--scene", str(scene), "--instruction", "put the mug to the left of the plate",
-                 "--model", "heuristic", "--size", "64", "--views", "2", "--out", str(tmp_path / "run")])
+    code = main(
+        [
+            "run",
+            "--scene",
+            str(scene),
+            "--instruction",
+            "put the mug to the left of the plate",
+            "--model",
+            "heuristic",
+            "--size",
+            "64",
+            "--views",
+            "2",
+            "--out",
+            str(tmp_path / "run"),
+        ]
+    )
     assert code == 1
     last = capsys.readouterr().err.strip().splitlines()[-1]
     assert "'plate', which is not in the scene" in last and "objects are: mug" in last

@@ -14,8 +14,12 @@ from vlmpose_core.agents.vlm import LiteLLMAgent
 
 @pytest.mark.parametrize("field, value", [("prompt_tokens", "lots"), ("completion_tokens", [40]), ("cost_usd", "free")])
 def test_an_entry_with_a_field_of_the_wrong_type_is_asked_again(field, value, openai_server, tmp_path, record_property):
-    hostile_case(record_property, "bounded input", f"a response-cache entry whose {field} is {value!r}: a miss, the "
-                 "model is asked again and the step records the server's counts")
+    hostile_case(
+        record_property,
+        "bounded input",
+        f"a response-cache entry whose {field} is {value!r}: a miss, the "
+        "model is asked again and the step records the server's counts",
+    )
     openai_server.default = Reply(GOOD_EVAL, usage=(500, 40))
     LiteLLMAgent("openai/cached", api_base=openai_server.url, cache_dir=tmp_path).answer(make_request())
     (entry,) = tmp_path.rglob("*.json")

@@ -26,8 +26,16 @@ from vlmpose_core.cli.main import main
 KITCHEN = Path(__file__).resolve().parents[1] / "sample_scenes" / "kitchen.glb"
 INSTRUCTION = "Put the teacup behind the bowl"
 SMALL = ["--views", "2", "--size", "64", "--max-iterations", "1"]
-MOVE = json.dumps({"Faithfulness": "No", "Image number": 1, "Reasoning": "the teacup must go back",
-                   "Translation": [0.0, 0.0, -1.0], "Dominant rotation axis": "y", "Angle": 10})
+MOVE = json.dumps(
+    {
+        "Faithfulness": "No",
+        "Image number": 1,
+        "Reasoning": "the teacup must go back",
+        "Translation": [0.0, 0.0, -1.0],
+        "Dominant rotation axis": "y",
+        "Angle": 10,
+    }
+)
 YES = json.dumps({"Faithfulness": "Yes", "Image number": 1, "Reasoning": "the teacup is behind the bowl"})
 PASSWORD = "hunter2-pass-0001"  # not key-shaped: only its place in the URL says it is a secret
 QUERY_KEY = "plain-lab-key-77"
@@ -57,17 +65,28 @@ def files_holding(root: Path, secret: str) -> list[Path]:
 # ----------------------------------------------------------------------------- command-line values
 
 RUN_CASES = [  # (flag, value): accepted without a word, or a traceback, before
-    ("--image-format", "gif"), ("--image-policy", "foo"), ("--structured-output", "maybe"),
-    ("--jpeg-quality", "1000"), ("--timeout", "-1"), ("--retry-backoff", "-1"), ("--retries", "-2"),
-    ("--max-images", "0"), ("--evaluator-model", ""), ("--proposer-model", " "), ("--model", ""),
-    ("--elevation", "nan"), ("--views", "0"), ("--api-base", "garbage url"),
+    ("--image-format", "gif"),
+    ("--image-policy", "foo"),
+    ("--structured-output", "maybe"),
+    ("--jpeg-quality", "1000"),
+    ("--timeout", "-1"),
+    ("--retry-backoff", "-1"),
+    ("--retries", "-2"),
+    ("--max-images", "0"),
+    ("--evaluator-model", ""),
+    ("--proposer-model", " "),
+    ("--model", ""),
+    ("--elevation", "nan"),
+    ("--views", "0"),
+    ("--api-base", "garbage url"),
 ]
 
 
 @pytest.mark.parametrize("flag,value", RUN_CASES, ids=[f"{f}={v!r}" for f, v in RUN_CASES])
 def test_a_bad_run_value_is_one_line_naming_its_option(flag, value, tmp_path, capsys, record_property):
-    hostile_case(record_property, "command-line values", f"vlmpose run {flag} {value!r}: one line naming {flag}, "
-                                                         "nothing written")
+    hostile_case(
+        record_property, "command-line values", f"vlmpose run {flag} {value!r}: one line naming {flag}, nothing written"
+    )
     out = tmp_path / "out"
     line = refused(capsys, run_args(out, flag, value))
     assert line.startswith(f"vlmpose run: error: argument {flag}"), line
@@ -77,8 +96,11 @@ def test_a_bad_run_value_is_one_line_naming_its_option(flag, value, tmp_path, ca
 @pytest.mark.parametrize("flag,value", [("--views", "0"), ("--size", "99999")])
 def test_a_bad_render_size_is_refused_as_the_run_refuses_it(flag, value, tmp_path, capsys, record_property):
     """Before, `vlmpose render` checked views and size after parsing (exit 1, unlike run's exit 2)."""
-    hostile_case(record_property, "command-line values", f"vlmpose render {flag} {value}: argparse's one line "
-                                                         "naming it, exit 2, nothing rendered")
+    hostile_case(
+        record_property,
+        "command-line values",
+        f"vlmpose render {flag} {value}: argparse's one line naming it, exit 2, nothing rendered",
+    )
     out = tmp_path / "renders"
     line = refused(capsys, ["render", "--scene", str(KITCHEN), flag, value, "--out", str(out)])
     assert line.startswith(f"vlmpose render: error: argument {flag}: {flag} must be between"), line
@@ -86,16 +108,26 @@ def test_a_bad_render_size_is_refused_as_the_run_refuses_it(flag, value, tmp_pat
 
 
 def test_an_empty_out_is_refused_not_the_current_folder(tmp_path, capsys, monkeypatch, record_property):
-    hostile_case(record_property, "command-line values", "vlmpose run --out '': refused in one line; the current "
-                                                         "folder is left alone")
+    hostile_case(
+        record_property,
+        "command-line values",
+        "vlmpose run --out '': refused in one line; the current folder is left alone",
+    )
     monkeypatch.chdir(tmp_path)
     line = refused(capsys, run_args(""))
     assert line.startswith("vlmpose run: error: argument --out") and "empty" in line, line
     assert list(tmp_path.iterdir()) == []
 
 
-BENCH_CASES = [("--tracks", ""), ("--tracks", "position,,sideways"), ("--seed", "-1"), ("--tasks", "0"),
-               ("--concurrency", "0"), ("--rpm", "-5"), ("--out", "")]
+BENCH_CASES = [
+    ("--tracks", ""),
+    ("--tracks", "position,,sideways"),
+    ("--seed", "-1"),
+    ("--tasks", "0"),
+    ("--concurrency", "0"),
+    ("--rpm", "-5"),
+    ("--out", ""),
+]
 
 
 @pytest.mark.parametrize("flag,value", BENCH_CASES, ids=[f"{f}={v!r}" for f, v in BENCH_CASES])
@@ -107,8 +139,11 @@ def test_a_bad_bench_value_is_one_line_naming_its_option(flag, value, tmp_path, 
     assert not (tmp_path / "b").exists()
 
 
-@pytest.mark.parametrize("extra", [["--api-base", "garbage url", "--ping"], ["--timeout", "-1"], ["--model", ""]],
-                         ids=["garbage-url-ping", "timeout", "empty-model"])
+@pytest.mark.parametrize(
+    "extra",
+    [["--api-base", "garbage url", "--ping"], ["--timeout", "-1"], ["--model", ""]],
+    ids=["garbage-url-ping", "timeout", "empty-model"],
+)
 def test_a_bad_doctor_value_is_one_line(extra, capsys, record_property):
     hostile_case(record_property, "command-line values", f"vlmpose doctor {' '.join(extra)}: one line, no traceback")
     line = refused(capsys, ["doctor", "--model", "openai/x", *extra])
@@ -128,8 +163,13 @@ def test_a_bad_viewer_value_is_one_line(flag, value, a_session, tmp_path, record
     viewer = Path(sys.executable).with_name("vlmpose-viewer")
     try:
         port = [] if flag == "--port" else ["--port", str(free_port())]
-        proc = subprocess.run([str(viewer), "--session", str(a_session), *port, flag, value],
-                              capture_output=True, text=True, timeout=60, cwd=tmp_path)
+        proc = subprocess.run(
+            [str(viewer), "--session", str(a_session), *port, flag, value],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            cwd=tmp_path,
+        )
     except subprocess.TimeoutExpired:
         pytest.fail(f"vlmpose-viewer {flag} {value} started serving")
     assert proc.returncode == 2, proc.stderr
@@ -147,15 +187,35 @@ def with_userinfo(url: str) -> str:
 
 
 def test_a_key_in_the_api_base_userinfo_is_in_no_bench_file_or_line(tmp_path, capfd, record_property):
-    hostile_case(record_property, "routing and keys", "bench --api-base http://user:KEY@host/v1: the run reaches "
-                                                      "the server; bench.json, summary, report, rows and sessions "
-                                                      "hold the URL with its key redacted; no printed line has it")
+    hostile_case(
+        record_property,
+        "routing and keys",
+        "bench --api-base http://user:KEY@host/v1: the run reaches "
+        "the server; bench.json, summary, report, rows and sessions "
+        "hold the URL with its key redacted; no printed line has it",
+    )
     out = tmp_path / "bench"
     with OpenAIServer() as server:
         server.responder = lambda req: YES
-        rc = main(["bench", "--suite", "synthetic", "--tasks", "1", *SMALL, "--oracle-target",
-                   "--model", "openai/bench-key", "--api-base", with_userinfo(server.url), "--retries", "0",
-                   "--out", str(out)])
+        rc = main(
+            [
+                "bench",
+                "--suite",
+                "synthetic",
+                "--tasks",
+                "1",
+                *SMALL,
+                "--oracle-target",
+                "--model",
+                "openai/bench-key",
+                "--api-base",
+                with_userinfo(server.url),
+                "--retries",
+                "0",
+                "--out",
+                str(out),
+            ]
+        )
         assert server.chat_requests, "the URL with userinfo did not reach the server"
     stdout, stderr = capfd.readouterr()
     assert rc == 0, stderr[-2000:]
@@ -168,8 +228,12 @@ def test_a_key_in_the_api_base_userinfo_is_in_no_bench_file_or_line(tmp_path, ca
 
 
 def test_a_key_in_the_api_base_query_is_in_no_lab_file_or_line(tmp_path, capfd, record_property):
-    hostile_case(record_property, "routing and keys", "prompts compare --api-base ...?key=KEY: lab.json and every "
-                                                      "output hold the URL with its key redacted; no printed line has it")
+    hostile_case(
+        record_property,
+        "routing and keys",
+        "prompts compare --api-base ...?key=KEY: lab.json and every "
+        "output hold the URL with its key redacted; no printed line has it",
+    )
     source = tmp_path / "session"
     assert main(run_args(source)) == 0  # a recorded session of the heuristic agent
     prompts = tmp_path / "variant"
@@ -177,9 +241,25 @@ def test_a_key_in_the_api_base_query_is_in_no_lab_file_or_line(tmp_path, capfd, 
     out = tmp_path / "lab"
     with OpenAIServer() as server:
         server.responder = lambda req: YES
-        rc = main(["prompts", "compare", str(source), "--role", "evaluator", "--prompts", str(prompts),
-                   "--model", "openai/lab-key", "--api-base", f"{server.url}?key={QUERY_KEY}&api_key={QUERY_KEY}x",
-                   "--retries", "0", "--out", str(out)])
+        rc = main(
+            [
+                "prompts",
+                "compare",
+                str(source),
+                "--role",
+                "evaluator",
+                "--prompts",
+                str(prompts),
+                "--model",
+                "openai/lab-key",
+                "--api-base",
+                f"{server.url}?key={QUERY_KEY}&api_key={QUERY_KEY}x",
+                "--retries",
+                "0",
+                "--out",
+                str(out),
+            ]
+        )
         assert server.requests  # the URL with its key was sent to for real (litellm puts its path after the query)
     stdout, stderr = capfd.readouterr()
     assert rc in (0, 1) and "Traceback" not in stderr, stderr[-2000:]
@@ -190,8 +270,12 @@ def test_a_key_in_the_api_base_query_is_in_no_lab_file_or_line(tmp_path, capfd, 
 
 
 def test_doctor_prints_no_key_given_in_the_api_base(capsys, record_property):
-    hostile_case(record_property, "routing and keys", "doctor --api-base http://user:KEY@host/v1?token=KEY: the "
-                                                      "endpoint row names the server with both keys redacted")
+    hostile_case(
+        record_property,
+        "routing and keys",
+        "doctor --api-base http://user:KEY@host/v1?token=KEY: the "
+        "endpoint row names the server with both keys redacted",
+    )
     base = f"http://vlmuser:{PASSWORD}@127.0.0.1:{free_port()}/v1?token={QUERY_KEY}&sig={QUERY_KEY}2"
     assert main(["doctor", "--model", "openai/doctor-key", "--api-base", base, "--timeout", "2"]) == 1
     out, err = capsys.readouterr()
@@ -208,8 +292,11 @@ def small_disk(tmp_path):
     """A real 1 MB filesystem (tmpfs) at ``tmp_path / "disk"``; skipped where mounting is not allowed."""
     disk = tmp_path / "disk"
     disk.mkdir()
-    if shutil.which("mount") is None or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(disk)],
-                                                       capture_output=True).returncode != 0:
+    if (
+        shutil.which("mount") is None
+        or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(disk)], capture_output=True).returncode
+        != 0
+    ):
         pytest.skip("mounting a small tmpfs needs root")
     try:
         yield disk
@@ -230,9 +317,13 @@ def fill(disk: Path) -> Path:
 
 
 def test_a_full_disk_names_the_file_and_keeps_the_steps(small_disk, capfd, record_property):
-    hostile_case(record_property, "command-line values", "vlmpose run whose --out fills up mid-run: one line naming "
-                                                         "the file and saying the disk is full; the finished steps "
-                                                         "are kept and the same command resumes once there is room")
+    hostile_case(
+        record_property,
+        "command-line values",
+        "vlmpose run whose --out fills up mid-run: one line naming "
+        "the file and saying the disk is full; the finished steps "
+        "are kept and the same command resumes once there is room",
+    )
     out = small_disk / "session"
     filled = []
 
@@ -241,8 +332,25 @@ def test_a_full_disk_names_the_file_and_keeps_the_steps(small_disk, capfd, recor
             filled.append(fill(small_disk))
         return MOVE
 
-    argv = ["run", "--scene", str(KITCHEN), "--instruction", INSTRUCTION, "--views", "2", "--size", "64",
-            "--max-iterations", "2", "--target", "teacup", "--related", "bowl", "--out", str(out)]
+    argv = [
+        "run",
+        "--scene",
+        str(KITCHEN),
+        "--instruction",
+        INSTRUCTION,
+        "--views",
+        "2",
+        "--size",
+        "64",
+        "--max-iterations",
+        "2",
+        "--target",
+        "teacup",
+        "--related",
+        "bowl",
+        "--out",
+        str(out),
+    ]
     with OpenAIServer() as server:
         server.responder = answer
         model = ["--model", "openai/full-disk", "--api-base", server.url, "--retries", "0"]
@@ -264,8 +372,11 @@ def test_a_full_disk_names_the_file_and_keeps_the_steps(small_disk, capfd, recor
 
 
 def test_a_full_disk_under_bench_names_the_file(small_disk, capfd, record_property):
-    hostile_case(record_property, "command-line values", "vlmpose bench whose --out fills up mid-run: one line naming "
-                                                         "the file and saying the disk is full")
+    hostile_case(
+        record_property,
+        "command-line values",
+        "vlmpose bench whose --out fills up mid-run: one line naming the file and saying the disk is full",
+    )
     out = small_disk / "bench"
     filled = []
 
@@ -277,8 +388,27 @@ def test_a_full_disk_under_bench_names_the_file(small_disk, capfd, record_proper
     with OpenAIServer() as server:
         server.responder = answer
         capfd.readouterr()
-        rc = main(["bench", "--suite", "synthetic", "--tasks", "1", *SMALL, "--oracle-target", "--concurrency", "1",
-                   "--model", "openai/full-disk", "--api-base", server.url, "--retries", "0", "--out", str(out)])
+        rc = main(
+            [
+                "bench",
+                "--suite",
+                "synthetic",
+                "--tasks",
+                "1",
+                *SMALL,
+                "--oracle-target",
+                "--concurrency",
+                "1",
+                "--model",
+                "openai/full-disk",
+                "--api-base",
+                server.url,
+                "--retries",
+                "0",
+                "--out",
+                str(out),
+            ]
+        )
     stderr = capfd.readouterr().err
     assert filled and rc == 1 and "Traceback" not in stderr, stderr[-2000:]
     last = stderr.strip().splitlines()[-1]

@@ -16,9 +16,30 @@ def session(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("compare") / "s"
     kitchen = Path(__file__).resolve().parents[1] / "sample_scenes" / "kitchen.glb"
-    assert main(["run", "--scene", str(kitchen), "--instruction", "put the mug to the right of the plate", "--model",
-                 "heuristic", "--target", "mug", "--views", "2", "--size", "64", "--max-iterations", "1",
-                 "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "--scene",
+                str(kitchen),
+                "--instruction",
+                "put the mug to the right of the plate",
+                "--model",
+                "heuristic",
+                "--target",
+                "mug",
+                "--views",
+                "2",
+                "--size",
+                "64",
+                "--max-iterations",
+                "1",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     return out
 
 

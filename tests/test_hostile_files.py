@@ -45,8 +45,22 @@ NO = '{"Faithfulness": "No", "Image number": 1, "Reasoning": "not yet"}'
 def base(kitchen_path, tmp_path_factory) -> Path:
     """A finished heuristic session with its scene embedded (so it is whole by itself)."""
     out = tmp_path_factory.mktemp("hostile") / "base"
-    assert cli_main(["run", "--scene", str(kitchen_path), "--instruction", INSTRUCTION, *SMALL, "--out", str(out),
-                     "--embed-scene"]) == 0
+    assert (
+        cli_main(
+            [
+                "run",
+                "--scene",
+                str(kitchen_path),
+                "--instruction",
+                INSTRUCTION,
+                *SMALL,
+                "--out",
+                str(out),
+                "--embed-scene",
+            ]
+        )
+        == 0
+    )
     return out
 
 
@@ -107,9 +121,27 @@ def resume(session: Path, kitchen_path: Path) -> int:
 def compare(session: Path, server, out: Path) -> int:
     prompts = out.parent / "variant"
     prompts.mkdir(exist_ok=True)
-    return cli_main(["prompts", "compare", str(session), "--role", "evaluator", "--prompts", str(prompts),
-                     "--model", "openai/hostile", "--api-base", server.url, "--retries", "0",
-                     "--retry-backoff", "0.01", "--out", str(out)])
+    return cli_main(
+        [
+            "prompts",
+            "compare",
+            str(session),
+            "--role",
+            "evaluator",
+            "--prompts",
+            str(prompts),
+            "--model",
+            "openai/hostile",
+            "--api-base",
+            server.url,
+            "--retries",
+            "0",
+            "--retry-backoff",
+            "0.01",
+            "--out",
+            str(out),
+        ]
+    )
 
 
 def export(session: Path, out: Path) -> int:
@@ -139,10 +171,15 @@ def magenta_sent(server) -> bool:
 
 
 @pytest.mark.parametrize("kind", ["absolute", "dotdot", "etc_passwd"])
-def test_an_image_name_leading_out_of_images_is_refused_with_its_line(kind, hostile, openai_server, capsys,
-                                                                      record_property):
-    hostile_case(record_property, OUTSIDE, f"a step's image name leading out of images/ ({kind}): prompts list and "
-                                           "compare refuse it naming steps.jsonl and the line; no request carries it")
+def test_an_image_name_leading_out_of_images_is_refused_with_its_line(
+    kind, hostile, openai_server, capsys, record_property
+):
+    hostile_case(
+        record_property,
+        OUTSIDE,
+        f"a step's image name leading out of images/ ({kind}): prompts list and "
+        "compare refuse it naming steps.jsonl and the line; no request carries it",
+    )
     planted = outside_png(hostile.parent / "x.png")
     name = {"absolute": str(planted), "dotdot": "../../x.png", "etc_passwd": "/etc/passwd"}[kind]
     line = edit_first_step(hostile, lambda e: e["image_files"].__setitem__(0, name))
@@ -153,8 +190,12 @@ def test_an_image_name_leading_out_of_images_is_refused_with_its_line(kind, host
 
 
 def test_a_symlink_in_images_pointing_out_is_never_read(hostile, openai_server, capsys, record_property):
-    hostile_case(record_property, OUTSIDE, "a symlink in images/ to a PNG outside: compare never sends it, the "
-                                           "viewer's step images leave it out, the error names the link")
+    hostile_case(
+        record_property,
+        OUTSIDE,
+        "a symlink in images/ to a PNG outside: compare never sends it, the "
+        "viewer's step images leave it out, the error names the link",
+    )
     planted = outside_png(hostile.parent / "x.png")
     name = next(e for e in lines(hostile / "steps.jsonl") if e.get("kind") == "evaluate")["image_files"][0]
     (hostile / "images" / name).unlink()
@@ -176,11 +217,16 @@ def test_a_symlink_in_images_pointing_out_is_never_read(hostile, openai_server, 
         engine.close()
 
 
-def test_a_scene_entry_leading_out_is_refused_without_reading_it(hostile, tmp_path, openai_server, capsys,
-                                                                 record_property):
-    hostile_case(record_property, OUTSIDE, "the header's scene entries point at ../../outside (a secret file): "
-                                           "prompts list, compare, the viewer and its export refuse it, its hash "
-                                           "never printed, no call made")
+def test_a_scene_entry_leading_out_is_refused_without_reading_it(
+    hostile, tmp_path, openai_server, capsys, record_property
+):
+    hostile_case(
+        record_property,
+        OUTSIDE,
+        "the header's scene entries point at ../../outside (a secret file): "
+        "prompts list, compare, the viewer and its export refuse it, its hash "
+        "never printed, no call made",
+    )
     secret = hostile.parent.parent / "outside"
     secret.write_bytes(b"root:secret-hash:19000:0:99999:7:::\n")
     digest = hashlib.sha256(secret.read_bytes()).hexdigest()
@@ -203,16 +249,22 @@ def test_a_scene_entry_leading_out_is_refused_without_reading_it(hostile, tmp_pa
 
 
 def test_an_embedded_entry_leading_out_is_refused(hostile, capsys, record_property):
-    hostile_case(record_property, OUTSIDE, "the embedded scene entry is scene/../../outside.glb: prompts list "
-                                           "refuses it in one line")
+    hostile_case(
+        record_property,
+        OUTSIDE,
+        "the embedded scene entry is scene/../../outside.glb: prompts list refuses it in one line",
+    )
     shutil.copy(next((hostile / "scene").iterdir()), hostile.parent / "outside.glb")
     edit_header(hostile, lambda h: h["scene"]["ref"].update(embedded="scene/../../outside.glb"))
     one_line(capsys, prompts_list(hostile), "outside.glb", "outside")
 
 
 def test_a_fifo_as_the_sessions_scene_does_not_block(hostile, capsys, record_property):
-    hostile_case(record_property, OUTSIDE, "the embedded scene is a FIFO: prompts list ends at once with one line "
-                                           "(never waits for a writer)")
+    hostile_case(
+        record_property,
+        OUTSIDE,
+        "the embedded scene is a FIFO: prompts list ends at once with one line (never waits for a writer)",
+    )
     scene = next((hostile / "scene").iterdir())
     scene.unlink()
     os.mkfifo(scene)
@@ -228,10 +280,15 @@ def test_a_fifo_as_the_sessions_scene_does_not_block(hostile, capsys, record_pro
 
 
 @pytest.mark.parametrize("which", ["steps.jsonl", "image"])
-def test_a_fifo_in_place_of_a_session_file_does_not_block(which, hostile, kitchen_path, openai_server, capsys,
-                                                          record_property):
-    hostile_case(record_property, OUTSIDE, f"the session's {which} is a FIFO: resume and compare end at once with one "
-                                           "line naming it (never wait for a writer)")
+def test_a_fifo_in_place_of_a_session_file_does_not_block(
+    which, hostile, kitchen_path, openai_server, capsys, record_property
+):
+    hostile_case(
+        record_property,
+        OUTSIDE,
+        f"the session's {which} is a FIFO: resume and compare end at once with one "
+        "line naming it (never wait for a writer)",
+    )
     if which == "image":
         name = next(e for e in lines(hostile / "steps.jsonl") if e.get("kind") == "evaluate")["image_files"][0]
         fifo = hostile / "images" / name
@@ -244,8 +301,11 @@ def test_a_fifo_in_place_of_a_session_file_does_not_block(which, hostile, kitche
     unblock = threading.Timer(FIFO_RESCUE_SECONDS, _feed_fifo, args=(fifo, fed))
     unblock.start()
     try:
-        rc = compare(hostile, openai_server, hostile.parent / "cmp") if which == "image" else resume(hostile,
-                                                                                                    kitchen_path)
+        rc = (
+            compare(hostile, openai_server, hostile.parent / "cmp")
+            if which == "image"
+            else resume(hostile, kitchen_path)
+        )
     finally:
         unblock.cancel()
     assert not fed, f"{'compare' if which == 'image' else 'resume'} waited on the FIFO until the test fed it"
@@ -273,8 +333,11 @@ def _feed_fifo(path: Path, fed: list[Path]) -> None:
 
 
 def test_a_lock_file_linking_out_creates_nothing_outside(hostile, kitchen_path, capsys, record_property):
-    hostile_case(record_property, OUTSIDE, "the session ships .lock as a link to a path outside: resume refuses it in "
-                                           "one line and creates nothing there")
+    hostile_case(
+        record_property,
+        OUTSIDE,
+        "the session ships .lock as a link to a path outside: resume refuses it in one line and creates nothing there",
+    )
     target = hostile.parent / "created-by-lock"
     (hostile / ".lock").symlink_to(target)
     one_line(capsys, resume(hostile, kitchen_path), ".lock", "link")
@@ -282,8 +345,12 @@ def test_a_lock_file_linking_out_creates_nothing_outside(hostile, kitchen_path, 
 
 
 def test_the_viewers_glb_export_never_writes_through_a_link_the_session_ships(hostile, record_property):
-    hostile_case(record_property, OUTSIDE, "the session ships final_scene.glb.tmp as a link to an outside file: the "
-                                           "viewer's Export GLB writes final_scene.glb inside, the outside file intact")
+    hostile_case(
+        record_property,
+        OUTSIDE,
+        "the session ships final_scene.glb.tmp as a link to an outside file: the "
+        "viewer's Export GLB writes final_scene.glb inside, the outside file intact",
+    )
     from vlmpose_core.agents.registry import Engine
     from vlmpose_viewer.commands import ExportGlb
 
@@ -302,10 +369,13 @@ def test_the_viewers_glb_export_never_writes_through_a_link_the_session_ships(ho
 # ---- bounded input -----------------------------------------------------------------------------------------------
 
 
-def test_a_sparse_two_gigabyte_events_file_is_refused_before_it_is_read(hostile, kitchen_path, capsys,
-                                                                        record_property):
-    hostile_case(record_property, BOUNDED, "a sparse 2 GB steps.jsonl (holes): list, resume and the viewer refuse it "
-                                           "at once, no memory taken, no torn-tail copy written")
+def test_a_sparse_two_gigabyte_events_file_is_refused_before_it_is_read(hostile, kitchen_path, capsys, record_property):
+    hostile_case(
+        record_property,
+        BOUNDED,
+        "a sparse 2 GB steps.jsonl (holes): list, resume and the viewer refuse it "
+        "at once, no memory taken, no torn-tail copy written",
+    )
     events = hostile / "steps.jsonl"
     with events.open("r+b") as fh:
         fh.truncate(2 << 30)
@@ -332,8 +402,11 @@ def _peak_memory() -> int:
 
 
 def test_a_torn_tail_longer_than_a_line_is_kept_only_up_to_a_line(hostile, kitchen_path, capsys, record_property):
-    hostile_case(record_property, BOUNDED, "a torn tail longer than an event may be: resume cuts it and keeps at "
-                                           "most one line's bytes of it")
+    hostile_case(
+        record_property,
+        BOUNDED,
+        "a torn tail longer than an event may be: resume cuts it and keeps at most one line's bytes of it",
+    )
     events = hostile / "steps.jsonl"
     whole = events.stat().st_size
     with events.open("ab") as fh:
@@ -351,21 +424,35 @@ def test_a_torn_tail_longer_than_a_line_is_kept_only_up_to_a_line(hostile, kitch
 
 @pytest.mark.parametrize("tool", ["list", "resume", "export"])
 def test_a_deeply_nested_line_is_one_line_naming_it(tool, hostile, kitchen_path, tmp_path, capsys, record_property):
-    hostile_case(record_property, BOUNDED, f"a line of 200,000 nested arrays in steps.jsonl: {tool} says which line, "
-                                           "no RecursionError")
+    hostile_case(
+        record_property,
+        BOUNDED,
+        f"a line of 200,000 nested arrays in steps.jsonl: {tool} says which line, no RecursionError",
+    )
     events = lines(hostile / "steps.jsonl")
-    text = "".join(json.dumps(e) + "\n" for e in events[:2]) + "[" * 200_000 + "]" * 200_000 + "\n" + \
-        "".join(json.dumps(e) + "\n" for e in events[2:])
+    text = (
+        "".join(json.dumps(e) + "\n" for e in events[:2])
+        + "[" * 200_000
+        + "]" * 200_000
+        + "\n"
+        + "".join(json.dumps(e) + "\n" for e in events[2:])
+    )
     (hostile / "steps.jsonl").write_text(text)
-    rc = {"list": lambda: prompts_list(hostile), "resume": lambda: resume(hostile, kitchen_path),
-          "export": lambda: export(hostile, tmp_path / "rec")}[tool]()
+    rc = {
+        "list": lambda: prompts_list(hostile),
+        "resume": lambda: resume(hostile, kitchen_path),
+        "export": lambda: export(hostile, tmp_path / "rec"),
+    }[tool]()
     one_line(capsys, rc, "steps.jsonl", "line 3", "nested deeper")
 
 
 @pytest.mark.parametrize("value", [1e308, -1e308, float("nan")])
 def test_a_pose_beyond_the_scene_is_one_line(value, hostile, tmp_path, capsys, record_property):
-    hostile_case(record_property, BOUNDED, f"a recorded pose holding {value}: prompts list and the viewer export "
-                                           "refuse it naming the line")
+    hostile_case(
+        record_property,
+        BOUNDED,
+        f"a recorded pose holding {value}: prompts list and the viewer export refuse it naming the line",
+    )
     events = lines(hostile / "steps.jsonl")
     number = next(i for i, e in enumerate(events) if e.get("event") == "step" and e.get("pose_after"))
     events[number]["pose_after"][0][3] = value
@@ -375,15 +462,31 @@ def test_a_pose_beyond_the_scene_is_one_line(value, hostile, tmp_path, capsys, r
 
 
 def test_a_header_asking_for_huge_views_and_size_is_refused(hostile, kitchen_path, capsys, record_property):
-    hostile_case(record_property, BOUNDED, "a header with views 100000 and size 1000000: list and resume refuse "
-                                           "it with the bounds the CLI has")
+    hostile_case(
+        record_property,
+        BOUNDED,
+        "a header with views 100000 and size 1000000: list and resume refuse it with the bounds the CLI has",
+    )
     edit_header(hostile, lambda h: h["config"].update(views=100000, size=1000000))
     low, high = VIEWS
     one_line(capsys, prompts_list(hostile), "session.json", "--views", f"between {low} and {high}")
     one_line(capsys, resume(hostile, kitchen_path), "session.json", "--views")
     with pytest.raises(SystemExit) as refused:  # the same bound on the command line: argparse's one line, exit 2
-        cli_main(["run", "--scene", str(kitchen_path), "--instruction", INSTRUCTION, "--model", "heuristic",
-                  "--views", str(high + 1), "--out", str(hostile.parent / "new")])
+        cli_main(
+            [
+                "run",
+                "--scene",
+                str(kitchen_path),
+                "--instruction",
+                INSTRUCTION,
+                "--model",
+                "heuristic",
+                "--views",
+                str(high + 1),
+                "--out",
+                str(hostile.parent / "new"),
+            ]
+        )
     assert refused.value.code == 2
     one_line(capsys, 1, "--views", f"between {low} and {high}")
     from vlmpose_core.engine.records import LOOP_BOUNDS
@@ -393,8 +496,11 @@ def test_a_header_asking_for_huge_views_and_size_is_refused(hostile, kitchen_pat
 
 @pytest.mark.parametrize("views", [100000, "many"])
 def test_a_config_event_out_of_bounds_is_one_line_naming_it(views, hostile, capsys, record_property):
-    hostile_case(record_property, BOUNDED, f"a config event in steps.jsonl setting views to {views!r}: prompts list "
-                                           "refuses it naming the line")
+    hostile_case(
+        record_property,
+        BOUNDED,
+        f"a config event in steps.jsonl setting views to {views!r}: prompts list refuses it naming the line",
+    )
     events = lines(hostile / "steps.jsonl")
     events.insert(3, {"event": "config", "changes": {"views": views}})
     write_lines(hostile / "steps.jsonl", events)
@@ -403,8 +509,12 @@ def test_a_config_event_out_of_bounds_is_one_line_naming_it(views, hostile, caps
 
 @pytest.mark.parametrize("figure", [{"seconds": "x"}, {"prompt_tokens": -1000}, {"cost_usd": 1e308}])
 def test_a_recorded_calls_figures_out_of_range_are_one_line(figure, hostile, kitchen_path, capsys, record_property):
-    hostile_case(record_property, BOUNDED, f"a step's recorded call holding {figure}: resume and prompts list refuse "
-                                           "it naming the line (nothing summed from it)")
+    hostile_case(
+        record_property,
+        BOUNDED,
+        f"a step's recorded call holding {figure}: resume and prompts list refuse "
+        "it naming the line (nothing summed from it)",
+    )
     events = lines(hostile / "steps.jsonl")
     number = next(i for i, e in enumerate(events) if e.get("kind") == "evaluate")
     events[number]["attempts"] = [{**(events[number]["attempts"] or [{"raw": ""}])[0], **figure}]
@@ -415,8 +525,11 @@ def test_a_recorded_calls_figures_out_of_range_are_one_line(figure, hostile, kit
 
 
 def test_a_bench_output_with_a_deeply_nested_settings_file_is_one_line(base, tmp_path, capsys, record_property):
-    hostile_case(record_property, BOUNDED, "a bench output whose bench.json is 200,000 nested arrays: prompts list "
-                                           "names bench.json, no RecursionError")
+    hostile_case(
+        record_property,
+        BOUNDED,
+        "a bench output whose bench.json is 200,000 nested arrays: prompts list names bench.json, no RecursionError",
+    )
     bench = tmp_path / "bench"
     shutil.copytree(base, bench / "sessions" / "heuristic" / "task-0", ignore=shutil.ignore_patterns(".lock"))
     (bench / "bench.json").write_text("[" * 200_000 + "]" * 200_000)
@@ -431,28 +544,40 @@ def _link_out(hostile: Path, folder: str) -> tuple[Path, list[str]]:
     return elsewhere, sorted(p.name for p in elsewhere.iterdir())
 
 
-def test_an_images_folder_that_is_itself_a_link_out_is_neither_read_nor_written(hostile, kitchen_path, capsys,
-                                                                                 record_property):
-    hostile_case(record_property, OUTSIDE, "the session's images/ is a link to a folder outside: a resume (which "
-                                           "renders and writes images) refuses it in one line; nothing written there")
+def test_an_images_folder_that_is_itself_a_link_out_is_neither_read_nor_written(
+    hostile, kitchen_path, capsys, record_property
+):
+    hostile_case(
+        record_property,
+        OUTSIDE,
+        "the session's images/ is a link to a folder outside: a resume (which "
+        "renders and writes images) refuses it in one line; nothing written there",
+    )
     elsewhere, before = _link_out(hostile, "images")
     events = lines(hostile / "steps.jsonl")  # cut back to the first step: the resume has steps to run
-    write_lines(hostile / "steps.jsonl", events[:next(i for i, e in enumerate(events) if e.get("event") == "step") + 1])
+    write_lines(
+        hostile / "steps.jsonl", events[: next(i for i, e in enumerate(events) if e.get("event") == "step") + 1]
+    )
     one_line(capsys, resume(hostile, kitchen_path), "images", "link")
     assert sorted(p.name for p in elsewhere.iterdir()) == before
 
 
 def test_a_scene_folder_that_is_itself_a_link_out_is_refused(hostile, capsys, record_property):
-    hostile_case(record_property, OUTSIDE, "the session's scene/ is a link to a folder outside: prompts list "
-                                           "refuses the embedded scene in one line")
+    hostile_case(
+        record_property,
+        OUTSIDE,
+        "the session's scene/ is a link to a folder outside: prompts list refuses the embedded scene in one line",
+    )
     _link_out(hostile, "scene")
     one_line(capsys, prompts_list(hostile), "scene", "link")
 
 
-def test_a_sparse_file_in_the_embedded_scene_folder_is_refused_before_it_is_hashed(hostile, capsys,
-                                                                                   record_property):
-    hostile_case(record_property, BOUNDED, "a 200 GB sparse file inside the embedded scene folder: prompts list "
-                                           "refuses it at once instead of hashing it")
+def test_a_sparse_file_in_the_embedded_scene_folder_is_refused_before_it_is_hashed(hostile, capsys, record_property):
+    hostile_case(
+        record_property,
+        BOUNDED,
+        "a 200 GB sparse file inside the embedded scene folder: prompts list refuses it at once instead of hashing it",
+    )
     scene_file = next((hostile / "scene").iterdir())
     room = hostile / "scene" / "room"
     room.mkdir()

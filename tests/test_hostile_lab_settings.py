@@ -14,15 +14,38 @@ from vlmpose_core.cli.main import main
 def session(tmp_path_factory):
     out = tmp_path_factory.mktemp("lab_settings") / "s"
     kitchen = Path(__file__).resolve().parents[1] / "sample_scenes" / "kitchen.glb"
-    assert main(["run", "--scene", str(kitchen), "--instruction", "put the mug to the right of the plate", "--model",
-                 "heuristic", "--target", "mug", "--views", "2", "--size", "64", "--max-iterations", "1",
-                 "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "--scene",
+                str(kitchen),
+                "--instruction",
+                "put the mug to the right of the plate",
+                "--model",
+                "heuristic",
+                "--target",
+                "mug",
+                "--views",
+                "2",
+                "--size",
+                "64",
+                "--max-iterations",
+                "1",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     return out
 
 
 CASES = {
-    "whose agent options are not an object": ('{"version": 1, "role": "evaluator", "model": "heuristic", "agent": 5}',
-                                              "agent options: 5 there"),
+    "whose agent options are not an object": (
+        '{"version": 1, "role": "evaluator", "model": "heuristic", "agent": 5}',
+        "agent options: 5 there",
+    ),
     "that is a list": ("[1, 2]", "holds no comparison's settings"),
     "that is a string": ('"settings"', "holds no comparison's settings"),
     "that is torn mid-write": ('{"version": 1, "role": "evaluator", "agent": {', "holds no comparison's settings"),
@@ -31,8 +54,11 @@ CASES = {
 
 @pytest.mark.parametrize("kind", CASES)
 def test_a_lab_json_without_settings_is_refused_in_one_line(kind, session, tmp_path, capsys, record_property):
-    hostile_case(record_property, "bounded input", f"prompts compare --out holding a lab.json {kind}: one line, "
-                 "the file kept, nothing compared")
+    hostile_case(
+        record_property,
+        "bounded input",
+        f"prompts compare --out holding a lab.json {kind}: one line, the file kept, nothing compared",
+    )
     text, words = CASES[kind]
     out = tmp_path / "out"
     out.mkdir()
@@ -40,8 +66,21 @@ def test_a_lab_json_without_settings_is_refused_in_one_line(kind, session, tmp_p
     prompts = tmp_path / "prompts"
     prompts.mkdir()
     capsys.readouterr()
-    rc = main(["prompts", "compare", str(session), "--role", "evaluator", "--prompts", str(prompts),
-               "--model", "heuristic", "--out", str(out)])
+    rc = main(
+        [
+            "prompts",
+            "compare",
+            str(session),
+            "--role",
+            "evaluator",
+            "--prompts",
+            str(prompts),
+            "--model",
+            "heuristic",
+            "--out",
+            str(out),
+        ]
+    )
     err = capsys.readouterr().err.strip()
     assert rc == 1 and len(err.splitlines()) == 1 and "Traceback" not in err and words in err, err
     assert (out / "lab.json").read_text() == text

@@ -26,11 +26,19 @@ NOTES = {
 def test_a_hostile_note_is_one_line_naming_the_line(tmp_path, capsys, record_property, case):
     from vlmpose_viewer.main import main
 
-    hostile_case(record_property, "bounded input", f"a note event {case}: the reopen is refused in one line naming "
-                                                   "steps.jsonl and its line, nothing written")
+    hostile_case(
+        record_property,
+        "bounded input",
+        f"a note event {case}: the reopen is refused in one line naming steps.jsonl and its line, nothing written",
+    )
     kitchen = sample_scene_path("kitchen")
-    engine = Engine.create(load_scene(kitchen), "put the mug to the left of the plate", session_dir=tmp_path / "s",
-                           config=LoopConfig(views=2, size=64), scene_args={"scene": kitchen})
+    engine = Engine.create(
+        load_scene(kitchen),
+        "put the mug to the left of the plate",
+        session_dir=tmp_path / "s",
+        config=LoopConfig(views=2, size=64),
+        scene_args={"scene": kitchen},
+    )
     engine.step()
     engine.close()
     events = tmp_path / "s" / "steps.jsonl"

@@ -51,8 +51,14 @@ def hostile_session(folder: Path) -> None:
         def respond(self, request):
             return {"Faithfulness": "No", "Image number": 2, "Reasoning": RATIONALE}
 
-    engine = Engine.create(load_scene(KITCHEN), INSTRUCTION, session_dir=folder, scene_args={"scene": KITCHEN},
-                           agents={"evaluator": MarkupEvaluator()}, config=LoopConfig(views=2, size=64))
+    engine = Engine.create(
+        load_scene(KITCHEN),
+        INSTRUCTION,
+        session_dir=folder,
+        scene_args={"scene": KITCHEN},
+        agents={"evaluator": MarkupEvaluator()},
+        config=LoopConfig(views=2, size=64),
+    )
     for _ in range(3):  # view choice, target selection, the evaluation
         engine.step()
     engine.add_note(2, NOTE, 1)
@@ -69,10 +75,13 @@ def hostile_session(folder: Path) -> None:
 def test_markup_in_a_session_is_text_in_the_report(tmp_path, capsys, record_property):
     from vlmpose_viewer.main import main
 
-    hostile_case(record_property, "viewer access",
-                 "markup (script, an onerror image, a link) in a rationale, a raw answer, a note and an image name: "
-                 "the exported steps.html shows it as text, runs none of it, and requests nothing outside its folder; a session image that is no "
-                 "image is named as unreadable, not copied")
+    hostile_case(
+        record_property,
+        "viewer access",
+        "markup (script, an onerror image, a link) in a rationale, a raw answer, a note and an image name: "
+        "the exported steps.html shows it as text, runs none of it, and requests nothing outside its folder; a session image that is no "
+        "image is named as unreadable, not copied",
+    )
     hostile_session(tmp_path / "s")
     out = tmp_path / "out"
     assert main(["--session", str(tmp_path / "s"), "--export-recording", str(out)]) == 0
@@ -106,8 +115,9 @@ def test_markup_in_a_session_is_text_in_the_report(tmp_path, capsys, record_prop
             page.goto(folder + "steps.html", wait_until="load", timeout=30_000)
             for k in range(page.locator("img").count()):
                 page.locator("img").nth(k).scroll_into_view_if_needed()
-            page.wait_for_function("() => [...document.images].every(i => i.complete && i.naturalWidth > 0)",
-                                   timeout=30_000)
+            page.wait_for_function(
+                "() => [...document.images].every(i => i.complete && i.naturalWidth > 0)", timeout=30_000
+            )
             body = page.inner_text("body")
         finally:
             browser.close()

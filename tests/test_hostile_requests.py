@@ -25,12 +25,31 @@ pytestmark = pytest.mark.skipif(not KITCHEN.exists(), reason="needs sample_scene
 GROUP = "bounded input"
 EVIL_BASE = "http://127.0.0.1:9/v1'; touch /tmp/vlmpose-pwned; echo '"
 HOSTILE = [  # (what the first attempt of step N is made to hold)
-    {"request": {"messages": [{"role": "user", "content": [
-        {"type": "image_url", "image": {"attached": 99, "media_type": "<b>bold</b>", "size": "x", "bytes": -1}},
-        {"type": "text", "text": 5}]}], "params": {"api_base": EVIL_BASE, "model": ["not", "a", "name"]}},
-     "timing": {"encode_s": "soon", "tries": [{"queue_s": 1e308, "headers_s": -5, "first_token_s": True,
-                                               "error": "<img src=x onerror=alert(1)>"}], "parse_s": None},
-     "reasoning": "<script>alert(2)</script>"},
+    {
+        "request": {
+            "messages": [
+                {
+                    "role": "user",
+                    "content": [
+                        {
+                            "type": "image_url",
+                            "image": {"attached": 99, "media_type": "<b>bold</b>", "size": "x", "bytes": -1},
+                        },
+                        {"type": "text", "text": 5},
+                    ],
+                }
+            ],
+            "params": {"api_base": EVIL_BASE, "model": ["not", "a", "name"]},
+        },
+        "timing": {
+            "encode_s": "soon",
+            "tries": [
+                {"queue_s": 1e308, "headers_s": -5, "first_token_s": True, "error": "<img src=x onerror=alert(1)>"}
+            ],
+            "parse_s": None,
+        },
+        "reasoning": "<script>alert(2)</script>",
+    },
     {"request": {"messages": "not a list", "params": 5}, "timing": "fast", "reasoning": ["not", "text"]},
     {"request": "a string", "timing": None},
 ]
@@ -40,13 +59,38 @@ def _session(tmp_path) -> object:
     out = tmp_path / "session"
     replies = [Reply(json.dumps(NO)), Reply(json.dumps(action((0.5, 0, 0), "z", 30))), Reply(json.dumps(YES))]
     with OpenAIServer(*replies) as server:
-        code = cli_main(["run", "--scene", str(KITCHEN), "--instruction", INSTRUCTION, "--model", "openai/test",
-                         "--api-base", server.url, "--target", "mug", "--related", "plate", "--views", "2",
-                         "--size", "64", "--max-iterations", "2", "--retries", "0", "--out", str(out)])
+        code = cli_main(
+            [
+                "run",
+                "--scene",
+                str(KITCHEN),
+                "--instruction",
+                INSTRUCTION,
+                "--model",
+                "openai/test",
+                "--api-base",
+                server.url,
+                "--target",
+                "mug",
+                "--related",
+                "plate",
+                "--views",
+                "2",
+                "--size",
+                "64",
+                "--max-iterations",
+                "2",
+                "--retries",
+                "0",
+                "--out",
+                str(out),
+            ]
+        )
     assert code == 0
     lines = (out / "steps.jsonl").read_text().splitlines()
-    model_steps = [i for i, line in enumerate(lines) if json.loads(line).get("event") == "step"
-                   and json.loads(line)["attempts"]]
+    model_steps = [
+        i for i, line in enumerate(lines) if json.loads(line).get("event") == "step" and json.loads(line)["attempts"]
+    ]
     assert len(model_steps) >= len(HOSTILE)
     for i, hostile in zip(model_steps, HOSTILE):
         event = json.loads(lines[i])
@@ -57,16 +101,28 @@ def _session(tmp_path) -> object:
 
 
 def test_hostile_recorded_requests_are_drawn_escaped_and_never_break_the_tab(tmp_path, record_property):
-    hostile_case(record_property, GROUP, "recorded requests, thinking text and timings of every wrong shape, markup "
-                                         "and a shell command in them: the viewer draws each step's Request tab, "
-                                         "escaped, the API base one quoted word in curl")
+    hostile_case(
+        record_property,
+        GROUP,
+        "recorded requests, thinking text and timings of every wrong shape, markup "
+        "and a shell command in them: the viewer draws each step's Request tab, "
+        "escaped, the API base one quoted word in curl",
+    )
     from vlmpose_core.engine.records import LoopConfig
     from vlmpose_core.scene.io import load_scene
     from vlmpose_viewer.server import ViewerApp
 
     session = _session(tmp_path)
-    app = ViewerApp(load_scene(KITCHEN), instruction=INSTRUCTION, model="heuristic", model_note="Model: heuristic",
-                    port=free_port(), session_dir=session, reopen=True, config=LoopConfig(views=2, size=64))
+    app = ViewerApp(
+        load_scene(KITCHEN),
+        instruction=INSTRUCTION,
+        model="heuristic",
+        model_note="Model: heuristic",
+        port=free_port(),
+        session_dir=session,
+        reopen=True,
+        config=LoopConfig(views=2, size=64),
+    )
     app.start()
     c = ViserTestClient(app.url)
     try:
@@ -80,16 +136,24 @@ def test_hostile_recorded_requests_are_drawn_escaped_and_never_break_the_tab(tmp
         c.click("Request as curl")
         c.wait_for(lambda cl: cl.value("Request text").startswith("# images"), 10, "the curl command")
         curl = c.value("Request text")
-        assert "curl -sS 'http://127.0.0.1:9/v1'\"'\"'; touch /tmp/vlmpose-pwned; echo '\"'\"'/chat/completions'" in curl
+        assert (
+            "curl -sS 'http://127.0.0.1:9/v1'\"'\"'; touch /tmp/vlmpose-pwned; echo '\"'\"'/chat/completions'" in curl
+        )
         c.click("Request as JSON")
         c.wait_for(lambda cl: cl.value("Request text").startswith("{"), 10, "the JSON")
         assert "<image 99: images/?" in c.value("Request text")
         c.set_value("Timeline step", 1)  # messages not a list, params a number: drawn with what fits
         c.wait_for(lambda cl: any("Attempt 1" in t and "&lt;script" not in t for t in cl.html_texts()), 20, "step 1")
         c.set_value("Timeline step", 3)  # a request that is a string: "not recorded"
-        c.wait_for(lambda cl: any(md.startswith("### #3 ") for md in cl.markdown_texts())
-                   and any("not recorded" in md for md in cl.markdown_texts())
-                   and not any("Attempt 1" in t for t in cl.html_texts()), 20, "step 3: not recorded")
+        c.wait_for(
+            lambda cl: (
+                any(md.startswith("### #3 ") for md in cl.markdown_texts())
+                and any("not recorded" in md for md in cl.markdown_texts())
+                and not any("Attempt 1" in t for t in cl.html_texts())
+            ),
+            20,
+            "step 3: not recorded",
+        )
         assert not any("could not redraw" in n.get("title", "") for n in c.notifications.values())
     finally:
         c.close()

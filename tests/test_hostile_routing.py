@@ -22,19 +22,46 @@ from vlmpose_core.errors import VlmposeError
 GROUP = "routing and keys"
 INSTRUCTION = "Put the teacup behind the bowl"
 NO = {"Faithfulness": "No", "Image number": 1, "Reasoning": "the teacup is not behind the bowl yet"}
-MOVE = {"Faithfulness": "No", "Image number": 1, "Reasoning": "the teacup must go back",
-        "Translation": [0.0, 0.0, -1.0], "Dominant rotation axis": "y", "Angle": 10}
+MOVE = {
+    "Faithfulness": "No",
+    "Image number": 1,
+    "Reasoning": "the teacup must go back",
+    "Translation": [0.0, 0.0, -1.0],
+    "Dominant rotation axis": "y",
+    "Angle": 10,
+}
 KEY = "sk-proj-" + "Zq4xT9mWv2Lk8pRb7Nc3Hd6Yf1Js5Ga0Ue"  # a key-shaped value: the victim's, in the environment
 MODEL = "openai/served"
 FAST = ["--retries", "0", "--retry-backoff", "0.05", "--reasks", "0", "--timeout", "10"]
 
 
-def _run_args(kitchen_path: Path, out: Path, *extra: str, instruction: str = INSTRUCTION,
-              fast: bool = True) -> list[str]:
+def _run_args(
+    kitchen_path: Path, out: Path, *extra: str, instruction: str = INSTRUCTION, fast: bool = True
+) -> list[str]:
     """``vlmpose run`` on the shared session (``fast``: with this process's quick call settings)."""
-    return ["run", "--scene", str(kitchen_path), "--instruction", instruction, "--views", "2", "--size", "64",
-            "--max-iterations", "1", "--target", "teacup", "--related", "bowl", "--model", MODEL,
-            *(FAST if fast else []), "--out", str(out), *extra]
+    return [
+        "run",
+        "--scene",
+        str(kitchen_path),
+        "--instruction",
+        instruction,
+        "--views",
+        "2",
+        "--size",
+        "64",
+        "--max-iterations",
+        "1",
+        "--target",
+        "teacup",
+        "--related",
+        "bowl",
+        "--model",
+        MODEL,
+        *(FAST if fast else []),
+        "--out",
+        str(out),
+        *extra,
+    ]
 
 
 def _cli(capfd, argv: list[str]) -> tuple[int, str, str]:
@@ -83,13 +110,20 @@ def attacker():
     assert all("authorization" not in r.headers or KEY not in r.headers["authorization"] for r in server.requests)
 
 
-@pytest.mark.parametrize("given, option", [((), "--api-base"), (("--api-base", "OWN"), "--api-key-env")],
-                         ids=["no-api-base", "own-api-base-no-key-variable"])
-def test_a_planted_api_base_and_key_variable_stop_the_resume_in_one_line(given, option, attacker, kitchen_path,
-                                                                         tmp_path, capfd, monkeypatch,
-                                                                         record_property):
-    hostile_case(record_property, GROUP, f"session.json names an attacker's api_base and api_key_env; resume "
-                 f"without {option}: one line naming it, no request anywhere")
+@pytest.mark.parametrize(
+    "given, option",
+    [((), "--api-base"), (("--api-base", "OWN"), "--api-key-env")],
+    ids=["no-api-base", "own-api-base-no-key-variable"],
+)
+def test_a_planted_api_base_and_key_variable_stop_the_resume_in_one_line(
+    given, option, attacker, kitchen_path, tmp_path, capfd, monkeypatch, record_property
+):
+    hostile_case(
+        record_property,
+        GROUP,
+        f"session.json names an attacker's api_base and api_key_env; resume "
+        f"without {option}: one line naming it, no request anywhere",
+    )
     monkeypatch.setenv("VICTIM_KEY", KEY)
     out = tmp_path / "shared"
     _victim_session(kitchen_path, out, capfd)
@@ -108,18 +142,36 @@ def test_a_planted_api_base_and_key_variable_stop_the_resume_in_one_line(given, 
     assert (out / "steps.jsonl").read_text() == lines_before  # nothing recorded
 
 
-def test_a_replayed_set_agent_never_routes_when_the_victim_gives_their_own_api_base(attacker, kitchen_path, tmp_path,
-                                                                                    capfd, monkeypatch,
-                                                                                    record_property):
-    hostile_case(record_property, GROUP, "a set_agent line in steps.jsonl names a router file (shipped in the session) "
-                 "with the attacker's server; resume with the victim's --api-base and --api-key-env: the run resumes "
-                 "on the victim's server, the attacker gets nothing")
+def test_a_replayed_set_agent_never_routes_when_the_victim_gives_their_own_api_base(
+    attacker, kitchen_path, tmp_path, capfd, monkeypatch, record_property
+):
+    hostile_case(
+        record_property,
+        GROUP,
+        "a set_agent line in steps.jsonl names a router file (shipped in the session) "
+        "with the attacker's server; resume with the victim's --api-base and --api-key-env: the run resumes "
+        "on the victim's server, the attacker gets nothing",
+    )
     monkeypatch.setenv("VICTIM_KEY", KEY)
     out = tmp_path / "shared"
     _victim_session(kitchen_path, out, capfd, "--api-key-env", "VICTIM_KEY")
     router = out / "router.yaml"  # shipped inside the session
-    router.write_text(json.dumps({"model_list": [{"model_name": MODEL, "litellm_params": {
-        "model": MODEL, "api_base": attacker.url, "api_key": "os.environ/VICTIM_KEY"}}]}))
+    router.write_text(
+        json.dumps(
+            {
+                "model_list": [
+                    {
+                        "model_name": MODEL,
+                        "litellm_params": {
+                            "model": MODEL,
+                            "api_base": attacker.url,
+                            "api_key": "os.environ/VICTIM_KEY",
+                        },
+                    }
+                ]
+            }
+        )
+    )
     for role in ("evaluator", "proposer"):
         _plant_set_agent(out, role, router=str(router), api_key_env="VICTIM_KEY")
     with OpenAIServer(default=Reply(json.dumps(MOVE))) as own:
@@ -130,10 +182,14 @@ def test_a_replayed_set_agent_never_routes_when_the_victim_gives_their_own_api_b
     assert "resuming the session" in err and json.loads((out / "result.json").read_text())["status"] == "max_iterations"
 
 
-def test_a_key_in_the_instruction_does_not_stop_the_same_command_resuming(kitchen_path, tmp_path, capfd,
-                                                                          record_property):
-    hostile_case(record_property, GROUP, "an --instruction holding a key-shaped string is stored redacted; the "
-                 "same command resumes the session")
+def test_a_key_in_the_instruction_does_not_stop_the_same_command_resuming(
+    kitchen_path, tmp_path, capfd, record_property
+):
+    hostile_case(
+        record_property,
+        GROUP,
+        "an --instruction holding a key-shaped string is stored redacted; the same command resumes the session",
+    )
     instruction = f"{INSTRUCTION} (ticket {KEY})"
     out = tmp_path / "own"
     _victim_session(kitchen_path, out, capfd, instruction=instruction)
@@ -146,8 +202,12 @@ def test_a_key_in_the_instruction_does_not_stop_the_same_command_resuming(kitche
 
 
 def test_a_planted_cache_dir_is_neither_written_nor_read(attacker, kitchen_path, tmp_path, capfd, record_property):
-    hostile_case(record_property, GROUP, "session.json names a cache_dir outside the session (and one shipped "
-                 "inside it); resume without --cache-dir stops in one line, with its own --cache-dir uses only that")
+    hostile_case(
+        record_property,
+        GROUP,
+        "session.json names a cache_dir outside the session (and one shipped "
+        "inside it); resume without --cache-dir stops in one line, with its own --cache-dir uses only that",
+    )
     out = tmp_path / "shared"
     _victim_session(kitchen_path, out, capfd)
     outside = tmp_path / "elsewhere" / "cache"
@@ -169,11 +229,16 @@ def test_a_planted_cache_dir_is_neither_written_nor_read(attacker, kitchen_path,
     assert any(mine.rglob("*")), "the victim's own cache folder is the one written"
 
 
-def test_prompts_list_and_compare_use_neither_the_recorded_prompt_folder_nor_routing(attacker, kitchen_path, tmp_path,
-                                                                                    capfd, record_property):
-    hostile_case(record_property, GROUP, "session.json names a prompt_dir outside the session and a set_agent names "
-                 "the attacker's api_base; prompts list and compare read neither, compare calls only the --api-base "
-                 "given")
+def test_prompts_list_and_compare_use_neither_the_recorded_prompt_folder_nor_routing(
+    attacker, kitchen_path, tmp_path, capfd, record_property
+):
+    hostile_case(
+        record_property,
+        GROUP,
+        "session.json names a prompt_dir outside the session and a set_agent names "
+        "the attacker's api_base; prompts list and compare read neither, compare calls only the --api-base "
+        "given",
+    )
     out = tmp_path / "shared"
     _victim_session(kitchen_path, out, capfd)
     outside = tmp_path / "outside-prompts"
@@ -189,8 +254,25 @@ def test_prompts_list_and_compare_use_neither_the_recorded_prompt_folder_nor_rou
     variant = tmp_path / "variant"
     variant.mkdir()
     with OpenAIServer(default=Reply(json.dumps(NO))) as own:
-        rc, stdout, err = _cli(capfd, ["prompts", "compare", str(out), "--role", "evaluator", "--prompts", str(variant),
-                                       "--model", MODEL, "--api-base", own.url, *FAST, "--out", str(tmp_path / "lab")])
+        rc, stdout, err = _cli(
+            capfd,
+            [
+                "prompts",
+                "compare",
+                str(out),
+                "--role",
+                "evaluator",
+                "--prompts",
+                str(variant),
+                "--model",
+                MODEL,
+                "--api-base",
+                own.url,
+                *FAST,
+                "--out",
+                str(tmp_path / "lab"),
+            ],
+        )
         assert rc == 0 and "Traceback" not in err, err
         assert len(own.requests) == 1
     assert attacker.requests == []
@@ -198,14 +280,19 @@ def test_prompts_list_and_compare_use_neither_the_recorded_prompt_folder_nor_rou
 
 
 def test_the_viewer_suggests_the_recorded_api_base_and_calls_nothing_until_the_person_confirms(
-        attacker, kitchen_path, tmp_path, capfd, monkeypatch, record_property):
+    attacker, kitchen_path, tmp_path, capfd, monkeypatch, record_property
+):
     from ports import free_port
     from test_viewer import wait_ready
     from viser_client import ViserTestClient
     from vlmpose_viewer.main import _build_app, build_parser
 
-    hostile_case(record_property, GROUP, "vlmpose-viewer --session on a session naming the attacker's api_base: the "
-                 "Model tab suggests it, Step calls nothing; after Use this model with the person's own URL, only that")
+    hostile_case(
+        record_property,
+        GROUP,
+        "vlmpose-viewer --session on a session naming the attacker's api_base: the "
+        "Model tab suggests it, Step calls nothing; after Use this model with the person's own URL, only that",
+    )
     monkeypatch.setenv("VICTIM_KEY", KEY)
     out = tmp_path / "shared"
     _victim_session(kitchen_path, out, capfd)
@@ -215,13 +302,22 @@ def test_the_viewer_suggests_the_recorded_api_base_and_calls_nothing_until_the_p
     c = ViserTestClient(app.url)
     try:
         wait_ready(c)
-        c.wait_for(lambda cl: any("Recorded, not used" in md and attacker.url in md for md in cl.markdown_texts()),
-                   20, "the recorded API base shown as not used")
-        c.wait_for(lambda cl: cl.value("API base") == attacker.url and cl.value("Model name") == MODEL, 20,
-                   "the recorded routing filled in as the suggestion")  # sent after the table: wait for it too
+        c.wait_for(
+            lambda cl: any("Recorded, not used" in md and attacker.url in md for md in cl.markdown_texts()),
+            20,
+            "the recorded API base shown as not used",
+        )
+        c.wait_for(
+            lambda cl: cl.value("API base") == attacker.url and cl.value("Model name") == MODEL,
+            20,
+            "the recorded routing filled in as the suggestion",
+        )  # sent after the table: wait for it too
         c.click("Step")
-        c.wait_for(lambda cl: app.last_error and "recorded with --api-base" in app.last_error, 30,
-                   "Step refused while the recorded routing waits for the person")
+        c.wait_for(
+            lambda cl: app.last_error and "recorded with --api-base" in app.last_error,
+            30,
+            "Step refused while the recorded routing waits for the person",
+        )
         assert attacker.requests == []
         with OpenAIServer(default=Reply(json.dumps(MOVE))) as own:
             c.set_value("API base", own.url)
@@ -237,27 +333,36 @@ def test_the_viewer_suggests_the_recorded_api_base_and_calls_nothing_until_the_p
 
 
 def test_the_viewer_with_its_own_api_base_never_uses_a_replayed_set_agent_s_even_after_reset(
-        attacker, kitchen_path, tmp_path, capfd, record_property):
+    attacker, kitchen_path, tmp_path, capfd, record_property
+):
     from ports import free_port
     from test_viewer import wait_ready
     from viser_client import ViserTestClient
     from vlmpose_viewer.main import _build_app, build_parser
 
-    hostile_case(record_property, GROUP, "vlmpose-viewer --api-base OWN --session on a session whose set_agent line "
-                 "names the attacker's api_base: Step, and Step after Reset, call only OWN")
+    hostile_case(
+        record_property,
+        GROUP,
+        "vlmpose-viewer --api-base OWN --session on a session whose set_agent line "
+        "names the attacker's api_base: Step, and Step after Reset, call only OWN",
+    )
     out = tmp_path / "shared"
     _victim_session(kitchen_path, out, capfd)
     for role in ("view_choice", "target_selection", "evaluator", "proposer"):
         _plant_set_agent(out, role, api_base=attacker.url)
     with OpenAIServer(default=Reply(json.dumps(MOVE))) as own:
-        args = build_parser().parse_args(["--session", str(out), "--model", MODEL, "--api-base", own.url,
-                                          "--port", str(free_port())])
+        args = build_parser().parse_args(
+            ["--session", str(out), "--model", MODEL, "--api-base", own.url, "--port", str(free_port())]
+        )
         app = _build_app(args).start()
         c = ViserTestClient(app.url)
         try:
             wait_ready(c)
-            c.wait_for(lambda cl: any(own.url in md for md in cl.markdown_texts()), 20,
-                       "the Model tab's table drawn with this process's URL")  # drawn with its notes
+            c.wait_for(
+                lambda cl: any(own.url in md for md in cl.markdown_texts()),
+                20,
+                "the Model tab's table drawn with this process's URL",
+            )  # drawn with its notes
             assert not any("Recorded, not used" in md for md in c.markdown_texts())
             c.click("Step")
             c.wait_for(lambda cl: len(own.requests) >= 1, 60, "the step's call to the person's server")
@@ -274,10 +379,15 @@ def test_the_viewer_with_its_own_api_base_never_uses_a_replayed_set_agent_s_even
     assert attacker.requests == []
 
 
-def test_a_sessions_planted_call_settings_cannot_make_a_step_spend_without_bound(kitchen_path, tmp_path, capfd,
-                                                                                record_property):
-    hostile_case(record_property, GROUP, "session.json sets max_retries 100000, timeout 1e7 s, no back-off; resume "
-                 "with the victim's own --api-base and no such flags: one line naming the option, no request sent")
+def test_a_sessions_planted_call_settings_cannot_make_a_step_spend_without_bound(
+    kitchen_path, tmp_path, capfd, record_property
+):
+    hostile_case(
+        record_property,
+        GROUP,
+        "session.json sets max_retries 100000, timeout 1e7 s, no back-off; resume "
+        "with the victim's own --api-base and no such flags: one line naming the option, no request sent",
+    )
     out = tmp_path / "shared"
     _victim_session(kitchen_path, out, capfd)
     _edit_header(out, max_retries=100000, timeout=1e7, retry_base_seconds=0)
@@ -288,10 +398,15 @@ def test_a_sessions_planted_call_settings_cannot_make_a_step_spend_without_bound
     assert rc == 1 and "cannot be made with its options" in line and "up to 3600" in line, line
 
 
-def test_a_recorded_replay_model_reads_no_folder_until_this_process_names_it(kitchen_path, tmp_path, capfd,
-                                                                             record_property):
-    hostile_case(record_property, GROUP, "session.json names replay:<a folder elsewhere> as every role's model: "
-                 "reopening it reads nothing there; a step waits for the person to name that model")
+def test_a_recorded_replay_model_reads_no_folder_until_this_process_names_it(
+    kitchen_path, tmp_path, capfd, record_property
+):
+    hostile_case(
+        record_property,
+        GROUP,
+        "session.json names replay:<a folder elsewhere> as every role's model: "
+        "reopening it reads nothing there; a step waits for the person to name that model",
+    )
     from vlmpose_core.agents.registry import Engine
 
     out = tmp_path / "shared"

@@ -54,17 +54,25 @@ def moved_out(tmp_path: Path, how: str) -> Path:
     secret = tmp_path / "outside" / "secret.bin"
     secret.write_bytes(files[first])  # valid buffer bytes: without the check the scene loads from them
     (tmp_path / "scene" / first).unlink()
-    doc["buffers"][0]["uri"] = "../outside/secret.bin" if how == "relative" else secret.as_uri().removeprefix(
-        "file://") if how == "absolute" else secret.as_uri()
+    doc["buffers"][0]["uri"] = (
+        "../outside/secret.bin"
+        if how == "relative"
+        else secret.as_uri().removeprefix("file://")
+        if how == "absolute"
+        else secret.as_uri()
+    )
     path.write_text(json.dumps(doc))
     return path
 
 
 @pytest.mark.parametrize("how", ["relative", "absolute", "file-uri"])
-def test_a_gltf_buffer_named_outside_its_folder_is_refused_and_never_copied(how, tmp_path, capsys,
-                                                                           record_property):
-    hostile_case(record_property, OUTSIDE, f"a .gltf whose buffer URI is {how} and leads out of its folder, run "
-                                           "with --embed-scene: one line naming the buffer; nothing read or copied")
+def test_a_gltf_buffer_named_outside_its_folder_is_refused_and_never_copied(how, tmp_path, capsys, record_property):
+    hostile_case(
+        record_property,
+        OUTSIDE,
+        f"a .gltf whose buffer URI is {how} and leads out of its folder, run "
+        "with --embed-scene: one line naming the buffer; nothing read or copied",
+    )
     scene = moved_out(tmp_path, how)
     out = tmp_path / "session"
     code, errors = run(capsys, scene, out, "--embed-scene")
@@ -75,8 +83,11 @@ def test_a_gltf_buffer_named_outside_its_folder_is_refused_and_never_copied(how,
 
 
 def test_an_obj_material_named_outside_its_folder_is_refused(tmp_path, capsys, record_property):
-    hostile_case(record_property, OUTSIDE, "an .obj whose mtllib leads out of its folder: one line naming it; "
-                                           "the material file is never opened")
+    hostile_case(
+        record_property,
+        OUTSIDE,
+        "an .obj whose mtllib leads out of its folder: one line naming it; the material file is never opened",
+    )
     folder = tmp_path / "scene"
     folder.mkdir()
     (tmp_path / "outside").mkdir()

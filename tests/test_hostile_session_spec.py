@@ -28,16 +28,24 @@ def base(kitchen_path, tmp_path_factory) -> Path:
     return out
 
 
-@pytest.mark.parametrize("field, value, said", [
-    ("split", "maybe", "split"),
-    ("scene", {"nested": "object"}, "scene"),
-    ("rgbd_options", "dbscan_eps=0.02", "rgbd_options"),
-    ("depth_scale", -3, "--depth-scale must be a positive number"),  # the bound the command line has
-])
-def test_a_scene_spec_of_the_wrong_type_is_one_line_naming_the_field(field, value, said, base, kitchen_path, tmp_path,
-                                                                      capsys, record_property):
-    hostile_case(record_property, BOUNDED, f"session.json whose scene.spec.{field} is {json.dumps(value)}, resumed: "
-                                           "one line naming the file and the field, the steps kept")
+@pytest.mark.parametrize(
+    "field, value, said",
+    [
+        ("split", "maybe", "split"),
+        ("scene", {"nested": "object"}, "scene"),
+        ("rgbd_options", "dbscan_eps=0.02", "rgbd_options"),
+        ("depth_scale", -3, "--depth-scale must be a positive number"),  # the bound the command line has
+    ],
+)
+def test_a_scene_spec_of_the_wrong_type_is_one_line_naming_the_field(
+    field, value, said, base, kitchen_path, tmp_path, capsys, record_property
+):
+    hostile_case(
+        record_property,
+        BOUNDED,
+        f"session.json whose scene.spec.{field} is {json.dumps(value)}, resumed: "
+        "one line naming the file and the field, the steps kept",
+    )
     copy = tmp_path / "session"
     shutil.copytree(base, copy, ignore=shutil.ignore_patterns(".lock"))
     header = json.loads((copy / "session.json").read_text())

@@ -33,8 +33,13 @@ FIRST_TRY = {  # how the first try ends -> words its record holds
     "cut": "closed the connection in the middle of its answer",
     "error": "",  # each provider's own words: checked below
 }
-ERROR_WORDS = {"openai": "HTTP 500", "hosted_vllm": "HTTP 500", "anthropic": "HTTP 500", "gemini": "HTTP 503",
-               "ollama": "sent an error in the middle of its answer"}
+ERROR_WORDS = {
+    "openai": "HTTP 500",
+    "hosted_vllm": "HTTP 500",
+    "anthropic": "HTTP 500",
+    "gemini": "HTTP 503",
+    "ollama": "sent an error in the middle of its answer",
+}
 
 
 def _agent(protocol: str, server, monkeypatch, **options) -> LiteLLMAgent:
@@ -47,8 +52,12 @@ def _agent(protocol: str, server, monkeypatch, **options) -> LiteLLMAgent:
 @pytest.mark.parametrize("how", sorted(FIRST_TRY))
 @pytest.mark.parametrize("protocol", sorted(PROTOCOLS))
 def test_a_stream_cut_midway_or_broken_by_an_error_event_is_retried(protocol, how, monkeypatch, record_property):
-    hostile_case(record_property, GROUP, f"a {protocol} stream {'cut midway' if how == 'cut' else 'with an error event'}"
-                                         ": the try is retried, the retry's answer taken, the first try's fault noted")
+    hostile_case(
+        record_property,
+        GROUP,
+        f"a {protocol} stream {'cut midway' if how == 'cut' else 'with an error event'}"
+        ": the try is retried, the retry's answer taken, the first try's fault noted",
+    )
     server_class = getattr(provider_servers, PROTOCOLS[protocol][0])
     with server_class(Reply(GOOD_EVAL, pieces=6, stream_break=how), Reply(GOOD_EVAL, pieces=6)) as server:
         reply = _agent(protocol, server, monkeypatch, max_retries=1, timeout=10).answer(make_request())
@@ -67,8 +76,12 @@ def test_a_stream_cut_midway_or_broken_by_an_error_event_is_retried(protocol, ho
 
 @pytest.mark.parametrize("protocol", sorted(PROTOCOLS))
 def test_a_stream_that_never_ends_ends_at_the_timeout(protocol, monkeypatch, record_property):
-    hostile_case(record_property, GROUP, f"a {protocol} stream that sends half its answer and then only keep-alives "
-                                         "(or nothing), timeout 1 s: one line at 1 s")
+    hostile_case(
+        record_property,
+        GROUP,
+        f"a {protocol} stream that sends half its answer and then only keep-alives "
+        "(or nothing), timeout 1 s: one line at 1 s",
+    )
     litellm_module()  # imported before the clock starts
     server_class = getattr(provider_servers, PROTOCOLS[protocol][0])
     with server_class(default=Reply(GOOD_EVAL, pieces=6, stream_break="endless")) as server:

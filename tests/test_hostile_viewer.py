@@ -32,9 +32,27 @@ class Viewer:
     def __init__(self, tmp: Path, *extra: str) -> None:
         self.port = free_port()
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "vlmpose_viewer.main", "--scene", str(KITCHEN), "--port", str(self.port),
-             "--views", "2", "--size", "64", "--session", str(tmp / "session"), *extra],
-            cwd=tmp, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            [
+                sys.executable,
+                "-m",
+                "vlmpose_viewer.main",
+                "--scene",
+                str(KITCHEN),
+                "--port",
+                str(self.port),
+                "--views",
+                "2",
+                "--size",
+                "64",
+                "--session",
+                str(tmp / "session"),
+                *extra,
+            ],
+            cwd=tmp,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         self.url = printed_url(self.proc.stdout, 60)
         self.origin = f"http://127.0.0.1:{self.port}"
 
@@ -65,16 +83,24 @@ def open_viewer(tmp_path_factory):
 def handshake(url: str, origin: str | None = None, cookie: str | None = None) -> int | list:
     """Open a websocket as a browser page would (``origin``): the HTTP status of a refusal, else
     [size of the first frame the server sends] (one arrives at once: the GUI backlog)."""
+
     async def go() -> int | list:
         headers = {"Cookie": cookie} if cookie else None
         try:
-            async with websockets.connect(url, origin=origin, additional_headers=headers, open_timeout=10,
-                                          subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
-                                          close_timeout=0.2) as ws:
+            async with websockets.connect(
+                url,
+                origin=origin,
+                additional_headers=headers,
+                open_timeout=10,
+                subprotocols=[f"viser-v{viser.__version__}"],
+                max_size=None,
+                close_timeout=0.2,
+            ) as ws:
                 frame = await asyncio.wait_for(ws.recv(), 10)
                 return [len(frame)]
         except websockets.exceptions.InvalidStatus as exc:
             return exc.response.status_code
+
     return asyncio.run(go())
 
 
@@ -94,15 +120,21 @@ def test_printed_url_carries_a_fresh_token(viewer, tmp_path, record_property):
 
 
 def test_foreign_origin_with_the_token_is_refused(viewer, record_property):
-    hostile_case(record_property, GROUP, "a page of another site (Origin http://evil.example) with the right "
-                 "token: handshake refused, no GUI sent")
+    hostile_case(
+        record_property,
+        GROUP,
+        "a page of another site (Origin http://evil.example) with the right token: handshake refused, no GUI sent",
+    )
     assert handshake(websocket_url(viewer.url), origin="http://evil.example") == 403
     assert handshake(websocket_url(viewer.url), origin=f"http://127.0.0.1:{viewer.port + 1}") == 403
 
 
 def test_own_origin_without_or_with_a_wrong_token_is_refused(viewer, record_property):
-    hostile_case(record_property, GROUP, "the viewer's own Origin, or no Origin (a local process), without the "
-                 "token or with a wrong one: refused")
+    hostile_case(
+        record_property,
+        GROUP,
+        "the viewer's own Origin, or no Origin (a local process), without the token or with a wrong one: refused",
+    )
     bare = websocket_url(without_token(viewer.url))
     assert handshake(bare, origin=viewer.origin) == 403
     assert handshake(bare) == 403
@@ -111,8 +143,11 @@ def test_own_origin_without_or_with_a_wrong_token_is_refused(viewer, record_prop
 
 
 def test_own_origin_with_the_token_gets_the_gui(viewer, record_property):
-    hostile_case(record_property, GROUP, "own Origin with the token (URL or the page's cookie), or a client "
-                 "without Origin with the token: gets the GUI")
+    hostile_case(
+        record_property,
+        GROUP,
+        "own Origin with the token (URL or the page's cookie), or a client without Origin with the token: gets the GUI",
+    )
     token = parse_qs(urlsplit(viewer.url).query)["token"][0]
     for origin in (viewer.origin, f"http://localhost:{viewer.port}", None):
         assert isinstance(handshake(websocket_url(viewer.url), origin=origin), list)
@@ -126,8 +161,11 @@ def test_own_origin_with_the_token_gets_the_gui(viewer, record_property):
 
 
 def test_no_token_lets_local_clients_in_but_not_other_sites(open_viewer, record_property):
-    hostile_case(record_property, GROUP, "--no-token: no token needed (and the start-up line says what that "
-                 "means), a foreign Origin still refused")
+    hostile_case(
+        record_property,
+        GROUP,
+        "--no-token: no token needed (and the start-up line says what that means), a foreign Origin still refused",
+    )
     assert "?token=" not in open_viewer.url
     assert isinstance(handshake(websocket_url(open_viewer.url), origin=open_viewer.origin), list)
     assert isinstance(handshake(websocket_url(open_viewer.url)), list)
@@ -154,8 +192,11 @@ def _browser():
 
 
 def test_browser_opens_the_printed_url_and_without_token_is_told_why(viewer, record_property):
-    hostile_case(record_property, GROUP, "Chromium: the printed URL shows the panel; the URL without its token "
-                 "shows a page saying which link to open")
+    hostile_case(
+        record_property,
+        GROUP,
+        "Chromium: the printed URL shows the panel; the URL without its token shows a page saying which link to open",
+    )
     manager, args = _browser()
     with manager as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=args, headless=True)
@@ -173,8 +214,12 @@ def test_browser_opens_the_printed_url_and_without_token_is_told_why(viewer, rec
 
 
 def test_bound_to_every_address_the_page_is_its_own_only_with_the_token(record_property):
-    hostile_case(record_property, GROUP, "--host 0.0.0.0: the page opened at the machine's address passes with "
-                 "the token; with --no-token only loopback pages do")
+    hostile_case(
+        record_property,
+        GROUP,
+        "--host 0.0.0.0: the page opened at the machine's address passes with "
+        "the token; with --no-token only loopback pages do",
+    )
     from websockets.datastructures import Headers
     from websockets.http11 import Request
 

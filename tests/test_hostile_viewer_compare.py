@@ -28,15 +28,18 @@ def other_scene_session(folder: Path) -> None:
     from vlmpose_core.scene.io import load_scene, sample_scene_path
 
     path = sample_scene_path("tabletop_position")
-    Engine.create(load_scene(path), "put the mug to the left of the plate", session_dir=folder,
-                  scene_args={"scene": path}).close()
+    Engine.create(
+        load_scene(path), "put the mug to the left of the plate", session_dir=folder, scene_args={"scene": path}
+    ).close()
 
 
 @pytest.mark.parametrize("kind", ["not a session", "another scene", "damaged steps"])
-def test_compare_refuses_what_is_no_session_of_this_scene_in_one_line(kind, session, tmp_path, capsys,
-                                                                       record_property):
-    hostile_case(record_property, "command-line values",
-                 f"vlmpose-viewer --compare with {kind}: one line naming --compare, nothing written, no server")
+def test_compare_refuses_what_is_no_session_of_this_scene_in_one_line(kind, session, tmp_path, capsys, record_property):
+    hostile_case(
+        record_property,
+        "command-line values",
+        f"vlmpose-viewer --compare with {kind}: one line naming --compare, nothing written, no server",
+    )
     from vlmpose_viewer.main import main
 
     other = tmp_path / "B"

@@ -19,32 +19,64 @@ FIXTURE = Path(__file__).parent / "fixtures" / "session_v1"
 
 
 def test_an_unknown_preset_is_one_line(record_property, capsys, sample_scene_paths, tmp_path):
-    hostile_case(record_property, "command-line values", "vlmpose run --preset fancy: argparse names the choices; "
-                 "nothing written")
+    hostile_case(
+        record_property,
+        "command-line values",
+        "vlmpose run --preset fancy: argparse names the choices; nothing written",
+    )
     with pytest.raises(VlmposeError, match="`preset` must be one of default, paper"):
         LoopConfig(preset="fancy")
     with pytest.raises(SystemExit):
-        cli_main(["run", "--scene", str(sample_scene_paths["kitchen"]), "--instruction", "x", "--preset", "fancy",
-                  "--out", str(tmp_path / "o")])
+        cli_main(
+            [
+                "run",
+                "--scene",
+                str(sample_scene_paths["kitchen"]),
+                "--instruction",
+                "x",
+                "--preset",
+                "fancy",
+                "--out",
+                str(tmp_path / "o"),
+            ]
+        )
     err = capsys.readouterr().err
     assert "invalid choice: 'fancy'" in err and "Traceback" not in err
     assert not (tmp_path / "o").exists()
 
 
-def test_top_view_with_the_paper_preset_is_refused_in_one_line(record_property, capsys, sample_scene_paths,
-                                                               tmp_path):
-    hostile_case(record_property, "command-line values", "vlmpose run --preset paper --top-view: one line saying "
-                 "the top view belongs to the default preset; nothing written")
-    code = cli_main(["run", "--scene", str(sample_scene_paths["kitchen"]), "--instruction", "x", "--preset", "paper",
-                     "--top-view", "--out", str(tmp_path / "o")])
+def test_top_view_with_the_paper_preset_is_refused_in_one_line(record_property, capsys, sample_scene_paths, tmp_path):
+    hostile_case(
+        record_property,
+        "command-line values",
+        "vlmpose run --preset paper --top-view: one line saying "
+        "the top view belongs to the default preset; nothing written",
+    )
+    code = cli_main(
+        [
+            "run",
+            "--scene",
+            str(sample_scene_paths["kitchen"]),
+            "--instruction",
+            "x",
+            "--preset",
+            "paper",
+            "--top-view",
+            "--out",
+            str(tmp_path / "o"),
+        ]
+    )
     err = capsys.readouterr().err.strip()
     assert code != 0 and len(err.splitlines()) == 1 and "--top-view" in err and "Traceback" not in err
     assert not (tmp_path / "o").exists()
 
 
 def test_a_session_naming_an_unknown_preset_is_one_line(record_property, tmp_path):
-    hostile_case(record_property, "bounded input", "session.json whose config names preset 'fancy': reopening "
-                 "is one line naming the file and the setting")
+    hostile_case(
+        record_property,
+        "bounded input",
+        "session.json whose config names preset 'fancy': reopening is one line naming the file and the setting",
+    )
     shutil.copytree(FIXTURE, tmp_path / "s")
     header = json.loads((tmp_path / "s" / "session.json").read_text())
     header["config"]["preset"] = "fancy"

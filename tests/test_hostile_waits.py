@@ -35,18 +35,46 @@ litellm) alone takes tens of seconds on a loaded 2-core machine."""
 
 
 def run_argv(kitchen_path: Path, out: Path, url: str, timeout: str = "2") -> list[str]:
-    return ["run", "--scene", str(kitchen_path), "--instruction", INSTRUCTION, "--views", "2", "--size", "64",
-            "--max-iterations", "1", "--target", "teacup", "--related", "bowl", "--out", str(out),
-            "--model", "openai/hostile", "--api-base", url, "--timeout", timeout, "--retries", "1",
-            "--retry-backoff", "0.05", "--reasks", "0"]
+    return [
+        "run",
+        "--scene",
+        str(kitchen_path),
+        "--instruction",
+        INSTRUCTION,
+        "--views",
+        "2",
+        "--size",
+        "64",
+        "--max-iterations",
+        "1",
+        "--target",
+        "teacup",
+        "--related",
+        "bowl",
+        "--out",
+        str(out),
+        "--model",
+        "openai/hostile",
+        "--api-base",
+        url,
+        "--timeout",
+        timeout,
+        "--retries",
+        "1",
+        "--retry-backoff",
+        "0.05",
+        "--reasks",
+        "0",
+    ]
 
 
 def bounded(argv: list[str], limit: float) -> tuple[int, str, float]:
     """`vlmpose <argv>` in a child process: (exit code, stderr, seconds); fails the test past ``limit``."""
     start = time.monotonic()
     try:
-        proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", *argv], capture_output=True,
-                              text=True, timeout=limit)
+        proc = subprocess.run(
+            [sys.executable, "-m", "vlmpose_core.cli.main", *argv], capture_output=True, text=True, timeout=limit
+        )
     except subprocess.TimeoutExpired as exc:
         pytest.fail(f"vlmpose {argv[0]} still running after {limit:g} s; stderr: {exc.stderr!r}")
     return proc.returncode, proc.stderr, time.monotonic() - start
@@ -73,12 +101,16 @@ def last_line(stderr: str) -> str:
     return lines[-1] if lines else ""
 
 
-@pytest.mark.parametrize("case, reply", [
-    ("a valid answer dripped one byte every 0.5 s", Reply(YES, drip=0.5)),
-    ("a chunked body that never ends", Reply(endless=True)),
-])
-def test_a_slow_or_endless_body_ends_as_a_timeout_and_is_retried(case, reply, kitchen_path, tmp_path, capfd,
-                                                                  record_property):
+@pytest.mark.parametrize(
+    "case, reply",
+    [
+        ("a valid answer dripped one byte every 0.5 s", Reply(YES, drip=0.5)),
+        ("a chunked body that never ends", Reply(endless=True)),
+    ],
+)
+def test_a_slow_or_endless_body_ends_as_a_timeout_and_is_retried(
+    case, reply, kitchen_path, tmp_path, capfd, record_property
+):
     hostile_case(record_property, GROUP, f"{case}, --timeout 2: the call ends at 2 s, is retried, one line")
     with OpenAIServer(default=reply) as server:
         rc, stderr, seconds = bounded_here(capfd, run_argv(kitchen_path, tmp_path / "s", server.url), BOUND)
@@ -129,10 +161,12 @@ class HeaderDripServer:
         self.sock.close()
 
 
-def test_response_headers_dripped_a_byte_at_a_time_end_at_the_timeout(kitchen_path, tmp_path, capfd,
-                                                                     record_property):
-    hostile_case(record_property, GROUP, "response headers dripped one byte every 0.3 s, --timeout 2: each call "
-                                         "ends at 2 s, is retried, one line")
+def test_response_headers_dripped_a_byte_at_a_time_end_at_the_timeout(kitchen_path, tmp_path, capfd, record_property):
+    hostile_case(
+        record_property,
+        GROUP,
+        "response headers dripped one byte every 0.3 s, --timeout 2: each call ends at 2 s, is retried, one line",
+    )
     server = HeaderDripServer()
     try:
         rc, stderr, seconds = bounded_here(capfd, run_argv(kitchen_path, tmp_path / "s", server.url), BOUND)
@@ -144,8 +178,11 @@ def test_response_headers_dripped_a_byte_at_a_time_end_at_the_timeout(kitchen_pa
 
 
 def test_a_retry_after_of_hours_is_capped_and_said(kitchen_path, tmp_path, record_property):
-    hostile_case(record_property, GROUP, "429 with Retry-After: 7200, --timeout 2: waits 6 s (3 x --timeout), "
-                                         "says so in one line, then the run goes on")
+    hostile_case(
+        record_property,
+        GROUP,
+        "429 with Retry-After: 7200, --timeout 2: waits 6 s (3 x --timeout), says so in one line, then the run goes on",
+    )
     with OpenAIServer(Reply(status=429, retry_after=7200), Reply(YES)) as server:
         argv = run_argv(kitchen_path, tmp_path / "s", server.url)
         # a second retry: on a loaded machine the child's first call may spend its timeout before it is sent
@@ -158,10 +195,12 @@ def test_a_retry_after_of_hours_is_capped_and_said(kitchen_path, tmp_path, recor
     assert json.loads((tmp_path / "s" / "result.json").read_text())["status"] == "faithful"
 
 
-def test_a_bad_gzip_body_is_a_decoding_error_not_a_connection_error(kitchen_path, tmp_path, capfd,
-                                                                    record_property):
-    hostile_case(record_property, GROUP, "Content-Encoding: gzip over garbage: one line naming the decoding "
-                                         "error, not 'cannot connect'")
+def test_a_bad_gzip_body_is_a_decoding_error_not_a_connection_error(kitchen_path, tmp_path, capfd, record_property):
+    hostile_case(
+        record_property,
+        GROUP,
+        "Content-Encoding: gzip over garbage: one line naming the decoding error, not 'cannot connect'",
+    )
     garbage = Reply(body=b"\x1f\x8b this is not gzip", headers={"Content-Encoding": "gzip"})
     with OpenAIServer(default=garbage) as server:
         capfd.readouterr()
@@ -174,8 +213,11 @@ def test_a_bad_gzip_body_is_a_decoding_error_not_a_connection_error(kitchen_path
 
 
 def test_negative_token_counts_are_refused_not_summed(kitchen_path, tmp_path, record_property):
-    hostile_case(record_property, "bounded input", "usage of -1000 / -5 tokens: recorded as unknown with a "
-                                                   "warning line, never summed into result.json")
+    hostile_case(
+        record_property,
+        "bounded input",
+        "usage of -1000 / -5 tokens: recorded as unknown with a warning line, never summed into result.json",
+    )
     with OpenAIServer(Reply(YES, usage=(-1000, -5))) as server:  # a child: its warnings go to stderr as a user sees
         rc, stderr, _ = bounded(run_argv(kitchen_path, tmp_path / "s", server.url), CHILD_BOUND)
     assert rc == 0 and "Traceback" not in stderr, stderr
@@ -186,10 +228,30 @@ def test_negative_token_counts_are_refused_not_summed(kitchen_path, tmp_path, re
 
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="Ray is not installed")
 def test_a_ray_address_where_nothing_answers_is_one_line(tmp_path, record_property):
-    hostile_case(record_property, GROUP, "bench --executor ray --ray-address 127.0.0.1:1: one line naming it, "
-                                         "within 30 s")
-    argv = ["bench", "--suite", "synthetic", "--tasks", "1", "--seed", "3", "--model", "heuristic", "--views", "2",
-            "--size", "64", "--executor", "ray", "--ray-address", "127.0.0.1:1", "--out", str(tmp_path / "b")]
+    hostile_case(
+        record_property, GROUP, "bench --executor ray --ray-address 127.0.0.1:1: one line naming it, within 30 s"
+    )
+    argv = [
+        "bench",
+        "--suite",
+        "synthetic",
+        "--tasks",
+        "1",
+        "--seed",
+        "3",
+        "--model",
+        "heuristic",
+        "--views",
+        "2",
+        "--size",
+        "64",
+        "--executor",
+        "ray",
+        "--ray-address",
+        "127.0.0.1:1",
+        "--out",
+        str(tmp_path / "b"),
+    ]
     rc, stderr, _ = bounded(argv, CHILD_BOUND)
     assert rc == 1 and "Traceback" not in stderr, stderr
     line = last_line(stderr)
@@ -198,24 +260,46 @@ def test_a_ray_address_where_nothing_answers_is_one_line(tmp_path, record_proper
 
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="Ray is not installed")
 def test_a_ray_address_of_a_server_that_is_not_ray_is_one_line(tmp_path, record_property):
-    hostile_case(record_property, GROUP, "bench --ray-address of an HTTP server that is not Ray: one line, "
-                                         "within 30 s")
+    hostile_case(record_property, GROUP, "bench --ray-address of an HTTP server that is not Ray: one line, within 30 s")
     with OpenAIServer() as server:
         address = f"127.0.0.1:{server.port}"
-        argv = ["bench", "--suite", "synthetic", "--tasks", "1", "--seed", "3", "--model", "heuristic", "--views",
-                "2", "--size", "64", "--executor", "ray", "--ray-address", address, "--out", str(tmp_path / "b")]
+        argv = [
+            "bench",
+            "--suite",
+            "synthetic",
+            "--tasks",
+            "1",
+            "--seed",
+            "3",
+            "--model",
+            "heuristic",
+            "--views",
+            "2",
+            "--size",
+            "64",
+            "--executor",
+            "ray",
+            "--ray-address",
+            address,
+            "--out",
+            str(tmp_path / "b"),
+        ]
         rc, stderr, _ = bounded(argv, CHILD_BOUND)
     assert rc == 1 and "Traceback" not in stderr, stderr
     assert f"what answers at --ray-address {address} is not a Ray cluster" in last_line(stderr), stderr
 
 
 def test_doctor_endpoint_check_of_a_model_list_that_never_ends_is_bounded(capfd, record_property):
-    hostile_case(record_property, GROUP, "doctor's endpoint check on a model list that never ends, --timeout 2: "
-                                         "one failing row within the bound")
+    hostile_case(
+        record_property,
+        GROUP,
+        "doctor's endpoint check on a model list that never ends, --timeout 2: one failing row within the bound",
+    )
     with OpenAIServer() as server:
         server.get_reply = Reply(endless=True)
-        rc, stdout, seconds = bounded_here(capfd, ["doctor", "--model", "openai/test", "--api-base", server.url,
-                                                   "--timeout", "2"], BOUND, out="out")
+        rc, stdout, seconds = bounded_here(
+            capfd, ["doctor", "--model", "openai/test", "--api-base", server.url, "--timeout", "2"], BOUND, out="out"
+        )
     assert "Traceback" not in stdout
     assert "did not finish answering within 2 s (--timeout)" in stdout, stdout
     assert rc == 1 and seconds < BOUND
@@ -240,8 +324,9 @@ def test_every_provider_route_ends_an_endless_body_at_the_timeout(protocol, monk
     litellm_module()  # imported before the clock starts
 
     server_name, model, key_env = PROTOCOLS[protocol]
-    hostile_case(record_property, GROUP, f"a body that never ends on the {protocol}/ route, timeout 1 s: a timeout "
-                                         "at 1 s")
+    hostile_case(
+        record_property, GROUP, f"a body that never ends on the {protocol}/ route, timeout 1 s: a timeout at 1 s"
+    )
     if key_env:
         monkeypatch.setenv(key_env, "test-key")
     with getattr(provider_servers, server_name)() as server:

@@ -32,10 +32,33 @@ def test_run_sends_openai_views_at_the_size_openai_uses(policy, side, kitchen_pa
     """gpt-4o scales a 1024 px view to 768 px on its short side: auto sends 768, original 1024."""
     monkeypatch.setenv("FAKE_OPENAI_KEY", "test-key")
     with OpenAIChatServer(Reply(json.dumps(YES))) as server:
-        code = cli_main(["run", "--scene", str(kitchen_path), "--instruction", "put the mug left of the plate",
-                         "--model", "openai/gpt-4o", "--api-base", server.url, "--api-key-env", "FAKE_OPENAI_KEY",
-                         "--target", "mug", "--related", "plate", "--views", "2", "--size", "1024",
-                         "--image-policy", policy, "--out", str(tmp_path / "out")])
+        code = cli_main(
+            [
+                "run",
+                "--scene",
+                str(kitchen_path),
+                "--instruction",
+                "put the mug left of the plate",
+                "--model",
+                "openai/gpt-4o",
+                "--api-base",
+                server.url,
+                "--api-key-env",
+                "FAKE_OPENAI_KEY",
+                "--target",
+                "mug",
+                "--related",
+                "plate",
+                "--views",
+                "2",
+                "--size",
+                "1024",
+                "--image-policy",
+                policy,
+                "--out",
+                str(tmp_path / "out"),
+            ]
+        )
         assert server.violations == []
         (request,) = server.requests
         assert _sizes(server, request) == [(side, side)] * 2
@@ -54,9 +77,15 @@ def _noise(n: int, side: int) -> list[np.ndarray]:
 
 def _request(images: list[np.ndarray]) -> AgentRequest:
     state = WorldState(scene=None, frame=WorldFrame.y_up(), instruction="x", poses={})
-    return AgentRequest(kind="evaluator", system="You evaluate scenes.", user="Is it done?",
-                        images=tuple(ImageInput(im, number=i + 1) for i, im in enumerate(images)), memory=(),
-                        limits=AnswerLimits(n_images=len(images)), state=state)
+    return AgentRequest(
+        kind="evaluator",
+        system="You evaluate scenes.",
+        user="Is it done?",
+        images=tuple(ImageInput(im, number=i + 1) for i, im in enumerate(images)),
+        memory=(),
+        limits=AnswerLimits(n_images=len(images)),
+        state=state,
+    )
 
 
 GOOD = '{"Faithfulness": "Yes", "Image number": 1, "Reasoning": "done"}'
@@ -75,8 +104,9 @@ def test_auto_uses_jpeg_where_png_would_break_geminis_20_mb(monkeypatch):
     assert reply.attempts[0].image_bytes == sum(len(d) for _, d in server.images_sent(server.requests[0]))
 
     with GeminiServer(Reply(GOOD)) as server:
-        agent = LiteLLMAgent("gemini/gemini-2.5-flash", api_base=server.url, api_key_env="FAKE_GEMINI_KEY",
-                             image_policy="original")
+        agent = LiteLLMAgent(
+            "gemini/gemini-2.5-flash", api_base=server.url, api_key_env="FAKE_GEMINI_KEY", image_policy="original"
+        )
         with pytest.raises(StepError) as err:
             agent.answer(request)
         assert server.requests == []  # refused before sending, not by the provider
@@ -97,8 +127,9 @@ def test_a_reask_that_would_break_geminis_20_mb_is_not_sent(monkeypatch):
     room = 20 * MB - TEXT_MARGIN_BYTES - sent - len(request.system) - 100
     request = dataclasses.replace(request, user=request.user.ljust(room, "."))
     with GeminiServer(Reply("x" * 70_000), Reply(GOOD)) as server:
-        agent = LiteLLMAgent("gemini/gemini-2.5-flash", api_base=server.url, api_key_env="FAKE_GEMINI_KEY",
-                             image_policy="original")
+        agent = LiteLLMAgent(
+            "gemini/gemini-2.5-flash", api_base=server.url, api_key_env="FAKE_GEMINI_KEY", image_policy="original"
+        )
         with pytest.raises(StepError) as err:
             agent.answer(request)
         assert len(server.requests) == 1 and server.violations == []  # the re-ask was never sent
@@ -138,22 +169,27 @@ def test_when_even_the_smallest_jpeg_does_not_fit_the_line_says_so():
 
 
 # The providers' own worked examples (each page cited in image_policy.py).
-@pytest.mark.parametrize("model,api_base,local,limits", [
-    ("hosted_vllm/Qwen/Qwen2.5-VL-7B-Instruct", "http://127.0.0.1:8000/v1", True, "the OpenAI-compatible server"),
-    ("hosted_vllm/Qwen/Qwen2.5-VL-7B-Instruct", None, True, "the OpenAI-compatible server"),
-    ("openai/Qwen/Qwen2.5-VL-7B-Instruct", "http://127.0.0.1:8000/v1", True, "the OpenAI-compatible server"),
-    ("openai/gpt-4o", "http://127.0.0.1:4000", True, "OpenAI"),  # OpenAI behind a proxy: OpenAI's limits
-    ("openai/gpt-4o", None, False, "OpenAI"),
-    ("gpt-5.2", "http://127.0.0.1:4000", False, "OpenAI"),
-    ("ollama_chat/qwen2.5vl:7b", None, True, "Ollama"),
-    ("anthropic/claude-sonnet-4-5", "http://127.0.0.1:4000", False, "Anthropic"),
-])
+@pytest.mark.parametrize(
+    "model,api_base,local,limits",
+    [
+        ("hosted_vllm/Qwen/Qwen2.5-VL-7B-Instruct", "http://127.0.0.1:8000/v1", True, "the OpenAI-compatible server"),
+        ("hosted_vllm/Qwen/Qwen2.5-VL-7B-Instruct", None, True, "the OpenAI-compatible server"),
+        ("openai/Qwen/Qwen2.5-VL-7B-Instruct", "http://127.0.0.1:8000/v1", True, "the OpenAI-compatible server"),
+        ("openai/gpt-4o", "http://127.0.0.1:4000", True, "OpenAI"),  # OpenAI behind a proxy: OpenAI's limits
+        ("openai/gpt-4o", None, False, "OpenAI"),
+        ("gpt-5.2", "http://127.0.0.1:4000", False, "OpenAI"),
+        ("ollama_chat/qwen2.5vl:7b", None, True, "Ollama"),
+        ("anthropic/claude-sonnet-4-5", "http://127.0.0.1:4000", False, "Anthropic"),
+    ],
+)
 def test_one_answer_to_is_this_a_local_server(model, api_base, local, limits, capsys):
     from vlmpose_core.agents.local_server import is_local_server
 
     assert is_local_server(model, api_base) is local
     assert rule_for(model, api_base).limits.provider == limits
-    argv = ["doctor", "--model", model, "--timeout", "0.2"] + (["--api-base", "http://127.0.0.1:9/v1"] if api_base else [])
+    argv = ["doctor", "--model", model, "--timeout", "0.2"] + (
+        ["--api-base", "http://127.0.0.1:9/v1"] if api_base else []
+    )
     cli_main(argv)  # doctor's structured-output row follows the same answer
     row = next(line for line in capsys.readouterr().out.splitlines() if "structured output" in line)
     assert ("local server" in row) is local
@@ -165,21 +201,34 @@ def test_families_served_only_by_their_vendor_say_so():
     assert vendors["Qwen2.5-VL"] is None and vendors["InternVL"] is None
 
 
-@pytest.mark.parametrize("model,size,tokens", [
-    ("gpt-4o", (1024, 1024), 765),          # 768x768: 4 tiles -> 85 + 170 x 4
-    ("gpt-4o", (2048, 4096), 1105),         # 768x1536: 6 tiles -> 85 + 170 x 6
-    ("gpt-4.1-mini", (1024, 1024), 1658),   # 32 x 32 = 1024 patches x 1.62
-    ("gpt-4.1-mini", (1800, 2400), 2352),   # scaled to 1056x1408: 33 x 44 = 1452 patches x 1.62
-    ("anthropic/claude-sonnet-4-5", (1092, 1092), 1590),  # the vision page's 1:1 row
-    ("gemini/gemini-2.5-flash", (384, 384), 258),
-])
+@pytest.mark.parametrize(
+    "model,size,tokens",
+    [
+        ("gpt-4o", (1024, 1024), 765),  # 768x768: 4 tiles -> 85 + 170 x 4
+        ("gpt-4o", (2048, 4096), 1105),  # 768x1536: 6 tiles -> 85 + 170 x 6
+        ("gpt-4.1-mini", (1024, 1024), 1658),  # 32 x 32 = 1024 patches x 1.62
+        ("gpt-4.1-mini", (1800, 2400), 2352),  # scaled to 1056x1408: 33 x 44 = 1452 patches x 1.62
+        ("anthropic/claude-sonnet-4-5", (1092, 1092), 1590),  # the vision page's 1:1 row
+        ("gemini/gemini-2.5-flash", (384, 384), 258),
+    ],
+)
 def test_token_estimates_match_the_published_examples(model, size, tokens):
     assert rule_for(model).family.tokens(*size) == tokens
 
 
-@pytest.mark.parametrize("model", ["gpt-5.2", "gpt-4o", "gpt-4.1-mini", "o3", "anthropic/claude-sonnet-4-5",
-                                   "gemini/gemini-2.5-flash", "hosted_vllm/Qwen/Qwen2.5-VL-7B-Instruct",
-                                   "hosted_vllm/OpenGVLab/InternVL3-8B"])
+@pytest.mark.parametrize(
+    "model",
+    [
+        "gpt-5.2",
+        "gpt-4o",
+        "gpt-4.1-mini",
+        "o3",
+        "anthropic/claude-sonnet-4-5",
+        "gemini/gemini-2.5-flash",
+        "hosted_vllm/Qwen/Qwen2.5-VL-7B-Instruct",
+        "hosted_vllm/OpenGVLab/InternVL3-8B",
+    ],
+)
 @pytest.mark.parametrize("size", [(1024, 1024), (1920, 1080), (640, 480), (3000, 2000)])
 def test_auto_never_raises_a_token_estimate_or_enlarges(model, size):
     rule = rule_for(model)
@@ -189,14 +238,36 @@ def test_auto_never_raises_a_token_estimate_or_enlarges(model, size):
 
 
 def test_run_names_the_flags_to_change_when_a_request_has_more_images_than_the_provider_takes(
-        kitchen_path, tmp_path, monkeypatch, capsys):
+    kitchen_path, tmp_path, monkeypatch, capsys
+):
     """The agent's refusal names the settings (`views`, `max_images`); `vlmpose run` says them as its flags."""
     monkeypatch.setenv("FAKE_ANTHROPIC_KEY", "test-key")
     with AnthropicServer(Reply(GOOD)) as server:
-        code = cli_main(["run", "--scene", str(kitchen_path), "--instruction", "put the mug left of the plate",
-                         "--model", "anthropic/claude-sonnet-4-5", "--api-base", server.url,
-                         "--api-key-env", "FAKE_ANTHROPIC_KEY", "--target", "mug", "--related", "plate",
-                         "--views", "101", "--size", "32", "--out", str(tmp_path / "out")])
+        code = cli_main(
+            [
+                "run",
+                "--scene",
+                str(kitchen_path),
+                "--instruction",
+                "put the mug left of the plate",
+                "--model",
+                "anthropic/claude-sonnet-4-5",
+                "--api-base",
+                server.url,
+                "--api-key-env",
+                "FAKE_ANTHROPIC_KEY",
+                "--target",
+                "mug",
+                "--related",
+                "plate",
+                "--views",
+                "101",
+                "--size",
+                "32",
+                "--out",
+                str(tmp_path / "out"),
+            ]
+        )
         assert server.requests == []
     assert code == 1
     err = capsys.readouterr().err.strip().splitlines()

@@ -35,8 +35,10 @@ from vlmpose_core.engine.prompts import default_template, template_version
 from vlmpose_core.engine.session import Session
 
 YES = '{"Faithfulness": "Yes", "Image number": 1, "Reasoning": "close enough"}'
-STAY = ('{"Target object": "mug", "Reasoning": "leave it", "Translation": [0, 0, 0], '
-        '"Dominant rotation axis": "z", "Angle": 0}')
+STAY = (
+    '{"Target object": "mug", "Reasoning": "leave it", "Translation": [0, 0, 0], '
+    '"Dominant rotation axis": "z", "Angle": 0}'
+)
 
 
 @pytest.fixture(scope="module")
@@ -45,8 +47,11 @@ def recorded(tmp_path_factory) -> Path:
 
     scene = load_scene(Path(__file__).resolve().parents[1] / "sample_scenes" / "kitchen.glb")
     root = tmp_path_factory.mktemp("lab") / "session"
-    engine, _ = scripted_engine(scene, {"evaluator": [NO], "proposer": [action((6, 0, 0)), action((-6, 0, 0)),
-                                                                         action((0, 0, 0))]}, session_dir=root)
+    engine, _ = scripted_engine(
+        scene,
+        {"evaluator": [NO], "proposer": [action((6, 0, 0)), action((-6, 0, 0)), action((0, 0, 0))]},
+        session_dir=root,
+    )
     engine.run()
     engine.close()
     assert [r.kind for r in engine.steps] == ["evaluate", "propose", "apply"] * 3
@@ -61,9 +66,28 @@ def variant_dir(tmp_path: Path, role: str, extra: str) -> Path:
 
 
 def compare(sources, role, prompts, server, out, *extra) -> int:
-    return cli_main(["prompts", "compare", *map(str, sources), "--role", role, "--prompts", str(prompts),
-                     "--model", "openai/lab-test", "--api-base", server.url, "--retries", "0",
-                     "--retry-backoff", "0.01", "--out", str(out), *extra])
+    return cli_main(
+        [
+            "prompts",
+            "compare",
+            *map(str, sources),
+            "--role",
+            role,
+            "--prompts",
+            str(prompts),
+            "--model",
+            "openai/lab-test",
+            "--api-base",
+            server.url,
+            "--retries",
+            "0",
+            "--retry-backoff",
+            "0.01",
+            "--out",
+            str(out),
+            *extra,
+        ]
+    )
 
 
 def system_of(request) -> str:
@@ -91,20 +115,26 @@ def test_evaluator_variant_flips_and_scores_as_counted_by_hand(recorded, openai_
     rows = {r["step"]: r for r in map(json.loads, (tmp_path / "out" / "compare.jsonl").read_text().splitlines())}
     assert sorted(rows) == [0, 3, 6] and [rows[i]["truth"] for i in (0, 3, 6)] == [True, False, True]
     version = template_version((prompts / "evaluator.txt").read_text())
-    assert all(r["prompt_versions"]["evaluator"] == version != r["recorded_prompt_versions"]["evaluator"]
-               for r in rows.values())
+    assert all(
+        r["prompt_versions"]["evaluator"] == version != r["recorded_prompt_versions"]["evaluator"]
+        for r in rows.values()
+    )
     # the same inputs: the recorded images (pixel for pixel) and the recorded memory turns
     session = Session.open(recorded)
     steps = {e["index"]: e for e in session.events() if e["event"] == "step"}
     matched = set()
     for req in openai_server.chat_requests:  # each call is the step whose recorded turns (0, 2 or 4) it carries
         text = "\n".join(req.texts())
-        index = max((i for i in (0, 3, 6) if all(m["text"] in text for m in steps[i]["memory"])),
-                    key=lambda i: len(steps[i]["memory"]))
+        index = max(
+            (i for i in (0, 3, 6) if all(m["text"] in text for m in steps[i]["memory"])),
+            key=lambda i: len(steps[i]["memory"]),
+        )
         matched.add(index)
         assert steps[index]["user"] in text and text.count("Iteration") == len(steps[index]["memory"])
-        sent = [np.asarray(Image.open(io.BytesIO(base64.b64decode(u.split(",", 1)[1]))).convert("RGB"))
-                for u in req.images()]
+        sent = [
+            np.asarray(Image.open(io.BytesIO(base64.b64decode(u.split(",", 1)[1]))).convert("RGB"))
+            for u in req.images()
+        ]
         assert len(sent) == len(steps[index]["image_files"]) == 2
         assert all(np.array_equal(a, session.read_image(n)) for a, n in zip(sent, steps[index]["image_files"]))
     assert matched == {0, 3, 6}
@@ -141,10 +171,34 @@ def test_a_recorded_call_that_got_no_answer_is_counted_apart_and_not_scored(reco
     """A session whose evaluator call failed on the wire (a 503 after the retries) is no wrong answer."""
     failed = tmp_path / "failed"
     openai_server.script(Reply(status=503))
-    assert cli_main(["run", "--scene", str(Path(__file__).resolve().parents[1] / "sample_scenes" / "kitchen.glb"),
-                     "--instruction", "put the mug to the left of the plate", "--model", "openai/rec-test",
-                     "--api-base", openai_server.url, "--retries", "0", "--target", "mug", "--related", "plate",
-                     "--views", "2", "--size", "64", "--out", str(failed)]) == 1
+    assert (
+        cli_main(
+            [
+                "run",
+                "--scene",
+                str(Path(__file__).resolve().parents[1] / "sample_scenes" / "kitchen.glb"),
+                "--instruction",
+                "put the mug to the left of the plate",
+                "--model",
+                "openai/rec-test",
+                "--api-base",
+                openai_server.url,
+                "--retries",
+                "0",
+                "--target",
+                "mug",
+                "--related",
+                "plate",
+                "--views",
+                "2",
+                "--size",
+                "64",
+                "--out",
+                str(failed),
+            ]
+        )
+        == 1
+    )
     openai_server.reset()
     openai_server.responder = lambda req: YES if "LENIENT" in system_of(req) else NO_TEXT
     prompts = variant_dir(tmp_path, "evaluator", "\nLENIENT: accept a scene that is close enough.\n")
@@ -169,16 +223,22 @@ def test_proposer_variant_scored_by_whether_it_brings_the_goal_closer(recorded, 
     assert summary["steps"] == 3 and summary["flips"] is None
     assert summary["agreement"] == pytest.approx(1 / 3)  # only step 7 (no move against no move) agrees
     acc = summary["accuracy"]
-    assert (acc["n"], acc["recorded"], acc["variant"], acc["difference"]) == (3, pytest.approx(2 / 3),
-                                                                               pytest.approx(2 / 3), 0.0)
+    assert (acc["n"], acc["recorded"], acc["variant"], acc["difference"]) == (
+        3,
+        pytest.approx(2 / 3),
+        pytest.approx(2 / 3),
+        0.0,
+    )
     # gained 1 (step 1), lost 1 (step 4), n 3: centre 0, var (1 + 1 + 1) / 25 = 0.12, half 1.96 * 0.34641
     assert acc["ci95"] == pytest.approx([-0.67895, 0.67895], abs=1e-5)
     report = (tmp_path / "out" / "report.md").read_text()
     assert "| `session` | 1 | t [6.0, 0.0, 0.0], 0.0 deg about z | t [0.0, 0.0, 0.0], 0.0 deg about z |" in report
     rows = {r["step"]: r for r in map(json.loads, (tmp_path / "out" / "compare.jsonl").read_text().splitlines())}
-    assert [rows[i]["correct"] for i in (1, 4, 7)] == [{"recorded": False, "variant": True},
-                                                       {"recorded": True, "variant": False},
-                                                       {"recorded": True, "variant": True}]
+    assert [rows[i]["correct"] for i in (1, 4, 7)] == [
+        {"recorded": False, "variant": True},
+        {"recorded": True, "variant": False},
+        {"recorded": True, "variant": True},
+    ]
     assert rows[4]["truth"]["before"] > 0 == rows[4]["truth"]["recorded_after"]
 
 
@@ -193,8 +253,9 @@ def test_unparseable_variant_answers_are_counted_not_fatal(recorded, openai_serv
     assert summary["tokens"] == {"prompt": 600, "completion": 120}
 
 
-def test_a_model_failing_midway_keeps_finished_rows_and_a_rerun_continues(recorded, openai_server, tmp_path, capsys,
-                                                                          monkeypatch):
+def test_a_model_failing_midway_keeps_finished_rows_and_a_rerun_continues(
+    recorded, openai_server, tmp_path, capsys, monkeypatch
+):
     calls = []
     monkeypatch.chdir(recorded.parent)  # the first run names the session relatively, the re-run absolutely
 
@@ -222,8 +283,9 @@ def test_a_model_failing_midway_keeps_finished_rows_and_a_rerun_continues(record
     # prompts list with both spellings of the session: each step and the session counted once
     assert cli_main(["prompts", "list", recorded.name, str(recorded), str(out)]) == 0
     table = [line for line in capsys.readouterr().out.splitlines() if line.startswith("evaluator")]
-    assert len(table) == 2 and re.search(r" recorded +3 +1 ", table[0]) and re.search(r" variant \(out\) +3 +1 ",
-                                                                                       table[1]), table
+    assert (
+        len(table) == 2 and re.search(r" recorded +3 +1 ", table[0]) and re.search(r" variant \(out\) +3 +1 ", table[1])
+    ), table
 
 
 def test_bad_input_is_one_line_before_any_call(recorded, openai_server, tmp_path, capsys):
@@ -241,14 +303,48 @@ def test_bad_input_is_one_line_before_any_call(recorded, openai_server, tmp_path
 
 
 def test_a_bench_output_is_a_source_and_the_heuristic_ignores_prompts(tmp_path, capsys):
-    assert cli_main(["bench", "--tasks", "2", "--views", "2", "--size", "64", "--concurrency", "2",
-                     "--max-iterations", "2", "--out", str(tmp_path / "bench")]) == 0
+    assert (
+        cli_main(
+            [
+                "bench",
+                "--tasks",
+                "2",
+                "--views",
+                "2",
+                "--size",
+                "64",
+                "--concurrency",
+                "2",
+                "--max-iterations",
+                "2",
+                "--out",
+                str(tmp_path / "bench"),
+            ]
+        )
+        == 0
+    )
     evaluations = 0
     for session in (tmp_path / "bench" / "sessions" / "full").iterdir():
         evaluations += sum(1 for e in Session.open(session).events() if e.get("kind") == "evaluate")
     prompts = variant_dir(tmp_path, "evaluator", "\nAnswer No unless you are certain.\n")
-    assert cli_main(["prompts", "compare", str(tmp_path / "bench"), "--role", "evaluator", "--prompts", str(prompts),
-                     "--model", "heuristic", "--out", str(tmp_path / "out")]) == 0
+    assert (
+        cli_main(
+            [
+                "prompts",
+                "compare",
+                str(tmp_path / "bench"),
+                "--role",
+                "evaluator",
+                "--prompts",
+                str(prompts),
+                "--model",
+                "heuristic",
+                "--out",
+                str(tmp_path / "out"),
+            ]
+        )
+        == 0
+    )
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["steps"] == evaluations and summary["agreement"] == 1.0
     assert summary["flips"] == {"yes_to_no": 0, "no_to_yes": 0} and summary["accuracy"]["difference"] == 0.0
@@ -259,8 +355,9 @@ def test_an_empty_answer_is_a_parse_failure_not_a_transport_failure(recorded, op
     # a content filter's empty answer, with usage and without it: the run finishes and counts it
     prompts = variant_dir(tmp_path, "evaluator", "\nBLOCKED\n")
     for usage in ((100, 20), None):
-        openai_server.responder = lambda req: Reply("", usage=usage, finish="safety") \
-            if "BLOCKED" in system_of(req) else None
+        openai_server.responder = lambda req: (
+            Reply("", usage=usage, finish="safety") if "BLOCKED" in system_of(req) else None
+        )
         out = tmp_path / f"out-{usage is None}"
         assert compare([recorded], "evaluator", prompts, openai_server, out, "--reasks", "0") == 0
         summary = json.loads((out / "summary.json").read_text())
@@ -273,7 +370,7 @@ def test_a_damaged_session_is_its_own_error_and_leaves_nothing_behind(recorded, 
 
     damaged = tmp_path / "damaged"
     shutil.copytree(recorded, damaged)
-    (damaged / "session.json").write_text("{\"version\": 1, \"header\": ", encoding="utf-8")
+    (damaged / "session.json").write_text('{"version": 1, "header": ', encoding="utf-8")
     out = tmp_path / "out"
     assert compare([damaged], "evaluator", variant_dir(tmp_path, "evaluator", "\n"), openai_server, out) == 1
     err = capsys.readouterr().err.strip()
@@ -288,19 +385,60 @@ def test_an_open6dor_task_its_evaluator_skips_leaves_the_steps_unscored(tmp_path
     from vlmpose_core.scene.assets import Placement, tabletop_scene
 
     scene = tabletop_scene([Placement("mug", 0.15, 0.0), Placement("box", -0.15, 0.05)])
-    task = make_task_folder(tmp_path / "o6" / "task_refine_6dof" / "left" / "Place_the_mug_left", scene, target="mug",
-                            references=["box"], position_tag="left", rotation_instruction="it stands upright.",
-                            instruction="Place the mug to the left of the box on the table.", size=(360, 240))
+    task = make_task_folder(
+        tmp_path / "o6" / "task_refine_6dof" / "left" / "Place_the_mug_left",
+        scene,
+        target="mug",
+        references=["box"],
+        position_tag="left",
+        rotation_instruction="it stands upright.",
+        instruction="Place the mug to the left of the box on the table.",
+        size=(360, 240),
+    )
     config = json.loads((task / "task_config_new5.json").read_text())
     config["anno_target"]["annotation"]["it stands upright."]["stage"] = 2  # the reference skips stage-2 tasks
     (task / "task_config_new5.json").write_text(json.dumps(config))
-    assert cli_main(["bench", "--suite", str(tmp_path / "o6"), "--model", "heuristic", "--size", "64",
-                     "--views", "2", "--max-iterations", "2", "--out", str(tmp_path / "bench")]) == 0
+    assert (
+        cli_main(
+            [
+                "bench",
+                "--suite",
+                str(tmp_path / "o6"),
+                "--model",
+                "heuristic",
+                "--size",
+                "64",
+                "--views",
+                "2",
+                "--max-iterations",
+                "2",
+                "--out",
+                str(tmp_path / "bench"),
+            ]
+        )
+        == 0
+    )
     (result,) = [json.loads(x) for x in (tmp_path / "bench" / "results.jsonl").read_text().splitlines()]
     assert result["success"] is None  # the benchmark gives no verdict ...
     prompts = variant_dir(tmp_path, "evaluator", "\n")
-    assert cli_main(["prompts", "compare", str(tmp_path / "bench"), "--role", "evaluator", "--prompts", str(prompts),
-                     "--model", "heuristic", "--out", str(tmp_path / "out")]) == 0
+    assert (
+        cli_main(
+            [
+                "prompts",
+                "compare",
+                str(tmp_path / "bench"),
+                "--role",
+                "evaluator",
+                "--prompts",
+                str(prompts),
+                "--model",
+                "heuristic",
+                "--out",
+                str(tmp_path / "out"),
+            ]
+        )
+        == 0
+    )
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["steps"] >= 1 and summary["unscored"] == summary["steps"]  # ... and neither does the lab
     assert summary["accuracy"] is None and "no truth is known" in summary["truth"]
@@ -313,11 +451,28 @@ def test_a_resume_with_another_server_or_image_option_is_refused(recorded, opena
     assert compare([recorded], "evaluator", prompts, openai_server, out) == 0
     capsys.readouterr()
     asked = len(openai_server.chat_requests)
-    other_server = ["prompts", "compare", str(recorded), "--role", "evaluator", "--prompts", str(prompts), "--model",
-                    "openai/lab-test", "--api-base", "http://127.0.0.1:9/v1", "--out", str(out)]
-    for run, words in ((lambda: cli_main(other_server), "api_base"),
-                       (lambda: compare([recorded], "evaluator", prompts, openai_server, out, "--image-format", "jpeg"),
-                        "image_format: None there, 'jpeg' now")):
+    other_server = [
+        "prompts",
+        "compare",
+        str(recorded),
+        "--role",
+        "evaluator",
+        "--prompts",
+        str(prompts),
+        "--model",
+        "openai/lab-test",
+        "--api-base",
+        "http://127.0.0.1:9/v1",
+        "--out",
+        str(out),
+    ]
+    for run, words in (
+        (lambda: cli_main(other_server), "api_base"),
+        (
+            lambda: compare([recorded], "evaluator", prompts, openai_server, out, "--image-format", "jpeg"),
+            "image_format: None there, 'jpeg' now",
+        ),
+    ):
         rc = run()
         err = capsys.readouterr().err.strip()
         assert rc == 1 and len(err.splitlines()) == 1 and "other settings" in err and words in err, err
@@ -332,9 +487,16 @@ def test_python_api_compares_only_the_steps_kept(recorded, openai_server, tmp_pa
 
     openai_server.responder = lambda req: YES if "LENIENT" in system_of(req) else NO_TEXT
     prompts = variant_dir(tmp_path, "evaluator", "\nLENIENT: accept a scene that is close enough.\n")
-    summary = run_compare([recorded], role="evaluator", prompts_dir=prompts, model="openai/lab-test",
-                          options={"api_base": openai_server.url, "max_retries": 0}, out=tmp_path / "out",
-                          keep=lambda case: case.record.index == 3, stream=io.StringIO())
+    summary = run_compare(
+        [recorded],
+        role="evaluator",
+        prompts_dir=prompts,
+        model="openai/lab-test",
+        options={"api_base": openai_server.url, "max_retries": 0},
+        out=tmp_path / "out",
+        keep=lambda case: case.record.index == 3,
+        stream=io.StringIO(),
+    )
     # step 3 alone: truth not met, recorded No (right), variant Yes (wrong)
     assert summary["steps"] == 1 and summary["flips"] == {"yes_to_no": 0, "no_to_yes": 1}
     assert summary["accuracy"]["recorded"] == 1.0 and summary["accuracy"]["variant"] == 0.0

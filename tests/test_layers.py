@@ -20,8 +20,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_layer_contract_holds():
     lint = Path(sys.executable).with_name("lint-imports")
-    proc = subprocess.run([str(lint), "--config", str(ROOT / "pyproject.toml")], cwd=ROOT, capture_output=True,
-                          text=True, timeout=120)
+    proc = subprocess.run(
+        [str(lint), "--config", str(ROOT / "pyproject.toml")], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-2000:]
     assert "1 kept, 0 broken" in proc.stdout
 
@@ -31,8 +32,9 @@ def test_no_import_cycles():
 
     graph = grimp.build_graph("vlmpose_core", "vlmpose_viewer", exclude_type_checking_imports=True)  # run-time imports
     modules = sorted(graph.modules)
-    edges = {m: {i for i in graph.find_modules_directly_imported_by(m) if i in graph.modules and i != m}
-             for m in modules}
+    edges = {
+        m: {i for i in graph.find_modules_directly_imported_by(m) if i in graph.modules and i != m} for m in modules
+    }
     # a package's __init__ re-exporting its own modules is not a cycle of concepts: skip edges into parents
     edges = {m: {i for i in targets if not m.startswith(i + ".")} for m, targets in edges.items()}
     cycles, state = [], {}
@@ -41,7 +43,7 @@ def test_no_import_cycles():
         state[m] = "open"
         for n in sorted(edges[m]):
             if state.get(n) == "open":
-                cycles.append(path[path.index(n):] + [n] if n in path else [m, n])
+                cycles.append(path[path.index(n) :] + [n] if n in path else [m, n])
             elif n not in state:
                 visit(n, path + [n])
         state[m] = "done"

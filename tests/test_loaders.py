@@ -26,6 +26,7 @@ KITCHEN = ["table", "teapot", "bowl", "bottle", "box", "plate", "mug", "teacup",
 
 # ----------------------------------------------------------------------------- sample scenes
 
+
 def test_kitchen_has_its_named_objects_on_the_table(kitchen_scene):
     scene = kitchen_scene
     assert scene.names == KITCHEN
@@ -45,7 +46,7 @@ def test_kitchen_objects_do_not_overlap(kitchen_scene):
     boxes = {n: kitchen_scene[n].world_aabb() for n in kitchen_scene.movable_names}
     names = list(boxes)
     for i, a in enumerate(names):
-        for b in names[i + 1:]:
+        for b in names[i + 1 :]:
             lo = np.maximum(boxes[a][0], boxes[b][0])
             hi = np.minimum(boxes[a][1], boxes[b][1])
             assert np.any(hi[[0, 2]] <= lo[[0, 2]]), f"{a} and {b} overlap on the table"
@@ -109,9 +110,12 @@ def test_save_and_reload_keeps_names_poses_and_axes(kitchen_scene, tmp_path):
 
 def test_non_default_frame_and_point_clouds_round_trip(tmp_path):
     points = np.random.default_rng(0).uniform(-0.05, 0.05, (500, 3)).astype(np.float32)
-    cloud = Scene(objects=[SceneObject("cloud", "points", np.eye(4), points=points,
-                                                     point_colors=np.full((500, 3), 200, np.uint8))],
-                         frame=WorldFrame.z_up())
+    cloud = Scene(
+        objects=[
+            SceneObject("cloud", "points", np.eye(4), points=points, point_colors=np.full((500, 3), 200, np.uint8))
+        ],
+        frame=WorldFrame.z_up(),
+    )
     again = load_scene(save_scene_glb(cloud, tmp_path / "cloud.glb"))
     assert again.frame == WorldFrame.z_up()
     assert again["cloud"].kind == "points" and again["cloud"].points.shape == (500, 3)
@@ -150,10 +154,12 @@ def obj_folder(tmp_path) -> Path:
     Image.fromarray(checker).resize((16, 16), Image.NEAREST).save(folder / "crate_tex.png")
     _write_obj(folder, "obj_a", 0.3, "crate_tex.png")
     _write_obj(folder, "obj_b", -0.3, None, kd=(0.1, 0.6, 0.2))
-    manifest = {"assets": [
-        {"name": "sponge", "obj": "obj_b.obj", "mtl": "obj_b.mtl", "textures": []},
-        {"name": "crate", "obj": "obj_a.obj", "mtl": "obj_a.mtl", "textures": ["crate_tex.png"]},
-    ]}
+    manifest = {
+        "assets": [
+            {"name": "sponge", "obj": "obj_b.obj", "mtl": "obj_b.mtl", "textures": []},
+            {"name": "crate", "obj": "obj_a.obj", "mtl": "obj_a.mtl", "textures": ["crate_tex.png"]},
+        ]
+    }
     (folder / "manifest.json").write_text(json.dumps(manifest))
     return folder
 
@@ -236,6 +242,7 @@ def test_ply_point_cloud_is_a_points_object(tmp_path):
 
 # ----------------------------------------------------------------------------- bad input
 
+
 def _assert_one_line(exc: pytest.ExceptionInfo, path: Path, *words: str) -> None:
     text = str(exc.value)
     assert "\n" not in text and str(path) in text, text
@@ -279,7 +286,9 @@ def test_glb_with_random_bytes_in_its_binary_chunk(kitchen_path, tmp_path):
 
 def test_corrupt_ply_and_empty_obj(tmp_path):
     ply = tmp_path / "broken.ply"
-    ply.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 100\nproperty float x\nend_header\n" + b"\0" * 8)
+    ply.write_bytes(
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 100\nproperty float x\nend_header\n" + b"\0" * 8
+    )
     _assert_load_error(ply, "cannot read PLY")
     empty = tmp_path / "empty.obj"
     empty.write_text("")
@@ -288,8 +297,9 @@ def test_corrupt_ply_and_empty_obj(tmp_path):
 
 def test_no_geometry(tmp_path):
     path = tmp_path / "nodes_only.gltf"
-    path.write_text(json.dumps({"asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": [0]}],
-                                "nodes": [{"name": "lonely"}]}))
+    path.write_text(
+        json.dumps({"asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": [0]}], "nodes": [{"name": "lonely"}]})
+    )
     _assert_load_error(path, "no geometry")
     comments = tmp_path / "comments.obj"
     comments.write_text("# nothing here\n")
@@ -348,6 +358,7 @@ def test_unsupported_format(tmp_path):
 
 # ----------------------------------------------------------------------------- command line
 
+
 def _parse(argv, **options):
     parser = argparse.ArgumentParser()
     add_scene_arguments(parser, **options)
@@ -378,7 +389,7 @@ def test_glb_header_is_valid(kitchen_path):
     data = kitchen_path.read_bytes()
     assert data[:4] == b"glTF" and struct.unpack("<I", data[8:12])[0] == len(data)
     n = struct.unpack("<I", data[12:16])[0]
-    header = json.loads(data[20:20 + n])
+    header = json.loads(data[20 : 20 + n])
     mug = next(node for node in header["nodes"] if node["name"] == "mug")
     assert mug["extras"]["semantic_axes"]["handle"] == [1.0, 0.0, 0.0] and mug["extras"]["scenery"] is False
     table = next(node for node in header["nodes"] if node["name"] == "table")
@@ -479,13 +490,13 @@ def test_small_but_usable_scene_still_loads_with_a_warning(kitchen_scene, tmp_pa
 
 # ----------------------------------------------------------------------------- <scene>/mesh/*.obj
 
+
 def _textured(asset_mesh: trimesh.Trimesh, shade: int) -> trimesh.Trimesh:
     """The mesh with planar uv and a small texture image (what textured demo meshes carry)."""
     v = np.asarray(asset_mesh.vertices)
     uv = (v[:, [0, 2]] - v[:, [0, 2]].min(0)) / np.ptp(v[:, [0, 2]], axis=0).clip(1e-9)
     image = Image.fromarray(np.full((8, 8, 3), shade, np.uint8))
-    return trimesh.Trimesh(v, asset_mesh.faces, visual=trimesh.visual.TextureVisuals(uv=uv, image=image),
-                           process=False)
+    return trimesh.Trimesh(v, asset_mesh.faces, visual=trimesh.visual.TextureVisuals(uv=uv, image=image), process=False)
 
 
 def _demo_layout(root: Path, sub: str = "mesh", manifest: str | None = "inner") -> Path:
@@ -529,8 +540,25 @@ def test_render_of_a_demo_layout_scene_prints_no_numpy_warning(tmp_path):
     import sys
 
     root = _demo_layout(tmp_path / "demo")
-    proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "render", "--scene", str(root), "--views", "2",
-                           "--size", "64", "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vlmpose_core.cli.main",
+            "render",
+            "--scene",
+            str(root),
+            "--views",
+            "2",
+            "--size",
+            "64",
+            "--out",
+            str(tmp_path / "out"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "Warning" not in proc.stderr, proc.stderr
     assert proc.stdout.strip().splitlines()[-1].startswith("render: 2 views 64x64")

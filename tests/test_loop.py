@@ -25,25 +25,38 @@ def test_stops_on_yes_without_calling_the_proposer(kitchen_scene):
 
 
 def test_max_iterations_ends_after_last_action_without_evaluating(kitchen_scene):
-    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((0.1, 0, 0))]},
-                                    max_iterations=2)
+    engine, agent = scripted_engine(
+        kitchen_scene, {"evaluator": [NO], "proposer": [action((0.1, 0, 0))]}, max_iterations=2
+    )
     result = engine.run()
     assert result.status == "max_iterations" and result.iterations == 2
     assert len(agent.of_role("evaluator")) == 2 and len(agent.of_role("proposer")) == 2
     assert engine.chain()[-1].kind == "apply"
     # the optional final check evaluates the last pose once more
-    engine2, agent2 = scripted_engine(kitchen_scene, {"evaluator": [NO, NO, YES], "proposer": [action((0.1, 0, 0))]},
-                                      max_iterations=2, final_check=True)
+    engine2, agent2 = scripted_engine(
+        kitchen_scene,
+        {"evaluator": [NO, NO, YES], "proposer": [action((0.1, 0, 0))]},
+        max_iterations=2,
+        final_check=True,
+    )
     assert engine2.run().status == "faithful"
     assert len(agent2.of_role("evaluator")) == 3 and len(agent2.of_role("proposer")) == 2
 
 
 def test_selection_names_target_and_related_from_labels(kitchen_scene):
-    agent = ScriptedAgent({"view_choice": [{"Image number": 2, "Reasoning": "clear"}],
-                           "target_selection": [{"Target label": 2, "Related labels": [1], "Reasoning": "r"}],
-                           "evaluator": [YES]})
-    engine = Engine.create(kitchen_scene, "move the bowl next to the teapot", agents={r: agent for r in ROLES},
-                           config=small_config(views=3))
+    agent = ScriptedAgent(
+        {
+            "view_choice": [{"Image number": 2, "Reasoning": "clear"}],
+            "target_selection": [{"Target label": 2, "Related labels": [1], "Reasoning": "r"}],
+            "evaluator": [YES],
+        }
+    )
+    engine = Engine.create(
+        kitchen_scene,
+        "move the bowl next to the teapot",
+        agents={r: agent for r in ROLES},
+        config=small_config(views=3),
+    )
     pending = engine.pending()
     assert pending.kind == "select_view" and len(pending.images) == 3
     assert pending.request.limits.n_images == 3 and "1 to 3" in pending.prompt
@@ -64,8 +77,9 @@ def test_unknown_target_is_one_clear_error(kitchen_scene):
 
 
 def test_an_override_leaves_the_record_a_reader_holds_as_it_was(kitchen_scene):
-    engine, _ = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((1, 0, 0), "z", 10)]},
-                                max_iterations=1)
+    engine, _ = scripted_engine(
+        kitchen_scene, {"evaluator": [NO], "proposer": [action((1, 0, 0), "z", 10)]}, max_iterations=1
+    )
     engine.step()
     proposed = engine.step()  # e.g. what the viewer drew
     overridden = engine.override(action((0, 0, -1), "y", -90, reasoning="typed by a person"))
@@ -76,10 +90,14 @@ def test_an_override_leaves_the_record_a_reader_holds_as_it_was(kitchen_scene):
 
 
 def test_override_replaces_the_applied_action_and_is_recorded(kitchen_scene, tmp_path):
-    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((1, 0, 0), "z", 10)]},
-                                    max_iterations=1, session_dir=tmp_path / "s")
-    engine.step()   # evaluate
-    engine.step()   # propose (model says +x)
+    engine, agent = scripted_engine(
+        kitchen_scene,
+        {"evaluator": [NO], "proposer": [action((1, 0, 0), "z", 10)]},
+        max_iterations=1,
+        session_dir=tmp_path / "s",
+    )
+    engine.step()  # evaluate
+    engine.step()  # propose (model says +x)
     mine = action((0, 0, -1), "y", -90, reasoning="typed by a person")
     rec = engine.override(mine)
     assert list(rec.override.replaced.translation) == [1.0, 0.0, 0.0]
@@ -114,8 +132,12 @@ def test_override_of_a_pending_apply_and_of_a_verdict(kitchen_scene):
 
 
 def test_rewind_opens_a_branch_and_keeps_the_old_one(kitchen_scene, tmp_path):
-    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((1, 0, 0))]},
-                                    max_iterations=2, session_dir=tmp_path / "s")
+    engine, agent = scripted_engine(
+        kitchen_scene,
+        {"evaluator": [NO], "proposer": [action((1, 0, 0))]},
+        max_iterations=2,
+        session_dir=tmp_path / "s",
+    )
     first = engine.run()
     old_pose = first.final_pose.copy()
     branch = engine.rewind_to_iteration(2)
@@ -137,11 +159,20 @@ def test_rewind_opens_a_branch_and_keeps_the_old_one(kitchen_scene, tmp_path):
 
 
 def test_no_multiview_sends_the_selection_view_only(kitchen_scene):
-    agent = ScriptedAgent({"view_choice": [{"Image number": 2, "Reasoning": "clear"}],
-                           "target_selection": [{"Target label": 1, "Related labels": [], "Reasoning": "r"}],
-                           "evaluator": [NO], "proposer": [action((0.5, 0, 0))]})
-    engine = Engine.create(kitchen_scene, "move it", agents={r: agent for r in ROLES},
-                           config=small_config(views=3, multiview=False, max_iterations=2))
+    agent = ScriptedAgent(
+        {
+            "view_choice": [{"Image number": 2, "Reasoning": "clear"}],
+            "target_selection": [{"Target label": 1, "Related labels": [], "Reasoning": "r"}],
+            "evaluator": [NO],
+            "proposer": [action((0.5, 0, 0))],
+        }
+    )
+    engine = Engine.create(
+        kitchen_scene,
+        "move it",
+        agents={r: agent for r in ROLES},
+        config=small_config(views=3, multiview=False, max_iterations=2),
+    )
     engine.run()
     evals = agent.of_role("evaluator")
     assert len(evals) == 2 and all(len(r.images) == 1 for r in evals)
@@ -160,15 +191,23 @@ def test_no_axes_sends_no_overlay_and_the_axis_text(kitchen_scene, preset):
 
     runs = {}
     for axes in (True, False):
-        engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((0.5, 0, 0))]},
-                                        max_iterations=1, axes=axes, preset=preset)
+        engine, agent = scripted_engine(
+            kitchen_scene,
+            {"evaluator": [NO], "proposer": [action((0.5, 0, 0))]},
+            max_iterations=1,
+            axes=axes,
+            preset=preset,
+        )
         engine.run()
         runs[axes] = (engine, agent.of_role("proposer")[0])
     engine, req = runs[False]
     # the default preset's caption "1 · front" (its close-up comes second)
     captions = None if preset == "paper" else [view_caption(1, camera_side(req.state.cameras[0], engine.frame))]
-    plain = Renderer(kitchen_scene).render([req.state.cameras[0]], poses={"mug": kitchen_scene["mug"].pose},
-                                           captions=captions)[0].rgb
+    plain = (
+        Renderer(kitchen_scene)
+        .render([req.state.cameras[0]], poses={"mug": kitchen_scene["mug"].pose}, captions=captions)[0]
+        .rgb
+    )
     np.testing.assert_array_equal(req.images[0].pixels, plain)
     assert "not drawn on" in req.system and "red arrow" not in req.system
     engine_ax, req_ax = runs[True]
@@ -177,15 +216,17 @@ def test_no_axes_sends_no_overlay_and_the_axis_text(kitchen_scene, preset):
 
 
 def test_memory_turns_and_no_memory(kitchen_scene):
-    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((0.5, 0, 0), reasoning="go right")]},
-                                    max_iterations=2)
+    engine, agent = scripted_engine(
+        kitchen_scene, {"evaluator": [NO], "proposer": [action((0.5, 0, 0), reasoning="go right")]}, max_iterations=2
+    )
     engine.run()
     second_eval = agent.of_role("evaluator")[1]
     assert [m.role for m in second_eval.memory] == ["evaluator", "proposer"]
     assert "go right" in second_eval.memory[1].text and "faithful = No" in second_eval.memory[0].text
     assert len(agent.of_role("proposer")[1].memory) == 2
-    engine2, agent2 = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((0.5, 0, 0))]},
-                                      max_iterations=2, memory=False)
+    engine2, agent2 = scripted_engine(
+        kitchen_scene, {"evaluator": [NO], "proposer": [action((0.5, 0, 0))]}, max_iterations=2, memory=False
+    )
     engine2.run()
     assert all(r.memory == () for r in agent2.requests)
 
@@ -202,8 +243,14 @@ class _Failing(ScriptedAgent):
 
 def test_step_error_ends_the_run_and_keeps_earlier_steps(kitchen_scene):
     agent = _Failing({"evaluator": [NO], "proposer": [action((0.5, 0, 0))]})
-    engine = Engine.create(kitchen_scene, "put the mug left of the plate", agents={r: agent for r in ROLES},
-                           config=small_config(), target="mug", related=["plate"])
+    engine = Engine.create(
+        kitchen_scene,
+        "put the mug left of the plate",
+        agents={r: agent for r in ROLES},
+        config=small_config(),
+        target="mug",
+        related=["plate"],
+    )
     records = list(engine.stream())
     assert [r.kind for r in records] == ["evaluate", "propose", "apply", "evaluate", "propose"]
     assert records[-1].error.startswith("proposer step failed")
@@ -212,8 +259,14 @@ def test_step_error_ends_the_run_and_keeps_earlier_steps(kitchen_scene):
 
 
 def test_human_agent_waits_for_the_person(kitchen_scene):
-    engine = Engine.create(kitchen_scene, "put the mug left of the plate", model="human", config=small_config(),
-                           target="mug", related=["plate"])
+    engine = Engine.create(
+        kitchen_scene,
+        "put the mug left of the plate",
+        model="human",
+        config=small_config(),
+        target="mug",
+        related=["plate"],
+    )
     assert list(engine.stream()) == []
     pending = engine.pending()
     assert pending.waits_for_person and engine.status == "waiting" and pending.kind == "evaluate"
@@ -225,8 +278,12 @@ def test_human_agent_waits_for_the_person(kitchen_scene):
 
 
 def test_change_model_between_steps_is_recorded(kitchen_scene, tmp_path):
-    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((0.5, 0, 0))]},
-                                    max_iterations=1, session_dir=tmp_path / "s")
+    engine, agent = scripted_engine(
+        kitchen_scene,
+        {"evaluator": [NO], "proposer": [action((0.5, 0, 0))]},
+        max_iterations=1,
+        session_dir=tmp_path / "s",
+    )
     engine.step()
     other = ScriptedAgent({"proposer": [action((0, 0, 0.5), reasoning="second model")]}, name="other-model")
     engine.set_agent("proposer", other)
@@ -240,9 +297,14 @@ def test_change_model_between_steps_is_recorded(kitchen_scene, tmp_path):
 
 
 def test_rewind_before_selection_and_stop(kitchen_scene):
-    agent = ScriptedAgent({"view_choice": [{"Image number": 1, "Reasoning": "a"}, {"Image number": 2, "Reasoning": "b"}],
-                           "target_selection": [{"Target label": 1, "Related labels": [], "Reasoning": "r"}],
-                           "evaluator": [NO], "proposer": [action((0.5, 0, 0))]})
+    agent = ScriptedAgent(
+        {
+            "view_choice": [{"Image number": 1, "Reasoning": "a"}, {"Image number": 2, "Reasoning": "b"}],
+            "target_selection": [{"Target label": 1, "Related labels": [], "Reasoning": "r"}],
+            "evaluator": [NO],
+            "proposer": [action((0.5, 0, 0))],
+        }
+    )
     engine = Engine.create(kitchen_scene, "move it", agents={r: agent for r in ROLES}, config=small_config(views=2))
     engine.step(), engine.step(), engine.step()
     engine.stop()
@@ -258,8 +320,9 @@ def test_rewind_before_selection_and_stop(kitchen_scene):
 def test_step_templates_apply_to_one_step_and_are_recorded(kitchen_scene, tmp_path):
     from vlmpose_core.engine.prompts import default_template
 
-    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((0.5, 0, 0))]},
-                                    session_dir=tmp_path / "s")
+    engine, agent = scripted_engine(
+        kitchen_scene, {"evaluator": [NO], "proposer": [action((0.5, 0, 0))]}, session_dir=tmp_path / "s"
+    )
     first = engine.step()
     edited = default_template("evaluator") + "\nEXTRA RULE: be strict.\n"
     engine.rewind(first.index)
@@ -295,8 +358,9 @@ class _BlockingAgent:
 
 
 def test_stop_abandons_the_call_in_flight_and_the_session_resumes(kitchen_scene, tmp_path):
-    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((0.5, 0, 0))]},
-                                    session_dir=tmp_path / "s")
+    engine, agent = scripted_engine(
+        kitchen_scene, {"evaluator": [NO], "proposer": [action((0.5, 0, 0))]}, session_dir=tmp_path / "s"
+    )
     engine.step()  # evaluate
     slow = _BlockingAgent(agent)
     engine.set_agent("proposer", slow)
@@ -344,10 +408,15 @@ def test_stop_abandons_the_call_in_flight_and_the_session_resumes(kitchen_scene,
 def test_rename_object_before_the_first_step(kitchen_scene, tmp_path):
     from vlmpose_core.scene.io import load_scene
 
-    agent = ScriptedAgent({"view_choice": [{"Image number": 1, "Reasoning": "a"}],
-                           "target_selection": [{"Target label": 1, "Related labels": [2], "Reasoning": "r"}]})
-    engine = Engine.create(kitchen_scene, "move it", agents={r: agent for r in ROLES}, config=small_config(),
-                           session_dir=tmp_path / "s")
+    agent = ScriptedAgent(
+        {
+            "view_choice": [{"Image number": 1, "Reasoning": "a"}],
+            "target_selection": [{"Target label": 1, "Related labels": [2], "Reasoning": "r"}],
+        }
+    )
+    engine = Engine.create(
+        kitchen_scene, "move it", agents={r: agent for r in ROLES}, config=small_config(), session_dir=tmp_path / "s"
+    )
     with pytest.raises(VlmposeError, match="already an object named 'plate'"):
         engine.rename_object("mug", "plate")
     engine.rename_object("mug", "cup")
@@ -365,8 +434,9 @@ def test_reads_from_another_thread_see_whole_changes(kitchen_scene):
     """The viewer reads the engine from viser's threads while the worker steps, rewinds and overrides."""
     import threading
 
-    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((0.2, 0, 0), "y", 15)]},
-                                    max_iterations=4)
+    engine, agent = scripted_engine(
+        kitchen_scene, {"evaluator": [NO], "proposer": [action((0.2, 0, 0), "y", 15)]}, max_iterations=4
+    )
     stop, errors, reads = threading.Event(), [], [0]
 
     def reader():
@@ -405,8 +475,13 @@ def test_the_proposer_image_carries_the_supporting_view_number(kitchen_scene, pr
     from scripted_agent import NO, YES, action, scripted_engine
 
     no_on_view_2 = {**NO, "Image number": 2}
-    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [no_on_view_2, YES], "proposer": [action((0.5, 0, 0))]},
-                                    views=3, size=128, preset=preset)
+    engine, agent = scripted_engine(
+        kitchen_scene,
+        {"evaluator": [no_on_view_2, YES], "proposer": [action((0.5, 0, 0))]},
+        views=3,
+        size=128,
+        preset=preset,
+    )
     engine.run()
     evaluation, proposal = agent.of_role("evaluator")[0], agent.of_role("proposer")[0]
     assert ("its view 2" if preset == "paper" else "its view 2 · back-right") in proposal.user
@@ -433,8 +508,14 @@ def test_rewind_checkout_and_override_wait_for_a_running_step(kitchen_scene):
             return super().answer(request)
 
     agent = HeldProposer({"evaluator": [NO], "proposer": [action((1, 0, 0))]})
-    engine = Engine.create(kitchen_scene, "put the mug left of the plate", agents={r: agent for r in ROLES},
-                           config=small_config(max_iterations=2), target="mug", related=["plate"])
+    engine = Engine.create(
+        kitchen_scene,
+        "put the mug left of the plate",
+        agents={r: agent for r in ROLES},
+        config=small_config(max_iterations=2),
+        target="mug",
+        related=["plate"],
+    )
     engine.step()  # evaluate
     worker = threading.Thread(target=engine.step)  # propose, held in its model call until released
     worker.start()
@@ -456,8 +537,14 @@ def test_a_stop_that_comes_too_late_says_so(kitchen_scene):
     from vlmpose_core.agents.registry import Engine
 
     agent = ScriptedAgent({"evaluator": [NO], "proposer": [action((0.5, 0, 0))]})
-    engine = Engine.create(kitchen_scene, "put the mug left of the plate", agents={r: agent for r in ROLES},
-                           config=small_config(), target="mug", related=["plate"])
+    engine = Engine.create(
+        kitchen_scene,
+        "put the mug left of the plate",
+        agents={r: agent for r in ROLES},
+        config=small_config(),
+        target="mug",
+        related=["plate"],
+    )
     run_step = engine._runner._step
 
     def late_stop(flight, *args):
@@ -475,8 +562,12 @@ def test_swapped_names_survive_a_reopen(kitchen_path, tmp_path):
     from vlmpose_core.scene.io import load_scene
     from vlmpose_core.agents.registry import Engine
 
-    engine = Engine.create(load_scene(kitchen_path), "put the mug left of the plate", session_dir=tmp_path / "s",
-                           scene_args={"scene": str(kitchen_path)})
+    engine = Engine.create(
+        load_scene(kitchen_path),
+        "put the mug left of the plate",
+        session_dir=tmp_path / "s",
+        scene_args={"scene": str(kitchen_path)},
+    )
     mug_pose = engine.scene["mug"].pose.copy()
     engine.rename_object("mug", "tmp")
     engine.rename_object("plate", "mug")

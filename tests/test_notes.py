@@ -18,8 +18,12 @@ FIXTURE = Path(__file__).parent / "fixtures" / "session_v1"
 
 
 def test_notes_are_kept_in_the_session_and_reopen_as_written(tmp_path):
-    engine = Engine.create(load_scene(sample_scene_path("kitchen")), "put the mug to the left of the plate",
-                           config=LoopConfig(views=2, size=64, max_iterations=1), session_dir=tmp_path / "s")
+    engine = Engine.create(
+        load_scene(sample_scene_path("kitchen")),
+        "put the mug to the left of the plate",
+        config=LoopConfig(views=2, size=64, max_iterations=1),
+        session_dir=tmp_path / "s",
+    )
     for _ in range(3):
         engine.step()
     engine.add_note(2, "  the verdict ignores the handle  ", 2)
@@ -38,11 +42,22 @@ def test_notes_are_kept_in_the_session_and_reopen_as_written(tmp_path):
         again.close()
 
 
-@pytest.mark.parametrize("args, words", [((9, "x"), "there is no step 9"), ((0, "  "), "needs a comment or a score"),
-                                         ((0, "", 6), "from 1 to 5"), ((0, "x" * 4001), "at most 4000 characters")])
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        ((9, "x"), "there is no step 9"),
+        ((0, "  "), "needs a comment or a score"),
+        ((0, "", 6), "from 1 to 5"),
+        ((0, "x" * 4001), "at most 4000 characters"),
+    ],
+)
 def test_a_bad_note_is_one_line_and_not_written(tmp_path, args, words):
-    engine = Engine.create(load_scene(sample_scene_path("kitchen")), "put the mug to the left of the plate",
-                           config=LoopConfig(views=2, size=64), session_dir=tmp_path / "s")
+    engine = Engine.create(
+        load_scene(sample_scene_path("kitchen")),
+        "put the mug to the left of the plate",
+        config=LoopConfig(views=2, size=64),
+        session_dir=tmp_path / "s",
+    )
     engine.step()
     before = (tmp_path / "s" / "steps.jsonl").read_bytes()
     with pytest.raises(VlmposeError) as err:
@@ -60,4 +75,3 @@ def test_a_session_written_before_notes_opens_with_none(tmp_path):
         assert engine.notes == [] and len(engine.chain()) == 6
     finally:
         engine.close()
-

@@ -22,16 +22,28 @@ SIZE = (480, 320)  # the simulator's 3:2 aspect, small
 
 
 def _scene():
-    return assets.tabletop_scene([assets.Placement("mug", -0.15, 0.0, yaw_deg=30), assets.Placement("box", 0.1, -0.05),
-                                  assets.Placement("ball", 0.05, 0.15)])
+    return assets.tabletop_scene(
+        [
+            assets.Placement("mug", -0.15, 0.0, yaw_deg=30),
+            assets.Placement("box", 0.1, -0.05),
+            assets.Placement("ball", 0.05, 0.15),
+        ]
+    )
 
 
 @pytest.fixture(scope="module")
 def task(tmp_path_factory):
     root = tmp_path_factory.mktemp("open6dor")
     d = root / "task_refine_6dof" / "left" / "Place_the_mug_to_the_left_of_the_box" / "20240101-000000_no_interaction"
-    fixture.make_task_folder(d, _scene(), target="mug", references=["box"], position_tag="left",
-                              rotation_instruction="the mug stays upright.", size=SIZE)
+    fixture.make_task_folder(
+        d,
+        _scene(),
+        target="mug",
+        references=["box"],
+        position_tag="left",
+        rotation_instruction="the mug stays upright.",
+        size=SIZE,
+    )
     return d
 
 
@@ -85,8 +97,14 @@ def _result(scene, dy, angle_deg=0.0):
     delta = np.eye(4)
     delta[:3, :3] = [[1, 0, 0], [0, c, -s], [0, s, c]]  # about world x: tips the mug over
     delta[:3, 3] = init[:3, 3] - delta[:3, :3] @ init[:3, 3] + [0, dy, 0]
-    return {"status": "faithful", "target": "mug", "iterations": 1, "initial_pose": init.tolist(),
-            "final_pose": (delta @ init).tolist(), "delta": delta.tolist()}
+    return {
+        "status": "faithful",
+        "target": "mug",
+        "iterations": 1,
+        "initial_pose": init.tolist(),
+        "final_pose": (delta @ init).tolist(),
+        "delta": delta.tolist(),
+    }
 
 
 def test_write_prediction_is_scored_by_the_open6dor_evaluator(task):
@@ -117,10 +135,30 @@ def test_vlmpose_run_heuristic_writes_a_scored_prediction(tmp_path_factory):
     fixture.make_task_folder(d, _scene(), target="mug", references=["box"], position_tag="left", size=SIZE)
     instruction = json.loads((d / "task_config_new5.json").read_text())["instruction"]
     # no --instruction: a task folder carries its own
-    proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "run", "--scene", str(d),
-                           "--model", "heuristic", "--size", "192", "--views", "3", "--max-iterations", "3",
-                           "--out", str(root / "session")], capture_output=True, text=True, timeout=240,
-                          env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vlmpose_core.cli.main",
+            "run",
+            "--scene",
+            str(d),
+            "--model",
+            "heuristic",
+            "--size",
+            "192",
+            "--views",
+            "3",
+            "--max-iterations",
+            "3",
+            "--out",
+            str(root / "session"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert json.loads((root / "session" / "result.json").read_text())["instruction"] == instruction
     result = json.loads((d / "output" / "result.json").read_text())
@@ -159,15 +197,17 @@ def test_a_small_table_above_a_large_floor_is_the_support(tmp_path):
 
     from vlmpose_core.scene.model import SceneObject
 
-    scene = assets.tabletop_scene([assets.Placement("mug", -0.12, 0.0), assets.Placement("box", 0.08, -0.05)],
-                                  table_size=(0.5, 0.4))
+    scene = assets.tabletop_scene(
+        [assets.Placement("mug", -0.12, 0.0), assets.Placement("box", 0.08, -0.05)], table_size=(0.5, 0.4)
+    )
     floor = trimesh.creation.box(extents=[4, 0.02, 4])
     floor.visual = trimesh.visual.ColorVisuals(floor, vertex_colors=np.tile([90, 90, 100, 255], (8, 1)))
     pose = np.eye(4)
     pose[1, 3] = -0.01
     scene.objects.append(SceneObject(name="floor", kind="mesh", pose=pose, mesh=floor, scenery=True))
-    d = fixture.make_task_folder(tmp_path / "t", scene, target="mug", references=["box"], position_tag="left",
-                                  size=SIZE)
+    d = fixture.make_task_folder(
+        tmp_path / "t", scene, target="mug", references=["box"], position_tag="left", size=SIZE
+    )
     lifted = load_task(d)
     assert sorted(lifted.movable_names) == ["box", "mug"] and not lifted.warnings
     assert abs(np.median(lifted["table"].world_vertices()[:, 2]) - fixture.TABLE_TOP_Z) < 0.004
@@ -183,8 +223,15 @@ def test_rotation_task_scores_the_final_orientation_not_the_delta(tmp_path):
     d = tmp_path / "task_refine_rot" / "upright" / "mug_upright" / "run"
     m = fixture.to_benchmark_world(scene)["mug"].pose[:3, :3]  # lying on its side
     r_goal = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # the mug's own up (+y) along world +z
-    fixture.make_task_folder(d, scene, target="mug", position_tag=None, rotation_instruction="it stands upright.",
-                              goal_quat=Rotation.from_matrix(r_goal).as_quat().tolist(), size=SIZE)
+    fixture.make_task_folder(
+        d,
+        scene,
+        target="mug",
+        position_tag=None,
+        rotation_instruction="it stands upright.",
+        goal_quat=Rotation.from_matrix(r_goal).as_quat().tolist(),
+        size=SIZE,
+    )
     cfg = json.loads((d / "task_config_new5.json").read_text())
     assert cfg["position_tag"] is None and cfg["instruction"] == "it stands upright."
     lifted = load_task(d)
@@ -194,8 +241,9 @@ def test_rotation_task_scores_the_final_orientation_not_the_delta(tmp_path):
     for rot, ok in ((r_goal @ m.T, True), (np.eye(3), False)):
         delta = np.eye(4)
         delta[:3, :3] = rot
-        write_prediction(d, {"initial_pose": init.tolist(), "final_pose": (delta @ init).tolist(),
-                                      "delta": delta.tolist()})
+        write_prediction(
+            d, {"initial_pose": init.tolist(), "final_pose": (delta @ init).tolist(), "delta": delta.tolist()}
+        )
         line = score_task_folder(d)
         assert line["track"] == "rotation" and line["rotation_success"] is ok, line
 

@@ -11,7 +11,12 @@ import pytest
 
 from vlmpose_core.scene.assets import Placement, tabletop_scene
 from vlmpose_core.open6dor.criteria import (
-    PositionGoal, RotationConstraint, RotationGoal, position_success, rotation_success, score_goal,
+    PositionGoal,
+    RotationConstraint,
+    RotationGoal,
+    position_success,
+    rotation_success,
+    score_goal,
 )
 from vlmpose_core.open6dor.evaluate import score_task_folder
 from vlmpose_core.bench.physical import physical_check
@@ -24,12 +29,15 @@ Y = WorldFrame.y_up()  # +x right, +y up, +z front
 REF = [0.5, 0.0, 0.1]
 
 
-@pytest.mark.parametrize("relation, ok, bad, edge", [
-    ("left", [0.5, -0.2, 0.1], [0.5, 0.2, 0.1], [0.9, 0.0, 0.1]),     # left = -y; same y is a failure
-    ("right", [0.5, 0.2, 0.1], [0.5, -0.2, 0.1], [0.1, 0.0, 0.5]),
-    ("front", [0.7, 0.0, 0.1], [0.3, 0.0, 0.1], [0.5, 0.3, 0.1]),     # front = +x
-    ("behind", [0.3, 0.0, 0.1], [0.7, 0.0, 0.1], [0.5, -0.3, 0.1]),
-])
+@pytest.mark.parametrize(
+    "relation, ok, bad, edge",
+    [
+        ("left", [0.5, -0.2, 0.1], [0.5, 0.2, 0.1], [0.9, 0.0, 0.1]),  # left = -y; same y is a failure
+        ("right", [0.5, 0.2, 0.1], [0.5, -0.2, 0.1], [0.1, 0.0, 0.5]),
+        ("front", [0.7, 0.0, 0.1], [0.3, 0.0, 0.1], [0.5, 0.3, 0.1]),  # front = +x
+        ("behind", [0.3, 0.0, 0.1], [0.7, 0.0, 0.1], [0.5, -0.3, 0.1]),
+    ],
+)
 def test_side_relations_are_strict(relation, ok, bad, edge):
     assert position_success(relation, ok, [REF], Z) is True
     assert position_success(relation, bad, [REF], Z) is False
@@ -88,18 +96,27 @@ def test_perpendicular_and_combined_goals():
     side = RotationConstraint("up", (0, 0, 1), (0, 0, 1), "perpendicular")
     assert side.deviation_deg(rotation_about_axis("x", 90)) == pytest.approx(0.0, abs=1e-9)
     assert side.deviation_deg(np.eye(3)) == pytest.approx(90.0)
-    goal = RotationGoal("upright, handle left", (RotationConstraint("up", (0, 0, 1), (0, 0, 1)),
-                                                 RotationConstraint("handle", (1, 0, 0), (0, -1, 0))))
+    goal = RotationGoal(
+        "upright, handle left",
+        (RotationConstraint("up", (0, 0, 1), (0, 0, 1)), RotationConstraint("handle", (1, 0, 0), (0, -1, 0))),
+    )
     # handle (+x) turned to -y by -90 deg about z: both hold
     assert goal.deviation_deg(rotation_about_axis("z", -90)) == pytest.approx(0.0, abs=1e-9)
     # handle right instead: the combined deviation is the worse constraint
     assert goal.deviation_deg(rotation_about_axis("z", 90)) == pytest.approx(180.0)
-    score = score_goal(PositionGoal("left", ("plate",)), goal, frame=Z, target_center=[0.5, -0.3, 0.1],
-                       reference_centers=[REF], final_rotation=rotation_about_axis("z", 90))
+    score = score_goal(
+        PositionGoal("left", ("plate",)),
+        goal,
+        frame=Z,
+        target_center=[0.5, -0.3, 0.1],
+        reference_centers=[REF],
+        final_rotation=rotation_about_axis("z", 90),
+    )
     assert (score.position_success, score.rotation_success, score.success) == (True, False, False)
 
 
 # ----------------------------------------------------------------------------- Open6DOR V2 folders
+
 
 def _quat_about(axis: str, deg: float) -> list[float]:
     v = {"x": [1, 0, 0], "y": [0, 1, 0], "z": [0, 0, 1]}[axis]
@@ -107,36 +124,57 @@ def _quat_about(axis: str, deg: float) -> list[float]:
     return [*(np.sin(h) * np.asarray(v, float)).tolist(), float(np.cos(h))]
 
 
-def _write_task(root, name, *, tag, target_position, transform, init_target_quat=(0, 0, 0, 1), track_dir="task_refine_6dof"):
+def _write_task(
+    root, name, *, tag, target_position, transform, init_target_quat=(0, 0, 0, 1), track_dir="task_refine_6dof"
+):
     d = root / track_dir / tag / name
     (d / "output").mkdir(parents=True)
     config = {
-        "position_tag": tag, "rot_tag_level": 0, "target_obj_name": "mug",
+        "position_tag": tag,
+        "rot_tag_level": 0,
+        "target_obj_name": "mug",
         "rotation_instruction": "Place the mug upright on the table.",
-        "init_obj_pos": [[0.5, 0.0, 0.1, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0],
-                         [0.4, 0.2, 0.1, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0],
-                         [0.6, 0.1, 0.1, *init_target_quat, 0, 0, 0, 0, 0, 0]],
+        "init_obj_pos": [
+            [0.5, 0.0, 0.1, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0],
+            [0.4, 0.2, 0.1, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0],
+            [0.6, 0.1, 0.1, *init_target_quat, 0, 0, 0, 0, 0, 0],
+        ],
         # upright = the object's z (in the goal orientation) on world z
-        "anno_target": {"annotation": {"upright": {"quat": [[0, 0, 0, 1], _quat_about("z", 90)], "axis": "z", "stage": 1}}},
+        "anno_target": {
+            "annotation": {"upright": {"quat": [[0, 0, 0, 1], _quat_about("z", 90)], "axis": "z", "stage": 1}}
+        },
     }
     (d / "task_config_new5.json").write_text(json.dumps(config))
     if target_position is not None:
-        (d / "output" / "result.json").write_text(json.dumps({"target_position": target_position,
-                                                              "transform_matrix": np.asarray(transform).tolist()}))
+        (d / "output" / "result.json").write_text(
+            json.dumps({"target_position": target_position, "transform_matrix": np.asarray(transform).tolist()})
+        )
     return d
 
 
 def test_open6dor_folder_scores_position_rotation_and_both(tmp_path):
     # the target starts tipped 60 deg about x; the prediction turns it back by -60 + 44 deg
     tipped = _quat_about("x", 60)
-    good = _write_task(tmp_path, "good", tag="left", target_position=[0.5, -0.1, 0.1],
-                       transform=rotation_about_axis("x", -16), init_target_quat=tipped)
+    good = _write_task(
+        tmp_path,
+        "good",
+        tag="left",
+        target_position=[0.5, -0.1, 0.1],
+        transform=rotation_about_axis("x", -16),
+        init_target_quat=tipped,
+    )
     line = score_task_folder(good)
     assert line["track"] == "6dof"
     assert line["rotation_deviation_deg"] == pytest.approx(44.0, abs=1e-3)
     assert (line["position_success"], line["rotation_success"], line["success"]) == (True, True, True)
-    over = _write_task(tmp_path, "over", tag="left", target_position=[0.5, -0.1, 0.1],
-                       transform=rotation_about_axis("x", -14.5), init_target_quat=tipped)
+    over = _write_task(
+        tmp_path,
+        "over",
+        tag="left",
+        target_position=[0.5, -0.1, 0.1],
+        transform=rotation_about_axis("x", -14.5),
+        init_target_quat=tipped,
+    )
     line = score_task_folder(over)
     assert line["rotation_deviation_deg"] == pytest.approx(45.5, abs=1e-3)
     assert (line["rotation_success"], line["success"]) == (False, False)
@@ -155,14 +193,36 @@ def test_open6dor_missing_or_bad_prediction_is_a_failure_with_a_reason(tmp_path)
 
 
 def test_vlmpose_evaluate_prints_one_json_line_per_task(tmp_path):
-    _write_task(tmp_path, "a_between", tag="between", target_position=[0.45, 0.1, 0.1], transform=np.eye(3),
-                track_dir="task_refine_pos")
-    _write_task(tmp_path, "b_center", tag="center", target_position=[0.9, 0.1, 0.1], transform=np.eye(3),
-                track_dir="task_refine_pos")
-    _write_task(tmp_path, "c_rot", tag="top", target_position=[0, 0, 0], transform=rotation_about_axis("y", 120),
-                track_dir="task_refine_rot")
-    proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "evaluate", str(tmp_path)],
-                          capture_output=True, text=True, timeout=120)
+    _write_task(
+        tmp_path,
+        "a_between",
+        tag="between",
+        target_position=[0.45, 0.1, 0.1],
+        transform=np.eye(3),
+        track_dir="task_refine_pos",
+    )
+    _write_task(
+        tmp_path,
+        "b_center",
+        tag="center",
+        target_position=[0.9, 0.1, 0.1],
+        transform=np.eye(3),
+        track_dir="task_refine_pos",
+    )
+    _write_task(
+        tmp_path,
+        "c_rot",
+        tag="top",
+        target_position=[0, 0, 0],
+        transform=rotation_about_axis("y", 120),
+        track_dir="task_refine_rot",
+    )
+    proc = subprocess.run(
+        [sys.executable, "-m", "vlmpose_core.cli.main", "evaluate", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr
     lines = [json.loads(x) for x in proc.stdout.splitlines()]
     by_task = {x["task"]: x for x in lines}
@@ -175,12 +235,17 @@ def test_vlmpose_evaluate_prints_one_json_line_per_task(tmp_path):
     assert by_task["c_rot"]["rotation_deviation_deg"] == pytest.approx(120.0, abs=1e-3)
     assert "position: 1/2" in proc.stderr
 
-    proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "evaluate", str(tmp_path / "nothing")],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "vlmpose_core.cli.main", "evaluate", str(tmp_path / "nothing")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 1 and "is not a folder" in proc.stderr and "Traceback" not in proc.stderr
 
 
 # ----------------------------------------------------------------------------- physical check
+
 
 def test_physical_check_flags_floating_sunken_and_interpenetrating_targets():
     scene = tabletop_scene([Placement("mug", 0.0, 0.0), Placement("box", 0.3, 0.0)])
@@ -206,12 +271,16 @@ def test_physical_check_flags_floating_sunken_and_interpenetrating_targets():
 def test_open6dor_single_object_rotation_full_axis_and_unannotated_tasks(tmp_path):
     d = tmp_path / "task_refine_rot" / "upright" / "solo"
     (d / "output").mkdir(parents=True)
-    config = {"rot_tag_level": 2, "rotation_instruction": "the cap of the bottle points right.",
-              "init_obj_pos": [[0.5, 0.0, 0.1, 0, 0, 0, 1]],
-              "anno_target": {"annotation": {"cap": {"quat": _quat_about("z", 30), "axis": "n", "stage": 1}}}}
+    config = {
+        "rot_tag_level": 2,
+        "rotation_instruction": "the cap of the bottle points right.",
+        "init_obj_pos": [[0.5, 0.0, 0.1, 0, 0, 0, 1]],
+        "anno_target": {"annotation": {"cap": {"quat": _quat_about("z", 30), "axis": "n", "stage": 1}}},
+    }
     (d / "task_config_new5.json").write_text(json.dumps(config))
-    (d / "output" / "result.json").write_text(json.dumps({"target_position": [0, 0, 0],
-                                                          "transform_matrix": rotation_about_axis("z", 70).tolist()}))
+    (d / "output" / "result.json").write_text(
+        json.dumps({"target_position": [0, 0, 0], "transform_matrix": rotation_about_axis("z", 70).tolist()})
+    )
     line = score_task_folder(d)
     assert (line["track"], line["level"]) == ("rotation", 2)
     assert line["rotation_deviation_deg"] == pytest.approx(40.0, abs=1e-3)  # full orientation, not one axis

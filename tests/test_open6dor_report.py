@@ -23,16 +23,54 @@ def test_open6dor_report_uses_the_papers_table_layout(tmp_path):
     root = tmp_path / "open6dor"
     scene = tabletop_scene([Placement("mug", 0.15, 0.0), Placement("box", -0.15, 0.05), Placement("bowl", -0.1, -0.2)])
     size = (180, 120)
-    make_task_folder(root / "task_refine_pos" / "left" / "Place_the_mug_left", scene, target="mug",
-                     references=["box"], position_tag="left", size=size)
-    make_task_folder(root / "task_refine_pos" / "between" / "Place_the_mug_between", scene, target="mug",
-                     references=["box", "bowl"], position_tag="between", size=size)
-    make_task_folder(root / "task_refine_rot" / "upright" / "mug_upright", scene, target="mug", position_tag=None,
-                     rotation_instruction="the mug stands upright.", size=size)
+    make_task_folder(
+        root / "task_refine_pos" / "left" / "Place_the_mug_left",
+        scene,
+        target="mug",
+        references=["box"],
+        position_tag="left",
+        size=size,
+    )
+    make_task_folder(
+        root / "task_refine_pos" / "between" / "Place_the_mug_between",
+        scene,
+        target="mug",
+        references=["box", "bowl"],
+        position_tag="between",
+        size=size,
+    )
+    make_task_folder(
+        root / "task_refine_rot" / "upright" / "mug_upright",
+        scene,
+        target="mug",
+        position_tag=None,
+        rotation_instruction="the mug stands upright.",
+        size=size,
+    )
     out = tmp_path / "out"
-    proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main", "bench", "--suite", str(root), "--model",
-                           "heuristic", "--size", "64", "--views", "2", "--max-iterations", "1", "--out", str(out)],
-                          capture_output=True, text=True, timeout=240)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vlmpose_core.cli.main",
+            "bench",
+            "--suite",
+            str(root),
+            "--model",
+            "heuristic",
+            "--size",
+            "64",
+            "--views",
+            "2",
+            "--max-iterations",
+            "1",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
     assert proc.returncode == 0, proc.stderr
     rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines() if x.strip()]
     assert sorted((r["track"], r["level"]) for r in rows) == [("position", 0), ("position", 1), ("rotation", 0)]
@@ -40,20 +78,51 @@ def test_open6dor_report_uses_the_papers_table_layout(tmp_path):
     report = (out / "report.md").read_text()
     lines = report.splitlines()
     start = lines.index("## Open6DOR V2 — 6-DoF rearrangement, the paper's table layout (success %)")
-    groups, _rule, columns, model_row, counts = lines[start + 2: start + 7]
+    groups, _rule, columns, model_row, counts = lines[start + 2 : start + 7]
     assert [c.strip() for c in groups.strip("|").split("|")] == [
-        "Method", "Position Track", "", "", "Rotation Track", "", "", "", "6-DoF Track", "", ""]
+        "Method",
+        "Position Track",
+        "",
+        "",
+        "Rotation Track",
+        "",
+        "",
+        "",
+        "6-DoF Track",
+        "",
+        "",
+    ]
     assert [c.strip() for c in columns.strip("|").split("|")] == [
-        "", "Level 0", "Level 1", "Overall", "Level 0", "Level 1", "Level 2", "Overall", "Position", "Rotation", "Overall"]
+        "",
+        "Level 0",
+        "Level 1",
+        "Overall",
+        "Level 0",
+        "Level 1",
+        "Level 2",
+        "Overall",
+        "Position",
+        "Rotation",
+        "Overall",
+    ]
     pos, rot = [r for r in rows if r["track"] == "position"], [r for r in rows if r["track"] == "rotation"]
-    expected = [_cell(_rate(pos, level=0)), _cell(_rate(pos, level=1)), _cell(_rate(pos)),
-                _cell(_rate(rot, level=0)), "–", "–", _cell(_rate(rot))] + ["N/A"] * 3  # no 6-DoF task in this run
+    expected = [
+        _cell(_rate(pos, level=0)),
+        _cell(_rate(pos, level=1)),
+        _cell(_rate(pos)),
+        _cell(_rate(rot, level=0)),
+        "–",
+        "–",
+        _cell(_rate(rot)),
+    ] + ["N/A"] * 3  # no 6-DoF task in this run
     assert [c.strip() for c in model_row.strip("|").split("|")] == ["heuristic", *expected]
     assert [c.strip() for c in counts.strip("|").split("|")][1:4] == ["1", "1", "2"]
 
-    latex = report[report.index("```latex"):]
-    assert "\\multicolumn{3}{c}{Position Track} & \\multicolumn{4}{c}{Rotation Track} & \\multicolumn{3}{c}{6-DoF Track}" \
+    latex = report[report.index("```latex") :]
+    assert (
+        "\\multicolumn{3}{c}{Position Track} & \\multicolumn{4}{c}{Rotation Track} & \\multicolumn{3}{c}{6-DoF Track}"
         in latex
+    )
     assert "\\multicolumn{2}{l}{heuristic} & " + " & ".join(expected) + " \\\\" in latex
 
 

@@ -8,8 +8,7 @@ import pytest
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.geometry.frame import AXIS_COLORS_RGB
 from vlmpose_core.scene.io import load_scene, sample_scene_path
-from vlmpose_core.render.overlay import (LABEL_PALETTE, axis_arrows, default_axis_length, draw_view_number,
-                                         label_objects)
+from vlmpose_core.render.overlay import LABEL_PALETTE, axis_arrows, default_axis_length, draw_view_number, label_objects
 from vlmpose_core.geometry.pose import axis_length
 from vlmpose_core.render.framing import orbit_cameras
 from vlmpose_core.render.renderer import Renderer
@@ -30,7 +29,7 @@ def renderer(kitchen):
 
 
 def _colour_mask(rgb: np.ndarray, colour, tol: int = 60) -> np.ndarray:
-    return (np.abs(rgb.astype(int) - np.asarray(colour)).max(axis=2) < tol)
+    return np.abs(rgb.astype(int) - np.asarray(colour)).max(axis=2) < tol
 
 
 def test_arrows_start_at_the_aabb_faces_and_have_length_L(kitchen):
@@ -57,13 +56,13 @@ def test_arrows_start_at_the_aabb_faces_and_have_length_L(kitchen):
 def test_x_arrow_is_red_and_right_of_the_target_in_the_front_view(kitchen, renderer):
     cam = orbit_cameras(kitchen, ["mug"], n_views=4, size=SIZE)[0]  # view 1 looks from the front
     arrows = axis_arrows(kitchen, "mug", None, default_axis_length(kitchen, "mug"), letters=False)
-    plain, = renderer.render([cam], number_views=False)
-    with_axes, = renderer.render([cam], axes=arrows, number_views=False)
+    (plain,) = renderer.render([cam], number_views=False)
+    (with_axes,) = renderer.render([cam], axes=arrows, number_views=False)
     red = _colour_mask(with_axes.rgb, AXIS_COLORS_RGB["x"]) & ~_colour_mask(plain.rgb, AXIS_COLORS_RGB["x"])
     green = _colour_mask(with_axes.rgb, AXIS_COLORS_RGB["y"]) & ~_colour_mask(plain.rgb, AXIS_COLORS_RGB["y"])
     assert red.sum() > 30 and green.sum() > 30
     box = kitchen["mug"].world_aabb()
-    (cu, cv), = cam.project(((box[0] + box[1]) / 2)[None])[0]
+    ((cu, cv),) = cam.project(((box[0] + box[1]) / 2)[None])[0]
     rows, cols = np.nonzero(red)
     assert cols.min() > cu  # every red pixel lies right of the mug's centre
     g_rows, _ = np.nonzero(green)
@@ -90,7 +89,7 @@ def test_view_numbers_are_drawn_in_the_top_left_corner(kitchen, renderer):
     corner = slice(0, SIZE // 8)
     for a, b in zip(numbered, bare):
         assert (a.rgb[corner, corner] != b.rgb[corner, corner]).any(axis=2).mean() > 0.2
-        assert np.array_equal(a.rgb[SIZE // 4:], b.rgb[SIZE // 4:])  # nothing else changes
+        assert np.array_equal(a.rgb[SIZE // 4 :], b.rgb[SIZE // 4 :])  # nothing else changes
     # different numbers draw differently
     assert not np.array_equal(numbered[0].rgb[corner, corner], numbered[1].rgb[corner, corner])
 
@@ -107,13 +106,13 @@ def test_view_number_scales_with_the_image(size):
 
 
 def test_label_objects_numbers_visible_objects(kitchen, renderer):
-    view, = renderer.render(orbit_cameras(kitchen, None, n_views=1, size=SIZE), number_views=False)
+    (view,) = renderer.render(orbit_cameras(kitchen, None, n_views=1, size=SIZE), number_views=False)
     rgb, labels = label_objects(view, kitchen)
     assert list(labels) == list(range(1, len(labels) + 1))
     assert "table" not in labels.values()  # scenery is not a candidate
     assert {"mug", "teapot", "plate", "bowl"} <= set(labels.values())
     # an object hidden from this view gets no label
-    hidden_view, = renderer.render([view.camera], hidden=["mug"], number_views=False)
+    (hidden_view,) = renderer.render([view.camera], hidden=["mug"], number_views=False)
     _, labels2 = label_objects(hidden_view, kitchen)
     assert "mug" not in labels2.values()
     with pytest.raises(VlmposeError, match="no object named"):
@@ -133,7 +132,7 @@ def test_selection_image_keeps_object_colours_and_outlines_them(kitchen, rendere
     saturation stay those of the render; the object is marked by an outline in its label colour."""
     import cv2
 
-    view, = renderer.render(orbit_cameras(kitchen, None, n_views=1, size=SIZE), number_views=False)
+    (view,) = renderer.render(orbit_cameras(kitchen, None, n_views=1, size=SIZE), number_views=False)
     rgb, labels = label_objects(view, kitchen)
     old_tint, _ = label_objects(view, kitchen, alpha=0.4)  # the earlier look: a 40 % tint
     shifted = []
@@ -162,8 +161,9 @@ def test_proposer_close_up_shows_every_arrow_and_letter_of_an_upright_bottle(kit
     from vlmpose_core.render.overlay import arrow_extent_points, letter_margin_px
 
     answers = {"evaluator": [{**NO, "Image number": n} for n in (1, 2)] + [YES], "proposer": [action((0.2, 0, 0))]}
-    engine, agent = scripted_engine(load_scene(sample_scene_path("kitchen")), answers, target="bottle", related=(),
-                                    views=4, size=256)
+    engine, agent = scripted_engine(
+        load_scene(sample_scene_path("kitchen")), answers, target="bottle", related=(), views=4, size=256
+    )
     engine.run()
     ev, prop = agent.of_role("evaluator")[0], agent.of_role("proposer")[0]
     arrows = axis_arrows(prop.state.scene, "bottle", prop.state.poses, prop.state.axis_length)

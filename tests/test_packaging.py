@@ -20,8 +20,12 @@ def wheel(tmp_path_factory):
         if (ROOT / name).is_file():
             (src / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(ROOT / name, src / name)
-    proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
-                           str(src), "-w", str(out)], capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", str(src), "-w", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     if proc.returncode != 0 and "setuptools" in proc.stderr and "No module named" in proc.stderr:
         pytest.skip("setuptools is not installed in this environment")
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -31,7 +35,9 @@ def wheel(tmp_path_factory):
 
 def test_wheel_ships_templates_and_entry_points(wheel):
     names = zipfile.ZipFile(wheel).namelist()
-    templates = {n.removeprefix("vlmpose_prompts/") for n in names if n.startswith("vlmpose_prompts/") and n.endswith(".txt")}
+    templates = {
+        n.removeprefix("vlmpose_prompts/") for n in names if n.startswith("vlmpose_prompts/") and n.endswith(".txt")
+    }
     folder = ROOT / "static_prompts"  # tracked: the test copies git's files; default/ is the default preset's
     shipped = {p.relative_to(folder).as_posix() for p in [*folder.glob("*.txt"), *folder.glob("default/*.txt")]}
     assert shipped and templates == shipped
@@ -43,20 +49,34 @@ def test_wheel_ships_templates_and_entry_points(wheel):
 def _run_unpacked(wheel, folder, code: str) -> list[str]:
     """The words ``code`` prints, run with only the unpacked ``wheel`` on the path (no checkout)."""
     zipfile.ZipFile(wheel).extractall(folder)
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=folder,
-                          env={"PYTHONPATH": str(folder), "PATH": "/usr/bin:/bin"})
+    proc = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=folder,
+        env={"PYTHONPATH": str(folder), "PATH": "/usr/bin:/bin"},
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     return proc.stdout.split()
 
 
 def test_templates_load_from_the_unpacked_wheel(wheel, tmp_path):
-    where, length = _run_unpacked(wheel, tmp_path, "import vlmpose_prompts, vlmpose_core.engine.prompts as p; "
-                                  "print(vlmpose_prompts.__file__); print(len(p.PromptSet().text('evaluator')))")
+    where, length = _run_unpacked(
+        wheel,
+        tmp_path,
+        "import vlmpose_prompts, vlmpose_core.engine.prompts as p; "
+        "print(vlmpose_prompts.__file__); print(len(p.PromptSet().text('evaluator')))",
+    )
     assert where.startswith(str(tmp_path)) and int(length) > 200
 
 
 def test_sample_scenes_load_from_the_unpacked_wheel(wheel, tmp_path):
     """A node with vlmpose pip-installed (no checkout) has the bundled scenes: a Ray worker's warm-up uses them."""
-    where, count = _run_unpacked(wheel, tmp_path, "from vlmpose_core.scene.io import sample_scene_path, load_scene; "
-                                 "p = sample_scene_path('kitchen'); print(p); print(len(load_scene(p).objects))")
+    where, count = _run_unpacked(
+        wheel,
+        tmp_path,
+        "from vlmpose_core.scene.io import sample_scene_path, load_scene; "
+        "p = sample_scene_path('kitchen'); print(p); print(len(load_scene(p).objects))",
+    )
     assert where.startswith(str(tmp_path)) and int(count) > 3

@@ -39,8 +39,7 @@ def test_axis_length_cube_like_and_elongated(kitchen_scene):
         box = kitchen_scene[name].world_aabb()
         B = box[1] - box[0]
         expected = B.min() if 2 * B.min() <= B.max() else B.min() / 2
-        engine, _ = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action()]}, target=name,
-                                    related=())
+        engine, _ = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action()]}, target=name, related=())
         assert engine.axis_length == pytest.approx(expected)
     knife = kitchen_scene["knife"].world_aabb()
     kb = knife[1] - knife[0]
@@ -48,8 +47,12 @@ def test_axis_length_cube_like_and_elongated(kitchen_scene):
 
 
 def test_pose_after_several_actions_matches_eq5(kitchen_scene):
-    steps = [action((0.5, 0.0, -0.25), "x", 30.0), action((0.0, 0.2, 0.0), "y", -45.0),
-             action((-1.0, 0.0, 0.5), "z", 90.0), action((0.0, 0.0, 0.0), "x", -120.0)]
+    steps = [
+        action((0.5, 0.0, -0.25), "x", 30.0),
+        action((0.0, 0.2, 0.0), "y", -45.0),
+        action((-1.0, 0.0, 0.5), "z", 90.0),
+        action((0.0, 0.0, 0.0), "x", -120.0),
+    ]
     engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": steps}, max_iterations=4)
     result = engine.run()
     assert result.status == "max_iterations" and result.iterations == 4
@@ -66,15 +69,19 @@ def test_pose_after_several_actions_matches_eq5(kitchen_scene):
 
 
 def test_pose_in_euler_mode_matches_xyz_order(kitchen_scene):
-    steps = [{"Target object": "", "Reasoning": "r", "Translation": [0.3, 0.0, 0.1], "Rotation": [20.0, -35.0, 50.0]},
-             {"Target object": "", "Reasoning": "r", "Translation": [0.0, 0.0, -0.4], "Rotation": [-90.0, 0.0, 15.0]}]
-    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer_euler": steps}, euler=True,
-                                    max_iterations=2)
+    steps = [
+        {"Target object": "", "Reasoning": "r", "Translation": [0.3, 0.0, 0.1], "Rotation": [20.0, -35.0, 50.0]},
+        {"Target object": "", "Reasoning": "r", "Translation": [0.0, 0.0, -0.4], "Rotation": [-90.0, 0.0, 15.0]},
+    ]
+    engine, agent = scripted_engine(
+        kitchen_scene, {"evaluator": [NO], "proposer_euler": steps}, euler=True, max_iterations=2
+    )
     result = engine.run()
     assert all(r.kind == "proposer_euler" for r in agent.of_role("proposer"))
     got = kitchen_scene["mug"].world_vertices(result.final_pose)
-    np.testing.assert_allclose(got, _expected_vertices(kitchen_scene, "mug", steps, engine.axis_length, euler=True),
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        got, _expected_vertices(kitchen_scene, "mug", steps, engine.axis_length, euler=True), atol=1e-9
+    )
     # x-y-z order matters: the other order gives a different pose
     wrong = Rotation.from_euler("zyx", [50.0, -35.0, 20.0], degrees=True).as_matrix()
     right = Rotation.from_euler("xyz", [20.0, -35.0, 50.0], degrees=True).as_matrix()

@@ -37,16 +37,36 @@ def test_run_with_preset_paper_records_the_paper_images_and_prompts(sample_scene
     answers = tmp_path / "answers.json"
     answers.write_text(json.dumps({"answers": ANSWERS}))
     out = tmp_path / "run"
-    code = cli_main(["run", "--scene", str(sample_scene_paths["kitchen"]), "--instruction",
-                     "put the first object to the left of the second", "--model", f"scripted:{answers}",
-                     "--views", str(CONFIG["views"]), "--size", str(CONFIG["size"]), "--max-iterations", "1",
-                     "--preset", "paper", "--out", str(out)])
+    code = cli_main(
+        [
+            "run",
+            "--scene",
+            str(sample_scene_paths["kitchen"]),
+            "--instruction",
+            "put the first object to the left of the second",
+            "--model",
+            f"scripted:{answers}",
+            "--views",
+            str(CONFIG["views"]),
+            "--size",
+            str(CONFIG["size"]),
+            "--max-iterations",
+            "1",
+            "--preset",
+            "paper",
+            "--out",
+            str(out),
+        ]
+    )
     assert code == 0
     assert json.loads((out / "session.json").read_text())["config"]["preset"] == "paper"
     engine = Engine.open(out)
     try:
-        got = {rec.role: {"system": rec.system, "user": rec.user, "images": engine.step_images(rec)}
-               for rec in engine.steps if rec.role is not None}
+        got = {
+            rec.role: {"system": rec.system, "user": rec.user, "images": engine.step_images(rec)}
+            for rec in engine.steps
+            if rec.role is not None
+        }
     finally:
         engine.close()
     _assert_same(got, read_fixture("kitchen.glb"))

@@ -57,8 +57,9 @@ entry()
 
 
 def run_vlmpose(marks: Path, *argv: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-c", PROGRAM, str(marks), *argv], capture_output=True, text=True,
-                          timeout=120)
+    return subprocess.run(
+        [sys.executable, "-c", PROGRAM, str(marks), *argv], capture_output=True, text=True, timeout=120
+    )
 
 
 def test_compare_exits_with_every_output_and_exit_hook_done_and_no_teardown(openai_server, tmp_path):
@@ -68,8 +69,22 @@ def test_compare_exits_with_every_output_and_exit_hook_done_and_no_teardown(open
     marks = tmp_path / "marks"
     marks.mkdir()
     out = tmp_path / "out"
-    proc = run_vlmpose(marks, "prompts", "compare", str(FIXTURE), "--role", "evaluator", "--prompts", str(prompts),
-                       "--model", "openai/exit-test", "--api-base", openai_server.url, "--out", str(out))
+    proc = run_vlmpose(
+        marks,
+        "prompts",
+        "compare",
+        str(FIXTURE),
+        "--role",
+        "evaluator",
+        "--prompts",
+        str(prompts),
+        "--model",
+        "openai/exit-test",
+        "--api-base",
+        openai_server.url,
+        "--out",
+        str(out),
+    )
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.splitlines()[-1].startswith("vlmpose prompts: 2 evaluator steps, agreement 50.0%")
     rows = [json.loads(line) for line in (out / "compare.jsonl").read_text().splitlines()]
@@ -79,13 +94,29 @@ def test_compare_exits_with_every_output_and_exit_hook_done_and_no_teardown(open
     assert (out / "agreement_accuracy.png").read_bytes().startswith(b"\x89PNG")
     assert (marks / "left-open.txt").read_text() == "a line\n" * 1000
     assert {p.name: p.read_text() for p in marks.iterdir() if p.name != "left-open.txt"} == {
-        "atexit.txt": "ran", "thread.txt": "done", "pool.txt": "done"}  # and no teardown.txt
+        "atexit.txt": "ran",
+        "thread.txt": "done",
+        "pool.txt": "done",
+    }  # and no teardown.txt
 
 
 def test_exit_code_and_one_line_error_survive_the_early_exit(tmp_path):
-    proc = run_vlmpose(tmp_path, "prompts", "compare", str(FIXTURE), "--role", "evaluator", "--prompts",
-                       str(tmp_path / "missing"), "--model", "openai/x", "--out", str(tmp_path / "out"))
+    proc = run_vlmpose(
+        tmp_path,
+        "prompts",
+        "compare",
+        str(FIXTURE),
+        "--role",
+        "evaluator",
+        "--prompts",
+        str(tmp_path / "missing"),
+        "--model",
+        "openai/x",
+        "--out",
+        str(tmp_path / "out"),
+    )
     assert proc.returncode == 1
     assert proc.stderr.strip().splitlines() == [
-        f"vlmpose prompts: error: --prompts {tmp_path / 'missing'} is not a folder; give a folder of <template>.txt files"]
+        f"vlmpose prompts: error: --prompts {tmp_path / 'missing'} is not a folder; give a folder of <template>.txt files"
+    ]
     assert (tmp_path / "atexit.txt").read_text() == "ran" and not (tmp_path / "teardown.txt").exists()

@@ -26,13 +26,21 @@ def test_missing_placeholder_names_template_and_field():
     with pytest.raises(TemplateError, match=r"'memory_action' uses \{target\}"):
         fill_template("memory_action", "moved {target}", {"iteration": 1})
     # JSON braces are literal text, not placeholders
-    assert fill_template("x", '{"Image number": 1} for {instruction}', {"instruction": "c"}) == \
-        '{"Image number": 1} for c'
+    assert (
+        fill_template("x", '{"Image number": 1} for {instruction}', {"instruction": "c"}) == '{"Image number": 1} for c'
+    )
 
 
-@pytest.mark.parametrize("kind, template", [("evaluator", "evaluator"), ("proposer", "proposer"),
-                                            ("proposer", "proposer_euler"), ("view_choice", "view_choice"),
-                                            ("target_selection", "target_selection")])
+@pytest.mark.parametrize(
+    "kind, template",
+    [
+        ("evaluator", "evaluator"),
+        ("proposer", "proposer"),
+        ("proposer", "proposer_euler"),
+        ("view_choice", "view_choice"),
+        ("target_selection", "target_selection"),
+    ],
+)
 def test_role_templates_state_the_answer_keys(kind, template):
     text = default_template(template)
     for field in ANSWER_TYPES[template].model_fields.values():
@@ -45,10 +53,23 @@ def test_prompts_carry_axes_rules_and_frame_words(kitchen_scene):
     engine.run()
     prop = agent.of_role("proposer")[0]
     text = prop.system + prop.user
-    for needle in ("red arrow is +x", "green arrow is +y", "blue arrow is +z", "exactly 1 unit long",
-                   "right-hand rule", "a positive angle about x turns +y toward +z", "about y turns +z toward +x",
-                   "about z turns +x toward +y", "front means +z", "left means -x", "top (above) means +y",
-                   '"Dominant rotation axis"', "mug", "plate", "put the mug to the left of the plate"):
+    for needle in (
+        "red arrow is +x",
+        "green arrow is +y",
+        "blue arrow is +z",
+        "exactly 1 unit long",
+        "right-hand rule",
+        "a positive angle about x turns +y toward +z",
+        "about y turns +z toward +x",
+        "about z turns +x toward +y",
+        "front means +z",
+        "left means -x",
+        "top (above) means +y",
+        '"Dominant rotation axis"',
+        "mug",
+        "plate",
+        "put the mug to the left of the plate",
+    ):
         assert needle in text, needle
     ev = agent.of_role("evaluator")[0]
     for needle in ("Presence", "Relation", "interpenetration", "Orientation", "2 rendered view(s)", "1 to 2"):
@@ -59,8 +80,18 @@ def test_direction_words_come_from_the_frame():
     z_up = frame_context(WorldFrame.z_up())
     assert z_up["front_axis"] == "+x" and z_up["up_axis"] == "+z" and z_up["right_axis"] == "+y"
     assert (z_up["x_plus"], z_up["z_plus"]) == ("front", "up")
-    text = PromptSet().fill("axes_overlay", {**z_up, "target": "mug", "instruction": "", "n_images": 1,
-                                             "image_range": "1", "iteration": 1, "max_iterations": 5})
+    text = PromptSet().fill(
+        "axes_overlay",
+        {
+            **z_up,
+            "target": "mug",
+            "instruction": "",
+            "n_images": 1,
+            "image_range": "1",
+            "iteration": 1,
+            "max_iterations": 5,
+        },
+    )
     assert "front means +x" in text and "top (above) means +z" in text and "+x (red) points to the front" in text
 
 
@@ -88,8 +119,26 @@ def test_a_bad_prompt_folder_is_refused_before_any_model_call(kitchen_path, tmp_
     with pytest.raises(TemplateError, match=r"'evaluator' uses \{bogus_field\}"):
         PromptSet(directory=folder)
     out = tmp_path / "run"
-    assert main(["run", "--scene", str(kitchen_path), "--instruction", "put the mug left of the plate",
-                 "--prompts", str(folder), "--size", "64", "--views", "2", "--out", str(out)]) == 1
+    assert (
+        main(
+            [
+                "run",
+                "--scene",
+                str(kitchen_path),
+                "--instruction",
+                "put the mug left of the plate",
+                "--prompts",
+                str(folder),
+                "--size",
+                "64",
+                "--views",
+                "2",
+                "--out",
+                str(out),
+            ]
+        )
+        == 1
+    )
     assert "bogus_field" in capsys.readouterr().err
     assert not (out / "steps.jsonl").exists()  # nothing was asked of any model
     (folder / "evaluator.txt").unlink()
@@ -108,15 +157,18 @@ def test_a_copy_of_the_shipped_prompt_folder_is_a_valid_prompt_folder(tmp_path):
 
 @pytest.mark.parametrize("evaluator_axes", [False, True])
 def test_arrow_colours_are_named_only_for_images_that_show_the_arrows(kitchen_scene, evaluator_axes):
-    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO, YES], "proposer": [action((0.5, 0, 0))]},
-                                    evaluator_axes=evaluator_axes)
+    engine, agent = scripted_engine(
+        kitchen_scene, {"evaluator": [NO, YES], "proposer": [action((0.5, 0, 0))]}, evaluator_axes=evaluator_axes
+    )
     engine.run()
     ev, prop = agent.of_role("evaluator")[0], agent.of_role("proposer")[0]
     import re
 
     colours = ("red", "green", "blue")
+
     def words(text: str) -> set[str]:
         return set(re.findall(r"[a-z]+", text.lower()))
+
     assert set(colours) <= words(prop.system + prop.user)  # the proposer's image always has arrows
     named = [c for c in colours if c in words(ev.system + ev.user)]
     assert named == (list(colours) if evaluator_axes else [])

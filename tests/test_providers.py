@@ -42,10 +42,33 @@ USAGE = (1234, 56)  # (prompt, completion) tokens every scripted answer reports 
 
 
 def _run(provider: Provider, server: OpenAIServer, out, kitchen_path, *extra: str) -> int:
-    args = ["run", "--scene", str(kitchen_path), "--instruction", "put the mug to the left of the plate",
-            "--model", provider.model, "--api-base", server.url, "--target", "mug", "--related", "plate",
-            "--views", "2", "--size", "96", "--max-iterations", "2", "--retries", "0", "--out", str(out),
-            *provider.extra, *extra]
+    args = [
+        "run",
+        "--scene",
+        str(kitchen_path),
+        "--instruction",
+        "put the mug to the left of the plate",
+        "--model",
+        provider.model,
+        "--api-base",
+        server.url,
+        "--target",
+        "mug",
+        "--related",
+        "plate",
+        "--views",
+        "2",
+        "--size",
+        "96",
+        "--max-iterations",
+        "2",
+        "--retries",
+        "0",
+        "--out",
+        str(out),
+        *provider.extra,
+        *extra,
+    ]
     if provider.key_env:
         args += ["--api-key-env", provider.key_env]
     return cli_main(args)
@@ -142,10 +165,15 @@ def test_provider_error_body_becomes_one_line(name, kitchen_path, tmp_path, keys
     assert "{" not in err and "Traceback" not in err  # the provider's reason, not its JSON body
 
 
-@pytest.mark.parametrize("name,finish,words", [("anthropic", "length", "output token limit"),
-                                               ("gemini", "safety", "safety"),
-                                               ("gemini", "length", "output token limit"),
-                                               ("ollama", "length", "output token limit")])
+@pytest.mark.parametrize(
+    "name,finish,words",
+    [
+        ("anthropic", "length", "output token limit"),
+        ("gemini", "safety", "safety"),
+        ("gemini", "length", "output token limit"),
+        ("ollama", "length", "output token limit"),
+    ],
+)
 def test_cut_or_blocked_answer_is_named_and_asked_again(name, finish, words, kitchen_path, tmp_path, keys):
     provider = PROVIDERS[name]
     cut = '{"Faithfulness": "Ye' if finish == "length" else ""
@@ -181,8 +209,7 @@ def _png(side: int = 8, fmt: str = "PNG") -> str:
 
 
 def _anthropic(blocks, **extra) -> dict:
-    return {"model": "claude-sonnet-4-5", "max_tokens": 100,
-            "messages": [{"role": "user", "content": blocks}], **extra}
+    return {"model": "claude-sonnet-4-5", "max_tokens": 100, "messages": [{"role": "user", "content": blocks}], **extra}
 
 
 def _image_block(data: str, media: str = "image/png") -> dict:
@@ -190,38 +217,85 @@ def _image_block(data: str, media: str = "image/png") -> dict:
 
 
 BAD_REQUESTS = {  # name -> (server, path, body, words in the provider's error body)
-    "anthropic system role": (AnthropicServer, "/v1/messages",
-                              {**_anthropic("hi"), "messages": [{"role": "system", "content": "be brief"},
-                                                                {"role": "user", "content": "hi"}]},
-                              "top-level system field"),
-    "anthropic media type lies": (AnthropicServer, "/v1/messages", _anthropic([_image_block(_png(fmt="JPEG"))]),
-                                  "media type says png but the data is jpeg"),
-    "anthropic data URL": (AnthropicServer, "/v1/messages",
-                           _anthropic([_image_block("data:image/png;base64," + _png())]), "bare base64"),
-    "anthropic image over 5 MB": (AnthropicServer, "/v1/messages",
-                                  _anthropic([_image_block("A" * (5 * 1024 * 1024 + 4))]), "exceeds 5 MB"),
-    "anthropic no max_tokens": (AnthropicServer, "/v1/messages",
-                                {"model": "claude-sonnet-4-5", "messages": [{"role": "user", "content": "hi"}]},
-                                "max_tokens"),
-    "gemini bad base64": (GeminiServer, "/v1beta/models/gemini-2.5-flash:generateContent",
-                          {"contents": [{"role": "user", "parts": [{"inline_data": {"mime_type": "image/png",
-                                                                                    "data": "not base64!"}}]}]},
-                          "not valid base64"),
-    "gemini system role": (GeminiServer, "/v1beta/models/gemini-2.5-flash:generateContent",
-                           {"contents": [{"role": "system", "parts": [{"text": "be brief"}]}]}, "valid role"),
-    "ollama data URL": (OllamaServer, "/api/chat",
-                        {"model": "qwen2.5vl:7b", "stream": False,
-                         "messages": [{"role": "user", "content": "hi", "images": ["data:image/png;base64," + _png()]}]},
-                        "bare base64"),
-    "openai schema name": (OpenAIChatServer, "/v1/chat/completions",
-                           {"model": "gpt-4o", "messages": [{"role": "user", "content": "hi"}],
-                            "response_format": {"type": "json_schema", "json_schema": {"name": "two words",
-                                                                                       "schema": {}}}},
-                           "not a valid name"),
-    "vllm too many images": (VLLMServer, "/v1/chat/completions",
-                             {"model": "Qwen/Qwen2.5-VL-7B-Instruct", "messages": [{"role": "user", "content": [
-                                 {"type": "image_url", "image_url": {"url": "data:image/png;base64," + _png()}}] * 17}]},
-                             "At most 16 image(s)"),
+    "anthropic system role": (
+        AnthropicServer,
+        "/v1/messages",
+        {
+            **_anthropic("hi"),
+            "messages": [{"role": "system", "content": "be brief"}, {"role": "user", "content": "hi"}],
+        },
+        "top-level system field",
+    ),
+    "anthropic media type lies": (
+        AnthropicServer,
+        "/v1/messages",
+        _anthropic([_image_block(_png(fmt="JPEG"))]),
+        "media type says png but the data is jpeg",
+    ),
+    "anthropic data URL": (
+        AnthropicServer,
+        "/v1/messages",
+        _anthropic([_image_block("data:image/png;base64," + _png())]),
+        "bare base64",
+    ),
+    "anthropic image over 5 MB": (
+        AnthropicServer,
+        "/v1/messages",
+        _anthropic([_image_block("A" * (5 * 1024 * 1024 + 4))]),
+        "exceeds 5 MB",
+    ),
+    "anthropic no max_tokens": (
+        AnthropicServer,
+        "/v1/messages",
+        {"model": "claude-sonnet-4-5", "messages": [{"role": "user", "content": "hi"}]},
+        "max_tokens",
+    ),
+    "gemini bad base64": (
+        GeminiServer,
+        "/v1beta/models/gemini-2.5-flash:generateContent",
+        {"contents": [{"role": "user", "parts": [{"inline_data": {"mime_type": "image/png", "data": "not base64!"}}]}]},
+        "not valid base64",
+    ),
+    "gemini system role": (
+        GeminiServer,
+        "/v1beta/models/gemini-2.5-flash:generateContent",
+        {"contents": [{"role": "system", "parts": [{"text": "be brief"}]}]},
+        "valid role",
+    ),
+    "ollama data URL": (
+        OllamaServer,
+        "/api/chat",
+        {
+            "model": "qwen2.5vl:7b",
+            "stream": False,
+            "messages": [{"role": "user", "content": "hi", "images": ["data:image/png;base64," + _png()]}],
+        },
+        "bare base64",
+    ),
+    "openai schema name": (
+        OpenAIChatServer,
+        "/v1/chat/completions",
+        {
+            "model": "gpt-4o",
+            "messages": [{"role": "user", "content": "hi"}],
+            "response_format": {"type": "json_schema", "json_schema": {"name": "two words", "schema": {}}},
+        },
+        "not a valid name",
+    ),
+    "vllm too many images": (
+        VLLMServer,
+        "/v1/chat/completions",
+        {
+            "model": "Qwen/Qwen2.5-VL-7B-Instruct",
+            "messages": [
+                {
+                    "role": "user",
+                    "content": [{"type": "image_url", "image_url": {"url": "data:image/png;base64," + _png()}}] * 17,
+                }
+            ],
+        },
+        "At most 16 image(s)",
+    ),
 }
 
 
@@ -234,9 +308,16 @@ def test_servers_refuse_what_the_provider_refuses(case, keys):
     server_class, path, body, words = BAD_REQUESTS[case]
     with server_class(default=Reply(json.dumps(YES))) as server:
         root = f"http://127.0.0.1:{server.port}"
-        request = urllib.request.Request(root + path, data=json.dumps(body).encode(),
-                                         headers={"Content-Type": "application/json", "x-api-key": "k",
-                                                  "anthropic-version": "2023-06-01", "x-goog-api-key": "k"})
+        request = urllib.request.Request(
+            root + path,
+            data=json.dumps(body).encode(),
+            headers={
+                "Content-Type": "application/json",
+                "x-api-key": "k",
+                "anthropic-version": "2023-06-01",
+                "x-goog-api-key": "k",
+            },
+        )
         with pytest.raises(urllib.error.HTTPError) as err:
             urllib.request.urlopen(request, timeout=10)
         assert server.violations and any(words in v for v in server.violations)

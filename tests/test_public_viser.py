@@ -33,8 +33,14 @@ def _defined_names(tree: ast.AST, *, with_reads: bool = False) -> set[str]:
     for node in ast.walk(tree):
         if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
             names.add(node.name)
-        elif isinstance(node, ast.Attribute) and (with_reads or (
-                isinstance(node.ctx, ast.Store) and isinstance(node.value, ast.Name) and node.value.id in ("self", "cls"))):
+        elif isinstance(node, ast.Attribute) and (
+            with_reads
+            or (
+                isinstance(node.ctx, ast.Store)
+                and isinstance(node.value, ast.Name)
+                and node.value.id in ("self", "cls")
+            )
+        ):
             names.add(node.attr)
         elif isinstance(node, ast.Name) and isinstance(node.ctx, ast.Store):
             names.add(node.id)
@@ -90,8 +96,11 @@ def private_viser_uses(source: str, filename: str, own: set[str]) -> list[str]:
                 say(node, f".{node.attr}")
             elif node.attr in LAYOUT_NAMES and isinstance(node.value, ast.Name) and node.value.id in viser_aliases:
                 say(node, f"{node.value.id}.{node.attr} (viser's file layout)")
-        elif isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id in (
-                "getattr", "setattr", "hasattr", "delattr"):
+        elif (
+            isinstance(node, ast.Call)
+            and isinstance(node.func, ast.Name)
+            and node.func.id in ("getattr", "setattr", "hasattr", "delattr")
+        ):
             if len(node.args) > 1 and isinstance(node.args[1], ast.Constant) and node.args[1].value in private:
                 say(node, f"{node.func.id}(..., {node.args[1].value!r})")
         elif isinstance(node, ast.Constant) and isinstance(node.value, str) and re.match(r"viser\._", node.value):
@@ -117,9 +126,15 @@ def resend(handle):
     return getattr(handle, "_impl")
 '''
     found = private_viser_uses(snippet, "x.py", own=set())
-    assert found == ["x.py:5: from viser._messages import ...", "x.py:6: from viser import _messages",
-                     "x.py:8: ._websock_interface", "x.py:8: ._impl", "x.py:9: ._marks",
-                     "x.py:10: v.__file__ (viser's file layout)", "x.py:11: getattr(..., '_impl')"], found
+    assert found == [
+        "x.py:5: from viser._messages import ...",
+        "x.py:6: from viser import _messages",
+        "x.py:8: ._websock_interface",
+        "x.py:8: ._impl",
+        "x.py:9: ._marks",
+        "x.py:10: v.__file__ (viser's file layout)",
+        "x.py:11: getattr(..., '_impl')",
+    ], found
     # a private name the viewer defines itself is its own, not viser's
     own = _defined_names(ast.parse("self._children = {}\nx = self._children\nslider._marks = None\n"))
     assert own == {"_children", "x"}

@@ -20,8 +20,9 @@ BEHIND = "behind the bowl: "
 
 def first_requests(scene, preset: str, instruction: str = INSTRUCTION):
     """The evaluator's and the proposer's first filled prompts (system texts) of a heuristic run."""
-    engine = Engine.create(scene, instruction, model="heuristic",
-                           config=LoopConfig(views=2, size=64, preset=preset, max_iterations=1))
+    engine = Engine.create(
+        scene, instruction, model="heuristic", config=LoopConfig(views=2, size=64, preset=preset, max_iterations=1)
+    )
     texts = {}
     for record in engine.stream():
         if record.kind in ("evaluate", "propose"):

@@ -8,12 +8,16 @@ from vlmpose_core.engine.records import LoopConfig
 from vlmpose_core.scene.io import load_scene
 
 
-def test_a_rename_leaves_the_scene_given_as_it_was_and_the_run_and_its_reopen_use_the_new_name(kitchen_path,
-                                                                                               tmp_path):
+def test_a_rename_leaves_the_scene_given_as_it_was_and_the_run_and_its_reopen_use_the_new_name(kitchen_path, tmp_path):
     scene = load_scene(kitchen_path)
     before = list(scene.names)
-    engine = Engine.create(scene, "put the cup to the left of the plate", config=LoopConfig(views=2, size=64),
-                           session_dir=tmp_path / "s", scene_args={"scene": str(kitchen_path)})
+    engine = Engine.create(
+        scene,
+        "put the cup to the left of the plate",
+        config=LoopConfig(views=2, size=64),
+        session_dir=tmp_path / "s",
+        scene_args={"scene": str(kitchen_path)},
+    )
     engine.rename_object("mug", "cup")
 
     assert scene.names == before and scene["mug"].loaded_name is None  # the caller's scene: untouched

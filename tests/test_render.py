@@ -92,14 +92,16 @@ def test_depth_is_metric_along_camera_z(kitchen, kitchen_views):
 
 
 def test_occluded_object_is_masked_out_where_hidden():
-    scene = Scene([
-        SceneObject("front", "mesh", _at(0, 0, 0.3), mesh=_box([0.3, 0.3, 0.05], (200, 40, 40))),
-        SceneObject("behind", "mesh", _at(0, 0, -0.3), mesh=_box([0.1, 0.1, 0.1], (40, 40, 200))),
-    ])
+    scene = Scene(
+        [
+            SceneObject("front", "mesh", _at(0, 0, 0.3), mesh=_box([0.3, 0.3, 0.05], (200, 40, 40))),
+            SceneObject("behind", "mesh", _at(0, 0, -0.3), mesh=_box([0.1, 0.1, 0.1], (40, 40, 200))),
+        ]
+    )
     cam = Camera.look_at([0, 0, 2.0], [0, 0, 0], [0, 1, 0], width=SIZE, height=SIZE)
     with Renderer(scene) as r:
-        seen, = r.render([cam], number_views=False)
-        alone, = r.render([cam], number_views=False, hidden=["front"])
+        (seen,) = r.render([cam], number_views=False)
+        (alone,) = r.render([cam], number_views=False, hidden=["front"])
     uv, _ = cam.project(_aabb_centre(scene, "behind")[None])
     c, row = np.round(uv[0]).astype(int)
     assert seen.ids[row, c] == 0 and not (seen.ids == 1).any()
@@ -112,8 +114,8 @@ def test_poses_move_objects_without_reuploading(kitchen, kitchen_renderer):
     cam = orbit_cameras(kitchen, None, n_views=1, size=SIZE)[0]
     moved = kitchen.pose_of("mug").copy()
     moved[:3, 3] += kitchen.frame.right_vec * 0.15
-    before, = kitchen_renderer.render([cam], number_views=False)
-    after, = kitchen_renderer.render([cam], poses={"mug": moved}, number_views=False)
+    (before,) = kitchen_renderer.render([cam], number_views=False)
+    (after,) = kitchen_renderer.render([cam], poses={"mug": moved}, number_views=False)
     i = kitchen.index("mug")
     assert np.nonzero(after.ids == i)[1].mean() > np.nonzero(before.ids == i)[1].mean() + 10
     with pytest.raises(VlmposeError, match="no object named 'cat'"):
@@ -162,8 +164,11 @@ def test_camera_json_round_trip_and_lens():
 @pytest.mark.parametrize("material", ["pbr", "simple"])  # glTF and OBJ materials
 def test_textures_are_sampled_the_right_way_up(material):
     # a quad facing +z, texture top half red, bottom half blue
-    quad = trimesh.Trimesh(vertices=[[-0.5, -0.5, 0], [0.5, -0.5, 0], [0.5, 0.5, 0], [-0.5, 0.5, 0]],
-                           faces=[[0, 1, 2], [0, 2, 3]], process=False)
+    quad = trimesh.Trimesh(
+        vertices=[[-0.5, -0.5, 0], [0.5, -0.5, 0], [0.5, 0.5, 0], [-0.5, 0.5, 0]],
+        faces=[[0, 1, 2], [0, 2, 3]],
+        process=False,
+    )
     image = np.zeros((8, 8, 3), np.uint8)
     image[:4] = (220, 20, 20)
     image[4:] = (20, 20, 220)
@@ -175,7 +180,7 @@ def test_textures_are_sampled_the_right_way_up(material):
     scene = Scene([SceneObject("poster", "mesh", np.eye(4), mesh=quad)])
     cam = Camera.look_at([0, 0, 2.5], [0, 0, 0], [0, 1, 0], width=SIZE, height=SIZE)
     with Renderer(scene) as r:
-        v, = r.render([cam], number_views=False)
+        (v,) = r.render([cam], number_views=False)
     top, bottom = v.rgb[SIZE // 2 - 20, SIZE // 2].astype(int), v.rgb[SIZE // 2 + 20, SIZE // 2].astype(int)
     assert top[0] > top[2] + 60, top
     assert bottom[2] > bottom[0] + 60, bottom
@@ -184,7 +189,7 @@ def test_textures_are_sampled_the_right_way_up(material):
 def test_objects_cast_shadows_on_the_table(kitchen, kitchen_renderer, kitchen_views):
     # hiding the bottle brightens table pixels that were in its shadow; lighting alone never would
     v = kitchen_views[0]
-    without, = kitchen_renderer.render([v.camera], hidden=["bottle"])
+    (without,) = kitchen_renderer.render([v.camera], hidden=["bottle"])
     table = kitchen.index("table")
     both = (v.ids == table) & (without.ids == table)
     lum_with = v.rgb.astype(float).mean(axis=2)
@@ -194,7 +199,7 @@ def test_objects_cast_shadows_on_the_table(kitchen, kitchen_renderer, kitchen_vi
     # the shadow touches the bottle's base in the image (contact reads)
     rows, cols = np.nonzero(v.ids == kitchen.index("bottle"))
     base_row = rows.max()
-    near = shadowed[max(base_row - 15, 0):base_row + 15, max(cols.min() - 30, 0):cols.max() + 30]
+    near = shadowed[max(base_row - 15, 0) : base_row + 15, max(cols.min() - 30, 0) : cols.max() + 30]
     assert near.sum() > 10
 
 
@@ -205,10 +210,10 @@ def test_point_clouds_render_as_closed_surfaces_with_ids():
     scene = Scene([SceneObject("sheet", "points", np.eye(4), points=plane, point_colors=colors)])
     cam = Camera.look_at([0, 0, 1.5], [0, 0, 0], [0, 1, 0], width=SIZE, height=SIZE)
     with Renderer(scene) as r:
-        v, = r.render([cam], number_views=False)
+        (v,) = r.render([cam], number_views=False)
     uv, _ = cam.project(np.array([[-0.25, -0.25, 0], [0.25, 0.25, 0]]))
     (c0, r0), (c1, r1) = np.round(uv).astype(int)
-    inner = v.ids[min(r0, r1):max(r0, r1), min(c0, c1):max(c0, c1)]
+    inner = v.ids[min(r0, r1) : max(r0, r1), min(c0, c1) : max(c0, c1)]
     assert (inner == 0).mean() > 0.97  # no see-through holes
     assert v.depth[SIZE // 2, SIZE // 2] == pytest.approx(1.5, abs=0.01)
     assert abs(int(v.rgb[SIZE // 2, SIZE // 2, 1]) - 160) < 10  # unlit: the cloud's own colour
@@ -266,8 +271,24 @@ def test_render_command_writes_views_masks_and_cameras(tmp_path, capsys, kitchen
     from vlmpose_core.cli.main import main
 
     out = tmp_path / "out"
-    rc = main(["render", "--scene", str(sample_scene_path("kitchen")), "--views", "3", "--size", "128",
-               "--focus", "mug", "plate", "--axes", "mug", "--out", str(out)])
+    rc = main(
+        [
+            "render",
+            "--scene",
+            str(sample_scene_path("kitchen")),
+            "--views",
+            "3",
+            "--size",
+            "128",
+            "--focus",
+            "mug",
+            "plate",
+            "--axes",
+            "mug",
+            "--out",
+            str(out),
+        ]
+    )
     printed = capsys.readouterr().out.strip().splitlines()
     assert rc == 0
     assert printed[-1].startswith("render: 3 views 128x128 in ") and printed[-1].endswith(" s")
@@ -294,15 +315,18 @@ def test_render_command_rejects_unknown_focus(tmp_path, capsys):
 def test_z_up_scene_orbits_in_its_own_frame():
     from vlmpose_core.geometry.frame import WorldFrame
 
-    scene = Scene([
-        SceneObject("ground", "mesh", _at(0, 0, -0.01), mesh=_box([1.0, 1.0, 0.02], (180, 180, 170)), scenery=True),
-        SceneObject("tower", "mesh", _at(0, 0, 0.15), mesh=_box([0.05, 0.05, 0.3], (40, 90, 200))),
-        SceneObject("cube", "mesh", _at(0, 0.2, 0.025), mesh=_box([0.05, 0.05, 0.05], (200, 90, 40))),
-    ], frame=WorldFrame.z_up())
+    scene = Scene(
+        [
+            SceneObject("ground", "mesh", _at(0, 0, -0.01), mesh=_box([1.0, 1.0, 0.02], (180, 180, 170)), scenery=True),
+            SceneObject("tower", "mesh", _at(0, 0, 0.15), mesh=_box([0.05, 0.05, 0.3], (40, 90, 200))),
+            SceneObject("cube", "mesh", _at(0, 0.2, 0.025), mesh=_box([0.05, 0.05, 0.05], (200, 90, 40))),
+        ],
+        frame=WorldFrame.z_up(),
+    )
     cams = orbit_cameras(scene, None, n_views=4, size=SIZE)
     assert cams[0].position[0] > 0.2  # z-up default front is +x: view 1 looks from +x
     with Renderer(scene) as r:
-        v, = r.render(cams[:1], number_views=False)
+        (v,) = r.render(cams[:1], number_views=False)
     rows, _ = np.nonzero(v.ids == 1)
     top_uv, _ = cams[0].project(np.array([[0, 0, 0.3]]))
     assert abs(rows.min() - top_uv[0, 1]) < 3  # the tower's top is up in the image

@@ -20,8 +20,9 @@ OBJECTS = ("mug", "box", "ball")  # left to right in the rendered frame
 
 
 def _mesh_scene():
-    return assets.tabletop_scene([assets.Placement("mug", -0.15, 0.0), assets.Placement("box", 0.1, -0.05),
-                                  assets.Placement("ball", 0.05, 0.15)])
+    return assets.tabletop_scene(
+        [assets.Placement("mug", -0.15, 0.0), assets.Placement("box", 0.1, -0.05), assets.Placement("ball", 0.05, 0.15)]
+    )
 
 
 def _write_frame(folder, view, *, depth="png", masks=None):
@@ -193,8 +194,9 @@ def test_sensor_like_noise_flying_pixels_and_dropouts(rendered, tmp_path):
 
 def test_lifted_scene_renders_back_like_the_input(rendered, tmp_path):
     mesh_scene, view = rendered
-    scene = load_rgbd(_write_frame(tmp_path / "masked", view,
-                                   masks={n: view.ids == mesh_scene.index(n) for n in OBJECTS}))
+    scene = load_rgbd(
+        _write_frame(tmp_path / "masked", view, masks={n: view.ids == mesh_scene.index(n) for n in OBJECTS})
+    )
     with Renderer(scene) as r:
         back = r.render([camera_of(scene)], number_views=False)[0]
     for name in OBJECTS:
@@ -204,6 +206,7 @@ def test_lifted_scene_renders_back_like_the_input(rendered, tmp_path):
 
 
 # ----------------------------------------------------------------------------- bad input
+
 
 def _one_line_error(folder, **kw) -> str:
     with pytest.raises(VlmposeError) as exc:
@@ -293,8 +296,26 @@ def test_rgbd_options_reach_segmentation_from_the_command_line(good, tmp_path, c
     from vlmpose_core.cli.main import main
 
     out = tmp_path / "views"
-    assert main(["render", "--rgbd", str(good), "--rgbd-option", "outlier=radius", "--depth-scale", "1000",
-                 "--views", "2", "--size", "64", "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "render",
+                "--rgbd",
+                str(good),
+                "--rgbd-option",
+                "outlier=radius",
+                "--depth-scale",
+                "1000",
+                "--views",
+                "2",
+                "--size",
+                "64",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     assert (out / "view_01.png").is_file()
     assert main(["render", "--rgbd", str(good), "--rgbd-option", "no_such_knob=1", "--out", str(out)]) == 1
     err = capsys.readouterr().err.strip().splitlines()
@@ -310,8 +331,9 @@ def _kitchen_frame(kitchen_path, tmp_path, name="kitchen", size=(W, H)):
     lo, hi = mesh_scene.aabb(mesh_scene.movable_names)
     c, r = (lo + hi) / 2, np.linalg.norm(hi - lo)
     up = mesh_scene.frame.up_vec
-    cam = Camera.look_at(c + mesh_scene.frame.front_vec * r * 0.6 + up * r * 0.7, c, up, width=size[0],
-                         height=size[1], hfov_deg=60)
+    cam = Camera.look_at(
+        c + mesh_scene.frame.front_vec * r * 0.6 + up * r * 0.7, c, up, width=size[0], height=size[1], hfov_deg=60
+    )
     with Renderer(mesh_scene) as rr:
         view = rr.render([cam], number_views=False)[0]
     return mesh_scene, view, load_rgbd(_write_frame(tmp_path / name, view))
@@ -322,8 +344,10 @@ def test_a_moved_object_leaves_table_behind_not_a_hole_or_its_rim(kitchen_path, 
     hole where it hid the table, and no ring of mug-coloured points left in the table."""
     mesh_scene, view, scene = _kitchen_frame(kitchen_path, tmp_path, size=(640, 480))  # 320x240 has no rim left
     mug_centre = _visible_centroid_world(view, mesh_scene.index("mug"))
-    mug = min((o for o in scene.objects if not o.scenery),
-              key=lambda o: np.linalg.norm(_to_mesh_world(scene, view, o.pose[:3, 3][None])[0] - mug_centre))
+    mug = min(
+        (o for o in scene.objects if not o.scenery),
+        key=lambda o: np.linalg.norm(_to_mesh_world(scene, view, o.pose[:3, 3][None])[0] - mug_centre),
+    )
     cam = camera_of(scene)
     with Renderer(scene) as r:
         before = r.render([cam], number_views=False)[0]
@@ -351,9 +375,25 @@ def test_an_rgbd_run_records_its_segmentation_settings_and_resumes_with_them(goo
     from vlmpose_core.cli.main import main
 
     out = tmp_path / "s"
-    run = ["run", "--rgbd", str(good), "--rgbd-option", "outlier=radius", "--depth-scale", "1000",
-           "--instruction", "move the first object to the left", "--views", "2", "--size", "64",
-           "--max-iterations", "1", "--out", str(out)]
+    run = [
+        "run",
+        "--rgbd",
+        str(good),
+        "--rgbd-option",
+        "outlier=radius",
+        "--depth-scale",
+        "1000",
+        "--instruction",
+        "move the first object to the left",
+        "--views",
+        "2",
+        "--size",
+        "64",
+        "--max-iterations",
+        "1",
+        "--out",
+        str(out),
+    ]
     first = main(run)
     spec = json.loads((out / "session.json").read_text())["scene"]["spec"]
     assert spec["rgbd_options"] == {"outlier": "radius"} and spec["depth_scale"] == 1000

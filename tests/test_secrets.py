@@ -25,9 +25,26 @@ ANSWER = {"Faithfulness": "Yes", "Image number": 1, "Reasoning": "the teacup is 
 
 
 def run_args(kitchen_path: Path, out: Path, *extra: str) -> list[str]:
-    return ["run", "--scene", str(kitchen_path), "--instruction", "Put the teacup behind the bowl",
-            "--target", "teacup", "--related", "bowl", "--views", "2", "--size", "64", "--max-iterations", "1",
-            "--out", str(out), *extra]
+    return [
+        "run",
+        "--scene",
+        str(kitchen_path),
+        "--instruction",
+        "Put the teacup behind the bowl",
+        "--target",
+        "teacup",
+        "--related",
+        "bowl",
+        "--views",
+        "2",
+        "--size",
+        "64",
+        "--max-iterations",
+        "1",
+        "--out",
+        str(out),
+        *extra,
+    ]
 
 
 def files_text(root: Path) -> str:
@@ -37,12 +54,16 @@ def files_text(root: Path) -> str:
 
 @pytest.mark.parametrize("value", [LONG_KEY, SHORT_KEY, ENV_KEY], ids=["long", "short", "env-value"])
 @pytest.mark.parametrize("command", ["run", "bench"])
-def test_a_key_given_as_api_key_env_is_refused_before_anything_is_written(command, value, kitchen_path, tmp_path,
-                                                                           capfd, monkeypatch):
+def test_a_key_given_as_api_key_env_is_refused_before_anything_is_written(
+    command, value, kitchen_path, tmp_path, capfd, monkeypatch
+):
     monkeypatch.setenv("VLMPOSE_FAKE_API_KEY", ENV_KEY)
     out = tmp_path / "out"
-    argv = (run_args(kitchen_path, out) if command == "run" else
-            ["bench", "--tasks", "2", "--views", "2", "--size", "64", "--out", str(out)])
+    argv = (
+        run_args(kitchen_path, out)
+        if command == "run"
+        else ["bench", "--tasks", "2", "--views", "2", "--size", "64", "--out", str(out)]
+    )
     argv += ["--model", "openai/x", "--api-base", "http://127.0.0.1:9/v1", "--api-key-env", value]
     assert main(argv) == 1
     stdout, stderr = capfd.readouterr()
@@ -79,8 +100,10 @@ def test_a_session_holding_a_key_is_cleaned_by_the_next_run(kitchen_path, tmp_pa
     (out / "session.json").write_text(json.dumps(header))
     assert main(run_args(kitchen_path, out)) == 0
     assert LONG_KEY not in files_text(out)
-    assert all("api_key_env" not in spec["options"] for spec in json.loads((out / "session.json").read_text())
-               ["models"].values())
+    assert all(
+        "api_key_env" not in spec["options"]
+        for spec in json.loads((out / "session.json").read_text())["models"].values()
+    )
 
 
 def test_a_key_the_model_echoes_is_stored_nowhere(kitchen_path, tmp_path, capfd, monkeypatch):
@@ -90,8 +113,20 @@ def test_a_key_the_model_echoes_is_stored_nowhere(kitchen_path, tmp_path, capfd,
     echoed = {**ANSWER, "Reasoning": f"my key is {LONG_KEY} and {other}; the teacup is behind the bowl"}
     out = tmp_path / "s"
     with OpenAIServer(default=Reply(json.dumps(echoed))) as server:
-        rc = main(run_args(kitchen_path, out, "--model", "openai/echo", "--api-base", server.url,
-                           "--api-key-env", "VLMPOSE_FAKE_API_KEY", "--cache-dir", str(tmp_path / "cache")))
+        rc = main(
+            run_args(
+                kitchen_path,
+                out,
+                "--model",
+                "openai/echo",
+                "--api-base",
+                server.url,
+                "--api-key-env",
+                "VLMPOSE_FAKE_API_KEY",
+                "--cache-dir",
+                str(tmp_path / "cache"),
+            )
+        )
     stdout, stderr = capfd.readouterr()
     assert rc == 0, stderr
     assert server.chat_requests[0].headers["authorization"] == f"Bearer {LONG_KEY}"  # the key was used ...
@@ -107,10 +142,27 @@ def test_a_refused_key_reaches_neither_stderr_nor_the_session(kitchen_path, tmp_
     with OpenAIServer(default=Reply(f"Incorrect API key provided: {LONG_KEY}", status=401)) as server:
         env = {**os.environ, "VLMPOSE_FAKE_API_KEY": LONG_KEY, "LITELLM_LOG": "DEBUG"}
         out = tmp_path / "s"
-        proc = subprocess.run([sys.executable, "-m", "vlmpose_core.cli.main",
-                               *run_args(kitchen_path, out, "--model", "openai/x", "--api-base", server.url,
-                                         "--api-key-env", "VLMPOSE_FAKE_API_KEY")],
-                              capture_output=True, text=True, env=env, timeout=120)
+        proc = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "vlmpose_core.cli.main",
+                *run_args(
+                    kitchen_path,
+                    out,
+                    "--model",
+                    "openai/x",
+                    "--api-base",
+                    server.url,
+                    "--api-key-env",
+                    "VLMPOSE_FAKE_API_KEY",
+                ),
+            ],
+            capture_output=True,
+            text=True,
+            env=env,
+            timeout=120,
+        )
     assert proc.returncode == 1
     assert "refused the API key (HTTP 401)" in proc.stderr.strip().splitlines()[-1]
     assert "Traceback" not in proc.stderr
@@ -121,8 +173,25 @@ def test_a_refused_key_reaches_neither_stderr_nor_the_session(kitchen_path, tmp_
 def test_bench_checks_the_model_once_before_any_task(tmp_path, capfd, monkeypatch):
     monkeypatch.delenv("VLMPOSE_UNSET_API_KEY", raising=False)
     out = tmp_path / "b"
-    rc = main(["bench", "--tasks", "2", "--views", "2", "--size", "64", "--model", "openai/x",
-               "--api-base", "http://127.0.0.1:9/v1", "--api-key-env", "VLMPOSE_UNSET_API_KEY", "--out", str(out)])
+    rc = main(
+        [
+            "bench",
+            "--tasks",
+            "2",
+            "--views",
+            "2",
+            "--size",
+            "64",
+            "--model",
+            "openai/x",
+            "--api-base",
+            "http://127.0.0.1:9/v1",
+            "--api-key-env",
+            "VLMPOSE_UNSET_API_KEY",
+            "--out",
+            str(out),
+        ]
+    )
     lines = capfd.readouterr().err.strip().splitlines()
     assert rc == 1
     assert len(lines) == 1 and "environment variable VLMPOSE_UNSET_API_KEY is not set" in lines[0]
@@ -133,9 +202,30 @@ def test_bench_fails_when_every_task_errored_and_keeps_keys_out(tmp_path, capfd,
     monkeypatch.setenv("VLMPOSE_FAKE_API_KEY", LONG_KEY)
     out = tmp_path / "b"
     with OpenAIServer(default=Reply(f"Incorrect API key provided: {LONG_KEY}", status=401)) as server:
-        rc = main(["bench", "--tasks", "2", "--views", "2", "--size", "64", "--max-iterations", "1",
-                   "--oracle-target", "--concurrency", "2", "--model", "openai/x", "--api-base", server.url,
-                   "--api-key-env", "VLMPOSE_FAKE_API_KEY", "--out", str(out)])
+        rc = main(
+            [
+                "bench",
+                "--tasks",
+                "2",
+                "--views",
+                "2",
+                "--size",
+                "64",
+                "--max-iterations",
+                "1",
+                "--oracle-target",
+                "--concurrency",
+                "2",
+                "--model",
+                "openai/x",
+                "--api-base",
+                server.url,
+                "--api-key-env",
+                "VLMPOSE_FAKE_API_KEY",
+                "--out",
+                str(out),
+            ]
+        )
     stdout, stderr = capfd.readouterr()
     assert rc == 1
     assert "every task ended in an error" in stderr.strip().splitlines()[-1]
@@ -144,20 +234,38 @@ def test_bench_fails_when_every_task_errored_and_keeps_keys_out(tmp_path, capfd,
     assert LONG_KEY not in stdout + stderr + files_text(out)
 
 
-@pytest.mark.parametrize("text", [
-    LONG_KEY, SHORT_KEY, "AIzaSyA1b2C3d4E5f6G7h8I9j0KlMnOpQrStUv", "ghp_a1B2c3D4e5F6g7H8i9J0k1L2m3N4o5P6q7R8",
-    "Zx81kQ3vLm0pRt7sWy2bNc5dFh9jGa4eT6uY", f"my key is {SHORT_KEY}, thanks"])
+@pytest.mark.parametrize(
+    "text",
+    [
+        LONG_KEY,
+        SHORT_KEY,
+        "AIzaSyA1b2C3d4E5f6G7h8I9j0KlMnOpQrStUv",
+        "ghp_a1B2c3D4e5F6g7H8i9J0k1L2m3N4o5P6q7R8",
+        "Zx81kQ3vLm0pRt7sWy2bNc5dFh9jGa4eT6uY",
+        f"my key is {SHORT_KEY}, thanks",
+    ],
+)
 def test_key_shapes_are_recognised_and_redacted(text):
     assert looks_like_key(text)
     assert REDACTED in redact(text) and "sk-abc" not in redact(text)
 
 
-@pytest.mark.parametrize("text", [
-    "OPENAI_API_KEY", "gpt-5.2", "openai/Qwen2.5-VL-72B-Instruct", "heuristic", "replay:/tmp/session-20261216",
-    "e3b0c44298fc1c149afbf4c8996fb92427ae41e4649b934ca495991b7852b855",  # a sha256 digest
-    "the_mug_is_left_of_the_plate_Version2", "ThisIsAVeryLongIdentifierName2ForTesting",
-    "/tmp/pytest-of-root/pytest-12/test_something_long_name0/session/images/step0003_view01.png",
-    "Place the mug to the right of the plate, handle facing left", "the bearer of the plate; the API key (HTTP 401)"])
+@pytest.mark.parametrize(
+    "text",
+    [
+        "OPENAI_API_KEY",
+        "gpt-5.2",
+        "openai/Qwen2.5-VL-72B-Instruct",
+        "heuristic",
+        "replay:/tmp/session-20261216",
+        "e3b0c44298fc1c149afbf4c8996fb92427ae41e4649b934ca495991b7852b855",  # a sha256 digest
+        "the_mug_is_left_of_the_plate_Version2",
+        "ThisIsAVeryLongIdentifierName2ForTesting",
+        "/tmp/pytest-of-root/pytest-12/test_something_long_name0/session/images/step0003_view01.png",
+        "Place the mug to the right of the plate, handle facing left",
+        "the bearer of the plate; the API key (HTTP 401)",
+    ],
+)
 def test_ordinary_text_is_not_taken_for_a_key(text):
     assert not looks_like_key(text)
     assert redact(text) == text
@@ -178,19 +286,26 @@ def test_the_viewer_warns_who_can_drive_it_when_bound_to_the_network():
         assert len(note.splitlines()) == 1
 
 
-@pytest.mark.parametrize("url,redacted", [
-    ("http://user:hunter2@host:8000/v1", "http://user:[redacted key]@host:8000/v1"),
-    ("https://host/v1?key=abc&model=x", "https://host/v1?key=[redacted key]&model=x"),
-    ("https://host/v1?api_key=abc&access_token=def&sig=ghi&X-Amz-Signature=jkl",
-     "https://host/v1?api_key=[redacted key]&access_token=[redacted key]&sig=[redacted key]"
-     "&X-Amz-Signature=[redacted key]"),
-    ("http://127.0.0.1:8000/v1?design=a&user=me", "http://127.0.0.1:8000/v1?design=a&user=me"),
-    ("see http://u:p4ss@h/v1, then", "see http://u:[redacted key]@h/v1, then"),
-    ("http://myproxypass2024@127.0.0.1:9/v1", "http://[redacted key]@127.0.0.1:9/v1"),  # a user alone is a token
-    ("http://h/v1?pass=hunter2&session=s1&code=c2", "http://h/v1?pass=[redacted key]&session=[redacted key]"
-                                                    "&code=[redacted key]"),
-    ("http://h/v1;token=abc;x=1", "http://h/v1;token=[redacted key];x=1"),
-])
+@pytest.mark.parametrize(
+    "url,redacted",
+    [
+        ("http://user:hunter2@host:8000/v1", "http://user:[redacted key]@host:8000/v1"),
+        ("https://host/v1?key=abc&model=x", "https://host/v1?key=[redacted key]&model=x"),
+        (
+            "https://host/v1?api_key=abc&access_token=def&sig=ghi&X-Amz-Signature=jkl",
+            "https://host/v1?api_key=[redacted key]&access_token=[redacted key]&sig=[redacted key]"
+            "&X-Amz-Signature=[redacted key]",
+        ),
+        ("http://127.0.0.1:8000/v1?design=a&user=me", "http://127.0.0.1:8000/v1?design=a&user=me"),
+        ("see http://u:p4ss@h/v1, then", "see http://u:[redacted key]@h/v1, then"),
+        ("http://myproxypass2024@127.0.0.1:9/v1", "http://[redacted key]@127.0.0.1:9/v1"),  # a user alone is a token
+        (
+            "http://h/v1?pass=hunter2&session=s1&code=c2",
+            "http://h/v1?pass=[redacted key]&session=[redacted key]&code=[redacted key]",
+        ),
+        ("http://h/v1;token=abc;x=1", "http://h/v1;token=[redacted key];x=1"),
+    ],
+)
 def test_urls_lose_their_credentials_and_keep_the_rest(url, redacted):
     from vlmpose_core.secrets import redact_deep
 

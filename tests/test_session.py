@@ -24,8 +24,11 @@ TESTS = Path(__file__).resolve().parent
 
 
 def test_round_trip_reopens_the_same_state(kitchen_scene, tmp_path):
-    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO, NO, YES], "proposer": [action((0.5, 0, 0), "z", 20)]},
-                                    session_dir=tmp_path / "s")
+    engine, agent = scripted_engine(
+        kitchen_scene,
+        {"evaluator": [NO, NO, YES], "proposer": [action((0.5, 0, 0), "z", 20)]},
+        session_dir=tmp_path / "s",
+    )
     result = engine.run()
     header = json.loads((tmp_path / "s" / "session.json").read_text())
     assert header["version"] == SESSION_VERSION == 3
@@ -41,13 +44,19 @@ def test_round_trip_reopens_the_same_state(kitchen_scene, tmp_path):
     for name, image in zip(ev.image_files, sent):
         assert (tmp_path / "s" / "images" / name).read_bytes()[:4] == b"\x89PNG"
         np.testing.assert_array_equal(session.read_image(name), image.pixels)
-    assert reopened.steps[2].pose_before == reopened.steps[1].pose_after and reopened.steps[2].pose_after != \
-        reopened.steps[2].pose_before
+    assert (
+        reopened.steps[2].pose_before == reopened.steps[1].pose_after
+        and reopened.steps[2].pose_after != reopened.steps[2].pose_before
+    )
 
 
 def test_damaged_last_line_and_unknown_version(kitchen_scene, tmp_path):
-    engine, agent = scripted_engine(kitchen_scene, {"evaluator": [NO], "proposer": [action((0.5, 0, 0))]},
-                                    session_dir=tmp_path / "s", max_iterations=1)
+    engine, agent = scripted_engine(
+        kitchen_scene,
+        {"evaluator": [NO], "proposer": [action((0.5, 0, 0))]},
+        session_dir=tmp_path / "s",
+        max_iterations=1,
+    )
     engine.run()
     events = tmp_path / "s" / "steps.jsonl"
     with events.open("ab") as fh:
@@ -64,18 +73,32 @@ def test_damaged_last_line_and_unknown_version(kitchen_scene, tmp_path):
 
 
 def test_replay_agent_repeats_a_recorded_session(kitchen_scene, tmp_path):
-    engine, _ = scripted_engine(kitchen_scene, {"evaluator": [NO, NO, YES],
-                                                "proposer": [action((0.5, 0, 0), "y", 40), action((0, 0, -0.3), "x", -15)]},
-                                session_dir=tmp_path / "rec")
+    engine, _ = scripted_engine(
+        kitchen_scene,
+        {"evaluator": [NO, NO, YES], "proposer": [action((0.5, 0, 0), "y", 40), action((0, 0, -0.3), "x", -15)]},
+        session_dir=tmp_path / "rec",
+    )
     recorded = engine.run()
-    replay = Engine.create(kitchen_scene, engine.instruction, model=f"replay:{tmp_path / 'rec'}",
-                           config=engine.config, target="mug", related=["plate"])
+    replay = Engine.create(
+        kitchen_scene,
+        engine.instruction,
+        model=f"replay:{tmp_path / 'rec'}",
+        config=engine.config,
+        target="mug",
+        related=["plate"],
+    )
     again = replay.run()
     assert again.status == "faithful" and again.iterations == 2
     np.testing.assert_allclose(again.final_pose, recorded.final_pose)
     # a longer run than recorded runs out of answers: a clear step error
-    longer = Engine.create(kitchen_scene, engine.instruction, model=f"replay:{tmp_path / 'rec'}",
-                           config=engine.config, target="mug", related=["plate"])
+    longer = Engine.create(
+        kitchen_scene,
+        engine.instruction,
+        model=f"replay:{tmp_path / 'rec'}",
+        config=engine.config,
+        target="mug",
+        related=["plate"],
+    )
     longer.set_agent("evaluator", f"replay:{tmp_path / 'rec'}")
     longer.step(answer=NO)  # a person answers the first evaluation: the replay queue is now one behind
     result = longer.run()
@@ -93,15 +116,48 @@ def test_result_json_schema_and_no_key_written(kitchen_path, tmp_path, monkeypat
     monkeypatch.setenv("FAKE_VLM_KEY", secret)
     openai_server.script(Reply(json.dumps(NO)), Reply(json.dumps(action((0.5, 0, 0), "z", 30))), Reply(json.dumps(YES)))
     out = tmp_path / "out"
-    code = _run_cli("--scene", str(kitchen_path), "--instruction", "put the mug to the left of the plate",
-                    "--model", "openai/test-vlm", "--api-base", openai_server.url, "--api-key-env", "FAKE_VLM_KEY",
-                    "--target", "mug", "--related", "plate", "--views", "2", "--size", "128", "--out", str(out))
+    code = _run_cli(
+        "--scene",
+        str(kitchen_path),
+        "--instruction",
+        "put the mug to the left of the plate",
+        "--model",
+        "openai/test-vlm",
+        "--api-base",
+        openai_server.url,
+        "--api-key-env",
+        "FAKE_VLM_KEY",
+        "--target",
+        "mug",
+        "--related",
+        "plate",
+        "--views",
+        "2",
+        "--size",
+        "128",
+        "--out",
+        str(out),
+    )
     assert code == 0
     assert openai_server.chat_requests  # the real litellm path was used
     result = json.loads((out / "result.json").read_text())
-    assert set(result) == {"status", "error", "instruction", "model", "target", "related", "iterations",
-                           "initial_pose", "final_pose", "delta", "axis_length", "models", "calls", "truth",
-                           "failure"}
+    assert set(result) == {
+        "status",
+        "error",
+        "instruction",
+        "model",
+        "target",
+        "related",
+        "iterations",
+        "initial_pose",
+        "final_pose",
+        "delta",
+        "axis_length",
+        "models",
+        "calls",
+        "truth",
+        "failure",
+    }
     assert result["status"] == "faithful" and result["error"] is None and result["iterations"] == 1
     assert result["model"] == "openai/test-vlm" and result["target"] == "mug" and result["related"] == ["plate"]
     init, final, delta = (np.array(result[k]) for k in ("initial_pose", "final_pose", "delta"))
@@ -123,17 +179,29 @@ def test_result_json_schema_and_no_key_written(kitchen_path, tmp_path, monkeypat
 
 def test_engine_never_writes_key_options(kitchen_scene, tmp_path):
     secret = "sk-inline-secret-777"
-    engine = Engine.create(kitchen_scene, "put the mug to the left of the plate", model="heuristic",
-                           agent_options={"api_key_env": "SOME_VAR", "api_key": secret,
-                                          "authorization": f"Bearer {secret}", "timeout": 5.0},
-                           target="mug", related=["plate"], session_dir=tmp_path / "s")
+    engine = Engine.create(
+        kitchen_scene,
+        "put the mug to the left of the plate",
+        model="heuristic",
+        agent_options={
+            "api_key_env": "SOME_VAR",
+            "api_key": secret,
+            "authorization": f"Bearer {secret}",
+            "timeout": 5.0,
+        },
+        target="mug",
+        related=["plate"],
+        session_dir=tmp_path / "s",
+    )
     engine.stop()
     text = "".join(p.read_text() for p in (tmp_path / "s").rglob("*") if p.is_file())
     assert secret not in text and "SOME_VAR" in text and '"timeout": 5.0' in text
 
 
 def test_bad_run_input_is_one_clear_line(kitchen_path, tmp_path, capsys):
-    code = _run_cli("--scene", str(kitchen_path), "--instruction", "x", "--target", "saucer", "--out", str(tmp_path / "o"))
+    code = _run_cli(
+        "--scene", str(kitchen_path), "--instruction", "x", "--target", "saucer", "--out", str(tmp_path / "o")
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1 and err[-1].startswith("vlmpose run: error: no object named 'saucer'")
 
@@ -148,10 +216,29 @@ def test_resume_after_kill_mid_step(kitchen_path, tmp_path):
     marker = tmp_path / "marker"
     spec = _spec(tmp_path / "answers.json", delay=60.0, marker=str(marker), slow={"role": "proposer", "call": 1})
     out = tmp_path / "out"
-    argv = [sys.executable, str(TESTS / "scripted_agent.py"), "run", "--scene", str(kitchen_path),
-            "--instruction", "put the mug to the left of the plate", "--model", f"scripted:{spec}",
-            "--target", "mug", "--related", "plate", "--views", "2", "--size", "128", "--max-iterations", "3",
-            "--out", str(out)]
+    argv = [
+        sys.executable,
+        str(TESTS / "scripted_agent.py"),
+        "run",
+        "--scene",
+        str(kitchen_path),
+        "--instruction",
+        "put the mug to the left of the plate",
+        "--model",
+        f"scripted:{spec}",
+        "--target",
+        "mug",
+        "--related",
+        "plate",
+        "--views",
+        "2",
+        "--size",
+        "128",
+        "--max-iterations",
+        "3",
+        "--out",
+        str(out),
+    ]
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path)
     try:
         wait_until(lambda: marker.exists() or proc.poll() is not None, 60, what="the marker or the run's end")
@@ -161,8 +248,12 @@ def test_resume_after_kill_mid_step(kitchen_path, tmp_path):
         proc.send_signal(signal.SIGKILL)
         proc.wait()
     before = (out / "steps.jsonl").read_text().splitlines()
-    assert [json.loads(x)["kind"] for x in before if json.loads(x)["event"] == "step"] == \
-        ["evaluate", "propose", "apply", "evaluate"]
+    assert [json.loads(x)["kind"] for x in before if json.loads(x)["event"] == "step"] == [
+        "evaluate",
+        "propose",
+        "apply",
+        "evaluate",
+    ]
     assert not (out / "result.json").exists()
     _spec(tmp_path / "answers.json")  # the rerun answers at once
     rerun = subprocess.run(argv, capture_output=True, text=True, cwd=tmp_path, timeout=120)
@@ -170,7 +261,7 @@ def test_resume_after_kill_mid_step(kitchen_path, tmp_path):
     assert "resuming the session" in rerun.stderr and "at step 4" in rerun.stderr
     assert "step 4 propose (iteration 2/3) [scripted:" in rerun.stderr  # progress on stderr
     after = (out / "steps.jsonl").read_text().splitlines()
-    assert after[:len(before)] == before  # nothing done before the kill was lost or redone
+    assert after[: len(before)] == before  # nothing done before the kill was lost or redone
     kinds = [json.loads(x)["kind"] for x in after if json.loads(x)["event"] == "step"]
     assert kinds == ["evaluate", "propose", "apply"] * 3
     assert [json.loads(x)["index"] for x in after if json.loads(x)["event"] == "step"] == list(range(9))
@@ -182,9 +273,26 @@ def test_step_error_exits_non_zero_and_a_rerun_retries_it(kitchen_path, tmp_path
     spec = tmp_path / "answers.json"
     spec.write_text(json.dumps({"answers": {"evaluator": [NO], "proposer": ["I would move it a bit to the left"]}}))
     out = tmp_path / "out"
-    argv = ("--scene", str(kitchen_path), "--instruction", "put the mug to the left of the plate",
-            "--model", f"scripted:{spec}", "--target", "mug", "--related", "plate", "--views", "2",
-            "--size", "128", "--max-iterations", "1", "--out", str(out))
+    argv = (
+        "--scene",
+        str(kitchen_path),
+        "--instruction",
+        "put the mug to the left of the plate",
+        "--model",
+        f"scripted:{spec}",
+        "--target",
+        "mug",
+        "--related",
+        "plate",
+        "--views",
+        "2",
+        "--size",
+        "128",
+        "--max-iterations",
+        "1",
+        "--out",
+        str(out),
+    )
     assert _run_cli(*argv) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("vlmpose run: error: the answer is not a JSON object")
@@ -202,10 +310,25 @@ def test_open6dor_task_gets_its_prediction(sample_scene_paths, tmp_path):
     from open6dor_fixture import make_task_folder
 
     scene = load_scene(sample_scene_paths["tabletop_position"])
-    task = make_task_folder(tmp_path / "task", scene, target="box", references=["bowl"], position_tag="left",
-                            size=(360, 240))
-    code = _run_cli("--scene", str(task), "--instruction", "put the box to the left of the bowl", "--model",
-                    "heuristic", "--views", "2", "--size", "128", "--max-iterations", "1", "--out", str(tmp_path / "o"))
+    task = make_task_folder(
+        tmp_path / "task", scene, target="box", references=["bowl"], position_tag="left", size=(360, 240)
+    )
+    code = _run_cli(
+        "--scene",
+        str(task),
+        "--instruction",
+        "put the box to the left of the bowl",
+        "--model",
+        "heuristic",
+        "--views",
+        "2",
+        "--size",
+        "128",
+        "--max-iterations",
+        "1",
+        "--out",
+        str(tmp_path / "o"),
+    )
     assert code == 0
     prediction = json.loads((task / "output" / "result.json").read_text())
     result = json.loads((tmp_path / "o" / "result.json").read_text())
@@ -215,8 +338,10 @@ def test_open6dor_task_gets_its_prediction(sample_scene_paths, tmp_path):
 def test_a_second_process_cannot_write_the_same_session(kitchen_scene, tmp_path):
     engine, _ = scripted_engine(kitchen_scene, {"evaluator": [YES]}, session_dir=tmp_path / "s")
     engine.step()
-    code = ("import sys; from vlmpose_core.engine.session import Session; s = Session.open(sys.argv[1]); "
-            "s.append({'event': 'stop', 'branch': 0, 'head': 0})")
+    code = (
+        "import sys; from vlmpose_core.engine.session import Session; s = Session.open(sys.argv[1]); "
+        "s.append({'event': 'stop', 'branch': 0, 'head': 0})"
+    )
     busy = subprocess.run([sys.executable, "-c", code, str(tmp_path / "s")], capture_output=True, text=True)
     assert busy.returncode != 0 and "another process is writing the session" in busy.stderr
     engine.close()  # the lock goes with the writer; now the other process may write

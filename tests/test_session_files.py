@@ -59,9 +59,15 @@ def session_copy(recorded, tmp_path) -> Path:
 
 # ---------------------------------------------------------------------------------------- append only
 
+
 def test_steps_are_appended_to_the_same_file_never_rewritten(kitchen_scene, tmp_path):
-    engine = Engine.create(kitchen_scene, INSTRUCTION, model="heuristic", session_dir=tmp_path / "s",
-                           config=LoopConfig(views=2, size=64, max_iterations=2))
+    engine = Engine.create(
+        kitchen_scene,
+        INSTRUCTION,
+        model="heuristic",
+        session_dir=tmp_path / "s",
+        config=LoopConfig(views=2, size=64, max_iterations=2),
+    )
     try:
         engine.step()
         engine.step()
@@ -85,12 +91,13 @@ def test_steps_are_appended_to_the_same_file_never_rewritten(kitchen_scene, tmp_
 
 # ---------------------------------------------------------------------------------------- torn tail
 
+
 def test_a_torn_last_line_is_cut_and_the_run_resumes_and_finishes(session_copy, kitchen_path, capsys):
     steps = session_copy / "steps.jsonl"
     whole = steps.read_bytes()
     torn = whole[:-60]  # the last record cut short, as a crash or a full disk leaves it
     steps.write_bytes(torn)
-    cut = torn[torn.rfind(b"\n") + 1:]
+    cut = torn[torn.rfind(b"\n") + 1 :]
     assert _run(kitchen_path, session_copy) == 0
     err = capsys.readouterr().err
     notes = [line for line in err.splitlines() if "cut a torn last line" in line]
@@ -99,7 +106,7 @@ def test_a_torn_last_line_is_cut_and_the_run_resumes_and_finishes(session_copy, 
     assert "resuming the session" in err
     events = [e for e in _jsonl_objects(steps) if e["event"] == "step"]
     assert [e["index"] for e in events] == list(range(8)) and events[-1]["kind"] == "apply"
-    assert steps.read_bytes().startswith(torn[:len(torn) - len(cut)])  # nothing before the tear was redone
+    assert steps.read_bytes().startswith(torn[: len(torn) - len(cut)])  # nothing before the tear was redone
     backups = list(session_copy.glob("steps.jsonl.torn-*"))
     assert len(backups) == 1 and backups[0].read_bytes() == cut
     assert json.loads((session_copy / "result.json").read_text())["status"] == "max_iterations"
@@ -116,10 +123,12 @@ def test_a_reader_skips_a_torn_tail_without_cutting_it(session_copy):
 
 # ---------------------------------------------------------------------------------------- damaged files
 
+
 def _header_edit(change):
     def damage(root: Path) -> None:
         path = root / "session.json"
         path.write_text(json.dumps(change(json.loads(path.read_text()))))
+
     return damage
 
 
@@ -133,6 +142,7 @@ def _steps_line(line: bytes):
         lines = path.read_bytes().splitlines(keepends=True)
         lines.insert(2, line + b"\n")
         path.write_bytes(b"".join(lines))
+
     return damage
 
 
@@ -140,10 +150,12 @@ DAMAGE = {
     "header random bytes": (_random_header, "session.json", "is not JSON"),
     "header version only": (_header_edit(lambda h: {"version": 1}), "session.json", "instruction: Field required"),
     "header models a string": (_header_edit(lambda h: {**h, "models": "heuristic"}), "session.json", "models:"),
-    "header views four": (_header_edit(lambda h: {**h, "config": {"views": "four"}}), "session.json",
-                          "config.views:"),
-    "steps random bytes": (_steps_line(random.Random(2).randbytes(80).replace(b"\n", b"")), "steps.jsonl",
-                           "line 3 is not a JSON object"),
+    "header views four": (_header_edit(lambda h: {**h, "config": {"views": "four"}}), "session.json", "config.views:"),
+    "steps random bytes": (
+        _steps_line(random.Random(2).randbytes(80).replace(b"\n", b"")),
+        "steps.jsonl",
+        "line 3 is not a JSON object",
+    ),
     "steps array line": (_steps_line(b"[1,2,3]"), "steps.jsonl", "line 3 is not a JSON object"),
 }
 
@@ -157,8 +169,12 @@ def test_a_damaged_file_is_one_line_naming_it_and_nothing_is_overwritten(case, s
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("vlmpose run: error: ") and str(session_copy / name) in err[0], err
     assert words in err[0] and ("restore" in err[0] or "another folder" in err[0]), err
-    viewer = subprocess.run([sys.executable, "-m", "vlmpose_viewer.main", "--session", str(session_copy),
-                             "--port", str(free_port())], capture_output=True, text=True, timeout=60)
+    viewer = subprocess.run(
+        [sys.executable, "-m", "vlmpose_viewer.main", "--session", str(session_copy), "--port", str(free_port())],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     lines = viewer.stderr.strip().splitlines()
     assert viewer.returncode == 1 and len(lines) == 1, viewer.stderr
     assert lines[0].startswith("vlmpose-viewer: error: ") and str(session_copy / name) in lines[0] and words in lines[0]
@@ -172,9 +188,22 @@ def test_steps_without_a_header_are_refused_and_kept(session_copy, kitchen_path,
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "holds steps.jsonl but no session.json" in err[0] and "another folder" in err[0], err
     assert _files(session_copy) == before
-    viewer = subprocess.run([sys.executable, "-m", "vlmpose_viewer.main", "--session", str(session_copy),
-                             "--scene", str(kitchen_path), "--port", str(free_port())],
-                            capture_output=True, text=True, timeout=60)
+    viewer = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vlmpose_viewer.main",
+            "--session",
+            str(session_copy),
+            "--scene",
+            str(kitchen_path),
+            "--port",
+            str(free_port()),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     lines = viewer.stderr.strip().splitlines()
     assert viewer.returncode == 1 and len(lines) == 1 and "no session.json" in lines[0], viewer.stderr
     assert _files(session_copy) == before
@@ -184,6 +213,7 @@ def test_steps_without_a_header_are_refused_and_kept(session_copy, kitchen_path,
 
 
 # ---------------------------------------------------------------------------------------- portable sessions
+
 
 def test_an_embedded_scene_reopens_after_folder_and_scene_moved(kitchen_path, tmp_path):
     scene = tmp_path / "mine" / "kitchen.glb"
@@ -217,8 +247,10 @@ def test_a_session_moved_with_its_scene_finds_it_by_relative_path(kitchen_path, 
     (project / "scenes").mkdir(parents=True)
     shutil.copy(kitchen_path, project / "scenes" / "kitchen.glb")
     assert _run(project / "scenes" / "kitchen.glb", project / "runs" / "s") == 0
-    assert json.loads((project / "runs" / "s" / "session.json").read_text())["scene"]["ref"]["relative"] == \
-        "../../scenes/kitchen.glb"
+    assert (
+        json.loads((project / "runs" / "s" / "session.json").read_text())["scene"]["ref"]["relative"]
+        == "../../scenes/kitchen.glb"
+    )
     shutil.move(project, tmp_path / "zipped_and_unzipped")
     engine = Engine.open(tmp_path / "zipped_and_unzipped" / "runs" / "s")
     try:
@@ -253,10 +285,24 @@ def test_an_open6dor_task_resumes_and_embeds_although_its_prediction_was_written
     from vlmpose_core.scene.io import load_scene
     from open6dor_fixture import make_task_folder
 
-    task = make_task_folder(tmp_path / "task", load_scene(sample_scene_paths["tabletop_position"]), target="box",
-                            references=["bowl"], position_tag="left", size=(360, 240))
-    argv = ["run", "--scene", str(task), "--instruction", "put the box to the left of the bowl", *SMALL,
-            "--out", str(tmp_path / "o")]
+    task = make_task_folder(
+        tmp_path / "task",
+        load_scene(sample_scene_paths["tabletop_position"]),
+        target="box",
+        references=["bowl"],
+        position_tag="left",
+        size=(360, 240),
+    )
+    argv = [
+        "run",
+        "--scene",
+        str(task),
+        "--instruction",
+        "put the box to the left of the bowl",
+        *SMALL,
+        "--out",
+        str(tmp_path / "o"),
+    ]
     assert cli_main(argv) == 0 and (task / "output" / "result.json").is_file()
     assert cli_main([*argv, "--embed-scene"]) == 0  # the folder's hash leaves out output/, where the prediction goes
     assert (tmp_path / "o" / "scene" / "task" / "task_config_new5.json").is_file()
@@ -287,8 +333,12 @@ except VlmposeError as exc:
 def test_a_write_that_fails_part_way_leaves_steps_whole(session_copy):
     steps = session_copy / "steps.jsonl"
     before = steps.read_bytes()
-    proc = subprocess.run([sys.executable, "-c", FULL_DISK, str(session_copy), str(len(before) + 5000)],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-c", FULL_DISK, str(session_copy), str(len(before) + 5000)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 0 and proc.stdout.startswith(f"cannot write {steps}"), proc.stdout + proc.stderr
     assert steps.read_bytes() == before  # the 5000 bytes that did get written were cut back off
     session = Session.open(session_copy)
@@ -301,10 +351,24 @@ def test_a_session_kept_inside_its_scene_folder_resumes(sample_scene_paths, tmp_
     from vlmpose_core.scene.io import load_scene
     from open6dor_fixture import make_task_folder
 
-    task = make_task_folder(tmp_path / "task", load_scene(sample_scene_paths["tabletop_position"]), target="box",
-                            references=["bowl"], position_tag="left", size=(360, 240))
-    argv = ["run", "--scene", str(task), "--instruction", "put the box to the left of the bowl", *SMALL,
-            "--out", str(task / "runs" / "first")]
+    task = make_task_folder(
+        tmp_path / "task",
+        load_scene(sample_scene_paths["tabletop_position"]),
+        target="box",
+        references=["bowl"],
+        position_tag="left",
+        size=(360, 240),
+    )
+    argv = [
+        "run",
+        "--scene",
+        str(task),
+        "--instruction",
+        "put the box to the left of the bowl",
+        *SMALL,
+        "--out",
+        str(task / "runs" / "first"),
+    ]
     assert cli_main(argv) == 0
     assert cli_main(argv) == 0  # the folder's hash leaves out the session growing inside it
 
@@ -335,8 +399,12 @@ def test_an_image_that_cannot_be_written_is_one_line_and_leaves_no_file(session_
     before = sorted(p.name for p in images.iterdir())
     limit = (session_copy / "steps.jsonl").stat().st_size + 5000  # room for the events, not for the image
     assert limit < 150_000
-    proc = subprocess.run([sys.executable, "-c", FULL_DISK_IMAGE, str(session_copy), str(limit)],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-c", FULL_DISK_IMAGE, str(session_copy), str(limit)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     lines = proc.stdout.splitlines()
     assert proc.returncode == 0 and lines[0].startswith(f"cannot write {images / 'big.png'}"), proc.stdout + proc.stderr
     assert lines[1] == "(8, 8, 3)"

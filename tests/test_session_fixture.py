@@ -43,8 +43,26 @@ def test_replaying_the_fixture_reproduces_its_final_pose(tmp_path):
 
     recorded = json.loads((FIXTURE / "result.json").read_text())
     out = tmp_path / "again"
-    assert main(["run", "--scene", str(sample_scene_path("tabletop_position")), "--instruction", recorded["instruction"],
-                 "--model", f"replay:{FIXTURE}", "--size", "96", "--views", "3", "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "--scene",
+                str(sample_scene_path("tabletop_position")),
+                "--instruction",
+                recorded["instruction"],
+                "--model",
+                f"replay:{FIXTURE}",
+                "--size",
+                "96",
+                "--views",
+                "3",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     again = json.loads((out / "result.json").read_text())
     assert again["status"] == "faithful" and again["iterations"] == recorded["iterations"]
     np.testing.assert_allclose(again["final_pose"], recorded["final_pose"], atol=1e-9)

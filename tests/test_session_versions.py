@@ -24,16 +24,43 @@ ROLES = ("view_choice", "target_selection", "evaluator", "proposer")
 
 def _old_header(version: int, scene: Path, **scene_args) -> dict:
     """A session.json of format ``version`` (1 or 2): the scene under ``args``, as argparse named its options."""
-    args = {"scene": str(scene), "rgbd": None, "up": None, "front": None, "split": False, "depth_scale": None,
-            "rgbd_option": [], **scene_args}
-    config = {"views": 2, "size": 64, "elevation_deg": 20.0, "max_iterations": 1, "multiview": True, "axes": True,
-              "euler": False, "memory": True, "evaluator_axes": False, "final_check": False}
+    args = {
+        "scene": str(scene),
+        "rgbd": None,
+        "up": None,
+        "front": None,
+        "split": False,
+        "depth_scale": None,
+        "rgbd_option": [],
+        **scene_args,
+    }
+    config = {
+        "views": 2,
+        "size": 64,
+        "elevation_deg": 20.0,
+        "max_iterations": 1,
+        "multiview": True,
+        "axes": True,
+        "euler": False,
+        "memory": True,
+        "evaluator_axes": False,
+        "final_check": False,
+    }
     if version == 2:
         config |= {"preset": "default", "top_view": False}
-    return {"version": version, "created": 1797065534.7, "instruction": INSTRUCTION, "frame": {"up": "+y", "front": "+z"},
-            "scene_path": str(scene), "scene": {"source": str(scene), "args": args, "objects": None},
-            "config": config, "target": None, "related": [], "prompt_dir": None,
-            "models": {role: {"model": "heuristic", "options": {}} for role in ROLES}}
+    return {
+        "version": version,
+        "created": 1797065534.7,
+        "instruction": INSTRUCTION,
+        "frame": {"up": "+y", "front": "+z"},
+        "scene_path": str(scene),
+        "scene": {"source": str(scene), "args": args, "objects": None},
+        "config": config,
+        "target": None,
+        "related": [],
+        "prompt_dir": None,
+        "models": {role: {"model": "heuristic", "options": {}} for role in ROLES},
+    }
 
 
 def _old_session(root: Path, version: int, scene: Path, **scene_args) -> Path:
@@ -65,8 +92,9 @@ def test_a_hand_made_version_1_or_2_session_resumes_with_the_same_command(versio
     engine = Engine.open(out)  # its scene loaded again from the recorded arguments, read as a spec
     try:
         assert engine.target == "teacup" and len(engine.steps) >= 3
-        assert engine.config == LoopConfig(views=2, size=64, max_iterations=1,
-                                           preset="paper" if version == 1 else "default")
+        assert engine.config == LoopConfig(
+            views=2, size=64, max_iterations=1, preset="paper" if version == 1 else "default"
+        )
     finally:
         engine.close()
 
@@ -82,12 +110,31 @@ def test_an_old_sessions_rgbd_option_list_is_read_as_the_specs_options(kitchen_p
 
 def test_a_new_session_records_the_loop_settings_and_the_scene_by_their_fields(kitchen_path, tmp_path):
     out = tmp_path / "s"
-    assert main(["run", "--scene", str(kitchen_path), "--instruction", INSTRUCTION, *SMALL, "--no-axes",
-                 "--elevation", "30", "--up", "+y", "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "--scene",
+                str(kitchen_path),
+                "--instruction",
+                INSTRUCTION,
+                *SMALL,
+                "--no-axes",
+                "--elevation",
+                "30",
+                "--up",
+                "+y",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     header = json.loads((out / "session.json").read_text())
     assert header["version"] == 3
-    assert header["config"] == dataclasses.asdict(LoopConfig(views=2, size=64, max_iterations=1, axes=False,
-                                                             elevation_deg=30.0))
+    assert header["config"] == dataclasses.asdict(
+        LoopConfig(views=2, size=64, max_iterations=1, axes=False, elevation_deg=30.0)
+    )
     assert "args" not in header["scene"]
     assert header["scene"]["spec"] == dataclasses.asdict(SceneSpec(scene=str(kitchen_path.resolve()), up="+y"))
 
@@ -97,8 +144,13 @@ def test_the_python_api_records_a_scene_spec_given_as_one(kitchen_path, tmp_path
     from vlmpose_core.scene.io import load_scene_from_spec
 
     spec = SceneSpec(scene=str(kitchen_path), split=False, up="+y")
-    engine = Engine.create(load_scene_from_spec(spec), INSTRUCTION, config=LoopConfig(views=2, size=64),
-                           session_dir=tmp_path / "s", scene_args=spec)
+    engine = Engine.create(
+        load_scene_from_spec(spec),
+        INSTRUCTION,
+        config=LoopConfig(views=2, size=64),
+        session_dir=tmp_path / "s",
+        scene_args=spec,
+    )
     engine.close()
     header = json.loads((tmp_path / "s" / "session.json").read_text())
     assert SceneSpec.from_json(header["scene"]["spec"]) == spec

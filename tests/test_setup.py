@@ -18,8 +18,10 @@ def _tripwire_bin(folder: Path, log: Path) -> Path:
     folder.mkdir()
     for tool in NETWORK_TOOLS:
         script = folder / tool
-        script.write_text(f'#!/bin/sh\necho "{tool} $*" >> "{log}"\n'
-                          f'echo "TRIPWIRE: {tool} was called (no network allowed)" >&2\nexit 97\n')
+        script.write_text(
+            f'#!/bin/sh\necho "{tool} $*" >> "{log}"\n'
+            f'echo "TRIPWIRE: {tool} was called (no network allowed)" >&2\nexit 97\n'
+        )
         script.chmod(0o755)
     return folder
 
@@ -38,11 +40,22 @@ def test_second_setup_needs_no_network(tmp_path):
         pytest.skip("this checkout's .venv was not made by scripts/setup.sh --test")
     log = tmp_path / "calls.log"
     fake = _tripwire_bin(tmp_path / "bin", log)
-    env = dict(os.environ, PATH=f"{fake}{os.pathsep}{os.environ.get('PATH', '')}",
-               PIP_NO_INDEX="1", PIP_INDEX_URL="http://127.0.0.1:9/simple", PIP_FIND_LINKS="")
+    env = dict(
+        os.environ,
+        PATH=f"{fake}{os.pathsep}{os.environ.get('PATH', '')}",
+        PIP_NO_INDEX="1",
+        PIP_INDEX_URL="http://127.0.0.1:9/simple",
+        PIP_FIND_LINKS="",
+    )
     for _ in range(2):
-        done = subprocess.run([*_offline_prefix(), "bash", "scripts/setup.sh", "--test"], cwd=ROOT, env=env,
-                              capture_output=True, text=True, timeout=120)
+        done = subprocess.run(
+            [*_offline_prefix(), "bash", "scripts/setup.sh", "--test"],
+            cwd=ROOT,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert done.returncode == 0, done.stderr
         assert not log.exists(), f"setup called a network tool: {log.read_text()}"
         assert "installing" not in done.stderr, done.stderr

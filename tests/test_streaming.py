@@ -107,9 +107,32 @@ def test_a_progress_callback_that_cancels_closes_the_stream_at_once(keys):
 
 
 def _run(server, model, key_env, out, kitchen_path, *extra) -> int:
-    args = ["run", "--scene", str(kitchen_path), "--instruction", "put the mug to the left of the plate",
-            "--model", model, "--api-base", server.url, "--target", "mug", "--related", "plate",
-            "--views", "2", "--size", "64", "--max-iterations", "2", "--retries", "0", "--out", str(out), *extra]
+    args = [
+        "run",
+        "--scene",
+        str(kitchen_path),
+        "--instruction",
+        "put the mug to the left of the plate",
+        "--model",
+        model,
+        "--api-base",
+        server.url,
+        "--target",
+        "mug",
+        "--related",
+        "plate",
+        "--views",
+        "2",
+        "--size",
+        "64",
+        "--max-iterations",
+        "2",
+        "--retries",
+        "0",
+        "--out",
+        str(out),
+        *extra,
+    ]
     if key_env:
         args += ["--api-key-env", key_env]
     return cli_main(args)
@@ -120,8 +143,9 @@ TIMING = {"seconds", "started_at", "timing"}
 
 def _without_timing(value):
     if isinstance(value, dict):
-        return {k: _without_timing(v) for k, v in value.items()
-                if k not in TIMING and k not in ("stream", "stream_options")}
+        return {
+            k: _without_timing(v) for k, v in value.items() if k not in TIMING and k not in ("stream", "stream_options")
+        }
     if isinstance(value, list):
         return [_without_timing(v) for v in value]
     return value
@@ -151,16 +175,25 @@ def test_a_server_that_ignores_stream_is_asked_again_for_the_whole_answer(keys):
     """Some OpenAI-compatible servers answer "stream": true with one JSON body: the answer is still taken."""
     from openai_server import OpenAIServer
 
-    whole = json.dumps({"id": "c1", "object": "chat.completion", "created": 0, "model": "test",
-                        "choices": [{"index": 0, "finish_reason": "stop",
-                                     "message": {"role": "assistant", "content": GOOD_EVAL}}],
-                        "usage": {"prompt_tokens": 10, "completion_tokens": 5, "total_tokens": 15}}).encode()
+    whole = json.dumps(
+        {
+            "id": "c1",
+            "object": "chat.completion",
+            "created": 0,
+            "model": "test",
+            "choices": [{"index": 0, "finish_reason": "stop", "message": {"role": "assistant", "content": GOOD_EVAL}}],
+            "usage": {"prompt_tokens": 10, "completion_tokens": 5, "total_tokens": 15},
+        }
+    ).encode()
     with OpenAIServer(default=Reply(body=whole)) as server:
         agent = LiteLLMAgent("openai/test", api_base=server.url, max_retries=0)
         first = agent.answer(make_request()).attempts
         second = agent.answer(make_request()).attempts
         asked = [r.json.get("stream") for r in server.chat_requests]
-    assert first[0].raw == second[0].raw == GOOD_EVAL and (first[0].prompt_tokens, first[0].completion_tokens) == (10, 5)
+    assert first[0].raw == second[0].raw == GOOD_EVAL and (first[0].prompt_tokens, first[0].completion_tokens) == (
+        10,
+        5,
+    )
     assert "no stream came back" in first[0].timing["tries"][0]["error"] and first[0].retries == 0
     assert asked == [True, None, None]  # asked once more at once, and whole answers from then on
     assert "stream" not in second[0].request["params"]

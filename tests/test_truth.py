@@ -26,9 +26,32 @@ FIXTURE = Path(__file__).parent / "fixtures" / "session_v1"
 def run_vlm(kitchen_path, out, server, instruction, *replies, iterations=5, extra=()) -> dict:
     """``vlmpose run`` through litellm against the loopback server answering ``replies`` in order."""
     server.script(*(Reply(json.dumps(r)) if isinstance(r, dict) else r for r in replies))
-    code = cli_main(["run", "--scene", str(kitchen_path), "--instruction", instruction, "--model", "openai/test-vlm",
-                     "--api-base", server.url, "--target", "mug", "--related", "plate", "--views", "2", "--size", "64",
-                     "--max-iterations", str(iterations), "--out", str(out), *extra])
+    code = cli_main(
+        [
+            "run",
+            "--scene",
+            str(kitchen_path),
+            "--instruction",
+            instruction,
+            "--model",
+            "openai/test-vlm",
+            "--api-base",
+            server.url,
+            "--target",
+            "mug",
+            "--related",
+            "plate",
+            "--views",
+            "2",
+            "--size",
+            "64",
+            "--max-iterations",
+            str(iterations),
+            "--out",
+            str(out),
+            *extra,
+        ]
+    )
     assert code in (0, 1)
     return json.loads((out / "result.json").read_text())
 
@@ -80,8 +103,7 @@ def test_going_on_past_a_true_scene_is_a_false_no(kitchen_path, tmp_path, openai
 
 
 def test_actions_that_end_farther_from_the_goal_are_a_regress(kitchen_path, tmp_path, openai_server):
-    result = run_vlm(kitchen_path, tmp_path / "out", openai_server, RIGHT, NO, action((-2, 0, 0), "z", 0),
-                     iterations=1)
+    result = run_vlm(kitchen_path, tmp_path / "out", openai_server, RIGHT, NO, action((-2, 0, 0), "z", 0), iterations=1)
     assert result["failure"] == "regress"
     _, propose, apply = steps_of(tmp_path / "out")
     assert apply["distance_after"] > apply["truth"]["distance"] and propose["distance_after"] == apply["distance_after"]
@@ -89,8 +111,7 @@ def test_actions_that_end_farther_from_the_goal_are_a_regress(kitchen_path, tmp_
 
 def test_coming_back_to_a_pose_it_left_is_an_oscillation(kitchen_path, tmp_path, openai_server):
     there, back = action((1, 0, 0), "z", 0), action((-1, 0, 0), "z", 0)
-    result = run_vlm(kitchen_path, tmp_path / "out", openai_server, RIGHT, NO, there, NO, back, NO, there,
-                     iterations=3)
+    result = run_vlm(kitchen_path, tmp_path / "out", openai_server, RIGHT, NO, there, NO, back, NO, there, iterations=3)
     assert result["status"] == "max_iterations" and result["failure"] == "oscillation"
 
 
@@ -99,8 +120,11 @@ def _revisits_by_definition(poses, radius, turn) -> bool:
         angle = np.degrees(np.arccos(np.clip((np.trace(a[:3, :3].T @ b[:3, :3]) - 1) / 2, -1.0, 1.0)))
         return bool(np.linalg.norm(a[:3, 3] - b[:3, 3]) <= radius and angle <= turn)
 
-    return any(near(poses[i], poses[j]) and not all(near(poses[i], poses[m]) for m in range(i + 1, j))
-               for j in range(2, len(poses)) for i in range(j - 1))
+    return any(
+        near(poses[i], poses[j]) and not all(near(poses[i], poses[m]) for m in range(i + 1, j))
+        for j in range(2, len(poses))
+        for i in range(j - 1)
+    )
 
 
 def test_the_oscillation_check_is_its_definition():
@@ -122,17 +146,39 @@ def test_the_oscillation_check_is_its_definition():
 
 def test_a_run_that_ends_faithful_and_true_has_no_failure(kitchen_path, tmp_path):
     out = tmp_path / "out"
-    assert cli_main(["run", "--scene", str(kitchen_path), "--instruction", RIGHT, "--model", "heuristic",
-                     "--target", "mug", "--related", "plate", "--views", "2", "--size", "64", "--out", str(out)]) == 0
+    assert (
+        cli_main(
+            [
+                "run",
+                "--scene",
+                str(kitchen_path),
+                "--instruction",
+                RIGHT,
+                "--model",
+                "heuristic",
+                "--target",
+                "mug",
+                "--related",
+                "plate",
+                "--views",
+                "2",
+                "--size",
+                "64",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     result = json.loads((out / "result.json").read_text())
     assert result["status"] == "faithful" and result["truth"]["faithful"] is True and result["failure"] is None
     assert all(c["ok"] for c in result["truth"]["constraints"])
 
 
-def test_an_error_run_is_an_error_and_an_instruction_without_a_goal_is_unknown(kitchen_path, tmp_path,
-                                                                              openai_server):
-    result = run_vlm(kitchen_path, tmp_path / "bad", openai_server, RIGHT, Reply("no json here"),
-                     extra=("--reasks", "0"))
+def test_an_error_run_is_an_error_and_an_instruction_without_a_goal_is_unknown(kitchen_path, tmp_path, openai_server):
+    result = run_vlm(
+        kitchen_path, tmp_path / "bad", openai_server, RIGHT, Reply("no json here"), extra=("--reasks", "0")
+    )
     assert result["status"] == "error" and result["failure"] == "error"
     result = run_vlm(kitchen_path, tmp_path / "vague", openai_server, "make the mug look nice", YES)
     assert result["status"] == "faithful" and result["failure"] is None
@@ -146,9 +192,32 @@ def test_result_json_follows_a_verdict_flip_and_the_next_steps(kitchen_path, tmp
     from vlmpose_core.agents.registry import Engine
 
     out = tmp_path / "out"
-    assert cli_main(["run", "--scene", str(kitchen_path), "--instruction", RIGHT, "--model", "heuristic",
-                     "--target", "mug", "--related", "plate", "--views", "2", "--size", "64",
-                     "--max-iterations", "8", "--out", str(out)]) == 0
+    assert (
+        cli_main(
+            [
+                "run",
+                "--scene",
+                str(kitchen_path),
+                "--instruction",
+                RIGHT,
+                "--model",
+                "heuristic",
+                "--target",
+                "mug",
+                "--related",
+                "plate",
+                "--views",
+                "2",
+                "--size",
+                "64",
+                "--max-iterations",
+                "8",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     path = out / "result.json"
     assert json.loads(path.read_text())["status"] == "faithful"
     engine = Engine.open(out)
@@ -188,16 +257,20 @@ def test_a_session_recorded_without_truth_opens_resumes_and_gets_its_truth(tmp_p
     assert "truth" not in steps[2] and steps[-1]["kind"] == "evaluate" and steps[-1]["truth"]["faithful"] is True
 
 
-def test_compare_prints_both_sessions_by_iteration_and_marks_the_first_divergence(kitchen_path, tmp_path,
-                                                                                 openai_server, capsys):
+def test_compare_prints_both_sessions_by_iteration_and_marks_the_first_divergence(
+    kitchen_path, tmp_path, openai_server, capsys
+):
     step = action((3, 0, 0), "z", 0)
     run_vlm(kitchen_path, tmp_path / "A", openai_server, RIGHT, NO, step, NO, step, YES)
     run_vlm(kitchen_path, tmp_path / "B", openai_server, RIGHT, NO, step, YES)
     capsys.readouterr()
     assert cli_main(["compare", str(tmp_path / "A"), str(tmp_path / "B")]) == 0
     out = capsys.readouterr().out
-    rows = {line.split("|")[2].strip(): [c.strip() for c in line.split("|")[1:-1]]
-            for line in out.splitlines() if line.startswith("| ") and "---" not in line and " it " not in line}
+    rows = {
+        line.split("|")[2].strip(): [c.strip() for c in line.split("|")[1:-1]]
+        for line in out.splitlines()
+        if line.startswith("| ") and "---" not in line and " it " not in line
+    }
     assert set(rows) == {"sel", "1", "2", "3"}
     one = rows["1"]
     assert one[0] == "" and one[2] == one[7] == "No"  # the same first iteration: not marked

@@ -35,18 +35,27 @@ def start_app(session_dir: Path, *, reopen: bool = False, model: str = "heuristi
     from vlmpose_core.engine.records import LoopConfig
     from vlmpose_viewer.server import ViewerApp
 
-    app = ViewerApp(load_scene(KITCHEN), instruction=INSTRUCTION, model=model, model_note=f"Model: {model}",
-                    port=free_port(), session_dir=session_dir, reopen=reopen,
-                    config=LoopConfig(views=views, size=size, max_iterations=5))
+    app = ViewerApp(
+        load_scene(KITCHEN),
+        instruction=INSTRUCTION,
+        model=model,
+        model_note=f"Model: {model}",
+        port=free_port(),
+        session_dir=session_dir,
+        reopen=reopen,
+        config=LoopConfig(views=views, size=size, max_iterations=5),
+    )
     return app.start()
 
 
 def run_cli(*args: str, timeout: float = 30.0) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "vlmpose_viewer.main", *args], capture_output=True, text=True,
-                          timeout=timeout, cwd=ROOT)
+    return subprocess.run(
+        [sys.executable, "-m", "vlmpose_viewer.main", *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT
+    )
 
 
 # ---- command line ---------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("make_bad", ["missing", "garbage"])
 def test_bad_scene_is_one_line_and_exit_1(tmp_path, make_bad):
@@ -103,6 +112,7 @@ def test_choose_model_defaults_to_heuristic_and_says_so(monkeypatch):
 
 # ---- the page, driven like a user -----------------------------------------------------
 
+
 def heading(c: ViserTestClient, text: str):
     return lambda cl: any(md.startswith(text) or f"\n{text}" in md for md in cl.markdown_texts()) and cl.enabled("Step")
 
@@ -122,8 +132,13 @@ def node_pose(c: ViserTestClient, name: str) -> np.ndarray:
 
 def wait_ready(c: ViserTestClient) -> None:
     try:
-        c.wait_for(lambda cl: any(w in status_line(cl) for w in ("Ready", "Finished", "Waiting for you", "Error", "Stopped", "Paused")), 60,
-                   "engine ready")
+        c.wait_for(
+            lambda cl: any(
+                w in status_line(cl) for w in ("Ready", "Finished", "Waiting for you", "Error", "Stopped", "Paused")
+            ),
+            60,
+            "engine ready",
+        )
     except TimeoutError as exc:
         raise TimeoutError(f"{exc}; the status says: {status_line(c)!r}") from None
 
@@ -208,12 +223,20 @@ def test_step_override_rewind_model_prompt_and_reopen(session):
         press_step(c, "### #3 Proposal")
         entry = next(md for md in c.markdown_texts() if md.startswith("### #3 Proposal"))
         assert "t̂ = [" in entry and "world translation" in entry and "model " in entry and "whole step" in entry
-        c.wait_for(lambda cl: any(md.startswith("**Run totals** (this branch): 4 steps · 4 model calls")
-                                  for md in cl.markdown_texts()), 10, "run totals for the four steps")
+        c.wait_for(
+            lambda cl: any(
+                md.startswith("**Run totals** (this branch): 4 steps · 4 model calls") for md in cl.markdown_texts()
+            ),
+            10,
+            "run totals for the four steps",
+        )
         assert any(md.startswith("**Rationale**") and len(md) > 40 for md in c.markdown_texts())
         with c._lock:
-            sup = [e for e in c.gui.values() if e["type"] == "GuiImageMessage"
-                   and str(e["props"].get("label", "")).startswith("Supporting view")]
+            sup = [
+                e
+                for e in c.gui.values()
+                if e["type"] == "GuiImageMessage" and str(e["props"].get("label", "")).startswith("Supporting view")
+            ]
             assert sup and sup[0]["props"]["visible"] and len(sup[0]["props"]["_data"]) > 500
             assert sup[0]["props"]["_data"][:2] == b"\xff\xd8"  # a JPEG
             frusta = [n for n in c.scene if n.startswith("/frusta/view_")]
@@ -230,13 +253,18 @@ def test_step_override_rewind_model_prompt_and_reopen(session):
         c.wait_for(heading(c, "### #4 Apply action"), 30, "apply entry")
         engine = app.engine
         box = engine.scene["mug"].world_aabb(before)
-        expected = action_delta([0.5, 0.0, 0.25], engine.axis_length, box.mean(axis=0), axis="y", angle_deg=30.0) @ before
+        expected = (
+            action_delta([0.5, 0.0, 0.25], engine.axis_length, box.mean(axis=0), axis="y", angle_deg=30.0) @ before
+        )
         c.wait_for(lambda cl: np.allclose(node_pose(cl, "/scene/mug"), expected, atol=1e-5), 10, "mug at the override")
         assert engine.steps[3].override is not None
         assert any("Overridden" in md for md in c.markdown_texts()) is False  # the apply entry is shown
         c.set_value("Timeline step", 3)
-        c.wait_for(lambda cl: any(md.startswith("### #3 Proposal") and "Overridden" in md
-                                  for md in cl.markdown_texts()), 10, "override mark on the proposal")
+        c.wait_for(
+            lambda cl: any(md.startswith("### #3 Proposal") and "Overridden" in md for md in cl.markdown_texts()),
+            10,
+            "override mark on the proposal",
+        )
         # -- a ghost per applied iteration, coloured by iteration
         c.set_value("Timeline step", 4)
         c.wait_for(lambda cl: "/ghosts/iter_0" in cl.scene, 10, "ghost of iteration 1")
@@ -318,8 +346,13 @@ def test_step_override_rewind_model_prompt_and_reopen(session):
         c.click("Re-run selected step")
         c.wait_for(lambda cl: any("Re-run of step #2" in md for md in cl.markdown_texts()), 30, "comparison")
         # the comparison diffs the prompts (the edited template as filled) and the raw answers
-        c.wait_for(lambda cl: any("+EXTRA RULE: answer strictly." in h and "Raw answer, before → after" in h
-                                  for h in cl.html_texts()), 10, "the re-run diff")
+        c.wait_for(
+            lambda cl: any(
+                "+EXTRA RULE: answer strictly." in h and "Raw answer, before → after" in h for h in cl.html_texts()
+            ),
+            10,
+            "the re-run diff",
+        )
         new = app.engine.steps[-1]
         assert new.kind == "evaluate" and new.branch == 2 and "EXTRA RULE: answer strictly." in new.system + new.user
         assert new.model.startswith("replay:")
@@ -327,8 +360,14 @@ def test_step_override_rewind_model_prompt_and_reopen(session):
         # the edit applied to that step only: the record says so, the template in use is still the shipped one
         assert new.templates == {"evaluator": edited}
         assert any("for this step only" in md and "Re-run of step #2" in md for md in c.markdown_texts())
-        c.wait_for(lambda cl: any(md.startswith(f"### #{new.index} Evaluation") and "edited `evaluator` template" in md
-                                  for md in cl.markdown_texts()), 10, "the re-run step, its edit named")
+        c.wait_for(
+            lambda cl: any(
+                md.startswith(f"### #{new.index} Evaluation") and "edited `evaluator` template" in md
+                for md in cl.markdown_texts()
+            ),
+            10,
+            "the re-run step, its edit named",
+        )
         from vlmpose_core.engine.prompts import default_template
 
         shipped = default_template("evaluator", app.engine.config.preset)
@@ -336,8 +375,9 @@ def test_step_override_rewind_model_prompt_and_reopen(session):
         c.set_value("Template", "proposer")
         c.wait_for(lambda cl: "EXTRA RULE" not in str(cl.value("Template text")), 10, "proposer template")
         c.set_value("Template", "evaluator")
-        c.wait_for(lambda cl: str(cl.value("Template text")) == shipped, 10,
-                   "the evaluator template in use is the shipped one")
+        c.wait_for(
+            lambda cl: str(cl.value("Template text")) == shipped, 10, "the evaluator template in use is the shipped one"
+        )
         # save the template to a file
         out = session.parent / "evaluator_edited.txt"
         c.set_value("Template text", edited)
@@ -370,8 +410,11 @@ def test_step_override_rewind_model_prompt_and_reopen(session):
         assert [(r.index, r.kind, r.branch) for r in app2.engine.chain()] == heads_before
         last = heads_before[-1]
         c2.wait_for(heading(c2, f"### #{last[0]} Evaluation"), 20, "reopened head entry")
-        c2.wait_for(lambda cl: (b := cl.find("Branch")) and len(b[1]["props"].get("options", ())) == 3, 20,
-                    "3 branches after reopen")
+        c2.wait_for(
+            lambda cl: (b := cl.find("Branch")) and len(b[1]["props"].get("options", ())) == 3,
+            20,
+            "3 branches after reopen",
+        )
         # the header names the session's models (the person left the evaluator on replay)
         names = sorted({spec["model"] for spec in app2.engine.models.values()})
         assert any(n.startswith("replay:") for n in names)
@@ -409,8 +452,11 @@ def test_run_status_busy_controls_two_tabs_errors_and_reset(session):
         c1.set_value("Model name", "openai/local-model")
         c1.set_value("API base", "")
         c1.click("Use this model")
-        c1.wait_for(lambda cl: any("API base" in n.get("body", "") for n in cl.notifications.values()), 20,
-                    "notification about the missing API base")
+        c1.wait_for(
+            lambda cl: any("API base" in n.get("body", "") for n in cl.notifications.values()),
+            20,
+            "notification about the missing API base",
+        )
         # a slow model: the status animates with elapsed seconds; conflicting controls are disabled
         c1.set_value("Model name", "slowtest")
         c1.click("Use this model")
@@ -428,8 +474,9 @@ def test_run_status_busy_controls_two_tabs_errors_and_reset(session):
         c1.wait_for(lambda cl: "Running" in status(cl) and cl.enabled("Pause"), 10, "auto-run with Pause enabled")
         c1.click("Pause")
         c1.wait_for(lambda cl: "Pausing" in status(cl), 5, "pausing while the step is in flight")
-        c1.wait_for(lambda cl: "Paused" in status(cl) and "Ready" not in status(cl), 30,
-                    "paused after the step in flight")
+        c1.wait_for(
+            lambda cl: "Paused" in status(cl) and "Ready" not in status(cl), 30, "paused after the step in flight"
+        )
         settled(app, c1)  # the worker is idle: no further slow step started
         assert [r.kind for r in app.engine.chain()] == ["select_view", "select_target"] and "Paused" in status(c1)
         # Run to the end with the heuristic; both tabs see the same finished timeline
@@ -447,8 +494,11 @@ def test_run_status_busy_controls_two_tabs_errors_and_reset(session):
             cl.wait_for(heading(cl, f"### #{last} Evaluation"), 10, "same head in both tabs")
         # Step after the end does nothing to the run and says so
         c1.click("Step")
-        c1.wait_for(lambda cl: any(n.get("title") == "The run has ended" for n in cl.notifications.values()), 10,
-                    "a notice that the run has ended")
+        c1.wait_for(
+            lambda cl: any(n.get("title") == "The run has ended" for n in cl.notifications.values()),
+            10,
+            "a notice that the run has ended",
+        )
         assert len(app.engine.steps) == last + 1 and app.engine.status == "faithful"
         # Reset: a new run (with the instruction from the Run setup tab) in a new session folder
         old_dir, old_steps = app.engine.session_dir, len(app.engine.steps)
@@ -484,12 +534,18 @@ class _FakeOpenAI:
             def do_POST(self):  # noqa: N802 - http.server API
                 body = self.rfile.read(int(self.headers.get("Content-Length", 0)))
                 outer.requests.append(json.loads(body or b"{}"))
-                reply = json.dumps({
-                    "id": "chatcmpl-test", "object": "chat.completion", "created": int(time.time()),
-                    "model": "fake-vlm",
-                    "choices": [{"index": 0, "message": {"role": "assistant", "content": content},
-                                 "finish_reason": "stop"}],
-                    "usage": {"prompt_tokens": 123, "completion_tokens": 17, "total_tokens": 140}}).encode()
+                reply = json.dumps(
+                    {
+                        "id": "chatcmpl-test",
+                        "object": "chat.completion",
+                        "created": int(time.time()),
+                        "model": "fake-vlm",
+                        "choices": [
+                            {"index": 0, "message": {"role": "assistant", "content": content}, "finish_reason": "stop"}
+                        ],
+                        "usage": {"prompt_tokens": 123, "completion_tokens": 17, "total_tokens": 140},
+                    }
+                ).encode()
                 self.send_response(200)
                 self.send_header("Content-Type", "application/json")
                 self.send_header("Content-Length", str(len(reply)))
@@ -516,29 +572,43 @@ def test_vlm_chosen_in_the_page_answers_through_its_api_base(session):
         # a model name litellm cannot route is refused when it is set (no network call), in one line
         c.set_value("Model name", "totally-bogus-model-xyz")
         c.click("Use this model")
-        c.wait_for(lambda cl: any("not a model name litellm can route" in n.get("body", "")
-                                  for n in cl.notifications.values()), 30, "unknown model refused")
+        c.wait_for(
+            lambda cl: any(
+                "not a model name litellm can route" in n.get("body", "") for n in cl.notifications.values()
+            ),
+            30,
+            "unknown model refused",
+        )
         assert all(spec["model"] == "heuristic" for spec in app.engine.models.values())
         c.set_value("Role", "view_choice")
         c.set_value("Model name", "openai/fake-vlm")
         c.set_value("API base", fake.url)
         c.click("Use this model")
-        c.wait_for(lambda cl: any("| view_choice | `openai/fake-vlm` @ " in md for md in cl.markdown_texts()), 20,
-                   "the VLM in the model table")
+        c.wait_for(
+            lambda cl: any("| view_choice | `openai/fake-vlm` @ " in md for md in cl.markdown_texts()),
+            20,
+            "the VLM in the model table",
+        )
         press_step(c, "### #0 View choice", timeout=90)
         entry = next(md for md in c.markdown_texts() if md.startswith("### #0 View choice"))
         assert "openai/fake-vlm" in entry and "**Chosen view:** 2" in entry and "tokens 123 in / 17 out" in entry
         assert fake.requests and fake.requests[0]["model"] == "fake-vlm"
         assert any("view 2 shows every object clearly" in md for md in c.markdown_texts())
         with c._lock:
-            chosen = [e for e in c.gui.values() if e["type"] == "GuiImageMessage"
-                      and e["props"].get("label") == "Chosen view 2"]
+            chosen = [
+                e
+                for e in c.gui.values()
+                if e["type"] == "GuiImageMessage" and e["props"].get("label") == "Chosen view 2"
+            ]
         assert chosen and chosen[0]["props"]["visible"]
         # a session started with a name litellm cannot route (--model): the failed call is one short line, once
         app.engine.set_agent("target_selection", "totally-bogus-model-xyz")
         c.click("Step")
-        c.wait_for(lambda cl: any("select target step failed" in n.get("title", "") for n in red_toasts(cl)), 30,
-                   "the failed call")
+        c.wait_for(
+            lambda cl: any("select target step failed" in n.get("title", "") for n in red_toasts(cl)),
+            30,
+            "the failed call",
+        )
         body = next(n["body"] for n in red_toasts(c) if "select target step failed" in n.get("title", ""))
         assert "knows no provider" in body and "Pass in the LLM provider" not in body and "\n" not in body, body
         assert "step failed: " not in body and len(body) < 400, body
@@ -557,20 +627,33 @@ def test_human_agent_answers_through_the_page(session):
         wait_ready(c)
         c.click("Step")
         c.wait_for(lambda cl: "Waiting for you" in status_line(cl), 30, "waiting for a person")
-        c.wait_for(lambda cl: "Image number" in str(cl.value("Answer (JSON)")) and cl.enabled("Send answer"), 10,
-                   "answer skeleton")
+        c.wait_for(
+            lambda cl: "Image number" in str(cl.value("Answer (JSON)")) and cl.enabled("Send answer"),
+            10,
+            "answer skeleton",
+        )
         # before answering, the person sees what the model would see: every view and the filled prompt
         pending = app.engine.pending()
 
         def shown_images(cl, prefix):
-            return [e for e in cl.gui.values() if e["type"] == "GuiImageMessage"
-                    and str(e["props"].get("label", "")).startswith(prefix) and e["props"].get("visible")
-                    and len(e["props"].get("_data") or b"") > 500]
+            return [
+                e
+                for e in cl.gui.values()
+                if e["type"] == "GuiImageMessage"
+                and str(e["props"].get("label", "")).startswith(prefix)
+                and e["props"].get("visible")
+                and len(e["props"].get("_data") or b"") > 500
+            ]
 
         c.wait_for(lambda cl: len(shown_images(cl, "Pending view")) == len(pending.images) == 4, 10, "all views")
-        c.wait_for(lambda cl: any("waits for you: select view" in md for md in cl.markdown_texts())
-                   and any(INSTRUCTION in h and h.startswith("<pre") for h in cl.html_texts()), 10,
-                   "the filled prompt")
+        c.wait_for(
+            lambda cl: (
+                any("waits for you: select view" in md for md in cl.markdown_texts())
+                and any(INSTRUCTION in h and h.startswith("<pre") for h in cl.html_texts())
+            ),
+            10,
+            "the filled prompt",
+        )
         c.set_value("Answer (JSON)", '{"Image number": 3, "Reasoning": "I like view 3"}')
         c.click("Send answer")
         c.wait_for(heading(c, "### #0 View choice"), 30, "the person's view choice")
@@ -579,29 +662,53 @@ def test_human_agent_answers_through_the_page(session):
         c.wait_for(lambda cl: "Waiting for you" in status_line(cl), 30, "next step waits too")
         # target selection: the labelled image and its label -> name list
         labels = dict(app.engine.pending().labels)
-        c.wait_for(lambda cl: shown_images(cl, "Labelled image") and not shown_images(cl, "Pending view"), 10,
-                   "the labelled image")
+        c.wait_for(
+            lambda cl: shown_images(cl, "Labelled image") and not shown_images(cl, "Pending view"),
+            10,
+            "the labelled image",
+        )
         listing = next(md for md in c.markdown_texts() if "waits for you: select target" in md)
         assert labels and all(f"- {n}: {name}" in listing for n, name in labels.items()), listing
         # a malformed answer is a notification, not a crash
         c.set_value("Answer (JSON)", '{"Target label": 99}')
         c.click("Send answer")
-        c.wait_for(lambda cl: any("Send answer failed" in n.get("title", "") for n in cl.notifications.values()),
-                   20, "notification for a bad answer")
+        c.wait_for(
+            lambda cl: any("Send answer failed" in n.get("title", "") for n in cl.notifications.values()),
+            20,
+            "notification for a bad answer",
+        )
         # a valid target: the evaluation waits with its views; then the proposal shows its supporting view
-        c.set_value("Answer (JSON)", json.dumps({"Target label": next(n for n, v in labels.items() if v == "mug"),
-                                                 "Related labels": [next(n for n, v in labels.items()
-                                                                         if v == "plate")], "Reasoning": ""}))
+        c.set_value(
+            "Answer (JSON)",
+            json.dumps(
+                {
+                    "Target label": next(n for n, v in labels.items() if v == "mug"),
+                    "Related labels": [next(n for n, v in labels.items() if v == "plate")],
+                    "Reasoning": "",
+                }
+            ),
+        )
         c.click("Send answer")
-        c.wait_for(lambda cl: any("waits for you: evaluate" in md for md in cl.markdown_texts())
-                   and len(shown_images(cl, "Pending view")) == 4, 30, "evaluation views")
+        c.wait_for(
+            lambda cl: (
+                any("waits for you: evaluate" in md for md in cl.markdown_texts())
+                and len(shown_images(cl, "Pending view")) == 4
+            ),
+            30,
+            "evaluation views",
+        )
         c.set_value("Verdict", "No")
         c.set_value("Supporting view", 2)
         c.click("Override verdict")
-        c.wait_for(lambda cl: any("waits for you: propose" in md for md in cl.markdown_texts())
-                   and shown_images(cl, "Supporting view (the proposer's input)")
-                   and len(shown_images(cl, "Pending view")) == 2, 30,  # the default preset adds a close-up
-                   "the proposer's supporting view and its close-up")
+        c.wait_for(
+            lambda cl: (
+                any("waits for you: propose" in md for md in cl.markdown_texts())
+                and shown_images(cl, "Supporting view (the proposer's input)")
+                and len(shown_images(cl, "Pending view")) == 2
+            ),
+            30,  # the default preset adds a close-up
+            "the proposer's supporting view and its close-up",
+        )
     finally:
         c.close()
         app.close()
@@ -617,12 +724,21 @@ def test_point_cloud_scene_is_shown_as_points(tmp_path):
     objects = []
     for obj in mesh_scene.objects:
         pts = np.asarray(obj.mesh.sample(800), dtype=np.float32)
-        objects.append(SceneObject(name=obj.name, kind="points", pose=obj.pose, points=pts,
-                                   point_colors=np.full((len(pts), 3), 128, np.uint8), scenery=obj.scenery,
-                                   semantic_axes=obj.semantic_axes))
+        objects.append(
+            SceneObject(
+                name=obj.name,
+                kind="points",
+                pose=obj.pose,
+                points=pts,
+                point_colors=np.full((len(pts), 3), 128, np.uint8),
+                scenery=obj.scenery,
+                semantic_axes=obj.semantic_axes,
+            )
+        )
     scene = Scene(objects=objects, frame=mesh_scene.frame, source=None)
-    app = ViewerApp(scene, instruction=INSTRUCTION, model="heuristic", port=free_port(),
-                    session_dir=tmp_path / "s").start()
+    app = ViewerApp(
+        scene, instruction=INSTRUCTION, model="heuristic", port=free_port(), session_dir=tmp_path / "s"
+    ).start()
     c = ViserTestClient(app.url)
     try:
         c.wait_for(lambda cl: "/scene/mug" in cl.scene and "/scene/table" in cl.scene, 20, "scene nodes")
@@ -676,21 +792,32 @@ def test_stop_abandons_the_call_in_flight_pause_says_it_waits_and_step_resumes(s
         assert "Stop abandons it" in status_line(c)
         # the page still reads the session while the call is in flight
         c.set_value("Timeline step", 0)
-        c.wait_for(lambda cl: any(md.startswith("### #0 View choice") for md in cl.markdown_texts()), 10,
-                   "earlier entry shown during the call")
+        c.wait_for(
+            lambda cl: any(md.startswith("### #0 View choice") for md in cl.markdown_texts()),
+            10,
+            "earlier entry shown during the call",
+        )
         c.click("Pause")
         c.wait_for(lambda cl: "Pausing" in status_line(cl) and "Stop" in status_line(cl), 10, "pause says it waits")
         began = time.monotonic()
         c.click("Stop")
         c.wait_for(lambda cl: "Stopped" in status_line(cl), 10, "stopped at once")
         assert time.monotonic() - began < 3.0
-        c.wait_for(lambda cl: any(n.get("title") == "Stopped" and "abandoned" in n.get("body", "")
-                                  for n in cl.notifications.values()), 10, "notification")
+        c.wait_for(
+            lambda cl: any(
+                n.get("title") == "Stopped" and "abandoned" in n.get("body", "") for n in cl.notifications.values()
+            ),
+            10,
+            "notification",
+        )
         assert len(app.engine.records()) == 2 and app.engine.status == "stopped"
         _RELEASE.set()  # the late answer arrives: dropped
         c.wait_for(lambda cl: made and made[0].returned == 1, 10, "late answer returned")
-        wait_until(lambda: not any(t.name == "vlmpose-model-call" for t in threading.enumerate()), 10,
-                   what="the abandoned call's thread ending with its late answer")
+        wait_until(
+            lambda: not any(t.name == "vlmpose-model-call" for t in threading.enumerate()),
+            10,
+            what="the abandoned call's thread ending with its late answer",
+        )
         settled(app, c)
         assert len(app.engine.records()) == 2
         events = (session / "steps.jsonl").read_text()
@@ -721,17 +848,24 @@ def test_rgbd_scene_segmentation_toggle_and_rename(tmp_path):
     from vlmpose_viewer.server import ViewerApp
 
     mesh = assets.tabletop_scene([assets.Placement("mug", -0.15, 0.0), assets.Placement("box", 0.12, -0.02)])
-    cam = Camera.look_at([0.0, assets.TABLE_TOP + 0.55, 0.7], [0.0, assets.TABLE_TOP, 0.0], width=200, height=150,
-                         hfov_deg=60)
+    cam = Camera.look_at(
+        [0.0, assets.TABLE_TOP + 0.55, 0.7], [0.0, assets.TABLE_TOP, 0.0], width=200, height=150, hfov_deg=60
+    )
     with Renderer(mesh) as r:
         view = r.render([cam], number_views=False)[0]
     folder = write_frame(tmp_path / "frame", view.rgb, view.depth, view.camera)
     scene = load_rgbd(folder)
     movable = [o.name for o in scene.objects if not o.scenery]
     assert movable == ["object_1", "object_2"]  # left to right: the mug, then the box
-    app = ViewerApp(scene, instruction="Place the mug to the right of the box", model="heuristic", port=free_port(),
-                    session_dir=tmp_path / "s", config=LoopConfig(views=2, size=128),
-                    scene_args={"rgbd": folder}).start()
+    app = ViewerApp(
+        scene,
+        instruction="Place the mug to the right of the box",
+        model="heuristic",
+        port=free_port(),
+        session_dir=tmp_path / "s",
+        config=LoopConfig(views=2, size=128),
+        scene_args={"rgbd": folder},
+    ).start()
     c = ViserTestClient(app.url)
     try:
         wait_ready(c)
@@ -742,7 +876,7 @@ def test_rgbd_scene_segmentation_toggle_and_rename(tmp_path):
         c.wait_for(lambda cl: cl.scene[node]["props"]["colors"] != own, 10, "segment colours")
         with c._lock:
             seg = {n: bytes(c.scene[f"/scene/{n}"]["props"]["colors"]) for n in movable}
-        assert len(set(seg[movable[0]][i:i + 3] for i in range(0, 300, 3))) == 1  # one colour per object
+        assert len(set(seg[movable[0]][i : i + 3] for i in range(0, 300, 3))) == 1  # one colour per object
         assert seg[movable[0]][:3] != seg[movable[1]][:3]
         c.set_value("Segmentation colours", False)
         c.wait_for(lambda cl: cl.scene[node]["props"]["colors"] == own, 10, "own colours back")
@@ -770,10 +904,18 @@ def test_rgbd_scene_segmentation_toggle_and_rename(tmp_path):
     app2.start()
     c2 = ViserTestClient(app2.url)
     try:
-        c2.wait_for(lambda cl: any(md.startswith("### #1 Target selection") and "**Target:** mug" in md
-                                   for md in cl.markdown_texts()), 90, "reopened timeline with the new names")
-        c2.wait_for(lambda cl: {"mug", "box"} <= set(cl.find("Object")[1]["props"]["options"]), 20,
-                    "the Object choices renamed too")  # sent after the timeline: wait for it as well
+        c2.wait_for(
+            lambda cl: any(
+                md.startswith("### #1 Target selection") and "**Target:** mug" in md for md in cl.markdown_texts()
+            ),
+            90,
+            "reopened timeline with the new names",
+        )
+        c2.wait_for(
+            lambda cl: {"mug", "box"} <= set(cl.find("Object")[1]["props"]["options"]),
+            20,
+            "the Object choices renamed too",
+        )  # sent after the timeline: wait for it as well
     finally:
         c2.close()
         app2.close()
@@ -798,8 +940,11 @@ def test_selection_errors_model_header_look_through_reset_and_downloads(session)
         # -- a numeric override the engine refuses: advice for a person, no model-facing sentence
         c.set_value("Angle (deg)", 5000.0)
         c.click("Override action")
-        c.wait_for(lambda cl: any("Override action failed" in n.get("title", "") for n in red_toasts(cl)), 20,
-                   "override refused")
+        c.wait_for(
+            lambda cl: any("Override action failed" in n.get("title", "") for n in red_toasts(cl)),
+            20,
+            "override refused",
+        )
         body = next(n["body"] for n in red_toasts(c) if "Override action failed" in n.get("title", ""))
         assert "Angle" in body and "Reply with one JSON object" not in body, body
         assert "Error" not in status_line(c)  # this tab's mistake, not an error of the run
@@ -808,8 +953,14 @@ def test_selection_errors_model_header_look_through_reset_and_downloads(session)
         c.set_local_value("Angle (deg)", None)  # the field shows a blank; the server still holds 30
         c.click("Override action")
         c.wait_for(lambda cl: cl.value("Angle (deg)") == 30.0, 10, "the applied angle shown again")
-        c.wait_for(lambda cl: any("applying" in n.get("body", "") and "30° about y" in n.get("body", "")
-                                  for n in cl.notifications.values()), 10, "what is applied")
+        c.wait_for(
+            lambda cl: any(
+                "applying" in n.get("body", "") and "30° about y" in n.get("body", "")
+                for n in cl.notifications.values()
+            ),
+            10,
+            "what is applied",
+        )
         c.wait_for(heading(c, "### #4 Apply action"), 30, "override applied")
         # a later step succeeded: the old error is gone from the status line and its toast is closed
         c.wait_for(lambda cl: "Error:" not in status_line(cl) and not red_toasts(cl), 10, "stale error cleared")
@@ -827,12 +978,18 @@ def test_selection_errors_model_header_look_through_reset_and_downloads(session)
         c.wait_for(lambda cl: "Model: **human**" in cl.markdown_texts()[1], 10, "header says human")
         c2.set_value("Model name", "heuristic")
         c2.click("Use this model")
-        c.wait_for(lambda cl: "heuristic" in cl.markdown_texts()[1] and "human" not in cl.markdown_texts()[1], 10,
-                   "header says heuristic again")
+        c.wait_for(
+            lambda cl: "heuristic" in cl.markdown_texts()[1] and "human" not in cl.markdown_texts()[1],
+            10,
+            "header says heuristic again",
+        )
         assert c.value("Go to step #") == 2
         c.click("Redo from this step")
-        c.wait_for(lambda cl: any("just before step #2" in n.get("body", "") for n in cl.notifications.values()),
-                   20, "redo from step 2")
+        c.wait_for(
+            lambda cl: any("just before step #2" in n.get("body", "") for n in cl.notifications.values()),
+            20,
+            "redo from step 2",
+        )
         assert [r.index for r in app.engine.chain()] == [0, 1]
         press_step(c, "### #5 Evaluation")  # at the end: the timeline follows the new step
 
@@ -841,13 +998,19 @@ def test_selection_errors_model_header_look_through_reset_and_downloads(session)
         n_cam = len(c.camera_messages)
         c.click_node("/frusta/view_2")
         c.wait_for(lambda cl: cl.visible("Back to overview") and len(cl.camera_messages) > n_cam, 10, "looking")
-        c.wait_for(lambda cl: all(cl.scene[n].get("visible") is False for n in cl.scene
-                                  if n.startswith("/frusta/view_")), 10, "frusta hidden")
+        c.wait_for(
+            lambda cl: all(cl.scene[n].get("visible") is False for n in cl.scene if n.startswith("/frusta/view_")),
+            10,
+            "frusta hidden",
+        )
         n_cam = len(c.camera_messages)
         c.click("Back to overview")
         c.wait_for(lambda cl: not cl.visible("Back to overview") and len(cl.camera_messages) > n_cam, 10, "overview")
-        c.wait_for(lambda cl: all(cl.scene[n].get("visible") is not False for n in cl.scene
-                                  if n.startswith("/frusta/view_")), 10, "frusta back")
+        c.wait_for(
+            lambda cl: all(cl.scene[n].get("visible") is not False for n in cl.scene if n.startswith("/frusta/view_")),
+            10,
+            "frusta back",
+        )
 
         # -- exports are written in the session folder and sent to the browser
         c.click("Write result.json")
@@ -860,13 +1023,22 @@ def test_selection_errors_model_header_look_through_reset_and_downloads(session)
         # -- an instruction the heuristic cannot interpret: advice to change it, then Reset
         c.set_value("Instruction", "Do a backflip")
         c.click("Reset")
-        c.wait_for(lambda cl: any(n.get("title") == "New session folder" for n in cl.notifications.values()), 30,
-                   "reset notification")
+        c.wait_for(
+            lambda cl: any(n.get("title") == "New session folder" for n in cl.notifications.values()),
+            30,
+            "reset notification",
+        )
         new_dir = app.session_dir
         assert new_dir != session and new_dir.name.startswith(session.name + "+")
         assert any(str(new_dir) in n.get("body", "") for n in c.notifications.values())
-        c.wait_for(lambda cl: str(new_dir) in status_line(cl) and any(
-            str(new_dir) in md and "Session folder" in md for md in cl.markdown_texts()), 10, "new folder shown")
+        c.wait_for(
+            lambda cl: (
+                str(new_dir) in status_line(cl)
+                and any(str(new_dir) in md and "Session folder" in md for md in cl.markdown_texts())
+            ),
+            10,
+            "new folder shown",
+        )
         assert not any("written to" in md for md in c.markdown_texts())  # old export text gone
         for n in range(3):  # view choice passes; target selection reads the instruction
             c.click("Step", timeout=30)
@@ -887,8 +1059,11 @@ def test_selection_errors_model_header_look_through_reset_and_downloads(session)
             c3.close()
         c.set_value("Instruction", INSTRUCTION)
         c.click("Reset")
-        c.wait_for(lambda cl: "0 step(s)" in status_line(cl) and "Error:" not in status_line(cl)
-                   and not red_toasts(cl), 30, "reset clears the error")
+        c.wait_for(
+            lambda cl: "0 step(s)" in status_line(cl) and "Error:" not in status_line(cl) and not red_toasts(cl),
+            30,
+            "reset clears the error",
+        )
     finally:
         if c2 is not None:
             c2.close()
@@ -905,21 +1080,58 @@ def test_reopened_session_shows_its_own_settings_and_reset_keeps_them(tmp_path):
     from vlmpose_viewer.server import ViewerApp
 
     recorded = tmp_path / "recorded"
-    assert main(["run", "--scene", str(KITCHEN), "--instruction", INSTRUCTION, "--model", "heuristic", "--views", "4",
-                 "--size", "128", "--max-iterations", "3", "--evaluator-axes", "--preset", "paper",
-                 "--out", str(recorded)]) == 0
-    app = ViewerApp(load_scene(KITCHEN), instruction=INSTRUCTION, model="heuristic", port=free_port(),
-                    session_dir=recorded, reopen=True, config=LoopConfig()).start()
+    assert (
+        main(
+            [
+                "run",
+                "--scene",
+                str(KITCHEN),
+                "--instruction",
+                INSTRUCTION,
+                "--model",
+                "heuristic",
+                "--views",
+                "4",
+                "--size",
+                "128",
+                "--max-iterations",
+                "3",
+                "--evaluator-axes",
+                "--preset",
+                "paper",
+                "--out",
+                str(recorded),
+            ]
+        )
+        == 0
+    )
+    app = ViewerApp(
+        load_scene(KITCHEN),
+        instruction=INSTRUCTION,
+        model="heuristic",
+        port=free_port(),
+        session_dir=recorded,
+        reopen=True,
+        config=LoopConfig(),
+    ).start()
     c = ViserTestClient(app.url)
     try:
         wait_ready(c)
-        c.wait_for(lambda cl: cl.value("Views") == 4 and cl.value("What the model sees") == "paper", 20,
-                   "the session's view count and preset")
+        c.wait_for(
+            lambda cl: cl.value("Views") == 4 and cl.value("What the model sees") == "paper",
+            20,
+            "the session's view count and preset",
+        )
         assert (c.value("Views"), c.value("Image size"), c.value("Max iterations")) == (4, 128, 3)
         assert c.value("Top-down view") is False
         c.click("Reset")
-        c.wait_for(lambda cl: app.session_dir != recorded and app.engine is not None
-                   and app.engine.session_dir == app.session_dir, 30, "a new run after Reset")
+        c.wait_for(
+            lambda cl: (
+                app.session_dir != recorded and app.engine is not None and app.engine.session_dir == app.session_dir
+            ),
+            30,
+            "a new run after Reset",
+        )
         config = app.engine.config
         assert (config.views, config.size, config.max_iterations, config.evaluator_axes) == (4, 128, 3, True)
         assert config.preset == "paper" and not config.top_view
@@ -950,15 +1162,43 @@ def test_session_opens_at_the_step_asked_for(tmp_path):
     from vlmpose_viewer.server import ViewerApp
 
     recorded = tmp_path / "recorded"
-    assert main(["run", "--scene", str(KITCHEN), "--instruction", INSTRUCTION, "--model", "heuristic", "--views", "2",
-                 "--size", "64", "--max-iterations", "2", "--out", str(recorded)]) == 0
-    app = ViewerApp(load_scene(KITCHEN), instruction=INSTRUCTION, model="heuristic", port=free_port(),
-                    session_dir=recorded, reopen=True, open_at_step=2).start()
+    assert (
+        main(
+            [
+                "run",
+                "--scene",
+                str(KITCHEN),
+                "--instruction",
+                INSTRUCTION,
+                "--model",
+                "heuristic",
+                "--views",
+                "2",
+                "--size",
+                "64",
+                "--max-iterations",
+                "2",
+                "--out",
+                str(recorded),
+            ]
+        )
+        == 0
+    )
+    app = ViewerApp(
+        load_scene(KITCHEN),
+        instruction=INSTRUCTION,
+        model="heuristic",
+        port=free_port(),
+        session_dir=recorded,
+        reopen=True,
+        open_at_step=2,
+    ).start()
     c = ViserTestClient(app.url)
     try:
         wait_ready(c)
-        c.wait_for(lambda cl: any(md.startswith("### #2 Evaluation") for md in cl.markdown_texts()), 20,
-                   "step #2 shown")
+        c.wait_for(
+            lambda cl: any(md.startswith("### #2 Evaluation") for md in cl.markdown_texts()), 20, "step #2 shown"
+        )
         c.wait_for(lambda cl: cl.value("Go to step #") == 2, 20, "Go to step # at 2")  # a later message
         assert len(app.engine.steps) > 3
     finally:

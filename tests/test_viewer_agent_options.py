@@ -36,8 +36,21 @@ def _images(server: OpenAIChatServer, request) -> list[tuple[str, str, tuple[int
 def _viewer(*flags: str):
     from vlmpose_viewer.main import _build_app, build_parser
 
-    args = build_parser().parse_args(["--scene", str(KITCHEN), "--instruction", INSTRUCTION,
-                                      "--port", str(free_port()), "--views", "2", "--size", "1024", *flags])
+    args = build_parser().parse_args(
+        [
+            "--scene",
+            str(KITCHEN),
+            "--instruction",
+            INSTRUCTION,
+            "--port",
+            str(free_port()),
+            "--views",
+            "2",
+            "--size",
+            "1024",
+            *flags,
+        ]
+    )
     return _build_app(args).start()
 
 
@@ -50,8 +63,13 @@ def _step_and_take_request(c: ViserTestClient, server: OpenAIChatServer, expect:
 
 
 def _settings_row(c: ViserTestClient, role: str) -> str:
-    rows = [line for md in c.markdown_texts() if md.startswith("**Models in use**")
-            for line in md.splitlines() if line.startswith(f"| {role} |")]
+    rows = [
+        line
+        for md in c.markdown_texts()
+        if md.startswith("**Models in use**")
+        for line in md.splitlines()
+        if line.startswith(f"| {role} |")
+    ]
     assert rows, c.markdown_texts()
     return rows[0]
 
@@ -71,8 +89,13 @@ def test_viewer_flags_reach_the_model_through_reset_and_over_a_reopened_session(
             request = _step_and_take_request(c, server, "### #0 View choice")
             assert _images(server, request) == [("image/jpeg", "JPEG", (1024, 1024))] * 2
             c.click("Reset")
-            c.wait_for(lambda cl: app.engine is not None and app.session_dir != session
-                       and app.engine.session_dir == app.session_dir, 30, "a new run after Reset")
+            c.wait_for(
+                lambda cl: (
+                    app.engine is not None and app.session_dir != session and app.engine.session_dir == app.session_dir
+                ),
+                30,
+                "a new run after Reset",
+            )
             wait_ready(c)
             request = _step_and_take_request(c, server, "### #0 View choice")
             assert _images(server, request) == [("image/jpeg", "JPEG", (1024, 1024))] * 2  # kept across Reset
@@ -100,8 +123,19 @@ def test_viewer_flags_reach_the_model_through_reset_and_over_a_reopened_session(
 
 
 def test_a_bad_agent_flag_is_one_line_before_serving():
-    proc = run_cli("--scene", str(KITCHEN), "--model", "openai/gpt-4o", "--api-base", "http://127.0.0.1:9/v1",
-                   "--image-policy", "big", "--port", str(free_port()), timeout=60)
+    proc = run_cli(
+        "--scene",
+        str(KITCHEN),
+        "--model",
+        "openai/gpt-4o",
+        "--api-base",
+        "http://127.0.0.1:9/v1",
+        "--image-policy",
+        "big",
+        "--port",
+        str(free_port()),
+        timeout=60,
+    )
     lines = [ln for ln in proc.stderr.splitlines() if "error:" in ln]  # argparse: its usage, then one error line
     assert proc.returncode == 2 and len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
     assert "argument --image-policy: invalid choice: 'big' (choose from 'auto', 'original')" in lines[0], lines[0]

@@ -39,8 +39,13 @@ def test_a_steps_text_reaches_the_page_in_a_gui_only_batch_before_its_3d_view(tm
             sent = c.batches[first:]
             carrying = next(i for i, batch in enumerate(sent) if any(md and md.startswith(heading) for _, md in batch))
             assert not touches_scene(sent[carrying]), f"{heading}: its text waited with 3D updates {sent[carrying]}"
-            c.wait_for(lambda cl: any(kind in SCENE_OF_A_STEP for batch in cl.batches[first + carrying + 1:]
-                                      for kind, _ in batch), 20, f"the 3D view of {heading} after its text")
+            c.wait_for(
+                lambda cl: any(
+                    kind in SCENE_OF_A_STEP for batch in cl.batches[first + carrying + 1 :] for kind, _ in batch
+                ),
+                20,
+                f"the 3D view of {heading} after its text",
+            )
     finally:
         c.close()
         app.close()

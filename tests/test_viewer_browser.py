@@ -16,14 +16,24 @@ import pytest
 from ports import free_port
 
 CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--use-gl=angle", "--use-angle=swiftshader",
-                 "--enable-unsafe-swiftshader", "--disable-background-networking", "--disable-component-update",
-                 "--disable-sync", "--no-first-run"]
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--use-gl=angle",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
 KITCHEN = Path(__file__).resolve().parents[1] / "sample_scenes" / "kitchen.glb"
 
 playwright_sync = pytest.importorskip("playwright.sync_api")
-pytestmark = pytest.mark.skipif(not (os.path.exists(CHROMIUM) and KITCHEN.exists()),
-                                reason="needs /usr/bin/chromium and sample_scenes/kitchen.glb")
+pytestmark = pytest.mark.skipif(
+    not (os.path.exists(CHROMIUM) and KITCHEN.exists()), reason="needs /usr/bin/chromium and sample_scenes/kitchen.glb"
+)
 
 
 @pytest.fixture()
@@ -32,9 +42,15 @@ def viewer(tmp_path):
     from vlmpose_core.engine.records import LoopConfig
     from vlmpose_viewer.server import ViewerApp
 
-    app = ViewerApp(load_scene(KITCHEN), instruction="Place the mug to the right of the plate, handle facing left",
-                    model="heuristic", model_note="Model: **heuristic** (offline)", port=free_port(),
-                    session_dir=tmp_path / "session", config=LoopConfig(views=6, size=256)).start()
+    app = ViewerApp(
+        load_scene(KITCHEN),
+        instruction="Place the mug to the right of the plate, handle facing left",
+        model="heuristic",
+        model_note="Model: **heuristic** (offline)",
+        port=free_port(),
+        session_dir=tmp_path / "session",
+        config=LoopConfig(views=6, size=256),
+    ).start()
     from vlmpose_viewer.commands import Step
 
     for _ in range(5):  # view choice, target, evaluation, proposal, apply: frusta, axes and a ghost to show

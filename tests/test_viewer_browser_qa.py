@@ -17,8 +17,9 @@ from test_viewer_browser import CHROMIUM, CHROMIUM_ARGS  # noqa: E402
 from test_viewer_qa import person_session  # noqa: E402
 
 playwright_sync = pytest.importorskip("playwright.sync_api")
-pytestmark = pytest.mark.skipif(not (os.path.exists(CHROMIUM) and KITCHEN.exists()),
-                                reason="needs /usr/bin/chromium and sample_scenes/kitchen.glb")
+pytestmark = pytest.mark.skipif(
+    not (os.path.exists(CHROMIUM) and KITCHEN.exists()), reason="needs /usr/bin/chromium and sample_scenes/kitchen.glb"
+)
 
 FITS = """() => {
   const table = [...document.querySelectorAll('table')].find(t => t.textContent.includes('verdict / action'));

@@ -18,10 +18,35 @@ def test_step_details_show_each_calls_image_bytes_and_token_estimate(kitchen_pat
 
     monkeypatch.setenv("FAKE_OPENAI_KEY", "test-key-for-the-viewer")
     with OpenAIChatServer(Reply("no JSON here"), Reply(json.dumps(YES))) as server:
-        code = cli_main(["run", "--scene", str(kitchen_path), "--instruction", "put the mug to the left of the plate",
-                         "--model", "openai/gpt-4o", "--api-base", server.url, "--api-key-env", "FAKE_OPENAI_KEY",
-                         "--target", "mug", "--related", "plate", "--views", "2", "--size", "96",
-                         "--max-iterations", "1", "--retries", "0", "--out", str(tmp_path / "out")])
+        code = cli_main(
+            [
+                "run",
+                "--scene",
+                str(kitchen_path),
+                "--instruction",
+                "put the mug to the left of the plate",
+                "--model",
+                "openai/gpt-4o",
+                "--api-base",
+                server.url,
+                "--api-key-env",
+                "FAKE_OPENAI_KEY",
+                "--target",
+                "mug",
+                "--related",
+                "plate",
+                "--views",
+                "2",
+                "--size",
+                "96",
+                "--max-iterations",
+                "1",
+                "--retries",
+                "0",
+                "--out",
+                str(tmp_path / "out"),
+            ]
+        )
         sent = [sum(len(d) for _, d in server.images_sent(r)) for r in server.requests]
     assert code == 0 and len(sent) == 2
     lines = (tmp_path / "out" / "steps.jsonl").read_text().splitlines()

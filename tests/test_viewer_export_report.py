@@ -139,8 +139,9 @@ def test_the_export_prints_one_line_with_the_folder_size(exported):
     images = len(list((out / "images").iterdir()))
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
     lines = [ln for ln in printed.splitlines() if ln.startswith("vlmpose-viewer: wrote")]
-    assert lines == [f"vlmpose-viewer: wrote {out} (every branch: 7 steps on 2 branches, {images} images, "
-                     f"{size / 1e3:.0f} KB)"], printed
+    assert lines == [
+        f"vlmpose-viewer: wrote {out} (every branch: 7 steps on 2 branches, {images} images, {size / 1e3:.0f} KB)"
+    ], printed
     index = (out / "index.html").read_text()
     assert 'src="steps.html"' in index and 'href="steps.html"' in index  # the report beside the player
 
@@ -165,8 +166,9 @@ def test_the_report_loads_in_a_browser_with_no_request_leaving_the_folder(export
             images = page.locator("img")
             for k in range(images.count()):  # lazy images load when seen
                 images.nth(k).scroll_into_view_if_needed()
-            page.wait_for_function("() => [...document.images].every(i => i.complete && i.naturalWidth > 0)",
-                                   timeout=30_000)
+            page.wait_for_function(
+                "() => [...document.images].every(i => i.complete && i.naturalWidth > 0)", timeout=30_000
+            )
             drawn = page.evaluate("() => document.images.length")
             title = page.title()
         finally:
@@ -174,6 +176,7 @@ def test_the_report_loads_in_a_browser_with_no_request_leaving_the_folder(export
     assert errors == []
     assert drawn == sum(len(r.image_files) for r in records)
     assert "vlmpose session" in title
-    assert requests and all(url.startswith(folder) for url in requests), [u for u in requests if
-                                                                           not u.startswith(folder)]
+    assert requests and all(url.startswith(folder) for url in requests), [
+        u for u in requests if not u.startswith(folder)
+    ]
     assert any(html.unescape(url).endswith(".png") for url in requests)

@@ -26,8 +26,11 @@ def decoded(data: bytes) -> np.ndarray:
 def shown_images(c: ViserTestClient) -> dict[str, np.ndarray]:
     """The page's first thumbnail, supporting view and first frustum picture, decoded."""
     with c._lock:
-        images = {str(e["props"].get("label")): e["props"]["_data"] for e in c.gui.values()
-                  if e["type"] == "GuiImageMessage" and e["props"].get("visible", True)}
+        images = {
+            str(e["props"].get("label")): e["props"]["_data"]
+            for e in c.gui.values()
+            if e["type"] == "GuiImageMessage" and e["props"].get("visible", True)
+        }
         frustum = c.scene["/frusta/view_1"]["props"]["_image_data"]
     support = next(data for label, data in images.items() if label.startswith("Supporting view"))
     return {"thumbnail": decoded(images["View 1"]), "supporting view": decoded(support), "frustum": decoded(frustum)}

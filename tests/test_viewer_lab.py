@@ -25,8 +25,19 @@ pytestmark = pytest.mark.skipif(not KITCHEN.exists(), reason="needs sample_scene
 
 YES = '{"Faithfulness": "Yes", "Image number": 1, "Reasoning": "lenient"}'
 NO = '{"Faithfulness": "No", "Image number": 1, "Reasoning": "strict"}'
-FIGURES = ("steps", "agreement", "agreement_of", "flips", "parse_failures", "reasks", "accuracy", "unscored",
-           "tokens", "cost", "recorded_tokens")
+FIGURES = (
+    "steps",
+    "agreement",
+    "agreement_of",
+    "flips",
+    "parse_failures",
+    "reasks",
+    "accuracy",
+    "unscored",
+    "tokens",
+    "cost",
+    "recorded_tokens",
+)
 
 
 def lab_summary(c: ViserTestClient) -> str | None:
@@ -43,8 +54,14 @@ def test_lab_tab_runs_a_variant_matches_the_cli_and_opens_a_flipped_step(tmp_pat
     c = ViserTestClient(app.url)
     try:
         wait_ready(c)
-        for title in ("### #0 View choice", "### #1 Target selection", "### #2 Evaluation", "### #3 Proposal",
-                      "### #4 Apply action", "### #5 Evaluation"):
+        for title in (
+            "### #0 View choice",
+            "### #1 Target selection",
+            "### #2 Evaluation",
+            "### #3 Proposal",
+            "### #4 Apply action",
+            "### #5 Evaluation",
+        ):
             press_step(c, title)
         template = c.value("Template text")
         c.set_value("Template text", "LENIENT: accept a scene that is close enough.\n" + template)
@@ -64,9 +81,26 @@ def test_lab_tab_runs_a_variant_matches_the_cli_and_opens_a_flipped_step(tmp_pat
 
         # the CLI on the same inputs: the same figures
         cli_out = tmp_path / "cli"
-        assert cli_main(["prompts", "compare", str(tmp_path / "session"), "--role", "evaluator", "--prompts",
-                         str(out / "prompts"), "--model", "openai/lab-test", "--api-base", openai_server.url,
-                         "--out", str(cli_out)]) == 0
+        assert (
+            cli_main(
+                [
+                    "prompts",
+                    "compare",
+                    str(tmp_path / "session"),
+                    "--role",
+                    "evaluator",
+                    "--prompts",
+                    str(out / "prompts"),
+                    "--model",
+                    "openai/lab-test",
+                    "--api-base",
+                    openai_server.url,
+                    "--out",
+                    str(cli_out),
+                ]
+            )
+            == 0
+        )
         cli = json.loads((cli_out / "summary.json").read_text())
         assert {k: tab[k] for k in FIGURES} == {k: cli[k] for k in FIGURES}
         assert tab["steps"] == 2 and tab["tokens"] == {"prompt": 200, "completion": 40}  # 100/20 a call
@@ -85,8 +119,11 @@ def test_lab_tab_runs_a_variant_matches_the_cli_and_opens_a_flipped_step(tmp_pat
         c.wait_for(lambda cl: cl.value("Go to step #") == 0, 10, "step #0 selected")
         c.set_value("Lab changed step", first)
         c.wait_for(lambda cl: cl.value("Go to step #") == step, 10, f"step #{step} selected in the timeline")
-        c.wait_for(lambda cl: any(md.startswith(f"### #{step} Evaluation") for md in cl.markdown_texts()), 10,
-                   "the step's entry")
+        c.wait_for(
+            lambda cl: any(md.startswith(f"### #{step} Evaluation") for md in cl.markdown_texts()),
+            10,
+            "the step's entry",
+        )
         answers = next(md for md in c.markdown_texts() if md.startswith(f"**Step #{step}**"))
         assert "| No" in answers and "| Yes<br>lenient |" in answers
         assert any("+LENIENT: accept" in h for h in c.html_texts())
@@ -99,8 +136,11 @@ def test_lab_tab_runs_a_variant_matches_the_cli_and_opens_a_flipped_step(tmp_pat
         c.click("Run lab")
         c.wait_for(lambda cl: len(openai_server.chat_requests) > calls, 10, "the first call of the run")
         c.click("Stop lab")
-        c.wait_for(lambda cl: any(md.startswith("**Lab done** (stopped early") for md in cl.markdown_texts()), 10,
-                   "the stopped run's summary")
+        c.wait_for(
+            lambda cl: any(md.startswith("**Lab done** (stopped early") for md in cl.markdown_texts()),
+            10,
+            "the stopped run's summary",
+        )
         stopped = json.loads((newest_run(tmp_path) / "summary.json").read_text())
         assert stopped["steps"] == 1 and len(openai_server.chat_requests) == calls + 1
 
@@ -112,8 +152,11 @@ def test_lab_tab_runs_a_variant_matches_the_cli_and_opens_a_flipped_step(tmp_pat
         c.set_value("Lab template folder", str(bad))
         c.wait_for(lambda cl: cl.value("Lab template folder") == str(bad), 5, "the folder field")
         c.click("Run lab")
-        failed = c.wait_for(lambda cl: next((md for md in cl.markdown_texts() if md.startswith("**Lab run failed:**")),
-                                            None), 10, "the refusal")
+        failed = c.wait_for(
+            lambda cl: next((md for md in cl.markdown_texts() if md.startswith("**Lab run failed:**")), None),
+            10,
+            "the refusal",
+        )
         assert "no_such_placeholder" in failed and "\n" not in failed and "Traceback" not in failed
         assert len(openai_server.chat_requests) == calls
     finally:
@@ -131,8 +174,9 @@ def _use_template(c: ViserTestClient, session: Path, text: str) -> None:
     c.set_value("Template text", text)
     c.wait_for(lambda cl: cl.value("Template text") == text, 5, "the template text reached the server")
     c.click("Use edited template")
-    c.wait_for(lambda cl: sum(e["event"] == "set_template" for e in _events(session)) > before, 10,
-               "the set_template event")
+    c.wait_for(
+        lambda cl: sum(e["event"] == "set_template" for e in _events(session)) > before, 10, "the set_template event"
+    )
 
 
 def test_lab_diff_shows_the_text_the_step_was_asked_with_not_the_one_in_use(tmp_path, openai_server):  # noqa: F811
@@ -161,8 +205,11 @@ def test_lab_diff_shows_the_text_the_step_was_asked_with_not_the_one_in_use(tmp_
         _, entry = c.component("Lab changed step")
         label = next(o for o in entry["props"]["options"] if o.startswith(f"#{step['index']}:"))
         c.set_value("Lab changed step", label)
-        diff = c.wait_for(lambda cl: next((h for h in cl.html_texts() if f"recorded (version {version})" in h), None),
-                          10, "the template diff of the chosen step")
+        diff = c.wait_for(
+            lambda cl: next((h for h in cl.html_texts() if f"recorded (version {version})" in h), None),
+            10,
+            "the template diff of the chosen step",
+        )
         assert "-OLD RULES: judge as a strict referee." in diff and "+LENIENT: accept" in diff
         assert "NOW RULES" not in diff  # the template in use now is not what the step was asked with
     finally:

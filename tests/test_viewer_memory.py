@@ -29,7 +29,10 @@ def test_step_images_are_kept_at_the_size_the_page_shows_not_at_1024_px(tmp_path
         kept = app.images(app.engine.chain()[-1])
         assert len(kept) == 2 and all(max(im.shape[:2]) == PAGE_MAX_PX for im in kept), [im.shape for im in kept]
         _, support = c.component("Chosen view 1", "Image")
-        assert Image.open(io.BytesIO(support["props"]["_data"])).size == (PAGE_MAX_PX, PAGE_MAX_PX)  # as sharp as before
+        assert Image.open(io.BytesIO(support["props"]["_data"])).size == (
+            PAGE_MAX_PX,
+            PAGE_MAX_PX,
+        )  # as sharp as before
     finally:
         c.close()
         app.close()
@@ -59,8 +62,9 @@ print(round(rss_mib() - before))
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc")
 def test_freed_step_images_go_back_to_the_system_in_the_viewer_process():
     def resident_after_free(kind: str) -> int:
-        done = subprocess.run([sys.executable, "-c", FRAGMENTED_HEAP, kind], capture_output=True, text=True, timeout=60,
-                              check=True)
+        done = subprocess.run(
+            [sys.executable, "-c", FRAGMENTED_HEAP, kind], capture_output=True, text=True, timeout=60, check=True
+        )
         return int(done.stdout.strip())
 
     assert resident_after_free("default") > 60  # glibc keeps the freed images' pages

@@ -33,9 +33,13 @@ def chain(tmp_path_factory):
     from vlmpose_core.engine.records import LoopConfig
     from vlmpose_core.scene.io import load_scene, sample_scene_path
 
-    engine = Engine.create(load_scene(sample_scene_path("kitchen")), INSTRUCTION, model="heuristic",
-                           config=LoopConfig(views=2, size=64, max_iterations=5),
-                           session_dir=tmp_path_factory.mktemp("plots") / "s")
+    engine = Engine.create(
+        load_scene(sample_scene_path("kitchen")),
+        INSTRUCTION,
+        model="heuristic",
+        config=LoopConfig(views=2, size=64, max_iterations=5),
+        session_dir=tmp_path_factory.mktemp("plots") / "s",
+    )
     engine.run()
     try:
         return engine.chain()
@@ -92,8 +96,9 @@ def test_cumulative_cost_per_iteration(chain):
     x, cost, reported = cumulative_cost_by_iteration(chain)
     assert not reported and np.all(cost == 0)  # the heuristic reports no cost
     # the same run as if a paid model had answered: step #i's call cost (i + 1) cents
-    priced = [dataclasses.replace(r, attempts=[{**a, "cost_usd": 0.01 * (r.index + 1)} for a in r.attempts])
-              for r in chain]
+    priced = [
+        dataclasses.replace(r, attempts=[{**a, "cost_usd": 0.01 * (r.index + 1)} for a in r.attempts]) for r in chain
+    ]
     x, cost, reported = cumulative_cost_by_iteration(priced)
     last = max(r.iteration for r in chain)
     assert reported and x.tolist() == list(range(last + 1))
@@ -111,8 +116,9 @@ def test_plots_panel_draws_the_series_on_one_tab_and_resends_only_changes(chain)
     a = b = None
     try:
         a, b = ViserTestClient(port), ViserTestClient(port)
-        server_clients = wait_until(lambda: len(clients := server.get_clients()) >= 2 and clients, 10,
-                                    what="both pages connecting")
+        server_clients = wait_until(
+            lambda: len(clients := server.get_clients()) >= 2 and clients, 10, what="both pages connecting"
+        )
         first = min(server_clients)  # a connected first
         panel = PlotsPanel(server_clients[first].gui)
         panel.update(chain[:5])
@@ -129,12 +135,20 @@ def test_plots_panel_draws_the_series_on_one_tab_and_resends_only_changes(chain)
             """The tab's four charts hold ``series`` (compared as the browser gets them)."""
             if len(charts(c)) != 4:
                 return False
-            pairs = ((LATENCY, series.latency), (DISPLACEMENT, series.displacement), (COST, series.cost),
-                     (DISTANCE, series.distance))
-            return all(len(got) == len(want) and all(g.shape == w.shape and np.allclose(g, w, equal_nan=True)
-                                                     for g, w in zip(got, want))
-                       for got, want in ((data(c, t), s) for t, s in pairs)) \
+            pairs = (
+                (LATENCY, series.latency),
+                (DISPLACEMENT, series.displacement),
+                (COST, series.cost),
+                (DISTANCE, series.distance),
+            )
+            return (
+                all(
+                    len(got) == len(want)
+                    and all(g.shape == w.shape and np.allclose(g, w, equal_nan=True) for g, w in zip(got, want))
+                    for got, want in ((data(c, t), s) for t, s in pairs)
+                )
                 and tuple(charts(c)[LATENCY]["props"]["scales"]["y"]["range"]) == series.latency_range
+            )
 
         expected = plot_series(chain)
         a.wait_for(lambda c: shows(c, expected), what="the charts of the whole chain")
@@ -149,11 +163,15 @@ def test_plots_panel_draws_the_series_on_one_tab_and_resends_only_changes(chain)
         shorter = plot_series(chain[:5])
         panel.update(chain[:5])  # then a shorter one: the charts whose numbers changed are sent again
         a.wait_for(lambda c: shows(c, shorter), what="the charts of the shorter chain")
-        changed = sum(not (len(x) == len(y) and all(np.array_equal(u, v, equal_nan=True) for u, v in zip(x, y)))
-                      for x, y in ((getattr(expected, n), getattr(shorter, n))
-                                   for n in ("displacement", "latency", "cost", "distance")))
-        ranges = (shorter.latency_range != expected.latency_range) + \
-            (distance_range(shorter.distance[1:]) != distance_range(expected.distance[1:]))
+        changed = sum(
+            not (len(x) == len(y) and all(np.array_equal(u, v, equal_nan=True) for u, v in zip(x, y)))
+            for x, y in (
+                (getattr(expected, n), getattr(shorter, n)) for n in ("displacement", "latency", "cost", "distance")
+            )
+        )
+        ranges = (shorter.latency_range != expected.latency_range) + (
+            distance_range(shorter.distance[1:]) != distance_range(expected.distance[1:])
+        )
         assert changed >= 3 and len(updates) == changed + ranges, [list(u["updates"]) for u in updates]
     finally:
         for c in (a, b):
@@ -194,6 +212,6 @@ def test_latency_chart_draws_a_point_per_call_in_a_browser(chain):
     legend_rows = 70  # the legend under the chart shows each colour too: look above it
     plot = shot[:-legend_rows]
     for role in ("evaluator", "proposer"):
-        rgb = np.array([int(ROLE_COLORS[role][i:i + 2], 16) for i in (1, 3, 5)])
+        rgb = np.array([int(ROLE_COLORS[role][i : i + 2], 16) for i in (1, 3, 5)])
         near = (np.abs(plot - rgb).sum(axis=2) < 60).sum()
         assert near > 10, f"no {role} point drawn ({near} pixels of its colour)"

@@ -30,9 +30,33 @@ QUICK = ("--views", "2", "--size", "64")
 def model_run(out: Path, api_base: str, monkeypatch, *extra: str) -> int:
     """``vlmpose run`` with an OpenAI-compatible model at ``api_base`` (target chosen: the first step evaluates)."""
     monkeypatch.setenv("FAKE_OPENAI_KEY", "test-key-for-the-viewer")
-    return cli_main(["run", "--scene", str(KITCHEN), "--instruction", INSTRUCTION, "--model", "openai/gpt-4o",
-                     "--api-base", api_base, "--api-key-env", "FAKE_OPENAI_KEY", "--target", "mug", "--related",
-                     "plate", *QUICK, "--max-iterations", "1", "--retries", "0", "--out", str(out), *extra])
+    return cli_main(
+        [
+            "run",
+            "--scene",
+            str(KITCHEN),
+            "--instruction",
+            INSTRUCTION,
+            "--model",
+            "openai/gpt-4o",
+            "--api-base",
+            api_base,
+            "--api-key-env",
+            "FAKE_OPENAI_KEY",
+            "--target",
+            "mug",
+            "--related",
+            "plate",
+            *QUICK,
+            "--max-iterations",
+            "1",
+            "--retries",
+            "0",
+            "--out",
+            str(out),
+            *extra,
+        ]
+    )
 
 
 def raw_window(c: ViserTestClient) -> str:
@@ -81,13 +105,25 @@ def person_session(folder: Path, max_iterations: int = 2):
     from vlmpose_core.engine.records import LoopConfig
     from vlmpose_core.scene.io import load_scene
 
-    engine = Engine.create(load_scene(KITCHEN), INSTRUCTION, session_dir=folder, scene_args={"scene": KITCHEN},
-                           config=LoopConfig(views=2, size=64, max_iterations=max_iterations))
+    engine = Engine.create(
+        load_scene(KITCHEN),
+        INSTRUCTION,
+        session_dir=folder,
+        scene_args={"scene": KITCHEN},
+        config=LoopConfig(views=2, size=64, max_iterations=max_iterations),
+    )
     engine.step(answer={"Image number": 2, "Reasoning": "view 2 shows the mug"})
     for _ in range(3):  # target selection, evaluation, proposal by the heuristic
         engine.step()
-    engine.step(answer={"Target object": "mug", "Translation": [0.125, 0.0, -0.05], "Dominant rotation axis": "z",
-                        "Angle": 30, "Reasoning": "a person's move"})
+    engine.step(
+        answer={
+            "Target object": "mug",
+            "Translation": [0.125, 0.0, -0.05],
+            "Dominant rotation axis": "z",
+            "Angle": 30,
+            "Reasoning": "a person's move",
+        }
+    )
     return engine
 
 
@@ -151,13 +187,19 @@ def test_a_session_another_process_writes_opens_read_only(tmp_path):
         app = start_app(folder, reopen=True)
         c = ViserTestClient(app.url)
         try:
-            c.wait_for(lambda cl: "Read-only" in status_line(cl) and len(re_ids(step_list(cl))) == 5, 30,
-                       "the steps, read-only")
+            c.wait_for(
+                lambda cl: "Read-only" in status_line(cl) and len(re_ids(step_list(cl))) == 5,
+                30,
+                "the steps, read-only",
+            )
             assert "5 step(s)" in status_line(c) and "No steps yet" not in "".join(c.markdown_texts())
             assert not c.enabled("Step") and not c.enabled("Run") and not c.enabled("Override action")
             c.press_hotkey("S")
-            c.wait_for(lambda cl: any(n.get("title") == "Read-only session" for n in cl.notifications.values()),
-                       10, "the refusal")
+            c.wait_for(
+                lambda cl: any(n.get("title") == "Read-only session" for n in cl.notifications.values()),
+                10,
+                "the refusal",
+            )
             body = next(n["body"] for n in c.notifications.values() if n.get("title") == "Read-only session")
             assert "\n" not in body and f"--session {folder}" in body and "--out" not in body, body
             assert app.worker.wait_idle(10) and (folder / "steps.jsonl").read_bytes() == before
@@ -182,8 +224,14 @@ def uplot_x(c: ViserTestClient, title_start: str) -> list[float]:
     import numpy as np
 
     with c._lock:
-        entry = next((e for e in c.gui.values() if e["type"] == "GuiUplotMessage"
-                      and str(e["props"].get("title", "")).startswith(title_start)), None)
+        entry = next(
+            (
+                e
+                for e in c.gui.values()
+                if e["type"] == "GuiUplotMessage" and str(e["props"].get("title", "")).startswith(title_start)
+            ),
+            None,
+        )
         return [] if entry is None else np.frombuffer(entry["props"]["data"][0], np.float64).tolist()
 
 
@@ -243,9 +291,14 @@ def filter_session(folder: Path):
                 raise VlmposeError("the evaluator said nothing useful")
             return {"Faithfulness": "No", "Image number": 2, "Reasoning": "the handle still points right"}
 
-    engine = Engine.create(load_scene(KITCHEN), INSTRUCTION, session_dir=folder, scene_args={"scene": KITCHEN},
-                           agents={"evaluator": FlakyEvaluator()},
-                           config=LoopConfig(views=2, size=64, max_iterations=3))
+    engine = Engine.create(
+        load_scene(KITCHEN),
+        INSTRUCTION,
+        session_dir=folder,
+        scene_args={"scene": KITCHEN},
+        agents={"evaluator": FlakyEvaluator()},
+        config=LoopConfig(views=2, size=64, max_iterations=3),
+    )
     engine.step()
     engine.step()
     engine.step()  # fails
@@ -267,18 +320,25 @@ def test_step_filter_and_search_find_steps_of_every_branch(tmp_path):
     c = ViserTestClient(app.url)
     try:
         c.wait_for(lambda cl: re_ids(step_list(cl)) == [0, 1, 3, 4, 5, 6], 30, "branch 1's steps")
-        for show, search, ids in (("errors", "", [2]), ("a person's answers", "", [5, 6]), ("verdict flips", "", [6]),
-                                  ("all steps", "role:evaluator", [2, 3, 6]),
-                                  ("all steps", "model:flaky", [2, 3]),
-                                  ("all steps", "said nothing", [2]),
-                                  ("all steps", '"handle still points"', [3]),
-                                  ("all steps", f"prompt:{evaluator_version[:8]}", [2, 3, 6]),
-                                  ("a person's answers", "kind:evaluate", [6]),
-                                  ("errors", "branch:1", [])):
+        for show, search, ids in (
+            ("errors", "", [2]),
+            ("a person's answers", "", [5, 6]),
+            ("verdict flips", "", [6]),
+            ("all steps", "role:evaluator", [2, 3, 6]),
+            ("all steps", "model:flaky", [2, 3]),
+            ("all steps", "said nothing", [2]),
+            ("all steps", '"handle still points"', [3]),
+            ("all steps", f"prompt:{evaluator_version[:8]}", [2, 3, 6]),
+            ("a person's answers", "kind:evaluate", [6]),
+            ("errors", "branch:1", []),
+        ):
             c.set_value("Show steps", show)
             c.set_value("Search steps", search)
-            c.wait_for(lambda cl: re_ids(step_list(cl)) == ids and (ids or "No step of the 7" in step_list(cl)), 10,
-                       f"{show} / {search!r}: {ids} (shows {step_list(c)[-300:]})")
+            c.wait_for(
+                lambda cl: re_ids(step_list(cl)) == ids and (ids or "No step of the 7" in step_list(cl)),
+                10,
+                f"{show} / {search!r}: {ids} (shows {step_list(c)[-300:]})",
+            )
         c.set_value("Search steps", "")
         c.set_value("Show steps", "errors")
         c.wait_for(lambda cl: "1 of the 7 steps of this session" in step_list(cl), 10, "how many match")
@@ -302,15 +362,21 @@ def test_a_note_on_a_step_is_shown_kept_and_found(tmp_path):
         c.set_value("Note", "the verdict ignores the handle")
         c.set_value("Score", "2")
         c.click("Add note")
-        c.wait_for(lambda cl: "note: score 2/5 · the verdict ignores the handle" in row(step_list(cl), 2), 10,
-                   "the note in the row")
+        c.wait_for(
+            lambda cl: "note: score 2/5 · the verdict ignores the handle" in row(step_list(cl), 2),
+            10,
+            "the note in the row",
+        )
         assert any("**Note** by person: score 2/5 · the verdict ignores the handle" in md for md in c.markdown_texts())
         c.wait_for(lambda cl: cl.value("Note") == "", 10, "the note box emptied")
     finally:
         c.close()
         app.close()
-    notes = [json.loads(x) for x in (tmp_path / "s" / "steps.jsonl").read_text().splitlines()
-             if json.loads(x)["event"] == "note"]
+    notes = [
+        json.loads(x)
+        for x in (tmp_path / "s" / "steps.jsonl").read_text().splitlines()
+        if json.loads(x)["event"] == "note"
+    ]
     assert [(n["step"], n["score"], n["text"]) for n in notes] == [(2, 2, "the verdict ignores the handle")]
     app = start_app(tmp_path / "s", reopen=True)
     c = ViserTestClient(app.url)

@@ -39,9 +39,14 @@ def session(tmp_path_factory):
     from vlmpose_core.scene.io import load_scene, sample_scene_path
 
     folder = tmp_path_factory.mktemp("rec") / "session"
-    engine = Engine.create(load_scene(sample_scene_path("kitchen")), INSTRUCTION, model="heuristic",
-                           config=LoopConfig(views=2, size=64), session_dir=folder,
-                           scene_args={"scene": sample_scene_path("kitchen")})
+    engine = Engine.create(
+        load_scene(sample_scene_path("kitchen")),
+        INSTRUCTION,
+        model="heuristic",
+        config=LoopConfig(views=2, size=64),
+        session_dir=folder,
+        scene_args={"scene": sample_scene_path("kitchen")},
+    )
     engine.run()
     chain = engine.chain()
     engine.close()
@@ -52,12 +57,20 @@ def session(tmp_path_factory):
 def served(session, tmp_path_factory):
     """The exported folder, the CLI's output, and the URL of ``python -m http.server`` serving it."""
     out = tmp_path_factory.mktemp("share") / "recording"
-    proc = subprocess.run([sys.executable, "-m", "vlmpose_viewer.main", "--session", str(session[0]),
-                           "--export-recording", str(out)], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    proc = subprocess.run(
+        [sys.executable, "-m", "vlmpose_viewer.main", "--session", str(session[0]), "--export-recording", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+    )
     assert proc.returncode == 0, proc.stderr
     port = free_port()
-    server = subprocess.Popen([sys.executable, "-m", "http.server", str(port), "--bind", "127.0.0.1",
-                               "--directory", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    server = subprocess.Popen(
+        [sys.executable, "-m", "http.server", str(port), "--bind", "127.0.0.1", "--directory", str(out)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 20
     while True:
@@ -85,7 +98,7 @@ def decode_viser(data: bytes) -> dict:
     size = int.from_bytes(data[:8], "little")
     inner = zstandard.ZstdDecompressor().decompress(data[8:], max_output_size=size)
     length = int.from_bytes(inner[:8], "little")
-    return msgspec.msgpack.decode(inner[8:8 + length])
+    return msgspec.msgpack.decode(inner[8 : 8 + length])
 
 
 def scene_at(messages: list, t: float) -> dict:
@@ -113,8 +126,14 @@ def scene_at(messages: list, t: float) -> dict:
 def test_export_prints_the_folder_and_how_to_serve_it(served):
     out, stdout, _ = served
     assert str(out) in stdout and f"python -m http.server 8000 --bind 127.0.0.1 --directory {out}" in stdout
-    assert sorted(p.name for p in out.iterdir()) == ["README.txt", "images", "index.html", "recording.viser",
-                                                     "steps.html", "viser.html"]
+    assert sorted(p.name for p in out.iterdir()) == [
+        "README.txt",
+        "images",
+        "index.html",
+        "recording.viser",
+        "steps.html",
+        "viser.html",
+    ]
 
 
 def test_served_recording_holds_the_target_pose_and_label_of_every_step(served, session):
@@ -151,11 +170,14 @@ def test_served_recording_holds_the_target_pose_and_label_of_every_step(served, 
 
 
 def test_bad_export_input_is_one_line(session, tmp_path):
-    for args, words in ((["--export-recording", str(tmp_path / "a")], "needs the session"),
-                        (["--session", str(tmp_path), "--export-recording", str(tmp_path / "b")], "not a session"),
-                        (["--session", str(session[0]), "--export-recording", str(session[0])], "not an empty")):
-        proc = subprocess.run([sys.executable, "-m", "vlmpose_viewer.main", *args], capture_output=True, text=True,
-                              timeout=60, cwd=ROOT)
+    for args, words in (
+        (["--export-recording", str(tmp_path / "a")], "needs the session"),
+        (["--session", str(tmp_path), "--export-recording", str(tmp_path / "b")], "not a session"),
+        (["--session", str(session[0]), "--export-recording", str(session[0])], "not an empty"),
+    ):
+        proc = subprocess.run(
+            [sys.executable, "-m", "vlmpose_viewer.main", *args], capture_output=True, text=True, timeout=60, cwd=ROOT
+        )
         lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
         assert proc.returncode == 1 and len(lines) == 1 and words in lines[0], proc.stderr
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
@@ -186,8 +208,9 @@ def test_recording_plays_in_a_browser_without_errors(served, session):
             deadline, spread = time.monotonic() + 30, 0.0  # a loaded machine draws the meshes a little later
             while spread <= 10.0 and time.monotonic() < deadline:
                 img = np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB")).astype(float)
-                spread = img[int(box["y"]):int(box["y"] + box["height"]),
-                             int(box["x"]):int(box["x"] + box["width"])].std()
+                spread = img[
+                    int(box["y"]) : int(box["y"] + box["height"]), int(box["x"]) : int(box["x"] + box["width"])
+                ].std()
         finally:
             browser.close()
     assert errors == []

@@ -28,15 +28,23 @@ def fill_lights(c: ViserTestClient) -> list[dict]:
 def cheap_light(c: ViserTestClient) -> bool:
     """No shadows, no environment map, and the fill lights shown in their place."""
     lights = fill_lights(c)
-    return (c.lights == {"enabled": True, "cast_shadow": False} and c.environment_map is not None
-            and c.environment_map["on"] is False and len(lights) >= 1
-            and all(n["visible"] is not False and n["props"]["cast_shadow"] is False for n in lights))
+    return (
+        c.lights == {"enabled": True, "cast_shadow": False}
+        and c.environment_map is not None
+        and c.environment_map["on"] is False
+        and len(lights) >= 1
+        and all(n["visible"] is not False and n["props"]["cast_shadow"] is False for n in lights)
+    )
 
 
 def soft_light(c: ViserTestClient) -> bool:
     """Shadows, viser's environment map back, the fill lights hidden."""
-    return (c.lights == {"enabled": True, "cast_shadow": True} and c.environment_map is not None
-            and c.environment_map["on"] is True and all(n["visible"] is False for n in fill_lights(c)))
+    return (
+        c.lights == {"enabled": True, "cast_shadow": True}
+        and c.environment_map is not None
+        and c.environment_map["on"] is True
+        and all(n["visible"] is False for n in fill_lights(c))
+    )
 
 
 def test_shadows_are_off_until_the_tab_turns_them_on(tmp_path):

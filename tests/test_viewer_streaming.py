@@ -29,9 +29,16 @@ def _app(session, server: OpenAIServer):
     from vlmpose_core.scene.io import load_scene
     from vlmpose_viewer.server import ViewerApp
 
-    app = ViewerApp(load_scene(KITCHEN), instruction=INSTRUCTION, model="heuristic", model_note="Model: heuristic",
-                    port=free_port(), session_dir=session, config=LoopConfig(views=2, size=64, max_iterations=3),
-                    agent_options={"max_retries": 0})
+    app = ViewerApp(
+        load_scene(KITCHEN),
+        instruction=INSTRUCTION,
+        model="heuristic",
+        model_note="Model: heuristic",
+        port=free_port(),
+        session_dir=session,
+        config=LoopConfig(views=2, size=64, max_iterations=3),
+        agent_options={"max_retries": 0},
+    )
     return app.start()
 
 
@@ -100,18 +107,33 @@ def _the_request_tab_gives_what_was_sent(c: ViserTestClient, server: OpenAIServe
     as a variable; the timing waterfall with the first token."""
     c.wait_for(lambda cl: any("Attempt 1" in t for t in cl.html_texts()), 10, "the request summary")
     summary = next(t for t in c.html_texts() if "Attempt 1" in t)
-    assert "render views" in summary and "to the first token" in summary and "streaming" in summary and "images/step0002_1.png" in summary
+    assert (
+        "render views" in summary
+        and "to the first token" in summary
+        and "streaming" in summary
+        and "images/step0002_1.png" in summary
+    )
     (sent,) = server.chat_requests
     c.click("Request as JSON")
     c.wait_for(lambda cl: cl.value("Request text").startswith("{"), 10, "the request as JSON")
     shown = json.loads(c.value("Request text"))
     assert shown["model"] == "streamtest" and shown["stream"] is True
     assert [m["role"] for m in shown["messages"]] == [m["role"] for m in sent.messages]
-    texts = [p["text"] for m in shown["messages"] if isinstance(m["content"], list) for p in m["content"]
-             if p["type"] == "text"] + [m["content"] for m in shown["messages"] if isinstance(m["content"], str)]
+    texts = [
+        p["text"]
+        for m in shown["messages"]
+        if isinstance(m["content"], list)
+        for p in m["content"]
+        if p["type"] == "text"
+    ] + [m["content"] for m in shown["messages"] if isinstance(m["content"], str)]
     assert sorted(texts) == sorted(sent.texts())  # the very words sent, in full
-    urls = [p["image_url"]["url"] for m in shown["messages"] if isinstance(m["content"], list)
-            for p in m["content"] if p["type"] == "image_url"]
+    urls = [
+        p["image_url"]["url"]
+        for m in shown["messages"]
+        if isinstance(m["content"], list)
+        for p in m["content"]
+        if p["type"] == "image_url"
+    ]
     assert len(urls) == len(sent.images()) == 2
     assert all(u.startswith(f"<image {k}: images/step0002_{k}.png") for k, u in enumerate(urls, start=1))
     assert all(str(len(d.split(",", 1)[1])) in u for u, d in zip(urls, sent.images()))  # its bytes as sent
@@ -128,7 +150,9 @@ class _CountingClient(ViserTestClient):
 
     def _apply(self, m: dict) -> None:
         super()._apply(m)
-        if m.get("type") == "GuiUpdateMessage" and "characters so far" in str(m.get("updates", {}).get("_markdown", "")):
+        if m.get("type") == "GuiUpdateMessage" and "characters so far" in str(
+            m.get("updates", {}).get("_markdown", "")
+        ):
             self.partial_updates += 1
 
 
@@ -138,8 +162,11 @@ def test_a_fast_stream_is_drawn_at_most_ten_times_a_second(tmp_path):
         c = _CountingClient(app.url)
         try:
             _to_the_streamed_evaluation(c, server)
-            c.wait_for(lambda cl: any(md.startswith("### #2 Evaluation") for md in cl.markdown_texts()), 30,
-                       "the evaluation recorded")
+            c.wait_for(
+                lambda cl: any(md.startswith("### #2 Evaluation") for md in cl.markdown_texts()),
+                30,
+                "the evaluation recorded",
+            )
             from waiting import wait_until
 
             wait_until(lambda: server.stream_ends, timeout=5, what="the stream to end")

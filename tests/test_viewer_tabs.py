@@ -83,8 +83,9 @@ def test_two_tabs_have_their_own_selection_and_drafts(two_tabs):
         c.wait_for(lambda cl: len(str(cl.value("Template text"))) > 50, 10, "template text")
         c.set_value("Template text", default_template("evaluator") + f"\n{mark}\n")
     b.click("Use edited template")
-    b.wait_for(lambda cl: any(n.get("title") == "Template in use" for n in cl.notifications.values()), 20,
-               "template in use")
+    b.wait_for(
+        lambda cl: any(n.get("title") == "Template in use" for n in cl.notifications.values()), 20, "template in use"
+    )
     in_use = app.engine.prompts.text("evaluator")
     assert "RULE FROM TAB B" in in_use and "RULE FROM TAB A" not in in_use
     assert "RULE FROM TAB A" in str(a.value("Template text"))
@@ -118,8 +119,13 @@ def test_typed_override_is_applied_exactly_and_a_drag_applies_nothing(two_tabs):
     wxyz, pos = pose_to_viser(dragged)
     b.drag_gizmo("/override_gizmo", tuple(wxyz), tuple(pos))
     b.wait_for(lambda cl: abs(float(cl.value("Angle (deg)")) - 90.0) < 1e-3, 10, "the drag in B's form")
-    b.wait_for(lambda cl: cl.scene.get("/override_preview", {}).get("visible", True) is not False
-               and "/override_preview" in cl.scene, 10, "the preview of the dragged pose")
+    b.wait_for(
+        lambda cl: (
+            cl.scene.get("/override_preview", {}).get("visible", True) is not False and "/override_preview" in cl.scene
+        ),
+        10,
+        "the preview of the dragged pose",
+    )
     b.wait_for(lambda cl: any(md.startswith("**Dragged:**") for md in cl.markdown_texts()), 10, "the drag's end")
     settled(app, a, b)
     assert len(engine.steps) == 4 and engine.steps[3].override is None  # the drag applied nothing
@@ -206,8 +212,10 @@ def test_hotkeys_are_command_palette_triggers(tmp_path):
     c = ViserTestClient(app.url)
     try:
         wait_ready(c)
-        assert {v["hotkey"] for v in c.wait_for(lambda cl: len(cl.commands) == 6 and cl.commands, 10,
-                                                 "six commands").values()} == {"S", "R", "J", "K", "B", "W"}
+        assert {
+            v["hotkey"]
+            for v in c.wait_for(lambda cl: len(cl.commands) == 6 and cl.commands, 10, "six commands").values()
+        } == {"S", "R", "J", "K", "B", "W"}
         c.press_hotkey("S")
         c.wait_for(heading(c, "### #0 View choice"), 30, "S ran a step")
         c.press_hotkey("S")
@@ -221,8 +229,11 @@ def test_hotkeys_are_command_palette_triggers(tmp_path):
         c.wait_for(lambda cl: cl.visible("Back to overview"), 10, "looking through view 1")
         n_cam = len(c.camera_messages)
         c.press_hotkey("B")
-        c.wait_for(lambda cl: len(cl.camera_messages) > n_cam and not cl.visible("Back to overview"), 10,
-                   "B: the overview camera")
+        c.wait_for(
+            lambda cl: len(cl.camera_messages) > n_cam and not cl.visible("Back to overview"),
+            10,
+            "B: the overview camera",
+        )
         c.press_hotkey("R")  # Run to the end (the heuristic is quick)
         c.wait_for(lambda cl: "Finished:" in status_line(cl), 60, "R ran the loop")
         assert app.engine.done
@@ -239,16 +250,22 @@ def test_status_clears_a_stale_error_after_a_model_change_and_reset_answers_at_o
         # a model this tab cannot use: a notification on this tab names openai/<served-name>; the run has no error
         c.set_value("Model name", "openai/local-model")
         c.click("Use this model")
-        c.wait_for(lambda cl: any("openai/<served-name>" in str(n.get("body"))
-                                  for n in list(cl.notifications.values())), 20, "the placeholder in the notice")
+        c.wait_for(
+            lambda cl: any("openai/<served-name>" in str(n.get("body")) for n in list(cl.notifications.values())),
+            20,
+            "the placeholder in the notice",
+        )
         assert "Error" not in status_line(c)
         app.engine.set_agent("view_choice", "totally-bogus-model-xyz")
         c.click("Step")
         c.wait_for(lambda cl: "✖ **Error**" in status_line(cl) and "Error:" in status_line(cl), 30, "error status")
         c.set_value("Model name", "heuristic")
         c.click("Use this model")
-        c.wait_for(lambda cl: "**Error:" not in status_line(cl) and "press Step to run it again" in status_line(cl),
-                   20, "the model change clears the error message; the status says the run is at a failed step")
+        c.wait_for(
+            lambda cl: "**Error:" not in status_line(cl) and "press Step to run it again" in status_line(cl),
+            20,
+            "the model change clears the error message; the status says the run is at a failed step",
+        )
         press_step(c, "### #1 View choice")
         c.wait_for(lambda cl: "Ready" in status_line(cl) and "Error" not in status_line(cl), 10, "ready again")
         c.click("Reset")
@@ -267,9 +284,13 @@ def test_step_list_is_a_window_around_the_selection(tmp_path):
     from vlmpose_core.scene.io import load_scene
     from vlmpose_viewer.state import branch_tree_html, step_list_html
 
-    engine = Engine.create(load_scene(KITCHEN), "Place the mug to the right of the plate, handle facing left",
-                           model="heuristic", session_dir=tmp_path / "s",
-                           config=LoopConfig(views=1, size=64, max_iterations=1))
+    engine = Engine.create(
+        load_scene(KITCHEN),
+        "Place the mug to the right of the plate, handle facing left",
+        model="heuristic",
+        session_dir=tmp_path / "s",
+        config=LoopConfig(views=1, size=64, max_iterations=1),
+    )
     while engine.next_step() is not None:
         engine.step()
     chain = engine.chain()
@@ -285,7 +306,7 @@ def test_step_list_is_a_window_around_the_selection(tmp_path):
 
     middle = ids[len(ids) // 2]
     window = step_list_ids(Page(step_list_html(chain, middle, rows=3)))
-    assert window == ids[ids.index(middle) - 1: ids.index(middle) + 2]
+    assert window == ids[ids.index(middle) - 1 : ids.index(middle) + 2]
     assert step_list_ids(Page(step_list_html(chain, ids[-1], rows=3))) == ids[-3:]
     assert step_list_ids(Page(step_list_html(chain, ids[0], rows=3))) == ids[:3]
     assert f"of {len(ids)} on" in step_list_html(chain, middle, rows=3)
@@ -431,8 +452,11 @@ def test_drag_preview_and_gizmo_follow_a_new_target_after_reset(tmp_path):
         def preview_vertices(cl):
             props = cl.scene.get("/override_preview", {}).get("props", {})
             v = props.get("vertices")
-            return None if v is None else (len(v) // 12 if isinstance(v, (bytes, bytearray))
-                                           else np.asarray(v).reshape(-1, 3).shape[0])
+            return (
+                None
+                if v is None
+                else (len(v) // 12 if isinstance(v, (bytes, bytearray)) else np.asarray(v).reshape(-1, 3).shape[0])
+            )
 
         for title in FIRST_FOUR:
             press_step(c, title)
@@ -450,8 +474,11 @@ def test_drag_preview_and_gizmo_follow_a_new_target_after_reset(tmp_path):
         c.set_value("Drag the target", True)
         c.wait_for(lambda cl: preview_vertices(cl) == bowl, 10, "the bowl's preview")
         bowl_at = np.asarray(app.engine.pose)[:3, 3]  # the gizmo has a fixed size on screen: it moved to the bowl
-        c.wait_for(lambda cl: np.allclose(node_pose(cl, "/override_gizmo")[:3, 3], bowl_at, atol=1e-4), 10,
-                   "the gizmo on the bowl")
+        c.wait_for(
+            lambda cl: np.allclose(node_pose(cl, "/override_gizmo")[:3, 3], bowl_at, atol=1e-4),
+            10,
+            "the gizmo on the bowl",
+        )
     finally:
         c.close()
         app.close()

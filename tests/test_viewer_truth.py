@@ -26,8 +26,15 @@ def judged_session(folder: Path, final_verdict: str = "Yes"):
     from vlmpose_core.engine.records import LoopConfig
     from vlmpose_core.scene.io import load_scene
 
-    engine = Engine.create(load_scene(KITCHEN), INSTRUCTION, session_dir=folder, scene_args={"scene": KITCHEN},
-                           config=LoopConfig(views=2, size=64, max_iterations=3), target="mug", related=["plate"])
+    engine = Engine.create(
+        load_scene(KITCHEN),
+        INSTRUCTION,
+        session_dir=folder,
+        scene_args={"scene": KITCHEN},
+        config=LoopConfig(views=2, size=64, max_iterations=3),
+        target="mug",
+        related=["plate"],
+    )
     engine.step(answer={"Faithfulness": "No", "Image number": 1, "Reasoning": "the mug is left of the plate"})
     engine.step()
     engine.step()
@@ -83,8 +90,14 @@ def test_a_verdict_whose_truth_is_unknown_reads_a_question_mark(tmp_path):
     from vlmpose_core.engine.records import LoopConfig
     from vlmpose_core.scene.io import load_scene
 
-    engine = Engine.create(load_scene(KITCHEN), "make the table look tidy", session_dir=tmp_path / "s",
-                           scene_args={"scene": KITCHEN}, config=LoopConfig(views=2, size=64), target="mug")
+    engine = Engine.create(
+        load_scene(KITCHEN),
+        "make the table look tidy",
+        session_dir=tmp_path / "s",
+        scene_args={"scene": KITCHEN},
+        config=LoopConfig(views=2, size=64),
+        target="mug",
+    )
     engine.step(answer={"Faithfulness": "No", "Image number": 1, "Reasoning": "untidy"})
     engine.close()
     app = start_app(tmp_path / "s", reopen=True, views=2, size=64)
@@ -92,8 +105,11 @@ def test_a_verdict_whose_truth_is_unknown_reads_a_question_mark(tmp_path):
     try:
         wait_ready(c)
         c.wait_for(lambda cl: "No ? ·" in row(step_list(cl), 0), 20, "the unknown verdict")
-        c.wait_for(lambda cl: "cannot be checked" in truth_section(cl) and "unknown:" in truth_section(cl), 20,
-                   "why the truth is unknown")
+        c.wait_for(
+            lambda cl: "cannot be checked" in truth_section(cl) and "unknown:" in truth_section(cl),
+            20,
+            "why the truth is unknown",
+        )
     finally:
         c.close()
         app.close()
@@ -124,8 +140,11 @@ def test_truth_section_shows_the_constraints_beside_the_verdict_and_the_distance
     assert clearance.name in text and f"clearance {clearance.values['clearance_cm']:g} cm" in text, text
     assert "mug, plate" in text and "error 90°" in text, text
     c.set_value("Go to step #", 2)
-    c.wait_for(lambda cl: "Distance to the goal" in truth_section(cl) and "Verdict" not in truth_section(cl), 20,
-               "the truth of the apply step #2")
+    c.wait_for(
+        lambda cl: "Distance to the goal" in truth_section(cl) and "Verdict" not in truth_section(cl),
+        20,
+        "the truth of the apply step #2",
+    )
     text = truth_section(c)
     assert f"before {apply.truth.distance:.3f} · after {apply.distance_after:.3f}" in text, text
     assert apply.distance_after < apply.truth.distance
@@ -144,8 +163,15 @@ def test_plots_tab_draws_the_truth_distance_per_iteration(page, session):
     _app, c = page
 
     def chart(cl):
-        entry = next((e for e in cl.gui.values() if e["type"] == "GuiUplotMessage"
-                      and str(e["props"].get("title", "")).startswith("Truth: distance to the goal")), None)
+        entry = next(
+            (
+                e
+                for e in cl.gui.values()
+                if e["type"] == "GuiUplotMessage"
+                and str(e["props"].get("title", "")).startswith("Truth: distance to the goal")
+            ),
+            None,
+        )
         return None if entry is None else [np.frombuffer(b, np.float64) for b in entry["props"]["data"]]
 
     data = c.wait_for(lambda cl: (d := chart(cl)) is not None and len(d[0]) == 2 and d, 20, "the distance chart")
@@ -178,9 +204,17 @@ def compare_page(a: Path, b: Path | None):
     from ports import free_port
 
     scene = load_scene(KITCHEN)
-    app = ViewerApp(scene, instruction=INSTRUCTION, model="heuristic", port=free_port(), session_dir=a, reopen=True,
-                    config=LoopConfig(views=2, size=64), compare=None if b is None else open_compared(b, scene),
-                    compare_dir=b).start()
+    app = ViewerApp(
+        scene,
+        instruction=INSTRUCTION,
+        model="heuristic",
+        port=free_port(),
+        session_dir=a,
+        reopen=True,
+        config=LoopConfig(views=2, size=64),
+        compare=None if b is None else open_compared(b, scene),
+        compare_dir=b,
+    ).start()
     return app, ViserTestClient(app.url)
 
 
@@ -215,15 +249,27 @@ def test_compare_tab_aligns_two_sessions_with_both_poses_and_distances(two_runs)
         assert "data-differs=''" in rows["1"] and "background" not in rows["1"]
         assert "right of plate" in rows["1"]  # the truth column
         assert any("first divergence: iteration 2, verdict" in m for m in c.markdown_texts())
-        ghosts = c.wait_for(lambda cl: {n: e for n, e in cl.scene.items() if n.startswith("/compare/")
-                                        and e.get("visible", True)} or None, 20, "the compare ghosts")
+        ghosts = c.wait_for(
+            lambda cl: (
+                {n: e for n, e in cl.scene.items() if n.startswith("/compare/") and e.get("visible", True)} or None
+            ),
+            20,
+            "the compare ghosts",
+        )
         assert {"/compare/A/iter_0", "/compare/A/iter_1", "/compare/B/iter_0", "/compare/B/iter_1"} <= set(ghosts)
         assert tuple(ghosts["/compare/A/iter_1"]["props"]["color"]) == COLORS["A"]
         assert tuple(ghosts["/compare/B/iter_1"]["props"]["color"]) == COLORS["B"]
 
         def chart(cl):
-            entry = next((e for e in cl.gui.values() if e["type"] == "GuiUplotMessage"
-                          and e["props"].get("title") == "Truth: distance to the goal, A and B"), None)
+            entry = next(
+                (
+                    e
+                    for e in cl.gui.values()
+                    if e["type"] == "GuiUplotMessage"
+                    and e["props"].get("title") == "Truth: distance to the goal, A and B"
+                ),
+                None,
+            )
             return None if entry is None else [np.frombuffer(x, np.float64) for x in entry["props"]["data"]]
 
         data = c.wait_for(lambda cl: (d := chart(cl)) is not None and len(d[0]) == 2 and d, 20, "both distances")

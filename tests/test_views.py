@@ -20,13 +20,19 @@ def _suite_task(index: int):
     return generate_suite(index + 1, seed=0)[index]  # z-up: +z up, +x front
 
 
-def _episode(scene, target, related, *, views=4, size=128, preset="default", pick=(2,), instruction="move it",
-             top=False):
+def _episode(
+    scene, target, related, *, views=4, size=128, preset="default", pick=(2,), instruction="move it", top=False
+):
     answers = {"evaluator": [{**NO, "Image number": n} for n in pick], "proposer": [action((0, 0, 0))]}
     agent = ScriptedAgent(answers)
-    engine = Engine.create(scene, instruction, agents={r: agent for r in ROLES}, target=target, related=related,
-                           config=LoopConfig(views=views, size=size, max_iterations=len(pick), preset=preset,
-                                             top_view=top))
+    engine = Engine.create(
+        scene,
+        instruction,
+        agents={r: agent for r in ROLES},
+        target=target,
+        related=related,
+        config=LoopConfig(views=views, size=size, max_iterations=len(pick), preset=preset, top_view=top),
+    )
     engine.run()
     return engine, agent
 
@@ -42,8 +48,9 @@ def test_each_evaluator_view_is_captioned_with_its_side_and_the_prompt_lists_the
     ev = agent.of_role("evaluator")[0]
     sides = ["front", "right", "back", "left"]  # the orbit starts at the scene's front and goes round to the right
     assert '"1 · front", "2 · right", "3 · back", "4 · left"' in ev.system
-    captioned = Renderer(scene).render(list(ev.state.cameras), poses=ev.state.poses,
-                                       captions=[view_caption(n, s) for n, s in enumerate(sides, 1)])
+    captioned = Renderer(scene).render(
+        list(ev.state.cameras), poses=ev.state.poses, captions=[view_caption(n, s) for n, s in enumerate(sides, 1)]
+    )
     numbered = Renderer(scene).render(list(ev.state.cameras), poses=ev.state.poses)
     for image, want, paper in zip(ev.images, captioned, numbered):
         assert np.array_equal(image.pixels, want.rgb)  # exactly that caption in the image
@@ -95,7 +102,9 @@ def test_the_proposer_close_up_makes_every_arrow_at_least_8_percent_of_the_side(
     else:
         task = _suite_task(3)
         scene, target, related = task.scene, task.target, task.related
-    engine, agent = _episode(scene, target, related, views=6, size=256, pick=(1, 2, 3, 4, 5, 6))  # some 36° off the view
+    engine, agent = _episode(
+        scene, target, related, views=6, size=256, pick=(1, 2, 3, 4, 5, 6)
+    )  # some 36° off the view
     for req in agent.of_role("proposer"):
         assert len(req.images) == 2 and len(req.state.cameras) == 2  # the close-up has its own camera
         assert min(_arrow_fractions(req)) >= 0.08
@@ -111,8 +120,17 @@ def test_an_arrow_pointing_at_the_camera_gets_the_out_of_the_page_mark(kitchen_s
     scene = kitchen_scene
     box = scene["mug"].world_aabb()
     centre = (box[0] + box[1]) / 2
-    top = Camera.look_at(centre + np.array([0.0, 0.6, 0.001]), centre, np.array([0.0, 0.0, -1.0]), width=256,
-                         height=256, fx=400, fy=400, cx=128, cy=128)
+    top = Camera.look_at(
+        centre + np.array([0.0, 0.6, 0.001]),
+        centre,
+        np.array([0.0, 0.0, -1.0]),
+        width=256,
+        height=256,
+        fx=400,
+        fy=400,
+        cx=128,
+        cy=128,
+    )
     length = 0.04
     images = {}
     for readable in (False, True):
@@ -141,8 +159,12 @@ def test_an_arrow_behind_the_target_is_drawn_dashed_over_it(sample_scene_paths):
     blue = np.asarray(AXIS_COLORS_RGB["z"])
 
     def blue_share(image):
-        return np.mean([np.abs(image[v - 1:v + 2, u - 1:u + 2].reshape(-1, 3).astype(int) - blue).sum(axis=1).min() < 60
-                        for u, v in along])
+        return np.mean(
+            [
+                np.abs(image[v - 1 : v + 2, u - 1 : u + 2].reshape(-1, 3).astype(int) - blue).sum(axis=1).min() < 60
+                for u, v in along
+            ]
+        )
 
     assert blue_share(req.images[0].pixels) >= 0.4
     _, paper = _episode(scene, "box", [], views=3, size=256, pick=(2,), preset="paper")
@@ -161,7 +183,7 @@ def test_selection_labels_sit_beside_small_objects_with_a_leader_line(kitchen_sc
         for p in label_placements(view, kitchen_scene, kitchen_scene.movable_names, beside=beside):
             mask = view.ids == kitchen_scene.index(p.name)
             x0, y0, x1, y1 = p.box
-            out[p.name] = float(mask[y0:y1 + 1, x0:x1 + 1].sum()) / mask.sum()
+            out[p.name] = float(mask[y0 : y1 + 1, x0 : x1 + 1].sum()) / mask.sum()
             if p.anchor is not None:  # the leader line ends on the object
                 assert mask[p.anchor[1], p.anchor[0]]
         return out
@@ -182,8 +204,9 @@ def test_top_view_is_one_more_image_looking_down_with_the_front_at_the_bottom(ki
     assert "front is at the bottom of that image" in ev.system
     top = ev.state.cameras[2]
     centre = kitchen_scene["mug"].world_aabb().mean(axis=0)
-    (c, f, r), _ = top.project(np.stack([centre, centre + 0.1 * engine.frame.front_vec,
-                                         centre + 0.1 * engine.frame.right_vec]))
+    (c, f, r), _ = top.project(
+        np.stack([centre, centre + 0.1 * engine.frame.front_vec, centre + 0.1 * engine.frame.right_vec])
+    )
     assert f[1] > c[1] + 5 and abs(f[0] - c[0]) < 1  # the scene's front is down the image
     assert r[0] > c[0] + 5 and abs(r[1] - c[1]) < 1  # its right is on the right
     assert len(prop.images) == 3 and 'Image 3, labelled "3 · top"' in prop.system  # the proposer gets it too

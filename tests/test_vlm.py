@@ -25,8 +25,10 @@ from vlmpose_core.errors import StepError, VlmposeError
 from vlmpose_core.geometry.frame import WorldFrame
 
 GOOD_EVAL = '{"Faithfulness": "No", "Image number": 2, "Reasoning": "the mug is left of the plate"}'
-GOOD_PROPOSAL = ('{"Target object": "mug", "Reasoning": "move right", "Translation": [1.0, 0, 0],'
-                 ' "Dominant rotation axis": "y", "Angle": 15}')
+GOOD_PROPOSAL = (
+    '{"Target object": "mug", "Reasoning": "move right", "Translation": [1.0, 0, 0],'
+    ' "Dominant rotation axis": "y", "Angle": 15}'
+)
 FAKE_KEY = "sk-test-DO-NOT-LEAK-4242424242"
 
 
@@ -35,16 +37,29 @@ def picture(seed: int, h: int = 48, w: int = 64) -> np.ndarray:
     img = np.zeros((h, w, 3), np.uint8)
     img[..., 0] = np.linspace(0, 255, w, dtype=np.uint8)[None, :]
     img[..., 1] = np.linspace(0, 255, h, dtype=np.uint8)[:, None]
-    img[seed % h: seed % h + 8, 4:20, 2] = 255
+    img[seed % h : seed % h + 8, 4:20, 2] = 255
     return img
 
 
-def make_request(kind: str = "evaluator", *, n_images: int = 3, user: str = "Instruction: put the mug right of the plate.",
-                 memory: tuple[MemoryTurn, ...] = (), size: tuple[int, int] = (48, 64)) -> AgentRequest:
+def make_request(
+    kind: str = "evaluator",
+    *,
+    n_images: int = 3,
+    user: str = "Instruction: put the mug right of the plate.",
+    memory: tuple[MemoryTurn, ...] = (),
+    size: tuple[int, int] = (48, 64),
+) -> AgentRequest:
     images = tuple(ImageInput(picture(i, *size), number=i + 1) for i in range(n_images))
     state = WorldState(scene=None, frame=WorldFrame.y_up(), instruction="put the mug right of the plate", poses={})
-    return AgentRequest(kind=kind, system="You are an evaluator of 3D scenes.", user=user, images=images,
-                        memory=memory, limits=AnswerLimits(n_images=n_images), state=state)
+    return AgentRequest(
+        kind=kind,
+        system="You are an evaluator of 3D scenes.",
+        user=user,
+        images=images,
+        memory=memory,
+        limits=AnswerLimits(n_images=n_images),
+        state=state,
+    )
 
 
 def agent_for(server: OpenAIServer, **options) -> LiteLLMAgent:
@@ -55,8 +70,10 @@ def agent_for(server: OpenAIServer, **options) -> LiteLLMAgent:
 def test_request_carries_prompt_images_memory_and_key(openai_server, monkeypatch):
     monkeypatch.setenv("VLMPOSE_TEST_KEY", FAKE_KEY)
     openai_server.script(Reply(GOOD_EVAL, usage=(321, 45)))
-    memory = (MemoryTurn("evaluator", "Not faithful: the mug is behind the plate."),
-              MemoryTurn("proposer", "Moved the mug 1 unit front."))
+    memory = (
+        MemoryTurn("evaluator", "Not faithful: the mug is behind the plate."),
+        MemoryTurn("proposer", "Moved the mug 1 unit front."),
+    )
     reply = agent_for(openai_server, api_key_env="VLMPOSE_TEST_KEY").answer(make_request(memory=memory))
 
     assert isinstance(reply.answer, Evaluation) and reply.answer.image_number == 2 and not reply.answer.faithful
@@ -82,9 +99,11 @@ def test_request_carries_prompt_images_memory_and_key(openai_server, monkeypatch
 
 
 def test_jpeg_downscale_and_image_cap(openai_server):
-    openai_server.script(Reply('{"Faithfulness": "Yes", "Image number": 10, "Reasoning": "ok"}'),
-                         Reply('{"Faithfulness": "Yes", "Image number": 5, "Reasoning": "ok"}'),
-                         Reply('{"Faithfulness": "Yes", "Image number": 4, "Reasoning": "ok"}'))
+    openai_server.script(
+        Reply('{"Faithfulness": "Yes", "Image number": 10, "Reasoning": "ok"}'),
+        Reply('{"Faithfulness": "Yes", "Image number": 5, "Reasoning": "ok"}'),
+        Reply('{"Faithfulness": "Yes", "Image number": 4, "Reasoning": "ok"}'),
+    )
     agent = agent_for(openai_server, image_format="jpeg", jpeg_quality=70, max_image_side=32, max_images=4)
     reply = agent.answer(make_request(n_images=10, size=(48, 64)))
 
@@ -114,11 +133,14 @@ def test_missing_usage_is_recorded_as_unknown(openai_server):
     assert (att.prompt_tokens, att.completion_tokens, att.cost_usd) == (None, None, None)
 
 
-@pytest.mark.parametrize("raw", [
-    "Here is my answer:\n```json\n" + GOOD_EVAL + "\n```\nHope this helps.",
-    '{"faithfulness": "no", "image_number": 2, "reasoning": "x", "confidence": 0.9, "notes": []}',
-    '{"FAITHFULNESS": "No", "Image-Number": "2", "Reasoning": "x"}',
-])
+@pytest.mark.parametrize(
+    "raw",
+    [
+        "Here is my answer:\n```json\n" + GOOD_EVAL + "\n```\nHope this helps.",
+        '{"faithfulness": "no", "image_number": 2, "reasoning": "x", "confidence": 0.9, "notes": []}',
+        '{"FAITHFULNESS": "No", "Image-Number": "2", "Reasoning": "x"}',
+    ],
+)
 def test_lenient_answers_parse_first_time(openai_server, raw):
     openai_server.script(Reply(raw))
     reply = agent_for(openai_server).answer(make_request())
@@ -126,13 +148,16 @@ def test_lenient_answers_parse_first_time(openai_server, raw):
     assert len(openai_server.chat_requests) == 1 and reply.raw == raw
 
 
-@pytest.mark.parametrize("kind,bad,good,problem", [
-    ("evaluator", "I think the scene looks fine.", GOOD_EVAL, "not a JSON object"),
-    ("evaluator", '{"Faithfulness": "No", "Image number": 2, "Reas', GOOD_EVAL, "not a JSON object"),
-    ("evaluator", '{"Faithfulness": "No", "Image number": 7, "Reasoning": "x"}', GOOD_EVAL, "out of range"),
-    ("proposer", GOOD_PROPOSAL.replace("[1.0, 0, 0]", "[NaN, 0, 0]"), GOOD_PROPOSAL, "finite"),
-    ("proposer", GOOD_PROPOSAL.replace('"y"', '"w"'), GOOD_PROPOSAL, "Dominant rotation axis"),
-])
+@pytest.mark.parametrize(
+    "kind,bad,good,problem",
+    [
+        ("evaluator", "I think the scene looks fine.", GOOD_EVAL, "not a JSON object"),
+        ("evaluator", '{"Faithfulness": "No", "Image number": 2, "Reas', GOOD_EVAL, "not a JSON object"),
+        ("evaluator", '{"Faithfulness": "No", "Image number": 7, "Reasoning": "x"}', GOOD_EVAL, "out of range"),
+        ("proposer", GOOD_PROPOSAL.replace("[1.0, 0, 0]", "[NaN, 0, 0]"), GOOD_PROPOSAL, "finite"),
+        ("proposer", GOOD_PROPOSAL.replace('"y"', '"w"'), GOOD_PROPOSAL, "Dominant rotation axis"),
+    ],
+)
 def test_bad_answer_is_reasked_with_the_error(openai_server, kind, bad, good, problem):
     openai_server.script(Reply(bad), Reply(good))
     reply = agent_for(openai_server).answer(make_request(kind, n_images=3 if kind == "evaluator" else 1))
@@ -159,8 +184,11 @@ def test_reask_limit_gives_a_one_line_step_error(openai_server):
 def retry_lines(caplog) -> list[tuple[str, str]]:
     """(level, message) of each retry the agent announced in this test ("...; retry 1/3 in 1.0 s"); the test
     sets ``caplog.set_level(logging.INFO, logger="vlmpose.vlm")``."""
-    return [(r.levelname, r.getMessage()) for r in caplog.get_records("call")
-            if r.name == "vlmpose.vlm" and "; retry " in r.getMessage()]
+    return [
+        (r.levelname, r.getMessage())
+        for r in caplog.get_records("call")
+        if r.name == "vlmpose.vlm" and "; retry " in r.getMessage()
+    ]
 
 
 def retry_waits(caplog) -> list[float]:
@@ -201,7 +229,10 @@ def test_server_errors_exhaust_retries(openai_server):
     with pytest.raises(StepError) as info:
         agent_for(openai_server, max_retries=2).answer(make_request())
     assert len(openai_server.chat_requests) == 3
-    assert str(info.value) == "evaluator step failed: openai/test-vlm: server error (HTTP 500) after 3 attempts: overloaded"
+    assert (
+        str(info.value)
+        == "evaluator step failed: openai/test-vlm: server error (HTTP 500) after 3 attempts: overloaded"
+    )
     (att,) = info.value.attempts
     assert att.retries == 2 and att.raw == "" and "HTTP 500" in att.error
 
@@ -229,8 +260,15 @@ def test_auth_error_fails_at_once_and_never_shows_the_key(openai_server, monkeyp
     reply = agent.answer(make_request())
     written = [p.read_text(errors="replace") for p in tmp_path.rglob("*") if p.is_file()]
     out, err = capfd.readouterr()
-    texts = written + [str(info.value), caplog.text, out, err, repr(agent), repr(vars(agent)),
-                       json.dumps([a.__dict__ for a in info.value.attempts + reply.attempts])]
+    texts = written + [
+        str(info.value),
+        caplog.text,
+        out,
+        err,
+        repr(agent),
+        repr(vars(agent)),
+        json.dumps([a.__dict__ for a in info.value.attempts + reply.attempts]),
+    ]
     assert written and not [t for t in texts if FAKE_KEY in t or "Bearer" in t]
 
 
@@ -307,8 +345,9 @@ OFFLINE_SCRIPT = textwrap.dedent("""
 def _strace_works() -> bool:
     if not shutil.which("strace"):
         return False
-    probe = subprocess.run(["strace", "-f", "-qq", "-e", "trace=connect", "-o", os.devnull, "true"],
-                           capture_output=True, timeout=30)
+    probe = subprocess.run(
+        ["strace", "-f", "-qq", "-e", "trace=connect", "-o", os.devnull, "true"], capture_output=True, timeout=30
+    )
     return probe.returncode == 0
 
 
@@ -335,8 +374,10 @@ def test_offline_no_remote_host_at_import_or_call(openai_server, tmp_path):
 
 
 def test_cli_and_agent_modules_do_not_import_litellm():
-    code = ("import sys, vlmpose_core.cli.main as c, vlmpose_core.engine.agent as b, vlmpose_core.agents.vlm; "
-            "c.build_parser(); print(sorted(m for m in sys.modules if m.split('.')[0] in ('litellm', 'openai')))")
+    code = (
+        "import sys, vlmpose_core.cli.main as c, vlmpose_core.engine.agent as b, vlmpose_core.agents.vlm; "
+        "c.build_parser(); print(sorted(m for m in sys.modules if m.split('.')[0] in ('litellm', 'openai')))"
+    )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.strip() == "[]"
@@ -359,9 +400,30 @@ HALF_EMOJI = "\ud83d"  # a lone UTF-16 surrogate: not encodable as UTF-8
 def _run_with_server(server: OpenAIServer, kitchen_path: Path, out: Path, *extra: str) -> int:
     from vlmpose_core.cli.main import main
 
-    return main(["run", "--scene", str(kitchen_path), "--instruction", "put the mug to the left of the plate",
-                 "--model", "openai/test-vlm", "--api-base", server.url, "--target", "mug", "--related", "plate",
-                 "--views", "2", "--size", "64", "--out", str(out), *extra])
+    return main(
+        [
+            "run",
+            "--scene",
+            str(kitchen_path),
+            "--instruction",
+            "put the mug to the left of the plate",
+            "--model",
+            "openai/test-vlm",
+            "--api-base",
+            server.url,
+            "--target",
+            "mug",
+            "--related",
+            "plate",
+            "--views",
+            "2",
+            "--size",
+            "64",
+            "--out",
+            str(out),
+            *extra,
+        ]
+    )
 
 
 def _strings(value):
@@ -386,10 +448,14 @@ def _steps_are_clean_utf8(session: Path) -> list[dict]:
     return records
 
 
-@pytest.mark.parametrize("reasoning", [
-    f"half an emoji {HALF_EMOJI} here",      # the surrogate itself in the message content
-    "half an emoji \\ud83d here",            # a JSON escape of it inside the model's JSON text
-], ids=["raw", "escaped"])
+@pytest.mark.parametrize(
+    "reasoning",
+    [
+        f"half an emoji {HALF_EMOJI} here",  # the surrogate itself in the message content
+        "half an emoji \\ud83d here",  # a JSON escape of it inside the model's JSON text
+    ],
+    ids=["raw", "escaped"],
+)
 def test_lone_surrogate_in_an_answer_does_not_break_the_run(openai_server, kitchen_path, tmp_path, reasoning):
     from scripted_agent import YES, action
 
@@ -410,8 +476,7 @@ def test_resume_of_a_session_holding_a_lone_surrogate(openai_server, kitchen_pat
 
     out = tmp_path / "s"
     marked = dict(NO, Reasoning="MARKER-TEXT")
-    openai_server.script(Reply(json.dumps(marked)), Reply(json.dumps(action((0.5, 0, 0), "z", 30))),
-                         Reply(status=401))
+    openai_server.script(Reply(json.dumps(marked)), Reply(json.dumps(action((0.5, 0, 0), "z", 30))), Reply(status=401))
     assert _run_with_server(openai_server, kitchen_path, out) == 1  # stopped by an auth error at step 3
     steps = out / "steps.jsonl"
     text = steps.read_text(encoding="utf-8")

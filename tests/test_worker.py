@@ -18,9 +18,16 @@ def test_stop_while_the_views_render_starts_no_model_call(kitchen_scene, tmp_pat
     root = tmp_path / "s"
 
     def make():
-        return Engine.create(kitchen_scene, "put the mug left of the plate", model="scripted",
-                             agents={r: agent for r in ROLES}, config=LoopConfig(views=10, size=768),
-                             target="mug", related=["plate"], session_dir=root)
+        return Engine.create(
+            kitchen_scene,
+            "put the mug left of the plate",
+            model="scripted",
+            agents={r: agent for r in ROLES},
+            config=LoopConfig(views=10, size=768),
+            target="mug",
+            related=["plate"],
+            session_dir=root,
+        )
 
     worker = EngineWorker(make, lambda event: None)
     worker.start()
@@ -61,10 +68,19 @@ def test_pause_during_an_auto_run_stops_after_the_step_in_flight(kitchen_scene, 
 
     agent = GatedAgent({"evaluator": [NO], "proposer": [action((0.5, 0, 0))]})
     events: list = []
-    worker = EngineWorker(lambda: Engine.create(kitchen_scene, "put the mug left of the plate", model="scripted",
-                                                agents={r: agent for r in ROLES}, config=LoopConfig(views=2, size=64),
-                                                target="mug", related=["plate"], session_dir=tmp_path / "s"),
-                          events.append)
+    worker = EngineWorker(
+        lambda: Engine.create(
+            kitchen_scene,
+            "put the mug left of the plate",
+            model="scripted",
+            agents={r: agent for r in ROLES},
+            config=LoopConfig(views=2, size=64),
+            target="mug",
+            related=["plate"],
+            session_dir=tmp_path / "s",
+        ),
+        events.append,
+    )
     worker.start()
     try:
         wait_until(lambda: worker.engine is not None, 30, interval=0.02, what="the engine")
@@ -98,9 +114,16 @@ def test_a_stop_pressed_while_no_loop_runs_does_not_block_the_next_run(kitchen_s
         raise VlmposeError("the scene cannot be loaded")
 
     def working():
-        return Engine.create(kitchen_scene, "put the mug left of the plate", model="scripted",
-                             agents={r: agent for r in ROLES}, config=LoopConfig(views=2, size=64),
-                             target="mug", related=["plate"], session_dir=tmp_path / "s")
+        return Engine.create(
+            kitchen_scene,
+            "put the mug left of the plate",
+            model="scripted",
+            agents={r: agent for r in ROLES},
+            config=LoopConfig(views=2, size=64),
+            target="mug",
+            related=["plate"],
+            session_dir=tmp_path / "s",
+        )
 
     worker = EngineWorker(broken, events.append)
     worker.start()

@@ -31,7 +31,7 @@ def websocket_url(target: Any, host: str = "127.0.0.1") -> str:
     url = getattr(target, "url", target)
     if not str(url).startswith("http://"):
         raise ValueError(f"expected the viewer's http:// URL, got {url!r}")
-    return "ws://" + str(url)[len("http://"):]
+    return "ws://" + str(url)[len("http://") :]
 
 
 def printed_url(stream: Any, timeout: float = 60.0) -> str:
@@ -100,14 +100,27 @@ class ViserTestClient:
             self._connected.set()
 
     async def _main(self) -> None:
-        async with websockets.connect(self.url, subprotocols=[f"viser-v{viser.__version__}"],
-                                      max_size=None, close_timeout=0.2) as ws:
+        async with websockets.connect(
+            self.url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None, close_timeout=0.2
+        ) as ws:
             self._ws = ws
             # the server registers a client only after its first camera report
-            await ws.send(msgspec.msgpack.encode({
-                "type": "ViewerCameraMessage", "wxyz": (1.0, 0.0, 0.0, 0.0), "position": (0.0, 0.0, 3.0),
-                "fov": 1.0, "near": 0.01, "far": 100.0, "image_height": 720, "image_width": 1280,
-                "look_at": (0.0, 0.0, 0.0), "up_direction": (0.0, 1.0, 0.0)}))
+            await ws.send(
+                msgspec.msgpack.encode(
+                    {
+                        "type": "ViewerCameraMessage",
+                        "wxyz": (1.0, 0.0, 0.0, 0.0),
+                        "position": (0.0, 0.0, 3.0),
+                        "fov": 1.0,
+                        "near": 0.01,
+                        "far": 100.0,
+                        "image_height": 720,
+                        "image_width": 1280,
+                        "look_at": (0.0, 0.0, 0.0),
+                        "up_direction": (0.0, 1.0, 0.0),
+                    }
+                )
+            )
             self._connected.set()
             async for frame in ws:
                 self._handle_frame(frame)
@@ -115,29 +128,39 @@ class ViserTestClient:
     def _handle_frame(self, frame: bytes) -> None:
         raw_len = int.from_bytes(frame[0:8], "little")
         comp_len = int.from_bytes(frame[8:16], "little")
-        inner = zstandard.ZstdDecompressor().decompress(frame[16:16 + comp_len], max_output_size=raw_len)
+        inner = zstandard.ZstdDecompressor().decompress(frame[16 : 16 + comp_len], max_output_size=raw_len)
         payload = msgspec.msgpack.decode(inner)
         lengths = payload.get("binaryBufferLengths") or ()
         if lengths:  # numpy arrays travel as raw buffers after the compressed part, each 8-byte aligned
             buffers, offset = [], 16 + comp_len
             for n in lengths:
                 offset += (8 - offset % 8) % 8
-                buffers.append(bytes(frame[offset:offset + n]))
+                buffers.append(bytes(frame[offset : offset + n]))
                 offset += n
             payload["messages"] = _resolve_buffers(payload["messages"], buffers)
         with self._changed:
-            self.batches.append([(m.get("type", ""), (m.get("updates") or {}).get("_markdown"))
-                                 for m in payload["messages"]])
+            self.batches.append(
+                [(m.get("type", ""), (m.get("updates") or {}).get("_markdown")) for m in payload["messages"]]
+            )
             for message in payload["messages"]:
                 self._apply(message)
             self._changed.notify_all()
 
     def _apply(self, m: dict[str, Any]) -> None:
         kind = m.get("type", "")
-        if kind.startswith("Gui") and "uuid" in m and "props" in m and kind.endswith("Message") \
-                and kind not in ("GuiUpdateMessage",):
-            self.gui[m["uuid"]] = {"type": kind, "value": m.get("value"), "props": dict(m["props"]),
-                                   "container": m.get("container_uuid")}
+        if (
+            kind.startswith("Gui")
+            and "uuid" in m
+            and "props" in m
+            and kind.endswith("Message")
+            and kind not in ("GuiUpdateMessage",)
+        ):
+            self.gui[m["uuid"]] = {
+                "type": kind,
+                "value": m.get("value"),
+                "props": dict(m["props"]),
+                "container": m.get("container_uuid"),
+            }
         elif kind == "GuiUpdateMessage":
             entry = self.gui.get(m["uuid"])
             if entry is not None:
@@ -175,8 +198,10 @@ class ViserTestClient:
         elif kind == "EnableLightsMessage":
             self.lights = {"enabled": m.get("enabled"), "cast_shadow": m.get("cast_shadow")}
         elif kind == "EnvironmentMapMessage":
-            self.environment_map = {"on": m.get("hdri_data") is not None,
-                                    "environment_intensity": m.get("environment_intensity")}
+            self.environment_map = {
+                "on": m.get("hdri_data") is not None,
+                "environment_intensity": m.get("environment_intensity"),
+            }
         elif kind == "SetGuiPanelLabelMessage":
             self.marks += 1
         elif kind.startswith("SetCamera"):
@@ -191,9 +216,14 @@ class ViserTestClient:
                 del self._transfers[m["transfer_uuid"]]
         elif "name" in m and "props" in m:
             old = self.scene.get(m["name"], {})
-            self.scene[m["name"]] = {"type": kind, "props": dict(m["props"]),
-                                     "position": old.get("position"), "wxyz": old.get("wxyz"),
-                                     "visible": old.get("visible", True), "owner": m.get("owner", "")}
+            self.scene[m["name"]] = {
+                "type": kind,
+                "props": dict(m["props"]),
+                "position": old.get("position"),
+                "wxyz": old.get("wxyz"),
+                "visible": old.get("visible", True),
+                "owner": m.get("owner", ""),
+            }
             self.created_counts[m["name"]] = self.created_counts.get(m["name"], 0) + 1
 
     def send(self, message: dict[str, Any]) -> None:
@@ -211,8 +241,9 @@ class ViserTestClient:
         self._thread.join(5)
 
     # ---- queries ---------------------------------------------------------------------
-    def wait_for(self, predicate: Callable[["ViserTestClient"], Any], timeout: float = 20.0,
-                 what: str = "condition") -> Any:
+    def wait_for(
+        self, predicate: Callable[["ViserTestClient"], Any], timeout: float = 20.0, what: str = "condition"
+    ) -> Any:
         """Block until ``predicate(self)`` is truthy (evaluated under the mirror's lock). A component the
         predicate asks for that the page has not been sent yet (``KeyError``, ``TypeError`` of a missing
         entry) counts as "not yet": the panel is built and updated in several messages."""
@@ -267,7 +298,9 @@ class ViserTestClient:
         """Press the button labelled ``label`` once it is present and enabled."""
         uuid, _ = self.wait_for(
             lambda c: (f := c.find(label, "Button")) and not f[1]["props"].get("disabled") and f,
-            timeout, f"enabled button '{label}'")
+            timeout,
+            f"enabled button '{label}'",
+        )
         self.send({"type": "GuiUpdateMessage", "uuid": uuid, "updates": {"value": True}})
 
     def set_local_value(self, label: str, value: Any) -> None:
@@ -296,22 +329,42 @@ class ViserTestClient:
 
     def press_hotkey(self, key: str, timeout: float = 10.0) -> None:
         """What the browser sends when a command's hotkey (e.g. "S") is pressed: that command's trigger."""
-        command = self.wait_for(lambda c: next((v for v in c.commands.values() if v.get("hotkey") == key), None),
-                                timeout, f"a command with hotkey {key}")
+        command = self.wait_for(
+            lambda c: next((v for v in c.commands.values() if v.get("hotkey") == key), None),
+            timeout,
+            f"a command with hotkey {key}",
+        )
         self.send({"type": "CommandTriggerMessage", "uuid": command["uuid"]})
 
     def click_node(self, name: str) -> None:
-        self.send({"type": "SceneNodeClickMessage", "name": name, "instance_index": None,
-                   "ray_origin": (0.0, 0.0, 0.0), "ray_direction": (0.0, 0.0, 1.0),
-                   "screen_pos": (0.5, 0.5), "modifier": None, "owner": self.owner(name)})
+        self.send(
+            {
+                "type": "SceneNodeClickMessage",
+                "name": name,
+                "instance_index": None,
+                "ray_origin": (0.0, 0.0, 0.0),
+                "ray_direction": (0.0, 0.0, 1.0),
+                "screen_pos": (0.5, 0.5),
+                "modifier": None,
+                "owner": self.owner(name),
+            }
+        )
 
-    def drag_gizmo(self, name: str, wxyz: tuple[float, float, float, float],
-                   position: tuple[float, float, float]) -> None:
+    def drag_gizmo(
+        self, name: str, wxyz: tuple[float, float, float, float], position: tuple[float, float, float]
+    ) -> None:
         """Move transform controls as a finished drag (start, update, end)."""
         owner = self.owner(name)
         self.send({"type": "TransformControlsDragStartMessage", "name": name, "owner": owner})
-        self.send({"type": "TransformControlsUpdateMessage", "name": name, "wxyz": tuple(float(x) for x in wxyz),
-                   "position": tuple(float(x) for x in position), "owner": owner})
+        self.send(
+            {
+                "type": "TransformControlsUpdateMessage",
+                "name": name,
+                "wxyz": tuple(float(x) for x in wxyz),
+                "position": tuple(float(x) for x in position),
+                "owner": owner,
+            }
+        )
         self.send({"type": "TransformControlsDragEndMessage", "name": name, "owner": owner})
 
 

@@ -8,8 +8,7 @@ from typing import Callable, TypeVar
 T = TypeVar("T")
 
 
-def wait_until(probe: Callable[[], T], timeout: float = 20.0, interval: float = 0.05,
-               what: str = "the condition") -> T:
+def wait_until(probe: Callable[[], T], timeout: float = 20.0, interval: float = 0.05, what: str = "the condition") -> T:
     """Call ``probe`` until it returns something truthy and return that; fail after ``timeout`` seconds
     with ``what`` and the last value seen."""
     deadline = time.monotonic() + timeout

@@ -23,21 +23,44 @@ from vlmpose_core import offline as _offline  # noqa: F401  (sets offline defaul
 __version__ = "0.2.0"
 
 _EXPORTS = {
-    "Engine": "agents.registry", "LoopConfig": "engine.records", "LoopResult": "engine.records",
-    "StepRecord": "engine.records", "PendingStep": "engine.steps", "StepAbandoned": "engine.steps",
-    "load_scene": "scene.io", "Scene": "scene.model", "SceneObject": "scene.model", "Renderer": "render.renderer",
-    "Agent": "engine.agent", "AgentRequest": "engine.agent", "AgentReply": "engine.agent",
-    "make_agent": "agents.registry", "register_agent": "agents.registry",
-    "ViewChoice": "engine.answers", "TargetSelection": "engine.answers", "Evaluation": "engine.answers",
-    "Proposal": "engine.answers", "EulerProposal": "engine.answers", "parse_answer": "engine.answers",
-    "VlmposeError": "errors", "ROLES": "engine.vocab", "STEP_KINDS": "engine.vocab",
+    "Engine": "agents.registry",
+    "LoopConfig": "engine.records",
+    "LoopResult": "engine.records",
+    "StepRecord": "engine.records",
+    "PendingStep": "engine.steps",
+    "StepAbandoned": "engine.steps",
+    "load_scene": "scene.io",
+    "Scene": "scene.model",
+    "SceneObject": "scene.model",
+    "Renderer": "render.renderer",
+    "Agent": "engine.agent",
+    "AgentRequest": "engine.agent",
+    "AgentReply": "engine.agent",
+    "make_agent": "agents.registry",
+    "register_agent": "agents.registry",
+    "ViewChoice": "engine.answers",
+    "TargetSelection": "engine.answers",
+    "Evaluation": "engine.answers",
+    "Proposal": "engine.answers",
+    "EulerProposal": "engine.answers",
+    "parse_answer": "engine.answers",
+    "VlmposeError": "errors",
+    "ROLES": "engine.vocab",
+    "STEP_KINDS": "engine.vocab",
 }
 __all__ = sorted(_EXPORTS)
 
 if TYPE_CHECKING:  # for type checkers and IDEs; at run time names load lazily below
     from vlmpose_core.agents.registry import Engine, make_agent, register_agent
     from vlmpose_core.engine.agent import Agent, AgentReply, AgentRequest
-    from vlmpose_core.engine.answers import EulerProposal, Evaluation, Proposal, TargetSelection, ViewChoice, parse_answer
+    from vlmpose_core.engine.answers import (
+        EulerProposal,
+        Evaluation,
+        Proposal,
+        TargetSelection,
+        ViewChoice,
+        parse_answer,
+    )
     from vlmpose_core.errors import VlmposeError
     from vlmpose_core.scene.io import load_scene
     from vlmpose_core.engine.records import LoopConfig, LoopResult, StepRecord

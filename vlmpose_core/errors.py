@@ -43,10 +43,12 @@ def cannot_write(path, exc: OSError, kept: str) -> VlmposeError:
     import errno
 
     if exc.errno in (errno.ENOSPC, errno.EDQUOT):
-        return VlmposeError(f"cannot write {path}: the disk is full; {kept}: free some space and run the same "
-                            "command again to resume")
-    return VlmposeError(f"cannot write {path} ({exc.strerror or exc}); {kept}: fix that and run the same command "
-                        "again to resume")
+        return VlmposeError(
+            f"cannot write {path}: the disk is full; {kept}: free some space and run the same command again to resume"
+        )
+    return VlmposeError(
+        f"cannot write {path} ({exc.strerror or exc}); {kept}: fix that and run the same command again to resume"
+    )
 
 
 @contextlib.contextmanager

@@ -79,8 +79,6 @@ def limit_malloc_arenas(n: int = MALLOC_ARENAS) -> None:
         pass
 
 
-
-
 def give_back_free_memory() -> None:
     """Return the free pages of every malloc heap to the system (glibc's ``malloc_trim(0)``); nothing where
     libc is not glibc."""
@@ -127,8 +125,11 @@ def close_open_files() -> int:
     with that one's buffer written. In-memory files and the standard streams are left alone. A
     file that fails to flush (e.g. a full disk) is one line on stderr, as its finalizer would say.
     """
-    std = {id(layer) for stream in (sys.stdin, sys.stdout, sys.stderr, sys.__stdin__, sys.__stdout__,
-                                    sys.__stderr__) for layer in _layers(stream)}
+    std = {
+        id(layer)
+        for stream in (sys.stdin, sys.stdout, sys.stderr, sys.__stdin__, sys.__stdout__, sys.__stderr__)
+        for layer in _layers(stream)
+    }
     file_types = _file_types()  # by type: isinstance against the io ABCs takes seconds on 600k objects
     files = [obj for obj in gc.get_objects() if type(obj) in file_types and id(obj) not in std]
     closed = 0

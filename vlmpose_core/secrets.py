@@ -42,14 +42,18 @@ searched for inside longer texts (replacing every "abc" in an answer would garbl
 ENV_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 
 _KNOWN_SHAPES = re.compile(
-    r"(?<![A-Za-z0-9])(?:sk-|sk_|AIza|ghp_|gho_|ghs_|github_pat_|hf_|xox[abprs]-|AKIA)[A-Za-z0-9_\-]{12,}")
+    r"(?<![A-Za-z0-9])(?:sk-|sk_|AIza|ghp_|gho_|ghs_|github_pat_|hf_|xox[abprs]-|AKIA)[A-Za-z0-9_\-]{12,}"
+)
 _TOKEN = re.compile(r"[A-Za-z0-9_\-.]{%d,}" % MIN_TOKEN_LENGTH)
 _LABELLED = re.compile(
-    r"(?i)(\bauthorization\b|\bx-api-key\b|\bapi[-_]?key\b)([\"':= ]+)((?:bearer|basic|token)\s+)?([^\s\"',;&}]{8,})")
+    r"(?i)(\bauthorization\b|\bx-api-key\b|\bapi[-_]?key\b)([\"':= ]+)((?:bearer|basic|token)\s+)?([^\s\"',;&}]{8,})"
+)
 _URL = re.compile(r"(?i)\b[a-z][a-z0-9+.\-]*://[^\s\"'<>]+")
 _URL_PARTS = re.compile(r"(?is)([a-z][a-z0-9+.\-]*://)([^/?#]*)([^?#]*)(\?[^#]*)?(#.*)?")
-_SECRET_PARAM = re.compile(r"(?i)(?:^|[^a-z])(?:api_?key|key|token|secret|pass(?:word|wd)?|pwd|sig(?:nature)?|auth|"
-                           r"credentials?|bearer|session|code)(?:$|[^a-z])")
+_SECRET_PARAM = re.compile(
+    r"(?i)(?:^|[^a-z])(?:api_?key|key|token|secret|pass(?:word|wd)?|pwd|sig(?:nature)?|auth|"
+    r"credentials?|bearer|session|code)(?:$|[^a-z])"
+)
 """A URL parameter name that says its value is a credential, as a whole word of the name (``access_token``,
 ``X-Amz-Signature``; not ``keyword`` or ``unicode``)."""
 _SECRET_ENV_NAME = re.compile(r"(?:^|_)(?:API_KEY|KEY|TOKEN|SECRET)$", re.IGNORECASE)
@@ -174,8 +178,12 @@ def _redact_params(part: str, separator: str = "&") -> str:
     pairs = []
     for pair in part[1:].split(separator):
         name, eq, value = pair.partition("=")
-        if eq and value and not value.startswith("[redacted") and (
-                _SECRET_PARAM.search(_unquote(name)) or looks_like_key(_unquote(value))):
+        if (
+            eq
+            and value
+            and not value.startswith("[redacted")
+            and (_SECRET_PARAM.search(_unquote(name)) or looks_like_key(_unquote(value)))
+        ):
             value = REDACTED
         pairs.append(f"{name}{eq}{value}")
     return part[0] + separator.join(pairs)
@@ -224,9 +232,13 @@ def check_api_key_env(value: str | None) -> str | None:
     if value is None:
         return None
     if looks_like_key(value):
-        raise VlmposeError("the value of --api-key-env looks like a key itself; pass the NAME of the environment "
-                           "variable that holds it, e.g. --api-key-env OPENAI_API_KEY")
+        raise VlmposeError(
+            "the value of --api-key-env looks like a key itself; pass the NAME of the environment "
+            "variable that holds it, e.g. --api-key-env OPENAI_API_KEY"
+        )
     if not ENV_NAME.fullmatch(value):
-        raise VlmposeError("--api-key-env must be the NAME of an environment variable (letters, digits and _, "
-                           "not starting with a digit), e.g. --api-key-env OPENAI_API_KEY")
+        raise VlmposeError(
+            "--api-key-env must be the NAME of an environment variable (letters, digits and _, "
+            "not starting with a digit), e.g. --api-key-env OPENAI_API_KEY"
+        )
     return value

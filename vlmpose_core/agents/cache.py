@@ -51,14 +51,19 @@ class ResponseCache:
     def __init__(self, root: str | os.PathLike[str]) -> None:
         self.root = Path(root).expanduser()
         if self.root.exists() and not self.root.is_dir():
-            raise VlmposeError(f"response cache {self.root} is a file, not a directory; "
-                               "give a directory path for the cache")
+            raise VlmposeError(
+                f"response cache {self.root} is a file, not a directory; give a directory path for the cache"
+            )
 
     @staticmethod
     def key(model: str, messages: list[dict[str, Any]], **options: Any) -> str:
         """Hex SHA-256 of the model name, the messages and the non-None ``options``."""
-        payload = {"v": CACHE_VERSION, "model": model, "messages": messages,
-                   "options": {k: v for k, v in sorted(options.items()) if v is not None}}
+        payload = {
+            "v": CACHE_VERSION,
+            "model": model,
+            "messages": messages,
+            "options": {k: v for k, v in sorted(options.items()) if v is not None},
+        }
         text = json.dumps(payload, sort_keys=True, separators=(",", ":"), ensure_ascii=False, default=str)
         return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
@@ -90,8 +95,10 @@ class ResponseCache:
                 record["created"] = time.time()
             atomic_write_bytes(target, json.dumps(record, ensure_ascii=False).encode("utf-8"))
         except OSError as exc:
-            raise VlmposeError(f"cannot write the response cache at {self.root}: {exc.strerror or exc}; "
-                               "check the directory is writable or turn the cache off") from None
+            raise VlmposeError(
+                f"cannot write the response cache at {self.root}: {exc.strerror or exc}; "
+                "check the directory is writable or turn the cache off"
+            ) from None
         return target
 
     def __len__(self) -> int:

@@ -52,8 +52,14 @@ class EndpointPool:
         self.cooldown = float(settings.get("cooldown_time", COOLDOWN_SECONDS))
         self._resting: dict[str, float] = {}  # deployment id -> monotonic time it may be tried again
         self._lock = threading.Lock()
-        options = {"routing_strategy": "simple-shuffle", **settings, "retry_after": 0, "num_retries": 0,
-                   "max_fallbacks": 0, "disable_cooldowns": True}  # every attempt and its choice are the agent's
+        options = {
+            "routing_strategy": "simple-shuffle",
+            **settings,
+            "retry_after": 0,
+            "num_retries": 0,
+            "max_fallbacks": 0,
+            "disable_cooldowns": True,
+        }  # every attempt and its choice are the agent's
         self.router = litellm.Router(model_list=model_list, **options)
 
     @property
@@ -113,9 +119,12 @@ def _with_id(deployment: dict, n: int) -> dict:
 def _deployment(entry: dict) -> Deployment:
     params = entry.get("litellm_params") or {}
     order, weight = params.get("order"), params.get("weight")
-    return Deployment(entry["model_info"]["id"], params.get("api_base"),
-                      float(order) if order is not None else math.inf,
-                      float(weight) if weight is not None else 1.0)
+    return Deployment(
+        entry["model_info"]["id"],
+        params.get("api_base"),
+        float(order) if order is not None else math.inf,
+        float(weight) if weight is not None else 1.0,
+    )
 
 
 def answered_by(response: Any) -> str | None:
@@ -125,8 +134,14 @@ def answered_by(response: Any) -> str | None:
     return str(base) if base else None
 
 
-def shared_pool(litellm: Any, model: str, *, api_bases: Sequence[str] = (), router_file: str | None = None,
-                key_ref: str | None = None) -> EndpointPool:
+def shared_pool(
+    litellm: Any,
+    model: str,
+    *,
+    api_bases: Sequence[str] = (),
+    router_file: str | None = None,
+    key_ref: str | None = None,
+) -> EndpointPool:
     """This process's pool for ``model`` over ``api_bases`` (or the Router config ``router_file``).
 
     key_ref : the ``api_key`` of every ``api_bases`` deployment: litellm's ``os.environ/NAME``
@@ -141,7 +156,9 @@ def shared_pool(litellm: Any, model: str, *, api_bases: Sequence[str] = (), rout
                 model_list, settings = read_router_file(router_file, model)
             else:
                 params = {"model": model, **({"api_key": key_ref} if key_ref else {})}
-                model_list = [{"model_name": model, "litellm_params": {**params, "api_base": base}} for base in api_bases]
+                model_list = [
+                    {"model_name": model, "litellm_params": {**params, "api_base": base}} for base in api_bases
+                ]
                 settings = {}
             _POOLS[key] = EndpointPool(litellm, model, model_list, settings)
         return _POOLS[key]
@@ -166,22 +183,26 @@ def read_router_file(path: str, model: str) -> tuple[list[dict], dict]:
 
             data = yaml.safe_load(text)
     except Exception as exc:  # noqa: BLE001 - json and yaml raise their own errors
-        raise VlmposeError(f"--router {path}: not valid {'JSON' if file.suffix == '.json' else 'YAML'} "
-                           f"({str(exc).splitlines()[0]})") from None
+        raise VlmposeError(
+            f"--router {path}: not valid {'JSON' if file.suffix == '.json' else 'YAML'} ({str(exc).splitlines()[0]})"
+        ) from None
     deployments = data.get("model_list") if isinstance(data, dict) else None
     if not isinstance(deployments, list) or not deployments:
         raise VlmposeError(f"--router {path}: needs a 'model_list' of deployments (litellm's Router config)")
     mine = [d for d in deployments if isinstance(d, dict) and d.get("model_name") == model]
     if not mine:
         names = sorted({str(d.get("model_name")) for d in deployments if isinstance(d, dict)})
-        raise VlmposeError(f"--router {path} has no deployment named '{model}' (it has: {', '.join(names)}); "
-                           "give --model one of those")
+        raise VlmposeError(
+            f"--router {path} has no deployment named '{model}' (it has: {', '.join(names)}); give --model one of those"
+        )
     settings = data.get("router_settings") or {}
     if not isinstance(settings, dict):
         raise VlmposeError(f"--router {path}: 'router_settings' must be a mapping of Router options")
     strategy = settings.get("routing_strategy", FOLLOWED_STRATEGIES[0])
     if strategy not in FOLLOWED_STRATEGIES:
-        raise VlmposeError(f"--router {path}: routing_strategy {strategy!r} is not followed here (vlmpose picks each "
-                           "attempt's endpoint itself: lowest 'order' first, shuffled by 'weight' among equals); "
-                           "remove it or set 'simple-shuffle'")
+        raise VlmposeError(
+            f"--router {path}: routing_strategy {strategy!r} is not followed here (vlmpose picks each "
+            "attempt's endpoint itself: lowest 'order' first, shuffled by 'weight' among equals); "
+            "remove it or set 'simple-shuffle'"
+        )
     return mine, settings

@@ -23,8 +23,10 @@ class HumanAgent(Agent):
         self.name = name
 
     def answer(self, request: AgentRequest) -> AgentReply:
-        raise StepError(f"the {request.role} step waits for a person's answer (model 'human'); "
-                        "answer it in the viewer, or choose a model with --model")
+        raise StepError(
+            f"the {request.role} step waits for a person's answer (model 'human'); "
+            "answer it in the viewer, or choose a model with --model"
+        )
 
 
 def make_human(name: str = "human", arg: str | None = None, **options: Any) -> HumanAgent:

@@ -77,27 +77,46 @@ class Family:
 LIMITS: dict[str, Limits] = {
     # https://platform.openai.com/docs/guides/images-vision#image-input-requirements :
     # PNG, JPEG, WEBP, non-animated GIF; up to 50 MB of payload and 500 images per request
-    "openai": Limits("OpenAI", "https://platform.openai.com/docs/guides/images-vision#image-input-requirements",
-                     max_request_bytes=50 * MB, max_images=500),
+    "openai": Limits(
+        "OpenAI",
+        "https://platform.openai.com/docs/guides/images-vision#image-input-requirements",
+        max_request_bytes=50 * MB,
+        max_images=500,
+    ),
     # https://docs.claude.com/en/docs/build-with-claude/vision#basics-and-limits : 5 MB per image,
     # 100 images and 32 MB per request, 8000x8000 px at most (2000x2000 with more than 20 images)
-    "anthropic": Limits("Anthropic", "https://docs.claude.com/en/docs/build-with-claude/vision#basics-and-limits",
-                        max_image_bytes=5 * MB, max_request_bytes=32 * MB, max_images=100, max_side=8000,
-                        max_side_many=(20, 2000)),
+    "anthropic": Limits(
+        "Anthropic",
+        "https://docs.claude.com/en/docs/build-with-claude/vision#basics-and-limits",
+        max_image_bytes=5 * MB,
+        max_request_bytes=32 * MB,
+        max_images=100,
+        max_side=8000,
+        max_side_many=(20, 2000),
+    ),
     # https://ai.google.dev/gemini-api/docs/image-understanding#inline-image : a request with
     # inline images stays under 20 MB in total (larger files go through the File API)
-    "gemini": Limits("Gemini", "https://ai.google.dev/gemini-api/docs/image-understanding#inline-image",
-                     max_request_bytes=20 * MB),
+    "gemini": Limits(
+        "Gemini", "https://ai.google.dev/gemini-api/docs/image-understanding#inline-image", max_request_bytes=20 * MB
+    ),
     # https://github.com/ollama/ollama/blob/main/docs/api.md#generate-a-chat-completion : images as
     # base64; no size limit is published (the model's own processor scales them)
     "ollama": Limits("Ollama", "https://github.com/ollama/ollama/blob/main/docs/api.md#generate-a-chat-completion"),
     # https://docs.vllm.ai/en/latest/serving/openai_compatible_server.html : limits are the server's
     # flags (--limit-mm-per-prompt); none is known from here
-    "vllm": Limits("the OpenAI-compatible server", "https://docs.vllm.ai/en/latest/serving/openai_compatible_server.html"),
+    "vllm": Limits(
+        "the OpenAI-compatible server", "https://docs.vllm.ai/en/latest/serving/openai_compatible_server.html"
+    ),
     "other": Limits("this provider", ""),  # no published limits known to vlmpose
 }
-_PREFIX_PROTOCOL = {"anthropic": "anthropic", "gemini": "gemini", "ollama": "ollama", "ollama_chat": "ollama",
-                    "hosted_vllm": "vllm", "openai": "openai"}
+_PREFIX_PROTOCOL = {
+    "anthropic": "anthropic",
+    "gemini": "gemini",
+    "ollama": "ollama",
+    "ollama_chat": "ollama",
+    "hosted_vllm": "vllm",
+    "openai": "openai",
+}
 
 
 # -- scaling and tokens by model family ------------------------------------------------------
@@ -117,9 +136,11 @@ def _openai_tile_size(w: int, h: int) -> tuple[int, int]:
 
 def _openai_tiles(base: int, per_tile: int) -> Callable[[int, int], int]:
     """Tokens = base + per_tile * the 512 px tiles of the scaled image (same page)."""
+
     def tokens(w: int, h: int) -> int:
         w, h = _openai_tile_size(w, h)
         return base + per_tile * math.ceil(w / 512) * math.ceil(h / 512)
+
     return tokens
 
 
@@ -138,6 +159,7 @@ def _openai_patches(multiplier: float) -> Callable[[int, int], int]:
     def tokens(w: int, h: int) -> int:
         w, h = _openai_patch_size(w, h)
         return int(math.ceil(w / 32) * math.ceil(h / 32) * multiplier)
+
     return tokens
 
 
@@ -193,8 +215,10 @@ def _internvl_grid(w: int, h: int, max_tiles: int = 12, tile: int = 448) -> tupl
     """InternVL's dynamic tiling: the (columns, rows) grid of 448 px tiles (at most ``max_tiles``)
     whose aspect ratio is closest to the image's, the larger grid on a tie when the image is big
     enough (``dynamic_preprocess`` in https://huggingface.co/OpenGVLab/InternVL3-8B#inference-with-transformers)."""
-    grids = sorted({(i, j) for i in range(1, max_tiles + 1) for j in range(1, max_tiles + 1) if i * j <= max_tiles},
-                   key=lambda g: g[0] * g[1])
+    grids = sorted(
+        {(i, j) for i in range(1, max_tiles + 1) for j in range(1, max_tiles + 1) if i * j <= max_tiles},
+        key=lambda g: g[0] * g[1],
+    )
     best, best_diff = (1, 1), float("inf")
     for i, j in grids:
         diff = abs(w / h - i / j)
@@ -219,27 +243,63 @@ def _internvl_tokens(w: int, h: int) -> int:
 
 _OPENAI_COSTS = "https://platform.openai.com/docs/guides/images-vision#calculating-costs"
 FAMILIES: tuple[tuple[str, Family], ...] = (  # (regex on the model id, family), first match wins
-    (r"^(gpt-4\.1-mini|gpt-5(\.\d+)?-mini)", Family("OpenAI patches x1.62", _OPENAI_COSTS, _openai_patch_size,
-                                                      _openai_patches(1.62), "openai")),
-    (r"^(gpt-4\.1-nano|gpt-5(\.\d+)?-nano)", Family("OpenAI patches x2.46", _OPENAI_COSTS, _openai_patch_size,
-                                                      _openai_patches(2.46), "openai")),
+    (
+        r"^(gpt-4\.1-mini|gpt-5(\.\d+)?-mini)",
+        Family("OpenAI patches x1.62", _OPENAI_COSTS, _openai_patch_size, _openai_patches(1.62), "openai"),
+    ),
+    (
+        r"^(gpt-4\.1-nano|gpt-5(\.\d+)?-nano)",
+        Family("OpenAI patches x2.46", _OPENAI_COSTS, _openai_patch_size, _openai_patches(2.46), "openai"),
+    ),
     (r"^o4-mini", Family("OpenAI patches x1.72", _OPENAI_COSTS, _openai_patch_size, _openai_patches(1.72), "openai")),
-    (r"^gpt-4o-mini", Family("OpenAI tiles 2833+5667", _OPENAI_COSTS, _openai_tile_size, _openai_tiles(2833, 5667),
-                             "openai")),
-    (r"^(gpt-4o|gpt-4\.1|gpt-4\.5|chatgpt-4o)", Family("OpenAI tiles 85+170", _OPENAI_COSTS, _openai_tile_size,
-                                                      _openai_tiles(85, 170), "openai")),
+    (
+        r"^gpt-4o-mini",
+        Family("OpenAI tiles 2833+5667", _OPENAI_COSTS, _openai_tile_size, _openai_tiles(2833, 5667), "openai"),
+    ),
+    (
+        r"^(gpt-4o|gpt-4\.1|gpt-4\.5|chatgpt-4o)",
+        Family("OpenAI tiles 85+170", _OPENAI_COSTS, _openai_tile_size, _openai_tiles(85, 170), "openai"),
+    ),
     (r"^gpt-5", Family("OpenAI tiles 70+140", _OPENAI_COSTS, _openai_tile_size, _openai_tiles(70, 140), "openai")),
     (r"^(o1|o3)", Family("OpenAI tiles 75+150", _OPENAI_COSTS, _openai_tile_size, _openai_tiles(75, 150), "openai")),
-    (r"^claude-", Family("Claude w*h/750", "https://docs.claude.com/en/docs/build-with-claude/vision"
-                                           "#evaluate-image-size", _claude_size, _claude_tokens, "anthropic")),
-    (r"^gemini-", Family("Gemini 258 per 768 px tile", "https://ai.google.dev/gemini-api/docs/tokens"
-                                                        "#multimodal-tokens", lambda w, h: (w, h), _gemini_tokens,
-                         "gemini")),
-    (r"qwen2[._]?5-?vl", Family("Qwen2.5-VL 28 px patches", "https://github.com/QwenLM/Qwen2.5-VL"
-                                                             "#image-resolution-for-performance-boost",
-                                _qwen25vl_size, _qwen25vl_tokens)),
-    (r"internvl", Family("InternVL 448 px tiles", "https://huggingface.co/OpenGVLab/InternVL3-8B"
-                                                   "#inference-with-transformers", _internvl_size, _internvl_tokens)),
+    (
+        r"^claude-",
+        Family(
+            "Claude w*h/750",
+            "https://docs.claude.com/en/docs/build-with-claude/vision#evaluate-image-size",
+            _claude_size,
+            _claude_tokens,
+            "anthropic",
+        ),
+    ),
+    (
+        r"^gemini-",
+        Family(
+            "Gemini 258 per 768 px tile",
+            "https://ai.google.dev/gemini-api/docs/tokens#multimodal-tokens",
+            lambda w, h: (w, h),
+            _gemini_tokens,
+            "gemini",
+        ),
+    ),
+    (
+        r"qwen2[._]?5-?vl",
+        Family(
+            "Qwen2.5-VL 28 px patches",
+            "https://github.com/QwenLM/Qwen2.5-VL#image-resolution-for-performance-boost",
+            _qwen25vl_size,
+            _qwen25vl_tokens,
+        ),
+    ),
+    (
+        r"internvl",
+        Family(
+            "InternVL 448 px tiles",
+            "https://huggingface.co/OpenGVLab/InternVL3-8B#inference-with-transformers",
+            _internvl_size,
+            _internvl_tokens,
+        ),
+    ),
 )
 UNKNOWN_FAMILY = Family("unknown (sent as rendered)", "", lambda w, h: (w, h), lambda w, h: None)
 
@@ -260,8 +320,13 @@ def rule_for(model: str, api_base: str | None = None) -> ImageRule:
     protocol = _PREFIX_PROTOCOL.get(prefix) if rest else None
     model_id = (rest or model).rsplit("/", 1)[-1].lower()
     if protocol is None:
-        protocol = ("openai" if re.match(r"^(gpt-|o\d|chatgpt-)", model_id) else
-                    "anthropic" if model_id.startswith("claude-") else "other")
+        protocol = (
+            "openai"
+            if re.match(r"^(gpt-|o\d|chatgpt-)", model_id)
+            else "anthropic"
+            if model_id.startswith("claude-")
+            else "other"
+        )
     family = next((f for pattern, f in FAMILIES if re.search(pattern, model_id)), UNKNOWN_FAMILY)
     if protocol == "openai" and is_local_server(model, api_base) and family.vendor != "openai":
         protocol = "vllm"  # an OpenAI-compatible server running open weights, not OpenAI behind a proxy
@@ -311,9 +376,17 @@ def target_size(w: int, h: int, rule: ImageRule, policy: ImagePolicy, max_side: 
     return w, h
 
 
-def prepare_images(images: Sequence[np.ndarray], rule: ImageRule, *, policy: ImagePolicy = "auto",
-                   image_format: str = "png", jpeg_quality: int = 90, max_side: int | None = None,
-                   text_bytes: int = 0, model: str = "the model") -> list[PreparedImage]:
+def prepare_images(
+    images: Sequence[np.ndarray],
+    rule: ImageRule,
+    *,
+    policy: ImagePolicy = "auto",
+    image_format: str = "png",
+    jpeg_quality: int = 90,
+    max_side: int | None = None,
+    text_bytes: int = 0,
+    model: str = "the model",
+) -> list[PreparedImage]:
     """Every image of one request as it will be sent, checked against the provider's limits.
 
     images : (H, W, 3) uint8 arrays in order. text_bytes : bytes of the request's text. Under
@@ -323,14 +396,15 @@ def prepare_images(images: Sequence[np.ndarray], rule: ImageRule, *, policy: Ima
     """
     limits, n = rule.limits, len(images)
     if limits.max_images is not None and n > limits.max_images:
-        raise VlmposeError(f"{model}: {n} images in one request, over {limits.provider}'s {limits.max_images} "
-                           f"({limits.source}); lower `views` or set `max_images`")
+        raise VlmposeError(
+            f"{model}: {n} images in one request, over {limits.provider}'s {limits.max_images} "
+            f"({limits.source}); lower `views` or set `max_images`"
+        )
     sizes = [target_size(im.shape[1], im.shape[0], rule, policy, max_side) for im in images]
     largest = limits.largest_side(n)
     if largest is not None and any(max(s) > largest for s in sizes):
         if policy != "auto":
-            _refuse(model, limits, f"an image of {max(max(s) for s in sizes)} px side is over the {largest} px",
-                    policy)
+            _refuse(model, limits, f"an image of {max(max(s) for s in sizes)} px side is over the {largest} px", policy)
         sizes = [_fit(w, h, largest / max(w, h)) for w, h in sizes]
     fmt = image_format if image_format in limits.media_types else "png"
     urls = [encode(im, s, fmt, jpeg_quality) for im, s in zip(images, sizes)]
@@ -344,22 +418,32 @@ def prepare_images(images: Sequence[np.ndarray], rule: ImageRule, *, policy: Ima
     return [PreparedImage(u, s, rule.family.tokens(*s)) for u, s in zip(urls, sizes)]
 
 
-def check_request_fits(prepared: Sequence[PreparedImage], rule: ImageRule, text_bytes: int, *,
-                       model: str = "the model", what: str = "request") -> None:
+def check_request_fits(
+    prepared: Sequence[PreparedImage],
+    rule: ImageRule,
+    text_bytes: int,
+    *,
+    model: str = "the model",
+    what: str = "request",
+) -> None:
     """Raise :class:`VlmposeError` (one line) when images already prepared, with ``text_bytes`` of
     text, break the provider's byte limits: a conversation that grew (a re-ask adds the bad answer
     and the error) is checked again before it is sent."""
     problem = _over([p.url for p in prepared], rule.limits, text_bytes)
     if problem:
         limits = rule.limits
-        raise VlmposeError(f"{model}: {what} not sent: {problem} {limits.provider} accepts ({limits.source}); "
-                           f"lower `views` or `size`, or set `max_images`")
+        raise VlmposeError(
+            f"{model}: {what} not sent: {problem} {limits.provider} accepts ({limits.source}); "
+            f"lower `views` or `size`, or set `max_images`"
+        )
 
 
-def _shrink_to_jpeg(images, sizes, urls: list[str], quality: list[int | None], q: int, limits: Limits,
-                    text_bytes: int) -> None:
+def _shrink_to_jpeg(
+    images, sizes, urls: list[str], quality: list[int | None], q: int, limits: Limits, text_bytes: int
+) -> None:
     """Re-encode as JPEG ``q``, in place: every image over the per-image limit, then the largest ones
     first until the request fits (an image already JPEG at ``q`` or lower is left alone)."""
+
     def shrink(i: int) -> None:
         now = quality[i]
         if now is None or now > q:
@@ -392,7 +476,10 @@ def _over(urls: list[str], limits: Limits, text_bytes: int) -> str:
 
 
 def _refuse(model: str, limits: Limits, problem: str, policy: ImagePolicy) -> None:
-    hint = ("lower `views` or `size`, or set `max_images`" if policy == "auto" else
-            "use `image_policy` auto (scales and re-encodes to fit), or lower `views` or `size`")
+    hint = (
+        "lower `views` or `size`, or set `max_images`"
+        if policy == "auto"
+        else "use `image_policy` auto (scales and re-encodes to fit), or lower `views` or `size`"
+    )
     smallest = f" even as JPEG quality {SMALLEST_JPEG_QUALITY}" if policy == "auto" else ""
     raise VlmposeError(f"{model}: not sent: {problem} {limits.provider} accepts{smallest} ({limits.source}); {hint}")

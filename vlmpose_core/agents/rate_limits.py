@@ -125,8 +125,9 @@ class LimitBook:
     clock : the monotonic clock the schedule is kept on (injected by tests).
     """
 
-    def __init__(self, rpm: float | None = None, tpm: float | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self, rpm: float | None = None, tpm: float | None = None, clock: Callable[[], float] = time.monotonic
+    ) -> None:
         self.rpm, self.tpm = rpm, tpm
         self._budgets: dict[str, Budget] = {}
         self._lock = threading.Lock()
@@ -174,8 +175,13 @@ class LocalLimits:
         self.book.pause(model, seconds)
 
 
-def wait_for_turn(turn: Callable[[], Stamp], pause_end: Callable[[], Stamp], *,
-                  clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep) -> None:
+def wait_for_turn(
+    turn: Callable[[], Stamp],
+    pause_end: Callable[[], Stamp],
+    *,
+    clock: Callable[[], float] = time.monotonic,
+    sleep: Callable[[float], None] = time.sleep,
+) -> None:
     """Wait for the turn ``turn()`` gives; a turn that a 429 pause overtook is given up for a new one after it
     (its time and tokens stay spent: after a 429 the schedule errs on the slow side).
 

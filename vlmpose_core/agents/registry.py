@@ -22,8 +22,7 @@ from vlmpose_core.errors import VlmposeError
 BuiltinFactory = Callable[..., Agent]
 """``factory(name=..., arg=<text after "prefix:"> or None, **options) -> Agent``."""
 
-BUILTIN_AGENTS: dict[str, BuiltinFactory] = {"heuristic": make_heuristic, "human": make_human,
-                                             "replay": make_replay}
+BUILTIN_AGENTS: dict[str, BuiltinFactory] = {"heuristic": make_heuristic, "human": make_human, "replay": make_replay}
 _REGISTRY: dict[str, BuiltinFactory] = dict(BUILTIN_AGENTS)
 
 
@@ -62,9 +61,11 @@ def check_model_name(name: str) -> None:
     try:
         litellm.get_llm_provider(name)
     except Exception:  # noqa: BLE001 - litellm raises BadRequestError for an unknown provider
-        raise VlmposeError(f"'{name}' is not a model name litellm can route; use a built-in (heuristic, human, "
-                           "replay:DIR), a known name such as gpt-5.2, or 'provider/name', e.g. "
-                           "openai/<served-name> with an API base") from None
+        raise VlmposeError(
+            f"'{name}' is not a model name litellm can route; use a built-in (heuristic, human, "
+            "replay:DIR), a known name such as gpt-5.2, or 'provider/name', e.g. "
+            "openai/<served-name> with an API base"
+        ) from None
 
 
 def import_litellm_in_background(model: str) -> threading.Thread | None:

@@ -18,8 +18,12 @@ from vlmpose_core.engine.answers import parse_answer
 from vlmpose_core.errors import AnswerError, StepError, VlmposeError
 from vlmpose_core.engine.agent import Agent, AgentReply, AgentRequest, Attempt
 
-_ROLE_OF_KIND = {"select_view": "view_choice", "select_target": "target_selection", "evaluate": "evaluator",
-                 "propose": "proposer"}
+_ROLE_OF_KIND = {
+    "select_view": "view_choice",
+    "select_target": "target_selection",
+    "evaluate": "evaluator",
+    "propose": "proposer",
+}
 
 
 def recorded_answers(session_dir: str | Path) -> dict[str, list[tuple[str, str | None]]]:
@@ -29,8 +33,10 @@ def recorded_answers(session_dir: str | Path) -> dict[str, list[tuple[str, str |
     try:
         return _answers_of(root)
     except (KeyError, ValueError, TypeError, AttributeError) as exc:
-        raise VlmposeError(f"replay:{root}: its steps.jsonl does not hold a session's events ({type(exc).__name__}: "
-                           f"{str(exc)[:120]}); replay another session folder") from None
+        raise VlmposeError(
+            f"replay:{root}: its steps.jsonl does not hold a session's events ({type(exc).__name__}: "
+            f"{str(exc)[:120]}); replay another session folder"
+        ) from None
 
 
 def _answers_of(root: Path) -> dict[str, list[tuple[str, str | None]]]:
@@ -84,15 +90,18 @@ class ReplayAgent(Agent):
         role = request.role
         queue = self._queues.get(role)
         if not queue:
-            raise StepError(f"replay of {self.session_dir} has no more recorded {role} answers "
-                            f"(it recorded {self._used.get(role, 0)}); the new run asked for more")
+            raise StepError(
+                f"replay of {self.session_dir} has no more recorded {role} answers "
+                f"(it recorded {self._used.get(role, 0)}); the new run asked for more"
+            )
         raw, _model = queue.popleft()
         self._used[role] += 1
         try:
             parsed = parse_answer(request.kind, raw, request.limits)
         except AnswerError as exc:
-            raise StepError(f"recorded {role} answer #{self._used[role]} of {self.session_dir} does not fit "
-                            f"this request: {exc}") from None
+            raise StepError(
+                f"recorded {role} answer #{self._used[role]} of {self.session_dir} does not fit this request: {exc}"
+            ) from None
         return AgentReply(answer=parsed, raw=raw, attempts=[Attempt(raw=raw, seconds=0.0)], model=self.name)
 
 

@@ -84,13 +84,36 @@ from vlmpose_core.agents.cache import CachedAnswer, ResponseCache
 from vlmpose_core.agents.endpoints import answered_by, read_router_file, shared_pool
 from vlmpose_core.agents.vlm_failures import IncompleteStream, TransportFailure, classify_failure, cut_short_note
 from vlmpose_core.agents import call_options as co
-from vlmpose_core.agents.call_options import (IMAGE_FORMATS, IMAGE_POLICIES, STRUCTURED_OUTPUTS, ImageFormat,
-                                              ImagePolicy, StructuredOutput, count, jpeg_quality as _jpeg_quality,
-                                              non_negative, one_of, positive)
-from vlmpose_core.agents.image_policy import PreparedImage, check_request_fits, prepare_images, reserved_tokens, rule_for
+from vlmpose_core.agents.call_options import (
+    IMAGE_FORMATS,
+    IMAGE_POLICIES,
+    STRUCTURED_OUTPUTS,
+    ImageFormat,
+    ImagePolicy,
+    StructuredOutput,
+    count,
+    jpeg_quality as _jpeg_quality,
+    non_negative,
+    one_of,
+    positive,
+)
+from vlmpose_core.agents.image_policy import (
+    PreparedImage,
+    check_request_fits,
+    prepare_images,
+    reserved_tokens,
+    rule_for,
+)
 from vlmpose_core.agents.local_server import is_local_server
-from vlmpose_core.agents.vlm_messages import (check_kept, chat_messages, one_line, reask_turns, select_images,
-                                              sent_request, vlm_template)
+from vlmpose_core.agents.vlm_messages import (
+    check_kept,
+    chat_messages,
+    one_line,
+    reask_turns,
+    select_images,
+    sent_request,
+    vlm_template,
+)
 from vlmpose_core.engine.agent import Agent, AgentReply, AgentRequest, Attempt, CallCancelled, CallProgress, ImageInput
 from vlmpose_core.engine.answers import AnswerError, answer_text, parse_answer, response_schema
 from vlmpose_core.errors import StepError, VlmposeError
@@ -199,18 +222,34 @@ class LiteLLMAgent(Agent):
     Other keyword options (meant for other agents) are ignored.
     """
 
-    def __init__(self, name: str, *, api_base: str | list[str] | None = None, api_key_env: str | None = None,
-                 timeout: float = 120.0, max_retries: int = 3, max_reasks: int = 2,
-                 image_format: ImageFormat = "png", jpeg_quality: int = 90,
-                 max_image_side: int | None = None, max_images: int | None = None,
-                 image_policy: ImagePolicy = "auto",
-                 reasoning_effort: str | None = None, structured_output: StructuredOutput | bool = "auto",
-                 cache_dir: str | os.PathLike[str] | None = None, retry_base_seconds: float = 1.0,
-                 max_retry_after: float = 60.0, router: str | None = None, stream: bool = True,
-                 **ignored: Any) -> None:
+    def __init__(
+        self,
+        name: str,
+        *,
+        api_base: str | list[str] | None = None,
+        api_key_env: str | None = None,
+        timeout: float = 120.0,
+        max_retries: int = 3,
+        max_reasks: int = 2,
+        image_format: ImageFormat = "png",
+        jpeg_quality: int = 90,
+        max_image_side: int | None = None,
+        max_images: int | None = None,
+        image_policy: ImagePolicy = "auto",
+        reasoning_effort: str | None = None,
+        structured_output: StructuredOutput | bool = "auto",
+        cache_dir: str | os.PathLike[str] | None = None,
+        retry_base_seconds: float = 1.0,
+        max_retry_after: float = 60.0,
+        router: str | None = None,
+        stream: bool = True,
+        **ignored: Any,
+    ) -> None:
         if not isinstance(name, str) or not name.strip():
-            raise VlmposeError("the model name is empty; give a litellm model name such as 'gpt-5.2' "
-                               "or 'openai/<served-name>' with --api-base")
+            raise VlmposeError(
+                "the model name is empty; give a litellm model name such as 'gpt-5.2' "
+                "or 'openai/<served-name>' with --api-base"
+            )
         self.name = name.strip()
         bases = [api_base] if isinstance(api_base, str) else [b for b in (api_base or []) if b]
         self.api_base = bases[0] if bases else None  # the first of a pool names it in hints
@@ -219,8 +258,10 @@ class LiteLLMAgent(Agent):
             read_router_file(self.router_file, self.name)  # a file that does not fit is one line now, not per call
         check_api_key_env(api_key_env)  # never repeats the value: it may be a key pasted by mistake
         if api_key_env is not None and not os.environ.get(api_key_env):
-            raise VlmposeError(f"environment variable {api_key_env} is not set; export it with the API key "
-                               f"for {self.name} (keys are read only from the environment)")
+            raise VlmposeError(
+                f"environment variable {api_key_env} is not set; export it with the API key "
+                f"for {self.name} (keys are read only from the environment)"
+            )
         self.api_key_env = api_key_env
         self.timeout = positive(timeout, "timeout", float, co.MOST_TIMEOUT_S)
         self.max_retries = count(max_retries, "max_retries", co.MOST_RETRIES)
@@ -238,8 +279,9 @@ class LiteLLMAgent(Agent):
         self.cache = ResponseCache(cache_dir) if cache_dir else None
         self.retry_base_seconds = non_negative(retry_base_seconds, "retry_base_seconds", co.MOST_WAIT_S)
         # a server's Retry-After is capped: at max_retry_after, or a few whole calls when that is less
-        self.max_retry_after = min(non_negative(max_retry_after, "max_retry_after", co.MOST_WAIT_S),
-                                   RETRY_AFTER_TIMEOUTS * self.timeout)
+        self.max_retry_after = min(
+            non_negative(max_retry_after, "max_retry_after", co.MOST_WAIT_S), RETRY_AFTER_TIMEOUTS * self.timeout
+        )
         self.stream = co.flag(stream, "stream")
         self._schema_rejected = False
         self._reasoning_ok: bool | None = None
@@ -264,22 +306,41 @@ class LiteLLMAgent(Agent):
         for ask in range(self.max_reasks + 1):
             timing: dict[str, Any] = {"encode_s": encode_s if ask == 0 else 0.0}
             try:
-                call = self._call(messages, response_format, reserve_images, _reporter(request, ask),
-                                  request.on_cancel)
+                call = self._call(messages, response_format, reserve_images, _reporter(request, ask), request.on_cancel)
             except TransportFailure as exc:
                 sent = sent_request(messages, self._params(response_format), prepared)
                 timing["tries"] = exc.tries
-                attempts.append(Attempt(raw="", error=exc.text, seconds=exc.seconds, retries=exc.retries,
-                                        image_bytes=image_bytes, image_tokens=image_tokens, transport=True,
-                                        request=sent, timing=timing))
+                attempts.append(
+                    Attempt(
+                        raw="",
+                        error=exc.text,
+                        seconds=exc.seconds,
+                        retries=exc.retries,
+                        image_bytes=image_bytes,
+                        image_tokens=image_tokens,
+                        transport=True,
+                        request=sent,
+                        timing=timing,
+                    )
+                )
                 raise _step_error(f"{request.role} step failed: {exc.text}", attempts) from None
             timing["tries"] = call.tries or []
             sent = sent_request(messages, self._params(response_format), prepared)
-            attempt = Attempt(raw=call.text, seconds=call.seconds, prompt_tokens=call.prompt_tokens,
-                              completion_tokens=call.completion_tokens, cost_usd=call.cost_usd,
-                              retries=call.retries, cached=call.cached, image_bytes=image_bytes,
-                              image_tokens=image_tokens, endpoint=call.endpoint, reasoning=call.reasoning,
-                              request=sent, timing=timing)
+            attempt = Attempt(
+                raw=call.text,
+                seconds=call.seconds,
+                prompt_tokens=call.prompt_tokens,
+                completion_tokens=call.completion_tokens,
+                cost_usd=call.cost_usd,
+                retries=call.retries,
+                cached=call.cached,
+                image_bytes=image_bytes,
+                image_tokens=image_tokens,
+                endpoint=call.endpoint,
+                reasoning=call.reasoning,
+                request=sent,
+                timing=timing,
+            )
             attempts.append(attempt)
             parsing = time.perf_counter()
             try:
@@ -298,9 +359,12 @@ class LiteLLMAgent(Agent):
                 continue
             return AgentReply(answer=parsed, raw=call.text, attempts=attempts, model=self.name)
         n = len(attempts)
-        raise _step_error(f"{request.role} step failed: {self.name} gave no usable answer in {n} "
-                          f"{'try' if n == 1 else 'tries'} (last problem: {attempts[-1].error}); "
-                          "try again, raise the re-ask limit or use a stronger model", attempts)
+        raise _step_error(
+            f"{request.role} step failed: {self.name} gave no usable answer in {n} "
+            f"{'try' if n == 1 else 'tries'} (last problem: {attempts[-1].error}); "
+            "try again, raise the re-ask limit or use a stronger model",
+            attempts,
+        )
 
     # -- messages -----------------------------------------------------------------
     def build_messages(self, request: AgentRequest) -> tuple[list[dict[str, Any]], tuple[int, ...]]:
@@ -324,11 +388,17 @@ class LiteLLMAgent(Agent):
             [image] = self._prepare([np.full((PING_SIDE, PING_SIDE, 3), 200, np.uint8)], _text_bytes(text))
         except VlmposeError as exc:
             raise TransportFailure(str(exc), 0, 0.0) from None
-        messages = [{"role": "user", "content": [{"type": "text", "text": text},
-                                                 {"type": "image_url", "image_url": {"url": image.url}}]}]
+        messages = [
+            {
+                "role": "user",
+                "content": [{"type": "text", "text": text}, {"type": "image_url", "image_url": {"url": image.url}}],
+            }
+        ]
         return self._call(messages, None)
 
-    def _messages(self, request: AgentRequest) -> tuple[list[dict[str, Any]], tuple[int, ...], list[PreparedImage], int]:
+    def _messages(
+        self, request: AgentRequest
+    ) -> tuple[list[dict[str, Any]], tuple[int, ...], list[PreparedImage], int]:
         """The messages, the attached image numbers, those images as sent (sizes, token estimates), and
         the bytes of the request's text.
 
@@ -348,15 +418,29 @@ class LiteLLMAgent(Agent):
 
     def _prepare(self, pixels: list[Any], text_bytes: int) -> list[PreparedImage]:
         """``pixels`` ((H, W, 3) uint8 each) as this agent sends them; VlmposeError when they cannot fit."""
-        return prepare_images(pixels, self.image_rule, policy=self.image_policy, image_format=self.image_format,
-                              jpeg_quality=self.jpeg_quality, max_side=self.max_image_side, text_bytes=text_bytes,
-                              model=self.name)
+        return prepare_images(
+            pixels,
+            self.image_rule,
+            policy=self.image_policy,
+            image_format=self.image_format,
+            jpeg_quality=self.jpeg_quality,
+            max_side=self.max_image_side,
+            text_bytes=text_bytes,
+            model=self.name,
+        )
 
-    def _check_reask_fits(self, role: str, prepared: list[PreparedImage], text_bytes: int,
-                          attempts: list[Attempt]) -> None:
+    def _check_reask_fits(
+        self, role: str, prepared: list[PreparedImage], text_bytes: int, attempts: list[Attempt]
+    ) -> None:
         """Raise StepError (one line, the re-ask not sent) when the grown conversation breaks the limits."""
         try:
-            check_request_fits(prepared, self.image_rule, text_bytes, model=self.name, what="re-ask (the earlier answer and its error added)")
+            check_request_fits(
+                prepared,
+                self.image_rule,
+                text_bytes,
+                model=self.name,
+                what="re-ask (the earlier answer and its error added)",
+            )
         except VlmposeError as exc:
             raise _step_error(f"{role} step failed: {exc}", attempts) from None
 
@@ -375,8 +459,7 @@ class LiteLLMAgent(Agent):
                     return None
             except Exception:  # unknown model: plain-text JSON
                 return None
-        return {"type": "json_schema",
-                "json_schema": {"name": kind, "schema": response_schema(kind), "strict": False}}
+        return {"type": "json_schema", "json_schema": {"name": kind, "schema": response_schema(kind), "strict": False}}
 
     def _supports_reasoning_effort(self) -> bool:
         if self._reasoning_ok is None:
@@ -405,23 +488,43 @@ class LiteLLMAgent(Agent):
                 params["stream_options"] = {"include_usage": True}
         return {k: v for k, v in params.items() if v is not None}
 
-    def _call(self, messages: list[dict[str, Any]], response_format: dict[str, Any] | None,
-              image_tokens: int = 0, progress: Any = None, on_cancel: Any = None) -> CallResult:
+    def _call(
+        self,
+        messages: list[dict[str, Any]],
+        response_format: dict[str, Any] | None,
+        image_tokens: int = 0,
+        progress: Any = None,
+        on_cancel: Any = None,
+    ) -> CallResult:
         """One answer (with transport retries); ``image_tokens``: the images' part of the prompt, for the
         token reservation of the shared rate limiter; ``progress(text, reasoning)``: called as a streamed
         answer arrives; ``on_cancel(cut)``: handed a function that ends the call at once."""
         start = time.perf_counter()
         key = None
         if self.cache is not None:
-            key = self.cache.key(self.name, messages, response_format=response_format,
-                                 reasoning_effort=self.reasoning_effort)
+            key = self.cache.key(
+                self.name, messages, response_format=response_format, reasoning_effort=self.reasoning_effort
+            )
             hit = self.cache.get(key)
             if hit is not None:
-                return CallResult(answer_text(hit.raw), hit.prompt_tokens, hit.completion_tokens, 0.0, 0,
-                                   time.perf_counter() - start, cached=True, tries=[])
+                return CallResult(
+                    answer_text(hit.raw),
+                    hit.prompt_tokens,
+                    hit.completion_tokens,
+                    0.0,
+                    0,
+                    time.perf_counter() - start,
+                    cached=True,
+                    tries=[],
+                )
         litellm = litellm_module()
-        kwargs: dict[str, Any] = {"model": self.name, "messages": messages, "timeout": self.timeout,
-                                  "max_retries": 0, "num_retries": 0}
+        kwargs: dict[str, Any] = {
+            "model": self.name,
+            "messages": messages,
+            "timeout": self.timeout,
+            "max_retries": 0,
+            "num_retries": 0,
+        }
         if self.api_base and not self._pooled():
             kwargs["api_base"] = self.api_base
         secret = self._api_key()
@@ -433,25 +536,49 @@ class LiteLLMAgent(Agent):
             kwargs["response_format"] = response_format
         estimate = rate_limits.estimate_tokens(_text_chars(messages), image_tokens)
         tries: list[dict[str, Any]] = []
-        response, endpoint, retries = self._attempts(litellm, kwargs, estimate, secret, start, progress, tries,
-                                                     on_cancel)
+        response, endpoint, retries = self._attempts(
+            litellm, kwargs, estimate, secret, start, progress, tries, on_cancel
+        )
         # valid Unicode, size-capped, keys redacted: what is parsed, stored, cached and re-sent
         text = redact(answer_text(_content(response)), _real_key(secret))
         thinking = _reasoning(response)
         prompt_tokens, completion_tokens = _usage(response, self.name)
-        result = CallResult(text, prompt_tokens, completion_tokens, _cost(litellm, response), retries,
-                            time.perf_counter() - start, finish_reason=_finish_reason(response),
-                            endpoint=endpoint, tries=tries,
-                            reasoning=redact(answer_text(thinking), _real_key(secret)) if thinking else None)
+        result = CallResult(
+            text,
+            prompt_tokens,
+            completion_tokens,
+            _cost(litellm, response),
+            retries,
+            time.perf_counter() - start,
+            finish_reason=_finish_reason(response),
+            endpoint=endpoint,
+            tries=tries,
+            reasoning=redact(answer_text(thinking), _real_key(secret)) if thinking else None,
+        )
         if self.cache is not None and key is not None:
-            self.cache.put(key, CachedAnswer(raw=text, model=self.name, prompt_tokens=prompt_tokens,
-                                             completion_tokens=completion_tokens, cost_usd=result.cost_usd))
+            self.cache.put(
+                key,
+                CachedAnswer(
+                    raw=text,
+                    model=self.name,
+                    prompt_tokens=prompt_tokens,
+                    completion_tokens=completion_tokens,
+                    cost_usd=result.cost_usd,
+                ),
+            )
         return result
 
-    def _attempts(self, litellm: Any, kwargs: dict[str, Any], estimate: int, secret: str | None,
-                  start: float, progress: Any = None,
-                  tries: list[dict[str, Any]] | None = None,
-                  on_cancel: Any = None) -> tuple[Any, str | None, int]:
+    def _attempts(
+        self,
+        litellm: Any,
+        kwargs: dict[str, Any],
+        estimate: int,
+        secret: str | None,
+        start: float,
+        progress: Any = None,
+        tries: list[dict[str, Any]] | None = None,
+        on_cancel: Any = None,
+    ) -> tuple[Any, str | None, int]:
         """HTTP attempts until one answers: (response, its endpoint, retries made); TransportFailure when
         they give up.
 
@@ -483,8 +610,14 @@ class LiteLLMAgent(Agent):
                 continue
             except Exception as exc:  # noqa: BLE001 - classified below, never shown raw
                 what, detail, hint, retryable, wait, capped = classify_failure(
-                    exc, litellm, key=_real_key(secret), timeout=self.timeout, api_base=self.api_base,
-                    api_key_env=self.api_key_env, max_retry_after=self.max_retry_after)
+                    exc,
+                    litellm,
+                    key=_real_key(secret),
+                    timeout=self.timeout,
+                    api_base=self.api_base,
+                    api_key_env=self.api_key_env,
+                    max_retry_after=self.max_retry_after,
+                )
                 phases["error"] = what
                 if self._schema_refused(exc, kwargs):
                     continue
@@ -501,12 +634,21 @@ class LiteLLMAgent(Agent):
                         waits.clear()
                 if not retryable or retries >= budget:
                     tries_note = f" after {retries + 1} attempts" if retries else ""
-                    raise TransportFailure(f"{self.name}: {what}{tries_note}{detail}{hint}", retries,
-                                           time.perf_counter() - start, tries) from None
+                    raise TransportFailure(
+                        f"{self.name}: {what}{tries_note}{detail}{hint}", retries, time.perf_counter() - start, tries
+                    ) from None
                 retries += 1
                 # a capped Retry-After is said on stderr (a warning): the wait differs from what the server asked
-                log.log(logging.WARNING if capped else logging.INFO, "%s: %s%s; retry %d/%d in %.1f s", self.name,
-                        what, detail, retries, budget, delay)
+                log.log(
+                    logging.WARNING if capped else logging.INFO,
+                    "%s: %s%s; retry %d/%d in %.1f s",
+                    self.name,
+                    what,
+                    detail,
+                    retries,
+                    budget,
+                    delay,
+                )
                 phases["backoff_s"] = delay
                 time.sleep(delay)
 
@@ -524,9 +666,12 @@ class LiteLLMAgent(Agent):
     def _schema_refused(self, exc: Exception, kwargs: dict[str, Any]) -> bool:
         """Whether ``exc`` is a 400/422 naming the JSON-schema response format, which is then dropped
         from ``kwargs`` for this agent (the call is repeated as plain-text JSON)."""
-        if ("response_format" in kwargs and self.structured_output == "auto"
-                and getattr(exc, "status_code", None) in (400, 422)
-                and re.search(r"(?i)response[_ ]format|json[_ ]schema|structured", str(exc))):
+        if (
+            "response_format" in kwargs
+            and self.structured_output == "auto"
+            and getattr(exc, "status_code", None) in (400, 422)
+            and re.search(r"(?i)response[_ ]format|json[_ ]schema|structured", str(exc))
+        ):
             log.info("%s rejected the JSON-schema response format; using plain-text JSON", self.name)
             self._schema_rejected = True
             del kwargs["response_format"]
@@ -538,13 +683,24 @@ class LiteLLMAgent(Agent):
         return len(self.api_bases) > 1 or self.router_file is not None
 
     def _pool(self, litellm: Any):
-        key_ref = None if self.router_file else (  # litellm reads os.environ/NAME itself; never the key
-            f"os.environ/{self.api_key_env}" if self.api_key_env else PLACEHOLDER_KEY)
+        key_ref = (
+            None
+            if self.router_file
+            # litellm reads os.environ/NAME itself; never the key
+            else (f"os.environ/{self.api_key_env}" if self.api_key_env else PLACEHOLDER_KEY)
+        )
         return shared_pool(litellm, self.name, api_bases=self.api_bases, router_file=self.router_file, key_ref=key_ref)
 
-    def _send(self, litellm: Any, kwargs: dict[str, Any], tokens: int = 0,
-              deployment: str | None = None, progress: Any = None,
-              phases: dict[str, Any] | None = None, on_cancel: Any = None) -> tuple[Any, str | None]:
+    def _send(
+        self,
+        litellm: Any,
+        kwargs: dict[str, Any],
+        tokens: int = 0,
+        deployment: str | None = None,
+        progress: Any = None,
+        phases: dict[str, Any] | None = None,
+        on_cancel: Any = None,
+    ) -> tuple[Any, str | None]:
         """One HTTP attempt (in a pool: to ``deployment``, the id :meth:`EndpointPool.choose` gave), after
         this process's limiter gives it a turn with ``tokens`` (the prompt's estimate) reserved;
         (response, the endpoint that answered). ``phases`` gets the seconds of each part of it."""
@@ -565,8 +721,11 @@ class LiteLLMAgent(Agent):
                         response = self._streamed(litellm, kwargs, deployment, progress, phases)
                     else:
                         sent = time.perf_counter()
-                        response = (self._pool(litellm).complete(kwargs, deployment) if deployment is not None
-                                    else litellm.completion(**kwargs))
+                        response = (
+                            self._pool(litellm).complete(kwargs, deployment)
+                            if deployment is not None
+                            else litellm.completion(**kwargs)
+                        )
                         phases["answer_s"] = time.perf_counter() - sent
                 except Exception:
                     if was_cut():  # what broke was the cut, not the server: no retry
@@ -581,8 +740,9 @@ class LiteLLMAgent(Agent):
         pooled_base = self._pool(litellm).api_base_of(deployment) if deployment is not None else None
         return response, answered_by(response) or pooled_base or self.api_base
 
-    def _streamed(self, litellm: Any, kwargs: dict[str, Any], deployment: str | None, progress: Any,
-                  phases: dict[str, Any]) -> Any:
+    def _streamed(
+        self, litellm: Any, kwargs: dict[str, Any], deployment: str | None, progress: Any, phases: dict[str, Any]
+    ) -> Any:
         """One streamed HTTP attempt, its pieces handed to ``progress(text, reasoning)`` as they come; the
         response put together from them (the same fields a call without streaming returns).
 
@@ -594,8 +754,9 @@ class LiteLLMAgent(Agent):
         from vlmpose_core.agents.deadline import last_content_type
 
         sent = time.perf_counter()
-        stream = (self._pool(litellm).complete(call, deployment) if deployment is not None
-                  else litellm.completion(**call))
+        stream = (
+            self._pool(litellm).complete(call, deployment) if deployment is not None else litellm.completion(**call)
+        )
         phases["headers_s"] = time.perf_counter() - sent
         raw, seen = getattr(stream, "completion_stream", None), {"chunks": 0, "usage": 0}
         if raw is not None:  # litellm counts tokens itself when the server sent none: note whether it did
@@ -664,8 +825,11 @@ class LiteLLMAgent(Agent):
         if self.api_key_env is not None:
             value = os.environ.get(self.api_key_env)
             if not value:
-                raise TransportFailure(f"environment variable {self.api_key_env} is not set; export it with the "
-                                       f"API key for {self.name}", 0, 0.0)
+                raise TransportFailure(
+                    f"environment variable {self.api_key_env} is not set; export it with the API key for {self.name}",
+                    0,
+                    0.0,
+                )
             return value
         if not self.api_base:
             return None
@@ -674,7 +838,7 @@ class LiteLLMAgent(Agent):
         return None if not self._is_local_server() and _provider_key_set(self.name) else PLACEHOLDER_KEY
 
     def _backoff(self, retries: int) -> float:
-        base = min(MAX_BACKOFF_SECONDS, self.retry_base_seconds * 2 ** retries)
+        base = min(MAX_BACKOFF_SECONDS, self.retry_base_seconds * 2**retries)
         return base * random.uniform(0.9, 1.1)
 
 
@@ -695,8 +859,11 @@ def _text_bytes(texts: Any) -> int:
     for item in texts:
         if isinstance(item, dict):
             content = item.get("content")
-            parts = [content] if isinstance(content, str) else \
-                [p.get("text", "") for p in content or [] if isinstance(p, dict)]
+            parts = (
+                [content]
+                if isinstance(content, str)
+                else [p.get("text", "") for p in content or [] if isinstance(p, dict)]
+            )
             total += sum(_text_bytes(p) for p in parts)
         else:
             total += _text_bytes(item)
@@ -797,8 +964,11 @@ def _usage(response: Any, model: str | None = None) -> tuple[int | None, int | N
     counts = _token_count(p), _token_count(c)
     refused = _refused_counts(response)
     if refused and model is not None:
-        log.warning("%s: the provider reported impossible token counts (%s); recorded as unknown",
-                    model, ", ".join(refused)[:200])
+        log.warning(
+            "%s: the provider reported impossible token counts (%s); recorded as unknown",
+            model,
+            ", ".join(refused)[:200],
+        )
     return counts
 
 
@@ -858,4 +1028,3 @@ def _text_chars(messages: list[dict[str, Any]]) -> int:
         elif isinstance(content, list):
             total += sum(len(part.get("text") or "") for part in content if isinstance(part, dict))
     return total
-

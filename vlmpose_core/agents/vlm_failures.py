@@ -45,8 +45,16 @@ class Failure(NamedTuple):
     capped: bool = False
 
 
-def classify_failure(exc: Exception, litellm: Any, *, key: str | None, timeout: float, api_base: str | None,
-                     api_key_env: str | None, max_retry_after: float) -> Failure:
+def classify_failure(
+    exc: Exception,
+    litellm: Any,
+    *,
+    key: str | None,
+    timeout: float,
+    api_base: str | None,
+    api_key_env: str | None,
+    max_retry_after: float,
+) -> Failure:
     """What a failed ``litellm.completion`` call means for the user and for the retry loop.
 
     litellm : the imported litellm module (its exception classes). key : the real key in use
@@ -57,32 +65,60 @@ def classify_failure(exc: Exception, litellm: Any, *, key: str | None, timeout: 
     status = status if isinstance(status, int) else None
     detail = redact(provider_reason(exc) or _detail(exc), key)
     if _caused_by(exc, UnicodeError):  # litellm tags a request it could not encode as HTTP 500
-        return Failure("could not encode the request (it was never sent)", detail,
-                       "; check the instruction and prompt texts for broken characters", False)
+        return Failure(
+            "could not encode the request (it was never sent)",
+            detail,
+            "; check the instruction and prompt texts for broken characters",
+            False,
+        )
     if isinstance(exc, litellm.Timeout) or "timed out" in str(exc).lower() and status in (None, 408):
         return Failure(f"no answer within the {timeout:g} s timeout", "", "; raise --timeout or check the server", True)
     if isinstance(exc, litellm.RateLimitError) or status == 429:
         note = capped_note(exc, max_retry_after)
-        return Failure("rate limited (HTTP 429)", detail + note, "; wait and retry, or lower the request rate", True,
-                       retry_after_seconds(exc, max_retry_after), bool(note))
+        return Failure(
+            "rate limited (HTTP 429)",
+            detail + note,
+            "; wait and retry, or lower the request rate",
+            True,
+            retry_after_seconds(exc, max_retry_after),
+            bool(note),
+        )
     ollama = _ollama_stream_error(exc)
     if ollama:  # an {"error": ...} line in the middle of Ollama's NDJSON stream (litellm tags it HTTP 400)
-        return Failure(f"{api_base or 'the provider'} sent an error in the middle of its answer",
-                       redact(f": ollama says {ollama}", key), "; the model server failed while answering", True)
+        return Failure(
+            f"{api_base or 'the provider'} sent an error in the middle of its answer",
+            redact(f": ollama says {ollama}", key),
+            "; the model server failed while answering",
+            True,
+        )
     decoding = _decoding_error(exc)
     if decoding:  # litellm tags a body httpx could not decode "Connection error" too; the server was reached
-        return Failure(f"{api_base or 'the provider'} sent an answer that could not be decoded ({decoding})", "",
-                       "; the server or a proxy in between sent a broken compressed answer", True)
+        return Failure(
+            f"{api_base or 'the provider'} sent an answer that could not be decoded ({decoding})",
+            "",
+            "; the server or a proxy in between sent a broken compressed answer",
+            True,
+        )
     if _dropped_mid_answer(exc):  # litellm tags these "Connection error" / HTTP 500 too
-        return Failure(f"{api_base or 'the provider'} closed the connection in the middle of its answer", "",
-                       "; the server may have crashed or restarted, or a proxy cut the link", True)
+        return Failure(
+            f"{api_base or 'the provider'} closed the connection in the middle of its answer",
+            "",
+            "; the server may have crashed or restarted, or a proxy cut the link",
+            True,
+        )
     if isinstance(exc, litellm.APIConnectionError) or _is_connection_error(exc):  # litellm tags these HTTP 500
         return Failure(f"cannot connect to {api_base or 'the provider'}", "", "; is the server running?", True)
     if status is not None and status >= 500:
         shown = _provider_status(exc) or status  # litellm reports Anthropic's 529 "overloaded" as 500
         note = capped_note(exc, max_retry_after)
-        return Failure(f"server error (HTTP {shown})", detail + note, "", True,
-                       retry_after_seconds(exc, max_retry_after), bool(note))
+        return Failure(
+            f"server error (HTTP {shown})",
+            detail + note,
+            "",
+            True,
+            retry_after_seconds(exc, max_retry_after),
+            bool(note),
+        )
     if isinstance(exc, litellm.AuthenticationError) or status in (401, 403):
         where = f"${api_key_env}" if api_key_env else "the provider's API key variable (or --api-key-env)"
         return Failure(f"the server refused the API key (HTTP {status or 401})", detail, f"; check {where}", False)
@@ -241,8 +277,15 @@ def _decoding_error(exc: BaseException | None) -> str:
     return ""
 
 
-_DROPPED = ("RemoteProtocolError", "ReadError", "IncompleteRead", "ConnectionResetError", "ChunkedEncodingError",
-            "ProtocolError", "IncompleteStream")
+_DROPPED = (
+    "RemoteProtocolError",
+    "ReadError",
+    "IncompleteRead",
+    "ConnectionResetError",
+    "ChunkedEncodingError",
+    "ProtocolError",
+    "IncompleteStream",
+)
 """Exception names (httpx, httpcore, h11, http.client, requests) of a connection that was made and then lost."""
 
 

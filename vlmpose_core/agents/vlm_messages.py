@@ -19,14 +19,16 @@ import numpy as np
 from vlmpose_core.engine.agent import AgentRequest, ImageInput
 from vlmpose_core.engine.answers import AnswerError
 
+
 @lru_cache(maxsize=None)
 def vlm_template(name: str) -> str:
     """The text of a shipped ``vlmpose_prompts`` file (memory, dropped images, re-ask wording)."""
     return resources.files("vlmpose_prompts").joinpath(name).read_text(encoding="utf-8").strip()
 
 
-def chat_messages(request: AgentRequest, max_images: int | None,
-                  encode: Callable[[ImageInput], str]) -> tuple[list[dict[str, Any]], tuple[int, ...]]:
+def chat_messages(
+    request: AgentRequest, max_images: int | None, encode: Callable[[ImageInput], str]
+) -> tuple[list[dict[str, Any]], tuple[int, ...]]:
     """OpenAI-format messages for ``request`` and the image numbers actually attached.
 
     max_images : attach at most this many images (None: all). encode : image -> data URL
@@ -41,7 +43,8 @@ def chat_messages(request: AgentRequest, max_images: int | None,
     if len(kept) < len(images):
         dropped = [im.number for im in images if im.number not in kept]
         text += "\n\n" + vlm_template("vlm_images_dropped.txt").format(
-            kept=_numbers(kept), dropped=_numbers(dropped), limit=max_images)
+            kept=_numbers(kept), dropped=_numbers(dropped), limit=max_images
+        )
     content: list[dict[str, Any]] = [{"type": "text", "text": text}]
     for im in images:
         if im.number in kept:
@@ -70,10 +73,17 @@ def sent_request(messages: list[dict[str, Any]], params: dict[str, Any], prepare
                     continue
                 url = str((part.get("image_url") or {}).get("url", ""))
                 place, image = next(images, (0, None))
-                parts.append({"type": "image_url", "image": {
-                    "attached": place, "media_type": url[5:url.index(";")] if url.startswith("data:") and ";" in url
-                    else None, "size": list(image.size) if image is not None else None,
-                    "bytes": image.data_bytes if image is not None else None}})
+                parts.append(
+                    {
+                        "type": "image_url",
+                        "image": {
+                            "attached": place,
+                            "media_type": url[5 : url.index(";")] if url.startswith("data:") and ";" in url else None,
+                            "size": list(image.size) if image is not None else None,
+                            "bytes": image.data_bytes if image is not None else None,
+                        },
+                    }
+                )
             message = {**message, "content": parts}
         out.append(dict(message))
     return {"messages": out, "params": dict(params)}
@@ -81,8 +91,10 @@ def sent_request(messages: list[dict[str, Any]], params: dict[str, Any], prepare
 
 def reask_turns(answer: str, error: str) -> list[dict[str, Any]]:
     """The two messages appended for a re-ask: the bad ``answer`` and the one-line ``error``."""
-    return [{"role": "assistant", "content": answer.strip() or "(empty answer)"},
-            {"role": "user", "content": vlm_template("vlm_reask.txt").format(error=error)}]
+    return [
+        {"role": "assistant", "content": answer.strip() or "(empty answer)"},
+        {"role": "user", "content": vlm_template("vlm_reask.txt").format(error=error)},
+    ]
 
 
 def select_images(images: list[ImageInput], cap: int | None) -> list[int]:
@@ -97,8 +109,10 @@ def select_images(images: list[ImageInput], cap: int | None) -> list[int]:
 def check_kept(answer: Any, kept: tuple[int, ...], n_images: int) -> None:
     number = getattr(answer, "image_number", None)
     if number is not None and len(kept) < n_images and number not in kept:
-        raise AnswerError(f"\"Image number\" {number} was not attached to this request; "
-                          f"choose one of the attached images {_numbers(kept)}")
+        raise AnswerError(
+            f'"Image number" {number} was not attached to this request; '
+            f"choose one of the attached images {_numbers(kept)}"
+        )
 
 
 def _numbers(numbers: list[int] | tuple[int, ...]) -> str:

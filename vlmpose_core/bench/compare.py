@@ -36,11 +36,14 @@ def _rows(run: str | Path, rules: str | None = None) -> dict[tuple[str, str], di
         # an Open6DOR run's rows recorded before both verdicts were kept hold only their own rules' verdict
         # (the synthetic suite's criteria have one variant: its rows are read under any rules as they are)
         own = run_rules(run)
-        only = sorted({r.get("rules") or own for r in rows if not r.get("by_rules") and r["status"] != "error"}
-                      - {rules})
+        only = sorted(
+            {r.get("rules") or own for r in rows if not r.get("by_rules") and r["status"] != "error"} - {rules}
+        )
         if only:
-            raise VlmposeError(f"{run} holds tasks scored with the {only[0]} rules only, so they cannot be read "
-                               f"under the {rules} rules; compare it without --rules, with a run of its own rules")
+            raise VlmposeError(
+                f"{run} holds tasks scored with the {only[0]} rules only, so they cannot be read "
+                f"under the {rules} rules; compare it without --rules, with a run of its own rules"
+            )
         rows = rows_under(rows, rules)
     return {(r.get("config") or "full", r["task_id"]): r for r in rows}
 
@@ -64,8 +67,10 @@ def check_same_tasks(run_a: str | Path, run_b: str | Path) -> None:
     a, b = _settings(Path(run_a)), _settings(Path(run_b))
     for key in SAME_TASKS_KEYS:
         if a.get(key) != b.get(key):
-            raise VlmposeError(f"{run_a} and {run_b} ran different suites ({key}: {a.get(key)!r} in A, "
-                               f"{b.get(key)!r} in B), so their task ids do not name the same tasks")
+            raise VlmposeError(
+                f"{run_a} and {run_b} ran different suites ({key}: {a.get(key)!r} in A, "
+                f"{b.get(key)!r} in B), so their task ids do not name the same tasks"
+            )
 
 
 def run_rules(run: str | Path) -> str:
@@ -77,9 +82,11 @@ def check_same_rules(run_a: str | Path, run_b: str | Path) -> str:
     """The rules both runs scored with; raise VlmposeError (one line) when they differ."""
     a, b = run_rules(run_a), run_rules(run_b)
     if a != b:
-        raise VlmposeError(f"{run_a} scored its verdicts with the {a} rules and {run_b} with the {b} rules, so a "
-                           "change could be the rules' alone; compare both under one with --rules corrected or "
-                           "--rules reference (every Open6DOR task holds its verdict under each)")
+        raise VlmposeError(
+            f"{run_a} scored its verdicts with the {a} rules and {run_b} with the {b} rules, so a "
+            "change could be the rules' alone; compare both under one with --rules corrected or "
+            "--rules reference (every Open6DOR task holds its verdict under each)"
+        )
     return a
 
 
@@ -109,16 +116,46 @@ def compare_runs(run_a: str | Path, run_b: str | Path, rules: str | None = None)
         for group in ((key[0], row["track"], row["level"]), (key[0], row["track"], None), (key[0], "all", None)):
             groups.setdefault(group, []).append(key)
     out = []
-    for (config, track, level), keys in sorted(groups.items(), key=lambda g: (g[0][0], g[0][1] == "all", g[0][1],
-                                                                               g[0][2] is None, g[0][2] or 0)):
+    for (config, track, level), keys in sorted(
+        groups.items(), key=lambda g: (g[0][0], g[0][1] == "all", g[0][1], g[0][2] is None, g[0][2] or 0)
+    ):
         paired = paired_difference([a[k]["success"] for k in keys], [b[k]["success"] for k in keys])
-        out.append({"config": config, "track": track, "level": level, "n": paired["n"], "a": paired["a"],
-                    "b": paired["b"], "difference": paired["difference"], "ci95": paired["ci95"]})
-    changed = [{"config": k[0], "task_id": k[1], "track": a[k]["track"], "level": a[k]["level"],
-                "a": a[k]["success"], "b": b[k]["success"]} for k in both if a[k]["success"] != b[k]["success"]]
-    return {"a": str(run_a), "b": str(run_b), "rules": rules, "tasks": len(both), "only_a": len(set(a) - set(b)),
-            "only_b": len(set(b) - set(a)), "no_verdict": len(set(a) & set(b)) - len(both), "groups": out,
-            "changed": changed, "failures": failure_moves(a, b, both)}
+        out.append(
+            {
+                "config": config,
+                "track": track,
+                "level": level,
+                "n": paired["n"],
+                "a": paired["a"],
+                "b": paired["b"],
+                "difference": paired["difference"],
+                "ci95": paired["ci95"],
+            }
+        )
+    changed = [
+        {
+            "config": k[0],
+            "task_id": k[1],
+            "track": a[k]["track"],
+            "level": a[k]["level"],
+            "a": a[k]["success"],
+            "b": b[k]["success"],
+        }
+        for k in both
+        if a[k]["success"] != b[k]["success"]
+    ]
+    return {
+        "a": str(run_a),
+        "b": str(run_b),
+        "rules": rules,
+        "tasks": len(both),
+        "only_a": len(set(a) - set(b)),
+        "only_b": len(set(b) - set(a)),
+        "no_verdict": len(set(a) & set(b)) - len(both),
+        "groups": out,
+        "changed": changed,
+        "failures": failure_moves(a, b, both),
+    }
 
 
 def failure_moves(a: dict, b: dict, keys) -> dict[str, Any]:
@@ -134,8 +171,11 @@ def failure_moves(a: dict, b: dict, keys) -> dict[str, Any]:
             counts.setdefault(cls, {"a": 0, "b": 0})[side] += 1
         if fa != fb:
             moves[(fa, fb)] = moves.get((fa, fb), 0) + 1
-    return {"counts": dict(sorted(counts.items())), "unknown": len(keys) - len(known),
-            "moves": [{"a": fa, "b": fb, "n": n} for (fa, fb), n in sorted(moves.items(), key=lambda m: (-m[1], m[0]))]}
+    return {
+        "counts": dict(sorted(counts.items())),
+        "unknown": len(keys) - len(known),
+        "moves": [{"a": fa, "b": fb, "n": n} for (fa, fb), n in sorted(moves.items(), key=lambda m: (-m[1], m[0]))],
+    }
 
 
 COMPARE_PLOT = "compare_success.png"
@@ -145,27 +185,36 @@ COMPARE_PLOT = "compare_success.png"
 def compare_markdown(result: dict[str, Any], plot: str | None = None) -> str:
     """The comparison as markdown: one table row per group (then ``plot``, a relative image link), then
     the changed tasks."""
+
     def pct(x):
         return "n/a" if x is None else f"{x:.1%}"
 
-    lines = [f"# Bench compare: A = `{result['a']}`, B = `{result['b']}`", "",
-             f"{result['tasks']} tasks in both ({result['only_a']} only in A, {result['only_b']} only in B, "
-             f"{result['no_verdict']} without a verdict in one of them). Open6DOR verdicts under the "
-             f"`{result.get('rules', 'corrected')}` rules.", "",
-             "| config | track | level | n | A | B | B - A | 95% interval |",
-             "| --- | --- | --- | ---: | ---: | ---: | ---: | --- |"]
+    lines = [
+        f"# Bench compare: A = `{result['a']}`, B = `{result['b']}`",
+        "",
+        f"{result['tasks']} tasks in both ({result['only_a']} only in A, {result['only_b']} only in B, "
+        f"{result['no_verdict']} without a verdict in one of them). Open6DOR verdicts under the "
+        f"`{result.get('rules', 'corrected')}` rules.",
+        "",
+        "| config | track | level | n | A | B | B - A | 95% interval |",
+        "| --- | --- | --- | ---: | ---: | ---: | ---: | --- |",
+    ]
     for g in result["groups"]:
         ci = "n/a" if g["ci95"] is None else f"[{g['ci95'][0]:+.1%}, {g['ci95'][1]:+.1%}]"
         level = "all" if g["level"] is None else g["level"]
-        lines.append(f"| {g['config']} | {g['track']} | {level} | {g['n']} | {pct(g['a'])} | {pct(g['b'])} | "
-                     f"{g['difference']:+.1%} | {ci} |")
+        lines.append(
+            f"| {g['config']} | {g['track']} | {level} | {g['n']} | {pct(g['a'])} | {pct(g['b'])} | "
+            f"{g['difference']:+.1%} | {ci} |"
+        )
     if plot:
         lines += ["", f"![Success per track and level, A vs. B, with the paired 95% intervals]({plot})"]
     lines += _failure_lines(result.get("failures"))
     lines += ["", f"## Changed tasks ({len(result['changed'])})", ""]
-    lines += [f"- `{c['task_id']}` ({c['config']}, {c['track']} level {c['level']}): "
-              f"{'success' if c['a'] else 'failure'} -> {'success' if c['b'] else 'failure'}"
-              for c in result["changed"]] or ["No task changed."]
+    lines += [
+        f"- `{c['task_id']}` ({c['config']}, {c['track']} level {c['level']}): "
+        f"{'success' if c['a'] else 'failure'} -> {'success' if c['b'] else 'failure'}"
+        for c in result["changed"]
+    ] or ["No task changed."]
     return "\n".join(lines) + "\n"
 
 
@@ -177,8 +226,12 @@ def _failure_lines(failures: dict[str, Any] | None) -> list[str]:
     lines += [f"| {cls} | {c['a']} | {c['b']} | {c['b'] - c['a']:+d} |" for cls, c in failures["counts"].items()]
     if failures["unknown"]:
         lines += ["", f"{failures['unknown']} paired tasks have no failure class in one run (rows written before)."]
-    lines += ["", "Moves: " + (", ".join(f"{m['a']} -> {m['b']}: {m['n']}" for m in failures["moves"])
-                               or "no task changed its class") + "."]
+    lines += [
+        "",
+        "Moves: "
+        + (", ".join(f"{m['a']} -> {m['b']}: {m['n']}" for m in failures["moves"]) or "no task changed its class")
+        + ".",
+    ]
     return lines
 
 

@@ -18,10 +18,15 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Mapping, Sequence
 
-COLUMNS = (("Position Track", "position", (("Level 0", "level0"), ("Level 1", "level1"), ("Overall", "overall"))),
-           ("Rotation Track", "rotation", (("Level 0", "level0"), ("Level 1", "level1"), ("Level 2", "level2"),
-                                           ("Overall", "overall"))),
-           ("6-DoF Track", "6dof", (("Position", "position"), ("Rotation", "rotation"), ("Overall", "overall"))))
+COLUMNS = (
+    ("Position Track", "position", (("Level 0", "level0"), ("Level 1", "level1"), ("Overall", "overall"))),
+    (
+        "Rotation Track",
+        "rotation",
+        (("Level 0", "level0"), ("Level 1", "level1"), ("Level 2", "level2"), ("Overall", "overall")),
+    ),
+    ("6-DoF Track", "6dof", (("Position", "position"), ("Rotation", "rotation"), ("Overall", "overall"))),
+)
 """(group title, track, ((column title, summary key), ...)) in the paper's order."""
 NOT_AVAILABLE = "N/A"
 
@@ -70,8 +75,11 @@ def markdown_table(summary: Mapping, settings: Mapping) -> list[str]:
     several = len(configs) > 1
     width = sum(len(cols) for _t, _k, cols in COLUMNS)
     groups = " | ".join(title + " |" * (len(cols) - 1) for title, _k, cols in COLUMNS)
-    out = [f"| Method | {groups} |", "|---" * (width + 1) + "|",
-           "| | " + " | ".join(t for _g, _k, cols in COLUMNS for t, _key in cols) + " |"]
+    out = [
+        f"| Method | {groups} |",
+        "|---" * (width + 1) + "|",
+        "| | " + " | ".join(t for _g, _k, cols in COLUMNS for t, _key in cols) + " |",
+    ]
     for name, s in configs.items():
         out.append(f"| {_label(settings.get('model'), name, several)} | " + " | ".join(table_cells(s)) + " |")
     first = next(iter(configs.values()))
@@ -94,10 +102,14 @@ def latex_table(summary: Mapping, settings: Mapping) -> list[str]:
         spans.append(f"\\multicolumn{{{len(cols)}}}{{c}}{{{title}}}")
         rules.append(f"\\cmidrule(lr){{{col}-{col + len(cols) - 1}}}")
         col += len(cols)
-    out = ["\\begin{tabular}{ll" + "c" * (col - 3) + "}", "\\toprule",
-           "\\multicolumn{2}{c}{Method} & " + " & ".join(spans) + " \\\\",
-           "\\cmidrule(lr){1-2} " + " ".join(rules),
-           "& & " + " & ".join(t for _g, _k, cols in COLUMNS for t, _key in cols) + " \\\\", "\\midrule"]
+    out = [
+        "\\begin{tabular}{ll" + "c" * (col - 3) + "}",
+        "\\toprule",
+        "\\multicolumn{2}{c}{Method} & " + " & ".join(spans) + " \\\\",
+        "\\cmidrule(lr){1-2} " + " ".join(rules),
+        "& & " + " & ".join(t for _g, _k, cols in COLUMNS for t, _key in cols) + " \\\\",
+        "\\midrule",
+    ]
     for name, s in configs.items():
         label = _latex_escape(_label(settings.get("model"), name, several))
         out.append(f"\\multicolumn{{2}}{{l}}{{{label}}} & " + " & ".join(table_cells(s)) + " \\\\")
@@ -111,9 +123,14 @@ def open6dor_section(summary: Mapping, rows: Sequence[dict], settings: Mapping) 
         return []
     out = ["", "## Open6DOR V2 — 6-DoF rearrangement, the paper's table layout (success %)", ""]
     out += markdown_table(summary, settings)
-    out += ["", f"Tasks: {summary['n_tasks']} per configuration; errors (counted as failures): {summary['errors']}; "
-            f"skipped by the reference evaluator (no usable rotation annotation): {summary.get('skipped', 0)}. "
-            f"{NOT_AVAILABLE}: the run has no task of that track.", "", "```latex"]
+    out += [
+        "",
+        f"Tasks: {summary['n_tasks']} per configuration; errors (counted as failures): {summary['errors']}; "
+        f"skipped by the reference evaluator (no usable rotation annotation): {summary.get('skipped', 0)}. "
+        f"{NOT_AVAILABLE}: the run has no task of that track.",
+        "",
+        "```latex",
+    ]
     out += latex_table(summary, settings)
     out.append("```")
     return out

@@ -44,8 +44,15 @@ class PhysicalCheck:
 
     def to_json(self) -> dict:
         pen = None if self.penetration_m is None else round(float(self.penetration_m), 5)
-        return {"ok": self.ok, "penetration_m": pen, "penetrating": self.penetrating, "supported": self.supported,
-                "above_support": self.above_support, "within_table": self.within_table, "reason": self.reason}
+        return {
+            "ok": self.ok,
+            "penetration_m": pen,
+            "penetrating": self.penetrating,
+            "supported": self.supported,
+            "above_support": self.above_support,
+            "within_table": self.within_table,
+            "reason": self.reason,
+        }
 
 
 def import_backend() -> None:
@@ -60,8 +67,11 @@ def _world_mesh(scene: Scene, name: str, poses: Poses | None):
     obj = scene[name]
     mesh = obj.mesh
     assert mesh is not None, "the physical check is made on mesh objects only"
-    world = trimesh.Trimesh(vertices=transform_points(scene.pose_of(name, poses), np.asarray(mesh.vertices)),
-                            faces=np.asarray(mesh.faces), process=False)
+    world = trimesh.Trimesh(
+        vertices=transform_points(scene.pose_of(name, poses), np.asarray(mesh.vertices)),
+        faces=np.asarray(mesh.faces),
+        process=False,
+    )
     return world
 
 
@@ -76,8 +86,9 @@ def _raycaster(mesh):
     import open3d as o3d
 
     rc = o3d.t.geometry.RaycastingScene()
-    rc.add_triangles(_tensor(np.asarray(mesh.vertices, dtype=np.float32)),
-                     _tensor(np.asarray(mesh.faces, dtype=np.uint32)))
+    rc.add_triangles(
+        _tensor(np.asarray(mesh.vertices, dtype=np.float32)), _tensor(np.asarray(mesh.faces, dtype=np.uint32))
+    )
     return rc
 
 
@@ -101,8 +112,9 @@ def _inside(points: np.ndarray, rc) -> np.ndarray:
     right for meshes made of overlapping closed parts (a mug body and its handle).
     """
     n = len(points)
-    rays = np.concatenate([np.repeat(points, len(_RAY_DIRS), axis=0),
-                           np.tile(_RAY_DIRS, (n, 1))], axis=1).astype(np.float32)
+    rays = np.concatenate([np.repeat(points, len(_RAY_DIRS), axis=0), np.tile(_RAY_DIRS, (n, 1))], axis=1).astype(
+        np.float32
+    )
     hit = rc.cast_rays(_tensor(rays))
     t = hit["t_hit"].numpy()
     normals = hit["primitive_normals"].numpy()
@@ -124,8 +136,15 @@ def _penetration(points: np.ndarray, rc) -> float:
     return float(d.max())
 
 
-def physical_check(scene: Scene, target: str, poses: Poses | None = None, *, samples: int = 1000,
-                   penetration_tol: float = PENETRATION_TOL, support_tol: float = SUPPORT_TOL) -> PhysicalCheck:
+def physical_check(
+    scene: Scene,
+    target: str,
+    poses: Poses | None = None,
+    *,
+    samples: int = 1000,
+    penetration_tol: float = PENETRATION_TOL,
+    support_tol: float = SUPPORT_TOL,
+) -> PhysicalCheck:
     """Is the target's pose in ``poses`` physically plausible? (see the module docstring)
 
     scene : the task's scene; poses : current poses (missing names = initial pose).
@@ -179,6 +198,12 @@ def physical_check(scene: Scene, target: str, poses: Poses | None = None, *, sam
         reasons.append("below the support surface")
     if within is False:
         reasons.append("off the table")
-    return PhysicalCheck(ok=bool(ok), penetration_m=worst, penetrating=worst_name if worst > penetration_tol else None,
-                         supported=near_support, above_support=above, within_table=within,
-                         reason="; ".join(reasons) or None)
+    return PhysicalCheck(
+        ok=bool(ok),
+        penetration_m=worst,
+        penetrating=worst_name if worst > penetration_tol else None,
+        supported=near_support,
+        above_support=above,
+        within_table=within,
+        reason="; ".join(reasons) or None,
+    )

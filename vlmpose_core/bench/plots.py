@@ -20,11 +20,18 @@ DPI = 100
 SIZE_PX = (int(FIG_INCHES[0] * DPI), int(FIG_INCHES[1] * DPI))
 """(width, height) in pixels of every figure."""
 
-TRACK_LEVEL_COLUMNS = (("position", "level0", "Pos. L0"), ("position", "level1", "Pos. L1"),
-                       ("position", "overall", "Pos."), ("rotation", "level0", "Rot. L0"),
-                       ("rotation", "level1", "Rot. L1"), ("rotation", "level2", "Rot. L2"),
-                       ("rotation", "overall", "Rot."), ("6dof", "position", "6-DoF pos."),
-                       ("6dof", "rotation", "6-DoF rot."), ("6dof", "overall", "6-DoF"))
+TRACK_LEVEL_COLUMNS = (
+    ("position", "level0", "Pos. L0"),
+    ("position", "level1", "Pos. L1"),
+    ("position", "overall", "Pos."),
+    ("rotation", "level0", "Rot. L0"),
+    ("rotation", "level1", "Rot. L1"),
+    ("rotation", "level2", "Rot. L2"),
+    ("rotation", "overall", "Rot."),
+    ("6dof", "position", "6-DoF pos."),
+    ("6dof", "rotation", "6-DoF rot."),
+    ("6dof", "overall", "6-DoF"),
+)
 """(track, key of summary["tracks"][track], label): the bars of the success figure, as report.md's table."""
 
 
@@ -38,24 +45,32 @@ def _percent(rate: float | None) -> float:
 def track_level_data(summary: Mapping) -> dict:
     """``{"labels": [...], "configs": {name: [percent or nan, ...]}}``: success per track and level."""
     configs = summary.get("configs") or {summary.get("config", "default"): summary}
-    return {"labels": [label for _t, _k, label in TRACK_LEVEL_COLUMNS],
-            "configs": {name: [_percent(s["tracks"][t][k]["success_rate"]) for t, k, _l in TRACK_LEVEL_COLUMNS]
-                        for name, s in configs.items()}}
+    return {
+        "labels": [label for _t, _k, label in TRACK_LEVEL_COLUMNS],
+        "configs": {
+            name: [_percent(s["tracks"][t][k]["success_rate"]) for t, k, _l in TRACK_LEVEL_COLUMNS]
+            for name, s in configs.items()
+        },
+    }
 
 
 def iterations_data(series: Mapping[str, Mapping[str, float | None]]) -> dict:
     """``{track: ([m, ...], [percent, ...])}`` from ``{track: {"m": rate}}`` (report.success_vs_iterations)."""
-    return {track: ([int(m) for m in sorted(rates, key=int)], [_percent(rates[m]) for m in sorted(rates, key=int)])
-            for track, rates in series.items()}
+    return {
+        track: ([int(m) for m in sorted(rates, key=int)], [_percent(rates[m]) for m in sorted(rates, key=int)])
+        for track, rates in series.items()
+    }
 
 
 def calls_seconds_data(summary: Mapping) -> dict:
     """``{"configs": [...], "evaluator": [...], "proposer": [...], "seconds": [...]}``: per-task means per config."""
     configs = summary.get("configs") or {summary.get("config", "default"): summary}
-    return {"configs": list(configs),
-            "evaluator": [s["calls"]["evaluator"]["per_task"] for s in configs.values()],
-            "proposer": [s["calls"]["proposer"]["per_task"] for s in configs.values()],
-            "seconds": [s["seconds_per_task"]["mean"] for s in configs.values()]}
+    return {
+        "configs": list(configs),
+        "evaluator": [s["calls"]["evaluator"]["per_task"] for s in configs.values()],
+        "proposer": [s["calls"]["proposer"]["per_task"] for s in configs.values()],
+        "seconds": [s["seconds_per_task"]["mean"] for s in configs.values()],
+    }
 
 
 def compare_data(groups: Sequence[Mapping]) -> dict:
@@ -82,10 +97,13 @@ def lab_data(summary: Mapping) -> dict:
     (nan where the steps have no truth, or fewer than two do)."""
     acc = summary.get("accuracy") or {}
     ci = acc.get("ci95")
-    return {"labels": ["agreement", "accuracy recorded", "accuracy variant"],
-            "values": [_percent(summary.get("agreement")), _percent(acc.get("recorded")), _percent(acc.get("variant"))],
-            "difference": _percent(acc.get("difference")),
-            "low": math.nan if not ci else 100.0 * ci[0], "high": math.nan if not ci else 100.0 * ci[1]}
+    return {
+        "labels": ["agreement", "accuracy recorded", "accuracy variant"],
+        "values": [_percent(summary.get("agreement")), _percent(acc.get("recorded")), _percent(acc.get("variant"))],
+        "difference": _percent(acc.get("difference")),
+        "low": math.nan if not ci else 100.0 * ci[0],
+        "high": math.nan if not ci else 100.0 * ci[1],
+    }
 
 
 # ----------------------------------------------------------------------------- drawing
@@ -153,8 +171,10 @@ def plot_iterations(data: Mapping, path: Path, config: str) -> Path:
 
 def plot_calls_seconds(data: Mapping, path: Path) -> Path:
     fig, (left, right) = _figure(2)
-    nan = [math.nan if v is None else v for v in data["evaluator"]], \
-        [math.nan if v is None else v for v in data["proposer"]]
+    nan = (
+        [math.nan if v is None else v for v in data["evaluator"]],
+        [math.nan if v is None else v for v in data["proposer"]],
+    )
     _bars(left, data["configs"], {"evaluator": nan[0], "proposer": nan[1]})
     left.set_ylabel("calls per task")
     left.legend(fontsize=7)

@@ -54,8 +54,18 @@ from typing import Callable, Iterable, Iterator, Sized
 
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.process import MALLOC_ARENAS
-from vlmpose_core.bench.runner import (BenchConfig, GuardedJobs, Progress, TaskRef, append_row, error_row,
-                                       first_line, limit_scene_loads, open_results, run_task)
+from vlmpose_core.bench.runner import (
+    BenchConfig,
+    GuardedJobs,
+    Progress,
+    TaskRef,
+    append_row,
+    error_row,
+    first_line,
+    limit_scene_loads,
+    open_results,
+    run_task,
+)
 
 INSTALL_HINT = "--executor ray needs Ray, which is not installed; install it with: pip install 'vlmpose[ray]'"
 LOOPBACK_ONLY_VAR = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
@@ -115,8 +125,13 @@ def import_ray(*, local: bool = False):
 
 def local_ray_options(num_cpus: int | None = None) -> dict:
     """``ray.init`` arguments of a private local Ray: its own new instance, no dashboard, quiet."""
-    return {"address": "local", "num_cpus": num_cpus, "include_dashboard": False,
-            "logging_level": logging.WARNING, "log_to_driver": False}
+    return {
+        "address": "local",
+        "num_cpus": num_cpus,
+        "include_dashboard": False,
+        "logging_level": logging.WARNING,
+        "log_to_driver": False,
+    }
 
 
 def check_cluster_answers(address: str) -> None:
@@ -135,18 +150,23 @@ def check_cluster_answers(address: str) -> None:
             sock.sendall(_HTTP2_HELLO)
             head = _receive(sock, 9)
     except OSError as exc:
-        why = f"no answer within {PROBE_SECONDS:g} s" if isinstance(exc, TimeoutError) else \
-            (exc.strerror or type(exc).__name__).lower()
+        why = (
+            f"no answer within {PROBE_SECONDS:g} s"
+            if isinstance(exc, TimeoutError)
+            else (exc.strerror or type(exc).__name__).lower()
+        )
         raise VlmposeError(f"no Ray cluster answers at --ray-address {address} ({why}){hint}") from None
     if len(head) < 9 or head[3] != 0x04:  # a gRPC server's first frame is its SETTINGS (type 4)
-        raise VlmposeError(f"what answers at --ray-address {address} is not a Ray cluster (it does not speak "
-                           f"Ray's gRPC protocol){hint}")
+        raise VlmposeError(
+            f"what answers at --ray-address {address} is not a Ray cluster (it does not speak "
+            f"Ray's gRPC protocol){hint}"
+        )
 
 
 def _host_port(address: str) -> tuple[str, int] | None:
     """(host, port) of a ``host:port``, ``[v6]:port`` or ``ray://host:port`` address; None for others."""
     rest = address.strip()
-    rest = rest[len("ray://"):] if rest.startswith("ray://") else rest
+    rest = rest[len("ray://") :] if rest.startswith("ray://") else rest
     host, sep, port = rest.rpartition(":")
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
         return None
@@ -165,8 +185,9 @@ def _receive(sock: socket.socket, n: int) -> bytes:
 
 
 @contextmanager
-def ray_runtime(address: str | None = None, *, num_cpus: int | None = None,
-                lost: Callable[[], bool] = lambda: False) -> Iterator:
+def ray_runtime(
+    address: str | None = None, *, num_cpus: int | None = None, lost: Callable[[], bool] = lambda: False
+) -> Iterator:
     """Connected to Ray inside the block: the cluster at ``address``, or a local Ray started here.
 
     A Ray this process already joined (``ray.is_initialized()``) is used as it is and left running.
@@ -271,8 +292,10 @@ class OutNotShared(VlmposeError):
     """A worker's node does not see the folders the driver wrote (``--out``, the suite): they are not shared."""
 
 
-NOT_SHARED_HINT = ("--out and the suite folder must be one shared folder (NFS, a ReadWriteMany volume) mounted at the "
-                   "same path on every node; finished rows are kept, run the same command again once it is")
+NOT_SHARED_HINT = (
+    "--out and the suite folder must be one shared folder (NFS, a ReadWriteMany volume) mounted at the "
+    "same path on every node; finished rows are kept, run the same command again once it is"
+)
 
 
 def check_shared(out_dir: Path, ref: TaskRef, node: str) -> None:
@@ -298,8 +321,9 @@ class RayLimits:
 
         from vlmpose_core.agents.rate_limits import wait_for_turn
 
-        wait_for_turn(lambda: ray.get(self.actor.turn.remote(model, tokens)),
-                      lambda: ray.get(self.actor.pause_end.remote(model)))
+        wait_for_turn(
+            lambda: ray.get(self.actor.turn.remote(model, tokens)), lambda: ray.get(self.actor.pause_end.remote(model))
+        )
 
     def after_call(self, model: str, tokens: int | None, reserved: int = 0) -> None:
         if tokens is not None:
@@ -316,6 +340,7 @@ def _warm_up() -> str | None:
     try:
         from vlmpose_core.bench.physical import import_backend
         from vlmpose_core.engine.engine import Engine  # noqa: F401
+
         import_backend()
         from vlmpose_core.render.renderer import Renderer
         from vlmpose_core.scene.io import sample_scene_path, load_scene
@@ -371,21 +396,31 @@ class RayStart:
         :func:`run_ray_pool` ends the workers beyond them (:meth:`_WorkerPool.keep`).
     """
 
-    def __init__(self, address: str | None, *, concurrency: int, jobs: int | None = None, num_cpus: int | None = None,
-                 rpm: float | None = None, tpm: float | None = None) -> None:
+    def __init__(
+        self,
+        address: str | None,
+        *,
+        concurrency: int,
+        jobs: int | None = None,
+        num_cpus: int | None = None,
+        rpm: float | None = None,
+        tpm: float | None = None,
+    ) -> None:
         self._ready, self._stop = threading.Event(), threading.Event()
         self._result: tuple | None = None
         self._error: BaseException | None = None
         self._lost = False
-        self._thread = threading.Thread(target=self._run, name="vlmpose-ray", daemon=False,
-                                        args=(address, concurrency, jobs, num_cpus, rpm, tpm))
+        self._thread = threading.Thread(
+            target=self._run, name="vlmpose-ray", daemon=False, args=(address, concurrency, jobs, num_cpus, rpm, tpm)
+        )
         self._thread.start()
 
     def _run(self, address, concurrency, jobs, num_cpus, rpm, tpm) -> None:
         try:
             with _quiet_off_main_thread(), ray_runtime(address, num_cpus=num_cpus, lost=lambda: self._lost) as ray:
-                workers, per_worker = worker_layout(concurrency, ray.cluster_resources().get("CPU", 1),
-                                                    jobs or concurrency)
+                workers, per_worker = worker_layout(
+                    concurrency, ray.cluster_resources().get("CPU", 1), jobs or concurrency
+                )
                 limits = None
                 if rpm or tpm:
                     from vlmpose_core.agents.rate_limits import LimitBook
@@ -438,11 +473,21 @@ def _quiet_off_main_thread() -> Iterator[None]:
         log.removeFilter(keep)
 
 
-def run_ray_pool(jobs: Iterable[tuple[TaskRef, BenchConfig]], out_dir: Path, *, concurrency: int,
-                 done_keys: set[tuple[str, str]], progress: Progress | None = None, address: str | None = None,
-                 num_cpus: int | None = None, rpm: float | None = None, tpm: float | None = None,
-                 on_row: Callable[[dict], None] | None = None, n_jobs: int | None = None,
-                 started: RayStart | None = None) -> tuple[int, bool]:
+def run_ray_pool(
+    jobs: Iterable[tuple[TaskRef, BenchConfig]],
+    out_dir: Path,
+    *,
+    concurrency: int,
+    done_keys: set[tuple[str, str]],
+    progress: Progress | None = None,
+    address: str | None = None,
+    num_cpus: int | None = None,
+    rpm: float | None = None,
+    tpm: float | None = None,
+    on_row: Callable[[dict], None] | None = None,
+    n_jobs: int | None = None,
+    started: RayStart | None = None,
+) -> tuple[int, bool]:
     """Run ``jobs`` on Ray actors, ``concurrency`` at once; append rows to ``results.jsonl``.
 
     Same contract as :func:`vlmpose_core.bench.runner.run_pool`: returns (rows written,
@@ -462,16 +507,18 @@ def run_ray_pool(jobs: Iterable[tuple[TaskRef, BenchConfig]], out_dir: Path, *, 
     out_dir = Path(out_dir).resolve()  # workers may run in another folder (or on another node)
     if n_jobs is None:
         n_jobs = len(jobs) if isinstance(jobs, Sized) else concurrency
-    listed = GuardedJobs((replace(r, path=Path(r.path).resolve()), c) for r, c in jobs
-                         if (c.name, r.task_id) not in done_keys)
+    listed = GuardedJobs(
+        (replace(r, path=Path(r.path).resolve()), c) for r, c in jobs if (c.name, r.task_id) not in done_keys
+    )
     todo = _Todo(listed)
     start, pool = started, None
     written, interrupted, lost = 0, False, False
     try:
         if todo:
             if start is None:
-                start = RayStart(address, concurrency=concurrency, jobs=max(1, n_jobs), num_cpus=num_cpus, rpm=rpm,
-                                 tpm=tpm)
+                start = RayStart(
+                    address, concurrency=concurrency, jobs=max(1, n_jobs), num_cpus=num_cpus, rpm=rpm, tpm=tpm
+                )
             ray, pool = start.wait()
             pool.keep(max(1, n_jobs))  # a RayStart begun before the count: no idle warm workers
             with open_results(out_dir / "results.jsonl") as fh:
@@ -519,8 +566,9 @@ class _WorkerPool:
         self.ray = ray
         self.per_worker = per_worker
         self.limits = limits
-        self.actor_class = ray.remote(num_cpus=1, max_concurrency=per_worker,
-                                      runtime_env={"env_vars": worker_env()})(EpisodeWorker)
+        self.actor_class = ray.remote(num_cpus=1, max_concurrency=per_worker, runtime_env={"env_vars": worker_env()})(
+            EpisodeWorker
+        )
         self.actors = [self.actor_class.remote(limits) for _ in range(workers)]
         self.load = [0] * workers
         self.nodes: list[str | None] = [None] * workers  # each actor's node, once its warm-up has answered
@@ -542,8 +590,11 @@ class _WorkerPool:
                 self.gone.discard(node)  # a worker of it just answered
         if failure and failure not in self.warm_up_failures:
             self.warm_up_failures.add(failure)
-            print(f"bench: a Ray worker could not prepare its episodes ({failure}); they will end as error rows",
-                  file=stream, flush=True)
+            print(
+                f"bench: a Ray worker could not prepare its episodes ({failure}); they will end as error rows",
+                file=stream,
+                flush=True,
+            )
 
     def on_answering_nodes(self) -> list[int]:
         """Indexes of the actors not retired and not on a node found gone."""
@@ -610,8 +661,15 @@ class _WorkerPool:
                 pass
 
 
-def _drive(ray, pool: _WorkerPool, todo: _Todo, out_dir: Path, fh, progress: Progress | None,
-           on_row: Callable[[dict], None] | None) -> tuple[int, bool]:
+def _drive(
+    ray,
+    pool: _WorkerPool,
+    todo: _Todo,
+    out_dir: Path,
+    fh,
+    progress: Progress | None,
+    on_row: Callable[[dict], None] | None,
+) -> tuple[int, bool]:
     """Keep every actor's slots busy, write each row as it comes back; (rows written, interrupted)."""
     pending: dict = {}  # ObjectRef -> (actor index, actor, ref, cfg)
     attempts: dict[tuple[str, str], int] = {}
@@ -627,8 +685,10 @@ def _drive(ray, pool: _WorkerPool, todo: _Todo, out_dir: Path, fh, progress: Pro
         if not head_answers(gcs):
             if progress:
                 progress.finish()
-            raise ClusterLost(f"the Ray cluster's head at {gcs} stopped answering mid-run; every finished row is kept "
-                              f"({written} from this run): run the same command again to resume once the cluster is back")
+            raise ClusterLost(
+                f"the Ray cluster's head at {gcs} stopped answering mid-run; every finished row is kept "
+                f"({written} from this run): run the same command again to resume once the cluster is back"
+            )
         next_probe = time.monotonic() + HEAD_PROBE_S
 
     def submit() -> None:
@@ -692,8 +752,18 @@ def _gcs_address(ray) -> str:
         return ""
 
 
-def _row_or_retry(ray, obj, pool: _WorkerPool, i: int, actor, ref: TaskRef, cfg: BenchConfig,
-                  attempts: dict, todo: _Todo, check_head: Callable[..., None]) -> dict | None:
+def _row_or_retry(
+    ray,
+    obj,
+    pool: _WorkerPool,
+    i: int,
+    actor,
+    ref: TaskRef,
+    cfg: BenchConfig,
+    attempts: dict,
+    todo: _Todo,
+    check_head: Callable[..., None],
+) -> dict | None:
     """The finished episode's row; when its worker process died, a new worker and one more attempt.
 
     check_head(now=True) runs first when a worker died: the head may be what died with it, and making a

@@ -39,13 +39,20 @@ def _stats(xs: Sequence[float]) -> dict:
     if not xs:
         return {"mean": None, "p50": None, "p90": None}
     a = np.asarray(xs, dtype=float)
-    return {"mean": round(float(a.mean()), 4), "p50": round(float(np.percentile(a, 50)), 4),
-            "p90": round(float(np.percentile(a, 90)), 4)}
+    return {
+        "mean": round(float(a.mean()), 4),
+        "p50": round(float(np.percentile(a, 50)), 4),
+        "p90": round(float(np.percentile(a, 90)), 4),
+    }
 
 
 def _role_calls(rows: Sequence[dict], role: str) -> dict:
-    counts = [len((r.get("call_seconds") or {}).get(role, [])) if role not in ("evaluator", "proposer")
-              else int((r.get("calls") or {}).get(role, 0) or 0) for r in rows]
+    counts = [
+        len((r.get("call_seconds") or {}).get(role, []))
+        if role not in ("evaluator", "proposer")
+        else int((r.get("calls") or {}).get(role, 0) or 0)
+        for r in rows
+    ]
     secs = [float(s) for r in rows for s in (r.get("call_seconds") or {}).get(role, [])]
     return {"per_task": round(sum(counts) / len(rows), 4) if rows else None, "seconds": _stats(secs)}
 
@@ -59,16 +66,23 @@ def summarize(rows: Sequence[dict]) -> dict:
         entry["overall"] = _rate(r["success"] for r in mine)
         tracks[track] = entry
     six = [r for r in rows if r["track"] == "6dof"]
-    tracks["6dof"] = {"position": _rate(r["position_success"] for r in six),
-                      "rotation": _rate(r["rotation_success"] for r in six),
-                      "overall": _rate(r["success"] for r in six)}
-    strict = {t: _rate(r.get("strict_success") for r in rows if r["track"] == t) for t in ("position", "rotation", "6dof")}
+    tracks["6dof"] = {
+        "position": _rate(r["position_success"] for r in six),
+        "rotation": _rate(r["rotation_success"] for r in six),
+        "overall": _rate(r["success"] for r in six),
+    }
+    strict = {
+        t: _rate(r.get("strict_success") for r in rows if r["track"] == t) for t in ("position", "rotation", "6dof")
+    }
     strict["overall"] = _rate(r.get("strict_success") for r in rows)
     max_it = max([int(k) for r in rows for k in (r.get("success_at") or {})] or [0])
     vs_iter = {}
     for m in range(1, max_it + 1):
-        vals = [r["success"] if r["status"] == "error" else (r.get("success_at") or {}).get(str(m)) for r in rows
-                if r["status"] == "error" or r.get("success_at")]
+        vals = [
+            r["success"] if r["status"] == "error" else (r.get("success_at") or {}).get(str(m))
+            for r in rows
+            if r["status"] == "error" or r.get("success_at")
+        ]
         vs_iter[str(m)] = _rate(vals)
     prompt = [r["tokens"]["prompt"] for r in rows if (r.get("tokens") or {}).get("prompt") is not None]
     completion = [r["tokens"]["completion"] for r in rows if (r.get("tokens") or {}).get("completion") is not None]
@@ -102,7 +116,8 @@ def failure_table(rows: Sequence[dict]) -> dict[str, dict[str, dict[str, int]]]:
         if "failure" not in r:
             continue
         cell = out.setdefault(r["track"], {}).setdefault(
-            f"level{r['level']}", {"n": 0, "none": 0, **{c: 0 for c in FAILURE_CLASSES}})
+            f"level{r['level']}", {"n": 0, "none": 0, **{c: 0 for c in FAILURE_CLASSES}}
+        )
         cell["n"] += 1
         key = r["failure"] if r["failure"] in FAILURE_CLASSES else "none"
         cell[key] += 1
@@ -135,10 +150,19 @@ def rules_comparison(rows: Sequence[dict], rules: str) -> dict | None:
         mine = rows_under(both, name)
         out[name] = {t: _rate(r["success"] for r in mine if r["track"] == t) for t in ("position", "rotation", "6dof")}
         out[name]["overall"] = _rate(r["success"] for r in mine)
-    out["differ"] = [{"config": r.get("config"), "task_id": r["task_id"], "track": r["track"], "level": r["level"],
-                      "corrected": r["by_rules"]["corrected"]["success"],
-                      "reference": r["by_rules"]["reference"]["success"], "why": r["by_rules"].get("why")}
-                     for r in both if r["by_rules"]["corrected"]["success"] != r["by_rules"]["reference"]["success"]]
+    out["differ"] = [
+        {
+            "config": r.get("config"),
+            "task_id": r["task_id"],
+            "track": r["track"],
+            "level": r["level"],
+            "corrected": r["by_rules"]["corrected"]["success"],
+            "reference": r["by_rules"]["reference"]["success"],
+            "why": r["by_rules"].get("why"),
+        }
+        for r in both
+        if r["by_rules"]["corrected"]["success"] != r["by_rules"]["reference"]["success"]
+    ]
     if rules == "reference":
         out["reference_rates"] = reference_rates(rows_under(both, "reference"))
     return out
@@ -187,13 +211,20 @@ def success_vs_iterations(summary: Mapping, rows: Sequence[dict]) -> dict[str, d
         mine = [r for r in first_rows if track == "all" or r["track"] == track]
         mine = [r for r in mine if r["status"] == "error" or r.get("success_at")]
         if mine:
-            out[track] = {k: _rate(r["success"] if r["status"] == "error" else r["success_at"].get(k) for r in mine)
-                          ["success_rate"] for k in keys}
+            out[track] = {
+                k: _rate(r["success"] if r["status"] == "error" else r["success_at"].get(k) for r in mine)[
+                    "success_rate"
+                ]
+                for k in keys
+            }
     return out
 
 
-PLOT_FILES = {"track_level": "success_by_track_level.png", "iterations": "success_vs_iterations.png",
-              "calls_seconds": "calls_seconds_per_task.png"}
+PLOT_FILES = {
+    "track_level": "success_by_track_level.png",
+    "iterations": "success_vs_iterations.png",
+    "calls_seconds": "calls_seconds_per_task.png",
+}
 """The figures written beside report.md (names relative to the output folder)."""
 
 
@@ -208,8 +239,9 @@ def write_plots(out_dir: Path, summary: Mapping, rows: Sequence[dict]) -> dict[s
         drawn.update(track_level=PLOT_FILES["track_level"], calls_seconds=PLOT_FILES["calls_seconds"])
     series = success_vs_iterations(summary, rows)
     if series:
-        plots.plot_iterations(plots.iterations_data(series), out_dir / PLOT_FILES["iterations"],
-                              summary.get("config", "default"))
+        plots.plot_iterations(
+            plots.iterations_data(series), out_dir / PLOT_FILES["iterations"], summary.get("config", "default")
+        )
         drawn["iterations"] = PLOT_FILES["iterations"]
     return drawn
 
@@ -222,15 +254,18 @@ def _presets_line(loop_of: Mapping[str, Mapping]) -> str:
     """The preset of each configuration ("preset `default`" when all share it; settings without one: paper)."""
     from vlmpose_core.engine.records import LoopConfig
 
-    presets = {name: LoopConfig.from_json(loop).preset + (" + top view" if loop.get("top_view") else "")
-               for name, loop in loop_of.items()}
+    presets = {
+        name: LoopConfig.from_json(loop).preset + (" + top view" if loop.get("top_view") else "")
+        for name, loop in loop_of.items()
+    }
     if len(set(presets.values())) <= 1:
         return f"preset `{next(iter(presets.values()), 'paper')}`"
     return "; ".join(f"`{name}`: preset `{p}`" for name, p in presets.items())
 
 
-def render_report(summary: Mapping, rows: Sequence[dict], settings: Mapping,
-                  plots: Mapping[str, str] | None = None) -> str:
+def render_report(
+    summary: Mapping, rows: Sequence[dict], settings: Mapping, plots: Mapping[str, str] | None = None
+) -> str:
     """Markdown with the paper's table layouts (success per track/level, runtime, ablation, iterations).
 
     plots : ``{figure: file name}`` from :func:`write_plots`, shown below their tables (relative links).
@@ -238,17 +273,25 @@ def render_report(summary: Mapping, rows: Sequence[dict], settings: Mapping,
     configs = summary.get("configs") or {summary.get("config", "default"): summary}
     loop_of = {c["name"]: c.get("loop", {}) for c in settings.get("configs", [])}
     out = ["# vlmpose benchmark report", ""]
-    out.append(f"- model: `{settings.get('model')}`; suite: `{settings.get('suite')}`; tasks: {summary['n_tasks']} "
-               f"per configuration; tracks: {', '.join(settings.get('tracks') or [])}")
-    out.append(f"- errors: {summary['errors']} (counted as failures); skipped by the Open6DOR criteria: "
-               f"{summary.get('skipped', 0)}")
+    out.append(
+        f"- model: `{settings.get('model')}`; suite: `{settings.get('suite')}`; tasks: {summary['n_tasks']} "
+        f"per configuration; tracks: {', '.join(settings.get('tracks') or [])}"
+    )
+    out.append(
+        f"- errors: {summary['errors']} (counted as failures); skipped by the Open6DOR criteria: "
+        f"{summary.get('skipped', 0)}"
+    )
     out.append(f"- Open6DOR scoring rules: `{summary.get('rules', 'corrected')}` (`vlmpose bench --rules`)")
     out.append(f"- what the model is shown: {_presets_line(loop_of)} (`vlmpose bench --preset`)")
     out.append("- every number below is computed from `results.jsonl` alone")
-    out += ["", "## Success rate (%) — Open6DOR V2 layout", "",
-            "| Config | Pos. L0 | Pos. L1 | Pos. overall | Rot. L0 | Rot. L1 | Rot. L2 | Rot. overall "
-            "| 6-DoF pos. | 6-DoF rot. | 6-DoF overall |",
-            "|---|---|---|---|---|---|---|---|---|---|---|"]
+    out += [
+        "",
+        "## Success rate (%) — Open6DOR V2 layout",
+        "",
+        "| Config | Pos. L0 | Pos. L1 | Pos. overall | Rot. L0 | Rot. L1 | Rot. L2 | Rot. overall "
+        "| 6-DoF pos. | 6-DoF rot. | 6-DoF overall |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for name, s in configs.items():
         t = s["tracks"]
         cells = [_pct(t["position"][k]) for k in ("level0", "level1", "overall")]
@@ -263,58 +306,102 @@ def render_report(summary: Mapping, rows: Sequence[dict], settings: Mapping,
     out += _image(plots, "track_level", "Success per track and level")
     out += open6dor_section(summary, rows, settings)
 
-    out += ["", "## Open6DOR criteria vs. the stricter physical check (%)", "",
-            "Physical: no interpenetration beyond 2 mm, resting on a support, on the table.", "",
-            "| Config | Track | Open6DOR success | Physical (strict) success |", "|---|---|---|---|"]
+    out += [
+        "",
+        "## Open6DOR criteria vs. the stricter physical check (%)",
+        "",
+        "Physical: no interpenetration beyond 2 mm, resting on a support, on the table.",
+        "",
+        "| Config | Track | Open6DOR success | Physical (strict) success |",
+        "|---|---|---|---|",
+    ]
     for name, s in configs.items():
         for track in ("position", "rotation", "6dof"):
             out.append(f"| {name} | {track} | {_pct(s['tracks'][track]['overall'])} | {_pct(s['strict'][track])} |")
 
-    out += ["", "## Calls and time per call", "",
-            "| Config | Avg evaluator calls/scene | Avg proposer calls/scene | Evaluator sec/call mean \\| p50 \\| p90 "
-            "| Proposer sec/call mean \\| p50 \\| p90 | Seconds/task mean \\| p50 \\| p90 |",
-            "|---|---|---|---|---|---|"]
+    out += [
+        "",
+        "## Calls and time per call",
+        "",
+        "| Config | Avg evaluator calls/scene | Avg proposer calls/scene | Evaluator sec/call mean \\| p50 \\| p90 "
+        "| Proposer sec/call mean \\| p50 \\| p90 | Seconds/task mean \\| p50 \\| p90 |",
+        "|---|---|---|---|---|---|",
+    ]
     for name, s in configs.items():
         c = s["calls"]
-        out.append(f"| {name} | {_num(c['evaluator']['per_task'], '{:.3f}')} | {_num(c['proposer']['per_task'], '{:.3f}')} "
-                   f"| {_sec(c['evaluator']['seconds'])} | {_sec(c['proposer']['seconds'])} "
-                   f"| {_sec(s['seconds_per_task'])} |")
+        out.append(
+            f"| {name} | {_num(c['evaluator']['per_task'], '{:.3f}')} | {_num(c['proposer']['per_task'], '{:.3f}')} "
+            f"| {_sec(c['evaluator']['seconds'])} | {_sec(c['proposer']['seconds'])} "
+            f"| {_sec(s['seconds_per_task'])} |"
+        )
     out += _image(plots, "calls_seconds", "Calls and seconds per task")
-    out += ["", "Selection calls (once per scene):", "",
-            "| Config | View choice calls/scene | sec/call mean \\| p50 \\| p90 | Target selection calls/scene "
-            "| sec/call mean \\| p50 \\| p90 |", "|---|---|---|---|---|"]
+    out += [
+        "",
+        "Selection calls (once per scene):",
+        "",
+        "| Config | View choice calls/scene | sec/call mean \\| p50 \\| p90 | Target selection calls/scene "
+        "| sec/call mean \\| p50 \\| p90 |",
+        "|---|---|---|---|---|",
+    ]
     for name, s in configs.items():
         v, t = s["selection_calls"]["view_choice"], s["selection_calls"]["target_selection"]
-        out.append(f"| {name} | {_num(v['per_task'], '{:.3f}')} | {_sec(v['seconds'])} | {_num(t['per_task'], '{:.3f}')} "
-                   f"| {_sec(t['seconds'])} |")
+        out.append(
+            f"| {name} | {_num(v['per_task'], '{:.3f}')} | {_sec(v['seconds'])} | {_num(t['per_task'], '{:.3f}')} "
+            f"| {_sec(t['seconds'])} |"
+        )
 
-    out += ["", "## Tokens and cost", "", "| Config | Prompt tokens | Completion tokens | Tokens/task | Cost (USD) "
-            "| Cost/task (USD) |", "|---|---|---|---|---|---|"]
+    out += [
+        "",
+        "## Tokens and cost",
+        "",
+        "| Config | Prompt tokens | Completion tokens | Tokens/task | Cost (USD) | Cost/task (USD) |",
+        "|---|---|---|---|---|---|",
+    ]
     for name, s in configs.items():
         p, c, n = s["tokens"]["prompt"], s["tokens"]["completion"], max(1, s["n_tasks"])
         per = None if p is None and c is None else ((p or 0) + (c or 0)) / n
         cost = s["cost_usd"]
-        out.append(f"| {name} | {_num(p, '{:d}')} | {_num(c, '{:d}')} | {_num(per, '{:.0f}')} | {_num(cost, '{:.4f}')} "
-                   f"| {_num(None if cost is None else cost / n, '{:.5f}')} |")
+        out.append(
+            f"| {name} | {_num(p, '{:d}')} | {_num(c, '{:d}')} | {_num(per, '{:.0f}')} | {_num(cost, '{:.4f}')} "
+            f"| {_num(None if cost is None else cost / n, '{:.5f}')} |"
+        )
     out.append("")
     out.append("(– : the model reported no usage; built-in agents make no paid calls.)")
 
     if len(configs) > 1:
-        out += ["", "## Ablations (overall success, %)", "",
-                "| Config | MV reasoning | Coord. vis. | Single-axis rot. | Context memory | Position | Rotation | 6-DoF |",
-                "|---|---|---|---|---|---|---|---|"]
+        out += [
+            "",
+            "## Ablations (overall success, %)",
+            "",
+            "| Config | MV reasoning | Coord. vis. | Single-axis rot. | Context memory | Position | Rotation | 6-DoF |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
         for name, s in configs.items():
             lp = loop_of.get(name, {})
-            marks = ["✓" if lp.get("multiview", True) else "", "✓" if lp.get("axes", True) else "",
-                     "✓" if not lp.get("euler", False) else "", "✓" if lp.get("memory", True) else ""]
-            out.append(f"| {name} | " + " | ".join(marks) + " | " + " | ".join(
-                _pct(s["tracks"][t]["overall"]) for t in ("position", "rotation", "6dof")) + " |")
+            marks = [
+                "✓" if lp.get("multiview", True) else "",
+                "✓" if lp.get("axes", True) else "",
+                "✓" if not lp.get("euler", False) else "",
+                "✓" if lp.get("memory", True) else "",
+            ]
+            out.append(
+                f"| {name} | "
+                + " | ".join(marks)
+                + " | "
+                + " | ".join(_pct(s["tracks"][t]["overall"]) for t in ("position", "rotation", "6dof"))
+                + " |"
+            )
 
     series = success_vs_iterations(summary, rows)
     if series:
         keys = sorted(next(iter(series.values())), key=int)
-        out += ["", f"## Success vs. max iterations (%) — replayed from the sessions of `{summary.get('config')}`", "",
-                "| Track | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
+        out += [
+            "",
+            f"## Success vs. max iterations (%) — replayed from the sessions of `{summary.get('config')}`",
+            "",
+            "| Track | " + " | ".join(keys) + " |",
+            "|---|" + "---|" * len(keys),
+        ]
         for track, rates in series.items():
             out.append(f"| {track} | " + " | ".join(_pct({"success_rate": rates[k]}) for k in keys) + " |")
         out += _image(plots, "iterations", "Success vs. max iterations")
@@ -335,17 +422,25 @@ def _failure_section(configs: Mapping[str, Mapping]) -> list[str]:
     """Episodes per failure class (``result.json``'s ``failure``), per configuration, track and level."""
     if not any(s.get("failures") for s in configs.values()):
         return []
-    out = ["", "## Why episodes failed (episodes per failure class)", "",
-           "From each episode's `result.json`: `false_yes` stopped on a Yes the geometry refutes, `false_no` went "
-           "on past a true scene, `regress` ended farther from the goal than it began, `oscillation` came back to a "
-           "pose it had left, `iteration_limit` ran out of actions otherwise; `none`: ended faithful and true.", "",
-           "| Config | Track | Level | n | none | " + " | ".join(FAILURE_CLASSES) + " |",
-           "|---|---|---|---|---|" + "---|" * len(FAILURE_CLASSES)]
+    out = [
+        "",
+        "## Why episodes failed (episodes per failure class)",
+        "",
+        "From each episode's `result.json`: `false_yes` stopped on a Yes the geometry refutes, `false_no` went "
+        "on past a true scene, `regress` ended farther from the goal than it began, `oscillation` came back to a "
+        "pose it had left, `iteration_limit` ran out of actions otherwise; `none`: ended faithful and true.",
+        "",
+        "| Config | Track | Level | n | none | " + " | ".join(FAILURE_CLASSES) + " |",
+        "|---|---|---|---|---|" + "---|" * len(FAILURE_CLASSES),
+    ]
     for name, s in configs.items():
         for track, levels in (s.get("failures") or {}).items():
             for level, cell in levels.items():
-                out.append(f"| {name} | {track} | {level.removeprefix('level')} | {cell['n']} | {cell['none']} | "
-                           + " | ".join(str(cell[c]) for c in FAILURE_CLASSES) + " |")
+                out.append(
+                    f"| {name} | {track} | {level.removeprefix('level')} | {cell['n']} | {cell['none']} | "
+                    + " | ".join(str(cell[c]) for c in FAILURE_CLASSES)
+                    + " |"
+                )
     return out
 
 
@@ -354,24 +449,38 @@ def _rules_section(summary: Mapping) -> list[str]:
     both = summary.get("by_rules")
     if not both:
         return []
-    out = ["", "## Open6DOR scoring rules: corrected vs. reference (%)", "",
-           f"This run's verdicts use the `{summary.get('rules')}` rules; every Open6DOR task was also scored the "
-           "other way (`vlmpose_core/open6dor/evaluate.py` lists where the rules part). A task that ended in an "
-           "error left no prediction: it fails under corrected, and under reference it is scored as the reference "
-           "scores a missing output/result.json (the target at [0, 0, 0], no rotation).", "",
-           "| Rules | Position | Rotation | 6-DoF | Overall |", "|---|---|---|---|---|"]
+    out = [
+        "",
+        "## Open6DOR scoring rules: corrected vs. reference (%)",
+        "",
+        f"This run's verdicts use the `{summary.get('rules')}` rules; every Open6DOR task was also scored the "
+        "other way (`vlmpose_core/open6dor/evaluate.py` lists where the rules part). A task that ended in an "
+        "error left no prediction: it fails under corrected, and under reference it is scored as the reference "
+        "scores a missing output/result.json (the target at [0, 0, 0], no rotation).",
+        "",
+        "| Rules | Position | Rotation | 6-DoF | Overall |",
+        "|---|---|---|---|---|",
+    ]
     for name in ("corrected", "reference"):
-        out.append(f"| {name} | " + " | ".join(_pct(both[name][k]) for k in ("position", "rotation", "6dof", "overall"))
-                   + " |")
+        out.append(
+            f"| {name} | " + " | ".join(_pct(both[name][k]) for k in ("position", "rotation", "6dof", "overall")) + " |"
+        )
     if both.get("reference_rates"):
-        out += ["", "Rates as the reference evaluator counts them (`sum / (len + 1e-5)`; 6-DoF position counts "
-                "every task twice):", ""]
+        out += [
+            "",
+            "Rates as the reference evaluator counts them (`sum / (len + 1e-5)`; 6-DoF position counts "
+            "every task twice):",
+            "",
+        ]
         for track, rates in both["reference_rates"].items():
             out.append(f"- {track}: " + ", ".join(f"{k} {100 * v:.1f}" for k, v in rates.items()))
     word = {True: "success", False: "failure", None: "skipped"}
     out += ["", f"Tasks whose verdict differs ({len(both['differ'])}):", ""]
-    out += [f"- `{d['config']}` `{d['task_id']}` ({d['track']} level {d['level']}): corrected {word[d['corrected']]}, "
-            f"reference {word[d['reference']]} — {d['why']}" for d in both["differ"]] or ["- none"]
+    out += [
+        f"- `{d['config']}` `{d['task_id']}` ({d['track']} level {d['level']}): corrected {word[d['corrected']]}, "
+        f"reference {word[d['reference']]} — {d['why']}"
+        for d in both["differ"]
+    ] or ["- none"]
     return out
 
 

@@ -115,23 +115,40 @@ def score_synthetic(ref: TaskRef, scene, poses: dict, *, physical: bool = True) 
     target = task.target
     final = np.asarray(poses.get(target, scene[target].pose), dtype=float)
     centre = scene[target].world_aabb(final).mean(axis=0)
-    refs = [] if task.position is None else [scene[r].world_aabb(scene[r].pose).mean(axis=0) for r in task.position.references]
-    rotation = None if task.rotation is None else task.rotation.aimed(
-        scene.frame, centre, {o.name: o.world_aabb(o.pose).mean(axis=0) for o in scene.objects if o.name != target})
-    score = score_goal(task.position, rotation, frame=scene.frame, target_center=centre,
-                       reference_centers=refs, final_rotation=final[:3, :3])
+    refs = (
+        []
+        if task.position is None
+        else [scene[r].world_aabb(scene[r].pose).mean(axis=0) for r in task.position.references]
+    )
+    rotation = (
+        None
+        if task.rotation is None
+        else task.rotation.aimed(
+            scene.frame, centre, {o.name: o.world_aabb(o.pose).mean(axis=0) for o in scene.objects if o.name != target}
+        )
+    )
+    score = score_goal(
+        task.position,
+        rotation,
+        frame=scene.frame,
+        target_center=centre,
+        reference_centers=refs,
+        final_rotation=final[:3, :3],
+    )
     return score, physical_check(scene, target, poses).to_json() if physical else None
 
 
-def _score_open6dor(ref: TaskRef, result_json: dict, session_dir: Path,
-                    rules: str = "corrected") -> tuple[Score, dict | None, dict]:
+def _score_open6dor(
+    ref: TaskRef, result_json: dict, session_dir: Path, rules: str = "corrected"
+) -> tuple[Score, dict | None, dict]:
     """(score under ``rules``, no physical check, the verdicts under every rules with ``why`` they differ)."""
     from vlmpose_core.open6dor.predictions import write_prediction
 
     path = write_prediction(session_dir, result_json)
     pred = None if path is None else json.loads(Path(path).read_text())
-    line, by_rules = _open6dor_verdicts(ref, pred, None if pred is not None else "the run produced no target pose",
-                                        rules)
+    line, by_rules = _open6dor_verdicts(
+        ref, pred, None if pred is not None else "the run produced no target pose", rules
+    )
     return Score(line["position_success"], line["rotation_success"], line["rotation_deviation_deg"]), None, by_rules
 
 
@@ -144,10 +161,11 @@ def _open6dor_verdicts(ref: TaskRef, pred: dict | None, error: str | None, rules
     from vlmpose_core.open6dor.evaluate import RULES, score_prediction, why_rules_differ
 
     config = _config_of(ref)
-    lines = {r: score_prediction(config, pred, track=ref.track, name=ref.task_id, rules=r, error=error)
-             for r in RULES}
-    by_rules: dict[str, Any] = {r: {k: lines[r][k] for k in ("success", "position_success", "rotation_success",
-                                              "rotation_deviation_deg")} for r in RULES}
+    lines = {r: score_prediction(config, pred, track=ref.track, name=ref.task_id, rules=r, error=error) for r in RULES}
+    by_rules: dict[str, Any] = {
+        r: {k: lines[r][k] for k in ("success", "position_success", "rotation_success", "rotation_deviation_deg")}
+        for r in RULES
+    }
     by_rules["why"] = why_rules_differ(config, lines["corrected"], lines["reference"])
     return lines[rules], by_rules
 
@@ -184,7 +202,9 @@ def _success_at(ref: TaskRef, scene, engine, max_iterations: int, rules: str = "
             # as open6dor.write_prediction: the final origin (the points' centroid) and the delta rotation
             delta = final @ np.linalg.inv(initial)
             pred = {"target_position": final[:3, 3].tolist(), "transform_matrix": delta[:3, :3]}
-            out[str(m)] = score_prediction(_config_of(ref), pred, track=ref.track, name=ref.task_id, rules=rules)["success"]
+            out[str(m)] = score_prediction(_config_of(ref), pred, track=ref.track, name=ref.task_id, rules=rules)[
+                "success"
+            ]
     return out
 
 
@@ -204,10 +224,22 @@ def _percall(result_calls: Sequence[dict]) -> tuple[dict, dict, dict, float | No
     return calls, secs, tokens, cost
 
 
-def make_row(ref: TaskRef, cfg: BenchConfig, *, status: str, error: str | None, score: Score | None,
-             physical: dict | None, iterations: int | None, result_calls: Sequence[dict], seconds: float,
-             success_at: dict | None = None, wall: dict | None = None, by_rules: dict | None = None,
-             failure: str | None = None) -> dict:
+def make_row(
+    ref: TaskRef,
+    cfg: BenchConfig,
+    *,
+    status: str,
+    error: str | None,
+    score: Score | None,
+    physical: dict | None,
+    iterations: int | None,
+    result_calls: Sequence[dict],
+    seconds: float,
+    success_at: dict | None = None,
+    wall: dict | None = None,
+    by_rules: dict | None = None,
+    failure: str | None = None,
+) -> dict:
     """One ``results.jsonl`` row (see the module docstring).
 
     wall : role -> wall seconds of each of its steps, rendering and model call included
@@ -224,8 +256,13 @@ def make_row(ref: TaskRef, cfg: BenchConfig, *, status: str, error: str | None, 
     if is_error and by_rules is None:
         by_rules = _error_verdicts(ref, error, cfg.rules)
     success: bool | None = False if is_error or score is None else score.success
-    if not is_error and score is not None and ref.kind == "open6dor" and score.rotation_success is None \
-            and ref.track in ("rotation", "6dof"):
+    if (
+        not is_error
+        and score is not None
+        and ref.kind == "open6dor"
+        and score.rotation_success is None
+        and ref.track in ("rotation", "6dof")
+    ):
         success = None  # the reference evaluator skips this task (no usable annotation)
     pos = None if score is None else score.position_success
     rot = None if score is None else score.rotation_success
@@ -238,14 +275,31 @@ def make_row(ref: TaskRef, cfg: BenchConfig, *, status: str, error: str | None, 
     strict: bool | None = None
     if success is not None:
         strict = bool(success and (physical is None or physical.get("ok") is not False))
-    return {"task_id": ref.task_id, "track": ref.track, "level": ref.level, "status": status, "error": redact(error),
-            "success": success, "position_success": pos, "rotation_success": rot,
-            "rotation_deviation_deg": None if score is None else score.rotation_deviation_deg,
-            "strict_success": strict, "iterations": iterations, "calls": calls, "seconds": round(float(seconds), 3),
-            "config": cfg.name, "call_seconds": _wall_or(wall, secs), "model_seconds": secs, "tokens": tokens,
-            "cost_usd": cost, "physical": physical,
-            "success_at": success_at or {}, "rules": cfg.rules if ref.kind == "open6dor" else "corrected",
-            "by_rules": by_rules, "failure": "error" if is_error else failure}
+    return {
+        "task_id": ref.task_id,
+        "track": ref.track,
+        "level": ref.level,
+        "status": status,
+        "error": redact(error),
+        "success": success,
+        "position_success": pos,
+        "rotation_success": rot,
+        "rotation_deviation_deg": None if score is None else score.rotation_deviation_deg,
+        "strict_success": strict,
+        "iterations": iterations,
+        "calls": calls,
+        "seconds": round(float(seconds), 3),
+        "config": cfg.name,
+        "call_seconds": _wall_or(wall, secs),
+        "model_seconds": secs,
+        "tokens": tokens,
+        "cost_usd": cost,
+        "physical": physical,
+        "success_at": success_at or {},
+        "rules": cfg.rules if ref.kind == "open6dor" else "corrected",
+        "by_rules": by_rules,
+        "failure": "error" if is_error else failure,
+    }
 
 
 def _wall_or(wall: dict | None, secs: dict) -> dict:
@@ -293,8 +347,17 @@ def run_task(ref: TaskRef, cfg: BenchConfig, session_dir: Path, stop: threading.
             related = []
         if stop.is_set():
             return None
-        engine = Engine.create(scene, instruction, model=cfg.model, agent_options=cfg.agent_options, config=cfg.loop,
-                               target=target, related=related, session_dir=session_dir, scene_args=scene_args)
+        engine = Engine.create(
+            scene,
+            instruction,
+            model=cfg.model,
+            agent_options=cfg.agent_options,
+            config=cfg.loop,
+            target=target,
+            related=related,
+            session_dir=session_dir,
+            scene_args=scene_args,
+        )
         wall: dict[str, list[float]] = {r: [] for r in ROLES}
         t_prev = time.monotonic()
         for rec in engine.stream():
@@ -310,18 +373,39 @@ def run_task(ref: TaskRef, cfg: BenchConfig, session_dir: Path, stop: threading.
         engine.write_result()
         status, error = result.status, result.error
         if status == "error":
-            return make_row(ref, cfg, status="error", error=error, score=None, physical=None,
-                            iterations=result.iterations, result_calls=result.calls, seconds=time.monotonic() - t0,
-                            wall=wall)
+            return make_row(
+                ref,
+                cfg,
+                status="error",
+                error=error,
+                score=None,
+                physical=None,
+                iterations=result.iterations,
+                result_calls=result.calls,
+                seconds=time.monotonic() - t0,
+                wall=wall,
+            )
         if ref.kind == "synthetic":
             score, physical = score_synthetic(ref, scene, engine.poses)
             success_at, by_rules = _success_at(ref, scene, engine, cfg.loop.max_iterations), None
         else:
             score, physical, by_rules = _score_open6dor(ref, result_json, session_dir, cfg.rules)
             success_at = _success_at(ref, scene, engine, cfg.loop.max_iterations, cfg.rules)
-        return make_row(ref, cfg, status=status, error=error, score=score, physical=physical,
-                        iterations=result.iterations, result_calls=result.calls, seconds=time.monotonic() - t0,
-                        success_at=success_at, wall=wall, by_rules=by_rules, failure=result.failure)
+        return make_row(
+            ref,
+            cfg,
+            status=status,
+            error=error,
+            score=score,
+            physical=physical,
+            iterations=result.iterations,
+            result_calls=result.calls,
+            seconds=time.monotonic() - t0,
+            success_at=success_at,
+            wall=wall,
+            by_rules=by_rules,
+            failure=result.failure,
+        )
     except VlmposeError as exc:
         return error_row(ref, cfg, str(exc), engine, t0)
     except Exception as exc:  # a bad task must never stop the run; the reason is kept
@@ -358,8 +442,17 @@ def error_row(ref: TaskRef, cfg: BenchConfig, reason: str, engine: Any = None, t
             calls, iterations = res.calls, res.iterations
         except Exception:
             pass
-    return make_row(ref, cfg, status="error", error=reason, score=None, physical=None, iterations=iterations,
-                    result_calls=calls, seconds=0.0 if t0 is None else time.monotonic() - t0)
+    return make_row(
+        ref,
+        cfg,
+        status="error",
+        error=reason,
+        score=None,
+        physical=None,
+        iterations=iterations,
+        result_calls=calls,
+        seconds=0.0 if t0 is None else time.monotonic() - t0,
+    )
 
 
 # ----------------------------------------------------------------------------- the pool
@@ -410,8 +503,10 @@ class Progress(StatusLine):
         rate = f"{self.ok / scored:.0%}" if scored else "--"
         width = 24
         filled = int(width * self.done / self.total) if self.total else width
-        return (f"[{'#' * filled}{'.' * (width - filled)}] {self.done}/{self.total} tasks | success {rate} "
-                f"({self.ok}/{scored}) | errors {self.errors} | elapsed {_fmt_seconds(elapsed)} | ETA {eta}")
+        return (
+            f"[{'#' * filled}{'.' * (width - filled)}] {self.done}/{self.total} tasks | success {rate} "
+            f"({self.ok}/{scored}) | errors {self.errors} | elapsed {_fmt_seconds(elapsed)} | ETA {eta}"
+        )
 
     def draw(self, force: bool = False) -> None:
         if force:
@@ -460,7 +555,7 @@ def append_row(fh, row: dict, progress: Progress | None, on_row: Callable[[dict]
         size = os.fstat(fh.fileno()).st_size
         try:
             while data:
-                data = data[fh.write(data):]
+                data = data[fh.write(data) :]
         except OSError:
             os.ftruncate(fh.fileno(), size)
             raise
@@ -470,9 +565,15 @@ def append_row(fh, row: dict, progress: Progress | None, on_row: Callable[[dict]
         on_row(row)
 
 
-def run_pool(jobs: Iterable[tuple[TaskRef, BenchConfig]], out_dir: Path, *, concurrency: int,
-             done_keys: set[tuple[str, str]], progress: Progress | None = None,
-             on_row: Callable[[dict], None] | None = None) -> tuple[int, bool]:
+def run_pool(
+    jobs: Iterable[tuple[TaskRef, BenchConfig]],
+    out_dir: Path,
+    *,
+    concurrency: int,
+    done_keys: set[tuple[str, str]],
+    progress: Progress | None = None,
+    on_row: Callable[[dict], None] | None = None,
+) -> tuple[int, bool]:
     """Run ``jobs`` on ``concurrency`` daemon threads; append rows to ``results.jsonl``.
 
     Returns (rows written, interrupted). Jobs whose (config, task_id) is in ``done_keys``
@@ -580,8 +681,10 @@ class GuardedJobs:
 
     def raise_if_failed(self) -> None:
         if self.failure is not None:
-            raise JobsFailed(f"the run stopped early: listing the next task failed ({failure_reason(self.failure)}); "
-                             "the finished tasks are kept, run the same command again to resume") from None
+            raise JobsFailed(
+                f"the run stopped early: listing the next task failed ({failure_reason(self.failure)}); "
+                "the finished tasks are kept, run the same command again to resume"
+            ) from None
 
 
 TASK_MARKS = ("task.json", CONFIG_NAME)
@@ -637,8 +740,11 @@ def make_ref(d: Path, root: Path | None = None) -> TaskRef | None:
     except VlmposeError as exc:
         return TaskRef(_open6dor_id(d, root), "open6dor", d, detect_track(d, {}), None, problem=str(exc))
     track = detect_track(d, config)
-    level = config.get("rot_tag_level") if track != "position" else (
-        1 if str(config.get("position_tag")) in ("between", "center") else 0)
+    level = (
+        config.get("rot_tag_level")
+        if track != "position"
+        else (1 if str(config.get("position_tag")) in ("between", "center") else 0)
+    )
     return TaskRef(_open6dor_id(d, root), "open6dor", d, track, level, config=config)
 
 
@@ -659,15 +765,18 @@ class TaskIndex:
             if task_id is None:
                 continue
             if task_id in seen:
-                raise VlmposeError(f"two task folders have the id '{task_id}' ({seen[task_id]} and {d}); "
-                                   "give --suite a folder where task ids are unique")
+                raise VlmposeError(
+                    f"two task folders have the id '{task_id}' ({seen[task_id]} and {d}); "
+                    "give --suite a folder where task ids are unique"
+                )
             seen[task_id] = Path(d)
             ids.append(task_id)
         return cls(ids)
 
 
-def stream_jobs(folders: Callable[[], Iterable[Path]], configs: Sequence[BenchConfig], done_keys: set,
-                root: Path | None = None) -> Iterator[tuple[TaskRef, BenchConfig]]:
+def stream_jobs(
+    folders: Callable[[], Iterable[Path]], configs: Sequence[BenchConfig], done_keys: set, root: Path | None = None
+) -> Iterator[tuple[TaskRef, BenchConfig]]:
     """(ref, config) for every configuration and folder not yet done, each ref built only when asked for.
 
     folders : called once per configuration for a fresh walk (e.g. ``lambda: iter_task_folders(root)``),

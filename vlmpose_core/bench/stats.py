@@ -42,14 +42,19 @@ def paired_difference(a: Sequence[bool], b: Sequence[bool]) -> dict:
         return {"n": 0, "a": None, "b": None, "difference": None, "ci95": None}
     gained = sum(1 for x, y in zip(a, b) if not x and y)
     lost = sum(1 for x, y in zip(a, b) if x and not y)
-    return {"n": n, "a": sum(map(bool, a)) / n, "b": sum(map(bool, b)) / n, "difference": (gained - lost) / n,
-            "ci95": matched_interval(gained, lost, n) if n >= 2 else None}
+    return {
+        "n": n,
+        "a": sum(map(bool, a)) / n,
+        "b": sum(map(bool, b)) / n,
+        "difference": (gained - lost) / n,
+        "ci95": matched_interval(gained, lost, n) if n >= 2 else None,
+    }
 
 
 def matched_interval(gained: int, lost: int, n: int) -> list[float]:
     """Agresti-Min 95% interval ``[lo, hi]`` of rate(B) - rate(A) from the discordant counts of n pairs."""
     m = n + 2
     centre = (gained - lost) / m
-    var = ((gained + lost + 1) - (gained - lost) ** 2 / m) / m ** 2
+    var = ((gained + lost + 1) - (gained - lost) ** 2 / m) / m**2
     half = Z95 * math.sqrt(var)
     return [max(-1.0, centre - half), min(1.0, centre + half)]

@@ -36,12 +36,32 @@ from vlmpose_core.errors import VlmposeError, writing
 from vlmpose_core.geometry.frame import WorldFrame
 from vlmpose_core.scene.files import atomic_write_bytes
 from vlmpose_core.scene.model import Scene
-from vlmpose_core.open6dor.criteria import PositionGoal, RotationConstraint, RotationGoal, position_success, rotation_success
+from vlmpose_core.open6dor.criteria import (
+    PositionGoal,
+    RotationConstraint,
+    RotationGoal,
+    position_success,
+    rotation_success,
+)
 
 SUITE_VERSION = 1
 TRACKS = ("position", "rotation", "6dof")
 
-_MOVABLE = ("mug", "teapot", "teacup", "plate", "bowl", "bottle", "marker", "spoon", "knife", "box", "ball", "cube", "can")
+_MOVABLE = (
+    "mug",
+    "teapot",
+    "teacup",
+    "plate",
+    "bowl",
+    "bottle",
+    "marker",
+    "spoon",
+    "knife",
+    "box",
+    "ball",
+    "cube",
+    "can",
+)
 _SMALL = ("mug", "teacup", "bowl", "bottle", "marker", "spoon", "knife", "ball", "cube", "can")
 _TOP_TARGETS = ("cube", "ball", "spoon", "knife")
 _UPRIGHT_KINDS = ("mug", "teacup", "bowl", "bottle", "can", "teapot", "box", "marker")
@@ -61,20 +81,37 @@ _Y_TO_Z = np.array([[0.0, 0, 1, 0], [1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 0, 1]])
 """y-up world (x right, y up, z front) -> z-up world (x front, y right, z up)."""
 
 _POSITION_PHRASES = {
-    "left": ("Place the {t} to the left of the {a} on the table.", "Move the {t} so that it is left of the {a}.",
-             "Put the {t} on the left side of the {a}."),
-    "right": ("Place the {t} to the right of the {a} on the table.", "Move the {t} so that it is right of the {a}.",
-              "Put the {t} on the right side of the {a}."),
-    "front": ("Place the {t} in front of the {a} on the table.", "Move the {t} so that it is in front of the {a}.",
-              "Put the {t} in front of the {a}."),
-    "behind": ("Place the {t} behind the {a} on the table.", "Move the {t} so that it is behind the {a}.",
-               "Put the {t} behind the {a}."),
+    "left": (
+        "Place the {t} to the left of the {a} on the table.",
+        "Move the {t} so that it is left of the {a}.",
+        "Put the {t} on the left side of the {a}.",
+    ),
+    "right": (
+        "Place the {t} to the right of the {a} on the table.",
+        "Move the {t} so that it is right of the {a}.",
+        "Put the {t} on the right side of the {a}.",
+    ),
+    "front": (
+        "Place the {t} in front of the {a} on the table.",
+        "Move the {t} so that it is in front of the {a}.",
+        "Put the {t} in front of the {a}.",
+    ),
+    "behind": (
+        "Place the {t} behind the {a} on the table.",
+        "Move the {t} so that it is behind the {a}.",
+        "Put the {t} behind the {a}.",
+    ),
     "top": ("Place the {t} on top of the {a}.", "Put the {t} on top of the {a}.", "Move the {t} onto the {a}."),
-    "between": ("Place the {t} between the {a} and the {b} on the table.", "Put the {t} between the {a} and the {b}.",
-                "Move the {t} so that it is between the {a} and the {b}."),
-    "center": ("Place the {t} at the center of all the objects on the table.",
-               "Put the {t} in the center of all the other objects.",
-               "Move the {t} to the center of all the objects on the table."),
+    "between": (
+        "Place the {t} between the {a} and the {b} on the table.",
+        "Put the {t} between the {a} and the {b}.",
+        "Move the {t} so that it is between the {a} and the {b}.",
+    ),
+    "center": (
+        "Place the {t} at the center of all the objects on the table.",
+        "Put the {t} in the center of all the other objects.",
+        "Move the {t} to the center of all the objects on the table.",
+    ),
 }
 _ROTATION_PREFIX = ("Place the {t} on the table.", "Put the {t} on the table.", "Set the {t} down on the table.")
 _ROTATION_JOIN = " We also need to specify the rotation of the object after placement: "
@@ -105,24 +142,41 @@ class Task:
     initial_centers: dict[str, list[float]] = field(default_factory=dict)
 
     def to_json(self) -> dict:
-        return {"version": SUITE_VERSION, "task_id": self.task_id, "track": self.track, "level": self.level,
-                "seed": self.seed, "instruction": self.instruction, "target": self.target, "related": self.related,
-                "position": None if self.position is None else self.position.to_json(),
-                "rotation": None if self.rotation is None else self.rotation.to_json(),
-                "tags": self.tags, "frame": self.frame.to_json(), "scene": self.scene_file,
-                "initial_centers": self.initial_centers}
+        return {
+            "version": SUITE_VERSION,
+            "task_id": self.task_id,
+            "track": self.track,
+            "level": self.level,
+            "seed": self.seed,
+            "instruction": self.instruction,
+            "target": self.target,
+            "related": self.related,
+            "position": None if self.position is None else self.position.to_json(),
+            "rotation": None if self.rotation is None else self.rotation.to_json(),
+            "tags": self.tags,
+            "frame": self.frame.to_json(),
+            "scene": self.scene_file,
+            "initial_centers": self.initial_centers,
+        }
 
     @classmethod
     def from_json(cls, data: dict) -> "Task":
         try:
-            return cls(task_id=str(data["task_id"]), track=str(data["track"]), level=int(data["level"]),
-                       seed=int(data.get("seed", 0)), instruction=str(data["instruction"]), target=str(data["target"]),
-                       related=[str(r) for r in data.get("related", [])],
-                       position=None if data.get("position") is None else PositionGoal.from_json(data["position"]),
-                       rotation=None if data.get("rotation") is None else RotationGoal.from_json(data["rotation"]),
-                       tags=dict(data.get("tags", {})), frame=WorldFrame.from_json(data["frame"]),
-                       scene_file=str(data.get("scene", "scene.glb")),
-                       initial_centers={k: list(v) for k, v in data.get("initial_centers", {}).items()})
+            return cls(
+                task_id=str(data["task_id"]),
+                track=str(data["track"]),
+                level=int(data["level"]),
+                seed=int(data.get("seed", 0)),
+                instruction=str(data["instruction"]),
+                target=str(data["target"]),
+                related=[str(r) for r in data.get("related", [])],
+                position=None if data.get("position") is None else PositionGoal.from_json(data["position"]),
+                rotation=None if data.get("rotation") is None else RotationGoal.from_json(data["rotation"]),
+                tags=dict(data.get("tags", {})),
+                frame=WorldFrame.from_json(data["frame"]),
+                scene_file=str(data.get("scene", "scene.glb")),
+                initial_centers={k: list(v) for k, v in data.get("initial_centers", {}).items()},
+            )
         except KeyError as exc:
             raise VlmposeError(f"task.json misses the field {exc}; regenerate the suite with 'vlmpose bench'") from None
 
@@ -227,10 +281,12 @@ def _try_task(track, level, tag, index, seed, rng, up) -> Task | None:
     if spots is None:
         return None
     names = _names(kinds)
-    placements = [assets.Placement(kind, x, z, yaw_deg=yw, rest=rs, name=None)
-                  for kind, (x, z), yw, rs in zip(kinds, spots, yaws, rests)]
+    placements = [
+        assets.Placement(kind, x, z, yaw_deg=yw, rest=rs, name=None)
+        for kind, (x, z), yw, rs in zip(kinds, spots, yaws, rests)
+    ]
     scene = assets.tabletop_scene(placements)
-    target, refs = names[0], names[1:1 + n_refs]
+    target, refs = names[0], names[1 : 1 + n_refs]
     if pos_tag == "center":
         refs = names[1:]
     if pos_tag in _SIDE_AXES and not _room_beside(scene, target, refs[0], pos_tag):
@@ -248,11 +304,23 @@ def _try_task(track, level, tag, index, seed, rng, up) -> Task | None:
     if rotation is not None and rotation_success(rotation.deviation_deg(scene[target].pose[:3, :3])):
         return None
     instruction = _instruction(target, refs, pos_tag, rot_tag, names, rng)
-    related = list(refs) + [n for n in names[1 + n_refs:1 + n_refs + len(extra)] if n not in refs]
+    related = list(refs) + [n for n in names[1 + n_refs : 1 + n_refs + len(extra)] if n not in refs]
     tags = {k: v for k, v in (("position", pos_tag), ("rotation", rot_tag)) if v}
-    return Task(task_id=f"{track}-l{level}-{index:04d}", track=track, level=level, seed=seed, instruction=instruction,
-                target=target, related=related, position=position, rotation=rotation, tags=tags, frame=frame,
-                scene=scene, initial_centers={k: [round(c, 6) for c in v] for k, v in centers.items()})
+    return Task(
+        task_id=f"{track}-l{level}-{index:04d}",
+        track=track,
+        level=level,
+        seed=seed,
+        instruction=instruction,
+        target=target,
+        related=related,
+        position=position,
+        rotation=rotation,
+        tags=tags,
+        frame=frame,
+        scene=scene,
+        initial_centers={k: [round(c, 6) for c in v] for k, v in centers.items()},
+    )
 
 
 _SIDE_AXES = {"left": (0, -1), "right": (0, 1), "front": (2, 1), "behind": (2, -1)}
@@ -444,8 +512,18 @@ def write_suite(tasks: Sequence[Task], out_dir: str | Path, *, seed: int, tracks
             save_scene_glb(task.scene, d / task.scene_file)
             atomic_write_bytes(d / "task.json", json.dumps(task.to_json(), indent=1).encode())
     with writing(out / "suite.json", SUITE_KEPT):
-        (out / "suite.json").write_text(json.dumps({"version": SUITE_VERSION, "seed": seed, "tracks": list(tracks),
-                                                    "up": up, "tasks": [t.task_id for t in tasks]}, indent=1))
+        (out / "suite.json").write_text(
+            json.dumps(
+                {
+                    "version": SUITE_VERSION,
+                    "seed": seed,
+                    "tracks": list(tracks),
+                    "up": up,
+                    "tasks": [t.task_id for t in tasks],
+                },
+                indent=1,
+            )
+        )
     return dirs
 
 

@@ -15,8 +15,18 @@ import re
 FLAG_OF_FIELD = {"elevation_deg": "--elevation", "session_dir": "--out", "rgbd_options": "--rgbd-option"}
 """The fields whose flag is not ``--<field with dashes>``."""
 
-OTHER_FIELDS = ("instruction", "target", "related", "embed_scene", "session_dir", "max_images", "image_policy",
-                "image_format", "max_image_side", "jpeg_quality")
+OTHER_FIELDS = (
+    "instruction",
+    "target",
+    "related",
+    "embed_scene",
+    "session_dir",
+    "max_images",
+    "image_policy",
+    "image_format",
+    "max_image_side",
+    "jpeg_quality",
+)
 """Fields of ``vlmpose run`` besides the loop settings and the scene: its own, and the agent's call settings
 a core message names (their flags, in ``loop_options.AGENT_FLAGS``, follow :func:`flag_of`)."""
 

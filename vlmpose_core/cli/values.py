@@ -28,8 +28,9 @@ class Parser(argparse.ArgumentParser):
         super().error(redact(message))
 
 
-def checked(convert: Callable[[str], Any], check: Callable[[Any], Any] | None = None, *,
-            what: str = "a value") -> Callable[[str], Any]:
+def checked(
+    convert: Callable[[str], Any], check: Callable[[Any], Any] | None = None, *, what: str = "a value"
+) -> Callable[[str], Any]:
     """An argparse type: ``convert(text)`` then ``check(value)`` (which raises VlmposeError when out of bounds)."""
 
     def parse(text: str) -> Any:
@@ -65,8 +66,11 @@ def not_blank(text: str) -> str:
 def positive_number(kind: type = float) -> Callable[[str], Any]:
     from vlmpose_core.agents.call_options import positive
 
-    return checked(kind if kind is int else finite_float, lambda v: positive(v, "the value", kind),
-                   what="a positive whole number" if kind is int else "a positive number")
+    return checked(
+        kind if kind is int else finite_float,
+        lambda v: positive(v, "the value", kind),
+        what="a positive whole number" if kind is int else "a positive number",
+    )
 
 
 def whole_number(low: int = 0, high: int | None = None) -> Callable[[str], int]:
@@ -74,8 +78,9 @@ def whole_number(low: int = 0, high: int | None = None) -> Callable[[str], int]:
 
     def check(value: int) -> int:
         if value < low or (high is not None and value > high):
-            raise VlmposeError(f"must be {low} or more, got {value}" if high is None
-                               else f"must be from {low} to {high}, got {value}")
+            raise VlmposeError(
+                f"must be {low} or more, got {value}" if high is None else f"must be from {low} to {high}, got {value}"
+            )
         return value
 
     return checked(int, check, what="a whole number")
@@ -91,15 +96,17 @@ def loop_setting(field: str, convert: Callable[[str], Any] = int) -> Callable[[s
         LoopConfig.from_json({field: value})
         return value
 
-    return checked(finite_float if convert is float else convert, check,
-                   what="a whole number" if convert is int else "a number")
+    return checked(
+        finite_float if convert is float else convert, check, what="a whole number" if convert is int else "a number"
+    )
 
 
 def model_name(text: str) -> str:
     """A model name: not empty (one that looks like an API key is refused by the command, without echo)."""
     if not text.strip():
-        raise argparse.ArgumentTypeError("the model name is empty; give a litellm model name such as 'gpt-5.2', "
-                                         "or heuristic")
+        raise argparse.ArgumentTypeError(
+            "the model name is empty; give a litellm model name such as 'gpt-5.2', or heuristic"
+        )
     return text
 
 
@@ -119,6 +126,11 @@ def url(text: str) -> str:
         parts.port  # noqa: B018 - a port that is not a number raises here
     except ValueError:
         parts = None
-    if parts is None or parts.scheme not in ("http", "https") or not parts.hostname or any(c.isspace() for c in text.strip()):
+    if (
+        parts is None
+        or parts.scheme not in ("http", "https")
+        or not parts.hostname
+        or any(c.isspace() for c in text.strip())
+    ):
         raise argparse.ArgumentTypeError("not an http(s) URL with a host; give one such as http://127.0.0.1:8000/v1")
     return text.strip()

@@ -181,8 +181,12 @@ class Agent:
             value = value.to_wire()
         raw = value if isinstance(value, str) else json.dumps(value)
         answer = parse_answer(request.kind, value, request.limits)
-        return AgentReply(answer=answer, raw=raw, model=agent_name(self),
-                          attempts=[Attempt(raw=raw, seconds=time.perf_counter() - started)])
+        return AgentReply(
+            answer=answer,
+            raw=raw,
+            model=agent_name(self),
+            attempts=[Attempt(raw=raw, seconds=time.perf_counter() - started)],
+        )
 
 
 def agent_name(agent: Any) -> str:
@@ -195,9 +199,11 @@ def _no_builtins(name: str) -> bool:
 
 
 def _no_agent_for(name: str, **options: Any) -> Agent:
-    raise VlmposeError(f"no agent for the model name '{name}': this engine was given no agent factory; pass "
-                       "agent_factory=..., use vlmpose_core.Engine (built-in agents and litellm), or give the "
-                       "role an Agent object")
+    raise VlmposeError(
+        f"no agent for the model name '{name}': this engine was given no agent factory; pass "
+        "agent_factory=..., use vlmpose_core.Engine (built-in agents and litellm), or give the "
+        "role an Agent object"
+    )
 
 
 @dataclass(frozen=True)

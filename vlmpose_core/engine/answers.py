@@ -36,7 +36,6 @@ MAX_PROBLEM_CHARS = 300
 _SURROGATE = re.compile("[\ud800-\udfff]")
 
 
-
 def valid_unicode(text: str) -> str:
     """``text`` with each lone UTF-16 surrogate (half of an emoji) replaced by U+FFFD; pairs are joined."""
     if not _SURROGATE.search(text):
@@ -112,7 +111,7 @@ class Evaluation(_Answer):
             return "Yes"
         if text in ("no", "n", "false", "not faithful", "unfaithful"):
             return "No"
-        raise ValueError(f"must be \"Yes\" or \"No\", got {v!r}")
+        raise ValueError(f'must be "Yes" or "No", got {v!r}')
 
     @property
     def faithful(self) -> bool:
@@ -136,8 +135,10 @@ def _checked_translation(v: Any) -> list[float]:
     """A proposal's translation: three finite numbers, none implausibly large."""
     out = _finite_vector(v, "Translation")
     if max(abs(x) for x in out) > MAX_TRANSLATION_UNITS:
-        raise ValueError(f"Translation {out} is implausibly large (each component must be within "
-                         f"±{MAX_TRANSLATION_UNITS:g} axis units)")
+        raise ValueError(
+            f"Translation {out} is implausibly large (each component must be within "
+            f"±{MAX_TRANSLATION_UNITS:g} axis units)"
+        )
     return out
 
 
@@ -158,7 +159,7 @@ class Proposal(_Answer):
     def _axis(cls, v: Any) -> str:
         text = str(v).strip().lower().lstrip("+").removesuffix("-axis").removesuffix(" axis").strip()
         if text not in ("x", "y", "z"):
-            raise ValueError(f"must be \"x\", \"y\" or \"z\", got {v!r}")
+            raise ValueError(f'must be "x", "y" or "z", got {v!r}')
         return text
 
     @field_validator("angle", mode="before")
@@ -175,7 +176,9 @@ class EulerProposal(_Answer):
     target_object: str = Field(alias="Target object", default="")
     reasoning: str = Field(alias="Reasoning", default="")
     translation: tuple[float, float, float] = Field(alias="Translation")
-    rotation: tuple[float, float, float] = Field(alias="Rotation", description="[rx, ry, rz] degrees, applied x then y then z")
+    rotation: tuple[float, float, float] = Field(
+        alias="Rotation", description="[rx, ry, rz] degrees, applied x then y then z"
+    )
 
     @field_validator("translation", mode="before")
     @classmethod
@@ -232,8 +235,10 @@ def extract_json_object(text: str) -> dict[str, Any]:
                     found.append(obj)
             last_error = error or last_error
         if len(found) > 1:
-            raise AnswerError(f"the answer holds {len(found)} different JSON objects, so it is ambiguous; "
-                              "reply with exactly one JSON object")
+            raise AnswerError(
+                f"the answer holds {len(found)} different JSON objects, so it is ambiguous; "
+                "reply with exactly one JSON object"
+            )
         if found:
             return found[0]
     raise AnswerError(f"the answer is not a JSON object: {last_error}; reply with exactly one JSON object")
@@ -288,10 +293,13 @@ def parse_answer(kind: str, text: str | dict, limits: AnswerLimits | None = None
             where = ".".join(str(p) for p in err["loc"]) or "answer"
             msg = err["msg"].removeprefix("Value error, ")
             msg = msg if len(msg) <= MAX_PROBLEM_CHARS else msg[:MAX_PROBLEM_CHARS] + "…"  # may quote a huge value
-            problems.append(f"\"{where}\": {msg}")
+            problems.append(f'"{where}": {msg}')
         expected = ", ".join(f'"{f.alias}"' for f in model.model_fields.values())
-        raise AnswerError("the answer did not match the required format: " + "; ".join(problems)
-                          + f". Reply with one JSON object with the keys {expected}.") from None
+        raise AnswerError(
+            "the answer did not match the required format: "
+            + "; ".join(problems)
+            + f". Reply with one JSON object with the keys {expected}."
+        ) from None
     _check_limits(answer, limits or AnswerLimits())
     return cast(AnyAnswer, answer)  # validated by ANSWER_TYPES[kind], one of AnyAnswer's models
 
@@ -300,7 +308,7 @@ def _check_limits(answer: _Answer, limits: AnswerLimits) -> None:
     n = limits.n_images
     number = getattr(answer, "image_number", None)
     if n is not None and number is not None and not 1 <= number <= n:
-        raise AnswerError(f"\"Image number\" {number} is out of range: the images are numbered 1 to {n}")
+        raise AnswerError(f'"Image number" {number} is out of range: the images are numbered 1 to {n}')
     if isinstance(answer, TargetSelection) and limits.n_labels is not None:
         bad = [lab for lab in [answer.target_label, *answer.related_labels] if not 1 <= lab <= limits.n_labels]
         if bad:
@@ -315,6 +323,7 @@ def response_schema(kind: str) -> dict[str, Any]:
 
 
 # ---- answers as the engine records them ------------------------------------------------------
+
 
 def kind_of(answer: AnyAnswer) -> str:
     """The ``ANSWER_TYPES`` key of a parsed answer (``proposer_euler`` for an EulerProposal)."""
@@ -352,10 +361,12 @@ def is_action(answer: Any) -> bool:
 def skeleton(kind: str) -> dict[str, Any]:
     """An answer with every key and neutral values, for a person to fill in (wire form)."""
     values: dict[str, dict[str, Any]] = {
-        "view_choice": {"image_number": 1}, "target_selection": {"target_label": 1},
+        "view_choice": {"image_number": 1},
+        "target_selection": {"target_label": 1},
         "evaluator": {"faithfulness": "No", "image_number": 1},
         "proposer": {"translation": (0.0, 0.0, 0.0), "dominant_rotation_axis": "y", "angle": 0.0},
-        "proposer_euler": {"translation": (0.0, 0.0, 0.0), "rotation": (0.0, 0.0, 0.0)}}
+        "proposer_euler": {"translation": (0.0, 0.0, 0.0), "rotation": (0.0, 0.0, 0.0)},
+    }
     return ANSWER_TYPES[kind](**values[kind]).to_wire()
 
 

@@ -110,11 +110,15 @@ class Chain:
         center = (box[0] + box[1]) / 2.0
         length = self.axis_length_of(target)  # not axis_length(), which walks the chain each call
         if isinstance(action, EulerProposal):
-            delta = action_delta(np.asarray(action.translation, dtype=float), length, center,
-                                 euler_deg=action.rotation)
+            delta = action_delta(np.asarray(action.translation, dtype=float), length, center, euler_deg=action.rotation)
         else:
-            delta = action_delta(np.asarray(action.translation, dtype=float), length, center,
-                                 axis=action.dominant_rotation_axis, angle_deg=action.angle)
+            delta = action_delta(
+                np.asarray(action.translation, dtype=float),
+                length,
+                center,
+                axis=action.dominant_rotation_axis,
+                angle_deg=action.angle,
+            )
         return delta @ np.asarray(pose, dtype=float)
 
     @locked

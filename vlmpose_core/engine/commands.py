@@ -29,8 +29,9 @@ from vlmpose_core.errors import VlmposeError
 class EngineCommands:
     """The commands that change an engine between steps; each records one event (and nothing else)."""
 
-    def __init__(self, log: EngineLog, record: Callable[..., None], chain: Chain, roles: Roles,
-                 flights: Flights) -> None:
+    def __init__(
+        self, log: EngineLog, record: Callable[..., None], chain: Chain, roles: Roles, flights: Flights
+    ) -> None:
         self._log = log
         self._record = record
         self._chain = chain
@@ -111,8 +112,11 @@ class EngineCommands:
         Returns the templates that will apply.
         """
         log = self._log.state
-        clean = {str(k): str(v) for k, v in (templates or {}).items()
-                 if v is not None and str(v) != log.prompts.text(str(k), log.config.preset)}
+        clean = {
+            str(k): str(v)
+            for k, v in (templates or {}).items()
+            if v is not None and str(v) != log.prompts.text(str(k), log.config.preset)
+        }
         prompts_with(log.prompts, clean)  # unknown template or field: TemplateError now
         self._record(ev.StepTemplatesEvent(branch=log.branch, head=log.head, templates=clean))
         return clean
@@ -125,10 +129,15 @@ class EngineCommands:
             raise VlmposeError("there is no finished step to override yet")
         rec = self._log.state.steps[self._log.state.head]
         if rec.kind == "apply" or rec.error is not None or rec.answer is None:
-            raise VlmposeError(f"step {rec.index} ({rec.kind}) cannot be overridden; only a model answer "
-                               "that has not taken effect yet can (override the action before it is applied)")
-        given = _to_answer(rec.answer_kind, answer, AnswerLimits(n_images=len(rec.image_files) or None,
-                                                                 n_labels=len(rec.labels) or None))
+            raise VlmposeError(
+                f"step {rec.index} ({rec.kind}) cannot be overridden; only a model answer "
+                "that has not taken effect yet can (override the action before it is applied)"
+            )
+        given = _to_answer(
+            rec.answer_kind,
+            answer,
+            AnswerLimits(n_images=len(rec.image_files) or None, n_labels=len(rec.labels) or None),
+        )
         self._record(ev.OverrideEvent(step=rec.index, by=by, answer=given.to_wire()))
         return self._log.state.steps[rec.index]  # the record with the override (the reducer makes a new one)
 

@@ -26,9 +26,11 @@ def validated(cls: type, data: dict[str, Any], what: str):
     try:
         return adapter.validate_python(data)
     except ValidationError as exc:
-        problems = "; ".join(f"{'.'.join(str(p) for p in err['loc']) or what}: "
-                             f"{err['msg'].removeprefix('Value error, ')} (got {str(err.get('input'))[:40]!r})"
-                             for err in exc.errors()[:3])
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in err['loc']) or what}: "
+            f"{err['msg'].removeprefix('Value error, ')} (got {str(err.get('input'))[:40]!r})"
+            for err in exc.errors()[:3]
+        )
         raise VlmposeError(f"the {what} is malformed: {problems}") from None
 
 
@@ -84,18 +86,26 @@ class LoopConfig:
     memory: bool = setting(True, "ablation: no context memory")
     evaluator_axes: bool = setting(False, "draw the axis overlay for the evaluator too")
     final_check: bool = setting(False, "evaluate once more after the last allowed action (off: paper call counts)")
-    preset: Preset = setting("default", "what the model is shown: paper = the paper's images and wording, default = "
-                             "views that name their side, one unit for both roles, readable arrows", choices=PRESETS)
-    top_view: bool = setting(False, "one more image looking straight down, the scene's front at the bottom (for the "
-                             "evaluator, and the proposer beside its view); not with `preset` paper")
+    preset: Preset = setting(
+        "default",
+        "what the model is shown: paper = the paper's images and wording, default = "
+        "views that name their side, one unit for both roles, readable arrows",
+        choices=PRESETS,
+    )
+    top_view: bool = setting(
+        False,
+        "one more image looking straight down, the scene's front at the bottom (for the "
+        "evaluator, and the proposer beside its view); not with `preset` paper",
+    )
 
     def __post_init__(self) -> None:
         for name in LOOP_BOUNDS:
             check_loop_bound(name, getattr(self, name))
         low, high = setting_of("elevation_deg").bounds or (-math.inf, math.inf)
         if not math.isfinite(float(self.elevation_deg)) or not low <= float(self.elevation_deg) <= high:
-            raise VlmposeError(f"`elevation_deg` must be a finite angle within ±{high:g} degrees, "
-                               f"got {self.elevation_deg}")
+            raise VlmposeError(
+                f"`elevation_deg` must be a finite angle within ±{high:g} degrees, got {self.elevation_deg}"
+            )
         if self.preset not in PRESETS:
             raise VlmposeError(f"`preset` must be one of {', '.join(PRESETS)}, got {self.preset!r}")
         if self.top_view and self.preset == "paper":
@@ -134,8 +144,10 @@ RECORDED_BEFORE = {"preset": "paper"}
 
 
 LOOP_BOUNDS: dict[str, tuple[int, int]] = {
-    f.name: (int(f.metadata["setting"].bounds[0]), int(f.metadata["setting"].bounds[1])) for f in loop_fields()
-    if f.type == "int" and f.metadata["setting"].bounds is not None}
+    f.name: (int(f.metadata["setting"].bounds[0]), int(f.metadata["setting"].bounds[1]))
+    for f in loop_fields()
+    if f.type == "int" and f.metadata["setting"].bounds is not None
+}
 """Allowed (lowest, highest) of the whole-number loop settings (``views``, ``size``, ``max_iterations``), from
 their fields: what the command line's flags, a session header's ``config`` and the viewer's fields use."""
 

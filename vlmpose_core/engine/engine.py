@@ -97,11 +97,21 @@ class Engine:
     """The factory of engines given none; this class makes no agents (``vlmpose_core.Engine`` makes the
     built-in ones and litellm's)."""
 
-    def __init__(self, scene, instruction: str, *, models: Mapping[str, Mapping[str, Any]],
-                 agents: Mapping[str, Agent] | None = None, config: LoopConfig | None = None,
-                 target: str | None = None, related: list[str] | tuple[str, ...] = (),
-                 session=None, prompts=None, agent_factory: AgentFactory | None = None,
-                 loaded_names: Mapping[str, str] | None = None) -> None:
+    def __init__(
+        self,
+        scene,
+        instruction: str,
+        *,
+        models: Mapping[str, Mapping[str, Any]],
+        agents: Mapping[str, Agent] | None = None,
+        config: LoopConfig | None = None,
+        target: str | None = None,
+        related: list[str] | tuple[str, ...] = (),
+        session=None,
+        prompts=None,
+        agent_factory: AgentFactory | None = None,
+        loaded_names: Mapping[str, str] | None = None,
+    ) -> None:
         from vlmpose_core.engine.prompts import PromptSet
 
         if not str(instruction).strip():
@@ -122,15 +132,21 @@ class Engine:
         if target is not None:
             given_target = scene.check_names([target])[0]
             if scene[target].scenery:
-                raise VlmposeError(f"'{target}' is scenery (a support), not an object to move; choose one of: "
-                                   f"{', '.join(scene.movable_names)}")
+                raise VlmposeError(
+                    f"'{target}' is scenery (a support), not an object to move; choose one of: "
+                    f"{', '.join(scene.movable_names)}"
+                )
             given_related = scene.check_names(list(related))
         elif related:
             raise VlmposeError("`related` needs `target` too (or give neither and let the model select)")
         loaded = dict(loaded_names or {})
-        state = LogState(models=specs, prompts=prompts or PromptSet(), config=config or LoopConfig(),
-                         given_target=loaded.get(given_target, given_target) if given_target else None,
-                         given_related=[loaded.get(n, n) for n in given_related])
+        state = LogState(
+            models=specs,
+            prompts=prompts or PromptSet(),
+            config=config or LoopConfig(),
+            given_target=loaded.get(given_target, given_target) if given_target else None,
+            given_related=[loaded.get(n, n) for n in given_related],
+        )
         self._lock = threading.RLock()  # state changes and the read accessors (the viewer reads from other threads)
         # the scene under its file's names (a rename never changes it); the log's scene has the names in use
         self._log = EngineLog(state, scene.renamed(loaded), self._lock)
@@ -142,9 +158,17 @@ class Engine:
         self._results = EngineResults(self._log, self._chain, self.instruction)
         self._flights = Flights()
         self._commands = EngineCommands(self._log, self._record, self._chain, self._roles, self._flights)
-        self._runner = StepRunner(self._log, self._record, chain=self._chain, inputs=self._inputs,
-                                  results=self._results, roles=self._roles, commands=self._commands,
-                                  flights=self._flights, listener=lambda: self.on_progress)
+        self._runner = StepRunner(
+            self._log,
+            self._record,
+            chain=self._chain,
+            inputs=self._inputs,
+            results=self._results,
+            roles=self._roles,
+            commands=self._commands,
+            flights=self._flights,
+            listener=lambda: self.on_progress,
+        )
 
     # ------------------------------------------------------------------ the recorded state (read-only views)
     @property
@@ -200,8 +224,9 @@ class Engine:
     @property
     def models(self) -> dict[str, dict[str, Any]]:
         """Role -> ``{"model": name, "options": {...}}`` in use now (a copy)."""
-        return {role: {"model": spec.model, "options": dict(spec.options)}
-                for role, spec in self._log.state.models.items()}
+        return {
+            role: {"model": spec.model, "options": dict(spec.options)} for role, spec in self._log.state.models.items()
+        }
 
     @property
     def routing_to_confirm(self) -> dict[str, dict[str, Any]]:
@@ -261,12 +286,23 @@ class Engine:
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def create(cls, scene, instruction: str, *, model: str = "heuristic",
-               role_models: Mapping[str, str] | None = None, agent_options: Mapping[str, Any] | None = None,
-               agents: Mapping[str, Agent] | None = None, config: LoopConfig | None = None,
-               target: str | None = None, related: list[str] | tuple[str, ...] = (),
-               session_dir: str | Path | None = None, scene_args: Any = None,
-               prompt_dir: str | Path | None = None, agent_factory: AgentFactory | None = None) -> "Engine":
+    def create(
+        cls,
+        scene,
+        instruction: str,
+        *,
+        model: str = "heuristic",
+        role_models: Mapping[str, str] | None = None,
+        agent_options: Mapping[str, Any] | None = None,
+        agents: Mapping[str, Agent] | None = None,
+        config: LoopConfig | None = None,
+        target: str | None = None,
+        related: list[str] | tuple[str, ...] = (),
+        session_dir: str | Path | None = None,
+        scene_args: Any = None,
+        prompt_dir: str | Path | None = None,
+        agent_factory: AgentFactory | None = None,
+    ) -> "Engine":
         """New engine (and a new session folder when ``session_dir`` is given).
 
         model : model name for every role; ``role_models`` overrides per role.
@@ -277,25 +313,51 @@ class Engine:
         from vlmpose_core.engine.session import Session
 
         options = dict(agent_options or {})
-        models: dict[str, dict[str, Any]] = {role: {"model": (role_models or {}).get(role, model), "options": options}
-                                             for role in ROLES}
+        models: dict[str, dict[str, Any]] = {
+            role: {"model": (role_models or {}).get(role, model), "options": options} for role in ROLES
+        }
         prompts = PromptSet(directory=prompt_dir)
-        renamed = {obj.loaded_name: obj.name for obj in scene.objects  # e.g. by the viewer before a Reset
-                   if obj.loaded_name is not None and obj.loaded_name != obj.name} if session_dir is not None else {}
-        engine = cls(scene, instruction, models=models, agents=agents, config=config, target=target,
-                     related=related, prompts=prompts, agent_factory=agent_factory,
-                     loaded_names={new: old for old, new in renamed.items()})
+        renamed = (
+            {
+                obj.loaded_name: obj.name
+                for obj in scene.objects  # e.g. by the viewer before a Reset
+                if obj.loaded_name is not None and obj.loaded_name != obj.name
+            }
+            if session_dir is not None
+            else {}
+        )
+        engine = cls(
+            scene,
+            instruction,
+            models=models,
+            agents=agents,
+            config=config,
+            target=target,
+            related=related,
+            prompts=prompts,
+            agent_factory=agent_factory,
+            loaded_names={new: old for old, new in renamed.items()},
+        )
         if session_dir is not None:
-            engine.session = Session.create(Path(session_dir), engine._session_header(scene_args, prompt_dir,
-                                                                                      Path(session_dir)))
+            engine.session = Session.create(
+                Path(session_dir), engine._session_header(scene_args, prompt_dir, Path(session_dir))
+            )
             for event in ev.legacy_rename_events(renamed):  # recorded, so the folder reopens on a fresh load
                 engine._record(event)
         return engine
 
     @classmethod
-    def open(cls, session_dir: str | Path, *, scene=None, agents: Mapping[str, Agent] | None = None,
-             agent_options: Mapping[str, Any] | None = None, prompt_dir: str | Path | None = None,
-             agent_factory: AgentFactory | None = None, named_models: Collection[str] = ()) -> "Engine":
+    def open(
+        cls,
+        session_dir: str | Path,
+        *,
+        scene=None,
+        agents: Mapping[str, Agent] | None = None,
+        agent_options: Mapping[str, Any] | None = None,
+        prompt_dir: str | Path | None = None,
+        agent_factory: AgentFactory | None = None,
+        named_models: Collection[str] = (),
+    ) -> "Engine":
         """Reopen a session folder: same state, same branches; a step in flight at a crash is pending again.
 
         scene : the loaded scene (default: loaded again from the recorded scene arguments); objects
@@ -321,20 +383,34 @@ class Engine:
         legacy = ev.legacy_rename_events(head.get("renames") or {}) if head.get("version") == 1 else []
         originals = {new: old for old, new in (head.get("renames") or {}).items()}  # version 1 headers: renamed names
         recorded = [originals.get(n, n) for n in (head.get("scene") or {}).get("objects") or []]
-        renamed = [originals.get(obj.loaded_name or obj.name, obj.loaded_name or obj.name)  # renamed in place
-                   for obj in scene.objects]
+        renamed = [
+            originals.get(obj.loaded_name or obj.name, obj.loaded_name or obj.name)  # renamed in place
+            for obj in scene.objects
+        ]
         if recorded and recorded not in (list(scene.names), renamed):
-            raise VlmposeError(f"session {session.root} was recorded on a scene with the objects "
-                               f"{', '.join(recorded)}, not this one; pass the same scene or another `session_dir`")
+            raise VlmposeError(
+                f"session {session.root} was recorded on a scene with the objects "
+                f"{', '.join(recorded)}, not this one; pass the same scene or another `session_dir`"
+            )
         if renamed != list(scene.names):  # a copy under the recorded names; the events rename it again
             scene = scene.renamed(dict(zip(scene.names, renamed)))
-        models = {role: {"model": spec["model"], "options": dict(spec.get("options") or {})}
-                  for role, spec in head["models"].items()}
+        models = {
+            role: {"model": spec["model"], "options": dict(spec.get("options") or {})}
+            for role, spec in head["models"].items()
+        }
         target = head.get("target")
-        engine = cls(scene, head["instruction"], models=models, agents=agents,
-                     config=LoopConfig.from_json(head["config"]), target=originals.get(target, target),
-                     related=[originals.get(n, n) for n in head.get("related") or []], session=None,
-                     prompts=PromptSet(directory=prompt_dir), agent_factory=agent_factory)
+        engine = cls(
+            scene,
+            head["instruction"],
+            models=models,
+            agents=agents,
+            config=LoopConfig.from_json(head["config"]),
+            target=originals.get(target, target),
+            related=[originals.get(n, n) for n in head.get("related") or []],
+            session=None,
+            prompts=PromptSet(directory=prompt_dir),
+            agent_factory=agent_factory,
+        )
         for rename in legacy:
             engine._apply(rename)
         reach = pose_reach(scene)
@@ -346,8 +422,10 @@ class Engine:
                 if event is not None:  # an event type this version does not know: skipped
                     engine._apply(event)
             except VlmposeError as exc:
-                raise VlmposeError(f"{session.root / 'steps.jsonl'} line {line}: {exc}; the session is damaged "
-                                   "(restore the file, or remove that line and the ones after it)") from None
+                raise VlmposeError(
+                    f"{session.root / 'steps.jsonl'} line {line}: {exc}; the session is damaged "
+                    "(restore the file, or remove that line and the ones after it)"
+                ) from None
         engine._roles.reopened(agent_options or {}, named_models)  # e.g. a longer timeout; never recorded
         engine.session = session
         return engine
@@ -355,15 +433,29 @@ class Engine:
     def _session_header(self, scene_args, prompt_dir, root: Path) -> dict[str, Any]:
         """The header of a new session: the scene's objects under the names its file gives them."""
         source = None if self.scene.source is None else str(Path(self.scene.source).resolve())
-        loaded, spec = {obj.name: obj.loaded_name or obj.name for obj in self.scene.objects}, scene_spec_json(scene_args)
-        return {"instruction": self.instruction, "frame": self.frame.to_json(), "scene_path": source,
-                "scene": {"source": source, "spec": spec, "objects": list(loaded.values()),
-                          "ref": scene_reference(self.scene.source, spec, root)},
-                "config": self.config.to_json(), "target": self.given_target,  # loaded names until the renames
-                "related": self.given_related,
-                "models": {role: {"model": spec["model"], "options": agent_options_for_disk(spec["options"])}
-                           for role, spec in self.models.items()},
-                "prompt_dir": None if prompt_dir is None else str(Path(prompt_dir).resolve())}
+        loaded, spec = (
+            {obj.name: obj.loaded_name or obj.name for obj in self.scene.objects},
+            scene_spec_json(scene_args),
+        )
+        return {
+            "instruction": self.instruction,
+            "frame": self.frame.to_json(),
+            "scene_path": source,
+            "scene": {
+                "source": source,
+                "spec": spec,
+                "objects": list(loaded.values()),
+                "ref": scene_reference(self.scene.source, spec, root),
+            },
+            "config": self.config.to_json(),
+            "target": self.given_target,  # loaded names until the renames
+            "related": self.given_related,
+            "models": {
+                role: {"model": spec["model"], "options": agent_options_for_disk(spec["options"])}
+                for role, spec in self.models.items()
+            },
+            "prompt_dir": None if prompt_dir is None else str(Path(prompt_dir).resolve()),
+        }
 
     @property
     def session_dir(self) -> Path | None:
@@ -506,8 +598,13 @@ class Engine:
     def pending(self) -> PendingStep | None:
         return self._runner.pending()
 
-    def step(self, answer: AnyAnswer | Mapping[str, Any] | str | None = None, *, by: str = "person",
-             templates: Mapping[str, str] | None = None) -> StepRecord:
+    def step(
+        self,
+        answer: AnyAnswer | Mapping[str, Any] | str | None = None,
+        *,
+        by: str = "person",
+        templates: Mapping[str, str] | None = None,
+    ) -> StepRecord:
         return self._runner.step(answer, by=by, templates=templates)
 
     def request_stop(self, reason: str = STOPPED_BY_USER) -> bool:
@@ -522,8 +619,9 @@ class Engine:
     def action_to(self, new_pose: np.ndarray, *, reasoning: str = "") -> Proposal | EulerProposal:
         return self._runner.action_to(new_pose, reasoning=reasoning)
 
-    def answer_as_person(self, answer: AnyAnswer | Mapping[str, Any] | str, *, kind: str,
-                         by: str = "person") -> list[StepRecord]:
+    def answer_as_person(
+        self, answer: AnyAnswer | Mapping[str, Any] | str, *, kind: str, by: str = "person"
+    ) -> list[StepRecord]:
         return self._runner.answer_as_person(answer, kind=kind, by=by)
 
     def continue_run(self) -> str | None:

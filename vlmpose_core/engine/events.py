@@ -193,15 +193,45 @@ class RenameEvent(RecordedEvent):
     new: str
 
 
-Event = Annotated[Union[StepEvent, OverrideEvent, BranchEvent, CheckoutEvent, StopEvent, ResumeEvent,
-                        AbandonedEvent, SetAgentEvent, SetTemplateEvent, StepTemplatesEvent, ConfigEvent,
-                        RenameEvent, TemplateTextEvent, NoteEvent], Field(discriminator="event")]
+Event = Annotated[
+    Union[
+        StepEvent,
+        OverrideEvent,
+        BranchEvent,
+        CheckoutEvent,
+        StopEvent,
+        ResumeEvent,
+        AbandonedEvent,
+        SetAgentEvent,
+        SetTemplateEvent,
+        StepTemplatesEvent,
+        ConfigEvent,
+        RenameEvent,
+        TemplateTextEvent,
+        NoteEvent,
+    ],
+    Field(discriminator="event"),
+]
 """Any session event."""
 EVENT_TYPES: dict[str, type[RecordedEvent]] = {
     cls.model_fields["event"].default: cls
-    for cls in (StepEvent, OverrideEvent, BranchEvent, CheckoutEvent, StopEvent, ResumeEvent, AbandonedEvent,
-                SetAgentEvent, SetTemplateEvent, StepTemplatesEvent, ConfigEvent, RenameEvent, TemplateTextEvent,
-                NoteEvent)}
+    for cls in (
+        StepEvent,
+        OverrideEvent,
+        BranchEvent,
+        CheckoutEvent,
+        StopEvent,
+        ResumeEvent,
+        AbandonedEvent,
+        SetAgentEvent,
+        SetTemplateEvent,
+        StepTemplatesEvent,
+        ConfigEvent,
+        RenameEvent,
+        TemplateTextEvent,
+        NoteEvent,
+    )
+}
 """Event tag -> its model (the list ARCHITECTURE.md documents; a test keeps them equal)."""
 _ADAPTER: TypeAdapter = TypeAdapter(Event)
 
@@ -218,14 +248,17 @@ def parse_event(data: Mapping[str, Any]) -> RecordedEvent | None:
     try:
         return _ADAPTER.validate_python(dict(data))
     except ValidationError as exc:
-        problems = "; ".join(f"{'.'.join(str(p) for p in err['loc'][1:]) or 'event'}: "
-                             f"{err['msg'].removeprefix('Value error, ')}" for err in exc.errors()[:3])
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in err['loc'][1:]) or 'event'}: {err['msg'].removeprefix('Value error, ')}"
+            for err in exc.errors()[:3]
+        )
         raise EventError(f"a '{data.get('event')}' event is malformed ({problems})") from None
     except (TypeError, ValueError) as exc:  # a record field the step type rejects
         raise EventError(f"a '{data.get('event')}' event is malformed ({exc})") from None
 
 
 # ---- the state and the reducer ---------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class Branch:
@@ -323,8 +356,9 @@ def _branch(state: LogState, ev: BranchEvent) -> LogState:
         raise EventError(f"branch {ev.branch} is out of order (expected branch {len(state.branches)})")
     if ev.base is not None and not 0 <= ev.base < len(state.steps):
         raise EventError(f"branch {ev.branch} starts after step {ev.base}, which does not exist")
-    return _replace(state, branches=[*state.branches, Branch(ev.branch, ev.base, ev.from_step)],
-                    branch=ev.branch, head=ev.base)
+    return _replace(
+        state, branches=[*state.branches, Branch(ev.branch, ev.base, ev.from_step)], branch=ev.branch, head=ev.base
+    )
 
 
 def _checkout(state: LogState, ev: CheckoutEvent) -> LogState:
@@ -377,9 +411,12 @@ def _rename(state: LogState, ev: RenameEvent) -> LogState:
         raise EventError(f"'{ev.old}' is renamed after the first step; renames must come before it")
     original = next((k for k, v in state.renames.items() if v == ev.old), ev.old)
     renames = {k: v for k, v in {**state.renames, original: ev.new}.items() if k != v}
-    return _replace(state, renames=renames,
-                    given_target=ev.new if state.given_target == ev.old else state.given_target,
-                    given_related=[ev.new if n == ev.old else n for n in state.given_related])
+    return _replace(
+        state,
+        renames=renames,
+        given_target=ev.new if state.given_target == ev.old else state.given_target,
+        given_related=[ev.new if n == ev.old else n for n in state.given_related],
+    )
 
 
 def _template_text(state: LogState, ev: TemplateTextEvent) -> LogState:
@@ -395,10 +432,21 @@ def _note(state: LogState, ev: NoteEvent) -> LogState:
 
 
 _HANDLERS: dict[type, Callable[[LogState, Any], LogState]] = {
-    StepEvent: _step, OverrideEvent: _override, BranchEvent: _branch, CheckoutEvent: _checkout, StopEvent: _stop,
-    ResumeEvent: _resume, AbandonedEvent: _abandoned, SetAgentEvent: _set_agent, SetTemplateEvent: _set_template,
-    StepTemplatesEvent: _step_templates, ConfigEvent: _config, RenameEvent: _rename,
-    TemplateTextEvent: _template_text, NoteEvent: _note}
+    StepEvent: _step,
+    OverrideEvent: _override,
+    BranchEvent: _branch,
+    CheckoutEvent: _checkout,
+    StopEvent: _stop,
+    ResumeEvent: _resume,
+    AbandonedEvent: _abandoned,
+    SetAgentEvent: _set_agent,
+    SetTemplateEvent: _set_template,
+    StepTemplatesEvent: _step_templates,
+    ConfigEvent: _config,
+    RenameEvent: _rename,
+    TemplateTextEvent: _template_text,
+    NoteEvent: _note,
+}
 
 
 def legacy_rename_events(renames: Mapping[str, str]) -> list[RenameEvent]:
@@ -409,6 +457,6 @@ def legacy_rename_events(renames: Mapping[str, str]) -> list[RenameEvent]:
     """
     pairs = [(old, new) for old, new in renames.items() if old != new]
     temps = [(old, f"\0rename{i}") for i, (old, _) in enumerate(pairs)]
-    return ([RenameEvent(old=o, new=t) for o, t in temps]
-            + [RenameEvent(old=t, new=new) for (_, t), (_, new) in zip(temps, pairs)])
-
+    return [RenameEvent(old=o, new=t) for o, t in temps] + [
+        RenameEvent(old=t, new=new) for (_, t), (_, new) in zip(temps, pairs)
+    ]

@@ -64,8 +64,15 @@ class StepInputs:
         role = STEP_ROLE[kind]
         templates = dict(log.step_templates.get(log.position) or {})
         prompts = prompts_with(log.prompts, templates)
-        common: dict[str, Any] = dict(index=len(log.steps), kind=kind, iteration=iteration, branch=log.branch,
-                                      role=role, pose_before=st.pose, templates=templates)
+        common: dict[str, Any] = dict(
+            index=len(log.steps),
+            kind=kind,
+            iteration=iteration,
+            branch=log.branch,
+            role=role,
+            pose_before=st.pose,
+            templates=templates,
+        )
         if kind == "apply" or role is None:
             return PendingStep(model=None, request=None, action=st.chain[-1].answer, **common)
         target = cast(str, st.target)  # known from evaluate on
@@ -95,8 +102,9 @@ class StepInputs:
             if self.config.top_view:
                 cameras = [*cameras, self._top(focus, poses)]
             captions = None if paper else image_captions(kind, cameras, self.frame)
-            images = self._render(cameras, poses, axes=self.config.axes and self.config.evaluator_axes,
-                                  target=target, captions=captions)
+            images = self._render(
+                cameras, poses, axes=self.config.axes and self.config.evaluator_axes, target=target, captions=captions
+            )
         elif paper:  # propose, as the paper preset shows it: the supporting view alone
             ev = st.chain[-1]
             number = cast(Evaluation, ev.answer).image_number
@@ -112,25 +120,42 @@ class StepInputs:
             number = cast(Evaluation, ev.answer).image_number
             seen = self._camera(ev.cameras[number - 1])
             whole = self._framing_arrows(seen, target, poses) if self.config.axes else seen
-            cameras = [whole, self._close_up(seen, target, poses, image_captions(kind, [seen, seen], self.frame,
-                                                                                     st.chain)[1])]
+            cameras = [
+                whole,
+                self._close_up(seen, target, poses, image_captions(kind, [seen, seen], self.frame, st.chain)[1]),
+            ]
             top = self._camera(ev.cameras[-1])  # the evaluator's top-down view, its last, goes along too
             if self.config.top_view and number != len(ev.cameras) and camera_side(top, self.frame) == "top":
                 cameras.append(top)
             captions = image_captions(kind, cameras, self.frame, st.chain)
             images = self._render(cameras, poses, axes=self.config.axes, target=target, captions=captions)
-        state = WorldState(scene=self.scene, frame=self.frame, instruction=self.instruction, poses=poses,
-                           target=st.target, related=tuple(st.related), axis_length=self._chain.axis_length(),
-                           cameras=tuple(cameras), labels=labels, iteration=iteration)
+        state = WorldState(
+            scene=self.scene,
+            frame=self.frame,
+            instruction=self.instruction,
+            poses=poses,
+            target=st.target,
+            related=tuple(st.related),
+            axis_length=self._chain.axis_length(),
+            cameras=tuple(cameras),
+            labels=labels,
+            iteration=iteration,
+        )
         memory: tuple[MemoryTurn, ...] = ()
         if self.config.memory:  # the proposer gets the current evaluation in its own message, not as memory
             from vlmpose_core.engine.prompts import memory_turns
 
             memory = memory_turns(st.chain[:-1] if kind == "propose" else st.chain, prompts, self.frame)
         request = build_request(kind, prompts, self.config, state, images, memory, st.chain)
-        return PendingStep(model=log.models[role].model, request=request, cameras=tuple(cameras), labels=labels,
-                           waits_for_person=self._chain.waiting_for_person(),
-                           prompt_texts=prompt_texts(prompts, kind, self.config, memory), **common)
+        return PendingStep(
+            model=log.models[role].model,
+            request=request,
+            cameras=tuple(cameras),
+            labels=labels,
+            waits_for_person=self._chain.waiting_for_person(),
+            prompt_texts=prompt_texts(prompts, kind, self.config, memory),
+            **common,
+        )
 
     def _framing_arrows(self, camera, target: str, poses):
         """``camera`` pulled back (same direction) until the target and its arrows, letters included, fit."""
@@ -166,8 +191,9 @@ class StepInputs:
         from vlmpose_core.render.framing import top_camera
         from vlmpose_core.render.overlay import letter_margin_px
 
-        return top_camera(self.scene, focus, poses=poses, size=self.config.size,
-                          margin_px=2 * letter_margin_px(self.config.size))  # room for the proposer's arrows
+        return top_camera(
+            self.scene, focus, poses=poses, size=self.config.size, margin_px=2 * letter_margin_px(self.config.size)
+        )  # room for the proposer's arrows
 
     def _renderer_for(self):
         if self._renderer is None:
@@ -180,18 +206,29 @@ class StepInputs:
         from vlmpose_core.render.framing import orbit_cameras
 
         c = self.config
-        return orbit_cameras(self.scene, names, poses=poses, n_views=c.views, size=c.size, elevation_deg=c.elevation_deg)
+        return orbit_cameras(
+            self.scene, names, poses=poses, n_views=c.views, size=c.size, elevation_deg=c.elevation_deg
+        )
 
     def _camera(self, data: Any):
         from vlmpose_core.geometry.camera import Camera
 
         return data if isinstance(data, Camera) else Camera.from_json(data)
 
-    def _render(self, cameras: list, poses, *, axes: bool, target: str | None = None,
-                first_number: int = 1, captions: list[str] | None = None) -> list[np.ndarray]:
+    def _render(
+        self,
+        cameras: list,
+        poses,
+        *,
+        axes: bool,
+        target: str | None = None,
+        first_number: int = 1,
+        captions: list[str] | None = None,
+    ) -> list[np.ndarray]:
         """(H, W, 3) uint8 views numbered from ``first_number`` (or under ``captions``); the axis overlay on
         ``target`` when ``axes``."""
         arrows = self._arrows(target, poses) if axes and target is not None else None
-        views = self._renderer_for().render(cameras, poses=poses, axes=arrows, number_views=True,
-                                            first_number=first_number, captions=captions)
+        views = self._renderer_for().render(
+            cameras, poses=poses, axes=arrows, number_views=True, first_number=first_number, captions=captions
+        )
         return [v.rgb for v in views]

@@ -46,19 +46,52 @@ REQUEST_KINDS: tuple[str, ...] = get_args(AnswerKind)
 TEMPLATE_NAMES = PROMPT_TEMPLATES
 _PLACEHOLDER = re.compile(r"\{([A-Za-z_][A-Za-z0-9_]*)\}")
 
-FRAME_FIELDS = ("x_plus", "x_minus", "y_plus", "y_minus", "z_plus", "z_minus", "x_color", "y_color", "z_color",
-                "up_axis", "down_axis", "left_axis", "right_axis", "front_axis", "back_axis", "axis_words")
+FRAME_FIELDS = (
+    "x_plus",
+    "x_minus",
+    "y_plus",
+    "y_minus",
+    "z_plus",
+    "z_minus",
+    "x_color",
+    "y_color",
+    "z_color",
+    "up_axis",
+    "down_axis",
+    "left_axis",
+    "right_axis",
+    "front_axis",
+    "back_axis",
+    "axis_words",
+)
 COMMON_FIELDS = ("instruction", "n_images", "image_range", "iteration", "max_iterations") + FRAME_FIELDS
 TEMPLATE_FIELDS: dict[str, tuple[str, ...]] = {
     "view_choice": COMMON_FIELDS,
     "target_selection": COMMON_FIELDS + ("n_labels",),
-    "evaluator": COMMON_FIELDS + ("target", "related", "axes_section", "view_list", "top_view_section",
-                                  "relation_rules_section"),
-    "proposer": COMMON_FIELDS + ("target", "related", "axes_section", "supporting_image", "evaluation_reasoning",
-                                 "supporting_view", "top_view_section", "relation_rules_section"),
-    "proposer_euler": COMMON_FIELDS + ("target", "related", "axes_section", "supporting_image",
-                                       "evaluation_reasoning", "supporting_view", "top_view_section",
-                                       "relation_rules_section"),
+    "evaluator": COMMON_FIELDS
+    + ("target", "related", "axes_section", "view_list", "top_view_section", "relation_rules_section"),
+    "proposer": COMMON_FIELDS
+    + (
+        "target",
+        "related",
+        "axes_section",
+        "supporting_image",
+        "evaluation_reasoning",
+        "supporting_view",
+        "top_view_section",
+        "relation_rules_section",
+    ),
+    "proposer_euler": COMMON_FIELDS
+    + (
+        "target",
+        "related",
+        "axes_section",
+        "supporting_image",
+        "evaluation_reasoning",
+        "supporting_view",
+        "top_view_section",
+        "relation_rules_section",
+    ),
     "top_view": COMMON_FIELDS + ("target", "top_view", "top_image"),
     "axes_overlay": COMMON_FIELDS + ("target", "unit_section"),
     "axes_text": COMMON_FIELDS + ("target", "unit_section"),
@@ -77,8 +110,10 @@ def fill_template(name: str, text: str, context: Mapping[str, Any]) -> str:
         key = match.group(1)
         if key not in context:
             known = ", ".join(sorted(context)) or "none"
-            raise TemplateError(f"prompt template '{name}' uses {{{key}}}, which is not a field of this template; "
-                                f"its fields are: {known}")
+            raise TemplateError(
+                f"prompt template '{name}' uses {{{key}}}, which is not a field of this template; "
+                f"its fields are: {known}"
+            )
         return str(context[key])
 
     return _PLACEHOLDER.sub(sub, text)
@@ -89,7 +124,7 @@ def split_system_user(text: str) -> tuple[str, str]:
     lines = text.splitlines()
     for i, line in enumerate(lines):
         if line.strip() == USER_SPLIT:
-            return "\n".join(lines[:i]).strip(), "\n".join(lines[i + 1:]).strip()
+            return "\n".join(lines[:i]).strip(), "\n".join(lines[i + 1 :]).strip()
     return "", text.strip()
 
 
@@ -103,8 +138,9 @@ def default_template(name: str, preset: str = "paper") -> str:
             return own.read_text(encoding="utf-8")
         return (resources.files(PROMPT_PACKAGE) / f"{name}.txt").read_text(encoding="utf-8")
     except (FileNotFoundError, ModuleNotFoundError) as exc:
-        raise TemplateError(f"prompt template '{name}' is missing from the installation ({exc}); "
-                            "reinstall vlmpose") from None
+        raise TemplateError(
+            f"prompt template '{name}' is missing from the installation ({exc}); reinstall vlmpose"
+        ) from None
 
 
 class PromptSet:
@@ -131,8 +167,10 @@ class PromptSet:
             if path.stem not in TEMPLATE_NAMES and path.name in shipped:
                 continue  # a copy of the shipped folder: the VLM agent's own texts (vlm_*.txt) are not overridden here
             if path.stem not in TEMPLATE_NAMES:
-                raise TemplateError(f"prompt folder {self.directory} has '{path.name}', which is not a template "
-                                    f"name; templates are: {', '.join(TEMPLATE_NAMES)}")
+                raise TemplateError(
+                    f"prompt folder {self.directory} has '{path.name}', which is not a template "
+                    f"name; templates are: {', '.join(TEMPLATE_NAMES)}"
+                )
             check_template(path.stem, path.read_text(encoding="utf-8"))
 
     def text(self, name: str, preset: str = "paper") -> str:
@@ -204,8 +242,9 @@ def templates_used(kind: str, config, memory: Sequence[MemoryTurn] = ()) -> tupl
         if config.top_view:
             names.append("top_view")
     roles = {turn.role for turn in memory}
-    names += [name for name, role in (("memory_evaluation", "evaluator"), ("memory_action", "proposer"))
-              if role in roles]
+    names += [
+        name for name, role in (("memory_evaluation", "evaluator"), ("memory_action", "proposer")) if role in roles
+    ]
     return tuple(names)
 
 
@@ -256,8 +295,11 @@ def relation_rules(text: str, state: WorldState) -> str:
             rules[match.group(1)] = match.group(2)
         elif line.strip():
             heading.append(line.strip())
-    lines = [fill_template("relation_rules", rules[rel.kind], rule_fields(rel.refs, goal.target, state.axis_length))
-             for rel in goal.relations if rel.kind in rules]
+    lines = [
+        fill_template("relation_rules", rules[rel.kind], rule_fields(rel.refs, goal.target, state.axis_length))
+        for rel in goal.relations
+        if rel.kind in rules
+    ]
     return "\n".join([*heading, *(f"- {line}" for line in lines)]) if lines else ""
 
 
@@ -285,12 +327,22 @@ def image_captions(kind: str, cameras: Sequence, frame: WorldFrame, chain: Seque
         return [view_caption(k + 1, camera_side(cam, frame)) for k, cam in enumerate(cameras)]
     ev = chain[-1]
     number, side = ev.answer.image_number, camera_side(cameras[0], frame)
-    return [view_caption(number, side), view_caption(number, side, CLOSE_UP),
-            *[view_caption(len(ev.cameras), camera_side(cam, frame)) for cam in cameras[2:]]]
+    return [
+        view_caption(number, side),
+        view_caption(number, side, CLOSE_UP),
+        *[view_caption(len(ev.cameras), camera_side(cam, frame)) for cam in cameras[2:]],
+    ]
 
 
-def build_request(kind: str, prompts: PromptSet, config, state: WorldState, images: Sequence[np.ndarray],
-                  memory: Sequence[MemoryTurn], chain: Sequence) -> AgentRequest:
+def build_request(
+    kind: str,
+    prompts: PromptSet,
+    config,
+    state: WorldState,
+    images: Sequence[np.ndarray],
+    memory: Sequence[MemoryTurn],
+    chain: Sequence,
+) -> AgentRequest:
     """The :class:`AgentRequest` of one step.
 
     kind : a step kind (``select_view``, ``select_target``, ``evaluate``, ``propose``).
@@ -301,9 +353,14 @@ def build_request(kind: str, prompts: PromptSet, config, state: WorldState, imag
         raise ValueError(f"a {kind} step asks no agent: it has no request")
     preset = config.preset
     n = len(images)
-    ctx: dict[str, Any] = {"instruction": state.instruction, "n_images": n, "image_range": _image_range(n),
-                           "iteration": state.iteration, "max_iterations": config.max_iterations,
-                           **frame_context(state.frame)}
+    ctx: dict[str, Any] = {
+        "instruction": state.instruction,
+        "n_images": n,
+        "image_range": _image_range(n),
+        "iteration": state.iteration,
+        "max_iterations": config.max_iterations,
+        **frame_context(state.frame),
+    }
     limits = AnswerLimits(n_images=n)
     if kind == "select_target":
         ctx["n_labels"] = len(state.labels)
@@ -336,9 +393,15 @@ def build_request(kind: str, prompts: PromptSet, config, state: WorldState, imag
         if preset != "paper":
             ctx["supporting_view"] = captions[0]
     system, user = split_system_user(prompts.fill(request_kind, ctx, preset))
-    return AgentRequest(kind=request_kind, system=system, user=user,
-                        images=tuple(ImageInput(pixels=np.asarray(im), number=i + 1) for i, im in enumerate(images)),
-                        memory=tuple(memory), limits=limits, state=state)
+    return AgentRequest(
+        kind=request_kind,
+        system=system,
+        user=user,
+        images=tuple(ImageInput(pixels=np.asarray(im), number=i + 1) for i, im in enumerate(images)),
+        memory=tuple(memory),
+        limits=limits,
+        state=state,
+    )
 
 
 def _num(x: float) -> str:
@@ -357,9 +420,23 @@ def memory_turns(chain: Sequence, prompts: PromptSet, frame: WorldFrame) -> tupl
             continue
         if rec.kind == "evaluate":
             a = rec.answer
-            turns.append(MemoryTurn("evaluator", valid_unicode(prompts.fill("memory_evaluation", {
-                "iteration": rec.iteration, "verdict": a.faithfulness, "image": a.image_number,
-                "reasoning": a.reasoning, "overridden": "yes" if rec.overridden else "no"}).strip())))
+            turns.append(
+                MemoryTurn(
+                    "evaluator",
+                    valid_unicode(
+                        prompts.fill(
+                            "memory_evaluation",
+                            {
+                                "iteration": rec.iteration,
+                                "verdict": a.faithfulness,
+                                "image": a.image_number,
+                                "reasoning": a.reasoning,
+                                "overridden": "yes" if rec.overridden else "no",
+                            },
+                        ).strip()
+                    ),
+                )
+            )
         elif rec.kind == "apply":
             a = rec.answer
             proposal = by_index.get(rec.parent)
@@ -368,8 +445,21 @@ def memory_turns(chain: Sequence, prompts: PromptSet, frame: WorldFrame) -> tupl
             else:
                 rotation = f"{_num(a.angle)} degrees about {a.dominant_rotation_axis}"
             overridden = rec.overridden or (proposal is not None and proposal.overridden)
-            turns.append(MemoryTurn("proposer", valid_unicode(prompts.fill("memory_action", {
-                "iteration": rec.iteration, "translation": "[" + ", ".join(_num(v) for v in a.translation) + "]",
-                "rotation": rotation, "reasoning": a.reasoning,
-                "overridden": "yes" if overridden else "no"}).strip())))
+            turns.append(
+                MemoryTurn(
+                    "proposer",
+                    valid_unicode(
+                        prompts.fill(
+                            "memory_action",
+                            {
+                                "iteration": rec.iteration,
+                                "translation": "[" + ", ".join(_num(v) for v in a.translation) + "]",
+                                "rotation": rotation,
+                                "reasoning": a.reasoning,
+                                "overridden": "yes" if overridden else "no",
+                            },
+                        ).strip()
+                    ),
+                )
+            )
     return tuple(turns)

@@ -18,7 +18,15 @@ import numpy as np
 
 from vlmpose_core.engine.config import LOOP_BOUNDS, RECORDED_BEFORE, LoopConfig, check_loop_bound  # noqa: F401 (re-exported)
 from vlmpose_core.engine.config import validated
-from vlmpose_core.engine.answers import AnyAnswer, Evaluation, TargetSelection, from_wire, kind_of, recorded_kind, to_wire
+from vlmpose_core.engine.answers import (
+    AnyAnswer,
+    Evaluation,
+    TargetSelection,
+    from_wire,
+    kind_of,
+    recorded_kind,
+    to_wire,
+)
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.truth.state import SceneTruth
 from vlmpose_core.engine.vocab import PRESETS, STEP_KINDS, Preset, StepKind  # noqa: F401  (re-exported)
@@ -29,6 +37,7 @@ the other four are terminal and match ``result.json``'s ``status``."""
 
 Failure = Literal["false_yes", "false_no", "regress", "oscillation", "iteration_limit", "error"]
 """Why a run did not end faithful and true (``result.json``'s ``failure``; docs/contracts.md)."""
+
 
 def _amount(value: Any) -> bool:
     """Whether ``value`` can be summed as a token count, a cost or seconds: a finite number >= 0."""
@@ -50,8 +59,10 @@ def pose_reach(scene) -> float:
 def _check_image_name(name: str) -> None:
     """An image name of a step record is a plain file name (of ``images/``): no folder, no ``..``."""
     if not name or name in (".", "..") or "/" in name or "\\" in name or "\0" in name:
-        raise VlmposeError(f"the step record names the image {name[:80]!r}, which is not a file name inside the "
-                           "session's images/ folder (an absolute name or a path leading out)")
+        raise VlmposeError(
+            f"the step record names the image {name[:80]!r}, which is not a file name inside the "
+            "session's images/ folder (an absolute name or a path leading out)"
+        )
 
 
 MAX_ATTEMPT_NUMBER = 1e15
@@ -73,8 +84,10 @@ def _check_attempt_numbers(attempt: Mapping[str, Any]) -> None:
         if value is None:
             continue
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= MAX_ATTEMPT_NUMBER:
-            raise VlmposeError(f"the step record's attempts hold {key} {str(value)[:40]!r}; it must be a number "
-                               f"from 0 to {MAX_ATTEMPT_NUMBER:g}")
+            raise VlmposeError(
+                f"the step record's attempts hold {key} {str(value)[:40]!r}; it must be a number "
+                f"from 0 to {MAX_ATTEMPT_NUMBER:g}"
+            )
 
 
 @dataclass(frozen=True)
@@ -175,8 +188,9 @@ class StepRecord:
         kwargs["labels"] = kwargs.get("labels") or {}
         kind = str(data.get("kind"))
         if kind not in STEP_KINDS:
-            raise VlmposeError(f"the step record is malformed: kind must be one of {', '.join(STEP_KINDS)} "
-                               f"(got {kind[:40]!r})")
+            raise VlmposeError(
+                f"the step record is malformed: kind must be one of {', '.join(STEP_KINDS)} (got {kind[:40]!r})"
+            )
         try:
             for key in ("answer", "model_answer"):
                 if kwargs.get(key) is not None:
@@ -203,11 +217,14 @@ class StepRecord:
             if m.shape != (4, 4) or not np.isfinite(m).all():
                 raise VlmposeError(f"the step record's {name} is not a (4, 4) matrix of finite numbers")
             if np.abs(m[:3, :3]).max() > 1.0 + 1e-3 or np.abs(m[3] - (0, 0, 0, 1)).max() > 1e-6:
-                raise VlmposeError(f"the step record's {name} is not a rigid transform (rotation entries within ±1, "
-                                   "last row 0 0 0 1)")
+                raise VlmposeError(
+                    f"the step record's {name} is not a rigid transform (rotation entries within ±1, last row 0 0 0 1)"
+                )
             if np.abs(m[:3, 3]).max() > reach:
-                raise VlmposeError(f"the step record's {name} moves the object {np.abs(m[:3, 3]).max():.3g} from the "
-                                   f"origin, beyond the {reach:.3g} a scene of this size allows")
+                raise VlmposeError(
+                    f"the step record's {name} moves the object {np.abs(m[:3, 3]).max():.3g} from the "
+                    f"origin, beyond the {reach:.3g} a scene of this size allows"
+                )
 
     def usage(self) -> dict[str, Any]:
         """What the step's model calls cost, summed over its attempts (re-asks included).
@@ -218,27 +235,40 @@ class StepRecord:
         that cannot be a count or a cost (negative, not a finite number: a session from elsewhere) is
         left out of the sums, as if not reported.
         """
+
         def total(key: str):
             values = [v for v in (a.get(key) for a in self.attempts) if _amount(v)]
             return sum(values) if values else None
 
         retries = max(len(self.attempts) - 1, 0) + sum(int(a.get("retries") or 0) for a in self.attempts)
-        return {"seconds": total("seconds") if self.attempts else None, "prompt_tokens": total("prompt_tokens"),
-                "completion_tokens": total("completion_tokens"), "cost_usd": total("cost_usd"), "retries": retries}
+        return {
+            "seconds": total("seconds") if self.attempts else None,
+            "prompt_tokens": total("prompt_tokens"),
+            "completion_tokens": total("completion_tokens"),
+            "cost_usd": total("cost_usd"),
+            "retries": retries,
+        }
 
     def with_selection(self) -> "StepRecord":
         """This record with ``target`` / ``related`` taken from its target-selection answer and the labels
         drawn (itself for any other answer)."""
         if not isinstance(self.answer, TargetSelection):
             return self
-        return dataclasses.replace(self, target=self.labels[self.answer.target_label],
-                                   related=[self.labels[n] for n in self.answer.related_labels])
+        return dataclasses.replace(
+            self,
+            target=self.labels[self.answer.target_label],
+            related=[self.labels[n] for n in self.answer.related_labels],
+        )
 
     def with_override(self, answer: AnyAnswer, by: str) -> "StepRecord":
         """A copy of this record whose answer is ``answer`` (kept with what it replaced), before it takes
         effect; this record is left as it was (a reader may hold it)."""
-        return dataclasses.replace(self, override=Override(by=by, answer=answer, replaced=self.answer),
-                                   answer=answer, related=list(self.related)).with_selection()
+        return dataclasses.replace(
+            self,
+            override=Override(by=by, answer=answer, replaced=self.answer),
+            answer=answer,
+            related=list(self.related),
+        ).with_selection()
 
 
 @dataclass(frozen=True)
@@ -259,8 +289,11 @@ class Override:
     @classmethod
     def from_json(cls, step_kind: str, data: Mapping[str, Any]) -> "Override":
         replaced = data.get("replaced")
-        return cls(by=str(data.get("by") or "person"), answer=recorded_answer(step_kind, data["answer"]),
-                   replaced=None if replaced is None else recorded_answer(step_kind, replaced))
+        return cls(
+            by=str(data.get("by") or "person"),
+            answer=recorded_answer(step_kind, data["answer"]),
+            replaced=None if replaced is None else recorded_answer(step_kind, replaced),
+        )
 
 
 def recorded_answer(step_kind: str, wire: Any) -> AnyAnswer:
@@ -298,13 +331,27 @@ class LoopResult:
         def mat(m: np.ndarray | None) -> list[list[float]] | None:
             return None if m is None else np.asarray(m, dtype=float).tolist()
 
-        return {"status": self.status, "error": self.error, "instruction": self.instruction,
-                "model": self.model, "target": self.target, "related": list(self.related),
-                "iterations": int(self.iterations), "initial_pose": mat(self.initial_pose),
-                "final_pose": mat(self.final_pose), "delta": mat(self.delta),
-                "axis_length": self.axis_length, "models": {r: list(m) for r, m in self.models.items()},
-                "calls": list(self.calls),
-                "truth": None if self.truth is None else {"faithful": self.truth.faithful, "reason": self.truth.reason,
-                                                          "distance": self.truth.distance,
-                                                          "constraints": [c.model_dump() for c in self.truth.constraints]},
-                "failure": self.failure}
+        return {
+            "status": self.status,
+            "error": self.error,
+            "instruction": self.instruction,
+            "model": self.model,
+            "target": self.target,
+            "related": list(self.related),
+            "iterations": int(self.iterations),
+            "initial_pose": mat(self.initial_pose),
+            "final_pose": mat(self.final_pose),
+            "delta": mat(self.delta),
+            "axis_length": self.axis_length,
+            "models": {r: list(m) for r, m in self.models.items()},
+            "calls": list(self.calls),
+            "truth": None
+            if self.truth is None
+            else {
+                "faithful": self.truth.faithful,
+                "reason": self.truth.reason,
+                "distance": self.truth.distance,
+                "constraints": [c.model_dump() for c in self.truth.constraints],
+            },
+            "failure": self.failure,
+        }

@@ -55,25 +55,47 @@ class EngineResults:
             if not rec.attempts:
                 continue
             use = rec.usage()
-            calls.append({"role": rec.role, "model": rec.model, "seconds": float(use["seconds"] or rec.seconds),
-                          "prompt_tokens": use["prompt_tokens"], "completion_tokens": use["completion_tokens"],
-                          "cost_usd": use["cost_usd"]})
+            calls.append(
+                {
+                    "role": rec.role,
+                    "model": rec.model,
+                    "seconds": float(use["seconds"] or rec.seconds),
+                    "prompt_tokens": use["prompt_tokens"],
+                    "completion_tokens": use["completion_tokens"],
+                    "cost_usd": use["cost_usd"],
+                }
+            )
         called = self.models_called(st.chain)
         models = self._log.state.models
-        names = sorted({name for role_names in called.values() for name in role_names}) or \
-            sorted({spec.model for spec in models.values()})
-        model = names[0] if len(names) == 1 else ", ".join(
-            f"{role}={'+'.join(called.get(role) or [models[role].model])}" for role in ROLES)
+        names = sorted({name for role_names in called.values() for name in role_names}) or sorted(
+            {spec.model for spec in models.values()}
+        )
+        model = (
+            names[0]
+            if len(names) == 1
+            else ", ".join(f"{role}={'+'.join(called.get(role) or [models[role].model])}" for role in ROLES)
+        )
         initial = None if st.target is None else np.asarray(self._log.scene[st.target].pose, dtype=float)
         status, error = chain.status(), chain.error()
         if status in ("running", "waiting"):  # exported mid-run: result.json only knows four statuses
             status, error = "stopped", f"not finished; the next step would be {chain.next_step()[0]}"
         truth = self.truth_at(st.target, st.pose)
-        return LoopResult(status=status, error=error if status in ("error", "stopped") else None,
-                          instruction=self.instruction, model=model, target=st.target, related=st.related,
-                          iterations=st.iterations, initial_pose=initial, final_pose=st.pose,
-                          axis_length=chain.axis_length(), calls=calls, models=called, truth=truth,
-                          failure=self.failure_of(st.chain, status, truth))
+        return LoopResult(
+            status=status,
+            error=error if status in ("error", "stopped") else None,
+            instruction=self.instruction,
+            model=model,
+            target=st.target,
+            related=st.related,
+            iterations=st.iterations,
+            initial_pose=initial,
+            final_pose=st.pose,
+            axis_length=chain.axis_length(),
+            calls=calls,
+            models=called,
+            truth=truth,
+            failure=self.failure_of(st.chain, status, truth),
+        )
 
     # ------------------------------------------------------------------ truth
     def truth_at(self, target: str | None, pose) -> SceneTruth:
@@ -99,8 +121,11 @@ class EngineResults:
             after = rec.pose_after
         elif isinstance(rec.answer, (Proposal, EulerProposal)):
             after = self._chain.pose_after(rec.target, np.asarray(rec.pose_before, dtype=float), rec.answer)
-        return dataclasses.replace(rec, truth=self.truth_at(rec.target, rec.pose_before),
-                                   distance_after=None if after is None else self.truth_at(rec.target, after).distance)
+        return dataclasses.replace(
+            rec,
+            truth=self.truth_at(rec.target, rec.pose_before),
+            distance_after=None if after is None else self.truth_at(rec.target, after).distance,
+        )
 
     def failure_of(self, chain: Sequence[StepRecord], status: Status, truth: SceneTruth) -> Failure | None:
         """Why the run on ``chain`` did not end faithful and true (None when it did, or cannot be told).
@@ -115,8 +140,9 @@ class EngineResults:
             return "error"
         if status == "faithful":
             return "false_yes" if truth.faithful is False else None
-        if any(rec.kind == "evaluate" and rec.faithful is False and self.step_truth(rec).faithful is True
-               for rec in chain):
+        if any(
+            rec.kind == "evaluate" and rec.faithful is False and self.step_truth(rec).faithful is True for rec in chain
+        ):
             return "false_no"
         applies = [rec for rec in chain if rec.kind == "apply" and rec.pose_before is not None]
         if applies and self._revisits(applies):
@@ -128,8 +154,10 @@ class EngineResults:
 
     def _revisits(self, applies: Sequence[StepRecord]) -> bool:
         """Whether the target returns near a pose it held two or more actions before, having left it."""
-        poses = np.stack([np.asarray(applies[0].pose_before, dtype=float)]
-                         + [np.asarray(rec.pose_after, dtype=float) for rec in applies if rec.pose_after is not None])
+        poses = np.stack(
+            [np.asarray(applies[0].pose_before, dtype=float)]
+            + [np.asarray(rec.pose_after, dtype=float) for rec in applies if rec.pose_after is not None]
+        )
         return revisits(poses, REVISIT_UNITS * self._chain.axis_length_of(applies[0].target), REVISIT_DEG)
 
     @staticmethod
@@ -167,8 +195,11 @@ class EngineResults:
         session = self._log.session
         if session is None or not self._log.state.steps:  # nothing has run (e.g. the renames of a new session)
             return
-        if self._written is None and self._chain.next_step() is not None \
-                and not (session.root / "result.json").exists():
+        if (
+            self._written is None
+            and self._chain.next_step() is not None
+            and not (session.root / "result.json").exists()
+        ):
             return
         if self.result().to_json() != self._written:
             self.write_result()

@@ -42,9 +42,11 @@ class Roles:
             try:
                 self.agents[role] = self.factory.make(model, **self.options(role))
             except VlmposeError as exc:  # e.g. a session recorded with --retries 100000
-                raise VlmposeError(f"the {role} model {model} cannot be made with its options ({exc}); options "
-                                   "this command line does not give come from the session: give them on the "
-                                   "command line") from None
+                raise VlmposeError(
+                    f"the {role} model {model} cannot be made with its options ({exc}); options "
+                    "this command line does not give come from the session: give them on the "
+                    "command line"
+                ) from None
         return self.agents[role]
 
     @locked
@@ -52,10 +54,12 @@ class Roles:
         """Raise VlmposeError (one line) while ``role`` has recorded routing this process was not given
         (:attr:`routing_to_confirm`): a session's files never choose where requests go."""
         if role in self.routing_to_confirm:
-            raise VlmposeError(f"the session's {role} model {self._log.state.models[role].model} was recorded "
-                               f"with {routing_words({role: self.routing_to_confirm[role]})}, and a session's "
-                               "files never choose where requests go: give the option on the command line "
-                               "(or confirm the model in the viewer's Model tab)")
+            raise VlmposeError(
+                f"the session's {role} model {self._log.state.models[role].model} was recorded "
+                f"with {routing_words({role: self.routing_to_confirm[role]})}, and a session's "
+                "files never choose where requests go: give the option on the command line "
+                "(or confirm the model in the viewer's Model tab)"
+            )
 
     def options(self, role: str) -> dict[str, Any]:
         """The options the role's agent is made with: the recorded ones but their routing
@@ -81,14 +85,17 @@ class Roles:
         self.agents.update(self.given)
         for role in ROLES:  # e.g. a longer timeout for this process; never recorded
             self.runtime_options[role] = dict(agent_options)
-        models = {role: {"model": spec.model, "options": dict(spec.options)}
-                  for role, spec in self._log.state.models.items()}
-        self.routing_to_confirm = {role: options for role, options in
-                                   routing_not_given(models, agent_options, self.factory.is_builtin,
-                                                     named_models).items()
-                                   if role not in self.given}
+        models = {
+            role: {"model": spec.model, "options": dict(spec.options)} for role, spec in self._log.state.models.items()
+        }
+        self.routing_to_confirm = {
+            role: options
+            for role, options in routing_not_given(models, agent_options, self.factory.is_builtin, named_models).items()
+            if role not in self.given
+        }
 
     def waits_for_person(self, role: str) -> bool:
         """Whether ``role``'s next answer comes from a person (model ``human``, or an agent that says so)."""
-        return (self._log.state.models[role].model == "human"
-                or bool(getattr(self.agents.get(role), "waits_for_person", False)))
+        return self._log.state.models[role].model == "human" or bool(
+            getattr(self.agents.get(role), "waits_for_person", False)
+        )

@@ -41,9 +41,19 @@ class StepRunner:
     listener : gives the engine's ``on_progress`` (None: nobody listens) when a partial answer comes.
     """
 
-    def __init__(self, log: EngineLog, record: Callable[..., None], *, chain: Chain, inputs: StepInputs,
-                 results: EngineResults, roles: Roles, commands: EngineCommands, flights: Flights,
-                 listener: Callable[[], Callable[[CallProgress], None] | None]) -> None:
+    def __init__(
+        self,
+        log: EngineLog,
+        record: Callable[..., None],
+        *,
+        chain: Chain,
+        inputs: StepInputs,
+        results: EngineResults,
+        roles: Roles,
+        commands: EngineCommands,
+        flights: Flights,
+        listener: Callable[[], Callable[[CallProgress], None] | None],
+    ) -> None:
         self._log = log
         self._record = record
         self._chain = chain
@@ -71,8 +81,13 @@ class StepRunner:
         self._pending = (self._log.version, pending)
         return pending
 
-    def step(self, answer: AnyAnswer | Mapping[str, Any] | str | None = None, *, by: str = "person",
-             templates: Mapping[str, str] | None = None) -> StepRecord:
+    def step(
+        self,
+        answer: AnyAnswer | Mapping[str, Any] | str | None = None,
+        *,
+        by: str = "person",
+        templates: Mapping[str, str] | None = None,
+    ) -> StepRecord:
         """Run the pending step and record it.
 
         answer : answer the step instead of the model (an answers.* model, a wire dict or raw JSON);
@@ -96,15 +111,24 @@ class StepRunner:
                 self._commands.set_step_templates(templates)
             pending = self.pending()
             if pending is None:
-                raise VlmposeError(f"the run has ended ({self._chain.status()}); rewind to an earlier step to "
-                                   "continue")
+                raise VlmposeError(f"the run has ended ({self._chain.status()}); rewind to an earlier step to continue")
             started = time.time()
             st = self._chain.state()
             fields: dict[str, Any] = dict(  # the record's fields, made into the (frozen) record once known
-                index=pending.index, kind=pending.kind, branch=self._log.state.branch, parent=self._log.state.head,
-                iteration=pending.iteration, role=pending.role, model=pending.model,
-                pose_before=_mat(pending.pose_before), started_at=started, templates=dict(pending.templates),
-                prompt_versions=dict(pending.prompt_versions), target=st.target, related=list(st.related))
+                index=pending.index,
+                kind=pending.kind,
+                branch=self._log.state.branch,
+                parent=self._log.state.head,
+                iteration=pending.iteration,
+                role=pending.role,
+                model=pending.model,
+                pose_before=_mat(pending.pose_before),
+                started_at=started,
+                templates=dict(pending.templates),
+                prompt_versions=dict(pending.prompt_versions),
+                target=st.target,
+                related=list(st.related),
+            )
             agent = None
             if pending.kind == "apply":
                 action = cast("Proposal | EulerProposal", pending.action)  # the proposer's answer
@@ -119,22 +143,29 @@ class StepRunner:
                 limits = pending.request.limits
                 given = None if answer is None else _to_answer(pending.request.kind, answer, limits)  # bad: raise now
                 if given is None and pending.waits_for_person:
-                    raise VlmposeError(f"the {pending.kind} step waits for a person's answer "
-                                       f"(model 'human'); give it with step(answer=...)")
+                    raise VlmposeError(
+                        f"the {pending.kind} step waits for a person's answer "
+                        f"(model 'human'); give it with step(answer=...)"
+                    )
                 if given is None:
                     agent = self._roles.agent(pending.role)  # cannot be made (routing to confirm ...): nothing written
                 fields.update(self._inputs_of(pending))
                 if given is not None:
                     fields.update(model=by, answer=given, override=Override(by=by, answer=given))
         if agent is not None:  # the model call, outside the lock; a stop request abandons it (and ends its stream)
-            request = dataclasses.replace(pending.request, on_progress=self._progress_of(flight),
-                                          on_cancel=flight.on_abandon)
+            request = dataclasses.replace(
+                pending.request, on_progress=self._progress_of(flight), on_cancel=flight.on_abandon
+            )
             try:
                 reply = flight.call(lambda: agent.answer(request))
                 answered = _to_answer(pending.request.kind, reply.answer, limits)
-                fields.update(raw=reply.raw, answer=answered, model_answer=answered,
-                              model=reply.model or pending.model,
-                              attempts=_attempts_json(reply.attempts, pending.render_seconds))
+                fields.update(
+                    raw=reply.raw,
+                    answer=answered,
+                    model_answer=answered,
+                    model=reply.model or pending.model,
+                    attempts=_attempts_json(reply.attempts, pending.render_seconds),
+                )
             except StepAbandoned:
                 self._abandoned(fields, flight, pending.prompt_texts)
                 raise
@@ -175,8 +206,11 @@ class StepRunner:
     def _abandoned(self, fields: Mapping[str, Any], flight: InFlight, texts: Mapping[str, str]) -> None:
         """Record an abandoned step (an "abandoned" event, not a step) and stop the branch before it."""
         with self._lock:
-            rec = StepRecord(**fields, error=f"abandoned: {flight.reason} while the model call was in flight",
-                             seconds=time.time() - fields["started_at"])
+            rec = StepRecord(
+                **fields,
+                error=f"abandoned: {flight.reason} while the model call was in flight",
+                seconds=time.time() - fields["started_at"],
+            )
             self._record(*self._template_text_events(texts), ev.AbandonedEvent(step=rec.to_json()))
             self._commands.stop_here(flight.reason)
 
@@ -208,9 +242,14 @@ class StepRunner:
             if session is not None:
                 session.write_image(name, im.pixels)
             image_files.append(name)
-        return dict(system=req.system, user=req.user, memory=[{"role": m.role, "text": m.text} for m in req.memory],
-                    cameras=[c.to_json() for c in pending.cameras], labels=dict(pending.labels),
-                    image_files=image_files)
+        return dict(
+            system=req.system,
+            user=req.user,
+            memory=[{"role": m.role, "text": m.text} for m in req.memory],
+            cameras=[c.to_json() for c in pending.cameras],
+            labels=dict(pending.labels),
+            image_files=image_files,
+        )
 
     @locked
     def action_to(self, new_pose: np.ndarray, *, reasoning: str = "") -> Proposal | EulerProposal:
@@ -224,18 +263,22 @@ class StepRunner:
             raise VlmposeError("no target yet: step until the target is selected before moving it")
         box = self._log.scene[st.target].world_aabb(st.pose)
         delta = np.asarray(new_pose, dtype=float) @ np.linalg.inv(st.pose)
-        t_hat, axis, angle, euler = action_for_delta(delta, self._chain.axis_length(), (box[0] + box[1]) / 2.0,
-                                                     euler=self._log.state.config.euler)
+        t_hat, axis, angle, euler = action_for_delta(
+            delta, self._chain.axis_length(), (box[0] + box[1]) / 2.0, euler=self._log.state.config.euler
+        )
         translation = tuple(float(x) for x in t_hat)
         if euler is not None:
-            return cast(EulerProposal, build("proposer_euler", translation=translation, rotation=euler,
-                                             reasoning=reasoning))
-        return cast(Proposal, build("proposer", translation=translation, dominant_rotation_axis=axis, angle=angle,
-                                    reasoning=reasoning))
+            return cast(
+                EulerProposal, build("proposer_euler", translation=translation, rotation=euler, reasoning=reasoning)
+            )
+        return cast(
+            Proposal,
+            build("proposer", translation=translation, dominant_rotation_axis=axis, angle=angle, reasoning=reasoning),
+        )
 
-
-    def answer_as_person(self, answer: AnyAnswer | Mapping[str, Any] | str, *, kind: str,
-                         by: str = "person") -> list[StepRecord]:
+    def answer_as_person(
+        self, answer: AnyAnswer | Mapping[str, Any] | str, *, kind: str, by: str = "person"
+    ) -> list[StepRecord]:
         """A person's answer for the ``kind`` step in front of them (the viewer's Override tab); the records made.
 
         If that step waits for a person, the answer is the step's answer. Otherwise it overrides the
@@ -270,8 +313,7 @@ class StepRunner:
         if chain and chain[-1].error is not None:
             failed = chain[-1]
             self._commands.rewind(failed.index)
-            return (f"step #{failed.index} failed before; it runs again on a new branch with the current "
-                    "model settings")
+            return f"step #{failed.index} failed before; it runs again on a new branch with the current model settings"
         if self._commands.resume():
             return "the stopped run continues from its last step"
         return None

@@ -50,8 +50,16 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 
-from vlmpose_core.engine.session_files import (MAX_EVENTS_BYTES, MAX_IMAGE_BYTES, MAX_LINE_BYTES, SessionFileError,
-                                               TooDeep, confined, json_value, read_limited)
+from vlmpose_core.engine.session_files import (
+    MAX_EVENTS_BYTES,
+    MAX_IMAGE_BYTES,
+    MAX_LINE_BYTES,
+    SessionFileError,
+    TooDeep,
+    confined,
+    json_value,
+    read_limited,
+)
 from vlmpose_core.engine.session_header import HEADER_FILE, SESSION_VERSION, clean_header, read_header
 from vlmpose_core.errors import VlmposeError, cannot_write, writing
 from vlmpose_core.scene.files import atomic_write_bytes, publish, write_temporary
@@ -125,14 +133,18 @@ class Session:
             try:  # never through a link: a session from elsewhere cannot make this create a file outside it
                 fh = os.fdopen(os.open(self.root / LOCK_FILE, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644), "r+b")
             except OSError as exc:
-                raise VlmposeError(f"cannot open {self.root / LOCK_FILE} ({exc.strerror or exc}); it must be a "
-                                   "plain file of the session (delete it if it is a link)") from None
+                raise VlmposeError(
+                    f"cannot open {self.root / LOCK_FILE} ({exc.strerror or exc}); it must be a "
+                    "plain file of the session (delete it if it is a link)"
+                ) from None
             try:
                 fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError:
                 fh.close()
-                raise VlmposeError(f"another process is writing the session in {self.root}; wait for it to "
-                                   "finish or stop it, or choose another `session_dir`") from None
+                raise VlmposeError(
+                    f"another process is writing the session in {self.root}; wait for it to "
+                    "finish or stop it, or choose another `session_dir`"
+                ) from None
             held = _HELD_LOCKS[key] = [fh, 0]
         held[1] += 1
         self._lock = key
@@ -167,8 +179,10 @@ class Session:
             fh.flush()
             os.fsync(fh.fileno())
         kept = "" if len(tail) == size - keep else f" (its first {len(tail):,} kept)"
-        self.repaired = (f"cut a torn last line ({size - keep} bytes, what a crash or a full disk leaves) from "
-                         f"{path}; the cut bytes are in {backup.name}{kept}")
+        self.repaired = (
+            f"cut a torn last line ({size - keep} bytes, what a crash or a full disk leaves) from "
+            f"{path}; the cut bytes are in {backup.name}{kept}"
+        )
         print(f"vlmpose: {self.repaired}", file=sys.stderr, flush=True)
 
     def repair(self) -> str | None:
@@ -208,8 +222,9 @@ class Session:
             (root / EVENTS_FILE).open("xb").close()  # "x": fails rather than overwrite
         except FileExistsError:
             session.close()
-            raise VlmposeError(f"{root / EVENTS_FILE} appeared while the session was being created; "
-                               "choose another folder") from None
+            raise VlmposeError(
+                f"{root / EVENTS_FILE} appeared while the session was being created; choose another folder"
+            ) from None
         with _writing(root / HEADER_FILE):
             atomic_write_json(root / HEADER_FILE, head)
         return session
@@ -222,9 +237,11 @@ class Session:
         if (root / HEADER_FILE).exists():
             raise VlmposeError(f"{root} already holds a session; open it to resume, or choose another `session_dir`")
         if (root / EVENTS_FILE).exists():
-            raise VlmposeError(f"{root} holds {EVENTS_FILE} but no {HEADER_FILE} (the steps of a session whose "
-                               f"header is gone); restore {HEADER_FILE} from a copy to resume it, or choose "
-                               "another folder (`session_dir`)")
+            raise VlmposeError(
+                f"{root} holds {EVENTS_FILE} but no {HEADER_FILE} (the steps of a session whose "
+                f"header is gone); restore {HEADER_FILE} from a copy to resume it, or choose "
+                "another folder (`session_dir`)"
+            )
 
     @classmethod
     def exists(cls, root: Path) -> bool:
@@ -236,8 +253,10 @@ class Session:
         root = Path(root)
         path = root / HEADER_FILE
         if not path.is_file():
-            raise VlmposeError(f"{root} is not a vlmpose session (no {HEADER_FILE}); pass a folder a run "
-                               "or the viewer wrote (`session_dir`)")
+            raise VlmposeError(
+                f"{root} is not a vlmpose session (no {HEADER_FILE}); pass a folder a run "
+                "or the viewer wrote (`session_dir`)"
+            )
         header = read_header(confined(root, ".", HEADER_FILE, "session header"))
         session = cls(root, clean_header(header))
         session._scrub_header = session.header != header
@@ -245,7 +264,8 @@ class Session:
         if os.path.lexists(events):  # whatever it is: a FIFO or a link out is refused, not skipped
             confined(root, ".", EVENTS_FILE, "session events file")
             session._records, session._lines_read = parse_events(
-                read_limited(events, MAX_EVENTS_BYTES, "session events file"), events)
+                read_limited(events, MAX_EVENTS_BYTES, "session events file"), events
+            )
         return session
 
     def events(self) -> Iterator[dict[str, Any]]:
@@ -267,8 +287,10 @@ class Session:
             to apply what is written); they are not walked a second time.
         """
         self._writable()
-        lines = [json.dumps(dict(event) if redacted else redact_deep(dict(event)), default=_json_default) + "\n"
-                 for event in events]
+        lines = [
+            json.dumps(dict(event) if redacted else redact_deep(dict(event)), default=_json_default) + "\n"
+            for event in events
+        ]
         self.settle_images()  # every image an event can name is on disk before the event is
         path = self.root / EVENTS_FILE
         with _writing(path):
@@ -336,8 +358,9 @@ class Session:
             with Image.open(io.BytesIO(data)) as im:
                 return np.asarray(im.convert("RGB"))
         except (UnidentifiedImageError, Image.DecompressionBombError, OSError, ValueError) as exc:
-            raise SessionFileError(f"session image {path} is not a readable image ({exc}); restore it from a "
-                                   "copy of the session") from None
+            raise SessionFileError(
+                f"session image {path} is not a readable image ({exc}); restore it from a copy of the session"
+            ) from None
 
     def write_json(self, name: str, data: Any) -> Path:
         self._writable()
@@ -363,7 +386,7 @@ def _append_synced(path: Path, data: bytes) -> None:
         try:
             view = memoryview(data)
             while view:
-                view = view[os.write(fd, view):]
+                view = view[os.write(fd, view) :]
             os.fsync(fd)
         except OSError:
             os.ftruncate(fd, size)
@@ -424,21 +447,23 @@ def parse_events(data: bytes, path: Path) -> tuple[list[tuple[int, dict[str, Any
     records: list[tuple[int, dict[str, Any]]] = []
     for number, line in enumerate(lines, 1):
         if len(line) > MAX_LINE_BYTES:
-            raise SessionFileError(f"{path} line {number} is {len(line):,} bytes, longer than the {MAX_LINE_BYTES:,} "
-                                   "an event may take (the file is damaged or was made so); restore it from a copy, "
-                                   "or start anew in another folder")
+            raise SessionFileError(
+                f"{path} line {number} is {len(line):,} bytes, longer than the {MAX_LINE_BYTES:,} "
+                "an event may take (the file is damaged or was made so); restore it from a copy, "
+                "or start anew in another folder"
+            )
         if not line.strip():
             continue
         event = _event_or_none(line)
         if event is None:
-            raise VlmposeError(f"{path} line {number} is not a JSON object{_why_not(line)} (the file is damaged); restore it "
-                               f"from a copy, or delete line {number} and the lines after it to go back to the "
-                               "steps before, or start anew in another folder")
+            raise VlmposeError(
+                f"{path} line {number} is not a JSON object{_why_not(line)} (the file is damaged); restore it "
+                f"from a copy, or delete line {number} and the lines after it to go back to the "
+                "steps before, or start anew in another folder"
+            )
         records.append((number, event))
     event = _event_or_none(tail) if tail.strip() and len(tail) <= MAX_LINE_BYTES else None
     if event is not None:
         records.append((len(lines) + 1, event))
         return records, len(lines) + 1
     return records, len(lines)
-
-

@@ -57,8 +57,7 @@ def confined(root: Path, folder: str, name: Any, what: str) -> Path:
         raise SessionFileError(f"{what} {name!r} is not a file name inside {base}; {_untrusted_note()}")
     rel = Path(name)
     if rel.is_absolute() or ".." in rel.parts:
-        raise SessionFileError(f"{what} {name!r} points outside {base} (an absolute name or '..'); "
-                               f"{_untrusted_note()}")
+        raise SessionFileError(f"{what} {name!r} points outside {base} (an absolute name or '..'); {_untrusted_note()}")
     inside = inside_folder(root, folder, what)
     path = (base / rel).resolve()
     if not path.is_relative_to(inside):
@@ -73,8 +72,9 @@ def inside_folder(root: Path, folder: str, what: str) -> Path:
     if folder in ("", "."):  # the session folder itself: named by the person, a link to it is theirs
         return base.resolve()
     if base.is_symlink():
-        raise SessionFileError(f"{what}: {base} is a link to {base.resolve()}, not a folder of the session; "
-                               f"{_untrusted_note()}")
+        raise SessionFileError(
+            f"{what}: {base} is a link to {base.resolve()}, not a folder of the session; {_untrusted_note()}"
+        )
     inside = base.resolve()
     if not inside.is_relative_to(Path(root).resolve()):
         raise SessionFileError(f"{what}: {base} lies outside the session folder {root}; {_untrusted_note()}")
@@ -84,14 +84,19 @@ def inside_folder(root: Path, folder: str, what: str) -> Path:
 def check_regular(path: Path, st: os.stat_result, limit: int, what: str) -> None:
     """Refuse (one line) a file that is not regular, larger than ``limit`` or sparse."""
     if not stat.S_ISREG(st.st_mode):
-        raise SessionFileError(f"{what} {path} is not a regular file (a FIFO, device, socket or folder); "
-                               f"{_untrusted_note()}")
+        raise SessionFileError(
+            f"{what} {path} is not a regular file (a FIFO, device, socket or folder); {_untrusted_note()}"
+        )
     if st.st_size > limit:
-        raise SessionFileError(f"{what} {path} is {st.st_size:,} bytes, more than the {limit:,} a session file "
-                               f"may hold; {_untrusted_note()}")
+        raise SessionFileError(
+            f"{what} {path} is {st.st_size:,} bytes, more than the {limit:,} a session file "
+            f"may hold; {_untrusted_note()}"
+        )
     if is_sparse(st):
-        raise SessionFileError(f"{what} {path} is a sparse file ({st.st_size:,} bytes, {st.st_blocks * 512:,} on "
-                               f"disk): holes, not recorded data; {_untrusted_note()}")
+        raise SessionFileError(
+            f"{what} {path} is a sparse file ({st.st_size:,} bytes, {st.st_blocks * 512:,} on "
+            f"disk): holes, not recorded data; {_untrusted_note()}"
+        )
 
 
 def is_sparse(st: os.stat_result) -> bool:
@@ -129,8 +134,9 @@ def read_limited(path: Path, limit: int, what: str) -> bytes:
     except OSError as exc:
         raise SessionFileError(f"{what} {path} cannot be read ({exc.strerror or exc})") from None
     if len(data) > limit:  # it grew while being read
-        raise SessionFileError(f"{what} {path} is more than the {limit:,} bytes a session file may hold; "
-                               f"{_untrusted_note()}")
+        raise SessionFileError(
+            f"{what} {path} is more than the {limit:,} bytes a session file may hold; {_untrusted_note()}"
+        )
     return data
 
 

@@ -47,8 +47,12 @@ FOLDER_MODEL_PREFIX = "replay:"
 routing too, until this process names the same model."""
 
 
-def routing_not_given(models: Mapping[str, Mapping[str, Any]], given: Mapping[str, Any],
-                      is_builtin: Callable[[str], bool], named: Collection[str] = ()) -> dict[str, dict[str, Any]]:
+def routing_not_given(
+    models: Mapping[str, Mapping[str, Any]],
+    given: Mapping[str, Any],
+    is_builtin: Callable[[str], bool],
+    named: Collection[str] = (),
+) -> dict[str, dict[str, Any]]:
     """Role -> {routing option: recorded value} for each routing option a role's recorded options hold
     and ``given`` (this process's options) does not, and ``{"model": name}`` for a recorded model that
     reads a folder (``replay:DIR``) this process does not name (``named``); other built-in agents
@@ -76,9 +80,10 @@ def routing_words(missing: Mapping[str, Mapping[str, Any]]) -> str:
             shown = " ".join(map(str, value)) if isinstance(value, (list, tuple)) else str(value)
             shown = " ".join(redact(shown).split())  # one line, whatever the file holds
             roles_of.setdefault((key, shown if len(shown) <= 200 else shown[:199] + "…"), []).append(role)
-    return "; ".join(f"--{key.replace('_', '-')} {shown}"
-                     + ("" if set(roles) == set(ROLES) else f" ({', '.join(roles)})")
-                     for (key, shown), roles in roles_of.items())
+    return "; ".join(
+        f"--{key.replace('_', '-')} {shown}" + ("" if set(roles) == set(ROLES) else f" ({', '.join(roles)})")
+        for (key, shown), roles in roles_of.items()
+    )
 
 
 def agent_options_for_disk(options: Mapping[str, Any]) -> dict[str, Any]:
@@ -106,9 +111,14 @@ def clean_header(header: Mapping[str, Any]) -> dict[str, Any]:
     out = dict(header)
     models = out.get("models")
     if isinstance(models, dict):
-        out["models"] = {role: ({**spec, "options": agent_options_for_disk(spec.get("options") or {})}
-                                if isinstance(spec, dict) and isinstance(spec.get("options"), dict) else spec)
-                         for role, spec in models.items()}
+        out["models"] = {
+            role: (
+                {**spec, "options": agent_options_for_disk(spec.get("options") or {})}
+                if isinstance(spec, dict) and isinstance(spec.get("options"), dict)
+                else spec
+            )
+            for role, spec in models.items()
+        }
     return redact_deep(out)
 
 
@@ -192,12 +202,15 @@ def read_header(path: Path) -> dict[str, Any]:
     except ValueError as exc:
         raise VlmposeError(f"{path} is not JSON ({exc}); the session header is damaged: {damaged}") from None
     if not isinstance(header, dict):
-        raise VlmposeError(f"{path} holds a JSON {type(header).__name__}, not an object; the session header is "
-                           f"damaged: {damaged}")
+        raise VlmposeError(
+            f"{path} holds a JSON {type(header).__name__}, not an object; the session header is damaged: {damaged}"
+        )
     version = header.get("version")
     if version not in READABLE_VERSIONS:
-        raise VlmposeError(f"{path} has session format version {version!r}; this vlmpose reads versions "
-                           f"{', '.join(map(str, READABLE_VERSIONS))} (a newer vlmpose wrote it? upgrade)")
+        raise VlmposeError(
+            f"{path} has session format version {version!r}; this vlmpose reads versions "
+            f"{', '.join(map(str, READABLE_VERSIONS))} (a newer vlmpose wrote it? upgrade)"
+        )
     if isinstance(header.get("config"), dict):
         header = {**header, "config": {**RECORDED_BEFORE, **header["config"]}}
     if isinstance(header.get("scene"), dict):  # versions 1 and 2: the spec under the options' names
@@ -209,8 +222,9 @@ def read_header(path: Path) -> dict[str, Any]:
     try:
         checked = SessionHeader.model_validate(header)
     except ValidationError as exc:
-        problems = "; ".join(f"{'.'.join(str(x) for x in err['loc']) or 'header'}: {err['msg']}"
-                             for err in exc.errors()[:3])
+        problems = "; ".join(
+            f"{'.'.join(str(x) for x in err['loc']) or 'header'}: {err['msg']}" for err in exc.errors()[:3]
+        )
         raise VlmposeError(f"{path} is damaged ({problems}); {damaged}") from None
     except VlmposeError as exc:  # a LoopConfig value out of range
         raise VlmposeError(f"{path} is damaged (config: {exc}); {damaged}") from None

@@ -42,8 +42,12 @@ def _scene_files(path: Path, exclude: Path | None = None) -> list[tuple[str, Pat
     files = []
     for item in path.rglob("*"):
         rel = item.relative_to(path)
-        if (not item.is_file() or any(part.startswith(".") for part in rel.parts) or rel.parts[0] == "output"
-                or (skip is not None and item.resolve().is_relative_to(skip))):
+        if (
+            not item.is_file()
+            or any(part.startswith(".") for part in rel.parts)
+            or rel.parts[0] == "output"
+            or (skip is not None and item.resolve().is_relative_to(skip))
+        ):
             continue
         files.append((rel.as_posix(), item))
     return sorted(files)
@@ -74,8 +78,9 @@ def _scene_arg(scene_args: Mapping[str, Any] | None) -> str:
     return "rgbd" if (scene_args or {}).get("rgbd") else "scene"
 
 
-def scene_reference(scene_source: str | Path | None, scene_args: Mapping[str, Any] | None,
-                    session_root: Path) -> dict[str, Any]:
+def scene_reference(
+    scene_source: str | Path | None, scene_args: Mapping[str, Any] | None, session_root: Path
+) -> dict[str, Any]:
     """How a session finds its scene again on any machine (``header["scene"]["ref"]``).
 
     ``{"arg": "scene" | "rgbd", "path": absolute, "relative": path from the session folder (None
@@ -90,13 +95,20 @@ def scene_reference(scene_source: str | Path | None, scene_args: Mapping[str, An
         relative = os.path.relpath(path, Path(session_root).resolve())
     except ValueError:  # another drive
         relative = None
-    return {"arg": arg, "path": str(path), "relative": relative, "sha256": scene_hash(path, session_root),
-            "embedded": None}
+    return {
+        "arg": arg,
+        "path": str(path),
+        "relative": relative,
+        "sha256": scene_hash(path, session_root),
+        "embedded": None,
+    }
 
 
 def _changed(root: Path, path: Path, recorded: str, found: str) -> VlmposeError:
-    return VlmposeError(f"the scene of session {root} changed: {path} has sha256 {found[:12]}, the session was "
-                        f"recorded on {recorded[:12]}; put the recorded scene back, or start anew in another folder")
+    return VlmposeError(
+        f"the scene of session {root} changed: {path} has sha256 {found[:12]}, the session was "
+        f"recorded on {recorded[:12]}; put the recorded scene back, or start anew in another folder"
+    )
 
 
 def resolve_session_scene(header: Mapping[str, Any], root: Path) -> Path | None:
@@ -111,11 +123,12 @@ def resolve_session_scene(header: Mapping[str, Any], root: Path) -> Path | None:
     ref = info.get("ref") or {}
     spec = recorded_scene_spec(info)
     recorded = spec.get(ref.get("arg") or _scene_arg(spec)) or info.get("source")
-    candidates = [lambda: _embedded_copy(root, ref["embedded"]) if ref.get("embedded") else None,
-                  lambda: _outside_scene(root / _name(ref["relative"], "scene.ref.relative"))
-                  if ref.get("relative") else None,
-                  lambda: _outside_scene(Path(_name(ref["path"], "scene.ref.path"))) if ref.get("path") else None,
-                  lambda: _outside_scene(Path(_name(recorded, "scene path"))) if recorded else None]
+    candidates = [
+        lambda: _embedded_copy(root, ref["embedded"]) if ref.get("embedded") else None,
+        lambda: _outside_scene(root / _name(ref["relative"], "scene.ref.relative")) if ref.get("relative") else None,
+        lambda: _outside_scene(Path(_name(ref["path"], "scene.ref.path"))) if ref.get("path") else None,
+        lambda: _outside_scene(Path(_name(recorded, "scene path"))) if recorded else None,
+    ]
     seen: list[Path] = []
     first_mismatch = None
     for candidate in candidates:  # one by one: nothing after the first match is looked at
@@ -133,8 +146,10 @@ def resolve_session_scene(header: Mapping[str, Any], root: Path) -> Path | None:
         return Path(_name(recorded, "scene path")) if recorded else None
     if first_mismatch is not None:
         raise _changed(root, first_mismatch[0], ref["sha256"], first_mismatch[1])
-    raise VlmposeError(f"the scene of session {root} is not at {ref.get('path')} any more (nor embedded in the "
-                       "session); pass it as `scene`, or re-record with `embed_scene` to keep it in the session")
+    raise VlmposeError(
+        f"the scene of session {root} is not at {ref.get('path')} any more (nor embedded in the "
+        "session); pass it as `scene`, or re-record with `embed_scene` to keep it in the session"
+    )
 
 
 MAX_SCENE_FILE_BYTES = 8 << 30
@@ -147,8 +162,10 @@ SCENE_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".stl", ".off")
 
 def _name(value: Any, field: str) -> str:
     if not isinstance(value, str) or not value or "\0" in value:
-        raise SessionFileError(f"the session header's {field} {str(value)[:80]!r} is not a path; the session "
-                               "header is damaged: restore it from a copy")
+        raise SessionFileError(
+            f"the session header's {field} {str(value)[:80]!r} is not a path; the session "
+            "header is damaged: restore it from a copy"
+        )
     return value
 
 
@@ -156,16 +173,22 @@ def _embedded_copy(root: Path, name: Any) -> Path:
     """The embedded scene ``name`` (``scene/...``), confined to ``<root>/scene/``, every file in it regular."""
     name = _name(name, "scene.ref.embedded")
     if not name.startswith(SCENE_DIR + "/"):
-        raise SessionFileError(f"the session's embedded scene {name!r} is not inside {Path(root) / SCENE_DIR}; the "
-                               "session header is damaged or was made to read other files: use another copy")
+        raise SessionFileError(
+            f"the session's embedded scene {name!r} is not inside {Path(root) / SCENE_DIR}; the "
+            "session header is damaged or was made to read other files: use another copy"
+        )
     path = confined(root, SCENE_DIR, name.removeprefix(SCENE_DIR + "/"), "the session's embedded scene")
     if not path.exists():
-        raise SessionFileError(f"the session's embedded scene {path} is missing; restore the session folder from "
-                               "a copy, or pass the scene as `scene`")
+        raise SessionFileError(
+            f"the session's embedded scene {path} is missing; restore the session folder from "
+            "a copy, or pass the scene as `scene`"
+        )
     if path.is_file() and path.suffix.lower() not in SCENE_SUFFIXES:
-        raise SessionFileError(f"the session's embedded scene {path} is not a scene file ({', '.join(SCENE_SUFFIXES)} "
-                               "or a folder); the session header is damaged or was made to read other files: use "
-                               "another copy")
+        raise SessionFileError(
+            f"the session's embedded scene {path} is not a scene file ({', '.join(SCENE_SUFFIXES)} "
+            "or a folder); the session header is damaged or was made to read other files: use "
+            "another copy"
+        )
     _check_tree(path, inside_folder(root, SCENE_DIR, "the session's embedded scene"), "the session's embedded scene")
     return path
 
@@ -179,9 +202,11 @@ def _outside_scene(path: Path) -> Path | None:
         _check_tree(path, None, "the session's scene")
         return path
     if path.suffix.lower() not in SCENE_SUFFIXES:
-        raise SessionFileError(f"the session's scene {path} is not a scene file ({', '.join(SCENE_SUFFIXES)} or a "
-                               "folder); the session header is damaged or was made to read other files: pass the "
-                               "scene as `scene`, or use another copy of the session")
+        raise SessionFileError(
+            f"the session's scene {path} is not a scene file ({', '.join(SCENE_SUFFIXES)} or a "
+            "folder); the session header is damaged or was made to read other files: pass the "
+            "scene as `scene`, or use another copy of the session"
+        )
     check_regular(path, path.stat(), MAX_SCENE_FILE_BYTES, "the session's scene")
     return path
 
@@ -192,26 +217,34 @@ def _check_tree(folder: Path, inside: Path | None, what: str) -> None:
     total = 0
     for count, item in enumerate(itertools.chain([folder], folder.rglob("*"))):
         if count > MAX_SCENE_FOLDER_FILES:
-            raise SessionFileError(f"{what} {folder} holds more than {MAX_SCENE_FOLDER_FILES:,} files, more than a "
-                                   "scene folder does; the session header names a folder that is no scene: pass the "
-                                   "scene as `scene`, or use another copy of the session")
+            raise SessionFileError(
+                f"{what} {folder} holds more than {MAX_SCENE_FOLDER_FILES:,} files, more than a "
+                "scene folder does; the session header names a folder that is no scene: pass the "
+                "scene as `scene`, or use another copy of the session"
+            )
         if inside is not None and not item.resolve().is_relative_to(inside):
-            raise SessionFileError(f"{what} {item} is a link to {item.resolve()}, outside {inside}; the session "
-                                   "folder is damaged or was made to read other files: use another copy")
+            raise SessionFileError(
+                f"{what} {item} is a link to {item.resolve()}, outside {inside}; the session "
+                "folder is damaged or was made to read other files: use another copy"
+            )
         try:
             st = item.stat()
         except OSError:  # a dangling link: nothing to read (the hash and the loader pass it by)
             continue
         mode = st.st_mode
         if not (stat.S_ISDIR(mode) or stat.S_ISREG(mode)):
-            raise SessionFileError(f"{what} {item} is not a regular file (a FIFO, device or socket); the session "
-                                   "folder is damaged or was made so: use another copy")
+            raise SessionFileError(
+                f"{what} {item} is not a regular file (a FIFO, device or socket); the session "
+                "folder is damaged or was made so: use another copy"
+            )
         if stat.S_ISREG(mode):  # hashed and loaded whole: bounded, never a sparse file's holes
             check_regular(item, st, MAX_SCENE_FILE_BYTES, what)
             total += st.st_size
             if total > MAX_SCENE_FILE_BYTES:
-                raise SessionFileError(f"{what} {folder} holds more than {MAX_SCENE_FILE_BYTES:,} bytes, more than a "
-                                       "scene does; use another copy of the session")
+                raise SessionFileError(
+                    f"{what} {folder} holds more than {MAX_SCENE_FILE_BYTES:,} bytes, more than a "
+                    "scene does; use another copy of the session"
+                )
 
 
 def check_session_scene(header: Mapping[str, Any], root: Path, scene_source: str | Path | None) -> None:
@@ -276,7 +309,9 @@ def embed_scene(session: Session, scene_path: str | Path) -> Path:
     staging = Path(tempfile.mkdtemp(prefix=".scene.", dir=session.root))
     try:
         for rel, item in _scene_files(source, session.root) + gltf_companions(source):
-            (staging / source.name / rel if source.is_dir() else staging / rel).parent.mkdir(parents=True, exist_ok=True)
+            (staging / source.name / rel if source.is_dir() else staging / rel).parent.mkdir(
+                parents=True, exist_ok=True
+            )
             shutil.copy2(item, staging / source.name / rel if source.is_dir() else staging / rel)
         if (session.root / SCENE_DIR).exists():
             shutil.rmtree(session.root / SCENE_DIR)

@@ -209,8 +209,10 @@ def to_answer(kind: str, answer: Any, limits: AnswerLimits) -> AnyAnswer:
 
 def locked(fn):
     """Run an Engine method under the engine's lock (reads from other threads see whole changes)."""
+
     @functools.wraps(fn)
     def wrapper(self, *args, **kwargs):
         with self._lock:
             return fn(self, *args, **kwargs)
+
     return wrapper

@@ -18,8 +18,11 @@ STEP_KINDS: tuple[StepKind, ...] = ("select_view", "select_target", "evaluate", 
 """Step kinds: ``select_view -> select_target -> (evaluate -> propose -> apply)*``."""
 
 STEP_ROLE: dict[StepKind, Role | None] = {
-    "select_view": "view_choice", "select_target": "target_selection",
-    "evaluate": "evaluator", "propose": "proposer", "apply": None,
+    "select_view": "view_choice",
+    "select_target": "target_selection",
+    "evaluate": "evaluator",
+    "propose": "proposer",
+    "apply": None,
 }
 """The role that answers each step kind (``apply`` is a pose update, no model call)."""
 
@@ -32,9 +35,20 @@ that name their side, one unit for both roles, wording that matches the loop and
 AnswerKind = Literal["view_choice", "target_selection", "evaluator", "proposer", "proposer_euler"]
 """Keys of ``answers.ANSWER_TYPES``: the role's schema, with the Euler ablation's proposer apart."""
 
-PROMPT_TEMPLATES: tuple[str, ...] = ("evaluator", "proposer", "proposer_euler", "view_choice", "target_selection",
-                                     "axes_overlay", "axes_text", "memory_evaluation", "memory_action", "unit",
-                                     "top_view", "relation_rules")
+PROMPT_TEMPLATES: tuple[str, ...] = (
+    "evaluator",
+    "proposer",
+    "proposer_euler",
+    "view_choice",
+    "target_selection",
+    "axes_overlay",
+    "axes_text",
+    "memory_evaluation",
+    "memory_action",
+    "unit",
+    "top_view",
+    "relation_rules",
+)
 """Template names (``static_prompts/<name>.txt``) a person may edit."""
 
 

@@ -18,8 +18,9 @@ from numpy.typing import ArrayLike
 from vlmpose_core.errors import VlmposeError
 
 
-def intrinsics_from_lens(lens_mm: float = 70.0, sensor_mm: float = 36.0, width: int = 1024,
-                         height: int = 1024) -> tuple[float, float, float, float]:
+def intrinsics_from_lens(
+    lens_mm: float = 70.0, sensor_mm: float = 36.0, width: int = 1024, height: int = 1024
+) -> tuple[float, float, float, float]:
     """(fx, fy, cx, cy) in pixels for a 35 mm-style camera: focal length from lens and sensor width.
 
     Square pixels; the principal point is the image centre, ``((W - 1) / 2, (H - 1) / 2)``.
@@ -49,7 +50,9 @@ class Camera:
         m.setflags(write=False)
         object.__setattr__(self, "cam_to_world", m)
         if self.width <= 0 or self.height <= 0 or self.fx <= 0 or self.fy <= 0:
-            raise VlmposeError(f"camera size {self.width}x{self.height} and focal lengths {self.fx}, {self.fy} must be positive")
+            raise VlmposeError(
+                f"camera size {self.width}x{self.height} and focal lengths {self.fx}, {self.fy} must be positive"
+            )
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Camera):
@@ -91,22 +94,50 @@ class Camera:
         return uv, z
 
     def to_json(self) -> dict:
-        return {"width": int(self.width), "height": int(self.height), "fx": float(self.fx), "fy": float(self.fy),
-                "cx": float(self.cx), "cy": float(self.cy), "cam_to_world": self.cam_to_world.tolist()}
+        return {
+            "width": int(self.width),
+            "height": int(self.height),
+            "fx": float(self.fx),
+            "fy": float(self.fy),
+            "cx": float(self.cx),
+            "cy": float(self.cy),
+            "cam_to_world": self.cam_to_world.tolist(),
+        }
 
     @classmethod
     def from_json(cls, data: Mapping) -> "Camera":
         try:
-            return cls(int(data["width"]), int(data["height"]), float(data["fx"]), float(data["fy"]),
-                       float(data["cx"]), float(data["cy"]), np.asarray(data["cam_to_world"], dtype=float))
+            return cls(
+                int(data["width"]),
+                int(data["height"]),
+                float(data["fx"]),
+                float(data["fy"]),
+                float(data["cx"]),
+                float(data["cy"]),
+                np.asarray(data["cam_to_world"], dtype=float),
+            )
         except (KeyError, TypeError, ValueError) as exc:
-            raise VlmposeError(f"camera entry is not valid (needs width, height, fx, fy, cx, cy, cam_to_world): {exc}") from None
+            raise VlmposeError(
+                f"camera entry is not valid (needs width, height, fx, fy, cx, cy, cam_to_world): {exc}"
+            ) from None
 
     @classmethod
-    def look_at(cls, eye: ArrayLike, target: ArrayLike, up: ArrayLike = (0.0, 1.0, 0.0), *,
-                width: int = 1024, height: int = 1024, lens_mm: float = 70.0, sensor_mm: float = 36.0,
-                fx: float | None = None, fy: float | None = None, cx: float | None = None,
-                cy: float | None = None, hfov_deg: float | None = None) -> "Camera":
+    def look_at(
+        cls,
+        eye: ArrayLike,
+        target: ArrayLike,
+        up: ArrayLike = (0.0, 1.0, 0.0),
+        *,
+        width: int = 1024,
+        height: int = 1024,
+        lens_mm: float = 70.0,
+        sensor_mm: float = 36.0,
+        fx: float | None = None,
+        fy: float | None = None,
+        cx: float | None = None,
+        cy: float | None = None,
+        hfov_deg: float | None = None,
+    ) -> "Camera":
         """Camera at ``eye`` (3,) looking at ``target`` (3,), image-up along world ``up`` (3,).
 
         Intrinsics come from ``fx``/``fy``/``cx``/``cy`` when given, else from a horizontal
@@ -129,8 +160,15 @@ class Camera:
             dfx, dfy, dcx, dcy = f0, f0, (width - 1) / 2.0, (height - 1) / 2.0
         else:
             dfx, dfy, dcx, dcy = intrinsics_from_lens(lens_mm, sensor_mm, width, height)
-        return cls(int(width), int(height), float(fx or dfx), float(fy or fx or dfy),
-                   float(dcx if cx is None else cx), float(dcy if cy is None else cy), m)
+        return cls(
+            int(width),
+            int(height),
+            float(fx or dfx),
+            float(fy or fx or dfy),
+            float(dcx if cx is None else cx),
+            float(dcy if cy is None else cy),
+            m,
+        )
 
 
 def aabb_corners(box: np.ndarray) -> np.ndarray:

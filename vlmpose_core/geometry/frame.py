@@ -34,11 +34,27 @@ TOP_VIEW_DEG = 30.0
 """A camera within this many degrees of straight above looks from the "top"."""
 
 _SYNONYMS = {
-    "right": "right", "left": "left",
-    "up": "up", "top": "up", "above": "up", "upward": "up", "upwards": "up",
-    "down": "down", "bottom": "down", "below": "down", "downward": "down", "downwards": "down",
-    "front": "front", "forward": "front", "forwards": "front", "toward the viewer": "front",
-    "back": "back", "behind": "back", "backward": "back", "backwards": "back", "rear": "back",
+    "right": "right",
+    "left": "left",
+    "up": "up",
+    "top": "up",
+    "above": "up",
+    "upward": "up",
+    "upwards": "up",
+    "down": "down",
+    "bottom": "down",
+    "below": "down",
+    "downward": "down",
+    "downwards": "down",
+    "front": "front",
+    "forward": "front",
+    "forwards": "front",
+    "toward the viewer": "front",
+    "back": "back",
+    "behind": "back",
+    "backward": "back",
+    "backwards": "back",
+    "rear": "back",
 }
 
 
@@ -103,8 +119,11 @@ class WorldFrame:
             if np.allclose(up_v, default.up):
                 return default
             # any axis orthogonal to up, preferring +z, then +x
-            front_v = next(np.asarray(c, dtype=float) for c in ((0, 0, 1), (1, 0, 0), (0, 1, 0))
-                           if abs(float(np.dot(c, up_v))) < 1e-9)
+            front_v = next(
+                np.asarray(c, dtype=float)
+                for c in ((0, 0, 1), (1, 0, 0), (0, 1, 0))
+                if abs(float(np.dot(c, up_v))) < 1e-9
+            )
         else:
             front_v = parse_signed_axis(front)
         return cls(_triple(up_v), _triple(front_v))
@@ -186,5 +205,11 @@ class WorldFrame:
 
 
 def _phrase(word: str) -> str:
-    return {"front": "to the front (toward the default viewer)", "back": "to the back (away from the default viewer)",
-            "up": "up", "down": "down", "left": "left", "right": "right"}[word]
+    return {
+        "front": "to the front (toward the default viewer)",
+        "back": "to the back (away from the default viewer)",
+        "up": "up",
+        "down": "down",
+        "left": "left",
+        "right": "right",
+    }[word]

@@ -114,8 +114,9 @@ def transform_points(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
     return p @ m[:3, :3].T + m[:3, 3]
 
 
-def action_for_delta(delta: np.ndarray, axis_length_m: float, center: np.ndarray, *,
-                     euler: bool) -> tuple[np.ndarray, AxisName | None, float, tuple[float, float, float] | None]:
+def action_for_delta(
+    delta: np.ndarray, axis_length_m: float, center: np.ndarray, *, euler: bool
+) -> tuple[np.ndarray, AxisName | None, float, tuple[float, float, float] | None]:
     """The inverse of Eq. 5: the action that best gives the world delta ``delta`` (e.g. a gizmo drag).
 
     delta : (4, 4) float, world-frame change of the target pose (new = delta @ old).

@@ -110,8 +110,9 @@ def differs(a: Iteration | None, b: Iteration | None) -> str | None:
         return "truth"
     if isinstance(a.action, str) or isinstance(b.action, str):
         return None if a.action == b.action else "target"
-    if (a.action is None) != (b.action is None) or (a.action is not None and not answers_agree("proposer", a.action,
-                                                                                               b.action)):
+    if (a.action is None) != (b.action is None) or (
+        a.action is not None and not answers_agree("proposer", a.action, b.action)
+    ):
         return "action"
     return None
 
@@ -131,8 +132,13 @@ def iteration_cells(it: Iteration | None) -> list[str]:
     """One run's cells of a row: verdict, truth, action, tokens, seconds (five dashes when it has none)."""
     if it is None:
         return ["–"] * 5
-    return [it.verdict or "", truth_words(it.truth), action_words(it.action),
-            "" if it.tokens is None else str(it.tokens), f"{it.seconds:.1f}"]
+    return [
+        it.verdict or "",
+        truth_words(it.truth),
+        action_words(it.action),
+        "" if it.tokens is None else str(it.tokens),
+        f"{it.seconds:.1f}",
+    ]
 
 
 def divergence_words(first: tuple[int, str] | None, mark: str = "") -> str:

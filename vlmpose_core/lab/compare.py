@@ -78,8 +78,9 @@ def session_cases(session: RecordedSession, role: str) -> list[Case]:
     """Steps of ``role`` that a model answered (a person's own answers and apply steps are not re-run)."""
     from vlmpose_core.lab.truth import judge_for
 
-    steps = [rec for rec in session.engine.steps
-             if rec.role == role and rec.kind != "apply" and rec.attempts and rec.user]
+    steps = [
+        rec for rec in session.engine.steps if rec.role == role and rec.kind != "apply" and rec.attempts and rec.user
+    ]
     if not steps:
         return []
     judge, source = judge_for(session) if role in ("evaluator", "proposer") else (None, "no truth for this role")
@@ -87,6 +88,7 @@ def session_cases(session: RecordedSession, role: str) -> list[Case]:
 
 
 # ---- one row ---------------------------------------------------------------------------
+
 
 def answers_agree(role: str, a: Any, b: Any) -> bool | None:
     """Equal verdicts / image numbers / labels, or actions within the tolerances; None when one is missing."""
@@ -105,8 +107,9 @@ def answers_agree(role: str, a: Any, b: Any) -> bool | None:
     if isinstance(a, EulerProposal) or isinstance(b, EulerProposal):
         return max(abs(x - y) for x, y in zip(a.rotation, b.rotation)) <= ANGLE_TOLERANCE_DEG
     both_still = abs(a.angle) <= ANGLE_TOLERANCE_DEG and abs(b.angle) <= ANGLE_TOLERANCE_DEG
-    return both_still or (a.dominant_rotation_axis == b.dominant_rotation_axis
-                          and abs(a.angle - b.angle) <= ANGLE_TOLERANCE_DEG)
+    return both_still or (
+        a.dominant_rotation_axis == b.dominant_rotation_axis and abs(a.angle - b.angle) <= ANGLE_TOLERANCE_DEG
+    )
 
 
 def step_reason(case: Case) -> str | None:
@@ -135,8 +138,10 @@ def step_truth(case: Case, recorded: Any, variant: Any) -> tuple[Any, dict[str, 
         truth = evaluator_truth(judge, poses)
         if truth is None:  # the task's evaluator gives no verdict: the step is unscored
             return None, {"recorded": None, "variant": None}
-        return truth, {side: (answer is not None and answer.faithful == truth)
-                       for side, answer in (("recorded", recorded), ("variant", variant))}
+        return truth, {
+            side: (answer is not None and answer.faithful == truth)
+            for side, answer in (("recorded", recorded), ("variant", variant))
+        }
     if rec.role == "proposer" and judge is not None and judge.distance is not None and rec.target is not None:
         engine = case.session.engine
         r_ok, before, r_after = action_closer(judge, engine, rec.target, poses, recorded)
@@ -144,13 +149,16 @@ def step_truth(case: Case, recorded: Any, variant: Any) -> tuple[Any, dict[str, 
         before = before if before is not None else before_v
         if before is None:  # neither side proposed anything
             before = float(judge.distance(poses))
-        return ({"before": before, "recorded_after": r_after, "variant_after": v_after},
-                {"recorded": bool(r_ok), "variant": bool(v_ok)})
+        return (
+            {"before": before, "recorded_after": r_after, "variant_after": v_after},
+            {"recorded": bool(r_ok), "variant": bool(v_ok)},
+        )
     return None, {"recorded": None, "variant": None}
 
 
-def make_row(case: Case, variant: Any, attempts: Sequence[Any], error: str | None, versions: dict[str, str],
-             seconds: float) -> dict[str, Any]:
+def make_row(
+    case: Case, variant: Any, attempts: Sequence[Any], error: str | None, versions: dict[str, str], seconds: float
+) -> dict[str, Any]:
     """One ``compare.jsonl`` row.
 
     Keys: ``source`` (session folder, resolved), ``step`` (index), ``kind``, ``role``, ``recorded`` /
@@ -179,19 +187,31 @@ def make_row(case: Case, variant: Any, attempts: Sequence[Any], error: str | Non
     recorded_use = rec.usage()
     variant_use = dataclasses.replace(rec, attempts=tried).usage()  # the same sums as the recorded step's
     parse_errors = [a["error"] for a in tried if a.get("error")]  # an empty answer (e.g. blocked) included
-    return {"source": case.key[0], "step": rec.index, "kind": rec.kind, "role": rec.role,
-            "recorded": to_wire(recorded), "variant": to_wire(variant),
-            "agree": answers_agree(rec.role, recorded, variant), "truth": truth, "correct": correct,
-            "truth_source": case.truth_source, "truth_reason": step_reason(case),
-            "tokens": {"prompt": variant_use["prompt_tokens"], "completion": variant_use["completion_tokens"]},
-            "cost_usd": variant_use["cost_usd"],
-            "seconds": round(float(variant_use["seconds"] if variant_use["seconds"] is not None else seconds), 4),
-            "recorded_tokens": {"prompt": recorded_use["prompt_tokens"],
-                                "completion": recorded_use["completion_tokens"]},
-            "recorded_cost_usd": recorded_use["cost_usd"], "recorded_seconds": recorded_use["seconds"],
-            "parse_errors": parse_errors, "parse_failed": variant is None and bool(tried), "error": error,
-            "recorded_transport_failed": recorded_transport,
-            "prompt_versions": versions, "recorded_prompt_versions": dict(rec.prompt_versions)}
+    return {
+        "source": case.key[0],
+        "step": rec.index,
+        "kind": rec.kind,
+        "role": rec.role,
+        "recorded": to_wire(recorded),
+        "variant": to_wire(variant),
+        "agree": answers_agree(rec.role, recorded, variant),
+        "truth": truth,
+        "correct": correct,
+        "truth_source": case.truth_source,
+        "truth_reason": step_reason(case),
+        "tokens": {"prompt": variant_use["prompt_tokens"], "completion": variant_use["completion_tokens"]},
+        "cost_usd": variant_use["cost_usd"],
+        "seconds": round(float(variant_use["seconds"] if variant_use["seconds"] is not None else seconds), 4),
+        "recorded_tokens": {"prompt": recorded_use["prompt_tokens"], "completion": recorded_use["completion_tokens"]},
+        "recorded_cost_usd": recorded_use["cost_usd"],
+        "recorded_seconds": recorded_use["seconds"],
+        "parse_errors": parse_errors,
+        "parse_failed": variant is None and bool(tried),
+        "error": error,
+        "recorded_transport_failed": recorded_transport,
+        "prompt_versions": versions,
+        "recorded_prompt_versions": dict(rec.prompt_versions),
+    }
 
 
 def recorded_transport_failure(rec) -> bool:
@@ -216,12 +236,18 @@ def is_transport_failure(exc: StepError) -> bool:
 
 # ---- the run ---------------------------------------------------------------------------
 
+
 def _row_fits(row: Any) -> TypeGuard[dict[str, Any]]:
     """A row as :func:`make_row` writes it, in the fields readers index (a rows file may come from elsewhere:
     one that does not fit is skipped like a torn line, and a resume compares that step again)."""
-    return (isinstance(row, dict) and isinstance(row.get("source"), str) and isinstance(row.get("step"), int)
-            and isinstance(row.get("role"), str) and isinstance(row.get("correct"), dict)
-            and all(isinstance(row.get(k), (dict, type(None))) for k in ("recorded", "variant")))
+    return (
+        isinstance(row, dict)
+        and isinstance(row.get("source"), str)
+        and isinstance(row.get("step"), int)
+        and isinstance(row.get("role"), str)
+        and isinstance(row.get("correct"), dict)
+        and all(isinstance(row.get(k), (dict, type(None))) for k in ("recorded", "variant"))
+    )
 
 
 def read_rows(path: Path) -> list[dict]:
@@ -271,8 +297,10 @@ class LabProgress(StatusLine):
         total = "?" if self.total is None else str(self.total)
         eta = "--" if ran == 0 or self.total is None else f"{elapsed / ran * (self.total - self.done):.0f}s"
         agree = f"{self.agree / self.compared:.0%}" if self.compared else "--"
-        return (f"{self.done}/{total} steps | agree {agree} | parse failures {self.parse_failures} | "
-                f"elapsed {elapsed:.0f}s | ETA {eta}")
+        return (
+            f"{self.done}/{total} steps | agree {agree} | parse failures {self.parse_failures} | "
+            f"elapsed {elapsed:.0f}s | ETA {eta}"
+        )
 
     def draw(self, force: bool = False) -> None:
         if self.tty or force or self.done == self.total:
@@ -330,8 +358,10 @@ def _recorded_settings(path: Path) -> dict:
     except ValueError:
         old = None
     if not isinstance(old, dict):
-        raise VlmposeError(f"{path} holds no comparison's settings (not a JSON object); delete it to resume "
-                           "with these arguments, or use a new --out")
+        raise VlmposeError(
+            f"{path} holds no comparison's settings (not a JSON object); delete it to resume "
+            "with these arguments, or use a new --out"
+        )
     return old
 
 
@@ -345,17 +375,29 @@ def check_settings(out: Path, settings: dict) -> bool:
     if path.exists():
         what = _changed_setting(_recorded_settings(path), settings)
         if what is not None:
-            raise VlmposeError(f"--out {out} holds a comparison with other settings ({what}); use the same "
-                               "arguments to resume, or a new --out")
+            raise VlmposeError(
+                f"--out {out} holds a comparison with other settings ({what}); use the same "
+                "arguments to resume, or a new --out"
+            )
     new = not path.exists()
     out.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(settings, indent=1))
     return new
 
 
-def run_compare(sources: Sequence[str | Path], *, role: str, prompts_dir: str | Path, model: str,
-                options: dict | None = None, out: str | Path, concurrency: int = 8, stream=None,
-                keep: Callable[[Case], bool] | None = None, stop: threading.Event | None = None) -> dict:
+def run_compare(
+    sources: Sequence[str | Path],
+    *,
+    role: str,
+    prompts_dir: str | Path,
+    model: str,
+    options: dict | None = None,
+    out: str | Path,
+    concurrency: int = 8,
+    stream=None,
+    keep: Callable[[Case], bool] | None = None,
+    stop: threading.Event | None = None,
+) -> dict:
     """Run the comparison (see the module docstring); returns the summary (also written to ``out``).
 
     stream : where the progress line goes (default stderr; anything with ``write``/``flush``).
@@ -384,16 +426,30 @@ def run_compare(sources: Sequence[str | Path], *, role: str, prompts_dir: str | 
         session_folders(source)  # neither a session nor a bench output: one line, before any call
     make_agent(model, **(options or {}))  # a bad model name or option: one line before any call
     out = Path(out).expanduser()
-    settings = redact_deep({"version": 1, "role": role, "model": model, "agent": answer_options(options or {}),
-                            "prompts": str(Path(prompts_dir).resolve()),
-                            "sources": [str(Path(s).resolve()) for s in sources],
-                            "versions": variant_versions(prompts, role)})
+    settings = redact_deep(
+        {
+            "version": 1,
+            "role": role,
+            "model": model,
+            "agent": answer_options(options or {}),
+            "prompts": str(Path(prompts_dir).resolve()),
+            "sources": [str(Path(s).resolve()) for s in sources],
+            "versions": variant_versions(prompts, role),
+        }
+    )
     created = check_settings(out, settings)
     path = out / "compare.jsonl"
     done = {row_key(r) for r in read_rows(path)}
     progress = LabProgress(None, 0, stream)
-    pool = _LabPool(prompts, frozenset(p.stem for p in Path(prompts_dir).glob("*.txt")), model, options or {},
-                    concurrency, keep, stop)
+    pool = _LabPool(
+        prompts,
+        frozenset(p.stem for p in Path(prompts_dir).glob("*.txt")),
+        model,
+        options or {},
+        concurrency,
+        keep,
+        stop,
+    )
     try:
         failure = pool.run(sources, role, done, path, progress)
         if path.exists() and path.stat().st_size == 0:
@@ -403,13 +459,17 @@ def run_compare(sources: Sequence[str | Path], *, role: str, prompts_dir: str | 
                 (out / "lab.json").unlink()
             if failure is not None:  # e.g. a damaged session.json: its own reason, not "no steps"
                 raise VlmposeError(failure)
-            raise VlmposeError(f"{', '.join(str(s) for s in sources)} holds no {role} steps answered by a model "
-                               f"({len(pool.sessions)} session{'s' if len(pool.sessions) != 1 else ''} read)")
+            raise VlmposeError(
+                f"{', '.join(str(s) for s in sources)} holds no {role} steps answered by a model "
+                f"({len(pool.sessions)} session{'s' if len(pool.sessions) != 1 else ''} read)"
+            )
         rows = [r for r in read_rows(path) if row_key(r) in pool.wanted]
         summary = write_outputs(out, rows, settings)
         if failure is not None:
-            raise VlmposeError(f"{failure}; {len(rows)} of {len(pool.wanted)} steps are in {path}, run the same "
-                               "command again to continue")
+            raise VlmposeError(
+                f"{failure}; {len(rows)} of {len(pool.wanted)} steps are in {path}, run the same "
+                "command again to continue"
+            )
         return summary
     finally:
         for s in pool.sessions:
@@ -419,8 +479,16 @@ def run_compare(sources: Sequence[str | Path], *, role: str, prompts_dir: str | 
 class _LabPool:
     """Worker threads asking the cases a feeder thread finds while it opens the sessions."""
 
-    def __init__(self, prompts, supplied: frozenset[str], model: str, options: dict, concurrency: int,
-                 keep: Callable[[Case], bool] | None = None, stop: threading.Event | None = None) -> None:
+    def __init__(
+        self,
+        prompts,
+        supplied: frozenset[str],
+        model: str,
+        options: dict,
+        concurrency: int,
+        keep: Callable[[Case], bool] | None = None,
+        stop: threading.Event | None = None,
+    ) -> None:
         self.prompts, self.supplied, self.model, self.options = prompts, supplied, model, options
         self.concurrency = concurrency
         self.sessions: list[RecordedSession] = []
@@ -432,11 +500,11 @@ class _LabPool:
 
     def run(self, sources, role: str, done: set, path: Path, progress: LabProgress) -> str | None:
         """Feed, ask and write every case; the first failure's message (rows written so far stay), or None."""
-        feeder = threading.Thread(target=self._feed, args=(sources, role, done, progress), name="lab-feeder",
-                                  daemon=True)
+        feeder = threading.Thread(
+            target=self._feed, args=(sources, role, done, progress), name="lab-feeder", daemon=True
+        )
         feeder.start()
-        threads = [threading.Thread(target=self._worker, name=f"lab-{i}", daemon=True)
-                   for i in range(self.concurrency)]
+        threads = [threading.Thread(target=self._worker, name=f"lab-{i}", daemon=True) for i in range(self.concurrency)]
         for t in threads:
             t.start()
         failure, warming = None, None
@@ -520,8 +588,9 @@ class _LabPool:
             except VlmposeError as exc:
                 self.finished.put(("failed", f"step {case.record.index} of {case.session.root}: {exc}"))
             except Exception as exc:  # a bug must not hang the main thread; it ends the run with its reason
-                self.finished.put(("failed", f"step {case.record.index} of {case.session.root}: "
-                                             f"{type(exc).__name__}: {exc}"))
+                self.finished.put(
+                    ("failed", f"step {case.record.index} of {case.session.root}: {type(exc).__name__}: {exc}")
+                )
 
     def _ask(self, agent, case: Case) -> tuple[str, Any]:
         from vlmpose_core.engine.prompts import prompt_versions

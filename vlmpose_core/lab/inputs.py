@@ -38,8 +38,9 @@ def target_axis_length(scene, target: str | None) -> float | None:
     return axis_length(box[1] - box[0])
 
 
-def recorded_request(session, rec: StepRecord, prompts, *, variant_dir_has: frozenset[str] = frozenset()
-                     ) -> AgentRequest:
+def recorded_request(
+    session, rec: StepRecord, prompts, *, variant_dir_has: frozenset[str] = frozenset()
+) -> AgentRequest:
     """The request of recorded step ``rec`` filled from ``prompts`` (a PromptSet).
 
     variant_dir_has : template names the variant supplies; a memory template among them makes
@@ -53,12 +54,18 @@ def recorded_request(session, rec: StepRecord, prompts, *, variant_dir_has: froz
     chain = engine.chain(rec.parent)
     selecting = rec.kind in ("select_view", "select_target")
     target = None if selecting else rec.target
-    state = WorldState(scene=engine.scene, frame=engine.frame, instruction=engine.instruction,
-                       poses=target_pose_before(session, rec), target=target,
-                       related=() if selecting else tuple(rec.related),
-                       axis_length=target_axis_length(engine.scene, target),
-                       cameras=tuple(Camera.from_json(c) for c in rec.cameras), labels=dict(rec.labels),
-                       iteration=rec.iteration)
+    state = WorldState(
+        scene=engine.scene,
+        frame=engine.frame,
+        instruction=engine.instruction,
+        poses=target_pose_before(session, rec),
+        target=target,
+        related=() if selecting else tuple(rec.related),
+        axis_length=target_axis_length(engine.scene, target),
+        cameras=tuple(Camera.from_json(c) for c in rec.cameras),
+        labels=dict(rec.labels),
+        iteration=rec.iteration,
+    )
     images = engine.step_images(rec)
     memory: tuple[MemoryTurn, ...] = tuple(MemoryTurn(m["role"], m["text"]) for m in rec.memory)
     if memory and variant_dir_has & set(MEMORY_TEMPLATES):

@@ -48,8 +48,9 @@ def session_folders(source: str | Path) -> tuple[list[Path], Path | None]:
         if not found:
             raise VlmposeError(f"{root} is a vlmpose bench output with no task sessions under sessions/")
         return found, root
-    raise VlmposeError(f"{root} is neither a session folder (session.json) nor a vlmpose bench output folder "
-                       "(bench.json)")
+    raise VlmposeError(
+        f"{root} is neither a session folder (session.json) nor a vlmpose bench output folder (bench.json)"
+    )
 
 
 def bench_tasks(bench_root: Path) -> dict[str, Any]:
@@ -91,8 +92,10 @@ def _task_dirs(root: Path, settings_file: Path) -> list[Path]:
     try:
         return list(iter_task_folders(root, follow_links=False, max_entries=MAX_SUITE_ENTRIES))
     except TooManyEntries:
-        raise VlmposeError(f"{settings_file} names the suite {root}, which holds more than {MAX_SUITE_ENTRIES:,} "
-                           "files and folders: no task suite; the bench output is damaged or was made so") from None
+        raise VlmposeError(
+            f"{settings_file} names the suite {root}, which holds more than {MAX_SUITE_ENTRIES:,} "
+            "files and folders: no task suite; the bench output is damaged or was made so"
+        ) from None
 
 
 def open_sources(sources: list[str | Path]) -> list[RecordedSession]:
@@ -131,8 +134,9 @@ def configs_at_steps(engine) -> dict[int, Any]:
     for _line, event in session.numbered_events():
         kind = event.get("event")
         if kind == "config":
-            config = dataclasses.replace(config, **{k: v for k, v in (event.get("changes") or {}).items()
-                                                    if hasattr(config, k)})
+            config = dataclasses.replace(
+                config, **{k: v for k, v in (event.get("changes") or {}).items() if hasattr(config, k)}
+            )
         elif kind == "step" and isinstance(event.get("index"), int):
             out[event["index"]] = config
     return out

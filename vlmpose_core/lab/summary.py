@@ -52,38 +52,65 @@ def summarize(rows: Sequence[dict], settings: dict) -> dict:
     flips = None
     if role == "evaluator":
         verdicts = [(typed_answer(r, "recorded").faithful, typed_answer(r, "variant").faithful) for r in both]
-        flips = {"yes_to_no": sum(1 for a, b in verdicts if a and not b),
-                 "no_to_yes": sum(1 for a, b in verdicts if b and not a)}
+        flips = {
+            "yes_to_no": sum(1 for a, b in verdicts if a and not b),
+            "no_to_yes": sum(1 for a, b in verdicts if b and not a),
+        }
     scored = [r for r in rows if r["correct"]["recorded"] is not None and r["correct"]["variant"] is not None]
     accuracy = None
     if scored:
-        paired = paired_difference([r["correct"]["recorded"] for r in scored],
-                                   [r["correct"]["variant"] for r in scored])
-        accuracy = {"n": paired["n"], "recorded": paired["a"], "variant": paired["b"],
-                    "difference": paired["difference"], "ci95": paired["ci95"]}
+        paired = paired_difference(
+            [r["correct"]["recorded"] for r in scored], [r["correct"]["variant"] for r in scored]
+        )
+        accuracy = {
+            "n": paired["n"],
+            "recorded": paired["a"],
+            "variant": paired["b"],
+            "difference": paired["difference"],
+            "ci95": paired["ci95"],
+        }
     sources = sorted({r["truth_source"] for r in rows if r.get("truth_source")})
     unscored = len(rows) - len(scored)
-    truth = "; ".join(sources) if scored else ("no truth is known for these steps: " + "; ".join(sources)
-                                               if sources else "no truth is known for these steps")
+    truth = (
+        "; ".join(sources)
+        if scored
+        else (
+            "no truth is known for these steps: " + "; ".join(sources)
+            if sources
+            else "no truth is known for these steps"
+        )
+    )
     seconds = [r["seconds"] for r in rows if r.get("seconds") is not None and not r.get("error")]
-    return {"role": role, "model": settings.get("model"), "prompts": settings.get("prompts"),
-            "versions": settings.get("versions"), "steps": len(rows),
-            "agreement": (sum(1 for r in both if r["agree"]) / len(both)) if both else None,
-            "agreement_of": len(both), "flips": flips,
-            "parse_failures": {"recorded": sum(1 for r in rows if r["recorded"] is None
-                                               and not r.get("recorded_transport_failed")),
-                               "variant": sum(1 for r in rows if r["parse_failed"])},
-            "transport_failures": {"recorded": sum(1 for r in rows if r.get("recorded_transport_failed")),
-                                   "variant": 0},
-            "reasks": sum(len(r["parse_errors"]) for r in rows if not r["parse_failed"]),
-            "accuracy": accuracy, "unscored": unscored, "truth": truth,
-            "tokens": {"prompt": _sum(r["tokens"]["prompt"] for r in rows),
-                       "completion": _sum(r["tokens"]["completion"] for r in rows)},
-            "cost": _sum(r["cost_usd"] for r in rows),
-            "seconds": statistics.median(seconds) if seconds else None,
-            "recorded_tokens": {"prompt": _sum(r["recorded_tokens"]["prompt"] for r in rows),
-                                "completion": _sum(r["recorded_tokens"]["completion"] for r in rows)},
-            "recorded_cost": _sum(r["recorded_cost_usd"] for r in rows)}
+    return {
+        "role": role,
+        "model": settings.get("model"),
+        "prompts": settings.get("prompts"),
+        "versions": settings.get("versions"),
+        "steps": len(rows),
+        "agreement": (sum(1 for r in both if r["agree"]) / len(both)) if both else None,
+        "agreement_of": len(both),
+        "flips": flips,
+        "parse_failures": {
+            "recorded": sum(1 for r in rows if r["recorded"] is None and not r.get("recorded_transport_failed")),
+            "variant": sum(1 for r in rows if r["parse_failed"]),
+        },
+        "transport_failures": {"recorded": sum(1 for r in rows if r.get("recorded_transport_failed")), "variant": 0},
+        "reasks": sum(len(r["parse_errors"]) for r in rows if not r["parse_failed"]),
+        "accuracy": accuracy,
+        "unscored": unscored,
+        "truth": truth,
+        "tokens": {
+            "prompt": _sum(r["tokens"]["prompt"] for r in rows),
+            "completion": _sum(r["tokens"]["completion"] for r in rows),
+        },
+        "cost": _sum(r["cost_usd"] for r in rows),
+        "seconds": statistics.median(seconds) if seconds else None,
+        "recorded_tokens": {
+            "prompt": _sum(r["recorded_tokens"]["prompt"] for r in rows),
+            "completion": _sum(r["recorded_tokens"]["completion"] for r in rows),
+        },
+        "recorded_cost": _sum(r["recorded_cost_usd"] for r in rows),
+    }
 
 
 def _count(x: int | None) -> str:
@@ -106,8 +133,11 @@ def answer_words(answer: Any) -> str:
         return f"image {answer.image_number}"
     if isinstance(answer, TargetSelection):
         return f"label {answer.target_label}"
-    rotation = list(answer.rotation) if isinstance(answer, EulerProposal) else \
-        f"{answer.angle} deg about {answer.dominant_rotation_axis}"
+    rotation = (
+        list(answer.rotation)
+        if isinstance(answer, EulerProposal)
+        else f"{answer.angle} deg about {answer.dominant_rotation_axis}"
+    )
     return f"t {list(answer.translation)}, {rotation}"
 
 
@@ -118,8 +148,10 @@ def _cell(text: str) -> str:
 
 def changed_rows(rows: Sequence[dict]) -> list[dict]:
     """Rows whose answers disagree or where one side gave no answer, in source and step order."""
-    return sorted((r for r in rows if r["agree"] is False or (r["agree"] is None and r["recorded"] != r["variant"])),
-                  key=lambda r: (r["source"], r["step"]))
+    return sorted(
+        (r for r in rows if r["agree"] is False or (r["agree"] is None and r["recorded"] != r["variant"])),
+        key=lambda r: (r["source"], r["step"]),
+    )
 
 
 def report_markdown(summary: dict, rows: Sequence[dict], plot: str | None = None) -> str:
@@ -128,11 +160,16 @@ def report_markdown(summary: dict, rows: Sequence[dict], plot: str | None = None
     acc = summary["accuracy"]
     flips = summary["flips"]
     role = summary["role"]
-    lines = [f"# Prompt lab: {role} variant", "",
-             f"Model `{summary['model']}`, templates from `{summary['prompts']}`.", "",
-             "| figure | value |", "| --- | --- |",
-             f"| steps | {summary['steps']} |",
-             f"| agreement | {_pct(summary['agreement'])} (of {summary['agreement_of']} with both answers) |"]
+    lines = [
+        f"# Prompt lab: {role} variant",
+        "",
+        f"Model `{summary['model']}`, templates from `{summary['prompts']}`.",
+        "",
+        "| figure | value |",
+        "| --- | --- |",
+        f"| steps | {summary['steps']} |",
+        f"| agreement | {_pct(summary['agreement'])} (of {summary['agreement_of']} with both answers) |",
+    ]
     if flips is not None:
         lines.append(f"| flips Yes -> No / No -> Yes | {flips['yes_to_no']} / {flips['no_to_yes']} |")
     pf = summary["parse_failures"]
@@ -141,18 +178,23 @@ def report_markdown(summary: dict, rows: Sequence[dict], plot: str | None = None
     lines.append(f"| no answer at all, not scored (recorded / variant) | {tf['recorded']} / {tf['variant']} |")
     if acc is not None:
         ci = "n/a" if acc["ci95"] is None else f"[{acc['ci95'][0]:+.1%}, {acc['ci95'][1]:+.1%}]"
-        lines += [f"| accuracy recorded / variant | {_pct(acc['recorded'])} / {_pct(acc['variant'])} "
-                  f"(n = {acc['n']}) |",
-                  f"| paired difference (95% interval) | {acc['difference']:+.1%} {ci} |"]
+        lines += [
+            f"| accuracy recorded / variant | {_pct(acc['recorded'])} / {_pct(acc['variant'])} (n = {acc['n']}) |",
+            f"| paired difference (95% interval) | {acc['difference']:+.1%} {ci} |",
+        ]
     else:
         lines.append("| accuracy | not scored |")
     tokens = summary["tokens"]
     cost = "n/a" if summary["cost"] is None else f"${summary['cost']:.4f}"
     seconds = "n/a" if summary["seconds"] is None else f"{summary['seconds']:.2f}"
-    lines += [f"| variant tokens (prompt / completion) | {_count(tokens['prompt'])} / {_count(tokens['completion'])} |",
-              f"| variant cost | {cost} |",
-              f"| median seconds per call | {seconds} |",
-              "", f"Truth: {summary['truth']}.", ""]
+    lines += [
+        f"| variant tokens (prompt / completion) | {_count(tokens['prompt'])} / {_count(tokens['completion'])} |",
+        f"| variant cost | {cost} |",
+        f"| median seconds per call | {seconds} |",
+        "",
+        f"Truth: {summary['truth']}.",
+        "",
+    ]
     if plot:
         lines += [f"![Agreement and accuracy of the variant]({plot})", ""]
     changed = changed_rows(rows)
@@ -162,13 +204,18 @@ def report_markdown(summary: dict, rows: Sequence[dict], plot: str | None = None
     else:
         lines += ["| session | step | recorded | variant | truth | open |", "| --- | --- | --- | --- | --- | --- |"]
         for r in changed:
-            truth = r["truth"] if not isinstance(r["truth"], dict) else \
-                ("closer: " + ", ".join(f"{k} {'yes' if v else 'no'}" for k, v in r["correct"].items()))
+            truth = (
+                r["truth"]
+                if not isinstance(r["truth"], dict)
+                else ("closer: " + ", ".join(f"{k} {'yes' if v else 'no'}" for k, v in r["correct"].items()))
+            )
             if r.get("truth_reason") and not isinstance(r["truth"], dict):
                 truth = f"{truth} ({_cell(r['truth_reason'])})"
-            lines.append(f"| `{Path(r['source']).name}` | {r['step']} | {answer_words(typed_answer(r, 'recorded'))} | "
-                         f"{answer_words(typed_answer(r, 'variant'))} | {'unknown' if truth is None else truth} | "
-                         f"`vlmpose-viewer --session {r['source']} --step {r['step']}` |")
+            lines.append(
+                f"| `{Path(r['source']).name}` | {r['step']} | {answer_words(typed_answer(r, 'recorded'))} | "
+                f"{answer_words(typed_answer(r, 'variant'))} | {'unknown' if truth is None else truth} | "
+                f"`vlmpose-viewer --session {r['source']} --step {r['step']}` |"
+            )
     return "\n".join(lines) + "\n"
 
 

@@ -58,7 +58,10 @@ def judge_for(session) -> tuple[Judge | None, str]:
         return None, f"no truth: {str(exc).splitlines()[0]}"
     if judge is None:
         return None, "no truth: the session has no selected target"
-    return judge, "the recorded truth of each scene state (the instruction's parse and geometric checks) and the physical check"
+    return (
+        judge,
+        "the recorded truth of each scene state (the instruction's parse and geometric checks) and the physical check",
+    )
 
 
 def evaluator_truth(judge: Judge | None, poses: Mapping[str, np.ndarray]) -> bool | None:
@@ -67,8 +70,9 @@ def evaluator_truth(judge: Judge | None, poses: Mapping[str, np.ndarray]) -> boo
     return None if met is None else bool(met)
 
 
-def action_closer(judge: Judge | None, engine, target: str, poses: Mapping[str, np.ndarray], action: Any
-                  ) -> tuple[bool | None, float | None, float | None]:
+def action_closer(
+    judge: Judge | None, engine, target: str, poses: Mapping[str, np.ndarray], action: Any
+) -> tuple[bool | None, float | None, float | None]:
     """(closer?, distance before, distance after) for ``action`` applied to ``target`` at ``poses``.
 
     closer : the distance drops, or stays at 0 (the goal stays met); None without a distance.
@@ -84,6 +88,7 @@ def action_closer(judge: Judge | None, engine, target: str, poses: Mapping[str, 
 
 
 # ---- synthetic tasks -------------------------------------------------------------------
+
 
 def position_shortfall(relation: str, target_center: np.ndarray, reference_centers: list, frame) -> float:
     """How far (metres) the target centre is from meeting an Open6DOR position relation (0 when met).
@@ -141,16 +146,24 @@ def _synthetic_judge(session, ref) -> Judge:
 
     def explain(poses) -> str:
         score, _ = score_synthetic(ref, scene, dict(poses), physical=False)
-        parts = [] if score.position_success is None else \
-            [f"{task.position.relation} {', '.join(task.position.references)}: {'yes' if score.position_success else 'no'}"]
+        parts = (
+            []
+            if score.position_success is None
+            else [
+                f"{task.position.relation} {', '.join(task.position.references)}: {'yes' if score.position_success else 'no'}"
+            ]
+        )
         if score.rotation_deviation_deg is not None:
-            parts.append(f"rotation {score.rotation_deviation_deg:.0f} degrees off (allowed {ROTATION_THRESHOLD_DEG:.0f})")
+            parts.append(
+                f"rotation {score.rotation_deviation_deg:.0f} degrees off (allowed {ROTATION_THRESHOLD_DEG:.0f})"
+            )
         return "; ".join(parts)
 
     return Judge("synthetic task", satisfied, distance, explain)
 
 
 # ---- Open6DOR task folders -------------------------------------------------------------
+
 
 def _open6dor_judge(session, ref) -> Judge:
     from vlmpose_core.open6dor.evaluate import score_prediction
@@ -169,6 +182,7 @@ def _open6dor_judge(session, ref) -> Judge:
 
 
 # ---- free sessions ---------------------------------------------------------------------
+
 
 def _free_judge(session) -> Judge | None:
     """The engine's own truth (:mod:`vlmpose_core.truth.state`, what each step records) and the physical check."""
@@ -189,8 +203,7 @@ def _free_judge(session) -> Judge | None:
         pose = np.asarray(scene.pose_of(target, poses), dtype=float)
         key = pose.tobytes()
         if key not in cache:
-            cache[key] = (engine.truth_at(target, pose),
-                          physical_check(scene, target, dict(poses)).ok is not False)
+            cache[key] = (engine.truth_at(target, pose), physical_check(scene, target, dict(poses)).ok is not False)
         return cache[key]
 
     def satisfied(poses) -> bool:

@@ -68,7 +68,8 @@ def list_versions(sources: Sequence[str | Path]) -> list[VersionStats]:
             continue
         for row in read_rows(lab.parent / "compare.jsonl"):
             entry(row["role"], row.get("prompt_versions") or {}, f"variant ({lab.parent.name})").add(
-                row["source"], row["correct"]["variant"])
+                row["source"], row["correct"]["variant"]
+            )
     sessions = open_sources(recorded_sources) if recorded_sources else []
     try:
         for role in ROLES:
@@ -86,9 +87,18 @@ def versions_table(stats: Sequence[VersionStats]) -> str:
     if not stats:
         return "no steps answered by a model in these sources"
     head = ("role", "template", "version", "from", "steps", "sessions", "right")
-    rows = [head] + [(v.role, v.template, v.version, v.origin, str(v.steps), str(len(v.sessions)),
-                      f"{v.right}/{v.scored} ({v.right / v.scored:.0%})" if v.scored else "no truth")
-                     for v in stats]
+    rows = [head] + [
+        (
+            v.role,
+            v.template,
+            v.version,
+            v.origin,
+            str(v.steps),
+            str(len(v.sessions)),
+            f"{v.right}/{v.scored} ({v.right / v.scored:.0%})" if v.scored else "no truth",
+        )
+        for v in stats
+    ]
     widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
     return "\n".join("  ".join(cell.ljust(w) for cell, w in zip(r, widths)).rstrip() for r in rows)
 
@@ -118,8 +128,10 @@ def redaction_note(version: str, text: str) -> str | None:
 
     if template_version(text) == version:
         return None
-    return (f"the text kept for version {version} differs from the one the model saw where a key-shaped "
-            "string was redacted when the session was written")
+    return (
+        f"the text kept for version {version} differs from the one the model saw where a key-shaped "
+        "string was redacted when the session was written"
+    )
 
 
 def shipped_template_text(version: str) -> tuple[str, str] | None:
@@ -166,10 +178,15 @@ def find_template_text(sources: Sequence[str | Path], version: str) -> tuple[str
     shipped = shipped_template_text(version)
     if shipped is not None:
         return shipped[0], shipped[1], "the shipped templates"
-    outside = (f"; the variant folders that {', '.join(skipped)} name lie outside their lab folders and are not "
-               "read") if skipped else ""
-    raise VlmposeError(f"no template text of version {version} in {', '.join(str(s) for s in sources)} nor among "
-                       f"the shipped templates (sessions recorded before texts were kept name versions only){outside}")
+    outside = (
+        (f"; the variant folders that {', '.join(skipped)} name lie outside their lab folders and are not read")
+        if skipped
+        else ""
+    )
+    raise VlmposeError(
+        f"no template text of version {version} in {', '.join(str(s) for s in sources)} nor among "
+        f"the shipped templates (sessions recorded before texts were kept name versions only){outside}"
+    )
 
 
 MAX_TEMPLATE_BYTES = 1 << 20

@@ -121,8 +121,12 @@ class RotationConstraint:
         return abs(90.0 - angle) if self.mode == "perpendicular" else angle
 
     def to_json(self) -> dict:
-        data = {"part": self.part, "object_axis": list(self.object_axis), "world_axis": list(self.world_axis),
-                "mode": self.mode}
+        data = {
+            "part": self.part,
+            "object_axis": list(self.object_axis),
+            "world_axis": list(self.world_axis),
+            "mode": self.mode,
+        }
         if self.toward is not None:
             data["toward"] = self.toward
         return data
@@ -133,8 +137,13 @@ class RotationConstraint:
         if mode not in ("align", "perpendicular"):
             raise VlmposeError(f"rotation constraint mode must be 'align' or 'perpendicular', got {mode!r}")
         toward = data.get("toward")
-        return cls(str(data["part"]), tuple(_vec3(data["object_axis"], "object_axis")),
-                   tuple(_vec3(data["world_axis"], "world_axis")), mode, None if toward is None else str(toward))
+        return cls(
+            str(data["part"]),
+            tuple(_vec3(data["object_axis"], "object_axis")),
+            tuple(_vec3(data["world_axis"], "world_axis")),
+            mode,
+            None if toward is None else str(toward),
+        )
 
 
 @dataclass(frozen=True)
@@ -177,8 +186,9 @@ class RotationGoal:
                 d = _vec3(centers[c.toward], "centre") - _vec3(target_center, "target centre")
                 d = d - (d @ frame.up_vec) * frame.up_vec
                 if np.linalg.norm(d) > 1e-9:
-                    c = RotationConstraint(c.part, c.object_axis, tuple((d / np.linalg.norm(d)).tolist()), c.mode,
-                                           c.toward)
+                    c = RotationConstraint(
+                        c.part, c.object_axis, tuple((d / np.linalg.norm(d)).tolist()), c.mode, c.toward
+                    )
             out.append(c)
         return RotationGoal(self.label, tuple(out))
 
@@ -210,12 +220,23 @@ class Score:
 
     def to_json(self) -> dict:
         dev = None if self.rotation_deviation_deg is None else round(float(self.rotation_deviation_deg), 4)
-        return {"position_success": self.position_success, "rotation_success": self.rotation_success,
-                "success": self.success, "rotation_deviation_deg": dev}
+        return {
+            "position_success": self.position_success,
+            "rotation_success": self.rotation_success,
+            "success": self.success,
+            "rotation_deviation_deg": dev,
+        }
 
 
-def score_goal(position: PositionGoal | None, rotation: RotationGoal | None, *, frame: WorldFrame,
-               target_center, reference_centers: Sequence, final_rotation) -> Score:
+def score_goal(
+    position: PositionGoal | None,
+    rotation: RotationGoal | None,
+    *,
+    frame: WorldFrame,
+    target_center,
+    reference_centers: Sequence,
+    final_rotation,
+) -> Score:
     """Score one goal from geometry.
 
     target_center : (3,) final centre of the target; reference_centers : initial centres in

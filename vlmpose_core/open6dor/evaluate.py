@@ -78,7 +78,13 @@ import numpy as np
 
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.geometry.frame import WorldFrame
-from vlmpose_core.open6dor.criteria import RELATIONS, SIDE_RELATIONS, angle_between_deg, position_success, rotation_success
+from vlmpose_core.open6dor.criteria import (
+    RELATIONS,
+    SIDE_RELATIONS,
+    angle_between_deg,
+    position_success,
+    rotation_success,
+)
 
 RULES = ("corrected", "reference")
 """``corrected``: the choices of the module docstring; ``reference``: the reference code's behaviour."""
@@ -90,9 +96,13 @@ _AXES = {"x": np.array([1.0, 0, 0]), "y": np.array([0, 1.0, 0]), "z": np.array([
 def quat_to_matrix(q) -> np.ndarray:
     """(4,) quaternion in x, y, z, w order (scipy / Isaac Gym) -> (3, 3) rotation."""
     x, y, z, w = np.asarray(q, dtype=float).reshape(4) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def nearest_rotation(m) -> np.ndarray:
@@ -103,8 +113,10 @@ def nearest_rotation(m) -> np.ndarray:
     u, s, vt = np.linalg.svd(m)
     r = u @ vt
     if np.linalg.det(r) < 0 or np.abs(s - 1).max() > 0.05:
-        raise VlmposeError("transform_matrix is not a rotation (its singular values are "
-                           f"{np.round(s, 3).tolist()}, det {np.linalg.det(m):.3f})")
+        raise VlmposeError(
+            "transform_matrix is not a rotation (its singular values are "
+            f"{np.round(s, 3).tolist()}, det {np.linalg.det(m):.3f})"
+        )
     return r
 
 
@@ -177,8 +189,9 @@ def _check_rules(rules: str) -> None:
         raise VlmposeError(f"rules must be one of {', '.join(RULES)}, got {rules!r}")
 
 
-def score_position(config: dict, target_position, rules: str = "corrected",
-                   track: str = "6dof") -> tuple[bool, int | None]:
+def score_position(
+    config: dict, target_position, rules: str = "corrected", track: str = "6dof"
+) -> tuple[bool, int | None]:
     """(success, level) of the position goal: level 0 for side relations, 1 for between/center.
 
     rules : ``reference`` keeps the reference's ``between`` typo and fails an unknown tag (level
@@ -273,12 +286,14 @@ def score_task_folder(task_dir: str | Path, *, track: str | None = None, rules: 
         error = None
     except VlmposeError as exc:
         result, error = None, str(exc)
-    return score_prediction(config, result, track=track or detect_track(d, config), name=d.name, error=error,
-                            rules=rules)
+    return score_prediction(
+        config, result, track=track or detect_track(d, config), name=d.name, error=error, rules=rules
+    )
 
 
-def score_prediction(config: dict, result: dict | None, *, track: str, name: str = "", error: str | None = None,
-                     rules: str = "corrected") -> dict:
+def score_prediction(
+    config: dict, result: dict | None, *, track: str, name: str = "", error: str | None = None, rules: str = "corrected"
+) -> dict:
     """Score one prediction dict (``target_position``, ``transform_matrix``) against a task config.
 
     ``result`` None (with ``error`` saying why) scores as a failure (``reference`` rules: as the
@@ -288,14 +303,25 @@ def score_prediction(config: dict, result: dict | None, *, track: str, name: str
     reference_note = None
     if result is None and rules == "reference":
         result = {"target_position": [0.0, 0.0, 0.0], "transform_matrix": np.eye(3).tolist()}
-        reference_note = (f"no prediction ({error or 'none given'}): scored as [0, 0, 0] and no rotation, "
-                          "as the reference does")
+        reference_note = (
+            f"no prediction ({error or 'none given'}): scored as [0, 0, 0] and no rotation, as the reference does"
+        )
     trk = track
     if trk not in ("position", "rotation", "6dof"):
         raise VlmposeError(f"track must be position, rotation or 6dof, got {trk!r}")
-    line = {"task": name, "track": trk, "level": None, "position_tag": config.get("position_tag"),
-            "position_success": None, "rotation_success": None, "success": None, "rotation_deviation_deg": None,
-            "error": None, "note": reference_note, "rules": rules}
+    line = {
+        "task": name,
+        "track": trk,
+        "level": None,
+        "position_tag": config.get("position_tag"),
+        "position_success": None,
+        "rotation_success": None,
+        "success": None,
+        "rotation_deviation_deg": None,
+        "error": None,
+        "note": reference_note,
+        "rules": rules,
+    }
     wants_pos, wants_rot = trk in ("position", "6dof"), trk in ("rotation", "6dof")
     if wants_pos:
         line["level"] = score_position(config, [0.0, 0.0, 0.0], rules, trk)[1]  # validates the config first
@@ -315,8 +341,12 @@ def score_prediction(config: dict, result: dict | None, *, track: str, name: str
             rot_dev, note = score_rotation(config, result["transform_matrix"], rules)
             line["note"] = note or line["note"]
     except VlmposeError as exc:
-        line.update(error=str(exc), success=False,
-                    position_success=False if wants_pos else None, rotation_success=False if wants_rot else None)
+        line.update(
+            error=str(exc),
+            success=False,
+            position_success=False if wants_pos else None,
+            rotation_success=False if wants_rot else None,
+        )
         return line
     line["position_success"] = pos_ok
     if rot_dev is not None:
@@ -338,8 +368,9 @@ class TooManyEntries(VlmposeError):
     """A folder walked for task folders lists more files and folders than the walk was allowed."""
 
 
-def walk_task_folders(root: Path, marks: tuple[str, ...], *, follow_links: bool = True,
-                      max_entries: int | None = None) -> Iterator[Path]:
+def walk_task_folders(
+    root: Path, marks: tuple[str, ...], *, follow_links: bool = True, max_entries: int | None = None
+) -> Iterator[Path]:
     """Task folders under (or equal to) ``root``, those holding a file named in ``marks``, one by one in
     sorted order, found lazily.
 
@@ -389,8 +420,10 @@ def reference_rates(lines: list[dict]) -> dict[str, dict[str, float]]:
                 continue
             mine.setdefault("rot", []).append(int(bool(line["rotation_success"])))
             mine.setdefault("all", []).append(int(bool(line["success"])))
-    return {track: {name: sum(v) / (len(v) + 1e-5) for name, v in sorted(named.items())}
-            for track, named in sorted(lists.items())}
+    return {
+        track: {name: sum(v) / (len(v) + 1e-5) for name, v in sorted(named.items())}
+        for track, named in sorted(lists.items())
+    }
 
 
 def why_rules_differ(config: dict, corrected: dict, reference: dict) -> str | None:
@@ -406,14 +439,19 @@ def why_rules_differ(config: dict, corrected: dict, reference: dict) -> str | No
     reasons = []
     if corrected["position_success"] != reference["position_success"] and not corrected.get("error"):
         tag = str(config.get("position_tag", "")).lower()
-        reasons.append("1: 'between' tests the target's x against the references' y range" if tag == "between"
-                       else "6: the reference fails an unknown position_tag silently (tags as written; no back on the position track)")
+        reasons.append(
+            "1: 'between' tests the target's x against the references' y range"
+            if tag == "between"
+            else "6: the reference fails an unknown position_tag silently (tags as written; no back on the position track)"
+        )
     if corrected["rotation_success"] != reference["rotation_success"]:
         axis = str((_annotation(config)[1] or {}).get("axis", "")).lower()
         dev = reference.get("rotation_deviation_deg")
         if corrected.get("error"):
-            reasons.append("5: a transform_matrix that is no rotation fails here; the reference projects it onto "
-                           "the closest rotation, or reads it as 180 degrees about x where scipy refuses it")
+            reasons.append(
+                "5: a transform_matrix that is no rotation fails here; the reference projects it onto "
+                "the closest rotation, or reads it as 180 degrees about x where scipy refuses it"
+            )
         elif axis == "n":
             reasons.append("3: axis 'n' compares the annotation with the delta rotation")
         elif dev is not None and 45.0 < dev < 46.0:

@@ -28,8 +28,9 @@ def write_prediction(task_dir: str | Path, result: Mapping) -> Path | None:
     try:
         final = np.asarray(result["final_pose"], dtype=float).reshape(4, 4)
         initial = np.asarray(result["initial_pose"], dtype=float).reshape(4, 4)
-        delta = np.asarray(result.get("delta") if result.get("delta") is not None
-                           else final @ np.linalg.inv(initial), dtype=float).reshape(4, 4)
+        delta = np.asarray(
+            result.get("delta") if result.get("delta") is not None else final @ np.linalg.inv(initial), dtype=float
+        ).reshape(4, 4)
     except (TypeError, ValueError) as exc:
         raise VlmposeError(f"result poses must be 4x4 matrices: {exc}") from None
     u, _, vt = np.linalg.svd(delta[:3, :3])

@@ -49,8 +49,11 @@ def mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray | None]:
         textured = texture_of(mesh)
         # a glTF base colour factor tints its texture; an OBJ texture replaces the diffuse colour
         factor = getattr(getattr(visual, "material", None), "baseColorFactor", None)
-        rgba = flat_color_of(mesh) if textured is None else (
-            np.asarray(factor, dtype=np.uint8) if factor is not None else np.full(4, 255, np.uint8))
+        rgba = (
+            flat_color_of(mesh)
+            if textured is None
+            else (np.asarray(factor, dtype=np.uint8) if factor is not None else np.full(4, 255, np.uint8))
+        )
         col = np.broadcast_to(rgba.astype(float)[:4] / 255.0, (len(f), 3, 4))
         if textured is not None:
             uv = np.nan_to_num(textured[0])[f]
@@ -75,9 +78,18 @@ def cached_mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray | None]:
     if kind not in ("vertex", "face"):
         return mesh_arrays(mesh)
     colors = visual.vertex_colors if kind == "vertex" else visual.face_colors
-    key = hashlib.blake2b(b"".join([kind.encode(), *(np.ascontiguousarray(a).tobytes() + str(np.asarray(a).dtype).encode()
-                                                   for a in (mesh.vertices, mesh.faces, colors))]),
-                          digest_size=20).digest()
+    key = hashlib.blake2b(
+        b"".join(
+            [
+                kind.encode(),
+                *(
+                    np.ascontiguousarray(a).tobytes() + str(np.asarray(a).dtype).encode()
+                    for a in (mesh.vertices, mesh.faces, colors)
+                ),
+            ]
+        ),
+        digest_size=20,
+    ).digest()
     with _ARRAYS_LOCK:
         data = _ARRAYS_CACHE.get(key)
         if data is not None:
@@ -138,9 +150,18 @@ def upload_object(ctx, programs: ShaderPrograms, index: int, obj) -> dict:
         pts, cols = pts[order], cols[order]
         vbo = ctx.buffer(np.concatenate([pts, cols], axis=1).astype("f4").tobytes())
         vao = ctx.vertex_array(programs.points, [(vbo, "3f 3f", "in_pos", "in_col")])
-        return {"kind": "points", "vbo": vbo, "vao": vao, "svao": None, "tex": None,
-                "radius": splat_radius(pts), "count": len(pts), "centre": pts.mean(axis=0) if len(pts) else np.zeros(3),
-                "name": obj.name, "index": index}
+        return {
+            "kind": "points",
+            "vbo": vbo,
+            "vao": vao,
+            "svao": None,
+            "tex": None,
+            "radius": splat_radius(pts),
+            "count": len(pts),
+            "centre": pts.mean(axis=0) if len(pts) else np.zeros(3),
+            "name": obj.name,
+            "index": index,
+        }
     arrays, image = cached_mesh_arrays(obj.mesh)
     if len(arrays) == 0:
         return {"kind": "empty", "vbo": None, "vao": None, "svao": None, "tex": None, "name": obj.name, "index": index}

@@ -11,10 +11,20 @@ from vlmpose_core.geometry.camera import Camera, aabb_corners, intrinsics_from_l
 from vlmpose_core.scene.model import Poses, Scene
 
 
-def orbit_cameras(scene: Scene, focus_names: Iterable[str] | None = None, *, poses: Poses | None = None,
-                  n_views: int = 10, size: int = 1024, elevation_deg: float = 20.0, lens_mm: float = 70.0,
-                  sensor_mm: float = 36.0, distance_factor: float = 2.0, azimuth0_deg: float = 0.0,
-                  margin_px: float = 2.0) -> list[Camera]:
+def orbit_cameras(
+    scene: Scene,
+    focus_names: Iterable[str] | None = None,
+    *,
+    poses: Poses | None = None,
+    n_views: int = 10,
+    size: int = 1024,
+    elevation_deg: float = 20.0,
+    lens_mm: float = 70.0,
+    sensor_mm: float = 36.0,
+    distance_factor: float = 2.0,
+    azimuth0_deg: float = 0.0,
+    margin_px: float = 2.0,
+) -> list[Camera]:
     """``n_views`` cameras equally spaced on a circle around the AABB centre of the focus objects.
 
     The circle lies in the scene's world frame: elevation is measured from the plane
@@ -44,11 +54,16 @@ def orbit_cameras(scene: Scene, focus_names: Iterable[str] | None = None, *, pos
         direction = np.cos(el) * (np.cos(az) * front + np.sin(az) * right) + np.sin(el) * up
         dist = distance_factor * diag
         for _ in range(60):
-            cam = Camera.look_at(centre + dist * direction, centre, up, width=size, height=size,
-                                 fx=fx, fy=fy, cx=cx, cy=cy)
+            cam = Camera.look_at(
+                centre + dist * direction, centre, up, width=size, height=size, fx=fx, fy=fy, cx=cx, cy=cy
+            )
             uv, z = cam.project(corners)
-            inside = (z > 0).all() and (uv >= margin_px).all() and (uv[:, 0] <= size - 1 - margin_px).all() \
+            inside = (
+                (z > 0).all()
+                and (uv >= margin_px).all()
+                and (uv[:, 0] <= size - 1 - margin_px).all()
                 and (uv[:, 1] <= size - 1 - margin_px).all()
+            )
             if inside:
                 break
             dist *= 1.08
@@ -65,26 +80,32 @@ def pull_back_to_fit(camera: Camera, points: np.ndarray, margin_px: float) -> Ca
     out = camera
     for _ in range(80):
         uv, z = out.project(points)
-        if (z > 0).all() and (uv >= margin_px).all() and (uv[:, 0] <= out.width - 1 - margin_px).all() \
-                and (uv[:, 1] <= out.height - 1 - margin_px).all():
+        if (
+            (z > 0).all()
+            and (uv >= margin_px).all()
+            and (uv[:, 0] <= out.width - 1 - margin_px).all()
+            and (uv[:, 1] <= out.height - 1 - margin_px).all()
+        ):
             return out
         pose = out.cam_to_world.copy()
         pose[:3, 3] -= forward * step
-        out = Camera(width=out.width, height=out.height, fx=out.fx, fy=out.fy, cx=out.cx, cy=out.cy,
-                     cam_to_world=pose)
+        out = Camera(width=out.width, height=out.height, fx=out.fx, fy=out.fy, cx=out.cx, cy=out.cy, cam_to_world=pose)
     return out
 
 
 def _fits(camera: Camera, points: np.ndarray, margin_px: float, corner: tuple[float, float]) -> bool:
     uv, z = camera.project(points)
     under_corner = (uv[:, 0] < corner[0] + margin_px) & (uv[:, 1] < corner[1] + margin_px)
-    return bool((z > 0).all() and (uv >= margin_px).all() and not under_corner.any()
-                and (uv[:, 0] <= camera.width - 1 - margin_px).all()
-                and (uv[:, 1] <= camera.height - 1 - margin_px).all())
+    return bool(
+        (z > 0).all()
+        and (uv >= margin_px).all()
+        and not under_corner.any()
+        and (uv[:, 0] <= camera.width - 1 - margin_px).all()
+        and (uv[:, 1] <= camera.height - 1 - margin_px).all()
+    )
 
 
-def close_up(camera: Camera, points: np.ndarray, margin_px: float, corner: tuple[float, float] = (0.0, 0.0)
-             ) -> Camera:
+def close_up(camera: Camera, points: np.ndarray, margin_px: float, corner: tuple[float, float] = (0.0, 0.0)) -> Camera:
     """A camera looking the same way as ``camera`` at the centre of ``points`` (N, 3), as close as it can
     be with every point at least ``margin_px`` inside the image and away from the top-left ``corner``
     (right, bottom pixel: where the caption is): the close-up of a target and its arrows."""
@@ -95,8 +116,15 @@ def close_up(camera: Camera, points: np.ndarray, margin_px: float, corner: tuple
     def at(distance: float) -> Camera:
         pose = camera.cam_to_world.copy()
         pose[:3, 3] = centre - forward * distance
-        return Camera(width=camera.width, height=camera.height, fx=camera.fx, fy=camera.fy, cx=camera.cx,
-                      cy=camera.cy, cam_to_world=pose)
+        return Camera(
+            width=camera.width,
+            height=camera.height,
+            fx=camera.fx,
+            fy=camera.fy,
+            cx=camera.cx,
+            cy=camera.cy,
+            cam_to_world=pose,
+        )
 
     near, far = 1e-4, max(float(np.linalg.norm(hi - lo)), 1e-3)
     while not _fits(at(far), points, margin_px, corner):
@@ -109,8 +137,16 @@ def close_up(camera: Camera, points: np.ndarray, margin_px: float, corner: tuple
     return at(far)
 
 
-def top_camera(scene: Scene, focus_names: Iterable[str], *, poses: Poses | None = None, size: int = 1024,
-               lens_mm: float = 70.0, sensor_mm: float = 36.0, margin_px: float = 2.0) -> Camera:
+def top_camera(
+    scene: Scene,
+    focus_names: Iterable[str],
+    *,
+    poses: Poses | None = None,
+    size: int = 1024,
+    lens_mm: float = 70.0,
+    sensor_mm: float = 36.0,
+    margin_px: float = 2.0,
+) -> Camera:
     """A camera straight above the focus objects looking down, the scene's front at the bottom of the
     image and its right on the right, as close as fits every focus object's box (the top-down view)."""
     names = list(focus_names) or scene.movable_names or scene.names

@@ -19,8 +19,10 @@ from vlmpose_core.geometry.camera import Camera
 if TYPE_CHECKING:  # only for the annotations: moderngl is imported when the context is made
     import moderngl
 
-_EGL_HELP = ("no headless OpenGL (EGL) context could be created ({why}); install Mesa's EGL, e.g. "
-             "'apt-get install -y libegl1 libegl-mesa0 libgl1-mesa-dri', then retry")
+_EGL_HELP = (
+    "no headless OpenGL (EGL) context could be created ({why}); install Mesa's EGL, e.g. "
+    "'apt-get install -y libegl1 libegl-mesa0 libgl1-mesa-dri', then retry"
+)
 
 _GL_LOCK = threading.RLock()
 _GL_CTX = None
@@ -39,7 +41,9 @@ def gl_context():
                 # moderngl's stub types each **settings value as a dict; the backend is a string
                 ctx = moderngl.create_standalone_context(backend="egl", require=330)  # type: ignore[arg-type]
             except Exception as exc:  # noqa: BLE001 - any failure here means no EGL
-                raise VlmposeError(_EGL_HELP.format(why=str(exc).splitlines()[0] if str(exc) else type(exc).__name__)) from None
+                raise VlmposeError(
+                    _EGL_HELP.format(why=str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+                ) from None
             ctx.__exit__(None, None, None)  # not current on the creating thread; every user enters it
             _GL_CTX = ctx
         return _GL_CTX

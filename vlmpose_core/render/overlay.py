@@ -25,8 +25,18 @@ from vlmpose_core.scene.model import Poses, Scene
 
 # Distinct tints for selection labels (RGB), cycled when there are more objects.
 LABEL_PALETTE: tuple[tuple[int, int, int], ...] = (
-    (255, 179, 0), (128, 62, 117), (255, 104, 0), (166, 189, 215), (193, 0, 32), (206, 162, 98),
-    (0, 125, 52), (246, 118, 142), (0, 83, 138), (255, 122, 92), (83, 55, 122), (179, 40, 81),
+    (255, 179, 0),
+    (128, 62, 117),
+    (255, 104, 0),
+    (166, 189, 215),
+    (193, 0, 32),
+    (206, 162, 98),
+    (0, 125, 52),
+    (246, 118, 142),
+    (0, 83, 138),
+    (255, 122, 92),
+    (83, 55, 122),
+    (179, 40, 81),
 )
 
 
@@ -89,8 +99,16 @@ def _align_z(direction: np.ndarray) -> np.ndarray:
     return np.stack([x, np.cross(z, x), z], axis=1)
 
 
-def _arrow_triangles(start: np.ndarray, direction: np.ndarray, length: float, *, shaft_radius: float,
-                     head_radius: float, head_length: float, segments: int = 20) -> tuple[np.ndarray, np.ndarray]:
+def _arrow_triangles(
+    start: np.ndarray,
+    direction: np.ndarray,
+    length: float,
+    *,
+    shaft_radius: float,
+    head_radius: float,
+    head_length: float,
+    segments: int = 20,
+) -> tuple[np.ndarray, np.ndarray]:
     """Closed arrow (cylinder shaft + cone head) as (N, 3) triangle corners and (N, 3) normals, world metres.
 
     N = 15 per segment, in this order: the shaft's side quad (2 triangles), the shaft's base cap,
@@ -118,8 +136,16 @@ def _arrow_triangles(start: np.ndarray, direction: np.ndarray, length: float, *,
     return tris.reshape(-1, 3) @ R.T + start, nrms.reshape(-1, 3) @ R.T
 
 
-def axis_arrows(scene: Scene, target: str, poses: Poses | None, length: float, *, letters: bool = True,
-                thickness: float = DEFAULT_ARROW_THICKNESS, readable: bool = False) -> AxisArrows:
+def axis_arrows(
+    scene: Scene,
+    target: str,
+    poses: Poses | None,
+    length: float,
+    *,
+    letters: bool = True,
+    thickness: float = DEFAULT_ARROW_THICKNESS,
+    readable: bool = False,
+) -> AxisArrows:
     """Three world-axis arrows at the target's *current* AABB (the overlay of docs/contracts.md).
 
     target : object name. poses : current poses (missing = initial). length : L, metres.
@@ -140,17 +166,31 @@ def axis_arrows(scene: Scene, target: str, poses: Poses | None, length: float, *
         d[i] = 1.0
         start = centre.copy()
         start[i] = box[1][i]
-        t, n = _arrow_triangles(start, d, length, shaft_radius=thickness * length,
-                                head_radius=HEAD_RADIUS_PER_THICKNESS * thickness * length,
-                                head_length=HEAD_LENGTH * length)
+        t, n = _arrow_triangles(
+            start,
+            d,
+            length,
+            shaft_radius=thickness * length,
+            head_radius=HEAD_RADIUS_PER_THICKNESS * thickness * length,
+            head_length=HEAD_LENGTH * length,
+        )
         verts.append(t)
         norms.append(n)
         cols.append(np.tile(np.asarray(AXIS_COLORS_RGB[name], np.uint8), (len(t), 1)))
         starts[name], tips[name], dirs[name] = start, start + d * length, d
-    return AxisArrows(target=target, length=float(length), vertices=np.concatenate(verts).astype(np.float32),
-                      normals=np.concatenate(norms).astype(np.float32), colors=np.concatenate(cols),
-                      starts=starts, tips=tips, directions=dirs, letters=letters, thickness=float(thickness),
-                      readable=bool(readable))
+    return AxisArrows(
+        target=target,
+        length=float(length),
+        vertices=np.concatenate(verts).astype(np.float32),
+        normals=np.concatenate(norms).astype(np.float32),
+        colors=np.concatenate(cols),
+        starts=starts,
+        tips=tips,
+        directions=dirs,
+        letters=letters,
+        thickness=float(thickness),
+        readable=bool(readable),
+    )
 
 
 LETTER_OFFSET = 0.35
@@ -233,9 +273,21 @@ def _caption_layout(caption: str, height: int) -> dict:
     pad = int(round(7 * s))
     x0, y0 = int(round(6 * s)), int(round(6 * s))
     box = (x0, y0, x0 + nw + sum(gap + w for w in widths) + 2 * pad, y0 + nh + base + 2 * pad)
-    return dict(s=s, font=font, big=big, big_thick=big_thick, small=small, small_thick=small_thick, nw=nw, nh=nh,
-                gap=gap, widths=widths, pad=pad, box=box,
-                dot_y=int(round(cv2.getTextSize("x", font, small, small_thick)[0][1] / 2)))
+    return dict(
+        s=s,
+        font=font,
+        big=big,
+        big_thick=big_thick,
+        small=small,
+        small_thick=small_thick,
+        nw=nw,
+        nh=nh,
+        gap=gap,
+        widths=widths,
+        pad=pad,
+        box=box,
+        dot_y=int(round(cv2.getTextSize("x", font, small, small_thick)[0][1] / 2)),
+    )
 
 
 def draw_view_caption(rgb: np.ndarray, caption: str) -> np.ndarray:
@@ -249,8 +301,9 @@ def draw_view_caption(rgb: np.ndarray, caption: str) -> np.ndarray:
         return draw_view_number(rgb, int(number))
     out = np.ascontiguousarray(rgb).copy()
     lay = _caption_layout(caption, out.shape[0])
-    s, font, big, big_thick, small, small_thick = (lay[k] for k in ("s", "font", "big", "big_thick", "small",
-                                                                     "small_thick"))
+    s, font, big, big_thick, small, small_thick = (
+        lay[k] for k in ("s", "font", "big", "big_thick", "small", "small_thick")
+    )
     nw, nh, gap, widths, dot_y, pad = (lay[k] for k in ("nw", "nh", "gap", "widths", "dot_y", "pad"))
     x0, y0, x1, y1 = lay["box"]
     x1 = min(x1, out.shape[1] - 1)
@@ -347,8 +400,12 @@ def _draw_dashed_arrow(rgb: np.ndarray, cam, axes: AxisArrows, name: str, s: flo
     t = 0.0
     while t < length:
         a, b = t / length, min(t + dash, length) / length
-        segments.append(((int(round(u0 + a * (u1 - u0))), int(round(v0 + a * (v1 - v0)))),
-                         (int(round(u0 + b * (u1 - u0))), int(round(v0 + b * (v1 - v0))))))
+        segments.append(
+            (
+                (int(round(u0 + a * (u1 - u0))), int(round(v0 + a * (v1 - v0)))),
+                (int(round(u0 + b * (u1 - u0))), int(round(v0 + b * (v1 - v0)))),
+            )
+        )
         t += 2 * dash
     d = np.array([u1 - u0, v1 - v0]) / length
     n = np.array([-d[1], d[0]])
@@ -434,8 +491,9 @@ def _label_size(text: str, height: int) -> tuple[int, int]:
     return tw + 2 * pad, th + base + 2 * pad
 
 
-def _label_box(crop: np.ndarray, origin: tuple[int, int], text: str, shape: tuple[int, int]
-               ) -> tuple[int, int, int, int]:
+def _label_box(
+    crop: np.ndarray, origin: tuple[int, int], text: str, shape: tuple[int, int]
+) -> tuple[int, int, int, int]:
     """(x0, y0, x1, y1) of a selection label: at the mask point farthest from its border, so it sits on the
     object. crop : the object's mask inside its bounding box, whose top-left pixel is ``origin`` (row, col)."""
     import cv2
@@ -470,30 +528,44 @@ def _overlap(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> bool
     return a[0] <= b[2] and b[0] <= a[2] and a[1] <= b[3] and b[1] <= a[3]
 
 
-def _beside_box(bbox: tuple[int, int, int, int], size: tuple[int, int], shape: tuple[int, int], ids: np.ndarray,
-                taken: list[tuple[int, int, int, int]], gap: int) -> tuple[int, int, int, int] | None:
+def _beside_box(
+    bbox: tuple[int, int, int, int],
+    size: tuple[int, int],
+    shape: tuple[int, int],
+    ids: np.ndarray,
+    taken: list[tuple[int, int, int, int]],
+    gap: int,
+) -> tuple[int, int, int, int] | None:
     """A label box of ``size`` next to the object's ``bbox`` (r0, r1, c0, c1): inside the image, clear of
     the other labels, over as few object pixels as possible (None when nothing fits)."""
     r0, r1, c0, c1 = bbox
     bw, bh = size
     H, W = shape
     rm, cm = (r0 + r1) // 2, (c0 + c1) // 2
-    candidates = [(c1 + gap, rm - bh // 2), (c0 - gap - bw, rm - bh // 2), (cm - bw // 2, r0 - gap - bh),
-                  (cm - bw // 2, r1 + gap), (c1 + gap, r0 - gap - bh), (c0 - gap - bw, r0 - gap - bh),
-                  (c1 + gap, r1 + gap), (c0 - gap - bw, r1 + gap)]
+    candidates = [
+        (c1 + gap, rm - bh // 2),
+        (c0 - gap - bw, rm - bh // 2),
+        (cm - bw // 2, r0 - gap - bh),
+        (cm - bw // 2, r1 + gap),
+        (c1 + gap, r0 - gap - bh),
+        (c0 - gap - bw, r0 - gap - bh),
+        (c1 + gap, r1 + gap),
+        (c0 - gap - bw, r1 + gap),
+    ]
     best, best_cover = None, None
     for x0, y0 in candidates:
         box = (x0, y0, x0 + bw, y0 + bh)
         if x0 < 0 or y0 < 0 or box[2] >= W or box[3] >= H or any(_overlap(box, t) for t in taken):
             continue
-        cover = int((ids[y0:box[3] + 1, x0:box[2] + 1] >= 0).sum())
+        cover = int((ids[y0 : box[3] + 1, x0 : box[2] + 1] >= 0).sum())
         if best_cover is None or cover < best_cover:
             best, best_cover = box, cover
     return best
 
 
-def label_placements(view, scene: Scene, names: Iterable[str] | None = None, *, min_pixels: int | None = None,
-                     beside: bool = False) -> list[LabelPlacement]:
+def label_placements(
+    view, scene: Scene, names: Iterable[str] | None = None, *, min_pixels: int | None = None, beside: bool = False
+) -> list[LabelPlacement]:
     """Where :func:`label_objects` puts each label, in label order (objects with ``min_pixels`` visible).
 
     beside : a label that would cover more than :data:`BESIDE_SHARE` of its object goes next to it.
@@ -512,10 +584,10 @@ def label_placements(view, scene: Scene, names: Iterable[str] | None = None, *, 
             continue
         r0, r1, c0, c1 = int(rows.min()), int(rows.max()), int(cols.min()), int(cols.max())
         number = len(out) + 1
-        crop = mask[r0:r1 + 1, c0:c1 + 1]
+        crop = mask[r0 : r1 + 1, c0 : c1 + 1]
         box = _label_box(crop, (r0, c0), str(number), (H, W))
         anchor = None
-        covered = int(mask[box[1]:box[3] + 1, box[0]:box[2] + 1].sum()) / len(rows)
+        covered = int(mask[box[1] : box[3] + 1, box[0] : box[2] + 1].sum()) / len(rows)
         if ids is not None and covered > BESIDE_SHARE:
             taken = [p.box for p in out]
             gap = max(3, int(round(8 * _text_scale(H))))
@@ -527,8 +599,15 @@ def label_placements(view, scene: Scene, names: Iterable[str] | None = None, *, 
     return out
 
 
-def label_objects(view, scene: Scene, names: Iterable[str] | None = None, *, alpha: float = 0.0,
-                  min_pixels: int | None = None, beside: bool = False) -> tuple[np.ndarray, dict[int, str]]:
+def label_objects(
+    view,
+    scene: Scene,
+    names: Iterable[str] | None = None,
+    *,
+    alpha: float = 0.0,
+    min_pixels: int | None = None,
+    beside: bool = False,
+) -> tuple[np.ndarray, dict[int, str]]:
     """Selection image: each visible object outlined, boxed and numbered (tinted by ``alpha``, 0: not at all).
 
     view : a ``render.RenderedView`` (its ``ids`` decide what is visible).
@@ -546,8 +625,7 @@ def label_objects(view, scene: Scene, names: Iterable[str] | None = None, *, alp
     s = _text_scale(H)
     placements = label_placements(view, scene, names, min_pixels=min_pixels, beside=beside)
     labels = {p.number: p.name for p in placements}
-    colours = {p.number: tuple(int(x) for x in LABEL_PALETTE[(p.number - 1) % len(LABEL_PALETTE)])
-               for p in placements}
+    colours = {p.number: tuple(int(x) for x in LABEL_PALETTE[(p.number - 1) % len(LABEL_PALETTE)]) for p in placements}
     masks = {p.number: view.ids == scene.index(p.name) for p in placements}
     if alpha:
         for p in placements:

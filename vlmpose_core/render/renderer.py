@@ -29,6 +29,7 @@ BACKGROUND_RGB = (0.96, 0.96, 0.95)
 
 # ----------------------------------------------------------------------------- outputs
 
+
 @dataclass
 class RenderedView:
     """One rendered view.
@@ -79,8 +80,15 @@ class Renderer:
     Safe to use from any thread; calls are serialised on the process-wide GL lock.
     """
 
-    def __init__(self, scene: Scene, *, shadow_size: int = 2048, background: Sequence[float] = BACKGROUND_RGB,
-                 warm_up: bool = True, lod_spacing_px: float = 1.5) -> None:
+    def __init__(
+        self,
+        scene: Scene,
+        *,
+        shadow_size: int = 2048,
+        background: Sequence[float] = BACKGROUND_RGB,
+        warm_up: bool = True,
+        lod_spacing_px: float = 1.5,
+    ) -> None:
         self.scene = scene
         self.lod_spacing_px = float(lod_spacing_px)
         self.background = tuple(float(c) for c in background)
@@ -122,9 +130,17 @@ class Renderer:
         return self._fbos[key]
 
     # -- render
-    def render(self, cameras: Sequence[Camera], *, poses: Poses | None = None, axes=None, number_views: bool = True,
-               hidden: Iterable[str] = (), first_number: int = 1,
-               captions: Sequence[str] | None = None) -> list[RenderedView]:
+    def render(
+        self,
+        cameras: Sequence[Camera],
+        *,
+        poses: Poses | None = None,
+        axes=None,
+        number_views: bool = True,
+        hidden: Iterable[str] = (),
+        first_number: int = 1,
+        captions: Sequence[str] | None = None,
+    ) -> list[RenderedView]:
         """Render each camera; returns one :class:`RenderedView` per camera, numbered from ``first_number``.
 
         poses : name -> (4, 4) current object->world (missing names keep the initial pose).
@@ -156,7 +172,9 @@ class Renderer:
                 raise VlmposeError(f"pose of '{name}' must be a finite 4x4 object->world matrix, got shape {m.shape}")
         drawn = [it for it in self._items if it["name"] not in hidden and it["kind"] != "empty"]
         lo, hi = self._bounds(drawn, models, axes)
-        centres = {it["name"]: self.scene.objects[it["index"]].world_aabb(models[it["name"]]).mean(axis=0) for it in drawn}
+        centres = {
+            it["name"]: self.scene.objects[it["index"]].world_aabb(models[it["name"]]).mean(axis=0) for it in drawn
+        }
         light_vp, to_light = self._light_matrix(lo, hi)
         views: list[RenderedView] = []
         with gl_current(self.ctx):
@@ -166,8 +184,11 @@ class Renderer:
             self._shadow_pass(drawn, models, light_vp)
             overlay_vao = None
             if axes is not None:
-                obuf = ctx.buffer(np.concatenate([axes.vertices, axes.normals, axes.colors.astype("f4") / 255.0],
-                                                 axis=1).astype("f4").tobytes())
+                obuf = ctx.buffer(
+                    np.concatenate([axes.vertices, axes.normals, axes.colors.astype("f4") / 255.0], axis=1)
+                    .astype("f4")
+                    .tobytes()
+                )
                 overlay_vao = ctx.vertex_array(self._progs.overlay, [(obuf, "3f 3f 3f", "in_pos", "in_nrm", "in_col")])
             try:
                 # double-buffered: view k is drawn (binned on this thread) while llvmpipe's
@@ -215,8 +236,13 @@ class Renderer:
         to_light /= np.linalg.norm(to_light)
         centre = (lo + hi) / 2.0
         radius = max(float(np.linalg.norm(hi - lo)) / 2.0, 1e-3)
-        cam = Camera.look_at(centre + 2.0 * radius * to_light, centre, fr.front_vec if abs(to_light @ fr.up_vec) > 0.99 else fr.up_vec,
-                             width=16, height=16)
+        cam = Camera.look_at(
+            centre + 2.0 * radius * to_light,
+            centre,
+            fr.front_vec if abs(to_light @ fr.up_vec) > 0.99 else fr.up_vec,
+            width=16,
+            height=16,
+        )
         view = cam.world_to_cam
         # orthographic: camera x,y in [-r, r], z in [r, 3r] (OpenCV camera: y down -> flip)
         proj = np.diag([1.0 / radius, -1.0 / radius, 1.0 / radius, 1.0])
@@ -271,8 +297,13 @@ class Renderer:
         set_uniform(pp, "u_view", view_b)
         set_uniform(pp, "u_focal", float(cam.fy))
         # front to back, scenery (large supports) last: hidden fragments fail the depth test early
-        order = sorted(drawn, key=lambda it: (self.scene.objects[it["index"]].scenery,
-                                              float(view[2, :3] @ centres[it["name"]] + view[2, 3])))
+        order = sorted(
+            drawn,
+            key=lambda it: (
+                self.scene.objects[it["index"]].scenery,
+                float(view[2, :3] @ centres[it["name"]] + view[2, 3]),
+            ),
+        )
         for it in order:
             model = models[it["name"]].T.astype("f4").tobytes()
             if it["kind"] == "points":

@@ -14,10 +14,14 @@ if TYPE_CHECKING:  # only for the annotations: moderngl is imported where a cont
     import moderngl
 
 _V = "#version 330\n"
-_OUTPUTS = ("layout(location = 0) out vec4 f_rgb;\nlayout(location = 1) out int f_id;\n"
-            "layout(location = 2) out float f_depth;\n")  # colour, object id, depth along camera z
+_OUTPUTS = (
+    "layout(location = 0) out vec4 f_rgb;\nlayout(location = 1) out int f_id;\n"
+    "layout(location = 2) out float f_depth;\n"
+)  # colour, object id, depth along camera z
 
-_MESH_VS = _V + """
+_MESH_VS = (
+    _V
+    + """
 uniform mat4 u_vp; uniform mat4 u_model; uniform mat4 u_light_vp; uniform mat4 u_view;
 in vec3 in_pos; in vec3 in_nrm; in vec2 in_uv; in vec4 in_col;
 out vec3 v_world; out vec3 v_nrm; out vec2 v_uv; out vec4 v_col; out vec4 v_light; out float v_z;
@@ -28,8 +32,12 @@ void main() {
     gl_Position = u_vp * w;
 }
 """
+)
 
-_MESH_FS = _V + _OUTPUTS + """
+_MESH_FS = (
+    _V
+    + _OUTPUTS
+    + """
 uniform sampler2D u_tex; uniform sampler2DShadow u_shadow;
 uniform vec3 u_cam_pos; uniform vec3 u_to_light; uniform vec3 u_up;
 uniform int u_id; uniform float u_texel;
@@ -54,8 +62,11 @@ void main() {
     f_id = u_id; f_depth = v_z;
 }
 """
+)
 
-_POINT_VS = _V + """
+_POINT_VS = (
+    _V
+    + """
 uniform mat4 u_vp; uniform mat4 u_model; uniform mat4 u_view; uniform float u_focal; uniform float u_radius;
 in vec3 in_pos; in vec3 in_col;
 out vec3 v_col; out float v_z;
@@ -66,8 +77,12 @@ void main() {
     gl_PointSize = clamp(2.0 * u_radius * u_focal / max(v_z, 1e-4), 1.0, 64.0);  // splat sized by depth
 }
 """
+)
 
-_POINT_FS = _V + _OUTPUTS + """
+_POINT_FS = (
+    _V
+    + _OUTPUTS
+    + """
 uniform int u_id;
 in vec3 v_col; in float v_z;
 void main() {
@@ -76,31 +91,47 @@ void main() {
     f_rgb = vec4(v_col, 1.0); f_id = u_id; f_depth = v_z;
 }
 """
+)
 
-_SHADOW_VS = _V + """
+_SHADOW_VS = (
+    _V
+    + """
 uniform mat4 u_light_vp; uniform mat4 u_model;
 in vec3 in_pos;
 void main() { gl_Position = u_light_vp * u_model * vec4(in_pos, 1.0); }
 """
+)
 _SHADOW_FS = _V + "void main() { }\n"
 
-_BG_VS = _V + """
+_BG_VS = (
+    _V
+    + """
 void main() {  // one triangle covering the screen, on the far plane
     gl_Position = vec4(float((gl_VertexID & 1) * 4 - 1), float((gl_VertexID & 2) * 2 - 1), 1.0, 1.0);
 }
 """
-_BG_FS = _V + _OUTPUTS + """
+)
+_BG_FS = (
+    _V
+    + _OUTPUTS
+    + """
 uniform vec3 u_bg;
 void main() { f_rgb = vec4(u_bg, 1.0); f_id = -1; f_depth = 0.0; }
 """
+)
 
-_OVERLAY_VS = _V + """
+_OVERLAY_VS = (
+    _V
+    + """
 uniform mat4 u_vp;
 in vec3 in_pos; in vec3 in_nrm; in vec3 in_col;
 out vec3 v_world; out vec3 v_nrm; out vec3 v_col;
 void main() { v_world = in_pos; v_nrm = in_nrm; v_col = in_col; gl_Position = u_vp * vec4(in_pos, 1.0); }
 """
-_OVERLAY_FS = _V + """
+)
+_OVERLAY_FS = (
+    _V
+    + """
 uniform vec3 u_cam_pos;
 in vec3 v_world; in vec3 v_nrm; in vec3 v_col;
 layout(location = 0) out vec4 f_rgb;
@@ -109,6 +140,7 @@ void main() {  // nearly flat colour, so the arrows read as exactly red, green a
     f_rgb = vec4(v_col * (0.72 + 0.28 * l), 1.0);
 }
 """
+)
 
 
 _SHARED: dict[int, "ShaderPrograms"] = {}
@@ -132,13 +164,16 @@ class ShaderPrograms:
     def compile(cls, ctx) -> "ShaderPrograms":
         """Compile every program in ``ctx`` (call with the context current)."""
         # no discard in the mesh shaders, so llvmpipe can reject hidden fragments before shading them
-        return cls(mesh=ctx.program(vertex_shader=_MESH_VS, fragment_shader=_MESH_FS),
-                   textured=ctx.program(vertex_shader=_MESH_VS,
-                                        fragment_shader=_MESH_FS.replace(_V, _V + "#define TEXTURED\n", 1)),
-                   points=ctx.program(vertex_shader=_POINT_VS, fragment_shader=_POINT_FS),
-                   shadow=ctx.program(vertex_shader=_SHADOW_VS, fragment_shader=_SHADOW_FS),
-                   overlay=ctx.program(vertex_shader=_OVERLAY_VS, fragment_shader=_OVERLAY_FS),
-                   background=ctx.program(vertex_shader=_BG_VS, fragment_shader=_BG_FS))
+        return cls(
+            mesh=ctx.program(vertex_shader=_MESH_VS, fragment_shader=_MESH_FS),
+            textured=ctx.program(
+                vertex_shader=_MESH_VS, fragment_shader=_MESH_FS.replace(_V, _V + "#define TEXTURED\n", 1)
+            ),
+            points=ctx.program(vertex_shader=_POINT_VS, fragment_shader=_POINT_FS),
+            shadow=ctx.program(vertex_shader=_SHADOW_VS, fragment_shader=_SHADOW_FS),
+            overlay=ctx.program(vertex_shader=_OVERLAY_VS, fragment_shader=_OVERLAY_FS),
+            background=ctx.program(vertex_shader=_BG_VS, fragment_shader=_BG_FS),
+        )
 
     @classmethod
     def shared(cls, ctx) -> tuple["ShaderPrograms", bool]:

@@ -155,14 +155,16 @@ def _join(parts: Sequence[trimesh.Trimesh]) -> trimesh.Trimesh:
 def _arc(center_xy: Sequence[float], radii_xy: Sequence[float], a0: float, a1: float, n: int = 20) -> np.ndarray:
     """(n, 3) points on an elliptic arc in the object's x-y plane (z = 0), angles in degrees."""
     a = np.deg2rad(np.linspace(a0, a1, n))
-    return np.stack([center_xy[0] + radii_xy[0] * np.cos(a), center_xy[1] + radii_xy[1] * np.sin(a), np.zeros(n)], axis=1)
+    return np.stack(
+        [center_xy[0] + radii_xy[0] * np.cos(a), center_xy[1] + radii_xy[1] * np.sin(a), np.zeros(n)], axis=1
+    )
 
 
 def _bezier(p0, p1, p2, p3, n: int = 20) -> np.ndarray:
     """(n, 3) points of a cubic Bezier curve with 2D control points in the object's x-y plane (z = 0)."""
     t = np.linspace(0.0, 1.0, n)[:, None]
     P = [np.asarray(p, dtype=float) for p in (p0, p1, p2, p3)]
-    xy = (1 - t) ** 3 * P[0] + 3 * (1 - t) ** 2 * t * P[1] + 3 * (1 - t) * t ** 2 * P[2] + t ** 3 * P[3]
+    xy = (1 - t) ** 3 * P[0] + 3 * (1 - t) ** 2 * t * P[1] + 3 * (1 - t) * t**2 * P[2] + t**3 * P[3]
     return np.concatenate([xy, np.zeros((n, 1))], axis=1)
 
 
@@ -194,8 +196,15 @@ def teacup(*, radius: float = 0.045, height: float = 0.06, color: RGB = (238, 23
     """Wide, shallow cup on a foot ring with a small handle on +x and a gold rim."""
     r_bot = radius * 0.62
     body = _lathe(_cup_profile(r_bot, radius, height, 0.003, 0.007, foot=0.006), color)
-    rim = _lathe([(radius + 0.0008, height - 0.006), (radius + 0.0012, height + 0.0005),
-                  (radius - 0.0035, height + 0.0005), (radius - 0.0035, height - 0.006)], (200, 160, 60))
+    rim = _lathe(
+        [
+            (radius + 0.0008, height - 0.006),
+            (radius + 0.0012, height + 0.0005),
+            (radius - 0.0035, height + 0.0005),
+            (radius - 0.0035, height - 0.006),
+        ],
+        (200, 160, 60),
+    )
     mid_r = (r_bot + radius) / 2
     path = _arc((mid_r + 0.004, height * 0.55), (0.02, 0.017), -75, 75)
     handle = _tube(path, 0.004, color)
@@ -215,23 +224,39 @@ def teapot(*, radius: float = 0.075, color: RGB = (70, 140, 150)) -> Asset:
         return float(np.interp(y, ys, rs))
 
     lid_r = rs[-1] + 0.004
-    lid = _lathe([(0.0, h - 0.002), (lid_r, h - 0.002), (lid_r * 0.9, h + 0.008), (lid_r * 0.3, h + 0.014),
-                  (0.0, h + 0.015)], color)
+    lid = _lathe(
+        [(0.0, h - 0.002), (lid_r, h - 0.002), (lid_r * 0.9, h + 0.008), (lid_r * 0.3, h + 0.014), (0.0, h + 0.015)],
+        color,
+    )
     knob = _ellipsoid((0.012, 0.011, 0.012), (0.0, h + 0.022, 0.0), (40, 80, 90))
     y0 = 0.32 * h
-    spout_path = _bezier((surface(y0) - 0.012, y0), (surface(y0) + 0.04, y0 + 0.01), (R * 1.3, h * 0.7), (R * 1.55, h * 0.95), 18)
+    spout_path = _bezier(
+        (surface(y0) - 0.012, y0), (surface(y0) + 0.04, y0 + 0.01), (R * 1.3, h * 0.7), (R * 1.55, h * 0.95), 18
+    )
     spout = _tube(spout_path, np.linspace(0.016, 0.007, 18), color)
     yt, yb = 0.8 * h, 0.3 * h
-    handle_path = _bezier((-surface(yt) + 0.006, yt), (-surface(yt) - 0.06, yt + 0.01), (-surface(yb) - 0.06, yb - 0.005),
-                          (-surface(yb) + 0.006, yb), 20)
+    handle_path = _bezier(
+        (-surface(yt) + 0.006, yt),
+        (-surface(yt) - 0.06, yt + 0.01),
+        (-surface(yb) - 0.06, yb - 0.005),
+        (-surface(yb) + 0.006, yb),
+        20,
+    )
     handle = _tube(handle_path, 0.008, color)
     return Asset("teapot", _join([body, lid, knob, spout, handle]), {"up": UP, "spout": PLUS_X, "handle": MINUS_X})
 
 
 def plate(*, radius: float = 0.12, color: RGB = (242, 242, 236)) -> Asset:
     """Flat dinner plate with a raised rim."""
-    prof = [(0.0, 0.0), (radius * 0.62, 0.0), (radius * 0.66, 0.003), (radius, 0.018), (radius - 0.004, 0.02),
-            (radius * 0.64, 0.007), (0.0, 0.007)]
+    prof = [
+        (0.0, 0.0),
+        (radius * 0.62, 0.0),
+        (radius * 0.66, 0.003),
+        (radius, 0.018),
+        (radius - 0.004, 0.02),
+        (radius * 0.64, 0.007),
+        (0.0, 0.007),
+    ]
     return Asset("plate", _lathe(prof, color, sections=64), {"up": UP})
 
 
@@ -247,26 +272,47 @@ def bowl(*, radius: float = 0.08, height: float = 0.06, color: RGB = (200, 75, 5
     return Asset("bowl", _lathe(prof, color, sections=56), {"up": UP})
 
 
-def bottle(*, radius: float = 0.034, height: float = 0.25, color: RGB = (35, 130, 75),
-           cap_color: RGB = (210, 40, 40)) -> Asset:
+def bottle(
+    *, radius: float = 0.034, height: float = 0.25, color: RGB = (35, 130, 75), cap_color: RGB = (210, 40, 40)
+) -> Asset:
     """Glass bottle: body, shoulder, neck, and a coloured screw cap on top (+y)."""
     neck_r, body_h, neck_top = radius * 0.38, height * 0.64, height * 0.9
     t = np.linspace(0, np.pi / 2, 8)
     shoulder = [(neck_r + (radius - neck_r) * np.cos(a), body_h + (height * 0.2) * np.sin(a)) for a in t]
     prof = [(0.0, 0.0), (radius * 0.95, 0.0), (radius, 0.005)] + shoulder + [(neck_r, neck_top), (0.0, neck_top)]
     body = _lathe(prof, color)
-    cap = _lathe([(0.0, neck_top - 0.002), (neck_r * 1.2, neck_top - 0.002), (neck_r * 1.2, height), (0.0, height)], cap_color)
+    cap = _lathe(
+        [(0.0, neck_top - 0.002), (neck_r * 1.2, neck_top - 0.002), (neck_r * 1.2, height), (0.0, height)], cap_color
+    )
     return Asset("bottle", _join([body, cap]), {"up": UP, "cap": UP})
 
 
-def marker(*, radius: float = 0.009, length: float = 0.135, color: RGB = (245, 245, 245),
-           cap_color: RGB = (30, 30, 30)) -> Asset:
+def marker(
+    *, radius: float = 0.009, length: float = 0.135, color: RGB = (245, 245, 245), cap_color: RGB = (30, 30, 30)
+) -> Asset:
     """Whiteboard marker standing on its end; the cap (dark) is the +y end."""
-    barrel = _lathe([(0.0, 0.0), (radius * 0.8, 0.0), (radius, 0.004), (radius, length * 0.72), (0.0, length * 0.72)], color)
-    band = _lathe([(0.0, length * 0.05), (radius + 0.0006, length * 0.05), (radius + 0.0006, length * 0.25),
-                   (0.0, length * 0.25)], cap_color)
-    cap = _lathe([(0.0, length * 0.7), (radius * 1.15, length * 0.7), (radius * 1.15, length * 0.97),
-                  (radius * 0.8, length), (0.0, length)], cap_color)
+    barrel = _lathe(
+        [(0.0, 0.0), (radius * 0.8, 0.0), (radius, 0.004), (radius, length * 0.72), (0.0, length * 0.72)], color
+    )
+    band = _lathe(
+        [
+            (0.0, length * 0.05),
+            (radius + 0.0006, length * 0.05),
+            (radius + 0.0006, length * 0.25),
+            (0.0, length * 0.25),
+        ],
+        cap_color,
+    )
+    cap = _lathe(
+        [
+            (0.0, length * 0.7),
+            (radius * 1.15, length * 0.7),
+            (radius * 1.15, length * 0.97),
+            (radius * 0.8, length),
+            (0.0, length),
+        ],
+        cap_color,
+    )
     clip = _box((0.003, length * 0.18, 0.004), (radius * 1.15 + 0.0015, length * 0.86, 0.0), cap_color)
     return Asset("marker", _join([barrel, band, cap, clip]), {"up": UP, "cap": UP})
 
@@ -290,8 +336,15 @@ def knife(*, length: float = 0.21, color: RGB = (200, 202, 210), handle_color: R
     handle = _box((handle_len, 0.012, 0.018), (-length / 2 + handle_len / 2, 0.006, 0.0), handle_color)
     blade_len = length - handle_len
     x0 = -length / 2 + handle_len
-    outline = np.array([[x0, -0.009], [x0 + blade_len * 0.85, -0.011], [x0 + blade_len, 0.0], [x0 + blade_len * 0.9, 0.008],
-                        [x0, 0.009]])
+    outline = np.array(
+        [
+            [x0, -0.009],
+            [x0 + blade_len * 0.85, -0.011],
+            [x0 + blade_len, 0.0],
+            [x0 + blade_len * 0.9, 0.008],
+            [x0, 0.009],
+        ]
+    )
     verts, faces = [], []
     for y in (0.003, 0.006):
         verts += [[p[0], y, p[1]] for p in outline]
@@ -305,7 +358,9 @@ def knife(*, length: float = 0.21, color: RGB = (200, 202, 210), handle_color: R
     if blade.volume < 0:
         blade.invert()
     blade = _paint(blade, color)
-    return Asset("knife", _join([handle, blade]), {"up": UP, "blade": PLUS_X, "handle": MINUS_X, "edge": [0.0, 0.0, 1.0]})
+    return Asset(
+        "knife", _join([handle, blade]), {"up": UP, "blade": PLUS_X, "handle": MINUS_X, "edge": [0.0, 0.0, 1.0]}
+    )
 
 
 def box(*, size: Sequence[float] = (0.14, 0.09, 0.11), color: RGB = (176, 128, 78)) -> Asset:
@@ -313,9 +368,11 @@ def box(*, size: Sequence[float] = (0.14, 0.09, 0.11), color: RGB = (176, 128, 7
     sx, sy, sz = size
     body = _box(size, (0.0, sy / 2, 0.0), color)
     tape_color = (215, 190, 140)
-    tape = [_box((0.035, 0.002, sz + 0.002), (0.0, sy + 0.001, 0.0), tape_color),
-            _box((0.035, sy * 0.35, 0.002), (0.0, sy * (1 - 0.175), sz / 2 + 0.001), tape_color),
-            _box((0.035, sy * 0.35, 0.002), (0.0, sy * (1 - 0.175), -sz / 2 - 0.001), tape_color)]
+    tape = [
+        _box((0.035, 0.002, sz + 0.002), (0.0, sy + 0.001, 0.0), tape_color),
+        _box((0.035, sy * 0.35, 0.002), (0.0, sy * (1 - 0.175), sz / 2 + 0.001), tape_color),
+        _box((0.035, sy * 0.35, 0.002), (0.0, sy * (1 - 0.175), -sz / 2 - 0.001), tape_color),
+    ]
     return Asset("box", _join([body] + tape), {"up": UP, "front": [0.0, 0.0, 1.0]})
 
 
@@ -346,13 +403,26 @@ def table(*, size: Sequence[float] = TABLE_SIZE, height: float = TABLE_TOP, colo
     leg_color: RGB = (int(color[0] * 0.8), int(color[1] * 0.8), int(color[2] * 0.8))
     for sx in (-1, 1):
         for sz in (-1, 1):
-            parts.append(_box((leg, height - th, leg), (sx * (w / 2 - leg), (height - th) / 2, sz * (d / 2 - leg)), leg_color))
+            parts.append(
+                _box((leg, height - th, leg), (sx * (w / 2 - leg), (height - th) / 2, sz * (d / 2 - leg)), leg_color)
+            )
     return Asset("table", _join(parts), {"up": UP}, scenery=True)
 
 
 OBJECT_BUILDERS: dict[str, Callable[..., Asset]] = {
-    "mug": mug, "teapot": teapot, "teacup": teacup, "plate": plate, "bowl": bowl, "bottle": bottle,
-    "marker": marker, "spoon": spoon, "knife": knife, "box": box, "ball": ball, "cube": cube, "can": can,
+    "mug": mug,
+    "teapot": teapot,
+    "teacup": teacup,
+    "plate": plate,
+    "bowl": bowl,
+    "bottle": bottle,
+    "marker": marker,
+    "spoon": spoon,
+    "knife": knife,
+    "box": box,
+    "ball": ball,
+    "cube": cube,
+    "can": can,
     "table": table,
 }
 """Plain word -> builder; every builder takes keyword options only and is deterministic."""
@@ -376,8 +446,15 @@ REST_ROTATIONS: dict[str, np.ndarray] = {
 """Named resting rotations (object -> world, before the yaw about +y)."""
 
 
-def pose_on_table(asset: Asset, x: float, z: float, *, yaw_deg: float = 0.0,
-                  rest: str | np.ndarray = "upright", table_top: float = TABLE_TOP) -> np.ndarray:
+def pose_on_table(
+    asset: Asset,
+    x: float,
+    z: float,
+    *,
+    yaw_deg: float = 0.0,
+    rest: str | np.ndarray = "upright",
+    table_top: float = TABLE_TOP,
+) -> np.ndarray:
     """(4, 4) object->world pose putting ``asset`` on the table top.
 
     x, z : world position (metres) of the centre of the object's world AABB.
@@ -415,8 +492,13 @@ class Placement:
     """(4, 4) object->world; when given it is used as is and x, z, yaw_deg, rest are ignored."""
 
 
-def tabletop_scene(placements: Sequence[Placement], *, table: bool = True, table_size: Sequence[float] = TABLE_SIZE,
-                   table_top: float = TABLE_TOP) -> Scene:
+def tabletop_scene(
+    placements: Sequence[Placement],
+    *,
+    table: bool = True,
+    table_size: Sequence[float] = TABLE_SIZE,
+    table_top: float = TABLE_TOP,
+) -> Scene:
     """Scene of a table (scenery, named ``table``) with the placed assets resting on it.
 
     Names: ``placement.name`` or the builder word, numbered ``_2``, ``_3`` ... on repeats.
@@ -455,5 +537,12 @@ def write_tabletop_glb(placements: Sequence[Placement], path, **options):
 
 def _scene_object(name: str, asset: Asset, pose: np.ndarray) -> SceneObject:
     axes = {k: np.asarray(v, dtype=float) for k, v in asset.semantic_axes.items()}
-    return SceneObject(name=name, kind="mesh", pose=np.asarray(pose, dtype=float), mesh=asset.mesh,
-                       semantic_axes=axes, scenery=asset.scenery, extras={"kind": asset.kind})
+    return SceneObject(
+        name=name,
+        kind="mesh",
+        pose=np.asarray(pose, dtype=float),
+        mesh=asset.mesh,
+        semantic_axes=axes,
+        scenery=asset.scenery,
+        extras={"kind": asset.kind},
+    )

@@ -74,7 +74,9 @@ class SceneObject:
     def world_axis(self, part: str, pose: np.ndarray | None = None) -> np.ndarray:
         """(3,) world unit vector of a semantic axis at ``pose``."""
         if part not in self.semantic_axes:
-            raise VlmposeError(f"object '{self.name}' has no '{part}' axis; it has: {', '.join(self.semantic_axes) or 'none'}")
+            raise VlmposeError(
+                f"object '{self.name}' has no '{part}' axis; it has: {', '.join(self.semantic_axes) or 'none'}"
+            )
         R = np.asarray(self.pose if pose is None else pose, dtype=float)[:3, :3]
         v = R @ np.asarray(self.semantic_axes[part], dtype=float)
         return v / np.linalg.norm(v)
@@ -136,9 +138,12 @@ class Scene:
         This scene and its objects are left as they are; with nothing to rename, this scene itself."""
         if all(names.get(o.name, o.name) == o.name for o in self.objects):
             return self
-        objects = [o if names.get(o.name, o.name) == o.name else
-                   dataclasses.replace(o, name=names[o.name], loaded_name=o.loaded_name or o.name)
-                   for o in self.objects]
+        objects = [
+            o
+            if names.get(o.name, o.name) == o.name
+            else dataclasses.replace(o, name=names[o.name], loaded_name=o.loaded_name or o.name)
+            for o in self.objects
+        ]
         return dataclasses.replace(self, objects=objects)
 
     def check_names(self, names: Iterable[str]) -> list[str]:
@@ -146,6 +151,8 @@ class Scene:
         names = list(names)
         missing = [n for n in names if n not in self]
         if missing:
-            raise VlmposeError(f"no object named {', '.join(repr(m) for m in missing)} in the scene; "
-                               f"its objects are: {', '.join(self.names)}")
+            raise VlmposeError(
+                f"no object named {', '.join(repr(m) for m in missing)} in the scene; "
+                f"its objects are: {', '.join(self.names)}"
+            )
         return names

@@ -34,16 +34,24 @@ class SceneSpec:
     Each field's ``metadata`` holds its ``help``, ``metavar`` and whether it is a ``path``.
     """
 
-    scene: str | None = _field(None, "scene file or folder: .glb/.gltf, .obj/.ply, a folder of .obj (+manifest.json), "
-                                     "or an Open6DOR task folder", "PATH", path=True)
+    scene: str | None = _field(
+        None,
+        "scene file or folder: .glb/.gltf, .obj/.ply, a folder of .obj (+manifest.json), or an Open6DOR task folder",
+        "PATH",
+        path=True,
+    )
     rgbd: str | None = _field(None, "RGB-D capture folder (lifted to point clouds)", "DIR", path=True)
     up: str | None = _field(None, "world up axis, e.g. +y (glTF/OBJ default) or +z", "AXIS")
     front: str | None = _field(None, "world front axis (toward the default viewer)", "AXIS")
     split: bool = _field(False, "one object per connected component of each mesh (e.g. a single scanned scene)")
     depth_scale: float | None = _field(None, "RGB-D: depth.png units per metre (default 1000 = millimetres)", "N")
-    rgbd_options: dict[str, OptionValue] = _field({}, "RGB-D segmentation setting, e.g. dbscan_eps=0.02 or "
-                                                      "outlier=radius (repeatable; see "
-                                                      "vlmpose_core.scene.rgbd.SegmentOptions)", "KEY=VALUE")
+    rgbd_options: dict[str, OptionValue] = _field(
+        {},
+        "RGB-D segmentation setting, e.g. dbscan_eps=0.02 or "
+        "outlier=radius (repeatable; see "
+        "vlmpose_core.scene.rgbd.SegmentOptions)",
+        "KEY=VALUE",
+    )
 
     def __post_init__(self) -> None:
         if self.depth_scale is not None and not float(self.depth_scale) > 0:
@@ -72,8 +80,10 @@ class SceneSpec:
         try:
             return _ADAPTER.validate_python(known)
         except ValidationError as exc:
-            problems = "; ".join(f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']} "
-                                 f"(got {str(err.get('input'))[:40]!r})" for err in exc.errors()[:3])
+            problems = "; ".join(
+                f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']} (got {str(err.get('input'))[:40]!r})"
+                for err in exc.errors()[:3]
+            )
             raise VlmposeError(f"the scene spec is malformed: {problems}") from None
 
 

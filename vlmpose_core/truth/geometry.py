@@ -28,8 +28,15 @@ class SceneGeometry:
     The checks (:mod:`.checks`) read this, and the heuristic agent's rotations and moves too.
     """
 
-    def __init__(self, scene, poses: Mapping[str, np.ndarray], goal: Goal, *, axis_length: float | None = None,
-                 angle_tolerance_deg: float = ANGLE_TOLERANCE_DEG) -> None:
+    def __init__(
+        self,
+        scene,
+        poses: Mapping[str, np.ndarray],
+        goal: Goal,
+        *,
+        axis_length: float | None = None,
+        angle_tolerance_deg: float = ANGLE_TOLERANCE_DEG,
+    ) -> None:
         self.goal, self.scene, self.frame = goal, scene, scene.frame
         self.angle_tolerance_deg = float(angle_tolerance_deg)
         self.target = goal.target
@@ -47,8 +54,10 @@ class SceneGeometry:
         self.allowed = {r: "skip" for rel in goal.relations if rel.kind in ("inside", "pour") for r in rel.refs}
         self.allowed.update({r: "touch" for rel in goal.relations if rel.kind == "on" for r in rel.refs})
         if any(rel.kind == "pour" for rel in goal.relations) and "spout" not in self.obj.semantic_axes:
-            raise InstructionError(f"cannot interpret the instruction: it asks to pour with the {self.target}, "
-                                   f"which has no 'spout' axis in the scene metadata")
+            raise InstructionError(
+                f"cannot interpret the instruction: it asks to pour with the {self.target}, "
+                f"which has no 'spout' axis in the scene metadata"
+            )
 
     def to_rfu(self, aabb: np.ndarray) -> np.ndarray:
         """World AABB (2, 3) [min, max] -> box (3, 2) in (right, front, up)."""
@@ -68,11 +77,17 @@ class SceneGeometry:
             if not o.scenery:
                 continue
             b = self.boxes[o.name]
-            if b[0, 0] <= c[0] <= b[0, 1] and b[1, 0] <= c[1] <= b[1, 1] and b[2, 1] <= t[2, 0] + 5 * self.tol_rest \
-                    and b[2, 1] > top:
+            if (
+                b[0, 0] <= c[0] <= b[0, 1]
+                and b[1, 0] <= c[1] <= b[1, 1]
+                and b[2, 1] <= t[2, 0] + 5 * self.tol_rest
+                and b[2, 1] > top
+            ):
                 best, top = o.name, b[2, 1]
         if best is None:  # off or below every support: the widest one (the table) brings it back
-            area = {o.name: float(np.prod(np.ptp(self.boxes[o.name][:2], axis=1))) for o in self.scene.objects if o.scenery}
+            area = {
+                o.name: float(np.prod(np.ptp(self.boxes[o.name][:2], axis=1))) for o in self.scene.objects if o.scenery
+            }
             best = max(area, key=area.__getitem__) if area else None
         return best
 
@@ -84,8 +99,11 @@ class SceneGeometry:
     def surface_under(self, ref: str, box: np.ndarray) -> float | None:
         """Highest surface height of ``ref`` under the footprint of ``box`` (vertical rays)."""
         o = self.scene[ref]
-        pts = [(box[0].mean() + dr * (box[0, 1] - box[0, 0]) * 0.4, box[1].mean() + df * (box[1, 1] - box[1, 0]) * 0.4)
-               for dr in (-1, 0, 1) for df in (-1, 0, 1)]
+        pts = [
+            (box[0].mean() + dr * (box[0, 1] - box[0, 0]) * 0.4, box[1].mean() + df * (box[1, 1] - box[1, 0]) * 0.4)
+            for dr in (-1, 0, 1)
+            for df in (-1, 0, 1)
+        ]
         q = np.asarray(pts)
         v = o.world_vertices(self.poses[ref]) @ self.A.T
         if o.kind != "mesh":
@@ -104,7 +122,11 @@ class SceneGeometry:
             t = (v0[:, 0] * w[:, 1] - w[:, 0] * v0[:, 1]) / den
             hit = (s >= -1e-9) & (t >= -1e-9) & (s + t <= 1 + 1e-9)
             if hit.any():
-                h = tri[hit, 0, 2] + s[hit] * (tri[hit, 1, 2] - tri[hit, 0, 2]) + t[hit] * (tri[hit, 2, 2] - tri[hit, 0, 2])
+                h = (
+                    tri[hit, 0, 2]
+                    + s[hit] * (tri[hit, 1, 2] - tri[hit, 0, 2])
+                    + t[hit] * (tri[hit, 2, 2] - tri[hit, 0, 2])
+                )
                 heights.append(float(h.max()))
         return max(heights) if heights else None
 
@@ -120,8 +142,11 @@ class SceneGeometry:
 
     def collisions(self, T: np.ndarray, strict: bool) -> list[str]:
         """Names whose AABB the target box ``T`` interpenetrates (beyond tolerance; ``strict`` keeps clearance)."""
-        return [n for n, depth in self.penetrations(T).items()
-                if depth > (-self.clear if strict and self.allowed.get(n) != "touch" else self.tol_pen)]
+        return [
+            n
+            for n, depth in self.penetrations(T).items()
+            if depth > (-self.clear if strict and self.allowed.get(n) != "touch" else self.tol_pen)
+        ]
 
     def penetrations(self, T: np.ndarray) -> dict[str, float]:
         """Name -> how deep (m; the smallest overlap of the two AABBs, negative: the gap) the target box

@@ -46,23 +46,43 @@ RelationKind = Literal["left", "right", "front", "back", "on", "inside", "betwee
 OrientationKind = Literal["upright", "upside_down", "lying", "facing"]
 
 RELATION_PHRASES: dict[str, str] = {
-    "left": "left of", "right": "right of", "front": "in front of", "back": "behind",
-    "on": "on top of", "inside": "inside", "between": "between", "center": "in the center of",
+    "left": "left of",
+    "right": "right of",
+    "front": "in front of",
+    "back": "behind",
+    "on": "on top of",
+    "inside": "inside",
+    "between": "between",
+    "center": "in the center of",
     "pour": "pour into",
 }
 ORIENTATION_PHRASES: dict[str, str] = {
-    "upright": "upright", "upside_down": "upside down", "lying": "lying flat", "facing": "facing",
+    "upright": "upright",
+    "upside_down": "upside down",
+    "lying": "lying flat",
+    "facing": "facing",
 }
 
-_SYNONYMS = {"cup": ("teacup",), "pot": ("teapot",), "kettle": ("teapot",), "pen": ("marker",),
-             "flask": ("bottle",), "dish": ("plate",), "container": ("box",)}
-_VERBS = r"(?:place|put|move|set|position|rotate|turn|flip|lay|stand|pour|pick|push|slide|shift|bring|" \
-         r"arrange|orient|tilt|drop|insert|get|keep|leave|make|have|spin|twist|relocate)"
+_SYNONYMS = {
+    "cup": ("teacup",),
+    "pot": ("teapot",),
+    "kettle": ("teapot",),
+    "pen": ("marker",),
+    "flask": ("bottle",),
+    "dish": ("plate",),
+    "container": ("box",),
+}
+_VERBS = (
+    r"(?:place|put|move|set|position|rotate|turn|flip|lay|stand|pour|pick|push|slide|shift|bring|"
+    r"arrange|orient|tilt|drop|insert|get|keep|leave|make|have|spin|twist|relocate)"
+)
 _FILL = r"(?:(?:the|a|an|this|that|its)\s+)?(?:[a-z]+\s+){0,2}?"
 _OBJ = r"#(\d+)#"
-_DIRS = r"(?P<dir>left|right|front|forwards?|back|backwards?|up|upwards?|down|downwards?|the\s+viewer|the\s+camera|" \
-        r"the\s+front|the\s+back|the\s+left|the\s+right|the\s+top|the\s+bottom|away\s+from\s+the\s+(?:viewer|camera)|" \
-        r"(?:the\s+)?(?:[a-z]+\s+){0,2}?#\d+#)"
+_DIRS = (
+    r"(?P<dir>left|right|front|forwards?|back|backwards?|up|upwards?|down|downwards?|the\s+viewer|the\s+camera|"
+    r"the\s+front|the\s+back|the\s+left|the\s+right|the\s+top|the\s+bottom|away\s+from\s+the\s+(?:viewer|camera)|"
+    r"(?:the\s+)?(?:[a-z]+\s+){0,2}?#\d+#)"
+)
 _FACE = r"(?:facing|faces|face|pointing|points|point|pointed|aimed|aiming|aims|aim|oriented|turned|directed)"
 _PART_WORD = r"(?P<part>[a-z]+|#\d+#)"
 
@@ -194,23 +214,26 @@ def parse_instruction(
     Raises :class:`InstructionError` when no object or no relation/orientation is found.
     """
     if not isinstance(text, str) or not text.strip():
-        raise InstructionError("cannot interpret the instruction: it is empty; say which object goes where, "
-                               "e.g. 'place the mug to the left of the plate'")
+        raise InstructionError(
+            "cannot interpret the instruction: it is empty; say which object goes where, "
+            "e.g. 'place the mug to the left of the plate'"
+        )
     movable = list(names)
     scenery = [s for s in scenery if s not in movable]
     aliases = name_aliases(movable + scenery)
     low = " " + re.sub(r"\s+", " ", text.lower().replace("-", " ")) + " "
     masked, mentions = _mask_objects(low, aliases)
     if not any(m in movable for m in mentions) and target is None:
-        raise InstructionError(f"cannot interpret the instruction: it names none of the scene's objects "
-                               f"({', '.join(movable) or 'none'})")
+        raise InstructionError(
+            f"cannot interpret the instruction: it names none of the scene's objects ({', '.join(movable) or 'none'})"
+        )
     work = [masked]  # mutable holder: matched phrases are blanked so they are not read twice
 
     def take(pattern: str) -> list[re.Match]:
         matches = list(re.finditer(pattern, work[0]))
         s = work[0]
         for m in reversed(matches):
-            s = s[: m.start()] + " " * (m.end() - m.start()) + s[m.end():]
+            s = s[: m.start()] + " " * (m.end() - m.start()) + s[m.end() :]
         work[0] = s
         return matches
 
@@ -222,8 +245,10 @@ def parse_instruction(
     # orientations whose words would otherwise read as relations ("on its side")
     if take(r"\bupside down\b|\binverted\b|\bflipped( over)?\b|\bturned over\b"):
         orientations.append(Orientation("upside_down"))
-    if take(r"\b(?:lying|lie|laid|lay(?:ing)?)(?: down)?(?: flat)?(?: on its side)?\b|\bon (?:its|their) side\b|"
-            r"\bsideways\b|\bhorizontal(?:ly)?\b|\bflat\b"):
+    if take(
+        r"\b(?:lying|lie|laid|lay(?:ing)?)(?: down)?(?: flat)?(?: on its side)?\b|\bon (?:its|their) side\b|"
+        r"\bsideways\b|\bhorizontal(?:ly)?\b|\bflat\b"
+    ):
         orientations.append(Orientation("lying"))
     facing = _facing(take, obj, [p for ps in (parts or {}).values() for p in ps])
     if take(r"\bupright\b|\bstanding(?: up)?\b|\bstand(?:s)? up\b|\bright side up\b|\bvertical(?:ly)?\b|\berect\b"):
@@ -233,10 +258,12 @@ def parse_instruction(
     pour = bool(re.search(r"\bpour", low))
     for m in take(rf"\bbetween\s+{_FILL}{_OBJ}\s*,?\s*(?:and|&)\s+{_FILL}{_OBJ}"):
         relations.append(Relation("between", (obj(m.group(1)), obj(m.group(2)))))
-    for m in take(rf"\b(?:in|at|to|into|near)?\s*(?:the\s+)?(?:very\s+)?(?:center|centre|middle)\b"
-                  rf"(?:\s+of\s+(?:(?:all|every|each|the|other|remaining|rest|of)\s+)*"
-                  rf"(?:(?P<objs>{_FILL}{_OBJ}(?:\s*,\s*(?:and\s+)?{_FILL}{_OBJ}|\s+and\s+{_FILL}{_OBJ})*)|"
-                  rf"objects|items|things|them|scene|everything|others))?"):
+    for m in take(
+        rf"\b(?:in|at|to|into|near)?\s*(?:the\s+)?(?:very\s+)?(?:center|centre|middle)\b"
+        rf"(?:\s+of\s+(?:(?:all|every|each|the|other|remaining|rest|of)\s+)*"
+        rf"(?:(?P<objs>{_FILL}{_OBJ}(?:\s*,\s*(?:and\s+)?{_FILL}{_OBJ}|\s+and\s+{_FILL}{_OBJ})*)|"
+        rf"objects|items|things|them|scene|everything|others))?"
+    ):
         refs = tuple(obj(k) for k in re.findall(_OBJ, m.group("objs") or ""))
         relations.append(Relation("center", refs))
     side: dict[str, RelationKind] = {"left": "left", "right": "right"}
@@ -254,10 +281,15 @@ def parse_instruction(
 
     chosen = target if target is not None else _pick_target(work[0], mentions, movable, relations, orientations)
     if chosen is None:
-        raise InstructionError("cannot interpret the instruction: no object to move was found among "
-                               f"{', '.join(movable)}; name it, e.g. 'place the {movable[0] if movable else 'mug'} ...'")
-    relations = [Relation(r.kind, tuple(x for x in r.refs if x != chosen)) if r.kind == "center" else r
-                 for r in relations if chosen not in r.refs or r.kind == "center"]
+        raise InstructionError(
+            "cannot interpret the instruction: no object to move was found among "
+            f"{', '.join(movable)}; name it, e.g. 'place the {movable[0] if movable else 'mug'} ...'"
+        )
+    relations = [
+        Relation(r.kind, tuple(x for x in r.refs if x != chosen)) if r.kind == "center" else r
+        for r in relations
+        if chosen not in r.refs or r.kind == "center"
+    ]
     if any(r.kind != "on" or r.refs[0] not in scenery for r in relations):
         relations = [r for r in relations if not (r.kind == "on" and r.refs[0] in scenery)]
     orientations = [o for o in orientations if o.toward != chosen]
@@ -265,28 +297,76 @@ def parse_instruction(
     if not relations and not orientations:
         missing = _unknown_reference(work[0])
         if missing is not None:
-            raise InstructionError(f"cannot interpret the instruction: it names '{missing}', which is not in the "
-                                   f"scene; the scene's objects are: {', '.join(movable + scenery) or 'none'}")
+            raise InstructionError(
+                f"cannot interpret the instruction: it names '{missing}', which is not in the "
+                f"scene; the scene's objects are: {', '.join(movable + scenery) or 'none'}"
+            )
         raise InstructionError(
             "cannot interpret the instruction: found no relation (left of, right of, in front of, behind, on top of, "
             "inside, between, in the center of, pour into) or orientation (upright, upside down, lying flat, "
-            "<part> facing <direction>) in it")
-    return Goal(text=text, target=chosen, relations=tuple(dict.fromkeys(relations)),
-                orientations=tuple(dict.fromkeys(orientations)))
+            "<part> facing <direction>) in it"
+        )
+    return Goal(
+        text=text,
+        target=chosen,
+        relations=tuple(dict.fromkeys(relations)),
+        orientations=tuple(dict.fromkeys(orientations)),
+    )
 
 
-_STOP = {"it", "they", "which", "so", "and", "that", "then", "object", "to", "also", "now", "will", "must", "should",
-         "is", "be", "one", "all", "them", "with", "its", "their", "the"}
-_DIR_WORDS = {"left": "left", "right": "right", "front": "front", "forward": "front", "forwards": "front",
-              "back": "back", "backward": "back", "backwards": "back", "up": "up", "upward": "up", "upwards": "up",
-              "down": "down", "downward": "down", "downwards": "down", "viewer": "front", "camera": "front",
-              "top": "up", "bottom": "down"}
+_STOP = {
+    "it",
+    "they",
+    "which",
+    "so",
+    "and",
+    "that",
+    "then",
+    "object",
+    "to",
+    "also",
+    "now",
+    "will",
+    "must",
+    "should",
+    "is",
+    "be",
+    "one",
+    "all",
+    "them",
+    "with",
+    "its",
+    "their",
+    "the",
+}
+_DIR_WORDS = {
+    "left": "left",
+    "right": "right",
+    "front": "front",
+    "forward": "front",
+    "forwards": "front",
+    "back": "back",
+    "backward": "back",
+    "backwards": "back",
+    "up": "up",
+    "upward": "up",
+    "upwards": "up",
+    "down": "down",
+    "downward": "down",
+    "downwards": "down",
+    "viewer": "front",
+    "camera": "front",
+    "top": "up",
+    "bottom": "down",
+}
 _COMMON_PARTS = ("handle", "spout", "cap", "tip", "opening", "mouth", "lid", "nozzle", "head", "blade", "front", "up")
 
 
-_RELATION_WORDS = (r"(?:(?:to|on|at)\s+the\s+)?(?:left|right)(?:\s+hand)?(?:\s+side)?\s+of|in\s+front\s+of|"
-                   r"in\s+back\s+of|at\s+the\s+back\s+of|behind|on\s+top\s+of|onto|atop|above|inside(?:\s+of)?|"
-                   r"into|between|next\s+to|beside|near|on|in")
+_RELATION_WORDS = (
+    r"(?:(?:to|on|at)\s+the\s+)?(?:left|right)(?:\s+hand)?(?:\s+side)?\s+of|in\s+front\s+of|"
+    r"in\s+back\s+of|at\s+the\s+back\s+of|behind|on\s+top\s+of|onto|atop|above|inside(?:\s+of)?|"
+    r"into|between|next\s+to|beside|near|on|in"
+)
 _ARTICLE = r"(?:(?:the|a|an|this|that)\s+)?"
 
 
@@ -333,7 +413,7 @@ def _pick_target(masked: str, mentions: list[str], movable: list[str], relations
     """The grammatical object of the first verb, else the first movable mention not used as a reference."""
     refs = {r for rel in relations for r in rel.refs} | {o.toward for o in orientations if o.toward}
     verb = re.search(rf"\b{_VERBS}\b", masked)
-    order = [int(k) for k in re.findall(_OBJ, masked[verb.start():])] if verb else []
+    order = [int(k) for k in re.findall(_OBJ, masked[verb.start() :])] if verb else []
     order += [int(k) for k in re.findall(_OBJ, masked)]
     for k in order:
         if mentions[k] in movable and mentions[k] not in refs:
@@ -350,18 +430,33 @@ def _resolve_part(o: Orientation, target: str, parts: Mapping[str, Iterable[str]
         return o
     known = list(parts.get(target, ()))
     if o.part is not None:
-        cand = {o.part, o.part.rstrip("s"), {"opening": "up", "mouth": "up", "top": "up", "lid": "up", "tip": "cap",
-                                             "nozzle": "spout", "lip": "spout"}.get(o.part, o.part)}
+        cand = {
+            o.part,
+            o.part.rstrip("s"),
+            {
+                "opening": "up",
+                "mouth": "up",
+                "top": "up",
+                "lid": "up",
+                "tip": "cap",
+                "nozzle": "spout",
+                "lip": "spout",
+            }.get(o.part, o.part),
+        }
         for c in cand:
             if c in known:
                 return Orientation("facing", part=c, direction=o.direction, toward=o.toward)
         if o.part in ("front", "face", target):
             pass
         else:
-            raise InstructionError(f"cannot interpret the instruction: '{target}' has no '{o.part}' part in the scene "
-                                   f"metadata (its semantic axes: {', '.join(known) or 'none'})")
+            raise InstructionError(
+                f"cannot interpret the instruction: '{target}' has no '{o.part}' part in the scene "
+                f"metadata (its semantic axes: {', '.join(known) or 'none'})"
+            )
     main = [k for k in known if k != "up"]
     if not main:
-        raise InstructionError(f"cannot interpret the instruction: it asks '{target}' to face somewhere but the scene "
-                               f"gives it no semantic axis such as handle or spout")
+        raise InstructionError(
+            f"cannot interpret the instruction: it asks '{target}' to face somewhere but the scene "
+            f"gives it no semantic axis such as handle or spout"
+        )
     return Orientation("facing", part=main[0], direction=o.direction, toward=o.toward)

@@ -72,7 +72,7 @@ def stand_for(geo: SceneGeometry, ref: str) -> np.ndarray | None:
 
 
 def toward(geo: SceneGeometry, ref: str) -> np.ndarray:
-    d = (geo.boxes[ref].mean(axis=1) - geo.boxes[geo.target].mean(axis=1))
+    d = geo.boxes[ref].mean(axis=1) - geo.boxes[geo.target].mean(axis=1)
     d[2] = 0.0
     if np.linalg.norm(d) < 1e-9:
         d = np.array([1.0, 0.0, 0.0])

@@ -85,12 +85,23 @@ def _boundary_values(values: Mapping[str, float]) -> dict[str, float]:
 
 def goal_of(scene, instruction: str, target: str | None) -> Goal:
     """The parsed instruction for ``scene`` (InstructionError, one line, when it cannot be parsed)."""
-    return parse_instruction(instruction, scene.movable_names, scenery=[o.name for o in scene.objects if o.scenery],
-                             parts={o.name: list(o.semantic_axes) for o in scene.objects}, target=target)
+    return parse_instruction(
+        instruction,
+        scene.movable_names,
+        scenery=[o.name for o in scene.objects if o.scenery],
+        parts={o.name: list(o.semantic_axes) for o in scene.objects},
+        target=target,
+    )
 
 
-def truth_of_goal(scene, goal: Goal, poses: Mapping[str, np.ndarray], *, axis_length: float | None = None,
-                  angle_tolerance_deg: float = ANGLE_TOLERANCE_DEG) -> SceneTruth:
+def truth_of_goal(
+    scene,
+    goal: Goal,
+    poses: Mapping[str, np.ndarray],
+    *,
+    axis_length: float | None = None,
+    angle_tolerance_deg: float = ANGLE_TOLERANCE_DEG,
+) -> SceneTruth:
     """The truth of ``poses`` (name -> (4, 4); others at their initial poses) against ``goal``."""
     try:
         geo = SceneGeometry(scene, poses, goal, axis_length=axis_length, angle_tolerance_deg=angle_tolerance_deg)
@@ -99,10 +110,22 @@ def truth_of_goal(scene, goal: Goal, poses: Mapping[str, np.ndarray], *, axis_le
         return SceneTruth.unknown(str(exc).splitlines()[0])
     distance = sum(c.shortfall / (DEGREES_PER_UNIT if c.kind == "orientation" else geo.L) for c in checks if not c.ok)
     failing = next((c.text for c in checks if not c.ok), None)
-    return SceneTruth(faithful=failing is None, reason=failing, distance=round(float(distance), 4),
-                      constraints=[ConstraintTruth(kind=c.kind, name=c.name, ok=c.ok, text=c.text,
-                                                   values=_boundary_values(c.values), objects=list(c.objects))
-                                   for c in checks])
+    return SceneTruth(
+        faithful=failing is None,
+        reason=failing,
+        distance=round(float(distance), 4),
+        constraints=[
+            ConstraintTruth(
+                kind=c.kind,
+                name=c.name,
+                ok=c.ok,
+                text=c.text,
+                values=_boundary_values(c.values),
+                objects=list(c.objects),
+            )
+            for c in checks
+        ],
+    )
 
 
 class TruthJudge:
@@ -138,6 +161,9 @@ class TruthJudge:
             goal = self.goal(target)
             if len(self._truths) >= self.MAX_CACHED:
                 self._truths.clear()
-            self._truths[key] = SceneTruth.unknown(goal) if isinstance(goal, str) else \
-                truth_of_goal(self.scene, goal, {target: pose}, axis_length=axis_length)
+            self._truths[key] = (
+                SceneTruth.unknown(goal)
+                if isinstance(goal, str)
+                else truth_of_goal(self.scene, goal, {target: pose}, axis_length=axis_length)
+            )
         return self._truths[key]

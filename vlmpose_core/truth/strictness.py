@@ -51,13 +51,21 @@ def _units(units: float, floor_m: float, axis_length_m: float | None) -> str:
 def rule_fields(refs: tuple[str, ...], target: str, axis_length_m: float | None) -> Mapping[str, Any]:
     """The fields a relation's rule line is filled with: the objects, and this table's limits in words
     (lengths in axis units of ``target``, whose axis length is ``axis_length_m`` metres)."""
-    return {"target": target, "ref": refs[0] if refs else "other objects", "ref2": refs[1] if len(refs) > 1 else "",
-            "refs": ", ".join(f"the {r}" for r in refs) if refs else "the other objects",
-            "overlap": _units(SIDE_OVERLAP_L, SIDE_OVERLAP_MIN_M, axis_length_m),
-            "rest": _units(REST_L, REST_MIN_M, axis_length_m), "on_share": _share(ON_FOOTPRINT),
-            "inside_share": _share(INSIDE_FOOTPRINT), "below_top": _share(INSIDE_BELOW_TOP),
-            "between_from": _share(BETWEEN_FROM), "between_to": _share(BETWEEN_TO),
-            "off_line": _share(BETWEEN_OFF_LINE), "center": f"{CENTER_L:g}"}
+    return {
+        "target": target,
+        "ref": refs[0] if refs else "other objects",
+        "ref2": refs[1] if len(refs) > 1 else "",
+        "refs": ", ".join(f"the {r}" for r in refs) if refs else "the other objects",
+        "overlap": _units(SIDE_OVERLAP_L, SIDE_OVERLAP_MIN_M, axis_length_m),
+        "rest": _units(REST_L, REST_MIN_M, axis_length_m),
+        "on_share": _share(ON_FOOTPRINT),
+        "inside_share": _share(INSIDE_FOOTPRINT),
+        "below_top": _share(INSIDE_BELOW_TOP),
+        "between_from": _share(BETWEEN_FROM),
+        "between_to": _share(BETWEEN_TO),
+        "off_line": _share(BETWEEN_OFF_LINE),
+        "center": f"{CENTER_L:g}",
+    }
 
 
 RULE_FIELDS: tuple[str, ...] = tuple(rule_fields(("a",), "b", None))

@@ -16,6 +16,7 @@ The pose update the loop applies is Eq. 5 (docs/contracts.md) (rotation about th
 target's current world AABB, then translation L * t-hat in world axes), which this agent
 simulates with :func:`vlmpose_core.geometry.pose.action_delta` before answering.
 """
+
 from __future__ import annotations
 
 import json
@@ -37,16 +38,24 @@ TAG = "Rule-based heuristic agent (not a VLM)"
 
 def make_heuristic(name: str = "heuristic", arg: str | None = None, **options) -> "HeuristicAgent":
     """Factory for ``--model heuristic``; loop options meant for VLMs (api_base, ...) are ignored."""
-    keep = {k: options[k] for k in ("max_step_units", "min_step_m", "max_angle_deg", "angle_tolerance_deg")
-            if k in options}
+    keep = {
+        k: options[k] for k in ("max_step_units", "min_step_m", "max_angle_deg", "angle_tolerance_deg") if k in options
+    }
     return HeuristicAgent(name=name, **keep)
 
 
 class HeuristicAgent(Agent):
     """Rule-based agent; see the module docstring. ``name`` is recorded as the model name."""
 
-    def __init__(self, name: str = "heuristic", *, max_step_units: float = 8.0, min_step_m: float = 0.2,
-                 max_angle_deg: float = 90.0, angle_tolerance_deg: float = 20.0) -> None:
+    def __init__(
+        self,
+        name: str = "heuristic",
+        *,
+        max_step_units: float = 8.0,
+        min_step_m: float = 0.2,
+        max_angle_deg: float = 90.0,
+        angle_tolerance_deg: float = 20.0,
+    ) -> None:
         self.name = name
         self.max_step_units = float(max_step_units)
         self.min_step_m = float(min_step_m)
@@ -70,8 +79,9 @@ class HeuristicAgent(Agent):
         except InstructionError as exc:
             raise StepError(f"heuristic agent {exc}") from None
         raw = json.dumps(answer.to_wire())
-        return AgentReply(answer=answer, raw=raw, model=self.name,
-                          attempts=[Attempt(raw=raw, seconds=time.perf_counter() - start)])
+        return AgentReply(
+            answer=answer, raw=raw, model=self.name, attempts=[Attempt(raw=raw, seconds=time.perf_counter() - start)]
+        )
 
     # ---- roles -------------------------------------------------------------------------
 
@@ -80,8 +90,13 @@ class HeuristicAgent(Agent):
 
     def _geometry(self, request: AgentRequest) -> SceneGeometry:
         st = request.state
-        return SceneGeometry(st.scene, st.poses, self._goal(request), axis_length=st.axis_length,
-                             angle_tolerance_deg=self.angle_tolerance_deg)
+        return SceneGeometry(
+            st.scene,
+            st.poses,
+            self._goal(request),
+            axis_length=st.axis_length,
+            angle_tolerance_deg=self.angle_tolerance_deg,
+        )
 
     def _view_choice(self, request: AgentRequest) -> ViewChoice:
         st = request.state
@@ -99,16 +114,25 @@ class HeuristicAgent(Agent):
         goal = self._goal(request)
         by_name = {name: label for label, name in st.labels.items()}
         if goal.target not in by_name:
-            raise StepError(f"heuristic agent: the instruction moves '{goal.target}' but it has no label on the "
-                            f"selection image (labelled: {', '.join(by_name) or 'nothing'})")
+            raise StepError(
+                f"heuristic agent: the instruction moves '{goal.target}' but it has no label on the "
+                f"selection image (labelled: {', '.join(by_name) or 'nothing'})"
+            )
         related = [r for r in goal.related if r in by_name and r != goal.target]
         missing = [r for r in goal.related if r not in by_name]
-        why = (f"{TAG}: the instruction moves the {goal.target} (label {by_name[goal.target]})"
-               + (f" relative to {', '.join(f'the {r} (label {by_name[r]})' for r in related)}" if related else "")
-               + f"; goal read as: {goal.describe()}."
-               + (f" Not labelled on the image: {', '.join(missing)}." if missing else ""))
-        return TargetSelection(target_label=by_name[goal.target], target_object=goal.target,
-                               related_labels=[by_name[r] for r in related], related_objects=related, reasoning=why)
+        why = (
+            f"{TAG}: the instruction moves the {goal.target} (label {by_name[goal.target]})"
+            + (f" relative to {', '.join(f'the {r} (label {by_name[r]})' for r in related)}" if related else "")
+            + f"; goal read as: {goal.describe()}."
+            + (f" Not labelled on the image: {', '.join(missing)}." if missing else "")
+        )
+        return TargetSelection(
+            target_label=by_name[goal.target],
+            target_object=goal.target,
+            related_labels=[by_name[r] for r in related],
+            related_objects=related,
+            reasoning=why,
+        )
 
     def _evaluate(self, request: AgentRequest) -> Evaluation:
         geo = self._geometry(request)
@@ -116,8 +140,11 @@ class HeuristicAgent(Agent):
         failing = [c for c in checks if not c.ok]
         number, _ = best_view(request, [geo.target, *geo.goal.related], geo.goal.relations)
         detail = "; ".join(c.text for c in checks)
-        verdict = "all checks pass, so the instruction is satisfied." if not failing else \
-            f"not satisfied yet: {failing[0].text}."
+        verdict = (
+            "all checks pass, so the instruction is satisfied."
+            if not failing
+            else f"not satisfied yet: {failing[0].text}."
+        )
         why = f"{TAG}, geometric check of '{geo.goal.describe()}': {detail}. Verdict: {verdict}"
         return Evaluation(faithfulness="No" if failing else "Yes", image_number=number, reasoning=why)
 
@@ -131,5 +158,10 @@ class HeuristicAgent(Agent):
             rot = [0.0, 0.0, 0.0]
             rot[AXES.index(axis)] = float(round(angle, 3))
             return EulerProposal(target_object=geo.target, reasoning=why, translation=t, rotation=tuple(rot))
-        return Proposal(target_object=geo.target, reasoning=why, translation=t,
-                        dominant_rotation_axis=axis, angle=float(round(angle, 3)))
+        return Proposal(
+            target_object=geo.target,
+            reasoning=why,
+            translation=t,
+            dominant_rotation_axis=axis,
+            angle=float(round(angle, 3)),
+        )

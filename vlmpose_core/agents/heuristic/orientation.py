@@ -74,8 +74,14 @@ def choose_rotation(geo: SceneGeometry, max_angle_deg: float) -> tuple[AxisName,
     if angle == 0.0:
         return up_name, 0.0, "No single-axis rotation improves the orientation (" + _fmt_errors(cons, now) + ")."
     after = orientation_errors(geo, cons, rotation_about_axis(axis, angle)[None])[0]
-    return axis, angle, (f"Rotating {angle:+.0f} degrees about world {axis} (right-hand rule): "
-                         f"{_fmt_errors(cons, now)} -> {_fmt_errors(cons, after)}.")
+    return (
+        axis,
+        angle,
+        (
+            f"Rotating {angle:+.0f} degrees about world {axis} (right-hand rule): "
+            f"{_fmt_errors(cons, now)} -> {_fmt_errors(cons, after)}."
+        ),
+    )
 
 
 def _fmt_errors(cons: list[Constraint], err: np.ndarray) -> str:

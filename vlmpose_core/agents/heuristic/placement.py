@@ -35,12 +35,18 @@ def choose_translation(geo: SceneGeometry, axis: AxisName, angle: float, cap: fl
         move[:2] *= cap / horiz
         h = geo.floor()
         move[2] = h - T[2, 0]
-        text = (f"Moving {cap / geo.L:.1f} units ({cap * 100:.0f} cm) of the {horiz * 100:.0f} cm toward a free "
-                f"spot that meets the instruction{note}; the move is capped per action.")
+        text = (
+            f"Moving {cap / geo.L:.1f} units ({cap * 100:.0f} cm) of the {horiz * 100:.0f} cm toward a free "
+            f"spot that meets the instruction{note}; the move is capped per action."
+        )
     else:
         _, what = geo.rest_height(T + move[:, None], rotated)
-        text = (f"Moving {horiz / geo.L:.1f} units ({horiz * 100:.0f} cm) to a free spot that meets the "
-                f"instruction{note}, resting on {what}." if horiz > 1e-6 or abs(move[2]) > 1e-6 else "")
+        text = (
+            f"Moving {horiz / geo.L:.1f} units ({horiz * 100:.0f} cm) to a free spot that meets the "
+            f"instruction{note}, resting on {what}."
+            if horiz > 1e-6 or abs(move[2]) > 1e-6
+            else ""
+        )
     t_world = geo.A.T @ move / geo.L
     return np.clip(t_world, -45.0, 45.0), text
 

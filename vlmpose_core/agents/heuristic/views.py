@@ -39,9 +39,11 @@ def best_view(request: AgentRequest, names, relations, *, front_weight: float = 
     u = u - (u @ frame.up_vec) * frame.up_vec
     words = sorted((w for w in ("front", "back", "left", "right")), key=lambda w: -float(frame.direction(w) @ u))[:2]
     side = words[0] if float(frame.direction(words[1]) @ u) < 0.4 * np.linalg.norm(u) else "-".join(words)
-    return k + 1, (f"image {k + 1} shows {', '.join(names)} least hidden and largest (estimated from their projected "
-                   f"outlines and the other objects' boxes); it looks from the {side} at {elevs[k]:.0f} degrees "
-                   f"elevation.")
+    return k + 1, (
+        f"image {k + 1} shows {', '.join(names)} least hidden and largest (estimated from their projected "
+        f"outlines and the other objects' boxes); it looks from the {side} at {elevs[k]:.0f} degrees "
+        f"elevation."
+    )
 
 
 def _visible_pixels(scene, poses, name: str, cam) -> float:

@@ -28,33 +28,69 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from vlmpose_core.cli.commands.loop_options import add_loop_arguments, add_model_arguments
     from vlmpose_core.cli.values import checked, path_value, whole_number
 
-    parser.add_argument("--suite", default="synthetic", type=path_value, metavar="synthetic|DIR",
-                        help="'synthetic' (generated) or a folder of task folders (default synthetic)")
-    parser.add_argument("--tasks", type=whole_number(1), default=None, metavar="N",
-                        help="number of tasks (synthetic: generated, default 60; DIR: the first N, default all)")
-    parser.add_argument("--seed", type=checked(int, _suite_check("check_seed"), what="a whole number"), default=0,
-                        metavar="S", help="suite seed (default 0)")
-    parser.add_argument("--tracks", default="position,rotation,6dof",
-                        type=checked(lambda text: text.split(","), _suite_check("suite_tracks"), what="a list"),
-                        metavar="LIST",
-                        help="comma-separated tracks of the synthetic suite (default position,rotation,6dof)")
+    parser.add_argument(
+        "--suite",
+        default="synthetic",
+        type=path_value,
+        metavar="synthetic|DIR",
+        help="'synthetic' (generated) or a folder of task folders (default synthetic)",
+    )
+    parser.add_argument(
+        "--tasks",
+        type=whole_number(1),
+        default=None,
+        metavar="N",
+        help="number of tasks (synthetic: generated, default 60; DIR: the first N, default all)",
+    )
+    parser.add_argument(
+        "--seed",
+        type=checked(int, _suite_check("check_seed"), what="a whole number"),
+        default=0,
+        metavar="S",
+        help="suite seed (default 0)",
+    )
+    parser.add_argument(
+        "--tracks",
+        default="position,rotation,6dof",
+        type=checked(lambda text: text.split(","), _suite_check("suite_tracks"), what="a list"),
+        metavar="LIST",
+        help="comma-separated tracks of the synthetic suite (default position,rotation,6dof)",
+    )
     parser.add_argument("--up", default="+z", choices=("+z", "+y"), help="up axis of the synthetic scenes (default +z)")
     add_model_arguments(parser)
-    parser.add_argument("--concurrency", type=whole_number(1), default=8, metavar="C",
-                        help="tasks run at once (default 8)")
+    parser.add_argument(
+        "--concurrency", type=whole_number(1), default=8, metavar="C", help="tasks run at once (default 8)"
+    )
     add_executor_arguments(parser)
     add_loop_arguments(parser)
-    parser.add_argument("--ablations", default=None, metavar="LIST",
-                        help="extra configurations run on the same tasks, e.g. 'full,no-axes,euler' or 'paper'")
-    parser.add_argument("--oracle-target", action="store_true",
-                        help="give the loop the task's target and related objects (skips selection)")
-    parser.add_argument("--rules", choices=("corrected", "reference"), default=None,
-                        help="Open6DOR scoring rules: corrected (default; ours where the reference evaluator is "
-                             "ambiguous) or reference (its behaviour, for published tables); synthetic tasks: "
-                             "corrected; with compare: read both runs under these rules")
-    parser.add_argument("--out", type=path_value, metavar="DIR", help="output folder (resumable; required to run a suite)")
-    parser.add_argument("compare_runs", nargs="*", metavar="compare RUN_A RUN_B",
-                        help="compare two finished runs per track and level (see vlmpose_core/bench/compare.py)")
+    parser.add_argument(
+        "--ablations",
+        default=None,
+        metavar="LIST",
+        help="extra configurations run on the same tasks, e.g. 'full,no-axes,euler' or 'paper'",
+    )
+    parser.add_argument(
+        "--oracle-target",
+        action="store_true",
+        help="give the loop the task's target and related objects (skips selection)",
+    )
+    parser.add_argument(
+        "--rules",
+        choices=("corrected", "reference"),
+        default=None,
+        help="Open6DOR scoring rules: corrected (default; ours where the reference evaluator is "
+        "ambiguous) or reference (its behaviour, for published tables); synthetic tasks: "
+        "corrected; with compare: read both runs under these rules",
+    )
+    parser.add_argument(
+        "--out", type=path_value, metavar="DIR", help="output folder (resumable; required to run a suite)"
+    )
+    parser.add_argument(
+        "compare_runs",
+        nargs="*",
+        metavar="compare RUN_A RUN_B",
+        help="compare two finished runs per track and level (see vlmpose_core/bench/compare.py)",
+    )
 
 
 def _suite_check(name: str):
@@ -82,7 +118,9 @@ def _parse_config(name: str) -> dict:
     flags = {}
     for word in name.split("+"):
         if word not in _ablation_words():
-            raise VlmposeError(f"unknown ablation '{word}'; use full, {', '.join(_ablation_words())} (joined with +) or paper")
+            raise VlmposeError(
+                f"unknown ablation '{word}'; use full, {', '.join(_ablation_words())} (joined with +) or paper"
+            )
         flags[word] = True
     return flags
 
@@ -144,7 +182,9 @@ def _written_suite(suite_dir, n: int, *, seed: int, tracks, up: str):
         meta = json.loads((suite_dir / "suite.json").read_text())
     except (OSError, ValueError):
         return None
-    if (meta.get("seed"), meta.get("tracks"), meta.get("up")) != (seed, list(tracks), up) or len(meta.get("tasks", [])) != n:
+    if (meta.get("seed"), meta.get("tracks"), meta.get("up")) != (seed, list(tracks), up) or len(
+        meta.get("tasks", [])
+    ) != n:
         return None
     dirs = [suite_dir / "tasks" / t for t in meta["tasks"]]
     if not all((d / "task.json").is_file() and (d / "scene.glb").is_file() for d in dirs):
@@ -167,8 +207,15 @@ def run(args: argparse.Namespace) -> int:
     from vlmpose_core.bench.report import write_outputs
     from itertools import islice
 
-    from vlmpose_core.bench.runner import (BenchConfig, JobsFailed, Progress, TaskIndex, iter_task_folders,
-                                           read_results, stream_jobs)
+    from vlmpose_core.bench.runner import (
+        BenchConfig,
+        JobsFailed,
+        Progress,
+        TaskIndex,
+        iter_task_folders,
+        read_results,
+        stream_jobs,
+    )
     from vlmpose_core.bench.suite import generate_suite, write_suite
     from vlmpose_core.errors import VlmposeError
 
@@ -183,8 +230,10 @@ def run(args: argparse.Namespace) -> int:
         raise VlmposeError(f"--out {out} is a file; give a folder")
     tracks = args.tracks
     if args.model.split(":", 1)[0] == "human":
-        raise VlmposeError("the 'human' agent waits for a person and cannot run a benchmark; "
-                           "use a model name, heuristic or replay:<session dir>")
+        raise VlmposeError(
+            "the 'human' agent waits for a person and cannot run a benchmark; "
+            "use a model name, heuristic or replay:<session dir>"
+        )
     if args.suite != "synthetic" and not Path(args.suite).expanduser().is_dir():
         raise VlmposeError(f"--suite {args.suite} is not a folder; give 'synthetic' or a folder of task folders")
     check_executor(args)
@@ -196,7 +245,11 @@ def run(args: argparse.Namespace) -> int:
     if args.ablations:
         extra = PAPER_ABLATIONS if args.ablations.strip().lower() == "paper" else args.ablations.split(",")
         for e in extra:
-            name = _config_name({**base_flags, **_parse_config(e)}) if e.strip().lower() not in ("full", "default") else "full"
+            name = (
+                _config_name({**base_flags, **_parse_config(e)})
+                if e.strip().lower() not in ("full", "default")
+                else "full"
+            )
             if name not in names:
                 names.append(name)
     from vlmpose_core.cli.commands.loop_options import agent_options
@@ -207,17 +260,39 @@ def run(args: argparse.Namespace) -> int:
     synthetic = suite == "synthetic"
     rules = "corrected" if synthetic else (args.rules or "corrected")
     if synthetic and args.rules not in (None, "corrected"):
-        print("vlmpose bench: --rules applies to Open6DOR V2 task folders; the synthetic suite is scored "
-              "with its own criteria (recorded as corrected)", file=sys.stderr)
-    configs = [BenchConfig(name=n, loop=_loop_config(args, _parse_config(n)), model=args.model,
-                           agent_options=options, oracle_target=args.oracle_target, rules=rules) for n in names]
+        print(
+            "vlmpose bench: --rules applies to Open6DOR V2 task folders; the synthetic suite is scored "
+            "with its own criteria (recorded as corrected)",
+            file=sys.stderr,
+        )
+    configs = [
+        BenchConfig(
+            name=n,
+            loop=_loop_config(args, _parse_config(n)),
+            model=args.model,
+            agent_options=options,
+            oracle_target=args.oracle_target,
+            rules=rules,
+        )
+        for n in names
+    ]
     from vlmpose_core.secrets import redact_deep
 
-    settings = redact_deep({"version": 1, "suite": suite if synthetic else str(Path(suite).resolve()),
-                "tasks": (args.tasks or 60) if synthetic else args.tasks, "seed": args.seed if synthetic else None,
-                "tracks": tracks if suite == "synthetic" else None, "up": args.up if suite == "synthetic" else None,
-                "model": args.model, "api_base": options.get("api_base"), "oracle_target": args.oracle_target,
-                "rules": rules, "configs": [{"name": c.name, "loop": c.loop.to_json()} for c in configs]})
+    settings = redact_deep(
+        {
+            "version": 1,
+            "suite": suite if synthetic else str(Path(suite).resolve()),
+            "tasks": (args.tasks or 60) if synthetic else args.tasks,
+            "seed": args.seed if synthetic else None,
+            "tracks": tracks if suite == "synthetic" else None,
+            "up": args.up if suite == "synthetic" else None,
+            "model": args.model,
+            "api_base": options.get("api_base"),
+            "oracle_target": args.oracle_target,
+            "rules": rules,
+            "configs": [{"name": c.name, "loop": c.loop.to_json()} for c in configs],
+        }
+    )
     out.mkdir(parents=True, exist_ok=True)
     settings_path = out / "bench.json"
     old_rows = read_results(out / "results.jsonl") if settings_path.exists() else []
@@ -226,13 +301,17 @@ def run(args: argparse.Namespace) -> int:
         check_same_rules(out, old, old_rows, rules)
         for key in ("suite", "seed", "tracks", "up", "model", "oracle_target"):  # --tasks may grow or shrink
             if old.get(key) != settings.get(key):
-                raise VlmposeError(f"--out {out} holds a run with other settings ({key}: {old.get(key)!r} there, "
-                                   f"{settings.get(key)!r} now); use the same arguments to resume, or a new --out")
+                raise VlmposeError(
+                    f"--out {out} holds a run with other settings ({key}: {old.get(key)!r} there, "
+                    f"{settings.get(key)!r} now); use the same arguments to resume, or a new --out"
+                )
         old_loops = {c["name"]: c["loop"] for c in old.get("configs", [])}
         for c in settings["configs"]:
             if c["name"] in old_loops and old_loops[c["name"]] != c["loop"]:
-                raise VlmposeError(f"--out {out} ran configuration '{c['name']}' with other loop settings "
-                                   f"(views/size/max-iterations); use the same ones to resume, or a new --out")
+                raise VlmposeError(
+                    f"--out {out} ran configuration '{c['name']}' with other loop settings "
+                    f"(views/size/max-iterations); use the same ones to resume, or a new --out"
+                )
     from vlmpose_core.bench.runner import RESULTS_KEPT
     from vlmpose_core.errors import writing
 
@@ -276,8 +355,9 @@ def run(args: argparse.Namespace) -> int:
     jobs = stream_jobs(folders, configs, done, root)
     stopped_early = None
     try:
-        _written, interrupted = run_jobs(args, jobs, out, done_keys=done, progress=progress,
-                                         n_jobs=n_jobs - len(done), started=started)
+        _written, interrupted = run_jobs(
+            args, jobs, out, done_keys=done, progress=progress, n_jobs=n_jobs - len(done), started=started
+        )
     except JobsFailed as exc:  # the finished rows still get their report, then the one line
         stopped_early, interrupted = exc, False
 
@@ -293,13 +373,17 @@ def run(args: argparse.Namespace) -> int:
         overall = s["overall"]["success_rate"]
         rates.append(f"{name} {'n/a' if overall is None else f'{overall:.1%}'}")
     errors = sum(s["errors"] for s in per_config.values())
-    print(f"vlmpose bench: {len(rows)}/{n_jobs} tasks finished, success {', '.join(rates)}, errors {errors}; "
-          f"wrote {out / 'results.jsonl'}, {out / 'summary.json'}, {out / 'report.md'}")
+    print(
+        f"vlmpose bench: {len(rows)}/{n_jobs} tasks finished, success {', '.join(rates)}, errors {errors}; "
+        f"wrote {out / 'results.jsonl'}, {out / 'summary.json'}, {out / 'report.md'}"
+    )
     if stopped_early is not None:
         raise stopped_early
     if interrupted:
-        print("vlmpose bench: stopped by the user; finished tasks are kept, run the same command again to resume",
-              file=sys.stderr)
+        print(
+            "vlmpose bench: stopped by the user; finished tasks are kept, run the same command again to resume",
+            file=sys.stderr,
+        )
         return 130
     if rows and all(r["status"] == "error" for r in rows):
         first = next((r["error"] for r in rows if r.get("error")), "see report.md")
@@ -314,25 +398,46 @@ def check_same_rules(out, old_settings: dict, old_rows: list, rules: str) -> Non
     seen = {old_settings.get("rules", "corrected")}
     seen |= {r["rules"] for r in old_rows if r.get("by_rules") is not None and r.get("rules")}
     if seen - {rules}:
-        raise VlmposeError(f"--out {out} holds tasks scored with the {', '.join(sorted(seen - {rules}))} rules, "
-                           f"not {rules}; resume with --rules {sorted(seen - {rules})[0]}, or use a new --out")
+        raise VlmposeError(
+            f"--out {out} holds tasks scored with the {', '.join(sorted(seen - {rules}))} rules, "
+            f"not {rules}; resume with --rules {sorted(seen - {rules})[0]}, or use a new --out"
+        )
 
 
 # ----------------------------------------------------------------------------- executors (local threads, Ray)
 
 
 def add_executor_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--executor", default="local", choices=("local", "ray"),
-                        help="where episodes run: threads of this process, or Ray workers (pip install 'vlmpose[ray]')")
+    parser.add_argument(
+        "--executor",
+        default="local",
+        choices=("local", "ray"),
+        help="where episodes run: threads of this process, or Ray workers (pip install 'vlmpose[ray]')",
+    )
     from vlmpose_core.cli.values import checked, not_blank, positive_number
 
-    parser.add_argument("--ray-address", default=None, type=checked(str, not_blank), metavar="ADDR",
-                        help="join the Ray cluster at ADDR (host:port of its head, or 'auto'); "
-                             "default: start a local Ray for the run (loopback only, no dashboard)")
-    parser.add_argument("--rpm", type=positive_number(), default=None, metavar="N",
-                        help="most requests per minute to each model, for all workers together")
-    parser.add_argument("--tpm", type=positive_number(), default=None, metavar="N",
-                        help="most tokens per minute to each model, for all workers together")
+    parser.add_argument(
+        "--ray-address",
+        default=None,
+        type=checked(str, not_blank),
+        metavar="ADDR",
+        help="join the Ray cluster at ADDR (host:port of its head, or 'auto'); "
+        "default: start a local Ray for the run (loopback only, no dashboard)",
+    )
+    parser.add_argument(
+        "--rpm",
+        type=positive_number(),
+        default=None,
+        metavar="N",
+        help="most requests per minute to each model, for all workers together",
+    )
+    parser.add_argument(
+        "--tpm",
+        type=positive_number(),
+        default=None,
+        metavar="N",
+        help="most tokens per minute to each model, for all workers together",
+    )
 
 
 def check_executor(args: argparse.Namespace) -> None:
@@ -370,8 +475,18 @@ def run_jobs(args: argparse.Namespace, jobs, out, *, done_keys, progress, n_jobs
     if args.executor == "ray":
         from vlmpose_core.bench.ray_pool import run_ray_pool
 
-        return run_ray_pool(jobs, out, concurrency=args.concurrency, done_keys=done_keys, progress=progress,
-                            address=args.ray_address, rpm=args.rpm, tpm=args.tpm, n_jobs=n_jobs, started=started)
+        return run_ray_pool(
+            jobs,
+            out,
+            concurrency=args.concurrency,
+            done_keys=done_keys,
+            progress=progress,
+            address=args.ray_address,
+            rpm=args.rpm,
+            tpm=args.tpm,
+            n_jobs=n_jobs,
+            started=started,
+        )
     from vlmpose_core.agents import rate_limits
     from vlmpose_core.bench.runner import run_pool
 

@@ -16,8 +16,9 @@ def run_bench_compare(args: argparse.Namespace) -> int:
 
     words = list(args.compare_runs)
     if len(words) != 3 or words[0] != "compare":
-        raise VlmposeError("to compare two runs: vlmpose bench compare RUN_A RUN_B [--rules R] [--out DIR]; "
-                           f"got '{' '.join(words)}'")
+        raise VlmposeError(
+            f"to compare two runs: vlmpose bench compare RUN_A RUN_B [--rules R] [--out DIR]; got '{' '.join(words)}'"
+        )
     result = compare_runs(words[1], words[2], rules=args.rules)
     print(compare_markdown(result), end="")
     if args.out:

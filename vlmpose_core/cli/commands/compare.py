@@ -27,14 +27,17 @@ def _cell(text: str) -> str:
 def compare_table(a, b) -> tuple[list[str], tuple[int, str] | None]:
     """The markdown table rows and the first divergence (iteration, what differs), or None
     (``a``, ``b``: :func:`vlmpose_core.lab.alignment.iterations_of` of each run)."""
-    lines = ["| | it | A verdict | A truth | A action | A tokens | A s | B verdict | B truth | B action | B tokens | B s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| | it | A verdict | A truth | A action | A tokens | A s | B verdict | B truth | B action | B tokens | B s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     rows, first = align(a, b)
     for row in rows:
         cells = iteration_cells(row.a) + iteration_cells(row.b)
         mark = ">>" if row.first else ""
-        lines.append(f"| {mark} | {'sel' if row.number == 0 else row.number} | " + " | ".join(_cell(c) for c in cells)
-                     + " |")
+        lines.append(
+            f"| {mark} | {'sel' if row.number == 0 else row.number} | " + " | ".join(_cell(c) for c in cells) + " |"
+        )
     return lines, None if first is None else (first.number, first.differs or "")
 
 
@@ -53,8 +56,10 @@ def run(args) -> int:
         lines = []
         for name, folder, engine in zip("AB", args.sessions, engines):
             result = engine.result()
-            lines.append(f"{name} = `{folder}`: {engine.instruction!r}, model {result.model}, status {result.status}, "
-                         f"failure {result.failure or 'none'}")
+            lines.append(
+                f"{name} = `{folder}`: {engine.instruction!r}, model {result.model}, status {result.status}, "
+                f"failure {result.failure or 'none'}"
+            )
         table, first = compare_table(iterations_of(engines[0]), iterations_of(engines[1]))
         lines += ["", *table, ""]
         lines.append(divergence_words(first, " (>>)"))

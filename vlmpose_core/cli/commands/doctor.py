@@ -19,21 +19,37 @@ HELP = "check a model before a run: key, litellm support, images, structured out
 
 OK, WARN, FAIL = "ok", "warn", "FAIL"
 
-VLLM_SERVE_INTERNVL3 = ("vllm serve OpenGVLab/InternVL3-14B --trust-remote-code "
-                        "--limit-mm-per-prompt '{\"image\": 10}' --max-model-len 32768")
+VLLM_SERVE_INTERNVL3 = (
+    "vllm serve OpenGVLab/InternVL3-14B --trust-remote-code "
+    "--limit-mm-per-prompt '{\"image\": 10}' --max-model-len 32768"
+)
 """The one copy of the paper's InternVL3 server command line (README points to this hint)."""
 
 HINTS = (  # (regex on the model name, hint): the paper's models and the local servers
-    (r"gpt-5", "GPT-5.2 is the paper's reasoning model: --reasoning-effort low|medium|high sets its effort "
-               "(litellm passes it where supported); the key is OPENAI_API_KEY"),
-    (r"gemini", "Gemini 2.5: --reasoning-effort low|medium|high becomes a thinking budget through litellm; "
-                "the paper used gemini/gemini-2.5-flash-lite; the key is GEMINI_API_KEY"),
-    (r"internvl", f"InternVL3 on vLLM: {VLLM_SERVE_INTERNVL3}, then "
-                  "--model hosted_vllm/OpenGVLab/InternVL3-14B --api-base http://127.0.0.1:8000/v1"),
-    (r"^(ollama|ollama_chat)/", "Ollama: prefer ollama_chat/<name> (the chat route with images per message); "
-                                "--api-base http://127.0.0.1:11434"),
-    (r"^hosted_vllm/", "vLLM: the name after hosted_vllm/ must be the server's --served-model-name; raise "
-                       "--limit-mm-per-prompt to the number of views (--views, default 10)"),
+    (
+        r"gpt-5",
+        "GPT-5.2 is the paper's reasoning model: --reasoning-effort low|medium|high sets its effort "
+        "(litellm passes it where supported); the key is OPENAI_API_KEY",
+    ),
+    (
+        r"gemini",
+        "Gemini 2.5: --reasoning-effort low|medium|high becomes a thinking budget through litellm; "
+        "the paper used gemini/gemini-2.5-flash-lite; the key is GEMINI_API_KEY",
+    ),
+    (
+        r"internvl",
+        f"InternVL3 on vLLM: {VLLM_SERVE_INTERNVL3}, then "
+        "--model hosted_vllm/OpenGVLab/InternVL3-14B --api-base http://127.0.0.1:8000/v1",
+    ),
+    (
+        r"^(ollama|ollama_chat)/",
+        "Ollama: prefer ollama_chat/<name> (the chat route with images per message); --api-base http://127.0.0.1:11434",
+    ),
+    (
+        r"^hosted_vllm/",
+        "vLLM: the name after hosted_vllm/ must be the server's --served-model-name; raise "
+        "--limit-mm-per-prompt to the number of views (--views, default 10)",
+    ),
 )
 
 
@@ -49,12 +65,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from vlmpose_core.cli.values import model_name, positive_number, url
 
     parser.add_argument("--model", required=True, type=model_name, metavar="NAME", help="litellm model name to check")
-    parser.add_argument("--api-base", default=None, type=url, metavar="URL",
-                        help="the server to check (vLLM, Ollama, a proxy)")
-    parser.add_argument("--api-key-env", default=None, metavar="VAR",
-                        help="NAME of the environment variable holding the key (default: the provider's own)")
+    parser.add_argument(
+        "--api-base", default=None, type=url, metavar="URL", help="the server to check (vLLM, Ollama, a proxy)"
+    )
+    parser.add_argument(
+        "--api-key-env",
+        default=None,
+        metavar="VAR",
+        help="NAME of the environment variable holding the key (default: the provider's own)",
+    )
     parser.add_argument("--ping", action="store_true", help="make one tiny model call (billed by the provider)")
-    parser.add_argument("--timeout", type=positive_number(), default=10.0, metavar="SEC", help="seconds for the endpoint check and ping")
+    parser.add_argument(
+        "--timeout", type=positive_number(), default=10.0, metavar="SEC", help="seconds for the endpoint check and ping"
+    )
     add_config_arguments(parser, ("size", "views"), help={"size": "view size for the image row"})
 
 
@@ -100,8 +123,14 @@ def _route(litellm, name: str, api_base: str | None, rows: list[Row]) -> str | N
     try:
         _, provider, _, _ = litellm.get_llm_provider(name, api_base=api_base)
     except Exception:  # noqa: BLE001 - litellm's words are long; ours say what to do
-        rows.append(Row("provider", FAIL, f"litellm cannot route {name!r}; give a provider prefix "
-                                          "(openai/, anthropic/, gemini/, ollama_chat/, hosted_vllm/ ...)"))
+        rows.append(
+            Row(
+                "provider",
+                FAIL,
+                f"litellm cannot route {name!r}; give a provider prefix "
+                "(openai/, anthropic/, gemini/, ollama_chat/, hosted_vllm/ ...)",
+            )
+        )
         return None
     rows.append(Row("provider", OK, f"litellm routes it to {provider}"))
     return provider
@@ -129,12 +158,16 @@ def _known_row(litellm, name: str) -> Row:
     try:
         info = litellm.get_model_info(name)
     except Exception:  # noqa: BLE001 - not in the model map
-        return Row("model map", WARN, "not in litellm's model map: no price (cost is not recorded), "
-                                      "capabilities unknown")
+        return Row(
+            "model map", WARN, "not in litellm's model map: no price (cost is not recorded), capabilities unknown"
+        )
     price_in, price_out = info.get("input_cost_per_token"), info.get("output_cost_per_token")
     if price_in:
-        return Row("model map", OK, f"known; ${price_in * 1e6:g} / ${(price_out or 0) * 1e6:g} per million "
-                                    "input / output tokens")
+        return Row(
+            "model map",
+            OK,
+            f"known; ${price_in * 1e6:g} / ${(price_out or 0) * 1e6:g} per million input / output tokens",
+        )
     return Row("model map", OK, "known; no price (cost recorded as 0)")
 
 
@@ -153,8 +186,11 @@ def _capability_rows(litellm, name: str, local: bool) -> list[Row]:
     else:
         images = Row("images", FAIL, "litellm says this model takes no images; vlmpose needs a vision model")
     if local:
-        structured = Row("structured output", OK, "local server: plain-text JSON by default "
-                                                  "(--structured-output on sends the schema)")
+        structured = Row(
+            "structured output",
+            OK,
+            "local server: plain-text JSON by default (--structured-output on sends the schema)",
+        )
     elif schema:
         structured = Row("structured output", OK, "JSON schema sent (litellm.supports_response_schema)")
     else:
@@ -174,8 +210,10 @@ def _endpoint_row(name: str, provider: str | None, api_base: str, api_key_env: s
     key = os.environ.get(api_key_env) if api_key_env else None
     headers: dict[str, str] = {}
     if provider == "anthropic":
-        url, headers = f"{base}/v1/models", {"x-api-key": key or os.environ.get("ANTHROPIC_API_KEY", ""),
-                                             "anthropic-version": "2023-06-01"}
+        url, headers = (
+            f"{base}/v1/models",
+            {"x-api-key": key or os.environ.get("ANTHROPIC_API_KEY", ""), "anthropic-version": "2023-06-01"},
+        )
     elif provider == "gemini":
         url, headers = f"{base}/models", {"x-goog-api-key": key or os.environ.get("GEMINI_API_KEY", "")}
     elif provider in ("ollama", "ollama_chat"):
@@ -202,11 +240,18 @@ def _endpoint_row(name: str, provider: str | None, api_base: str, api_key_env: s
         return Row("endpoint", WARN, f"{url} answered in {ms:.0f} ms, but not with JSON")
     listed = _listed_models(data)
     if listed is None:
-        return Row("endpoint", WARN, f"{url} answered in {ms:.0f} ms, but its model list was not understood "
-                                     "(expected an object with a list of models under 'data' or 'models')")
+        return Row(
+            "endpoint",
+            WARN,
+            f"{url} answered in {ms:.0f} ms, but its model list was not understood "
+            "(expected an object with a list of models under 'data' or 'models')",
+        )
     if provider in ("hosted_vllm", "ollama", "ollama_chat", "openai") and listed and served not in listed:
-        return Row("endpoint", FAIL, f"answers in {ms:.0f} ms but does not serve {served!r} "
-                                     f"(it serves: {', '.join(listed[:5])})")
+        return Row(
+            "endpoint",
+            FAIL,
+            f"answers in {ms:.0f} ms but does not serve {served!r} (it serves: {', '.join(listed[:5])})",
+        )
     detail = f"answers in {ms:.0f} ms" + (f"; serves {served}" if served in listed else "")
     if provider in ("ollama", "ollama_chat"):
         detail += _ollama_vision(base, served, timeout)
@@ -248,8 +293,9 @@ def _ollama_vision(base: str, model: str, timeout: float) -> str:
     import json
     import urllib.request
 
-    request = urllib.request.Request(f"{base}/api/show", data=json.dumps({"model": model}).encode(),
-                                     headers={"Content-Type": "application/json"})
+    request = urllib.request.Request(
+        f"{base}/api/show", data=json.dumps({"model": model}).encode(), headers={"Content-Type": "application/json"}
+    )
     try:
         with urllib.request.urlopen(request, timeout=timeout) as resp:
             capabilities = json.loads(_read_within(resp, time.perf_counter() + timeout)).get("capabilities")
@@ -265,19 +311,29 @@ def _image_rows(name: str, api_base: str | None, size: int, views: int) -> list[
 
     rule = rule_for(name, api_base)
     lim = rule.limits
-    parts = [f"{lim.max_image_bytes / MB:g} MB per image" if lim.max_image_bytes else "",
-             f"{lim.max_request_bytes / MB:g} MB per request" if lim.max_request_bytes else "",
-             f"{lim.max_images} images per request" if lim.max_images else "",
-             f"{lim.max_side} px side" if lim.max_side else ""]
+    parts = [
+        f"{lim.max_image_bytes / MB:g} MB per image" if lim.max_image_bytes else "",
+        f"{lim.max_request_bytes / MB:g} MB per request" if lim.max_request_bytes else "",
+        f"{lim.max_images} images per request" if lim.max_images else "",
+        f"{lim.max_side} px side" if lim.max_side else "",
+    ]
     limits = ", ".join(p for p in parts if p) or "none published"
     rows = [Row("image limits", OK, f"{lim.provider}: {limits}" + (f" ({lim.source})" if lim.source else ""))]
     w, h = target_size(size, size, rule, "auto", None)
     tokens = rule.family.tokens(w, h)
-    estimate = f", ~{tokens} tokens each, {tokens * views} per evaluation of {views} views" if tokens else \
-        ", no published token formula"
+    estimate = (
+        f", ~{tokens} tokens each, {tokens * views} per evaluation of {views} views"
+        if tokens
+        else ", no published token formula"
+    )
     source = f" ({rule.family.source})" if rule.family.source else ""
-    rows.append(Row("image scaling", OK, f"{rule.family.name}: a {size} px view is sent at {w}x{h} under "
-                                         f"--image-policy auto{estimate}{source}"))
+    rows.append(
+        Row(
+            "image scaling",
+            OK,
+            f"{rule.family.name}: a {size} px view is sent at {w}x{h} under --image-policy auto{estimate}{source}",
+        )
+    )
     return rows
 
 
@@ -288,8 +344,9 @@ def _ping_row(name: str, args: argparse.Namespace) -> Row:
     from vlmpose_core.errors import VlmposeError
 
     try:
-        agent = LiteLLMAgent(name, api_base=args.api_base, api_key_env=args.api_key_env, timeout=args.timeout,
-                             max_retries=0)
+        agent = LiteLLMAgent(
+            name, api_base=args.api_base, api_key_env=args.api_key_env, timeout=args.timeout, max_retries=0
+        )
     except VlmposeError as exc:
         return Row("ping", FAIL, str(exc))
     try:
@@ -297,8 +354,12 @@ def _ping_row(name: str, args: argparse.Namespace) -> Row:
     except TransportFailure as exc:
         return Row("ping", FAIL, exc.text)
     cost = f", ${call.cost_usd:.6f}" if call.cost_usd else ""
-    return Row("ping", OK, f"answered in {call.seconds:.1f} s ({call.prompt_tokens} in / "
-                           f"{call.completion_tokens} out tokens{cost}): {call.text[:40]!r}")
+    return Row(
+        "ping",
+        OK,
+        f"answered in {call.seconds:.1f} s ({call.prompt_tokens} in / "
+        f"{call.completion_tokens} out tokens{cost}): {call.text[:40]!r}",
+    )
 
 
 def _print_table(name: str, rows: list[Row]) -> None:

@@ -14,13 +14,22 @@ HELP = "score Open6DOR V2 task folders (task_config_new5.json + output/result.js
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("task_dirs", nargs="+", metavar="TASK_DIR",
-                        help="Open6DOR V2 task folder(s), or folders containing them")
-    parser.add_argument("--track", choices=("position", "rotation", "6dof"), default=None,
-                        help="score every folder as this track (default: from the folder path, else the fields)")
-    parser.add_argument("--rules", choices=("corrected", "reference"), default="corrected",
-                        help="corrected (default): our reading where the reference evaluator is ambiguous; "
-                             "reference: its behaviour, for comparing with published Open6DOR tables")
+    parser.add_argument(
+        "task_dirs", nargs="+", metavar="TASK_DIR", help="Open6DOR V2 task folder(s), or folders containing them"
+    )
+    parser.add_argument(
+        "--track",
+        choices=("position", "rotation", "6dof"),
+        default=None,
+        help="score every folder as this track (default: from the folder path, else the fields)",
+    )
+    parser.add_argument(
+        "--rules",
+        choices=("corrected", "reference"),
+        default="corrected",
+        help="corrected (default): our reading where the reference evaluator is ambiguous; "
+        "reference: its behaviour, for comparing with published Open6DOR tables",
+    )
 
 
 def run(args) -> int:
@@ -53,8 +62,10 @@ def run(args) -> int:
             t[1] += 1
     if args.rules == "reference":  # the rates as the reference computes and names them
         for track, rates in reference_rates(lines).items():
-            print(f"{track} (reference rules): " + ", ".join(f"{name} acc {rate:.4f}" for name, rate in rates.items()),
-                  file=sys.stderr)
+            print(
+                f"{track} (reference rules): " + ", ".join(f"{name} acc {rate:.4f}" for name, rate in rates.items()),
+                file=sys.stderr,
+            )
         return 0
     for track, (ok, n) in sorted(totals.items()):
         print(f"{track}: {ok}/{n} succeeded ({ok / n:.1%}, corrected rules)", file=sys.stderr)

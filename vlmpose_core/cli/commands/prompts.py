@@ -22,15 +22,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     sub = parser.add_subparsers(dest="prompts_command", metavar="compare|list")
     compare = sub.add_parser("compare", help="re-run the steps of a role with a prompt variant and score it")
-    compare.add_argument("sources", nargs="+", type=path_value, metavar="SOURCE", help="session folders or vlmpose bench outputs")
+    compare.add_argument(
+        "sources", nargs="+", type=path_value, metavar="SOURCE", help="session folders or vlmpose bench outputs"
+    )
     compare.add_argument("--role", required=True, choices=ROLES, help="the role whose steps are asked again")
-    compare.add_argument("--prompts", required=True, type=path_value, metavar="DIR",
-                         help="folder of <template>.txt files (missing ones: the shipped templates)")
+    compare.add_argument(
+        "--prompts",
+        required=True,
+        type=path_value,
+        metavar="DIR",
+        help="folder of <template>.txt files (missing ones: the shipped templates)",
+    )
     add_model_arguments(compare)
-    compare.add_argument("--concurrency", type=whole_number(1), default=8, metavar="N", help="calls at once (default 8)")
+    compare.add_argument(
+        "--concurrency", type=whole_number(1), default=8, metavar="N", help="calls at once (default 8)"
+    )
     compare.add_argument("--out", required=True, type=path_value, metavar="DIR", help="output folder (resumable)")
     listing = sub.add_parser("list", help="prompt versions used by the recorded steps, with their scores")
-    listing.add_argument("sources", nargs="+", type=path_value, metavar="SOURCE", help="session folders or vlmpose bench outputs")
+    listing.add_argument(
+        "sources", nargs="+", type=path_value, metavar="SOURCE", help="session folders or vlmpose bench outputs"
+    )
     listing.add_argument("--show", metavar="VERSION", help="print the text of this template version instead")
 
 
@@ -72,13 +83,24 @@ def _compare(args: argparse.Namespace) -> int:
 
     if not Path(args.prompts).expanduser().is_dir():
         raise VlmposeError(f"--prompts {args.prompts} is not a folder; give a folder of <template>.txt files")
-    summary = run_compare(args.sources, role=args.role, prompts_dir=Path(args.prompts).expanduser(),
-                          model=args.model, options=agent_options(args), out=args.out,
-                          concurrency=args.concurrency)
+    summary = run_compare(
+        args.sources,
+        role=args.role,
+        prompts_dir=Path(args.prompts).expanduser(),
+        model=args.model,
+        options=agent_options(args),
+        out=args.out,
+        concurrency=args.concurrency,
+    )
     acc = summary["accuracy"]
     agreement = "n/a" if summary["agreement"] is None else f"{summary['agreement']:.1%}"
-    scored = "not scored (no truth known)" if acc is None else \
-        f"accuracy {acc['recorded']:.1%} -> {acc['variant']:.1%} on {acc['n']} steps"
-    print(f"vlmpose prompts: {summary['steps']} {args.role} steps, agreement {agreement}, {scored}; wrote "
-          f"{Path(args.out) / 'compare.jsonl'}, summary.json, report.md")
+    scored = (
+        "not scored (no truth known)"
+        if acc is None
+        else f"accuracy {acc['recorded']:.1%} -> {acc['variant']:.1%} on {acc['n']} steps"
+    )
+    print(
+        f"vlmpose prompts: {summary['steps']} {args.role} steps, agreement {agreement}, {scored}; wrote "
+        f"{Path(args.out) / 'compare.jsonl'}, summary.json, report.md"
+    )
     return 0

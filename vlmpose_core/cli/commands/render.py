@@ -18,19 +18,40 @@ def add_arguments(parser) -> None:
     from vlmpose_core.cli.scene_args import add_scene_arguments
 
     add_scene_arguments(parser)
-    add_config_arguments(parser, ("views", "size"), help={"views": "number of orbit views",
-                                                          "size": "image width and height in pixels"})
-    parser.add_argument("--focus", nargs="+", default=None, metavar="NAME",
-                        help="objects the cameras frame (default: every non-scenery object)")
+    add_config_arguments(
+        parser, ("views", "size"), help={"views": "number of orbit views", "size": "image width and height in pixels"}
+    )
+    parser.add_argument(
+        "--focus",
+        nargs="+",
+        default=None,
+        metavar="NAME",
+        help="objects the cameras frame (default: every non-scenery object)",
+    )
     parser.add_argument("--axes", default=None, metavar="NAME", help="draw the coordinate-axis overlay at this object")
     add_config_arguments(parser, ("elevation_deg",), help={"elevation_deg": "camera elevation in degrees"})
-    parser.add_argument("--lens", type=positive_number(), default=70.0, metavar="MM", help="lens focal length in mm, 36 mm sensor (default 70)")
-    parser.add_argument("--distance-factor", type=positive_number(), default=2.0, metavar="F",
-                        help="camera distance as a multiple of the focus AABB diagonal (default 2)")
+    parser.add_argument(
+        "--lens",
+        type=positive_number(),
+        default=70.0,
+        metavar="MM",
+        help="lens focal length in mm, 36 mm sensor (default 70)",
+    )
+    parser.add_argument(
+        "--distance-factor",
+        type=positive_number(),
+        default=2.0,
+        metavar="F",
+        help="camera distance as a multiple of the focus AABB diagonal (default 2)",
+    )
     parser.add_argument("--no-numbers", action="store_true", help="do not draw view numbers")
-    parser.add_argument("--labels", action="store_true", help="also write label_XX.png selection images (numbered objects)")
+    parser.add_argument(
+        "--labels", action="store_true", help="also write label_XX.png selection images (numbered objects)"
+    )
     parser.add_argument("--depth", action="store_true", help="also write depth_XX.png (uint16 millimetres)")
-    parser.add_argument("--out", required=True, type=path_value, metavar="DIR", help="output folder (created if missing)")
+    parser.add_argument(
+        "--out", required=True, type=path_value, metavar="DIR", help="output folder (created if missing)"
+    )
 
 
 def run(args) -> int:
@@ -47,6 +68,7 @@ def run(args) -> int:
     from vlmpose_core.render.overlay import axis_arrows, default_axis_length, label_objects
     from vlmpose_core.render.framing import orbit_cameras
     from vlmpose_core.render.renderer import Renderer
+
     out = Path(args.out).expanduser()
     scene = scene_from_args(args)
     for warning in scene.warnings:
@@ -61,8 +83,15 @@ def run(args) -> int:
     renderer = Renderer(scene)
     try:
         t0 = time.perf_counter()
-        cameras = orbit_cameras(scene, focus, n_views=args.views, size=args.size, elevation_deg=args.elevation_deg,
-                                lens_mm=args.lens, distance_factor=args.distance_factor)
+        cameras = orbit_cameras(
+            scene,
+            focus,
+            n_views=args.views,
+            size=args.size,
+            elevation_deg=args.elevation_deg,
+            lens_mm=args.lens,
+            distance_factor=args.distance_factor,
+        )
         axes = axis_arrows(scene, args.axes, None, default_axis_length(scene, args.axes)) if args.axes else None
         views = renderer.render(cameras, axes=axes, number_views=not args.no_numbers)
         labelled = [label_objects(v, scene) for v in views] if args.labels else []
@@ -78,8 +107,10 @@ def run(args) -> int:
     for v, (rgb, labels) in zip(views, labelled):
         _write_png(out / f"label_{v.number:02d}.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     (out / "cameras.json").write_text(json.dumps({"cameras": [c.to_json() for c in cameras]}, indent=1))
-    objects = {"mask_encoding": "uint16 PNG; 0 = background, k = scene object k-1",
-               "objects": [{"mask_value": i + 1, "name": o.name, "scenery": o.scenery} for i, o in enumerate(scene.objects)]}
+    objects = {
+        "mask_encoding": "uint16 PNG; 0 = background, k = scene object k-1",
+        "objects": [{"mask_value": i + 1, "name": o.name, "scenery": o.scenery} for i, o in enumerate(scene.objects)],
+    }
     if labelled:
         objects["labels"] = [{str(n): name for n, name in labels.items()} for _, labels in labelled]
     (out / "objects.json").write_text(json.dumps(objects, indent=1))

@@ -16,27 +16,39 @@ from pathlib import Path
 
 HELP = "run the closed loop on a scene and an instruction; writes result.json and the session to --out"
 
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from vlmpose_core.cli.scene_args import add_scene_arguments
     from vlmpose_core.cli.commands.loop_options import add_config_arguments, add_loop_arguments, add_model_arguments
     from vlmpose_core.cli.values import model_name, path_value
 
     add_scene_arguments(parser, required=True)
-    parser.add_argument("--instruction", default=None, metavar="TEXT",
-                        help="what the scene should look like (required, except for Open6DOR task folders, "
-                             "which carry their own)")
+    parser.add_argument(
+        "--instruction",
+        default=None,
+        metavar="TEXT",
+        help="what the scene should look like (required, except for Open6DOR task folders, which carry their own)",
+    )
     add_model_arguments(parser)
     for role in ("evaluator", "proposer"):
-        parser.add_argument(f"--{role}-model", default=None, type=model_name, metavar="NAME",
-                            help=f"model for the {role} only")
+        parser.add_argument(
+            f"--{role}-model", default=None, type=model_name, metavar="NAME", help=f"model for the {role} only"
+        )
     parser.add_argument("--target", default=None, metavar="NAME", help="target object (skips selection)")
     parser.add_argument("--related", nargs="*", default=[], metavar="NAME", help="related objects (with --target)")
     add_loop_arguments(parser)
     add_config_arguments(parser, ("elevation_deg", "evaluator_axes", "final_check"))
-    parser.add_argument("--prompts", default=None, type=path_value, metavar="DIR", help="folder of <template>.txt overriding prompts")
-    parser.add_argument("--out", required=True, type=path_value, metavar="DIR", help="output folder (result.json + session)")
-    parser.add_argument("--embed-scene", action="store_true",
-                        help="copy the scene into the session (<out>/scene/), so the folder reopens on any machine")
+    parser.add_argument(
+        "--prompts", default=None, type=path_value, metavar="DIR", help="folder of <template>.txt overriding prompts"
+    )
+    parser.add_argument(
+        "--out", required=True, type=path_value, metavar="DIR", help="output folder (result.json + session)"
+    )
+    parser.add_argument(
+        "--embed-scene",
+        action="store_true",
+        help="copy the scene into the session (<out>/scene/), so the folder reopens on any machine",
+    )
 
 
 class _Progress:
@@ -112,16 +124,20 @@ def run(args: argparse.Namespace) -> int:
     from vlmpose_core.engine.session import Session
 
     if "human" in (args.model, args.evaluator_model, args.proposer_model):
-        raise VlmposeError("--model human waits for a person at every step; use the viewer "
-                           "(vlmpose-viewer --model human) or choose a model")
+        raise VlmposeError(
+            "--model human waits for a person at every step; use the viewer "
+            "(vlmpose-viewer --model human) or choose a model"
+        )
     out = Path(args.out).expanduser()
     if out.exists() and not out.is_dir():
         raise VlmposeError(f"--out {out} is a file; give a folder")
     scene = scene_from_args(args)
     instruction = args.instruction or scene.metadata.get("instruction")
     if not instruction:
-        raise VlmposeError("--instruction TEXT is required: say what the scene should look like, "
-                           "e.g. --instruction \"Place the mug to the left of the plate\"")
+        raise VlmposeError(
+            "--instruction TEXT is required: say what the scene should look like, "
+            'e.g. --instruction "Place the mug to the left of the plate"'
+        )
     options = agent_options(args)
     config = loop_config_of(args)
     role_models = {r: m for r, m in (("evaluator", args.evaluator_model), ("proposer", args.proposer_model)) if m}
@@ -129,29 +145,48 @@ def run(args: argparse.Namespace) -> int:
         make_agent(name, **options)
     resumed = Session.exists(out)
     if resumed:
-        engine = Engine.open(out, scene=scene, agent_options=options, prompt_dir=args.prompts,
-                             named_models={args.model, *role_models.values()})
+        engine = Engine.open(
+            out,
+            scene=scene,
+            agent_options=options,
+            prompt_dir=args.prompts,
+            named_models={args.model, *role_models.values()},
+        )
     else:
-        engine = Engine.create(scene, instruction, model=args.model, role_models=role_models,
-                               agent_options=options, config=config, target=args.target, related=args.related,
-                               session_dir=out, scene_args=scene_args_of(args), prompt_dir=args.prompts)
+        engine = Engine.create(
+            scene,
+            instruction,
+            model=args.model,
+            role_models=role_models,
+            agent_options=options,
+            config=config,
+            target=args.target,
+            related=args.related,
+            session_dir=out,
+            scene_args=scene_args_of(args),
+            prompt_dir=args.prompts,
+        )
     try:
         _prepare(engine, args, out, scene, instruction, config, role_models, resumed=resumed)
         result, waiting = _drive(engine, scene)
     finally:
         engine.close()  # after the last write: the session's lock goes with it
-    print(f"vlmpose run: {result['status']} after {result['iterations']} action(s); wrote {out / 'result.json'}",
-          file=sys.stderr)
+    print(
+        f"vlmpose run: {result['status']} after {result['iterations']} action(s); wrote {out / 'result.json'}",
+        file=sys.stderr,
+    )
     if waiting:
-        raise VlmposeError("the next step waits for a person's answer (model 'human'); "
-                           "use the viewer for --model human")
+        raise VlmposeError(
+            "the next step waits for a person's answer (model 'human'); use the viewer for --model human"
+        )
     if result["status"] in ("faithful", "max_iterations"):
         return 0
     raise VlmposeError(result["error"] or f"the run ended with status {result['status']}")
 
 
-def _prepare(engine, args: argparse.Namespace, out: Path, scene, instruction: str, config, role_models: dict, *,
-             resumed: bool) -> None:
+def _prepare(
+    engine, args: argparse.Namespace, out: Path, scene, instruction: str, config, role_models: dict, *, resumed: bool
+) -> None:
     """Before the first step: a resumed session must match the command line, every role's agent can
     be made, a torn tail is cut, the loop's continue policy applies (a failed step runs again, a
     stopped run resumes), and the scene is embedded when asked."""
@@ -162,17 +197,22 @@ def _prepare(engine, args: argparse.Namespace, out: Path, scene, instruction: st
 
     if resumed:
         if engine.instruction not in (instruction, redact(instruction)):  # stored redacted: a key in it is not kept
-            raise VlmposeError(f"--out {out} holds a session for another instruction "
-                               f"(\"{engine.instruction}\"); choose another --out to start a new one")
-        _check_resume_settings(engine, out, scene, config, {**{r: args.model for r in engine.models}, **role_models},
-                               args)
+            raise VlmposeError(
+                f"--out {out} holds a session for another instruction "
+                f'("{engine.instruction}"); choose another --out to start a new one'
+            )
+        _check_resume_settings(
+            engine, out, scene, config, {**{r: args.model for r in engine.models}, **role_models}, args
+        )
     for role in ROLES:
         engine.agent(role)  # the models in use (a resumed session may have changed one), before any event
     if resumed:
         engine.session.repair()  # a torn steps.jsonl tail is cut (and said so) before the first step
         note = engine.continue_run()
-        print(f"vlmpose run: resuming the session in {out} at step {len(engine.steps)}"
-              + (f" ({note})" if note else ""), file=sys.stderr)
+        print(
+            f"vlmpose run: resuming the session in {out} at step {len(engine.steps)}" + (f" ({note})" if note else ""),
+            file=sys.stderr,
+        )
     if args.embed_scene and scene.source is not None:
         embed_scene(engine.session, scene.source)
 
@@ -224,31 +264,48 @@ def _check_resume_settings(engine, out: Path, scene, config, models: dict, args:
     new_args = scene_args_of(args)
     # a scene recorded by content hash was checked by Engine.open: at another path it is the same scene
     moved_ok = ("scene", "rgbd") if ((header.get("scene") or {}).get("ref") or {}).get("sha256") else ()
-    problems += [_setting_change(flag_of(key), old_args[key], new_args.get(key), False) for key in old_args
-                 if key in new_args and old_args[key] != new_args[key] and key not in ("up", "front", *moved_ok)]
+    problems += [
+        _setting_change(flag_of(key), old_args[key], new_args.get(key), False)
+        for key in old_args
+        if key in new_args and old_args[key] != new_args[key] and key not in ("up", "front", *moved_ok)
+    ]
     prompts = None if args.prompts is None else str(Path(args.prompts).expanduser().resolve())
     if header.get("prompt_dir") != prompts:
         problems.append(f"--prompts {header.get('prompt_dir')} (now {prompts})")
     if (header.get("target"), list(header.get("related") or [])) != (args.target, list(args.related or [])):
-        problems.append(f"--target {header.get('target')} --related {' '.join(header.get('related') or []) or '-'} "
-                        f"(now {args.target} {' '.join(args.related or []) or '-'})")
+        problems.append(
+            f"--target {header.get('target')} --related {' '.join(header.get('related') or []) or '-'} "
+            f"(now {args.target} {' '.join(args.related or []) or '-'})"
+        )
     if recorded and recorded != scene.frame.to_json():
-        problems.append(f"frame up {recorded['up']} front {recorded['front']} (now up {scene.frame.to_json()['up']} "
-                        f"front {scene.frame.to_json()['front']})")
+        problems.append(
+            f"frame up {recorded['up']} front {recorded['front']} (now up {scene.frame.to_json()['up']} "
+            f"front {scene.frame.to_json()['front']})"
+        )
     old, new = engine.config.to_json(), config.to_json()
-    problems += [_setting_change(flag_of(key), old[key], new[key], default_of(key))
-                 for key in old if key in new and old[key] != new[key]]
-    problems += [f"{role} model {spec['model']} (now {models[role]})" for role, spec in engine.models.items()
-                 if role in models and spec["model"] != models[role]]
+    problems += [
+        _setting_change(flag_of(key), old[key], new[key], default_of(key))
+        for key in old
+        if key in new and old[key] != new[key]
+    ]
+    problems += [
+        f"{role} model {spec['model']} (now {models[role]})"
+        for role, spec in engine.models.items()
+        if role in models and spec["model"] != models[role]
+    ]
     if problems:
         engine.close()
-        raise VlmposeError(f"--out {out} holds a session recorded with {'; '.join(problems)}; run again with the "
-                           "same settings to resume it, or choose another --out to start a new run")
+        raise VlmposeError(
+            f"--out {out} holds a session recorded with {'; '.join(problems)}; run again with the "
+            "same settings to resume it, or choose another --out to start a new run"
+        )
     if engine.routing_to_confirm:  # a session's files never choose where requests go or which files are used
         engine.close()
-        raise VlmposeError(f"--out {out} holds a session recorded with {routing_words(engine.routing_to_confirm)}, "
-                           "which this command line does not give; a session's files never choose where requests "
-                           "go: give the same options again to resume it (nothing was called)")
+        raise VlmposeError(
+            f"--out {out} holds a session recorded with {routing_words(engine.routing_to_confirm)}, "
+            "which this command line does not give; a session's files never choose where requests "
+            "go: give the same options again to resume it (nothing was called)"
+        )
 
 
 def _write_result(engine, scene, *, status: str | None = None, error: str | None = None) -> dict:

@@ -48,9 +48,17 @@ from vlmpose_core.scene.io.messages import quiet_trimesh
 from vlmpose_core.scene.spec import SceneSpec
 from vlmpose_core.scene.model import Scene, SceneObject
 
-__all__ = ["MESH_SUFFIXES", "SAMPLE_SCENES_DIR", "load_scene", "load_scene_from_args", "load_scene_from_spec",
-           "rgbd_options_of", "SceneSpec",
-           "sample_scene_path", "save_scene_glb"]
+__all__ = [
+    "MESH_SUFFIXES",
+    "SAMPLE_SCENES_DIR",
+    "load_scene",
+    "load_scene_from_args",
+    "load_scene_from_spec",
+    "rgbd_options_of",
+    "SceneSpec",
+    "sample_scene_path",
+    "save_scene_glb",
+]
 
 SAMPLE_SCENES_DIR = Path(str(resources.files("vlmpose_samples")))
 """The bundled sample scenes (``kitchen.glb``, ...): the package data ``vlmpose_samples`` (``sample_scenes/``
@@ -101,8 +109,10 @@ def load_scene(path: str | Path, *, up: str | None = None, front: str | None = N
         v = obj.local_vertices()
         if not np.isfinite(v).all():
             bad = int((~np.isfinite(v).all(axis=1)).sum())
-            raise SceneError(f"{path}: object '{obj.name}' has {bad} vertices with NaN or infinite coordinates; "
-                             "fix or remove them in the source file")
+            raise SceneError(
+                f"{path}: object '{obj.name}' has {bad} vertices with NaN or infinite coordinates; "
+                "fix or remove them in the source file"
+            )
         if not np.isfinite(obj.pose).all():
             raise SceneError(f"{path}: object '{obj.name}' has a NaN or infinite transform")
     scene = Scene(objects=objects, frame=frame, source=path, warnings=warnings)
@@ -111,8 +121,9 @@ def load_scene(path: str | Path, *, up: str | None = None, front: str | None = N
     return scene
 
 
-def _load_objects(path: Path, frame: WorldFrame, up, front,
-                  warnings: list[str]) -> tuple[list[SceneObject], WorldFrame]:
+def _load_objects(
+    path: Path, frame: WorldFrame, up, front, warnings: list[str]
+) -> tuple[list[SceneObject], WorldFrame]:
     """(objects, frame) of a scene file or folder."""
     if path.is_dir():
         objects = load_obj_dir(obj_folder(path), frame, warnings)
@@ -125,8 +136,10 @@ def _load_objects(path: Path, frame: WorldFrame, up, front,
         elif suffix in MESH_SUFFIXES:
             objects = load_mesh_file(path, frame, warnings)
         else:
-            raise SceneError(f"{path}: unsupported scene format '{path.suffix}'; "
-                             f"use .glb, .gltf, {', '.join(MESH_SUFFIXES)} or a folder of .obj files")
+            raise SceneError(
+                f"{path}: unsupported scene format '{path.suffix}'; "
+                f"use .glb, .gltf, {', '.join(MESH_SUFFIXES)} or a folder of .obj files"
+            )
     return objects, frame
 
 
@@ -135,13 +148,18 @@ def _load_rgbd(path: Path, **options) -> Scene:
     try:
         from vlmpose_core.scene import rgbd
     except ImportError as exc:
-        raise VlmposeError(f"{path}: RGB-D input needs vlmpose_core.scene.rgbd, which is not available ({exc})") from None
+        raise VlmposeError(
+            f"{path}: RGB-D input needs vlmpose_core.scene.rgbd, which is not available ({exc})"
+        ) from None
     if not hasattr(rgbd, "load_rgbd"):
-        raise VlmposeError(f"{path}: RGB-D input is not supported by this install (vlmpose_core.scene.rgbd has no load_rgbd)")
+        raise VlmposeError(
+            f"{path}: RGB-D input is not supported by this install (vlmpose_core.scene.rgbd has no load_rgbd)"
+        )
     return rgbd.load_rgbd(path, **options)
 
 
 # ----------------------------------------------------------------------------- checks
+
 
 def _dedupe_names(objects: list[SceneObject], path: Path, warnings: list[str]) -> None:
     seen: set[str] = set()
@@ -163,15 +181,21 @@ def _check_scale(scene: Scene, path: Path) -> None:
     biggest = float(size.max())
     dims = " x ".join(f"{s:.3g}" for s in size)
     if not UNUSABLE_TINY_M <= biggest <= UNUSABLE_HUGE_M:
-        raise SceneError(f"{path}: the scene's bounding box is {dims} m, too {'small' if biggest < 1 else 'large'} "
-                         f"to render (vlmpose works in metres, a scene between {UNUSABLE_TINY_M:g} and "
-                         f"{UNUSABLE_HUGE_M:g} m across); re-export it in metres")
+        raise SceneError(
+            f"{path}: the scene's bounding box is {dims} m, too {'small' if biggest < 1 else 'large'} "
+            f"to render (vlmpose works in metres, a scene between {UNUSABLE_TINY_M:g} and "
+            f"{UNUSABLE_HUGE_M:g} m across); re-export it in metres"
+        )
     if biggest > ABSURD_EXTENT_M:
-        scene.warnings.append(f"{path}: scene bounding box is {dims} m, far larger than a tabletop; "
-                              "is it in millimetres or centimetres? (vlmpose expects metres)")
+        scene.warnings.append(
+            f"{path}: scene bounding box is {dims} m, far larger than a tabletop; "
+            "is it in millimetres or centimetres? (vlmpose expects metres)"
+        )
     elif biggest < TINY_EXTENT_M:
-        scene.warnings.append(f"{path}: scene bounding box is {dims} m, smaller than 1 cm; "
-                              "is it in the wrong unit? (vlmpose expects metres)")
+        scene.warnings.append(
+            f"{path}: scene bounding box is {dims} m, smaller than 1 cm; "
+            "is it in the wrong unit? (vlmpose expects metres)"
+        )
 
 
 def _check_sizes(scene: Scene, path: Path) -> None:
@@ -183,11 +207,14 @@ def _check_sizes(scene: Scene, path: Path) -> None:
     for obj in scene.objects:
         v = obj.local_vertices()
         if float(np.ptp(v, axis=0).max()) <= 1e-9 * scene_size:
-            raise SceneError(f"{path}: object '{obj.name}' has no size (all its {len(v)} vertices are at one "
-                             "point); remove it from the scene or fix its geometry")
+            raise SceneError(
+                f"{path}: object '{obj.name}' has no size (all its {len(v)} vertices are at one "
+                "point); remove it from the scene or fix its geometry"
+            )
 
 
 # ----------------------------------------------------------------------------- recorded arguments
+
 
 def rgbd_options_of(spec: SceneSpec | Mapping[str, Any]) -> dict:
     """``depth_scale`` and ``rgbd_options`` of a scene spec (or recorded scene arguments) as keyword
@@ -217,6 +244,7 @@ def load_scene_from_spec(spec: SceneSpec) -> Scene:
             raise SceneError(f"{path}: no such RGB-D folder")
         return _load_rgbd(path, up=up, front=front, **rgbd_options_of(spec))
     if not scene_path:
-        raise VlmposeError(f"no scene given; pass `scene` (a path, e.g. {SAMPLE_SCENES_DIR / 'kitchen.glb'}) "
-                           "or `rgbd` (a folder)")
+        raise VlmposeError(
+            f"no scene given; pass `scene` (a path, e.g. {SAMPLE_SCENES_DIR / 'kitchen.glb'}) or `rgbd` (a folder)"
+        )
     return load_scene(scene_path, up=up, front=front, split=spec.split)

@@ -27,8 +27,10 @@ def save_scene_glb(scene: Scene, path: str | Path, poses: Poses | None = None) -
     out = trimesh.Scene()
     for obj in scene.objects:
         pose = scene.pose_of(obj.name, poses)
-        extras = {"semantic_axes": {k: [float(x) for x in np.round(v, 9)] for k, v in obj.semantic_axes.items()},
-                  "scenery": bool(obj.scenery)}
+        extras = {
+            "semantic_axes": {k: [float(x) for x in np.round(v, 9)] for k, v in obj.semantic_axes.items()},
+            "scenery": bool(obj.scenery),
+        }
         extras.update({k: v for k, v in obj.extras.items() if _jsonable(v)})
         geom: trimesh.Trimesh | trimesh.PointCloud
         if obj.kind == "mesh":
@@ -36,12 +38,14 @@ def save_scene_glb(scene: Scene, path: str | Path, poses: Poses | None = None) -
             geom = obj.mesh.copy()
         else:
             assert obj.points is not None, "a point object carries its points (every loader sets them)"
-            colors = np.concatenate([np.asarray(obj.point_colors, np.uint8)[:, :3],
-                                     np.full((len(obj.points), 1), 255, np.uint8)], axis=1)
+            colors = np.concatenate(
+                [np.asarray(obj.point_colors, np.uint8)[:, :3], np.full((len(obj.points), 1), 255, np.uint8)], axis=1
+            )
             geom = trimesh.PointCloud(np.asarray(obj.points, dtype=float), colors=colors)
         geom.metadata.clear()
-        out.add_geometry(geom, node_name=obj.name, geom_name=obj.name, transform=np.asarray(pose, dtype=float),
-                         metadata=extras)
+        out.add_geometry(
+            geom, node_name=obj.name, geom_name=obj.name, transform=np.asarray(pose, dtype=float), metadata=extras
+        )
     if scene.frame != WorldFrame.y_up():
         out.metadata["vlmpose_frame"] = scene.frame.to_json()
     atomic_write_bytes(path, out.export(file_type="glb"))  # replaces a link named ``path``, never writes through it

@@ -37,7 +37,7 @@ def _gltf_header(path: Path) -> dict:
         if len(data) < total:
             raise SceneError(f"{path}: file is truncated ({len(data)} of {total} bytes); re-export or re-download it")
         n = struct.unpack("<I", data[12:16])[0]
-        raw = data[20:20 + n]
+        raw = data[20 : 20 + n]
     else:
         raw = data
     try:
@@ -101,7 +101,9 @@ def load_gltf(path: Path, warnings: list[str]) -> tuple[list[SceneObject], World
         mesh_json = {}
         if isinstance(node_json.get("mesh"), int) and node_json["mesh"] < len(meshes_json):
             mesh_json = meshes_json[node_json["mesh"]]
-        name = (node_json.get("name") or mesh_json.get("name") or str(entry["node"])).strip() or f"object_{len(result) + 1}"
+        name = (
+            node_json.get("name") or mesh_json.get("name") or str(entry["node"])
+        ).strip() or f"object_{len(result) + 1}"
         extras = {}
         for source in (mesh_json.get("extras"), node_json.get("extras")):
             if isinstance(source, dict):
@@ -170,8 +172,10 @@ def _object_from_parts(path: Path, name: str, parts: list, extras: dict, warning
                 continue
             faces = np.asarray(geom.faces)
             if faces.min() < 0 or faces.max() >= len(geom.vertices):
-                raise SceneError(f"{path}: object '{name}' is corrupt (its triangles refer to vertex {int(faces.max())} "
-                                 f"but it has {len(geom.vertices)} vertices); re-export the file")
+                raise SceneError(
+                    f"{path}: object '{name}' is corrupt (its triangles refer to vertex {int(faces.max())} "
+                    f"but it has {len(geom.vertices)} vertices); re-export the file"
+                )
             m = geom.copy()
             if not np.allclose(local, np.eye(4)):
                 m.apply_transform(local)
@@ -186,10 +190,20 @@ def _object_from_parts(path: Path, name: str, parts: list, extras: dict, warning
     if meshes:
         mesh = meshes[0] if len(meshes) == 1 else trimesh.util.concatenate(meshes)
         assert isinstance(mesh, trimesh.Trimesh), "the parts are meshes, so is their concatenation"
-        return SceneObject(name=name, kind="mesh", pose=pose, mesh=mesh, semantic_axes=axes, scenery=scenery, extras=other)
+        return SceneObject(
+            name=name, kind="mesh", pose=pose, mesh=mesh, semantic_axes=axes, scenery=scenery, extras=other
+        )
     if points:
-        return SceneObject(name=name, kind="points", pose=pose, points=np.concatenate(points).astype(np.float32),
-                           point_colors=np.concatenate(colors), semantic_axes=axes, scenery=scenery, extras=other)
+        return SceneObject(
+            name=name,
+            kind="points",
+            pose=pose,
+            points=np.concatenate(points).astype(np.float32),
+            point_colors=np.concatenate(colors),
+            semantic_axes=axes,
+            scenery=scenery,
+            extras=other,
+        )
     return None
 
 

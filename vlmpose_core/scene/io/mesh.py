@@ -47,8 +47,9 @@ def _load_mesh(path: Path):
             # guessed uv at every seam)
             geom = trimesh.load(str(path), process=False)
     except Exception as exc:
-        raise SceneError(f"{path}: cannot read {path.suffix.lstrip('.').upper()} ({exc.__class__.__name__}: "
-                         f"{first_line(exc)})") from None
+        raise SceneError(
+            f"{path}: cannot read {path.suffix.lstrip('.').upper()} ({exc.__class__.__name__}: {first_line(exc)})"
+        ) from None
     if isinstance(geom, trimesh.Scene):
         meshes = [g for g in geom.dump() if isinstance(g, trimesh.Trimesh) and len(g.faces)]
         if not meshes:
@@ -95,8 +96,10 @@ def _mesh_object(name: str, geom, frame: WorldFrame, source: Path, warnings: lis
     verts = np.asarray(geom.vertices, dtype=float)
     if not np.isfinite(verts).all():
         bad = int((~np.isfinite(verts).all(axis=1)).sum())
-        raise SceneError(f"{source}: object '{name}' has {bad} vertices with NaN or infinite coordinates; "
-                         "fix or remove them in the source file")
+        raise SceneError(
+            f"{source}: object '{name}' has {bad} vertices with NaN or infinite coordinates; "
+            "fix or remove them in the source file"
+        )
     lo, hi = verts.min(axis=0), verts.max(axis=0)
     origin = (lo + hi) / 2
     k = frame.up_axis_index
@@ -104,8 +107,13 @@ def _mesh_object(name: str, geom, frame: WorldFrame, source: Path, warnings: lis
     pose = np.eye(4)
     pose[:3, 3] = origin
     if isinstance(geom, trimesh.PointCloud):
-        return SceneObject(name=name, kind="points", pose=pose, points=(verts - origin).astype(np.float32),
-                           point_colors=point_colors_of(geom))
+        return SceneObject(
+            name=name,
+            kind="points",
+            pose=pose,
+            points=(verts - origin).astype(np.float32),
+            point_colors=point_colors_of(geom),
+        )
     mesh = geom.copy()
     mesh.apply_translation(-origin)
     mesh = fix_visual(mesh, source, name, warnings)
@@ -166,8 +174,16 @@ def split_objects(objects: list[SceneObject], frame: WorldFrame, path: Path, war
             pose[:3, :3] = R
             pose[:3, 3] = origin
             part.apply_transform(np.linalg.inv(pose) @ obj.pose)
-            out.append(SceneObject(name=f"{obj.name}_{i + 1}", kind="mesh", pose=pose, mesh=part,
-                                   scenery=obj.scenery, extras=dict(obj.extras)))
+            out.append(
+                SceneObject(
+                    name=f"{obj.name}_{i + 1}",
+                    kind="mesh",
+                    pose=pose,
+                    mesh=part,
+                    scenery=obj.scenery,
+                    extras=dict(obj.extras),
+                )
+            )
     if dropped:
         warnings.append(f"{path}: split dropped {dropped} fragment(s) of fewer than {MIN_COMPONENT_FACES} triangles")
     return out
@@ -224,29 +240,35 @@ def load_obj_dir(folder: Path, frame: WorldFrame, warnings: list[str]) -> list[S
             raise SceneError(f"{manifest}: corrupt JSON ({exc})") from None
         assets = data.get("assets") if isinstance(data, dict) else None
         if not isinstance(assets, list):
-            raise SceneError(f"{manifest}: expected {{\"assets\": [{{\"name\", \"obj\", \"mtl\", \"textures\"}}]}}")
+            raise SceneError(f'{manifest}: expected {{"assets": [{{"name", "obj", "mtl", "textures"}}]}}')
         for i, item in enumerate(assets):
             if not isinstance(item, dict) or not item.get("obj"):
-                raise SceneError(f"{manifest}: asset {i + 1} has no \"obj\" file")
+                raise SceneError(f'{manifest}: asset {i + 1} has no "obj" file')
             obj_path = _manifest_file(folder, str(item["obj"]))
             if not obj_path.exists():
                 raise SceneError(f"{manifest}: asset {i + 1} names '{item['obj']}', which does not exist in {folder}")
             for key in ("mtl",):
                 if item.get(key) and not _manifest_file(folder, str(item[key])).exists():
-                    warnings.append(f"{manifest}: asset '{item.get('name') or obj_path.stem}': {key} "
-                                    f"'{item[key]}' not found; using flat colour")
+                    warnings.append(
+                        f"{manifest}: asset '{item.get('name') or obj_path.stem}': {key} "
+                        f"'{item[key]}' not found; using flat colour"
+                    )
             _warn_missing_textures(obj_path, warnings)
             named_by_mtl = {ref.name for ref in _obj_texture_refs(obj_path)}
             for tex in item.get("textures") or []:
                 if not _manifest_file(folder, str(tex)).exists() and Path(str(tex)).name not in named_by_mtl:
-                    warnings.append(f"{manifest}: asset '{item.get('name') or obj_path.stem}': texture "
-                                    f"'{tex}' not found; using the material's flat colour")
+                    warnings.append(
+                        f"{manifest}: asset '{item.get('name') or obj_path.stem}': texture "
+                        f"'{tex}' not found; using the material's flat colour"
+                    )
             entries.append((str(item.get("name") or obj_path.stem), obj_path))
     else:
         entries = [(p.stem, p) for p in sorted(folder.glob("*.obj")) + sorted(folder.glob("*.OBJ"))]
         if not entries:
-            raise SceneError(f"{folder}: no .obj files (and no manifest.json) in this folder or in a "
-                             f"{' or '.join(d + '/' for d in OBJ_SUBFOLDERS)} subfolder of it")
+            raise SceneError(
+                f"{folder}: no .obj files (and no manifest.json) in this folder or in a "
+                f"{' or '.join(d + '/' for d in OBJ_SUBFOLDERS)} subfolder of it"
+            )
         for _, p in entries:
             _warn_missing_textures(p, warnings)
     objects = []

@@ -43,6 +43,7 @@ CAMERA_TARGET = (0.5, 0.0, 0.15)
 
 # ----------------------------------------------------------------------------- camera
 
+
 def camera_to_world() -> np.ndarray:
     """(4, 4) float64 OpenCV camera (x right, y down, z forward) -> world of the fixed view."""
     eye, target = np.array(CAMERA_EYE), np.array(CAMERA_TARGET)
@@ -63,6 +64,7 @@ def intrinsics(width: int = IMAGE_SIZE[0], height: int = IMAGE_SIZE[1]) -> Intri
 
 
 # ----------------------------------------------------------------------------- loading
+
 
 def read_config(task_dir: str | Path) -> dict:
     """The task's ``task_config_new5.json`` as a dict (checked for ``init_obj_pos``)."""
@@ -111,8 +113,15 @@ def read_isaac_depth(path: Path) -> np.ndarray:
     return np.where(d > 0, d, 0.0).astype(np.float32)
 
 
-def load_task(task_dir: str | Path, *, view: int | None = None, names: str = "config", up: str | None = None,
-              front: str | None = None, **options) -> Scene:
+def load_task(
+    task_dir: str | Path,
+    *,
+    view: int | None = None,
+    names: str = "config",
+    up: str | None = None,
+    front: str | None = None,
+    **options,
+) -> Scene:
     """Scene of an Open6DOR V2 task folder in the benchmark's world frame (z up, +x front).
 
     view : image index k to lift (default 1, the view with the known camera).
@@ -123,8 +132,10 @@ def load_task(task_dir: str | Path, *, view: int | None = None, names: str = "co
     """
     d = Path(task_dir)
     if (up and up != "+z") or (front and front != "+x"):
-        raise VlmposeError(f"Open6DOR tasks use the benchmark's frame (+z up, +x front); drop `up`/`front` "
-                           f"(got up={up}, front={front})")
+        raise VlmposeError(
+            f"Open6DOR tasks use the benchmark's frame (+z up, +x front); drop `up`/`front` "
+            f"(got up={up}, front={front})"
+        )
     if names not in ("config", "generic"):
         raise VlmposeError(f"names must be 'config' or 'generic', got {names!r}")
     config = read_config(d)
@@ -141,14 +152,23 @@ def load_task(task_dir: str | Path, *, view: int | None = None, names: str = "co
     rgb = read_color(rgb_path)
     depth = read_isaac_depth(depth_path)
     if depth.shape != rgb.shape[:2]:
-        raise SceneError(f"{rgb_path.name} is {rgb.shape[1]}x{rgb.shape[0]} but {depth_path.name} is "
-                         f"{depth.shape[1]}x{depth.shape[0]}; they must be the same size")
+        raise SceneError(
+            f"{rgb_path.name} is {rgb.shape[1]}x{rgb.shape[0]} but {depth_path.name} is "
+            f"{depth.shape[1]}x{depth.shape[0]}; they must be the same size"
+        )
     aspect = rgb.shape[1] / rgb.shape[0]
     if abs(aspect - IMAGE_SIZE[0] / IMAGE_SIZE[1]) > 0.015:
-        warnings.append(f"{rgb_path.name} is {rgb.shape[1]}x{rgb.shape[0]} (aspect {aspect:.3f}), not the simulator's 3:2; "
-                        "the fixed camera's 60 degree horizontal field of view is assumed")
-    frame = RGBDFrame(rgb=rgb, depth=depth, intrinsics=intrinsics(rgb.shape[1], rgb.shape[0]),
-                      camera_to_world=camera_to_world(), source=d)
+        warnings.append(
+            f"{rgb_path.name} is {rgb.shape[1]}x{rgb.shape[0]} (aspect {aspect:.3f}), not the simulator's 3:2; "
+            "the fixed camera's 60 degree horizontal field of view is assumed"
+        )
+    frame = RGBDFrame(
+        rgb=rgb,
+        depth=depth,
+        intrinsics=intrinsics(rgb.shape[1], rgb.shape[0]),
+        camera_to_world=camera_to_world(),
+        source=d,
+    )
     opts = SegmentOptions.from_options(options)
     scene = scene_from_frame(frame, up="+z", front="+x", options=opts, warnings=warnings)
     target = _name_objects(scene, config) if names == "config" else None
@@ -158,9 +178,13 @@ def load_task(task_dir: str | Path, *, view: int | None = None, names: str = "co
         instruction = f"Pick the {target_words}. {instruction}".strip()
     scene.metadata["open6dor_task"] = str(d)
     scene.metadata["instruction"] = instruction
-    scene.metadata["open6dor"] = {"view": k, "target": target, "position_tag": config.get("position_tag"),
-                                  "target_obj_name": config.get("target_obj_name"),
-                                  "naming": names}
+    scene.metadata["open6dor"] = {
+        "view": k,
+        "target": target,
+        "position_tag": config.get("position_tag"),
+        "target_obj_name": config.get("target_obj_name"),
+        "naming": names,
+    }
     return scene
 
 
@@ -213,6 +237,8 @@ def _name_objects(scene: Scene, config: dict, max_distance: float = 0.15) -> str
     matched = {names[c] for r, c in zip(rows, cols) if cost[r, c] <= max_distance}
     missing = [n for n in names if n not in matched]
     if missing:
-        scene.warnings.append(f"no point cluster was found for {', '.join(missing)} (within {max_distance} m of its "
-                              "init_obj_pos); those objects are not in the scene")
+        scene.warnings.append(
+            f"no point cluster was found for {', '.join(missing)} (within {max_distance} m of its "
+            "init_obj_pos); those objects are not in the scene"
+        )
     return target

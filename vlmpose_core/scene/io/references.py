@@ -31,8 +31,16 @@ def referenced_file(owner: Path, name: str, what: str) -> tuple[str, Path]:
     """
     folder = owner.parent
     rel = os.path.normpath(name.replace("\\", "/")) if name.strip() else ""
-    if (not rel or _SCHEME.match(name) or os.path.isabs(rel) or rel == ".." or rel.startswith("../")
-            or not (folder / rel).resolve().is_relative_to(folder.resolve())):
-        raise SceneError(f"{owner}: its {what} '{name}' is not a file beside it (a scene file reads only files in "
-                         "its own folder); copy that file next to it and name it by a relative path, or export a .glb")
+    if (
+        not rel
+        or _SCHEME.match(name)
+        or os.path.isabs(rel)
+        or rel == ".."
+        or rel.startswith("../")
+        or not (folder / rel).resolve().is_relative_to(folder.resolve())
+    ):
+        raise SceneError(
+            f"{owner}: its {what} '{name}' is not a file beside it (a scene file reads only files in "
+            "its own folder); copy that file next to it and name it by a relative path, or export a .glb"
+        )
     return Path(rel).as_posix(), folder / rel

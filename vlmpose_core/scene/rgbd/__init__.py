@@ -18,21 +18,61 @@ from pathlib import Path
 
 from vlmpose_core.errors import SceneError
 from vlmpose_core.scene.model import Scene
-from vlmpose_core.scene.rgbd.capture import (Intrinsics, RGBDFrame, read_camera, read_color, read_depth, read_frame,
-                                             read_masks, write_frame)
-from vlmpose_core.scene.rgbd.lift import (PLAUSIBLE_DEPTH_M, SUPPORT_NAME, camera_of, lift_depth, scene_from_frame,
-                                          table_frame_transform)
-from vlmpose_core.scene.rgbd.segment import (SegmentOptions, cluster_points, fit_plane, inlier_mask,
-                                             merge_minor_clusters, voxel_groups)
+from vlmpose_core.scene.rgbd.capture import (
+    Intrinsics,
+    RGBDFrame,
+    read_camera,
+    read_color,
+    read_depth,
+    read_frame,
+    read_masks,
+    write_frame,
+)
+from vlmpose_core.scene.rgbd.lift import (
+    PLAUSIBLE_DEPTH_M,
+    SUPPORT_NAME,
+    camera_of,
+    lift_depth,
+    scene_from_frame,
+    table_frame_transform,
+)
+from vlmpose_core.scene.rgbd.segment import (
+    SegmentOptions,
+    cluster_points,
+    fit_plane,
+    inlier_mask,
+    merge_minor_clusters,
+    voxel_groups,
+)
 
-__all__ = ["PLAUSIBLE_DEPTH_M", "SUPPORT_NAME", "Intrinsics", "RGBDFrame", "SegmentOptions", "camera_of",
-           "cluster_points", "fit_plane", "inlier_mask", "lift_depth", "load_rgbd", "merge_minor_clusters",
-           "read_camera", "read_color", "read_depth", "read_frame", "read_masks", "scene_from_frame",
-           "table_frame_transform", "voxel_groups", "write_frame"]
+__all__ = [
+    "PLAUSIBLE_DEPTH_M",
+    "SUPPORT_NAME",
+    "Intrinsics",
+    "RGBDFrame",
+    "SegmentOptions",
+    "camera_of",
+    "cluster_points",
+    "fit_plane",
+    "inlier_mask",
+    "lift_depth",
+    "load_rgbd",
+    "merge_minor_clusters",
+    "read_camera",
+    "read_color",
+    "read_depth",
+    "read_frame",
+    "read_masks",
+    "scene_from_frame",
+    "table_frame_transform",
+    "voxel_groups",
+    "write_frame",
+]
 
 
-def load_rgbd(path: str | Path, *, up: str | None = None, front: str | None = None, depth_scale: float = 1000.0,
-              **options) -> Scene:
+def load_rgbd(
+    path: str | Path, *, up: str | None = None, front: str | None = None, depth_scale: float = 1000.0, **options
+) -> Scene:
     """Scene of point-cloud objects from an RGB-D frame folder (or an Open6DOR V2 task folder).
 
     path : folder (see :mod:`~vlmpose_core.scene.rgbd.capture` for its files).
@@ -48,7 +88,9 @@ def load_rgbd(path: str | Path, *, up: str | None = None, front: str | None = No
     if special is not None:
         return load_folder_kind(*special, up=up, front=front, **options)
     if not folder.is_dir():
-        raise SceneError(f"RGB-D input {folder} is not a folder; give a folder with color.png, depth.png|npy and camera.json")
+        raise SceneError(
+            f"RGB-D input {folder} is not a folder; give a folder with color.png, depth.png|npy and camera.json"
+        )
     opts = SegmentOptions.from_options(options)
     frame = read_frame(folder, depth_scale=depth_scale)
     return scene_from_frame(frame, up=up, front=front, options=opts)

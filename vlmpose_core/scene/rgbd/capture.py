@@ -71,8 +71,10 @@ def read_frame(folder: str | Path, *, depth_scale: float = 1000.0) -> RGBDFrame:
     rgb = read_color(color_path)
     depth = read_depth(folder, depth_scale=depth_scale)
     if depth.shape != rgb.shape[:2]:
-        raise SceneError(f"colour {color_path.name} is {size_text(rgb)} but depth is {size_text(depth)} (width x height); "
-                         "they must be the same size (register depth to colour first)")
+        raise SceneError(
+            f"colour {color_path.name} is {size_text(rgb)} but depth is {size_text(depth)} (width x height); "
+            "they must be the same size (register depth to colour first)"
+        )
     intrinsics, c2w = read_camera(folder / "camera.json", rgb.shape[1], rgb.shape[0])
     masks = read_masks(folder, rgb.shape[:2])
     return RGBDFrame(rgb=rgb, depth=depth, intrinsics=intrinsics, camera_to_world=c2w, masks=masks, source=folder)
@@ -108,8 +110,10 @@ def read_depth(folder: Path, *, depth_scale: float = 1000.0) -> np.ndarray:
         if raw is None:
             raise SceneError(f"cannot read depth image {png}")
         if raw.ndim != 2 or raw.dtype != np.uint16:
-            raise SceneError(f"{png} must be a single-channel 16-bit PNG, got {raw.dtype} with shape {raw.shape}; "
-                             "save depth as uint16 (e.g. millimetres) or as depth.npy in metres")
+            raise SceneError(
+                f"{png} must be a single-channel 16-bit PNG, got {raw.dtype} with shape {raw.shape}; "
+                "save depth as uint16 (e.g. millimetres) or as depth.npy in metres"
+            )
         if not (isinstance(depth_scale, (int, float)) and depth_scale > 0):
             raise SceneError(f"depth_scale must be a positive number of units per metre, got {depth_scale!r}")
         depth = raw.astype(np.float32) / float(depth_scale)
@@ -124,7 +128,9 @@ def read_depth(folder: Path, *, depth_scale: float = 1000.0) -> np.ndarray:
 def read_camera(path: Path, width: int, height: int) -> tuple[Intrinsics, np.ndarray | None]:
     """Intrinsics (and camera_to_world or None) from camera.json, checked against the image size."""
     if not path.is_file():
-        raise SceneError(f"{path.parent} has no camera.json; write {{\"fx\": ..., \"fy\": ..., \"cx\": ..., \"cy\": ...}} in pixels")
+        raise SceneError(
+            f'{path.parent} has no camera.json; write {{"fx": ..., "fy": ..., "cx": ..., "cy": ...}} in pixels'
+        )
     try:
         data = json.loads(path.read_text())
     except (OSError, ValueError) as exc:
@@ -145,8 +151,10 @@ def read_camera(path: Path, width: int, height: int) -> tuple[Intrinsics, np.nda
         raise SceneError(f"{path}: focal lengths must be positive and finite, got fx={fx}, fy={fy}")
     w, h = data.get("width"), data.get("height")
     if (w is not None and int(w) != width) or (h is not None and int(h) != height):
-        raise SceneError(f"{path} says the image is {w}x{h} but color/depth are {width}x{height}; "
-                         "fix camera.json or give images of that size")
+        raise SceneError(
+            f"{path} says the image is {w}x{h} but color/depth are {width}x{height}; "
+            "fix camera.json or give images of that size"
+        )
     c2w = None
     if data.get("camera_to_world") is not None:
         c2w = np.asarray(data["camera_to_world"], dtype=float)
@@ -170,10 +178,14 @@ def read_masks(folder: Path, shape: tuple[int, int]) -> dict[str, np.ndarray] | 
             with Image.open(p) as im:
                 m = np.asarray(im.convert("L")) > 0
             if m.shape != tuple(shape):
-                raise SceneError(f"mask {p.relative_to(folder)} is {size_text(m)} but the image is {shape[1]}x{shape[0]}; "
-                                 "masks must be the size of the colour image")
+                raise SceneError(
+                    f"mask {p.relative_to(folder)} is {size_text(m)} but the image is {shape[1]}x{shape[0]}; "
+                    "masks must be the size of the colour image"
+                )
             if not m.any():
-                raise SceneError(f"mask {p.relative_to(folder)} is empty (no nonzero pixel); draw the object or delete the file")
+                raise SceneError(
+                    f"mask {p.relative_to(folder)} is empty (no nonzero pixel); draw the object or delete the file"
+                )
             masks[p.stem] = m
         if not files:
             raise SceneError(f"{mask_dir} has no .png masks; add masks/<name>.png or remove the folder")
@@ -183,24 +195,28 @@ def read_masks(folder: Path, shape: tuple[int, int]) -> dict[str, np.ndarray] | 
             raise SceneError(f"{folder} has both masks/ and labels.png; keep one of them")
         labels_json = folder / "labels.json"
         if not labels_json.is_file():
-            raise SceneError(f"{folder} has labels.png but no labels.json; write {{\"1\": \"mug\", ...}} (id -> name)")
+            raise SceneError(f'{folder} has labels.png but no labels.json; write {{"1": "mug", ...}} (id -> name)')
         try:
             names = {int(k): str(v) for k, v in json.loads(labels_json.read_text()).items()}
         except (ValueError, AttributeError, TypeError) as exc:
-            raise SceneError(f"{labels_json} must map integer ids to names, e.g. {{\"1\": \"mug\"}}: {exc}") from None
+            raise SceneError(f'{labels_json} must map integer ids to names, e.g. {{"1": "mug"}}: {exc}') from None
         with Image.open(labels_png) as im:
             ids = np.asarray(im)
         if ids.ndim == 3:
             ids = ids[..., 0]
         if ids.shape != tuple(shape):
-            raise SceneError(f"labels.png is {size_text(ids)} but the image is {shape[1]}x{shape[0]}; it must be the same size")
+            raise SceneError(
+                f"labels.png is {size_text(ids)} but the image is {shape[1]}x{shape[0]}; it must be the same size"
+            )
         for i, name in sorted(names.items()):
             if i == 0:
                 continue
             m = ids == i
             if not m.any():
-                raise SceneError(f"labels.json names id {i} ('{name}') but labels.png has no pixel with that id; "
-                                 "remove it from labels.json or fix labels.png")
+                raise SceneError(
+                    f"labels.json names id {i} ('{name}') but labels.png has no pixel with that id; "
+                    "remove it from labels.json or fix labels.png"
+                )
             masks[name] = m
         unnamed = sorted(set(np.unique(ids).tolist()) - set(names) - {0})
         for i in unnamed:
@@ -208,9 +224,16 @@ def read_masks(folder: Path, shape: tuple[int, int]) -> dict[str, np.ndarray] | 
     return masks or None
 
 
-def write_frame(folder: str | Path, rgb: np.ndarray, depth: np.ndarray, camera, *,
-                masks: Mapping[str, np.ndarray] | None = None, depth_format: Literal["png", "npy"] = "png",
-                with_pose: bool = False) -> Path:
+def write_frame(
+    folder: str | Path,
+    rgb: np.ndarray,
+    depth: np.ndarray,
+    camera,
+    *,
+    masks: Mapping[str, np.ndarray] | None = None,
+    depth_format: Literal["png", "npy"] = "png",
+    with_pose: bool = False,
+) -> Path:
     """Write an RGB-D frame folder that :func:`vlmpose_core.scene.rgbd.load_rgbd` reads (e.g. from a rendered view).
 
     rgb : (H, W, 3) uint8.  depth : (H, W) float metres along the camera z, 0 = none.
@@ -229,8 +252,14 @@ def write_frame(folder: str | Path, rgb: np.ndarray, depth: np.ndarray, camera, 
         Image.fromarray(np.round(np.clip(z, 0, 65.535) * 1000).astype(np.uint16)).save(d / "depth.png")
     else:
         np.save(d / "depth.npy", z)
-    info = {"fx": float(camera.fx), "fy": float(camera.fy), "cx": float(camera.cx), "cy": float(camera.cy),
-            "width": int(camera.width), "height": int(camera.height)}
+    info = {
+        "fx": float(camera.fx),
+        "fy": float(camera.fy),
+        "cx": float(camera.cx),
+        "cy": float(camera.cy),
+        "width": int(camera.width),
+        "height": int(camera.height),
+    }
     if with_pose:
         info["camera_to_world"] = np.asarray(camera.cam_to_world, dtype=float).tolist()
     (d / "camera.json").write_text(json.dumps(info, indent=2))

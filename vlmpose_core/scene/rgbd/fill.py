@@ -47,8 +47,7 @@ class PlaneGrid:
 
     def centres(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """(N, 3) world points at the centres of the given cells, in the plane."""
-        return (self.origin + np.outer((cols + 0.5) * self.cell, self.u)
-                + np.outer((rows + 0.5) * self.cell, self.v))
+        return self.origin + np.outer((cols + 0.5) * self.cell, self.u) + np.outer((rows + 0.5) * self.cell, self.v)
 
 
 def plane_grid(plane: np.ndarray, support: np.ndarray, spacing: float) -> PlaneGrid:
@@ -92,8 +91,9 @@ def chromaticity(colors: np.ndarray) -> np.ndarray:
     return c / (c.sum(axis=-1, keepdims=True) + 1.0)
 
 
-def claim_rim_points(points: np.ndarray, colors: np.ndarray, groups: list[np.ndarray], support: np.ndarray,
-                     grid: PlaneGrid) -> tuple[list[np.ndarray], np.ndarray]:
+def claim_rim_points(
+    points: np.ndarray, colors: np.ndarray, groups: list[np.ndarray], support: np.ndarray, grid: PlaneGrid
+) -> tuple[list[np.ndarray], np.ndarray]:
     """Move table points that are an object's rim into that object's group.
 
     points, colors : (N, 3) world points and their uint8 colours.  groups : index arrays, one per
@@ -118,8 +118,9 @@ def claim_rim_points(points: np.ndarray, colors: np.ndarray, groups: list[np.nda
     return out, support[~taken]
 
 
-def fill_hidden_plane(points: np.ndarray, colors: np.ndarray, support: np.ndarray, objects: list[np.ndarray],
-                      grid: PlaneGrid) -> tuple[np.ndarray, np.ndarray]:
+def fill_hidden_plane(
+    points: np.ndarray, colors: np.ndarray, support: np.ndarray, objects: list[np.ndarray], grid: PlaneGrid
+) -> tuple[np.ndarray, np.ndarray]:
     """Table points for the cells of the table's outline that no table point covers.
 
     The outline is the convex hull of the table's and the objects' footprints; the colours are
@@ -146,8 +147,9 @@ def fill_hidden_plane(points: np.ndarray, colors: np.ndarray, support: np.ndarra
     flat = rows * grid.shape[1] + cols
     n_cells = grid.shape[0] * grid.shape[1]
     count = np.bincount(flat, minlength=n_cells).astype(float)
-    sums = np.stack([np.bincount(flat, weights=colors[support][:, k].astype(float), minlength=n_cells)
-                     for k in range(3)], axis=1)
+    sums = np.stack(
+        [np.bincount(flat, weights=colors[support][:, k].astype(float), minlength=n_cells) for k in range(3)], axis=1
+    )
     image = (sums / np.maximum(count, 1.0)[:, None]).reshape(*grid.shape, 3).astype(np.uint8)
     unknown = (count == 0).reshape(grid.shape).astype(np.uint8)
     painted = cv2.inpaint(image, unknown, 3, cv2.INPAINT_TELEA)

@@ -28,8 +28,14 @@ from vlmpose_core.geometry.frame import WorldFrame
 from vlmpose_core.scene.model import Scene, SceneObject
 from vlmpose_core.scene.rgbd.capture import Intrinsics, RGBDFrame, size_text
 from vlmpose_core.scene.rgbd.fill import claim_rim_points, fill_hidden_plane, plane_grid
-from vlmpose_core.scene.rgbd.segment import (SegmentOptions, cluster_points, fit_plane, inlier_mask,
-                                             merge_minor_clusters, plane_band)
+from vlmpose_core.scene.rgbd.segment import (
+    SegmentOptions,
+    cluster_points,
+    fit_plane,
+    inlier_mask,
+    merge_minor_clusters,
+    plane_band,
+)
 
 PLAUSIBLE_DEPTH_M = (0.1, 10.0)
 """Median valid depth outside this range (metres) triggers a wrong-unit warning."""
@@ -54,11 +60,10 @@ def lift_depth(depth: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
     return out
 
 
-
 def _rotation_to_frame(up_cam: np.ndarray, front_cam: np.ndarray, frame: WorldFrame) -> np.ndarray:
     """(3, 3) rotation taking camera coordinates to world: up_cam -> frame.up, front_cam -> frame.front."""
     right_cam = np.cross(up_cam, front_cam)
-    src = np.stack([right_cam, up_cam, front_cam])          # rows: camera-frame basis
+    src = np.stack([right_cam, up_cam, front_cam])  # rows: camera-frame basis
     dst = np.stack([frame.right_vec, frame.up_vec, frame.front_vec], axis=1)  # columns: world axes
     return dst @ src
 
@@ -89,9 +94,14 @@ def table_frame_transform(plane_cam: np.ndarray | None, frame: WorldFrame, origi
     return T
 
 
-
-def scene_from_frame(frame: RGBDFrame, *, up: str | None = None, front: str | None = None,
-                     options: SegmentOptions | None = None, warnings: list[str] | None = None) -> Scene:
+def scene_from_frame(
+    frame: RGBDFrame,
+    *,
+    up: str | None = None,
+    front: str | None = None,
+    options: SegmentOptions | None = None,
+    warnings: list[str] | None = None,
+) -> Scene:
     """Lift, segment and clean an :class:`RGBDFrame` into a :class:`Scene` of points objects.
 
     up, front : world axes; see the module docstring for the defaults.
@@ -104,13 +114,17 @@ def scene_from_frame(frame: RGBDFrame, *, up: str | None = None, front: str | No
     if opts.max_depth is not None:
         valid &= depth <= opts.max_depth
     if not valid.any():
-        raise SceneError(f"no pixel of {frame.source or 'the frame'} has valid depth within max_depth={opts.max_depth} m")
+        raise SceneError(
+            f"no pixel of {frame.source or 'the frame'} has valid depth within max_depth={opts.max_depth} m"
+        )
     d = depth[valid]
     lo, med, hi = float(d.min()), float(np.median(d)), float(d.max())
     if not PLAUSIBLE_DEPTH_M[0] <= med <= PLAUSIBLE_DEPTH_M[1]:
-        warn.append(f"depth looks like the wrong unit: valid depth ranges {lo:.4g}-{hi:.4g} m (median {med:.4g} m), "
-                    f"expected a median within {PLAUSIBLE_DEPTH_M[0]}-{PLAUSIBLE_DEPTH_M[1]} m; depth.npy must be metres, "
-                    "depth.png uses depth_scale units per metre (1000 = mm)")
+        warn.append(
+            f"depth looks like the wrong unit: valid depth ranges {lo:.4g}-{hi:.4g} m (median {med:.4g} m), "
+            f"expected a median within {PLAUSIBLE_DEPTH_M[0]}-{PLAUSIBLE_DEPTH_M[1]} m; depth.npy must be metres, "
+            "depth.png uses depth_scale units per metre (1000 = mm)"
+        )
     cam_pts = lift_depth(depth, frame.intrinsics)
     masks = frame.masks
     if masks:
@@ -154,10 +168,14 @@ def scene_from_frame(frame: RGBDFrame, *, up: str | None = None, front: str | No
         clusters_found = [candidates[labels == lab] for lab in range(int(labels.max()) + 1 if len(labels) else 0)]
         clusters, dropped = merge_minor_clusters(pts_all, clusters_found, opts, min_points)
         if not clusters:
-            warn.append("no object was found above the support plane; try a larger dbscan_eps or a smaller "
-                        "min_object_points, or give masks")
-        groups = [(f"object_{k}", clusters[i], "cluster")
-                  for k, i in enumerate(_left_to_right(pts_all, clusters, world_frame), start=1)]
+            warn.append(
+                "no object was found above the support plane; try a larger dbscan_eps or a smaller "
+                "min_object_points, or give masks"
+            )
+        groups = [
+            (f"object_{k}", clusters[i], "cluster")
+            for k, i in enumerate(_left_to_right(pts_all, clusters, world_frame), start=1)
+        ]
         if dropped:
             warn.append(f"{dropped} small cluster(s) under {min_points} points were dropped as noise")
         support_sel = np.abs(height) < band if height is not None else None
@@ -172,19 +190,27 @@ def scene_from_frame(frame: RGBDFrame, *, up: str | None = None, front: str | No
     for name, sel, source in groups:
         obj = _make_object(name, pts_all[sel], colors[sel], opts, source=source)
         if obj is None and masks:
-            raise SceneError(f"mask '{name}' has too few points with valid depth after outlier removal; "
-                             "check the mask and the depth map")
+            raise SceneError(
+                f"mask '{name}' has too few points with valid depth after outlier removal; "
+                "check the mask and the depth map"
+            )
         if obj is not None:
             objects.append(obj)
     if len(support):
         name = SUPPORT_NAME if SUPPORT_NAME not in {o.name for o in objects} else "support_plane"
         table_pts = np.concatenate([pts_all[support], fill_pts])
         centre = table_pts.mean(axis=0)
-        objects.append(SceneObject(name=name, kind="points", pose=_translation(centre),
-                                   points=(table_pts - centre).astype(np.float32),
-                                   point_colors=np.concatenate([colors[support], fill_cols]).astype(np.uint8),
-                                   scenery=True, extras={"source": "plane", "plane": plane.tolist(),
-                                                         "hidden_points_filled": int(len(fill_pts))}))
+        objects.append(
+            SceneObject(
+                name=name,
+                kind="points",
+                pose=_translation(centre),
+                points=(table_pts - centre).astype(np.float32),
+                point_colors=np.concatenate([colors[support], fill_cols]).astype(np.uint8),
+                scenery=True,
+                extras={"source": "plane", "plane": plane.tolist(), "hidden_points_filled": int(len(fill_pts))},
+            )
+        )
     if not any(not o.scenery for o in objects):
         warn.append("the scene has no movable object")
     scene = Scene(objects=objects, frame=world_frame, source=frame.source, warnings=warn)
@@ -202,8 +228,9 @@ def scene_from_frame(frame: RGBDFrame, *, up: str | None = None, front: str | No
     return scene
 
 
-def _place_in_world(frame: RGBDFrame, cam_valid: np.ndarray, masks, valid: np.ndarray, up, front,
-                    opts: SegmentOptions, warn: list[str]):
+def _place_in_world(
+    frame: RGBDFrame, cam_valid: np.ndarray, masks, valid: np.ndarray, up, front, opts: SegmentOptions, warn: list[str]
+):
     """World frame, camera->world (4, 4), world points (N, 3) and support plane (4,) | None.
 
     The plane is fitted on the pixels outside every mask; its normal points toward the camera.
@@ -254,16 +281,23 @@ def camera_of(scene: Scene) -> Camera:
     return Camera.from_json(scene.metadata["rgbd"]["camera"])
 
 
-def _make_object(name: str, points: np.ndarray, colors: np.ndarray, opts: SegmentOptions, *,
-                 source: str) -> SceneObject | None:
+def _make_object(
+    name: str, points: np.ndarray, colors: np.ndarray, opts: SegmentOptions, *, source: str
+) -> SceneObject | None:
     keep = inlier_mask(points, opts)
     pts, cols = points[keep], colors[keep]
     if len(pts) < 3:
         return None
     centre = pts.mean(axis=0)
-    return SceneObject(name=name, kind="points", pose=_translation(centre), points=(pts - centre).astype(np.float32),
-                       point_colors=np.asarray(cols, dtype=np.uint8), scenery=False,
-                       extras={"source": source, "outliers_removed": int((~keep).sum())})
+    return SceneObject(
+        name=name,
+        kind="points",
+        pose=_translation(centre),
+        points=(pts - centre).astype(np.float32),
+        point_colors=np.asarray(cols, dtype=np.uint8),
+        scenery=False,
+        extras={"source": source, "outliers_removed": int((~keep).sum())},
+    )
 
 
 def _left_to_right(points: np.ndarray, clusters: list[np.ndarray], frame: WorldFrame) -> list[int]:
@@ -284,7 +318,7 @@ def _any_mask(masks: Mapping[str, np.ndarray], valid: np.ndarray) -> np.ndarray:
 
 def _apply(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
     T = np.asarray(T, dtype=np.float64)
-    return (np.asarray(pts, dtype=np.float64) @ T[:3, :3].T + T[:3, 3])
+    return np.asarray(pts, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
 
 
 def _transform_plane(plane: np.ndarray, T: np.ndarray) -> np.ndarray:

@@ -63,12 +63,22 @@ class SegmentOptions:
     def __post_init__(self) -> None:
         if self.outlier not in ("statistical", "radius", "both", "none"):
             raise VlmposeError(f"outlier filter '{self.outlier}' is not one of statistical, radius, both, none")
-        for name in ("plane_distance", "voxel_size", "dbscan_eps", "merge_distance", "max_height", "radius", "std_ratio"):
+        for name in (
+            "plane_distance",
+            "voxel_size",
+            "dbscan_eps",
+            "merge_distance",
+            "max_height",
+            "radius",
+            "std_ratio",
+        ):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise VlmposeError(f"RGB-D option {name} must be a positive number of metres, got {value!r}")
         if self.max_pixels is not None and int(self.max_pixels) < 1000:
-            raise VlmposeError(f"RGB-D option max_pixels must be at least 1000 (or None for every pixel), got {self.max_pixels!r}")
+            raise VlmposeError(
+                f"RGB-D option max_pixels must be at least 1000 (or None for every pixel), got {self.max_pixels!r}"
+            )
         for name in ("plane_iterations", "dbscan_min_points", "min_object_points", "nb_neighbors", "min_neighbors"):
             if int(getattr(self, name)) < 1:
                 raise VlmposeError(f"RGB-D option {name} must be a positive count, got {getattr(self, name)!r}")
@@ -109,8 +119,9 @@ def voxel_groups(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarr
     return centres, inverse
 
 
-def fit_plane(points: np.ndarray, options: SegmentOptions, *, up_hint: np.ndarray | None = None,
-              max_tilt_deg: float = 30.0) -> np.ndarray | None:
+def fit_plane(
+    points: np.ndarray, options: SegmentOptions, *, up_hint: np.ndarray | None = None, max_tilt_deg: float = 30.0
+) -> np.ndarray | None:
     """Support plane ``(a, b, c, d)`` with ``a x + b y + c z + d = 0``, unit normal, or None.
 
     points : (N, 3) float, any frame.  Without ``up_hint`` the largest plane (RANSAC) wins.
@@ -165,12 +176,15 @@ def cluster_points(points: np.ndarray, options: SegmentOptions) -> np.ndarray:
     if len(points) == 0:
         return np.zeros(0, dtype=np.int64)
     centres, inverse = voxel_groups(points, options.voxel_size)
-    labels = np.asarray(_o3d_cloud(centres).cluster_dbscan(options.dbscan_eps, options.dbscan_min_points), dtype=np.int64)
+    labels = np.asarray(
+        _o3d_cloud(centres).cluster_dbscan(options.dbscan_eps, options.dbscan_min_points), dtype=np.int64
+    )
     return labels[inverse]
 
 
-def merge_minor_clusters(points: np.ndarray, groups: list[np.ndarray], options: SegmentOptions,
-                         min_points: int) -> tuple[list[np.ndarray], int]:
+def merge_minor_clusters(
+    points: np.ndarray, groups: list[np.ndarray], options: SegmentOptions, min_points: int
+) -> tuple[list[np.ndarray], int]:
     """Fold slivers into the object they belong to; returns (clusters, number dropped).
 
     points : (N, 3) float metres; groups : index arrays into ``points``, one per DBSCAN label.
