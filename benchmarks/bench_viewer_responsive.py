@@ -337,7 +337,8 @@ def measure(args: argparse.Namespace) -> dict:
             viewer.close()
 
         long_session = Path(args.long_session)
-        shown = session_chain(long_session)
+        # nothing to open: the long session is not read (a baseline may not read the format it is in)
+        shown = session_chain(long_session) if args.opens else []
         opens: list[float] = []
         rss_open = (0.0, 0.0)
         long_jumps: list[float] = []

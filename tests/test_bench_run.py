@@ -243,10 +243,8 @@ def test_ctrl_c_keeps_finished_rows_and_the_next_run_resumes(first_run, tmp_path
             what="a first finished task",
         )
         proc.send_signal(signal.SIGINT)
-        try:
-            stdout, stderr = proc.communicate(timeout=60)
-        finally:
-            interrupted.set()
+        interrupted.set()  # the held calls answer now: the command is stopping, it writes at most their rows
+        stdout, stderr = proc.communicate(timeout=60)
         assert proc.returncode == 130, (proc.returncode, stderr[-3000:])
         assert "stopped by the user" in stderr and "Traceback" not in stderr
         rows = rows_of(run3)

@@ -778,6 +778,8 @@ def test_stop_abandons_the_call_in_flight_pause_says_it_waits_and_step_resumes(s
     _RELEASE = threading.Event()
     made: list = []
     register_agent("blocktest")(lambda name="blocktest", arg=None, **_: made.append(_BlockingAgent()) or made[-1])
+    # model calls other tests of this process abandoned may still be running out their scripted delays
+    earlier_calls = {t for t in threading.enumerate() if t.name == "vlmpose-model-call"}
     app = start_app(session)
     c = ViserTestClient(app.url)
     try:
@@ -814,8 +816,8 @@ def test_stop_abandons_the_call_in_flight_pause_says_it_waits_and_step_resumes(s
         _RELEASE.set()  # the late answer arrives: dropped
         c.wait_for(lambda cl: made and made[0].returned == 1, 10, "late answer returned")
         wait_until(
-            lambda: not any(t.name == "vlmpose-model-call" for t in threading.enumerate()),
-            10,
+            lambda: not any(t.name == "vlmpose-model-call" and t not in earlier_calls for t in threading.enumerate()),
+            30,
             what="the abandoned call's thread ending with its late answer",
         )
         settled(app, c)
