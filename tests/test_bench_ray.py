@@ -324,29 +324,59 @@ def test_a_worker_process_killed_mid_episode_is_retried_once_then_an_error_and_r
     assert {k: r["status"] for k, r in rows_by_task(out).items()} == {k: r["status"] for k, r in rows.items()}
 
 
-def test_ctrl_c_on_a_ray_run_keeps_finished_rows_leaves_no_ray_process_and_resumes(ray_address, local_rows, tmp_path):
+SCRIPTED_SUITE = [*SUITE[: SUITE.index("--model")], "--model", "openai/scripted", "--oracle-target"]
+SCRIPTED_SUITE += ["--max-iterations", "1", "--concurrency", "1", *SMALL]
+"""The three synthetic tasks, one at a time, each one evaluate and one propose call to a scripted model."""
+
+
+@pytest.mark.timeout(3 * BENCH_LIMIT + 60)  # three bench commands, two with Ray workers to start
+def test_ctrl_c_on_a_ray_run_keeps_finished_rows_leaves_no_ray_process_and_resumes(ray_address, tmp_path):
     """SIGINT to `vlmpose bench --executor ray` with its own local Ray (every server on loopback only),
-    after its first row: one line on stderr, exit 130, the finished rows kept, every process it
-    started gone; a resume gives the rows of an uninterrupted run."""
-    import signal
-    import time
+    after its first row while the second episode waits for its model: one line on stderr, exit 130,
+    the finished row kept, every process it started gone; a resume gives the rows of an uninterrupted
+    local run."""
+    import threading
+
+    from openai_server import OpenAIServer, Reply
 
     out = tmp_path / "run"
     env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}  # a shell, not the fixture's Ray settings
+    interrupted = threading.Event()  # the calls after the first episode's two wait until the command is stopped
+    first_episode = [Reply(SCRIPTED), Reply(SCRIPTED)]
+    with OpenAIServer(*first_episode, default=Reply(SCRIPTED, hold=interrupted)) as server:
+        cmd = [*SCRIPTED_SUITE, "--api-base", server.url]
+        try:
+            stderr = _interrupt_after_the_first_row(cmd, out, env, interrupted)
+        finally:
+            interrupted.set()
+        cut = rows_by_task(out)
+        assert len(cut) == 1, cut  # the second episode was still waiting for its answer
+        proc = bench(*cmd, "--executor", "ray", "--ray-address", ray_address, "--out", str(out))
+        assert proc.returncode == 0, proc.stderr
+        assert "resuming: 1 of 3 tasks already finished" in proc.stderr
+        local = tmp_path / "local"
+        proc = bench(*cmd, "--out", str(local))
+        assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr
+    messages = [line for line in stderr.splitlines() if not line.startswith("[")]  # the progress lines aside
+    assert messages == [
+        "vlmpose bench: generating 3 synthetic tasks (seed 3) ...",
+        "vlmpose bench: stopped by the user; finished tasks are kept, run the same command again to resume",
+    ], stderr
+    uninterrupted = rows_by_task(local)
+    assert len(uninterrupted) == 3 and all(uninterrupted[k] == r for k, r in cut.items())
+    assert rows_by_task(out) == uninterrupted
+
+
+def _interrupt_after_the_first_row(cmd: list[str], out: Path, env: dict, interrupted) -> str:
+    """Run ``vlmpose bench *cmd --executor ray`` with its own Ray, SIGINT it once its first row is written;
+    check it exits 130 and every process it started is gone (its servers listened on loopback only).
+    Returns its stderr."""
+    import signal
+    import time
+
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "vlmpose_core.cli.main",
-            "bench",
-            *SUITE,
-            "--concurrency",
-            "1",
-            "--executor",
-            "ray",
-            "--out",
-            str(out),
-        ],
+        [sys.executable, "-m", "vlmpose_core.cli.main", "bench", *cmd, "--executor", "ray", "--out", str(out)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -365,32 +395,21 @@ def test_ctrl_c_on_a_ray_run_keeps_finished_rows_leaves_no_ray_process_and_resum
             started.update({p: _cmdline(p) or started.get(p, "") for p in descendants(proc.pid)})
             listening |= set(_listening_addresses(set(started) | {proc.pid}))
             time.sleep(0.05)
-        proc.send_signal(signal.SIGINT)  # at once: two episodes are left, one at a time
+        proc.send_signal(signal.SIGINT)
         assert any(line.startswith("ray::") for line in started.values()), started
         assert listening and listening <= LOOPBACK, listening
-        stdout, stderr = proc.communicate(timeout=60)
+        _, stderr = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
+    interrupted.set()
     assert proc.returncode == 130, stderr
-    assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr
-    messages = [line for line in stderr.splitlines() if not line.startswith("[")]  # the progress lines aside
-    assert messages == [
-        "vlmpose bench: generating 3 synthetic tasks (seed 3) ...",
-        "vlmpose bench: stopped by the user; finished tasks are kept, run the same command again to resume",
-    ], stderr
-    cut = rows_by_task(out)
-    assert 1 <= len(cut) < 3 and all(local_rows[k] == r for k, r in cut.items())
     deadline = time.monotonic() + 10
     while time.monotonic() < deadline and [p for p in started if Path(f"/proc/{p}").exists()]:
         time.sleep(0.1)
     left = {p: _cmdline(p) for p in started if Path(f"/proc/{p}").exists()}
     assert not left, left  # raylet, GCS, workers: all gone with the command
-
-    proc = bench(*SUITE, "--executor", "ray", "--ray-address", ray_address, "--out", str(out))
-    assert proc.returncode == 0, proc.stderr
-    assert f"resuming: {len(cut)} of 3 tasks already finished" in proc.stderr
-    assert rows_by_task(out) == local_rows
+    return stderr
 
 
 def _synthetic_jobs(tmp_path: Path, n: int) -> list:
