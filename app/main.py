@@ -132,7 +132,9 @@ def _say_error(exc: BaseException) -> None:
     from vlmpose_core.cli.fields import as_flags
     from vlmpose_core.secrets import redact
 
-    print(f"vlmpose-viewer: error: {redact(as_flags(str(exc), {'session_dir': '--session'}))}", file=sys.stderr)
+    from .state import VIEWER_FLAGS
+
+    print(f"vlmpose-viewer: error: {redact(as_flags(str(exc), VIEWER_FLAGS))}", file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:

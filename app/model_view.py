@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from vlmpose_core.cli.fields import as_flags
 from vlmpose_core.engine.session_header import routing_words
 
 from .sessions import call_settings, with_call_settings
@@ -25,7 +26,7 @@ def models_markdown(engine, command_line: dict | None = None) -> str:
     if engine.routing_to_confirm:
         text += (
             "\n\n**Recorded, not used:** this session was recorded with "
-            f"`{routing_words(engine.routing_to_confirm)}`. A session's files never choose where requests go: "
+            f"`{as_flags(routing_words(engine.routing_to_confirm))}`. A session's files never choose where requests go: "
             "nothing is called until you press **Use this model** (the fields below suggest the recorded "
             "model) or start the viewer with these options."
         )

@@ -15,6 +15,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from vlmpose_core.cli.fields import as_flags
 from vlmpose_core.engine.answers import EulerProposal, Evaluation, TargetSelection, is_action, summary
 from vlmpose_core.engine.vocab import PROMPT_TEMPLATES, ROLES
 from vlmpose_core.errors import VlmposeError
@@ -607,6 +608,8 @@ def notes_by_step(engine) -> dict[int, list]:
 
 # ---- error text for people ------------------------------------------------------------------
 
+VIEWER_FLAGS = {"session_dir": "--session"}
+"""The viewer's flags whose field another command sets with another flag (``vlmpose run --out``)."""
 _MODEL_FACING = re.compile(r"\s*\.?\s*Reply with one JSON object[^.]*\.?")
 _PROVIDER = re.compile(r"LLM Provider NOT provided\..*?(?=\s—\s|$)", re.S)
 MAX_LINE = 320
@@ -615,8 +618,9 @@ MAX_LINE = 320
 def people_text(text: str) -> str:
     """The one rewording of an error for the page (notifications, the status line, a step's Error line, the
     prompt lab): without the sentence meant for the model, litellm's advice shortened
-    to one line, a repeated "<role> step failed:" prefix dropped."""
-    out = _MODEL_FACING.sub(".", str(text)).replace("..", ".")
+    to one line, a repeated "<role> step failed:" prefix dropped, each field the core names as the
+    viewer's flag that sets it."""
+    out = as_flags(_MODEL_FACING.sub(".", str(text)).replace("..", "."), VIEWER_FLAGS)
     out = _PROVIDER.sub(
         "litellm knows no provider for this model name (check the spelling, or use "
         "'provider/name', e.g. 'openai/<served-name>' with an API base)",

@@ -417,7 +417,7 @@ def test_a_recorded_replay_model_reads_no_folder_until_this_process_names_it(
     engine = Engine.open(out)
     try:
         assert set(engine.routing_to_confirm) == set(json.loads((out / "session.json").read_text())["models"])
-        with pytest.raises(VlmposeError, match="--model replay:"):  # the agent a step would make
+        with pytest.raises(VlmposeError, match="`model` replay:"):  # the agent a step would make
             engine.agent("evaluator")
     finally:
         engine.close()

@@ -233,12 +233,12 @@ def check_api_key_env(value: str | None) -> str | None:
         return None
     if looks_like_key(value):
         raise VlmposeError(
-            "the value of --api-key-env looks like a key itself; pass the NAME of the environment "
-            "variable that holds it, e.g. --api-key-env OPENAI_API_KEY"
+            "the value of `api_key_env` looks like a key itself; pass the NAME of the environment "
+            "variable that holds it, e.g. `api_key_env` OPENAI_API_KEY"
         )
     if not ENV_NAME.fullmatch(value):
         raise VlmposeError(
-            "--api-key-env must be the NAME of an environment variable (letters, digits and _, "
-            "not starting with a digit), e.g. --api-key-env OPENAI_API_KEY"
+            "`api_key_env` must be the NAME of an environment variable (letters, digits and _, "
+            "not starting with a digit), e.g. `api_key_env` OPENAI_API_KEY"
         )
     return value

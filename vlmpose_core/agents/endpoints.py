@@ -174,7 +174,7 @@ def read_router_file(path: str, model: str) -> tuple[list[dict], dict]:
     try:
         text = file.read_text()
     except OSError as exc:
-        raise VlmposeError(f"--router {path}: cannot read it ({exc.strerror or exc})") from None
+        raise VlmposeError(f"`router` {path}: cannot read it ({exc.strerror or exc})") from None
     try:
         if file.suffix.lower() == ".json":
             data = json.loads(text)
@@ -184,24 +184,24 @@ def read_router_file(path: str, model: str) -> tuple[list[dict], dict]:
             data = yaml.safe_load(text)
     except Exception as exc:  # noqa: BLE001 - json and yaml raise their own errors
         raise VlmposeError(
-            f"--router {path}: not valid {'JSON' if file.suffix == '.json' else 'YAML'} ({str(exc).splitlines()[0]})"
+            f"`router` {path}: not valid {'JSON' if file.suffix == '.json' else 'YAML'} ({str(exc).splitlines()[0]})"
         ) from None
     deployments = data.get("model_list") if isinstance(data, dict) else None
     if not isinstance(deployments, list) or not deployments:
-        raise VlmposeError(f"--router {path}: needs a 'model_list' of deployments (litellm's Router config)")
+        raise VlmposeError(f"`router` {path}: needs a 'model_list' of deployments (litellm's Router config)")
     mine = [d for d in deployments if isinstance(d, dict) and d.get("model_name") == model]
     if not mine:
         names = sorted({str(d.get("model_name")) for d in deployments if isinstance(d, dict)})
         raise VlmposeError(
-            f"--router {path} has no deployment named '{model}' (it has: {', '.join(names)}); give --model one of those"
+            f"`router` {path} has no deployment named '{model}' (it has: {', '.join(names)}); give `model` one of those"
         )
     settings = data.get("router_settings") or {}
     if not isinstance(settings, dict):
-        raise VlmposeError(f"--router {path}: 'router_settings' must be a mapping of Router options")
+        raise VlmposeError(f"`router` {path}: 'router_settings' must be a mapping of Router options")
     strategy = settings.get("routing_strategy", FOLLOWED_STRATEGIES[0])
     if strategy not in FOLLOWED_STRATEGIES:
         raise VlmposeError(
-            f"--router {path}: routing_strategy {strategy!r} is not followed here (vlmpose picks each "
+            f"`router` {path}: routing_strategy {strategy!r} is not followed here (vlmpose picks each "
             "attempt's endpoint itself: lowest 'order' first, shuffled by 'weight' among equals); "
             "remove it or set 'simple-shuffle'"
         )

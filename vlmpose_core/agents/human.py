@@ -25,7 +25,7 @@ class HumanAgent(Agent):
     def answer(self, request: AgentRequest) -> AgentReply:
         raise StepError(
             f"the {request.role} step waits for a person's answer (model 'human'); "
-            "answer it in the viewer, or choose a model with --model"
+            "answer it in the viewer, or choose a `model`"
         )
 
 

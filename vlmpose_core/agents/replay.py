@@ -107,5 +107,5 @@ class ReplayAgent(Agent):
 
 def make_replay(name: str, arg: str | None = None, **_options: Any) -> ReplayAgent:
     if not arg:
-        raise VlmposeError("'replay' needs a session folder: --model replay:<session dir>")
+        raise VlmposeError("'replay' needs a session folder: `model` replay:<session dir>")
     return ReplayAgent(name=name, session_dir=arg)

@@ -248,7 +248,7 @@ class LiteLLMAgent(Agent):
         if not isinstance(name, str) or not name.strip():
             raise VlmposeError(
                 "the model name is empty; give a litellm model name such as 'gpt-5.2' "
-                "or 'openai/<served-name>' with --api-base"
+                "or 'openai/<served-name>' with `api_base`"
             )
         self.name = name.strip()
         bases = [api_base] if isinstance(api_base, str) else [b for b in (api_base or []) if b]

@@ -72,7 +72,7 @@ def classify_failure(
             False,
         )
     if isinstance(exc, litellm.Timeout) or "timed out" in str(exc).lower() and status in (None, 408):
-        return Failure(f"no answer within the {timeout:g} s timeout", "", "; raise --timeout or check the server", True)
+        return Failure(f"no answer within the {timeout:g} s timeout", "", "; raise `timeout` or check the server", True)
     if isinstance(exc, litellm.RateLimitError) or status == 429:
         note = capped_note(exc, max_retry_after)
         return Failure(
@@ -120,10 +120,10 @@ def classify_failure(
             bool(note),
         )
     if isinstance(exc, litellm.AuthenticationError) or status in (401, 403):
-        where = f"${api_key_env}" if api_key_env else "the provider's API key variable (or --api-key-env)"
+        where = f"${api_key_env}" if api_key_env else "the provider's API key variable (or `api_key_env`)"
         return Failure(f"the server refused the API key (HTTP {status or 401})", detail, f"; check {where}", False)
     if isinstance(exc, litellm.NotFoundError) or status == 404:
-        return Failure("model or endpoint not found (HTTP 404)", detail, "; check the model name and --api-base", False)
+        return Failure("model or endpoint not found (HTTP 404)", detail, "; check the model name and `api_base`", False)
     if status is not None:
         return Failure(f"request rejected (HTTP {status})", detail, "", False)
     return Failure(type(exc).__name__, detail, "", False)

@@ -26,9 +26,16 @@ OTHER_FIELDS = (
     "image_format",
     "max_image_side",
     "jpeg_quality",
+    "timeout",
+    "cache_dir",
+    "model",
+    "api_base",
+    "router",
+    "api_key_env",
 )
-"""Fields of ``vlmpose run`` besides the loop settings and the scene: its own, and the agent's call settings
-a core message names (their flags, in ``loop_options.AGENT_FLAGS``, follow :func:`flag_of`)."""
+"""Fields of ``vlmpose run`` besides the loop settings and the scene: its own, the agent's call settings a
+core message names (their flags, in ``loop_options.AGENT_FLAGS``, follow :func:`flag_of`), the model and
+its routing."""
 
 _FIELD = re.compile(r"`(\w+)`")
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Annotated, Any, Callable, Literal, Mapping, Union
+from typing import Annotated, Any, Callable, Literal, Mapping, Union, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_serializer, model_validator
 
@@ -214,23 +214,7 @@ Event = Annotated[
 ]
 """Any session event."""
 EVENT_TYPES: dict[str, type[RecordedEvent]] = {
-    cls.model_fields["event"].default: cls
-    for cls in (
-        StepEvent,
-        OverrideEvent,
-        BranchEvent,
-        CheckoutEvent,
-        StopEvent,
-        ResumeEvent,
-        AbandonedEvent,
-        SetAgentEvent,
-        SetTemplateEvent,
-        StepTemplatesEvent,
-        ConfigEvent,
-        RenameEvent,
-        TemplateTextEvent,
-        NoteEvent,
-    )
+    cls.model_fields["event"].default: cls for cls in get_args(get_args(Event)[0])
 }
 """Event tag -> its model (the list ARCHITECTURE.md documents; a test keeps them equal)."""
 _ADAPTER: TypeAdapter = TypeAdapter(Event)

@@ -72,8 +72,8 @@ def routing_not_given(
 
 
 def routing_words(missing: Mapping[str, Mapping[str, Any]]) -> str:
-    """``missing`` (:func:`routing_not_given`) as flags with their recorded values (redacted, one line), e.g.
-    ``--api-base http://host/v1 (evaluator, proposer)`` (no roles named when it is every role)."""
+    """``missing`` (:func:`routing_not_given`) as fields with their recorded values (redacted, one line), e.g.
+    ```api_base` http://host/v1 (evaluator, proposer)`` (no roles named when it is every role)."""
     roles_of: dict[tuple[str, str], list[str]] = {}
     for role, options in missing.items():
         for key, value in options.items():
@@ -81,7 +81,7 @@ def routing_words(missing: Mapping[str, Mapping[str, Any]]) -> str:
             shown = " ".join(redact(shown).split())  # one line, whatever the file holds
             roles_of.setdefault((key, shown if len(shown) <= 200 else shown[:199] + "…"), []).append(role)
     return "; ".join(
-        f"--{key.replace('_', '-')} {shown}" + ("" if set(roles) == set(ROLES) else f" ({', '.join(roles)})")
+        f"`{key}` {shown}" + ("" if set(roles) == set(ROLES) else f" ({', '.join(roles)})")
         for (key, shown), roles in roles_of.items()
     )
 
