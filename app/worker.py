@@ -377,7 +377,9 @@ class EngineWorker:
             for record in engine.stream(should_continue):
                 self._recorded(record, started.pop())
                 if not auto or not self._goes_on(auto):
-                    break  # the next step is not prepared now: the page draws this one first
+                    break  # the next step is not prepared now: the page draws this one first; its version
+                    # comes with Idle, right after (one redraw, with Step enabled again, instead of two)
+                self._changed()
         except VlmposeError as exc:  # the step could not run (its agent cannot be made ...)
             if not started:
                 raise
@@ -402,14 +404,13 @@ class EngineWorker:
             self._emit(WaitingForPerson(engine.next_step()[0]))
 
     def _recorded(self, record: Any, what: str) -> None:
-        """A step the stream recorded: that it went through, or why it failed."""
+        """A step the stream recorded: that it went through, or why it failed (the caller says the new version)."""
         self.activity = None
         if record.error:
             self._auto = False
             self._emit(Notice(f"The {what} step failed", f"{record.error} — {_advice(record.error)}", error=True))
         else:
             self._emit(Succeeded(Step()))
-        self._changed()
 
 
 def _title(command: Command) -> str:
