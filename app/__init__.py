@@ -9,7 +9,7 @@ Modules:
   each event of the worker (``ViewerApp.on_event``) and, on a ``Changed``, redraws each tab once from one
   view state.
 - ``tab``: :class:`Tab`, one browser tab: its own panel, 3D view, selected step, viewed branch
-  and form drafts; hotkeys (S, R, J, K, B, W) through viser's command palette.
+  and form drafts; hotkeys (N, R, J, K, B, X) through viser's command palette.
 - ``scene_view``: one tab's 3D scene (meshes sent once, nodes moved), ghosts, axes, frusta, gizmo
   (a drag fills the override form and previews the pose; it applies nothing), segmentation colours.
 - ``panels``: one tab's GUI controls; callbacks only post typed commands with the values they show.

@@ -39,14 +39,18 @@ from .truth_panel import truth_html
 from .view_state import AppView
 
 HOTKEYS: tuple[tuple[str, str, str], ...] = (
-    ("Step once", "S", "Run exactly one step"),
+    ("Step once", "N", "Run exactly one step"),
     ("Run / Pause", "R", "Run until the loop ends, or pause a run after its step in flight"),
     ("Next step", "J", "Select the next step on the timeline"),
     ("Previous step", "K", "Select the previous step on the timeline"),
     ("Overview camera", "B", "Back to the default camera and the frusta"),
-    ("First wrong step", "W", "Select the first evaluation whose verdict the geometry contradicts (✗)"),
+    ("First wrong step", "X", "Select the first evaluation whose verdict the geometry contradicts (✗)"),
 )
-"""Command-palette entries (label, hotkey, description); labels differ from the panel's buttons."""
+"""Command-palette entries (label, hotkey, description); labels differ from the panel's buttons. No key is one
+of :data:`CAMERA_KEYS`."""
+CAMERA_KEYS = frozenset("WASDQE")
+"""Letters viser's page moves its camera with while they are held (and the arrow keys): a hotkey among them
+would move the camera too."""
 FOLLOW_AT_ONCE = (cmd.Step, cmd.Run)
 """Commands after which the tab shows the branch the run continues at once (the run moves there)."""
 FOLLOW_ON_SUCCESS = (cmd.Rewind, cmd.Rerun, cmd.SendAnswer, cmd.OverrideAction, cmd.OverrideVerdict)

@@ -5,7 +5,7 @@
 Builds two real sessions of the bundled kitchen scene with the engine (A: a person's "No", the heuristic's
 move, then a person's "Yes" the geometry refutes; B: the heuristic alone, to the end), opens
 ``vlmpose-viewer --session A --compare B`` and photographs it in headless Chromium (Playwright,
-/usr/bin/chromium): ``truth.png`` after the W key (the first wrong step), ``compare.png`` on the Compare tab.
+/usr/bin/chromium): ``truth.png`` after the X key (the first wrong step), ``compare.png`` on the Compare tab.
 """
 
 from __future__ import annotations
@@ -106,7 +106,7 @@ def photograph(a: Path, b: Path, out: Path) -> None:
             page.wait_for_timeout(3000)
             page.evaluate(CLOSE_WEBGL_WARNING)
             page.evaluate("document.activeElement && document.activeElement.blur()")
-            page.keyboard.press("w")
+            page.keyboard.press("x")
             truth = page.get_by_text("Truth of this step", exact=False).first
             truth.wait_for(timeout=30_000)
             truth.scroll_into_view_if_needed()

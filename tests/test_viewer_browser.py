@@ -87,3 +87,50 @@ def test_page_renders_scene_and_panel(viewer, tmp_path):
     assert canvas.std() > 10.0, f"canvas looks blank (std {canvas.std():.1f}); screenshot at {out}"
     colours = len(np.unique((canvas[::4, ::4] // 16).reshape(-1, 3), axis=0))
     assert colours > 20, f"canvas shows only {colours} colour bins; screenshot at {out}"
+
+
+def test_the_viewers_keys_leave_the_camera_where_it_is(viewer):
+    """Viser's page moves its camera while W A S D Q E (or an arrow) is held; the viewer's own keys are others.
+    Pressed as a person does (held a moment), each does its own thing and the page reports no camera move;
+    holding W (the control) does move it. The camera reports come on the websocket in order, so once the
+    server has acted on the last key, every report the earlier keys caused has arrived."""
+    from waiting import wait_until
+    from vlmpose_viewer.tab import CAMERA_KEYS, HOTKEYS
+
+    keys = {label: key.lower() for label, key, _ in HOTKEYS}
+    assert not {key.upper() for key in keys.values()} & CAMERA_KEYS
+    seen: list[np.ndarray] = []  # every camera position the page reported, in order
+    with playwright_sync.sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 800})
+            page.goto(viewer.url, wait_until="domcontentloaded", timeout=30_000)
+            page.get_by_text("#4 Apply action", exact=False).first.wait_for(timeout=30_000)
+            (tab,) = wait_until(viewer.live_tabs, 20, what="the page's tab")
+
+            async def report(camera) -> None:  # on the server's event loop: in the order the page sent them
+                seen.append(np.array(camera.position, dtype=float))
+
+            tab.client.camera.on_update(report)
+            page.wait_for_timeout(1000)  # the page's first reports of its camera (where it starts)
+            before, reported = np.array(tab.client.camera.position, dtype=float), len(seen)
+
+            def hold(key: str) -> None:
+                page.keyboard.down(key)
+                page.wait_for_timeout(250)  # a person's key press: frames are drawn while it is held
+                page.keyboard.up(key)
+
+            hold(keys["First wrong step"])
+            hold(keys["Step once"])
+            page.locator("h3").filter(has_text="#5 ").first.wait_for(timeout=60_000)
+            hold(keys["Previous step"])
+            wait_until(lambda: tab.selected == 4, 20, what="step #4 selected by its key")
+            hold(keys["Next step"])
+            wait_until(lambda: tab.selected == 5, 20, what="step #5 selected by its key")
+            by_our_keys = seen[reported:]
+            hold("w")
+            wait_until(lambda: len(seen) > reported + len(by_our_keys), 30, what="the camera moved by W")
+        finally:
+            browser.close()
+    assert all(np.allclose(p, before) for p in by_our_keys), (before, by_our_keys)
+    assert not np.allclose(seen[-1], before)  # the control: W moves it, and the page says so

@@ -194,7 +194,7 @@ def test_a_session_another_process_writes_opens_read_only(tmp_path):
             )
             assert "5 step(s)" in status_line(c) and "No steps yet" not in "".join(c.markdown_texts())
             assert not c.enabled("Step") and not c.enabled("Run") and not c.enabled("Override action")
-            c.press_hotkey("S")
+            c.press_hotkey("N")
             c.wait_for(
                 lambda cl: any(n.get("title") == "Read-only session" for n in cl.notifications.values()),
                 10,

@@ -215,10 +215,10 @@ def test_hotkeys_are_command_palette_triggers(tmp_path):
         assert {
             v["hotkey"]
             for v in c.wait_for(lambda cl: len(cl.commands) == 6 and cl.commands, 10, "six commands").values()
-        } == {"S", "R", "J", "K", "B", "W"}
-        c.press_hotkey("S")
+        } == {"N", "R", "J", "K", "B", "X"}
+        c.press_hotkey("N")
         c.wait_for(heading(c, "### #0 View choice"), 30, "S ran a step")
-        c.press_hotkey("S")
+        c.press_hotkey("N")
         c.wait_for(heading(c, "### #1 Target selection"), 30, "S ran another")
         c.press_hotkey("K")
         c.wait_for(lambda cl: shows(cl, "### #0 View choice") and cl.value("Go to step #") == 0, 10, "K: previous")

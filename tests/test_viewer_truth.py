@@ -78,9 +78,9 @@ def test_step_list_marks_each_verdict_by_the_geometry_and_w_jumps_to_the_first_w
     c.set_value("Show steps", "all steps")
     c.set_value("Go to step #", 0)
     c.wait_for(lambda cl: selected_heading(cl).startswith("### #0 "), 20, "step #0 selected")
-    commands = [v for v in c.commands.values() if v.get("hotkey") == "W"]
+    commands = [v for v in c.commands.values() if v.get("hotkey") == "X"]
     assert len(commands) == 1, commands
-    c.press_hotkey("W")
+    c.press_hotkey("X")
     c.wait_for(lambda cl: selected_heading(cl).startswith("### #3 "), 20, "W selects the wrong verdict #3")
 
 
