@@ -93,6 +93,7 @@ class Node:
             stderr=subprocess.STDOUT,
             cwd=cwd,
             env=env,
+            start_new_session=True,  # its own process group, which its Ray processes share: killed at once
         )
 
     def wait_started(self, timeout: float = 90) -> None:
@@ -112,8 +113,15 @@ class Node:
         raise AssertionError("no raylet in " + self.log.read_text()[-2000:])
 
     def kill(self) -> None:
-        """SIGKILL to the node's every process at once (what a machine losing power looks like)."""
-        for pid in self.pids():
+        """SIGKILL to the node's every process at once (what a machine losing power looks like): to its process
+        group in one call, so no process of it outlives another (one by one, a driver could see the first
+        worker die and find its raylet still answering); then to any that left the group."""
+        pids = self.pids()
+        try:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except OSError:
+            pass
+        for pid in pids:
             try:
                 os.kill(pid, signal.SIGKILL)
             except OSError:
