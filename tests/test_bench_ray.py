@@ -19,6 +19,29 @@ from proc_tree import descendants
 from waiting import wait_until
 
 SMALL = ["--size", "96", "--views", "4"]
+SCRIPTED_EPISODE = [
+    "--model",
+    "openai/scripted",
+    "--oracle-target",
+    "--max-iterations",
+    "1",
+    "--size",
+    "64",
+    "--views",
+    "2",
+]
+"""An episode of a scripted model (``--api-base`` a loopback server): one evaluate and one propose call, small images."""
+SCRIPTED = json.dumps(
+    {
+        "Image number": 1,
+        "Reasoning": "scripted",
+        "Faithfulness": "No",
+        "Translation": [0.1, 0, 0],
+        "Dominant rotation axis": "z",
+        "Angle": 5,
+    }
+)
+"""The scripted model's every answer: a "No" verdict and a small move (what the evaluator and the proposer read)."""
 SUITE = ["--suite", "synthetic", "--tasks", "3", "--seed", "3", "--model", "heuristic", "--concurrency", "4", *SMALL]
 TIMING = {"seconds", "call_seconds", "model_seconds"}
 NOT_COMPARED = TIMING | {"node"}
@@ -148,35 +171,17 @@ def test_rpm_and_a_429_pause_hold_across_every_ray_worker(ray_address, tmp_path)
     burst free episodes make; after one 429 with Retry-After 1.5 no worker calls until it is over."""
     from openai_server import OpenAIServer, Reply
 
-    answer = json.dumps(
-        {
-            "Image number": 1,
-            "Reasoning": "scripted",
-            "Faithfulness": "No",
-            "Translation": [0.1, 0, 0],
-            "Dominant rotation axis": "z",
-            "Angle": 5,
-        }
-    )
     out = tmp_path / "run"
-    with OpenAIServer(default=Reply(answer)) as server:
+    with OpenAIServer(default=Reply(SCRIPTED)) as server:
         server.script(Reply(status=429, retry_after=1.5))
         proc = bench(
             "--tasks",
             "3",
             "--seed",
             "5",
-            "--model",
-            "openai/scripted",
+            *SCRIPTED_EPISODE,
             "--api-base",
             server.url,
-            "--oracle-target",
-            "--max-iterations",
-            "1",
-            "--size",
-            "64",
-            "--views",
-            "2",
             "--concurrency",
             "3",
             "--rpm",
@@ -201,17 +206,6 @@ def test_rpm_and_a_429_pause_hold_across_every_ray_worker(ray_address, tmp_path)
 
 
 # ----------------------------------------------------------------------------- failures under Ray
-
-SCRIPTED = json.dumps(
-    {
-        "Image number": 1,
-        "Reasoning": "scripted",
-        "Faithfulness": "No",
-        "Translation": [0.1, 0, 0],
-        "Dominant rotation axis": "z",
-        "Angle": 5,
-    }
-)
 
 
 def _pids_connected_to(port: int) -> set[int]:
@@ -263,15 +257,7 @@ def test_a_worker_process_killed_mid_episode_is_retried_once_then_an_error_and_r
         "2",
         "--seed",
         "5",
-        "--model",
-        "openai/scripted",
-        "--oracle-target",
-        "--max-iterations",
-        "1",
-        "--size",
-        "64",
-        "--views",
-        "2",
+        *SCRIPTED_EPISODE,
         "--concurrency",
         "1",
         "--executor",

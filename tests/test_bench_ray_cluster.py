@@ -23,20 +23,18 @@ from pathlib import Path
 
 import pytest
 from loopback_ray import DRIVER_ENV, LoopbackCluster, cmdline
-from test_bench_ray import LOOPBACK, SMALL, _listening_addresses, _pids_connected_to, rows_by_task
+from test_bench_ray import (
+    LOOPBACK,
+    SCRIPTED,
+    SCRIPTED_EPISODE,
+    SMALL,
+    _listening_addresses,
+    _pids_connected_to,
+    rows_by_task,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 SUITE = ["--suite", "synthetic", "--tasks", "4", "--seed", "3", "--model", "heuristic", *SMALL]
-SCRIPTED = json.dumps(
-    {
-        "Image number": 1,
-        "Reasoning": "scripted",
-        "Faithfulness": "No",
-        "Translation": [0.1, 0, 0],
-        "Dominant rotation axis": "z",
-        "Angle": 5,
-    }
-)
 
 
 def _wheel_venv(tmp: Path) -> Path:
@@ -238,17 +236,9 @@ def bench_killing_the_second_node(
             "6",
             "--seed",
             "5",
-            "--model",
-            "openai/scripted",
+            *SCRIPTED_EPISODE,
             "--api-base",
             server.url,
-            "--oracle-target",
-            "--max-iterations",
-            "1",
-            "--size",
-            "64",
-            "--views",
-            "2",
             "--concurrency",
             "2",
             "--out",
@@ -296,17 +286,9 @@ def test_a_cluster_that_loses_its_head_mid_run_ends_in_one_line_and_keeps_finish
             "8",
             "--seed",
             "5",
-            "--model",
-            "openai/scripted",
+            *SCRIPTED_EPISODE,
             "--api-base",
             server.url,
-            "--oracle-target",
-            "--max-iterations",
-            "1",
-            "--size",
-            "64",
-            "--views",
-            "2",
             "--concurrency",
             "2",
             "--out",
