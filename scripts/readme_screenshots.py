@@ -107,6 +107,8 @@ def photograph(a: Path, b: Path, out: Path) -> None:
             page.evaluate(CLOSE_WEBGL_WARNING)
             page.evaluate("document.activeElement && document.activeElement.blur()")
             page.keyboard.press("x")
+            page.mouse.move(500, 450)
+            page.mouse.wheel(0, -700)  # closer to the table, where the mug meets the plate
             truth = page.get_by_text("Truth of this step", exact=False).first
             truth.wait_for(timeout=30_000)
             truth.scroll_into_view_if_needed()
