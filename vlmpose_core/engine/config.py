@@ -15,6 +15,7 @@ from typing import Any, Mapping
 from pydantic import TypeAdapter, ValidationError
 
 from vlmpose_core.engine.vocab import PRESETS, Preset
+from vlmpose_core.render import framing
 from vlmpose_core.errors import VlmposeError
 
 _ADAPTERS: dict[type, TypeAdapter] = {}
@@ -76,9 +77,11 @@ class LoopConfig:
     checked when made, so a LoopConfig out of bounds does not exist.
     """
 
-    views: int = setting(10, "views per evaluation", metavar="K", bounds=(1, 360))
-    size: int = setting(1024, "image size in pixels", metavar="PX", bounds=(32, 4096))
-    elevation_deg: float = setting(20.0, "camera elevation", metavar="DEG", bounds=(-90.0, 90.0), show_bounds=False)
+    views: int = setting(framing.VIEWS, "views per evaluation", metavar="K", bounds=(1, 360))
+    size: int = setting(framing.SIZE_PX, "image size in pixels", metavar="PX", bounds=(32, 4096))
+    elevation_deg: float = setting(
+        framing.ELEVATION_DEG, "camera elevation", metavar="DEG", bounds=(-90.0, 90.0), show_bounds=False
+    )
     max_iterations: int = setting(5, "most actions", metavar="N", bounds=(0, 100))
     multiview: bool = setting(True, "ablation: the evaluator sees one view")
     axes: bool = setting(True, "ablation: no axis overlay, axes described in text")

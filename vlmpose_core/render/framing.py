@@ -10,15 +10,22 @@ from vlmpose_core.errors import VlmposeError
 from vlmpose_core.geometry.camera import Camera, aabb_corners, intrinsics_from_lens
 from vlmpose_core.scene.model import Poses, Scene
 
+VIEWS = 10
+"""Orbit views of a scene by default (the method's K), the loop's default too."""
+SIZE_PX = 1024
+"""Side of a square view in pixels by default, the loop's default too."""
+ELEVATION_DEG = 20.0
+"""Orbit cameras' elevation above the scene's horizontal plane by default (degrees), the loop's default too."""
+
 
 def orbit_cameras(
     scene: Scene,
     focus_names: Iterable[str] | None = None,
     *,
     poses: Poses | None = None,
-    n_views: int = 10,
-    size: int = 1024,
-    elevation_deg: float = 20.0,
+    n_views: int = VIEWS,
+    size: int = SIZE_PX,
+    elevation_deg: float = ELEVATION_DEG,
     lens_mm: float = 70.0,
     sensor_mm: float = 36.0,
     distance_factor: float = 2.0,
@@ -142,7 +149,7 @@ def top_camera(
     focus_names: Iterable[str],
     *,
     poses: Poses | None = None,
-    size: int = 1024,
+    size: int = SIZE_PX,
     lens_mm: float = 70.0,
     sensor_mm: float = 36.0,
     margin_px: float = 2.0,
