@@ -43,6 +43,17 @@ try:  # the fixture needs pytest; benchmarks use the server without it
 except ModuleNotFoundError:  # pragma: no cover
     pytest = None
 
+SCRIPTED_ANSWER = json.dumps(
+    {
+        "Image number": 1,
+        "Reasoning": "scripted",
+        "Faithfulness": "No",
+        "Translation": [0.1, 0, 0],
+        "Dominant rotation axis": "z",
+        "Angle": 5,
+    }
+)
+"""An answer the evaluator and the proposer both read: a "No" verdict (view 1) and a small move about z."""
 HOLD_LIMIT = 120.0
 """Seconds a held answer (:attr:`Reply.hold`) waits at most: a test that forgets to let it go still ends."""
 

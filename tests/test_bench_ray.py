@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 from loopback_ray import cmdline as _cmdline
+from openai_server import SCRIPTED_ANSWER
 from proc_tree import descendants
 from waiting import wait_until
 
@@ -31,17 +32,6 @@ SCRIPTED_EPISODE = [
     "2",
 ]
 """An episode of a scripted model (``--api-base`` a loopback server): one evaluate and one propose call, small images."""
-SCRIPTED = json.dumps(
-    {
-        "Image number": 1,
-        "Reasoning": "scripted",
-        "Faithfulness": "No",
-        "Translation": [0.1, 0, 0],
-        "Dominant rotation axis": "z",
-        "Angle": 5,
-    }
-)
-"""The scripted model's every answer: a "No" verdict and a small move (what the evaluator and the proposer read)."""
 SUITE = ["--suite", "synthetic", "--tasks", "3", "--seed", "3", "--model", "heuristic", "--concurrency", "4", *SMALL]
 TIMING = {"seconds", "call_seconds", "model_seconds"}
 NOT_COMPARED = TIMING | {"node"}
@@ -172,7 +162,7 @@ def test_rpm_and_a_429_pause_hold_across_every_ray_worker(ray_address, tmp_path)
     from openai_server import OpenAIServer, Reply
 
     out = tmp_path / "run"
-    with OpenAIServer(default=Reply(SCRIPTED)) as server:
+    with OpenAIServer(default=Reply(SCRIPTED_ANSWER)) as server:
         server.script(Reply(status=429, retry_after=1.5))
         proc = bench(
             "--tasks",
@@ -267,7 +257,7 @@ def test_a_worker_process_killed_mid_episode_is_retried_once_then_an_error_and_r
         "--out",
         str(out),
     ]
-    with OpenAIServer(default=Reply(SCRIPTED)) as server:
+    with OpenAIServer(default=Reply(SCRIPTED_ANSWER)) as server:
         port = urlparse(server.url).port
 
         def kill_the_caller(request):
@@ -280,7 +270,7 @@ def test_a_worker_process_killed_mid_episode_is_retried_once_then_an_error_and_r
                 priorities.append(os.getpriority(os.PRIO_PROCESS, callers[0]))
                 os.kill(callers[0], signal.SIGKILL)
                 killed.append(callers[0])
-            return Reply(SCRIPTED, delay=1.0)  # the caller is gone before this answer
+            return Reply(SCRIPTED_ANSWER, delay=1.0)  # the caller is gone before this answer
 
         server.responder = kill_the_caller
         proc = bench(*cmd, "--api-base", server.url)
@@ -328,8 +318,8 @@ def test_ctrl_c_on_a_ray_run_keeps_finished_rows_leaves_no_ray_process_and_resum
     out = tmp_path / "run"
     env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}  # a shell, not the fixture's Ray settings
     interrupted = threading.Event()  # the calls after the first episode's two wait until the command is stopped
-    first_episode = [Reply(SCRIPTED), Reply(SCRIPTED)]
-    with OpenAIServer(*first_episode, default=Reply(SCRIPTED, hold=interrupted)) as server:
+    first_episode = [Reply(SCRIPTED_ANSWER), Reply(SCRIPTED_ANSWER)]
+    with OpenAIServer(*first_episode, default=Reply(SCRIPTED_ANSWER, hold=interrupted)) as server:
         cmd = [*SCRIPTED_SUITE, "--api-base", server.url]
         try:
             stderr = _interrupt_after_the_first_row(cmd, out, env, interrupted)

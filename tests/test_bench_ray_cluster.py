@@ -23,9 +23,9 @@ from pathlib import Path
 
 import pytest
 from loopback_ray import DRIVER_ENV, LoopbackCluster, cmdline
+from openai_server import SCRIPTED_ANSWER
 from test_bench_ray import (
     LOOPBACK,
-    SCRIPTED,
     SCRIPTED_EPISODE,
     SMALL,
     _listening_addresses,
@@ -204,7 +204,7 @@ def bench_killing_the_second_node(
     killed, victim_called, head_held = threading.Event(), threading.Event(), threading.Event()
     lock = threading.Lock()
     victim = cluster.worker
-    with OpenAIServer(default=Reply(SCRIPTED)) as server:
+    with OpenAIServer(default=Reply(SCRIPTED_ANSWER)) as server:
         port = urlparse(server.url).port
 
         def kill_the_second_node(request):
@@ -217,7 +217,7 @@ def bench_killing_the_second_node(
                 if from_victim and head_busy_s is None:
                     victim.kill()
                     killed.set()
-                    return Reply(SCRIPTED, delay=0.5)  # its caller is gone before this answer
+                    return Reply(SCRIPTED_ANSWER, delay=0.5)  # its caller is gone before this answer
             if head_busy_s is None:
                 return None
             if from_victim:
@@ -227,7 +227,7 @@ def bench_killing_the_second_node(
             else:  # the head's worker: in this call until the other node is killed, and a while after
                 head_held.set()
                 killed.wait(120)
-            return Reply(SCRIPTED, delay=head_busy_s)
+            return Reply(SCRIPTED_ANSWER, delay=head_busy_s)
 
         server.responder = kill_the_second_node
         proc = bench(
@@ -267,7 +267,7 @@ def test_a_cluster_that_loses_its_head_mid_run_ends_in_one_line_and_keeps_finish
         cluster.worker = cluster.add_worker()
     out = tmp_path / "run"
     killed = threading.Event()
-    with OpenAIServer(default=Reply(SCRIPTED)) as server:
+    with OpenAIServer(default=Reply(SCRIPTED_ANSWER)) as server:
 
         def kill_the_head(request):
             results = out / "results.jsonl"
@@ -275,7 +275,7 @@ def test_a_cluster_that_loses_its_head_mid_run_ends_in_one_line_and_keeps_finish
                 cluster.head.kill()
                 killed_at.append(time.monotonic())
                 killed.set()
-                return Reply(SCRIPTED, delay=0.5)
+                return Reply(SCRIPTED_ANSWER, delay=0.5)
             return None
 
         killed_at: list[float] = []

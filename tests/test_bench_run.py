@@ -193,23 +193,13 @@ def test_ctrl_c_keeps_finished_rows_and_the_next_run_resumes(first_run, tmp_path
     import signal
     import threading
 
-    from openai_server import OpenAIServer, Reply
+    from openai_server import SCRIPTED_ANSWER, OpenAIServer, Reply
     from waiting import wait_until
 
     out, _ = first_run
     suite = tmp_path / "suite"
     for t in sorted((out / "suite" / "tasks").iterdir())[:6]:
         shutil.copytree(t, suite / t.name)
-    answer = json.dumps(
-        {
-            "Image number": 1,
-            "Reasoning": "scripted",
-            "Faithfulness": "No",
-            "Translation": [0.1, 0, 0],
-            "Dominant rotation axis": "z",
-            "Angle": 5,
-        }
-    )
     run3 = tmp_path / "run3"
     args = [
         sys.executable,
@@ -230,8 +220,8 @@ def test_ctrl_c_keeps_finished_rows_and_the_next_run_resumes(first_run, tmp_path
         str(run3),
     ]
     interrupted = threading.Event()  # the calls of the tasks after the first two wait for the SIGINT
-    first_two = [Reply(answer, delay=0.2) for _ in range(4)]  # two tasks of two calls each, side by side
-    with OpenAIServer(*first_two, default=Reply(answer, hold=interrupted)) as server:
+    first_two = [Reply(SCRIPTED_ANSWER, delay=0.2) for _ in range(4)]  # two tasks of two calls each, side by side
+    with OpenAIServer(*first_two, default=Reply(SCRIPTED_ANSWER, hold=interrupted)) as server:
         proc = subprocess.Popen(
             [*args, "--api-base", server.url], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
         )
@@ -243,7 +233,7 @@ def test_ctrl_c_keeps_finished_rows_and_the_next_run_resumes(first_run, tmp_path
             what="a first finished task",
         )
         proc.send_signal(signal.SIGINT)
-        interrupted.set()  # the held calls answer now: the command is stopping, it writes at most their rows
+        interrupted.set()  # the held calls SCRIPTED_ANSWER now: the command is stopping, it writes at most their rows
         stdout, stderr = proc.communicate(timeout=60)
         assert proc.returncode == 130, (proc.returncode, stderr[-3000:])
         assert "stopped by the user" in stderr and "Traceback" not in stderr

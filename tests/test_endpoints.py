@@ -10,26 +10,15 @@ import sys
 
 import pytest
 
-from openai_server import OpenAIServer, Reply
+from openai_server import SCRIPTED_ANSWER, OpenAIServer, Reply
 from test_vlm import GOOD_EVAL, make_request, retry_waits
 from vlmpose_core.agents.vlm import LiteLLMAgent
 from vlmpose_core.errors import VlmposeError
 
-ANSWER = json.dumps(
-    {
-        "Image number": 1,
-        "Reasoning": "scripted",
-        "Faithfulness": "No",
-        "Translation": [0.1, 0, 0],
-        "Dominant rotation axis": "z",
-        "Angle": 5,
-    }
-)
-
 
 def test_bench_with_two_api_bases_one_failing_succeeds_and_records_the_healthy_one(tmp_path):
     out = tmp_path / "run"
-    with OpenAIServer(default=Reply(ANSWER)) as good, OpenAIServer(default=Reply(status=500)) as bad:
+    with OpenAIServer(default=Reply(SCRIPTED_ANSWER)) as good, OpenAIServer(default=Reply(status=500)) as bad:
         proc = subprocess.run(
             [
                 sys.executable,
