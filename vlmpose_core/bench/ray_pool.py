@@ -444,6 +444,8 @@ class RayStart:
         self._ready.wait()
         if self._error is not None:
             raise self._error
+        if self._result is None:  # stopped (and Ray shut down) before anyone waited for it
+            raise VlmposeError("Ray was shut down before its workers were used")
         return self._result
 
     def stop(self, *, join: bool = False, lost: bool = False) -> None:
