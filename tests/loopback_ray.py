@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 from ports import free_port
-from proc_tree import descendants
+from proc_tree import cmdline, descendants
 
 NODE_LAUNCHER = """
 import sys
@@ -46,14 +46,6 @@ NODE_ENV = {
 DRIVER_ENV = {"RAY_USAGE_STATS_ENABLED": "0", "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
 """Environment of a driver (``vlmpose bench --ray-address``) joining the cluster: its node address is 127.0.0.1 too,
 so it finds the raylets there."""
-
-
-def cmdline(pid: int) -> str:
-    """A process's command line ('' once it is gone)."""
-    try:
-        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-    except OSError:
-        return ""
 
 
 class Node:

@@ -7,6 +7,14 @@ import os
 from pathlib import Path
 
 
+def cmdline(pid: int) -> str:
+    """A process's command line ('' once it is gone)."""
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
 def descendants(root: int) -> set[int]:
     """Every process below ``root`` (children, their children, ...), not ``root`` itself."""
     children: dict[int, list[int]] = {}
@@ -23,3 +31,30 @@ def descendants(root: int) -> set[int]:
             out.add(child)
             todo.append(child)
     return out
+
+
+STACKS_ENV = {"PYTHONFAULTHANDLER": "1"}
+"""Start a Python command with these for :func:`communicate_or_stacks`: on SIGABRT it writes every thread's stack."""
+
+
+def communicate_or_stacks(proc, timeout: float, what: str) -> tuple[str, str]:
+    """``proc.communicate(timeout=timeout)`` (a text-mode Popen with piped output, started with
+    :data:`STACKS_ENV`); when it has not ended by then: SIGABRT, so it writes where each of its threads
+    is, and an AssertionError naming ``what`` with those stacks and what else of it still runs."""
+    import signal
+    import subprocess
+
+    try:
+        return proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        left = {pid: line for pid in descendants(proc.pid) if (line := cmdline(pid))}
+        proc.send_signal(signal.SIGABRT)
+        try:
+            _, stderr = proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            _, stderr = proc.communicate()
+        raise AssertionError(
+            f"{what} did not end within {timeout:g} s; its stderr, then its threads' stacks:\n{stderr[-8000:]}\n"
+            f"its processes still running: {left}"
+        ) from None

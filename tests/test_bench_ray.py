@@ -14,9 +14,9 @@ import sys
 from pathlib import Path
 
 import pytest
-from loopback_ray import cmdline as _cmdline
 from openai_server import SCRIPTED_ANSWER
-from proc_tree import descendants
+from proc_tree import STACKS_ENV, communicate_or_stacks, descendants
+from proc_tree import cmdline as _cmdline
 from waiting import wait_until
 
 SMALL = ["--size", "96", "--views", "4"]
@@ -356,7 +356,7 @@ def _interrupt_after_the_first_row(cmd: list[str], out: Path, env: dict, interru
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-        env=env,
+        env={**env, **STACKS_ENV},
     )
     try:
         deadline = time.monotonic() + 120
@@ -374,7 +374,7 @@ def _interrupt_after_the_first_row(cmd: list[str], out: Path, env: dict, interru
         proc.send_signal(signal.SIGINT)
         assert any(line.startswith("ray::") for line in started.values()), started
         assert listening and listening <= LOOPBACK, listening
-        _, stderr = proc.communicate(timeout=60)
+        _, stderr = communicate_or_stacks(proc, 60, "vlmpose bench --executor ray after its SIGINT")
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -194,6 +195,7 @@ def test_ctrl_c_keeps_finished_rows_and_the_next_run_resumes(first_run, tmp_path
     import threading
 
     from openai_server import SCRIPTED_ANSWER, OpenAIServer, Reply
+    from proc_tree import STACKS_ENV, communicate_or_stacks
     from waiting import wait_until
 
     out, _ = first_run
@@ -219,11 +221,15 @@ def test_ctrl_c_keeps_finished_rows_and_the_next_run_resumes(first_run, tmp_path
         "--out",
         str(run3),
     ]
-    interrupted = threading.Event()  # the calls of the tasks after the first two wait for the SIGINT
+    interrupted = threading.Event()  # the calls of the tasks after the first two wait until the command has ended
     first_two = [Reply(SCRIPTED_ANSWER, delay=0.2) for _ in range(4)]  # two tasks of two calls each, side by side
     with OpenAIServer(*first_two, default=Reply(SCRIPTED_ANSWER, hold=interrupted)) as server:
         proc = subprocess.Popen(
-            [*args, "--api-base", server.url], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+            [*args, "--api-base", server.url],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env={**os.environ, **STACKS_ENV},
         )
         results = run3 / "results.jsonl"
         wait_until(
@@ -233,8 +239,10 @@ def test_ctrl_c_keeps_finished_rows_and_the_next_run_resumes(first_run, tmp_path
             what="a first finished task",
         )
         proc.send_signal(signal.SIGINT)
-        interrupted.set()  # the held calls SCRIPTED_ANSWER now: the command is stopping, it writes at most their rows
-        stdout, stderr = proc.communicate(timeout=60)
+        try:
+            _, stderr = communicate_or_stacks(proc, 60, "vlmpose bench after its SIGINT")
+        finally:
+            interrupted.set()  # the held calls answer now, to a command that has ended
         assert proc.returncode == 130, (proc.returncode, stderr[-3000:])
         assert "stopped by the user" in stderr and "Traceback" not in stderr
         rows = rows_of(run3)
