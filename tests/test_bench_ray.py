@@ -305,7 +305,7 @@ SCRIPTED_SUITE += ["--max-iterations", "1", "--concurrency", "1", *SMALL]
 """The three synthetic tasks, one at a time, each one evaluate and one propose call to a scripted model."""
 
 
-@pytest.mark.timeout(3 * BENCH_LIMIT + 60)  # three bench commands, two with Ray workers to start
+@pytest.mark.timeout(4 * BENCH_LIMIT)  # three bench commands (and the first one's exit), two with Ray workers to start
 def test_ctrl_c_on_a_ray_run_keeps_finished_rows_leaves_no_ray_process_and_resumes(ray_address, tmp_path):
     """SIGINT to `vlmpose bench --executor ray` with its own local Ray (every server on loopback only),
     after its first row while the second episode waits for its model: one line on stderr, exit 130,
@@ -317,14 +317,14 @@ def test_ctrl_c_on_a_ray_run_keeps_finished_rows_leaves_no_ray_process_and_resum
 
     out = tmp_path / "run"
     env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}  # a shell, not the fixture's Ray settings
-    interrupted = threading.Event()  # the calls after the first episode's two wait until the command is stopped
+    interrupted = threading.Event()  # the calls after the first episode's two wait until the command has ended
     first_episode = [Reply(SCRIPTED_ANSWER), Reply(SCRIPTED_ANSWER)]
     with OpenAIServer(*first_episode, default=Reply(SCRIPTED_ANSWER, hold=interrupted)) as server:
         cmd = [*SCRIPTED_SUITE, "--api-base", server.url]
         try:
-            stderr = _interrupt_after_the_first_row(cmd, out, env, interrupted)
+            stderr = _interrupt_after_the_first_row(cmd, out, env)
         finally:
-            interrupted.set()
+            interrupted.set()  # the held call answers now, to a command that has ended
         cut = rows_by_task(out)
         assert len(cut) == 1, cut  # the second episode was still waiting for its answer
         proc = bench(*cmd, "--executor", "ray", "--ray-address", ray_address, "--out", str(out))
@@ -344,7 +344,7 @@ def test_ctrl_c_on_a_ray_run_keeps_finished_rows_leaves_no_ray_process_and_resum
     assert rows_by_task(out) == uninterrupted
 
 
-def _interrupt_after_the_first_row(cmd: list[str], out: Path, env: dict, interrupted) -> str:
+def _interrupt_after_the_first_row(cmd: list[str], out: Path, env: dict) -> str:
     """Run ``vlmpose bench *cmd --executor ray`` with its own Ray, SIGINT it once its first row is written;
     check it exits 130 and every process it started is gone (its servers listened on loopback only).
     Returns its stderr."""
@@ -359,7 +359,7 @@ def _interrupt_after_the_first_row(cmd: list[str], out: Path, env: dict, interru
         env={**env, **STACKS_ENV},
     )
     try:
-        deadline = time.monotonic() + 120
+        deadline = time.monotonic() + BENCH_LIMIT
         started: dict[int, str] = {}  # pid -> command line of every process it starts, read as they appear
         listening: set[str] = set()  # where its servers listen (the command imports Ray before starting one)
         results = out / "results.jsonl"
@@ -371,6 +371,11 @@ def _interrupt_after_the_first_row(cmd: list[str], out: Path, env: dict, interru
             started.update({p: _cmdline(p) or started.get(p, "") for p in descendants(proc.pid)})
             listening |= set(_listening_addresses(set(started) | {proc.pid}))
             time.sleep(0.05)
+        else:
+            proc.kill()
+            pytest.fail(
+                f"no first row (it ended, or ran past {BENCH_LIMIT} s); its stderr:\n{proc.communicate()[1][-4000:]}"
+            )
         proc.send_signal(signal.SIGINT)
         assert any(line.startswith("ray::") for line in started.values()), started
         assert listening and listening <= LOOPBACK, listening
@@ -378,7 +383,6 @@ def _interrupt_after_the_first_row(cmd: list[str], out: Path, env: dict, interru
     finally:
         if proc.poll() is None:
             proc.kill()
-    interrupted.set()
     assert proc.returncode == 130, stderr
     deadline = time.monotonic() + 10
     while time.monotonic() < deadline and [p for p in started if Path(f"/proc/{p}").exists()]:
