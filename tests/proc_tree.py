@@ -33,6 +33,15 @@ def descendants(root: int) -> set[int]:
     return out
 
 
+def sigint_as_in_a_terminal() -> None:
+    """``preexec_fn`` of a command a test stops with SIGINT: Ctrl-C reaches it as it would a terminal's
+    foreground command, whatever this process inherited. (A suite started with ``&`` from a script ignores
+    SIGINT; a command started from it would too, and Python then raises no KeyboardInterrupt.)"""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 STACKS_ENV = {"PYTHONFAULTHANDLER": "1"}
 """Start a Python command with these for :func:`communicate_or_stacks`: on SIGABRT it writes every thread's stack."""
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 from openai_server import SCRIPTED_ANSWER
-from proc_tree import STACKS_ENV, communicate_or_stacks, descendants
+from proc_tree import STACKS_ENV, communicate_or_stacks, descendants, sigint_as_in_a_terminal
 from proc_tree import cmdline as _cmdline
 from waiting import wait_until
 
@@ -357,6 +357,7 @@ def _interrupt_after_the_first_row(cmd: list[str], out: Path, env: dict) -> str:
         stderr=subprocess.PIPE,
         text=True,
         env={**env, **STACKS_ENV},
+        preexec_fn=sigint_as_in_a_terminal,
     )
     try:
         deadline = time.monotonic() + BENCH_LIMIT

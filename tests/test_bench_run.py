@@ -195,7 +195,7 @@ def test_ctrl_c_keeps_finished_rows_and_the_next_run_resumes(first_run, tmp_path
     import threading
 
     from openai_server import SCRIPTED_ANSWER, OpenAIServer, Reply
-    from proc_tree import STACKS_ENV, communicate_or_stacks
+    from proc_tree import STACKS_ENV, communicate_or_stacks, sigint_as_in_a_terminal
     from waiting import wait_until
 
     out, _ = first_run
@@ -230,6 +230,7 @@ def test_ctrl_c_keeps_finished_rows_and_the_next_run_resumes(first_run, tmp_path
             stderr=subprocess.PIPE,
             text=True,
             env={**os.environ, **STACKS_ENV},
+            preexec_fn=sigint_as_in_a_terminal,
         )
         results = run3 / "results.jsonl"
         wait_until(
