@@ -87,6 +87,7 @@ class Node:
             env=env,
             start_new_session=True,  # its own process group, which its Ray processes share: killed at once
         )
+        self.frozen: set[int] = set()  # its raylet, when stopped by kill(raylet_frozen=True)
 
     def wait_started(self, timeout: float = 90) -> None:
         deadline = time.monotonic() + timeout
@@ -104,21 +105,39 @@ class Node:
                     return arg.split("=", 1)[1]
         raise AssertionError("no raylet in " + self.log.read_text()[-2000:])
 
-    def kill(self) -> None:
+    def raylet(self) -> int:
+        """The process id of the node's raylet."""
+        for pid in self.pids():
+            if "/raylet/raylet" in cmdline(pid).split(" ", 1)[0]:
+                return pid
+        raise AssertionError("no raylet in " + self.log.read_text()[-2000:])
+
+    def kill(self, *, raylet_frozen: bool = False) -> None:
         """SIGKILL to the node's every process at once (what a machine losing power looks like): to its process
-        group in one call, so no process of it outlives another (one by one, a driver could see the first
-        worker die and find its raylet still answering); then to any that left the group."""
+        group in one call, so no process of it outlives another; then to any that left the group.
+
+        raylet_frozen : the raylet is stopped (SIGSTOP) instead, and ``ray start`` with it (its death would end the
+            raylet), the others killed: the raylet still accepts connections (the kernel completes them into its
+            listening socket's queue) but answers none, as a raylet does in the moments its own death takes when
+            its workers died first. A later kill ends them."""
         pids = self.pids()
-        try:
-            os.killpg(self.proc.pid, signal.SIGKILL)
-        except OSError:
-            pass
-        for pid in pids:
+        if raylet_frozen:
+            self.frozen = {self.proc.pid, self.raylet()}
+            for pid in self.frozen:
+                os.kill(pid, signal.SIGSTOP)
+        else:
+            try:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+            except OSError:
+                pass
+            self.frozen = set()
+        for pid in pids - self.frozen:
             try:
                 os.kill(pid, signal.SIGKILL)
             except OSError:
                 pass
-        self.proc.wait(timeout=30)
+        if not self.frozen:
+            self.proc.wait(timeout=30)
 
 
 class LoopbackCluster:

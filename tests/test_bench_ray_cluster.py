@@ -189,14 +189,20 @@ def test_a_node_killed_mid_run_has_its_episodes_rerun_on_the_other(cluster, tmp_
 
 
 def bench_killing_the_second_node(
-    cluster: LoopbackCluster, out: Path, *, timeout: float, head_busy_s: float | None = None
+    cluster: LoopbackCluster,
+    out: Path,
+    *,
+    timeout: float,
+    head_busy_s: float | None = None,
+    raylet_frozen: bool = False,
 ) -> subprocess.CompletedProcess:
     """A 6-task bench (two episodes at once, one on each node) whose model server kills ``cluster.worker``
     (every process of it, SIGKILL) at the first call of that node's worker; asserts it was killed.
 
     head_busy_s : the kill waits (bounded) until a call of the head's worker is in the server too, and that
         call is answered this long after the kill: the head's worker is busy while the driver learns that
-        the other one died, so the episode's retry is not simply given to the head's idle worker."""
+        the other one died, so the episode's retry is not simply given to the head's idle worker.
+    raylet_frozen : the node's raylet is stopped rather than killed (:meth:`Node.kill`)."""
     from urllib.parse import urlparse
 
     from openai_server import OpenAIServer, Reply
@@ -215,14 +221,14 @@ def bench_killing_the_second_node(
                 if from_victim:
                     victim_called.set()
                 if from_victim and head_busy_s is None:
-                    victim.kill()
+                    victim.kill(raylet_frozen=raylet_frozen)
                     killed.set()
                     return Reply(SCRIPTED_ANSWER, delay=0.5)  # its caller is gone before this answer
             if head_busy_s is None:
                 return None
             if from_victim:
                 head_held.wait(120)
-                victim.kill()
+                victim.kill(raylet_frozen=raylet_frozen)
                 killed.set()
             else:  # the head's worker: in this call until the other node is killed, and a while after
                 head_held.set()

@@ -41,3 +41,17 @@ def test_a_killed_node_still_listed_alive_gets_no_retry_and_its_episode_reruns_o
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr, proc.stderr
     assert_every_row_ran_on_the_head_but_one(cluster, out)
+
+
+def test_a_killed_node_whose_raylet_still_takes_connections_gets_no_retry(cluster, tmp_path):
+    """The second node's workers are killed and its raylet stopped: it still accepts connections, as a dying
+    raylet does until its process is gone, but answers none. The node counts as lost: its episode runs again
+    on the head and every task gets its row. (Before, a connection accepted was taken for a raylet alive, the
+    retry went to a new worker Ray placed on that node, and it was recorded as an error: "died twice".)"""
+    if cluster.worker.proc.poll() is not None:
+        cluster.worker = cluster.add_worker()
+    out = tmp_path / "run"
+    proc = bench_killing_the_second_node(cluster, out, timeout=240, head_busy_s=8, raylet_frozen=True)
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr, proc.stderr
+    assert_every_row_ran_on_the_head_but_one(cluster, out)

@@ -88,12 +88,12 @@ says nothing answers there (:func:`check_cluster_answers`)."""
 _HTTP2_HELLO = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])
 """The HTTP/2 connection preface and an empty SETTINGS frame: a gRPC server (Ray's GCS) answers with its SETTINGS."""
 HEAD_PROBE_S = 2.0
-"""How often, during a run, the driver checks that the cluster's head (its GCS) still accepts connections
+"""How often, during a run, the driver checks that the cluster's head (its GCS) still answers
 (:class:`ClusterLost`); without it a lost head leaves the command silent until Ray ends it a minute later."""
 MAX_ATTEMPTS = 2
 """An episode lost with a worker process that died is run once more on a new worker, then recorded as an error."""
 NODE_PROBE_S = 1.0
-"""How long a node's raylet has to accept a connection, when a worker died, for its node to count as alive
+"""How long a node's raylet has to answer, when a worker died, for its node to count as alive
 (:func:`node_states`)."""
 WORKER_MALLOC_ENV = {"MALLOC_ARENA_MAX": str(MALLOC_ARENAS)}
 """Environment of every worker process (its actors' ``runtime_env``; a value already in the driver's
@@ -144,11 +144,7 @@ def check_cluster_answers(address: str) -> None:
         return
     hint = "; start the cluster (ray start --head) or give the address of its head node (host:port)"
     try:
-        with socket.create_connection(where, timeout=PROBE_SECONDS) as sock:
-            if os.environ.get("RAY_USE_TLS", "0").lower() not in ("0", "false", ""):
-                return
-            sock.sendall(_HTTP2_HELLO)
-            head = _receive(sock, 9)
+        head = _greeting(where, PROBE_SECONDS)
     except OSError as exc:
         why = (
             f"no answer within {PROBE_SECONDS:g} s"
@@ -156,11 +152,35 @@ def check_cluster_answers(address: str) -> None:
             else (exc.strerror or type(exc).__name__).lower()
         )
         raise VlmposeError(f"no Ray cluster answers at --ray-address {address} ({why}){hint}") from None
-    if len(head) < 9 or head[3] != 0x04:  # a gRPC server's first frame is its SETTINGS (type 4)
+    if head is not None and (len(head) < 9 or head[3] != 0x04):  # a gRPC server's first frame is its SETTINGS
         raise VlmposeError(
             f"what answers at --ray-address {address} is not a Ray cluster (it does not speak "
             f"Ray's gRPC protocol){hint}"
         )
+
+
+def _greeting(where: tuple[str, int], timeout: float) -> bytes | None:
+    """The first frame header (9 bytes, fewer when it closes first) that ``(host, port)`` sends back to
+    :data:`_HTTP2_HELLO`, each of the connection and the answer within ``timeout`` seconds; None behind TLS
+    (``RAY_USE_TLS``), where only the connection is made. Raises OSError (TimeoutError: no answer)."""
+    with socket.create_connection(where, timeout=timeout) as sock:
+        if os.environ.get("RAY_USE_TLS", "0").lower() not in ("0", "false", ""):
+            return None
+        sock.sendall(_HTTP2_HELLO)
+        return _receive(sock, 9)
+
+
+def _answers(where: tuple[str, int], timeout: float) -> bool:
+    """Whether the gRPC server at ``(host, port)`` answers a greeting within ``timeout`` (:func:`_greeting`).
+
+    A connection accepted is not enough: the kernel completes connections into a listening socket's queue
+    while its process is stopped, or dying (a SIGKILLed process keeps its sockets until its exit is done,
+    which under load takes long enough for a driver to learn first that the process's workers died)."""
+    try:
+        head = _greeting(where, timeout)
+    except (OSError, ValueError, TypeError):  # ValueError, TypeError: no address listed
+        return False
+    return head is None or len(head) == 9
 
 
 def _host_port(address: str) -> tuple[str, int] | None:
@@ -274,18 +294,9 @@ class ClusterLost(VlmposeError):
 
 
 def head_answers(gcs_address: str, timeout: float = 2.0) -> bool:
-    """Whether the head's GCS at ``host:port`` accepts a TCP connection within ``timeout`` seconds."""
+    """Whether the head's GCS at ``host:port`` answers within ``timeout`` seconds (:func:`_answers`)."""
     where = _host_port(gcs_address)
-    return where is None or _accepts(where, timeout)
-
-
-def _accepts(where: tuple[str, int], timeout: float) -> bool:
-    """Whether ``(host, port)`` accepts a TCP connection within ``timeout`` seconds."""
-    try:
-        with socket.create_connection(where, timeout=timeout):
-            return True
-    except (OSError, ValueError, TypeError):  # ValueError, TypeError: no address listed
-        return False
+    return where is None or _answers(where, timeout)
 
 
 class OutNotShared(VlmposeError):
@@ -359,7 +370,7 @@ def worker_env() -> dict[str, str]:
 
 def node_states(ray) -> tuple[dict[str, float], set[str]]:
     """({node id: CPUs} of the cluster's nodes that are alive, ids of the nodes the cluster still lists as alive
-    whose raylet accepts no connection within :data:`NODE_PROBE_S`: dying).
+    whose raylet does not answer within :data:`NODE_PROBE_S` (:func:`_answers`): dying).
 
     Ray's own "alive" is not enough: a node killed outright (every process at once, a machine losing power)
     is marked dead only once its health checks have failed (15 s or more by default), while the driver
@@ -368,7 +379,7 @@ def node_states(ray) -> tuple[dict[str, float], set[str]]:
     for node in ray.nodes():
         if not node.get("Alive"):
             continue
-        if _accepts((node.get("NodeManagerAddress"), node.get("NodeManagerPort")), NODE_PROBE_S):
+        if _answers((node.get("NodeManagerAddress"), node.get("NodeManagerPort")), NODE_PROBE_S):
             live[node["NodeID"]] = node.get("Resources", {}).get("CPU", 0)
         else:
             dying.add(node["NodeID"])
