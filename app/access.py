@@ -210,4 +210,4 @@ def _install() -> None:
         return real_serve(*args, **kwargs)
 
     serve._vlmpose_guarded = True  # type: ignore[attr-defined]
-    ws_server.serve = serve  # type: ignore[assignment]
+    ws_server.serve = serve  # type: ignore[misc, assignment]  # a function in place of the class

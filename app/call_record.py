@@ -33,10 +33,15 @@ def attempts_of(record: Any) -> list[dict[str, Any]]:
     ]
 
 
+def _fields(value: Any) -> dict[str, Any]:
+    """``value`` when it is a dict (a recorded field of an untrusted session), else an empty one."""
+    return value if isinstance(value, dict) else {}
+
+
 def body(record: Any, attempt: dict[str, Any]) -> dict[str, Any]:
     """The chat-completions body ``attempt`` sent, images as ``<image N: file, bytes>`` placeholders."""
     request = attempt["request"]
-    params = request.get("params") if isinstance(request.get("params"), dict) else {}
+    params = _fields(request.get("params"))
     model = str(params.get("model") or getattr(record, "model", "") or "")
     out: dict[str, Any] = {"model": model.split("/", 1)[1] if "/" in model else model}
     out["messages"] = [_message(record, m) for m in request.get("messages") or [] if isinstance(m, dict)]
@@ -75,9 +80,8 @@ def as_json(record: Any, attempt: dict[str, Any]) -> str:
 
 def as_curl(record: Any, attempt: dict[str, Any]) -> str:
     """A ``curl`` command posting the attempt's body to its API base (the key as ``$OPENAI_API_KEY``)."""
-    params = attempt["request"].get("params") if isinstance(attempt["request"].get("params"), dict) else {}
-    base = params.get("api_base") if isinstance(params.get("api_base"), str) else "https://api.openai.com/v1"
-    url = base.rstrip("/") + "/chat/completions"
+    base = _fields(attempt["request"].get("params")).get("api_base")
+    url = (base if isinstance(base, str) else "https://api.openai.com/v1").rstrip("/") + "/chat/completions"
     return (
         f"# images are placeholders: put each one's data URL (data:image/...;base64,...) in its place\n"
         f"curl -sS {shlex.quote(url)} \\\n  -H 'Content-Type: application/json' \\\n"
@@ -98,7 +102,7 @@ def _seconds(value: Any) -> float:
 def phases(attempt: dict[str, Any]) -> list[tuple[str, float]]:
     """(phase, seconds) of one attempt in order: render (the first attempt of a step), encode, per try queue / headers / first token / streaming /
     answer / back-off, then parse."""
-    timing = attempt.get("timing") if isinstance(attempt.get("timing"), dict) else {}
+    timing = _fields(attempt.get("timing"))
     out = [("render views", _seconds(timing["render_s"]))] if "render_s" in timing else []
     out.append(("encode images", _seconds(timing.get("encode_s"))))
     tries = [t for t in timing.get("tries") or [] if isinstance(t, dict)]

@@ -189,6 +189,13 @@ class SendAnswer(Command):
         return _after_person_step(engine)
 
 
+def _step_index(index: int | None) -> int:
+    """The selected step's index (the worker refuses a command of :data:`NEEDS_SELECTION` without one)."""
+    if index is None:
+        raise VlmposeError("select a step first")
+    return index
+
+
 @dataclass(frozen=True)
 class Rewind(Command):
     """Redo from step ``index`` (None: no step selected) as a new branch."""
@@ -197,7 +204,7 @@ class Rewind(Command):
     label: ClassVar[str] = "rewind"
 
     def run(self, engine: Any) -> list:
-        branch = engine.rewind(int(self.index))
+        branch = engine.rewind(_step_index(self.index))
         return [Notice("New branch", f"branch {branch} continues from just before step #{self.index}")]
 
 
@@ -247,7 +254,7 @@ class Rerun(Command):
     def run(self, engine: Any) -> list:
         from vlmpose_core.engine.prompts import PromptSet
 
-        index, role, text = int(self.index), self.role, self.text
+        index, role, text = _step_index(self.index), self.role, self.text
         old = engine.records()[index]
         if old.kind == "apply":
             raise VlmposeError("an apply step has no prompt; select an evaluation or a proposal to re-run")

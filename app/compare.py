@@ -205,9 +205,7 @@ class ComparePanel:
         b_engine, b_chain, what = b
         rows, first = align(iterations_of(engine, a_chain), iterations_of(b_engine, b_chain))
         self.what.content = f"**A** (blue): branch {self.tab.shown_branch()} of this session · **B** (orange): {what}"
-        self.divergence.content = (
-            "**" + divergence_words(None if first is None else (first.number, first.differs)) + "**"
-        )
+        self.divergence.content = "**" + divergence_words(first) + "**"
         self.table.content = aligned_table_html(rows)
         data = distance_pair(a_chain, b_chain)
         self.distance.data = data

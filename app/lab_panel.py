@@ -228,9 +228,9 @@ class LabPanel:
             if recorded and name not in recorded:
                 continue  # a template of the variant this step was not filled from
             version = recorded.get(name)
-            known = texts.get(version) or (shipped_template_text(version) if version else None)
+            known = (texts.get(version) or shipped_template_text(version)) if isinstance(version, str) else None
             new = f"variant (version {template_version(variant)})"
-            if known is not None:
+            if known is not None and isinstance(version, str):
                 note = redaction_note(version, known[1])
                 title = f"Template {name}: recorded (version {version}{'; ' + note if note else ''}) → {new}"
                 parts.append(diff_html(title, known[1], variant, (f"recorded {version}", "variant")))

@@ -51,7 +51,7 @@ def status_words(progress: Any) -> str:
 
 def _closed_reasoning(text: str) -> bool:
     match = _REASONING.search(text)
-    return bool(match) and text[match.end() : match.end() + 1] == '"'
+    return match is not None and text[match.end() : match.end() + 1] == '"'
 
 
 def status_markdown(progress: Any) -> str:

@@ -210,7 +210,7 @@ def _build_app(args: argparse.Namespace):
     reopen = session_dir is not None and sessions.is_session(session_dir)
     if args.step is not None and not reopen:
         raise VlmposeError("--step N opens a saved session at step N; give the session with --session DIR")
-    if reopen and not args.scene and not args.rgbd:
+    if session_dir is not None and reopen and not args.scene and not args.rgbd:
         _recorded_scene_arguments(args, session_dir)
     if session_dir is not None and not reopen:
         from vlmpose_core.engine.session import Session

@@ -59,6 +59,5 @@ def override_state(engine) -> dict[str, Any]:
 def answer_stub(engine) -> str:
     """A JSON answer skeleton for the step waiting for a person (shown in the answer box)."""
     nxt = engine.next_step()
-    if nxt is None or not engine.waiting_for_person:
-        return ""
-    return json.dumps(skeleton(step_answer_kind(nxt[0], euler=engine.config.euler)))
+    kind = None if nxt is None else step_answer_kind(nxt[0], euler=engine.config.euler)
+    return json.dumps(skeleton(kind)) if kind is not None and engine.waiting_for_person else ""

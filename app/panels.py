@@ -645,11 +645,11 @@ class Panels:
         self.prompt_md.content = wrapped_text(entry.prompt or "(no prompt for this step)")
         if not images:
             return
-        images = entry.images
+        views = entry.images
         sup = entry.supporting
-        if images:
-            k = sup if sup is not None and 0 <= sup < len(images) else 0
-            self.support_img.image = self.capped.get(entry.image_key(k), images[k], SUPPORT_VIEW_MAX_PX)
+        if views:
+            k = sup if sup is not None and 0 <= sup < len(views) else 0
+            self.support_img.image = self.capped.get(entry.image_key(k), views[k], SUPPORT_VIEW_MAX_PX)
             if entry.record.kind == "propose":
                 self.support_img.label = "Supporting view (the proposer's input)"
             elif entry.record.kind == "select_view":
@@ -659,7 +659,7 @@ class Panels:
             self.support_img.visible = True
         else:
             self.support_img.visible = False
-        _show_thumbnails(self.thumbs, images, lambda k: self.capped.get(entry.image_key(k), images[k], THUMB_MAX_PX))
+        _show_thumbnails(self.thumbs, views, lambda k: self.capped.get(entry.image_key(k), views[k], THUMB_MAX_PX))
 
 
 def _show_thumbnails(handles, images, small=None) -> None:

@@ -75,7 +75,7 @@ def model_latency_by_role(chain: Sequence[Any]) -> tuple[np.ndarray, dict[str, n
     calls = [(rec.index, rec.role, rec.usage()["seconds"]) for rec in chain]
     calls = [(i, role, s) for i, role, s in calls if s is not None]
     steps = np.asarray([i for i, _, _ in calls], dtype=float)
-    series = {role: np.full(len(calls), np.nan) for role in ROLES}
+    series: dict[str, np.ndarray] = {role: np.full(len(calls), np.nan) for role in ROLES}
     for n, (_, role, seconds) in enumerate(calls):
         if role in series:
             series[role][n] = float(seconds)

@@ -77,7 +77,7 @@ def cap_image(pixels: np.ndarray, max_px: int = THUMBNAIL_MAX_PX) -> np.ndarray:
     from PIL import Image
 
     size = (max(1, round(w / scale)), max(1, round(h / scale)))
-    return np.asarray(Image.fromarray(img[..., :3].astype(np.uint8)).resize(size, Image.BILINEAR))
+    return np.asarray(Image.fromarray(img[..., :3].astype(np.uint8)).resize(size, Image.Resampling.BILINEAR))
 
 
 SHRINK_BASE_PX = 512
@@ -154,7 +154,10 @@ def _encode_jpeg(pixels: np.ndarray) -> bytes:
 def _decode_jpeg(data: bytes) -> np.ndarray:
     import cv2
 
-    return np.ascontiguousarray(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)[..., ::-1])
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:  # pragma: no cover - the bytes are this module's own JPEG
+        raise ValueError("not a JPEG image")
+    return np.ascontiguousarray(bgr[..., ::-1])
 
 
 def _mesh_arrays(mesh: Any) -> tuple[np.ndarray, np.ndarray, tuple[int, int, int]]:
@@ -163,7 +166,8 @@ def _mesh_arrays(mesh: Any) -> tuple[np.ndarray, np.ndarray, tuple[int, int, int
     try:
         vc = mesh.visual.to_color().vertex_colors
         if vc is not None and len(vc):
-            color = tuple(int(c) for c in np.asarray(vc)[:, :3].mean(axis=0))
+            r, g, b = (int(c) for c in np.asarray(vc)[:, :3].mean(axis=0))
+            color = (r, g, b)
     except Exception:  # noqa: BLE001 - textures without colour info: keep grey
         pass
     return (np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.uint32), color)
@@ -228,15 +232,16 @@ class SceneView:
         self.segmentation = bool(on)
         movable = [o.name for o in self.scene.objects if not o.scenery]
         for obj in self.scene.objects:
-            if obj.name not in self._point_colors:
+            points = obj.points
+            if points is None or obj.name not in self._point_colors:
                 continue
             if on:
                 rgb = SCENERY_SEGMENT_COLOR if obj.scenery else iteration_color(movable.index(obj.name))
-                colors = np.tile(np.asarray(rgb, np.uint8), (len(obj.points), 1))
+                colors = np.tile(np.asarray(rgb, np.uint8), (len(points), 1))
             else:
                 colors = self._point_colors[obj.name]
                 if not isinstance(colors, np.ndarray):
-                    colors = np.tile(np.asarray(colors, np.uint8), (len(obj.points), 1))
+                    colors = np.tile(np.asarray(colors, np.uint8), (len(points), 1))
             self.nodes[obj.name].colors = np.asarray(colors, np.uint8)
 
     def set_shadows(self, on: bool) -> None:

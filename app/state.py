@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -312,7 +312,7 @@ def answered_by_text(rec: Any) -> str:
     return f"({'answered' if answered_by_person(rec) else 'overridden'} by {rec.override.by})"
 
 
-def step_row_cells(rec: Any, notes: list[Any] = (), truth: Any = None) -> list[str]:
+def step_row_cells(rec: Any, notes: Sequence[Any] = (), truth: Any = None) -> list[str]:
     """One step as the step list's cells (see :data:`STEP_LIST_HEADER`), each in full; ``notes``: its notes;
     ``truth``: the truth of the scene it saw (an evaluation's verdict is shown with ✓ / ✗ / ? beside it)."""
     from .truth_panel import verdict_with_truth
@@ -376,7 +376,7 @@ def verdict_flips(records: list[Any]) -> set[int]:
     return flips
 
 
-def step_text(rec: Any, notes: list[Any] = ()) -> str:
+def step_text(rec: Any, notes: Sequence[Any] = ()) -> str:
     """Everything a search's plain words are looked for in: kind, role, model, the answer and its reasoning,
     who answered, every call's raw text and problem, the error, the notes (lower case)."""
     parts = [

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Check the code without running it: ruff (lint rules and layout, pyproject.toml [tool.ruff]) and mypy on all of
-# vlmpose_core. Sets up .venv like ./test.sh.
+# vlmpose_core and the viewer (app/). Sets up .venv like ./test.sh.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh --test

@@ -141,10 +141,10 @@ def iteration_cells(it: Iteration | None) -> list[str]:
     ]
 
 
-def divergence_words(first: tuple[int, str] | None, mark: str = "") -> str:
-    """The line under a comparison: where the runs first part (iteration, what differs; ``mark``: how the
+def divergence_words(first: AlignedRow | None, mark: str = "") -> str:
+    """The line under a comparison: where the runs first part (``first`` of :func:`align`; ``mark``: how the
     table marks that row), or that they never do."""
     if first is None:
         return "no divergence: every iteration agrees in verdict, truth and action"
-    number, what = first
-    return f"first divergence{mark}: {'selection' if number == 0 else f'iteration {number}'}, {what}"
+    where = "selection" if first.number == 0 else f"iteration {first.number}"
+    return f"first divergence{mark}: {where}, {first.differs}"

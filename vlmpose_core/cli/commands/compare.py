@@ -11,7 +11,7 @@ branch is read; nothing is written.
 
 from __future__ import annotations
 
-from vlmpose_core.lab.alignment import align, divergence_words, iteration_cells, iterations_of
+from vlmpose_core.lab.alignment import AlignedRow, align, divergence_words, iteration_cells, iterations_of
 
 HELP = "compare two sessions iteration by iteration (verdict, truth, action, tokens, time)"
 
@@ -24,8 +24,8 @@ def _cell(text: str) -> str:
     return " ".join(str(text).split()).replace("|", "/")
 
 
-def compare_table(a, b) -> tuple[list[str], tuple[int, str] | None]:
-    """The markdown table rows and the first divergence (iteration, what differs), or None
+def compare_table(a, b) -> tuple[list[str], AlignedRow | None]:
+    """The markdown table rows and the first divergence (None: the runs agree)
     (``a``, ``b``: :func:`vlmpose_core.lab.alignment.iterations_of` of each run)."""
     lines = [
         "| | it | A verdict | A truth | A action | A tokens | A s | B verdict | B truth | B action | B tokens | B s |",
@@ -38,7 +38,7 @@ def compare_table(a, b) -> tuple[list[str], tuple[int, str] | None]:
         lines.append(
             f"| {mark} | {'sel' if row.number == 0 else row.number} | " + " | ".join(_cell(c) for c in cells) + " |"
         )
-    return lines, None if first is None else (first.number, first.differs or "")
+    return lines, first
 
 
 def run(args) -> int:
