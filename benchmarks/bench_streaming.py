@@ -35,7 +35,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from bench_viewer_responsive import CHROMIUM, CHROMIUM_ARGS, KITCHEN, Viewer, load, median_line  # noqa: E402
+from bench_viewer_responsive import KITCHEN, Viewer, load, median_line  # noqa: E402
+from headless_chromium import chromium  # noqa: E402
 from openai_server import OpenAIServer, Reply  # noqa: E402
 
 TARGET_S = 0.3
@@ -144,30 +145,24 @@ def websocket_rounds(viewer: Viewer, server: OpenAIServer, rounds: int, seconds:
 
 
 def browser_rounds(url: str, server: OpenAIServer, rounds: int, seconds: float) -> list[float]:
-    from playwright.sync_api import sync_playwright
-
     latencies = []
-    with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 800})
-            page.goto(url, wait_until="domcontentloaded", timeout=60_000)
-            step = page.get_by_role("button", name="Step", exact=True).first
-            shown = page.get_by_text(SHOWN).first
-            while len(latencies) < rounds:
-                step.wait_for(timeout=60_000)
-                page.wait_for_function("b => !b.disabled", arg=step.element_handle(), timeout=120_000)
-                before = len(server.chat_requests)
-                step.click()
-                try:
-                    sent = first_token_sent(server, before, timeout=5)
-                except SystemExit:  # an apply step: no model call
-                    continue
-                shown.wait_for(timeout=60_000)
-                latencies.append(time.monotonic() - sent)
-                shown.wait_for(state="detached", timeout=(seconds + 60) * 1000)
-        finally:
-            browser.close()
+    with chromium() as browser:
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        page.goto(url, wait_until="domcontentloaded", timeout=60_000)
+        step = page.get_by_role("button", name="Step", exact=True).first
+        shown = page.get_by_text(SHOWN).first
+        while len(latencies) < rounds:
+            step.wait_for(timeout=60_000)
+            page.wait_for_function("b => !b.disabled", arg=step.element_handle(), timeout=120_000)
+            before = len(server.chat_requests)
+            step.click()
+            try:
+                sent = first_token_sent(server, before, timeout=5)
+            except SystemExit:  # an apply step: no model call
+                continue
+            shown.wait_for(timeout=60_000)
+            latencies.append(time.monotonic() - sent)
+            shown.wait_for(state="detached", timeout=(seconds + 60) * 1000)
     return latencies
 
 

@@ -41,24 +41,12 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
+from headless_chromium import CHROMIUM, chromium  # noqa: E402
 from viser_client import ViserTestClient, printed_url  # noqa: E402
 
 STEP_TARGET_S, JUMP_TARGET_S, OPEN_TARGET_S, RSS_TARGET_MB = 0.5, 0.2, 3.0, 500.0
 INSTRUCTION = "Place the mug to the left of the plate and to the right of the plate"  # never faithful
 KITCHEN = ROOT / "sample_scenes" / "kitchen.glb"
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--use-gl=angle",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 PACKAGES = {
     "vlmpose_core": "vlmpose_core",
     "vlmpose_viewer": "app",
@@ -221,40 +209,35 @@ def browser_times(url: str, first_new: int, clicks: int, jumps: int) -> tuple[li
     """In headless Chromium: seconds from a click on Step until the new step's heading is on the page (and
     Step is enabled again), and from a J / K key press until the neighbouring step's heading is; the
     seconds from opening the page to the last step's heading shown."""
-    from playwright.sync_api import sync_playwright
 
     def heading(page, index: int):
         return page.locator("h3").filter(has_text=re.compile(rf"^#{index} "))
 
     step_times, jump_times = [], []
-    with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 800})
+    with chromium() as browser:
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        t0 = time.perf_counter()
+        page.goto(url, wait_until="domcontentloaded", timeout=60_000)
+        heading(page, first_new - 1).first.wait_for(timeout=60_000)
+        page_open = time.perf_counter() - t0
+        step = page.get_by_role("button", name=CONTROLS["step"], exact=True).first
+        for index in range(first_new, first_new + clicks):
+            step.wait_for(timeout=60_000)
+            page.wait_for_function("b => !b.disabled", arg=step.element_handle(), timeout=60_000)
             t0 = time.perf_counter()
-            page.goto(url, wait_until="domcontentloaded", timeout=60_000)
-            heading(page, first_new - 1).first.wait_for(timeout=60_000)
-            page_open = time.perf_counter() - t0
-            step = page.get_by_role("button", name=CONTROLS["step"], exact=True).first
-            for index in range(first_new, first_new + clicks):
-                step.wait_for(timeout=60_000)
-                page.wait_for_function("b => !b.disabled", arg=step.element_handle(), timeout=60_000)
-                t0 = time.perf_counter()
-                step.click()
-                heading(page, index).first.wait_for(timeout=60_000)
-                page.wait_for_function("b => !b.disabled", arg=step.element_handle(), timeout=60_000)
-                step_times.append(time.perf_counter() - t0)
-            page.evaluate("document.activeElement && document.activeElement.blur()")  # keys go to the page
-            shown = first_new + clicks - 1
-            for n in range(jumps):
-                key, target = ("k", shown - 1) if n % 2 == 0 else ("j", shown + 1)
-                t0 = time.perf_counter()
-                page.keyboard.press(key)
-                heading(page, target).first.wait_for(timeout=20_000)
-                jump_times.append(time.perf_counter() - t0)
-                shown = target
-        finally:
-            browser.close()
+            step.click()
+            heading(page, index).first.wait_for(timeout=60_000)
+            page.wait_for_function("b => !b.disabled", arg=step.element_handle(), timeout=60_000)
+            step_times.append(time.perf_counter() - t0)
+        page.evaluate("document.activeElement && document.activeElement.blur()")  # keys go to the page
+        shown = first_new + clicks - 1
+        for n in range(jumps):
+            key, target = ("k", shown - 1) if n % 2 == 0 else ("j", shown + 1)
+            t0 = time.perf_counter()
+            page.keyboard.press(key)
+            heading(page, target).first.wait_for(timeout=20_000)
+            jump_times.append(time.perf_counter() - t0)
+            shown = target
     return step_times, jump_times, page_open
 
 

@@ -18,22 +18,12 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
+from headless_chromium import chromium  # noqa: E402
 from ports import free_port  # noqa: E402
 from viser_client import printed_url  # noqa: E402
 
 KITCHEN = ROOT / "sample_scenes" / "kitchen.glb"
 INSTRUCTION = "Place the mug to the right of the plate, handle facing left"
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--use-gl=angle",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-    "--disable-background-networking",
-    "--no-first-run",
-]
 
 CLOSE_WEBGL_WARNING = """() => {  // viser's notice that WebGL runs in software: headless Chromium's, not a user's
   let box = null;
@@ -79,8 +69,6 @@ def sessions(folder: Path) -> tuple[Path, Path]:
 
 
 def photograph(a: Path, b: Path, out: Path) -> None:
-    from playwright.sync_api import sync_playwright
-
     port = free_port()
     viewer = subprocess.Popen(
         [
@@ -98,8 +86,7 @@ def photograph(a: Path, b: Path, out: Path) -> None:
     )
     try:
         url = printed_url(viewer.stdout, timeout=120)
-        with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+        with chromium() as browser:
             page = browser.new_page(viewport={"width": 1400, "height": 900})
             page.goto(url, wait_until="domcontentloaded", timeout=60_000)
             page.get_by_text("Yes ✗", exact=False).first.wait_for(timeout=60_000)
@@ -120,7 +107,6 @@ def photograph(a: Path, b: Path, out: Path) -> None:
             divergence.scroll_into_view_if_needed()
             page.wait_for_timeout(2500)
             page.screenshot(path=str(out / "compare.png"))
-            browser.close()
     finally:
         viewer.terminate()
         viewer.wait(30)

@@ -16,9 +16,9 @@ import pytest
 from fault_table import hostile_case
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from headless_chromium import CHROMIUM, chromium  # noqa: E402
 from test_viewer import INSTRUCTION, KITCHEN  # noqa: E402
 
-CHROMIUM = "/usr/bin/chromium"
 RATIONALE = "</pre></div><script>alert('rationale')</script><b>view 2"
 NOTE = "<img src=x onerror=\"alert('note')\"> wrong & <a href='https://example.com/'>see</a>"
 IMAGE_NAME = "\"'><img src=x onerror=alert('name')>.html"
@@ -101,26 +101,21 @@ def test_markup_in_a_session_is_text_in_the_report(tmp_path, capsys, record_prop
     assert "step0001_1.png" not in written and "step0001_1.png could not be read" in shown  # said, not copied
     if not os.path.exists(CHROMIUM):
         return
-    playwright_sync = pytest.importorskip("playwright.sync_api")
-    from test_viewer_browser import CHROMIUM_ARGS
+    pytest.importorskip("playwright.sync_api")
 
     folder = out.resolve().as_uri() + "/"
     requests, dialogs = [], []
-    with playwright_sync.sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
-        try:
-            page = browser.new_page()
-            page.on("request", lambda r: requests.append(r.url))
-            page.on("dialog", lambda d: (dialogs.append(d.message), d.dismiss()))
-            page.goto(folder + "steps.html", wait_until="load", timeout=30_000)
-            for k in range(page.locator("img").count()):
-                page.locator("img").nth(k).scroll_into_view_if_needed()
-            page.wait_for_function(
-                "() => [...document.images].every(i => i.complete && i.naturalWidth > 0)", timeout=30_000
-            )
-            body = page.inner_text("body")
-        finally:
-            browser.close()
+    with chromium() as browser:
+        page = browser.new_page()
+        page.on("request", lambda r: requests.append(r.url))
+        page.on("dialog", lambda d: (dialogs.append(d.message), d.dismiss()))
+        page.goto(folder + "steps.html", wait_until="load", timeout=30_000)
+        for k in range(page.locator("img").count()):
+            page.locator("img").nth(k).scroll_into_view_if_needed()
+        page.wait_for_function(
+            "() => [...document.images].every(i => i.complete && i.naturalWidth > 0)", timeout=30_000
+        )
+        body = page.inner_text("body")
     assert dialogs == []
     assert all(url.startswith(folder) for url in requests), requests
     assert "alert('rationale')" in body and "onerror" in body

@@ -6,7 +6,6 @@ Chromium (skipped without /usr/bin/chromium or playwright)."""
 from __future__ import annotations
 
 import asyncio
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -18,12 +17,12 @@ import websockets
 
 from ports import free_port
 from fault_table import hostile_case
+from headless_chromium import chromium, has_chromium
 from viser_client import ViserTestClient, printed_url, websocket_url
 
 ROOT = Path(__file__).resolve().parents[1]
 KITCHEN = ROOT / "sample_scenes" / "kitchen.glb"
 GROUP = "viewer access"
-CHROMIUM = "/usr/bin/chromium"
 
 
 class Viewer:
@@ -182,35 +181,23 @@ def test_no_token_start_up_line(tmp_path, record_property):
 
 
 # ---- the page in a real browser ----------------------------------------------------------------------
-def _browser():
-    playwright_sync = pytest.importorskip("playwright.sync_api")
-    if not os.path.exists(CHROMIUM):
-        pytest.skip("needs /usr/bin/chromium")
-    from test_viewer_browser import CHROMIUM_ARGS
-
-    return playwright_sync.sync_playwright(), CHROMIUM_ARGS
-
-
 def test_browser_opens_the_printed_url_and_without_token_is_told_why(viewer, record_property):
     hostile_case(
         record_property,
         GROUP,
         "Chromium: the printed URL shows the panel; the URL without its token shows a page saying which link to open",
     )
-    manager, args = _browser()
-    with manager as pw:
-        browser = pw.chromium.launch(executable_path=CHROMIUM, args=args, headless=True)
-        try:
-            page = browser.new_page()
-            page.goto(without_token(viewer.url), wait_until="domcontentloaded", timeout=30_000)
-            page.get_by_text("This vlmpose viewer needs its link").wait_for(timeout=10_000)
-            page = browser.new_context().new_page()
-            page.goto(viewer.url, wait_until="domcontentloaded", timeout=30_000)
-            page.get_by_text("Step", exact=True).first.wait_for(timeout=30_000)
-            page.reload(wait_until="domcontentloaded")  # the cookie keeps a reload working
-            page.get_by_text("Step", exact=True).first.wait_for(timeout=30_000)
-        finally:
-            browser.close()
+    if not has_chromium():
+        pytest.skip("needs /usr/bin/chromium and playwright")
+    with chromium() as browser:
+        page = browser.new_page()
+        page.goto(without_token(viewer.url), wait_until="domcontentloaded", timeout=30_000)
+        page.get_by_text("This vlmpose viewer needs its link").wait_for(timeout=10_000)
+        page = browser.new_context().new_page()
+        page.goto(viewer.url, wait_until="domcontentloaded", timeout=30_000)
+        page.get_by_text("Step", exact=True).first.wait_for(timeout=30_000)
+        page.reload(wait_until="domcontentloaded")  # the cookie keeps a reload working
+        page.get_by_text("Step", exact=True).first.wait_for(timeout=30_000)
 
 
 def test_bound_to_every_address_the_page_is_its_own_only_with_the_token(record_property):

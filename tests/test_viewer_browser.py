@@ -13,24 +13,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from headless_chromium import CHROMIUM, chromium
 from ports import free_port
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--use-gl=angle",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 KITCHEN = Path(__file__).resolve().parents[1] / "sample_scenes" / "kitchen.glb"
 
-playwright_sync = pytest.importorskip("playwright.sync_api")
+pytest.importorskip("playwright.sync_api")
 pytestmark = pytest.mark.skipif(
     not (os.path.exists(CHROMIUM) and KITCHEN.exists()), reason="needs /usr/bin/chromium and sample_scenes/kitchen.glb"
 )
@@ -63,20 +51,16 @@ def viewer(tmp_path):
 def test_page_renders_scene_and_panel(viewer, tmp_path):
     from PIL import Image
 
-    with playwright_sync.sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 800})
-            page.goto(viewer.url, wait_until="domcontentloaded", timeout=30_000)
-            page.wait_for_selector("canvas", timeout=30_000)
-            for label in ("Run", "Step", "Pause", "Timeline", "Override", "Prompts"):
-                page.get_by_text(label, exact=True).first.wait_for(timeout=20_000)
-            page.get_by_text("#4 Apply action", exact=False).first.wait_for(timeout=20_000)
-            page.wait_for_timeout(2500)  # let the meshes arrive and a few frames draw
-            shot = page.screenshot()
-            canvas_box = page.locator("canvas").first.bounding_box()
-        finally:
-            browser.close()
+    with chromium() as browser:
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        page.goto(viewer.url, wait_until="domcontentloaded", timeout=30_000)
+        page.wait_for_selector("canvas", timeout=30_000)
+        for label in ("Run", "Step", "Pause", "Timeline", "Override", "Prompts"):
+            page.get_by_text(label, exact=True).first.wait_for(timeout=20_000)
+        page.get_by_text("#4 Apply action", exact=False).first.wait_for(timeout=20_000)
+        page.wait_for_timeout(2500)  # let the meshes arrive and a few frames draw
+        shot = page.screenshot()
+        canvas_box = page.locator("canvas").first.bounding_box()
     out = Path(os.environ.get("VLMPOSE_SCREENSHOT_DIR", tmp_path)) / "viewer.png"
     out.write_bytes(shot)
     img = np.asarray(Image.open(io.BytesIO(shot)).convert("RGB")).astype(float)
@@ -100,37 +84,33 @@ def test_the_viewers_keys_leave_the_camera_where_it_is(viewer):
     keys = {label: key.lower() for label, key, _ in HOTKEYS}
     assert not {key.upper() for key in keys.values()} & CAMERA_KEYS
     seen: list[np.ndarray] = []  # every camera position the page reported, in order
-    with playwright_sync.sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 800})
-            page.goto(viewer.url, wait_until="domcontentloaded", timeout=30_000)
-            page.get_by_text("#4 Apply action", exact=False).first.wait_for(timeout=30_000)
-            (tab,) = wait_until(viewer.live_tabs, 20, what="the page's tab")
+    with chromium() as browser:
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        page.goto(viewer.url, wait_until="domcontentloaded", timeout=30_000)
+        page.get_by_text("#4 Apply action", exact=False).first.wait_for(timeout=30_000)
+        (tab,) = wait_until(viewer.live_tabs, 20, what="the page's tab")
 
-            async def report(camera) -> None:  # on the server's event loop: in the order the page sent them
-                seen.append(np.array(camera.position, dtype=float))
+        async def report(camera) -> None:  # on the server's event loop: in the order the page sent them
+            seen.append(np.array(camera.position, dtype=float))
 
-            tab.client.camera.on_update(report)
-            page.wait_for_timeout(1000)  # the page's first reports of its camera (where it starts)
-            before, reported = np.array(tab.client.camera.position, dtype=float), len(seen)
+        tab.client.camera.on_update(report)
+        page.wait_for_timeout(1000)  # the page's first reports of its camera (where it starts)
+        before, reported = np.array(tab.client.camera.position, dtype=float), len(seen)
 
-            def hold(key: str) -> None:
-                page.keyboard.down(key)
-                page.wait_for_timeout(250)  # a person's key press: frames are drawn while it is held
-                page.keyboard.up(key)
+        def hold(key: str) -> None:
+            page.keyboard.down(key)
+            page.wait_for_timeout(250)  # a person's key press: frames are drawn while it is held
+            page.keyboard.up(key)
 
-            hold(keys["First wrong step"])
-            hold(keys["Step once"])
-            page.locator("h3").filter(has_text="#5 ").first.wait_for(timeout=60_000)
-            hold(keys["Previous step"])
-            wait_until(lambda: tab.selected == 4, 20, what="step #4 selected by its key")
-            hold(keys["Next step"])
-            wait_until(lambda: tab.selected == 5, 20, what="step #5 selected by its key")
-            by_our_keys = seen[reported:]
-            hold("w")
-            wait_until(lambda: len(seen) > reported + len(by_our_keys), 30, what="the camera moved by W")
-        finally:
-            browser.close()
+        hold(keys["First wrong step"])
+        hold(keys["Step once"])
+        page.locator("h3").filter(has_text="#5 ").first.wait_for(timeout=60_000)
+        hold(keys["Previous step"])
+        wait_until(lambda: tab.selected == 4, 20, what="step #4 selected by its key")
+        hold(keys["Next step"])
+        wait_until(lambda: tab.selected == 5, 20, what="step #5 selected by its key")
+        by_our_keys = seen[reported:]
+        hold("w")
+        wait_until(lambda: len(seen) > reported + len(by_our_keys), 30, what="the camera moved by W")
     assert all(np.allclose(p, before) for p in by_our_keys), (before, by_our_keys)
     assert not np.allclose(seen[-1], before)  # the control: W moves it, and the page says so

@@ -13,10 +13,10 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_viewer import KITCHEN, start_app  # noqa: E402
-from test_viewer_browser import CHROMIUM, CHROMIUM_ARGS  # noqa: E402
+from headless_chromium import CHROMIUM, chromium  # noqa: E402
 from test_viewer_qa import person_session  # noqa: E402
 
-playwright_sync = pytest.importorskip("playwright.sync_api")
+pytest.importorskip("playwright.sync_api")
 pytestmark = pytest.mark.skipif(
     not (os.path.exists(CHROMIUM) and KITCHEN.exists()), reason="needs /usr/bin/chromium and sample_scenes/kitchen.glb"
 )
@@ -38,15 +38,11 @@ def test_step_list_fits_the_panel_at_1400x900(tmp_path):
     person_session(tmp_path / "s").session.close()
     app = start_app(tmp_path / "s", reopen=True)
     try:
-        with playwright_sync.sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
-            try:
-                page = browser.new_page(viewport={"width": 1400, "height": 900})
-                page.goto(app.url, wait_until="domcontentloaded", timeout=30_000)
-                page.get_by_text("verdict / action", exact=True).first.wait_for(timeout=30_000)
-                fit = page.evaluate(FITS)
-            finally:
-                browser.close()
+        with chromium() as browser:
+            page = browser.new_page(viewport={"width": 1400, "height": 900})
+            page.goto(app.url, wait_until="domcontentloaded", timeout=30_000)
+            page.get_by_text("verdict / action", exact=True).first.wait_for(timeout=30_000)
+            fit = page.evaluate(FITS)
     finally:
         app.close()
     assert fit is not None
@@ -77,17 +73,13 @@ def test_status_marks_are_drawn_not_boxes(tmp_path):
 
     app = start_app(tmp_path / "s")
     try:
-        with playwright_sync.sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
-            try:
-                page = browser.new_page(viewport={"width": 1400, "height": 900})
-                page.goto(app.url, wait_until="domcontentloaded", timeout=30_000)
-                page.get_by_text("Ready", exact=False).first.wait_for(timeout=30_000)
-                marks = sorted({ch for mark in (*MARKS.values(), SPINNER) for ch in mark})
-                boxes = page.evaluate(DRAWN, marks)
-                control = page.evaluate(DRAWN, ["\u23f8"])  # the pause sign the status had: no font here has it
-            finally:
-                browser.close()
+        with chromium() as browser:
+            page = browser.new_page(viewport={"width": 1400, "height": 900})
+            page.goto(app.url, wait_until="domcontentloaded", timeout=30_000)
+            page.get_by_text("Ready", exact=False).first.wait_for(timeout=30_000)
+            marks = sorted({ch for mark in (*MARKS.values(), SPINNER) for ch in mark})
+            boxes = page.evaluate(DRAWN, marks)
+            control = page.evaluate(DRAWN, ["\u23f8"])  # the pause sign the status had: no font here has it
     finally:
         app.close()
     if control != ["\u23f8"]:

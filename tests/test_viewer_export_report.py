@@ -21,10 +21,10 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from headless_chromium import CHROMIUM, chromium  # noqa: E402
 from test_viewer import KITCHEN  # noqa: E402
 from test_viewer_qa import filter_session  # noqa: E402
 
-CHROMIUM = "/usr/bin/chromium"
 pytestmark = pytest.mark.skipif(not KITCHEN.exists(), reason="needs sample_scenes/kitchen.glb")
 
 
@@ -148,31 +148,26 @@ def test_the_export_prints_one_line_with_the_folder_size(exported):
 
 @pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="needs /usr/bin/chromium")
 def test_the_report_loads_in_a_browser_with_no_request_leaving_the_folder(exported):
-    playwright_sync = pytest.importorskip("playwright.sync_api")
-    from test_viewer_browser import CHROMIUM_ARGS
+    pytest.importorskip("playwright.sync_api")
 
     _, records, out, _ = exported
     folder = out.resolve().as_uri() + "/"
     requests: list[str] = []
     errors: list[str] = []
-    with playwright_sync.sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
-        try:
-            page = browser.new_page(viewport={"width": 1100, "height": 800})
-            page.on("request", lambda r: requests.append(r.url))
-            page.on("console", lambda msg: msg.type == "error" and errors.append(msg.text))
-            page.on("pageerror", lambda exc: errors.append(str(exc)))
-            page.goto(folder + "steps.html", wait_until="load", timeout=30_000)
-            images = page.locator("img")
-            for k in range(images.count()):  # lazy images load when seen
-                images.nth(k).scroll_into_view_if_needed()
-            page.wait_for_function(
-                "() => [...document.images].every(i => i.complete && i.naturalWidth > 0)", timeout=30_000
-            )
-            drawn = page.evaluate("() => document.images.length")
-            title = page.title()
-        finally:
-            browser.close()
+    with chromium() as browser:
+        page = browser.new_page(viewport={"width": 1100, "height": 800})
+        page.on("request", lambda r: requests.append(r.url))
+        page.on("console", lambda msg: msg.type == "error" and errors.append(msg.text))
+        page.on("pageerror", lambda exc: errors.append(str(exc)))
+        page.goto(folder + "steps.html", wait_until="load", timeout=30_000)
+        images = page.locator("img")
+        for k in range(images.count()):  # lazy images load when seen
+            images.nth(k).scroll_into_view_if_needed()
+        page.wait_for_function(
+            "() => [...document.images].every(i => i.complete && i.naturalWidth > 0)", timeout=30_000
+        )
+        drawn = page.evaluate("() => document.images.length")
+        title = page.title()
     assert errors == []
     assert drawn == sum(len(r.image_files) for r in records)
     assert "vlmpose session" in title

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from headless_chromium import chromium, has_chromium  # noqa: E402
 from ports import free_port  # noqa: E402
 from viser_client import ViserTestClient  # noqa: E402
 from waiting import wait_until  # noqa: E402
@@ -180,15 +181,13 @@ def test_plots_panel_draws_the_series_on_one_tab_and_resends_only_changes(chain)
         server.stop()
 
 
-@pytest.mark.skipif(not Path("/usr/bin/chromium").exists(), reason="needs /usr/bin/chromium")
+@pytest.mark.skipif(not has_chromium(), reason="needs /usr/bin/chromium and playwright")
 def test_latency_chart_draws_a_point_per_call_in_a_browser(chain):
     """uPlot cannot auto-range NaN gaps: without the set y range the chart shows no point at all."""
-    playwright_sync = pytest.importorskip("playwright.sync_api")
     import io
 
     import viser
     from PIL import Image
-    from test_viewer_browser import CHROMIUM, CHROMIUM_ARGS
 
     from vlmpose_viewer.plots import ROLE_COLORS, PlotsPanel
 
@@ -196,17 +195,13 @@ def test_latency_chart_draws_a_point_per_call_in_a_browser(chain):
     server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
     try:
         PlotsPanel(server.gui).update(chain)
-        with playwright_sync.sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
-            try:
-                page = browser.new_page(viewport={"width": 1200, "height": 900})
-                page.goto(f"http://127.0.0.1:{port}/", wait_until="domcontentloaded", timeout=30_000)
-                page.get_by_text(LATENCY).first.wait_for(timeout=30_000)
-                page.wait_for_timeout(1000)  # the charts draw
-                chart = page.locator(".uplot", has_text=LATENCY).first
-                shot = np.asarray(Image.open(io.BytesIO(chart.screenshot())).convert("RGB")).astype(int)
-            finally:
-                browser.close()
+        with chromium() as browser:
+            page = browser.new_page(viewport={"width": 1200, "height": 900})
+            page.goto(f"http://127.0.0.1:{port}/", wait_until="domcontentloaded", timeout=30_000)
+            page.get_by_text(LATENCY).first.wait_for(timeout=30_000)
+            page.wait_for_timeout(1000)  # the charts draw
+            chart = page.locator(".uplot", has_text=LATENCY).first
+            shot = np.asarray(Image.open(io.BytesIO(chart.screenshot())).convert("RGB")).astype(int)
     finally:
         server.stop()
     legend_rows = 70  # the legend under the chart shows each colour too: look above it

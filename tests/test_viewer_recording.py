@@ -24,10 +24,10 @@ import pytest
 import zstandard
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from headless_chromium import CHROMIUM, chromium  # noqa: E402
 from ports import free_port  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-CHROMIUM = "/usr/bin/chromium"
 INSTRUCTION = "Place the mug to the right of the plate, handle facing left"
 
 
@@ -185,33 +185,28 @@ def test_bad_export_input_is_one_line(session, tmp_path):
 
 @pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="needs /usr/bin/chromium")
 def test_recording_plays_in_a_browser_without_errors(served, session):
-    playwright_sync = pytest.importorskip("playwright.sync_api")
+    pytest.importorskip("playwright.sync_api")
     from PIL import Image
-    from test_viewer_browser import CHROMIUM_ARGS
 
     _, _, url = served
     errors: list[str] = []
-    with playwright_sync.sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
-        try:
-            page = browser.new_page(viewport={"width": 1100, "height": 700})
-            page.on("console", lambda msg: msg.type == "error" and errors.append(msg.text))
-            page.on("pageerror", lambda exc: errors.append(str(exc)))
-            page.goto(url + "/", wait_until="domcontentloaded", timeout=30_000)  # the player beside the report
-            page.frame_locator("#report").get_by_text("Branch 0").first.wait_for(timeout=30_000)
-            player = page.frame(name="player")
-            assert player is not None and player.url.endswith("/viser.html?playbackPath=recording.viser")
-            player.wait_for_selector("canvas", timeout=60_000)
-            clock = player.locator("input").first  # the player's time (s): one step per second
-            player.wait_for_function("el => parseFloat(el.value) >= 1.5", arg=clock.element_handle(), timeout=60_000)
-            box = player.locator("canvas").first.bounding_box()
-            deadline, spread = time.monotonic() + 30, 0.0  # a loaded machine draws the meshes a little later
-            while spread <= 10.0 and time.monotonic() < deadline:
-                img = np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB")).astype(float)
-                spread = img[
-                    int(box["y"]) : int(box["y"] + box["height"]), int(box["x"]) : int(box["x"] + box["width"])
-                ].std()
-        finally:
-            browser.close()
+    with chromium() as browser:
+        page = browser.new_page(viewport={"width": 1100, "height": 700})
+        page.on("console", lambda msg: msg.type == "error" and errors.append(msg.text))
+        page.on("pageerror", lambda exc: errors.append(str(exc)))
+        page.goto(url + "/", wait_until="domcontentloaded", timeout=30_000)  # the player beside the report
+        page.frame_locator("#report").get_by_text("Branch 0").first.wait_for(timeout=30_000)
+        player = page.frame(name="player")
+        assert player is not None and player.url.endswith("/viser.html?playbackPath=recording.viser")
+        player.wait_for_selector("canvas", timeout=60_000)
+        clock = player.locator("input").first  # the player's time (s): one step per second
+        player.wait_for_function("el => parseFloat(el.value) >= 1.5", arg=clock.element_handle(), timeout=60_000)
+        box = player.locator("canvas").first.bounding_box()
+        deadline, spread = time.monotonic() + 30, 0.0  # a loaded machine draws the meshes a little later
+        while spread <= 10.0 and time.monotonic() < deadline:
+            img = np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB")).astype(float)
+            spread = img[
+                int(box["y"]) : int(box["y"] + box["height"]), int(box["x"]) : int(box["x"] + box["width"])
+            ].std()
     assert errors == []
     assert spread > 10.0, "the player drew a blank canvas"
