@@ -112,6 +112,13 @@ class Node:
                 return pid
         raise AssertionError("no raylet in " + self.log.read_text()[-2000:])
 
+    def freeze(self) -> None:
+        """SIGSTOP to the node's every process (a machine that hangs: its kernel still completes connections
+        to the node's ports, nothing answers). A later kill ends them."""
+        self.frozen = self.pids()
+        for pid in self.frozen:
+            os.kill(pid, signal.SIGSTOP)
+
     def kill(self, *, raylet_frozen: bool = False) -> None:
         """SIGKILL to the node's every process at once (what a machine losing power looks like): to its process
         group in one call, so no process of it outlives another; then to any that left the group.

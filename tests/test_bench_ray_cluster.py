@@ -19,6 +19,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -267,18 +268,23 @@ def assert_every_row_ran_on_the_head_but_one(cluster: LoopbackCluster, out: Path
 def test_a_cluster_that_loses_its_head_mid_run_ends_in_one_line_and_keeps_finished_rows(cluster, tmp_path):
     """The head node (the GCS) is killed once two rows are written: the command ends within a bound with
     one line, the finished rows on disk, exit status non-zero."""
-    from openai_server import OpenAIServer, Reply
-
     if cluster.worker.proc.poll() is not None:
         cluster.worker = cluster.add_worker()
-    out = tmp_path / "run"
+    assert_losing_the_head_ends_the_run_in_one_line(cluster, tmp_path / "run", cluster.head.kill)
+
+
+def assert_losing_the_head_ends_the_run_in_one_line(cluster: LoopbackCluster, out: Path, lose: Callable[[], None]):
+    """An 8-task bench whose model server calls ``lose`` (the head's end) once two rows are written: the
+    command ends within 30 s of it with one line, the finished rows on disk, exit status non-zero."""
+    from openai_server import OpenAIServer, Reply
+
     killed = threading.Event()
     with OpenAIServer(default=Reply(SCRIPTED_ANSWER)) as server:
 
         def kill_the_head(request):
             results = out / "results.jsonl"
             if not killed.is_set() and results.exists() and results.read_text().count("\n") >= 2:
-                cluster.head.kill()
+                lose()
                 killed_at.append(time.monotonic())
                 killed.set()
                 return Reply(SCRIPTED_ANSWER, delay=0.5)
@@ -301,7 +307,7 @@ def test_a_cluster_that_loses_its_head_mid_run_ends_in_one_line_and_keeps_finish
             str(out),
             timeout=240,
         )  # a hang guard; the bound that matters is `took` below
-        took = time.monotonic() - killed_at[0]  # from the head's death to the command's end
+        took = time.monotonic() - killed_at[0]  # from the head's end to the command's end
     assert killed.is_set()
     messages = [line for line in proc.stderr.splitlines() if not line.startswith("[")]  # the progress lines aside
     assert proc.returncode == 1 and messages[1:] == [messages[-1]], proc.stderr

@@ -14,7 +14,11 @@ from pathlib import Path
 
 import pytest
 from loopback_ray import LoopbackCluster
-from test_bench_ray_cluster import assert_every_row_ran_on_the_head_but_one, bench_killing_the_second_node
+from test_bench_ray_cluster import (
+    assert_every_row_ran_on_the_head_but_one,
+    assert_losing_the_head_ends_the_run_in_one_line,
+    bench_killing_the_second_node,
+)
 
 LATE_DEATH = {"RAY_health_check_period_ms": "1000", "RAY_health_check_failure_threshold": "300"}
 """A lost node is marked dead 300 s after it stops answering."""
@@ -55,3 +59,12 @@ def test_a_killed_node_whose_raylet_still_takes_connections_gets_no_retry(cluste
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr, proc.stderr
     assert_every_row_ran_on_the_head_but_one(cluster, out)
+
+
+def test_a_head_that_hangs_mid_run_ends_the_command_in_one_line(cluster, tmp_path):
+    """Every process of the head node is stopped once two rows are written (a machine that hangs: its ports
+    still take connections, nothing answers): the command ends within a bound with one line, the finished
+    rows on disk, exit status non-zero, as when the head is killed."""
+    if cluster.worker.proc.poll() is not None or cluster.worker.frozen:
+        cluster.worker = cluster.add_worker()
+    assert_losing_the_head_ends_the_run_in_one_line(cluster, tmp_path / "run", cluster.head.freeze)
