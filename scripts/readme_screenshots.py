@@ -18,19 +18,12 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
-from headless_chromium import chromium  # noqa: E402
+from headless_chromium import chromium, close_webgl_notice  # noqa: E402
 from ports import free_port  # noqa: E402
 from viser_client import printed_url  # noqa: E402
 
 KITCHEN = ROOT / "sample_scenes" / "kitchen.glb"
 INSTRUCTION = "Place the mug to the right of the plate, handle facing left"
-
-CLOSE_WEBGL_WARNING = """() => {  // viser's notice that WebGL runs in software: headless Chromium's, not a user's
-  let box = null;
-  for (const el of document.querySelectorAll('div'))
-    if (el.textContent.trim().startsWith('Software WebGL rendering detected') && el.querySelector('button')) box = el;
-  if (box) box.querySelector('button').click();
-}"""
 
 
 def sessions(folder: Path) -> tuple[Path, Path]:
@@ -91,7 +84,7 @@ def photograph(a: Path, b: Path, out: Path) -> None:
             page.goto(url, wait_until="domcontentloaded", timeout=60_000)
             page.get_by_text("Yes ✗", exact=False).first.wait_for(timeout=60_000)
             page.wait_for_timeout(3000)
-            page.evaluate(CLOSE_WEBGL_WARNING)
+            close_webgl_notice(page)
             page.evaluate("document.activeElement && document.activeElement.blur()")
             page.keyboard.press("x")
             page.mouse.move(500, 450)

@@ -25,6 +25,25 @@ CHROMIUM_ARGS = [
 ]
 
 
+def close_webgl_notice(page) -> None:
+    """Close viser's notice that WebGL runs in software (this Chromium's, not a user's) and wait until it is gone."""
+    notice = page.get_by_text("Software WebGL rendering detected")
+    try:
+        notice.first.wait_for(timeout=5_000)
+    except Exception:  # noqa: BLE001 - a Playwright TimeoutError: the page did not show it
+        return
+    page.evaluate(_CLOSE_WEBGL_NOTICE)
+    notice.first.wait_for(state="detached", timeout=5_000)
+
+
+_CLOSE_WEBGL_NOTICE = """() => {
+  let box = null;
+  for (const el of document.querySelectorAll('div'))
+    if (el.textContent.trim().startsWith('Software WebGL rendering detected') && el.querySelector('button')) box = el;
+  if (box) box.querySelector('button').click();
+}"""
+
+
 def has_chromium() -> bool:
     """Whether :data:`CHROMIUM` and Playwright are installed (``scripts/setup.sh --test`` installs both)."""
     try:

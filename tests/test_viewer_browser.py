@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from headless_chromium import CHROMIUM, chromium
+from headless_chromium import CHROMIUM, chromium, close_webgl_notice
 from ports import free_port
 
 KITCHEN = Path(__file__).resolve().parents[1] / "sample_scenes" / "kitchen.glb"
@@ -59,6 +59,7 @@ def test_page_renders_scene_and_panel(viewer, tmp_path):
             page.get_by_text(label, exact=True).first.wait_for(timeout=20_000)
         page.get_by_text("#4 Apply action", exact=False).first.wait_for(timeout=20_000)
         page.wait_for_timeout(2500)  # let the meshes arrive and a few frames draw
+        close_webgl_notice(page)
         shot = page.screenshot()
         canvas_box = page.locator("canvas").first.bounding_box()
     out = Path(os.environ.get("VLMPOSE_SCREENSHOT_DIR", tmp_path)) / "viewer.png"
