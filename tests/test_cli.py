@@ -3,6 +3,7 @@
 import pytest
 
 from vlmpose_core.cli.main import main
+from command_lines import run_argv
 
 
 @pytest.mark.parametrize(
@@ -10,22 +11,12 @@ from vlmpose_core.cli.main import main
     [
         (["run", "--scene", "{kitchen}", "--out", "{tmp}/a"], "--instruction TEXT is required"),
         (
-            [
-                "run",
-                "--scene",
-                "{kitchen}",
-                "--instruction",
-                "put the mug left of the plate",
-                "--target",
-                "cup",
-                "--out",
-                "{tmp}/b",
-            ],
+            run_argv("{kitchen}", "put the mug left of the plate", "{tmp}/b", "--target", "cup"),
             "no object named 'cup'",
         ),
         (["run", "--instruction", "x", "--out", "{tmp}/c"], "no scene given"),
         (
-            ["run", "--scene", "{kitchen}", "--instruction", "move the table", "--target", "table", "--out", "{tmp}/g"],
+            run_argv("{kitchen}", "move the table", "{tmp}/g", "--target", "table"),
             "'table' is scenery",
         ),
         (["render", "--scene", "{tmp}/missing.glb", "--out", "{tmp}/d"], "missing.glb"),
@@ -44,21 +35,17 @@ def test_user_mistakes_are_one_clear_line(argv, needle, kitchen_path, tmp_path, 
 
 
 def test_resuming_with_other_settings_is_refused_and_the_same_command_resumes(kitchen_path, tmp_path, capsys):
-    base = [
-        "run",
-        "--scene",
-        str(kitchen_path),
-        "--instruction",
+    base = run_argv(
+        kitchen_path,
         "Put the teacup behind the bowl",
+        tmp_path / "s",
         "--size",
         "64",
         "--views",
         "2",
         "--max-iterations",
         "1",
-        "--out",
-        str(tmp_path / "s"),
-    ]
+    )
     assert main(base) == 0
     steps = (tmp_path / "s" / "steps.jsonl").read_text()
     capsys.readouterr()
@@ -102,21 +89,17 @@ def test_run_resumes_a_session_the_viewer_stopped(kitchen_path, tmp_path):
     engine.close()
     assert (
         main(
-            [
-                "run",
-                "--scene",
-                str(kitchen_path),
-                "--instruction",
+            run_argv(
+                kitchen_path,
                 "Put the teacup behind the bowl",
+                out,
                 "--size",
                 "64",
                 "--views",
                 "2",
                 "--max-iterations",
                 "2",
-                "--out",
-                str(out),
-            ]
+            )
         )
         == 0
     )
@@ -129,21 +112,17 @@ def test_run_with_a_missing_key_writes_nothing(kitchen_path, tmp_path, capsys, m
     monkeypatch.delenv("VLMPOSE_TEST_UNSET_API_KEY", raising=False)
     out = tmp_path / "run"
     code = main(
-        [
-            "run",
-            "--scene",
-            str(kitchen_path),
-            "--instruction",
+        run_argv(
+            kitchen_path,
             "Put the mug left of the plate",
+            out,
             "--model",
             "openai/local",
             "--api-base",
             "http://127.0.0.1:9/v1",
             "--api-key-env",
             "VLMPOSE_TEST_UNSET_API_KEY",
-            "--out",
-            str(out),
-        ]
+        )
     )
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1 and len(err) == 1 and "VLMPOSE_TEST_UNSET_API_KEY" in err[0], err
@@ -166,25 +145,10 @@ def test_the_core_names_fields_and_the_command_line_names_their_flags(kitchen_pa
 
     assert main(["run", "--instruction", "x", "--out", str(tmp_path / "a")]) == 1
     no_scene = capsys.readouterr().err.strip().splitlines()
-    assert (
-        main(
-            [
-                "run",
-                "--scene",
-                str(kitchen_path),
-                "--instruction",
-                "x",
-                "--related",
-                "bowl",
-                "--out",
-                str(tmp_path / "b"),
-            ]
-        )
-        == 1
-    )
+    assert main(run_argv(kitchen_path, "x", tmp_path / "b", "--related", "bowl")) == 1
     related = capsys.readouterr().err.strip().splitlines()
     with pytest.raises(SystemExit):
-        main(["run", "--scene", str(kitchen_path), "--instruction", "x", "--size", "8", "--out", str(tmp_path / "c")])
+        main(run_argv(kitchen_path, "x", tmp_path / "c", "--size", "8"))
     bound = capsys.readouterr().err.strip().splitlines()[-1]
     assert len(no_scene) == 1 and "pass --scene (a path" in no_scene[0] and "or --rgbd (a folder)" in no_scene[0]
     assert related == ["vlmpose run: error: --related needs --target too (or give neither and let the model select)"]

@@ -32,6 +32,7 @@ from ports import free_port
 from fault_table import fault_case
 from openai_server import OpenAIServer, Reply
 from vlmpose_core.cli.main import main
+from command_lines import run_argv
 
 INSTRUCTION = "Put the teacup behind the bowl"
 YES = {"Faithfulness": "Yes", "Image number": 1, "Reasoning": "the teacup is behind the bowl"}
@@ -75,7 +76,7 @@ def events(out: Path) -> list[dict]:
 
 
 def run_args(kitchen_path: Path, out: Path, *extra: str, target: bool = True) -> list[str]:
-    args = ["run", "--scene", str(kitchen_path), "--instruction", INSTRUCTION, *SMALL, "--out", str(out), *extra]
+    args = run_argv(kitchen_path, INSTRUCTION, out, *SMALL, *extra)
     return args + (["--target", "teacup", "--related", "bowl"] if target else [])
 
 

@@ -24,6 +24,7 @@ from vlmpose_core.errors import StepError
 from vlmpose_core.geometry.frame import WorldFrame
 from vlmpose_core.geometry.pose import action_delta, axis_length, rotation_about_axis
 from vlmpose_core.scene.model import Scene, SceneObject
+from command_lines import run_argv
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLES = ROOT / "sample_scenes"
@@ -578,22 +579,18 @@ def test_vlmpose_run_heuristic_ends_faithful_on_sample_scenes(tmp_path, capsys, 
 
     out = tmp_path / "run"
     code = main(
-        [
-            "run",
-            "--scene",
-            str(SAMPLES / f"{scene_name}.glb"),
-            "--instruction",
+        run_argv(
+            SAMPLES / f"{scene_name}.glb",
             text,
+            out,
             "--model",
             "heuristic",
             "--size",
             str(SIZE),
             "--views",
             "4",
-            "--out",
-            str(out),
             *flags,
-        ]
+        )
     )
     result = json.loads((out / "result.json").read_text())
     assert code == 0 and result["status"] == "faithful", result["error"]
@@ -613,19 +610,17 @@ def test_vlmpose_run_stops_with_the_reason_on_an_uninterpretable_instruction(tmp
             sys.executable,
             "-m",
             "vlmpose_core.cli.main",
-            "run",
-            "--scene",
-            str(SAMPLES / "kitchen.glb"),
-            "--instruction",
-            "Make the kitchen look nice",
-            "--model",
-            "heuristic",
-            "--size",
-            "64",
-            "--views",
-            "2",
-            "--out",
-            str(out),
+            *run_argv(
+                SAMPLES / "kitchen.glb",
+                "Make the kitchen look nice",
+                out,
+                "--model",
+                "heuristic",
+                "--size",
+                "64",
+                "--views",
+                "2",
+            ),
         ],
         capture_output=True,
         text=True,
@@ -660,21 +655,17 @@ def test_a_flat_target_is_moved(tmp_path, capsys):
     scene = _obj_folder(tmp_path / "flat", sheet=sheet)
     out = tmp_path / "run"
     code = main(
-        [
-            "run",
-            "--scene",
-            str(scene),
-            "--instruction",
+        run_argv(
+            scene,
             "put the sheet to the left of the mug",
+            out,
             "--model",
             "heuristic",
             "--size",
             "96",
             "--views",
             "2",
-            "--out",
-            str(out),
-        ]
+        )
     )
     result = json.loads((out / "result.json").read_text())
     assert code == 0 and result["status"] == "faithful", result["error"]
@@ -688,21 +679,17 @@ def test_missing_reference_object_is_named_with_the_scene_objects(tmp_path, caps
 
     scene = _obj_folder(tmp_path / "one")
     code = main(
-        [
-            "run",
-            "--scene",
-            str(scene),
-            "--instruction",
+        run_argv(
+            scene,
             "put the mug to the left of the plate",
+            tmp_path / "run",
             "--model",
             "heuristic",
             "--size",
             "64",
             "--views",
             "2",
-            "--out",
-            str(tmp_path / "run"),
-        ]
+        )
     )
     assert code == 1
     last = capsys.readouterr().err.strip().splitlines()[-1]

@@ -22,6 +22,7 @@ from ports import free_port
 from fault_table import hostile_case
 from openai_server import OpenAIServer
 from vlmpose_core.cli.main import main
+from command_lines import SMALL_VIEWS, TEACUP_BY_BOWL, run_argv
 
 KITCHEN = Path(__file__).resolve().parents[1] / "sample_scenes" / "kitchen.glb"
 INSTRUCTION = "Put the teacup behind the bowl"
@@ -42,7 +43,7 @@ QUERY_KEY = "plain-lab-key-77"
 
 
 def run_args(out, *extra: str) -> list[str]:
-    return ["run", "--scene", str(KITCHEN), "--instruction", INSTRUCTION, *SMALL, "--out", str(out), *extra]
+    return run_argv(KITCHEN, INSTRUCTION, out, *SMALL, *extra)
 
 
 def refused(capsys, argv: list[str]) -> str:
@@ -332,25 +333,7 @@ def test_a_full_disk_names_the_file_and_keeps_the_steps(small_disk, capfd, recor
             filled.append(fill(small_disk))
         return MOVE
 
-    argv = [
-        "run",
-        "--scene",
-        str(KITCHEN),
-        "--instruction",
-        INSTRUCTION,
-        "--views",
-        "2",
-        "--size",
-        "64",
-        "--max-iterations",
-        "2",
-        "--target",
-        "teacup",
-        "--related",
-        "bowl",
-        "--out",
-        str(out),
-    ]
+    argv = run_argv(KITCHEN, INSTRUCTION, out, *SMALL_VIEWS, "--max-iterations", "2", *TEACUP_BY_BOWL)
     with OpenAIServer() as server:
         server.responder = answer
         model = ["--model", "openai/full-disk", "--api-base", server.url, "--retries", "0"]

@@ -8,39 +8,12 @@ import pytest
 
 from fault_table import hostile_case
 from vlmpose_core.cli.main import main
+from command_lines import one_heuristic_iteration
 
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
-    from pathlib import Path
-
-    out = tmp_path_factory.mktemp("compare") / "s"
-    kitchen = Path(__file__).resolve().parents[1] / "sample_scenes" / "kitchen.glb"
-    assert (
-        main(
-            [
-                "run",
-                "--scene",
-                str(kitchen),
-                "--instruction",
-                "put the mug to the right of the plate",
-                "--model",
-                "heuristic",
-                "--target",
-                "mug",
-                "--views",
-                "2",
-                "--size",
-                "64",
-                "--max-iterations",
-                "1",
-                "--out",
-                str(out),
-            ]
-        )
-        == 0
-    )
-    return out
+    return one_heuristic_iteration(tmp_path_factory.mktemp("compare") / "s")
 
 
 @pytest.mark.parametrize("kind", ["not a session", "bench output", "damaged steps"])

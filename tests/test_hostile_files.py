@@ -30,6 +30,7 @@ from fault_table import hostile_case
 from openai_server import openai_server  # noqa: F401 - fixture
 from ports import free_port
 from vlmpose_core.cli.main import main as cli_main
+from command_lines import run_argv
 
 OUTSIDE = "reads and writes outside the session"
 BOUNDED = "bounded input"
@@ -45,22 +46,7 @@ NO = '{"Faithfulness": "No", "Image number": 1, "Reasoning": "not yet"}'
 def base(kitchen_path, tmp_path_factory) -> Path:
     """A finished heuristic session with its scene embedded (so it is whole by itself)."""
     out = tmp_path_factory.mktemp("hostile") / "base"
-    assert (
-        cli_main(
-            [
-                "run",
-                "--scene",
-                str(kitchen_path),
-                "--instruction",
-                INSTRUCTION,
-                *SMALL,
-                "--out",
-                str(out),
-                "--embed-scene",
-            ]
-        )
-        == 0
-    )
+    assert cli_main(run_argv(kitchen_path, INSTRUCTION, out, *SMALL, "--embed-scene")) == 0
     return out
 
 
@@ -115,7 +101,7 @@ def prompts_list(session: Path) -> int:
 
 
 def resume(session: Path, kitchen_path: Path) -> int:
-    return cli_main(["run", "--scene", str(kitchen_path), "--instruction", INSTRUCTION, *SMALL, "--out", str(session)])
+    return cli_main(run_argv(kitchen_path, INSTRUCTION, session, *SMALL))
 
 
 def compare(session: Path, server, out: Path) -> int:
@@ -473,19 +459,15 @@ def test_a_header_asking_for_huge_views_and_size_is_refused(hostile, kitchen_pat
     one_line(capsys, resume(hostile, kitchen_path), "session.json", "--views")
     with pytest.raises(SystemExit) as refused:  # the same bound on the command line: argparse's one line, exit 2
         cli_main(
-            [
-                "run",
-                "--scene",
-                str(kitchen_path),
-                "--instruction",
+            run_argv(
+                kitchen_path,
                 INSTRUCTION,
+                hostile.parent / "new",
                 "--model",
                 "heuristic",
                 "--views",
                 str(high + 1),
-                "--out",
-                str(hostile.parent / "new"),
-            ]
+            )
         )
     assert refused.value.code == 2
     one_line(capsys, 1, "--views", f"between {low} and {high}")

@@ -20,6 +20,7 @@ from scripted_agent import NO, YES, action
 from test_viewer import INSTRUCTION, KITCHEN, free_port, wait_ready
 from viser_client import ViserTestClient
 from vlmpose_core.cli.main import main as cli_main
+from command_lines import MUG_BY_PLATE, SMALL_VIEWS, run_argv
 
 pytestmark = pytest.mark.skipif(not KITCHEN.exists(), reason="needs sample_scenes/kitchen.glb")
 GROUP = "bounded input"
@@ -60,31 +61,21 @@ def _session(tmp_path) -> object:
     replies = [Reply(json.dumps(NO)), Reply(json.dumps(action((0.5, 0, 0), "z", 30))), Reply(json.dumps(YES))]
     with OpenAIServer(*replies) as server:
         code = cli_main(
-            [
-                "run",
-                "--scene",
-                str(KITCHEN),
-                "--instruction",
+            run_argv(
+                KITCHEN,
                 INSTRUCTION,
+                out,
                 "--model",
                 "openai/test",
                 "--api-base",
                 server.url,
-                "--target",
-                "mug",
-                "--related",
-                "plate",
-                "--views",
-                "2",
-                "--size",
-                "64",
+                *MUG_BY_PLATE,
+                *SMALL_VIEWS,
                 "--max-iterations",
                 "2",
                 "--retries",
                 "0",
-                "--out",
-                str(out),
-            ]
+            )
         )
     assert code == 0
     lines = (out / "steps.jsonl").read_text().splitlines()

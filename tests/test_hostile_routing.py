@@ -18,6 +18,7 @@ from fault_table import hostile_case
 from openai_server import OpenAIServer, Reply
 from vlmpose_core.cli.main import main
 from vlmpose_core.errors import VlmposeError
+from command_lines import SMALL_VIEWS, TEACUP_BY_BOWL, run_argv
 
 GROUP = "routing and keys"
 INSTRUCTION = "Put the teacup behind the bowl"
@@ -39,29 +40,19 @@ def _run_args(
     kitchen_path: Path, out: Path, *extra: str, instruction: str = INSTRUCTION, fast: bool = True
 ) -> list[str]:
     """``vlmpose run`` on the shared session (``fast``: with this process's quick call settings)."""
-    return [
-        "run",
-        "--scene",
-        str(kitchen_path),
-        "--instruction",
+    return run_argv(
+        kitchen_path,
         instruction,
-        "--views",
-        "2",
-        "--size",
-        "64",
+        out,
+        *SMALL_VIEWS,
         "--max-iterations",
         "1",
-        "--target",
-        "teacup",
-        "--related",
-        "bowl",
+        *TEACUP_BY_BOWL,
         "--model",
         MODEL,
         *(FAST if fast else []),
-        "--out",
-        str(out),
         *extra,
-    ]
+    )
 
 
 def _cli(capfd, argv: list[str]) -> tuple[int, str, str]:

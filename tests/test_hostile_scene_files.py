@@ -17,6 +17,7 @@ import trimesh
 
 from fault_table import hostile_case
 from vlmpose_core.cli.main import main
+from command_lines import run_argv
 
 OUTSIDE = "reads and writes outside the session"
 SMALL = ["--model", "heuristic", "--views", "2", "--size", "64", "--max-iterations", "1"]
@@ -40,7 +41,7 @@ def gltf_scene(folder: Path, name: str = "scene.gltf") -> tuple[Path, dict, dict
 
 def run(capsys, scene: Path, out: Path, *extra: str) -> tuple[int, list[str]]:
     capsys.readouterr()
-    code = main(["run", "--scene", str(scene), "--instruction", INSTRUCTION, *SMALL, "--out", str(out), *extra])
+    code = main(run_argv(scene, INSTRUCTION, out, *SMALL, *extra))
     err = capsys.readouterr().err
     assert "Traceback" not in err
     return code, [line for line in err.splitlines() if "error" in line]

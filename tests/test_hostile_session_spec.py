@@ -15,6 +15,7 @@ import pytest
 
 from fault_table import hostile_case
 from vlmpose_core.cli.main import main
+from command_lines import run_argv
 
 BOUNDED = "bounded input"
 INSTRUCTION = "Put the teacup behind the bowl"
@@ -24,7 +25,7 @@ SMALL = ["--views", "2", "--size", "64", "--max-iterations", "1"]
 @pytest.fixture(scope="module")
 def base(kitchen_path, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("spec") / "base"
-    assert main(["run", "--scene", str(kitchen_path), "--instruction", INSTRUCTION, *SMALL, "--out", str(out)]) == 0
+    assert main(run_argv(kitchen_path, INSTRUCTION, out, *SMALL)) == 0
     return out
 
 
@@ -53,7 +54,7 @@ def test_a_scene_spec_of_the_wrong_type_is_one_line_naming_the_field(
     (copy / "session.json").write_text(json.dumps(header))
     steps = (copy / "steps.jsonl").read_bytes()
     capsys.readouterr()
-    assert main(["run", "--scene", str(kitchen_path), "--instruction", INSTRUCTION, *SMALL, "--out", str(copy)]) == 1
+    assert main(run_argv(kitchen_path, INSTRUCTION, copy, *SMALL)) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "Traceback" not in err[0], err
     assert "session.json is damaged (scene.spec:" in err[0] and said in err[0] and "restore" in err[0], err[0]

@@ -14,6 +14,7 @@ from vlmpose_core.cli.main import main as cli_main
 from vlmpose_core.agents.registry import Engine
 from vlmpose_core.engine.records import LoopConfig
 from vlmpose_core.errors import VlmposeError
+from command_lines import run_argv
 
 FIXTURE = Path(__file__).parent / "fixtures" / "session_v1"
 
@@ -27,19 +28,7 @@ def test_an_unknown_preset_is_one_line(record_property, capsys, sample_scene_pat
     with pytest.raises(VlmposeError, match="`preset` must be one of default, paper"):
         LoopConfig(preset="fancy")
     with pytest.raises(SystemExit):
-        cli_main(
-            [
-                "run",
-                "--scene",
-                str(sample_scene_paths["kitchen"]),
-                "--instruction",
-                "x",
-                "--preset",
-                "fancy",
-                "--out",
-                str(tmp_path / "o"),
-            ]
-        )
+        cli_main(run_argv(sample_scene_paths["kitchen"], "x", tmp_path / "o", "--preset", "fancy"))
     err = capsys.readouterr().err
     assert "invalid choice: 'fancy'" in err and "Traceback" not in err
     assert not (tmp_path / "o").exists()
@@ -52,20 +41,7 @@ def test_top_view_with_the_paper_preset_is_refused_in_one_line(record_property, 
         "vlmpose run --preset paper --top-view: one line saying "
         "the top view belongs to the default preset; nothing written",
     )
-    code = cli_main(
-        [
-            "run",
-            "--scene",
-            str(sample_scene_paths["kitchen"]),
-            "--instruction",
-            "x",
-            "--preset",
-            "paper",
-            "--top-view",
-            "--out",
-            str(tmp_path / "o"),
-        ]
-    )
+    code = cli_main(run_argv(sample_scene_paths["kitchen"], "x", tmp_path / "o", "--preset", "paper", "--top-view"))
     err = capsys.readouterr().err.strip()
     assert code != 0 and len(err.splitlines()) == 1 and "--top-view" in err and "Traceback" not in err
     assert not (tmp_path / "o").exists()

@@ -22,6 +22,7 @@ import pytest
 from fault_table import hostile_case
 from openai_server import OpenAIServer, Reply
 from vlmpose_core.cli.main import main
+from command_lines import SMALL_VIEWS, TEACUP_BY_BOWL, run_argv
 
 INSTRUCTION = "Put the teacup behind the bowl"
 YES = json.dumps({"Faithfulness": "Yes", "Image number": 1, "Reasoning": "the teacup is behind the bowl"})
@@ -34,25 +35,16 @@ CHILD_BOUND = 120.0
 litellm) alone takes tens of seconds on a loaded 2-core machine."""
 
 
-def run_argv(kitchen_path: Path, out: Path, url: str, timeout: str = "2") -> list[str]:
-    return [
-        "run",
-        "--scene",
-        str(kitchen_path),
-        "--instruction",
+def hostile_argv(kitchen_path: Path, out: Path, url: str, timeout: str = "2") -> list[str]:
+    """A one-iteration run against the hostile server at ``url``: ``--timeout``, one retry, no re-ask."""
+    return run_argv(
+        kitchen_path,
         INSTRUCTION,
-        "--views",
-        "2",
-        "--size",
-        "64",
+        out,
+        *SMALL_VIEWS,
         "--max-iterations",
         "1",
-        "--target",
-        "teacup",
-        "--related",
-        "bowl",
-        "--out",
-        str(out),
+        *TEACUP_BY_BOWL,
         "--model",
         "openai/hostile",
         "--api-base",
@@ -65,7 +57,7 @@ def run_argv(kitchen_path: Path, out: Path, url: str, timeout: str = "2") -> lis
         "0.05",
         "--reasks",
         "0",
-    ]
+    )
 
 
 def bounded(argv: list[str], limit: float) -> tuple[int, str, float]:
@@ -113,7 +105,7 @@ def test_a_slow_or_endless_body_ends_as_a_timeout_and_is_retried(
 ):
     hostile_case(record_property, GROUP, f"{case}, --timeout 2: the call ends at 2 s, is retried, one line")
     with OpenAIServer(default=reply) as server:
-        rc, stderr, seconds = bounded_here(capfd, run_argv(kitchen_path, tmp_path / "s", server.url), BOUND)
+        rc, stderr, seconds = bounded_here(capfd, hostile_argv(kitchen_path, tmp_path / "s", server.url), BOUND)
         calls = len(server.chat_requests)
     assert rc == 1 and "Traceback" not in stderr, stderr
     assert "no answer within the 2 s timeout after 2 attempts" in last_line(stderr), stderr
@@ -169,7 +161,7 @@ def test_response_headers_dripped_a_byte_at_a_time_end_at_the_timeout(kitchen_pa
     )
     server = HeaderDripServer()
     try:
-        rc, stderr, seconds = bounded_here(capfd, run_argv(kitchen_path, tmp_path / "s", server.url), BOUND)
+        rc, stderr, seconds = bounded_here(capfd, hostile_argv(kitchen_path, tmp_path / "s", server.url), BOUND)
     finally:
         server.close()
     assert rc == 1 and "Traceback" not in stderr, stderr
@@ -184,7 +176,7 @@ def test_a_retry_after_of_hours_is_capped_and_said(kitchen_path, tmp_path, recor
         "429 with Retry-After: 7200, --timeout 2: waits 6 s (3 x --timeout), says so in one line, then the run goes on",
     )
     with OpenAIServer(Reply(status=429, retry_after=7200), Reply(YES)) as server:
-        argv = run_argv(kitchen_path, tmp_path / "s", server.url)
+        argv = hostile_argv(kitchen_path, tmp_path / "s", server.url)
         # a second retry: on a loaded machine the child's first call may spend its timeout before it is sent
         argv[argv.index("--retries") + 1] = "2"
         rc, stderr, seconds = bounded(argv, CHILD_BOUND)
@@ -204,7 +196,7 @@ def test_a_bad_gzip_body_is_a_decoding_error_not_a_connection_error(kitchen_path
     garbage = Reply(body=b"\x1f\x8b this is not gzip", headers={"Content-Encoding": "gzip"})
     with OpenAIServer(default=garbage) as server:
         capfd.readouterr()
-        rc = main(run_argv(kitchen_path, tmp_path / "s", server.url))
+        rc = main(hostile_argv(kitchen_path, tmp_path / "s", server.url))
         stderr = capfd.readouterr().err
     assert rc == 1 and "Traceback" not in stderr, stderr
     line = last_line(stderr)
@@ -219,7 +211,7 @@ def test_negative_token_counts_are_refused_not_summed(kitchen_path, tmp_path, re
         "usage of -1000 / -5 tokens: recorded as unknown with a warning line, never summed into result.json",
     )
     with OpenAIServer(Reply(YES, usage=(-1000, -5))) as server:  # a child: its warnings go to stderr as a user sees
-        rc, stderr, _ = bounded(run_argv(kitchen_path, tmp_path / "s", server.url), CHILD_BOUND)
+        rc, stderr, _ = bounded(hostile_argv(kitchen_path, tmp_path / "s", server.url), CHILD_BOUND)
     assert rc == 0 and "Traceback" not in stderr, stderr
     assert "impossible token counts (prompt -1000, completion -5); recorded as unknown" in stderr
     [call] = json.loads((tmp_path / "s" / "result.json").read_text())["calls"]

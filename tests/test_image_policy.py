@@ -21,6 +21,7 @@ from vlmpose_core.engine.agent import AgentRequest, ImageInput, WorldState
 from vlmpose_core.engine.answers import AnswerLimits
 from vlmpose_core.errors import StepError, VlmposeError
 from vlmpose_core.geometry.frame import WorldFrame
+from command_lines import MUG_BY_PLATE, run_argv
 
 
 def _sizes(server, request) -> list[tuple[int, int]]:
@@ -33,31 +34,24 @@ def test_run_sends_openai_views_at_the_size_openai_uses(policy, side, kitchen_pa
     monkeypatch.setenv("FAKE_OPENAI_KEY", "test-key")
     with OpenAIChatServer(Reply(json.dumps(YES))) as server:
         code = cli_main(
-            [
-                "run",
-                "--scene",
-                str(kitchen_path),
-                "--instruction",
+            run_argv(
+                kitchen_path,
                 "put the mug left of the plate",
+                tmp_path / "out",
                 "--model",
                 "openai/gpt-4o",
                 "--api-base",
                 server.url,
                 "--api-key-env",
                 "FAKE_OPENAI_KEY",
-                "--target",
-                "mug",
-                "--related",
-                "plate",
+                *MUG_BY_PLATE,
                 "--views",
                 "2",
                 "--size",
                 "1024",
                 "--image-policy",
                 policy,
-                "--out",
-                str(tmp_path / "out"),
-            ]
+            )
         )
         assert server.violations == []
         (request,) = server.requests
@@ -244,29 +238,22 @@ def test_run_names_the_flags_to_change_when_a_request_has_more_images_than_the_p
     monkeypatch.setenv("FAKE_ANTHROPIC_KEY", "test-key")
     with AnthropicServer(Reply(GOOD)) as server:
         code = cli_main(
-            [
-                "run",
-                "--scene",
-                str(kitchen_path),
-                "--instruction",
+            run_argv(
+                kitchen_path,
                 "put the mug left of the plate",
+                tmp_path / "out",
                 "--model",
                 "anthropic/claude-sonnet-4-5",
                 "--api-base",
                 server.url,
                 "--api-key-env",
                 "FAKE_ANTHROPIC_KEY",
-                "--target",
-                "mug",
-                "--related",
-                "plate",
+                *MUG_BY_PLATE,
                 "--views",
                 "101",
                 "--size",
                 "32",
-                "--out",
-                str(tmp_path / "out"),
-            ]
+            )
         )
         assert server.requests == []
     assert code == 1

@@ -33,6 +33,7 @@ from vlmpose_core.bench import plots
 from vlmpose_core.cli.main import main as cli_main
 from vlmpose_core.engine.prompts import default_template, template_version
 from vlmpose_core.engine.session import Session
+from command_lines import MUG_BY_PLATE, SMALL_VIEWS, run_argv
 
 YES = '{"Faithfulness": "Yes", "Image number": 1, "Reasoning": "close enough"}'
 STAY = (
@@ -173,29 +174,19 @@ def test_a_recorded_call_that_got_no_answer_is_counted_apart_and_not_scored(reco
     openai_server.script(Reply(status=503))
     assert (
         cli_main(
-            [
-                "run",
-                "--scene",
-                str(Path(__file__).resolve().parents[1] / "sample_scenes" / "kitchen.glb"),
-                "--instruction",
+            run_argv(
+                Path(__file__).resolve().parents[1] / "sample_scenes" / "kitchen.glb",
                 "put the mug to the left of the plate",
+                failed,
                 "--model",
                 "openai/rec-test",
                 "--api-base",
                 openai_server.url,
                 "--retries",
                 "0",
-                "--target",
-                "mug",
-                "--related",
-                "plate",
-                "--views",
-                "2",
-                "--size",
-                "64",
-                "--out",
-                str(failed),
-            ]
+                *MUG_BY_PLATE,
+                *SMALL_VIEWS,
+            )
         )
         == 1
     )

@@ -15,6 +15,7 @@ from preset_inputs import ANSWERS, CONFIG, SCENES, capture, read_fixture
 from vlmpose_core.cli.main import main as cli_main
 from vlmpose_core.agents.registry import Engine
 from vlmpose_core.engine.records import LoopConfig
+from command_lines import run_argv
 
 
 def _assert_same(got: dict, want: dict) -> None:
@@ -38,12 +39,10 @@ def test_run_with_preset_paper_records_the_paper_images_and_prompts(sample_scene
     answers.write_text(json.dumps({"answers": ANSWERS}))
     out = tmp_path / "run"
     code = cli_main(
-        [
-            "run",
-            "--scene",
-            str(sample_scene_paths["kitchen"]),
-            "--instruction",
+        run_argv(
+            sample_scene_paths["kitchen"],
             "put the first object to the left of the second",
+            out,
             "--model",
             f"scripted:{answers}",
             "--views",
@@ -54,9 +53,7 @@ def test_run_with_preset_paper_records_the_paper_images_and_prompts(sample_scene
             "1",
             "--preset",
             "paper",
-            "--out",
-            str(out),
-        ]
+        )
     )
     assert code == 0
     assert json.loads((out / "session.json").read_text())["config"]["preset"] == "paper"

@@ -11,6 +11,7 @@ from vlmpose_core.engine.answers import ANSWER_TYPES
 from vlmpose_core.errors import TemplateError
 from vlmpose_core.geometry.frame import WorldFrame
 from vlmpose_core.engine.prompts import TEMPLATE_NAMES, PromptSet, default_template, fill_template, frame_context
+from command_lines import run_argv
 
 
 def test_every_template_ships_in_the_prompt_package():
@@ -121,21 +122,17 @@ def test_a_bad_prompt_folder_is_refused_before_any_model_call(kitchen_path, tmp_
     out = tmp_path / "run"
     assert (
         main(
-            [
-                "run",
-                "--scene",
-                str(kitchen_path),
-                "--instruction",
+            run_argv(
+                kitchen_path,
                 "put the mug left of the plate",
+                out,
                 "--prompts",
                 str(folder),
                 "--size",
                 "64",
                 "--views",
                 "2",
-                "--out",
-                str(out),
-            ]
+            )
         )
         == 1
     )

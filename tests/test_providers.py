@@ -18,6 +18,7 @@ from openai_server import OpenAIServer, Reply
 from provider_servers import AnthropicServer, GeminiServer, OllamaServer, OpenAIChatServer, VLLMServer
 from scripted_agent import NO, YES, action
 from vlmpose_core.cli.main import main as cli_main
+from command_lines import MUG_BY_PLATE, run_argv
 
 
 @dataclass(frozen=True)
@@ -42,20 +43,15 @@ USAGE = (1234, 56)  # (prompt, completion) tokens every scripted answer reports 
 
 
 def _run(provider: Provider, server: OpenAIServer, out, kitchen_path, *extra: str) -> int:
-    args = [
-        "run",
-        "--scene",
-        str(kitchen_path),
-        "--instruction",
+    args = run_argv(
+        kitchen_path,
         "put the mug to the left of the plate",
+        out,
         "--model",
         provider.model,
         "--api-base",
         server.url,
-        "--target",
-        "mug",
-        "--related",
-        "plate",
+        *MUG_BY_PLATE,
         "--views",
         "2",
         "--size",
@@ -64,11 +60,9 @@ def _run(provider: Provider, server: OpenAIServer, out, kitchen_path, *extra: st
         "2",
         "--retries",
         "0",
-        "--out",
-        str(out),
         *provider.extra,
         *extra,
-    ]
+    )
     if provider.key_env:
         args += ["--api-key-env", provider.key_env]
     return cli_main(args)

@@ -17,6 +17,7 @@ import pytest
 from openai_server import OpenAIServer, Reply
 from vlmpose_core.cli.main import main
 from vlmpose_core.secrets import REDACTED, looks_like_key, redact
+from command_lines import SMALL_VIEWS, TEACUP_BY_BOWL, run_argv
 
 LONG_KEY = "sk-proj-Zx81kQ3vLm0pRt7sWy2bNc5dFh9jGa4e"
 SHORT_KEY = "sk-abc123DEF456ghi789"  # 21 characters: was echoed on stderr
@@ -25,26 +26,16 @@ ANSWER = {"Faithfulness": "Yes", "Image number": 1, "Reasoning": "the teacup is 
 
 
 def run_args(kitchen_path: Path, out: Path, *extra: str) -> list[str]:
-    return [
-        "run",
-        "--scene",
-        str(kitchen_path),
-        "--instruction",
+    return run_argv(
+        kitchen_path,
         "Put the teacup behind the bowl",
-        "--target",
-        "teacup",
-        "--related",
-        "bowl",
-        "--views",
-        "2",
-        "--size",
-        "64",
+        out,
+        *TEACUP_BY_BOWL,
+        *SMALL_VIEWS,
         "--max-iterations",
         "1",
-        "--out",
-        str(out),
         *extra,
-    ]
+    )
 
 
 def files_text(root: Path) -> str:

@@ -19,6 +19,7 @@ from vlmpose_core.agents.registry import Engine
 from vlmpose_core.engine.session import Session
 from vlmpose_core.engine.session_header import SESSION_VERSION
 from waiting import wait_until
+from command_lines import MUG_BY_PLATE, run_argv
 
 TESTS = Path(__file__).resolve().parent
 
@@ -219,25 +220,20 @@ def test_resume_after_kill_mid_step(kitchen_path, tmp_path):
     argv = [
         sys.executable,
         str(TESTS / "scripted_agent.py"),
-        "run",
-        "--scene",
-        str(kitchen_path),
-        "--instruction",
-        "put the mug to the left of the plate",
-        "--model",
-        f"scripted:{spec}",
-        "--target",
-        "mug",
-        "--related",
-        "plate",
-        "--views",
-        "2",
-        "--size",
-        "128",
-        "--max-iterations",
-        "3",
-        "--out",
-        str(out),
+        *run_argv(
+            kitchen_path,
+            "put the mug to the left of the plate",
+            out,
+            "--model",
+            f"scripted:{spec}",
+            *MUG_BY_PLATE,
+            "--views",
+            "2",
+            "--size",
+            "128",
+            "--max-iterations",
+            "3",
+        ),
     ]
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path)
     try:

@@ -20,13 +20,14 @@ from vlmpose_core.engine.session import Session
 from vlmpose_core.engine.session_scene import scene_hash
 from ports import free_port
 from waiting import wait_until
+from command_lines import run_argv
 
 INSTRUCTION = "Place the mug to the right of the plate, handle facing left"
 SMALL = ("--model", "heuristic", "--views", "2", "--size", "64", "--max-iterations", "2")
 
 
 def _run(scene: Path, out: Path, *extra: str) -> int:
-    return cli_main(["run", "--scene", str(scene), "--instruction", INSTRUCTION, *SMALL, "--out", str(out), *extra])
+    return cli_main(run_argv(scene, INSTRUCTION, out, *SMALL, *extra))
 
 
 def _files(root: Path) -> dict[str, bytes]:
@@ -293,16 +294,7 @@ def test_an_open6dor_task_resumes_and_embeds_although_its_prediction_was_written
         position_tag="left",
         size=(360, 240),
     )
-    argv = [
-        "run",
-        "--scene",
-        str(task),
-        "--instruction",
-        "put the box to the left of the bowl",
-        *SMALL,
-        "--out",
-        str(tmp_path / "o"),
-    ]
+    argv = run_argv(task, "put the box to the left of the bowl", tmp_path / "o", *SMALL)
     assert cli_main(argv) == 0 and (task / "output" / "result.json").is_file()
     assert cli_main([*argv, "--embed-scene"]) == 0  # the folder's hash leaves out output/, where the prediction goes
     assert (tmp_path / "o" / "scene" / "task" / "task_config_new5.json").is_file()
@@ -359,16 +351,7 @@ def test_a_session_kept_inside_its_scene_folder_resumes(sample_scene_paths, tmp_
         position_tag="left",
         size=(360, 240),
     )
-    argv = [
-        "run",
-        "--scene",
-        str(task),
-        "--instruction",
-        "put the box to the left of the bowl",
-        *SMALL,
-        "--out",
-        str(task / "runs" / "first"),
-    ]
+    argv = run_argv(task, "put the box to the left of the bowl", task / "runs" / "first", *SMALL)
     assert cli_main(argv) == 0
     assert cli_main(argv) == 0  # the folder's hash leaves out the session growing inside it
 

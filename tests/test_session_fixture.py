@@ -14,6 +14,7 @@ import numpy as np
 
 from vlmpose_core.scene.io import load_scene, sample_scene_path
 from vlmpose_core.agents.registry import Engine
+from command_lines import run_argv
 
 FIXTURE = Path(__file__).parent / "fixtures" / "session_v1"
 
@@ -45,21 +46,17 @@ def test_replaying_the_fixture_reproduces_its_final_pose(tmp_path):
     out = tmp_path / "again"
     assert (
         main(
-            [
-                "run",
-                "--scene",
-                str(sample_scene_path("tabletop_position")),
-                "--instruction",
+            run_argv(
+                sample_scene_path("tabletop_position"),
                 recorded["instruction"],
+                out,
                 "--model",
                 f"replay:{FIXTURE}",
                 "--size",
                 "96",
                 "--views",
                 "3",
-                "--out",
-                str(out),
-            ]
+            )
         )
         == 0
     )

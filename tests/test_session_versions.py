@@ -16,6 +16,7 @@ import pytest
 from vlmpose_core.cli.main import main
 from vlmpose_core.engine.config import LoopConfig
 from vlmpose_core.scene.spec import SceneSpec
+from command_lines import run_argv
 
 INSTRUCTION = "Put the teacup behind the bowl"
 SMALL = ["--views", "2", "--size", "64", "--max-iterations", "1"]
@@ -110,26 +111,7 @@ def test_an_old_sessions_rgbd_option_list_is_read_as_the_specs_options(kitchen_p
 
 def test_a_new_session_records_the_loop_settings_and_the_scene_by_their_fields(kitchen_path, tmp_path):
     out = tmp_path / "s"
-    assert (
-        main(
-            [
-                "run",
-                "--scene",
-                str(kitchen_path),
-                "--instruction",
-                INSTRUCTION,
-                *SMALL,
-                "--no-axes",
-                "--elevation",
-                "30",
-                "--up",
-                "+y",
-                "--out",
-                str(out),
-            ]
-        )
-        == 0
-    )
+    assert main(run_argv(kitchen_path, INSTRUCTION, out, *SMALL, "--no-axes", "--elevation", "30", "--up", "+y")) == 0
     header = json.loads((out / "session.json").read_text())
     assert header["version"] == 3
     assert header["config"] == dataclasses.asdict(

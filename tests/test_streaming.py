@@ -23,6 +23,7 @@ from test_vlm import GOOD_EVAL, make_request
 from vlmpose_core.agents.vlm import LiteLLMAgent
 from vlmpose_core.cli.main import main as cli_main
 from vlmpose_core.engine.agent import CallCancelled
+from command_lines import MUG_BY_PLATE, SMALL_VIEWS, run_argv
 
 PROVIDERS = {  # name -> (server, litellm model name, key variable, whether it returns thinking text)
     "openai": (OpenAIChatServer, "openai/gpt-4o", "FAKE_OPENAI_KEY", False),
@@ -107,32 +108,22 @@ def test_a_progress_callback_that_cancels_closes_the_stream_at_once(keys):
 
 
 def _run(server, model, key_env, out, kitchen_path, *extra) -> int:
-    args = [
-        "run",
-        "--scene",
-        str(kitchen_path),
-        "--instruction",
+    args = run_argv(
+        kitchen_path,
         "put the mug to the left of the plate",
+        out,
         "--model",
         model,
         "--api-base",
         server.url,
-        "--target",
-        "mug",
-        "--related",
-        "plate",
-        "--views",
-        "2",
-        "--size",
-        "64",
+        *MUG_BY_PLATE,
+        *SMALL_VIEWS,
         "--max-iterations",
         "2",
         "--retries",
         "0",
-        "--out",
-        str(out),
         *extra,
-    ]
+    )
     if key_env:
         args += ["--api-key-env", key_env]
     return cli_main(args)

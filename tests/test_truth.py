@@ -17,6 +17,7 @@ import pytest
 from openai_server import Reply, openai_server  # noqa: F401  (fixture: loopback OpenAI-compatible server)
 from scripted_agent import NO, YES, action
 from vlmpose_core.cli.main import main as cli_main
+from command_lines import MUG_BY_PLATE, SMALL_VIEWS, run_argv
 
 RIGHT = "put the mug to the right of the plate"
 LEFT = "put the mug to the left of the plate"
@@ -27,30 +28,20 @@ def run_vlm(kitchen_path, out, server, instruction, *replies, iterations=5, extr
     """``vlmpose run`` through litellm against the loopback server answering ``replies`` in order."""
     server.script(*(Reply(json.dumps(r)) if isinstance(r, dict) else r for r in replies))
     code = cli_main(
-        [
-            "run",
-            "--scene",
-            str(kitchen_path),
-            "--instruction",
+        run_argv(
+            kitchen_path,
             instruction,
+            out,
             "--model",
             "openai/test-vlm",
             "--api-base",
             server.url,
-            "--target",
-            "mug",
-            "--related",
-            "plate",
-            "--views",
-            "2",
-            "--size",
-            "64",
+            *MUG_BY_PLATE,
+            *SMALL_VIEWS,
             "--max-iterations",
             str(iterations),
-            "--out",
-            str(out),
             *extra,
-        ]
+        )
     )
     assert code in (0, 1)
     return json.loads((out / "result.json").read_text())
@@ -146,30 +137,7 @@ def test_the_oscillation_check_is_its_definition():
 
 def test_a_run_that_ends_faithful_and_true_has_no_failure(kitchen_path, tmp_path):
     out = tmp_path / "out"
-    assert (
-        cli_main(
-            [
-                "run",
-                "--scene",
-                str(kitchen_path),
-                "--instruction",
-                RIGHT,
-                "--model",
-                "heuristic",
-                "--target",
-                "mug",
-                "--related",
-                "plate",
-                "--views",
-                "2",
-                "--size",
-                "64",
-                "--out",
-                str(out),
-            ]
-        )
-        == 0
-    )
+    assert cli_main(run_argv(kitchen_path, RIGHT, out, "--model", "heuristic", *MUG_BY_PLATE, *SMALL_VIEWS)) == 0
     result = json.loads((out / "result.json").read_text())
     assert result["status"] == "faithful" and result["truth"]["faithful"] is True and result["failure"] is None
     assert all(c["ok"] for c in result["truth"]["constraints"])
@@ -194,27 +162,17 @@ def test_result_json_follows_a_verdict_flip_and_the_next_steps(kitchen_path, tmp
     out = tmp_path / "out"
     assert (
         cli_main(
-            [
-                "run",
-                "--scene",
-                str(kitchen_path),
-                "--instruction",
+            run_argv(
+                kitchen_path,
                 RIGHT,
+                out,
                 "--model",
                 "heuristic",
-                "--target",
-                "mug",
-                "--related",
-                "plate",
-                "--views",
-                "2",
-                "--size",
-                "64",
+                *MUG_BY_PLATE,
+                *SMALL_VIEWS,
                 "--max-iterations",
                 "8",
-                "--out",
-                str(out),
-            ]
+            )
         )
         == 0
     )

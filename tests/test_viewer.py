@@ -22,6 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from ports import free_port  # noqa: E402
 from viser_client import ViserTestClient  # noqa: E402
 from waiting import wait_until  # noqa: E402
+from command_lines import SMALL_VIEWS, run_argv  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 KITCHEN = ROOT / "sample_scenes" / "kitchen.glb"
@@ -1084,12 +1085,10 @@ def test_reopened_session_shows_its_own_settings_and_reset_keeps_them(tmp_path):
     recorded = tmp_path / "recorded"
     assert (
         main(
-            [
-                "run",
-                "--scene",
-                str(KITCHEN),
-                "--instruction",
+            run_argv(
+                KITCHEN,
                 INSTRUCTION,
+                recorded,
                 "--model",
                 "heuristic",
                 "--views",
@@ -1101,9 +1100,7 @@ def test_reopened_session_shows_its_own_settings_and_reset_keeps_them(tmp_path):
                 "--evaluator-axes",
                 "--preset",
                 "paper",
-                "--out",
-                str(recorded),
-            ]
+            )
         )
         == 0
     )
@@ -1165,25 +1162,7 @@ def test_session_opens_at_the_step_asked_for(tmp_path):
 
     recorded = tmp_path / "recorded"
     assert (
-        main(
-            [
-                "run",
-                "--scene",
-                str(KITCHEN),
-                "--instruction",
-                INSTRUCTION,
-                "--model",
-                "heuristic",
-                "--views",
-                "2",
-                "--size",
-                "64",
-                "--max-iterations",
-                "2",
-                "--out",
-                str(recorded),
-            ]
-        )
+        main(run_argv(KITCHEN, INSTRUCTION, recorded, "--model", "heuristic", *SMALL_VIEWS, "--max-iterations", "2"))
         == 0
     )
     app = ViewerApp(

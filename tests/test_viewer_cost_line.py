@@ -11,6 +11,7 @@ from provider_servers import OpenAIChatServer
 from scripted_agent import YES
 from vlmpose_core.cli.main import main as cli_main
 from vlmpose_core.engine.records import StepRecord
+from command_lines import MUG_BY_PLATE, run_argv
 
 
 def test_step_details_show_each_calls_image_bytes_and_token_estimate(kitchen_path, tmp_path, monkeypatch):
@@ -19,22 +20,17 @@ def test_step_details_show_each_calls_image_bytes_and_token_estimate(kitchen_pat
     monkeypatch.setenv("FAKE_OPENAI_KEY", "test-key-for-the-viewer")
     with OpenAIChatServer(Reply("no JSON here"), Reply(json.dumps(YES))) as server:
         code = cli_main(
-            [
-                "run",
-                "--scene",
-                str(kitchen_path),
-                "--instruction",
+            run_argv(
+                kitchen_path,
                 "put the mug to the left of the plate",
+                tmp_path / "out",
                 "--model",
                 "openai/gpt-4o",
                 "--api-base",
                 server.url,
                 "--api-key-env",
                 "FAKE_OPENAI_KEY",
-                "--target",
-                "mug",
-                "--related",
-                "plate",
+                *MUG_BY_PLATE,
                 "--views",
                 "2",
                 "--size",
@@ -43,9 +39,7 @@ def test_step_details_show_each_calls_image_bytes_and_token_estimate(kitchen_pat
                 "1",
                 "--retries",
                 "0",
-                "--out",
-                str(tmp_path / "out"),
-            ]
+            )
         )
         sent = [sum(len(d) for _, d in server.images_sent(r)) for r in server.requests]
     assert code == 0 and len(sent) == 2

@@ -21,6 +21,7 @@ from test_viewer import KITCHEN, INSTRUCTION, start_app, status_line, wait_ready
 from viser_client import ViserTestClient  # noqa: E402
 
 from vlmpose_core.cli.main import main as cli_main  # noqa: E402
+from command_lines import MUG_BY_PLATE, run_argv  # noqa: E402
 
 pytestmark = pytest.mark.skipif(not KITCHEN.exists(), reason="needs sample_scenes/kitchen.glb")
 
@@ -31,31 +32,24 @@ def model_run(out: Path, api_base: str, monkeypatch, *extra: str) -> int:
     """``vlmpose run`` with an OpenAI-compatible model at ``api_base`` (target chosen: the first step evaluates)."""
     monkeypatch.setenv("FAKE_OPENAI_KEY", "test-key-for-the-viewer")
     return cli_main(
-        [
-            "run",
-            "--scene",
-            str(KITCHEN),
-            "--instruction",
+        run_argv(
+            KITCHEN,
             INSTRUCTION,
+            out,
             "--model",
             "openai/gpt-4o",
             "--api-base",
             api_base,
             "--api-key-env",
             "FAKE_OPENAI_KEY",
-            "--target",
-            "mug",
-            "--related",
-            "plate",
+            *MUG_BY_PLATE,
             *QUICK,
             "--max-iterations",
             "1",
             "--retries",
             "0",
-            "--out",
-            str(out),
             *extra,
-        ]
+        )
     )
 
 

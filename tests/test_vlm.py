@@ -23,6 +23,7 @@ from vlmpose_core.agents.vlm import LiteLLMAgent
 from vlmpose_core.engine.answers import AnswerLimits, Evaluation, Proposal
 from vlmpose_core.errors import StepError, VlmposeError
 from vlmpose_core.geometry.frame import WorldFrame
+from command_lines import MUG_BY_PLATE, SMALL_VIEWS, run_argv
 
 GOOD_EVAL = '{"Faithfulness": "No", "Image number": 2, "Reasoning": "the mug is left of the plate"}'
 GOOD_PROPOSAL = (
@@ -401,28 +402,18 @@ def _run_with_server(server: OpenAIServer, kitchen_path: Path, out: Path, *extra
     from vlmpose_core.cli.main import main
 
     return main(
-        [
-            "run",
-            "--scene",
-            str(kitchen_path),
-            "--instruction",
+        run_argv(
+            kitchen_path,
             "put the mug to the left of the plate",
+            out,
             "--model",
             "openai/test-vlm",
             "--api-base",
             server.url,
-            "--target",
-            "mug",
-            "--related",
-            "plate",
-            "--views",
-            "2",
-            "--size",
-            "64",
-            "--out",
-            str(out),
+            *MUG_BY_PLATE,
+            *SMALL_VIEWS,
             *extra,
-        ]
+        )
     )
 
 
