@@ -45,26 +45,17 @@ def _rate(values):
     return None if not vals else sum(vals) / len(vals)
 
 
+FIRST_RUN = (
+    *("--suite", "synthetic", "--tasks", "6", "--seed", "1", "--tracks", "position,rotation,6dof"),
+    *("--model", "heuristic", "--concurrency", "3", *SMALL),
+)
+"""The bench of :func:`first_run` (``--out`` aside): six synthetic tasks, three tracks, three at once."""
+
+
 @pytest.fixture(scope="module")
 def first_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench") / "run"
-    proc = bench(
-        "--suite",
-        "synthetic",
-        "--tasks",
-        "6",
-        "--seed",
-        "1",
-        "--tracks",
-        "position,rotation,6dof",
-        "--model",
-        "heuristic",
-        "--concurrency",
-        "3",
-        *SMALL,
-        "--out",
-        str(out),
-    )
+    proc = bench(*FIRST_RUN, "--out", str(out))
     return out, proc
 
 
@@ -144,23 +135,7 @@ def test_each_episode_has_its_failure_class_and_the_report_counts_them(first_run
 def test_second_run_skips_finished_tasks(first_run):
     out, _ = first_run
     before = (out / "results.jsonl").read_text()
-    proc = bench(
-        "--suite",
-        "synthetic",
-        "--tasks",
-        "6",
-        "--seed",
-        "1",
-        "--tracks",
-        "position,rotation,6dof",
-        "--model",
-        "heuristic",
-        "--concurrency",
-        "3",
-        *SMALL,
-        "--out",
-        str(out),
-    )
+    proc = bench(*FIRST_RUN, "--out", str(out))
     assert proc.returncode == 0, proc.stderr
     assert "resuming: 6 of 6 tasks already finished" in proc.stderr
     assert (out / "results.jsonl").read_text() == before

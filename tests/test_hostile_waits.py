@@ -218,32 +218,18 @@ def test_negative_token_counts_are_refused_not_summed(kitchen_path, tmp_path, re
     assert call["prompt_tokens"] is None and call["completion_tokens"] is None
 
 
+def ray_bench_argv(address: str, out: Path) -> list[str]:
+    """A one-task heuristic bench on the Ray cluster at ``address``."""
+    suite = ["--suite", "synthetic", "--tasks", "1", "--seed", "3", "--model", "heuristic", *SMALL_VIEWS]
+    return ["bench", *suite, "--executor", "ray", "--ray-address", address, "--out", str(out)]
+
+
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="Ray is not installed")
 def test_a_ray_address_where_nothing_answers_is_one_line(tmp_path, record_property):
     hostile_case(
         record_property, GROUP, "bench --executor ray --ray-address 127.0.0.1:1: one line naming it, within 30 s"
     )
-    argv = [
-        "bench",
-        "--suite",
-        "synthetic",
-        "--tasks",
-        "1",
-        "--seed",
-        "3",
-        "--model",
-        "heuristic",
-        "--views",
-        "2",
-        "--size",
-        "64",
-        "--executor",
-        "ray",
-        "--ray-address",
-        "127.0.0.1:1",
-        "--out",
-        str(tmp_path / "b"),
-    ]
+    argv = ray_bench_argv("127.0.0.1:1", tmp_path / "b")
     rc, stderr, _ = bounded(argv, CHILD_BOUND)
     assert rc == 1 and "Traceback" not in stderr, stderr
     line = last_line(stderr)
@@ -255,27 +241,7 @@ def test_a_ray_address_of_a_server_that_is_not_ray_is_one_line(tmp_path, record_
     hostile_case(record_property, GROUP, "bench --ray-address of an HTTP server that is not Ray: one line, within 30 s")
     with OpenAIServer() as server:
         address = f"127.0.0.1:{server.port}"
-        argv = [
-            "bench",
-            "--suite",
-            "synthetic",
-            "--tasks",
-            "1",
-            "--seed",
-            "3",
-            "--model",
-            "heuristic",
-            "--views",
-            "2",
-            "--size",
-            "64",
-            "--executor",
-            "ray",
-            "--ray-address",
-            address,
-            "--out",
-            str(tmp_path / "b"),
-        ]
+        argv = ray_bench_argv(address, tmp_path / "b")
         rc, stderr, _ = bounded(argv, CHILD_BOUND)
     assert rc == 1 and "Traceback" not in stderr, stderr
     assert f"what answers at --ray-address {address} is not a Ray cluster" in last_line(stderr), stderr

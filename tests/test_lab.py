@@ -91,6 +91,14 @@ def compare(sources, role, prompts, server, out, *extra) -> int:
     )
 
 
+def heuristic_compare(source: Path, prompts: Path, out: Path) -> int:
+    """``vlmpose prompts compare`` of the evaluator on ``source`` by the heuristic (which reads no prompt)."""
+    return cli_main(
+        ["prompts", "compare", str(source), "--role", "evaluator", "--prompts", str(prompts)]
+        + ["--model", "heuristic", "--out", str(out)]
+    )
+
+
 def system_of(request) -> str:
     return request.messages[0]["content"] if request.messages[0]["role"] == "system" else ""
 
@@ -318,24 +326,7 @@ def test_a_bench_output_is_a_source_and_the_heuristic_ignores_prompts(tmp_path, 
     for session in (tmp_path / "bench" / "sessions" / "full").iterdir():
         evaluations += sum(1 for e in Session.open(session).events() if e.get("kind") == "evaluate")
     prompts = variant_dir(tmp_path, "evaluator", "\nAnswer No unless you are certain.\n")
-    assert (
-        cli_main(
-            [
-                "prompts",
-                "compare",
-                str(tmp_path / "bench"),
-                "--role",
-                "evaluator",
-                "--prompts",
-                str(prompts),
-                "--model",
-                "heuristic",
-                "--out",
-                str(tmp_path / "out"),
-            ]
-        )
-        == 0
-    )
+    assert heuristic_compare(tmp_path / "bench", prompts, tmp_path / "out") == 0
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["steps"] == evaluations and summary["agreement"] == 1.0
     assert summary["flips"] == {"yes_to_no": 0, "no_to_yes": 0} and summary["accuracy"]["difference"] == 0.0
@@ -412,24 +403,7 @@ def test_an_open6dor_task_its_evaluator_skips_leaves_the_steps_unscored(tmp_path
     (result,) = [json.loads(x) for x in (tmp_path / "bench" / "results.jsonl").read_text().splitlines()]
     assert result["success"] is None  # the benchmark gives no verdict ...
     prompts = variant_dir(tmp_path, "evaluator", "\n")
-    assert (
-        cli_main(
-            [
-                "prompts",
-                "compare",
-                str(tmp_path / "bench"),
-                "--role",
-                "evaluator",
-                "--prompts",
-                str(prompts),
-                "--model",
-                "heuristic",
-                "--out",
-                str(tmp_path / "out"),
-            ]
-        )
-        == 0
-    )
+    assert heuristic_compare(tmp_path / "bench", prompts, tmp_path / "out") == 0
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["steps"] >= 1 and summary["unscored"] == summary["steps"]  # ... and neither does the lab
     assert summary["accuracy"] is None and "no truth is known" in summary["truth"]
