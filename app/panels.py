@@ -411,33 +411,11 @@ class Panels:
     # ---- updates from the controller -------------------------------------------------
     def set_busy(self, busy: bool, running_auto: bool) -> None:
         """Disable controls that conflict with a step in flight."""
-        for handle in (
-            self.step,
-            self.run,
-            self.reset,
-            self.rewind,
-            self.rerun,
-            self.apply_override,
-            self.apply_verdict,
-            self.send_answer,
-            self.use_template,
-            self.reset_template,
-            self.rename,
-        ):
-            if busy:
-                handle.disabled = True
-        if not busy:
-            for handle in (
-                self.step,
-                self.run,
-                self.reset,
-                self.rewind,
-                self.rerun,
-                self.use_template,
-                self.reset_template,
-                self.rename,
-            ):
-                handle.disabled = False
+        idle_again = [self.step, self.run, self.reset, self.rewind, self.rerun]
+        idle_again += [self.use_template, self.reset_template, self.rename]
+        # the override and answer buttons are enabled by the step they apply to (tab.py), not by the worker idling
+        for handle in [*idle_again, self.apply_override, self.apply_verdict, self.send_answer] if busy else idle_again:
+            handle.disabled = busy
         self.pause.disabled = not running_auto
         self.progress.visible = busy
 

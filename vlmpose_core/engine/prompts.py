@@ -65,33 +65,24 @@ FRAME_FIELDS = (
     "axis_words",
 )
 COMMON_FIELDS = ("instruction", "n_images", "image_range", "iteration", "max_iterations") + FRAME_FIELDS
+PROPOSER_FIELDS = COMMON_FIELDS + (
+    "target",
+    "related",
+    "axes_section",
+    "supporting_image",
+    "evaluation_reasoning",
+    "supporting_view",
+    "top_view_section",
+    "relation_rules_section",
+)
+"""Fields of both proposer templates (one axis and angle, or Euler angles)."""
 TEMPLATE_FIELDS: dict[str, tuple[str, ...]] = {
     "view_choice": COMMON_FIELDS,
     "target_selection": COMMON_FIELDS + ("n_labels",),
     "evaluator": COMMON_FIELDS
     + ("target", "related", "axes_section", "view_list", "top_view_section", "relation_rules_section"),
-    "proposer": COMMON_FIELDS
-    + (
-        "target",
-        "related",
-        "axes_section",
-        "supporting_image",
-        "evaluation_reasoning",
-        "supporting_view",
-        "top_view_section",
-        "relation_rules_section",
-    ),
-    "proposer_euler": COMMON_FIELDS
-    + (
-        "target",
-        "related",
-        "axes_section",
-        "supporting_image",
-        "evaluation_reasoning",
-        "supporting_view",
-        "top_view_section",
-        "relation_rules_section",
-    ),
+    "proposer": PROPOSER_FIELDS,
+    "proposer_euler": PROPOSER_FIELDS,
     "top_view": COMMON_FIELDS + ("target", "top_view", "top_image"),
     "axes_overlay": COMMON_FIELDS + ("target", "unit_section"),
     "axes_text": COMMON_FIELDS + ("target", "unit_section"),
