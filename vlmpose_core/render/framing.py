@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Iterable
 
 import numpy as np
@@ -123,15 +124,7 @@ def close_up(camera: Camera, points: np.ndarray, margin_px: float, corner: tuple
     def at(distance: float) -> Camera:
         pose = camera.cam_to_world.copy()
         pose[:3, 3] = centre - forward * distance
-        return Camera(
-            width=camera.width,
-            height=camera.height,
-            fx=camera.fx,
-            fy=camera.fy,
-            cx=camera.cx,
-            cy=camera.cy,
-            cam_to_world=pose,
-        )
+        return dataclasses.replace(camera, cam_to_world=pose)
 
     near, far = 1e-4, max(float(np.linalg.norm(hi - lo)), 1e-3)
     while not _fits(at(far), points, margin_px, corner):
