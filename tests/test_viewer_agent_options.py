@@ -18,7 +18,7 @@ from PIL import Image
 from openai_server import Reply
 from ports import free_port
 from provider_servers import OpenAIChatServer
-from test_viewer import KITCHEN, INSTRUCTION, press_step, run_cli, wait_ready
+from test_viewer import KITCHEN, INSTRUCTION, press_step, run_cli, settled, wait_ready
 from viser_client import ViserTestClient
 
 VIEW_CHOICE = json.dumps({"Image number": 1, "Reasoning": "view 1 shows every object"})
@@ -96,7 +96,7 @@ def test_viewer_flags_reach_the_model_through_reset_and_over_a_reopened_session(
                 30,
                 "a new run after Reset",
             )
-            wait_ready(c)
+            settled(app, c)  # the page shows the new run (no steps), not the old run's step #0
             request = _step_and_take_request(c, server, "### #0 View choice")
             assert _images(server, request) == [("image/jpeg", "JPEG", (1024, 1024))] * 2  # kept across Reset
         finally:
