@@ -157,42 +157,32 @@ def test_executor_ray_without_ray_installed_is_one_line(tmp_path):
 
 
 def test_rpm_and_a_429_pause_hold_across_every_ray_worker(ray_address, tmp_path):
-    """Two worker processes, --rpm 120 (a call each 0.5 s for the pool): the server never sees the
-    burst free episodes make; after one 429 with Retry-After 1.5 no worker calls until it is over."""
+    """Three episodes at once in two worker processes, --rpm 40 (a call each 1.5 s for the pool): the server
+    never sees the burst free episodes make; after one 429 with Retry-After 4 no worker calls until it is over.
+
+    The server sees a call when its sender has built and sent it, which on a loaded machine lags the call's
+    turn by up to a second: the turns are 1.5 s apart so that such a lag reads as a late call, not as two
+    turns at once (0.5 s apart, one late call and the next on time arrived 0.04 s apart)."""
     from openai_server import OpenAIServer, Reply
 
     out = tmp_path / "run"
     with OpenAIServer(default=Reply(SCRIPTED_ANSWER)) as server:
-        server.script(Reply(status=429, retry_after=1.5))
+        server.script(Reply(status=429, retry_after=4))
         proc = bench(
-            "--tasks",
-            "3",
-            "--seed",
-            "5",
-            *SCRIPTED_EPISODE,
-            "--api-base",
-            server.url,
-            "--concurrency",
-            "3",
-            "--rpm",
-            "120",
-            "--executor",
-            "ray",
-            "--ray-address",
-            ray_address,
-            "--out",
-            str(out),
+            *("--tasks", "3", "--seed", "5", *SCRIPTED_EPISODE, "--api-base", server.url, "--concurrency", "3"),
+            *("--rpm", "40", "--executor", "ray", "--ray-address", ray_address, "--out", str(out)),
         )
         times = [r.time for r in server.chat_requests]
     assert proc.returncode == 0, proc.stderr
     assert len(rows_by_task(out)) == 3 and len(times) >= 7  # 3 x (evaluate, propose) and the 429
     gaps = [round(b - a, 2) for a, b in zip(times, times[1:])]
-    # a call already on its way when the 429 came back may still arrive just after it; then nobody calls
-    during_pause = [round(t - times[0], 2) for t in times[1:] if 0.7 <= t - times[0] < 1.4]
+    # a call already on its way when the 429 came back may still arrive within a second or so of it (a worker's
+    # first call lags the most); every later turn sees the pause when its worker wakes for it, and waits
+    # until 4 s after the 429. Without the pause the turns 1.5 s and 3 s after the 429's would land here.
+    during_pause = [round(t - times[0], 2) for t in times[1:] if 1.5 <= t - times[0] < 3.9]
     assert not during_pause, (during_pause, gaps)
-    # turns are 0.5 s apart; the client's own work between its turn and the request's arrival jitters
-    # (more so on a loaded machine), so: at most one more than the limit's 3 in any 1.5 s
-    assert max(sum(1 for t in times if s <= t < s + 1.5) for s in times) <= 4, gaps
+    # any 3 s hold two turns: at most one more than that arrives in it, whatever a sender's lag
+    assert max(sum(1 for t in times if s <= t < s + 3.0) for s in times) <= 3, gaps
 
 
 # ----------------------------------------------------------------------------- failures under Ray
