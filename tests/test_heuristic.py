@@ -24,7 +24,7 @@ from vlmpose_core.errors import StepError
 from vlmpose_core.geometry.frame import WorldFrame
 from vlmpose_core.geometry.pose import action_delta, axis_length, rotation_about_axis
 from vlmpose_core.scene.model import Scene, SceneObject
-from command_lines import run_argv
+from command_lines import SMALL_VIEWS, run_argv
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLES = ROOT / "sample_scenes"
@@ -616,10 +616,7 @@ def test_vlmpose_run_stops_with_the_reason_on_an_uninterpretable_instruction(tmp
                 out,
                 "--model",
                 "heuristic",
-                "--size",
-                "64",
-                "--views",
-                "2",
+                *SMALL_VIEWS,
             ),
         ],
         capture_output=True,
@@ -685,10 +682,7 @@ def test_missing_reference_object_is_named_with_the_scene_objects(tmp_path, caps
             tmp_path / "run",
             "--model",
             "heuristic",
-            "--size",
-            "64",
-            "--views",
-            "2",
+            *SMALL_VIEWS,
         )
     )
     assert code == 1
