@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
+import os
 from fnmatch import fnmatch
 from pathlib import Path
 
 import pytest
+
+# Ray's drivers replace Python's fault handler with Ray's own, which writes into Ray's session log and, once
+# ``ray.shutdown`` has closed that log, nowhere: a crash of this process after the Ray tests would end the
+# suite with no trace at all. Ray reads the variable when imported, before any test module imports it.
+os.environ.setdefault("RAY_DISABLE_FAILURE_SIGNAL_HANDLER", "1")
 
 SAMPLE_SCENES = Path(__file__).resolve().parents[1] / "sample_scenes"
 
