@@ -252,6 +252,29 @@ def test_renderer_built_on_one_thread_renders_on_another(kitchen, kitchen_render
     assert (out["v"][0].ids == kitchen.index("bowl")).any()
 
 
+def test_a_renderer_dropped_without_close_gives_its_gl_objects_back_at_the_next_render(kitchen):
+    """The collector may finalize a forgotten renderer on any thread, in the middle of any code (a GL call of
+    another renderer included): its finalizer only hands its objects over; the next render releases them."""
+    import gc
+
+    import moderngl
+
+    cams = orbit_cameras(kitchen, ["mug"], n_views=1, size=64)
+    dropped = Renderer(kitchen, warm_up=False)
+    reference = dropped.render(cams)
+    textures = [t for _main, _over, attachments in dropped._fbos.values() for t in attachments]
+    dropped.itself = dropped  # a cycle: only the garbage collector can end it
+    del dropped
+    collector = threading.Thread(target=gc.collect)
+    collector.start()
+    collector.join()
+    assert not any(isinstance(t.mglo, moderngl.InvalidObject) for t in textures)  # no GL call on that thread
+    with Renderer(kitchen, warm_up=False) as r:
+        (view,) = r.render(cams)
+    assert all(isinstance(t.mglo, moderngl.InvalidObject) for t in textures)
+    assert np.array_equal(view.ids, reference[0].ids)
+
+
 def test_closed_renderer_says_so(kitchen):
     r = Renderer(kitchen, warm_up=False)
     r.close()

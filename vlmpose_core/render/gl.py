@@ -51,6 +51,19 @@ def gl_context():
 
 _GL_DEPTH = threading.local()
 
+_UNOWNED: list = []
+"""GL objects whose owner was collected without being closed, released by the next :func:`gl_current`."""
+
+
+def release_later(objects) -> None:
+    """Have ``objects`` (moderngl objects) released the next time a thread makes the context current.
+
+    For finalizers: the garbage collector runs them on whichever thread allocates, at any point of
+    its code (inside a GL call, or holding locks the GL lock's holder waits on), so they must neither
+    call GL nor wait for the lock. ``list.extend`` takes neither.
+    """
+    _UNOWNED.extend(objects)
+
 
 @contextmanager
 def gl_current(ctx):
@@ -59,6 +72,8 @@ def gl_current(ctx):
         depth = getattr(_GL_DEPTH, "n", 0)
         if depth == 0:
             ctx.__enter__()
+            while _UNOWNED:
+                _UNOWNED.pop().release()
         _GL_DEPTH.n = depth + 1
         try:
             yield ctx

@@ -20,7 +20,7 @@ import numpy as np
 from vlmpose_core.errors import VlmposeError
 from vlmpose_core.geometry.camera import Camera, aabb_corners
 from vlmpose_core.render.buffers import point_lod, upload_object
-from vlmpose_core.render.gl import gl_context, gl_current, gl_projection, set_uniform, uniform
+from vlmpose_core.render.gl import gl_context, gl_current, gl_projection, release_later, set_uniform, uniform
 from vlmpose_core.render.shaders import ShaderPrograms
 from vlmpose_core.scene.model import Poses, Scene
 
@@ -345,20 +345,23 @@ class Renderer:
         """Release GL objects of this renderer (the shared context stays)."""
         if self._closed:
             return
-        owned = [it[k] for it in self._items for k in ("vao", "svao", "vbo", "tex") if it.get(k) is not None]
-        owned += [x for main, over, attachments in self._fbos.values() for x in (main, over, *attachments)]
-        owned.append(self._bg_vao)  # the shadow map is the context's, shared like the programs
+        owned = self._owned()
         with gl_current(self.ctx):
             for obj in owned:
-                obj.release()  # the shader programs and shadow map are the context's, shared: they stay
+                obj.release()
         self._items, self._fbos, self._closed = [], {}, True
 
+    def _owned(self) -> list:
+        """This renderer's GL objects (the shader programs and the shadow map are the context's, shared: not these)."""
+        owned = [it[k] for it in self._items for k in ("vao", "svao", "vbo", "tex") if it.get(k) is not None]
+        owned += [x for main, over, attachments in self._fbos.values() for x in (main, over, *attachments)]
+        owned.append(self._bg_vao)
+        return owned
+
     def __del__(self) -> None:  # a forgotten close() must not leak GL memory in the shared context
-        try:
-            if not getattr(self, "_closed", True):
-                self.close()
-        except Exception:  # noqa: BLE001 - interpreter shutdown or context already gone
-            pass
+        if not getattr(self, "_closed", True):
+            self._closed = True
+            release_later(self._owned())  # no GL here: see release_later
 
     def __enter__(self) -> "Renderer":
         return self
