@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-# Ray's drivers replace Python's fault handler with Ray's own, which writes into Ray's session log and, once
-# ``ray.shutdown`` has closed that log, nowhere: a crash of this process after the Ray tests would end the
-# suite with no trace at all. Ray reads the variable when imported, before any test module imports it.
+# A Ray driver replaces Python's fault handler with Ray's own, which writes into Ray's session log and, once
+# ``ray.shutdown`` has closed that log, nowhere. The drivers the tests start (the commands, the helpers of
+# test_bench_ray) inherit this, so a crash of one prints its Python traceback on the stderr a test shows.
 os.environ.setdefault("RAY_DISABLE_FAILURE_SIGNAL_HANDLER", "1")
 
 SAMPLE_SCENES = Path(__file__).resolve().parents[1] / "sample_scenes"

@@ -1,8 +1,10 @@
 """`vlmpose bench --executor ray` on a real local Ray: same rows as the local executor, resume, loopback only.
 
 One local Ray (2 CPUs) is started for the module the way the command starts its own when
-given no address (:func:`vlmpose_core.bench.ray_pool.ray_runtime`); the command joins it with
-``--ray-address``.
+given no address (:func:`vlmpose_core.bench.ray_pool.ray_runtime`), in a process of its own; the command
+joins it with ``--ray-address``. This process never joins Ray: what a test asks Ray as a driver runs in a new
+process (:func:`as_ray_driver`), since ``ray.shutdown`` leaves Ray's C++ threads running (a stats harvester
+that wakes every few seconds among them) in a process that goes on for minutes of other tests.
 """
 
 from __future__ import annotations
@@ -64,15 +66,56 @@ def rows_by_task(out: Path) -> dict[str, dict]:
     return {r["task_id"]: {k: v for k, v in r.items() if k not in NOT_COMPARED} for r in rows}
 
 
+HOLD_A_LOCAL_RAY = """
+import sys
+from vlmpose_core.bench.ray_pool import ray_runtime
+with ray_runtime(num_cpus=2) as ray:
+    print(ray.get_runtime_context().gcs_address, flush=True)
+    sys.stdin.read()  # until the module's tests are done
+"""
+
+
 @pytest.fixture(scope="module")
 def ray_address():
-    from vlmpose_core.bench.ray_pool import ray_runtime
+    """The GCS address of a local Ray held by a child process for the module's tests; the commands that join
+    it get the environment the command gives its own local Ray (:data:`LOCAL_RAY_ENV`)."""
+    from vlmpose_core.bench.ray_pool import LOCAL_RAY_ENV
 
     saved = dict(os.environ)
-    with ray_runtime(num_cpus=2) as ray:
-        yield ray.get_runtime_context().gcs_address
-    os.environ.clear()
-    os.environ.update(saved)
+    holder = subprocess.Popen(
+        [sys.executable, "-c", HOLD_A_LOCAL_RAY], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        address = holder.stdout.readline().strip()  # type: ignore[union-attr]
+        assert address, f"the local Ray did not start (exit status {holder.wait(timeout=30)})"
+        for key, value in LOCAL_RAY_ENV.items():
+            os.environ.setdefault(key, value)
+        yield address
+    finally:
+        holder.stdin.close()  # type: ignore[union-attr]
+        try:
+            holder.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            holder.kill()
+            holder.wait()
+        os.environ.clear()
+        os.environ.update(saved)
+
+
+def as_ray_driver(address: str, fn, *args):
+    """``fn(ray, *args)`` run in a new Python process joined to the cluster at ``address`` as a Ray driver;
+    its result (``fn`` a function of this module, the arguments and result picklable)."""
+    import multiprocessing
+
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        return pool.apply_async(_joined, (address, fn, args)).get(timeout=BENCH_LIMIT)
+
+
+def _joined(address: str, fn, args: tuple):
+    from vlmpose_core.bench.ray_pool import ray_runtime
+
+    with ray_runtime(address) as ray:
+        return fn(ray, *args)
 
 
 @pytest.fixture(scope="module")
@@ -405,16 +448,12 @@ def _episode_workers(ray, job_id: str | None = None) -> dict[str, str]:
     }
 
 
-def test_a_ray_start_begun_before_the_count_keeps_only_the_workers_the_episodes_left_need(ray_address, tmp_path):
-    """The command starts Ray's workers before it knows how many episodes are left (a resume): with one
-    left, one worker runs it and the others (each a CPU, an EGL context, its imports) are ended."""
-    import ray
-
+def _start_before_the_count(ray, tmp_path: Path) -> tuple:
     from vlmpose_core.bench.ray_pool import RayStart, run_ray_pool
 
     job = ray.get_runtime_context().get_job_id()
-    alive_at_rows = []
-    start = RayStart(ray_address, concurrency=4)  # as the command: no count yet, so min(4, 2 CPUs) workers
+    alive_at_rows: list[int] = []
+    start = RayStart(ray.get_runtime_context().gcs_address, concurrency=4)  # as the command: no count yet
     (out := tmp_path / "out").mkdir()
     written, interrupted = run_ray_pool(
         _synthetic_jobs(tmp_path, 1),
@@ -425,7 +464,6 @@ def test_a_ray_start_begun_before_the_count_keeps_only_the_workers_the_episodes_
         started=start,
         on_row=lambda row: alive_at_rows.append(list(_episode_workers(ray, job).values()).count("ALIVE")),
     )
-    assert (written, interrupted, alive_at_rows) == (1, False, [1])
     # and none is left holding the cluster's CPUs (Ray ends a killed actor a moment after the call)
     wait_until(
         lambda: "ALIVE" not in _episode_workers(ray, job).values(), timeout=30, what="the last episode worker ending"
@@ -437,13 +475,19 @@ def test_a_ray_start_begun_before_the_count_keeps_only_the_workers_the_episodes_
     start.stop(join=True)
     gc.collect()
     handles = [o for o in gc.get_objects() if isinstance(o, ray.actor.ActorHandle) and "EpisodeWorker" in repr(o)]
+    return written, interrupted, alive_at_rows, [repr(h) for h in handles]
+
+
+def test_a_ray_start_begun_before_the_count_keeps_only_the_workers_the_episodes_left_need(ray_address, tmp_path):
+    """The command starts Ray's workers before it knows how many episodes are left (a resume): with one
+    left, one worker runs it and the others (each a CPU, an EGL context, its imports) are ended."""
+    written, interrupted, alive_at_rows, handles = as_ray_driver(ray_address, _start_before_the_count, tmp_path)
+    assert (written, interrupted, alive_at_rows) == (1, False, [1])  # min(4, 2 CPUs) workers started, 1 kept
     assert handles == [], handles
 
 
 def test_executor_ray_with_tasks_1_starts_one_worker(ray_address, tmp_path):
-    import ray
-
-    before = set(_episode_workers(ray))
+    before = set(as_ray_driver(ray_address, _episode_workers))
     out = tmp_path / "run"
     proc = bench(
         "--suite",
@@ -466,13 +510,13 @@ def test_executor_ray_with_tasks_1_starts_one_worker(ray_address, tmp_path):
     )
     assert proc.returncode == 0, proc.stderr
     assert len(rows_by_task(out)) == 1
-    assert len(set(_episode_workers(ray)) - before) == 1  # the cluster has 2 CPUs, --concurrency 4
+    assert len(set(as_ray_driver(ray_address, _episode_workers)) - before) == 1  # 2 CPUs, --concurrency 4
 
 
-def test_a_failing_task_listing_stops_a_ray_run_with_one_line_and_keeps_finished_rows(ray_address, tmp_path):
-    """Before, the failing job generator raised inside the driver's loop (a traceback, the rest unreported)."""
+def _list_one_task_then_fail(ray, tmp_path: Path) -> tuple[str, str]:
+    """(the error run_ray_pool raised, the one task listed) when listing the second task fails."""
     from vlmpose_core.bench.ray_pool import run_ray_pool
-    from vlmpose_core.bench.runner import JobsFailed, read_results
+    from vlmpose_core.bench.runner import JobsFailed
 
     (job,) = _synthetic_jobs(tmp_path, 1)
 
@@ -481,32 +525,38 @@ def test_a_failing_task_listing_stops_a_ray_run_with_one_line_and_keeps_finished
         raise OSError("the suite's disk went away")
 
     (out := tmp_path / "out").mkdir()
-    with pytest.raises(JobsFailed, match="listing the next task failed .OSError: the suite's disk went away"):
-        run_ray_pool(jobs(), out, concurrency=2, done_keys=set(), address=ray_address, n_jobs=2)
-    (row,) = read_results(out / "results.jsonl")
-    assert row["task_id"] == job[0].task_id and row["status"] != "error"
+    address = ray.get_runtime_context().gcs_address
+    with pytest.raises(JobsFailed) as raised:
+        run_ray_pool(jobs(), out, concurrency=2, done_keys=set(), address=address, n_jobs=2)
+    return str(raised.value), job[0].task_id
+
+
+def test_a_failing_task_listing_stops_a_ray_run_with_one_line_and_keeps_finished_rows(ray_address, tmp_path):
+    """Before, the failing job generator raised inside the driver's loop (a traceback, the rest unreported)."""
+    from vlmpose_core.bench.runner import read_results
+
+    said, task_id = as_ray_driver(ray_address, _list_one_task_then_fail, tmp_path)
+    assert "listing the next task failed (OSError: the suite's disk went away)" in said, said
+    (row,) = read_results(tmp_path / "out" / "results.jsonl")
+    assert row["task_id"] == task_id and row["status"] != "error"
 
 
 def test_resuming_a_finished_ray_run_starts_no_worker(ray_address, ray_run, tmp_path):
     import shutil
 
-    import ray
-
     out = tmp_path / "run"
     shutil.copytree(ray_run[0], out)
-    before = set(_episode_workers(ray))
+    before = set(as_ray_driver(ray_address, _episode_workers))
     proc = bench(*SUITE, "--executor", "ray", "--ray-address", ray_address, "--out", str(out))
     assert proc.returncode == 0, proc.stderr
     assert "resuming: 3 of 3 tasks already finished" in proc.stderr and "3/3 tasks finished" in proc.stdout
-    assert set(_episode_workers(ray)) == before
+    assert set(as_ray_driver(ray_address, _episode_workers)) == before
 
 
 def test_resuming_a_finished_folder_suite_without_tasks_starts_no_ray(ray_address, ray_run, tmp_path):
     """A folder suite's size is known only once listed: resuming it with every task done ends at once,
     with no Ray worker started (and so no Ray start-up paid)."""
     import shutil
-
-    import ray
 
     suite = tmp_path / "suite"
     shutil.copytree(ray_run[0] / "suite" / "tasks", suite)
@@ -527,11 +577,11 @@ def test_resuming_a_finished_folder_suite_without_tasks_starts_no_ray(ray_addres
     ]
     proc = bench(*args)
     assert proc.returncode == 0 and "3/3 tasks finished" in proc.stdout, proc.stderr
-    before = set(_episode_workers(ray))
+    before = set(as_ray_driver(ray_address, _episode_workers))
     proc = bench(*args)
     assert proc.returncode == 0, proc.stderr
     assert "resuming: 3 of 3 tasks already finished" in proc.stderr and "3/3 tasks finished" in proc.stdout
-    assert set(_episode_workers(ray)) == before
+    assert set(as_ray_driver(ray_address, _episode_workers)) == before
 
 
 def test_a_worker_that_cannot_prepare_says_so_in_one_line_and_the_run_goes_on(tmp_path):
