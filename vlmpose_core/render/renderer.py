@@ -359,9 +359,13 @@ class Renderer:
         return owned
 
     def __del__(self) -> None:  # a forgotten close() must not leak GL memory in the shared context
-        if not getattr(self, "_closed", True):
-            self._closed = True
+        if getattr(self, "_closed", True):
+            return
+        self._closed = True
+        try:
             release_later(self._owned())  # no GL here: see release_later
+        except (AttributeError, TypeError):  # built only in part, or collected at interpreter exit
+            pass
 
     def __enter__(self) -> "Renderer":
         return self
