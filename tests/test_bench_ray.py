@@ -4,7 +4,7 @@ One local Ray (2 CPUs) is started for the module the way the command starts its 
 given no address (:func:`vlmpose_core.bench.ray_pool.ray_runtime`), in a process of its own; the command
 joins it with ``--ray-address``. This process never joins Ray: what a test asks Ray as a driver runs in a new
 process (:func:`as_ray_driver`), since ``ray.shutdown`` leaves Ray's C++ threads running (a stats harvester
-that wakes every few seconds among them) in a process that goes on for minutes of other tests.
+on a timer among them) in a process that goes on for minutes of other tests.
 """
 
 from __future__ import annotations
